@@ -1,0 +1,41 @@
+//! ASCII clouds (`x y z [...]` separated by blanks, commas or semicolons). Lines that do not
+//! start with three numbers (headers, PTS point counts) are skipped.
+use std::io::BufRead;
+use std::path::Path;
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+
+pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
+    let f = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
+    let mut pts: Vec<[f64; 3]> = Vec::new();
+    for line in f.lines() {
+        if let Some(p) = parse_xyz(&line?) {
+            pts.push(p);
+        }
+    }
+    if pts.is_empty() {
+        return Err(Error::Format(format!("{}: no `x y z` lines", path.display())));
+    }
+    Ok(Cloud::from_world(&pts, scan))
+}
+
+fn parse_xyz(line: &str) -> Option<[f64; 3]> {
+    let mut it = line.split(|c: char| c.is_whitespace() || c == ',' || c == ';').filter(|s| !s.is_empty());
+    let mut p = [0.0f64; 3];
+    for v in &mut p {
+        *v = it.next()?.parse().ok()?;
+    }
+    p.iter().all(|v| v.is_finite()).then_some(p)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn parses_separators_and_skips_headers() {
+        assert_eq!(super::parse_xyz("1 2 3"), Some([1.0, 2.0, 3.0]));
+        assert_eq!(super::parse_xyz("1.5,2,3,255"), Some([1.5, 2.0, 3.0]));
+        assert_eq!(super::parse_xyz("x y z"), None);
+        assert_eq!(super::parse_xyz("73851"), None);
+    }
+}

@@ -1,0 +1,19 @@
+//! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters.
+use std::path::Path;
+
+use super::raster::write_ascii_grid;
+use super::tables;
+use crate::error::Result;
+use crate::pipeline::Output;
+
+pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(dir.join("trees.csv"), tables::trees_csv(&out.trees)?)?;
+    std::fs::write(dir.join("stem_curves.csv"), tables::curves_csv(&out.curves)?)?;
+    std::fs::write(dir.join("plot.json"), serde_json::to_vec_pretty(&out.summary)?)?;
+    let o = out.summary.origin;
+    write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;
+    write_ascii_grid(&dir.join("dsm.asc"), &out.dsm, o, o[2])?;
+    write_ascii_grid(&dir.join("chm.asc"), &out.chm, o, 0.0)?;
+    Ok(())
+}

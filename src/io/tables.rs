@@ -1,0 +1,188 @@
+//! CSV tables: tree lists in and out, stem curves, inventories, wood density.
+use std::io::Read;
+use std::path::Path;
+
+use sha2::{Digest, Sha256};
+
+use crate::error::{Error, Result};
+use crate::pipeline::biomass::WoodDensity;
+use crate::pipeline::validate::Obs;
+use crate::pipeline::{CurveRow, TreeRow};
+
+/// Columns of `trees.csv`, in order.
+pub const TREE_COLUMNS: &[&str] = &[
+    "tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "fit_rmse_cm", "arc_deg", "n_points", "flags",
+    "lean_deg", "inside_plot", "stem_volume_m3", "species", "wood_density", "wd_level", "agb_kg", "agb_p2_5",
+    "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route",
+];
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.filter(|v| v.is_finite()).map_or(String::new(), |v| format!("{v:.digits$}"))
+}
+
+pub fn tree_record(t: &TreeRow) -> Vec<String> {
+    let c = &t.carbon;
+    vec![
+        t.tree_id.to_string(),
+        format!("{:.4}", t.x),
+        format!("{:.4}", t.y),
+        format!("{:.4}", t.z_ground),
+        opt(t.dbh_cm, 2),
+        opt(t.height_m, 2),
+        opt(t.fit_rmse_cm, 3),
+        opt(t.arc_deg, 1),
+        t.n_points.to_string(),
+        t.flags.clone(),
+        opt(t.lean_deg, 2),
+        t.inside_plot.to_string(),
+        opt(t.stem_volume_m3, 5),
+        c.species.clone().unwrap_or_default(),
+        format!("{:.4}", c.wood_density),
+        c.wd_level.clone(),
+        format!("{:.2}", c.agb_kg),
+        format!("{:.2}", c.agb_p2_5),
+        format!("{:.2}", c.agb_p97_5),
+        format!("{:.2}", c.carbon_kg),
+        format!("{:.2}", c.carbon_p2_5),
+        format!("{:.2}", c.carbon_p97_5),
+        c.biomass_route.clone(),
+    ]
+}
+
+pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(TREE_COLUMNS)?;
+    for t in trees {
+        w.write_record(tree_record(t))?;
+    }
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
+}
+
+pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["tree_id", "height_m", "diameter_cm", "fit_rmse_cm", "arc_deg"])?;
+    for c in curves {
+        w.write_record([c.tree_id.to_string(), format!("{:.2}", c.height_m), format!("{:.2}", c.diameter_cm), format!("{:.3}", c.fit_rmse_cm), format!("{:.1}", c.arc_deg)])?;
+    }
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
+}
+
+/// A tree table with loosely named columns (case-insensitive, common aliases).
+pub struct Table {
+    headers: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    pub fn parse(bytes: &[u8]) -> Result<Table> {
+        let text = String::from_utf8_lossy(bytes);
+        let delim = sniff(&text);
+        let mut r = csv::ReaderBuilder::new().delimiter(delim).flexible(true).trim(csv::Trim::All).from_reader(text.as_bytes());
+        let headers = r.headers()?.iter().map(|h| h.trim_matches('"').to_ascii_lowercase()).collect();
+        let mut rows = Vec::new();
+        for rec in r.records() {
+            rows.push(rec?.iter().map(str::to_string).collect());
+        }
+        Ok(Table { headers, rows })
+    }
+
+    pub fn col(&self, names: &[&str]) -> Option<usize> {
+        names.iter().find_map(|n| self.headers.iter().position(|h| h == n))
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    pub fn get(&self, row: usize, col: Option<usize>) -> Option<&str> {
+        col.and_then(|c| self.rows[row].get(c)).map(|s| s.trim()).filter(|s| !s.is_empty() && *s != "NA")
+    }
+
+    pub fn num(&self, row: usize, col: Option<usize>) -> Option<f64> {
+        self.get(row, col)?.parse().ok().filter(|v: &f64| v.is_finite())
+    }
+}
+
+fn sniff(text: &str) -> u8 {
+    let first = text.lines().next().unwrap_or("");
+    [b',', b';', b'\t'].into_iter().max_by_key(|d| first.matches(*d as char).count()).unwrap_or(b',')
+}
+
+pub const ID: &[&str] = &["tree_id", "id", "tree", "treeid"];
+pub const X: &[&str] = &["x", "field_xpj", "easting", "x_m"];
+pub const Y: &[&str] = &["y", "field_ypj", "northing", "y_m"];
+pub const DBH: &[&str] = &["dbh_cm", "dbh", "d", "diameter_cm"];
+pub const HEIGHT: &[&str] = &["height_m", "height", "h", "ht"];
+pub const SPECIES: &[&str] = &["species", "spp", "latin_binomial", "taxon"];
+
+/// Reference trees for validation; rows without position are skipped, an empty result is an error.
+pub fn inventory(bytes: &[u8]) -> Result<Vec<Obs>> {
+    let t = Table::parse(bytes)?;
+    let (id, x, y, d, h) = (t.col(ID), t.col(X), t.col(Y), t.col(DBH), t.col(HEIGHT));
+    if x.is_none() || y.is_none() {
+        return Err(Error::invalid("inventory needs x and y columns"));
+    }
+    let obs: Vec<Obs> = (0..t.len())
+        .filter_map(|r| {
+            Some(Obs {
+                id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string),
+                x: t.num(r, x)?,
+                y: t.num(r, y)?,
+                dbh_cm: t.num(r, d),
+                height_m: t.num(r, h),
+            })
+        })
+        .collect();
+    if obs.is_empty() {
+        return Err(Error::invalid("inventory has no rows with numeric x and y"));
+    }
+    Ok(obs)
+}
+
+/// Wood density from GWDD record-level rows (`family,genus,species,wd`) or taxon means
+/// (`family,genus,species,wsg` with empty genus/species for higher levels: species rows only
+/// are used, genus and family means are recomputed the same way).
+pub fn wood_density(path: &Path) -> Result<WoodDensity> {
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)?.read_to_end(&mut bytes)?;
+    let sha = hex::encode(Sha256::digest(&bytes));
+    let t = Table::parse(&bytes)?;
+    let (f, g, s) = (t.col(&["family"]), t.col(&["genus"]), t.col(&["species"]));
+    let wd = t.col(&["wd", "wsg", "wood_density"]);
+    if g.is_none() || s.is_none() || wd.is_none() {
+        return Err(Error::invalid("wood density table needs genus, species and wd (or wsg) columns"));
+    }
+    let rows = (0..t.len()).filter_map(|r| {
+        let epithet = t.get(r, s)?;
+        // Species column may hold the epithet or the full binomial.
+        let genus = t.get(r, g)?;
+        let epithet = epithet.strip_prefix(genus).map_or(epithet, str::trim);
+        Some((t.get(r, f).unwrap_or("").to_string(), genus.to_string(), epithet.to_string(), t.num(r, wd)?))
+    });
+    Ok(WoodDensity::from_records(rows, format!("{} sha256:{sha}", path.display())))
+}
+
+/// The wood density table to use: an explicit path, else `TLSCARBON_WOOD_DENSITY`, else
+/// `<data_dir>/wood_density.csv`, else the GWDD copy beside a development checkout. An empty
+/// table (none found) makes every tree fall back to the plot default, and says so.
+pub fn find_wood_density(explicit: Option<&Path>, data_dir: Option<&Path>) -> Result<WoodDensity> {
+    let mut tries: Vec<std::path::PathBuf> = Vec::new();
+    if let Some(p) = explicit {
+        return wood_density(p);
+    }
+    if let Ok(p) = std::env::var("TLSCARBON_WOOD_DENSITY") {
+        return wood_density(Path::new(&p));
+    }
+    if let Some(d) = data_dir {
+        tries.push(d.join("wood_density.csv"));
+    }
+    tries.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/biomass/wdData.csv"));
+    match tries.iter().find(|p| p.is_file()) {
+        Some(p) => wood_density(p),
+        None => Ok(WoodDensity::empty("none (plot default density)")),
+    }
+}

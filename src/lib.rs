@@ -1,0 +1,10 @@
+//! tlscarbon: laser scans of forest plots to per-tree and per-plot carbon stocks.
+//!
+//! `pipeline` holds the pure stages; `io` the file formats; `store` SQLite; `jobs` the queue
+//! and worker pool; `api` the HTTP layer; `config` the service settings.
+pub mod cloud;
+pub mod error;
+pub mod io;
+pub mod params;
+pub mod pipeline;
+pub mod plot;

@@ -1,0 +1,392 @@
+//! Every tunable of the pipeline, with its default, in one typed tree.
+//!
+//! A run records the full resolved tree plus the software version (`Provenance`) so that a
+//! verification team can reproduce any number. Overrides arrive as partial JSON and are merged
+//! over the defaults; unknown keys are rejected with their path.
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use utoipa::ToSchema;
+
+use crate::error::{Error, Result};
+
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    pub clean: CleanParams,
+    pub ground: GroundParams,
+    pub stems: StemParams,
+    pub dbh: DbhParams,
+    pub height: HeightParams,
+    pub biomass: BiomassParams,
+    pub matching: MatchParams,
+}
+
+/// Cleaning and subsampling.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct CleanParams {
+    /// Voxel-centroid subsampling edge (m); 0 disables. 1 cm keeps stem surfaces intact.
+    pub voxel_m: f64,
+    /// Minimum point spacing after voxelling (m); 0 disables.
+    pub min_distance_m: f64,
+    /// Statistical outlier removal: neighbours per point.
+    pub sor_k: usize,
+    /// Statistical outlier removal: drop points whose mean neighbour distance exceeds mean + n·σ.
+    pub sor_sigma: f64,
+    /// Isolated-point removal radius (m); 0 disables.
+    pub isolated_radius_m: f64,
+    /// Points (besides itself) a point needs within `isolated_radius_m` to be kept.
+    pub isolated_min_neighbours: usize,
+}
+
+impl Default for CleanParams {
+    fn default() -> Self {
+        CleanParams {
+            voxel_m: 0.01,
+            min_distance_m: 0.0,
+            sor_k: 8,
+            sor_sigma: 3.0,
+            isolated_radius_m: 0.1,
+            isolated_min_neighbours: 2,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundMethod {
+    /// Cloth simulation filter (Zhang et al. 2016).
+    Csf,
+    /// Hierarchical lowest-point grid with TIN densification.
+    Hierarchical,
+}
+
+/// Ground filter and terrain rasters.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundParams {
+    pub method: GroundMethod,
+    /// CSF cloth grid spacing (m).
+    pub cloth_resolution_m: f64,
+    /// CSF rigidness 1 (steep terrain) … 3 (flat terrain): constraint passes per step.
+    pub rigidness: u32,
+    /// CSF integration time step.
+    pub time_step: f64,
+    /// CSF maximum iterations.
+    pub iterations: u32,
+    /// Points within this height of the cloth (or TIN) are ground (m).
+    pub class_threshold_m: f64,
+    /// Snap movable cloth particles next to fixed ones on steep slopes.
+    pub slope_smooth: bool,
+    /// Coarsest cell of the hierarchical filter (m).
+    pub coarse_cell_m: f64,
+    /// DTM raster cell (m).
+    pub dtm_cell_m: f64,
+    /// DSM / CHM raster cell (m).
+    pub dsm_cell_m: f64,
+}
+
+impl Default for GroundParams {
+    fn default() -> Self {
+        GroundParams {
+            method: GroundMethod::Csf,
+            cloth_resolution_m: 0.5,
+            rigidness: 2,
+            time_step: 0.65,
+            iterations: 500,
+            class_threshold_m: 0.25,
+            slope_smooth: true,
+            coarse_cell_m: 4.0,
+            dtm_cell_m: 0.25,
+            dsm_cell_m: 0.25,
+        }
+    }
+}
+
+/// Stem detection in a horizontal slice above ground.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct StemParams {
+    /// Slice bottom above ground (m).
+    pub slice_min_m: f64,
+    /// Slice top above ground (m).
+    pub slice_max_m: f64,
+    /// Neighbourhood radius for normals / eigenvalue features (m).
+    pub feature_radius_m: f64,
+    /// Keep points whose normal is at least this horizontal (1 − |n_z|).
+    pub min_verticality: f64,
+    /// Clustering link distance (m).
+    pub cluster_eps_m: f64,
+    /// Smallest stem cluster (points).
+    pub min_cluster_points: usize,
+    /// A stem must cover this fraction of the slice height.
+    pub min_extent_frac: f64,
+    /// Largest axis tilt from vertical (degrees).
+    pub max_lean_deg: f64,
+    /// Plausible diameter range (m).
+    pub min_diameter_m: f64,
+    pub max_diameter_m: f64,
+}
+
+impl Default for StemParams {
+    fn default() -> Self {
+        StemParams {
+            slice_min_m: 1.0,
+            slice_max_m: 3.0,
+            feature_radius_m: 0.05,
+            min_verticality: 0.6,
+            cluster_eps_m: 0.05,
+            min_cluster_points: 40,
+            min_extent_frac: 0.4,
+            max_lean_deg: 35.0,
+            min_diameter_m: 0.04,
+            max_diameter_m: 1.6,
+        }
+    }
+}
+
+/// Diameter fitting at breast height and along the stem.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct DbhParams {
+    /// Breast height above local ground (m).
+    pub height_m: f64,
+    /// Half-thickness of the DBH band (m): 0.2 → 1.1–1.5 m.
+    pub band_half_m: f64,
+    /// RANSAC iterations per circle.
+    pub ransac_iterations: usize,
+    /// RANSAC inlier distance (m).
+    pub inlier_m: f64,
+    /// Arc coverage below this is flagged (degrees).
+    pub min_arc_deg: f64,
+    /// Fit RMSE above this fraction of the radius is flagged.
+    pub max_rmse_frac: f64,
+    /// Fewest points for a circle fit.
+    pub min_points: usize,
+    /// Stem-curve step (m).
+    pub curve_step_m: f64,
+    /// Stem-curve section half-thickness (m).
+    pub curve_half_m: f64,
+    /// Consecutive failed sections that end the stem curve.
+    pub curve_max_gaps: usize,
+}
+
+impl Default for DbhParams {
+    fn default() -> Self {
+        DbhParams {
+            height_m: 1.3,
+            band_half_m: 0.2,
+            ransac_iterations: 300,
+            inlier_m: 0.01,
+            min_arc_deg: 180.0,
+            max_rmse_frac: 0.1,
+            min_points: 15,
+            curve_step_m: 0.5,
+            curve_half_m: 0.1,
+            curve_max_gaps: 4,
+        }
+    }
+}
+
+/// Tree height from the canopy above each stem.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct HeightParams {
+    /// Crown search radius around the stem axis at its top (m), grown with DBH.
+    pub search_radius_m: f64,
+    /// Extra radius per metre of DBH.
+    pub radius_per_dbh: f64,
+}
+
+impl Default for HeightParams {
+    fn default() -> Self {
+        HeightParams { search_radius_m: 0.75, radius_per_dbh: 5.0 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BiomassRoute {
+    /// Chave et al. 2014 pantropical, AGB = 0.0673 (ρ D² H)^0.976.
+    Chave2014,
+    /// Stem volume × wood density × biomass expansion factor.
+    Volume,
+    /// Volume when a volume exists, otherwise Chave 2014.
+    Auto,
+    /// Chave et al. 2005 with height, dry forest: 0.112 (ρ D² H)^0.916.
+    #[serde(rename = "chave2005_dry")]
+    Chave2005Dry,
+    /// Chave et al. 2005 with height, moist forest: 0.0509 ρ D² H.
+    #[serde(rename = "chave2005_moist")]
+    Chave2005Moist,
+    /// Chave et al. 2005 with height, wet forest: 0.0776 (ρ D² H)^0.940.
+    #[serde(rename = "chave2005_wet")]
+    Chave2005Wet,
+}
+
+/// Biomass, carbon and uncertainty.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct BiomassParams {
+    pub route: BiomassRoute,
+    /// Carbon fraction of dry biomass (IPCC 2006 default 0.47).
+    pub carbon_fraction: f64,
+    /// Carbon fraction SD for Monte Carlo (IPCC range 0.44–0.50 ≈ ±2σ).
+    pub carbon_fraction_sd: f64,
+    /// Wood density when no species/genus/family match (g cm⁻³).
+    pub default_wood_density: f64,
+    /// SD of the default wood density (g cm⁻³).
+    pub default_wood_density_sd: f64,
+    /// Biomass expansion factor from stem to whole-tree above-ground biomass (volume route).
+    pub bef: f64,
+    /// Monte Carlo draws.
+    pub draws: usize,
+    /// Monte Carlo seed.
+    pub seed: u64,
+    /// DBH measurement SD floor (cm), added to the fit RMSE.
+    pub dbh_sd_cm: f64,
+    /// Height measurement SD as a fraction of height.
+    pub height_sd_frac: f64,
+    /// Root-to-shoot ratio for below-ground biomass; 0 disables.
+    pub root_shoot: f64,
+}
+
+impl Default for BiomassParams {
+    fn default() -> Self {
+        BiomassParams {
+            route: BiomassRoute::Auto,
+            carbon_fraction: 0.47,
+            carbon_fraction_sd: 0.015,
+            default_wood_density: 0.5,
+            default_wood_density_sd: 0.1,
+            bef: 1.3,
+            draws: 1000,
+            seed: 42,
+            dbh_sd_cm: 0.5,
+            height_sd_frac: 0.1,
+            root_shoot: 0.0,
+        }
+    }
+}
+
+/// Matching detected trees to a field inventory.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct MatchParams {
+    /// Largest position distance for a match (m).
+    pub max_distance_m: f64,
+    /// DBH errors beyond this are counted separately as gross (cm).
+    pub gross_error_cm: f64,
+}
+
+impl Default for MatchParams {
+    fn default() -> Self {
+        MatchParams { max_distance_m: 0.5, gross_error_cm: 8.0 }
+    }
+}
+
+impl Params {
+    /// Defaults with a partial JSON object merged over them.
+    pub fn with_overrides(overrides: Option<&serde_json::Value>) -> Result<Params> {
+        let mut base = serde_json::to_value(Params::default())?;
+        if let Some(o) = overrides {
+            if !o.is_object() && !o.is_null() {
+                return Err(Error::invalid("params must be a JSON object"));
+            }
+            merge(&mut base, o);
+        }
+        let p: Params = serde_json::from_value(base).map_err(|e| Error::invalid(format!("params: {e}")))?;
+        p.check()?;
+        Ok(p)
+    }
+
+    /// Rejects values no stage can work with.
+    pub fn check(&self) -> Result<()> {
+        let bad = |f: &str| Err(Error::invalid(format!("params.{f} is out of range")));
+        if !(self.clean.voxel_m >= 0.0 && self.clean.voxel_m <= 1.0) {
+            return bad("clean.voxel_m");
+        }
+        if self.ground.cloth_resolution_m <= 0.0 || self.ground.dtm_cell_m <= 0.0 || self.ground.dsm_cell_m <= 0.0 {
+            return bad("ground cell sizes");
+        }
+        if self.stems.slice_max_m <= self.stems.slice_min_m {
+            return bad("stems.slice_max_m");
+        }
+        if !(0.0..=1.0).contains(&self.biomass.carbon_fraction) {
+            return bad("biomass.carbon_fraction");
+        }
+        if self.biomass.draws == 0 || self.biomass.draws > 1_000_000 {
+            return bad("biomass.draws");
+        }
+        if self.dbh.curve_step_m <= 0.0 {
+            return bad("dbh.curve_step_m");
+        }
+        Ok(())
+    }
+}
+
+fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(k) {
+                    Some(slot) if slot.is_object() && v.is_object() => merge(slot, v),
+                    _ => {
+                        b.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        (_, serde_json::Value::Null) => {}
+        (b, o) => *b = o.clone(),
+    }
+}
+
+/// What produced a result: enough to reproduce it.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct Provenance {
+    pub software: String,
+    pub version: String,
+    /// SHA-256 of the canonical JSON of `params`.
+    pub params_sha256: String,
+    pub params: Params,
+}
+
+impl Provenance {
+    pub fn new(params: &Params) -> Provenance {
+        let json = serde_json::to_vec(params).unwrap_or_default();
+        Provenance {
+            software: "tlscarbon".into(),
+            version: VERSION.into(),
+            params_sha256: hex::encode(Sha256::digest(&json)),
+            params: params.clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_merge_and_unknown_keys_fail() {
+        let o = serde_json::json!({"dbh": {"height_m": 1.37}});
+        let p = Params::with_overrides(Some(&o)).unwrap();
+        assert_eq!(p.dbh.height_m, 1.37);
+        assert_eq!(p.dbh.band_half_m, DbhParams::default().band_half_m);
+        let bad = serde_json::json!({"dbh": {"hieght_m": 1.37}});
+        let e = Params::with_overrides(Some(&bad)).unwrap_err().to_string();
+        assert!(e.contains("hieght_m"), "{e}");
+    }
+
+    #[test]
+    fn provenance_hash_tracks_params() {
+        let a = Provenance::new(&Params::default());
+        let mut p = Params::default();
+        p.clean.voxel_m = 0.02;
+        assert_ne!(a.params_sha256, Provenance::new(&p).params_sha256);
+        assert_eq!(a.params_sha256, Provenance::new(&Params::default()).params_sha256);
+    }
+}

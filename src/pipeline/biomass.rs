@@ -1,0 +1,425 @@
+//! Biomass and carbon per tree and per plot, with Monte Carlo uncertainty.
+//!
+//! Wood density follows BIOMASS::getWoodDensity: species mean, else genus mean (of species
+//! means), else family mean (of genus means), else the plot default; each level carries the
+//! prior SD of Chave/BIOMASS `sd_10`. The table itself is data (GWDD, loaded by `io::tables`).
+use std::collections::HashMap;
+
+use rand::rngs::SmallRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::params::{BiomassParams, BiomassRoute};
+
+/// Prior SD of wood density by taxonomic level (BIOMASS `sd_10`, g cm⁻³).
+pub const SD_SPECIES: f64 = 0.0708;
+pub const SD_GENUS: f64 = 0.0941;
+pub const SD_FAMILY: f64 = 0.1234;
+/// Residual standard error of Chave et al. 2014 eq. 4 in log space.
+pub const CHAVE2014_RSE: f64 = 0.357;
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum WdLevel {
+    Species,
+    Genus,
+    Family,
+    Default,
+    /// Given in the input table.
+    User,
+}
+
+impl WdLevel {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            WdLevel::Species => "species",
+            WdLevel::Genus => "genus",
+            WdLevel::Family => "family",
+            WdLevel::Default => "default",
+            WdLevel::User => "user",
+        }
+    }
+}
+
+/// Taxon → wood density means (g cm⁻³).
+#[derive(Clone, Debug, Default)]
+pub struct WoodDensity {
+    species: HashMap<String, f64>,
+    genus: HashMap<String, f64>,
+    genus_family: HashMap<String, String>,
+    family: HashMap<String, f64>,
+    /// Where the table came from and its SHA-256, for provenance.
+    pub source: String,
+}
+
+fn norm(s: &str) -> String {
+    s.trim().to_ascii_lowercase().replace('_', " ")
+}
+
+impl WoodDensity {
+    /// From record-level rows (family, genus, species epithet, density), BIOMASS style.
+    pub fn from_records(rows: impl Iterator<Item = (String, String, String, f64)>, source: String) -> WoodDensity {
+        let mut sp: HashMap<String, (f64, usize, String, String)> = HashMap::new();
+        for (fam, genus, epi, wd) in rows {
+            if !(wd.is_finite() && wd > 0.0) || genus.trim().is_empty() {
+                continue;
+            }
+            let key = norm(&format!("{genus} {epi}"));
+            let e = sp.entry(key).or_insert((0.0, 0, norm(&genus), norm(&fam)));
+            e.0 += wd;
+            e.1 += 1;
+        }
+        let mut t = WoodDensity { source, ..Default::default() };
+        let mut genera: HashMap<String, (f64, usize)> = HashMap::new();
+        for (k, (s, n, g, f)) in &sp {
+            let m = s / *n as f64;
+            t.species.insert(k.clone(), m);
+            let e = genera.entry(g.clone()).or_insert((0.0, 0));
+            e.0 += m;
+            e.1 += 1;
+            t.genus_family.insert(g.clone(), f.clone());
+        }
+        let mut fam: HashMap<String, (f64, usize)> = HashMap::new();
+        for (g, (s, n)) in &genera {
+            let m = s / *n as f64;
+            t.genus.insert(g.clone(), m);
+            if let Some(f) = t.genus_family.get(g) {
+                let e = fam.entry(f.clone()).or_insert((0.0, 0));
+                e.0 += m;
+                e.1 += 1;
+            }
+        }
+        t.family = fam.into_iter().map(|(f, (s, n))| (f, s / n as f64)).collect();
+        t
+    }
+
+    pub fn empty(source: &str) -> WoodDensity {
+        WoodDensity { source: source.into(), ..Default::default() }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.species.is_empty()
+    }
+
+    /// Looks up a binomial ("Pinus sylvestris"); an optional family helps when the genus is unknown.
+    pub fn lookup(&self, species: &str, family: Option<&str>) -> Option<(f64, f64, WdLevel)> {
+        let s = norm(species);
+        if let Some(v) = self.species.get(&s) {
+            return Some((*v, SD_SPECIES, WdLevel::Species));
+        }
+        let genus = s.split_whitespace().next().unwrap_or("");
+        if let Some(v) = self.genus.get(genus) {
+            return Some((*v, SD_GENUS, WdLevel::Genus));
+        }
+        let fam = family.map(norm).or_else(|| self.genus_family.get(genus).cloned())?;
+        self.family.get(&fam).map(|v| (*v, SD_FAMILY, WdLevel::Family))
+    }
+}
+
+/// Allometric or volume model.
+pub fn chave2014(rho: f64, d_cm: f64, h_m: f64) -> f64 {
+    0.0673 * (rho * d_cm * d_cm * h_m).powf(0.976)
+}
+
+/// Chave et al. 2005 with height: (a, b) in AGB = a (ρ D² H)^b for dry, moist, wet forests.
+pub fn chave2005(forest: &str, rho: f64, d_cm: f64, h_m: f64) -> f64 {
+    let (a, b) = match forest {
+        f if f.contains("dry") => (0.112, 0.916),
+        f if f.contains("wet") => (0.0776, 0.940),
+        _ => (0.0509, 1.0),
+    };
+    a * (rho * d_cm * d_cm * h_m).powf(b)
+}
+
+/// Stem volume (m³) from a stem curve: Smalian frusta between sections, a cylinder from the
+/// ground to the lowest section, and a cone from the highest section to the tree top.
+pub fn curve_volume(curve: &[(f64, f64)], height_m: f64) -> Option<f64> {
+    let (h0, d0) = *curve.first()?;
+    let area = |d_cm: f64| std::f64::consts::PI * (d_cm / 200.0).powi(2);
+    let mut v = area(d0) * h0;
+    for w in curve.windows(2) {
+        v += (area(w[0].1) + area(w[1].1)) / 2.0 * (w[1].0 - w[0].0);
+    }
+    let (ht, dt) = *curve.last()?;
+    if height_m > ht {
+        v += area(dt) * (height_m - ht) / 3.0;
+    }
+    Some(v)
+}
+
+/// What the biomass stage needs of one tree.
+#[derive(Clone, Debug)]
+pub struct TreeInput {
+    pub dbh_cm: Option<f64>,
+    pub height_m: Option<f64>,
+    /// DBH fit error (cm) added to the measurement SD.
+    pub dbh_err_cm: f64,
+    pub volume_m3: Option<f64>,
+    pub species: Option<String>,
+    pub wood_density: Option<f64>,
+    /// Counted in plot totals.
+    pub inside: bool,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct TreeCarbon {
+    pub species: Option<String>,
+    pub wood_density: f64,
+    pub wd_sd: f64,
+    pub wd_level: String,
+    pub biomass_route: String,
+    pub agb_kg: f64,
+    pub agb_sd: f64,
+    pub agb_p2_5: f64,
+    pub agb_p97_5: f64,
+    pub bgb_kg: f64,
+    pub carbon_kg: f64,
+    pub carbon_p2_5: f64,
+    pub carbon_p97_5: f64,
+}
+
+/// Summary of a Monte Carlo distribution.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct Interval {
+    pub mean: f64,
+    pub median: f64,
+    pub sd: f64,
+    pub p2_5: f64,
+    pub p97_5: f64,
+}
+
+impl Interval {
+    pub fn of(mut v: Vec<f64>) -> Interval {
+        if v.is_empty() {
+            return Interval::default();
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+        Interval { mean, median: quantile(&v, 0.5), sd, p2_5: quantile(&v, 0.025), p97_5: quantile(&v, 0.975) }
+    }
+
+    pub fn scaled(&self, k: f64) -> Interval {
+        Interval { mean: self.mean * k, median: self.median * k, sd: self.sd * k, p2_5: self.p2_5 * k, p97_5: self.p97_5 * k }
+    }
+}
+
+/// Linear-interpolated quantile of sorted data (type 7).
+pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let pos = q * (sorted.len() - 1) as f64;
+    let (i, f) = (pos.floor() as usize, pos.fract());
+    if i + 1 < sorted.len() { sorted[i] * (1.0 - f) + sorted[i + 1] * f } else { sorted[i] }
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct PlotCarbon {
+    pub area_ha: f64,
+    pub trees_counted: usize,
+    pub trees_without_biomass: usize,
+    /// Above-ground biomass, Mg ha⁻¹.
+    pub agb_mg_ha: Interval,
+    /// Below-ground biomass from the root-to-shoot ratio, Mg ha⁻¹ (0 when disabled).
+    pub bgb_mg_ha: f64,
+    /// Carbon (above + below ground), Mg C ha⁻¹.
+    pub carbon_mg_ha: Interval,
+    /// CO₂ equivalent, Mg CO₂e ha⁻¹ (C × 44/12).
+    pub co2e_mg_ha: Interval,
+    pub draws: usize,
+    pub seed: u64,
+    pub wood_density_source: String,
+}
+
+struct Resolved {
+    rho: f64,
+    rho_sd: f64,
+    level: WdLevel,
+    species: Option<String>,
+}
+
+fn resolve(t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> Resolved {
+    let species = t.species.clone().or_else(|| default_species.map(str::to_string));
+    if let Some(rho) = t.wood_density.filter(|r| *r > 0.0) {
+        return Resolved { rho, rho_sd: SD_SPECIES, level: WdLevel::User, species };
+    }
+    match species.as_deref().and_then(|s| table.lookup(s, None)) {
+        Some((rho, sd, level)) => Resolved { rho, rho_sd: sd, level, species },
+        None => Resolved { rho: p.default_wood_density, rho_sd: p.default_wood_density_sd, level: WdLevel::Default, species },
+    }
+}
+
+/// The point estimate (kg) of one tree's AGB for given inputs, and the route used.
+fn agb(route: BiomassRoute, rho: f64, d: Option<f64>, h: Option<f64>, v: Option<f64>, bef: f64) -> Option<(f64, &'static str)> {
+    let by_volume = || v.filter(|v| *v > 0.0).map(|v| (v * rho * 1000.0 * bef, "volume"));
+    let dh = match (d, h) {
+        (Some(d), Some(h)) if d > 0.0 && h > 0.0 => Some((d, h)),
+        _ => None,
+    };
+    let by = |forest: &'static str, name: &'static str| dh.map(|(d, h)| (chave2005(forest, rho, d, h), name));
+    match route {
+        BiomassRoute::Volume => by_volume(),
+        BiomassRoute::Chave2014 => dh.map(|(d, h)| (chave2014(rho, d, h), "chave2014")),
+        BiomassRoute::Chave2005Dry => by("dry", "chave2005_dry"),
+        BiomassRoute::Chave2005Moist => by("moist", "chave2005_moist"),
+        BiomassRoute::Chave2005Wet => by("wet", "chave2005_wet"),
+        BiomassRoute::Auto => by_volume().or_else(|| dh.map(|(d, h)| (chave2014(rho, d, h), "chave2014"))),
+    }
+}
+
+/// Per-tree carbon with Monte Carlo intervals, and plot totals over trees flagged `inside`.
+pub fn run(trees: &[TreeInput], area_ha: f64, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
+    let n = p.draws;
+    let cf_draws: Vec<f64> = {
+        let mut rng = SmallRng::seed_from_u64(p.seed ^ 0x9e37_79b9_7f4a_7c15);
+        let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
+        (0..n).map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0))).collect()
+    };
+    let per_tree: Vec<(TreeCarbon, Option<Vec<f64>>)> = trees
+        .par_iter()
+        .enumerate()
+        .map(|(i, t)| one_tree(i, t, default_species, table, p, &cf_draws))
+        .collect();
+    let mut plot_c = vec![0.0; n];
+    let mut plot_agb = vec![0.0; n];
+    let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
+    for ((tc, draws), t) in per_tree.iter().zip(trees) {
+        if !t.inside {
+            continue;
+        }
+        match draws {
+            Some(d) => {
+                counted += 1;
+                bgb += tc.bgb_kg;
+                for k in 0..n {
+                    plot_agb[k] += d[k];
+                    plot_c[k] += d[k] * (1.0 + p.root_shoot) * cf_draws[k];
+                }
+            }
+            None => missing += 1,
+        }
+    }
+    let per_ha = if area_ha > 0.0 { 1.0 / (1000.0 * area_ha) } else { f64::NAN };
+    let carbon = Interval::of(plot_c).scaled(per_ha);
+    let plot = PlotCarbon {
+        area_ha,
+        trees_counted: counted,
+        trees_without_biomass: missing,
+        agb_mg_ha: Interval::of(plot_agb).scaled(per_ha),
+        bgb_mg_ha: bgb * per_ha,
+        co2e_mg_ha: carbon.scaled(44.0 / 12.0),
+        carbon_mg_ha: carbon,
+        draws: n,
+        seed: p.seed,
+        wood_density_source: table.source.clone(),
+    };
+    (per_tree.into_iter().map(|(t, _)| t).collect(), plot)
+}
+
+fn one_tree(i: usize, t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams, cf: &[f64]) -> (TreeCarbon, Option<Vec<f64>>) {
+    let r = resolve(t, default_species, table, p);
+    let mut out = TreeCarbon {
+        species: r.species.clone(),
+        wood_density: r.rho,
+        wd_sd: r.rho_sd,
+        wd_level: r.level.as_str().into(),
+        ..Default::default()
+    };
+    let Some((agb0, route)) = agb(p.route, r.rho, t.dbh_cm, t.height_m, t.volume_m3, p.bef) else {
+        out.biomass_route = "none".into();
+        return (out, None);
+    };
+    out.biomass_route = route.into();
+    out.agb_kg = agb0;
+    out.bgb_kg = agb0 * p.root_shoot;
+    out.carbon_kg = agb0 * (1.0 + p.root_shoot) * p.carbon_fraction;
+    // Seeded per tree and draw so results do not depend on thread scheduling.
+    let mut rng = SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
+    let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
+    let nd = t.dbh_cm.and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
+    let nh = t.height_m.and_then(|h| std(h, h * p.height_sd_frac));
+    let nr = std(r.rho, r.rho_sd);
+    let eps = std(0.0, CHAVE2014_RSE);
+    let mut draws = Vec::with_capacity(cf.len());
+    for _ in 0..cf.len() {
+        let d = nd.map(|n| n.sample(&mut rng).max(0.1)).or(t.dbh_cm);
+        let h = nh.map(|n| n.sample(&mut rng).max(0.1)).or(t.height_m);
+        let rho = nr.map_or(r.rho, |n| n.sample(&mut rng).max(0.05));
+        let v = agb(p.route, rho, d, h, t.volume_m3, p.bef).map_or(agb0, |(a, _)| a);
+        let e = if route == "volume" { 0.0 } else { eps.map_or(0.0, |n| n.sample(&mut rng)) };
+        draws.push(v * e.exp());
+    }
+    let a = Interval::of(draws.clone());
+    out.agb_sd = a.sd;
+    out.agb_p2_5 = a.p2_5;
+    out.agb_p97_5 = a.p97_5;
+    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + p.root_shoot) * f).collect());
+    out.carbon_p2_5 = c.p2_5;
+    out.carbon_p97_5 = c.p97_5;
+    (out, Some(draws))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chave2014_by_hand() {
+        // ρ 0.6 g/cm³, D 30 cm, H 25 m: ρD²H = 13 500; 13 500^0.976 = e^(0.976·ln 13 500)
+        let by_hand = 0.0673 * (0.976f64 * 13_500f64.ln()).exp();
+        assert!((chave2014(0.6, 30.0, 25.0) - by_hand).abs() < 1e-9);
+        assert!((by_hand - 704.5).abs() < 1.0, "{by_hand}");
+    }
+
+    #[test]
+    fn curve_volume_of_a_cylinder_and_cone() {
+        let curve: Vec<(f64, f64)> = (1..=10).map(|k| (k as f64, 20.0)).collect();
+        let v = curve_volume(&curve, 13.0).unwrap();
+        let a = std::f64::consts::PI * 0.01;
+        assert!((v - (a * 10.0 + a * 3.0 / 3.0)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wood_density_falls_back_by_level() {
+        let rows = vec![
+            ("Pinaceae", "Pinus", "sylvestris", 0.40),
+            ("Pinaceae", "Pinus", "sylvestris", 0.44),
+            ("Pinaceae", "Pinus", "nigra", 0.50),
+            ("Pinaceae", "Picea", "abies", 0.38),
+        ];
+        let t = WoodDensity::from_records(rows.into_iter().map(|(a, b, c, d)| (a.into(), b.into(), c.into(), d)), "test".into());
+        let (v, sd, l) = t.lookup("Pinus sylvestris", None).unwrap();
+        assert!((v - 0.42).abs() < 1e-12 && l == WdLevel::Species && sd == SD_SPECIES);
+        let (v, _, l) = t.lookup("Pinus contorta", None).unwrap();
+        assert!((v - 0.46).abs() < 1e-12 && l == WdLevel::Genus);
+        let (v, _, l) = t.lookup("Abies alba", Some("Pinaceae")).unwrap();
+        assert!((v - (0.46 + 0.38) / 2.0).abs() < 1e-12 && l == WdLevel::Family);
+        assert!(t.lookup("Quercus robur", None).is_none());
+    }
+
+    #[test]
+    fn monte_carlo_covers_the_lognormal_answer() {
+        // Only the model error varies: AGB·e^ε, ε ~ N(0, 0.357): median = AGB, 97.5 % = AGB·e^(1.96·0.357).
+        let p = BiomassParams { draws: 20_000, dbh_sd_cm: 0.0, height_sd_frac: 0.0, carbon_fraction_sd: 0.0, ..Default::default() };
+        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        let table = WoodDensity::default();
+        let mut p2 = p.clone();
+        p2.route = BiomassRoute::Chave2014;
+        let (trees, plot) = run(&[t.clone()], 1.0, None, &table, &p2);
+        let agb = chave2014(0.6, 30.0, 25.0);
+        let tc = &trees[0];
+        assert!((tc.agb_kg - agb).abs() < 1e-9);
+        // ρ SD 0.0708 on 0.6 adds ~11 % to the log SD: sd_log ≈ sqrt(0.357² + (0.976·0.118)²) ≈ 0.375.
+        let sd_log = (0.357f64.powi(2) + (0.976 * SD_SPECIES / 0.6).powi(2)).sqrt();
+        let hi = agb * (1.96 * sd_log).exp();
+        let lo = agb * (-1.96 * sd_log).exp();
+        assert!((tc.agb_p97_5 / hi - 1.0).abs() < 0.05, "{} vs {hi}", tc.agb_p97_5);
+        assert!((tc.agb_p2_5 / lo - 1.0).abs() < 0.05, "{} vs {lo}", tc.agb_p2_5);
+        assert!((plot.agb_mg_ha.median / (agb / 1000.0) - 1.0).abs() < 0.03);
+        // Same seed → same numbers.
+        let (again, _) = run(&[t], 1.0, None, &table, &p2);
+        assert_eq!(again[0].agb_p97_5, tc.agb_p97_5);
+    }
+}

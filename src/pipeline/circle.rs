@@ -1,0 +1,279 @@
+//! Circle fitting: Taubin's algebraic fit (a start that is unbiased on partial arcs),
+//! geometric least squares by Levenberg–Marquardt, and RANSAC with iterative outlier rejection.
+use rand::rngs::SmallRng;
+use rand::{RngExt, SeedableRng};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Circle {
+    pub cx: f64,
+    pub cy: f64,
+    pub r: f64,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Fit {
+    pub circle: Circle,
+    /// RMS of geometric residuals over the inliers (m).
+    pub rmse: f64,
+    pub inliers: usize,
+    pub points: usize,
+    /// Angular coverage of the inliers around the centre: 360° minus the largest gap.
+    pub arc_deg: f64,
+}
+
+/// Taubin fit (Chernov's Newton iteration on the characteristic polynomial).
+pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
+    let n = pts.len();
+    if n < 3 {
+        return None;
+    }
+    let (mx, my) = mean(pts);
+    let (mut mxx, mut myy, mut mxy, mut mxz, mut myz, mut mzz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for p in pts {
+        let (x, y) = (p[0] - mx, p[1] - my);
+        let z = x * x + y * y;
+        mxx += x * x;
+        myy += y * y;
+        mxy += x * y;
+        mxz += x * z;
+        myz += y * z;
+        mzz += z * z;
+    }
+    let nf = n as f64;
+    let (mxx, myy, mxy, mxz, myz, mzz) = (mxx / nf, myy / nf, mxy / nf, mxz / nf, myz / nf, mzz / nf);
+    let mz = mxx + myy;
+    let cov_xy = mxx * myy - mxy * mxy;
+    let var_z = mzz - mz * mz;
+    let a3 = 4.0 * mz;
+    let a2 = -3.0 * mz * mz - mzz;
+    let a1 = var_z * mz + 4.0 * cov_xy * mz - mxz * mxz - myz * myz;
+    let a0 = mxz * (mxz * myy - myz * mxy) + myz * (myz * mxx - mxz * mxy) - var_z * cov_xy;
+    let (mut x, mut y) = (0.0f64, a0);
+    for _ in 0..99 {
+        let dy = a1 + x * (2.0 * a2 + 3.0 * a3 * x);
+        let xn = x - y / dy;
+        if !xn.is_finite() || xn == x {
+            break;
+        }
+        let yn = a0 + xn * (a1 + xn * (a2 + xn * a3));
+        if yn.abs() >= y.abs() {
+            break;
+        }
+        x = xn;
+        y = yn;
+    }
+    let det = x * x - x * mz + cov_xy;
+    let xc = (mxz * (myy - x) - myz * mxy) / det / 2.0;
+    let yc = (myz * (mxx - x) - mxz * mxy) / det / 2.0;
+    let c = Circle { cx: xc + mx, cy: yc + my, r: (xc * xc + yc * yc + mz).sqrt() };
+    (c.cx.is_finite() && c.cy.is_finite() && c.r.is_finite()).then_some(c)
+}
+
+/// Geometric fit minimising Σ(‖p − c‖ − r)² by Levenberg–Marquardt from `start`.
+pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
+    let mut c = start;
+    let mut lambda = 1e-3;
+    let mut cost = cost_of(pts, &c);
+    for _ in 0..50 {
+        let mut jtj = nalgebra::Matrix3::<f64>::zeros();
+        let mut jtr = nalgebra::Vector3::<f64>::zeros();
+        for p in pts {
+            let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
+            let d = dx.hypot(dy).max(1e-12);
+            let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
+            jtj += j * j.transpose();
+            jtr += j * (d - c.r);
+        }
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut a = jtj;
+            for k in 0..3 {
+                a[(k, k)] *= 1.0 + lambda;
+            }
+            let Some(step) = a.lu().solve(&(-jtr)) else { break };
+            let next = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
+            let nc = cost_of(pts, &next);
+            if nc < cost {
+                let small = step.norm() < 1e-9;
+                c = next;
+                cost = nc;
+                lambda = (lambda * 0.3).max(1e-12);
+                improved = !small;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    c
+}
+
+fn cost_of(pts: &[[f64; 2]], c: &Circle) -> f64 {
+    pts.iter().map(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).powi(2)).sum()
+}
+
+fn mean(pts: &[[f64; 2]]) -> (f64, f64) {
+    let n = pts.len() as f64;
+    (pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n)
+}
+
+fn through3(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> Option<Circle> {
+    let d = 2.0 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]));
+    if d.abs() < 1e-12 {
+        return None;
+    }
+    let (a2, b2, c2) = (a[0] * a[0] + a[1] * a[1], b[0] * b[0] + b[1] * b[1], c[0] * c[0] + c[1] * c[1]);
+    let cx = (a2 * (b[1] - c[1]) + b2 * (c[1] - a[1]) + c2 * (a[1] - b[1])) / d;
+    let cy = (a2 * (c[0] - b[0]) + b2 * (a[0] - c[0]) + c2 * (b[0] - a[0])) / d;
+    Some(Circle { cx, cy, r: (a[0] - cx).hypot(a[1] - cy) })
+}
+
+/// Limits and tolerances of a robust fit.
+#[derive(Clone, Copy, Debug)]
+pub struct RobustOpts {
+    pub iterations: usize,
+    pub inlier_m: f64,
+    pub r_min: f64,
+    pub r_max: f64,
+    pub seed: u64,
+}
+
+/// RANSAC on 3-point circles, then geometric refits with re-selected inliers
+/// (|residual| ≤ max(tol, 2.5·RMSE)) until the inlier set stops changing.
+pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
+    if pts.len() < 5 {
+        return None;
+    }
+    let mut rng = SmallRng::seed_from_u64(o.seed ^ pts.len() as u64);
+    let mut best: Option<(usize, f64, Circle)> = None;
+    let n = pts.len();
+    for _ in 0..o.iterations {
+        let (i, j, k) = (rng.random_range(0..n), rng.random_range(0..n), rng.random_range(0..n));
+        if i == j || j == k || i == k {
+            continue;
+        }
+        let Some(c) = through3(pts[i], pts[j], pts[k]) else { continue };
+        if c.r < o.r_min || c.r > o.r_max {
+            continue;
+        }
+        let (mut count, mut sse) = (0usize, 0.0);
+        for p in pts {
+            let e = (p[0] - c.cx).hypot(p[1] - c.cy) - c.r;
+            if e.abs() <= o.inlier_m {
+                count += 1;
+                sse += e * e;
+            }
+        }
+        let better = match best {
+            None => true,
+            Some((bc, bs, _)) => count > bc || (count == bc && sse < bs),
+        };
+        if better {
+            best = Some((count, sse, c));
+        }
+    }
+    let (_, _, mut c) = best?;
+    let mut tol = o.inlier_m;
+    let mut inl: Vec<[f64; 2]> = Vec::new();
+    for _ in 0..8 {
+        let next: Vec<[f64; 2]> = pts
+            .iter()
+            .filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol)
+            .copied()
+            .collect();
+        if next.len() < 5 {
+            return None;
+        }
+        let same = next.len() == inl.len();
+        inl = next;
+        let start = taubin(&inl).filter(|t| t.r < o.r_max * 2.0).unwrap_or(c);
+        c = geometric(&inl, start);
+        let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
+        tol = o.inlier_m.max(2.5 * rmse).min(3.0 * o.inlier_m);
+        if same {
+            break;
+        }
+    }
+    if !(c.r >= o.r_min && c.r <= o.r_max) {
+        return None;
+    }
+    let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
+    Some(Fit { circle: c, rmse, inliers: inl.len(), points: pts.len(), arc_deg: arc_coverage(&inl, &c) })
+}
+
+/// 360° minus the largest angular gap between points around the centre.
+pub fn arc_coverage(pts: &[[f64; 2]], c: &Circle) -> f64 {
+    if pts.len() < 2 {
+        return 0.0;
+    }
+    let mut a: Vec<f64> = pts.iter().map(|p| (p[1] - c.cy).atan2(p[0] - c.cx).to_degrees()).collect();
+    a.sort_by(|x, y| x.total_cmp(y));
+    let mut gap = a[0] + 360.0 - a[a.len() - 1];
+    for w in a.windows(2) {
+        gap = gap.max(w[1] - w[0]);
+    }
+    360.0 - gap
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arc(cx: f64, cy: f64, r: f64, from: f64, to: f64, n: usize, noise: f64) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| {
+                let t = (from + (to - from) * i as f64 / (n - 1) as f64).to_radians();
+                // Deterministic pseudo-noise, zero-mean over the arc.
+                let e = noise * ((i as f64 * 12.9898).sin() * 43758.5453).fract().mul_add(2.0, -1.0);
+                [cx + (r + e) * t.cos(), cy + (r + e) * t.sin()]
+            })
+            .collect()
+    }
+
+    fn opts() -> RobustOpts {
+        RobustOpts { iterations: 300, inlier_m: 0.01, r_min: 0.01, r_max: 1.0, seed: 7 }
+    }
+
+    #[test]
+    fn exact_circle_all_methods() {
+        let p = arc(1.0, -2.0, 0.15, 0.0, 359.0, 100, 0.0);
+        let t = taubin(&p).unwrap();
+        assert!((t.cx - 1.0).abs() < 1e-9 && (t.cy + 2.0).abs() < 1e-9 && (t.r - 0.15).abs() < 1e-9);
+        let g = geometric(&p, Circle { cx: 1.02, cy: -1.97, r: 0.1 });
+        assert!((g.r - 0.15).abs() < 1e-9);
+        let f = robust(&p, &opts()).unwrap();
+        assert!((f.circle.r - 0.15).abs() < 1e-9 && f.arc_deg > 355.0);
+    }
+
+    #[test]
+    fn partial_90_degree_arc_with_noise() {
+        let p = arc(0.0, 0.0, 0.2, 10.0, 100.0, 200, 0.002);
+        let f = robust(&p, &opts()).unwrap();
+        assert!((f.circle.r - 0.2).abs() < 0.005, "r {}", f.circle.r);
+        assert!((f.arc_deg - 90.0).abs() < 2.0);
+        assert!(f.rmse < 0.002);
+    }
+
+    #[test]
+    fn outliers_are_rejected() {
+        let mut p = arc(5.0, 5.0, 0.12, 0.0, 300.0, 150, 0.003);
+        // A branch stub and scattered leaves.
+        for i in 0..60 {
+            let t = i as f64 * 0.01;
+            p.push([5.12 + t, 5.0 + 0.02 * (i as f64).sin(), ]);
+            p.push([5.0 + (i as f64 * 0.7).sin() * 0.4, 5.0 + (i as f64 * 1.3).cos() * 0.4]);
+        }
+        let f = robust(&p, &opts()).unwrap();
+        assert!((f.circle.r - 0.12).abs() < 0.003, "r {}", f.circle.r);
+        assert!((f.circle.cx - 5.0).abs() < 0.003 && (f.circle.cy - 5.0).abs() < 0.003);
+        assert!(f.inliers < p.len() - 80);
+    }
+
+    #[test]
+    fn too_few_points_is_none() {
+        assert!(robust(&[[0.0, 0.0], [1.0, 0.0]], &opts()).is_none());
+        assert!(taubin(&[[0.0, 0.0], [1.0, 0.0]]).is_none());
+    }
+}

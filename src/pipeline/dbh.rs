@@ -1,0 +1,318 @@
+//! Per-stem fitting: axis from circle centres in the slice, DBH at breast height above the
+//! local DTM (circle fitted in the plane normal to the axis, so leaning stems are measured
+//! across, not obliquely), and a stem curve tracked section by section up the visible stem.
+use serde::Serialize;
+
+use super::circle::{self, RobustOpts};
+use super::geom::Index;
+use super::raster::Raster;
+use super::stems::Candidate;
+use crate::cloud::Cloud;
+use crate::params::{DbhParams, StemParams};
+
+/// One cross-section of a stem. Heights above local ground (m), positions local (m).
+#[derive(Clone, Debug, Serialize)]
+pub struct Section {
+    pub height_m: f64,
+    pub x: f64,
+    pub y: f64,
+    pub diameter_cm: f64,
+    pub rmse_cm: f64,
+    pub arc_deg: f64,
+    pub points: usize,
+}
+
+#[derive(Clone, Debug)]
+pub struct Stem {
+    pub x: f64,
+    pub y: f64,
+    pub z_ground: f64,
+    pub dbh: Section,
+    pub lean_deg: f64,
+    pub curve: Vec<Section>,
+    pub flags: Vec<&'static str>,
+}
+
+pub struct Context<'a> {
+    pub cloud: &'a Cloud,
+    pub hag: &'a [f32],
+    pub index: &'a Index,
+    pub dtm: &'a Raster,
+    pub dbh: &'a DbhParams,
+    pub stems: &'a StemParams,
+    /// RANSAC inlier distance: max(param, 0.3 × slice point spacing).
+    pub inlier_m: f64,
+}
+
+/// Straight axis: x = x0 + ax·(z − z0), y = y0 + ay·(z − z0), z local.
+#[derive(Clone, Copy, Debug)]
+struct Axis {
+    x0: f64,
+    y0: f64,
+    z0: f64,
+    ax: f64,
+    ay: f64,
+}
+
+impl Axis {
+    fn at(&self, z: f64) -> (f64, f64) {
+        (self.x0 + self.ax * (z - self.z0), self.y0 + self.ay * (z - self.z0))
+    }
+
+    fn lean_deg(&self) -> f64 {
+        self.ax.hypot(self.ay).atan().to_degrees()
+    }
+
+    /// Least-squares line through centres (x, y, z); vertical through one centre.
+    fn through(c: &[(f64, f64, f64)]) -> Option<Axis> {
+        let n = c.len() as f64;
+        if c.is_empty() {
+            return None;
+        }
+        let zm = c.iter().map(|p| p.2).sum::<f64>() / n;
+        let xm = c.iter().map(|p| p.0).sum::<f64>() / n;
+        let ym = c.iter().map(|p| p.1).sum::<f64>() / n;
+        let szz: f64 = c.iter().map(|p| (p.2 - zm).powi(2)).sum();
+        let (ax, ay) = if c.len() >= 2 && szz > 0.04 {
+            (
+                c.iter().map(|p| (p.2 - zm) * (p.0 - xm)).sum::<f64>() / szz,
+                c.iter().map(|p| (p.2 - zm) * (p.1 - ym)).sum::<f64>() / szz,
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        Some(Axis { x0: xm, y0: ym, z0: zm, ax, ay })
+    }
+}
+
+struct SlicePrior {
+    axis: Axis,
+    radius: f64,
+    centres: Vec<(f64, f64, f64)>,
+}
+
+/// Fits one candidate; `None` when it is not a measurable stem.
+pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
+    let prior = slice_prior(cand, ctx)?;
+    let mut axis = prior.axis;
+    if axis.lean_deg() > ctx.stems.max_lean_deg {
+        return None;
+    }
+    let p = ctx.dbh;
+    let r = prior.radius;
+    let z_ground = ground_under(&axis, ctx.dtm, r);
+    let mut flags = Vec::new();
+    let dbh = match section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02)) {
+        Some(s) => s,
+        None => {
+            flags.push("dbh_from_slice");
+            let (x, y) = axis.at(z_ground + p.height_m);
+            Section { height_m: p.height_m, x, y, diameter_cm: 200.0 * r, rmse_cm: f64::NAN, arc_deg: 0.0, points: 0 }
+        }
+    };
+    if dbh.arc_deg < p.min_arc_deg {
+        flags.push("low_arc");
+    }
+    if !(dbh.rmse_cm <= p.max_rmse_frac * dbh.diameter_cm / 2.0) {
+        flags.push("high_rmse");
+    }
+    if dbh.points < p.min_points {
+        flags.push("few_points");
+    }
+    let mut centres = prior.centres.clone();
+    centres.push((dbh.x, dbh.y, z_ground + p.height_m));
+    axis = Axis::through(&centres).unwrap_or(axis);
+    let curve = stem_curve(ctx, axis, z_ground, &dbh, centres);
+    if axis.lean_deg() > 15.0 {
+        flags.push("leaning");
+    }
+    Some(Stem { x: dbh.x, y: dbh.y, z_ground, lean_deg: axis.lean_deg(), dbh, curve, flags })
+}
+
+/// Circles through the candidate's own points in 0.25 m sections of the slice.
+fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
+    let s = ctx.stems;
+    let opts = RobustOpts {
+        iterations: ctx.dbh.ransac_iterations,
+        inlier_m: ctx.inlier_m * 1.5,
+        r_min: s.min_diameter_m / 2.0,
+        r_max: s.max_diameter_m / 2.0,
+        seed: 1,
+    };
+    let mut fits = Vec::new();
+    let mut h = s.slice_min_m + 0.125;
+    while h <= s.slice_max_m - 0.125 + 1e-9 {
+        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand.idx.iter().filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= 0.125).fold(
+            (Vec::new(), 0.0),
+            |(mut v, z), &i| {
+                let q = ctx.cloud.xyz[i as usize];
+                v.push([q[0] as f64, q[1] as f64]);
+                (v, z + q[2] as f64)
+            },
+        );
+        if pts.len() >= ctx.dbh.min_points {
+            if let Some(f) = circle::robust(&thin(&pts, 1500), &opts) {
+                if f.inliers as f64 >= 0.5 * f.points as f64 && f.arc_deg >= 60.0 {
+                    fits.push((f.circle, zsum / pts.len() as f64));
+                }
+            }
+        }
+        h += 0.25;
+    }
+    if fits.len() < 2 {
+        return None;
+    }
+    let mut radii: Vec<f64> = fits.iter().map(|(c, _)| c.r).collect();
+    radii.sort_by(|a, b| a.total_cmp(b));
+    let med = radii[radii.len() / 2];
+    let centres: Vec<(f64, f64, f64)> =
+        fits.iter().filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01).map(|(c, z)| (c.cx, c.cy, *z)).collect();
+    if centres.len() < 2 {
+        return None;
+    }
+    Some(SlicePrior { axis: Axis::through(&centres)?, radius: med, centres })
+}
+
+/// Ground height at the stem: the median of the DTM on a ring just outside the stem, since
+/// the terrain under the stem is unseen and root-collar points tend to lift the DTM there.
+/// On a planar slope the ring median equals the height at the centre.
+fn ground_under(axis: &Axis, dtm: &Raster, r: f64) -> f64 {
+    let ring = r + 0.25;
+    let mut z = dtm.sample(axis.x0 as f32, axis.y0 as f32) as f64;
+    for _ in 0..3 {
+        let (x, y) = axis.at(z);
+        let mut v: Vec<f64> = (0..16)
+            .map(|k| {
+                let t = k as f64 * std::f64::consts::PI / 8.0;
+                dtm.sample((x + ring * t.cos()) as f32, (y + ring * t.sin()) as f32) as f64
+            })
+            .collect();
+        v.sort_by(|a, b| a.total_cmp(b));
+        z = (v[7] + v[8]) / 2.0;
+    }
+    z
+}
+
+fn thin(pts: &[[f64; 2]], max: usize) -> Vec<[f64; 2]> {
+    if pts.len() <= max {
+        return pts.to_vec();
+    }
+    let step = pts.len() as f64 / max as f64;
+    (0..max).map(|k| pts[(k as f64 * step) as usize]).collect()
+}
+
+/// Circle fit in the plane normal to the axis, from all points in a horizontal band.
+fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_guess: f64, r_range: (f64, f64)) -> Option<Section> {
+    let zc = z_ground + h;
+    let (cx, cy) = axis.at(zc);
+    let reach = r_guess * 1.6 + 0.05;
+    let q = [cx as f32, cy as f32, zc as f32];
+    let found = ctx.index.within(&q, (reach * reach + half * half).sqrt() as f32);
+    // Plane basis normal to the axis direction a.
+    let a = nalgebra::Vector3::new(axis.ax, axis.ay, 1.0).normalize();
+    let e1 = (nalgebra::Vector3::x() - a * a.x).normalize();
+    let e2 = a.cross(&e1);
+    let mut pts: Vec<(u32, [f64; 2])> = found
+        .into_iter()
+        .filter_map(|i| {
+            let p = ctx.cloud.xyz[i as usize];
+            let d = nalgebra::Vector3::new(p[0] as f64 - cx, p[1] as f64 - cy, p[2] as f64 - zc);
+            (d.z.abs() <= half && d.x.hypot(d.y) <= reach).then(|| (i, [d.dot(&e1), d.dot(&e2)]))
+        })
+        .collect();
+    if pts.len() < ctx.dbh.min_points {
+        return None;
+    }
+    pts.sort_unstable_by_key(|(i, _)| *i);
+    let uv: Vec<[f64; 2]> = pts.iter().map(|(_, p)| *p).collect();
+    let opts = RobustOpts {
+        iterations: ctx.dbh.ransac_iterations,
+        inlier_m: ctx.inlier_m,
+        r_min: r_range.0.max(ctx.stems.min_diameter_m / 2.0),
+        r_max: r_range.1.min(ctx.stems.max_diameter_m / 2.0),
+        seed: 2,
+    };
+    let f = circle::robust(&thin(&uv, 2000), &opts)?;
+    let c = nalgebra::Vector3::new(cx, cy, zc) + e1 * f.circle.cx + e2 * f.circle.cy;
+    Some(Section {
+        height_m: h,
+        x: c.x,
+        y: c.y,
+        diameter_cm: 200.0 * f.circle.r,
+        rmse_cm: 100.0 * f.rmse,
+        arc_deg: f.arc_deg,
+        points: f.inliers,
+    })
+}
+
+fn accept(s: &Section, p: &DbhParams) -> bool {
+    s.points >= p.min_points && s.arc_deg >= 90.0 && s.rmse_cm <= 0.25 * s.diameter_cm / 2.0 + 0.3
+}
+
+/// Sections every `curve_step_m`, down to the base and up until `curve_max_gaps` misses,
+/// each bounded by its neighbour below (taper) and centred on the axis refitted to the
+/// latest accepted centres.
+fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut centres: Vec<(f64, f64, f64)>) -> Vec<Section> {
+    let p = ctx.dbh;
+    let step = p.curve_step_m;
+    let mut curve = Vec::new();
+    // Downwards: butt swell allowed.
+    let mut r_prev = dbh.diameter_cm / 200.0;
+    let mut h = (p.height_m / step).ceil() * step - step;
+    while h >= step * 0.5 {
+        if let Some(s) = section_at(ctx, &start_axis, z_ground, h, p.curve_half_m, r_prev, (0.8 * r_prev, 1.6 * r_prev + 0.01)) {
+            if accept(&s, p) {
+                r_prev = s.diameter_cm / 200.0;
+                curve.push(s);
+            }
+        }
+        h -= step;
+    }
+    curve.reverse();
+    if dbh.points > 0 {
+        curve.push(dbh.clone());
+    }
+    // Upwards.
+    let mut axis = start_axis;
+    let mut r_prev = dbh.diameter_cm / 200.0;
+    let mut gaps = 0;
+    let mut h = (p.height_m / step).floor() * step + step;
+    while gaps < p.curve_max_gaps && h < 100.0 {
+        let got = section_at(ctx, &axis, z_ground, h, p.curve_half_m, r_prev, (0.6 * r_prev, 1.15 * r_prev + 0.005));
+        match got.filter(|s| accept(s, p)) {
+            Some(s) => {
+                gaps = 0;
+                r_prev = s.diameter_cm / 200.0;
+                centres.push((s.x, s.y, z_ground + s.height_m));
+                let recent = &centres[centres.len().saturating_sub(6)..];
+                if let Some(a) = Axis::through(recent) {
+                    if a.lean_deg() <= ctx.stems.max_lean_deg {
+                        axis = a;
+                    }
+                }
+                curve.push(s);
+            }
+            None => gaps += 1,
+        }
+        h += step;
+    }
+    drop_taper_outliers(curve, p.height_m)
+}
+
+/// Removes sections that break the taper: more than 8 % (or 1 cm) from the median of the
+/// sections within ±1 m — typically a branch whorl or a one-sided fit. The DBH section stays.
+fn drop_taper_outliers(curve: Vec<Section>, dbh_h: f64) -> Vec<Section> {
+    let keep: Vec<bool> = curve
+        .iter()
+        .map(|s| {
+            if (s.height_m - dbh_h).abs() < 1e-9 {
+                return true;
+            }
+            let mut near: Vec<f64> = curve.iter().filter(|o| (o.height_m - s.height_m).abs() <= 1.0 + 1e-9).map(|o| o.diameter_cm).collect();
+            near.sort_by(|a, b| a.total_cmp(b));
+            let med = near[near.len() / 2];
+            near.len() < 3 || (s.diameter_cm - med).abs() <= (0.08 * med).max(1.0)
+        })
+        .collect();
+    curve.into_iter().zip(keep).filter(|(_, k)| *k).map(|(s, _)| s).collect()
+}

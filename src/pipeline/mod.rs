@@ -1,0 +1,306 @@
+//! The pure processing chain: cloud + plot + params → trees, stem curves, rasters, plot
+//! summary and per-stage metrics. No files, no database: callers do the I/O.
+pub mod biomass;
+pub mod circle;
+pub mod clean;
+pub mod dbh;
+pub mod geom;
+pub mod ground;
+pub mod height;
+pub mod raster;
+pub mod stems;
+pub mod validate;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+use crate::params::{Params, Provenance};
+use crate::plot::{PlotKind, PlotMeta};
+use biomass::{PlotCarbon, TreeCarbon, TreeInput, WoodDensity};
+use raster::Raster;
+
+/// Progress and cancellation, shared with the job runner.
+pub struct Hooks<'a> {
+    pub progress: &'a (dyn Fn(&str, f64) + Sync),
+    pub cancel: &'a AtomicBool,
+}
+
+impl Hooks<'_> {
+    fn check(&self) -> Result<()> {
+        if self.cancel.load(Ordering::Relaxed) { Err(Error::Cancelled) } else { Ok(()) }
+    }
+}
+
+/// One tree as reported (world coordinates, units of the brief).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct TreeRow {
+    pub tree_id: u32,
+    pub x: f64,
+    pub y: f64,
+    pub z_ground: f64,
+    pub dbh_cm: Option<f64>,
+    pub height_m: Option<f64>,
+    pub fit_rmse_cm: Option<f64>,
+    pub arc_deg: Option<f64>,
+    pub n_points: usize,
+    pub lean_deg: Option<f64>,
+    /// `|`-separated quality flags (empty when clean).
+    pub flags: String,
+    pub inside_plot: bool,
+    /// Stem volume from the stem curve (m³).
+    pub stem_volume_m3: Option<f64>,
+    #[serde(flatten)]
+    pub carbon: TreeCarbon,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct CurveRow {
+    pub tree_id: u32,
+    pub height_m: f64,
+    pub diameter_cm: f64,
+    pub fit_rmse_cm: f64,
+    pub arc_deg: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct StageReport {
+    pub name: String,
+    pub seconds: f64,
+    pub points_in: usize,
+    pub points_out: usize,
+    #[schema(value_type = Object)]
+    pub metrics: serde_json::Value,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct PlotSummary {
+    pub plot: String,
+    pub trees: usize,
+    pub trees_inside: usize,
+    /// Candidates that crashed or failed fitting and were dropped (the rest went on).
+    pub trees_failed: usize,
+    pub area_ha: Option<f64>,
+    /// `geometry`, `cloud_hull` or `none`.
+    pub area_source: String,
+    pub basal_area_m2_ha: Option<f64>,
+    pub stems_ha: Option<f64>,
+    pub carbon: PlotCarbon,
+    pub input_points: usize,
+    pub origin: [f64; 3],
+    pub stages: Vec<StageReport>,
+    pub provenance: Provenance,
+}
+
+pub struct Output {
+    pub trees: Vec<TreeRow>,
+    pub curves: Vec<CurveRow>,
+    pub summary: PlotSummary,
+    pub dtm: Raster,
+    pub dsm: Raster,
+    pub chm: Raster,
+}
+
+struct Timer {
+    stages: Vec<StageReport>,
+    t: Instant,
+}
+
+impl Timer {
+    fn done(&mut self, name: &str, points_in: usize, points_out: usize, metrics: impl Serialize) {
+        let seconds = self.t.elapsed().as_secs_f64();
+        let metrics = serde_json::to_value(metrics).unwrap_or(serde_json::Value::Null);
+        tracing::info!(stage = name, seconds, points_in, points_out, "stage done");
+        self.stages.push(StageReport { name: name.into(), seconds, points_in, points_out, metrics });
+        self.t = Instant::now();
+    }
+}
+
+pub fn run(cloud: &Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
+    let mut timer = Timer { stages: Vec::new(), t: Instant::now() };
+    let n_in = cloud.len();
+    (hooks.progress)("clean", 0.05);
+    let (clean, cm) = tracing::info_span!("clean").in_scope(|| clean::run(cloud, &params.clean))?;
+    timer.done("clean", n_in, clean.len(), &cm);
+    hooks.check()?;
+
+    (hooks.progress)("ground", 0.25);
+    let g = tracing::info_span!("ground").in_scope(|| ground::run(&clean, &params.ground, meta.kind))?;
+    timer.done("ground", clean.len(), g.metrics.ground_points, &g.metrics);
+    hooks.check()?;
+
+    (hooks.progress)("stems", 0.45);
+    let (cands, sm) = tracing::info_span!("stems").in_scope(|| stems::detect(&clean, &g.hag, &params.stems));
+    timer.done("stems", clean.len(), cands.len(), &sm);
+    hooks.check()?;
+
+    (hooks.progress)("dbh", 0.6);
+    let index = geom::Index::new(&clean.xyz).ok_or_else(|| Error::stage("dbh", "empty cloud"))?;
+    let inlier_m = params.dbh.inlier_m.max(0.3 * sm.spacing_m as f64);
+    let ctx = dbh::Context { cloud: &clean, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &params.dbh, stems: &params.stems, inlier_m };
+    let fitted: Vec<std::result::Result<Option<dbh::Stem>, ()>> = cands
+        .par_iter()
+        .map(|c| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| dbh::fit(c, &ctx))).map_err(|_| ()))
+        .collect();
+    let crashed = fitted.iter().filter(|f| f.is_err()).count();
+    let unfit = fitted.iter().filter(|f| matches!(f, Ok(None))).count();
+    let stems = dedupe(fitted.into_iter().filter_map(|f| f.ok().flatten()).collect());
+    timer.done("dbh", cands.len(), stems.len(), serde_json::json!({"candidates": cands.len(), "not_stems": unfit, "crashed": crashed, "stems": stems.len(), "inlier_used_m": inlier_m}));
+    hooks.check()?;
+
+    (hooks.progress)("height", 0.75);
+    let heights = if meta.kind == PlotKind::SingleTree && stems.len() == 1 {
+        vec![g.hag.iter().copied().fold(0.0f32, f32::max) as f64]
+    } else {
+        height::heights(&stems, &g.chm, &params.height)
+    };
+    timer.done("height", stems.len(), stems.len(), serde_json::json!({}));
+
+    (hooks.progress)("biomass", 0.85);
+    let (mut trees, curves) = tree_rows(&clean, &stems, &heights, meta);
+    let (area_ha, area_source) = plot_area(meta, &clean, &g.is_ground);
+    let inputs: Vec<TreeInput> = trees.iter().map(|t| TreeInput {
+        dbh_cm: t.dbh_cm,
+        height_m: t.height_m,
+        dbh_err_cm: t.fit_rmse_cm.unwrap_or(0.0),
+        volume_m3: t.stem_volume_m3.filter(|_| params.biomass.route == crate::params::BiomassRoute::Volume),
+        species: None,
+        wood_density: None,
+        inside: t.inside_plot,
+    }).collect();
+    let (carbon, plot_carbon) = biomass::run(&inputs, area_ha.unwrap_or(f64::NAN), meta.default_species.as_deref(), wood, &params.biomass);
+    for (t, c) in trees.iter_mut().zip(carbon) {
+        t.carbon = c;
+    }
+    timer.done("biomass", trees.len(), trees.len(), serde_json::json!({"draws": params.biomass.draws}));
+
+    let inside: Vec<&TreeRow> = trees.iter().filter(|t| t.inside_plot).collect();
+    let ba: f64 = inside.iter().filter_map(|t| t.dbh_cm).map(|d| std::f64::consts::PI * (d / 200.0).powi(2)).sum();
+    let summary = PlotSummary {
+        plot: meta.name.clone(),
+        trees: trees.len(),
+        trees_inside: inside.len(),
+        trees_failed: crashed,
+        area_ha,
+        area_source,
+        basal_area_m2_ha: area_ha.map(|a| ba / a),
+        stems_ha: area_ha.map(|a| inside.len() as f64 / a),
+        carbon: plot_carbon,
+        input_points: n_in,
+        origin: clean.origin,
+        stages: timer.stages,
+        provenance: Provenance::new(params),
+    };
+    (hooks.progress)("done", 1.0);
+    Ok(Output { trees, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
+}
+
+/// Drops stems whose breast-height centre lies inside a better-measured stem.
+fn dedupe(mut stems: Vec<dbh::Stem>) -> Vec<dbh::Stem> {
+    stems.sort_by(|a, b| b.dbh.points.cmp(&a.dbh.points).then(a.x.total_cmp(&b.x)).then(a.y.total_cmp(&b.y)));
+    let mut kept: Vec<dbh::Stem> = Vec::new();
+    for s in stems {
+        let clash = kept.iter().any(|k| {
+            let r = k.dbh.diameter_cm.max(s.dbh.diameter_cm) / 200.0;
+            (k.x - s.x).hypot(k.y - s.y) < r.max(0.05)
+        });
+        if !clash {
+            kept.push(s);
+        }
+    }
+    // Ids follow position (west to east, then south to north), so they survive reordering.
+    kept.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    kept
+}
+
+fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], meta: &PlotMeta) -> (Vec<TreeRow>, Vec<CurveRow>) {
+    let o = cloud.origin;
+    let mut trees = Vec::new();
+    let mut curves = Vec::new();
+    for (k, (s, h)) in stems.iter().zip(heights).enumerate() {
+        let id = k as u32 + 1;
+        let (x, y) = (o[0] + s.x, o[1] + s.y);
+        let fitted = s.dbh.points > 0;
+        let inside = meta.geometry.as_ref().is_none_or(|g| g.contains(x, y));
+        let mut flags = s.flags.clone();
+        if !inside {
+            flags.push("outside_plot");
+        }
+        let curve: Vec<(f64, f64)> = s.curve.iter().map(|c| (c.height_m, c.diameter_cm)).collect();
+        trees.push(TreeRow {
+            tree_id: id,
+            x,
+            y,
+            z_ground: o[2] + s.z_ground,
+            dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
+            height_m: Some(round(*h, 2)),
+            fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
+            arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
+            n_points: s.dbh.points,
+            lean_deg: Some(round(s.lean_deg, 2)),
+            flags: flags.join("|"),
+            inside_plot: inside,
+            stem_volume_m3: biomass::curve_volume(&curve, *h),
+            carbon: TreeCarbon::default(),
+        });
+        for c in &s.curve {
+            curves.push(CurveRow { tree_id: id, height_m: c.height_m, diameter_cm: round(c.diameter_cm, 2), fit_rmse_cm: round(c.rmse_cm, 3), arc_deg: round(c.arc_deg, 1) });
+        }
+    }
+    (trees, curves)
+}
+
+fn round(v: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (v * k).round() / k
+}
+
+/// Plot area from the declared geometry, else the convex hull of the ground points.
+fn plot_area(meta: &PlotMeta, cloud: &Cloud, is_ground: &[bool]) -> (Option<f64>, String) {
+    if let Some(g) = &meta.geometry {
+        return (Some(g.area_ha()), "geometry".into());
+    }
+    if meta.kind == PlotKind::SingleTree {
+        return (None, "none".into());
+    }
+    let mut pts: Vec<(f64, f64)> = cloud.xyz.iter().zip(is_ground).filter(|(_, g)| **g).map(|(p, _)| (p[0] as f64, p[1] as f64)).collect();
+    let a = hull_area(&mut pts);
+    if a > 0.0 { (Some(a / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
+}
+
+/// Area of the convex hull (Andrew's monotone chain).
+pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    if pts.len() < 3 {
+        return 0.0;
+    }
+    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
+    let mut hull: Vec<(f64, f64)> = Vec::new();
+    for pass in 0..2 {
+        let start = hull.len();
+        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
+        for &p in iter {
+            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+                hull.pop();
+            }
+            hull.push(p);
+        }
+        hull.pop();
+    }
+    let n = hull.len();
+    (0..n).map(|i| hull[i].0 * hull[(i + 1) % n].1 - hull[(i + 1) % n].0 * hull[i].1).sum::<f64>().abs() / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn hull_of_a_square_with_inner_points() {
+        let mut p = vec![(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (1.0, 1.0), (0.5, 1.5)];
+        assert!((super::hull_area(&mut p) - 4.0).abs() < 1e-12);
+    }
+}

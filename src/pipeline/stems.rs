@@ -1,0 +1,145 @@
+//! Stem detection: a slice above ground, points whose local surface is vertical (normal
+//! from the eigen-decomposition of their neighbourhood), single-linkage clustering, and shape
+//! tests on each cluster.
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::geom::{Index, Shape};
+use crate::cloud::Cloud;
+use crate::params::StemParams;
+
+/// A cluster of vertical-surface points that may be a stem: indices into the cloud.
+#[derive(Clone, Debug)]
+pub struct Candidate {
+    pub idx: Vec<u32>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct StemMetrics {
+    pub slice_points: usize,
+    pub vertical_points: usize,
+    pub clusters: usize,
+    pub candidates: usize,
+    /// Median nearest-neighbour distance in the slice (m).
+    pub spacing_m: f32,
+    /// Radii actually used: max(param, 3 × spacing) and max(param, 2 × spacing).
+    pub feature_radius_used_m: f32,
+    pub cluster_eps_used_m: f32,
+}
+
+pub fn detect(cloud: &Cloud, hag: &[f32], p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
+    let mut m = StemMetrics::default();
+    let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
+    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (lo..=hi).contains(&hag[i as usize])).collect();
+    m.slice_points = slice.len();
+    let pts: Vec<[f32; 3]> = slice.iter().map(|&i| cloud.xyz[i as usize]).collect();
+    let Some(index) = Index::new(&pts) else { return (Vec::new(), m) };
+    m.spacing_m = super::geom::spacing(&pts, &index, 5000);
+    let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
+    m.feature_radius_used_m = r;
+    m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
+    let vertical: Vec<bool> = pts
+        .par_iter()
+        .map(|q| {
+            let nn: Vec<u32> = index.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
+            if nn.len() < 6 {
+                return false;
+            }
+            let Some(s) = Shape::of(nn.iter().map(|&i| &pts[i as usize])) else { return false };
+            1.0 - s.normal().z.abs() >= p.min_verticality
+        })
+        .collect();
+    let keep: Vec<u32> = (0..pts.len() as u32).filter(|&i| vertical[i as usize]).collect();
+    m.vertical_points = keep.len();
+    let kept: Vec<[f32; 3]> = keep.iter().map(|&i| pts[i as usize]).collect();
+    let labels = cluster(&kept, m.cluster_eps_used_m);
+    let mut groups: Vec<Vec<u32>> = Vec::new();
+    let mut slot = std::collections::HashMap::new();
+    for (k, l) in labels.iter().enumerate() {
+        let g = *slot.entry(*l).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(slice[keep[k] as usize]);
+    }
+    m.clusters = groups.len();
+    let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
+    let cands: Vec<Candidate> = groups
+        .into_iter()
+        .filter(|g| g.len() >= p.min_cluster_points && plausible(cloud, hag, g, min_extent, p))
+        .map(|idx| Candidate { idx })
+        .collect();
+    m.candidates = cands.len();
+    (cands, m)
+}
+
+fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemParams) -> bool {
+    let (mut zlo, mut zhi) = (f32::MAX, f32::MIN);
+    let (mut xlo, mut xhi, mut ylo, mut yhi) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+    for &i in g {
+        let q = cloud.xyz[i as usize];
+        let h = hag[i as usize];
+        zlo = zlo.min(h);
+        zhi = zhi.max(h);
+        xlo = xlo.min(q[0]);
+        xhi = xhi.max(q[0]);
+        ylo = ylo.min(q[1]);
+        yhi = yhi.max(q[1]);
+    }
+    let lean_room = (zhi - zlo) * (p.max_lean_deg as f32).to_radians().tan();
+    let span = (xhi - xlo).max(yhi - ylo);
+    zhi - zlo >= min_extent && span <= p.max_diameter_m as f32 * 1.2 + lean_room
+}
+
+/// Single-linkage clusters over links shorter than `eps` among each point's 10 nearest.
+/// Labels are the smallest member index, so they do not depend on traversal order.
+pub fn cluster(pts: &[[f32; 3]], eps: f32) -> Vec<u32> {
+    let Some(index) = Index::new(pts) else { return Vec::new() };
+    let links: Vec<Vec<u32>> = pts
+        .par_iter()
+        .map(|q| index.knn(q, 10).into_iter().filter(|(_, d)| *d <= eps * eps).map(|(i, _)| i).collect())
+        .collect();
+    let mut parent: Vec<u32> = (0..pts.len() as u32).collect();
+    for (i, nn) in links.iter().enumerate() {
+        for &j in nn {
+            union(&mut parent, i as u32, j);
+        }
+    }
+    (0..pts.len() as u32).map(|i| find(&mut parent, i)).collect()
+}
+
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        let g = parent[parent[i as usize] as usize];
+        parent[i as usize] = g;
+        i = g;
+    }
+    i
+}
+
+fn union(parent: &mut [u32], a: u32, b: u32) {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    if ra != rb {
+        let (lo, hi) = (ra.min(rb), ra.max(rb));
+        parent[hi as usize] = lo;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn clusters_split_by_gap() {
+        let mut pts = Vec::new();
+        for i in 0..50 {
+            pts.push([i as f32 * 0.01, 0.0, 0.0]);
+            pts.push([i as f32 * 0.01 + 2.0, 0.0, 0.0]);
+        }
+        let l = super::cluster(&pts, 0.02);
+        let mut u = l.clone();
+        u.sort();
+        u.dedup();
+        assert_eq!(u.len(), 2);
+        assert_eq!(l[0], l[2]);
+        assert_ne!(l[0], l[1]);
+    }
+}

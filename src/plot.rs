@@ -1,0 +1,190 @@
+//! Plot metadata as submitted by a portal or given to `tlscarbon process --plot`.
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum PlotKind {
+    /// A forest plot with terrain.
+    #[default]
+    Plot,
+    /// One segmented tree, perhaps without terrain: ground is the stem base.
+    SingleTree,
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "UPPERCASE")]
+pub enum Sensor {
+    Tls,
+    Hmls,
+    Uls,
+    Als,
+}
+
+/// Plot outline in the plot's CRS (or local frame): a circle or a polygon.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(untagged)]
+pub enum Geometry {
+    Circle { center: [f64; 2], radius_m: f64 },
+    Polygon { polygon: Vec<[f64; 2]> },
+}
+
+impl Geometry {
+    pub fn area_ha(&self) -> f64 {
+        match self {
+            Geometry::Circle { radius_m, .. } => std::f64::consts::PI * radius_m * radius_m / 1e4,
+            Geometry::Polygon { polygon } => shoelace(polygon).abs() / 1e4,
+        }
+    }
+
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        match self {
+            Geometry::Circle { center, radius_m } => {
+                (x - center[0]).hypot(y - center[1]) <= *radius_m
+            }
+            Geometry::Polygon { polygon } => point_in_polygon(polygon, x, y),
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        match self {
+            Geometry::Circle { center, radius_m } => {
+                if !(radius_m.is_finite() && *radius_m > 0.0) || !center.iter().all(|c| c.is_finite()) {
+                    return Err(Error::invalid("geometry.radius_m must be a positive number"));
+                }
+            }
+            Geometry::Polygon { polygon } => {
+                if polygon.len() < 3 || shoelace(polygon).abs() <= 0.0 {
+                    return Err(Error::invalid("geometry.polygon needs 3+ vertices and a non-zero area"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn shoelace(p: &[[f64; 2]]) -> f64 {
+    let n = p.len();
+    (0..n).map(|i| {
+        let (a, b) = (p[i], p[(i + 1) % n]);
+        a[0] * b[1] - b[0] * a[1]
+    }).sum::<f64>() / 2.0
+}
+
+fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
+    let mut inside = false;
+    let n = p.len();
+    for i in 0..n {
+        let (a, b) = (p[i], p[(i + n - 1) % n]);
+        if (a[1] > y) != (b[1] > y) && x < (b[0] - a[0]) * (y - a[1]) / (b[1] - a[1]) + a[0] {
+            inside = !inside;
+        }
+    }
+    inside
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Acquisition {
+    pub instrument: Option<String>,
+    /// ISO date of the scan.
+    pub date: Option<String>,
+}
+
+/// Everything known about a plot before processing.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlotMeta {
+    pub name: String,
+    /// `"local"` or `"EPSG:nnnn"`.
+    pub crs: String,
+    pub sensor: Sensor,
+    #[serde(default)]
+    pub kind: PlotKind,
+    /// Plot outline; without it the plot area is the convex hull of detected stems.
+    pub geometry: Option<Geometry>,
+    /// Forest type / biome, e.g. `temperate_conifer`, `tropical_moist`.
+    pub forest_type: Option<String>,
+    #[serde(default)]
+    pub acquisition: Acquisition,
+    /// Species assigned to trees without one (binomial).
+    pub default_species: Option<String>,
+    /// Overrides `params.biomass.carbon_fraction`.
+    pub carbon_fraction: Option<f64>,
+    /// Partial parameter overrides, merged over the defaults.
+    #[schema(value_type = Object)]
+    pub params: Option<serde_json::Value>,
+}
+
+impl PlotMeta {
+    /// Parses and validates; the error names the offending field.
+    pub fn from_json(bytes: &[u8]) -> Result<PlotMeta> {
+        let m: PlotMeta = serde_json::from_slice(bytes).map_err(|e| Error::invalid(format!("plot: {e}")))?;
+        m.check()?;
+        Ok(m)
+    }
+
+    pub fn check(&self) -> Result<()> {
+        if self.name.trim().is_empty() {
+            return Err(Error::invalid("name must not be empty"));
+        }
+        let crs_ok = self.crs == "local"
+            || self.crs.strip_prefix("EPSG:").is_some_and(|c| !c.is_empty() && c.chars().all(|d| d.is_ascii_digit()));
+        if !crs_ok {
+            return Err(Error::invalid("crs must be \"local\" or \"EPSG:<code>\""));
+        }
+        if let Some(g) = &self.geometry {
+            g.check()?;
+        }
+        if let Some(cf) = self.carbon_fraction {
+            if !(0.0..=1.0).contains(&cf) {
+                return Err(Error::invalid("carbon_fraction must be within 0..1"));
+            }
+        }
+        crate::params::Params::with_overrides(self.params.as_ref())?;
+        Ok(())
+    }
+
+    /// Resolved parameters: defaults, then `params`, then `carbon_fraction`.
+    pub fn resolved_params(&self) -> Result<crate::params::Params> {
+        let mut p = crate::params::Params::with_overrides(self.params.as_ref())?;
+        if let Some(cf) = self.carbon_fraction {
+            p.biomass.carbon_fraction = cf;
+        }
+        Ok(p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn minimal_and_issue_bodies_parse() {
+        let m = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS"}"#).unwrap();
+        assert_eq!(m.kind, PlotKind::Plot);
+        let m = PlotMeta::from_json(br#"{"name":"pine plot","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":7},"forest_type":"temperate_conifer","default_species":"Pinus sylvestris"}"#).unwrap();
+        let a = m.geometry.unwrap().area_ha();
+        assert!((a - std::f64::consts::PI * 49.0 / 1e4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"utm","sensor":"TLS"}"#).unwrap_err().to_string();
+        assert!(e.contains("crs"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"XLS"}"#).unwrap_err().to_string();
+        assert!(e.contains("XLS") || e.contains("sensor"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":-1}}"#).unwrap_err().to_string();
+        assert!(e.contains("radius_m"), "{e}");
+    }
+
+    #[test]
+    fn polygon_area_and_containment() {
+        let g = Geometry::Polygon { polygon: vec![[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]] };
+        assert!((g.area_ha() - 1.0).abs() < 1e-12);
+        assert!(g.contains(50.0, 50.0));
+        assert!(!g.contains(150.0, 50.0));
+    }
+}
