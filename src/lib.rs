@@ -2,9 +2,13 @@
 //!
 //! `pipeline` holds the pure stages; `io` the file formats; `store` SQLite; `jobs` the queue
 //! and worker pool; `api` the HTTP layer; `config` the service settings.
+pub mod api;
 pub mod cloud;
+pub mod config;
 pub mod error;
 pub mod io;
+pub mod jobs;
 pub mod params;
 pub mod pipeline;
 pub mod plot;
+pub mod store;

@@ -4,7 +4,11 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+use tlscarbon::api::AppState;
+use tlscarbon::config::{Config, ServeArgs};
 use tlscarbon::io;
+use tlscarbon::jobs::Jobs;
+use tlscarbon::store::{Role, Store};
 use tlscarbon::pipeline::{self, Hooks};
 use tlscarbon::plot::PlotMeta;
 
@@ -29,6 +33,29 @@ enum Cmd {
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
     },
+    /// Run the HTTP service.
+    Serve(ServeArgs),
+    /// API tokens.
+    Token {
+        #[command(subcommand)]
+        cmd: TokenCmd,
+    },
+    /// Print the OpenAPI document.
+    Openapi,
+    /// Biomass and carbon of any tree table (field inventory or another tool's output).
+    Carbon {
+        trees: PathBuf,
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long)]
+        draws: Option<usize>,
+        #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
+        wood_density: Option<PathBuf>,
+    },
     /// Match a trees.csv to a reference inventory and print detection and DBH metrics.
     Validate {
         trees: PathBuf,
@@ -36,6 +63,21 @@ enum Cmd {
         reference: PathBuf,
         #[arg(long, default_value_t = 0.5)]
         max_distance_m: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum TokenCmd {
+    /// Create a token; it is printed once, as the last word on stdout.
+    Create {
+        #[arg(long)]
+        role: String,
+        #[arg(long, env = "TLSCARBON_DATA_DIR", default_value = "data")]
+        data_dir: PathBuf,
+        #[arg(long, env = "TLSCARBON_DATABASE_URL")]
+        database_url: Option<String>,
+        #[arg(long)]
+        label: Option<String>,
     },
 }
 
@@ -47,7 +89,59 @@ fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Process { scans, plot, out, wood_density } => process(&scans, plot, &out, wood_density),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
+        Cmd::Serve(args) => runtime()?.block_on(serve(args)),
+        Cmd::Token { cmd: TokenCmd::Create { role, data_dir, database_url, label } } => runtime()?.block_on(async {
+            let role: Role = role.parse()?;
+            std::fs::create_dir_all(&data_dir)?;
+            let url = database_url.unwrap_or_else(|| tlscarbon::config::default_db(&data_dir));
+            let store = Store::open(&url).await?;
+            let token = store.create_token(role, label.as_deref()).await?;
+            println!("created {} token: {token}", role.as_str());
+            Ok(())
+        }),
+        Cmd::Openapi => {
+            println!("{}", tlscarbon::api::openapi_json());
+            Ok(())
+        }
+        Cmd::Carbon { trees, plot, out, seed, draws, wood_density } => carbon(&trees, plot, &out, seed, draws, wood_density),
     }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+}
+
+async fn serve(args: ServeArgs) -> Result<()> {
+    let cfg = Config::resolve(&args)?;
+    std::fs::create_dir_all(cfg.uploads_dir()).with_context(|| format!("creating {}", cfg.data_dir.display()))?;
+    std::fs::create_dir_all(cfg.scans_dir())?;
+    let store = Store::open(&cfg.database_url).await.with_context(|| format!("opening {}", cfg.database_url))?;
+    let wood = io::tables::find_wood_density(cfg.wood_density.as_deref(), Some(&cfg.data_dir))?;
+    tracing::info!(source = %wood.source, "wood density table");
+    let jobs = Jobs::start(store.clone(), cfg.threads, cfg.workers, wood).await?;
+    let listener = tokio::net::TcpListener::bind(&cfg.bind).await.with_context(|| format!("binding {}", cfg.bind))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, data_dir = %cfg.data_dir.display(), workers = cfg.workers, threads = cfg.threads, "tlscarbon serving");
+    println!("listening on http://{addr}");
+    let app = tlscarbon::api::router(AppState { store, jobs, config: std::sync::Arc::new(cfg) });
+    axum::serve(listener, app).with_graceful_shutdown(shutdown()).await?;
+    Ok(())
+}
+
+async fn shutdown() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!("shutting down; running jobs are re-queued at next start");
 }
 
 fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
@@ -60,15 +154,11 @@ fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
 
 fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>) -> Result<()> {
     let meta = load_plot(plot)?;
-    let params = meta.resolved_params()?;
+    let params = meta.resolved_params(None)?;
     let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
-    let t = std::time::Instant::now();
-    let cloud = io::read_scans(scans)?;
-    let secs = t.elapsed().as_secs_f64();
-    tracing::info!(points = cloud.len(), seconds = secs, points_per_s = cloud.len() as f64 / secs, "read");
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
-    let output = pipeline::run(&cloud, &meta, &params, &wood, &hooks)?;
+    let output = tlscarbon::jobs::execute(scans, &meta, &params, &wood, &hooks)?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
     println!(
@@ -94,5 +184,26 @@ fn validate(trees: &PathBuf, reference: &PathBuf, max_distance_m: f64) -> Result
     println!("DBH bias {:.2} cm MAE {:.2} cm RMSE {:.2} cm (n={})", v.dbh.bias, v.dbh.mae, v.dbh.rmse, v.dbh.n);
     println!("DBH |err|<{} cm: bias {:.2} MAE {:.2} RMSE {:.2} (n={})", p.gross_error_cm, v.dbh_without_gross.bias, v.dbh_without_gross.mae, v.dbh_without_gross.rmse, v.dbh_without_gross.n);
     println!("height bias {:.2} m RMSE {:.2} m (n={})", v.height.bias, v.height.rmse, v.height.n);
+    Ok(())
+}
+
+fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u64>, draws: Option<usize>, wd: Option<PathBuf>) -> Result<()> {
+    let meta = load_plot(plot)?;
+    let mut params = meta.resolved_params(None)?;
+    if let Some(s) = seed {
+        params.biomass.seed = s;
+    }
+    if let Some(d) = draws {
+        params.biomass.draws = d;
+    }
+    params.check()?;
+    let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
+    let bytes = std::fs::read(trees).with_context(|| format!("reading {}", trees.display()))?;
+    let (csv, summary) = tlscarbon::io::tables::carbon_table(&bytes, &meta, &params, &wood)?;
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("trees.csv"), csv)?;
+    std::fs::write(out.join("plot.json"), serde_json::to_vec_pretty(&summary)?)?;
+    let c = &summary.carbon_mg_ha;
+    println!("{} trees, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}", summary.trees_counted, c.mean, c.p2_5, c.p97_5, out.display());
     Ok(())
 }

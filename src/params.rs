@@ -290,8 +290,13 @@ impl Default for MatchParams {
 impl Params {
     /// Defaults with a partial JSON object merged over them.
     pub fn with_overrides(overrides: Option<&serde_json::Value>) -> Result<Params> {
+        Params::layered(&[overrides])
+    }
+
+    /// Defaults with several partial objects merged over them in order (later wins).
+    pub fn layered(layers: &[Option<&serde_json::Value>]) -> Result<Params> {
         let mut base = serde_json::to_value(Params::default())?;
-        if let Some(o) = overrides {
+        for o in layers.iter().flatten() {
             if !o.is_object() && !o.is_null() {
                 return Err(Error::invalid("params must be a JSON object"));
             }

@@ -25,10 +25,30 @@ pub enum Sensor {
 
 /// Plot outline in the plot's CRS (or local frame): a circle or a polygon.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
-#[serde(untagged)]
+#[serde(untagged, try_from = "GeometryIn")]
 pub enum Geometry {
     Circle { center: [f64; 2], radius_m: f64 },
     Polygon { polygon: Vec<[f64; 2]> },
+}
+
+/// The wire form, so that a bad value is reported with its field name.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GeometryIn {
+    center: Option<[f64; 2]>,
+    radius_m: Option<f64>,
+    polygon: Option<Vec<[f64; 2]>>,
+}
+
+impl TryFrom<GeometryIn> for Geometry {
+    type Error = String;
+    fn try_from(g: GeometryIn) -> std::result::Result<Geometry, String> {
+        match g {
+            GeometryIn { center: Some(center), radius_m: Some(radius_m), polygon: None } => Ok(Geometry::Circle { center, radius_m }),
+            GeometryIn { center: None, radius_m: None, polygon: Some(polygon) } => Ok(Geometry::Polygon { polygon }),
+            _ => Err("geometry needs either center + radius_m, or polygon".into()),
+        }
+    }
 }
 
 impl Geometry {
@@ -121,7 +141,11 @@ pub struct PlotMeta {
 impl PlotMeta {
     /// Parses and validates; the error names the offending field.
     pub fn from_json(bytes: &[u8]) -> Result<PlotMeta> {
-        let m: PlotMeta = serde_json::from_slice(bytes).map_err(|e| Error::invalid(format!("plot: {e}")))?;
+        let de = &mut serde_json::Deserializer::from_slice(bytes);
+        let m: PlotMeta = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            Error::invalid(format!("plot field `{path}`: {}", e.into_inner()))
+        })?;
         m.check()?;
         Ok(m)
     }
@@ -147,9 +171,10 @@ impl PlotMeta {
         Ok(())
     }
 
-    /// Resolved parameters: defaults, then `params`, then `carbon_fraction`.
-    pub fn resolved_params(&self) -> Result<crate::params::Params> {
-        let mut p = crate::params::Params::with_overrides(self.params.as_ref())?;
+    /// Resolved parameters: defaults, then the plot's `params`, then a job's overrides, then
+    /// the plot's `carbon_fraction`.
+    pub fn resolved_params(&self, job: Option<&serde_json::Value>) -> Result<crate::params::Params> {
+        let mut p = crate::params::Params::layered(&[self.params.as_ref(), job])?;
         if let Some(cf) = self.carbon_fraction {
             p.biomass.carbon_fraction = cf;
         }
@@ -178,6 +203,10 @@ mod tests {
         assert!(e.contains("XLS") || e.contains("sensor"), "{e}");
         let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":-1}}"#).unwrap_err().to_string();
         assert!(e.contains("radius_m"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":"a"}}"#).unwrap_err().to_string();
+        assert!(e.contains("geometry.radius_m"), "{e}");
+        let e = PlotMeta::from_json(br#"{"crs":"local","sensor":"TLS"}"#).unwrap_err().to_string();
+        assert!(e.contains("name"), "{e}");
     }
 
     #[test]

@@ -186,3 +186,61 @@ pub fn find_wood_density(explicit: Option<&Path>, data_dir: Option<&Path>) -> Re
         None => Ok(WoodDensity::empty("none (plot default density)")),
     }
 }
+
+/// The `carbon` command on any tree table: input columns kept, carbon columns appended.
+pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::params::Params, wood: &WoodDensity) -> Result<(Vec<u8>, crate::pipeline::biomass::PlotCarbon)> {
+    use crate::pipeline::biomass::{self, TreeInput};
+    let t = Table::parse(bytes)?;
+    if t.is_empty() {
+        return Err(Error::invalid("the tree table has no rows"));
+    }
+    let (d, h, v, sp, wd, x, y) = (
+        t.col(DBH),
+        t.col(HEIGHT),
+        t.col(&["volume_m3", "volume"]),
+        t.col(SPECIES),
+        t.col(&["wood_density", "wd", "wsg"]),
+        t.col(X),
+        t.col(Y),
+    );
+    let inputs: Vec<TreeInput> = (0..t.len())
+        .map(|r| TreeInput {
+            dbh_cm: t.num(r, d),
+            height_m: t.num(r, h),
+            dbh_err_cm: 0.0,
+            volume_m3: t.num(r, v),
+            species: t.get(r, sp).map(str::to_string),
+            wood_density: t.num(r, wd),
+            inside: match (&meta.geometry, t.num(r, x), t.num(r, y)) {
+                (Some(g), Some(x), Some(y)) => g.contains(x, y),
+                _ => true,
+            },
+        })
+        .collect();
+    let area = meta.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
+    let (trees, plot) = biomass::run(&inputs, area, meta.default_species.as_deref(), wood, &params.biomass);
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let extra = ["species", "wood_density", "wd_level", "agb_kg", "agb_p2_5", "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route", "inside_plot"];
+    let mut header: Vec<String> = t.headers.iter().filter(|h| !extra.contains(&h.as_str())).cloned().collect();
+    let keep: Vec<usize> = (0..t.headers.len()).filter(|i| !extra.contains(&t.headers[*i].as_str())).collect();
+    header.extend(extra.iter().map(|s| s.to_string()));
+    w.write_record(&header)?;
+    for (r, (c, i)) in trees.iter().zip(&inputs).enumerate() {
+        let mut rec: Vec<String> = keep.iter().map(|&k| t.rows[r].get(k).cloned().unwrap_or_default()).collect();
+        rec.extend([
+            c.species.clone().unwrap_or_default(),
+            format!("{:.4}", c.wood_density),
+            c.wd_level.clone(),
+            format!("{:.2}", c.agb_kg),
+            format!("{:.2}", c.agb_p2_5),
+            format!("{:.2}", c.agb_p97_5),
+            format!("{:.2}", c.carbon_kg),
+            format!("{:.2}", c.carbon_p2_5),
+            format!("{:.2}", c.carbon_p97_5),
+            c.biomass_route.clone(),
+            i.inside.to_string(),
+        ]);
+        w.write_record(&rec)?;
+    }
+    Ok((w.into_inner().map_err(|e| Error::Io(e.into_error()))?, plot))
+}

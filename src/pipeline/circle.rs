@@ -226,7 +226,7 @@ mod tests {
             .map(|i| {
                 let t = (from + (to - from) * i as f64 / (n - 1) as f64).to_radians();
                 // Deterministic pseudo-noise, zero-mean over the arc.
-                let e = noise * ((i as f64 * 12.9898).sin() * 43758.5453).fract().mul_add(2.0, -1.0);
+                let e = noise * ((i as f64 * 12.9898).sin() * 43758.5453).fract().abs().mul_add(2.0, -1.0);
                 [cx + (r + e) * t.cos(), cy + (r + e) * t.sin()]
             })
             .collect()

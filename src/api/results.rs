@@ -1,0 +1,118 @@
+//! Results of finished runs: trees (JSON, CSV, GeoJSON), stem curves, plot summary, run
+//! history and validation against the field inventory.
+use axum::extract::{Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+
+use super::auth::Caller;
+use super::error::{ApiError, ApiResult};
+use super::plots::plot_or_404;
+use super::AppState;
+use crate::pipeline::validate::{self, Obs, Validation};
+use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
+use crate::store::{Role, RunRow};
+
+#[derive(Deserialize, IntoParams)]
+pub struct ResultQuery {
+    /// A specific run (job id); default the latest.
+    pub job: Option<String>,
+    /// `json` (default), `csv` or `geojson` (trees only).
+    pub format: Option<String>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct TreeList {
+    pub plot_id: String,
+    pub job_id: String,
+    pub trees: Vec<TreeRow>,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct SummaryOut {
+    pub plot_id: String,
+    pub run: RunRow,
+    pub summary: PlotSummary,
+}
+
+async fn latest(st: &AppState, plot: &str, job: Option<&str>) -> ApiResult<(RunRow, PlotSummary)> {
+    plot_or_404(st, plot).await?;
+    st.store.run(plot, job).await?.ok_or_else(|| ApiError::not_found("finished run for this plot"))
+}
+
+/// Trees of the latest (or a given) run.
+#[utoipa::path(get, path = "/v1/plots/{id}/trees", params(ResultQuery), responses((status = 200, body = TreeList), (status = 404)))]
+pub async fn trees(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Response> {
+    caller.need(Role::Read)?;
+    let (run, _) = latest(&st, &id, q.job.as_deref()).await?;
+    let trees = st.store.trees(&run.job_id).await?;
+    match q.format.as_deref().unwrap_or("json") {
+        "json" => Ok(Json(TreeList { plot_id: id, job_id: run.job_id, trees }).into_response()),
+        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::trees_csv(&trees)?).into_response()),
+        "geojson" => {
+            let plot = plot_or_404(&st, &id).await?;
+            Ok(([(header::CONTENT_TYPE, "application/geo+json")], Json(geojson(&trees, &plot.crs, &run.job_id))).into_response())
+        }
+        other => Err(ApiError::unprocessable(format!("format {other:?}: use json, csv or geojson"))),
+    }
+}
+
+fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
+    let features: Vec<serde_json::Value> = trees
+        .iter()
+        .map(|t| serde_json::json!({
+            "type": "Feature",
+            "geometry": {"type": "Point", "coordinates": [t.x, t.y, t.z_ground]},
+            "properties": t,
+        }))
+        .collect();
+    // Coordinates stay in the plot's CRS (named here), not WGS 84.
+    serde_json::json!({"type": "FeatureCollection", "crs_name": crs, "job_id": job, "features": features})
+}
+
+/// Stem curves of the latest (or a given) run.
+#[utoipa::path(get, path = "/v1/plots/{id}/stem_curves", params(ResultQuery), responses((status = 200, body = Vec<CurveRow>)))]
+pub async fn curves(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Response> {
+    caller.need(Role::Read)?;
+    let (run, _) = latest(&st, &id, q.job.as_deref()).await?;
+    let curves = st.store.curves(&run.job_id).await?;
+    if q.format.as_deref() == Some("csv") {
+        return Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::curves_csv(&curves)?).into_response());
+    }
+    Ok(Json(curves).into_response())
+}
+
+/// Plot stocks with intervals, counts, basal area, stage timings, parameters and version.
+#[utoipa::path(get, path = "/v1/plots/{id}/summary", params(ResultQuery), responses((status = 200, body = SummaryOut), (status = 404)))]
+pub async fn summary(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Json<SummaryOut>> {
+    caller.need(Role::Read)?;
+    let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
+    Ok(Json(SummaryOut { plot_id: id, run, summary }))
+}
+
+/// Every finished run of the plot, oldest first (results of earlier runs stay queryable with `?job=`).
+#[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>)))]
+pub async fn runs(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<Vec<RunRow>>> {
+    caller.need(Role::Read)?;
+    plot_or_404(&st, &id).await?;
+    Ok(Json(st.store.runs(&id).await?))
+}
+
+/// Detected trees of the latest (or a given) run against the plot's field inventory.
+#[utoipa::path(get, path = "/v1/plots/{id}/validation", params(ResultQuery), responses((status = 200, body = Validation), (status = 404, description = "no run or no inventory")))]
+pub async fn validation(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Json<Validation>> {
+    caller.need(Role::Read)?;
+    let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
+    let csv = st.store.inventory(&id).await?.ok_or_else(|| ApiError::not_found("inventory for this plot"))?;
+    let reference = crate::io::tables::inventory(csv.as_bytes())?;
+    let detected: Vec<Obs> = st
+        .store
+        .trees(&run.job_id)
+        .await?
+        .into_iter()
+        .map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m })
+        .collect();
+    Ok(Json(validate::compare(&detected, &reference, &summary.provenance.params.matching)))
+}
