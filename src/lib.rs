@@ -12,3 +12,4 @@ pub mod params;
 pub mod pipeline;
 pub mod plot;
 pub mod store;
+pub mod synth;

@@ -35,7 +35,10 @@ pub struct CleanParams {
     pub sor_k: usize,
     /// Statistical outlier removal: drop points whose mean neighbour distance exceeds mean + n·σ.
     pub sor_sigma: f64,
-    /// Isolated-point removal radius (m); 0 disables.
+    /// Points with no neighbour within this radius are removed (m); 0 disables.
+    pub canopy_isolated_radius_m: f64,
+    /// Strict isolated-point radius (m), raised to 3 × point spacing; 0 disables. Points
+    /// failing it (or SOR) are kept for the canopy but not used for stems.
     pub isolated_radius_m: f64,
     /// Points (besides itself) a point needs within `isolated_radius_m` to be kept.
     pub isolated_min_neighbours: usize,
@@ -48,6 +51,7 @@ impl Default for CleanParams {
             min_distance_m: 0.0,
             sor_k: 8,
             sor_sigma: 3.0,
+            canopy_isolated_radius_m: 0.5,
             isolated_radius_m: 0.1,
             isolated_min_neighbours: 2,
         }
@@ -190,19 +194,21 @@ impl Default for DbhParams {
     }
 }
 
-/// Tree height from the canopy above each stem.
+/// Tree height from the canopy above each stem's extended axis.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct HeightParams {
-    /// Crown search radius around the stem axis at its top (m), grown with DBH.
+    /// Fallback radius around the extended axis when no canopy peak is found (m).
     pub search_radius_m: f64,
-    /// Extra radius per metre of DBH.
-    pub radius_per_dbh: f64,
+    /// Largest distance from the extended axis to the tree's top (m).
+    pub max_radius_m: f64,
+    /// A canopy peak is no lower than any cell within this distance (m).
+    pub peak_window_m: f64,
 }
 
 impl Default for HeightParams {
     fn default() -> Self {
-        HeightParams { search_radius_m: 0.75, radius_per_dbh: 5.0 }
+        HeightParams { search_radius_m: 0.75, max_radius_m: 2.5, peak_window_m: 0.75 }
     }
 }
 

@@ -140,15 +140,17 @@ pub struct RobustOpts {
     pub seed: u64,
 }
 
-/// RANSAC on 3-point circles, then geometric refits with re-selected inliers
-/// (|residual| ≤ max(tol, 2.5·RMSE)) until the inlier set stops changing.
+/// RANSAC on 3-point circles; the best few distinct hypotheses are each refined (geometric
+/// refits on re-selected inliers, |residual| ≤ max(tol, 2.5·RMSE), then a Tukey fit) and the
+/// one of lowest robust cost wins. Judging refined candidates, not raw samples, keeps a
+/// half-seen stem from flipping between two readings when the input changes slightly.
 pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     if pts.len() < 5 {
         return None;
     }
-    let mut rng = SmallRng::seed_from_u64(o.seed ^ pts.len() as u64);
-    let mut best: Option<(usize, f64, Circle)> = None;
+    let mut rng = SmallRng::seed_from_u64(o.seed);
     let n = pts.len();
+    let mut hyps: Vec<(usize, f64, Circle)> = Vec::new();
     for _ in 0..o.iterations {
         let (i, j, k) = (rng.random_range(0..n), rng.random_range(0..n), rng.random_range(0..n));
         if i == j || j == k || i == k {
@@ -166,23 +168,38 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
                 sse += e * e;
             }
         }
-        let better = match best {
-            None => true,
-            Some((bc, bs, _)) => count > bc || (count == bc && sse < bs),
-        };
-        if better {
-            best = Some((count, sse, c));
+        hyps.push((count, sse, c));
+    }
+    hyps.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.total_cmp(&b.1)));
+    let mut starts: Vec<Circle> = Vec::new();
+    for (_, _, c) in hyps {
+        if starts.len() == 5 {
+            break;
+        }
+        let distinct = starts.iter().all(|s| (s.cx - c.cx).hypot(s.cy - c.cy) + (s.r - c.r).abs() > 0.2 * c.r.max(0.01));
+        if distinct {
+            starts.push(c);
         }
     }
-    let (_, _, mut c) = best?;
+    let best = starts
+        .into_iter()
+        .filter_map(|c| refine(pts, c, o))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    let (c, _, tol) = best;
+    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol).copied().collect();
+    if inl.len() < 5 {
+        return None;
+    }
+    let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
+    Some(Fit { circle: c, rmse, inliers: inl.len(), points: pts.len(), arc_deg: arc_coverage(&inl, &c) })
+}
+
+/// Refines one hypothesis; returns the circle, its robust cost and the final inlier band.
+fn refine(pts: &[[f64; 2]], mut c: Circle, o: &RobustOpts) -> Option<(Circle, f64, f64)> {
     let mut tol = o.inlier_m;
     let mut inl: Vec<[f64; 2]> = Vec::new();
     for _ in 0..8 {
-        let next: Vec<[f64; 2]> = pts
-            .iter()
-            .filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol)
-            .copied()
-            .collect();
+        let next: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol).copied().collect();
         if next.len() < 5 {
             return None;
         }
@@ -196,11 +213,53 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
             break;
         }
     }
+    c = tukey(pts, c, o.inlier_m);
     if !(c.r >= o.r_min && c.r <= o.r_max) {
         return None;
     }
-    let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
-    Some(Fit { circle: c, rmse, inliers: inl.len(), points: pts.len(), arc_deg: arc_coverage(&inl, &c) })
+    // Robust cost at a fixed scale, so candidates compare fairly: Tukey ρ with k = 3·inlier.
+    let k = 3.0 * o.inlier_m;
+    let cost: f64 = pts
+        .iter()
+        .map(|p| {
+            let u = (((p[0] - c.cx).hypot(p[1] - c.cy) - c.r) / k).min(1.0).max(-1.0);
+            1.0 - (1.0 - u * u).powi(3)
+        })
+        .sum();
+    Some((c, cost, tol))
+}
+
+/// Iteratively reweighted geometric fit with Tukey's biweight on all points. Its optimum
+/// moves smoothly with the data, so tiny changes of the input (re-rounding, reordering)
+/// cannot flip the result between RANSAC hypotheses. Scale: 1.4826·MAD, floored at `floor`.
+fn tukey(pts: &[[f64; 2]], start: Circle, floor: f64) -> Circle {
+    let mut c = start;
+    for _ in 0..20 {
+        let res: Vec<f64> = pts.iter().map(|p| (p[0] - c.cx).hypot(p[1] - c.cy) - c.r).collect();
+        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).collect();
+        abs.sort_by(|a, b| a.total_cmp(b));
+        let scale = (1.4826 * abs[abs.len() / 2]).max(floor / 2.0);
+        let k = 4.685 * scale;
+        let w: Vec<f64> = res.iter().map(|r| if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 }).collect();
+        let mut jtj = nalgebra::Matrix3::<f64>::zeros();
+        let mut jtr = nalgebra::Vector3::<f64>::zeros();
+        for (p, (r, w)) in pts.iter().zip(res.iter().zip(&w)) {
+            if *w == 0.0 {
+                continue;
+            }
+            let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
+            let d = dx.hypot(dy).max(1e-12);
+            let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
+            jtj += j * j.transpose() * *w;
+            jtr += j * (*r * *w);
+        }
+        let Some(step) = jtj.lu().solve(&(-jtr)) else { break };
+        c = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
+        if step.norm() < 1e-7 {
+            break;
+        }
+    }
+    c
 }
 
 /// 360° minus the largest angular gap between points around the centre.

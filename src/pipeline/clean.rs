@@ -1,6 +1,10 @@
 //! Cleaning: voxel-centroid and minimum-distance subsampling, isolated-point and statistical
 //! outlier removal. Subsampling also sorts the cloud by voxel key, which makes every later
 //! stage independent of the input point order.
+//!
+//! Two levels: points isolated at the canopy radius are dropped outright (ghosts, birds,
+//! sky returns); the strict filters (fine isolation radius, SOR) only mark points, because
+//! sparse upper crowns fail them yet carry the tree tops. Stems and DBH use marked points only.
 use std::collections::HashMap;
 
 use rayon::prelude::*;
@@ -16,6 +20,7 @@ pub struct CleanMetrics {
     pub input_points: usize,
     pub after_voxel: usize,
     pub after_min_distance: usize,
+    pub canopy_isolated_removed: usize,
     pub isolated_removed: usize,
     pub sor_removed: usize,
     pub output_points: usize,
@@ -25,7 +30,8 @@ pub struct CleanMetrics {
     pub isolated_radius_used_m: f32,
 }
 
-pub fn run(cloud: &Cloud, p: &CleanParams) -> Result<(Cloud, CleanMetrics)> {
+/// The cleaned cloud and, per point, whether it passed the strict filters.
+pub fn run(cloud: &Cloud, p: &CleanParams) -> Result<(Cloud, Vec<bool>, CleanMetrics)> {
     let mut m = CleanMetrics { input_points: cloud.len(), ..Default::default() };
     let mut c = voxel(cloud, p.voxel_m)?;
     m.after_voxel = c.len();
@@ -33,6 +39,12 @@ pub fn run(cloud: &Cloud, p: &CleanParams) -> Result<(Cloud, CleanMetrics)> {
         c = min_distance(&c, p.min_distance_m);
     }
     m.after_min_distance = c.len();
+    if p.canopy_isolated_radius_m > 0.0 {
+        let keep = not_isolated(&c, p.canopy_isolated_radius_m as f32, 1);
+        m.canopy_isolated_removed = keep.iter().filter(|k| !**k).count();
+        c = c.select(&keep);
+    }
+    let mut strict = vec![true; c.len()];
     if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
         if let Some(idx) = Index::new(&c.xyz) {
             m.spacing_m = super::geom::spacing(&c.xyz, &idx, 5000);
@@ -40,15 +52,15 @@ pub fn run(cloud: &Cloud, p: &CleanParams) -> Result<(Cloud, CleanMetrics)> {
         m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(3.0 * m.spacing_m);
         let keep = not_isolated(&c, m.isolated_radius_used_m, p.isolated_min_neighbours);
         m.isolated_removed = keep.iter().filter(|k| !**k).count();
-        c = c.select(&keep);
+        strict.iter_mut().zip(&keep).for_each(|(s, k)| *s &= *k);
     }
     if p.sor_k > 0 && p.sor_sigma > 0.0 {
         let keep = statistical_outliers(&c, p.sor_k, p.sor_sigma);
         m.sor_removed = keep.iter().filter(|k| !**k).count();
-        c = c.select(&keep);
+        strict.iter_mut().zip(&keep).for_each(|(s, k)| *s &= *k);
     }
     m.output_points = c.len();
-    Ok((c, m))
+    Ok((c, strict, m))
 }
 
 const BITS: u32 = 21;

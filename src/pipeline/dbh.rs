@@ -35,6 +35,9 @@ pub struct Stem {
 
 pub struct Context<'a> {
     pub cloud: &'a Cloud,
+    /// Points that passed the strict cleaning filters.
+    pub strict: &'a [bool],
+    /// Height above ground per point (m).
     pub hag: &'a [f32],
     pub index: &'a Index,
     pub dtm: &'a Raster,
@@ -102,14 +105,8 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     let r = prior.radius;
     let z_ground = ground_under(&axis, ctx.dtm, r);
     let mut flags = Vec::new();
-    let dbh = match section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02)) {
-        Some(s) => s,
-        None => {
-            flags.push("dbh_from_slice");
-            let (x, y) = axis.at(z_ground + p.height_m);
-            Section { height_m: p.height_m, x, y, diameter_cm: 200.0 * r, rmse_cm: f64::NAN, arc_deg: 0.0, points: 0 }
-        }
-    };
+    // No circle at breast height: not a measurable stem (counted by the caller, not reported).
+    let dbh = section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02))?;
     if dbh.arc_deg < p.min_arc_deg {
         flags.push("low_arc");
     }
@@ -159,7 +156,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
         }
         h += 0.25;
     }
-    if fits.len() < 2 {
+    if fits.len() < 3 {
         return None;
     }
     let mut radii: Vec<f64> = fits.iter().map(|(c, _)| c.r).collect();
@@ -167,7 +164,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     let med = radii[radii.len() / 2];
     let centres: Vec<(f64, f64, f64)> =
         fits.iter().filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01).map(|(c, z)| (c.cx, c.cy, *z)).collect();
-    if centres.len() < 2 {
+    if centres.len() < 3 {
         return None;
     }
     Some(SlicePrior { axis: Axis::through(&centres)?, radius: med, centres })
@@ -215,6 +212,9 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
     let mut pts: Vec<(u32, [f64; 2])> = found
         .into_iter()
         .filter_map(|i| {
+            if !ctx.strict[i as usize] {
+                return None;
+            }
             let p = ctx.cloud.xyz[i as usize];
             let d = nalgebra::Vector3::new(p[0] as f64 - cx, p[1] as f64 - cy, p[2] as f64 - zc);
             (d.z.abs() <= half && d.x.hypot(d.y) <= reach).then(|| (i, [d.dot(&e1), d.dot(&e2)]))
@@ -269,9 +269,7 @@ fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut
         h -= step;
     }
     curve.reverse();
-    if dbh.points > 0 {
-        curve.push(dbh.clone());
-    }
+    curve.push(dbh.clone());
     // Upwards.
     let mut axis = start_axis;
     let mut r_prev = dbh.diameter_cm / 200.0;

@@ -1,40 +1,98 @@
-//! Tree height: the highest canopy cell above each stem, searched around the top of its stem
-//! curve and restricted to cells nearer to this stem than to any other (a Voronoi split of the
-//! canopy, so a short tree under a tall neighbour is not given the neighbour's height).
+//! Tree height from the canopy height model. The stem axis (fitted to the upper half of the
+//! stem curve) is extended upwards; the tree top is the CHM peak (a cell no lower than any
+//! within `peak_window_m`) nearest to that axis, each peak judged against the axis at the
+//! peak's own height and only when no other tree's axis is nearer. This follows leaning
+//! stems to their tops and keeps a tree from taking a taller neighbour's top beside it; a
+//! tree whose top is hidden under a neighbour's crown cannot be measured from a CHM at all.
+//! Without any peak, the highest cell within `search_radius_m` of the axis is used.
 use super::dbh::Stem;
 use super::raster::Raster;
 use crate::params::HeightParams;
 
+/// x, y of the axis as linear functions of height: (x0, ax, y0, ay, top of the visible stem).
+#[derive(Clone, Copy)]
+struct Axis {
+    x0: f64,
+    ax: f64,
+    y0: f64,
+    ay: f64,
+    visible_top: f64,
+}
+
+impl Axis {
+    fn of(s: &Stem) -> Axis {
+        let top = s.curve.last().map_or(s.dbh.height_m, |c| c.height_m);
+        let upper: Vec<(f64, f64, f64)> = s.curve.iter().filter(|c| c.height_m >= top / 2.0).map(|c| (c.height_m, c.x, c.y)).collect();
+        let n = upper.len() as f64;
+        let hm = upper.iter().map(|p| p.0).sum::<f64>() / n.max(1.0);
+        let shh: f64 = upper.iter().map(|p| (p.0 - hm).powi(2)).sum();
+        if upper.len() < 2 || shh < 0.25 {
+            return Axis { x0: s.x, ax: 0.0, y0: s.y, ay: 0.0, visible_top: top };
+        }
+        let xm = upper.iter().map(|p| p.1).sum::<f64>() / n;
+        let ym = upper.iter().map(|p| p.2).sum::<f64>() / n;
+        let ax = upper.iter().map(|p| (p.0 - hm) * (p.1 - xm)).sum::<f64>() / shh;
+        let ay = upper.iter().map(|p| (p.0 - hm) * (p.2 - ym)).sum::<f64>() / shh;
+        Axis { x0: xm - ax * hm, ax, y0: ym - ay * hm, ay, visible_top: top }
+    }
+
+    fn at(&self, h: f64) -> (f64, f64) {
+        (self.x0 + self.ax * h, self.y0 + self.ay * h)
+    }
+}
+
 pub fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
-    let tops: Vec<(f64, f64)> = stems
-        .iter()
-        .map(|s| s.curve.last().map_or((s.x, s.y), |c| (c.x, c.y)))
-        .collect();
-    stems
-        .iter()
-        .enumerate()
-        .map(|(k, s)| {
-            let (tx, ty) = tops[k];
-            let reach = p.search_radius_m + p.radius_per_dbh * s.dbh.diameter_cm / 100.0;
-            let (i0, j0) = chm.index((tx - reach) as f32, (ty - reach) as f32);
-            let (i1, j1) = chm.index((tx + reach) as f32, (ty + reach) as f32);
-            let mut best = s.curve.last().map_or(0.0, |c| c.height_m);
-            for j in j0..=j1 {
-                for i in i0..=i1 {
-                    let v = chm.get(i, j) as f64;
-                    if !(v > best) {
-                        continue;
-                    }
-                    let (x, y) = chm.center(i, j);
-                    let (x, y) = (x as f64, y as f64);
-                    let d = (x - tx).hypot(y - ty);
-                    let nearest = tops.iter().all(|&(ox, oy)| (x - ox).hypot(y - oy) >= d - 1e-9);
-                    if d <= reach && nearest {
-                        best = v;
-                    }
-                }
+    let axes: Vec<Axis> = stems.iter().map(Axis::of).collect();
+    let w = (p.peak_window_m / chm.cell as f64).round().max(1.0) as i64;
+    axes.iter().enumerate().map(|(k, a)| height_of(k, a, &axes, chm, p, w)).collect()
+}
+
+/// The CHM peak nearest to the extended axis (each candidate judged at its own height).
+fn height_of(k: usize, a: &Axis, axes: &[Axis], chm: &Raster, p: &HeightParams, w: i64) -> f64 {
+    let (tx, ty) = a.at(a.visible_top);
+    let span = p.max_radius_m + 60.0 * a.ax.hypot(a.ay);
+    let (i0, j0) = chm.index((tx - span) as f32, (ty - span) as f32);
+    let (i1, j1) = chm.index((tx + span) as f32, (ty + span) as f32);
+    let mut best: Option<(f64, f64)> = None; // (distance, height)
+    let mut fallback = a.visible_top;
+    for j in j0..=j1 {
+        for i in i0..=i1 {
+            let v = chm.get(i, j) as f64;
+            if !(v > a.visible_top) {
+                continue;
             }
-            best
-        })
-        .collect()
+            let (x, y) = chm.center(i, j);
+            let (x, y) = (x as f64, y as f64);
+            let (cx, cy) = a.at(v);
+            let d = (x - cx).hypot(y - cy);
+            if d <= p.search_radius_m {
+                fallback = fallback.max(v);
+            }
+            if d > p.max_radius_m || !is_peak(chm, i, j, v as f32, w) {
+                continue;
+            }
+            let own = axes.iter().enumerate().all(|(o, b)| {
+                let (ox, oy) = b.at(v);
+                o == k || (x - ox).hypot(y - oy) >= d
+            });
+            let better = best.is_none_or(|(bd, bv)| d < bd - 1e-9 || ((d - bd).abs() <= 1e-9 && v > bv));
+            if own && better {
+                best = Some((d, v));
+            }
+        }
+    }
+    best.map_or(fallback, |(_, v)| v)
+}
+
+/// No cell within `w` cells is higher.
+fn is_peak(chm: &Raster, i: usize, j: usize, v: f32, w: i64) -> bool {
+    for dj in -w..=w {
+        for di in -w..=w {
+            let (a, b) = (i as i64 + di, j as i64 + dj);
+            if a >= 0 && b >= 0 && (a as usize) < chm.nx && (b as usize) < chm.ny && chm.get(a as usize, b as usize) > v {
+                return false;
+            }
+        }
+    }
+    true
 }

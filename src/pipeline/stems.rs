@@ -27,10 +27,11 @@ pub struct StemMetrics {
     pub cluster_eps_used_m: f32,
 }
 
-pub fn detect(cloud: &Cloud, hag: &[f32], p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
+/// `strict` marks the points that passed the strict cleaning filters; only they are used.
+pub fn detect(cloud: &Cloud, hag: &[f32], strict: &[bool], p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
     let mut m = StemMetrics::default();
     let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
-    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (lo..=hi).contains(&hag[i as usize])).collect();
+    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| strict[i as usize] && (lo..=hi).contains(&hag[i as usize])).collect();
     m.slice_points = slice.len();
     let pts: Vec<[f32; 3]> = slice.iter().map(|&i| cloud.xyz[i as usize]).collect();
     let Some(index) = Index::new(&pts) else { return (Vec::new(), m) };

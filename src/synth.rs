@@ -1,0 +1,242 @@
+//! Synthetic forest plots with exact truth, for tests and benchmarks.
+//!
+//! Terrain: a tilted plane plus smooth bumps. Stems: tapered, some leaning, sampled on
+//! their surface with radial noise; seen from one scanner (only the facing side, like a
+//! single TLS station) or from all sides. Branches, crowns and shrubs add clutter.
+use rand::rngs::SmallRng;
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, Normal};
+
+#[derive(Clone, Debug)]
+pub struct SceneSpec {
+    pub seed: u64,
+    /// Square plot edge (m); the plot spans [0, size]².
+    pub size: f64,
+    pub trees: usize,
+    /// Terrain slope (degrees) along x.
+    pub slope_deg: f64,
+    /// Amplitude of the terrain bumps (m).
+    pub bumps_m: f64,
+    /// Spacing of surface samples on stems (m).
+    pub stem_spacing: f64,
+    /// Spacing of ground samples (m).
+    pub ground_spacing: f64,
+    /// Radial noise SD (m).
+    pub noise_m: f64,
+    /// One scanner at the plot centre (one-sided stems) instead of full coverage.
+    pub single_scan: bool,
+    /// Share of trees leaning 5–15°.
+    pub leaning_share: f64,
+    pub shrubs: usize,
+    /// Share of trees with a shrub against the stem base (clutter in the DBH band).
+    pub base_shrub_share: f64,
+    /// Crown points per tree.
+    pub crown_points: usize,
+}
+
+impl Default for SceneSpec {
+    fn default() -> Self {
+        SceneSpec {
+            seed: 1,
+            size: 30.0,
+            trees: 20,
+            slope_deg: 10.0,
+            bumps_m: 0.3,
+            stem_spacing: 0.015,
+            ground_spacing: 0.05,
+            noise_m: 0.003,
+            single_scan: false,
+            leaning_share: 0.25,
+            shrubs: 15,
+            base_shrub_share: 0.0,
+            crown_points: 30_000,
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct TrueTree {
+    /// Position of the axis at breast height (m).
+    pub x: f64,
+    pub y: f64,
+    pub z_ground: f64,
+    pub dbh_cm: f64,
+    pub height_m: f64,
+    pub lean_deg: f64,
+    /// Another tree's crown lies above this tree's top (no canopy model can see the top).
+    pub overtopped: bool,
+}
+
+pub struct Scene {
+    pub spec: SceneSpec,
+    pub points: Vec<[f64; 3]>,
+    pub trees: Vec<TrueTree>,
+}
+
+impl Scene {
+    pub fn ground(&self, x: f64, y: f64) -> f64 {
+        ground_z(&self.spec, x, y)
+    }
+}
+
+fn ground_z(s: &SceneSpec, x: f64, y: f64) -> f64 {
+    s.slope_deg.to_radians().tan() * x + s.bumps_m * ((x * 0.45).sin() * (y * 0.37).cos() + 0.5 * (x * 0.9 + y * 0.6).sin())
+}
+
+struct Stem {
+    base: [f64; 3],
+    dir: [f64; 3],
+    r0: f64,
+    taper: f64,
+    height: f64,
+}
+
+impl Stem {
+    fn radius(&self, s: f64) -> f64 {
+        (self.r0 - self.taper * s).max(0.01)
+    }
+}
+
+pub fn generate(spec: &SceneSpec) -> Scene {
+    let mut rng = SmallRng::seed_from_u64(spec.seed);
+    let noise = Normal::new(0.0, spec.noise_m.max(1e-9)).unwrap_or_else(|_| unreachable!());
+    let mut points = Vec::new();
+    let mut stems: Vec<Stem> = Vec::new();
+    let mut trees = Vec::new();
+    let margin = 2.0;
+    let scanner = [spec.size / 2.0, spec.size / 2.0];
+    let mut attempts = 0;
+    while trees.len() < spec.trees && attempts < 10_000 {
+        attempts += 1;
+        let (x, y) = (rng.random_range(margin..spec.size - margin), rng.random_range(margin..spec.size - margin));
+        if stems.iter().any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 2.5) || (x - scanner[0]).hypot(y - scanner[1]) < 2.0 {
+            continue;
+        }
+        let dbh = rng.random_range(0.12..0.6);
+        let height = rng.random_range(14.0..30.0);
+        let lean = if rng.random_range(0.0..1.0) < spec.leaning_share { rng.random_range(5.0f64..15.0) } else { 0.0 };
+        let az = rng.random_range(0.0..std::f64::consts::TAU);
+        let dir = [lean.to_radians().sin() * az.cos(), lean.to_radians().sin() * az.sin(), lean.to_radians().cos()];
+        let zg = ground_z(spec, x, y);
+        // Taper: radius falls linearly to ~1 cm at the top.
+        let s13 = 1.3 / dir[2];
+        let taper = dbh / 2.0 / (height / dir[2]) * 0.9;
+        let r0 = dbh / 2.0 + taper * s13;
+        let stem = Stem { base: [x, y, zg], dir, r0, taper, height };
+        trees.push(TrueTree { x: x + dir[0] * s13, y: y + dir[1] * s13, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: lean, overtopped: false });
+        stems.push(stem);
+    }
+    let tops: Vec<([f64; 3], f64, f64)> = stems.iter().map(crown_of).collect();
+    for (k, t) in trees.iter_mut().enumerate() {
+        let (apex, _, _) = tops[k];
+        t.overtopped = tops.iter().enumerate().any(|(o, &(a, rad, depth))| {
+            let d = (apex[0] - a[0]).hypot(apex[1] - a[1]);
+            o != k && d < rad && a[2] - depth * d / rad > apex[2]
+        });
+    }
+    for st in &stems {
+        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
+        sample_crown(spec, st, &mut rng, &mut points);
+    }
+    sample_ground(spec, &mut rng, &noise, &mut points);
+    let mut shrubs: Vec<(f64, f64, f64)> = (0..spec.shrubs)
+        .map(|_| (rng.random_range(1.0..spec.size - 1.0), rng.random_range(1.0..spec.size - 1.0), rng.random_range(0.3..0.9)))
+        .collect();
+    for st in &stems {
+        if rng.random_range(0.0..1.0) < spec.base_shrub_share {
+            let az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let r: f64 = rng.random_range(0.3..0.6);
+            let off = st.r0 + r * 0.8;
+            shrubs.push((st.base[0] + off * az.cos(), st.base[1] + off * az.sin(), r));
+        }
+    }
+    for (cx, cy, r) in shrubs {
+        let zg = ground_z(spec, cx, cy);
+        for _ in 0..3000 {
+            let (dx, dy, dz): (f64, f64, f64) = (rng.random_range(-r..r), rng.random_range(-r..r), rng.random_range(0.0..1.6));
+            if dx.hypot(dy) <= r {
+                points.push([cx + dx, cy + dy, zg + dz]);
+            }
+        }
+    }
+    Scene { spec: spec.clone(), points, trees }
+}
+
+fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f64>, scanner: [f64; 2], out: &mut Vec<[f64; 3]>) {
+    // Visible stem up to 60 % of the height; the crown hides the rest.
+    let len = st.height * 0.6 / st.dir[2];
+    let d = st.dir;
+    // Orthonormal frame around the axis.
+    let e1 = normalize([d[2], 0.0, -d[0]]);
+    let e2 = cross(d, e1);
+    let mut s = -0.2;
+    while s < len {
+        let r = st.radius(s.max(0.0));
+        let n_around = ((std::f64::consts::TAU * r) / spec.stem_spacing).ceil() as usize;
+        for k in 0..n_around {
+            let t = k as f64 / n_around as f64 * std::f64::consts::TAU + rng.random_range(0.0..0.01);
+            let nrm = [e1[0] * t.cos() + e2[0] * t.sin(), e1[1] * t.cos() + e2[1] * t.sin(), e1[2] * t.cos() + e2[2] * t.sin()];
+            let c = [st.base[0] + d[0] * s, st.base[1] + d[1] * s, st.base[2] + d[2] * s];
+            if spec.single_scan {
+                let to = [scanner[0] - c[0], scanner[1] - c[1]];
+                if nrm[0] * to[0] + nrm[1] * to[1] <= 0.0 {
+                    continue;
+                }
+            }
+            let rr = r + noise.sample(rng);
+            out.push([c[0] + nrm[0] * rr, c[1] + nrm[1] * rr, c[2] + nrm[2] * rr]);
+        }
+        s += spec.stem_spacing;
+    }
+    // A few branches above 4 m.
+    for b in 0..6 {
+        let s0 = 4.0 + b as f64 * (len - 4.0).max(1.0) / 6.0;
+        let az = rng.random_range(0.0..std::f64::consts::TAU);
+        let c = [st.base[0] + d[0] * s0, st.base[1] + d[1] * s0, st.base[2] + d[2] * s0];
+        for i in 0..300 {
+            let u = i as f64 / 300.0 * 2.0;
+            out.push([c[0] + az.cos() * u + rng.random_range(-0.03..0.03), c[1] + az.sin() * u + rng.random_range(-0.03..0.03), c[2] + 0.4 * u + rng.random_range(-0.03..0.03)]);
+        }
+    }
+}
+
+/// Apex, radius and depth of the cone-shaped crown.
+fn crown_of(st: &Stem) -> ([f64; 3], f64, f64) {
+    let top_s = st.height / st.dir[2];
+    let top = [st.base[0] + st.dir[0] * top_s, st.base[1] + st.dir[1] * top_s, st.base[2] + st.height];
+    (top, st.height * 0.12 + 0.5, st.height * 0.4)
+}
+
+fn sample_crown(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, out: &mut Vec<[f64; 3]>) {
+    let (top, rad, depth) = crown_of(st);
+    let mut n = 0;
+    while n < spec.crown_points {
+        let (dx, dy, dz) = (rng.random_range(-rad..rad), rng.random_range(-rad..rad), rng.random_range(-depth..0.0));
+        // Cone-shaped crown whose apex is the tree top.
+        let allowed = rad * (-dz / depth);
+        if dx.hypot(dy) <= allowed {
+            out.push([top[0] + dx, top[1] + dy, top[2] + dz]);
+            n += 1;
+        }
+    }
+}
+
+fn sample_ground(spec: &SceneSpec, rng: &mut SmallRng, noise: &Normal<f64>, out: &mut Vec<[f64; 3]>) {
+    let n = (spec.size / spec.ground_spacing) as usize;
+    for i in 0..n {
+        for j in 0..n {
+            let x = (i as f64 + rng.random_range(0.0..1.0)) * spec.ground_spacing;
+            let y = (j as f64 + rng.random_range(0.0..1.0)) * spec.ground_spacing;
+            out.push([x, y, ground_z(spec, x, y) + noise.sample(rng)]);
+        }
+    }
+}
+
+fn normalize(v: [f64; 3]) -> [f64; 3] {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    [v[0] / n, v[1] / n, v[2] / n]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}

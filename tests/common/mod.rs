@@ -1,0 +1,34 @@
+//! Shared helpers for the integration tests.
+#![allow(dead_code)]
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use tlscarbon::cloud::Cloud;
+use tlscarbon::pipeline::biomass::WoodDensity;
+use tlscarbon::pipeline::{self, Hooks, Output};
+use tlscarbon::plot::PlotMeta;
+
+/// `../shared/data` beside the checkout. Absent: tests that need it skip loudly, except
+/// under CI, where its absence is a failure.
+pub fn data() -> Option<PathBuf> {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if d.is_dir() {
+        return Some(d);
+    }
+    if std::env::var_os("CI").is_some() {
+        panic!("../shared/data is missing under CI");
+    }
+    eprintln!("!!! SKIPPED: ../shared/data not found; real-data checks did not run !!!");
+    None
+}
+
+pub fn meta(json: &str) -> PlotMeta {
+    PlotMeta::from_json(json.as_bytes()).expect("plot json")
+}
+
+pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
+    let cancel = AtomicBool::new(false);
+    let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let params = meta.resolved_params(None).expect("params");
+    pipeline::run(cloud, meta, &params, &WoodDensity::empty("test"), &hooks).expect("pipeline")
+}

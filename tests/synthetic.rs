@@ -1,0 +1,102 @@
+//! The pipeline against synthetic plots with exact truth (tlscarbon::synth).
+use std::sync::atomic::AtomicBool;
+
+use tlscarbon::cloud::Cloud;
+use tlscarbon::params::Params;
+use tlscarbon::pipeline::biomass::WoodDensity;
+use tlscarbon::pipeline::validate::{compare, Obs};
+use tlscarbon::pipeline::{self, Hooks, Output};
+use tlscarbon::plot::PlotMeta;
+use tlscarbon::synth::{generate, Scene, SceneSpec};
+
+fn run(scene: &Scene) -> Output {
+    let cloud = Cloud::from_world(&scene.points, 0);
+    let meta = PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
+    let cancel = AtomicBool::new(false);
+    let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
+    pipeline::run(&cloud, &meta, &Params::default(), &WoodDensity::empty("test"), &hooks).unwrap()
+}
+
+fn metrics(scene: &Scene, out: &Output) -> tlscarbon::pipeline::validate::Validation {
+    let det: Vec<Obs> = out.trees.iter().map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m }).collect();
+    let truth: Vec<Obs> = scene.trees.iter().enumerate().map(|(i, t)| Obs { id: i.to_string(), x: t.x, y: t.y, dbh_cm: Some(t.dbh_cm), height_m: Some(t.height_m) }).collect();
+    compare(&det, &truth, &Default::default())
+}
+
+fn dtm_rmse(scene: &Scene, out: &Output) -> f64 {
+    let o = out.summary.origin;
+    let mut sse = 0.0;
+    let mut n = 0;
+    let d = &out.dtm;
+    for j in 0..d.ny {
+        for i in 0..d.nx {
+            let (x, y) = d.center(i, j);
+            let (wx, wy) = (x as f64 + o[0], y as f64 + o[1]);
+            // Inside the scanned area, away from its border.
+            if wx < 1.0 || wy < 1.0 || wx > scene.spec.size - 1.0 || wy > scene.spec.size - 1.0 {
+                continue;
+            }
+            sse += (d.get(i, j) as f64 + o[2] - scene.ground(wx, wy)).powi(2);
+            n += 1;
+        }
+    }
+    (sse / n as f64).sqrt()
+}
+
+fn check(spec: SceneSpec) {
+    let scene = generate(&spec);
+    let out = run(&scene);
+    let v = metrics(&scene, &out);
+    let dtm = dtm_rmse(&scene, &out);
+    eprintln!(
+        "slope {}° single_scan {}: {} pts, detected {} truth {} matched {} P {:.3} R {:.3} DBH bias {:.2} RMSE {:.2} cm, height RMSE {:.2} m, DTM RMSE {:.3} m",
+        spec.slope_deg, spec.single_scan, scene.points.len(), v.detected, v.reference, v.matched, v.precision, v.recall, v.dbh.bias, v.dbh.rmse, v.height.rmse, dtm
+    );
+    assert!(v.recall >= 0.95, "recall {}", v.recall);
+    assert!(v.precision >= 0.95, "precision {}", v.precision);
+    assert!(v.dbh.rmse <= 1.5, "DBH RMSE {} cm", v.dbh.rmse);
+    assert!(dtm <= 0.05, "DTM RMSE {dtm} m");
+    // A top hidden under a neighbour's crown is out of reach of any canopy model; of the
+    // others, most must be within 1 m.
+    let visible: Vec<f64> = v
+        .pairs
+        .iter()
+        .filter(|p| !scene.trees[p.reference.parse::<usize>().unwrap()].overtopped)
+        .filter_map(|p| p.height_error_m)
+        .collect();
+    let within = visible.iter().filter(|e| e.abs() <= 1.0).count() as f64 / visible.len() as f64;
+    eprintln!("height: {:.0} % of {} trees with a visible top within 1 m", within * 100.0, visible.len());
+    assert!(within >= 0.8, "only {within} of visible tops within 1 m");
+}
+
+#[test]
+fn flat_multi_scan_plot() {
+    check(SceneSpec { seed: 11, slope_deg: 0.0, ..Default::default() });
+}
+
+#[test]
+fn sloped_30_degrees_single_scan() {
+    check(SceneSpec { seed: 12, slope_deg: 30.0, single_scan: true, ..Default::default() });
+}
+
+#[test]
+fn sloped_15_degrees_bumpy_single_scan() {
+    check(SceneSpec { seed: 13, slope_deg: 15.0, bumps_m: 0.5, single_scan: true, ..Default::default() });
+}
+
+#[test]
+fn handheld_noise_and_shrubs_at_stems() {
+    check(SceneSpec { seed: 14, slope_deg: 20.0, noise_m: 0.01, stem_spacing: 0.02, base_shrub_share: 0.5, ..Default::default() });
+}
+
+#[test]
+#[ignore]
+fn debug_heights() {
+    let scene = generate(&SceneSpec { seed: 11, slope_deg: 0.0, ..Default::default() });
+    let out = run(&scene);
+    let v = metrics(&scene, &out);
+    for p in &v.pairs {
+        let t = &scene.trees[p.reference.parse::<usize>().unwrap()];
+        eprintln!("tree {} truth h {:.1} lean {:.1} dbh {:.1} over {} -> err {:?}", p.reference, t.height_m, t.lean_deg, t.dbh_cm, t.overtopped, p.height_error_m);
+    }
+}
