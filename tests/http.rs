@@ -1,0 +1,330 @@
+//! The real server binary on a loopback port with a temp data dir, driven over HTTP.
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use tlscarbon::cloud::Cloud;
+use tlscarbon::synth::{generate, SceneSpec};
+
+const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
+
+fn token(dir: &Path, role: &str) -> String {
+    let out = Command::new(BIN).args(["token", "create", "--role", role, "--data-dir"]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap().split_whitespace().last().unwrap().to_string()
+}
+
+struct Server {
+    child: Child,
+    base: String,
+}
+
+impl Server {
+    fn start(dir: &Path, extra: &[&str]) -> Server {
+        let mut child = Command::new(BIN)
+            .args(["serve", "--bind", "127.0.0.1:0", "--threads", "2", "--data-dir"])
+            .arg(dir)
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        let base = line.trim().strip_prefix("listening on ").expect("address line").to_string();
+        Server { child, base }
+    }
+
+    fn url(&self, p: &str) -> String {
+        format!("{}{p}", self.base)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Env {
+    dir: tempfile::TempDir,
+    admin: String,
+    reader: String,
+    http: reqwest::Client,
+}
+
+fn env() -> Env {
+    let dir = tempfile::tempdir().unwrap();
+    let admin = token(dir.path(), "admin");
+    let reader = token(dir.path(), "read");
+    Env { dir, admin, reader, http: reqwest::Client::new() }
+}
+
+fn las_of(spec: &SceneSpec, path: &Path) -> PathBuf {
+    let scene = generate(spec);
+    tlscarbon::io::lasio::write(path, &Cloud::from_world(&scene.points, 0)).unwrap();
+    path.to_path_buf()
+}
+
+fn small_spec(seed: u64) -> SceneSpec {
+    SceneSpec { seed, size: 10.0, trees: 3, crown_points: 3000, shrubs: 2, ..Default::default() }
+}
+
+async fn create_plot(e: &Env, s: &Server, name: &str) -> String {
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .bearer_auth(&e.admin)
+        .json(&json!({"name": name, "crs": "local", "sensor": "TLS", "geometry": {"center": [5.0, 5.0], "radius_m": 5.0}, "forest_type": "temperate_conifer", "default_species": "Pinus sylvestris"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+}
+
+async fn upload(e: &Env, s: &Server, plot: &str, bytes: Vec<u8>) -> (StatusCode, Value) {
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.admin).body(bytes).send().await.unwrap();
+    let st = r.status();
+    (st, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn submit(e: &Env, s: &Server, plot: &str) -> String {
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/jobs"))).bearer_auth(&e.admin).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::ACCEPTED);
+    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+}
+
+async fn job(e: &Env, s: &Server, id: &str) -> Value {
+    e.http.get(s.url(&format!("/v1/jobs/{id}"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap()
+}
+
+async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Duration) -> Value {
+    let t = Instant::now();
+    loop {
+        let j = job(e, s, id).await;
+        if want.contains(&j["state"].as_str().unwrap_or("")) {
+            return j;
+        }
+        assert!(t.elapsed() < limit, "job {id} stuck at {j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn files_in(dir: &Path) -> usize {
+    std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0)
+}
+
+#[tokio::test]
+async fn full_session_plot_upload_job_results() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let health: Value = e.http.get(s.url("/healthz")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(health["status"], "ok");
+    let plot = create_plot(&e, &s, "pine plot").await;
+    let scan = match common::data() {
+        Some(d) => std::fs::read(d.join("treels/pine_plot.laz")).unwrap(),
+        None => std::fs::read(las_of(&small_spec(1), &e.dir.path().join("s.las"))).unwrap(),
+    };
+    let (st, first) = upload(&e, &s, &plot, scan.clone()).await;
+    assert_eq!(st, StatusCode::CREATED, "{first}");
+    let (st, again) = upload(&e, &s, &plot, scan).await;
+    assert_eq!(st, StatusCode::OK, "duplicate upload is idempotent");
+    assert_eq!(first["id"], again["id"]);
+    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(scans.as_array().unwrap().len(), 1);
+
+    let id = submit(&e, &s, &plot).await;
+    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let stages: Vec<&str> = j["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
+    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "height", "biomass"]);
+
+    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let list = trees["trees"].as_array().unwrap();
+    assert!(!list.is_empty());
+    assert!(list.iter().all(|t| t["dbh_cm"].as_f64().unwrap() > 4.0 && t["carbon_kg"].as_f64().unwrap() >= 0.0));
+    let csv = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=csv"))).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
+    assert!(csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"));
+    assert_eq!(csv.lines().count(), list.len() + 1);
+    let geo: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(geo["features"].as_array().unwrap().len(), list.len());
+    let summary: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/summary"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let sm = &summary["summary"];
+    assert_eq!(sm["provenance"]["version"], env!("CARGO_PKG_VERSION"));
+    assert!(sm["carbon"]["carbon_mg_ha"]["p97_5"].as_f64().unwrap() >= sm["carbon"]["carbon_mg_ha"]["p2_5"].as_f64().unwrap());
+    assert!((sm["area_ha"].as_f64().unwrap() - std::f64::consts::PI * 25.0 / 1e4).abs() < 1e-9);
+
+    // Inventory and validation: the detected trees themselves, shifted 0.1 m, must all match.
+    let mut inv = String::from("tree_id,x,y,dbh_cm,height_m,species\n");
+    for t in list {
+        inv.push_str(&format!("{},{},{},{},{},Pinus sylvestris\n", t["tree_id"], t["x"].as_f64().unwrap() + 0.1, t["y"], t["dbh_cm"].as_f64().unwrap() + 1.0, t["height_m"]));
+    }
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/inventory"))).bearer_auth(&e.admin).body(inv).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let v: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/validation"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(v["recall"], 1.0);
+    assert!((v["dbh"]["bias"].as_f64().unwrap() + 1.0).abs() < 1e-9);
+
+    // A second run keeps the first queryable.
+    let id2 = submit(&e, &s, &plot).await;
+    wait_state(&e, &s, &id2, &["succeeded"], Duration::from_secs(120)).await;
+    let runs: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/runs"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(runs.as_array().unwrap().len(), 2);
+    let old: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?job={id}"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(old["job_id"], id.as_str());
+
+    let plots: Value = e.http.get(s.url("/v1/plots?forest_type=temperate_conifer&limit=10")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(plots["total"], 1);
+    let plots: Value = e.http.get(s.url("/v1/plots?forest_type=tropical_moist")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(plots["total"], 0);
+    let metrics = e.http.get(s.url("/metrics")).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("tlscarbon_jobs{state=\"succeeded\"} 2"), "{metrics}");
+    assert!(metrics.contains("tlscarbon_stage_seconds_total{stage=\"dbh\"}"));
+}
+
+#[tokio::test]
+async fn auth_roles_and_bad_requests() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &["--max-upload-mb", "1"]);
+    let body = json!({"name": "x", "crs": "local", "sensor": "TLS"});
+    let r = e.http.post(s.url("/v1/plots")).json(&body).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    assert_eq!(r.json::<Value>().await.unwrap()["error"], "unauthorized");
+    let r = e.http.post(s.url("/v1/plots")).bearer_auth("tc_nonsense").json(&body).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    let r = e.http.post(s.url("/v1/plots")).bearer_auth(&e.reader).json(&body).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::FORBIDDEN);
+    let r = e.http.get(s.url("/v1/plots")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    assert_eq!(e.http.get(s.url("/openapi.json")).send().await.unwrap().status(), StatusCode::OK);
+
+    let r = e.http.post(s.url("/v1/plots")).bearer_auth(&e.admin).json(&json!({"name": "x", "crs": "local", "sensor": "TLS", "geometry": {"center": [0, 0], "radius_m": "seven"}})).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(r.json::<Value>().await.unwrap()["message"].as_str().unwrap().contains("geometry.radius_m"));
+
+    let plot = create_plot(&e, &s, "bad uploads").await;
+    let las = std::fs::read(las_of(&SceneSpec { seed: 3, size: 10.0, trees: 2, crown_points: 100, shrubs: 0, ..Default::default() }, &e.dir.path().join("a.las"))).unwrap();
+    assert!(las.len() > 1 << 20, "fixture must exceed the 1 MiB limit");
+    let (st, v) = upload(&e, &s, &plot, las.clone()).await;
+    assert_eq!(st, StatusCode::PAYLOAD_TOO_LARGE, "{v}");
+    let (st, v) = upload(&e, &s, &plot, las[..600_000].to_vec()).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(v["message"].as_str().unwrap().contains("truncated"), "{v}");
+    let (st, v) = upload(&e, &s, &plot, b"x,y,z\n1,2,3\n".to_vec()).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(v["message"].as_str().unwrap().contains("LASF"), "{v}");
+    let (st, _) = upload(&e, &s, &plot, Vec::new()).await;
+    assert_eq!(st, StatusCode::BAD_REQUEST);
+    // Nothing of the refused uploads stays behind.
+    assert_eq!(files_in(&e.dir.path().join("uploads")), 0);
+    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(scans.as_array().unwrap().len(), 0);
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/jobs"))).bearer_auth(&e.admin).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY, "no scans, no job");
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/inventory"))).bearer_auth(&e.admin).body("a;b\n1;2\n").send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let r = e.http.get(s.url("/v1/plots/nope/trees")).bearer_auth(&e.reader).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND);
+}
+
+#[tokio::test]
+async fn killed_server_requeues_and_finishes_the_running_job() {
+    let e = env();
+    let las = las_of(&SceneSpec { seed: 5, size: 30.0, trees: 25, ..Default::default() }, &e.dir.path().join("big.las"));
+    let (plot, id) = {
+        let s = Server::start(e.dir.path(), &[]);
+        let plot = create_plot(&e, &s, "kill").await;
+        let (st, _) = upload(&e, &s, &plot, std::fs::read(&las).unwrap()).await;
+        assert_eq!(st, StatusCode::CREATED);
+        let id = submit(&e, &s, &plot).await;
+        wait_state(&e, &s, &id, &["running"], Duration::from_secs(30)).await;
+        (plot, id)
+        // Dropping the server sends SIGKILL mid-job.
+    };
+    let s = Server::start(e.dir.path(), &[]);
+    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["attempts"], 2, "ran once, was killed, ran again");
+    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert!(trees["trees"].as_array().unwrap().len() >= 20);
+}
+
+#[tokio::test]
+async fn twenty_concurrent_clients_lose_and_duplicate_nothing() {
+    let e = std::sync::Arc::new(env());
+    let s = std::sync::Arc::new(Server::start(e.dir.path(), &[]));
+    let las = std::fs::read(las_of(&small_spec(9), &e.dir.path().join("c.las"))).unwrap();
+    let mut tasks = Vec::new();
+    for k in 0..20 {
+        let (e, s, mut bytes) = (e.clone(), s.clone(), las.clone());
+        // Distinct bytes per client: change the LAS header's file source id.
+        bytes[4] = k as u8;
+        tasks.push(tokio::spawn(async move {
+            let plot = create_plot(&e, &s, &format!("c{k}")).await;
+            let (st, _) = upload(&e, &s, &plot, bytes.clone()).await;
+            assert_eq!(st, StatusCode::CREATED);
+            let (st, _) = upload(&e, &s, &plot, bytes).await;
+            assert_eq!(st, StatusCode::OK);
+            let id = submit(&e, &s, &plot).await;
+            (plot, id)
+        }));
+    }
+    let mut ids = Vec::new();
+    for t in tasks {
+        ids.push(t.await.unwrap());
+    }
+    for (_, id) in &ids {
+        let j = wait_state(&e, &s, id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    let jobs: Value = e.http.get(s.url("/v1/jobs?limit=1000")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(jobs.as_array().unwrap().len(), 20);
+    let plots: Value = e.http.get(s.url("/v1/plots?limit=1000")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(plots["total"], 20);
+    for (plot, _) in &ids {
+        let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+        assert_eq!(scans.as_array().unwrap().len(), 1);
+        let runs: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/runs"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+        assert_eq!(runs.as_array().unwrap().len(), 1);
+    }
+}
+
+#[tokio::test]
+async fn cancel_a_queued_job() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let plot = create_plot(&e, &s, "cancel").await;
+    let las = las_of(&SceneSpec { seed: 6, size: 30.0, trees: 25, ..Default::default() }, &e.dir.path().join("big.las"));
+    upload(&e, &s, &plot, std::fs::read(&las).unwrap()).await;
+    let first = submit(&e, &s, &plot).await;
+    let second = submit(&e, &s, &plot).await;
+    let r = e.http.delete(s.url(&format!("/v1/jobs/{second}"))).bearer_auth(&e.admin).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let r = e.http.delete(s.url(&format!("/v1/jobs/{first}"))).bearer_auth(&e.admin).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let j = wait_state(&e, &s, &second, &["cancelled"], Duration::from_secs(10)).await;
+    assert_eq!(j["state"], "cancelled");
+    let j = wait_state(&e, &s, &first, &["cancelled", "succeeded"], Duration::from_secs(120)).await;
+    assert_eq!(j["state"], "cancelled", "a running job stops at its next stage");
+    let r = e.http.delete(s.url(&format!("/v1/jobs/{first}"))).bearer_auth(&e.admin).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::CONFLICT);
+}
+
+#[tokio::test]
+async fn openapi_file_matches_the_code() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let served: Value = e.http.get(s.url("/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json")).unwrap()).unwrap();
+    assert!(served == file, "openapi/openapi.json is stale: regenerate with `tlscarbon openapi > openapi/openapi.json`");
+    for p in ["/v1/plots", "/v1/plots/{id}/scans", "/v1/plots/{id}/jobs", "/v1/jobs/{id}", "/v1/plots/{id}/trees", "/v1/plots/{id}/summary", "/v1/plots/{id}/validation", "/healthz", "/metrics"] {
+        assert!(served["paths"].get(p).is_some(), "{p} undocumented");
+    }
+}
