@@ -3,6 +3,7 @@
 //! `pipeline` holds the pure stages; `io` the file formats; `store` SQLite; `jobs` the queue
 //! and worker pool; `api` the HTTP layer; `config` the service settings.
 pub mod api;
+pub mod bench;
 pub mod cloud;
 pub mod config;
 pub mod error;

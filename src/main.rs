@@ -56,6 +56,11 @@ enum Cmd {
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
     },
+    /// Benchmarks: `bench pipeline --points N` or `bench upload --mb N`.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
     /// Match a trees.csv to a reference inventory and print detection and DBH metrics.
     Validate {
         trees: PathBuf,
@@ -63,6 +68,22 @@ enum Cmd {
         reference: PathBuf,
         #[arg(long, default_value_t = 0.5)]
         max_distance_m: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Points/s and peak RSS per stage on a generated plot (written to LAZ and read back).
+    Pipeline {
+        #[arg(long, default_value_t = 10_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Upload throughput and server RSS while streaming a generated LAS of this many MiB.
+    Upload {
+        #[arg(long, default_value_t = 2048)]
+        mb: u64,
     },
 }
 
@@ -104,6 +125,14 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Carbon { trees, plot, out, seed, draws, wood_density } => carbon(&trees, plot, &out, seed, draws, wood_density),
+        Cmd::Bench { what } => {
+            let dir = tempfile::tempdir()?;
+            match what {
+                BenchCmd::Pipeline { points, threads } => tlscarbon::bench::pipeline(points, threads, dir.path())?,
+                BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
+            }
+            Ok(())
+        }
     }
 }
 

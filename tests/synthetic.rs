@@ -14,7 +14,7 @@ fn run(scene: &Scene) -> Output {
     let meta = PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
-    pipeline::run(&cloud, &meta, &Params::default(), &WoodDensity::empty("test"), &hooks).unwrap()
+    pipeline::run(cloud, &meta, &Params::default(), &WoodDensity::empty("test"), &hooks).unwrap()
 }
 
 fn metrics(scene: &Scene, out: &Output) -> tlscarbon::pipeline::validate::Validation {

@@ -29,7 +29,7 @@ pub fn execute(scans: &[PathBuf], meta: &PlotMeta, params: &Params, wood: &WoodD
         points_out: cloud.len(),
         metrics: serde_json::json!({"scans": scans.len()}),
     };
-    let mut out = pipeline::run(&cloud, meta, params, wood, hooks)?;
+    let mut out = pipeline::run(cloud, meta, params, wood, hooks)?;
     out.summary.stages.insert(0, read);
     Ok(out)
 }

@@ -151,7 +151,11 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     let mut rng = SmallRng::seed_from_u64(o.seed);
     let n = pts.len();
     let mut hyps: Vec<(usize, f64, Circle)> = Vec::new();
-    for _ in 0..o.iterations {
+    let mut best = 0usize;
+    let mut needed = o.iterations;
+    let mut it = 0;
+    while it < needed.min(o.iterations) {
+        it += 1;
         let (i, j, k) = (rng.random_range(0..n), rng.random_range(0..n), rng.random_range(0..n));
         if i == j || j == k || i == k {
             continue;
@@ -167,6 +171,12 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
                 count += 1;
                 sse += e * e;
             }
+        }
+        if count > best {
+            best = count;
+            // Stop once a clean 3-point sample is 99.99 % sure to have been drawn (after ≥ 60 draws).
+            let w = (count as f64 / n as f64).clamp(1e-3, 0.999);
+            needed = (((1.0 - 0.9999f64).ln() / (1.0 - w.powi(3)).ln()).ceil() as usize).max(60);
         }
         hyps.push((count, sse, c));
     }

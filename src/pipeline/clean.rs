@@ -21,8 +21,8 @@ pub struct CleanMetrics {
     pub after_voxel: usize,
     pub after_min_distance: usize,
     pub canopy_isolated_removed: usize,
-    pub isolated_removed: usize,
-    pub sor_removed: usize,
+    /// SOR limit on the mean neighbour distance (m), from a sample of the cloud.
+    pub sor_limit_m: f64,
     pub output_points: usize,
     /// Median nearest-neighbour distance after subsampling (m).
     pub spacing_m: f32,
@@ -30,37 +30,81 @@ pub struct CleanMetrics {
     pub isolated_radius_used_m: f32,
 }
 
-/// The cleaned cloud and, per point, whether it passed the strict filters.
-pub fn run(cloud: &Cloud, p: &CleanParams) -> Result<(Cloud, Vec<bool>, CleanMetrics)> {
+/// The cleaned cloud, its neighbour index (built once, reused by the stem stages) and the
+/// strict filter, whose statistics come from the whole cloud but which is evaluated only
+/// where stems are looked for.
+pub struct Cleaned {
+    pub cloud: Cloud,
+    pub index: Option<Index>,
+    pub strict: StrictFilter,
+    pub metrics: CleanMetrics,
+}
+
+/// Isolated-point test (`n` others within `r`) and statistical outlier removal (mean distance
+/// to the `k` nearest above `limit` = mean + σ·SD of that distance over the cloud).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct StrictFilter {
+    pub isolated: Option<(f32, usize)>,
+    pub sor: Option<(usize, f64)>,
+}
+
+impl StrictFilter {
+    /// True for the points of `subset` that pass both tests.
+    pub fn mask(&self, cloud: &Cloud, index: &Index, subset: &[u32]) -> Vec<bool> {
+        let k = self.isolated.map_or(0, |i| i.1).max(self.sor.map_or(0, |s| s.0)) + 1;
+        subset
+            .par_iter()
+            .map(|&i| {
+                let nn = index.knn(&cloud.xyz[i as usize], k);
+                let iso = self.isolated.is_none_or(|(r, n)| nn.len() > n && nn[n].1 <= r * r);
+                iso && self.sor.is_none_or(|(ks, limit)| mean_distance(&nn, ks) <= limit)
+            })
+            .collect()
+    }
+}
+
+fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
+    let used = &nn[1.min(nn.len())..nn.len().min(k + 1)];
+    used.iter().map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / used.len().max(1) as f64
+}
+
+/// SOR statistics from at most this many evenly spread points.
+const SOR_SAMPLE: usize = 200_000;
+
+pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
     let mut m = CleanMetrics { input_points: cloud.len(), ..Default::default() };
-    let mut c = voxel(cloud, p.voxel_m)?;
+    let mut c = voxel(&cloud, p.voxel_m)?;
+    drop(cloud);
     m.after_voxel = c.len();
     if p.min_distance_m > 0.0 {
         c = min_distance(&c, p.min_distance_m);
     }
     m.after_min_distance = c.len();
     if p.canopy_isolated_radius_m > 0.0 {
-        let keep = not_isolated(&c, p.canopy_isolated_radius_m as f32, 1);
+        let keep = grid_not_isolated(&c, p.canopy_isolated_radius_m as f32, 1);
         m.canopy_isolated_removed = keep.iter().filter(|k| !**k).count();
         c = c.select(&keep);
     }
-    let mut strict = vec![true; c.len()];
-    if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
-        if let Some(idx) = Index::new(&c.xyz) {
-            m.spacing_m = super::geom::spacing(&c.xyz, &idx, 5000);
-        }
+    let index = Index::new(&c.xyz);
+    let mut strict = StrictFilter::default();
+    if let Some(idx) = &index {
+        m.spacing_m = super::geom::spacing(&c.xyz, idx, 5000);
         m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(3.0 * m.spacing_m);
-        let keep = not_isolated(&c, m.isolated_radius_used_m, p.isolated_min_neighbours);
-        m.isolated_removed = keep.iter().filter(|k| !**k).count();
-        strict.iter_mut().zip(&keep).for_each(|(s, k)| *s &= *k);
-    }
-    if p.sor_k > 0 && p.sor_sigma > 0.0 {
-        let keep = statistical_outliers(&c, p.sor_k, p.sor_sigma);
-        m.sor_removed = keep.iter().filter(|k| !**k).count();
-        strict.iter_mut().zip(&keep).for_each(|(s, k)| *s &= *k);
+        if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
+            strict.isolated = Some((m.isolated_radius_used_m, p.isolated_min_neighbours));
+        }
+        if p.sor_k > 0 && p.sor_sigma > 0.0 {
+            let step = (c.len() / SOR_SAMPLE).max(1);
+            let d: Vec<f64> = (0..c.len()).step_by(step).collect::<Vec<_>>().par_iter().map(|&i| mean_distance(&idx.knn(&c.xyz[i], p.sor_k + 1), p.sor_k)).collect();
+            let n = d.len().max(1) as f64;
+            let mu = d.iter().sum::<f64>() / n;
+            let sd = (d.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / n).sqrt();
+            m.sor_limit_m = mu + p.sor_sigma * sd;
+            strict.sor = Some((p.sor_k, m.sor_limit_m));
+        }
     }
     m.output_points = c.len();
-    Ok((c, strict, m))
+    Ok(Cleaned { cloud: c, index, strict, metrics: m })
 }
 
 const BITS: u32 = 21;
@@ -147,36 +191,88 @@ pub fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
 }
 
-/// True for points with at least `min_n` other points within `r`.
-pub fn not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
-    let Some(idx) = Index::new(&cloud.xyz) else { return Vec::new() };
+const NEIGHBOURS26: [(i64, i64, i64); 26] = {
+    let mut out = [(0, 0, 0); 26];
+    let mut k = 0;
+    let mut i = 0;
+    while i < 27 {
+        let (dx, dy, dz) = (i as i64 / 9 - 1, (i as i64 / 3) % 3 - 1, i as i64 % 3 - 1);
+        if !(dx == 0 && dy == 0 && dz == 0) {
+            out[k] = (dx, dy, dz);
+            k += 1;
+        }
+        i += 1;
+    }
+    out
+};
+
+/// Multiplicative hashing for packed cell keys (SipHash is needlessly slow here).
+#[derive(Clone, Copy, Default)]
+struct FastHash;
+
+impl std::hash::BuildHasher for FastHash {
+    type Hasher = FastHasher;
+    fn build_hasher(&self) -> FastHasher {
+        FastHasher(0)
+    }
+}
+
+struct FastHasher(u64);
+
+impl std::hash::Hasher for FastHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0.rotate_left(5) ^ *b as u64).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+/// True for points with at least `min_n` other points within `r`, by a hash grid of cell `r`
+/// over the points sorted by cell: linear time, no tree.
+pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
+    let inv = 1.0 / r;
+    let cell = |p: &[f32; 3]| p.map(|v| (v * inv).floor() as i64 + 1);
+    let pack = |c: [i64; 3]| ((c[0] as u64) << 42) | ((c[1] as u64 & 0x1f_ffff) << 21) | (c[2] as u64 & 0x1f_ffff);
+    let mut order: Vec<(u64, u32)> = cloud.xyz.par_iter().enumerate().map(|(i, p)| (pack(cell(p)), i as u32)).collect();
+    order.par_sort_unstable();
+    let mut ranges: HashMap<u64, (usize, usize), FastHash> = HashMap::with_hasher(FastHash);
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && order[end].0 == order[start].0 {
+            end += 1;
+        }
+        ranges.insert(order[start].0, (start, end));
+        start = end;
+    }
     cloud
         .xyz
         .par_iter()
-        .map(|p| {
-            let nn = idx.knn(p, min_n + 1);
-            nn.len() == min_n + 1 && nn[min_n].1 <= r * r
+        .enumerate()
+        .map(|(i, p)| {
+            let c = cell(p);
+            let mut count = 0;
+            // The point's own cell first: in dense parts it settles the question.
+            for (dx, dy, dz) in std::iter::once((0, 0, 0)).chain(NEIGHBOURS26.iter().copied()) {
+                let Some(&(a, b)) = ranges.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) else { continue };
+                for &(_, j) in &order[a..b] {
+                    if j as usize != i && dist2(p, &cloud.xyz[j as usize]) <= r * r {
+                        count += 1;
+                        if count >= min_n {
+                            return true;
+                        }
+                    }
+                }
+            }
+            false
         })
         .collect()
-}
-
-/// True for inliers: mean distance to the `k` nearest neighbours ≤ global mean + `sigma`·SD.
-pub fn statistical_outliers(cloud: &Cloud, k: usize, sigma: f64) -> Vec<bool> {
-    let Some(idx) = Index::new(&cloud.xyz) else { return Vec::new() };
-    let mean_d: Vec<f64> = cloud
-        .xyz
-        .par_iter()
-        .map(|p| {
-            let nn = idx.knn(p, k + 1);
-            let n = nn.len().saturating_sub(1).max(1);
-            nn.iter().skip(1).map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / n as f64
-        })
-        .collect();
-    let n = mean_d.len() as f64;
-    let mu = mean_d.iter().sum::<f64>() / n;
-    let sd = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
-    let limit = mu + sigma * sd;
-    mean_d.iter().map(|d| *d <= limit).collect()
 }
 
 #[cfg(test)]
@@ -207,12 +303,19 @@ mod tests {
     #[test]
     fn outliers_are_removed() {
         let c = grid_cloud();
-        let keep = not_isolated(&c, 0.05, 2);
+        let keep = grid_not_isolated(&c, 0.05, 2);
         assert_eq!(keep.iter().filter(|k| !**k).count(), 1);
         assert!(!keep[400]);
-        let keep = statistical_outliers(&c, 8, 3.0);
-        assert!(!keep[400]);
-        assert!(keep[..400].iter().all(|k| *k));
+        let cleaned = run(c.clone(), &CleanParams { voxel_m: 0.0, canopy_isolated_radius_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }).unwrap();
+        let idx = cleaned.index.as_ref().unwrap();
+        let all: Vec<u32> = (0..cleaned.cloud.len() as u32).collect();
+        let strict = cleaned.strict.mask(&cleaned.cloud, idx, &all);
+        let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();
+        assert!(!strict[far]);
+        assert_eq!(strict.iter().filter(|k| !**k).count(), 1);
+        // Corner points of the grid have exactly 2 neighbours within 1.0 cm (+ε).
+        let corner = grid_not_isolated(&c, 0.0101, 3);
+        assert!(!corner[0] && corner[21]);
     }
 
     #[test]

@@ -35,8 +35,6 @@ pub struct Stem {
 
 pub struct Context<'a> {
     pub cloud: &'a Cloud,
-    /// Points that passed the strict cleaning filters.
-    pub strict: &'a [bool],
     /// Height above ground per point (m).
     pub hag: &'a [f32],
     pub index: &'a Index,
@@ -212,9 +210,6 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
     let mut pts: Vec<(u32, [f64; 2])> = found
         .into_iter()
         .filter_map(|i| {
-            if !ctx.strict[i as usize] {
-                return None;
-            }
             let p = ctx.cloud.xyz[i as usize];
             let d = nalgebra::Vector3::new(p[0] as f64 - cx, p[1] as f64 - cy, p[2] as f64 - zc);
             (d.z.abs() <= half && d.x.hypot(d.y) <= reach).then(|| (i, [d.dot(&e1), d.dot(&e2)]))

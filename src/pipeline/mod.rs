@@ -121,12 +121,15 @@ impl Timer {
     }
 }
 
-pub fn run(cloud: &Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
+/// Runs every stage; consumes the cloud so its memory is freed once subsampled.
+pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
     let mut timer = Timer { stages: Vec::new(), t: Instant::now() };
     let n_in = cloud.len();
     (hooks.progress)("clean", 0.05);
-    let (clean, strict, cm) = tracing::info_span!("clean").in_scope(|| clean::run(cloud, &params.clean))?;
-    timer.done("clean", n_in, clean.len(), &cm);
+    let cleaned = tracing::info_span!("clean").in_scope(|| clean::run(cloud, &params.clean))?;
+    timer.done("clean", n_in, cleaned.cloud.len(), &cleaned.metrics);
+    let clean::Cleaned { cloud: clean, strict, index, .. } = cleaned;
+    let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
     hooks.check()?;
 
     (hooks.progress)("ground", 0.25);
@@ -135,14 +138,13 @@ pub fn run(cloud: &Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, 
     hooks.check()?;
 
     (hooks.progress)("stems", 0.45);
-    let (cands, sm) = tracing::info_span!("stems").in_scope(|| stems::detect(&clean, &g.hag, &strict, &params.stems));
+    let (cands, sm) = tracing::info_span!("stems").in_scope(|| stems::detect(&clean, &g.hag, &index, &strict, &params.stems));
     timer.done("stems", clean.len(), cands.len(), &sm);
     hooks.check()?;
 
     (hooks.progress)("dbh", 0.6);
-    let index = geom::Index::new(&clean.xyz).ok_or_else(|| Error::stage("dbh", "empty cloud"))?;
     let inlier_m = params.dbh.inlier_m.max(0.3 * sm.spacing_m as f64);
-    let ctx = dbh::Context { cloud: &clean, strict: &strict, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &params.dbh, stems: &params.stems, inlier_m };
+    let ctx = dbh::Context { cloud: &clean, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &params.dbh, stems: &params.stems, inlier_m };
     let fitted: Vec<std::result::Result<Option<dbh::Stem>, ()>> = cands
         .par_iter()
         .map(|c| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| dbh::fit(c, &ctx))).map_err(|_| ()))

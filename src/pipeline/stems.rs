@@ -6,6 +6,7 @@ use serde::Serialize;
 
 use super::geom::{Index, Shape};
 use crate::cloud::Cloud;
+use super::clean::StrictFilter;
 use crate::params::StemParams;
 
 /// A cluster of vertical-surface points that may be a stem: indices into the cloud.
@@ -16,6 +17,8 @@ pub struct Candidate {
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct StemMetrics {
+    /// Slice points dropped by the strict (isolated / SOR) filter.
+    pub strict_removed: usize,
     pub slice_points: usize,
     pub vertical_points: usize,
     pub clusters: usize,
@@ -27,11 +30,14 @@ pub struct StemMetrics {
     pub cluster_eps_used_m: f32,
 }
 
-/// `strict` marks the points that passed the strict cleaning filters; only they are used.
-pub fn detect(cloud: &Cloud, hag: &[f32], strict: &[bool], p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
+/// Only slice points that pass the strict cleaning filter are used.
+pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
     let mut m = StemMetrics::default();
     let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
-    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| strict[i as usize] && (lo..=hi).contains(&hag[i as usize])).collect();
+    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (lo..=hi).contains(&hag[i as usize])).collect();
+    let ok = strict.mask(cloud, full, &slice);
+    m.strict_removed = ok.iter().filter(|k| !**k).count();
+    let slice: Vec<u32> = slice.into_iter().zip(ok).filter(|(_, k)| *k).map(|(i, _)| i).collect();
     m.slice_points = slice.len();
     let pts: Vec<[f32; 3]> = slice.iter().map(|&i| cloud.xyz[i as usize]).collect();
     let Some(index) = Index::new(&pts) else { return (Vec::new(), m) };

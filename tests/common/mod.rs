@@ -30,5 +30,5 @@ pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
     let params = meta.resolved_params(None).expect("params");
-    pipeline::run(cloud, meta, &params, &WoodDensity::empty("test"), &hooks).expect("pipeline")
+    pipeline::run(cloud.clone(), meta, &params, &WoodDensity::empty("test"), &hooks).expect("pipeline")
 }

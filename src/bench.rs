@@ -1,0 +1,197 @@
+//! Benchmarks printed by `tlscarbon bench …`: points/s and peak memory per pipeline stage on a
+//! generated plot, and upload throughput with the server's memory while it streams to disk.
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::time::Instant;
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+use crate::params::Params;
+use crate::pipeline::{clean, dbh, ground, height, stems};
+use crate::plot::PlotKind;
+use crate::synth::{generate, SceneSpec};
+
+/// Resident and peak resident memory (bytes) of a process, from /proc.
+pub fn rss(pid: u32) -> (u64, u64) {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |k: &str| {
+        s.lines().find(|l| l.starts_with(k)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0) * 1024
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// Samples this process's RSS every 5 ms while `f` runs; returns its result and the peak.
+fn with_peak<T>(f: impl FnOnce() -> T) -> (T, u64) {
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = done.clone();
+    let sampler = std::thread::spawn(move || {
+        let mut peak = 0;
+        while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+            peak = peak.max(rss(std::process::id()).0);
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        peak
+    });
+    let out = f();
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let peak = sampler.join().unwrap_or(0).max(rss(std::process::id()).0);
+    (out, peak)
+}
+
+fn mb(b: u64) -> f64 {
+    b as f64 / (1024.0 * 1024.0)
+}
+
+/// A synthetic plot of about `points` points: the default scene scaled in area.
+pub fn scene_of(points: usize, seed: u64) -> SceneSpec {
+    let base = SceneSpec::default();
+    // The default 30 m scene with 20 trees holds about 2 M points.
+    let scale = (points as f64 / 2.0e6).max(0.05);
+    SceneSpec { seed, size: base.size * scale.sqrt(), trees: ((base.trees as f64) * scale).round().max(1.0) as usize, shrubs: (base.shrubs as f64 * scale) as usize, ..base }
+}
+
+struct Row {
+    stage: &'static str,
+    seconds: f64,
+    points: usize,
+    peak: u64,
+}
+
+/// Runs every stage on a generated plot written to LAZ and read back; prints a table.
+pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    let t = Instant::now();
+    let scene = generate(&scene_of(points, 7));
+    let path = dir.join("bench.laz");
+    crate::io::lasio::write(&path, &Cloud::from_world(&scene.points, 0))?;
+    let n = scene.points.len();
+    drop(scene);
+    eprintln!("generated and wrote {n} points in {:.1} s", t.elapsed().as_secs_f64());
+    let p = Params::default();
+    let mut rows = Vec::new();
+    let mut timed = |stage: &'static str, points: usize, t: Instant, peak: u64| rows.push(Row { stage, seconds: t.elapsed().as_secs_f64(), points, peak });
+    let t = Instant::now();
+    let (cloud, peak) = with_peak(|| crate::io::lasio::read(&path, 0));
+    timed("read (LAZ)", n, t, peak);
+    let t = Instant::now();
+    let (cleaned, peak) = with_peak(|| clean::run(cloud?, &p.clean));
+    timed("clean", n, t, peak);
+    let clean::Cleaned { cloud: c, strict, index, .. } = cleaned?;
+    let index = index.ok_or_else(|| Error::stage("bench", "empty cloud"))?;
+    let m = c.len();
+    let t = Instant::now();
+    let (g, peak) = with_peak(|| ground::run(&c, &p.ground, PlotKind::Plot));
+    timed("ground", m, t, peak);
+    let g = g?;
+    let t = Instant::now();
+    let ((cands, sm), peak) = with_peak(|| stems::detect(&c, &g.hag, &index, &strict, &p.stems));
+    timed("stems", m, t, peak);
+    let ctx = dbh::Context { cloud: &c, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &p.dbh, stems: &p.stems, inlier_m: p.dbh.inlier_m.max(0.3 * sm.spacing_m as f64) };
+    let t = Instant::now();
+    let (fitted, peak) = with_peak(|| {
+        use rayon::prelude::*;
+        cands.par_iter().filter_map(|k| dbh::fit(k, &ctx)).collect::<Vec<_>>()
+    });
+    timed("dbh + stem curve", m, t, peak);
+    let t = Instant::now();
+    let (_, peak) = with_peak(|| height::heights(&fitted, &g.chm, &p.height));
+    timed("height", fitted.len(), t, peak);
+    let total: f64 = rows.iter().map(|r| r.seconds).sum();
+    let peak = rows.iter().map(|r| r.peak).max().unwrap_or(0);
+    println!("pipeline benchmark: {n} input points, {threads} threads, {} stems found", fitted.len());
+    println!("{:<18} {:>9} {:>12} {:>14} {:>10}", "stage", "seconds", "points in", "points/s", "peak MiB");
+    for r in &rows {
+        println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", r.stage, r.seconds, r.points, r.points as f64 / r.seconds, mb(r.peak));
+    }
+    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total", total, n, n as f64 / total, mb(peak));
+    println!("peak memory per input point: {:.1} bytes", peak as f64 / n as f64);
+    Ok(())
+}
+
+/// Streams a generated LAS of `size_mb` MiB to a freshly started server and samples its RSS.
+pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
+    let exe = std::env::current_exe()?;
+    let data = dir.join("data");
+    let tok = std::process::Command::new(&exe).args(["token", "create", "--role", "admin", "--data-dir"]).arg(&data).output()?;
+    let token = String::from_utf8_lossy(&tok.stdout).split_whitespace().last().unwrap_or("").to_string();
+    let mut child = std::process::Command::new(&exe)
+        .args(["serve", "--bind", "127.0.0.1:0", "--max-upload-mb", &(size_mb * 2).to_string(), "--data-dir"])
+        .arg(&data)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().ok_or_else(|| Error::invalid("no stdout"))?).read_line(&mut line)?;
+    let addr = line.trim().trim_start_matches("listening on http://").to_string();
+    let pid = child.id();
+    let plot = http(&addr, "POST", "/v1/plots", &token, br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    let id = serde_json::from_str::<serde_json::Value>(&plot)?["id"].as_str().unwrap_or("").to_string();
+    let (idle, _) = rss(pid);
+    let n_points = size_mb * 1024 * 1024 / 20;
+    let header = las_header(n_points);
+    let total = header.len() as u64 + n_points * 20;
+    let mut s = TcpStream::connect(&addr)?;
+    write!(s, "POST /v1/plots/{id}/scans HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/octet-stream\r\nContent-Length: {total}\r\nConnection: close\r\n\r\n")?;
+    let t = Instant::now();
+    s.write_all(&header)?;
+    let mut chunk = vec![0u8; 20 * 65_536];
+    let mut sent = 0u64;
+    let mut peak = 0u64;
+    let mut k = 0u32;
+    while sent < n_points {
+        let m = (n_points - sent).min(65_536);
+        for i in 0..m as usize {
+            k = k.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            let rec = &mut chunk[i * 20..i * 20 + 20];
+            rec[0..4].copy_from_slice(&((k % 100_000) as i32).to_le_bytes());
+            rec[4..8].copy_from_slice(&(((k >> 7) % 100_000) as i32).to_le_bytes());
+            rec[8..12].copy_from_slice(&(((k >> 3) % 30_000) as i32).to_le_bytes());
+            rec[14] = 0b0000_1001;
+        }
+        s.write_all(&chunk[..m as usize * 20])?;
+        sent += m;
+        if sent % (65_536 * 16) == 0 {
+            peak = peak.max(rss(pid).0);
+        }
+    }
+    let mut resp = String::new();
+    s.read_to_string(&mut resp)?;
+    let secs = t.elapsed().as_secs_f64();
+    let (_, hwm) = rss(pid);
+    let _ = child.kill();
+    let _ = child.wait();
+    let status = resp.lines().next().unwrap_or("").to_string();
+    println!("upload benchmark: {:.0} MiB LAS streamed in {secs:.1} s = {:.0} MiB/s ({status})", mb(total), mb(total) / secs);
+    println!("server RSS: idle {:.0} MiB, sampled peak during upload {:.0} MiB, VmHWM {:.0} MiB", mb(idle), mb(peak.max(idle)), mb(hwm));
+    Ok(())
+}
+
+/// A LAS 1.2 point-format-0 header for `n` points in a 100 × 100 × 30 m box (1 mm scale).
+fn las_header(n: u64) -> Vec<u8> {
+    let mut h = vec![0u8; 227];
+    h[0..4].copy_from_slice(b"LASF");
+    h[24] = 1;
+    h[25] = 2;
+    h[94..96].copy_from_slice(&227u16.to_le_bytes());
+    h[96..100].copy_from_slice(&227u32.to_le_bytes());
+    h[104] = 0;
+    h[105..107].copy_from_slice(&20u16.to_le_bytes());
+    h[107..111].copy_from_slice(&(n.min(u32::MAX as u64) as u32).to_le_bytes());
+    for (k, v) in [0.001f64, 0.001, 0.001, 0.0, 0.0, 0.0].iter().enumerate() {
+        h[131 + 8 * k..139 + 8 * k].copy_from_slice(&v.to_le_bytes());
+    }
+    for (k, v) in [100.0f64, 0.0, 100.0, 0.0, 30.0, 0.0].iter().enumerate() {
+        h[179 + 8 * k..187 + 8 * k].copy_from_slice(&v.to_le_bytes());
+    }
+    h
+}
+
+fn http(addr: &str, method: &str, path: &str, token: &str, body: &[u8]) -> Result<String> {
+    let mut s = TcpStream::connect(addr)?;
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len())?;
+    s.write_all(body)?;
+    let mut resp = String::new();
+    s.read_to_string(&mut resp)?;
+    Ok(resp.split("\r\n\r\n").nth(1).unwrap_or("").to_string())
+}
