@@ -195,3 +195,27 @@ fn http(addr: &str, method: &str, path: &str, token: &str, body: &[u8]) -> Resul
     s.read_to_string(&mut resp)?;
     Ok(resp.split("\r\n\r\n").nth(1).unwrap_or("").to_string())
 }
+
+/// Monte Carlo cost: `draws` draws for a plot of `trees` trees.
+pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    let inputs: Vec<crate::pipeline::biomass::TreeInput> = (0..trees)
+        .map(|i| crate::pipeline::biomass::TreeInput {
+            dbh_cm: Some(10.0 + (i % 60) as f64),
+            height_m: Some(8.0 + (i % 25) as f64),
+            dbh_err_cm: 0.3,
+            volume_m3: None,
+            species: None,
+            wood_density: None,
+            inside: true,
+        })
+        .collect();
+    let p = crate::params::BiomassParams { draws, ..Default::default() };
+    let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
+    let t = Instant::now();
+    let ((_, plot), peak) = with_peak(|| crate::pipeline::biomass::run(&inputs, 1.0, None, &wood, &p));
+    let secs = t.elapsed().as_secs_f64();
+    println!("carbon benchmark: {trees} trees x {draws} draws on {threads} threads in {secs:.2} s ({:.1} M tree-draws/s), peak RSS {:.0} MiB; carbon {:.1} [{:.1}, {:.1}] Mg C/ha",
+        (trees * draws) as f64 / secs / 1e6, mb(peak), plot.carbon_mg_ha.mean, plot.carbon_mg_ha.p2_5, plot.carbon_mg_ha.p97_5);
+    Ok(())
+}

@@ -42,6 +42,8 @@ enum Cmd {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Print every pipeline parameter with its default value (JSON).
+    Params,
     /// Biomass and carbon of any tree table (field inventory or another tool's output).
     Carbon {
         trees: PathBuf,
@@ -85,6 +87,15 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2048)]
         mb: u64,
     },
+    /// Monte Carlo carbon uncertainty: time for N draws over a plot of M trees.
+    Carbon {
+        #[arg(long, default_value_t = 1000)]
+        trees: usize,
+        #[arg(long, default_value_t = 10_000)]
+        draws: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
 }
 
 #[derive(Subcommand)]
@@ -120,6 +131,10 @@ fn main() -> Result<()> {
             println!("created {} token: {token}", role.as_str());
             Ok(())
         }),
+        Cmd::Params => {
+            println!("{}", serde_json::to_string_pretty(&tlscarbon::params::Params::default())?);
+            Ok(())
+        }
         Cmd::Openapi => {
             println!("{}", tlscarbon::api::openapi_json());
             Ok(())
@@ -130,6 +145,7 @@ fn main() -> Result<()> {
             match what {
                 BenchCmd::Pipeline { points, threads } => tlscarbon::bench::pipeline(points, threads, dir.path())?,
                 BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
+                BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
             }
             Ok(())
         }
