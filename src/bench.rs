@@ -213,7 +213,7 @@ pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
     let p = crate::params::BiomassParams { draws, ..Default::default() };
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let t = Instant::now();
-    let ((_, plot), peak) = with_peak(|| crate::pipeline::biomass::run(&inputs, 1.0, None, &wood, &p));
+    let ((_, plot), peak) = with_peak(|| crate::pipeline::biomass::run(&inputs, 1.0, None, None, &wood, &p));
     let secs = t.elapsed().as_secs_f64();
     println!("carbon benchmark: {trees} trees x {draws} draws on {threads} threads in {secs:.2} s ({:.1} M tree-draws/s), peak RSS {:.0} MiB; carbon {:.1} [{:.1}, {:.1}] Mg C/ha",
         (trees * draws) as f64 / secs / 1e6, mb(peak), plot.carbon_mg_ha.mean, plot.carbon_mg_ha.p2_5, plot.carbon_mg_ha.p97_5);

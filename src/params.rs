@@ -230,6 +230,45 @@ pub enum BiomassRoute {
     /// Chave et al. 2005 with height, wet forest: 0.0776 (ρ D² H)^0.940.
     #[serde(rename = "chave2005_wet")]
     Chave2005Wet,
+    /// The user's equations (`equations`), matched by species, then genus, then `*`.
+    User,
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EquationForm {
+    /// AGB = a · D^b
+    Power,
+    /// AGB = exp(a + b · ln D)
+    Log,
+}
+
+/// A published species or group equation, AGB in kg from DBH in cm.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UserEquation {
+    /// Binomial, genus, or `*` for any tree.
+    pub taxon: String,
+    pub form: EquationForm,
+    pub a: f64,
+    pub b: f64,
+    /// Residual standard error in log space (Monte Carlo); 0 for none.
+    #[serde(default)]
+    pub rse: f64,
+    /// DBH range (cm) the equation was fitted on; trees outside get no estimate from it.
+    #[serde(default)]
+    pub dbh_min_cm: Option<f64>,
+    #[serde(default)]
+    pub dbh_max_cm: Option<f64>,
+}
+
+impl UserEquation {
+    pub fn eval(&self, d_cm: f64) -> f64 {
+        match self.form {
+            EquationForm::Power => self.a * d_cm.powf(self.b),
+            EquationForm::Log => (self.a + self.b * d_cm.ln()).exp(),
+        }
+    }
 }
 
 /// Biomass, carbon and uncertainty.
@@ -257,6 +296,11 @@ pub struct BiomassParams {
     pub height_sd_frac: f64,
     /// Root-to-shoot ratio for below-ground biomass; 0 disables.
     pub root_shoot: f64,
+    /// Take the ratio from IPCC 2006 Table 4.4 by the plot's forest type and AGB class
+    /// (falls back to `root_shoot` for a forest type without an entry).
+    pub root_shoot_ipcc: bool,
+    /// User allometric equations (route `user`, or `auto` when one matches).
+    pub equations: Vec<UserEquation>,
 }
 
 impl Default for BiomassParams {
@@ -273,6 +317,8 @@ impl Default for BiomassParams {
             dbh_sd_cm: 0.5,
             height_sd_frac: 0.1,
             root_shoot: 0.0,
+            root_shoot_ipcc: false,
+            equations: Vec::new(),
         }
     }
 }

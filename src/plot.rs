@@ -133,6 +133,8 @@ pub struct PlotMeta {
     pub default_species: Option<String>,
     /// Overrides `params.biomass.carbon_fraction`.
     pub carbon_fraction: Option<f64>,
+    /// Overrides `params.biomass.route`.
+    pub biomass_route: Option<crate::params::BiomassRoute>,
     /// Partial parameter overrides, merged over the defaults.
     #[schema(value_type = Object)]
     pub params: Option<serde_json::Value>,
@@ -177,6 +179,9 @@ impl PlotMeta {
         let mut p = crate::params::Params::layered(&[self.params.as_ref(), job])?;
         if let Some(cf) = self.carbon_fraction {
             p.biomass.carbon_fraction = cf;
+        }
+        if let Some(r) = self.biomass_route {
+            p.biomass.route = r;
         }
         Ok(p)
     }

@@ -74,7 +74,7 @@ fn plot_totals_by_hand() {
         .chain(std::iter::once(TreeInput { dbh_cm: Some(50.0), height_m: Some(30.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: false }))
         .collect();
     let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 200, ..Default::default() };
-    let (per, plot) = run(&inputs, 0.04, None, &WoodDensity::empty("test"), &p);
+    let (per, plot) = run(&inputs, 0.04, None, None, &WoodDensity::empty("test"), &p);
     // By hand: 0.0673·(ρD²H)^0.976 = 723.14, 135.79 (ρD²H 3 600), 2 965.0 (ρD²H 42 525) kg.
     let agb = [723.14, 0.0673 * 3600f64.powf(0.976), 0.0673 * 42_525f64.powf(0.976)];
     for (t, a) in per.iter().zip(agb) {

@@ -140,6 +140,11 @@ async fn full_session_plot_upload_job_results() {
     let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
     assert_eq!(scans.as_array().unwrap().len(), 1);
 
+    // The plot's own wood density table replaces the server's for its jobs.
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/wood_density"))).bearer_auth(&e.admin).body("family,genus,species,wd\nPinaceae,Pinus,sylvestris,0.41\nPinaceae,Pinus,sylvestris,0.43\n").send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/wood_density"))).bearer_auth(&e.admin).body("a,b\n1,2\n").send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let id = submit(&e, &s, &plot).await;
     let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
@@ -150,6 +155,7 @@ async fn full_session_plot_upload_job_results() {
     let list = trees["trees"].as_array().unwrap();
     assert!(!list.is_empty());
     assert!(list.iter().all(|t| t["dbh_cm"].as_f64().unwrap() > 4.0 && t["carbon_kg"].as_f64().unwrap() >= 0.0));
+    assert!(list.iter().all(|t| t["wd_level"] == "species" && (t["wood_density"].as_f64().unwrap() - 0.42).abs() < 1e-9), "plot table used");
     let csv = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=csv"))).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
     assert!(csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"));
     assert_eq!(csv.lines().count(), list.len() + 1);

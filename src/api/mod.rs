@@ -32,7 +32,7 @@ pub struct AppState {
 #[openapi(
     info(title = "tlscarbon", description = "Forest laser scans to per-tree and per-plot carbon stocks. Units: m, DBH cm, m³, kg, Mg C ha⁻¹."),
     paths(
-        plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory,
+        plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
         results::trees, results::summary, results::validation, results::runs, results::curves,
         ops::healthz, ops::metrics,
@@ -43,7 +43,7 @@ pub struct AppState {
         crate::pipeline::TreeRow, crate::pipeline::CurveRow, crate::pipeline::PlotSummary, crate::pipeline::StageReport,
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
-        crate::params::Params, crate::params::Provenance, crate::io::lasio::ScanInfo,
+        crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
         plots::Created, plots::PlotList, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut,
     )),
     modifiers(&Bearer),
@@ -71,6 +71,7 @@ pub fn router(state: AppState) -> Router {
         .route("/plots/{id}", get(plots::get_plot))
         .route("/plots/{id}/scans", post(plots::upload_scan).get(plots::list_scans).layer(DefaultBodyLimit::disable()))
         .route("/plots/{id}/inventory", post(plots::put_inventory).layer(DefaultBodyLimit::max(64 << 20)))
+        .route("/plots/{id}/wood_density", post(plots::put_wood_density).layer(DefaultBodyLimit::max(64 << 20)))
         .route("/plots/{id}/jobs", post(jobs::create_job))
         .route("/plots/{id}/trees", get(results::trees))
         .route("/plots/{id}/summary", get(results::summary))

@@ -144,6 +144,19 @@ pub async fn list_scans(State(st): State<AppState>, caller: Caller, Path(id): Pa
     Ok(Json(st.store.scans(&id).await?))
 }
 
+/// The plot's own wood density table (GWDD-style CSV: family, genus, species, wd), used by
+/// its jobs instead of the server's table. Replaces an earlier one.
+#[utoipa::path(post, path = "/v1/plots/{id}/wood_density", request_body(content = String, content_type = "text/csv"), responses(
+    (status = 201, description = "stored; body gives the species count"), (status = 422, description = "not a usable wood density table")))]
+pub async fn put_wood_density(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, body: Bytes) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    caller.need(Role::Submit)?;
+    plot_or_404(&st, &id).await?;
+    let table = crate::io::tables::wood_density_bytes(&body, "plot upload")?;
+    let sha = hex::encode(Sha256::digest(&body));
+    st.store.put_wood_density(&id, &String::from_utf8_lossy(&body), &sha, table.taxa() as i64).await?;
+    Ok((StatusCode::CREATED, Json(serde_json::json!({"plot_id": id, "species": table.taxa(), "sha256": sha}))))
+}
+
 /// Field inventory as CSV (columns tree_id, x, y, dbh_cm, height_m, species; common aliases
 /// accepted). Replaces an earlier one; used by `/validation`.
 #[utoipa::path(post, path = "/v1/plots/{id}/inventory", request_body(content = String, content_type = "text/csv"), responses(

@@ -149,8 +149,13 @@ pub fn inventory(bytes: &[u8]) -> Result<Vec<Obs>> {
 pub fn wood_density(path: &Path) -> Result<WoodDensity> {
     let mut bytes = Vec::new();
     std::fs::File::open(path)?.read_to_end(&mut bytes)?;
-    let sha = hex::encode(Sha256::digest(&bytes));
-    let t = Table::parse(&bytes)?;
+    wood_density_bytes(&bytes, &path.display().to_string())
+}
+
+/// The same from bytes; `name` goes into the table's provenance with the bytes' SHA-256.
+pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
+    let sha = hex::encode(Sha256::digest(bytes));
+    let t = Table::parse(bytes)?;
     let (f, g, s) = (t.col(&["family"]), t.col(&["genus"]), t.col(&["species"]));
     let wd = t.col(&["wd", "wsg", "wood_density"]);
     if g.is_none() || s.is_none() || wd.is_none() {
@@ -163,7 +168,11 @@ pub fn wood_density(path: &Path) -> Result<WoodDensity> {
         let epithet = epithet.strip_prefix(genus).map_or(epithet, str::trim);
         Some((t.get(r, f).unwrap_or("").to_string(), genus.to_string(), epithet.to_string(), t.num(r, wd)?))
     });
-    Ok(WoodDensity::from_records(rows, format!("{} sha256:{sha}", path.display())))
+    let table = WoodDensity::from_records(rows, format!("{name} sha256:{sha}"));
+    if table.is_empty() {
+        return Err(Error::invalid("wood density table has no usable rows (genus, species, positive wd)"));
+    }
+    Ok(table)
 }
 
 /// The wood density table to use: an explicit path, else `TLSCARBON_WOOD_DENSITY`, else
@@ -218,7 +227,7 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
         })
         .collect();
     let area = meta.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
-    let (trees, plot) = biomass::run(&inputs, area, meta.default_species.as_deref(), wood, &params.biomass);
+    let (trees, plot) = biomass::run(&inputs, area, meta.forest_type.as_deref(), meta.default_species.as_deref(), wood, &params.biomass);
     let mut w = csv::Writer::from_writer(Vec::new());
     let extra = ["species", "wood_density", "wd_level", "agb_kg", "agb_p2_5", "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route", "inside_plot"];
     let mut header: Vec<String> = t.headers.iter().filter(|h| !extra.contains(&h.as_str())).cloned().collect();

@@ -146,7 +146,10 @@ impl Jobs {
         let (ptx, prx) = mpsc::unbounded_channel::<(String, f64)>();
         let progress = tokio::spawn(write_progress(self.store.clone(), job.id.clone(), prx));
         let (tx, rx) = oneshot::channel();
-        let wood = self.wood.clone();
+        let wood = match self.store.wood_density(&job.plot_id).await? {
+            Some(csv) => Arc::new(io::tables::wood_density_bytes(csv.as_bytes(), "plot upload")?),
+            None => self.wood.clone(),
+        };
         let span = tracing::Span::current();
         let started = Instant::now();
         self.pool.spawn(move || {

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::params::{BiomassParams, BiomassRoute};
+use crate::params::{BiomassParams, BiomassRoute, UserEquation};
 
 /// Prior SD of wood density by taxonomic level (BIOMASS `sd_10`, g cm⁻³).
 pub const SD_SPECIES: f64 = 0.0708;
@@ -102,6 +102,11 @@ impl WoodDensity {
 
     pub fn is_empty(&self) -> bool {
         self.species.is_empty()
+    }
+
+    /// Species with a mean.
+    pub fn taxa(&self) -> usize {
+        self.species.len()
     }
 
     /// Looks up a binomial ("Pinus sylvestris"); an optional family helps when the genus is unknown.
@@ -224,6 +229,9 @@ pub struct PlotCarbon {
     pub agb_mg_ha: Interval,
     /// Below-ground biomass from the root-to-shoot ratio, Mg ha⁻¹ (0 when disabled).
     pub bgb_mg_ha: f64,
+    /// Root-to-shoot ratio used, and where it came from.
+    pub root_shoot: f64,
+    pub root_shoot_source: String,
     /// Carbon (above + below ground), Mg C ha⁻¹.
     pub carbon_mg_ha: Interval,
     /// CO₂ equivalent, Mg CO₂e ha⁻¹ (C × 44/12).
@@ -251,36 +259,126 @@ fn resolve(t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p:
     }
 }
 
-/// The point estimate (kg) of one tree's AGB for given inputs, and the route used.
-fn agb(route: BiomassRoute, rho: f64, d: Option<f64>, h: Option<f64>, v: Option<f64>, bef: f64) -> Option<(f64, &'static str)> {
-    let by_volume = || v.filter(|v| *v > 0.0).map(|v| (v * rho * 1000.0 * bef, "volume"));
-    let dh = match (d, h) {
-        (Some(d), Some(h)) if d > 0.0 && h > 0.0 => Some((d, h)),
-        _ => None,
-    };
-    let by = |forest: &'static str, name: &'static str| dh.map(|(d, h)| (chave2005(forest, rho, d, h), name));
-    match route {
-        BiomassRoute::Volume => by_volume(),
-        BiomassRoute::Chave2014 => dh.map(|(d, h)| (chave2014(rho, d, h), "chave2014")),
-        BiomassRoute::Chave2005Dry => by("dry", "chave2005_dry"),
-        BiomassRoute::Chave2005Moist => by("moist", "chave2005_moist"),
-        BiomassRoute::Chave2005Wet => by("wet", "chave2005_wet"),
-        BiomassRoute::Auto => by_volume().or_else(|| dh.map(|(d, h)| (chave2014(rho, d, h), "chave2014"))),
+/// The biomass model chosen for one tree.
+#[derive(Clone, Copy, Debug)]
+enum Model {
+    Volume(f64),
+    Chave2014,
+    Chave2005(&'static str),
+    User(usize),
+}
+
+impl Model {
+    /// AGB (kg) for given ρ, D and H.
+    fn eval(&self, p: &BiomassParams, rho: f64, d: f64, h: f64) -> f64 {
+        match *self {
+            Model::Volume(v) => v * rho * 1000.0 * p.bef,
+            Model::Chave2014 => chave2014(rho, d, h),
+            Model::Chave2005(f) => chave2005(f, rho, d, h),
+            Model::User(i) => p.equations[i].eval(d),
+        }
+    }
+
+    /// Residual SD in log space.
+    fn rse(&self, p: &BiomassParams) -> f64 {
+        match *self {
+            Model::Volume(_) => 0.0,
+            Model::Chave2014 => CHAVE2014_RSE,
+            // Chave et al. 2005 report RSE 0.283–0.356 for the three forms with height.
+            Model::Chave2005(_) => 0.356,
+            Model::User(i) => p.equations[i].rse,
+        }
+    }
+
+    fn name(&self, p: &BiomassParams) -> String {
+        match *self {
+            Model::Volume(_) => "volume".into(),
+            Model::Chave2014 => "chave2014".into(),
+            Model::Chave2005(f) => format!("chave2005_{f}"),
+            Model::User(i) => format!("user:{}", p.equations[i].taxon),
+        }
     }
 }
 
+/// The first user equation for the species, else its genus, else `*`.
+fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usize> {
+    let sp = species.map(|s| s.trim().to_ascii_lowercase()).unwrap_or_default();
+    let genus = sp.split_whitespace().next().unwrap_or("").to_string();
+    let fits = |e: &UserEquation| e.dbh_min_cm.is_none_or(|m| d >= m) && e.dbh_max_cm.is_none_or(|m| d <= m);
+    let find = |key: &str| p.equations.iter().position(|e| e.taxon.trim().to_ascii_lowercase() == key && fits(e));
+    find(&sp).or_else(|| find(&genus)).or_else(|| find("*"))
+}
+
+fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
+    let d = t.dbh_cm.filter(|d| *d > 0.0);
+    let dh = d.is_some() && t.height_m.is_some_and(|h| h > 0.0);
+    let volume = t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume);
+    let user = d.and_then(|d| user_equation(p, species, d)).map(Model::User);
+    let with_h = |m: Model| dh.then_some(m);
+    match p.route {
+        BiomassRoute::Volume => volume,
+        BiomassRoute::Chave2014 => with_h(Model::Chave2014),
+        BiomassRoute::Chave2005Dry => with_h(Model::Chave2005("dry")),
+        BiomassRoute::Chave2005Moist => with_h(Model::Chave2005("moist")),
+        BiomassRoute::Chave2005Wet => with_h(Model::Chave2005("wet")),
+        BiomassRoute::User => user,
+        BiomassRoute::Auto => volume.or(user).or_else(|| with_h(Model::Chave2014)),
+    }
+}
+
+/// Root-to-shoot ratio R of IPCC 2006 (Vol. 4, ch. 4, Table 4.4) by forest type and the
+/// plot's above-ground biomass (Mg ha⁻¹); `None` for a forest type without an entry.
+pub fn ipcc_root_shoot(forest: &str, agb_mg_ha: f64) -> Option<f64> {
+    let f = forest.to_ascii_lowercase();
+    let r = match () {
+        _ if f.contains("tropical") && (f.contains("rain") || f.contains("wet")) => 0.37,
+        _ if f.contains("tropical") && f.contains("moist") => if agb_mg_ha < 125.0 { 0.20 } else { 0.24 },
+        _ if f.contains("tropical") && f.contains("dry") => if agb_mg_ha < 20.0 { 0.56 } else { 0.28 },
+        _ if f.contains("temperate") && f.contains("conifer") => match agb_mg_ha {
+            a if a < 50.0 => 0.40,
+            a if a <= 150.0 => 0.29,
+            _ => 0.20,
+        },
+        _ if f.contains("temperate") && (f.contains("broadleaf") || f.contains("deciduous")) => match agb_mg_ha {
+            a if a < 75.0 => 0.46,
+            a if a <= 150.0 => 0.23,
+            _ => 0.24,
+        },
+        _ if f.contains("boreal") => if agb_mg_ha < 75.0 { 0.39 } else { 0.24 },
+        _ => return None,
+    };
+    Some(r)
+}
+
 /// Per-tree carbon with Monte Carlo intervals, and plot totals over trees flagged `inside`.
-pub fn run(trees: &[TreeInput], area_ha: f64, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
+/// `forest` (the plot's forest type) selects the IPCC root-to-shoot ratio when enabled.
+pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<&str>, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
     let n = p.draws;
     let cf_draws: Vec<f64> = {
         let mut rng = SmallRng::seed_from_u64(p.seed ^ 0x9e37_79b9_7f4a_7c15);
         let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
         (0..n).map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0))).collect()
     };
+    let plans: Vec<(Resolved, Option<Model>)> = trees
+        .iter()
+        .map(|t| {
+            let r = resolve(t, default_species, table, p);
+            let m = choose(p, t, r.species.as_deref());
+            (r, m)
+        })
+        .collect();
+    let point = |t: &TreeInput, r: &Resolved, m: &Model| m.eval(p, r.rho, t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
+    let agb_inside: f64 = trees.iter().zip(&plans).filter(|(t, _)| t.inside).filter_map(|(t, (r, m))| m.map(|m| point(t, r, &m))).sum();
+    let per_ha = if area_ha > 0.0 { 1.0 / (1000.0 * area_ha) } else { f64::NAN };
+    let (rs, rs_source) = match (p.root_shoot_ipcc, forest.and_then(|f| ipcc_root_shoot(f, agb_inside * per_ha))) {
+        (true, Some(r)) => (r, format!("IPCC 2006 Table 4.4 ({})", forest.unwrap_or(""))),
+        _ => (p.root_shoot, if p.root_shoot > 0.0 { "params.biomass.root_shoot".into() } else { "none".into() }),
+    };
     let per_tree: Vec<(TreeCarbon, Option<Vec<f64>>)> = trees
         .par_iter()
+        .zip(&plans)
         .enumerate()
-        .map(|(i, t)| one_tree(i, t, default_species, table, p, &cf_draws))
+        .map(|(i, (t, (r, m)))| one_tree(i, t, r, *m, rs, p, &cf_draws))
         .collect();
     let mut plot_c = vec![0.0; n];
     let mut plot_agb = vec![0.0; n];
@@ -295,13 +393,12 @@ pub fn run(trees: &[TreeInput], area_ha: f64, default_species: Option<&str>, tab
                 bgb += tc.bgb_kg;
                 for k in 0..n {
                     plot_agb[k] += d[k];
-                    plot_c[k] += d[k] * (1.0 + p.root_shoot) * cf_draws[k];
+                    plot_c[k] += d[k] * (1.0 + rs) * cf_draws[k];
                 }
             }
             None => missing += 1,
         }
     }
-    let per_ha = if area_ha > 0.0 { 1.0 / (1000.0 * area_ha) } else { f64::NAN };
     let carbon = Interval::of(plot_c).scaled(per_ha);
     let plot = PlotCarbon {
         area_ha,
@@ -309,6 +406,8 @@ pub fn run(trees: &[TreeInput], area_ha: f64, default_species: Option<&str>, tab
         trees_without_biomass: missing,
         agb_mg_ha: Interval::of(plot_agb).scaled(per_ha),
         bgb_mg_ha: bgb * per_ha,
+        root_shoot: rs,
+        root_shoot_source: rs_source,
         co2e_mg_ha: carbon.scaled(44.0 / 12.0),
         carbon_mg_ha: carbon,
         draws: n,
@@ -318,8 +417,7 @@ pub fn run(trees: &[TreeInput], area_ha: f64, default_species: Option<&str>, tab
     (per_tree.into_iter().map(|(t, _)| t).collect(), plot)
 }
 
-fn one_tree(i: usize, t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams, cf: &[f64]) -> (TreeCarbon, Option<Vec<f64>>) {
-    let r = resolve(t, default_species, table, p);
+fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64, p: &BiomassParams, cf: &[f64]) -> (TreeCarbon, Option<Vec<f64>>) {
     let mut out = TreeCarbon {
         species: r.species.clone(),
         wood_density: r.rho,
@@ -327,35 +425,36 @@ fn one_tree(i: usize, t: &TreeInput, default_species: Option<&str>, table: &Wood
         wd_level: r.level.as_str().into(),
         ..Default::default()
     };
-    let Some((agb0, route)) = agb(p.route, r.rho, t.dbh_cm, t.height_m, t.volume_m3, p.bef) else {
+    let Some(model) = model else {
         out.biomass_route = "none".into();
         return (out, None);
     };
-    out.biomass_route = route.into();
+    let (d0, h0) = (t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
+    let agb0 = model.eval(p, r.rho, d0, h0);
+    out.biomass_route = model.name(p);
     out.agb_kg = agb0;
-    out.bgb_kg = agb0 * p.root_shoot;
-    out.carbon_kg = agb0 * (1.0 + p.root_shoot) * p.carbon_fraction;
-    // Seeded per tree and draw so results do not depend on thread scheduling.
+    out.bgb_kg = agb0 * rs;
+    out.carbon_kg = agb0 * (1.0 + rs) * p.carbon_fraction;
+    // Seeded per tree so results do not depend on thread scheduling.
     let mut rng = SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
     let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
     let nd = t.dbh_cm.and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
     let nh = t.height_m.and_then(|h| std(h, h * p.height_sd_frac));
     let nr = std(r.rho, r.rho_sd);
-    let eps = std(0.0, CHAVE2014_RSE);
+    let eps = std(0.0, model.rse(p));
     let mut draws = Vec::with_capacity(cf.len());
     for _ in 0..cf.len() {
-        let d = nd.map(|n| n.sample(&mut rng).max(0.1)).or(t.dbh_cm);
-        let h = nh.map(|n| n.sample(&mut rng).max(0.1)).or(t.height_m);
+        let d = nd.map_or(d0, |n| n.sample(&mut rng).max(0.1));
+        let h = nh.map_or(h0, |n| n.sample(&mut rng).max(0.1));
         let rho = nr.map_or(r.rho, |n| n.sample(&mut rng).max(0.05));
-        let v = agb(p.route, rho, d, h, t.volume_m3, p.bef).map_or(agb0, |(a, _)| a);
-        let e = if route == "volume" { 0.0 } else { eps.map_or(0.0, |n| n.sample(&mut rng)) };
-        draws.push(v * e.exp());
+        let e = eps.map_or(0.0, |n| n.sample(&mut rng));
+        draws.push(model.eval(p, rho, d, h) * e.exp());
     }
     let a = Interval::of(draws.clone());
     out.agb_sd = a.sd;
     out.agb_p2_5 = a.p2_5;
     out.agb_p97_5 = a.p97_5;
-    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + p.root_shoot) * f).collect());
+    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + rs) * f).collect());
     out.carbon_p2_5 = c.p2_5;
     out.carbon_p97_5 = c.p97_5;
     (out, Some(draws))
@@ -406,7 +505,7 @@ mod tests {
         let table = WoodDensity::default();
         let mut p2 = p.clone();
         p2.route = BiomassRoute::Chave2014;
-        let (trees, plot) = run(&[t.clone()], 1.0, None, &table, &p2);
+        let (trees, plot) = run(&[t.clone()], 1.0, None, None, &table, &p2);
         let agb = chave2014(0.6, 30.0, 25.0);
         let tc = &trees[0];
         assert!((tc.agb_kg - agb).abs() < 1e-9);
@@ -418,7 +517,44 @@ mod tests {
         assert!((tc.agb_p2_5 / lo - 1.0).abs() < 0.05, "{} vs {lo}", tc.agb_p2_5);
         assert!((plot.agb_mg_ha.median / (agb / 1000.0) - 1.0).abs() < 0.03);
         // Same seed → same numbers.
-        let (again, _) = run(&[t], 1.0, None, &table, &p2);
+        let (again, _) = run(&[t], 1.0, None, None, &table, &p2);
         assert_eq!(again[0].agb_p97_5, tc.agb_p97_5);
+    }
+}
+
+#[cfg(test)]
+mod more_tests {
+    use super::*;
+
+    #[test]
+    fn user_equations_by_species_genus_or_any() {
+        let mut p = BiomassParams { route: BiomassRoute::User, draws: 10, ..Default::default() };
+        p.equations = vec![
+            UserEquation { taxon: "Picea mariana".into(), form: crate::params::EquationForm::Log, a: -2.1, b: 2.4, rse: 0.2, dbh_min_cm: None, dbh_max_cm: None },
+            UserEquation { taxon: "Quercus".into(), form: crate::params::EquationForm::Power, a: 0.1, b: 2.5, rse: 0.3, dbh_min_cm: Some(5.0), dbh_max_cm: Some(80.0) },
+        ];
+        let tree = |sp: &str, d: f64| TreeInput { dbh_cm: Some(d), height_m: None, dbh_err_cm: 0.0, volume_m3: None, species: Some(sp.into()), wood_density: Some(0.5), inside: true };
+        let (t, _) = run(&[tree("Picea mariana", 20.0), tree("Quercus alba", 20.0), tree("Quercus alba", 90.0), tree("Acer rubrum", 20.0)], 1.0, None, None, &WoodDensity::empty("t"), &p);
+        assert!((t[0].agb_kg - (-2.1f64 + 2.4 * 20f64.ln()).exp()).abs() < 1e-9);
+        assert_eq!(t[0].biomass_route, "user:Picea mariana");
+        assert!((t[1].agb_kg - 0.1 * 20f64.powf(2.5)).abs() < 1e-9);
+        assert_eq!(t[2].biomass_route, "none", "outside the equation's DBH range");
+        assert_eq!(t[3].biomass_route, "none");
+    }
+
+    #[test]
+    fn ipcc_root_shoot_by_forest_and_biomass() {
+        assert_eq!(ipcc_root_shoot("temperate_conifer", 40.0), Some(0.40));
+        assert_eq!(ipcc_root_shoot("temperate_conifer", 100.0), Some(0.29));
+        assert_eq!(ipcc_root_shoot("temperate_conifer", 200.0), Some(0.20));
+        assert_eq!(ipcc_root_shoot("tropical_rainforest", 300.0), Some(0.37));
+        assert_eq!(ipcc_root_shoot("mangrove", 300.0), None);
+        let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 50, root_shoot_ipcc: true, ..Default::default() };
+        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        // 723 kg on 0.01 ha = 72.3 Mg/ha → temperate conifer class 50–150: R = 0.29.
+        let (trees, plot) = run(&[t], 0.01, Some("temperate_conifer"), None, &WoodDensity::empty("t"), &p);
+        assert_eq!(plot.root_shoot, 0.29);
+        assert!((trees[0].bgb_kg - 0.29 * trees[0].agb_kg).abs() < 1e-9);
+        assert!((trees[0].carbon_kg - 1.29 * 0.47 * trees[0].agb_kg).abs() < 1e-9);
     }
 }

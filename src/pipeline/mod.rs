@@ -175,7 +175,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
         wood_density: None,
         inside: t.inside_plot,
     }).collect();
-    let (carbon, plot_carbon) = biomass::run(&inputs, area_ha.unwrap_or(f64::NAN), meta.default_species.as_deref(), wood, &params.biomass);
+    let (carbon, plot_carbon) = biomass::run(&inputs, area_ha.unwrap_or(f64::NAN), meta.forest_type.as_deref(), meta.default_species.as_deref(), wood, &params.biomass);
     for (t, c) in trees.iter_mut().zip(carbon) {
         t.carbon = c;
     }

@@ -257,6 +257,21 @@ impl Store {
         Ok(())
     }
 
+    pub async fn put_wood_density(&self, plot_id: &str, csv: &str, sha: &str, taxa: i64) -> Result<()> {
+        sqlx::query("INSERT INTO plot_wood_density (plot_id, csv, sha256, taxa) VALUES (?, ?, ?, ?) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, sha256 = excluded.sha256, taxa = excluded.taxa, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
+            .bind(plot_id)
+            .bind(csv)
+            .bind(sha)
+            .bind(taxa)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn wood_density(&self, plot_id: &str) -> Result<Option<String>> {
+        Ok(sqlx::query_scalar("SELECT csv FROM plot_wood_density WHERE plot_id = ?").bind(plot_id).fetch_optional(&self.pool).await?)
+    }
+
     pub async fn inventory(&self, plot_id: &str) -> Result<Option<String>> {
         Ok(sqlx::query_scalar("SELECT csv FROM inventories WHERE plot_id = ?").bind(plot_id).fetch_optional(&self.pool).await?)
     }
