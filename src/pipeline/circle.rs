@@ -141,9 +141,10 @@ pub struct RobustOpts {
 }
 
 /// RANSAC on 3-point circles; the best few distinct hypotheses are each refined (geometric
-/// refits on re-selected inliers, |residual| ≤ max(tol, 2.5·RMSE), then a Tukey fit) and the
-/// one of lowest robust cost wins. Judging refined candidates, not raw samples, keeps a
-/// half-seen stem from flipping between two readings when the input changes slightly.
+/// least squares on their inliers, then a Tukey biweight fit on all points) and the one of
+/// lowest robust cost wins. Judging refined candidates,
+/// not raw samples, keeps a half-seen stem from flipping between two readings when the input
+/// changes slightly.
 pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     if pts.len() < 5 {
         return None;
@@ -191,11 +192,12 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
             starts.push(c);
         }
     }
-    let best = starts
+    let (c, scale) = starts
         .into_iter()
-        .filter_map(|c| refine(pts, c, o))
-        .min_by(|a, b| a.1.total_cmp(&b.1))?;
-    let (c, _, tol) = best;
+        .map(|c| tukey(pts, least_squares_start(pts, c, o), o.inlier_m))
+        .filter(|(c, _)| c.r >= o.r_min && c.r <= o.r_max)
+        .min_by(|a, b| robust_cost(pts, &a.0, o.inlier_m).total_cmp(&robust_cost(pts, &b.0, o.inlier_m)))?;
+    let tol = (2.5 * scale).clamp(o.inlier_m, 3.0 * o.inlier_m);
     let inl: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol).copied().collect();
     if inl.len() < 5 {
         return None;
@@ -204,51 +206,42 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     Some(Fit { circle: c, rmse, inliers: inl.len(), points: pts.len(), arc_deg: arc_coverage(&inl, &c) })
 }
 
-/// Refines one hypothesis; returns the circle, its robust cost and the final inlier band.
-fn refine(pts: &[[f64; 2]], mut c: Circle, o: &RobustOpts) -> Option<(Circle, f64, f64)> {
-    let mut tol = o.inlier_m;
-    let mut inl: Vec<[f64; 2]> = Vec::new();
-    for _ in 0..8 {
-        let next: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol).copied().collect();
-        if next.len() < 5 {
-            return None;
-        }
-        let same = next.len() == inl.len();
-        inl = next;
-        let start = taubin(&inl).filter(|t| t.r < o.r_max * 2.0).unwrap_or(c);
-        c = geometric(&inl, start);
-        let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
-        tol = o.inlier_m.max(2.5 * rmse).min(3.0 * o.inlier_m);
-        if same {
-            break;
-        }
+/// Geometric least squares (Taubin start, Levenberg–Marquardt) on the hypothesis' inliers.
+fn least_squares_start(pts: &[[f64; 2]], c: Circle, o: &RobustOpts) -> Circle {
+    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= o.inlier_m).copied().collect();
+    if inl.len() < 5 {
+        return c;
     }
-    c = tukey(pts, c, o.inlier_m);
-    if !(c.r >= o.r_min && c.r <= o.r_max) {
-        return None;
-    }
-    // Robust cost at a fixed scale, so candidates compare fairly: Tukey ρ with k = 3·inlier.
-    let k = 3.0 * o.inlier_m;
-    let cost: f64 = pts
-        .iter()
-        .map(|p| {
-            let u = (((p[0] - c.cx).hypot(p[1] - c.cy) - c.r) / k).min(1.0).max(-1.0);
-            1.0 - (1.0 - u * u).powi(3)
-        })
-        .sum();
-    Some((c, cost, tol))
+    let start = taubin(&inl).filter(|t| t.r < o.r_max * 2.0).unwrap_or(c);
+    geometric(&inl, start)
 }
 
-/// Iteratively reweighted geometric fit with Tukey's biweight on all points. Its optimum
-/// moves smoothly with the data, so tiny changes of the input (re-rounding, reordering)
-/// cannot flip the result between RANSAC hypotheses. Scale: 1.4826·MAD, floored at `floor`.
-fn tukey(pts: &[[f64; 2]], start: Circle, floor: f64) -> Circle {
+/// Tukey ρ at a fixed scale (k = 3·inlier), so candidates compare fairly.
+fn robust_cost(pts: &[[f64; 2]], c: &Circle, inlier: f64) -> f64 {
+    let k = 3.0 * inlier;
+    pts.iter()
+        .map(|p| {
+            let u = (((p[0] - c.cx).hypot(p[1] - c.cy) - c.r) / k).clamp(-1.0, 1.0);
+            1.0 - (1.0 - u * u).powi(3)
+        })
+        .sum()
+}
+
+/// Iteratively reweighted geometric fit with Tukey's biweight (Gauss–Newton steps). Its
+/// optimum moves smoothly with the data, so tiny changes of the input (re-rounding,
+/// reordering) cannot flip the result between RANSAC hypotheses. Scale: 1.4826·MAD of the
+/// residuals within 3·`inlier`, clamped to [inlier/2, 2·inlier]. Returns the circle and scale.
+fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
     let mut c = start;
-    for _ in 0..20 {
+    let mut scale = inlier;
+    for _ in 0..30 {
         let res: Vec<f64> = pts.iter().map(|p| (p[0] - c.cx).hypot(p[1] - c.cy) - c.r).collect();
-        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).collect();
+        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).filter(|r| *r <= 3.0 * inlier).collect();
+        if abs.len() < 3 {
+            break;
+        }
         abs.sort_by(|a, b| a.total_cmp(b));
-        let scale = (1.4826 * abs[abs.len() / 2]).max(floor / 2.0);
+        scale = (1.4826 * abs[abs.len() / 2]).clamp(inlier / 2.0, 2.0 * inlier);
         let k = 4.685 * scale;
         let w: Vec<f64> = res.iter().map(|r| if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 }).collect();
         let mut jtj = nalgebra::Matrix3::<f64>::zeros();
@@ -269,7 +262,7 @@ fn tukey(pts: &[[f64; 2]], start: Circle, floor: f64) -> Circle {
             break;
         }
     }
-    c
+    (c, scale)
 }
 
 /// 360° minus the largest angular gap between points around the centre.

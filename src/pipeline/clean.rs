@@ -233,8 +233,9 @@ impl std::hash::Hasher for FastHasher {
     }
 }
 
-/// True for points with at least `min_n` other points within `r`, by a hash grid of cell `r`
-/// over the points sorted by cell: linear time, no tree.
+/// True for points with at least `min_n` other points nearby, by a hash grid of cell `r` over
+/// the points sorted by cell (linear time, no tree): other points in the same cell count
+/// (they lie within r·√3), otherwise points of the 26 neighbouring cells within `r`.
 pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
     let inv = 1.0 / r;
     let cell = |p: &[f32; 3]| p.map(|v| (v * inv).floor() as i64 + 1);
@@ -258,6 +259,10 @@ pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
         .map(|(i, p)| {
             let c = cell(p);
             let mut count = 0;
+            // Fast path: enough others in the point's own cell (all within r·√3) settles it.
+            if ranges.get(&pack(c)).is_some_and(|&(a, b)| b - a > min_n) {
+                return true;
+            }
             // The point's own cell first: in dense parts it settles the question.
             for (dx, dy, dz) in std::iter::once((0, 0, 0)).chain(NEIGHBOURS26.iter().copied()) {
                 let Some(&(a, b)) = ranges.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) else { continue };
@@ -313,9 +318,11 @@ mod tests {
         let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();
         assert!(!strict[far]);
         assert_eq!(strict.iter().filter(|k| !**k).count(), 1);
-        // Corner points of the grid have exactly 2 neighbours within 1.0 cm (+ε).
-        let corner = grid_not_isolated(&c, 0.0101, 3);
-        assert!(!corner[0] && corner[21]);
+        // Two points 0.3 m apart: neighbours for r = 0.5 (same or adjacent cell, within r),
+        // isolated for r = 0.25 (adjacent cells, farther than r).
+        let pair = Cloud::from_world(&[[0.1, 0.1, 0.1], [0.4, 0.1, 0.1]], 0);
+        assert_eq!(grid_not_isolated(&pair, 0.5, 1), vec![true, true]);
+        assert_eq!(grid_not_isolated(&pair, 0.25, 1), vec![false, false]);
     }
 
     #[test]

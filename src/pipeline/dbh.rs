@@ -146,7 +146,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
             },
         );
         if pts.len() >= ctx.dbh.min_points {
-            if let Some(f) = circle::robust(&thin(&pts, 1500), &opts) {
+            if let Some(f) = circle::robust(&thin(&pts, 800), &opts) {
                 if f.inliers as f64 >= 0.5 * f.points as f64 && f.arc_deg >= 60.0 {
                     fits.push((f.circle, zsum / pts.len() as f64));
                 }
@@ -227,7 +227,7 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
         r_max: r_range.1.min(ctx.stems.max_diameter_m / 2.0),
         seed: 2,
     };
-    let f = circle::robust(&thin(&uv, 2000), &opts)?;
+    let f = circle::robust(&thin(&uv, 1000), &opts)?;
     let c = nalgebra::Vector3::new(cx, cy, zc) + e1 * f.circle.cx + e2 * f.circle.cy;
     Some(Section {
         height_m: h,

@@ -45,29 +45,32 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
-    let vertical: Vec<bool> = pts
+    let eps2 = m.cluster_eps_used_m * m.cluster_eps_used_m;
+    // One neighbour query per point serves both the normal and the clustering links.
+    let (vertical, links): (Vec<bool>, Vec<Vec<u32>>) = pts
         .par_iter()
         .map(|q| {
-            let nn: Vec<u32> = index.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
-            if nn.len() < 6 {
-                return false;
-            }
-            let Some(s) = Shape::of(nn.iter().map(|&i| &pts[i as usize])) else { return false };
-            1.0 - s.normal().z.abs() >= p.min_verticality
+            let nn = index.knn(q, 16);
+            let links = nn.iter().filter(|(_, d)| *d <= eps2).map(|(i, _)| *i).collect();
+            let near: Vec<u32> = nn.iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| *i).collect();
+            let vertical = near.len() >= 6
+                && Shape::of(near.iter().map(|&i| &pts[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality);
+            (vertical, links)
         })
-        .collect();
-    let keep: Vec<u32> = (0..pts.len() as u32).filter(|&i| vertical[i as usize]).collect();
-    m.vertical_points = keep.len();
-    let kept: Vec<[f32; 3]> = keep.iter().map(|&i| pts[i as usize]).collect();
-    let labels = cluster(&kept, m.cluster_eps_used_m);
+        .unzip();
+    m.vertical_points = vertical.iter().filter(|v| **v).count();
+    let labels = components(&links, &vertical);
     let mut groups: Vec<Vec<u32>> = Vec::new();
     let mut slot = std::collections::HashMap::new();
     for (k, l) in labels.iter().enumerate() {
+        if !vertical[k] {
+            continue;
+        }
         let g = *slot.entry(*l).or_insert_with(|| {
             groups.push(Vec::new());
             groups.len() - 1
         });
-        groups[g].push(slice[keep[k] as usize]);
+        groups[g].push(slice[k]);
     }
     m.clusters = groups.len();
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
@@ -98,21 +101,21 @@ fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemPar
     zhi - zlo >= min_extent && span <= p.max_diameter_m as f32 * 1.2 + lean_room
 }
 
-/// Single-linkage clusters over links shorter than `eps` among each point's 10 nearest.
-/// Labels are the smallest member index, so they do not depend on traversal order.
-pub fn cluster(pts: &[[f32; 3]], eps: f32) -> Vec<u32> {
-    let Some(index) = Index::new(pts) else { return Vec::new() };
-    let links: Vec<Vec<u32>> = pts
-        .par_iter()
-        .map(|q| index.knn(q, 10).into_iter().filter(|(_, d)| *d <= eps * eps).map(|(i, _)| i).collect())
-        .collect();
-    let mut parent: Vec<u32> = (0..pts.len() as u32).collect();
+/// Connected components of the active points over `links` (single linkage). Labels are the
+/// smallest member index, so they do not depend on traversal order.
+pub fn components(links: &[Vec<u32>], active: &[bool]) -> Vec<u32> {
+    let mut parent: Vec<u32> = (0..links.len() as u32).collect();
     for (i, nn) in links.iter().enumerate() {
+        if !active[i] {
+            continue;
+        }
         for &j in nn {
-            union(&mut parent, i as u32, j);
+            if active[j as usize] {
+                union(&mut parent, i as u32, j);
+            }
         }
     }
-    (0..pts.len() as u32).map(|i| find(&mut parent, i)).collect()
+    (0..links.len() as u32).map(|i| find(&mut parent, i)).collect()
 }
 
 fn find(parent: &mut [u32], mut i: u32) -> u32 {
@@ -135,18 +138,13 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
 #[cfg(test)]
 mod tests {
     #[test]
-    fn clusters_split_by_gap() {
-        let mut pts = Vec::new();
-        for i in 0..50 {
-            pts.push([i as f32 * 0.01, 0.0, 0.0]);
-            pts.push([i as f32 * 0.01 + 2.0, 0.0, 0.0]);
-        }
-        let l = super::cluster(&pts, 0.02);
-        let mut u = l.clone();
-        u.sort();
-        u.dedup();
-        assert_eq!(u.len(), 2);
-        assert_eq!(l[0], l[2]);
-        assert_ne!(l[0], l[1]);
+    fn components_follow_links_between_active_points() {
+        // 0–1–2 chained, 3 linked to 2 but inactive, 4–5 apart.
+        let links = vec![vec![1], vec![0, 2], vec![1, 3], vec![2], vec![5], vec![4]];
+        let active = [true, true, true, false, true, true];
+        let l = super::components(&links, &active);
+        assert_eq!(&l[..3], &[0, 0, 0]);
+        assert_eq!(l[3], 3);
+        assert_eq!(&l[4..], &[4, 4]);
     }
 }
