@@ -206,7 +206,7 @@ const NEIGHBOURS26: [(i64, i64, i64); 26] = {
     out
 };
 
-/// Multiplicative hashing for packed cell keys (SipHash is needlessly slow here).
+/// A fast mixing hash for packed cell keys (SipHash is needlessly slow here).
 #[derive(Clone, Copy, Default)]
 struct FastHash;
 
@@ -229,7 +229,11 @@ impl std::hash::Hasher for FastHasher {
         }
     }
     fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+        // splitmix64 finaliser: every key bit reaches the low (bucket) bits.
+        let mut x = self.0 ^ v;
+        x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        self.0 = x ^ (x >> 31);
     }
 }
 
