@@ -41,7 +41,10 @@ impl Cloud {
 
     /// Keeps the points whose mask entry is true.
     pub fn select(&self, keep: &[bool]) -> Cloud {
+        let n = keep.iter().filter(|k| **k).count();
         let mut out = Cloud::with_origin(self.origin);
+        out.xyz.reserve_exact(n);
+        out.scan.reserve_exact(n);
         for (i, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
             out.xyz.push(self.xyz[i]);
             out.scan.push(self.scan[i]);

@@ -133,7 +133,11 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
         .collect::<Option<Vec<_>>>()
         .ok_or_else(|| Error::stage("clean", "cloud extent exceeds 2^21 voxels per axis; raise clean.voxel_m"))?;
     keys.par_sort_unstable();
+    let groups = 1 + keys.windows(2).filter(|w| w[0].0 != w[1].0).count();
     let mut out = Cloud::with_origin(cloud.origin);
+    // Exact capacity: a doubling Vec would hold up to twice the cloud.
+    out.xyz.reserve_exact(groups);
+    out.scan.reserve_exact(groups);
     let mut start = 0;
     while start < keys.len() {
         let mut end = start + 1;
