@@ -52,14 +52,6 @@ impl Cloud {
         out
     }
 
-    pub fn subset(&self, idx: &[u32]) -> Cloud {
-        Cloud {
-            origin: self.origin,
-            xyz: idx.iter().map(|&i| self.xyz[i as usize]).collect(),
-            scan: idx.iter().map(|&i| self.scan[i as usize]).collect(),
-        }
-    }
-
     /// Appends another cloud, re-expressing its points in this cloud's frame.
     pub fn append(&mut self, other: &Cloud) {
         let d = [

@@ -5,37 +5,23 @@ use std::path::Path;
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
-use crate::pipeline::biomass::WoodDensity;
+use crate::pipeline::biomass::{TreeCarbon, WoodDensity};
 use crate::pipeline::validate::Obs;
 use crate::pipeline::{CurveRow, TreeRow};
 
-/// Columns of `trees.csv`, in order.
+/// Structure columns of `trees.csv`, in order; the carbon columns follow.
 pub const TREE_COLUMNS: &[&str] = &[
     "tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "fit_rmse_cm", "arc_deg", "n_points", "flags",
-    "lean_deg", "inside_plot", "stem_volume_m3", "species", "wood_density", "wd_level", "agb_kg", "agb_p2_5",
-    "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route",
+    "lean_deg", "inside_plot", "stem_volume_m3",
 ];
 
-fn opt(v: Option<f64>, digits: usize) -> String {
-    v.filter(|v| v.is_finite()).map_or(String::new(), |v| format!("{v:.digits$}"))
-}
+/// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
+pub const CARBON_COLUMNS: &[&str] = &[
+    "species", "wood_density", "wd_level", "agb_kg", "agb_p2_5", "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route",
+];
 
-pub fn tree_record(t: &TreeRow) -> Vec<String> {
-    let c = &t.carbon;
-    vec![
-        t.tree_id.to_string(),
-        format!("{:.4}", t.x),
-        format!("{:.4}", t.y),
-        format!("{:.4}", t.z_ground),
-        opt(t.dbh_cm, 2),
-        opt(t.height_m, 2),
-        opt(t.fit_rmse_cm, 3),
-        opt(t.arc_deg, 1),
-        t.n_points.to_string(),
-        t.flags.clone(),
-        opt(t.lean_deg, 2),
-        t.inside_plot.to_string(),
-        opt(t.stem_volume_m3, 5),
+fn carbon_fields(c: &TreeCarbon) -> [String; 10] {
+    [
         c.species.clone().unwrap_or_default(),
         format!("{:.4}", c.wood_density),
         c.wd_level.clone(),
@@ -49,9 +35,33 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
     ]
 }
 
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.filter(|v| v.is_finite()).map_or(String::new(), |v| format!("{v:.digits$}"))
+}
+
+pub fn tree_record(t: &TreeRow) -> Vec<String> {
+    let mut rec = vec![
+        t.tree_id.to_string(),
+        format!("{:.4}", t.x),
+        format!("{:.4}", t.y),
+        format!("{:.4}", t.z_ground),
+        opt(t.dbh_cm, 2),
+        opt(t.height_m, 2),
+        opt(t.fit_rmse_cm, 3),
+        opt(t.arc_deg, 1),
+        t.n_points.to_string(),
+        t.flags.clone(),
+        opt(t.lean_deg, 2),
+        t.inside_plot.to_string(),
+        opt(t.stem_volume_m3, 5),
+    ];
+    rec.extend(carbon_fields(&t.carbon));
+    rec
+}
+
 pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(TREE_COLUMNS)?;
+    w.write_record(TREE_COLUMNS.iter().chain(CARBON_COLUMNS))?;
     for t in trees {
         w.write_record(tree_record(t))?;
     }
@@ -229,26 +239,15 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
     let area = meta.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
     let (trees, plot) = biomass::run(&inputs, area, meta.forest_type.as_deref(), meta.default_species.as_deref(), wood, &params.biomass);
     let mut w = csv::Writer::from_writer(Vec::new());
-    let extra = ["species", "wood_density", "wd_level", "agb_kg", "agb_p2_5", "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route", "inside_plot"];
-    let mut header: Vec<String> = t.headers.iter().filter(|h| !extra.contains(&h.as_str())).cloned().collect();
+    let extra: Vec<&str> = CARBON_COLUMNS.iter().copied().chain(["inside_plot"]).collect();
     let keep: Vec<usize> = (0..t.headers.len()).filter(|i| !extra.contains(&t.headers[*i].as_str())).collect();
+    let mut header: Vec<String> = keep.iter().map(|&i| t.headers[i].clone()).collect();
     header.extend(extra.iter().map(|s| s.to_string()));
     w.write_record(&header)?;
     for (r, (c, i)) in trees.iter().zip(&inputs).enumerate() {
         let mut rec: Vec<String> = keep.iter().map(|&k| t.rows[r].get(k).cloned().unwrap_or_default()).collect();
-        rec.extend([
-            c.species.clone().unwrap_or_default(),
-            format!("{:.4}", c.wood_density),
-            c.wd_level.clone(),
-            format!("{:.2}", c.agb_kg),
-            format!("{:.2}", c.agb_p2_5),
-            format!("{:.2}", c.agb_p97_5),
-            format!("{:.2}", c.carbon_kg),
-            format!("{:.2}", c.carbon_p2_5),
-            format!("{:.2}", c.carbon_p97_5),
-            c.biomass_route.clone(),
-            i.inside.to_string(),
-        ]);
+        rec.extend(carbon_fields(c));
+        rec.push(i.inside.to_string());
         w.write_record(&rec)?;
     }
     Ok((w.into_inner().map_err(|e| Error::Io(e.into_error()))?, plot))

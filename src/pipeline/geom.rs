@@ -97,23 +97,6 @@ impl Shape {
     pub fn normal(&self) -> Vector3<f64> {
         self.vectors[0]
     }
-
-    /// Main direction (largest axis).
-    pub fn axis(&self) -> Vector3<f64> {
-        self.vectors[2]
-    }
-
-    /// (λ1 − λ2) / λ1 with λ1 the largest eigenvalue.
-    pub fn linearity(&self) -> f64 {
-        let l1 = self.values[2];
-        if l1 <= 0.0 { 0.0 } else { (l1 - self.values[1]) / l1 }
-    }
-
-    /// (λ2 − λ3) / λ1.
-    pub fn planarity(&self) -> f64 {
-        let l1 = self.values[2];
-        if l1 <= 0.0 { 0.0 } else { (self.values[1] - self.values[0]) / l1 }
-    }
 }
 
 #[cfg(test)]
@@ -142,13 +125,16 @@ mod tests {
     }
 
     #[test]
-    fn plane_normal_and_line_axis() {
+    fn plane_and_stem_patch_normals() {
         let plane: Vec<[f32; 3]> = (0..100).map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0]).collect();
         let s = Shape::of(plane.iter()).unwrap();
         assert!(s.normal().z.abs() > 0.999);
-        assert!(s.planarity() > 0.9);
-        let line: Vec<[f32; 3]> = (0..50).map(|i| [0.0, 0.0, i as f32 * 0.1]).collect();
-        let s = Shape::of(line.iter()).unwrap();
-        assert!(s.axis().z.abs() > 0.999 && s.linearity() > 0.99);
+        assert!(s.values[0] < 1e-9 && s.values[1] > 0.5);
+        // A vertical cylinder patch: horizontal normal.
+        let patch: Vec<[f32; 3]> = (0..100).map(|i| {
+            let t = (i % 10) as f32 * 0.02;
+            [0.2 * t.cos(), 0.2 * t.sin(), (i / 10) as f32 * 0.02]
+        }).collect();
+        assert!(Shape::of(patch.iter()).unwrap().normal().z.abs() < 0.01);
     }
 }
