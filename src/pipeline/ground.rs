@@ -11,6 +11,9 @@ use crate::error::{Error, Result};
 use crate::params::{GroundMethod, GroundParams};
 use crate::plot::PlotKind;
 
+/// Largest raster (cells) a plot may need: 4 × 10⁸ cells of f32 is 1.6 GB.
+const MAX_CELLS: f64 = 4e8;
+
 pub struct Ground {
     pub is_ground: Vec<bool>,
     /// Height above ground per point (m).
@@ -34,6 +37,11 @@ pub struct GroundMetrics {
 
 pub fn run(cloud: &Cloud, p: &GroundParams, kind: PlotKind) -> Result<Ground> {
     let (lo, hi) = cloud.bounds().ok_or_else(|| Error::stage("ground", "empty cloud"))?;
+    let finest = p.cloth_resolution_m.min(p.dtm_cell_m).min(p.dsm_cell_m);
+    let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
+    if cells > MAX_CELLS {
+        return Err(Error::stage("ground", format!("the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes", hi[0] - lo[0], hi[1] - lo[1])));
+    }
     let mut metrics = GroundMetrics::default();
     let mut is_ground = match p.method {
         GroundMethod::Csf => {
