@@ -96,6 +96,8 @@ fn forest_3d_stems_match_the_26_segmented_trees() {
     let v = tlscarbon::pipeline::validate::compare(&det, &reference, &Default::default());
     eprintln!("3dforest: detected {} of 26 segments, matched {} within 0.5 m: precision {:.2} recall {:.2}", v.detected, v.matched, v.precision, v.recall);
     // Measured with this version: 23 stems, 20 of 26 segments matched: precision 0.87, recall 0.77.
+    // Two of the three unmatched stems stand on points the source left unlabelled (its "rest"
+    // layer), so they are stems it did not segment rather than false detections.
     assert!(v.recall >= 0.75, "recall {}", v.recall);
     assert!(v.precision >= 0.75, "precision {}", v.precision);
 }

@@ -88,15 +88,3 @@ fn sloped_15_degrees_bumpy_single_scan() {
 fn handheld_noise_and_shrubs_at_stems() {
     check(SceneSpec { seed: 14, slope_deg: 20.0, noise_m: 0.01, stem_spacing: 0.02, base_shrub_share: 0.5, ..Default::default() });
 }
-
-#[test]
-#[ignore]
-fn debug_heights() {
-    let scene = generate(&SceneSpec { seed: 11, slope_deg: 0.0, ..Default::default() });
-    let out = run(&scene);
-    let v = metrics(&scene, &out);
-    for p in &v.pairs {
-        let t = &scene.trees[p.reference.parse::<usize>().unwrap()];
-        eprintln!("tree {} truth h {:.1} lean {:.1} dbh {:.1} over {} -> err {:?}", p.reference, t.height_m, t.lean_deg, t.dbh_cm, t.overtopped, p.height_error_m);
-    }
-}
