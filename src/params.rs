@@ -301,6 +301,8 @@ pub struct BiomassParams {
     pub root_shoot_ipcc: bool,
     /// User allometric equations (route `user`, or `auto` when one matches).
     pub equations: Vec<UserEquation>,
+    /// Carbon fraction by species or genus (e.g. `{"Pinus": 0.51}`), over `carbon_fraction`.
+    pub carbon_fraction_by_taxon: std::collections::BTreeMap<String, f64>,
 }
 
 impl Default for BiomassParams {
@@ -319,6 +321,7 @@ impl Default for BiomassParams {
             root_shoot: 0.0,
             root_shoot_ipcc: false,
             equations: Vec::new(),
+            carbon_fraction_by_taxon: Default::default(),
         }
     }
 }
@@ -371,7 +374,7 @@ impl Params {
         if self.stems.slice_max_m <= self.stems.slice_min_m {
             return bad("stems.slice_max_m");
         }
-        if !(0.0..=1.0).contains(&self.biomass.carbon_fraction) {
+        if !(0.0..=1.0).contains(&self.biomass.carbon_fraction) || self.biomass.carbon_fraction_by_taxon.values().any(|c| !(0.0..=1.0).contains(c)) {
             return bad("biomass.carbon_fraction");
         }
         if self.biomass.draws == 0 || self.biomass.draws > 1_000_000 {

@@ -2,6 +2,7 @@
 pub mod ascii;
 pub mod lasio;
 pub mod outputs;
+pub mod ply;
 pub mod raster;
 pub mod tables;
 
@@ -16,7 +17,8 @@ pub fn read_cloud(path: &Path, scan: u16) -> Result<Cloud> {
     match ext.as_str() {
         "las" | "laz" => lasio::read(path, scan),
         "xyz" | "txt" | "pts" | "csv" | "asc" => ascii::read(path, scan),
-        _ => Err(Error::Format(format!("unsupported file extension {ext:?} (las, laz, xyz, txt, pts, csv)"))),
+        "ply" => ply::read(path, scan),
+        _ => Err(Error::Format(format!("unsupported file extension {ext:?} (las, laz, ply, xyz, txt, pts, csv)"))),
     }
 }
 

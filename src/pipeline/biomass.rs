@@ -181,6 +181,8 @@ pub struct TreeCarbon {
     pub agb_p2_5: f64,
     pub agb_p97_5: f64,
     pub bgb_kg: f64,
+    /// Carbon fraction applied (species / genus override or the plot's).
+    pub carbon_fraction: f64,
     pub carbon_kg: f64,
     pub carbon_p2_5: f64,
     pub carbon_p97_5: f64,
@@ -326,6 +328,14 @@ fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Mod
     }
 }
 
+/// The carbon fraction for a species: its own entry, else its genus', else the plot's.
+fn taxon_carbon_fraction(p: &BiomassParams, species: Option<&str>) -> f64 {
+    let Some(sp) = species.map(norm) else { return p.carbon_fraction };
+    let genus = sp.split_whitespace().next().unwrap_or("").to_string();
+    let find = |k: &str| p.carbon_fraction_by_taxon.iter().find(|(t, _)| norm(t) == k).map(|(_, v)| *v);
+    find(&sp).or_else(|| find(&genus)).unwrap_or(p.carbon_fraction)
+}
+
 /// Root-to-shoot ratio R of IPCC 2006 (Vol. 4, ch. 4, Table 4.4) by forest type and the
 /// plot's above-ground biomass (Mg ha⁻¹); `None` for a forest type without an entry.
 pub fn ipcc_root_shoot(forest: &str, agb_mg_ha: f64) -> Option<f64> {
@@ -391,9 +401,10 @@ pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<&str>, default_spec
             Some(d) => {
                 counted += 1;
                 bgb += tc.bgb_kg;
+                // The carbon-fraction error is systematic: every tree shares the draw's deviation.
                 for k in 0..n {
                     plot_agb[k] += d[k];
-                    plot_c[k] += d[k] * (1.0 + rs) * cf_draws[k];
+                    plot_c[k] += d[k] * (1.0 + rs) * (tc.carbon_fraction + cf_draws[k] - p.carbon_fraction);
                 }
             }
             None => missing += 1,
@@ -431,10 +442,12 @@ fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64
     };
     let (d0, h0) = (t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
     let agb0 = model.eval(p, r.rho, d0, h0);
+    let cf0 = taxon_carbon_fraction(p, r.species.as_deref());
     out.biomass_route = model.name(p);
     out.agb_kg = agb0;
     out.bgb_kg = agb0 * rs;
-    out.carbon_kg = agb0 * (1.0 + rs) * p.carbon_fraction;
+    out.carbon_fraction = cf0;
+    out.carbon_kg = agb0 * (1.0 + rs) * cf0;
     // Seeded per tree so results do not depend on thread scheduling.
     let mut rng = SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
     let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
@@ -454,7 +467,7 @@ fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64
     out.agb_sd = a.sd;
     out.agb_p2_5 = a.p2_5;
     out.agb_p97_5 = a.p97_5;
-    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + rs) * f).collect());
+    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + rs) * (cf0 + f - p.carbon_fraction)).collect());
     out.carbon_p2_5 = c.p2_5;
     out.carbon_p97_5 = c.p97_5;
     (out, Some(draws))
@@ -540,6 +553,20 @@ mod more_tests {
         assert!((t[1].agb_kg - 0.1 * 20f64.powf(2.5)).abs() < 1e-9);
         assert_eq!(t[2].biomass_route, "none", "outside the equation's DBH range");
         assert_eq!(t[3].biomass_route, "none");
+    }
+
+    #[test]
+    fn carbon_fraction_by_species_then_genus() {
+        let mut p = BiomassParams { route: BiomassRoute::Chave2014, draws: 20, carbon_fraction_sd: 0.0, ..Default::default() };
+        p.carbon_fraction_by_taxon.insert("Pinus".into(), 0.51);
+        p.carbon_fraction_by_taxon.insert("Pinus nigra".into(), 0.52);
+        let t = |sp: &str| TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: Some(sp.into()), wood_density: Some(0.6), inside: true };
+        let (trees, plot) = run(&[t("Pinus sylvestris"), t("Pinus nigra"), t("Quercus robur")], 1.0, None, None, &WoodDensity::empty("t"), &p);
+        let cfs: Vec<f64> = trees.iter().map(|x| x.carbon_fraction).collect();
+        assert_eq!(cfs, vec![0.51, 0.52, 0.47]);
+        assert!((trees[0].carbon_kg - 0.51 * trees[0].agb_kg).abs() < 1e-9);
+        let sum: f64 = trees.iter().map(|x| x.carbon_kg).sum::<f64>() / 1000.0;
+        assert!((plot.carbon_mg_ha.median / sum - 1.0).abs() < 0.2);
     }
 
     #[test]

@@ -1,0 +1,134 @@
+//! PLY clouds (ASCII or binary little/big endian): the `x`, `y`, `z` properties of the
+//! `vertex` element, whatever their numeric type; other elements and properties are skipped.
+use std::io::{BufRead, BufReader, Read};
+use std::path::Path;
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, PartialEq)]
+enum Enc {
+    Ascii,
+    Le,
+    Be,
+}
+
+fn size_of(t: &str) -> Option<usize> {
+    Some(match t {
+        "char" | "uchar" | "int8" | "uint8" => 1,
+        "short" | "ushort" | "int16" | "uint16" => 2,
+        "int" | "uint" | "float" | "int32" | "uint32" | "float32" => 4,
+        "double" | "float64" => 8,
+        _ => return None,
+    })
+}
+
+fn decode(t: &str, b: &[u8], enc: Enc) -> f64 {
+    macro_rules! get {
+        ($ty:ty, $n:expr) => {{
+            let a: [u8; $n] = b[..$n].try_into().unwrap_or([0; $n]);
+            (if enc == Enc::Le { <$ty>::from_le_bytes(a) } else { <$ty>::from_be_bytes(a) }) as f64
+        }};
+    }
+    match t {
+        "char" | "int8" => b[0] as i8 as f64,
+        "uchar" | "uint8" => b[0] as f64,
+        "short" | "int16" => get!(i16, 2),
+        "ushort" | "uint16" => get!(u16, 2),
+        "int" | "int32" => get!(i32, 4),
+        "uint" | "uint32" => get!(u32, 4),
+        "float" | "float32" => get!(f32, 4),
+        _ => get!(f64, 8),
+    }
+}
+
+pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
+    let mut r = BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
+    let bad = |m: &str| Error::Format(format!("{}: {m}", path.display()));
+    let mut line = String::new();
+    r.read_line(&mut line)?;
+    if line.trim() != "ply" {
+        return Err(bad("not a PLY file"));
+    }
+    let (mut enc, mut count, mut in_vertex, mut before_vertex) = (None, 0usize, false, 0usize);
+    let mut props: Vec<(String, String)> = Vec::new();
+    loop {
+        line.clear();
+        if r.read_line(&mut line)? == 0 {
+            return Err(bad("header without end_header"));
+        }
+        let w: Vec<&str> = line.split_whitespace().collect();
+        match w.as_slice() {
+            ["format", f, ..] => enc = Some(match *f { "ascii" => Enc::Ascii, "binary_little_endian" => Enc::Le, "binary_big_endian" => Enc::Be, _ => return Err(bad("unknown format")) }),
+            ["element", name, n] => {
+                in_vertex = *name == "vertex";
+                if in_vertex {
+                    count = n.parse().map_err(|_| bad("bad vertex count"))?;
+                } else if props.is_empty() && count == 0 {
+                    before_vertex += 1;
+                }
+            }
+            ["property", "list", ..] if in_vertex => return Err(bad("list properties on vertices are not supported")),
+            ["property", t, name] if in_vertex => props.push((t.to_string(), name.to_string())),
+            ["end_header"] => break,
+            _ => {}
+        }
+    }
+    if before_vertex > 0 {
+        return Err(bad("the vertex element must come first"));
+    }
+    let enc = enc.ok_or_else(|| bad("no format line"))?;
+    let col = |n: &str| props.iter().position(|p| p.1 == n).ok_or_else(|| bad(&format!("no {n} property")));
+    let (ix, iy, iz) = (col("x")?, col("y")?, col("z")?);
+    let mut pts = Vec::with_capacity(count);
+    if enc == Enc::Ascii {
+        for _ in 0..count {
+            line.clear();
+            r.read_line(&mut line)?;
+            let v: Vec<f64> = line.split_whitespace().filter_map(|t| t.parse().ok()).collect();
+            if v.len() < props.len() {
+                return Err(bad("truncated vertex data"));
+            }
+            pts.push([v[ix], v[iy], v[iz]]);
+        }
+    } else {
+        let sizes: Vec<usize> = props.iter().map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0)))).collect::<Result<_>>()?;
+        let offs: Vec<usize> = sizes.iter().scan(0, |o, s| { let v = *o; *o += s; Some(v) }).collect();
+        let mut rec = vec![0u8; sizes.iter().sum()];
+        for _ in 0..count {
+            r.read_exact(&mut rec).map_err(|_| bad("truncated vertex data"))?;
+            let g = |k: usize| decode(&props[k].0, &rec[offs[k]..], enc);
+            pts.push([g(ix), g(iy), g(iz)]);
+        }
+    }
+    if pts.is_empty() {
+        return Err(bad("no vertices"));
+    }
+    Ok(Cloud::from_world(&pts, scan))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ascii_and_binary_ply_read_the_same_points() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("a.ply");
+        std::fs::write(&a, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n1.5 2 3 255\n4 5 6.25 0\n").unwrap();
+        let b = dir.path().join("b.ply");
+        let mut bytes = b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty double x\nproperty double y\nproperty float z\nend_header\n".to_vec();
+        for (x, y, z) in [(1.5f64, 2.0f64, 3.0f32), (4.0, 5.0, 6.25)] {
+            bytes.extend(x.to_le_bytes());
+            bytes.extend(y.to_le_bytes());
+            bytes.extend(z.to_le_bytes());
+        }
+        std::fs::write(&b, &bytes).unwrap();
+        let (ca, cb) = (read(&a, 0).unwrap(), read(&b, 0).unwrap());
+        assert_eq!(ca.len(), 2);
+        assert_eq!(ca.world(1), [4.0, 5.0, 6.25]);
+        assert_eq!((0..2).map(|i| ca.world(i)).collect::<Vec<_>>(), (0..2).map(|i| cb.world(i)).collect::<Vec<_>>());
+        std::fs::write(&b, &bytes[..bytes.len() - 3]).unwrap();
+        assert!(read(&b, 0).unwrap_err().to_string().contains("truncated"));
+    }
+}
