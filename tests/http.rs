@@ -324,6 +324,24 @@ async fn cancel_a_queued_job() {
 }
 
 #[tokio::test]
+async fn a_failing_job_records_why() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let plot = create_plot(&e, &s, "too wide").await;
+    // A valid LAS whose two points lie 100 km apart: no raster can cover it.
+    let path = e.dir.path().join("wide.las");
+    tlscarbon::io::lasio::write(&path, &Cloud::from_world(&[[0.0, 0.0, 0.0], [100_000.0, 100_000.0, 1.0]], 0)).unwrap();
+    let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    let id = submit(&e, &s, &plot).await;
+    let j = wait_state(&e, &s, &id, &["failed", "succeeded"], Duration::from_secs(60)).await;
+    assert_eq!(j["state"], "failed");
+    assert!(j["error"].as_str().unwrap().contains("extent"), "the reason is recorded: {j}");
+    // The server goes on serving.
+    assert_eq!(e.http.get(s.url("/healthz")).send().await.unwrap().status(), StatusCode::OK);
+}
+
+#[tokio::test]
 async fn openapi_file_matches_the_code() {
     let e = env();
     let s = Server::start(e.dir.path(), &[]);
