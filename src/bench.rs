@@ -78,6 +78,7 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let (cleaned, peak) = with_peak(|| clean::run(cloud?, &p.clean));
     timed("clean", n, t, peak);
     let clean::Cleaned { cloud: c, strict, index, .. } = cleaned?;
+    crate::pipeline::release_free_memory();
     let index = index.ok_or_else(|| Error::stage("bench", "empty cloud"))?;
     let m = c.len();
     let t = Instant::now();

@@ -121,23 +121,53 @@ fn voxel_key(p: &[f32; 3], inv: f64) -> Option<u64> {
     Some(key)
 }
 
+/// Points per slab of the voxel pass: bounds the (key, index) pairs held at once.
+const SLAB_POINTS: usize = 4_000_000;
+
 /// Replaces the points of each voxel by their centroid; output sorted by voxel key.
-/// `size == 0` only sorts (by the exact coordinates).
+/// `size == 0` keeps every point and only sorts (by 1 mm cells, then input coordinates).
+/// Works slab by slab along x, so only a slab's (key, index) pairs are in memory beside the
+/// input and the output.
 pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
-    let inv = if size > 0.0 { 1.0 / size } else { 1.0 / 1e-5 };
-    let mut keys: Vec<(u64, u32)> = cloud
-        .xyz
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| voxel_key(p, inv).map(|k| (k, i as u32)))
-        .collect::<Option<Vec<_>>>()
-        .ok_or_else(|| Error::stage("clean", "cloud extent exceeds 2^21 voxels per axis; raise clean.voxel_m"))?;
-    keys.par_sort_unstable();
-    let groups = 1 + keys.windows(2).filter(|w| w[0].0 != w[1].0).count();
+    let merge = size > 0.0;
+    let inv = if merge { 1.0 / size } else { 1000.0 };
+    let too_wide = || Error::stage("clean", "cloud extent exceeds 2^21 voxels per axis; raise clean.voxel_m");
+    let (_, hi) = cloud.bounds().ok_or_else(|| Error::stage("clean", "empty cloud"))?;
+    voxel_key(&hi, inv).ok_or_else(too_wide)?;
+    let columns = (hi[0] as f64 * inv).floor().max(0.0) as u64 + 1;
+    let slabs = (cloud.len() / SLAB_POINTS + 1) as u64;
+    let width = columns.div_ceil(slabs);
     let mut out = Cloud::with_origin(cloud.origin);
-    // Exact capacity: a doubling Vec would hold up to twice the cloud.
-    out.xyz.reserve_exact(groups);
-    out.scan.reserve_exact(groups);
+    // Upper bound; pages are only committed as they are written, and the excess is returned.
+    out.xyz.reserve_exact(cloud.len());
+    out.scan.reserve_exact(cloud.len());
+    for slab in 0..slabs {
+        let (x0, x1) = (slab * width, (slab + 1) * width);
+        let mut keys: Vec<(u64, u32)> = cloud
+            .xyz
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, p)| voxel_key(p, inv).filter(|k| (x0..x1).contains(&(k >> (2 * BITS)))).map(|k| (k, i as u32)))
+            .collect();
+        if merge {
+            keys.par_sort_unstable();
+            centroids(cloud, &keys, &mut out);
+        } else {
+            let at = |i: u32| cloud.xyz[i as usize].map(f32::to_bits);
+            keys.par_sort_unstable_by_key(|&(k, i)| (k, at(i)));
+            for &(_, i) in &keys {
+                out.xyz.push(cloud.xyz[i as usize]);
+                out.scan.push(cloud.scan[i as usize]);
+            }
+        }
+    }
+    out.xyz.shrink_to_fit();
+    out.scan.shrink_to_fit();
+    Ok(out)
+}
+
+/// Appends the centroid of each run of equal keys.
+fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
     let mut start = 0;
     while start < keys.len() {
         let mut end = start + 1;
@@ -158,7 +188,6 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
         out.scan.push(scan);
         start = end;
     }
-    Ok(out)
 }
 
 /// Greedy Poisson-disk thinning in the cloud's (sorted) order: keeps a point when no kept

@@ -129,6 +129,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
     let cleaned = tracing::info_span!("clean").in_scope(|| clean::run(cloud, &params.clean))?;
     timer.done("clean", n_in, cleaned.cloud.len(), &cleaned.metrics);
     let clean::Cleaned { cloud: clean, strict, index, .. } = cleaned;
+    release_free_memory();
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
     hooks.check()?;
 
@@ -200,6 +201,16 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
     };
     (hooks.progress)("done", 1.0);
     Ok(Output { trees, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
+}
+
+/// Hands memory freed by a stage (the input cloud, sort buffers) back to the OS: glibc keeps
+/// large freed blocks in its heap otherwise, and the next stages' peak would include them.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free heap pages; it touches no live allocation.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 /// Drops stems whose breast-height centre lies inside a better-measured stem.

@@ -45,21 +45,15 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
-    let eps2 = m.cluster_eps_used_m * m.cluster_eps_used_m;
-    // One neighbour query per point serves both the normal and the clustering links.
-    let (vertical, links): (Vec<bool>, Vec<Vec<u32>>) = pts
+    let vertical: Vec<bool> = pts
         .par_iter()
         .map(|q| {
-            let nn = index.knn(q, 16);
-            let links = nn.iter().filter(|(_, d)| *d <= eps2).map(|(i, _)| *i).collect();
-            let near: Vec<u32> = nn.iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| *i).collect();
-            let vertical = near.len() >= 6
-                && Shape::of(near.iter().map(|&i| &pts[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality);
-            (vertical, links)
+            let near: Vec<u32> = index.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
+            near.len() >= 6 && Shape::of(near.iter().map(|&i| &pts[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality)
         })
-        .unzip();
+        .collect();
     m.vertical_points = vertical.iter().filter(|v| **v).count();
-    let labels = components(&links, &vertical);
+    let labels = cluster(&pts, &index, &vertical, m.cluster_eps_used_m);
     let mut groups: Vec<Vec<u32>> = Vec::new();
     let mut slot = std::collections::HashMap::new();
     for (k, l) in labels.iter().enumerate() {
@@ -101,21 +95,24 @@ fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemPar
     zhi - zlo >= min_extent && span <= p.max_diameter_m as f32 * 1.2 + lean_room
 }
 
-/// Connected components of the active points over `links` (single linkage). Labels are the
-/// smallest member index, so they do not depend on traversal order.
-pub fn components(links: &[Vec<u32>], active: &[bool]) -> Vec<u32> {
-    let mut parent: Vec<u32> = (0..links.len() as u32).collect();
-    for (i, nn) in links.iter().enumerate() {
-        if !active[i] {
-            continue;
-        }
-        for &j in nn {
-            if active[j as usize] {
-                union(&mut parent, i as u32, j);
+/// Single-linkage clusters of the active points: links to active points among each one's 16
+/// nearest within `eps`. Links are found a block at a time in parallel and joined at once, so
+/// they are never all held. Labels are the smallest member index (independent of order).
+pub fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32) -> Vec<u32> {
+    let mut parent: Vec<u32> = (0..pts.len() as u32).collect();
+    let ids: Vec<u32> = (0..pts.len() as u32).filter(|&i| active[i as usize]).collect();
+    for block in ids.chunks(1 << 16) {
+        let links: Vec<Vec<u32>> = block
+            .par_iter()
+            .map(|&i| index.knn(&pts[i as usize], 16).into_iter().filter(|(j, d)| *d <= eps * eps && active[*j as usize]).map(|(j, _)| j).collect())
+            .collect();
+        for (&i, nn) in block.iter().zip(&links) {
+            for &j in nn {
+                union(&mut parent, i, j);
             }
         }
     }
-    (0..links.len() as u32).map(|i| find(&mut parent, i)).collect()
+    (0..pts.len() as u32).map(|i| find(&mut parent, i)).collect()
 }
 
 fn find(parent: &mut [u32], mut i: u32) -> u32 {
@@ -138,13 +135,24 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
 #[cfg(test)]
 mod tests {
     #[test]
-    fn components_follow_links_between_active_points() {
-        // 0–1–2 chained, 3 linked to 2 but inactive, 4–5 apart.
-        let links = vec![vec![1], vec![0, 2], vec![1, 3], vec![2], vec![5], vec![4]];
-        let active = [true, true, true, false, true, true];
-        let l = super::components(&links, &active);
-        assert_eq!(&l[..3], &[0, 0, 0]);
-        assert_eq!(l[3], 3);
-        assert_eq!(&l[4..], &[4, 4]);
+    fn clusters_split_by_gap_and_skip_inactive_points() {
+        let mut pts = Vec::new();
+        for i in 0..50 {
+            pts.push([i as f32 * 0.01, 0.0, 0.0]);
+            pts.push([i as f32 * 0.01 + 2.0, 0.0, 0.0]);
+        }
+        // An inactive bridge between the two rows links nothing.
+        for i in 0..200 {
+            pts.push([0.5 + i as f32 * 0.0075, 0.0, 0.0]);
+        }
+        let active: Vec<bool> = (0..pts.len()).map(|i| i < 100).collect();
+        let index = super::Index::new(&pts).unwrap();
+        let l = super::cluster(&pts, &index, &active, 0.02);
+        assert_eq!(l[0], l[2]);
+        assert_ne!(l[0], l[1]);
+        let mut u: Vec<u32> = (0..100).map(|i| l[i]).collect();
+        u.sort();
+        u.dedup();
+        assert_eq!(u.len(), 2);
     }
 }
