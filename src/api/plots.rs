@@ -91,7 +91,9 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     let max = st.config.max_upload_bytes;
     let too_big = || ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "too_large", format!("uploads are limited to {max} bytes"));
     let declared = headers.get(axum::http::header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    let mut body = body;
     if declared.is_some_and(|n| n > max) {
+        drain(&mut body).await;
         return Err(too_big());
     }
     let dir = st.config.uploads_dir();
@@ -101,12 +103,12 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
     let mut hasher = Sha256::new();
     let mut total = 0u64;
-    let mut body = body;
     while let Some(frame) = body.frame().await {
         let frame = frame.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "upload_aborted", format!("reading the body failed: {e}")))?;
         if let Ok(chunk) = frame.into_data() {
             total += chunk.len() as u64;
             if total > max {
+                drain(&mut body).await;
                 return Err(too_big());
             }
             hasher.update(&chunk);
@@ -134,6 +136,18 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     let (row, created) = st.store.insert_scan(&id, &sha, &dest.to_string_lossy(), total as i64, info.point_count as i64, &info_json).await?;
     tracing::info!(plot = %id, scan = %row.id, bytes = total, points = info.point_count, created, "scan stored");
     Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(row)))
+}
+
+/// Reads and discards up to 64 MiB of a refused body, so that a client still sending gets the
+/// error response instead of a reset connection; larger bodies are cut off.
+async fn drain(body: &mut Body) {
+    let mut left: i64 = 64 << 20;
+    while left > 0 {
+        match body.frame().await {
+            Some(Ok(f)) => left -= f.data_ref().map_or(0, |d| d.len() as i64),
+            _ => break,
+        }
+    }
 }
 
 /// The plot's scans.
