@@ -121,8 +121,9 @@ fn voxel_key(p: &[f32; 3], inv: f64) -> Option<u64> {
     Some(key)
 }
 
-/// Points per slab of the voxel pass: bounds the (key, index) pairs held at once.
-const SLAB_POINTS: usize = 4_000_000;
+/// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
+/// once are a third of the cloud's (~5 bytes a point), for two more passes over it.
+const SLABS: u64 = 3;
 
 /// Replaces the points of each voxel by their centroid; output sorted by voxel key.
 /// `size == 0` keeps every point and only sorts (by 1 mm cells, then input coordinates).
@@ -135,7 +136,7 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     let (_, hi) = cloud.bounds().ok_or_else(|| Error::stage("clean", "empty cloud"))?;
     voxel_key(&hi, inv).ok_or_else(too_wide)?;
     let columns = (hi[0] as f64 * inv).floor().max(0.0) as u64 + 1;
-    let slabs = (cloud.len() / SLAB_POINTS + 1) as u64;
+    let slabs = if cloud.len() > 1_000_000 { SLABS } else { 1 };
     let width = columns.div_ceil(slabs);
     let mut out = Cloud::with_origin(cloud.origin);
     // Upper bound; pages are only committed as they are written, and the excess is returned.
