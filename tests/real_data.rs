@@ -181,3 +181,16 @@ fn results_survive_translation_rerounding_and_reordering() {
     let again = run(&cloud, &m);
     assert_eq!(format!("{:?}", again.trees), format!("{:?}", base.trees), "same input, same output");
 }
+
+#[test]
+fn rtwig_small_tree_dbh_agrees_with_its_treeqsm() {
+    let Some(d) = data() else { return };
+    let cloud = io::read_cloud(&d.join("rtwig/cloud.txt"), 0).unwrap();
+    let out = run(&cloud, &meta(r#"{"name":"rtwig","crs":"local","sensor":"TLS","kind":"single_tree"}"#));
+    assert_eq!(out.trees.len(), 1);
+    let t = &out.trees[0];
+    // TreeQSM's DBHqsm for this cloud is 0.0735 m (an algorithm's output, not a caliper).
+    eprintln!("rtwig DBH {:?} cm (TreeQSM 7.35), height {:?} m", t.dbh_cm, t.height_m);
+    assert!((t.dbh_cm.unwrap() - 7.35).abs() <= 1.0);
+    assert!((t.height_m.unwrap() - 3.7).abs() <= 0.2, "the cloud spans 3.7 m");
+}

@@ -157,9 +157,18 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     if fits.len() < 3 {
         return None;
     }
-    let mut radii: Vec<f64> = fits.iter().map(|(c, _)| c.r).collect();
-    radii.sort_by(|a, b| a.total_cmp(b));
-    let med = radii[radii.len() / 2];
+    // The stem's radius is the one most sections agree with; on a tie the lower sections win,
+    // since a crown or fork widens the slice upwards, never downwards.
+    let agree = |r: f64| fits.iter().filter(|(c, _)| (c.r - r).abs() <= 0.3 * r + 0.01).count();
+    let mut best = fits[0].0.r;
+    for (c, _) in &fits {
+        if agree(c.r) > agree(best) {
+            best = c.r;
+        }
+    }
+    let mut group: Vec<f64> = fits.iter().map(|(c, _)| c.r).filter(|r| (r - best).abs() <= 0.3 * best + 0.01).collect();
+    group.sort_by(|a, b| a.total_cmp(b));
+    let med = group[group.len() / 2];
     let centres: Vec<(f64, f64, f64)> =
         fits.iter().filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01).map(|(c, z)| (c.cx, c.cy, *z)).collect();
     if centres.len() < 3 {
