@@ -129,6 +129,14 @@ pub struct PlotFilter {
     pub offset: i64,
 }
 
+/// The plot list's filter (?1 forest type, ?2 sensor, ?3 since, ?4 until), shared by the page
+/// and its count; a macro so the SQL stays a `&'static str`.
+macro_rules! plot_filter {
+    () => {
+        "(?1 IS NULL OR forest_type = ?1) AND (?2 IS NULL OR sensor = ?2) AND (?3 IS NULL OR created_at >= ?3) AND (?4 IS NULL OR created_at <= ?4)"
+    };
+}
+
 pub fn new_id() -> String {
     uuid::Uuid::new_v4().to_string()
 }
@@ -197,7 +205,7 @@ impl Store {
 
     pub async fn plots(&self, f: &PlotFilter) -> Result<(Vec<PlotRow>, i64)> {
         let rows = sqlx::query_as::<_, PlotRow>(
-            "SELECT * FROM plots WHERE (?1 IS NULL OR forest_type = ?1) AND (?2 IS NULL OR sensor = ?2) AND (?3 IS NULL OR created_at >= ?3) AND (?4 IS NULL OR created_at <= ?4) ORDER BY created_at, id LIMIT ?5 OFFSET ?6",
+            concat!("SELECT * FROM plots WHERE ", plot_filter!(), " ORDER BY created_at, id LIMIT ?5 OFFSET ?6"),
         )
         .bind(&f.forest_type)
         .bind(&f.sensor)
@@ -208,7 +216,7 @@ impl Store {
         .fetch_all(&self.pool)
         .await?;
         let total: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM plots WHERE (?1 IS NULL OR forest_type = ?1) AND (?2 IS NULL OR sensor = ?2) AND (?3 IS NULL OR created_at >= ?3) AND (?4 IS NULL OR created_at <= ?4)",
+            concat!("SELECT COUNT(*) FROM plots WHERE ", plot_filter!()),
         )
         .bind(&f.forest_type)
         .bind(&f.sensor)
