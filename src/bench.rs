@@ -220,3 +220,40 @@ pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
         (trees * draws) as f64 / secs / 1e6, mb(peak), plot.carbon_mg_ha.mean, plot.carbon_mg_ha.p2_5, plot.carbon_mg_ha.p97_5);
     Ok(())
 }
+
+/// ICP time for two scans of `points` points each: one generated plot sampled twice (even and
+/// odd points, independent 2 mm noise), the second pushed 0.3 m and 3° off, then refined.
+pub fn icp(points: usize, threads: usize) -> Result<()> {
+    use crate::pipeline::register::{self, rigid::Similarity, Registration, RegistrationMode};
+    use nalgebra::{Rotation3, Vector3};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    let scene = generate(&scene_of(2 * points, 3));
+    let push = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(), translation: Vector3::new(0.21, 0.21, 0.0), scale: 1.0 };
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
+    let noise = Normal::new(0.0, 0.002).map_err(|e| Error::invalid(e.to_string()))?;
+    let mut jitter = |p: &[f64; 3]| [p[0] + noise.sample(&mut rng), p[1] + noise.sample(&mut rng), p[2] + noise.sample(&mut rng)];
+    let a: Vec<[f64; 3]> = scene.points.iter().step_by(2).map(&mut jitter).collect();
+    let b: Vec<[f64; 3]> = scene.points.iter().skip(1).step_by(2).map(|p| push.apply(&Vector3::from(jitter(p))).into()).collect();
+    drop(scene);
+    let mut cloud = Cloud::from_world(&a, 0);
+    cloud.append(&Cloud::from_world(&b, 1));
+    let (na, nb) = (a.len(), b.len());
+    drop((a, b));
+    let reg = Registration { mode: RegistrationMode::Icp, ..Default::default() };
+    let t = Instant::now();
+    let (out, peak) = with_peak(|| register::run(cloud, &reg, &Params::default().register));
+    let secs = t.elapsed().as_secs_f64();
+    let (_, report) = out?;
+    let s = &report.scans[1];
+    let icp = s.icp.clone().unwrap_or_default();
+    let truth = register::icp::inverse(&push);
+    let r = nalgebra::Matrix3::from_fn(|i, j| s.matrix[i][j]);
+    let t_found = Vector3::new(s.matrix[0][3], s.matrix[1][3], s.matrix[2][3]);
+    let err_mm = (t_found - truth.translation).norm() * 1e3;
+    let err_deg = register::rigid::angle_deg(&(r * truth.rotation.transpose()));
+    println!("ICP two scans {na} + {nb} points, {threads} threads: {secs:.1} s ({:.2} M pts/s), peak RSS {:.0} MiB", (na + nb) as f64 / secs / 1e6, mb(peak));
+    println!("  {} iterations, {} pairs, RMSE {:.2} mm, converged {}, transform error {err_mm:.2} mm {err_deg:.4} deg", icp.iterations, icp.pairs, icp.rmse_m * 1e3, icp.converged);
+    Ok(())
+}

@@ -32,6 +32,19 @@ enum Cmd {
         /// Wood density table (GWDD-style CSV).
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
+        #[command(flatten)]
+        control: Control,
+    },
+    /// Register scans only: QC report and the merged cloud (scan id in point_source_id).
+    Register {
+        scans: Vec<PathBuf>,
+        /// Plot metadata JSON; its `registration` says how (default: targets, then ICP).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        control: Control,
     },
     /// Run the HTTP service.
     Serve(ServeArgs),
@@ -73,6 +86,29 @@ enum Cmd {
     },
 }
 
+/// Target and control-point files that complete a plot's `registration`.
+#[derive(clap::Args)]
+struct Control {
+    /// Target centres from the scanner software, CSV `scan,x,y,z` (scan = 0-based file index).
+    #[arg(long)]
+    targets: Option<PathBuf>,
+    /// Ground control / check points, CSV `id,scan_x,scan_y,scan_z,map_x,map_y,map_z,check`.
+    #[arg(long)]
+    gcps: Option<PathBuf>,
+}
+
+impl Control {
+    fn apply(&self, meta: &mut PlotMeta) -> Result<()> {
+        if let Some(p) = &self.targets {
+            meta.registration.targets = io::tables::targets(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)?;
+        }
+        if let Some(p) = &self.gcps {
+            meta.registration.gcps = io::tables::gcps(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)?;
+        }
+        Ok(())
+    }
+}
+
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Points/s and peak RSS per stage on a generated plot (written to LAZ and read back).
@@ -86,6 +122,13 @@ enum BenchCmd {
     Upload {
         #[arg(long, default_value_t = 2048)]
         mb: u64,
+    },
+    /// ICP refinement of two generated scans of N points each, 0.3 m / 3° apart.
+    Icp {
+        #[arg(long, default_value_t = 5_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Monte Carlo carbon uncertainty: time for N draws over a plot of M trees.
     Carbon {
@@ -119,7 +162,8 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Process { scans, plot, out, wood_density } => process(&scans, plot, &out, wood_density),
+        Cmd::Process { scans, plot, out, wood_density, control } => process(&scans, plot, &out, wood_density, &control),
+        Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
         Cmd::Token { cmd: TokenCmd::Create { role, data_dir, database_url, label } } => runtime()?.block_on(async {
@@ -146,6 +190,7 @@ fn main() -> Result<()> {
                 BenchCmd::Pipeline { points, threads } => tlscarbon::bench::pipeline(points, threads, dir.path())?,
                 BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
                 BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
+                BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
             }
             Ok(())
         }
@@ -197,8 +242,32 @@ fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
     Ok(PlotMeta::from_json(&bytes)?)
 }
 
-fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>) -> Result<()> {
-    let meta = load_plot(plot)?;
+fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &Control) -> Result<()> {
+    let mut meta = load_plot(plot)?;
+    control.apply(&mut meta)?;
+    if meta.registration.is_noop() {
+        meta.registration.mode = tlscarbon::pipeline::register::RegistrationMode::TargetsIcp;
+    }
+    let params = meta.resolved_params(None)?;
+    let cloud = io::read_scans(scans)?;
+    let (merged, report) = tlscarbon::pipeline::register::run(cloud, &meta.registration, &params.register)?;
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("registration.json"), serde_json::to_vec_pretty(&report)?)?;
+    io::lasio::write(&out.join("registered.laz"), &merged)?;
+    for s in &report.scans {
+        let icp = s.icp.as_ref().map_or(String::new(), |i| format!(", ICP {} it RMSE {:.1} mm", i.iterations, i.rmse_m * 1e3));
+        println!("scan {}: {} targets ({} tied), rotation {:.3} deg, target RMSE {}{icp}", s.scan, s.targets_found, s.targets_matched, s.rotation_deg, s.target_rmse_m.map_or("-".into(), |v| format!("{:.1} mm", v * 1e3)));
+    }
+    if let Some(g) = &report.georef {
+        println!("georeference {}: control RMSE {:.1} mm (n={}), check RMSE x {:.1} y {:.1} z {:.1} mm (n={}), rejected {:?}", g.model, g.control.xyz * 1e3, g.control.n, g.check.x * 1e3, g.check.y * 1e3, g.check.z * 1e3, g.check.n, g.rejected);
+    }
+    println!("QC {} -> {}", if report.pass { "pass" } else { "FAIL" }, out.display());
+    Ok(())
+}
+
+fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control) -> Result<()> {
+    let mut meta = load_plot(plot)?;
+    control.apply(&mut meta)?;
     let params = meta.resolved_params(None)?;
     let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
     let cancel = AtomicBool::new(false);

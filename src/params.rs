@@ -21,6 +21,7 @@ pub struct Params {
     pub height: HeightParams,
     pub biomass: BiomassParams,
     pub matching: MatchParams,
+    pub register: RegisterParams,
 }
 
 /// Cleaning and subsampling.
@@ -326,6 +327,76 @@ impl Default for BiomassParams {
     }
 }
 
+/// Scan registration and georeferencing (used when the plot's `registration.mode` asks).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegisterParams {
+    /// Nominal radius of the sphere targets (m); 0.0725 m for the common 145 mm spheres.
+    pub target_radius_m: f64,
+    /// Largest |free-fit − nominal| radius, and centre shift between fits, of a target (m).
+    pub target_radius_tol_m: f64,
+    /// Half-width of the inlier shell around a sphere's surface (m).
+    pub target_inlier_m: f64,
+    /// Fewest inlier points for a sphere to count as a target.
+    pub target_min_points: usize,
+    /// Two target constellations agree when their pairwise distances differ by less (m).
+    pub match_tolerance_m: f64,
+    /// QC pass/fail threshold on the target RMSE and the georeferencing check RMSE (m).
+    pub max_rmse_m: f64,
+    /// Finest ICP voxel (m); coarser levels double it.
+    pub icp_voxel_m: f64,
+    /// Correspondence distance of the coarsest ICP level (m); each finer level divides it by 3.
+    pub icp_max_distance_m: f64,
+    /// ICP levels, coarse to fine.
+    pub icp_levels: usize,
+    /// Iteration cap per level.
+    pub icp_max_iterations: usize,
+    /// Fraction of correspondences kept (smallest residuals) each iteration.
+    pub icp_trim: f64,
+    /// A level stops when the RMSE changes by less than this between iterations (m).
+    pub icp_tolerance_m: f64,
+    /// Surface variation λ₀/Σλ below which a patch is stable (ground, stem bark); foliage is above.
+    pub icp_max_variation: f64,
+    /// A control point whose leave-one-out residual exceeds this is a gross error (m).
+    pub gcp_gross_m: f64,
+    /// Fit scale too (7-parameter Helmert); false gives the 6-parameter rigid transform.
+    pub gcp_scale: bool,
+}
+
+impl Default for RegisterParams {
+    fn default() -> Self {
+        RegisterParams {
+            target_radius_m: 0.0725,
+            target_radius_tol_m: 0.01,
+            target_inlier_m: 0.005,
+            target_min_points: 30,
+            match_tolerance_m: 0.02,
+            max_rmse_m: 0.01,
+            icp_voxel_m: 0.02,
+            icp_max_distance_m: 1.0,
+            icp_levels: 4,
+            icp_max_iterations: 30,
+            icp_trim: 0.9,
+            icp_tolerance_m: 1e-4,
+            icp_max_variation: 0.02,
+            gcp_gross_m: 0.05,
+            gcp_scale: true,
+        }
+    }
+}
+
+impl RegisterParams {
+    /// `(voxel, correspondence distance)` per ICP level, coarse to fine.
+    pub fn icp_levels(&self) -> Vec<(f64, f64)> {
+        (0..self.icp_levels)
+            .map(|k| {
+                let up = (self.icp_levels - 1 - k) as i32;
+                (self.icp_voxel_m * 2f64.powi(up), self.icp_max_distance_m / 3f64.powi(k as i32))
+            })
+            .collect()
+    }
+}
+
 /// Matching detected trees to a field inventory.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -379,6 +450,10 @@ impl Params {
         }
         if self.biomass.draws == 0 || self.biomass.draws > 1_000_000 {
             return bad("biomass.draws");
+        }
+        let r = &self.register;
+        if !(r.target_radius_m > 0.0 && r.target_inlier_m > 0.0 && r.icp_voxel_m > 0.0 && r.icp_levels > 0 && r.icp_trim > 0.0 && r.icp_trim <= 1.0) {
+            return bad("register");
         }
         if self.dbh.curve_step_m <= 0.0 {
             return bad("dbh.curve_step_m");

@@ -135,6 +135,9 @@ pub struct PlotMeta {
     pub carbon_fraction: Option<f64>,
     /// Overrides `params.biomass.route`.
     pub biomass_route: Option<crate::params::BiomassRoute>,
+    /// Whether and how the scans must be registered, and ground control for georeferencing.
+    #[serde(default)]
+    pub registration: crate::pipeline::register::Registration,
     /// Partial parameter overrides, merged over the defaults.
     #[schema(value_type = Object)]
     pub params: Option<serde_json::Value>,
@@ -182,6 +185,9 @@ impl PlotMeta {
         }
         if let Some(r) = self.biomass_route {
             p.biomass.route = r;
+        }
+        if let Some(r) = self.registration.target_radius_m {
+            p.register.target_radius_m = r;
         }
         Ok(p)
     }

@@ -240,3 +240,65 @@ fn normalize(v: [f64; 3]) -> [f64; 3] {
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
+
+/// Points of a sphere surface (Fibonacci lattice, ~`spacing` apart): a registration target.
+pub fn sphere(centre: [f64; 3], radius: f64, spacing: f64) -> Vec<[f64; 3]> {
+    let n = ((4.0 * std::f64::consts::PI * radius * radius) / (spacing * spacing)).ceil() as usize;
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let r = (1.0 - z * z).sqrt();
+            let t = golden * i as f64;
+            [centre[0] + radius * r * t.cos(), centre[1] + radius * r * t.sin(), centre[2] + radius * z]
+        })
+        .collect()
+}
+
+/// What one scanner station at `station` would record of a scene. Occlusion: per 0.25° cell
+/// of directions only points within 5 cm of the cell's nearest survive (the scene's points are
+/// sparser than a beam, so the test is coarser than the sampling). Sampling: per `step_deg`
+/// cell only the nearest survivor is kept, so density falls with range². Then Gaussian range
+/// noise of `noise_m`. Returns the kept points in scene coordinates.
+pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_m: f64, seed: u64) -> Vec<[f64; 3]> {
+    let polar = |p: &[f64; 3]| {
+        let d = [p[0] - station[0], p[1] - station[1], p[2] - station[2]];
+        let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let el = (d[2] / range.max(1e-9)).asin();
+        (range, d[1].atan2(d[0]), el, d)
+    };
+    // Azimuth cells widen with 1/cos(elevation), as on a real scanner's sphere of directions.
+    let cell = |az: f64, el: f64, step: f64| ((az * el.cos().max(0.05) / step).floor() as i64, (el / step).floor() as i64);
+    let coarse = 0.25f64.to_radians().max(step_deg.to_radians());
+    let fine = step_deg.to_radians();
+    let mut front: std::collections::HashMap<(i64, i64), f64> = std::collections::HashMap::new();
+    for p in scene {
+        let (range, az, el, _) = polar(p);
+        if range >= 0.5 {
+            let e = front.entry(cell(az, el, coarse)).or_insert(f64::INFINITY);
+            *e = e.min(range);
+        }
+    }
+    let mut nearest: std::collections::HashMap<(i64, i64), (f64, usize)> = std::collections::HashMap::new();
+    for (i, p) in scene.iter().enumerate() {
+        let (range, az, el, _) = polar(p);
+        if range < 0.5 || front.get(&cell(az, el, coarse)).is_some_and(|f| range > f + 0.05) {
+            continue;
+        }
+        let e = nearest.entry(cell(az, el, fine)).or_insert((f64::INFINITY, usize::MAX));
+        if range < e.0 || (range == e.0 && i < e.1) {
+            *e = (range, i);
+        }
+    }
+    let mut kept: Vec<usize> = nearest.into_values().map(|v| v.1).collect();
+    kept.sort_unstable();
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, noise_m.max(1e-12)).ok();
+    kept.into_iter()
+        .map(|i| {
+            let (range, _, _, d) = polar(&scene[i]);
+            let k = (range + noise.map_or(0.0, |n| n.sample(&mut rng))) / range;
+            [station[0] + d[0] * k, station[1] + d[1] * k, station[2] + d[2] * k]
+        })
+        .collect()
+}

@@ -99,7 +99,8 @@ pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
     Ok(cloud)
 }
 
-/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, format 0, LAS 1.2.
+/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, format 0, LAS 1.2; the scan
+/// index goes to `point_source_id`.
 pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
     let mut builder = las::Builder::from((1, 2));
     builder.point_format = las::point::Format::new(0)?;
@@ -113,7 +114,7 @@ pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
     let mut w = las::Writer::from_path(path, header)?;
     for i in 0..cloud.len() {
         let p = cloud.world(i);
-        w.write_point(las::Point { x: p[0], y: p[1], z: p[2], ..Default::default() })?;
+        w.write_point(las::Point { x: p[0], y: p[1], z: p[2], point_source_id: cloud.scan[i], ..Default::default() })?;
     }
     w.close()?;
     Ok(())

@@ -11,6 +11,9 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
     std::fs::write(dir.join("trees.csv"), tables::trees_csv(&out.trees)?)?;
     std::fs::write(dir.join("stem_curves.csv"), tables::curves_csv(&out.curves)?)?;
     std::fs::write(dir.join("plot.json"), serde_json::to_vec_pretty(&out.summary)?)?;
+    if let Some(r) = &out.summary.registration {
+        std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
+    }
     let o = out.summary.origin;
     write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;
     write_ascii_grid(&dir.join("dsm.asc"), &out.dsm, o, o[2])?;

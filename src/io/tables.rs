@@ -252,3 +252,44 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
     }
     Ok((w.into_inner().map_err(|e| Error::Io(e.into_error()))?, plot))
 }
+
+/// Target centres from scanner software: `scan,x,y,z` (scan = 0-based file index).
+pub fn targets(bytes: &[u8]) -> Result<Vec<crate::pipeline::register::TargetIn>> {
+    let t = Table::parse(bytes)?;
+    let cols = [t.col(&["scan", "scan_id", "station"]), t.col(&["x"]), t.col(&["y"]), t.col(&["z"])];
+    if cols.iter().any(Option::is_none) {
+        return Err(Error::invalid("targets table needs columns scan,x,y,z"));
+    }
+    (0..t.len())
+        .map(|r| {
+            let v: Vec<f64> = cols.iter().map(|c| t.num(r, *c)).collect::<Option<_>>().ok_or_else(|| Error::invalid(format!("targets row {}: non-numeric value", r + 1)))?;
+            if v[0] < 0.0 || v[0] > u16::MAX as f64 || v[0].fract() != 0.0 {
+                return Err(Error::invalid(format!("targets row {}: scan must be a file index", r + 1)));
+            }
+            Ok(crate::pipeline::register::TargetIn { scan: v[0] as u16, x: v[1], y: v[2], z: v[3] })
+        })
+        .collect()
+}
+
+/// Ground control: `id,scan_x,scan_y,scan_z,map_x,map_y,map_z[,check]` (check = 1/true holds
+/// the point out of the fit).
+pub fn gcps(bytes: &[u8]) -> Result<Vec<crate::pipeline::register::rigid::Gcp>> {
+    let t = Table::parse(bytes)?;
+    let names = ["scan_x", "scan_y", "scan_z", "map_x", "map_y", "map_z"];
+    let cols: Vec<Option<usize>> = names.iter().map(|n| t.col(&[n])).collect();
+    if cols.iter().any(Option::is_none) {
+        return Err(Error::invalid("GCP table needs columns id,scan_x,scan_y,scan_z,map_x,map_y,map_z[,check]"));
+    }
+    let (id, check) = (t.col(&["id", "name", "point"]), t.col(&["check"]));
+    (0..t.len())
+        .map(|r| {
+            let v: Vec<f64> = cols.iter().map(|c| t.num(r, *c)).collect::<Option<_>>().ok_or_else(|| Error::invalid(format!("GCP row {}: non-numeric coordinate", r + 1)))?;
+            Ok(crate::pipeline::register::rigid::Gcp {
+                id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string),
+                scan: [v[0], v[1], v[2]],
+                map: [v[3], v[4], v[5]],
+                check: t.get(r, check).is_some_and(|c| matches!(c.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "check")),
+            })
+        })
+        .collect()
+}

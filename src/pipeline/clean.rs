@@ -242,7 +242,7 @@ const NEIGHBOURS26: [(i64, i64, i64); 26] = {
 
 /// A fast mixing hash for packed cell keys (SipHash is needlessly slow here).
 #[derive(Clone, Copy, Default)]
-struct FastHash;
+pub(crate) struct FastHash;
 
 impl std::hash::BuildHasher for FastHash {
     type Hasher = FastHasher;
@@ -251,7 +251,7 @@ impl std::hash::BuildHasher for FastHash {
     }
 }
 
-struct FastHasher(u64);
+pub(crate) struct FastHasher(u64);
 
 impl std::hash::Hasher for FastHasher {
     fn finish(&self) -> u64 {

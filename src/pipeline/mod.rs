@@ -8,6 +8,7 @@ pub mod geom;
 pub mod ground;
 pub mod height;
 pub mod raster;
+pub mod register;
 pub mod stems;
 pub mod validate;
 
@@ -91,6 +92,8 @@ pub struct PlotSummary {
     pub basal_area_m2_ha: Option<f64>,
     pub stems_ha: Option<f64>,
     pub carbon: PlotCarbon,
+    /// QC of the scan registration, when the plot asked for one.
+    pub registration: Option<register::RegistrationReport>,
     pub input_points: usize,
     pub origin: [f64; 3],
     pub stages: Vec<StageReport>,
@@ -125,6 +128,17 @@ impl Timer {
 pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
     let mut timer = Timer { stages: Vec::new(), t: Instant::now() };
     let n_in = cloud.len();
+    let mut registration = None;
+    let cloud = if meta.registration.is_noop() {
+        cloud
+    } else {
+        (hooks.progress)("register", 0.02);
+        let (c, r) = tracing::info_span!("register").in_scope(|| register::run(cloud, &meta.registration, &params.register))?;
+        timer.done("register", n_in, c.len(), &r);
+        registration = Some(r);
+        hooks.check()?;
+        c
+    };
     (hooks.progress)("clean", 0.05);
     let cleaned = tracing::info_span!("clean").in_scope(|| clean::run(cloud, &params.clean))?;
     timer.done("clean", n_in, cleaned.cloud.len(), &cleaned.metrics);
@@ -194,6 +208,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
         basal_area_m2_ha: area_ha.map(|a| ba / a),
         stems_ha: area_ha.map(|a| inside.len() as f64 / a),
         carbon: plot_carbon,
+        registration,
         input_points: n_in,
         origin: clean.origin,
         stages: timer.stages,

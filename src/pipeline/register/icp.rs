@@ -1,0 +1,126 @@
+//! Point-to-plane ICP on stable surfaces only (ground and stems: low surface variation, normal
+//! near vertical or near horizontal), trimmed, coarse to fine. Foliage moves in the wind and
+//! has no surface, so it is never used for correspondences.
+use nalgebra::{Matrix6, Rotation3, Unit, Vector3, Vector6};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::rigid::Similarity;
+use crate::params::RegisterParams;
+use crate::pipeline::geom::{Index, Shape};
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct IcpReport {
+    pub iterations: usize,
+    /// Correspondences used in the last iteration.
+    pub pairs: usize,
+    /// RMS point-to-plane distance of the kept correspondences in the last iteration (m).
+    pub rmse_m: f64,
+    pub converged: bool,
+    /// Change that ICP applied on top of the initial transform.
+    pub correction_m: f64,
+    pub correction_deg: f64,
+}
+
+/// Surface samples with their normals.
+struct Surface {
+    points: Vec<Vector3<f64>>,
+    normals: Vec<Vector3<f64>>,
+}
+
+/// Voxel centroids of `points` that lie on stable surfaces, with normals.
+fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
+    let sample = super::voxel_centroids(points, voxel);
+    let Some(index) = Index::new(&sample) else { return Surface { points: Vec::new(), normals: Vec::new() } };
+    let kept: Vec<(Vector3<f64>, Vector3<f64>)> = sample
+        .par_iter()
+        .filter_map(|q| {
+            let nb = index.knn(q, 12);
+            let s = Shape::of(nb.iter().map(|(i, _)| &sample[*i as usize]))?;
+            let variation = s.values[0] / s.values.iter().sum::<f64>().max(1e-18);
+            let nz = s.normal().z.abs();
+            let ok = variation < p.icp_max_variation && (nz > 0.9 || nz < 0.25);
+            ok.then(|| (Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), s.normal()))
+        })
+        .collect();
+    let (points, normals) = kept.into_iter().unzip();
+    Surface { points, normals }
+}
+
+/// Refines `init` (source → target frame). Levels shrink voxel and correspondence distance
+/// together so a coarse level can absorb decimetres and the last one resolves millimetres.
+pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity, p: &RegisterParams) -> (Similarity, IcpReport) {
+    let mut t = init;
+    let mut report = IcpReport::default();
+    for (voxel, max_d) in p.icp_levels() {
+        let tgt = stable(target, voxel, p);
+        let src = stable(source, voxel, p);
+        let f32s: Vec<[f32; 3]> = tgt.points.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+        let Some(index) = Index::new(&f32s) else { break };
+        let mut last = f64::INFINITY;
+        for _ in 0..p.icp_max_iterations {
+            report.iterations += 1;
+            let Some((step, rmse, pairs)) = iterate(&src, &tgt, &index, &t, max_d, p.icp_trim) else { break };
+            t = step.compose(&t);
+            report.rmse_m = rmse;
+            report.pairs = pairs;
+            report.converged = (last - rmse).abs() < p.icp_tolerance_m;
+            if report.converged {
+                break;
+            }
+            last = rmse;
+        }
+    }
+    let delta = t.compose(&inverse(&init));
+    report.correction_deg = delta.angle_deg();
+    report.correction_m = delta.translation.norm();
+    (t, report)
+}
+
+pub fn inverse(t: &Similarity) -> Similarity {
+    let r = t.rotation.transpose();
+    Similarity { rotation: r, translation: -(r * t.translation) / t.scale, scale: 1.0 / t.scale }
+}
+
+/// One linearised point-to-plane step: correspondences to the nearest stable target point
+/// within `max_d` and with agreeing normals, the `trim` fraction with the smallest residuals
+/// kept, 6×6 normal equations solved about the correspondences' centroid.
+fn iterate(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity, max_d: f64, trim: f64) -> Option<(Similarity, f64, usize)> {
+    let mut pairs: Vec<(Vector3<f64>, Vector3<f64>, f64)> = src
+        .points
+        .par_iter()
+        .zip(&src.normals)
+        .filter_map(|(q, n)| {
+            let q = t.apply(q);
+            let (i, d2) = *index.knn(&[q.x as f32, q.y as f32, q.z as f32], 1).first()?;
+            let (tp, tn) = (tgt.points[i as usize], tgt.normals[i as usize]);
+            let agree = (t.rotation * n).dot(&tn).abs() > 0.8;
+            ((d2 as f64) <= max_d * max_d && agree).then(|| (q, tn, tn.dot(&(q - tp))))
+        })
+        .collect();
+    if pairs.len() < 50 {
+        return None;
+    }
+    pairs.sort_by(|a, b| a.2.abs().total_cmp(&b.2.abs()));
+    pairs.truncate(((pairs.len() as f64 * trim).ceil() as usize).max(50));
+    let centre = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / pairs.len() as f64;
+    let mut a = Matrix6::zeros();
+    let mut b = Vector6::zeros();
+    for (q, n, r) in &pairs {
+        let c = (q - centre).cross(n);
+        let j = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
+        a += j * j.transpose();
+        b -= j * *r;
+    }
+    let x = a.lu().solve(&b)?;
+    let rmse = (pairs.iter().map(|p| p.2 * p.2).sum::<f64>() / pairs.len() as f64).sqrt();
+    let w = Vector3::new(x[0], x[1], x[2]);
+    let rot = match Unit::try_new(w, 1e-15) {
+        Some(axis) => *Rotation3::from_axis_angle(&axis, w.norm()).matrix(),
+        None => nalgebra::Matrix3::identity(),
+    };
+    // Rotation about the centroid, then the translation.
+    let tr = Vector3::new(x[3], x[4], x[5]) + centre - rot * centre;
+    Some((Similarity { rotation: rot, translation: tr, scale: 1.0 }, rmse, pairs.len()))
+}

@@ -1,0 +1,184 @@
+//! Target correspondence without labels, by pairwise-distance invariants (a rigid motion keeps
+//! every distance), and the least-squares adjustment of all scans on all target ties.
+use nalgebra::Vector3;
+
+use super::rigid::{self, Similarity};
+
+/// Correspondences `(a, b)` and the rigid transform taking `b` onto `a`.
+#[derive(Clone, Debug)]
+pub struct Match {
+    pub pairs: Vec<(usize, usize)>,
+    pub transform: Similarity,
+    pub rmse: f64,
+}
+
+/// Finds the largest set of targets in `b` that a single rigid motion puts on targets of `a`
+/// within `tol`. Hypotheses come from triangles whose three side lengths agree within `tol`;
+/// each is scored on all targets, the best refit on its inliers. Needs 3 matched targets.
+pub fn constellation(a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64) -> Option<Match> {
+    let pairs_a = sorted_pairs(a);
+    let mut best: Option<Match> = None;
+    let d = |p: &[Vector3<f64>], i: usize, j: usize| (p[i] - p[j]).norm();
+    for i in 0..b.len() {
+        for j in i + 1..b.len() {
+            let dij = d(b, i, j);
+            let lo = pairs_a.partition_point(|p| p.0 < dij - tol);
+            for &(_, ai, aj) in pairs_a[lo..].iter().take_while(|p| p.0 <= dij + tol) {
+                for (p, q) in [(ai, aj), (aj, ai)] {
+                    for k in (0..b.len()).filter(|&k| k != i && k != j) {
+                        for r in (0..a.len()).filter(|&r| r != p && r != q) {
+                            if (d(a, p, r) - d(b, i, k)).abs() > tol || (d(a, q, r) - d(b, j, k)).abs() > tol {
+                                continue;
+                            }
+                            let Some(m) = score(a, b, &[(p, i), (q, j), (r, k)], tol) else { continue };
+                            if best.as_ref().is_none_or(|x| better(&m, x)) {
+                                best = Some(m);
+                            }
+                        }
+                    }
+                    if best.as_ref().is_some_and(|m| m.pairs.len() == a.len().min(b.len())) {
+                        return best;
+                    }
+                }
+            }
+        }
+    }
+    best
+}
+
+fn better(m: &Match, than: &Match) -> bool {
+    m.pairs.len() > than.pairs.len() || (m.pairs.len() == than.pairs.len() && m.rmse < than.rmse)
+}
+
+fn sorted_pairs(a: &[Vector3<f64>]) -> Vec<(f64, usize, usize)> {
+    let mut v: Vec<(f64, usize, usize)> = (0..a.len()).flat_map(|i| (i + 1..a.len()).map(move |j| (i, j))).map(|(i, j)| ((a[i] - a[j]).norm(), i, j)).collect();
+    v.sort_by(|x, y| x.0.total_cmp(&y.0));
+    v
+}
+
+/// Transform from a seed triangle, then every `b` target that lands within `tol` of its nearest
+/// `a` target (one-to-one), refit on those.
+fn score(a: &[Vector3<f64>], b: &[Vector3<f64>], seed: &[(usize, usize)], tol: f64) -> Option<Match> {
+    let fit = |pairs: &[(usize, usize)]| {
+        let from: Vec<_> = pairs.iter().map(|p| b[p.1]).collect();
+        let to: Vec<_> = pairs.iter().map(|p| a[p.0]).collect();
+        rigid::fit(&from, &to, false)
+    };
+    let mut t = fit(seed)?;
+    let mut pairs = Vec::new();
+    for _ in 0..2 {
+        pairs = inliers(a, b, &t, tol);
+        if pairs.len() < 3 {
+            return None;
+        }
+        t = fit(&pairs)?;
+    }
+    let res: Vec<_> = pairs.iter().map(|p| a[p.0] - t.apply(&b[p.1])).collect();
+    Some(Match { rmse: rigid::rmse(&res), pairs, transform: t })
+}
+
+fn inliers(a: &[Vector3<f64>], b: &[Vector3<f64>], t: &Similarity, tol: f64) -> Vec<(usize, usize)> {
+    let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+    for (j, q) in b.iter().enumerate() {
+        let q = t.apply(q);
+        for (i, p) in a.iter().enumerate() {
+            let e = (p - q).norm();
+            if e <= tol {
+                cand.push((e, i, j));
+            }
+        }
+    }
+    cand.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let (mut used_a, mut used_b) = (vec![false; a.len()], vec![false; b.len()]);
+    let mut out = Vec::new();
+    for (_, i, j) in cand {
+        if !used_a[i] && !used_b[j] {
+            used_a[i] = true;
+            used_b[j] = true;
+            out.push((i, j));
+        }
+    }
+    out.sort_unstable();
+    out
+}
+
+/// One target seen from one scan: `(scan, global target id, position in the scan's frame)`.
+pub type Tie = (usize, usize, Vector3<f64>);
+
+/// Least squares over all ties: minimises Σ |T_s(p) − X_t|² over the transforms of every scan
+/// but `fixed` and the target positions X, by alternating the two closed-form subproblems
+/// (mean of the transformed observations; Kabsch per scan) until the cost stops falling.
+pub fn adjust(ties: &[Tie], transforms: &mut [Similarity], fixed: usize, targets: usize) -> Vec<Vector3<f64>> {
+    let mut x = vec![Vector3::zeros(); targets];
+    let mut last = f64::INFINITY;
+    for _ in 0..200 {
+        let mut sum = vec![(Vector3::zeros(), 0usize); targets];
+        for (s, t, p) in ties {
+            sum[*t].0 += transforms[*s].apply(p);
+            sum[*t].1 += 1;
+        }
+        for (xt, (s, n)) in x.iter_mut().zip(&sum) {
+            if *n > 0 {
+                *xt = s / *n as f64;
+            }
+        }
+        for (s, tr) in transforms.iter_mut().enumerate().filter(|(s, _)| *s != fixed) {
+            let own: Vec<&Tie> = ties.iter().filter(|t| t.0 == s).collect();
+            let from: Vec<_> = own.iter().map(|t| t.2).collect();
+            let to: Vec<_> = own.iter().map(|t| x[t.1]).collect();
+            if let Some(f) = rigid::fit(&from, &to, false) {
+                *tr = f;
+            }
+        }
+        let cost: f64 = ties.iter().map(|(s, t, p)| (transforms[*s].apply(p) - x[*t]).norm_squared()).sum();
+        if last - cost <= 1e-14 * (1.0 + cost) {
+            break;
+        }
+        last = cost;
+    }
+    x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Unit};
+
+    fn layout() -> Vec<Vector3<f64>> {
+        vec![
+            Vector3::new(0.0, 0.0, 1.2),
+            Vector3::new(8.1, 1.3, 1.0),
+            Vector3::new(3.2, 9.7, 1.6),
+            Vector3::new(-6.4, 4.1, 0.9),
+            Vector3::new(-2.2, -7.5, 1.4),
+            Vector3::new(5.5, -5.9, 1.1),
+        ]
+    }
+
+    #[test]
+    fn matches_a_rotated_subset_with_a_spurious_target() {
+        let a = layout();
+        let t = Similarity { rotation: *Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(0.02, 0.01, 1.0)), 2.8).matrix(), translation: Vector3::new(12.0, -3.0, 0.4), scale: 1.0 };
+        let inv = Similarity { rotation: t.rotation.transpose(), translation: -(t.rotation.transpose() * t.translation), scale: 1.0 };
+        // Scan b sees targets 1..5 (shuffled) plus a false detection.
+        let mut b: Vec<Vector3<f64>> = [4, 1, 3, 2, 5].iter().map(|&i| inv.apply(&a[i])).collect();
+        b.push(Vector3::new(1.0, 1.0, 1.0));
+        let m = constellation(&a, &b, 0.01).unwrap();
+        assert_eq!(m.pairs, vec![(1, 1), (2, 3), (3, 2), (4, 0), (5, 4)]);
+        assert!((m.transform.rotation - t.rotation).norm() < 1e-9);
+        assert!(m.rmse < 1e-9);
+    }
+
+    #[test]
+    fn adjustment_spreads_the_error_over_all_ties() {
+        let x = layout();
+        let truth = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 0.7).matrix(), translation: Vector3::new(3.0, 1.0, 0.0), scale: 1.0 };
+        let inv = Similarity { rotation: truth.rotation.transpose(), translation: -(truth.rotation.transpose() * truth.translation), scale: 1.0 };
+        let mut ties: Vec<Tie> = (0..6).map(|t| (0, t, x[t])).collect();
+        ties.extend((0..6).map(|t| (1, t, inv.apply(&x[t]))));
+        let mut tr = vec![Similarity::default(); 2];
+        adjust(&ties, &mut tr, 0, 6);
+        assert!((tr[1].rotation - truth.rotation).norm() < 1e-7, "{}", (tr[1].rotation - truth.rotation).norm());
+        assert!((tr[1].translation - truth.translation).norm() < 1e-6);
+    }
+}

@@ -1,0 +1,400 @@
+//! Multi-scan registration and georeferencing: sphere targets → constellation matching →
+//! least-squares adjustment of all scans → point-to-plane ICP on stable surfaces → optional
+//! Helmert from ground control points; merges the scans keeping the scan id per point and
+//! reports every residual so a verification team can audit the alignment.
+pub mod icp;
+pub mod matching;
+pub mod rigid;
+pub mod targets;
+
+use std::collections::{BTreeSet, HashMap};
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+use crate::params::RegisterParams;
+use crate::pipeline::clean::FastHash;
+use rigid::{Gcp, GeorefReport, Similarity};
+use targets::Sphere;
+
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RegistrationMode {
+    /// Scans already share one frame (the scanner software registered them).
+    #[default]
+    Registered,
+    /// Sphere targets (detected, or given in `targets`) tie the scans.
+    Targets,
+    /// Targets, then ICP refinement on ground and stems.
+    TargetsIcp,
+    /// ICP only, from scans that are already roughly aligned (decimetres, a few degrees).
+    Icp,
+}
+
+/// A target centre measured by the scanner's own software, in that scan's coordinates.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TargetIn {
+    /// Scan index (0 = first scan uploaded / listed).
+    pub scan: u16,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// How a plot's scans are to be put into one frame (part of the plot metadata).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Registration {
+    #[serde(default)]
+    pub mode: RegistrationMode,
+    /// Sphere radius (m); overrides `params.register.target_radius_m`.
+    pub target_radius_m: Option<f64>,
+    /// Target centres from the scanner software; scans listed here skip detection.
+    #[serde(default)]
+    pub targets: Vec<TargetIn>,
+    /// Control and check points, scan coordinates in the frame of scan 0.
+    #[serde(default)]
+    pub gcps: Vec<Gcp>,
+    /// Process on even when the QC thresholds fail (the report still says `pass: false`).
+    #[serde(default)]
+    pub allow_fail: bool,
+}
+
+impl Registration {
+    pub fn is_noop(&self) -> bool {
+        self.mode == RegistrationMode::Registered && self.gcps.is_empty()
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct ScanReport {
+    pub scan: u16,
+    pub points: usize,
+    pub targets_found: usize,
+    pub targets_matched: usize,
+    /// Row-major 4×4, scan coordinates → frame of the reference scan.
+    pub matrix: [[f64; 4]; 4],
+    pub rotation_deg: f64,
+    pub translation_m: [f64; 3],
+    /// RMS target residual of this scan after adjustment (m).
+    pub target_rmse_m: Option<f64>,
+    pub icp: Option<icp::IcpReport>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct TargetResidual {
+    /// Adjusted target id (shared by every scan that saw it).
+    pub target: usize,
+    pub scan: u16,
+    pub dx: f64,
+    pub dy: f64,
+    pub dz: f64,
+    pub d: f64,
+    /// Sphere fit of this sighting (absent for user-supplied centres).
+    pub fit: Option<Sphere>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct RegistrationReport {
+    pub mode: RegistrationMode,
+    pub reference_scan: u16,
+    pub scans: Vec<ScanReport>,
+    /// Residuals of targets seen from two or more scans.
+    pub targets: Vec<TargetResidual>,
+    pub target_mean_m: Option<f64>,
+    pub target_max_m: Option<f64>,
+    pub target_rmse_m: Option<f64>,
+    pub georef: Option<GeorefReport>,
+    pub threshold_m: f64,
+    pub pass: bool,
+    /// Why `pass` is false.
+    pub reasons: Vec<String>,
+}
+
+/// Registers the scans of `cloud` (told apart by `cloud.scan`) and merges them.
+pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Cloud, RegistrationReport)> {
+    let ids: Vec<u16> = cloud.scan.iter().copied().collect::<BTreeSet<_>>().into_iter().collect();
+    let scans = split(&cloud, &ids);
+    let mut report = RegistrationReport {
+        mode: reg.mode,
+        reference_scan: ids.first().copied().unwrap_or(0),
+        scans: Vec::new(),
+        targets: Vec::new(),
+        target_mean_m: None,
+        target_max_m: None,
+        target_rmse_m: None,
+        georef: None,
+        threshold_m: p.max_rmse_m,
+        pass: true,
+        reasons: Vec::new(),
+    };
+    let mut local = vec![Similarity::default(); ids.len()];
+    let mut found: Vec<Vec<Sphere>> = vec![Vec::new(); ids.len()];
+    let mut matched = vec![0usize; ids.len()];
+    let mut per_scan_rmse = vec![None; ids.len()];
+    let o = Vector3::from(cloud.origin);
+    if matches!(reg.mode, RegistrationMode::Targets | RegistrationMode::TargetsIcp) {
+        let t = register_targets(&scans, &ids, reg, o, p)?;
+        local = t.transforms;
+        found = t.found;
+        matched = t.matched;
+        per_scan_rmse = t.per_scan_rmse;
+        report.targets = t.residuals;
+        let d: Vec<f64> = report.targets.iter().map(|r| r.d).collect();
+        if !d.is_empty() {
+            report.target_mean_m = Some(d.iter().sum::<f64>() / d.len() as f64);
+            report.target_max_m = d.iter().copied().reduce(f64::max);
+            report.target_rmse_m = Some((d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt());
+        }
+    }
+    let mut icps = vec![None; ids.len()];
+    if matches!(reg.mode, RegistrationMode::TargetsIcp | RegistrationMode::Icp) {
+        for s in 1..scans.len() {
+            let others: Vec<Vector3<f64>> = (0..scans.len()).filter(|&k| k != s).flat_map(|k| scans[k].iter().map(move |q| (k, q))).map(|(k, q)| local[k].apply(q)).collect();
+            let (t, r) = tracing::info_span!("icp", scan = ids[s]).in_scope(|| icp::refine(&scans[s], &others, local[s], p));
+            local[s] = t;
+            icps[s] = Some(r);
+        }
+    }
+    drop(scans);
+    let world: Vec<Similarity> = local.iter().map(|t| to_world(t, &o)).collect();
+    for (k, id) in ids.iter().enumerate() {
+        let t = &world[k];
+        report.scans.push(ScanReport {
+            scan: *id,
+            points: cloud.scan.iter().filter(|s| *s == id).count(),
+            targets_found: found[k].len(),
+            targets_matched: matched[k],
+            matrix: t.matrix(),
+            rotation_deg: t.angle_deg(),
+            translation_m: t.translation.into(),
+            target_rmse_m: per_scan_rmse[k],
+            icp: icps[k].clone(),
+        });
+    }
+    let mut map = Similarity::default();
+    if !reg.gcps.is_empty() {
+        let (t, g) = rigid::georeference(&reg.gcps, p.gcp_scale, p.gcp_gross_m).map_err(|e| Error::stage("register", e))?;
+        map = t;
+        report.georef = Some(g);
+    }
+    judge(&mut report, p);
+    if !report.pass && !reg.allow_fail {
+        return Err(Error::stage("register", format!("registration QC failed: {}", report.reasons.join("; "))));
+    }
+    let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
+    let full: Vec<Similarity> = world.iter().map(|t| map.compose(t)).collect();
+    Ok((transform_cloud(&cloud, |s| &full[slot[&s]]), report))
+}
+
+fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
+    let limit = p.max_rmse_m;
+    if let Some(v) = r.target_rmse_m.filter(|v| *v > limit) {
+        r.reasons.push(format!("target RMSE {:.1} mm exceeds {:.1} mm", v * 1e3, limit * 1e3));
+    }
+    for s in &r.scans {
+        if let Some(i) = s.icp.as_ref().filter(|i| !i.converged) {
+            r.reasons.push(format!("ICP of scan {} did not converge ({} iterations)", s.scan, i.iterations));
+        }
+    }
+    if let Some(g) = &r.georef {
+        let (what, e) = if g.check.n > 0 { ("check", &g.check) } else { ("control", &g.control) };
+        if e.xyz > limit {
+            r.reasons.push(format!("georeferencing {what}-point RMSE {:.1} mm exceeds {:.1} mm", e.xyz * 1e3, limit * 1e3));
+        }
+    }
+    r.pass = r.reasons.is_empty();
+}
+
+/// Each scan's points in the merged cloud's local frame (f64).
+fn split(cloud: &Cloud, ids: &[u16]) -> Vec<Vec<Vector3<f64>>> {
+    let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
+    let mut out = vec![Vec::new(); ids.len()];
+    for (q, s) in cloud.xyz.iter().zip(&cloud.scan) {
+        out[slot[s]].push(Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
+    }
+    out
+}
+
+/// A local-frame transform (coordinates minus `o`) as a world-frame one.
+fn to_world(t: &Similarity, o: &Vector3<f64>) -> Similarity {
+    Similarity { translation: t.translation + o - t.scale * (t.rotation * o), ..*t }
+}
+
+/// Applies a world-frame transform per scan; the new origin is the floored minimum of the
+/// result, as for any cloud, so the local coordinates keep their precision.
+fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -> Cloud {
+    let o = Vector3::from(cloud.origin);
+    let world = |i: usize| {
+        let q = cloud.xyz[i];
+        by_scan(cloud.scan[i]).apply(&(o + Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
+    };
+    let origin = crate::cloud::floor_min((0..cloud.len()).map(|i| world(i).into()));
+    let mut out = Cloud::with_origin(origin);
+    out.xyz.reserve_exact(cloud.len());
+    for i in 0..cloud.len() {
+        let w = world(i);
+        out.xyz.push([(w.x - origin[0]) as f32, (w.y - origin[1]) as f32, (w.z - origin[2]) as f32]);
+    }
+    out.scan = cloud.scan.clone();
+    out
+}
+
+/// Packs the grid cell of `v` (21 bits per axis, ±10 000 cells of `cell` around 0).
+pub(crate) fn cell_key(v: &Vector3<f64>, cell: f64) -> u64 {
+    let k = |x: f64| ((x / cell).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
+    (k(v.x) << 42) | (k(v.y) << 21) | k(v.z)
+}
+
+/// Voxel centroids in voxel-key order (independent of the input order).
+pub fn voxel_centroids(points: &[Vector3<f64>], cell: f64) -> Vec<[f32; 3]> {
+    let mut acc: HashMap<u64, (Vector3<f64>, u32), FastHash> = HashMap::with_hasher(FastHash);
+    for q in points {
+        let e = acc.entry(cell_key(q, cell)).or_insert((Vector3::zeros(), 0));
+        e.0 += q;
+        e.1 += 1;
+    }
+    let mut cells: Vec<(u64, [f32; 3])> = acc.into_iter().map(|(key, (s, n))| {
+        let c = s / n as f64;
+        (key, [c.x as f32, c.y as f32, c.z as f32])
+    }).collect();
+    cells.sort_unstable_by_key(|c| c.0);
+    cells.into_iter().map(|c| c.1).collect()
+}
+
+struct TargetSolution {
+    transforms: Vec<Similarity>,
+    found: Vec<Vec<Sphere>>,
+    matched: Vec<usize>,
+    per_scan_rmse: Vec<Option<f64>>,
+    residuals: Vec<TargetResidual>,
+}
+
+/// Targets per scan, scans joined one at a time to the growing target map (the scan with the
+/// most matches first), then all ties adjusted together.
+fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration, o: Vector3<f64>, p: &RegisterParams) -> Result<TargetSolution> {
+    let mut found: Vec<Vec<Sphere>> = Vec::with_capacity(scans.len());
+    let mut centres: Vec<Vec<Vector3<f64>>> = Vec::with_capacity(scans.len());
+    for (k, pts) in scans.iter().enumerate() {
+        let given: Vec<Vector3<f64>> = reg.targets.iter().filter(|t| t.scan == ids[k]).map(|t| Vector3::new(t.x, t.y, t.z) - o).collect();
+        if given.is_empty() {
+            let s = tracing::info_span!("targets", scan = ids[k]).in_scope(|| targets::detect(pts, p));
+            centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());
+            found.push(s);
+        } else {
+            centres.push(given);
+            found.push(Vec::new());
+        }
+    }
+    let n = scans.len();
+    let mut transforms = vec![Similarity::default(); n];
+    let mut gid: Vec<Vec<Option<usize>>> = centres.iter().map(|c| vec![None; c.len()]).collect();
+    let mut map: Vec<Vector3<f64>> = centres[0].clone();
+    for (i, g) in gid[0].iter_mut().enumerate() {
+        *g = Some(i);
+    }
+    let mut done = vec![false; n];
+    done[0] = true;
+    while let Some((s, m)) = (0..n)
+        .filter(|&s| !done[s])
+        .filter_map(|s| matching::constellation(&map, &centres[s], p.match_tolerance_m).map(|m| (s, m)))
+        .max_by(|a, b| a.1.pairs.len().cmp(&b.1.pairs.len()).then(b.0.cmp(&a.0)))
+    {
+        done[s] = true;
+        transforms[s] = m.transform;
+        for &(g, j) in &m.pairs {
+            gid[s][j] = Some(g);
+        }
+        for (j, c) in centres[s].iter().enumerate() {
+            if gid[s][j].is_none() {
+                gid[s][j] = Some(map.len());
+                map.push(m.transform.apply(c));
+            }
+        }
+    }
+    if let Some(s) = (0..n).find(|&s| !done[s]) {
+        return Err(Error::stage(
+            "register",
+            format!("scan {} shares fewer than 3 targets with the others ({} found there, {} in the map); set registration.targets or use mode \"icp\"", ids[s], centres[s].len(), map.len()),
+        ));
+    }
+    // Only targets seen twice or more tie scans together.
+    let mut seen = vec![0usize; map.len()];
+    for g in gid.iter().flatten().flatten() {
+        seen[*g] += 1;
+    }
+    let ties: Vec<matching::Tie> = (0..n)
+        .flat_map(|s| gid[s].iter().enumerate().filter_map(move |(j, g)| g.map(|g| (s, j, g))))
+        .filter(|(_, _, g)| seen[*g] > 1)
+        .map(|(s, j, g)| (s, g, centres[s][j]))
+        .collect();
+    let x = matching::adjust(&ties, &mut transforms, 0, map.len());
+    let mut residuals = Vec::new();
+    let mut per_scan: Vec<Vec<f64>> = vec![Vec::new(); n];
+    for (s, g, q) in &ties {
+        let r = x[*g] - transforms[*s].apply(q);
+        let j = centres[*s].iter().position(|c| c == q);
+        per_scan[*s].push(r.norm_squared());
+        residuals.push(TargetResidual { target: *g, scan: ids[*s], dx: r.x, dy: r.y, dz: r.z, d: r.norm(), fit: j.and_then(|j| found[*s].get(j).cloned()) });
+    }
+    // Reported in world coordinates.
+    for r in residuals.iter_mut() {
+        if let Some(f) = r.fit.as_mut() {
+            f.centre = [f.centre[0] + o.x, f.centre[1] + o.y, f.centre[2] + o.z];
+        }
+    }
+    let matched = (0..n).map(|s| ties.iter().filter(|t| t.0 == s).count()).collect();
+    let per_scan_rmse = per_scan.iter().map(|v| (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt())).collect();
+    Ok(TargetSolution { transforms, found, matched, per_scan_rmse, residuals })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gcps(t: &Similarity) -> Vec<Gcp> {
+        (0..8)
+            .map(|i| {
+                let f = i as f64;
+                let p = Vector3::new(20.0 * (f * 1.3).sin(), 20.0 * (f * 0.7).cos(), 1.0 + f * 0.3);
+                let m = t.apply(&p) + Vector3::new(0.0, 0.0, 0.001 * (f * 2.1).sin());
+                Gcp { id: format!("p{i}"), scan: p.into(), map: m.into(), check: i >= 5 }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn georeferencing_moves_the_cloud_and_qc_gates_the_job() {
+        let t = Similarity { rotation: *nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 1.1).matrix(), translation: Vector3::new(431_000.5, 5_411_000.25, 612.0), scale: 1.0 };
+        let cloud = Cloud::from_world(&[[1.0, 2.0, 3.0], [-4.0, 5.0, 0.5]], 0);
+        let mut reg = Registration { gcps: gcps(&t), ..Default::default() };
+        let p = RegisterParams { gcp_scale: false, ..Default::default() };
+        let (out, report) = run(cloud.clone(), &reg, &p).unwrap();
+        let want = t.apply(&Vector3::new(-4.0, 5.0, 0.5));
+        let got = Vector3::from(out.world(1));
+        assert!((got - want).norm() < 0.002, "{got} vs {want}");
+        let g = report.georef.as_ref().unwrap();
+        assert_eq!((g.control.n, g.check.n, g.model.as_str()), (5, 3, "rigid6"));
+        assert!(report.pass && g.check.z < 0.002);
+        // A 0.1 mm threshold fails the millimetre check points: an error, unless overridden.
+        let strict = RegisterParams { max_rmse_m: 1e-4, ..p };
+        let e = run(cloud.clone(), &reg, &strict).unwrap_err().to_string();
+        assert!(e.contains("check-point RMSE"), "{e}");
+        reg.allow_fail = true;
+        let (_, report) = run(cloud, &reg, &strict).unwrap();
+        assert!(!report.pass && report.reasons.len() == 1);
+    }
+
+    #[test]
+    fn a_scan_without_shared_targets_is_a_clear_error() {
+        let mut cloud = Cloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 0);
+        cloud.append(&Cloud::from_world(&[[5.0, 5.0, 0.0]], 1));
+        let reg = Registration { mode: RegistrationMode::Targets, ..Default::default() };
+        let e = run(cloud, &reg, &RegisterParams::default()).unwrap_err().to_string();
+        assert!(e.contains("scan 1 shares fewer than 3 targets"), "{e}");
+    }
+}

@@ -1,0 +1,280 @@
+//! Spherical targets of known radius: Hough-style centre votes along surface normals, then a
+//! robust geometric sphere fit on the raw points around each vote peak, with shape tests that
+//! reject stems, poles and flat surfaces.
+use std::collections::HashMap;
+
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::params::RegisterParams;
+use crate::pipeline::clean::FastHash;
+use crate::pipeline::geom::{Index, Shape};
+use super::{cell_key, voxel_centroids};
+
+/// A fitted sphere target, in the frame of the points it came from.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct Sphere {
+    pub centre: [f64; 3],
+    /// Free-radius fit (m); compare with the nominal radius.
+    pub radius_m: f64,
+    /// RMS of |p − c| − R over inliers at the nominal radius (m).
+    pub rmse_m: f64,
+    pub points: usize,
+}
+
+/// Finds sphere targets of radius `p.target_radius_m` among `points`.
+pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
+    let r = p.target_radius_m;
+    let voxel = (r / 6.0).max(0.004);
+    let sample = voxel_centroids(points, voxel);
+    let Some(index) = Index::new(&sample) else { return Vec::new() };
+    let normals: Vec<Option<Vector3<f64>>> = sample
+        .par_iter()
+        .map(|q| {
+            let nb = index.knn(q, 12);
+            let s = Shape::of(nb.iter().map(|(i, _)| &sample[*i as usize]))?;
+            // Flat patches (ground, walls) vote everywhere; only curved ones can be a sphere.
+            let curvature = s.values[0] / (s.values.iter().sum::<f64>()).max(1e-18);
+            (curvature > 0.002).then(|| s.normal())
+        })
+        .collect();
+    let peaks = vote_peaks(&sample, &normals, r, p.target_min_points);
+    let near = gather(points, &peaks, 1.6 * r);
+    let mut found: Vec<Sphere> = peaks.par_iter().zip(&near).filter_map(|(c, pts)| verify(pts, c, p)).collect();
+    found.sort_by(|a, b| b.points.cmp(&a.points).then(a.centre[0].total_cmp(&b.centre[0])));
+    let mut kept: Vec<Sphere> = Vec::new();
+    for s in found {
+        if kept.iter().all(|k| dist(&k.centre, &s.centre) > r) {
+            kept.push(s);
+        }
+    }
+    kept.sort_by(|a, b| a.centre[0].total_cmp(&b.centre[0]).then(a.centre[1].total_cmp(&b.centre[1])));
+    kept
+}
+
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Vote cells (edge r/3) holding ≥ `min_votes` centre votes and more than any neighbour; each
+/// peak is the mean of the votes in its 3×3×3 block.
+fn vote_peaks(sample: &[[f32; 3]], normals: &[Option<Vector3<f64>>], r: f64, min_votes: usize) -> Vec<Vector3<f64>> {
+    let cell = r / 3.0;
+    let mut votes: HashMap<u64, (Vector3<f64>, usize), FastHash> = HashMap::with_hasher(FastHash);
+    for (q, n) in sample.iter().zip(normals) {
+        let Some(n) = n else { continue };
+        let q = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+        // The normal's sign is unknown without the scanner position: vote both ways.
+        for c in [q + r * n, q - r * n] {
+            let e = votes.entry(cell_key(&c, cell)).or_insert((Vector3::zeros(), 0));
+            e.0 += c;
+            e.1 += 1;
+        }
+    }
+    let neighbours = |k: u64| {
+        let (x, y, z) = ((k >> 42) as i64, ((k >> 21) & 0x1f_ffff) as i64, (k & 0x1f_ffff) as i64);
+        (-1..=1).flat_map(move |dx| (-1..=1).flat_map(move |dy| (-1..=1).map(move |dz| (((x + dx) as u64) << 42) | (((y + dy) as u64) << 21) | (z + dz) as u64)))
+    };
+    let mut peaks: Vec<(usize, u64, Vector3<f64>)> = Vec::new();
+    for (&k, &(_, n)) in &votes {
+        // Half the votes of a hemisphere land in one cell; the rest spread over its neighbours.
+        if n * 3 < min_votes {
+            continue;
+        }
+        let mut sum = Vector3::zeros();
+        let mut total = 0;
+        let mut top = true;
+        for nk in neighbours(k) {
+            if let Some(&(s, m)) = votes.get(&nk) {
+                sum += s;
+                total += m;
+                top &= nk == k || m < n || (m == n && nk > k);
+            }
+        }
+        if top && total >= min_votes {
+            peaks.push((total, k, sum / total as f64));
+        }
+    }
+    peaks.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    peaks.into_iter().take(200).map(|p| p.2).collect()
+}
+
+/// The raw points within `radius` of each centre, in one pass: every centre is entered in the
+/// grid cells (edge 2·radius) its ball touches, so a point needs a single lookup.
+fn gather(points: &[Vector3<f64>], centres: &[Vector3<f64>], radius: f64) -> Vec<Vec<Vector3<f64>>> {
+    let cell = 2.0 * radius;
+    let mut grid: HashMap<u64, Vec<usize>, FastHash> = HashMap::with_hasher(FastHash);
+    for (i, c) in centres.iter().enumerate() {
+        let mut keys: Vec<u64> = (0..8)
+            .map(|corner| {
+                let o = Vector3::new([-1.0, 1.0][corner & 1], [-1.0, 1.0][(corner >> 1) & 1], [-1.0, 1.0][corner >> 2]);
+                cell_key(&(c + radius * o), cell)
+            })
+            .collect();
+        keys.sort_unstable();
+        keys.dedup();
+        for k in keys {
+            grid.entry(k).or_default().push(i);
+        }
+    }
+    let mut near = vec![Vec::new(); centres.len()];
+    let r2 = radius * radius;
+    for v in points {
+        if let Some(list) = grid.get(&cell_key(v, cell)) {
+            for &i in list {
+                if (v - centres[i]).norm_squared() <= r2 {
+                    near[i].push(*v);
+                }
+            }
+        }
+    }
+    near
+}
+
+/// Fits a sphere of the nominal radius near `start` and accepts it only if it looks like a
+/// target: enough inliers, a free-fit radius near nominal, a cap of the sphere (not a patch),
+/// and little surface just outside (a stem or wall would continue there).
+fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Option<Sphere> {
+    let r = p.target_radius_m;
+    let tol = p.target_inlier_m;
+    let mut c = *start;
+    // Shrinking inlier band: wide first so a rough start can move, then the working tolerance.
+    for band in [4.0 * tol, 2.0 * tol, tol, tol] {
+        let shell: Vec<Vector3<f64>> = near.iter().filter(|q| ((*q - c).norm() - r).abs() <= band).copied().collect();
+        if shell.len() < p.target_min_points {
+            return None;
+        }
+        c = fit_fixed(&shell, c, r)?;
+    }
+    let inliers: Vec<Vector3<f64>> = near.iter().filter(|q| ((*q - c).norm() - r).abs() <= tol).copied().collect();
+    if inliers.len() < p.target_min_points {
+        return None;
+    }
+    let outside = near.iter().filter(|q| {
+        let d = (*q - c).norm();
+        d > r + 2.0 * tol && d < 1.6 * r
+    }).count();
+    let cap = inliers.iter().map(|q| (q - c).normalize()).sum::<Vector3<f64>>().norm() / inliers.len() as f64;
+    if outside as f64 > 0.3 * inliers.len() as f64 || cap > 0.85 {
+        return None;
+    }
+    let (cf, rf) = fit_free(&inliers, c, r)?;
+    if (rf - r).abs() > p.target_radius_tol_m || (cf - c).norm() > p.target_radius_tol_m {
+        return None;
+    }
+    let rmse = (inliers.iter().map(|q| ((q - c).norm() - r).powi(2)).sum::<f64>() / inliers.len() as f64).sqrt();
+    Some(Sphere { centre: [c.x, c.y, c.z], radius_m: rf, rmse_m: rmse, points: inliers.len() })
+}
+
+/// Gauss–Newton on Σ(|p − c| − r)² with r fixed.
+pub fn fit_fixed(pts: &[Vector3<f64>], mut c: Vector3<f64>, r: f64) -> Option<Vector3<f64>> {
+    for _ in 0..30 {
+        let mut a = Matrix3::zeros();
+        let mut b = Vector3::zeros();
+        for q in pts {
+            let d = q - c;
+            let n = d.norm();
+            if n < 1e-12 {
+                continue;
+            }
+            let j = -d / n;
+            a += j * j.transpose();
+            b -= j * (n - r);
+        }
+        let step = a.lu().solve(&b)?;
+        c += step;
+        if step.norm() < 1e-9 {
+            break;
+        }
+    }
+    c.iter().all(|v| v.is_finite()).then_some(c)
+}
+
+/// Gauss–Newton on Σ(|p − c| − r)² over centre and radius.
+pub fn fit_free(pts: &[Vector3<f64>], mut c: Vector3<f64>, mut r: f64) -> Option<(Vector3<f64>, f64)> {
+    for _ in 0..30 {
+        let mut a = Matrix4::zeros();
+        let mut b = Vector4::zeros();
+        for q in pts {
+            let d = q - c;
+            let n = d.norm();
+            if n < 1e-12 {
+                continue;
+            }
+            let j = Vector4::new(-d.x / n, -d.y / n, -d.z / n, -1.0);
+            a += j * j.transpose();
+            b -= j * (n - r);
+        }
+        let step = a.lu().solve(&b)?;
+        c += step.xyz();
+        r += step.w;
+        if step.norm() < 1e-9 {
+            break;
+        }
+    }
+    (c.iter().all(|v| v.is_finite()) && r > 0.0).then_some((c, r))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A hemisphere facing +x, sampled on a regular angular grid.
+    fn cap(c: Vector3<f64>, r: f64, step_deg: f64) -> Vec<Vector3<f64>> {
+        let mut v = Vec::new();
+        let mut el = -80.0f64;
+        while el <= 80.0 {
+            let mut az = -85.0f64;
+            while az <= 85.0 {
+                let (e, a) = (el.to_radians(), az.to_radians());
+                let q = c + r * Vector3::new(-e.cos() * a.cos(), e.cos() * a.sin(), e.sin());
+                v.push(q);
+                az += step_deg;
+            }
+            el += step_deg;
+        }
+        v
+    }
+
+    #[test]
+    fn fits_recover_a_partial_sphere() {
+        let c = Vector3::new(3.0, 4.0, 1.5);
+        let pts = cap(c, 0.07, 3.0);
+        let f = fit_fixed(&pts, c + Vector3::new(0.02, -0.01, 0.01), 0.07).unwrap();
+        assert!((f - c).norm() < 1e-5, "{}", (f - c).norm());
+        let (g, r) = fit_free(&pts, c + Vector3::new(0.02, 0.0, 0.0), 0.06).unwrap();
+        assert!((g - c).norm() < 1e-5 && (r - 0.07).abs() < 1e-5);
+    }
+
+    #[test]
+    fn detects_spheres_but_not_a_stem_or_the_ground() {
+        let p = RegisterParams::default();
+        let r = p.target_radius_m;
+        let mut pts = Vec::new();
+        let centres = [Vector3::new(2.0, 1.0, 1.2), Vector3::new(-3.0, 4.0, 0.8)];
+        for c in centres {
+            pts.extend(cap(c, r, 2.0));
+        }
+        // Ground plane and a stem of the same radius as the targets.
+        for i in 0..200 {
+            for j in 0..200 {
+                pts.push(Vector3::new(-5.0 + 0.05 * i as f64, -5.0 + 0.05 * j as f64, 0.0));
+            }
+        }
+        for k in 0..300 {
+            for a in 0..60 {
+                let t = (a as f64 * 3.0 - 90.0).to_radians();
+                pts.push(Vector3::new(4.0 + r * t.cos(), -2.0 + r * t.sin(), 0.01 * k as f64));
+            }
+        }
+        let found = detect(&pts, &p);
+        assert_eq!(found.len(), 2, "{found:?}");
+        for s in &found {
+            let c = Vector3::from(s.centre);
+            assert!(centres.iter().any(|t| (t - c).norm() < 1e-3), "{s:?}");
+            assert!((s.radius_m - r).abs() < 1e-3);
+        }
+    }
+}
