@@ -206,6 +206,7 @@ pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
             height_m: Some(8.0 + (i % 25) as f64),
             dbh_err_cm: 0.3,
             volume_m3: None,
+            whole_volume_m3: None,
             species: None,
             wood_density: None,
             inside: true,
@@ -255,5 +256,54 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
     let err_deg = register::rigid::angle_deg(&(r * truth.rotation.transpose()));
     println!("ICP two scans {na} + {nb} points, {threads} threads: {secs:.1} s ({:.2} M pts/s), peak RSS {:.0} MiB", (na + nb) as f64 / secs / 1e6, mb(peak));
     println!("  {} iterations, {} pairs, RMSE {:.2} mm, converged {}, transform error {err_mm:.2} mm {err_deg:.4} deg", icp.iterations, icp.pairs, icp.rmse_m * 1e3, icp.converged);
+    Ok(())
+}
+
+/// QSM cost: a single synthetic tree sampled to about `tree_points` points, and a generated
+/// 20-tree plot run with and without the QSM stage (same run, so the difference is the cost
+/// the QSM adds to the previous pipeline).
+pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
+    use crate::pipeline::{leafwood, qsm};
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    let p = Params::default();
+    // Spacing for the requested density (the default tree holds ~70 k points at 1 cm).
+    let spacing = (0.01 * (70_000.0 / tree_points.max(1) as f64).sqrt()).clamp(0.001, 0.05);
+    let t = crate::synth::tree(3, spacing, 0.002);
+    let cloud = Cloud::from_world(&t.points, 0);
+    let ground = -cloud.origin[2];
+    let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
+    let start = Instant::now();
+    let (model, peak) = with_peak(|| {
+        let (wood, _) = leafwood::wood_mask(&pts, &p.qsm);
+        qsm::build(&pts, &wood, ground, None, &p.qsm)
+    });
+    let secs = start.elapsed().as_secs_f64();
+    let cylinders = model.as_ref().map_or(0, |q| q.cylinders.len());
+    println!("one tree, {} points, {threads} threads: wood + QSM {secs:.2} s, {cylinders} cylinders, peak RSS {:.0} MiB", pts.len(), mb(peak));
+    let scene = generate(&SceneSpec { trees: 20, ..SceneSpec::default() });
+    let cloud = Cloud::from_world(&scene.points, 0);
+    drop(scene);
+    let meta = crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let hooks = crate::pipeline::Hooks { progress: &|_, _| {}, cancel: &cancel };
+    for enabled in [false, true] {
+        let mut params = p.clone();
+        params.qsm.enabled = enabled;
+        let start = Instant::now();
+        let (out, peak) = with_peak(|| crate::pipeline::run(cloud.clone(), &meta, &params, &wood, &hooks));
+        let secs = start.elapsed().as_secs_f64();
+        let out = out?;
+        let q = out.summary.stages.iter().find(|s| s.name == "qsm").map_or(0.0, |s| s.seconds);
+        println!(
+            "20-tree plot, {} points, QSM {}: total {secs:.2} s (qsm stage {q:.2} s, {:.3} s per tree), {} trees, {} models, peak RSS {:.0} MiB",
+            cloud.len(),
+            if enabled { "on " } else { "off" },
+            q / out.trees.len().max(1) as f64,
+            out.trees.len(),
+            out.qsm.len(),
+            mb(peak)
+        );
+    }
     Ok(())
 }

@@ -130,6 +130,13 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// QSM time and memory: one tree of N points, and a 20-tree plot with the QSM off and on.
+    Qsm {
+        #[arg(long, default_value_t = 1_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// Monte Carlo carbon uncertainty: time for N draws over a plot of M trees.
     Carbon {
         #[arg(long, default_value_t = 1000)]
@@ -191,6 +198,7 @@ fn main() -> Result<()> {
                 BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
                 BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
                 BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
+                BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
             }
             Ok(())
         }

@@ -22,6 +22,7 @@ pub struct Params {
     pub biomass: BiomassParams,
     pub matching: MatchParams,
     pub register: RegisterParams,
+    pub qsm: QsmParams,
 }
 
 /// Cleaning and subsampling.
@@ -394,6 +395,61 @@ impl RegisterParams {
                 (self.icp_voxel_m * 2f64.powi(up), self.icp_max_distance_m / 3f64.powi(k as i32))
             })
             .collect()
+    }
+}
+
+/// Tree segmentation, leaf/wood separation and the cylinder model (QSM).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct QsmParams {
+    /// Build segmentation, wood masks and QSMs at all (they cost more than the stem map).
+    pub enabled: bool,
+    /// Voxel edge of the plot graph that assigns points to trees (m).
+    pub segment_voxel_m: f64,
+    /// Longest jump the plot graph makes across empty space (m).
+    pub segment_gap_m: f64,
+    /// Points below this height above ground belong to no tree (m).
+    pub segment_min_height_m: f64,
+    /// Neighbourhood radii of the leaf/wood features, smallest first (m).
+    pub wood_radii_m: Vec<f64>,
+    /// A point is wood when its scattering λ₃/λ₁ stays below this at some scale.
+    pub wood_max_scattering: f64,
+    /// Cover patch (voxel) edge of the QSM graph (m).
+    pub patch_m: f64,
+    /// Longest gap the QSM graph bridges within a tree (m).
+    pub max_gap_m: f64,
+    /// Width of the geodesic shells whose pieces become cylinders (m): the cylinder length.
+    pub shell_m: f64,
+    /// Points a shell piece needs for a circle fit; fewer take the taper line.
+    pub min_fit_points: usize,
+    /// Inlier half-width of the cylinder circle fits (m).
+    pub fit_inlier_m: f64,
+    /// Arc a circle fit must cover to be trusted (degrees).
+    pub min_arc_deg: f64,
+    /// Smallest cylinder radius (m): twigs are thinner than the scan can resolve.
+    pub min_radius_m: f64,
+    /// A fitted radius further than this fraction from its branch's taper line is replaced.
+    pub taper_tolerance: f64,
+}
+
+impl Default for QsmParams {
+    fn default() -> Self {
+        QsmParams {
+            enabled: true,
+            segment_voxel_m: 0.1,
+            segment_gap_m: 0.3,
+            segment_min_height_m: 0.2,
+            wood_radii_m: vec![0.05, 0.1],
+            wood_max_scattering: 0.12,
+            patch_m: 0.02,
+            max_gap_m: 0.15,
+            shell_m: 0.08,
+            min_fit_points: 12,
+            fit_inlier_m: 0.01,
+            min_arc_deg: 120.0,
+            min_radius_m: 0.003,
+            taper_tolerance: 0.35,
+        }
     }
 }
 

@@ -302,3 +302,62 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
         })
         .collect()
 }
+
+/// A synthetic tree with exact wood volume: a linearly tapered stem (a cone frustum) and
+/// straight cylindrical branches starting at its surface.
+pub struct SynthTree {
+    pub points: Vec<[f64; 3]>,
+    pub stem_volume_m3: f64,
+    pub branch_volume_m3: f64,
+    pub dbh_cm: f64,
+}
+
+/// Samples a tree at `spacing` on every surface, seen from two opposite stations 6 m away
+/// (occlusion, range thinning, `noise_m` range noise). Ground is at z = 0.
+pub fn tree(seed: u64, spacing: f64, noise_m: f64) -> SynthTree {
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let (height, r0, rt) = (rng.random_range(10.0..16.0), rng.random_range(0.10..0.20), 0.03);
+    let radius_at = |z: f64| r0 + (rt - r0) * z / height;
+    let mut surface = Vec::new();
+    let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
+        let a = nalgebra::Vector3::from(axis).normalize();
+        let helper = if a.z.abs() < 0.9 { nalgebra::Vector3::z() } else { nalgebra::Vector3::x() };
+        let u = a.cross(&helper).normalize();
+        let v = a.cross(&u);
+        let n = ((std::f64::consts::TAU * r / spacing).ceil() as usize).max(6);
+        for k in 0..n {
+            let t = k as f64 / n as f64 * std::f64::consts::TAU;
+            let p = nalgebra::Vector3::from(c) + r * (u * t.cos() + v * t.sin());
+            out.push([p.x, p.y, p.z]);
+        }
+    };
+    let mut z = 0.0;
+    while z < height {
+        ring([0.0, 0.0, z], [0.0, 0.0, 1.0], radius_at(z), &mut surface);
+        z += spacing;
+    }
+    let stem_volume_m3 = std::f64::consts::PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
+    let mut branch_volume_m3 = 0.0;
+    let branches = rng.random_range(6..10);
+    for b in 0..branches {
+        let zb = height * (0.35 + 0.5 * b as f64 / branches as f64);
+        let az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        let rise: f64 = rng.random_range(30.0f64..60.0).to_radians();
+        let dir = [az.cos() * rise.cos(), az.sin() * rise.cos(), rise.sin()];
+        let rb = (radius_at(zb) * rng.random_range(0.3..0.5)).max(0.012);
+        let len = rng.random_range(1.0..2.5);
+        let rs = radius_at(zb);
+        let start = [dir[0] * rs, dir[1] * rs, zb + dir[2] * rs];
+        let mut s = 0.0;
+        while s < len {
+            ring([start[0] + dir[0] * s, start[1] + dir[1] * s, start[2] + dir[2] * s], dir, rb, &mut surface);
+            s += spacing;
+        }
+        branch_volume_m3 += std::f64::consts::PI * rb * rb * len;
+    }
+    let mut points = Vec::new();
+    for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
+        points.extend(station_view(&surface, station, 0.05, noise_m, seed * 7 + k as u64));
+    }
+    SynthTree { points, stem_volume_m3, branch_volume_m3, dbh_cm: 200.0 * radius_at(1.3) }
+}

@@ -70,8 +70,8 @@ fn plot_totals_by_hand() {
     let trees = [(30.0, 25.0, 0.6), (20.0, 18.0, 0.5), (45.0, 30.0, 0.7)];
     let inputs: Vec<TreeInput> = trees
         .iter()
-        .map(|&(d, h, w)| TreeInput { dbh_cm: Some(d), height_m: Some(h), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(w), inside: true })
-        .chain(std::iter::once(TreeInput { dbh_cm: Some(50.0), height_m: Some(30.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: false }))
+        .map(|&(d, h, w)| TreeInput { dbh_cm: Some(d), height_m: Some(h), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(w), inside: true })
+        .chain(std::iter::once(TreeInput { dbh_cm: Some(50.0), height_m: Some(30.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: false }))
         .collect();
     let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 200, ..Default::default() };
     let (per, plot) = run(&inputs, 0.04, None, None, &WoodDensity::empty("test"), &p);

@@ -149,7 +149,7 @@ async fn full_session_plot_upload_job_results() {
     let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     let stages: Vec<&str> = j["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
-    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "height", "biomass"]);
+    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "height", "qsm", "biomass"]);
 
     let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
     let list = trees["trees"].as_array().unwrap();
@@ -159,6 +159,17 @@ async fn full_session_plot_upload_job_results() {
     let csv = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=csv"))).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
     assert!(csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"));
     assert_eq!(csv.lines().count(), list.len() + 1);
+    // The cylinder model of a tree, stored with the run; its volumes match the tree row.
+    let (job, first) = (trees["job_id"].as_str().unwrap(), &list[0]);
+    let q: Value = e.http.get(s.url(&format!("/v1/trees/{job}.{}/qsm", first["tree_id"]))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let cyl = q["cylinders"].as_array().unwrap();
+    assert_eq!(cyl.len() as u64, first["qsm_cylinders"].as_u64().unwrap());
+    let v: f64 = cyl.iter().map(|c| std::f64::consts::PI * c["radius_m"].as_f64().unwrap().powi(2) * c["length_m"].as_f64().unwrap()).sum();
+    assert!(!cyl.is_empty() && (v - first["volume_m3"].as_f64().unwrap()).abs() < 1e-4, "{v} vs {}", first["volume_m3"]);
+    let r = e.http.get(s.url(&format!("/v1/trees/{job}.999/qsm"))).bearer_auth(&e.reader).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND);
+    let r = e.http.get(s.url("/v1/trees/nonsense/qsm")).bearer_auth(&e.reader).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let geo: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
     assert_eq!(geo["features"].as_array().unwrap().len(), list.len());
     let summary: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/summary"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();

@@ -34,7 +34,7 @@ pub struct AppState {
     paths(
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
-        results::trees, results::summary, results::validation, results::runs, results::curves,
+        results::trees, results::summary, results::validation, results::runs, results::curves, results::tree_qsm,
         ops::healthz, ops::metrics,
     ),
     components(schemas(
@@ -44,7 +44,8 @@ pub struct AppState {
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
-        plots::Created, plots::PlotList, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut,
+        plots::Created, plots::PlotList, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
+        crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration,
     )),
     modifiers(&Bearer),
     security(("bearer" = [])),
@@ -78,6 +79,7 @@ pub fn router(state: AppState) -> Router {
         .route("/plots/{id}/validation", get(results::validation))
         .route("/plots/{id}/runs", get(results::runs))
         .route("/plots/{id}/stem_curves", get(results::curves))
+        .route("/trees/{key}/qsm", get(results::tree_qsm))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job));
     Router::new()

@@ -59,6 +59,35 @@ pub async fn trees(State(st): State<AppState>, caller: Caller, Path(id): Path<St
     }
 }
 
+#[derive(Serialize, ToSchema)]
+pub struct TreeQsmOut {
+    pub job_id: String,
+    pub tree: TreeRow,
+    /// World coordinates; `parent` links cylinders into the branching structure.
+    pub cylinders: Vec<crate::pipeline::qsm::Cylinder>,
+}
+
+#[derive(Deserialize, IntoParams)]
+pub struct FormatQuery {
+    /// `json` (default) or `csv`.
+    pub format: Option<String>,
+}
+
+/// The cylinder model of one tree. The tree key is `<job_id>.<tree_id>`, as in the tree lists
+/// (`job_id` there, `tree_id` per tree).
+#[utoipa::path(get, path = "/v1/trees/{key}/qsm", params(("key" = String, Path, description = "<job_id>.<tree_id>"), FormatQuery), responses((status = 200, body = TreeQsmOut), (status = 404), (status = 422)))]
+pub async fn tree_qsm(State(st): State<AppState>, caller: Caller, Path(key): Path<String>, Query(q): Query<FormatQuery>) -> ApiResult<Response> {
+    caller.need(Role::Read)?;
+    let (job, tree) = key.rsplit_once('.').ok_or_else(|| ApiError::unprocessable("tree key must be <job_id>.<tree_id>"))?;
+    let tree_id: u32 = tree.parse().map_err(|_| ApiError::unprocessable(format!("tree id {tree:?} is not a number")))?;
+    let (tree, cylinders) = st.store.tree_qsm(job, tree_id).await?.ok_or_else(|| ApiError::not_found("tree"))?;
+    match q.format.as_deref().unwrap_or("json") {
+        "json" => Ok(Json(TreeQsmOut { job_id: job.into(), tree, cylinders }).into_response()),
+        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::qsm_csv(&[crate::pipeline::TreeQsm { tree_id, cylinders }])?).into_response()),
+        other => Err(ApiError::unprocessable(format!("format {other:?}: use json or csv"))),
+    }
+}
+
 fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
     let features: Vec<serde_json::Value> = trees
         .iter()

@@ -1,4 +1,5 @@
-//! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters.
+//! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters,
+//! registration.json and the cylinder models (qsm.csv, qsm.ply) when there are any.
 use std::path::Path;
 
 use super::raster::write_ascii_grid;
@@ -13,6 +14,10 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
     std::fs::write(dir.join("plot.json"), serde_json::to_vec_pretty(&out.summary)?)?;
     if let Some(r) = &out.summary.registration {
         std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
+    }
+    if !out.qsm.is_empty() {
+        std::fs::write(dir.join("qsm.csv"), tables::qsm_csv(&out.qsm)?)?;
+        super::ply::write_cylinders(&dir.join("qsm.ply"), &out.qsm)?;
     }
     let o = out.summary.origin;
     write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;

@@ -12,7 +12,7 @@ use crate::pipeline::{CurveRow, TreeRow};
 /// Structure columns of `trees.csv`, in order; the carbon columns follow.
 pub const TREE_COLUMNS: &[&str] = &[
     "tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "fit_rmse_cm", "arc_deg", "n_points", "flags",
-    "lean_deg", "inside_plot", "stem_volume_m3",
+    "lean_deg", "inside_plot", "volume_m3", "stem_volume_m3", "branch_volume_m3", "qsm_cylinders", "qsm_dbh_cm",
 ];
 
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
@@ -53,7 +53,11 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
         t.flags.clone(),
         opt(t.lean_deg, 2),
         t.inside_plot.to_string(),
+        opt(t.volume_m3, 5),
         opt(t.stem_volume_m3, 5),
+        opt(t.branch_volume_m3, 5),
+        t.qsm_cylinders.to_string(),
+        opt(t.qsm_dbh_cm, 2),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec
@@ -73,6 +77,22 @@ pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
     w.write_record(["tree_id", "height_m", "diameter_cm", "fit_rmse_cm", "arc_deg"])?;
     for c in curves {
         w.write_record([c.tree_id.to_string(), format!("{:.2}", c.height_m), format!("{:.2}", c.diameter_cm), format!("{:.3}", c.fit_rmse_cm), format!("{:.1}", c.arc_deg)])?;
+    }
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
+}
+
+/// Cylinders of tree models, one row each (world coordinates, m).
+pub fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["tree_id", "cylinder_id", "parent_id", "start_x", "start_y", "start_z", "axis_x", "axis_y", "axis_z", "length_m", "radius_m", "branch", "branch_order", "fitted"])?;
+    for t in trees {
+        for c in &t.cylinders {
+            let mut rec = vec![t.tree_id.to_string(), c.id.to_string(), c.parent.map_or(String::new(), |p| p.to_string())];
+            rec.extend(c.start.iter().map(|v| format!("{v:.4}")));
+            rec.extend(c.axis.iter().map(|v| format!("{v:.5}")));
+            rec.extend([format!("{:.4}", c.length_m), format!("{:.4}", c.radius_m), c.branch.to_string(), c.order.to_string(), c.fitted.to_string()]);
+            w.write_record(rec)?;
+        }
     }
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
@@ -228,6 +248,7 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
             height_m: t.num(r, h),
             dbh_err_cm: 0.0,
             volume_m3: t.num(r, v),
+            whole_volume_m3: None,
             species: t.get(r, sp).map(str::to_string),
             wood_density: t.num(r, wd),
             inside: match (&meta.geometry, t.num(r, x), t.num(r, y)) {

@@ -162,7 +162,10 @@ pub struct TreeInput {
     pub height_m: Option<f64>,
     /// DBH fit error (cm) added to the measurement SD.
     pub dbh_err_cm: f64,
+    /// Stem volume (m³), expanded to the whole tree by `bef`.
     pub volume_m3: Option<f64>,
+    /// Whole-tree wood volume, stem and branches, from a QSM (m³): no expansion factor.
+    pub whole_volume_m3: Option<f64>,
     pub species: Option<String>,
     pub wood_density: Option<f64>,
     /// Counted in plot totals.
@@ -265,6 +268,7 @@ fn resolve(t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p:
 #[derive(Clone, Copy, Debug)]
 enum Model {
     Volume(f64),
+    WholeVolume(f64),
     Chave2014,
     Chave2005(&'static str),
     User(usize),
@@ -275,6 +279,7 @@ impl Model {
     fn eval(&self, p: &BiomassParams, rho: f64, d: f64, h: f64) -> f64 {
         match *self {
             Model::Volume(v) => v * rho * 1000.0 * p.bef,
+            Model::WholeVolume(v) => v * rho * 1000.0,
             Model::Chave2014 => chave2014(rho, d, h),
             Model::Chave2005(f) => chave2005(f, rho, d, h),
             Model::User(i) => p.equations[i].eval(d),
@@ -284,7 +289,7 @@ impl Model {
     /// Residual SD in log space.
     fn rse(&self, p: &BiomassParams) -> f64 {
         match *self {
-            Model::Volume(_) => 0.0,
+            Model::Volume(_) | Model::WholeVolume(_) => 0.0,
             Model::Chave2014 => CHAVE2014_RSE,
             // Chave et al. 2005 report RSE 0.283–0.356 for the three forms with height.
             Model::Chave2005(_) => 0.356,
@@ -295,6 +300,7 @@ impl Model {
     fn name(&self, p: &BiomassParams) -> String {
         match *self {
             Model::Volume(_) => "volume".into(),
+            Model::WholeVolume(_) => "qsm_volume".into(),
             Model::Chave2014 => "chave2014".into(),
             Model::Chave2005(f) => format!("chave2005_{f}"),
             Model::User(i) => format!("user:{}", p.equations[i].taxon),
@@ -314,7 +320,7 @@ fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usi
 fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
     let d = t.dbh_cm.filter(|d| *d > 0.0);
     let dh = d.is_some() && t.height_m.is_some_and(|h| h > 0.0);
-    let volume = t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume);
+    let volume = t.whole_volume_m3.filter(|v| *v > 0.0).map(Model::WholeVolume).or_else(|| t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume));
     let user = d.and_then(|d| user_equation(p, species, d)).map(Model::User);
     let with_h = |m: Model| dh.then_some(m);
     match p.route {
@@ -514,7 +520,7 @@ mod tests {
     fn monte_carlo_covers_the_lognormal_answer() {
         // Only the model error varies: AGB·e^ε, ε ~ N(0, 0.357): median = AGB, 97.5 % = AGB·e^(1.96·0.357).
         let p = BiomassParams { draws: 20_000, dbh_sd_cm: 0.0, height_sd_frac: 0.0, carbon_fraction_sd: 0.0, ..Default::default() };
-        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
         let table = WoodDensity::default();
         let mut p2 = p.clone();
         p2.route = BiomassRoute::Chave2014;
@@ -546,7 +552,7 @@ mod more_tests {
             UserEquation { taxon: "Picea mariana".into(), form: crate::params::EquationForm::Log, a: -2.1, b: 2.4, rse: 0.2, dbh_min_cm: None, dbh_max_cm: None },
             UserEquation { taxon: "Quercus".into(), form: crate::params::EquationForm::Power, a: 0.1, b: 2.5, rse: 0.3, dbh_min_cm: Some(5.0), dbh_max_cm: Some(80.0) },
         ];
-        let tree = |sp: &str, d: f64| TreeInput { dbh_cm: Some(d), height_m: None, dbh_err_cm: 0.0, volume_m3: None, species: Some(sp.into()), wood_density: Some(0.5), inside: true };
+        let tree = |sp: &str, d: f64| TreeInput { dbh_cm: Some(d), height_m: None, dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: Some(sp.into()), wood_density: Some(0.5), inside: true };
         let (t, _) = run(&[tree("Picea mariana", 20.0), tree("Quercus alba", 20.0), tree("Quercus alba", 90.0), tree("Acer rubrum", 20.0)], 1.0, None, None, &WoodDensity::empty("t"), &p);
         assert!((t[0].agb_kg - (-2.1f64 + 2.4 * 20f64.ln()).exp()).abs() < 1e-9);
         assert_eq!(t[0].biomass_route, "user:Picea mariana");
@@ -560,7 +566,7 @@ mod more_tests {
         let mut p = BiomassParams { route: BiomassRoute::Chave2014, draws: 20, carbon_fraction_sd: 0.0, ..Default::default() };
         p.carbon_fraction_by_taxon.insert("Pinus".into(), 0.51);
         p.carbon_fraction_by_taxon.insert("Pinus nigra".into(), 0.52);
-        let t = |sp: &str| TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: Some(sp.into()), wood_density: Some(0.6), inside: true };
+        let t = |sp: &str| TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: Some(sp.into()), wood_density: Some(0.6), inside: true };
         let (trees, plot) = run(&[t("Pinus sylvestris"), t("Pinus nigra"), t("Quercus robur")], 1.0, None, None, &WoodDensity::empty("t"), &p);
         let cfs: Vec<f64> = trees.iter().map(|x| x.carbon_fraction).collect();
         assert_eq!(cfs, vec![0.51, 0.52, 0.47]);
@@ -577,7 +583,7 @@ mod more_tests {
         assert_eq!(ipcc_root_shoot("tropical_rainforest", 300.0), Some(0.37));
         assert_eq!(ipcc_root_shoot("mangrove", 300.0), None);
         let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 50, root_shoot_ipcc: true, ..Default::default() };
-        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
         // 723 kg on 0.01 ha = 72.3 Mg/ha → temperate conifer class 50–150: R = 0.29.
         let (trees, plot) = run(&[t], 0.01, Some("temperate_conifer"), None, &WoodDensity::empty("t"), &p);
         assert_eq!(plot.root_shoot, 0.29);

@@ -5,10 +5,14 @@ pub mod circle;
 pub mod clean;
 pub mod dbh;
 pub mod geom;
+pub mod graph;
 pub mod ground;
 pub mod height;
+pub mod leafwood;
+pub mod qsm;
 pub mod raster;
 pub mod register;
+pub mod segment;
 pub mod stems;
 pub mod validate;
 
@@ -54,8 +58,16 @@ pub struct TreeRow {
     /// `|`-separated quality flags (empty when clean).
     pub flags: String,
     pub inside_plot: bool,
-    /// Stem volume from the stem curve (m³).
+    /// Whole-tree wood volume from the QSM (m³).
+    pub volume_m3: Option<f64>,
+    /// Stem volume (m³): the QSM's stem cylinders, else the stem curve.
     pub stem_volume_m3: Option<f64>,
+    /// Branch volume from the QSM (m³).
+    pub branch_volume_m3: Option<f64>,
+    /// Cylinders in the tree's QSM (0 without one).
+    pub qsm_cylinders: usize,
+    /// DBH of the QSM's stem cylinder at 1.3 m (cm).
+    pub qsm_dbh_cm: Option<f64>,
     #[serde(flatten)]
     pub carbon: TreeCarbon,
 }
@@ -100,8 +112,16 @@ pub struct PlotSummary {
     pub provenance: Provenance,
 }
 
+/// The cylinders of one tree, world coordinates.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct TreeQsm {
+    pub tree_id: u32,
+    pub cylinders: Vec<qsm::Cylinder>,
+}
+
 pub struct Output {
     pub trees: Vec<TreeRow>,
+    pub qsm: Vec<TreeQsm>,
     pub curves: Vec<CurveRow>,
     pub summary: PlotSummary,
     pub dtm: Raster,
@@ -177,15 +197,25 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
         height::heights(&stems, &g.chm, &params.height)
     };
     timer.done("height", stems.len(), stems.len(), serde_json::json!({}));
+    hooks.check()?;
+
+    (hooks.progress)("qsm", 0.8);
+    let (models, qm) = if params.qsm.enabled {
+        tracing::info_span!("qsm").in_scope(|| tree_models(&clean, &g.hag, &stems, meta.kind, &params.qsm))
+    } else {
+        (stems.iter().map(|_| None).collect(), serde_json::json!({"enabled": false}))
+    };
+    timer.done("qsm", clean.len(), models.iter().flatten().count(), qm);
 
     (hooks.progress)("biomass", 0.85);
-    let (mut trees, curves) = tree_rows(&clean, &stems, &heights, meta);
+    let (mut trees, curves, qsm) = tree_rows(&clean, &stems, &heights, models, meta);
     let (area_ha, area_source) = plot_area(meta, &clean, &g.is_ground);
     let inputs: Vec<TreeInput> = trees.iter().map(|t| TreeInput {
         dbh_cm: t.dbh_cm,
         height_m: t.height_m,
         dbh_err_cm: t.fit_rmse_cm.unwrap_or(0.0),
         volume_m3: t.stem_volume_m3.filter(|_| params.biomass.route == crate::params::BiomassRoute::Volume),
+        whole_volume_m3: t.volume_m3.filter(|_| params.biomass.route == crate::params::BiomassRoute::Volume),
         species: None,
         wood_density: None,
         inside: t.inside_plot,
@@ -215,7 +245,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
         provenance: Provenance::new(params),
     };
     (hooks.progress)("done", 1.0);
-    Ok(Output { trees, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
+    Ok(Output { trees, qsm, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
 }
 
 /// Hands memory freed by a stage (the input cloud, sort buffers) back to the OS: glibc keeps
@@ -246,11 +276,46 @@ fn dedupe(mut stems: Vec<dbh::Stem>) -> Vec<dbh::Stem> {
     kept
 }
 
-fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], meta: &PlotMeta) -> (Vec<TreeRow>, Vec<CurveRow>) {
+/// Segments the plot by the detected stems, separates wood, and models each tree; a tree
+/// whose model fails (or panics) just has none.
+fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value) {
+    let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + 1.3, radius: s.dbh.diameter_cm / 200.0 }).collect();
+    let (labels, sm) = if kind == PlotKind::SingleTree && stems.len() == 1 {
+        let labels: Vec<u32> = hag.iter().map(|h| if *h as f64 >= p.segment_min_height_m { 0 } else { graph::NONE }).collect();
+        let n = labels.iter().filter(|l| **l == 0).count();
+        (labels, segment::SegmentMetrics { voxels: 0, assigned_points: n, unassigned_points: 0 })
+    } else {
+        segment::segment(cloud, hag, &seeds, p)
+    };
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); stems.len()];
+    for (i, l) in labels.iter().enumerate() {
+        if let Some(m) = members.get_mut(*l as usize) {
+            m.push(i as u32);
+        }
+    }
+    drop(labels);
+    let built: Vec<(Option<qsm::Qsm>, usize)> = stems
+        .par_iter()
+        .zip(&members)
+        .map(|(s, ids)| {
+            let pts: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
+            let (wood, wm) = leafwood::wood_mask(&pts, p);
+            let q = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| qsm::build(&pts, &wood, s.z_ground, Some([s.x, s.y]), p))).ok().flatten();
+            (q, wm.wood_points)
+        })
+        .collect();
+    let wood: usize = built.iter().map(|b| b.1).sum();
+    let failed = built.iter().filter(|b| b.0.is_none()).count();
+    let metrics = serde_json::json!({"segmentation": sm, "wood_points": wood, "models": built.len() - failed, "failed": failed});
+    (built.into_iter().map(|b| b.0).collect(), metrics)
+}
+
+fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Vec<Option<qsm::Qsm>>, meta: &PlotMeta) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
     let o = cloud.origin;
     let mut trees = Vec::new();
     let mut curves = Vec::new();
-    for (k, (s, h)) in stems.iter().zip(heights).enumerate() {
+    let mut qsms = Vec::new();
+    for (k, ((s, h), model)) in stems.iter().zip(heights).zip(models).enumerate() {
         let id = k as u32 + 1;
         let (x, y) = (o[0] + s.x, o[1] + s.y);
         let fitted = s.dbh.points > 0;
@@ -260,6 +325,7 @@ fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], meta: &PlotMet
             flags.push("outside_plot");
         }
         let curve: Vec<(f64, f64)> = s.curve.iter().map(|c| (c.height_m, c.diameter_cm)).collect();
+        let r6 = |v: f64| round(v, 6);
         trees.push(TreeRow {
             tree_id: id,
             x,
@@ -273,14 +339,25 @@ fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], meta: &PlotMet
             lean_deg: Some(round(s.lean_deg, 2)),
             flags: flags.join("|"),
             inside_plot: inside,
-            stem_volume_m3: biomass::curve_volume(&curve, *h),
+            volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
+            stem_volume_m3: model.as_ref().map(|q| r6(q.stem_volume_m3)).or_else(|| biomass::curve_volume(&curve, *h)),
+            branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
+            qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
+            qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
             carbon: TreeCarbon::default(),
         });
         for c in &s.curve {
             curves.push(CurveRow { tree_id: id, height_m: c.height_m, diameter_cm: round(c.diameter_cm, 2), fit_rmse_cm: round(c.rmse_cm, 3), arc_deg: round(c.arc_deg, 1) });
         }
+        if let Some(q) = model {
+            let cylinders = q.cylinders.into_iter().map(|mut c| {
+                c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
+                c
+            }).collect();
+            qsms.push(TreeQsm { tree_id: id, cylinders });
+        }
     }
-    (trees, curves)
+    (trees, curves, qsms)
 }
 
 fn round(v: f64, digits: i32) -> f64 {

@@ -381,6 +381,15 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
+        for q in &out.qsm {
+            sqlx::query("INSERT INTO qsm (job_id, tree_id, cylinders, cylinders_json) VALUES (?, ?, ?, ?)")
+                .bind(&job.id)
+                .bind(q.tree_id as i64)
+                .bind(q.cylinders.len() as i64)
+                .bind(serde_json::to_string(&q.cylinders)?)
+                .execute(&mut *tx)
+                .await?;
+        }
         for c in &out.curves {
             sqlx::query("INSERT OR REPLACE INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg) VALUES (?, ?, ?, ?, ?, ?)")
                 .bind(&job.id)
@@ -432,6 +441,18 @@ impl Store {
     pub async fn trees(&self, job_id: &str) -> Result<Vec<TreeRow>> {
         let rows: Vec<String> = sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? ORDER BY tree_id").bind(job_id).fetch_all(&self.pool).await?;
         rows.iter().map(|r| serde_json::from_str(r).map_err(Error::from)).collect()
+    }
+
+    /// One tree of a run with its cylinders (`None` when the run has no such tree).
+    pub async fn tree_qsm(&self, job_id: &str, tree_id: u32) -> Result<Option<(TreeRow, Vec<crate::pipeline::qsm::Cylinder>)>> {
+        let row: Option<String> = sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? AND tree_id = ?").bind(job_id).bind(tree_id as i64).fetch_optional(&self.pool).await?;
+        let Some(row) = row else { return Ok(None) };
+        let cyl: Option<String> = sqlx::query_scalar("SELECT cylinders_json FROM qsm WHERE job_id = ? AND tree_id = ?").bind(job_id).bind(tree_id as i64).fetch_optional(&self.pool).await?;
+        let cylinders = match cyl {
+            Some(c) => serde_json::from_str(&c)?,
+            None => Vec::new(),
+        };
+        Ok(Some((serde_json::from_str(&row)?, cylinders)))
     }
 
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {

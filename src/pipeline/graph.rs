@@ -1,0 +1,108 @@
+//! Neighbourhood graphs over point samples and multi-source shortest paths (Dijkstra): the
+//! geodesic distance along a tree's surface that segmentation and QSM both rest on.
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use rayon::prelude::*;
+
+use super::geom::Index;
+
+pub const NONE: u32 = u32::MAX;
+
+/// Edges of each sample: every sample within `radius`, plus its `k` nearest within `max_gap`
+/// (these bridge small occlusion gaps). Weights are Euclidean distances.
+pub fn neighbours(points: &[[f32; 3]], index: &Index, radius: f32, k: usize, max_gap: f32) -> Vec<Vec<(u32, f32)>> {
+    points
+        .par_iter()
+        .enumerate()
+        .map(|(i, q)| {
+            let mut e: Vec<(u32, f32)> = index.within(q, radius).into_iter().filter(|&j| j as usize != i).map(|j| (j, dist(q, &points[j as usize]))).collect();
+            for (j, d2) in index.knn(q, k + 1) {
+                let d = d2.sqrt();
+                if j as usize != i && d <= max_gap && d > radius {
+                    e.push((j, d));
+                }
+            }
+            e.sort_unstable_by_key(|x| x.0);
+            e.dedup_by_key(|x| x.0);
+            e
+        })
+        .collect()
+}
+
+pub fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Shortest-path forest from several labelled sources.
+pub struct Paths {
+    pub dist: Vec<f32>,
+    /// Previous node on the path (`NONE` for sources and unreached nodes).
+    pub pred: Vec<u32>,
+    /// Label of the source the node was reached from (`NONE` if unreached).
+    pub label: Vec<u32>,
+}
+
+#[derive(PartialEq)]
+struct Item(f32, u32);
+
+impl Eq for Item {}
+
+impl Ord for Item {
+    // Min-heap on distance; ties by node id so the result does not depend on heap internals.
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1))
+    }
+}
+
+impl PartialOrd for Item {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+
+/// Dijkstra from `(node, label)` sources.
+pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths {
+    let n = adj.len();
+    let mut p = Paths { dist: vec![f32::INFINITY; n], pred: vec![NONE; n], label: vec![NONE; n] };
+    let mut heap = BinaryHeap::new();
+    for &(s, l) in sources {
+        if (s as usize) < n && p.dist[s as usize] > 0.0 {
+            p.dist[s as usize] = 0.0;
+            p.label[s as usize] = l;
+            heap.push(Item(0.0, s));
+        }
+    }
+    while let Some(Item(d, u)) = heap.pop() {
+        if d > p.dist[u as usize] {
+            continue;
+        }
+        for &(v, w) in &adj[u as usize] {
+            let nd = d + w;
+            if nd < p.dist[v as usize] {
+                p.dist[v as usize] = nd;
+                p.pred[v as usize] = u;
+                p.label[v as usize] = p.label[u as usize];
+                heap.push(Item(nd, v));
+            }
+        }
+    }
+    p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_sources_split_a_line_at_the_middle() {
+        let pts: Vec<[f32; 3]> = (0..11).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
+        let idx = Index::new(&pts).unwrap();
+        let adj = neighbours(&pts, &idx, 0.11, 2, 0.5);
+        let p = shortest_paths(&adj, &[(0, 7), (10, 9)]);
+        assert_eq!(&p.label[..5], &[7; 5]);
+        assert_eq!(&p.label[6..], &[9; 5]);
+        assert!((p.dist[4] - 0.4).abs() < 1e-5);
+        assert_eq!(p.pred[3], 2);
+    }
+}

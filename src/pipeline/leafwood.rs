@@ -1,0 +1,86 @@
+//! Leaf/wood separation from multi-scale eigenvalue features. Bark and branches are surfaces
+//! or lines at the scale of a few centimetres (one or two dominant eigenvalues); foliage is a
+//! volume (all three comparable). A patch is wood when its scattering λ₃/λ₁ is low at any of
+//! the scales, and every point takes its patch's class.
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::geom::{Index, Shape};
+use crate::params::QsmParams;
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct WoodMetrics {
+    pub points: usize,
+    pub wood_points: usize,
+    pub patches: usize,
+}
+
+/// Wood flag per point.
+pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics) {
+    let smallest = p.wood_radii_m.iter().copied().fold(f64::INFINITY, f64::min);
+    if points.is_empty() || !smallest.is_finite() {
+        return (vec![true; points.len()], WoodMetrics { points: points.len(), wood_points: points.len(), patches: 0 });
+    }
+    let cell = smallest / 2.5;
+    let keys: Vec<u64> = points.par_iter().map(|q| super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell)).collect();
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    order.par_sort_unstable_by_key(|&i| keys[i as usize]);
+    let mut centres: Vec<[f32; 3]> = Vec::new();
+    let mut patch_of = vec![0u32; points.len()];
+    for group in order.chunk_by(|a, b| keys[*a as usize] == keys[*b as usize]) {
+        let mut c = [0.0f64; 3];
+        for &i in group {
+            patch_of[i as usize] = centres.len() as u32;
+            for a in 0..3 {
+                c[a] += points[i as usize][a] as f64;
+            }
+        }
+        centres.push(c.map(|v| (v / group.len() as f64) as f32));
+    }
+    let Some(index) = Index::new(&centres) else { return (vec![true; points.len()], WoodMetrics::default()) };
+    let wood_patch: Vec<bool> = centres
+        .par_iter()
+        .map(|c| {
+            p.wood_radii_m.iter().any(|&r| {
+                let nb = index.within(c, r as f32);
+                nb.len() >= 5
+                    && Shape::of(nb.iter().map(|&j| &centres[j as usize]))
+                        .is_some_and(|s| s.values[0] < p.wood_max_scattering * s.values[2].max(1e-18))
+            })
+        })
+        .collect();
+    let mask: Vec<bool> = patch_of.iter().map(|&k| wood_patch[k as usize]).collect();
+    let wood_points = mask.iter().filter(|w| **w).count();
+    (mask, WoodMetrics { points: points.len(), wood_points, patches: centres.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stems_are_wood_and_a_leaf_cloud_is_not() {
+        let mut pts = Vec::new();
+        // A stem surface (r = 0.15 m) and a 0.5 m cube of scattered "leaves" (a crown clump).
+        for k in 0..200 {
+            for a in 0..60 {
+                let t = a as f32 * std::f32::consts::TAU / 60.0;
+                pts.push([0.15 * t.cos(), 0.15 * t.sin(), k as f32 * 0.01]);
+            }
+        }
+        let n_stem = pts.len();
+        let mut s = 12345u64;
+        let mut u = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+        };
+        for _ in 0..20000 {
+            pts.push([3.0 + 0.5 * u(), 3.0 + 0.5 * u(), 1.0 + 0.5 * u()]);
+        }
+        let (mask, m) = wood_mask(&pts, &QsmParams::default());
+        let stem_wood = mask[..n_stem].iter().filter(|w| **w).count() as f64 / n_stem as f64;
+        let leaf_wood = mask[n_stem..].iter().filter(|w| **w).count() as f64 / (pts.len() - n_stem) as f64;
+        assert!(stem_wood > 0.95 && leaf_wood < 0.05, "{stem_wood} {leaf_wood} {m:?}");
+    }
+}

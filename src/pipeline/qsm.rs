@@ -1,0 +1,616 @@
+//! Quantitative structure model of one tree from its wood points: cover patches → a patch
+//! graph → geodesic distance from the stem base → level-set shells split into connected
+//! components (the skeleton nodes, as in Verroust & Lazarus 2000 and the level-set QSMs) →
+//! a node tree (each node's parent is where its shortest paths come from) → one cylinder per
+//! node, its radius from a robust circle fit across the local axis → stem (the heaviest path
+//! from the base) and branches with their order → taper correction of implausible radii.
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::circle::{self, RobustOpts};
+use super::geom::Index;
+use super::graph::{self, NONE};
+use crate::params::QsmParams;
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct Cylinder {
+    pub id: u32,
+    pub parent: Option<u32>,
+    /// Start point (local frame until the pipeline turns it into world coordinates).
+    pub start: [f64; 3],
+    /// Unit axis direction, start → end.
+    pub axis: [f64; 3],
+    pub length_m: f64,
+    pub radius_m: f64,
+    /// 0 for the stem; branches numbered from 1.
+    pub branch: u32,
+    /// 0 stem, 1 branches on the stem, 2 branches on those, …
+    pub order: u32,
+    /// Radius from a circle fit (true) or set by taper correction (false).
+    pub fitted: bool,
+}
+
+impl Cylinder {
+    pub fn volume_m3(&self) -> f64 {
+        std::f64::consts::PI * self.radius_m * self.radius_m * self.length_m
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct Qsm {
+    pub cylinders: Vec<Cylinder>,
+    pub volume_m3: f64,
+    pub stem_volume_m3: f64,
+    pub branch_volume_m3: f64,
+    pub stem_length_m: f64,
+    pub branch_length_m: f64,
+    /// Branches per order, index 0 = first order.
+    pub branches_by_order: Vec<usize>,
+    /// Diameter of the stem cylinder at 1.3 m above the base (cm).
+    pub dbh_cm: Option<f64>,
+    pub height_m: f64,
+    /// Points the model was built from, and those its graph reached.
+    pub points: usize,
+    pub points_used: usize,
+}
+
+/// A skeleton node: the points of one connected piece of one geodesic shell.
+struct Node {
+    parent: u32,
+    points: Vec<u32>,
+    centre: Vector3<f64>,
+    radius: f64,
+    fitted: bool,
+    weight: usize,
+    /// Wood points in the subtree.
+    wood: usize,
+    main_child: u32,
+    /// Geodesic shell index.
+    bin: i64,
+}
+
+/// Builds the QSM of one tree; `base_z` is the ground height at the stem (local z) and
+/// `stem_xy` its position, if known (roots are taken near it). The graph runs over all
+/// points, so that forks the leaf/wood features miss still connect; `wood` decides which
+/// nodes become cylinders (a node is dropped when it and everything above it is mostly
+/// foliage) and which points the circles are fitted to.
+pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, p: &QsmParams) -> Option<Qsm> {
+    let (centres, members) = patches(points, p.patch_m);
+    let index = Index::new(&centres)?;
+    let adj = graph::neighbours(&centres, &index, (1.8 * p.patch_m) as f32, 6, p.max_gap_m as f32);
+    let zmin = centres.iter().filter(|c| near_stem(c, stem_xy)).map(|c| c[2] as f64).fold(f64::INFINITY, f64::min);
+    if !zmin.is_finite() {
+        return None;
+    }
+    let roots: Vec<(u32, u32)> = centres.iter().enumerate().filter(|(_, c)| near_stem(c, stem_xy) && (c[2] as f64) <= zmin + p.shell_m).map(|(i, _)| (i as u32, 0)).collect();
+    let paths = graph::shortest_paths(&adj, &roots);
+    let mut nodes = skeleton(&adj, &paths, &members, p.shell_m);
+    if nodes.is_empty() {
+        return None;
+    }
+    let xyz = |i: u32| {
+        let q = points[i as usize];
+        Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
+    };
+    weigh(&mut nodes, wood);
+    nodes = prune_foliage(nodes);
+    for n in nodes.iter_mut() {
+        let own: Vec<u32> = n.points.iter().copied().filter(|&k| wood[k as usize]).collect();
+        if !own.is_empty() {
+            n.points = own;
+        }
+        n.centre = n.points.iter().map(|&i| xyz(i)).sum::<Vector3<f64>>() / n.points.len() as f64;
+    }
+    choose_main(&mut nodes);
+    let axes: Vec<Vector3<f64>> = (0..nodes.len()).map(|i| axis(&nodes, i)).collect();
+    let wood_pts: Vec<[f32; 3]> = points.iter().zip(wood).filter(|(_, w)| **w).map(|(q, _)| *q).collect();
+    let all = Index::new(&wood_pts)?;
+    let fits: Vec<Option<(Vector3<f64>, f64)>> = nodes
+        .par_iter()
+        .zip(&axes)
+        .enumerate()
+        .map(|(i, (n, a))| {
+            let own: Vec<Vector3<f64>> = n.points.iter().map(|&k| xyz(k)).collect();
+            fit_section(&disc(&wood_pts, &all, &own, n.centre, a, p.shell_m / 2.0), n.centre, a, p, i as u64)
+        })
+        .collect();
+    for (n, f) in nodes.iter_mut().zip(fits) {
+        match f {
+            Some((c, r)) => {
+                n.centre = c;
+                n.radius = r;
+                n.fitted = true;
+            }
+            None => n.radius = spread(&n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(), n.centre),
+        }
+    }
+    let mut nodes = merge_split_sections(nodes);
+    choose_main(&mut nodes);
+    let base = base_z.min(zmin);
+    let mut cyl = cylinders(&nodes, base);
+    taper(&mut cyl, p);
+    let used = nodes.iter().map(|n| n.points.len()).sum();
+    Some(summarise(cyl, points, base, used))
+}
+
+fn near_stem(c: &[f32; 3], stem_xy: Option<[f64; 2]>) -> bool {
+    stem_xy.is_none_or(|s| (c[0] as f64 - s[0]).hypot(c[1] as f64 - s[1]) < 1.0)
+}
+
+/// Voxel patches: centroids, and the point indices of each (in voxel-key order).
+fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, q)| (super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell), i as u32))
+        .collect();
+    keyed.par_sort_unstable();
+    let mut centres = Vec::new();
+    let mut members: Vec<Vec<u32>> = Vec::new();
+    for group in keyed.chunk_by(|a, b| a.0 == b.0) {
+        let ids: Vec<u32> = group.iter().map(|g| g.1).collect();
+        let mut c = [0.0f64; 3];
+        for &i in &ids {
+            for a in 0..3 {
+                c[a] += points[i as usize][a] as f64;
+            }
+        }
+        centres.push(c.map(|v| (v / ids.len() as f64) as f32));
+        members.push(ids);
+    }
+    (centres, members)
+}
+
+/// Shells of geodesic distance `shell` split into connected pieces; a piece's parent is the
+/// piece holding the predecessor of its nearest-to-base patch.
+fn skeleton(adj: &[Vec<(u32, f32)>], paths: &graph::Paths, members: &[Vec<u32>], shell: f64) -> Vec<Node> {
+    let n = adj.len();
+    let bin: Vec<i64> = paths.dist.iter().map(|d| if d.is_finite() { (*d as f64 / shell).floor() as i64 } else { -1 }).collect();
+    let mut uf: Vec<u32> = (0..n as u32).collect();
+    fn find(uf: &mut [u32], mut x: u32) -> u32 {
+        while uf[x as usize] != x {
+            uf[x as usize] = uf[uf[x as usize] as usize];
+            x = uf[x as usize];
+        }
+        x
+    }
+    for u in 0..n {
+        if bin[u] < 0 {
+            continue;
+        }
+        for &(v, _) in &adj[u] {
+            if bin[v as usize] == bin[u] {
+                let (a, b) = (find(&mut uf, u as u32), find(&mut uf, v));
+                if a != b {
+                    uf[a.max(b) as usize] = a.min(b);
+                }
+            }
+        }
+    }
+    // Nodes in order of their nearest patch's distance, so parents come before children.
+    let mut first: Vec<(f32, u32, u32)> = Vec::new();
+    let mut node_of_root = vec![NONE; n];
+    for u in 0..n {
+        if bin[u] < 0 {
+            continue;
+        }
+        let r = find(&mut uf, u as u32) as usize;
+        if node_of_root[r] == NONE {
+            node_of_root[r] = first.len() as u32;
+            first.push((paths.dist[u], u as u32, r as u32));
+        } else {
+            let k = node_of_root[r] as usize;
+            if (paths.dist[u], u as u32) < (first[k].0, first[k].1) {
+                first[k] = (paths.dist[u], u as u32, r as u32);
+            }
+        }
+    }
+    let mut order: Vec<usize> = (0..first.len()).collect();
+    order.sort_by(|&a, &b| first[a].0.total_cmp(&first[b].0).then(first[a].1.cmp(&first[b].1)));
+    let mut rank = vec![0u32; first.len()];
+    for (k, &i) in order.iter().enumerate() {
+        rank[i] = k as u32;
+    }
+    let mut nodes: Vec<Node> = order
+        .iter()
+        .map(|&i| {
+            let pred = paths.pred[first[i].1 as usize];
+            let parent = if pred == NONE { NONE } else { rank[node_of_root[find(&mut uf, pred) as usize] as usize] };
+            Node { parent, points: Vec::new(), centre: Vector3::zeros(), radius: 0.0, fitted: false, weight: 0, wood: 0, main_child: NONE, bin: bin[first[i].1 as usize] }
+        })
+        .collect();
+    for u in 0..n {
+        if bin[u] >= 0 {
+            let k = rank[node_of_root[find(&mut uf, u as u32) as usize] as usize];
+            nodes[k as usize].points.extend_from_slice(&members[u]);
+        }
+    }
+    nodes
+}
+
+/// Joins pieces of one shell that are one section seen in parts: occlusion can cut a stem's
+/// ring into disconnected arcs, each of which would otherwise grow its own chain up the
+/// stem. Their circle fits (each gathers the whole disc) then share a centre. Returns the
+/// nodes re-ordered parents first, with subtree weights recomputed.
+fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
+    let mut into: Vec<u32> = (0..nodes.len() as u32).collect();
+    let mut by_bin: std::collections::BTreeMap<i64, Vec<usize>> = std::collections::BTreeMap::new();
+    for (i, n) in nodes.iter().enumerate() {
+        if n.fitted {
+            by_bin.entry(n.bin).or_default().push(i);
+        }
+    }
+    // Same shell, or the next one (the arcs of one ring can straddle a shell boundary).
+    let bins: Vec<i64> = by_bin.keys().copied().collect();
+    for b in bins {
+        let mut ids = by_bin[&b].clone();
+        let same = ids.len();
+        ids.extend(by_bin.get(&(b + 1)).into_iter().flatten());
+        for a in 0..same {
+            let i = ids[a];
+            for &j in &ids[a + 1..] {
+                let (ri, rj) = (into[i] as usize, into[j] as usize);
+                let linked = |x: usize, y: usize| nodes[y].parent != NONE && into[nodes[y].parent as usize] as usize == into[x] as usize;
+                if ri == rj || linked(i, j) || linked(j, i) {
+                    continue;
+                }
+                let (ni, nj) = (&nodes[ri], &nodes[rj]);
+                if (ni.centre - nj.centre).norm() < 0.5 * ni.radius.max(nj.radius) {
+                    let (keep, gone) = if ni.points.len() >= nj.points.len() { (ri, rj) } else { (rj, ri) };
+                    let moved = std::mem::take(&mut nodes[gone].points);
+                    nodes[keep].points.extend(moved);
+                    for v in into.iter_mut().filter(|v| **v as usize == gone) {
+                        *v = keep as u32;
+                    }
+                }
+            }
+        }
+    }
+    // Parents through the merge map; a node merged into its own parent's group would loop.
+    let n = nodes.len();
+    let mut children: Vec<Vec<usize>> = vec![Vec::new(); n];
+    let mut roots = Vec::new();
+    for i in (0..n).filter(|&i| into[i] as usize == i) {
+        let p = nodes[i].parent;
+        let p = if p == NONE { NONE } else { into[p as usize] };
+        if p == NONE || p as usize == i {
+            roots.push(i);
+        } else {
+            children[p as usize].push(i);
+        }
+    }
+    let mut order = Vec::with_capacity(n);
+    let mut stack: Vec<usize> = roots.into_iter().rev().collect();
+    while let Some(i) = stack.pop() {
+        order.push(i);
+        stack.extend(children[i].iter().rev());
+    }
+    let mut new_id = vec![NONE; n];
+    for (k, &i) in order.iter().enumerate() {
+        new_id[i] = k as u32;
+    }
+    let mut slots: Vec<Option<Node>> = nodes.into_iter().map(Some).collect();
+    let mut out: Vec<Node> = Vec::with_capacity(order.len());
+    for &i in &order {
+        let Some(mut node) = slots[i].take() else { continue };
+        let p = node.parent;
+        let p = if p == NONE { NONE } else { into[p as usize] };
+        node.parent = if p == NONE || p as usize == i { NONE } else { new_id[p as usize] };
+        node.weight = 0;
+        node.main_child = NONE;
+        out.push(node);
+    }
+    for i in (0..out.len()).rev() {
+        out[i].weight += out[i].points.len();
+        let p = out[i].parent;
+        if p != NONE {
+            let w = out[i].weight;
+            out[p as usize].weight += w;
+        }
+    }
+    out
+}
+
+/// Subtree point and wood counts. Parents precede children in `nodes`, so one reverse pass
+/// sums them.
+fn weigh(nodes: &mut [Node], wood: &[bool]) {
+    for i in (0..nodes.len()).rev() {
+        nodes[i].weight += nodes[i].points.len();
+        nodes[i].wood += nodes[i].points.iter().filter(|&&k| wood[k as usize]).count();
+        let p = nodes[i].parent;
+        if p != NONE {
+            let (w, d) = (nodes[i].weight, nodes[i].wood);
+            nodes[p as usize].weight += w;
+            nodes[p as usize].wood += d;
+        }
+    }
+}
+
+/// Drops nodes whose subtree is mostly foliage (their subtrees go with them, so parents
+/// still precede children) and keeps only wood points in the rest.
+fn prune_foliage(nodes: Vec<Node>) -> Vec<Node> {
+    let mut new_id = vec![NONE; nodes.len()];
+    let mut out: Vec<Node> = Vec::with_capacity(nodes.len());
+    for (i, mut n) in nodes.into_iter().enumerate() {
+        let parent_kept = n.parent == NONE || new_id[n.parent as usize] != NONE;
+        if !parent_kept || 2 * n.wood < n.weight {
+            continue;
+        }
+        n.parent = if n.parent == NONE { NONE } else { new_id[n.parent as usize] };
+        new_id[i] = out.len() as u32;
+        out.push(n);
+    }
+    out
+}
+
+/// Each node's continuation: the child with the most points above it, discounted by the
+/// squared cosine of its turn from the incoming direction, so that a heavy side branch (or a
+/// foliage clump) does not take over the stem at a whorl.
+fn choose_main(nodes: &mut [Node]) {
+    let mut best: Vec<(f64, u32)> = vec![(f64::NEG_INFINITY, NONE); nodes.len()];
+    for i in 0..nodes.len() {
+        let p = nodes[i].parent;
+        if p == NONE {
+            continue;
+        }
+        let pn = &nodes[p as usize];
+        let incoming = if pn.parent == NONE { Vector3::z() } else { pn.centre - nodes[pn.parent as usize].centre };
+        let out = nodes[i].centre - pn.centre;
+        let cos = if incoming.norm() > 1e-9 && out.norm() > 1e-9 { incoming.normalize().dot(&out.normalize()).max(0.1) } else { 1.0 };
+        let score = nodes[i].weight as f64 * cos * cos;
+        if score > best[p as usize].0 {
+            best[p as usize] = (score, i as u32);
+        }
+    }
+    for (n, b) in nodes.iter_mut().zip(best) {
+        n.main_child = b.1;
+    }
+}
+
+/// Local axis: from the parent's centre to the main child's (one-sided at the ends). Longer
+/// reaches smooth the stem but bend the axes of short, curved branches.
+fn axis(nodes: &[Node], i: usize) -> Vector3<f64> {
+    let (mut back, mut ahead) = (i, i);
+    for _ in 0..AXIS_REACH {
+        if nodes[back].parent != NONE {
+            back = nodes[back].parent as usize;
+        }
+        if nodes[ahead].main_child != NONE {
+            ahead = nodes[ahead].main_child as usize;
+        }
+    }
+    let d = nodes[ahead].centre - nodes[back].centre;
+    if d.norm() > 1e-9 { d.normalize() } else { Vector3::z() }
+}
+
+const AXIS_REACH: usize = 1;
+
+/// Orthonormal pair spanning the plane normal to `a`.
+fn plane(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if a.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
+    let u = a.cross(&helper).normalize();
+    (u, a.cross(&u))
+}
+
+/// The points of a disc of half-height `half` across the axis at `c`, wide enough to reach the
+/// far side of the section: a one-sided scan puts the node's centroid near the visible bark,
+/// and sparse far-side points are often reached by another shell or none (the geodesic path
+/// around a stem is long), yet they are what pins a circle's radius.
+fn disc(points: &[[f32; 3]], index: &Index, own: &[Vector3<f64>], c: Vector3<f64>, a: &Vector3<f64>, half: f64) -> Vec<Vector3<f64>> {
+    let r0 = own.iter().map(|q| (q - c - a * (q - c).dot(a)).norm()).fold(0.0, f64::max);
+    let reach = 2.0 * r0 + 0.02;
+    index
+        .within(&[c.x as f32, c.y as f32, c.z as f32], (reach * reach + half * half).sqrt() as f32)
+        .into_iter()
+        .map(|k| {
+            let q = points[k as usize];
+            Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
+        })
+        .filter(|q| {
+            let d = q - c;
+            let along = d.dot(a);
+            along.abs() <= half && (d - a * along).norm() <= reach
+        })
+        .collect()
+}
+
+/// Circle across the axis; accepted only with enough arc and small residuals.
+fn fit_section(pts: &[Vector3<f64>], c0: Vector3<f64>, a: &Vector3<f64>, p: &QsmParams, seed: u64) -> Option<(Vector3<f64>, f64)> {
+    if pts.len() < p.min_fit_points {
+        return None;
+    }
+    let (u, v) = plane(a);
+    let flat: Vec<[f64; 2]> = pts.iter().map(|q| [(q - c0).dot(&u), (q - c0).dot(&v)]).collect();
+    let extent = flat.iter().map(|f| f[0].hypot(f[1])).fold(0.0, f64::max);
+    let o = RobustOpts { iterations: 150, inlier_m: p.fit_inlier_m, r_min: p.min_radius_m, r_max: (2.0 * extent).max(p.min_radius_m * 2.0), seed };
+    let f = circle::robust(&flat, &o)?;
+    let ok = f.arc_deg >= p.min_arc_deg && f.rmse <= 0.3 * f.circle.r && (f.circle.cx.hypot(f.circle.cy)) <= 2.0 * f.circle.r;
+    ok.then(|| (c0 + f.circle.cx * u + f.circle.cy * v, f.circle.r))
+}
+
+/// Median distance to the centroid across the axis: the radius fallback for sparse nodes.
+fn spread(pts: &[Vector3<f64>], c: Vector3<f64>) -> f64 {
+    let mut d: Vec<f64> = pts.iter().map(|q| (q - c).xy().norm()).collect();
+    if d.is_empty() {
+        return 0.0;
+    }
+    let mid = d.len() / 2;
+    *d.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// One cylinder per node, from its parent's centre (a branch's first cylinder starts at the
+/// parent's surface, not inside it) to its own.
+fn cylinders(nodes: &[Node], base_z: f64) -> Vec<Cylinder> {
+    let mut out: Vec<Cylinder> = Vec::with_capacity(nodes.len());
+    let mut branch_of = vec![0u32; nodes.len()];
+    let mut order_of = vec![0u32; nodes.len()];
+    let mut next_branch = 1;
+    let stem_root = (0..nodes.len()).filter(|&i| nodes[i].parent == NONE).max_by_key(|&i| (nodes[i].weight, usize::MAX - i));
+    for (i, n) in nodes.iter().enumerate() {
+        let (start, parent) = if n.parent == NONE {
+            (Vector3::new(n.centre.x, n.centre.y, base_z.min(n.centre.z)), None)
+        } else {
+            let pn = &nodes[n.parent as usize];
+            let continues = pn.main_child == i as u32;
+            let mut s = pn.centre;
+            if !continues {
+                let d = n.centre - pn.centre;
+                let pa = axis(nodes, n.parent as usize);
+                let sin = d.normalize().cross(&pa).norm().max(0.3);
+                s += d.normalize() * (pn.radius / sin).min(0.9 * d.norm());
+            }
+            (s, Some(n.parent))
+        };
+        match parent {
+            None => {
+                branch_of[i] = if Some(i) == stem_root { 0 } else { next_branch };
+                order_of[i] = if Some(i) == stem_root { 0 } else { 1 };
+                if Some(i) != stem_root {
+                    next_branch += 1;
+                }
+            }
+            Some(pi) => {
+                let pi = pi as usize;
+                if nodes[pi].main_child == i as u32 {
+                    branch_of[i] = branch_of[pi];
+                    order_of[i] = order_of[pi];
+                } else {
+                    branch_of[i] = next_branch;
+                    order_of[i] = order_of[pi] + 1;
+                    next_branch += 1;
+                }
+            }
+        }
+        let d = n.centre - start;
+        let length = d.norm();
+        let axis = if length > 1e-9 { d / length } else { Vector3::z() };
+        out.push(Cylinder { id: i as u32, parent, start: start.into(), axis: axis.into(), length_m: length, radius_m: n.radius, branch: branch_of[i], order: order_of[i], fitted: n.fitted });
+    }
+    out
+}
+
+/// Taper correction per branch: a robust straight line of radius against distance along the
+/// branch, through the fitted cylinders, replaces radii that are unfitted or off the line by
+/// more than `taper_tolerance`; no branch starts thicker than the cylinder it grows from.
+fn taper(cyl: &mut [Cylinder], p: &QsmParams) {
+    let mut by_branch: std::collections::BTreeMap<u32, Vec<usize>> = std::collections::BTreeMap::new();
+    for (i, c) in cyl.iter().enumerate() {
+        by_branch.entry(c.branch).or_default().push(i);
+    }
+    for (branch, ids) in &by_branch {
+        // The stem is long and well sampled: its taper line is trusted more tightly.
+        let tolerance = if *branch == 0 { p.taper_tolerance / 3.0 } else { p.taper_tolerance };
+        let mut s = 0.0;
+        let mut along = Vec::with_capacity(ids.len());
+        for &i in ids {
+            s += cyl[i].length_m / 2.0;
+            along.push(s);
+            s += cyl[i].length_m / 2.0;
+        }
+        let fitted: Vec<(f64, f64)> = ids.iter().zip(&along).filter(|(i, _)| cyl[**i].fitted).map(|(i, s)| (*s, cyl[*i].radius_m)).collect();
+        let line = robust_line(&fitted);
+        // The cap from the parent applies at the branch base and along it.
+        let cap = cyl[ids[0]].parent.map_or(f64::INFINITY, |pi| cyl[pi as usize].radius_m);
+        for (&i, &s) in ids.iter().zip(&along) {
+            let c = &mut cyl[i];
+            if let Some((a, b)) = line {
+                let want = (a + b * s).max(p.min_radius_m);
+                if !c.fitted || (c.radius_m - want).abs() > tolerance * want {
+                    c.radius_m = want;
+                    c.fitted = false;
+                }
+            }
+            c.radius_m = c.radius_m.clamp(p.min_radius_m, cap.max(p.min_radius_m));
+        }
+    }
+}
+
+/// Least squares with Tukey reweighting; a flat line when fewer than 3 points; slope ≤ 0
+/// (radii do not grow toward the tip).
+fn robust_line(pts: &[(f64, f64)]) -> Option<(f64, f64)> {
+    if pts.is_empty() {
+        return None;
+    }
+    let median = |mut v: Vec<f64>| {
+        let m = v.len() / 2;
+        *v.select_nth_unstable_by(m, f64::total_cmp).1
+    };
+    if pts.len() < 3 {
+        return Some((median(pts.iter().map(|p| p.1).collect()), 0.0));
+    }
+    let mut w = vec![1.0; pts.len()];
+    let (mut a, mut b) = (median(pts.iter().map(|p| p.1).collect()), 0.0);
+    for _ in 0..10 {
+        let sw: f64 = w.iter().sum();
+        let (mx, my) = (pts.iter().zip(&w).map(|(p, w)| w * p.0).sum::<f64>() / sw, pts.iter().zip(&w).map(|(p, w)| w * p.1).sum::<f64>() / sw);
+        let sxx: f64 = pts.iter().zip(&w).map(|(p, w)| w * (p.0 - mx).powi(2)).sum();
+        let sxy: f64 = pts.iter().zip(&w).map(|(p, w)| w * (p.0 - mx) * (p.1 - my)).sum();
+        b = if sxx > 1e-12 { (sxy / sxx).min(0.0) } else { 0.0 };
+        a = my - b * mx;
+        let res: Vec<f64> = pts.iter().map(|p| (p.1 - a - b * p.0).abs()).collect();
+        let scale = (median(res.clone()) * 1.4826).max(1e-4) * 4.685;
+        for (wi, r) in w.iter_mut().zip(&res) {
+            let u = r / scale;
+            *wi = if u < 1.0 { (1.0 - u * u).powi(2) } else { 0.0 };
+        }
+        if w.iter().sum::<f64>() < 1e-9 {
+            break;
+        }
+    }
+    Some((a, b))
+}
+
+fn summarise(cylinders: Vec<Cylinder>, points: &[[f32; 3]], base: f64, used: usize) -> Qsm {
+    let mut q = Qsm { points: points.len(), points_used: used, ..Default::default() };
+    let breast = base + 1.3;
+    for c in &cylinders {
+        let v = c.volume_m3();
+        q.volume_m3 += v;
+        if c.branch == 0 {
+            q.stem_volume_m3 += v;
+            q.stem_length_m += c.length_m;
+            let (z0, z1) = (c.start[2], c.start[2] + c.axis[2] * c.length_m);
+            if q.dbh_cm.is_none() && z0.min(z1) <= breast && z0.max(z1) > breast {
+                q.dbh_cm = Some(200.0 * c.radius_m);
+            }
+        } else {
+            q.branch_volume_m3 += v;
+            q.branch_length_m += c.length_m;
+        }
+    }
+    let mut first: std::collections::BTreeMap<u32, u32> = std::collections::BTreeMap::new();
+    for c in cylinders.iter().filter(|c| c.branch > 0) {
+        first.entry(c.branch).or_insert(c.order);
+    }
+    for order in first.values() {
+        let k = *order as usize - 1;
+        if q.branches_by_order.len() <= k {
+            q.branches_by_order.resize(k + 1, 0);
+        }
+        q.branches_by_order[k] += 1;
+    }
+    q.height_m = points.iter().map(|p| p[2] as f64).fold(f64::NEG_INFINITY, f64::max) - base;
+    q.cylinders = cylinders;
+    q
+}
+
+/// Stem volume between two heights of the local frame (m³).
+pub fn stem_volume_between(q: &Qsm, z0: f64, z1: f64) -> f64 {
+    // Integrated over height (1 cm steps, radius of the stem cylinder spanning each step), so
+    // a stem path that wanders sideways inside one height band is not counted twice.
+    let stem: Vec<(f64, f64, f64)> = q.cylinders.iter().filter(|c| c.branch == 0).map(|c| {
+        let (a, b) = (c.start[2], c.start[2] + c.axis[2] * c.length_m);
+        (a.min(b), a.max(b), c.radius_m)
+    }).collect();
+    let steps = ((z1 - z0) / 0.01).ceil().max(1.0) as usize;
+    let dz = (z1 - z0) / steps as f64;
+    (0..steps)
+        .filter_map(|k| {
+            let z = z0 + (k as f64 + 0.5) * dz;
+            stem.iter().filter(|s| s.0 <= z && s.1 >= z).map(|s| s.2).reduce(f64::max)
+        })
+        .map(|r| std::f64::consts::PI * r * r * dz)
+        .sum()
+}

@@ -1,0 +1,104 @@
+//! Point-level tree segmentation seeded by the detected stems (after Tao et al. 2015): a
+//! voxel graph of everything above the ground, multi-source shortest paths from each stem's
+//! breast-height section, and every voxel goes to the stem it is nearest to *along* the graph,
+//! so interlocking crowns split where their branches meet rather than by plan distance.
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::geom::Index;
+use super::graph::{self, NONE};
+use crate::cloud::Cloud;
+use crate::params::QsmParams;
+
+/// Where a tree's stem is: local x, y, the local z of its breast-height centre, and radius.
+#[derive(Clone, Copy, Debug)]
+pub struct Seed {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub radius: f64,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SegmentMetrics {
+    pub voxels: usize,
+    pub assigned_points: usize,
+    pub unassigned_points: usize,
+}
+
+/// Tree index (into `seeds`) per point, `NONE` for ground and unassigned points.
+pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &QsmParams) -> (Vec<u32>, SegmentMetrics) {
+    let cell = p.segment_voxel_m;
+    let above: Vec<u32> = (0..cloud.len() as u32).filter(|&i| hag[i as usize] as f64 >= p.segment_min_height_m).collect();
+    let mut keyed: Vec<(u64, u32)> = above.par_iter().map(|&i| {
+        let q = cloud.xyz[i as usize];
+        (super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell), i)
+    }).collect();
+    keyed.par_sort_unstable();
+    let groups: Vec<&[(u64, u32)]> = keyed.chunk_by(|a, b| a.0 == b.0).collect();
+    let centres: Vec<[f32; 3]> = groups.par_iter().map(|g| {
+        let mut c = [0.0f64; 3];
+        for (_, i) in g.iter() {
+            for a in 0..3 {
+                c[a] += cloud.xyz[*i as usize][a] as f64;
+            }
+        }
+        c.map(|v| (v / g.len() as f64) as f32)
+    }).collect();
+    let mut labels = vec![NONE; cloud.len()];
+    let Some(index) = Index::new(&centres) else { return (labels, SegmentMetrics::default()) };
+    let adj = graph::neighbours(&centres, &index, (1.8 * cell) as f32, 8, p.segment_gap_m as f32);
+    let sources: Vec<(u32, u32)> = seeds.iter().enumerate().flat_map(|(k, s)| {
+        let reach = s.radius + 1.5 * cell;
+        index.within(&[s.x as f32, s.y as f32, s.z as f32], reach as f32).into_iter().map(move |v| (v, k as u32))
+    }).collect();
+    let paths = graph::shortest_paths(&adj, &sources);
+    let mut assigned = 0;
+    for (g, &l) in groups.iter().zip(&paths.label) {
+        if l != NONE {
+            for (_, i) in g.iter() {
+                labels[*i as usize] = l;
+            }
+            assigned += g.len();
+        }
+    }
+    (labels, SegmentMetrics { voxels: centres.len(), assigned_points: assigned, unassigned_points: above.len() - assigned })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_touching_trees_split_along_their_branches() {
+        // Two vertical stems 2 m apart, each with a branch reaching 1.2 m toward the other
+        // (the tips overlap in plan): every branch point must go to its own stem.
+        let mut pts = Vec::new();
+        let mut truth = Vec::new();
+        for (tree, x0, dir, top) in [(0u32, 0.0f64, 1.0f64, 4.0f64), (1, 2.0, -1.0, 4.3)] {
+            let mut z = 0.0;
+            while z < top {
+                for a in 0..12 {
+                    let t = a as f64 * std::f64::consts::TAU / 12.0;
+                    pts.push([x0 + 0.1 * t.cos(), 0.1 * t.sin(), z]);
+                    truth.push(tree);
+                }
+                z += 0.02;
+            }
+            for k in 0..60 {
+                pts.push([x0 + dir * k as f64 * 0.02, 0.0, top]);
+                truth.push(tree);
+            }
+        }
+        let cloud = Cloud::from_world(&pts, 0);
+        let hag: Vec<f32> = cloud.xyz.iter().map(|q| q[2]).collect();
+        let o = cloud.origin;
+        let seeds = [Seed { x: -o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }, Seed { x: 2.0 - o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }];
+        let (labels, m) = segment(&cloud, &hag, &seeds, &QsmParams { segment_voxel_m: 0.05, ..Default::default() });
+        assert_eq!(m.unassigned_points, 0);
+        for (i, p) in pts.iter().enumerate().filter(|(_, p)| p[2] >= 0.2) {
+            assert_eq!(labels[i], truth[i], "{p:?}");
+        }
+    }
+}
