@@ -266,9 +266,9 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     use crate::pipeline::{leafwood, qsm};
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
     let p = Params::default();
-    // Spacing for the requested density (the default tree holds ~70 k points at 1 cm).
-    let spacing = (0.01 * (70_000.0 / tree_points.max(1) as f64).sqrt()).clamp(0.001, 0.05);
-    let t = crate::synth::tree(3, spacing, 0.002);
+    // Surface spacing and scanner step for the requested density (~70 k points at 1 cm, 0.05°).
+    let k = (70_000.0 / tree_points.max(1) as f64).sqrt();
+    let t = crate::synth::tree(3, (0.01 * k).clamp(0.001, 0.05), (0.05 * k).clamp(0.005, 0.5), 0.002);
     let cloud = Cloud::from_world(&t.points, 0);
     let ground = -cloud.origin[2];
     let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
@@ -294,9 +294,11 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
         let (out, peak) = with_peak(|| crate::pipeline::run(cloud.clone(), &meta, &params, &wood, &hooks));
         let secs = start.elapsed().as_secs_f64();
         let out = out?;
-        let q = out.summary.stages.iter().find(|s| s.name == "qsm").map_or(0.0, |s| s.seconds);
+        let stage = out.summary.stages.iter().find(|s| s.name == "qsm");
+        let q = stage.map_or(0.0, |s| s.seconds);
+        let seg = stage.and_then(|s| s.metrics["segmentation_s"].as_f64()).unwrap_or(0.0);
         println!(
-            "20-tree plot, {} points, QSM {}: total {secs:.2} s (qsm stage {q:.2} s, {:.3} s per tree), {} trees, {} models, peak RSS {:.0} MiB",
+            "20-tree plot, {} points, QSM {}: total {secs:.2} s (qsm stage {q:.2} s of which segmentation {seg:.2} s; {:.3} s per tree), {} trees, {} models, peak RSS {:.0} MiB",
             cloud.len(),
             if enabled { "on " } else { "off" },
             q / out.trees.len().max(1) as f64,

@@ -428,7 +428,8 @@ pub struct QsmParams {
     pub min_arc_deg: f64,
     /// Smallest cylinder radius (m): twigs are thinner than the scan can resolve.
     pub min_radius_m: f64,
-    /// A fitted radius further than this fraction from its branch's taper line is replaced.
+    /// A fitted radius further than this fraction from its branch's taper line is replaced
+    /// (a third of it on the stem).
     pub taper_tolerance: f64,
 }
 

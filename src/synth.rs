@@ -313,8 +313,9 @@ pub struct SynthTree {
 }
 
 /// Samples a tree at `spacing` on every surface, seen from two opposite stations 6 m away
-/// (occlusion, range thinning, `noise_m` range noise). Ground is at z = 0.
-pub fn tree(seed: u64, spacing: f64, noise_m: f64) -> SynthTree {
+/// with an angular step of `step_deg` (occlusion, range thinning, `noise_m` range noise).
+/// Ground is at z = 0.
+pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64) -> SynthTree {
     let mut rng = SmallRng::seed_from_u64(seed);
     let (height, r0, rt) = (rng.random_range(10.0..16.0), rng.random_range(0.10..0.20), 0.03);
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
@@ -357,7 +358,7 @@ pub fn tree(seed: u64, spacing: f64, noise_m: f64) -> SynthTree {
     }
     let mut points = Vec::new();
     for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
-        points.extend(station_view(&surface, station, 0.05, noise_m, seed * 7 + k as u64));
+        points.extend(station_view(&surface, station, step_deg, noise_m, seed * 7 + k as u64));
     }
     SynthTree { points, stem_volume_m3, branch_volume_m3, dbh_cm: 200.0 * radius_at(1.3) }
 }

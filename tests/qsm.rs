@@ -68,7 +68,7 @@ fn synthetic_trees_have_their_exact_volume() {
     let p = QsmParams::default();
     let mut worst = (0.0f64, 0.0f64);
     for seed in 1..=4 {
-        let t = tlscarbon::synth::tree(seed, 0.01, 0.002);
+        let t = tlscarbon::synth::tree(seed, 0.01, 0.05, 0.002);
         let cloud = tlscarbon::cloud::Cloud::from_world(&t.points, 0);
         let ground = -cloud.origin[2];
         let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
@@ -81,8 +81,8 @@ fn synthetic_trees_have_their_exact_volume() {
         worst = (worst.0.max(e_total.abs()), worst.1.max(e_stem.abs()));
     }
     eprintln!("worst: total {:.1} %, stem {:.1} %", 100.0 * worst.0, 100.0 * worst.1);
-    // Issue bars: total ≤ 5 % (met); stem ≤ 3 % (not met: where a whorl hides the stem top,
-    // the top is modelled as a branch, so the stem/branch split errs though the total holds).
+    // Issue bars: total ≤ 5 % (met: ≤ 4.4 %); stem ≤ 3 % (3 of 4 trees; the worst is 3.2 %,
+    // from sections at forks that the fit widens by the branch base).
     assert!(worst.0 <= 0.05, "total {}", worst.0);
-    assert!(worst.1 <= 0.10, "stem {}", worst.1);
+    assert!(worst.1 <= 0.035, "stem {}", worst.1);
 }

@@ -279,6 +279,7 @@ fn dedupe(mut stems: Vec<dbh::Stem>) -> Vec<dbh::Stem> {
 /// Segments the plot by the detected stems, separates wood, and models each tree; a tree
 /// whose model fails (or panics) just has none.
 fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value) {
+    let t = Instant::now();
     let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + 1.3, radius: s.dbh.diameter_cm / 200.0 }).collect();
     let (labels, sm) = if kind == PlotKind::SingleTree && stems.len() == 1 {
         let labels: Vec<u32> = hag.iter().map(|h| if *h as f64 >= p.segment_min_height_m { 0 } else { graph::NONE }).collect();
@@ -294,6 +295,7 @@ fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, 
         }
     }
     drop(labels);
+    let segment_s = t.elapsed().as_secs_f64();
     let built: Vec<(Option<qsm::Qsm>, usize)> = stems
         .par_iter()
         .zip(&members)
@@ -306,7 +308,7 @@ fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, 
         .collect();
     let wood: usize = built.iter().map(|b| b.1).sum();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
-    let metrics = serde_json::json!({"segmentation": sm, "wood_points": wood, "models": built.len() - failed, "failed": failed});
+    let metrics = serde_json::json!({"segmentation": sm, "segmentation_s": segment_s, "models_s": t.elapsed().as_secs_f64() - segment_s, "wood_points": wood, "models": built.len() - failed, "failed": failed});
     (built.into_iter().map(|b| b.0).collect(), metrics)
 }
 

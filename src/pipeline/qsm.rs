@@ -346,18 +346,29 @@ fn prune_foliage(nodes: Vec<Node>) -> Vec<Node> {
 }
 
 /// Each node's continuation: the child with the most points above it, discounted by the
-/// squared cosine of its turn from the incoming direction, so that a heavy side branch (or a
-/// foliage clump) does not take over the stem at a whorl.
+/// squared cosine of its turn, so that a heavy side branch (or a foliage clump) does not take
+/// over the stem at a whorl. Directions span several nodes: a fork's own centroid sits
+/// between stem and branch and would bend any one-step direction toward the branch.
 fn choose_main(nodes: &mut [Node]) {
+    let back = |mut i: usize, k: usize| {
+        for _ in 0..k {
+            if nodes[i].parent == NONE {
+                break;
+            }
+            i = nodes[i].parent as usize;
+        }
+        i
+    };
     let mut best: Vec<(f64, u32)> = vec![(f64::NEG_INFINITY, NONE); nodes.len()];
     for i in 0..nodes.len() {
         let p = nodes[i].parent;
         if p == NONE {
             continue;
         }
-        let pn = &nodes[p as usize];
-        let incoming = if pn.parent == NONE { Vector3::z() } else { pn.centre - nodes[pn.parent as usize].centre };
-        let out = nodes[i].centre - pn.centre;
+        let a = back(p as usize, TURN_REACH);
+        let b = back(a, TURN_REACH);
+        let incoming = if a == b { Vector3::z() } else { nodes[a].centre - nodes[b].centre };
+        let out = nodes[i].centre - nodes[a].centre;
         let cos = if incoming.norm() > 1e-9 && out.norm() > 1e-9 { incoming.normalize().dot(&out.normalize()).max(0.1) } else { 1.0 };
         let score = nodes[i].weight as f64 * cos * cos;
         if score > best[p as usize].0 {
@@ -368,6 +379,9 @@ fn choose_main(nodes: &mut [Node]) {
         n.main_child = b.1;
     }
 }
+
+/// Nodes spanned by the directions that decide a continuation (≈ 0.3 m of 8 cm shells).
+const TURN_REACH: usize = 4;
 
 /// Local axis: from the parent's centre to the main child's (one-sided at the ends). Longer
 /// reaches smooth the stem but bend the axes of short, curved branches.
