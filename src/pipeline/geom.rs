@@ -28,6 +28,12 @@ impl Index {
             .collect()
     }
 
+    /// The nearest point to `q`: (index, squared distance).
+    pub fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
+        let r = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        (r.item, r.distance)
+    }
+
     /// Indices within radius `r` (unsorted).
     pub fn within(&self, q: &[f32; 3], r: f32) -> Vec<u32> {
         self.tree

@@ -53,11 +53,14 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
 pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity, p: &RegisterParams) -> (Similarity, IcpReport) {
     let mut t = init;
     let mut report = IcpReport::default();
+    // Stable surfaces and their normals once, at the finest voxel; each level then thins the
+    // source (normals there are local, the level only sets how far a correspondence may be).
+    let tgt = stable(target, p.icp_voxel_m, p);
+    let all_src = stable(source, p.icp_voxel_m, p);
+    let f32s: Vec<[f32; 3]> = tgt.points.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+    let Some(index) = Index::new(&f32s) else { return (t, report) };
     for (voxel, max_d) in p.icp_levels() {
-        let tgt = stable(target, voxel, p);
-        let src = stable(source, voxel, p);
-        let f32s: Vec<[f32; 3]> = tgt.points.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
-        let Some(index) = Index::new(&f32s) else { break };
+        let src = thin(&all_src, voxel);
         let mut last = f64::INFINITY;
         for _ in 0..p.icp_max_iterations {
             report.iterations += 1;
@@ -78,6 +81,14 @@ pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity
     (t, report)
 }
 
+/// One surface sample per `cell` voxel (the first in voxel-key order), with its normal.
+fn thin(s: &Surface, cell: f64) -> Surface {
+    let mut keyed: Vec<(u64, usize)> = s.points.iter().enumerate().map(|(i, q)| (super::cell_key(q, cell), i)).collect();
+    keyed.sort_unstable();
+    keyed.dedup_by_key(|k| k.0);
+    Surface { points: keyed.iter().map(|k| s.points[k.1]).collect(), normals: keyed.iter().map(|k| s.normals[k.1]).collect() }
+}
+
 pub fn inverse(t: &Similarity) -> Similarity {
     let r = t.rotation.transpose();
     Similarity { rotation: r, translation: -(r * t.translation) / t.scale, scale: 1.0 / t.scale }
@@ -93,7 +104,7 @@ fn iterate(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity, max_d: f
         .zip(&src.normals)
         .filter_map(|(q, n)| {
             let q = t.apply(q);
-            let (i, d2) = *index.knn(&[q.x as f32, q.y as f32, q.z as f32], 1).first()?;
+            let (i, d2) = index.nearest(&[q.x as f32, q.y as f32, q.z as f32]);
             let (tp, tn) = (tgt.points[i as usize], tgt.normals[i as usize]);
             let agree = (t.rotation * n).dot(&tn).abs() > 0.8;
             ((d2 as f64) <= max_d * max_d && agree).then(|| (q, tn, tn.dot(&(q - tp))))
