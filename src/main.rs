@@ -34,6 +34,9 @@ enum Cmd {
         wood_density: Option<PathBuf>,
         #[command(flatten)]
         control: Control,
+        /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz.
+        #[arg(long)]
+        tree_clouds: bool,
     },
     /// Register scans only: QC report and the merged cloud (scan id in point_source_id).
     Register {
@@ -169,7 +172,7 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Process { scans, plot, out, wood_density, control } => process(&scans, plot, &out, wood_density, &control),
+        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds } => process(&scans, plot, &out, wood_density, &control, tree_clouds),
         Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
@@ -273,10 +276,11 @@ fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &C
     Ok(())
 }
 
-fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control) -> Result<()> {
+fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control, tree_clouds: bool) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
-    let params = meta.resolved_params(None)?;
+    let mut params = meta.resolved_params(None)?;
+    params.qsm.export_points |= tree_clouds;
     let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };

@@ -404,6 +404,8 @@ impl RegisterParams {
 pub struct QsmParams {
     /// Build segmentation, wood masks and QSMs at all (they cost more than the stem map).
     pub enabled: bool,
+    /// Keep each tree's segmented points for export (`trees/tree_<id>.laz` from `process`).
+    pub export_points: bool,
     /// Voxel edge of the plot graph that assigns points to trees (m).
     pub segment_voxel_m: f64,
     /// Longest jump the plot graph makes across empty space (m).
@@ -437,6 +439,7 @@ impl Default for QsmParams {
     fn default() -> Self {
         QsmParams {
             enabled: true,
+            export_points: false,
             segment_voxel_m: 0.1,
             segment_gap_m: 0.3,
             segment_min_height_m: 0.2,

@@ -86,3 +86,24 @@ fn synthetic_trees_have_their_exact_volume() {
     assert!(worst.0 <= 0.05, "total {}", worst.0);
     assert!(worst.1 <= 0.035, "stem {}", worst.1);
 }
+
+#[test]
+fn pine_plot_segments_into_tree_clouds_around_their_stems() {
+    let Some(dir) = common::data() else { return };
+    let cloud = io::read_cloud(&dir.join("treels/pine_plot.laz"), 0).unwrap();
+    let out = common::run(&cloud, &common::meta(r#"{"name":"p","crs":"local","sensor":"TLS","params":{"qsm":{"export_points":true}}}"#));
+    assert_eq!(out.tree_points.len(), out.trees.len());
+    assert_eq!(out.qsm.len(), out.trees.len(), "every tree has a model");
+    let mut assigned = 0;
+    for ((id, c), t) in out.tree_points.iter().zip(&out.trees) {
+        assert_eq!(*id, t.tree_id);
+        let near = (0..c.len()).filter(|&i| {
+            let w = c.world(i);
+            (w[0] - t.x).hypot(w[1] - t.y) < 3.0
+        }).count();
+        eprintln!("tree {id}: {} points, {:.0} % within 3 m of the stem, volume {:?} m3", c.len(), 100.0 * near as f64 / c.len() as f64, t.volume_m3);
+        assert!(c.len() > 1000 && near as f64 > 0.5 * c.len() as f64);
+        assigned += c.len();
+    }
+    assert!(assigned < cloud.len());
+}

@@ -19,6 +19,12 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         std::fs::write(dir.join("qsm.csv"), tables::qsm_csv(&out.qsm)?)?;
         super::ply::write_cylinders(&dir.join("qsm.ply"), &out.qsm)?;
     }
+    if !out.tree_points.is_empty() {
+        std::fs::create_dir_all(dir.join("trees"))?;
+        for (id, cloud) in &out.tree_points {
+            super::lasio::write(&dir.join(format!("trees/tree_{id}.laz")), cloud)?;
+        }
+    }
     let o = out.summary.origin;
     write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;
     write_ascii_grid(&dir.join("dsm.asc"), &out.dsm, o, o[2])?;

@@ -122,6 +122,8 @@ pub struct TreeQsm {
 pub struct Output {
     pub trees: Vec<TreeRow>,
     pub qsm: Vec<TreeQsm>,
+    /// Each tree's points (tree id, cloud) when `qsm.export_points` asks for them.
+    pub tree_points: Vec<(u32, Cloud)>,
     pub curves: Vec<CurveRow>,
     pub summary: PlotSummary,
     pub dtm: Raster,
@@ -200,11 +202,22 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
     hooks.check()?;
 
     (hooks.progress)("qsm", 0.8);
-    let (models, qm) = if params.qsm.enabled {
+    let (models, qm, members) = if params.qsm.enabled {
         tracing::info_span!("qsm").in_scope(|| tree_models(&clean, &g.hag, &stems, meta.kind, &params.qsm))
     } else {
-        (stems.iter().map(|_| None).collect(), serde_json::json!({"enabled": false}))
+        (stems.iter().map(|_| None).collect(), serde_json::json!({"enabled": false}), Vec::new())
     };
+    let tree_points: Vec<(u32, Cloud)> = if params.qsm.export_points {
+        members.iter().enumerate().map(|(k, ids)| {
+            let mut c = Cloud::with_origin(clean.origin);
+            c.xyz = ids.iter().map(|&i| clean.xyz[i as usize]).collect();
+            c.scan = ids.iter().map(|&i| clean.scan[i as usize]).collect();
+            (k as u32 + 1, c)
+        }).collect()
+    } else {
+        Vec::new()
+    };
+    drop(members);
     timer.done("qsm", clean.len(), models.iter().flatten().count(), qm);
 
     (hooks.progress)("biomass", 0.85);
@@ -245,7 +258,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
         provenance: Provenance::new(params),
     };
     (hooks.progress)("done", 1.0);
-    Ok(Output { trees, qsm, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
+    Ok(Output { trees, qsm, tree_points, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
 }
 
 /// Hands memory freed by a stage (the input cloud, sort buffers) back to the OS: glibc keeps
@@ -278,7 +291,7 @@ fn dedupe(mut stems: Vec<dbh::Stem>) -> Vec<dbh::Stem> {
 
 /// Segments the plot by the detected stems, separates wood, and models each tree; a tree
 /// whose model fails (or panics) just has none.
-fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value) {
+fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value, Vec<Vec<u32>>) {
     let t = Instant::now();
     let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + 1.3, radius: s.dbh.diameter_cm / 200.0 }).collect();
     let (labels, sm) = if kind == PlotKind::SingleTree && stems.len() == 1 {
@@ -309,7 +322,7 @@ fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, 
     let wood: usize = built.iter().map(|b| b.1).sum();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
     let metrics = serde_json::json!({"segmentation": sm, "segmentation_s": segment_s, "models_s": t.elapsed().as_secs_f64() - segment_s, "wood_points": wood, "models": built.len() - failed, "failed": failed});
-    (built.into_iter().map(|b| b.0).collect(), metrics)
+    (built.into_iter().map(|b| b.0).collect(), metrics, members)
 }
 
 fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Vec<Option<qsm::Qsm>>, meta: &PlotMeta) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
