@@ -2,7 +2,7 @@
 //! registration.json and the cylinder models (qsm.csv, qsm.ply) when there are any.
 use std::path::Path;
 
-use super::raster::write_ascii_grid;
+use super::raster::{write_ascii_grid, write_geotiff};
 use super::tables;
 use crate::error::Result;
 use crate::pipeline::Output;
@@ -26,8 +26,10 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         }
     }
     let o = out.summary.origin;
-    write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;
-    write_ascii_grid(&dir.join("dsm.asc"), &out.dsm, o, o[2])?;
-    write_ascii_grid(&dir.join("chm.asc"), &out.chm, o, 0.0)?;
+    let epsg = out.summary.crs.strip_prefix("EPSG:").and_then(|c| c.parse::<u16>().ok());
+    for (name, r, shift) in [("dtm", &out.dtm, o[2]), ("dsm", &out.dsm, o[2]), ("chm", &out.chm, 0.0)] {
+        write_ascii_grid(&dir.join(format!("{name}.asc")), r, o, shift)?;
+        write_geotiff(&dir.join(format!("{name}.tif")), r, o, shift, epsg)?;
+    }
     Ok(())
 }

@@ -28,3 +28,142 @@ pub fn write_ascii_grid(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64)
     w.flush()?;
     Ok(())
 }
+
+/// Writes `r` as a single-band float32 GeoTIFF (baseline TIFF, one uncompressed strip, with
+/// ModelPixelScale, ModelTiepoint and a GeoKey directory naming the EPSG code when the plot's
+/// CRS has one; GDAL's nodata tag −9999). A handful of tags, so written here rather than
+/// through an image crate.
+pub fn write_geotiff(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64, epsg: Option<u16>) -> Result<()> {
+    let (nx, ny) = (r.nx as u32, r.ny as u32);
+    let mut pixels = Vec::with_capacity(r.nx * r.ny * 4);
+    for j in (0..r.ny).rev() {
+        for i in 0..r.nx {
+            let v = r.get(i, j);
+            let v = if v.is_finite() { (v as f64 + z_shift) as f32 } else { -9999.0 };
+            pixels.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let top = origin[1] + r.y0 as f64 + r.ny as f64 * r.cell as f64;
+    let left = origin[0] + r.x0 as f64;
+    let cell = r.cell as f64;
+    // GeoKeys: model type (1 projected, 32767 user-defined), raster type PixelIsArea, CRS.
+    let mut keys: Vec<u16> = vec![1, 1, 0, 0];
+    let mut key = |id: u16, v: u16| keys.extend_from_slice(&[id, 0, 1, v]);
+    match epsg {
+        Some(code) => {
+            key(1024, 1);
+            key(1025, 1);
+            key(3072, code);
+        }
+        None => {
+            key(1024, 32767);
+            key(1025, 1);
+        }
+    }
+    keys[3] = ((keys.len() - 4) / 4) as u16;
+    let doubles = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let shorts = |v: &[u16]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let nodata = b"-9999\0".to_vec();
+    // (tag, type, count, inline value or out-of-line bytes); types: 2 ASCII, 3 SHORT, 4 LONG, 12 DOUBLE.
+    enum V {
+        Inline(u32),
+        Data(Vec<u8>),
+    }
+    let data_offset = 8u32;
+    let mut entries: Vec<(u16, u16, u32, V)> = vec![
+        (256, 4, 1, V::Inline(nx)),
+        (257, 4, 1, V::Inline(ny)),
+        (258, 3, 1, V::Inline(32)),
+        (259, 3, 1, V::Inline(1)),
+        (262, 3, 1, V::Inline(1)),
+        (273, 4, 1, V::Inline(data_offset)),
+        (277, 3, 1, V::Inline(1)),
+        (278, 4, 1, V::Inline(ny)),
+        (279, 4, 1, V::Inline(pixels.len() as u32)),
+        (284, 3, 1, V::Inline(1)),
+        (339, 3, 1, V::Inline(3)),
+        (33550, 12, 3, V::Data(doubles(&[cell, cell, 0.0]))),
+        (33922, 12, 6, V::Data(doubles(&[0.0, 0.0, 0.0, left, top, 0.0]))),
+        (34735, 3, keys.len() as u32, V::Data(shorts(&keys))),
+        (42113, 2, nodata.len() as u32, V::Data(nodata)),
+    ];
+    entries.sort_by_key(|e| e.0);
+    let ifd_offset = data_offset + pixels.len() as u32 + (pixels.len() as u32 & 1);
+    let mut extra_offset = ifd_offset + 2 + 12 * entries.len() as u32 + 4;
+    let mut ifd = Vec::new();
+    let mut extra = Vec::new();
+    ifd.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    for (tag, ty, count, v) in &entries {
+        ifd.extend_from_slice(&tag.to_le_bytes());
+        ifd.extend_from_slice(&ty.to_le_bytes());
+        ifd.extend_from_slice(&count.to_le_bytes());
+        match v {
+            V::Inline(x) if *ty == 3 => {
+                ifd.extend_from_slice(&(*x as u16).to_le_bytes());
+                ifd.extend_from_slice(&[0, 0]);
+            }
+            V::Inline(x) => ifd.extend_from_slice(&x.to_le_bytes()),
+            V::Data(bytes) => {
+                ifd.extend_from_slice(&extra_offset.to_le_bytes());
+                extra.extend_from_slice(bytes);
+                if bytes.len() % 2 == 1 {
+                    extra.push(0);
+                }
+                extra_offset += bytes.len() as u32 + (bytes.len() as u32 & 1);
+            }
+        }
+    }
+    ifd.extend_from_slice(&0u32.to_le_bytes());
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    w.write_all(b"II")?;
+    w.write_all(&42u16.to_le_bytes())?;
+    w.write_all(&ifd_offset.to_le_bytes())?;
+    w.write_all(&pixels)?;
+    if pixels.len() % 2 == 1 {
+        w.write_all(&[0])?;
+    }
+    w.write_all(&ifd)?;
+    w.write_all(&extra)?;
+    w.flush()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn u16_at(b: &[u8], o: usize) -> u16 {
+        u16::from_le_bytes([b[o], b[o + 1]])
+    }
+
+    fn u32_at(b: &[u8], o: usize) -> u32 {
+        u32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]])
+    }
+
+    #[test]
+    fn geotiff_holds_values_north_up_and_the_georeference() {
+        let mut r = Raster { x0: 1.0, y0: 2.0, cell: 0.5, nx: 3, ny: 2, data: vec![0.0; 6] };
+        for (k, v) in r.data.iter_mut().enumerate() {
+            *v = k as f32;
+        }
+        r.data[4] = f32::NAN;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.tif");
+        write_geotiff(&path, &r, [500_000.0, 5_000_000.0, 300.0], 300.0, Some(32633)).unwrap();
+        let b = std::fs::read(&path).unwrap();
+        assert_eq!(&b[..4], b"II*\0");
+        // First stored row is the northern one (raster row 1): 303, -9999 (NaN), 305.
+        let px = |k: usize| f32::from_le_bytes([b[8 + 4 * k], b[9 + 4 * k], b[10 + 4 * k], b[11 + 4 * k]]);
+        assert_eq!([px(0), px(1), px(2), px(3)], [303.0, -9999.0, 305.0, 300.0]);
+        let ifd = u32_at(&b, 4) as usize;
+        let n = u16_at(&b, ifd) as usize;
+        let tag = |t: u16| (0..n).map(|k| ifd + 2 + 12 * k).find(|&e| u16_at(&b, e) == t).unwrap();
+        assert_eq!(u32_at(&b, tag(256) + 8), 3);
+        let tie = u32_at(&b, tag(33922) + 8) as usize;
+        let d = |k: usize| f64::from_le_bytes(b[tie + 8 * k..tie + 8 * k + 8].try_into().unwrap());
+        assert_eq!((d(3), d(4)), (500_001.0, 5_000_003.0));
+        let keys = u32_at(&b, tag(34735) + 8) as usize;
+        let k: Vec<u16> = (0..16).map(|i| u16_at(&b, keys + 2 * i)).collect();
+        assert_eq!(&k[12..16], &[3072, 0, 1, 32633]);
+    }
+}

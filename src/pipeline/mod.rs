@@ -94,6 +94,9 @@ pub struct StageReport {
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct PlotSummary {
     pub plot: String,
+    /// The plot's CRS (`local` or `EPSG:n`), which the world coordinates are in.
+    #[serde(default)]
+    pub crs: String,
     pub trees: usize,
     pub trees_inside: usize,
     /// Candidates that crashed or failed fitting and were dropped (the rest went on).
@@ -243,6 +246,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
     let ba: f64 = inside.iter().filter_map(|t| t.dbh_cm).map(|d| std::f64::consts::PI * (d / 200.0).powi(2)).sum();
     let summary = PlotSummary {
         plot: meta.name.clone(),
+        crs: meta.crs.clone(),
         trees: trees.len(),
         trees_inside: inside.len(),
         trees_failed: crashed,
