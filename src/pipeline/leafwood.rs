@@ -2,7 +2,6 @@
 //! or lines at the scale of a few centimetres (one or two dominant eigenvalues); foliage is a
 //! volume (all three comparable). A patch is wood when its scattering λ₃/λ₁ is low at any of
 //! the scales, and every point takes its patch's class.
-use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -22,21 +21,12 @@ pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics)
     if points.is_empty() || !smallest.is_finite() {
         return (vec![true; points.len()], WoodMetrics { points: points.len(), wood_points: points.len(), patches: 0 });
     }
-    let cell = smallest / 2.5;
-    let keys: Vec<u64> = points.par_iter().map(|q| super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell)).collect();
-    let mut order: Vec<u32> = (0..points.len() as u32).collect();
-    order.par_sort_unstable_by_key(|&i| keys[i as usize]);
-    let mut centres: Vec<[f32; 3]> = Vec::new();
+    let (centres, members) = super::graph::patches(points, smallest / 2.5);
     let mut patch_of = vec![0u32; points.len()];
-    for group in order.chunk_by(|a, b| keys[*a as usize] == keys[*b as usize]) {
-        let mut c = [0.0f64; 3];
-        for &i in group {
-            patch_of[i as usize] = centres.len() as u32;
-            for a in 0..3 {
-                c[a] += points[i as usize][a] as f64;
-            }
+    for (k, m) in members.iter().enumerate() {
+        for &i in m {
+            patch_of[i as usize] = k as u32;
         }
-        centres.push(c.map(|v| (v / group.len() as f64) as f32));
     }
     let Some(index) = Index::new(&centres) else { return (vec![true; points.len()], WoodMetrics::default()) };
     let wood_patch: Vec<bool> = centres

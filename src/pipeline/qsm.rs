@@ -77,7 +77,7 @@ struct Node {
 /// nodes become cylinders (a node is dropped when it and everything above it is mostly
 /// foliage) and which points the circles are fitted to.
 pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, p: &QsmParams) -> Option<Qsm> {
-    let (centres, members) = patches(points, p.patch_m);
+    let (centres, members) = graph::patches(points, p.patch_m);
     let index = Index::new(&centres)?;
     let adj = graph::neighbours(&centres, &index, (1.8 * p.patch_m) as f32, 6, p.max_gap_m as f32);
     let zmin = centres.iter().filter(|c| near_stem(c, stem_xy)).map(|c| c[2] as f64).fold(f64::INFINITY, f64::min);
@@ -137,30 +137,6 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
 
 fn near_stem(c: &[f32; 3], stem_xy: Option<[f64; 2]>) -> bool {
     stem_xy.is_none_or(|s| (c[0] as f64 - s[0]).hypot(c[1] as f64 - s[1]) < 1.0)
-}
-
-/// Voxel patches: centroids, and the point indices of each (in voxel-key order).
-fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
-    let mut keyed: Vec<(u64, u32)> = points
-        .par_iter()
-        .enumerate()
-        .map(|(i, q)| (super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell), i as u32))
-        .collect();
-    keyed.par_sort_unstable();
-    let mut centres = Vec::new();
-    let mut members: Vec<Vec<u32>> = Vec::new();
-    for group in keyed.chunk_by(|a, b| a.0 == b.0) {
-        let ids: Vec<u32> = group.iter().map(|g| g.1).collect();
-        let mut c = [0.0f64; 3];
-        for &i in &ids {
-            for a in 0..3 {
-                c[a] += points[i as usize][a] as f64;
-            }
-        }
-        centres.push(c.map(|v| (v / ids.len() as f64) as f32));
-        members.push(ids);
-    }
-    (centres, members)
 }
 
 /// Shells of geodesic distance `shell` split into connected pieces; a piece's parent is the
