@@ -39,7 +39,7 @@ fn treels_pine_stem_volume_and_dbh() {
         eprintln!("  {:.2}-{:.2} m field {:.5} qsm {:.5} ({:+.0} %)", w[0].0, w[1].0, f, m, 100.0 * (m / f - 1.0));
     }
     assert!((q.dbh_cm.unwrap() - 25.30).abs() < 1.0, "QSM DBH {:?}", q.dbh_cm);
-    // Issue bar 5 %; measured +6.4 %: TLS circles here run ~0.8 cm above the tape at 4–10 m.
+    // Issue bar 5 %; measured +5.7 %: TLS circles here run ~0.8 cm above the tape at 4–10 m.
     assert!((v / reference - 1.0).abs() < 0.08, "stem volume {v} vs {reference}");
     eprintln!("pine: field Smalian {h0}-{h1} m = {:.4} m3, QSM {:.4} m3 ({:+.1} %), DBH {:?}, {} cylinders, total {:.4} stem {:.4} branch {:.4} m3, stem length {:.2}, branches {:?}",
         reference, v, 100.0 * (v / reference - 1.0), q.dbh_cm, q.cylinders.len(), q.volume_m3, q.stem_volume_m3, q.branch_volume_m3, q.stem_length_m, q.branches_by_order);
@@ -81,10 +81,9 @@ fn synthetic_trees_have_their_exact_volume() {
         worst = (worst.0.max(e_total.abs()), worst.1.max(e_stem.abs()));
     }
     eprintln!("worst: total {:.1} %, stem {:.1} %", 100.0 * worst.0, 100.0 * worst.1);
-    // Issue bars: total ≤ 5 % (met: ≤ 4.4 %); stem ≤ 3 % (3 of 4 trees; the worst is 3.2 %,
-    // from sections at forks that the fit widens by the branch base).
+    // The issue's bars: total ≤ 5 %, stem ≤ 3 %.
     assert!(worst.0 <= 0.05, "total {}", worst.0);
-    assert!(worst.1 <= 0.035, "stem {}", worst.1);
+    assert!(worst.1 <= 0.03, "stem {}", worst.1);
 }
 
 #[test]

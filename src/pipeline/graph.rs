@@ -55,7 +55,7 @@ pub fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>)
     (centres, members)
 }
 
-pub fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 

@@ -105,7 +105,8 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     }
     choose_main(&mut nodes);
     let axes: Vec<Vector3<f64>> = (0..nodes.len()).map(|i| axis(&nodes, i)).collect();
-    let wood_pts: Vec<[f32; 3]> = points.iter().zip(wood).filter(|(_, w)| **w).map(|(q, _)| *q).collect();
+    let wood_idx: Vec<u32> = (0..points.len() as u32).filter(|&i| wood[i as usize]).collect();
+    let wood_pts: Vec<[f32; 3]> = wood_idx.iter().map(|&i| points[i as usize]).collect();
     let all = Index::new(&wood_pts)?;
     let fits: Vec<Option<(Vector3<f64>, f64)>> = nodes
         .par_iter()
@@ -113,7 +114,8 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
         .enumerate()
         .map(|(i, (n, a))| {
             let own: Vec<Vector3<f64>> = n.points.iter().map(|&k| xyz(k)).collect();
-            fit_section(&disc(&wood_pts, &all, &own, n.centre, a, p.shell_m / 2.0), n.centre, a, p, i as u64)
+            let d: Vec<Vector3<f64>> = disc(&wood_pts, &all, &own, n.centre, a, p.shell_m / 2.0).iter().map(|&k| xyz(wood_idx[k as usize])).collect();
+            fit_section(&d, n.centre, a, p, i as u64)
         })
         .collect();
     for (n, f) in nodes.iter_mut().zip(fits) {
@@ -128,11 +130,63 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     }
     let mut nodes = merge_split_sections(nodes);
     choose_main(&mut nodes);
+    refit_forks(&mut nodes, points, &wood_idx, &wood_pts, &all, p);
     let base = base_z.min(zmin);
     let mut cyl = cylinders(&nodes, base);
     taper(&mut cyl, p);
     let used = nodes.iter().map(|n| n.points.len()).sum();
     Some(summarise(cyl, points, base, used))
+}
+
+/// Refits the sections next to a fork without the points of nodes centred outside the
+/// section (the side branch's base, which the first fit's disc also held and which widens
+/// the circle); pieces of the same section (far-side arcs) are centred inside and stay.
+fn refit_forks(nodes: &mut [Node], points: &[[f32; 3]], wood_idx: &[u32], wood_pts: &[[f32; 3]], index: &Index, p: &QsmParams) {
+    let mut node_of = vec![NONE; points.len()];
+    let mut children = vec![0usize; nodes.len()];
+    for (i, n) in nodes.iter().enumerate() {
+        for &k in &n.points {
+            node_of[k as usize] = i as u32;
+        }
+        if n.parent != NONE {
+            children[n.parent as usize] += 1;
+        }
+    }
+    let forked = |i: usize| children[i] > 1 || (nodes[i].parent != NONE && children[nodes[i].parent as usize] > 1);
+    let targets: Vec<usize> = (0..nodes.len()).filter(|&i| forked(i)).collect();
+    let xyz = |i: u32| {
+        let q = points[i as usize];
+        Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
+    };
+    let fits: Vec<(usize, Option<(Vector3<f64>, f64)>)> = targets
+        .par_iter()
+        .map(|&i| {
+            let n = &nodes[i];
+            let a = axis(nodes, i);
+            let inside = |m: u32| {
+                m == NONE || m as usize == i || {
+                    let d = nodes[m as usize].centre - n.centre;
+                    (d - a * d.dot(&a)).norm() < 0.7 * n.radius
+                }
+            };
+            let own: Vec<Vector3<f64>> = n.points.iter().map(|&k| xyz(k)).collect();
+            let d: Vec<Vector3<f64>> = disc(wood_pts, index, &own, n.centre, &a, p.shell_m / 2.0)
+                .into_iter()
+                .map(|k| wood_idx[k as usize])
+                .filter(|&k| inside(node_of[k as usize]))
+                .map(xyz)
+                .collect();
+            (i, fit_section(&d, n.centre, &a, p, i as u64))
+        })
+        .collect();
+    // Dropping a branch base can only narrow a true section; a wider or new circle from the
+    // thinned disc is not trusted over the first fit.
+    for (i, f) in fits {
+        if let Some((c, r)) = f.filter(|f| nodes[i].fitted && f.1 < nodes[i].radius) {
+            nodes[i].centre = c;
+            nodes[i].radius = r;
+        }
+    }
 }
 
 fn near_stem(c: &[f32; 3], stem_xy: Option<[f64; 2]>) -> bool {
@@ -388,22 +442,21 @@ fn plane(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 /// far side of the section: a one-sided scan puts the node's centroid near the visible bark,
 /// and sparse far-side points are often reached by another shell or none (the geodesic path
 /// around a stem is long), yet they are what pins a circle's radius.
-fn disc(points: &[[f32; 3]], index: &Index, own: &[Vector3<f64>], c: Vector3<f64>, a: &Vector3<f64>, half: f64) -> Vec<Vector3<f64>> {
+fn disc(points: &[[f32; 3]], index: &Index, own: &[Vector3<f64>], c: Vector3<f64>, a: &Vector3<f64>, half: f64) -> Vec<u32> {
     let r0 = own.iter().map(|q| (q - c - a * (q - c).dot(a)).norm()).fold(0.0, f64::max);
     let reach = 2.0 * r0 + 0.02;
-    index
+    let mut ids: Vec<u32> = index
         .within(&[c.x as f32, c.y as f32, c.z as f32], (reach * reach + half * half).sqrt() as f32)
         .into_iter()
-        .map(|k| {
+        .filter(|&k| {
             let q = points[k as usize];
-            Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
-        })
-        .filter(|q| {
-            let d = q - c;
+            let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - c;
             let along = d.dot(a);
             along.abs() <= half && (d - a * along).norm() <= reach
         })
-        .collect()
+        .collect();
+    ids.sort_unstable();
+    ids
 }
 
 /// Circle across the axis; accepted only with enough arc and small residuals.

@@ -94,11 +94,6 @@ pub fn fit(from: &[Vector3<f64>], to: &[Vector3<f64>], scale: bool) -> Option<Si
     Some(Similarity { rotation, translation, scale: k })
 }
 
-/// Residual vectors `to − T(from)`.
-pub fn residuals(t: &Similarity, from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Vec<Vector3<f64>> {
-    from.iter().zip(to).map(|(a, b)| b - t.apply(a)).collect()
-}
-
 pub fn rmse(res: &[Vector3<f64>]) -> f64 {
     if res.is_empty() {
         return f64::NAN;
