@@ -134,6 +134,9 @@ pub struct StemParams {
     /// Plausible diameter range (m).
     pub min_diameter_m: f64,
     pub max_diameter_m: f64,
+    /// Split a cluster whose top falls into separate stems (a fork below the slice top) into
+    /// one candidate per stem. Off for `single_tree` plots, which are one tree by definition.
+    pub split_forks: bool,
 }
 
 impl Default for StemParams {
@@ -149,6 +152,7 @@ impl Default for StemParams {
             max_lean_deg: 35.0,
             min_diameter_m: 0.04,
             max_diameter_m: 1.6,
+            split_forks: true,
         }
     }
 }

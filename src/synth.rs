@@ -32,6 +32,9 @@ pub struct SceneSpec {
     pub base_shrub_share: f64,
     /// Crown points per tree.
     pub crown_points: usize,
+    /// Share of trees forked below breast height (0.5–0.9 m) into two stems leaning 8–15°
+    /// apart from each other; each stem is a tree of the truth.
+    pub forked_share: f64,
 }
 
 impl Default for SceneSpec {
@@ -50,6 +53,7 @@ impl Default for SceneSpec {
             shrubs: 15,
             base_shrub_share: 0.0,
             crown_points: 30_000,
+            forked_share: 0.0,
         }
     }
 }
@@ -103,6 +107,7 @@ pub fn generate(spec: &SceneSpec) -> Scene {
     let mut points = Vec::new();
     let mut stems: Vec<Stem> = Vec::new();
     let mut trees = Vec::new();
+    let mut trunks: Vec<Stem> = Vec::new();
     let margin = 2.0;
     let scanner = [spec.size / 2.0, spec.size / 2.0];
     let mut attempts = 0;
@@ -122,6 +127,28 @@ pub fn generate(spec: &SceneSpec) -> Scene {
         let s13 = 1.3 / dir[2];
         let taper = dbh / 2.0 / (height / dir[2]) * 0.9;
         let r0 = dbh / 2.0 + taper * s13;
+        // Drawn only when asked for, so plots without forks keep their random sequence.
+        if spec.forked_share > 0.0 && rng.random_range(0.0..1.0) < spec.forked_share {
+            // A short trunk, then two stems from the fork, each ~0.7 of the trunk's radius.
+            let fork = rng.random_range(0.5..0.9);
+            let rf = dbh / 2.0 * 1.15;
+            trunks.push(Stem { base: [x, y, zg], dir: [0.0, 0.0, 1.0], r0: rf, taper: 0.0, height: fork / 0.6 });
+            let half = rng.random_range(4.0f64..7.5).to_radians();
+            for side in [1.0, -1.0] {
+                let a = az + if side > 0.0 { 0.0 } else { std::f64::consts::PI };
+                let d = [half.sin() * a.cos(), half.sin() * a.sin(), half.cos()];
+                // The branch stems start inside the trunk, offset toward their side.
+                let start = [x + a.cos() * rf * 0.3, y + a.sin() * rf * 0.3, zg + fork];
+                let r = 0.7 * rf;
+                let h = height - fork;
+                let taper = r / (h / d[2]) * 0.9;
+                let s = (1.3 - fork) / d[2];
+                let st = Stem { base: start, dir: d, r0: r, taper, height: h };
+                trees.push(TrueTree { x: start[0] + d[0] * s, y: start[1] + d[1] * s, z_ground: zg, dbh_cm: 200.0 * st.radius(s), height_m: height, lean_deg: half.to_degrees(), overtopped: false });
+                stems.push(st);
+            }
+            continue;
+        }
         let stem = Stem { base: [x, y, zg], dir, r0, taper, height };
         trees.push(TrueTree { x: x + dir[0] * s13, y: y + dir[1] * s13, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: lean, overtopped: false });
         stems.push(stem);
@@ -137,6 +164,9 @@ pub fn generate(spec: &SceneSpec) -> Scene {
     for st in &stems {
         sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
         sample_crown(spec, st, &mut rng, &mut points);
+    }
+    for st in &trunks {
+        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
     }
     sample_ground(spec, &mut rng, &noise, &mut points);
     let mut shrubs: Vec<(f64, f64, f64)> = (0..spec.shrubs)

@@ -88,3 +88,8 @@ fn sloped_15_degrees_bumpy_single_scan() {
 fn handheld_noise_and_shrubs_at_stems() {
     check(SceneSpec { seed: 14, slope_deg: 20.0, noise_m: 0.01, stem_spacing: 0.02, base_shrub_share: 0.5, ..Default::default() });
 }
+
+#[test]
+fn forked_stems_count_as_two_trees() {
+    check(SceneSpec { seed: 15, slope_deg: 10.0, forked_share: 0.4, ..Default::default() });
+}

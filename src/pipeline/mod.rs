@@ -151,6 +151,13 @@ impl Timer {
 
 /// Runs every stage; consumes the cloud so its memory is freed once subsampled.
 pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
+    let single;
+    let params = if meta.kind == PlotKind::SingleTree && params.stems.split_forks {
+        single = Params { stems: crate::params::StemParams { split_forks: false, ..params.stems.clone() }, ..params.clone() };
+        &single
+    } else {
+        params
+    };
     let mut timer = Timer { stages: Vec::new(), t: Instant::now() };
     let n_in = cloud.len();
     let mut registration = None;

@@ -68,13 +68,60 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     }
     m.clusters = groups.len();
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
+    let eps = m.cluster_eps_used_m;
     let cands: Vec<Candidate> = groups
         .into_iter()
+        .flat_map(|g| if p.split_forks { split_fork(cloud, hag, g, eps, p) } else { vec![g] })
         .filter(|g| g.len() >= p.min_cluster_points && plausible(cloud, hag, g, min_extent, p))
         .map(|idx| Candidate { idx })
         .collect();
     m.candidates = cands.len();
     (cands, m)
+}
+
+/// A stem forked below the slice top is one cluster at its base but two at the top: the top
+/// 0.6 m of the cluster is clustered again, and when it falls into two or more pieces that
+/// each hold a quarter of it and span 0.3 m of height, every point goes to the piece whose
+/// centroid is nearest in plan. (The DBH fit then reads the full cloud around each axis.)
+fn split_fork(cloud: &Cloud, hag: &[f32], g: Vec<u32>, eps: f32, p: &StemParams) -> Vec<Vec<u32>> {
+    let top = g.iter().map(|&i| hag[i as usize]).fold(f32::MIN, f32::max);
+    let upper: Vec<u32> = g.iter().copied().filter(|&i| hag[i as usize] >= top - 0.6).collect();
+    if upper.len() < p.min_cluster_points {
+        return vec![g];
+    }
+    let pts: Vec<[f32; 3]> = upper.iter().map(|&i| cloud.xyz[i as usize]).collect();
+    let Some(index) = Index::new(&pts) else { return vec![g] };
+    let labels = cluster(&pts, &index, &vec![true; pts.len()], eps);
+    let mut pieces: std::collections::BTreeMap<u32, Vec<usize>> = std::collections::BTreeMap::new();
+    for (k, l) in labels.iter().enumerate() {
+        pieces.entry(*l).or_default().push(k);
+    }
+    let centres: Vec<(f32, f32)> = pieces
+        .values()
+        .filter(|ks| {
+            let (lo, hi) = ks.iter().map(|&k| hag[upper[k] as usize]).fold((f32::MAX, f32::MIN), |(a, b), h| (a.min(h), b.max(h)));
+            4 * ks.len() >= upper.len() && hi - lo >= 0.3
+        })
+        .map(|ks| {
+            let n = ks.len() as f32;
+            (ks.iter().map(|&k| pts[k][0]).sum::<f32>() / n, ks.iter().map(|&k| pts[k][1]).sum::<f32>() / n)
+        })
+        .collect();
+    if centres.len() < 2 {
+        return vec![g];
+    }
+    let mut out = vec![Vec::new(); centres.len()];
+    for i in g {
+        let q = cloud.xyz[i as usize];
+        let k = (0..centres.len()).min_by(|&a, &b| {
+            let d = |c: (f32, f32)| (q[0] - c.0).powi(2) + (q[1] - c.1).powi(2);
+            d(centres[a]).total_cmp(&d(centres[b]))
+        });
+        if let Some(k) = k {
+            out[k].push(i);
+        }
+    }
+    out
 }
 
 fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemParams) -> bool {
