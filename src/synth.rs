@@ -352,9 +352,7 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64) -> SynthTree {
     let mut surface = Vec::new();
     let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
         let a = nalgebra::Vector3::from(axis).normalize();
-        let helper = if a.z.abs() < 0.9 { nalgebra::Vector3::z() } else { nalgebra::Vector3::x() };
-        let u = a.cross(&helper).normalize();
-        let v = a.cross(&u);
+        let (u, v) = crate::pipeline::geom::basis(&a);
         let n = ((std::f64::consts::TAU * r / spacing).ceil() as usize).max(6);
         for k in 0..n {
             let t = k as f64 / n as f64 * std::f64::consts::TAU;

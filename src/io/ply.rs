@@ -150,9 +150,7 @@ pub fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Resul
     for t in trees {
         for c in &t.cylinders {
             let a = Vector3::from(c.axis);
-            let helper = if a.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
-            let u = a.cross(&helper).normalize();
-            let v = a.cross(&u);
+            let (u, v) = crate::pipeline::geom::basis(&a);
             let s = Vector3::from(c.start);
             for end in [0.0, c.length_m] {
                 for k in 0..SIDES {

@@ -63,6 +63,13 @@ pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
     *v
 }
 
+/// An orthonormal pair spanning the plane normal to the unit vector `a`.
+pub fn basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if a.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
+    let u = a.cross(&helper).normalize();
+    (u, a.cross(&u))
+}
+
 /// Principal axes of a point set: eigenvalues ascending and their unit eigenvectors.
 #[derive(Clone, Copy, Debug)]
 pub struct Shape {

@@ -416,27 +416,13 @@ const TURN_REACH: usize = 4;
 /// Local axis: from the parent's centre to the main child's (one-sided at the ends). Longer
 /// reaches smooth the stem but bend the axes of short, curved branches.
 fn axis(nodes: &[Node], i: usize) -> Vector3<f64> {
-    let (mut back, mut ahead) = (i, i);
-    for _ in 0..AXIS_REACH {
-        if nodes[back].parent != NONE {
-            back = nodes[back].parent as usize;
-        }
-        if nodes[ahead].main_child != NONE {
-            ahead = nodes[ahead].main_child as usize;
-        }
-    }
-    let d = nodes[ahead].centre - nodes[back].centre;
+    let n = &nodes[i];
+    let back = if n.parent == NONE { n.centre } else { nodes[n.parent as usize].centre };
+    let ahead = if n.main_child == NONE { n.centre } else { nodes[n.main_child as usize].centre };
+    let d = ahead - back;
     if d.norm() > 1e-9 { d.normalize() } else { Vector3::z() }
 }
 
-const AXIS_REACH: usize = 1;
-
-/// Orthonormal pair spanning the plane normal to `a`.
-fn plane(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if a.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
-    let u = a.cross(&helper).normalize();
-    (u, a.cross(&u))
-}
 
 /// The points of a disc of half-height `half` across the axis at `c`, wide enough to reach the
 /// far side of the section: a one-sided scan puts the node's centroid near the visible bark,
@@ -464,7 +450,7 @@ fn fit_section(pts: &[Vector3<f64>], c0: Vector3<f64>, a: &Vector3<f64>, p: &Qsm
     if pts.len() < p.min_fit_points {
         return None;
     }
-    let (u, v) = plane(a);
+    let (u, v) = super::geom::basis(a);
     let flat: Vec<[f64; 2]> = pts.iter().map(|q| [(q - c0).dot(&u), (q - c0).dot(&v)]).collect();
     let extent = flat.iter().map(|f| f[0].hypot(f[1])).fold(0.0, f64::max);
     let o = RobustOpts { iterations: 150, inlier_m: p.fit_inlier_m, r_min: p.min_radius_m, r_max: (2.0 * extent).max(p.min_radius_m * 2.0), seed };
