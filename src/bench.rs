@@ -98,6 +98,12 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let t = Instant::now();
     let (_, peak) = with_peak(|| height::heights(&fitted, &g.chm, &p.height));
     timed("height", fitted.len(), t, peak);
+    let t = Instant::now();
+    let (_, peak) = with_peak(|| crate::pipeline::tree_models(&c, &g.hag, &fitted, PlotKind::Plot, &p.qsm));
+    timed("qsm (trees)", m, t, peak);
+    let stem_map = &rows[..rows.len() - 1];
+    let core: f64 = stem_map.iter().map(|r| r.seconds).sum();
+    let core_peak = stem_map.iter().map(|r| r.peak).max().unwrap_or(0);
     let total: f64 = rows.iter().map(|r| r.seconds).sum();
     let peak = rows.iter().map(|r| r.peak).max().unwrap_or(0);
     println!("pipeline benchmark: {n} input points, {threads} threads, {} stems found", fitted.len());
@@ -105,8 +111,9 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     for r in &rows {
         println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", r.stage, r.seconds, r.points, r.points as f64 / r.seconds, mb(r.peak));
     }
-    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total", total, n, n as f64 / total, mb(peak));
-    println!("peak memory per input point: {:.1} bytes", peak as f64 / n as f64);
+    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, stem map", core, n, n as f64 / core, mb(core_peak));
+    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, with QSM", total, n, n as f64 / total, mb(peak));
+    println!("peak memory per input point: {:.1} bytes (stem map), {:.1} bytes (with QSM)", core_peak as f64 / n as f64, peak as f64 / n as f64);
     Ok(())
 }
 

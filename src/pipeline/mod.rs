@@ -301,8 +301,8 @@ fn dedupe(mut stems: Vec<dbh::Stem>) -> Vec<dbh::Stem> {
 }
 
 /// Segments the plot by the detected stems, separates wood, and models each tree; a tree
-/// whose model fails (or panics) just has none.
-fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value, Vec<Vec<u32>>) {
+/// whose model fails (or panics) just has none. Also returns each tree's point indices.
+pub fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKind, p: &crate::params::QsmParams) -> (Vec<Option<qsm::Qsm>>, serde_json::Value, Vec<Vec<u32>>) {
     let t = Instant::now();
     let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + 1.3, radius: s.dbh.diameter_cm / 200.0 }).collect();
     let (labels, sm) = if kind == PlotKind::SingleTree && stems.len() == 1 {
