@@ -53,10 +53,9 @@ fn rtwig_total_volume_near_treeqsm() {
     assert_eq!(out.trees.len(), 1);
     let (t, q) = (&out.trees[0], &out.qsm[0]);
     let (total, stem, branch) = (t.volume_m3.unwrap() * 1e3, t.stem_volume_m3.unwrap() * 1e3, t.branch_volume_m3.unwrap() * 1e3);
-    let branches = q.cylinders.iter().filter(|c| c.branch > 0).map(|c| c.branch).collect::<std::collections::BTreeSet<_>>().len();
-    let order = q.cylinders.iter().map(|c| c.order).max().unwrap_or(0);
-    let length: f64 = q.cylinders.iter().filter(|c| c.branch > 0).map(|c| c.length_m).sum();
-    eprintln!("rtwig: total {total:.2} L (TreeQSM 21.57), stem {stem:.2} L (10.77), branch {branch:.2} L (10.80), {branches} branches (85), max order {order} (5), branch length {length:.2} m (29.34), QSM DBH {:?} cm (7.35), {} cylinders (1136)", t.qsm_dbh_cm, q.cylinders.len());
+    let by_order: Vec<usize> = t.qsm_branches_by_order.split('|').map(|n| n.parse().unwrap()).collect();
+    let (branches, order, length) = (by_order.iter().sum::<usize>(), by_order.len(), t.qsm_branch_length_m.unwrap());
+    eprintln!("rtwig: total {total:.2} L (TreeQSM 21.57), stem {stem:.2} L (10.77), branch {branch:.2} L (10.80), {branches} branches (85), max order {order} (5), branch length {length:.2} m (29.34), stem length {:?} m (3.46), QSM DBH {:?} cm (7.35), {} cylinders (1136)", t.qsm_stem_length_m, t.qsm_dbh_cm, q.cylinders.len());
     // The bar: within 15 % of TreeQSM's 21.57 L.
     assert!((total / 21.57 - 1.0).abs() < 0.15, "{total} L");
     assert!((t.qsm_dbh_cm.unwrap() - 7.35).abs() < 1.0);

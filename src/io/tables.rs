@@ -13,6 +13,7 @@ use crate::pipeline::{CurveRow, TreeRow};
 pub const TREE_COLUMNS: &[&str] = &[
     "tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "fit_rmse_cm", "arc_deg", "n_points", "flags",
     "lean_deg", "inside_plot", "volume_m3", "stem_volume_m3", "branch_volume_m3", "qsm_cylinders", "qsm_dbh_cm",
+    "qsm_stem_length_m", "qsm_branch_length_m", "qsm_branches_by_order",
 ];
 
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
@@ -58,6 +59,9 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
         opt(t.branch_volume_m3, 5),
         t.qsm_cylinders.to_string(),
         opt(t.qsm_dbh_cm, 2),
+        opt(t.qsm_stem_length_m, 3),
+        opt(t.qsm_branch_length_m, 3),
+        t.qsm_branches_by_order.clone(),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec

@@ -68,6 +68,11 @@ pub struct TreeRow {
     pub qsm_cylinders: usize,
     /// DBH of the QSM's stem cylinder at 1.3 m (cm).
     pub qsm_dbh_cm: Option<f64>,
+    /// Stem and branch length of the QSM (m).
+    pub qsm_stem_length_m: Option<f64>,
+    pub qsm_branch_length_m: Option<f64>,
+    /// QSM branches per order, first order first, `|`-separated.
+    pub qsm_branches_by_order: String,
     #[serde(flatten)]
     pub carbon: TreeCarbon,
 }
@@ -370,6 +375,9 @@ fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Vec<Op
             branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
+            qsm_stem_length_m: model.as_ref().map(|q| round(q.stem_length_m, 3)),
+            qsm_branch_length_m: model.as_ref().map(|q| round(q.branch_length_m, 3)),
+            qsm_branches_by_order: model.as_ref().map_or(String::new(), |q| q.branches_by_order.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("|")),
             carbon: TreeCarbon::default(),
         });
         for c in &s.curve {

@@ -50,10 +50,6 @@ pub struct Qsm {
     pub branches_by_order: Vec<usize>,
     /// Diameter of the stem cylinder at 1.3 m above the base (cm).
     pub dbh_cm: Option<f64>,
-    pub height_m: f64,
-    /// Points the model was built from, and those its graph reached.
-    pub points: usize,
-    pub points_used: usize,
 }
 
 /// A skeleton node: the points of one connected piece of one geodesic shell.
@@ -134,8 +130,7 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     let base = base_z.min(zmin);
     let mut cyl = cylinders(&nodes, base);
     taper(&mut cyl, p);
-    let used = nodes.iter().map(|n| n.points.len()).sum();
-    Some(summarise(cyl, points, base, used))
+    Some(summarise(cyl, base))
 }
 
 /// Refits the sections next to a fork without the points of nodes centred outside the
@@ -591,8 +586,8 @@ fn robust_line(pts: &[(f64, f64)]) -> Option<(f64, f64)> {
     Some((a, b))
 }
 
-fn summarise(cylinders: Vec<Cylinder>, points: &[[f32; 3]], base: f64, used: usize) -> Qsm {
-    let mut q = Qsm { points: points.len(), points_used: used, ..Default::default() };
+fn summarise(cylinders: Vec<Cylinder>, base: f64) -> Qsm {
+    let mut q = Qsm::default();
     let breast = base + 1.3;
     for c in &cylinders {
         let v = c.volume_m3();
@@ -620,7 +615,6 @@ fn summarise(cylinders: Vec<Cylinder>, points: &[[f32; 3]], base: f64, used: usi
         }
         q.branches_by_order[k] += 1;
     }
-    q.height_m = points.iter().map(|p| p[2] as f64).fold(f64::NEG_INFINITY, f64::max) - base;
     q.cylinders = cylinders;
     q
 }
