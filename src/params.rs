@@ -125,6 +125,9 @@ pub struct StemParams {
     pub min_verticality: f64,
     /// Clustering link distance (m).
     pub cluster_eps_m: f64,
+    /// Vertical link reach as a multiple of the plan link distance (≥ 1): stem pieces split by
+    /// occlusion along the height still join.
+    pub cluster_z_reach: f64,
     /// Smallest stem cluster (points).
     pub min_cluster_points: usize,
     /// A stem must cover this fraction of the slice height.
@@ -147,6 +150,7 @@ impl Default for StemParams {
             feature_radius_m: 0.05,
             min_verticality: 0.6,
             cluster_eps_m: 0.05,
+            cluster_z_reach: 2.0,
             min_cluster_points: 40,
             min_extent_frac: 0.4,
             max_lean_deg: 35.0,
@@ -175,6 +179,10 @@ pub struct DbhParams {
     pub max_rmse_frac: f64,
     /// Fewest points for a circle fit.
     pub min_points: usize,
+    /// A breast-height section with more band points inside half its radius than this
+    /// fraction of its circle's inliers is not a stem (stems are hollow; bushes, foliage
+    /// clumps and regeneration that happen to fit a circle are not).
+    pub max_inside_frac: f64,
     /// Stem-curve step (m).
     pub curve_step_m: f64,
     /// Stem-curve section half-thickness (m).
@@ -193,6 +201,7 @@ impl Default for DbhParams {
             min_arc_deg: 180.0,
             max_rmse_frac: 0.1,
             min_points: 15,
+            max_inside_frac: 0.1,
             curve_step_m: 0.5,
             curve_half_m: 0.1,
             curve_max_gaps: 4,

@@ -99,6 +99,32 @@ impl Stem {
     fn radius(&self, s: f64) -> f64 {
         (self.r0 - self.taper * s).max(0.01)
     }
+
+    /// `p` lies inside the visible part of this solid.
+    fn contains(&self, p: &[f64; 3]) -> bool {
+        let v = [p[0] - self.base[0], p[1] - self.base[1], p[2] - self.base[2]];
+        let s = v[0] * self.dir[0] + v[1] * self.dir[1] + v[2] * self.dir[2];
+        if s < 0.0 || s > self.height * 0.6 / self.dir[2] {
+            return false;
+        }
+        let radial = [v[0] - self.dir[0] * s, v[1] - self.dir[1] * s, v[2] - self.dir[2] * s];
+        (radial[0] * radial[0] + radial[1] * radial[1] + radial[2] * radial[2]).sqrt() < self.radius(s)
+    }
+}
+
+/// Drops the points from `from` on that lie inside another solid standing within 1.5 m of
+/// `own`: the stems of a fork and their trunk are fused, and a scanner sees only the surface
+/// of the union.
+fn hide_fused(points: &mut Vec<[f64; 3]>, from: usize, own: &Stem, solids: &[&Stem]) {
+    let near: Vec<&&Stem> = solids
+        .iter()
+        .filter(|o| !std::ptr::eq(**o, own) && (o.base[0] - own.base[0]).hypot(o.base[1] - own.base[1]) < 1.5)
+        .collect();
+    if near.is_empty() {
+        return;
+    }
+    let tail = points.split_off(from);
+    points.extend(tail.into_iter().filter(|p| !near.iter().any(|o| o.contains(p))));
 }
 
 pub fn generate(spec: &SceneSpec) -> Scene {
@@ -161,12 +187,17 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             o != k && d < rad && a[2] - depth * d / rad > apex[2]
         });
     }
+    let solids: Vec<&Stem> = stems.iter().chain(&trunks).collect();
     for st in &stems {
+        let from = points.len();
         sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
+        hide_fused(&mut points, from, st, &solids);
         sample_crown(spec, st, &mut rng, &mut points);
     }
     for st in &trunks {
+        let from = points.len();
         sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
+        hide_fused(&mut points, from, st, &solids);
     }
     sample_ground(spec, &mut rng, &noise, &mut points);
     let mut shrubs: Vec<(f64, f64, f64)> = (0..spec.shrubs)

@@ -170,14 +170,13 @@ fn results_survive_translation_rerounding_and_reordering() {
         assert!(dd.iter().all(|d| *d <= 0.2), "{what}: DBH changed {dd:?}");
     }
     // Re-rounding to 1 mm moves every point by up to 0.5 mm, so voxel centroids and
-    // neighbourhoods change. Measured: all 8 stems stay within 2 mm with DBH within 1.3 mm,
-    // and one marginal 13 cm stem (55 points) appears.
+    // neighbourhoods change. Measured: the same 12 stems, within 2 mm, DBH within 1.2 mm.
     let rounded = run(&transformed(&cloud, |p| p.map(|v| (v * 1000.0).round() / 1000.0), false), &m);
     let (missing, dd) = drift(&base.trees, &rounded.trees, [0.0; 3]);
     eprintln!("re-rounded: {} vs {} trees, {missing} base trees lost, DBH changes {dd:?} cm", rounded.trees.len(), base.trees.len());
     assert_eq!(missing, 0, "re-rounding lost or moved a tree");
     assert!(dd.iter().all(|d| *d <= 0.2), "re-rounding changed DBH {dd:?}");
-    assert!(rounded.trees.len() <= base.trees.len() + 1);
+    assert_eq!(rounded.trees.len(), base.trees.len(), "re-rounding added a tree");
     let again = run(&cloud, &m);
     assert_eq!(format!("{:?}", again.trees), format!("{:?}", base.trees), "same input, same output");
 }

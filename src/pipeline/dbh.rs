@@ -20,6 +20,10 @@ pub struct Section {
     pub rmse_cm: f64,
     pub arc_deg: f64,
     pub points: usize,
+    /// Band points inside half the radius. A stem section is hollow; a bush or a clump of
+    /// foliage that happens to fit a circle is not.
+    #[serde(skip)]
+    pub inside: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -105,6 +109,9 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     let mut flags = Vec::new();
     // No circle at breast height: not a measurable stem (counted by the caller, not reported).
     let dbh = section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02))?;
+    if dbh.inside as f64 > p.max_inside_frac * dbh.points as f64 {
+        return None;
+    }
     if dbh.arc_deg < p.min_arc_deg {
         flags.push("low_arc");
     }
@@ -238,6 +245,7 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
     };
     let f = circle::robust(&thin(&uv, 1000), &opts)?;
     let c = nalgebra::Vector3::new(cx, cy, zc) + e1 * f.circle.cx + e2 * f.circle.cy;
+    let inside = uv.iter().filter(|p| (p[0] - f.circle.cx).hypot(p[1] - f.circle.cy) < 0.5 * f.circle.r).count();
     Some(Section {
         height_m: h,
         x: c.x,
@@ -246,6 +254,7 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
         rmse_cm: 100.0 * f.rmse,
         arc_deg: f.arc_deg,
         points: f.inliers,
+        inside,
     })
 }
 
@@ -317,4 +326,42 @@ fn drop_taper_outliers(curve: Vec<Section>, dbh_h: f64) -> Vec<Section> {
         })
         .collect();
     curve.into_iter().zip(keep).filter(|(_, k)| *k).map(|(s, _)| s).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 30 cm stem surface, or the same outline filled like a bush, 0–3 m over flat ground.
+    fn fit_column(filled: bool) -> Option<Stem> {
+        let mut pts = Vec::new();
+        let mut k = 0u32;
+        for iz in 0..150 {
+            for ia in 0..48 {
+                k = k.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                let t = ia as f64 / 48.0 * std::f64::consts::TAU;
+                // Bush: every third point anywhere inside the outline.
+                let r = if filled && ia % 3 == 0 { 0.15 * ((k >> 8) as f64 / (1u32 << 24) as f64).sqrt() } else { 0.15 };
+                pts.push([10.0 + r * t.cos(), 10.0 + r * t.sin(), iz as f64 * 0.02]);
+            }
+        }
+        let cloud = Cloud::from_world(&pts, 0);
+        let hag: Vec<f32> = (0..cloud.len()).map(|i| cloud.world(i)[2] as f32).collect();
+        let index = Index::new(&cloud.xyz).unwrap();
+        let mut dtm = Raster::covering([-5.0, -5.0], [25.0, 25.0], 0.5);
+        let z0 = -cloud.origin[2] as f32;
+        dtm.data.iter_mut().for_each(|v| *v = z0);
+        let idx: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (1.0..=3.0).contains(&hag[i as usize])).collect();
+        let (dbh, stems) = (DbhParams::default(), StemParams::default());
+        let ctx = Context { cloud: &cloud, hag: &hag, index: &index, dtm: &dtm, dbh: &dbh, stems: &stems, inlier_m: 0.01 };
+        fit(&Candidate { idx }, &ctx)
+    }
+
+    #[test]
+    fn a_hollow_section_is_a_stem_and_a_filled_one_is_not() {
+        let stem = fit_column(false).expect("a stem");
+        assert!((stem.dbh.diameter_cm - 30.0).abs() < 0.1, "{}", stem.dbh.diameter_cm);
+        assert_eq!(stem.dbh.inside, 0);
+        assert!(fit_column(true).is_none(), "a filled outline passed as a stem");
+    }
 }

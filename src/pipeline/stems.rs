@@ -53,19 +53,7 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
         })
         .collect();
     m.vertical_points = vertical.iter().filter(|v| **v).count();
-    let labels = cluster(&pts, &index, &vertical, m.cluster_eps_used_m);
-    let mut groups: Vec<Vec<u32>> = Vec::new();
-    let mut slot = std::collections::HashMap::new();
-    for (k, l) in labels.iter().enumerate() {
-        if !vertical[k] {
-            continue;
-        }
-        let g = *slot.entry(*l).or_insert_with(|| {
-            groups.push(Vec::new());
-            groups.len() - 1
-        });
-        groups[g].push(slice[k]);
-    }
+    let groups = vertical_clusters(&pts, &slice, &vertical, m.cluster_eps_used_m, p.cluster_z_reach as f32);
     m.clusters = groups.len();
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
     let eps = m.cluster_eps_used_m;
@@ -77,6 +65,26 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
         .collect();
     m.candidates = cands.len();
     (cands, m)
+}
+
+/// Single-linkage clusters of the vertical points (as cloud indices, each sorted). Heights are
+/// divided by `z_reach`, so two points link across a vertical gap `z_reach` times the plan
+/// distance: an occluded or sparsely hit stem breaks into pieces stacked along its height, and
+/// those must join; neighbouring stems stand side by side, never above each other.
+fn vertical_clusters(pts: &[[f32; 3]], slice: &[u32], vertical: &[bool], eps: f32, z_reach: f32) -> Vec<Vec<u32>> {
+    let squashed: Vec<[f32; 3]> = pts.iter().map(|q| [q[0], q[1], q[2] / z_reach.max(1.0)]).collect();
+    let Some(index) = Index::new(&squashed) else { return Vec::new() };
+    let labels = cluster(&squashed, &index, vertical, eps);
+    let mut groups: Vec<Vec<u32>> = Vec::new();
+    let mut slot = std::collections::HashMap::new();
+    for (k, l) in labels.iter().enumerate().filter(|(k, _)| vertical[*k]) {
+        let g = *slot.entry(*l).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(slice[k]);
+    }
+    groups
 }
 
 /// A stem forked below the slice top is one cluster at its base but two at the top: the top
@@ -201,5 +209,24 @@ mod tests {
         u.sort();
         u.dedup();
         assert_eq!(u.len(), 2);
+    }
+
+    /// Two pieces of one stem surface, 8 cm apart vertically (a band hidden by a branch).
+    #[test]
+    fn pieces_stacked_along_a_stem_join_when_the_vertical_reach_allows() {
+        let mut pts = Vec::new();
+        for iz in 0..40 {
+            let z = iz as f32 * 0.02 + if iz < 20 { 0.0 } else { 0.06 };
+            for ia in 0..10 {
+                let t = ia as f32 * 0.15;
+                pts.push([0.2 * t.cos(), 0.2 * t.sin(), z]);
+            }
+        }
+        let slice: Vec<u32> = (0..pts.len() as u32).collect();
+        let vertical = vec![true; pts.len()];
+        assert_eq!(super::vertical_clusters(&pts, &slice, &vertical, 0.05, 1.0).len(), 2);
+        let joined = super::vertical_clusters(&pts, &slice, &vertical, 0.05, 2.0);
+        assert_eq!(joined.len(), 1);
+        assert_eq!(joined[0].len(), pts.len());
     }
 }
