@@ -85,6 +85,7 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let (g, peak) = with_peak(|| ground::run(&c, &p.ground, PlotKind::Plot));
     timed("ground", m, t, peak);
     let g = g?;
+    crate::pipeline::release_free_memory();
     let t = Instant::now();
     let ((cands, sm), peak) = with_peak(|| stems::detect(&c, &g.hag, &index, &strict, &p.stems));
     timed("stems", m, t, peak);

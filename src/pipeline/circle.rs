@@ -10,6 +10,14 @@ pub struct Circle {
     pub r: f64,
 }
 
+impl Circle {
+    /// Signed distance of `p` from the circle (outside positive). A plain square root: `hypot`
+    /// guards against overflow that plot-sized coordinates never reach, at several times the cost.
+    pub fn residual(&self, p: &[f64; 2]) -> f64 {
+        ((p[0] - self.cx).powi(2) + (p[1] - self.cy).powi(2)).sqrt() - self.r
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 pub struct Fit {
     pub circle: Circle,
@@ -79,7 +87,7 @@ pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
         let mut jtr = nalgebra::Vector3::<f64>::zeros();
         for p in pts {
             let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
-            let d = dx.hypot(dy).max(1e-12);
+            let d = (dx * dx + dy * dy).sqrt().max(1e-12);
             let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
             jtj += j * j.transpose();
             jtr += j * (d - c.r);
@@ -111,7 +119,7 @@ pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
 }
 
 fn cost_of(pts: &[[f64; 2]], c: &Circle) -> f64 {
-    pts.iter().map(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).powi(2)).sum()
+    pts.iter().map(|p| c.residual(p).powi(2)).sum()
 }
 
 fn mean(pts: &[[f64; 2]]) -> (f64, f64) {
@@ -167,7 +175,7 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
         }
         let (mut count, mut sse) = (0usize, 0.0);
         for p in pts {
-            let e = (p[0] - c.cx).hypot(p[1] - c.cy) - c.r;
+            let e = c.residual(p);
             if e.abs() <= o.inlier_m {
                 count += 1;
                 sse += e * e;
@@ -192,13 +200,14 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
             starts.push(c);
         }
     }
-    let (c, scale) = starts
+    let (c, scale, _) = starts
         .into_iter()
         .map(|c| tukey(pts, least_squares_start(pts, c, o), o.inlier_m))
         .filter(|(c, _)| c.r >= o.r_min && c.r <= o.r_max)
-        .min_by(|a, b| robust_cost(pts, &a.0, o.inlier_m).total_cmp(&robust_cost(pts, &b.0, o.inlier_m)))?;
+        .map(|(c, scale)| (c, scale, robust_cost(pts, &c, o.inlier_m)))
+        .min_by(|a, b| a.2.total_cmp(&b.2))?;
     let tol = (2.5 * scale).clamp(o.inlier_m, 3.0 * o.inlier_m);
-    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= tol).copied().collect();
+    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| c.residual(p).abs() <= tol).copied().collect();
     if inl.len() < 5 {
         return None;
     }
@@ -208,7 +217,7 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
 
 /// Geometric least squares (Taubin start, Levenberg–Marquardt) on the hypothesis' inliers.
 fn least_squares_start(pts: &[[f64; 2]], c: Circle, o: &RobustOpts) -> Circle {
-    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| ((p[0] - c.cx).hypot(p[1] - c.cy) - c.r).abs() <= o.inlier_m).copied().collect();
+    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| c.residual(p).abs() <= o.inlier_m).copied().collect();
     if inl.len() < 5 {
         return c;
     }
@@ -221,7 +230,7 @@ fn robust_cost(pts: &[[f64; 2]], c: &Circle, inlier: f64) -> f64 {
     let k = 3.0 * inlier;
     pts.iter()
         .map(|p| {
-            let u = (((p[0] - c.cx).hypot(p[1] - c.cy) - c.r) / k).clamp(-1.0, 1.0);
+            let u = (c.residual(p) / k).clamp(-1.0, 1.0);
             1.0 - (1.0 - u * u).powi(3)
         })
         .sum()
@@ -235,13 +244,14 @@ fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
     let mut c = start;
     let mut scale = inlier;
     for _ in 0..30 {
-        let res: Vec<f64> = pts.iter().map(|p| (p[0] - c.cx).hypot(p[1] - c.cy) - c.r).collect();
+        let res: Vec<f64> = pts.iter().map(|p| c.residual(p)).collect();
         let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).filter(|r| *r <= 3.0 * inlier).collect();
         if abs.len() < 3 {
             break;
         }
-        abs.sort_by(|a, b| a.total_cmp(b));
-        scale = (1.4826 * abs[abs.len() / 2]).clamp(inlier / 2.0, 2.0 * inlier);
+        let mid = abs.len() / 2;
+        let (_, median, _) = abs.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+        scale = (1.4826 * *median).clamp(inlier / 2.0, 2.0 * inlier);
         let k = 4.685 * scale;
         let w: Vec<f64> = res.iter().map(|r| if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 }).collect();
         let mut jtj = nalgebra::Matrix3::<f64>::zeros();
@@ -251,7 +261,7 @@ fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
                 continue;
             }
             let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
-            let d = dx.hypot(dy).max(1e-12);
+            let d = (dx * dx + dy * dy).sqrt().max(1e-12);
             let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
             jtj += j * j.transpose() * *w;
             jtr += j * (*r * *w);

@@ -70,6 +70,26 @@ pub fn basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     (u, a.cross(&u))
 }
 
+/// Centroid and covariance of at least three points.
+fn covariance<'a>(points: impl Iterator<Item = &'a [f32; 3]> + Clone) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    let mut n = 0usize;
+    let mut c = Vector3::zeros();
+    for p in points.clone() {
+        c += Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        n += 1;
+    }
+    if n < 3 {
+        return None;
+    }
+    c /= n as f64;
+    let mut m = Matrix3::zeros();
+    for p in points {
+        let d = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - c;
+        m += d * d.transpose();
+    }
+    Some((c, m / n as f64))
+}
+
 /// Principal axes of a point set: eigenvalues ascending and their unit eigenvectors.
 #[derive(Clone, Copy, Debug)]
 pub struct Shape {
@@ -80,22 +100,7 @@ pub struct Shape {
 
 impl Shape {
     pub fn of<'a>(points: impl Iterator<Item = &'a [f32; 3]> + Clone) -> Option<Shape> {
-        let mut n = 0usize;
-        let mut c = Vector3::zeros();
-        for p in points.clone() {
-            c += Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            n += 1;
-        }
-        if n < 3 {
-            return None;
-        }
-        c /= n as f64;
-        let mut m = Matrix3::zeros();
-        for p in points {
-            let d = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) - c;
-            m += d * d.transpose();
-        }
-        m /= n as f64;
+        let (c, m) = covariance(points)?;
         let eig = SymmetricEigen::new(m);
         let mut order = [0usize, 1, 2];
         order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
@@ -104,6 +109,14 @@ impl Shape {
             values: order.map(|i| eig.eigenvalues[i].max(0.0)),
             vectors: order.map(|i| eig.eigenvectors.column(i).into_owned()),
         })
+    }
+
+    /// Eigenvalues only, ascending: a fraction of the cost where no axis is needed.
+    pub fn values_of<'a>(points: impl Iterator<Item = &'a [f32; 3]> + Clone) -> Option<[f64; 3]> {
+        let (_, m) = covariance(points)?;
+        let mut v: [f64; 3] = m.symmetric_eigenvalues().into();
+        v.sort_by(|a, b| a.total_cmp(b));
+        Some(v.map(|x| x.max(0.0)))
     }
 
     /// Surface normal (smallest axis).

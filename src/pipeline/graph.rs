@@ -18,7 +18,9 @@ pub fn neighbours(points: &[[f32; 3]], index: &Index, radius: f32, k: usize, max
         .enumerate()
         .map(|(i, q)| {
             let mut e: Vec<(u32, f32)> = index.within(q, radius).into_iter().filter(|&j| j as usize != i).map(|j| (j, dist(q, &points[j as usize]))).collect();
-            for (j, d2) in index.knn(q, k + 1) {
+            // With k neighbours inside the radius already, the k nearest add nothing.
+            let bridges = if e.len() >= k { Vec::new() } else { index.knn(q, k + 1) };
+            for (j, d2) in bridges {
                 let d = d2.sqrt();
                 if j as usize != i && d <= max_gap && d > radius {
                     e.push((j, d));

@@ -15,7 +15,8 @@ use crate::plot::PlotKind;
 const MAX_CELLS: f64 = 4e8;
 
 pub struct Ground {
-    pub is_ground: Vec<bool>,
+    /// Area of the convex hull of the ground points (m²): the plot area when no geometry is given.
+    pub ground_hull_m2: f64,
     /// Height above ground per point (m).
     pub hag: Vec<f32>,
     pub dtm: Raster,
@@ -71,7 +72,20 @@ pub fn run(cloud: &Cloud, p: &GroundParams, kind: PlotKind) -> Result<Ground> {
     }
     let hag: Vec<f32> = cloud.xyz.par_iter().map(|q| q[2] - dtm.sample(q[0], q[1])).collect();
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
-    Ok(Ground { is_ground, hag, dtm, dsm, chm, metrics })
+    let ground_hull_m2 = ground_hull(cloud, &is_ground);
+    drop(is_ground);
+    Ok(Ground { ground_hull_m2, hag, dtm, dsm, chm, metrics })
+}
+
+/// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
+/// is the hull of all), so no copy of all ground points is ever held.
+fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> f64 {
+    let mut vertices: Vec<(f64, f64)> = Vec::new();
+    for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
+        let mut pts: Vec<(f64, f64)> = xyz.iter().zip(g).filter(|(_, g)| **g).map(|(p, _)| (p[0] as f64, p[1] as f64)).collect();
+        vertices.extend(super::hull(&mut pts));
+    }
+    super::hull_area(&mut vertices)
 }
 
 fn low_percentile(cloud: &Cloud, q: f64) -> f32 {

@@ -35,8 +35,8 @@ pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics)
             p.wood_radii_m.iter().any(|&r| {
                 let nb = index.within(c, r as f32);
                 nb.len() >= 5
-                    && Shape::of(nb.iter().map(|&j| &centres[j as usize]))
-                        .is_some_and(|s| s.values[0] < p.wood_max_scattering * s.values[2].max(1e-18))
+                    && Shape::values_of(nb.iter().map(|&j| &centres[j as usize]))
+                        .is_some_and(|v| v[0] < p.wood_max_scattering * v[2].max(1e-18))
             })
         })
         .collect();

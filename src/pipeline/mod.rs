@@ -187,6 +187,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
     (hooks.progress)("ground", 0.25);
     let g = tracing::info_span!("ground").in_scope(|| ground::run(&clean, &params.ground, meta.kind))?;
     timer.done("ground", clean.len(), g.metrics.ground_points, &g.metrics);
+    release_free_memory();
     hooks.check()?;
 
     (hooks.progress)("stems", 0.45);
@@ -237,7 +238,7 @@ pub fn run(cloud: Cloud, meta: &PlotMeta, params: &Params, wood: &WoodDensity, h
 
     (hooks.progress)("biomass", 0.85);
     let (mut trees, curves, qsm) = tree_rows(&clean, &stems, &heights, models, meta);
-    let (area_ha, area_source) = plot_area(meta, &clean, &g.is_ground);
+    let (area_ha, area_source) = plot_area(meta, g.ground_hull_m2);
     let inputs: Vec<TreeInput> = trees.iter().map(|t| TreeInput {
         dbh_cm: t.dbh_cm,
         height_m: t.height_m,
@@ -400,23 +401,21 @@ fn round(v: f64, digits: i32) -> f64 {
 }
 
 /// Plot area from the declared geometry, else the convex hull of the ground points.
-fn plot_area(meta: &PlotMeta, cloud: &Cloud, is_ground: &[bool]) -> (Option<f64>, String) {
+fn plot_area(meta: &PlotMeta, ground_hull_m2: f64) -> (Option<f64>, String) {
     if let Some(g) = &meta.geometry {
         return (Some(g.area_ha()), "geometry".into());
     }
     if meta.kind == PlotKind::SingleTree {
         return (None, "none".into());
     }
-    let mut pts: Vec<(f64, f64)> = cloud.xyz.iter().zip(is_ground).filter(|(_, g)| **g).map(|(p, _)| (p[0] as f64, p[1] as f64)).collect();
-    let a = hull_area(&mut pts);
-    if a > 0.0 { (Some(a / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
+    if ground_hull_m2 > 0.0 { (Some(ground_hull_m2 / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
 }
 
-/// Area of the convex hull (Andrew's monotone chain).
-pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
+/// Vertices of the convex hull, counter-clockwise (Andrew's monotone chain); sorts `pts`.
+pub fn hull(pts: &mut [(f64, f64)]) -> Vec<(f64, f64)> {
     pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
     if pts.len() < 3 {
-        return 0.0;
+        return pts.to_vec();
     }
     let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
     let mut hull: Vec<(f64, f64)> = Vec::new();
@@ -431,7 +430,16 @@ pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
         }
         hull.pop();
     }
+    hull
+}
+
+/// Area of the convex hull (m² for metres).
+pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
+    let hull = hull(pts);
     let n = hull.len();
+    if n < 3 {
+        return 0.0;
+    }
     (0..n).map(|i| hull[i].0 * hull[(i + 1) % n].1 - hull[(i + 1) % n].0 * hull[i].1).sum::<f64>().abs() / 2.0
 }
 

@@ -39,21 +39,25 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     m.strict_removed = ok.iter().filter(|k| !**k).count();
     let slice: Vec<u32> = slice.into_iter().zip(ok).filter(|(_, k)| *k).map(|(i, _)| i).collect();
     m.slice_points = slice.len();
+    if slice.is_empty() {
+        return (Vec::new(), m);
+    }
     let pts: Vec<[f32; 3]> = slice.iter().map(|&i| cloud.xyz[i as usize]).collect();
-    let Some(index) = Index::new(&pts) else { return (Vec::new(), m) };
-    m.spacing_m = super::geom::spacing(&pts, &index, 5000);
+    // Features read the plot's index: the slice needs no index of its own (memory), and
+    // neighbours just above or below the slice only steady the normals at its edges.
+    m.spacing_m = super::geom::spacing(&pts, full, 5000);
     let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
     let vertical: Vec<bool> = pts
         .par_iter()
         .map(|q| {
-            let near: Vec<u32> = index.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
-            near.len() >= 6 && Shape::of(near.iter().map(|&i| &pts[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality)
+            let near: Vec<u32> = full.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
+            near.len() >= 6 && Shape::of(near.iter().map(|&i| &cloud.xyz[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality)
         })
         .collect();
     m.vertical_points = vertical.iter().filter(|v| **v).count();
-    let groups = vertical_clusters(&pts, &slice, &vertical, m.cluster_eps_used_m, p.cluster_z_reach as f32);
+    let groups = vertical_clusters(pts, &slice, &vertical, m.cluster_eps_used_m, p.cluster_z_reach as f32);
     m.clusters = groups.len();
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
     let eps = m.cluster_eps_used_m;
@@ -71,10 +75,11 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
 /// divided by `z_reach`, so two points link across a vertical gap `z_reach` times the plan
 /// distance: an occluded or sparsely hit stem breaks into pieces stacked along its height, and
 /// those must join; neighbouring stems stand side by side, never above each other.
-fn vertical_clusters(pts: &[[f32; 3]], slice: &[u32], vertical: &[bool], eps: f32, z_reach: f32) -> Vec<Vec<u32>> {
-    let squashed: Vec<[f32; 3]> = pts.iter().map(|q| [q[0], q[1], q[2] / z_reach.max(1.0)]).collect();
-    let Some(index) = Index::new(&squashed) else { return Vec::new() };
-    let labels = cluster(&squashed, &index, vertical, eps);
+fn vertical_clusters(mut pts: Vec<[f32; 3]>, slice: &[u32], vertical: &[bool], eps: f32, z_reach: f32) -> Vec<Vec<u32>> {
+    pts.iter_mut().for_each(|q| q[2] /= z_reach.max(1.0));
+    let Some(index) = Index::new(&pts) else { return Vec::new() };
+    let labels = cluster(&pts, &index, vertical, eps);
+    drop(index);
     let mut groups: Vec<Vec<u32>> = Vec::new();
     let mut slot = std::collections::HashMap::new();
     for (k, l) in labels.iter().enumerate().filter(|(k, _)| vertical[*k]) {
@@ -154,20 +159,31 @@ fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemPar
 /// nearest within `eps`. Links are found a block at a time in parallel and joined at once, so
 /// they are never all held. Labels are the smallest member index (independent of order).
 pub fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32) -> Vec<u32> {
-    let mut parent: Vec<u32> = (0..pts.len() as u32).collect();
-    let ids: Vec<u32> = (0..pts.len() as u32).filter(|&i| active[i as usize]).collect();
-    for block in ids.chunks(1 << 16) {
+    let n = pts.len();
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    for start in (0..n).step_by(1 << 16) {
+        let block = start..(start + (1 << 16)).min(n);
         let links: Vec<Vec<u32>> = block
-            .par_iter()
-            .map(|&i| index.knn(&pts[i as usize], 16).into_iter().filter(|(j, d)| *d <= eps * eps && active[*j as usize]).map(|(j, _)| j).collect())
+            .clone()
+            .into_par_iter()
+            .map(|i| {
+                if !active[i] {
+                    return Vec::new();
+                }
+                index.knn(&pts[i], 16).into_iter().filter(|(j, d)| *d <= eps * eps && active[*j as usize]).map(|(j, _)| j).collect()
+            })
             .collect();
-        for (&i, nn) in block.iter().zip(&links) {
+        for (i, nn) in block.zip(&links) {
             for &j in nn {
-                union(&mut parent, i, j);
+                union(&mut parent, i as u32, j);
             }
         }
     }
-    (0..pts.len() as u32).map(|i| find(&mut parent, i)).collect()
+    for i in 0..n as u32 {
+        let root = find(&mut parent, i);
+        parent[i as usize] = root;
+    }
+    parent
 }
 
 fn find(parent: &mut [u32], mut i: u32) -> u32 {
@@ -224,8 +240,8 @@ mod tests {
         }
         let slice: Vec<u32> = (0..pts.len() as u32).collect();
         let vertical = vec![true; pts.len()];
-        assert_eq!(super::vertical_clusters(&pts, &slice, &vertical, 0.05, 1.0).len(), 2);
-        let joined = super::vertical_clusters(&pts, &slice, &vertical, 0.05, 2.0);
+        assert_eq!(super::vertical_clusters(pts.clone(), &slice, &vertical, 0.05, 1.0).len(), 2);
+        let joined = super::vertical_clusters(pts.clone(), &slice, &vertical, 0.05, 2.0);
         assert_eq!(joined.len(), 1);
         assert_eq!(joined[0].len(), pts.len());
     }
