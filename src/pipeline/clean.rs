@@ -51,15 +51,19 @@ pub struct StrictFilter {
 impl StrictFilter {
     /// True for the points of `subset` that pass both tests.
     pub fn mask(&self, cloud: &Cloud, index: &Index, subset: &[u32]) -> Vec<bool> {
-        let k = self.isolated.map_or(0, |i| i.1).max(self.sor.map_or(0, |s| s.0)) + 1;
-        subset
-            .par_iter()
-            .map(|&i| {
-                let nn = index.knn(&cloud.xyz[i as usize], k);
-                let iso = self.isolated.is_none_or(|(r, n)| nn.len() > n && nn[n].1 <= r * r);
-                iso && self.sor.is_none_or(|(ks, limit)| mean_distance(&nn, ks) <= limit)
-            })
-            .collect()
+        subset.par_iter().map(|&i| self.passes(&index.knn(&cloud.xyz[i as usize], self.k()))).collect()
+    }
+
+    /// Neighbours (the point itself included) the tests read.
+    pub fn k(&self) -> usize {
+        self.isolated.map_or(0, |i| i.1).max(self.sor.map_or(0, |s| s.0)) + 1
+    }
+
+    /// Both tests on a point's nearest neighbours, nearest first (at least `k()` when the
+    /// cloud has them; more are ignored).
+    pub fn passes(&self, nn: &[(u32, f32)]) -> bool {
+        let iso = self.isolated.is_none_or(|(r, n)| nn.len() > n && nn[n].1 <= r * r);
+        iso && self.sor.is_none_or(|(ks, limit)| mean_distance(nn, ks) <= limit)
     }
 }
 

@@ -35,27 +35,37 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     let mut m = StemMetrics::default();
     let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
     let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (lo..=hi).contains(&hag[i as usize])).collect();
-    let ok = strict.mask(cloud, full, &slice);
-    m.strict_removed = ok.iter().filter(|k| !**k).count();
-    let slice: Vec<u32> = slice.into_iter().zip(ok).filter(|(_, k)| *k).map(|(i, _)| i).collect();
-    m.slice_points = slice.len();
     if slice.is_empty() {
         return (Vec::new(), m);
     }
-    let pts: Vec<[f32; 3]> = slice.iter().map(|&i| cloud.xyz[i as usize]).collect();
-    // Features read the plot's index: the slice needs no index of its own (memory), and
-    // neighbours just above or below the slice only steady the normals at its edges.
-    m.spacing_m = super::geom::spacing(&pts, full, 5000);
+    let xyz = &cloud.xyz;
+    // Spacing from an even sample of the slice points that pass the strict filter; it scales
+    // the feature radius, so it comes first.
+    let step = (slice.len() / 5000).max(1);
+    let sample: Vec<[f32; 3]> =
+        slice.iter().step_by(step).filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k()))).map(|&i| xyz[i as usize]).collect();
+    m.spacing_m = super::geom::spacing(&sample, full, sample.len());
     let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
-    let vertical: Vec<bool> = pts
+    // One neighbour query per slice point serves the strict filter and the normal. Features
+    // read the plot's index: the slice needs no index of its own (memory), and neighbours just
+    // above or below the slice only steady the normals at its edges.
+    let (ok, vertical): (Vec<bool>, Vec<bool>) = slice
         .par_iter()
-        .map(|q| {
-            let near: Vec<u32> = full.knn(q, 16).into_iter().filter(|(_, d)| *d <= r * r).map(|(i, _)| i).collect();
-            near.len() >= 6 && Shape::of(near.iter().map(|&i| &cloud.xyz[i as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality)
+        .map(|&i| {
+            let nn = full.knn(&xyz[i as usize], strict.k().max(16));
+            if !strict.passes(&nn) {
+                return (false, false);
+            }
+            let near: Vec<u32> = nn.iter().take(16).filter(|(_, d)| *d <= r * r).map(|(j, _)| *j).collect();
+            (true, near.len() >= 6 && Shape::of(near.iter().map(|&j| &xyz[j as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality))
         })
-        .collect();
+        .unzip();
+    m.strict_removed = ok.iter().filter(|k| !**k).count();
+    let (slice, vertical): (Vec<u32>, Vec<bool>) = slice.into_iter().zip(vertical).zip(ok).filter(|(_, k)| *k).map(|(sv, _)| sv).unzip();
+    m.slice_points = slice.len();
+    let pts: Vec<[f32; 3]> = slice.iter().map(|&i| xyz[i as usize]).collect();
     m.vertical_points = vertical.iter().filter(|v| **v).count();
     let groups = vertical_clusters(pts, &slice, &vertical, m.cluster_eps_used_m, p.cluster_z_reach as f32);
     m.clusters = groups.len();
