@@ -276,7 +276,7 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     let p = Params::default();
     // Surface spacing and scanner step for the requested density (~60 k points at 1 cm, 0.05°).
     let k = (60_000.0 / tree_points.max(1) as f64).sqrt();
-    let t = crate::synth::tree(3, (0.01 * k).clamp(0.001, 0.05), (0.05 * k).clamp(0.005, 0.5), 0.002);
+    let t = crate::synth::tree(3, (0.01 * k).clamp(0.001, 0.05), (0.05 * k).clamp(0.005, 0.5), 0.002, 0);
     let cloud = Cloud::from_world(&t.points, 0);
     let ground = -cloud.origin[2];
     let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();

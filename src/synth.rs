@@ -364,6 +364,23 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
         .collect()
 }
 
+/// Points of a flat disc at `spacing` (concentric rings).
+fn disc(c: [f64; 3], normal: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3]>) {
+    let Some(n) = nalgebra::Vector3::from(normal).try_normalize(1e-9) else { return };
+    let (u, v) = crate::pipeline::geom::basis(&n);
+    out.push(c);
+    let mut rr = spacing;
+    while rr <= r {
+        let k = ((std::f64::consts::TAU * rr / spacing).ceil() as usize).max(6);
+        for j in 0..k {
+            let t = j as f64 / k as f64 * std::f64::consts::TAU;
+            let p = nalgebra::Vector3::from(c) + rr * (u * t.cos() + v * t.sin());
+            out.push([p.x, p.y, p.z]);
+        }
+        rr += spacing;
+    }
+}
+
 /// A synthetic tree with exact wood volume: a linearly tapered stem (a cone frustum) and
 /// straight cylindrical branches starting at its surface.
 pub struct SynthTree {
@@ -375,8 +392,10 @@ pub struct SynthTree {
 
 /// Samples a tree at `spacing` on every surface, seen from two opposite stations 6 m away
 /// with an angular step of `step_deg` (occlusion, range thinning, `noise_m` range noise).
+/// `leaves` flat leaves (discs of 2–4 cm radius, random orientation) hang around the outer
+/// half of the branches and hide wood as real foliage does; they hold no wood volume.
 /// Ground is at z = 0.
-pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64) -> SynthTree {
+pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize) -> SynthTree {
     let mut rng = SmallRng::seed_from_u64(seed);
     let (height, r0, rt) = (rng.random_range(10.0..16.0), rng.random_range(0.10..0.20), 0.03);
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
@@ -398,6 +417,7 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64) -> SynthTree {
     }
     let stem_volume_m3 = std::f64::consts::PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
     let mut branch_volume_m3 = 0.0;
+    let mut twigs = Vec::new();
     let branches = rng.random_range(6..10);
     for b in 0..branches {
         let zb = height * (0.35 + 0.5 * b as f64 / branches as f64);
@@ -414,6 +434,16 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64) -> SynthTree {
             s += spacing;
         }
         branch_volume_m3 += std::f64::consts::PI * rb * rb * len;
+        twigs.push((start, dir, len));
+    }
+    // Drawn after the wood, so a tree without leaves keeps its random sequence.
+    for _ in 0..leaves {
+        let (start, dir, len) = twigs[rng.random_range(0..twigs.len())];
+        let s = rng.random_range(0.5..1.1) * len;
+        let off = [rng.random_range(-0.25..0.25), rng.random_range(-0.25..0.25), rng.random_range(-0.15..0.25)];
+        let c = [start[0] + dir[0] * s + off[0], start[1] + dir[1] * s + off[1], start[2] + dir[2] * s + off[2]];
+        let normal = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+        disc(c, normal, rng.random_range(0.02..0.04), spacing, &mut surface);
     }
     let mut points = Vec::new();
     for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {

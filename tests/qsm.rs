@@ -62,12 +62,13 @@ fn rtwig_total_volume_near_treeqsm() {
     assert!(branches > 40 && order >= 3 && length > 15.0);
 }
 
-#[test]
-fn synthetic_trees_have_their_exact_volume() {
+/// Worst total and stem volume errors of the QSM over four synthetic trees with `leaves`
+/// flat leaves each.
+fn synthetic_volume_errors(leaves: usize) -> (f64, f64) {
     let p = QsmParams::default();
     let mut worst = (0.0f64, 0.0f64);
     for seed in 1..=4 {
-        let t = tlscarbon::synth::tree(seed, 0.01, 0.05, 0.002);
+        let t = tlscarbon::synth::tree(seed, 0.01, 0.05, 0.002, leaves);
         let cloud = tlscarbon::cloud::Cloud::from_world(&t.points, 0);
         let ground = -cloud.origin[2];
         let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
@@ -75,14 +76,30 @@ fn synthetic_trees_have_their_exact_volume() {
         let q = qsm::build(&pts, &wood, ground, None, &p).unwrap();
         let total = t.stem_volume_m3 + t.branch_volume_m3;
         let (e_total, e_stem) = (q.volume_m3 / total - 1.0, q.stem_volume_m3 / t.stem_volume_m3 - 1.0);
-        eprintln!("tree {seed}: {} points, volume {:.4} vs {:.4} ({:+.1} %), stem {:.4} vs {:.4} ({:+.1} %), branches {:.4} vs {:.4}, DBH {:?} vs {:.2}, {} cylinders",
+        eprintln!("tree {seed} ({leaves} leaves): {} points, volume {:.4} vs {:.4} ({:+.1} %), stem {:.4} vs {:.4} ({:+.1} %), branches {:.4} vs {:.4}, DBH {:?} vs {:.2}, {} cylinders",
             t.points.len(), q.volume_m3, total, 100.0 * e_total, q.stem_volume_m3, t.stem_volume_m3, 100.0 * e_stem, q.branch_volume_m3, t.branch_volume_m3, q.dbh_cm, t.dbh_cm, q.cylinders.len());
         worst = (worst.0.max(e_total.abs()), worst.1.max(e_stem.abs()));
     }
-    eprintln!("worst: total {:.1} %, stem {:.1} %", 100.0 * worst.0, 100.0 * worst.1);
+    eprintln!("worst with {leaves} leaves: total {:.1} %, stem {:.1} %", 100.0 * worst.0, 100.0 * worst.1);
+    worst
+}
+
+#[test]
+fn synthetic_trees_have_their_exact_volume() {
+    let worst = synthetic_volume_errors(0);
     // The bars: total ≤ 5 %, stem ≤ 3 %.
     assert!(worst.0 <= 0.05, "total {}", worst.0);
     assert!(worst.1 <= 0.03, "stem {}", worst.1);
+}
+
+/// 1 000 flat leaves (2–4 cm discs, ~10–15 % of the points) around the outer branches. Flat
+/// leaves pass the scattering test at 5 cm, so some are modelled as wood: measured, the stem
+/// stays within 1.9 % and the total within 5.8 % (branch volume up to +43 %).
+#[test]
+fn synthetic_leafy_trees_keep_their_stem_volume() {
+    let worst = synthetic_volume_errors(1000);
+    assert!(worst.1 <= 0.03, "stem {}", worst.1);
+    assert!(worst.0 <= 0.08, "total {}", worst.0);
 }
 
 #[test]
