@@ -20,8 +20,8 @@ pub struct Section {
     pub rmse_cm: f64,
     pub arc_deg: f64,
     pub points: usize,
-    /// Band points inside half the radius. A stem section is hollow; a bush or a clump of
-    /// foliage that happens to fit a circle is not.
+    /// Band points well inside the circle (half the radius, less where the fit is noisy). A
+    /// stem section is hollow; a bush or a clump of foliage that happens to fit a circle is not.
     #[serde(skip)]
     pub inside: usize,
 }
@@ -245,7 +245,10 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
     };
     let f = circle::robust(&thin(&uv, 1000), &opts)?;
     let c = nalgebra::Vector3::new(cx, cy, zc) + e1 * f.circle.cx + e2 * f.circle.cy;
-    let inside = uv.iter().filter(|p| (p[0] - f.circle.cx).hypot(p[1] - f.circle.cy) < 0.5 * f.circle.r).count();
+    // Hollow test zone: inside half the radius, shrunk so that range noise (3 × the fit's
+    // RMSE) on a thin stem cannot reach it.
+    let hollow = f.circle.r - (0.5 * f.circle.r).max(3.0 * f.rmse);
+    let inside = uv.iter().filter(|p| (p[0] - f.circle.cx).powi(2) + (p[1] - f.circle.cy).powi(2) < hollow.max(0.0).powi(2)).count();
     Some(Section {
         height_m: h,
         x: c.x,
@@ -332,8 +335,9 @@ fn drop_taper_outliers(curve: Vec<Section>, dbh_h: f64) -> Vec<Section> {
 mod tests {
     use super::*;
 
-    /// A 30 cm stem surface, or the same outline filled like a bush, 0–3 m over flat ground.
-    fn fit_column(filled: bool) -> Option<Stem> {
+    /// A stem surface of radius `r0` with radial noise up to ±`noise` (uniform), or the same
+    /// outline filled like a bush, 0–3 m over flat ground.
+    fn fit_column(r0: f64, noise: f64, filled: bool) -> Option<Stem> {
         let mut pts = Vec::new();
         let mut k = 0u32;
         for iz in 0..150 {
@@ -341,7 +345,8 @@ mod tests {
                 k = k.wrapping_mul(1_103_515_245).wrapping_add(12_345);
                 let t = ia as f64 / 48.0 * std::f64::consts::TAU;
                 // Bush: every third point anywhere inside the outline.
-                let r = if filled && ia % 3 == 0 { 0.15 * ((k >> 8) as f64 / (1u32 << 24) as f64).sqrt() } else { 0.15 };
+                let u = (k >> 8) as f64 / (1u32 << 24) as f64;
+                let r = if filled && ia % 3 == 0 { r0 * u.sqrt() } else { r0 + noise * (2.0 * u - 1.0) };
                 pts.push([10.0 + r * t.cos(), 10.0 + r * t.sin(), iz as f64 * 0.02]);
             }
         }
@@ -359,9 +364,13 @@ mod tests {
 
     #[test]
     fn a_hollow_section_is_a_stem_and_a_filled_one_is_not() {
-        let stem = fit_column(false).expect("a stem");
+        let stem = fit_column(0.15, 0.0, false).expect("a stem");
         assert!((stem.dbh.diameter_cm - 30.0).abs() < 0.1, "{}", stem.dbh.diameter_cm);
         assert_eq!(stem.dbh.inside, 0);
-        assert!(fit_column(true).is_none(), "a filled outline passed as a stem");
+        assert!(fit_column(0.15, 0.0, true).is_none(), "a filled outline passed as a stem");
+        // A 10 cm stem under ±3.5 cm noise (handheld scanners): its noise reaches half the
+        // radius, which must not make it a bush.
+        let thin = fit_column(0.05, 0.035, false).expect("a noisy thin stem");
+        assert!((thin.dbh.diameter_cm - 10.0).abs() < 1.5, "{}", thin.dbh.diameter_cm);
     }
 }
