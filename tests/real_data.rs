@@ -95,11 +95,12 @@ fn forest_3d_stems_match_the_26_segmented_trees() {
     let reference: Vec<_> = refs.iter().enumerate().map(|(i, r)| tlscarbon::pipeline::validate::Obs { id: (i + 1).to_string(), x: r.0, y: r.1, dbh_cm: None, height_m: None }).collect();
     let v = tlscarbon::pipeline::validate::compare(&det, &reference, &Default::default());
     eprintln!("3dforest: detected {} of 26 segments, matched {} within 0.5 m: precision {:.2} recall {:.2}", v.detected, v.matched, v.precision, v.recall);
-    // Measured with this version: 23 stems, 20 of 26 segments matched: precision 0.87, recall 0.77.
-    // Two of the three unmatched stems stand on points the source left unlabelled (its "rest"
-    // layer), so they are stems it did not segment rather than false detections.
-    assert!(v.recall >= 0.75, "recall {}", v.recall);
-    assert!(v.precision >= 0.75, "precision {}", v.precision);
+    // Measured with this version: 24 stems, 21 of 26 segments matched: precision 0.88, recall
+    // 0.81 (0.87 / 0.77 before leaning candidates were sectioned along their lean). The five
+    // missed trees lean 15–45° or are broken into small pieces by occlusion; of the three
+    // unmatched stems two stand on points the source put in no tree ("rest" or unlabelled).
+    assert!(v.recall >= 0.8, "recall {}", v.recall);
+    assert!(v.precision >= 0.85, "precision {}", v.precision);
 }
 
 #[test]

@@ -131,7 +131,19 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     Some(Stem { x: dbh.x, y: dbh.y, z_ground, lean_deg: axis.lean_deg(), dbh, curve, flags })
 }
 
-/// Circles through the candidate's own points in 0.25 m sections of the slice.
+/// Direction a candidate runs along (its principal axis) when it leans more than 3°.
+/// Horizontal bands of a leaning stem are then projected along it, which turns each band into
+/// the stem's cross-section circle; projected straight down, a 0.25 m band of a 20° stem is
+/// smeared over 9 cm.
+fn lean_direction(cand: &Candidate, ctx: &Context) -> Option<nalgebra::Vector3<f64>> {
+    let shape = super::geom::Shape::of(cand.idx.iter().map(|&i| &ctx.cloud.xyz[i as usize]))?;
+    let d = if shape.vectors[2].z < 0.0 { -shape.vectors[2] } else { shape.vectors[2] };
+    let tilt = d.z.clamp(-1.0, 1.0).acos().to_degrees();
+    (tilt > 3.0 && tilt <= ctx.stems.max_lean_deg).then_some(d)
+}
+
+/// Circles through the candidate's own points in 0.25 m sections of the slice, in the plane
+/// normal to its lean when it leans.
 fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     let s = ctx.stems;
     let opts = RobustOpts {
@@ -141,6 +153,10 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
         r_max: s.max_diameter_m / 2.0,
         seed: 1,
     };
+    let frame = lean_direction(cand, ctx).map(|d| {
+        let (e1, e2) = super::geom::basis(&d);
+        (d, e1, e2)
+    });
     let mut fits = Vec::new();
     let mut h = s.slice_min_m + 0.125;
     while h <= s.slice_max_m - 0.125 + 1e-9 {
@@ -148,14 +164,28 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
             (Vec::new(), 0.0),
             |(mut v, z), &i| {
                 let q = ctx.cloud.xyz[i as usize];
-                v.push([q[0] as f64, q[1] as f64]);
-                (v, z + q[2] as f64)
+                let p = nalgebra::Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+                v.push(match &frame {
+                    None => [p.x, p.y],
+                    Some((_, e1, e2)) => [p.dot(e1), p.dot(e2)],
+                });
+                (v, z + p.z)
             },
         );
         if pts.len() >= ctx.dbh.min_points {
             if let Some(f) = circle::robust(&thin(&pts, 800), &opts) {
                 if f.inliers as f64 >= 0.5 * f.points as f64 && f.arc_deg >= 60.0 {
-                    fits.push((f.circle, zsum / pts.len() as f64));
+                    let z = zsum / pts.len() as f64;
+                    let c = match &frame {
+                        None => f.circle,
+                        // The axis point at the band's mean height.
+                        Some((d, e1, e2)) => {
+                            let on = e1 * f.circle.cx + e2 * f.circle.cy;
+                            let at = on + d * ((z - on.z) / d.z);
+                            circle::Circle { cx: at.x, cy: at.y, r: f.circle.r }
+                        }
+                    };
+                    fits.push((c, z));
                 }
             }
         }
@@ -338,16 +368,25 @@ mod tests {
     /// A stem surface of radius `r0` with radial noise up to ±`noise` (uniform), or the same
     /// outline filled like a bush, 0–3 m over flat ground.
     fn fit_column(r0: f64, noise: f64, filled: bool) -> Option<Stem> {
+        fit_leaning(r0, noise, filled, 0.0, 0.02)
+    }
+
+    /// As `fit_column`, the axis leaning `lean_deg` towards +x, points `step` apart.
+    fn fit_leaning(r0: f64, noise: f64, filled: bool, lean_deg: f64, step: f64) -> Option<Stem> {
+        let (sin, cos) = lean_deg.to_radians().sin_cos();
+        let (d, e1, e2) = ([sin, 0.0, cos], [cos, 0.0, -sin], [0.0, 1.0, 0.0]);
         let mut pts = Vec::new();
         let mut k = 0u32;
-        for iz in 0..150 {
-            for ia in 0..48 {
+        let (levels, around) = ((3.0 / step) as usize, ((std::f64::consts::TAU * r0 / step).ceil() as usize).max(12));
+        for iz in 0..levels {
+            for ia in 0..around {
                 k = k.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-                let t = ia as f64 / 48.0 * std::f64::consts::TAU;
+                let t = ia as f64 / around as f64 * std::f64::consts::TAU;
                 // Bush: every third point anywhere inside the outline.
                 let u = (k >> 8) as f64 / (1u32 << 24) as f64;
                 let r = if filled && ia % 3 == 0 { r0 * u.sqrt() } else { r0 + noise * (2.0 * u - 1.0) };
-                pts.push([10.0 + r * t.cos(), 10.0 + r * t.sin(), iz as f64 * 0.02]);
+                let (s, a, b) = (iz as f64 * step / cos, r * t.cos(), r * t.sin());
+                pts.push([10.0 + d[0] * s + e1[0] * a + e2[0] * b, 10.0 + d[1] * s + e1[1] * a + e2[1] * b, d[2] * s + e1[2] * a + e2[2] * b]);
             }
         }
         let cloud = Cloud::from_world(&pts, 0);
@@ -372,5 +411,13 @@ mod tests {
         // radius, which must not make it a bush.
         let thin = fit_column(0.05, 0.035, false).expect("a noisy thin stem");
         assert!((thin.dbh.diameter_cm - 10.0).abs() < 1.5, "{}", thin.dbh.diameter_cm);
+    }
+
+    #[test]
+    fn a_stem_leaning_25_degrees_is_measured_across() {
+        // Sparse (4 cm, as a thinned plot scan) and noisy.
+        let s = fit_leaning(0.15, 0.01, false, 25.0, 0.04).expect("a leaning stem");
+        assert!((s.dbh.diameter_cm - 30.0).abs() < 0.3, "{}", s.dbh.diameter_cm);
+        assert!((s.lean_deg - 25.0).abs() < 1.0, "{}", s.lean_deg);
     }
 }
