@@ -49,11 +49,6 @@ pub struct StrictFilter {
 }
 
 impl StrictFilter {
-    /// True for the points of `subset` that pass both tests.
-    pub fn mask(&self, cloud: &Cloud, index: &Index, subset: &[u32]) -> Vec<bool> {
-        subset.par_iter().map(|&i| self.passes(&index.knn(&cloud.xyz[i as usize], self.k()))).collect()
-    }
-
     /// Neighbours (the point itself included) the tests read.
     pub fn k(&self) -> usize {
         self.isolated.map_or(0, |i| i.1).max(self.sor.map_or(0, |s| s.0)) + 1
@@ -355,8 +350,7 @@ mod tests {
         assert!(!keep[400]);
         let cleaned = run(c.clone(), &CleanParams { voxel_m: 0.0, canopy_isolated_radius_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }).unwrap();
         let idx = cleaned.index.as_ref().unwrap();
-        let all: Vec<u32> = (0..cleaned.cloud.len() as u32).collect();
-        let strict = cleaned.strict.mask(&cleaned.cloud, idx, &all);
+        let strict: Vec<bool> = cleaned.cloud.xyz.iter().map(|q| cleaned.strict.passes(&idx.knn(q, cleaned.strict.k()))).collect();
         let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();
         assert!(!strict[far]);
         assert_eq!(strict.iter().filter(|k| !**k).count(), 1);
