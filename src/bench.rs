@@ -72,7 +72,7 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let mut rows = Vec::new();
     let mut timed = |stage: &'static str, points: usize, t: Instant, peak: u64| rows.push(Row { stage, seconds: t.elapsed().as_secs_f64(), points, peak });
     let t = Instant::now();
-    let (cloud, peak) = with_peak(|| crate::io::lasio::read(&path, 0));
+    let (cloud, peak) = with_peak(|| crate::io::lasio::read(&path, 0, u64::MAX));
     timed("read (LAZ)", n, t, peak);
     let t = Instant::now();
     let (cleaned, peak) = with_peak(|| clean::run(cloud?, &p.clean));

@@ -1,9 +1,11 @@
 //! Service settings: flags, then environment, then a TOML file, then defaults.
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use serde::Deserialize;
 
 use crate::error::{Error, Result};
+use crate::jobs::Budget;
 
 #[derive(Clone, Debug, Default, clap::Args)]
 pub struct ServeArgs {
@@ -31,6 +33,31 @@ pub struct ServeArgs {
     /// Wood density table (GWDD-style CSV) [default: DATA_DIR/wood_density.csv if present].
     #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
     pub wood_density: Option<PathBuf>,
+    /// Memory one job may use in MiB; a plot needing more fails before it is read
+    /// [default: 80 % of the machine's memory / workers].
+    #[arg(long, env = "TLSCARBON_JOB_MEMORY_MB")]
+    pub job_memory_mb: Option<u64>,
+    /// Open connections at once; more get 503 [default: 512].
+    #[arg(long, env = "TLSCARBON_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Seconds a client has to send its request headers [default: 30].
+    #[arg(long, env = "TLSCARBON_HEADER_TIMEOUT_S")]
+    pub header_timeout_s: Option<u64>,
+    /// Seconds a request body may stall between two chunks [default: 120].
+    #[arg(long, env = "TLSCARBON_BODY_TIMEOUT_S")]
+    pub body_timeout_s: Option<u64>,
+    /// Requests per second per token, on average; 0 disables the limit [default: 50].
+    #[arg(long, env = "TLSCARBON_RATE_LIMIT")]
+    pub rate_limit: Option<f64>,
+    /// Requests a token may burst above the rate [default: 200].
+    #[arg(long, env = "TLSCARBON_RATE_BURST")]
+    pub rate_burst: Option<f64>,
+    /// Hours an unfinished resumable upload is kept [default: 24].
+    #[arg(long, env = "TLSCARBON_UPLOAD_EXPIRY_HOURS")]
+    pub upload_expiry_hours: Option<u64>,
+    /// Seconds a finished job's results are retried when the disk is full [default: 600].
+    #[arg(long, env = "TLSCARBON_RESULT_RETRY_S")]
+    pub result_retry_s: Option<u64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -43,8 +70,17 @@ struct FileConfig {
     workers: Option<usize>,
     threads: Option<usize>,
     wood_density: Option<PathBuf>,
+    job_memory_mb: Option<u64>,
+    max_connections: Option<usize>,
+    header_timeout_s: Option<u64>,
+    body_timeout_s: Option<u64>,
+    rate_limit: Option<f64>,
+    rate_burst: Option<f64>,
+    upload_expiry_hours: Option<u64>,
+    result_retry_s: Option<u64>,
 }
 
+/// The resolved service settings.
 #[derive(Clone, Debug)]
 pub struct Config {
     pub bind: String,
@@ -54,6 +90,14 @@ pub struct Config {
     pub workers: usize,
     pub threads: usize,
     pub wood_density: Option<PathBuf>,
+    pub job_memory: Budget,
+    pub max_connections: usize,
+    pub header_timeout: Duration,
+    pub body_timeout: Duration,
+    pub rate_limit: f64,
+    pub rate_burst: f64,
+    pub upload_expiry: Duration,
+    pub result_retry: Duration,
 }
 
 impl Config {
@@ -68,13 +112,23 @@ impl Config {
         let data_dir = a.data_dir.clone().or(f.data_dir).unwrap_or_else(|| PathBuf::from("data"));
         let database_url = a.database_url.clone().or(f.database_url).unwrap_or_else(|| default_db(&data_dir));
         let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let workers = a.workers.or(f.workers).unwrap_or(1).max(1);
+        let secs = |v: Option<u64>, d: u64| Duration::from_secs(v.unwrap_or(d).max(1));
         Ok(Config {
             bind: a.bind.clone().or(f.bind).unwrap_or_else(|| "127.0.0.1:8080".into()),
             database_url,
-            max_upload_bytes: a.max_upload_mb.or(f.max_upload_mb).unwrap_or(51_200) * 1024 * 1024,
-            workers: a.workers.or(f.workers).unwrap_or(1).max(1),
+            max_upload_bytes: a.max_upload_mb.or(f.max_upload_mb).unwrap_or(51_200).saturating_mul(1024 * 1024),
+            workers,
             threads: a.threads.or(f.threads).unwrap_or(cores).max(1),
             wood_density: a.wood_density.clone().or(f.wood_density),
+            job_memory: a.job_memory_mb.or(f.job_memory_mb).map_or_else(|| Budget::from_machine(workers), Budget::from_mb),
+            max_connections: a.max_connections.or(f.max_connections).unwrap_or(512).max(1),
+            header_timeout: secs(a.header_timeout_s.or(f.header_timeout_s), 30),
+            body_timeout: secs(a.body_timeout_s.or(f.body_timeout_s), 120),
+            rate_limit: a.rate_limit.or(f.rate_limit).unwrap_or(50.0).max(0.0),
+            rate_burst: a.rate_burst.or(f.rate_burst).unwrap_or(200.0).max(1.0),
+            upload_expiry: secs(a.upload_expiry_hours.or(f.upload_expiry_hours).map(|h| h.saturating_mul(3600)), 24 * 3600),
+            result_retry: secs(a.result_retry_s.or(f.result_retry_s), 600),
             data_dir,
         })
     }
@@ -86,6 +140,17 @@ impl Config {
     pub fn scans_dir(&self) -> PathBuf {
         self.data_dir.join("scans")
     }
+
+    /// Working directories of running jobs.
+    pub fn jobs_dir(&self) -> PathBuf {
+        self.data_dir.join("jobs")
+    }
+}
+
+/// The wood density table to use: the explicit path (flag or `TLSCARBON_WOOD_DENSITY`), else
+/// `DATA_DIR/wood_density.csv` when it exists, else none (every tree takes the plot default).
+pub fn wood_density_path(explicit: Option<&Path>, data_dir: &Path) -> Option<PathBuf> {
+    explicit.map(Path::to_path_buf).or_else(|| Some(data_dir.join("wood_density.csv")).filter(|p| p.is_file()))
 }
 
 pub fn default_db(data_dir: &Path) -> String {

@@ -4,13 +4,12 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use tlscarbon::api::AppState;
 use tlscarbon::config::{Config, ServeArgs};
 use tlscarbon::io;
-use tlscarbon::jobs::Jobs;
-use tlscarbon::store::{Role, Store};
+use tlscarbon::jobs::Budget;
 use tlscarbon::pipeline::{self, Hooks};
 use tlscarbon::plot::PlotMeta;
+use tlscarbon::store::{Role, Store};
 
 #[derive(Parser)]
 #[command(name = "tlscarbon", version, about = "Forest laser scans to per-tree and per-plot carbon")]
@@ -51,11 +50,45 @@ enum Cmd {
     },
     /// Run the HTTP service.
     Serve(ServeArgs),
-    /// API tokens.
+    /// API tokens: create, list, revoke.
     Token {
         #[command(subcommand)]
         cmd: TokenCmd,
     },
+    /// Upload every scan in DIR to a plot, resumably (tus): a cut run resumes where it stopped.
+    /// Exits non-zero when a file could not be uploaded.
+    Push {
+        /// Folder of scans (las, laz, ply, xyz, txt, pts, csv); progress is kept in DIR/.tlscarbon-push.json.
+        dir: PathBuf,
+        /// Plot id (from `POST /v1/plots`).
+        #[arg(long)]
+        plot: String,
+        /// Server base URL.
+        #[arg(long, env = "TLSCARBON_SERVER", default_value = "http://127.0.0.1:8080")]
+        server: String,
+        /// A token with the submit role.
+        #[arg(long, env = "TLSCARBON_TOKEN")]
+        token: String,
+        /// MiB per request (smaller survives worse networks).
+        #[arg(long, default_value_t = 8)]
+        chunk_mb: u64,
+        /// Consecutive failures on one file before giving up on it.
+        #[arg(long, default_value_t = 8)]
+        retries: u32,
+        /// Upload rate cap in KiB/s, to leave a shared field link usable (0 = none).
+        #[arg(long, default_value_t = 0)]
+        max_rate_kib: u64,
+    },
+    /// Check a data directory: database integrity, leftover files.
+    Check {
+        #[arg(long, env = "TLSCARBON_DATA_DIR", default_value = "data")]
+        data_dir: PathBuf,
+        #[arg(long, env = "TLSCARBON_DATABASE_URL")]
+        database_url: Option<String>,
+    },
+    /// Internal: run one job in this process (started by the server per job).
+    #[command(hide = true)]
+    WorkerRun { dir: PathBuf },
     /// Print the OpenAPI document.
     Openapi,
     /// Print every pipeline parameter with its default value (JSON).
@@ -151,18 +184,50 @@ enum BenchCmd {
     },
 }
 
+/// Where the token database is.
+#[derive(clap::Args)]
+struct Db {
+    #[arg(long, env = "TLSCARBON_DATA_DIR", default_value = "data")]
+    data_dir: PathBuf,
+    #[arg(long, env = "TLSCARBON_DATABASE_URL")]
+    database_url: Option<String>,
+}
+
+impl Db {
+    async fn open(&self) -> Result<Store> {
+        std::fs::create_dir_all(&self.data_dir).with_context(|| format!("creating {}", self.data_dir.display()))?;
+        let url = self.database_url.clone().unwrap_or_else(|| tlscarbon::config::default_db(&self.data_dir));
+        Store::open(&url).await.with_context(|| format!("opening {url}"))
+    }
+}
+
 #[derive(Subcommand)]
 enum TokenCmd {
     /// Create a token; it is printed once, as the last word on stdout.
     Create {
-        #[arg(long)]
+        /// What the token may do.
+        #[arg(long, value_parser = ["read", "submit", "admin"])]
         role: String,
-        #[arg(long, env = "TLSCARBON_DATA_DIR", default_value = "data")]
-        data_dir: PathBuf,
-        #[arg(long, env = "TLSCARBON_DATABASE_URL")]
-        database_url: Option<String>,
+        /// A note on whom the token is for.
         #[arg(long)]
         label: Option<String>,
+        /// Lifetime (30d, 12h, 90m) or expiry date (2027-01-31); default: no expiry.
+        #[arg(long)]
+        expires: Option<String>,
+        #[command(flatten)]
+        db: Db,
+    },
+    /// List tokens (never their secrets) with role, expiry, revocation and last use.
+    List {
+        #[command(flatten)]
+        db: Db,
+    },
+    /// Revoke a token at once.
+    Revoke {
+        /// Token id (from `token list`).
+        id: String,
+        #[command(flatten)]
+        db: Db,
     },
 }
 
@@ -176,15 +241,37 @@ fn main() -> Result<()> {
         Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
-        Cmd::Token { cmd: TokenCmd::Create { role, data_dir, database_url, label } } => runtime()?.block_on(async {
-            let role: Role = role.parse()?;
-            std::fs::create_dir_all(&data_dir)?;
-            let url = database_url.unwrap_or_else(|| tlscarbon::config::default_db(&data_dir));
-            let store = Store::open(&url).await?;
-            let token = store.create_token(role, label.as_deref()).await?;
-            println!("created {} token: {token}", role.as_str());
+        Cmd::Token { cmd } => runtime()?.block_on(token(cmd)),
+        Cmd::Push { dir, plot, server, token, chunk_mb, retries, max_rate_kib } => {
+            let opts = tlscarbon::client::PushOptions { chunk_bytes: chunk_mb.max(1) << 20, retries, max_rate: max_rate_kib * 1024, ..Default::default() };
+            let results = runtime()?.block_on(tlscarbon::client::push(&dir, &server, &plot, &token, &opts))?;
+            let mut failed = 0;
+            for r in &results {
+                match (&r.scan_id, &r.error) {
+                    (Some(scan), _) => println!("{}: scan {scan}{}", r.file.display(), if r.resumed_at > 0 { format!(" (resumed at byte {})", r.resumed_at) } else { String::new() }),
+                    (None, e) => {
+                        failed += 1;
+                        eprintln!("{}: FAILED: {}", r.file.display(), e.as_deref().unwrap_or("unknown"));
+                    }
+                }
+            }
+            if failed > 0 {
+                anyhow::bail!("{failed} of {} files were not uploaded; run the same command again to resume", results.len());
+            }
+            Ok(())
+        }
+        Cmd::Check { data_dir, database_url } => runtime()?.block_on(async {
+            let store = Db { data_dir: data_dir.clone(), database_url }.open().await?;
+            let integrity = store.integrity_check().await?;
+            let leftovers = std::fs::read_dir(data_dir.join("uploads")).map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(".tmp")).count()).unwrap_or(0);
+            let running = store.jobs(None, Some(tlscarbon::store::JobState::Running), 1000, 0).await?.len();
+            println!("integrity_check: {integrity}\ntemp files left in uploads/: {leftovers}\njobs running: {running}");
+            if integrity != "ok" {
+                anyhow::bail!("the database is damaged: {integrity}");
+            }
             Ok(())
         }),
+        Cmd::WorkerRun { dir } => std::process::exit(tlscarbon::jobs::child_main(&dir)),
         Cmd::Params => {
             println!("{}", serde_json::to_string_pretty(&tlscarbon::params::Params::default())?);
             Ok(())
@@ -214,35 +301,43 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 
 async fn serve(args: ServeArgs) -> Result<()> {
     let cfg = Config::resolve(&args)?;
-    std::fs::create_dir_all(cfg.uploads_dir()).with_context(|| format!("creating {}", cfg.data_dir.display()))?;
-    std::fs::create_dir_all(cfg.scans_dir())?;
-    let store = Store::open(&cfg.database_url).await.with_context(|| format!("opening {}", cfg.database_url))?;
-    let wood = io::tables::find_wood_density(cfg.wood_density.as_deref(), Some(&cfg.data_dir))?;
-    tracing::info!(source = %wood.source, "wood density table");
-    let jobs = Jobs::start(store.clone(), cfg.threads, cfg.workers, wood).await?;
-    let listener = tokio::net::TcpListener::bind(&cfg.bind).await.with_context(|| format!("binding {}", cfg.bind))?;
-    let addr = listener.local_addr()?;
-    tracing::info!(%addr, data_dir = %cfg.data_dir.display(), workers = cfg.workers, threads = cfg.threads, "tlscarbon serving");
-    println!("listening on http://{addr}");
-    let app = tlscarbon::api::router(AppState { store, jobs, config: std::sync::Arc::new(cfg) });
-    axum::serve(listener, app).with_graceful_shutdown(shutdown()).await?;
+    tlscarbon::service::run(cfg, |addr| {
+        use std::io::Write;
+        println!("listening on http://{addr}");
+        let _ = std::io::stdout().flush();
+    })
+    .await?;
     Ok(())
 }
 
-async fn shutdown() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+async fn token(cmd: TokenCmd) -> Result<()> {
+    match cmd {
+        TokenCmd::Create { role, label, expires, db } => {
+            let role: Role = role.parse()?;
+            let expires_at = expires.as_deref().map(tlscarbon::store::expiry_from).transpose()?;
+            let store = db.open().await?;
+            let (id, token) = store.create_token(role, label.as_deref(), expires_at.as_deref()).await?;
+            store.audit(None, "token.create", &id, Some("command line")).await?;
+            println!("created {} token {id}{}: {token}", role.as_str(), expires_at.map_or(String::new(), |e| format!(" (expires {e})")));
         }
-    };
-    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
-    tracing::info!("shutting down; running jobs are re-queued at next start");
+        TokenCmd::List { db } => {
+            let store = db.open().await?;
+            println!("{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  label", "id", "role", "expires", "revoked", "last used");
+            for t in store.tokens().await? {
+                let d = |v: &Option<String>| v.clone().unwrap_or_else(|| "-".into());
+                println!("{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  {}", t.id, t.role, d(&t.expires_at), d(&t.revoked_at), d(&t.last_used_at), t.label.unwrap_or_default());
+            }
+        }
+        TokenCmd::Revoke { id, db } => {
+            let store = db.open().await?;
+            if !store.revoke_token(&id).await? {
+                anyhow::bail!("no live token {id} (see `tlscarbon token list`)");
+            }
+            store.audit(None, "token.revoke", &id, Some("command line")).await?;
+            println!("revoked {id}");
+        }
+    }
+    Ok(())
 }
 
 fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
@@ -260,7 +355,7 @@ fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &C
         meta.registration.mode = tlscarbon::pipeline::register::RegistrationMode::TargetsIcp;
     }
     let params = meta.resolved_params(None)?;
-    let cloud = io::read_scans(scans)?;
+    let cloud = io::read_scans(scans, Budget::from_machine(1).max_points(false))?;
     let (merged, report) = tlscarbon::pipeline::register::run(cloud, &meta.registration, &params.register)?;
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("registration.json"), serde_json::to_vec_pretty(&report)?)?;
@@ -281,10 +376,13 @@ fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<P
     control.apply(&mut meta)?;
     let mut params = meta.resolved_params(None)?;
     params.qsm.export_points |= tree_clouds;
-    let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
+    let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
-    let output = tlscarbon::jobs::execute(scans, &meta, &params, &wood, &hooks)?;
+    let budget = Budget::from_machine(1);
+    let declared: u64 = scans.iter().map(|p| io::declared_points(p)).sum::<tlscarbon::error::Result<u64>>()?;
+    budget.check(declared, params.qsm.enabled)?;
+    let output = tlscarbon::jobs::execute(scans, &meta, &params, &wood, &hooks, budget.max_points(params.qsm.enabled))?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
     println!(
@@ -323,7 +421,7 @@ fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u6
         params.biomass.draws = d;
     }
     params.check()?;
-    let wood = io::tables::find_wood_density(wd.as_deref(), None)?;
+    let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let bytes = std::fs::read(trees).with_context(|| format!("reading {}", trees.display()))?;
     let (csv, summary) = tlscarbon::io::tables::carbon_table(&bytes, &meta, &params, &wood)?;
     std::fs::create_dir_all(out)?;

@@ -506,32 +506,204 @@ impl Params {
         Ok(p)
     }
 
-    /// Rejects values no stage can work with.
+    /// Rejects values no stage can work with: every number must be finite and inside the
+    /// physical range its stage can use; the error names each field that is not.
     pub fn check(&self) -> Result<()> {
-        let bad = |f: &str| Err(Error::invalid(format!("params.{f} is out of range")));
-        if !(self.clean.voxel_m >= 0.0 && self.clean.voxel_m <= 1.0) {
-            return bad("clean.voxel_m");
+        let mut c = Check::default();
+        self.clean.validate(&mut c);
+        self.ground.validate(&mut c);
+        self.stems.validate(&mut c);
+        self.dbh.validate(&mut c);
+        self.height.validate(&mut c);
+        self.biomass.validate(&mut c);
+        self.matching.validate(&mut c);
+        self.register.validate(&mut c);
+        self.qsm.validate(&mut c);
+        c.finish("params")
+    }
+}
+
+/// Range checks that collect the path of every field that fails.
+#[derive(Default)]
+pub struct Check {
+    errors: Vec<String>,
+}
+
+impl Check {
+    /// `v` must be finite and within `lo..=hi`.
+    pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            self.errors.push(format!("{field} = {v} must be within {lo}..{hi}"));
         }
-        if self.ground.cloth_resolution_m <= 0.0 || self.ground.dtm_cell_m <= 0.0 || self.ground.dsm_cell_m <= 0.0 {
-            return bad("ground cell sizes");
+    }
+
+    /// A count within `lo..=hi`.
+    pub fn count(&mut self, field: &str, v: usize, lo: usize, hi: usize) {
+        if !(lo..=hi).contains(&v) {
+            self.errors.push(format!("{field} = {v} must be within {lo}..{hi}"));
         }
-        if self.stems.slice_max_m <= self.stems.slice_min_m {
-            return bad("stems.slice_max_m");
+    }
+
+    /// A condition between fields.
+    pub fn holds(&mut self, ok: bool, what: &str) {
+        if !ok {
+            self.errors.push(what.to_string());
         }
-        if !(0.0..=1.0).contains(&self.biomass.carbon_fraction) || self.biomass.carbon_fraction_by_taxon.values().any(|c| !(0.0..=1.0).contains(c)) {
-            return bad("biomass.carbon_fraction");
+    }
+
+    /// `Err` naming every failed field under `root`, or `Ok`.
+    pub fn finish(self, root: &str) -> Result<()> {
+        if self.errors.is_empty() {
+            return Ok(());
         }
-        if self.biomass.draws == 0 || self.biomass.draws > 1_000_000 {
-            return bad("biomass.draws");
+        let list: Vec<String> = self.errors.iter().map(|e| format!("{root}.{e}")).collect();
+        Err(Error::invalid(list.join("; ")))
+    }
+}
+
+impl CleanParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("clean.voxel_m", self.voxel_m, 0.0, 0.5);
+        c.range("clean.min_distance_m", self.min_distance_m, 0.0, 1.0);
+        c.count("clean.sor_k", self.sor_k, 0, 100);
+        c.range("clean.sor_sigma", self.sor_sigma, 0.0, 20.0);
+        c.range("clean.canopy_isolated_radius_m", self.canopy_isolated_radius_m, 0.0, 10.0);
+        c.range("clean.isolated_radius_m", self.isolated_radius_m, 0.0, 1.0);
+        c.count("clean.isolated_min_neighbours", self.isolated_min_neighbours, 0, 100);
+    }
+}
+
+impl GroundParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("ground.cloth_resolution_m", self.cloth_resolution_m, 0.05, 10.0);
+        c.count("ground.rigidness", self.rigidness as usize, 1, 3);
+        c.range("ground.time_step", self.time_step, 0.01, 2.0);
+        c.count("ground.iterations", self.iterations as usize, 1, 10_000);
+        c.range("ground.class_threshold_m", self.class_threshold_m, 0.01, 5.0);
+        c.range("ground.coarse_cell_m", self.coarse_cell_m, 0.2, 100.0);
+        c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
+        c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
+    }
+}
+
+impl StemParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("stems.slice_min_m", self.slice_min_m, 0.0, 10.0);
+        c.range("stems.slice_max_m", self.slice_max_m, 0.2, 20.0);
+        c.holds(self.slice_max_m > self.slice_min_m, "stems.slice_max_m must lie above stems.slice_min_m");
+        c.range("stems.feature_radius_m", self.feature_radius_m, 0.005, 1.0);
+        c.range("stems.min_verticality", self.min_verticality, 0.0, 1.0);
+        c.range("stems.cluster_eps_m", self.cluster_eps_m, 0.005, 1.0);
+        c.range("stems.cluster_z_reach", self.cluster_z_reach, 1.0, 10.0);
+        c.count("stems.min_cluster_points", self.min_cluster_points, 3, 1_000_000);
+        c.range("stems.min_extent_frac", self.min_extent_frac, 0.0, 1.0);
+        c.range("stems.max_lean_deg", self.max_lean_deg, 0.0, 80.0);
+        c.range("stems.min_diameter_m", self.min_diameter_m, 0.005, 5.0);
+        c.range("stems.max_diameter_m", self.max_diameter_m, 0.01, 10.0);
+        c.holds(self.max_diameter_m > self.min_diameter_m, "stems.max_diameter_m must exceed stems.min_diameter_m");
+    }
+}
+
+impl DbhParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("dbh.height_m", self.height_m, 0.5, 3.0);
+        c.range("dbh.band_half_m", self.band_half_m, 0.02, 1.0);
+        c.count("dbh.ransac_iterations", self.ransac_iterations, 10, 100_000);
+        c.range("dbh.inlier_m", self.inlier_m, 0.0005, 0.2);
+        c.range("dbh.min_arc_deg", self.min_arc_deg, 0.0, 360.0);
+        c.range("dbh.max_rmse_frac", self.max_rmse_frac, 0.0, 1.0);
+        c.count("dbh.min_points", self.min_points, 3, 1_000_000);
+        c.range("dbh.max_inside_frac", self.max_inside_frac, 0.0, 1.0);
+        c.range("dbh.curve_step_m", self.curve_step_m, 0.05, 5.0);
+        c.range("dbh.curve_half_m", self.curve_half_m, 0.01, 1.0);
+        c.count("dbh.curve_max_gaps", self.curve_max_gaps, 0, 100);
+    }
+}
+
+impl HeightParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("height.search_radius_m", self.search_radius_m, 0.0, 20.0);
+        c.range("height.max_radius_m", self.max_radius_m, 0.0, 50.0);
+        c.range("height.peak_window_m", self.peak_window_m, 0.05, 10.0);
+    }
+}
+
+impl BiomassParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("biomass.carbon_fraction", self.carbon_fraction, 0.3, 0.65);
+        c.range("biomass.carbon_fraction_sd", self.carbon_fraction_sd, 0.0, 0.1);
+        c.range("biomass.default_wood_density", self.default_wood_density, 0.05, 1.6);
+        c.range("biomass.default_wood_density_sd", self.default_wood_density_sd, 0.0, 0.5);
+        c.range("biomass.bef", self.bef, 1.0, 5.0);
+        c.count("biomass.draws", self.draws, 1, 1_000_000);
+        c.range("biomass.dbh_sd_cm", self.dbh_sd_cm, 0.0, 10.0);
+        c.range("biomass.height_sd_frac", self.height_sd_frac, 0.0, 1.0);
+        c.range("biomass.root_shoot", self.root_shoot, 0.0, 2.0);
+        for (k, e) in self.equations.iter().enumerate() {
+            let f = |n: &str| format!("biomass.equations[{k}].{n}");
+            c.holds(!e.taxon.trim().is_empty(), &format!("{} must name a binomial, a genus or *", f("taxon")));
+            c.range(&f("a"), e.a, -1e6, 1e6);
+            c.range(&f("b"), e.b, -100.0, 100.0);
+            c.range(&f("rse"), e.rse, 0.0, 2.0);
+            for (n, v) in [("dbh_min_cm", e.dbh_min_cm), ("dbh_max_cm", e.dbh_max_cm)] {
+                if let Some(v) = v {
+                    c.range(&f(n), v, 0.0, 1500.0);
+                }
+            }
+            if let (Some(lo), Some(hi)) = (e.dbh_min_cm, e.dbh_max_cm) {
+                c.holds(lo < hi, &format!("{} must be below {}", f("dbh_min_cm"), f("dbh_max_cm")));
+            }
         }
-        let r = &self.register;
-        if !(r.target_radius_m > 0.0 && r.target_inlier_m > 0.0 && r.icp_voxel_m > 0.0 && r.icp_levels > 0 && r.icp_trim > 0.0 && r.icp_trim <= 1.0) {
-            return bad("register");
+        for (taxon, cf) in &self.carbon_fraction_by_taxon {
+            c.range(&format!("biomass.carbon_fraction_by_taxon.{taxon}"), *cf, 0.3, 0.65);
         }
-        if self.dbh.curve_step_m <= 0.0 {
-            return bad("dbh.curve_step_m");
+    }
+}
+
+impl RegisterParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("register.target_radius_m", self.target_radius_m, 0.005, 1.0);
+        c.range("register.target_radius_tol_m", self.target_radius_tol_m, 0.0, 0.5);
+        c.range("register.target_inlier_m", self.target_inlier_m, 0.0005, 0.1);
+        c.count("register.target_min_points", self.target_min_points, 3, 1_000_000);
+        c.range("register.match_tolerance_m", self.match_tolerance_m, 0.001, 1.0);
+        c.range("register.max_rmse_m", self.max_rmse_m, 0.0001, 10.0);
+        c.range("register.icp_voxel_m", self.icp_voxel_m, 0.001, 2.0);
+        c.range("register.icp_max_distance_m", self.icp_max_distance_m, 0.001, 100.0);
+        c.count("register.icp_levels", self.icp_levels, 1, 10);
+        c.count("register.icp_max_iterations", self.icp_max_iterations, 1, 1000);
+        c.range("register.icp_trim", self.icp_trim, 0.05, 1.0);
+        c.range("register.icp_tolerance_m", self.icp_tolerance_m, 1e-7, 1.0);
+        c.range("register.icp_max_variation", self.icp_max_variation, 0.0, 1.0 / 3.0);
+        c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
+    }
+}
+
+impl QsmParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("qsm.segment_voxel_m", self.segment_voxel_m, 0.01, 2.0);
+        c.range("qsm.segment_gap_m", self.segment_gap_m, 0.0, 5.0);
+        c.range("qsm.segment_min_height_m", self.segment_min_height_m, 0.0, 10.0);
+        c.count("qsm.wood_radii_m (count)", self.wood_radii_m.len(), 1, 8);
+        for (k, r) in self.wood_radii_m.iter().enumerate() {
+            c.range(&format!("qsm.wood_radii_m[{k}]"), *r, 0.005, 2.0);
         }
-        Ok(())
+        c.range("qsm.wood_max_scattering", self.wood_max_scattering, 0.0, 1.0);
+        c.range("qsm.patch_m", self.patch_m, 0.002, 0.5);
+        c.range("qsm.max_gap_m", self.max_gap_m, 0.0, 2.0);
+        c.range("qsm.shell_m", self.shell_m, 0.01, 2.0);
+        c.count("qsm.min_fit_points", self.min_fit_points, 3, 100_000);
+        c.range("qsm.fit_inlier_m", self.fit_inlier_m, 0.0005, 0.2);
+        c.range("qsm.min_arc_deg", self.min_arc_deg, 0.0, 360.0);
+        c.range("qsm.min_radius_m", self.min_radius_m, 0.0, 0.5);
+        c.range("qsm.taper_tolerance", self.taper_tolerance, 0.0, 5.0);
+    }
+}
+
+impl MatchParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("matching.max_distance_m", self.max_distance_m, 0.01, 20.0);
+        c.range("matching.gross_error_cm", self.gross_error_cm, 0.0, 100.0);
     }
 }
 
@@ -564,7 +736,8 @@ pub struct Provenance {
 
 impl Provenance {
     pub fn new(params: &Params) -> Provenance {
-        let json = serde_json::to_vec(params).unwrap_or_default();
+        // Params holds plain numbers, strings and maps with string keys: serialising cannot fail.
+        let json = serde_json::to_vec(params).unwrap_or_else(|e| format!("unserialisable params: {e}").into_bytes());
         Provenance {
             software: "tlscarbon".into(),
             version: VERSION.into(),
@@ -587,6 +760,25 @@ mod tests {
         let bad = serde_json::json!({"dbh": {"hieght_m": 1.37}});
         let e = Params::with_overrides(Some(&bad)).unwrap_err().to_string();
         assert!(e.contains("hieght_m"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_and_absurd_values_are_named() {
+        for (json, field) in [
+            (r#"{"biomass":{"root_shoot":-5}}"#, "params.biomass.root_shoot"),
+            (r#"{"dbh":{"height_m":-1}}"#, "params.dbh.height_m"),
+            (r#"{"biomass":{"default_wood_density":1e308}}"#, "params.biomass.default_wood_density"),
+            (r#"{"qsm":{"patch_m":0}}"#, "params.qsm.patch_m"),
+            (r#"{"ground":{"rigidness":0}}"#, "params.ground.rigidness"),
+            (r#"{"biomass":{"carbon_fraction_by_taxon":{"Pinus":7}}}"#, "params.biomass.carbon_fraction_by_taxon.Pinus"),
+        ] {
+            let e = Params::with_overrides(Some(&serde_json::from_str(json).unwrap())).unwrap_err().to_string();
+            assert!(e.contains(field), "{json}: {e}");
+        }
+        // Two bad fields: both named.
+        let e = Params::with_overrides(Some(&serde_json::json!({"clean": {"voxel_m": -1}, "stems": {"max_lean_deg": 100}}))).unwrap_err().to_string();
+        assert!(e.contains("clean.voxel_m") && e.contains("stems.max_lean_deg"), "{e}");
+        Params::default().check().unwrap();
     }
 
     #[test]

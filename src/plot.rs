@@ -4,6 +4,13 @@ use utoipa::ToSchema;
 
 use crate::error::{Error, Result};
 
+/// Largest plot radius (m): beyond this a "plot" is a landscape, to be tiled.
+const MAX_RADIUS_M: f64 = 5_000.0;
+/// Largest plot polygon (ha).
+const MAX_AREA_HA: f64 = 10_000.0;
+/// Largest coordinate magnitude (m) of any projected CRS.
+const MAX_COORD: f64 = 1e9;
+
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PlotKind {
@@ -69,15 +76,23 @@ impl Geometry {
     }
 
     fn check(&self) -> Result<()> {
+        let coord_ok = |c: &[f64; 2]| c.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD);
         match self {
             Geometry::Circle { center, radius_m } => {
-                if !(radius_m.is_finite() && *radius_m > 0.0) || !center.iter().all(|c| c.is_finite()) {
-                    return Err(Error::invalid("geometry.radius_m must be a positive number"));
+                if !(radius_m.is_finite() && *radius_m > 0.0 && *radius_m <= MAX_RADIUS_M) {
+                    return Err(Error::invalid(format!("geometry.radius_m = {radius_m} must be within 0..{MAX_RADIUS_M} m")));
+                }
+                if !coord_ok(center) {
+                    return Err(Error::invalid("geometry.center must be two finite coordinates within ±1e9 m"));
                 }
             }
             Geometry::Polygon { polygon } => {
-                if polygon.len() < 3 || shoelace(polygon).abs() <= 0.0 {
-                    return Err(Error::invalid("geometry.polygon needs 3+ vertices and a non-zero area"));
+                if polygon.len() < 3 || polygon.len() > 100_000 || !polygon.iter().all(coord_ok) {
+                    return Err(Error::invalid("geometry.polygon needs 3 to 100 000 vertices of finite coordinates"));
+                }
+                let ha = shoelace(polygon).abs() / 1e4;
+                if !(ha > 0.0 && ha <= MAX_AREA_HA) {
+                    return Err(Error::invalid(format!("geometry.polygon encloses {ha} ha; a plot must enclose 0..{MAX_AREA_HA} ha")));
                 }
             }
         }
@@ -167,9 +182,28 @@ impl PlotMeta {
         if let Some(g) = &self.geometry {
             g.check()?;
         }
+        if self.name.len() > 200 {
+            return Err(Error::invalid("name must be at most 200 characters"));
+        }
         if let Some(cf) = self.carbon_fraction {
-            if !(0.0..=1.0).contains(&cf) {
-                return Err(Error::invalid("carbon_fraction must be within 0..1"));
+            if !(0.3..=0.65).contains(&cf) {
+                return Err(Error::invalid(format!("carbon_fraction = {cf} must be within 0.3..0.65")));
+            }
+        }
+        if let Some(r) = self.registration.target_radius_m {
+            if !(r.is_finite() && (0.005..=1.0).contains(&r)) {
+                return Err(Error::invalid(format!("registration.target_radius_m = {r} must be within 0.005..1 m")));
+            }
+        }
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && x.abs() <= MAX_COORD);
+        for (k, t) in self.registration.targets.iter().enumerate() {
+            if !finite(&[t.x, t.y, t.z]) {
+                return Err(Error::invalid(format!("registration.targets[{k}] must have finite coordinates")));
+            }
+        }
+        for (k, g) in self.registration.gcps.iter().enumerate() {
+            if !finite(&g.scan) || !finite(&g.map) {
+                return Err(Error::invalid(format!("registration.gcps[{k}] must have finite coordinates")));
             }
         }
         crate::params::Params::with_overrides(self.params.as_ref())?;
@@ -218,6 +252,12 @@ mod tests {
         assert!(e.contains("geometry.radius_m"), "{e}");
         let e = PlotMeta::from_json(br#"{"crs":"local","sensor":"TLS"}"#).unwrap_err().to_string();
         assert!(e.contains("name"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":1e308}}"#).unwrap_err().to_string();
+        assert!(e.contains("geometry.radius_m"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","carbon_fraction":4}"#).unwrap_err().to_string();
+        assert!(e.contains("carbon_fraction"), "{e}");
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","params":{"biomass":{"root_shoot":-5}}}"#).unwrap_err().to_string();
+        assert!(e.contains("biomass.root_shoot"), "{e}");
     }
 
     #[test]

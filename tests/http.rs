@@ -63,6 +63,7 @@ fn env() -> Env {
     let dir = tempfile::tempdir().unwrap();
     let admin = token(dir.path(), "admin");
     let reader = token(dir.path(), "read");
+    tlscarbon::client::init_tls();
     Env { dir, admin, reader, http: reqwest::Client::new() }
 }
 

@@ -17,7 +17,7 @@ fn smalian(d: &[(f64, f64)]) -> f64 {
 #[test]
 fn treels_pine_stem_volume_and_dbh() {
     let Some(dir) = common::data() else { return };
-    let cloud = io::read_cloud(&dir.join("treels/pine.laz"), 0).unwrap();
+    let cloud = io::read_cloud(&dir.join("treels/pine.laz"), 0, u64::MAX).unwrap();
     let text = std::fs::read_to_string(dir.join("treels/pine_field_diameters.txt")).unwrap();
     let mut field: Vec<(f64, f64)> = text.lines().skip(1).map(|l| {
         let f: Vec<&str> = l.split_whitespace().collect();
@@ -48,7 +48,7 @@ fn treels_pine_stem_volume_and_dbh() {
 #[test]
 fn rtwig_total_volume_near_treeqsm() {
     let Some(dir) = common::data() else { return };
-    let cloud = io::read_cloud(&dir.join("rtwig/cloud.txt"), 0).unwrap();
+    let cloud = io::read_cloud(&dir.join("rtwig/cloud.txt"), 0, u64::MAX).unwrap();
     let out = common::run(&cloud, &common::meta(r#"{"name":"rtwig","crs":"local","sensor":"TLS","kind":"single_tree"}"#));
     assert_eq!(out.trees.len(), 1);
     let (t, q) = (&out.trees[0], &out.qsm[0]);
@@ -105,7 +105,7 @@ fn synthetic_leafy_trees_keep_their_stem_volume() {
 #[test]
 fn pine_plot_segments_into_tree_clouds_around_their_stems() {
     let Some(dir) = common::data() else { return };
-    let cloud = io::read_cloud(&dir.join("treels/pine_plot.laz"), 0).unwrap();
+    let cloud = io::read_cloud(&dir.join("treels/pine_plot.laz"), 0, u64::MAX).unwrap();
     let out = common::run(&cloud, &common::meta(r#"{"name":"p","crs":"local","sensor":"TLS","params":{"qsm":{"export_points":true}}}"#));
     assert_eq!(out.tree_points.len(), out.trees.len());
     assert_eq!(out.qsm.len(), out.trees.len(), "every tree has a model");

@@ -36,7 +36,7 @@ fn interp(curve: &[(f64, f64)], h: f64) -> f64 {
 #[test]
 fn treels_pine_dbh_and_stem_curve_match_the_caliper() {
     let Some(d) = data() else { return };
-    let cloud = io::read_cloud(&d.join("treels/pine.laz"), 0).unwrap();
+    let cloud = io::read_cloud(&d.join("treels/pine.laz"), 0, u64::MAX).unwrap();
     assert_eq!(cloud.len(), 73_851);
     let out = run(&cloud, &meta(r#"{"name":"pine","crs":"local","sensor":"TLS","kind":"single_tree"}"#));
     assert_eq!(out.trees.len(), 1, "one tree expected");
@@ -88,7 +88,7 @@ fn forest_refs(path: &Path) -> Vec<(f64, f64)> {
 fn forest_3d_stems_match_the_26_segmented_trees() {
     let Some(d) = data() else { return };
     let path = d.join("3dforest_classic/3dforest_labelled.laz");
-    let cloud = io::read_cloud(&path, 0).unwrap();
+    let cloud = io::read_cloud(&path, 0, u64::MAX).unwrap();
     let out = run(&cloud, &meta(r#"{"name":"3dforest","crs":"local","sensor":"TLS"}"#));
     let refs = forest_refs(&path);
     let det: Vec<tlscarbon::pipeline::validate::Obs> = out.trees.iter().map(|t| tlscarbon::pipeline::validate::Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m }).collect();
@@ -118,7 +118,7 @@ fn every_shared_scan_runs() {
         ("rtwig/cloud.txt", "TLS"),
     ];
     for (f, sensor) in files {
-        let cloud = io::read_cloud(&d.join(f), 0).unwrap();
+        let cloud = io::read_cloud(&d.join(f), 0, u64::MAX).unwrap();
         let out = run(&cloud, &meta(&format!(r#"{{"name":"{f}","crs":"local","sensor":"{sensor}"}}"#)));
         eprintln!("{f}: {} points -> {} trees", cloud.len(), out.trees.len());
         for t in &out.trees {
@@ -157,7 +157,7 @@ fn drift(base: &[tlscarbon::pipeline::TreeRow], other: &[tlscarbon::pipeline::Tr
 #[test]
 fn results_survive_translation_rerounding_and_reordering() {
     let Some(d) = data() else { return };
-    let cloud = io::read_cloud(&d.join("treels/pine_plot.laz"), 0).unwrap();
+    let cloud = io::read_cloud(&d.join("treels/pine_plot.laz"), 0, u64::MAX).unwrap();
     let m = meta(r#"{"name":"p","crs":"local","sensor":"TLS"}"#);
     let base = run(&cloud, &m);
     assert!(base.trees.len() >= 5);
@@ -185,7 +185,7 @@ fn results_survive_translation_rerounding_and_reordering() {
 #[test]
 fn rtwig_small_tree_dbh_agrees_with_its_treeqsm() {
     let Some(d) = data() else { return };
-    let cloud = io::read_cloud(&d.join("rtwig/cloud.txt"), 0).unwrap();
+    let cloud = io::read_cloud(&d.join("rtwig/cloud.txt"), 0, u64::MAX).unwrap();
     let out = run(&cloud, &meta(r#"{"name":"rtwig","crs":"local","sensor":"TLS","kind":"single_tree"}"#));
     assert_eq!(out.trees.len(), 1);
     let t = &out.trees[0];

@@ -22,7 +22,7 @@ struct Scene {
 }
 
 fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
-    let cloud = tlscarbon::io::read_cloud(&dir.join("spanner/TLS_Clip.laz"), 0).unwrap();
+    let cloud = tlscarbon::io::read_cloud(&dir.join("spanner/TLS_Clip.laz"), 0, u64::MAX).unwrap();
     let terrain: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
     let (lo, hi) = cloud.bounds().unwrap();
     let o = cloud.origin;

@@ -10,7 +10,7 @@ use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::plot_or_404;
 use super::AppState;
-use crate::store::{JobRow, Role, StageRow};
+use crate::store::{JobRow, JobState, Role, StageRow};
 
 /// Optional body of a job request.
 #[derive(Deserialize, ToSchema)]
@@ -52,7 +52,8 @@ pub async fn create_job(State(st): State<AppState>, caller: Caller, Path(id): Pa
     if st.store.scans(&id).await?.is_empty() {
         return Err(ApiError::unprocessable("the plot has no scans; upload one first"));
     }
-    let job = st.store.create_job(&id, req.params.as_ref()).await?;
+    let job = st.store.create_job(&id, req.params.as_ref(), Some(&caller.token_id)).await?;
+    st.store.audit(Some(&caller.token_id), "job.submit", &job.id, Some(&format!("plot {id}"))).await?;
     st.jobs.wake();
     tracing::info!(plot = %id, job = %job.id, "job queued");
     Ok((StatusCode::ACCEPTED, Json(job)))
@@ -76,11 +77,12 @@ pub async fn get_job(State(st): State<AppState>, caller: Caller, Path(id): Path<
 pub async fn cancel_job(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<JobRow>> {
     caller.need(Role::Submit)?;
     let job = job_or_404(&st, &id).await?;
-    if matches!(job.state.as_str(), "succeeded" | "failed" | "cancelled") {
-        return Err(ApiError::new(StatusCode::CONFLICT, "finished", format!("job is already {}", job.state)));
+    if job.state.is_terminal() {
+        return Err(ApiError::new(StatusCode::CONFLICT, "finished", format!("job is already {}", job.state.as_str())));
     }
     let row = st.store.request_cancel(&id).await?.ok_or_else(|| ApiError::not_found("job"))?;
     st.jobs.cancel(&id);
+    st.store.audit(Some(&caller.token_id), "job.cancel", &id, None).await?;
     Ok(Json(row))
 }
 
@@ -88,6 +90,7 @@ pub async fn cancel_job(State(st): State<AppState>, caller: Caller, Path(id): Pa
 #[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>)))]
 pub async fn list_jobs(State(st): State<AppState>, caller: Caller, Query(q): Query<JobQuery>) -> ApiResult<Json<Vec<JobRow>>> {
     caller.need(Role::Read)?;
-    let rows = st.store.jobs(q.plot_id.as_deref(), q.state.as_deref(), q.limit.unwrap_or(100).clamp(1, 1000), q.offset.unwrap_or(0).max(0)).await?;
+    let state = q.state.as_deref().map(str::parse::<JobState>).transpose()?;
+    let rows = st.store.jobs(q.plot_id.as_deref(), state, q.limit.unwrap_or(100).clamp(1, 1000), q.offset.unwrap_or(0).max(0)).await?;
     Ok(Json(rows))
 }

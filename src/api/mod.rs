@@ -5,16 +5,24 @@ mod jobs;
 mod ops;
 mod plots;
 mod results;
+pub mod serve;
+mod tokens;
+pub mod tus;
 
 use std::sync::Arc;
 
 use axum::extract::DefaultBodyLimit;
-use axum::routing::{get, post};
+use axum::http::{header, HeaderValue};
+use axum::routing::{delete, get, post};
 use axum::Router;
+use tower::ServiceBuilder;
+use tower_http::set_header::SetResponseHeaderLayer;
+use tower_http::timeout::RequestBodyTimeoutLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
+pub use auth::RateLimiter;
 pub use error::{ApiError, ApiResult};
 
 use crate::config::Config;
@@ -26,6 +34,15 @@ pub struct AppState {
     pub store: Store,
     pub jobs: Jobs,
     pub config: Arc<Config>,
+    pub limiter: Arc<RateLimiter>,
+    pub tus: Arc<tus::Busy>,
+}
+
+impl AppState {
+    pub fn new(store: Store, jobs: Jobs, config: Config) -> AppState {
+        let limiter = Arc::new(RateLimiter::new(config.rate_limit, config.rate_burst));
+        AppState { store, jobs, config: Arc::new(config), limiter, tus: Arc::default() }
+    }
 }
 
 #[derive(OpenApi)]
@@ -35,11 +52,14 @@ pub struct AppState {
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
         results::trees, results::summary, results::validation, results::runs, results::curves, results::tree_qsm,
+        tus::create, tus::head, tus::patch, tus::terminate,
+        tokens::list, tokens::create, tokens::revoke, tokens::audit,
         ops::healthz, ops::metrics,
     ),
     components(schemas(
         crate::plot::PlotMeta, crate::plot::Geometry, crate::plot::Sensor, crate::plot::PlotKind, crate::plot::Acquisition,
-        crate::store::PlotRow, crate::store::ScanRow, crate::store::JobRow, crate::store::RunRow, crate::store::StageRow,
+        crate::store::PlotRow, crate::store::ScanRow, crate::store::JobRow, crate::store::JobState, crate::store::RunRow, crate::store::StageRow,
+        crate::store::TokenRow, crate::store::AuditRow, tokens::TokenRequest, tokens::TokenCreated,
         crate::pipeline::TreeRow, crate::pipeline::CurveRow, crate::pipeline::PlotSummary, crate::pipeline::StageReport,
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
@@ -67,10 +87,13 @@ pub fn openapi_json() -> String {
 }
 
 pub fn router(state: AppState) -> Router {
+    let body_idle = state.config.body_timeout;
     let v1 = Router::new()
         .route("/plots", post(plots::create_plot).get(plots::list_plots))
         .route("/plots/{id}", get(plots::get_plot))
         .route("/plots/{id}/scans", post(plots::upload_scan).get(plots::list_scans).layer(DefaultBodyLimit::disable()))
+        .route("/plots/{id}/uploads", post(tus::create).options(tus::options))
+        .route("/uploads/{id}", axum::routing::head(tus::head).patch(tus::patch).delete(tus::terminate).options(tus::options).layer(DefaultBodyLimit::disable()))
         .route("/plots/{id}/inventory", post(plots::put_inventory).layer(DefaultBodyLimit::max(64 << 20)))
         .route("/plots/{id}/wood_density", post(plots::put_wood_density).layer(DefaultBodyLimit::max(64 << 20)))
         .route("/plots/{id}/jobs", post(jobs::create_job))
@@ -81,12 +104,28 @@ pub fn router(state: AppState) -> Router {
         .route("/plots/{id}/stem_curves", get(results::curves))
         .route("/trees/{key}/qsm", get(results::tree_qsm))
         .route("/jobs", get(jobs::list_jobs))
-        .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job));
+        .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job))
+        .route("/tokens", get(tokens::list).post(tokens::create))
+        .route("/tokens/{id}", delete(tokens::revoke))
+        .route("/audit", get(tokens::audit));
     Router::new()
         .nest("/v1", v1)
         .route("/healthz", get(ops::healthz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
+        .fallback(|| async { ApiError::not_found("route") })
+        .layer(axum::middleware::from_fn(error::json_errors))
+        .layer(RequestBodyTimeoutLayer::new(body_idle))
+        // Every response: no sniffing, no framing, no referrer, no caching of results or tokens
+        // by intermediaries.
+        .layer(
+            ServiceBuilder::new()
+                .layer(SetResponseHeaderLayer::if_not_present(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff")))
+                .layer(SetResponseHeaderLayer::if_not_present(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")))
+                .layer(SetResponseHeaderLayer::if_not_present(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer")))
+                .layer(SetResponseHeaderLayer::if_not_present(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static("default-src 'none'; frame-ancestors 'none'")))
+                .layer(SetResponseHeaderLayer::if_not_present(header::CACHE_CONTROL, HeaderValue::from_static("no-store"))),
+        )
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }

@@ -15,7 +15,7 @@ use crate::store::Role;
 /// Liveness and database reachability (no token needed).
 #[utoipa::path(get, path = "/healthz", security(), responses((status = 200, description = "ok")))]
 pub async fn healthz(State(st): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
-    sqlx::query("SELECT 1").execute(&st.store.pool).await.map_err(crate::error::Error::from)?;
+    st.store.ping().await?;
     Ok(Json(serde_json::json!({"status": "ok", "version": crate::params::VERSION})))
 }
 
@@ -26,9 +26,9 @@ pub async fn metrics(State(st): State<AppState>, caller: Caller) -> ApiResult<im
     let mut s = String::new();
     let counts = st.store.job_counts().await?;
     let _ = writeln!(s, "# HELP tlscarbon_jobs Jobs by state.\n# TYPE tlscarbon_jobs gauge");
-    for state in ["queued", "running", "succeeded", "failed", "cancelled"] {
-        let n = counts.iter().find(|(k, _)| k == state).map_or(0, |(_, n)| *n);
-        let _ = writeln!(s, "tlscarbon_jobs{{state=\"{state}\"}} {n}");
+    for state in crate::store::JobState::ALL {
+        let n = counts.iter().find(|(k, _)| *k == state).map_or(0, |(_, n)| *n);
+        let _ = writeln!(s, "tlscarbon_jobs{{state=\"{}\"}} {n}", state.as_str());
     }
     let stages = st.store.stage_totals().await?;
     let _ = writeln!(s, "# HELP tlscarbon_stage_seconds_total Time spent per pipeline stage.\n# TYPE tlscarbon_stage_seconds_total counter");

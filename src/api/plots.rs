@@ -55,6 +55,7 @@ pub async fn create_plot(State(st): State<AppState>, caller: Caller, body: Bytes
     caller.need(Role::Submit)?;
     let meta = PlotMeta::from_json(&body)?;
     let row = st.store.insert_plot(&meta).await?;
+    st.store.audit(Some(&caller.token_id), "plot.create", &row.id, Some(&row.name)).await?;
     tracing::info!(plot = %row.id, name = %row.name, "plot created");
     Ok((StatusCode::CREATED, Json(Created { id: row.id, area_ha: row.area_ha })))
 }
@@ -98,7 +99,8 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     }
     let dir = st.config.uploads_dir();
     tokio::fs::create_dir_all(&dir).await?;
-    // Deleted on drop: an aborted, oversized or invalid upload leaves nothing behind.
+    // Deleted on drop: an aborted, oversized or invalid upload leaves nothing behind (and a
+    // killed process leaves a `.tmp*` file that the next start removes).
     let tmp = tempfile::NamedTempFile::new_in(&dir)?;
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
     let mut hasher = Sha256::new();
@@ -121,21 +123,41 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
         return Err(ApiError::new(StatusCode::BAD_REQUEST, "empty", "the request body is empty; send the LAS/LAZ bytes"));
     }
     let sha = hex::encode(hasher.finalize());
-    if let Some(existing) = st.store.scan_by_sha(&id, &sha).await? {
-        return Ok((StatusCode::OK, Json(existing)));
+    let name = headers.get("x-filename").and_then(|v| v.to_str().ok());
+    let (row, created) = accept_scan(&st, &id, tmp.path(), &sha, total, name, &caller.token_id).await?;
+    Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(row)))
+}
+
+/// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
+/// same bytes uploaded before return the earlier scan (`false`). Shared by raw and resumable
+/// uploads, so both accept exactly the same files.
+pub(super) async fn accept_scan(st: &AppState, plot: &str, src: &std::path::Path, sha: &str, bytes: u64, name: Option<&str>, token: &str) -> ApiResult<(ScanRow, bool)> {
+    if let Some(existing) = st.store.scan_by_sha(plot, sha).await? {
+        return Ok((existing, false));
     }
-    let path = tmp.path().to_path_buf();
+    let path = src.to_path_buf();
     let info = tokio::task::spawn_blocking(move || lasio::inspect(&path))
         .await
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
-    let dest_dir = st.config.scans_dir().join(&id);
+    let dest_dir = st.config.scans_dir().join(plot);
     tokio::fs::create_dir_all(&dest_dir).await?;
     let dest: PathBuf = dest_dir.join(format!("{sha}.{}", if info.compressed { "laz" } else { "las" }));
-    tmp.persist(&dest).map_err(|e| ApiError::from(e.error))?;
+    tokio::fs::rename(src, &dest).await?;
     let info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
-    let (row, created) = st.store.insert_scan(&id, &sha, &dest.to_string_lossy(), total as i64, info.point_count as i64, &info_json).await?;
-    tracing::info!(plot = %id, scan = %row.id, bytes = total, points = info.point_count, created, "scan stored");
-    Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(row)))
+    let inserted = st.store.insert_scan(plot, sha, &dest.to_string_lossy(), bytes as i64, info.point_count as i64, &info_json).await;
+    let (row, created) = match inserted {
+        Ok(r) => r,
+        Err(e) => {
+            // The row is the acknowledgement: without it the file must not stay.
+            let _ = tokio::fs::remove_file(&dest).await;
+            return Err(e.into());
+        }
+    };
+    if created {
+        st.store.audit(Some(token), "scan.upload", &row.id, Some(&format!("plot {plot}, {bytes} bytes, {} points{}", info.point_count, name.map_or(String::new(), |n| format!(", {n}"))))).await?;
+    }
+    tracing::info!(plot = %plot, scan = %row.id, bytes, points = info.point_count, created, "scan stored");
+    Ok((row, created))
 }
 
 /// Reads and discards up to 64 MiB of a refused body, so that a client still sending gets the
@@ -168,6 +190,7 @@ pub async fn put_wood_density(State(st): State<AppState>, caller: Caller, Path(i
     let table = crate::io::tables::wood_density_bytes(&body, "plot upload")?;
     let sha = hex::encode(Sha256::digest(&body));
     st.store.put_wood_density(&id, &String::from_utf8_lossy(&body), &sha, table.taxa() as i64).await?;
+    st.store.audit(Some(&caller.token_id), "plot.wood_density", &id, Some(&sha)).await?;
     Ok((StatusCode::CREATED, Json(serde_json::json!({"plot_id": id, "species": table.taxa(), "sha256": sha}))))
 }
 
@@ -181,5 +204,6 @@ pub async fn put_inventory(State(st): State<AppState>, caller: Caller, Path(id):
     let trees = crate::io::tables::inventory(&body)?;
     let text = String::from_utf8_lossy(&body).into_owned();
     st.store.put_inventory(&id, &text, trees.len() as i64).await?;
+    st.store.audit(Some(&caller.token_id), "plot.inventory", &id, Some(&format!("{} trees", trees.len()))).await?;
     Ok((StatusCode::CREATED, Json(serde_json::json!({"plot_id": id, "trees": trees.len()}))))
 }

@@ -1,21 +1,39 @@
 //! ASCII clouds (`x y z [...]` separated by blanks, commas or semicolons). Lines that do not
 //! start with three numbers (headers, PTS point counts) are skipped.
-use std::io::BufRead;
+use std::io::{BufRead, Read};
 use std::path::Path;
 
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 
-pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
+pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
     let f = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
+    read_from(f, scan, max_points).map_err(|e| match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+/// [`read`] on any buffered source. Lines are read one at a time (a line without a newline
+/// is cut at 1 MiB), so memory follows the points found, never a declared count.
+pub fn read_from(mut f: impl BufRead, scan: u16, max_points: u64) -> Result<Cloud> {
     let mut pts: Vec<[f64; 3]> = Vec::new();
-    for line in f.lines() {
-        if let Some(p) = parse_xyz(&line?) {
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        let n = (&mut f).take(1 << 20).read_until(b'\n', &mut line)?;
+        if n == 0 {
+            break;
+        }
+        if let Some(p) = parse_xyz(&String::from_utf8_lossy(&line)) {
             pts.push(p);
+            if pts.len() as u64 > max_points {
+                return Err(Error::Format(format!("holds more than the {max_points} points the job's memory budget allows")));
+            }
         }
     }
     if pts.is_empty() {
-        return Err(Error::Format(format!("{}: no `x y z` lines", path.display())));
+        return Err(Error::Format("no `x y z` lines".into()));
     }
     Ok(Cloud::from_world(&pts, scan))
 }

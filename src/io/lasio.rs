@@ -1,8 +1,17 @@
 //! LAS/LAZ 1.0–1.4, all point formats, through the `las` crate (LAZ via `laz-rs`).
+//!
+//! Headers come from untrusted uploads, and the readers below them reserve memory from what a
+//! header declares (a 28 KB LAZ can declare 4·10⁹ points; an EVLR can declare 2⁶⁴ bytes; a
+//! chunk table 4·10⁹ chunks). So every file is first walked with bounded reads only
+//! ([`check`]): counts against the file size and the format's bytes per point, the VLR and
+//! EVLR chain inside the file, the LAZ chunk table against the point count. Only a file that
+//! passes is handed to the `las` crate, and points are then read by chunks up to a limit the
+//! caller sets (the job's memory budget), never by the declared count.
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 
 use las::Reader;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::cloud::Cloud;
@@ -10,8 +19,18 @@ use crate::error::{Error, Result};
 
 const CHUNK: u64 = 1 << 20;
 
+/// Smallest record of each point format 0–10 (bytes; LAS 1.4 R15).
+const MIN_RECORD: [u16; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
+/// Real scans do not compress below this (LAZ gives 2–6 bytes per point on forest scans); a
+/// file declaring more points than this allows is a decompression bomb or a broken header.
+const LAZ_MIN_BYTES_PER_POINT: f64 = 0.2;
+/// More chunks than any real file has (16 M chunks of 50 000 points = 8·10¹¹ points).
+const MAX_CHUNKS: u64 = 1 << 24;
+/// Offsets beyond this (m) are no coordinate system on Earth.
+const MAX_OFFSET: f64 = 1e9;
+
 /// Header facts checked before a scan is accepted.
-#[derive(Clone, Debug, Serialize, ToSchema)]
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct ScanInfo {
     pub version: String,
     pub point_format: u8,
@@ -26,69 +45,272 @@ pub struct ScanInfo {
     pub has_wkt: bool,
 }
 
-/// Parses and sanity-checks the header; detects truncation of uncompressed files.
+fn bad(msg: impl Into<String>) -> Error {
+    Error::Format(msg.into())
+}
+
+/// What the bounded walk of a file established.
+#[derive(Debug)]
+struct Checked {
+    count: u64,
+    record_length: u16,
+    compressed: bool,
+}
+
+/// Parses and checks the header, VLRs, EVLRs and (LAZ) chunk table of a file.
 pub fn inspect(path: &Path) -> Result<ScanInfo> {
-    let reader = Reader::from_path(path).map_err(|e| Error::Format(format!("not a readable LAS/LAZ file: {e}")))?;
+    let file = std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+    inspect_reader(BufReader::new(file))
+}
+
+/// [`inspect`] on any seekable source (an upload, a fuzzer's bytes).
+pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Result<ScanInfo> {
+    let checked = check(&mut r)?;
+    r.seek(SeekFrom::Start(0))?;
+    let reader = Reader::new(r).map_err(|e| bad(format!("not a readable LAS/LAZ file: {e}")))?;
     let h = reader.header();
-    let fmt = h.point_format();
-    let n = h.number_of_points();
     let b = h.bounds();
     let t = h.transforms();
-    let info = ScanInfo {
+    Ok(ScanInfo {
         version: format!("{}.{}", h.version().major, h.version().minor),
-        point_format: fmt.to_u8().unwrap_or(255),
-        compressed: fmt.is_compressed,
-        point_count: n,
+        point_format: h.point_format().to_u8().unwrap_or(255),
+        compressed: checked.compressed,
+        point_count: checked.count,
         bounds_min: [b.min.x, b.min.y, b.min.z],
         bounds_max: [b.max.x, b.max.y, b.max.z],
         scale: [t.x.scale, t.y.scale, t.z.scale],
         offset: [t.x.offset, t.y.offset, t.z.offset],
         epsg: h.get_geotiff_crs().ok().flatten().and_then(|c| c.get_projected_crs_geo_key_value().or_else(|| c.get_geodetic_crs_geo_key_value())),
         has_wkt: h.has_wkt_crs(),
-    };
-    if n == 0 {
-        return Err(Error::Format("the header declares zero points".into()));
-    }
-    if info.scale.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-        return Err(Error::Format("scale factors must be positive".into()));
-    }
-    let finite = info.bounds_min.iter().chain(&info.bounds_max).all(|v| v.is_finite());
-    if !finite || (0..3).any(|a| info.bounds_min[a] > info.bounds_max[a]) {
-        return Err(Error::Format("header bounds are invalid".into()));
-    }
-    if !info.compressed {
-        let raw = las::raw::Header::read_from(std::fs::File::open(path)?)?;
-        let need = raw.offset_to_point_data as u64 + n * raw.point_data_record_length as u64;
-        let have = std::fs::metadata(path)?.len();
-        if have < need {
-            return Err(Error::Format(format!("truncated: header declares {n} points ({need} bytes), file has {have} bytes")));
-        }
-    }
-    Ok(info)
+    })
 }
 
-/// Reads every point in 1 M-point chunks into a cloud (origin from the header bounds).
-pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
-    let mut reader = Reader::from_path(path)?;
+/// The bounded walk: nothing here allocates more than the file holds.
+fn check<R: Read + Seek>(r: &mut R) -> Result<Checked> {
+    let size = r.seek(SeekFrom::End(0))?;
+    r.seek(SeekFrom::Start(0))?;
+    let h = las::raw::Header::read_from(&mut *r).map_err(|e| bad(format!("not a readable LAS/LAZ file: {e}")))?;
+    let v = h.version;
+    if v.major != 1 || v.minor > 4 {
+        return Err(bad(format!("LAS version {}.{} is not 1.0–1.4", v.major, v.minor)));
+    }
+    if h.header_size < v.header_size() {
+        return Err(bad(format!("header size {} is below the {} bytes of a LAS {}.{} header", h.header_size, v.header_size(), v.major, v.minor)));
+    }
+    let offset_to_points = u64::from(h.offset_to_point_data);
+    if offset_to_points < u64::from(h.header_size) || offset_to_points > size {
+        return Err(bad(format!("offset to point data {offset_to_points} lies outside the file ({size} bytes) or inside the header")));
+    }
+    let compressed = h.point_data_record_format & 0x80 != 0;
+    let format = h.point_data_record_format & 0x3f;
+    let min = *MIN_RECORD.get(format as usize).ok_or_else(|| bad(format!("point format {format} is not 0–10")))?;
+    if h.point_data_record_length < min {
+        return Err(bad(format!("record length {} is below the {min} bytes of point format {format}", h.point_data_record_length)));
+    }
+    let count = point_count(&h)?;
+    check_transforms(&h)?;
+    let vlrs = walk_vlrs(r, u64::from(h.header_size), u64::from(h.number_of_variable_length_records), offset_to_points)?;
+    if let Some(e) = &h.evlr {
+        walk_evlrs(r, e.start_of_first_evlr, u64::from(e.number_of_evlrs), size)?;
+    }
+    let record = u64::from(h.point_data_record_length);
+    if compressed {
+        let laz = vlrs.laszip.ok_or_else(|| bad("compressed point format without a laszip VLR"))?;
+        check_chunks(r, &laz, count, offset_to_points, size, record)?;
+    } else {
+        let need = count.checked_mul(record).and_then(|b| b.checked_add(offset_to_points)).ok_or_else(|| bad(format!("{count} points of {record} bytes overflow a file size")))?;
+        if size < need {
+            return Err(bad(format!("truncated: header declares {count} points ({need} bytes), file has {size} bytes")));
+        }
+    }
+    Ok(Checked { count, record_length: h.point_data_record_length, compressed })
+}
+
+/// The point count, with the LAS 1.4 legacy and 64-bit fields reconciled.
+fn point_count(h: &las::raw::Header) -> Result<u64> {
+    let legacy = u64::from(h.number_of_point_records);
+    let count = match h.large_file {
+        Some(lf) if lf.number_of_point_records > 0 => {
+            if legacy != 0 && legacy != lf.number_of_point_records {
+                return Err(bad(format!("legacy point count {legacy} disagrees with the 64-bit count {}; repair the header", lf.number_of_point_records)));
+            }
+            lf.number_of_point_records
+        }
+        _ => legacy,
+    };
+    if count == 0 {
+        return Err(bad("the header declares zero points"));
+    }
+    if count > i64::MAX as u64 {
+        return Err(bad(format!("point count {count} is beyond any file")));
+    }
+    Ok(count)
+}
+
+fn check_transforms(h: &las::raw::Header) -> Result<()> {
+    let scale = [h.x_scale_factor, h.y_scale_factor, h.z_scale_factor];
+    let offset = [h.x_offset, h.y_offset, h.z_offset];
+    if scale.iter().any(|s| !(s.is_finite() && *s >= 1e-9 && *s <= 1.0)) {
+        return Err(bad(format!("scale factors {scale:?} must lie within 1e-9..1 m")));
+    }
+    if offset.iter().any(|o| !(o.is_finite() && o.abs() <= MAX_OFFSET)) {
+        return Err(bad(format!("offsets {offset:?} must be finite and within ±1e9 m")));
+    }
+    let bounds = [(h.min_x, h.max_x), (h.min_y, h.max_y), (h.min_z, h.max_z)];
+    for (a, (lo, hi)) in bounds.iter().enumerate() {
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            return Err(bad("header bounds are invalid (not finite, or min above max)"));
+        }
+        // Coordinates are i32 multiples of the scale around the offset.
+        let reach = 2_147_483_647.0 * scale[a];
+        if (lo - offset[a]).abs() > reach * 1.001 || (hi - offset[a]).abs() > reach * 1.001 {
+            return Err(bad(format!("header bounds {lo}..{hi} cannot be stored with scale {} around offset {}", scale[a], offset[a])));
+        }
+    }
+    Ok(())
+}
+
+#[derive(Default)]
+struct Vlrs {
+    laszip: Option<laz::LazVlr>,
+}
+
+/// Walks the VLR chain between the header and the point data; the laszip VLR is parsed.
+fn walk_vlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, end: u64) -> Result<Vlrs> {
+    let mut at = start;
+    let mut out = Vlrs::default();
+    for k in 0..n {
+        if at + 54 > end {
+            return Err(bad(format!("VLR {k} of {n} runs past the start of the point data")));
+        }
+        r.seek(SeekFrom::Start(at))?;
+        let mut head = [0u8; 54];
+        r.read_exact(&mut head)?;
+        let len = u64::from(u16::from_le_bytes([head[20], head[21]]));
+        if at + 54 + len > end {
+            return Err(bad(format!("VLR {k} of {n} runs past the start of the point data")));
+        }
+        let user = String::from_utf8_lossy(&head[2..18]).trim_end_matches('\0').to_string();
+        let record = u16::from_le_bytes([head[18], head[19]]);
+        if user == laz::LazVlr::USER_ID && record == laz::LazVlr::RECORD_ID {
+            let mut data = vec![0u8; len as usize];
+            r.read_exact(&mut data)?;
+            out.laszip = Some(laz::LazVlr::from_buffer(&data).map_err(|e| bad(format!("laszip VLR: {e}")))?);
+        }
+        at += 54 + len;
+    }
+    Ok(out)
+}
+
+/// Walks the extended VLRs (64-bit lengths) and checks each lies inside the file.
+fn walk_evlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, size: u64) -> Result<()> {
+    let mut at = start;
+    for k in 0..n {
+        let head_end = at.checked_add(60).filter(|e| *e <= size).ok_or_else(|| bad(format!("EVLR {k} of {n} lies outside the file")))?;
+        r.seek(SeekFrom::Start(at + 20))?;
+        let mut len = [0u8; 8];
+        r.read_exact(&mut len)?;
+        let len = u64::from_le_bytes(len);
+        at = head_end.checked_add(len).filter(|e| *e <= size).ok_or_else(|| bad(format!("EVLR {k} of {n} declares {len} bytes, past the end of the file")))?;
+    }
+    Ok(())
+}
+
+/// The LAZ chunk table must exist, hold a plausible number of chunks, and account for exactly
+/// the declared points within the file's bytes.
+fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: u64, size: u64, record: u64) -> Result<()> {
+    let per_point = (size - data) as f64 / count as f64;
+    if per_point < LAZ_MIN_BYTES_PER_POINT {
+        return Err(bad(format!("declares {count} points in {} compressed bytes ({per_point:.3} bytes a point): no real scan compresses that far", size - data)));
+    }
+    if size < data + 8 {
+        return Err(bad("LAZ file ends before its chunk table offset"));
+    }
+    r.seek(SeekFrom::Start(data))?;
+    let mut raw = [0u8; 8];
+    r.read_exact(&mut raw)?;
+    let mut table = i64::from_le_bytes(raw);
+    if table <= data as i64 {
+        // Written by a streaming writer: the offset is the file's last 8 bytes.
+        r.seek(SeekFrom::End(-8))?;
+        r.read_exact(&mut raw)?;
+        table = i64::from_le_bytes(raw);
+    }
+    let table = u64::try_from(table).ok().filter(|t| *t > data && t.saturating_add(8) <= size).ok_or_else(|| bad("LAZ chunk table is missing or lies outside the file"))?;
+    r.seek(SeekFrom::Start(table + 4))?;
+    let mut n = [0u8; 4];
+    r.read_exact(&mut n)?;
+    let chunks = u64::from(u32::from_le_bytes(n));
+    // Each chunk holds at least one point, stored raw at its start.
+    let limit = count.min((size - data) / record.max(1)).min(MAX_CHUNKS);
+    if chunks == 0 || chunks > limit {
+        return Err(bad(format!("LAZ chunk table lists {chunks} chunks for {count} points in {} bytes", size - data)));
+    }
+    r.seek(SeekFrom::Start(table))?;
+    let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks()).map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
+    let bytes: u64 = entries.as_ref().iter().map(|e| e.byte_count).fold(0u64, u64::saturating_add);
+    if bytes > size - data {
+        return Err(bad(format!("LAZ chunks hold {bytes} bytes, more than the file's {}", size - data)));
+    }
+    let points = if vlr.uses_variable_size_chunks() {
+        entries.as_ref().iter().map(|e| e.point_count).fold(0u64, u64::saturating_add)
+    } else {
+        let per = u64::from(vlr.chunk_size());
+        if chunks != count.div_ceil(per.max(1)) {
+            return Err(bad(format!("LAZ chunk table lists {chunks} chunks of {per} points, but the header declares {count} points")));
+        }
+        count
+    };
+    if points != count {
+        return Err(bad(format!("LAZ chunks hold {points} points, the header declares {count}")));
+    }
+    Ok(())
+}
+
+/// Reads every point, in 1 M-point chunks, into a cloud (origin from the header bounds).
+/// A file holding more than `max_points` is refused before it outgrows the caller's memory.
+pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+    let file = std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+    read_from(BufReader::new(file), scan, max_points).map_err(|e| match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+/// [`read`] on any seekable source.
+pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, max_points: u64) -> Result<Cloud> {
+    let checked = check(&mut r)?;
+    if checked.count > max_points {
+        return Err(bad(format!("holds {} points, more than the {max_points} the job's memory budget allows", checked.count)));
+    }
+    r.seek(SeekFrom::Start(0))?;
+    let mut reader = Reader::new(r)?;
     let h = reader.header();
     let b = h.bounds();
-    let n = h.number_of_points();
     let origin = [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()];
     let mut cloud = Cloud::with_origin(origin);
-    cloud.xyz.reserve(n as usize);
-    cloud.scan.reserve(n as usize);
+    // The count passed the checks above, so it is bounded by the file's bytes.
+    cloud.xyz.reserve(checked.count as usize);
+    cloud.scan.reserve(checked.count as usize);
     let mut buf = las::PointDataBuilder::new().for_header(h).build();
+    debug_assert_eq!(buf.record_len(), checked.record_length as usize);
     loop {
         let got = reader.fill_points(CHUNK, &mut buf)?;
         if got == 0 {
             break;
         }
         for ((x, y), z) in buf.x().zip(buf.y()).zip(buf.z()) {
+            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                continue;
+            }
             cloud.push_world([x, y, z], scan);
+        }
+        if cloud.len() as u64 > max_points {
+            return Err(bad(format!("holds more than the {max_points} points the job's memory budget allows")));
         }
     }
     if cloud.is_empty() {
-        return Err(Error::Format(format!("{}: no points", path.display())));
+        return Err(bad("no points"));
     }
     // The header bounds may be stale; re-anchor if the data fall below them.
     let data_origin = crate::cloud::floor_min((0..cloud.len()).map(|i| cloud.world(i)));

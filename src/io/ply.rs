@@ -1,6 +1,6 @@
 //! PLY clouds (ASCII or binary little/big endian): the `x`, `y`, `z` properties of the
 //! `vertex` element, whatever their numeric type; other elements and properties are skipped.
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader};
 use std::path::Path;
 
 use crate::cloud::Cloud;
@@ -42,9 +42,19 @@ fn decode(t: &str, b: &[u8], enc: Enc) -> f64 {
     }
 }
 
-pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
-    let mut r = BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
-    let bad = |m: &str| Error::Format(format!("{}: {m}", path.display()));
+pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+    let file = std::fs::File::open(path)?;
+    let size = file.metadata()?.len();
+    read_from(BufReader::with_capacity(1 << 20, file), size, scan, max_points).map_err(|e| match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+/// [`read`] on any buffered source of `size` bytes (the declared vertex count is checked
+/// against it before anything is reserved).
+pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> Result<Cloud> {
+    let bad = |m: &str| Error::Format(m.to_string());
     let mut line = String::new();
     r.read_line(&mut line)?;
     if line.trim() != "ply" {
@@ -80,19 +90,28 @@ pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
     let enc = enc.ok_or_else(|| bad("no format line"))?;
     let col = |n: &str| props.iter().position(|p| p.1 == n).ok_or_else(|| bad(&format!("no {n} property")));
     let (ix, iy, iz) = (col("x")?, col("y")?, col("z")?);
+    let sizes: Vec<usize> = props.iter().map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0)))).collect::<Result<_>>()?;
+    // The smallest a vertex can take: its binary record, or one digit and a separator per
+    // property in ASCII. A count the file cannot hold is refused before anything is reserved.
+    let least = if enc == Enc::Ascii { 2 * props.len() } else { sizes.iter().sum() } as u64;
+    if (count as u64).saturating_mul(least) > size {
+        return Err(bad(&format!("declares {count} vertices; the file's {size} bytes hold at most {}", size / least.max(1))));
+    }
+    if count as u64 > max_points {
+        return Err(bad(&format!("holds {count} points, more than the {max_points} the job's memory budget allows")));
+    }
     let mut pts = Vec::with_capacity(count);
     if enc == Enc::Ascii {
         for _ in 0..count {
             line.clear();
             r.read_line(&mut line)?;
-            let v: Vec<f64> = line.split_whitespace().filter_map(|t| t.parse().ok()).collect();
+            let v: Vec<f64> = line.split_whitespace().map_while(|t| t.parse().ok()).collect();
             if v.len() < props.len() {
                 return Err(bad("truncated vertex data"));
             }
             pts.push([v[ix], v[iy], v[iz]]);
         }
     } else {
-        let sizes: Vec<usize> = props.iter().map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0)))).collect::<Result<_>>()?;
         let offs: Vec<usize> = sizes.iter().scan(0, |o, s| { let v = *o; *o += s; Some(v) }).collect();
         let mut rec = vec![0u8; sizes.iter().sum()];
         for _ in 0..count {
@@ -101,6 +120,7 @@ pub fn read(path: &Path, scan: u16) -> Result<Cloud> {
             pts.push([g(ix), g(iy), g(iz)]);
         }
     }
+    pts.retain(|p| p.iter().all(|v| v.is_finite()));
     if pts.is_empty() {
         return Err(bad("no vertices"));
     }
@@ -124,12 +144,15 @@ mod tests {
             bytes.extend(z.to_le_bytes());
         }
         std::fs::write(&b, &bytes).unwrap();
-        let (ca, cb) = (read(&a, 0).unwrap(), read(&b, 0).unwrap());
+        let (ca, cb) = (read(&a, 0, u64::MAX).unwrap(), read(&b, 0, u64::MAX).unwrap());
         assert_eq!(ca.len(), 2);
         assert_eq!(ca.world(1), [4.0, 5.0, 6.25]);
         assert_eq!((0..2).map(|i| ca.world(i)).collect::<Vec<_>>(), (0..2).map(|i| cb.world(i)).collect::<Vec<_>>());
         std::fs::write(&b, &bytes[..bytes.len() - 3]).unwrap();
-        assert!(read(&b, 0).unwrap_err().to_string().contains("truncated"));
+        assert!(read(&b, 0, u64::MAX).unwrap_err().to_string().contains("truncated"));
+        let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n".to_vec();
+        std::fs::write(&b, &huge).unwrap();
+        assert!(read(&b, 0, u64::MAX).unwrap_err().to_string().contains("hold at most"));
     }
 }
 

@@ -153,24 +153,41 @@ pub const DBH: &[&str] = &["dbh_cm", "dbh", "d", "diameter_cm"];
 pub const HEIGHT: &[&str] = &["height_m", "height", "h", "ht"];
 pub const SPECIES: &[&str] = &["species", "spp", "latin_binomial", "taxon"];
 
-/// Reference trees for validation; rows without position are skipped, an empty result is an error.
+impl Table {
+    /// The value at `row`/`col` as a number within `lo..=hi`: `Ok(None)` when empty or `NA`,
+    /// an error naming the row and column when it is not a number or out of range.
+    pub fn checked(&self, row: usize, col: Option<usize>, lo: f64, hi: f64) -> Result<Option<f64>> {
+        let Some(text) = self.get(row, col) else { return Ok(None) };
+        let name = col.map_or("?", |c| self.headers[c].as_str());
+        match text.parse::<f64>() {
+            Ok(v) if v.is_finite() && (lo..=hi).contains(&v) => Ok(Some(v)),
+            Ok(v) => Err(Error::invalid(format!("row {}: {name} = {v} must be within {lo}..{hi}", row + 1))),
+            Err(_) => Err(Error::invalid(format!("row {}: {name} = {text:?} is not a number", row + 1))),
+        }
+    }
+}
+
+/// Largest coordinate magnitude (m) of any projected CRS.
+const MAX_COORD: f64 = 1e9;
+
+/// Reference trees for validation; rows without position are skipped, an empty result is an
+/// error, and a value that is not a number or out of its physical range is refused with its
+/// row and column (DBH 0–1 500 cm, height 0–150 m).
 pub fn inventory(bytes: &[u8]) -> Result<Vec<Obs>> {
     let t = Table::parse(bytes)?;
     let (id, x, y, d, h) = (t.col(ID), t.col(X), t.col(Y), t.col(DBH), t.col(HEIGHT));
     if x.is_none() || y.is_none() {
         return Err(Error::invalid("inventory needs x and y columns"));
     }
-    let obs: Vec<Obs> = (0..t.len())
-        .filter_map(|r| {
-            Some(Obs {
-                id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string),
-                x: t.num(r, x)?,
-                y: t.num(r, y)?,
-                dbh_cm: t.num(r, d),
-                height_m: t.num(r, h),
-            })
-        })
-        .collect();
+    let mut obs = Vec::new();
+    for r in 0..t.len() {
+        let (Some(xv), Some(yv)) = (t.checked(r, x, -MAX_COORD, MAX_COORD)?, t.checked(r, y, -MAX_COORD, MAX_COORD)?) else { continue };
+        let dbh = t.checked(r, d, 0.0, 1500.0)?;
+        if dbh == Some(0.0) {
+            return Err(Error::invalid(format!("row {}: a DBH of 0 cm is no tree; leave it empty when unmeasured", r + 1)));
+        }
+        obs.push(Obs { id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string), x: xv, y: yv, dbh_cm: dbh, height_m: t.checked(r, h, 0.0, 150.0)? });
+    }
     if obs.is_empty() {
         return Err(Error::invalid("inventory has no rows with numeric x and y"));
     }
@@ -195,36 +212,25 @@ pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
     if g.is_none() || s.is_none() || wd.is_none() {
         return Err(Error::invalid("wood density table needs genus, species and wd (or wsg) columns"));
     }
-    let rows = (0..t.len()).filter_map(|r| {
-        let epithet = t.get(r, s)?;
+    let mut rows = Vec::with_capacity(t.len());
+    for r in 0..t.len() {
+        // Densities of real woods lie within 0.05–1.6 g cm⁻³ (balsa to lignum vitae).
+        let v = t.checked(r, wd, 0.05, 1.6)?;
+        let (Some(epithet), Some(genus), Some(v)) = (t.get(r, s), t.get(r, g), v) else { continue };
         // Species column may hold the epithet or the full binomial.
-        let genus = t.get(r, g)?;
         let epithet = epithet.strip_prefix(genus).map_or(epithet, str::trim);
-        Some((t.get(r, f).unwrap_or("").to_string(), genus.to_string(), epithet.to_string(), t.num(r, wd)?))
-    });
-    let table = WoodDensity::from_records(rows, format!("{name} sha256:{sha}"));
+        rows.push((t.get(r, f).unwrap_or("").to_string(), genus.to_string(), epithet.to_string(), v));
+    }
+    let table = WoodDensity::from_records(rows.into_iter(), format!("{name} sha256:{sha}"));
     if table.is_empty() {
         return Err(Error::invalid("wood density table has no usable rows (genus, species, positive wd)"));
     }
     Ok(table)
 }
 
-/// The wood density table to use: an explicit path, else `TLSCARBON_WOOD_DENSITY`, else
-/// `<data_dir>/wood_density.csv`, else the GWDD copy beside a development checkout. An empty
-/// table (none found) makes every tree fall back to the plot default, and says so.
-pub fn find_wood_density(explicit: Option<&Path>, data_dir: Option<&Path>) -> Result<WoodDensity> {
-    let mut tries: Vec<std::path::PathBuf> = Vec::new();
-    if let Some(p) = explicit {
-        return wood_density(p);
-    }
-    if let Ok(p) = std::env::var("TLSCARBON_WOOD_DENSITY") {
-        return wood_density(Path::new(&p));
-    }
-    if let Some(d) = data_dir {
-        tries.push(d.join("wood_density.csv"));
-    }
-    tries.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/biomass/wdData.csv"));
-    match tries.iter().find(|p| p.is_file()) {
+/// The table at `path`, or an empty one (every tree takes the plot default) when none.
+pub fn wood_density_or_empty(path: Option<&Path>) -> Result<WoodDensity> {
+    match path {
         Some(p) => wood_density(p),
         None => Ok(WoodDensity::empty("none (plot default density)")),
     }
@@ -246,21 +252,23 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
         t.col(X),
         t.col(Y),
     );
-    let inputs: Vec<TreeInput> = (0..t.len())
-        .map(|r| TreeInput {
-            dbh_cm: t.num(r, d),
-            height_m: t.num(r, h),
+    let mut inputs: Vec<TreeInput> = Vec::with_capacity(t.len());
+    for r in 0..t.len() {
+        let (xv, yv) = (t.checked(r, x, -MAX_COORD, MAX_COORD)?, t.checked(r, y, -MAX_COORD, MAX_COORD)?);
+        inputs.push(TreeInput {
+            dbh_cm: t.checked(r, d, 0.0, 1500.0)?,
+            height_m: t.checked(r, h, 0.0, 150.0)?,
             dbh_err_cm: 0.0,
-            volume_m3: t.num(r, v),
+            volume_m3: t.checked(r, v, 0.0, 2000.0)?,
             whole_volume_m3: None,
             species: t.get(r, sp).map(str::to_string),
-            wood_density: t.num(r, wd),
-            inside: match (&meta.geometry, t.num(r, x), t.num(r, y)) {
+            wood_density: t.checked(r, wd, 0.05, 1.6)?,
+            inside: match (&meta.geometry, xv, yv) {
                 (Some(g), Some(x), Some(y)) => g.contains(x, y),
                 _ => true,
             },
-        })
-        .collect();
+        });
+    }
     let area = meta.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
     let (trees, plot) = biomass::run(&inputs, area, meta.forest_type.as_deref(), meta.default_species.as_deref(), wood, &params.biomass);
     let mut w = csv::Writer::from_writer(Vec::new());

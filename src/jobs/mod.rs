@@ -1,27 +1,34 @@
-//! Durable job queue: rows in SQLite, a dispatcher that claims them, and a dedicated rayon
-//! pool that runs the CPU work so the async runtime never blocks on a pipeline.
+//! Durable job queue: rows in SQLite, a dispatcher that claims them, and one worker process
+//! per running job, so that a job which aborts (a failed allocation, a stack overflow, a bug
+//! in a decoder) fails that job with its reason and the service goes on.
+mod worker;
+
 use std::collections::HashMap;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{mpsc, oneshot, Notify, Semaphore};
+use serde::{Deserialize, Serialize};
+use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
+
+pub use worker::{child_main, Budget};
 
 use crate::error::{Error, Result};
 use crate::io;
 use crate::params::Params;
 use crate::pipeline::biomass::WoodDensity;
-use crate::pipeline::{self, Hooks, Output, StageReport};
+use crate::pipeline::{self, CurveRow, Hooks, Output, PlotSummary, StageReport, TreeQsm, TreeRow};
 use crate::plot::PlotMeta;
-use crate::store::{JobRow, Store};
+use crate::store::{JobRow, JobState, Store};
 
-/// Reads the scans and runs the pipeline: the one code path of `process` and of the server.
-pub fn execute(scans: &[PathBuf], meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks) -> Result<Output> {
+/// Reads the scans and runs the pipeline: the one code path of `process` and of the worker.
+/// `max_points` (from the memory budget) bounds what the readers accept.
+pub fn execute(scans: &[PathBuf], meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks, max_points: u64) -> Result<Output> {
     (hooks.progress)("read", 0.0);
     let t = Instant::now();
-    let cloud = tracing::info_span!("read").in_scope(|| io::read_scans(scans))?;
+    let cloud = tracing::info_span!("read").in_scope(|| io::read_scans(scans, max_points))?;
     let read = StageReport {
         name: "read".into(),
         seconds: t.elapsed().as_secs_f64(),
@@ -34,6 +41,21 @@ pub fn execute(scans: &[PathBuf], meta: &PlotMeta, params: &Params, wood: &WoodD
     Ok(out)
 }
 
+/// What a run stores: an [`Output`] without its rasters and point clouds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunResult {
+    pub trees: Vec<TreeRow>,
+    pub qsm: Vec<TreeQsm>,
+    pub curves: Vec<CurveRow>,
+    pub summary: PlotSummary,
+}
+
+impl From<Output> for RunResult {
+    fn from(o: Output) -> RunResult {
+        RunResult { trees: o.trees, qsm: o.qsm, curves: o.curves, summary: o.summary }
+    }
+}
+
 /// Counters for `/metrics` that the database does not hold.
 #[derive(Default)]
 pub struct Counters {
@@ -41,39 +63,82 @@ pub struct Counters {
     pub busy_micros: AtomicU64,
 }
 
+/// How the job runner is set up.
+#[derive(Clone, Debug)]
+pub struct JobSettings {
+    /// Jobs run at once.
+    pub concurrent: usize,
+    /// Threads of each worker process.
+    pub threads: usize,
+    /// Memory a job may use.
+    pub budget: Budget,
+    /// Where job working directories live.
+    pub jobs_dir: PathBuf,
+    /// The server's wood density table, if any (each worker loads it).
+    pub wood_density: Option<PathBuf>,
+    /// How long a finished job's results are retried when the database refuses them.
+    pub result_retry: Duration,
+}
+
+/// Why a job ended without results.
+#[derive(Debug)]
+struct Failure {
+    state: JobState,
+    reason: String,
+}
+
+impl Failure {
+    fn failed(reason: impl Into<String>) -> Failure {
+        Failure { state: JobState::Failed, reason: reason.into() }
+    }
+}
+
+impl From<Error> for Failure {
+    fn from(e: Error) -> Failure {
+        match e {
+            Error::Cancelled => Failure { state: JobState::Cancelled, reason: "cancelled by request".into() },
+            e => Failure::failed(e.to_string()),
+        }
+    }
+}
+
+/// The queue's front: claims jobs, runs each in a worker process, stores what comes back.
 #[derive(Clone)]
 pub struct Jobs {
     store: Store,
-    pool: Arc<rayon::ThreadPool>,
+    settings: Arc<JobSettings>,
     notify: Arc<Notify>,
     slots: Arc<Semaphore>,
-    cancels: Arc<Mutex<HashMap<String, Arc<AtomicBool>>>>,
-    wood: Arc<WoodDensity>,
+    running: Arc<Mutex<HashMap<String, Arc<Notify>>>>,
     pub counters: Arc<Counters>,
 }
 
+/// A running job's worker that stops writing progress for this long has vanished.
+const LEASE: Duration = Duration::from_secs(600);
+
 impl Jobs {
-    /// Re-queues jobs a previous process left running and starts the dispatcher.
-    pub async fn start(store: Store, threads: usize, concurrent: usize, wood: WoodDensity) -> Result<Jobs> {
+    /// Re-queues jobs a previous process left running, clears what it left on disk and starts
+    /// the dispatcher and the watchdog.
+    pub async fn start(store: Store, settings: JobSettings) -> Result<Jobs> {
         let requeued = store.requeue_orphans().await?;
         if requeued > 0 {
             tracing::warn!(requeued, "re-queued jobs interrupted by a previous shutdown");
         }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.max(1))
-            .thread_name(|i| format!("pipeline-{i}"))
-            .build()
-            .map_err(|e| Error::invalid(format!("worker pool: {e}")))?;
+        // No job runs yet, so every working directory is a leftover.
+        if settings.jobs_dir.is_dir() {
+            std::fs::remove_dir_all(&settings.jobs_dir)?;
+        }
+        std::fs::create_dir_all(&settings.jobs_dir)?;
         let jobs = Jobs {
             store,
-            pool: Arc::new(pool),
+            slots: Arc::new(Semaphore::new(settings.concurrent.max(1))),
+            settings: Arc::new(settings),
             notify: Arc::new(Notify::new()),
-            slots: Arc::new(Semaphore::new(concurrent.max(1))),
-            cancels: Arc::default(),
-            wood: Arc::new(wood),
+            running: Arc::default(),
             counters: Arc::default(),
         };
         tokio::spawn(jobs.clone().dispatch());
+        tokio::spawn(jobs.clone().watchdog());
         Ok(jobs)
     }
 
@@ -81,11 +146,15 @@ impl Jobs {
         self.notify.notify_one();
     }
 
-    /// Signals a running job to stop at its next stage boundary.
+    /// Stops a running job now (its worker is killed).
     pub fn cancel(&self, id: &str) {
-        if let Some(flag) = self.cancels.lock().ok().and_then(|m| m.get(id).cloned()) {
-            flag.store(true, Ordering::Relaxed);
+        if let Some(n) = self.running.lock().ok().and_then(|m| m.get(id).cloned()) {
+            n.notify_one();
         }
+    }
+
+    fn alive(&self) -> Vec<String> {
+        self.running.lock().map(|m| m.keys().cloned().collect()).unwrap_or_default()
     }
 
     async fn dispatch(self) {
@@ -116,73 +185,133 @@ impl Jobs {
         }
     }
 
-    async fn run(&self, job: JobRow) {
-        tracing::info!(attempt = job.attempts, "job started");
-        let result = self.run_inner(&job).await;
-        let (state, msg) = match result {
-            Ok(()) => return tracing::info!("job succeeded"),
-            Err(Error::Cancelled) => ("cancelled", "cancelled by request".to_string()),
-            Err(e) => ("failed", e.to_string()),
-        };
-        tracing::warn!(state, error = %msg, "job ended");
-        if let Err(e) = self.store.fail_job(&job.id, state, &msg).await {
-            tracing::error!(error = %e, "recording the job's failure failed");
+    /// Jobs left `running` by a worker that no longer beats go back to the queue.
+    async fn watchdog(self) {
+        let mut tick = tokio::time::interval(Duration::from_secs(60));
+        loop {
+            tick.tick().await;
+            match self.store.reclaim_stale(LEASE.as_secs(), &self.alive()).await {
+                Ok(0) => {}
+                Ok(n) => {
+                    tracing::warn!(reclaimed = n, "jobs whose worker vanished were re-queued");
+                    self.wake();
+                }
+                Err(e) => tracing::warn!(error = %e, "watchdog query failed"),
+            }
         }
     }
 
-    async fn run_inner(&self, job: &JobRow) -> Result<()> {
-        let plot = self.store.plot(&job.plot_id).await?.ok_or_else(|| Error::invalid("plot not found"))?;
-        let meta = plot.meta()?;
-        let overrides: Option<serde_json::Value> = job.overrides_json.as_deref().map(serde_json::from_str).transpose()?;
-        let params = meta.resolved_params(overrides.as_ref())?;
-        let scans: Vec<PathBuf> = self.store.scans(&job.plot_id).await?.into_iter().map(|s| PathBuf::from(s.path)).collect();
-        if scans.is_empty() {
-            return Err(Error::invalid("the plot has no scans"));
+    async fn run(&self, job: JobRow) {
+        tracing::info!(attempt = job.attempts, "job started");
+        let stop = Arc::new(Notify::new());
+        if let Ok(mut m) = self.running.lock() {
+            m.insert(job.id.clone(), stop.clone());
         }
-        let cancel = Arc::new(AtomicBool::new(self.store.cancel_requested(&job.id).await?));
-        if let Ok(mut m) = self.cancels.lock() {
-            m.insert(job.id.clone(), cancel.clone());
-        }
-        let (ptx, prx) = mpsc::unbounded_channel::<(String, f64)>();
-        let progress = tokio::spawn(write_progress(self.store.clone(), job.id.clone(), prx));
-        let (tx, rx) = oneshot::channel();
-        let wood = match self.store.wood_density(&job.plot_id).await? {
-            Some(csv) => Arc::new(io::tables::wood_density_bytes(csv.as_bytes(), "plot upload")?),
-            None => self.wood.clone(),
-        };
-        let span = tracing::Span::current();
         let started = Instant::now();
-        self.pool.spawn(move || {
-            let _e = span.enter();
-            let report = move |stage: &str, f: f64| {
-                let _ = ptx.send((stage.to_string(), f));
-            };
-            let hooks = Hooks { progress: &report, cancel: &cancel };
-            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| execute(&scans, &meta, &params, &wood, &hooks)));
-            let _ = tx.send(r);
-        });
-        let outcome = rx.await;
-        let _ = progress.await;
-        if let Ok(mut m) = self.cancels.lock() {
+        let outcome = self.run_inner(&job, stop).await;
+        match outcome {
+            Ok(result) => {
+                self.counters.points.fetch_add(result.summary.input_points as u64, Ordering::Relaxed);
+                self.counters.busy_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+                self.store_result(&job, &result).await;
+            }
+            Err(f) => {
+                tracing::warn!(state = f.state.as_str(), error = %f.reason, "job ended");
+                self.end(&job.id, f).await;
+            }
+        }
+        if let Ok(mut m) = self.running.lock() {
             m.remove(&job.id);
         }
-        let out = match outcome {
-            Ok(Ok(r)) => r?,
-            Ok(Err(_)) => return Err(Error::stage("pipeline", "internal error (panic); see the server log")),
-            Err(_) => return Err(Error::stage("pipeline", "worker vanished")),
+        let _ = std::fs::remove_dir_all(self.settings.jobs_dir.join(&job.id));
+    }
+
+    async fn run_inner(&self, job: &JobRow, stop: Arc<Notify>) -> std::result::Result<RunResult, Failure> {
+        let plot = self.store.plot(&job.plot_id).await?.ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
+        let meta = plot.meta()?;
+        let overrides: Option<serde_json::Value> = job.overrides_json.as_deref().map(serde_json::from_str).transpose().map_err(Error::from)?;
+        let params = meta.resolved_params(overrides.as_ref())?;
+        let scans = self.store.scans(&job.plot_id).await?;
+        if scans.is_empty() {
+            return Err(Failure::failed("the plot has no scans"));
+        }
+        if job.cancel_requested == 1 {
+            return Err(Error::Cancelled.into());
+        }
+        let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
+        let budget = &self.settings.budget;
+        let qsm = params.qsm.enabled;
+        budget.check(points, qsm)?;
+        let dir = self.settings.jobs_dir.join(&job.id);
+        let wood_csv = self.store.wood_density(&job.plot_id).await?;
+        let request = worker::Request {
+            scans: scans.iter().map(|s| PathBuf::from(&s.path)).collect(),
+            meta,
+            params,
+            wood_density: self.settings.wood_density.clone(),
+            threads: self.settings.threads,
+            max_points: budget.max_points(qsm),
+            memory_limit: budget.backstop(),
         };
-        let points = out.summary.input_points as u64;
-        self.counters.points.fetch_add(points, Ordering::Relaxed);
-        self.counters.busy_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
-        self.store.finish_job(job, &out).await
+        let store = self.store.clone();
+        let id = job.id.clone();
+        let beat = move |stage: String, f: f64| {
+            let (store, id) = (store.clone(), id.clone());
+            async move {
+                if let Err(e) = store.set_progress(&id, &stage, f).await {
+                    tracing::warn!(error = %e, "progress update failed");
+                }
+            }
+        };
+        worker::run(&dir, &request, wood_csv.as_deref(), beat, stop).await
+    }
+
+    /// Stores results; when the database refuses them (a full disk), retries with backoff
+    /// for `result_retry`, then records the failure as soon as the database takes writes.
+    async fn store_result(&self, job: &JobRow, r: &RunResult) {
+        let deadline = Instant::now() + self.settings.result_retry;
+        let mut delay = Duration::from_millis(500);
+        let last = loop {
+            match self.store.finish_job(job, r).await {
+                Ok(()) => return tracing::info!(trees = r.trees.len(), "job succeeded"),
+                Err(e @ Error::Internal(_)) => break e,
+                Err(e) if Instant::now() >= deadline => break e,
+                Err(e) => {
+                    tracing::warn!(error = %e, retry_in = ?delay, "storing the results failed; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(15));
+                }
+            }
+        };
+        self.end(&job.id, Failure::failed(format!("the results could not be stored: {last}"))).await;
+    }
+
+    /// Records the job's end, retrying until the database takes the write: a job never stays
+    /// `running` once its worker is gone.
+    async fn end(&self, id: &str, f: Failure) {
+        let mut delay = Duration::from_millis(500);
+        while let Err(e) = self.store.fail_job(id, f.state, &f.reason).await {
+            tracing::error!(error = %e, retry_in = ?delay, "recording the job's end failed; retrying");
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(Duration::from_secs(15));
+        }
     }
 }
 
-/// Writes stage progress as it arrives; ends when the worker drops its sender.
-async fn write_progress(store: Store, id: String, mut rx: mpsc::UnboundedReceiver<(String, f64)>) {
-    while let Some((stage, f)) = rx.recv().await {
-        if let Err(e) = store.set_progress(&id, &stage, f).await {
-            tracing::warn!(error = %e, "progress update failed");
+/// Removes leftovers older than `age` from `dir`: temp files of cut uploads, and data files of
+/// resumable uploads that no longer have a record (`keep` lists the live ones).
+pub fn sweep_dir(dir: &Path, age: Duration, keep: &[String]) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let path = e.path();
+        if keep.iter().any(|k| Path::new(k) == path) {
+            continue;
+        }
+        let old = e.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok()).is_some_and(|a| a >= age);
+        if old && path.is_file() && std::fs::remove_file(&path).is_ok() {
+            removed += 1;
         }
     }
+    removed
 }

@@ -3,19 +3,150 @@
 use std::str::FromStr;
 use std::time::Duration;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{FromRow, Row};
 use utoipa::ToSchema;
 
 use crate::error::{Error, Result};
-use crate::pipeline::{CurveRow, Output, PlotSummary, TreeRow};
+use crate::jobs::RunResult;
+use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
 use crate::plot::PlotMeta;
 
+/// The database: the only module that holds SQL.
 #[derive(Clone)]
 pub struct Store {
-    pub pool: SqlitePool,
+    pool: SqlitePool,
+}
+
+/// Lifecycle of a job. Stored as its lower-case name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema, sqlx::Type)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    /// Every state, in lifecycle order.
+    pub const ALL: [JobState; 5] = [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+
+    /// The stored name.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// Finished for good.
+    pub fn is_terminal(&self) -> bool {
+        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+    }
+}
+
+impl FromStr for JobState {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<JobState> {
+        JobState::ALL.into_iter().find(|j| j.as_str() == s).ok_or_else(|| Error::invalid(format!("unknown job state {s:?} (queued, running, succeeded, failed, cancelled)")))
+    }
+}
+
+/// A token as listed (never its secret).
+#[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
+pub struct TokenRow {
+    pub id: String,
+    pub role: String,
+    pub label: Option<String>,
+    pub created_at: String,
+    pub expires_at: Option<String>,
+    pub revoked_at: Option<String>,
+    pub last_used_at: Option<String>,
+}
+
+/// Who a valid bearer token is.
+#[derive(Clone, Debug)]
+pub struct Auth {
+    pub token_id: String,
+    pub role: Role,
+}
+
+/// One audit entry.
+#[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
+pub struct AuditRow {
+    pub id: i64,
+    pub at: String,
+    pub token_id: Option<String>,
+    pub action: String,
+    pub target: String,
+    pub detail: Option<String>,
+}
+
+/// An unfinished (or just finished) resumable upload.
+#[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
+pub struct UploadRow {
+    pub id: String,
+    pub plot_id: String,
+    pub length: i64,
+    pub received: i64,
+    #[serde(skip)]
+    pub path: String,
+    pub filename: Option<String>,
+    #[serde(skip)]
+    pub token_id: Option<String>,
+    pub created_at: String,
+    pub expires_at: String,
+    pub scan_id: Option<String>,
+}
+
+/// An expiry timestamp from a lifetime (`30d`, `12h`, `90m`) or a date (`2027-01-31`,
+/// `2027-01-31T12:00:00Z`).
+pub fn expiry_from(spec: &str) -> Result<String> {
+    let s = spec.trim();
+    let unit = |c: char| match c {
+        'd' => Some(86_400),
+        'h' => Some(3_600),
+        'm' => Some(60),
+        _ => None,
+    };
+    if let Some(secs) = s.chars().last().and_then(unit) {
+        let n: u64 = s[..s.len() - 1].parse().map_err(|_| Error::invalid(format!("expiry {s:?}: use e.g. 30d, 12h, 90m or a date")))?;
+        if n == 0 || n > 3650 * 86_400 / secs {
+            return Err(Error::invalid(format!("expiry {s:?} must lie between now and ten years ahead")));
+        }
+        return Ok(timestamp(std::time::SystemTime::now() + std::time::Duration::from_secs(n * secs)));
+    }
+    let date = s.get(..10).filter(|d| d.len() == 10 && d.as_bytes()[4] == b'-' && d.as_bytes()[7] == b'-' && d.chars().filter(|c| c.is_ascii_digit()).count() == 8);
+    match date {
+        Some(d) if s.len() == 10 => Ok(format!("{d}T00:00:00.000Z")),
+        Some(_) if s.ends_with('Z') && s.len() >= 20 => Ok(s.to_string()),
+        _ => Err(Error::invalid(format!("expiry {s:?}: use e.g. 30d, 12h, 90m, 2027-01-31 or 2027-01-31T12:00:00Z"))),
+    }
+}
+
+/// SQLite's clock format, for timestamps computed in Rust.
+pub fn timestamp(t: std::time::SystemTime) -> String {
+    let secs = t.duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.000Z", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, ToSchema)]
@@ -87,7 +218,7 @@ pub struct ScanRow {
 pub struct JobRow {
     pub id: String,
     pub plot_id: String,
-    pub state: String,
+    pub state: JobState,
     #[serde(skip)]
     pub overrides_json: Option<String>,
     pub stage: Option<String>,
@@ -97,6 +228,12 @@ pub struct JobRow {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// Last sign of life of the job's worker (running jobs).
+    pub heartbeat_at: Option<String>,
+    /// Token that submitted the job.
+    pub submitted_by: Option<String>,
+    #[serde(skip)]
+    pub cancel_requested: i64,
 }
 
 #[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
@@ -158,24 +295,83 @@ impl Store {
         Ok(Store { pool })
     }
 
+    /// Liveness of the database (a trivial query).
+    pub async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// SQLite's own consistency check: `ok`, or what is broken.
+    pub async fn integrity_check(&self) -> Result<String> {
+        let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check").fetch_all(&self.pool).await?;
+        Ok(rows.join("; "))
+    }
+
+    /// Closes the pool (checkpoints the WAL).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
     // --- tokens -------------------------------------------------------------------------
 
-    /// Creates a token for `role`; returns the secret (only its hash is stored).
-    pub async fn create_token(&self, role: Role, label: Option<&str>) -> Result<String> {
+    /// Creates a token for `role`, valid until `expires_at` if given; returns its id and the
+    /// secret (only the secret's hash is stored).
+    pub async fn create_token(&self, role: Role, label: Option<&str>, expires_at: Option<&str>) -> Result<(String, String)> {
         let secret = format!("tc_{}{}", uuid::Uuid::new_v4().simple(), uuid::Uuid::new_v4().simple());
-        sqlx::query("INSERT INTO tokens (id, hash, role, label) VALUES (?, ?, ?, ?)")
-            .bind(new_id())
+        let id = new_id();
+        sqlx::query("INSERT INTO tokens (id, hash, role, label, expires_at) VALUES (?, ?, ?, ?, ?)")
+            .bind(&id)
             .bind(hash_token(&secret))
             .bind(role.as_str())
             .bind(label)
+            .bind(expires_at)
             .execute(&self.pool)
             .await?;
-        Ok(secret)
+        Ok((id, secret))
     }
 
-    pub async fn role_of(&self, token: &str) -> Result<Option<Role>> {
-        let row = sqlx::query("SELECT role FROM tokens WHERE hash = ?").bind(hash_token(token)).fetch_optional(&self.pool).await?;
-        Ok(row.and_then(|r| r.get::<String, _>(0).parse().ok()))
+    /// The token behind a secret, if it exists, is not revoked and has not expired. Its
+    /// last-used time is refreshed at most once a minute (reads must not turn into writes).
+    pub async fn authenticate(&self, secret: &str) -> Result<Option<Auth>> {
+        let row = sqlx::query(
+            "SELECT id, role, last_used_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '-60 seconds') OR last_used_at IS NULL FROM tokens \
+             WHERE hash = ? AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
+        )
+        .bind(hash_token(secret))
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(row) = row else { return Ok(None) };
+        let (id, role, stale): (String, String, bool) = (row.get(0), row.get(1), row.get(2));
+        if stale {
+            // Best effort: a full disk must not lock every reader out.
+            if let Err(e) = sqlx::query("UPDATE tokens SET last_used_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?").bind(&id).execute(&self.pool).await {
+                tracing::warn!(error = %e, "could not record a token's last use");
+            }
+        }
+        Ok(role.parse().ok().map(|role| Auth { token_id: id, role }))
+    }
+
+    pub async fn tokens(&self) -> Result<Vec<TokenRow>> {
+        Ok(sqlx::query_as::<_, TokenRow>("SELECT id, role, label, created_at, expires_at, revoked_at, last_used_at FROM tokens ORDER BY created_at, id").fetch_all(&self.pool).await?)
+    }
+
+    /// Revokes a token at once; `false` when there is no such live token.
+    pub async fn revoke_token(&self, id: &str) -> Result<bool> {
+        let r = sqlx::query("UPDATE tokens SET revoked_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND revoked_at IS NULL").bind(id).execute(&self.pool).await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    // --- audit --------------------------------------------------------------------------
+
+    /// Records who did what.
+    pub async fn audit(&self, token_id: Option<&str>, action: &str, target: &str, detail: Option<&str>) -> Result<()> {
+        sqlx::query("INSERT INTO audit (token_id, action, target, detail) VALUES (?, ?, ?, ?)").bind(token_id).bind(action).bind(target).bind(detail).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// The audit trail, newest first.
+    pub async fn audit_log(&self, limit: i64, offset: i64) -> Result<Vec<AuditRow>> {
+        Ok(sqlx::query_as::<_, AuditRow>("SELECT id, at, token_id, action, target, detail FROM audit ORDER BY id DESC LIMIT ? OFFSET ?").bind(limit).bind(offset).fetch_all(&self.pool).await?)
     }
 
     // --- plots --------------------------------------------------------------------------
@@ -196,7 +392,7 @@ impl Store {
             .bind(serde_json::to_string(meta)?)
             .execute(&self.pool)
             .await?;
-        self.plot(&id).await?.ok_or_else(|| Error::invalid("plot vanished"))
+        self.plot(&id).await?.ok_or_else(|| Error::internal("plot vanished after insert"))
     }
 
     pub async fn plot(&self, id: &str) -> Result<Option<PlotRow>> {
@@ -241,7 +437,7 @@ impl Store {
             .bind(info.to_string())
             .execute(&self.pool)
             .await?;
-        let row = self.scan_by_sha(plot_id, sha).await?.ok_or_else(|| Error::invalid("scan vanished"))?;
+        let row = self.scan_by_sha(plot_id, sha).await?.ok_or_else(|| Error::internal("scan vanished after insert"))?;
         Ok((row, done.rows_affected() == 1))
     }
 
@@ -286,22 +482,23 @@ impl Store {
 
     // --- jobs ---------------------------------------------------------------------------
 
-    pub async fn create_job(&self, plot_id: &str, overrides: Option<&serde_json::Value>) -> Result<JobRow> {
+    pub async fn create_job(&self, plot_id: &str, overrides: Option<&serde_json::Value>, submitted_by: Option<&str>) -> Result<JobRow> {
         let id = new_id();
-        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json) VALUES (?, ?, 'queued', ?)")
+        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by) VALUES (?, ?, 'queued', ?, ?)")
             .bind(&id)
             .bind(plot_id)
             .bind(overrides.map(|o| o.to_string()))
+            .bind(submitted_by)
             .execute(&self.pool)
             .await?;
-        self.job(&id).await?.ok_or_else(|| Error::invalid("job vanished"))
+        self.job(&id).await?.ok_or_else(|| Error::internal("job vanished after insert"))
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>> {
         Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?").bind(id).fetch_optional(&self.pool).await?)
     }
 
-    pub async fn jobs(&self, plot_id: Option<&str>, state: Option<&str>, limit: i64, offset: i64) -> Result<Vec<JobRow>> {
+    pub async fn jobs(&self, plot_id: Option<&str>, state: Option<JobState>, limit: i64, offset: i64) -> Result<Vec<JobRow>> {
         Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE (?1 IS NULL OR plot_id = ?1) AND (?2 IS NULL OR state = ?2) ORDER BY created_at, id LIMIT ?3 OFFSET ?4")
             .bind(plot_id)
             .bind(state)
@@ -314,7 +511,7 @@ impl Store {
     /// Atomically moves the oldest queued job to `running`.
     pub async fn claim_next(&self) -> Result<Option<JobRow>> {
         Ok(sqlx::query_as::<_, JobRow>(
-            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), stage = NULL, progress = 0 \
+            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), stage = NULL, progress = 0 \
              WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1) AND state = 'queued' RETURNING *",
         )
         .fetch_optional(&self.pool)
@@ -324,21 +521,48 @@ impl Store {
     /// At start-up: jobs a dead process left `running` go back to the queue (or fail after
     /// three attempts, so a job that crashes the process cannot loop forever).
     pub async fn requeue_orphans(&self) -> Result<u64> {
-        sqlx::query("UPDATE jobs SET state = 'failed', error = 'interrupted three times', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE state = 'running' AND attempts >= 3")
+        sqlx::query("UPDATE jobs SET state = 'failed', error = 'interrupted three times (the service stopped during each attempt)', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE state = 'running' AND attempts >= 3")
             .execute(&self.pool)
             .await?;
         let r = sqlx::query("UPDATE jobs SET state = 'queued' WHERE state = 'running'").execute(&self.pool).await?;
         Ok(r.rows_affected())
     }
 
+    /// Stage progress; also the worker's heartbeat.
     pub async fn set_progress(&self, id: &str, stage: &str, progress: f64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET stage = ?, progress = ? WHERE id = ? AND state = 'running'").bind(stage).bind(progress).bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE jobs SET stage = ?, progress = ?, heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'running'").bind(stage).bind(progress).bind(id).execute(&self.pool).await?;
         Ok(())
     }
 
-    pub async fn fail_job(&self, id: &str, state: &str, error: &str) -> Result<()> {
+    /// The running job's worker is alive.
+    pub async fn heartbeat(&self, id: &str) -> Result<()> {
+        sqlx::query("UPDATE jobs SET heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'running'").bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Ends a job in `state` (failed or cancelled) with the reason.
+    pub async fn fail_job(&self, id: &str, state: JobState, error: &str) -> Result<()> {
         sqlx::query("UPDATE jobs SET state = ?, error = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?").bind(state).bind(error).bind(id).execute(&self.pool).await?;
         Ok(())
+    }
+
+    /// Running jobs whose heartbeat is older than `secs` seconds and that are not in `alive`:
+    /// their worker vanished. They are queued again (or failed after three attempts).
+    pub async fn reclaim_stale(&self, secs: u64, alive: &[String]) -> Result<u64> {
+        let stale: Vec<(String, i64)> = sqlx::query_as("SELECT id, attempts FROM jobs WHERE state = 'running' AND (heartbeat_at IS NULL OR heartbeat_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?))")
+            .bind(format!("-{secs} seconds"))
+            .fetch_all(&self.pool)
+            .await?;
+        let mut n = 0;
+        for (id, attempts) in stale.into_iter().filter(|(id, _)| !alive.contains(id)) {
+            if attempts >= 3 {
+                self.fail_job(&id, JobState::Failed, "its worker vanished three times (no heartbeat)").await?;
+            } else {
+                sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'").bind(&id).execute(&self.pool).await?;
+            }
+            n += 1;
+        }
+        Ok(n)
     }
 
     /// Cancels a queued job outright, or flags a running one; returns the new row.
@@ -353,21 +577,29 @@ impl Store {
         Ok(v == Some(1))
     }
 
-    /// Stores a run's results and marks the job succeeded, in one transaction.
-    pub async fn finish_job(&self, job: &JobRow, out: &Output) -> Result<()> {
-        let mut tx = self.pool.begin().await?;
+    /// Stores a run's results and marks the job succeeded, in one transaction. Every stored
+    /// JSON document is read back first: a value that would not survive (a non-finite number
+    /// turned `null`) fails the job instead of breaking every result route later.
+    pub async fn finish_job(&self, job: &JobRow, out: &RunResult) -> Result<()> {
         let s = &out.summary;
+        let summary_json = serde_json::to_string(s)?;
+        serde_json::from_str::<PlotSummary>(&summary_json).map_err(|e| Error::internal(format!("the run's summary does not survive storage ({e}); a non-finite number?")))?;
+        let tree_json: Vec<String> = out.trees.iter().map(serde_json::to_string).collect::<std::result::Result<_, _>>()?;
+        for (t, j) in out.trees.iter().zip(&tree_json) {
+            serde_json::from_str::<TreeRow>(j).map_err(|e| Error::internal(format!("tree {} does not survive storage ({e}); a non-finite number?", t.tree_id)))?;
+        }
+        let mut tx = self.pool.begin().await?;
         sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, carbon_mg_ha) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(&job.id)
             .bind(&job.plot_id)
             .bind(&s.provenance.version)
             .bind(&s.provenance.params_sha256)
-            .bind(serde_json::to_string(s)?)
+            .bind(&summary_json)
             .bind(out.trees.len() as i64)
             .bind(Some(s.carbon.carbon_mg_ha.mean).filter(|v| v.is_finite()))
             .execute(&mut *tx)
             .await?;
-        for t in &out.trees {
+        for (t, row_json) in out.trees.iter().zip(&tree_json) {
             sqlx::query("INSERT INTO trees (job_id, tree_id, x, y, dbh_cm, height_m, carbon_kg, flags, row_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
                 .bind(&job.id)
                 .bind(t.tree_id as i64)
@@ -377,7 +609,7 @@ impl Store {
                 .bind(t.height_m)
                 .bind(t.carbon.carbon_kg)
                 .bind(&t.flags)
-                .bind(serde_json::to_string(t)?)
+                .bind(row_json)
                 .execute(&mut *tx)
                 .await?;
         }
@@ -416,6 +648,7 @@ impl Store {
             .bind(&job.id)
             .execute(&mut *tx)
             .await?;
+        crate::fault::point("store.before_commit");
         tx.commit().await?;
         Ok(())
     }
@@ -467,11 +700,59 @@ impl Store {
         Ok(sqlx::query_as::<_, StageRow>("SELECT name, seconds, points_in, points_out FROM stages WHERE job_id = ? ORDER BY rowid").bind(job_id).fetch_all(&self.pool).await?)
     }
 
+    // --- resumable uploads --------------------------------------------------------------
+
+    /// Records a new upload of `length` bytes whose data go to `path`.
+    pub async fn create_upload(&self, plot_id: &str, length: i64, path: &str, filename: Option<&str>, token_id: Option<&str>, expires_at: &str) -> Result<UploadRow> {
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+            .bind(&id)
+            .bind(plot_id)
+            .bind(length)
+            .bind(path)
+            .bind(filename)
+            .bind(token_id)
+            .bind(expires_at)
+            .execute(&self.pool)
+            .await?;
+        self.upload(&id).await?.ok_or_else(|| Error::internal("upload vanished after insert"))
+    }
+
+    pub async fn upload(&self, id: &str) -> Result<Option<UploadRow>> {
+        Ok(sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE id = ?").bind(id).fetch_optional(&self.pool).await?)
+    }
+
+    /// Bytes durably received.
+    pub async fn set_received(&self, id: &str, received: i64) -> Result<()> {
+        sqlx::query("UPDATE uploads SET received = ? WHERE id = ?").bind(received).bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// The upload became this scan.
+    pub async fn complete_upload(&self, id: &str, scan_id: &str) -> Result<()> {
+        sqlx::query("UPDATE uploads SET scan_id = ?, received = length WHERE id = ?").bind(scan_id).bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    pub async fn delete_upload(&self, id: &str) -> Result<()> {
+        sqlx::query("DELETE FROM uploads WHERE id = ?").bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Uploads past their expiry (finished ones too: their record has served its purpose).
+    pub async fn expired_uploads(&self) -> Result<Vec<UploadRow>> {
+        Ok(sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE expires_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now')").fetch_all(&self.pool).await?)
+    }
+
+    /// Data files of uploads still in progress.
+    pub async fn open_upload_paths(&self) -> Result<Vec<String>> {
+        Ok(sqlx::query_scalar("SELECT path FROM uploads WHERE scan_id IS NULL").fetch_all(&self.pool).await?)
+    }
+
     // --- metrics ------------------------------------------------------------------------
 
-    pub async fn job_counts(&self) -> Result<Vec<(String, i64)>> {
-        let rows = sqlx::query("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state").fetch_all(&self.pool).await?;
-        Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+    pub async fn job_counts(&self) -> Result<Vec<(JobState, i64)>> {
+        Ok(sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state").fetch_all(&self.pool).await?)
     }
 
     /// Per stage: runs, total seconds, total input points.

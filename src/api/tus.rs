@@ -1,0 +1,347 @@
+//! Resumable uploads, the tus 1.0.0 protocol (<https://tus.io/protocols/resumable-upload>):
+//! core (`HEAD` for the offset, `PATCH` to append), and the creation, checksum (`sha256`),
+//! termination and expiration extensions. A field laptop on a bad network sends a scan in
+//! pieces and, after any cut, asks where to go on. The scan is created exactly once, when the
+//! last byte lands, through the same checks as a raw upload.
+//!
+//! Durability: the data file only ever holds bytes the server has acknowledged or is about to;
+//! `received` in the database is advanced after the bytes are synced, and every `PATCH` first
+//! cuts the file back to it, so a crash mid-write can never leave bytes the client was not told
+//! about (the client resends from the offset `HEAD` reports).
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime};
+
+use axum::body::Body;
+use axum::extract::{Path as UrlPath, State};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use http_body_util::BodyExt;
+use sha2::{Digest, Sha256};
+use tokio::io::{AsyncSeekExt, AsyncWriteExt};
+
+use super::auth::Caller;
+use super::error::{ApiError, ApiResult};
+use super::plots::{accept_scan, plot_or_404};
+use super::AppState;
+use crate::store::{timestamp, Role, UploadRow};
+
+const VERSION: &str = "1.0.0";
+const EXTENSIONS: &str = "creation,checksum,termination,expiration";
+
+fn h(name: &'static str) -> HeaderName {
+    HeaderName::from_static(name)
+}
+
+fn tus_headers(extra: &[(&'static str, String)]) -> HeaderMap {
+    let mut m = HeaderMap::new();
+    m.insert(h("tus-resumable"), HeaderValue::from_static(VERSION));
+    m.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    for (k, v) in extra {
+        if let Ok(v) = HeaderValue::from_str(v) {
+            m.insert(h(k), v);
+        }
+    }
+    m
+}
+
+fn header_str<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
+    headers.get(name).and_then(|v| v.to_str().ok()).map(str::trim)
+}
+
+/// Every request but `OPTIONS` must speak our version.
+fn check_version(headers: &HeaderMap) -> ApiResult<()> {
+    match header_str(headers, "tus-resumable") {
+        Some(VERSION) => Ok(()),
+        Some(other) => Err(ApiError::new(StatusCode::PRECONDITION_FAILED, "tus_version", format!("Tus-Resumable {other:?} is not supported; this server speaks {VERSION}"))),
+        None => Err(ApiError::new(StatusCode::PRECONDITION_FAILED, "tus_version", format!("Tus-Resumable: {VERSION} header required"))),
+    }
+}
+
+/// Uploads being written to, so two `PATCH`es never interleave on one file.
+#[derive(Default)]
+pub struct Busy(Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>);
+
+impl Busy {
+    fn lock_of(&self, id: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut m = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        m.retain(|_, v| Arc::strong_count(v) > 1);
+        m.entry(id.to_string()).or_default().clone()
+    }
+}
+
+/// Server capabilities (no token needed).
+pub async fn options(State(st): State<AppState>) -> Response {
+    let max = st.config.max_upload_bytes.to_string();
+    let headers = tus_headers(&[("tus-version", VERSION.into()), ("tus-extension", EXTENSIONS.into()), ("tus-max-size", max), ("tus-checksum-algorithm", "sha256".into())]);
+    (StatusCode::NO_CONTENT, headers).into_response()
+}
+
+/// Creates an upload of `Upload-Length` bytes for the plot; the reply's `Location` is where
+/// the bytes go.
+#[utoipa::path(post, path = "/v1/plots/{id}/uploads", tag = "uploads", params(
+    ("Tus-Resumable" = String, Header, description = "1.0.0"),
+    ("Upload-Length" = u64, Header, description = "size of the scan in bytes"),
+    ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`"),
+), responses(
+    (status = 201, description = "created; `Location` names the upload, `Upload-Expires` when it lapses"),
+    (status = 400, description = "no or bad Upload-Length"), (status = 412, description = "unsupported Tus-Resumable"), (status = 413, description = "larger than the upload limit")))]
+pub async fn create(State(st): State<AppState>, caller: Caller, UrlPath(plot): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+    caller.need(Role::Submit)?;
+    check_version(&headers)?;
+    plot_or_404(&st, &plot).await?;
+    if header_str(&headers, "upload-defer-length").is_some() {
+        return Err(ApiError::bad_request("Upload-Defer-Length is not supported; send Upload-Length"));
+    }
+    let length: u64 = header_str(&headers, "upload-length").and_then(|v| v.parse().ok()).ok_or_else(|| ApiError::bad_request("Upload-Length must be a non-negative integer"))?;
+    let max = st.config.max_upload_bytes;
+    if length > max {
+        return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "too_large", format!("uploads are limited to {max} bytes")));
+    }
+    if length == 0 {
+        return Err(ApiError::bad_request("an empty scan cannot be uploaded"));
+    }
+    let filename = header_str(&headers, "upload-metadata").and_then(metadata_filename);
+    let dir = st.config.uploads_dir();
+    tokio::fs::create_dir_all(&dir).await?;
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    let path = dir.join(format!("tus-{id}.part"));
+    tokio::fs::File::create(&path).await?;
+    let expires = SystemTime::now() + st.config.upload_expiry;
+    let row = match st.store.create_upload(&plot, length as i64, &path.to_string_lossy(), filename.as_deref(), Some(&caller.token_id), &timestamp(expires)).await {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = tokio::fs::remove_file(&path).await;
+            return Err(e.into());
+        }
+    };
+    st.store.audit(Some(&caller.token_id), "upload.create", &row.id, Some(&format!("plot {plot}, {length} bytes"))).await?;
+    let location = format!("/v1/uploads/{}", row.id);
+    let mut headers = tus_headers(&[("upload-expires", httpdate::fmt_http_date(expires)), ("upload-offset", "0".into())]);
+    headers.insert(header::LOCATION, HeaderValue::from_str(&location).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?);
+    Ok((StatusCode::CREATED, headers).into_response())
+}
+
+/// `filename` from `Upload-Metadata: key base64,key base64`.
+fn metadata_filename(meta: &str) -> Option<String> {
+    meta.split(',').find_map(|pair| {
+        let (k, v) = pair.trim().split_once(' ')?;
+        (k == "filename").then(|| base64::engine::general_purpose::STANDARD.decode(v.trim()).ok()).flatten().map(|b| String::from_utf8_lossy(&b).chars().take(255).collect())
+    })
+}
+
+async fn upload_or_404(st: &AppState, id: &str) -> ApiResult<UploadRow> {
+    let row = st.store.upload(id).await?.ok_or_else(|| ApiError::not_found("upload"))?;
+    if row.expires_at < timestamp(SystemTime::now()) && row.scan_id.is_none() {
+        return Err(ApiError::new(StatusCode::GONE, "expired", "this upload expired; create a new one"));
+    }
+    Ok(row)
+}
+
+fn offset_headers(row: &UploadRow) -> HeaderMap {
+    let mut extra = vec![("upload-offset", row.received.to_string()), ("upload-length", row.length.to_string())];
+    if let Some(scan) = &row.scan_id {
+        extra.push(("upload-scan-id", scan.clone()));
+    }
+    tus_headers(&extra)
+}
+
+/// Where an upload stands: `Upload-Offset` bytes of `Upload-Length` are stored.
+#[utoipa::path(head, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses(
+    (status = 200, description = "`Upload-Offset`, `Upload-Length`; `Upload-Scan-Id` once complete"), (status = 404, description = "no such upload"), (status = 410, description = "expired")))]
+pub async fn head(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+    caller.need(Role::Submit)?;
+    check_version(&headers)?;
+    let row = upload_or_404(&st, &id).await?;
+    Ok((StatusCode::OK, offset_headers(&row)).into_response())
+}
+
+/// Appends the body at `Upload-Offset`. A body cut short is kept up to where it broke (unless
+/// it carried a checksum, which can then not be verified). The last byte creates the scan.
+#[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads", params(
+    ("Tus-Resumable" = String, Header, description = "1.0.0"),
+    ("Upload-Offset" = u64, Header, description = "must equal the stored offset"),
+    ("Upload-Checksum" = Option<String>, Header, description = "`sha256 <base64 digest of this request's body>`"),
+), request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
+    (status = 204, description = "stored; `Upload-Offset` is the new offset, `Upload-Scan-Id` once complete"),
+    (status = 409, description = "offset mismatch, or another PATCH is in progress"), (status = 415, description = "wrong Content-Type"),
+    (status = 422, description = "complete, but not a valid scan (the upload is removed)"), (status = 460, description = "checksum mismatch; the chunk was discarded")))]
+pub async fn patch(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+    caller.need(Role::Submit)?;
+    check_version(&headers)?;
+    if header_str(&headers, "content-type") != Some("application/offset+octet-stream") {
+        return Err(ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", "PATCH bodies must be Content-Type: application/offset+octet-stream"));
+    }
+    let offset: i64 = header_str(&headers, "upload-offset").and_then(|v| v.parse().ok()).ok_or_else(|| ApiError::bad_request("Upload-Offset must be a non-negative integer"))?;
+    let checksum = header_str(&headers, "upload-checksum").map(parse_checksum).transpose()?;
+    let lock = st.tus.lock_of(&id);
+    let Ok(_guard) = lock.try_lock() else {
+        return Err(ApiError::new(StatusCode::CONFLICT, "busy", "another PATCH to this upload is in progress"));
+    };
+    let row = upload_or_404(&st, &id).await?;
+    if row.scan_id.is_some() {
+        return Ok((StatusCode::NO_CONTENT, offset_headers(&row)).into_response());
+    }
+    if offset != row.received {
+        return Err(ApiError::new(StatusCode::CONFLICT, "offset_mismatch", format!("Upload-Offset {offset} differs from the stored offset {}; HEAD the upload and resume from there", row.received)));
+    }
+    let path = PathBuf::from(&row.path);
+    let got = append(&path, row.received as u64, row.length as u64, body, checksum.as_ref()).await;
+    let received = match got {
+        Ok(n) => row.received + n as i64,
+        Err(Append::Mismatch) => return Err(ApiError::new(StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST), "checksum_mismatch", "the body's sha256 differs from Upload-Checksum; the chunk was discarded")),
+        Err(Append::TooLong) => return Err(ApiError::bad_request(format!("the body runs past Upload-Length {}", row.length))),
+        Err(Append::Cut(n)) => {
+            // The client is gone; keep what arrived so it can resume from there.
+            st.store.set_received(&id, row.received + n as i64).await?;
+            return Err(ApiError::bad_request("the body was cut short; HEAD the upload and resume"));
+        }
+        Err(Append::Io(e)) => return Err(e.into()),
+    };
+    st.store.set_received(&id, received).await?;
+    let mut row = UploadRow { received, ..row };
+    if received == row.length {
+        row.scan_id = Some(complete(&st, &caller, &row).await?);
+    }
+    Ok((StatusCode::NO_CONTENT, offset_headers(&row)).into_response())
+}
+
+fn parse_checksum(v: &str) -> ApiResult<[u8; 32]> {
+    let (algo, digest) = v.split_once(' ').ok_or_else(|| ApiError::bad_request("Upload-Checksum must be `<algorithm> <base64 digest>`"))?;
+    if !algo.eq_ignore_ascii_case("sha256") {
+        return Err(ApiError::bad_request(format!("checksum algorithm {algo:?} is not supported; use sha256")));
+    }
+    base64::engine::general_purpose::STANDARD.decode(digest.trim()).ok().and_then(|b| <[u8; 32]>::try_from(b).ok()).ok_or_else(|| ApiError::bad_request("Upload-Checksum digest must be 32 bytes of base64"))
+}
+
+enum Append {
+    Mismatch,
+    TooLong,
+    /// The body broke after this many bytes (kept).
+    Cut(u64),
+    Io(std::io::Error),
+}
+
+impl From<std::io::Error> for Append {
+    fn from(e: std::io::Error) -> Append {
+        Append::Io(e)
+    }
+}
+
+/// Writes the body after the first `at` bytes of the file (cutting anything beyond them
+/// first); returns the bytes appended, synced.
+async fn append(path: &Path, at: u64, length: u64, mut body: Body, checksum: Option<&[u8; 32]>) -> Result<u64, Append> {
+    let file = tokio::fs::OpenOptions::new().write(true).open(path).await?;
+    file.set_len(at).await?;
+    let mut file = tokio::io::BufWriter::with_capacity(1 << 20, file);
+    file.seek(std::io::SeekFrom::Start(at)).await?;
+    let mut hasher = Sha256::new();
+    let mut n = 0u64;
+    let cut = loop {
+        match body.frame().await {
+            None => break false,
+            Some(Err(_)) => break true,
+            Some(Ok(frame)) => {
+                let Ok(chunk) = frame.into_data() else { continue };
+                if at + n + chunk.len() as u64 > length {
+                    file.get_mut().set_len(at).await?;
+                    return Err(Append::TooLong);
+                }
+                hasher.update(&chunk);
+                file.write_all(&chunk).await?;
+                n += chunk.len() as u64;
+            }
+        }
+    };
+    file.flush().await?;
+    let file = file.into_inner();
+    let bad_sum = checksum.is_some_and(|c| cut || hasher.finalize().as_slice() != c);
+    if bad_sum {
+        file.set_len(at).await?;
+        file.sync_all().await?;
+        return Err(if cut { Append::Cut(0) } else { Append::Mismatch });
+    }
+    file.sync_all().await?;
+    if cut {
+        return Err(Append::Cut(n));
+    }
+    Ok(n)
+}
+
+/// The last byte landed: the file becomes a scan through the raw upload's checks.
+async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<String> {
+    let path = PathBuf::from(&row.path);
+    let hashed = path.clone();
+    let sha = tokio::task::spawn_blocking(move || -> std::io::Result<String> {
+        use std::io::Read;
+        let mut f = std::fs::File::open(hashed)?;
+        let mut h = Sha256::new();
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            let n = f.read(&mut buf)?;
+            if n == 0 {
+                return Ok(hex::encode(h.finalize()));
+            }
+            h.update(&buf[..n]);
+        }
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+    match accept_scan(st, &row.plot_id, &path, &sha, row.length as u64, row.filename.as_deref(), &caller.token_id).await {
+        Ok((scan, _)) => {
+            st.store.complete_upload(&row.id, &scan.id).await?;
+            Ok(scan.id)
+        }
+        Err(e) => {
+            // Not a valid scan: nothing of it stays.
+            let _ = tokio::fs::remove_file(&path).await;
+            st.store.delete_upload(&row.id).await?;
+            Err(e)
+        }
+    }
+}
+
+/// Abandons an upload (its bytes are deleted; a scan it already became stays).
+#[utoipa::path(delete, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses((status = 204, description = "gone"), (status = 404)))]
+pub async fn terminate(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+    caller.need(Role::Submit)?;
+    check_version(&headers)?;
+    let lock = st.tus.lock_of(&id);
+    let _guard = lock.lock().await;
+    let row = st.store.upload(&id).await?.ok_or_else(|| ApiError::not_found("upload"))?;
+    if row.scan_id.is_none() {
+        let _ = tokio::fs::remove_file(&row.path).await;
+    }
+    st.store.delete_upload(&id).await?;
+    st.store.audit(Some(&caller.token_id), "upload.terminate", &id, None).await?;
+    Ok((StatusCode::NO_CONTENT, tus_headers(&[])).into_response())
+}
+
+/// Deletes expired uploads and their bytes; returns how many.
+pub async fn expire(st: &crate::store::Store) -> crate::error::Result<usize> {
+    let old = st.expired_uploads().await?;
+    for u in &old {
+        if u.scan_id.is_none() {
+            let _ = tokio::fs::remove_file(&u.path).await;
+        }
+        st.delete_upload(&u.id).await?;
+    }
+    Ok(old.len())
+}
+
+/// How long an unfinished upload is kept by default.
+pub const DEFAULT_EXPIRY: Duration = Duration::from_secs(24 * 3600);
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn metadata_and_checksum_headers_parse() {
+        assert_eq!(super::metadata_filename("filename cGxvdDEubGF6,type YXBwbGljYXRpb24="), Some("plot1.laz".into()));
+        assert_eq!(super::metadata_filename("type YQ=="), None);
+        assert!(super::parse_checksum("sha1 AAAA").is_err());
+        let d = base64::Engine::encode(&base64::engine::general_purpose::STANDARD, [7u8; 32]);
+        assert_eq!(super::parse_checksum(&format!("sha256 {d}")).unwrap(), [7u8; 32]);
+    }
+}

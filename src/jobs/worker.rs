@@ -1,0 +1,274 @@
+//! One job, one process. The server writes the job's request into its working directory and
+//! starts `tlscarbon worker-run DIR`; the worker prints `progress <stage> <fraction>` lines and
+//! leaves `result.json` (exit 0) or `error.json` (exit 2). Anything else (an abort, a signal,
+//! the kernel's OOM killer) is the worker dying, which fails that job with what was seen — and
+//! nothing more: the server, its other jobs and its uploads go on.
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::sync::Notify;
+
+use super::{Failure, RunResult};
+use crate::error::{Error, Result};
+use crate::io;
+use crate::params::Params;
+use crate::pipeline::Hooks;
+use crate::plot::PlotMeta;
+
+/// What a worker is asked to do.
+#[derive(Serialize, Deserialize)]
+pub(super) struct Request {
+    pub scans: Vec<PathBuf>,
+    pub meta: PlotMeta,
+    pub params: Params,
+    /// The server's wood density table; the plot's own (if any) is `wood.csv` beside this.
+    pub wood_density: Option<PathBuf>,
+    pub threads: usize,
+    /// Readers refuse scans holding more points than this.
+    pub max_points: u64,
+    /// Address-space limit of the worker (bytes): the last line of defence.
+    pub memory_limit: u64,
+}
+
+#[derive(Serialize, Deserialize)]
+struct WorkerError {
+    message: String,
+    cancelled: bool,
+}
+
+/// Memory a job may use, and what the pipeline needs per input point.
+#[derive(Clone, Copy, Debug)]
+pub struct Budget {
+    pub bytes: u64,
+}
+
+/// Peak memory per input point, measured by `bench pipeline` on 10 M points: 42.6–45.0 bytes
+/// for the stem map and 107 with the QSM stage; rounded up.
+const BYTES_PER_POINT_STEM_MAP: u64 = 50;
+const BYTES_PER_POINT_QSM: u64 = 120;
+/// The process itself, its libraries and thread stacks.
+const BASE_BYTES: u64 = 96 << 20;
+
+impl Budget {
+    /// 80 % of the machine's memory shared by `workers` jobs at once.
+    pub fn from_machine(workers: usize) -> Budget {
+        let total = std::fs::read_to_string("/proc/meminfo")
+            .ok()
+            .and_then(|s| s.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<u64>().ok()))
+            .map_or(4 << 30, |kb| kb * 1024);
+        Budget { bytes: total / 5 * 4 / workers.max(1) as u64 }
+    }
+
+    pub fn from_mb(mb: u64) -> Budget {
+        Budget { bytes: mb.saturating_mul(1 << 20) }
+    }
+
+    fn per_point(qsm: bool) -> u64 {
+        if qsm { BYTES_PER_POINT_QSM } else { BYTES_PER_POINT_STEM_MAP }
+    }
+
+    /// Points a job can hold within the budget.
+    pub fn max_points(&self, qsm: bool) -> u64 {
+        self.bytes.saturating_sub(BASE_BYTES) / Self::per_point(qsm)
+    }
+
+    /// Refuses, before anything is read, a job whose declared points need more than the budget.
+    pub fn check(&self, points: u64, qsm: bool) -> Result<()> {
+        let need = points.saturating_mul(Self::per_point(qsm)).saturating_add(BASE_BYTES);
+        if need <= self.bytes {
+            return Ok(());
+        }
+        let mb = |b: u64| b >> 20;
+        let hint = if qsm { "; turn the QSM off (params.qsm.enabled = false) to need less than half" } else { "" };
+        Err(Error::stage(
+            "read",
+            format!("the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or split the plot", mb(need), mb(self.bytes)),
+        ))
+    }
+
+    /// The worker's address-space limit: twice the budget plus room for what glibc and
+    /// rayon reserve without using.
+    pub fn backstop(&self) -> u64 {
+        self.bytes.saturating_mul(2).saturating_add(2 << 30)
+    }
+}
+
+/// Starts the worker for `dir`, follows it, and returns its results or why it has none.
+/// `progress` is called for every stage line; `stop` kills the worker (cancellation).
+pub(super) async fn run<F, Fut>(dir: &Path, req: &Request, plot_wood: Option<&str>, progress: F, stop: Arc<Notify>) -> std::result::Result<RunResult, Failure>
+where
+    F: Fn(String, f64) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    std::fs::create_dir_all(dir).map_err(Error::from)?;
+    if let Some(csv) = plot_wood {
+        std::fs::write(dir.join("wood.csv"), csv).map_err(Error::from)?;
+    }
+    write_atomic(&dir.join("request.json"), &serde_json::to_vec(req).map_err(Error::from)?)?;
+    let exe = std::env::current_exe().map_err(Error::from)?;
+    let mut child = tokio::process::Command::new(exe)
+        .arg("worker-run")
+        .arg(dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| Failure::failed(format!("could not start a worker process: {e}")))?;
+    let mut lines = BufReader::new(child.stdout.take().ok_or_else(|| Failure::failed("worker has no stdout"))?).lines();
+    let stderr = child.stderr.take().ok_or_else(|| Failure::failed("worker has no stderr"))?;
+    let tail = tokio::spawn(stderr_tail(stderr));
+    let (mut stage, mut fraction) = (String::from("start"), 0.0);
+    let mut cancelled = false;
+    // Long stages print nothing for minutes; the heartbeat says the worker still lives.
+    let mut beat = tokio::time::interval(Duration::from_secs(30));
+    let status = loop {
+        tokio::select! {
+            line = lines.next_line() => match line {
+                Ok(Some(l)) => {
+                    let l: String = l;
+                    if let Some((s, f)) = parse_progress(&l) {
+                        (stage, fraction) = (s.to_string(), f);
+                        progress(stage.clone(), f).await;
+                    }
+                }
+                // The worker closed its stdout: it is ending.
+                _ => break child.wait().await,
+            },
+            _ = stop.notified() => {
+                cancelled = true;
+                let _ = child.start_kill();
+            }
+            _ = beat.tick() => progress(stage.clone(), fraction).await,
+        }
+    };
+    let last_words = tail.await.unwrap_or_default();
+    if cancelled {
+        return Err(Error::Cancelled.into());
+    }
+    let status = status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
+    match status.code() {
+        Some(0) => {
+            let bytes = std::fs::read(dir.join("result.json")).map_err(|e| Failure::failed(format!("the worker left no result: {e}")))?;
+            Ok(serde_json::from_slice(&bytes).map_err(|e| Failure::failed(format!("the worker's result is unreadable: {e}")))?)
+        }
+        Some(2) => {
+            let e: WorkerError = std::fs::read(dir.join("error.json"))
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok())
+                .unwrap_or(WorkerError { message: format!("the worker failed without a reason; it said: {last_words}"), cancelled: false });
+            let state = if e.cancelled { crate::store::JobState::Cancelled } else { crate::store::JobState::Failed };
+            Err(Failure { state, reason: e.message })
+        }
+        code => Err(Failure::failed(died(code, std::os::unix::process::ExitStatusExt::signal(&status), &stage, &last_words))),
+    }
+}
+
+fn died(code: Option<i32>, signal: Option<i32>, stage: &str, last_words: &str) -> String {
+    let how = match (code, signal) {
+        (_, Some(6)) => "aborted (SIGABRT: a failed allocation or an internal assertion)".to_string(),
+        (_, Some(9)) => "was killed (SIGKILL: out of memory?)".to_string(),
+        (_, Some(11)) => "crashed (SIGSEGV)".to_string(),
+        (_, Some(s)) => format!("died from signal {s}"),
+        (Some(c), None) => format!("exited with status {c}"),
+        (None, None) => "vanished".to_string(),
+    };
+    let said = if last_words.is_empty() { String::new() } else { format!("; its last words: {last_words}") };
+    format!("the worker process {how} during stage `{stage}`{said}. The job is not retried; the service is unaffected")
+}
+
+fn parse_progress(line: &str) -> Option<(&str, f64)> {
+    let mut w = line.strip_prefix("progress ")?.split_whitespace();
+    Some((w.next()?, w.next()?.parse().ok()?))
+}
+
+/// Forwards the worker's log lines to the server's log and keeps the last one.
+async fn stderr_tail(err: tokio::process::ChildStderr) -> String {
+    let mut lines = BufReader::new(err).lines();
+    let mut last = String::new();
+    while let Ok(Some(l)) = lines.next_line().await {
+        eprintln!("{l}");
+        if !l.trim().is_empty() {
+            last = l.chars().take(400).collect();
+        }
+    }
+    last
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// The worker's side (`tlscarbon worker-run DIR`); returns the exit code.
+pub fn child_main(dir: &Path) -> i32 {
+    die_with_parent();
+    let req: Request = match std::fs::read(dir.join("request.json")).map_err(Error::from).and_then(|b| Ok(serde_json::from_slice(&b)?)) {
+        Ok(r) => r,
+        Err(e) => return fail(dir, &Error::internal(format!("unreadable job request: {e}"))),
+    };
+    limit_memory(req.memory_limit);
+    if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(req.threads.max(1)).thread_name(|i| format!("pipeline-{i}")).build_global() {
+        return fail(dir, &Error::internal(format!("worker pool: {e}")));
+    }
+    let wood = match plot_or_server_wood(dir, &req) {
+        Ok(w) => w,
+        Err(e) => return fail(dir, &e),
+    };
+    crate::fault::point("worker.start");
+    let report = |stage: &str, f: f64| {
+        println!("progress {stage} {f}");
+        crate::fault::point(&format!("worker.{stage}"));
+    };
+    let cancel = AtomicBool::new(false);
+    let hooks = Hooks { progress: &report, cancel: &cancel };
+    let out = super::execute(&req.scans, &req.meta, &req.params, &wood, &hooks, req.max_points);
+    match out.and_then(|o| Ok(serde_json::to_vec(&RunResult::from(o))?)).and_then(|b| write_atomic(&dir.join("result.json"), &b)) {
+        Ok(()) => 0,
+        Err(e) => fail(dir, &e),
+    }
+}
+
+fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::biomass::WoodDensity> {
+    let own = dir.join("wood.csv");
+    if own.is_file() {
+        return io::tables::wood_density_bytes(&std::fs::read(own)?, "plot upload");
+    }
+    io::tables::wood_density_or_empty(req.wood_density.as_deref())
+}
+
+fn fail(dir: &Path, e: &Error) -> i32 {
+    let body = WorkerError { message: e.to_string(), cancelled: matches!(e, Error::Cancelled) };
+    let _ = serde_json::to_vec(&body).map_err(Error::from).and_then(|b| write_atomic(&dir.join("error.json"), &b));
+    2
+}
+
+/// The worker ends with the server: an orphan would hold a whole plot in memory for nothing.
+fn die_with_parent() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+    }
+    // The parent may have died before the call.
+    // SAFETY: getppid has no preconditions.
+    if unsafe { libc::getppid() } == 1 {
+        std::process::exit(3);
+    }
+}
+
+/// Caps the worker's address space, so a runaway allocation fails inside the worker.
+fn limit_memory(bytes: u64) {
+    let lim = libc::rlimit { rlim_cur: bytes as libc::rlim_t, rlim_max: bytes as libc::rlim_t };
+    // SAFETY: setrlimit reads the struct we pass; it affects only this process.
+    if unsafe { libc::setrlimit(libc::RLIMIT_AS, &lim) } != 0 {
+        eprintln!("could not set the worker's memory limit");
+    }
+}

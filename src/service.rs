@@ -1,0 +1,87 @@
+//! The service as one running thing: database, job runner, upload housekeeping and the HTTP
+//! listener, started and stopped together.
+use std::time::Duration;
+
+use crate::api::{self, AppState};
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::jobs::{sweep_dir, JobSettings, Jobs};
+use crate::store::Store;
+
+/// Leftover files untouched for this long are dead: an upload in progress writes at least
+/// every body timeout.
+const STALE_FILE: Duration = Duration::from_secs(3600);
+/// How often housekeeping runs.
+const SWEEP_EVERY: Duration = Duration::from_secs(600);
+
+/// Runs the service until SIGINT or SIGTERM. `ready` receives the bound address.
+pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Result<()> {
+    for d in [cfg.uploads_dir(), cfg.scans_dir(), cfg.jobs_dir()] {
+        std::fs::create_dir_all(&d).map_err(|e| Error::invalid(format!("creating {}: {e}", d.display())))?;
+    }
+    let store = Store::open(&cfg.database_url).await?;
+    // Nothing is uploading yet: every temp file is a leftover of a killed process.
+    let removed = housekeeping(&store, &cfg, Duration::ZERO).await?;
+    if removed > 0 {
+        tracing::warn!(removed, "removed files left by an earlier process");
+    }
+    let wood = crate::config::wood_density_path(cfg.wood_density.as_deref(), &cfg.data_dir);
+    tracing::info!(table = ?wood, "wood density table");
+    let settings = JobSettings {
+        concurrent: cfg.workers,
+        threads: cfg.threads,
+        budget: cfg.job_memory,
+        jobs_dir: cfg.jobs_dir(),
+        wood_density: wood,
+        result_retry: cfg.result_retry,
+    };
+    let jobs = Jobs::start(store.clone(), settings).await?;
+    let listener = tokio::net::TcpListener::bind(&cfg.bind).await.map_err(|e| Error::invalid(format!("binding {}: {e}", cfg.bind)))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, data_dir = %cfg.data_dir.display(), workers = cfg.workers, threads = cfg.threads, job_memory_mib = cfg.job_memory.bytes >> 20, "tlscarbon serving");
+    ready(addr);
+    let limits = api::serve::Limits { header_timeout: cfg.header_timeout, max_connections: cfg.max_connections };
+    tokio::spawn(sweeper(store.clone(), cfg.clone()));
+    let app = api::router(AppState::new(store.clone(), jobs, cfg));
+    api::serve::serve(listener, app, limits, shutdown()).await?;
+    store.close().await;
+    Ok(())
+}
+
+/// Expired resumable uploads, stale temp files, data files of uploads with no record.
+async fn housekeeping(store: &Store, cfg: &Config, age: Duration) -> Result<usize> {
+    let expired = api::tus::expire(store).await?;
+    let keep = store.open_upload_paths().await?;
+    let dir = cfg.uploads_dir();
+    let swept = tokio::task::spawn_blocking(move || sweep_dir(&dir, age, &keep)).await.map_err(|e| Error::internal(e.to_string()))?;
+    Ok(expired + swept)
+}
+
+async fn sweeper(store: Store, cfg: Config) {
+    let mut tick = tokio::time::interval(SWEEP_EVERY);
+    tick.tick().await;
+    loop {
+        tick.tick().await;
+        match housekeeping(&store, &cfg, STALE_FILE).await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(removed = n, "housekeeping removed stale uploads"),
+            Err(e) => tracing::warn!(error = %e, "housekeeping failed"),
+        }
+    }
+}
+
+async fn shutdown() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!("shutting down; running jobs are re-queued at next start");
+}
