@@ -39,7 +39,10 @@ pub struct Pushed {
     pub file: PathBuf,
     pub scan_id: Option<String>,
     pub error: Option<String>,
+    /// Byte the upload resumed from (0: from the start).
     pub resumed_at: u64,
+    /// Sent by an earlier run; nothing was sent now.
+    pub already: bool,
 }
 
 #[derive(Default, Serialize, Deserialize)]
@@ -91,8 +94,8 @@ pub async fn push(dir: &Path, server: &str, plot: &str, token: &str, opts: &Push
     for f in files {
         let r = push_file(&c, plot, &f, &mut state, &state_path, opts).await;
         out.push(match r {
-            Ok((scan, resumed_at)) => Pushed { file: f, scan_id: Some(scan), error: None, resumed_at },
-            Err(e) => Pushed { file: f, scan_id: None, error: Some(e.to_string()), resumed_at: 0 },
+            Ok((scan, resumed_at)) => Pushed { file: f, scan_id: Some(scan), error: None, already: resumed_at.is_none(), resumed_at: resumed_at.unwrap_or(0) },
+            Err(e) => Pushed { file: f, scan_id: None, error: Some(e.to_string()), resumed_at: 0, already: false },
         });
     }
     Ok(out)
@@ -117,14 +120,15 @@ fn save(path: &Path, state: &State) -> Result<()> {
     Ok(())
 }
 
-/// One file, resumed or new; returns its scan id and the offset it resumed from.
-async fn push_file(c: &Conn, plot: &str, path: &Path, state: &mut State, state_path: &Path, opts: &PushOptions) -> Result<(String, u64)> {
+/// One file, resumed or new; returns its scan id and the offset it resumed from (`None`: it
+/// was sent by an earlier run).
+async fn push_file(c: &Conn, plot: &str, path: &Path, state: &mut State, state_path: &Path, opts: &PushOptions) -> Result<(String, Option<u64>)> {
     let meta = std::fs::metadata(path)?;
     let modified = meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_secs());
     let key = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let mut fs = state.files.get(&key).cloned().filter(|f| f.size == meta.len() && f.modified == modified).unwrap_or(FileState { size: meta.len(), modified, ..Default::default() });
     if let Some(scan) = &fs.scan_id {
-        return Ok((scan.clone(), fs.size));
+        return Ok((scan.clone(), None));
     }
     let mut failures = 0u32;
     let mut resumed_at = None;
@@ -134,7 +138,7 @@ async fn push_file(c: &Conn, plot: &str, path: &Path, state: &mut State, state_p
                 fs.scan_id = Some(scan.clone());
                 state.files.insert(key, fs);
                 save(state_path, state)?;
-                return Ok((scan, resumed_at.unwrap_or(0)));
+                return Ok((scan, Some(resumed_at.unwrap_or(0))));
             }
             Ok(None) => failures = 0,
             Err(Fatal(e)) => {

@@ -1,31 +1,35 @@
-//! Fault injection for the crash tests: `TLSCARBON_FAILPOINTS=name[,name…]` makes the named
-//! points misbehave, so a test can kill or starve the service at one exact place (inside the
-//! result transaction, inside a worker) instead of at a random time. Unset, every point is one
-//! relaxed load of a cached flag.
+//! Fault injection for the crash tests: `TLSCARBON_FAILPOINTS=name:action[,…]` makes the
+//! named points misbehave, so a test can kill or starve the service at one exact place (inside
+//! the result transaction, inside a worker) instead of at a random time. Actions: `abort`
+//! (as a failed allocation does) and `sleepN` (N seconds: a window to kill the process or fill
+//! its disk). Unset, a point is one look at an empty cached list.
 use std::sync::OnceLock;
 use std::time::Duration;
 
-fn active() -> &'static [String] {
-    static NAMES: OnceLock<Vec<String>> = OnceLock::new();
-    NAMES.get_or_init(|| std::env::var("TLSCARBON_FAILPOINTS").map(|v| v.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()).unwrap_or_default())
+fn active() -> &'static [(String, String)] {
+    static POINTS: OnceLock<Vec<(String, String)>> = OnceLock::new();
+    POINTS.get_or_init(|| {
+        std::env::var("TLSCARBON_FAILPOINTS")
+            .unwrap_or_default()
+            .split(',')
+            .filter_map(|p| p.trim().split_once(':').map(|(n, a)| (n.to_string(), a.to_string())))
+            .collect()
+    })
 }
 
-/// Whether the point `name` is armed.
-pub fn armed(name: &str) -> bool {
-    active().iter().any(|a| a == name || a.strip_suffix(":abort").or_else(|| a.strip_suffix(":sleep")) == Some(name))
-}
-
-/// At an armed point: `name:abort` aborts the process (as a failed allocation does), `name`
-/// or `name:sleep` sleeps 30 s (a window in which a test kills the process).
+/// Runs the action armed at `name`, if any.
 pub fn point(name: &str) {
-    for a in active() {
-        if a.strip_suffix(":abort") == Some(name) {
+    for (n, action) in active() {
+        if n != name {
+            continue;
+        }
+        if action == "abort" {
             eprintln!("failpoint {name}: aborting");
             std::process::abort();
         }
-        if a == name || a.strip_suffix(":sleep") == Some(name) {
-            eprintln!("failpoint {name}: sleeping");
-            std::thread::sleep(Duration::from_secs(30));
+        if let Some(secs) = action.strip_prefix("sleep").and_then(|s| s.parse::<u64>().ok()) {
+            eprintln!("failpoint {name}: sleeping {secs} s");
+            std::thread::sleep(Duration::from_secs(secs));
         }
     }
 }

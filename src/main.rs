@@ -248,7 +248,10 @@ fn main() -> Result<()> {
             let mut failed = 0;
             for r in &results {
                 match (&r.scan_id, &r.error) {
-                    (Some(scan), _) => println!("{}: scan {scan}{}", r.file.display(), if r.resumed_at > 0 { format!(" (resumed at byte {})", r.resumed_at) } else { String::new() }),
+                    (Some(scan), _) => {
+                        let how = if r.already { " (sent earlier)".to_string() } else if r.resumed_at > 0 { format!(" (resumed at byte {})", r.resumed_at) } else { String::new() };
+                        println!("{}: scan {scan}{how}", r.file.display());
+                    }
                     (None, e) => {
                         failed += 1;
                         eprintln!("{}: FAILED: {}", r.file.display(), e.as_deref().unwrap_or("unknown"));

@@ -1,126 +1,13 @@
 //! The real server binary on a loopback port with a temp data dir, driven over HTTP.
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use common::server::*;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use tlscarbon::cloud::Cloud;
-use tlscarbon::synth::{generate, SceneSpec};
-
-const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
-
-fn token(dir: &Path, role: &str) -> String {
-    let out = Command::new(BIN).args(["token", "create", "--role", role, "--data-dir"]).arg(dir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap().split_whitespace().last().unwrap().to_string()
-}
-
-struct Server {
-    child: Child,
-    base: String,
-}
-
-impl Server {
-    fn start(dir: &Path, extra: &[&str]) -> Server {
-        let mut child = Command::new(BIN)
-            .args(["serve", "--bind", "127.0.0.1:0", "--threads", "2", "--data-dir"])
-            .arg(dir)
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let base = line.trim().strip_prefix("listening on ").expect("address line").to_string();
-        Server { child, base }
-    }
-
-    fn url(&self, p: &str) -> String {
-        format!("{}{p}", self.base)
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-struct Env {
-    dir: tempfile::TempDir,
-    admin: String,
-    reader: String,
-    http: reqwest::Client,
-}
-
-fn env() -> Env {
-    let dir = tempfile::tempdir().unwrap();
-    let admin = token(dir.path(), "admin");
-    let reader = token(dir.path(), "read");
-    tlscarbon::client::init_tls();
-    Env { dir, admin, reader, http: reqwest::Client::new() }
-}
-
-fn las_of(spec: &SceneSpec, path: &Path) -> PathBuf {
-    let scene = generate(spec);
-    tlscarbon::io::lasio::write(path, &Cloud::from_world(&scene.points, 0)).unwrap();
-    path.to_path_buf()
-}
-
-fn small_spec(seed: u64) -> SceneSpec {
-    SceneSpec { seed, size: 10.0, trees: 3, crown_points: 3000, shrubs: 2, ..Default::default() }
-}
-
-async fn create_plot(e: &Env, s: &Server, name: &str) -> String {
-    let r = e
-        .http
-        .post(s.url("/v1/plots"))
-        .bearer_auth(&e.admin)
-        .json(&json!({"name": name, "crs": "local", "sensor": "TLS", "geometry": {"center": [5.0, 5.0], "radius_m": 5.0}, "forest_type": "temperate_conifer", "default_species": "Pinus sylvestris"}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), StatusCode::CREATED);
-    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
-}
-
-async fn upload(e: &Env, s: &Server, plot: &str, bytes: Vec<u8>) -> (StatusCode, Value) {
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.admin).body(bytes).send().await.unwrap();
-    let st = r.status();
-    (st, r.json().await.unwrap_or(Value::Null))
-}
-
-async fn submit(e: &Env, s: &Server, plot: &str) -> String {
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/jobs"))).bearer_auth(&e.admin).send().await.unwrap();
-    assert_eq!(r.status(), StatusCode::ACCEPTED);
-    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
-}
-
-async fn job(e: &Env, s: &Server, id: &str) -> Value {
-    e.http.get(s.url(&format!("/v1/jobs/{id}"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap()
-}
-
-async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Duration) -> Value {
-    let t = Instant::now();
-    loop {
-        let j = job(e, s, id).await;
-        if want.contains(&j["state"].as_str().unwrap_or("")) {
-            return j;
-        }
-        assert!(t.elapsed() < limit, "job {id} stuck at {j}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
-fn files_in(dir: &Path) -> usize {
-    std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0)
-}
+use tlscarbon::synth::SceneSpec;
 
 #[tokio::test]
 async fn full_session_plot_upload_job_results() {

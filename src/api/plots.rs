@@ -114,7 +114,11 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
                 return Err(too_big());
             }
             hasher.update(&chunk);
-            file.write_all(&chunk).await?;
+            if let Err(e) = file.write_all(&chunk).await {
+                // A full disk: the client still reads the 507 rather than a reset.
+                drain(&mut body).await;
+                return Err(e.into());
+            }
         }
     }
     file.flush().await?;

@@ -103,7 +103,7 @@ fn check<R: Read + Seek>(r: &mut R) -> Result<Checked> {
     }
     let compressed = h.point_data_record_format & 0x80 != 0;
     let format = h.point_data_record_format & 0x3f;
-    let min = *MIN_RECORD.get(format as usize).ok_or_else(|| bad(format!("point format {format} is not 0–10")))?;
+    let min = *MIN_RECORD.get(format as usize).ok_or_else(|| bad(format!("point format {} is not 0–10 (or 128–138 compressed)", h.point_data_record_format)))?;
     if h.point_data_record_length < min {
         return Err(bad(format!("record length {} is below the {min} bytes of point format {format}", h.point_data_record_length)));
     }
@@ -221,7 +221,7 @@ fn walk_evlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, size: u64) -> Resul
 fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: u64, size: u64, record: u64) -> Result<()> {
     let per_point = (size - data) as f64 / count as f64;
     if per_point < LAZ_MIN_BYTES_PER_POINT {
-        return Err(bad(format!("declares {count} points in {} compressed bytes ({per_point:.3} bytes a point): no real scan compresses that far", size - data)));
+        return Err(bad(format!("declares {count} points in {} compressed bytes ({per_point:.2e} bytes a point): no real scan compresses that far", size - data)));
     }
     if size < data + 8 {
         return Err(bad("LAZ file ends before its chunk table offset"));

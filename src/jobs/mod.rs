@@ -269,6 +269,7 @@ impl Jobs {
     /// Stores results; when the database refuses them (a full disk), retries with backoff
     /// for `result_retry`, then records the failure as soon as the database takes writes.
     async fn store_result(&self, job: &JobRow, r: &RunResult) {
+        crate::fault::point("jobs.before_store");
         let deadline = Instant::now() + self.settings.result_retry;
         let mut delay = Duration::from_millis(500);
         let last = loop {

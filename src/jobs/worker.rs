@@ -245,6 +245,8 @@ fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::bio
 }
 
 fn fail(dir: &Path, e: &Error) -> i32 {
+    // Also the worker's last words, in case error.json cannot be written (a full disk).
+    eprintln!("job failed: {e}");
     let body = WorkerError { message: e.to_string(), cancelled: matches!(e, Error::Cancelled) };
     let _ = serde_json::to_vec(&body).map_err(Error::from).and_then(|b| write_atomic(&dir.join("error.json"), &b));
     2

@@ -8,6 +8,9 @@ use tlscarbon::pipeline::biomass::WoodDensity;
 use tlscarbon::pipeline::{self, Hooks, Output};
 use tlscarbon::plot::PlotMeta;
 
+pub mod hostile;
+pub mod server;
+
 /// `../shared/data` beside the checkout. Absent: tests that need it skip loudly, except
 /// under CI, where its absence is a failure.
 pub fn data() -> Option<PathBuf> {
