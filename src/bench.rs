@@ -120,20 +120,9 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
 
 /// Streams a generated LAS of `size_mb` MiB to a freshly started server and samples its RSS.
 pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
-    let exe = std::env::current_exe()?;
-    let data = dir.join("data");
-    let tok = std::process::Command::new(&exe).args(["token", "create", "--role", "admin", "--data-dir"]).arg(&data).output()?;
-    let token = String::from_utf8_lossy(&tok.stdout).split_whitespace().last().unwrap_or("").to_string();
-    let mut child = std::process::Command::new(&exe)
-        .args(["serve", "--bind", "127.0.0.1:0", "--max-upload-mb", &(size_mb * 2).to_string(), "--data-dir"])
-        .arg(&data)
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::piped())
-        .spawn()?;
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().ok_or_else(|| Error::invalid("no stdout"))?).read_line(&mut line)?;
-    let addr = line.trim().trim_start_matches("listening on http://").to_string();
-    let pid = child.id();
+    let max = (size_mb * 2).to_string();
+    let srv = spawn_server(dir, &["--max-upload-mb", &max])?;
+    let (addr, token, pid) = (srv.addr.clone(), srv.token.clone(), srv.child.id());
     let plot = http(&addr, "POST", "/v1/plots", &token, br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
     let id = serde_json::from_str::<serde_json::Value>(&plot)?["id"].as_str().unwrap_or("").to_string();
     let (idle, _) = rss(pid);
@@ -168,11 +157,101 @@ pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
     s.read_to_string(&mut resp)?;
     let secs = t.elapsed().as_secs_f64();
     let (_, hwm) = rss(pid);
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(srv);
     let status = resp.lines().next().unwrap_or("").to_string();
     println!("upload benchmark: {:.0} MiB LAS streamed in {secs:.1} s = {:.0} MiB/s ({status})", mb(total), mb(total) / secs);
     println!("server RSS: idle {:.0} MiB, sampled peak during upload {:.0} MiB, VmHWM {:.0} MiB", mb(idle), mb(peak.max(idle)), mb(hwm));
+    Ok(())
+}
+
+/// A started server of this binary on a loopback port with a temp data dir.
+struct Spawned {
+    child: std::process::Child,
+    addr: String,
+    token: String,
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn spawn_server(dir: &Path, extra: &[&str]) -> Result<Spawned> {
+    let exe = std::env::current_exe()?;
+    let data = dir.join("data");
+    let tok = std::process::Command::new(&exe).args(["token", "create", "--role", "admin", "--data-dir"]).arg(&data).output()?;
+    let token = String::from_utf8_lossy(&tok.stdout).split_whitespace().last().unwrap_or("").to_string();
+    let mut child = std::process::Command::new(&exe)
+        .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
+        .arg(&data)
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().ok_or_else(|| Error::invalid("no stdout"))?).read_line(&mut line)?;
+    let addr = line.trim().trim_start_matches("listening on http://").to_string();
+    Ok(Spawned { child, addr, token })
+}
+
+/// `readers` clients, each with its own read token, query the service while it processes a
+/// generated plot of `points` points: latency percentiles and errors of what they got.
+pub fn load(readers: usize, seconds: u64, points: usize, dir: &Path) -> Result<()> {
+    let srv = spawn_server(dir, &["--threads", "2"])?;
+    let path = dir.join("load.laz");
+    crate::io::lasio::write(&path, &Cloud::from_world(&generate(&scene_of(points, 11)).points, 0))?;
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(load_async(&srv, readers, seconds, &path))
+}
+
+async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) -> Result<()> {
+    crate::client::init_tls();
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", srv.addr);
+    let net = |e: reqwest::Error| Error::invalid(e.to_string());
+    let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
+    let plot: serde_json::Value = post("/v1/plots").json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"})).send().await.map_err(net)?.json().await.map_err(net)?;
+    let plot = plot["id"].as_str().unwrap_or("").to_string();
+    post(&format!("/v1/plots/{plot}/scans")).body(std::fs::read(scan)?).send().await.map_err(net)?;
+    let mut tokens = Vec::new();
+    for _ in 0..readers {
+        let t: serde_json::Value = post("/v1/tokens").json(&serde_json::json!({"role": "read"})).send().await.map_err(net)?.json().await.map_err(net)?;
+        tokens.push(t["token"].as_str().unwrap_or("").to_string());
+    }
+    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs")).send().await.map_err(net)?.json().await.map_err(net)?;
+    let job = job["id"].as_str().unwrap_or("").to_string();
+    let started = Instant::now();
+    let until = started + std::time::Duration::from_secs(seconds);
+    let mut tasks = Vec::new();
+    for (k, token) in tokens.into_iter().enumerate() {
+        let (http, base, plot, job) = (http.clone(), base.clone(), plot.clone(), job.clone());
+        tasks.push(tokio::spawn(async move {
+            let routes = [format!("/v1/plots?limit=100"), format!("/v1/jobs/{job}"), format!("/v1/plots/{plot}/scans"), format!("/v1/plots/{plot}")];
+            let (mut lat, mut errors) = (Vec::new(), 0usize);
+            let mut i = k;
+            while Instant::now() < until {
+                let t = Instant::now();
+                let ok = http.get(format!("{base}{}", routes[i % routes.len()])).bearer_auth(&token).send().await.is_ok_and(|r| r.status().is_success());
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+                errors += usize::from(!ok);
+                i += 1;
+            }
+            (lat, errors)
+        }));
+    }
+    let (mut lat, mut errors) = (Vec::new(), 0);
+    for t in tasks {
+        let (l, e) = t.await.map_err(|e| Error::internal(e.to_string()))?;
+        lat.extend(l);
+        errors += e;
+    }
+    let state: serde_json::Value = http.get(format!("{base}/v1/jobs/{job}")).bearer_auth(&srv.token).send().await.map_err(net)?.json().await.map_err(net)?;
+    lat.sort_by(f64::total_cmp);
+    let q = |p: f64| lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1))).copied().unwrap_or(f64::NAN);
+    println!("load benchmark: {readers} readers (one read token each) for {seconds} s while a {} job ran (state {} after {:.1} s)", scan.display(), state["state"], started.elapsed().as_secs_f64());
+    println!("  {} requests ({:.0}/s), {errors} errors; latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", lat.len(), lat.len() as f64 / seconds as f64, q(0.5), q(0.99), q(1.0));
     Ok(())
 }
 

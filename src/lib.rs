@@ -10,6 +10,7 @@ pub mod cloud;
 pub mod config;
 pub mod error;
 pub mod fault;
+pub mod geometry;
 pub mod io;
 pub mod jobs;
 pub mod params;

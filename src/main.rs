@@ -86,6 +86,23 @@ enum Cmd {
         #[arg(long, env = "TLSCARBON_DATABASE_URL")]
         database_url: Option<String>,
     },
+    /// Write a synthetic plot with exact truth: OUT (.las/.laz) and OUT.truth.csv beside it.
+    Synth {
+        /// Output cloud (.las or .laz).
+        out: PathBuf,
+        /// Random seed (the same seed gives the same plot).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Square plot edge (m).
+        #[arg(long, default_value_t = 30.0)]
+        size: f64,
+        /// Trees in the plot.
+        #[arg(long, default_value_t = 20)]
+        trees: usize,
+        /// Terrain slope along x (degrees).
+        #[arg(long, default_value_t = 10.0)]
+        slope_deg: f64,
+    },
     /// Internal: run one job in this process (started by the server per job).
     #[command(hide = true)]
     WorkerRun { dir: PathBuf },
@@ -158,6 +175,18 @@ enum BenchCmd {
     Upload {
         #[arg(long, default_value_t = 2048)]
         mb: u64,
+    },
+    /// Readers querying the service while it processes a plot: latency p50/p99 and errors.
+    Load {
+        /// Concurrent readers, each with its own token.
+        #[arg(long, default_value_t = 32)]
+        readers: usize,
+        /// How long they read.
+        #[arg(long, default_value_t = 20)]
+        seconds: u64,
+        /// Points of the generated plot being processed meanwhile.
+        #[arg(long, default_value_t = 2_000_000)]
+        points: usize,
     },
     /// ICP refinement of two generated scans of N points each, 0.3 m / 3° apart.
     Icp {
@@ -274,6 +303,19 @@ fn main() -> Result<()> {
             }
             Ok(())
         }),
+        Cmd::Synth { out, seed, size, trees, slope_deg } => {
+            let spec = tlscarbon::synth::SceneSpec { seed, size, trees, slope_deg, ..Default::default() };
+            let scene = tlscarbon::synth::generate(&spec);
+            io::lasio::write(&out, &tlscarbon::cloud::Cloud::from_world(&scene.points, 0))?;
+            let mut truth = String::from("tree_id,x,y,z_ground,dbh_cm,height_m,lean_deg,overtopped\n");
+            for (k, t) in scene.trees.iter().enumerate() {
+                truth.push_str(&format!("{},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1},{}\n", k + 1, t.x, t.y, t.z_ground, t.dbh_cm, t.height_m, t.lean_deg, t.overtopped));
+            }
+            let truth_path = PathBuf::from(format!("{}.truth.csv", out.display()));
+            std::fs::write(&truth_path, truth)?;
+            println!("{} points, {} trees -> {} (truth: {})", scene.points.len(), scene.trees.len(), out.display(), truth_path.display());
+            Ok(())
+        }
         Cmd::WorkerRun { dir } => std::process::exit(tlscarbon::jobs::child_main(&dir)),
         Cmd::Params => {
             println!("{}", serde_json::to_string_pretty(&tlscarbon::params::Params::default())?);
@@ -289,6 +331,7 @@ fn main() -> Result<()> {
             match what {
                 BenchCmd::Pipeline { points, threads } => tlscarbon::bench::pipeline(points, threads, dir.path())?,
                 BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
+                BenchCmd::Load { readers, seconds, points } => tlscarbon::bench::load(readers, seconds, points, dir.path())?,
                 BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
                 BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
                 BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,

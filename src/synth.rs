@@ -367,7 +367,7 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
 /// Points of a flat disc at `spacing` (concentric rings).
 fn disc(c: [f64; 3], normal: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3]>) {
     let Some(n) = nalgebra::Vector3::from(normal).try_normalize(1e-9) else { return };
-    let (u, v) = crate::pipeline::geom::basis(&n);
+    let (u, v) = crate::geometry::basis(&n);
     out.push(c);
     let mut rr = spacing;
     while rr <= r {
@@ -402,7 +402,7 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
     let mut surface = Vec::new();
     let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
         let a = nalgebra::Vector3::from(axis).normalize();
-        let (u, v) = crate::pipeline::geom::basis(&a);
+        let (u, v) = crate::geometry::basis(&a);
         let n = ((std::f64::consts::TAU * r / spacing).ceil() as usize).max(6);
         for k in 0..n {
             let t = k as f64 / n as f64 * std::f64::consts::TAU;

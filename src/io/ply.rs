@@ -173,7 +173,7 @@ pub fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Resul
     for t in trees {
         for c in &t.cylinders {
             let a = Vector3::from(c.axis);
-            let (u, v) = crate::pipeline::geom::basis(&a);
+            let (u, v) = crate::geometry::basis(&a);
             let s = Vector3::from(c.start);
             for end in [0.0, c.length_m] {
                 for k in 0..SIDES {

@@ -3,7 +3,7 @@ use std::io::Write;
 use std::path::Path;
 
 use crate::error::Result;
-use crate::pipeline::raster::Raster;
+use crate::geometry::raster::Raster;
 
 /// Writes `r` with its lower-left corner in world coordinates (`origin` + raster offset);
 /// `z_shift` is added to every value (the origin height for DTM/DSM, 0 for a CHM).

@@ -10,8 +10,10 @@ use std::collections::HashMap;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::geom::Index;
 use crate::cloud::Cloud;
+use crate::geometry::hash::FastHash;
+use crate::geometry::voxel::{self, VoxelKey, NEIGHBOURS26};
+use crate::geometry::Index;
 use crate::error::{Error, Result};
 use crate::params::CleanParams;
 
@@ -87,7 +89,7 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
     let index = Index::new(&c.xyz);
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
-        m.spacing_m = super::geom::spacing(&c.xyz, idx, 5000);
+        m.spacing_m = crate::geometry::spacing(&c.xyz, idx, 5000);
         m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(3.0 * m.spacing_m);
         if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
             strict.isolated = Some((m.isolated_radius_used_m, p.isolated_min_neighbours));
@@ -106,20 +108,6 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
     Ok(Cleaned { cloud: c, index, strict, metrics: m })
 }
 
-const BITS: u32 = 21;
-
-fn voxel_key(p: &[f32; 3], inv: f64) -> Option<u64> {
-    let mut key = 0u64;
-    for &v in p {
-        let i = (v as f64 * inv).floor().max(0.0);
-        if i >= (1u64 << BITS) as f64 {
-            return None;
-        }
-        key = (key << BITS) | i as u64;
-    }
-    Some(key)
-}
-
 /// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
 /// once are a third of the cloud's (~5 bytes a point), for two more passes over it.
 const SLABS: u64 = 3;
@@ -130,24 +118,26 @@ const SLABS: u64 = 3;
 /// input and the output.
 pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     let merge = size > 0.0;
-    let inv = if merge { 1.0 / size } else { 1000.0 };
-    let too_wide = || Error::stage("clean", "cloud extent exceeds 2^21 voxels per axis; raise clean.voxel_m");
+    let cell = if merge { size } else { 0.001 };
+    let too_wide = || Error::stage("clean", "cloud extent exceeds 2^20 voxels per axis; raise clean.voxel_m");
     let (_, hi) = cloud.bounds().ok_or_else(|| Error::stage("clean", "empty cloud"))?;
-    voxel_key(&hi, inv).ok_or_else(too_wide)?;
-    let columns = (hi[0] as f64 * inv).floor().max(0.0) as u64 + 1;
+    let top = VoxelKey::checked(&hi, cell).ok_or_else(too_wide)?;
+    let columns = top.x().max(0) as u64 + 1;
     let slabs = if cloud.len() > 1_000_000 { SLABS } else { 1 };
-    let width = columns.div_ceil(slabs);
+    let width = columns.div_ceil(slabs) as i64;
     let mut out = Cloud::with_origin(cloud.origin);
     // Upper bound; pages are only committed as they are written, and the excess is returned.
     out.xyz.reserve_exact(cloud.len());
     out.scan.reserve_exact(cloud.len());
     for slab in 0..slabs {
-        let (x0, x1) = (slab * width, (slab + 1) * width);
+        let (x0, x1) = (slab as i64 * width, (slab as i64 + 1) * width);
         let mut keys: Vec<(u64, u32)> = cloud
             .xyz
             .par_iter()
             .enumerate()
-            .filter_map(|(i, p)| voxel_key(p, inv).filter(|k| (x0..x1).contains(&(k >> (2 * BITS)))).map(|k| (k, i as u32)))
+            .map(|(i, p)| (VoxelKey::of_f32(p, cell), i as u32))
+            .filter(|(k, _)| (x0..x1).contains(&k.x()))
+            .map(|(k, i)| (k.0, i))
             .collect();
         if merge {
             keys.par_sort_unstable();
@@ -166,27 +156,11 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     Ok(out)
 }
 
-/// Appends the centroid of each run of equal keys.
+/// Appends the centroid of each voxel (run of equal keys); its scan is the lowest scan id.
 fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
-    let mut start = 0;
-    while start < keys.len() {
-        let mut end = start + 1;
-        while end < keys.len() && keys[end].0 == keys[start].0 {
-            end += 1;
-        }
-        let mut s = [0f64; 3];
-        let mut scan = u16::MAX;
-        for &(_, i) in &keys[start..end] {
-            let p = cloud.xyz[i as usize];
-            for a in 0..3 {
-                s[a] += p[a] as f64;
-            }
-            scan = scan.min(cloud.scan[i as usize]);
-        }
-        let n = (end - start) as f64;
-        out.xyz.push([(s[0] / n) as f32, (s[1] / n) as f32, (s[2] / n) as f32]);
-        out.scan.push(scan);
-        start = end;
+    for run in voxel::runs(keys) {
+        out.xyz.push(voxel::centroid(&cloud.xyz, run));
+        out.scan.push(run.iter().map(|&(_, i)| cloud.scan[i as usize]).min().unwrap_or(u16::MAX));
     }
 }
 
@@ -224,85 +198,32 @@ pub fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
 }
 
-const NEIGHBOURS26: [(i64, i64, i64); 26] = {
-    let mut out = [(0, 0, 0); 26];
-    let mut k = 0;
-    let mut i = 0;
-    while i < 27 {
-        let (dx, dy, dz) = (i as i64 / 9 - 1, (i as i64 / 3) % 3 - 1, i as i64 % 3 - 1);
-        if !(dx == 0 && dy == 0 && dz == 0) {
-            out[k] = (dx, dy, dz);
-            k += 1;
-        }
-        i += 1;
-    }
-    out
-};
-
-/// A fast mixing hash for packed cell keys (SipHash is needlessly slow here).
-#[derive(Clone, Copy, Default)]
-pub(crate) struct FastHash;
-
-impl std::hash::BuildHasher for FastHash {
-    type Hasher = FastHasher;
-    fn build_hasher(&self) -> FastHasher {
-        FastHasher(0)
-    }
-}
-
-pub(crate) struct FastHasher(u64);
-
-impl std::hash::Hasher for FastHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for b in bytes {
-            self.0 = (self.0.rotate_left(5) ^ *b as u64).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-        }
-    }
-    fn write_u64(&mut self, v: u64) {
-        // splitmix64 finaliser: every key bit reaches the low (bucket) bits.
-        let mut x = self.0 ^ v;
-        x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        self.0 = x ^ (x >> 31);
-    }
-}
-
 /// True for points with at least `min_n` other points nearby, by a hash grid of cell `r` over
 /// the points sorted by cell (linear time, no tree): other points in the same cell count
 /// (they lie within r·√3), otherwise points of the 26 neighbouring cells within `r`.
 pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
-    let inv = 1.0 / r;
-    let cell = |p: &[f32; 3]| p.map(|v| (v * inv).floor() as i64 + 1);
-    let pack = |c: [i64; 3]| ((c[0] as u64) << 42) | ((c[1] as u64 & 0x1f_ffff) << 21) | (c[2] as u64 & 0x1f_ffff);
-    let mut order: Vec<(u64, u32)> = cloud.xyz.par_iter().enumerate().map(|(i, p)| (pack(cell(p)), i as u32)).collect();
-    order.par_sort_unstable();
+    let cell = r as f64;
+    let order = voxel::sorted_keys(&cloud.xyz, cell);
     let mut ranges: HashMap<u64, (usize, usize), FastHash> = HashMap::with_hasher(FastHash);
     let mut start = 0;
-    while start < order.len() {
-        let mut end = start + 1;
-        while end < order.len() && order[end].0 == order[start].0 {
-            end += 1;
-        }
-        ranges.insert(order[start].0, (start, end));
-        start = end;
+    for run in voxel::runs(&order) {
+        ranges.insert(run[0].0, (start, start + run.len()));
+        start += run.len();
     }
     cloud
         .xyz
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
-            let c = cell(p);
+            let c = VoxelKey::of_f32(p, cell);
             let mut count = 0;
             // Fast path: enough others in the point's own cell (all within r·√3) settles it.
-            if ranges.get(&pack(c)).is_some_and(|&(a, b)| b - a > min_n) {
+            if ranges.get(&c.0).is_some_and(|&(a, b)| b - a > min_n) {
                 return true;
             }
             // The point's own cell first: in dense parts it settles the question.
-            for (dx, dy, dz) in std::iter::once((0, 0, 0)).chain(NEIGHBOURS26.iter().copied()) {
-                let Some(&(a, b)) = ranges.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) else { continue };
+            for d in std::iter::once((0, 0, 0)).chain(NEIGHBOURS26.iter().copied()) {
+                let Some(&(a, b)) = ranges.get(&c.neighbour(d).0) else { continue };
                 for &(_, j) in &order[a..b] {
                     if j as usize != i && dist2(p, &cloud.xyz[j as usize]) <= r * r {
                         count += 1;

@@ -3,9 +3,9 @@
 //! across, not obliquely), and a stem curve tracked section by section up the visible stem.
 use serde::Serialize;
 
-use super::circle::{self, RobustOpts};
-use super::geom::Index;
-use super::raster::Raster;
+use crate::geometry::circle::{self, RobustOpts};
+use crate::geometry::raster::Raster;
+use crate::geometry::Index;
 use super::stems::Candidate;
 use crate::cloud::Cloud;
 use crate::params::{DbhParams, StemParams};
@@ -136,7 +136,7 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
 /// the stem's cross-section circle; projected straight down, a 0.25 m band of a 20° stem is
 /// smeared over 9 cm.
 fn lean_direction(cand: &Candidate, ctx: &Context) -> Option<nalgebra::Vector3<f64>> {
-    let shape = super::geom::Shape::of(cand.idx.iter().map(|&i| &ctx.cloud.xyz[i as usize]))?;
+    let shape = crate::geometry::Shape::of(cand.idx.iter().map(|&i| &ctx.cloud.xyz[i as usize]))?;
     let d = if shape.vectors[2].z < 0.0 { -shape.vectors[2] } else { shape.vectors[2] };
     let tilt = d.z.clamp(-1.0, 1.0).acos().to_degrees();
     (tilt > 3.0 && tilt <= ctx.stems.max_lean_deg).then_some(d)
@@ -154,7 +154,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
         seed: 1,
     };
     let frame = lean_direction(cand, ctx).map(|d| {
-        let (e1, e2) = super::geom::basis(&d);
+        let (e1, e2) = crate::geometry::basis(&d);
         (d, e1, e2)
     });
     let mut fits = Vec::new();

@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
 
-use super::raster::Raster;
+use crate::geometry::raster::Raster;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::{GroundMethod, GroundParams};
@@ -83,9 +83,9 @@ fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> f64 {
     let mut vertices: Vec<(f64, f64)> = Vec::new();
     for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
         let mut pts: Vec<(f64, f64)> = xyz.iter().zip(g).filter(|(_, g)| **g).map(|(p, _)| (p[0] as f64, p[1] as f64)).collect();
-        vertices.extend(super::hull(&mut pts));
+        vertices.extend(crate::geometry::hull::hull(&mut pts));
     }
-    super::hull_area(&mut vertices)
+    crate::geometry::hull::hull_area(&mut vertices)
 }
 
 fn low_percentile(cloud: &Cloud, q: f64) -> f32 {

@@ -6,7 +6,7 @@
 //! tree whose top is hidden under a neighbour's crown cannot be measured from a CHM at all.
 //! Without any peak, the highest cell within `search_radius_m` of the axis is used.
 use super::dbh::Stem;
-use super::raster::Raster;
+use crate::geometry::raster::Raster;
 use crate::params::HeightParams;
 
 /// x, y of the axis as linear functions of height: (x0, ax, y0, ay, top of the visible stem).

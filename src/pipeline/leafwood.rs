@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::geom::{Index, Shape};
+use crate::geometry::{Index, Shape};
 use crate::params::QsmParams;
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -21,7 +21,7 @@ pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics)
     if points.is_empty() || !smallest.is_finite() {
         return (vec![true; points.len()], WoodMetrics { points: points.len(), wood_points: points.len(), patches: 0 });
     }
-    let (centres, members) = super::graph::patches(points, smallest / 2.5);
+    let (centres, members) = crate::geometry::voxel::patches(points, smallest / 2.5);
     let mut patch_of = vec![0u32; points.len()];
     for (k, m) in members.iter().enumerate() {
         for &i in m {

@@ -1,16 +1,12 @@
 //! The pure processing chain: cloud + plot + params → trees, stem curves, rasters, plot
 //! summary and per-stage metrics. No files, no database: callers do the I/O.
 pub mod biomass;
-pub mod circle;
 pub mod clean;
 pub mod dbh;
-pub mod geom;
-pub mod graph;
 pub mod ground;
 pub mod height;
 pub mod leafwood;
 pub mod qsm;
-pub mod raster;
 pub mod register;
 pub mod segment;
 pub mod stems;
@@ -28,7 +24,7 @@ use crate::error::{Error, Result};
 use crate::params::{Params, Provenance};
 use crate::plot::{PlotKind, PlotMeta};
 use biomass::{PlotCarbon, TreeCarbon, TreeInput, WoodDensity};
-use raster::Raster;
+use crate::geometry::raster::Raster;
 
 /// Progress and cancellation, shared with the job runner.
 pub struct Hooks<'a> {
@@ -312,7 +308,7 @@ pub fn tree_models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], kind: PlotKi
     let t = Instant::now();
     let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + 1.3, radius: s.dbh.diameter_cm / 200.0 }).collect();
     let (labels, sm) = if kind == PlotKind::SingleTree && stems.len() == 1 {
-        let labels: Vec<u32> = hag.iter().map(|h| if *h as f64 >= p.segment_min_height_m { 0 } else { graph::NONE }).collect();
+        let labels: Vec<u32> = hag.iter().map(|h| if *h as f64 >= p.segment_min_height_m { 0 } else { crate::geometry::graph::NONE }).collect();
         let n = labels.iter().filter(|l| **l == 0).count();
         (labels, segment::SegmentMetrics { voxels: 0, assigned_points: n, unassigned_points: 0 })
     } else {
@@ -409,45 +405,4 @@ fn plot_area(meta: &PlotMeta, ground_hull_m2: f64) -> (Option<f64>, String) {
         return (None, "none".into());
     }
     if ground_hull_m2 > 0.0 { (Some(ground_hull_m2 / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
-}
-
-/// Vertices of the convex hull, counter-clockwise (Andrew's monotone chain); sorts `pts`.
-pub fn hull(pts: &mut [(f64, f64)]) -> Vec<(f64, f64)> {
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-    if pts.len() < 3 {
-        return pts.to_vec();
-    }
-    let cross = |o: (f64, f64), a: (f64, f64), b: (f64, f64)| (a.0 - o.0) * (b.1 - o.1) - (a.1 - o.1) * (b.0 - o.0);
-    let mut hull: Vec<(f64, f64)> = Vec::new();
-    for pass in 0..2 {
-        let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &(f64, f64)>> = if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
-        for &p in iter {
-            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
-                hull.pop();
-            }
-            hull.push(p);
-        }
-        hull.pop();
-    }
-    hull
-}
-
-/// Area of the convex hull (m² for metres).
-pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
-    let hull = hull(pts);
-    let n = hull.len();
-    if n < 3 {
-        return 0.0;
-    }
-    (0..n).map(|i| hull[i].0 * hull[(i + 1) % n].1 - hull[(i + 1) % n].0 * hull[i].1).sum::<f64>().abs() / 2.0
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn hull_of_a_square_with_inner_points() {
-        let mut p = vec![(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (1.0, 1.0), (0.5, 1.5)];
-        assert!((super::hull_area(&mut p) - 4.0).abs() < 1e-12);
-    }
 }

@@ -9,9 +9,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use super::circle::{self, RobustOpts};
-use super::geom::Index;
-use super::graph::{self, NONE};
+use crate::geometry::circle::{self, RobustOpts};
+use crate::geometry::graph::{self, NONE};
+use crate::geometry::{voxel, Index};
 use crate::params::QsmParams;
 
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
@@ -73,7 +73,7 @@ struct Node {
 /// nodes become cylinders (a node is dropped when it and everything above it is mostly
 /// foliage) and which points the circles are fitted to.
 pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, p: &QsmParams) -> Option<Qsm> {
-    let (centres, members) = graph::patches(points, p.patch_m);
+    let (centres, members) = voxel::patches(points, p.patch_m);
     let index = Index::new(&centres)?;
     let adj = graph::neighbours(&centres, &index, (1.8 * p.patch_m) as f32, 6, p.max_gap_m as f32);
     let zmin = centres.iter().filter(|c| near_stem(c, stem_xy)).map(|c| c[2] as f64).fold(f64::INFINITY, f64::min);
@@ -445,7 +445,7 @@ fn fit_section(pts: &[Vector3<f64>], c0: Vector3<f64>, a: &Vector3<f64>, p: &Qsm
     if pts.len() < p.min_fit_points {
         return None;
     }
-    let (u, v) = super::geom::basis(a);
+    let (u, v) = crate::geometry::basis(a);
     let flat: Vec<[f64; 2]> = pts.iter().map(|q| [(q - c0).dot(&u), (q - c0).dot(&v)]).collect();
     let extent = flat.iter().map(|f| f[0].hypot(f[1])).fold(0.0, f64::max);
     let o = RobustOpts { iterations: 150, inlier_m: p.fit_inlier_m, r_min: p.min_radius_m, r_max: (2.0 * extent).max(p.min_radius_m * 2.0), seed };

@@ -2,12 +2,12 @@
 //! voxel graph of everything above the ground, multi-source shortest paths from each stem's
 //! breast-height section, and every voxel goes to the stem it is nearest to *along* the graph,
 //! so interlocking crowns split where their branches meet rather than by plan distance.
-use nalgebra::Vector3;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::geom::Index;
-use super::graph::{self, NONE};
+use crate::geometry::graph::{self, NONE};
+use crate::geometry::voxel::{self, VoxelKey};
+use crate::geometry::Index;
 use crate::cloud::Cloud;
 use crate::params::QsmParams;
 
@@ -31,21 +31,10 @@ pub struct SegmentMetrics {
 pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &QsmParams) -> (Vec<u32>, SegmentMetrics) {
     let cell = p.segment_voxel_m;
     let above: Vec<u32> = (0..cloud.len() as u32).filter(|&i| hag[i as usize] as f64 >= p.segment_min_height_m).collect();
-    let mut keyed: Vec<(u64, u32)> = above.par_iter().map(|&i| {
-        let q = cloud.xyz[i as usize];
-        (super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell), i)
-    }).collect();
+    let mut keyed: Vec<(u64, u32)> = above.par_iter().map(|&i| (VoxelKey::of_f32(&cloud.xyz[i as usize], cell).0, i)).collect();
     keyed.par_sort_unstable();
-    let groups: Vec<&[(u64, u32)]> = keyed.chunk_by(|a, b| a.0 == b.0).collect();
-    let centres: Vec<[f32; 3]> = groups.par_iter().map(|g| {
-        let mut c = [0.0f64; 3];
-        for (_, i) in g.iter() {
-            for a in 0..3 {
-                c[a] += cloud.xyz[*i as usize][a] as f64;
-            }
-        }
-        c.map(|v| (v / g.len() as f64) as f32)
-    }).collect();
+    let groups: Vec<&[(u64, u32)]> = voxel::runs(&keyed).collect();
+    let centres: Vec<[f32; 3]> = groups.par_iter().map(|g| voxel::centroid(&cloud.xyz, g)).collect();
     let mut labels = vec![NONE; cloud.len()];
     let Some(index) = Index::new(&centres) else { return (labels, SegmentMetrics::default()) };
     let adj = graph::neighbours(&centres, &index, (1.8 * cell) as f32, 8, p.segment_gap_m as f32);

@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::geom::{Index, Shape};
+use crate::geometry::{Index, Shape};
 use crate::cloud::Cloud;
 use super::clean::StrictFilter;
 use crate::params::StemParams;
@@ -44,7 +44,7 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     let step = (slice.len() / 5000).max(1);
     let sample: Vec<[f32; 3]> =
         slice.iter().step_by(step).filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k()))).map(|&i| xyz[i as usize]).collect();
-    m.spacing_m = super::geom::spacing(&sample, full, sample.len());
+    m.spacing_m = crate::geometry::spacing(&sample, full, sample.len());
     let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);

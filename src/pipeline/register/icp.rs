@@ -8,7 +8,8 @@ use utoipa::ToSchema;
 
 use super::rigid::Similarity;
 use crate::params::RegisterParams;
-use crate::pipeline::geom::{Index, Shape};
+use crate::geometry::voxel::{self, VoxelKey};
+use crate::geometry::{Index, Shape};
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct IcpReport {
@@ -31,7 +32,7 @@ struct Surface {
 
 /// Voxel centroids of `points` that lie on stable surfaces, with normals.
 fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
-    let sample = super::voxel_centroids(points, voxel);
+    let sample = voxel::centroids(points, voxel);
     let Some(index) = Index::new(&sample) else { return Surface { points: Vec::new(), normals: Vec::new() } };
     let kept: Vec<(Vector3<f64>, Vector3<f64>)> = sample
         .par_iter()
@@ -83,7 +84,7 @@ pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity
 
 /// One surface sample per `cell` voxel (the first in voxel-key order), with its normal.
 fn thin(s: &Surface, cell: f64) -> Surface {
-    let mut keyed: Vec<(u64, usize)> = s.points.iter().enumerate().map(|(i, q)| (super::cell_key(q, cell), i)).collect();
+    let mut keyed: Vec<(u64, usize)> = s.points.iter().enumerate().map(|(i, q)| (VoxelKey::of([q.x, q.y, q.z], cell).0, i)).collect();
     keyed.sort_unstable();
     keyed.dedup_by_key(|k| k.0);
     Surface { points: keyed.iter().map(|k| s.points[k.1]).collect(), normals: keyed.iter().map(|k| s.normals[k.1]).collect() }

@@ -16,7 +16,6 @@ use utoipa::ToSchema;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::RegisterParams;
-use crate::pipeline::clean::FastHash;
 use rigid::{Gcp, GeorefReport, Similarity};
 use targets::Sphere;
 
@@ -242,28 +241,6 @@ fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -
     }
     out.scan = cloud.scan.clone();
     out
-}
-
-/// Packs the grid cell of `v` (21 bits per axis, ±10 000 cells of `cell` around 0).
-pub(crate) fn cell_key(v: &Vector3<f64>, cell: f64) -> u64 {
-    let k = |x: f64| ((x / cell).floor() as i64 + (1 << 20)) as u64 & 0x1f_ffff;
-    (k(v.x) << 42) | (k(v.y) << 21) | k(v.z)
-}
-
-/// Voxel centroids in voxel-key order (independent of the input order).
-pub fn voxel_centroids(points: &[Vector3<f64>], cell: f64) -> Vec<[f32; 3]> {
-    let mut acc: HashMap<u64, (Vector3<f64>, u32), FastHash> = HashMap::with_hasher(FastHash);
-    for q in points {
-        let e = acc.entry(cell_key(q, cell)).or_insert((Vector3::zeros(), 0));
-        e.0 += q;
-        e.1 += 1;
-    }
-    let mut cells: Vec<(u64, [f32; 3])> = acc.into_iter().map(|(key, (s, n))| {
-        let c = s / n as f64;
-        (key, [c.x as f32, c.y as f32, c.z as f32])
-    }).collect();
-    cells.sort_unstable_by_key(|c| c.0);
-    cells.into_iter().map(|c| c.1).collect()
 }
 
 struct TargetSolution {

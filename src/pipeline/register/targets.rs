@@ -3,15 +3,16 @@
 //! reject stems, poles and flat surfaces.
 use std::collections::HashMap;
 
-use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+use nalgebra::{Vector3, Vector4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::geometry::hash::FastHash;
+use crate::geometry::lsq::{self, Normal};
+use crate::geometry::voxel::{self, VoxelKey};
+use crate::geometry::{Index, Shape};
 use crate::params::RegisterParams;
-use crate::pipeline::clean::FastHash;
-use crate::pipeline::geom::{Index, Shape};
-use super::{cell_key, voxel_centroids};
 
 /// A fitted sphere target, in the frame of the points it came from.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
@@ -28,7 +29,7 @@ pub struct Sphere {
 pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
     let r = p.target_radius_m;
     let voxel = (r / 6.0).max(0.004);
-    let sample = voxel_centroids(points, voxel);
+    let sample = voxel::centroids(points, voxel);
     let Some(index) = Index::new(&sample) else { return Vec::new() };
     let normals: Vec<Option<Vector3<f64>>> = sample
         .par_iter()
@@ -54,6 +55,10 @@ pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
     kept
 }
 
+fn key(v: &Vector3<f64>, cell: f64) -> u64 {
+    VoxelKey::of([v.x, v.y, v.z], cell).0
+}
+
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
@@ -68,7 +73,7 @@ fn vote_peaks(sample: &[[f32; 3]], normals: &[Option<Vector3<f64>>], r: f64, min
         let q = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
         // The normal's sign is unknown without the scanner position: vote both ways.
         for c in [q + r * n, q - r * n] {
-            let e = votes.entry(cell_key(&c, cell)).or_insert((Vector3::zeros(), 0));
+            let e = votes.entry(key(&c, cell)).or_insert((Vector3::zeros(), 0));
             e.0 += c;
             e.1 += 1;
         }
@@ -110,7 +115,7 @@ fn gather(points: &[Vector3<f64>], centres: &[Vector3<f64>], radius: f64) -> Vec
         let mut keys: Vec<u64> = (0..8)
             .map(|corner| {
                 let o = Vector3::new([-1.0, 1.0][corner & 1], [-1.0, 1.0][(corner >> 1) & 1], [-1.0, 1.0][corner >> 2]);
-                cell_key(&(c + radius * o), cell)
+                key(&(c + radius * o), cell)
             })
             .collect();
         keys.sort_unstable();
@@ -122,7 +127,7 @@ fn gather(points: &[Vector3<f64>], centres: &[Vector3<f64>], radius: f64) -> Vec
     let mut near = vec![Vec::new(); centres.len()];
     let r2 = radius * radius;
     for v in points {
-        if let Some(list) = grid.get(&cell_key(v, cell)) {
+        if let Some(list) = grid.get(&key(v, cell)) {
             for &i in list {
                 if (v - centres[i]).norm_squared() <= r2 {
                     near[i].push(*v);
@@ -169,52 +174,39 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
 }
 
 /// Gauss–Newton on Σ(|p − c| − r)² with r fixed.
-pub fn fit_fixed(pts: &[Vector3<f64>], mut c: Vector3<f64>, r: f64) -> Option<Vector3<f64>> {
-    for _ in 0..30 {
-        let mut a = Matrix3::zeros();
-        let mut b = Vector3::zeros();
+pub fn fit_fixed(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<Vector3<f64>> {
+    let normal = |c: &Vector3<f64>| {
+        let mut n = Normal::zeros();
         for q in pts {
             let d = q - c;
-            let n = d.norm();
-            if n < 1e-12 {
-                continue;
+            let l = d.norm();
+            if l >= 1e-12 {
+                n.add(&(-d / l), l - r, 1.0);
             }
-            let j = -d / n;
-            a += j * j.transpose();
-            b -= j * (n - r);
         }
-        let step = a.lu().solve(&b)?;
-        c += step;
-        if step.norm() < 1e-9 {
-            break;
-        }
-    }
-    c.iter().all(|v| v.is_finite()).then_some(c)
+        Some(n)
+    };
+    let out = lsq::gauss_newton(c, 30, 1e-9, normal);
+    (!out.singular && out.x.iter().all(|v| v.is_finite())).then_some(out.x)
 }
 
 /// Gauss–Newton on Σ(|p − c| − r)² over centre and radius.
-pub fn fit_free(pts: &[Vector3<f64>], mut c: Vector3<f64>, mut r: f64) -> Option<(Vector3<f64>, f64)> {
-    for _ in 0..30 {
-        let mut a = Matrix4::zeros();
-        let mut b = Vector4::zeros();
+pub fn fit_free(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<(Vector3<f64>, f64)> {
+    let normal = |x: &Vector4<f64>| {
+        let (c, r) = (x.xyz(), x.w);
+        let mut n = Normal::zeros();
         for q in pts {
             let d = q - c;
-            let n = d.norm();
-            if n < 1e-12 {
-                continue;
+            let l = d.norm();
+            if l >= 1e-12 {
+                n.add(&Vector4::new(-d.x / l, -d.y / l, -d.z / l, -1.0), l - r, 1.0);
             }
-            let j = Vector4::new(-d.x / n, -d.y / n, -d.z / n, -1.0);
-            a += j * j.transpose();
-            b -= j * (n - r);
         }
-        let step = a.lu().solve(&b)?;
-        c += step.xyz();
-        r += step.w;
-        if step.norm() < 1e-9 {
-            break;
-        }
-    }
-    (c.iter().all(|v| v.is_finite()) && r > 0.0).then_some((c, r))
+        Some(n)
+    };
+    let out = lsq::gauss_newton(Vector4::new(c.x, c.y, c.z, r), 30, 1e-9, normal);
+    let (c, r) = (out.x.xyz(), out.x.w);
+    (!out.singular && c.iter().all(|v| v.is_finite()) && r > 0.0).then_some((c, r))
 }
 
 #[cfg(test)]

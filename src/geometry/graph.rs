@@ -3,10 +3,9 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::geom::Index;
+use super::index::Index;
 
 pub const NONE: u32 = u32::MAX;
 
@@ -31,30 +30,6 @@ pub fn neighbours(points: &[[f32; 3]], index: &Index, radius: f32, k: usize, max
             e
         })
         .collect()
-}
-
-/// Voxel patches: centroids, and the point indices of each (in voxel-key order).
-pub fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
-    let mut keyed: Vec<(u64, u32)> = points
-        .par_iter()
-        .enumerate()
-        .map(|(i, q)| (super::register::cell_key(&Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), cell), i as u32))
-        .collect();
-    keyed.par_sort_unstable();
-    let mut centres = Vec::new();
-    let mut members: Vec<Vec<u32>> = Vec::new();
-    for group in keyed.chunk_by(|a, b| a.0 == b.0) {
-        let ids: Vec<u32> = group.iter().map(|g| g.1).collect();
-        let mut c = [0.0f64; 3];
-        for &i in &ids {
-            for a in 0..3 {
-                c[a] += points[i as usize][a] as f64;
-            }
-        }
-        centres.push(c.map(|v| (v / ids.len() as f64) as f32));
-        members.push(ids);
-    }
-    (centres, members)
 }
 
 fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {

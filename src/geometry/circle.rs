@@ -1,7 +1,10 @@
 //! Circle fitting: Taubin's algebraic fit (a start that is unbiased on partial arcs),
 //! geometric least squares by Levenberg–Marquardt, and RANSAC with iterative outlier rejection.
+use nalgebra::Vector3;
 use rand::rngs::SmallRng;
 use rand::{RngExt, SeedableRng};
+
+use super::lsq::{self, Normal};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Circle {
@@ -79,43 +82,35 @@ pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
 
 /// Geometric fit minimising Σ(‖p − c‖ − r)² by Levenberg–Marquardt from `start`.
 pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
-    let mut c = start;
-    let mut lambda = 1e-3;
-    let mut cost = cost_of(pts, &c);
-    for _ in 0..50 {
-        let mut jtj = nalgebra::Matrix3::<f64>::zeros();
-        let mut jtr = nalgebra::Vector3::<f64>::zeros();
+    let normal = |x: &Vector3<f64>| {
+        let c = Circle::from(*x);
+        let mut n = Normal::zeros();
         for p in pts {
-            let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
-            let d = (dx * dx + dy * dy).sqrt().max(1e-12);
-            let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
-            jtj += j * j.transpose();
-            jtr += j * (d - c.r);
+            let (j, r) = gradient(p, &c);
+            n.add(&j, r, 1.0);
         }
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut a = jtj;
-            for k in 0..3 {
-                a[(k, k)] *= 1.0 + lambda;
-            }
-            let Some(step) = a.lu().solve(&(-jtr)) else { break };
-            let next = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
-            let nc = cost_of(pts, &next);
-            if nc < cost {
-                let small = step.norm() < 1e-9;
-                c = next;
-                cost = nc;
-                lambda = (lambda * 0.3).max(1e-12);
-                improved = !small;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
+        n
+    };
+    Circle::from(lsq::levenberg_marquardt(start.into(), 50, normal, |x| cost_of(pts, &Circle::from(*x))))
+}
+
+/// The residual of `p` and its gradient with respect to (cx, cy, r).
+fn gradient(p: &[f64; 2], c: &Circle) -> (Vector3<f64>, f64) {
+    let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
+    let d = (dx * dx + dy * dy).sqrt().max(1e-12);
+    (Vector3::new(-dx / d, -dy / d, -1.0), d - c.r)
+}
+
+impl From<Vector3<f64>> for Circle {
+    fn from(v: Vector3<f64>) -> Circle {
+        Circle { cx: v[0], cy: v[1], r: v[2] }
     }
-    c
+}
+
+impl From<Circle> for Vector3<f64> {
+    fn from(c: Circle) -> Vector3<f64> {
+        Vector3::new(c.cx, c.cy, c.r)
+    }
 }
 
 fn cost_of(pts: &[[f64; 2]], c: &Circle) -> f64 {
@@ -241,37 +236,28 @@ fn robust_cost(pts: &[[f64; 2]], c: &Circle, inlier: f64) -> f64 {
 /// reordering) cannot flip the result between RANSAC hypotheses. Scale: 1.4826·MAD of the
 /// residuals within 3·`inlier`, clamped to [inlier/2, 2·inlier]. Returns the circle and scale.
 fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
-    let mut c = start;
     let mut scale = inlier;
-    for _ in 0..30 {
+    let normal = |x: &Vector3<f64>| {
+        let c = Circle::from(*x);
         let res: Vec<f64> = pts.iter().map(|p| c.residual(p)).collect();
         let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).filter(|r| *r <= 3.0 * inlier).collect();
         if abs.len() < 3 {
-            break;
+            return None;
         }
         let mid = abs.len() / 2;
         let (_, median, _) = abs.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
         scale = (1.4826 * *median).clamp(inlier / 2.0, 2.0 * inlier);
         let k = 4.685 * scale;
-        let w: Vec<f64> = res.iter().map(|r| if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 }).collect();
-        let mut jtj = nalgebra::Matrix3::<f64>::zeros();
-        let mut jtr = nalgebra::Vector3::<f64>::zeros();
-        for (p, (r, w)) in pts.iter().zip(res.iter().zip(&w)) {
-            if *w == 0.0 {
-                continue;
+        let mut n = Normal::zeros();
+        for (p, r) in pts.iter().zip(&res) {
+            let w = if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 };
+            if w != 0.0 {
+                n.add(&gradient(p, &c).0, *r, w);
             }
-            let (dx, dy) = (p[0] - c.cx, p[1] - c.cy);
-            let d = (dx * dx + dy * dy).sqrt().max(1e-12);
-            let j = nalgebra::Vector3::new(-dx / d, -dy / d, -1.0);
-            jtj += j * j.transpose() * *w;
-            jtr += j * (*r * *w);
         }
-        let Some(step) = jtj.lu().solve(&(-jtr)) else { break };
-        c = Circle { cx: c.cx + step[0], cy: c.cy + step[1], r: c.r + step[2] };
-        if step.norm() < 1e-7 {
-            break;
-        }
-    }
+        Some(n)
+    };
+    let c = Circle::from(lsq::gauss_newton(start.into(), 30, 1e-7, normal).x);
     (c, scale)
 }
 
