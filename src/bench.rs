@@ -8,8 +8,6 @@ use std::time::Instant;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::Params;
-use crate::pipeline::{clean, dbh, ground, height, stems};
-use crate::plot::PlotKind;
 use crate::synth::{generate, SceneSpec};
 
 /// Resident and peak resident memory (bytes) of a process, from /proc.
@@ -51,14 +49,41 @@ pub fn scene_of(points: usize, seed: u64) -> SceneSpec {
     SceneSpec { seed, size: base.size * scale.sqrt(), trees: ((base.trees as f64) * scale).round().max(1.0) as usize, shrubs: (base.shrubs as f64 * scale) as usize, ..base }
 }
 
-struct Row {
-    stage: &'static str,
-    seconds: f64,
-    points: usize,
-    peak: u64,
+/// Samples this process's RSS every 5 ms and keeps the peak of each stage.
+struct MemoryObserver {
+    peak: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    stages: std::sync::Mutex<Vec<(String, u64)>>,
 }
 
-/// Runs every stage on a generated plot written to LAZ and read back; prints a table.
+impl MemoryObserver {
+    /// Starts the sampler; it stops when `done` is set.
+    fn start(done: std::sync::Arc<std::sync::atomic::AtomicBool>) -> (MemoryObserver, std::thread::JoinHandle<()>) {
+        let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let p = peak.clone();
+        let sampler = std::thread::spawn(move || {
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                p.fetch_max(rss(std::process::id()).0, std::sync::atomic::Ordering::Relaxed);
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+        });
+        (MemoryObserver { peak, stages: Default::default() }, sampler)
+    }
+}
+
+impl crate::pipeline::Observer for MemoryObserver {
+    fn started(&self, _: &str) {
+        self.peak.store(rss(std::process::id()).0, std::sync::atomic::Ordering::Relaxed);
+    }
+    fn finished(&self, r: &crate::pipeline::StageReport) {
+        let peak = self.peak.load(std::sync::atomic::Ordering::Relaxed).max(rss(std::process::id()).0);
+        if let Ok(mut s) = self.stages.lock() {
+            s.push((r.name.clone(), peak));
+        }
+    }
+}
+
+/// The real pipeline (`app::process`, the service's code path) on a generated plot written
+/// to LAZ and read back; prints each stage's time, rate and peak memory.
 pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
     let t = Instant::now();
@@ -68,49 +93,31 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let n = scene.points.len();
     drop(scene);
     eprintln!("generated and wrote {n} points in {:.1} s", t.elapsed().as_secs_f64());
-    let p = Params::default();
-    let mut rows = Vec::new();
-    let mut timed = |stage: &'static str, points: usize, t: Instant, peak: u64| rows.push(Row { stage, seconds: t.elapsed().as_secs_f64(), points, peak });
-    let t = Instant::now();
-    let (cloud, peak) = with_peak(|| crate::io::lasio::read(&path, 0, u64::MAX));
-    timed("read (LAZ)", n, t, peak);
-    let t = Instant::now();
-    let (cleaned, peak) = with_peak(|| clean::run(cloud?, &p.clean));
-    timed("clean", n, t, peak);
-    let clean::Cleaned { cloud: c, strict, index, .. } = cleaned?;
-    crate::pipeline::release_free_memory();
-    let index = index.ok_or_else(|| Error::stage("bench", "empty cloud"))?;
-    let m = c.len();
-    let t = Instant::now();
-    let (g, peak) = with_peak(|| ground::run(&c, &p.ground, PlotKind::Plot));
-    timed("ground", m, t, peak);
-    let g = g?;
-    crate::pipeline::release_free_memory();
-    let t = Instant::now();
-    let ((cands, sm), peak) = with_peak(|| stems::detect(&c, &g.hag, &index, &strict, &p.stems));
-    timed("stems", m, t, peak);
-    let ctx = dbh::Context { cloud: &c, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &p.dbh, stems: &p.stems, inlier_m: p.dbh.inlier_m.max(0.3 * sm.spacing_m as f64) };
-    let t = Instant::now();
-    let (fitted, peak) = with_peak(|| {
-        use rayon::prelude::*;
-        cands.par_iter().filter_map(|k| dbh::fit(k, &ctx)).collect::<Vec<_>>()
-    });
-    timed("dbh + stem curve", m, t, peak);
-    let t = Instant::now();
-    let (_, peak) = with_peak(|| height::heights(&fitted, &g.chm, &p.height));
-    timed("height", fitted.len(), t, peak);
-    let t = Instant::now();
-    let (_, peak) = with_peak(|| crate::pipeline::tree_models(&c, &g.hag, &fitted, PlotKind::Plot, &p.qsm));
-    timed("qsm (trees)", m, t, peak);
-    let stem_map = &rows[..rows.len() - 1];
-    let core: f64 = stem_map.iter().map(|r| r.seconds).sum();
-    let core_peak = stem_map.iter().map(|r| r.peak).max().unwrap_or(0);
-    let total: f64 = rows.iter().map(|r| r.seconds).sum();
-    let peak = rows.iter().map(|r| r.peak).max().unwrap_or(0);
-    println!("pipeline benchmark: {n} input points, {threads} threads, {} stems found", fitted.len());
+    let meta = crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
+    let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (observer, sampler) = MemoryObserver::start(done.clone());
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let hooks = crate::pipeline::Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let mut run = crate::pipeline::Runner::observed(&hooks, &observer);
+    let out = crate::app::process(&[path], &plan, &wood, &mut run, u64::MAX)?;
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = sampler.join();
+    let peaks = observer.stages.lock().map(|s| s.clone()).unwrap_or_default();
+    println!("pipeline benchmark: {n} input points, {threads} threads, {} stems found", out.trees.len());
     println!("{:<18} {:>9} {:>12} {:>14} {:>10}", "stage", "seconds", "points in", "points/s", "peak MiB");
-    for r in &rows {
-        println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", r.stage, r.seconds, r.points, r.points as f64 / r.seconds, mb(r.peak));
+    let (mut core, mut core_peak, mut total, mut peak) = (0.0, 0u64, 0.0, 0u64);
+    for (st, (_, pk)) in out.summary.stages.iter().zip(&peaks) {
+        let basis = if st.name == "read" { n } else { st.points_in };
+        println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", st.name, st.seconds, basis, basis as f64 / st.seconds, mb(*pk));
+        // The stem map is everything but the tree models (and the carbon, which takes ms).
+        if st.name != "qsm" && st.name != "biomass" {
+            core += st.seconds;
+            core_peak = core_peak.max(*pk);
+        }
+        total += st.seconds;
+        peak = peak.max(*pk);
     }
     println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, stem map", core, n, n as f64 / core, mb(core_peak));
     println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, with QSM", total, n, n as f64 / total, mb(peak));
@@ -329,9 +336,9 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
     cloud.append(&Cloud::from_world(&b, 1));
     let (na, nb) = (a.len(), b.len());
     drop((a, b));
-    let reg = Registration { mode: RegistrationMode::Icp, ..Default::default() };
+    let p = crate::params::RegisterParams { mode: RegistrationMode::Icp, ..Default::default() };
     let t = Instant::now();
-    let (out, peak) = with_peak(|| register::run(cloud, &reg, &Params::default().register));
+    let (out, peak) = with_peak(|| register::run(cloud, &Registration::default(), &p));
     let secs = t.elapsed().as_secs_f64();
     let (_, report) = out?;
     let s = &report.scans[1];
@@ -361,8 +368,8 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
     let start = Instant::now();
     let (model, peak) = with_peak(|| {
-        let (wood, _) = leafwood::wood_mask(&pts, &p.qsm);
-        qsm::build(&pts, &wood, ground, None, &p.qsm)
+        let (wood, _) = leafwood::wood_mask(&pts, &p.leafwood);
+        qsm::build(&pts, &wood, ground, None, p.dbh.height_m, &p.qsm)
     });
     let secs = start.elapsed().as_secs_f64();
     let cylinders = model.as_ref().map_or(0, |q| q.cylinders.len());
@@ -375,10 +382,9 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     let cancel = std::sync::atomic::AtomicBool::new(false);
     let hooks = crate::pipeline::Hooks { progress: &|_, _| {}, cancel: &cancel };
     for enabled in [false, true] {
-        let mut params = p.clone();
-        params.qsm.enabled = enabled;
+        let plan = crate::app::RunPlan::resolve(&meta, Some(&serde_json::json!({"qsm": {"enabled": enabled}})), None)?;
         let start = Instant::now();
-        let (out, peak) = with_peak(|| crate::pipeline::run(cloud.clone(), &meta, &params, &wood, &hooks));
+        let (out, peak) = with_peak(|| crate::pipeline::run(cloud.clone(), &plan, &wood, &mut crate::pipeline::Runner::new(&hooks)));
         let secs = start.elapsed().as_secs_f64();
         let out = out?;
         let stage = out.summary.stages.iter().find(|s| s.name == "qsm");

@@ -4,6 +4,7 @@
 //! queue and worker processes; `api` the HTTP layer; `service` runs them together; `client`
 //! is the resumable upload client; `config` the service settings.
 pub mod api;
+pub mod app;
 pub mod bench;
 pub mod client;
 pub mod cloud;

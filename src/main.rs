@@ -7,7 +7,8 @@ use clap::{Parser, Subcommand};
 use tlscarbon::config::{Config, ServeArgs};
 use tlscarbon::io;
 use tlscarbon::jobs::Budget;
-use tlscarbon::pipeline::{self, Hooks};
+use tlscarbon::app::{self, RunPlan};
+use tlscarbon::pipeline::{self, Hooks, Runner};
 use tlscarbon::plot::PlotMeta;
 use tlscarbon::store::{Role, Store};
 
@@ -397,12 +398,12 @@ fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
 fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &Control) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
-    if meta.registration.is_noop() {
-        meta.registration.mode = tlscarbon::pipeline::register::RegistrationMode::TargetsIcp;
+    let mut plan = RunPlan::resolve(&meta, None, None)?;
+    if !plan.registers() {
+        // Registering is what this command is for: targets, then ICP, unless the plot says how.
+        plan = RunPlan::resolve(&meta, None, Some(&serde_json::json!({"register": {"mode": "targets_icp"}})))?;
     }
-    let params = meta.resolved_params(None)?;
-    let cloud = io::read_scans(scans, Budget::from_machine(1).max_points(false))?;
-    let (merged, report) = tlscarbon::pipeline::register::run(cloud, &meta.registration, &params.register)?;
+    let (merged, report) = app::register(scans, &plan, Budget::from_machine(1).max_points(false))?;
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("registration.json"), serde_json::to_vec_pretty(&report)?)?;
     io::lasio::write(&out.join("registered.laz"), &merged)?;
@@ -420,15 +421,16 @@ fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &C
 fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control, tree_clouds: bool) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
-    let mut params = meta.resolved_params(None)?;
-    params.qsm.export_points |= tree_clouds;
+    let caller = tree_clouds.then(|| serde_json::json!({"segment": {"export_points": true}}));
+    let plan = RunPlan::resolve(&meta, None, caller.as_ref())?;
     let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
     let budget = Budget::from_machine(1);
     let declared: u64 = scans.iter().map(|p| io::declared_points(p)).sum::<tlscarbon::error::Result<u64>>()?;
-    budget.check(declared, params.qsm.enabled)?;
-    let output = tlscarbon::jobs::execute(scans, &meta, &params, &wood, &hooks, budget.max_points(params.qsm.enabled))?;
+    let qsm = plan.params.qsm.enabled;
+    budget.check(declared, qsm)?;
+    let output = app::process(scans, &plan, &wood, &mut Runner::new(&hooks), budget.max_points(qsm))?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
     println!(
@@ -459,17 +461,17 @@ fn validate(trees: &PathBuf, reference: &PathBuf, max_distance_m: f64) -> Result
 
 fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u64>, draws: Option<usize>, wd: Option<PathBuf>) -> Result<()> {
     let meta = load_plot(plot)?;
-    let mut params = meta.resolved_params(None)?;
+    let mut biomass = serde_json::Map::new();
     if let Some(s) = seed {
-        params.biomass.seed = s;
+        biomass.insert("seed".into(), s.into());
     }
     if let Some(d) = draws {
-        params.biomass.draws = d;
+        biomass.insert("draws".into(), d.into());
     }
-    params.check()?;
+    let plan = RunPlan::resolve(&meta, None, Some(&serde_json::json!({ "biomass": biomass })))?;
     let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let bytes = std::fs::read(trees).with_context(|| format!("reading {}", trees.display()))?;
-    let (csv, summary) = tlscarbon::io::tables::carbon_table(&bytes, &meta, &params, &wood)?;
+    let (csv, summary) = app::carbon(&bytes, &plan, &wood)?;
     std::fs::create_dir_all(out)?;
     std::fs::write(out.join("trees.csv"), csv)?;
     std::fs::write(out.join("plot.json"), serde_json::to_vec_pretty(&summary)?)?;

@@ -21,6 +21,43 @@ pub enum PlotKind {
     SingleTree,
 }
 
+/// Forest type (IPCC 2006 ecological zone and forest kind): selects the root-to-shoot ratio of
+/// IPCC Table 4.4 and is a filter of the plot list.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ForestType {
+    #[serde(alias = "tropical_rainforest", alias = "tropical_wet")]
+    TropicalRain,
+    #[serde(alias = "tropical_moist_deciduous")]
+    TropicalMoist,
+    TropicalDry,
+    TemperateConifer,
+    #[serde(alias = "temperate_deciduous")]
+    TemperateBroadleaf,
+    #[serde(alias = "boreal_coniferous")]
+    Boreal,
+    /// No Table 4.4 ratio.
+    Mangrove,
+    /// Anything else (no Table 4.4 ratio).
+    Other,
+}
+
+impl ForestType {
+    /// The stored and filtered name.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ForestType::TropicalRain => "tropical_rain",
+            ForestType::TropicalMoist => "tropical_moist",
+            ForestType::TropicalDry => "tropical_dry",
+            ForestType::TemperateConifer => "temperate_conifer",
+            ForestType::TemperateBroadleaf => "temperate_broadleaf",
+            ForestType::Boreal => "boreal",
+            ForestType::Mangrove => "mangrove",
+            ForestType::Other => "other",
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "UPPERCASE")]
 pub enum Sensor {
@@ -138,10 +175,10 @@ pub struct PlotMeta {
     pub sensor: Sensor,
     #[serde(default)]
     pub kind: PlotKind,
-    /// Plot outline; without it the plot area is the convex hull of detected stems.
+    /// Plot outline; without it the plot area is the convex hull of the ground points.
     pub geometry: Option<Geometry>,
-    /// Forest type / biome, e.g. `temperate_conifer`, `tropical_moist`.
-    pub forest_type: Option<String>,
+    /// Forest type, e.g. `temperate_conifer`, `tropical_moist`.
+    pub forest_type: Option<ForestType>,
     #[serde(default)]
     pub acquisition: Acquisition,
     /// Species assigned to trees without one (binomial).
@@ -150,7 +187,8 @@ pub struct PlotMeta {
     pub carbon_fraction: Option<f64>,
     /// Overrides `params.biomass.route`.
     pub biomass_route: Option<crate::params::BiomassRoute>,
-    /// Whether and how the scans must be registered, and ground control for georeferencing.
+    /// Field control for registration and georeferencing: target centres and GCPs (how the
+    /// scans are tied is `params.register`).
     #[serde(default)]
     pub registration: crate::pipeline::register::Registration,
     /// Partial parameter overrides, merged over the defaults.
@@ -190,11 +228,6 @@ impl PlotMeta {
                 return Err(Error::invalid(format!("carbon_fraction = {cf} must be within 0.3..0.65")));
             }
         }
-        if let Some(r) = self.registration.target_radius_m {
-            if !(r.is_finite() && (0.005..=1.0).contains(&r)) {
-                return Err(Error::invalid(format!("registration.target_radius_m = {r} must be within 0.005..1 m")));
-            }
-        }
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && x.abs() <= MAX_COORD);
         for (k, t) in self.registration.targets.iter().enumerate() {
             if !finite(&[t.x, t.y, t.z]) {
@@ -208,22 +241,6 @@ impl PlotMeta {
         }
         crate::params::Params::with_overrides(self.params.as_ref())?;
         Ok(())
-    }
-
-    /// Resolved parameters: defaults, then the plot's `params`, then a job's overrides, then
-    /// the plot's `carbon_fraction`.
-    pub fn resolved_params(&self, job: Option<&serde_json::Value>) -> Result<crate::params::Params> {
-        let mut p = crate::params::Params::layered(&[self.params.as_ref(), job])?;
-        if let Some(cf) = self.carbon_fraction {
-            p.biomass.carbon_fraction = cf;
-        }
-        if let Some(r) = self.biomass_route {
-            p.biomass.route = r;
-        }
-        if let Some(r) = self.registration.target_radius_m {
-            p.register.target_radius_m = r;
-        }
-        Ok(p)
     }
 }
 

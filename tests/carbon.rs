@@ -2,7 +2,7 @@
 mod common;
 
 use common::data;
-use tlscarbon::params::{BiomassParams, BiomassRoute, Params};
+use tlscarbon::params::{BiomassParams, BiomassRoute};
 use tlscarbon::pipeline::biomass::{chave2014, run, TreeInput, WdLevel, WoodDensity};
 use tlscarbon::plot::PlotMeta;
 
@@ -94,9 +94,9 @@ fn carbon_command_on_the_prf025_field_inventory() {
     let Some(d) = data() else { return };
     let bytes = std::fs::read(d.join("treematching_prf025/PRF025_Field.csv")).unwrap();
     let meta = PlotMeta::from_json(br#"{"name":"PRF025","crs":"EPSG:2959","sensor":"HMLS","geometry":{"center":[312029.5177,5096039.418],"radius_m":11.28},"default_species":"Picea mariana"}"#).unwrap();
-    let params = Params::default();
+    let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None).unwrap();
     let table = tlscarbon::io::tables::wood_density(&d.join("biomass/wdData.csv")).unwrap();
-    let (csv, plot) = tlscarbon::io::tables::carbon_table(&bytes, &meta, &params, &table).unwrap();
+    let (csv, plot) = tlscarbon::app::carbon(&bytes, &plan, &table).unwrap();
     let text = String::from_utf8(csv).unwrap();
     assert_eq!(text.lines().count(), 63);
     assert!(text.lines().next().unwrap().ends_with("carbon_kg,carbon_p2_5,carbon_p97_5,biomass_route,inside_plot"));

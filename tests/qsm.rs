@@ -28,10 +28,10 @@ fn treels_pine_stem_volume_and_dbh() {
     let (h0, h1) = (field[0].0, field[field.len() - 1].0);
     let z = |h: f64| h - cloud.origin[2];
     // As the pipeline hands it over: points 0.2 m above ground and higher.
-    let cleaned = tlscarbon::pipeline::clean::run(cloud.clone(), &Default::default()).unwrap().cloud;
+    let cleaned = tlscarbon::pipeline::clean::run(cloud.clone(), &Default::default()).unwrap().0.cloud;
     let above: Vec<[f32; 3]> = cleaned.xyz.iter().copied().filter(|p| p[2] as f64 >= z(0.2)).collect();
-    let (wood, _) = tlscarbon::pipeline::leafwood::wood_mask(&above, &QsmParams::default());
-    let q = qsm::build(&above, &wood, z(0.0), None, &QsmParams::default()).unwrap();
+    let (wood, _) = tlscarbon::pipeline::leafwood::wood_mask(&above, &Default::default());
+    let q = qsm::build(&above, &wood, z(0.0), None, 1.3, &QsmParams::default()).unwrap();
     let v = qsm::stem_volume_between(&q, z(h0), z(h1));
     for w in field.windows(2) {
         let f = smalian(w);
@@ -53,7 +53,7 @@ fn rtwig_total_volume_near_treeqsm() {
     assert_eq!(out.trees.len(), 1);
     let (t, q) = (&out.trees[0], &out.qsm[0]);
     let (total, stem, branch) = (t.volume_m3.unwrap() * 1e3, t.stem_volume_m3.unwrap() * 1e3, t.branch_volume_m3.unwrap() * 1e3);
-    let by_order: Vec<usize> = t.qsm_branches_by_order.split('|').map(|n| n.parse().unwrap()).collect();
+    let by_order = t.qsm_branches_by_order.clone();
     let (branches, order, length) = (by_order.iter().sum::<usize>(), by_order.len(), t.qsm_branch_length_m.unwrap());
     eprintln!("rtwig: total {total:.2} L (TreeQSM 21.57), stem {stem:.2} L (10.77), branch {branch:.2} L (10.80), {branches} branches (85), max order {order} (5), branch length {length:.2} m (29.34), stem length {:?} m (3.46), QSM DBH {:?} cm (7.35), {} cylinders (1136)", t.qsm_stem_length_m, t.qsm_dbh_cm, q.cylinders.len());
     // The bar: within 15 % of TreeQSM's 21.57 L.
@@ -72,8 +72,8 @@ fn synthetic_volume_errors(leaves: usize) -> (f64, f64) {
         let cloud = tlscarbon::cloud::Cloud::from_world(&t.points, 0);
         let ground = -cloud.origin[2];
         let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
-        let (wood, _) = tlscarbon::pipeline::leafwood::wood_mask(&pts, &p);
-        let q = qsm::build(&pts, &wood, ground, None, &p).unwrap();
+        let (wood, _) = tlscarbon::pipeline::leafwood::wood_mask(&pts, &Default::default());
+        let q = qsm::build(&pts, &wood, ground, None, 1.3, &p).unwrap();
         let total = t.stem_volume_m3 + t.branch_volume_m3;
         let (e_total, e_stem) = (q.volume_m3 / total - 1.0, q.stem_volume_m3 / t.stem_volume_m3 - 1.0);
         eprintln!("tree {seed} ({leaves} leaves): {} points, volume {:.4} vs {:.4} ({:+.1} %), stem {:.4} vs {:.4} ({:+.1} %), branches {:.4} vs {:.4}, DBH {:?} vs {:.2}, {} cylinders",

@@ -92,8 +92,8 @@ fn truth(s: &Scene, k: usize) -> Similarity {
 fn sphere_targets_register_four_stations() {
     let Some(d) = common::data() else { return };
     let s = build(&d, 4, 11);
-    let reg = Registration { mode: RegistrationMode::Targets, ..Default::default() };
-    let (cloud, report) = register::run(merged(&s.scans), &reg, &RegisterParams::default()).unwrap();
+    let p = RegisterParams { mode: RegistrationMode::Targets, ..Default::default() };
+    let (cloud, report) = register::run(merged(&s.scans), &Registration::default(), &p).unwrap();
     assert_eq!(cloud.len(), s.scans.iter().map(Vec::len).sum::<usize>());
     for (k, sc) in report.scans.iter().enumerate() {
         let (mm, deg) = error(&sc.matrix, &truth(&s, k));
@@ -122,8 +122,8 @@ fn icp_recovers_a_decimetre_perturbation() {
     }).collect();
     let push = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(), translation: Vector3::new(0.3 / 2f64.sqrt(), 0.3 / 2f64.sqrt(), 0.0), scale: 1.0 };
     scans[1] = scans[1].iter().map(|p| push.apply(&Vector3::from(*p)).into()).collect();
-    let reg = Registration { mode: RegistrationMode::Icp, ..Default::default() };
-    let (_, report) = register::run(merged(&scans), &reg, &RegisterParams::default()).unwrap();
+    let p = RegisterParams { mode: RegistrationMode::Icp, ..Default::default() };
+    let (_, report) = register::run(merged(&scans), &Registration::default(), &p).unwrap();
     let icp = report.scans[1].icp.clone().unwrap();
     let (mm, deg) = error(&report.scans[1].matrix, &register::icp::inverse(&push));
     eprintln!("ICP: {} iterations, {} pairs, RMSE {:.2} mm, error {mm:.2} mm {deg:.4}°", icp.iterations, icp.pairs, icp.rmse_m * 1e3);

@@ -2,7 +2,6 @@
 use std::sync::atomic::AtomicBool;
 
 use tlscarbon::cloud::Cloud;
-use tlscarbon::params::Params;
 use tlscarbon::pipeline::biomass::WoodDensity;
 use tlscarbon::pipeline::validate::{compare, Obs};
 use tlscarbon::pipeline::{self, Hooks, Output};
@@ -14,7 +13,8 @@ fn run(scene: &Scene) -> Output {
     let meta = PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
-    pipeline::run(cloud, &meta, &Params::default(), &WoodDensity::empty("test"), &hooks).unwrap()
+    let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None).unwrap();
+    pipeline::run(cloud, &plan, &WoodDensity::empty("test"), &mut pipeline::Runner::new(&hooks)).unwrap()
 }
 
 fn metrics(scene: &Scene, out: &Output) -> tlscarbon::pipeline::validate::Validation {

@@ -48,7 +48,7 @@ pub async fn create_job(State(st): State<AppState>, caller: Caller, Path(id): Pa
     } else {
         serde_json::from_slice(&body).map_err(|e| ApiError::unprocessable(format!("job request: {e}")))?
     };
-    plot.meta()?.resolved_params(req.params.as_ref())?;
+    crate::app::RunPlan::resolve(&plot.meta()?, req.params.as_ref(), None)?;
     if st.store.scans(&id).await?.is_empty() {
         return Err(ApiError::unprocessable("the plot has no scans; upload one first"));
     }

@@ -11,7 +11,7 @@ use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::plot_or_404;
 use super::AppState;
-use crate::pipeline::validate::{self, Obs, Validation};
+use crate::pipeline::validate::Validation;
 use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
 use crate::store::{Role, RunRow};
 
@@ -135,13 +135,6 @@ pub async fn validation(State(st): State<AppState>, caller: Caller, Path(id): Pa
     caller.need(Role::Read)?;
     let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
     let csv = st.store.inventory(&id).await?.ok_or_else(|| ApiError::not_found("inventory for this plot"))?;
-    let reference = crate::io::tables::inventory(csv.as_bytes())?;
-    let detected: Vec<Obs> = st
-        .store
-        .trees(&run.job_id)
-        .await?
-        .into_iter()
-        .map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m })
-        .collect();
-    Ok(Json(validate::compare(&detected, &reference, &summary.provenance.params.matching)))
+    let trees = st.store.trees(&run.job_id).await?;
+    Ok(Json(crate::app::validate(&trees, csv.as_bytes(), &summary.provenance.params.matching)?))
 }

@@ -116,11 +116,12 @@ mod tests {
 
     #[test]
     fn keys_order_by_x_and_neighbours_step_one_cell() {
-        let a = VoxelKey::of([0.05, 3.0, -1.0], 0.1);
-        let b = VoxelKey::of([0.15, -3.0, -1.0], 0.1);
+        // Cell centres, so no coordinate sits on a cell boundary.
+        let a = VoxelKey::of([0.05, 0.35, -0.95], 0.1);
+        let b = VoxelKey::of([0.15, -3.05, -0.95], 0.1);
         assert!(a < b);
         assert_eq!(a.neighbour((1, 0, 0)).x(), b.x());
-        assert_eq!(VoxelKey::of([0.25, 3.05, -0.95], 0.1), a.neighbour((2, 0, 1)));
+        assert_eq!(VoxelKey::of([0.25, 0.35, -0.85], 0.1), a.neighbour((2, 0, 1)));
         assert!(VoxelKey::checked(&[2e6, 0.0, 0.0], 1.0).is_none());
         let (c, m) = patches(&[[0.01, 0.01, 0.0], [0.03, 0.01, 0.0], [0.5, 0.5, 0.5]], 0.1);
         assert_eq!(m, vec![vec![0, 1], vec![2]]);

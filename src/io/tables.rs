@@ -51,7 +51,7 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
         opt(t.fit_rmse_cm, 3),
         opt(t.arc_deg, 1),
         t.n_points.to_string(),
-        t.flags.clone(),
+        crate::pipeline::Flag::join(&t.flags),
         opt(t.lean_deg, 2),
         t.inside_plot.to_string(),
         opt(t.volume_m3, 5),
@@ -61,7 +61,7 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
         opt(t.qsm_dbh_cm, 2),
         opt(t.qsm_stem_length_m, 3),
         opt(t.qsm_branch_length_m, 3),
-        t.qsm_branches_by_order.clone(),
+        t.qsm_branches_by_order.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("|"),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec
@@ -236,9 +236,17 @@ pub fn wood_density_or_empty(path: Option<&Path>) -> Result<WoodDensity> {
     }
 }
 
-/// The `carbon` command on any tree table: input columns kept, carbon columns appended.
-pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::params::Params, wood: &WoodDensity) -> Result<(Vec<u8>, crate::pipeline::biomass::PlotCarbon)> {
-    use crate::pipeline::biomass::{self, TreeInput};
+/// A tree table read for the biomass model: the table itself (its columns are kept in the
+/// output) and one input per row.
+pub struct TreeTable {
+    table: Table,
+    pub inputs: Vec<crate::pipeline::biomass::TreeInput>,
+}
+
+/// Reads any tree table (a field inventory or another tool's output) as biomass inputs; a tree
+/// is inside the plot when `geometry` holds its x, y (or when either is unknown).
+pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Result<TreeTable> {
+    use crate::pipeline::biomass::TreeInput;
     let t = Table::parse(bytes)?;
     if t.is_empty() {
         return Err(Error::invalid("the tree table has no rows"));
@@ -263,27 +271,30 @@ pub fn carbon_table(bytes: &[u8], meta: &crate::plot::PlotMeta, params: &crate::
             whole_volume_m3: None,
             species: t.get(r, sp).map(str::to_string),
             wood_density: t.checked(r, wd, 0.05, 1.6)?,
-            inside: match (&meta.geometry, xv, yv) {
+            inside: match (geometry, xv, yv) {
                 (Some(g), Some(x), Some(y)) => g.contains(x, y),
                 _ => true,
             },
         });
     }
-    let area = meta.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
-    let (trees, plot) = biomass::run(&inputs, area, meta.forest_type.as_deref(), meta.default_species.as_deref(), wood, &params.biomass);
+    Ok(TreeTable { table: t, inputs })
+}
+
+/// The table's own columns, then the carbon columns and `inside_plot`.
+pub fn carbon_csv(t: &TreeTable, carbon: &[TreeCarbon]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     let extra: Vec<&str> = CARBON_COLUMNS.iter().copied().chain(["inside_plot"]).collect();
-    let keep: Vec<usize> = (0..t.headers.len()).filter(|i| !extra.contains(&t.headers[*i].as_str())).collect();
-    let mut header: Vec<String> = keep.iter().map(|&i| t.headers[i].clone()).collect();
+    let keep: Vec<usize> = (0..t.table.headers.len()).filter(|i| !extra.contains(&t.table.headers[*i].as_str())).collect();
+    let mut header: Vec<String> = keep.iter().map(|&i| t.table.headers[i].clone()).collect();
     header.extend(extra.iter().map(|s| s.to_string()));
     w.write_record(&header)?;
-    for (r, (c, i)) in trees.iter().zip(&inputs).enumerate() {
-        let mut rec: Vec<String> = keep.iter().map(|&k| t.rows[r].get(k).cloned().unwrap_or_default()).collect();
+    for (r, (c, i)) in carbon.iter().zip(&t.inputs).enumerate() {
+        let mut rec: Vec<String> = keep.iter().map(|&k| t.table.rows[r].get(k).cloned().unwrap_or_default()).collect();
         rec.extend(carbon_fields(c));
         rec.push(i.inside.to_string());
         w.write_record(&rec)?;
     }
-    Ok((w.into_inner().map_err(|e| Error::Io(e.into_error()))?, plot))
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
 /// Target centres from scanner software: `scan,x,y,z` (scan = 0-based file index).

@@ -15,31 +15,10 @@ use tracing::Instrument;
 
 pub use worker::{child_main, Budget};
 
+use crate::app::RunPlan;
 use crate::error::{Error, Result};
-use crate::io;
-use crate::params::Params;
-use crate::pipeline::biomass::WoodDensity;
-use crate::pipeline::{self, CurveRow, Hooks, Output, PlotSummary, StageReport, TreeQsm, TreeRow};
-use crate::plot::PlotMeta;
+use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 use crate::store::{JobRow, JobState, Store};
-
-/// Reads the scans and runs the pipeline: the one code path of `process` and of the worker.
-/// `max_points` (from the memory budget) bounds what the readers accept.
-pub fn execute(scans: &[PathBuf], meta: &PlotMeta, params: &Params, wood: &WoodDensity, hooks: &Hooks, max_points: u64) -> Result<Output> {
-    (hooks.progress)("read", 0.0);
-    let t = Instant::now();
-    let cloud = tracing::info_span!("read").in_scope(|| io::read_scans(scans, max_points))?;
-    let read = StageReport {
-        name: "read".into(),
-        seconds: t.elapsed().as_secs_f64(),
-        points_in: cloud.len(),
-        points_out: cloud.len(),
-        metrics: serde_json::json!({"scans": scans.len()}),
-    };
-    let mut out = pipeline::run(cloud, meta, params, wood, hooks)?;
-    out.summary.stages.insert(0, read);
-    Ok(out)
-}
 
 /// What a run stores: an [`Output`] without its rasters and point clouds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -230,7 +209,7 @@ impl Jobs {
         let plot = self.store.plot(&job.plot_id).await?.ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
         let meta = plot.meta()?;
         let overrides: Option<serde_json::Value> = job.overrides_json.as_deref().map(serde_json::from_str).transpose().map_err(Error::from)?;
-        let params = meta.resolved_params(overrides.as_ref())?;
+        let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         let scans = self.store.scans(&job.plot_id).await?;
         if scans.is_empty() {
             return Err(Failure::failed("the plot has no scans"));
@@ -240,14 +219,14 @@ impl Jobs {
         }
         let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
         let budget = &self.settings.budget;
-        let qsm = params.qsm.enabled;
+        let qsm = plan.params.qsm.enabled;
         budget.check(points, qsm)?;
         let dir = self.settings.jobs_dir.join(&job.id);
         let wood_csv = self.store.wood_density(&job.plot_id).await?;
         let request = worker::Request {
             scans: scans.iter().map(|s| PathBuf::from(&s.path)).collect(),
             meta,
-            params,
+            overrides,
             wood_density: self.settings.wood_density.clone(),
             threads: self.settings.threads,
             max_points: budget.max_points(qsm),

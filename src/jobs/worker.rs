@@ -14,10 +14,10 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::sync::Notify;
 
 use super::{Failure, RunResult};
+use crate::app::{self, RunPlan};
 use crate::error::{Error, Result};
 use crate::io;
-use crate::params::Params;
-use crate::pipeline::Hooks;
+use crate::pipeline::{Hooks, Runner};
 use crate::plot::PlotMeta;
 
 /// What a worker is asked to do.
@@ -25,7 +25,8 @@ use crate::plot::PlotMeta;
 pub(super) struct Request {
     pub scans: Vec<PathBuf>,
     pub meta: PlotMeta,
-    pub params: Params,
+    /// The job's parameter overrides (resolved with the plot into a run plan here).
+    pub overrides: Option<serde_json::Value>,
     /// The server's wood density table; the plot's own (if any) is `wood.csv` beside this.
     pub wood_density: Option<PathBuf>,
     pub threads: usize,
@@ -229,7 +230,8 @@ pub fn child_main(dir: &Path) -> i32 {
     };
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &report, cancel: &cancel };
-    let out = super::execute(&req.scans, &req.meta, &req.params, &wood, &hooks, req.max_points);
+    let mut runner = Runner::new(&hooks);
+    let out = RunPlan::resolve(&req.meta, req.overrides.as_ref(), None).and_then(|plan| app::process(&req.scans, &plan, &wood, &mut runner, req.max_points));
     match out.and_then(|o| Ok(serde_json::to_vec(&RunResult::from(o))?)).and_then(|b| write_atomic(&dir.join("result.json"), &b)) {
         Ok(()) => 0,
         Err(e) => fail(dir, &e),

@@ -12,7 +12,158 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::params::{BiomassParams, BiomassRoute, UserEquation};
+use crate::params::Check;
+use crate::plot::ForestType;
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BiomassRoute {
+    /// Chave et al. 2014 pantropical, AGB = 0.0673 (ρ D² H)^0.976.
+    Chave2014,
+    /// Stem volume × wood density × biomass expansion factor.
+    Volume,
+    /// Volume when a volume exists, otherwise Chave 2014.
+    Auto,
+    /// Chave et al. 2005 with height, dry forest: 0.112 (ρ D² H)^0.916.
+    #[serde(rename = "chave2005_dry")]
+    Chave2005Dry,
+    /// Chave et al. 2005 with height, moist forest: 0.0509 ρ D² H.
+    #[serde(rename = "chave2005_moist")]
+    Chave2005Moist,
+    /// Chave et al. 2005 with height, wet forest: 0.0776 (ρ D² H)^0.940.
+    #[serde(rename = "chave2005_wet")]
+    Chave2005Wet,
+    /// The user's equations (`equations`), matched by species, then genus, then `*`.
+    User,
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum EquationForm {
+    /// AGB = a · D^b
+    Power,
+    /// AGB = exp(a + b · ln D)
+    Log,
+}
+
+/// A published species or group equation, AGB in kg from DBH in cm.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UserEquation {
+    /// Binomial, genus, or `*` for any tree.
+    pub taxon: String,
+    pub form: EquationForm,
+    pub a: f64,
+    pub b: f64,
+    /// Residual standard error in log space (Monte Carlo); 0 for none.
+    #[serde(default)]
+    pub rse: f64,
+    /// DBH range (cm) the equation was fitted on; trees outside get no estimate from it.
+    #[serde(default)]
+    pub dbh_min_cm: Option<f64>,
+    #[serde(default)]
+    pub dbh_max_cm: Option<f64>,
+}
+
+impl UserEquation {
+    pub fn eval(&self, d_cm: f64) -> f64 {
+        match self.form {
+            EquationForm::Power => self.a * d_cm.powf(self.b),
+            EquationForm::Log => (self.a + self.b * d_cm.ln()).exp(),
+        }
+    }
+}
+
+/// Biomass, carbon and uncertainty.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct BiomassParams {
+    pub route: BiomassRoute,
+    /// Carbon fraction of dry biomass (IPCC 2006 default 0.47).
+    pub carbon_fraction: f64,
+    /// Carbon fraction SD for Monte Carlo (IPCC range 0.44–0.50 ≈ ±2σ).
+    pub carbon_fraction_sd: f64,
+    /// Wood density when no species/genus/family match (g cm⁻³).
+    pub default_wood_density: f64,
+    /// SD of the default wood density (g cm⁻³).
+    pub default_wood_density_sd: f64,
+    /// Biomass expansion factor from stem to whole-tree above-ground biomass (volume route).
+    pub bef: f64,
+    /// Monte Carlo draws.
+    pub draws: usize,
+    /// Monte Carlo seed.
+    pub seed: u64,
+    /// DBH measurement SD floor (cm), added to the fit RMSE.
+    pub dbh_sd_cm: f64,
+    /// Height measurement SD as a fraction of height.
+    pub height_sd_frac: f64,
+    /// Root-to-shoot ratio for below-ground biomass; 0 disables.
+    pub root_shoot: f64,
+    /// Take the ratio from IPCC 2006 Table 4.4 by the plot's forest type and AGB class
+    /// (falls back to `root_shoot` for a forest type without an entry).
+    pub root_shoot_ipcc: bool,
+    /// User allometric equations (route `user`, or `auto` when one matches).
+    pub equations: Vec<UserEquation>,
+    /// Carbon fraction by species or genus (e.g. `{"Pinus": 0.51}`), over `carbon_fraction`.
+    pub carbon_fraction_by_taxon: std::collections::BTreeMap<String, f64>,
+    /// Without a plot geometry, the plot area is the convex hull of the ground points (off in
+    /// the `single_tree` preset: a lone tree has no area).
+    pub area_from_hull: bool,
+}
+
+impl Default for BiomassParams {
+    fn default() -> Self {
+        BiomassParams {
+            route: BiomassRoute::Auto,
+            carbon_fraction: 0.47,
+            carbon_fraction_sd: 0.015,
+            default_wood_density: 0.5,
+            default_wood_density_sd: 0.1,
+            bef: 1.3,
+            draws: 1000,
+            seed: 42,
+            dbh_sd_cm: 0.5,
+            height_sd_frac: 0.1,
+            root_shoot: 0.0,
+            root_shoot_ipcc: false,
+            equations: Vec::new(),
+            carbon_fraction_by_taxon: Default::default(),
+            area_from_hull: true,
+        }
+    }
+}
+
+impl BiomassParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("biomass.carbon_fraction", self.carbon_fraction, 0.3, 0.65);
+        c.range("biomass.carbon_fraction_sd", self.carbon_fraction_sd, 0.0, 0.1);
+        c.range("biomass.default_wood_density", self.default_wood_density, 0.05, 1.6);
+        c.range("biomass.default_wood_density_sd", self.default_wood_density_sd, 0.0, 0.5);
+        c.range("biomass.bef", self.bef, 1.0, 5.0);
+        c.count("biomass.draws", self.draws, 1, 1_000_000);
+        c.range("biomass.dbh_sd_cm", self.dbh_sd_cm, 0.0, 10.0);
+        c.range("biomass.height_sd_frac", self.height_sd_frac, 0.0, 1.0);
+        c.range("biomass.root_shoot", self.root_shoot, 0.0, 2.0);
+        for (k, e) in self.equations.iter().enumerate() {
+            let f = |n: &str| format!("biomass.equations[{k}].{n}");
+            c.holds(!e.taxon.trim().is_empty(), &format!("{} must name a binomial, a genus or *", f("taxon")));
+            c.range(&f("a"), e.a, -1e6, 1e6);
+            c.range(&f("b"), e.b, -100.0, 100.0);
+            c.range(&f("rse"), e.rse, 0.0, 2.0);
+            for (n, v) in [("dbh_min_cm", e.dbh_min_cm), ("dbh_max_cm", e.dbh_max_cm)] {
+                if let Some(v) = v {
+                    c.range(&f(n), v, 0.0, 1500.0);
+                }
+            }
+            if let (Some(lo), Some(hi)) = (e.dbh_min_cm, e.dbh_max_cm) {
+                c.holds(lo < hi, &format!("{} must be below {}", f("dbh_min_cm"), f("dbh_max_cm")));
+            }
+        }
+        for (taxon, cf) in &self.carbon_fraction_by_taxon {
+            c.range(&format!("biomass.carbon_fraction_by_taxon.{taxon}"), *cf, 0.3, 0.65);
+        }
+    }
+}
 
 /// Prior SD of wood density by taxonomic level (BIOMASS `sd_10`, g cm⁻³).
 pub const SD_SPECIES: f64 = 0.0708;
@@ -129,12 +280,30 @@ pub fn chave2014(rho: f64, d_cm: f64, h_m: f64) -> f64 {
     0.0673 * (rho * d_cm * d_cm * h_m).powf(0.976)
 }
 
-/// Chave et al. 2005 with height: (a, b) in AGB = a (ρ D² H)^b for dry, moist, wet forests.
-pub fn chave2005(forest: &str, rho: f64, d_cm: f64, h_m: f64) -> f64 {
-    let (a, b) = match forest {
-        f if f.contains("dry") => (0.112, 0.916),
-        f if f.contains("wet") => (0.0776, 0.940),
-        _ => (0.0509, 1.0),
+/// The three forest forms of Chave et al. 2005.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Chave2005 {
+    Dry,
+    Moist,
+    Wet,
+}
+
+impl Chave2005 {
+    fn name(&self) -> &'static str {
+        match self {
+            Chave2005::Dry => "dry",
+            Chave2005::Moist => "moist",
+            Chave2005::Wet => "wet",
+        }
+    }
+}
+
+/// Chave et al. 2005 with height: AGB = a (ρ D² H)^b, (a, b) by forest form.
+pub fn chave2005(form: Chave2005, rho: f64, d_cm: f64, h_m: f64) -> f64 {
+    let (a, b) = match form {
+        Chave2005::Dry => (0.112, 0.916),
+        Chave2005::Wet => (0.0776, 0.940),
+        Chave2005::Moist => (0.0509, 1.0),
     };
     a * (rho * d_cm * d_cm * h_m).powf(b)
 }
@@ -270,7 +439,7 @@ enum Model {
     Volume(f64),
     WholeVolume(f64),
     Chave2014,
-    Chave2005(&'static str),
+    Chave2005(Chave2005),
     User(usize),
 }
 
@@ -302,7 +471,7 @@ impl Model {
             Model::Volume(_) => "volume".into(),
             Model::WholeVolume(_) => "qsm_volume".into(),
             Model::Chave2014 => "chave2014".into(),
-            Model::Chave2005(f) => format!("chave2005_{f}"),
+            Model::Chave2005(f) => format!("chave2005_{}", f.name()),
             Model::User(i) => format!("user:{}", p.equations[i].taxon),
         }
     }
@@ -326,9 +495,9 @@ fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Mod
     match p.route {
         BiomassRoute::Volume => volume,
         BiomassRoute::Chave2014 => with_h(Model::Chave2014),
-        BiomassRoute::Chave2005Dry => with_h(Model::Chave2005("dry")),
-        BiomassRoute::Chave2005Moist => with_h(Model::Chave2005("moist")),
-        BiomassRoute::Chave2005Wet => with_h(Model::Chave2005("wet")),
+        BiomassRoute::Chave2005Dry => with_h(Model::Chave2005(Chave2005::Dry)),
+        BiomassRoute::Chave2005Moist => with_h(Model::Chave2005(Chave2005::Moist)),
+        BiomassRoute::Chave2005Wet => with_h(Model::Chave2005(Chave2005::Wet)),
         BiomassRoute::User => user,
         BiomassRoute::Auto => volume.or(user).or_else(|| with_h(Model::Chave2014)),
     }
@@ -344,31 +513,30 @@ fn taxon_carbon_fraction(p: &BiomassParams, species: Option<&str>) -> f64 {
 
 /// Root-to-shoot ratio R of IPCC 2006 (Vol. 4, ch. 4, Table 4.4) by forest type and the
 /// plot's above-ground biomass (Mg ha⁻¹); `None` for a forest type without an entry.
-pub fn ipcc_root_shoot(forest: &str, agb_mg_ha: f64) -> Option<f64> {
-    let f = forest.to_ascii_lowercase();
-    let r = match () {
-        _ if f.contains("tropical") && (f.contains("rain") || f.contains("wet")) => 0.37,
-        _ if f.contains("tropical") && f.contains("moist") => if agb_mg_ha < 125.0 { 0.20 } else { 0.24 },
-        _ if f.contains("tropical") && f.contains("dry") => if agb_mg_ha < 20.0 { 0.56 } else { 0.28 },
-        _ if f.contains("temperate") && f.contains("conifer") => match agb_mg_ha {
+pub fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
+    let r = match forest {
+        ForestType::TropicalRain => 0.37,
+        ForestType::TropicalMoist => if agb_mg_ha < 125.0 { 0.20 } else { 0.24 },
+        ForestType::TropicalDry => if agb_mg_ha < 20.0 { 0.56 } else { 0.28 },
+        ForestType::TemperateConifer => match agb_mg_ha {
             a if a < 50.0 => 0.40,
             a if a <= 150.0 => 0.29,
             _ => 0.20,
         },
-        _ if f.contains("temperate") && (f.contains("broadleaf") || f.contains("deciduous")) => match agb_mg_ha {
+        ForestType::TemperateBroadleaf => match agb_mg_ha {
             a if a < 75.0 => 0.46,
             a if a <= 150.0 => 0.23,
             _ => 0.24,
         },
-        _ if f.contains("boreal") => if agb_mg_ha < 75.0 { 0.39 } else { 0.24 },
-        _ => return None,
+        ForestType::Boreal => if agb_mg_ha < 75.0 { 0.39 } else { 0.24 },
+        ForestType::Mangrove | ForestType::Other => return None,
     };
     Some(r)
 }
 
 /// Per-tree carbon with Monte Carlo intervals, and plot totals over trees flagged `inside`.
 /// `forest` (the plot's forest type) selects the IPCC root-to-shoot ratio when enabled.
-pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<&str>, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
+pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<ForestType>, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
     let n = p.draws;
     let cf_draws: Vec<f64> = {
         let mut rng = SmallRng::seed_from_u64(p.seed ^ 0x9e37_79b9_7f4a_7c15);
@@ -387,7 +555,7 @@ pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<&str>, default_spec
     let agb_inside: f64 = trees.iter().zip(&plans).filter(|(t, _)| t.inside).filter_map(|(t, (r, m))| m.map(|m| point(t, r, &m))).sum();
     let per_ha = if area_ha > 0.0 { 1.0 / (1000.0 * area_ha) } else { f64::NAN };
     let (rs, rs_source) = match (p.root_shoot_ipcc, forest.and_then(|f| ipcc_root_shoot(f, agb_inside * per_ha))) {
-        (true, Some(r)) => (r, format!("IPCC 2006 Table 4.4 ({})", forest.unwrap_or(""))),
+        (true, Some(r)) => (r, format!("IPCC 2006 Table 4.4 ({})", forest.map_or("", |f| f.as_str()))),
         _ => (p.root_shoot, if p.root_shoot > 0.0 { "params.biomass.root_shoot".into() } else { "none".into() }),
     };
     let per_tree: Vec<(TreeCarbon, Option<Vec<f64>>)> = trees
@@ -577,15 +745,15 @@ mod more_tests {
 
     #[test]
     fn ipcc_root_shoot_by_forest_and_biomass() {
-        assert_eq!(ipcc_root_shoot("temperate_conifer", 40.0), Some(0.40));
-        assert_eq!(ipcc_root_shoot("temperate_conifer", 100.0), Some(0.29));
-        assert_eq!(ipcc_root_shoot("temperate_conifer", 200.0), Some(0.20));
-        assert_eq!(ipcc_root_shoot("tropical_rainforest", 300.0), Some(0.37));
-        assert_eq!(ipcc_root_shoot("mangrove", 300.0), None);
+        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 40.0), Some(0.40));
+        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 100.0), Some(0.29));
+        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 200.0), Some(0.20));
+        assert_eq!(ipcc_root_shoot(ForestType::TropicalRain, 300.0), Some(0.37));
+        assert_eq!(ipcc_root_shoot(ForestType::Mangrove, 300.0), None);
         let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 50, root_shoot_ipcc: true, ..Default::default() };
         let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
         // 723 kg on 0.01 ha = 72.3 Mg/ha → temperate conifer class 50–150: R = 0.29.
-        let (trees, plot) = run(&[t], 0.01, Some("temperate_conifer"), None, &WoodDensity::empty("t"), &p);
+        let (trees, plot) = run(&[t], 0.01, Some(ForestType::TemperateConifer), None, &WoodDensity::empty("t"), &p);
         assert_eq!(plot.root_shoot, 0.29);
         assert!((trees[0].bgb_kg - 0.29 * trees[0].agb_kg).abs() < 1e-9);
         assert!((trees[0].carbon_kg - 1.29 * 0.47 * trees[0].agb_kg).abs() < 1e-9);

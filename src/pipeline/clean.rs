@@ -8,14 +8,71 @@
 use std::collections::HashMap;
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::cloud::Cloud;
 use crate::geometry::hash::FastHash;
 use crate::geometry::voxel::{self, VoxelKey, NEIGHBOURS26};
 use crate::geometry::Index;
 use crate::error::{Error, Result};
-use crate::params::CleanParams;
+use super::runner::StageMetrics;
+use crate::params::Check;
+
+/// Cleaning and subsampling.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct CleanParams {
+    /// Voxel-centroid subsampling edge (m); 0 disables. 1 cm keeps stem surfaces intact.
+    pub voxel_m: f64,
+    /// Minimum point spacing after voxelling (m); 0 disables.
+    pub min_distance_m: f64,
+    /// Statistical outlier removal: neighbours per point.
+    pub sor_k: usize,
+    /// Statistical outlier removal: drop points whose mean neighbour distance exceeds mean + n·σ.
+    pub sor_sigma: f64,
+    /// Points with no neighbour within this radius are removed (m); 0 disables.
+    pub canopy_isolated_radius_m: f64,
+    /// Strict isolated-point radius (m), raised to 3 × point spacing; 0 disables. Points
+    /// failing it (or SOR) are kept for the canopy but not used for stems.
+    pub isolated_radius_m: f64,
+    /// Points (besides itself) a point needs within `isolated_radius_m` to be kept.
+    pub isolated_min_neighbours: usize,
+    /// The strict isolation radius is at least this many point spacings.
+    pub isolated_spacing_factor: f64,
+    /// SOR statistics come from at most this many evenly spread points.
+    pub sor_sample: usize,
+}
+
+impl Default for CleanParams {
+    fn default() -> Self {
+        CleanParams {
+            voxel_m: 0.01,
+            min_distance_m: 0.0,
+            sor_k: 8,
+            sor_sigma: 3.0,
+            canopy_isolated_radius_m: 0.5,
+            isolated_radius_m: 0.1,
+            isolated_min_neighbours: 2,
+            isolated_spacing_factor: 3.0,
+            sor_sample: 200_000,
+        }
+    }
+}
+
+impl CleanParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("clean.voxel_m", self.voxel_m, 0.0, 0.5);
+        c.range("clean.min_distance_m", self.min_distance_m, 0.0, 1.0);
+        c.count("clean.sor_k", self.sor_k, 0, 100);
+        c.range("clean.sor_sigma", self.sor_sigma, 0.0, 20.0);
+        c.range("clean.canopy_isolated_radius_m", self.canopy_isolated_radius_m, 0.0, 10.0);
+        c.range("clean.isolated_radius_m", self.isolated_radius_m, 0.0, 1.0);
+        c.count("clean.isolated_min_neighbours", self.isolated_min_neighbours, 0, 100);
+        c.range("clean.isolated_spacing_factor", self.isolated_spacing_factor, 0.0, 20.0);
+        c.count("clean.sor_sample", self.sor_sample, 1000, 100_000_000);
+    }
+}
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct CleanMetrics {
@@ -39,7 +96,12 @@ pub struct Cleaned {
     pub cloud: Cloud,
     pub index: Option<Index>,
     pub strict: StrictFilter,
-    pub metrics: CleanMetrics,
+}
+
+impl StageMetrics for CleanMetrics {
+    fn points_out(&self) -> usize {
+        self.output_points
+    }
 }
 
 /// Isolated-point test (`n` others within `r`) and statistical outlier removal (mean distance
@@ -69,10 +131,7 @@ fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
     used.iter().map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / used.len().max(1) as f64
 }
 
-/// SOR statistics from at most this many evenly spread points.
-const SOR_SAMPLE: usize = 200_000;
-
-pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
+pub fn run(cloud: Cloud, p: &CleanParams) -> Result<(Cleaned, CleanMetrics)> {
     let mut m = CleanMetrics { input_points: cloud.len(), ..Default::default() };
     let mut c = voxel(&cloud, p.voxel_m)?;
     drop(cloud);
@@ -90,12 +149,12 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
         m.spacing_m = crate::geometry::spacing(&c.xyz, idx, 5000);
-        m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(3.0 * m.spacing_m);
+        m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(p.isolated_spacing_factor as f32 * m.spacing_m);
         if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
             strict.isolated = Some((m.isolated_radius_used_m, p.isolated_min_neighbours));
         }
         if p.sor_k > 0 && p.sor_sigma > 0.0 {
-            let step = (c.len() / SOR_SAMPLE).max(1);
+            let step = (c.len() / p.sor_sample.max(1)).max(1);
             let d: Vec<f64> = (0..c.len()).step_by(step).collect::<Vec<_>>().par_iter().map(|&i| mean_distance(&idx.knn(&c.xyz[i], p.sor_k + 1), p.sor_k)).collect();
             let n = d.len().max(1) as f64;
             let mu = d.iter().sum::<f64>() / n;
@@ -105,7 +164,7 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<Cleaned> {
         }
     }
     m.output_points = c.len();
-    Ok(Cleaned { cloud: c, index, strict, metrics: m })
+    Ok((Cleaned { cloud: c, index, strict }, m))
 }
 
 /// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
@@ -269,7 +328,7 @@ mod tests {
         let keep = grid_not_isolated(&c, 0.05, 2);
         assert_eq!(keep.iter().filter(|k| !**k).count(), 1);
         assert!(!keep[400]);
-        let cleaned = run(c.clone(), &CleanParams { voxel_m: 0.0, canopy_isolated_radius_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }).unwrap();
+        let (cleaned, _) = run(c.clone(), &CleanParams { voxel_m: 0.0, canopy_isolated_radius_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }).unwrap();
         let idx = cleaned.index.as_ref().unwrap();
         let strict: Vec<bool> = cleaned.cloud.xyz.iter().map(|q| cleaned.strict.passes(&idx.knn(q, cleaned.strict.k()))).collect();
         let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();

@@ -1,14 +1,116 @@
 //! Per-stem fitting: axis from circle centres in the slice, DBH at breast height above the
 //! local DTM (circle fitted in the plane normal to the axis, so leaning stems are measured
 //! across, not obliquely), and a stem curve tracked section by section up the visible stem.
-use serde::Serialize;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::geometry::circle::{self, RobustOpts};
 use crate::geometry::raster::Raster;
 use crate::geometry::Index;
 use super::stems::Candidate;
 use crate::cloud::Cloud;
-use crate::params::{DbhParams, StemParams};
+use super::report::Flag;
+use super::stems::StemParams;
+use super::runner::StageMetrics;
+use crate::params::Check;
+
+/// Diameter fitting at breast height and along the stem.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct DbhParams {
+    /// Breast height above local ground (m).
+    pub height_m: f64,
+    /// Half-thickness of the DBH band (m): 0.2 → 1.1–1.5 m.
+    pub band_half_m: f64,
+    /// RANSAC iterations per circle.
+    pub ransac_iterations: usize,
+    /// RANSAC inlier distance (m).
+    pub inlier_m: f64,
+    /// Arc coverage below this is flagged (degrees).
+    pub min_arc_deg: f64,
+    /// Fit RMSE above this fraction of the radius is flagged.
+    pub max_rmse_frac: f64,
+    /// Fewest points for a circle fit.
+    pub min_points: usize,
+    /// A breast-height section with more band points inside half its radius than this
+    /// fraction of its circle's inliers is not a stem (stems are hollow; bushes, foliage
+    /// clumps and regeneration that happen to fit a circle are not).
+    pub max_inside_frac: f64,
+    /// Stem-curve step (m).
+    pub curve_step_m: f64,
+    /// Stem-curve section half-thickness (m).
+    pub curve_half_m: f64,
+    /// Consecutive failed sections that end the stem curve.
+    pub curve_max_gaps: usize,
+    /// Height of the slice sections whose circles give the stem axis (m).
+    pub section_m: f64,
+    /// Consistent slice sections a stem needs.
+    pub min_sections: usize,
+    /// Sections of a candidate leaning more than this are cut across its lean (degrees).
+    pub lean_project_deg: f64,
+    /// Stems leaning more than this are flagged `leaning` (degrees).
+    pub leaning_flag_deg: f64,
+    /// The ground at a stem is the DTM on a ring this far outside its bark (m).
+    pub ground_ring_m: f64,
+    /// A stem-curve section further than this fraction (or 1 cm) from its neighbours' median
+    /// is dropped (a branch whorl or a one-sided fit).
+    pub taper_outlier_frac: f64,
+    /// Neighbours of a section within this height take part in that median (m).
+    pub taper_window_m: f64,
+    /// The RANSAC inlier distance is at least this many point spacings.
+    pub inlier_spacing_factor: f64,
+}
+
+impl Default for DbhParams {
+    fn default() -> Self {
+        DbhParams {
+            height_m: 1.3,
+            band_half_m: 0.2,
+            ransac_iterations: 300,
+            inlier_m: 0.01,
+            min_arc_deg: 180.0,
+            max_rmse_frac: 0.1,
+            min_points: 15,
+            max_inside_frac: 0.1,
+            curve_step_m: 0.5,
+            curve_half_m: 0.1,
+            curve_max_gaps: 4,
+            section_m: 0.25,
+            min_sections: 3,
+            lean_project_deg: 3.0,
+            leaning_flag_deg: 15.0,
+            ground_ring_m: 0.25,
+            taper_outlier_frac: 0.08,
+            taper_window_m: 1.0,
+            inlier_spacing_factor: 0.3,
+        }
+    }
+}
+
+impl DbhParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("dbh.height_m", self.height_m, 0.5, 3.0);
+        c.range("dbh.band_half_m", self.band_half_m, 0.02, 1.0);
+        c.count("dbh.ransac_iterations", self.ransac_iterations, 10, 100_000);
+        c.range("dbh.inlier_m", self.inlier_m, 0.0005, 0.2);
+        c.range("dbh.min_arc_deg", self.min_arc_deg, 0.0, 360.0);
+        c.range("dbh.max_rmse_frac", self.max_rmse_frac, 0.0, 1.0);
+        c.count("dbh.min_points", self.min_points, 3, 1_000_000);
+        c.range("dbh.max_inside_frac", self.max_inside_frac, 0.0, 1.0);
+        c.range("dbh.curve_step_m", self.curve_step_m, 0.05, 5.0);
+        c.range("dbh.curve_half_m", self.curve_half_m, 0.01, 1.0);
+        c.count("dbh.curve_max_gaps", self.curve_max_gaps, 0, 100);
+        c.range("dbh.section_m", self.section_m, 0.05, 2.0);
+        c.count("dbh.min_sections", self.min_sections, 2, 100);
+        c.range("dbh.lean_project_deg", self.lean_project_deg, 0.0, 80.0);
+        c.range("dbh.leaning_flag_deg", self.leaning_flag_deg, 0.0, 90.0);
+        c.range("dbh.ground_ring_m", self.ground_ring_m, 0.0, 5.0);
+        c.range("dbh.taper_outlier_frac", self.taper_outlier_frac, 0.0, 1.0);
+        c.range("dbh.taper_window_m", self.taper_window_m, 0.1, 10.0);
+        c.range("dbh.inlier_spacing_factor", self.inlier_spacing_factor, 0.0, 10.0);
+    }
+}
 
 /// One cross-section of a stem. Heights above local ground (m), positions local (m).
 #[derive(Clone, Debug, Serialize)]
@@ -34,7 +136,7 @@ pub struct Stem {
     pub dbh: Section,
     pub lean_deg: f64,
     pub curve: Vec<Section>,
-    pub flags: Vec<&'static str>,
+    pub flags: Vec<Flag>,
 }
 
 pub struct Context<'a> {
@@ -96,6 +198,57 @@ struct SlicePrior {
     centres: Vec<(f64, f64, f64)>,
 }
 
+/// Metrics of the DBH stage.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct DbhMetrics {
+    pub candidates: usize,
+    /// Candidates without a measurable breast-height section (not stems).
+    pub not_stems: usize,
+    /// Candidates whose fit panicked (dropped; the rest went on).
+    pub crashed: usize,
+    pub stems: usize,
+    /// RANSAC inlier distance used: max(`inlier_m`, `inlier_spacing_factor` × spacing).
+    pub inlier_used_m: f64,
+}
+
+impl StageMetrics for DbhMetrics {
+    fn points_out(&self) -> usize {
+        self.stems
+    }
+}
+
+/// Fits every candidate in parallel, each under `catch_unwind` (one bad tree never fails a
+/// plot), and drops duplicates; stems come ordered west to east, then south to north.
+pub fn fit_all(cands: &[Candidate], ctx: &Context) -> (Vec<Stem>, DbhMetrics) {
+    let fitted: Vec<std::result::Result<Option<Stem>, ()>> = cands
+        .par_iter()
+        .map(|c| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fit(c, ctx))).map_err(|_| ()))
+        .collect();
+    let crashed = fitted.iter().filter(|f| f.is_err()).count();
+    let not_stems = fitted.iter().filter(|f| matches!(f, Ok(None))).count();
+    let stems = dedupe(fitted.into_iter().filter_map(|f| f.ok().flatten()).collect());
+    let m = DbhMetrics { candidates: cands.len(), not_stems, crashed, stems: stems.len(), inlier_used_m: ctx.inlier_m };
+    (stems, m)
+}
+
+/// Drops stems whose breast-height centre lies inside a better-measured stem.
+fn dedupe(mut stems: Vec<Stem>) -> Vec<Stem> {
+    stems.sort_by(|a, b| b.dbh.points.cmp(&a.dbh.points).then(a.x.total_cmp(&b.x)).then(a.y.total_cmp(&b.y)));
+    let mut kept: Vec<Stem> = Vec::new();
+    for s in stems {
+        let clash = kept.iter().any(|k| {
+            let r = k.dbh.diameter_cm.max(s.dbh.diameter_cm) / 200.0;
+            (k.x - s.x).hypot(k.y - s.y) < r.max(0.05)
+        });
+        if !clash {
+            kept.push(s);
+        }
+    }
+    // Ids follow position (west to east, then south to north), so they survive reordering.
+    kept.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    kept
+}
+
 /// Fits one candidate; `None` when it is not a measurable stem.
 pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     let prior = slice_prior(cand, ctx)?;
@@ -105,7 +258,7 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     }
     let p = ctx.dbh;
     let r = prior.radius;
-    let z_ground = ground_under(&axis, ctx.dtm, r);
+    let z_ground = ground_under(&axis, ctx.dtm, r + p.ground_ring_m);
     let mut flags = Vec::new();
     // No circle at breast height: not a measurable stem (counted by the caller, not reported).
     let dbh = section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02))?;
@@ -113,20 +266,20 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
         return None;
     }
     if dbh.arc_deg < p.min_arc_deg {
-        flags.push("low_arc");
+        flags.push(Flag::LowArc);
     }
     if !(dbh.rmse_cm <= p.max_rmse_frac * dbh.diameter_cm / 2.0) {
-        flags.push("high_rmse");
+        flags.push(Flag::HighRmse);
     }
     if dbh.points < p.min_points {
-        flags.push("few_points");
+        flags.push(Flag::FewPoints);
     }
     let mut centres = prior.centres.clone();
     centres.push((dbh.x, dbh.y, z_ground + p.height_m));
     axis = Axis::through(&centres).unwrap_or(axis);
     let curve = stem_curve(ctx, axis, z_ground, &dbh, centres);
-    if axis.lean_deg() > 15.0 {
-        flags.push("leaning");
+    if axis.lean_deg() > p.leaning_flag_deg {
+        flags.push(Flag::Leaning);
     }
     Some(Stem { x: dbh.x, y: dbh.y, z_ground, lean_deg: axis.lean_deg(), dbh, curve, flags })
 }
@@ -139,7 +292,7 @@ fn lean_direction(cand: &Candidate, ctx: &Context) -> Option<nalgebra::Vector3<f
     let shape = crate::geometry::Shape::of(cand.idx.iter().map(|&i| &ctx.cloud.xyz[i as usize]))?;
     let d = if shape.vectors[2].z < 0.0 { -shape.vectors[2] } else { shape.vectors[2] };
     let tilt = d.z.clamp(-1.0, 1.0).acos().to_degrees();
-    (tilt > 3.0 && tilt <= ctx.stems.max_lean_deg).then_some(d)
+    (tilt > ctx.dbh.lean_project_deg && tilt <= ctx.stems.max_lean_deg).then_some(d)
 }
 
 /// Circles through the candidate's own points in 0.25 m sections of the slice, in the plane
@@ -158,9 +311,10 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
         (d, e1, e2)
     });
     let mut fits = Vec::new();
-    let mut h = s.slice_min_m + 0.125;
-    while h <= s.slice_max_m - 0.125 + 1e-9 {
-        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand.idx.iter().filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= 0.125).fold(
+    let half = ctx.dbh.section_m / 2.0;
+    let mut h = s.slice_min_m + half;
+    while h <= s.slice_max_m - half + 1e-9 {
+        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand.idx.iter().filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= half).fold(
             (Vec::new(), 0.0),
             |(mut v, z), &i| {
                 let q = ctx.cloud.xyz[i as usize];
@@ -189,9 +343,9 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
                 }
             }
         }
-        h += 0.25;
+        h += ctx.dbh.section_m;
     }
-    if fits.len() < 3 {
+    if fits.len() < ctx.dbh.min_sections {
         return None;
     }
     // The stem's radius is the one most sections agree with; on a tie the lower sections win,
@@ -208,7 +362,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     let med = group[group.len() / 2];
     let centres: Vec<(f64, f64, f64)> =
         fits.iter().filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01).map(|(c, z)| (c.cx, c.cy, *z)).collect();
-    if centres.len() < 3 {
+    if centres.len() < ctx.dbh.min_sections {
         return None;
     }
     Some(SlicePrior { axis: Axis::through(&centres)?, radius: med, centres })
@@ -217,8 +371,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
 /// Ground height at the stem: the median of the DTM on a ring just outside the stem, since
 /// the terrain under the stem is unseen and root-collar points tend to lift the DTM there.
 /// On a planar slope the ring median equals the height at the centre.
-fn ground_under(axis: &Axis, dtm: &Raster, r: f64) -> f64 {
-    let ring = r + 0.25;
+fn ground_under(axis: &Axis, dtm: &Raster, ring: f64) -> f64 {
     let mut z = dtm.sample(axis.x0 as f32, axis.y0 as f32) as f64;
     for _ in 0..3 {
         let (x, y) = axis.at(z);
@@ -340,22 +493,24 @@ fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut
         }
         h += step;
     }
-    drop_taper_outliers(curve, p.height_m)
+    drop_taper_outliers(curve, p)
 }
 
-/// Removes sections that break the taper: more than 8 % (or 1 cm) from the median of the
-/// sections within ±1 m — typically a branch whorl or a one-sided fit. The DBH section stays.
-fn drop_taper_outliers(curve: Vec<Section>, dbh_h: f64) -> Vec<Section> {
+/// Removes sections that break the taper: more than `taper_outlier_frac` (or 1 cm) from the
+/// median of the sections within ±`taper_window_m` — typically a branch whorl or a one-sided
+/// fit. The DBH section stays.
+fn drop_taper_outliers(curve: Vec<Section>, p: &DbhParams) -> Vec<Section> {
+    let dbh_h = p.height_m;
     let keep: Vec<bool> = curve
         .iter()
         .map(|s| {
             if (s.height_m - dbh_h).abs() < 1e-9 {
                 return true;
             }
-            let mut near: Vec<f64> = curve.iter().filter(|o| (o.height_m - s.height_m).abs() <= 1.0 + 1e-9).map(|o| o.diameter_cm).collect();
+            let mut near: Vec<f64> = curve.iter().filter(|o| (o.height_m - s.height_m).abs() <= p.taper_window_m + 1e-9).map(|o| o.diameter_cm).collect();
             near.sort_by(|a, b| a.total_cmp(b));
             let med = near[near.len() / 2];
-            near.len() < 3 || (s.diameter_cm - med).abs() <= (0.08 * med).max(1.0)
+            near.len() < 3 || (s.diameter_cm - med).abs() <= (p.taper_outlier_frac * med).max(1.0)
         })
         .collect();
     curve.into_iter().zip(keep).filter(|(_, k)| *k).map(|(s, _)| s).collect()

@@ -2,14 +2,109 @@
 //! densification), DTM raster from a TIN of ground points (spade), heights above ground,
 //! DSM and canopy height model.
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
 
 use crate::geometry::raster::Raster;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
-use crate::params::{GroundMethod, GroundParams};
-use crate::plot::PlotKind;
+use super::runner::StageMetrics;
+use crate::params::Check;
+
+/// Which ground filter runs, each with its own parameters (`"method"` names it).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(tag = "method", rename_all = "snake_case")]
+pub enum GroundFilter {
+    /// Cloth simulation filter (Zhang et al. 2016).
+    Csf(CsfParams),
+    /// Hierarchical lowest-point grid with TIN densification.
+    Hierarchical(HierarchicalParams),
+}
+
+impl Default for GroundFilter {
+    fn default() -> Self {
+        GroundFilter::Csf(CsfParams::default())
+    }
+}
+
+/// Cloth simulation: the cloud turned upside down, a cloth falls onto it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct CsfParams {
+    /// Cloth grid spacing (m).
+    pub cloth_resolution_m: f64,
+    /// Rigidness 1 (steep terrain) … 3 (flat terrain): constraint passes per step.
+    pub rigidness: u32,
+    /// Integration time step.
+    pub time_step: f64,
+    /// Maximum iterations.
+    pub iterations: u32,
+    /// Snap movable cloth particles next to fixed ones on steep slopes.
+    pub slope_smooth: bool,
+}
+
+impl Default for CsfParams {
+    fn default() -> Self {
+        CsfParams { cloth_resolution_m: 0.5, rigidness: 2, time_step: 0.65, iterations: 500, slope_smooth: true }
+    }
+}
+
+/// Hierarchical lowest points: a coarse grid's lowest points, densified by ever finer grids.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct HierarchicalParams {
+    /// Coarsest cell (m).
+    pub coarse_cell_m: f64,
+}
+
+impl Default for HierarchicalParams {
+    fn default() -> Self {
+        HierarchicalParams { coarse_cell_m: 4.0 }
+    }
+}
+
+/// Ground filter and terrain rasters.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundParams {
+    pub filter: GroundFilter,
+    /// Points within this height of the cloth (or TIN) are ground (m).
+    pub class_threshold_m: f64,
+    /// DTM raster cell (m).
+    pub dtm_cell_m: f64,
+    /// DSM / CHM raster cell (m).
+    pub dsm_cell_m: f64,
+    /// Without terrain (DTM coverage below `fallback_coverage`), the lowest points are the
+    /// ground: a segmented single tree (the `single_tree` preset).
+    pub stem_base_fallback: bool,
+    /// Share of DTM cells holding ground below which the stem-base fallback applies.
+    pub fallback_coverage: f64,
+}
+
+impl Default for GroundParams {
+    fn default() -> Self {
+        GroundParams { filter: GroundFilter::default(), class_threshold_m: 0.25, dtm_cell_m: 0.25, dsm_cell_m: 0.25, stem_base_fallback: false, fallback_coverage: 0.3 }
+    }
+}
+
+impl GroundParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        match &self.filter {
+            GroundFilter::Csf(p) => {
+                c.range("ground.filter.cloth_resolution_m", p.cloth_resolution_m, 0.05, 10.0);
+                c.count("ground.filter.rigidness", p.rigidness as usize, 1, 3);
+                c.range("ground.filter.time_step", p.time_step, 0.01, 2.0);
+                c.count("ground.filter.iterations", p.iterations as usize, 1, 10_000);
+            }
+            GroundFilter::Hierarchical(p) => c.range("ground.filter.coarse_cell_m", p.coarse_cell_m, 0.2, 100.0),
+        }
+        c.range("ground.class_threshold_m", self.class_threshold_m, 0.01, 5.0);
+        c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
+        c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
+        c.range("ground.fallback_coverage", self.fallback_coverage, 0.0, 1.0);
+    }
+}
 
 /// Largest raster (cells) a plot may need: 4 × 10⁸ cells of f32 is 1.6 GB.
 const MAX_CELLS: f64 = 4e8;
@@ -22,7 +117,12 @@ pub struct Ground {
     pub dtm: Raster,
     pub dsm: Raster,
     pub chm: Raster,
-    pub metrics: GroundMetrics,
+}
+
+impl StageMetrics for GroundMetrics {
+    fn points_out(&self) -> usize {
+        self.ground_points
+    }
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -36,30 +136,35 @@ pub struct GroundMetrics {
     pub flat_base: bool,
 }
 
-pub fn run(cloud: &Cloud, p: &GroundParams, kind: PlotKind) -> Result<Ground> {
+pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     let (lo, hi) = cloud.bounds().ok_or_else(|| Error::stage("ground", "empty cloud"))?;
-    let finest = p.cloth_resolution_m.min(p.dtm_cell_m).min(p.dsm_cell_m);
+    let cloth = match &p.filter {
+        GroundFilter::Csf(c) => c.cloth_resolution_m,
+        GroundFilter::Hierarchical(_) => f64::INFINITY,
+    };
+    let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
     let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
     if cells > MAX_CELLS {
         return Err(Error::stage("ground", format!("the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes", hi[0] - lo[0], hi[1] - lo[1])));
     }
     let mut metrics = GroundMetrics::default();
-    let mut is_ground = match p.method {
-        GroundMethod::Csf => {
+    let t = p.class_threshold_m as f32;
+    let mut is_ground = match &p.filter {
+        GroundFilter::Csf(c) => {
             metrics.method = "csf".into();
-            let (g, it) = csf(cloud, p, lo, hi);
+            let (g, it) = csf(cloud, c, t, lo, hi);
             metrics.cloth_iterations = it;
             g
         }
-        GroundMethod::Hierarchical => {
+        GroundFilter::Hierarchical(h) => {
             metrics.method = "hierarchical".into();
-            hierarchical(cloud, p, lo, hi)
+            hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi)
         }
     };
     let mut dtm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.dtm_cell_m as f32);
     let coverage = tin_dtm(cloud, &is_ground, &mut dtm);
     metrics.dtm_coverage = coverage;
-    if kind == PlotKind::SingleTree && coverage < 0.3 {
+    if p.stem_base_fallback && coverage < p.fallback_coverage {
         // A segmented tree without terrain: the stem base is the ground.
         let base = low_percentile(cloud, 0.002);
         dtm.data.iter_mut().for_each(|v| *v = base);
@@ -74,7 +179,7 @@ pub fn run(cloud: &Cloud, p: &GroundParams, kind: PlotKind) -> Result<Ground> {
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
     let ground_hull_m2 = ground_hull(cloud, &is_ground);
     drop(is_ground);
-    Ok(Ground { ground_hull_m2, hag, dtm, dsm, chm, metrics })
+    Ok((Ground { ground_hull_m2, hag, dtm, dsm, chm }, metrics))
 }
 
 /// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
@@ -109,7 +214,7 @@ fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
 }
 
 /// Cloth simulation on the upside-down cloud. Returns the ground mask and iterations used.
-fn csf(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
+fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
     let cell = p.cloth_resolution_m as f32;
     let mut floor = lowest_grid(cloud, lo, hi, cell);
     floor.fill_holes();
@@ -153,7 +258,6 @@ fn csf(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool
         smooth_slopes(&mut pos, &mut movable, &target, nx, ny, cell);
     }
     let cloth = Raster { data: pos.iter().map(|v| -v).collect(), ..floor };
-    let t = p.class_threshold_m as f32;
     let ground = cloud.xyz.par_iter().map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t).collect();
     (ground, it)
 }
@@ -214,12 +318,11 @@ fn smooth_slopes(pos: &mut [f32], movable: &mut [bool], target: &[f32], nx: usiz
 
 /// Hierarchical filter: lowest points of a coarse grid seed a TIN, which is densified by the
 /// lowest points of ever finer grids that lie close to it.
-fn hierarchical(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3]) -> Vec<bool> {
-    let t = p.class_threshold_m as f32;
+fn hierarchical(cloud: &Cloud, p: &HierarchicalParams, t: f32, dtm_cell_m: f64, lo: [f32; 3], hi: [f32; 3]) -> Vec<bool> {
     let mut cell = p.coarse_cell_m as f32;
     let mut surface = lowest_grid(cloud, lo, hi, cell);
     surface.fill_holes();
-    let finest = (p.dtm_cell_m as f32 * 2.0).max(0.2);
+    let finest = (dtm_cell_m as f32 * 2.0).max(0.2);
     while cell / 2.0 >= finest {
         cell /= 2.0;
         let lowest = lowest_grid(cloud, lo, hi, cell);

@@ -7,7 +7,39 @@
 //! Without any peak, the highest cell within `search_radius_m` of the axis is used.
 use super::dbh::Stem;
 use crate::geometry::raster::Raster;
-use crate::params::HeightParams;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::runner::StageMetrics;
+use crate::params::Check;
+
+/// Tree height from the canopy above each stem's extended axis.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct HeightParams {
+    /// Fallback radius around the extended axis when no canopy peak is found (m).
+    pub search_radius_m: f64,
+    /// Largest distance from the extended axis to the tree's top (m).
+    pub max_radius_m: f64,
+    /// A canopy peak is no lower than any cell within this distance (m).
+    pub peak_window_m: f64,
+    /// A plot of one tree takes the height of all its points (the `single_tree` preset).
+    pub from_whole_cloud: bool,
+}
+
+impl Default for HeightParams {
+    fn default() -> Self {
+        HeightParams { search_radius_m: 0.75, max_radius_m: 2.5, peak_window_m: 0.75, from_whole_cloud: false }
+    }
+}
+
+impl HeightParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("height.search_radius_m", self.search_radius_m, 0.0, 20.0);
+        c.range("height.max_radius_m", self.max_radius_m, 0.0, 50.0);
+        c.range("height.peak_window_m", self.peak_window_m, 0.05, 10.0);
+    }
+}
 
 /// x, y of the axis as linear functions of height: (x0, ax, y0, ay, top of the visible stem).
 #[derive(Clone, Copy)]
@@ -41,7 +73,27 @@ impl Axis {
     }
 }
 
-pub fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
+/// Metrics of the height stage.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct HeightMetrics {
+    pub trees: usize,
+}
+
+impl StageMetrics for HeightMetrics {
+    fn points_out(&self) -> usize {
+        self.trees
+    }
+}
+
+/// Height of each stem's tree: from the CHM, or for a plot of one tree the top of all its
+/// points (`from_whole_cloud`).
+pub fn run(stems: &[Stem], hag: &[f32], chm: &Raster, p: &HeightParams) -> (Vec<f64>, HeightMetrics) {
+    let h = if p.from_whole_cloud && stems.len() == 1 { vec![hag.iter().copied().fold(0.0f32, f32::max) as f64] } else { heights(stems, chm, p) };
+    let m = HeightMetrics { trees: h.len() };
+    (h, m)
+}
+
+fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
     let axes: Vec<Axis> = stems.iter().map(Axis::of).collect();
     let w = (p.peak_window_m / chm.cell as f64).round().max(1.0) as i64;
     axes.iter().enumerate().map(|(k, a)| height_of(k, a, &axes, chm, p, w)).collect()

@@ -3,10 +3,40 @@
 //! volume (all three comparable). A patch is wood when its scattering λ₃/λ₁ is low at any of
 //! the scales, and every point takes its patch's class.
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::geometry::{Index, Shape};
-use crate::params::QsmParams;
+use crate::params::Check;
+
+/// Leaf/wood separation.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct LeafWoodParams {
+    /// Neighbourhood radii of the features, smallest first (m).
+    pub radii_m: Vec<f64>,
+    /// A patch is wood when its scattering λ₃/λ₁ stays below this at some scale.
+    pub max_scattering: f64,
+    /// Patches are the smallest radius divided by this.
+    pub patch_divisor: f64,
+}
+
+impl Default for LeafWoodParams {
+    fn default() -> Self {
+        LeafWoodParams { radii_m: vec![0.05, 0.1], max_scattering: 0.12, patch_divisor: 2.5 }
+    }
+}
+
+impl LeafWoodParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.count("leafwood.radii_m (count)", self.radii_m.len(), 1, 8);
+        for (k, r) in self.radii_m.iter().enumerate() {
+            c.range(&format!("leafwood.radii_m[{k}]"), *r, 0.005, 2.0);
+        }
+        c.range("leafwood.max_scattering", self.max_scattering, 0.0, 1.0);
+        c.range("leafwood.patch_divisor", self.patch_divisor, 1.0, 20.0);
+    }
+}
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct WoodMetrics {
@@ -16,12 +46,12 @@ pub struct WoodMetrics {
 }
 
 /// Wood flag per point.
-pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics) {
-    let smallest = p.wood_radii_m.iter().copied().fold(f64::INFINITY, f64::min);
+pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMetrics) {
+    let smallest = p.radii_m.iter().copied().fold(f64::INFINITY, f64::min);
     if points.is_empty() || !smallest.is_finite() {
         return (vec![true; points.len()], WoodMetrics { points: points.len(), wood_points: points.len(), patches: 0 });
     }
-    let (centres, members) = crate::geometry::voxel::patches(points, smallest / 2.5);
+    let (centres, members) = crate::geometry::voxel::patches(points, smallest / p.patch_divisor);
     let mut patch_of = vec![0u32; points.len()];
     for (k, m) in members.iter().enumerate() {
         for &i in m {
@@ -32,11 +62,11 @@ pub fn wood_mask(points: &[[f32; 3]], p: &QsmParams) -> (Vec<bool>, WoodMetrics)
     let wood_patch: Vec<bool> = centres
         .par_iter()
         .map(|c| {
-            p.wood_radii_m.iter().any(|&r| {
+            p.radii_m.iter().any(|&r| {
                 let nb = index.within(c, r as f32);
                 nb.len() >= 5
                     && Shape::values_of(nb.iter().map(|&j| &centres[j as usize]))
-                        .is_some_and(|v| v[0] < p.wood_max_scattering * v[2].max(1e-18))
+                        .is_some_and(|v| v[0] < p.max_scattering * v[2].max(1e-18))
             })
         })
         .collect();
@@ -68,7 +98,7 @@ mod tests {
         for _ in 0..20000 {
             pts.push([3.0 + 0.5 * u(), 3.0 + 0.5 * u(), 1.0 + 0.5 * u()]);
         }
-        let (mask, m) = wood_mask(&pts, &QsmParams::default());
+        let (mask, m) = wood_mask(&pts, &LeafWoodParams::default());
         let stem_wood = mask[..n_stem].iter().filter(|w| **w).count() as f64 / n_stem as f64;
         let leaf_wood = mask[n_stem..].iter().filter(|w| **w).count() as f64 / (pts.len() - n_stem) as f64;
         assert!(stem_wood > 0.95 && leaf_wood < 0.05, "{stem_wood} {leaf_wood} {m:?}");

@@ -12,7 +12,76 @@ use utoipa::ToSchema;
 use crate::geometry::circle::{self, RobustOpts};
 use crate::geometry::graph::{self, NONE};
 use crate::geometry::{voxel, Index};
-use crate::params::QsmParams;
+use crate::params::Check;
+
+/// The cylinder model (QSM).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct QsmParams {
+    /// Build segmentation, wood masks and QSMs at all (they cost more than the stem map).
+    pub enabled: bool,
+    /// Cover patch (voxel) edge of the QSM graph (m).
+    pub patch_m: f64,
+    /// Longest gap the QSM graph bridges within a tree (m).
+    pub max_gap_m: f64,
+    /// Patches within this many patch edges are linked.
+    pub link_patches: f64,
+    /// Nearest patches (within `max_gap_m`) a patch is also linked to.
+    pub bridge_neighbours: usize,
+    /// Width of the geodesic shells whose pieces become cylinders (m): the cylinder length.
+    pub shell_m: f64,
+    /// Points a shell piece needs for a circle fit; fewer take the taper line.
+    pub min_fit_points: usize,
+    /// Inlier half-width of the cylinder circle fits (m).
+    pub fit_inlier_m: f64,
+    /// Arc a circle fit must cover to be trusted (degrees).
+    pub min_arc_deg: f64,
+    /// A circle fit is trusted only with an RMSE below this fraction of its radius.
+    pub max_rmse_frac: f64,
+    /// Smallest cylinder radius (m): twigs are thinner than the scan can resolve.
+    pub min_radius_m: f64,
+    /// A branch radius further than this fraction from its branch's taper line is replaced.
+    pub taper_tolerance: f64,
+    /// The same on the stem (long and well sampled, so trusted more tightly).
+    pub stem_taper_tolerance: f64,
+}
+
+impl Default for QsmParams {
+    fn default() -> Self {
+        QsmParams {
+            enabled: true,
+            patch_m: 0.02,
+            max_gap_m: 0.15,
+            link_patches: 1.8,
+            bridge_neighbours: 6,
+            shell_m: 0.08,
+            min_fit_points: 12,
+            fit_inlier_m: 0.01,
+            min_arc_deg: 120.0,
+            max_rmse_frac: 0.3,
+            min_radius_m: 0.003,
+            taper_tolerance: 0.35,
+            stem_taper_tolerance: 0.35 / 3.0,
+        }
+    }
+}
+
+impl QsmParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("qsm.patch_m", self.patch_m, 0.002, 0.5);
+        c.range("qsm.max_gap_m", self.max_gap_m, 0.0, 2.0);
+        c.range("qsm.link_patches", self.link_patches, 1.0, 5.0);
+        c.count("qsm.bridge_neighbours", self.bridge_neighbours, 0, 64);
+        c.range("qsm.shell_m", self.shell_m, 0.01, 2.0);
+        c.count("qsm.min_fit_points", self.min_fit_points, 3, 100_000);
+        c.range("qsm.fit_inlier_m", self.fit_inlier_m, 0.0005, 0.2);
+        c.range("qsm.min_arc_deg", self.min_arc_deg, 0.0, 360.0);
+        c.range("qsm.max_rmse_frac", self.max_rmse_frac, 0.0, 1.0);
+        c.range("qsm.min_radius_m", self.min_radius_m, 0.0, 0.5);
+        c.range("qsm.taper_tolerance", self.taper_tolerance, 0.0, 5.0);
+        c.range("qsm.stem_taper_tolerance", self.stem_taper_tolerance, 0.0, 5.0);
+    }
+}
 
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct Cylinder {
@@ -48,7 +117,7 @@ pub struct Qsm {
     pub branch_length_m: f64,
     /// Branches per order, index 0 = first order.
     pub branches_by_order: Vec<usize>,
-    /// Diameter of the stem cylinder at 1.3 m above the base (cm).
+    /// Diameter of the stem cylinder at breast height above the base (cm).
     pub dbh_cm: Option<f64>,
 }
 
@@ -72,10 +141,10 @@ struct Node {
 /// points, so that forks the leaf/wood features miss still connect; `wood` decides which
 /// nodes become cylinders (a node is dropped when it and everything above it is mostly
 /// foliage) and which points the circles are fitted to.
-pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, p: &QsmParams) -> Option<Qsm> {
+pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, breast_m: f64, p: &QsmParams) -> Option<Qsm> {
     let (centres, members) = voxel::patches(points, p.patch_m);
     let index = Index::new(&centres)?;
-    let adj = graph::neighbours(&centres, &index, (1.8 * p.patch_m) as f32, 6, p.max_gap_m as f32);
+    let adj = graph::neighbours(&centres, &index, (p.link_patches * p.patch_m) as f32, p.bridge_neighbours, p.max_gap_m as f32);
     let zmin = centres.iter().filter(|c| near_stem(c, stem_xy)).map(|c| c[2] as f64).fold(f64::INFINITY, f64::min);
     if !zmin.is_finite() {
         return None;
@@ -130,7 +199,7 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     let base = base_z.min(zmin);
     let mut cyl = cylinders(&nodes, base);
     taper(&mut cyl, p);
-    Some(summarise(cyl, base))
+    Some(summarise(cyl, base, breast_m))
 }
 
 /// Refits the sections next to a fork without the points of nodes centred outside the
@@ -450,7 +519,7 @@ fn fit_section(pts: &[Vector3<f64>], c0: Vector3<f64>, a: &Vector3<f64>, p: &Qsm
     let extent = flat.iter().map(|f| f[0].hypot(f[1])).fold(0.0, f64::max);
     let o = RobustOpts { iterations: 150, inlier_m: p.fit_inlier_m, r_min: p.min_radius_m, r_max: (2.0 * extent).max(p.min_radius_m * 2.0), seed };
     let f = circle::robust(&flat, &o)?;
-    let ok = f.arc_deg >= p.min_arc_deg && f.rmse <= 0.3 * f.circle.r && (f.circle.cx.hypot(f.circle.cy)) <= 2.0 * f.circle.r;
+    let ok = f.arc_deg >= p.min_arc_deg && f.rmse <= p.max_rmse_frac * f.circle.r && (f.circle.cx.hypot(f.circle.cy)) <= 2.0 * f.circle.r;
     ok.then(|| (c0 + f.circle.cx * u + f.circle.cy * v, f.circle.r))
 }
 
@@ -525,7 +594,7 @@ fn taper(cyl: &mut [Cylinder], p: &QsmParams) {
     }
     for (branch, ids) in &by_branch {
         // The stem is long and well sampled: its taper line is trusted more tightly.
-        let tolerance = if *branch == 0 { p.taper_tolerance / 3.0 } else { p.taper_tolerance };
+        let tolerance = if *branch == 0 { p.stem_taper_tolerance } else { p.taper_tolerance };
         let mut s = 0.0;
         let mut along = Vec::with_capacity(ids.len());
         for &i in ids {
@@ -586,9 +655,9 @@ fn robust_line(pts: &[(f64, f64)]) -> Option<(f64, f64)> {
     Some((a, b))
 }
 
-fn summarise(cylinders: Vec<Cylinder>, base: f64) -> Qsm {
+fn summarise(cylinders: Vec<Cylinder>, base: f64, breast_m: f64) -> Qsm {
     let mut q = Qsm::default();
-    let breast = base + 1.3;
+    let breast = base + breast_m;
     for c in &cylinders {
         let v = c.volume_m3();
         q.volume_m3 += v;

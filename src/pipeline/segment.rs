@@ -3,13 +3,50 @@
 //! breast-height section, and every voxel goes to the stem it is nearest to *along* the graph,
 //! so interlocking crowns split where their branches meet rather than by plan distance.
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::geometry::graph::{self, NONE};
 use crate::geometry::voxel::{self, VoxelKey};
 use crate::geometry::Index;
 use crate::cloud::Cloud;
-use crate::params::QsmParams;
+use crate::params::Check;
+
+/// Point-level tree segmentation.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegmentParams {
+    /// Voxel edge of the plot graph that assigns points to trees (m).
+    pub voxel_m: f64,
+    /// Longest jump the plot graph makes across empty space (m).
+    pub gap_m: f64,
+    /// Points below this height above ground belong to no tree (m).
+    pub min_height_m: f64,
+    /// Voxels within this many voxel edges are linked.
+    pub link_cells: f64,
+    /// Nearest voxels (within `gap_m`) a voxel is also linked to, bridging occlusion gaps.
+    pub bridge_neighbours: usize,
+    /// A plot of one tree gives it every point above `min_height_m` (the `single_tree` preset).
+    pub whole_cloud: bool,
+    /// Keep each tree's points for export (`trees/tree_<id>.laz` from `process`).
+    pub export_points: bool,
+}
+
+impl Default for SegmentParams {
+    fn default() -> Self {
+        SegmentParams { voxel_m: 0.1, gap_m: 0.3, min_height_m: 0.2, link_cells: 1.8, bridge_neighbours: 8, whole_cloud: false, export_points: false }
+    }
+}
+
+impl SegmentParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("segment.voxel_m", self.voxel_m, 0.01, 2.0);
+        c.range("segment.gap_m", self.gap_m, 0.0, 5.0);
+        c.range("segment.min_height_m", self.min_height_m, 0.0, 10.0);
+        c.range("segment.link_cells", self.link_cells, 1.0, 5.0);
+        c.count("segment.bridge_neighbours", self.bridge_neighbours, 0, 64);
+    }
+}
 
 /// Where a tree's stem is: local x, y, the local z of its breast-height centre, and radius.
 #[derive(Clone, Copy, Debug)]
@@ -28,16 +65,16 @@ pub struct SegmentMetrics {
 }
 
 /// Tree index (into `seeds`) per point, `NONE` for ground and unassigned points.
-pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &QsmParams) -> (Vec<u32>, SegmentMetrics) {
-    let cell = p.segment_voxel_m;
-    let above: Vec<u32> = (0..cloud.len() as u32).filter(|&i| hag[i as usize] as f64 >= p.segment_min_height_m).collect();
+pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &SegmentParams) -> (Vec<u32>, SegmentMetrics) {
+    let cell = p.voxel_m;
+    let above: Vec<u32> = (0..cloud.len() as u32).filter(|&i| hag[i as usize] as f64 >= p.min_height_m).collect();
     let mut keyed: Vec<(u64, u32)> = above.par_iter().map(|&i| (VoxelKey::of_f32(&cloud.xyz[i as usize], cell).0, i)).collect();
     keyed.par_sort_unstable();
     let groups: Vec<&[(u64, u32)]> = voxel::runs(&keyed).collect();
     let centres: Vec<[f32; 3]> = groups.par_iter().map(|g| voxel::centroid(&cloud.xyz, g)).collect();
     let mut labels = vec![NONE; cloud.len()];
     let Some(index) = Index::new(&centres) else { return (labels, SegmentMetrics::default()) };
-    let adj = graph::neighbours(&centres, &index, (1.8 * cell) as f32, 8, p.segment_gap_m as f32);
+    let adj = graph::neighbours(&centres, &index, (p.link_cells * cell) as f32, p.bridge_neighbours, p.gap_m as f32);
     let sources: Vec<(u32, u32)> = seeds.iter().enumerate().flat_map(|(k, s)| {
         let reach = s.radius + 1.5 * cell;
         index.within(&[s.x as f32, s.y as f32, s.z as f32], reach as f32).into_iter().map(move |v| (v, k as u32))
@@ -84,7 +121,7 @@ mod tests {
         let hag: Vec<f32> = cloud.xyz.iter().map(|q| q[2]).collect();
         let o = cloud.origin;
         let seeds = [Seed { x: -o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }, Seed { x: 2.0 - o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }];
-        let (labels, m) = segment(&cloud, &hag, &seeds, &QsmParams { segment_voxel_m: 0.05, ..Default::default() });
+        let (labels, m) = segment(&cloud, &hag, &seeds, &SegmentParams { voxel_m: 0.05, ..Default::default() });
         assert_eq!(m.unassigned_points, 0);
         for (i, p) in pts.iter().enumerate().filter(|(_, p)| p[2] >= 0.2) {
             assert_eq!(labels[i], truth[i], "{p:?}");

@@ -2,12 +2,106 @@
 //! from the eigen-decomposition of their neighbourhood), single-linkage clustering, and shape
 //! tests on each cluster.
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
 use crate::geometry::{Index, Shape};
 use crate::cloud::Cloud;
 use super::clean::StrictFilter;
-use crate::params::StemParams;
+use super::runner::StageMetrics;
+use crate::params::Check;
+
+/// Stem detection in a horizontal slice above ground.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct StemParams {
+    /// Slice bottom above ground (m).
+    pub slice_min_m: f64,
+    /// Slice top above ground (m).
+    pub slice_max_m: f64,
+    /// Neighbourhood radius for normals / eigenvalue features (m).
+    pub feature_radius_m: f64,
+    /// Keep points whose normal is at least this horizontal (1 − |n_z|).
+    pub min_verticality: f64,
+    /// Clustering link distance (m).
+    pub cluster_eps_m: f64,
+    /// Vertical link reach as a multiple of the plan link distance (≥ 1): stem pieces split by
+    /// occlusion along the height still join.
+    pub cluster_z_reach: f64,
+    /// Smallest stem cluster (points).
+    pub min_cluster_points: usize,
+    /// A stem must cover this fraction of the slice height.
+    pub min_extent_frac: f64,
+    /// Largest axis tilt from vertical (degrees).
+    pub max_lean_deg: f64,
+    /// Plausible diameter range (m).
+    pub min_diameter_m: f64,
+    pub max_diameter_m: f64,
+    /// Split a cluster whose top falls into separate stems (a fork below the slice top) into
+    /// one candidate per stem. Off for `single_tree` plots, which are one tree by definition.
+    pub split_forks: bool,
+    /// A fork is looked for in this top part of a cluster (m).
+    pub fork_top_m: f64,
+    /// Each piece of a fork holds at least this share of the cluster's top points.
+    pub fork_min_share: f64,
+    /// Each piece of a fork spans at least this height (m).
+    pub fork_min_span_m: f64,
+    /// The feature radius is at least this many point spacings.
+    pub feature_spacing_factor: f64,
+    /// The link distance is at least this many point spacings.
+    pub cluster_spacing_factor: f64,
+    /// A cluster may be this many times `max_diameter_m` wide (plus its lean) and still be a stem.
+    pub width_slack: f64,
+}
+
+impl Default for StemParams {
+    fn default() -> Self {
+        StemParams {
+            slice_min_m: 1.0,
+            slice_max_m: 3.0,
+            feature_radius_m: 0.05,
+            min_verticality: 0.6,
+            cluster_eps_m: 0.05,
+            cluster_z_reach: 2.0,
+            min_cluster_points: 40,
+            min_extent_frac: 0.4,
+            max_lean_deg: 35.0,
+            min_diameter_m: 0.04,
+            max_diameter_m: 1.6,
+            split_forks: true,
+            fork_top_m: 0.6,
+            fork_min_share: 0.25,
+            fork_min_span_m: 0.3,
+            feature_spacing_factor: 3.0,
+            cluster_spacing_factor: 2.0,
+            width_slack: 1.2,
+        }
+    }
+}
+
+impl StemParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("stems.slice_min_m", self.slice_min_m, 0.0, 10.0);
+        c.range("stems.slice_max_m", self.slice_max_m, 0.2, 20.0);
+        c.holds(self.slice_max_m > self.slice_min_m, "stems.slice_max_m must lie above stems.slice_min_m");
+        c.range("stems.feature_radius_m", self.feature_radius_m, 0.005, 1.0);
+        c.range("stems.min_verticality", self.min_verticality, 0.0, 1.0);
+        c.range("stems.cluster_eps_m", self.cluster_eps_m, 0.005, 1.0);
+        c.range("stems.cluster_z_reach", self.cluster_z_reach, 1.0, 10.0);
+        c.count("stems.min_cluster_points", self.min_cluster_points, 3, 1_000_000);
+        c.range("stems.min_extent_frac", self.min_extent_frac, 0.0, 1.0);
+        c.range("stems.max_lean_deg", self.max_lean_deg, 0.0, 80.0);
+        c.range("stems.min_diameter_m", self.min_diameter_m, 0.005, 5.0);
+        c.range("stems.max_diameter_m", self.max_diameter_m, 0.01, 10.0);
+        c.holds(self.max_diameter_m > self.min_diameter_m, "stems.max_diameter_m must exceed stems.min_diameter_m");
+        c.range("stems.fork_top_m", self.fork_top_m, 0.1, 5.0);
+        c.range("stems.fork_min_share", self.fork_min_share, 0.0, 0.5);
+        c.range("stems.fork_min_span_m", self.fork_min_span_m, 0.0, 5.0);
+        c.range("stems.feature_spacing_factor", self.feature_spacing_factor, 0.0, 20.0);
+        c.range("stems.cluster_spacing_factor", self.cluster_spacing_factor, 0.0, 20.0);
+        c.range("stems.width_slack", self.width_slack, 1.0, 5.0);
+    }
+}
 
 /// A cluster of vertical-surface points that may be a stem: indices into the cloud.
 #[derive(Clone, Debug)]
@@ -30,6 +124,12 @@ pub struct StemMetrics {
     pub cluster_eps_used_m: f32,
 }
 
+impl StageMetrics for StemMetrics {
+    fn points_out(&self) -> usize {
+        self.candidates
+    }
+}
+
 /// Only slice points that pass the strict cleaning filter are used.
 pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
     let mut m = StemMetrics::default();
@@ -45,9 +145,9 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     let sample: Vec<[f32; 3]> =
         slice.iter().step_by(step).filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k()))).map(|&i| xyz[i as usize]).collect();
     m.spacing_m = crate::geometry::spacing(&sample, full, sample.len());
-    let r = (p.feature_radius_m as f32).max(3.0 * m.spacing_m);
+    let r = (p.feature_radius_m as f32).max(p.feature_spacing_factor as f32 * m.spacing_m);
     m.feature_radius_used_m = r;
-    m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(2.0 * m.spacing_m);
+    m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(p.cluster_spacing_factor as f32 * m.spacing_m);
     // One neighbour query per slice point serves the strict filter and the normal. Features
     // read the plot's index: the slice needs no index of its own (memory), and neighbours just
     // above or below the slice only steady the normals at its edges.
@@ -103,12 +203,12 @@ fn vertical_clusters(mut pts: Vec<[f32; 3]>, slice: &[u32], vertical: &[bool], e
 }
 
 /// A stem forked below the slice top is one cluster at its base but two at the top: the top
-/// 0.6 m of the cluster is clustered again, and when it falls into two or more pieces that
-/// each hold a quarter of it and span 0.3 m of height, every point goes to the piece whose
-/// centroid is nearest in plan. (The DBH fit then reads the full cloud around each axis.)
+/// `fork_top_m` of the cluster is clustered again, and when it falls into two or more pieces
+/// that each hold `fork_min_share` of it and span `fork_min_span_m` of height, every point
+/// goes to the piece whose centroid is nearest in plan. (The DBH fit then reads the full cloud around each axis.)
 fn split_fork(cloud: &Cloud, hag: &[f32], g: Vec<u32>, eps: f32, p: &StemParams) -> Vec<Vec<u32>> {
     let top = g.iter().map(|&i| hag[i as usize]).fold(f32::MIN, f32::max);
-    let upper: Vec<u32> = g.iter().copied().filter(|&i| hag[i as usize] >= top - 0.6).collect();
+    let upper: Vec<u32> = g.iter().copied().filter(|&i| hag[i as usize] >= top - p.fork_top_m as f32).collect();
     if upper.len() < p.min_cluster_points {
         return vec![g];
     }
@@ -123,7 +223,7 @@ fn split_fork(cloud: &Cloud, hag: &[f32], g: Vec<u32>, eps: f32, p: &StemParams)
         .values()
         .filter(|ks| {
             let (lo, hi) = ks.iter().map(|&k| hag[upper[k] as usize]).fold((f32::MAX, f32::MIN), |(a, b), h| (a.min(h), b.max(h)));
-            4 * ks.len() >= upper.len() && hi - lo >= 0.3
+            ks.len() as f64 >= p.fork_min_share * upper.len() as f64 && hi - lo >= p.fork_min_span_m as f32
         })
         .map(|ks| {
             let n = ks.len() as f32;
@@ -162,7 +262,7 @@ fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemPar
     }
     let lean_room = (zhi - zlo) * (p.max_lean_deg as f32).to_radians().tan();
     let span = (xhi - xlo).max(yhi - ylo);
-    zhi - zlo >= min_extent && span <= p.max_diameter_m as f32 * 1.2 + lean_room
+    zhi - zlo >= min_extent && span <= p.max_diameter_m as f32 * p.width_slack as f32 + lean_room
 }
 
 /// Single-linkage clusters of the active points: links to active points among each one's 16

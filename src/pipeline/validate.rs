@@ -3,7 +3,32 @@
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::params::MatchParams;
+use serde::Deserialize;
+
+use crate::params::Check;
+
+/// Matching detected trees to a field inventory.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct MatchParams {
+    /// Largest position distance for a match (m).
+    pub max_distance_m: f64,
+    /// DBH errors beyond this are counted separately as gross (cm).
+    pub gross_error_cm: f64,
+}
+
+impl Default for MatchParams {
+    fn default() -> Self {
+        MatchParams { max_distance_m: 0.5, gross_error_cm: 8.0 }
+    }
+}
+
+impl MatchParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("matching.max_distance_m", self.max_distance_m, 0.01, 20.0);
+        c.range("matching.gross_error_cm", self.gross_error_cm, 0.0, 100.0);
+    }
+}
 
 #[derive(Clone, Debug)]
 pub struct Obs {

@@ -387,7 +387,7 @@ impl Store {
             .bind(&meta.crs)
             .bind(sensor)
             .bind(kind)
-            .bind(&meta.forest_type)
+            .bind(meta.forest_type.map(|f| f.as_str()))
             .bind(area)
             .bind(serde_json::to_string(meta)?)
             .execute(&self.pool)
@@ -608,7 +608,7 @@ impl Store {
                 .bind(t.dbh_cm)
                 .bind(t.height_m)
                 .bind(t.carbon.carbon_kg)
-                .bind(&t.flags)
+                .bind(crate::pipeline::Flag::join(&t.flags))
                 .bind(row_json)
                 .execute(&mut *tx)
                 .await?;

@@ -32,6 +32,6 @@ pub fn meta(json: &str) -> PlotMeta {
 pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
     let cancel = AtomicBool::new(false);
     let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
-    let params = meta.resolved_params(None).expect("params");
-    pipeline::run(cloud.clone(), meta, &params, &WoodDensity::empty("test"), &hooks).expect("pipeline")
+    let plan = tlscarbon::app::RunPlan::resolve(meta, None, None).expect("plan");
+    pipeline::run(cloud.clone(), &plan, &WoodDensity::empty("test"), &mut pipeline::Runner::new(&hooks)).expect("pipeline")
 }

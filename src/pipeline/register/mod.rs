@@ -15,9 +15,105 @@ use utoipa::ToSchema;
 
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
-use crate::params::RegisterParams;
+use super::runner::StageMetrics;
+use crate::params::Check;
 use rigid::{Gcp, GeorefReport, Similarity};
 use targets::Sphere;
+
+/// Scan registration and georeferencing (used when the plot's `registration.mode` asks).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct RegisterParams {
+    /// Nominal radius of the sphere targets (m); 0.0725 m for the common 145 mm spheres.
+    pub target_radius_m: f64,
+    /// Largest |free-fit − nominal| radius, and centre shift between fits, of a target (m).
+    pub target_radius_tol_m: f64,
+    /// Half-width of the inlier shell around a sphere's surface (m).
+    pub target_inlier_m: f64,
+    /// Fewest inlier points for a sphere to count as a target.
+    pub target_min_points: usize,
+    /// Two target constellations agree when their pairwise distances differ by less (m).
+    pub match_tolerance_m: f64,
+    /// QC pass/fail threshold on the target RMSE and the georeferencing check RMSE (m).
+    pub max_rmse_m: f64,
+    /// Finest ICP voxel (m); coarser levels double it.
+    pub icp_voxel_m: f64,
+    /// Correspondence distance of the coarsest ICP level (m); each finer level divides it by 3.
+    pub icp_max_distance_m: f64,
+    /// ICP levels, coarse to fine.
+    pub icp_levels: usize,
+    /// Iteration cap per level.
+    pub icp_max_iterations: usize,
+    /// Fraction of correspondences kept (smallest residuals) each iteration.
+    pub icp_trim: f64,
+    /// A level stops when the RMSE changes by less than this between iterations (m).
+    pub icp_tolerance_m: f64,
+    /// Surface variation λ₀/Σλ below which a patch is stable (ground, stem bark); foliage is above.
+    pub icp_max_variation: f64,
+    /// A control point whose leave-one-out residual exceeds this is a gross error (m).
+    pub gcp_gross_m: f64,
+    /// Fit scale too (7-parameter Helmert); false gives the 6-parameter rigid transform.
+    pub gcp_scale: bool,
+    /// Whether and how the scans are put into one frame.
+    pub mode: RegistrationMode,
+    /// Process on even when the QC thresholds fail (the report still says `pass: false`).
+    pub allow_fail: bool,
+}
+
+impl Default for RegisterParams {
+    fn default() -> Self {
+        RegisterParams {
+            target_radius_m: 0.0725,
+            target_radius_tol_m: 0.01,
+            target_inlier_m: 0.005,
+            target_min_points: 30,
+            match_tolerance_m: 0.02,
+            max_rmse_m: 0.01,
+            icp_voxel_m: 0.02,
+            icp_max_distance_m: 1.0,
+            icp_levels: 4,
+            icp_max_iterations: 30,
+            icp_trim: 0.9,
+            icp_tolerance_m: 1e-4,
+            icp_max_variation: 0.02,
+            gcp_gross_m: 0.05,
+            gcp_scale: true,
+            mode: RegistrationMode::Registered,
+            allow_fail: false,
+        }
+    }
+}
+
+impl RegisterParams {
+    /// `(voxel, correspondence distance)` per ICP level, coarse to fine.
+    pub fn icp_levels(&self) -> Vec<(f64, f64)> {
+        (0..self.icp_levels)
+            .map(|k| {
+                let up = (self.icp_levels - 1 - k) as i32;
+                (self.icp_voxel_m * 2f64.powi(up), self.icp_max_distance_m / 3f64.powi(k as i32))
+            })
+            .collect()
+    }
+}
+
+impl RegisterParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("register.target_radius_m", self.target_radius_m, 0.005, 1.0);
+        c.range("register.target_radius_tol_m", self.target_radius_tol_m, 0.0, 0.5);
+        c.range("register.target_inlier_m", self.target_inlier_m, 0.0005, 0.1);
+        c.count("register.target_min_points", self.target_min_points, 3, 1_000_000);
+        c.range("register.match_tolerance_m", self.match_tolerance_m, 0.001, 1.0);
+        c.range("register.max_rmse_m", self.max_rmse_m, 0.0001, 10.0);
+        c.range("register.icp_voxel_m", self.icp_voxel_m, 0.001, 2.0);
+        c.range("register.icp_max_distance_m", self.icp_max_distance_m, 0.001, 100.0);
+        c.count("register.icp_levels", self.icp_levels, 1, 10);
+        c.count("register.icp_max_iterations", self.icp_max_iterations, 1, 1000);
+        c.range("register.icp_trim", self.icp_trim, 0.05, 1.0);
+        c.range("register.icp_tolerance_m", self.icp_tolerance_m, 1e-7, 1.0);
+        c.range("register.icp_max_variation", self.icp_max_variation, 0.0, 1.0 / 3.0);
+        c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
+    }
+}
 
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "snake_case")]
@@ -44,28 +140,22 @@ pub struct TargetIn {
     pub z: f64,
 }
 
-/// How a plot's scans are to be put into one frame (part of the plot metadata).
+/// What was measured in the field to tie the scans (part of the plot metadata); how they are
+/// tied is `params.register`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Registration {
-    #[serde(default)]
-    pub mode: RegistrationMode,
-    /// Sphere radius (m); overrides `params.register.target_radius_m`.
-    pub target_radius_m: Option<f64>,
     /// Target centres from the scanner software; scans listed here skip detection.
     #[serde(default)]
     pub targets: Vec<TargetIn>,
     /// Control and check points, scan coordinates in the frame of scan 0.
     #[serde(default)]
     pub gcps: Vec<Gcp>,
-    /// Process on even when the QC thresholds fail (the report still says `pass: false`).
-    #[serde(default)]
-    pub allow_fail: bool,
 }
 
-impl Registration {
-    pub fn is_noop(&self) -> bool {
-        self.mode == RegistrationMode::Registered && self.gcps.is_empty()
+impl StageMetrics for RegistrationReport {
+    fn points_out(&self) -> usize {
+        self.scans.iter().map(|s| s.points).sum()
     }
 }
 
@@ -119,7 +209,7 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
     let ids: Vec<u16> = cloud.scan.iter().copied().collect::<BTreeSet<_>>().into_iter().collect();
     let scans = split(&cloud, &ids);
     let mut report = RegistrationReport {
-        mode: reg.mode,
+        mode: p.mode,
         reference_scan: ids.first().copied().unwrap_or(0),
         scans: Vec::new(),
         targets: Vec::new(),
@@ -136,7 +226,7 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
     let mut matched = vec![0usize; ids.len()];
     let mut per_scan_rmse = vec![None; ids.len()];
     let o = Vector3::from(cloud.origin);
-    if matches!(reg.mode, RegistrationMode::Targets | RegistrationMode::TargetsIcp) {
+    if matches!(p.mode, RegistrationMode::Targets | RegistrationMode::TargetsIcp) {
         let t = register_targets(&scans, &ids, reg, o, p)?;
         local = t.transforms;
         found = t.found;
@@ -151,7 +241,7 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
         }
     }
     let mut icps = vec![None; ids.len()];
-    if matches!(reg.mode, RegistrationMode::TargetsIcp | RegistrationMode::Icp) {
+    if matches!(p.mode, RegistrationMode::TargetsIcp | RegistrationMode::Icp) {
         for s in 1..scans.len() {
             let others: Vec<Vector3<f64>> = (0..scans.len()).filter(|&k| k != s).flat_map(|k| scans[k].iter().map(move |q| (k, q))).map(|(k, q)| local[k].apply(q)).collect();
             let (t, r) = tracing::info_span!("icp", scan = ids[s]).in_scope(|| icp::refine(&scans[s], &others, local[s], p));
@@ -182,7 +272,7 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
         report.georef = Some(g);
     }
     judge(&mut report, p);
-    if !report.pass && !reg.allow_fail {
+    if !report.pass && !p.allow_fail {
         return Err(Error::stage("register", format!("registration QC failed: {}", report.reasons.join("; "))));
     }
     let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
@@ -348,7 +438,7 @@ mod tests {
     fn georeferencing_moves_the_cloud_and_qc_gates_the_job() {
         let t = Similarity { rotation: *nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 1.1).matrix(), translation: Vector3::new(431_000.5, 5_411_000.25, 612.0), scale: 1.0 };
         let cloud = Cloud::from_world(&[[1.0, 2.0, 3.0], [-4.0, 5.0, 0.5]], 0);
-        let mut reg = Registration { gcps: gcps(&t), ..Default::default() };
+        let reg = Registration { gcps: gcps(&t), ..Default::default() };
         let p = RegisterParams { gcp_scale: false, ..Default::default() };
         let (out, report) = run(cloud.clone(), &reg, &p).unwrap();
         let want = t.apply(&Vector3::new(-4.0, 5.0, 0.5));
@@ -361,8 +451,7 @@ mod tests {
         let strict = RegisterParams { max_rmse_m: 1e-4, ..p };
         let e = run(cloud.clone(), &reg, &strict).unwrap_err().to_string();
         assert!(e.contains("check-point RMSE"), "{e}");
-        reg.allow_fail = true;
-        let (_, report) = run(cloud, &reg, &strict).unwrap();
+        let (_, report) = run(cloud, &reg, &RegisterParams { allow_fail: true, ..strict }).unwrap();
         assert!(!report.pass && report.reasons.len() == 1);
     }
 
@@ -370,8 +459,7 @@ mod tests {
     fn a_scan_without_shared_targets_is_a_clear_error() {
         let mut cloud = Cloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 0);
         cloud.append(&Cloud::from_world(&[[5.0, 5.0, 0.0]], 1));
-        let reg = Registration { mode: RegistrationMode::Targets, ..Default::default() };
-        let e = run(cloud, &reg, &RegisterParams::default()).unwrap_err().to_string();
+        let e = run(cloud, &Registration::default(), &RegisterParams { mode: RegistrationMode::Targets, ..Default::default() }).unwrap_err().to_string();
         assert!(e.contains("scan 1 shares fewer than 3 targets"), "{e}");
     }
 }

@@ -1,0 +1,59 @@
+//! One run plan: defaults, the plot kind's preset, the plot's parameters, the job's and the
+//! command line's, resolved in one place into the parameters every stage reads plus the small
+//! plot context the report needs. Stages never see the plot metadata itself.
+use crate::error::Result;
+use crate::params::{self, Params};
+use crate::pipeline::register::{Registration, RegistrationMode};
+use crate::plot::{ForestType, Geometry, PlotKind, PlotMeta};
+
+/// What the report and the carbon stage need to know of the plot.
+#[derive(Clone, Debug)]
+pub struct PlotContext {
+    pub name: String,
+    /// `local` or `EPSG:n`: the CRS of the world coordinates.
+    pub crs: String,
+    /// Outline: trees outside are flagged and not counted; its area is the plot area.
+    pub geometry: Option<Geometry>,
+    pub forest_type: Option<ForestType>,
+    /// Species of trees without one.
+    pub default_species: Option<String>,
+}
+
+/// Resolved parameters, the plot context and the field control data of one run.
+#[derive(Clone, Debug)]
+pub struct RunPlan {
+    pub params: Params,
+    pub plot: PlotContext,
+    /// Targets and control points measured in the field.
+    pub control: Registration,
+}
+
+impl RunPlan {
+    /// Layers, later winning: defaults; the plot kind's preset; the plot's `params`; the job's
+    /// overrides; the caller's (command line) overrides; then the plot's top-level shortcuts
+    /// (`carbon_fraction`, `biomass_route`). The result is range-checked.
+    pub fn resolve(meta: &PlotMeta, job: Option<&serde_json::Value>, caller: Option<&serde_json::Value>) -> Result<RunPlan> {
+        let preset = (meta.kind == PlotKind::SingleTree).then(params::single_tree_preset);
+        let mut p = Params::layered(&[preset.as_ref(), meta.params.as_ref(), job, caller])?;
+        if let Some(cf) = meta.carbon_fraction {
+            p.biomass.carbon_fraction = cf;
+        }
+        if let Some(r) = meta.biomass_route {
+            p.biomass.route = r;
+        }
+        p.check()?;
+        let plot = PlotContext {
+            name: meta.name.clone(),
+            crs: meta.crs.clone(),
+            geometry: meta.geometry.clone(),
+            forest_type: meta.forest_type,
+            default_species: meta.default_species.clone(),
+        };
+        Ok(RunPlan { params: p, plot, control: meta.registration.clone() })
+    }
+
+    /// Whether the scans are to be registered (or georeferenced) before processing.
+    pub fn registers(&self) -> bool {
+        self.params.register.mode != RegistrationMode::Registered || !self.control.gcps.is_empty()
+    }
+}

@@ -1,0 +1,211 @@
+//! What a run reports: one row per tree, the stem curves, the cylinder models and the plot
+//! summary, built from the stages' outputs (rounding, world coordinates, flags). No stage
+//! logic lives here.
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::biomass::{PlotCarbon, TreeCarbon};
+use super::runner::StageReport;
+use super::{biomass, dbh, qsm, register};
+use crate::app::PlotContext;
+use crate::cloud::Cloud;
+use crate::geometry::raster::Raster;
+use crate::params::Provenance;
+
+/// A quality flag of a tree: why a number deserves a second look.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Flag {
+    /// The breast-height circle covers less than `dbh.min_arc_deg` of arc.
+    LowArc,
+    /// Its RMSE is above `dbh.max_rmse_frac` of the radius.
+    HighRmse,
+    /// Fewer than `dbh.min_points` inliers.
+    FewPoints,
+    /// The stem leans more than `dbh.leaning_flag_deg`.
+    Leaning,
+    /// The stem stands outside the plot geometry (kept, not counted).
+    OutsidePlot,
+}
+
+impl Flag {
+    /// The name used in CSV and the database.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Flag::LowArc => "low_arc",
+            Flag::HighRmse => "high_rmse",
+            Flag::FewPoints => "few_points",
+            Flag::Leaning => "leaning",
+            Flag::OutsidePlot => "outside_plot",
+        }
+    }
+
+    /// `|`-joined names, as CSV and the database hold them.
+    pub fn join(flags: &[Flag]) -> String {
+        flags.iter().map(Flag::as_str).collect::<Vec<_>>().join("|")
+    }
+}
+
+/// One tree as reported (world coordinates, units of the brief).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct TreeRow {
+    pub tree_id: u32,
+    pub x: f64,
+    pub y: f64,
+    pub z_ground: f64,
+    pub dbh_cm: Option<f64>,
+    pub height_m: Option<f64>,
+    pub fit_rmse_cm: Option<f64>,
+    pub arc_deg: Option<f64>,
+    pub n_points: usize,
+    pub lean_deg: Option<f64>,
+    /// Quality flags (empty when clean); `|`-joined in CSV.
+    pub flags: Vec<Flag>,
+    pub inside_plot: bool,
+    /// Whole-tree wood volume from the QSM (m³).
+    pub volume_m3: Option<f64>,
+    /// Stem volume (m³): the QSM's stem cylinders, else the stem curve.
+    pub stem_volume_m3: Option<f64>,
+    /// Branch volume from the QSM (m³).
+    pub branch_volume_m3: Option<f64>,
+    /// Cylinders in the tree's QSM (0 without one).
+    pub qsm_cylinders: usize,
+    /// DBH of the QSM's stem cylinder at breast height (cm).
+    pub qsm_dbh_cm: Option<f64>,
+    /// Stem and branch length of the QSM (m).
+    pub qsm_stem_length_m: Option<f64>,
+    pub qsm_branch_length_m: Option<f64>,
+    /// QSM branches per order, first order first; `|`-joined in CSV.
+    pub qsm_branches_by_order: Vec<usize>,
+    #[serde(flatten)]
+    pub carbon: TreeCarbon,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct CurveRow {
+    pub tree_id: u32,
+    pub height_m: f64,
+    pub diameter_cm: f64,
+    pub fit_rmse_cm: f64,
+    pub arc_deg: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct PlotSummary {
+    pub plot: String,
+    /// The plot's CRS (`local` or `EPSG:n`), which the world coordinates are in.
+    #[serde(default)]
+    pub crs: String,
+    pub trees: usize,
+    pub trees_inside: usize,
+    /// Candidates that crashed or failed fitting and were dropped (the rest went on).
+    pub trees_failed: usize,
+    pub area_ha: Option<f64>,
+    /// `geometry`, `cloud_hull` or `none`.
+    pub area_source: String,
+    pub basal_area_m2_ha: Option<f64>,
+    pub stems_ha: Option<f64>,
+    pub carbon: PlotCarbon,
+    /// QC of the scan registration, when the plot asked for one.
+    pub registration: Option<register::RegistrationReport>,
+    pub input_points: usize,
+    pub origin: [f64; 3],
+    pub stages: Vec<StageReport>,
+    pub provenance: Provenance,
+}
+
+/// The cylinders of one tree, world coordinates.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct TreeQsm {
+    pub tree_id: u32,
+    pub cylinders: Vec<qsm::Cylinder>,
+}
+
+/// Everything a run produced.
+pub struct Output {
+    pub trees: Vec<TreeRow>,
+    pub qsm: Vec<TreeQsm>,
+    /// Each tree's points (tree id, cloud) when `segment.export_points` asks for them.
+    pub tree_points: Vec<(u32, Cloud)>,
+    pub curves: Vec<CurveRow>,
+    pub summary: PlotSummary,
+    pub dtm: Raster,
+    pub dsm: Raster,
+    pub chm: Raster,
+}
+
+/// One row per tree (world coordinates, rounded as reported), the stem curves and the cylinder
+/// models in world coordinates.
+pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Vec<Option<qsm::Qsm>>, plot: &PlotContext) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
+    let o = cloud.origin;
+    let mut trees = Vec::new();
+    let mut curves = Vec::new();
+    let mut qsms = Vec::new();
+    for (k, ((s, h), model)) in stems.iter().zip(heights).zip(models).enumerate() {
+        let id = k as u32 + 1;
+        let (x, y) = (o[0] + s.x, o[1] + s.y);
+        let fitted = s.dbh.points > 0;
+        let inside = plot.geometry.as_ref().is_none_or(|g| g.contains(x, y));
+        let mut flags = s.flags.clone();
+        if !inside {
+            flags.push(Flag::OutsidePlot);
+        }
+        let curve: Vec<(f64, f64)> = s.curve.iter().map(|c| (c.height_m, c.diameter_cm)).collect();
+        let r6 = |v: f64| round(v, 6);
+        trees.push(TreeRow {
+            tree_id: id,
+            x,
+            y,
+            z_ground: o[2] + s.z_ground,
+            dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
+            height_m: Some(round(*h, 2)),
+            fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
+            arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
+            n_points: s.dbh.points,
+            lean_deg: Some(round(s.lean_deg, 2)),
+            flags,
+            inside_plot: inside,
+            volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
+            stem_volume_m3: model.as_ref().map(|q| r6(q.stem_volume_m3)).or_else(|| biomass::curve_volume(&curve, *h)),
+            branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
+            qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
+            qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
+            qsm_stem_length_m: model.as_ref().map(|q| round(q.stem_length_m, 3)),
+            qsm_branch_length_m: model.as_ref().map(|q| round(q.branch_length_m, 3)),
+            qsm_branches_by_order: model.as_ref().map_or(Vec::new(), |q| q.branches_by_order.clone()),
+            carbon: TreeCarbon::default(),
+        });
+        for c in &s.curve {
+            curves.push(CurveRow { tree_id: id, height_m: c.height_m, diameter_cm: round(c.diameter_cm, 2), fit_rmse_cm: round(c.rmse_cm, 3), arc_deg: round(c.arc_deg, 1) });
+        }
+        if let Some(q) = model {
+            let cylinders = q.cylinders.into_iter().map(|mut c| {
+                c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
+                c
+            }).collect();
+            qsms.push(TreeQsm { tree_id: id, cylinders });
+        }
+    }
+    (trees, curves, qsms)
+}
+
+fn round(v: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (v * k).round() / k
+}
+
+/// Plot area from the declared geometry, else (when `area_from_hull`) the convex hull of the
+/// ground points.
+pub fn plot_area(plot: &PlotContext, area_from_hull: bool, ground_hull_m2: f64) -> (Option<f64>, String) {
+    if let Some(g) = &plot.geometry {
+        return (Some(g.area_ha()), "geometry".into());
+    }
+    if area_from_hull && ground_hull_m2 > 0.0 { (Some(ground_hull_m2 / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
+}
+
+/// Basal area (m² ha⁻¹) and stems per hectare of the trees inside the plot.
+pub fn stand(trees: &[TreeRow], area_ha: Option<f64>) -> (Option<f64>, Option<f64>, usize) {
+    let inside: Vec<&TreeRow> = trees.iter().filter(|t| t.inside_plot).collect();
+    let ba: f64 = inside.iter().filter_map(|t| t.dbh_cm).map(|d| std::f64::consts::PI * (d / 200.0).powi(2)).sum();
+    (area_ha.map(|a| ba / a), area_ha.map(|a| inside.len() as f64 / a), inside.len())
+}
