@@ -6,7 +6,7 @@
 #   fuzz/run.sh 5 las_read    # one target
 # Needs cargo-fuzz (cargo install cargo-fuzz); RUSTC_BOOTSTRAP lets the stable toolchain
 # take the sanitizer flags cargo-fuzz passes.
-set -euo pipefail
+set -uo pipefail
 cd "$(dirname "$0")/.."
 minutes=${1:-10}
 shift || true
@@ -28,5 +28,7 @@ for t in $targets; do
   seed "$t"
   echo "== $t: $minutes min"
   cargo fuzz run --fuzz-dir fuzz "$t" "fuzz/corpus/$t" -- \
-    -max_total_time=$((minutes * 60)) -rss_limit_mb=2048 -malloc_limit_mb=512 -timeout=20 -print_final_stats=1 2>&1 | tail -n 25
+    -max_total_time=$((minutes * 60)) -rss_limit_mb=2048 -malloc_limit_mb=512 -timeout=20 \
+    -fork=1 -ignore_crashes=1 -ignore_ooms=1 -ignore_timeouts=1 -print_final_stats=1 2>&1 | grep -E "^#|INFO: fuzzed|crash|oom|timeout|stat::" | tail -n 12
+  echo "artifacts: $(ls fuzz/artifacts/$t 2>/dev/null | wc -l)"
 done

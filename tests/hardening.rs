@@ -44,6 +44,17 @@ fn every_hostile_scan_is_refused_with_its_reason() {
     assert!(e.contains("hold at most"), "{e}");
 }
 
+/// Inputs the fuzzers found (`tests/hostile/fuzz_*`): refused or read, never a crash.
+#[test]
+fn fuzzer_findings_stay_fixed() {
+    for e in std::fs::read_dir(hostile::dir()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("fuzz_")) {
+        let bytes = std::fs::read(e.path()).unwrap();
+        let r = tlscarbon::io::lasio::inspect_reader(std::io::Cursor::new(bytes.clone()));
+        eprintln!("{}: {:?}", e.path().display(), r.as_ref().err());
+        let _ = tlscarbon::io::lasio::read_from(std::io::Cursor::new(bytes), 0, 1_000_000);
+    }
+}
+
 async fn health(e: &Env, s: &Server) {
     let r = e.http.get(s.url("/healthz")).send().await.expect("server down");
     assert_eq!(r.status(), StatusCode::OK);

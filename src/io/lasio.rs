@@ -26,6 +26,9 @@ const MIN_RECORD: [u16; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
 const LAZ_MIN_BYTES_PER_POINT: f64 = 0.2;
 /// More chunks than any real file has (16 M chunks of 50 000 points = 8·10¹¹ points).
 const MAX_CHUNKS: u64 = 1 << 24;
+/// More points in one chunk than any writer uses (LASzip writes 50 000): the decoder reserves
+/// a chunk's worth of memory up front.
+const MAX_CHUNK_POINTS: u64 = 10_000_000;
 /// Offsets beyond this (m) are no coordinate system on Earth.
 const MAX_OFFSET: f64 = 1e9;
 
@@ -246,8 +249,14 @@ fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: 
     if chunks == 0 || chunks > limit {
         return Err(bad(format!("LAZ chunk table lists {chunks} chunks for {count} points in {} bytes", size - data)));
     }
+    if !vlr.uses_variable_size_chunks() && u64::from(vlr.chunk_size()) > MAX_CHUNK_POINTS {
+        return Err(bad(format!("LAZ chunk size {} is beyond any writer's ({MAX_CHUNK_POINTS} at most)", vlr.chunk_size())));
+    }
     r.seek(SeekFrom::Start(table))?;
     let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks()).map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
+    if let Some(e) = entries.as_ref().iter().find(|e| e.point_count > MAX_CHUNK_POINTS || e.point_count as f64 * LAZ_MIN_BYTES_PER_POINT > e.byte_count as f64 + 1.0) {
+        return Err(bad(format!("a LAZ chunk declares {} points in {} bytes", e.point_count, e.byte_count)));
+    }
     let bytes: u64 = entries.as_ref().iter().map(|e| e.byte_count).fold(0u64, u64::saturating_add);
     if bytes > size - data {
         return Err(bad(format!("LAZ chunks hold {bytes} bytes, more than the file's {}", size - data)));

@@ -59,6 +59,12 @@ fn chunk_count_at(laz: &[u8]) -> usize {
     table + 4
 }
 
+/// Byte offset of the laszip VLR's chunk size.
+fn chunk_size_at(laz: &[u8]) -> usize {
+    let user = laz.windows(14).position(|w| w == b"laszip encoded").unwrap();
+    user - 2 + 54 + 12
+}
+
 /// Every hostile case.
 pub fn build() -> Vec<Case> {
     let las = written("las", 100);
@@ -82,6 +88,8 @@ pub fn build() -> Vec<Case> {
         ("laz_count_u32_max.laz", "no real scan compresses", patched(laz.clone(), &[(107, u32le(u32::MAX))])),
         ("laz_chunk_table_4e9_chunks.laz", "chunk table lists", patched(laz.clone(), &[(chunks, u32le(4_000_000_000))])),
         ("laz_count_beyond_chunks.laz", "LAZ chunk", patched(laz.clone(), &[(107, u32le(60_000))])),
+        // Found by fuzzing (las_header): the decoder reserved the chunk size in bytes up front.
+        ("laz_chunk_size_4e9.laz", "chunk size", patched(laz.clone(), &[(chunk_size_at(&laz), u32le(4_278_240_080))])),
         ("nan_offset.las", "offsets", patched(las.clone(), &[(155, f64le(f64::NAN))])),
         ("inf_offset.las", "offsets", patched(las.clone(), &[(163, f64le(f64::INFINITY))])),
         ("scale_1e300.las", "scale factors", patched(las.clone(), &[(131, f64le(1e300))])),
