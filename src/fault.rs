@@ -17,19 +17,28 @@ fn active() -> &'static [(String, String)] {
     })
 }
 
-/// Runs the action armed at `name`, if any.
+/// Aborts when `name:abort` is armed; returns the sleep armed at `name`.
+fn act(name: &str) -> Option<Duration> {
+    let (_, action) = active().iter().find(|(n, _)| n == name)?;
+    if action == "abort" {
+        eprintln!("failpoint {name}: aborting");
+        std::process::abort();
+    }
+    let secs = action.strip_prefix("sleep").and_then(|s| s.parse::<u64>().ok())?;
+    eprintln!("failpoint {name}: sleeping {secs} s");
+    Some(Duration::from_secs(secs))
+}
+
+/// Runs the action armed at `name`, if any (in a thread of its own: it may block).
 pub fn point(name: &str) {
-    for (n, action) in active() {
-        if n != name {
-            continue;
-        }
-        if action == "abort" {
-            eprintln!("failpoint {name}: aborting");
-            std::process::abort();
-        }
-        if let Some(secs) = action.strip_prefix("sleep").and_then(|s| s.parse::<u64>().ok()) {
-            eprintln!("failpoint {name}: sleeping {secs} s");
-            std::thread::sleep(Duration::from_secs(secs));
-        }
+    if let Some(d) = act(name) {
+        std::thread::sleep(d);
+    }
+}
+
+/// [`point`] on the async runtime: a sleep yields instead of blocking a runtime thread.
+pub async fn point_async(name: &str) {
+    if let Some(d) = act(name) {
+        tokio::time::sleep(d).await;
     }
 }

@@ -39,8 +39,11 @@ impl Tmpfs {
         use std::io::Write;
         let p = self.path().join("filler");
         let mut f = std::fs::File::create(&p).unwrap();
-        let block = vec![7u8; 1 << 16];
-        while f.write_all(&block).is_ok() {}
+        // Ever smaller blocks, down to single bytes: not a page may stay free.
+        for size in [1 << 16, 1 << 12, 1 << 9, 1] {
+            let block = vec![7u8; size];
+            while f.write_all(&block).is_ok() {}
+        }
         let _ = f.sync_all();
         p
     }
@@ -61,8 +64,10 @@ fn check(data: &Path) -> String {
 /// and a write could land in space it already holds).
 async fn truncate_wal(db: &Path) {
     use sqlx::ConnectOptions;
+    use sqlx::Row;
     let mut c = sqlx::sqlite::SqliteConnectOptions::new().filename(db).connect().await.unwrap();
-    sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&mut c).await.unwrap();
+    let r = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").fetch_one(&mut c).await.unwrap();
+    assert_eq!(r.get::<i64, _>(0), 0, "the checkpoint was blocked");
 }
 
 async fn wait_stage(e: &Env, s: &Server, id: &str, stage: &str) {

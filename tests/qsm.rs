@@ -106,7 +106,7 @@ fn synthetic_leafy_trees_keep_their_stem_volume() {
 fn pine_plot_segments_into_tree_clouds_around_their_stems() {
     let Some(dir) = common::data() else { return };
     let cloud = io::read_cloud(&dir.join("treels/pine_plot.laz"), 0, u64::MAX).unwrap();
-    let out = common::run(&cloud, &common::meta(r#"{"name":"p","crs":"local","sensor":"TLS","params":{"qsm":{"export_points":true}}}"#));
+    let out = common::run(&cloud, &common::meta(r#"{"name":"p","crs":"local","sensor":"TLS","params":{"segment":{"export_points":true}}}"#));
     assert_eq!(out.tree_points.len(), out.trees.len());
     assert_eq!(out.qsm.len(), out.trees.len(), "every tree has a model");
     let mut assigned = 0;

@@ -248,7 +248,7 @@ impl Jobs {
     /// Stores results; when the database refuses them (a full disk), retries with backoff
     /// for `result_retry`, then records the failure as soon as the database takes writes.
     async fn store_result(&self, job: &JobRow, r: &RunResult) {
-        crate::fault::point("jobs.before_store");
+        crate::fault::point_async("jobs.before_store").await;
         let deadline = Instant::now() + self.settings.result_retry;
         let mut delay = Duration::from_millis(500);
         let last = loop {

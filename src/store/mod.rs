@@ -648,7 +648,7 @@ impl Store {
             .bind(&job.id)
             .execute(&mut *tx)
             .await?;
-        crate::fault::point("store.before_commit");
+        crate::fault::point_async("store.before_commit").await;
         tx.commit().await?;
         Ok(())
     }
