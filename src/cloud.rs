@@ -12,6 +12,26 @@ pub struct Cloud {
     pub xyz: Vec<[f32; 3]>,
     /// Source scan index per point (0 for single-scan plots).
     pub scan: Vec<u16>,
+    /// ASPRS classification per point as read (0 = never classified; 2 = ground, 7 = low
+    /// noise, 18 = high noise): what the input says, used by `ground.source = "input"`.
+    pub class: Vec<u8>,
+}
+
+/// ASPRS LAS classification codes the service reads and writes.
+pub mod class {
+    /// Created, never classified.
+    pub const NEVER: u8 = 0;
+    /// Unclassified.
+    pub const UNCLASSIFIED: u8 = 1;
+    pub const GROUND: u8 = 2;
+    pub const LOW_VEGETATION: u8 = 3;
+    pub const MEDIUM_VEGETATION: u8 = 4;
+    pub const HIGH_VEGETATION: u8 = 5;
+    /// Low point (noise).
+    pub const LOW_NOISE: u8 = 7;
+    pub const WATER: u8 = 9;
+    /// High noise (air points).
+    pub const HIGH_NOISE: u8 = 18;
 }
 
 impl Cloud {
@@ -19,7 +39,7 @@ impl Cloud {
     pub fn from_world(points: &[[f64; 3]], scan: u16) -> Cloud {
         let origin = floor_min(points.iter().copied());
         let xyz = points.iter().map(|p| local(p, &origin)).collect();
-        Cloud { origin, xyz, scan: vec![scan; points.len()] }
+        Cloud { origin, xyz, scan: vec![scan; points.len()], class: vec![class::NEVER; points.len()] }
     }
 
     pub fn with_origin(origin: [f64; 3]) -> Cloud {
@@ -34,9 +54,26 @@ impl Cloud {
         self.xyz.is_empty()
     }
 
-    pub fn push_world(&mut self, p: [f64; 3], scan: u16) {
+    pub fn push_world(&mut self, p: [f64; 3], scan: u16, class: u8) {
         self.xyz.push(local(&p, &self.origin));
         self.scan.push(scan);
+        self.class.push(class);
+    }
+
+    /// Appends point `i` of `other` (same origin).
+    pub fn push_from(&mut self, other: &Cloud, i: usize) {
+        self.xyz.push(other.xyz[i]);
+        self.scan.push(other.scan[i]);
+        self.class.push(other.class[i]);
+    }
+
+    /// The points at `ids`, as a cloud of their own (same origin).
+    pub fn subset(&self, ids: &[u32]) -> Cloud {
+        let mut c = Cloud::with_origin(self.origin);
+        c.xyz = ids.iter().map(|&i| self.xyz[i as usize]).collect();
+        c.scan = ids.iter().map(|&i| self.scan[i as usize]).collect();
+        c.class = ids.iter().map(|&i| self.class[i as usize]).collect();
+        c
     }
 
     /// Keeps the points whose mask entry is true.
@@ -45,9 +82,9 @@ impl Cloud {
         let mut out = Cloud::with_origin(self.origin);
         out.xyz.reserve_exact(n);
         out.scan.reserve_exact(n);
+        out.class.reserve_exact(n);
         for (i, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
-            out.xyz.push(self.xyz[i]);
-            out.scan.push(self.scan[i]);
+            out.push_from(self, i);
         }
         out
     }
@@ -67,6 +104,7 @@ impl Cloud {
             ]);
             self.scan.push(*s);
         }
+        self.class.extend_from_slice(&other.class);
     }
 
     pub fn world(&self, i: usize) -> [f64; 3] {

@@ -418,6 +418,9 @@ fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &C
     Ok(())
 }
 
+/// Exit status of `process` when the plot cannot be measured (outputs are still written).
+const NOT_MEASURABLE_EXIT: i32 = 3;
+
 fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control, tree_clouds: bool) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
@@ -433,16 +436,23 @@ fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<P
     let output = app::process(scans, &plan, &wood, &mut Runner::new(&hooks), budget.max_points(qsm))?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
-    println!(
-        "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",
-        s.trees,
-        s.trees_inside,
-        s.basal_area_m2_ha.unwrap_or(f64::NAN),
-        s.carbon.carbon_mg_ha.mean,
-        s.carbon.carbon_mg_ha.p2_5,
-        s.carbon.carbon_mg_ha.p97_5,
-        out.display()
-    );
+    match &s.carbon {
+        Some(c) => println!(
+            "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",
+            s.trees,
+            s.trees_inside,
+            s.basal_area_m2_ha.unwrap_or(f64::NAN),
+            c.carbon_mg_ha.mean,
+            c.carbon_mg_ha.p2_5,
+            c.carbon_mg_ha.p97_5,
+            out.display()
+        ),
+        None => {
+            // Outputs are written for inspection, but a plot without a stock is not a success.
+            println!("{} trees, status {}: {}; no carbon stock -> {}", s.trees, s.status.as_str(), s.reason.as_deref().unwrap_or(""), out.display());
+            std::process::exit(NOT_MEASURABLE_EXIT);
+        }
+    }
     Ok(())
 }
 

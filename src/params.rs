@@ -13,7 +13,8 @@ use crate::error::{Error, Result};
 pub use crate::pipeline::biomass::{BiomassParams, BiomassRoute, EquationForm, UserEquation};
 pub use crate::pipeline::clean::CleanParams;
 pub use crate::pipeline::dbh::DbhParams;
-pub use crate::pipeline::ground::{CsfParams, GroundFilter, GroundParams, HierarchicalParams};
+pub use crate::pipeline::ground::{AutoFilterParams, CsfParams, DtmQcParams, GroundFilter, GroundParams, GroundSource, HierarchicalParams, PtdParams};
+pub use crate::pipeline::noise::NoiseParams;
 pub use crate::pipeline::height::HeightParams;
 pub use crate::pipeline::leafwood::LeafWoodParams;
 pub use crate::pipeline::qsm::QsmParams;
@@ -30,6 +31,7 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
     pub clean: CleanParams,
+    pub noise: NoiseParams,
     pub ground: GroundParams,
     pub stems: StemParams,
     pub dbh: DbhParams,
@@ -44,9 +46,11 @@ pub struct Params {
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
 /// the whole cloud is that tree and its height), it may have no terrain (the stem base is the
-/// ground), and it has no area of its own.
+/// ground, so nothing lies below the ground either: no low-noise filter), and it has no area
+/// of its own.
 pub fn single_tree_preset() -> serde_json::Value {
     serde_json::json!({
+        "noise": {"low": false},
         "stems": {"split_forks": false},
         "ground": {"stem_base_fallback": true},
         "height": {"from_whole_cloud": true},
@@ -80,6 +84,7 @@ impl Params {
     pub fn check(&self) -> Result<()> {
         let mut c = Check::default();
         self.clean.validate(&mut c);
+        self.noise.validate(&mut c);
         self.ground.validate(&mut c);
         self.stems.validate(&mut c);
         self.dbh.validate(&mut c);
@@ -198,7 +203,7 @@ mod tests {
             (r#"{"dbh":{"height_m":-1}}"#, "params.dbh.height_m"),
             (r#"{"biomass":{"default_wood_density":1e308}}"#, "params.biomass.default_wood_density"),
             (r#"{"qsm":{"patch_m":0}}"#, "params.qsm.patch_m"),
-            (r#"{"ground":{"filter":{"rigidness":0}}}"#, "params.ground.filter.rigidness"),
+            (r#"{"ground":{"filter":{"method":"csf","rigidness":0}}}"#, "params.ground.filter.rigidness"),
             (r#"{"biomass":{"carbon_fraction_by_taxon":{"Pinus":7}}}"#, "params.biomass.carbon_fraction_by_taxon.Pinus"),
         ] {
             let e = Params::with_overrides(Some(&serde_json::from_str(json).unwrap())).unwrap_err().to_string();
@@ -214,8 +219,11 @@ mod tests {
     fn an_algorithm_switch_replaces_its_parameters() {
         let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "hierarchical", "coarse_cell_m": 8.0}}}))).unwrap();
         assert_eq!(p.ground.filter, GroundFilter::Hierarchical(HierarchicalParams { coarse_cell_m: 8.0 }));
-        let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"rigidness": 3}}}))).unwrap();
+        let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "csf", "rigidness": 3}}}))).unwrap();
         assert!(matches!(p.ground.filter, GroundFilter::Csf(CsfParams { rigidness: 3, .. })));
+        // Without a method the default (auto) keeps its own fields.
+        let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"csf": {"rigidness": 3}}}}))).unwrap();
+        assert!(matches!(p.ground.filter, GroundFilter::Auto(ref a) if a.csf.rigidness == 3));
         let e = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "hierarchical", "rigidness": 3}}}))).unwrap_err().to_string();
         assert!(e.contains("rigidness"), "{e}");
     }

@@ -3,6 +3,11 @@
 //! Terrain: a tilted plane plus smooth bumps. Stems: tapered, some leaning, sampled on
 //! their surface with radial noise; seen from one scanner (only the facing side, like a
 //! single TLS station) or from all sides. Branches, crowns and shrubs add clutter.
+//! The defects of real scans on request: suppressed trees under dominant crowns,
+//! below-ground multipath returns (isolated and clustered), air noise, mixed-pixel ghosts
+//! behind stem edges, and an airborne mode (no stems, ground thinned under crowns). Every
+//! defect draws its random numbers only when asked for, after everything else, so a scene
+//! without it keeps its random sequence.
 use rand::rngs::SmallRng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, Normal};
@@ -35,6 +40,20 @@ pub struct SceneSpec {
     /// Share of trees forked below breast height (0.5–0.9 m) into two stems leaning 8–15°
     /// apart from each other; each stem is a tree of the truth.
     pub forked_share: f64,
+    /// Suppressed trees (5–10 m tall, 8–20 cm) under dominant crowns, as a share of `trees`.
+    pub suppressed_share: f64,
+    /// Isolated below-ground returns, as a share of all points: 0.2–2 m under the terrain.
+    pub low_noise_share: f64,
+    /// Clustered below-ground returns, as a share of all points: clusters of 50 within
+    /// 0.3 m, 0.2–2 m under the terrain.
+    pub low_cluster_share: f64,
+    /// Air points, as a share of all points: uniform from 1 to 40 m above the terrain.
+    pub air_noise_share: f64,
+    /// Share of stem points that also leave a mixed-pixel ghost 0.05–2 m behind the stem
+    /// along the beam from the scanner (plot centre, 1.5 m up).
+    pub mixed_pixel_share: f64,
+    /// Airborne: no stem or branch returns, ground kept with probability 0.3 under crowns.
+    pub airborne: bool,
 }
 
 impl Default for SceneSpec {
@@ -54,6 +73,12 @@ impl Default for SceneSpec {
             base_shrub_share: 0.0,
             crown_points: 30_000,
             forked_share: 0.0,
+            suppressed_share: 0.0,
+            low_noise_share: 0.0,
+            low_cluster_share: 0.0,
+            air_noise_share: 0.0,
+            mixed_pixel_share: 0.0,
+            airborne: false,
         }
     }
 }
@@ -179,6 +204,9 @@ pub fn generate(spec: &SceneSpec) -> Scene {
         trees.push(TrueTree { x: x + dir[0] * s13, y: y + dir[1] * s13, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: lean, overtopped: false });
         stems.push(stem);
     }
+    if spec.suppressed_share > 0.0 {
+        add_suppressed(spec, &mut rng, &mut stems, &mut trees);
+    }
     let tops: Vec<([f64; 3], f64, f64)> = stems.iter().map(crown_of).collect();
     for (k, t) in trees.iter_mut().enumerate() {
         let (apex, _, _) = tops[k];
@@ -188,10 +216,12 @@ pub fn generate(spec: &SceneSpec) -> Scene {
         });
     }
     let solids: Vec<&Stem> = stems.iter().chain(&trunks).collect();
+    let mut stem_points = Vec::new();
     for st in &stems {
         let from = points.len();
         sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
         hide_fused(&mut points, from, st, &solids);
+        stem_points.push(from..points.len());
         sample_crown(spec, st, &mut rng, &mut points);
     }
     for st in &trunks {
@@ -220,10 +250,82 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             }
         }
     }
+    defects(spec, &mut rng, &tops, &stem_points, &mut points);
     Scene { spec: spec.clone(), points, trees }
 }
 
+/// Suppressed trees: each beside a dominant (≥ 20 m) at 1.6 m to 80 % of its crown radius,
+/// no nearer than 1.6 m to any stem, so its top stands under the dominant's crown.
+fn add_suppressed(spec: &SceneSpec, rng: &mut SmallRng, stems: &mut Vec<Stem>, trees: &mut Vec<TrueTree>) {
+    let dominants: Vec<usize> = (0..stems.len()).filter(|&k| stems[k].height >= 20.0).collect();
+    let want = (spec.trees as f64 * spec.suppressed_share).round() as usize;
+    let (mut added, mut attempts) = (0, 0);
+    while added < want && !dominants.is_empty() && attempts < 10_000 {
+        attempts += 1;
+        let d = &stems[dominants[rng.random_range(0..dominants.len())]];
+        let (_, rad, _) = crown_of(d);
+        let (dist, az) = (rng.random_range(1.6..(0.8 * rad).max(1.7)), rng.random_range(0.0..std::f64::consts::TAU));
+        let (x, y) = (d.base[0] + dist * az.cos(), d.base[1] + dist * az.sin());
+        if x < 1.0 || y < 1.0 || x > spec.size - 1.0 || y > spec.size - 1.0 || stems.iter().any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 1.6) {
+            continue;
+        }
+        let (dbh, height) = (rng.random_range(0.08..0.2), rng.random_range(5.0..10.0));
+        let zg = ground_z(spec, x, y);
+        let taper = dbh / 2.0 / height * 0.9;
+        stems.push(Stem { base: [x, y, zg], dir: [0.0, 0.0, 1.0], r0: dbh / 2.0 + taper * 1.3, taper, height });
+        trees.push(TrueTree { x, y, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: 0.0, overtopped: false });
+        added += 1;
+    }
+}
+
+/// Below-ground, air and mixed-pixel noise, and the airborne thinning of the ground.
+fn defects(spec: &SceneSpec, rng: &mut SmallRng, crowns: &[([f64; 3], f64, f64)], stems: &[std::ops::Range<usize>], points: &mut Vec<[f64; 3]>) {
+    let size = spec.size;
+    if spec.mixed_pixel_share > 0.0 {
+        let scanner = [size / 2.0, size / 2.0, ground_z(spec, size / 2.0, size / 2.0) + 1.5];
+        let mut ghosts = Vec::new();
+        for r in stems {
+            for p in &points[r.clone()] {
+                if rng.random_range(0.0..1.0) < spec.mixed_pixel_share {
+                    let d = [p[0] - scanner[0], p[1] - scanner[1], p[2] - scanner[2]];
+                    let k = 1.0 + rng.random_range(0.05..2.0) / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(0.1);
+                    ghosts.push([scanner[0] + d[0] * k, scanner[1] + d[1] * k, scanner[2] + d[2] * k]);
+                }
+            }
+        }
+        points.extend(ghosts);
+    }
+    let n = points.len() as f64;
+    for _ in 0..(n * spec.low_noise_share) as usize {
+        let (x, y) = (rng.random_range(0.0..size), rng.random_range(0.0..size));
+        points.push([x, y, ground_z(spec, x, y) - rng.random_range(0.2..2.0)]);
+    }
+    if spec.low_cluster_share > 0.0 {
+        for _ in 0..(n * spec.low_cluster_share) as usize / 50 {
+            let (cx, cy, depth) = (rng.random_range(0.0..size), rng.random_range(0.0..size), rng.random_range(0.2..2.0));
+            for _ in 0..50 {
+                let (x, y) = (cx + rng.random_range(-0.3..0.3), cy + rng.random_range(-0.3..0.3));
+                points.push([x, y, ground_z(spec, x, y) - depth + rng.random_range(-0.1..0.1)]);
+            }
+        }
+    }
+    if spec.air_noise_share > 0.0 {
+        for _ in 0..(n * spec.air_noise_share) as usize {
+            let (x, y) = (rng.random_range(0.0..size), rng.random_range(0.0..size));
+            points.push([x, y, ground_z(spec, x, y) + rng.random_range(1.0..40.0)]);
+        }
+    }
+    if spec.airborne {
+        let under = |p: &[f64; 3]| crowns.iter().any(|(apex, rad, _)| (p[0] - apex[0]).hypot(p[1] - apex[1]) < *rad);
+        let ground = |p: &[f64; 3]| (p[2] - ground_z(spec, p[0], p[1])).abs() < 0.05;
+        points.retain(|p| !(ground(p) && under(p)) || rng.random_range(0.0..1.0) < 0.3);
+    }
+}
+
 fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f64>, scanner: [f64; 2], out: &mut Vec<[f64; 3]>) {
+    if spec.airborne {
+        return;
+    }
     // Visible stem up to 60 % of the height; the crown hides the rest.
     let len = st.height * 0.6 / st.dir[2];
     let d = st.dir;

@@ -37,7 +37,7 @@ async fn full_session_plot_upload_job_results() {
     let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     let stages: Vec<&str> = j["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
-    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "height", "qsm", "biomass"]);
+    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "segment", "height", "qsm", "biomass"]);
 
     let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
     let list = trees["trees"].as_array().unwrap();
@@ -63,6 +63,7 @@ async fn full_session_plot_upload_job_results() {
     let summary: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/summary"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
     let sm = &summary["summary"];
     assert_eq!(sm["provenance"]["version"], env!("CARGO_PKG_VERSION"));
+    assert!(sm["status"] == "ok" && sm["reason"].is_null() && sm["dtm"]["pass"] == true, "{sm}");
     assert!(sm["carbon"]["carbon_mg_ha"]["p97_5"].as_f64().unwrap() >= sm["carbon"]["carbon_mg_ha"]["p2_5"].as_f64().unwrap());
     assert!((sm["area_ha"].as_f64().unwrap() - std::f64::consts::PI * 25.0 / 1e4).abs() < 1e-9);
 

@@ -28,7 +28,7 @@ fn treels_pine_stem_volume_and_dbh() {
     let (h0, h1) = (field[0].0, field[field.len() - 1].0);
     let z = |h: f64| h - cloud.origin[2];
     // As the pipeline hands it over: points 0.2 m above ground and higher.
-    let cleaned = tlscarbon::pipeline::clean::run(cloud.clone(), &Default::default()).unwrap().0.cloud;
+    let cleaned = tlscarbon::pipeline::clean::run(cloud.clone(), &Default::default(), &Default::default()).unwrap().0.cloud;
     let above: Vec<[f32; 3]> = cleaned.xyz.iter().copied().filter(|p| p[2] as f64 >= z(0.2)).collect();
     let (wood, _) = tlscarbon::pipeline::leafwood::wood_mask(&above, &Default::default());
     let q = qsm::build(&above, &wood, z(0.0), None, 1.3, &QsmParams::default()).unwrap();

@@ -1,10 +1,10 @@
-//! Plot metadata as a portal submits it, then the parameters it resolves to.
+//! Plot metadata as a portal submits it, then the run plan it resolves to.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(meta) = tlscarbon::plot::PlotMeta::from_json(data) {
-        let p = meta.resolved_params(None).expect("a plot that parsed resolves");
-        assert!(p.check().is_ok());
+        let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None).expect("a plot that parsed resolves");
+        assert!(plan.params.check().is_ok());
     }
 });

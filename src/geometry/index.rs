@@ -64,6 +64,42 @@ pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
     *v
 }
 
+/// Median nearest-neighbour distance without an index of the whole cloud: small blocks
+/// (`block` metres square, full height) on a 4 × 4 grid over the footprint are indexed on
+/// their own, and their inner points (at least `block`/4 from a block's side) measured.
+pub fn sampled_spacing(points: &[[f32; 3]], block: f32) -> f32 {
+    let Some((lo, hi)) = bounds(points) else { return 0.0 };
+    let mut dists = Vec::new();
+    for by in 0..4 {
+        for bx in 0..4 {
+            let cx = lo[0] + (hi[0] - lo[0]) * (bx as f32 + 0.5) / 4.0;
+            let cy = lo[1] + (hi[1] - lo[1]) * (by as f32 + 0.5) / 4.0;
+            let inside = |q: &[f32; 3], half: f32| (q[0] - cx).abs() <= half && (q[1] - cy).abs() <= half;
+            let pts: Vec<[f32; 3]> = points.iter().filter(|q| inside(q, block / 2.0)).copied().collect();
+            let Some(index) = Index::new(&pts) else { continue };
+            let inner: Vec<&[f32; 3]> = pts.iter().filter(|q| inside(q, block / 4.0)).collect();
+            let step = (inner.len() / 500).max(1);
+            dists.extend(inner.iter().step_by(step).filter_map(|q| index.knn(q, 2).get(1).map(|r| r.1.sqrt())));
+        }
+    }
+    if dists.is_empty() {
+        return 0.0;
+    }
+    let mid = dists.len() / 2;
+    *dists.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
+fn bounds(points: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+    let first = *points.first()?;
+    Some(points.iter().fold((first, first), |(mut lo, mut hi), p| {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+        (lo, hi)
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -84,3 +84,25 @@ where
     }
     x
 }
+
+/// Least-squares plane z = a + b x + c y through `pts` as `[a, b, c]` (flat through the mean
+/// when the points are collinear in plan); `None` with fewer than three.
+pub fn plane_z(pts: &[[f64; 3]]) -> Option<[f64; 3]> {
+    if pts.len() < 3 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let mean = |k: usize| pts.iter().map(|p| p[k]).sum::<f64>() / n;
+    let (mx, my, mz) = (mean(0), mean(1), mean(2));
+    let (mut sxx, mut sxy, mut syy, mut sxz, mut syz) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for p in pts {
+        let (x, y, z) = (p[0] - mx, p[1] - my, p[2] - mz);
+        (sxx, sxy, syy, sxz, syz) = (sxx + x * x, sxy + x * y, syy + y * y, sxz + x * z, syz + y * z);
+    }
+    let det = sxx * syy - sxy * sxy;
+    if det.abs() < 1e-9 {
+        return Some([mz, 0.0, 0.0]);
+    }
+    let (b, c) = ((sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det);
+    Some([mz - b * mx - c * my, b, c])
+}

@@ -11,5 +11,5 @@ pub mod raster;
 pub mod shape;
 pub mod voxel;
 
-pub use index::{spacing, Index};
+pub use index::{sampled_spacing, spacing, Index};
 pub use shape::{basis, Shape};

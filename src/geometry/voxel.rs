@@ -44,6 +44,16 @@ impl VoxelKey {
     pub fn x(self) -> i64 {
         ((self.0 >> 42) & MASK) as i64 - HALF
     }
+
+    /// Cell index along z.
+    pub fn z(self) -> i64 {
+        (self.0 & MASK) as i64 - HALF
+    }
+
+    /// This cell and the 26 around it.
+    pub fn block(self) -> impl Iterator<Item = VoxelKey> {
+        std::iter::once(self).chain(NEIGHBOURS26.into_iter().map(move |d| self.neighbour(d)))
+    }
 }
 
 /// The 26 cells around a cell.

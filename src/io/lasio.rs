@@ -301,6 +301,7 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, ma
     // The count passed the checks above, so it is bounded by the file's bytes.
     cloud.xyz.reserve(checked.count as usize);
     cloud.scan.reserve(checked.count as usize);
+    cloud.class.reserve(checked.count as usize);
     let mut buf = las::PointDataBuilder::new().for_header(h).build();
     debug_assert_eq!(buf.record_len(), checked.record_length as usize);
     loop {
@@ -308,11 +309,8 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, ma
         if got == 0 {
             break;
         }
-        for ((x, y), z) in buf.x().zip(buf.y()).zip(buf.z()) {
-            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
-                continue;
-            }
-            cloud.push_world([x, y, z], scan);
+        for (((x, y), z), c) in buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification()) {
+            cloud.push_world([x, y, z], scan, u8::from(c));
         }
         if cloud.len() as u64 > max_points {
             return Err(bad(format!("holds more than the {max_points} points the job's memory budget allows")));
@@ -325,7 +323,9 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, ma
     let data_origin = crate::cloud::floor_min((0..cloud.len()).map(|i| cloud.world(i)));
     if data_origin != origin {
         let world: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
+        let class = std::mem::take(&mut cloud.class);
         cloud = Cloud::from_world(&world, scan);
+        cloud.class = class;
     }
     Ok(cloud)
 }

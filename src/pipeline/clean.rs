@@ -16,6 +16,7 @@ use crate::geometry::hash::FastHash;
 use crate::geometry::voxel::{self, VoxelKey, NEIGHBOURS26};
 use crate::geometry::Index;
 use crate::error::{Error, Result};
+use super::noise::{NoiseMetrics, NoiseParams};
 use super::runner::StageMetrics;
 use crate::params::Check;
 
@@ -31,8 +32,6 @@ pub struct CleanParams {
     pub sor_k: usize,
     /// Statistical outlier removal: drop points whose mean neighbour distance exceeds mean + n·σ.
     pub sor_sigma: f64,
-    /// Points with no neighbour within this radius are removed (m); 0 disables.
-    pub canopy_isolated_radius_m: f64,
     /// Strict isolated-point radius (m), raised to 3 × point spacing; 0 disables. Points
     /// failing it (or SOR) are kept for the canopy but not used for stems.
     pub isolated_radius_m: f64,
@@ -51,7 +50,6 @@ impl Default for CleanParams {
             min_distance_m: 0.0,
             sor_k: 8,
             sor_sigma: 3.0,
-            canopy_isolated_radius_m: 0.5,
             isolated_radius_m: 0.1,
             isolated_min_neighbours: 2,
             isolated_spacing_factor: 3.0,
@@ -66,7 +64,6 @@ impl CleanParams {
         c.range("clean.min_distance_m", self.min_distance_m, 0.0, 1.0);
         c.count("clean.sor_k", self.sor_k, 0, 100);
         c.range("clean.sor_sigma", self.sor_sigma, 0.0, 20.0);
-        c.range("clean.canopy_isolated_radius_m", self.canopy_isolated_radius_m, 0.0, 10.0);
         c.range("clean.isolated_radius_m", self.isolated_radius_m, 0.0, 1.0);
         c.count("clean.isolated_min_neighbours", self.isolated_min_neighbours, 0, 100);
         c.range("clean.isolated_spacing_factor", self.isolated_spacing_factor, 0.0, 20.0);
@@ -79,7 +76,8 @@ pub struct CleanMetrics {
     pub input_points: usize,
     pub after_voxel: usize,
     pub after_min_distance: usize,
-    pub canopy_isolated_removed: usize,
+    /// Air and low points taken out before the ground filter.
+    pub noise: NoiseMetrics,
     /// SOR limit on the mean neighbour distance (m), from a sample of the cloud.
     pub sor_limit_m: f64,
     pub output_points: usize,
@@ -96,6 +94,8 @@ pub struct Cleaned {
     pub cloud: Cloud,
     pub index: Option<Index>,
     pub strict: StrictFilter,
+    /// The points taken out as noise, classified 7 (low) or 18 (air), for export.
+    pub noise: Cloud,
 }
 
 impl StageMetrics for CleanMetrics {
@@ -131,7 +131,7 @@ fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
     used.iter().map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / used.len().max(1) as f64
 }
 
-pub fn run(cloud: Cloud, p: &CleanParams) -> Result<(Cleaned, CleanMetrics)> {
+pub fn run(cloud: Cloud, p: &CleanParams, noise_p: &NoiseParams) -> Result<(Cleaned, CleanMetrics)> {
     let mut m = CleanMetrics { input_points: cloud.len(), ..Default::default() };
     let mut c = voxel(&cloud, p.voxel_m)?;
     drop(cloud);
@@ -140,11 +140,9 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<(Cleaned, CleanMetrics)> {
         c = min_distance(&c, p.min_distance_m);
     }
     m.after_min_distance = c.len();
-    if p.canopy_isolated_radius_m > 0.0 {
-        let keep = grid_not_isolated(&c, p.canopy_isolated_radius_m as f32, 1);
-        m.canopy_isolated_removed = keep.iter().filter(|k| !**k).count();
-        c = c.select(&keep);
-    }
+    let spacing = crate::geometry::sampled_spacing(&c.xyz, 2.0);
+    let (c, noise, nm) = super::noise::split(c, noise_p, spacing);
+    m.noise = nm;
     let index = Index::new(&c.xyz);
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
@@ -164,7 +162,7 @@ pub fn run(cloud: Cloud, p: &CleanParams) -> Result<(Cleaned, CleanMetrics)> {
         }
     }
     m.output_points = c.len();
-    Ok((Cleaned { cloud: c, index, strict }, m))
+    Ok((Cleaned { cloud: c, index, strict, noise }, m))
 }
 
 /// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
@@ -188,6 +186,7 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     // Upper bound; pages are only committed as they are written, and the excess is returned.
     out.xyz.reserve_exact(cloud.len());
     out.scan.reserve_exact(cloud.len());
+    out.class.reserve_exact(cloud.len());
     for slab in 0..slabs {
         let (x0, x1) = (slab as i64 * width, (slab as i64 + 1) * width);
         let mut keys: Vec<(u64, u32)> = cloud
@@ -205,22 +204,33 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
             let at = |i: u32| cloud.xyz[i as usize].map(f32::to_bits);
             keys.par_sort_unstable_by_key(|&(k, i)| (k, at(i)));
             for &(_, i) in &keys {
-                out.xyz.push(cloud.xyz[i as usize]);
-                out.scan.push(cloud.scan[i as usize]);
+                out.push_from(cloud, i as usize);
             }
         }
     }
     out.xyz.shrink_to_fit();
     out.scan.shrink_to_fit();
+    out.class.shrink_to_fit();
     Ok(out)
 }
 
-/// Appends the centroid of each voxel (run of equal keys); its scan is the lowest scan id.
+/// Appends the centroid of each voxel (run of equal keys); its scan is the lowest scan id, its
+/// class the most frequent one (the lowest code on a tie).
 fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
     for run in voxel::runs(keys) {
         out.xyz.push(voxel::centroid(&cloud.xyz, run));
         out.scan.push(run.iter().map(|&(_, i)| cloud.scan[i as usize]).min().unwrap_or(u16::MAX));
+        out.class.push(majority(run.iter().map(|&(_, i)| cloud.class[i as usize])));
     }
+}
+
+fn majority(classes: impl Iterator<Item = u8>) -> u8 {
+    let mut count = [0u32; 256];
+    for c in classes {
+        count[c as usize] += 1;
+    }
+    // max_by_key keeps the last maximum: scan from the top so ties go to the lowest code.
+    (0..=255u8).rev().max_by_key(|&c| count[c as usize]).unwrap_or(0)
 }
 
 /// Greedy Poisson-disk thinning in the cloud's (sorted) order: keeps a point when no kept
@@ -328,7 +338,8 @@ mod tests {
         let keep = grid_not_isolated(&c, 0.05, 2);
         assert_eq!(keep.iter().filter(|k| !**k).count(), 1);
         assert!(!keep[400]);
-        let (cleaned, _) = run(c.clone(), &CleanParams { voxel_m: 0.0, canopy_isolated_radius_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }).unwrap();
+        let quiet = NoiseParams { air: false, low: false, ..Default::default() };
+        let (cleaned, _) = run(c.clone(), &CleanParams { voxel_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }, &quiet).unwrap();
         let idx = cleaned.index.as_ref().unwrap();
         let strict: Vec<bool> = cleaned.cloud.xyz.iter().map(|q| cleaned.strict.passes(&idx.knn(q, cleaned.strict.k()))).collect();
         let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();

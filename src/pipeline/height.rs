@@ -1,12 +1,24 @@
-//! Tree height from the canopy height model. The stem axis (fitted to the upper half of the
-//! stem curve) is extended upwards; the tree top is the CHM peak (a cell no lower than any
-//! within `peak_window_m`) nearest to that axis, each peak judged against the axis at the
-//! peak's own height and only when no other tree's axis is nearer. This follows leaning
-//! stems to their tops and keeps a tree from taking a taller neighbour's top beside it; a
-//! tree whose top is hidden under a neighbour's crown cannot be measured from a CHM at all.
-//! Without any peak, the highest cell within `search_radius_m` of the axis is used.
+//! Tree height from the tree's own points: the top of the highest voxel holding several of
+//! the points the segmentation gave it (one stray point above a crown cannot be the top),
+//! above the DTM at its stem base. An understory tree under a neighbour's crown gets its own
+//! top, which no canopy model can see. Flags: `top_occluded` where the tree's top touches
+//! another tree's points (the crowns merge, the split between them is uncertain),
+//! `height_from_chm` where the tree has too few points of its own.
+//!
+//! The canopy-model fallback: the stem axis (fitted to the upper half of the stem curve) is
+//! extended upwards; the top is the CHM peak (a cell no lower than any within
+//! `peak_window_m`) nearest to that axis, each peak judged against the axis at the peak's own
+//! height and only when no other tree's axis is nearer. Without any peak, the highest cell
+//! within `search_radius_m` of the axis is used.
+use std::collections::HashMap;
+
+use rayon::prelude::*;
+
 use super::dbh::Stem;
+use super::report::Flag;
+use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
+use crate::geometry::voxel::VoxelKey;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
@@ -25,11 +37,28 @@ pub struct HeightParams {
     pub peak_window_m: f64,
     /// A plot of one tree takes the height of all its points (the `single_tree` preset).
     pub from_whole_cloud: bool,
+    /// Heights from each tree's own segmented points (the CHM only as a fallback).
+    pub from_own_points: bool,
+    /// Cell of the top search (m): the top has `top_min_points - 1` of the tree's points
+    /// below it within one cell across and four cells down.
+    pub top_voxel_m: f64,
+    pub top_min_points: usize,
+    /// Another tree's points within this distance of the top mark it `top_occluded` (m).
+    pub merge_distance_m: f64,
 }
 
 impl Default for HeightParams {
     fn default() -> Self {
-        HeightParams { search_radius_m: 0.75, max_radius_m: 2.5, peak_window_m: 0.75, from_whole_cloud: false }
+        HeightParams {
+            search_radius_m: 0.75,
+            max_radius_m: 2.5,
+            peak_window_m: 0.75,
+            from_whole_cloud: false,
+            from_own_points: false,
+            top_voxel_m: 0.25,
+            top_min_points: 3,
+            merge_distance_m: 0.5,
+        }
     }
 }
 
@@ -38,6 +67,9 @@ impl HeightParams {
         c.range("height.search_radius_m", self.search_radius_m, 0.0, 20.0);
         c.range("height.max_radius_m", self.max_radius_m, 0.0, 50.0);
         c.range("height.peak_window_m", self.peak_window_m, 0.05, 10.0);
+        c.range("height.top_voxel_m", self.top_voxel_m, 0.01, 5.0);
+        c.count("height.top_min_points", self.top_min_points, 1, 10_000);
+        c.range("height.merge_distance_m", self.merge_distance_m, 0.01, 10.0);
     }
 }
 
@@ -77,6 +109,12 @@ impl Axis {
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct HeightMetrics {
     pub trees: usize,
+    /// Heights from the tree's own points.
+    pub from_own_points: usize,
+    /// Heights from the canopy model (too few points of its own, or own points off).
+    pub from_chm: usize,
+    /// Tops touching another tree's points.
+    pub top_occluded: usize,
 }
 
 impl StageMetrics for HeightMetrics {
@@ -85,12 +123,106 @@ impl StageMetrics for HeightMetrics {
     }
 }
 
-/// Height of each stem's tree: from the CHM, or for a plot of one tree the top of all its
-/// points (`from_whole_cloud`).
-pub fn run(stems: &[Stem], hag: &[f32], chm: &Raster, p: &HeightParams) -> (Vec<f64>, HeightMetrics) {
-    let h = if p.from_whole_cloud && stems.len() == 1 { vec![hag.iter().copied().fold(0.0f32, f32::max) as f64] } else { heights(stems, chm, p) };
-    let m = HeightMetrics { trees: h.len() };
-    (h, m)
+/// One tree's height (m) and the flags saying how it was measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TreeHeight {
+    pub m: f64,
+    pub flags: Vec<Flag>,
+}
+
+/// Height of each stem's tree. `members` holds each tree's point indices (empty when the plot
+/// was not segmented).
+pub fn run(cloud: &Cloud, stems: &[Stem], members: &[Vec<u32>], hag: &[f32], chm: &Raster, p: &HeightParams) -> (Vec<TreeHeight>, HeightMetrics) {
+    if p.from_whole_cloud && stems.len() == 1 {
+        let m = hag.iter().copied().fold(0.0f32, f32::max) as f64;
+        return (vec![TreeHeight { m, flags: Vec::new() }], HeightMetrics { trees: 1, ..Default::default() });
+    }
+    let chm_h = heights(stems, chm, p);
+    let own: Vec<Option<(f64, bool)>> = if p.from_own_points && members.len() == stems.len() { own_tops(cloud, members, p) } else { vec![None; stems.len()] };
+    let out: Vec<TreeHeight> = stems
+        .iter()
+        .zip(own)
+        .zip(chm_h)
+        .map(|((s, own), chm)| match own {
+            Some((top, false)) => TreeHeight { m: (top - s.z_ground).max(s.dbh.height_m), flags: Vec::new() },
+            // Merged crowns: the segmentation's split is uncertain, and the lower of the two
+            // readings is the one a neighbour's crown has not inflated.
+            Some((top, true)) => TreeHeight { m: (top - s.z_ground).min(chm).max(s.dbh.height_m), flags: vec![Flag::TopOccluded] },
+            None => TreeHeight { m: chm, flags: vec![Flag::HeightFromChm] },
+        })
+        .collect();
+    let count = |f: Flag| out.iter().filter(|h| h.flags.contains(&f)).count();
+    let m = HeightMetrics { trees: out.len(), from_chm: count(Flag::HeightFromChm), top_occluded: count(Flag::TopOccluded), from_own_points: out.len() - count(Flag::HeightFromChm) };
+    (out, m)
+}
+
+/// Per tree: the local z of its top (the highest point of the highest voxel holding
+/// `top_min_points` of its points) and whether another tree's points lie within
+/// `merge_distance_m` of it; `None` without such a voxel.
+fn own_tops(cloud: &Cloud, members: &[Vec<u32>], p: &HeightParams) -> Vec<Option<(f64, bool)>> {
+    let tops: Vec<Option<[f32; 3]>> = members.par_iter().map(|ids| top_of(cloud, ids, p.top_voxel_m, p.top_min_points)).collect();
+    // Owner of each coarse voxel near a top: the tree, or MIXED where several meet.
+    const MIXED: u32 = u32::MAX;
+    let cell = p.merge_distance_m;
+    let mut near_tops: HashMap<VoxelKey, u32> = HashMap::new();
+    for t in tops.iter().flatten() {
+        let k = VoxelKey::of_f32(t, cell);
+        for n in k.block() {
+            near_tops.insert(n, NONE_OWNER);
+        }
+    }
+    for (tree, ids) in members.iter().enumerate() {
+        for &i in ids {
+            if let Some(o) = near_tops.get_mut(&VoxelKey::of_f32(&cloud.xyz[i as usize], cell)) {
+                *o = match *o {
+                    NONE_OWNER => tree as u32,
+                    x if x == tree as u32 => x,
+                    _ => MIXED,
+                };
+            }
+        }
+    }
+    tops.iter()
+        .enumerate()
+        .map(|(tree, t)| {
+            let t = (*t)?;
+            let k = VoxelKey::of_f32(&t, cell);
+            let merged = k.block().any(|n| near_tops.get(&n).is_some_and(|o| *o != NONE_OWNER && *o != tree as u32));
+            Some((t[2] as f64, merged))
+        })
+        .collect()
+}
+
+const NONE_OWNER: u32 = u32::MAX - 1;
+
+/// The highest of `ids` with at least `min_points - 1` others of them below it within one
+/// voxel edge across and four down: a crown's sparse apex counts, a stray point above it
+/// does not.
+fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f32; 3]> {
+    let mut columns: HashMap<(i64, i64), Vec<f32>> = HashMap::new();
+    let col = |q: &[f32; 3]| ((q[0] as f64 / cell).floor() as i64, (q[1] as f64 / cell).floor() as i64);
+    for &i in ids {
+        let q = cloud.xyz[i as usize];
+        columns.entry(col(&q)).or_default().push(q[2]);
+    }
+    for z in columns.values_mut() {
+        z.sort_unstable_by(|a, b| b.total_cmp(a));
+    }
+    let mut order: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
+    order.sort_unstable_by(|a, b| b[2].total_cmp(&a[2]));
+    let depth = 4.0 * cell as f32;
+    order.into_iter().find(|q| {
+        let (ci, cj) = col(q);
+        let mut below = 0;
+        for dj in -1..=1 {
+            for di in -1..=1 {
+                if let Some(z) = columns.get(&(ci + di, cj + dj)) {
+                    below += z.iter().filter(|z| **z < q[2] && **z >= q[2] - depth).count();
+                }
+            }
+        }
+        below + 1 >= min_points
+    })
 }
 
 fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {

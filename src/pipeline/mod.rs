@@ -8,6 +8,7 @@ pub mod dbh;
 pub mod ground;
 pub mod height;
 pub mod leafwood;
+pub mod noise;
 pub mod qsm;
 pub mod register;
 pub mod report;
@@ -19,7 +20,7 @@ pub mod validate;
 
 use serde::Serialize;
 
-pub use report::{CurveRow, Flag, Output, PlotSummary, TreeQsm, TreeRow};
+pub use report::{CurveRow, Flag, Output, PlotStatus, PlotSummary, TreeQsm, TreeRow};
 pub use runner::{Hooks, Observer, Runner, StageMetrics, StageReport};
 
 use crate::app::RunPlan;
@@ -38,18 +39,20 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
     } else {
         (cloud, None)
     };
-    let (cleaned, _) = run.stage("clean", 0.05, n_in, || clean::run(cloud, &p.clean))?;
-    let clean::Cleaned { cloud, strict, index } = cleaned;
+    let (cleaned, _) = run.stage("clean", 0.05, n_in, || clean::run(cloud, &p.clean, &p.noise))?;
+    let clean::Cleaned { cloud, strict, index, noise } = cleaned;
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
-    let (g, _) = run.stage("ground", 0.25, cloud.len(), || ground::run(&cloud, &p.ground))?;
+    let (g, gm) = run.stage("ground", 0.25, cloud.len(), || ground::run(&cloud, &p.ground))?;
+    let band = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count() as f64 / g.ground_hull_m2.max(1.0) / 2.0;
     let (cands, sm) = run.stage("stems", 0.45, cloud.len(), || Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems)))?;
     let inlier_m = p.dbh.inlier_m.max(p.dbh.inlier_spacing_factor * sm.spacing_m as f64);
     let ctx = dbh::Context { cloud: &cloud, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &p.dbh, stems: &p.stems, inlier_m };
     let (stems, dm) = run.stage("dbh", 0.6, cands.len(), || Ok(dbh::fit_all(&cands, &ctx)))?;
     drop(cands);
-    let (heights, _) = run.stage("height", 0.75, stems.len(), || Ok(height::run(&stems, &g.hag, &g.chm, &p.height)))?;
-    let ((models, members), _) = run.stage("qsm", 0.8, cloud.len(), || Ok(trees::models(&cloud, &g.hag, &stems, p)))?;
-    let tree_points = members.iter().enumerate().map(|(k, ids)| (k as u32 + 1, subset(&cloud, ids))).collect();
+    let (members, _) = run.stage("segment", 0.7, cloud.len(), || Ok(trees::segment_trees(&cloud, &g.hag, &stems, p)))?;
+    let (heights, _) = run.stage("height", 0.75, stems.len(), || Ok(height::run(&cloud, &stems, &members, &g.hag, &g.chm, &p.height)))?;
+    let (models, _) = run.stage("qsm", 0.8, cloud.len(), || Ok(trees::models(&cloud, &stems, &members, p)))?;
+    let tree_points = if p.segment.export_points { members.iter().enumerate().map(|(k, ids)| (k as u32 + 1, cloud.subset(ids))).collect() } else { Vec::new() };
     drop(members);
     let (mut trees, curves, qsm) = report::tree_rows(&cloud, &stems, &heights, models, &plan.plot);
     let (area_ha, area_source) = report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
@@ -58,6 +61,10 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         t.carbon = c;
     }
     let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
+    let (status, reason) = report::status(&gm.qc, &trees, band);
+    if let Some(r) = &reason {
+        tracing::warn!(status = status.as_str(), reason = r.as_str(), "plot not measurable");
+    }
     let summary = PlotSummary {
         plot: plan.plot.name.clone(),
         crs: plan.plot.crs.clone(),
@@ -68,7 +75,10 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         area_source,
         basal_area_m2_ha,
         stems_ha,
-        carbon: plot_carbon,
+        status,
+        reason,
+        dtm: gm.qc,
+        carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
         input_points: n_in,
         origin: cloud.origin,
@@ -76,15 +86,7 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         provenance: Provenance::new(p),
     };
     run.done();
-    Ok(Output { trees, qsm, tree_points, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm })
-}
-
-/// The points of one tree as a cloud of their own.
-fn subset(cloud: &Cloud, ids: &[u32]) -> Cloud {
-    let mut c = Cloud::with_origin(cloud.origin);
-    c.xyz = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
-    c.scan = ids.iter().map(|&i| cloud.scan[i as usize]).collect();
-    c
+    Ok(Output { trees, qsm, tree_points, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm, noise })
 }
 
 /// Metrics of the biomass stage.

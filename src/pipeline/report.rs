@@ -1,12 +1,13 @@
 //! What a run reports: one row per tree, the stem curves, the cylinder models and the plot
 //! summary, built from the stages' outputs (rounding, world coordinates, flags). No stage
 //! logic lives here.
+use crate::pipeline::ground::DtmQc;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::biomass::{PlotCarbon, TreeCarbon};
 use super::runner::StageReport;
-use super::{biomass, dbh, qsm, register};
+use super::{biomass, dbh, height, qsm, register};
 use crate::app::PlotContext;
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
@@ -26,6 +27,10 @@ pub enum Flag {
     Leaning,
     /// The stem stands outside the plot geometry (kept, not counted).
     OutsidePlot,
+    /// The tree's top touches another tree's points: where one crown ends is uncertain.
+    TopOccluded,
+    /// Too few points of its own at the top: the height is the canopy model's.
+    HeightFromChm,
 }
 
 impl Flag {
@@ -37,6 +42,8 @@ impl Flag {
             Flag::FewPoints => "few_points",
             Flag::Leaning => "leaning",
             Flag::OutsidePlot => "outside_plot",
+            Flag::TopOccluded => "top_occluded",
+            Flag::HeightFromChm => "height_from_chm",
         }
     }
 
@@ -105,13 +112,66 @@ pub struct PlotSummary {
     pub area_source: String,
     pub basal_area_m2_ha: Option<f64>,
     pub stems_ha: Option<f64>,
-    pub carbon: PlotCarbon,
+    /// Whether the plot could be measured; `carbon` is absent unless `ok`.
+    #[serde(default)]
+    pub status: PlotStatus,
+    /// Why the plot could not be measured.
+    #[serde(default)]
+    pub reason: Option<String>,
+    /// Terrain QC.
+    #[serde(default)]
+    pub dtm: DtmQc,
+    /// The plot's stock; `null` when `status` is not `ok` (never a 0 that reads as a bare plot).
+    pub carbon: Option<PlotCarbon>,
     /// QC of the scan registration, when the plot asked for one.
     pub registration: Option<register::RegistrationReport>,
     pub input_points: usize,
     pub origin: [f64; 3],
     pub stages: Vec<StageReport>,
     pub provenance: Provenance,
+}
+
+/// Whether a plot's numbers can be used.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum PlotStatus {
+    #[default]
+    Ok,
+    /// No stem could be measured at breast height: too sparse, or no trees.
+    NoMeasurableStems,
+    /// The terrain model failed its QC: heights above it cannot be trusted.
+    DtmFailed,
+}
+
+impl PlotStatus {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            PlotStatus::Ok => "ok",
+            PlotStatus::NoMeasurableStems => "no_measurable_stems",
+            PlotStatus::DtmFailed => "dtm_failed",
+        }
+    }
+}
+
+/// Points per m² below which a 1–3 m band cannot show a stem's cross-section: an airborne
+/// or sparse UAV scan.
+const STEM_BAND_MIN_DENSITY: f64 = 100.0;
+
+/// The plot's status and why, from its terrain QC, its trees, and the point density (pts/m²)
+/// 1–3 m above the ground.
+pub fn status(dtm: &DtmQc, trees: &[TreeRow], band_density: f64) -> (PlotStatus, Option<String>) {
+    if !dtm.pass {
+        return (PlotStatus::DtmFailed, Some(format!("terrain model failed its QC: {}", dtm.reasons.join("; "))));
+    }
+    if trees.iter().any(|t| t.dbh_cm.is_some()) {
+        return (PlotStatus::Ok, None);
+    }
+    let why = if band_density < STEM_BAND_MIN_DENSITY {
+        format!("point density {band_density:.0} pts/m² at 1–3 m: too sparse for stems (at least {STEM_BAND_MIN_DENSITY:.0} needed)")
+    } else {
+        format!("no stem measurable at breast height (point density {band_density:.0} pts/m² at 1–3 m)")
+    };
+    (PlotStatus::NoMeasurableStems, Some(why))
 }
 
 /// The cylinders of one tree, world coordinates.
@@ -132,11 +192,13 @@ pub struct Output {
     pub dtm: Raster,
     pub dsm: Raster,
     pub chm: Raster,
+    /// The points removed as noise (class 7 low, 18 air), for export.
+    pub noise: Cloud,
 }
 
 /// One row per tree (world coordinates, rounded as reported), the stem curves and the cylinder
 /// models in world coordinates.
-pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Vec<Option<qsm::Qsm>>, plot: &PlotContext) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
+pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[height::TreeHeight], models: Vec<Option<qsm::Qsm>>, plot: &PlotContext) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
     let o = cloud.origin;
     let mut trees = Vec::new();
     let mut curves = Vec::new();
@@ -147,6 +209,7 @@ pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Ve
         let fitted = s.dbh.points > 0;
         let inside = plot.geometry.as_ref().is_none_or(|g| g.contains(x, y));
         let mut flags = s.flags.clone();
+        flags.extend(&h.flags);
         if !inside {
             flags.push(Flag::OutsidePlot);
         }
@@ -158,7 +221,7 @@ pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Ve
             y,
             z_ground: o[2] + s.z_ground,
             dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
-            height_m: Some(round(*h, 2)),
+            height_m: Some(round(h.m, 2)),
             fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
             arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
             n_points: s.dbh.points,
@@ -166,7 +229,7 @@ pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[f64], models: Ve
             flags,
             inside_plot: inside,
             volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
-            stem_volume_m3: model.as_ref().map(|q| r6(q.stem_volume_m3)).or_else(|| biomass::curve_volume(&curve, *h)),
+            stem_volume_m3: model.as_ref().map(|q| r6(q.stem_volume_m3)).or_else(|| biomass::curve_volume(&curve, h.m)),
             branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),

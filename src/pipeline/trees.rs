@@ -1,7 +1,5 @@
 //! Whole trees: point-level segmentation seeded by the stems, leaf/wood separation and a
 //! cylinder model per tree. A tree whose model fails (or panics) just has none.
-use std::time::Instant;
-
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -16,9 +14,6 @@ use crate::params::Params;
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct TreeModelMetrics {
     pub enabled: bool,
-    pub segmentation: SegmentMetrics,
-    pub segmentation_s: f64,
-    pub models_s: f64,
     pub wood_points: usize,
     pub models: usize,
     pub failed: usize,
@@ -30,28 +25,36 @@ impl StageMetrics for TreeModelMetrics {
     }
 }
 
-/// The models (one per stem, `None` where it failed) and each tree's point indices.
-pub type Models = (Vec<Option<qsm::Qsm>>, Vec<Vec<u32>>);
-
-/// Segments the plot by the detected stems, separates wood, and models each tree.
-pub fn models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params) -> (Models, TreeModelMetrics) {
-    if !p.qsm.enabled {
-        return ((stems.iter().map(|_| None).collect(), Vec::new()), TreeModelMetrics::default());
+impl StageMetrics for SegmentMetrics {
+    fn points_out(&self) -> usize {
+        self.assigned_points
     }
-    let t = Instant::now();
-    let breast = p.dbh.height_m;
-    let (labels, sm) = labels(cloud, hag, stems, breast, &p.segment);
+}
+
+/// Each stem's tree as point indices: the plot segmented by the detected stems.
+pub fn segment_trees(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params) -> (Vec<Vec<u32>>, SegmentMetrics) {
+    if stems.is_empty() {
+        return (Vec::new(), SegmentMetrics::default());
+    }
+    let (labels, sm) = labels(cloud, hag, stems, p.dbh.height_m, &p.segment);
     let mut members: Vec<Vec<u32>> = vec![Vec::new(); stems.len()];
     for (i, l) in labels.iter().enumerate() {
         if let Some(m) = members.get_mut(*l as usize) {
             m.push(i as u32);
         }
     }
-    drop(labels);
-    let segment_s = t.elapsed().as_secs_f64();
+    (members, sm)
+}
+
+/// Separates wood in each tree and models it (one model per stem, `None` where it failed).
+pub fn models(cloud: &Cloud, stems: &[dbh::Stem], members: &[Vec<u32>], p: &Params) -> (Vec<Option<qsm::Qsm>>, TreeModelMetrics) {
+    if !p.qsm.enabled || members.len() != stems.len() {
+        return (stems.iter().map(|_| None).collect(), TreeModelMetrics::default());
+    }
+    let breast = p.dbh.height_m;
     let built: Vec<(Option<qsm::Qsm>, usize)> = stems
         .par_iter()
-        .zip(&members)
+        .zip(members)
         .map(|(s, ids)| {
             let pts: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
             let (wood, wm) = leafwood::wood_mask(&pts, &p.leafwood);
@@ -60,17 +63,8 @@ pub fn models(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params) -> (M
         })
         .collect();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
-    let m = TreeModelMetrics {
-        enabled: true,
-        segmentation: sm,
-        segmentation_s: segment_s,
-        models_s: t.elapsed().as_secs_f64() - segment_s,
-        wood_points: built.iter().map(|b| b.1).sum(),
-        models: built.len() - failed,
-        failed,
-    };
-    let members = if p.segment.export_points { members } else { Vec::new() };
-    ((built.into_iter().map(|b| b.0).collect(), members), m)
+    let m = TreeModelMetrics { enabled: true, wood_points: built.iter().map(|b| b.1).sum(), models: built.len() - failed, failed };
+    (built.into_iter().map(|b| b.0).collect(), m)
 }
 
 /// Tree index per point: graph segmentation, or the whole cloud for a plot of one tree.

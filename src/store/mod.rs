@@ -243,6 +243,11 @@ pub struct RunRow {
     pub version: String,
     pub params_sha256: String,
     pub trees: i64,
+    /// `ok`, `no_measurable_stems` or `dtm_failed`.
+    pub status: String,
+    /// Why the plot could not be measured.
+    pub reason: Option<String>,
+    /// Plot carbon (Mg C ha⁻¹); null unless `status` is `ok`.
     pub carbon_mg_ha: Option<f64>,
     pub created_at: String,
 }
@@ -589,14 +594,16 @@ impl Store {
             serde_json::from_str::<TreeRow>(j).map_err(|e| Error::internal(format!("tree {} does not survive storage ({e}); a non-finite number?", t.tree_id)))?;
         }
         let mut tx = self.pool.begin().await?;
-        sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, carbon_mg_ha) VALUES (?, ?, ?, ?, ?, ?, ?)")
+        sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(&job.id)
             .bind(&job.plot_id)
             .bind(&s.provenance.version)
             .bind(&s.provenance.params_sha256)
             .bind(&summary_json)
             .bind(out.trees.len() as i64)
-            .bind(Some(s.carbon.carbon_mg_ha.mean).filter(|v| v.is_finite()))
+            .bind(s.status.as_str())
+            .bind(&s.reason)
+            .bind(s.carbon.as_ref().map(|c| c.carbon_mg_ha.mean).filter(|v| v.is_finite()))
             .execute(&mut *tx)
             .await?;
         for (t, row_json) in out.trees.iter().zip(&tree_json) {
@@ -657,7 +664,7 @@ impl Store {
 
     /// The run of `job_id`, or the plot's latest run.
     pub async fn run(&self, plot_id: &str, job_id: Option<&str>) -> Result<Option<(RunRow, PlotSummary)>> {
-        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = ?1 AND (?2 IS NULL OR job_id = ?2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
+        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = ?1 AND (?2 IS NULL OR job_id = ?2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
             .bind(plot_id)
             .bind(job_id)
             .fetch_optional(&self.pool)
@@ -668,7 +675,7 @@ impl Store {
     }
 
     pub async fn runs(&self, plot_id: &str) -> Result<Vec<RunRow>> {
-        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, carbon_mg_ha, created_at FROM runs WHERE plot_id = ? ORDER BY created_at, job_id").bind(plot_id).fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at FROM runs WHERE plot_id = ? ORDER BY created_at, job_id").bind(plot_id).fetch_all(&self.pool).await?)
     }
 
     pub async fn trees(&self, job_id: &str) -> Result<Vec<TreeRow>> {

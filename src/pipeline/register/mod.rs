@@ -330,6 +330,7 @@ fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -
         out.xyz.push([(w.x - origin[0]) as f32, (w.y - origin[1]) as f32, (w.z - origin[2]) as f32]);
     }
     out.scan = cloud.scan.clone();
+    out.class = cloud.class.clone();
     out
 }
 

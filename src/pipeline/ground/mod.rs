@@ -1,13 +1,19 @@
 //! Ground filtering (cloth simulation, Zhang et al. 2016; or a hierarchical lowest-point TIN
 //! densification), DTM raster from a TIN of ground points (spade), heights above ground,
 //! DSM and canopy height model.
+mod ptd;
+mod qc;
+
+pub use ptd::PtdParams;
+pub use qc::{DtmQc, DtmQcParams};
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
 
 use crate::geometry::raster::Raster;
-use crate::cloud::Cloud;
+use crate::cloud::{class, Cloud};
 use crate::error::{Error, Result};
 use super::runner::StageMetrics;
 use crate::params::Check;
@@ -16,16 +22,51 @@ use crate::params::Check;
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(tag = "method", rename_all = "snake_case")]
 pub enum GroundFilter {
+    /// Chosen from the data: the cloth where the lowest surface is densely sampled
+    /// (terrestrial and handheld scans), TIN densification where it is sparse (airborne).
+    Auto(AutoFilterParams),
     /// Cloth simulation filter (Zhang et al. 2016).
     Csf(CsfParams),
     /// Hierarchical lowest-point grid with TIN densification.
     Hierarchical(HierarchicalParams),
+    /// Progressive TIN densification (Axelsson 2000).
+    Ptd(PtdParams),
 }
 
 impl Default for GroundFilter {
     fn default() -> Self {
-        GroundFilter::Csf(CsfParams::default())
+        GroundFilter::Auto(AutoFilterParams::default())
     }
+}
+
+/// The two filters `auto` chooses between, and the density that decides.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct AutoFilterParams {
+    pub csf: CsfParams,
+    pub ptd: PtdParams,
+    /// Points per occupied 0.5 m column (median) from which the cloud counts as dense.
+    pub dense_points_per_column: f64,
+}
+
+impl Default for AutoFilterParams {
+    fn default() -> Self {
+        AutoFilterParams { csf: CsfParams::default(), ptd: PtdParams::default(), dense_points_per_column: 20.0 }
+    }
+}
+
+/// Where the ground points come from.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundSource {
+    /// The input's ground class (2) when it has one, checked against the filter's result;
+    /// the filter otherwise.
+    #[default]
+    Auto,
+    /// Always the ground filter.
+    Compute,
+    /// Always the input's ground class (an error when it has none).
+    Input,
 }
 
 /// Cloth simulation: the cloud turned upside down, a cloth falls onto it.
@@ -42,11 +83,24 @@ pub struct CsfParams {
     pub iterations: u32,
     /// Snap movable cloth particles next to fixed ones on steep slopes.
     pub slope_smooth: bool,
+    /// The cloth stops at the point this share up each cell's height order, not at the
+    /// lowest: stray low points left by the noise filter cannot pull it down.
+    pub target_share: f64,
 }
 
 impl Default for CsfParams {
     fn default() -> Self {
-        CsfParams { cloth_resolution_m: 0.5, rigidness: 2, time_step: 0.65, iterations: 500, slope_smooth: true }
+        CsfParams { cloth_resolution_m: 0.5, rigidness: 2, time_step: 0.65, iterations: 500, slope_smooth: true, target_share: 0.02 }
+    }
+}
+
+impl CsfParams {
+    fn validate(&self, c: &mut Check) {
+        c.range("ground.filter.cloth_resolution_m", self.cloth_resolution_m, 0.05, 10.0);
+        c.count("ground.filter.rigidness", self.rigidness as usize, 1, 3);
+        c.range("ground.filter.time_step", self.time_step, 0.01, 2.0);
+        c.count("ground.filter.iterations", self.iterations as usize, 1, 10_000);
+        c.range("ground.filter.target_share", self.target_share, 0.0, 0.5);
     }
 }
 
@@ -68,7 +122,9 @@ impl Default for HierarchicalParams {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct GroundParams {
+    pub source: GroundSource,
     pub filter: GroundFilter,
+    pub qc: DtmQcParams,
     /// Points within this height of the cloth (or TIN) are ground (m).
     pub class_threshold_m: f64,
     /// DTM raster cell (m).
@@ -84,21 +140,32 @@ pub struct GroundParams {
 
 impl Default for GroundParams {
     fn default() -> Self {
-        GroundParams { filter: GroundFilter::default(), class_threshold_m: 0.25, dtm_cell_m: 0.25, dsm_cell_m: 0.25, stem_base_fallback: false, fallback_coverage: 0.3 }
+        GroundParams {
+            source: GroundSource::Auto,
+            filter: GroundFilter::default(),
+            qc: DtmQcParams::default(),
+            class_threshold_m: 0.25,
+            dtm_cell_m: 0.25,
+            dsm_cell_m: 0.25,
+            stem_base_fallback: false,
+            fallback_coverage: 0.3,
+        }
     }
 }
 
 impl GroundParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         match &self.filter {
-            GroundFilter::Csf(p) => {
-                c.range("ground.filter.cloth_resolution_m", p.cloth_resolution_m, 0.05, 10.0);
-                c.count("ground.filter.rigidness", p.rigidness as usize, 1, 3);
-                c.range("ground.filter.time_step", p.time_step, 0.01, 2.0);
-                c.count("ground.filter.iterations", p.iterations as usize, 1, 10_000);
+            GroundFilter::Auto(a) => {
+                a.csf.validate(c);
+                a.ptd.validate(c);
+                c.range("ground.filter.dense_points_per_column", a.dense_points_per_column, 0.0, 1e6);
             }
+            GroundFilter::Csf(p) => p.validate(c),
             GroundFilter::Hierarchical(p) => c.range("ground.filter.coarse_cell_m", p.coarse_cell_m, 0.2, 100.0),
+            GroundFilter::Ptd(p) => p.validate(c),
         }
+        self.qc.validate(c);
         c.range("ground.class_threshold_m", self.class_threshold_m, 0.01, 5.0);
         c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
         c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
@@ -134,13 +201,17 @@ pub struct GroundMetrics {
     pub cloth_iterations: u32,
     /// True when no terrain was found and the stem base was used as ground.
     pub flat_base: bool,
+    /// The terrain QC (the summary's `dtm` block).
+    pub qc: DtmQc,
 }
 
 pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     let (lo, hi) = cloud.bounds().ok_or_else(|| Error::stage("ground", "empty cloud"))?;
     let cloth = match &p.filter {
+        GroundFilter::Auto(a) => a.csf.cloth_resolution_m.min(a.ptd.candidate_cell_m),
         GroundFilter::Csf(c) => c.cloth_resolution_m,
         GroundFilter::Hierarchical(_) => f64::INFINITY,
+        GroundFilter::Ptd(p) => p.candidate_cell_m,
     };
     let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
     let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
@@ -148,23 +219,36 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         return Err(Error::stage("ground", format!("the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes", hi[0] - lo[0], hi[1] - lo[1])));
     }
     let mut metrics = GroundMetrics::default();
-    let t = p.class_threshold_m as f32;
-    let mut is_ground = match &p.filter {
-        GroundFilter::Csf(c) => {
-            metrics.method = "csf".into();
-            let (g, it) = csf(cloud, c, t, lo, hi);
-            metrics.cloth_iterations = it;
-            g
-        }
-        GroundFilter::Hierarchical(h) => {
-            metrics.method = "hierarchical".into();
-            hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi)
-        }
+    let input_ground = cloud.class.iter().filter(|c| **c == class::GROUND).count();
+    let has_input = input_ground >= 100.max(cloud.len() / 200);
+    let use_input = match p.source {
+        GroundSource::Input if !has_input => return Err(Error::stage("ground", format!("ground.source is \"input\" but the scan holds {input_ground} ground-class points"))),
+        GroundSource::Input => true,
+        GroundSource::Auto => has_input,
+        GroundSource::Compute => false,
     };
     let mut dtm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.dtm_cell_m as f32);
-    let coverage = tin_dtm(cloud, &is_ground, &mut dtm);
-    metrics.dtm_coverage = coverage;
-    if p.stem_base_fallback && coverage < p.fallback_coverage {
+    let computed = filter(cloud, p, lo, hi, &mut metrics);
+    let mut is_ground = if use_input {
+        // Checked against the filter: the input's classification may be wrong.
+        let mut own = dtm.clone();
+        tin_dtm(cloud, &computed, &mut own);
+        let input: Vec<bool> = cloud.class.iter().map(|c| *c == class::GROUND).collect();
+        let (coverage, backed) = tin_dtm(cloud, &input, &mut dtm);
+        metrics.dtm_coverage = coverage;
+        let (rmse, within) = qc::compare(&own, &dtm, &backed);
+        metrics.qc.input_rmse_m = Some(rmse);
+        metrics.qc.input_within_0_5 = Some(within);
+        metrics.qc.source = "input".into();
+        input
+    } else {
+        metrics.qc.source = "computed".into();
+        computed
+    };
+    if !use_input {
+        metrics.dtm_coverage = tin_dtm(cloud, &is_ground, &mut dtm).0;
+    }
+    if p.stem_base_fallback && metrics.dtm_coverage < p.fallback_coverage {
         // A segmented tree without terrain: the stem base is the ground.
         let base = low_percentile(cloud, 0.002);
         dtm.data.iter_mut().for_each(|v| *v = base);
@@ -175,11 +259,64 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     if metrics.ground_points == 0 {
         return Err(Error::stage("ground", "no ground points found"));
     }
+    let mut qc = qc::assess(cloud, &is_ground, &dtm, &p.qc);
+    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (std::mem::take(&mut metrics.qc.source), metrics.method.clone(), metrics.qc.input_rmse_m, metrics.qc.input_within_0_5);
+    if metrics.flat_base {
+        // A lone tree's base is its ground by definition: coverage says nothing.
+        qc.reasons.clear();
+        qc.pass = true;
+    }
+    if qc.input_within_0_5.is_some_and(|w| w < 0.9) {
+        qc.reasons.push(format!("the computed terrain and the input's ground class disagree: {:.0} % of cells within 0.5 m, RMSE {:.2} m", 100.0 * qc.input_within_0_5.unwrap_or(0.0), qc.input_rmse_m.unwrap_or(0.0)));
+    }
+    metrics.qc = qc;
     let hag: Vec<f32> = cloud.xyz.par_iter().map(|q| q[2] - dtm.sample(q[0], q[1])).collect();
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
     let ground_hull_m2 = ground_hull(cloud, &is_ground);
     drop(is_ground);
     Ok((Ground { ground_hull_m2, hag, dtm, dsm, chm }, metrics))
+}
+
+/// The ground filter's classification (the method used goes into `m`).
+fn filter(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3], m: &mut GroundMetrics) -> Vec<bool> {
+    let t = p.class_threshold_m as f32;
+    let (filter, auto) = match &p.filter {
+        GroundFilter::Auto(a) if dense(cloud, lo, hi) >= a.dense_points_per_column => (GroundFilter::Csf(a.csf.clone()), "auto:"),
+        GroundFilter::Auto(a) => (GroundFilter::Ptd(a.ptd.clone()), "auto:"),
+        other => (other.clone(), ""),
+    };
+    let (name, ground) = match &filter {
+        GroundFilter::Csf(c) => {
+            let (g, it) = csf(cloud, c, t, lo, hi);
+            m.cloth_iterations = it;
+            ("csf", g)
+        }
+        GroundFilter::Hierarchical(h) => ("hierarchical", hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi)),
+        GroundFilter::Ptd(d) => {
+            let (surface, rounds) = ptd::surface(cloud, d, lo, hi);
+            m.cloth_iterations = rounds as u32;
+            ("ptd", cloud.xyz.par_iter().map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t).collect())
+        }
+        GroundFilter::Auto(_) => ("auto", vec![false; cloud.len()]),
+    };
+    m.method = format!("{auto}{name}");
+    ground
+}
+
+/// Median points per occupied 0.5 m column: how densely the scan samples the ground.
+fn dense(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3]) -> f64 {
+    let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], 0.5);
+    let mut count = vec![0u32; grid.data.len()];
+    for q in &cloud.xyz {
+        let (i, j) = grid.index(q[0], q[1]);
+        count[j * grid.nx + i] += 1;
+    }
+    let mut occupied: Vec<u32> = count.into_iter().filter(|c| *c > 0).collect();
+    if occupied.is_empty() {
+        return 0.0;
+    }
+    let mid = occupied.len() / 2;
+    *occupied.select_nth_unstable(mid).1 as f64
 }
 
 /// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
@@ -200,6 +337,30 @@ fn low_percentile(cloud: &Cloud, q: f64) -> f32 {
     *v
 }
 
+/// Per cell the point `share` up the cell's height order (the lowest for 0; NaN where empty).
+fn low_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32, share: f64) -> Raster {
+    if share <= 0.0 {
+        return lowest_grid(cloud, lo, hi, cell);
+    }
+    let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
+    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); r.data.len()];
+    for q in &cloud.xyz {
+        let (i, j) = r.index(q[0], q[1]);
+        cols[j * r.nx + i].push(q[2]);
+    }
+    r.data = cols
+        .into_par_iter()
+        .map(|mut z| {
+            if z.is_empty() {
+                return f32::NAN;
+            }
+            let k = ((share * z.len() as f64).floor() as usize).min(z.len() - 1);
+            *z.select_nth_unstable_by(k, f32::total_cmp).1
+        })
+        .collect();
+    r
+}
+
 /// Lowest point per cell (NaN where empty).
 fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
     let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
@@ -216,7 +377,7 @@ fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
 /// Cloth simulation on the upside-down cloud. Returns the ground mask and iterations used.
 fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
     let cell = p.cloth_resolution_m as f32;
-    let mut floor = lowest_grid(cloud, lo, hi, cell);
+    let mut floor = low_grid(cloud, lo, hi, cell, p.target_share);
     floor.fill_holes();
     // Inverted frame: height' = −z, the cloth falls from above onto the lowest points.
     let target: Vec<f32> = floor.data.iter().map(|z| -z).collect();
@@ -362,7 +523,7 @@ impl HasPosition for Vertex {
 /// Fills `dtm` by barycentric interpolation of a TIN through one ground point per cell (the
 /// point of median height, which stays unbiased on slopes). Returns the share of cells that
 /// held ground.
-fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> f64 {
+fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> (f64, Vec<bool>) {
     let mut cells: Vec<(usize, u32)> = cloud
         .xyz
         .iter()
@@ -388,6 +549,7 @@ fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> f64 {
         start = end;
     }
     let coverage = verts.len() as f64 / dtm.data.len() as f64;
+    dtm.data.iter_mut().for_each(|v| *v = f32::NAN);
     if verts.len() >= 3 {
         if let Ok(tin) = DelaunayTriangulation::<Vertex>::bulk_load_stable(verts) {
             let bary = tin.barycentric();
@@ -403,8 +565,9 @@ fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> f64 {
     } else if let Some(v) = verts.first() {
         dtm.data.iter_mut().for_each(|c| *c = v.z as f32);
     }
+    let backed = dtm.data.iter().map(|v| v.is_finite()).collect();
     dtm.fill_holes();
-    coverage
+    (coverage, backed)
 }
 
 /// DSM (highest point per cell, local z) and CHM (highest height above ground per cell).
