@@ -236,29 +236,35 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
         let (http, base, plot, job) = (http.clone(), base.clone(), plot.clone(), job.clone());
         tasks.push(tokio::spawn(async move {
             let routes = [format!("/v1/plots?limit=100"), format!("/v1/jobs/{job}"), format!("/v1/plots/{plot}/scans"), format!("/v1/plots/{plot}")];
-            let (mut lat, mut errors) = (Vec::new(), 0usize);
+            let (mut lat, mut errors, mut limited) = (Vec::new(), 0usize, 0usize);
             let mut i = k;
             while Instant::now() < until {
                 let t = Instant::now();
-                let ok = http.get(format!("{base}{}", routes[i % routes.len()])).bearer_auth(&token).send().await.is_ok_and(|r| r.status().is_success());
+                let status = http.get(format!("{base}{}", routes[i % routes.len()])).bearer_auth(&token).send().await.map(|r| r.status());
                 lat.push(t.elapsed().as_secs_f64() * 1e3);
-                errors += usize::from(!ok);
+                // 429 is the per-token rate limit doing its job, not a failure.
+                match status {
+                    Ok(s) if s.is_success() => {}
+                    Ok(s) if s == reqwest::StatusCode::TOO_MANY_REQUESTS => limited += 1,
+                    _ => errors += 1,
+                }
                 i += 1;
             }
-            (lat, errors)
+            (lat, errors, limited)
         }));
     }
-    let (mut lat, mut errors) = (Vec::new(), 0);
+    let (mut lat, mut errors, mut limited) = (Vec::new(), 0, 0);
     for t in tasks {
-        let (l, e) = t.await.map_err(|e| Error::internal(e.to_string()))?;
+        let (l, e, r) = t.await.map_err(|e| Error::internal(e.to_string()))?;
         lat.extend(l);
         errors += e;
+        limited += r;
     }
     let state: serde_json::Value = http.get(format!("{base}/v1/jobs/{job}")).bearer_auth(&srv.token).send().await.map_err(net)?.json().await.map_err(net)?;
     lat.sort_by(f64::total_cmp);
     let q = |p: f64| lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1))).copied().unwrap_or(f64::NAN);
     println!("load benchmark: {readers} readers (one read token each) for {seconds} s while a {} job ran (state {} after {:.1} s)", scan.display(), state["state"], started.elapsed().as_secs_f64());
-    println!("  {} requests ({:.0}/s), {errors} errors; latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", lat.len(), lat.len() as f64 / seconds as f64, q(0.5), q(0.99), q(1.0));
+    println!("  {} requests ({:.0}/s), {errors} errors, {limited} rate-limited (429); latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", lat.len(), lat.len() as f64 / seconds as f64, q(0.5), q(0.99), q(1.0));
     Ok(())
 }
 
