@@ -7,12 +7,13 @@
 //!
 //! *Low noise*, in the spirit of the extended local minimum (PDAL `filters.elm`, LAStools
 //! `lasnoise`) but robust to noise that is spread or clustered, not only isolated: the plot is
-//! cut into columns; each column's floor is not its lowest point but the point a small share up
-//! its height order (a few stray points below the ground cannot be it); a floor that sits well
-//! below the plane of its neighbours' floors while more of its points lie at the neighbours'
-//! level than at its own is a noise cluster, and the column takes the neighbours' level; points
-//! further below the floor than `low_threshold_m` are low noise. A real pit keeps its floor:
-//! its points are at its own level, none at the neighbours'.
+//! cut into columns; each column's floor is its lowest point with a dense band above it (stray
+//! points spread through the depth below the ground cannot be it); a floor well below the
+//! trimmed plane of its neighbours' floors, while more of its points lie at the neighbours'
+//! level than at its own, is a noise cluster, and the column takes the neighbours' level;
+//! points further below the reference than `low_threshold_m` (plus the plane's scatter) are
+//! low noise. A real pit keeps its floor (its points are at its own level, none at the
+//! neighbours'), and so does a ravine (the window's rim is as low on two opposite sides).
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
