@@ -111,8 +111,9 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     for (st, (_, pk)) in out.summary.stages.iter().zip(&peaks) {
         let basis = if st.name == "read" { n } else { st.points_in };
         println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", st.name, st.seconds, basis, basis as f64 / st.seconds, mb(*pk));
-        // The stem map is everything but the tree models (and the carbon, which takes ms).
-        if st.name != "qsm" && st.name != "biomass" {
+        // The stem map is everything but the tree models (segmentation and QSM) and the
+        // carbon, which takes ms.
+        if !matches!(st.name.as_str(), "segment" | "qsm" | "biomass") {
             core += st.seconds;
             core_peak = core_peak.max(*pk);
         }

@@ -158,9 +158,21 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             let m = ((p.low_floor_share * col.len() as f64).ceil() as usize).clamp(p.low_floor_rank, MAX_FLOOR_BAND).min(col.len());
             let mut idx: Vec<u32> = col.clone();
             let z = |i: &u32| cloud.xyz[*i as usize][2];
-            idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
             let band = p.low_threshold_m as f32;
-            let at = (0..=idx.len() - m).find(|&i| z(&idx[i + m - 1]) - z(&idx[i]) <= band).unwrap_or(m - 1);
+            let find = |low: &[u32]| (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band);
+            // The floor lies among the lowest few: sort those first, all only when it does not.
+            let k = (8 * m + idx.len() / 20).min(idx.len());
+            if k < idx.len() {
+                idx.select_nth_unstable_by(k, |a, b| z(a).total_cmp(&z(b)));
+            }
+            idx[..k].sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+            let at = match find(&idx[..k]) {
+                Some(at) => at,
+                None => {
+                    idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+                    find(&idx).unwrap_or(m - 1)
+                }
+            };
             Some(cloud.xyz[idx[at] as usize])
         })
         .collect();

@@ -32,8 +32,10 @@ impl StageMetrics for SegmentMetrics {
 }
 
 /// Each stem's tree as point indices: the plot segmented by the detected stems.
+/// Not run when nothing needs it (neither the tree models nor heights from own points).
 pub fn segment_trees(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params) -> (Vec<Vec<u32>>, SegmentMetrics) {
-    if stems.is_empty() {
+    let needed = p.qsm.enabled || p.height.from_own_points || p.segment.export_points;
+    if stems.is_empty() || !needed {
         return (Vec::new(), SegmentMetrics::default());
     }
     let (labels, sm) = labels(cloud, hag, stems, p.dbh.height_m, &p.segment);
