@@ -508,6 +508,7 @@ fn hierarchical(cloud: &Cloud, p: &HierarchicalParams, t: f32, dtm_cell_m: f64, 
     cloud.xyz.par_iter().map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t).collect()
 }
 
+/// A TIN vertex: plan position and height (the DTM's and the TIN densification's).
 struct Vertex {
     pos: Point2<f64>,
     z: f64,

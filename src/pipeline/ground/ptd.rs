@@ -6,9 +6,10 @@
 //! flat ground, while a low branch or a crown under which no ground return exists is not.
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2, PositionInTriangulation, Triangulation};
+use spade::{DelaunayTriangulation, FloatTriangulation, Point2, PositionInTriangulation, Triangulation};
 use utoipa::ToSchema;
 
+use super::Vertex;
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
 use crate::geometry::lsq::plane_z;
@@ -47,18 +48,6 @@ impl PtdParams {
         c.range("ground.filter.max_angle_deg", self.max_angle_deg, 0.1, 60.0);
         c.count("ground.filter.max_iterations", self.max_iterations, 1, 1000);
         c.range("ground.filter.seed_tolerance_m", self.seed_tolerance_m, 0.05, 50.0);
-    }
-}
-
-struct Node {
-    pos: Point2<f64>,
-    z: f64,
-}
-
-impl HasPosition for Node {
-    type Scalar = f64;
-    fn position(&self) -> Point2<f64> {
-        self.pos
     }
 }
 
@@ -116,10 +105,10 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
     let cands: Vec<[f64; 3]> = lowest(cloud, lo, hi, p.candidate_cell_m as f32).0.into_iter().flatten().collect();
     let (seed_cells, nx) = lowest(cloud, lo, hi, p.seed_cell_m as f32);
     let seeds = trusted_seeds(&seed_cells, nx, p.seed_tolerance_m);
-    let node = |q: &[f64; 3]| Node { pos: Point2::new(q[0], q[1]), z: q[2] };
-    let verts: Vec<Node> = seeds.iter().map(node).collect();
+    let node = |q: &[f64; 3]| Vertex { pos: Point2::new(q[0], q[1]), z: q[2] };
+    let verts: Vec<Vertex> = seeds.iter().map(node).collect();
     let mut raster = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.candidate_cell_m as f32);
-    let Ok(mut tin) = DelaunayTriangulation::<Node>::bulk_load_stable(verts) else { return (raster, 0) };
+    let Ok(mut tin) = DelaunayTriangulation::<Vertex>::bulk_load_stable(verts) else { return (raster, 0) };
     let mut joined = vec![false; cands.len()];
     let sin_max = p.max_angle_deg.to_radians().sin();
     let mut rounds = 0;
@@ -163,7 +152,7 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
 }
 
 /// The facet a candidate would join and its distance to it, when close and shallow enough.
-fn offer(tin: &DelaunayTriangulation<Node>, q: &[f64; 3], max_d: f64, sin_max: f64) -> Option<(usize, f64)> {
+fn offer(tin: &DelaunayTriangulation<Vertex>, q: &[f64; 3], max_d: f64, sin_max: f64) -> Option<(usize, f64)> {
     let face = match tin.locate(Point2::new(q[0], q[1])) {
         PositionInTriangulation::OnFace(f) => f,
         PositionInTriangulation::OnEdge(e) => {
