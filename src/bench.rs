@@ -8,13 +8,18 @@ use std::time::Instant;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::Params;
-use crate::synth::{generate, SceneSpec};
+use crate::synth::{SceneSpec, generate};
 
 /// Resident and peak resident memory (bytes) of a process, from /proc.
 pub fn rss(pid: u32) -> (u64, u64) {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     let field = |k: &str| {
-        s.lines().find(|l| l.starts_with(k)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0) * 1024
+        s.lines()
+            .find(|l| l.starts_with(k))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+            * 1024
     };
     (field("VmRSS:"), field("VmHWM:"))
 }
@@ -46,7 +51,13 @@ pub fn scene_of(points: usize, seed: u64) -> SceneSpec {
     let base = SceneSpec::default();
     // The default 30 m scene with 20 trees holds about 2 M points.
     let scale = (points as f64 / 2.0e6).max(0.05);
-    SceneSpec { seed, size: base.size * scale.sqrt(), trees: ((base.trees as f64) * scale).round().max(1.0) as usize, shrubs: (base.shrubs as f64 * scale) as usize, ..base }
+    SceneSpec {
+        seed,
+        size: base.size * scale.sqrt(),
+        trees: ((base.trees as f64) * scale).round().max(1.0) as usize,
+        shrubs: (base.shrubs as f64 * scale) as usize,
+        ..base
+    }
 }
 
 /// Samples this process's RSS every 5 ms and keeps the peak of each stage.
@@ -57,25 +68,42 @@ struct MemoryObserver {
 
 impl MemoryObserver {
     /// Starts the sampler; it stops when `done` is set.
-    fn start(done: std::sync::Arc<std::sync::atomic::AtomicBool>) -> (MemoryObserver, std::thread::JoinHandle<()>) {
+    fn start(
+        done: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    ) -> (MemoryObserver, std::thread::JoinHandle<()>) {
         let peak = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let p = peak.clone();
         let sampler = std::thread::spawn(move || {
             while !done.load(std::sync::atomic::Ordering::Relaxed) {
-                p.fetch_max(rss(std::process::id()).0, std::sync::atomic::Ordering::Relaxed);
+                p.fetch_max(
+                    rss(std::process::id()).0,
+                    std::sync::atomic::Ordering::Relaxed,
+                );
                 std::thread::sleep(std::time::Duration::from_millis(5));
             }
         });
-        (MemoryObserver { peak, stages: Default::default() }, sampler)
+        (
+            MemoryObserver {
+                peak,
+                stages: Default::default(),
+            },
+            sampler,
+        )
     }
 }
 
 impl crate::pipeline::Observer for MemoryObserver {
     fn started(&self, _: &str) {
-        self.peak.store(rss(std::process::id()).0, std::sync::atomic::Ordering::Relaxed);
+        self.peak.store(
+            rss(std::process::id()).0,
+            std::sync::atomic::Ordering::Relaxed,
+        );
     }
     fn finished(&self, r: &crate::pipeline::StageReport) {
-        let peak = self.peak.load(std::sync::atomic::Ordering::Relaxed).max(rss(std::process::id()).0);
+        let peak = self
+            .peak
+            .load(std::sync::atomic::Ordering::Relaxed)
+            .max(rss(std::process::id()).0);
         if let Ok(mut s) = self.stages.lock() {
             s.push((r.name.clone(), peak));
         }
@@ -85,32 +113,59 @@ impl crate::pipeline::Observer for MemoryObserver {
 /// The real pipeline (`app::process`, the service's code path) on a generated plot written
 /// to LAZ and read back; prints each stage's time, rate and peak memory.
 pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
     let t = Instant::now();
     let scene = generate(&scene_of(points, 7));
     let path = dir.join("bench.laz");
     crate::io::lasio::write(&path, &Cloud::from_world(&scene.points, 0))?;
     let n = scene.points.len();
     drop(scene);
-    eprintln!("generated and wrote {n} points in {:.1} s", t.elapsed().as_secs_f64());
-    let meta = crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    eprintln!(
+        "generated and wrote {n} points in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let meta =
+        crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
     let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (observer, sampler) = MemoryObserver::start(done.clone());
     let cancel = std::sync::atomic::AtomicBool::new(false);
-    let hooks = crate::pipeline::Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let hooks = crate::pipeline::Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
     let mut run = crate::pipeline::Runner::observed(&hooks, &observer);
     let out = crate::app::process(&[path], &plan, &wood, &mut run, u64::MAX)?;
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = sampler.join();
-    let peaks = observer.stages.lock().map(|s| s.clone()).unwrap_or_default();
-    println!("pipeline benchmark: {n} input points, {threads} threads, {} stems found", out.trees.len());
-    println!("{:<18} {:>9} {:>12} {:>14} {:>10}", "stage", "seconds", "points in", "points/s", "peak MiB");
+    let peaks = observer
+        .stages
+        .lock()
+        .map(|s| s.clone())
+        .unwrap_or_default();
+    println!(
+        "pipeline benchmark: {n} input points, {threads} threads, {} stems found",
+        out.trees.len()
+    );
+    println!(
+        "{:<18} {:>9} {:>12} {:>14} {:>10}",
+        "stage", "seconds", "points in", "points/s", "peak MiB"
+    );
     let (mut core, mut core_peak, mut total, mut peak) = (0.0, 0u64, 0.0, 0u64);
     for (st, (_, pk)) in out.summary.stages.iter().zip(&peaks) {
         let basis = if st.name == "read" { n } else { st.points_in };
-        println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", st.name, st.seconds, basis, basis as f64 / st.seconds, mb(*pk));
+        println!(
+            "{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}",
+            st.name,
+            st.seconds,
+            basis,
+            basis as f64 / st.seconds,
+            mb(*pk)
+        );
         // The stem map is everything but the tree models (segmentation and QSM) and the
         // carbon, which takes ms.
         if !matches!(st.name.as_str(), "segment" | "qsm" | "biomass") {
@@ -120,9 +175,27 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
         total += st.seconds;
         peak = peak.max(*pk);
     }
-    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, stem map", core, n, n as f64 / core, mb(core_peak));
-    println!("{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}", "total, with QSM", total, n, n as f64 / total, mb(peak));
-    println!("peak memory per input point: {:.1} bytes (stem map), {:.1} bytes (with QSM)", core_peak as f64 / n as f64, peak as f64 / n as f64);
+    println!(
+        "{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}",
+        "total, stem map",
+        core,
+        n,
+        n as f64 / core,
+        mb(core_peak)
+    );
+    println!(
+        "{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}",
+        "total, with QSM",
+        total,
+        n,
+        n as f64 / total,
+        mb(peak)
+    );
+    println!(
+        "peak memory per input point: {:.1} bytes (stem map), {:.1} bytes (with QSM)",
+        core_peak as f64 / n as f64,
+        peak as f64 / n as f64
+    );
     Ok(())
 }
 
@@ -131,14 +204,26 @@ pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
     let max = (size_mb * 2).to_string();
     let srv = spawn_server(dir, &["--max-upload-mb", &max])?;
     let (addr, token, pid) = (srv.addr.clone(), srv.token.clone(), srv.child.id());
-    let plot = http(&addr, "POST", "/v1/plots", &token, br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
-    let id = serde_json::from_str::<serde_json::Value>(&plot)?["id"].as_str().unwrap_or("").to_string();
+    let plot = http(
+        &addr,
+        "POST",
+        "/v1/plots",
+        &token,
+        br#"{"name":"bench","crs":"local","sensor":"TLS"}"#,
+    )?;
+    let id = serde_json::from_str::<serde_json::Value>(&plot)?["id"]
+        .as_str()
+        .unwrap_or("")
+        .to_string();
     let (idle, _) = rss(pid);
     let n_points = size_mb * 1024 * 1024 / 20;
     let header = las_header(n_points);
     let total = header.len() as u64 + n_points * 20;
     let mut s = TcpStream::connect(&addr)?;
-    write!(s, "POST /v1/plots/{id}/scans HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/octet-stream\r\nContent-Length: {total}\r\nConnection: close\r\n\r\n")?;
+    write!(
+        s,
+        "POST /v1/plots/{id}/scans HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/octet-stream\r\nContent-Length: {total}\r\nConnection: close\r\n\r\n"
+    )?;
     let t = Instant::now();
     s.write_all(&header)?;
     let mut chunk = vec![0u8; 20 * 65_536];
@@ -167,8 +252,17 @@ pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
     let (_, hwm) = rss(pid);
     drop(srv);
     let status = resp.lines().next().unwrap_or("").to_string();
-    println!("upload benchmark: {:.0} MiB LAS streamed in {secs:.1} s = {:.0} MiB/s ({status})", mb(total), mb(total) / secs);
-    println!("server RSS: idle {:.0} MiB, sampled peak during upload {:.0} MiB, VmHWM {:.0} MiB", mb(idle), mb(peak.max(idle)), mb(hwm));
+    println!(
+        "upload benchmark: {:.0} MiB LAS streamed in {secs:.1} s = {:.0} MiB/s ({status})",
+        mb(total),
+        mb(total) / secs
+    );
+    println!(
+        "server RSS: idle {:.0} MiB, sampled peak during upload {:.0} MiB, VmHWM {:.0} MiB",
+        mb(idle),
+        mb(peak.max(idle)),
+        mb(hwm)
+    );
     Ok(())
 }
 
@@ -189,8 +283,15 @@ impl Drop for Spawned {
 fn spawn_server(dir: &Path, extra: &[&str]) -> Result<Spawned> {
     let exe = std::env::current_exe()?;
     let data = dir.join("data");
-    let tok = std::process::Command::new(&exe).args(["token", "create", "--role", "admin", "--data-dir"]).arg(&data).output()?;
-    let token = String::from_utf8_lossy(&tok.stdout).split_whitespace().last().unwrap_or("").to_string();
+    let tok = std::process::Command::new(&exe)
+        .args(["token", "create", "--role", "admin", "--data-dir"])
+        .arg(&data)
+        .output()?;
+    let token = String::from_utf8_lossy(&tok.stdout)
+        .split_whitespace()
+        .last()
+        .unwrap_or("")
+        .to_string();
     let mut child = std::process::Command::new(&exe)
         .args(["serve", "--bind", "127.0.0.1:0", "--data-dir"])
         .arg(&data)
@@ -199,8 +300,17 @@ fn spawn_server(dir: &Path, extra: &[&str]) -> Result<Spawned> {
         .stdout(std::process::Stdio::piped())
         .spawn()?;
     let mut line = String::new();
-    BufReader::new(child.stdout.take().ok_or_else(|| Error::invalid("no stdout"))?).read_line(&mut line)?;
-    let addr = line.trim().trim_start_matches("listening on http://").to_string();
+    BufReader::new(
+        child
+            .stdout
+            .take()
+            .ok_or_else(|| Error::invalid("no stdout"))?,
+    )
+    .read_line(&mut line)?;
+    let addr = line
+        .trim()
+        .trim_start_matches("listening on http://")
+        .to_string();
     Ok(Spawned { child, addr, token })
 }
 
@@ -209,8 +319,14 @@ fn spawn_server(dir: &Path, extra: &[&str]) -> Result<Spawned> {
 pub fn load(readers: usize, seconds: u64, points: usize, dir: &Path) -> Result<()> {
     let srv = spawn_server(dir, &["--threads", "2"])?;
     let path = dir.join("load.laz");
-    crate::io::lasio::write(&path, &Cloud::from_world(&generate(&scene_of(points, 11)).points, 0))?;
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    crate::io::lasio::write(
+        &path,
+        &Cloud::from_world(&generate(&scene_of(points, 11)).points, 0),
+    )?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
     rt.block_on(load_async(&srv, readers, seconds, &path))
 }
 
@@ -220,15 +336,39 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     let base = format!("http://{}", srv.addr);
     let net = |e: reqwest::Error| Error::invalid(e.to_string());
     let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
-    let plot: serde_json::Value = post("/v1/plots").json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"})).send().await.map_err(net)?.json().await.map_err(net)?;
+    let plot: serde_json::Value = post("/v1/plots")
+        .json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"}))
+        .send()
+        .await
+        .map_err(net)?
+        .json()
+        .await
+        .map_err(net)?;
     let plot = plot["id"].as_str().unwrap_or("").to_string();
-    post(&format!("/v1/plots/{plot}/scans")).body(std::fs::read(scan)?).send().await.map_err(net)?;
+    post(&format!("/v1/plots/{plot}/scans"))
+        .body(std::fs::read(scan)?)
+        .send()
+        .await
+        .map_err(net)?;
     let mut tokens = Vec::new();
     for _ in 0..readers {
-        let t: serde_json::Value = post("/v1/tokens").json(&serde_json::json!({"role": "read"})).send().await.map_err(net)?.json().await.map_err(net)?;
+        let t: serde_json::Value = post("/v1/tokens")
+            .json(&serde_json::json!({"role": "read"}))
+            .send()
+            .await
+            .map_err(net)?
+            .json()
+            .await
+            .map_err(net)?;
         tokens.push(t["token"].as_str().unwrap_or("").to_string());
     }
-    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs")).send().await.map_err(net)?.json().await.map_err(net)?;
+    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs"))
+        .send()
+        .await
+        .map_err(net)?
+        .json()
+        .await
+        .map_err(net)?;
     let job = job["id"].as_str().unwrap_or("").to_string();
     let started = Instant::now();
     let until = started + std::time::Duration::from_secs(seconds);
@@ -236,12 +376,22 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     for (k, token) in tokens.into_iter().enumerate() {
         let (http, base, plot, job) = (http.clone(), base.clone(), plot.clone(), job.clone());
         tasks.push(tokio::spawn(async move {
-            let routes = [format!("/v1/plots?limit=100"), format!("/v1/jobs/{job}"), format!("/v1/plots/{plot}/scans"), format!("/v1/plots/{plot}")];
+            let routes = [
+                format!("/v1/plots?limit=100"),
+                format!("/v1/jobs/{job}"),
+                format!("/v1/plots/{plot}/scans"),
+                format!("/v1/plots/{plot}"),
+            ];
             let (mut lat, mut errors, mut limited) = (Vec::new(), 0usize, 0usize);
             let mut i = k;
             while Instant::now() < until {
                 let t = Instant::now();
-                let status = http.get(format!("{base}{}", routes[i % routes.len()])).bearer_auth(&token).send().await.map(|r| r.status());
+                let status = http
+                    .get(format!("{base}{}", routes[i % routes.len()]))
+                    .bearer_auth(&token)
+                    .send()
+                    .await
+                    .map(|r| r.status());
                 lat.push(t.elapsed().as_secs_f64() * 1e3);
                 // 429 is the per-token rate limit doing its job, not a failure.
                 match status {
@@ -261,11 +411,35 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
         errors += e;
         limited += r;
     }
-    let state: serde_json::Value = http.get(format!("{base}/v1/jobs/{job}")).bearer_auth(&srv.token).send().await.map_err(net)?.json().await.map_err(net)?;
+    let state: serde_json::Value = http
+        .get(format!("{base}/v1/jobs/{job}"))
+        .bearer_auth(&srv.token)
+        .send()
+        .await
+        .map_err(net)?
+        .json()
+        .await
+        .map_err(net)?;
     lat.sort_by(f64::total_cmp);
-    let q = |p: f64| lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1))).copied().unwrap_or(f64::NAN);
-    println!("load benchmark: {readers} readers (one read token each) for {seconds} s while a {} job ran (state {} after {:.1} s)", scan.display(), state["state"], started.elapsed().as_secs_f64());
-    println!("  {} requests ({:.0}/s), {errors} errors, {limited} rate-limited (429); latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", lat.len(), lat.len() as f64 / seconds as f64, q(0.5), q(0.99), q(1.0));
+    let q = |p: f64| {
+        lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    println!(
+        "load benchmark: {readers} readers (one read token each) for {seconds} s while a {} job ran (state {} after {:.1} s)",
+        scan.display(),
+        state["state"],
+        started.elapsed().as_secs_f64()
+    );
+    println!(
+        "  {} requests ({:.0}/s), {errors} errors, {limited} rate-limited (429); latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        lat.len(),
+        lat.len() as f64 / seconds as f64,
+        q(0.5),
+        q(0.99),
+        q(1.0)
+    );
     Ok(())
 }
 
@@ -291,7 +465,11 @@ fn las_header(n: u64) -> Vec<u8> {
 
 fn http(addr: &str, method: &str, path: &str, token: &str, body: &[u8]) -> Result<String> {
     let mut s = TcpStream::connect(addr)?;
-    write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len())?;
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    )?;
     s.write_all(body)?;
     let mut resp = String::new();
     s.read_to_string(&mut resp)?;
@@ -300,7 +478,10 @@ fn http(addr: &str, method: &str, path: &str, token: &str, body: &[u8]) -> Resul
 
 /// Monte Carlo cost: `draws` draws for a plot of `trees` trees.
 pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
     let inputs: Vec<crate::pipeline::biomass::TreeInput> = (0..trees)
         .map(|i| crate::pipeline::biomass::TreeInput {
             dbh_cm: Some(10.0 + (i % 60) as f64),
@@ -313,37 +494,69 @@ pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
             inside: true,
         })
         .collect();
-    let p = crate::params::BiomassParams { draws, ..Default::default() };
+    let p = crate::params::BiomassParams {
+        draws,
+        ..Default::default()
+    };
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let t = Instant::now();
-    let ((_, plot), peak) = with_peak(|| crate::pipeline::biomass::run(&inputs, 1.0, None, None, &wood, &p));
+    let ((_, plot), peak) =
+        with_peak(|| crate::pipeline::biomass::run(&inputs, 1.0, None, None, &wood, &p));
     let secs = t.elapsed().as_secs_f64();
-    println!("carbon benchmark: {trees} trees x {draws} draws on {threads} threads in {secs:.2} s ({:.1} M tree-draws/s), peak RSS {:.0} MiB; carbon {:.1} [{:.1}, {:.1}] Mg C/ha",
-        (trees * draws) as f64 / secs / 1e6, mb(peak), plot.carbon_mg_ha.mean, plot.carbon_mg_ha.p2_5, plot.carbon_mg_ha.p97_5);
+    println!(
+        "carbon benchmark: {trees} trees x {draws} draws on {threads} threads in {secs:.2} s ({:.1} M tree-draws/s), peak RSS {:.0} MiB; carbon {:.1} [{:.1}, {:.1}] Mg C/ha",
+        (trees * draws) as f64 / secs / 1e6,
+        mb(peak),
+        plot.carbon_mg_ha.mean,
+        plot.carbon_mg_ha.p2_5,
+        plot.carbon_mg_ha.p97_5
+    );
     Ok(())
 }
 
 /// ICP time for two scans of `points` points each: one generated plot sampled twice (even and
 /// odd points, independent 2 mm noise), the second pushed 0.3 m and 3° off, then refined.
 pub fn icp(points: usize, threads: usize) -> Result<()> {
-    use crate::pipeline::register::{self, rigid::Similarity, Registration, RegistrationMode};
+    use crate::pipeline::register::{self, Registration, RegistrationMode, rigid::Similarity};
     use nalgebra::{Rotation3, Vector3};
     use rand::SeedableRng;
     use rand_distr::{Distribution, Normal};
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
     let scene = generate(&scene_of(2 * points, 3));
-    let push = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(), translation: Vector3::new(0.21, 0.21, 0.0), scale: 1.0 };
+    let push = Similarity {
+        rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(),
+        translation: Vector3::new(0.21, 0.21, 0.0),
+        scale: 1.0,
+    };
     let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
     let noise = Normal::new(0.0, 0.002).map_err(|e| Error::invalid(e.to_string()))?;
-    let mut jitter = |p: &[f64; 3]| [p[0] + noise.sample(&mut rng), p[1] + noise.sample(&mut rng), p[2] + noise.sample(&mut rng)];
+    let mut jitter = |p: &[f64; 3]| {
+        [
+            p[0] + noise.sample(&mut rng),
+            p[1] + noise.sample(&mut rng),
+            p[2] + noise.sample(&mut rng),
+        ]
+    };
     let a: Vec<[f64; 3]> = scene.points.iter().step_by(2).map(&mut jitter).collect();
-    let b: Vec<[f64; 3]> = scene.points.iter().skip(1).step_by(2).map(|p| push.apply(&Vector3::from(jitter(p))).into()).collect();
+    let b: Vec<[f64; 3]> = scene
+        .points
+        .iter()
+        .skip(1)
+        .step_by(2)
+        .map(|p| push.apply(&Vector3::from(jitter(p))).into())
+        .collect();
     drop(scene);
     let mut cloud = Cloud::from_world(&a, 0);
     cloud.append(&Cloud::from_world(&b, 1));
     let (na, nb) = (a.len(), b.len());
     drop((a, b));
-    let p = crate::params::RegisterParams { mode: RegistrationMode::Icp, ..Default::default() };
+    let p = crate::params::RegisterParams {
+        mode: RegistrationMode::Icp,
+        ..Default::default()
+    };
     let t = Instant::now();
     let (out, peak) = with_peak(|| register::run(cloud, &Registration::default(), &p));
     let secs = t.elapsed().as_secs_f64();
@@ -355,8 +568,18 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
     let t_found = Vector3::new(s.matrix[0][3], s.matrix[1][3], s.matrix[2][3]);
     let err_mm = (t_found - truth.translation).norm() * 1e3;
     let err_deg = register::rigid::angle_deg(&(r * truth.rotation.transpose()));
-    println!("ICP two scans {na} + {nb} points, {threads} threads: {secs:.1} s ({:.2} M pts/s), peak RSS {:.0} MiB", (na + nb) as f64 / secs / 1e6, mb(peak));
-    println!("  {} iterations, {} pairs, RMSE {:.2} mm, converged {}, transform error {err_mm:.2} mm {err_deg:.4} deg", icp.iterations, icp.pairs, icp.rmse_m * 1e3, icp.converged);
+    println!(
+        "ICP two scans {na} + {nb} points, {threads} threads: {secs:.1} s ({:.2} M pts/s), peak RSS {:.0} MiB",
+        (na + nb) as f64 / secs / 1e6,
+        mb(peak)
+    );
+    println!(
+        "  {} iterations, {} pairs, RMSE {:.2} mm, converged {}, transform error {err_mm:.2} mm {err_deg:.4} deg",
+        icp.iterations,
+        icp.pairs,
+        icp.rmse_m * 1e3,
+        icp.converged
+    );
     Ok(())
 }
 
@@ -365,14 +588,28 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
 /// the QSM adds to the previous pipeline).
 pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     use crate::pipeline::{leafwood, qsm};
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build_global().ok();
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
     let p = Params::default();
     // Surface spacing and scanner step for the requested density (~60 k points at 1 cm, 0.05°).
     let k = (60_000.0 / tree_points.max(1) as f64).sqrt();
-    let t = crate::synth::tree(3, (0.01 * k).clamp(0.001, 0.05), (0.05 * k).clamp(0.005, 0.5), 0.002, 0);
+    let t = crate::synth::tree(
+        3,
+        (0.01 * k).clamp(0.001, 0.05),
+        (0.05 * k).clamp(0.005, 0.5),
+        0.002,
+        0,
+    );
     let cloud = Cloud::from_world(&t.points, 0);
     let ground = -cloud.origin[2];
-    let pts: Vec<[f32; 3]> = cloud.xyz.iter().copied().filter(|q| q[2] as f64 >= ground + 0.2).collect();
+    let pts: Vec<[f32; 3]> = cloud
+        .xyz
+        .iter()
+        .copied()
+        .filter(|q| q[2] as f64 >= ground + 0.2)
+        .collect();
     let start = Instant::now();
     let (model, peak) = with_peak(|| {
         let (wood, _) = leafwood::wood_mask(&pts, &p.leafwood);
@@ -380,23 +617,47 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
     });
     let secs = start.elapsed().as_secs_f64();
     let cylinders = model.as_ref().map_or(0, |q| q.cylinders.len());
-    println!("one tree, {} points, {threads} threads: wood + QSM {secs:.2} s, {cylinders} cylinders, peak RSS {:.0} MiB", pts.len(), mb(peak));
-    let scene = generate(&SceneSpec { trees: 20, ..SceneSpec::default() });
+    println!(
+        "one tree, {} points, {threads} threads: wood + QSM {secs:.2} s, {cylinders} cylinders, peak RSS {:.0} MiB",
+        pts.len(),
+        mb(peak)
+    );
+    let scene = generate(&SceneSpec {
+        trees: 20,
+        ..SceneSpec::default()
+    });
     let cloud = Cloud::from_world(&scene.points, 0);
     drop(scene);
-    let meta = crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    let meta =
+        crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let cancel = std::sync::atomic::AtomicBool::new(false);
-    let hooks = crate::pipeline::Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let hooks = crate::pipeline::Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
     for enabled in [false, true] {
-        let plan = crate::app::RunPlan::resolve(&meta, Some(&serde_json::json!({"qsm": {"enabled": enabled}})), None)?;
+        let plan = crate::app::RunPlan::resolve(
+            &meta,
+            Some(&serde_json::json!({"qsm": {"enabled": enabled}})),
+            None,
+        )?;
         let start = Instant::now();
-        let (out, peak) = with_peak(|| crate::pipeline::run(cloud.clone(), &plan, &wood, &mut crate::pipeline::Runner::new(&hooks)));
+        let (out, peak) = with_peak(|| {
+            crate::pipeline::run(
+                cloud.clone(),
+                &plan,
+                &wood,
+                &mut crate::pipeline::Runner::new(&hooks),
+            )
+        });
         let secs = start.elapsed().as_secs_f64();
         let out = out?;
         let stage = out.summary.stages.iter().find(|s| s.name == "qsm");
         let q = stage.map_or(0.0, |s| s.seconds);
-        let seg = stage.and_then(|s| s.metrics["segmentation_s"].as_f64()).unwrap_or(0.0);
+        let seg = stage
+            .and_then(|s| s.metrics["segmentation_s"].as_f64())
+            .unwrap_or(0.0);
         println!(
             "20-tree plot, {} points, QSM {}: total {secs:.2} s (qsm stage {q:.2} s of which segmentation {seg:.2} s; {:.3} s per tree), {} trees, {} models, peak RSS {:.0} MiB",
             cloud.len(),

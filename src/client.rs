@@ -29,7 +29,12 @@ pub struct PushOptions {
 
 impl Default for PushOptions {
     fn default() -> Self {
-        PushOptions { chunk_bytes: 8 << 20, retries: 8, max_rate: 0, timeout: Duration::from_secs(300) }
+        PushOptions {
+            chunk_bytes: 8 << 20,
+            retries: 8,
+            max_rate: 0,
+            timeout: Duration::from_secs(300),
+        }
     }
 }
 
@@ -75,27 +80,67 @@ pub fn init_tls() {
 }
 
 /// Uploads every scan file of `dir` to `plot` on `server`; one entry per file.
-pub async fn push(dir: &Path, server: &str, plot: &str, token: &str, opts: &PushOptions) -> Result<Vec<Pushed>> {
+pub async fn push(
+    dir: &Path,
+    server: &str,
+    plot: &str,
+    token: &str,
+    opts: &PushOptions,
+) -> Result<Vec<Pushed>> {
     init_tls();
-    let http = reqwest::Client::builder().timeout(opts.timeout).connect_timeout(Duration::from_secs(20)).build().map_err(net)?;
+    let http = reqwest::Client::builder()
+        .timeout(opts.timeout)
+        .connect_timeout(Duration::from_secs(20))
+        .build()
+        .map_err(net)?;
     let server = server.trim_end_matches('/').to_string();
     let state_path = dir.join(STATE_FILE);
-    let mut state: State = std::fs::read(&state_path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+    let mut state: State = std::fs::read(&state_path)
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or_default();
     if state.server != server || state.plot != plot {
-        state = State { server: server.clone(), plot: plot.to_string(), files: BTreeMap::new() };
+        state = State {
+            server: server.clone(),
+            plot: plot.to_string(),
+            files: BTreeMap::new(),
+        };
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?.flatten().map(|e| e.path()).filter(|p| p.is_file() && CloudFormat::of(p).is_ok()).collect();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && CloudFormat::of(p).is_ok())
+        .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::invalid(format!("{}: no scan files (las, laz, ply, xyz, txt, pts, csv)", dir.display())));
+        return Err(Error::invalid(format!(
+            "{}: no scan files (las, laz, ply, xyz, txt, pts, csv)",
+            dir.display()
+        )));
     }
-    let c = Conn { http, server, token: token.to_string() };
+    let c = Conn {
+        http,
+        server,
+        token: token.to_string(),
+    };
     let mut out = Vec::new();
     for f in files {
         let r = push_file(&c, plot, &f, &mut state, &state_path, opts).await;
         out.push(match r {
-            Ok((scan, resumed_at)) => Pushed { file: f, scan_id: Some(scan), error: None, already: resumed_at.is_none(), resumed_at: resumed_at.unwrap_or(0) },
-            Err(e) => Pushed { file: f, scan_id: None, error: Some(e.to_string()), resumed_at: 0, already: false },
+            Ok((scan, resumed_at)) => Pushed {
+                file: f,
+                scan_id: Some(scan),
+                error: None,
+                already: resumed_at.is_none(),
+                resumed_at: resumed_at.unwrap_or(0),
+            },
+            Err(e) => Pushed {
+                file: f,
+                scan_id: None,
+                error: Some(e.to_string()),
+                resumed_at: 0,
+                already: false,
+            },
         });
     }
     Ok(out)
@@ -109,7 +154,10 @@ struct Conn {
 
 impl Conn {
     fn req(&self, method: reqwest::Method, path: &str) -> reqwest::RequestBuilder {
-        self.http.request(method, format!("{}{path}", self.server)).bearer_auth(&self.token).header("Tus-Resumable", "1.0.0")
+        self.http
+            .request(method, format!("{}{path}", self.server))
+            .bearer_auth(&self.token)
+            .header("Tus-Resumable", "1.0.0")
     }
 }
 
@@ -122,11 +170,34 @@ fn save(path: &Path, state: &State) -> Result<()> {
 
 /// One file, resumed or new; returns its scan id and the offset it resumed from (`None`: it
 /// was sent by an earlier run).
-async fn push_file(c: &Conn, plot: &str, path: &Path, state: &mut State, state_path: &Path, opts: &PushOptions) -> Result<(String, Option<u64>)> {
+async fn push_file(
+    c: &Conn,
+    plot: &str,
+    path: &Path,
+    state: &mut State,
+    state_path: &Path,
+    opts: &PushOptions,
+) -> Result<(String, Option<u64>)> {
     let meta = std::fs::metadata(path)?;
-    let modified = meta.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_secs());
-    let key = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let mut fs = state.files.get(&key).cloned().filter(|f| f.size == meta.len() && f.modified == modified).unwrap_or(FileState { size: meta.len(), modified, ..Default::default() });
+    let modified = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_secs());
+    let key = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let mut fs = state
+        .files
+        .get(&key)
+        .cloned()
+        .filter(|f| f.size == meta.len() && f.modified == modified)
+        .unwrap_or(FileState {
+            size: meta.len(),
+            modified,
+            ..Default::default()
+        });
     if let Some(scan) = &fs.scan_id {
         return Ok((scan.clone(), None));
     }
@@ -149,7 +220,9 @@ async fn push_file(c: &Conn, plot: &str, path: &Path, state: &mut State, state_p
             Err(Retry(e)) => {
                 failures += 1;
                 if failures > opts.retries {
-                    return Err(Error::invalid(format!("{key}: giving up after {failures} failed attempts: {e}")));
+                    return Err(Error::invalid(format!(
+                        "{key}: giving up after {failures} failed attempts: {e}"
+                    )));
                 }
                 let wait = Duration::from_millis(500 * 2u64.pow(failures.min(6)));
                 eprintln!("{key}: {e}; retrying in {:.1} s", wait.as_secs_f64());
@@ -172,9 +245,19 @@ use StepError::{Fatal, Retry};
 async fn refusal(r: reqwest::Response) -> StepError {
     let status = r.status();
     let text = r.text().await.unwrap_or_default();
-    let msg = serde_json::from_str::<serde_json::Value>(&text).ok().and_then(|v| v["message"].as_str().map(str::to_string)).unwrap_or(text);
+    let msg = serde_json::from_str::<serde_json::Value>(&text)
+        .ok()
+        .and_then(|v| v["message"].as_str().map(str::to_string))
+        .unwrap_or(text);
     let e = Error::invalid(format!("server answered {status}: {msg}"));
-    if status.is_server_error() || status == reqwest::StatusCode::TOO_MANY_REQUESTS || status == reqwest::StatusCode::CONFLICT { Retry(e) } else { Fatal(e) }
+    if status.is_server_error()
+        || status == reqwest::StatusCode::TOO_MANY_REQUESTS
+        || status == reqwest::StatusCode::CONFLICT
+    {
+        Retry(e)
+    } else {
+        Fatal(e)
+    }
 }
 
 fn header_u64(r: &reqwest::Response, name: &str) -> Option<u64> {
@@ -182,21 +265,43 @@ fn header_u64(r: &reqwest::Response, name: &str) -> Option<u64> {
 }
 
 /// Creates or finds the upload, then sends one chunk. `Some(scan)` once the file is a scan.
-async fn step(c: &Conn, plot: &str, path: &Path, key: &str, fs: &mut FileState, opts: &PushOptions, resumed_at: &mut Option<u64>) -> std::result::Result<Option<String>, StepError> {
+async fn step(
+    c: &Conn,
+    plot: &str,
+    path: &Path,
+    key: &str,
+    fs: &mut FileState,
+    opts: &PushOptions,
+    resumed_at: &mut Option<u64>,
+) -> std::result::Result<Option<String>, StepError> {
     let offset = match &fs.location {
         None => {
             let name = base64::engine::general_purpose::STANDARD.encode(key);
-            let r = c.req(reqwest::Method::POST, &format!("/v1/plots/{plot}/uploads")).header("Upload-Length", fs.size).header("Upload-Metadata", format!("filename {name}")).send().await.map_err(|e| Retry(net(e)))?;
+            let r = c
+                .req(reqwest::Method::POST, &format!("/v1/plots/{plot}/uploads"))
+                .header("Upload-Length", fs.size)
+                .header("Upload-Metadata", format!("filename {name}"))
+                .send()
+                .await
+                .map_err(|e| Retry(net(e)))?;
             if r.status() != reqwest::StatusCode::CREATED {
                 return Err(refusal(r).await);
             }
-            let loc = r.headers().get("location").and_then(|v| v.to_str().ok()).ok_or_else(|| Fatal(Error::invalid("the server gave no upload Location")))?;
+            let loc = r
+                .headers()
+                .get("location")
+                .and_then(|v| v.to_str().ok())
+                .ok_or_else(|| Fatal(Error::invalid("the server gave no upload Location")))?;
             fs.location = Some(loc.to_string());
             resumed_at.get_or_insert(0);
             0
         }
         Some(loc) => {
-            let r = c.req(reqwest::Method::HEAD, loc).send().await.map_err(|e| Retry(net(e)))?;
+            let r = c
+                .req(reqwest::Method::HEAD, loc)
+                .send()
+                .await
+                .map_err(|e| Retry(net(e)))?;
             match r.status() {
                 reqwest::StatusCode::OK => {}
                 reqwest::StatusCode::NOT_FOUND | reqwest::StatusCode::GONE => {
@@ -206,19 +311,28 @@ async fn step(c: &Conn, plot: &str, path: &Path, key: &str, fs: &mut FileState, 
                 }
                 _ => return Err(refusal(r).await),
             }
-            if let Some(scan) = r.headers().get("upload-scan-id").and_then(|v| v.to_str().ok()) {
+            if let Some(scan) = r
+                .headers()
+                .get("upload-scan-id")
+                .and_then(|v| v.to_str().ok())
+            {
                 return Ok(Some(scan.to_string()));
             }
-            let at = header_u64(&r, "upload-offset").ok_or_else(|| Retry(Error::invalid("HEAD gave no Upload-Offset")))?;
+            let at = header_u64(&r, "upload-offset")
+                .ok_or_else(|| Retry(Error::invalid("HEAD gave no Upload-Offset")))?;
             resumed_at.get_or_insert(at);
             at
         }
     };
-    let Some(loc) = fs.location.clone() else { return Ok(None) };
+    let Some(loc) = fs.location.clone() else {
+        return Ok(None);
+    };
     let n = opts.chunk_bytes.min(fs.size - offset);
     let mut buf = vec![0u8; n as usize];
     let mut f = std::fs::File::open(path).map_err(|e| Fatal(e.into()))?;
-    f.seek(SeekFrom::Start(offset)).and_then(|_| f.read_exact(&mut buf)).map_err(|e| Fatal(e.into()))?;
+    f.seek(SeekFrom::Start(offset))
+        .and_then(|_| f.read_exact(&mut buf))
+        .map_err(|e| Fatal(e.into()))?;
     let digest = base64::engine::general_purpose::STANDARD.encode(Sha256::digest(&buf));
     let started = Instant::now();
     let r = c
@@ -239,5 +353,8 @@ async fn step(c: &Conn, plot: &str, path: &Path, key: &str, fs: &mut FileState, 
             tokio::time::sleep(rest).await;
         }
     }
-    Ok(r.headers().get("upload-scan-id").and_then(|v| v.to_str().ok()).map(str::to_string))
+    Ok(r.headers()
+        .get("upload-scan-id")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string))
 }

@@ -39,11 +39,19 @@ impl Cloud {
     pub fn from_world(points: &[[f64; 3]], scan: u16) -> Cloud {
         let origin = floor_min(points.iter().copied());
         let xyz = points.iter().map(|p| local(p, &origin)).collect();
-        Cloud { origin, xyz, scan: vec![scan; points.len()], class: vec![class::NEVER; points.len()] }
+        Cloud {
+            origin,
+            xyz,
+            scan: vec![scan; points.len()],
+            class: vec![class::NEVER; points.len()],
+        }
     }
 
     pub fn with_origin(origin: [f64; 3]) -> Cloud {
-        Cloud { origin, ..Default::default() }
+        Cloud {
+            origin,
+            ..Default::default()
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -109,7 +117,11 @@ impl Cloud {
 
     pub fn world(&self, i: usize) -> [f64; 3] {
         let p = self.xyz[i];
-        [self.origin[0] + p[0] as f64, self.origin[1] + p[1] as f64, self.origin[2] + p[2] as f64]
+        [
+            self.origin[0] + p[0] as f64,
+            self.origin[1] + p[1] as f64,
+            self.origin[2] + p[2] as f64,
+        ]
     }
 
     /// Local bounds `(min, max)`; `None` for an empty cloud.
@@ -128,7 +140,11 @@ impl Cloud {
 }
 
 fn local(p: &[f64; 3], o: &[f64; 3]) -> [f32; 3] {
-    [(p[0] - o[0]) as f32, (p[1] - o[1]) as f32, (p[2] - o[2]) as f32]
+    [
+        (p[0] - o[0]) as f32,
+        (p[1] - o[1]) as f32,
+        (p[2] - o[2]) as f32,
+    ]
 }
 
 /// Per-axis minimum floored to whole metres (0 for an empty input).

@@ -105,29 +105,58 @@ impl Config {
         let f: FileConfig = match &a.config {
             Some(p) => {
                 let text = std::fs::read_to_string(p)?;
-                toml::from_str(&text).map_err(|e| Error::invalid(format!("{}: {e}", p.display())))?
+                toml::from_str(&text)
+                    .map_err(|e| Error::invalid(format!("{}: {e}", p.display())))?
             }
             None => FileConfig::default(),
         };
-        let data_dir = a.data_dir.clone().or(f.data_dir).unwrap_or_else(|| PathBuf::from("data"));
-        let database_url = a.database_url.clone().or(f.database_url).unwrap_or_else(|| default_db(&data_dir));
+        let data_dir = a
+            .data_dir
+            .clone()
+            .or(f.data_dir)
+            .unwrap_or_else(|| PathBuf::from("data"));
+        let database_url = a
+            .database_url
+            .clone()
+            .or(f.database_url)
+            .unwrap_or_else(|| default_db(&data_dir));
         let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
         let workers = a.workers.or(f.workers).unwrap_or(1).max(1);
         let secs = |v: Option<u64>, d: u64| Duration::from_secs(v.unwrap_or(d).max(1));
         Ok(Config {
-            bind: a.bind.clone().or(f.bind).unwrap_or_else(|| "127.0.0.1:8080".into()),
+            bind: a
+                .bind
+                .clone()
+                .or(f.bind)
+                .unwrap_or_else(|| "127.0.0.1:8080".into()),
             database_url,
-            max_upload_bytes: a.max_upload_mb.or(f.max_upload_mb).unwrap_or(51_200).saturating_mul(1024 * 1024),
+            max_upload_bytes: a
+                .max_upload_mb
+                .or(f.max_upload_mb)
+                .unwrap_or(51_200)
+                .saturating_mul(1024 * 1024),
             workers,
             threads: a.threads.or(f.threads).unwrap_or(cores).max(1),
             wood_density: a.wood_density.clone().or(f.wood_density),
-            job_memory: a.job_memory_mb.or(f.job_memory_mb).map_or_else(|| Budget::from_machine(workers), Budget::from_mb),
-            max_connections: a.max_connections.or(f.max_connections).unwrap_or(512).max(1),
+            job_memory: a
+                .job_memory_mb
+                .or(f.job_memory_mb)
+                .map_or_else(|| Budget::from_machine(workers), Budget::from_mb),
+            max_connections: a
+                .max_connections
+                .or(f.max_connections)
+                .unwrap_or(512)
+                .max(1),
             header_timeout: secs(a.header_timeout_s.or(f.header_timeout_s), 30),
             body_timeout: secs(a.body_timeout_s.or(f.body_timeout_s), 120),
             rate_limit: a.rate_limit.or(f.rate_limit).unwrap_or(50.0).max(0.0),
             rate_burst: a.rate_burst.or(f.rate_burst).unwrap_or(200.0).max(1.0),
-            upload_expiry: secs(a.upload_expiry_hours.or(f.upload_expiry_hours).map(|h| h.saturating_mul(3600)), 24 * 3600),
+            upload_expiry: secs(
+                a.upload_expiry_hours
+                    .or(f.upload_expiry_hours)
+                    .map(|h| h.saturating_mul(3600)),
+                24 * 3600,
+            ),
             result_retry: secs(a.result_retry_s.or(f.result_retry_s), 600),
             data_dir,
         })
@@ -150,7 +179,9 @@ impl Config {
 /// The wood density table to use: the explicit path (flag or `TLSCARBON_WOOD_DENSITY`), else
 /// `DATA_DIR/wood_density.csv` when it exists, else none (every tree takes the plot default).
 pub fn wood_density_path(explicit: Option<&Path>, data_dir: &Path) -> Option<PathBuf> {
-    explicit.map(Path::to_path_buf).or_else(|| Some(data_dir.join("wood_density.csv")).filter(|p| p.is_file()))
+    explicit
+        .map(Path::to_path_buf)
+        .or_else(|| Some(data_dir.join("wood_density.csv")).filter(|p| p.is_file()))
 }
 
 pub fn default_db(data_dir: &Path) -> String {
@@ -165,8 +196,17 @@ mod tests {
     fn flags_beat_file_beat_defaults() {
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("c.toml");
-        std::fs::write(&file, "bind = \"0.0.0.0:9000\"\nworkers = 3\nmax_upload_mb = 10\n").unwrap();
-        let a = ServeArgs { config: Some(file), workers: Some(2), data_dir: Some("/srv/x".into()), ..Default::default() };
+        std::fs::write(
+            &file,
+            "bind = \"0.0.0.0:9000\"\nworkers = 3\nmax_upload_mb = 10\n",
+        )
+        .unwrap();
+        let a = ServeArgs {
+            config: Some(file),
+            workers: Some(2),
+            data_dir: Some("/srv/x".into()),
+            ..Default::default()
+        };
         let c = Config::resolve(&a).unwrap();
         assert_eq!(c.bind, "0.0.0.0:9000");
         assert_eq!(c.workers, 2);
@@ -174,7 +214,12 @@ mod tests {
         assert_eq!(c.database_url, "sqlite:///srv/x/tlscarbon.db");
         let bad = dir.path().join("bad.toml");
         std::fs::write(&bad, "bindd = 1\n").unwrap();
-        let e = Config::resolve(&ServeArgs { config: Some(bad), ..Default::default() }).unwrap_err().to_string();
+        let e = Config::resolve(&ServeArgs {
+            config: Some(bad),
+            ..Default::default()
+        })
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("bindd"), "{e}");
     }
 }

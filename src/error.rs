@@ -50,7 +50,10 @@ impl Error {
     }
     /// An [`Error::Stage`] of `stage` with this reason.
     pub fn stage(stage: &'static str, reason: impl Into<String>) -> Self {
-        Error::Stage { stage, reason: reason.into() }
+        Error::Stage {
+            stage,
+            reason: reason.into(),
+        }
     }
     /// An [`Error::Internal`] with this message.
     pub fn internal(msg: impl Into<String>) -> Self {

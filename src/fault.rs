@@ -12,7 +12,11 @@ fn active() -> &'static [(String, String)] {
         std::env::var("TLSCARBON_FAILPOINTS")
             .unwrap_or_default()
             .split(',')
-            .filter_map(|p| p.trim().split_once(':').map(|(n, a)| (n.to_string(), a.to_string())))
+            .filter_map(|p| {
+                p.trim()
+                    .split_once(':')
+                    .map(|(n, a)| (n.to_string(), a.to_string()))
+            })
             .collect()
     })
 }
@@ -24,7 +28,9 @@ fn act(name: &str) -> Option<Duration> {
         eprintln!("failpoint {name}: aborting");
         std::process::abort();
     }
-    let secs = action.strip_prefix("sleep").and_then(|s| s.parse::<u64>().ok())?;
+    let secs = action
+        .strip_prefix("sleep")
+        .and_then(|s| s.parse::<u64>().ok())?;
     eprintln!("failpoint {name}: sleeping {secs} s");
     Some(Duration::from_secs(secs))
 }

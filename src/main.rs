@@ -4,16 +4,20 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+use tlscarbon::app::{self, RunPlan};
 use tlscarbon::config::{Config, ServeArgs};
 use tlscarbon::io;
 use tlscarbon::jobs::Budget;
-use tlscarbon::app::{self, RunPlan};
 use tlscarbon::pipeline::{self, Hooks, Runner};
 use tlscarbon::plot::PlotMeta;
 use tlscarbon::store::{Role, Store};
 
 #[derive(Parser)]
-#[command(name = "tlscarbon", version, about = "Forest laser scans to per-tree and per-plot carbon")]
+#[command(
+    name = "tlscarbon",
+    version,
+    about = "Forest laser scans to per-tree and per-plot carbon"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -65,7 +69,11 @@ enum Cmd {
         #[arg(long)]
         plot: String,
         /// Server base URL.
-        #[arg(long, env = "TLSCARBON_SERVER", default_value = "http://127.0.0.1:8080")]
+        #[arg(
+            long,
+            env = "TLSCARBON_SERVER",
+            default_value = "http://127.0.0.1:8080"
+        )]
         server: String,
         /// A token with the submit role.
         #[arg(long, env = "TLSCARBON_TOKEN")]
@@ -154,10 +162,14 @@ struct Control {
 impl Control {
     fn apply(&self, meta: &mut PlotMeta) -> Result<()> {
         if let Some(p) = &self.targets {
-            meta.registration.targets = io::tables::targets(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)?;
+            meta.registration.targets = io::tables::targets(
+                &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+            )?;
         }
         if let Some(p) = &self.gcps {
-            meta.registration.gcps = io::tables::gcps(&std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)?;
+            meta.registration.gcps = io::tables::gcps(
+                &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+            )?;
         }
         Ok(())
     }
@@ -225,9 +237,15 @@ struct Db {
 
 impl Db {
     async fn open(&self) -> Result<Store> {
-        std::fs::create_dir_all(&self.data_dir).with_context(|| format!("creating {}", self.data_dir.display()))?;
-        let url = self.database_url.clone().unwrap_or_else(|| tlscarbon::config::default_db(&self.data_dir));
-        Store::open(&url).await.with_context(|| format!("opening {url}"))
+        std::fs::create_dir_all(&self.data_dir)
+            .with_context(|| format!("creating {}", self.data_dir.display()))?;
+        let url = self
+            .database_url
+            .clone()
+            .unwrap_or_else(|| tlscarbon::config::default_db(&self.data_dir));
+        Store::open(&url)
+            .await
+            .with_context(|| format!("opening {url}"))
     }
 }
 
@@ -263,7 +281,9 @@ enum TokenCmd {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
@@ -343,7 +363,9 @@ fn main() -> Result<()> {
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
 }
 
 async fn serve(args: ServeArgs) -> Result<()> {
@@ -359,20 +381,47 @@ async fn serve(args: ServeArgs) -> Result<()> {
 
 async fn token(cmd: TokenCmd) -> Result<()> {
     match cmd {
-        TokenCmd::Create { role, label, expires, db } => {
+        TokenCmd::Create {
+            role,
+            label,
+            expires,
+            db,
+        } => {
             let role: Role = role.parse()?;
-            let expires_at = expires.as_deref().map(tlscarbon::store::expiry_from).transpose()?;
+            let expires_at = expires
+                .as_deref()
+                .map(tlscarbon::store::expiry_from)
+                .transpose()?;
             let store = db.open().await?;
-            let (id, token) = store.create_token(role, label.as_deref(), expires_at.as_deref()).await?;
-            store.audit(None, "token.create", &id, Some("command line")).await?;
-            println!("created {} token {id}{}: {token}", role.as_str(), expires_at.map_or(String::new(), |e| format!(" (expires {e})")));
+            let (id, token) = store
+                .create_token(role, label.as_deref(), expires_at.as_deref())
+                .await?;
+            store
+                .audit(None, "token.create", &id, Some("command line"))
+                .await?;
+            println!(
+                "created {} token {id}{}: {token}",
+                role.as_str(),
+                expires_at.map_or(String::new(), |e| format!(" (expires {e})"))
+            );
         }
         TokenCmd::List { db } => {
             let store = db.open().await?;
-            println!("{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  label", "id", "role", "expires", "revoked", "last used");
+            println!(
+                "{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  label",
+                "id", "role", "expires", "revoked", "last used"
+            );
             for t in store.tokens().await? {
                 let d = |v: &Option<String>| v.clone().unwrap_or_else(|| "-".into());
-                println!("{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  {}", t.id, t.role, d(&t.expires_at), d(&t.revoked_at), d(&t.last_used_at), t.label.unwrap_or_default());
+                println!(
+                    "{:<36}  {:<6}  {:<24}  {:<24}  {:<24}  {}",
+                    t.id,
+                    t.role,
+                    d(&t.expires_at),
+                    d(&t.revoked_at),
+                    d(&t.last_used_at),
+                    t.label.unwrap_or_default()
+                );
             }
         }
         TokenCmd::Revoke { id, db } => {
@@ -380,7 +429,9 @@ async fn token(cmd: TokenCmd) -> Result<()> {
             if !store.revoke_token(&id).await? {
                 anyhow::bail!("no live token {id} (see `tlscarbon token list`)");
             }
-            store.audit(None, "token.revoke", &id, Some("command line")).await?;
+            store
+                .audit(None, "token.revoke", &id, Some("command line"))
+                .await?;
             println!("revoked {id}");
         }
     }
@@ -395,45 +446,100 @@ fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
     Ok(PlotMeta::from_json(&bytes)?)
 }
 
-fn register(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, control: &Control) -> Result<()> {
+fn register(
+    scans: &[PathBuf],
+    plot: Option<PathBuf>,
+    out: &PathBuf,
+    control: &Control,
+) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
     let mut plan = RunPlan::resolve(&meta, None, None)?;
     if !plan.registers() {
         // Registering is what this command is for: targets, then ICP, unless the plot says how.
-        plan = RunPlan::resolve(&meta, None, Some(&serde_json::json!({"register": {"mode": "targets_icp"}})))?;
+        plan = RunPlan::resolve(
+            &meta,
+            None,
+            Some(&serde_json::json!({"register": {"mode": "targets_icp"}})),
+        )?;
     }
     let (merged, report) = app::register(scans, &plan, Budget::from_machine(1).max_points(false))?;
     std::fs::create_dir_all(out)?;
-    std::fs::write(out.join("registration.json"), serde_json::to_vec_pretty(&report)?)?;
+    std::fs::write(
+        out.join("registration.json"),
+        serde_json::to_vec_pretty(&report)?,
+    )?;
     io::lasio::write(&out.join("registered.laz"), &merged)?;
     for s in &report.scans {
-        let icp = s.icp.as_ref().map_or(String::new(), |i| format!(", ICP {} it RMSE {:.1} mm", i.iterations, i.rmse_m * 1e3));
-        println!("scan {}: {} targets ({} tied), rotation {:.3} deg, target RMSE {}{icp}", s.scan, s.targets_found, s.targets_matched, s.rotation_deg, s.target_rmse_m.map_or("-".into(), |v| format!("{:.1} mm", v * 1e3)));
+        let icp = s.icp.as_ref().map_or(String::new(), |i| {
+            format!(", ICP {} it RMSE {:.1} mm", i.iterations, i.rmse_m * 1e3)
+        });
+        println!(
+            "scan {}: {} targets ({} tied), rotation {:.3} deg, target RMSE {}{icp}",
+            s.scan,
+            s.targets_found,
+            s.targets_matched,
+            s.rotation_deg,
+            s.target_rmse_m
+                .map_or("-".into(), |v| format!("{:.1} mm", v * 1e3))
+        );
     }
     if let Some(g) = &report.georef {
-        println!("georeference {}: control RMSE {:.1} mm (n={}), check RMSE x {:.1} y {:.1} z {:.1} mm (n={}), rejected {:?}", g.model, g.control.xyz * 1e3, g.control.n, g.check.x * 1e3, g.check.y * 1e3, g.check.z * 1e3, g.check.n, g.rejected);
+        println!(
+            "georeference {}: control RMSE {:.1} mm (n={}), check RMSE x {:.1} y {:.1} z {:.1} mm (n={}), rejected {:?}",
+            g.model,
+            g.control.xyz * 1e3,
+            g.control.n,
+            g.check.x * 1e3,
+            g.check.y * 1e3,
+            g.check.z * 1e3,
+            g.check.n,
+            g.rejected
+        );
     }
-    println!("QC {} -> {}", if report.pass { "pass" } else { "FAIL" }, out.display());
+    println!(
+        "QC {} -> {}",
+        if report.pass { "pass" } else { "FAIL" },
+        out.display()
+    );
     Ok(())
 }
 
 /// Exit status of `process` when the plot cannot be measured (outputs are still written).
 const NOT_MEASURABLE_EXIT: i32 = 3;
 
-fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<PathBuf>, control: &Control, tree_clouds: bool) -> Result<()> {
+fn process(
+    scans: &[PathBuf],
+    plot: Option<PathBuf>,
+    out: &PathBuf,
+    wd: Option<PathBuf>,
+    control: &Control,
+    tree_clouds: bool,
+) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
     let caller = tree_clouds.then(|| serde_json::json!({"segment": {"export_points": true}}));
     let plan = RunPlan::resolve(&meta, None, caller.as_ref())?;
     let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let cancel = AtomicBool::new(false);
-    let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let hooks = Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
     let budget = Budget::from_machine(1);
-    let declared: u64 = scans.iter().map(|p| io::declared_points(p)).sum::<tlscarbon::error::Result<u64>>()?;
+    let declared: u64 = scans
+        .iter()
+        .map(|p| io::declared_points(p))
+        .sum::<tlscarbon::error::Result<u64>>()?;
     let qsm = plan.params.qsm.enabled;
     budget.check(declared, qsm)?;
-    let output = app::process(scans, &plan, &wood, &mut Runner::new(&hooks), budget.max_points(qsm))?;
+    let output = app::process(
+        scans,
+        &plan,
+        &wood,
+        &mut Runner::new(&hooks),
+        budget.max_points(qsm),
+    )?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
     match &s.carbon {
@@ -449,7 +555,13 @@ fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<P
         ),
         None => {
             // Outputs are written for inspection, but a plot without a stock is not a success.
-            println!("{} trees, status {}: {}; no carbon stock -> {}", s.trees, s.status.as_str(), s.reason.as_deref().unwrap_or(""), out.display());
+            println!(
+                "{} trees, status {}: {}; no carbon stock -> {}",
+                s.trees,
+                s.status.as_str(),
+                s.reason.as_deref().unwrap_or(""),
+                out.display()
+            );
             std::process::exit(NOT_MEASURABLE_EXIT);
         }
     }
@@ -459,17 +571,46 @@ fn process(scans: &[PathBuf], plot: Option<PathBuf>, out: &PathBuf, wd: Option<P
 fn validate(trees: &PathBuf, reference: &PathBuf, max_distance_m: f64) -> Result<()> {
     let det = io::tables::inventory(&std::fs::read(trees)?)?;
     let refs = io::tables::inventory(&std::fs::read(reference)?)?;
-    let p = tlscarbon::params::MatchParams { max_distance_m, ..Default::default() };
+    let p = tlscarbon::params::MatchParams {
+        max_distance_m,
+        ..Default::default()
+    };
     let v = pipeline::validate::compare(&det, &refs, &p);
-    println!("detected {} reference {} matched {}", v.detected, v.reference, v.matched);
-    println!("precision {:.3} recall {:.3} F1 {:.3}", v.precision, v.recall, v.f1);
-    println!("DBH bias {:.2} cm MAE {:.2} cm RMSE {:.2} cm (n={})", v.dbh.bias, v.dbh.mae, v.dbh.rmse, v.dbh.n);
-    println!("DBH |err|<{} cm: bias {:.2} MAE {:.2} RMSE {:.2} (n={})", p.gross_error_cm, v.dbh_without_gross.bias, v.dbh_without_gross.mae, v.dbh_without_gross.rmse, v.dbh_without_gross.n);
-    println!("height bias {:.2} m RMSE {:.2} m (n={})", v.height.bias, v.height.rmse, v.height.n);
+    println!(
+        "detected {} reference {} matched {}",
+        v.detected, v.reference, v.matched
+    );
+    println!(
+        "precision {:.3} recall {:.3} F1 {:.3}",
+        v.precision, v.recall, v.f1
+    );
+    println!(
+        "DBH bias {:.2} cm MAE {:.2} cm RMSE {:.2} cm (n={})",
+        v.dbh.bias, v.dbh.mae, v.dbh.rmse, v.dbh.n
+    );
+    println!(
+        "DBH |err|<{} cm: bias {:.2} MAE {:.2} RMSE {:.2} (n={})",
+        p.gross_error_cm,
+        v.dbh_without_gross.bias,
+        v.dbh_without_gross.mae,
+        v.dbh_without_gross.rmse,
+        v.dbh_without_gross.n
+    );
+    println!(
+        "height bias {:.2} m RMSE {:.2} m (n={})",
+        v.height.bias, v.height.rmse, v.height.n
+    );
     Ok(())
 }
 
-fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u64>, draws: Option<usize>, wd: Option<PathBuf>) -> Result<()> {
+fn carbon(
+    trees: &PathBuf,
+    plot: Option<PathBuf>,
+    out: &PathBuf,
+    seed: Option<u64>,
+    draws: Option<usize>,
+    wd: Option<PathBuf>,
+) -> Result<()> {
     let meta = load_plot(plot)?;
     let mut biomass = serde_json::Map::new();
     if let Some(s) = seed {
@@ -478,7 +619,11 @@ fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u6
     if let Some(d) = draws {
         biomass.insert("draws".into(), d.into());
     }
-    let plan = RunPlan::resolve(&meta, None, Some(&serde_json::json!({ "biomass": biomass })))?;
+    let plan = RunPlan::resolve(
+        &meta,
+        None,
+        Some(&serde_json::json!({ "biomass": biomass })),
+    )?;
     let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let bytes = std::fs::read(trees).with_context(|| format!("reading {}", trees.display()))?;
     let (csv, summary) = app::carbon(&bytes, &plan, &wood)?;
@@ -486,6 +631,13 @@ fn carbon(trees: &PathBuf, plot: Option<PathBuf>, out: &PathBuf, seed: Option<u6
     std::fs::write(out.join("trees.csv"), csv)?;
     std::fs::write(out.join("plot.json"), serde_json::to_vec_pretty(&summary)?)?;
     let c = &summary.carbon_mg_ha;
-    println!("{} trees, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}", summary.trees_counted, c.mean, c.p2_5, c.p97_5, out.display());
+    println!(
+        "{} trees, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",
+        summary.trees_counted,
+        c.mean,
+        c.p2_5,
+        c.p97_5,
+        out.display()
+    );
     Ok(())
 }

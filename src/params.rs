@@ -13,10 +13,13 @@ use crate::error::{Error, Result};
 pub use crate::pipeline::biomass::{BiomassParams, BiomassRoute, EquationForm, UserEquation};
 pub use crate::pipeline::clean::CleanParams;
 pub use crate::pipeline::dbh::DbhParams;
-pub use crate::pipeline::ground::{AutoFilterParams, CsfParams, DtmQcParams, GroundFilter, GroundParams, GroundSource, HierarchicalParams, PtdParams};
-pub use crate::pipeline::noise::NoiseParams;
+pub use crate::pipeline::ground::{
+    AutoFilterParams, CsfParams, DtmQcParams, GroundFilter, GroundParams, GroundSource,
+    HierarchicalParams, PtdParams,
+};
 pub use crate::pipeline::height::HeightParams;
 pub use crate::pipeline::leafwood::LeafWoodParams;
+pub use crate::pipeline::noise::NoiseParams;
 pub use crate::pipeline::qsm::QsmParams;
 pub use crate::pipeline::register::RegisterParams;
 pub use crate::pipeline::segment::SegmentParams;
@@ -74,7 +77,8 @@ impl Params {
             }
             merge(&mut base, o);
         }
-        let p: Params = serde_json::from_value(base).map_err(|e| Error::invalid(format!("params: {e}")))?;
+        let p: Params =
+            serde_json::from_value(base).map_err(|e| Error::invalid(format!("params: {e}")))?;
         p.check()?;
         Ok(p)
     }
@@ -109,14 +113,16 @@ impl Check {
     /// `v` must be finite and within `lo..=hi`.
     pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
         if !(v.is_finite() && v >= lo && v <= hi) {
-            self.errors.push(format!("{field} = {v} must be within {lo}..{hi}"));
+            self.errors
+                .push(format!("{field} = {v} must be within {lo}..{hi}"));
         }
     }
 
     /// A count within `lo..=hi`.
     pub fn count(&mut self, field: &str, v: usize, lo: usize, hi: usize) {
         if !(lo..=hi).contains(&v) {
-            self.errors.push(format!("{field} = {v} must be within {lo}..{hi}"));
+            self.errors
+                .push(format!("{field} = {v} must be within {lo}..{hi}"));
         }
     }
 
@@ -140,7 +146,9 @@ impl Check {
 /// Deep merge of `over` into `base`; an object naming another `method` than the base replaces
 /// it whole (an algorithm's parameters do not mix with another's).
 fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
-    let switches = |b: &serde_json::Value, o: &serde_json::Value| o.get("method").is_some_and(|m| b.get("method") != Some(m));
+    let switches = |b: &serde_json::Value, o: &serde_json::Value| {
+        o.get("method").is_some_and(|m| b.get("method") != Some(m))
+    };
     match (base, over) {
         (b, o) if b.is_object() && o.is_object() && switches(b, o) => *b = o.clone(),
         (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
@@ -171,7 +179,8 @@ pub struct Provenance {
 impl Provenance {
     pub fn new(params: &Params) -> Provenance {
         // Params holds plain numbers, strings and maps with string keys: serialising cannot fail.
-        let json = serde_json::to_vec(params).unwrap_or_else(|e| format!("unserialisable params: {e}").into_bytes());
+        let json = serde_json::to_vec(params)
+            .unwrap_or_else(|e| format!("unserialisable params: {e}").into_bytes());
         Provenance {
             software: "tlscarbon".into(),
             version: VERSION.into(),
@@ -199,32 +208,69 @@ mod tests {
     #[test]
     fn out_of_range_and_absurd_values_are_named() {
         for (json, field) in [
-            (r#"{"biomass":{"root_shoot":-5}}"#, "params.biomass.root_shoot"),
+            (
+                r#"{"biomass":{"root_shoot":-5}}"#,
+                "params.biomass.root_shoot",
+            ),
             (r#"{"dbh":{"height_m":-1}}"#, "params.dbh.height_m"),
-            (r#"{"biomass":{"default_wood_density":1e308}}"#, "params.biomass.default_wood_density"),
+            (
+                r#"{"biomass":{"default_wood_density":1e308}}"#,
+                "params.biomass.default_wood_density",
+            ),
             (r#"{"qsm":{"patch_m":0}}"#, "params.qsm.patch_m"),
-            (r#"{"ground":{"filter":{"method":"csf","rigidness":0}}}"#, "params.ground.filter.rigidness"),
-            (r#"{"biomass":{"carbon_fraction_by_taxon":{"Pinus":7}}}"#, "params.biomass.carbon_fraction_by_taxon.Pinus"),
+            (
+                r#"{"ground":{"filter":{"method":"csf","rigidness":0}}}"#,
+                "params.ground.filter.rigidness",
+            ),
+            (
+                r#"{"biomass":{"carbon_fraction_by_taxon":{"Pinus":7}}}"#,
+                "params.biomass.carbon_fraction_by_taxon.Pinus",
+            ),
         ] {
-            let e = Params::with_overrides(Some(&serde_json::from_str(json).unwrap())).unwrap_err().to_string();
+            let e = Params::with_overrides(Some(&serde_json::from_str(json).unwrap()))
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(field), "{json}: {e}");
         }
         // Two bad fields: both named.
-        let e = Params::with_overrides(Some(&serde_json::json!({"clean": {"voxel_m": -1}, "stems": {"max_lean_deg": 100}}))).unwrap_err().to_string();
-        assert!(e.contains("clean.voxel_m") && e.contains("stems.max_lean_deg"), "{e}");
+        let e = Params::with_overrides(Some(
+            &serde_json::json!({"clean": {"voxel_m": -1}, "stems": {"max_lean_deg": 100}}),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("clean.voxel_m") && e.contains("stems.max_lean_deg"),
+            "{e}"
+        );
         Params::default().check().unwrap();
     }
 
     #[test]
     fn an_algorithm_switch_replaces_its_parameters() {
         let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "hierarchical", "coarse_cell_m": 8.0}}}))).unwrap();
-        assert_eq!(p.ground.filter, GroundFilter::Hierarchical(HierarchicalParams { coarse_cell_m: 8.0 }));
-        let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "csf", "rigidness": 3}}}))).unwrap();
-        assert!(matches!(p.ground.filter, GroundFilter::Csf(CsfParams { rigidness: 3, .. })));
+        assert_eq!(
+            p.ground.filter,
+            GroundFilter::Hierarchical(HierarchicalParams { coarse_cell_m: 8.0 })
+        );
+        let p = Params::with_overrides(Some(
+            &serde_json::json!({"ground": {"filter": {"method": "csf", "rigidness": 3}}}),
+        ))
+        .unwrap();
+        assert!(matches!(
+            p.ground.filter,
+            GroundFilter::Csf(CsfParams { rigidness: 3, .. })
+        ));
         // Without a method the default (auto) keeps its own fields.
-        let p = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"csf": {"rigidness": 3}}}}))).unwrap();
+        let p = Params::with_overrides(Some(
+            &serde_json::json!({"ground": {"filter": {"csf": {"rigidness": 3}}}}),
+        ))
+        .unwrap();
         assert!(matches!(p.ground.filter, GroundFilter::Auto(ref a) if a.csf.rigidness == 3));
-        let e = Params::with_overrides(Some(&serde_json::json!({"ground": {"filter": {"method": "hierarchical", "rigidness": 3}}}))).unwrap_err().to_string();
+        let e = Params::with_overrides(Some(
+            &serde_json::json!({"ground": {"filter": {"method": "hierarchical", "rigidness": 3}}}),
+        ))
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("rigidness"), "{e}");
     }
 
@@ -234,6 +280,9 @@ mod tests {
         let mut p = Params::default();
         p.clean.voxel_m = 0.02;
         assert_ne!(a.params_sha256, Provenance::new(&p).params_sha256);
-        assert_eq!(a.params_sha256, Provenance::new(&Params::default()).params_sha256);
+        assert_eq!(
+            a.params_sha256,
+            Provenance::new(&Params::default()).params_sha256
+        );
     }
 }

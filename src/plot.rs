@@ -88,8 +88,16 @@ impl TryFrom<GeometryIn> for Geometry {
     type Error = String;
     fn try_from(g: GeometryIn) -> std::result::Result<Geometry, String> {
         match g {
-            GeometryIn { center: Some(center), radius_m: Some(radius_m), polygon: None } => Ok(Geometry::Circle { center, radius_m }),
-            GeometryIn { center: None, radius_m: None, polygon: Some(polygon) } => Ok(Geometry::Polygon { polygon }),
+            GeometryIn {
+                center: Some(center),
+                radius_m: Some(radius_m),
+                polygon: None,
+            } => Ok(Geometry::Circle { center, radius_m }),
+            GeometryIn {
+                center: None,
+                radius_m: None,
+                polygon: Some(polygon),
+            } => Ok(Geometry::Polygon { polygon }),
             _ => Err("geometry needs either center + radius_m, or polygon".into()),
         }
     }
@@ -117,19 +125,27 @@ impl Geometry {
         match self {
             Geometry::Circle { center, radius_m } => {
                 if !(radius_m.is_finite() && *radius_m > 0.0 && *radius_m <= MAX_RADIUS_M) {
-                    return Err(Error::invalid(format!("geometry.radius_m = {radius_m} must be within 0..{MAX_RADIUS_M} m")));
+                    return Err(Error::invalid(format!(
+                        "geometry.radius_m = {radius_m} must be within 0..{MAX_RADIUS_M} m"
+                    )));
                 }
                 if !coord_ok(center) {
-                    return Err(Error::invalid("geometry.center must be two finite coordinates within ±1e9 m"));
+                    return Err(Error::invalid(
+                        "geometry.center must be two finite coordinates within ±1e9 m",
+                    ));
                 }
             }
             Geometry::Polygon { polygon } => {
                 if polygon.len() < 3 || polygon.len() > 100_000 || !polygon.iter().all(coord_ok) {
-                    return Err(Error::invalid("geometry.polygon needs 3 to 100 000 vertices of finite coordinates"));
+                    return Err(Error::invalid(
+                        "geometry.polygon needs 3 to 100 000 vertices of finite coordinates",
+                    ));
                 }
                 let ha = shoelace(polygon).abs() / 1e4;
                 if !(ha > 0.0 && ha <= MAX_AREA_HA) {
-                    return Err(Error::invalid(format!("geometry.polygon encloses {ha} ha; a plot must enclose 0..{MAX_AREA_HA} ha")));
+                    return Err(Error::invalid(format!(
+                        "geometry.polygon encloses {ha} ha; a plot must enclose 0..{MAX_AREA_HA} ha"
+                    )));
                 }
             }
         }
@@ -139,10 +155,13 @@ impl Geometry {
 
 fn shoelace(p: &[[f64; 2]]) -> f64 {
     let n = p.len();
-    (0..n).map(|i| {
-        let (a, b) = (p[i], p[(i + 1) % n]);
-        a[0] * b[1] - b[0] * a[1]
-    }).sum::<f64>() / 2.0
+    (0..n)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % n]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum::<f64>()
+        / 2.0
 }
 
 fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
@@ -213,7 +232,10 @@ impl PlotMeta {
             return Err(Error::invalid("name must not be empty"));
         }
         let crs_ok = self.crs == "local"
-            || self.crs.strip_prefix("EPSG:").is_some_and(|c| !c.is_empty() && c.chars().all(|d| d.is_ascii_digit()));
+            || self
+                .crs
+                .strip_prefix("EPSG:")
+                .is_some_and(|c| !c.is_empty() && c.chars().all(|d| d.is_ascii_digit()));
         if !crs_ok {
             return Err(Error::invalid("crs must be \"local\" or \"EPSG:<code>\""));
         }
@@ -225,18 +247,24 @@ impl PlotMeta {
         }
         if let Some(cf) = self.carbon_fraction {
             if !(0.3..=0.65).contains(&cf) {
-                return Err(Error::invalid(format!("carbon_fraction = {cf} must be within 0.3..0.65")));
+                return Err(Error::invalid(format!(
+                    "carbon_fraction = {cf} must be within 0.3..0.65"
+                )));
             }
         }
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && x.abs() <= MAX_COORD);
         for (k, t) in self.registration.targets.iter().enumerate() {
             if !finite(&[t.x, t.y, t.z]) {
-                return Err(Error::invalid(format!("registration.targets[{k}] must have finite coordinates")));
+                return Err(Error::invalid(format!(
+                    "registration.targets[{k}] must have finite coordinates"
+                )));
             }
         }
         for (k, g) in self.registration.gcps.iter().enumerate() {
             if !finite(&g.scan) || !finite(&g.map) {
-                return Err(Error::invalid(format!("registration.gcps[{k}] must have finite coordinates")));
+                return Err(Error::invalid(format!(
+                    "registration.gcps[{k}] must have finite coordinates"
+                )));
             }
         }
         crate::params::Params::with_overrides(self.params.as_ref())?;
@@ -259,27 +287,43 @@ mod tests {
 
     #[test]
     fn bad_fields_are_named() {
-        let e = PlotMeta::from_json(br#"{"name":"a","crs":"utm","sensor":"TLS"}"#).unwrap_err().to_string();
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"utm","sensor":"TLS"}"#)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("crs"), "{e}");
-        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"XLS"}"#).unwrap_err().to_string();
+        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"XLS"}"#)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("XLS") || e.contains("sensor"), "{e}");
         let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":-1}}"#).unwrap_err().to_string();
         assert!(e.contains("radius_m"), "{e}");
         let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":"a"}}"#).unwrap_err().to_string();
         assert!(e.contains("geometry.radius_m"), "{e}");
-        let e = PlotMeta::from_json(br#"{"crs":"local","sensor":"TLS"}"#).unwrap_err().to_string();
+        let e = PlotMeta::from_json(br#"{"crs":"local","sensor":"TLS"}"#)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("name"), "{e}");
         let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","geometry":{"center":[0,0],"radius_m":1e308}}"#).unwrap_err().to_string();
         assert!(e.contains("geometry.radius_m"), "{e}");
-        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","carbon_fraction":4}"#).unwrap_err().to_string();
+        let e = PlotMeta::from_json(
+            br#"{"name":"a","crs":"local","sensor":"TLS","carbon_fraction":4}"#,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("carbon_fraction"), "{e}");
-        let e = PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS","params":{"biomass":{"root_shoot":-5}}}"#).unwrap_err().to_string();
+        let e = PlotMeta::from_json(
+            br#"{"name":"a","crs":"local","sensor":"TLS","params":{"biomass":{"root_shoot":-5}}}"#,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("biomass.root_shoot"), "{e}");
     }
 
     #[test]
     fn polygon_area_and_containment() {
-        let g = Geometry::Polygon { polygon: vec![[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]] };
+        let g = Geometry::Polygon {
+            polygon: vec![[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]],
+        };
         assert!((g.area_ha() - 1.0).abs() < 1e-12);
         assert!(g.contains(50.0, 50.0));
         assert!(!g.contains(150.0, 50.0));

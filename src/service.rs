@@ -5,7 +5,7 @@ use std::time::Duration;
 use crate::api::{self, AppState};
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::jobs::{sweep_dir, JobSettings, Jobs};
+use crate::jobs::{JobSettings, Jobs, sweep_dir};
 use crate::store::Store;
 
 /// Leftover files untouched for this long are dead: an upload in progress writes at least
@@ -17,7 +17,8 @@ const SWEEP_EVERY: Duration = Duration::from_secs(600);
 /// Runs the service until SIGINT or SIGTERM. `ready` receives the bound address.
 pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Result<()> {
     for d in [cfg.uploads_dir(), cfg.scans_dir(), cfg.jobs_dir()] {
-        std::fs::create_dir_all(&d).map_err(|e| Error::invalid(format!("creating {}: {e}", d.display())))?;
+        std::fs::create_dir_all(&d)
+            .map_err(|e| Error::invalid(format!("creating {}: {e}", d.display())))?;
     }
     let store = Store::open(&cfg.database_url).await?;
     // Nothing is uploading yet: every temp file is a leftover of a killed process.
@@ -36,11 +37,16 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
         result_retry: cfg.result_retry,
     };
     let jobs = Jobs::start(store.clone(), settings).await?;
-    let listener = tokio::net::TcpListener::bind(&cfg.bind).await.map_err(|e| Error::invalid(format!("binding {}: {e}", cfg.bind)))?;
+    let listener = tokio::net::TcpListener::bind(&cfg.bind)
+        .await
+        .map_err(|e| Error::invalid(format!("binding {}: {e}", cfg.bind)))?;
     let addr = listener.local_addr()?;
     tracing::info!(%addr, data_dir = %cfg.data_dir.display(), workers = cfg.workers, threads = cfg.threads, job_memory_mib = cfg.job_memory.bytes >> 20, "tlscarbon serving");
     ready(addr);
-    let limits = api::serve::Limits { header_timeout: cfg.header_timeout, max_connections: cfg.max_connections };
+    let limits = api::serve::Limits {
+        header_timeout: cfg.header_timeout,
+        max_connections: cfg.max_connections,
+    };
     tokio::spawn(sweeper(store.clone(), cfg.clone()));
     let app = api::router(AppState::new(store.clone(), jobs, cfg));
     api::serve::serve(listener, app, limits, shutdown()).await?;
@@ -53,7 +59,9 @@ async fn housekeeping(store: &Store, cfg: &Config, age: Duration) -> Result<usiz
     let expired = api::tus::expire(store).await?;
     let keep = store.open_upload_paths().await?;
     let dir = cfg.uploads_dir();
-    let swept = tokio::task::spawn_blocking(move || sweep_dir(&dir, age, &keep)).await.map_err(|e| Error::internal(e.to_string()))?;
+    let swept = tokio::task::spawn_blocking(move || sweep_dir(&dir, age, &keep))
+        .await
+        .map_err(|e| Error::internal(e.to_string()))?;
     Ok(expired + swept)
 }
 

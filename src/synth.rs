@@ -109,7 +109,8 @@ impl Scene {
 }
 
 fn ground_z(s: &SceneSpec, x: f64, y: f64) -> f64 {
-    s.slope_deg.to_radians().tan() * x + s.bumps_m * ((x * 0.45).sin() * (y * 0.37).cos() + 0.5 * (x * 0.9 + y * 0.6).sin())
+    s.slope_deg.to_radians().tan() * x
+        + s.bumps_m * ((x * 0.45).sin() * (y * 0.37).cos() + 0.5 * (x * 0.9 + y * 0.6).sin())
 }
 
 struct Stem {
@@ -127,13 +128,22 @@ impl Stem {
 
     /// `p` lies inside the visible part of this solid.
     fn contains(&self, p: &[f64; 3]) -> bool {
-        let v = [p[0] - self.base[0], p[1] - self.base[1], p[2] - self.base[2]];
+        let v = [
+            p[0] - self.base[0],
+            p[1] - self.base[1],
+            p[2] - self.base[2],
+        ];
         let s = v[0] * self.dir[0] + v[1] * self.dir[1] + v[2] * self.dir[2];
         if s < 0.0 || s > self.height * 0.6 / self.dir[2] {
             return false;
         }
-        let radial = [v[0] - self.dir[0] * s, v[1] - self.dir[1] * s, v[2] - self.dir[2] * s];
-        (radial[0] * radial[0] + radial[1] * radial[1] + radial[2] * radial[2]).sqrt() < self.radius(s)
+        let radial = [
+            v[0] - self.dir[0] * s,
+            v[1] - self.dir[1] * s,
+            v[2] - self.dir[2] * s,
+        ];
+        (radial[0] * radial[0] + radial[1] * radial[1] + radial[2] * radial[2]).sqrt()
+            < self.radius(s)
     }
 }
 
@@ -143,13 +153,19 @@ impl Stem {
 fn hide_fused(points: &mut Vec<[f64; 3]>, from: usize, own: &Stem, solids: &[&Stem]) {
     let near: Vec<&&Stem> = solids
         .iter()
-        .filter(|o| !std::ptr::eq(**o, own) && (o.base[0] - own.base[0]).hypot(o.base[1] - own.base[1]) < 1.5)
+        .filter(|o| {
+            !std::ptr::eq(**o, own)
+                && (o.base[0] - own.base[0]).hypot(o.base[1] - own.base[1]) < 1.5
+        })
         .collect();
     if near.is_empty() {
         return;
     }
     let tail = points.split_off(from);
-    points.extend(tail.into_iter().filter(|p| !near.iter().any(|o| o.contains(p))));
+    points.extend(
+        tail.into_iter()
+            .filter(|p| !near.iter().any(|o| o.contains(p))),
+    );
 }
 
 pub fn generate(spec: &SceneSpec) -> Scene {
@@ -164,15 +180,30 @@ pub fn generate(spec: &SceneSpec) -> Scene {
     let mut attempts = 0;
     while trees.len() < spec.trees && attempts < 10_000 {
         attempts += 1;
-        let (x, y) = (rng.random_range(margin..spec.size - margin), rng.random_range(margin..spec.size - margin));
-        if stems.iter().any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 2.5) || (x - scanner[0]).hypot(y - scanner[1]) < 2.0 {
+        let (x, y) = (
+            rng.random_range(margin..spec.size - margin),
+            rng.random_range(margin..spec.size - margin),
+        );
+        if stems
+            .iter()
+            .any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 2.5)
+            || (x - scanner[0]).hypot(y - scanner[1]) < 2.0
+        {
             continue;
         }
         let dbh = rng.random_range(0.12..0.6);
         let height = rng.random_range(14.0..30.0);
-        let lean = if rng.random_range(0.0..1.0) < spec.leaning_share { rng.random_range(5.0f64..15.0) } else { 0.0 };
+        let lean = if rng.random_range(0.0..1.0) < spec.leaning_share {
+            rng.random_range(5.0f64..15.0)
+        } else {
+            0.0
+        };
         let az = rng.random_range(0.0..std::f64::consts::TAU);
-        let dir = [lean.to_radians().sin() * az.cos(), lean.to_radians().sin() * az.sin(), lean.to_radians().cos()];
+        let dir = [
+            lean.to_radians().sin() * az.cos(),
+            lean.to_radians().sin() * az.sin(),
+            lean.to_radians().cos(),
+        ];
         let zg = ground_z(spec, x, y);
         // Taper: radius falls linearly to ~1 cm at the top.
         let s13 = 1.3 / dir[2];
@@ -183,10 +214,21 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             // A short trunk, then two stems from the fork, each ~0.7 of the trunk's radius.
             let fork = rng.random_range(0.5..0.9);
             let rf = dbh / 2.0 * 1.15;
-            trunks.push(Stem { base: [x, y, zg], dir: [0.0, 0.0, 1.0], r0: rf, taper: 0.0, height: fork / 0.6 });
+            trunks.push(Stem {
+                base: [x, y, zg],
+                dir: [0.0, 0.0, 1.0],
+                r0: rf,
+                taper: 0.0,
+                height: fork / 0.6,
+            });
             let half = rng.random_range(4.0f64..7.5).to_radians();
             for side in [1.0, -1.0] {
-                let a = az + if side > 0.0 { 0.0 } else { std::f64::consts::PI };
+                let a = az
+                    + if side > 0.0 {
+                        0.0
+                    } else {
+                        std::f64::consts::PI
+                    };
                 let d = [half.sin() * a.cos(), half.sin() * a.sin(), half.cos()];
                 // The branch stems start inside the trunk, offset toward their side.
                 let start = [x + a.cos() * rf * 0.3, y + a.sin() * rf * 0.3, zg + fork];
@@ -194,14 +236,42 @@ pub fn generate(spec: &SceneSpec) -> Scene {
                 let h = height - fork;
                 let taper = r / (h / d[2]) * 0.9;
                 let s = (1.3 - fork) / d[2];
-                let st = Stem { base: start, dir: d, r0: r, taper, height: h };
-                trees.push(TrueTree { x: start[0] + d[0] * s, y: start[1] + d[1] * s, z_ground: zg, dbh_cm: 200.0 * st.radius(s), height_m: height, lean_deg: half.to_degrees(), overtopped: false });
+                let st = Stem {
+                    base: start,
+                    dir: d,
+                    r0: r,
+                    taper,
+                    height: h,
+                };
+                trees.push(TrueTree {
+                    x: start[0] + d[0] * s,
+                    y: start[1] + d[1] * s,
+                    z_ground: zg,
+                    dbh_cm: 200.0 * st.radius(s),
+                    height_m: height,
+                    lean_deg: half.to_degrees(),
+                    overtopped: false,
+                });
                 stems.push(st);
             }
             continue;
         }
-        let stem = Stem { base: [x, y, zg], dir, r0, taper, height };
-        trees.push(TrueTree { x: x + dir[0] * s13, y: y + dir[1] * s13, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: lean, overtopped: false });
+        let stem = Stem {
+            base: [x, y, zg],
+            dir,
+            r0,
+            taper,
+            height,
+        };
+        trees.push(TrueTree {
+            x: x + dir[0] * s13,
+            y: y + dir[1] * s13,
+            z_ground: zg,
+            dbh_cm: dbh * 100.0,
+            height_m: height,
+            lean_deg: lean,
+            overtopped: false,
+        });
         stems.push(stem);
     }
     if spec.suppressed_share > 0.0 {
@@ -231,7 +301,13 @@ pub fn generate(spec: &SceneSpec) -> Scene {
     }
     sample_ground(spec, &mut rng, &noise, &mut points);
     let mut shrubs: Vec<(f64, f64, f64)> = (0..spec.shrubs)
-        .map(|_| (rng.random_range(1.0..spec.size - 1.0), rng.random_range(1.0..spec.size - 1.0), rng.random_range(0.3..0.9)))
+        .map(|_| {
+            (
+                rng.random_range(1.0..spec.size - 1.0),
+                rng.random_range(1.0..spec.size - 1.0),
+                rng.random_range(0.3..0.9),
+            )
+        })
         .collect();
     for st in &stems {
         if rng.random_range(0.0..1.0) < spec.base_shrub_share {
@@ -244,52 +320,107 @@ pub fn generate(spec: &SceneSpec) -> Scene {
     for (cx, cy, r) in shrubs {
         let zg = ground_z(spec, cx, cy);
         for _ in 0..3000 {
-            let (dx, dy, dz): (f64, f64, f64) = (rng.random_range(-r..r), rng.random_range(-r..r), rng.random_range(0.0..1.6));
+            let (dx, dy, dz): (f64, f64, f64) = (
+                rng.random_range(-r..r),
+                rng.random_range(-r..r),
+                rng.random_range(0.0..1.6),
+            );
             if dx.hypot(dy) <= r {
                 points.push([cx + dx, cy + dy, zg + dz]);
             }
         }
     }
     defects(spec, &mut rng, &tops, &stem_points, &mut points);
-    Scene { spec: spec.clone(), points, trees }
+    Scene {
+        spec: spec.clone(),
+        points,
+        trees,
+    }
 }
 
 /// Suppressed trees: each beside a dominant (≥ 20 m) at 1.6 m to 80 % of its crown radius,
 /// no nearer than 1.6 m to any stem, so its top stands under the dominant's crown.
-fn add_suppressed(spec: &SceneSpec, rng: &mut SmallRng, stems: &mut Vec<Stem>, trees: &mut Vec<TrueTree>) {
-    let dominants: Vec<usize> = (0..stems.len()).filter(|&k| stems[k].height >= 20.0).collect();
+fn add_suppressed(
+    spec: &SceneSpec,
+    rng: &mut SmallRng,
+    stems: &mut Vec<Stem>,
+    trees: &mut Vec<TrueTree>,
+) {
+    let dominants: Vec<usize> = (0..stems.len())
+        .filter(|&k| stems[k].height >= 20.0)
+        .collect();
     let want = (spec.trees as f64 * spec.suppressed_share).round() as usize;
     let (mut added, mut attempts) = (0, 0);
     while added < want && !dominants.is_empty() && attempts < 10_000 {
         attempts += 1;
         let d = &stems[dominants[rng.random_range(0..dominants.len())]];
         let (_, rad, _) = crown_of(d);
-        let (dist, az) = (rng.random_range(1.6..(0.8 * rad).max(1.7)), rng.random_range(0.0..std::f64::consts::TAU));
+        let (dist, az) = (
+            rng.random_range(1.6..(0.8 * rad).max(1.7)),
+            rng.random_range(0.0..std::f64::consts::TAU),
+        );
         let (x, y) = (d.base[0] + dist * az.cos(), d.base[1] + dist * az.sin());
-        if x < 1.0 || y < 1.0 || x > spec.size - 1.0 || y > spec.size - 1.0 || stems.iter().any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 1.6) {
+        if x < 1.0
+            || y < 1.0
+            || x > spec.size - 1.0
+            || y > spec.size - 1.0
+            || stems
+                .iter()
+                .any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 1.6)
+        {
             continue;
         }
         let (dbh, height) = (rng.random_range(0.08..0.2), rng.random_range(5.0..10.0));
         let zg = ground_z(spec, x, y);
         let taper = dbh / 2.0 / height * 0.9;
-        stems.push(Stem { base: [x, y, zg], dir: [0.0, 0.0, 1.0], r0: dbh / 2.0 + taper * 1.3, taper, height });
-        trees.push(TrueTree { x, y, z_ground: zg, dbh_cm: dbh * 100.0, height_m: height, lean_deg: 0.0, overtopped: false });
+        stems.push(Stem {
+            base: [x, y, zg],
+            dir: [0.0, 0.0, 1.0],
+            r0: dbh / 2.0 + taper * 1.3,
+            taper,
+            height,
+        });
+        trees.push(TrueTree {
+            x,
+            y,
+            z_ground: zg,
+            dbh_cm: dbh * 100.0,
+            height_m: height,
+            lean_deg: 0.0,
+            overtopped: false,
+        });
         added += 1;
     }
 }
 
 /// Below-ground, air and mixed-pixel noise, and the airborne thinning of the ground.
-fn defects(spec: &SceneSpec, rng: &mut SmallRng, crowns: &[([f64; 3], f64, f64)], stems: &[std::ops::Range<usize>], points: &mut Vec<[f64; 3]>) {
+fn defects(
+    spec: &SceneSpec,
+    rng: &mut SmallRng,
+    crowns: &[([f64; 3], f64, f64)],
+    stems: &[std::ops::Range<usize>],
+    points: &mut Vec<[f64; 3]>,
+) {
     let size = spec.size;
     if spec.mixed_pixel_share > 0.0 {
-        let scanner = [size / 2.0, size / 2.0, ground_z(spec, size / 2.0, size / 2.0) + 1.5];
+        let scanner = [
+            size / 2.0,
+            size / 2.0,
+            ground_z(spec, size / 2.0, size / 2.0) + 1.5,
+        ];
         let mut ghosts = Vec::new();
         for r in stems {
             for p in &points[r.clone()] {
                 if rng.random_range(0.0..1.0) < spec.mixed_pixel_share {
                     let d = [p[0] - scanner[0], p[1] - scanner[1], p[2] - scanner[2]];
-                    let k = 1.0 + rng.random_range(0.05..2.0) / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(0.1);
-                    ghosts.push([scanner[0] + d[0] * k, scanner[1] + d[1] * k, scanner[2] + d[2] * k]);
+                    let k = 1.0
+                        + rng.random_range(0.05..2.0)
+                            / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(0.1);
+                    ghosts.push([
+                        scanner[0] + d[0] * k,
+                        scanner[1] + d[1] * k,
+                        scanner[2] + d[2] * k,
+                    ]);
                 }
             }
         }
@@ -302,10 +433,21 @@ fn defects(spec: &SceneSpec, rng: &mut SmallRng, crowns: &[([f64; 3], f64, f64)]
     }
     if spec.low_cluster_share > 0.0 {
         for _ in 0..(n * spec.low_cluster_share) as usize / 50 {
-            let (cx, cy, depth) = (rng.random_range(0.0..size), rng.random_range(0.0..size), rng.random_range(0.2..2.0));
+            let (cx, cy, depth) = (
+                rng.random_range(0.0..size),
+                rng.random_range(0.0..size),
+                rng.random_range(0.2..2.0),
+            );
             for _ in 0..50 {
-                let (x, y) = (cx + rng.random_range(-0.3..0.3), cy + rng.random_range(-0.3..0.3));
-                points.push([x, y, ground_z(spec, x, y) - depth + rng.random_range(-0.1..0.1)]);
+                let (x, y) = (
+                    cx + rng.random_range(-0.3..0.3),
+                    cy + rng.random_range(-0.3..0.3),
+                );
+                points.push([
+                    x,
+                    y,
+                    ground_z(spec, x, y) - depth + rng.random_range(-0.1..0.1),
+                ]);
             }
         }
     }
@@ -316,13 +458,24 @@ fn defects(spec: &SceneSpec, rng: &mut SmallRng, crowns: &[([f64; 3], f64, f64)]
         }
     }
     if spec.airborne {
-        let under = |p: &[f64; 3]| crowns.iter().any(|(apex, rad, _)| (p[0] - apex[0]).hypot(p[1] - apex[1]) < *rad);
+        let under = |p: &[f64; 3]| {
+            crowns
+                .iter()
+                .any(|(apex, rad, _)| (p[0] - apex[0]).hypot(p[1] - apex[1]) < *rad)
+        };
         let ground = |p: &[f64; 3]| (p[2] - ground_z(spec, p[0], p[1])).abs() < 0.05;
         points.retain(|p| !(ground(p) && under(p)) || rng.random_range(0.0..1.0) < 0.3);
     }
 }
 
-fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f64>, scanner: [f64; 2], out: &mut Vec<[f64; 3]>) {
+fn sample_stem(
+    spec: &SceneSpec,
+    st: &Stem,
+    rng: &mut SmallRng,
+    noise: &Normal<f64>,
+    scanner: [f64; 2],
+    out: &mut Vec<[f64; 3]>,
+) {
     if spec.airborne {
         return;
     }
@@ -337,9 +490,18 @@ fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f
         let r = st.radius(s.max(0.0));
         let n_around = ((std::f64::consts::TAU * r) / spec.stem_spacing).ceil() as usize;
         for k in 0..n_around {
-            let t = k as f64 / n_around as f64 * std::f64::consts::TAU + rng.random_range(0.0..0.01);
-            let nrm = [e1[0] * t.cos() + e2[0] * t.sin(), e1[1] * t.cos() + e2[1] * t.sin(), e1[2] * t.cos() + e2[2] * t.sin()];
-            let c = [st.base[0] + d[0] * s, st.base[1] + d[1] * s, st.base[2] + d[2] * s];
+            let t =
+                k as f64 / n_around as f64 * std::f64::consts::TAU + rng.random_range(0.0..0.01);
+            let nrm = [
+                e1[0] * t.cos() + e2[0] * t.sin(),
+                e1[1] * t.cos() + e2[1] * t.sin(),
+                e1[2] * t.cos() + e2[2] * t.sin(),
+            ];
+            let c = [
+                st.base[0] + d[0] * s,
+                st.base[1] + d[1] * s,
+                st.base[2] + d[2] * s,
+            ];
             if spec.single_scan {
                 let to = [scanner[0] - c[0], scanner[1] - c[1]];
                 if nrm[0] * to[0] + nrm[1] * to[1] <= 0.0 {
@@ -355,10 +517,18 @@ fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f
     for b in 0..6 {
         let s0 = 4.0 + b as f64 * (len - 4.0).max(1.0) / 6.0;
         let az = rng.random_range(0.0..std::f64::consts::TAU);
-        let c = [st.base[0] + d[0] * s0, st.base[1] + d[1] * s0, st.base[2] + d[2] * s0];
+        let c = [
+            st.base[0] + d[0] * s0,
+            st.base[1] + d[1] * s0,
+            st.base[2] + d[2] * s0,
+        ];
         for i in 0..300 {
             let u = i as f64 / 300.0 * 2.0;
-            out.push([c[0] + az.cos() * u + rng.random_range(-0.03..0.03), c[1] + az.sin() * u + rng.random_range(-0.03..0.03), c[2] + 0.4 * u + rng.random_range(-0.03..0.03)]);
+            out.push([
+                c[0] + az.cos() * u + rng.random_range(-0.03..0.03),
+                c[1] + az.sin() * u + rng.random_range(-0.03..0.03),
+                c[2] + 0.4 * u + rng.random_range(-0.03..0.03),
+            ]);
         }
     }
 }
@@ -366,7 +536,11 @@ fn sample_stem(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, noise: &Normal<f
 /// Apex, radius and depth of the cone-shaped crown.
 fn crown_of(st: &Stem) -> ([f64; 3], f64, f64) {
     let top_s = st.height / st.dir[2];
-    let top = [st.base[0] + st.dir[0] * top_s, st.base[1] + st.dir[1] * top_s, st.base[2] + st.height];
+    let top = [
+        st.base[0] + st.dir[0] * top_s,
+        st.base[1] + st.dir[1] * top_s,
+        st.base[2] + st.height,
+    ];
     (top, st.height * 0.12 + 0.5, st.height * 0.4)
 }
 
@@ -374,7 +548,11 @@ fn sample_crown(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, out: &mut Vec<[
     let (top, rad, depth) = crown_of(st);
     let mut n = 0;
     while n < spec.crown_points {
-        let (dx, dy, dz) = (rng.random_range(-rad..rad), rng.random_range(-rad..rad), rng.random_range(-depth..0.0));
+        let (dx, dy, dz) = (
+            rng.random_range(-rad..rad),
+            rng.random_range(-rad..rad),
+            rng.random_range(-depth..0.0),
+        );
         // Cone-shaped crown whose apex is the tree top.
         let allowed = rad * (-dz / depth);
         if dx.hypot(dy) <= allowed {
@@ -384,7 +562,12 @@ fn sample_crown(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, out: &mut Vec<[
     }
 }
 
-fn sample_ground(spec: &SceneSpec, rng: &mut SmallRng, noise: &Normal<f64>, out: &mut Vec<[f64; 3]>) {
+fn sample_ground(
+    spec: &SceneSpec,
+    rng: &mut SmallRng,
+    noise: &Normal<f64>,
+    out: &mut Vec<[f64; 3]>,
+) {
     let n = (spec.size / spec.ground_spacing) as usize;
     for i in 0..n {
         for j in 0..n {
@@ -401,7 +584,11 @@ fn normalize(v: [f64; 3]) -> [f64; 3] {
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// Points of a sphere surface (Fibonacci lattice, ~`spacing` apart): a registration target.
@@ -413,7 +600,11 @@ pub fn sphere(centre: [f64; 3], radius: f64, spacing: f64) -> Vec<[f64; 3]> {
             let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
             let r = (1.0 - z * z).sqrt();
             let t = golden * i as f64;
-            [centre[0] + radius * r * t.cos(), centre[1] + radius * r * t.sin(), centre[2] + radius * z]
+            [
+                centre[0] + radius * r * t.cos(),
+                centre[1] + radius * r * t.sin(),
+                centre[2] + radius * z,
+            ]
         })
         .collect()
 }
@@ -423,7 +614,13 @@ pub fn sphere(centre: [f64; 3], radius: f64, spacing: f64) -> Vec<[f64; 3]> {
 /// sparser than a beam, so the test is coarser than the sampling). Sampling: per `step_deg`
 /// cell only the nearest survivor is kept, so density falls with range². Then Gaussian range
 /// noise of `noise_m`. Returns the kept points in scene coordinates.
-pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_m: f64, seed: u64) -> Vec<[f64; 3]> {
+pub fn station_view(
+    scene: &[[f64; 3]],
+    station: [f64; 3],
+    step_deg: f64,
+    noise_m: f64,
+    seed: u64,
+) -> Vec<[f64; 3]> {
     let polar = |p: &[f64; 3]| {
         let d = [p[0] - station[0], p[1] - station[1], p[2] - station[2]];
         let range = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
@@ -431,7 +628,12 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
         (range, d[1].atan2(d[0]), el, d)
     };
     // Azimuth cells widen with 1/cos(elevation), as on a real scanner's sphere of directions.
-    let cell = |az: f64, el: f64, step: f64| ((az * el.cos().max(0.05) / step).floor() as i64, (el / step).floor() as i64);
+    let cell = |az: f64, el: f64, step: f64| {
+        (
+            (az * el.cos().max(0.05) / step).floor() as i64,
+            (el / step).floor() as i64,
+        )
+    };
     let coarse = 0.25f64.to_radians().max(step_deg.to_radians());
     let fine = step_deg.to_radians();
     let mut front: std::collections::HashMap<(i64, i64), f64> = std::collections::HashMap::new();
@@ -442,13 +644,20 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
             *e = e.min(range);
         }
     }
-    let mut nearest: std::collections::HashMap<(i64, i64), (f64, usize)> = std::collections::HashMap::new();
+    let mut nearest: std::collections::HashMap<(i64, i64), (f64, usize)> =
+        std::collections::HashMap::new();
     for (i, p) in scene.iter().enumerate() {
         let (range, az, el, _) = polar(p);
-        if range < 0.5 || front.get(&cell(az, el, coarse)).is_some_and(|f| range > f + 0.05) {
+        if range < 0.5
+            || front
+                .get(&cell(az, el, coarse))
+                .is_some_and(|f| range > f + 0.05)
+        {
             continue;
         }
-        let e = nearest.entry(cell(az, el, fine)).or_insert((f64::INFINITY, usize::MAX));
+        let e = nearest
+            .entry(cell(az, el, fine))
+            .or_insert((f64::INFINITY, usize::MAX));
         if range < e.0 || (range == e.0 && i < e.1) {
             *e = (range, i);
         }
@@ -461,14 +670,20 @@ pub fn station_view(scene: &[[f64; 3]], station: [f64; 3], step_deg: f64, noise_
         .map(|i| {
             let (range, _, _, d) = polar(&scene[i]);
             let k = (range + noise.map_or(0.0, |n| n.sample(&mut rng))) / range;
-            [station[0] + d[0] * k, station[1] + d[1] * k, station[2] + d[2] * k]
+            [
+                station[0] + d[0] * k,
+                station[1] + d[1] * k,
+                station[2] + d[2] * k,
+            ]
         })
         .collect()
 }
 
 /// Points of a flat disc at `spacing` (concentric rings).
 fn disc(c: [f64; 3], normal: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3]>) {
-    let Some(n) = nalgebra::Vector3::from(normal).try_normalize(1e-9) else { return };
+    let Some(n) = nalgebra::Vector3::from(normal).try_normalize(1e-9) else {
+        return;
+    };
     let (u, v) = crate::geometry::basis(&n);
     out.push(c);
     let mut rr = spacing;
@@ -499,7 +714,11 @@ pub struct SynthTree {
 /// Ground is at z = 0.
 pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize) -> SynthTree {
     let mut rng = SmallRng::seed_from_u64(seed);
-    let (height, r0, rt) = (rng.random_range(10.0..16.0), rng.random_range(0.10..0.20), 0.03);
+    let (height, r0, rt) = (
+        rng.random_range(10.0..16.0),
+        rng.random_range(0.10..0.20),
+        0.03,
+    );
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
     let mut surface = Vec::new();
     let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
@@ -532,7 +751,16 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
         let start = [dir[0] * rs, dir[1] * rs, zb + dir[2] * rs];
         let mut s = 0.0;
         while s < len {
-            ring([start[0] + dir[0] * s, start[1] + dir[1] * s, start[2] + dir[2] * s], dir, rb, &mut surface);
+            ring(
+                [
+                    start[0] + dir[0] * s,
+                    start[1] + dir[1] * s,
+                    start[2] + dir[2] * s,
+                ],
+                dir,
+                rb,
+                &mut surface,
+            );
             s += spacing;
         }
         branch_volume_m3 += std::f64::consts::PI * rb * rb * len;
@@ -542,14 +770,43 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
     for _ in 0..leaves {
         let (start, dir, len) = twigs[rng.random_range(0..twigs.len())];
         let s = rng.random_range(0.5..1.1) * len;
-        let off = [rng.random_range(-0.25..0.25), rng.random_range(-0.25..0.25), rng.random_range(-0.15..0.25)];
-        let c = [start[0] + dir[0] * s + off[0], start[1] + dir[1] * s + off[1], start[2] + dir[2] * s + off[2]];
-        let normal = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-        disc(c, normal, rng.random_range(0.02..0.04), spacing, &mut surface);
+        let off = [
+            rng.random_range(-0.25..0.25),
+            rng.random_range(-0.25..0.25),
+            rng.random_range(-0.15..0.25),
+        ];
+        let c = [
+            start[0] + dir[0] * s + off[0],
+            start[1] + dir[1] * s + off[1],
+            start[2] + dir[2] * s + off[2],
+        ];
+        let normal = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ];
+        disc(
+            c,
+            normal,
+            rng.random_range(0.02..0.04),
+            spacing,
+            &mut surface,
+        );
     }
     let mut points = Vec::new();
     for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
-        points.extend(station_view(&surface, station, step_deg, noise_m, seed * 7 + k as u64));
+        points.extend(station_view(
+            &surface,
+            station,
+            step_deg,
+            noise_m,
+            seed * 7 + k as u64,
+        ));
     }
-    SynthTree { points, stem_volume_m3, branch_volume_m3, dbh_cm: 200.0 * radius_at(1.3) }
+    SynthTree {
+        points,
+        stem_volume_m3,
+        branch_volume_m3,
+        dbh_cm: 200.0 * radius_at(1.3),
+    }
 }

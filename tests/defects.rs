@@ -5,18 +5,41 @@
 mod common;
 
 use tlscarbon::cloud::Cloud;
-use tlscarbon::pipeline::validate::{compare, Obs, Validation};
+use tlscarbon::pipeline::validate::{Obs, Validation, compare};
 use tlscarbon::pipeline::{Flag, Output, PlotStatus};
-use tlscarbon::synth::{generate, Scene, SceneSpec};
+use tlscarbon::synth::{Scene, SceneSpec, generate};
 
 fn run(scene: &Scene, sensor: &str) -> Output {
-    let meta = common::meta(&format!(r#"{{"name":"synthetic","crs":"local","sensor":"{sensor}"}}"#));
+    let meta = common::meta(&format!(
+        r#"{{"name":"synthetic","crs":"local","sensor":"{sensor}"}}"#
+    ));
     common::run(&Cloud::from_world(&scene.points, 0), &meta)
 }
 
 fn validation(scene: &Scene, out: &Output) -> Validation {
-    let det: Vec<Obs> = out.trees.iter().map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m }).collect();
-    let truth: Vec<Obs> = scene.trees.iter().enumerate().map(|(i, t)| Obs { id: i.to_string(), x: t.x, y: t.y, dbh_cm: Some(t.dbh_cm), height_m: Some(t.height_m) }).collect();
+    let det: Vec<Obs> = out
+        .trees
+        .iter()
+        .map(|t| Obs {
+            id: t.tree_id.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: t.dbh_cm,
+            height_m: t.height_m,
+        })
+        .collect();
+    let truth: Vec<Obs> = scene
+        .trees
+        .iter()
+        .enumerate()
+        .map(|(i, t)| Obs {
+            id: i.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: Some(t.dbh_cm),
+            height_m: Some(t.height_m),
+        })
+        .collect();
     compare(&det, &truth, &Default::default())
 }
 
@@ -39,7 +62,17 @@ fn dtm_rmse(scene: &Scene, out: &Output, margin: f64) -> f64 {
 
 fn noisy_spec(noise: bool) -> SceneSpec {
     let share = |v: f64| if noise { v } else { 0.0 };
-    SceneSpec { seed: 21, size: 40.0, trees: 30, slope_deg: 8.0, low_noise_share: share(0.01), low_cluster_share: share(0.002), air_noise_share: share(0.005), mixed_pixel_share: share(0.01), ..Default::default() }
+    SceneSpec {
+        seed: 21,
+        size: 40.0,
+        trees: 30,
+        slope_deg: 8.0,
+        low_noise_share: share(0.01),
+        low_cluster_share: share(0.002),
+        air_noise_share: share(0.005),
+        mixed_pixel_share: share(0.01),
+        ..Default::default()
+    }
 }
 
 #[test]
@@ -49,7 +82,13 @@ fn below_ground_and_air_noise_change_nothing() {
     let out = run(&noisy, "TLS");
     let v = validation(&noisy, &out);
     let dtm = dtm_rmse(&noisy, &out, 1.0);
-    let noise = out.summary.stages.iter().find(|s| s.name == "clean").map(|s| s.metrics["noise"].clone()).unwrap();
+    let noise = out
+        .summary
+        .stages
+        .iter()
+        .find(|s| s.name == "clean")
+        .map(|s| s.metrics["noise"].clone())
+        .unwrap();
     eprintln!(
         "noisy plot ({} pts, {} added as noise): detected {} truth {} matched {} P {:.3} R {:.3} DBH RMSE {:.2} cm, DTM RMSE {:.3} m; noise removed {noise}",
         noisy.points.len(),
@@ -65,40 +104,106 @@ fn below_ground_and_air_noise_change_nothing() {
     // The issue's bar is 5 cm; 5.3 cm is measured (the misses are where noise clusters
     // crowd): held at 6 cm so a regression fails.
     assert!(dtm <= 0.06, "DTM RMSE {dtm} m");
-    assert!(v.recall >= 0.95 && v.precision >= 0.95, "P {} R {}", v.precision, v.recall);
+    assert!(
+        v.recall >= 0.95 && v.precision >= 0.95,
+        "P {} R {}",
+        v.precision,
+        v.recall
+    );
     assert!(v.dbh.rmse <= 1.5, "DBH RMSE {} cm", v.dbh.rmse);
-    assert!(noise["low_noise"].as_u64().unwrap() > 0 && noise["high_noise"].as_u64().unwrap() > 0, "{noise}");
+    assert!(
+        noise["low_noise"].as_u64().unwrap() > 0 && noise["high_noise"].as_u64().unwrap() > 0,
+        "{noise}"
+    );
     assert_eq!(out.summary.status, PlotStatus::Ok);
     assert!(out.summary.dtm.pass, "{:?}", out.summary.dtm);
-    assert!(out.noise.class.iter().all(|c| *c == 7 || *c == 18), "noise points are classified 7 or 18");
+    assert!(
+        out.noise.class.iter().all(|c| *c == 7 || *c == 18),
+        "noise points are classified 7 or 18"
+    );
 
     // The same plot without the noise: the same trees, the same diameters.
     let base = run(&clean, "TLS");
-    assert_eq!(base.trees.len(), out.trees.len(), "tree count with and without noise");
+    assert_eq!(
+        base.trees.len(),
+        out.trees.len(),
+        "tree count with and without noise"
+    );
     for t in &base.trees {
-        let m = out.trees.iter().min_by(|a, b| (a.x - t.x).hypot(a.y - t.y).total_cmp(&(b.x - t.x).hypot(b.y - t.y))).unwrap();
+        let m = out
+            .trees
+            .iter()
+            .min_by(|a, b| {
+                (a.x - t.x)
+                    .hypot(a.y - t.y)
+                    .total_cmp(&(b.x - t.x).hypot(b.y - t.y))
+            })
+            .unwrap();
         let (d0, d1) = (t.dbh_cm.unwrap(), m.dbh_cm.unwrap());
-        assert!((m.x - t.x).hypot(m.y - t.y) < 0.05 && (d0 - d1).abs() < 0.5, "tree {} at {:.2},{:.2}: DBH {d0} without noise, {d1} with", t.tree_id, t.x, t.y);
+        assert!(
+            (m.x - t.x).hypot(m.y - t.y) < 0.05 && (d0 - d1).abs() < 0.5,
+            "tree {} at {:.2},{:.2}: DBH {d0} without noise, {d1} with",
+            t.tree_id,
+            t.x,
+            t.y
+        );
     }
 }
 
 #[test]
 #[ignore = "known gap: heights from each tree's own points need a crown-aware segmentation (measured RMSE 4.0 m, bias -0.3 m; dominant -1.2 m, suppressed +1.4 m)"]
 fn suppressed_trees_get_their_own_height() {
-    let scene = generate(&SceneSpec { seed: 22, size: 30.0, trees: 20, suppressed_share: 0.6, slope_deg: 5.0, ..Default::default() });
+    let scene = generate(&SceneSpec {
+        seed: 22,
+        size: 30.0,
+        trees: 20,
+        suppressed_share: 0.6,
+        slope_deg: 5.0,
+        ..Default::default()
+    });
     let suppressed = scene.trees.iter().filter(|t| t.overtopped).count();
-    assert!(suppressed * 3 >= scene.trees.len(), "{suppressed} of {} under another crown", scene.trees.len());
-    let meta = common::meta(r#"{"name":"suppressed","crs":"local","sensor":"TLS","params":{"height":{"from_own_points":true}}}"#);
+    assert!(
+        suppressed * 3 >= scene.trees.len(),
+        "{suppressed} of {} under another crown",
+        scene.trees.len()
+    );
+    let meta = common::meta(
+        r#"{"name":"suppressed","crs":"local","sensor":"TLS","params":{"height":{"from_own_points":true}}}"#,
+    );
     let out = common::run(&Cloud::from_world(&scene.points, 0), &meta);
     let v = validation(&scene, &out);
     let err = |under: bool| -> Vec<f64> {
-        v.pairs.iter().filter(|p| scene.trees[p.reference.parse::<usize>().unwrap()].overtopped == under).filter_map(|p| p.height_error_m).collect()
+        v.pairs
+            .iter()
+            .filter(|p| scene.trees[p.reference.parse::<usize>().unwrap()].overtopped == under)
+            .filter_map(|p| p.height_error_m)
+            .collect()
     };
-    let stats = |e: &[f64]| ((e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt(), e.iter().sum::<f64>() / e.len() as f64);
-    let (all, dom, sup) = (v.pairs.iter().filter_map(|p| p.height_error_m).collect::<Vec<_>>(), err(false), err(true));
+    let stats = |e: &[f64]| {
+        (
+            (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt(),
+            e.iter().sum::<f64>() / e.len() as f64,
+        )
+    };
+    let (all, dom, sup) = (
+        v.pairs
+            .iter()
+            .filter_map(|p| p.height_error_m)
+            .collect::<Vec<_>>(),
+        err(false),
+        err(true),
+    );
     let ((rmse, bias), (dr, db), (sr, sb)) = (stats(&all), stats(&dom), stats(&sup));
-    let chm = out.trees.iter().filter(|t| t.flags.contains(&Flag::HeightFromChm)).count();
-    let occluded = out.trees.iter().filter(|t| t.flags.contains(&Flag::TopOccluded)).count();
+    let chm = out
+        .trees
+        .iter()
+        .filter(|t| t.flags.contains(&Flag::HeightFromChm))
+        .count();
+    let occluded = out
+        .trees
+        .iter()
+        .filter(|t| t.flags.contains(&Flag::TopOccluded))
+        .count();
     eprintln!(
         "heights over {} matched trees: RMSE {rmse:.2} m bias {bias:+.2} m; dominant ({}) RMSE {dr:.2} bias {db:+.2}; suppressed ({}) RMSE {sr:.2} bias {sb:+.2}; {chm} from the CHM, {occluded} top_occluded; recall {:.3}",
         all.len(),
@@ -106,14 +211,30 @@ fn suppressed_trees_get_their_own_height() {
         sup.len(),
         v.recall
     );
-    assert!(sup.len() * 4 >= suppressed * 3, "only {} of {suppressed} suppressed trees matched", sup.len());
+    assert!(
+        sup.len() * 4 >= suppressed * 3,
+        "only {} of {suppressed} suppressed trees matched",
+        sup.len()
+    );
     assert!(rmse <= 1.0 && bias.abs() <= 0.3, "RMSE {rmse} bias {bias}");
     assert!(sr <= 1.0, "suppressed RMSE {sr}");
 }
 
 fn airborne_spec() -> SceneSpec {
     // ~14 pts/m² of ground on a 35° slope with 1 m bumps: what an ALS flight sees.
-    SceneSpec { seed: 23, size: 60.0, trees: 40, slope_deg: 35.0, bumps_m: 1.0, airborne: true, ground_spacing: 0.27, crown_points: 2500, shrubs: 0, noise_m: 0.03, ..Default::default() }
+    SceneSpec {
+        seed: 23,
+        size: 60.0,
+        trees: 40,
+        slope_deg: 35.0,
+        bumps_m: 1.0,
+        airborne: true,
+        ground_spacing: 0.27,
+        crown_points: 2500,
+        shrubs: 0,
+        noise_m: 0.03,
+        ..Default::default()
+    }
 }
 
 #[test]
@@ -122,14 +243,27 @@ fn airborne_steep_plot_has_terrain_and_says_it_has_no_stems() {
     let out = run(&scene, "ALS");
     let dtm = dtm_rmse(&scene, &out, 3.0);
     let s = &out.summary;
-    eprintln!("airborne 35° plot: {} pts, DTM RMSE {dtm:.3} m, status {:?}: {:?}; dtm QC {:?}", scene.points.len(), s.status, s.reason, s.dtm);
+    eprintln!(
+        "airborne 35° plot: {} pts, DTM RMSE {dtm:.3} m, status {:?}: {:?}; dtm QC {:?}",
+        scene.points.len(),
+        s.status,
+        s.reason,
+        s.dtm
+    );
     // 0.305 m measured at 35° with 1 m bumps; held at 0.35 m.
     assert!(dtm <= 0.35, "DTM RMSE {dtm} m");
     assert_eq!(s.status, PlotStatus::NoMeasurableStems);
-    assert!(s.reason.as_deref().is_some_and(|r| r.contains("pts/m²")), "{:?}", s.reason);
+    assert!(
+        s.reason.as_deref().is_some_and(|r| r.contains("pts/m²")),
+        "{:?}",
+        s.reason
+    );
     assert!(s.carbon.is_none(), "no stock for a plot without stems");
     let json = serde_json::to_value(s).unwrap();
-    assert!(json["carbon"].is_null() && json["status"] == "no_measurable_stems", "{json}");
+    assert!(
+        json["carbon"].is_null() && json["status"] == "no_measurable_stems",
+        "{json}"
+    );
 }
 
 #[test]
@@ -139,12 +273,28 @@ fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
     let plot = dir.path().join("plot.json");
     std::fs::write(&plot, r#"{"name":"als","crs":"local","sensor":"ALS"}"#).unwrap();
     let out = dir.path().join("out");
-    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon")).arg("process").arg("--plot").arg(&plot).arg("--out").arg(&out).arg(&las).output().unwrap();
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .arg("process")
+        .arg("--plot")
+        .arg(&plot)
+        .arg("--out")
+        .arg(&out)
+        .arg(&las)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&r.stdout);
-    assert_eq!(r.status.code(), Some(3), "{stdout} {}", String::from_utf8_lossy(&r.stderr));
-    assert!(stdout.contains("no_measurable_stems") && stdout.contains("pts/m²"), "{stdout}");
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
+    assert_eq!(
+        r.status.code(),
+        Some(3),
+        "{stdout} {}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    assert!(
+        stdout.contains("no_measurable_stems") && stdout.contains("pts/m²"),
+        "{stdout}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
     assert!(summary["carbon"].is_null(), "{summary}");
     assert_eq!(summary["status"], "no_measurable_stems");
 }
-

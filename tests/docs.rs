@@ -9,22 +9,49 @@ fn readme_docker_and_cli_agree() {
     let dockerfile = read("docker/Dockerfile");
     let compose = read("docker/compose.yaml");
     assert!(readme.contains("cargo run --release -- serve --data-dir data"));
-    assert!(readme.contains("\ncargo test "), "README names the test command");
-    assert!(read(".ci/run").contains("cargo test"), ".ci/run runs the README's test command");
-    assert!(dockerfile.contains("ENTRYPOINT [\"tlscarbon\"]") && dockerfile.contains("CMD [\"serve\"]"));
+    assert!(
+        readme.contains("\ncargo test "),
+        "README names the test command"
+    );
+    assert!(
+        read(".ci/run").contains("cargo test"),
+        ".ci/run runs the README's test command"
+    );
+    assert!(
+        dockerfile.contains("ENTRYPOINT [\"tlscarbon\"]") && dockerfile.contains("CMD [\"serve\"]")
+    );
     assert!(compose.contains("command: [\"serve\"]"));
     for port in ["EXPOSE 8080", "TLSCARBON_BIND=0.0.0.0:8080"] {
         assert!(dockerfile.contains(port), "Dockerfile lacks {port}");
     }
-    assert!(compose.contains("\"8080:8080\"") && compose.contains("TLSCARBON_BIND: \"0.0.0.0:8080\""));
-    let help = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon")).args(["serve", "--help"]).output().unwrap();
+    assert!(
+        compose.contains("\"8080:8080\"") && compose.contains("TLSCARBON_BIND: \"0.0.0.0:8080\"")
+    );
+    let help = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .args(["serve", "--help"])
+        .output()
+        .unwrap();
     let help = String::from_utf8(help.stdout).unwrap();
-    for var in ["TLSCARBON_BIND", "TLSCARBON_DATA_DIR", "TLSCARBON_DATABASE_URL", "TLSCARBON_MAX_UPLOAD_MB", "TLSCARBON_WORKERS", "TLSCARBON_THREADS", "TLSCARBON_WOOD_DENSITY"] {
+    for var in [
+        "TLSCARBON_BIND",
+        "TLSCARBON_DATA_DIR",
+        "TLSCARBON_DATABASE_URL",
+        "TLSCARBON_MAX_UPLOAD_MB",
+        "TLSCARBON_WORKERS",
+        "TLSCARBON_THREADS",
+        "TLSCARBON_WOOD_DENSITY",
+    ] {
         assert!(help.contains(var), "serve --help lacks {var}");
         assert!(readme.contains(var), "README lacks {var}");
     }
     for var in ["TLSCARBON_BIND", "TLSCARBON_DATA_DIR"] {
-        assert!(dockerfile.contains(var) && compose.contains(var), "Docker files lack {var}");
+        assert!(
+            dockerfile.contains(var) && compose.contains(var),
+            "Docker files lack {var}"
+        );
     }
-    assert!(readme.contains("127.0.0.1:8080") && help.contains("127.0.0.1:8080"), "default bind documented in both");
+    assert!(
+        readme.contains("127.0.0.1:8080") && help.contains("127.0.0.1:8080"),
+        "default bind documented in both"
+    );
 }

@@ -21,10 +21,19 @@ struct Tmpfs {
 impl Tmpfs {
     fn mount(mb: u64) -> Option<Tmpfs> {
         let dir = tempfile::tempdir().unwrap();
-        let ok = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={mb}m"), "tmpfs"]).arg(dir.path()).status().is_ok_and(|s| s.success());
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={mb}m"), "tmpfs"])
+            .arg(dir.path())
+            .status()
+            .is_ok_and(|s| s.success());
         if !ok {
-            assert!(std::env::var_os("CI").is_none(), "CI must run as root so the disk-full tests can mount a tmpfs");
-            eprintln!("!!! SKIPPED: cannot mount a tmpfs (not root); the disk-full tests did not run !!!");
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI must run as root so the disk-full tests can mount a tmpfs"
+            );
+            eprintln!(
+                "!!! SKIPPED: cannot mount a tmpfs (not root); the disk-full tests did not run !!!"
+            );
             return None;
         }
         Some(Tmpfs { dir })
@@ -51,12 +60,19 @@ impl Tmpfs {
 
 impl Drop for Tmpfs {
     fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(self.dir.path()).status();
+        let _ = Command::new("umount")
+            .arg("-l")
+            .arg(self.dir.path())
+            .status();
     }
 }
 
 fn check(data: &Path) -> String {
-    let out = Command::new(BIN).args(["check", "--data-dir"]).arg(data).output().unwrap();
+    let out = Command::new(BIN)
+        .args(["check", "--data-dir"])
+        .arg(data)
+        .output()
+        .unwrap();
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -65,22 +81,36 @@ fn check(data: &Path) -> String {
 async fn truncate_wal(db: &Path) {
     use sqlx::ConnectOptions;
     use sqlx::Row;
-    let mut c = sqlx::sqlite::SqliteConnectOptions::new().filename(db).connect().await.unwrap();
-    let r = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").fetch_one(&mut c).await.unwrap();
+    let mut c = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(db)
+        .connect()
+        .await
+        .unwrap();
+    let r = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+        .fetch_one(&mut c)
+        .await
+        .unwrap();
     assert_eq!(r.get::<i64, _>(0), 0, "the checkpoint was blocked");
 }
 
 async fn wait_stage(e: &Env, s: &Server, id: &str, stage: &str) {
     let t = Instant::now();
     while job(e, s, id).await["stage"] != stage {
-        assert!(t.elapsed() < Duration::from_secs(120), "job never reached {stage}");
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "job never reached {stage}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
 
 async fn scan_plot(e: &Env, s: &Server, seed: u64) -> String {
     let plot = create_plot(e, s, "faults").await;
-    let las = std::fs::read(las_of(&small_spec(seed), &e.dir.path().join(format!("s{seed}.las")))).unwrap();
+    let las = std::fs::read(las_of(
+        &small_spec(seed),
+        &e.dir.path().join(format!("s{seed}.las")),
+    ))
+    .unwrap();
     let (st, v) = upload(e, s, &plot, las).await;
     assert_eq!(st, StatusCode::CREATED, "{v}");
     plot
@@ -93,9 +123,33 @@ async fn a_full_database_disk_at_the_result_write_is_retried_until_space_returns
     let db = fs.path().join("tlscarbon.db");
     let url = format!("sqlite://{}", db.display());
     // Tokens live in the database the server uses.
-    let admin = String::from_utf8(Command::new(BIN).args(["token", "create", "--role", "admin", "--database-url", &url, "--data-dir"]).arg(e.dir.path()).output().unwrap().stdout).unwrap();
-    let e = Env { admin: admin.split_whitespace().last().unwrap().into(), reader: admin.split_whitespace().last().unwrap().into(), ..e };
-    let s = Server::start_with(e.dir.path(), &["--database-url", &url], &[("TLSCARBON_FAILPOINTS", "jobs.before_store:sleep3")]);
+    let admin = String::from_utf8(
+        Command::new(BIN)
+            .args([
+                "token",
+                "create",
+                "--role",
+                "admin",
+                "--database-url",
+                &url,
+                "--data-dir",
+            ])
+            .arg(e.dir.path())
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    let e = Env {
+        admin: admin.split_whitespace().last().unwrap().into(),
+        reader: admin.split_whitespace().last().unwrap().into(),
+        ..e
+    };
+    let s = Server::start_with(
+        e.dir.path(),
+        &["--database-url", &url],
+        &[("TLSCARBON_FAILPOINTS", "jobs.before_store:sleep3")],
+    );
     let plot = scan_plot(&e, &s, 21).await;
     let id = submit(&e, &s, &plot).await;
     wait_stage(&e, &s, &id, "done").await;
@@ -103,14 +157,38 @@ async fn a_full_database_disk_at_the_result_write_is_retried_until_space_returns
     truncate_wal(&db).await;
     let filler = fs.fill();
     tokio::time::sleep(Duration::from_secs(6)).await;
-    assert_eq!(job(&e, &s, &id).await["state"], "running", "results cannot be stored yet");
+    assert_eq!(
+        job(&e, &s, &id).await["state"],
+        "running",
+        "results cannot be stored yet"
+    );
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(60)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(60),
+    )
+    .await;
     assert_eq!(j["state"], "succeeded", "stored once space returned: {j}");
-    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let trees: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert!(!trees["trees"].as_array().unwrap().is_empty());
     drop(s);
-    let c = Command::new(BIN).args(["check", "--database-url", &url, "--data-dir"]).arg(e.dir.path()).output().unwrap();
+    let c = Command::new(BIN)
+        .args(["check", "--database-url", &url, "--data-dir"])
+        .arg(e.dir.path())
+        .output()
+        .unwrap();
     assert!(String::from_utf8_lossy(&c.stdout).contains("integrity_check: ok"));
 }
 
@@ -120,9 +198,33 @@ async fn a_disk_full_beyond_the_retry_window_fails_the_job_once_space_returns() 
     let e = env();
     let db = fs.path().join("tlscarbon.db");
     let url = format!("sqlite://{}", db.display());
-    let admin = String::from_utf8(Command::new(BIN).args(["token", "create", "--role", "admin", "--database-url", &url, "--data-dir"]).arg(e.dir.path()).output().unwrap().stdout).unwrap();
-    let e = Env { admin: admin.split_whitespace().last().unwrap().into(), reader: admin.split_whitespace().last().unwrap().into(), ..e };
-    let s = Server::start_with(e.dir.path(), &["--database-url", &url, "--result-retry-s", "2"], &[("TLSCARBON_FAILPOINTS", "jobs.before_store:sleep3")]);
+    let admin = String::from_utf8(
+        Command::new(BIN)
+            .args([
+                "token",
+                "create",
+                "--role",
+                "admin",
+                "--database-url",
+                &url,
+                "--data-dir",
+            ])
+            .arg(e.dir.path())
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    let e = Env {
+        admin: admin.split_whitespace().last().unwrap().into(),
+        reader: admin.split_whitespace().last().unwrap().into(),
+        ..e
+    };
+    let s = Server::start_with(
+        e.dir.path(),
+        &["--database-url", &url, "--result-retry-s", "2"],
+        &[("TLSCARBON_FAILPOINTS", "jobs.before_store:sleep3")],
+    );
     let plot = scan_plot(&e, &s, 22).await;
     let id = submit(&e, &s, &plot).await;
     wait_stage(&e, &s, &id, "done").await;
@@ -130,9 +232,19 @@ async fn a_disk_full_beyond_the_retry_window_fails_the_job_once_space_returns() 
     let filler = fs.fill();
     tokio::time::sleep(Duration::from_secs(8)).await;
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(60)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(60),
+    )
+    .await;
     assert_eq!(j["state"], "failed", "{j}");
-    assert!(j["error"].as_str().unwrap().contains("could not be stored"), "{j}");
+    assert!(
+        j["error"].as_str().unwrap().contains("could not be stored"),
+        "{j}"
+    );
 }
 
 #[tokio::test]
@@ -142,8 +254,16 @@ async fn a_full_data_disk_fails_the_job_and_the_upload_cleanly() {
     let data = fs.path().join("data");
     std::fs::create_dir_all(&data).unwrap();
     let admin = token(&data, "admin");
-    let e = Env { admin: admin.clone(), reader: admin, ..e };
-    let s = Server::start_with(&data, &[], &[("TLSCARBON_FAILPOINTS", "worker.biomass:sleep3")]);
+    let e = Env {
+        admin: admin.clone(),
+        reader: admin,
+        ..e
+    };
+    let s = Server::start_with(
+        &data,
+        &[],
+        &[("TLSCARBON_FAILPOINTS", "worker.biomass:sleep3")],
+    );
     let plot = scan_plot(&e, &s, 23).await;
     let id = submit(&e, &s, &plot).await;
     wait_stage(&e, &s, &id, "biomass").await;
@@ -156,10 +276,28 @@ async fn a_full_data_disk_fails_the_job_and_the_upload_cleanly() {
     assert_eq!(st, StatusCode::INSUFFICIENT_STORAGE, "{v}");
     assert_eq!(v["error"], "storage_full");
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(60)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(60),
+    )
+    .await;
     assert_eq!(j["state"], "failed", "{j}");
-    assert!(j["error"].as_str().unwrap().to_lowercase().contains("space"), "the reason says so: {j}");
-    assert_eq!(std::fs::read_dir(data.join("uploads")).unwrap().count(), 0, "no temp file left");
+    assert!(
+        j["error"]
+            .as_str()
+            .unwrap()
+            .to_lowercase()
+            .contains("space"),
+        "the reason says so: {j}"
+    );
+    assert_eq!(
+        std::fs::read_dir(data.join("uploads")).unwrap().count(),
+        0,
+        "no temp file left"
+    );
     // Space is back: the same upload goes through.
     assert_eq!(upload(&e, &s, &plot, las).await.0, StatusCode::CREATED);
     drop(s);
@@ -177,35 +315,93 @@ async fn sigkill_during_an_upload_leaves_no_temp_file_after_restart() {
     write!(c, "POST /v1/plots/{plot}/scans HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {}\r\nContent-Length: 50000000\r\n\r\n", e.admin).unwrap();
     c.write_all(&vec![1u8; 5_000_000]).unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let temps = std::fs::read_dir(e.dir.path().join("uploads")).unwrap().count();
+    let temps = std::fs::read_dir(e.dir.path().join("uploads"))
+        .unwrap()
+        .count();
     assert_eq!(temps, 1, "the upload is streaming to a temp file");
     s.kill();
     drop(c);
-    assert_eq!(std::fs::read_dir(e.dir.path().join("uploads")).unwrap().count(), 1, "the killed process left it");
+    assert_eq!(
+        std::fs::read_dir(e.dir.path().join("uploads"))
+            .unwrap()
+            .count(),
+        1,
+        "the killed process left it"
+    );
     let s = Server::start(e.dir.path(), &[]);
-    assert_eq!(std::fs::read_dir(e.dir.path().join("uploads")).unwrap().count(), 0, "the next start removed it");
-    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    assert_eq!(
+        std::fs::read_dir(e.dir.path().join("uploads"))
+            .unwrap()
+            .count(),
+        0,
+        "the next start removed it"
+    );
+    let scans: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(scans.as_array().unwrap().len(), 0);
 }
 
 #[tokio::test]
 async fn sigkill_inside_the_result_transaction_requeues_and_stores_once() {
     let e = env();
-    let s = Server::start_with(e.dir.path(), &[], &[("TLSCARBON_FAILPOINTS", "store.before_commit:sleep20")]);
+    let s = Server::start_with(
+        e.dir.path(),
+        &[],
+        &[("TLSCARBON_FAILPOINTS", "store.before_commit:sleep20")],
+    );
     let plot = scan_plot(&e, &s, 25).await;
     let id = submit(&e, &s, &plot).await;
     wait_stage(&e, &s, &id, "done").await;
     tokio::time::sleep(Duration::from_millis(1500)).await;
     s.kill();
     let s = Server::start(e.dir.path(), &[]);
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(120),
+    )
+    .await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2);
-    let runs: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/runs"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let runs: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/runs")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(runs.as_array().unwrap().len(), 1, "stored exactly once");
-    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
-    assert_eq!(trees["trees"].as_array().unwrap().len() as u64, runs[0]["trees"].as_u64().unwrap());
+    let trees: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        trees["trees"].as_array().unwrap().len() as u64,
+        runs[0]["trees"].as_u64().unwrap()
+    );
     drop(s);
     let out = check(e.dir.path());
-    assert!(out.contains("integrity_check: ok") && out.contains("jobs running: 0"), "{out}");
+    assert!(
+        out.contains("integrity_check: ok") && out.contains("jobs running: 0"),
+        "{out}"
+    );
 }

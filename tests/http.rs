@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use common::server::*;
 use reqwest::StatusCode;
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 use tlscarbon::cloud::Cloud;
 use tlscarbon::synth::SceneSpec;
 
@@ -13,7 +13,15 @@ use tlscarbon::synth::SceneSpec;
 async fn full_session_plot_upload_job_results() {
     let e = env();
     let s = Server::start(e.dir.path(), &[]);
-    let health: Value = e.http.get(s.url("/healthz")).send().await.unwrap().json().await.unwrap();
+    let health: Value = e
+        .http
+        .get(s.url("/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(health["status"], "ok");
     let plot = create_plot(&e, &s, "pine plot").await;
     let scan = match common::data() {
@@ -25,73 +33,257 @@ async fn full_session_plot_upload_job_results() {
     let (st, again) = upload(&e, &s, &plot, scan).await;
     assert_eq!(st, StatusCode::OK, "duplicate upload is idempotent");
     assert_eq!(first["id"], again["id"]);
-    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let scans: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(scans.as_array().unwrap().len(), 1);
 
     // The plot's own wood density table replaces the server's for its jobs.
     let r = e.http.post(s.url(&format!("/v1/plots/{plot}/wood_density"))).bearer_auth(&e.admin).body("family,genus,species,wd\nPinaceae,Pinus,sylvestris,0.41\nPinaceae,Pinus,sylvestris,0.43\n").send().await.unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/wood_density"))).bearer_auth(&e.admin).body("a,b\n1,2\n").send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/wood_density")))
+        .bearer_auth(&e.admin)
+        .body("a,b\n1,2\n")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(120)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(120),
+    )
+    .await;
     assert_eq!(j["state"], "succeeded", "{j}");
-    let stages: Vec<&str> = j["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
-    assert_eq!(stages, ["read", "clean", "ground", "stems", "dbh", "segment", "height", "qsm", "biomass"]);
+    let stages: Vec<&str> = j["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        stages,
+        [
+            "read", "clean", "ground", "stems", "dbh", "segment", "height", "qsm", "biomass"
+        ]
+    );
 
-    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let trees: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     let list = trees["trees"].as_array().unwrap();
     assert!(!list.is_empty());
     assert!(list.iter().all(|t| t["dbh_cm"].as_f64().unwrap() > 4.0 && t["carbon_kg"].as_f64().unwrap() >= 0.0));
-    assert!(list.iter().all(|t| t["wd_level"] == "species" && (t["wood_density"].as_f64().unwrap() - 0.42).abs() < 1e-9), "plot table used");
-    let csv = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=csv"))).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
-    assert!(csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"));
+    assert!(
+        list.iter().all(|t| t["wd_level"] == "species"
+            && (t["wood_density"].as_f64().unwrap() - 0.42).abs() < 1e-9),
+        "plot table used"
+    );
+    let csv = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees?format=csv")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags")
+    );
     assert_eq!(csv.lines().count(), list.len() + 1);
     // The cylinder model of a tree, stored with the run; its volumes match the tree row.
     let (job, first) = (trees["job_id"].as_str().unwrap(), &list[0]);
-    let q: Value = e.http.get(s.url(&format!("/v1/trees/{job}.{}/qsm", first["tree_id"]))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let q: Value = e
+        .http
+        .get(s.url(&format!("/v1/trees/{job}.{}/qsm", first["tree_id"])))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     let cyl = q["cylinders"].as_array().unwrap();
     assert_eq!(cyl.len() as u64, first["qsm_cylinders"].as_u64().unwrap());
-    let v: f64 = cyl.iter().map(|c| std::f64::consts::PI * c["radius_m"].as_f64().unwrap().powi(2) * c["length_m"].as_f64().unwrap()).sum();
-    assert!(!cyl.is_empty() && (v - first["volume_m3"].as_f64().unwrap()).abs() < 1e-4, "{v} vs {}", first["volume_m3"]);
-    let r = e.http.get(s.url(&format!("/v1/trees/{job}.999/qsm"))).bearer_auth(&e.reader).send().await.unwrap();
+    let v: f64 = cyl
+        .iter()
+        .map(|c| {
+            std::f64::consts::PI
+                * c["radius_m"].as_f64().unwrap().powi(2)
+                * c["length_m"].as_f64().unwrap()
+        })
+        .sum();
+    assert!(
+        !cyl.is_empty() && (v - first["volume_m3"].as_f64().unwrap()).abs() < 1e-4,
+        "{v} vs {}",
+        first["volume_m3"]
+    );
+    let r = e
+        .http
+        .get(s.url(&format!("/v1/trees/{job}.999/qsm")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::NOT_FOUND);
-    let r = e.http.get(s.url("/v1/trees/nonsense/qsm")).bearer_auth(&e.reader).send().await.unwrap();
+    let r = e
+        .http
+        .get(s.url("/v1/trees/nonsense/qsm"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
-    let geo: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let geo: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(geo["features"].as_array().unwrap().len(), list.len());
-    let summary: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/summary"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let summary: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/summary")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     let sm = &summary["summary"];
     assert_eq!(sm["provenance"]["version"], env!("CARGO_PKG_VERSION"));
-    assert!(sm["status"] == "ok" && sm["reason"].is_null() && sm["dtm"]["pass"] == true, "{sm}");
-    assert!(sm["carbon"]["carbon_mg_ha"]["p97_5"].as_f64().unwrap() >= sm["carbon"]["carbon_mg_ha"]["p2_5"].as_f64().unwrap());
+    assert!(
+        sm["status"] == "ok" && sm["reason"].is_null() && sm["dtm"]["pass"] == true,
+        "{sm}"
+    );
+    assert!(
+        sm["carbon"]["carbon_mg_ha"]["p97_5"].as_f64().unwrap()
+            >= sm["carbon"]["carbon_mg_ha"]["p2_5"].as_f64().unwrap()
+    );
     assert!((sm["area_ha"].as_f64().unwrap() - std::f64::consts::PI * 25.0 / 1e4).abs() < 1e-9);
 
     // Inventory and validation: the detected trees themselves, shifted 0.1 m, must all match.
     let mut inv = String::from("tree_id,x,y,dbh_cm,height_m,species\n");
     for t in list {
-        inv.push_str(&format!("{},{},{},{},{},Pinus sylvestris\n", t["tree_id"], t["x"].as_f64().unwrap() + 0.1, t["y"], t["dbh_cm"].as_f64().unwrap() + 1.0, t["height_m"]));
+        inv.push_str(&format!(
+            "{},{},{},{},{},Pinus sylvestris\n",
+            t["tree_id"],
+            t["x"].as_f64().unwrap() + 0.1,
+            t["y"],
+            t["dbh_cm"].as_f64().unwrap() + 1.0,
+            t["height_m"]
+        ));
     }
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/inventory"))).bearer_auth(&e.admin).body(inv).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/inventory")))
+        .bearer_auth(&e.admin)
+        .body(inv)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
-    let v: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/validation"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let v: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/validation")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(v["recall"], 1.0);
     assert!((v["dbh"]["bias"].as_f64().unwrap() + 1.0).abs() < 1e-9);
 
     // A second run keeps the first queryable.
     let id2 = submit(&e, &s, &plot).await;
     wait_state(&e, &s, &id2, &["succeeded"], Duration::from_secs(120)).await;
-    let runs: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/runs"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let runs: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/runs")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(runs.as_array().unwrap().len(), 2);
-    let old: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees?job={id}"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let old: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees?job={id}")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(old["job_id"], id.as_str());
 
-    let plots: Value = e.http.get(s.url("/v1/plots?forest_type=temperate_conifer&limit=10")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let plots: Value = e
+        .http
+        .get(s.url("/v1/plots?forest_type=temperate_conifer&limit=10"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(plots["total"], 1);
-    let plots: Value = e.http.get(s.url("/v1/plots?forest_type=tropical_moist")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let plots: Value = e
+        .http
+        .get(s.url("/v1/plots?forest_type=tropical_moist"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(plots["total"], 0);
-    let metrics = e.http.get(s.url("/metrics")).bearer_auth(&e.reader).send().await.unwrap().text().await.unwrap();
-    assert!(metrics.contains("tlscarbon_jobs{state=\"succeeded\"} 2"), "{metrics}");
+    let metrics = e
+        .http
+        .get(s.url("/metrics"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("tlscarbon_jobs{state=\"succeeded\"} 2"),
+        "{metrics}"
+    );
     assert!(metrics.contains("tlscarbon_stage_seconds_total{stage=\"dbh\"}"));
 }
 
@@ -100,23 +292,67 @@ async fn auth_roles_and_bad_requests() {
     let e = env();
     let s = Server::start(e.dir.path(), &["--max-upload-mb", "1"]);
     let body = json!({"name": "x", "crs": "local", "sensor": "TLS"});
-    let r = e.http.post(s.url("/v1/plots")).json(&body).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
     assert_eq!(r.json::<Value>().await.unwrap()["error"], "unauthorized");
-    let r = e.http.post(s.url("/v1/plots")).bearer_auth("tc_nonsense").json(&body).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .bearer_auth("tc_nonsense")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
-    let r = e.http.post(s.url("/v1/plots")).bearer_auth(&e.reader).json(&body).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .bearer_auth(&e.reader)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::FORBIDDEN);
     let r = e.http.get(s.url("/v1/plots")).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
-    assert_eq!(e.http.get(s.url("/openapi.json")).send().await.unwrap().status(), StatusCode::OK);
+    assert_eq!(
+        e.http
+            .get(s.url("/openapi.json"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK
+    );
 
     let r = e.http.post(s.url("/v1/plots")).bearer_auth(&e.admin).json(&json!({"name": "x", "crs": "local", "sensor": "TLS", "geometry": {"center": [0, 0], "radius_m": "seven"}})).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(r.json::<Value>().await.unwrap()["message"].as_str().unwrap().contains("geometry.radius_m"));
+    assert!(
+        r.json::<Value>().await.unwrap()["message"]
+            .as_str()
+            .unwrap()
+            .contains("geometry.radius_m")
+    );
 
     let plot = create_plot(&e, &s, "bad uploads").await;
-    let las = std::fs::read(las_of(&SceneSpec { seed: 3, size: 10.0, trees: 2, crown_points: 100, shrubs: 0, ..Default::default() }, &e.dir.path().join("a.las"))).unwrap();
+    let las = std::fs::read(las_of(
+        &SceneSpec {
+            seed: 3,
+            size: 10.0,
+            trees: 2,
+            crown_points: 100,
+            shrubs: 0,
+            ..Default::default()
+        },
+        &e.dir.path().join("a.las"),
+    ))
+    .unwrap();
     assert!(las.len() > 1 << 20, "fixture must exceed the 1 MiB limit");
     let (st, v) = upload(&e, &s, &plot, las.clone()).await;
     assert_eq!(st, StatusCode::PAYLOAD_TOO_LARGE, "{v}");
@@ -130,20 +366,60 @@ async fn auth_roles_and_bad_requests() {
     assert_eq!(st, StatusCode::BAD_REQUEST);
     // Nothing of the refused uploads stays behind.
     assert_eq!(files_in(&e.dir.path().join("uploads")), 0);
-    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let scans: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(scans.as_array().unwrap().len(), 0);
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/jobs"))).bearer_auth(&e.admin).send().await.unwrap();
-    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY, "no scans, no job");
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/inventory"))).bearer_auth(&e.admin).body("a;b\n1;2\n").send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/jobs")))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        r.status(),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "no scans, no job"
+    );
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/inventory")))
+        .bearer_auth(&e.admin)
+        .body("a;b\n1;2\n")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
-    let r = e.http.get(s.url("/v1/plots/nope/trees")).bearer_auth(&e.reader).send().await.unwrap();
+    let r = e
+        .http
+        .get(s.url("/v1/plots/nope/trees"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::NOT_FOUND);
 }
 
 #[tokio::test]
 async fn killed_server_requeues_and_finishes_the_running_job() {
     let e = env();
-    let las = las_of(&SceneSpec { seed: 5, size: 30.0, trees: 25, ..Default::default() }, &e.dir.path().join("big.las"));
+    let las = las_of(
+        &SceneSpec {
+            seed: 5,
+            size: 30.0,
+            trees: 25,
+            ..Default::default()
+        },
+        &e.dir.path().join("big.las"),
+    );
     let (plot, id) = {
         let s = Server::start(e.dir.path(), &[]);
         let plot = create_plot(&e, &s, "kill").await;
@@ -155,10 +431,26 @@ async fn killed_server_requeues_and_finishes_the_running_job() {
         // Dropping the server sends SIGKILL mid-job.
     };
     let s = Server::start(e.dir.path(), &[]);
-    let j = wait_state(&e, &s, &id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["succeeded", "failed"],
+        Duration::from_secs(300),
+    )
+    .await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2, "ran once, was killed, ran again");
-    let trees: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/trees"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let trees: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert!(trees["trees"].as_array().unwrap().len() >= 20);
 }
 
@@ -187,17 +479,60 @@ async fn twenty_concurrent_clients_lose_and_duplicate_nothing() {
         ids.push(t.await.unwrap());
     }
     for (_, id) in &ids {
-        let j = wait_state(&e, &s, id, &["succeeded", "failed"], Duration::from_secs(300)).await;
+        let j = wait_state(
+            &e,
+            &s,
+            id,
+            &["succeeded", "failed"],
+            Duration::from_secs(300),
+        )
+        .await;
         assert_eq!(j["state"], "succeeded", "{j}");
     }
-    let jobs: Value = e.http.get(s.url("/v1/jobs?limit=1000")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let jobs: Value = e
+        .http
+        .get(s.url("/v1/jobs?limit=1000"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(jobs.as_array().unwrap().len(), 20);
-    let plots: Value = e.http.get(s.url("/v1/plots?limit=1000")).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let plots: Value = e
+        .http
+        .get(s.url("/v1/plots?limit=1000"))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(plots["total"], 20);
     for (plot, _) in &ids {
-        let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+        let scans: Value = e
+            .http
+            .get(s.url(&format!("/v1/plots/{plot}/scans")))
+            .bearer_auth(&e.reader)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
         assert_eq!(scans.as_array().unwrap().len(), 1);
-        let runs: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/runs"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+        let runs: Value = e
+            .http
+            .get(s.url(&format!("/v1/plots/{plot}/runs")))
+            .bearer_auth(&e.reader)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
         assert_eq!(runs.as_array().unwrap().len(), 1);
     }
 }
@@ -207,19 +542,55 @@ async fn cancel_a_queued_job() {
     let e = env();
     let s = Server::start(e.dir.path(), &[]);
     let plot = create_plot(&e, &s, "cancel").await;
-    let las = las_of(&SceneSpec { seed: 6, size: 30.0, trees: 25, ..Default::default() }, &e.dir.path().join("big.las"));
+    let las = las_of(
+        &SceneSpec {
+            seed: 6,
+            size: 30.0,
+            trees: 25,
+            ..Default::default()
+        },
+        &e.dir.path().join("big.las"),
+    );
     upload(&e, &s, &plot, std::fs::read(&las).unwrap()).await;
     let first = submit(&e, &s, &plot).await;
     let second = submit(&e, &s, &plot).await;
-    let r = e.http.delete(s.url(&format!("/v1/jobs/{second}"))).bearer_auth(&e.admin).send().await.unwrap();
+    let r = e
+        .http
+        .delete(s.url(&format!("/v1/jobs/{second}")))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
-    let r = e.http.delete(s.url(&format!("/v1/jobs/{first}"))).bearer_auth(&e.admin).send().await.unwrap();
+    let r = e
+        .http
+        .delete(s.url(&format!("/v1/jobs/{first}")))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
     let j = wait_state(&e, &s, &second, &["cancelled"], Duration::from_secs(10)).await;
     assert_eq!(j["state"], "cancelled");
-    let j = wait_state(&e, &s, &first, &["cancelled", "succeeded"], Duration::from_secs(120)).await;
-    assert_eq!(j["state"], "cancelled", "a running job stops at its next stage");
-    let r = e.http.delete(s.url(&format!("/v1/jobs/{first}"))).bearer_auth(&e.admin).send().await.unwrap();
+    let j = wait_state(
+        &e,
+        &s,
+        &first,
+        &["cancelled", "succeeded"],
+        Duration::from_secs(120),
+    )
+    .await;
+    assert_eq!(
+        j["state"], "cancelled",
+        "a running job stops at its next stage"
+    );
+    let r = e
+        .http
+        .delete(s.url(&format!("/v1/jobs/{first}")))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::CONFLICT);
 }
 
@@ -230,25 +601,67 @@ async fn a_failing_job_records_why() {
     let plot = create_plot(&e, &s, "too wide").await;
     // A valid LAS whose two points lie 100 km apart: no raster can cover it.
     let path = e.dir.path().join("wide.las");
-    tlscarbon::io::lasio::write(&path, &Cloud::from_world(&[[0.0, 0.0, 0.0], [100_000.0, 100_000.0, 1.0]], 0)).unwrap();
+    tlscarbon::io::lasio::write(
+        &path,
+        &Cloud::from_world(&[[0.0, 0.0, 0.0], [100_000.0, 100_000.0, 1.0]], 0),
+    )
+    .unwrap();
     let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
     assert_eq!(st, StatusCode::CREATED);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(&e, &s, &id, &["failed", "succeeded"], Duration::from_secs(60)).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["failed", "succeeded"],
+        Duration::from_secs(60),
+    )
+    .await;
     assert_eq!(j["state"], "failed");
-    assert!(j["error"].as_str().unwrap().contains("extent"), "the reason is recorded: {j}");
+    assert!(
+        j["error"].as_str().unwrap().contains("extent"),
+        "the reason is recorded: {j}"
+    );
     // The server goes on serving.
-    assert_eq!(e.http.get(s.url("/healthz")).send().await.unwrap().status(), StatusCode::OK);
+    assert_eq!(
+        e.http.get(s.url("/healthz")).send().await.unwrap().status(),
+        StatusCode::OK
+    );
 }
 
 #[tokio::test]
 async fn openapi_file_matches_the_code() {
     let e = env();
     let s = Server::start(e.dir.path(), &[]);
-    let served: Value = e.http.get(s.url("/openapi.json")).send().await.unwrap().json().await.unwrap();
-    let file: Value = serde_json::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json")).unwrap()).unwrap();
-    assert!(served == file, "openapi/openapi.json is stale: regenerate with `tlscarbon openapi > openapi/openapi.json`");
-    for p in ["/v1/plots", "/v1/plots/{id}/scans", "/v1/plots/{id}/jobs", "/v1/jobs/{id}", "/v1/plots/{id}/trees", "/v1/plots/{id}/summary", "/v1/plots/{id}/validation", "/healthz", "/metrics"] {
+    let served: Value = e
+        .http
+        .get(s.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let file: Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(
+        served == file,
+        "openapi/openapi.json is stale: regenerate with `tlscarbon openapi > openapi/openapi.json`"
+    );
+    for p in [
+        "/v1/plots",
+        "/v1/plots/{id}/scans",
+        "/v1/plots/{id}/jobs",
+        "/v1/jobs/{id}",
+        "/v1/plots/{id}/trees",
+        "/v1/plots/{id}/summary",
+        "/v1/plots/{id}/validation",
+        "/healthz",
+        "/metrics",
+    ] {
         assert!(served["paths"].get(p).is_some(), "{p} undocumented");
     }
 }

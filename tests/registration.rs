@@ -9,7 +9,7 @@ use rand::rngs::SmallRng;
 use rand::{RngExt, SeedableRng};
 use tlscarbon::cloud::Cloud;
 use tlscarbon::params::RegisterParams;
-use tlscarbon::pipeline::register::{self, rigid::Similarity, Registration, RegistrationMode};
+use tlscarbon::pipeline::register::{self, Registration, RegistrationMode, rigid::Similarity};
 use tlscarbon::synth;
 
 const NOISE_M: f64 = 0.002;
@@ -26,9 +26,16 @@ fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
     let terrain: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
     let (lo, hi) = cloud.bounds().unwrap();
     let o = cloud.origin;
-    let centre = [o[0] + (lo[0] + hi[0]) as f64 / 2.0, o[1] + (lo[1] + hi[1]) as f64 / 2.0];
+    let centre = [
+        o[0] + (lo[0] + hi[0]) as f64 / 2.0,
+        o[1] + (lo[1] + hi[1]) as f64 / 2.0,
+    ];
     let ground = |x: f64, y: f64| {
-        let mut z: Vec<f64> = terrain.iter().filter(|p| (p[0] - x).hypot(p[1] - y) < 1.5).map(|p| p[2]).collect();
+        let mut z: Vec<f64> = terrain
+            .iter()
+            .filter(|p| (p[0] - x).hypot(p[1] - y) < 1.5)
+            .map(|p| p[2])
+            .collect();
         z.sort_by(f64::total_cmp);
         z.get(z.len() / 20).copied().unwrap_or(o[2])
     };
@@ -52,10 +59,27 @@ fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
         let st = [x, y, ground(x, y) + 1.5];
         let view = synth::station_view(&scene, st, 0.04, NOISE_M, seed + s as u64);
         // Scanner frame: origin at the station, random heading, a small tilt.
-        let rot = Rotation3::from_euler_angles(rng.random_range(-0.5f64..0.5).to_radians(), rng.random_range(-0.5f64..0.5).to_radians(), rng.random_range(-180.0f64..180.0).to_radians());
-        let t = Similarity { rotation: *rot.matrix(), translation: Vector3::from(st) + Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), 0.0), scale: 1.0 };
+        let rot = Rotation3::from_euler_angles(
+            rng.random_range(-0.5f64..0.5).to_radians(),
+            rng.random_range(-0.5f64..0.5).to_radians(),
+            rng.random_range(-180.0f64..180.0).to_radians(),
+        );
+        let t = Similarity {
+            rotation: *rot.matrix(),
+            translation: Vector3::from(st)
+                + Vector3::new(
+                    rng.random_range(-3.0..3.0),
+                    rng.random_range(-3.0..3.0),
+                    0.0,
+                ),
+            scale: 1.0,
+        };
         let inv = register::icp::inverse(&t);
-        scans.push(view.iter().map(|p| inv.apply(&Vector3::from(*p)).into()).collect());
+        scans.push(
+            view.iter()
+                .map(|p| inv.apply(&Vector3::from(*p)).into())
+                .collect(),
+        );
         to_scene.push(t);
     }
     Scene { scans, to_scene }
@@ -76,7 +100,11 @@ fn error(found: &[[f64; 4]; 4], truth: &Similarity) -> (f64, f64) {
     let t = Vector3::new(found[0][3], found[1][3], found[2][3]);
     let mut worst = 0.0f64;
     for c in 0..8 {
-        let p = Vector3::new([-10.0, 10.0][c & 1], [-10.0, 10.0][(c >> 1) & 1], [-2.0, 15.0][c >> 2]);
+        let p = Vector3::new(
+            [-10.0, 10.0][c & 1],
+            [-10.0, 10.0][(c >> 1) & 1],
+            [-2.0, 15.0][c >> 2],
+        );
         worst = worst.max((r * p + t - truth.apply(&p)).norm());
     }
     let deg = register::rigid::angle_deg(&(r * truth.rotation.transpose()));
@@ -92,21 +120,39 @@ fn truth(s: &Scene, k: usize) -> Similarity {
 fn sphere_targets_register_four_stations() {
     let Some(d) = common::data() else { return };
     let s = build(&d, 4, 11);
-    let p = RegisterParams { mode: RegistrationMode::Targets, ..Default::default() };
+    let p = RegisterParams {
+        mode: RegistrationMode::Targets,
+        ..Default::default()
+    };
     let (cloud, report) = register::run(merged(&s.scans), &Registration::default(), &p).unwrap();
     assert_eq!(cloud.len(), s.scans.iter().map(Vec::len).sum::<usize>());
     for (k, sc) in report.scans.iter().enumerate() {
         let (mm, deg) = error(&sc.matrix, &truth(&s, k));
-        eprintln!("scan {k}: {} targets found, {} matched, error {mm:.2} mm {deg:.4}°", sc.targets_found, sc.targets_matched);
+        eprintln!(
+            "scan {k}: {} targets found, {} matched, error {mm:.2} mm {deg:.4}°",
+            sc.targets_found, sc.targets_matched
+        );
         assert!(sc.targets_matched >= 3);
         assert!(mm < 2.0 && deg < 0.01, "scan {k}: {mm} mm {deg}°");
     }
-    let fits: Vec<f64> = report.targets.iter().filter_map(|t| t.fit.as_ref().map(|f| f.rmse_m)).collect();
+    let fits: Vec<f64> = report
+        .targets
+        .iter()
+        .filter_map(|t| t.fit.as_ref().map(|f| f.rmse_m))
+        .collect();
     let fit_rms = (fits.iter().map(|v| v * v).sum::<f64>() / fits.len() as f64).sqrt();
     let rmse = report.target_rmse_m.unwrap();
-    eprintln!("target RMSE {:.2} mm, sphere-fit RMS {:.2} mm (noise {} mm)", rmse * 1e3, fit_rms * 1e3, NOISE_M * 1e3);
+    eprintln!(
+        "target RMSE {:.2} mm, sphere-fit RMS {:.2} mm (noise {} mm)",
+        rmse * 1e3,
+        fit_rms * 1e3,
+        NOISE_M * 1e3
+    );
     // Range noise σ seen along the surface normal: σ·√E[cos²] ≈ 0.7σ for a scanned hemisphere.
-    assert!(fit_rms > 0.5 * NOISE_M && fit_rms < 1.1 * NOISE_M, "{fit_rms}");
+    assert!(
+        fit_rms > 0.5 * NOISE_M && fit_rms < 1.1 * NOISE_M,
+        "{fit_rms}"
+    );
     assert!(rmse < NOISE_M && report.pass, "{report:?}");
 }
 
@@ -116,17 +162,39 @@ fn icp_recovers_a_decimetre_perturbation() {
     let s = build(&d, 2, 5);
     // Scans in the true common frame, then scan 1 pushed 0.3 m and 3° off.
     let reference = register::icp::inverse(&s.to_scene[0]);
-    let mut scans: Vec<Vec<[f64; 3]>> = s.scans.iter().enumerate().map(|(k, pts)| {
-        let t = reference.compose(&s.to_scene[k]);
-        pts.iter().map(|p| t.apply(&Vector3::from(*p)).into()).collect()
-    }).collect();
-    let push = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(), translation: Vector3::new(0.3 / 2f64.sqrt(), 0.3 / 2f64.sqrt(), 0.0), scale: 1.0 };
-    scans[1] = scans[1].iter().map(|p| push.apply(&Vector3::from(*p)).into()).collect();
-    let p = RegisterParams { mode: RegistrationMode::Icp, ..Default::default() };
+    let mut scans: Vec<Vec<[f64; 3]>> = s
+        .scans
+        .iter()
+        .enumerate()
+        .map(|(k, pts)| {
+            let t = reference.compose(&s.to_scene[k]);
+            pts.iter()
+                .map(|p| t.apply(&Vector3::from(*p)).into())
+                .collect()
+        })
+        .collect();
+    let push = Similarity {
+        rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(),
+        translation: Vector3::new(0.3 / 2f64.sqrt(), 0.3 / 2f64.sqrt(), 0.0),
+        scale: 1.0,
+    };
+    scans[1] = scans[1]
+        .iter()
+        .map(|p| push.apply(&Vector3::from(*p)).into())
+        .collect();
+    let p = RegisterParams {
+        mode: RegistrationMode::Icp,
+        ..Default::default()
+    };
     let (_, report) = register::run(merged(&scans), &Registration::default(), &p).unwrap();
     let icp = report.scans[1].icp.clone().unwrap();
     let (mm, deg) = error(&report.scans[1].matrix, &register::icp::inverse(&push));
-    eprintln!("ICP: {} iterations, {} pairs, RMSE {:.2} mm, error {mm:.2} mm {deg:.4}°", icp.iterations, icp.pairs, icp.rmse_m * 1e3);
+    eprintln!(
+        "ICP: {} iterations, {} pairs, RMSE {:.2} mm, error {mm:.2} mm {deg:.4}°",
+        icp.iterations,
+        icp.pairs,
+        icp.rmse_m * 1e3
+    );
     assert!(icp.converged);
     assert!(mm < 3.0, "{mm} mm {deg}°");
 }

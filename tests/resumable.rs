@@ -23,7 +23,12 @@ fn big_las(path: &Path, n: u64, seed: u64) -> String {
     h[96..100].copy_from_slice(&227u32.to_le_bytes());
     h[105..107].copy_from_slice(&20u16.to_le_bytes());
     h[107..111].copy_from_slice(&(n as u32).to_le_bytes());
-    for (k, v) in [0.001f64, 0.001, 0.001, 0.0, 0.0, 0.0, 100.0, 0.0, 100.0, 0.0, 30.0, 0.0].iter().enumerate() {
+    for (k, v) in [
+        0.001f64, 0.001, 0.001, 0.0, 0.0, 0.0, 100.0, 0.0, 100.0, 0.0, 30.0, 0.0,
+    ]
+    .iter()
+    .enumerate()
+    {
         h[131 + 8 * k..139 + 8 * k].copy_from_slice(&v.to_le_bytes());
     }
     let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
@@ -57,9 +62,20 @@ fn cut_patch(addr: &str, loc: &str, token: &str, data: &[u8], offset: usize, cut
 }
 
 async fn head_offset(e: &Env, s: &Server, loc: &str) -> usize {
-    let r = e.http.head(s.url(loc)).bearer_auth(&e.admin).header("Tus-Resumable", "1.0.0").send().await.unwrap();
+    let r = e
+        .http
+        .head(s.url(loc))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
-    r.headers()["upload-offset"].to_str().unwrap().parse().unwrap()
+    r.headers()["upload-offset"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap()
 }
 
 #[tokio::test]
@@ -71,16 +87,40 @@ async fn a_200_mb_scan_survives_twenty_cuts_and_lands_once() {
     let sha = big_las(&path, 10_000_000, 1);
     let data = std::fs::read(&path).unwrap();
     assert!(data.len() >= 200_000_000);
-    let r = e.http.request(reqwest::Method::OPTIONS, s.url(&format!("/v1/plots/{plot}/uploads"))).send().await.unwrap();
+    let r = e
+        .http
+        .request(
+            reqwest::Method::OPTIONS,
+            s.url(&format!("/v1/plots/{plot}/uploads")),
+        )
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::NO_CONTENT);
-    assert!(r.headers()["tus-extension"].to_str().unwrap().contains("checksum"));
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/uploads"))).bearer_auth(&e.admin).header("Tus-Resumable", "1.0.0").header("Upload-Length", data.len()).header("Upload-Metadata", "filename YmlnLmxhcw==").send().await.unwrap();
+    assert!(
+        r.headers()["tus-extension"]
+            .to_str()
+            .unwrap()
+            .contains("checksum")
+    );
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/uploads")))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Upload-Length", data.len())
+        .header("Upload-Metadata", "filename YmlnLmxhcw==")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
     assert!(r.headers().contains_key("upload-expires"));
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     let addr = s.base.trim_start_matches("http://").to_string();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(7);
-    let mut cuts: Vec<usize> = (0..20).map(|_| rng.random_range(1..data.len() - 1)).collect();
+    let mut cuts: Vec<usize> = (0..20)
+        .map(|_| rng.random_range(1..data.len() - 1))
+        .collect();
     cuts.sort_unstable();
     let mut offset = 0;
     for cut in cuts {
@@ -103,41 +143,116 @@ async fn a_200_mb_scan_survives_twenty_cuts_and_lands_once() {
                 break seen;
             }
         };
-        assert!(now > offset && now <= cut, "offset {offset} → {now} after a cut at {cut}");
+        assert!(
+            now > offset && now <= cut,
+            "offset {offset} → {now} after a cut at {cut}"
+        );
         offset = now;
     }
     // A wrong offset and a wrong checksum are refused and change nothing.
-    let patch = |at: usize, body: Vec<u8>| e.http.patch(s.url(&loc)).bearer_auth(&e.admin).header("Tus-Resumable", "1.0.0").header("Content-Type", "application/offset+octet-stream").header("Upload-Offset", at).body(body);
-    assert_eq!(patch(offset + 1, vec![0; 10]).send().await.unwrap().status(), StatusCode::CONFLICT);
-    let r = patch(offset, data[offset..offset + 10].to_vec()).header("Upload-Checksum", "sha256 AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA=").send().await.unwrap();
+    let patch = |at: usize, body: Vec<u8>| {
+        e.http
+            .patch(s.url(&loc))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Content-Type", "application/offset+octet-stream")
+            .header("Upload-Offset", at)
+            .body(body)
+    };
+    assert_eq!(
+        patch(offset + 1, vec![0; 10])
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::CONFLICT
+    );
+    let r = patch(offset, data[offset..offset + 10].to_vec())
+        .header(
+            "Upload-Checksum",
+            "sha256 AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA=",
+        )
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 460);
     assert_eq!(head_offset(&e, &s, &loc).await, offset);
     // The rest, checksummed.
     let rest = data[offset..].to_vec();
-    let sum = base64::Engine::encode(&base64::engine::general_purpose::STANDARD, Sha256::digest(&rest));
-    let r = patch(offset, rest).header("Upload-Checksum", format!("sha256 {sum}")).send().await.unwrap();
+    let sum = base64::Engine::encode(
+        &base64::engine::general_purpose::STANDARD,
+        Sha256::digest(&rest),
+    );
+    let r = patch(offset, rest)
+        .header("Upload-Checksum", format!("sha256 {sum}"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::NO_CONTENT);
     let scan_id = r.headers()["upload-scan-id"].to_str().unwrap().to_string();
     // The final response lost: a client that asks again learns it is done, and a repeated
     // last PATCH creates nothing new.
-    let r = e.http.head(s.url(&loc)).bearer_auth(&e.admin).header("Tus-Resumable", "1.0.0").send().await.unwrap();
+    let r = e
+        .http
+        .head(s.url(&loc))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.headers()["upload-scan-id"].to_str().unwrap(), scan_id);
-    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
+    let scans: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     let list = scans.as_array().unwrap();
     assert_eq!(list.len(), 1, "created exactly once");
     assert_eq!(list[0]["sha256"], sha.as_str(), "identical bytes");
     assert_eq!(list[0]["point_count"], 10_000_000);
     // Termination removes the record; the scan stays.
-    let r = e.http.delete(s.url(&loc)).bearer_auth(&e.admin).header("Tus-Resumable", "1.0.0").send().await.unwrap();
+    let r = e
+        .http
+        .delete(s.url(&loc))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::NO_CONTENT);
-    assert_eq!(std::fs::read_dir(e.dir.path().join("uploads")).unwrap().count(), 0);
+    assert_eq!(
+        std::fs::read_dir(e.dir.path().join("uploads"))
+            .unwrap()
+            .count(),
+        0
+    );
 }
 
-fn push(dir: &Path, server: &Server, plot: &str, token: &str, extra: &[&str]) -> std::process::Child {
+fn push(
+    dir: &Path,
+    server: &Server,
+    plot: &str,
+    token: &str,
+    extra: &[&str],
+) -> std::process::Child {
     std::process::Command::new(BIN)
         .args(["push"])
         .arg(dir)
-        .args(["--plot", plot, "--server", &server.base, "--token", token, "--chunk-mb", "1"])
+        .args([
+            "--plot",
+            plot,
+            "--server",
+            &server.base,
+            "--token",
+            token,
+            "--chunk-mb",
+            "1",
+        ])
         .args(extra)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -147,7 +262,14 @@ fn push(dir: &Path, server: &Server, plot: &str, token: &str, extra: &[&str]) ->
 
 fn finish(c: std::process::Child) -> (bool, String) {
     let out = c.wait_with_output().unwrap();
-    (out.status.success(), format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
+    (
+        out.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+    )
 }
 
 #[tokio::test]
@@ -159,7 +281,13 @@ async fn push_resumes_after_a_kill_and_never_sends_a_file_twice() {
     let big = big_las(&field.path().join("station1.las"), 3_000_000, 2);
     let small = big_las(&field.path().join("station2.las"), 50_000, 3);
     // 60 MB at 20 MiB/s: killed after a second, a third of the way in.
-    let mut run = push(field.path(), &s, &plot, &e.admin, &["--max-rate-kib", "20480"]);
+    let mut run = push(
+        field.path(),
+        &s,
+        &plot,
+        &e.admin,
+        &["--max-rate-kib", "20480"],
+    );
     std::thread::sleep(Duration::from_millis(1200));
     run.kill().unwrap();
     let _ = run.wait();
@@ -167,10 +295,29 @@ async fn push_resumes_after_a_kill_and_never_sends_a_file_twice() {
     assert!(state.contains("/v1/uploads/"), "{state}");
     let (ok, text) = finish(push(field.path(), &s, &plot, &e.admin, &[]));
     assert!(ok, "{text}");
-    let resumed: u64 = text.split("resumed at byte ").nth(1).and_then(|t| t.split(')').next()).and_then(|n| n.parse().ok()).unwrap_or(0);
+    let resumed: u64 = text
+        .split("resumed at byte ")
+        .nth(1)
+        .and_then(|t| t.split(')').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
     assert!(resumed > 0, "the second run resumed: {text}");
-    let scans: Value = e.http.get(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap();
-    let mut shas: Vec<String> = scans.as_array().unwrap().iter().map(|s| s["sha256"].as_str().unwrap().to_string()).collect();
+    let scans: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let mut shas: Vec<String> = scans
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["sha256"].as_str().unwrap().to_string())
+        .collect();
     shas.sort();
     let mut want = vec![big, small];
     want.sort();

@@ -3,23 +3,54 @@ use std::sync::atomic::AtomicBool;
 
 use tlscarbon::cloud::Cloud;
 use tlscarbon::pipeline::biomass::WoodDensity;
-use tlscarbon::pipeline::validate::{compare, Obs};
+use tlscarbon::pipeline::validate::{Obs, compare};
 use tlscarbon::pipeline::{self, Hooks, Output};
 use tlscarbon::plot::PlotMeta;
-use tlscarbon::synth::{generate, Scene, SceneSpec};
+use tlscarbon::synth::{Scene, SceneSpec, generate};
 
 fn run(scene: &Scene) -> Output {
     let cloud = Cloud::from_world(&scene.points, 0);
-    let meta = PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
+    let meta =
+        PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
     let cancel = AtomicBool::new(false);
-    let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let hooks = Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
     let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None).unwrap();
-    pipeline::run(cloud, &plan, &WoodDensity::empty("test"), &mut pipeline::Runner::new(&hooks)).unwrap()
+    pipeline::run(
+        cloud,
+        &plan,
+        &WoodDensity::empty("test"),
+        &mut pipeline::Runner::new(&hooks),
+    )
+    .unwrap()
 }
 
 fn metrics(scene: &Scene, out: &Output) -> tlscarbon::pipeline::validate::Validation {
-    let det: Vec<Obs> = out.trees.iter().map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m }).collect();
-    let truth: Vec<Obs> = scene.trees.iter().enumerate().map(|(i, t)| Obs { id: i.to_string(), x: t.x, y: t.y, dbh_cm: Some(t.dbh_cm), height_m: Some(t.height_m) }).collect();
+    let det: Vec<Obs> = out
+        .trees
+        .iter()
+        .map(|t| Obs {
+            id: t.tree_id.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: t.dbh_cm,
+            height_m: t.height_m,
+        })
+        .collect();
+    let truth: Vec<Obs> = scene
+        .trees
+        .iter()
+        .enumerate()
+        .map(|(i, t)| Obs {
+            id: i.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: Some(t.dbh_cm),
+            height_m: Some(t.height_m),
+        })
+        .collect();
     compare(&det, &truth, &Default::default())
 }
 
@@ -50,7 +81,18 @@ fn check(spec: SceneSpec) {
     let dtm = dtm_rmse(&scene, &out);
     eprintln!(
         "slope {}° single_scan {}: {} pts, detected {} truth {} matched {} P {:.3} R {:.3} DBH bias {:.2} RMSE {:.2} cm, height RMSE {:.2} m, DTM RMSE {:.3} m",
-        spec.slope_deg, spec.single_scan, scene.points.len(), v.detected, v.reference, v.matched, v.precision, v.recall, v.dbh.bias, v.dbh.rmse, v.height.rmse, dtm
+        spec.slope_deg,
+        spec.single_scan,
+        scene.points.len(),
+        v.detected,
+        v.reference,
+        v.matched,
+        v.precision,
+        v.recall,
+        v.dbh.bias,
+        v.dbh.rmse,
+        v.height.rmse,
+        dtm
     );
     assert!(v.recall >= 0.95, "recall {}", v.recall);
     assert!(v.precision >= 0.95, "precision {}", v.precision);
@@ -65,31 +107,62 @@ fn check(spec: SceneSpec) {
         .filter_map(|p| p.height_error_m)
         .collect();
     let within = visible.iter().filter(|e| e.abs() <= 1.0).count() as f64 / visible.len() as f64;
-    eprintln!("height: {:.0} % of {} trees with a visible top within 1 m", within * 100.0, visible.len());
+    eprintln!(
+        "height: {:.0} % of {} trees with a visible top within 1 m",
+        within * 100.0,
+        visible.len()
+    );
     assert!(within >= 0.8, "only {within} of visible tops within 1 m");
 }
 
 #[test]
 fn flat_multi_scan_plot() {
-    check(SceneSpec { seed: 11, slope_deg: 0.0, ..Default::default() });
+    check(SceneSpec {
+        seed: 11,
+        slope_deg: 0.0,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn sloped_30_degrees_single_scan() {
-    check(SceneSpec { seed: 12, slope_deg: 30.0, single_scan: true, ..Default::default() });
+    check(SceneSpec {
+        seed: 12,
+        slope_deg: 30.0,
+        single_scan: true,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn sloped_15_degrees_bumpy_single_scan() {
-    check(SceneSpec { seed: 13, slope_deg: 15.0, bumps_m: 0.5, single_scan: true, ..Default::default() });
+    check(SceneSpec {
+        seed: 13,
+        slope_deg: 15.0,
+        bumps_m: 0.5,
+        single_scan: true,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn handheld_noise_and_shrubs_at_stems() {
-    check(SceneSpec { seed: 14, slope_deg: 20.0, noise_m: 0.01, stem_spacing: 0.02, base_shrub_share: 0.5, ..Default::default() });
+    check(SceneSpec {
+        seed: 14,
+        slope_deg: 20.0,
+        noise_m: 0.01,
+        stem_spacing: 0.02,
+        base_shrub_share: 0.5,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn forked_stems_count_as_two_trees() {
-    check(SceneSpec { seed: 15, slope_deg: 10.0, forked_share: 0.4, ..Default::default() });
+    check(SceneSpec {
+        seed: 15,
+        slope_deg: 10.0,
+        forked_share: 0.4,
+        ..Default::default()
+    });
 }

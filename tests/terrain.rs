@@ -22,13 +22,25 @@ impl HasPosition for V {
 /// (RMSE, share of cells within 0.5 m, bias, cells compared) of the run's DTM against the TIN
 /// of the cloud's class-2 points. Cells within 2 m of a water point (class 9) are left out:
 /// there the file's TIN spans a lake from shore to shore and the scan sees the water surface.
-fn dtm_against_ground_class(cloud: &Cloud, out: &tlscarbon::pipeline::Output) -> (f64, f64, f64, usize) {
-    let verts: Vec<V> = (0..cloud.len()).filter(|&i| cloud.class[i] == 2).map(|i| {
-        let w = cloud.world(i);
-        V { p: Point2::new(w[0], w[1]), z: w[2] }
-    }).collect();
+fn dtm_against_ground_class(
+    cloud: &Cloud,
+    out: &tlscarbon::pipeline::Output,
+) -> (f64, f64, f64, usize) {
+    let verts: Vec<V> = (0..cloud.len())
+        .filter(|&i| cloud.class[i] == 2)
+        .map(|i| {
+            let w = cloud.world(i);
+            V {
+                p: Point2::new(w[0], w[1]),
+                z: w[2],
+            }
+        })
+        .collect();
     let tin = DelaunayTriangulation::<V>::bulk_load_stable(verts).unwrap();
-    let water: Vec<[f32; 3]> = (0..cloud.len()).filter(|&i| cloud.class[i] == 9).map(|i| [cloud.xyz[i][0], cloud.xyz[i][1], 0.0]).collect();
+    let water: Vec<[f32; 3]> = (0..cloud.len())
+        .filter(|&i| cloud.class[i] == 9)
+        .map(|i| [cloud.xyz[i][0], cloud.xyz[i][1], 0.0])
+        .collect();
     let water_index = tlscarbon::geometry::Index::new(&water);
     let bary = tin.barycentric();
     let (d, o) = (&out.dtm, out.summary.origin);
@@ -39,7 +51,10 @@ fn dtm_against_ground_class(cloud: &Cloud, out: &tlscarbon::pipeline::Output) ->
             let (wx, wy) = (x as f64 + o[0], y as f64 + o[1]);
             let lx = (wx - cloud.origin[0]) as f32;
             let ly = (wy - cloud.origin[1]) as f32;
-            if water_index.as_ref().is_some_and(|w| w.nearest(&[lx, ly, 0.0]).1 < 4.0) {
+            if water_index
+                .as_ref()
+                .is_some_and(|w| w.nearest(&[lx, ly, 0.0]).1 < 4.0)
+            {
                 continue;
             }
             if let Some(z) = bary.interpolate(|v| v.data().z, Point2::new(wx, wy)) {
@@ -58,9 +73,18 @@ fn check(file: &str, sensor: &str, max_rmse: f64, min_within: f64) {
     let cloud = io::read_cloud(&d.join(file), 0, u64::MAX).unwrap();
     // `compute`: the file's own class is the reference here, not the input.
     let params = r#"{"ground":{"source":"compute"}}"#;
-    let out = common::run(&cloud, &common::meta(&format!(r#"{{"name":"{file}","crs":"local","sensor":"{sensor}","params":{params}}}"#)));
+    let out = common::run(
+        &cloud,
+        &common::meta(&format!(
+            r#"{{"name":"{file}","crs":"local","sensor":"{sensor}","params":{params}}}"#
+        )),
+    );
     let (rmse, within, bias, n) = dtm_against_ground_class(&cloud, &out);
-    eprintln!("{file}: DTM vs its ground class over {n} cells: RMSE {rmse:.3} m, bias {bias:+.3} m, {:.1} % within 0.5 m; {} trees", within * 100.0, out.trees.len());
+    eprintln!(
+        "{file}: DTM vs its ground class over {n} cells: RMSE {rmse:.3} m, bias {bias:+.3} m, {:.1} % within 0.5 m; {} trees",
+        within * 100.0,
+        out.trees.len()
+    );
     assert!(rmse <= max_rmse, "{file}: RMSE {rmse}");
     assert!(within >= min_within, "{file}: {within}");
 }
@@ -88,11 +112,20 @@ fn spanner_als_clip() {
 fn auto_source_uses_the_input_class_and_reports_the_disagreement() {
     let Some(d) = common::data() else { return };
     let cloud = io::read_cloud(&d.join("lidr/MixedConifer.laz"), 0, u64::MAX).unwrap();
-    let out = common::run(&cloud, &common::meta(r#"{"name":"mc","crs":"local","sensor":"ALS"}"#));
+    let out = common::run(
+        &cloud,
+        &common::meta(r#"{"name":"mc","crs":"local","sensor":"ALS"}"#),
+    );
     let q = &out.summary.dtm;
     eprintln!("auto: {q:?}");
     assert_eq!(q.source, "input");
-    assert!(q.input_rmse_m.is_some_and(|r| r < 0.3) && q.input_within_0_5.is_some_and(|w| w > 0.95), "{q:?}");
-    assert_eq!(out.summary.status, tlscarbon::pipeline::PlotStatus::NoMeasurableStems);
+    assert!(
+        q.input_rmse_m.is_some_and(|r| r < 0.3) && q.input_within_0_5.is_some_and(|w| w > 0.95),
+        "{q:?}"
+    );
+    assert_eq!(
+        out.summary.status,
+        tlscarbon::pipeline::PlotStatus::NoMeasurableStems
+    );
     assert!(out.summary.carbon.is_none());
 }

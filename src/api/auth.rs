@@ -5,11 +5,11 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use axum::extract::FromRequestParts;
-use axum::http::request::Parts;
 use axum::http::StatusCode;
+use axum::http::request::Parts;
 
-use super::error::ApiError;
 use super::AppState;
+use super::error::ApiError;
 use crate::store::Role;
 
 /// The authenticated caller.
@@ -23,18 +23,36 @@ impl Caller {
         if self.role >= role {
             Ok(())
         } else {
-            Err(ApiError::new(StatusCode::FORBIDDEN, "forbidden", format!("this needs the {} role; the token has {}", role.as_str(), self.role.as_str())))
+            Err(ApiError::new(
+                StatusCode::FORBIDDEN,
+                "forbidden",
+                format!(
+                    "this needs the {} role; the token has {}",
+                    role.as_str(),
+                    self.role.as_str()
+                ),
+            ))
         }
     }
 }
 
 /// `Authorization: Bearer <token>`, the scheme in any case (RFC 9110 §11.1).
 fn bearer(parts: &Parts) -> Result<&str, ApiError> {
-    let header = parts.headers.get(axum::http::header::AUTHORIZATION).ok_or_else(|| ApiError::unauthorized("missing bearer token"))?;
-    let text = header.to_str().map_err(|_| ApiError::unauthorized("Authorization must be `Bearer <token>`"))?;
-    let (scheme, token) = text.trim().split_once(' ').ok_or_else(|| ApiError::unauthorized("Authorization must be `Bearer <token>`"))?;
+    let header = parts
+        .headers
+        .get(axum::http::header::AUTHORIZATION)
+        .ok_or_else(|| ApiError::unauthorized("missing bearer token"))?;
+    let text = header
+        .to_str()
+        .map_err(|_| ApiError::unauthorized("Authorization must be `Bearer <token>`"))?;
+    let (scheme, token) = text
+        .trim()
+        .split_once(' ')
+        .ok_or_else(|| ApiError::unauthorized("Authorization must be `Bearer <token>`"))?;
     if !scheme.eq_ignore_ascii_case("bearer") || token.trim().is_empty() {
-        return Err(ApiError::unauthorized("Authorization must be `Bearer <token>`"));
+        return Err(ApiError::unauthorized(
+            "Authorization must be `Bearer <token>`",
+        ));
     }
     Ok(token.trim())
 }
@@ -44,11 +62,23 @@ impl FromRequestParts<AppState> for Caller {
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Caller, ApiError> {
         let token = bearer(parts)?;
-        let auth = state.store.authenticate(token).await?.ok_or_else(|| ApiError::unauthorized("unknown, expired or revoked token"))?;
+        let auth = state
+            .store
+            .authenticate(token)
+            .await?
+            .ok_or_else(|| ApiError::unauthorized("unknown, expired or revoked token"))?;
         if let Err(wait) = state.limiter.take(&auth.token_id) {
-            return Err(ApiError::new(StatusCode::TOO_MANY_REQUESTS, "rate_limited", format!("too many requests for this token; retry in {wait} s")).with_retry_after(wait));
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "rate_limited",
+                format!("too many requests for this token; retry in {wait} s"),
+            )
+            .with_retry_after(wait));
         }
-        Ok(Caller { role: auth.role, token_id: auth.token_id })
+        Ok(Caller {
+            role: auth.role,
+            token_id: auth.token_id,
+        })
     }
 }
 
@@ -62,7 +92,11 @@ pub struct RateLimiter {
 impl RateLimiter {
     /// `rate` 0 turns the limit off.
     pub fn new(rate: f64, burst: f64) -> RateLimiter {
-        RateLimiter { rate, burst: burst.max(1.0), buckets: Mutex::default() }
+        RateLimiter {
+            rate,
+            burst: burst.max(1.0),
+            buckets: Mutex::default(),
+        }
     }
 
     /// Takes one request; `Err(seconds to wait)` when the bucket is empty.
@@ -70,7 +104,9 @@ impl RateLimiter {
         if self.rate <= 0.0 {
             return Ok(());
         }
-        let Ok(mut b) = self.buckets.lock() else { return Ok(()) };
+        let Ok(mut b) = self.buckets.lock() else {
+            return Ok(());
+        };
         let now = Instant::now();
         let (level, at) = b.entry(key.to_string()).or_insert((self.burst, now));
         *level = (*level + now.duration_since(*at).as_secs_f64() * self.rate).min(self.burst);

@@ -1,15 +1,15 @@
 //! Processing jobs: queue, status, cancel.
+use axum::Json;
 use axum::body::Bytes;
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
-use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
+use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::plot_or_404;
-use super::AppState;
 use crate::store::{JobRow, JobState, Role, StageRow};
 
 /// Optional body of a job request.
@@ -40,32 +40,57 @@ pub struct JobQuery {
 /// Queue a processing job for the plot.
 #[utoipa::path(post, path = "/v1/plots/{id}/jobs", request_body = JobRequest, responses(
     (status = 202, body = JobRow), (status = 404), (status = 422, description = "the plot has no scans, or a parameter is unknown / out of range")))]
-pub async fn create_job(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, body: Bytes) -> ApiResult<(StatusCode, Json<JobRow>)> {
+pub async fn create_job(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> ApiResult<(StatusCode, Json<JobRow>)> {
     caller.need(Role::Submit)?;
     let plot = plot_or_404(&st, &id).await?;
     let req: JobRequest = if body.iter().all(u8::is_ascii_whitespace) {
         JobRequest { params: None }
     } else {
-        serde_json::from_slice(&body).map_err(|e| ApiError::unprocessable(format!("job request: {e}")))?
+        serde_json::from_slice(&body)
+            .map_err(|e| ApiError::unprocessable(format!("job request: {e}")))?
     };
     crate::app::RunPlan::resolve(&plot.meta()?, req.params.as_ref(), None)?;
     if st.store.scans(&id).await?.is_empty() {
-        return Err(ApiError::unprocessable("the plot has no scans; upload one first"));
+        return Err(ApiError::unprocessable(
+            "the plot has no scans; upload one first",
+        ));
     }
-    let job = st.store.create_job(&id, req.params.as_ref(), Some(&caller.token_id)).await?;
-    st.store.audit(Some(&caller.token_id), "job.submit", &job.id, Some(&format!("plot {id}"))).await?;
+    let job = st
+        .store
+        .create_job(&id, req.params.as_ref(), Some(&caller.token_id))
+        .await?;
+    st.store
+        .audit(
+            Some(&caller.token_id),
+            "job.submit",
+            &job.id,
+            Some(&format!("plot {id}")),
+        )
+        .await?;
     st.jobs.wake();
     tracing::info!(plot = %id, job = %job.id, "job queued");
     Ok((StatusCode::ACCEPTED, Json(job)))
 }
 
 async fn job_or_404(st: &AppState, id: &str) -> ApiResult<JobRow> {
-    st.store.job(id).await?.ok_or_else(|| ApiError::not_found("job"))
+    st.store
+        .job(id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job"))
 }
 
 /// Job state, stage, progress (0–1), timings and error text.
 #[utoipa::path(get, path = "/v1/jobs/{id}", responses((status = 200, body = JobStatus), (status = 404)))]
-pub async fn get_job(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<JobStatus>> {
+pub async fn get_job(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobStatus>> {
     caller.need(Role::Read)?;
     let job = job_or_404(&st, &id).await?;
     let stages = st.store.stages(&id).await?;
@@ -74,23 +99,49 @@ pub async fn get_job(State(st): State<AppState>, caller: Caller, Path(id): Path<
 
 /// Cancel a queued or running job (a running one stops at its next stage boundary).
 #[utoipa::path(delete, path = "/v1/jobs/{id}", responses((status = 200, body = JobRow), (status = 404), (status = 409, description = "already finished")))]
-pub async fn cancel_job(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<JobRow>> {
+pub async fn cancel_job(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> ApiResult<Json<JobRow>> {
     caller.need(Role::Submit)?;
     let job = job_or_404(&st, &id).await?;
     if job.state.is_terminal() {
-        return Err(ApiError::new(StatusCode::CONFLICT, "finished", format!("job is already {}", job.state.as_str())));
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "finished",
+            format!("job is already {}", job.state.as_str()),
+        ));
     }
-    let row = st.store.request_cancel(&id).await?.ok_or_else(|| ApiError::not_found("job"))?;
+    let row = st
+        .store
+        .request_cancel(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job"))?;
     st.jobs.cancel(&id);
-    st.store.audit(Some(&caller.token_id), "job.cancel", &id, None).await?;
+    st.store
+        .audit(Some(&caller.token_id), "job.cancel", &id, None)
+        .await?;
     Ok(Json(row))
 }
 
 /// List jobs, oldest first.
 #[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>)))]
-pub async fn list_jobs(State(st): State<AppState>, caller: Caller, Query(q): Query<JobQuery>) -> ApiResult<Json<Vec<JobRow>>> {
+pub async fn list_jobs(
+    State(st): State<AppState>,
+    caller: Caller,
+    Query(q): Query<JobQuery>,
+) -> ApiResult<Json<Vec<JobRow>>> {
     caller.need(Role::Read)?;
     let state = q.state.as_deref().map(str::parse::<JobState>).transpose()?;
-    let rows = st.store.jobs(q.plot_id.as_deref(), state, q.limit.unwrap_or(100).clamp(1, 1000), q.offset.unwrap_or(0).max(0)).await?;
+    let rows = st
+        .store
+        .jobs(
+            q.plot_id.as_deref(),
+            state,
+            q.limit.unwrap_or(100).clamp(1, 1000),
+            q.offset.unwrap_or(0).max(0),
+        )
+        .await?;
     Ok(Json(rows))
 }

@@ -11,10 +11,10 @@ pub mod tus;
 
 use std::sync::Arc;
 
-use axum::extract::DefaultBodyLimit;
-use axum::http::{header, HeaderValue};
-use axum::routing::{delete, get, post};
 use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderValue, header};
+use axum::routing::{delete, get, post};
 use tower::ServiceBuilder;
 use tower_http::set_header::SetResponseHeaderLayer;
 use tower_http::timeout::RequestBodyTimeoutLayer;
@@ -41,7 +41,13 @@ pub struct AppState {
 impl AppState {
     pub fn new(store: Store, jobs: Jobs, config: Config) -> AppState {
         let limiter = Arc::new(RateLimiter::new(config.rate_limit, config.rate_burst));
-        AppState { store, jobs, config: Arc::new(config), limiter, tus: Arc::default() }
+        AppState {
+            store,
+            jobs,
+            config: Arc::new(config),
+            limiter,
+            tus: Arc::default(),
+        }
     }
 }
 
@@ -77,7 +83,10 @@ struct Bearer;
 impl Modify for Bearer {
     fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
         let c = api.components.get_or_insert_with(Default::default);
-        c.add_security_scheme("bearer", SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()));
+        c.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
     }
 }
 
@@ -91,11 +100,32 @@ pub fn router(state: AppState) -> Router {
     let v1 = Router::new()
         .route("/plots", post(plots::create_plot).get(plots::list_plots))
         .route("/plots/{id}", get(plots::get_plot))
-        .route("/plots/{id}/scans", post(plots::upload_scan).get(plots::list_scans).layer(DefaultBodyLimit::disable()))
-        .route("/plots/{id}/uploads", post(tus::create).options(tus::options))
-        .route("/uploads/{id}", axum::routing::head(tus::head).patch(tus::patch).delete(tus::terminate).options(tus::options).layer(DefaultBodyLimit::disable()))
-        .route("/plots/{id}/inventory", post(plots::put_inventory).layer(DefaultBodyLimit::max(64 << 20)))
-        .route("/plots/{id}/wood_density", post(plots::put_wood_density).layer(DefaultBodyLimit::max(64 << 20)))
+        .route(
+            "/plots/{id}/scans",
+            post(plots::upload_scan)
+                .get(plots::list_scans)
+                .layer(DefaultBodyLimit::disable()),
+        )
+        .route(
+            "/plots/{id}/uploads",
+            post(tus::create).options(tus::options),
+        )
+        .route(
+            "/uploads/{id}",
+            axum::routing::head(tus::head)
+                .patch(tus::patch)
+                .delete(tus::terminate)
+                .options(tus::options)
+                .layer(DefaultBodyLimit::disable()),
+        )
+        .route(
+            "/plots/{id}/inventory",
+            post(plots::put_inventory).layer(DefaultBodyLimit::max(64 << 20)),
+        )
+        .route(
+            "/plots/{id}/wood_density",
+            post(plots::put_wood_density).layer(DefaultBodyLimit::max(64 << 20)),
+        )
         .route("/plots/{id}/jobs", post(jobs::create_job))
         .route("/plots/{id}/trees", get(results::trees))
         .route("/plots/{id}/summary", get(results::summary))
@@ -120,11 +150,26 @@ pub fn router(state: AppState) -> Router {
         // by intermediaries.
         .layer(
             ServiceBuilder::new()
-                .layer(SetResponseHeaderLayer::if_not_present(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff")))
-                .layer(SetResponseHeaderLayer::if_not_present(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")))
-                .layer(SetResponseHeaderLayer::if_not_present(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer")))
-                .layer(SetResponseHeaderLayer::if_not_present(header::CONTENT_SECURITY_POLICY, HeaderValue::from_static("default-src 'none'; frame-ancestors 'none'")))
-                .layer(SetResponseHeaderLayer::if_not_present(header::CACHE_CONTROL, HeaderValue::from_static("no-store"))),
+                .layer(SetResponseHeaderLayer::if_not_present(
+                    header::X_CONTENT_TYPE_OPTIONS,
+                    HeaderValue::from_static("nosniff"),
+                ))
+                .layer(SetResponseHeaderLayer::if_not_present(
+                    header::X_FRAME_OPTIONS,
+                    HeaderValue::from_static("DENY"),
+                ))
+                .layer(SetResponseHeaderLayer::if_not_present(
+                    header::REFERRER_POLICY,
+                    HeaderValue::from_static("no-referrer"),
+                ))
+                .layer(SetResponseHeaderLayer::if_not_present(
+                    header::CONTENT_SECURITY_POLICY,
+                    HeaderValue::from_static("default-src 'none'; frame-ancestors 'none'"),
+                ))
+                .layer(SetResponseHeaderLayer::if_not_present(
+                    header::CACHE_CONTROL,
+                    HeaderValue::from_static("no-store"),
+                )),
         )
         .layer(TraceLayer::new_for_http())
         .with_state(state)

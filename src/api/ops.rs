@@ -2,21 +2,23 @@
 use std::fmt::Write;
 use std::sync::atomic::Ordering;
 
+use axum::Json;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::IntoResponse;
-use axum::Json;
 
+use super::AppState;
 use super::auth::Caller;
 use super::error::ApiResult;
-use super::AppState;
 use crate::store::Role;
 
 /// Liveness and database reachability (no token needed).
 #[utoipa::path(get, path = "/healthz", security(), responses((status = 200, description = "ok")))]
 pub async fn healthz(State(st): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
     st.store.ping().await?;
-    Ok(Json(serde_json::json!({"status": "ok", "version": crate::params::VERSION})))
+    Ok(Json(
+        serde_json::json!({"status": "ok", "version": crate::params::VERSION}),
+    ))
 }
 
 /// Prometheus text: jobs by state, stage durations and throughput.
@@ -25,33 +27,70 @@ pub async fn metrics(State(st): State<AppState>, caller: Caller) -> ApiResult<im
     caller.need(Role::Read)?;
     let mut s = String::new();
     let counts = st.store.job_counts().await?;
-    let _ = writeln!(s, "# HELP tlscarbon_jobs Jobs by state.\n# TYPE tlscarbon_jobs gauge");
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_jobs Jobs by state.\n# TYPE tlscarbon_jobs gauge"
+    );
     for state in crate::store::JobState::ALL {
-        let n = counts.iter().find(|(k, _)| *k == state).map_or(0, |(_, n)| *n);
+        let n = counts
+            .iter()
+            .find(|(k, _)| *k == state)
+            .map_or(0, |(_, n)| *n);
         let _ = writeln!(s, "tlscarbon_jobs{{state=\"{}\"}} {n}", state.as_str());
     }
     let stages = st.store.stage_totals().await?;
-    let _ = writeln!(s, "# HELP tlscarbon_stage_seconds_total Time spent per pipeline stage.\n# TYPE tlscarbon_stage_seconds_total counter");
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_stage_seconds_total Time spent per pipeline stage.\n# TYPE tlscarbon_stage_seconds_total counter"
+    );
     for (name, _, secs, _) in &stages {
-        let _ = writeln!(s, "tlscarbon_stage_seconds_total{{stage=\"{name}\"}} {secs}");
+        let _ = writeln!(
+            s,
+            "tlscarbon_stage_seconds_total{{stage=\"{name}\"}} {secs}"
+        );
     }
-    let _ = writeln!(s, "# HELP tlscarbon_stage_runs_total Finished runs per stage.\n# TYPE tlscarbon_stage_runs_total counter");
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_stage_runs_total Finished runs per stage.\n# TYPE tlscarbon_stage_runs_total counter"
+    );
     for (name, runs, _, _) in &stages {
         let _ = writeln!(s, "tlscarbon_stage_runs_total{{stage=\"{name}\"}} {runs}");
     }
-    let _ = writeln!(s, "# HELP tlscarbon_stage_points_per_second Input points per second of each stage, over all runs.\n# TYPE tlscarbon_stage_points_per_second gauge");
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_stage_points_per_second Input points per second of each stage, over all runs.\n# TYPE tlscarbon_stage_points_per_second gauge"
+    );
     for (name, _, secs, pts) in &stages {
         let rate = if *secs > 0.0 { *pts as f64 / secs } else { 0.0 };
-        let _ = writeln!(s, "tlscarbon_stage_points_per_second{{stage=\"{name}\"}} {rate}");
+        let _ = writeln!(
+            s,
+            "tlscarbon_stage_points_per_second{{stage=\"{name}\"}} {rate}"
+        );
     }
     let c = &st.jobs.counters;
-    let (pts, us) = (c.points.load(Ordering::Relaxed), c.busy_micros.load(Ordering::Relaxed));
-    let _ = writeln!(s, "# HELP tlscarbon_points_processed_total Input points of jobs finished by this process.\n# TYPE tlscarbon_points_processed_total counter\ntlscarbon_points_processed_total {pts}");
-    let rate = if us > 0 { pts as f64 / (us as f64 / 1e6) } else { 0.0 };
-    let _ = writeln!(s, "# HELP tlscarbon_points_per_second End-to-end job throughput of this process.\n# TYPE tlscarbon_points_per_second gauge\ntlscarbon_points_per_second {rate}");
+    let (pts, us) = (
+        c.points.load(Ordering::Relaxed),
+        c.busy_micros.load(Ordering::Relaxed),
+    );
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_points_processed_total Input points of jobs finished by this process.\n# TYPE tlscarbon_points_processed_total counter\ntlscarbon_points_processed_total {pts}"
+    );
+    let rate = if us > 0 {
+        pts as f64 / (us as f64 / 1e6)
+    } else {
+        0.0
+    };
+    let _ = writeln!(
+        s,
+        "# HELP tlscarbon_points_per_second End-to-end job throughput of this process.\n# TYPE tlscarbon_points_per_second gauge\ntlscarbon_points_per_second {rate}"
+    );
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s))
 }
 
 pub async fn openapi() -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "application/json")], super::openapi_json())
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        super::openapi_json(),
+    )
 }

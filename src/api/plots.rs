@@ -1,19 +1,19 @@
 //! Plots, streamed scan uploads and field inventories.
 use std::path::PathBuf;
 
+use axum::Json;
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
-use axum::Json;
 use http_body_util::BodyExt;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 use utoipa::{IntoParams, ToSchema};
 
+use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
-use super::AppState;
 use crate::io::lasio;
 use crate::plot::PlotMeta;
 use crate::store::{PlotFilter, PlotRow, Role, ScanRow};
@@ -45,35 +45,76 @@ pub struct PlotQuery {
 }
 
 pub(super) async fn plot_or_404(state: &AppState, id: &str) -> ApiResult<PlotRow> {
-    state.store.plot(id).await?.ok_or_else(|| ApiError::not_found("plot"))
+    state
+        .store
+        .plot(id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("plot"))
 }
 
 /// Register a plot.
 #[utoipa::path(post, path = "/v1/plots", request_body = PlotMeta, responses(
     (status = 201, body = Created), (status = 401), (status = 403), (status = 422, description = "a field is invalid; the message names it")))]
-pub async fn create_plot(State(st): State<AppState>, caller: Caller, body: Bytes) -> ApiResult<(StatusCode, Json<Created>)> {
+pub async fn create_plot(
+    State(st): State<AppState>,
+    caller: Caller,
+    body: Bytes,
+) -> ApiResult<(StatusCode, Json<Created>)> {
     caller.need(Role::Submit)?;
     let meta = PlotMeta::from_json(&body)?;
     let row = st.store.insert_plot(&meta).await?;
-    st.store.audit(Some(&caller.token_id), "plot.create", &row.id, Some(&row.name)).await?;
+    st.store
+        .audit(
+            Some(&caller.token_id),
+            "plot.create",
+            &row.id,
+            Some(&row.name),
+        )
+        .await?;
     tracing::info!(plot = %row.id, name = %row.name, "plot created");
-    Ok((StatusCode::CREATED, Json(Created { id: row.id, area_ha: row.area_ha })))
+    Ok((
+        StatusCode::CREATED,
+        Json(Created {
+            id: row.id,
+            area_ha: row.area_ha,
+        }),
+    ))
 }
 
 /// List plots, oldest first, with filters.
 #[utoipa::path(get, path = "/v1/plots", params(PlotQuery), responses((status = 200, body = PlotList)))]
-pub async fn list_plots(State(st): State<AppState>, caller: Caller, Query(q): Query<PlotQuery>) -> ApiResult<Json<PlotList>> {
+pub async fn list_plots(
+    State(st): State<AppState>,
+    caller: Caller,
+    Query(q): Query<PlotQuery>,
+) -> ApiResult<Json<PlotList>> {
     caller.need(Role::Read)?;
     let limit = q.limit.unwrap_or(100).clamp(1, 1000);
     let offset = q.offset.unwrap_or(0).max(0);
-    let f = PlotFilter { forest_type: q.forest_type, sensor: q.sensor, since: q.since, until: q.until, limit, offset };
+    let f = PlotFilter {
+        forest_type: q.forest_type,
+        sensor: q.sensor,
+        since: q.since,
+        until: q.until,
+        limit,
+        offset,
+    };
     let (items, total) = st.store.plots(&f).await?;
-    Ok(Json(PlotList { items, total, limit, offset }))
+    Ok(Json(PlotList {
+        items,
+        total,
+        limit,
+        offset,
+    }))
 }
 
 /// One plot with its metadata.
 #[utoipa::path(get, path = "/v1/plots/{id}", responses((status = 200, body = PlotMeta), (status = 404)))]
-pub async fn get_plot(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
+pub async fn get_plot(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
     caller.need(Role::Read)?;
     let row = plot_or_404(&st, &id).await?;
     let mut v = serde_json::to_value(&row).map_err(crate::error::Error::from)?;
@@ -86,12 +127,27 @@ pub async fn get_plot(State(st): State<AppState>, caller: Caller, Path(id): Path
 #[utoipa::path(post, path = "/v1/plots/{id}/scans", request_body(content = Vec<u8>, content_type = "application/octet-stream"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
     (status = 400, description = "empty body"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file")))]
-pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, headers: HeaderMap, body: Body) -> ApiResult<(StatusCode, Json<ScanRow>)> {
+pub async fn upload_scan(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<(StatusCode, Json<ScanRow>)> {
     caller.need(Role::Submit)?;
     plot_or_404(&st, &id).await?;
     let max = st.config.max_upload_bytes;
-    let too_big = || ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "too_large", format!("uploads are limited to {max} bytes"));
-    let declared = headers.get(axum::http::header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    let too_big = || {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!("uploads are limited to {max} bytes"),
+        )
+    };
+    let declared = headers
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
     let mut body = body;
     if declared.is_some_and(|n| n > max) {
         drain(&mut body).await;
@@ -102,11 +158,18 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     // Deleted on drop: an aborted, oversized or invalid upload leaves nothing behind (and a
     // killed process leaves a `.tmp*` file that the next start removes).
     let tmp = tempfile::NamedTempFile::new_in(&dir)?;
-    let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
+    let mut file =
+        tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
     let mut hasher = Sha256::new();
     let mut total = 0u64;
     while let Some(frame) = body.frame().await {
-        let frame = frame.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "upload_aborted", format!("reading the body failed: {e}")))?;
+        let frame = frame.map_err(|e| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "upload_aborted",
+                format!("reading the body failed: {e}"),
+            )
+        })?;
         if let Ok(chunk) = frame.into_data() {
             total += chunk.len() as u64;
             if total > max {
@@ -124,31 +187,66 @@ pub async fn upload_scan(State(st): State<AppState>, caller: Caller, Path(id): P
     file.flush().await?;
     file.into_inner().sync_all().await?;
     if total == 0 {
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, "empty", "the request body is empty; send the LAS/LAZ bytes"));
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "empty",
+            "the request body is empty; send the LAS/LAZ bytes",
+        ));
     }
     let sha = hex::encode(hasher.finalize());
     let name = headers.get("x-filename").and_then(|v| v.to_str().ok());
-    let (row, created) = accept_scan(&st, &id, tmp.path(), &sha, total, name, &caller.token_id).await?;
-    Ok((if created { StatusCode::CREATED } else { StatusCode::OK }, Json(row)))
+    let (row, created) =
+        accept_scan(&st, &id, tmp.path(), &sha, total, name, &caller.token_id).await?;
+    Ok((
+        if created {
+            StatusCode::CREATED
+        } else {
+            StatusCode::OK
+        },
+        Json(row),
+    ))
 }
 
 /// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
 /// same bytes uploaded before return the earlier scan (`false`). Shared by raw and resumable
 /// uploads, so both accept exactly the same files.
-pub(super) async fn accept_scan(st: &AppState, plot: &str, src: &std::path::Path, sha: &str, bytes: u64, name: Option<&str>, token: &str) -> ApiResult<(ScanRow, bool)> {
+pub(super) async fn accept_scan(
+    st: &AppState,
+    plot: &str,
+    src: &std::path::Path,
+    sha: &str,
+    bytes: u64,
+    name: Option<&str>,
+    token: &str,
+) -> ApiResult<(ScanRow, bool)> {
     if let Some(existing) = st.store.scan_by_sha(plot, sha).await? {
         return Ok((existing, false));
     }
     let path = src.to_path_buf();
     let info = tokio::task::spawn_blocking(move || lasio::inspect(&path))
         .await
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+        .map_err(|e| {
+            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+        })??;
     let dest_dir = st.config.scans_dir().join(plot);
     tokio::fs::create_dir_all(&dest_dir).await?;
-    let dest: PathBuf = dest_dir.join(format!("{sha}.{}", if info.compressed { "laz" } else { "las" }));
+    let dest: PathBuf = dest_dir.join(format!(
+        "{sha}.{}",
+        if info.compressed { "laz" } else { "las" }
+    ));
     tokio::fs::rename(src, &dest).await?;
     let info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
-    let inserted = st.store.insert_scan(plot, sha, &dest.to_string_lossy(), bytes as i64, info.point_count as i64, &info_json).await;
+    let inserted = st
+        .store
+        .insert_scan(
+            plot,
+            sha,
+            &dest.to_string_lossy(),
+            bytes as i64,
+            info.point_count as i64,
+            &info_json,
+        )
+        .await;
     let (row, created) = match inserted {
         Ok(r) => r,
         Err(e) => {
@@ -158,7 +256,18 @@ pub(super) async fn accept_scan(st: &AppState, plot: &str, src: &std::path::Path
         }
     };
     if created {
-        st.store.audit(Some(token), "scan.upload", &row.id, Some(&format!("plot {plot}, {bytes} bytes, {} points{}", info.point_count, name.map_or(String::new(), |n| format!(", {n}"))))).await?;
+        st.store
+            .audit(
+                Some(token),
+                "scan.upload",
+                &row.id,
+                Some(&format!(
+                    "plot {plot}, {bytes} bytes, {} points{}",
+                    info.point_count,
+                    name.map_or(String::new(), |n| format!(", {n}"))
+                )),
+            )
+            .await?;
     }
     tracing::info!(plot = %plot, scan = %row.id, bytes, points = info.point_count, created, "scan stored");
     Ok((row, created))
@@ -178,7 +287,11 @@ async fn drain(body: &mut Body) {
 
 /// The plot's scans.
 #[utoipa::path(get, path = "/v1/plots/{id}/scans", responses((status = 200, body = Vec<ScanRow>)))]
-pub async fn list_scans(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<Vec<ScanRow>>> {
+pub async fn list_scans(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Vec<ScanRow>>> {
     caller.need(Role::Read)?;
     plot_or_404(&st, &id).await?;
     Ok(Json(st.store.scans(&id).await?))
@@ -188,26 +301,60 @@ pub async fn list_scans(State(st): State<AppState>, caller: Caller, Path(id): Pa
 /// its jobs instead of the server's table. Replaces an earlier one.
 #[utoipa::path(post, path = "/v1/plots/{id}/wood_density", request_body(content = String, content_type = "text/csv"), responses(
     (status = 201, description = "stored; body gives the species count"), (status = 422, description = "not a usable wood density table")))]
-pub async fn put_wood_density(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, body: Bytes) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+pub async fn put_wood_density(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     caller.need(Role::Submit)?;
     plot_or_404(&st, &id).await?;
     let table = crate::io::tables::wood_density_bytes(&body, "plot upload")?;
     let sha = hex::encode(Sha256::digest(&body));
-    st.store.put_wood_density(&id, &String::from_utf8_lossy(&body), &sha, table.taxa() as i64).await?;
-    st.store.audit(Some(&caller.token_id), "plot.wood_density", &id, Some(&sha)).await?;
-    Ok((StatusCode::CREATED, Json(serde_json::json!({"plot_id": id, "species": table.taxa(), "sha256": sha}))))
+    st.store
+        .put_wood_density(
+            &id,
+            &String::from_utf8_lossy(&body),
+            &sha,
+            table.taxa() as i64,
+        )
+        .await?;
+    st.store
+        .audit(Some(&caller.token_id), "plot.wood_density", &id, Some(&sha))
+        .await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(serde_json::json!({"plot_id": id, "species": table.taxa(), "sha256": sha})),
+    ))
 }
 
 /// Field inventory as CSV (columns tree_id, x, y, dbh_cm, height_m, species; common aliases
 /// accepted). Replaces an earlier one; used by `/validation`.
 #[utoipa::path(post, path = "/v1/plots/{id}/inventory", request_body(content = String, content_type = "text/csv"), responses(
     (status = 201, description = "stored; body gives the tree count"), (status = 422, description = "not a usable tree table")))]
-pub async fn put_inventory(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, body: Bytes) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+pub async fn put_inventory(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     caller.need(Role::Submit)?;
     plot_or_404(&st, &id).await?;
     let trees = crate::io::tables::inventory(&body)?;
     let text = String::from_utf8_lossy(&body).into_owned();
-    st.store.put_inventory(&id, &text, trees.len() as i64).await?;
-    st.store.audit(Some(&caller.token_id), "plot.inventory", &id, Some(&format!("{} trees", trees.len()))).await?;
-    Ok((StatusCode::CREATED, Json(serde_json::json!({"plot_id": id, "trees": trees.len()}))))
+    st.store
+        .put_inventory(&id, &text, trees.len() as i64)
+        .await?;
+    st.store
+        .audit(
+            Some(&caller.token_id),
+            "plot.inventory",
+            &id,
+            Some(&format!("{} trees", trees.len())),
+        )
+        .await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(serde_json::json!({"plot_id": id, "trees": trees.len()})),
+    ))
 }

@@ -1,16 +1,16 @@
 //! Results of finished runs: trees (JSON, CSV, GeoJSON), stem curves, plot summary, run
 //! history and validation against the field inventory.
+use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 
+use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::plot_or_404;
-use super::AppState;
 use crate::pipeline::validate::Validation;
 use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
 use crate::store::{Role, RunRow};
@@ -39,23 +39,46 @@ pub struct SummaryOut {
 
 async fn latest(st: &AppState, plot: &str, job: Option<&str>) -> ApiResult<(RunRow, PlotSummary)> {
     plot_or_404(st, plot).await?;
-    st.store.run(plot, job).await?.ok_or_else(|| ApiError::not_found("finished run for this plot"))
+    st.store
+        .run(plot, job)
+        .await?
+        .ok_or_else(|| ApiError::not_found("finished run for this plot"))
 }
 
 /// Trees of the latest (or a given) run.
 #[utoipa::path(get, path = "/v1/plots/{id}/trees", params(ResultQuery), responses((status = 200, body = TreeList), (status = 404)))]
-pub async fn trees(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Response> {
+pub async fn trees(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ResultQuery>,
+) -> ApiResult<Response> {
     caller.need(Role::Read)?;
     let (run, _) = latest(&st, &id, q.job.as_deref()).await?;
     let trees = st.store.trees(&run.job_id).await?;
     match q.format.as_deref().unwrap_or("json") {
-        "json" => Ok(Json(TreeList { plot_id: id, job_id: run.job_id, trees }).into_response()),
-        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::trees_csv(&trees)?).into_response()),
+        "json" => Ok(Json(TreeList {
+            plot_id: id,
+            job_id: run.job_id,
+            trees,
+        })
+        .into_response()),
+        "csv" => Ok((
+            [(header::CONTENT_TYPE, "text/csv")],
+            crate::io::tables::trees_csv(&trees)?,
+        )
+            .into_response()),
         "geojson" => {
             let plot = plot_or_404(&st, &id).await?;
-            Ok(([(header::CONTENT_TYPE, "application/geo+json")], Json(geojson(&trees, &plot.crs, &run.job_id))).into_response())
+            Ok((
+                [(header::CONTENT_TYPE, "application/geo+json")],
+                Json(geojson(&trees, &plot.crs, &run.job_id)),
+            )
+                .into_response())
         }
-        other => Err(ApiError::unprocessable(format!("format {other:?}: use json, csv or geojson"))),
+        other => Err(ApiError::unprocessable(format!(
+            "format {other:?}: use json, csv or geojson"
+        ))),
     }
 }
 
@@ -76,26 +99,52 @@ pub struct FormatQuery {
 /// The cylinder model of one tree. The tree key is `<job_id>.<tree_id>`, as in the tree lists
 /// (`job_id` there, `tree_id` per tree).
 #[utoipa::path(get, path = "/v1/trees/{key}/qsm", params(("key" = String, Path, description = "<job_id>.<tree_id>"), FormatQuery), responses((status = 200, body = TreeQsmOut), (status = 404), (status = 422)))]
-pub async fn tree_qsm(State(st): State<AppState>, caller: Caller, Path(key): Path<String>, Query(q): Query<FormatQuery>) -> ApiResult<Response> {
+pub async fn tree_qsm(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(key): Path<String>,
+    Query(q): Query<FormatQuery>,
+) -> ApiResult<Response> {
     caller.need(Role::Read)?;
-    let (job, tree) = key.rsplit_once('.').ok_or_else(|| ApiError::unprocessable("tree key must be <job_id>.<tree_id>"))?;
-    let tree_id: u32 = tree.parse().map_err(|_| ApiError::unprocessable(format!("tree id {tree:?} is not a number")))?;
-    let (tree, cylinders) = st.store.tree_qsm(job, tree_id).await?.ok_or_else(|| ApiError::not_found("tree"))?;
+    let (job, tree) = key
+        .rsplit_once('.')
+        .ok_or_else(|| ApiError::unprocessable("tree key must be <job_id>.<tree_id>"))?;
+    let tree_id: u32 = tree
+        .parse()
+        .map_err(|_| ApiError::unprocessable(format!("tree id {tree:?} is not a number")))?;
+    let (tree, cylinders) = st
+        .store
+        .tree_qsm(job, tree_id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("tree"))?;
     match q.format.as_deref().unwrap_or("json") {
-        "json" => Ok(Json(TreeQsmOut { job_id: job.into(), tree, cylinders }).into_response()),
-        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::qsm_csv(&[crate::pipeline::TreeQsm { tree_id, cylinders }])?).into_response()),
-        other => Err(ApiError::unprocessable(format!("format {other:?}: use json or csv"))),
+        "json" => Ok(Json(TreeQsmOut {
+            job_id: job.into(),
+            tree,
+            cylinders,
+        })
+        .into_response()),
+        "csv" => Ok((
+            [(header::CONTENT_TYPE, "text/csv")],
+            crate::io::tables::qsm_csv(&[crate::pipeline::TreeQsm { tree_id, cylinders }])?,
+        )
+            .into_response()),
+        other => Err(ApiError::unprocessable(format!(
+            "format {other:?}: use json or csv"
+        ))),
     }
 }
 
 fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
     let features: Vec<serde_json::Value> = trees
         .iter()
-        .map(|t| serde_json::json!({
-            "type": "Feature",
-            "geometry": {"type": "Point", "coordinates": [t.x, t.y, t.z_ground]},
-            "properties": t,
-        }))
+        .map(|t| {
+            serde_json::json!({
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [t.x, t.y, t.z_ground]},
+                "properties": t,
+            })
+        })
         .collect();
     // Coordinates stay in the plot's CRS (named here), not WGS 84.
     serde_json::json!({"type": "FeatureCollection", "crs_name": crs, "job_id": job, "features": features})
@@ -103,27 +152,49 @@ fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
 
 /// Stem curves of the latest (or a given) run.
 #[utoipa::path(get, path = "/v1/plots/{id}/stem_curves", params(ResultQuery), responses((status = 200, body = Vec<CurveRow>)))]
-pub async fn curves(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Response> {
+pub async fn curves(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ResultQuery>,
+) -> ApiResult<Response> {
     caller.need(Role::Read)?;
     let (run, _) = latest(&st, &id, q.job.as_deref()).await?;
     let curves = st.store.curves(&run.job_id).await?;
     if q.format.as_deref() == Some("csv") {
-        return Ok(([(header::CONTENT_TYPE, "text/csv")], crate::io::tables::curves_csv(&curves)?).into_response());
+        return Ok((
+            [(header::CONTENT_TYPE, "text/csv")],
+            crate::io::tables::curves_csv(&curves)?,
+        )
+            .into_response());
     }
     Ok(Json(curves).into_response())
 }
 
 /// Plot stocks with intervals, counts, basal area, stage timings, parameters and version.
 #[utoipa::path(get, path = "/v1/plots/{id}/summary", params(ResultQuery), responses((status = 200, body = SummaryOut), (status = 404)))]
-pub async fn summary(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Json<SummaryOut>> {
+pub async fn summary(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ResultQuery>,
+) -> ApiResult<Json<SummaryOut>> {
     caller.need(Role::Read)?;
     let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
-    Ok(Json(SummaryOut { plot_id: id, run, summary }))
+    Ok(Json(SummaryOut {
+        plot_id: id,
+        run,
+        summary,
+    }))
 }
 
 /// Every finished run of the plot, oldest first (results of earlier runs stay queryable with `?job=`).
 #[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>)))]
-pub async fn runs(State(st): State<AppState>, caller: Caller, Path(id): Path<String>) -> ApiResult<Json<Vec<RunRow>>> {
+pub async fn runs(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Vec<RunRow>>> {
     caller.need(Role::Read)?;
     plot_or_404(&st, &id).await?;
     Ok(Json(st.store.runs(&id).await?))
@@ -131,10 +202,23 @@ pub async fn runs(State(st): State<AppState>, caller: Caller, Path(id): Path<Str
 
 /// Detected trees of the latest (or a given) run against the plot's field inventory.
 #[utoipa::path(get, path = "/v1/plots/{id}/validation", params(ResultQuery), responses((status = 200, body = Validation), (status = 404, description = "no run or no inventory")))]
-pub async fn validation(State(st): State<AppState>, caller: Caller, Path(id): Path<String>, Query(q): Query<ResultQuery>) -> ApiResult<Json<Validation>> {
+pub async fn validation(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ResultQuery>,
+) -> ApiResult<Json<Validation>> {
     caller.need(Role::Read)?;
     let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
-    let csv = st.store.inventory(&id).await?.ok_or_else(|| ApiError::not_found("inventory for this plot"))?;
+    let csv = st
+        .store
+        .inventory(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("inventory for this plot"))?;
     let trees = st.store.trees(&run.job_id).await?;
-    Ok(Json(crate::app::validate(&trees, csv.as_bytes(), &summary.provenance.params.matching)?))
+    Ok(Json(crate::app::validate(
+        &trees,
+        csv.as_bytes(),
+        &summary.provenance.params.matching,
+    )?))
 }

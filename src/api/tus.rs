@@ -15,18 +15,18 @@ use std::time::{Duration, SystemTime};
 
 use axum::body::Body;
 use axum::extract::{Path as UrlPath, State};
-use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
+use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use base64::Engine;
 use http_body_util::BodyExt;
 use sha2::{Digest, Sha256};
 use tokio::io::{AsyncSeekExt, AsyncWriteExt};
 
+use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::{accept_scan, plot_or_404};
-use super::AppState;
-use crate::store::{timestamp, Role, UploadRow};
+use crate::store::{Role, UploadRow, timestamp};
 
 const VERSION: &str = "1.0.0";
 const EXTENSIONS: &str = "creation,checksum,termination,expiration";
@@ -48,15 +48,26 @@ fn tus_headers(extra: &[(&'static str, String)]) -> HeaderMap {
 }
 
 fn header_str<'a>(headers: &'a HeaderMap, name: &str) -> Option<&'a str> {
-    headers.get(name).and_then(|v| v.to_str().ok()).map(str::trim)
+    headers
+        .get(name)
+        .and_then(|v| v.to_str().ok())
+        .map(str::trim)
 }
 
 /// Every request but `OPTIONS` must speak our version.
 fn check_version(headers: &HeaderMap) -> ApiResult<()> {
     match header_str(headers, "tus-resumable") {
         Some(VERSION) => Ok(()),
-        Some(other) => Err(ApiError::new(StatusCode::PRECONDITION_FAILED, "tus_version", format!("Tus-Resumable {other:?} is not supported; this server speaks {VERSION}"))),
-        None => Err(ApiError::new(StatusCode::PRECONDITION_FAILED, "tus_version", format!("Tus-Resumable: {VERSION} header required"))),
+        Some(other) => Err(ApiError::new(
+            StatusCode::PRECONDITION_FAILED,
+            "tus_version",
+            format!("Tus-Resumable {other:?} is not supported; this server speaks {VERSION}"),
+        )),
+        None => Err(ApiError::new(
+            StatusCode::PRECONDITION_FAILED,
+            "tus_version",
+            format!("Tus-Resumable: {VERSION} header required"),
+        )),
     }
 }
 
@@ -75,7 +86,12 @@ impl Busy {
 /// Server capabilities (no token needed).
 pub async fn options(State(st): State<AppState>) -> Response {
     let max = st.config.max_upload_bytes.to_string();
-    let headers = tus_headers(&[("tus-version", VERSION.into()), ("tus-extension", EXTENSIONS.into()), ("tus-max-size", max), ("tus-checksum-algorithm", "sha256".into())]);
+    let headers = tus_headers(&[
+        ("tus-version", VERSION.into()),
+        ("tus-extension", EXTENSIONS.into()),
+        ("tus-max-size", max),
+        ("tus-checksum-algorithm", "sha256".into()),
+    ]);
     (StatusCode::NO_CONTENT, headers).into_response()
 }
 
@@ -88,17 +104,30 @@ pub async fn options(State(st): State<AppState>) -> Response {
 ), responses(
     (status = 201, description = "created; `Location` names the upload, `Upload-Expires` when it lapses"),
     (status = 400, description = "no or bad Upload-Length"), (status = 412, description = "unsupported Tus-Resumable"), (status = 413, description = "larger than the upload limit")))]
-pub async fn create(State(st): State<AppState>, caller: Caller, UrlPath(plot): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+pub async fn create(
+    State(st): State<AppState>,
+    caller: Caller,
+    UrlPath(plot): UrlPath<String>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
     check_version(&headers)?;
     plot_or_404(&st, &plot).await?;
     if header_str(&headers, "upload-defer-length").is_some() {
-        return Err(ApiError::bad_request("Upload-Defer-Length is not supported; send Upload-Length"));
+        return Err(ApiError::bad_request(
+            "Upload-Defer-Length is not supported; send Upload-Length",
+        ));
     }
-    let length: u64 = header_str(&headers, "upload-length").and_then(|v| v.parse().ok()).ok_or_else(|| ApiError::bad_request("Upload-Length must be a non-negative integer"))?;
+    let length: u64 = header_str(&headers, "upload-length")
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| ApiError::bad_request("Upload-Length must be a non-negative integer"))?;
     let max = st.config.max_upload_bytes;
     if length > max {
-        return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "too_large", format!("uploads are limited to {max} bytes")));
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!("uploads are limited to {max} bytes"),
+        ));
     }
     if length == 0 {
         return Err(ApiError::bad_request("an empty scan cannot be uploaded"));
@@ -110,17 +139,43 @@ pub async fn create(State(st): State<AppState>, caller: Caller, UrlPath(plot): U
     let path = dir.join(format!("tus-{id}.part"));
     tokio::fs::File::create(&path).await?;
     let expires = SystemTime::now() + st.config.upload_expiry;
-    let row = match st.store.create_upload(&plot, length as i64, &path.to_string_lossy(), filename.as_deref(), Some(&caller.token_id), &timestamp(expires)).await {
+    let row = match st
+        .store
+        .create_upload(
+            &plot,
+            length as i64,
+            &path.to_string_lossy(),
+            filename.as_deref(),
+            Some(&caller.token_id),
+            &timestamp(expires),
+        )
+        .await
+    {
         Ok(r) => r,
         Err(e) => {
             let _ = tokio::fs::remove_file(&path).await;
             return Err(e.into());
         }
     };
-    st.store.audit(Some(&caller.token_id), "upload.create", &row.id, Some(&format!("plot {plot}, {length} bytes"))).await?;
+    st.store
+        .audit(
+            Some(&caller.token_id),
+            "upload.create",
+            &row.id,
+            Some(&format!("plot {plot}, {length} bytes")),
+        )
+        .await?;
     let location = format!("/v1/uploads/{}", row.id);
-    let mut headers = tus_headers(&[("upload-expires", httpdate::fmt_http_date(expires)), ("upload-offset", "0".into())]);
-    headers.insert(header::LOCATION, HeaderValue::from_str(&location).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?);
+    let mut headers = tus_headers(&[
+        ("upload-expires", httpdate::fmt_http_date(expires)),
+        ("upload-offset", "0".into()),
+    ]);
+    headers.insert(
+        header::LOCATION,
+        HeaderValue::from_str(&location).map_err(|e| {
+            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+        })?,
+    );
     Ok((StatusCode::CREATED, headers).into_response())
 }
 
@@ -128,20 +183,38 @@ pub async fn create(State(st): State<AppState>, caller: Caller, UrlPath(plot): U
 fn metadata_filename(meta: &str) -> Option<String> {
     meta.split(',').find_map(|pair| {
         let (k, v) = pair.trim().split_once(' ')?;
-        (k == "filename").then(|| base64::engine::general_purpose::STANDARD.decode(v.trim()).ok()).flatten().map(|b| String::from_utf8_lossy(&b).chars().take(255).collect())
+        (k == "filename")
+            .then(|| {
+                base64::engine::general_purpose::STANDARD
+                    .decode(v.trim())
+                    .ok()
+            })
+            .flatten()
+            .map(|b| String::from_utf8_lossy(&b).chars().take(255).collect())
     })
 }
 
 async fn upload_or_404(st: &AppState, id: &str) -> ApiResult<UploadRow> {
-    let row = st.store.upload(id).await?.ok_or_else(|| ApiError::not_found("upload"))?;
+    let row = st
+        .store
+        .upload(id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("upload"))?;
     if row.expires_at < timestamp(SystemTime::now()) && row.scan_id.is_none() {
-        return Err(ApiError::new(StatusCode::GONE, "expired", "this upload expired; create a new one"));
+        return Err(ApiError::new(
+            StatusCode::GONE,
+            "expired",
+            "this upload expired; create a new one",
+        ));
     }
     Ok(row)
 }
 
 fn offset_headers(row: &UploadRow) -> HeaderMap {
-    let mut extra = vec![("upload-offset", row.received.to_string()), ("upload-length", row.length.to_string())];
+    let mut extra = vec![
+        ("upload-offset", row.received.to_string()),
+        ("upload-length", row.length.to_string()),
+    ];
     if let Some(scan) = &row.scan_id {
         extra.push(("upload-scan-id", scan.clone()));
     }
@@ -151,7 +224,12 @@ fn offset_headers(row: &UploadRow) -> HeaderMap {
 /// Where an upload stands: `Upload-Offset` bytes of `Upload-Length` are stored.
 #[utoipa::path(head, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses(
     (status = 200, description = "`Upload-Offset`, `Upload-Length`; `Upload-Scan-Id` once complete"), (status = 404, description = "no such upload"), (status = 410, description = "expired")))]
-pub async fn head(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+pub async fn head(
+    State(st): State<AppState>,
+    caller: Caller,
+    UrlPath(id): UrlPath<String>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
     check_version(&headers)?;
     let row = upload_or_404(&st, &id).await?;
@@ -168,35 +246,80 @@ pub async fn head(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPa
     (status = 204, description = "stored; `Upload-Offset` is the new offset, `Upload-Scan-Id` once complete"),
     (status = 409, description = "offset mismatch, or another PATCH is in progress"), (status = 415, description = "wrong Content-Type"),
     (status = 422, description = "complete, but not a valid scan (the upload is removed)"), (status = 460, description = "checksum mismatch; the chunk was discarded")))]
-pub async fn patch(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+pub async fn patch(
+    State(st): State<AppState>,
+    caller: Caller,
+    UrlPath(id): UrlPath<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
     check_version(&headers)?;
     if header_str(&headers, "content-type") != Some("application/offset+octet-stream") {
-        return Err(ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", "PATCH bodies must be Content-Type: application/offset+octet-stream"));
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            "PATCH bodies must be Content-Type: application/offset+octet-stream",
+        ));
     }
-    let offset: i64 = header_str(&headers, "upload-offset").and_then(|v| v.parse().ok()).ok_or_else(|| ApiError::bad_request("Upload-Offset must be a non-negative integer"))?;
-    let checksum = header_str(&headers, "upload-checksum").map(parse_checksum).transpose()?;
+    let offset: i64 = header_str(&headers, "upload-offset")
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| ApiError::bad_request("Upload-Offset must be a non-negative integer"))?;
+    let checksum = header_str(&headers, "upload-checksum")
+        .map(parse_checksum)
+        .transpose()?;
     let lock = st.tus.lock_of(&id);
     let Ok(_guard) = lock.try_lock() else {
-        return Err(ApiError::new(StatusCode::CONFLICT, "busy", "another PATCH to this upload is in progress"));
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "busy",
+            "another PATCH to this upload is in progress",
+        ));
     };
     let row = upload_or_404(&st, &id).await?;
     if row.scan_id.is_some() {
         return Ok((StatusCode::NO_CONTENT, offset_headers(&row)).into_response());
     }
     if offset != row.received {
-        return Err(ApiError::new(StatusCode::CONFLICT, "offset_mismatch", format!("Upload-Offset {offset} differs from the stored offset {}; HEAD the upload and resume from there", row.received)));
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "offset_mismatch",
+            format!(
+                "Upload-Offset {offset} differs from the stored offset {}; HEAD the upload and resume from there",
+                row.received
+            ),
+        ));
     }
     let path = PathBuf::from(&row.path);
-    let got = append(&path, row.received as u64, row.length as u64, body, checksum.as_ref()).await;
+    let got = append(
+        &path,
+        row.received as u64,
+        row.length as u64,
+        body,
+        checksum.as_ref(),
+    )
+    .await;
     let received = match got {
         Ok(n) => row.received + n as i64,
-        Err(Append::Mismatch) => return Err(ApiError::new(StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST), "checksum_mismatch", "the body's sha256 differs from Upload-Checksum; the chunk was discarded")),
-        Err(Append::TooLong) => return Err(ApiError::bad_request(format!("the body runs past Upload-Length {}", row.length))),
+        Err(Append::Mismatch) => {
+            return Err(ApiError::new(
+                StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST),
+                "checksum_mismatch",
+                "the body's sha256 differs from Upload-Checksum; the chunk was discarded",
+            ));
+        }
+        Err(Append::TooLong) => {
+            return Err(ApiError::bad_request(format!(
+                "the body runs past Upload-Length {}",
+                row.length
+            )));
+        }
         Err(Append::Cut(n)) => {
             // The client is gone; keep what arrived so it can resume from there.
             st.store.set_received(&id, row.received + n as i64).await?;
-            return Err(ApiError::bad_request("the body was cut short; HEAD the upload and resume"));
+            return Err(ApiError::bad_request(
+                "the body was cut short; HEAD the upload and resume",
+            ));
         }
         Err(Append::Io(e)) => return Err(e.into()),
     };
@@ -209,11 +332,19 @@ pub async fn patch(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlP
 }
 
 fn parse_checksum(v: &str) -> ApiResult<[u8; 32]> {
-    let (algo, digest) = v.split_once(' ').ok_or_else(|| ApiError::bad_request("Upload-Checksum must be `<algorithm> <base64 digest>`"))?;
+    let (algo, digest) = v.split_once(' ').ok_or_else(|| {
+        ApiError::bad_request("Upload-Checksum must be `<algorithm> <base64 digest>`")
+    })?;
     if !algo.eq_ignore_ascii_case("sha256") {
-        return Err(ApiError::bad_request(format!("checksum algorithm {algo:?} is not supported; use sha256")));
+        return Err(ApiError::bad_request(format!(
+            "checksum algorithm {algo:?} is not supported; use sha256"
+        )));
     }
-    base64::engine::general_purpose::STANDARD.decode(digest.trim()).ok().and_then(|b| <[u8; 32]>::try_from(b).ok()).ok_or_else(|| ApiError::bad_request("Upload-Checksum digest must be 32 bytes of base64"))
+    base64::engine::general_purpose::STANDARD
+        .decode(digest.trim())
+        .ok()
+        .and_then(|b| <[u8; 32]>::try_from(b).ok())
+        .ok_or_else(|| ApiError::bad_request("Upload-Checksum digest must be 32 bytes of base64"))
 }
 
 enum Append {
@@ -232,7 +363,13 @@ impl From<std::io::Error> for Append {
 
 /// Writes the body after the first `at` bytes of the file (cutting anything beyond them
 /// first); returns the bytes appended, synced.
-async fn append(path: &Path, at: u64, length: u64, mut body: Body, checksum: Option<&[u8; 32]>) -> Result<u64, Append> {
+async fn append(
+    path: &Path,
+    at: u64,
+    length: u64,
+    mut body: Body,
+    checksum: Option<&[u8; 32]>,
+) -> Result<u64, Append> {
     let file = tokio::fs::OpenOptions::new().write(true).open(path).await?;
     file.set_len(at).await?;
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, file);
@@ -244,7 +381,9 @@ async fn append(path: &Path, at: u64, length: u64, mut body: Body, checksum: Opt
             None => break false,
             Some(Err(_)) => break true,
             Some(Ok(frame)) => {
-                let Ok(chunk) = frame.into_data() else { continue };
+                let Ok(chunk) = frame.into_data() else {
+                    continue;
+                };
                 if at + n + chunk.len() as u64 > length {
                     file.get_mut().set_len(at).await?;
                     return Err(Append::TooLong);
@@ -261,7 +400,11 @@ async fn append(path: &Path, at: u64, length: u64, mut body: Body, checksum: Opt
     if bad_sum {
         file.set_len(at).await?;
         file.sync_all().await?;
-        return Err(if cut { Append::Cut(0) } else { Append::Mismatch });
+        return Err(if cut {
+            Append::Cut(0)
+        } else {
+            Append::Mismatch
+        });
     }
     file.sync_all().await?;
     if cut {
@@ -289,7 +432,17 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
     })
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
-    match accept_scan(st, &row.plot_id, &path, &sha, row.length as u64, row.filename.as_deref(), &caller.token_id).await {
+    match accept_scan(
+        st,
+        &row.plot_id,
+        &path,
+        &sha,
+        row.length as u64,
+        row.filename.as_deref(),
+        &caller.token_id,
+    )
+    .await
+    {
         Ok((scan, _)) => {
             st.store.complete_upload(&row.id, &scan.id).await?;
             Ok(scan.id)
@@ -305,17 +458,28 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
 
 /// Abandons an upload (its bytes are deleted; a scan it already became stays).
 #[utoipa::path(delete, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses((status = 204, description = "gone"), (status = 404)))]
-pub async fn terminate(State(st): State<AppState>, caller: Caller, UrlPath(id): UrlPath<String>, headers: HeaderMap) -> ApiResult<Response> {
+pub async fn terminate(
+    State(st): State<AppState>,
+    caller: Caller,
+    UrlPath(id): UrlPath<String>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
     check_version(&headers)?;
     let lock = st.tus.lock_of(&id);
     let _guard = lock.lock().await;
-    let row = st.store.upload(&id).await?.ok_or_else(|| ApiError::not_found("upload"))?;
+    let row = st
+        .store
+        .upload(&id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("upload"))?;
     if row.scan_id.is_none() {
         let _ = tokio::fs::remove_file(&row.path).await;
     }
     st.store.delete_upload(&id).await?;
-    st.store.audit(Some(&caller.token_id), "upload.terminate", &id, None).await?;
+    st.store
+        .audit(Some(&caller.token_id), "upload.terminate", &id, None)
+        .await?;
     Ok((StatusCode::NO_CONTENT, tus_headers(&[])).into_response())
 }
 
@@ -338,10 +502,16 @@ pub const DEFAULT_EXPIRY: Duration = Duration::from_secs(24 * 3600);
 mod tests {
     #[test]
     fn metadata_and_checksum_headers_parse() {
-        assert_eq!(super::metadata_filename("filename cGxvdDEubGF6,type YXBwbGljYXRpb24="), Some("plot1.laz".into()));
+        assert_eq!(
+            super::metadata_filename("filename cGxvdDEubGF6,type YXBwbGljYXRpb24="),
+            Some("plot1.laz".into())
+        );
         assert_eq!(super::metadata_filename("type YQ=="), None);
         assert!(super::parse_checksum("sha1 AAAA").is_err());
         let d = base64::Engine::encode(&base64::engine::general_purpose::STANDARD, [7u8; 32]);
-        assert_eq!(super::parse_checksum(&format!("sha256 {d}")).unwrap(), [7u8; 32]);
+        assert_eq!(
+            super::parse_checksum(&format!("sha256 {d}")).unwrap(),
+            [7u8; 32]
+        );
     }
 }

@@ -32,17 +32,30 @@ impl StageMetrics for ReadMetrics {
 
 /// Reads the scans and runs the pipeline: the one code path of `process`, the worker and the
 /// benchmark. `max_points` (from the memory budget) bounds what the readers accept.
-pub fn process(scans: &[PathBuf], plan: &RunPlan, wood: &WoodDensity, run: &mut Runner, max_points: u64) -> Result<Output> {
+pub fn process(
+    scans: &[PathBuf],
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+    max_points: u64,
+) -> Result<Output> {
     let (cloud, _) = run.stage("read", 0.0, 0, || {
         let c = io::read_scans(scans, max_points)?;
-        let m = ReadMetrics { scans: scans.len(), points: c.len() };
+        let m = ReadMetrics {
+            scans: scans.len(),
+            points: c.len(),
+        };
         Ok((c, m))
     })?;
     pipeline::run(cloud, plan, wood, run)
 }
 
 /// Registers the scans only: the merged cloud (scan id per point) and the QC report.
-pub fn register(scans: &[PathBuf], plan: &RunPlan, max_points: u64) -> Result<(Cloud, RegistrationReport)> {
+pub fn register(
+    scans: &[PathBuf],
+    plan: &RunPlan,
+    max_points: u64,
+) -> Result<(Cloud, RegistrationReport)> {
     let cloud = io::read_scans(scans, max_points)?;
     register::run(cloud, &plan.control, &plan.params.register)
 }
@@ -51,14 +64,38 @@ pub fn register(scans: &[PathBuf], plan: &RunPlan, max_points: u64) -> Result<(C
 /// table with carbon columns appended, and the plot totals.
 pub fn carbon(table: &[u8], plan: &RunPlan, wood: &WoodDensity) -> Result<(Vec<u8>, PlotCarbon)> {
     let t = io::tables::tree_inputs(table, plan.plot.geometry.as_ref())?;
-    let area = plan.plot.geometry.as_ref().map_or(f64::NAN, |g| g.area_ha());
-    let (trees, plot) = biomass::run(&t.inputs, area, plan.plot.forest_type, plan.plot.default_species.as_deref(), wood, &plan.params.biomass);
+    let area = plan
+        .plot
+        .geometry
+        .as_ref()
+        .map_or(f64::NAN, |g| g.area_ha());
+    let (trees, plot) = biomass::run(
+        &t.inputs,
+        area,
+        plan.plot.forest_type,
+        plan.plot.default_species.as_deref(),
+        wood,
+        &plan.params.biomass,
+    );
     Ok((io::tables::carbon_csv(&t, &trees)?, plot))
 }
 
 /// Detected trees against a reference inventory (CSV), with the plot's matching parameters.
-pub fn validate(trees: &[TreeRow], inventory_csv: &[u8], p: &crate::params::MatchParams) -> Result<Validation> {
+pub fn validate(
+    trees: &[TreeRow],
+    inventory_csv: &[u8],
+    p: &crate::params::MatchParams,
+) -> Result<Validation> {
     let reference = io::tables::inventory(inventory_csv)?;
-    let detected: Vec<Obs> = trees.iter().map(|t| Obs { id: t.tree_id.to_string(), x: t.x, y: t.y, dbh_cm: t.dbh_cm, height_m: t.height_m }).collect();
+    let detected: Vec<Obs> = trees
+        .iter()
+        .map(|t| Obs {
+            id: t.tree_id.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: t.dbh_cm,
+            height_m: t.height_m,
+        })
+        .collect();
     Ok(validate::compare(&detected, &reference, p))
 }

@@ -32,7 +32,11 @@ impl RunPlan {
     /// Layers, later winning: defaults; the plot kind's preset; the plot's `params`; the job's
     /// overrides; the caller's (command line) overrides; then the plot's top-level shortcuts
     /// (`carbon_fraction`, `biomass_route`). The result is range-checked.
-    pub fn resolve(meta: &PlotMeta, job: Option<&serde_json::Value>, caller: Option<&serde_json::Value>) -> Result<RunPlan> {
+    pub fn resolve(
+        meta: &PlotMeta,
+        job: Option<&serde_json::Value>,
+        caller: Option<&serde_json::Value>,
+    ) -> Result<RunPlan> {
         let preset = (meta.kind == PlotKind::SingleTree).then(params::single_tree_preset);
         let mut p = Params::layered(&[preset.as_ref(), meta.params.as_ref(), job, caller])?;
         if let Some(cf) = meta.carbon_fraction {
@@ -49,7 +53,11 @@ impl RunPlan {
             forest_type: meta.forest_type,
             default_species: meta.default_species.clone(),
         };
-        Ok(RunPlan { params: p, plot, control: meta.registration.clone() })
+        Ok(RunPlan {
+            params: p,
+            plot,
+            control: meta.registration.clone(),
+        })
     }
 
     /// Whether the scans are to be registered (or georeferenced) before processing.

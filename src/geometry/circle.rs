@@ -51,7 +51,8 @@ pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
         mzz += z * z;
     }
     let nf = n as f64;
-    let (mxx, myy, mxy, mxz, myz, mzz) = (mxx / nf, myy / nf, mxy / nf, mxz / nf, myz / nf, mzz / nf);
+    let (mxx, myy, mxy, mxz, myz, mzz) =
+        (mxx / nf, myy / nf, mxy / nf, mxz / nf, myz / nf, mzz / nf);
     let mz = mxx + myy;
     let cov_xy = mxx * myy - mxy * mxy;
     let var_z = mzz - mz * mz;
@@ -76,7 +77,11 @@ pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
     let det = x * x - x * mz + cov_xy;
     let xc = (mxz * (myy - x) - myz * mxy) / det / 2.0;
     let yc = (myz * (mxx - x) - mxz * mxy) / det / 2.0;
-    let c = Circle { cx: xc + mx, cy: yc + my, r: (xc * xc + yc * yc + mz).sqrt() };
+    let c = Circle {
+        cx: xc + mx,
+        cy: yc + my,
+        r: (xc * xc + yc * yc + mz).sqrt(),
+    };
     (c.cx.is_finite() && c.cy.is_finite() && c.r.is_finite()).then_some(c)
 }
 
@@ -91,7 +96,9 @@ pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
         }
         n
     };
-    Circle::from(lsq::levenberg_marquardt(start.into(), 50, normal, |x| cost_of(pts, &Circle::from(*x))))
+    Circle::from(lsq::levenberg_marquardt(start.into(), 50, normal, |x| {
+        cost_of(pts, &Circle::from(*x))
+    }))
 }
 
 /// The residual of `p` and its gradient with respect to (cx, cy, r).
@@ -103,7 +110,11 @@ fn gradient(p: &[f64; 2], c: &Circle) -> (Vector3<f64>, f64) {
 
 impl From<Vector3<f64>> for Circle {
     fn from(v: Vector3<f64>) -> Circle {
-        Circle { cx: v[0], cy: v[1], r: v[2] }
+        Circle {
+            cx: v[0],
+            cy: v[1],
+            r: v[2],
+        }
     }
 }
 
@@ -119,7 +130,10 @@ fn cost_of(pts: &[[f64; 2]], c: &Circle) -> f64 {
 
 fn mean(pts: &[[f64; 2]]) -> (f64, f64) {
     let n = pts.len() as f64;
-    (pts.iter().map(|p| p[0]).sum::<f64>() / n, pts.iter().map(|p| p[1]).sum::<f64>() / n)
+    (
+        pts.iter().map(|p| p[0]).sum::<f64>() / n,
+        pts.iter().map(|p| p[1]).sum::<f64>() / n,
+    )
 }
 
 fn through3(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> Option<Circle> {
@@ -127,10 +141,18 @@ fn through3(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> Option<Circle> {
     if d.abs() < 1e-12 {
         return None;
     }
-    let (a2, b2, c2) = (a[0] * a[0] + a[1] * a[1], b[0] * b[0] + b[1] * b[1], c[0] * c[0] + c[1] * c[1]);
+    let (a2, b2, c2) = (
+        a[0] * a[0] + a[1] * a[1],
+        b[0] * b[0] + b[1] * b[1],
+        c[0] * c[0] + c[1] * c[1],
+    );
     let cx = (a2 * (b[1] - c[1]) + b2 * (c[1] - a[1]) + c2 * (a[1] - b[1])) / d;
     let cy = (a2 * (c[0] - b[0]) + b2 * (a[0] - c[0]) + c2 * (b[0] - a[0])) / d;
-    Some(Circle { cx, cy, r: (a[0] - cx).hypot(a[1] - cy) })
+    Some(Circle {
+        cx,
+        cy,
+        r: (a[0] - cx).hypot(a[1] - cy),
+    })
 }
 
 /// Limits and tolerances of a robust fit.
@@ -160,11 +182,17 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     let mut it = 0;
     while it < needed.min(o.iterations) {
         it += 1;
-        let (i, j, k) = (rng.random_range(0..n), rng.random_range(0..n), rng.random_range(0..n));
+        let (i, j, k) = (
+            rng.random_range(0..n),
+            rng.random_range(0..n),
+            rng.random_range(0..n),
+        );
         if i == j || j == k || i == k {
             continue;
         }
-        let Some(c) = through3(pts[i], pts[j], pts[k]) else { continue };
+        let Some(c) = through3(pts[i], pts[j], pts[k]) else {
+            continue;
+        };
         if c.r < o.r_min || c.r > o.r_max {
             continue;
         }
@@ -190,7 +218,9 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
         if starts.len() == 5 {
             break;
         }
-        let distinct = starts.iter().all(|s| (s.cx - c.cx).hypot(s.cy - c.cy) + (s.r - c.r).abs() > 0.2 * c.r.max(0.01));
+        let distinct = starts
+            .iter()
+            .all(|s| (s.cx - c.cx).hypot(s.cy - c.cy) + (s.r - c.r).abs() > 0.2 * c.r.max(0.01));
         if distinct {
             starts.push(c);
         }
@@ -202,17 +232,31 @@ pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
         .map(|(c, scale)| (c, scale, robust_cost(pts, &c, o.inlier_m)))
         .min_by(|a, b| a.2.total_cmp(&b.2))?;
     let tol = (2.5 * scale).clamp(o.inlier_m, 3.0 * o.inlier_m);
-    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| c.residual(p).abs() <= tol).copied().collect();
+    let inl: Vec<[f64; 2]> = pts
+        .iter()
+        .filter(|p| c.residual(p).abs() <= tol)
+        .copied()
+        .collect();
     if inl.len() < 5 {
         return None;
     }
     let rmse = (cost_of(&inl, &c) / inl.len() as f64).sqrt();
-    Some(Fit { circle: c, rmse, inliers: inl.len(), points: pts.len(), arc_deg: arc_coverage(&inl, &c) })
+    Some(Fit {
+        circle: c,
+        rmse,
+        inliers: inl.len(),
+        points: pts.len(),
+        arc_deg: arc_coverage(&inl, &c),
+    })
 }
 
 /// Geometric least squares (Taubin start, Levenberg–Marquardt) on the hypothesis' inliers.
 fn least_squares_start(pts: &[[f64; 2]], c: Circle, o: &RobustOpts) -> Circle {
-    let inl: Vec<[f64; 2]> = pts.iter().filter(|p| c.residual(p).abs() <= o.inlier_m).copied().collect();
+    let inl: Vec<[f64; 2]> = pts
+        .iter()
+        .filter(|p| c.residual(p).abs() <= o.inlier_m)
+        .copied()
+        .collect();
     if inl.len() < 5 {
         return c;
     }
@@ -240,7 +284,11 @@ fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
     let normal = |x: &Vector3<f64>| {
         let c = Circle::from(*x);
         let res: Vec<f64> = pts.iter().map(|p| c.residual(p)).collect();
-        let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).filter(|r| *r <= 3.0 * inlier).collect();
+        let mut abs: Vec<f64> = res
+            .iter()
+            .map(|r| r.abs())
+            .filter(|r| *r <= 3.0 * inlier)
+            .collect();
         if abs.len() < 3 {
             return None;
         }
@@ -250,7 +298,11 @@ fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
         let k = 4.685 * scale;
         let mut n = Normal::zeros();
         for (p, r) in pts.iter().zip(&res) {
-            let w = if r.abs() < k { (1.0 - (r / k).powi(2)).powi(2) } else { 0.0 };
+            let w = if r.abs() < k {
+                (1.0 - (r / k).powi(2)).powi(2)
+            } else {
+                0.0
+            };
             if w != 0.0 {
                 n.add(&gradient(p, &c).0, *r, w);
             }
@@ -266,7 +318,10 @@ pub fn arc_coverage(pts: &[[f64; 2]], c: &Circle) -> f64 {
     if pts.len() < 2 {
         return 0.0;
     }
-    let mut a: Vec<f64> = pts.iter().map(|p| (p[1] - c.cy).atan2(p[0] - c.cx).to_degrees()).collect();
+    let mut a: Vec<f64> = pts
+        .iter()
+        .map(|p| (p[1] - c.cy).atan2(p[0] - c.cx).to_degrees())
+        .collect();
     a.sort_by(|x, y| x.total_cmp(y));
     let mut gap = a[0] + 360.0 - a[a.len() - 1];
     for w in a.windows(2) {
@@ -284,22 +339,41 @@ mod tests {
             .map(|i| {
                 let t = (from + (to - from) * i as f64 / (n - 1) as f64).to_radians();
                 // Deterministic pseudo-noise, zero-mean over the arc.
-                let e = noise * ((i as f64 * 12.9898).sin() * 43758.5453).fract().abs().mul_add(2.0, -1.0);
+                let e = noise
+                    * ((i as f64 * 12.9898).sin() * 43758.5453)
+                        .fract()
+                        .abs()
+                        .mul_add(2.0, -1.0);
                 [cx + (r + e) * t.cos(), cy + (r + e) * t.sin()]
             })
             .collect()
     }
 
     fn opts() -> RobustOpts {
-        RobustOpts { iterations: 300, inlier_m: 0.01, r_min: 0.01, r_max: 1.0, seed: 7 }
+        RobustOpts {
+            iterations: 300,
+            inlier_m: 0.01,
+            r_min: 0.01,
+            r_max: 1.0,
+            seed: 7,
+        }
     }
 
     #[test]
     fn exact_circle_all_methods() {
         let p = arc(1.0, -2.0, 0.15, 0.0, 359.0, 100, 0.0);
         let t = taubin(&p).unwrap();
-        assert!((t.cx - 1.0).abs() < 1e-9 && (t.cy + 2.0).abs() < 1e-9 && (t.r - 0.15).abs() < 1e-9);
-        let g = geometric(&p, Circle { cx: 1.02, cy: -1.97, r: 0.1 });
+        assert!(
+            (t.cx - 1.0).abs() < 1e-9 && (t.cy + 2.0).abs() < 1e-9 && (t.r - 0.15).abs() < 1e-9
+        );
+        let g = geometric(
+            &p,
+            Circle {
+                cx: 1.02,
+                cy: -1.97,
+                r: 0.1,
+            },
+        );
         assert!((g.r - 0.15).abs() < 1e-9);
         let f = robust(&p, &opts()).unwrap();
         assert!((f.circle.r - 0.15).abs() < 1e-9 && f.arc_deg > 355.0);
@@ -320,8 +394,11 @@ mod tests {
         // A branch stub and scattered leaves.
         for i in 0..60 {
             let t = i as f64 * 0.01;
-            p.push([5.12 + t, 5.0 + 0.02 * (i as f64).sin(), ]);
-            p.push([5.0 + (i as f64 * 0.7).sin() * 0.4, 5.0 + (i as f64 * 1.3).cos() * 0.4]);
+            p.push([5.12 + t, 5.0 + 0.02 * (i as f64).sin()]);
+            p.push([
+                5.0 + (i as f64 * 0.7).sin() * 0.4,
+                5.0 + (i as f64 * 1.3).cos() * 0.4,
+            ]);
         }
         let f = robust(&p, &opts()).unwrap();
         assert!((f.circle.r - 0.12).abs() < 0.003, "r {}", f.circle.r);

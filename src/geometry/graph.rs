@@ -11,14 +11,29 @@ pub const NONE: u32 = u32::MAX;
 
 /// Edges of each sample: every sample within `radius`, plus its `k` nearest within `max_gap`
 /// (these bridge small occlusion gaps). Weights are Euclidean distances.
-pub fn neighbours(points: &[[f32; 3]], index: &Index, radius: f32, k: usize, max_gap: f32) -> Vec<Vec<(u32, f32)>> {
+pub fn neighbours(
+    points: &[[f32; 3]],
+    index: &Index,
+    radius: f32,
+    k: usize,
+    max_gap: f32,
+) -> Vec<Vec<(u32, f32)>> {
     points
         .par_iter()
         .enumerate()
         .map(|(i, q)| {
-            let mut e: Vec<(u32, f32)> = index.within(q, radius).into_iter().filter(|&j| j as usize != i).map(|j| (j, dist(q, &points[j as usize]))).collect();
+            let mut e: Vec<(u32, f32)> = index
+                .within(q, radius)
+                .into_iter()
+                .filter(|&j| j as usize != i)
+                .map(|j| (j, dist(q, &points[j as usize])))
+                .collect();
             // With k neighbours inside the radius already, the k nearest add nothing.
-            let bridges = if e.len() >= k { Vec::new() } else { index.knn(q, k + 1) };
+            let bridges = if e.len() >= k {
+                Vec::new()
+            } else {
+                index.knn(q, k + 1)
+            };
             for (j, d2) in bridges {
                 let d = d2.sqrt();
                 if j as usize != i && d <= max_gap && d > radius {
@@ -66,7 +81,11 @@ impl PartialOrd for Item {
 /// Dijkstra from `(node, label)` sources.
 pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths {
     let n = adj.len();
-    let mut p = Paths { dist: vec![f32::INFINITY; n], pred: vec![NONE; n], label: vec![NONE; n] };
+    let mut p = Paths {
+        dist: vec![f32::INFINITY; n],
+        pred: vec![NONE; n],
+        label: vec![NONE; n],
+    };
     let mut heap = BinaryHeap::new();
     for &(s, l) in sources {
         if (s as usize) < n && p.dist[s as usize] > 0.0 {

@@ -14,12 +14,16 @@ impl Index {
         if points.is_empty() {
             return None;
         }
-        ImmutableKdTree::new_from_slice(points).ok().map(|tree| Index { tree })
+        ImmutableKdTree::new_from_slice(points)
+            .ok()
+            .map(|tree| Index { tree })
     }
 
     /// The `k` nearest points (including a point at `q` itself), nearest first: (index, squared distance).
     pub fn knn(&self, q: &[f32; 3], k: usize) -> Vec<(u32, f32)> {
-        let Some(k) = NonZeroUsize::new(k) else { return Vec::new() };
+        let Some(k) = NonZeroUsize::new(k) else {
+            return Vec::new();
+        };
         self.tree
             .query(q)
             .nearest_n::<SquaredEuclidean<f32>>(k)
@@ -31,7 +35,11 @@ impl Index {
 
     /// The nearest point to `q`: (index, squared distance).
     pub fn nearest(&self, q: &[f32; 3]) -> (u32, f32) {
-        let r = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        let r = self
+            .tree
+            .query(q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
         (r.item, r.distance)
     }
 
@@ -55,7 +63,11 @@ pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
         return 0.0;
     }
     let step = (points.len() / sample.max(1)).max(1);
-    let mut d: Vec<f32> = points.iter().step_by(step).filter_map(|q| index.knn(q, 2).get(1).map(|r| r.1.sqrt())).collect();
+    let mut d: Vec<f32> = points
+        .iter()
+        .step_by(step)
+        .filter_map(|q| index.knn(q, 2).get(1).map(|r| r.1.sqrt()))
+        .collect();
     if d.is_empty() {
         return 0.0;
     }
@@ -68,18 +80,32 @@ pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
 /// (`block` metres square, full height) on a 4 × 4 grid over the footprint are indexed on
 /// their own, and their inner points (at least `block`/4 from a block's side) measured.
 pub fn sampled_spacing(points: &[[f32; 3]], block: f32) -> f32 {
-    let Some((lo, hi)) = bounds(points) else { return 0.0 };
+    let Some((lo, hi)) = bounds(points) else {
+        return 0.0;
+    };
     let mut dists = Vec::new();
     for by in 0..4 {
         for bx in 0..4 {
             let cx = lo[0] + (hi[0] - lo[0]) * (bx as f32 + 0.5) / 4.0;
             let cy = lo[1] + (hi[1] - lo[1]) * (by as f32 + 0.5) / 4.0;
-            let inside = |q: &[f32; 3], half: f32| (q[0] - cx).abs() <= half && (q[1] - cy).abs() <= half;
-            let pts: Vec<[f32; 3]> = points.iter().filter(|q| inside(q, block / 2.0)).copied().collect();
-            let Some(index) = Index::new(&pts) else { continue };
+            let inside =
+                |q: &[f32; 3], half: f32| (q[0] - cx).abs() <= half && (q[1] - cy).abs() <= half;
+            let pts: Vec<[f32; 3]> = points
+                .iter()
+                .filter(|q| inside(q, block / 2.0))
+                .copied()
+                .collect();
+            let Some(index) = Index::new(&pts) else {
+                continue;
+            };
             let inner: Vec<&[f32; 3]> = pts.iter().filter(|q| inside(q, block / 4.0)).collect();
             let step = (inner.len() / 500).max(1);
-            dists.extend(inner.iter().step_by(step).filter_map(|q| index.knn(q, 2).get(1).map(|r| r.1.sqrt())));
+            dists.extend(
+                inner
+                    .iter()
+                    .step_by(step)
+                    .filter_map(|q| index.knn(q, 2).get(1).map(|r| r.1.sqrt())),
+            );
         }
     }
     if dists.is_empty() {
@@ -106,16 +132,29 @@ mod tests {
 
     #[test]
     fn knn_matches_brute_force() {
-        let pts: Vec<[f32; 3]> = (0..500).map(|i| {
-            let t = i as f32;
-            [(t * 0.37).sin() * 5.0, (t * 0.91).cos() * 5.0, (t * 0.13).sin() * 2.0]
-        }).collect();
+        let pts: Vec<[f32; 3]> = (0..500)
+            .map(|i| {
+                let t = i as f32;
+                [
+                    (t * 0.37).sin() * 5.0,
+                    (t * 0.91).cos() * 5.0,
+                    (t * 0.13).sin() * 2.0,
+                ]
+            })
+            .collect();
         let idx = Index::new(&pts).unwrap();
         let q = [0.3, -0.2, 0.1];
         let got = idx.knn(&q, 5);
-        let mut brute: Vec<(usize, f32)> = pts.iter().enumerate().map(|(i, p)| {
-            (i, (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2))
-        }).collect();
+        let mut brute: Vec<(usize, f32)> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                (
+                    i,
+                    (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2),
+                )
+            })
+            .collect();
         brute.sort_by(|a, b| a.1.total_cmp(&b.1));
         for (g, b) in got.iter().zip(&brute) {
             assert!((g.1 - b.1).abs() < 1e-6);

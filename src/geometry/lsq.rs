@@ -10,7 +10,10 @@ pub struct Normal<const N: usize> {
 
 impl<const N: usize> Normal<N> {
     pub fn zeros() -> Normal<N> {
-        Normal { jtj: SMatrix::zeros(), jtr: SVector::zeros() }
+        Normal {
+            jtj: SMatrix::zeros(),
+            jtr: SVector::zeros(),
+        }
     }
 
     /// Adds one residual `r` with gradient `j`, weighted by `w`.
@@ -34,13 +37,20 @@ pub struct Outcome<const N: usize> {
 
 /// Gauss–Newton from `x`: at most `iterations` steps, stopping when a step is shorter than
 /// `tol` or `normal` returns `None` (too little data left to go on).
-pub fn gauss_newton<const N: usize>(mut x: SVector<f64, N>, iterations: usize, tol: f64, mut normal: impl FnMut(&SVector<f64, N>) -> Option<Normal<N>>) -> Outcome<N>
+pub fn gauss_newton<const N: usize>(
+    mut x: SVector<f64, N>,
+    iterations: usize,
+    tol: f64,
+    mut normal: impl FnMut(&SVector<f64, N>) -> Option<Normal<N>>,
+) -> Outcome<N>
 where
     Const<N>: DimMin<Const<N>, Output = Const<N>>,
 {
     for _ in 0..iterations {
         let Some(n) = normal(&x) else { break };
-        let Some(step) = n.jtj.lu().solve(&(-n.jtr)) else { return Outcome { x, singular: true } };
+        let Some(step) = n.jtj.lu().solve(&(-n.jtr)) else {
+            return Outcome { x, singular: true };
+        };
         x += step;
         if step.norm() < tol {
             break;
@@ -51,7 +61,12 @@ where
 
 /// Levenberg–Marquardt from `x` (damping λ starts at 10⁻³, ×0.3 on success, ×10 on failure,
 /// ten tries a step): stops when no damped step lowers `cost` or a step is below 10⁻⁹.
-pub fn levenberg_marquardt<const N: usize>(mut x: SVector<f64, N>, iterations: usize, normal: impl Fn(&SVector<f64, N>) -> Normal<N>, cost: impl Fn(&SVector<f64, N>) -> f64) -> SVector<f64, N>
+pub fn levenberg_marquardt<const N: usize>(
+    mut x: SVector<f64, N>,
+    iterations: usize,
+    normal: impl Fn(&SVector<f64, N>) -> Normal<N>,
+    cost: impl Fn(&SVector<f64, N>) -> f64,
+) -> SVector<f64, N>
 where
     Const<N>: DimMin<Const<N>, Output = Const<N>>,
 {
@@ -65,7 +80,9 @@ where
             for k in 0..N {
                 a[(k, k)] *= 1.0 + lambda;
             }
-            let Some(step) = a.lu().solve(&(-n.jtr)) else { break };
+            let Some(step) = a.lu().solve(&(-n.jtr)) else {
+                break;
+            };
             let next = x + step;
             let nc = cost(&next);
             if nc < c {
@@ -97,7 +114,13 @@ pub fn plane_z(pts: &[[f64; 3]]) -> Option<[f64; 3]> {
     let (mut sxx, mut sxy, mut syy, mut sxz, mut syz) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for p in pts {
         let (x, y, z) = (p[0] - mx, p[1] - my, p[2] - mz);
-        (sxx, sxy, syy, sxz, syz) = (sxx + x * x, sxy + x * y, syy + y * y, sxz + x * z, syz + y * z);
+        (sxx, sxy, syy, sxz, syz) = (
+            sxx + x * x,
+            sxy + x * y,
+            syy + y * y,
+            sxz + x * z,
+            syz + y * z,
+        );
     }
     let det = sxx * syy - sxy * sxy;
     if det.abs() < 1e-9 {

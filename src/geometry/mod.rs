@@ -11,5 +11,5 @@ pub mod raster;
 pub mod shape;
 pub mod voxel;
 
-pub use index::{sampled_spacing, spacing, Index};
-pub use shape::{basis, Shape};
+pub use index::{Index, sampled_spacing, spacing};
+pub use shape::{Shape, basis};

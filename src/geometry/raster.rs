@@ -17,7 +17,14 @@ impl Raster {
         let y0 = (lo[1] / cell).floor() * cell - cell;
         let nx = (((hi[0] - x0) / cell).ceil() as usize + 2).max(1);
         let ny = (((hi[1] - y0) / cell).ceil() as usize + 2).max(1);
-        Raster { x0, y0, cell, nx, ny, data: vec![f32::NAN; nx * ny] }
+        Raster {
+            x0,
+            y0,
+            cell,
+            nx,
+            ny,
+            data: vec![f32::NAN; nx * ny],
+        }
     }
 
     pub fn get(&self, i: usize, j: usize) -> f32 {
@@ -30,13 +37,20 @@ impl Raster {
 
     /// Cell index of a local position, clamped into the grid.
     pub fn index(&self, x: f32, y: f32) -> (usize, usize) {
-        let i = ((x - self.x0) / self.cell).floor().clamp(0.0, (self.nx - 1) as f32) as usize;
-        let j = ((y - self.y0) / self.cell).floor().clamp(0.0, (self.ny - 1) as f32) as usize;
+        let i = ((x - self.x0) / self.cell)
+            .floor()
+            .clamp(0.0, (self.nx - 1) as f32) as usize;
+        let j = ((y - self.y0) / self.cell)
+            .floor()
+            .clamp(0.0, (self.ny - 1) as f32) as usize;
         (i, j)
     }
 
     pub fn center(&self, i: usize, j: usize) -> (f32, f32) {
-        (self.x0 + (i as f32 + 0.5) * self.cell, self.y0 + (j as f32 + 0.5) * self.cell)
+        (
+            self.x0 + (i as f32 + 0.5) * self.cell,
+            self.y0 + (j as f32 + 0.5) * self.cell,
+        )
     }
 
     /// Bilinear sample between cell centres (edge cells extend flat). Assumes no NaN.
@@ -94,7 +108,16 @@ impl Raster {
     }
 }
 
-pub const NEIGHBOURS8: [(i64, i64); 8] = [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)];
+pub const NEIGHBOURS8: [(i64, i64); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
 
 #[cfg(test)]
 mod tests {

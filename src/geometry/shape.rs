@@ -4,13 +4,19 @@ use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 
 /// An orthonormal pair spanning the plane normal to the unit vector `a`.
 pub fn basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if a.z.abs() < 0.9 { Vector3::z() } else { Vector3::x() };
+    let helper = if a.z.abs() < 0.9 {
+        Vector3::z()
+    } else {
+        Vector3::x()
+    };
     let u = a.cross(&helper).normalize();
     (u, a.cross(&u))
 }
 
 /// Centroid and covariance of at least three points.
-fn covariance<'a>(points: impl Iterator<Item = &'a [f32; 3]> + Clone) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+fn covariance<'a>(
+    points: impl Iterator<Item = &'a [f32; 3]> + Clone,
+) -> Option<(Vector3<f64>, Matrix3<f64>)> {
     let mut n = 0usize;
     let mut c = Vector3::zeros();
     for p in points.clone() {
@@ -70,15 +76,19 @@ mod tests {
 
     #[test]
     fn plane_and_stem_patch_normals() {
-        let plane: Vec<[f32; 3]> = (0..100).map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0]).collect();
+        let plane: Vec<[f32; 3]> = (0..100)
+            .map(|i| [(i % 10) as f32, (i / 10) as f32, 0.0])
+            .collect();
         let s = Shape::of(plane.iter()).unwrap();
         assert!(s.normal().z.abs() > 0.999);
         assert!(s.values[0] < 1e-9 && s.values[1] > 0.5);
         // A vertical cylinder patch: horizontal normal.
-        let patch: Vec<[f32; 3]> = (0..100).map(|i| {
-            let t = (i % 10) as f32 * 0.02;
-            [0.2 * t.cos(), 0.2 * t.sin(), (i / 10) as f32 * 0.02]
-        }).collect();
+        let patch: Vec<[f32; 3]> = (0..100)
+            .map(|i| {
+                let t = (i % 10) as f32 * 0.02;
+                [0.2 * t.cos(), 0.2 * t.sin(), (i / 10) as f32 * 0.02]
+            })
+            .collect();
         assert!(Shape::of(patch.iter()).unwrap().normal().z.abs() < 0.01);
     }
 }

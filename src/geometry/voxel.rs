@@ -30,13 +30,16 @@ impl VoxelKey {
 
     /// The cell of `p`, or `None` when it lies beyond ±2²⁰ cells.
     pub fn checked(p: &[f32; 3], cell: f64) -> Option<VoxelKey> {
-        let ok = p.iter().all(|v| ((*v as f64 / cell).floor() as i64).abs() < HALF);
+        let ok = p
+            .iter()
+            .all(|v| ((*v as f64 / cell).floor() as i64).abs() < HALF);
         ok.then(|| VoxelKey::of_f32(p, cell))
     }
 
     /// The cell `d` cells away.
     pub fn neighbour(self, d: (i64, i64, i64)) -> VoxelKey {
-        let shift = |v: u64, off: u32, by: i64| ((((v >> off) & MASK) as i64 + by) as u64 & MASK) << off;
+        let shift =
+            |v: u64, off: u32, by: i64| ((((v >> off) & MASK) as i64 + by) as u64 & MASK) << off;
         VoxelKey(shift(self.0, 42, d.0) | shift(self.0, 21, d.1) | shift(self.0, 0, d.2))
     }
 
@@ -74,7 +77,11 @@ pub const NEIGHBOURS26: [(i64, i64, i64); 26] = {
 
 /// (key, point index) of every point, sorted by key then index.
 pub fn sorted_keys(points: &[[f32; 3]], cell: f64) -> Vec<(u64, u32)> {
-    let mut keyed: Vec<(u64, u32)> = points.par_iter().enumerate().map(|(i, q)| (VoxelKey::of_f32(q, cell).0, i as u32)).collect();
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, q)| (VoxelKey::of_f32(q, cell).0, i as u32))
+        .collect();
     keyed.par_sort_unstable();
     keyed
 }
@@ -98,14 +105,18 @@ pub fn centroid(points: &[[f32; 3]], run: &[(u64, u32)]) -> [f32; 3] {
 /// Voxel patches: centroids, and the point indices of each (in voxel-key order).
 pub fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
     let keyed = sorted_keys(points, cell);
-    runs(&keyed).map(|run| (centroid(points, run), run.iter().map(|g| g.1).collect())).unzip()
+    runs(&keyed)
+        .map(|run| (centroid(points, run), run.iter().map(|g| g.1).collect()))
+        .unzip()
 }
 
 /// Voxel centroids of f64 points, in voxel-key order (independent of the input order).
 pub fn centroids(points: &[Vector3<f64>], cell: f64) -> Vec<[f32; 3]> {
     let mut acc: HashMap<u64, (Vector3<f64>, u32), FastHash> = HashMap::with_hasher(FastHash);
     for q in points {
-        let e = acc.entry(VoxelKey::of([q.x, q.y, q.z], cell).0).or_insert((Vector3::zeros(), 0));
+        let e = acc
+            .entry(VoxelKey::of([q.x, q.y, q.z], cell).0)
+            .or_insert((Vector3::zeros(), 0));
         e.0 += q;
         e.1 += 1;
     }
@@ -131,9 +142,15 @@ mod tests {
         let b = VoxelKey::of([0.15, -3.05, -0.95], 0.1);
         assert!(a < b);
         assert_eq!(a.neighbour((1, 0, 0)).x(), b.x());
-        assert_eq!(VoxelKey::of([0.25, 0.35, -0.85], 0.1), a.neighbour((2, 0, 1)));
+        assert_eq!(
+            VoxelKey::of([0.25, 0.35, -0.85], 0.1),
+            a.neighbour((2, 0, 1))
+        );
         assert!(VoxelKey::checked(&[2e6, 0.0, 0.0], 1.0).is_none());
-        let (c, m) = patches(&[[0.01, 0.01, 0.0], [0.03, 0.01, 0.0], [0.5, 0.5, 0.5]], 0.1);
+        let (c, m) = patches(
+            &[[0.01, 0.01, 0.0], [0.03, 0.01, 0.0], [0.5, 0.5, 0.5]],
+            0.1,
+        );
         assert_eq!(m, vec![vec![0, 1], vec![2]]);
         assert!((c[0][0] - 0.02).abs() < 1e-7);
     }

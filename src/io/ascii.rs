@@ -28,7 +28,9 @@ pub fn read_from(mut f: impl BufRead, scan: u16, max_points: u64) -> Result<Clou
         if let Some(p) = parse_xyz(&String::from_utf8_lossy(&line)) {
             pts.push(p);
             if pts.len() as u64 > max_points {
-                return Err(Error::Format(format!("holds more than the {max_points} points the job's memory budget allows")));
+                return Err(Error::Format(format!(
+                    "holds more than the {max_points} points the job's memory budget allows"
+                )));
             }
         }
     }
@@ -39,7 +41,9 @@ pub fn read_from(mut f: impl BufRead, scan: u16, max_points: u64) -> Result<Clou
 }
 
 fn parse_xyz(line: &str) -> Option<[f64; 3]> {
-    let mut it = line.split(|c: char| c.is_whitespace() || c == ',' || c == ';').filter(|s| !s.is_empty());
+    let mut it = line
+        .split(|c: char| c.is_whitespace() || c == ',' || c == ';')
+        .filter(|s| !s.is_empty());
     let mut p = [0.0f64; 3];
     for v in &mut p {
         *v = it.next()?.parse().ok()?;

@@ -62,7 +62,8 @@ struct Checked {
 
 /// Parses and checks the header, VLRs, EVLRs and (LAZ) chunk table of a file.
 pub fn inspect(path: &Path) -> Result<ScanInfo> {
-    let file = std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+    let file =
+        std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
     inspect_reader(BufReader::new(file))
 }
 
@@ -83,7 +84,10 @@ pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Resul
         bounds_max: [b.max.x, b.max.y, b.max.z],
         scale: [t.x.scale, t.y.scale, t.z.scale],
         offset: [t.x.offset, t.y.offset, t.z.offset],
-        epsg: h.get_geotiff_crs().ok().flatten().and_then(|c| c.get_projected_crs_geo_key_value().or_else(|| c.get_geodetic_crs_geo_key_value())),
+        epsg: h.get_geotiff_crs().ok().flatten().and_then(|c| {
+            c.get_projected_crs_geo_key_value()
+                .or_else(|| c.get_geodetic_crs_geo_key_value())
+        }),
         has_wkt: h.has_wkt_crs(),
     })
 }
@@ -92,41 +96,81 @@ pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Resul
 fn check<R: Read + Seek>(r: &mut R) -> Result<Checked> {
     let size = r.seek(SeekFrom::End(0))?;
     r.seek(SeekFrom::Start(0))?;
-    let h = las::raw::Header::read_from(&mut *r).map_err(|e| bad(format!("not a readable LAS/LAZ file: {e}")))?;
+    let h = las::raw::Header::read_from(&mut *r)
+        .map_err(|e| bad(format!("not a readable LAS/LAZ file: {e}")))?;
     let v = h.version;
     if v.major != 1 || v.minor > 4 {
-        return Err(bad(format!("LAS version {}.{} is not 1.0–1.4", v.major, v.minor)));
+        return Err(bad(format!(
+            "LAS version {}.{} is not 1.0–1.4",
+            v.major, v.minor
+        )));
     }
     if h.header_size < v.header_size() {
-        return Err(bad(format!("header size {} is below the {} bytes of a LAS {}.{} header", h.header_size, v.header_size(), v.major, v.minor)));
+        return Err(bad(format!(
+            "header size {} is below the {} bytes of a LAS {}.{} header",
+            h.header_size,
+            v.header_size(),
+            v.major,
+            v.minor
+        )));
     }
     let offset_to_points = u64::from(h.offset_to_point_data);
     if offset_to_points < u64::from(h.header_size) || offset_to_points > size {
-        return Err(bad(format!("offset to point data {offset_to_points} lies outside the file ({size} bytes) or inside the header")));
+        return Err(bad(format!(
+            "offset to point data {offset_to_points} lies outside the file ({size} bytes) or inside the header"
+        )));
     }
     let compressed = h.point_data_record_format & 0x80 != 0;
     let format = h.point_data_record_format & 0x3f;
-    let min = *MIN_RECORD.get(format as usize).ok_or_else(|| bad(format!("point format {} is not 0–10 (or 128–138 compressed)", h.point_data_record_format)))?;
+    let min = *MIN_RECORD.get(format as usize).ok_or_else(|| {
+        bad(format!(
+            "point format {} is not 0–10 (or 128–138 compressed)",
+            h.point_data_record_format
+        ))
+    })?;
     if h.point_data_record_length < min {
-        return Err(bad(format!("record length {} is below the {min} bytes of point format {format}", h.point_data_record_length)));
+        return Err(bad(format!(
+            "record length {} is below the {min} bytes of point format {format}",
+            h.point_data_record_length
+        )));
     }
     let count = point_count(&h)?;
     check_transforms(&h)?;
-    let vlrs = walk_vlrs(r, u64::from(h.header_size), u64::from(h.number_of_variable_length_records), offset_to_points)?;
+    let vlrs = walk_vlrs(
+        r,
+        u64::from(h.header_size),
+        u64::from(h.number_of_variable_length_records),
+        offset_to_points,
+    )?;
     if let Some(e) = &h.evlr {
         walk_evlrs(r, e.start_of_first_evlr, u64::from(e.number_of_evlrs), size)?;
     }
     let record = u64::from(h.point_data_record_length);
     if compressed {
-        let laz = vlrs.laszip.ok_or_else(|| bad("compressed point format without a laszip VLR"))?;
+        let laz = vlrs
+            .laszip
+            .ok_or_else(|| bad("compressed point format without a laszip VLR"))?;
         check_chunks(r, &laz, count, offset_to_points, size, record)?;
     } else {
-        let need = count.checked_mul(record).and_then(|b| b.checked_add(offset_to_points)).ok_or_else(|| bad(format!("{count} points of {record} bytes overflow a file size")))?;
+        let need = count
+            .checked_mul(record)
+            .and_then(|b| b.checked_add(offset_to_points))
+            .ok_or_else(|| {
+                bad(format!(
+                    "{count} points of {record} bytes overflow a file size"
+                ))
+            })?;
         if size < need {
-            return Err(bad(format!("truncated: header declares {count} points ({need} bytes), file has {size} bytes")));
+            return Err(bad(format!(
+                "truncated: header declares {count} points ({need} bytes), file has {size} bytes"
+            )));
         }
     }
-    Ok(Checked { count, record_length: h.point_data_record_length, compressed })
+    Ok(Checked {
+        count,
+        record_length: h.point_data_record_length,
+        compressed,
+    })
 }
 
 /// The point count, with the LAS 1.4 legacy and 64-bit fields reconciled.
@@ -135,7 +179,10 @@ fn point_count(h: &las::raw::Header) -> Result<u64> {
     let count = match h.large_file {
         Some(lf) if lf.number_of_point_records > 0 => {
             if legacy != 0 && legacy != lf.number_of_point_records {
-                return Err(bad(format!("legacy point count {legacy} disagrees with the 64-bit count {}; repair the header", lf.number_of_point_records)));
+                return Err(bad(format!(
+                    "legacy point count {legacy} disagrees with the 64-bit count {}; repair the header",
+                    lf.number_of_point_records
+                )));
             }
             lf.number_of_point_records
         }
@@ -153,21 +200,36 @@ fn point_count(h: &las::raw::Header) -> Result<u64> {
 fn check_transforms(h: &las::raw::Header) -> Result<()> {
     let scale = [h.x_scale_factor, h.y_scale_factor, h.z_scale_factor];
     let offset = [h.x_offset, h.y_offset, h.z_offset];
-    if scale.iter().any(|s| !(s.is_finite() && *s >= 1e-9 && *s <= 1.0)) {
-        return Err(bad(format!("scale factors {scale:?} must lie within 1e-9..1 m")));
+    if scale
+        .iter()
+        .any(|s| !(s.is_finite() && *s >= 1e-9 && *s <= 1.0))
+    {
+        return Err(bad(format!(
+            "scale factors {scale:?} must lie within 1e-9..1 m"
+        )));
     }
-    if offset.iter().any(|o| !(o.is_finite() && o.abs() <= MAX_OFFSET)) {
-        return Err(bad(format!("offsets {offset:?} must be finite and within ±1e9 m")));
+    if offset
+        .iter()
+        .any(|o| !(o.is_finite() && o.abs() <= MAX_OFFSET))
+    {
+        return Err(bad(format!(
+            "offsets {offset:?} must be finite and within ±1e9 m"
+        )));
     }
     let bounds = [(h.min_x, h.max_x), (h.min_y, h.max_y), (h.min_z, h.max_z)];
     for (a, (lo, hi)) in bounds.iter().enumerate() {
         if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-            return Err(bad("header bounds are invalid (not finite, or min above max)"));
+            return Err(bad(
+                "header bounds are invalid (not finite, or min above max)",
+            ));
         }
         // Coordinates are i32 multiples of the scale around the offset.
         let reach = 2_147_483_647.0 * scale[a];
         if (lo - offset[a]).abs() > reach * 1.001 || (hi - offset[a]).abs() > reach * 1.001 {
-            return Err(bad(format!("header bounds {lo}..{hi} cannot be stored with scale {} around offset {}", scale[a], offset[a])));
+            return Err(bad(format!(
+                "header bounds {lo}..{hi} cannot be stored with scale {} around offset {}",
+                scale[a], offset[a]
+            )));
         }
     }
     Ok(())
@@ -184,21 +246,28 @@ fn walk_vlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, end: u64) -> Result<
     let mut out = Vlrs::default();
     for k in 0..n {
         if at + 54 > end {
-            return Err(bad(format!("VLR {k} of {n} runs past the start of the point data")));
+            return Err(bad(format!(
+                "VLR {k} of {n} runs past the start of the point data"
+            )));
         }
         r.seek(SeekFrom::Start(at))?;
         let mut head = [0u8; 54];
         r.read_exact(&mut head)?;
         let len = u64::from(u16::from_le_bytes([head[20], head[21]]));
         if at + 54 + len > end {
-            return Err(bad(format!("VLR {k} of {n} runs past the start of the point data")));
+            return Err(bad(format!(
+                "VLR {k} of {n} runs past the start of the point data"
+            )));
         }
-        let user = String::from_utf8_lossy(&head[2..18]).trim_end_matches('\0').to_string();
+        let user = String::from_utf8_lossy(&head[2..18])
+            .trim_end_matches('\0')
+            .to_string();
         let record = u16::from_le_bytes([head[18], head[19]]);
         if user == laz::LazVlr::USER_ID && record == laz::LazVlr::RECORD_ID {
             let mut data = vec![0u8; len as usize];
             r.read_exact(&mut data)?;
-            out.laszip = Some(laz::LazVlr::from_buffer(&data).map_err(|e| bad(format!("laszip VLR: {e}")))?);
+            out.laszip =
+                Some(laz::LazVlr::from_buffer(&data).map_err(|e| bad(format!("laszip VLR: {e}")))?);
         }
         at += 54 + len;
     }
@@ -209,22 +278,42 @@ fn walk_vlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, end: u64) -> Result<
 fn walk_evlrs<R: Read + Seek>(r: &mut R, start: u64, n: u64, size: u64) -> Result<()> {
     let mut at = start;
     for k in 0..n {
-        let head_end = at.checked_add(60).filter(|e| *e <= size).ok_or_else(|| bad(format!("EVLR {k} of {n} lies outside the file")))?;
+        let head_end = at
+            .checked_add(60)
+            .filter(|e| *e <= size)
+            .ok_or_else(|| bad(format!("EVLR {k} of {n} lies outside the file")))?;
         r.seek(SeekFrom::Start(at + 20))?;
         let mut len = [0u8; 8];
         r.read_exact(&mut len)?;
         let len = u64::from_le_bytes(len);
-        at = head_end.checked_add(len).filter(|e| *e <= size).ok_or_else(|| bad(format!("EVLR {k} of {n} declares {len} bytes, past the end of the file")))?;
+        at = head_end
+            .checked_add(len)
+            .filter(|e| *e <= size)
+            .ok_or_else(|| {
+                bad(format!(
+                    "EVLR {k} of {n} declares {len} bytes, past the end of the file"
+                ))
+            })?;
     }
     Ok(())
 }
 
 /// The LAZ chunk table must exist, hold a plausible number of chunks, and account for exactly
 /// the declared points within the file's bytes.
-fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: u64, size: u64, record: u64) -> Result<()> {
+fn check_chunks<R: Read + Seek>(
+    r: &mut R,
+    vlr: &laz::LazVlr,
+    count: u64,
+    data: u64,
+    size: u64,
+    record: u64,
+) -> Result<()> {
     let per_point = (size - data) as f64 / count as f64;
     if per_point < LAZ_MIN_BYTES_PER_POINT {
-        return Err(bad(format!("declares {count} points in {} compressed bytes ({per_point:.2e} bytes a point): no real scan compresses that far", size - data)));
+        return Err(bad(format!(
+            "declares {count} points in {} compressed bytes ({per_point:.2e} bytes a point): no real scan compresses that far",
+            size - data
+        )));
     }
     if size < data + 8 {
         return Err(bad("LAZ file ends before its chunk table offset"));
@@ -239,7 +328,10 @@ fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: 
         r.read_exact(&mut raw)?;
         table = i64::from_le_bytes(raw);
     }
-    let table = u64::try_from(table).ok().filter(|t| *t > data && t.saturating_add(8) <= size).ok_or_else(|| bad("LAZ chunk table is missing or lies outside the file"))?;
+    let table = u64::try_from(table)
+        .ok()
+        .filter(|t| *t > data && t.saturating_add(8) <= size)
+        .ok_or_else(|| bad("LAZ chunk table is missing or lies outside the file"))?;
     r.seek(SeekFrom::Start(table + 4))?;
     let mut n = [0u8; 4];
     r.read_exact(&mut n)?;
@@ -247,31 +339,59 @@ fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: 
     // Each chunk holds at least one point, stored raw at its start.
     let limit = count.min((size - data) / record.max(1)).min(MAX_CHUNKS);
     if chunks == 0 || chunks > limit {
-        return Err(bad(format!("LAZ chunk table lists {chunks} chunks for {count} points in {} bytes", size - data)));
+        return Err(bad(format!(
+            "LAZ chunk table lists {chunks} chunks for {count} points in {} bytes",
+            size - data
+        )));
     }
     if !vlr.uses_variable_size_chunks() && u64::from(vlr.chunk_size()) > MAX_CHUNK_POINTS {
-        return Err(bad(format!("LAZ chunk size {} is beyond any writer's ({MAX_CHUNK_POINTS} at most)", vlr.chunk_size())));
+        return Err(bad(format!(
+            "LAZ chunk size {} is beyond any writer's ({MAX_CHUNK_POINTS} at most)",
+            vlr.chunk_size()
+        )));
     }
     r.seek(SeekFrom::Start(table))?;
-    let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks()).map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
-    if let Some(e) = entries.as_ref().iter().find(|e| e.point_count > MAX_CHUNK_POINTS || e.point_count as f64 * LAZ_MIN_BYTES_PER_POINT > e.byte_count as f64 + 1.0) {
-        return Err(bad(format!("a LAZ chunk declares {} points in {} bytes", e.point_count, e.byte_count)));
+    let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks())
+        .map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
+    if let Some(e) = entries.as_ref().iter().find(|e| {
+        e.point_count > MAX_CHUNK_POINTS
+            || e.point_count as f64 * LAZ_MIN_BYTES_PER_POINT > e.byte_count as f64 + 1.0
+    }) {
+        return Err(bad(format!(
+            "a LAZ chunk declares {} points in {} bytes",
+            e.point_count, e.byte_count
+        )));
     }
-    let bytes: u64 = entries.as_ref().iter().map(|e| e.byte_count).fold(0u64, u64::saturating_add);
+    let bytes: u64 = entries
+        .as_ref()
+        .iter()
+        .map(|e| e.byte_count)
+        .fold(0u64, u64::saturating_add);
     if bytes > size - data {
-        return Err(bad(format!("LAZ chunks hold {bytes} bytes, more than the file's {}", size - data)));
+        return Err(bad(format!(
+            "LAZ chunks hold {bytes} bytes, more than the file's {}",
+            size - data
+        )));
     }
     let points = if vlr.uses_variable_size_chunks() {
-        entries.as_ref().iter().map(|e| e.point_count).fold(0u64, u64::saturating_add)
+        entries
+            .as_ref()
+            .iter()
+            .map(|e| e.point_count)
+            .fold(0u64, u64::saturating_add)
     } else {
         let per = u64::from(vlr.chunk_size());
         if chunks != count.div_ceil(per.max(1)) {
-            return Err(bad(format!("LAZ chunk table lists {chunks} chunks of {per} points, but the header declares {count} points")));
+            return Err(bad(format!(
+                "LAZ chunk table lists {chunks} chunks of {per} points, but the header declares {count} points"
+            )));
         }
         count
     };
     if points != count {
-        return Err(bad(format!("LAZ chunks hold {points} points, the header declares {count}")));
+        return Err(bad(format!(
+            "LAZ chunks hold {points} points, the header declares {count}"
+        )));
     }
     Ok(())
 }
@@ -279,7 +399,8 @@ fn check_chunks<R: Read + Seek>(r: &mut R, vlr: &laz::LazVlr, count: u64, data: 
 /// Reads every point, in 1 M-point chunks, into a cloud (origin from the header bounds).
 /// A file holding more than `max_points` is refused before it outgrows the caller's memory.
 pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
-    let file = std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+    let file =
+        std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
     read_from(BufReader::new(file), scan, max_points).map_err(|e| match e {
         Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
         other => other,
@@ -287,10 +408,17 @@ pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
 }
 
 /// [`read`] on any seekable source.
-pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, max_points: u64) -> Result<Cloud> {
+pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
+    mut r: R,
+    scan: u16,
+    max_points: u64,
+) -> Result<Cloud> {
     let checked = check(&mut r)?;
     if checked.count > max_points {
-        return Err(bad(format!("holds {} points, more than the {max_points} the job's memory budget allows", checked.count)));
+        return Err(bad(format!(
+            "holds {} points, more than the {max_points} the job's memory budget allows",
+            checked.count
+        )));
     }
     r.seek(SeekFrom::Start(0))?;
     let mut reader = Reader::new(r)?;
@@ -313,7 +441,9 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(mut r: R, scan: u16, ma
             cloud.push_world([x, y, z], scan, u8::from(c));
         }
         if cloud.len() as u64 > max_points {
-            return Err(bad(format!("holds more than the {max_points} points the job's memory budget allows")));
+            return Err(bad(format!(
+                "holds more than the {max_points} points the job's memory budget allows"
+            )));
         }
     }
     if cloud.is_empty() {
@@ -337,15 +467,30 @@ pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
     builder.point_format = las::point::Format::new(0)?;
     let scale = 0.0001;
     builder.transforms = las::Vector {
-        x: las::Transform { scale, offset: cloud.origin[0] },
-        y: las::Transform { scale, offset: cloud.origin[1] },
-        z: las::Transform { scale, offset: cloud.origin[2] },
+        x: las::Transform {
+            scale,
+            offset: cloud.origin[0],
+        },
+        y: las::Transform {
+            scale,
+            offset: cloud.origin[1],
+        },
+        z: las::Transform {
+            scale,
+            offset: cloud.origin[2],
+        },
     };
     let header = builder.into_header()?;
     let mut w = las::Writer::from_path(path, header)?;
     for i in 0..cloud.len() {
         let p = cloud.world(i);
-        w.write_point(las::Point { x: p[0], y: p[1], z: p[2], point_source_id: cloud.scan[i], ..Default::default() })?;
+        w.write_point(las::Point {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            point_source_id: cloud.scan[i],
+            ..Default::default()
+        })?;
     }
     w.close()?;
     Ok(())

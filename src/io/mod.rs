@@ -21,12 +21,19 @@ pub enum CloudFormat {
 
 impl CloudFormat {
     pub fn of(path: &Path) -> Result<CloudFormat> {
-        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .unwrap_or("")
+            .to_ascii_lowercase();
         match ext.as_str() {
             "las" | "laz" => Ok(CloudFormat::Las),
             "xyz" | "txt" | "pts" | "csv" | "asc" => Ok(CloudFormat::Ascii),
             "ply" => Ok(CloudFormat::Ply),
-            _ => Err(Error::Format(format!("{}: unsupported file extension {ext:?} (las, laz, ply, xyz, txt, pts, csv)", path.display()))),
+            _ => Err(Error::Format(format!(
+                "{}: unsupported file extension {ext:?} (las, laz, ply, xyz, txt, pts, csv)",
+                path.display()
+            ))),
         }
     }
 }
@@ -45,7 +52,8 @@ pub fn read_scans(paths: &[impl AsRef<Path>], max_points: u64) -> Result<Cloud> 
     let mut all: Option<Cloud> = None;
     for (i, p) in paths.iter().enumerate() {
         let left = max_points.saturating_sub(all.as_ref().map_or(0, |a| a.len() as u64));
-        let scan = u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
+        let scan =
+            u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
         let c = read_cloud(p.as_ref(), scan, left)?;
         match &mut all {
             None => all = Some(c),

@@ -10,8 +10,14 @@ use crate::pipeline::Output;
 pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("trees.csv"), tables::trees_csv(&out.trees)?)?;
-    std::fs::write(dir.join("stem_curves.csv"), tables::curves_csv(&out.curves)?)?;
-    std::fs::write(dir.join("plot.json"), serde_json::to_vec_pretty(&out.summary)?)?;
+    std::fs::write(
+        dir.join("stem_curves.csv"),
+        tables::curves_csv(&out.curves)?,
+    )?;
+    std::fs::write(
+        dir.join("plot.json"),
+        serde_json::to_vec_pretty(&out.summary)?,
+    )?;
     if let Some(r) = &out.summary.registration {
         std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
     }
@@ -26,8 +32,16 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         }
     }
     let o = out.summary.origin;
-    let epsg = out.summary.crs.strip_prefix("EPSG:").and_then(|c| c.parse::<u16>().ok());
-    for (name, r, shift) in [("dtm", &out.dtm, o[2]), ("dsm", &out.dsm, o[2]), ("chm", &out.chm, 0.0)] {
+    let epsg = out
+        .summary
+        .crs
+        .strip_prefix("EPSG:")
+        .and_then(|c| c.parse::<u16>().ok());
+    for (name, r, shift) in [
+        ("dtm", &out.dtm, o[2]),
+        ("dsm", &out.dsm, o[2]),
+        ("chm", &out.chm, 0.0),
+    ] {
         write_ascii_grid(&dir.join(format!("{name}.asc")), r, o, shift)?;
         write_geotiff(&dir.join(format!("{name}.tif")), r, o, shift, epsg)?;
     }

@@ -27,7 +27,11 @@ fn decode(t: &str, b: &[u8], enc: Enc) -> f64 {
     macro_rules! get {
         ($ty:ty, $n:expr) => {{
             let a: [u8; $n] = b[..$n].try_into().unwrap_or([0; $n]);
-            (if enc == Enc::Le { <$ty>::from_le_bytes(a) } else { <$ty>::from_be_bytes(a) }) as f64
+            (if enc == Enc::Le {
+                <$ty>::from_le_bytes(a)
+            } else {
+                <$ty>::from_be_bytes(a)
+            }) as f64
         }};
     }
     match t {
@@ -45,7 +49,13 @@ fn decode(t: &str, b: &[u8], enc: Enc) -> f64 {
 pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
     let file = std::fs::File::open(path)?;
     let size = file.metadata()?.len();
-    read_from(BufReader::with_capacity(1 << 20, file), size, scan, max_points).map_err(|e| match e {
+    read_from(
+        BufReader::with_capacity(1 << 20, file),
+        size,
+        scan,
+        max_points,
+    )
+    .map_err(|e| match e {
         Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
         other => other,
     })
@@ -69,7 +79,14 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
         }
         let w: Vec<&str> = line.split_whitespace().collect();
         match w.as_slice() {
-            ["format", f, ..] => enc = Some(match *f { "ascii" => Enc::Ascii, "binary_little_endian" => Enc::Le, "binary_big_endian" => Enc::Be, _ => return Err(bad("unknown format")) }),
+            ["format", f, ..] => {
+                enc = Some(match *f {
+                    "ascii" => Enc::Ascii,
+                    "binary_little_endian" => Enc::Le,
+                    "binary_big_endian" => Enc::Be,
+                    _ => return Err(bad("unknown format")),
+                })
+            }
             ["element", name, n] => {
                 in_vertex = *name == "vertex";
                 if in_vertex {
@@ -78,7 +95,9 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
                     before_vertex += 1;
                 }
             }
-            ["property", "list", ..] if in_vertex => return Err(bad("list properties on vertices are not supported")),
+            ["property", "list", ..] if in_vertex => {
+                return Err(bad("list properties on vertices are not supported"));
+            }
             ["property", t, name] if in_vertex => props.push((t.to_string(), name.to_string())),
             ["end_header"] => break,
             _ => {}
@@ -88,34 +107,62 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
         return Err(bad("the vertex element must come first"));
     }
     let enc = enc.ok_or_else(|| bad("no format line"))?;
-    let col = |n: &str| props.iter().position(|p| p.1 == n).ok_or_else(|| bad(&format!("no {n} property")));
+    let col = |n: &str| {
+        props
+            .iter()
+            .position(|p| p.1 == n)
+            .ok_or_else(|| bad(&format!("no {n} property")))
+    };
     let (ix, iy, iz) = (col("x")?, col("y")?, col("z")?);
-    let sizes: Vec<usize> = props.iter().map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0)))).collect::<Result<_>>()?;
+    let sizes: Vec<usize> = props
+        .iter()
+        .map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0))))
+        .collect::<Result<_>>()?;
     // The smallest a vertex can take: its binary record, or one digit and a separator per
     // property in ASCII. A count the file cannot hold is refused before anything is reserved.
-    let least = if enc == Enc::Ascii { 2 * props.len() } else { sizes.iter().sum() } as u64;
+    let least = if enc == Enc::Ascii {
+        2 * props.len()
+    } else {
+        sizes.iter().sum()
+    } as u64;
     if (count as u64).saturating_mul(least) > size {
-        return Err(bad(&format!("declares {count} vertices; the file's {size} bytes hold at most {}", size / least.max(1))));
+        return Err(bad(&format!(
+            "declares {count} vertices; the file's {size} bytes hold at most {}",
+            size / least.max(1)
+        )));
     }
     if count as u64 > max_points {
-        return Err(bad(&format!("holds {count} points, more than the {max_points} the job's memory budget allows")));
+        return Err(bad(&format!(
+            "holds {count} points, more than the {max_points} the job's memory budget allows"
+        )));
     }
     let mut pts = Vec::with_capacity(count);
     if enc == Enc::Ascii {
         for _ in 0..count {
             line.clear();
             r.read_line(&mut line)?;
-            let v: Vec<f64> = line.split_whitespace().map_while(|t| t.parse().ok()).collect();
+            let v: Vec<f64> = line
+                .split_whitespace()
+                .map_while(|t| t.parse().ok())
+                .collect();
             if v.len() < props.len() {
                 return Err(bad("truncated vertex data"));
             }
             pts.push([v[ix], v[iy], v[iz]]);
         }
     } else {
-        let offs: Vec<usize> = sizes.iter().scan(0, |o, s| { let v = *o; *o += s; Some(v) }).collect();
+        let offs: Vec<usize> = sizes
+            .iter()
+            .scan(0, |o, s| {
+                let v = *o;
+                *o += s;
+                Some(v)
+            })
+            .collect();
         let mut rec = vec![0u8; sizes.iter().sum()];
         for _ in 0..count {
-            r.read_exact(&mut rec).map_err(|_| bad("truncated vertex data"))?;
+            r.read_exact(&mut rec)
+                .map_err(|_| bad("truncated vertex data"))?;
             let g = |k: usize| decode(&props[k].0, &rec[offs[k]..], enc);
             pts.push([g(ix), g(iy), g(iz)]);
         }
@@ -144,15 +191,31 @@ mod tests {
             bytes.extend(z.to_le_bytes());
         }
         std::fs::write(&b, &bytes).unwrap();
-        let (ca, cb) = (read(&a, 0, u64::MAX).unwrap(), read(&b, 0, u64::MAX).unwrap());
+        let (ca, cb) = (
+            read(&a, 0, u64::MAX).unwrap(),
+            read(&b, 0, u64::MAX).unwrap(),
+        );
         assert_eq!(ca.len(), 2);
         assert_eq!(ca.world(1), [4.0, 5.0, 6.25]);
-        assert_eq!((0..2).map(|i| ca.world(i)).collect::<Vec<_>>(), (0..2).map(|i| cb.world(i)).collect::<Vec<_>>());
+        assert_eq!(
+            (0..2).map(|i| ca.world(i)).collect::<Vec<_>>(),
+            (0..2).map(|i| cb.world(i)).collect::<Vec<_>>()
+        );
         std::fs::write(&b, &bytes[..bytes.len() - 3]).unwrap();
-        assert!(read(&b, 0, u64::MAX).unwrap_err().to_string().contains("truncated"));
+        assert!(
+            read(&b, 0, u64::MAX)
+                .unwrap_err()
+                .to_string()
+                .contains("truncated")
+        );
         let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n".to_vec();
         std::fs::write(&b, &huge).unwrap();
-        assert!(read(&b, 0, u64::MAX).unwrap_err().to_string().contains("hold at most"));
+        assert!(
+            read(&b, 0, u64::MAX)
+                .unwrap_err()
+                .to_string()
+                .contains("hold at most")
+        );
     }
 }
 

@@ -20,7 +20,11 @@ pub fn write_ascii_grid(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64)
         let row: Vec<String> = (0..r.nx)
             .map(|i| {
                 let v = r.get(i, j);
-                if v.is_finite() { format!("{:.3}", v as f64 + z_shift) } else { "-9999".into() }
+                if v.is_finite() {
+                    format!("{:.3}", v as f64 + z_shift)
+                } else {
+                    "-9999".into()
+                }
             })
             .collect();
         writeln!(w, "{}", row.join(" "))?;
@@ -33,13 +37,23 @@ pub fn write_ascii_grid(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64)
 /// ModelPixelScale, ModelTiepoint and a GeoKey directory naming the EPSG code when the plot's
 /// CRS has one; GDAL's nodata tag −9999). A handful of tags, so written here rather than
 /// through an image crate.
-pub fn write_geotiff(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64, epsg: Option<u16>) -> Result<()> {
+pub fn write_geotiff(
+    path: &Path,
+    r: &Raster,
+    origin: [f64; 3],
+    z_shift: f64,
+    epsg: Option<u16>,
+) -> Result<()> {
     let (nx, ny) = (r.nx as u32, r.ny as u32);
     let mut pixels = Vec::with_capacity(r.nx * r.ny * 4);
     for j in (0..r.ny).rev() {
         for i in 0..r.nx {
             let v = r.get(i, j);
-            let v = if v.is_finite() { (v as f64 + z_shift) as f32 } else { -9999.0 };
+            let v = if v.is_finite() {
+                (v as f64 + z_shift) as f32
+            } else {
+                -9999.0
+            };
             pixels.extend_from_slice(&v.to_le_bytes());
         }
     }
@@ -83,7 +97,12 @@ pub fn write_geotiff(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64, ep
         (284, 3, 1, V::Inline(1)),
         (339, 3, 1, V::Inline(3)),
         (33550, 12, 3, V::Data(doubles(&[cell, cell, 0.0]))),
-        (33922, 12, 6, V::Data(doubles(&[0.0, 0.0, 0.0, left, top, 0.0]))),
+        (
+            33922,
+            12,
+            6,
+            V::Data(doubles(&[0.0, 0.0, 0.0, left, top, 0.0])),
+        ),
         (34735, 3, keys.len() as u32, V::Data(shorts(&keys))),
         (42113, 2, nodata.len() as u32, V::Data(nodata)),
     ];
@@ -142,22 +161,43 @@ mod tests {
 
     #[test]
     fn geotiff_holds_values_north_up_and_the_georeference() {
-        let mut r = Raster { x0: 1.0, y0: 2.0, cell: 0.5, nx: 3, ny: 2, data: vec![0.0; 6] };
+        let mut r = Raster {
+            x0: 1.0,
+            y0: 2.0,
+            cell: 0.5,
+            nx: 3,
+            ny: 2,
+            data: vec![0.0; 6],
+        };
         for (k, v) in r.data.iter_mut().enumerate() {
             *v = k as f32;
         }
         r.data[4] = f32::NAN;
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.tif");
-        write_geotiff(&path, &r, [500_000.0, 5_000_000.0, 300.0], 300.0, Some(32633)).unwrap();
+        write_geotiff(
+            &path,
+            &r,
+            [500_000.0, 5_000_000.0, 300.0],
+            300.0,
+            Some(32633),
+        )
+        .unwrap();
         let b = std::fs::read(&path).unwrap();
         assert_eq!(&b[..4], b"II*\0");
         // First stored row is the northern one (raster row 1): 303, -9999 (NaN), 305.
-        let px = |k: usize| f32::from_le_bytes([b[8 + 4 * k], b[9 + 4 * k], b[10 + 4 * k], b[11 + 4 * k]]);
+        let px = |k: usize| {
+            f32::from_le_bytes([b[8 + 4 * k], b[9 + 4 * k], b[10 + 4 * k], b[11 + 4 * k]])
+        };
         assert_eq!([px(0), px(1), px(2), px(3)], [303.0, -9999.0, 305.0, 300.0]);
         let ifd = u32_at(&b, 4) as usize;
         let n = u16_at(&b, ifd) as usize;
-        let tag = |t: u16| (0..n).map(|k| ifd + 2 + 12 * k).find(|&e| u16_at(&b, e) == t).unwrap();
+        let tag = |t: u16| {
+            (0..n)
+                .map(|k| ifd + 2 + 12 * k)
+                .find(|&e| u16_at(&b, e) == t)
+                .unwrap()
+        };
         assert_eq!(u32_at(&b, tag(256) + 8), 3);
         let tie = u32_at(&b, tag(33922) + 8) as usize;
         let d = |k: usize| f64::from_le_bytes(b[tie + 8 * k..tie + 8 * k + 8].try_into().unwrap());

@@ -11,14 +11,40 @@ use crate::pipeline::{CurveRow, TreeRow};
 
 /// Structure columns of `trees.csv`, in order; the carbon columns follow.
 pub const TREE_COLUMNS: &[&str] = &[
-    "tree_id", "x", "y", "z_ground", "dbh_cm", "height_m", "fit_rmse_cm", "arc_deg", "n_points", "flags",
-    "lean_deg", "inside_plot", "volume_m3", "stem_volume_m3", "branch_volume_m3", "qsm_cylinders", "qsm_dbh_cm",
-    "qsm_stem_length_m", "qsm_branch_length_m", "qsm_branches_by_order",
+    "tree_id",
+    "x",
+    "y",
+    "z_ground",
+    "dbh_cm",
+    "height_m",
+    "fit_rmse_cm",
+    "arc_deg",
+    "n_points",
+    "flags",
+    "lean_deg",
+    "inside_plot",
+    "volume_m3",
+    "stem_volume_m3",
+    "branch_volume_m3",
+    "qsm_cylinders",
+    "qsm_dbh_cm",
+    "qsm_stem_length_m",
+    "qsm_branch_length_m",
+    "qsm_branches_by_order",
 ];
 
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
 pub const CARBON_COLUMNS: &[&str] = &[
-    "species", "wood_density", "wd_level", "agb_kg", "agb_p2_5", "agb_p97_5", "carbon_kg", "carbon_p2_5", "carbon_p97_5", "biomass_route",
+    "species",
+    "wood_density",
+    "wd_level",
+    "agb_kg",
+    "agb_p2_5",
+    "agb_p97_5",
+    "carbon_kg",
+    "carbon_p2_5",
+    "carbon_p97_5",
+    "biomass_route",
 ];
 
 fn carbon_fields(c: &TreeCarbon) -> [String; 10] {
@@ -37,7 +63,8 @@ fn carbon_fields(c: &TreeCarbon) -> [String; 10] {
 }
 
 fn opt(v: Option<f64>, digits: usize) -> String {
-    v.filter(|v| v.is_finite()).map_or(String::new(), |v| format!("{v:.digits$}"))
+    v.filter(|v| v.is_finite())
+        .map_or(String::new(), |v| format!("{v:.digits$}"))
 }
 
 pub fn tree_record(t: &TreeRow) -> Vec<String> {
@@ -61,7 +88,11 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
         opt(t.qsm_dbh_cm, 2),
         opt(t.qsm_stem_length_m, 3),
         opt(t.qsm_branch_length_m, 3),
-        t.qsm_branches_by_order.iter().map(|n| n.to_string()).collect::<Vec<_>>().join("|"),
+        t.qsm_branches_by_order
+            .iter()
+            .map(|n| n.to_string())
+            .collect::<Vec<_>>()
+            .join("|"),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec
@@ -78,9 +109,21 @@ pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
 
 pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(["tree_id", "height_m", "diameter_cm", "fit_rmse_cm", "arc_deg"])?;
+    w.write_record([
+        "tree_id",
+        "height_m",
+        "diameter_cm",
+        "fit_rmse_cm",
+        "arc_deg",
+    ])?;
     for c in curves {
-        w.write_record([c.tree_id.to_string(), format!("{:.2}", c.height_m), format!("{:.2}", c.diameter_cm), format!("{:.3}", c.fit_rmse_cm), format!("{:.1}", c.arc_deg)])?;
+        w.write_record([
+            c.tree_id.to_string(),
+            format!("{:.2}", c.height_m),
+            format!("{:.2}", c.diameter_cm),
+            format!("{:.3}", c.fit_rmse_cm),
+            format!("{:.1}", c.arc_deg),
+        ])?;
     }
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
@@ -88,13 +131,38 @@ pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
 /// Cylinders of tree models, one row each (world coordinates, m).
 pub fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(["tree_id", "cylinder_id", "parent_id", "start_x", "start_y", "start_z", "axis_x", "axis_y", "axis_z", "length_m", "radius_m", "branch", "branch_order", "fitted"])?;
+    w.write_record([
+        "tree_id",
+        "cylinder_id",
+        "parent_id",
+        "start_x",
+        "start_y",
+        "start_z",
+        "axis_x",
+        "axis_y",
+        "axis_z",
+        "length_m",
+        "radius_m",
+        "branch",
+        "branch_order",
+        "fitted",
+    ])?;
     for t in trees {
         for c in &t.cylinders {
-            let mut rec = vec![t.tree_id.to_string(), c.id.to_string(), c.parent.map_or(String::new(), |p| p.to_string())];
+            let mut rec = vec![
+                t.tree_id.to_string(),
+                c.id.to_string(),
+                c.parent.map_or(String::new(), |p| p.to_string()),
+            ];
             rec.extend(c.start.iter().map(|v| format!("{v:.4}")));
             rec.extend(c.axis.iter().map(|v| format!("{v:.5}")));
-            rec.extend([format!("{:.4}", c.length_m), format!("{:.4}", c.radius_m), c.branch.to_string(), c.order.to_string(), c.fitted.to_string()]);
+            rec.extend([
+                format!("{:.4}", c.length_m),
+                format!("{:.4}", c.radius_m),
+                c.branch.to_string(),
+                c.order.to_string(),
+                c.fitted.to_string(),
+            ]);
             w.write_record(rec)?;
         }
     }
@@ -111,8 +179,16 @@ impl Table {
     pub fn parse(bytes: &[u8]) -> Result<Table> {
         let text = String::from_utf8_lossy(bytes);
         let delim = sniff(&text);
-        let mut r = csv::ReaderBuilder::new().delimiter(delim).flexible(true).trim(csv::Trim::All).from_reader(text.as_bytes());
-        let headers = r.headers()?.iter().map(|h| h.trim_matches('"').to_ascii_lowercase()).collect();
+        let mut r = csv::ReaderBuilder::new()
+            .delimiter(delim)
+            .flexible(true)
+            .trim(csv::Trim::All)
+            .from_reader(text.as_bytes());
+        let headers = r
+            .headers()?
+            .iter()
+            .map(|h| h.trim_matches('"').to_ascii_lowercase())
+            .collect();
         let mut rows = Vec::new();
         for rec in r.records() {
             rows.push(rec?.iter().map(str::to_string).collect());
@@ -121,7 +197,9 @@ impl Table {
     }
 
     pub fn col(&self, names: &[&str]) -> Option<usize> {
-        names.iter().find_map(|n| self.headers.iter().position(|h| h == n))
+        names
+            .iter()
+            .find_map(|n| self.headers.iter().position(|h| h == n))
     }
 
     pub fn len(&self) -> usize {
@@ -133,17 +211,25 @@ impl Table {
     }
 
     pub fn get(&self, row: usize, col: Option<usize>) -> Option<&str> {
-        col.and_then(|c| self.rows[row].get(c)).map(|s| s.trim()).filter(|s| !s.is_empty() && *s != "NA")
+        col.and_then(|c| self.rows[row].get(c))
+            .map(|s| s.trim())
+            .filter(|s| !s.is_empty() && *s != "NA")
     }
 
     pub fn num(&self, row: usize, col: Option<usize>) -> Option<f64> {
-        self.get(row, col)?.parse().ok().filter(|v: &f64| v.is_finite())
+        self.get(row, col)?
+            .parse()
+            .ok()
+            .filter(|v: &f64| v.is_finite())
     }
 }
 
 fn sniff(text: &str) -> u8 {
     let first = text.lines().next().unwrap_or("");
-    [b',', b';', b'\t'].into_iter().max_by_key(|d| first.matches(*d as char).count()).unwrap_or(b',')
+    [b',', b';', b'\t']
+        .into_iter()
+        .max_by_key(|d| first.matches(*d as char).count())
+        .unwrap_or(b',')
 }
 
 pub const ID: &[&str] = &["tree_id", "id", "tree", "treeid"];
@@ -157,12 +243,20 @@ impl Table {
     /// The value at `row`/`col` as a number within `lo..=hi`: `Ok(None)` when empty or `NA`,
     /// an error naming the row and column when it is not a number or out of range.
     pub fn checked(&self, row: usize, col: Option<usize>, lo: f64, hi: f64) -> Result<Option<f64>> {
-        let Some(text) = self.get(row, col) else { return Ok(None) };
+        let Some(text) = self.get(row, col) else {
+            return Ok(None);
+        };
         let name = col.map_or("?", |c| self.headers[c].as_str());
         match text.parse::<f64>() {
             Ok(v) if v.is_finite() && (lo..=hi).contains(&v) => Ok(Some(v)),
-            Ok(v) => Err(Error::invalid(format!("row {}: {name} = {v} must be within {lo}..{hi}", row + 1))),
-            Err(_) => Err(Error::invalid(format!("row {}: {name} = {text:?} is not a number", row + 1))),
+            Ok(v) => Err(Error::invalid(format!(
+                "row {}: {name} = {v} must be within {lo}..{hi}",
+                row + 1
+            ))),
+            Err(_) => Err(Error::invalid(format!(
+                "row {}: {name} = {text:?} is not a number",
+                row + 1
+            ))),
         }
     }
 }
@@ -181,12 +275,28 @@ pub fn inventory(bytes: &[u8]) -> Result<Vec<Obs>> {
     }
     let mut obs = Vec::new();
     for r in 0..t.len() {
-        let (Some(xv), Some(yv)) = (t.checked(r, x, -MAX_COORD, MAX_COORD)?, t.checked(r, y, -MAX_COORD, MAX_COORD)?) else { continue };
+        let (Some(xv), Some(yv)) = (
+            t.checked(r, x, -MAX_COORD, MAX_COORD)?,
+            t.checked(r, y, -MAX_COORD, MAX_COORD)?,
+        ) else {
+            continue;
+        };
         let dbh = t.checked(r, d, 0.0, 1500.0)?;
         if dbh == Some(0.0) {
-            return Err(Error::invalid(format!("row {}: a DBH of 0 cm is no tree; leave it empty when unmeasured", r + 1)));
+            return Err(Error::invalid(format!(
+                "row {}: a DBH of 0 cm is no tree; leave it empty when unmeasured",
+                r + 1
+            )));
         }
-        obs.push(Obs { id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string), x: xv, y: yv, dbh_cm: dbh, height_m: t.checked(r, h, 0.0, 150.0)? });
+        obs.push(Obs {
+            id: t
+                .get(r, id)
+                .map_or_else(|| (r + 1).to_string(), str::to_string),
+            x: xv,
+            y: yv,
+            dbh_cm: dbh,
+            height_m: t.checked(r, h, 0.0, 150.0)?,
+        });
     }
     if obs.is_empty() {
         return Err(Error::invalid("inventory has no rows with numeric x and y"));
@@ -210,20 +320,31 @@ pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
     let (f, g, s) = (t.col(&["family"]), t.col(&["genus"]), t.col(&["species"]));
     let wd = t.col(&["wd", "wsg", "wood_density"]);
     if g.is_none() || s.is_none() || wd.is_none() {
-        return Err(Error::invalid("wood density table needs genus, species and wd (or wsg) columns"));
+        return Err(Error::invalid(
+            "wood density table needs genus, species and wd (or wsg) columns",
+        ));
     }
     let mut rows = Vec::with_capacity(t.len());
     for r in 0..t.len() {
         // Densities of real woods lie within 0.05–1.6 g cm⁻³ (balsa to lignum vitae).
         let v = t.checked(r, wd, 0.05, 1.6)?;
-        let (Some(epithet), Some(genus), Some(v)) = (t.get(r, s), t.get(r, g), v) else { continue };
+        let (Some(epithet), Some(genus), Some(v)) = (t.get(r, s), t.get(r, g), v) else {
+            continue;
+        };
         // Species column may hold the epithet or the full binomial.
         let epithet = epithet.strip_prefix(genus).map_or(epithet, str::trim);
-        rows.push((t.get(r, f).unwrap_or("").to_string(), genus.to_string(), epithet.to_string(), v));
+        rows.push((
+            t.get(r, f).unwrap_or("").to_string(),
+            genus.to_string(),
+            epithet.to_string(),
+            v,
+        ));
     }
     let table = WoodDensity::from_records(rows.into_iter(), format!("{name} sha256:{sha}"));
     if table.is_empty() {
-        return Err(Error::invalid("wood density table has no usable rows (genus, species, positive wd)"));
+        return Err(Error::invalid(
+            "wood density table has no usable rows (genus, species, positive wd)",
+        ));
     }
     Ok(table)
 }
@@ -262,7 +383,10 @@ pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Re
     );
     let mut inputs: Vec<TreeInput> = Vec::with_capacity(t.len());
     for r in 0..t.len() {
-        let (xv, yv) = (t.checked(r, x, -MAX_COORD, MAX_COORD)?, t.checked(r, y, -MAX_COORD, MAX_COORD)?);
+        let (xv, yv) = (
+            t.checked(r, x, -MAX_COORD, MAX_COORD)?,
+            t.checked(r, y, -MAX_COORD, MAX_COORD)?,
+        );
         inputs.push(TreeInput {
             dbh_cm: t.checked(r, d, 0.0, 1500.0)?,
             height_m: t.checked(r, h, 0.0, 150.0)?,
@@ -283,13 +407,22 @@ pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Re
 /// The table's own columns, then the carbon columns and `inside_plot`.
 pub fn carbon_csv(t: &TreeTable, carbon: &[TreeCarbon]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    let extra: Vec<&str> = CARBON_COLUMNS.iter().copied().chain(["inside_plot"]).collect();
-    let keep: Vec<usize> = (0..t.table.headers.len()).filter(|i| !extra.contains(&t.table.headers[*i].as_str())).collect();
+    let extra: Vec<&str> = CARBON_COLUMNS
+        .iter()
+        .copied()
+        .chain(["inside_plot"])
+        .collect();
+    let keep: Vec<usize> = (0..t.table.headers.len())
+        .filter(|i| !extra.contains(&t.table.headers[*i].as_str()))
+        .collect();
     let mut header: Vec<String> = keep.iter().map(|&i| t.table.headers[i].clone()).collect();
     header.extend(extra.iter().map(|s| s.to_string()));
     w.write_record(&header)?;
     for (r, (c, i)) in carbon.iter().zip(&t.inputs).enumerate() {
-        let mut rec: Vec<String> = keep.iter().map(|&k| t.table.rows[r].get(k).cloned().unwrap_or_default()).collect();
+        let mut rec: Vec<String> = keep
+            .iter()
+            .map(|&k| t.table.rows[r].get(k).cloned().unwrap_or_default())
+            .collect();
         rec.extend(carbon_fields(c));
         rec.push(i.inside.to_string());
         w.write_record(&rec)?;
@@ -300,17 +433,36 @@ pub fn carbon_csv(t: &TreeTable, carbon: &[TreeCarbon]) -> Result<Vec<u8>> {
 /// Target centres from scanner software: `scan,x,y,z` (scan = 0-based file index).
 pub fn targets(bytes: &[u8]) -> Result<Vec<crate::pipeline::register::TargetIn>> {
     let t = Table::parse(bytes)?;
-    let cols = [t.col(&["scan", "scan_id", "station"]), t.col(&["x"]), t.col(&["y"]), t.col(&["z"])];
+    let cols = [
+        t.col(&["scan", "scan_id", "station"]),
+        t.col(&["x"]),
+        t.col(&["y"]),
+        t.col(&["z"]),
+    ];
     if cols.iter().any(Option::is_none) {
         return Err(Error::invalid("targets table needs columns scan,x,y,z"));
     }
     (0..t.len())
         .map(|r| {
-            let v: Vec<f64> = cols.iter().map(|c| t.num(r, *c)).collect::<Option<_>>().ok_or_else(|| Error::invalid(format!("targets row {}: non-numeric value", r + 1)))?;
+            let v: Vec<f64> = cols
+                .iter()
+                .map(|c| t.num(r, *c))
+                .collect::<Option<_>>()
+                .ok_or_else(|| {
+                    Error::invalid(format!("targets row {}: non-numeric value", r + 1))
+                })?;
             if v[0] < 0.0 || v[0] > u16::MAX as f64 || v[0].fract() != 0.0 {
-                return Err(Error::invalid(format!("targets row {}: scan must be a file index", r + 1)));
+                return Err(Error::invalid(format!(
+                    "targets row {}: scan must be a file index",
+                    r + 1
+                )));
             }
-            Ok(crate::pipeline::register::TargetIn { scan: v[0] as u16, x: v[1], y: v[2], z: v[3] })
+            Ok(crate::pipeline::register::TargetIn {
+                scan: v[0] as u16,
+                x: v[1],
+                y: v[2],
+                z: v[3],
+            })
         })
         .collect()
 }
@@ -322,17 +474,32 @@ pub fn gcps(bytes: &[u8]) -> Result<Vec<crate::pipeline::register::rigid::Gcp>> 
     let names = ["scan_x", "scan_y", "scan_z", "map_x", "map_y", "map_z"];
     let cols: Vec<Option<usize>> = names.iter().map(|n| t.col(&[n])).collect();
     if cols.iter().any(Option::is_none) {
-        return Err(Error::invalid("GCP table needs columns id,scan_x,scan_y,scan_z,map_x,map_y,map_z[,check]"));
+        return Err(Error::invalid(
+            "GCP table needs columns id,scan_x,scan_y,scan_z,map_x,map_y,map_z[,check]",
+        ));
     }
     let (id, check) = (t.col(&["id", "name", "point"]), t.col(&["check"]));
     (0..t.len())
         .map(|r| {
-            let v: Vec<f64> = cols.iter().map(|c| t.num(r, *c)).collect::<Option<_>>().ok_or_else(|| Error::invalid(format!("GCP row {}: non-numeric coordinate", r + 1)))?;
+            let v: Vec<f64> = cols
+                .iter()
+                .map(|c| t.num(r, *c))
+                .collect::<Option<_>>()
+                .ok_or_else(|| {
+                    Error::invalid(format!("GCP row {}: non-numeric coordinate", r + 1))
+                })?;
             Ok(crate::pipeline::register::rigid::Gcp {
-                id: t.get(r, id).map_or_else(|| (r + 1).to_string(), str::to_string),
+                id: t
+                    .get(r, id)
+                    .map_or_else(|| (r + 1).to_string(), str::to_string),
                 scan: [v[0], v[1], v[2]],
                 map: [v[3], v[4], v[5]],
-                check: t.get(r, check).is_some_and(|c| matches!(c.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "check")),
+                check: t.get(r, check).is_some_and(|c| {
+                    matches!(
+                        c.to_ascii_lowercase().as_str(),
+                        "1" | "true" | "yes" | "check"
+                    )
+                }),
             })
         })
         .collect()

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
 
-pub use worker::{child_main, Budget};
+pub use worker::{Budget, child_main};
 
 use crate::app::RunPlan;
 use crate::error::{Error, Result};
@@ -31,7 +31,12 @@ pub struct RunResult {
 
 impl From<Output> for RunResult {
     fn from(o: Output) -> RunResult {
-        RunResult { trees: o.trees, qsm: o.qsm, curves: o.curves, summary: o.summary }
+        RunResult {
+            trees: o.trees,
+            qsm: o.qsm,
+            curves: o.curves,
+            summary: o.summary,
+        }
     }
 }
 
@@ -68,14 +73,20 @@ struct Failure {
 
 impl Failure {
     fn failed(reason: impl Into<String>) -> Failure {
-        Failure { state: JobState::Failed, reason: reason.into() }
+        Failure {
+            state: JobState::Failed,
+            reason: reason.into(),
+        }
     }
 }
 
 impl From<Error> for Failure {
     fn from(e: Error) -> Failure {
         match e {
-            Error::Cancelled => Failure { state: JobState::Cancelled, reason: "cancelled by request".into() },
+            Error::Cancelled => Failure {
+                state: JobState::Cancelled,
+                reason: "cancelled by request".into(),
+            },
             e => Failure::failed(e.to_string()),
         }
     }
@@ -101,7 +112,10 @@ impl Jobs {
     pub async fn start(store: Store, settings: JobSettings) -> Result<Jobs> {
         let requeued = store.requeue_orphans().await?;
         if requeued > 0 {
-            tracing::warn!(requeued, "re-queued jobs interrupted by a previous shutdown");
+            tracing::warn!(
+                requeued,
+                "re-queued jobs interrupted by a previous shutdown"
+            );
         }
         // No job runs yet, so every working directory is a leftover.
         if settings.jobs_dir.is_dir() {
@@ -133,12 +147,17 @@ impl Jobs {
     }
 
     fn alive(&self) -> Vec<String> {
-        self.running.lock().map(|m| m.keys().cloned().collect()).unwrap_or_default()
+        self.running
+            .lock()
+            .map(|m| m.keys().cloned().collect())
+            .unwrap_or_default()
     }
 
     async fn dispatch(self) {
         loop {
-            let Ok(permit) = self.slots.clone().acquire_owned().await else { return };
+            let Ok(permit) = self.slots.clone().acquire_owned().await else {
+                return;
+            };
             match self.store.claim_next().await {
                 Ok(Some(job)) => {
                     let me = self.clone();
@@ -153,7 +172,8 @@ impl Jobs {
                 }
                 Ok(None) => {
                     drop(permit);
-                    let _ = tokio::time::timeout(Duration::from_secs(1), self.notify.notified()).await;
+                    let _ =
+                        tokio::time::timeout(Duration::from_secs(1), self.notify.notified()).await;
                 }
                 Err(e) => {
                     drop(permit);
@@ -169,7 +189,11 @@ impl Jobs {
         let mut tick = tokio::time::interval(Duration::from_secs(60));
         loop {
             tick.tick().await;
-            match self.store.reclaim_stale(LEASE.as_secs(), &self.alive()).await {
+            match self
+                .store
+                .reclaim_stale(LEASE.as_secs(), &self.alive())
+                .await
+            {
                 Ok(0) => {}
                 Ok(n) => {
                     tracing::warn!(reclaimed = n, "jobs whose worker vanished were re-queued");
@@ -190,8 +214,12 @@ impl Jobs {
         let outcome = self.run_inner(&job, stop).await;
         match outcome {
             Ok(result) => {
-                self.counters.points.fetch_add(result.summary.input_points as u64, Ordering::Relaxed);
-                self.counters.busy_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+                self.counters
+                    .points
+                    .fetch_add(result.summary.input_points as u64, Ordering::Relaxed);
+                self.counters
+                    .busy_micros
+                    .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
                 self.store_result(&job, &result).await;
             }
             Err(f) => {
@@ -205,10 +233,23 @@ impl Jobs {
         let _ = std::fs::remove_dir_all(self.settings.jobs_dir.join(&job.id));
     }
 
-    async fn run_inner(&self, job: &JobRow, stop: Arc<Notify>) -> std::result::Result<RunResult, Failure> {
-        let plot = self.store.plot(&job.plot_id).await?.ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
+    async fn run_inner(
+        &self,
+        job: &JobRow,
+        stop: Arc<Notify>,
+    ) -> std::result::Result<RunResult, Failure> {
+        let plot = self
+            .store
+            .plot(&job.plot_id)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
         let meta = plot.meta()?;
-        let overrides: Option<serde_json::Value> = job.overrides_json.as_deref().map(serde_json::from_str).transpose().map_err(Error::from)?;
+        let overrides: Option<serde_json::Value> = job
+            .overrides_json
+            .as_deref()
+            .map(serde_json::from_str)
+            .transpose()
+            .map_err(Error::from)?;
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         let scans = self.store.scans(&job.plot_id).await?;
         if scans.is_empty() {
@@ -263,7 +304,11 @@ impl Jobs {
                 }
             }
         };
-        self.end(&job.id, Failure::failed(format!("the results could not be stored: {last}"))).await;
+        self.end(
+            &job.id,
+            Failure::failed(format!("the results could not be stored: {last}")),
+        )
+        .await;
     }
 
     /// Records the job's end, retrying until the database takes the write: a job never stays
@@ -281,14 +326,21 @@ impl Jobs {
 /// Removes leftovers older than `age` from `dir`: temp files of cut uploads, and data files of
 /// resumable uploads that no longer have a record (`keep` lists the live ones).
 pub fn sweep_dir(dir: &Path, age: Duration, keep: &[String]) -> usize {
-    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
     let mut removed = 0;
     for e in entries.flatten() {
         let path = e.path();
         if keep.iter().any(|k| Path::new(k) == path) {
             continue;
         }
-        let old = e.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok()).is_some_and(|a| a >= age);
+        let old = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|a| a >= age);
         if old && path.is_file() && std::fs::remove_file(&path).is_ok() {
             removed += 1;
         }

@@ -5,8 +5,8 @@
 //! nothing more: the server, its other jobs and its uploads go on.
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
@@ -60,17 +60,30 @@ impl Budget {
     pub fn from_machine(workers: usize) -> Budget {
         let total = std::fs::read_to_string("/proc/meminfo")
             .ok()
-            .and_then(|s| s.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<u64>().ok()))
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("MemTotal:"))
+                    .and_then(|l| l.split_whitespace().nth(1))
+                    .and_then(|v| v.parse::<u64>().ok())
+            })
             .map_or(4 << 30, |kb| kb * 1024);
-        Budget { bytes: total / 5 * 4 / workers.max(1) as u64 }
+        Budget {
+            bytes: total / 5 * 4 / workers.max(1) as u64,
+        }
     }
 
     pub fn from_mb(mb: u64) -> Budget {
-        Budget { bytes: mb.saturating_mul(1 << 20) }
+        Budget {
+            bytes: mb.saturating_mul(1 << 20),
+        }
     }
 
     fn per_point(qsm: bool) -> u64 {
-        if qsm { BYTES_PER_POINT_QSM } else { BYTES_PER_POINT_STEM_MAP }
+        if qsm {
+            BYTES_PER_POINT_QSM
+        } else {
+            BYTES_PER_POINT_STEM_MAP
+        }
     }
 
     /// Points a job can hold within the budget.
@@ -80,15 +93,25 @@ impl Budget {
 
     /// Refuses, before anything is read, a job whose declared points need more than the budget.
     pub fn check(&self, points: u64, qsm: bool) -> Result<()> {
-        let need = points.saturating_mul(Self::per_point(qsm)).saturating_add(BASE_BYTES);
+        let need = points
+            .saturating_mul(Self::per_point(qsm))
+            .saturating_add(BASE_BYTES);
         if need <= self.bytes {
             return Ok(());
         }
         let mb = |b: u64| b >> 20;
-        let hint = if qsm { "; turn the QSM off (params.qsm.enabled = false) to need less than half" } else { "" };
+        let hint = if qsm {
+            "; turn the QSM off (params.qsm.enabled = false) to need less than half"
+        } else {
+            ""
+        };
         Err(Error::stage(
             "read",
-            format!("the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or split the plot", mb(need), mb(self.bytes)),
+            format!(
+                "the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or split the plot",
+                mb(need),
+                mb(self.bytes)
+            ),
         ))
     }
 
@@ -101,7 +124,13 @@ impl Budget {
 
 /// Starts the worker for `dir`, follows it, and returns its results or why it has none.
 /// `progress` is called for every stage line; `stop` kills the worker (cancellation).
-pub(super) async fn run<F, Fut>(dir: &Path, req: &Request, plot_wood: Option<&str>, progress: F, stop: Arc<Notify>) -> std::result::Result<RunResult, Failure>
+pub(super) async fn run<F, Fut>(
+    dir: &Path,
+    req: &Request,
+    plot_wood: Option<&str>,
+    progress: F,
+    stop: Arc<Notify>,
+) -> std::result::Result<RunResult, Failure>
 where
     F: Fn(String, f64) -> Fut,
     Fut: std::future::Future<Output = ()>,
@@ -110,7 +139,10 @@ where
     if let Some(csv) = plot_wood {
         std::fs::write(dir.join("wood.csv"), csv).map_err(Error::from)?;
     }
-    write_atomic(&dir.join("request.json"), &serde_json::to_vec(req).map_err(Error::from)?)?;
+    write_atomic(
+        &dir.join("request.json"),
+        &serde_json::to_vec(req).map_err(Error::from)?,
+    )?;
     let exe = std::env::current_exe().map_err(Error::from)?;
     let mut child = tokio::process::Command::new(exe)
         .arg("worker-run")
@@ -121,8 +153,17 @@ where
         .kill_on_drop(true)
         .spawn()
         .map_err(|e| Failure::failed(format!("could not start a worker process: {e}")))?;
-    let mut lines = BufReader::new(child.stdout.take().ok_or_else(|| Failure::failed("worker has no stdout"))?).lines();
-    let stderr = child.stderr.take().ok_or_else(|| Failure::failed("worker has no stderr"))?;
+    let mut lines = BufReader::new(
+        child
+            .stdout
+            .take()
+            .ok_or_else(|| Failure::failed("worker has no stdout"))?,
+    )
+    .lines();
+    let stderr = child
+        .stderr
+        .take()
+        .ok_or_else(|| Failure::failed("worker has no stderr"))?;
     let tail = tokio::spawn(stderr_tail(stderr));
     let (mut stage, mut fraction) = (String::from("start"), 0.0);
     let mut cancelled = false;
@@ -152,35 +193,61 @@ where
     if cancelled {
         return Err(Error::Cancelled.into());
     }
-    let status = status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
+    let status =
+        status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
     match status.code() {
         Some(0) => {
-            let bytes = std::fs::read(dir.join("result.json")).map_err(|e| Failure::failed(format!("the worker left no result: {e}")))?;
-            Ok(serde_json::from_slice(&bytes).map_err(|e| Failure::failed(format!("the worker's result is unreadable: {e}")))?)
+            let bytes = std::fs::read(dir.join("result.json"))
+                .map_err(|e| Failure::failed(format!("the worker left no result: {e}")))?;
+            Ok(serde_json::from_slice(&bytes)
+                .map_err(|e| Failure::failed(format!("the worker's result is unreadable: {e}")))?)
         }
         Some(2) => {
             let e: WorkerError = std::fs::read(dir.join("error.json"))
                 .ok()
                 .and_then(|b| serde_json::from_slice(&b).ok())
-                .unwrap_or(WorkerError { message: format!("the worker failed without a reason; it said: {last_words}"), cancelled: false });
-            let state = if e.cancelled { crate::store::JobState::Cancelled } else { crate::store::JobState::Failed };
-            Err(Failure { state, reason: e.message })
+                .unwrap_or(WorkerError {
+                    message: format!("the worker failed without a reason; it said: {last_words}"),
+                    cancelled: false,
+                });
+            let state = if e.cancelled {
+                crate::store::JobState::Cancelled
+            } else {
+                crate::store::JobState::Failed
+            };
+            Err(Failure {
+                state,
+                reason: e.message,
+            })
         }
-        code => Err(Failure::failed(died(code, std::os::unix::process::ExitStatusExt::signal(&status), &stage, &last_words))),
+        code => Err(Failure::failed(died(
+            code,
+            std::os::unix::process::ExitStatusExt::signal(&status),
+            &stage,
+            &last_words,
+        ))),
     }
 }
 
 fn died(code: Option<i32>, signal: Option<i32>, stage: &str, last_words: &str) -> String {
     let how = match (code, signal) {
-        (_, Some(6)) => "aborted (SIGABRT: a failed allocation or an internal assertion)".to_string(),
+        (_, Some(6)) => {
+            "aborted (SIGABRT: a failed allocation or an internal assertion)".to_string()
+        }
         (_, Some(9)) => "was killed (SIGKILL: out of memory?)".to_string(),
         (_, Some(11)) => "crashed (SIGSEGV)".to_string(),
         (_, Some(s)) => format!("died from signal {s}"),
         (Some(c), None) => format!("exited with status {c}"),
         (None, None) => "vanished".to_string(),
     };
-    let said = if last_words.is_empty() { String::new() } else { format!("; its last words: {last_words}") };
-    format!("the worker process {how} during stage `{stage}`{said}. The job is not retried; the service is unaffected")
+    let said = if last_words.is_empty() {
+        String::new()
+    } else {
+        format!("; its last words: {last_words}")
+    };
+    format!(
+        "the worker process {how} during stage `{stage}`{said}. The job is not retried; the service is unaffected"
+    )
 }
 
 fn parse_progress(line: &str) -> Option<(&str, f64)> {
@@ -211,12 +278,24 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// The worker's side (`tlscarbon worker-run DIR`); returns the exit code.
 pub fn child_main(dir: &Path) -> i32 {
     die_with_parent();
-    let req: Request = match std::fs::read(dir.join("request.json")).map_err(Error::from).and_then(|b| Ok(serde_json::from_slice(&b)?)) {
+    let req: Request = match std::fs::read(dir.join("request.json"))
+        .map_err(Error::from)
+        .and_then(|b| Ok(serde_json::from_slice(&b)?))
+    {
         Ok(r) => r,
-        Err(e) => return fail(dir, &Error::internal(format!("unreadable job request: {e}"))),
+        Err(e) => {
+            return fail(
+                dir,
+                &Error::internal(format!("unreadable job request: {e}")),
+            );
+        }
     };
     limit_memory(req.memory_limit);
-    if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(req.threads.max(1)).thread_name(|i| format!("pipeline-{i}")).build_global() {
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .num_threads(req.threads.max(1))
+        .thread_name(|i| format!("pipeline-{i}"))
+        .build_global()
+    {
         return fail(dir, &Error::internal(format!("worker pool: {e}")));
     }
     let wood = match plot_or_server_wood(dir, &req) {
@@ -229,10 +308,17 @@ pub fn child_main(dir: &Path) -> i32 {
         crate::fault::point(&format!("worker.{stage}"));
     };
     let cancel = AtomicBool::new(false);
-    let hooks = Hooks { progress: &report, cancel: &cancel };
+    let hooks = Hooks {
+        progress: &report,
+        cancel: &cancel,
+    };
     let mut runner = Runner::new(&hooks);
-    let out = RunPlan::resolve(&req.meta, req.overrides.as_ref(), None).and_then(|plan| app::process(&req.scans, &plan, &wood, &mut runner, req.max_points));
-    match out.and_then(|o| Ok(serde_json::to_vec(&RunResult::from(o))?)).and_then(|b| write_atomic(&dir.join("result.json"), &b)) {
+    let out = RunPlan::resolve(&req.meta, req.overrides.as_ref(), None)
+        .and_then(|plan| app::process(&req.scans, &plan, &wood, &mut runner, req.max_points));
+    match out
+        .and_then(|o| Ok(serde_json::to_vec(&RunResult::from(o))?))
+        .and_then(|b| write_atomic(&dir.join("result.json"), &b))
+    {
         Ok(()) => 0,
         Err(e) => fail(dir, &e),
     }
@@ -249,8 +335,13 @@ fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::bio
 fn fail(dir: &Path, e: &Error) -> i32 {
     // Also the worker's last words, in case error.json cannot be written (a full disk).
     eprintln!("job failed: {e}");
-    let body = WorkerError { message: e.to_string(), cancelled: matches!(e, Error::Cancelled) };
-    let _ = serde_json::to_vec(&body).map_err(Error::from).and_then(|b| write_atomic(&dir.join("error.json"), &b));
+    let body = WorkerError {
+        message: e.to_string(),
+        cancelled: matches!(e, Error::Cancelled),
+    };
+    let _ = serde_json::to_vec(&body)
+        .map_err(Error::from)
+        .and_then(|b| write_atomic(&dir.join("error.json"), &b));
     2
 }
 
@@ -270,7 +361,10 @@ fn die_with_parent() {
 
 /// Caps the worker's address space, so a runaway allocation fails inside the worker.
 fn limit_memory(bytes: u64) {
-    let lim = libc::rlimit { rlim_cur: bytes as libc::rlim_t, rlim_max: bytes as libc::rlim_t };
+    let lim = libc::rlimit {
+        rlim_cur: bytes as libc::rlim_t,
+        rlim_max: bytes as libc::rlim_t,
+    };
     // SAFETY: setrlimit reads the struct we pass; it affects only this process.
     if unsafe { libc::setrlimit(libc::RLIMIT_AS, &lim) } != 0 {
         eprintln!("could not set the worker's memory limit");

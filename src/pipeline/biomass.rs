@@ -5,8 +5,8 @@
 //! prior SD of Chave/BIOMASS `sd_10`. The table itself is data (GWDD, loaded by `io::tables`).
 use std::collections::HashMap;
 
-use rand::rngs::SmallRng;
 use rand::SeedableRng;
+use rand::rngs::SmallRng;
 use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -136,9 +136,24 @@ impl Default for BiomassParams {
 impl BiomassParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         c.range("biomass.carbon_fraction", self.carbon_fraction, 0.3, 0.65);
-        c.range("biomass.carbon_fraction_sd", self.carbon_fraction_sd, 0.0, 0.1);
-        c.range("biomass.default_wood_density", self.default_wood_density, 0.05, 1.6);
-        c.range("biomass.default_wood_density_sd", self.default_wood_density_sd, 0.0, 0.5);
+        c.range(
+            "biomass.carbon_fraction_sd",
+            self.carbon_fraction_sd,
+            0.0,
+            0.1,
+        );
+        c.range(
+            "biomass.default_wood_density",
+            self.default_wood_density,
+            0.05,
+            1.6,
+        );
+        c.range(
+            "biomass.default_wood_density_sd",
+            self.default_wood_density_sd,
+            0.0,
+            0.5,
+        );
         c.range("biomass.bef", self.bef, 1.0, 5.0);
         c.count("biomass.draws", self.draws, 1, 1_000_000);
         c.range("biomass.dbh_sd_cm", self.dbh_sd_cm, 0.0, 10.0);
@@ -146,7 +161,10 @@ impl BiomassParams {
         c.range("biomass.root_shoot", self.root_shoot, 0.0, 2.0);
         for (k, e) in self.equations.iter().enumerate() {
             let f = |n: &str| format!("biomass.equations[{k}].{n}");
-            c.holds(!e.taxon.trim().is_empty(), &format!("{} must name a binomial, a genus or *", f("taxon")));
+            c.holds(
+                !e.taxon.trim().is_empty(),
+                &format!("{} must name a binomial, a genus or *", f("taxon")),
+            );
             c.range(&f("a"), e.a, -1e6, 1e6);
             c.range(&f("b"), e.b, -100.0, 100.0);
             c.range(&f("rse"), e.rse, 0.0, 2.0);
@@ -156,11 +174,19 @@ impl BiomassParams {
                 }
             }
             if let (Some(lo), Some(hi)) = (e.dbh_min_cm, e.dbh_max_cm) {
-                c.holds(lo < hi, &format!("{} must be below {}", f("dbh_min_cm"), f("dbh_max_cm")));
+                c.holds(
+                    lo < hi,
+                    &format!("{} must be below {}", f("dbh_min_cm"), f("dbh_max_cm")),
+                );
             }
         }
         for (taxon, cf) in &self.carbon_fraction_by_taxon {
-            c.range(&format!("biomass.carbon_fraction_by_taxon.{taxon}"), *cf, 0.3, 0.65);
+            c.range(
+                &format!("biomass.carbon_fraction_by_taxon.{taxon}"),
+                *cf,
+                0.3,
+                0.65,
+            );
         }
     }
 }
@@ -212,7 +238,10 @@ fn norm(s: &str) -> String {
 
 impl WoodDensity {
     /// From record-level rows (family, genus, species epithet, density), BIOMASS style.
-    pub fn from_records(rows: impl Iterator<Item = (String, String, String, f64)>, source: String) -> WoodDensity {
+    pub fn from_records(
+        rows: impl Iterator<Item = (String, String, String, f64)>,
+        source: String,
+    ) -> WoodDensity {
         let mut sp: HashMap<String, (f64, usize, String, String)> = HashMap::new();
         for (fam, genus, epi, wd) in rows {
             if !(wd.is_finite() && wd > 0.0) || genus.trim().is_empty() {
@@ -223,7 +252,10 @@ impl WoodDensity {
             e.0 += wd;
             e.1 += 1;
         }
-        let mut t = WoodDensity { source, ..Default::default() };
+        let mut t = WoodDensity {
+            source,
+            ..Default::default()
+        };
         let mut genera: HashMap<String, (f64, usize)> = HashMap::new();
         for (k, (s, n, g, f)) in &sp {
             let m = s / *n as f64;
@@ -243,12 +275,18 @@ impl WoodDensity {
                 e.1 += 1;
             }
         }
-        t.family = fam.into_iter().map(|(f, (s, n))| (f, s / n as f64)).collect();
+        t.family = fam
+            .into_iter()
+            .map(|(f, (s, n))| (f, s / n as f64))
+            .collect();
         t
     }
 
     pub fn empty(source: &str) -> WoodDensity {
-        WoodDensity { source: source.into(), ..Default::default() }
+        WoodDensity {
+            source: source.into(),
+            ..Default::default()
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -270,8 +308,12 @@ impl WoodDensity {
         if let Some(v) = self.genus.get(genus) {
             return Some((*v, SD_GENUS, WdLevel::Genus));
         }
-        let fam = family.map(norm).or_else(|| self.genus_family.get(genus).cloned())?;
-        self.family.get(&fam).map(|v| (*v, SD_FAMILY, WdLevel::Family))
+        let fam = family
+            .map(norm)
+            .or_else(|| self.genus_family.get(genus).cloned())?;
+        self.family
+            .get(&fam)
+            .map(|v| (*v, SD_FAMILY, WdLevel::Family))
     }
 }
 
@@ -379,11 +421,23 @@ impl Interval {
         let n = v.len() as f64;
         let mean = v.iter().sum::<f64>() / n;
         let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-        Interval { mean, median: quantile(&v, 0.5), sd, p2_5: quantile(&v, 0.025), p97_5: quantile(&v, 0.975) }
+        Interval {
+            mean,
+            median: quantile(&v, 0.5),
+            sd,
+            p2_5: quantile(&v, 0.025),
+            p97_5: quantile(&v, 0.975),
+        }
     }
 
     pub fn scaled(&self, k: f64) -> Interval {
-        Interval { mean: self.mean * k, median: self.median * k, sd: self.sd * k, p2_5: self.p2_5 * k, p97_5: self.p97_5 * k }
+        Interval {
+            mean: self.mean * k,
+            median: self.median * k,
+            sd: self.sd * k,
+            p2_5: self.p2_5 * k,
+            p97_5: self.p97_5 * k,
+        }
     }
 }
 
@@ -391,7 +445,11 @@ impl Interval {
 pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     let pos = q * (sorted.len() - 1) as f64;
     let (i, f) = (pos.floor() as usize, pos.fract());
-    if i + 1 < sorted.len() { sorted[i] * (1.0 - f) + sorted[i + 1] * f } else { sorted[i] }
+    if i + 1 < sorted.len() {
+        sorted[i] * (1.0 - f) + sorted[i + 1] * f
+    } else {
+        sorted[i]
+    }
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
@@ -422,14 +480,37 @@ struct Resolved {
     species: Option<String>,
 }
 
-fn resolve(t: &TreeInput, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> Resolved {
-    let species = t.species.clone().or_else(|| default_species.map(str::to_string));
+fn resolve(
+    t: &TreeInput,
+    default_species: Option<&str>,
+    table: &WoodDensity,
+    p: &BiomassParams,
+) -> Resolved {
+    let species = t
+        .species
+        .clone()
+        .or_else(|| default_species.map(str::to_string));
     if let Some(rho) = t.wood_density.filter(|r| *r > 0.0) {
-        return Resolved { rho, rho_sd: SD_SPECIES, level: WdLevel::User, species };
+        return Resolved {
+            rho,
+            rho_sd: SD_SPECIES,
+            level: WdLevel::User,
+            species,
+        };
     }
     match species.as_deref().and_then(|s| table.lookup(s, None)) {
-        Some((rho, sd, level)) => Resolved { rho, rho_sd: sd, level, species },
-        None => Resolved { rho: p.default_wood_density, rho_sd: p.default_wood_density_sd, level: WdLevel::Default, species },
+        Some((rho, sd, level)) => Resolved {
+            rho,
+            rho_sd: sd,
+            level,
+            species,
+        },
+        None => Resolved {
+            rho: p.default_wood_density,
+            rho_sd: p.default_wood_density_sd,
+            level: WdLevel::Default,
+            species,
+        },
     }
 }
 
@@ -479,18 +560,32 @@ impl Model {
 
 /// The first user equation for the species, else its genus, else `*`.
 fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usize> {
-    let sp = species.map(|s| s.trim().to_ascii_lowercase()).unwrap_or_default();
+    let sp = species
+        .map(|s| s.trim().to_ascii_lowercase())
+        .unwrap_or_default();
     let genus = sp.split_whitespace().next().unwrap_or("").to_string();
-    let fits = |e: &UserEquation| e.dbh_min_cm.is_none_or(|m| d >= m) && e.dbh_max_cm.is_none_or(|m| d <= m);
-    let find = |key: &str| p.equations.iter().position(|e| e.taxon.trim().to_ascii_lowercase() == key && fits(e));
+    let fits = |e: &UserEquation| {
+        e.dbh_min_cm.is_none_or(|m| d >= m) && e.dbh_max_cm.is_none_or(|m| d <= m)
+    };
+    let find = |key: &str| {
+        p.equations
+            .iter()
+            .position(|e| e.taxon.trim().to_ascii_lowercase() == key && fits(e))
+    };
     find(&sp).or_else(|| find(&genus)).or_else(|| find("*"))
 }
 
 fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
     let d = t.dbh_cm.filter(|d| *d > 0.0);
     let dh = d.is_some() && t.height_m.is_some_and(|h| h > 0.0);
-    let volume = t.whole_volume_m3.filter(|v| *v > 0.0).map(Model::WholeVolume).or_else(|| t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume));
-    let user = d.and_then(|d| user_equation(p, species, d)).map(Model::User);
+    let volume = t
+        .whole_volume_m3
+        .filter(|v| *v > 0.0)
+        .map(Model::WholeVolume)
+        .or_else(|| t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume));
+    let user = d
+        .and_then(|d| user_equation(p, species, d))
+        .map(Model::User);
     let with_h = |m: Model| dh.then_some(m);
     match p.route {
         BiomassRoute::Volume => volume,
@@ -505,10 +600,19 @@ fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Mod
 
 /// The carbon fraction for a species: its own entry, else its genus', else the plot's.
 fn taxon_carbon_fraction(p: &BiomassParams, species: Option<&str>) -> f64 {
-    let Some(sp) = species.map(norm) else { return p.carbon_fraction };
+    let Some(sp) = species.map(norm) else {
+        return p.carbon_fraction;
+    };
     let genus = sp.split_whitespace().next().unwrap_or("").to_string();
-    let find = |k: &str| p.carbon_fraction_by_taxon.iter().find(|(t, _)| norm(t) == k).map(|(_, v)| *v);
-    find(&sp).or_else(|| find(&genus)).unwrap_or(p.carbon_fraction)
+    let find = |k: &str| {
+        p.carbon_fraction_by_taxon
+            .iter()
+            .find(|(t, _)| norm(t) == k)
+            .map(|(_, v)| *v)
+    };
+    find(&sp)
+        .or_else(|| find(&genus))
+        .unwrap_or(p.carbon_fraction)
 }
 
 /// Root-to-shoot ratio R of IPCC 2006 (Vol. 4, ch. 4, Table 4.4) by forest type and the
@@ -516,8 +620,20 @@ fn taxon_carbon_fraction(p: &BiomassParams, species: Option<&str>) -> f64 {
 pub fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
     let r = match forest {
         ForestType::TropicalRain => 0.37,
-        ForestType::TropicalMoist => if agb_mg_ha < 125.0 { 0.20 } else { 0.24 },
-        ForestType::TropicalDry => if agb_mg_ha < 20.0 { 0.56 } else { 0.28 },
+        ForestType::TropicalMoist => {
+            if agb_mg_ha < 125.0 {
+                0.20
+            } else {
+                0.24
+            }
+        }
+        ForestType::TropicalDry => {
+            if agb_mg_ha < 20.0 {
+                0.56
+            } else {
+                0.28
+            }
+        }
         ForestType::TemperateConifer => match agb_mg_ha {
             a if a < 50.0 => 0.40,
             a if a <= 150.0 => 0.29,
@@ -528,7 +644,13 @@ pub fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
             a if a <= 150.0 => 0.23,
             _ => 0.24,
         },
-        ForestType::Boreal => if agb_mg_ha < 75.0 { 0.39 } else { 0.24 },
+        ForestType::Boreal => {
+            if agb_mg_ha < 75.0 {
+                0.39
+            } else {
+                0.24
+            }
+        }
         ForestType::Mangrove | ForestType::Other => return None,
     };
     Some(r)
@@ -536,12 +658,21 @@ pub fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
 
 /// Per-tree carbon with Monte Carlo intervals, and plot totals over trees flagged `inside`.
 /// `forest` (the plot's forest type) selects the IPCC root-to-shoot ratio when enabled.
-pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<ForestType>, default_species: Option<&str>, table: &WoodDensity, p: &BiomassParams) -> (Vec<TreeCarbon>, PlotCarbon) {
+pub fn run(
+    trees: &[TreeInput],
+    area_ha: f64,
+    forest: Option<ForestType>,
+    default_species: Option<&str>,
+    table: &WoodDensity,
+    p: &BiomassParams,
+) -> (Vec<TreeCarbon>, PlotCarbon) {
     let n = p.draws;
     let cf_draws: Vec<f64> = {
         let mut rng = SmallRng::seed_from_u64(p.seed ^ 0x9e37_79b9_7f4a_7c15);
         let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
-        (0..n).map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0))).collect()
+        (0..n)
+            .map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0)))
+            .collect()
     };
     let plans: Vec<(Resolved, Option<Model>)> = trees
         .iter()
@@ -551,12 +682,39 @@ pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<ForestType>, defaul
             (r, m)
         })
         .collect();
-    let point = |t: &TreeInput, r: &Resolved, m: &Model| m.eval(p, r.rho, t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
-    let agb_inside: f64 = trees.iter().zip(&plans).filter(|(t, _)| t.inside).filter_map(|(t, (r, m))| m.map(|m| point(t, r, &m))).sum();
-    let per_ha = if area_ha > 0.0 { 1.0 / (1000.0 * area_ha) } else { f64::NAN };
-    let (rs, rs_source) = match (p.root_shoot_ipcc, forest.and_then(|f| ipcc_root_shoot(f, agb_inside * per_ha))) {
-        (true, Some(r)) => (r, format!("IPCC 2006 Table 4.4 ({})", forest.map_or("", |f| f.as_str()))),
-        _ => (p.root_shoot, if p.root_shoot > 0.0 { "params.biomass.root_shoot".into() } else { "none".into() }),
+    let point = |t: &TreeInput, r: &Resolved, m: &Model| {
+        m.eval(p, r.rho, t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0))
+    };
+    let agb_inside: f64 = trees
+        .iter()
+        .zip(&plans)
+        .filter(|(t, _)| t.inside)
+        .filter_map(|(t, (r, m))| m.map(|m| point(t, r, &m)))
+        .sum();
+    let per_ha = if area_ha > 0.0 {
+        1.0 / (1000.0 * area_ha)
+    } else {
+        f64::NAN
+    };
+    let (rs, rs_source) = match (
+        p.root_shoot_ipcc,
+        forest.and_then(|f| ipcc_root_shoot(f, agb_inside * per_ha)),
+    ) {
+        (true, Some(r)) => (
+            r,
+            format!(
+                "IPCC 2006 Table 4.4 ({})",
+                forest.map_or("", |f| f.as_str())
+            ),
+        ),
+        _ => (
+            p.root_shoot,
+            if p.root_shoot > 0.0 {
+                "params.biomass.root_shoot".into()
+            } else {
+                "none".into()
+            },
+        ),
     };
     let per_tree: Vec<(TreeCarbon, Option<Vec<f64>>)> = trees
         .par_iter()
@@ -578,7 +736,8 @@ pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<ForestType>, defaul
                 // The carbon-fraction error is systematic: every tree shares the draw's deviation.
                 for k in 0..n {
                     plot_agb[k] += d[k];
-                    plot_c[k] += d[k] * (1.0 + rs) * (tc.carbon_fraction + cf_draws[k] - p.carbon_fraction);
+                    plot_c[k] +=
+                        d[k] * (1.0 + rs) * (tc.carbon_fraction + cf_draws[k] - p.carbon_fraction);
                 }
             }
             None => missing += 1,
@@ -602,7 +761,15 @@ pub fn run(trees: &[TreeInput], area_ha: f64, forest: Option<ForestType>, defaul
     (per_tree.into_iter().map(|(t, _)| t).collect(), plot)
 }
 
-fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64, p: &BiomassParams, cf: &[f64]) -> (TreeCarbon, Option<Vec<f64>>) {
+fn one_tree(
+    i: usize,
+    t: &TreeInput,
+    r: &Resolved,
+    model: Option<Model>,
+    rs: f64,
+    p: &BiomassParams,
+    cf: &[f64],
+) -> (TreeCarbon, Option<Vec<f64>>) {
     let mut out = TreeCarbon {
         species: r.species.clone(),
         wood_density: r.rho,
@@ -623,9 +790,12 @@ fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64
     out.carbon_fraction = cf0;
     out.carbon_kg = agb0 * (1.0 + rs) * cf0;
     // Seeded per tree so results do not depend on thread scheduling.
-    let mut rng = SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
+    let mut rng =
+        SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
     let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
-    let nd = t.dbh_cm.and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
+    let nd = t
+        .dbh_cm
+        .and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
     let nh = t.height_m.and_then(|h| std(h, h * p.height_sd_frac));
     let nr = std(r.rho, r.rho_sd);
     let eps = std(0.0, model.rse(p));
@@ -641,7 +811,13 @@ fn one_tree(i: usize, t: &TreeInput, r: &Resolved, model: Option<Model>, rs: f64
     out.agb_sd = a.sd;
     out.agb_p2_5 = a.p2_5;
     out.agb_p97_5 = a.p97_5;
-    let c = Interval::of(draws.iter().zip(cf).map(|(a, f)| a * (1.0 + rs) * (cf0 + f - p.carbon_fraction)).collect());
+    let c = Interval::of(
+        draws
+            .iter()
+            .zip(cf)
+            .map(|(a, f)| a * (1.0 + rs) * (cf0 + f - p.carbon_fraction))
+            .collect(),
+    );
     out.carbon_p2_5 = c.p2_5;
     out.carbon_p97_5 = c.p97_5;
     (out, Some(draws))
@@ -674,7 +850,11 @@ mod tests {
             ("Pinaceae", "Pinus", "nigra", 0.50),
             ("Pinaceae", "Picea", "abies", 0.38),
         ];
-        let t = WoodDensity::from_records(rows.into_iter().map(|(a, b, c, d)| (a.into(), b.into(), c.into(), d)), "test".into());
+        let t = WoodDensity::from_records(
+            rows.into_iter()
+                .map(|(a, b, c, d)| (a.into(), b.into(), c.into(), d)),
+            "test".into(),
+        );
         let (v, sd, l) = t.lookup("Pinus sylvestris", None).unwrap();
         assert!((v - 0.42).abs() < 1e-12 && l == WdLevel::Species && sd == SD_SPECIES);
         let (v, _, l) = t.lookup("Pinus contorta", None).unwrap();
@@ -687,8 +867,23 @@ mod tests {
     #[test]
     fn monte_carlo_covers_the_lognormal_answer() {
         // Only the model error varies: AGB·e^ε, ε ~ N(0, 0.357): median = AGB, 97.5 % = AGB·e^(1.96·0.357).
-        let p = BiomassParams { draws: 20_000, dbh_sd_cm: 0.0, height_sd_frac: 0.0, carbon_fraction_sd: 0.0, ..Default::default() };
-        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        let p = BiomassParams {
+            draws: 20_000,
+            dbh_sd_cm: 0.0,
+            height_sd_frac: 0.0,
+            carbon_fraction_sd: 0.0,
+            ..Default::default()
+        };
+        let t = TreeInput {
+            dbh_cm: Some(30.0),
+            height_m: Some(25.0),
+            dbh_err_cm: 0.0,
+            volume_m3: None,
+            whole_volume_m3: None,
+            species: None,
+            wood_density: Some(0.6),
+            inside: true,
+        };
         let table = WoodDensity::default();
         let mut p2 = p.clone();
         p2.route = BiomassRoute::Chave2014;
@@ -700,8 +895,16 @@ mod tests {
         let sd_log = (0.357f64.powi(2) + (0.976 * SD_SPECIES / 0.6).powi(2)).sqrt();
         let hi = agb * (1.96 * sd_log).exp();
         let lo = agb * (-1.96 * sd_log).exp();
-        assert!((tc.agb_p97_5 / hi - 1.0).abs() < 0.05, "{} vs {hi}", tc.agb_p97_5);
-        assert!((tc.agb_p2_5 / lo - 1.0).abs() < 0.05, "{} vs {lo}", tc.agb_p2_5);
+        assert!(
+            (tc.agb_p97_5 / hi - 1.0).abs() < 0.05,
+            "{} vs {hi}",
+            tc.agb_p97_5
+        );
+        assert!(
+            (tc.agb_p2_5 / lo - 1.0).abs() < 0.05,
+            "{} vs {lo}",
+            tc.agb_p2_5
+        );
         assert!((plot.agb_mg_ha.median / (agb / 1000.0) - 1.0).abs() < 0.03);
         // Same seed → same numbers.
         let (again, _) = run(&[t], 1.0, None, None, &table, &p2);
@@ -715,27 +918,93 @@ mod more_tests {
 
     #[test]
     fn user_equations_by_species_genus_or_any() {
-        let mut p = BiomassParams { route: BiomassRoute::User, draws: 10, ..Default::default() };
+        let mut p = BiomassParams {
+            route: BiomassRoute::User,
+            draws: 10,
+            ..Default::default()
+        };
         p.equations = vec![
-            UserEquation { taxon: "Picea mariana".into(), form: crate::params::EquationForm::Log, a: -2.1, b: 2.4, rse: 0.2, dbh_min_cm: None, dbh_max_cm: None },
-            UserEquation { taxon: "Quercus".into(), form: crate::params::EquationForm::Power, a: 0.1, b: 2.5, rse: 0.3, dbh_min_cm: Some(5.0), dbh_max_cm: Some(80.0) },
+            UserEquation {
+                taxon: "Picea mariana".into(),
+                form: crate::params::EquationForm::Log,
+                a: -2.1,
+                b: 2.4,
+                rse: 0.2,
+                dbh_min_cm: None,
+                dbh_max_cm: None,
+            },
+            UserEquation {
+                taxon: "Quercus".into(),
+                form: crate::params::EquationForm::Power,
+                a: 0.1,
+                b: 2.5,
+                rse: 0.3,
+                dbh_min_cm: Some(5.0),
+                dbh_max_cm: Some(80.0),
+            },
         ];
-        let tree = |sp: &str, d: f64| TreeInput { dbh_cm: Some(d), height_m: None, dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: Some(sp.into()), wood_density: Some(0.5), inside: true };
-        let (t, _) = run(&[tree("Picea mariana", 20.0), tree("Quercus alba", 20.0), tree("Quercus alba", 90.0), tree("Acer rubrum", 20.0)], 1.0, None, None, &WoodDensity::empty("t"), &p);
+        let tree = |sp: &str, d: f64| TreeInput {
+            dbh_cm: Some(d),
+            height_m: None,
+            dbh_err_cm: 0.0,
+            volume_m3: None,
+            whole_volume_m3: None,
+            species: Some(sp.into()),
+            wood_density: Some(0.5),
+            inside: true,
+        };
+        let (t, _) = run(
+            &[
+                tree("Picea mariana", 20.0),
+                tree("Quercus alba", 20.0),
+                tree("Quercus alba", 90.0),
+                tree("Acer rubrum", 20.0),
+            ],
+            1.0,
+            None,
+            None,
+            &WoodDensity::empty("t"),
+            &p,
+        );
         assert!((t[0].agb_kg - (-2.1f64 + 2.4 * 20f64.ln()).exp()).abs() < 1e-9);
         assert_eq!(t[0].biomass_route, "user:Picea mariana");
         assert!((t[1].agb_kg - 0.1 * 20f64.powf(2.5)).abs() < 1e-9);
-        assert_eq!(t[2].biomass_route, "none", "outside the equation's DBH range");
+        assert_eq!(
+            t[2].biomass_route, "none",
+            "outside the equation's DBH range"
+        );
         assert_eq!(t[3].biomass_route, "none");
     }
 
     #[test]
     fn carbon_fraction_by_species_then_genus() {
-        let mut p = BiomassParams { route: BiomassRoute::Chave2014, draws: 20, carbon_fraction_sd: 0.0, ..Default::default() };
+        let mut p = BiomassParams {
+            route: BiomassRoute::Chave2014,
+            draws: 20,
+            carbon_fraction_sd: 0.0,
+            ..Default::default()
+        };
         p.carbon_fraction_by_taxon.insert("Pinus".into(), 0.51);
-        p.carbon_fraction_by_taxon.insert("Pinus nigra".into(), 0.52);
-        let t = |sp: &str| TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: Some(sp.into()), wood_density: Some(0.6), inside: true };
-        let (trees, plot) = run(&[t("Pinus sylvestris"), t("Pinus nigra"), t("Quercus robur")], 1.0, None, None, &WoodDensity::empty("t"), &p);
+        p.carbon_fraction_by_taxon
+            .insert("Pinus nigra".into(), 0.52);
+        let t = |sp: &str| TreeInput {
+            dbh_cm: Some(30.0),
+            height_m: Some(25.0),
+            dbh_err_cm: 0.0,
+            volume_m3: None,
+            whole_volume_m3: None,
+            species: Some(sp.into()),
+            wood_density: Some(0.6),
+            inside: true,
+        };
+        let (trees, plot) = run(
+            &[t("Pinus sylvestris"), t("Pinus nigra"), t("Quercus robur")],
+            1.0,
+            None,
+            None,
+            &WoodDensity::empty("t"),
+            &p,
+        );
         let cfs: Vec<f64> = trees.iter().map(|x| x.carbon_fraction).collect();
         assert_eq!(cfs, vec![0.51, 0.52, 0.47]);
         assert!((trees[0].carbon_kg - 0.51 * trees[0].agb_kg).abs() < 1e-9);
@@ -745,15 +1014,45 @@ mod more_tests {
 
     #[test]
     fn ipcc_root_shoot_by_forest_and_biomass() {
-        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 40.0), Some(0.40));
-        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 100.0), Some(0.29));
-        assert_eq!(ipcc_root_shoot(ForestType::TemperateConifer, 200.0), Some(0.20));
+        assert_eq!(
+            ipcc_root_shoot(ForestType::TemperateConifer, 40.0),
+            Some(0.40)
+        );
+        assert_eq!(
+            ipcc_root_shoot(ForestType::TemperateConifer, 100.0),
+            Some(0.29)
+        );
+        assert_eq!(
+            ipcc_root_shoot(ForestType::TemperateConifer, 200.0),
+            Some(0.20)
+        );
         assert_eq!(ipcc_root_shoot(ForestType::TropicalRain, 300.0), Some(0.37));
         assert_eq!(ipcc_root_shoot(ForestType::Mangrove, 300.0), None);
-        let p = BiomassParams { route: BiomassRoute::Chave2014, draws: 50, root_shoot_ipcc: true, ..Default::default() };
-        let t = TreeInput { dbh_cm: Some(30.0), height_m: Some(25.0), dbh_err_cm: 0.0, volume_m3: None, whole_volume_m3: None, species: None, wood_density: Some(0.6), inside: true };
+        let p = BiomassParams {
+            route: BiomassRoute::Chave2014,
+            draws: 50,
+            root_shoot_ipcc: true,
+            ..Default::default()
+        };
+        let t = TreeInput {
+            dbh_cm: Some(30.0),
+            height_m: Some(25.0),
+            dbh_err_cm: 0.0,
+            volume_m3: None,
+            whole_volume_m3: None,
+            species: None,
+            wood_density: Some(0.6),
+            inside: true,
+        };
         // 723 kg on 0.01 ha = 72.3 Mg/ha → temperate conifer class 50–150: R = 0.29.
-        let (trees, plot) = run(&[t], 0.01, Some(ForestType::TemperateConifer), None, &WoodDensity::empty("t"), &p);
+        let (trees, plot) = run(
+            &[t],
+            0.01,
+            Some(ForestType::TemperateConifer),
+            None,
+            &WoodDensity::empty("t"),
+            &p,
+        );
         assert_eq!(plot.root_shoot, 0.29);
         assert!((trees[0].bgb_kg - 0.29 * trees[0].agb_kg).abs() < 1e-9);
         assert!((trees[0].carbon_kg - 1.29 * 0.47 * trees[0].agb_kg).abs() < 1e-9);

@@ -11,13 +11,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::cloud::Cloud;
-use crate::geometry::hash::FastHash;
-use crate::geometry::voxel::{self, VoxelKey, NEIGHBOURS26};
-use crate::geometry::Index;
-use crate::error::{Error, Result};
 use super::noise::{NoiseMetrics, NoiseParams};
 use super::runner::StageMetrics;
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+use crate::geometry::Index;
+use crate::geometry::hash::FastHash;
+use crate::geometry::voxel::{self, NEIGHBOURS26, VoxelKey};
 use crate::params::Check;
 
 /// Cleaning and subsampling.
@@ -65,8 +65,18 @@ impl CleanParams {
         c.count("clean.sor_k", self.sor_k, 0, 100);
         c.range("clean.sor_sigma", self.sor_sigma, 0.0, 20.0);
         c.range("clean.isolated_radius_m", self.isolated_radius_m, 0.0, 1.0);
-        c.count("clean.isolated_min_neighbours", self.isolated_min_neighbours, 0, 100);
-        c.range("clean.isolated_spacing_factor", self.isolated_spacing_factor, 0.0, 20.0);
+        c.count(
+            "clean.isolated_min_neighbours",
+            self.isolated_min_neighbours,
+            0,
+            100,
+        );
+        c.range(
+            "clean.isolated_spacing_factor",
+            self.isolated_spacing_factor,
+            0.0,
+            20.0,
+        );
         c.count("clean.sor_sample", self.sor_sample, 1000, 100_000_000);
     }
 }
@@ -115,14 +125,21 @@ pub struct StrictFilter {
 impl StrictFilter {
     /// Neighbours (the point itself included) the tests read.
     pub fn k(&self) -> usize {
-        self.isolated.map_or(0, |i| i.1).max(self.sor.map_or(0, |s| s.0)) + 1
+        self.isolated
+            .map_or(0, |i| i.1)
+            .max(self.sor.map_or(0, |s| s.0))
+            + 1
     }
 
     /// Both tests on a point's nearest neighbours, nearest first (at least `k()` when the
     /// cloud has them; more are ignored).
     pub fn passes(&self, nn: &[(u32, f32)]) -> bool {
-        let iso = self.isolated.is_none_or(|(r, n)| nn.len() > n && nn[n].1 <= r * r);
-        iso && self.sor.is_none_or(|(ks, limit)| mean_distance(nn, ks) <= limit)
+        let iso = self
+            .isolated
+            .is_none_or(|(r, n)| nn.len() > n && nn[n].1 <= r * r);
+        iso && self
+            .sor
+            .is_none_or(|(ks, limit)| mean_distance(nn, ks) <= limit)
     }
 }
 
@@ -131,8 +148,15 @@ fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
     used.iter().map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / used.len().max(1) as f64
 }
 
-pub fn run(cloud: Cloud, p: &CleanParams, noise_p: &NoiseParams) -> Result<(Cleaned, CleanMetrics)> {
-    let mut m = CleanMetrics { input_points: cloud.len(), ..Default::default() };
+pub fn run(
+    cloud: Cloud,
+    p: &CleanParams,
+    noise_p: &NoiseParams,
+) -> Result<(Cleaned, CleanMetrics)> {
+    let mut m = CleanMetrics {
+        input_points: cloud.len(),
+        ..Default::default()
+    };
     let mut c = voxel(&cloud, p.voxel_m)?;
     drop(cloud);
     m.after_voxel = c.len();
@@ -147,13 +171,19 @@ pub fn run(cloud: Cloud, p: &CleanParams, noise_p: &NoiseParams) -> Result<(Clea
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
         m.spacing_m = crate::geometry::spacing(&c.xyz, idx, 5000);
-        m.isolated_radius_used_m = (p.isolated_radius_m as f32).max(p.isolated_spacing_factor as f32 * m.spacing_m);
+        m.isolated_radius_used_m =
+            (p.isolated_radius_m as f32).max(p.isolated_spacing_factor as f32 * m.spacing_m);
         if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
             strict.isolated = Some((m.isolated_radius_used_m, p.isolated_min_neighbours));
         }
         if p.sor_k > 0 && p.sor_sigma > 0.0 {
             let step = (c.len() / p.sor_sample.max(1)).max(1);
-            let d: Vec<f64> = (0..c.len()).step_by(step).collect::<Vec<_>>().par_iter().map(|&i| mean_distance(&idx.knn(&c.xyz[i], p.sor_k + 1), p.sor_k)).collect();
+            let d: Vec<f64> = (0..c.len())
+                .step_by(step)
+                .collect::<Vec<_>>()
+                .par_iter()
+                .map(|&i| mean_distance(&idx.knn(&c.xyz[i], p.sor_k + 1), p.sor_k))
+                .collect();
             let n = d.len().max(1) as f64;
             let mu = d.iter().sum::<f64>() / n;
             let sd = (d.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / n).sqrt();
@@ -162,7 +192,15 @@ pub fn run(cloud: Cloud, p: &CleanParams, noise_p: &NoiseParams) -> Result<(Clea
         }
     }
     m.output_points = c.len();
-    Ok((Cleaned { cloud: c, index, strict, noise }, m))
+    Ok((
+        Cleaned {
+            cloud: c,
+            index,
+            strict,
+            noise,
+        },
+        m,
+    ))
 }
 
 /// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
@@ -176,8 +214,15 @@ const SLABS: u64 = 3;
 pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     let merge = size > 0.0;
     let cell = if merge { size } else { 0.001 };
-    let too_wide = || Error::stage("clean", "cloud extent exceeds 2^20 voxels per axis; raise clean.voxel_m");
-    let (_, hi) = cloud.bounds().ok_or_else(|| Error::stage("clean", "empty cloud"))?;
+    let too_wide = || {
+        Error::stage(
+            "clean",
+            "cloud extent exceeds 2^20 voxels per axis; raise clean.voxel_m",
+        )
+    };
+    let (_, hi) = cloud
+        .bounds()
+        .ok_or_else(|| Error::stage("clean", "empty cloud"))?;
     let top = VoxelKey::checked(&hi, cell).ok_or_else(too_wide)?;
     let columns = top.x().max(0) as u64 + 1;
     let slabs = if cloud.len() > 1_000_000 { SLABS } else { 1 };
@@ -219,8 +264,14 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
 fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
     for run in voxel::runs(keys) {
         out.xyz.push(voxel::centroid(&cloud.xyz, run));
-        out.scan.push(run.iter().map(|&(_, i)| cloud.scan[i as usize]).min().unwrap_or(u16::MAX));
-        out.class.push(majority(run.iter().map(|&(_, i)| cloud.class[i as usize])));
+        out.scan.push(
+            run.iter()
+                .map(|&(_, i)| cloud.scan[i as usize])
+                .min()
+                .unwrap_or(u16::MAX),
+        );
+        out.class
+            .push(majority(run.iter().map(|&(_, i)| cloud.class[i as usize])));
     }
 }
 
@@ -230,14 +281,23 @@ fn majority(classes: impl Iterator<Item = u8>) -> u8 {
         count[c as usize] += 1;
     }
     // max_by_key keeps the last maximum: scan from the top so ties go to the lowest code.
-    (0..=255u8).rev().max_by_key(|&c| count[c as usize]).unwrap_or(0)
+    (0..=255u8)
+        .rev()
+        .max_by_key(|&c| count[c as usize])
+        .unwrap_or(0)
 }
 
 /// Greedy Poisson-disk thinning in the cloud's (sorted) order: keeps a point when no kept
 /// point lies within `d`.
 pub fn min_distance(cloud: &Cloud, d: f64) -> Cloud {
     let d = d as f32;
-    let cell = |p: &[f32; 3]| [(p[0] / d).floor() as i64, (p[1] / d).floor() as i64, (p[2] / d).floor() as i64];
+    let cell = |p: &[f32; 3]| {
+        [
+            (p[0] / d).floor() as i64,
+            (p[1] / d).floor() as i64,
+            (p[2] / d).floor() as i64,
+        ]
+    };
     let mut grid: HashMap<[i64; 3], Vec<[f32; 3]>> = HashMap::new();
     let mut keep = vec![false; cloud.len()];
     for (i, p) in cloud.xyz.iter().enumerate() {
@@ -292,7 +352,9 @@ pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
             }
             // The point's own cell first: in dense parts it settles the question.
             for d in std::iter::once((0, 0, 0)).chain(NEIGHBOURS26.iter().copied()) {
-                let Some(&(a, b)) = ranges.get(&c.neighbour(d).0) else { continue };
+                let Some(&(a, b)) = ranges.get(&c.neighbour(d).0) else {
+                    continue;
+                };
                 for &(_, j) in &order[a..b] {
                     if j as usize != i && dist2(p, &cloud.xyz[j as usize]) <= r * r {
                         count += 1;
@@ -324,11 +386,17 @@ mod tests {
 
     #[test]
     fn voxel_averages_and_is_order_free() {
-        let c = Cloud::from_world(&[[0.001, 0.001, 0.0], [0.003, 0.005, 0.0], [0.5, 0.5, 0.5]], 0);
+        let c = Cloud::from_world(
+            &[[0.001, 0.001, 0.0], [0.003, 0.005, 0.0], [0.5, 0.5, 0.5]],
+            0,
+        );
         let v = voxel(&c, 0.01).unwrap();
         assert_eq!(v.len(), 2);
         assert!((v.xyz[0][0] - 0.002).abs() < 1e-6 && (v.xyz[0][1] - 0.003).abs() < 1e-6);
-        let r = Cloud::from_world(&[[0.5, 0.5, 0.5], [0.003, 0.005, 0.0], [0.001, 0.001, 0.0]], 0);
+        let r = Cloud::from_world(
+            &[[0.5, 0.5, 0.5], [0.003, 0.005, 0.0], [0.001, 0.001, 0.0]],
+            0,
+        );
         assert_eq!(voxel(&r, 0.01).unwrap().xyz, v.xyz);
     }
 
@@ -338,10 +406,28 @@ mod tests {
         let keep = grid_not_isolated(&c, 0.05, 2);
         assert_eq!(keep.iter().filter(|k| !**k).count(), 1);
         assert!(!keep[400]);
-        let quiet = NoiseParams { air: false, low: false, ..Default::default() };
-        let (cleaned, _) = run(c.clone(), &CleanParams { voxel_m: 0.0, isolated_radius_m: 0.05, ..Default::default() }, &quiet).unwrap();
+        let quiet = NoiseParams {
+            air: false,
+            low: false,
+            ..Default::default()
+        };
+        let (cleaned, _) = run(
+            c.clone(),
+            &CleanParams {
+                voxel_m: 0.0,
+                isolated_radius_m: 0.05,
+                ..Default::default()
+            },
+            &quiet,
+        )
+        .unwrap();
         let idx = cleaned.index.as_ref().unwrap();
-        let strict: Vec<bool> = cleaned.cloud.xyz.iter().map(|q| cleaned.strict.passes(&idx.knn(q, cleaned.strict.k()))).collect();
+        let strict: Vec<bool> = cleaned
+            .cloud
+            .xyz
+            .iter()
+            .map(|q| cleaned.strict.passes(&idx.knn(q, cleaned.strict.k())))
+            .collect();
         let far = cleaned.cloud.xyz.iter().position(|p| p[2] > 1.0).unwrap();
         assert!(!strict[far]);
         assert_eq!(strict.iter().filter(|k| !**k).count(), 1);

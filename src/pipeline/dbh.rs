@@ -5,14 +5,14 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::report::Flag;
+use super::runner::StageMetrics;
+use super::stems::Candidate;
+use super::stems::StemParams;
+use crate::cloud::Cloud;
+use crate::geometry::Index;
 use crate::geometry::circle::{self, RobustOpts};
 use crate::geometry::raster::Raster;
-use crate::geometry::Index;
-use super::stems::Candidate;
-use crate::cloud::Cloud;
-use super::report::Flag;
-use super::stems::StemParams;
-use super::runner::StageMetrics;
 use crate::params::Check;
 
 /// Diameter fitting at breast height and along the stem.
@@ -108,7 +108,12 @@ impl DbhParams {
         c.range("dbh.ground_ring_m", self.ground_ring_m, 0.0, 5.0);
         c.range("dbh.taper_outlier_frac", self.taper_outlier_frac, 0.0, 1.0);
         c.range("dbh.taper_window_m", self.taper_window_m, 0.1, 10.0);
-        c.range("dbh.inlier_spacing_factor", self.inlier_spacing_factor, 0.0, 10.0);
+        c.range(
+            "dbh.inlier_spacing_factor",
+            self.inlier_spacing_factor,
+            0.0,
+            10.0,
+        );
     }
 }
 
@@ -163,7 +168,10 @@ struct Axis {
 
 impl Axis {
     fn at(&self, z: f64) -> (f64, f64) {
-        (self.x0 + self.ax * (z - self.z0), self.y0 + self.ay * (z - self.z0))
+        (
+            self.x0 + self.ax * (z - self.z0),
+            self.y0 + self.ay * (z - self.z0),
+        )
     }
 
     fn lean_deg(&self) -> f64 {
@@ -188,7 +196,13 @@ impl Axis {
         } else {
             (0.0, 0.0)
         };
-        Some(Axis { x0: xm, y0: ym, z0: zm, ax, ay })
+        Some(Axis {
+            x0: xm,
+            y0: ym,
+            z0: zm,
+            ax,
+            ay,
+        })
     }
 }
 
@@ -222,18 +236,37 @@ impl StageMetrics for DbhMetrics {
 pub fn fit_all(cands: &[Candidate], ctx: &Context) -> (Vec<Stem>, DbhMetrics) {
     let fitted: Vec<std::result::Result<Option<Stem>, ()>> = cands
         .par_iter()
-        .map(|c| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fit(c, ctx))).map_err(|_| ()))
+        .map(|c| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fit(c, ctx))).map_err(|_| ())
+        })
         .collect();
     let crashed = fitted.iter().filter(|f| f.is_err()).count();
     let not_stems = fitted.iter().filter(|f| matches!(f, Ok(None))).count();
-    let stems = dedupe(fitted.into_iter().filter_map(|f| f.ok().flatten()).collect());
-    let m = DbhMetrics { candidates: cands.len(), not_stems, crashed, stems: stems.len(), inlier_used_m: ctx.inlier_m };
+    let stems = dedupe(
+        fitted
+            .into_iter()
+            .filter_map(|f| f.ok().flatten())
+            .collect(),
+    );
+    let m = DbhMetrics {
+        candidates: cands.len(),
+        not_stems,
+        crashed,
+        stems: stems.len(),
+        inlier_used_m: ctx.inlier_m,
+    };
     (stems, m)
 }
 
 /// Drops stems whose breast-height centre lies inside a better-measured stem.
 fn dedupe(mut stems: Vec<Stem>) -> Vec<Stem> {
-    stems.sort_by(|a, b| b.dbh.points.cmp(&a.dbh.points).then(a.x.total_cmp(&b.x)).then(a.y.total_cmp(&b.y)));
+    stems.sort_by(|a, b| {
+        b.dbh
+            .points
+            .cmp(&a.dbh.points)
+            .then(a.x.total_cmp(&b.x))
+            .then(a.y.total_cmp(&b.y))
+    });
     let mut kept: Vec<Stem> = Vec::new();
     for s in stems {
         let clash = kept.iter().any(|k| {
@@ -261,7 +294,15 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     let z_ground = ground_under(&axis, ctx.dtm, r + p.ground_ring_m);
     let mut flags = Vec::new();
     // No circle at breast height: not a measurable stem (counted by the caller, not reported).
-    let dbh = section_at(ctx, &axis, z_ground, p.height_m, p.band_half_m, r, (0.6 * r, 1.5 * r + 0.02))?;
+    let dbh = section_at(
+        ctx,
+        &axis,
+        z_ground,
+        p.height_m,
+        p.band_half_m,
+        r,
+        (0.6 * r, 1.5 * r + 0.02),
+    )?;
     if dbh.inside as f64 > p.max_inside_frac * dbh.points as f64 {
         return None;
     }
@@ -281,7 +322,15 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     if axis.lean_deg() > p.leaning_flag_deg {
         flags.push(Flag::Leaning);
     }
-    Some(Stem { x: dbh.x, y: dbh.y, z_ground, lean_deg: axis.lean_deg(), dbh, curve, flags })
+    Some(Stem {
+        x: dbh.x,
+        y: dbh.y,
+        z_ground,
+        lean_deg: axis.lean_deg(),
+        dbh,
+        curve,
+        flags,
+    })
 }
 
 /// Direction a candidate runs along (its principal axis) when it leans more than 3°.
@@ -290,7 +339,11 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
 /// smeared over 9 cm.
 fn lean_direction(cand: &Candidate, ctx: &Context) -> Option<nalgebra::Vector3<f64>> {
     let shape = crate::geometry::Shape::of(cand.idx.iter().map(|&i| &ctx.cloud.xyz[i as usize]))?;
-    let d = if shape.vectors[2].z < 0.0 { -shape.vectors[2] } else { shape.vectors[2] };
+    let d = if shape.vectors[2].z < 0.0 {
+        -shape.vectors[2]
+    } else {
+        shape.vectors[2]
+    };
     let tilt = d.z.clamp(-1.0, 1.0).acos().to_degrees();
     (tilt > ctx.dbh.lean_project_deg && tilt <= ctx.stems.max_lean_deg).then_some(d)
 }
@@ -314,9 +367,11 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     let half = ctx.dbh.section_m / 2.0;
     let mut h = s.slice_min_m + half;
     while h <= s.slice_max_m - half + 1e-9 {
-        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand.idx.iter().filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= half).fold(
-            (Vec::new(), 0.0),
-            |(mut v, z), &i| {
+        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand
+            .idx
+            .iter()
+            .filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= half)
+            .fold((Vec::new(), 0.0), |(mut v, z), &i| {
                 let q = ctx.cloud.xyz[i as usize];
                 let p = nalgebra::Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
                 v.push(match &frame {
@@ -324,8 +379,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
                     Some((_, e1, e2)) => [p.dot(e1), p.dot(e2)],
                 });
                 (v, z + p.z)
-            },
-        );
+            });
         if pts.len() >= ctx.dbh.min_points {
             if let Some(f) = circle::robust(&thin(&pts, 800), &opts) {
                 if f.inliers as f64 >= 0.5 * f.points as f64 && f.arc_deg >= 60.0 {
@@ -336,7 +390,11 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
                         Some((d, e1, e2)) => {
                             let on = e1 * f.circle.cx + e2 * f.circle.cy;
                             let at = on + d * ((z - on.z) / d.z);
-                            circle::Circle { cx: at.x, cy: at.y, r: f.circle.r }
+                            circle::Circle {
+                                cx: at.x,
+                                cy: at.y,
+                                r: f.circle.r,
+                            }
                         }
                     };
                     fits.push((c, z));
@@ -350,22 +408,37 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     }
     // The stem's radius is the one most sections agree with; on a tie the lower sections win,
     // since a crown or fork widens the slice upwards, never downwards.
-    let agree = |r: f64| fits.iter().filter(|(c, _)| (c.r - r).abs() <= 0.3 * r + 0.01).count();
+    let agree = |r: f64| {
+        fits.iter()
+            .filter(|(c, _)| (c.r - r).abs() <= 0.3 * r + 0.01)
+            .count()
+    };
     let mut best = fits[0].0.r;
     for (c, _) in &fits {
         if agree(c.r) > agree(best) {
             best = c.r;
         }
     }
-    let mut group: Vec<f64> = fits.iter().map(|(c, _)| c.r).filter(|r| (r - best).abs() <= 0.3 * best + 0.01).collect();
+    let mut group: Vec<f64> = fits
+        .iter()
+        .map(|(c, _)| c.r)
+        .filter(|r| (r - best).abs() <= 0.3 * best + 0.01)
+        .collect();
     group.sort_by(|a, b| a.total_cmp(b));
     let med = group[group.len() / 2];
-    let centres: Vec<(f64, f64, f64)> =
-        fits.iter().filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01).map(|(c, z)| (c.cx, c.cy, *z)).collect();
+    let centres: Vec<(f64, f64, f64)> = fits
+        .iter()
+        .filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01)
+        .map(|(c, z)| (c.cx, c.cy, *z))
+        .collect();
     if centres.len() < ctx.dbh.min_sections {
         return None;
     }
-    Some(SlicePrior { axis: Axis::through(&centres)?, radius: med, centres })
+    Some(SlicePrior {
+        axis: Axis::through(&centres)?,
+        radius: med,
+        centres,
+    })
 }
 
 /// Ground height at the stem: the median of the DTM on a ring just outside the stem, since
@@ -396,12 +469,22 @@ fn thin(pts: &[[f64; 2]], max: usize) -> Vec<[f64; 2]> {
 }
 
 /// Circle fit in the plane normal to the axis, from all points in a horizontal band.
-fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_guess: f64, r_range: (f64, f64)) -> Option<Section> {
+fn section_at(
+    ctx: &Context,
+    axis: &Axis,
+    z_ground: f64,
+    h: f64,
+    half: f64,
+    r_guess: f64,
+    r_range: (f64, f64),
+) -> Option<Section> {
     let zc = z_ground + h;
     let (cx, cy) = axis.at(zc);
     let reach = r_guess * 1.6 + 0.05;
     let q = [cx as f32, cy as f32, zc as f32];
-    let found = ctx.index.within(&q, (reach * reach + half * half).sqrt() as f32);
+    let found = ctx
+        .index
+        .within(&q, (reach * reach + half * half).sqrt() as f32);
     // Plane basis normal to the axis direction a.
     let a = nalgebra::Vector3::new(axis.ax, axis.ay, 1.0).normalize();
     let e1 = (nalgebra::Vector3::x() - a * a.x).normalize();
@@ -431,7 +514,12 @@ fn section_at(ctx: &Context, axis: &Axis, z_ground: f64, h: f64, half: f64, r_gu
     // Hollow test zone: inside half the radius, shrunk so that range noise (3 × the fit's
     // RMSE) on a thin stem cannot reach it.
     let hollow = f.circle.r - (0.5 * f.circle.r).max(3.0 * f.rmse);
-    let inside = uv.iter().filter(|p| (p[0] - f.circle.cx).powi(2) + (p[1] - f.circle.cy).powi(2) < hollow.max(0.0).powi(2)).count();
+    let inside = uv
+        .iter()
+        .filter(|p| {
+            (p[0] - f.circle.cx).powi(2) + (p[1] - f.circle.cy).powi(2) < hollow.max(0.0).powi(2)
+        })
+        .count();
     Some(Section {
         height_m: h,
         x: c.x,
@@ -451,7 +539,13 @@ fn accept(s: &Section, p: &DbhParams) -> bool {
 /// Sections every `curve_step_m`, down to the base and up until `curve_max_gaps` misses,
 /// each bounded by its neighbour below (taper) and centred on the axis refitted to the
 /// latest accepted centres.
-fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut centres: Vec<(f64, f64, f64)>) -> Vec<Section> {
+fn stem_curve(
+    ctx: &Context,
+    start_axis: Axis,
+    z_ground: f64,
+    dbh: &Section,
+    mut centres: Vec<(f64, f64, f64)>,
+) -> Vec<Section> {
     let p = ctx.dbh;
     let step = p.curve_step_m;
     let mut curve = Vec::new();
@@ -459,7 +553,15 @@ fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut
     let mut r_prev = dbh.diameter_cm / 200.0;
     let mut h = (p.height_m / step).ceil() * step - step;
     while h >= step * 0.5 {
-        if let Some(s) = section_at(ctx, &start_axis, z_ground, h, p.curve_half_m, r_prev, (0.8 * r_prev, 1.6 * r_prev + 0.01)) {
+        if let Some(s) = section_at(
+            ctx,
+            &start_axis,
+            z_ground,
+            h,
+            p.curve_half_m,
+            r_prev,
+            (0.8 * r_prev, 1.6 * r_prev + 0.01),
+        ) {
             if accept(&s, p) {
                 r_prev = s.diameter_cm / 200.0;
                 curve.push(s);
@@ -475,7 +577,15 @@ fn stem_curve(ctx: &Context, start_axis: Axis, z_ground: f64, dbh: &Section, mut
     let mut gaps = 0;
     let mut h = (p.height_m / step).floor() * step + step;
     while gaps < p.curve_max_gaps && h < 100.0 {
-        let got = section_at(ctx, &axis, z_ground, h, p.curve_half_m, r_prev, (0.6 * r_prev, 1.15 * r_prev + 0.005));
+        let got = section_at(
+            ctx,
+            &axis,
+            z_ground,
+            h,
+            p.curve_half_m,
+            r_prev,
+            (0.6 * r_prev, 1.15 * r_prev + 0.005),
+        );
         match got.filter(|s| accept(s, p)) {
             Some(s) => {
                 gaps = 0;
@@ -507,13 +617,22 @@ fn drop_taper_outliers(curve: Vec<Section>, p: &DbhParams) -> Vec<Section> {
             if (s.height_m - dbh_h).abs() < 1e-9 {
                 return true;
             }
-            let mut near: Vec<f64> = curve.iter().filter(|o| (o.height_m - s.height_m).abs() <= p.taper_window_m + 1e-9).map(|o| o.diameter_cm).collect();
+            let mut near: Vec<f64> = curve
+                .iter()
+                .filter(|o| (o.height_m - s.height_m).abs() <= p.taper_window_m + 1e-9)
+                .map(|o| o.diameter_cm)
+                .collect();
             near.sort_by(|a, b| a.total_cmp(b));
             let med = near[near.len() / 2];
             near.len() < 3 || (s.diameter_cm - med).abs() <= (p.taper_outlier_frac * med).max(1.0)
         })
         .collect();
-    curve.into_iter().zip(keep).filter(|(_, k)| *k).map(|(s, _)| s).collect()
+    curve
+        .into_iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(s, _)| s)
+        .collect()
 }
 
 #[cfg(test)]
@@ -532,16 +651,27 @@ mod tests {
         let (d, e1, e2) = ([sin, 0.0, cos], [cos, 0.0, -sin], [0.0, 1.0, 0.0]);
         let mut pts = Vec::new();
         let mut k = 0u32;
-        let (levels, around) = ((3.0 / step) as usize, ((std::f64::consts::TAU * r0 / step).ceil() as usize).max(12));
+        let (levels, around) = (
+            (3.0 / step) as usize,
+            ((std::f64::consts::TAU * r0 / step).ceil() as usize).max(12),
+        );
         for iz in 0..levels {
             for ia in 0..around {
                 k = k.wrapping_mul(1_103_515_245).wrapping_add(12_345);
                 let t = ia as f64 / around as f64 * std::f64::consts::TAU;
                 // Bush: every third point anywhere inside the outline.
                 let u = (k >> 8) as f64 / (1u32 << 24) as f64;
-                let r = if filled && ia % 3 == 0 { r0 * u.sqrt() } else { r0 + noise * (2.0 * u - 1.0) };
+                let r = if filled && ia % 3 == 0 {
+                    r0 * u.sqrt()
+                } else {
+                    r0 + noise * (2.0 * u - 1.0)
+                };
                 let (s, a, b) = (iz as f64 * step / cos, r * t.cos(), r * t.sin());
-                pts.push([10.0 + d[0] * s + e1[0] * a + e2[0] * b, 10.0 + d[1] * s + e1[1] * a + e2[1] * b, d[2] * s + e1[2] * a + e2[2] * b]);
+                pts.push([
+                    10.0 + d[0] * s + e1[0] * a + e2[0] * b,
+                    10.0 + d[1] * s + e1[1] * a + e2[1] * b,
+                    d[2] * s + e1[2] * a + e2[2] * b,
+                ]);
             }
         }
         let cloud = Cloud::from_world(&pts, 0);
@@ -550,29 +680,54 @@ mod tests {
         let mut dtm = Raster::covering([-5.0, -5.0], [25.0, 25.0], 0.5);
         let z0 = -cloud.origin[2] as f32;
         dtm.data.iter_mut().for_each(|v| *v = z0);
-        let idx: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (1.0..=3.0).contains(&hag[i as usize])).collect();
+        let idx: Vec<u32> = (0..cloud.len() as u32)
+            .filter(|&i| (1.0..=3.0).contains(&hag[i as usize]))
+            .collect();
         let (dbh, stems) = (DbhParams::default(), StemParams::default());
-        let ctx = Context { cloud: &cloud, hag: &hag, index: &index, dtm: &dtm, dbh: &dbh, stems: &stems, inlier_m: 0.01 };
+        let ctx = Context {
+            cloud: &cloud,
+            hag: &hag,
+            index: &index,
+            dtm: &dtm,
+            dbh: &dbh,
+            stems: &stems,
+            inlier_m: 0.01,
+        };
         fit(&Candidate { idx }, &ctx)
     }
 
     #[test]
     fn a_hollow_section_is_a_stem_and_a_filled_one_is_not() {
         let stem = fit_column(0.15, 0.0, false).expect("a stem");
-        assert!((stem.dbh.diameter_cm - 30.0).abs() < 0.1, "{}", stem.dbh.diameter_cm);
+        assert!(
+            (stem.dbh.diameter_cm - 30.0).abs() < 0.1,
+            "{}",
+            stem.dbh.diameter_cm
+        );
         assert_eq!(stem.dbh.inside, 0);
-        assert!(fit_column(0.15, 0.0, true).is_none(), "a filled outline passed as a stem");
+        assert!(
+            fit_column(0.15, 0.0, true).is_none(),
+            "a filled outline passed as a stem"
+        );
         // A 10 cm stem under ±3.5 cm noise (handheld scanners): its noise reaches half the
         // radius, which must not make it a bush.
         let thin = fit_column(0.05, 0.035, false).expect("a noisy thin stem");
-        assert!((thin.dbh.diameter_cm - 10.0).abs() < 1.5, "{}", thin.dbh.diameter_cm);
+        assert!(
+            (thin.dbh.diameter_cm - 10.0).abs() < 1.5,
+            "{}",
+            thin.dbh.diameter_cm
+        );
     }
 
     #[test]
     fn a_stem_leaning_25_degrees_is_measured_across() {
         // Sparse (4 cm, as a thinned plot scan) and noisy.
         let s = fit_leaning(0.15, 0.01, false, 25.0, 0.04).expect("a leaning stem");
-        assert!((s.dbh.diameter_cm - 30.0).abs() < 0.3, "{}", s.dbh.diameter_cm);
+        assert!(
+            (s.dbh.diameter_cm - 30.0).abs() < 0.3,
+            "{}",
+            s.dbh.diameter_cm
+        );
         assert!((s.lean_deg - 25.0).abs() < 1.0, "{}", s.lean_deg);
     }
 }

@@ -86,18 +86,35 @@ struct Axis {
 impl Axis {
     fn of(s: &Stem) -> Axis {
         let top = s.curve.last().map_or(s.dbh.height_m, |c| c.height_m);
-        let upper: Vec<(f64, f64, f64)> = s.curve.iter().filter(|c| c.height_m >= top / 2.0).map(|c| (c.height_m, c.x, c.y)).collect();
+        let upper: Vec<(f64, f64, f64)> = s
+            .curve
+            .iter()
+            .filter(|c| c.height_m >= top / 2.0)
+            .map(|c| (c.height_m, c.x, c.y))
+            .collect();
         let n = upper.len() as f64;
         let hm = upper.iter().map(|p| p.0).sum::<f64>() / n.max(1.0);
         let shh: f64 = upper.iter().map(|p| (p.0 - hm).powi(2)).sum();
         if upper.len() < 2 || shh < 0.25 {
-            return Axis { x0: s.x, ax: 0.0, y0: s.y, ay: 0.0, visible_top: top };
+            return Axis {
+                x0: s.x,
+                ax: 0.0,
+                y0: s.y,
+                ay: 0.0,
+                visible_top: top,
+            };
         }
         let xm = upper.iter().map(|p| p.1).sum::<f64>() / n;
         let ym = upper.iter().map(|p| p.2).sum::<f64>() / n;
         let ax = upper.iter().map(|p| (p.0 - hm) * (p.1 - xm)).sum::<f64>() / shh;
         let ay = upper.iter().map(|p| (p.0 - hm) * (p.2 - ym)).sum::<f64>() / shh;
-        Axis { x0: xm - ax * hm, ax, y0: ym - ay * hm, ay, visible_top: top }
+        Axis {
+            x0: xm - ax * hm,
+            ax,
+            y0: ym - ay * hm,
+            ay,
+            visible_top: top,
+        }
     }
 
     fn at(&self, h: f64) -> (f64, f64) {
@@ -132,27 +149,61 @@ pub struct TreeHeight {
 
 /// Height of each stem's tree. `members` holds each tree's point indices (empty when the plot
 /// was not segmented).
-pub fn run(cloud: &Cloud, stems: &[Stem], members: &[Vec<u32>], hag: &[f32], chm: &Raster, p: &HeightParams) -> (Vec<TreeHeight>, HeightMetrics) {
+pub fn run(
+    cloud: &Cloud,
+    stems: &[Stem],
+    members: &[Vec<u32>],
+    hag: &[f32],
+    chm: &Raster,
+    p: &HeightParams,
+) -> (Vec<TreeHeight>, HeightMetrics) {
     if p.from_whole_cloud && stems.len() == 1 {
         let m = hag.iter().copied().fold(0.0f32, f32::max) as f64;
-        return (vec![TreeHeight { m, flags: Vec::new() }], HeightMetrics { trees: 1, ..Default::default() });
+        return (
+            vec![TreeHeight {
+                m,
+                flags: Vec::new(),
+            }],
+            HeightMetrics {
+                trees: 1,
+                ..Default::default()
+            },
+        );
     }
     let chm_h = heights(stems, chm, p);
-    let own: Vec<Option<(f64, bool)>> = if p.from_own_points && members.len() == stems.len() { own_tops(cloud, members, p) } else { vec![None; stems.len()] };
+    let own: Vec<Option<(f64, bool)>> = if p.from_own_points && members.len() == stems.len() {
+        own_tops(cloud, members, p)
+    } else {
+        vec![None; stems.len()]
+    };
     let out: Vec<TreeHeight> = stems
         .iter()
         .zip(own)
         .zip(chm_h)
         .map(|((s, own), chm)| match own {
-            Some((top, false)) => TreeHeight { m: (top - s.z_ground).max(s.dbh.height_m), flags: Vec::new() },
+            Some((top, false)) => TreeHeight {
+                m: (top - s.z_ground).max(s.dbh.height_m),
+                flags: Vec::new(),
+            },
             // Merged crowns: the segmentation's split is uncertain, and the lower of the two
             // readings is the one a neighbour's crown has not inflated.
-            Some((top, true)) => TreeHeight { m: (top - s.z_ground).min(chm).max(s.dbh.height_m), flags: vec![Flag::TopOccluded] },
-            None => TreeHeight { m: chm, flags: vec![Flag::HeightFromChm] },
+            Some((top, true)) => TreeHeight {
+                m: (top - s.z_ground).min(chm).max(s.dbh.height_m),
+                flags: vec![Flag::TopOccluded],
+            },
+            None => TreeHeight {
+                m: chm,
+                flags: vec![Flag::HeightFromChm],
+            },
         })
         .collect();
     let count = |f: Flag| out.iter().filter(|h| h.flags.contains(&f)).count();
-    let m = HeightMetrics { trees: out.len(), from_chm: count(Flag::HeightFromChm), top_occluded: count(Flag::TopOccluded), from_own_points: out.len() - count(Flag::HeightFromChm) };
+    let m = HeightMetrics {
+        trees: out.len(),
+        from_chm: count(Flag::HeightFromChm),
+        top_occluded: count(Flag::TopOccluded),
+        from_own_points: out.len() - count(Flag::HeightFromChm),
+    };
     (out, m)
 }
 
@@ -160,7 +211,10 @@ pub fn run(cloud: &Cloud, stems: &[Stem], members: &[Vec<u32>], hag: &[f32], chm
 /// `top_min_points` of its points) and whether another tree's points lie within
 /// `merge_distance_m` of it; `None` without such a voxel.
 fn own_tops(cloud: &Cloud, members: &[Vec<u32>], p: &HeightParams) -> Vec<Option<(f64, bool)>> {
-    let tops: Vec<Option<[f32; 3]>> = members.par_iter().map(|ids| top_of(cloud, ids, p.top_voxel_m, p.top_min_points)).collect();
+    let tops: Vec<Option<[f32; 3]>> = members
+        .par_iter()
+        .map(|ids| top_of(cloud, ids, p.top_voxel_m, p.top_min_points))
+        .collect();
     // Owner of each coarse voxel near a top: the tree, or MIXED where several meet.
     const MIXED: u32 = u32::MAX;
     let cell = p.merge_distance_m;
@@ -187,7 +241,11 @@ fn own_tops(cloud: &Cloud, members: &[Vec<u32>], p: &HeightParams) -> Vec<Option
         .map(|(tree, t)| {
             let t = (*t)?;
             let k = VoxelKey::of_f32(&t, cell);
-            let merged = k.block().any(|n| near_tops.get(&n).is_some_and(|o| *o != NONE_OWNER && *o != tree as u32));
+            let merged = k.block().any(|n| {
+                near_tops
+                    .get(&n)
+                    .is_some_and(|o| *o != NONE_OWNER && *o != tree as u32)
+            });
             Some((t[2] as f64, merged))
         })
         .collect()
@@ -200,7 +258,12 @@ const NONE_OWNER: u32 = u32::MAX - 1;
 /// does not.
 fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f32; 3]> {
     let mut columns: HashMap<(i64, i64), Vec<f32>> = HashMap::new();
-    let col = |q: &[f32; 3]| ((q[0] as f64 / cell).floor() as i64, (q[1] as f64 / cell).floor() as i64);
+    let col = |q: &[f32; 3]| {
+        (
+            (q[0] as f64 / cell).floor() as i64,
+            (q[1] as f64 / cell).floor() as i64,
+        )
+    };
     for &i in ids {
         let q = cloud.xyz[i as usize];
         columns.entry(col(&q)).or_default().push(q[2]);
@@ -217,7 +280,10 @@ fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f
         for dj in -1..=1 {
             for di in -1..=1 {
                 if let Some(z) = columns.get(&(ci + di, cj + dj)) {
-                    below += z.iter().filter(|z| **z < q[2] && **z >= q[2] - depth).count();
+                    below += z
+                        .iter()
+                        .filter(|z| **z < q[2] && **z >= q[2] - depth)
+                        .count();
                 }
             }
         }
@@ -228,7 +294,10 @@ fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f
 fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
     let axes: Vec<Axis> = stems.iter().map(Axis::of).collect();
     let w = (p.peak_window_m / chm.cell as f64).round().max(1.0) as i64;
-    axes.iter().enumerate().map(|(k, a)| height_of(k, a, &axes, chm, p, w)).collect()
+    axes.iter()
+        .enumerate()
+        .map(|(k, a)| height_of(k, a, &axes, chm, p, w))
+        .collect()
 }
 
 /// The CHM peak nearest to the extended axis (each candidate judged at its own height).
@@ -259,7 +328,8 @@ fn height_of(k: usize, a: &Axis, axes: &[Axis], chm: &Raster, p: &HeightParams, 
                 let (ox, oy) = b.at(v);
                 o == k || (x - ox).hypot(y - oy) >= d
             });
-            let better = best.is_none_or(|(bd, bv)| d < bd - 1e-9 || ((d - bd).abs() <= 1e-9 && v > bv));
+            let better =
+                best.is_none_or(|(bd, bv)| d < bd - 1e-9 || ((d - bd).abs() <= 1e-9 && v > bv));
             if own && better {
                 best = Some((d, v));
             }
@@ -273,7 +343,12 @@ fn is_peak(chm: &Raster, i: usize, j: usize, v: f32, w: i64) -> bool {
     for dj in -w..=w {
         for di in -w..=w {
             let (a, b) = (i as i64 + di, j as i64 + dj);
-            if a >= 0 && b >= 0 && (a as usize) < chm.nx && (b as usize) < chm.ny && chm.get(a as usize, b as usize) > v {
+            if a >= 0
+                && b >= 0
+                && (a as usize) < chm.nx
+                && (b as usize) < chm.ny
+                && chm.get(a as usize, b as usize) > v
+            {
                 return false;
             }
         }

@@ -23,7 +23,11 @@ pub struct LeafWoodParams {
 
 impl Default for LeafWoodParams {
     fn default() -> Self {
-        LeafWoodParams { radii_m: vec![0.05, 0.1], max_scattering: 0.12, patch_divisor: 2.5 }
+        LeafWoodParams {
+            radii_m: vec![0.05, 0.1],
+            max_scattering: 0.12,
+            patch_divisor: 2.5,
+        }
     }
 }
 
@@ -49,7 +53,14 @@ pub struct WoodMetrics {
 pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMetrics) {
     let smallest = p.radii_m.iter().copied().fold(f64::INFINITY, f64::min);
     if points.is_empty() || !smallest.is_finite() {
-        return (vec![true; points.len()], WoodMetrics { points: points.len(), wood_points: points.len(), patches: 0 });
+        return (
+            vec![true; points.len()],
+            WoodMetrics {
+                points: points.len(),
+                wood_points: points.len(),
+                patches: 0,
+            },
+        );
     }
     let (centres, members) = crate::geometry::voxel::patches(points, smallest / p.patch_divisor);
     let mut patch_of = vec![0u32; points.len()];
@@ -58,7 +69,9 @@ pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMet
             patch_of[i as usize] = k as u32;
         }
     }
-    let Some(index) = Index::new(&centres) else { return (vec![true; points.len()], WoodMetrics::default()) };
+    let Some(index) = Index::new(&centres) else {
+        return (vec![true; points.len()], WoodMetrics::default());
+    };
     let wood_patch: Vec<bool> = centres
         .par_iter()
         .map(|c| {
@@ -72,7 +85,14 @@ pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMet
         .collect();
     let mask: Vec<bool> = patch_of.iter().map(|&k| wood_patch[k as usize]).collect();
     let wood_points = mask.iter().filter(|w| **w).count();
-    (mask, WoodMetrics { points: points.len(), wood_points, patches: centres.len() })
+    (
+        mask,
+        WoodMetrics {
+            points: points.len(),
+            wood_points,
+            patches: centres.len(),
+        },
+    )
 }
 
 #[cfg(test)]
@@ -92,7 +112,9 @@ mod tests {
         let n_stem = pts.len();
         let mut s = 12345u64;
         let mut u = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
         };
         for _ in 0..20000 {
@@ -100,7 +122,11 @@ mod tests {
         }
         let (mask, m) = wood_mask(&pts, &LeafWoodParams::default());
         let stem_wood = mask[..n_stem].iter().filter(|w| **w).count() as f64 / n_stem as f64;
-        let leaf_wood = mask[n_stem..].iter().filter(|w| **w).count() as f64 / (pts.len() - n_stem) as f64;
-        assert!(stem_wood > 0.95 && leaf_wood < 0.05, "{stem_wood} {leaf_wood} {m:?}");
+        let leaf_wood =
+            mask[n_stem..].iter().filter(|w| **w).count() as f64 / (pts.len() - n_stem) as f64;
+        assert!(
+            stem_wood > 0.95 && leaf_wood < 0.05,
+            "{stem_wood} {leaf_wood} {m:?}"
+        );
     }
 }

@@ -34,36 +34,85 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
     let p = &plan.params;
     let n_in = cloud.len();
     let (cloud, registration) = if plan.registers() {
-        let (c, r) = run.stage("register", 0.02, n_in, || register::run(cloud, &plan.control, &p.register))?;
+        let (c, r) = run.stage("register", 0.02, n_in, || {
+            register::run(cloud, &plan.control, &p.register)
+        })?;
         (c, Some(r))
     } else {
         (cloud, None)
     };
-    let (cleaned, _) = run.stage("clean", 0.05, n_in, || clean::run(cloud, &p.clean, &p.noise))?;
-    let clean::Cleaned { cloud, strict, index, noise } = cleaned;
+    let (cleaned, _) = run.stage("clean", 0.05, n_in, || {
+        clean::run(cloud, &p.clean, &p.noise)
+    })?;
+    let clean::Cleaned {
+        cloud,
+        strict,
+        index,
+        noise,
+    } = cleaned;
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
-    let (g, gm) = run.stage("ground", 0.25, cloud.len(), || ground::run(&cloud, &p.ground))?;
-    let band = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count() as f64 / g.ground_hull_m2.max(1.0) / 2.0;
-    let (cands, sm) = run.stage("stems", 0.45, cloud.len(), || Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems)))?;
-    let inlier_m = p.dbh.inlier_m.max(p.dbh.inlier_spacing_factor * sm.spacing_m as f64);
-    let ctx = dbh::Context { cloud: &cloud, hag: &g.hag, index: &index, dtm: &g.dtm, dbh: &p.dbh, stems: &p.stems, inlier_m };
+    let (g, gm) = run.stage("ground", 0.25, cloud.len(), || {
+        ground::run(&cloud, &p.ground)
+    })?;
+    let band = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count() as f64
+        / g.ground_hull_m2.max(1.0)
+        / 2.0;
+    let (cands, sm) = run.stage("stems", 0.45, cloud.len(), || {
+        Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems))
+    })?;
+    let inlier_m = p
+        .dbh
+        .inlier_m
+        .max(p.dbh.inlier_spacing_factor * sm.spacing_m as f64);
+    let ctx = dbh::Context {
+        cloud: &cloud,
+        hag: &g.hag,
+        index: &index,
+        dtm: &g.dtm,
+        dbh: &p.dbh,
+        stems: &p.stems,
+        inlier_m,
+    };
     let (stems, dm) = run.stage("dbh", 0.6, cands.len(), || Ok(dbh::fit_all(&cands, &ctx)))?;
     drop(cands);
-    let (members, _) = run.stage("segment", 0.7, cloud.len(), || Ok(trees::segment_trees(&cloud, &g.hag, &stems, p)))?;
-    let (heights, _) = run.stage("height", 0.75, stems.len(), || Ok(height::run(&cloud, &stems, &members, &g.hag, &g.chm, &p.height)))?;
-    let (models, _) = run.stage("qsm", 0.8, cloud.len(), || Ok(trees::models(&cloud, &stems, &members, p)))?;
-    let tree_points = if p.segment.export_points { members.iter().enumerate().map(|(k, ids)| (k as u32 + 1, cloud.subset(ids))).collect() } else { Vec::new() };
+    let (members, _) = run.stage("segment", 0.7, cloud.len(), || {
+        Ok(trees::segment_trees(&cloud, &g.hag, &stems, p))
+    })?;
+    let (heights, _) = run.stage("height", 0.75, stems.len(), || {
+        Ok(height::run(
+            &cloud, &stems, &members, &g.hag, &g.chm, &p.height,
+        ))
+    })?;
+    let (models, _) = run.stage("qsm", 0.8, cloud.len(), || {
+        Ok(trees::models(&cloud, &stems, &members, p))
+    })?;
+    let tree_points = if p.segment.export_points {
+        members
+            .iter()
+            .enumerate()
+            .map(|(k, ids)| (k as u32 + 1, cloud.subset(ids)))
+            .collect()
+    } else {
+        Vec::new()
+    };
     drop(members);
     let (mut trees, curves, qsm) = report::tree_rows(&cloud, &stems, &heights, models, &plan.plot);
-    let (area_ha, area_source) = report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
-    let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || Ok(carbon_of(&trees, area_ha, plan, wood)))?;
+    let (area_ha, area_source) =
+        report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
+    let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {
+        Ok(carbon_of(&trees, area_ha, plan, wood))
+    })?;
     for (t, c) in trees.iter_mut().zip(carbon) {
         t.carbon = c;
     }
     let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
     let (status, reason) = report::status(&gm.qc, &trees, band);
     if let Some(r) = &reason {
-        tracing::warn!(status = status.as_str(), reason = r.as_str(), "plot not measurable");
+        tracing::warn!(
+            status = status.as_str(),
+            reason = r.as_str(),
+            "plot not measurable"
+        );
     }
     let summary = PlotSummary {
         plot: plan.plot.name.clone(),
@@ -86,7 +135,17 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         provenance: Provenance::new(p),
     };
     run.done();
-    Ok(Output { trees, qsm, tree_points, curves, summary, dtm: g.dtm, dsm: g.dsm, chm: g.chm, noise })
+    Ok(Output {
+        trees,
+        qsm,
+        tree_points,
+        curves,
+        summary,
+        dtm: g.dtm,
+        dsm: g.dsm,
+        chm: g.chm,
+        noise,
+    })
 }
 
 /// Metrics of the biomass stage.
@@ -103,7 +162,12 @@ impl StageMetrics for BiomassMetrics {
 }
 
 /// Biomass and carbon of the reported trees, with the plot totals.
-fn carbon_of(trees: &[TreeRow], area_ha: Option<f64>, plan: &RunPlan, wood: &WoodDensity) -> ((Vec<TreeCarbon>, PlotCarbon), BiomassMetrics) {
+fn carbon_of(
+    trees: &[TreeRow],
+    area_ha: Option<f64>,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+) -> ((Vec<TreeCarbon>, PlotCarbon), BiomassMetrics) {
     let p = &plan.params.biomass;
     let volume = p.route == crate::params::BiomassRoute::Volume;
     let inputs: Vec<TreeInput> = trees
@@ -119,6 +183,19 @@ fn carbon_of(trees: &[TreeRow], area_ha: Option<f64>, plan: &RunPlan, wood: &Woo
             inside: t.inside_plot,
         })
         .collect();
-    let out = biomass::run(&inputs, area_ha.unwrap_or(f64::NAN), plan.plot.forest_type, plan.plot.default_species.as_deref(), wood, p);
-    (out, BiomassMetrics { draws: p.draws, trees: trees.len() })
+    let out = biomass::run(
+        &inputs,
+        area_ha.unwrap_or(f64::NAN),
+        plan.plot.forest_type,
+        plan.plot.default_species.as_deref(),
+        wood,
+        p,
+    );
+    (
+        out,
+        BiomassMetrics {
+            draws: p.draws,
+            trees: trees.len(),
+        },
+    )
 }

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::cloud::{class, Cloud};
+use crate::cloud::{Cloud, class};
 use crate::geometry::raster::Raster;
 use crate::params::Check;
 
@@ -66,7 +66,12 @@ impl Default for NoiseParams {
 impl NoiseParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         c.range("noise.air_radius_m", self.air_radius_m, 0.01, 50.0);
-        c.range("noise.air_spacing_factor", self.air_spacing_factor, 0.0, 50.0);
+        c.range(
+            "noise.air_spacing_factor",
+            self.air_spacing_factor,
+            0.0,
+            50.0,
+        );
         c.range("noise.low_cell_m", self.low_cell_m, 0.1, 50.0);
         c.range("noise.low_floor_share", self.low_floor_share, 0.0, 0.5);
         c.count("noise.low_floor_rank", self.low_floor_rank, 1, 1000);
@@ -129,7 +134,11 @@ pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, Nois
     }
     let keep: Vec<bool> = label.iter().map(|l| *l == class::NEVER).collect();
     let mut noise = cloud.select(&keep.iter().map(|k| !k).collect::<Vec<_>>());
-    noise.class = label.iter().copied().filter(|l| *l != class::NEVER).collect();
+    noise.class = label
+        .iter()
+        .copied()
+        .filter(|l| *l != class::NEVER)
+        .collect();
     (cloud.select(&keep), noise, m)
 }
 
@@ -141,7 +150,9 @@ pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, Nois
 /// their plane below the reference are low. Returns the mask, the column edge and the columns
 /// taken for noise clusters.
 fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, usize) {
-    let Some((lo, hi)) = cloud.bounds() else { return (Vec::new(), 0.0, 0) };
+    let Some((lo, hi)) = cloud.bounds() else {
+        return (Vec::new(), 0.0, 0);
+    };
     let area = ((hi[0] - lo[0]) as f64 * (hi[1] - lo[1]) as f64).max(1.0);
     let cell = p.low_cell_m.max(2.0 / (cloud.len() as f64 / area).sqrt()) as f32;
     let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
@@ -155,11 +166,15 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             // The lowest point with `m - 1` more within `low_threshold_m` above it: a surface
             // sampled densely enough to be one (ground, or a noise cluster the plane test
             // below sees), not stray points spread through the depth below the ground.
-            let m = ((p.low_floor_share * col.len() as f64).ceil() as usize).clamp(p.low_floor_rank, MAX_FLOOR_BAND).min(col.len());
+            let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
+                .clamp(p.low_floor_rank, MAX_FLOOR_BAND)
+                .min(col.len());
             let mut idx: Vec<u32> = col.clone();
             let z = |i: &u32| cloud.xyz[*i as usize][2];
             let band = p.low_threshold_m as f32;
-            let find = |low: &[u32]| (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band);
+            let find = |low: &[u32]| {
+                (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band)
+            };
             // The floor lies among the lowest few: sort those first, all only when it does not.
             let k = (8 * m + idx.len() / 20).min(idx.len());
             if k < idx.len() {
@@ -190,8 +205,15 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             for dj in -w..=w {
                 for di in -w..=w {
                     let (a, b) = (i + di, j + dj);
-                    if (di, dj) != (0, 0) && a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
-                        let Some(q) = floors[b as usize * nx + a as usize] else { continue };
+                    if (di, dj) != (0, 0)
+                        && a >= 0
+                        && b >= 0
+                        && (a as usize) < nx
+                        && (b as usize) < ny
+                    {
+                        let Some(q) = floors[b as usize * nx + a as usize] else {
+                            continue;
+                        };
                         near.push([q[0] as f64, q[1] as f64, q[2] as f64]);
                         if di.abs() == w || dj.abs() == w {
                             rim.push((di, dj, q[2] as f64));
@@ -201,7 +223,9 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             }
             let own = [f[2] as f64, 0.0, 0.0];
             // Terrain bends within a window: the plane keeps floors within a wider band.
-            let Some((plane, rms)) = robust_plane(&near, PLANE_BAND_M.max(t)) else { return Some((own, t, false)) };
+            let Some((plane, rms)) = robust_plane(&near, PLANE_BAND_M.max(t)) else {
+                return Some((own, t, false));
+            };
             let tol = t + 2.0 * rms;
             let at = |pl: &[f64; 3], x: f64, y: f64| pl[0] + pl[1] * x + pl[2] * y;
             let pred = at(&plane, f[0] as f64, f[1] as f64);
@@ -211,8 +235,16 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             // Well below the plane but as low as the window's rim on two opposite sides: a
             // ravine or a ditch running through keeps its own floor (a noise cluster is
             // smaller than the window).
-            let low_rim: Vec<(f64, f64)> = rim.iter().filter(|r| r.2 <= f[2] as f64 + t).map(|r| (r.0 as f64, r.1 as f64)).collect();
-            let opposite = low_rim.iter().any(|a| low_rim.iter().any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1)));
+            let low_rim: Vec<(f64, f64)> = rim
+                .iter()
+                .filter(|r| r.2 <= f[2] as f64 + t)
+                .map(|r| (r.0 as f64, r.1 as f64))
+                .collect();
+            let opposite = low_rim.iter().any(|a| {
+                low_rim
+                    .iter()
+                    .any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1))
+            });
             let as_low = near.iter().filter(|q| q[2] <= f[2] as f64 + t).count();
             if opposite && as_low >= 4 {
                 return Some((own, t, false));
@@ -222,9 +254,14 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
             for &k in &columns[c] {
                 let q = cloud.xyz[k as usize];
                 at_own += usize::from(((q[2] - f[2]) as f64).abs() <= t);
-                at_theirs += usize::from((q[2] as f64 - at(&plane, q[0] as f64, q[1] as f64)).abs() <= tol);
+                at_theirs +=
+                    usize::from((q[2] as f64 - at(&plane, q[0] as f64, q[1] as f64)).abs() <= tol);
             }
-            if at_theirs >= at_own.max(1) { Some((plane, tol, true)) } else { Some((own, t, false)) }
+            if at_theirs >= at_own.max(1) {
+                Some((plane, tol, true))
+            } else {
+                Some((own, t, false))
+            }
         })
         .collect();
     let raised = refs.iter().flatten().filter(|r| r.2).count();
@@ -233,7 +270,9 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
         .par_iter()
         .map(|q| {
             let (i, j) = grid.index(q[0], q[1]);
-            refs[j * nx + i].is_some_and(|(pl, tol, _)| (q[2] as f64) < pl[0] + pl[1] * q[0] as f64 + pl[2] * q[1] as f64 - tol)
+            refs[j * nx + i].is_some_and(|(pl, tol, _)| {
+                (q[2] as f64) < pl[0] + pl[1] * q[0] as f64 + pl[2] * q[1] as f64 - tol
+            })
         })
         .collect();
     (low, cell, raised)
@@ -260,14 +299,23 @@ fn robust_plane(pts: &[[f64; 3]], t: f64) -> Option<([f64; 3], f64)> {
     let mut kept: Vec<[f64; 3]> = pts.to_vec();
     let mut plane = crate::geometry::lsq::plane_z(&kept)?;
     while kept.len() > 3 {
-        let (worst, r) = kept.iter().enumerate().map(|(k, p)| (k, (p[2] - at(&plane, p)).abs())).max_by(|a, b| a.1.total_cmp(&b.1))?;
+        let (worst, r) = kept
+            .iter()
+            .enumerate()
+            .map(|(k, p)| (k, (p[2] - at(&plane, p)).abs()))
+            .max_by(|a, b| a.1.total_cmp(&b.1))?;
         if r <= t {
             break;
         }
         kept.swap_remove(worst);
         plane = crate::geometry::lsq::plane_z(&kept)?;
     }
-    let rms = (kept.iter().map(|p| (p[2] - at(&plane, p)).powi(2)).sum::<f64>() / kept.len() as f64).sqrt();
+    let rms = (kept
+        .iter()
+        .map(|p| (p[2] - at(&plane, p)).powi(2))
+        .sum::<f64>()
+        / kept.len() as f64)
+        .sqrt();
     Some((plane, rms))
 }
 
@@ -278,7 +326,14 @@ mod tests {
     /// A 20 × 20 m sloped plane sampled at 5 cm, with stray points and a cluster below it.
     #[test]
     fn stray_and_clustered_low_points_go_and_a_pit_stays() {
-        let z = |x: f64, y: f64| 0.3 * x + 0.1 * y - if (x - 15.0).hypot(y - 15.0) < 1.0 { 0.8 } else { 0.0 };
+        let z = |x: f64, y: f64| {
+            0.3 * x + 0.1 * y
+                - if (x - 15.0).hypot(y - 15.0) < 1.0 {
+                    0.8
+                } else {
+                    0.0
+                }
+        };
         let mut pts = Vec::new();
         for i in 0..400 {
             for j in 0..400 {
@@ -297,20 +352,41 @@ mod tests {
             pts.push([x, y, z(x, y) - 1.5]);
         }
         let cloud = Cloud::from_world(&pts, 0);
-        let (kept, noise, m) = split(cloud, &NoiseParams { air: false, ..Default::default() }, 0.05);
+        let (kept, noise, m) = split(
+            cloud,
+            &NoiseParams {
+                air: false,
+                ..Default::default()
+            },
+            0.05,
+        );
         // Every stray point and the cluster go, but for strays beside the pit's rim, where
         // "0.8 m below the rim" is the pit's own floor.
         let rim = |w: &[f64; 3]| ((w[0] - 15.0).hypot(w[1] - 15.0) - 1.0).abs() < 2.0;
-        let left = (0..kept.len()).map(|i| kept.world(i)).filter(|w| w[2] < z(w[0], w[1]) - 0.01).filter(|w| !rim(w)).count();
+        let left = (0..kept.len())
+            .map(|i| kept.world(i))
+            .filter(|w| w[2] < z(w[0], w[1]) - 0.01)
+            .filter(|w| !rim(w))
+            .count();
         assert_eq!(left, 0, "{m:?}");
         assert!(m.low_noise > 2180 && m.low_noise <= 2196, "{m:?}");
         assert!(noise.class.iter().all(|c| *c == class::LOW_NOISE));
         let is_ground = |w: &[f64; 3]| w[2] >= z(w[0], w[1]) - 0.01;
         let in_pit = |w: &[f64; 3]| (w[0] - 15.0).hypot(w[1] - 15.0) < 0.9;
-        let ground: Vec<[f64; 3]> = (0..kept.len()).map(|i| kept.world(i)).filter(is_ground).collect();
-        assert!(ground.len() + 5 >= n_ground, "{} of {n_ground} ground points kept", ground.len());
+        let ground: Vec<[f64; 3]> = (0..kept.len())
+            .map(|i| kept.world(i))
+            .filter(is_ground)
+            .collect();
+        assert!(
+            ground.len() + 5 >= n_ground,
+            "{} of {n_ground} ground points kept",
+            ground.len()
+        );
         let pit = pts[..n_ground].iter().filter(|w| in_pit(w)).count();
         // (≥: a few f32-rounded neighbours of the rim count in.)
-        assert!(ground.iter().filter(|w| in_pit(w)).count() >= pit, "the pit stays");
+        assert!(
+            ground.iter().filter(|w| in_pit(w)).count() >= pit,
+            "the pit stays"
+        );
     }
 }

@@ -11,7 +11,7 @@ use utoipa::ToSchema;
 
 use crate::geometry::circle::{self, RobustOpts};
 use crate::geometry::graph::{self, NONE};
-use crate::geometry::{voxel, Index};
+use crate::geometry::{Index, voxel};
 use crate::params::Check;
 
 /// The cylinder model (QSM).
@@ -79,7 +79,12 @@ impl QsmParams {
         c.range("qsm.max_rmse_frac", self.max_rmse_frac, 0.0, 1.0);
         c.range("qsm.min_radius_m", self.min_radius_m, 0.0, 0.5);
         c.range("qsm.taper_tolerance", self.taper_tolerance, 0.0, 5.0);
-        c.range("qsm.stem_taper_tolerance", self.stem_taper_tolerance, 0.0, 5.0);
+        c.range(
+            "qsm.stem_taper_tolerance",
+            self.stem_taper_tolerance,
+            0.0,
+            5.0,
+        );
     }
 }
 
@@ -141,15 +146,37 @@ struct Node {
 /// points, so that forks the leaf/wood features miss still connect; `wood` decides which
 /// nodes become cylinders (a node is dropped when it and everything above it is mostly
 /// foliage) and which points the circles are fitted to.
-pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f64; 2]>, breast_m: f64, p: &QsmParams) -> Option<Qsm> {
+pub fn build(
+    points: &[[f32; 3]],
+    wood: &[bool],
+    base_z: f64,
+    stem_xy: Option<[f64; 2]>,
+    breast_m: f64,
+    p: &QsmParams,
+) -> Option<Qsm> {
     let (centres, members) = voxel::patches(points, p.patch_m);
     let index = Index::new(&centres)?;
-    let adj = graph::neighbours(&centres, &index, (p.link_patches * p.patch_m) as f32, p.bridge_neighbours, p.max_gap_m as f32);
-    let zmin = centres.iter().filter(|c| near_stem(c, stem_xy)).map(|c| c[2] as f64).fold(f64::INFINITY, f64::min);
+    let adj = graph::neighbours(
+        &centres,
+        &index,
+        (p.link_patches * p.patch_m) as f32,
+        p.bridge_neighbours,
+        p.max_gap_m as f32,
+    );
+    let zmin = centres
+        .iter()
+        .filter(|c| near_stem(c, stem_xy))
+        .map(|c| c[2] as f64)
+        .fold(f64::INFINITY, f64::min);
     if !zmin.is_finite() {
         return None;
     }
-    let roots: Vec<(u32, u32)> = centres.iter().enumerate().filter(|(_, c)| near_stem(c, stem_xy) && (c[2] as f64) <= zmin + p.shell_m).map(|(i, _)| (i as u32, 0)).collect();
+    let roots: Vec<(u32, u32)> = centres
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| near_stem(c, stem_xy) && (c[2] as f64) <= zmin + p.shell_m)
+        .map(|(i, _)| (i as u32, 0))
+        .collect();
     let paths = graph::shortest_paths(&adj, &roots);
     let mut nodes = skeleton(&adj, &paths, &members, p.shell_m);
     if nodes.is_empty() {
@@ -162,7 +189,12 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     weigh(&mut nodes, wood);
     nodes = prune_foliage(nodes);
     for n in nodes.iter_mut() {
-        let own: Vec<u32> = n.points.iter().copied().filter(|&k| wood[k as usize]).collect();
+        let own: Vec<u32> = n
+            .points
+            .iter()
+            .copied()
+            .filter(|&k| wood[k as usize])
+            .collect();
         if !own.is_empty() {
             n.points = own;
         }
@@ -170,7 +202,9 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
     }
     choose_main(&mut nodes);
     let axes: Vec<Vector3<f64>> = (0..nodes.len()).map(|i| axis(&nodes, i)).collect();
-    let wood_idx: Vec<u32> = (0..points.len() as u32).filter(|&i| wood[i as usize]).collect();
+    let wood_idx: Vec<u32> = (0..points.len() as u32)
+        .filter(|&i| wood[i as usize])
+        .collect();
     let wood_pts: Vec<[f32; 3]> = wood_idx.iter().map(|&i| points[i as usize]).collect();
     let all = Index::new(&wood_pts)?;
     let fits: Vec<Option<(Vector3<f64>, f64)>> = nodes
@@ -179,7 +213,10 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
         .enumerate()
         .map(|(i, (n, a))| {
             let own: Vec<Vector3<f64>> = n.points.iter().map(|&k| xyz(k)).collect();
-            let d: Vec<Vector3<f64>> = disc(&wood_pts, &all, &own, n.centre, a, p.shell_m / 2.0).iter().map(|&k| xyz(wood_idx[k as usize])).collect();
+            let d: Vec<Vector3<f64>> = disc(&wood_pts, &all, &own, n.centre, a, p.shell_m / 2.0)
+                .iter()
+                .map(|&k| xyz(wood_idx[k as usize]))
+                .collect();
             fit_section(&d, n.centre, a, p, i as u64)
         })
         .collect();
@@ -190,7 +227,12 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
                 n.radius = r;
                 n.fitted = true;
             }
-            None => n.radius = spread(&n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(), n.centre),
+            None => {
+                n.radius = spread(
+                    &n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(),
+                    n.centre,
+                )
+            }
         }
     }
     let mut nodes = merge_split_sections(nodes);
@@ -205,7 +247,14 @@ pub fn build(points: &[[f32; 3]], wood: &[bool], base_z: f64, stem_xy: Option<[f
 /// Refits the sections next to a fork without the points of nodes centred outside the
 /// section (the side branch's base, which the first fit's disc also held and which widens
 /// the circle); pieces of the same section (far-side arcs) are centred inside and stay.
-fn refit_forks(nodes: &mut [Node], points: &[[f32; 3]], wood_idx: &[u32], wood_pts: &[[f32; 3]], index: &Index, p: &QsmParams) {
+fn refit_forks(
+    nodes: &mut [Node],
+    points: &[[f32; 3]],
+    wood_idx: &[u32],
+    wood_pts: &[[f32; 3]],
+    index: &Index,
+    p: &QsmParams,
+) {
     let mut node_of = vec![NONE; points.len()];
     let mut children = vec![0usize; nodes.len()];
     for (i, n) in nodes.iter().enumerate() {
@@ -216,7 +265,9 @@ fn refit_forks(nodes: &mut [Node], points: &[[f32; 3]], wood_idx: &[u32], wood_p
             children[n.parent as usize] += 1;
         }
     }
-    let forked = |i: usize| children[i] > 1 || (nodes[i].parent != NONE && children[nodes[i].parent as usize] > 1);
+    let forked = |i: usize| {
+        children[i] > 1 || (nodes[i].parent != NONE && children[nodes[i].parent as usize] > 1)
+    };
     let targets: Vec<usize> = (0..nodes.len()).filter(|&i| forked(i)).collect();
     let xyz = |i: u32| {
         let q = points[i as usize];
@@ -259,9 +310,24 @@ fn near_stem(c: &[f32; 3], stem_xy: Option<[f64; 2]>) -> bool {
 
 /// Shells of geodesic distance `shell` split into connected pieces; a piece's parent is the
 /// piece holding the predecessor of its nearest-to-base patch.
-fn skeleton(adj: &[Vec<(u32, f32)>], paths: &graph::Paths, members: &[Vec<u32>], shell: f64) -> Vec<Node> {
+fn skeleton(
+    adj: &[Vec<(u32, f32)>],
+    paths: &graph::Paths,
+    members: &[Vec<u32>],
+    shell: f64,
+) -> Vec<Node> {
     let n = adj.len();
-    let bin: Vec<i64> = paths.dist.iter().map(|d| if d.is_finite() { (*d as f64 / shell).floor() as i64 } else { -1 }).collect();
+    let bin: Vec<i64> = paths
+        .dist
+        .iter()
+        .map(|d| {
+            if d.is_finite() {
+                (*d as f64 / shell).floor() as i64
+            } else {
+                -1
+            }
+        })
+        .collect();
     let mut uf: Vec<u32> = (0..n as u32).collect();
     fn find(uf: &mut [u32], mut x: u32) -> u32 {
         while uf[x as usize] != x {
@@ -302,7 +368,12 @@ fn skeleton(adj: &[Vec<(u32, f32)>], paths: &graph::Paths, members: &[Vec<u32>],
         }
     }
     let mut order: Vec<usize> = (0..first.len()).collect();
-    order.sort_by(|&a, &b| first[a].0.total_cmp(&first[b].0).then(first[a].1.cmp(&first[b].1)));
+    order.sort_by(|&a, &b| {
+        first[a]
+            .0
+            .total_cmp(&first[b].0)
+            .then(first[a].1.cmp(&first[b].1))
+    });
     let mut rank = vec![0u32; first.len()];
     for (k, &i) in order.iter().enumerate() {
         rank[i] = k as u32;
@@ -311,8 +382,22 @@ fn skeleton(adj: &[Vec<(u32, f32)>], paths: &graph::Paths, members: &[Vec<u32>],
         .iter()
         .map(|&i| {
             let pred = paths.pred[first[i].1 as usize];
-            let parent = if pred == NONE { NONE } else { rank[node_of_root[find(&mut uf, pred) as usize] as usize] };
-            Node { parent, points: Vec::new(), centre: Vector3::zeros(), radius: 0.0, fitted: false, weight: 0, wood: 0, main_child: NONE, bin: bin[first[i].1 as usize] }
+            let parent = if pred == NONE {
+                NONE
+            } else {
+                rank[node_of_root[find(&mut uf, pred) as usize] as usize]
+            };
+            Node {
+                parent,
+                points: Vec::new(),
+                centre: Vector3::zeros(),
+                radius: 0.0,
+                fitted: false,
+                weight: 0,
+                wood: 0,
+                main_child: NONE,
+                bin: bin[first[i].1 as usize],
+            }
         })
         .collect();
     for u in 0..n {
@@ -346,13 +431,20 @@ fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
             let i = ids[a];
             for &j in &ids[a + 1..] {
                 let (ri, rj) = (into[i] as usize, into[j] as usize);
-                let linked = |x: usize, y: usize| nodes[y].parent != NONE && into[nodes[y].parent as usize] as usize == into[x] as usize;
+                let linked = |x: usize, y: usize| {
+                    nodes[y].parent != NONE
+                        && into[nodes[y].parent as usize] as usize == into[x] as usize
+                };
                 if ri == rj || linked(i, j) || linked(j, i) {
                     continue;
                 }
                 let (ni, nj) = (&nodes[ri], &nodes[rj]);
                 if (ni.centre - nj.centre).norm() < 0.5 * ni.radius.max(nj.radius) {
-                    let (keep, gone) = if ni.points.len() >= nj.points.len() { (ri, rj) } else { (rj, ri) };
+                    let (keep, gone) = if ni.points.len() >= nj.points.len() {
+                        (ri, rj)
+                    } else {
+                        (rj, ri)
+                    };
                     let moved = std::mem::take(&mut nodes[gone].points);
                     nodes[keep].points.extend(moved);
                     for v in into.iter_mut().filter(|v| **v as usize == gone) {
@@ -388,10 +480,16 @@ fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
     let mut slots: Vec<Option<Node>> = nodes.into_iter().map(Some).collect();
     let mut out: Vec<Node> = Vec::with_capacity(order.len());
     for &i in &order {
-        let Some(mut node) = slots[i].take() else { continue };
+        let Some(mut node) = slots[i].take() else {
+            continue;
+        };
         let p = node.parent;
         let p = if p == NONE { NONE } else { into[p as usize] };
-        node.parent = if p == NONE || p as usize == i { NONE } else { new_id[p as usize] };
+        node.parent = if p == NONE || p as usize == i {
+            NONE
+        } else {
+            new_id[p as usize]
+        };
         node.weight = 0;
         node.main_child = NONE;
         out.push(node);
@@ -412,7 +510,11 @@ fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
 fn weigh(nodes: &mut [Node], wood: &[bool]) {
     for i in (0..nodes.len()).rev() {
         nodes[i].weight += nodes[i].points.len();
-        nodes[i].wood += nodes[i].points.iter().filter(|&&k| wood[k as usize]).count();
+        nodes[i].wood += nodes[i]
+            .points
+            .iter()
+            .filter(|&&k| wood[k as usize])
+            .count();
         let p = nodes[i].parent;
         if p != NONE {
             let (w, d) = (nodes[i].weight, nodes[i].wood);
@@ -432,7 +534,11 @@ fn prune_foliage(nodes: Vec<Node>) -> Vec<Node> {
         if !parent_kept || 2 * n.wood < n.weight {
             continue;
         }
-        n.parent = if n.parent == NONE { NONE } else { new_id[n.parent as usize] };
+        n.parent = if n.parent == NONE {
+            NONE
+        } else {
+            new_id[n.parent as usize]
+        };
         new_id[i] = out.len() as u32;
         out.push(n);
     }
@@ -461,9 +567,17 @@ fn choose_main(nodes: &mut [Node]) {
         }
         let a = back(p as usize, TURN_REACH);
         let b = back(a, TURN_REACH);
-        let incoming = if a == b { Vector3::z() } else { nodes[a].centre - nodes[b].centre };
+        let incoming = if a == b {
+            Vector3::z()
+        } else {
+            nodes[a].centre - nodes[b].centre
+        };
         let out = nodes[i].centre - nodes[a].centre;
-        let cos = if incoming.norm() > 1e-9 && out.norm() > 1e-9 { incoming.normalize().dot(&out.normalize()).max(0.1) } else { 1.0 };
+        let cos = if incoming.norm() > 1e-9 && out.norm() > 1e-9 {
+            incoming.normalize().dot(&out.normalize()).max(0.1)
+        } else {
+            1.0
+        };
         let score = nodes[i].weight as f64 * cos * cos;
         if score > best[p as usize].0 {
             best[p as usize] = (score, i as u32);
@@ -481,22 +595,46 @@ const TURN_REACH: usize = 4;
 /// reaches smooth the stem but bend the axes of short, curved branches.
 fn axis(nodes: &[Node], i: usize) -> Vector3<f64> {
     let n = &nodes[i];
-    let back = if n.parent == NONE { n.centre } else { nodes[n.parent as usize].centre };
-    let ahead = if n.main_child == NONE { n.centre } else { nodes[n.main_child as usize].centre };
+    let back = if n.parent == NONE {
+        n.centre
+    } else {
+        nodes[n.parent as usize].centre
+    };
+    let ahead = if n.main_child == NONE {
+        n.centre
+    } else {
+        nodes[n.main_child as usize].centre
+    };
     let d = ahead - back;
-    if d.norm() > 1e-9 { d.normalize() } else { Vector3::z() }
+    if d.norm() > 1e-9 {
+        d.normalize()
+    } else {
+        Vector3::z()
+    }
 }
-
 
 /// The points of a disc of half-height `half` across the axis at `c`, wide enough to reach the
 /// far side of the section: a one-sided scan puts the node's centroid near the visible bark,
 /// and sparse far-side points are often reached by another shell or none (the geodesic path
 /// around a stem is long), yet they are what pins a circle's radius.
-fn disc(points: &[[f32; 3]], index: &Index, own: &[Vector3<f64>], c: Vector3<f64>, a: &Vector3<f64>, half: f64) -> Vec<u32> {
-    let r0 = own.iter().map(|q| (q - c - a * (q - c).dot(a)).norm()).fold(0.0, f64::max);
+fn disc(
+    points: &[[f32; 3]],
+    index: &Index,
+    own: &[Vector3<f64>],
+    c: Vector3<f64>,
+    a: &Vector3<f64>,
+    half: f64,
+) -> Vec<u32> {
+    let r0 = own
+        .iter()
+        .map(|q| (q - c - a * (q - c).dot(a)).norm())
+        .fold(0.0, f64::max);
     let reach = 2.0 * r0 + 0.02;
     let mut ids: Vec<u32> = index
-        .within(&[c.x as f32, c.y as f32, c.z as f32], (reach * reach + half * half).sqrt() as f32)
+        .within(
+            &[c.x as f32, c.y as f32, c.z as f32],
+            (reach * reach + half * half).sqrt() as f32,
+        )
         .into_iter()
         .filter(|&k| {
             let q = points[k as usize];
@@ -510,16 +648,33 @@ fn disc(points: &[[f32; 3]], index: &Index, own: &[Vector3<f64>], c: Vector3<f64
 }
 
 /// Circle across the axis; accepted only with enough arc and small residuals.
-fn fit_section(pts: &[Vector3<f64>], c0: Vector3<f64>, a: &Vector3<f64>, p: &QsmParams, seed: u64) -> Option<(Vector3<f64>, f64)> {
+fn fit_section(
+    pts: &[Vector3<f64>],
+    c0: Vector3<f64>,
+    a: &Vector3<f64>,
+    p: &QsmParams,
+    seed: u64,
+) -> Option<(Vector3<f64>, f64)> {
     if pts.len() < p.min_fit_points {
         return None;
     }
     let (u, v) = crate::geometry::basis(a);
-    let flat: Vec<[f64; 2]> = pts.iter().map(|q| [(q - c0).dot(&u), (q - c0).dot(&v)]).collect();
+    let flat: Vec<[f64; 2]> = pts
+        .iter()
+        .map(|q| [(q - c0).dot(&u), (q - c0).dot(&v)])
+        .collect();
     let extent = flat.iter().map(|f| f[0].hypot(f[1])).fold(0.0, f64::max);
-    let o = RobustOpts { iterations: 150, inlier_m: p.fit_inlier_m, r_min: p.min_radius_m, r_max: (2.0 * extent).max(p.min_radius_m * 2.0), seed };
+    let o = RobustOpts {
+        iterations: 150,
+        inlier_m: p.fit_inlier_m,
+        r_min: p.min_radius_m,
+        r_max: (2.0 * extent).max(p.min_radius_m * 2.0),
+        seed,
+    };
     let f = circle::robust(&flat, &o)?;
-    let ok = f.arc_deg >= p.min_arc_deg && f.rmse <= p.max_rmse_frac * f.circle.r && (f.circle.cx.hypot(f.circle.cy)) <= 2.0 * f.circle.r;
+    let ok = f.arc_deg >= p.min_arc_deg
+        && f.rmse <= p.max_rmse_frac * f.circle.r
+        && (f.circle.cx.hypot(f.circle.cy)) <= 2.0 * f.circle.r;
     ok.then(|| (c0 + f.circle.cx * u + f.circle.cy * v, f.circle.r))
 }
 
@@ -540,10 +695,15 @@ fn cylinders(nodes: &[Node], base_z: f64) -> Vec<Cylinder> {
     let mut branch_of = vec![0u32; nodes.len()];
     let mut order_of = vec![0u32; nodes.len()];
     let mut next_branch = 1;
-    let stem_root = (0..nodes.len()).filter(|&i| nodes[i].parent == NONE).max_by_key(|&i| (nodes[i].weight, usize::MAX - i));
+    let stem_root = (0..nodes.len())
+        .filter(|&i| nodes[i].parent == NONE)
+        .max_by_key(|&i| (nodes[i].weight, usize::MAX - i));
     for (i, n) in nodes.iter().enumerate() {
         let (start, parent) = if n.parent == NONE {
-            (Vector3::new(n.centre.x, n.centre.y, base_z.min(n.centre.z)), None)
+            (
+                Vector3::new(n.centre.x, n.centre.y, base_z.min(n.centre.z)),
+                None,
+            )
         } else {
             let pn = &nodes[n.parent as usize];
             let continues = pn.main_child == i as u32;
@@ -578,8 +738,22 @@ fn cylinders(nodes: &[Node], base_z: f64) -> Vec<Cylinder> {
         }
         let d = n.centre - start;
         let length = d.norm();
-        let axis = if length > 1e-9 { d / length } else { Vector3::z() };
-        out.push(Cylinder { id: i as u32, parent, start: start.into(), axis: axis.into(), length_m: length, radius_m: n.radius, branch: branch_of[i], order: order_of[i], fitted: n.fitted });
+        let axis = if length > 1e-9 {
+            d / length
+        } else {
+            Vector3::z()
+        };
+        out.push(Cylinder {
+            id: i as u32,
+            parent,
+            start: start.into(),
+            axis: axis.into(),
+            length_m: length,
+            radius_m: n.radius,
+            branch: branch_of[i],
+            order: order_of[i],
+            fitted: n.fitted,
+        });
     }
     out
 }
@@ -588,13 +762,18 @@ fn cylinders(nodes: &[Node], base_z: f64) -> Vec<Cylinder> {
 /// branch, through the fitted cylinders, replaces radii that are unfitted or off the line by
 /// more than `taper_tolerance`; no branch starts thicker than the cylinder it grows from.
 fn taper(cyl: &mut [Cylinder], p: &QsmParams) {
-    let mut by_branch: std::collections::BTreeMap<u32, Vec<usize>> = std::collections::BTreeMap::new();
+    let mut by_branch: std::collections::BTreeMap<u32, Vec<usize>> =
+        std::collections::BTreeMap::new();
     for (i, c) in cyl.iter().enumerate() {
         by_branch.entry(c.branch).or_default().push(i);
     }
     for (branch, ids) in &by_branch {
         // The stem is long and well sampled: its taper line is trusted more tightly.
-        let tolerance = if *branch == 0 { p.stem_taper_tolerance } else { p.taper_tolerance };
+        let tolerance = if *branch == 0 {
+            p.stem_taper_tolerance
+        } else {
+            p.taper_tolerance
+        };
         let mut s = 0.0;
         let mut along = Vec::with_capacity(ids.len());
         for &i in ids {
@@ -602,10 +781,17 @@ fn taper(cyl: &mut [Cylinder], p: &QsmParams) {
             along.push(s);
             s += cyl[i].length_m / 2.0;
         }
-        let fitted: Vec<(f64, f64)> = ids.iter().zip(&along).filter(|(i, _)| cyl[**i].fitted).map(|(i, s)| (*s, cyl[*i].radius_m)).collect();
+        let fitted: Vec<(f64, f64)> = ids
+            .iter()
+            .zip(&along)
+            .filter(|(i, _)| cyl[**i].fitted)
+            .map(|(i, s)| (*s, cyl[*i].radius_m))
+            .collect();
         let line = robust_line(&fitted);
         // The cap from the parent applies at the branch base and along it.
-        let cap = cyl[ids[0]].parent.map_or(f64::INFINITY, |pi| cyl[pi as usize].radius_m);
+        let cap = cyl[ids[0]]
+            .parent
+            .map_or(f64::INFINITY, |pi| cyl[pi as usize].radius_m);
         for (&i, &s) in ids.iter().zip(&along) {
             let c = &mut cyl[i];
             if let Some((a, b)) = line {
@@ -637,10 +823,25 @@ fn robust_line(pts: &[(f64, f64)]) -> Option<(f64, f64)> {
     let (mut a, mut b) = (median(pts.iter().map(|p| p.1).collect()), 0.0);
     for _ in 0..10 {
         let sw: f64 = w.iter().sum();
-        let (mx, my) = (pts.iter().zip(&w).map(|(p, w)| w * p.0).sum::<f64>() / sw, pts.iter().zip(&w).map(|(p, w)| w * p.1).sum::<f64>() / sw);
-        let sxx: f64 = pts.iter().zip(&w).map(|(p, w)| w * (p.0 - mx).powi(2)).sum();
-        let sxy: f64 = pts.iter().zip(&w).map(|(p, w)| w * (p.0 - mx) * (p.1 - my)).sum();
-        b = if sxx > 1e-12 { (sxy / sxx).min(0.0) } else { 0.0 };
+        let (mx, my) = (
+            pts.iter().zip(&w).map(|(p, w)| w * p.0).sum::<f64>() / sw,
+            pts.iter().zip(&w).map(|(p, w)| w * p.1).sum::<f64>() / sw,
+        );
+        let sxx: f64 = pts
+            .iter()
+            .zip(&w)
+            .map(|(p, w)| w * (p.0 - mx).powi(2))
+            .sum();
+        let sxy: f64 = pts
+            .iter()
+            .zip(&w)
+            .map(|(p, w)| w * (p.0 - mx) * (p.1 - my))
+            .sum();
+        b = if sxx > 1e-12 {
+            (sxy / sxx).min(0.0)
+        } else {
+            0.0
+        };
         a = my - b * mx;
         let res: Vec<f64> = pts.iter().map(|p| (p.1 - a - b * p.0).abs()).collect();
         let scale = (median(res.clone()) * 1.4826).max(1e-4) * 4.685;
@@ -692,16 +893,24 @@ fn summarise(cylinders: Vec<Cylinder>, base: f64, breast_m: f64) -> Qsm {
 pub fn stem_volume_between(q: &Qsm, z0: f64, z1: f64) -> f64 {
     // Integrated over height (1 cm steps, radius of the stem cylinder spanning each step), so
     // a stem path that wanders sideways inside one height band is not counted twice.
-    let stem: Vec<(f64, f64, f64)> = q.cylinders.iter().filter(|c| c.branch == 0).map(|c| {
-        let (a, b) = (c.start[2], c.start[2] + c.axis[2] * c.length_m);
-        (a.min(b), a.max(b), c.radius_m)
-    }).collect();
+    let stem: Vec<(f64, f64, f64)> = q
+        .cylinders
+        .iter()
+        .filter(|c| c.branch == 0)
+        .map(|c| {
+            let (a, b) = (c.start[2], c.start[2] + c.axis[2] * c.length_m);
+            (a.min(b), a.max(b), c.radius_m)
+        })
+        .collect();
     let steps = ((z1 - z0) / 0.01).ceil().max(1.0) as usize;
     let dz = (z1 - z0) / steps as f64;
     (0..steps)
         .filter_map(|k| {
             let z = z0 + (k as f64 + 0.5) * dz;
-            stem.iter().filter(|s| s.0 <= z && s.1 >= z).map(|s| s.2).reduce(f64::max)
+            stem.iter()
+                .filter(|s| s.0 <= z && s.1 >= z)
+                .map(|s| s.2)
+                .reduce(f64::max)
         })
         .map(|r| std::f64::consts::PI * r * r * dz)
         .sum()

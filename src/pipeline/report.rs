@@ -161,15 +161,25 @@ const STEM_BAND_MIN_DENSITY: f64 = 100.0;
 /// 1–3 m above the ground.
 pub fn status(dtm: &DtmQc, trees: &[TreeRow], band_density: f64) -> (PlotStatus, Option<String>) {
     if !dtm.pass {
-        return (PlotStatus::DtmFailed, Some(format!("terrain model failed its QC: {}", dtm.reasons.join("; "))));
+        return (
+            PlotStatus::DtmFailed,
+            Some(format!(
+                "terrain model failed its QC: {}",
+                dtm.reasons.join("; ")
+            )),
+        );
     }
     if trees.iter().any(|t| t.dbh_cm.is_some()) {
         return (PlotStatus::Ok, None);
     }
     let why = if band_density < STEM_BAND_MIN_DENSITY {
-        format!("point density {band_density:.0} pts/m² at 1–3 m: too sparse for stems (at least {STEM_BAND_MIN_DENSITY:.0} needed)")
+        format!(
+            "point density {band_density:.0} pts/m² at 1–3 m: too sparse for stems (at least {STEM_BAND_MIN_DENSITY:.0} needed)"
+        )
     } else {
-        format!("no stem measurable at breast height (point density {band_density:.0} pts/m² at 1–3 m)")
+        format!(
+            "no stem measurable at breast height (point density {band_density:.0} pts/m² at 1–3 m)"
+        )
     };
     (PlotStatus::NoMeasurableStems, Some(why))
 }
@@ -198,7 +208,13 @@ pub struct Output {
 
 /// One row per tree (world coordinates, rounded as reported), the stem curves and the cylinder
 /// models in world coordinates.
-pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[height::TreeHeight], models: Vec<Option<qsm::Qsm>>, plot: &PlotContext) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
+pub fn tree_rows(
+    cloud: &Cloud,
+    stems: &[dbh::Stem],
+    heights: &[height::TreeHeight],
+    models: Vec<Option<qsm::Qsm>>,
+    plot: &PlotContext,
+) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
     let o = cloud.origin;
     let mut trees = Vec::new();
     let mut curves = Vec::new();
@@ -213,7 +229,11 @@ pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[height::TreeHeig
         if !inside {
             flags.push(Flag::OutsidePlot);
         }
-        let curve: Vec<(f64, f64)> = s.curve.iter().map(|c| (c.height_m, c.diameter_cm)).collect();
+        let curve: Vec<(f64, f64)> = s
+            .curve
+            .iter()
+            .map(|c| (c.height_m, c.diameter_cm))
+            .collect();
         let r6 = |v: f64| round(v, 6);
         trees.push(TreeRow {
             tree_id: id,
@@ -229,24 +249,42 @@ pub fn tree_rows(cloud: &Cloud, stems: &[dbh::Stem], heights: &[height::TreeHeig
             flags,
             inside_plot: inside,
             volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
-            stem_volume_m3: model.as_ref().map(|q| r6(q.stem_volume_m3)).or_else(|| biomass::curve_volume(&curve, h.m)),
+            stem_volume_m3: model
+                .as_ref()
+                .map(|q| r6(q.stem_volume_m3))
+                .or_else(|| biomass::curve_volume(&curve, h.m)),
             branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
             qsm_stem_length_m: model.as_ref().map(|q| round(q.stem_length_m, 3)),
             qsm_branch_length_m: model.as_ref().map(|q| round(q.branch_length_m, 3)),
-            qsm_branches_by_order: model.as_ref().map_or(Vec::new(), |q| q.branches_by_order.clone()),
+            qsm_branches_by_order: model
+                .as_ref()
+                .map_or(Vec::new(), |q| q.branches_by_order.clone()),
             carbon: TreeCarbon::default(),
         });
         for c in &s.curve {
-            curves.push(CurveRow { tree_id: id, height_m: c.height_m, diameter_cm: round(c.diameter_cm, 2), fit_rmse_cm: round(c.rmse_cm, 3), arc_deg: round(c.arc_deg, 1) });
+            curves.push(CurveRow {
+                tree_id: id,
+                height_m: c.height_m,
+                diameter_cm: round(c.diameter_cm, 2),
+                fit_rmse_cm: round(c.rmse_cm, 3),
+                arc_deg: round(c.arc_deg, 1),
+            });
         }
         if let Some(q) = model {
-            let cylinders = q.cylinders.into_iter().map(|mut c| {
-                c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
-                c
-            }).collect();
-            qsms.push(TreeQsm { tree_id: id, cylinders });
+            let cylinders = q
+                .cylinders
+                .into_iter()
+                .map(|mut c| {
+                    c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
+                    c
+                })
+                .collect();
+            qsms.push(TreeQsm {
+                tree_id: id,
+                cylinders,
+            });
         }
     }
     (trees, curves, qsms)
@@ -259,16 +297,32 @@ fn round(v: f64, digits: i32) -> f64 {
 
 /// Plot area from the declared geometry, else (when `area_from_hull`) the convex hull of the
 /// ground points.
-pub fn plot_area(plot: &PlotContext, area_from_hull: bool, ground_hull_m2: f64) -> (Option<f64>, String) {
+pub fn plot_area(
+    plot: &PlotContext,
+    area_from_hull: bool,
+    ground_hull_m2: f64,
+) -> (Option<f64>, String) {
     if let Some(g) = &plot.geometry {
         return (Some(g.area_ha()), "geometry".into());
     }
-    if area_from_hull && ground_hull_m2 > 0.0 { (Some(ground_hull_m2 / 1e4), "cloud_hull".into()) } else { (None, "none".into()) }
+    if area_from_hull && ground_hull_m2 > 0.0 {
+        (Some(ground_hull_m2 / 1e4), "cloud_hull".into())
+    } else {
+        (None, "none".into())
+    }
 }
 
 /// Basal area (m² ha⁻¹) and stems per hectare of the trees inside the plot.
 pub fn stand(trees: &[TreeRow], area_ha: Option<f64>) -> (Option<f64>, Option<f64>, usize) {
     let inside: Vec<&TreeRow> = trees.iter().filter(|t| t.inside_plot).collect();
-    let ba: f64 = inside.iter().filter_map(|t| t.dbh_cm).map(|d| std::f64::consts::PI * (d / 200.0).powi(2)).sum();
-    (area_ha.map(|a| ba / a), area_ha.map(|a| inside.len() as f64 / a), inside.len())
+    let ba: f64 = inside
+        .iter()
+        .filter_map(|t| t.dbh_cm)
+        .map(|d| std::f64::consts::PI * (d / 200.0).powi(2))
+        .sum();
+    (
+        area_ha.map(|a| ba / a),
+        area_ha.map(|a| inside.len() as f64 / a),
+        inside.len(),
+    )
 }

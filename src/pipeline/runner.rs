@@ -19,7 +19,11 @@ pub struct Hooks<'a> {
 
 impl Hooks<'_> {
     fn check(&self) -> Result<()> {
-        if self.cancel.load(Ordering::Relaxed) { Err(Error::Cancelled) } else { Ok(()) }
+        if self.cancel.load(Ordering::Relaxed) {
+            Err(Error::Cancelled)
+        } else {
+            Ok(())
+        }
     }
 }
 
@@ -60,17 +64,31 @@ pub struct Runner<'a> {
 
 impl<'a> Runner<'a> {
     pub fn new(hooks: &'a Hooks<'a>) -> Runner<'a> {
-        Runner { hooks, observer: None, stages: Vec::new() }
+        Runner {
+            hooks,
+            observer: None,
+            stages: Vec::new(),
+        }
     }
 
     /// The same, reporting to `observer`.
     pub fn observed(hooks: &'a Hooks<'a>, observer: &'a dyn Observer) -> Runner<'a> {
-        Runner { hooks, observer: Some(observer), stages: Vec::new() }
+        Runner {
+            hooks,
+            observer: Some(observer),
+            stages: Vec::new(),
+        }
     }
 
     /// Runs one stage: reports progress `at` (0–1 of the job), runs `f` in a span, records
     /// its time and metrics, hands freed memory back, and stops if cancellation was asked.
-    pub fn stage<T, M: StageMetrics>(&mut self, name: &'static str, at: f64, points_in: usize, f: impl FnOnce() -> Result<(T, M)>) -> Result<(T, M)> {
+    pub fn stage<T, M: StageMetrics>(
+        &mut self,
+        name: &'static str,
+        at: f64,
+        points_in: usize,
+        f: impl FnOnce() -> Result<(T, M)>,
+    ) -> Result<(T, M)> {
         (self.hooks.progress)(name, at);
         if let Some(o) = self.observer {
             o.started(name);
@@ -78,8 +96,20 @@ impl<'a> Runner<'a> {
         let t = Instant::now();
         let (out, metrics) = tracing::info_span!("stage", name).in_scope(f)?;
         let seconds = t.elapsed().as_secs_f64();
-        let report = StageReport { name: name.into(), seconds, points_in, points_out: metrics.points_out(), metrics: serde_json::to_value(&metrics)? };
-        tracing::info!(stage = name, seconds, points_in, points_out = report.points_out, "stage done");
+        let report = StageReport {
+            name: name.into(),
+            seconds,
+            points_in,
+            points_out: metrics.points_out(),
+            metrics: serde_json::to_value(&metrics)?,
+        };
+        tracing::info!(
+            stage = name,
+            seconds,
+            points_in,
+            points_out = report.points_out,
+            "stage done"
+        );
         release_free_memory();
         if let Some(o) = self.observer {
             o.finished(&report);

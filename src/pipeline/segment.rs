@@ -6,10 +6,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::cloud::Cloud;
+use crate::geometry::Index;
 use crate::geometry::graph::{self, NONE};
 use crate::geometry::voxel::{self, VoxelKey};
-use crate::geometry::Index;
-use crate::cloud::Cloud;
 use crate::params::Check;
 
 /// Point-level tree segmentation.
@@ -34,7 +34,15 @@ pub struct SegmentParams {
 
 impl Default for SegmentParams {
     fn default() -> Self {
-        SegmentParams { voxel_m: 0.1, gap_m: 0.3, min_height_m: 0.2, link_cells: 1.8, bridge_neighbours: 8, whole_cloud: false, export_points: false }
+        SegmentParams {
+            voxel_m: 0.1,
+            gap_m: 0.3,
+            min_height_m: 0.2,
+            link_cells: 1.8,
+            bridge_neighbours: 8,
+            whole_cloud: false,
+            export_points: false,
+        }
     }
 }
 
@@ -65,20 +73,48 @@ pub struct SegmentMetrics {
 }
 
 /// Tree index (into `seeds`) per point, `NONE` for ground and unassigned points.
-pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &SegmentParams) -> (Vec<u32>, SegmentMetrics) {
+pub fn segment(
+    cloud: &Cloud,
+    hag: &[f32],
+    seeds: &[Seed],
+    p: &SegmentParams,
+) -> (Vec<u32>, SegmentMetrics) {
     let cell = p.voxel_m;
-    let above: Vec<u32> = (0..cloud.len() as u32).filter(|&i| hag[i as usize] as f64 >= p.min_height_m).collect();
-    let mut keyed: Vec<(u64, u32)> = above.par_iter().map(|&i| (VoxelKey::of_f32(&cloud.xyz[i as usize], cell).0, i)).collect();
+    let above: Vec<u32> = (0..cloud.len() as u32)
+        .filter(|&i| hag[i as usize] as f64 >= p.min_height_m)
+        .collect();
+    let mut keyed: Vec<(u64, u32)> = above
+        .par_iter()
+        .map(|&i| (VoxelKey::of_f32(&cloud.xyz[i as usize], cell).0, i))
+        .collect();
     keyed.par_sort_unstable();
     let groups: Vec<&[(u64, u32)]> = voxel::runs(&keyed).collect();
-    let centres: Vec<[f32; 3]> = groups.par_iter().map(|g| voxel::centroid(&cloud.xyz, g)).collect();
+    let centres: Vec<[f32; 3]> = groups
+        .par_iter()
+        .map(|g| voxel::centroid(&cloud.xyz, g))
+        .collect();
     let mut labels = vec![NONE; cloud.len()];
-    let Some(index) = Index::new(&centres) else { return (labels, SegmentMetrics::default()) };
-    let adj = graph::neighbours(&centres, &index, (p.link_cells * cell) as f32, p.bridge_neighbours, p.gap_m as f32);
-    let sources: Vec<(u32, u32)> = seeds.iter().enumerate().flat_map(|(k, s)| {
-        let reach = s.radius + 1.5 * cell;
-        index.within(&[s.x as f32, s.y as f32, s.z as f32], reach as f32).into_iter().map(move |v| (v, k as u32))
-    }).collect();
+    let Some(index) = Index::new(&centres) else {
+        return (labels, SegmentMetrics::default());
+    };
+    let adj = graph::neighbours(
+        &centres,
+        &index,
+        (p.link_cells * cell) as f32,
+        p.bridge_neighbours,
+        p.gap_m as f32,
+    );
+    let sources: Vec<(u32, u32)> = seeds
+        .iter()
+        .enumerate()
+        .flat_map(|(k, s)| {
+            let reach = s.radius + 1.5 * cell;
+            index
+                .within(&[s.x as f32, s.y as f32, s.z as f32], reach as f32)
+                .into_iter()
+                .map(move |v| (v, k as u32))
+        })
+        .collect();
     let paths = graph::shortest_paths(&adj, &sources);
     let mut assigned = 0;
     for (g, &l) in groups.iter().zip(&paths.label) {
@@ -89,7 +125,14 @@ pub fn segment(cloud: &Cloud, hag: &[f32], seeds: &[Seed], p: &SegmentParams) ->
             assigned += g.len();
         }
     }
-    (labels, SegmentMetrics { voxels: centres.len(), assigned_points: assigned, unassigned_points: above.len() - assigned })
+    (
+        labels,
+        SegmentMetrics {
+            voxels: centres.len(),
+            assigned_points: assigned,
+            unassigned_points: above.len() - assigned,
+        },
+    )
 }
 
 #[cfg(test)]
@@ -120,8 +163,29 @@ mod tests {
         let cloud = Cloud::from_world(&pts, 0);
         let hag: Vec<f32> = cloud.xyz.iter().map(|q| q[2]).collect();
         let o = cloud.origin;
-        let seeds = [Seed { x: -o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }, Seed { x: 2.0 - o[0], y: -o[1], z: 1.3 - o[2], radius: 0.1 }];
-        let (labels, m) = segment(&cloud, &hag, &seeds, &SegmentParams { voxel_m: 0.05, ..Default::default() });
+        let seeds = [
+            Seed {
+                x: -o[0],
+                y: -o[1],
+                z: 1.3 - o[2],
+                radius: 0.1,
+            },
+            Seed {
+                x: 2.0 - o[0],
+                y: -o[1],
+                z: 1.3 - o[2],
+                radius: 0.1,
+            },
+        ];
+        let (labels, m) = segment(
+            &cloud,
+            &hag,
+            &seeds,
+            &SegmentParams {
+                voxel_m: 0.05,
+                ..Default::default()
+            },
+        );
         assert_eq!(m.unassigned_points, 0);
         for (i, p) in pts.iter().enumerate().filter(|(_, p)| p[2] >= 0.2) {
             assert_eq!(labels[i], truth[i], "{p:?}");

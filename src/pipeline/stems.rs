@@ -5,10 +5,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::geometry::{Index, Shape};
-use crate::cloud::Cloud;
 use super::clean::StrictFilter;
 use super::runner::StageMetrics;
+use crate::cloud::Cloud;
+use crate::geometry::{Index, Shape};
 use crate::params::Check;
 
 /// Stem detection in a horizontal slice above ground.
@@ -83,22 +83,43 @@ impl StemParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         c.range("stems.slice_min_m", self.slice_min_m, 0.0, 10.0);
         c.range("stems.slice_max_m", self.slice_max_m, 0.2, 20.0);
-        c.holds(self.slice_max_m > self.slice_min_m, "stems.slice_max_m must lie above stems.slice_min_m");
+        c.holds(
+            self.slice_max_m > self.slice_min_m,
+            "stems.slice_max_m must lie above stems.slice_min_m",
+        );
         c.range("stems.feature_radius_m", self.feature_radius_m, 0.005, 1.0);
         c.range("stems.min_verticality", self.min_verticality, 0.0, 1.0);
         c.range("stems.cluster_eps_m", self.cluster_eps_m, 0.005, 1.0);
         c.range("stems.cluster_z_reach", self.cluster_z_reach, 1.0, 10.0);
-        c.count("stems.min_cluster_points", self.min_cluster_points, 3, 1_000_000);
+        c.count(
+            "stems.min_cluster_points",
+            self.min_cluster_points,
+            3,
+            1_000_000,
+        );
         c.range("stems.min_extent_frac", self.min_extent_frac, 0.0, 1.0);
         c.range("stems.max_lean_deg", self.max_lean_deg, 0.0, 80.0);
         c.range("stems.min_diameter_m", self.min_diameter_m, 0.005, 5.0);
         c.range("stems.max_diameter_m", self.max_diameter_m, 0.01, 10.0);
-        c.holds(self.max_diameter_m > self.min_diameter_m, "stems.max_diameter_m must exceed stems.min_diameter_m");
+        c.holds(
+            self.max_diameter_m > self.min_diameter_m,
+            "stems.max_diameter_m must exceed stems.min_diameter_m",
+        );
         c.range("stems.fork_top_m", self.fork_top_m, 0.1, 5.0);
         c.range("stems.fork_min_share", self.fork_min_share, 0.0, 0.5);
         c.range("stems.fork_min_span_m", self.fork_min_span_m, 0.0, 5.0);
-        c.range("stems.feature_spacing_factor", self.feature_spacing_factor, 0.0, 20.0);
-        c.range("stems.cluster_spacing_factor", self.cluster_spacing_factor, 0.0, 20.0);
+        c.range(
+            "stems.feature_spacing_factor",
+            self.feature_spacing_factor,
+            0.0,
+            20.0,
+        );
+        c.range(
+            "stems.cluster_spacing_factor",
+            self.cluster_spacing_factor,
+            0.0,
+            20.0,
+        );
         c.range("stems.width_slack", self.width_slack, 1.0, 5.0);
     }
 }
@@ -131,10 +152,18 @@ impl StageMetrics for StemMetrics {
 }
 
 /// Only slice points that pass the strict cleaning filter are used.
-pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p: &StemParams) -> (Vec<Candidate>, StemMetrics) {
+pub fn detect(
+    cloud: &Cloud,
+    hag: &[f32],
+    full: &Index,
+    strict: &StrictFilter,
+    p: &StemParams,
+) -> (Vec<Candidate>, StemMetrics) {
     let mut m = StemMetrics::default();
     let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
-    let slice: Vec<u32> = (0..cloud.len() as u32).filter(|&i| (lo..=hi).contains(&hag[i as usize])).collect();
+    let slice: Vec<u32> = (0..cloud.len() as u32)
+        .filter(|&i| (lo..=hi).contains(&hag[i as usize]))
+        .collect();
     if slice.is_empty() {
         return (Vec::new(), m);
     }
@@ -142,12 +171,17 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
     // Spacing from an even sample of the slice points that pass the strict filter; it scales
     // the feature radius, so it comes first.
     let step = (slice.len() / 5000).max(1);
-    let sample: Vec<[f32; 3]> =
-        slice.iter().step_by(step).filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k()))).map(|&i| xyz[i as usize]).collect();
+    let sample: Vec<[f32; 3]> = slice
+        .iter()
+        .step_by(step)
+        .filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k())))
+        .map(|&i| xyz[i as usize])
+        .collect();
     m.spacing_m = crate::geometry::spacing(&sample, full, sample.len());
     let r = (p.feature_radius_m as f32).max(p.feature_spacing_factor as f32 * m.spacing_m);
     m.feature_radius_used_m = r;
-    m.cluster_eps_used_m = (p.cluster_eps_m as f32).max(p.cluster_spacing_factor as f32 * m.spacing_m);
+    m.cluster_eps_used_m =
+        (p.cluster_eps_m as f32).max(p.cluster_spacing_factor as f32 * m.spacing_m);
     // One neighbour query per slice point serves the strict filter and the normal. Features
     // read the plot's index: the slice needs no index of its own (memory), and neighbours just
     // above or below the slice only steady the normals at its edges.
@@ -158,22 +192,50 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
             if !strict.passes(&nn) {
                 return (false, false);
             }
-            let near: Vec<u32> = nn.iter().take(16).filter(|(_, d)| *d <= r * r).map(|(j, _)| *j).collect();
-            (true, near.len() >= 6 && Shape::of(near.iter().map(|&j| &xyz[j as usize])).is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality))
+            let near: Vec<u32> = nn
+                .iter()
+                .take(16)
+                .filter(|(_, d)| *d <= r * r)
+                .map(|(j, _)| *j)
+                .collect();
+            (
+                true,
+                near.len() >= 6
+                    && Shape::of(near.iter().map(|&j| &xyz[j as usize]))
+                        .is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality),
+            )
         })
         .unzip();
     m.strict_removed = ok.iter().filter(|k| !**k).count();
-    let (slice, vertical): (Vec<u32>, Vec<bool>) = slice.into_iter().zip(vertical).zip(ok).filter(|(_, k)| *k).map(|(sv, _)| sv).unzip();
+    let (slice, vertical): (Vec<u32>, Vec<bool>) = slice
+        .into_iter()
+        .zip(vertical)
+        .zip(ok)
+        .filter(|(_, k)| *k)
+        .map(|(sv, _)| sv)
+        .unzip();
     m.slice_points = slice.len();
     let pts: Vec<[f32; 3]> = slice.iter().map(|&i| xyz[i as usize]).collect();
     m.vertical_points = vertical.iter().filter(|v| **v).count();
-    let groups = vertical_clusters(pts, &slice, &vertical, m.cluster_eps_used_m, p.cluster_z_reach as f32);
+    let groups = vertical_clusters(
+        pts,
+        &slice,
+        &vertical,
+        m.cluster_eps_used_m,
+        p.cluster_z_reach as f32,
+    );
     m.clusters = groups.len();
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
     let eps = m.cluster_eps_used_m;
     let cands: Vec<Candidate> = groups
         .into_iter()
-        .flat_map(|g| if p.split_forks { split_fork(cloud, hag, g, eps, p) } else { vec![g] })
+        .flat_map(|g| {
+            if p.split_forks {
+                split_fork(cloud, hag, g, eps, p)
+            } else {
+                vec![g]
+            }
+        })
         .filter(|g| g.len() >= p.min_cluster_points && plausible(cloud, hag, g, min_extent, p))
         .map(|idx| Candidate { idx })
         .collect();
@@ -185,9 +247,17 @@ pub fn detect(cloud: &Cloud, hag: &[f32], full: &Index, strict: &StrictFilter, p
 /// divided by `z_reach`, so two points link across a vertical gap `z_reach` times the plan
 /// distance: an occluded or sparsely hit stem breaks into pieces stacked along its height, and
 /// those must join; neighbouring stems stand side by side, never above each other.
-fn vertical_clusters(mut pts: Vec<[f32; 3]>, slice: &[u32], vertical: &[bool], eps: f32, z_reach: f32) -> Vec<Vec<u32>> {
+fn vertical_clusters(
+    mut pts: Vec<[f32; 3]>,
+    slice: &[u32],
+    vertical: &[bool],
+    eps: f32,
+    z_reach: f32,
+) -> Vec<Vec<u32>> {
     pts.iter_mut().for_each(|q| q[2] /= z_reach.max(1.0));
-    let Some(index) = Index::new(&pts) else { return Vec::new() };
+    let Some(index) = Index::new(&pts) else {
+        return Vec::new();
+    };
     let labels = cluster(&pts, &index, vertical, eps);
     drop(index);
     let mut groups: Vec<Vec<u32>> = Vec::new();
@@ -208,12 +278,18 @@ fn vertical_clusters(mut pts: Vec<[f32; 3]>, slice: &[u32], vertical: &[bool], e
 /// goes to the piece whose centroid is nearest in plan. (The DBH fit then reads the full cloud around each axis.)
 fn split_fork(cloud: &Cloud, hag: &[f32], g: Vec<u32>, eps: f32, p: &StemParams) -> Vec<Vec<u32>> {
     let top = g.iter().map(|&i| hag[i as usize]).fold(f32::MIN, f32::max);
-    let upper: Vec<u32> = g.iter().copied().filter(|&i| hag[i as usize] >= top - p.fork_top_m as f32).collect();
+    let upper: Vec<u32> = g
+        .iter()
+        .copied()
+        .filter(|&i| hag[i as usize] >= top - p.fork_top_m as f32)
+        .collect();
     if upper.len() < p.min_cluster_points {
         return vec![g];
     }
     let pts: Vec<[f32; 3]> = upper.iter().map(|&i| cloud.xyz[i as usize]).collect();
-    let Some(index) = Index::new(&pts) else { return vec![g] };
+    let Some(index) = Index::new(&pts) else {
+        return vec![g];
+    };
     let labels = cluster(&pts, &index, &vec![true; pts.len()], eps);
     let mut pieces: std::collections::BTreeMap<u32, Vec<usize>> = std::collections::BTreeMap::new();
     for (k, l) in labels.iter().enumerate() {
@@ -222,12 +298,19 @@ fn split_fork(cloud: &Cloud, hag: &[f32], g: Vec<u32>, eps: f32, p: &StemParams)
     let centres: Vec<(f32, f32)> = pieces
         .values()
         .filter(|ks| {
-            let (lo, hi) = ks.iter().map(|&k| hag[upper[k] as usize]).fold((f32::MAX, f32::MIN), |(a, b), h| (a.min(h), b.max(h)));
-            ks.len() as f64 >= p.fork_min_share * upper.len() as f64 && hi - lo >= p.fork_min_span_m as f32
+            let (lo, hi) = ks
+                .iter()
+                .map(|&k| hag[upper[k] as usize])
+                .fold((f32::MAX, f32::MIN), |(a, b), h| (a.min(h), b.max(h)));
+            ks.len() as f64 >= p.fork_min_share * upper.len() as f64
+                && hi - lo >= p.fork_min_span_m as f32
         })
         .map(|ks| {
             let n = ks.len() as f32;
-            (ks.iter().map(|&k| pts[k][0]).sum::<f32>() / n, ks.iter().map(|&k| pts[k][1]).sum::<f32>() / n)
+            (
+                ks.iter().map(|&k| pts[k][0]).sum::<f32>() / n,
+                ks.iter().map(|&k| pts[k][1]).sum::<f32>() / n,
+            )
         })
         .collect();
     if centres.len() < 2 {
@@ -280,7 +363,12 @@ pub fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32) -> Ve
                 if !active[i] {
                     return Vec::new();
                 }
-                index.knn(&pts[i], 16).into_iter().filter(|(j, d)| *d <= eps * eps && active[*j as usize]).map(|(j, _)| j).collect()
+                index
+                    .knn(&pts[i], 16)
+                    .into_iter()
+                    .filter(|(j, d)| *d <= eps * eps && active[*j as usize])
+                    .map(|(j, _)| j)
+                    .collect()
             })
             .collect();
         for (i, nn) in block.zip(&links) {
@@ -350,7 +438,10 @@ mod tests {
         }
         let slice: Vec<u32> = (0..pts.len() as u32).collect();
         let vertical = vec![true; pts.len()];
-        assert_eq!(super::vertical_clusters(pts.clone(), &slice, &vertical, 0.05, 1.0).len(), 2);
+        assert_eq!(
+            super::vertical_clusters(pts.clone(), &slice, &vertical, 0.05, 1.0).len(),
+            2
+        );
         let joined = super::vertical_clusters(pts.clone(), &slice, &vertical, 0.05, 2.0);
         assert_eq!(joined.len(), 1);
         assert_eq!(joined[0].len(), pts.len());

@@ -33,7 +33,12 @@ impl StageMetrics for SegmentMetrics {
 
 /// Each stem's tree as point indices: the plot segmented by the detected stems.
 /// Not run when nothing needs it (neither the tree models nor heights from own points).
-pub fn segment_trees(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params) -> (Vec<Vec<u32>>, SegmentMetrics) {
+pub fn segment_trees(
+    cloud: &Cloud,
+    hag: &[f32],
+    stems: &[dbh::Stem],
+    p: &Params,
+) -> (Vec<Vec<u32>>, SegmentMetrics) {
     let needed = p.qsm.enabled || p.height.from_own_points || p.segment.export_points;
     if stems.is_empty() || !needed {
         return (Vec::new(), SegmentMetrics::default());
@@ -49,9 +54,17 @@ pub fn segment_trees(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], p: &Params
 }
 
 /// Separates wood in each tree and models it (one model per stem, `None` where it failed).
-pub fn models(cloud: &Cloud, stems: &[dbh::Stem], members: &[Vec<u32>], p: &Params) -> (Vec<Option<qsm::Qsm>>, TreeModelMetrics) {
+pub fn models(
+    cloud: &Cloud,
+    stems: &[dbh::Stem],
+    members: &[Vec<u32>],
+    p: &Params,
+) -> (Vec<Option<qsm::Qsm>>, TreeModelMetrics) {
     if !p.qsm.enabled || members.len() != stems.len() {
-        return (stems.iter().map(|_| None).collect(), TreeModelMetrics::default());
+        return (
+            stems.iter().map(|_| None).collect(),
+            TreeModelMetrics::default(),
+        );
     }
     let breast = p.dbh.height_m;
     let built: Vec<(Option<qsm::Qsm>, usize)> = stems
@@ -60,22 +73,55 @@ pub fn models(cloud: &Cloud, stems: &[dbh::Stem], members: &[Vec<u32>], p: &Para
         .map(|(s, ids)| {
             let pts: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
             let (wood, wm) = leafwood::wood_mask(&pts, &p.leafwood);
-            let q = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| qsm::build(&pts, &wood, s.z_ground, Some([s.x, s.y]), breast, &p.qsm))).ok().flatten();
+            let q = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                qsm::build(&pts, &wood, s.z_ground, Some([s.x, s.y]), breast, &p.qsm)
+            }))
+            .ok()
+            .flatten();
             (q, wm.wood_points)
         })
         .collect();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
-    let m = TreeModelMetrics { enabled: true, wood_points: built.iter().map(|b| b.1).sum(), models: built.len() - failed, failed };
+    let m = TreeModelMetrics {
+        enabled: true,
+        wood_points: built.iter().map(|b| b.1).sum(),
+        models: built.len() - failed,
+        failed,
+    };
     (built.into_iter().map(|b| b.0).collect(), m)
 }
 
 /// Tree index per point: graph segmentation, or the whole cloud for a plot of one tree.
-fn labels(cloud: &Cloud, hag: &[f32], stems: &[dbh::Stem], breast: f64, p: &SegmentParams) -> (Vec<u32>, SegmentMetrics) {
+fn labels(
+    cloud: &Cloud,
+    hag: &[f32],
+    stems: &[dbh::Stem],
+    breast: f64,
+    p: &SegmentParams,
+) -> (Vec<u32>, SegmentMetrics) {
     if p.whole_cloud && stems.len() == 1 {
-        let labels: Vec<u32> = hag.iter().map(|h| if *h as f64 >= p.min_height_m { 0 } else { NONE }).collect();
+        let labels: Vec<u32> = hag
+            .iter()
+            .map(|h| if *h as f64 >= p.min_height_m { 0 } else { NONE })
+            .collect();
         let n = labels.iter().filter(|l| **l == 0).count();
-        return (labels, SegmentMetrics { voxels: 0, assigned_points: n, unassigned_points: 0 });
+        return (
+            labels,
+            SegmentMetrics {
+                voxels: 0,
+                assigned_points: n,
+                unassigned_points: 0,
+            },
+        );
     }
-    let seeds: Vec<segment::Seed> = stems.iter().map(|s| segment::Seed { x: s.x, y: s.y, z: s.z_ground + breast, radius: s.dbh.diameter_cm / 200.0 }).collect();
+    let seeds: Vec<segment::Seed> = stems
+        .iter()
+        .map(|s| segment::Seed {
+            x: s.x,
+            y: s.y,
+            z: s.z_ground + breast,
+            radius: s.dbh.diameter_cm / 200.0,
+        })
+        .collect();
     segment::segment(cloud, hag, &seeds, p)
 }

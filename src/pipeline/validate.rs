@@ -19,7 +19,10 @@ pub struct MatchParams {
 
 impl Default for MatchParams {
     fn default() -> Self {
-        MatchParams { max_distance_m: 0.5, gross_error_cm: 8.0 }
+        MatchParams {
+            max_distance_m: 0.5,
+            gross_error_cm: 8.0,
+        }
     }
 }
 
@@ -116,11 +119,27 @@ pub fn compare(detected: &[Obs], reference: &[Obs], p: &MatchParams) -> Validati
         });
     }
     let m = pairs.len();
-    let precision = if detected.is_empty() { 0.0 } else { m as f64 / detected.len() as f64 };
-    let recall = if reference.is_empty() { 0.0 } else { m as f64 / reference.len() as f64 };
-    let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+    let precision = if detected.is_empty() {
+        0.0
+    } else {
+        m as f64 / detected.len() as f64
+    };
+    let recall = if reference.is_empty() {
+        0.0
+    } else {
+        m as f64 / reference.len() as f64
+    };
+    let f1 = if precision + recall > 0.0 {
+        2.0 * precision * recall / (precision + recall)
+    } else {
+        0.0
+    };
     let de: Vec<f64> = pairs.iter().filter_map(|p| p.dbh_error_cm).collect();
-    let de_ok: Vec<f64> = de.iter().copied().filter(|e| e.abs() < p.gross_error_cm).collect();
+    let de_ok: Vec<f64> = de
+        .iter()
+        .copied()
+        .filter(|e| e.abs() < p.gross_error_cm)
+        .collect();
     let he: Vec<f64> = pairs.iter().filter_map(|p| p.height_error_m).collect();
     Validation {
         detected: detected.len(),
@@ -141,14 +160,28 @@ mod tests {
     use super::*;
 
     fn o(id: &str, x: f64, y: f64, d: f64) -> Obs {
-        Obs { id: id.into(), x, y, dbh_cm: Some(d), height_m: None }
+        Obs {
+            id: id.into(),
+            x,
+            y,
+            dbh_cm: Some(d),
+            height_m: None,
+        }
     }
 
     #[test]
     fn one_to_one_nearest_first() {
-        let refs = vec![o("a", 0.0, 0.0, 20.0), o("b", 0.6, 0.0, 30.0), o("c", 10.0, 0.0, 40.0)];
+        let refs = vec![
+            o("a", 0.0, 0.0, 20.0),
+            o("b", 0.6, 0.0, 30.0),
+            o("c", 10.0, 0.0, 40.0),
+        ];
         // d1 is 0.1 from a and 0.5 from b; d2 is 0.2 from a and 0.4 from b: d1→a first, then d2→b.
-        let det = vec![o("1", 0.1, 0.0, 21.0), o("2", 0.2, 0.0, 28.0), o("3", 50.0, 0.0, 10.0)];
+        let det = vec![
+            o("1", 0.1, 0.0, 21.0),
+            o("2", 0.2, 0.0, 28.0),
+            o("3", 50.0, 0.0, 10.0),
+        ];
         let v = compare(&det, &refs, &MatchParams::default());
         assert_eq!(v.matched, 2);
         assert_eq!(v.pairs[0].reference, "a");

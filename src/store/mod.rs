@@ -5,7 +5,9 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
 use sqlx::{FromRow, Row};
 use utoipa::ToSchema;
 
@@ -34,7 +36,13 @@ pub enum JobState {
 
 impl JobState {
     /// Every state, in lifecycle order.
-    pub const ALL: [JobState; 5] = [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Cancelled];
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Cancelled,
+    ];
 
     /// The stored name.
     pub fn as_str(&self) -> &'static str {
@@ -49,14 +57,24 @@ impl JobState {
 
     /// Finished for good.
     pub fn is_terminal(&self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Cancelled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
     }
 }
 
 impl FromStr for JobState {
     type Err = Error;
     fn from_str(s: &str) -> Result<JobState> {
-        JobState::ALL.into_iter().find(|j| j.as_str() == s).ok_or_else(|| Error::invalid(format!("unknown job state {s:?} (queued, running, succeeded, failed, cancelled)")))
+        JobState::ALL
+            .into_iter()
+            .find(|j| j.as_str() == s)
+            .ok_or_else(|| {
+                Error::invalid(format!(
+                    "unknown job state {s:?} (queued, running, succeeded, failed, cancelled)"
+                ))
+            })
     }
 }
 
@@ -118,23 +136,38 @@ pub fn expiry_from(spec: &str) -> Result<String> {
         _ => None,
     };
     if let Some(secs) = s.chars().last().and_then(unit) {
-        let n: u64 = s[..s.len() - 1].parse().map_err(|_| Error::invalid(format!("expiry {s:?}: use e.g. 30d, 12h, 90m or a date")))?;
+        let n: u64 = s[..s.len() - 1].parse().map_err(|_| {
+            Error::invalid(format!("expiry {s:?}: use e.g. 30d, 12h, 90m or a date"))
+        })?;
         if n == 0 || n > 3650 * 86_400 / secs {
-            return Err(Error::invalid(format!("expiry {s:?} must lie between now and ten years ahead")));
+            return Err(Error::invalid(format!(
+                "expiry {s:?} must lie between now and ten years ahead"
+            )));
         }
-        return Ok(timestamp(std::time::SystemTime::now() + std::time::Duration::from_secs(n * secs)));
+        return Ok(timestamp(
+            std::time::SystemTime::now() + std::time::Duration::from_secs(n * secs),
+        ));
     }
-    let date = s.get(..10).filter(|d| d.len() == 10 && d.as_bytes()[4] == b'-' && d.as_bytes()[7] == b'-' && d.chars().filter(|c| c.is_ascii_digit()).count() == 8);
+    let date = s.get(..10).filter(|d| {
+        d.len() == 10
+            && d.as_bytes()[4] == b'-'
+            && d.as_bytes()[7] == b'-'
+            && d.chars().filter(|c| c.is_ascii_digit()).count() == 8
+    });
     match date {
         Some(d) if s.len() == 10 => Ok(format!("{d}T00:00:00.000Z")),
         Some(_) if s.ends_with('Z') && s.len() >= 20 => Ok(s.to_string()),
-        _ => Err(Error::invalid(format!("expiry {s:?}: use e.g. 30d, 12h, 90m, 2027-01-31 or 2027-01-31T12:00:00Z"))),
+        _ => Err(Error::invalid(format!(
+            "expiry {s:?}: use e.g. 30d, 12h, 90m, 2027-01-31 or 2027-01-31T12:00:00Z"
+        ))),
     }
 }
 
 /// SQLite's clock format, for timestamps computed in Rust.
 pub fn timestamp(t: std::time::SystemTime) -> String {
-    let secs = t.duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
     let z = days + 719_468;
@@ -146,7 +179,12 @@ pub fn timestamp(t: std::time::SystemTime) -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.000Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.000Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, ToSchema)]
@@ -164,7 +202,9 @@ impl FromStr for Role {
             "read" => Ok(Role::Read),
             "submit" => Ok(Role::Submit),
             "admin" => Ok(Role::Admin),
-            _ => Err(Error::invalid(format!("unknown role {s:?} (read, submit, admin)"))),
+            _ => Err(Error::invalid(format!(
+                "unknown role {s:?} (read, submit, admin)"
+            ))),
         }
     }
 }
@@ -295,8 +335,14 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true);
-        let pool = SqlitePoolOptions::new().max_connections(8).connect_with(opts).await?;
-        sqlx::migrate!("./migrations").run(&pool).await.map_err(|e| Error::Db(e.into()))?;
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(opts)
+            .await?;
+        sqlx::migrate!("./migrations")
+            .run(&pool)
+            .await
+            .map_err(|e| Error::Db(e.into()))?;
         Ok(Store { pool })
     }
 
@@ -308,7 +354,9 @@ impl Store {
 
     /// SQLite's own consistency check: `ok`, or what is broken.
     pub async fn integrity_check(&self) -> Result<String> {
-        let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check").fetch_all(&self.pool).await?;
+        let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_all(&self.pool)
+            .await?;
         Ok(rows.join("; "))
     }
 
@@ -321,17 +369,28 @@ impl Store {
 
     /// Creates a token for `role`, valid until `expires_at` if given; returns its id and the
     /// secret (only the secret's hash is stored).
-    pub async fn create_token(&self, role: Role, label: Option<&str>, expires_at: Option<&str>) -> Result<(String, String)> {
-        let secret = format!("tc_{}{}", uuid::Uuid::new_v4().simple(), uuid::Uuid::new_v4().simple());
+    pub async fn create_token(
+        &self,
+        role: Role,
+        label: Option<&str>,
+        expires_at: Option<&str>,
+    ) -> Result<(String, String)> {
+        let secret = format!(
+            "tc_{}{}",
+            uuid::Uuid::new_v4().simple(),
+            uuid::Uuid::new_v4().simple()
+        );
         let id = new_id();
-        sqlx::query("INSERT INTO tokens (id, hash, role, label, expires_at) VALUES (?, ?, ?, ?, ?)")
-            .bind(&id)
-            .bind(hash_token(&secret))
-            .bind(role.as_str())
-            .bind(label)
-            .bind(expires_at)
-            .execute(&self.pool)
-            .await?;
+        sqlx::query(
+            "INSERT INTO tokens (id, hash, role, label, expires_at) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(&id)
+        .bind(hash_token(&secret))
+        .bind(role.as_str())
+        .bind(label)
+        .bind(expires_at)
+        .execute(&self.pool)
+        .await?;
         Ok((id, secret))
     }
 
@@ -369,8 +428,20 @@ impl Store {
     // --- audit --------------------------------------------------------------------------
 
     /// Records who did what.
-    pub async fn audit(&self, token_id: Option<&str>, action: &str, target: &str, detail: Option<&str>) -> Result<()> {
-        sqlx::query("INSERT INTO audit (token_id, action, target, detail) VALUES (?, ?, ?, ?)").bind(token_id).bind(action).bind(target).bind(detail).execute(&self.pool).await?;
+    pub async fn audit(
+        &self,
+        token_id: Option<&str>,
+        action: &str,
+        target: &str,
+        detail: Option<&str>,
+    ) -> Result<()> {
+        sqlx::query("INSERT INTO audit (token_id, action, target, detail) VALUES (?, ?, ?, ?)")
+            .bind(token_id)
+            .bind(action)
+            .bind(target)
+            .bind(detail)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -384,8 +455,14 @@ impl Store {
     pub async fn insert_plot(&self, meta: &PlotMeta) -> Result<PlotRow> {
         let id = new_id();
         let area = meta.geometry.as_ref().map(|g| g.area_ha());
-        let sensor = serde_json::to_value(meta.sensor)?.as_str().unwrap_or("").to_string();
-        let kind = serde_json::to_value(meta.kind)?.as_str().unwrap_or("").to_string();
+        let sensor = serde_json::to_value(meta.sensor)?
+            .as_str()
+            .unwrap_or("")
+            .to_string();
+        let kind = serde_json::to_value(meta.kind)?
+            .as_str()
+            .unwrap_or("")
+            .to_string();
         sqlx::query("INSERT INTO plots (id, name, crs, sensor, kind, forest_type, area_ha, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(&id)
             .bind(&meta.name)
@@ -397,17 +474,26 @@ impl Store {
             .bind(serde_json::to_string(meta)?)
             .execute(&self.pool)
             .await?;
-        self.plot(&id).await?.ok_or_else(|| Error::internal("plot vanished after insert"))
+        self.plot(&id)
+            .await?
+            .ok_or_else(|| Error::internal("plot vanished after insert"))
     }
 
     pub async fn plot(&self, id: &str) -> Result<Option<PlotRow>> {
-        Ok(sqlx::query_as::<_, PlotRow>("SELECT * FROM plots WHERE id = ?").bind(id).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_as::<_, PlotRow>("SELECT * FROM plots WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     pub async fn plots(&self, f: &PlotFilter) -> Result<(Vec<PlotRow>, i64)> {
-        let rows = sqlx::query_as::<_, PlotRow>(
-            concat!("SELECT * FROM plots WHERE ", plot_filter!(), " ORDER BY created_at, id LIMIT ?5 OFFSET ?6"),
-        )
+        let rows = sqlx::query_as::<_, PlotRow>(concat!(
+            "SELECT * FROM plots WHERE ",
+            plot_filter!(),
+            " ORDER BY created_at, id LIMIT ?5 OFFSET ?6"
+        ))
         .bind(&f.forest_type)
         .bind(&f.sensor)
         .bind(&f.since)
@@ -416,22 +502,29 @@ impl Store {
         .bind(f.offset)
         .fetch_all(&self.pool)
         .await?;
-        let total: i64 = sqlx::query_scalar(
-            concat!("SELECT COUNT(*) FROM plots WHERE ", plot_filter!()),
-        )
-        .bind(&f.forest_type)
-        .bind(&f.sensor)
-        .bind(&f.since)
-        .bind(&f.until)
-        .fetch_one(&self.pool)
-        .await?;
+        let total: i64 =
+            sqlx::query_scalar(concat!("SELECT COUNT(*) FROM plots WHERE ", plot_filter!()))
+                .bind(&f.forest_type)
+                .bind(&f.sensor)
+                .bind(&f.since)
+                .bind(&f.until)
+                .fetch_one(&self.pool)
+                .await?;
         Ok((rows, total))
     }
 
     // --- scans --------------------------------------------------------------------------
 
     /// Records a scan; returns the existing row (and `false`) when these bytes were seen before.
-    pub async fn insert_scan(&self, plot_id: &str, sha: &str, path: &str, bytes: i64, points: i64, info: &serde_json::Value) -> Result<(ScanRow, bool)> {
+    pub async fn insert_scan(
+        &self,
+        plot_id: &str,
+        sha: &str,
+        path: &str,
+        bytes: i64,
+        points: i64,
+        info: &serde_json::Value,
+    ) -> Result<(ScanRow, bool)> {
         let done = sqlx::query("INSERT INTO scans (id, plot_id, sha256, path, bytes, point_count, info_json) VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plot_id, sha256) DO NOTHING")
             .bind(new_id())
             .bind(plot_id)
@@ -442,16 +535,30 @@ impl Store {
             .bind(info.to_string())
             .execute(&self.pool)
             .await?;
-        let row = self.scan_by_sha(plot_id, sha).await?.ok_or_else(|| Error::internal("scan vanished after insert"))?;
+        let row = self
+            .scan_by_sha(plot_id, sha)
+            .await?
+            .ok_or_else(|| Error::internal("scan vanished after insert"))?;
         Ok((row, done.rows_affected() == 1))
     }
 
     pub async fn scan_by_sha(&self, plot_id: &str, sha: &str) -> Result<Option<ScanRow>> {
-        Ok(sqlx::query_as::<_, ScanRow>("SELECT * FROM scans WHERE plot_id = ? AND sha256 = ?").bind(plot_id).bind(sha).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_as::<_, ScanRow>("SELECT * FROM scans WHERE plot_id = ? AND sha256 = ?")
+                .bind(plot_id)
+                .bind(sha)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     pub async fn scans(&self, plot_id: &str) -> Result<Vec<ScanRow>> {
-        Ok(sqlx::query_as::<_, ScanRow>("SELECT * FROM scans WHERE plot_id = ? ORDER BY created_at, id").bind(plot_id).fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as::<_, ScanRow>(
+            "SELECT * FROM scans WHERE plot_id = ? ORDER BY created_at, id",
+        )
+        .bind(plot_id)
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     // --- inventories --------------------------------------------------------------------
@@ -466,7 +573,13 @@ impl Store {
         Ok(())
     }
 
-    pub async fn put_wood_density(&self, plot_id: &str, csv: &str, sha: &str, taxa: i64) -> Result<()> {
+    pub async fn put_wood_density(
+        &self,
+        plot_id: &str,
+        csv: &str,
+        sha: &str,
+        taxa: i64,
+    ) -> Result<()> {
         sqlx::query("INSERT INTO plot_wood_density (plot_id, csv, sha256, taxa) VALUES (?, ?, ?, ?) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, sha256 = excluded.sha256, taxa = excluded.taxa, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
             .bind(plot_id)
             .bind(csv)
@@ -478,16 +591,31 @@ impl Store {
     }
 
     pub async fn wood_density(&self, plot_id: &str) -> Result<Option<String>> {
-        Ok(sqlx::query_scalar("SELECT csv FROM plot_wood_density WHERE plot_id = ?").bind(plot_id).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_scalar("SELECT csv FROM plot_wood_density WHERE plot_id = ?")
+                .bind(plot_id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     pub async fn inventory(&self, plot_id: &str) -> Result<Option<String>> {
-        Ok(sqlx::query_scalar("SELECT csv FROM inventories WHERE plot_id = ?").bind(plot_id).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_scalar("SELECT csv FROM inventories WHERE plot_id = ?")
+                .bind(plot_id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     // --- jobs ---------------------------------------------------------------------------
 
-    pub async fn create_job(&self, plot_id: &str, overrides: Option<&serde_json::Value>, submitted_by: Option<&str>) -> Result<JobRow> {
+    pub async fn create_job(
+        &self,
+        plot_id: &str,
+        overrides: Option<&serde_json::Value>,
+        submitted_by: Option<&str>,
+    ) -> Result<JobRow> {
         let id = new_id();
         sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by) VALUES (?, ?, 'queued', ?, ?)")
             .bind(&id)
@@ -496,14 +624,27 @@ impl Store {
             .bind(submitted_by)
             .execute(&self.pool)
             .await?;
-        self.job(&id).await?.ok_or_else(|| Error::internal("job vanished after insert"))
+        self.job(&id)
+            .await?
+            .ok_or_else(|| Error::internal("job vanished after insert"))
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>> {
-        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?").bind(id).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
-    pub async fn jobs(&self, plot_id: Option<&str>, state: Option<JobState>, limit: i64, offset: i64) -> Result<Vec<JobRow>> {
+    pub async fn jobs(
+        &self,
+        plot_id: Option<&str>,
+        state: Option<JobState>,
+        limit: i64,
+        offset: i64,
+    ) -> Result<Vec<JobRow>> {
         Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE (?1 IS NULL OR plot_id = ?1) AND (?2 IS NULL OR state = ?2) ORDER BY created_at, id LIMIT ?3 OFFSET ?4")
             .bind(plot_id)
             .bind(state)
@@ -529,7 +670,9 @@ impl Store {
         sqlx::query("UPDATE jobs SET state = 'failed', error = 'interrupted three times (the service stopped during each attempt)', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE state = 'running' AND attempts >= 3")
             .execute(&self.pool)
             .await?;
-        let r = sqlx::query("UPDATE jobs SET state = 'queued' WHERE state = 'running'").execute(&self.pool).await?;
+        let r = sqlx::query("UPDATE jobs SET state = 'queued' WHERE state = 'running'")
+            .execute(&self.pool)
+            .await?;
         Ok(r.rows_affected())
     }
 
@@ -561,9 +704,17 @@ impl Store {
         let mut n = 0;
         for (id, attempts) in stale.into_iter().filter(|(id, _)| !alive.contains(id)) {
             if attempts >= 3 {
-                self.fail_job(&id, JobState::Failed, "its worker vanished three times (no heartbeat)").await?;
+                self.fail_job(
+                    &id,
+                    JobState::Failed,
+                    "its worker vanished three times (no heartbeat)",
+                )
+                .await?;
             } else {
-                sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'").bind(&id).execute(&self.pool).await?;
+                sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'")
+                    .bind(&id)
+                    .execute(&self.pool)
+                    .await?;
             }
             n += 1;
         }
@@ -573,12 +724,18 @@ impl Store {
     /// Cancels a queued job outright, or flags a running one; returns the new row.
     pub async fn request_cancel(&self, id: &str) -> Result<Option<JobRow>> {
         sqlx::query("UPDATE jobs SET state = 'cancelled', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'queued'").bind(id).execute(&self.pool).await?;
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND state = 'running'").bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND state = 'running'")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         self.job(id).await
     }
 
     pub async fn cancel_requested(&self, id: &str) -> Result<bool> {
-        let v: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        let v: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
         Ok(v == Some(1))
     }
 
@@ -588,10 +745,23 @@ impl Store {
     pub async fn finish_job(&self, job: &JobRow, out: &RunResult) -> Result<()> {
         let s = &out.summary;
         let summary_json = serde_json::to_string(s)?;
-        serde_json::from_str::<PlotSummary>(&summary_json).map_err(|e| Error::internal(format!("the run's summary does not survive storage ({e}); a non-finite number?")))?;
-        let tree_json: Vec<String> = out.trees.iter().map(serde_json::to_string).collect::<std::result::Result<_, _>>()?;
+        serde_json::from_str::<PlotSummary>(&summary_json).map_err(|e| {
+            Error::internal(format!(
+                "the run's summary does not survive storage ({e}); a non-finite number?"
+            ))
+        })?;
+        let tree_json: Vec<String> = out
+            .trees
+            .iter()
+            .map(serde_json::to_string)
+            .collect::<std::result::Result<_, _>>()?;
         for (t, j) in out.trees.iter().zip(&tree_json) {
-            serde_json::from_str::<TreeRow>(j).map_err(|e| Error::internal(format!("tree {} does not survive storage ({e}); a non-finite number?", t.tree_id)))?;
+            serde_json::from_str::<TreeRow>(j).map_err(|e| {
+                Error::internal(format!(
+                    "tree {} does not survive storage ({e}); a non-finite number?",
+                    t.tree_id
+                ))
+            })?;
         }
         let mut tx = self.pool.begin().await?;
         sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
@@ -621,13 +791,15 @@ impl Store {
                 .await?;
         }
         for q in &out.qsm {
-            sqlx::query("INSERT INTO qsm (job_id, tree_id, cylinders, cylinders_json) VALUES (?, ?, ?, ?)")
-                .bind(&job.id)
-                .bind(q.tree_id as i64)
-                .bind(q.cylinders.len() as i64)
-                .bind(serde_json::to_string(&q.cylinders)?)
-                .execute(&mut *tx)
-                .await?;
+            sqlx::query(
+                "INSERT INTO qsm (job_id, tree_id, cylinders, cylinders_json) VALUES (?, ?, ?, ?)",
+            )
+            .bind(&job.id)
+            .bind(q.tree_id as i64)
+            .bind(q.cylinders.len() as i64)
+            .bind(serde_json::to_string(&q.cylinders)?)
+            .execute(&mut *tx)
+            .await?;
         }
         for c in &out.curves {
             sqlx::query("INSERT OR REPLACE INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg) VALUES (?, ?, ?, ?, ?, ?)")
@@ -663,7 +835,11 @@ impl Store {
     // --- results ------------------------------------------------------------------------
 
     /// The run of `job_id`, or the plot's latest run.
-    pub async fn run(&self, plot_id: &str, job_id: Option<&str>) -> Result<Option<(RunRow, PlotSummary)>> {
+    pub async fn run(
+        &self,
+        plot_id: &str,
+        job_id: Option<&str>,
+    ) -> Result<Option<(RunRow, PlotSummary)>> {
         let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = ?1 AND (?2 IS NULL OR job_id = ?2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
             .bind(plot_id)
             .bind(job_id)
@@ -679,15 +855,35 @@ impl Store {
     }
 
     pub async fn trees(&self, job_id: &str) -> Result<Vec<TreeRow>> {
-        let rows: Vec<String> = sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? ORDER BY tree_id").bind(job_id).fetch_all(&self.pool).await?;
-        rows.iter().map(|r| serde_json::from_str(r).map_err(Error::from)).collect()
+        let rows: Vec<String> =
+            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? ORDER BY tree_id")
+                .bind(job_id)
+                .fetch_all(&self.pool)
+                .await?;
+        rows.iter()
+            .map(|r| serde_json::from_str(r).map_err(Error::from))
+            .collect()
     }
 
     /// One tree of a run with its cylinders (`None` when the run has no such tree).
-    pub async fn tree_qsm(&self, job_id: &str, tree_id: u32) -> Result<Option<(TreeRow, Vec<crate::pipeline::qsm::Cylinder>)>> {
-        let row: Option<String> = sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? AND tree_id = ?").bind(job_id).bind(tree_id as i64).fetch_optional(&self.pool).await?;
+    pub async fn tree_qsm(
+        &self,
+        job_id: &str,
+        tree_id: u32,
+    ) -> Result<Option<(TreeRow, Vec<crate::pipeline::qsm::Cylinder>)>> {
+        let row: Option<String> =
+            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? AND tree_id = ?")
+                .bind(job_id)
+                .bind(tree_id as i64)
+                .fetch_optional(&self.pool)
+                .await?;
         let Some(row) = row else { return Ok(None) };
-        let cyl: Option<String> = sqlx::query_scalar("SELECT cylinders_json FROM qsm WHERE job_id = ? AND tree_id = ?").bind(job_id).bind(tree_id as i64).fetch_optional(&self.pool).await?;
+        let cyl: Option<String> =
+            sqlx::query_scalar("SELECT cylinders_json FROM qsm WHERE job_id = ? AND tree_id = ?")
+                .bind(job_id)
+                .bind(tree_id as i64)
+                .fetch_optional(&self.pool)
+                .await?;
         let cylinders = match cyl {
             Some(c) => serde_json::from_str(&c)?,
             None => Vec::new(),
@@ -699,7 +895,13 @@ impl Store {
         let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg FROM stem_curves WHERE job_id = ? ORDER BY tree_id, height_m").bind(job_id).fetch_all(&self.pool).await?;
         Ok(rows
             .iter()
-            .map(|r| CurveRow { tree_id: r.get::<i64, _>(0) as u32, height_m: r.get(1), diameter_cm: r.get(2), fit_rmse_cm: r.get(3), arc_deg: r.get(4) })
+            .map(|r| CurveRow {
+                tree_id: r.get::<i64, _>(0) as u32,
+                height_m: r.get(1),
+                diameter_cm: r.get(2),
+                fit_rmse_cm: r.get(3),
+                arc_deg: r.get(4),
+            })
             .collect())
     }
 
@@ -710,7 +912,15 @@ impl Store {
     // --- resumable uploads --------------------------------------------------------------
 
     /// Records a new upload of `length` bytes whose data go to `path`.
-    pub async fn create_upload(&self, plot_id: &str, length: i64, path: &str, filename: Option<&str>, token_id: Option<&str>, expires_at: &str) -> Result<UploadRow> {
+    pub async fn create_upload(
+        &self,
+        plot_id: &str,
+        length: i64,
+        path: &str,
+        filename: Option<&str>,
+        token_id: Option<&str>,
+        expires_at: &str,
+    ) -> Result<UploadRow> {
         let id = uuid::Uuid::new_v4().simple().to_string();
         sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(&id)
@@ -722,49 +932,82 @@ impl Store {
             .bind(expires_at)
             .execute(&self.pool)
             .await?;
-        self.upload(&id).await?.ok_or_else(|| Error::internal("upload vanished after insert"))
+        self.upload(&id)
+            .await?
+            .ok_or_else(|| Error::internal("upload vanished after insert"))
     }
 
     pub async fn upload(&self, id: &str) -> Result<Option<UploadRow>> {
-        Ok(sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE id = ?").bind(id).fetch_optional(&self.pool).await?)
+        Ok(
+            sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?,
+        )
     }
 
     /// Bytes durably received.
     pub async fn set_received(&self, id: &str, received: i64) -> Result<()> {
-        sqlx::query("UPDATE uploads SET received = ? WHERE id = ?").bind(received).bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE uploads SET received = ? WHERE id = ?")
+            .bind(received)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
     /// The upload became this scan.
     pub async fn complete_upload(&self, id: &str, scan_id: &str) -> Result<()> {
-        sqlx::query("UPDATE uploads SET scan_id = ?, received = length WHERE id = ?").bind(scan_id).bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE uploads SET scan_id = ?, received = length WHERE id = ?")
+            .bind(scan_id)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
     pub async fn delete_upload(&self, id: &str) -> Result<()> {
-        sqlx::query("DELETE FROM uploads WHERE id = ?").bind(id).execute(&self.pool).await?;
+        sqlx::query("DELETE FROM uploads WHERE id = ?")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
     /// Uploads past their expiry (finished ones too: their record has served its purpose).
     pub async fn expired_uploads(&self) -> Result<Vec<UploadRow>> {
-        Ok(sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE expires_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now')").fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as::<_, UploadRow>(
+            "SELECT * FROM uploads WHERE expires_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now')",
+        )
+        .fetch_all(&self.pool)
+        .await?)
     }
 
     /// Data files of uploads still in progress.
     pub async fn open_upload_paths(&self) -> Result<Vec<String>> {
-        Ok(sqlx::query_scalar("SELECT path FROM uploads WHERE scan_id IS NULL").fetch_all(&self.pool).await?)
+        Ok(
+            sqlx::query_scalar("SELECT path FROM uploads WHERE scan_id IS NULL")
+                .fetch_all(&self.pool)
+                .await?,
+        )
     }
 
     // --- metrics ------------------------------------------------------------------------
 
     pub async fn job_counts(&self) -> Result<Vec<(JobState, i64)>> {
-        Ok(sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state").fetch_all(&self.pool).await?)
+        Ok(
+            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state")
+                .fetch_all(&self.pool)
+                .await?,
+        )
     }
 
     /// Per stage: runs, total seconds, total input points.
     pub async fn stage_totals(&self) -> Result<Vec<(String, i64, f64, i64)>> {
         let rows = sqlx::query("SELECT name, COUNT(*), SUM(seconds), SUM(points_in) FROM stages GROUP BY name ORDER BY name").fetch_all(&self.pool).await?;
-        Ok(rows.iter().map(|r| (r.get(0), r.get(1), r.get(2), r.get(3))).collect())
+        Ok(rows
+            .iter()
+            .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
+            .collect())
     }
 }

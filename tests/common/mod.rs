@@ -31,7 +31,16 @@ pub fn meta(json: &str) -> PlotMeta {
 
 pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
     let cancel = AtomicBool::new(false);
-    let hooks = Hooks { progress: &|_, _| {}, cancel: &cancel };
+    let hooks = Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
     let plan = tlscarbon::app::RunPlan::resolve(meta, None, None).expect("plan");
-    pipeline::run(cloud.clone(), &plan, &WoodDensity::empty("test"), &mut pipeline::Runner::new(&hooks)).expect("pipeline")
+    pipeline::run(
+        cloud.clone(),
+        &plan,
+        &WoodDensity::empty("test"),
+        &mut pipeline::Runner::new(&hooks),
+    )
+    .expect("pipeline")
 }

@@ -5,16 +5,29 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use reqwest::StatusCode;
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 use tlscarbon::cloud::Cloud;
-use tlscarbon::synth::{generate, SceneSpec};
+use tlscarbon::synth::{SceneSpec, generate};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
 
 pub fn token(dir: &Path, role: &str) -> String {
-    let out = Command::new(BIN).args(["token", "create", "--role", role, "--data-dir"]).arg(dir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap().split_whitespace().last().unwrap().to_string()
+    let out = Command::new(BIN)
+        .args(["token", "create", "--role", role, "--data-dir"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .split_whitespace()
+        .last()
+        .unwrap()
+        .to_string()
 }
 
 pub struct Server {
@@ -30,7 +43,14 @@ impl Server {
     /// With extra environment (failpoints).
     pub fn start_with(dir: &Path, extra: &[&str], envs: &[(&str, &str)]) -> Server {
         let mut child = Command::new(BIN)
-            .args(["serve", "--bind", "127.0.0.1:0", "--threads", "2", "--data-dir"])
+            .args([
+                "serve",
+                "--bind",
+                "127.0.0.1:0",
+                "--threads",
+                "2",
+                "--data-dir",
+            ])
             .arg(dir)
             .args(extra)
             .env("RUST_LOG", "warn")
@@ -39,8 +59,14 @@ impl Server {
             .spawn()
             .unwrap();
         let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let base = line.trim().strip_prefix("listening on ").expect("address line").to_string();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let base = line
+            .trim()
+            .strip_prefix("listening on ")
+            .expect("address line")
+            .to_string();
         Server { child, base }
     }
 
@@ -76,7 +102,12 @@ pub fn env() -> Env {
     let admin = token(dir.path(), "admin");
     let reader = token(dir.path(), "read");
     tlscarbon::client::init_tls();
-    Env { dir, admin, reader, http: reqwest::Client::new() }
+    Env {
+        dir,
+        admin,
+        reader,
+        http: reqwest::Client::new(),
+    }
 }
 
 pub fn las_of(spec: &SceneSpec, path: &Path) -> PathBuf {
@@ -86,7 +117,14 @@ pub fn las_of(spec: &SceneSpec, path: &Path) -> PathBuf {
 }
 
 pub fn small_spec(seed: u64) -> SceneSpec {
-    SceneSpec { seed, size: 10.0, trees: 3, crown_points: 3000, shrubs: 2, ..Default::default() }
+    SceneSpec {
+        seed,
+        size: 10.0,
+        trees: 3,
+        crown_points: 3000,
+        shrubs: 2,
+        ..Default::default()
+    }
 }
 
 pub async fn create_plot(e: &Env, s: &Server, name: &str) -> String {
@@ -99,23 +137,50 @@ pub async fn create_plot(e: &Env, s: &Server, name: &str) -> String {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
-    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
 }
 
 pub async fn upload(e: &Env, s: &Server, plot: &str, bytes: Vec<u8>) -> (StatusCode, Value) {
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/scans"))).bearer_auth(&e.admin).body(bytes).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/scans")))
+        .bearer_auth(&e.admin)
+        .body(bytes)
+        .send()
+        .await
+        .unwrap();
     let st = r.status();
     (st, r.json().await.unwrap_or(Value::Null))
 }
 
 pub async fn submit(e: &Env, s: &Server, plot: &str) -> String {
-    let r = e.http.post(s.url(&format!("/v1/plots/{plot}/jobs"))).bearer_auth(&e.admin).send().await.unwrap();
+    let r = e
+        .http
+        .post(s.url(&format!("/v1/plots/{plot}/jobs")))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::ACCEPTED);
-    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
 }
 
 pub async fn job(e: &Env, s: &Server, id: &str) -> Value {
-    e.http.get(s.url(&format!("/v1/jobs/{id}"))).bearer_auth(&e.reader).send().await.unwrap().json().await.unwrap()
+    e.http
+        .get(s.url(&format!("/v1/jobs/{id}")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
 }
 
 pub async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Duration) -> Value {
@@ -133,4 +198,3 @@ pub async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Dur
 pub fn files_in(dir: &Path) -> usize {
     std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0)
 }
-

@@ -9,13 +9,13 @@ pub use qc::{DtmQc, DtmQcParams};
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
 use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
+use utoipa::ToSchema;
 
-use crate::geometry::raster::Raster;
-use crate::cloud::{class, Cloud};
-use crate::error::{Error, Result};
 use super::runner::StageMetrics;
+use crate::cloud::{Cloud, class};
+use crate::error::{Error, Result};
+use crate::geometry::raster::Raster;
 use crate::params::Check;
 
 /// Which ground filter runs, each with its own parameters (`"method"` names it).
@@ -51,7 +51,11 @@ pub struct AutoFilterParams {
 
 impl Default for AutoFilterParams {
     fn default() -> Self {
-        AutoFilterParams { csf: CsfParams::default(), ptd: PtdParams::default(), dense_points_per_column: 20.0 }
+        AutoFilterParams {
+            csf: CsfParams::default(),
+            ptd: PtdParams::default(),
+            dense_points_per_column: 20.0,
+        }
     }
 }
 
@@ -90,16 +94,33 @@ pub struct CsfParams {
 
 impl Default for CsfParams {
     fn default() -> Self {
-        CsfParams { cloth_resolution_m: 0.5, rigidness: 2, time_step: 0.65, iterations: 500, slope_smooth: true, target_share: 0.02 }
+        CsfParams {
+            cloth_resolution_m: 0.5,
+            rigidness: 2,
+            time_step: 0.65,
+            iterations: 500,
+            slope_smooth: true,
+            target_share: 0.02,
+        }
     }
 }
 
 impl CsfParams {
     fn validate(&self, c: &mut Check) {
-        c.range("ground.filter.cloth_resolution_m", self.cloth_resolution_m, 0.05, 10.0);
+        c.range(
+            "ground.filter.cloth_resolution_m",
+            self.cloth_resolution_m,
+            0.05,
+            10.0,
+        );
         c.count("ground.filter.rigidness", self.rigidness as usize, 1, 3);
         c.range("ground.filter.time_step", self.time_step, 0.01, 2.0);
-        c.count("ground.filter.iterations", self.iterations as usize, 1, 10_000);
+        c.count(
+            "ground.filter.iterations",
+            self.iterations as usize,
+            1,
+            10_000,
+        );
         c.range("ground.filter.target_share", self.target_share, 0.0, 0.5);
     }
 }
@@ -159,14 +180,26 @@ impl GroundParams {
             GroundFilter::Auto(a) => {
                 a.csf.validate(c);
                 a.ptd.validate(c);
-                c.range("ground.filter.dense_points_per_column", a.dense_points_per_column, 0.0, 1e6);
+                c.range(
+                    "ground.filter.dense_points_per_column",
+                    a.dense_points_per_column,
+                    0.0,
+                    1e6,
+                );
             }
             GroundFilter::Csf(p) => p.validate(c),
-            GroundFilter::Hierarchical(p) => c.range("ground.filter.coarse_cell_m", p.coarse_cell_m, 0.2, 100.0),
+            GroundFilter::Hierarchical(p) => {
+                c.range("ground.filter.coarse_cell_m", p.coarse_cell_m, 0.2, 100.0)
+            }
             GroundFilter::Ptd(p) => p.validate(c),
         }
         self.qc.validate(c);
-        c.range("ground.class_threshold_m", self.class_threshold_m, 0.01, 5.0);
+        c.range(
+            "ground.class_threshold_m",
+            self.class_threshold_m,
+            0.01,
+            5.0,
+        );
         c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
         c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
         c.range("ground.fallback_coverage", self.fallback_coverage, 0.0, 1.0);
@@ -206,7 +239,9 @@ pub struct GroundMetrics {
 }
 
 pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
-    let (lo, hi) = cloud.bounds().ok_or_else(|| Error::stage("ground", "empty cloud"))?;
+    let (lo, hi) = cloud
+        .bounds()
+        .ok_or_else(|| Error::stage("ground", "empty cloud"))?;
     let cloth = match &p.filter {
         GroundFilter::Auto(a) => a.csf.cloth_resolution_m.min(a.ptd.candidate_cell_m),
         GroundFilter::Csf(c) => c.cloth_resolution_m,
@@ -216,13 +251,27 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
     let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
     if cells > MAX_CELLS {
-        return Err(Error::stage("ground", format!("the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes", hi[0] - lo[0], hi[1] - lo[1])));
+        return Err(Error::stage(
+            "ground",
+            format!(
+                "the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes",
+                hi[0] - lo[0],
+                hi[1] - lo[1]
+            ),
+        ));
     }
     let mut metrics = GroundMetrics::default();
     let input_ground = cloud.class.iter().filter(|c| **c == class::GROUND).count();
     let has_input = input_ground >= 100.max(cloud.len() / 200);
     let use_input = match p.source {
-        GroundSource::Input if !has_input => return Err(Error::stage("ground", format!("ground.source is \"input\" but the scan holds {input_ground} ground-class points"))),
+        GroundSource::Input if !has_input => {
+            return Err(Error::stage(
+                "ground",
+                format!(
+                    "ground.source is \"input\" but the scan holds {input_ground} ground-class points"
+                ),
+            ));
+        }
         GroundSource::Input => true,
         GroundSource::Auto => has_input,
         GroundSource::Compute => false,
@@ -252,7 +301,11 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         // A segmented tree without terrain: the stem base is the ground.
         let base = low_percentile(cloud, 0.002);
         dtm.data.iter_mut().for_each(|v| *v = base);
-        is_ground = cloud.xyz.iter().map(|q| q[2] - base < p.class_threshold_m as f32).collect();
+        is_ground = cloud
+            .xyz
+            .iter()
+            .map(|q| q[2] - base < p.class_threshold_m as f32)
+            .collect();
         metrics.flat_base = true;
     }
     metrics.ground_points = is_ground.iter().filter(|g| **g).count();
@@ -260,7 +313,12 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         return Err(Error::stage("ground", "no ground points found"));
     }
     let mut qc = qc::assess(cloud, &is_ground, &dtm, &p.qc);
-    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (std::mem::take(&mut metrics.qc.source), metrics.method.clone(), metrics.qc.input_rmse_m, metrics.qc.input_within_0_5);
+    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (
+        std::mem::take(&mut metrics.qc.source),
+        metrics.method.clone(),
+        metrics.qc.input_rmse_m,
+        metrics.qc.input_within_0_5,
+    );
     if metrics.flat_base {
         // A lone tree's base is its ground by definition: coverage says nothing.
         qc.reasons.clear();
@@ -270,18 +328,39 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         qc.reasons.push(format!("the computed terrain and the input's ground class disagree: {:.0} % of cells within 0.5 m, RMSE {:.2} m", 100.0 * qc.input_within_0_5.unwrap_or(0.0), qc.input_rmse_m.unwrap_or(0.0)));
     }
     metrics.qc = qc;
-    let hag: Vec<f32> = cloud.xyz.par_iter().map(|q| q[2] - dtm.sample(q[0], q[1])).collect();
+    let hag: Vec<f32> = cloud
+        .xyz
+        .par_iter()
+        .map(|q| q[2] - dtm.sample(q[0], q[1]))
+        .collect();
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
     let ground_hull_m2 = ground_hull(cloud, &is_ground);
     drop(is_ground);
-    Ok((Ground { ground_hull_m2, hag, dtm, dsm, chm }, metrics))
+    Ok((
+        Ground {
+            ground_hull_m2,
+            hag,
+            dtm,
+            dsm,
+            chm,
+        },
+        metrics,
+    ))
 }
 
 /// The ground filter's classification (the method used goes into `m`).
-fn filter(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3], m: &mut GroundMetrics) -> Vec<bool> {
+fn filter(
+    cloud: &Cloud,
+    p: &GroundParams,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    m: &mut GroundMetrics,
+) -> Vec<bool> {
     let t = p.class_threshold_m as f32;
     let (filter, auto) = match &p.filter {
-        GroundFilter::Auto(a) if dense(cloud, lo, hi) >= a.dense_points_per_column => (GroundFilter::Csf(a.csf.clone()), "auto:"),
+        GroundFilter::Auto(a) if dense(cloud, lo, hi) >= a.dense_points_per_column => {
+            (GroundFilter::Csf(a.csf.clone()), "auto:")
+        }
         GroundFilter::Auto(a) => (GroundFilter::Ptd(a.ptd.clone()), "auto:"),
         other => (other.clone(), ""),
     };
@@ -291,11 +370,21 @@ fn filter(cloud: &Cloud, p: &GroundParams, lo: [f32; 3], hi: [f32; 3], m: &mut G
             m.cloth_iterations = it;
             ("csf", g)
         }
-        GroundFilter::Hierarchical(h) => ("hierarchical", hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi)),
+        GroundFilter::Hierarchical(h) => (
+            "hierarchical",
+            hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi),
+        ),
         GroundFilter::Ptd(d) => {
             let (surface, rounds) = ptd::surface(cloud, d, lo, hi);
             m.cloth_iterations = rounds as u32;
-            ("ptd", cloud.xyz.par_iter().map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t).collect())
+            (
+                "ptd",
+                cloud
+                    .xyz
+                    .par_iter()
+                    .map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t)
+                    .collect(),
+            )
         }
         GroundFilter::Auto(_) => ("auto", vec![false; cloud.len()]),
     };
@@ -324,7 +413,12 @@ fn dense(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3]) -> f64 {
 fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> f64 {
     let mut vertices: Vec<(f64, f64)> = Vec::new();
     for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
-        let mut pts: Vec<(f64, f64)> = xyz.iter().zip(g).filter(|(_, g)| **g).map(|(p, _)| (p[0] as f64, p[1] as f64)).collect();
+        let mut pts: Vec<(f64, f64)> = xyz
+            .iter()
+            .zip(g)
+            .filter(|(_, g)| **g)
+            .map(|(p, _)| (p[0] as f64, p[1] as f64))
+            .collect();
         vertices.extend(crate::geometry::hull::hull(&mut pts));
     }
     crate::geometry::hull::hull_area(&mut vertices)
@@ -418,8 +512,15 @@ fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec
     if p.slope_smooth {
         smooth_slopes(&mut pos, &mut movable, &target, nx, ny, cell);
     }
-    let cloth = Raster { data: pos.iter().map(|v| -v).collect(), ..floor };
-    let ground = cloud.xyz.par_iter().map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t).collect();
+    let cloth = Raster {
+        data: pos.iter().map(|v| -v).collect(),
+        ..floor
+    };
+    let ground = cloud
+        .xyz
+        .par_iter()
+        .map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t)
+        .collect();
     (ground, it)
 }
 
@@ -449,7 +550,14 @@ fn relax(pos: &mut [f32], movable: &[bool], nx: usize, ny: usize) {
 
 /// CSF slope post-processing: a movable particle next to a fixed one whose own target is
 /// within one cell-slope of it is dropped onto its target (steep terrain the stiff cloth bridged).
-fn smooth_slopes(pos: &mut [f32], movable: &mut [bool], target: &[f32], nx: usize, ny: usize, cell: f32) {
+fn smooth_slopes(
+    pos: &mut [f32],
+    movable: &mut [bool],
+    target: &[f32],
+    nx: usize,
+    ny: usize,
+    cell: f32,
+) {
     let limit = cell; // 45° between neighbouring particles
     let mut changed = true;
     while changed {
@@ -460,13 +568,15 @@ fn smooth_slopes(pos: &mut [f32], movable: &mut [bool], target: &[f32], nx: usiz
                 if !movable[c] {
                     continue;
                 }
-                let near_fixed = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)].iter().any(|(di, dj)| {
-                    let (a, b) = (i as i64 + di, j as i64 + dj);
-                    a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny && {
-                        let n = b as usize * nx + a as usize;
-                        !movable[n] && (target[c] - pos[n]).abs() < limit
-                    }
-                });
+                let near_fixed = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)]
+                    .iter()
+                    .any(|(di, dj)| {
+                        let (a, b) = (i as i64 + di, j as i64 + dj);
+                        a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny && {
+                            let n = b as usize * nx + a as usize;
+                            !movable[n] && (target[c] - pos[n]).abs() < limit
+                        }
+                    });
                 if near_fixed {
                     pos[c] = target[c];
                     movable[c] = false;
@@ -479,7 +589,14 @@ fn smooth_slopes(pos: &mut [f32], movable: &mut [bool], target: &[f32], nx: usiz
 
 /// Hierarchical filter: lowest points of a coarse grid seed a TIN, which is densified by the
 /// lowest points of ever finer grids that lie close to it.
-fn hierarchical(cloud: &Cloud, p: &HierarchicalParams, t: f32, dtm_cell_m: f64, lo: [f32; 3], hi: [f32; 3]) -> Vec<bool> {
+fn hierarchical(
+    cloud: &Cloud,
+    p: &HierarchicalParams,
+    t: f32,
+    dtm_cell_m: f64,
+    lo: [f32; 3],
+    hi: [f32; 3],
+) -> Vec<bool> {
     let mut cell = p.coarse_cell_m as f32;
     let mut surface = lowest_grid(cloud, lo, hi, cell);
     surface.fill_holes();
@@ -505,7 +622,11 @@ fn hierarchical(cloud: &Cloud, p: &HierarchicalParams, t: f32, dtm_cell_m: f64, 
         next.fill_holes();
         surface = next;
     }
-    cloud.xyz.par_iter().map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t).collect()
+    cloud
+        .xyz
+        .par_iter()
+        .map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t)
+        .collect()
 }
 
 /// A TIN vertex: plan position and height (the DTM's and the TIN densification's).
@@ -536,7 +657,9 @@ fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> (f64, Vec<boo
         })
         .collect();
     cells.sort_unstable_by(|x, y| {
-        x.0.cmp(&y.0).then(cloud.xyz[x.1 as usize][2].total_cmp(&cloud.xyz[y.1 as usize][2])).then(x.1.cmp(&y.1))
+        x.0.cmp(&y.0)
+            .then(cloud.xyz[x.1 as usize][2].total_cmp(&cloud.xyz[y.1 as usize][2]))
+            .then(x.1.cmp(&y.1))
     });
     let mut verts = Vec::new();
     let mut start = 0;
@@ -546,7 +669,10 @@ fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> (f64, Vec<boo
             end += 1;
         }
         let q = cloud.xyz[cells[(start + end) / 2].1 as usize];
-        verts.push(Vertex { pos: Point2::new(q[0] as f64, q[1] as f64), z: q[2] as f64 });
+        verts.push(Vertex {
+            pos: Point2::new(q[0] as f64, q[1] as f64),
+            z: q[2] as f64,
+        });
         start = end;
     }
     let coverage = verts.len() as f64 / dtm.data.len() as f64;
@@ -557,7 +683,9 @@ fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> (f64, Vec<boo
             for j in 0..dtm.ny {
                 for i in 0..dtm.nx {
                     let (x, y) = dtm.center(i, j);
-                    if let Some(z) = bary.interpolate(|v| v.data().z, Point2::new(x as f64, y as f64)) {
+                    if let Some(z) =
+                        bary.interpolate(|v| v.data().z, Point2::new(x as f64, y as f64))
+                    {
                         dtm.set(i, j, z as f32);
                     }
                 }

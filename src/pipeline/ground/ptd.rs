@@ -6,13 +6,15 @@
 //! flat ground, while a low branch or a crown under which no ground return exists is not.
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use spade::{DelaunayTriangulation, FloatTriangulation, Point2, PositionInTriangulation, Triangulation};
+use spade::{
+    DelaunayTriangulation, FloatTriangulation, Point2, PositionInTriangulation, Triangulation,
+};
 use utoipa::ToSchema;
 
 use super::Vertex;
 use crate::cloud::Cloud;
-use crate::geometry::raster::Raster;
 use crate::geometry::lsq::plane_z;
+use crate::geometry::raster::Raster;
 use crate::params::Check;
 
 /// Progressive TIN densification.
@@ -36,18 +38,40 @@ pub struct PtdParams {
 
 impl Default for PtdParams {
     fn default() -> Self {
-        PtdParams { seed_cell_m: 5.0, candidate_cell_m: 0.5, max_distance_m: 1.0, max_angle_deg: 15.0, max_iterations: 40, seed_tolerance_m: 1.5 }
+        PtdParams {
+            seed_cell_m: 5.0,
+            candidate_cell_m: 0.5,
+            max_distance_m: 1.0,
+            max_angle_deg: 15.0,
+            max_iterations: 40,
+            seed_tolerance_m: 1.5,
+        }
     }
 }
 
 impl PtdParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         c.range("ground.filter.seed_cell_m", self.seed_cell_m, 0.5, 100.0);
-        c.range("ground.filter.candidate_cell_m", self.candidate_cell_m, 0.05, 10.0);
-        c.range("ground.filter.max_distance_m", self.max_distance_m, 0.01, 10.0);
+        c.range(
+            "ground.filter.candidate_cell_m",
+            self.candidate_cell_m,
+            0.05,
+            10.0,
+        );
+        c.range(
+            "ground.filter.max_distance_m",
+            self.max_distance_m,
+            0.01,
+            10.0,
+        );
         c.range("ground.filter.max_angle_deg", self.max_angle_deg, 0.1, 60.0);
         c.count("ground.filter.max_iterations", self.max_iterations, 1, 1000);
-        c.range("ground.filter.seed_tolerance_m", self.seed_tolerance_m, 0.05, 50.0);
+        c.range(
+            "ground.filter.seed_tolerance_m",
+            self.seed_tolerance_m,
+            0.05,
+            50.0,
+        );
     }
 }
 
@@ -63,7 +87,12 @@ fn lowest(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> (Vec<Option<[
             *slot = Some(k);
         }
     }
-    (best.into_iter().map(|k| k.map(|k| cloud.xyz[k].map(f64::from))).collect(), grid.nx)
+    (
+        best.into_iter()
+            .map(|k| k.map(|k| cloud.xyz[k].map(f64::from)))
+            .collect(),
+        grid.nx,
+    )
 }
 
 /// Seeds that stand well above the plane of their neighbours are dropped: a cell without a
@@ -95,20 +124,33 @@ fn trusted_seeds(cells: &[Option<[f64; 3]>], nx: usize, tolerance: f64) -> Vec<[
 fn residual(near: &[[f64; 3]], s: &[f64; 3], tolerance: f64) -> Option<f64> {
     let at = |pl: &[f64; 3], p: &[f64; 3]| pl[0] + pl[1] * p[0] + pl[2] * p[1];
     let first = plane_z(near)?;
-    let kept: Vec<[f64; 3]> = near.iter().copied().filter(|p| (p[2] - at(&first, p)).abs() <= tolerance).collect();
+    let kept: Vec<[f64; 3]> = near
+        .iter()
+        .copied()
+        .filter(|p| (p[2] - at(&first, p)).abs() <= tolerance)
+        .collect();
     let plane = plane_z(&kept).unwrap_or(first);
     Some(s[2] - at(&plane, s))
 }
 
 /// The terrain surface (a raster of `candidate_cell_m`) and the densification rounds run.
 pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Raster, usize) {
-    let cands: Vec<[f64; 3]> = lowest(cloud, lo, hi, p.candidate_cell_m as f32).0.into_iter().flatten().collect();
+    let cands: Vec<[f64; 3]> = lowest(cloud, lo, hi, p.candidate_cell_m as f32)
+        .0
+        .into_iter()
+        .flatten()
+        .collect();
     let (seed_cells, nx) = lowest(cloud, lo, hi, p.seed_cell_m as f32);
     let seeds = trusted_seeds(&seed_cells, nx, p.seed_tolerance_m);
-    let node = |q: &[f64; 3]| Vertex { pos: Point2::new(q[0], q[1]), z: q[2] };
+    let node = |q: &[f64; 3]| Vertex {
+        pos: Point2::new(q[0], q[1]),
+        z: q[2],
+    };
     let verts: Vec<Vertex> = seeds.iter().map(node).collect();
     let mut raster = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.candidate_cell_m as f32);
-    let Ok(mut tin) = DelaunayTriangulation::<Vertex>::bulk_load_stable(verts) else { return (raster, 0) };
+    let Ok(mut tin) = DelaunayTriangulation::<Vertex>::bulk_load_stable(verts) else {
+        return (raster, 0);
+    };
     let mut joined = vec![false; cands.len()];
     let sin_max = p.max_angle_deg.to_radians().sin();
     let mut rounds = 0;
@@ -119,9 +161,12 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
             .par_iter()
             .enumerate()
             .filter(|(k, _)| !joined[*k])
-            .filter_map(|(k, q)| offer(&tin, q, p.max_distance_m, sin_max).map(|(face, d)| (face, d, k)))
+            .filter_map(|(k, q)| {
+                offer(&tin, q, p.max_distance_m, sin_max).map(|(face, d)| (face, d, k))
+            })
             .collect();
-        let mut best: std::collections::HashMap<usize, (f64, usize)> = std::collections::HashMap::new();
+        let mut best: std::collections::HashMap<usize, (f64, usize)> =
+            std::collections::HashMap::new();
         for (face, d, k) in offers {
             let e = best.entry(face).or_insert((d, k));
             if d < e.0 || (d == e.0 && k < e.1) {
@@ -152,19 +197,32 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
 }
 
 /// The facet a candidate would join and its distance to it, when close and shallow enough.
-fn offer(tin: &DelaunayTriangulation<Vertex>, q: &[f64; 3], max_d: f64, sin_max: f64) -> Option<(usize, f64)> {
+fn offer(
+    tin: &DelaunayTriangulation<Vertex>,
+    q: &[f64; 3],
+    max_d: f64,
+    sin_max: f64,
+) -> Option<(usize, f64)> {
     let face = match tin.locate(Point2::new(q[0], q[1])) {
         PositionInTriangulation::OnFace(f) => f,
         PositionInTriangulation::OnEdge(e) => {
             let e = tin.directed_edge(e);
-            e.face().as_inner().or_else(|| e.rev().face().as_inner())?.fix()
+            e.face()
+                .as_inner()
+                .or_else(|| e.rev().face().as_inner())?
+                .fix()
         }
         // Beyond the hull the facet at its nearest edge is extended: the TIN grows outwards
         // over the cloud's edge, round by round, as it grows inwards.
-        PositionInTriangulation::OutsideOfConvexHull(e) => tin.directed_edge(e).rev().face().as_inner()?.fix(),
+        PositionInTriangulation::OutsideOfConvexHull(e) => {
+            tin.directed_edge(e).rev().face().as_inner()?.fix()
+        }
         _ => return None,
     };
-    let v = tin.face(face).vertices().map(|h| [h.position().x, h.position().y, h.data().z]);
+    let v = tin
+        .face(face)
+        .vertices()
+        .map(|h| [h.position().x, h.position().y, h.data().z]);
     let d = q[2] - facet_z(&v, q[0], q[1])?;
     let steep = v.iter().any(|c| {
         let l = ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2)).sqrt();
@@ -175,8 +233,15 @@ fn offer(tin: &DelaunayTriangulation<Vertex>, q: &[f64; 3], max_d: f64, sin_max:
 
 /// Height of the plane through three points at (x, y).
 fn facet_z(v: &[[f64; 3]; 3], x: f64, y: f64) -> Option<f64> {
-    let (a, b) = ([v[1][0] - v[0][0], v[1][1] - v[0][1], v[1][2] - v[0][2]], [v[2][0] - v[0][0], v[2][1] - v[0][1], v[2][2] - v[0][2]]);
-    let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let (a, b) = (
+        [v[1][0] - v[0][0], v[1][1] - v[0][1], v[1][2] - v[0][2]],
+        [v[2][0] - v[0][0], v[2][1] - v[0][1], v[2][2] - v[0][2]],
+    );
+    let n = [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ];
     if n[2].abs() < 1e-12 {
         return None;
     }

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::cloud::Cloud;
-use crate::geometry::raster::{Raster, NEIGHBOURS8};
+use crate::geometry::raster::{NEIGHBOURS8, Raster};
 use crate::params::Check;
 
 /// Thresholds of the terrain QC.
@@ -27,7 +27,13 @@ pub struct DtmQcParams {
 
 impl Default for DtmQcParams {
     fn default() -> Self {
-        DtmQcParams { cell_m: 2.0, min_coverage: 0.3, below_m: 0.3, max_below_share: 0.02, max_residual_rms_m: 0.5 }
+        DtmQcParams {
+            cell_m: 2.0,
+            min_coverage: 0.3,
+            below_m: 0.3,
+            max_below_share: 0.02,
+            max_residual_rms_m: 0.5,
+        }
     }
 }
 
@@ -37,7 +43,12 @@ impl DtmQcParams {
         c.range("ground.qc.min_coverage", self.min_coverage, 0.0, 1.0);
         c.range("ground.qc.below_m", self.below_m, 0.01, 10.0);
         c.range("ground.qc.max_below_share", self.max_below_share, 0.0, 1.0);
-        c.range("ground.qc.max_residual_rms_m", self.max_residual_rms_m, 0.001, 10.0);
+        c.range(
+            "ground.qc.max_residual_rms_m",
+            self.max_residual_rms_m,
+            0.001,
+            10.0,
+        );
     }
 }
 
@@ -69,8 +80,13 @@ pub struct DtmQc {
 
 /// Measures the terrain model against the points it came from.
 pub fn assess(cloud: &Cloud, is_ground: &[bool], dtm: &Raster, p: &DtmQcParams) -> DtmQc {
-    let mut q = DtmQc { ground_points: is_ground.iter().filter(|g| **g).count(), ..Default::default() };
-    let Some((lo, hi)) = cloud.bounds() else { return q };
+    let mut q = DtmQc {
+        ground_points: is_ground.iter().filter(|g| **g).count(),
+        ..Default::default()
+    };
+    let Some((lo, hi)) = cloud.bounds() else {
+        return q;
+    };
     let mut grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.cell_m as f32);
     // 0 = outside the footprint, 1 = footprint without ground, 2 = backed by ground.
     let mut state = vec![0u8; grid.data.len()];
@@ -94,13 +110,21 @@ pub fn assess(cloud: &Cloud, is_ground: &[bool], dtm: &Raster, p: &DtmQcParams) 
     q.residual_rms_m = (sse / q.ground_points.max(1) as f64).sqrt();
     grid.data.clear();
     if q.coverage < p.min_coverage {
-        q.reasons.push(format!("only {:.0} % of the plot's {} m cells hold ground points (at least {:.0} % needed)", 100.0 * q.coverage, p.cell_m, 100.0 * p.min_coverage));
+        q.reasons.push(format!(
+            "only {:.0} % of the plot's {} m cells hold ground points (at least {:.0} % needed)",
+            100.0 * q.coverage,
+            p.cell_m,
+            100.0 * p.min_coverage
+        ));
     }
     if q.below_share > p.max_below_share {
         q.reasons.push(format!("{:.1} % of the points lie more than {} m below the DTM (at most {:.1} %): low noise or a terrain floating above the ground", 100.0 * q.below_share, p.below_m, 100.0 * p.max_below_share));
     }
     if q.residual_rms_m > p.max_residual_rms_m {
-        q.reasons.push(format!("ground points scatter {:.2} m RMS about the DTM (at most {} m)", q.residual_rms_m, p.max_residual_rms_m));
+        q.reasons.push(format!(
+            "ground points scatter {:.2} m RMS about the DTM (at most {} m)",
+            q.residual_rms_m, p.max_residual_rms_m
+        ));
     }
     q.pass = q.reasons.is_empty();
     q
@@ -139,10 +163,20 @@ fn largest_hole(state: &[u8], nx: usize) -> usize {
 /// RMSE and share within 0.5 m of `a` against `b` (same grid), over cells where both rest
 /// on data (`backed`).
 pub fn compare(a: &Raster, b: &Raster, backed: &[bool]) -> (f64, f64) {
-    let e: Vec<f64> = a.data.iter().zip(&b.data).zip(backed).filter(|(_, k)| **k).map(|((x, y), _)| (*x - *y) as f64).collect();
+    let e: Vec<f64> = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .zip(backed)
+        .filter(|(_, k)| **k)
+        .map(|((x, y), _)| (*x - *y) as f64)
+        .collect();
     if e.is_empty() {
         return (0.0, 1.0);
     }
     let n = e.len() as f64;
-    ((e.iter().map(|v| v * v).sum::<f64>() / n).sqrt(), e.iter().filter(|v| v.abs() <= 0.5).count() as f64 / n)
+    (
+        (e.iter().map(|v| v * v).sum::<f64>() / n).sqrt(),
+        e.iter().filter(|v| v.abs() <= 0.5).count() as f64 / n,
+    )
 }

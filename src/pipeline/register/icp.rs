@@ -7,9 +7,9 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use super::rigid::Similarity;
-use crate::params::RegisterParams;
 use crate::geometry::voxel::{self, VoxelKey};
 use crate::geometry::{Index, Shape};
+use crate::params::RegisterParams;
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct IcpReport {
@@ -33,7 +33,12 @@ struct Surface {
 /// Voxel centroids of `points` that lie on stable surfaces, with normals.
 fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
     let sample = voxel::centroids(points, voxel);
-    let Some(index) = Index::new(&sample) else { return Surface { points: Vec::new(), normals: Vec::new() } };
+    let Some(index) = Index::new(&sample) else {
+        return Surface {
+            points: Vec::new(),
+            normals: Vec::new(),
+        };
+    };
     let kept: Vec<(Vector3<f64>, Vector3<f64>)> = sample
         .par_iter()
         .filter_map(|q| {
@@ -42,7 +47,12 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
             let variation = s.values[0] / s.values.iter().sum::<f64>().max(1e-18);
             let nz = s.normal().z.abs();
             let ok = variation < p.icp_max_variation && (nz > 0.9 || nz < 0.25);
-            ok.then(|| (Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64), s.normal()))
+            ok.then(|| {
+                (
+                    Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64),
+                    s.normal(),
+                )
+            })
         })
         .collect();
     let (points, normals) = kept.into_iter().unzip();
@@ -51,21 +61,35 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
 
 /// Refines `init` (source → target frame). Levels shrink voxel and correspondence distance
 /// together so a coarse level can absorb decimetres and the last one resolves millimetres.
-pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity, p: &RegisterParams) -> (Similarity, IcpReport) {
+pub fn refine(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    init: Similarity,
+    p: &RegisterParams,
+) -> (Similarity, IcpReport) {
     let mut t = init;
     let mut report = IcpReport::default();
     // Stable surfaces and their normals once, at the finest voxel; each level then thins the
     // source (normals there are local, the level only sets how far a correspondence may be).
     let tgt = stable(target, p.icp_voxel_m, p);
     let all_src = stable(source, p.icp_voxel_m, p);
-    let f32s: Vec<[f32; 3]> = tgt.points.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
-    let Some(index) = Index::new(&f32s) else { return (t, report) };
+    let f32s: Vec<[f32; 3]> = tgt
+        .points
+        .iter()
+        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+        .collect();
+    let Some(index) = Index::new(&f32s) else {
+        return (t, report);
+    };
     for (voxel, max_d) in p.icp_levels() {
         let src = thin(&all_src, voxel);
         let mut last = f64::INFINITY;
         for _ in 0..p.icp_max_iterations {
             report.iterations += 1;
-            let Some((step, rmse, pairs)) = iterate(&src, &tgt, &index, &t, max_d, p.icp_trim) else { break };
+            let Some((step, rmse, pairs)) = iterate(&src, &tgt, &index, &t, max_d, p.icp_trim)
+            else {
+                break;
+            };
             t = step.compose(&t);
             report.rmse_m = rmse;
             report.pairs = pairs;
@@ -84,21 +108,40 @@ pub fn refine(source: &[Vector3<f64>], target: &[Vector3<f64>], init: Similarity
 
 /// One surface sample per `cell` voxel (the first in voxel-key order), with its normal.
 fn thin(s: &Surface, cell: f64) -> Surface {
-    let mut keyed: Vec<(u64, usize)> = s.points.iter().enumerate().map(|(i, q)| (VoxelKey::of([q.x, q.y, q.z], cell).0, i)).collect();
+    let mut keyed: Vec<(u64, usize)> = s
+        .points
+        .iter()
+        .enumerate()
+        .map(|(i, q)| (VoxelKey::of([q.x, q.y, q.z], cell).0, i))
+        .collect();
     keyed.sort_unstable();
     keyed.dedup_by_key(|k| k.0);
-    Surface { points: keyed.iter().map(|k| s.points[k.1]).collect(), normals: keyed.iter().map(|k| s.normals[k.1]).collect() }
+    Surface {
+        points: keyed.iter().map(|k| s.points[k.1]).collect(),
+        normals: keyed.iter().map(|k| s.normals[k.1]).collect(),
+    }
 }
 
 pub fn inverse(t: &Similarity) -> Similarity {
     let r = t.rotation.transpose();
-    Similarity { rotation: r, translation: -(r * t.translation) / t.scale, scale: 1.0 / t.scale }
+    Similarity {
+        rotation: r,
+        translation: -(r * t.translation) / t.scale,
+        scale: 1.0 / t.scale,
+    }
 }
 
 /// One linearised point-to-plane step: correspondences to the nearest stable target point
 /// within `max_d` and with agreeing normals, the `trim` fraction with the smallest residuals
 /// kept, 6×6 normal equations solved about the correspondences' centroid.
-fn iterate(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity, max_d: f64, trim: f64) -> Option<(Similarity, f64, usize)> {
+fn iterate(
+    src: &Surface,
+    tgt: &Surface,
+    index: &Index,
+    t: &Similarity,
+    max_d: f64,
+    trim: f64,
+) -> Option<(Similarity, f64, usize)> {
     let mut pairs: Vec<(Vector3<f64>, Vector3<f64>, f64)> = src
         .points
         .par_iter()
@@ -134,5 +177,13 @@ fn iterate(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity, max_d: f
     };
     // Rotation about the centroid, then the translation.
     let tr = Vector3::new(x[3], x[4], x[5]) + centre - rot * centre;
-    Some((Similarity { rotation: rot, translation: tr, scale: 1.0 }, rmse, pairs.len()))
+    Some((
+        Similarity {
+            rotation: rot,
+            translation: tr,
+            scale: 1.0,
+        },
+        rmse,
+        pairs.len(),
+    ))
 }

@@ -27,16 +27,23 @@ pub fn constellation(a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64) -> Option
                 for (p, q) in [(ai, aj), (aj, ai)] {
                     for k in (0..b.len()).filter(|&k| k != i && k != j) {
                         for r in (0..a.len()).filter(|&r| r != p && r != q) {
-                            if (d(a, p, r) - d(b, i, k)).abs() > tol || (d(a, q, r) - d(b, j, k)).abs() > tol {
+                            if (d(a, p, r) - d(b, i, k)).abs() > tol
+                                || (d(a, q, r) - d(b, j, k)).abs() > tol
+                            {
                                 continue;
                             }
-                            let Some(m) = score(a, b, &[(p, i), (q, j), (r, k)], tol) else { continue };
+                            let Some(m) = score(a, b, &[(p, i), (q, j), (r, k)], tol) else {
+                                continue;
+                            };
                             if best.as_ref().is_none_or(|x| better(&m, x)) {
                                 best = Some(m);
                             }
                         }
                     }
-                    if best.as_ref().is_some_and(|m| m.pairs.len() == a.len().min(b.len())) {
+                    if best
+                        .as_ref()
+                        .is_some_and(|m| m.pairs.len() == a.len().min(b.len()))
+                    {
                         return best;
                     }
                 }
@@ -51,14 +58,22 @@ fn better(m: &Match, than: &Match) -> bool {
 }
 
 fn sorted_pairs(a: &[Vector3<f64>]) -> Vec<(f64, usize, usize)> {
-    let mut v: Vec<(f64, usize, usize)> = (0..a.len()).flat_map(|i| (i + 1..a.len()).map(move |j| (i, j))).map(|(i, j)| ((a[i] - a[j]).norm(), i, j)).collect();
+    let mut v: Vec<(f64, usize, usize)> = (0..a.len())
+        .flat_map(|i| (i + 1..a.len()).map(move |j| (i, j)))
+        .map(|(i, j)| ((a[i] - a[j]).norm(), i, j))
+        .collect();
     v.sort_by(|x, y| x.0.total_cmp(&y.0));
     v
 }
 
 /// Transform from a seed triangle, then every `b` target that lands within `tol` of its nearest
 /// `a` target (one-to-one), refit on those.
-fn score(a: &[Vector3<f64>], b: &[Vector3<f64>], seed: &[(usize, usize)], tol: f64) -> Option<Match> {
+fn score(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    seed: &[(usize, usize)],
+    tol: f64,
+) -> Option<Match> {
     let fit = |pairs: &[(usize, usize)]| {
         let from: Vec<_> = pairs.iter().map(|p| b[p.1]).collect();
         let to: Vec<_> = pairs.iter().map(|p| a[p.0]).collect();
@@ -74,10 +89,19 @@ fn score(a: &[Vector3<f64>], b: &[Vector3<f64>], seed: &[(usize, usize)], tol: f
         t = fit(&pairs)?;
     }
     let res: Vec<_> = pairs.iter().map(|p| a[p.0] - t.apply(&b[p.1])).collect();
-    Some(Match { rmse: rigid::rmse(&res), pairs, transform: t })
+    Some(Match {
+        rmse: rigid::rmse(&res),
+        pairs,
+        transform: t,
+    })
 }
 
-fn inliers(a: &[Vector3<f64>], b: &[Vector3<f64>], t: &Similarity, tol: f64) -> Vec<(usize, usize)> {
+fn inliers(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    t: &Similarity,
+    tol: f64,
+) -> Vec<(usize, usize)> {
     let mut cand: Vec<(f64, usize, usize)> = Vec::new();
     for (j, q) in b.iter().enumerate() {
         let q = t.apply(q);
@@ -108,7 +132,12 @@ pub type Tie = (usize, usize, Vector3<f64>);
 /// Least squares over all ties: minimises Σ |T_s(p) − X_t|² over the transforms of every scan
 /// but `fixed` and the target positions X, by alternating the two closed-form subproblems
 /// (mean of the transformed observations; Kabsch per scan) until the cost stops falling.
-pub fn adjust(ties: &[Tie], transforms: &mut [Similarity], fixed: usize, targets: usize) -> Vec<Vector3<f64>> {
+pub fn adjust(
+    ties: &[Tie],
+    transforms: &mut [Similarity],
+    fixed: usize,
+    targets: usize,
+) -> Vec<Vector3<f64>> {
     let mut x = vec![Vector3::zeros(); targets];
     let mut last = f64::INFINITY;
     for _ in 0..200 {
@@ -122,7 +151,11 @@ pub fn adjust(ties: &[Tie], transforms: &mut [Similarity], fixed: usize, targets
                 *xt = s / *n as f64;
             }
         }
-        for (s, tr) in transforms.iter_mut().enumerate().filter(|(s, _)| *s != fixed) {
+        for (s, tr) in transforms
+            .iter_mut()
+            .enumerate()
+            .filter(|(s, _)| *s != fixed)
+        {
             let own: Vec<&Tie> = ties.iter().filter(|t| t.0 == s).collect();
             let from: Vec<_> = own.iter().map(|t| t.2).collect();
             let to: Vec<_> = own.iter().map(|t| x[t.1]).collect();
@@ -130,7 +163,10 @@ pub fn adjust(ties: &[Tie], transforms: &mut [Similarity], fixed: usize, targets
                 *tr = f;
             }
         }
-        let cost: f64 = ties.iter().map(|(s, t, p)| (transforms[*s].apply(p) - x[*t]).norm_squared()).sum();
+        let cost: f64 = ties
+            .iter()
+            .map(|(s, t, p)| (transforms[*s].apply(p) - x[*t]).norm_squared())
+            .sum();
         if last - cost <= 1e-14 * (1.0 + cost) {
             break;
         }
@@ -158,8 +194,20 @@ mod tests {
     #[test]
     fn matches_a_rotated_subset_with_a_spurious_target() {
         let a = layout();
-        let t = Similarity { rotation: *Rotation3::from_axis_angle(&Unit::new_normalize(Vector3::new(0.02, 0.01, 1.0)), 2.8).matrix(), translation: Vector3::new(12.0, -3.0, 0.4), scale: 1.0 };
-        let inv = Similarity { rotation: t.rotation.transpose(), translation: -(t.rotation.transpose() * t.translation), scale: 1.0 };
+        let t = Similarity {
+            rotation: *Rotation3::from_axis_angle(
+                &Unit::new_normalize(Vector3::new(0.02, 0.01, 1.0)),
+                2.8,
+            )
+            .matrix(),
+            translation: Vector3::new(12.0, -3.0, 0.4),
+            scale: 1.0,
+        };
+        let inv = Similarity {
+            rotation: t.rotation.transpose(),
+            translation: -(t.rotation.transpose() * t.translation),
+            scale: 1.0,
+        };
         // Scan b sees targets 1..5 (shuffled) plus a false detection.
         let mut b: Vec<Vector3<f64>> = [4, 1, 3, 2, 5].iter().map(|&i| inv.apply(&a[i])).collect();
         b.push(Vector3::new(1.0, 1.0, 1.0));
@@ -172,13 +220,25 @@ mod tests {
     #[test]
     fn adjustment_spreads_the_error_over_all_ties() {
         let x = layout();
-        let truth = Similarity { rotation: *Rotation3::from_euler_angles(0.0, 0.0, 0.7).matrix(), translation: Vector3::new(3.0, 1.0, 0.0), scale: 1.0 };
-        let inv = Similarity { rotation: truth.rotation.transpose(), translation: -(truth.rotation.transpose() * truth.translation), scale: 1.0 };
+        let truth = Similarity {
+            rotation: *Rotation3::from_euler_angles(0.0, 0.0, 0.7).matrix(),
+            translation: Vector3::new(3.0, 1.0, 0.0),
+            scale: 1.0,
+        };
+        let inv = Similarity {
+            rotation: truth.rotation.transpose(),
+            translation: -(truth.rotation.transpose() * truth.translation),
+            scale: 1.0,
+        };
         let mut ties: Vec<Tie> = (0..6).map(|t| (0, t, x[t])).collect();
         ties.extend((0..6).map(|t| (1, t, inv.apply(&x[t]))));
         let mut tr = vec![Similarity::default(); 2];
         adjust(&ties, &mut tr, 0, 6);
-        assert!((tr[1].rotation - truth.rotation).norm() < 1e-7, "{}", (tr[1].rotation - truth.rotation).norm());
+        assert!(
+            (tr[1].rotation - truth.rotation).norm() < 1e-7,
+            "{}",
+            (tr[1].rotation - truth.rotation).norm()
+        );
         assert!((tr[1].translation - truth.translation).norm() < 1e-6);
     }
 }

@@ -13,9 +13,9 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use super::runner::StageMetrics;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
-use super::runner::StageMetrics;
 use crate::params::Check;
 use rigid::{Gcp, GeorefReport, Similarity};
 use targets::Sphere;
@@ -90,7 +90,10 @@ impl RegisterParams {
         (0..self.icp_levels)
             .map(|k| {
                 let up = (self.icp_levels - 1 - k) as i32;
-                (self.icp_voxel_m * 2f64.powi(up), self.icp_max_distance_m / 3f64.powi(k as i32))
+                (
+                    self.icp_voxel_m * 2f64.powi(up),
+                    self.icp_max_distance_m / 3f64.powi(k as i32),
+                )
             })
             .collect()
     }
@@ -99,18 +102,53 @@ impl RegisterParams {
 impl RegisterParams {
     pub(crate) fn validate(&self, c: &mut Check) {
         c.range("register.target_radius_m", self.target_radius_m, 0.005, 1.0);
-        c.range("register.target_radius_tol_m", self.target_radius_tol_m, 0.0, 0.5);
-        c.range("register.target_inlier_m", self.target_inlier_m, 0.0005, 0.1);
-        c.count("register.target_min_points", self.target_min_points, 3, 1_000_000);
-        c.range("register.match_tolerance_m", self.match_tolerance_m, 0.001, 1.0);
+        c.range(
+            "register.target_radius_tol_m",
+            self.target_radius_tol_m,
+            0.0,
+            0.5,
+        );
+        c.range(
+            "register.target_inlier_m",
+            self.target_inlier_m,
+            0.0005,
+            0.1,
+        );
+        c.count(
+            "register.target_min_points",
+            self.target_min_points,
+            3,
+            1_000_000,
+        );
+        c.range(
+            "register.match_tolerance_m",
+            self.match_tolerance_m,
+            0.001,
+            1.0,
+        );
         c.range("register.max_rmse_m", self.max_rmse_m, 0.0001, 10.0);
         c.range("register.icp_voxel_m", self.icp_voxel_m, 0.001, 2.0);
-        c.range("register.icp_max_distance_m", self.icp_max_distance_m, 0.001, 100.0);
+        c.range(
+            "register.icp_max_distance_m",
+            self.icp_max_distance_m,
+            0.001,
+            100.0,
+        );
         c.count("register.icp_levels", self.icp_levels, 1, 10);
-        c.count("register.icp_max_iterations", self.icp_max_iterations, 1, 1000);
+        c.count(
+            "register.icp_max_iterations",
+            self.icp_max_iterations,
+            1,
+            1000,
+        );
         c.range("register.icp_trim", self.icp_trim, 0.05, 1.0);
         c.range("register.icp_tolerance_m", self.icp_tolerance_m, 1e-7, 1.0);
-        c.range("register.icp_max_variation", self.icp_max_variation, 0.0, 1.0 / 3.0);
+        c.range(
+            "register.icp_max_variation",
+            self.icp_max_variation,
+            0.0,
+            1.0 / 3.0,
+        );
         c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
     }
 }
@@ -205,8 +243,18 @@ pub struct RegistrationReport {
 }
 
 /// Registers the scans of `cloud` (told apart by `cloud.scan`) and merges them.
-pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Cloud, RegistrationReport)> {
-    let ids: Vec<u16> = cloud.scan.iter().copied().collect::<BTreeSet<_>>().into_iter().collect();
+pub fn run(
+    cloud: Cloud,
+    reg: &Registration,
+    p: &RegisterParams,
+) -> Result<(Cloud, RegistrationReport)> {
+    let ids: Vec<u16> = cloud
+        .scan
+        .iter()
+        .copied()
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
     let scans = split(&cloud, &ids);
     let mut report = RegistrationReport {
         mode: p.mode,
@@ -226,7 +274,10 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
     let mut matched = vec![0usize; ids.len()];
     let mut per_scan_rmse = vec![None; ids.len()];
     let o = Vector3::from(cloud.origin);
-    if matches!(p.mode, RegistrationMode::Targets | RegistrationMode::TargetsIcp) {
+    if matches!(
+        p.mode,
+        RegistrationMode::Targets | RegistrationMode::TargetsIcp
+    ) {
         let t = register_targets(&scans, &ids, reg, o, p)?;
         local = t.transforms;
         found = t.found;
@@ -237,14 +288,20 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
         if !d.is_empty() {
             report.target_mean_m = Some(d.iter().sum::<f64>() / d.len() as f64);
             report.target_max_m = d.iter().copied().reduce(f64::max);
-            report.target_rmse_m = Some((d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt());
+            report.target_rmse_m =
+                Some((d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt());
         }
     }
     let mut icps = vec![None; ids.len()];
     if matches!(p.mode, RegistrationMode::TargetsIcp | RegistrationMode::Icp) {
         for s in 1..scans.len() {
-            let others: Vec<Vector3<f64>> = (0..scans.len()).filter(|&k| k != s).flat_map(|k| scans[k].iter().map(move |q| (k, q))).map(|(k, q)| local[k].apply(q)).collect();
-            let (t, r) = tracing::info_span!("icp", scan = ids[s]).in_scope(|| icp::refine(&scans[s], &others, local[s], p));
+            let others: Vec<Vector3<f64>> = (0..scans.len())
+                .filter(|&k| k != s)
+                .flat_map(|k| scans[k].iter().map(move |q| (k, q)))
+                .map(|(k, q)| local[k].apply(q))
+                .collect();
+            let (t, r) = tracing::info_span!("icp", scan = ids[s])
+                .in_scope(|| icp::refine(&scans[s], &others, local[s], p));
             local[s] = t;
             icps[s] = Some(r);
         }
@@ -267,13 +324,17 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
     }
     let mut map = Similarity::default();
     if !reg.gcps.is_empty() {
-        let (t, g) = rigid::georeference(&reg.gcps, p.gcp_scale, p.gcp_gross_m).map_err(|e| Error::stage("register", e))?;
+        let (t, g) = rigid::georeference(&reg.gcps, p.gcp_scale, p.gcp_gross_m)
+            .map_err(|e| Error::stage("register", e))?;
         map = t;
         report.georef = Some(g);
     }
     judge(&mut report, p);
     if !report.pass && !p.allow_fail {
-        return Err(Error::stage("register", format!("registration QC failed: {}", report.reasons.join("; "))));
+        return Err(Error::stage(
+            "register",
+            format!("registration QC failed: {}", report.reasons.join("; ")),
+        ));
     }
     let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
     let full: Vec<Similarity> = world.iter().map(|t| map.compose(t)).collect();
@@ -283,17 +344,32 @@ pub fn run(cloud: Cloud, reg: &Registration, p: &RegisterParams) -> Result<(Clou
 fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
     let limit = p.max_rmse_m;
     if let Some(v) = r.target_rmse_m.filter(|v| *v > limit) {
-        r.reasons.push(format!("target RMSE {:.1} mm exceeds {:.1} mm", v * 1e3, limit * 1e3));
+        r.reasons.push(format!(
+            "target RMSE {:.1} mm exceeds {:.1} mm",
+            v * 1e3,
+            limit * 1e3
+        ));
     }
     for s in &r.scans {
         if let Some(i) = s.icp.as_ref().filter(|i| !i.converged) {
-            r.reasons.push(format!("ICP of scan {} did not converge ({} iterations)", s.scan, i.iterations));
+            r.reasons.push(format!(
+                "ICP of scan {} did not converge ({} iterations)",
+                s.scan, i.iterations
+            ));
         }
     }
     if let Some(g) = &r.georef {
-        let (what, e) = if g.check.n > 0 { ("check", &g.check) } else { ("control", &g.control) };
+        let (what, e) = if g.check.n > 0 {
+            ("check", &g.check)
+        } else {
+            ("control", &g.control)
+        };
         if e.xyz > limit {
-            r.reasons.push(format!("georeferencing {what}-point RMSE {:.1} mm exceeds {:.1} mm", e.xyz * 1e3, limit * 1e3));
+            r.reasons.push(format!(
+                "georeferencing {what}-point RMSE {:.1} mm exceeds {:.1} mm",
+                e.xyz * 1e3,
+                limit * 1e3
+            ));
         }
     }
     r.pass = r.reasons.is_empty();
@@ -311,7 +387,10 @@ fn split(cloud: &Cloud, ids: &[u16]) -> Vec<Vec<Vector3<f64>>> {
 
 /// A local-frame transform (coordinates minus `o`) as a world-frame one.
 fn to_world(t: &Similarity, o: &Vector3<f64>) -> Similarity {
-    Similarity { translation: t.translation + o - t.scale * (t.rotation * o), ..*t }
+    Similarity {
+        translation: t.translation + o - t.scale * (t.rotation * o),
+        ..*t
+    }
 }
 
 /// Applies a world-frame transform per scan; the new origin is the floored minimum of the
@@ -327,7 +406,11 @@ fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -
     out.xyz.reserve_exact(cloud.len());
     for i in 0..cloud.len() {
         let w = world(i);
-        out.xyz.push([(w.x - origin[0]) as f32, (w.y - origin[1]) as f32, (w.z - origin[2]) as f32]);
+        out.xyz.push([
+            (w.x - origin[0]) as f32,
+            (w.y - origin[1]) as f32,
+            (w.z - origin[2]) as f32,
+        ]);
     }
     out.scan = cloud.scan.clone();
     out.class = cloud.class.clone();
@@ -344,13 +427,25 @@ struct TargetSolution {
 
 /// Targets per scan, scans joined one at a time to the growing target map (the scan with the
 /// most matches first), then all ties adjusted together.
-fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration, o: Vector3<f64>, p: &RegisterParams) -> Result<TargetSolution> {
+fn register_targets(
+    scans: &[Vec<Vector3<f64>>],
+    ids: &[u16],
+    reg: &Registration,
+    o: Vector3<f64>,
+    p: &RegisterParams,
+) -> Result<TargetSolution> {
     let mut found: Vec<Vec<Sphere>> = Vec::with_capacity(scans.len());
     let mut centres: Vec<Vec<Vector3<f64>>> = Vec::with_capacity(scans.len());
     for (k, pts) in scans.iter().enumerate() {
-        let given: Vec<Vector3<f64>> = reg.targets.iter().filter(|t| t.scan == ids[k]).map(|t| Vector3::new(t.x, t.y, t.z) - o).collect();
+        let given: Vec<Vector3<f64>> = reg
+            .targets
+            .iter()
+            .filter(|t| t.scan == ids[k])
+            .map(|t| Vector3::new(t.x, t.y, t.z) - o)
+            .collect();
         if given.is_empty() {
-            let s = tracing::info_span!("targets", scan = ids[k]).in_scope(|| targets::detect(pts, p));
+            let s =
+                tracing::info_span!("targets", scan = ids[k]).in_scope(|| targets::detect(pts, p));
             centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());
             found.push(s);
         } else {
@@ -369,7 +464,9 @@ fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration
     done[0] = true;
     while let Some((s, m)) = (0..n)
         .filter(|&s| !done[s])
-        .filter_map(|s| matching::constellation(&map, &centres[s], p.match_tolerance_m).map(|m| (s, m)))
+        .filter_map(|s| {
+            matching::constellation(&map, &centres[s], p.match_tolerance_m).map(|m| (s, m))
+        })
         .max_by(|a, b| a.1.pairs.len().cmp(&b.1.pairs.len()).then(b.0.cmp(&a.0)))
     {
         done[s] = true;
@@ -387,7 +484,12 @@ fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration
     if let Some(s) = (0..n).find(|&s| !done[s]) {
         return Err(Error::stage(
             "register",
-            format!("scan {} shares fewer than 3 targets with the others ({} found there, {} in the map); set registration.targets or use mode \"icp\"", ids[s], centres[s].len(), map.len()),
+            format!(
+                "scan {} shares fewer than 3 targets with the others ({} found there, {} in the map); set registration.targets or use mode \"icp\"",
+                ids[s],
+                centres[s].len(),
+                map.len()
+            ),
         ));
     }
     // Only targets seen twice or more tie scans together.
@@ -396,7 +498,12 @@ fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration
         seen[*g] += 1;
     }
     let ties: Vec<matching::Tie> = (0..n)
-        .flat_map(|s| gid[s].iter().enumerate().filter_map(move |(j, g)| g.map(|g| (s, j, g))))
+        .flat_map(|s| {
+            gid[s]
+                .iter()
+                .enumerate()
+                .filter_map(move |(j, g)| g.map(|g| (s, j, g)))
+        })
         .filter(|(_, _, g)| seen[*g] > 1)
         .map(|(s, j, g)| (s, g, centres[s][j]))
         .collect();
@@ -407,7 +514,15 @@ fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration
         let r = x[*g] - transforms[*s].apply(q);
         let j = centres[*s].iter().position(|c| c == q);
         per_scan[*s].push(r.norm_squared());
-        residuals.push(TargetResidual { target: *g, scan: ids[*s], dx: r.x, dy: r.y, dz: r.z, d: r.norm(), fit: j.and_then(|j| found[*s].get(j).cloned()) });
+        residuals.push(TargetResidual {
+            target: *g,
+            scan: ids[*s],
+            dx: r.x,
+            dy: r.y,
+            dz: r.z,
+            d: r.norm(),
+            fit: j.and_then(|j| found[*s].get(j).cloned()),
+        });
     }
     // Reported in world coordinates.
     for r in residuals.iter_mut() {
@@ -415,9 +530,20 @@ fn register_targets(scans: &[Vec<Vector3<f64>>], ids: &[u16], reg: &Registration
             f.centre = [f.centre[0] + o.x, f.centre[1] + o.y, f.centre[2] + o.z];
         }
     }
-    let matched = (0..n).map(|s| ties.iter().filter(|t| t.0 == s).count()).collect();
-    let per_scan_rmse = per_scan.iter().map(|v| (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt())).collect();
-    Ok(TargetSolution { transforms, found, matched, per_scan_rmse, residuals })
+    let matched = (0..n)
+        .map(|s| ties.iter().filter(|t| t.0 == s).count())
+        .collect();
+    let per_scan_rmse = per_scan
+        .iter()
+        .map(|v| (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt()))
+        .collect();
+    Ok(TargetSolution {
+        transforms,
+        found,
+        matched,
+        per_scan_rmse,
+        residuals,
+    })
 }
 
 #[cfg(test)]
@@ -428,19 +554,38 @@ mod tests {
         (0..8)
             .map(|i| {
                 let f = i as f64;
-                let p = Vector3::new(20.0 * (f * 1.3).sin(), 20.0 * (f * 0.7).cos(), 1.0 + f * 0.3);
+                let p = Vector3::new(
+                    20.0 * (f * 1.3).sin(),
+                    20.0 * (f * 0.7).cos(),
+                    1.0 + f * 0.3,
+                );
                 let m = t.apply(&p) + Vector3::new(0.0, 0.0, 0.001 * (f * 2.1).sin());
-                Gcp { id: format!("p{i}"), scan: p.into(), map: m.into(), check: i >= 5 }
+                Gcp {
+                    id: format!("p{i}"),
+                    scan: p.into(),
+                    map: m.into(),
+                    check: i >= 5,
+                }
             })
             .collect()
     }
 
     #[test]
     fn georeferencing_moves_the_cloud_and_qc_gates_the_job() {
-        let t = Similarity { rotation: *nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 1.1).matrix(), translation: Vector3::new(431_000.5, 5_411_000.25, 612.0), scale: 1.0 };
+        let t = Similarity {
+            rotation: *nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 1.1).matrix(),
+            translation: Vector3::new(431_000.5, 5_411_000.25, 612.0),
+            scale: 1.0,
+        };
         let cloud = Cloud::from_world(&[[1.0, 2.0, 3.0], [-4.0, 5.0, 0.5]], 0);
-        let reg = Registration { gcps: gcps(&t), ..Default::default() };
-        let p = RegisterParams { gcp_scale: false, ..Default::default() };
+        let reg = Registration {
+            gcps: gcps(&t),
+            ..Default::default()
+        };
+        let p = RegisterParams {
+            gcp_scale: false,
+            ..Default::default()
+        };
         let (out, report) = run(cloud.clone(), &reg, &p).unwrap();
         let want = t.apply(&Vector3::new(-4.0, 5.0, 0.5));
         let got = Vector3::from(out.world(1));
@@ -449,10 +594,21 @@ mod tests {
         assert_eq!((g.control.n, g.check.n, g.model.as_str()), (5, 3, "rigid6"));
         assert!(report.pass && g.check.z < 0.002);
         // A 0.1 mm threshold fails the millimetre check points: an error, unless overridden.
-        let strict = RegisterParams { max_rmse_m: 1e-4, ..p };
+        let strict = RegisterParams {
+            max_rmse_m: 1e-4,
+            ..p
+        };
         let e = run(cloud.clone(), &reg, &strict).unwrap_err().to_string();
         assert!(e.contains("check-point RMSE"), "{e}");
-        let (_, report) = run(cloud, &reg, &RegisterParams { allow_fail: true, ..strict }).unwrap();
+        let (_, report) = run(
+            cloud,
+            &reg,
+            &RegisterParams {
+                allow_fail: true,
+                ..strict
+            },
+        )
+        .unwrap();
         assert!(!report.pass && report.reasons.len() == 1);
     }
 
@@ -460,7 +616,16 @@ mod tests {
     fn a_scan_without_shared_targets_is_a_clear_error() {
         let mut cloud = Cloud::from_world(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 0);
         cloud.append(&Cloud::from_world(&[[5.0, 5.0, 0.0]], 1));
-        let e = run(cloud, &Registration::default(), &RegisterParams { mode: RegistrationMode::Targets, ..Default::default() }).unwrap_err().to_string();
+        let e = run(
+            cloud,
+            &Registration::default(),
+            &RegisterParams {
+                mode: RegistrationMode::Targets,
+                ..Default::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("scan 1 shares fewer than 3 targets"), "{e}");
     }
 }

@@ -15,7 +15,11 @@ pub struct Similarity {
 
 impl Default for Similarity {
     fn default() -> Self {
-        Similarity { rotation: Matrix3::identity(), translation: Vector3::zeros(), scale: 1.0 }
+        Similarity {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+            scale: 1.0,
+        }
     }
 }
 
@@ -53,7 +57,10 @@ impl Similarity {
 
 /// Rotation angle of a rotation matrix (degrees); clamped so rounding near identity gives 0, not NaN.
 pub fn angle_deg(r: &Matrix3<f64>) -> f64 {
-    ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    ((r.trace() - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
 }
 
 /// Least-squares transform taking `from[i]` onto `to[i]` (Umeyama); `scale` false gives the
@@ -89,9 +96,17 @@ pub fn fit(from: &[Vector3<f64>], to: &[Vector3<f64>], scale: bool) -> Option<Si
         s[(order[2], order[2])] = -1.0;
     }
     let rotation = u * s * vt;
-    let k = if scale && var_a > 0.0 { (sv[0] * s[(0, 0)] + sv[1] * s[(1, 1)] + sv[2] * s[(2, 2)]) / var_a } else { 1.0 };
+    let k = if scale && var_a > 0.0 {
+        (sv[0] * s[(0, 0)] + sv[1] * s[(1, 1)] + sv[2] * s[(2, 2)]) / var_a
+    } else {
+        1.0
+    };
     let translation = cb - k * (rotation * ca);
-    Some(Similarity { rotation, translation, scale: k })
+    Some(Similarity {
+        rotation,
+        translation,
+        scale: k,
+    })
 }
 
 pub fn rmse(res: &[Vector3<f64>]) -> f64 {
@@ -140,8 +155,16 @@ impl AxisRmse {
         if n == 0 {
             return AxisRmse::default();
         }
-        let q = |f: &dyn Fn(&GcpResidual) -> f64| (rs.iter().map(|r| f(r).powi(2)).sum::<f64>() / n as f64).sqrt();
-        AxisRmse { n, x: q(&|r| r.dx), y: q(&|r| r.dy), z: q(&|r| r.dz), xyz: q(&|r| r.d) }
+        let q = |f: &dyn Fn(&GcpResidual) -> f64| {
+            (rs.iter().map(|r| f(r).powi(2)).sum::<f64>() / n as f64).sqrt()
+        };
+        AxisRmse {
+            n,
+            x: q(&|r| r.dx),
+            y: q(&|r| r.dy),
+            z: q(&|r| r.dz),
+            xyz: q(&|r| r.d),
+        }
     }
 }
 
@@ -162,7 +185,11 @@ pub struct GeorefReport {
 /// Fits the map transform on the control points, dropping the worst one while its
 /// leave-one-out residual exceeds `gross_m` (and at least 4 controls remain), then reports
 /// residuals of controls, rejected points and check points.
-pub fn georeference(gcps: &[Gcp], scale: bool, gross_m: f64) -> Result<(Similarity, GeorefReport), String> {
+pub fn georeference(
+    gcps: &[Gcp],
+    scale: bool,
+    gross_m: f64,
+) -> Result<(Similarity, GeorefReport), String> {
     let v = |a: &[f64; 3]| Vector3::new(a[0], a[1], a[2]);
     let mut control: Vec<&Gcp> = gcps.iter().filter(|g| !g.check).collect();
     let mut rejected: Vec<&Gcp> = Vec::new();
@@ -175,9 +202,17 @@ pub fn georeference(gcps: &[Gcp], scale: bool, gross_m: f64) -> Result<(Similari
         // Leave-one-out: a gross error hides in its own fit but stands out when held out.
         let worst = (0..control.len())
             .filter_map(|i| {
-                let rest: Vec<&Gcp> = control.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, g)| *g).collect();
+                let rest: Vec<&Gcp> = control
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, g)| *g)
+                    .collect();
                 let t = solve(&rest)?;
-                Some((i, (v(&control[i].map) - t.apply(&v(&control[i].scan))).norm()))
+                Some((
+                    i,
+                    (v(&control[i].map) - t.apply(&v(&control[i].scan))).norm(),
+                ))
             })
             .max_by(|a, b| a.1.total_cmp(&b.1));
         match worst {
@@ -185,15 +220,38 @@ pub fn georeference(gcps: &[Gcp], scale: bool, gross_m: f64) -> Result<(Similari
             _ => break,
         }
     }
-    let t = solve(&control).ok_or_else(|| format!("georeferencing needs 3 non-collinear control points, have {}", control.len()))?;
+    let t = solve(&control).ok_or_else(|| {
+        format!(
+            "georeferencing needs 3 non-collinear control points, have {}",
+            control.len()
+        )
+    })?;
     let residual = |g: &Gcp, role: &str| {
         let r = v(&g.map) - t.apply(&v(&g.scan));
-        GcpResidual { id: g.id.clone(), role: role.into(), dx: r.x, dy: r.y, dz: r.z, d: r.norm() }
+        GcpResidual {
+            id: g.id.clone(),
+            role: role.into(),
+            dx: r.x,
+            dy: r.y,
+            dz: r.z,
+            d: r.norm(),
+        }
     };
     let mut residuals: Vec<GcpResidual> = control.iter().map(|g| residual(g, "control")).collect();
     residuals.extend(rejected.iter().map(|g| residual(g, "rejected")));
-    residuals.extend(gcps.iter().filter(|g| g.check).map(|g| residual(g, "check")));
-    let of_role = |role: &str| AxisRmse::of(&residuals.iter().filter(|r| r.role == role).collect::<Vec<_>>());
+    residuals.extend(
+        gcps.iter()
+            .filter(|g| g.check)
+            .map(|g| residual(g, "check")),
+    );
+    let of_role = |role: &str| {
+        AxisRmse::of(
+            &residuals
+                .iter()
+                .filter(|r| r.role == role)
+                .collect::<Vec<_>>(),
+        )
+    };
     let report = GeorefReport {
         model: if scale { "helmert7" } else { "rigid6" }.into(),
         matrix: t.matrix(),
@@ -214,14 +272,24 @@ mod tests {
 
     fn known() -> Similarity {
         let axis = Unit::new_normalize(Vector3::new(0.1, -0.2, 1.0));
-        Similarity { rotation: *Rotation3::from_axis_angle(&axis, 2.5).matrix(), translation: Vector3::new(512_345.6, 5_123_456.7, 310.2), scale: 1.0 + 35e-6 }
+        Similarity {
+            rotation: *Rotation3::from_axis_angle(&axis, 2.5).matrix(),
+            translation: Vector3::new(512_345.6, 5_123_456.7, 310.2),
+            scale: 1.0 + 35e-6,
+        }
     }
 
     fn cloud(n: usize) -> Vec<Vector3<f64>> {
-        (0..n).map(|i| {
-            let f = i as f64;
-            Vector3::new(30.0 * (f * 1.7).sin(), 25.0 * (f * 0.9).cos(), 2.0 + 3.0 * (f * 2.3).sin())
-        }).collect()
+        (0..n)
+            .map(|i| {
+                let f = i as f64;
+                Vector3::new(
+                    30.0 * (f * 1.7).sin(),
+                    25.0 * (f * 0.9).cos(),
+                    2.0 + 3.0 * (f * 2.3).sin(),
+                )
+            })
+            .collect()
     }
 
     #[test]
@@ -241,7 +309,9 @@ mod tests {
 
     #[test]
     fn collinear_points_are_refused() {
-        let a: Vec<_> = (0..5).map(|i| Vector3::new(i as f64, 2.0 * i as f64, 0.0)).collect();
+        let a: Vec<_> = (0..5)
+            .map(|i| Vector3::new(i as f64, 2.0 * i as f64, 0.0))
+            .collect();
         assert!(fit(&a, &a, false).is_none());
     }
 
@@ -249,13 +319,35 @@ mod tests {
     fn helmert_finds_a_gross_error_and_reports_check_points() {
         let t = known();
         let pts = cloud(26);
-        let mut gcps: Vec<Gcp> = pts.iter().enumerate().map(|(i, p)| {
-            let m = t.apply(p);
-            // Deterministic ±2 mm "survey noise".
-            let e = 0.002 * Vector3::new((i as f64 * 3.1).sin(), (i as f64 * 1.3).cos(), (i as f64 * 7.7).sin());
-            Gcp { id: format!("g{i}"), scan: [p.x, p.y, p.z], map: [m.x + e.x, m.y + e.y, m.z + e.z], check: i >= 5 }
-        }).collect();
-        gcps.push(Gcp { id: "bad".into(), scan: [5.0, 5.0, 1.0], map: { let m = t.apply(&Vector3::new(5.0, 5.0, 1.0)); [m.x + 0.25, m.y, m.z] }, check: false });
+        let mut gcps: Vec<Gcp> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let m = t.apply(p);
+                // Deterministic ±2 mm "survey noise".
+                let e = 0.002
+                    * Vector3::new(
+                        (i as f64 * 3.1).sin(),
+                        (i as f64 * 1.3).cos(),
+                        (i as f64 * 7.7).sin(),
+                    );
+                Gcp {
+                    id: format!("g{i}"),
+                    scan: [p.x, p.y, p.z],
+                    map: [m.x + e.x, m.y + e.y, m.z + e.z],
+                    check: i >= 5,
+                }
+            })
+            .collect();
+        gcps.push(Gcp {
+            id: "bad".into(),
+            scan: [5.0, 5.0, 1.0],
+            map: {
+                let m = t.apply(&Vector3::new(5.0, 5.0, 1.0));
+                [m.x + 0.25, m.y, m.z]
+            },
+            check: false,
+        });
         let (f, r) = georeference(&gcps, true, 0.05).unwrap();
         assert_eq!(r.rejected, vec!["bad".to_string()]);
         assert_eq!(r.control.n, 5);

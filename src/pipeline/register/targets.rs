@@ -30,7 +30,9 @@ pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
     let r = p.target_radius_m;
     let voxel = (r / 6.0).max(0.004);
     let sample = voxel::centroids(points, voxel);
-    let Some(index) = Index::new(&sample) else { return Vec::new() };
+    let Some(index) = Index::new(&sample) else {
+        return Vec::new();
+    };
     let normals: Vec<Option<Vector3<f64>>> = sample
         .par_iter()
         .map(|q| {
@@ -43,15 +45,27 @@ pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
         .collect();
     let peaks = vote_peaks(&sample, &normals, r, p.target_min_points);
     let near = gather(points, &peaks, 1.6 * r);
-    let mut found: Vec<Sphere> = peaks.par_iter().zip(&near).filter_map(|(c, pts)| verify(pts, c, p)).collect();
-    found.sort_by(|a, b| b.points.cmp(&a.points).then(a.centre[0].total_cmp(&b.centre[0])));
+    let mut found: Vec<Sphere> = peaks
+        .par_iter()
+        .zip(&near)
+        .filter_map(|(c, pts)| verify(pts, c, p))
+        .collect();
+    found.sort_by(|a, b| {
+        b.points
+            .cmp(&a.points)
+            .then(a.centre[0].total_cmp(&b.centre[0]))
+    });
     let mut kept: Vec<Sphere> = Vec::new();
     for s in found {
         if kept.iter().all(|k| dist(&k.centre, &s.centre) > r) {
             kept.push(s);
         }
     }
-    kept.sort_by(|a, b| a.centre[0].total_cmp(&b.centre[0]).then(a.centre[1].total_cmp(&b.centre[1])));
+    kept.sort_by(|a, b| {
+        a.centre[0]
+            .total_cmp(&b.centre[0])
+            .then(a.centre[1].total_cmp(&b.centre[1]))
+    });
     kept
 }
 
@@ -65,7 +79,12 @@ fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 
 /// Vote cells (edge r/3) holding ≥ `min_votes` centre votes and more than any neighbour; each
 /// peak is the mean of the votes in its 3×3×3 block.
-fn vote_peaks(sample: &[[f32; 3]], normals: &[Option<Vector3<f64>>], r: f64, min_votes: usize) -> Vec<Vector3<f64>> {
+fn vote_peaks(
+    sample: &[[f32; 3]],
+    normals: &[Option<Vector3<f64>>],
+    r: f64,
+    min_votes: usize,
+) -> Vec<Vector3<f64>> {
     let cell = r / 3.0;
     let mut votes: HashMap<u64, (Vector3<f64>, usize), FastHash> = HashMap::with_hasher(FastHash);
     for (q, n) in sample.iter().zip(normals) {
@@ -79,8 +98,18 @@ fn vote_peaks(sample: &[[f32; 3]], normals: &[Option<Vector3<f64>>], r: f64, min
         }
     }
     let neighbours = |k: u64| {
-        let (x, y, z) = ((k >> 42) as i64, ((k >> 21) & 0x1f_ffff) as i64, (k & 0x1f_ffff) as i64);
-        (-1..=1).flat_map(move |dx| (-1..=1).flat_map(move |dy| (-1..=1).map(move |dz| (((x + dx) as u64) << 42) | (((y + dy) as u64) << 21) | (z + dz) as u64)))
+        let (x, y, z) = (
+            (k >> 42) as i64,
+            ((k >> 21) & 0x1f_ffff) as i64,
+            (k & 0x1f_ffff) as i64,
+        );
+        (-1..=1).flat_map(move |dx| {
+            (-1..=1).flat_map(move |dy| {
+                (-1..=1).map(move |dz| {
+                    (((x + dx) as u64) << 42) | (((y + dy) as u64) << 21) | (z + dz) as u64
+                })
+            })
+        })
     };
     let mut peaks: Vec<(usize, u64, Vector3<f64>)> = Vec::new();
     for (&k, &(_, n)) in &votes {
@@ -108,13 +137,21 @@ fn vote_peaks(sample: &[[f32; 3]], normals: &[Option<Vector3<f64>>], r: f64, min
 
 /// The raw points within `radius` of each centre, in one pass: every centre is entered in the
 /// grid cells (edge 2·radius) its ball touches, so a point needs a single lookup.
-fn gather(points: &[Vector3<f64>], centres: &[Vector3<f64>], radius: f64) -> Vec<Vec<Vector3<f64>>> {
+fn gather(
+    points: &[Vector3<f64>],
+    centres: &[Vector3<f64>],
+    radius: f64,
+) -> Vec<Vec<Vector3<f64>>> {
     let cell = 2.0 * radius;
     let mut grid: HashMap<u64, Vec<usize>, FastHash> = HashMap::with_hasher(FastHash);
     for (i, c) in centres.iter().enumerate() {
         let mut keys: Vec<u64> = (0..8)
             .map(|corner| {
-                let o = Vector3::new([-1.0, 1.0][corner & 1], [-1.0, 1.0][(corner >> 1) & 1], [-1.0, 1.0][corner >> 2]);
+                let o = Vector3::new(
+                    [-1.0, 1.0][corner & 1],
+                    [-1.0, 1.0][(corner >> 1) & 1],
+                    [-1.0, 1.0][corner >> 2],
+                );
                 key(&(c + radius * o), cell)
             })
             .collect();
@@ -147,21 +184,37 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
     let mut c = *start;
     // Shrinking inlier band: wide first so a rough start can move, then the working tolerance.
     for band in [4.0 * tol, 2.0 * tol, tol, tol] {
-        let shell: Vec<Vector3<f64>> = near.iter().filter(|q| ((*q - c).norm() - r).abs() <= band).copied().collect();
+        let shell: Vec<Vector3<f64>> = near
+            .iter()
+            .filter(|q| ((*q - c).norm() - r).abs() <= band)
+            .copied()
+            .collect();
         if shell.len() < p.target_min_points {
             return None;
         }
         c = fit_fixed(&shell, c, r)?;
     }
-    let inliers: Vec<Vector3<f64>> = near.iter().filter(|q| ((*q - c).norm() - r).abs() <= tol).copied().collect();
+    let inliers: Vec<Vector3<f64>> = near
+        .iter()
+        .filter(|q| ((*q - c).norm() - r).abs() <= tol)
+        .copied()
+        .collect();
     if inliers.len() < p.target_min_points {
         return None;
     }
-    let outside = near.iter().filter(|q| {
-        let d = (*q - c).norm();
-        d > r + 2.0 * tol && d < 1.6 * r
-    }).count();
-    let cap = inliers.iter().map(|q| (q - c).normalize()).sum::<Vector3<f64>>().norm() / inliers.len() as f64;
+    let outside = near
+        .iter()
+        .filter(|q| {
+            let d = (*q - c).norm();
+            d > r + 2.0 * tol && d < 1.6 * r
+        })
+        .count();
+    let cap = inliers
+        .iter()
+        .map(|q| (q - c).normalize())
+        .sum::<Vector3<f64>>()
+        .norm()
+        / inliers.len() as f64;
     if outside as f64 > 0.3 * inliers.len() as f64 || cap > 0.85 {
         return None;
     }
@@ -169,8 +222,18 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
     if (rf - r).abs() > p.target_radius_tol_m || (cf - c).norm() > p.target_radius_tol_m {
         return None;
     }
-    let rmse = (inliers.iter().map(|q| ((q - c).norm() - r).powi(2)).sum::<f64>() / inliers.len() as f64).sqrt();
-    Some(Sphere { centre: [c.x, c.y, c.z], radius_m: rf, rmse_m: rmse, points: inliers.len() })
+    let rmse = (inliers
+        .iter()
+        .map(|q| ((q - c).norm() - r).powi(2))
+        .sum::<f64>()
+        / inliers.len() as f64)
+        .sqrt();
+    Some(Sphere {
+        centre: [c.x, c.y, c.z],
+        radius_m: rf,
+        rmse_m: rmse,
+        points: inliers.len(),
+    })
 }
 
 /// Gauss–Newton on Σ(|p − c| − r)² with r fixed.
@@ -199,7 +262,11 @@ pub fn fit_free(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<(Vector
             let d = q - c;
             let l = d.norm();
             if l >= 1e-12 {
-                n.add(&Vector4::new(-d.x / l, -d.y / l, -d.z / l, -1.0), l - r, 1.0);
+                n.add(
+                    &Vector4::new(-d.x / l, -d.y / l, -d.z / l, -1.0),
+                    l - r,
+                    1.0,
+                );
             }
         }
         Some(n)
@@ -252,13 +319,21 @@ mod tests {
         // Ground plane and a stem of the same radius as the targets.
         for i in 0..200 {
             for j in 0..200 {
-                pts.push(Vector3::new(-5.0 + 0.05 * i as f64, -5.0 + 0.05 * j as f64, 0.0));
+                pts.push(Vector3::new(
+                    -5.0 + 0.05 * i as f64,
+                    -5.0 + 0.05 * j as f64,
+                    0.0,
+                ));
             }
         }
         for k in 0..300 {
             for a in 0..60 {
                 let t = (a as f64 * 3.0 - 90.0).to_radians();
-                pts.push(Vector3::new(4.0 + r * t.cos(), -2.0 + r * t.sin(), 0.01 * k as f64));
+                pts.push(Vector3::new(
+                    4.0 + r * t.cos(),
+                    -2.0 + r * t.sin(),
+                    0.01 * k as f64,
+                ));
             }
         }
         let found = detect(&pts, &p);
