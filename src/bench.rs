@@ -242,7 +242,7 @@ pub fn upload(size_mb: u64, dir: &Path) -> Result<()> {
         }
         s.write_all(&chunk[..m as usize * 20])?;
         sent += m;
-        if sent % (65_536 * 16) == 0 {
+        if sent.is_multiple_of(65_536 * 16) {
             peak = peak.max(rss(pid).0);
         }
     }
@@ -377,7 +377,7 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
         let (http, base, plot, job) = (http.clone(), base.clone(), plot.clone(), job.clone());
         tasks.push(tokio::spawn(async move {
             let routes = [
-                format!("/v1/plots?limit=100"),
+                "/v1/plots?limit=100".to_string(),
                 format!("/v1/jobs/{job}"),
                 format!("/v1/plots/{plot}/scans"),
                 format!("/v1/plots/{plot}"),

@@ -73,15 +73,15 @@ impl From<std::io::Error> for Error {
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Error {
         // SQLITE_FULL (13): "database or disk is full".
-        if let sqlx::Error::Database(d) = &e {
-            if d.code().as_deref() == Some("13") {
-                return Error::StorageFull(d.message().to_string());
-            }
+        if let sqlx::Error::Database(d) = &e
+            && d.code().as_deref() == Some("13")
+        {
+            return Error::StorageFull(d.message().to_string());
         }
-        if let sqlx::Error::Io(io) = &e {
-            if io.kind() == std::io::ErrorKind::StorageFull {
-                return Error::StorageFull(io.to_string());
-            }
+        if let sqlx::Error::Io(io) = &e
+            && io.kind() == std::io::ErrorKind::StorageFull
+        {
+            return Error::StorageFull(io.to_string());
         }
         Error::Db(e)
     }

@@ -3,6 +3,9 @@
 //! `pipeline` holds the pure stages; `io` the file formats; `store` the database; `jobs` the
 //! queue and worker processes; `api` the HTTP layer; `service` runs them together; `client`
 //! is the resumable upload client; `config` the service settings.
+// `!(x >= lo)` is how the range checks reject NaN along with out-of-range values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod api;
 pub mod app;
 pub mod bench;

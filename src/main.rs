@@ -1,4 +1,4 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result};
@@ -511,7 +511,7 @@ const NOT_MEASURABLE_EXIT: i32 = 3;
 fn process(
     scans: &[PathBuf],
     plot: Option<PathBuf>,
-    out: &PathBuf,
+    out: &Path,
     wd: Option<PathBuf>,
     control: &Control,
     tree_clouds: bool,

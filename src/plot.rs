@@ -245,12 +245,12 @@ impl PlotMeta {
         if self.name.len() > 200 {
             return Err(Error::invalid("name must be at most 200 characters"));
         }
-        if let Some(cf) = self.carbon_fraction {
-            if !(0.3..=0.65).contains(&cf) {
-                return Err(Error::invalid(format!(
-                    "carbon_fraction = {cf} must be within 0.3..0.65"
-                )));
-            }
+        if let Some(cf) = self.carbon_fraction
+            && !(0.3..=0.65).contains(&cf)
+        {
+            return Err(Error::invalid(format!(
+                "carbon_fraction = {cf} must be within 0.3..0.65"
+            )));
         }
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && x.abs() <= MAX_COORD);
         for (k, t) in self.registration.targets.iter().enumerate() {

@@ -438,7 +438,7 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
             break;
         }
         for (((x, y), z), c) in buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification()) {
-            cloud.push_world([x, y, z], scan, u8::from(c));
+            cloud.push_world([x, y, z], scan, c);
         }
         if cloud.len() as u64 > max_points {
             return Err(bad(format!(

@@ -174,6 +174,44 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
     Ok(Cloud::from_world(&pts, scan))
 }
 
+/// Cylinder models as an ASCII PLY mesh for viewers: each cylinder an open 8-sided prism
+/// (double-precision vertices, so map coordinates keep their millimetres).
+pub fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Result<()> {
+    use nalgebra::Vector3;
+    const SIDES: usize = 8;
+    let n: usize = trees.iter().map(|t| t.cylinders.len()).sum();
+    let mut out = String::with_capacity(n * SIDES * 80);
+    out.push_str(&format!(
+        "ply\nformat ascii 1.0\ncomment tlscarbon QSM cylinders\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nproperty int tree\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        n * 2 * SIDES,
+        n * SIDES
+    ));
+    let mut faces = String::with_capacity(n * SIDES * 24);
+    let mut base = 0usize;
+    for t in trees {
+        for c in &t.cylinders {
+            let a = Vector3::from(c.axis);
+            let (u, v) = crate::geometry::basis(&a);
+            let s = Vector3::from(c.start);
+            for end in [0.0, c.length_m] {
+                for k in 0..SIDES {
+                    let t_ = k as f64 * std::f64::consts::TAU / SIDES as f64;
+                    let p = s + a * end + c.radius_m * (u * t_.cos() + v * t_.sin());
+                    out.push_str(&format!("{:.4} {:.4} {:.4} {}\n", p.x, p.y, p.z, t.tree_id));
+                }
+            }
+            for k in 0..SIDES {
+                let (i, j) = (base + k, base + (k + 1) % SIDES);
+                faces.push_str(&format!("4 {} {} {} {}\n", i, j, j + SIDES, i + SIDES));
+            }
+            base += 2 * SIDES;
+        }
+    }
+    out.push_str(&faces);
+    std::fs::write(path, out)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -217,42 +255,4 @@ mod tests {
                 .contains("hold at most")
         );
     }
-}
-
-/// Cylinder models as an ASCII PLY mesh for viewers: each cylinder an open 8-sided prism
-/// (double-precision vertices, so map coordinates keep their millimetres).
-pub fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Result<()> {
-    use nalgebra::Vector3;
-    const SIDES: usize = 8;
-    let n: usize = trees.iter().map(|t| t.cylinders.len()).sum();
-    let mut out = String::with_capacity(n * SIDES * 80);
-    out.push_str(&format!(
-        "ply\nformat ascii 1.0\ncomment tlscarbon QSM cylinders\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nproperty int tree\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
-        n * 2 * SIDES,
-        n * SIDES
-    ));
-    let mut faces = String::with_capacity(n * SIDES * 24);
-    let mut base = 0usize;
-    for t in trees {
-        for c in &t.cylinders {
-            let a = Vector3::from(c.axis);
-            let (u, v) = crate::geometry::basis(&a);
-            let s = Vector3::from(c.start);
-            for end in [0.0, c.length_m] {
-                for k in 0..SIDES {
-                    let t_ = k as f64 * std::f64::consts::TAU / SIDES as f64;
-                    let p = s + a * end + c.radius_m * (u * t_.cos() + v * t_.sin());
-                    out.push_str(&format!("{:.4} {:.4} {:.4} {}\n", p.x, p.y, p.z, t.tree_id));
-                }
-            }
-            for k in 0..SIDES {
-                let (i, j) = (base + k, base + (k + 1) % SIDES);
-                faces.push_str(&format!("4 {} {} {} {}\n", i, j, j + SIDES, i + SIDES));
-            }
-            base += 2 * SIDES;
-        }
-    }
-    out.push_str(&faces);
-    std::fs::write(path, out)?;
-    Ok(())
 }

@@ -887,7 +887,7 @@ mod tests {
         let table = WoodDensity::default();
         let mut p2 = p.clone();
         p2.route = BiomassRoute::Chave2014;
-        let (trees, plot) = run(&[t.clone()], 1.0, None, None, &table, &p2);
+        let (trees, plot) = run(std::slice::from_ref(&t), 1.0, None, None, &table, &p2);
         let agb = chave2014(0.6, 30.0, 25.0);
         let tc = &trees[0];
         assert!((tc.agb_kg - agb).abs() < 1e-9);

@@ -306,11 +306,11 @@ pub fn min_distance(cloud: &Cloud, d: f64) -> Cloud {
         'scan: for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    if let Some(v) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
-                        if v.iter().any(|q| dist2(p, q) < d * d) {
-                            free = false;
-                            break 'scan;
-                        }
+                    if let Some(v) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz])
+                        && v.iter().any(|q| dist2(p, q) < d * d)
+                    {
+                        free = false;
+                        break 'scan;
                     }
                 }
             }

@@ -380,26 +380,26 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
                 });
                 (v, z + p.z)
             });
-        if pts.len() >= ctx.dbh.min_points {
-            if let Some(f) = circle::robust(&thin(&pts, 800), &opts) {
-                if f.inliers as f64 >= 0.5 * f.points as f64 && f.arc_deg >= 60.0 {
-                    let z = zsum / pts.len() as f64;
-                    let c = match &frame {
-                        None => f.circle,
-                        // The axis point at the band's mean height.
-                        Some((d, e1, e2)) => {
-                            let on = e1 * f.circle.cx + e2 * f.circle.cy;
-                            let at = on + d * ((z - on.z) / d.z);
-                            circle::Circle {
-                                cx: at.x,
-                                cy: at.y,
-                                r: f.circle.r,
-                            }
-                        }
-                    };
-                    fits.push((c, z));
+        if pts.len() >= ctx.dbh.min_points
+            && let Some(f) = circle::robust(&thin(&pts, 800), &opts)
+            && f.inliers as f64 >= 0.5 * f.points as f64
+            && f.arc_deg >= 60.0
+        {
+            let z = zsum / pts.len() as f64;
+            let c = match &frame {
+                None => f.circle,
+                // The axis point at the band's mean height.
+                Some((d, e1, e2)) => {
+                    let on = e1 * f.circle.cx + e2 * f.circle.cy;
+                    let at = on + d * ((z - on.z) / d.z);
+                    circle::Circle {
+                        cx: at.x,
+                        cy: at.y,
+                        r: f.circle.r,
+                    }
                 }
-            }
+            };
+            fits.push((c, z));
         }
         h += ctx.dbh.section_m;
     }
@@ -561,11 +561,10 @@ fn stem_curve(
             p.curve_half_m,
             r_prev,
             (0.8 * r_prev, 1.6 * r_prev + 0.01),
-        ) {
-            if accept(&s, p) {
-                r_prev = s.diameter_cm / 200.0;
-                curve.push(s);
-            }
+        ) && accept(&s, p)
+        {
+            r_prev = s.diameter_cm / 200.0;
+            curve.push(s);
         }
         h -= step;
     }
@@ -592,10 +591,10 @@ fn stem_curve(
                 r_prev = s.diameter_cm / 200.0;
                 centres.push((s.x, s.y, z_ground + s.height_m));
                 let recent = &centres[centres.len().saturating_sub(6)..];
-                if let Some(a) = Axis::through(recent) {
-                    if a.lean_deg() <= ctx.stems.max_lean_deg {
-                        axis = a;
-                    }
+                if let Some(a) = Axis::through(recent)
+                    && a.lean_deg() <= ctx.stems.max_lean_deg
+                {
+                    axis = a;
                 }
                 curve.push(s);
             }

@@ -126,6 +126,9 @@ pub struct Qsm {
     pub dbh_cm: Option<f64>,
 }
 
+/// A fitted section: its centre and radius.
+type Section = (Vector3<f64>, f64);
+
 /// A skeleton node: the points of one connected piece of one geodesic shell.
 struct Node {
     parent: u32,
@@ -273,7 +276,7 @@ fn refit_forks(
         let q = points[i as usize];
         Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
     };
-    let fits: Vec<(usize, Option<(Vector3<f64>, f64)>)> = targets
+    let fits: Vec<(usize, Option<Section>)> = targets
         .par_iter()
         .map(|&i| {
             let n = &nodes[i];
@@ -310,6 +313,8 @@ fn near_stem(c: &[f32; 3], stem_xy: Option<[f64; 2]>) -> bool {
 
 /// Shells of geodesic distance `shell` split into connected pieces; a piece's parent is the
 /// piece holding the predecessor of its nearest-to-base patch.
+// Patch ids index several parallel arrays (bins, adjacency, paths, union-find).
+#[allow(clippy::needless_range_loop)]
 fn skeleton(
     adj: &[Vec<(u32, f32)>],
     paths: &graph::Paths,

@@ -46,7 +46,7 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
             let s = Shape::of(nb.iter().map(|(i, _)| &sample[*i as usize]))?;
             let variation = s.values[0] / s.values.iter().sum::<f64>().max(1e-18);
             let nz = s.normal().z.abs();
-            let ok = variation < p.icp_max_variation && (nz > 0.9 || nz < 0.25);
+            let ok = variation < p.icp_max_variation && !(0.25..=0.9).contains(&nz);
             ok.then(|| {
                 (
                     Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64),
