@@ -698,6 +698,113 @@ fn disc(c: [f64; 3], normal: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64;
     }
 }
 
+/// A ring of points of radius `r` across `axis` at `c`, `spacing` apart (at least six).
+fn ring(c: [f64; 3], axis: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3]>) {
+    let a = nalgebra::Vector3::from(axis).normalize();
+    let (u, v) = crate::geometry::basis(&a);
+    let n = ((std::f64::consts::TAU * r / spacing).ceil() as usize).max(6);
+    for k in 0..n {
+        let t = k as f64 / n as f64 * std::f64::consts::TAU;
+        let p = nalgebra::Vector3::from(c) + r * (u * t.cos() + v * t.sin());
+        out.push([p.x, p.y, p.z]);
+    }
+}
+
+/// A synthetic conifer with exact wood volume: a stem tapering linearly to a 1 cm leader at
+/// the top, whorls of 4–6 thin, near-horizontal branches every 0.4–0.7 m over the upper 60 %
+/// (shorter and thinner toward the top), and `needles` points per metre of branch scattered
+/// in a 6 cm sleeve around each branch (needle clumps: volume, no wood). Seen from three
+/// stations 6 m away at 120° with an angular step of `step_deg` and `noise_m` range noise.
+/// Ground at z = 0.
+pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: usize) -> SynthTree {
+    use std::f64::consts::{PI, TAU};
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let (height, r0, rt) = (
+        rng.random_range(12.0..20.0),
+        rng.random_range(0.10..0.18),
+        0.005,
+    );
+    let radius_at = |z: f64| r0 + (rt - r0) * z / height;
+    let mut surface = Vec::new();
+    let mut z = 0.0;
+    while z < height {
+        ring(
+            [0.0, 0.0, z],
+            [0.0, 0.0, 1.0],
+            radius_at(z),
+            spacing,
+            &mut surface,
+        );
+        z += spacing;
+    }
+    let stem_volume_m3 = PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
+    let mut branch_volume_m3 = 0.0;
+    let mut sleeves = Vec::new();
+    let mut zb = 0.4 * height;
+    while zb < height - 0.5 {
+        let rel = (height - zb) / (0.6 * height);
+        let count = rng.random_range(4..=6);
+        let turn: f64 = rng.random_range(0.0..TAU);
+        for k in 0..count {
+            let az = turn + TAU * k as f64 / count as f64;
+            let droop: f64 = rng.random_range(-15.0f64..10.0).to_radians();
+            let dir = [az.cos() * droop.cos(), az.sin() * droop.cos(), droop.sin()];
+            let rb = (radius_at(zb) * rng.random_range(0.15..0.25) * rel.sqrt()).max(0.006);
+            let len = 0.3 + 2.2 * rel * rng.random_range(0.8..1.2);
+            let rs = radius_at(zb);
+            let start = [dir[0] * rs, dir[1] * rs, zb];
+            let mut s = 0.0;
+            while s < len {
+                let c = [
+                    start[0] + dir[0] * s,
+                    start[1] + dir[1] * s,
+                    start[2] + dir[2] * s,
+                ];
+                ring(c, dir, rb, spacing, &mut surface);
+                s += spacing;
+            }
+            branch_volume_m3 += PI * rb * rb * len;
+            sleeves.push((start, dir, len));
+        }
+        zb += rng.random_range(0.4..0.7);
+    }
+    // Needles after the wood, so a tree without them keeps its random sequence.
+    for &(start, dir, len) in &sleeves {
+        let n = (needles as f64 * len) as usize;
+        for _ in 0..n {
+            let s = rng.random_range(0.1..1.0) * len;
+            let off = [
+                rng.random_range(-0.06..0.06),
+                rng.random_range(-0.06..0.06),
+                rng.random_range(-0.06..0.06),
+            ];
+            surface.push([
+                start[0] + dir[0] * s + off[0],
+                start[1] + dir[1] * s + off[1],
+                start[2] + dir[2] * s + off[2],
+            ]);
+        }
+    }
+    let mut points = Vec::new();
+    for k in 0..3 {
+        let a = TAU * k as f64 / 3.0 + 0.3;
+        let station = [6.0 * a.cos(), 6.0 * a.sin(), 1.5];
+        points.extend(station_view(
+            &surface,
+            station,
+            step_deg,
+            noise_m,
+            seed * 11 + k,
+        ));
+    }
+    SynthTree {
+        points,
+        stem_volume_m3,
+        branch_volume_m3,
+        dbh_cm: 200.0 * radius_at(1.3),
+    }
+}
+
 /// A synthetic tree with exact wood volume: a linearly tapered stem (a cone frustum) and
 /// straight cylindrical branches starting at its surface.
 pub struct SynthTree {
@@ -722,14 +829,7 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
     let mut surface = Vec::new();
     let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
-        let a = nalgebra::Vector3::from(axis).normalize();
-        let (u, v) = crate::geometry::basis(&a);
-        let n = ((std::f64::consts::TAU * r / spacing).ceil() as usize).max(6);
-        for k in 0..n {
-            let t = k as f64 / n as f64 * std::f64::consts::TAU;
-            let p = nalgebra::Vector3::from(c) + r * (u * t.cos() + v * t.sin());
-            out.push([p.x, p.y, p.z]);
-        }
+        ring(c, axis, r, spacing, out)
     };
     let mut z = 0.0;
     while z < height {

@@ -51,6 +51,34 @@ fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
+/// Connected component of each node (labels 0.., in order of each component's lowest node)
+/// and the size of each component.
+pub fn components(adj: &[Vec<(u32, f32)>]) -> (Vec<u32>, Vec<usize>) {
+    let mut label = vec![NONE; adj.len()];
+    let mut sizes = Vec::new();
+    let mut stack = Vec::new();
+    for s in 0..adj.len() {
+        if label[s] != NONE {
+            continue;
+        }
+        let c = sizes.len() as u32;
+        let mut size = 0;
+        label[s] = c;
+        stack.push(s as u32);
+        while let Some(u) = stack.pop() {
+            size += 1;
+            for &(v, _) in &adj[u as usize] {
+                if label[v as usize] == NONE {
+                    label[v as usize] = c;
+                    stack.push(v);
+                }
+            }
+        }
+        sizes.push(size);
+    }
+    (label, sizes)
+}
+
 /// Shortest-path forest from several labelled sources.
 pub struct Paths {
     pub dist: Vec<f32>,

@@ -31,6 +31,9 @@ pub const TREE_COLUMNS: &[&str] = &[
     "qsm_stem_length_m",
     "qsm_branch_length_m",
     "qsm_branches_by_order",
+    "qsm_status",
+    "qsm_reason",
+    "branch_stem_ratio",
 ];
 
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
@@ -93,6 +96,9 @@ pub fn tree_record(t: &TreeRow) -> Vec<String> {
             .map(|n| n.to_string())
             .collect::<Vec<_>>()
             .join("|"),
+        t.qsm_status.map_or("", |q| q.as_str()).to_string(),
+        t.qsm_reason.clone().unwrap_or_default(),
+        opt(t.branch_stem_ratio, 3),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec
@@ -107,6 +113,15 @@ pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
+/// `|`-joined section flags, as CSV and the database hold them.
+pub fn section_flags(flags: &[crate::pipeline::dbh::SectionFlag]) -> String {
+    flags
+        .iter()
+        .map(|f| f.as_str())
+        .collect::<Vec<_>>()
+        .join("|")
+}
+
 pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
@@ -115,6 +130,9 @@ pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
         "diameter_cm",
         "fit_rmse_cm",
         "arc_deg",
+        "n_points",
+        "taper_cm",
+        "flags",
     ])?;
     for c in curves {
         w.write_record([
@@ -123,6 +141,9 @@ pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
             format!("{:.2}", c.diameter_cm),
             format!("{:.3}", c.fit_rmse_cm),
             format!("{:.1}", c.arc_deg),
+            c.n_points.to_string(),
+            opt(c.taper_cm, 2),
+            section_flags(&c.flags),
         ])?;
     }
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
@@ -372,15 +393,27 @@ pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Re
     if t.is_empty() {
         return Err(Error::invalid("the tree table has no rows"));
     }
-    let (d, h, v, sp, wd, x, y) = (
+    let (d, h, sp, wd, x, y) = (
         t.col(DBH),
         t.col(HEIGHT),
-        t.col(&["volume_m3", "volume"]),
         t.col(SPECIES),
         t.col(&["wood_density", "wd", "wsg"]),
         t.col(X),
         t.col(Y),
     );
+    // A tlscarbon tree list holds the stem volume and the whole-tree QSM volume apart, with
+    // the model's QC: only a stem volume takes the expansion factor, and only an `ok` model's
+    // whole volume is used. In any other table `volume_m3` is a stem volume.
+    let stem_col = t.col(&["stem_volume_m3"]);
+    let (v, whole, status, err) = match stem_col {
+        Some(_) => (
+            stem_col,
+            t.col(&["volume_m3"]),
+            t.col(&["qsm_status"]),
+            t.col(&["fit_rmse_cm"]),
+        ),
+        None => (t.col(&["volume_m3", "volume"]), None, None, None),
+    };
     let mut inputs: Vec<TreeInput> = Vec::with_capacity(t.len());
     for r in 0..t.len() {
         let (xv, yv) = (
@@ -390,9 +423,11 @@ pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Re
         inputs.push(TreeInput {
             dbh_cm: t.checked(r, d, 0.0, 1500.0)?,
             height_m: t.checked(r, h, 0.0, 150.0)?,
-            dbh_err_cm: 0.0,
+            dbh_err_cm: t.checked(r, err, 0.0, 100.0)?.unwrap_or(0.0),
             volume_m3: t.checked(r, v, 0.0, 2000.0)?,
-            whole_volume_m3: None,
+            whole_volume_m3: t
+                .checked(r, whole, 0.0, 2000.0)?
+                .filter(|_| t.get(r, status) == Some("ok")),
             species: t.get(r, sp).map(str::to_string),
             wood_density: t.checked(r, wd, 0.05, 1.6)?,
             inside: match (geometry, xv, yv) {

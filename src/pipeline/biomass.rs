@@ -22,7 +22,8 @@ pub enum BiomassRoute {
     Chave2014,
     /// Stem volume × wood density × biomass expansion factor.
     Volume,
-    /// Volume when a volume exists, otherwise Chave 2014.
+    /// A whole-tree QSM volume that passed its QC, else a user equation for the taxon, else
+    /// Chave 2014 (DBH and height), else a stem volume × BEF.
     Auto,
     /// Chave et al. 2005 with height, dry forest: 0.112 (ρ D² H)^0.916.
     #[serde(rename = "chave2005_dry")]
@@ -457,6 +458,9 @@ pub struct PlotCarbon {
     pub area_ha: f64,
     pub trees_counted: usize,
     pub trees_without_biomass: usize,
+    /// Counted trees per biomass route (`qsm_volume`, `chave2014`, `volume`, …).
+    #[serde(default)]
+    pub routes: std::collections::BTreeMap<String, usize>,
     /// Above-ground biomass, Mg ha⁻¹.
     pub agb_mg_ha: Interval,
     /// Below-ground biomass from the root-to-shoot ratio, Mg ha⁻¹ (0 when disabled).
@@ -578,11 +582,12 @@ fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usi
 fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
     let d = t.dbh_cm.filter(|d| *d > 0.0);
     let dh = d.is_some() && t.height_m.is_some_and(|h| h > 0.0);
-    let volume = t
+    let whole = t
         .whole_volume_m3
         .filter(|v| *v > 0.0)
-        .map(Model::WholeVolume)
-        .or_else(|| t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume));
+        .map(Model::WholeVolume);
+    let stem = t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume);
+    let volume = whole.or(stem);
     let user = d
         .and_then(|d| user_equation(p, species, d))
         .map(Model::User);
@@ -594,7 +599,8 @@ fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Mod
         BiomassRoute::Chave2005Moist => with_h(Model::Chave2005(Chave2005::Moist)),
         BiomassRoute::Chave2005Wet => with_h(Model::Chave2005(Chave2005::Wet)),
         BiomassRoute::User => user,
-        BiomassRoute::Auto => volume.or(user).or_else(|| with_h(Model::Chave2014)),
+        // A QC-passed whole-tree volume, else an equation, else a stem volume × BEF.
+        BiomassRoute::Auto => whole.or(user).or_else(|| with_h(Model::Chave2014)).or(stem),
     }
 }
 
@@ -725,6 +731,7 @@ pub fn run(
     let mut plot_c = vec![0.0; n];
     let mut plot_agb = vec![0.0; n];
     let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
+    let mut routes = std::collections::BTreeMap::new();
     for ((tc, draws), t) in per_tree.iter().zip(trees) {
         if !t.inside {
             continue;
@@ -732,6 +739,7 @@ pub fn run(
         match draws {
             Some(d) => {
                 counted += 1;
+                *routes.entry(tc.biomass_route.clone()).or_insert(0) += 1;
                 bgb += tc.bgb_kg;
                 // The carbon-fraction error is systematic: every tree shares the draw's deviation.
                 for k in 0..n {
@@ -748,6 +756,7 @@ pub fn run(
         area_ha,
         trees_counted: counted,
         trees_without_biomass: missing,
+        routes,
         agb_mg_ha: Interval::of(plot_agb).scaled(per_ha),
         bgb_mg_ha: bgb * per_ha,
         root_shoot: rs,

@@ -634,6 +634,109 @@ fn drop_taper_outliers(curve: Vec<Section>, p: &DbhParams) -> Vec<Section> {
         .collect()
 }
 
+/// How well a stem-curve section is supported by its points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SectionFlag {
+    /// The circle covers less than half the stem's outline.
+    LowArc,
+    /// Fewer than twice `dbh.min_points` inliers.
+    FewPoints,
+    /// The fit's RMSE is above a tenth of the radius (plus 2 mm of scanner noise).
+    HighRmse,
+    /// Further from the taper fit than `dbh.taper_outlier_frac` (or 1 cm): a whorl, a branch
+    /// base or a one-sided fit; the taper value stands for it.
+    OffTaper,
+}
+
+impl SectionFlag {
+    /// The name used in CSV and the database.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SectionFlag::LowArc => "low_arc",
+            SectionFlag::FewPoints => "few_points",
+            SectionFlag::HighRmse => "high_rmse",
+            SectionFlag::OffTaper => "off_taper",
+        }
+    }
+
+    /// Parses the CSV/database name.
+    pub fn parse(s: &str) -> Option<SectionFlag> {
+        [
+            SectionFlag::LowArc,
+            SectionFlag::FewPoints,
+            SectionFlag::HighRmse,
+            SectionFlag::OffTaper,
+        ]
+        .into_iter()
+        .find(|f| f.as_str() == s)
+    }
+}
+
+/// The stem curve's taper: a diameter per section (cm) from a weighted non-increasing fit
+/// over height (a stem does not thicken upward), sections weighted by their support (arc,
+/// points, residual); sections off that fit are flagged, left out, and take the refit's
+/// value at their height. Returns (taper diameter, flags) per section.
+pub fn taper(curve: &[Section], p: &DbhParams) -> Vec<(f64, Vec<SectionFlag>)> {
+    if curve.is_empty() {
+        return Vec::new();
+    }
+    let weight = |s: &Section| {
+        (s.arc_deg / 360.0).clamp(0.05, 1.0)
+            * (s.points as f64 / (2 * p.min_points.max(1)) as f64).min(1.0)
+            / (1.0 + s.rmse_cm)
+    };
+    let d: Vec<f64> = curve.iter().map(|s| s.diameter_cm).collect();
+    let w: Vec<f64> = curve.iter().map(weight).collect();
+    let first = crate::geometry::taper::non_increasing(&d, &w);
+    let off: Vec<bool> = d
+        .iter()
+        .zip(&first)
+        .map(|(d, f)| (d - f).abs() > (p.taper_outlier_frac * f).max(1.0))
+        .collect();
+    let kept: Vec<usize> = (0..curve.len()).filter(|&i| !off[i]).collect();
+    let refit = crate::geometry::taper::non_increasing(
+        &kept.iter().map(|&i| d[i]).collect::<Vec<_>>(),
+        &kept.iter().map(|&i| w[i]).collect::<Vec<_>>(),
+    );
+    let at = |h: f64| -> f64 {
+        let hs: Vec<f64> = kept.iter().map(|&i| curve[i].height_m).collect();
+        match hs.iter().position(|&k| k >= h) {
+            None => refit.last().copied().unwrap_or(f64::NAN),
+            Some(0) => refit[0],
+            Some(j) => {
+                let t = (h - hs[j - 1]) / (hs[j] - hs[j - 1]).max(1e-9);
+                refit[j - 1] + t * (refit[j] - refit[j - 1])
+            }
+        }
+    };
+    curve
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let mut flags = Vec::new();
+            if s.arc_deg < 180.0 {
+                flags.push(SectionFlag::LowArc);
+            }
+            if s.points < 2 * p.min_points {
+                flags.push(SectionFlag::FewPoints);
+            }
+            if s.rmse_cm > 0.1 * s.diameter_cm / 2.0 + 0.2 {
+                flags.push(SectionFlag::HighRmse);
+            }
+            if off[i] {
+                flags.push(SectionFlag::OffTaper);
+            }
+            let fit = if kept.is_empty() {
+                d[i]
+            } else {
+                at(s.height_m)
+            };
+            (fit, flags)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

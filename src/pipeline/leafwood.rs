@@ -49,6 +49,25 @@ pub struct WoodMetrics {
     pub patches: usize,
 }
 
+impl LeafWoodParams {
+    /// The radii scaled so that the smallest is at least five point spacings and eight times
+    /// the bark noise (m): below that, noise alone makes a bark surface scatter like foliage
+    /// (λ₃/λ₁ ≈ 4σ²/r² for a disc of radius r).
+    pub fn adapted(&self, spacing: f64, noise: f64) -> LeafWoodParams {
+        let smallest = self.radii_m.iter().copied().fold(f64::INFINITY, f64::min);
+        if !smallest.is_finite() || smallest <= 0.0 {
+            return self.clone();
+        }
+        let k = (5.0 * spacing / smallest)
+            .max(8.0 * noise / smallest)
+            .max(1.0);
+        LeafWoodParams {
+            radii_m: self.radii_m.iter().map(|r| r * k).collect(),
+            ..self.clone()
+        }
+    }
+}
+
 /// Wood flag per point.
 pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMetrics) {
     let smallest = p.radii_m.iter().copied().fold(f64::INFINITY, f64::min);

@@ -84,7 +84,13 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         ))
     })?;
     let (models, _) = run.stage("qsm", 0.8, cloud.len(), || {
-        Ok(trees::models(&cloud, &stems, &members, p))
+        Ok(trees::models(
+            &cloud,
+            &stems,
+            &members,
+            sm.spacing_m as f64,
+            p,
+        ))
     })?;
     let tree_points = if p.segment.export_points {
         members
@@ -96,7 +102,8 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         Vec::new()
     };
     drop(members);
-    let (mut trees, curves, qsm) = report::tree_rows(&cloud, &stems, &heights, models, &plan.plot);
+    let (mut trees, curves, qsm) =
+        report::tree_rows(&cloud, &stems, &heights, models, &plan.plot, p);
     let (area_ha, area_source) =
         report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
     let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {
@@ -169,15 +176,17 @@ fn carbon_of(
     wood: &WoodDensity,
 ) -> ((Vec<TreeCarbon>, PlotCarbon), BiomassMetrics) {
     let p = &plan.params.biomass;
-    let volume = p.route == crate::params::BiomassRoute::Volume;
     let inputs: Vec<TreeInput> = trees
         .iter()
         .map(|t| TreeInput {
             dbh_cm: t.dbh_cm,
             height_m: t.height_m,
             dbh_err_cm: t.fit_rmse_cm.unwrap_or(0.0),
-            volume_m3: t.stem_volume_m3.filter(|_| volume),
-            whole_volume_m3: t.volume_m3.filter(|_| volume),
+            volume_m3: t.stem_volume_m3,
+            // Only a model that passed its QC carries the whole-tree volume.
+            whole_volume_m3: t
+                .volume_m3
+                .filter(|_| t.qsm_status == Some(qsm::QsmStatus::Ok)),
             species: None,
             wood_density: None,
             inside: t.inside_plot,

@@ -20,6 +20,11 @@ use crate::params::Check;
 pub struct QsmParams {
     /// Build segmentation, wood masks and QSMs at all (they cost more than the stem map).
     pub enabled: bool,
+    /// Scale the patch, shell, gap and fit sizes (here and in `leafwood`) up to the scan's
+    /// point spacing and each tree's bark noise (its breast-height fit RMSE), so that sparse
+    /// or noisy scans (handheld, quick TLS) still give patches with neighbours and surfaces
+    /// that read as wood; the defaults are the floor.
+    pub adapt_to_scan: bool,
     /// Cover patch (voxel) edge of the QSM graph (m).
     pub patch_m: f64,
     /// Longest gap the QSM graph bridges within a tree (m).
@@ -44,12 +49,27 @@ pub struct QsmParams {
     pub taper_tolerance: f64,
     /// The same on the stem (long and well sampled, so trusted more tightly).
     pub stem_taper_tolerance: f64,
+    /// QC: a model whose stem is shorter than this fraction of the tree height is `partial`
+    /// (the stem was lost in the crown), below half of it `failed`.
+    pub qc_min_stem_length_frac: f64,
+    /// QC: a stem longer than this fraction of the tree height wandered into branches.
+    pub qc_max_stem_length_frac: f64,
+    /// QC: branch volume above this multiple of the stem volume is implausible (foliage or
+    /// noise modelled as wood): `partial`, the whole-tree volume is not used.
+    pub qc_max_branch_stem_ratio: f64,
+    /// QC: the model's DBH further than this fraction from the breast-height fit is `partial`,
+    /// twice as far `failed`.
+    pub qc_max_dbh_diff_frac: f64,
+    /// QC: stem cylinders with a fitted radius (not set by taper), as a share of the stem
+    /// length, below which the stem is `partial`.
+    pub qc_min_fitted_stem_share: f64,
 }
 
 impl Default for QsmParams {
     fn default() -> Self {
         QsmParams {
             enabled: true,
+            adapt_to_scan: true,
             patch_m: 0.02,
             max_gap_m: 0.15,
             link_patches: 1.8,
@@ -62,6 +82,11 @@ impl Default for QsmParams {
             min_radius_m: 0.003,
             taper_tolerance: 0.35,
             stem_taper_tolerance: 0.35 / 3.0,
+            qc_min_stem_length_frac: 0.8,
+            qc_max_stem_length_frac: 1.15,
+            qc_max_branch_stem_ratio: 1.5,
+            qc_max_dbh_diff_frac: 0.1,
+            qc_min_fitted_stem_share: 0.3,
         }
     }
 }
@@ -84,6 +109,36 @@ impl QsmParams {
             self.stem_taper_tolerance,
             0.0,
             5.0,
+        );
+        c.range(
+            "qsm.qc_min_stem_length_frac",
+            self.qc_min_stem_length_frac,
+            0.0,
+            1.0,
+        );
+        c.range(
+            "qsm.qc_max_stem_length_frac",
+            self.qc_max_stem_length_frac,
+            1.0,
+            5.0,
+        );
+        c.range(
+            "qsm.qc_max_branch_stem_ratio",
+            self.qc_max_branch_stem_ratio,
+            0.0,
+            100.0,
+        );
+        c.range(
+            "qsm.qc_max_dbh_diff_frac",
+            self.qc_max_dbh_diff_frac,
+            0.0,
+            1.0,
+        );
+        c.range(
+            "qsm.qc_min_fitted_stem_share",
+            self.qc_min_fitted_stem_share,
+            0.0,
+            1.0,
         );
     }
 }
@@ -126,6 +181,151 @@ pub struct Qsm {
     pub dbh_cm: Option<f64>,
 }
 
+impl QsmParams {
+    /// These parameters scaled to a scan of point spacing `spacing` and bark noise `noise`
+    /// (both m): links must reach the next point, a shell must hold a few rings of points
+    /// for its circle, and the circle's inlier band must hold the noise.
+    pub fn adapted(&self, spacing: f64, noise: f64) -> QsmParams {
+        if !self.adapt_to_scan {
+            return self.clone();
+        }
+        QsmParams {
+            patch_m: self.patch_m.max(spacing),
+            max_gap_m: self.max_gap_m.max(3.0 * spacing),
+            shell_m: self.shell_m.max(3.0 * spacing),
+            fit_inlier_m: self.fit_inlier_m.max(1.5 * noise),
+            ..self.clone()
+        }
+    }
+}
+
+/// Whether a tree's cylinder model can be used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum QsmStatus {
+    /// Every check passed: the whole-tree volume can carry the biomass.
+    Ok,
+    /// The stem is usable but something else is not (see the reason): the whole-tree volume
+    /// is reported for inspection, not used.
+    Partial,
+    /// No usable model: its volumes are null.
+    Failed,
+}
+
+impl QsmStatus {
+    /// The name used in CSV.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            QsmStatus::Ok => "ok",
+            QsmStatus::Partial => "partial",
+            QsmStatus::Failed => "failed",
+        }
+    }
+}
+
+/// The QC of one tree's model against the tree's own measurements.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct QsmQc {
+    pub status: QsmStatus,
+    /// Every check that did not pass, `; `-joined.
+    pub reason: Option<String>,
+    /// Branch volume / stem volume.
+    pub branch_stem_ratio: Option<f64>,
+    /// Stem length / tree height.
+    pub stem_length_ratio: Option<f64>,
+}
+
+/// Checks a model against the tree's breast-height diameter (cm) and height (m).
+pub fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> QsmQc {
+    let failed = |why: &str| QsmQc {
+        status: QsmStatus::Failed,
+        reason: Some(why.to_string()),
+        branch_stem_ratio: None,
+        stem_length_ratio: None,
+    };
+    let Some(q) = model else {
+        return failed("no model: the tree's wood points did not form a connected graph");
+    };
+    if q.cylinders.is_empty() || q.stem_volume_m3 <= 0.0 {
+        return failed("no stem cylinders");
+    }
+    let ratio = q.branch_volume_m3 / q.stem_volume_m3;
+    let length = (height_m > 0.0).then(|| q.stem_length_m / height_m);
+    let mut out = QsmQc {
+        status: QsmStatus::Ok,
+        reason: None,
+        branch_stem_ratio: Some(ratio),
+        stem_length_ratio: length,
+    };
+    let mut why: Vec<String> = Vec::new();
+    let mut worst = QsmStatus::Ok;
+    let mut fail = |status: QsmStatus, text: String| {
+        worst = worst.max(status);
+        why.push(text);
+    };
+    match q.dbh_cm {
+        None => fail(
+            QsmStatus::Failed,
+            "no stem cylinder at breast height".into(),
+        ),
+        Some(d) if dbh_cm > 0.0 => {
+            let diff = (d / dbh_cm - 1.0).abs();
+            if diff > 2.0 * p.qc_max_dbh_diff_frac {
+                fail(
+                    QsmStatus::Failed,
+                    format!("model DBH {d:.1} cm vs fitted {dbh_cm:.1} cm"),
+                );
+            } else if diff > p.qc_max_dbh_diff_frac {
+                fail(
+                    QsmStatus::Partial,
+                    format!("model DBH {d:.1} cm vs fitted {dbh_cm:.1} cm"),
+                );
+            }
+        }
+        Some(_) => {}
+    }
+    if let Some(l) = length {
+        if l < 0.5 * p.qc_min_stem_length_frac {
+            fail(
+                QsmStatus::Failed,
+                format!("stem {:.0} % of the tree height", 100.0 * l),
+            );
+        } else if l < p.qc_min_stem_length_frac || l > p.qc_max_stem_length_frac {
+            fail(
+                QsmStatus::Partial,
+                format!("stem {:.0} % of the tree height", 100.0 * l),
+            );
+        }
+    }
+    if ratio > p.qc_max_branch_stem_ratio {
+        fail(
+            QsmStatus::Partial,
+            format!("branch volume {ratio:.1} × the stem: foliage likely modelled as wood"),
+        );
+    }
+    let stem_len: f64 = q
+        .cylinders
+        .iter()
+        .filter(|c| c.branch == 0)
+        .map(|c| c.length_m)
+        .sum();
+    let fitted: f64 = q
+        .cylinders
+        .iter()
+        .filter(|c| c.branch == 0 && c.fitted)
+        .map(|c| c.length_m)
+        .sum();
+    if stem_len > 0.0 && fitted / stem_len < p.qc_min_fitted_stem_share {
+        fail(
+            QsmStatus::Partial,
+            format!("{:.0} % of the stem fitted", 100.0 * fitted / stem_len),
+        );
+    }
+    out.status = worst;
+    out.reason = (!why.is_empty()).then(|| why.join("; "));
+    out
+}
+
 /// A fitted section: its centre and radius.
 type Section = (Vector3<f64>, f64);
 
@@ -166,19 +366,21 @@ pub fn build(
         p.bridge_neighbours,
         p.max_gap_m as f32,
     );
-    let zmin = centres
-        .iter()
-        .filter(|c| near_stem(c, stem_xy))
-        .map(|c| c[2] as f64)
+    // The tree is the largest connected piece that reaches the stem: a stray patch below the
+    // base (a ground remnant, a root, noise) must not become the root of a one-node model.
+    let (piece, sizes) = graph::components(&adj);
+    let tree = (0..centres.len())
+        .filter(|&i| near_stem(&centres[i], stem_xy))
+        .map(|i| piece[i])
+        .max_by_key(|&c| (sizes[c as usize], u32::MAX - c))?;
+    let base_patch = |i: usize| piece[i] == tree && near_stem(&centres[i], stem_xy);
+    let zmin = (0..centres.len())
+        .filter(|&i| base_patch(i))
+        .map(|i| centres[i][2] as f64)
         .fold(f64::INFINITY, f64::min);
-    if !zmin.is_finite() {
-        return None;
-    }
-    let roots: Vec<(u32, u32)> = centres
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| near_stem(c, stem_xy) && (c[2] as f64) <= zmin + p.shell_m)
-        .map(|(i, _)| (i as u32, 0))
+    let roots: Vec<(u32, u32)> = (0..centres.len())
+        .filter(|&i| base_patch(i) && (centres[i][2] as f64) <= zmin + p.shell_m)
+        .map(|i| (i as u32, 0))
         .collect();
     let paths = graph::shortest_paths(&adj, &roots);
     let mut nodes = skeleton(&adj, &paths, &members, p.shell_m);
@@ -190,7 +392,7 @@ pub fn build(
         Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
     };
     weigh(&mut nodes, wood);
-    nodes = prune_foliage(nodes);
+    nodes = prune_foliage(nodes, wood);
     for n in nodes.iter_mut() {
         let own: Vec<u32> = n
             .points
@@ -244,6 +446,7 @@ pub fn build(
     let base = base_z.min(zmin);
     let mut cyl = cylinders(&nodes, base);
     taper(&mut cyl, p);
+    pipe_cap(&mut cyl);
     Some(summarise(cyl, base, breast_m))
 }
 
@@ -529,14 +732,18 @@ fn weigh(nodes: &mut [Node], wood: &[bool]) {
     }
 }
 
-/// Drops nodes whose subtree is mostly foliage (their subtrees go with them, so parents
-/// still precede children) and keeps only wood points in the rest.
-fn prune_foliage(nodes: Vec<Node>) -> Vec<Node> {
+/// Drops nodes that are foliage themselves and carry mostly foliage above them (their
+/// subtrees go with them, so parents still precede children). A node of bark under a leafy
+/// crown stays: in a broadleaf or a handheld scan the whole tree is mostly foliage, and the
+/// stem must not go with it.
+fn prune_foliage(nodes: Vec<Node>, wood: &[bool]) -> Vec<Node> {
     let mut new_id = vec![NONE; nodes.len()];
     let mut out: Vec<Node> = Vec::with_capacity(nodes.len());
     for (i, mut n) in nodes.into_iter().enumerate() {
         let parent_kept = n.parent == NONE || new_id[n.parent as usize] != NONE;
-        if !parent_kept || 2 * n.wood < n.weight {
+        let own_wood = n.points.iter().filter(|&&k| wood[k as usize]).count();
+        let foliage = 2 * n.wood < n.weight && 2 * own_wood < n.points.len();
+        if !parent_kept || foliage {
             continue;
         }
         n.parent = if n.parent == NONE {
@@ -591,7 +798,101 @@ fn choose_main(nodes: &mut [Node]) {
     for (n, b) in nodes.iter_mut().zip(best) {
         n.main_child = b.1;
     }
+    follow_stem(nodes);
 }
+
+/// The stem continues only upward and straight: from the base, each stem node's continuation
+/// is the heaviest child whose subtree comes back within `STEM_MAX_TURN_DEG` of the stem's
+/// own recent axis within `STEM_LOOKAHEAD` shells; when no child does, the visible stem ends
+/// there and its children are branches. A whorl often joins the stem ring and a branch base
+/// into one shell piece whose centre lies beside the stem: the first node back on the axis is
+/// then re-attached to the stem directly and the pieces beside it stay a branch. Without this
+/// the heaviest-subtree rule walks the stem out along a crown branch (stems longer than the
+/// tree).
+fn follow_stem(nodes: &mut [Node]) {
+    let Some(mut i) = (0..nodes.len())
+        .filter(|&i| nodes[i].parent == NONE)
+        .max_by_key(|&i| (nodes[i].weight, usize::MAX - i))
+    else {
+        return;
+    };
+    let mut children: Vec<Vec<usize>> = vec![Vec::new(); nodes.len()];
+    for (k, n) in nodes.iter().enumerate() {
+        if n.parent != NONE {
+            children[n.parent as usize].push(k);
+        }
+    }
+    let heaviest = |nodes: &[Node], children: &[Vec<usize>], k: usize| {
+        children[k]
+            .iter()
+            .copied()
+            .max_by_key(|&c| (nodes[c].weight, usize::MAX - c))
+    };
+    let min_cos = STEM_MAX_TURN_DEG.to_radians().cos();
+    let mut chain = vec![i];
+    loop {
+        let from = chain[chain.len().saturating_sub(2 * TURN_REACH + 1)];
+        let stem_axis = if from == i {
+            Vector3::z()
+        } else {
+            (nodes[i].centre - nodes[from].centre).normalize()
+        };
+        let reach = nodes[chain[chain.len().saturating_sub(TURN_REACH + 1)]].centre;
+        let on_axis = |k: usize| {
+            let d = nodes[k].centre - reach;
+            d.norm() > 1e-9 && {
+                let d = d.normalize();
+                d.dot(&stem_axis) >= min_cos && d.z >= min_cos
+            }
+        };
+        // Per child: its weight and the first node of its heaviest line back on the axis.
+        // Weight discounted by the distance beside the stem's axis line, in stem radii: at a
+        // whorl the leader and a branch base both lie within the turn limit, the leader on
+        // the line and the branch a radius or more off it.
+        let scale = nodes[i].radius.max(STEM_MIN_RADIUS_M);
+        let score = |c: usize, k: usize| {
+            let off = nodes[k].centre - nodes[i].centre;
+            let beside = (off - stem_axis * off.dot(&stem_axis)).norm() / scale;
+            nodes[c].weight as f64 / (1.0 + beside * beside)
+        };
+        let next = children[i]
+            .iter()
+            .filter_map(|&c| {
+                let mut k = c;
+                for _ in 0..=STEM_LOOKAHEAD {
+                    if on_axis(k) {
+                        return Some((score(c, k), c, k));
+                    }
+                    k = heaviest(nodes, &children, k)?;
+                }
+                None
+            })
+            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+        let Some((_, c, k)) = next else {
+            nodes[i].main_child = NONE;
+            break;
+        };
+        if k != c {
+            let old = nodes[k].parent as usize;
+            children[old].retain(|&x| x != k);
+            nodes[old].main_child = NONE;
+            nodes[k].parent = i as u32;
+            children[i].push(k);
+        }
+        nodes[i].main_child = k as u32;
+        chain.push(k);
+        i = k;
+    }
+}
+
+/// Radius scale of the stem-continuation score before the sections have circles (m).
+const STEM_MIN_RADIUS_M: f64 = 0.03;
+
+/// Shells a stem may step beside its axis at a whorl before it is back on it.
+const STEM_LOOKAHEAD: usize = 8;
+
+/// Largest turn of the stem from its own axis over ≈ 0.6 m, and from the vertical (degrees).
+const STEM_MAX_TURN_DEG: f64 = 40.0;
 
 /// Nodes spanned by the directions that decide a continuation (≈ 0.3 m of 8 cm shells).
 const TURN_REACH: usize = 4;
@@ -810,6 +1111,41 @@ fn taper(cyl: &mut [Cylinder], p: &QsmParams) {
         }
     }
 }
+
+/// Caps each branch radius by the pipe model (a branch's cross-section is in proportion to
+/// the length it supports): r ≤ r_parent · √(L / L_parent), L the cylinder length at and
+/// above a cylinder, with `PIPE_FITTED_SLACK` for fitted circles. Unfitted nodes take their
+/// points' spread as the radius, and in a conifer crown that spread — or a circle through a
+/// needle clump — is the clump's, not the twig's; the cap keeps such nodes as thin as the
+/// wood they hang from allows. Parents precede children.
+fn pipe_cap(cyl: &mut [Cylinder]) {
+    let mut supported: Vec<f64> = cyl.iter().map(|c| c.length_m).collect();
+    for i in (0..cyl.len()).rev() {
+        if let Some(p) = cyl[i].parent {
+            supported[p as usize] += supported[i];
+        }
+    }
+    for i in 0..cyl.len() {
+        let Some(p) = cyl[i].parent else { continue };
+        let p = p as usize;
+        if cyl[i].branch == 0 || supported[p] <= 0.0 {
+            continue;
+        }
+        let slack = if cyl[i].fitted {
+            PIPE_FITTED_SLACK
+        } else {
+            PIPE_SLACK
+        };
+        // Never thicker than the parent, whatever the slack.
+        let cap = cyl[p].radius_m * (slack * (supported[i] / supported[p]).sqrt()).min(1.0);
+        cyl[i].radius_m = cyl[i].radius_m.min(cap);
+    }
+}
+
+/// How far a branch radius may exceed the pipe model's: real branches scatter around it, and
+/// a fitted circle is evidence, so it answers to a looser bound.
+const PIPE_SLACK: f64 = 1.25;
+const PIPE_FITTED_SLACK: f64 = 2.0;
 
 /// Least squares with Tukey reweighting; a flat line when fewer than 3 points; slope ≤ 0
 /// (radii do not grow toward the tip).

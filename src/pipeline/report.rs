@@ -84,6 +84,16 @@ pub struct TreeRow {
     pub qsm_branch_length_m: Option<f64>,
     /// QSM branches per order, first order first; `|`-joined in CSV.
     pub qsm_branches_by_order: Vec<usize>,
+    /// Whether the cylinder model can be used (absent when no model was asked for); a
+    /// `failed` model has null volumes, and only an `ok` one carries the biomass.
+    #[serde(default)]
+    pub qsm_status: Option<qsm::QsmStatus>,
+    /// The QC checks the model did not pass.
+    #[serde(default)]
+    pub qsm_reason: Option<String>,
+    /// QSM branch volume / stem volume.
+    #[serde(default)]
+    pub branch_stem_ratio: Option<f64>,
     #[serde(flatten)]
     pub carbon: TreeCarbon,
 }
@@ -92,9 +102,20 @@ pub struct TreeRow {
 pub struct CurveRow {
     pub tree_id: u32,
     pub height_m: f64,
+    /// The section's own circle (cm).
     pub diameter_cm: f64,
     pub fit_rmse_cm: f64,
     pub arc_deg: f64,
+    /// Inliers of the section's circle.
+    #[serde(default)]
+    pub n_points: usize,
+    /// The stem's taper at this height (cm): a weighted non-increasing fit over the sections,
+    /// sections off it left out. The stem curve to use; `diameter_cm` is the evidence.
+    #[serde(default)]
+    pub taper_cm: Option<f64>,
+    /// What the section's support lacks (empty when arc, points and residual are good).
+    #[serde(default)]
+    pub flags: Vec<dbh::SectionFlag>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
@@ -214,7 +235,9 @@ pub fn tree_rows(
     heights: &[height::TreeHeight],
     models: Vec<Option<qsm::Qsm>>,
     plot: &PlotContext,
+    p: &crate::params::Params,
 ) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
+    let (qsm_params, modelled) = (&p.qsm, p.qsm.enabled);
     let o = cloud.origin;
     let mut trees = Vec::new();
     let mut curves = Vec::new();
@@ -229,12 +252,19 @@ pub fn tree_rows(
         if !inside {
             flags.push(Flag::OutsidePlot);
         }
+        let tapered = dbh::taper(&s.curve, &p.dbh);
         let curve: Vec<(f64, f64)> = s
             .curve
             .iter()
-            .map(|c| (c.height_m, c.diameter_cm))
+            .zip(&tapered)
+            .map(|(c, t)| (c.height_m, t.0))
             .collect();
         let r6 = |v: f64| round(v, 6);
+        let qc = modelled.then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, qsm_params));
+        let usable = qc
+            .as_ref()
+            .is_some_and(|q| q.status != qsm::QsmStatus::Failed);
+        let model = model.filter(|_| usable);
         trees.push(TreeRow {
             tree_id: id,
             x,
@@ -249,10 +279,18 @@ pub fn tree_rows(
             flags,
             inside_plot: inside,
             volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
+            // The model's stem where it reaches the tree's height, else the taper curve's
+            // (a stem lost in the crown would report a fraction of its volume).
             stem_volume_m3: model
                 .as_ref()
+                .filter(|_| {
+                    qc.as_ref()
+                        .and_then(|q| q.stem_length_ratio)
+                        .is_some_and(|r| r >= qsm_params.qc_min_stem_length_frac)
+                })
                 .map(|q| r6(q.stem_volume_m3))
-                .or_else(|| biomass::curve_volume(&curve, h.m)),
+                .or_else(|| biomass::curve_volume(&curve, h.m))
+                .or_else(|| model.as_ref().map(|q| r6(q.stem_volume_m3))),
             branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
@@ -261,15 +299,24 @@ pub fn tree_rows(
             qsm_branches_by_order: model
                 .as_ref()
                 .map_or(Vec::new(), |q| q.branches_by_order.clone()),
+            qsm_status: qc.as_ref().map(|q| q.status),
+            qsm_reason: qc.as_ref().and_then(|q| q.reason.clone()),
+            branch_stem_ratio: qc
+                .as_ref()
+                .and_then(|q| q.branch_stem_ratio)
+                .map(|r| round(r, 3)),
             carbon: TreeCarbon::default(),
         });
-        for c in &s.curve {
+        for (c, (taper, flags)) in s.curve.iter().zip(tapered) {
             curves.push(CurveRow {
                 tree_id: id,
                 height_m: c.height_m,
                 diameter_cm: round(c.diameter_cm, 2),
                 fit_rmse_cm: round(c.rmse_cm, 3),
                 arc_deg: round(c.arc_deg, 1),
+                n_points: c.points,
+                taper_cm: Some(round(taper, 2)),
+                flags,
             });
         }
         if let Some(q) = model {

@@ -14,6 +14,10 @@ use crate::params::Params;
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct TreeModelMetrics {
     pub enabled: bool,
+    /// Point spacing the patch and feature sizes were scaled to (m).
+    pub spacing_m: f64,
+    /// Median over trees of the bark noise (breast-height fit RMSE) the sizes were scaled to (m).
+    pub noise_m: f64,
     pub wood_points: usize,
     pub models: usize,
     pub failed: usize,
@@ -53,11 +57,13 @@ pub fn segment_trees(
     (members, sm)
 }
 
-/// Separates wood in each tree and models it (one model per stem, `None` where it failed).
+/// Separates wood in each tree and models it (one model per stem, `None` where it failed);
+/// `spacing` is the scan's point spacing (m) the sizes are scaled to.
 pub fn models(
     cloud: &Cloud,
     stems: &[dbh::Stem],
     members: &[Vec<u32>],
+    spacing: f64,
     p: &Params,
 ) -> (Vec<Option<qsm::Qsm>>, TreeModelMetrics) {
     if !p.qsm.enabled || members.len() != stems.len() {
@@ -67,14 +73,17 @@ pub fn models(
         );
     }
     let breast = p.dbh.height_m;
+    let noise = |s: &dbh::Stem| (s.dbh.rmse_cm / 100.0).max(0.0);
     let built: Vec<(Option<qsm::Qsm>, usize)> = stems
         .par_iter()
         .zip(members)
         .map(|(s, ids)| {
             let pts: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
-            let (wood, wm) = leafwood::wood_mask(&pts, &p.leafwood);
+            let lw = p.leafwood.adapted(spacing, noise(s));
+            let qp = p.qsm.adapted(spacing, noise(s));
+            let (wood, wm) = leafwood::wood_mask(&pts, &lw);
             let q = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                qsm::build(&pts, &wood, s.z_ground, Some([s.x, s.y]), breast, &p.qsm)
+                qsm::build(&pts, &wood, s.z_ground, Some([s.x, s.y]), breast, &qp)
             }))
             .ok()
             .flatten();
@@ -82,8 +91,12 @@ pub fn models(
         })
         .collect();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
+    let mut noises: Vec<f64> = stems.iter().map(noise).collect();
+    noises.sort_by(f64::total_cmp);
     let m = TreeModelMetrics {
         enabled: true,
+        spacing_m: spacing,
+        noise_m: noises.get(noises.len() / 2).copied().unwrap_or(0.0),
         wood_points: built.iter().map(|b| b.1).sum(),
         models: built.len() - failed,
         failed,

@@ -802,13 +802,16 @@ impl Store {
             .await?;
         }
         for c in &out.curves {
-            sqlx::query("INSERT OR REPLACE INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg) VALUES (?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT OR REPLACE INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
                 .bind(&job.id)
                 .bind(c.tree_id as i64)
                 .bind(c.height_m)
                 .bind(c.diameter_cm)
                 .bind(c.fit_rmse_cm)
                 .bind(c.arc_deg)
+                .bind(c.n_points as i64)
+                .bind(c.taper_cm)
+                .bind(crate::io::tables::section_flags(&c.flags))
                 .execute(&mut *tx)
                 .await?;
         }
@@ -892,7 +895,7 @@ impl Store {
     }
 
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {
-        let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg FROM stem_curves WHERE job_id = ? ORDER BY tree_id, height_m").bind(job_id).fetch_all(&self.pool).await?;
+        let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags FROM stem_curves WHERE job_id = ? ORDER BY tree_id, height_m").bind(job_id).fetch_all(&self.pool).await?;
         Ok(rows
             .iter()
             .map(|r| CurveRow {
@@ -901,6 +904,13 @@ impl Store {
                 diameter_cm: r.get(2),
                 fit_rmse_cm: r.get(3),
                 arc_deg: r.get(4),
+                n_points: r.get::<i64, _>(5) as usize,
+                taper_cm: r.get(6),
+                flags: r
+                    .get::<String, _>(7)
+                    .split('|')
+                    .filter_map(crate::pipeline::dbh::SectionFlag::parse)
+                    .collect(),
             })
             .collect())
     }
