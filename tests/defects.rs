@@ -5,7 +5,6 @@
 mod common;
 
 use tlscarbon::cloud::Cloud;
-use tlscarbon::pipeline::validate::{Obs, Validation, compare};
 use tlscarbon::pipeline::{Flag, Output, PlotStatus};
 use tlscarbon::synth::{Scene, SceneSpec, generate};
 
@@ -14,33 +13,6 @@ fn run(scene: &Scene, sensor: &str) -> Output {
         r#"{{"name":"synthetic","crs":"local","sensor":"{sensor}"}}"#
     ));
     common::run(&Cloud::from_world(&scene.points, 0), &meta)
-}
-
-fn validation(scene: &Scene, out: &Output) -> Validation {
-    let det: Vec<Obs> = out
-        .trees
-        .iter()
-        .map(|t| Obs {
-            id: t.tree_id.to_string(),
-            x: t.x,
-            y: t.y,
-            dbh_cm: t.dbh_cm,
-            height_m: t.height_m,
-        })
-        .collect();
-    let truth: Vec<Obs> = scene
-        .trees
-        .iter()
-        .enumerate()
-        .map(|(i, t)| Obs {
-            id: i.to_string(),
-            x: t.x,
-            y: t.y,
-            dbh_cm: Some(t.dbh_cm),
-            height_m: Some(t.height_m),
-        })
-        .collect();
-    compare(&det, &truth, &Default::default())
 }
 
 /// DTM RMSE against the true terrain over the cells at least `margin` inside the plot.
@@ -80,7 +52,7 @@ fn below_ground_and_air_noise_change_nothing() {
     let noisy = generate(&noisy_spec(true));
     let clean = generate(&noisy_spec(false));
     let out = run(&noisy, "TLS");
-    let v = validation(&noisy, &out);
+    let v = common::validation(&noisy, &out);
     let dtm = dtm_rmse(&noisy, &out, 1.0);
     let noise = out
         .summary
@@ -171,7 +143,7 @@ fn suppressed_trees_get_their_own_height() {
         r#"{"name":"suppressed","crs":"local","sensor":"TLS","params":{"height":{"from_own_points":true}}}"#,
     );
     let out = common::run(&Cloud::from_world(&scene.points, 0), &meta);
-    let v = validation(&scene, &out);
+    let v = common::validation(&scene, &out);
     let err = |under: bool| -> Vec<f64> {
         v.pairs
             .iter()

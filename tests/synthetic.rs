@@ -1,57 +1,15 @@
 //! The pipeline against synthetic plots with exact truth (tlscarbon::synth).
-use std::sync::atomic::AtomicBool;
+mod common;
 
 use tlscarbon::cloud::Cloud;
-use tlscarbon::pipeline::biomass::WoodDensity;
-use tlscarbon::pipeline::validate::{Obs, compare};
-use tlscarbon::pipeline::{self, Hooks, Output};
-use tlscarbon::plot::PlotMeta;
+use tlscarbon::pipeline::Output;
 use tlscarbon::synth::{Scene, SceneSpec, generate};
 
 fn run(scene: &Scene) -> Output {
-    let cloud = Cloud::from_world(&scene.points, 0);
-    let meta =
-        PlotMeta::from_json(br#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#).unwrap();
-    let cancel = AtomicBool::new(false);
-    let hooks = Hooks {
-        progress: &|_, _| {},
-        cancel: &cancel,
-    };
-    let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None).unwrap();
-    pipeline::run(
-        cloud,
-        &plan,
-        &WoodDensity::empty("test"),
-        &mut pipeline::Runner::new(&hooks),
+    common::run(
+        &Cloud::from_world(&scene.points, 0),
+        &common::meta(r#"{"name":"synthetic","crs":"local","sensor":"TLS"}"#),
     )
-    .unwrap()
-}
-
-fn metrics(scene: &Scene, out: &Output) -> tlscarbon::pipeline::validate::Validation {
-    let det: Vec<Obs> = out
-        .trees
-        .iter()
-        .map(|t| Obs {
-            id: t.tree_id.to_string(),
-            x: t.x,
-            y: t.y,
-            dbh_cm: t.dbh_cm,
-            height_m: t.height_m,
-        })
-        .collect();
-    let truth: Vec<Obs> = scene
-        .trees
-        .iter()
-        .enumerate()
-        .map(|(i, t)| Obs {
-            id: i.to_string(),
-            x: t.x,
-            y: t.y,
-            dbh_cm: Some(t.dbh_cm),
-            height_m: Some(t.height_m),
-        })
-        .collect();
-    compare(&det, &truth, &Default::default())
 }
 
 fn dtm_rmse(scene: &Scene, out: &Output) -> f64 {
@@ -77,7 +35,7 @@ fn dtm_rmse(scene: &Scene, out: &Output) -> f64 {
 fn check(spec: SceneSpec) {
     let scene = generate(&spec);
     let out = run(&scene);
-    let v = metrics(&scene, &out);
+    let v = common::validation(&scene, &out);
     let dtm = dtm_rmse(&scene, &out);
     eprintln!(
         "slope {}° single_scan {}: {} pts, detected {} truth {} matched {} P {:.3} R {:.3} DBH bias {:.2} RMSE {:.2} cm, height RMSE {:.2} m, DTM RMSE {:.3} m",

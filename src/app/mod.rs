@@ -87,15 +87,6 @@ pub fn validate(
     p: &crate::params::MatchParams,
 ) -> Result<Validation> {
     let reference = io::tables::inventory(inventory_csv)?;
-    let detected: Vec<Obs> = trees
-        .iter()
-        .map(|t| Obs {
-            id: t.tree_id.to_string(),
-            x: t.x,
-            y: t.y,
-            dbh_cm: t.dbh_cm,
-            height_m: t.height_m,
-        })
-        .collect();
+    let detected: Vec<Obs> = trees.iter().map(Obs::from).collect();
     Ok(validate::compare(&detected, &reference, p))
 }

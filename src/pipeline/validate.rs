@@ -42,6 +42,18 @@ pub struct Obs {
     pub height_m: Option<f64>,
 }
 
+impl From<&super::TreeRow> for Obs {
+    fn from(t: &super::TreeRow) -> Obs {
+        Obs {
+            id: t.tree_id.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: t.dbh_cm,
+            height_m: t.height_m,
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, ToSchema)]
 pub struct Pair {
     pub detected: String,

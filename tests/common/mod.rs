@@ -44,3 +44,25 @@ pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
     )
     .expect("pipeline")
 }
+
+/// The run's trees matched against the scene's true trees.
+pub fn validation(
+    scene: &tlscarbon::synth::Scene,
+    out: &Output,
+) -> tlscarbon::pipeline::validate::Validation {
+    use tlscarbon::pipeline::validate::{Obs, compare};
+    let det: Vec<Obs> = out.trees.iter().map(Obs::from).collect();
+    let truth: Vec<Obs> = scene
+        .trees
+        .iter()
+        .enumerate()
+        .map(|(i, t)| Obs {
+            id: i.to_string(),
+            x: t.x,
+            y: t.y,
+            dbh_cm: Some(t.dbh_cm),
+            height_m: Some(t.height_m),
+        })
+        .collect();
+    compare(&det, &truth, &Default::default())
+}
