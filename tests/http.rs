@@ -665,3 +665,76 @@ async fn openapi_file_matches_the_code() {
         assert!(served["paths"].get(p).is_some(), "{p} undocumented");
     }
 }
+
+/// A plot the scan cannot measure (sparse airborne returns on a steep slope: no stems) is
+/// stored and served as such: the job succeeds, the summary and the run say
+/// `no_measurable_stems` with a reason, and the stock is null — never a 0 that reads as bare.
+#[tokio::test]
+async fn an_unmeasurable_plot_is_served_with_its_status_and_a_null_stock() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .bearer_auth(&e.admin)
+        .json(&json!({"name": "als steep", "crs": "local", "sensor": "ALS"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let plot = r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let spec = SceneSpec {
+        seed: 23,
+        size: 30.0,
+        trees: 10,
+        slope_deg: 35.0,
+        bumps_m: 1.0,
+        airborne: true,
+        ground_spacing: 0.27,
+        crown_points: 2500,
+        shrubs: 0,
+        noise_m: 0.03,
+        ..Default::default()
+    };
+    let path = las_of(&spec, &e.dir.path().join("als.las"));
+    let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    let id = submit(&e, &s, &plot).await;
+    let j = wait_state(
+        &e,
+        &s,
+        &id,
+        &["failed", "succeeded"],
+        Duration::from_secs(120),
+    )
+    .await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let get = |p: String| {
+        let (http, reader) = (e.http.clone(), e.reader.clone());
+        async move {
+            let r = http.get(p).bearer_auth(reader).send().await.unwrap();
+            assert_eq!(r.status(), StatusCode::OK);
+            r.json::<Value>().await.unwrap()
+        }
+    };
+    let v = get(s.url(&format!("/v1/plots/{plot}/summary"))).await;
+    let summary = if v["summary"].is_object() {
+        &v["summary"]
+    } else {
+        &v
+    };
+    assert_eq!(summary["status"], "no_measurable_stems", "{summary}");
+    assert!(
+        summary["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("pts/m²"))
+    );
+    assert!(summary["carbon"].is_null(), "{}", summary["carbon"]);
+    let runs = get(s.url(&format!("/v1/plots/{plot}/runs"))).await;
+    let run = &runs.as_array().unwrap()[0];
+    assert_eq!(run["status"], "no_measurable_stems", "{run}");
+    assert!(run["carbon_mg_ha"].is_null(), "{run}");
+}
