@@ -121,10 +121,10 @@ fn pine_through_the_pipeline(kind: &str) {
         (v / reference - 1.0).abs() < 0.08,
         "stem volume {v} vs {reference}"
     );
-    // The bar is 10 %; measured 0.82 of the height: the leader above ~15 m is reached
+    // The bar is 10 %; measured 0.87 of the height: the top of the leader is reached
     // in the graph only through needle clumps, and the stem ends where the visible stem does.
     assert!(
-        stem_length / height >= 0.75 && stem_length / height <= 1.1,
+        stem_length / height >= 0.85 && stem_length / height <= 1.1,
         "stem length {stem_length} for height {height}"
     );
     // Needle clumps kept as thin as the pipe model allows: branch volume 0.24 m3 = 0.50 × the

@@ -868,14 +868,18 @@ fn follow_stem(nodes: &mut [Node]) {
                 None
             })
             .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
-        let Some((_, c, k)) = next else {
+        let Some((_, c, k)) = next.or_else(|| across_gap(nodes, i, &stem_axis)) else {
             nodes[i].main_child = NONE;
             break;
         };
         if k != c {
-            let old = nodes[k].parent as usize;
-            children[old].retain(|&x| x != k);
-            nodes[old].main_child = NONE;
+            if nodes[k].parent != NONE {
+                let old = nodes[k].parent as usize;
+                children[old].retain(|&x| x != k);
+                if nodes[old].main_child == k as u32 {
+                    nodes[old].main_child = NONE;
+                }
+            }
             nodes[k].parent = i as u32;
             children[i].push(k);
         }
@@ -884,6 +888,26 @@ fn follow_stem(nodes: &mut [Node]) {
         i = k;
     }
 }
+
+/// Where no child continues the stem, the heaviest later node straight above it, within
+/// `STEM_GAP_M` along the axis and a couple of stem radii beside it: the leader seen again
+/// past an occlusion, which the graph reached only around it (through a branch). Later nodes
+/// only, so that re-attaching it keeps parents before children. Returns it as (score, node,
+/// node) for the caller's re-attachment.
+fn across_gap(nodes: &[Node], i: usize, axis: &Vector3<f64>) -> Option<(f64, usize, usize)> {
+    let beside = (2.0 * nodes[i].radius).max(STEM_MIN_RADIUS_M * 2.0);
+    (i + 1..nodes.len())
+        .filter(|&k| {
+            let d = nodes[k].centre - nodes[i].centre;
+            let along = d.dot(axis);
+            along > 0.0 && along <= STEM_GAP_M && (d - axis * along).norm() <= beside
+        })
+        .max_by_key(|&k| (nodes[k].weight, usize::MAX - k))
+        .map(|k| (nodes[k].weight as f64, usize::MAX, k))
+}
+
+/// Longest occlusion gap in the stem that is bridged straight up (m).
+const STEM_GAP_M: f64 = 1.0;
 
 /// Radius scale of the stem-continuation score before the sections have circles (m).
 const STEM_MIN_RADIUS_M: f64 = 0.03;
