@@ -392,3 +392,73 @@ fn carbon_on_the_pipelines_trees_gives_its_numbers() {
     }
     assert!(routes.contains("qsm_volume"), "{routes:?}");
 }
+
+/// A 20-tree plot (4 × 5 trees 5 m apart on flat ground, from `synth::tree`, each seen from its
+/// own two stations) with an understory of 40 shrubs: through the pipeline as an ordinary plot,
+/// the summed QSM volume of the trees against the exact wood volume.
+#[test]
+fn synthetic_plot_with_understory_sums_its_wood_volume() {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(5);
+    let mut points: Vec<[f64; 3]> = Vec::new();
+    let mut truth = Vec::new();
+    for k in 0..20u64 {
+        let (x, y) = (2.5 + 5.0 * (k % 4) as f64, 2.5 + 5.0 * (k / 4) as f64);
+        let t = tlscarbon::synth::tree(100 + k, 0.01, 0.05, 0.002, 0);
+        points.extend(t.points.iter().map(|p| [p[0] + x, p[1] + y, p[2]]));
+        truth.push((x, y, t.stem_volume_m3 + t.branch_volume_m3));
+    }
+    for i in 0..400 {
+        for j in 0..500 {
+            points.push([
+                i as f64 * 0.05,
+                j as f64 * 0.05,
+                rng.random_range(-0.01..0.01),
+            ]);
+        }
+    }
+    for _ in 0..40 {
+        let (cx, cy) = (rng.random_range(0.0..20.0), rng.random_range(0.0..25.0));
+        let (r, h) = (rng.random_range(0.3..0.8), rng.random_range(0.4..1.5));
+        for _ in 0..3000 {
+            let (a, d, z): (f64, f64, f64) = (
+                rng.random_range(0.0..std::f64::consts::TAU),
+                r * rng.random_range(0.0f64..1.0).sqrt(),
+                rng.random_range(0.05..h),
+            );
+            points.push([cx + d * a.cos(), cy + d * a.sin(), z]);
+        }
+    }
+    let cloud = tlscarbon::cloud::Cloud::from_world(&points, 0);
+    let out = common::run(
+        &cloud,
+        &common::meta(r#"{"name":"plot","crs":"local","sensor":"TLS"}"#),
+    );
+    let all: f64 = truth.iter().map(|t| t.2).sum();
+    let (mut found, mut modelled, mut measured, mut expected) = (0, 0, 0.0, 0.0);
+    for &(x, y, v) in &truth {
+        let Some(t) = out.trees.iter().find(|t| (t.x - x).hypot(t.y - y) < 0.5) else {
+            continue;
+        };
+        found += 1;
+        if let Some(m) = t.volume_m3 {
+            modelled += 1;
+            measured += m;
+            expected += v;
+        }
+        eprintln!(
+            "tree at ({x:.1}, {y:.1}): volume {:?} vs {v:.4}, qsm {:?} {:?}",
+            t.volume_m3, t.qsm_status, t.qsm_reason
+        );
+    }
+    eprintln!(
+        "plot: {found} of 20 trees found ({} reported), {modelled} with a usable model: their QSM volume {measured:.3} vs {expected:.3} m3 ({:+.1} %); all 20 trees' wood {all:.3} m3",
+        out.trees.len(),
+        100.0 * (measured / expected - 1.0)
+    );
+    assert_eq!(found, 20);
+    // Measured: one tree's model fails its QC (its volume is null, it takes the allometry).
+    assert!(modelled >= 19, "{modelled} usable models");
+    // The issue's bar, over the trees whose volume is reported: within 10 % of the truth.
+    assert!((measured / expected - 1.0).abs() <= 0.10);
+}

@@ -315,10 +315,12 @@ pub fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> Qsm
         .filter(|c| c.branch == 0 && c.fitted)
         .map(|c| c.length_m)
         .sum();
-    if stem_len > 0.0 && fitted / stem_len < p.qc_min_fitted_stem_share {
+    // (An empty float sum is −0.0, which would print as "-0 %".)
+    let share = (fitted / stem_len).max(0.0);
+    if stem_len > 0.0 && share < p.qc_min_fitted_stem_share {
         fail(
             QsmStatus::Partial,
-            format!("{:.0} % of the stem fitted", 100.0 * fitted / stem_len),
+            format!("{:.0} % of the stem fitted", 100.0 * share),
         );
     }
     out.status = worst;
