@@ -384,20 +384,31 @@ pub struct TreeInput {
     pub inside: bool,
 }
 
+/// Biomass and carbon of one tree.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct TreeCarbon {
+    /// Species the wood density and equations were looked up by (the tree's or the plot's).
     pub species: Option<String>,
+    /// Wood density used (g cm⁻³ = Mg m⁻³).
     pub wood_density: f64,
+    /// Its SD in the Monte Carlo draws (g cm⁻³).
     pub wd_sd: f64,
+    /// Where the density came from: `species`, `genus`, `family`, `user` or `default`.
     pub wd_level: String,
+    /// The model that gave the biomass: `qsm_volume`, `volume`, `chave2014`, `user:<taxon>`, ….
     pub biomass_route: String,
+    /// Above-ground biomass, point estimate (kg dry mass).
     pub agb_kg: f64,
+    /// Its Monte Carlo SD (kg).
     pub agb_sd: f64,
+    /// Its Monte Carlo 2.5 % and 97.5 % quantiles (kg).
     pub agb_p2_5: f64,
     pub agb_p97_5: f64,
+    /// Below-ground biomass from the root-to-shoot ratio (kg; 0 when disabled).
     pub bgb_kg: f64,
     /// Carbon fraction applied (species / genus override or the plot's).
     pub carbon_fraction: f64,
+    /// Carbon, above and below ground (kg C), with its 95 % interval.
     pub carbon_kg: f64,
     pub carbon_p2_5: f64,
     pub carbon_p97_5: f64,
@@ -406,14 +417,20 @@ pub struct TreeCarbon {
 /// Summary of a Monte Carlo distribution.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct Interval {
+    /// Mean of the draws.
     pub mean: f64,
+    /// Median of the draws.
     pub median: f64,
+    /// Standard deviation of the draws.
     pub sd: f64,
+    /// 2.5 % quantile.
     pub p2_5: f64,
+    /// 97.5 % quantile.
     pub p97_5: f64,
 }
 
 impl Interval {
+    /// The summary of a set of draws (all zeros when empty).
     pub fn of(mut v: Vec<f64>) -> Interval {
         if v.is_empty() {
             return Interval::default();
@@ -453,10 +470,14 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     }
 }
 
+/// The plot's stock with its Monte Carlo uncertainty.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct PlotCarbon {
+    /// Area the per-hectare values use (ha).
     pub area_ha: f64,
+    /// Trees inside the plot with a biomass.
     pub trees_counted: usize,
+    /// Trees inside the plot without one (no DBH, or no model on the asked route).
     pub trees_without_biomass: usize,
     /// Counted trees per biomass route (`qsm_volume`, `chave2014`, `volume`, …).
     #[serde(default)]
@@ -467,13 +488,17 @@ pub struct PlotCarbon {
     pub bgb_mg_ha: f64,
     /// Root-to-shoot ratio used, and where it came from.
     pub root_shoot: f64,
+    /// Where the ratio came from (`IPCC 2006 Table 4.4 (…)`, `params.biomass.root_shoot`, `none`).
     pub root_shoot_source: String,
     /// Carbon (above + below ground), Mg C ha⁻¹.
     pub carbon_mg_ha: Interval,
     /// CO₂ equivalent, Mg CO₂e ha⁻¹ (C × 44/12).
     pub co2e_mg_ha: Interval,
+    /// Monte Carlo draws.
     pub draws: usize,
+    /// Monte Carlo seed.
     pub seed: u64,
+    /// The wood density table used (name and SHA-256).
     pub wood_density_source: String,
 }
 

@@ -56,18 +56,28 @@ impl Flag {
 /// One tree as reported (world coordinates, units of the brief).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct TreeRow {
+    /// 1-based id within the run.
     pub tree_id: u32,
+    /// Stem position at breast height, in the plot's CRS (m).
     pub x: f64,
     pub y: f64,
+    /// Terrain height under the stem (m).
     pub z_ground: f64,
+    /// Diameter at breast height (`dbh.height_m` above local ground) from the circle fit (cm).
     pub dbh_cm: Option<f64>,
+    /// Tree height above local ground (m).
     pub height_m: Option<f64>,
+    /// RMSE of the breast-height circle fit (cm).
     pub fit_rmse_cm: Option<f64>,
+    /// Arc of the breast-height circle covered by points (degrees).
     pub arc_deg: Option<f64>,
+    /// Inliers of the breast-height circle.
     pub n_points: usize,
+    /// Lean of the stem axis from the vertical (degrees).
     pub lean_deg: Option<f64>,
     /// Quality flags (empty when clean); `|`-joined in CSV.
     pub flags: Vec<Flag>,
+    /// The stem stands inside the plot geometry (counted in the plot's totals).
     pub inside_plot: bool,
     /// Whole-tree wood volume from the QSM (m³).
     pub volume_m3: Option<f64>,
@@ -94,17 +104,23 @@ pub struct TreeRow {
     /// QSM branch volume / stem volume.
     #[serde(default)]
     pub branch_stem_ratio: Option<f64>,
+    /// Biomass and carbon of the tree, with its Monte Carlo interval and route.
     #[serde(flatten)]
     pub carbon: TreeCarbon,
 }
 
+/// One stem-curve section of a tree.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct CurveRow {
+    /// The tree's id in the run.
     pub tree_id: u32,
+    /// Height of the section above local ground (m).
     pub height_m: f64,
     /// The section's own circle (cm).
     pub diameter_cm: f64,
+    /// RMSE of that circle (cm).
     pub fit_rmse_cm: f64,
+    /// Arc of that circle covered by points (degrees).
     pub arc_deg: f64,
     /// Inliers of the section's circle.
     #[serde(default)]
@@ -118,20 +134,27 @@ pub struct CurveRow {
     pub flags: Vec<dbh::SectionFlag>,
 }
 
+/// The plot-level result of a run: counts, stand values, status, stock, QC and provenance.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct PlotSummary {
+    /// The plot's name.
     pub plot: String,
     /// The plot's CRS (`local` or `EPSG:n`), which the world coordinates are in.
     #[serde(default)]
     pub crs: String,
+    /// Trees reported.
     pub trees: usize,
+    /// Of those, standing inside the plot geometry.
     pub trees_inside: usize,
     /// Candidates that crashed or failed fitting and were dropped (the rest went on).
     pub trees_failed: usize,
+    /// Plot area the per-hectare values use (ha); none without a geometry or hull.
     pub area_ha: Option<f64>,
     /// `geometry`, `cloud_hull` or `none`.
     pub area_source: String,
+    /// Basal area of the trees inside (m² ha⁻¹).
     pub basal_area_m2_ha: Option<f64>,
+    /// Stem density of the trees inside (ha⁻¹).
     pub stems_ha: Option<f64>,
     /// Whether the plot could be measured; `carbon` is absent unless `ok`.
     #[serde(default)]
@@ -146,9 +169,13 @@ pub struct PlotSummary {
     pub carbon: Option<PlotCarbon>,
     /// QC of the scan registration, when the plot asked for one.
     pub registration: Option<register::RegistrationReport>,
+    /// Points read from the scans.
     pub input_points: usize,
+    /// World coordinates of the cloud's local origin (m).
     pub origin: [f64; 3],
+    /// Each stage's time, point counts and typed metrics, in order.
     pub stages: Vec<StageReport>,
+    /// Resolved parameters, their SHA-256 and the software version.
     pub provenance: Provenance,
 }
 
@@ -156,6 +183,7 @@ pub struct PlotSummary {
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PlotStatus {
+    /// Measured: the stock can be used.
     #[default]
     Ok,
     /// No stem could be measured at breast height: too sparse, or no trees.
@@ -165,6 +193,7 @@ pub enum PlotStatus {
 }
 
 impl PlotStatus {
+    /// The name used in the database and logs.
     pub fn as_str(&self) -> &'static str {
         match self {
             PlotStatus::Ok => "ok",
@@ -208,18 +237,25 @@ pub fn status(dtm: &DtmQc, trees: &[TreeRow], band_density: f64) -> (PlotStatus,
 /// The cylinders of one tree, world coordinates.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct TreeQsm {
+    /// The tree's id in the run.
     pub tree_id: u32,
+    /// Its cylinders, parents before children.
     pub cylinders: Vec<qsm::Cylinder>,
 }
 
 /// Everything a run produced.
 pub struct Output {
+    /// One row per tree.
     pub trees: Vec<TreeRow>,
+    /// The cylinder models that are not `failed`.
     pub qsm: Vec<TreeQsm>,
     /// Each tree's points (tree id, cloud) when `segment.export_points` asks for them.
     pub tree_points: Vec<(u32, Cloud)>,
+    /// Stem-curve sections of every tree.
     pub curves: Vec<CurveRow>,
+    /// The plot-level result.
     pub summary: PlotSummary,
+    /// Terrain, surface and canopy height models.
     pub dtm: Raster,
     pub dsm: Raster,
     pub chm: Raster,
