@@ -79,7 +79,11 @@ pub fn models(
         .zip(members)
         .map(|(s, ids)| {
             let pts: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
-            let lw = p.leafwood.adapted(spacing, noise(s));
+            let lw = if p.qsm.adapt_to_scan {
+                p.leafwood.adapted(spacing, noise(s))
+            } else {
+                p.leafwood.clone()
+            };
             let qp = p.qsm.adapted(spacing, noise(s));
             let (wood, wm) = leafwood::wood_mask(&pts, &lw);
             let q = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
