@@ -710,6 +710,28 @@ fn ring(c: [f64; 3], axis: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3
     }
 }
 
+/// Rings every `spacing` along `dir` from `start` over `len`, of radius `radius(s)` at
+/// distance `s`: the surface of a stem or a branch.
+fn rod(
+    start: [f64; 3],
+    dir: [f64; 3],
+    len: f64,
+    radius: impl Fn(f64) -> f64,
+    spacing: f64,
+    out: &mut Vec<[f64; 3]>,
+) {
+    let mut s = 0.0;
+    while s < len {
+        let c = [
+            start[0] + dir[0] * s,
+            start[1] + dir[1] * s,
+            start[2] + dir[2] * s,
+        ];
+        ring(c, dir, radius(s), spacing, out);
+        s += spacing;
+    }
+}
+
 /// A synthetic conifer with exact wood volume: a stem tapering linearly to a 1 cm leader at
 /// the top, whorls of 4–6 thin, near-horizontal branches every 0.4–0.7 m over the upper 60 %
 /// (shorter and thinner toward the top), and `needles` points per metre of branch scattered
@@ -726,17 +748,14 @@ pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: us
     );
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
     let mut surface = Vec::new();
-    let mut z = 0.0;
-    while z < height {
-        ring(
-            [0.0, 0.0, z],
-            [0.0, 0.0, 1.0],
-            radius_at(z),
-            spacing,
-            &mut surface,
-        );
-        z += spacing;
-    }
+    rod(
+        [0.0; 3],
+        [0.0, 0.0, 1.0],
+        height,
+        radius_at,
+        spacing,
+        &mut surface,
+    );
     let stem_volume_m3 = PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
     let mut branch_volume_m3 = 0.0;
     let mut sleeves = Vec::new();
@@ -753,16 +772,7 @@ pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: us
             let len = 0.3 + 2.2 * rel * rng.random_range(0.8..1.2);
             let rs = radius_at(zb);
             let start = [dir[0] * rs, dir[1] * rs, zb];
-            let mut s = 0.0;
-            while s < len {
-                let c = [
-                    start[0] + dir[0] * s,
-                    start[1] + dir[1] * s,
-                    start[2] + dir[2] * s,
-                ];
-                ring(c, dir, rb, spacing, &mut surface);
-                s += spacing;
-            }
+            rod(start, dir, len, |_| rb, spacing, &mut surface);
             branch_volume_m3 += PI * rb * rb * len;
             sleeves.push((start, dir, len));
         }
@@ -828,14 +838,14 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
     );
     let radius_at = |z: f64| r0 + (rt - r0) * z / height;
     let mut surface = Vec::new();
-    let ring = |c: [f64; 3], axis: [f64; 3], r: f64, out: &mut Vec<[f64; 3]>| {
-        ring(c, axis, r, spacing, out)
-    };
-    let mut z = 0.0;
-    while z < height {
-        ring([0.0, 0.0, z], [0.0, 0.0, 1.0], radius_at(z), &mut surface);
-        z += spacing;
-    }
+    rod(
+        [0.0; 3],
+        [0.0, 0.0, 1.0],
+        height,
+        radius_at,
+        spacing,
+        &mut surface,
+    );
     let stem_volume_m3 = std::f64::consts::PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
     let mut branch_volume_m3 = 0.0;
     let mut twigs = Vec::new();
@@ -849,20 +859,7 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
         let len = rng.random_range(1.0..2.5);
         let rs = radius_at(zb);
         let start = [dir[0] * rs, dir[1] * rs, zb + dir[2] * rs];
-        let mut s = 0.0;
-        while s < len {
-            ring(
-                [
-                    start[0] + dir[0] * s,
-                    start[1] + dir[1] * s,
-                    start[2] + dir[2] * s,
-                ],
-                dir,
-                rb,
-                &mut surface,
-            );
-            s += spacing;
-        }
+        rod(start, dir, len, |_| rb, spacing, &mut surface);
         branch_volume_m3 += std::f64::consts::PI * rb * rb * len;
         twigs.push((start, dir, len));
     }

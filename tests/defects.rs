@@ -192,26 +192,9 @@ fn suppressed_trees_get_their_own_height() {
     assert!(sr <= 1.0, "suppressed RMSE {sr}");
 }
 
-fn airborne_spec() -> SceneSpec {
-    // ~14 pts/m² of ground on a 35° slope with 1 m bumps: what an ALS flight sees.
-    SceneSpec {
-        seed: 23,
-        size: 60.0,
-        trees: 40,
-        slope_deg: 35.0,
-        bumps_m: 1.0,
-        airborne: true,
-        ground_spacing: 0.27,
-        crown_points: 2500,
-        shrubs: 0,
-        noise_m: 0.03,
-        ..Default::default()
-    }
-}
-
 #[test]
 fn airborne_steep_plot_has_terrain_and_says_it_has_no_stems() {
-    let scene = generate(&airborne_spec());
+    let scene = generate(&common::airborne_spec(60.0, 40));
     let out = run(&scene, "ALS");
     let dtm = dtm_rmse(&scene, &out, 3.0);
     let s = &out.summary;
@@ -241,7 +224,10 @@ fn airborne_steep_plot_has_terrain_and_says_it_has_no_stems() {
 #[test]
 fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
     let dir = tempfile::tempdir().unwrap();
-    let las = common::server::las_of(&airborne_spec(), &dir.path().join("als.las"));
+    let las = common::server::las_of(
+        &common::airborne_spec(60.0, 40),
+        &dir.path().join("als.las"),
+    );
     let plot = dir.path().join("plot.json");
     std::fs::write(&plot, r#"{"name":"als","crs":"local","sensor":"ALS"}"#).unwrap();
     let out = dir.path().join("out");

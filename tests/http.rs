@@ -673,32 +673,13 @@ async fn openapi_file_matches_the_code() {
 async fn an_unmeasurable_plot_is_served_with_its_status_and_a_null_stock() {
     let e = env();
     let s = Server::start(e.dir.path(), &[]);
-    let r = e
-        .http
-        .post(s.url("/v1/plots"))
-        .bearer_auth(&e.admin)
-        .json(&json!({"name": "als steep", "crs": "local", "sensor": "ALS"}))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), StatusCode::CREATED);
-    let plot = r.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let spec = SceneSpec {
-        seed: 23,
-        size: 30.0,
-        trees: 10,
-        slope_deg: 35.0,
-        bumps_m: 1.0,
-        airborne: true,
-        ground_spacing: 0.27,
-        crown_points: 2500,
-        shrubs: 0,
-        noise_m: 0.03,
-        ..Default::default()
-    };
+    let plot = create_plot_with(
+        &e,
+        &s,
+        &json!({"name": "als steep", "crs": "local", "sensor": "ALS"}),
+    )
+    .await;
+    let spec = common::airborne_spec(30.0, 10);
     let path = las_of(&spec, &e.dir.path().join("als.las"));
     let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
     assert_eq!(st, StatusCode::CREATED);

@@ -699,8 +699,8 @@ pub fn taper(curve: &[Section], p: &DbhParams) -> Vec<(f64, Vec<SectionFlag>)> {
         &kept.iter().map(|&i| d[i]).collect::<Vec<_>>(),
         &kept.iter().map(|&i| w[i]).collect::<Vec<_>>(),
     );
+    let hs: Vec<f64> = kept.iter().map(|&i| curve[i].height_m).collect();
     let at = |h: f64| -> f64 {
-        let hs: Vec<f64> = kept.iter().map(|&i| curve[i].height_m).collect();
         match hs.iter().position(|&k| k >= h) {
             None => refit.last().copied().unwrap_or(f64::NAN),
             Some(0) => refit[0],

@@ -270,31 +270,26 @@ pub fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> Qsm
         ),
         Some(d) if dbh_cm > 0.0 => {
             let diff = (d / dbh_cm - 1.0).abs();
-            if diff > 2.0 * p.qc_max_dbh_diff_frac {
-                fail(
-                    QsmStatus::Failed,
-                    format!("model DBH {d:.1} cm vs fitted {dbh_cm:.1} cm"),
-                );
-            } else if diff > p.qc_max_dbh_diff_frac {
-                fail(
-                    QsmStatus::Partial,
-                    format!("model DBH {d:.1} cm vs fitted {dbh_cm:.1} cm"),
-                );
+            let status = if diff > 2.0 * p.qc_max_dbh_diff_frac {
+                Some(QsmStatus::Failed)
+            } else {
+                (diff > p.qc_max_dbh_diff_frac).then_some(QsmStatus::Partial)
+            };
+            if let Some(st) = status {
+                fail(st, format!("model DBH {d:.1} cm vs fitted {dbh_cm:.1} cm"));
             }
         }
         Some(_) => {}
     }
     if let Some(l) = length {
-        if l < 0.5 * p.qc_min_stem_length_frac {
-            fail(
-                QsmStatus::Failed,
-                format!("stem {:.0} % of the tree height", 100.0 * l),
-            );
-        } else if l < p.qc_min_stem_length_frac || l > p.qc_max_stem_length_frac {
-            fail(
-                QsmStatus::Partial,
-                format!("stem {:.0} % of the tree height", 100.0 * l),
-            );
+        let status = if l < 0.5 * p.qc_min_stem_length_frac {
+            Some(QsmStatus::Failed)
+        } else {
+            (l < p.qc_min_stem_length_frac || l > p.qc_max_stem_length_frac)
+                .then_some(QsmStatus::Partial)
+        };
+        if let Some(st) = status {
+            fail(st, format!("stem {:.0} % of the tree height", 100.0 * l));
         }
     }
     if ratio > p.qc_max_branch_stem_ratio {
@@ -303,12 +298,7 @@ pub fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> Qsm
             format!("branch volume {ratio:.1} × the stem: foliage likely modelled as wood"),
         );
     }
-    let stem_len: f64 = q
-        .cylinders
-        .iter()
-        .filter(|c| c.branch == 0)
-        .map(|c| c.length_m)
-        .sum();
+    let stem_len = q.stem_length_m;
     let fitted: f64 = q
         .cylinders
         .iter()
@@ -805,17 +795,15 @@ fn choose_main(nodes: &mut [Node]) {
 
 /// The stem continues only upward and straight: from the base, each stem node's continuation
 /// is the heaviest child whose subtree comes back within `STEM_MAX_TURN_DEG` of the stem's
-/// own recent axis within `STEM_LOOKAHEAD` shells; when no child does, the visible stem ends
-/// there and its children are branches. A whorl often joins the stem ring and a branch base
+/// own recent axis within `STEM_LOOKAHEAD` shells; when no child does, the leader seen again
+/// straight above across an occlusion (`across_gap`), else the visible stem ends there and its
+/// children are branches. A whorl often joins the stem ring and a branch base
 /// into one shell piece whose centre lies beside the stem: the first node back on the axis is
 /// then re-attached to the stem directly and the pieces beside it stay a branch. Without this
 /// the heaviest-subtree rule walks the stem out along a crown branch (stems longer than the
 /// tree).
 fn follow_stem(nodes: &mut [Node]) {
-    let Some(mut i) = (0..nodes.len())
-        .filter(|&i| nodes[i].parent == NONE)
-        .max_by_key(|&i| (nodes[i].weight, usize::MAX - i))
-    else {
+    let Some(mut i) = stem_root(nodes) else {
         return;
     };
     let mut children: Vec<Vec<usize>> = vec![Vec::new(); nodes.len()];
@@ -847,10 +835,10 @@ fn follow_stem(nodes: &mut [Node]) {
                 d.dot(&stem_axis) >= min_cos && d.z >= min_cos
             }
         };
-        // Per child: its weight and the first node of its heaviest line back on the axis.
-        // Weight discounted by the distance beside the stem's axis line, in stem radii: at a
-        // whorl the leader and a branch base both lie within the turn limit, the leader on
-        // the line and the branch a radius or more off it.
+        // Per child: the first node of its heaviest line back on the axis, scored by the
+        // child's weight discounted by that node's distance beside the stem's axis line, in
+        // stem radii: at a whorl the leader and a branch base both lie within the turn limit,
+        // the leader on the line and the branch a radius or more off it.
         let scale = nodes[i].radius.max(STEM_MIN_RADIUS_M);
         let score = |c: usize, k: usize| {
             let off = nodes[k].centre - nodes[i].centre;
@@ -869,12 +857,14 @@ fn follow_stem(nodes: &mut [Node]) {
                 }
                 None
             })
-            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
-        let Some((_, c, k)) = next.or_else(|| across_gap(nodes, i, &stem_axis)) else {
+            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
+            .map(|(_, _, k)| k);
+        let Some(k) = next.or_else(|| across_gap(nodes, i, &stem_axis)) else {
             nodes[i].main_child = NONE;
             break;
         };
-        if k != c {
+        // A node found past a whorl or across a gap hangs from another node: move it here.
+        if nodes[k].parent != i as u32 {
             if nodes[k].parent != NONE {
                 let old = nodes[k].parent as usize;
                 children[old].retain(|&x| x != k);
@@ -891,12 +881,18 @@ fn follow_stem(nodes: &mut [Node]) {
     }
 }
 
+/// The root node the stem grows from: the heaviest root (the first of equals).
+fn stem_root(nodes: &[Node]) -> Option<usize> {
+    (0..nodes.len())
+        .filter(|&i| nodes[i].parent == NONE)
+        .max_by_key(|&i| (nodes[i].weight, usize::MAX - i))
+}
+
 /// Where no child continues the stem, the heaviest later node straight above it, within
 /// `STEM_GAP_M` along the axis and a couple of stem radii beside it: the leader seen again
 /// past an occlusion, which the graph reached only around it (through a branch). Later nodes
-/// only, so that re-attaching it keeps parents before children. Returns it as (score, node,
-/// node) for the caller's re-attachment.
-fn across_gap(nodes: &[Node], i: usize, axis: &Vector3<f64>) -> Option<(f64, usize, usize)> {
+/// only, so that re-attaching it keeps parents before children.
+fn across_gap(nodes: &[Node], i: usize, axis: &Vector3<f64>) -> Option<usize> {
     let beside = (2.0 * nodes[i].radius).max(STEM_MIN_RADIUS_M * 2.0);
     (i + 1..nodes.len())
         .filter(|&k| {
@@ -905,7 +901,6 @@ fn across_gap(nodes: &[Node], i: usize, axis: &Vector3<f64>) -> Option<(f64, usi
             along > 0.0 && along <= STEM_GAP_M && (d - axis * along).norm() <= beside
         })
         .max_by_key(|&k| (nodes[k].weight, usize::MAX - k))
-        .map(|k| (nodes[k].weight as f64, usize::MAX, k))
 }
 
 /// Longest occlusion gap in the stem that is bridged straight up (m).
@@ -1027,9 +1022,7 @@ fn cylinders(nodes: &[Node], base_z: f64) -> Vec<Cylinder> {
     let mut branch_of = vec![0u32; nodes.len()];
     let mut order_of = vec![0u32; nodes.len()];
     let mut next_branch = 1;
-    let stem_root = (0..nodes.len())
-        .filter(|&i| nodes[i].parent == NONE)
-        .max_by_key(|&i| (nodes[i].weight, usize::MAX - i));
+    let stem_root = stem_root(nodes);
     for (i, n) in nodes.iter().enumerate() {
         let (start, parent) = if n.parent == NONE {
             (

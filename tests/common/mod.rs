@@ -66,3 +66,21 @@ pub fn validation(
         .collect();
     compare(&det, &truth, &Default::default())
 }
+
+/// A sparse airborne plot of `size` m with `trees` trees: ~14 pts/m² of ground on a 35° slope
+/// with 1 m bumps, what an ALS flight sees, and no stem returns.
+pub fn airborne_spec(size: f64, trees: usize) -> tlscarbon::synth::SceneSpec {
+    tlscarbon::synth::SceneSpec {
+        seed: 23,
+        size,
+        trees,
+        slope_deg: 35.0,
+        bumps_m: 1.0,
+        airborne: true,
+        ground_spacing: 0.27,
+        crown_points: 2500,
+        shrubs: 0,
+        noise_m: 0.03,
+        ..Default::default()
+    }
+}

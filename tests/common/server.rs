@@ -128,11 +128,16 @@ pub fn small_spec(seed: u64) -> SceneSpec {
 }
 
 pub async fn create_plot(e: &Env, s: &Server, name: &str) -> String {
+    create_plot_with(e, s, &json!({"name": name, "crs": "local", "sensor": "TLS", "geometry": {"center": [5.0, 5.0], "radius_m": 5.0}, "forest_type": "temperate_conifer", "default_species": "Pinus sylvestris"})).await
+}
+
+/// Creates a plot from this JSON and returns its id.
+pub async fn create_plot_with(e: &Env, s: &Server, plot: &Value) -> String {
     let r = e
         .http
         .post(s.url("/v1/plots"))
         .bearer_auth(&e.admin)
-        .json(&json!({"name": name, "crs": "local", "sensor": "TLS", "geometry": {"center": [5.0, 5.0], "radius_m": 5.0}, "forest_type": "temperate_conifer", "default_species": "Pinus sylvestris"}))
+        .json(plot)
         .send()
         .await
         .unwrap();
