@@ -123,7 +123,6 @@ fn below_ground_and_air_noise_change_nothing() {
 }
 
 #[test]
-#[ignore = "known gap: heights from each tree's own points need a crown-aware segmentation (measured RMSE 4.0 m, bias -0.3 m; dominant -1.2 m, suppressed +1.4 m)"]
 fn suppressed_trees_get_their_own_height() {
     let scene = generate(&SceneSpec {
         seed: 22,
@@ -139,9 +138,7 @@ fn suppressed_trees_get_their_own_height() {
         "{suppressed} of {} under another crown",
         scene.trees.len()
     );
-    let meta = common::meta(
-        r#"{"name":"suppressed","crs":"local","sensor":"TLS","params":{"height":{"from_own_points":true}}}"#,
-    );
+    let meta = common::meta(r#"{"name":"suppressed","crs":"local","sensor":"TLS"}"#);
     let out = common::run(&Cloud::from_world(&scene.points, 0), &meta);
     let v = common::validation(&scene, &out);
     let err = |under: bool| -> Vec<f64> {

@@ -108,6 +108,15 @@ impl PartialOrd for Item {
 
 /// Dijkstra from `(node, label)` sources.
 pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths {
+    let started: Vec<(u32, u32, f32)> = sources.iter().map(|&(s, l)| (s, l, 0.0)).collect();
+    shortest_paths_from(adj, &started)
+}
+
+/// Dijkstra from `(node, label, start distance)` sources: a source already some way along a
+/// path (a stem section above breast height) starts with that distance, and keeps its label —
+/// a path of another label may not pass through it, however short. A node listed twice keeps
+/// its nearest start.
+pub fn shortest_paths_from(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32, f32)]) -> Paths {
     let n = adj.len();
     let mut p = Paths {
         dist: vec![f32::INFINITY; n],
@@ -115,20 +124,24 @@ pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths 
         label: vec![NONE; n],
     };
     let mut heap = BinaryHeap::new();
-    for &(s, l) in sources {
-        if (s as usize) < n && p.dist[s as usize] > 0.0 {
-            p.dist[s as usize] = 0.0;
+    let mut owner = vec![NONE; n];
+    for &(s, l, d) in sources {
+        if (s as usize) < n && d < p.dist[s as usize] {
+            p.dist[s as usize] = d;
             p.label[s as usize] = l;
-            heap.push(Item(0.0, s));
+            owner[s as usize] = l;
+            heap.push(Item(d, s));
         }
     }
     while let Some(Item(d, u)) = heap.pop() {
         if d > p.dist[u as usize] {
             continue;
         }
+        let l = p.label[u as usize];
         for &(v, w) in &adj[u as usize] {
             let nd = d + w;
-            if nd < p.dist[v as usize] {
+            let claimed = owner[v as usize] != NONE && owner[v as usize] != l;
+            if nd < p.dist[v as usize] && !claimed {
                 p.dist[v as usize] = nd;
                 p.pred[v as usize] = u;
                 p.label[v as usize] = p.label[u as usize];
@@ -153,5 +166,19 @@ mod tests {
         assert_eq!(&p.label[6..], &[9; 5]);
         assert!((p.dist[4] - 0.4).abs() < 1e-5);
         assert_eq!(p.pred[3], 2);
+    }
+
+    #[test]
+    fn a_claimed_source_is_not_crossed_by_another_label() {
+        // A line 0..10: label 7 starts at node 0; label 9 claims nodes 4..=6 with start 5.0
+        // (far along its own stem). Label 7 reaches node 4 sooner but may not pass; node 3 is
+        // its, nodes 4.. are 9's.
+        let pts: Vec<[f32; 3]> = (0..11).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
+        let idx = Index::new(&pts).unwrap();
+        let adj = neighbours(&pts, &idx, 0.11, 2, 0.5);
+        let p = shortest_paths_from(&adj, &[(0, 7, 0.0), (4, 9, 5.0), (5, 9, 5.0), (6, 9, 5.0)]);
+        assert_eq!(&p.label[..4], &[7; 4]);
+        assert_eq!(&p.label[4..], &[9; 7]);
+        assert!((p.dist[4] - 5.0).abs() < 1e-5 && (p.dist[10] - 5.4).abs() < 1e-5);
     }
 }

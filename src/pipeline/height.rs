@@ -1,8 +1,10 @@
-//! Tree height from the tree's own points: the top of the highest voxel holding several of
-//! the points the segmentation gave it (one stray point above a crown cannot be the top),
-//! above the DTM at its stem base. An understory tree under a neighbour's crown gets its own
-//! top, which no canopy model can see. Flags: `top_occluded` where the tree's top touches
-//! another tree's points (the crowns merge, the split between them is uncertain),
+//! Tree height from the tree's own points: the highest of the points the segmentation gave it
+//! that has several of them just below (one stray point above a crown cannot be the top) and
+//! lies within `max_radius_m` of its extended axis (a neighbour's crown piece given to it by
+//! the segmentation cannot either), above the DTM at its stem base. An understory tree under a
+//! neighbour's crown gets its own top, which no canopy model can see. Flags: `top_occluded`
+//! where the tree's top touches another tree's points (the crowns merge, the split between
+//! them is uncertain: the tree's own canopy peak decides when it has one),
 //! `height_from_chm` where the tree has too few points of its own.
 //!
 //! The canopy-model fallback: the stem axis (fitted to the upper half of the stem curve) is
@@ -25,13 +27,14 @@ use utoipa::ToSchema;
 use super::runner::StageMetrics;
 use crate::params::Check;
 
-/// Tree height from the canopy above each stem's extended axis.
+/// Tree height: the top of each tree's own points, the canopy above its extended axis as the
+/// fallback.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct HeightParams {
     /// Fallback radius around the extended axis when no canopy peak is found (m).
     pub search_radius_m: f64,
-    /// Largest distance from the extended axis to the tree's top (m).
+    /// Largest distance from the extended axis to the tree's top, own point or canopy peak (m).
     pub max_radius_m: f64,
     /// A canopy peak is no lower than any cell within this distance (m).
     pub peak_window_m: f64,
@@ -54,7 +57,7 @@ impl Default for HeightParams {
             max_radius_m: 2.5,
             peak_window_m: 0.75,
             from_whole_cloud: false,
-            from_own_points: false,
+            from_own_points: true,
             top_voxel_m: 0.25,
             top_min_points: 3,
             merge_distance_m: 0.5,
@@ -172,7 +175,7 @@ pub fn run(
     }
     let chm_h = heights(stems, chm, p);
     let own: Vec<Option<(f64, bool)>> = if p.from_own_points && members.len() == stems.len() {
-        own_tops(cloud, members, p)
+        own_tops(cloud, stems, members, p)
     } else {
         vec![None; stems.len()]
     };
@@ -185,14 +188,19 @@ pub fn run(
                 m: (top - s.z_ground).max(s.dbh.height_m),
                 flags: Vec::new(),
             },
-            // Merged crowns: the segmentation's split is uncertain, and the lower of the two
+            // Merged crowns: the segmentation's split is uncertain. A canopy peak that is
+            // this tree's (no other axis nearer) is its top; without one, the lower of the two
             // readings is the one a neighbour's crown has not inflated.
             Some((top, true)) => TreeHeight {
-                m: (top - s.z_ground).min(chm).max(s.dbh.height_m),
+                m: match chm {
+                    Chm::Peak(v) => v,
+                    Chm::Near(v) => (top - s.z_ground).min(v),
+                }
+                .max(s.dbh.height_m),
                 flags: vec![Flag::TopOccluded],
             },
             None => TreeHeight {
-                m: chm,
+                m: chm.value(),
                 flags: vec![Flag::HeightFromChm],
             },
         })
@@ -207,13 +215,27 @@ pub fn run(
     (out, m)
 }
 
-/// Per tree: the local z of its top (the highest point of the highest voxel holding
-/// `top_min_points` of its points) and whether another tree's points lie within
-/// `merge_distance_m` of it; `None` without such a voxel.
-fn own_tops(cloud: &Cloud, members: &[Vec<u32>], p: &HeightParams) -> Vec<Option<(f64, bool)>> {
-    let tops: Vec<Option<[f32; 3]>> = members
+/// Per tree: the local z of its top (the highest of its points within `max_radius_m` of its
+/// extended axis with `top_min_points` of its points around) and whether another tree's points
+/// lie within `merge_distance_m` of it; `None` without such a point. A crown piece of a
+/// neighbour that the segmentation gave the tree lies off its axis and cannot be its top.
+fn own_tops(
+    cloud: &Cloud,
+    stems: &[Stem],
+    members: &[Vec<u32>],
+    p: &HeightParams,
+) -> Vec<Option<(f64, bool)>> {
+    let tops: Vec<Option<[f32; 3]>> = stems
         .par_iter()
-        .map(|ids| top_of(cloud, ids, p.top_voxel_m, p.top_min_points))
+        .zip(members)
+        .map(|(s, ids)| {
+            let axis = Axis::of(s);
+            let near = |q: &[f32; 3]| {
+                let (ax, ay) = axis.at(q[2] as f64 - s.z_ground);
+                (q[0] as f64 - ax).hypot(q[1] as f64 - ay) <= p.max_radius_m
+            };
+            top_of(cloud, ids, near, p.top_voxel_m, p.top_min_points)
+        })
         .collect();
     // Owner of each coarse voxel near a top: the tree, or MIXED where several meet.
     const MIXED: u32 = u32::MAX;
@@ -253,10 +275,16 @@ fn own_tops(cloud: &Cloud, members: &[Vec<u32>], p: &HeightParams) -> Vec<Option
 
 const NONE_OWNER: u32 = u32::MAX - 1;
 
-/// The highest of `ids` with at least `min_points - 1` others of them below it within one
-/// voxel edge across and four down: a crown's sparse apex counts, a stray point above it
-/// does not.
-fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f32; 3]> {
+/// The highest of `ids` that `may_top` allows with at least `min_points - 1` others of them
+/// below it within one voxel edge across and four down: a crown's sparse apex counts, a stray
+/// point above it does not.
+fn top_of(
+    cloud: &Cloud,
+    ids: &[u32],
+    may_top: impl Fn(&[f32; 3]) -> bool,
+    cell: f64,
+    min_points: usize,
+) -> Option<[f32; 3]> {
     let mut columns: HashMap<(i64, i64), Vec<f32>> = HashMap::new();
     let col = |q: &[f32; 3]| {
         (
@@ -271,7 +299,11 @@ fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f
     for z in columns.values_mut() {
         z.sort_unstable_by(|a, b| b.total_cmp(a));
     }
-    let mut order: Vec<[f32; 3]> = ids.iter().map(|&i| cloud.xyz[i as usize]).collect();
+    let mut order: Vec<[f32; 3]> = ids
+        .iter()
+        .map(|&i| cloud.xyz[i as usize])
+        .filter(|q| may_top(q))
+        .collect();
     order.sort_unstable_by(|a, b| b[2].total_cmp(&a[2]));
     let depth = 4.0 * cell as f32;
     order.into_iter().find(|q| {
@@ -291,7 +323,22 @@ fn top_of(cloud: &Cloud, ids: &[u32], cell: f64, min_points: usize) -> Option<[f
     })
 }
 
-fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
+/// A canopy-model height: the tree's own peak, or the highest cell near its axis.
+#[derive(Clone, Copy)]
+enum Chm {
+    Peak(f64),
+    Near(f64),
+}
+
+impl Chm {
+    fn value(self) -> f64 {
+        match self {
+            Chm::Peak(v) | Chm::Near(v) => v,
+        }
+    }
+}
+
+fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<Chm> {
     let axes: Vec<Axis> = stems.iter().map(Axis::of).collect();
     let w = (p.peak_window_m / chm.cell as f64).round().max(1.0) as i64;
     axes.iter()
@@ -301,7 +348,7 @@ fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<f64> {
 }
 
 /// The CHM peak nearest to the extended axis (each candidate judged at its own height).
-fn height_of(k: usize, a: &Axis, axes: &[Axis], chm: &Raster, p: &HeightParams, w: i64) -> f64 {
+fn height_of(k: usize, a: &Axis, axes: &[Axis], chm: &Raster, p: &HeightParams, w: i64) -> Chm {
     let (tx, ty) = a.at(a.visible_top);
     let span = p.max_radius_m + 60.0 * a.ax.hypot(a.ay);
     let (i0, j0) = chm.index((tx - span) as f32, (ty - span) as f32);
@@ -335,7 +382,7 @@ fn height_of(k: usize, a: &Axis, axes: &[Axis], chm: &Raster, p: &HeightParams, 
             }
         }
     }
-    best.map_or(fallback, |(_, v)| v)
+    best.map_or(Chm::Near(fallback), |(_, v)| Chm::Peak(v))
 }
 
 /// No cell within `w` cells is higher.

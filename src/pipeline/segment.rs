@@ -26,6 +26,10 @@ pub struct SegmentParams {
     pub link_cells: f64,
     /// Nearest voxels (within `gap_m`) a voxel is also linked to, bridging occlusion gaps.
     pub bridge_neighbours: usize,
+    /// Grow each tree from every section of its stem curve, not from breast height only (each
+    /// section starting at its distance up the stem): a small tree whose crown touches a big
+    /// stem cannot climb that stem into the big crown.
+    pub seed_stem_curve: bool,
     /// A plot of one tree gives it every point above `min_height_m` (the `single_tree` preset).
     pub whole_cloud: bool,
     /// Keep each tree's points for export (`trees/tree_<id>.laz` from `process`).
@@ -40,6 +44,7 @@ impl Default for SegmentParams {
             min_height_m: 0.2,
             link_cells: 1.8,
             bridge_neighbours: 8,
+            seed_stem_curve: true,
             whole_cloud: false,
             export_points: false,
         }
@@ -56,9 +61,13 @@ impl SegmentParams {
     }
 }
 
-/// Where a tree's stem is: local x, y, the local z of its breast-height centre, and radius.
+/// A piece of a tree's stem the tree grows from: its tree (index), the local x, y, z of a
+/// stem section's centre, the section's radius (m), and how far along the stem it lies from
+/// breast height (m) — the graph distance a path up the stem would have reached it with.
 #[derive(Clone, Copy, Debug)]
 pub struct Seed {
+    pub tree: u32,
+    pub along_m: f64,
     pub x: f64,
     pub y: f64,
     pub z: f64,
@@ -72,7 +81,7 @@ pub struct SegmentMetrics {
     pub unassigned_points: usize,
 }
 
-/// Tree index (into `seeds`) per point, `NONE` for ground and unassigned points.
+/// Tree index (`Seed::tree`) per point, `NONE` for ground and unassigned points.
 pub fn segment(
     cloud: &Cloud,
     hag: &[f32],
@@ -104,18 +113,17 @@ pub fn segment(
         p.bridge_neighbours,
         p.gap_m as f32,
     );
-    let sources: Vec<(u32, u32)> = seeds
+    let sources: Vec<(u32, u32, f32)> = seeds
         .iter()
-        .enumerate()
-        .flat_map(|(k, s)| {
+        .flat_map(|s| {
             let reach = s.radius + 1.5 * cell;
             index
                 .within(&[s.x as f32, s.y as f32, s.z as f32], reach as f32)
                 .into_iter()
-                .map(move |v| (v, k as u32))
+                .map(move |v| (v, s.tree, s.along_m as f32))
         })
         .collect();
-    let paths = graph::shortest_paths(&adj, &sources);
+    let paths = graph::shortest_paths_from(&adj, &sources);
     let mut assigned = 0;
     for (g, &l) in groups.iter().zip(&paths.label) {
         if l != NONE {
@@ -165,12 +173,16 @@ mod tests {
         let o = cloud.origin;
         let seeds = [
             Seed {
+                tree: 0,
+                along_m: 0.0,
                 x: -o[0],
                 y: -o[1],
                 z: 1.3 - o[2],
                 radius: 0.1,
             },
             Seed {
+                tree: 1,
+                along_m: 0.0,
                 x: 2.0 - o[0],
                 y: -o[1],
                 z: 1.3 - o[2],

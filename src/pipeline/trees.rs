@@ -108,6 +108,28 @@ pub fn models(
     (built.into_iter().map(|b| b.0).collect(), m)
 }
 
+/// Where tree `k` grows from: its breast-height section, and with `along` every section of
+/// its stem curve as well, each at its distance from the breast-height centre.
+fn seeds(k: u32, s: &dbh::Stem, breast: f64, along: bool) -> Vec<segment::Seed> {
+    let at = |x: f64, y: f64, h: f64, d_cm: f64| segment::Seed {
+        tree: k,
+        along_m: (x - s.x).hypot(y - s.y).hypot(h - breast),
+        x,
+        y,
+        z: s.z_ground + h,
+        radius: d_cm / 200.0,
+    };
+    let mut out = vec![at(s.x, s.y, breast, s.dbh.diameter_cm)];
+    if along {
+        out.extend(
+            s.curve
+                .iter()
+                .map(|c| at(c.x, c.y, c.height_m, c.diameter_cm)),
+        );
+    }
+    out
+}
+
 /// Tree index per point: graph segmentation, or the whole cloud for a plot of one tree.
 fn labels(
     cloud: &Cloud,
@@ -133,12 +155,8 @@ fn labels(
     }
     let seeds: Vec<segment::Seed> = stems
         .iter()
-        .map(|s| segment::Seed {
-            x: s.x,
-            y: s.y,
-            z: s.z_ground + breast,
-            radius: s.dbh.diameter_cm / 200.0,
-        })
+        .enumerate()
+        .flat_map(|(k, s)| seeds(k as u32, s, breast, p.seed_stem_curve))
         .collect();
     segment::segment(cloud, hag, &seeds, p)
 }
