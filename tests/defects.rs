@@ -202,7 +202,8 @@ fn airborne_steep_plot_has_terrain_and_says_it_has_no_stems() {
         s.reason,
         s.dtm
     );
-    // 0.305 m measured at 35° with 1 m bumps; held at 0.35 m.
+    // 0.330 m measured at 35° with 1 m bumps (0.305 m with one angle for candidates above
+    // and below the facets); held at 0.35 m.
     assert!(dtm <= 0.35, "DTM RMSE {dtm} m");
     assert_eq!(s.status, PlotStatus::NoMeasurableStems);
     assert!(

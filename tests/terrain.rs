@@ -91,9 +91,9 @@ fn check(file: &str, sensor: &str, max_rmse: f64, min_within: f64) {
 
 #[test]
 fn lidr_topography_als() {
-    // Below the bar (0.3 m, 95 %): 0.31 m and 94.3 % measured — steep banks the
-    // file's classification keeps and the TIN densification does not. Held there.
-    check("lidr/Topography.laz", "ALS", 0.32, 0.94);
+    // 0.292 m and 95.1 % measured (0.308 m, 94.3 % before candidates above a flat facet
+    // met a stricter angle: the low vegetation along the banks had joined the TIN).
+    check("lidr/Topography.laz", "ALS", 0.3, 0.95);
 }
 
 #[test]

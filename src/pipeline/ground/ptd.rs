@@ -1,7 +1,8 @@
 //! Progressive TIN densification (after Axelsson 2000), the ground filter for sparse clouds
 //! (airborne, UAV, the far field of a terrestrial scan). The lowest point of every coarse cell
 //! seeds a TIN; then, round after round, the lowest point of each fine cell joins when it lies
-//! close to the facet above or below it and sees the facet's corners at a shallow angle. The
+//! close to the facet above or below it and sees the facet's corners at a shallow angle (more
+//! shallow above a flat facet, where shrubs stand). The
 //! angle is measured against the facet, so steep but smooth terrain is followed as readily as
 //! flat ground, while a low branch or a crown under which no ground return exists is not.
 use rayon::prelude::*;
@@ -30,6 +31,13 @@ pub struct PtdParams {
     pub max_distance_m: f64,
     /// Largest angle between the facet and the lines from a candidate to its corners (degrees).
     pub max_angle_deg: f64,
+    /// The angle for a candidate *above* a flat facet (degrees), rising linearly to
+    /// `max_angle_deg` as the facet's slope reaches `above_relax_slope_deg`. Low shrubs and
+    /// branches lie above the ground and see a coarse TIN's far corners at a shallow angle;
+    /// on a steep slope the crest of a bump does the same and must still join.
+    pub above_angle_deg: f64,
+    /// Facet slope from which a candidate above it gets `max_angle_deg` (degrees).
+    pub above_relax_slope_deg: f64,
     /// Densification rounds at most.
     pub max_iterations: usize,
     /// A seed more than this above the plane of its neighbour seeds is no ground (m).
@@ -43,6 +51,8 @@ impl Default for PtdParams {
             candidate_cell_m: 0.5,
             max_distance_m: 1.0,
             max_angle_deg: 15.0,
+            above_angle_deg: 10.0,
+            above_relax_slope_deg: 30.0,
             max_iterations: 40,
             seed_tolerance_m: 1.5,
         }
@@ -65,6 +75,18 @@ impl PtdParams {
             10.0,
         );
         c.range("ground.filter.max_angle_deg", self.max_angle_deg, 0.1, 60.0);
+        c.range(
+            "ground.filter.above_angle_deg",
+            self.above_angle_deg,
+            0.1,
+            self.max_angle_deg,
+        );
+        c.range(
+            "ground.filter.above_relax_slope_deg",
+            self.above_relax_slope_deg,
+            0.1,
+            90.0,
+        );
         c.count("ground.filter.max_iterations", self.max_iterations, 1, 1000);
         c.range(
             "ground.filter.seed_tolerance_m",
@@ -152,7 +174,6 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
         return (raster, 0);
     };
     let mut joined = vec![false; cands.len()];
-    let sin_max = p.max_angle_deg.to_radians().sin();
     let mut rounds = 0;
     while rounds < p.max_iterations {
         rounds += 1;
@@ -161,9 +182,7 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
             .par_iter()
             .enumerate()
             .filter(|(k, _)| !joined[*k])
-            .filter_map(|(k, q)| {
-                offer(&tin, q, p.max_distance_m, sin_max).map(|(face, d)| (face, d, k))
-            })
+            .filter_map(|(k, q)| offer(&tin, q, p).map(|(face, d)| (face, d, k)))
             .collect();
         let mut best: std::collections::HashMap<usize, (f64, usize)> =
             std::collections::HashMap::new();
@@ -197,12 +216,7 @@ pub fn surface(cloud: &Cloud, p: &PtdParams, lo: [f32; 3], hi: [f32; 3]) -> (Ras
 }
 
 /// The facet a candidate would join and its distance to it, when close and shallow enough.
-fn offer(
-    tin: &DelaunayTriangulation<Vertex>,
-    q: &[f64; 3],
-    max_d: f64,
-    sin_max: f64,
-) -> Option<(usize, f64)> {
+fn offer(tin: &DelaunayTriangulation<Vertex>, q: &[f64; 3], p: &PtdParams) -> Option<(usize, f64)> {
     let face = match tin.locate(Point2::new(q[0], q[1])) {
         PositionInTriangulation::OnFace(f) => f,
         PositionInTriangulation::OnEdge(e) => {
@@ -224,24 +238,42 @@ fn offer(
         .vertices()
         .map(|h| [h.position().x, h.position().y, h.data().z]);
     let d = q[2] - facet_z(&v, q[0], q[1])?;
+    let angle = if d > 0.0 {
+        let w = (facet_slope(&v).to_degrees() / p.above_relax_slope_deg).min(1.0);
+        p.above_angle_deg * (1.0 - w) + p.max_angle_deg * w
+    } else {
+        p.max_angle_deg
+    };
+    let sin_max = angle.to_radians().sin();
     let steep = v.iter().any(|c| {
         let l = ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2)).sqrt();
         l > 1e-9 && d.abs() / l > sin_max
     });
-    (d.abs() <= max_d && !steep).then_some((face.index(), d.abs()))
+    (d.abs() <= p.max_distance_m && !steep).then_some((face.index(), d.abs()))
 }
 
-/// Height of the plane through three points at (x, y).
-fn facet_z(v: &[[f64; 3]; 3], x: f64, y: f64) -> Option<f64> {
+/// Normal (unnormalised) of the plane through three points.
+fn normal(v: &[[f64; 3]; 3]) -> [f64; 3] {
     let (a, b) = (
         [v[1][0] - v[0][0], v[1][1] - v[0][1], v[1][2] - v[0][2]],
         [v[2][0] - v[0][0], v[2][1] - v[0][1], v[2][2] - v[0][2]],
     );
-    let n = [
+    [
         a[1] * b[2] - a[2] * b[1],
         a[2] * b[0] - a[0] * b[2],
         a[0] * b[1] - a[1] * b[0],
-    ];
+    ]
+}
+
+/// Slope of the plane through three points (radians).
+fn facet_slope(v: &[[f64; 3]; 3]) -> f64 {
+    let n = normal(v);
+    n[0].hypot(n[1]).atan2(n[2].abs())
+}
+
+/// Height of the plane through three points at (x, y).
+fn facet_z(v: &[[f64; 3]; 3], x: f64, y: f64) -> Option<f64> {
+    let n = normal(v);
     if n[2].abs() < 1e-12 {
         return None;
     }
