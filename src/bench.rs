@@ -11,7 +11,7 @@ use crate::params::Params;
 use crate::synth::{SceneSpec, generate};
 
 /// Resident and peak resident memory (bytes) of a process, from /proc.
-pub fn rss(pid: u32) -> (u64, u64) {
+pub(crate) fn rss(pid: u32) -> (u64, u64) {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     let field = |k: &str| {
         s.lines()
@@ -47,7 +47,7 @@ fn mb(b: u64) -> f64 {
 }
 
 /// A synthetic plot of about `points` points: the default scene scaled in area.
-pub fn scene_of(points: usize, seed: u64) -> SceneSpec {
+pub(crate) fn scene_of(points: usize, seed: u64) -> SceneSpec {
     let base = SceneSpec::default();
     // The default 30 m scene with 20 trees holds about 2 M points.
     let scale = (points as f64 / 2.0e6).max(0.05);

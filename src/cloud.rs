@@ -47,7 +47,7 @@ impl Cloud {
         }
     }
 
-    pub fn with_origin(origin: [f64; 3]) -> Cloud {
+    pub(crate) fn with_origin(origin: [f64; 3]) -> Cloud {
         Cloud {
             origin,
             ..Default::default()
@@ -62,21 +62,21 @@ impl Cloud {
         self.xyz.is_empty()
     }
 
-    pub fn push_world(&mut self, p: [f64; 3], scan: u16, class: u8) {
+    pub(crate) fn push_world(&mut self, p: [f64; 3], scan: u16, class: u8) {
         self.xyz.push(local(&p, &self.origin));
         self.scan.push(scan);
         self.class.push(class);
     }
 
     /// Appends point `i` of `other` (same origin).
-    pub fn push_from(&mut self, other: &Cloud, i: usize) {
+    pub(crate) fn push_from(&mut self, other: &Cloud, i: usize) {
         self.xyz.push(other.xyz[i]);
         self.scan.push(other.scan[i]);
         self.class.push(other.class[i]);
     }
 
     /// The points at `ids`, as a cloud of their own (same origin).
-    pub fn subset(&self, ids: &[u32]) -> Cloud {
+    pub(crate) fn subset(&self, ids: &[u32]) -> Cloud {
         let mut c = Cloud::with_origin(self.origin);
         c.xyz = ids.iter().map(|&i| self.xyz[i as usize]).collect();
         c.scan = ids.iter().map(|&i| self.scan[i as usize]).collect();
@@ -85,7 +85,7 @@ impl Cloud {
     }
 
     /// Keeps the points whose mask entry is true.
-    pub fn select(&self, keep: &[bool]) -> Cloud {
+    pub(crate) fn select(&self, keep: &[bool]) -> Cloud {
         let n = keep.iter().filter(|k| **k).count();
         let mut out = Cloud::with_origin(self.origin);
         out.xyz.reserve_exact(n);
@@ -148,7 +148,7 @@ fn local(p: &[f64; 3], o: &[f64; 3]) -> [f32; 3] {
 }
 
 /// Per-axis minimum floored to whole metres (0 for an empty input).
-pub fn floor_min(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
+pub(crate) fn floor_min(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
     let mut lo = [f64::INFINITY; 3];
     for p in points {
         for a in 0..3 {

@@ -162,23 +162,23 @@ impl Config {
         })
     }
 
-    pub fn uploads_dir(&self) -> PathBuf {
+    pub(crate) fn uploads_dir(&self) -> PathBuf {
         self.data_dir.join("uploads")
     }
 
-    pub fn scans_dir(&self) -> PathBuf {
+    pub(crate) fn scans_dir(&self) -> PathBuf {
         self.data_dir.join("scans")
     }
 
     /// Working directories of running jobs.
-    pub fn jobs_dir(&self) -> PathBuf {
+    pub(crate) fn jobs_dir(&self) -> PathBuf {
         self.data_dir.join("jobs")
     }
 }
 
 /// The wood density table to use: the explicit path (flag or `TLSCARBON_WOOD_DENSITY`), else
 /// `DATA_DIR/wood_density.csv` when it exists, else none (every tree takes the plot default).
-pub fn wood_density_path(explicit: Option<&Path>, data_dir: &Path) -> Option<PathBuf> {
+pub(crate) fn wood_density_path(explicit: Option<&Path>, data_dir: &Path) -> Option<PathBuf> {
     explicit
         .map(Path::to_path_buf)
         .or_else(|| Some(data_dir.join("wood_density.csv")).filter(|p| p.is_file()))

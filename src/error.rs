@@ -45,7 +45,7 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     /// An [`Error::Invalid`] with this message.
-    pub fn invalid(msg: impl Into<String>) -> Self {
+    pub(crate) fn invalid(msg: impl Into<String>) -> Self {
         Error::Invalid(msg.into())
     }
     /// An [`Error::Stage`] of `stage` with this reason.
@@ -56,7 +56,7 @@ impl Error {
         }
     }
     /// An [`Error::Internal`] with this message.
-    pub fn internal(msg: impl Into<String>) -> Self {
+    pub(crate) fn internal(msg: impl Into<String>) -> Self {
         Error::Internal(msg.into())
     }
 }

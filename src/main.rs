@@ -96,6 +96,7 @@ enum Cmd {
         database_url: Option<String>,
     },
     /// Write a synthetic plot with exact truth: OUT (.las/.laz) and OUT.truth.csv beside it.
+    #[cfg(feature = "testkit")]
     Synth {
         /// Output cloud (.las or .laz).
         out: PathBuf,
@@ -134,6 +135,7 @@ enum Cmd {
         wood_density: Option<PathBuf>,
     },
     /// Benchmarks: `bench pipeline --points N` or `bench upload --mb N`.
+    #[cfg(feature = "testkit")]
     Bench {
         #[command(subcommand)]
         what: BenchCmd,
@@ -175,6 +177,7 @@ impl Control {
     }
 }
 
+#[cfg(feature = "testkit")]
 #[derive(Subcommand)]
 enum BenchCmd {
     /// Points/s and peak RSS per stage on a generated plot (written to LAZ and read back).
@@ -324,6 +327,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }),
+        #[cfg(feature = "testkit")]
         Cmd::Synth { out, seed, size, trees, slope_deg } => {
             let spec = tlscarbon::synth::SceneSpec { seed, size, trees, slope_deg, ..Default::default() };
             let scene = tlscarbon::synth::generate(&spec);
@@ -347,6 +351,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Carbon { trees, plot, out, seed, draws, wood_density } => carbon(&trees, plot, &out, seed, draws, wood_density),
+        #[cfg(feature = "testkit")]
         Cmd::Bench { what } => {
             let dir = tempfile::tempdir()?;
             match what {

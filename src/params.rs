@@ -51,7 +51,7 @@ pub struct Params {
 /// the whole cloud is that tree and its height), it may have no terrain (the stem base is the
 /// ground, so nothing lies below the ground either: no low-noise filter), and it has no area
 /// of its own.
-pub fn single_tree_preset() -> serde_json::Value {
+pub(crate) fn single_tree_preset() -> serde_json::Value {
     serde_json::json!({
         "noise": {"low": false},
         "stems": {"split_forks": false},
@@ -64,12 +64,12 @@ pub fn single_tree_preset() -> serde_json::Value {
 
 impl Params {
     /// Defaults with a partial JSON object merged over them.
-    pub fn with_overrides(overrides: Option<&serde_json::Value>) -> Result<Params> {
+    pub(crate) fn with_overrides(overrides: Option<&serde_json::Value>) -> Result<Params> {
         Params::layered(&[overrides])
     }
 
     /// Defaults with several partial objects merged over them in order (later wins).
-    pub fn layered(layers: &[Option<&serde_json::Value>]) -> Result<Params> {
+    pub(crate) fn layered(layers: &[Option<&serde_json::Value>]) -> Result<Params> {
         let mut base = serde_json::to_value(Params::default())?;
         for o in layers.iter().flatten() {
             if !o.is_object() && !o.is_null() {

@@ -95,7 +95,7 @@ pub fn openapi_json() -> String {
     ApiDoc::openapi().to_pretty_json().unwrap_or_default()
 }
 
-pub fn router(state: AppState) -> Router {
+pub(crate) fn router(state: AppState) -> Router {
     let body_idle = state.config.body_timeout;
     let v1 = Router::new()
         .route("/plots", post(plots::create_plot).get(plots::list_plots))

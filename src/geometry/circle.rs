@@ -33,7 +33,7 @@ pub struct Fit {
 }
 
 /// Taubin fit (Chernov's Newton iteration on the characteristic polynomial).
-pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
+pub(crate) fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
     let n = pts.len();
     if n < 3 {
         return None;
@@ -86,7 +86,7 @@ pub fn taubin(pts: &[[f64; 2]]) -> Option<Circle> {
 }
 
 /// Geometric fit minimising Σ(‖p − c‖ − r)² by Levenberg–Marquardt from `start`.
-pub fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
+pub(crate) fn geometric(pts: &[[f64; 2]], start: Circle) -> Circle {
     let normal = |x: &Vector3<f64>| {
         let c = Circle::from(*x);
         let mut n = Normal::zeros();
@@ -170,7 +170,7 @@ pub struct RobustOpts {
 /// lowest robust cost wins. Judging refined candidates,
 /// not raw samples, keeps a half-seen stem from flipping between two readings when the input
 /// changes slightly.
-pub fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
+pub(crate) fn robust(pts: &[[f64; 2]], o: &RobustOpts) -> Option<Fit> {
     if pts.len() < 5 {
         return None;
     }
@@ -314,7 +314,7 @@ fn tukey(pts: &[[f64; 2]], start: Circle, inlier: f64) -> (Circle, f64) {
 }
 
 /// 360° minus the largest angular gap between points around the centre.
-pub fn arc_coverage(pts: &[[f64; 2]], c: &Circle) -> f64 {
+pub(crate) fn arc_coverage(pts: &[[f64; 2]], c: &Circle) -> f64 {
     if pts.len() < 2 {
         return 0.0;
     }

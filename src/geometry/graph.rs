@@ -11,7 +11,7 @@ pub const NONE: u32 = u32::MAX;
 
 /// Edges of each sample: every sample within `radius`, plus its `k` nearest within `max_gap`
 /// (these bridge small occlusion gaps). Weights are Euclidean distances.
-pub fn neighbours(
+pub(crate) fn neighbours(
     points: &[[f32; 3]],
     index: &Index,
     radius: f32,
@@ -53,7 +53,7 @@ fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
 
 /// Connected component of each node (labels 0.., in order of each component's lowest node)
 /// and the size of each component.
-pub fn components(adj: &[Vec<(u32, f32)>]) -> (Vec<u32>, Vec<usize>) {
+pub(crate) fn components(adj: &[Vec<(u32, f32)>]) -> (Vec<u32>, Vec<usize>) {
     let mut label = vec![NONE; adj.len()];
     let mut sizes = Vec::new();
     let mut stack = Vec::new();
@@ -107,7 +107,7 @@ impl PartialOrd for Item {
 }
 
 /// Dijkstra from `(node, label)` sources.
-pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths {
+pub(crate) fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths {
     let started: Vec<(u32, u32, f32)> = sources.iter().map(|&(s, l)| (s, l, 0.0)).collect();
     shortest_paths_from(adj, &started)
 }
@@ -116,7 +116,7 @@ pub fn shortest_paths(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32)]) -> Paths 
 /// path (a stem section above breast height) starts with that distance, and keeps its label —
 /// a path of another label may not pass through it, however short. A node listed twice keeps
 /// its nearest start.
-pub fn shortest_paths_from(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32, f32)]) -> Paths {
+pub(crate) fn shortest_paths_from(adj: &[Vec<(u32, f32)>], sources: &[(u32, u32, f32)]) -> Paths {
     let n = adj.len();
     let mut p = Paths {
         dist: vec![f32::INFINITY; n],

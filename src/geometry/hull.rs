@@ -31,7 +31,7 @@ pub fn hull(pts: &mut [(f64, f64)]) -> Vec<(f64, f64)> {
 }
 
 /// Area of the convex hull (m² for metres).
-pub fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
+pub(crate) fn hull_area(pts: &mut [(f64, f64)]) -> f64 {
     let hull = hull(pts);
     let n = hull.len();
     if n < 3 {

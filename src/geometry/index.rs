@@ -20,7 +20,7 @@ impl Index {
     }
 
     /// The `k` nearest points (including a point at `q` itself), nearest first: (index, squared distance).
-    pub fn knn(&self, q: &[f32; 3], k: usize) -> Vec<(u32, f32)> {
+    pub(crate) fn knn(&self, q: &[f32; 3], k: usize) -> Vec<(u32, f32)> {
         let Some(k) = NonZeroUsize::new(k) else {
             return Vec::new();
         };
@@ -58,7 +58,7 @@ impl Index {
 
 /// Median nearest-neighbour distance over an evenly spread sample of at most `sample` points:
 /// the scan's point spacing, from which density-dependent radii are scaled.
-pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
+pub(crate) fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
     if points.len() < 2 {
         return 0.0;
     }
@@ -79,7 +79,7 @@ pub fn spacing(points: &[[f32; 3]], index: &Index, sample: usize) -> f32 {
 /// Median nearest-neighbour distance without an index of the whole cloud: small blocks
 /// (`block` metres square, full height) on a 4 × 4 grid over the footprint are indexed on
 /// their own, and their inner points (at least `block`/4 from a block's side) measured.
-pub fn sampled_spacing(points: &[[f32; 3]], block: f32) -> f32 {
+pub(crate) fn sampled_spacing(points: &[[f32; 3]], block: f32) -> f32 {
     let Some((lo, hi)) = bounds(points) else {
         return 0.0;
     };

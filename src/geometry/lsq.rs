@@ -9,7 +9,7 @@ pub struct Normal<const N: usize> {
 }
 
 impl<const N: usize> Normal<N> {
-    pub fn zeros() -> Normal<N> {
+    pub(crate) fn zeros() -> Normal<N> {
         Normal {
             jtj: SMatrix::zeros(),
             jtr: SVector::zeros(),
@@ -17,7 +17,7 @@ impl<const N: usize> Normal<N> {
     }
 
     /// Adds one residual `r` with gradient `j`, weighted by `w`.
-    pub fn add(&mut self, j: &SVector<f64, N>, r: f64, w: f64) {
+    pub(crate) fn add(&mut self, j: &SVector<f64, N>, r: f64, w: f64) {
         if w == 1.0 {
             self.jtj += j * j.transpose();
             self.jtr += j * r;
@@ -37,7 +37,7 @@ pub struct Outcome<const N: usize> {
 
 /// Gauss–Newton from `x`: at most `iterations` steps, stopping when a step is shorter than
 /// `tol` or `normal` returns `None` (too little data left to go on).
-pub fn gauss_newton<const N: usize>(
+pub(crate) fn gauss_newton<const N: usize>(
     mut x: SVector<f64, N>,
     iterations: usize,
     tol: f64,
@@ -61,7 +61,7 @@ where
 
 /// Levenberg–Marquardt from `x` (damping λ starts at 10⁻³, ×0.3 on success, ×10 on failure,
 /// ten tries a step): stops when no damped step lowers `cost` or a step is below 10⁻⁹.
-pub fn levenberg_marquardt<const N: usize>(
+pub(crate) fn levenberg_marquardt<const N: usize>(
     mut x: SVector<f64, N>,
     iterations: usize,
     normal: impl Fn(&SVector<f64, N>) -> Normal<N>,
@@ -104,7 +104,7 @@ where
 
 /// Least-squares plane z = a + b x + c y through `pts` as `[a, b, c]` (flat through the mean
 /// when the points are collinear in plan); `None` with fewer than three.
-pub fn plane_z(pts: &[[f64; 3]]) -> Option<[f64; 3]> {
+pub(crate) fn plane_z(pts: &[[f64; 3]]) -> Option<[f64; 3]> {
     if pts.len() < 3 {
         return None;
     }

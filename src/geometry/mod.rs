@@ -13,5 +13,7 @@ pub mod shape;
 pub mod taper;
 pub mod voxel;
 
-pub use index::{Index, sampled_spacing, spacing};
-pub use shape::{Shape, basis};
+pub use index::Index;
+pub(crate) use index::{sampled_spacing, spacing};
+pub use shape::Shape;
+pub(crate) use shape::basis;

@@ -12,7 +12,7 @@ pub struct Raster {
 
 impl Raster {
     /// A NaN-filled grid covering `[lo, hi]` (padded by one cell).
-    pub fn covering(lo: [f32; 2], hi: [f32; 2], cell: f32) -> Raster {
+    pub(crate) fn covering(lo: [f32; 2], hi: [f32; 2], cell: f32) -> Raster {
         let x0 = (lo[0] / cell).floor() * cell - cell;
         let y0 = (lo[1] / cell).floor() * cell - cell;
         let nx = (((hi[0] - x0) / cell).ceil() as usize + 2).max(1);
@@ -31,7 +31,7 @@ impl Raster {
         self.data[j * self.nx + i]
     }
 
-    pub fn set(&mut self, i: usize, j: usize, v: f32) {
+    pub(crate) fn set(&mut self, i: usize, j: usize, v: f32) {
         self.data[j * self.nx + i] = v;
     }
 
@@ -65,12 +65,12 @@ impl Raster {
         a * (1.0 - ty) + b * ty
     }
 
-    pub fn filled_fraction(&self) -> f64 {
+    pub(crate) fn filled_fraction(&self) -> f64 {
         self.data.iter().filter(|v| v.is_finite()).count() as f64 / self.data.len().max(1) as f64
     }
 
     /// Fills NaN cells from their nearest filled neighbours by repeated 8-neighbour averaging.
-    pub fn fill_holes(&mut self) {
+    pub(crate) fn fill_holes(&mut self) {
         if !self.data.iter().any(|v| v.is_finite()) {
             return;
         }

@@ -3,7 +3,7 @@
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 
 /// An orthonormal pair spanning the plane normal to the unit vector `a`.
-pub fn basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+pub(crate) fn basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     let helper = if a.z.abs() < 0.9 {
         Vector3::z()
     } else {
@@ -57,7 +57,9 @@ impl Shape {
     }
 
     /// Eigenvalues only, ascending: a fraction of the cost where no axis is needed.
-    pub fn values_of<'a>(points: impl Iterator<Item = &'a [f32; 3]> + Clone) -> Option<[f64; 3]> {
+    pub(crate) fn values_of<'a>(
+        points: impl Iterator<Item = &'a [f32; 3]> + Clone,
+    ) -> Option<[f64; 3]> {
         let (_, m) = covariance(points)?;
         let mut v: [f64; 3] = m.symmetric_eigenvalues().into();
         v.sort_by(|a, b| a.total_cmp(b));

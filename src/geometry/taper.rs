@@ -3,7 +3,7 @@
 
 /// Weighted least-squares non-increasing fit of `y` over points already sorted by height.
 /// Weights must be positive; an empty input gives an empty fit.
-pub fn non_increasing(y: &[f64], w: &[f64]) -> Vec<f64> {
+pub(crate) fn non_increasing(y: &[f64], w: &[f64]) -> Vec<f64> {
     // Blocks of pooled points: (mean, weight, count), merged while a block rises above the
     // one before it.
     let mut blocks: Vec<(f64, f64, usize)> = Vec::with_capacity(y.len());

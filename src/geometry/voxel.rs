@@ -24,12 +24,12 @@ impl VoxelKey {
     }
 
     /// [`VoxelKey::of`] for a local `f32` point.
-    pub fn of_f32(p: &[f32; 3], cell: f64) -> VoxelKey {
+    pub(crate) fn of_f32(p: &[f32; 3], cell: f64) -> VoxelKey {
         VoxelKey::of([p[0] as f64, p[1] as f64, p[2] as f64], cell)
     }
 
     /// The cell of `p`, or `None` when it lies beyond ±2²⁰ cells.
-    pub fn checked(p: &[f32; 3], cell: f64) -> Option<VoxelKey> {
+    pub(crate) fn checked(p: &[f32; 3], cell: f64) -> Option<VoxelKey> {
         let ok = p
             .iter()
             .all(|v| ((*v as f64 / cell).floor() as i64).abs() < HALF);
@@ -76,7 +76,7 @@ pub const NEIGHBOURS26: [(i64, i64, i64); 26] = {
 };
 
 /// (key, point index) of every point, sorted by key then index.
-pub fn sorted_keys(points: &[[f32; 3]], cell: f64) -> Vec<(u64, u32)> {
+pub(crate) fn sorted_keys(points: &[[f32; 3]], cell: f64) -> Vec<(u64, u32)> {
     let mut keyed: Vec<(u64, u32)> = points
         .par_iter()
         .enumerate()
@@ -92,7 +92,7 @@ pub fn runs(keyed: &[(u64, u32)]) -> impl Iterator<Item = &[(u64, u32)]> {
 }
 
 /// Centroid of the points of one run.
-pub fn centroid(points: &[[f32; 3]], run: &[(u64, u32)]) -> [f32; 3] {
+pub(crate) fn centroid(points: &[[f32; 3]], run: &[(u64, u32)]) -> [f32; 3] {
     let mut c = [0.0f64; 3];
     for (_, i) in run {
         for a in 0..3 {
@@ -103,7 +103,7 @@ pub fn centroid(points: &[[f32; 3]], run: &[(u64, u32)]) -> [f32; 3] {
 }
 
 /// Voxel patches: centroids, and the point indices of each (in voxel-key order).
-pub fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
+pub(crate) fn patches(points: &[[f32; 3]], cell: f64) -> (Vec<[f32; 3]>, Vec<Vec<u32>>) {
     let keyed = sorted_keys(points, cell);
     runs(&keyed)
         .map(|run| (centroid(points, run), run.iter().map(|g| g.1).collect()))

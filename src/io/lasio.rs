@@ -61,7 +61,7 @@ struct Checked {
 }
 
 /// Parses and checks the header, VLRs, EVLRs and (LAZ) chunk table of a file.
-pub fn inspect(path: &Path) -> Result<ScanInfo> {
+pub(crate) fn inspect(path: &Path) -> Result<ScanInfo> {
     let file =
         std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
     inspect_reader(BufReader::new(file))

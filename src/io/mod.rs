@@ -48,7 +48,7 @@ pub fn read_cloud(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
 }
 
 /// Reads several scans into one cloud in the frame of the first; `max_points` bounds them all.
-pub fn read_scans(paths: &[impl AsRef<Path>], max_points: u64) -> Result<Cloud> {
+pub(crate) fn read_scans(paths: &[impl AsRef<Path>], max_points: u64) -> Result<Cloud> {
     let mut all: Option<Cloud> = None;
     for (i, p) in paths.iter().enumerate() {
         let left = max_points.saturating_sub(all.as_ref().map_or(0, |a| a.len() as u64));

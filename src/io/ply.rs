@@ -176,7 +176,7 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
 
 /// Cylinder models as an ASCII PLY mesh for viewers: each cylinder an open 8-sided prism
 /// (double-precision vertices, so map coordinates keep their millimetres).
-pub fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Result<()> {
+pub(crate) fn write_cylinders(path: &Path, trees: &[crate::pipeline::TreeQsm]) -> Result<()> {
     use nalgebra::Vector3;
     const SIDES: usize = 8;
     let n: usize = trees.iter().map(|t| t.cylinders.len()).sum();

@@ -7,7 +7,12 @@ use crate::geometry::raster::Raster;
 
 /// Writes `r` with its lower-left corner in world coordinates (`origin` + raster offset);
 /// `z_shift` is added to every value (the origin height for DTM/DSM, 0 for a CHM).
-pub fn write_ascii_grid(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64) -> Result<()> {
+pub(crate) fn write_ascii_grid(
+    path: &Path,
+    r: &Raster,
+    origin: [f64; 3],
+    z_shift: f64,
+) -> Result<()> {
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
     writeln!(w, "ncols {}", r.nx)?;
     writeln!(w, "nrows {}", r.ny)?;
@@ -37,7 +42,7 @@ pub fn write_ascii_grid(path: &Path, r: &Raster, origin: [f64; 3], z_shift: f64)
 /// ModelPixelScale, ModelTiepoint and a GeoKey directory naming the EPSG code when the plot's
 /// CRS has one; GDAL's nodata tag −9999). A handful of tags, so written here rather than
 /// through an image crate.
-pub fn write_geotiff(
+pub(crate) fn write_geotiff(
     path: &Path,
     r: &Raster,
     origin: [f64; 3],

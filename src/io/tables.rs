@@ -70,7 +70,7 @@ fn opt(v: Option<f64>, digits: usize) -> String {
         .map_or(String::new(), |v| format!("{v:.digits$}"))
 }
 
-pub fn tree_record(t: &TreeRow) -> Vec<String> {
+pub(crate) fn tree_record(t: &TreeRow) -> Vec<String> {
     let mut rec = vec![
         t.tree_id.to_string(),
         format!("{:.4}", t.x),
@@ -114,7 +114,7 @@ pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
 }
 
 /// `|`-joined section flags, as CSV and the database hold them.
-pub fn section_flags(flags: &[crate::pipeline::dbh::SectionFlag]) -> String {
+pub(crate) fn section_flags(flags: &[crate::pipeline::dbh::SectionFlag]) -> String {
     flags
         .iter()
         .map(|f| f.as_str())
@@ -122,7 +122,7 @@ pub fn section_flags(flags: &[crate::pipeline::dbh::SectionFlag]) -> String {
         .join("|")
 }
 
-pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
+pub(crate) fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
         "tree_id",
@@ -150,7 +150,7 @@ pub fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
 }
 
 /// Cylinders of tree models, one row each (world coordinates, m).
-pub fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
+pub(crate) fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
         "tree_id",
@@ -263,7 +263,13 @@ pub const SPECIES: &[&str] = &["species", "spp", "latin_binomial", "taxon"];
 impl Table {
     /// The value at `row`/`col` as a number within `lo..=hi`: `Ok(None)` when empty or `NA`,
     /// an error naming the row and column when it is not a number or out of range.
-    pub fn checked(&self, row: usize, col: Option<usize>, lo: f64, hi: f64) -> Result<Option<f64>> {
+    pub(crate) fn checked(
+        &self,
+        row: usize,
+        col: Option<usize>,
+        lo: f64,
+        hi: f64,
+    ) -> Result<Option<f64>> {
         let Some(text) = self.get(row, col) else {
             return Ok(None);
         };
@@ -335,7 +341,7 @@ pub fn wood_density(path: &Path) -> Result<WoodDensity> {
 }
 
 /// The same from bytes; `name` goes into the table's provenance with the bytes' SHA-256.
-pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
+pub(crate) fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
     let sha = hex::encode(Sha256::digest(bytes));
     let t = Table::parse(bytes)?;
     let (f, g, s) = (t.col(&["family"]), t.col(&["genus"]), t.col(&["species"]));
@@ -387,7 +393,10 @@ pub struct TreeTable {
 
 /// Reads any tree table (a field inventory or another tool's output) as biomass inputs; a tree
 /// is inside the plot when `geometry` holds its x, y (or when either is unknown).
-pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Result<TreeTable> {
+pub(crate) fn tree_inputs(
+    bytes: &[u8],
+    geometry: Option<&crate::plot::Geometry>,
+) -> Result<TreeTable> {
     use crate::pipeline::biomass::TreeInput;
     let t = Table::parse(bytes)?;
     if t.is_empty() {
@@ -440,7 +449,7 @@ pub fn tree_inputs(bytes: &[u8], geometry: Option<&crate::plot::Geometry>) -> Re
 }
 
 /// The table's own columns, then the carbon columns and `inside_plot`.
-pub fn carbon_csv(t: &TreeTable, carbon: &[TreeCarbon]) -> Result<Vec<u8>> {
+pub(crate) fn carbon_csv(t: &TreeTable, carbon: &[TreeCarbon]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     let extra: Vec<&str> = CARBON_COLUMNS
         .iter()

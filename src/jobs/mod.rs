@@ -135,7 +135,7 @@ impl Jobs {
         Ok(jobs)
     }
 
-    pub fn wake(&self) {
+    pub(crate) fn wake(&self) {
         self.notify.notify_one();
     }
 
@@ -325,7 +325,7 @@ impl Jobs {
 
 /// Removes leftovers older than `age` from `dir`: temp files of cut uploads, and data files of
 /// resumable uploads that no longer have a record (`keep` lists the live ones).
-pub fn sweep_dir(dir: &Path, age: Duration, keep: &[String]) -> usize {
+pub(crate) fn sweep_dir(dir: &Path, age: Duration, keep: &[String]) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };

@@ -72,7 +72,7 @@ impl Budget {
         }
     }
 
-    pub fn from_mb(mb: u64) -> Budget {
+    pub(crate) fn from_mb(mb: u64) -> Budget {
         Budget {
             bytes: mb.saturating_mul(1 << 20),
         }
@@ -117,7 +117,7 @@ impl Budget {
 
     /// The worker's address-space limit: twice the budget plus room for what glibc and
     /// rayon reserve without using.
-    pub fn backstop(&self) -> u64 {
+    pub(crate) fn backstop(&self) -> u64 {
         self.bytes.saturating_mul(2).saturating_add(2 << 30)
     }
 }

@@ -67,7 +67,7 @@ pub struct UserEquation {
 }
 
 impl UserEquation {
-    pub fn eval(&self, d_cm: f64) -> f64 {
+    pub(crate) fn eval(&self, d_cm: f64) -> f64 {
         match self.form {
             EquationForm::Power => self.a * d_cm.powf(self.b),
             EquationForm::Log => (self.a + self.b * d_cm.ln()).exp(),
@@ -239,7 +239,7 @@ fn norm(s: &str) -> String {
 
 impl WoodDensity {
     /// From record-level rows (family, genus, species epithet, density), BIOMASS style.
-    pub fn from_records(
+    pub(crate) fn from_records(
         rows: impl Iterator<Item = (String, String, String, f64)>,
         source: String,
     ) -> WoodDensity {
@@ -295,7 +295,7 @@ impl WoodDensity {
     }
 
     /// Species with a mean.
-    pub fn taxa(&self) -> usize {
+    pub(crate) fn taxa(&self) -> usize {
         self.species.len()
     }
 
@@ -342,7 +342,7 @@ impl Chave2005 {
 }
 
 /// Chave et al. 2005 with height: AGB = a (ρ D² H)^b, (a, b) by forest form.
-pub fn chave2005(form: Chave2005, rho: f64, d_cm: f64, h_m: f64) -> f64 {
+pub(crate) fn chave2005(form: Chave2005, rho: f64, d_cm: f64, h_m: f64) -> f64 {
     let (a, b) = match form {
         Chave2005::Dry => (0.112, 0.916),
         Chave2005::Wet => (0.0776, 0.940),
@@ -353,7 +353,7 @@ pub fn chave2005(form: Chave2005, rho: f64, d_cm: f64, h_m: f64) -> f64 {
 
 /// Stem volume (m³) from a stem curve: Smalian frusta between sections, a cylinder from the
 /// ground to the lowest section, and a cone from the highest section to the tree top.
-pub fn curve_volume(curve: &[(f64, f64)], height_m: f64) -> Option<f64> {
+pub(crate) fn curve_volume(curve: &[(f64, f64)], height_m: f64) -> Option<f64> {
     let (h0, d0) = *curve.first()?;
     let area = |d_cm: f64| std::f64::consts::PI * (d_cm / 200.0).powi(2);
     let mut v = area(d0) * h0;
@@ -448,7 +448,7 @@ impl Interval {
         }
     }
 
-    pub fn scaled(&self, k: f64) -> Interval {
+    pub(crate) fn scaled(&self, k: f64) -> Interval {
         Interval {
             mean: self.mean * k,
             median: self.median * k,
@@ -460,7 +460,7 @@ impl Interval {
 }
 
 /// Linear-interpolated quantile of sorted data (type 7).
-pub fn quantile(sorted: &[f64], q: f64) -> f64 {
+pub(crate) fn quantile(sorted: &[f64], q: f64) -> f64 {
     let pos = q * (sorted.len() - 1) as f64;
     let (i, f) = (pos.floor() as usize, pos.fract());
     if i + 1 < sorted.len() {
@@ -648,7 +648,7 @@ fn taxon_carbon_fraction(p: &BiomassParams, species: Option<&str>) -> f64 {
 
 /// Root-to-shoot ratio R of IPCC 2006 (Vol. 4, ch. 4, Table 4.4) by forest type and the
 /// plot's above-ground biomass (Mg ha⁻¹); `None` for a forest type without an entry.
-pub fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
+pub(crate) fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64> {
     let r = match forest {
         ForestType::TropicalRain => 0.37,
         ForestType::TropicalMoist => {

@@ -289,7 +289,7 @@ fn majority(classes: impl Iterator<Item = u8>) -> u8 {
 
 /// Greedy Poisson-disk thinning in the cloud's (sorted) order: keeps a point when no kept
 /// point lies within `d`.
-pub fn min_distance(cloud: &Cloud, d: f64) -> Cloud {
+pub(crate) fn min_distance(cloud: &Cloud, d: f64) -> Cloud {
     let d = d as f32;
     let cell = |p: &[f32; 3]| {
         [
@@ -323,14 +323,14 @@ pub fn min_distance(cloud: &Cloud, d: f64) -> Cloud {
     cloud.select(&keep)
 }
 
-pub fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+pub(crate) fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
 }
 
 /// True for points with at least `min_n` other points nearby, by a hash grid of cell `r` over
 /// the points sorted by cell (linear time, no tree): other points in the same cell count
 /// (they lie within r·√3), otherwise points of the 26 neighbouring cells within `r`.
-pub fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
+pub(crate) fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool> {
     let cell = r as f64;
     let order = voxel::sorted_keys(&cloud.xyz, cell);
     let mut ranges: HashMap<u64, (usize, usize), FastHash> = HashMap::with_hasher(FastHash);

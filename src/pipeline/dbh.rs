@@ -233,7 +233,7 @@ impl StageMetrics for DbhMetrics {
 
 /// Fits every candidate in parallel, each under `catch_unwind` (one bad tree never fails a
 /// plot), and drops duplicates; stems come ordered west to east, then south to north.
-pub fn fit_all(cands: &[Candidate], ctx: &Context) -> (Vec<Stem>, DbhMetrics) {
+pub(crate) fn fit_all(cands: &[Candidate], ctx: &Context) -> (Vec<Stem>, DbhMetrics) {
     let fitted: Vec<std::result::Result<Option<Stem>, ()>> = cands
         .par_iter()
         .map(|c| {

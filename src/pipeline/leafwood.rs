@@ -53,7 +53,7 @@ impl LeafWoodParams {
     /// The radii scaled so that the smallest is at least five point spacings and eight times
     /// the bark noise (m): below that, noise alone makes a bark surface scatter like foliage
     /// (λ₃/λ₁ ≈ 4σ²/r² for a disc of radius r).
-    pub fn adapted(&self, spacing: f64, noise: f64) -> LeafWoodParams {
+    pub(crate) fn adapted(&self, spacing: f64, noise: f64) -> LeafWoodParams {
         let smallest = self.radii_m.iter().copied().fold(f64::INFINITY, f64::min);
         if !smallest.is_finite() || smallest <= 0.0 {
             return self.clone();
@@ -69,7 +69,7 @@ impl LeafWoodParams {
 }
 
 /// Wood flag per point.
-pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMetrics) {
+pub(crate) fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMetrics) {
     let smallest = p.radii_m.iter().copied().fold(f64::INFINITY, f64::min);
     if points.is_empty() || !smallest.is_finite() {
         return (

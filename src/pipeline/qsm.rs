@@ -185,7 +185,7 @@ impl QsmParams {
     /// These parameters scaled to a scan of point spacing `spacing` and bark noise `noise`
     /// (both m): links must reach the next point, a shell must hold a few rings of points
     /// for its circle, and the circle's inlier band must hold the noise.
-    pub fn adapted(&self, spacing: f64, noise: f64) -> QsmParams {
+    pub(crate) fn adapted(&self, spacing: f64, noise: f64) -> QsmParams {
         if !self.adapt_to_scan {
             return self.clone();
         }
@@ -236,7 +236,7 @@ pub struct QsmQc {
 }
 
 /// Checks a model against the tree's breast-height diameter (cm) and height (m).
-pub fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> QsmQc {
+pub(crate) fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> QsmQc {
     let failed = |why: &str| QsmQc {
         status: QsmStatus::Failed,
         reason: Some(why.to_string()),

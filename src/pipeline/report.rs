@@ -265,7 +265,7 @@ pub struct Output {
 
 /// One row per tree (world coordinates, rounded as reported), the stem curves and the cylinder
 /// models in world coordinates.
-pub fn tree_rows(
+pub(crate) fn tree_rows(
     cloud: &Cloud,
     stems: &[dbh::Stem],
     heights: &[height::TreeHeight],
@@ -380,7 +380,7 @@ fn round(v: f64, digits: i32) -> f64 {
 
 /// Plot area from the declared geometry, else (when `area_from_hull`) the convex hull of the
 /// ground points.
-pub fn plot_area(
+pub(crate) fn plot_area(
     plot: &PlotContext,
     area_from_hull: bool,
     ground_hull_m2: f64,

@@ -127,7 +127,7 @@ impl<'a> Runner<'a> {
 
 /// Hands memory freed by a stage (the input cloud, sort buffers) back to the OS: glibc keeps
 /// large freed blocks in its heap otherwise, and the next stages' peak would include them.
-pub fn release_free_memory() {
+pub(crate) fn release_free_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: malloc_trim only releases free heap pages; it touches no live allocation.
     unsafe {

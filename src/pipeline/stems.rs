@@ -152,7 +152,7 @@ impl StageMetrics for StemMetrics {
 }
 
 /// Only slice points that pass the strict cleaning filter are used.
-pub fn detect(
+pub(crate) fn detect(
     cloud: &Cloud,
     hag: &[f32],
     full: &Index,
@@ -351,7 +351,7 @@ fn plausible(cloud: &Cloud, hag: &[f32], g: &[u32], min_extent: f32, p: &StemPar
 /// Single-linkage clusters of the active points: links to active points among each one's 16
 /// nearest within `eps`. Links are found a block at a time in parallel and joined at once, so
 /// they are never all held. Labels are the smallest member index (independent of order).
-pub fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32) -> Vec<u32> {
+pub(crate) fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32) -> Vec<u32> {
     let n = pts.len();
     let mut parent: Vec<u32> = (0..n as u32).collect();
     for start in (0..n).step_by(1 << 16) {

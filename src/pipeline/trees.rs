@@ -37,7 +37,7 @@ impl StageMetrics for SegmentMetrics {
 
 /// Each stem's tree as point indices: the plot segmented by the detected stems.
 /// Not run when nothing needs it (neither the tree models nor heights from own points).
-pub fn segment_trees(
+pub(crate) fn segment_trees(
     cloud: &Cloud,
     hag: &[f32],
     stems: &[dbh::Stem],

@@ -56,7 +56,7 @@ impl JobState {
     }
 
     /// Finished for good.
-    pub fn is_terminal(&self) -> bool {
+    pub(crate) fn is_terminal(&self) -> bool {
         matches!(
             self,
             JobState::Succeeded | JobState::Failed | JobState::Cancelled
@@ -164,7 +164,7 @@ pub fn expiry_from(spec: &str) -> Result<String> {
 }
 
 /// SQLite's clock format, for timestamps computed in Rust.
-pub fn timestamp(t: std::time::SystemTime) -> String {
+pub(crate) fn timestamp(t: std::time::SystemTime) -> String {
     let secs = t
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs()) as i64;
@@ -319,11 +319,11 @@ macro_rules! plot_filter {
     };
 }
 
-pub fn new_id() -> String {
+pub(crate) fn new_id() -> String {
     uuid::Uuid::new_v4().to_string()
 }
 
-pub fn hash_token(token: &str) -> String {
+pub(crate) fn hash_token(token: &str) -> String {
     hex::encode(Sha256::digest(token.as_bytes()))
 }
 

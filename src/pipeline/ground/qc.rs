@@ -79,7 +79,7 @@ pub struct DtmQc {
 }
 
 /// Measures the terrain model against the points it came from.
-pub fn assess(cloud: &Cloud, is_ground: &[bool], dtm: &Raster, p: &DtmQcParams) -> DtmQc {
+pub(crate) fn assess(cloud: &Cloud, is_ground: &[bool], dtm: &Raster, p: &DtmQcParams) -> DtmQc {
     let mut q = DtmQc {
         ground_points: is_ground.iter().filter(|g| **g).count(),
         ..Default::default()

@@ -61,7 +61,7 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
 
 /// Refines `init` (source → target frame). Levels shrink voxel and correspondence distance
 /// together so a coarse level can absorb decimetres and the last one resolves millimetres.
-pub fn refine(
+pub(crate) fn refine(
     source: &[Vector3<f64>],
     target: &[Vector3<f64>],
     init: Similarity,

@@ -15,7 +15,7 @@ pub struct Match {
 /// Finds the largest set of targets in `b` that a single rigid motion puts on targets of `a`
 /// within `tol`. Hypotheses come from triangles whose three side lengths agree within `tol`;
 /// each is scored on all targets, the best refit on its inliers. Needs 3 matched targets.
-pub fn constellation(a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64) -> Option<Match> {
+pub(crate) fn constellation(a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64) -> Option<Match> {
     let pairs_a = sorted_pairs(a);
     let mut best: Option<Match> = None;
     let d = |p: &[Vector3<f64>], i: usize, j: usize| (p[i] - p[j]).norm();
@@ -132,7 +132,7 @@ pub type Tie = (usize, usize, Vector3<f64>);
 /// Least squares over all ties: minimises Σ |T_s(p) − X_t|² over the transforms of every scan
 /// but `fixed` and the target positions X, by alternating the two closed-form subproblems
 /// (mean of the transformed observations; Kabsch per scan) until the cost stops falling.
-pub fn adjust(
+pub(crate) fn adjust(
     ties: &[Tie],
     transforms: &mut [Similarity],
     fixed: usize,

@@ -86,7 +86,7 @@ impl Default for RegisterParams {
 
 impl RegisterParams {
     /// `(voxel, correspondence distance)` per ICP level, coarse to fine.
-    pub fn icp_levels(&self) -> Vec<(f64, f64)> {
+    pub(crate) fn icp_levels(&self) -> Vec<(f64, f64)> {
         (0..self.icp_levels)
             .map(|k| {
                 let up = (self.icp_levels - 1 - k) as i32;

@@ -26,7 +26,7 @@ pub struct Sphere {
 }
 
 /// Finds sphere targets of radius `p.target_radius_m` among `points`.
-pub fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
+pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
     let r = p.target_radius_m;
     let voxel = (r / 6.0).max(0.004);
     let sample = voxel::centroids(points, voxel);
@@ -237,7 +237,7 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
 }
 
 /// Gauss–Newton on Σ(|p − c| − r)² with r fixed.
-pub fn fit_fixed(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<Vector3<f64>> {
+pub(crate) fn fit_fixed(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<Vector3<f64>> {
     let normal = |c: &Vector3<f64>| {
         let mut n = Normal::zeros();
         for q in pts {
@@ -254,7 +254,11 @@ pub fn fit_fixed(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<Vector
 }
 
 /// Gauss–Newton on Σ(|p − c| − r)² over centre and radius.
-pub fn fit_free(pts: &[Vector3<f64>], c: Vector3<f64>, r: f64) -> Option<(Vector3<f64>, f64)> {
+pub(crate) fn fit_free(
+    pts: &[Vector3<f64>],
+    c: Vector3<f64>,
+    r: f64,
+) -> Option<(Vector3<f64>, f64)> {
     let normal = |x: &Vector4<f64>| {
         let (c, r) = (x.xyz(), x.w);
         let mut n = Normal::zeros();
