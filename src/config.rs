@@ -58,6 +58,15 @@ pub struct ServeArgs {
     /// Seconds a finished job's results are retried when the disk is full [default: 600].
     #[arg(long, env = "TLSCARBON_RESULT_RETRY_S")]
     pub result_retry_s: Option<u64>,
+    /// Origin of a web portal allowed to call the API from a browser (CORS), e.g.
+    /// `https://portal.example.org`; repeat the flag or separate by commas [default: none, CORS
+    /// off].
+    #[arg(
+        long = "cors-origin",
+        env = "TLSCARBON_CORS_ORIGIN",
+        value_delimiter = ','
+    )]
+    pub cors_origins: Vec<String>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -78,6 +87,7 @@ struct FileConfig {
     rate_burst: Option<f64>,
     upload_expiry_hours: Option<u64>,
     result_retry_s: Option<u64>,
+    cors_origins: Option<Vec<String>>,
 }
 
 /// The resolved service settings.
@@ -98,6 +108,8 @@ pub struct Config {
     pub rate_burst: f64,
     pub upload_expiry: Duration,
     pub result_retry: Duration,
+    /// Browser origins allowed by CORS (empty: CORS off).
+    pub cors_origins: Vec<String>,
 }
 
 impl Config {
@@ -158,6 +170,7 @@ impl Config {
                 24 * 3600,
             ),
             result_retry: secs(a.result_retry_s.or(f.result_retry_s), 600),
+            cors_origins: cors_origins(&a.cors_origins, f.cors_origins)?,
             data_dir,
         })
     }
@@ -188,8 +201,53 @@ pub fn default_db(data_dir: &Path) -> String {
     format!("sqlite://{}", data_dir.join("tlscarbon.db").display())
 }
 
+/// The CORS origins, flags before the file: each a scheme and host (and port), nothing more —
+/// a browser sends exactly that, so a path or a `*` would never match or would open the API to
+/// every site.
+fn cors_origins(flags: &[String], file: Option<Vec<String>>) -> Result<Vec<String>> {
+    let list = if flags.is_empty() {
+        file.unwrap_or_default()
+    } else {
+        flags.to_vec()
+    };
+    let mut out = Vec::new();
+    for o in list.iter().map(|o| o.trim().trim_end_matches('/')) {
+        let rest = o
+            .strip_prefix("https://")
+            .or_else(|| o.strip_prefix("http://"));
+        match rest {
+            Some(host) if !host.is_empty() && !host.contains(['/', '*', ' ']) => {
+                out.push(o.to_string())
+            }
+            _ => {
+                return Err(Error::invalid(format!(
+                    "cors origin {o:?}: give scheme and host, e.g. https://portal.example.org"
+                )));
+            }
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn cors_origins_are_scheme_and_host_only() {
+        let ok = cors_origins(&["https://a.example.org/".into()], None).unwrap();
+        assert_eq!(ok, ["https://a.example.org"]);
+        let file = cors_origins(&[], Some(vec!["http://localhost:3000".into()])).unwrap();
+        assert_eq!(file, ["http://localhost:3000"]);
+        for bad in [
+            "*",
+            "a.example.org",
+            "https://a.example.org/portal",
+            "https://",
+        ] {
+            let e = cors_origins(&[bad.into()], None).unwrap_err().to_string();
+            assert!(e.contains("scheme and host"), "{bad}: {e}");
+        }
+    }
+
     use super::*;
 
     #[test]

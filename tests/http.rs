@@ -719,3 +719,80 @@ async fn an_unmeasurable_plot_is_served_with_its_status_and_a_null_stock() {
     assert_eq!(run["status"], "no_measurable_stems", "{run}");
     assert!(run["carbon_mg_ha"].is_null(), "{run}");
 }
+
+/// A lab portal on another origin: its browser's preflight is answered for the configured
+/// origin (no token needed for it), refused for any other, and the real request carries the
+/// CORS headers a browser needs to read the answer and the tus upload headers.
+#[tokio::test]
+async fn cors_preflight_for_the_configured_portal_only() {
+    let e = env();
+    let portal = "https://portal.example.org";
+    let s = Server::start(e.dir.path(), &["--cors-origin", portal]);
+    let preflight = |origin: &'static str| {
+        e.http
+            .request(reqwest::Method::OPTIONS, s.url("/v1/plots"))
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .header(
+                "access-control-request-headers",
+                "authorization,content-type",
+            )
+            .send()
+    };
+    let ok = preflight(portal).await.unwrap();
+    assert!(ok.status().is_success(), "{}", ok.status());
+    let h = ok.headers();
+    assert_eq!(h["access-control-allow-origin"], portal);
+    let allowed = h["access-control-allow-headers"]
+        .to_str()
+        .unwrap()
+        .to_lowercase();
+    assert!(
+        allowed.contains("authorization") && allowed.contains("upload-offset"),
+        "{allowed}"
+    );
+    assert!(
+        h["access-control-allow-methods"]
+            .to_str()
+            .unwrap()
+            .contains("POST")
+    );
+
+    let other = preflight("https://elsewhere.example.com").await.unwrap();
+    assert!(
+        other.headers().get("access-control-allow-origin").is_none(),
+        "another origin must not be allowed"
+    );
+
+    let real = e
+        .http
+        .get(s.url("/v1/plots"))
+        .header("origin", portal)
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(real.status(), StatusCode::OK);
+    assert_eq!(real.headers()["access-control-allow-origin"], portal);
+    let exposed = real.headers()["access-control-expose-headers"]
+        .to_str()
+        .unwrap()
+        .to_lowercase();
+    assert!(
+        exposed.contains("location") && exposed.contains("upload-offset"),
+        "{exposed}"
+    );
+
+    // Off by default: no CORS headers at all.
+    s.kill();
+    let plain = Server::start(e.dir.path(), &[]);
+    let r = e
+        .http
+        .request(reqwest::Method::OPTIONS, plain.url("/v1/plots"))
+        .header("origin", portal)
+        .header("access-control-request-method", "POST")
+        .send()
+        .await
+        .unwrap();
+    assert!(r.headers().get("access-control-allow-origin").is_none());
+}

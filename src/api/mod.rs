@@ -16,6 +16,7 @@ use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderValue, header};
 use axum::routing::{delete, get, post};
 use tower::ServiceBuilder;
+use tower_http::cors::{AllowHeaders, AllowOrigin, CorsLayer, ExposeHeaders};
 use tower_http::set_header::SetResponseHeaderLayer;
 use tower_http::timeout::RequestBodyTimeoutLayer;
 use tower_http::trace::TraceLayer;
@@ -171,6 +172,52 @@ pub(crate) fn router(state: AppState) -> Router {
                     HeaderValue::from_static("no-store"),
                 )),
         )
+        .layer(cors(&state.config.cors_origins))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// CORS for the configured portal origins (none: no CORS headers, browsers on other origins
+/// are refused as before). Outside the auth and error layers, so a preflight — which carries
+/// no token — is answered here; the tus headers are allowed and exposed so a browser can
+/// resume an upload.
+fn cors(origins: &[String]) -> CorsLayer {
+    let origins: Vec<HeaderValue> = origins
+        .iter()
+        .filter_map(|o| HeaderValue::from_str(o).ok())
+        .collect();
+    if origins.is_empty() {
+        return CorsLayer::new();
+    }
+    let tus = [
+        "tus-resumable",
+        "upload-length",
+        "upload-offset",
+        "upload-metadata",
+        "upload-checksum",
+        "upload-expires",
+        "tus-version",
+        "tus-max-size",
+    ]
+    .map(header::HeaderName::from_static);
+    CorsLayer::new()
+        .allow_origin(AllowOrigin::list(origins))
+        .allow_methods([
+            axum::http::Method::GET,
+            axum::http::Method::POST,
+            axum::http::Method::PATCH,
+            axum::http::Method::DELETE,
+            axum::http::Method::HEAD,
+        ])
+        .allow_headers(AllowHeaders::list(
+            [header::AUTHORIZATION, header::CONTENT_TYPE]
+                .into_iter()
+                .chain(tus.clone()),
+        ))
+        .expose_headers(ExposeHeaders::list(
+            [header::LOCATION, header::RETRY_AFTER]
+                .into_iter()
+                .chain(tus),
+        ))
+        .max_age(std::time::Duration::from_secs(3600))
 }
