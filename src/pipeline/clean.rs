@@ -262,6 +262,7 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
 /// Appends the centroid of each voxel (run of equal keys); its scan is the lowest scan id, its
 /// class the most frequent one (the lowest code on a tie).
 fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
+    let mut classes: Vec<u8> = Vec::new();
     for run in voxel::runs(keys) {
         out.xyz.push(voxel::centroid(&cloud.xyz, run));
         out.scan.push(
@@ -270,21 +271,37 @@ fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
                 .min()
                 .unwrap_or(u16::MAX),
         );
-        out.class
-            .push(majority(run.iter().map(|&(_, i)| cloud.class[i as usize])));
+        classes.clear();
+        classes.extend(run.iter().map(|&(_, i)| cloud.class[i as usize]));
+        out.class.push(majority(&classes));
     }
 }
 
-fn majority(classes: impl Iterator<Item = u8>) -> u8 {
-    let mut count = [0u32; 256];
-    for c in classes {
-        count[c as usize] += 1;
+/// The most frequent code, the lowest on a tie. Voxels hold a few points: counted pairwise
+/// there (a 256-slot histogram per voxel cost more than the rest of the voxel pass).
+fn majority(classes: &[u8]) -> u8 {
+    match classes {
+        [] => 0,
+        [c] => *c,
+        few if few.len() <= 16 => {
+            let count = |c: u8| few.iter().filter(|&&x| x == c).count();
+            few.iter()
+                .map(|&c| (count(c), std::cmp::Reverse(c)))
+                .max()
+                .map_or(0, |(_, std::cmp::Reverse(c))| c)
+        }
+        many => {
+            let mut count = [0u32; 256];
+            for &c in many {
+                count[c as usize] += 1;
+            }
+            // max_by_key keeps the last maximum: scan from the top so ties go to the lowest.
+            (0..=255u8)
+                .rev()
+                .max_by_key(|&c| count[c as usize])
+                .unwrap_or(0)
+        }
     }
-    // max_by_key keeps the last maximum: scan from the top so ties go to the lowest code.
-    (0..=255u8)
-        .rev()
-        .max_by_key(|&c| count[c as usize])
-        .unwrap_or(0)
 }
 
 /// Greedy Poisson-disk thinning in the cloud's (sorted) order: keeps a point when no kept
@@ -372,6 +389,18 @@ pub(crate) fn grid_not_isolated(cloud: &Cloud, r: f32, min_n: usize) -> Vec<bool
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn majority_takes_the_most_frequent_class_and_the_lowest_on_a_tie() {
+        assert_eq!(majority(&[]), 0);
+        assert_eq!(majority(&[7]), 7);
+        assert_eq!(majority(&[5, 2, 5, 2]), 2);
+        assert_eq!(majority(&[5, 2, 5]), 5);
+        let many: Vec<u8> = (0..40).map(|k| if k % 3 == 0 { 9 } else { 4 }).collect();
+        assert_eq!(majority(&many), 4);
+        let tie: Vec<u8> = (0..40).map(|k| if k % 2 == 0 { 9 } else { 4 }).collect();
+        assert_eq!(majority(&tie), 4);
+    }
 
     fn grid_cloud() -> Cloud {
         let mut pts = Vec::new();
