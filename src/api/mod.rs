@@ -172,22 +172,22 @@ pub(crate) fn router(state: AppState) -> Router {
                     HeaderValue::from_static("no-store"),
                 )),
         )
-        .layer(cors(&state.config.cors_origins))
+        .layer(tower::util::option_layer(cors(&state.config.cors_origins)))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }
 
-/// CORS for the configured portal origins (none: no CORS headers, browsers on other origins
-/// are refused as before). Outside the auth and error layers, so a preflight — which carries
-/// no token — is answered here; the tus headers are allowed and exposed so a browser can
-/// resume an upload.
-fn cors(origins: &[String]) -> CorsLayer {
+/// CORS for the configured portal origins; none: no layer at all (it would answer every
+/// `OPTIONS`, the tus discovery request too). Outside the auth and error layers, so a
+/// preflight — which carries no token — is answered here; the tus headers are allowed and
+/// exposed so a browser can resume an upload.
+fn cors(origins: &[String]) -> Option<CorsLayer> {
     let origins: Vec<HeaderValue> = origins
         .iter()
         .filter_map(|o| HeaderValue::from_str(o).ok())
         .collect();
     if origins.is_empty() {
-        return CorsLayer::new();
+        return None;
     }
     let tus = [
         "tus-resumable",
@@ -200,7 +200,7 @@ fn cors(origins: &[String]) -> CorsLayer {
         "tus-max-size",
     ]
     .map(header::HeaderName::from_static);
-    CorsLayer::new()
+    let layer = CorsLayer::new()
         .allow_origin(AllowOrigin::list(origins))
         .allow_methods([
             axum::http::Method::GET,
@@ -219,5 +219,6 @@ fn cors(origins: &[String]) -> CorsLayer {
                 .into_iter()
                 .chain(tus),
         ))
-        .max_age(std::time::Duration::from_secs(3600))
+        .max_age(std::time::Duration::from_secs(3600));
+    Some(layer)
 }
