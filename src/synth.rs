@@ -710,6 +710,32 @@ fn ring(c: [f64; 3], axis: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3
     }
 }
 
+/// A vertical stem tapering linearly from radius `r0` at the ground to `rt` at `height` (m).
+struct Frustum {
+    height: f64,
+    r0: f64,
+    rt: f64,
+}
+
+impl Frustum {
+    fn radius_at(&self, z: f64) -> f64 {
+        self.r0 + (self.rt - self.r0) * z / self.height
+    }
+
+    /// Its bark surface, rings every `spacing`.
+    fn surface(&self, spacing: f64) -> Vec<[f64; 3]> {
+        let mut out = Vec::new();
+        let r = |z: f64| self.radius_at(z);
+        rod([0.0; 3], [0.0, 0.0, 1.0], self.height, r, spacing, &mut out);
+        out
+    }
+
+    fn volume_m3(&self) -> f64 {
+        let (h, a, b) = (self.height, self.r0, self.rt);
+        std::f64::consts::PI * h * (a * a + a * b + b * b) / 3.0
+    }
+}
+
 /// Rings every `spacing` along `dir` from `start` over `len`, of radius `radius(s)` at
 /// distance `s`: the surface of a stem or a branch.
 fn rod(
@@ -746,17 +772,10 @@ pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: us
         rng.random_range(0.10..0.18),
         0.005,
     );
-    let radius_at = |z: f64| r0 + (rt - r0) * z / height;
-    let mut surface = Vec::new();
-    rod(
-        [0.0; 3],
-        [0.0, 0.0, 1.0],
-        height,
-        radius_at,
-        spacing,
-        &mut surface,
-    );
-    let stem_volume_m3 = PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
+    let stem = Frustum { height, r0, rt };
+    let radius_at = |z: f64| stem.radius_at(z);
+    let mut surface = stem.surface(spacing);
+    let stem_volume_m3 = stem.volume_m3();
     let mut branch_volume_m3 = 0.0;
     let mut sleeves = Vec::new();
     let mut zb = 0.4 * height;
@@ -836,17 +855,10 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
         rng.random_range(0.10..0.20),
         0.03,
     );
-    let radius_at = |z: f64| r0 + (rt - r0) * z / height;
-    let mut surface = Vec::new();
-    rod(
-        [0.0; 3],
-        [0.0, 0.0, 1.0],
-        height,
-        radius_at,
-        spacing,
-        &mut surface,
-    );
-    let stem_volume_m3 = std::f64::consts::PI * height * (r0 * r0 + r0 * rt + rt * rt) / 3.0;
+    let stem = Frustum { height, r0, rt };
+    let radius_at = |z: f64| stem.radius_at(z);
+    let mut surface = stem.surface(spacing);
+    let stem_volume_m3 = stem.volume_m3();
     let mut branch_volume_m3 = 0.0;
     let mut twigs = Vec::new();
     let branches = rng.random_range(6..10);

@@ -163,14 +163,7 @@ async fn a_full_database_disk_at_the_result_write_is_retried_until_space_returns
         "results cannot be stored yet"
     );
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(60),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     assert_eq!(j["state"], "succeeded", "stored once space returned: {j}");
     let trees: Value = e
         .http
@@ -232,14 +225,7 @@ async fn a_disk_full_beyond_the_retry_window_fails_the_job_once_space_returns() 
     let filler = fs.fill();
     tokio::time::sleep(Duration::from_secs(8)).await;
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(60),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     assert_eq!(j["state"], "failed", "{j}");
     assert!(
         j["error"].as_str().unwrap().contains("could not be stored"),
@@ -276,14 +262,7 @@ async fn a_full_data_disk_fails_the_job_and_the_upload_cleanly() {
     assert_eq!(st, StatusCode::INSUFFICIENT_STORAGE, "{v}");
     assert_eq!(v["error"], "storage_full");
     std::fs::remove_file(filler).unwrap();
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(60),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     assert_eq!(j["state"], "failed", "{j}");
     assert!(
         j["error"]
@@ -363,14 +342,7 @@ async fn sigkill_inside_the_result_transaction_requeues_and_stores_once() {
     tokio::time::sleep(Duration::from_millis(1500)).await;
     s.kill();
     let s = Server::start(e.dir.path(), &[]);
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(120),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2);
     let runs: Value = e

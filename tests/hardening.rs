@@ -179,14 +179,7 @@ async fn a_worker_that_aborts_fails_only_its_job() {
     assert_eq!(upload(&e, &s, &plot, las).await.0, StatusCode::CREATED);
     for _ in 0..3 {
         let id = submit(&e, &s, &plot).await;
-        let j = wait_state(
-            &e,
-            &s,
-            &id,
-            &["failed", "succeeded"],
-            Duration::from_secs(60),
-        )
-        .await;
+        let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
         assert_eq!(j["state"], "failed", "{j}");
         let why = j["error"].as_str().unwrap();
         assert!(why.contains("aborted") && why.contains("`read`"), "{why}");
@@ -204,14 +197,7 @@ async fn the_memory_budget_refuses_a_plot_before_reading_it() {
     let las = std::fs::read(las_of(&small_spec(3), &e.dir.path().join("s.las"))).unwrap();
     assert_eq!(upload(&e, &s, &plot, las).await.0, StatusCode::CREATED);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["failed", "succeeded"],
-        Duration::from_secs(60),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     let why = j["error"].as_str().unwrap_or("");
     assert!(
         j["state"] == "failed"
@@ -232,14 +218,7 @@ async fn the_memory_budget_refuses_a_plot_before_reading_it() {
         .as_str()
         .unwrap()
         .into();
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["failed", "succeeded"],
-        Duration::from_secs(120),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
 }
 

@@ -58,14 +58,7 @@ async fn full_session_plot_upload_job_results() {
         .unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(120),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     let stages: Vec<&str> = j["stages"]
         .as_array()
@@ -431,14 +424,7 @@ async fn killed_server_requeues_and_finishes_the_running_job() {
         // Dropping the server sends SIGKILL mid-job.
     };
     let s = Server::start(e.dir.path(), &[]);
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["succeeded", "failed"],
-        Duration::from_secs(300),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(300)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2, "ran once, was killed, ran again");
     let trees: Value = e
@@ -479,14 +465,7 @@ async fn twenty_concurrent_clients_lose_and_duplicate_nothing() {
         ids.push(t.await.unwrap());
     }
     for (_, id) in &ids {
-        let j = wait_state(
-            &e,
-            &s,
-            id,
-            &["succeeded", "failed"],
-            Duration::from_secs(300),
-        )
-        .await;
+        let j = wait_done(&e, &s, id, Duration::from_secs(300)).await;
         assert_eq!(j["state"], "succeeded", "{j}");
     }
     let jobs: Value = e
@@ -609,14 +588,7 @@ async fn a_failing_job_records_why() {
     let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
     assert_eq!(st, StatusCode::CREATED);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["failed", "succeeded"],
-        Duration::from_secs(60),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     assert_eq!(j["state"], "failed");
     assert!(
         j["error"].as_str().unwrap().contains("extent"),
@@ -684,14 +656,7 @@ async fn an_unmeasurable_plot_is_served_with_its_status_and_a_null_stock() {
     let (st, _) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
     assert_eq!(st, StatusCode::CREATED);
     let id = submit(&e, &s, &plot).await;
-    let j = wait_state(
-        &e,
-        &s,
-        &id,
-        &["failed", "succeeded"],
-        Duration::from_secs(120),
-    )
-    .await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     let get = |p: String| {
         let (http, reader) = (e.http.clone(), e.reader.clone());

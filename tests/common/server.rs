@@ -188,6 +188,11 @@ pub async fn job(e: &Env, s: &Server, id: &str) -> Value {
         .unwrap()
 }
 
+/// Waits until the job has ended, succeeded or failed.
+pub async fn wait_done(e: &Env, s: &Server, id: &str, limit: Duration) -> Value {
+    wait_state(e, s, id, &["succeeded", "failed"], limit).await
+}
+
 pub async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Duration) -> Value {
     let t = Instant::now();
     loop {
