@@ -73,9 +73,8 @@ fn below_ground_and_air_noise_change_nothing() {
         v.dbh.rmse,
         dtm
     );
-    // The bar is 5 cm; 5.3 cm is measured (the misses are where noise clusters
-    // crowd): held at 6 cm so a regression fails.
-    assert!(dtm <= 0.06, "DTM RMSE {dtm} m");
+    // The bar: 5 cm (3.6 cm measured).
+    assert!(dtm <= 0.05, "DTM RMSE {dtm} m");
     assert!(
         v.recall >= 0.95 && v.precision >= 0.95,
         "P {} R {}",

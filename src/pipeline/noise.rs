@@ -9,11 +9,13 @@
 //! `lasnoise`) but robust to noise that is spread or clustered, not only isolated: the plot is
 //! cut into columns; each column's floor is its lowest point with a dense band above it (stray
 //! points spread through the depth below the ground cannot be it); a floor well below the
-//! trimmed plane of its neighbours' floors, while more of its points lie at the neighbours'
+//! trimmed quadratic surface of its neighbours' floors (terrain bends within a few metres; a
+//! plane's scatter on bumpy ground hid shallow clusters), while more of its points lie at the neighbours'
 //! level than at its own, is a noise cluster, and the column takes the neighbours' level;
-//! points further below the reference than `low_threshold_m` (plus the plane's scatter) are
+//! points further below the reference than `low_threshold_m` (plus the surface's scatter) are
 //! low noise. A real pit keeps its floor (its points are at its own level, none at the
-//! neighbours'), and so does a ravine (the window's rim is as low on two opposite sides).
+//! neighbours'), and so does a ravine (the window's rim is as low on two opposite sides and
+//! its bed is a share of the column, not a few dozen points under a dense ground).
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -43,7 +45,7 @@ pub struct NoiseParams {
     pub low_floor_rank: usize,
     /// Points further than this below the floor are low noise (m).
     pub low_threshold_m: f64,
-    /// Columns within this many cells give the neighbour plane a floor is checked against.
+    /// Columns within this many cells give the neighbour surface a floor is checked against.
     pub low_window_cells: usize,
 }
 
@@ -98,9 +100,13 @@ pub struct NoiseMetrics {
 /// Points a column's floor band needs at most (dense columns hold thousands).
 const MAX_FLOOR_BAND: usize = 20;
 
-/// Floors within this of the neighbours' plane (m) fit it; the rest (branches, pits, noise)
+/// Floors within this of the neighbours' surface (m) fit it; the rest (branches, pits, noise)
 /// are trimmed away one by one.
-const PLANE_BAND_M: f64 = 0.5;
+const SURFACE_BAND_M: f64 = 0.25;
+
+/// A ravine's bed holds at least this share of its column's points at the neighbours' level
+/// (a noise cluster under dense ground holds a few per cent).
+const RAVINE_BED_SHARE: f64 = 0.1;
 
 /// Splits off the noise: the kept cloud, and the removed points classified 7 (low) or 18
 /// (air). `spacing` is the cloud's point spacing (m).
@@ -143,11 +149,11 @@ pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, Nois
 }
 
 /// Low points. Each column's floor (the point `low_floor_share` up its height order) is
-/// checked against the plane of its neighbours' floors: a floor near that plane, or well below
-/// it with more of its points at the neighbours' level (a noise cluster), leaves the plane as
-/// the ground's reference; a floor well below with its points at its own level (a pit) is its
-/// own reference. Points more than `low_threshold_m` plus twice the neighbours' scatter about
-/// their plane below the reference are low. Returns the mask, the column edge and the columns
+/// checked against the surface of its neighbours' floors: a floor near that surface, or well
+/// below it with more of its points at the neighbours' level (a noise cluster), leaves the
+/// surface as the ground's reference; a floor well below with its points at its own level (a
+/// pit) is its own reference. Points more than `low_threshold_m` plus twice the neighbours'
+/// scatter about their surface below the reference are low. Returns the mask, the column edge and the columns
 /// taken for noise clusters.
 fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, usize) {
     let Some((lo, hi)) = cloud.bounds() else {
@@ -164,7 +170,7 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
                 return None;
             }
             // The lowest point with `m - 1` more within `low_threshold_m` above it: a surface
-            // sampled densely enough to be one (ground, or a noise cluster the plane test
+            // sampled densely enough to be one (ground, or a noise cluster the surface test
             // below sees), not stray points spread through the depth below the ground.
             let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
                 .clamp(p.low_floor_rank, MAX_FLOOR_BAND)
@@ -194,9 +200,9 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
     let t = p.low_threshold_m;
     let (nx, ny) = (grid.nx, grid.ny);
     let w = p.low_window_cells as i64;
-    // Per column: the reference plane (a, b, c: z = a + b x + c y), its tolerance, and
-    // whether it replaced the column's own floor (a noise cluster).
-    let refs: Vec<Option<([f64; 3], f64, bool)>> = (0..nx * ny)
+    // Per column: the reference surface, its tolerance, and whether it replaced the column's
+    // own floor (a noise cluster).
+    let refs: Vec<Option<(Surface, f64, bool)>> = (0..nx * ny)
         .into_par_iter()
         .map(|c| {
             let f = floors[c]?;
@@ -221,18 +227,19 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
                     }
                 }
             }
-            let own = [f[2] as f64, 0.0, 0.0];
-            // Terrain bends within a window: the plane keeps floors within a wider band.
-            let Some((plane, rms)) = robust_plane(&near, PLANE_BAND_M.max(t)) else {
+            let own = Surface::flat(f[2] as f64);
+            // Terrain bends within a window: the surface keeps floors within a wider band.
+            let Some((surf, rms)) =
+                robust_surface(&near, [f[0] as f64, f[1] as f64], SURFACE_BAND_M.max(t))
+            else {
                 return Some((own, t, false));
             };
             let tol = t + 2.0 * rms;
-            let at = |pl: &[f64; 3], x: f64, y: f64| pl[0] + pl[1] * x + pl[2] * y;
-            let pred = at(&plane, f[0] as f64, f[1] as f64);
+            let pred = surf.z(f[0] as f64, f[1] as f64);
             if (f[2] as f64) >= pred - tol {
-                return Some((plane, tol, false));
+                return Some((surf, tol, false));
             }
-            // Well below the plane but as low as the window's rim on two opposite sides: a
+            // Well below the surface but as low as the window's rim on two opposite sides: a
             // ravine or a ditch running through keeps its own floor (a noise cluster is
             // smaller than the window).
             let low_rim: Vec<(f64, f64)> = rim
@@ -246,19 +253,23 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
                     .any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1))
             });
             let as_low = near.iter().filter(|q| q[2] <= f[2] as f64 + t).count();
-            if opposite && as_low >= 4 {
-                return Some((own, t, false));
-            }
-            // A floor well below its neighbours: noise if more of the column sits at their level.
+            // How many of the column's points sit at its own floor's level and at the
+            // neighbours'.
             let (mut at_own, mut at_theirs) = (0, 0);
             for &k in &columns[c] {
                 let q = cloud.xyz[k as usize];
                 at_own += usize::from(((q[2] - f[2]) as f64).abs() <= t);
                 at_theirs +=
-                    usize::from((q[2] as f64 - at(&plane, q[0] as f64, q[1] as f64)).abs() <= tol);
+                    usize::from((q[2] as f64 - surf.z(q[0] as f64, q[1] as f64)).abs() <= tol);
             }
+            // A ditch's bed is a share of its column; a noise cluster is a few dozen points
+            // under a dense ground.
+            if opposite && as_low >= 4 && at_own as f64 >= RAVINE_BED_SHARE * at_theirs as f64 {
+                return Some((own, t, false));
+            }
+            // A floor well below its neighbours: noise if more of the column sits at their level.
             if at_theirs >= at_own.max(1) {
-                Some((plane, tol, true))
+                Some((surf, tol, true))
             } else {
                 Some((own, t, false))
             }
@@ -270,9 +281,8 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
         .par_iter()
         .map(|q| {
             let (i, j) = grid.index(q[0], q[1]);
-            refs[j * nx + i].is_some_and(|(pl, tol, _)| {
-                (q[2] as f64) < pl[0] + pl[1] * q[0] as f64 + pl[2] * q[1] as f64 - tol
-            })
+            refs[j * nx + i]
+                .is_some_and(|(s, tol, _)| (q[2] as f64) < s.z(q[0] as f64, q[1] as f64) - tol)
         })
         .collect();
     (low, cell, raised)
@@ -290,33 +300,84 @@ fn columns(cloud: &Cloud, label: &[u8], grid: &Raster) -> Vec<Vec<u32>> {
     cols
 }
 
-/// The plane z = a + b x + c y that most of `pts` agree on: fitted, then refitted without its
-/// worst point while that point is off by more than `t` (a neighbour column without a ground
-/// return has a branch for its floor, a pit or a noise cluster has one far below), and the RMS
-/// of the kept points about it; `None` with fewer than 3.
-fn robust_plane(pts: &[[f64; 3]], t: f64) -> Option<([f64; 3], f64)> {
-    let at = |pl: &[f64; 3], p: &[f64; 3]| pl[0] + pl[1] * p[0] + pl[2] * p[1];
+/// The ground a column is checked against: z as a quadratic in x, y about `at` (a plane
+/// when the neighbours are too few to bend it).
+#[derive(Clone, Copy, Debug)]
+struct Surface {
+    at: [f64; 2],
+    k: [f64; 6],
+}
+
+/// Neighbour floors a quadratic needs (six coefficients, and trimming to come).
+const QUADRATIC_MIN: usize = 12;
+
+impl Surface {
+    fn flat(z: f64) -> Surface {
+        Surface {
+            at: [0.0, 0.0],
+            k: [z, 0.0, 0.0, 0.0, 0.0, 0.0],
+        }
+    }
+
+    fn z(&self, x: f64, y: f64) -> f64 {
+        let (u, v) = (x - self.at[0], y - self.at[1]);
+        let k = &self.k;
+        k[0] + k[1] * u + k[2] * v + k[3] * u * u + k[4] * u * v + k[5] * v * v
+    }
+
+    /// Least squares through `pts`: quadratic with at least [`QUADRATIC_MIN`] points, else a
+    /// plane; `None` with fewer than three.
+    fn fit(pts: &[[f64; 3]], at: [f64; 2]) -> Option<Surface> {
+        if pts.len() >= QUADRATIC_MIN {
+            let mut a = nalgebra::SMatrix::<f64, 6, 6>::zeros();
+            let mut r = nalgebra::SVector::<f64, 6>::zeros();
+            for p in pts {
+                let (u, v) = (p[0] - at[0], p[1] - at[1]);
+                let j = nalgebra::SVector::<f64, 6>::from([1.0, u, v, u * u, u * v, v * v]);
+                a += j * j.transpose();
+                r += j * p[2];
+            }
+            if let Some(k) = a.cholesky().map(|c| c.solve(&r)) {
+                return Some(Surface {
+                    at,
+                    k: [k[0], k[1], k[2], k[3], k[4], k[5]],
+                });
+            }
+        }
+        let pl = crate::geometry::lsq::plane_z(pts)?;
+        Some(Surface {
+            at: [0.0, 0.0],
+            k: [pl[0], pl[1], pl[2], 0.0, 0.0, 0.0],
+        })
+    }
+}
+
+/// The surface most of `pts` agree on: fitted about `at`, then refitted without its worst
+/// point while that point is off by more than `t` (a neighbour column without a ground return
+/// has a branch for its floor, a pit or a noise cluster has one far below), and the RMS of the
+/// kept points about it; `None` with fewer than 3.
+fn robust_surface(pts: &[[f64; 3]], at: [f64; 2], t: f64) -> Option<(Surface, f64)> {
     let mut kept: Vec<[f64; 3]> = pts.to_vec();
-    let mut plane = crate::geometry::lsq::plane_z(&kept)?;
+    let mut surf = Surface::fit(&kept, at)?;
     while kept.len() > 3 {
         let (worst, r) = kept
             .iter()
             .enumerate()
-            .map(|(k, p)| (k, (p[2] - at(&plane, p)).abs()))
+            .map(|(k, p)| (k, (p[2] - surf.z(p[0], p[1])).abs()))
             .max_by(|a, b| a.1.total_cmp(&b.1))?;
         if r <= t {
             break;
         }
         kept.swap_remove(worst);
-        plane = crate::geometry::lsq::plane_z(&kept)?;
+        surf = Surface::fit(&kept, at)?;
     }
     let rms = (kept
         .iter()
-        .map(|p| (p[2] - at(&plane, p)).powi(2))
+        .map(|p| (p[2] - surf.z(p[0], p[1])).powi(2))
         .sum::<f64>()
         / kept.len() as f64)
         .sqrt();
-    Some((plane, rms))
+    Some((surf, rms))
 }
 
 #[cfg(test)]
