@@ -211,7 +211,7 @@ pub struct PlotMeta {
     #[serde(default)]
     pub registration: crate::pipeline::register::Registration,
     /// Partial parameter overrides, merged over the defaults.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
 }
 

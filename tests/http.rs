@@ -263,6 +263,34 @@ async fn full_session_plot_upload_job_results() {
         .await
         .unwrap();
     assert_eq!(plots["total"], 0);
+    // Every JSON route's live payload matches the OpenAPI document.
+    let key = format!("{job}.{}", list[0]["tree_id"]);
+    for (route, url) in [
+        ("/v1/plots", "/v1/plots".to_string()),
+        ("/v1/plots/{id}", format!("/v1/plots/{plot}")),
+        ("/v1/plots/{id}/scans", format!("/v1/plots/{plot}/scans")),
+        ("/v1/plots/{id}/trees", format!("/v1/plots/{plot}/trees")),
+        (
+            "/v1/plots/{id}/summary",
+            format!("/v1/plots/{plot}/summary"),
+        ),
+        ("/v1/plots/{id}/runs", format!("/v1/plots/{plot}/runs")),
+        (
+            "/v1/plots/{id}/stem_curves",
+            format!("/v1/plots/{plot}/stem_curves"),
+        ),
+        (
+            "/v1/plots/{id}/validation",
+            format!("/v1/plots/{plot}/validation"),
+        ),
+        ("/v1/trees/{key}/qsm", format!("/v1/trees/{key}/qsm")),
+        ("/v1/jobs", "/v1/jobs".to_string()),
+        ("/v1/jobs/{id}", format!("/v1/jobs/{id}")),
+        ("/v1/tokens", "/v1/tokens".to_string()),
+        ("/v1/audit", "/v1/audit".to_string()),
+    ] {
+        conforms(&e, &s, route, &url).await;
+    }
     let metrics = e
         .http
         .get(s.url("/metrics"))

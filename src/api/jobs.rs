@@ -17,7 +17,7 @@ use crate::store::{JobRow, JobState, Role, StageRow};
 #[serde(deny_unknown_fields)]
 pub struct JobRequest {
     /// Partial parameter overrides, merged over the plot's.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub params: Option<serde_json::Value>,
 }
 
@@ -39,7 +39,7 @@ pub struct JobQuery {
 
 /// Queue a processing job for the plot.
 #[utoipa::path(post, path = "/v1/plots/{id}/jobs", request_body = JobRequest, responses(
-    (status = 202, body = JobRow), (status = 404), (status = 422, description = "the plot has no scans, or a parameter is unknown / out of range")))]
+    (status = 202, body = JobRow, description = "queued"), (status = 404, description = "no such plot"), (status = 422, description = "the plot has no scans, or a parameter is unknown / out of range")))]
 pub async fn create_job(
     State(st): State<AppState>,
     caller: Caller,
@@ -85,7 +85,7 @@ async fn job_or_404(st: &AppState, id: &str) -> ApiResult<JobRow> {
 }
 
 /// Job state, stage, progress (0–1), timings and error text.
-#[utoipa::path(get, path = "/v1/jobs/{id}", responses((status = 200, body = JobStatus), (status = 404)))]
+#[utoipa::path(get, path = "/v1/jobs/{id}", responses((status = 200, body = JobStatus, description = "the job, its stage and progress"), (status = 404, description = "no such job")))]
 pub async fn get_job(
     State(st): State<AppState>,
     caller: Caller,
@@ -98,7 +98,7 @@ pub async fn get_job(
 }
 
 /// Cancel a queued or running job (a running one stops at its next stage boundary).
-#[utoipa::path(delete, path = "/v1/jobs/{id}", responses((status = 200, body = JobRow), (status = 404), (status = 409, description = "already finished")))]
+#[utoipa::path(delete, path = "/v1/jobs/{id}", responses((status = 200, body = JobRow, description = "cancelled"), (status = 404, description = "no such job"), (status = 409, description = "already finished")))]
 pub async fn cancel_job(
     State(st): State<AppState>,
     caller: Caller,
@@ -126,7 +126,7 @@ pub async fn cancel_job(
 }
 
 /// List jobs, oldest first.
-#[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>)))]
+#[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>, description = "jobs, newest first")))]
 pub async fn list_jobs(
     State(st): State<AppState>,
     caller: Caller,

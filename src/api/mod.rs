@@ -9,12 +9,14 @@ pub mod serve;
 mod tokens;
 pub mod tus;
 
+use std::collections::BTreeSet;
 use std::sync::Arc;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderValue, header};
 use axum::routing::{delete, get, post};
+use serde_json::Value;
 use tower::ServiceBuilder;
 use tower_http::cors::{AllowHeaders, AllowOrigin, CorsLayer, ExposeHeaders};
 use tower_http::set_header::SetResponseHeaderLayer;
@@ -71,7 +73,7 @@ impl AppState {
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
-        plots::Created, plots::PlotList, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
+        plots::Created, plots::PlotList, plots::PlotDetail, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
         crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration,
     )),
     modifiers(&Bearer),
@@ -93,7 +95,58 @@ impl Modify for Bearer {
 
 /// The OpenAPI document as pretty JSON (also served at `/openapi.json`).
 pub fn openapi_json() -> String {
-    ApiDoc::openapi().to_pretty_json().unwrap_or_default()
+    let Ok(mut doc) = serde_json::to_value(ApiDoc::openapi()) else {
+        return String::new();
+    };
+    close_tagged_variants(&mut doc);
+    serde_json::to_string_pretty(&doc).unwrap_or_default()
+}
+
+/// A tagged enum's variant is `allOf: [{$ref: Params}, {tag property}]`; with `Params` closed
+/// (`additionalProperties: false`, from `deny_unknown_fields`) no instance can match, since the
+/// tag is unknown to `Params`. The closing moves to the variant as `unevaluatedProperties:
+/// false` (JSON Schema 2020-12, OpenAPI 3.1), which sees the properties of both parts.
+fn close_tagged_variants(doc: &mut Value) {
+    let closed: BTreeSet<String> = doc
+        .pointer("/components/schemas")
+        .and_then(Value::as_object)
+        .map(|m| {
+            m.iter()
+                .filter(|(_, s)| s["additionalProperties"] == Value::Bool(false))
+                .map(|(k, _)| format!("#/components/schemas/{k}"))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut opened = BTreeSet::new();
+    close_variants(doc, &closed, &mut opened);
+    for r in opened {
+        if let Some(Value::Object(s)) = doc.pointer_mut(&r[1..]) {
+            s.remove("additionalProperties");
+        }
+    }
+}
+
+fn close_variants(v: &mut Value, closed: &BTreeSet<String>, opened: &mut BTreeSet<String>) {
+    match v {
+        Value::Object(m) => {
+            if let Some(Value::Array(parts)) = m.get("allOf") {
+                let refs: Vec<String> = parts
+                    .iter()
+                    .filter_map(|p| p["$ref"].as_str())
+                    .filter(|r| closed.contains(*r))
+                    .map(String::from)
+                    .collect();
+                if !refs.is_empty() && parts.iter().any(|p| p.get("properties").is_some()) {
+                    opened.extend(refs);
+                    m.insert("unevaluatedProperties".into(), Value::Bool(false));
+                }
+            }
+            m.values_mut()
+                .for_each(|c| close_variants(c, closed, opened));
+        }
+        Value::Array(a) => a.iter_mut().for_each(|c| close_variants(c, closed, opened)),
+        _ => {}
+    }
 }
 
 pub(crate) fn router(state: AppState) -> Router {

@@ -22,7 +22,7 @@ pub async fn healthz(State(st): State<AppState>) -> ApiResult<Json<serde_json::V
 }
 
 /// Prometheus text: jobs by state, stage durations and throughput.
-#[utoipa::path(get, path = "/metrics", responses((status = 200, content_type = "text/plain", body = String)))]
+#[utoipa::path(get, path = "/metrics", responses((status = 200, content_type = "text/plain", body = String, description = "Prometheus text format: jobs by state, queue depth, stage seconds, request counts")))]
 pub async fn metrics(State(st): State<AppState>, caller: Caller) -> ApiResult<impl IntoResponse> {
     caller.need(Role::Read)?;
     let mut s = String::new();

@@ -54,7 +54,7 @@ pub(super) async fn plot_or_404(state: &AppState, id: &str) -> ApiResult<PlotRow
 
 /// Register a plot.
 #[utoipa::path(post, path = "/v1/plots", request_body = PlotMeta, responses(
-    (status = 201, body = Created), (status = 401), (status = 403), (status = 422, description = "a field is invalid; the message names it")))]
+    (status = 201, body = Created, description = "created; `id` names the plot"), (status = 401, description = "no or unknown token"), (status = 403, description = "needs the submit role"), (status = 422, description = "a field is invalid; the message names it")))]
 pub async fn create_plot(
     State(st): State<AppState>,
     caller: Caller,
@@ -82,7 +82,7 @@ pub async fn create_plot(
 }
 
 /// List plots, oldest first, with filters.
-#[utoipa::path(get, path = "/v1/plots", params(PlotQuery), responses((status = 200, body = PlotList)))]
+#[utoipa::path(get, path = "/v1/plots", params(PlotQuery), responses((status = 200, body = PlotList, description = "one page of plots")))]
 pub async fn list_plots(
     State(st): State<AppState>,
     caller: Caller,
@@ -108,18 +108,25 @@ pub async fn list_plots(
     }))
 }
 
+/// A plot: its row and the metadata it was created with.
+#[derive(Serialize, ToSchema)]
+pub struct PlotDetail {
+    #[serde(flatten)]
+    pub plot: PlotRow,
+    pub meta: PlotMeta,
+}
+
 /// One plot with its metadata.
-#[utoipa::path(get, path = "/v1/plots/{id}", responses((status = 200, body = PlotMeta), (status = 404)))]
+#[utoipa::path(get, path = "/v1/plots/{id}", responses((status = 200, body = PlotDetail, description = "the plot row and its metadata as submitted"), (status = 404, description = "no such plot")))]
 pub async fn get_plot(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<PlotDetail>> {
     caller.need(Role::Read)?;
-    let row = plot_or_404(&st, &id).await?;
-    let mut v = serde_json::to_value(&row).map_err(crate::error::Error::from)?;
-    v["meta"] = serde_json::from_str(&row.meta_json).map_err(crate::error::Error::from)?;
-    Ok(Json(v))
+    let plot = plot_or_404(&st, &id).await?;
+    let meta = plot.meta()?;
+    Ok(Json(PlotDetail { plot, meta }))
 }
 
 /// Upload one LAS/LAZ scan as the raw request body. Streamed to disk with its SHA-256; the
@@ -286,7 +293,7 @@ async fn drain(body: &mut Body) {
 }
 
 /// The plot's scans.
-#[utoipa::path(get, path = "/v1/plots/{id}/scans", responses((status = 200, body = Vec<ScanRow>)))]
+#[utoipa::path(get, path = "/v1/plots/{id}/scans", responses((status = 200, body = Vec<ScanRow>, description = "the plot's scans in upload order")))]
 pub async fn list_scans(
     State(st): State<AppState>,
     caller: Caller,

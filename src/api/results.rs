@@ -46,7 +46,7 @@ async fn latest(st: &AppState, plot: &str, job: Option<&str>) -> ApiResult<(RunR
 }
 
 /// Trees of the latest (or a given) run.
-#[utoipa::path(get, path = "/v1/plots/{id}/trees", params(ResultQuery), responses((status = 200, body = TreeList), (status = 404)))]
+#[utoipa::path(get, path = "/v1/plots/{id}/trees", params(ResultQuery), responses((status = 200, description = "the trees: JSON (default), CSV (`format=csv`, units in the column names) or RFC 7946 GeoJSON (`format=geojson`)", content((TreeList = "application/json"), (String = "text/csv"), (serde_json::Value = "application/geo+json"))), (status = 404, description = "no such plot, or no finished run"), (status = 422, description = "unknown format")))]
 pub async fn trees(
     State(st): State<AppState>,
     caller: Caller,
@@ -98,7 +98,7 @@ pub struct FormatQuery {
 
 /// The cylinder model of one tree. The tree key is `<job_id>.<tree_id>`, as in the tree lists
 /// (`job_id` there, `tree_id` per tree).
-#[utoipa::path(get, path = "/v1/trees/{key}/qsm", params(("key" = String, Path, description = "<job_id>.<tree_id>"), FormatQuery), responses((status = 200, body = TreeQsmOut), (status = 404), (status = 422)))]
+#[utoipa::path(get, path = "/v1/trees/{key}/qsm", params(("key" = String, Path, description = "<job_id>.<tree_id>"), FormatQuery), responses((status = 200, body = TreeQsmOut, description = "the tree and its cylinders"), (status = 404, description = "no such tree"), (status = 422, description = "bad key or format")))]
 pub async fn tree_qsm(
     State(st): State<AppState>,
     caller: Caller,
@@ -151,7 +151,7 @@ fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
 }
 
 /// Stem curves of the latest (or a given) run.
-#[utoipa::path(get, path = "/v1/plots/{id}/stem_curves", params(ResultQuery), responses((status = 200, body = Vec<CurveRow>)))]
+#[utoipa::path(get, path = "/v1/plots/{id}/stem_curves", params(ResultQuery), responses((status = 200, body = Vec<CurveRow>, description = "stem diameters by height, per tree")))]
 pub async fn curves(
     State(st): State<AppState>,
     caller: Caller,
@@ -172,7 +172,7 @@ pub async fn curves(
 }
 
 /// Plot stocks with intervals, counts, basal area, stage timings, parameters and version.
-#[utoipa::path(get, path = "/v1/plots/{id}/summary", params(ResultQuery), responses((status = 200, body = SummaryOut), (status = 404)))]
+#[utoipa::path(get, path = "/v1/plots/{id}/summary", params(ResultQuery), responses((status = 200, body = SummaryOut, description = "the plot summary: status, stock and interval, QC"), (status = 404, description = "no such plot, or no finished run")))]
 pub async fn summary(
     State(st): State<AppState>,
     caller: Caller,
@@ -189,7 +189,7 @@ pub async fn summary(
 }
 
 /// Every finished run of the plot, oldest first (results of earlier runs stay queryable with `?job=`).
-#[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>)))]
+#[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>, description = "finished runs, newest first")))]
 pub async fn runs(
     State(st): State<AppState>,
     caller: Caller,
@@ -201,7 +201,7 @@ pub async fn runs(
 }
 
 /// Detected trees of the latest (or a given) run against the plot's field inventory.
-#[utoipa::path(get, path = "/v1/plots/{id}/validation", params(ResultQuery), responses((status = 200, body = Validation), (status = 404, description = "no run or no inventory")))]
+#[utoipa::path(get, path = "/v1/plots/{id}/validation", params(ResultQuery), responses((status = 200, body = Validation, description = "detection and DBH/height agreement with the inventory"), (status = 404, description = "no run or no inventory")))]
 pub async fn validation(
     State(st): State<AppState>,
     caller: Caller,

@@ -37,14 +37,14 @@ pub struct Page {
 }
 
 /// Every token (never a secret), with its last use.
-#[utoipa::path(get, path = "/v1/tokens", tag = "admin", responses((status = 200, body = Vec<TokenRow>), (status = 403, description = "needs admin")))]
+#[utoipa::path(get, path = "/v1/tokens", tag = "admin", responses((status = 200, body = Vec<TokenRow>, description = "tokens (never their secrets)"), (status = 403, description = "needs admin")))]
 pub async fn list(State(st): State<AppState>, caller: Caller) -> ApiResult<Json<Vec<TokenRow>>> {
     caller.need(Role::Admin)?;
     Ok(Json(st.store.tokens().await?))
 }
 
 /// Creates a token.
-#[utoipa::path(post, path = "/v1/tokens", tag = "admin", request_body = TokenRequest, responses((status = 201, body = TokenCreated), (status = 403, description = "needs admin"), (status = 422, description = "bad role or expiry")))]
+#[utoipa::path(post, path = "/v1/tokens", tag = "admin", operation_id = "create_token", request_body = TokenRequest, responses((status = 201, body = TokenCreated, description = "created; the secret is shown this once"), (status = 403, description = "needs admin"), (status = 422, description = "bad role or expiry")))]
 pub async fn create(
     State(st): State<AppState>,
     caller: Caller,
@@ -96,7 +96,7 @@ pub async fn revoke(
 }
 
 /// Who did what, newest first.
-#[utoipa::path(get, path = "/v1/audit", tag = "admin", params(Page), responses((status = 200, body = Vec<AuditRow>), (status = 403, description = "needs admin")))]
+#[utoipa::path(get, path = "/v1/audit", tag = "admin", params(Page), responses((status = 200, body = Vec<AuditRow>, description = "audit entries, newest first"), (status = 403, description = "needs admin")))]
 pub async fn audit(
     State(st): State<AppState>,
     caller: Caller,

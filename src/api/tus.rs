@@ -97,7 +97,8 @@ pub async fn options(State(st): State<AppState>) -> Response {
 
 /// Creates an upload of `Upload-Length` bytes for the plot; the reply's `Location` is where
 /// the bytes go.
-#[utoipa::path(post, path = "/v1/plots/{id}/uploads", tag = "uploads", params(
+#[utoipa::path(post, path = "/v1/plots/{id}/uploads", tag = "uploads", operation_id = "create_upload", params(
+    ("id" = String, Path, description = "plot id"),
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Length" = u64, Header, description = "size of the scan in bytes"),
     ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`"),
@@ -222,7 +223,7 @@ fn offset_headers(row: &UploadRow) -> HeaderMap {
 }
 
 /// Where an upload stands: `Upload-Offset` bytes of `Upload-Length` are stored.
-#[utoipa::path(head, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses(
+#[utoipa::path(head, path = "/v1/uploads/{id}", tag = "uploads", params(("id" = String, Path, description = "upload id"), ("Tus-Resumable" = String, Header, description = "1.0.0")), responses(
     (status = 200, description = "`Upload-Offset`, `Upload-Length`; `Upload-Scan-Id` once complete"), (status = 404, description = "no such upload"), (status = 410, description = "expired")))]
 pub async fn head(
     State(st): State<AppState>,
@@ -238,7 +239,7 @@ pub async fn head(
 
 /// Appends the body at `Upload-Offset`. A body cut short is kept up to where it broke (unless
 /// it carried a checksum, which can then not be verified). The last byte creates the scan.
-#[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads", params(
+#[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads", params(("id" = String, Path, description = "upload id"), 
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Offset" = u64, Header, description = "must equal the stored offset"),
     ("Upload-Checksum" = Option<String>, Header, description = "`sha256 <base64 digest of this request's body>`"),
@@ -457,7 +458,7 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
 }
 
 /// Abandons an upload (its bytes are deleted; a scan it already became stays).
-#[utoipa::path(delete, path = "/v1/uploads/{id}", tag = "uploads", params(("Tus-Resumable" = String, Header, description = "1.0.0")), responses((status = 204, description = "gone"), (status = 404)))]
+#[utoipa::path(delete, path = "/v1/uploads/{id}", tag = "uploads", params(("id" = String, Path, description = "upload id"), ("Tus-Resumable" = String, Header, description = "1.0.0")), responses((status = 204, description = "gone"), (status = 404, description = "no such upload")))]
 pub async fn terminate(
     State(st): State<AppState>,
     caller: Caller,

@@ -208,3 +208,43 @@ pub async fn wait_state(e: &Env, s: &Server, id: &str, want: &[&str], limit: Dur
 pub fn files_in(dir: &Path) -> usize {
     std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0)
 }
+
+/// GETs `url` as admin and checks the 200 body against the schema the checked-in OpenAPI
+/// document gives for `route` (its path template): the served payload is the documented one.
+pub async fn conforms(e: &Env, s: &Server, route: &str, url: &str) -> Value {
+    let r = e
+        .http
+        .get(s.url(url))
+        .bearer_auth(&e.admin)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK, "{url}");
+    let body: Value = r.json().await.unwrap();
+    let doc = concat!(env!("CARGO_MANIFEST_DIR"), "/openapi/openapi.json");
+    let mut doc: Value = serde_json::from_str(&std::fs::read_to_string(doc).unwrap()).unwrap();
+    let pointer = format!(
+        "/paths/{}/get/responses/200/content/application~1json/schema",
+        route.replace('~', "~0").replace('/', "~1")
+    );
+    assert!(
+        doc.pointer(&pointer).is_some(),
+        "{route}: no JSON schema documented"
+    );
+    // The document is the root schema; `$ref` picks the response's schema, whose own `$ref`s
+    // resolve against `#/components` there.
+    doc["$ref"] = Value::String(format!(
+        "#{}",
+        pointer.replace('{', "%7B").replace('}', "%7D")
+    ));
+    let validator = jsonschema::validator_for(&doc).unwrap();
+    let errors: Vec<String> = validator
+        .iter_errors(&body)
+        .map(|err| format!("{} at {}", err, err.instance_path()))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "{url} does not match its schema: {errors:#?}"
+    );
+    body
+}
