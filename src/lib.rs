@@ -14,6 +14,7 @@ pub mod bench;
 pub mod client;
 pub mod cloud;
 pub mod config;
+pub mod crs;
 pub mod error;
 pub mod fault;
 pub mod geometry;

@@ -332,7 +332,7 @@ fn main() -> Result<()> {
             let spec = tlscarbon::synth::SceneSpec { seed, size, trees, slope_deg, ..Default::default() };
             let scene = tlscarbon::synth::generate(&spec);
             io::lasio::write(&out, &tlscarbon::cloud::Cloud::from_world(&scene.points, 0))?;
-            let mut truth = String::from("tree_id,x,y,z_ground,dbh_cm,height_m,lean_deg,overtopped\n");
+            let mut truth = String::from("tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,lean_deg,overtopped\n");
             for (k, t) in scene.trees.iter().enumerate() {
                 truth.push_str(&format!("{},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1},{}\n", k + 1, t.x, t.y, t.z_ground, t.dbh_cm, t.height_m, t.lean_deg, t.overtopped));
             }

@@ -231,14 +231,7 @@ impl PlotMeta {
         if self.name.trim().is_empty() {
             return Err(Error::invalid("name must not be empty"));
         }
-        let crs_ok = self.crs == "local"
-            || self
-                .crs
-                .strip_prefix("EPSG:")
-                .is_some_and(|c| !c.is_empty() && c.chars().all(|d| d.is_ascii_digit()));
-        if !crs_ok {
-            return Err(Error::invalid("crs must be \"local\" or \"EPSG:<code>\""));
-        }
+        crate::crs::Crs::parse(&self.crs)?;
         if let Some(g) = &self.geometry {
             g.check()?;
         }

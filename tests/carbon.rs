@@ -158,7 +158,7 @@ fn carbon_command_on_the_prf025_field_inventory() {
         text.lines()
             .next()
             .unwrap()
-            .ends_with("carbon_kg,carbon_p2_5,carbon_p97_5,biomass_route,inside_plot")
+            .ends_with("carbon_kg,carbon_p2_5_kg,carbon_p97_5_kg,biomass_route,inside_plot")
     );
     // All 62 trees lie within 11.28 m of the centre (Dist ≤ 11.2 m in the table).
     assert_eq!(plot.trees_counted, 62);

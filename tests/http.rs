@@ -101,9 +101,9 @@ async fn full_session_plot_upload_job_results() {
         .text()
         .await
         .unwrap();
-    assert!(
-        csv.starts_with("tree_id,x,y,z_ground,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags")
-    );
+    assert!(csv.starts_with(
+        "tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"
+    ));
     assert_eq!(csv.lines().count(), list.len() + 1);
     // The cylinder model of a tree, stored with the run; its volumes match the tree row.
     let (job, first) = (trees["job_id"].as_str().unwrap(), &list[0]);
@@ -788,4 +788,108 @@ async fn cors_preflight_for_the_configured_portal_only() {
         .await
         .unwrap();
     assert!(r.headers().get("access-control-allow-origin").is_none());
+}
+
+/// A plot in UTM zone 32N: its GeoJSON is WGS 84 longitude/latitude where the zone puts the
+/// trees (checked against the meridian-arc approximation, not the library that computed it);
+/// a scan whose file declares another CRS, and a plot in degrees, are refused with 422.
+#[tokio::test]
+async fn a_utm_plot_serves_wgs84_geojson_and_refuses_scans_in_another_crs() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let (e0, n0) = (500_000.0, 5_000_000.0);
+    let plot = create_plot_with(&e, &s, &json!({"name": "utm", "crs": "EPSG:32632", "sensor": "TLS", "geometry": {"center": [e0 + 5.0, n0 + 5.0], "radius_m": 5.0}})).await;
+    let scene = tlscarbon::synth::generate(&small_spec(1));
+    let shifted: Vec<[f64; 3]> = scene
+        .points
+        .iter()
+        .map(|p| [p[0] + e0, p[1] + n0, p[2]])
+        .collect();
+    let las = e.dir.path().join("utm.las");
+    tlscarbon::io::lasio::write(&las, &tlscarbon::cloud::Cloud::from_world(&shifted, 0)).unwrap();
+    let (st, body) = upload(&e, &s, &plot, std::fs::read(&las).unwrap()).await;
+    assert_eq!(st, StatusCode::CREATED, "{body}");
+    let id = submit(&e, &s, &plot).await;
+    let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let geo: Value = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let features = geo["features"].as_array().unwrap();
+    assert!(!features.is_empty(), "{geo}");
+    // Transverse Mercator near its central meridian (9° E): easting offset over the scaled
+    // parallel radius; northing over k0 = 0.9996 past the meridian arc to 45° (4 984 944 m),
+    // 111 132 m per degree of latitude there.
+    for f in features {
+        let (x, y) = (
+            f["properties"]["x"].as_f64().unwrap(),
+            f["properties"]["y"].as_f64().unwrap(),
+        );
+        let lat = 45.0 + (y / 0.9996 - 4_984_944.4) / 111_132.0;
+        let lon = 9.0 + (x - e0) / (0.9996 * 111_320.0 * lat.to_radians().cos());
+        let c = f["geometry"]["coordinates"].as_array().unwrap();
+        let (glon, glat) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
+        assert!(
+            (glon - lon).abs() < 1e-4 && (glat - lat).abs() < 1e-3,
+            "tree at {x},{y}: {glon},{glat} vs ≈{lon},{lat}"
+        );
+    }
+    let bbox: Vec<f64> = geo["bbox"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert!(
+        bbox[0] <= bbox[2]
+            && bbox[1] <= bbox[3]
+            && (bbox[0] - 9.0).abs() < 0.01
+            && (bbox[1] - 45.15).abs() < 0.01,
+        "{bbox:?}"
+    );
+    assert!(geo.get("crs_name").is_none() && geo["native_crs"] == "EPSG:32632");
+
+    // lidR's MixedConifer declares EPSG:26912 (NAD83 / UTM 12N): not a scan of a WGS 84 zone 12 plot.
+    if let Some(d) = common::data() {
+        let other = create_plot_with(
+            &e,
+            &s,
+            &json!({"name": "z12", "crs": "EPSG:32612", "sensor": "ALS"}),
+        )
+        .await;
+        let (st, body) = upload(
+            &e,
+            &s,
+            &other,
+            std::fs::read(d.join("lidr/MixedConifer.laz")).unwrap(),
+        )
+        .await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{body}");
+        let msg = body["message"].as_str().unwrap();
+        assert!(
+            msg.contains("EPSG:26912") && msg.contains("EPSG:32612"),
+            "{msg}"
+        );
+    }
+    let r = e
+        .http
+        .post(s.url("/v1/plots"))
+        .bearer_auth(&e.admin)
+        .json(&json!({"name": "degrees", "crs": "EPSG:4326", "sensor": "TLS"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    let body: Value = r.json().await.unwrap();
+    assert!(
+        body["message"].as_str().unwrap().contains("geographic"),
+        "{body}"
+    );
 }

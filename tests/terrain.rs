@@ -129,3 +129,54 @@ fn auto_source_uses_the_input_class_and_reports_the_disagreement() {
     );
     assert!(out.summary.carbon.is_none());
 }
+
+/// `process` of a georeferenced file (lidR's MixedConifer, EPSG:26912 in its GeoTIFF keys):
+/// the plot in the same CRS gets rasters that name it (GeoTIFF key 3072, WKT `.prj` beside the
+/// ASCII grids); a plot in another CRS is refused, naming both, before anything is computed.
+#[test]
+fn process_keeps_the_scan_crs_and_refuses_another() {
+    let Some(d) = common::data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let process = |crs: &str| {
+        let plot = dir.path().join(format!("{}.json", crs.replace(':', "_")));
+        std::fs::write(
+            &plot,
+            format!(r#"{{"name":"mc","crs":"{crs}","sensor":"ALS"}}"#),
+        )
+        .unwrap();
+        let out = dir.path().join(crs.replace(':', "_"));
+        let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+            .args(["process", "--plot"])
+            .arg(&plot)
+            .arg("--out")
+            .arg(&out)
+            .arg(d.join("lidr/MixedConifer.laz"))
+            .output()
+            .unwrap();
+        (r, out)
+    };
+    let (r, out) = process("EPSG:26912");
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(out.join("dtm.tif").exists(), "{err}");
+    let prj = std::fs::read_to_string(out.join("dtm.prj")).unwrap();
+    assert!(prj.starts_with("PROJCS[\"NAD83 / UTM zone 12N\""), "{prj}");
+    let tif = std::fs::read(out.join("dtm.tif")).unwrap();
+    let key: Vec<u8> = [3072u16, 0, 1, 26912]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    assert!(
+        tif.windows(8).any(|w| w == key.as_slice()),
+        "ProjectedCSTypeGeoKey 26912 in dtm.tif"
+    );
+
+    let (r, out) = process("EPSG:32612");
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && !out.join("dtm.tif").exists());
+    assert!(
+        err.contains("EPSG:26912")
+            && err.contains("EPSG:32612")
+            && err.contains("MixedConifer.laz"),
+        "{err}"
+    );
+}

@@ -235,6 +235,7 @@ pub(super) async fn accept_scan(
         .map_err(|e| {
             ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
         })??;
+    crate::crs::check_scan(&plot_or_404(st, plot).await?.crs, info.epsg)?;
     let dest_dir = st.config.scans_dir().join(plot);
     tokio::fs::create_dir_all(&dest_dir).await?;
     let dest: PathBuf = dest_dir.join(format!(

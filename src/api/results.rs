@@ -72,7 +72,7 @@ pub async fn trees(
             let plot = plot_or_404(&st, &id).await?;
             Ok((
                 [(header::CONTENT_TYPE, "application/geo+json")],
-                Json(geojson(&trees, &plot.crs, &run.job_id)),
+                Json(geojson(&trees, &plot.crs, &run.job_id)?),
             )
                 .into_response())
         }
@@ -135,19 +135,33 @@ pub async fn tree_qsm(
     }
 }
 
-fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> serde_json::Value {
+/// RFC 7946 GeoJSON: points in WGS 84 longitude/latitude (and the ground height), the bbox,
+/// every tree field as properties (`x`, `y` in the plot's CRS). A local plot has no place on
+/// the Earth: its features have null geometry (RFC 7946 §3.2) and no bbox.
+fn geojson(trees: &[TreeRow], crs: &str, job: &str) -> ApiResult<serde_json::Value> {
+    let native: Vec<[f64; 2]> = trees.iter().map(|t| [t.x, t.y]).collect();
+    let lonlat = crate::crs::Crs::parse(crs)?.to_wgs84(&native)?;
     let features: Vec<serde_json::Value> = trees
         .iter()
-        .map(|t| {
-            serde_json::json!({
-                "type": "Feature",
-                "geometry": {"type": "Point", "coordinates": [t.x, t.y, t.z_ground]},
-                "properties": t,
-            })
+        .enumerate()
+        .map(|(i, t)| {
+            let geometry = lonlat.as_ref().map(|ll| {
+                serde_json::json!({"type": "Point", "coordinates": [ll[i][0], ll[i][1], t.z_ground]})
+            });
+            serde_json::json!({"type": "Feature", "id": t.tree_id, "geometry": geometry, "properties": t})
         })
         .collect();
-    // Coordinates stay in the plot's CRS (named here), not WGS 84.
-    serde_json::json!({"type": "FeatureCollection", "crs_name": crs, "job_id": job, "features": features})
+    let mut fc = serde_json::json!({"type": "FeatureCollection", "native_crs": crs, "job_id": job, "features": features});
+    if let Some(ll) = lonlat.filter(|ll| !ll.is_empty()) {
+        let (lo, la) = (ll.iter().map(|p| p[0]), ll.iter().map(|p| p[1]));
+        fc["bbox"] = serde_json::json!([
+            lo.clone().fold(f64::INFINITY, f64::min),
+            la.clone().fold(f64::INFINITY, f64::min),
+            lo.fold(f64::NEG_INFINITY, f64::max),
+            la.fold(f64::NEG_INFINITY, f64::max)
+        ]);
+    }
+    Ok(fc)
 }
 
 /// Stem curves of the latest (or a given) run.

@@ -40,6 +40,10 @@ pub fn process(
     max_points: u64,
 ) -> Result<Output> {
     let (cloud, _) = run.stage("read", 0.0, 0, || {
+        for p in scans {
+            crate::crs::check_scan(&plan.plot.crs, io::declared_epsg(p)?)
+                .map_err(|e| crate::error::Error::invalid(format!("{}: {e}", p.display())))?;
+        }
         let c = io::read_scans(scans, max_points)?;
         let m = ReadMetrics {
             scans: scans.len(),

@@ -43,7 +43,7 @@ pub struct ScanInfo {
     pub bounds_max: [f64; 3],
     pub scale: [f64; 3],
     pub offset: [f64; 3],
-    /// EPSG code of the horizontal CRS when the file carries GeoTIFF keys.
+    /// EPSG code of the horizontal CRS when the file carries GeoTIFF keys or a WKT record.
     pub epsg: Option<u16>,
     pub has_wkt: bool,
 }
@@ -84,10 +84,18 @@ pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Resul
         bounds_max: [b.max.x, b.max.y, b.max.z],
         scale: [t.x.scale, t.y.scale, t.z.scale],
         offset: [t.x.offset, t.y.offset, t.z.offset],
-        epsg: h.get_geotiff_crs().ok().flatten().and_then(|c| {
-            c.get_projected_crs_geo_key_value()
-                .or_else(|| c.get_geodetic_crs_geo_key_value())
-        }),
+        epsg: h
+            .get_geotiff_crs()
+            .ok()
+            .flatten()
+            .and_then(|c| {
+                c.get_projected_crs_geo_key_value()
+                    .or_else(|| c.get_geodetic_crs_geo_key_value())
+            })
+            .or_else(|| {
+                h.get_wkt_crs_bytes()
+                    .and_then(|w| crate::crs::epsg_of_wkt(&String::from_utf8_lossy(w)))
+            }),
         has_wkt: h.has_wkt_crs(),
     })
 }

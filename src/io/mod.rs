@@ -72,3 +72,11 @@ pub fn declared_points(path: &Path) -> Result<u64> {
         CloudFormat::Ascii | CloudFormat::Ply => std::fs::metadata(path)?.len() / 12,
     })
 }
+
+/// The EPSG code a LAS/LAZ file declares (GeoTIFF keys or WKT); `None` for other formats.
+pub fn declared_epsg(path: &Path) -> Result<Option<u16>> {
+    Ok(match CloudFormat::of(path)? {
+        CloudFormat::Las => lasio::inspect(path)?.epsg,
+        CloudFormat::Ascii | CloudFormat::Ply => None,
+    })
+}

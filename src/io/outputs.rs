@@ -32,17 +32,19 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         }
     }
     let o = out.summary.origin;
-    let epsg = out
-        .summary
-        .crs
-        .strip_prefix("EPSG:")
-        .and_then(|c| c.parse::<u16>().ok());
+    // The plot's CRS was checked when the plot was made; a local one has no code and no WKT.
+    let crs = crate::crs::Crs::parse(&out.summary.crs).unwrap_or(crate::crs::Crs::Local);
+    let epsg = crs.epsg();
     for (name, r, shift) in [
         ("dtm", &out.dtm, o[2]),
         ("dsm", &out.dsm, o[2]),
         ("chm", &out.chm, 0.0),
     ] {
         write_ascii_grid(&dir.join(format!("{name}.asc")), r, o, shift)?;
+        if let Some(wkt) = crs.wkt() {
+            // The ESRI ASCII grid's CRS lives in a `.prj` beside it (GDAL and QGIS read it).
+            std::fs::write(dir.join(format!("{name}.prj")), wkt)?;
+        }
         write_geotiff(&dir.join(format!("{name}.tif")), r, o, shift, epsg)?;
     }
     Ok(())

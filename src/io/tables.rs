@@ -12,9 +12,9 @@ use crate::pipeline::{CurveRow, TreeRow};
 /// Structure columns of `trees.csv`, in order; the carbon columns follow.
 pub const TREE_COLUMNS: &[&str] = &[
     "tree_id",
-    "x",
-    "y",
-    "z_ground",
+    "x_m",
+    "y_m",
+    "z_ground_m",
     "dbh_cm",
     "height_m",
     "fit_rmse_cm",
@@ -39,25 +39,33 @@ pub const TREE_COLUMNS: &[&str] = &[
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
 pub const CARBON_COLUMNS: &[&str] = &[
     "species",
-    "wood_density",
+    "wood_density_g_cm3",
+    "wd_sd_g_cm3",
     "wd_level",
     "agb_kg",
-    "agb_p2_5",
-    "agb_p97_5",
+    "agb_sd_kg",
+    "agb_p2_5_kg",
+    "agb_p97_5_kg",
+    "bgb_kg",
+    "carbon_fraction",
     "carbon_kg",
-    "carbon_p2_5",
-    "carbon_p97_5",
+    "carbon_p2_5_kg",
+    "carbon_p97_5_kg",
     "biomass_route",
 ];
 
-fn carbon_fields(c: &TreeCarbon) -> [String; 10] {
+fn carbon_fields(c: &TreeCarbon) -> [String; 14] {
     [
         c.species.clone().unwrap_or_default(),
         format!("{:.4}", c.wood_density),
+        format!("{:.4}", c.wd_sd),
         c.wd_level.clone(),
         format!("{:.2}", c.agb_kg),
+        format!("{:.2}", c.agb_sd),
         format!("{:.2}", c.agb_p2_5),
         format!("{:.2}", c.agb_p97_5),
+        format!("{:.2}", c.bgb_kg),
+        format!("{:.3}", c.carbon_fraction),
         format!("{:.2}", c.carbon_kg),
         format!("{:.2}", c.carbon_p2_5),
         format!("{:.2}", c.carbon_p97_5),
@@ -126,7 +134,7 @@ pub(crate) fn curves_csv(curves: &[CurveRow]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
         "tree_id",
-        "height_m",
+        "section_height_m",
         "diameter_cm",
         "fit_rmse_cm",
         "arc_deg",
@@ -156,9 +164,9 @@ pub(crate) fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
         "tree_id",
         "cylinder_id",
         "parent_id",
-        "start_x",
-        "start_y",
-        "start_z",
+        "start_x_m",
+        "start_y_m",
+        "start_z_m",
         "axis_x",
         "axis_y",
         "axis_z",
@@ -406,7 +414,7 @@ pub(crate) fn tree_inputs(
         t.col(DBH),
         t.col(HEIGHT),
         t.col(SPECIES),
-        t.col(&["wood_density", "wd", "wsg"]),
+        t.col(&["wood_density_g_cm3", "wood_density", "wd", "wsg"]),
         t.col(X),
         t.col(Y),
     );
