@@ -27,11 +27,16 @@ struct Cli {
 enum Cmd {
     /// Run the pipeline offline on one or more scans of a plot.
     Process {
+        /// Scans of the plot (las, laz, ply, xyz, txt, pts, csv); several are registered
+        /// into the frame of the first.
+        #[arg(required = true, value_name = "SCANS")]
         scans: Vec<PathBuf>,
         /// Plot metadata JSON (name, crs, sensor, …); defaults to a local TLS plot.
         #[arg(long)]
         plot: Option<PathBuf>,
-        #[arg(long)]
+        /// Output directory (created): trees.csv, stem_curves.csv, plot.json, rasters, …
+        /// (docs/outputs.md).
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// Wood density table (GWDD-style CSV).
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
@@ -44,11 +49,14 @@ enum Cmd {
     },
     /// Register scans only: QC report and the merged cloud (scan id in point_source_id).
     Register {
+        /// Scans to register into the frame of the first.
+        #[arg(required = true, value_name = "SCANS")]
         scans: Vec<PathBuf>,
         /// Plot metadata JSON; its `registration` says how (default: targets, then ICP).
         #[arg(long)]
         plot: Option<PathBuf>,
-        #[arg(long)]
+        /// Output directory (created): registration.json and registered.laz.
+        #[arg(long, value_name = "DIR")]
         out: PathBuf,
         #[command(flatten)]
         control: Control,
@@ -90,8 +98,10 @@ enum Cmd {
     },
     /// Check a data directory: database integrity, leftover files.
     Check {
+        /// The service's data directory (database, scans, results).
         #[arg(long, env = "TLSCARBON_DATA_DIR", default_value = "data")]
         data_dir: PathBuf,
+        /// Database URL, when not the data directory's SQLite file.
         #[arg(long, env = "TLSCARBON_DATABASE_URL")]
         database_url: Option<String>,
     },
@@ -122,15 +132,21 @@ enum Cmd {
     Params,
     /// Biomass and carbon of any tree table (field inventory or another tool's output).
     Carbon {
+        /// Tree table (CSV; columns found by common names: dbh_cm, height_m, species, x_m, …).
         trees: PathBuf,
+        /// Plot metadata JSON (forest type, geometry for the area, default species, …).
         #[arg(long)]
         plot: Option<PathBuf>,
-        #[arg(long)]
+        /// Output CSV: the table with the carbon columns appended.
+        #[arg(long, value_name = "FILE")]
         out: PathBuf,
+        /// Monte Carlo seed (default: the parameters' `biomass.seed`).
         #[arg(long)]
         seed: Option<u64>,
+        /// Monte Carlo draws (default: the parameters' `biomass.draws`).
         #[arg(long)]
         draws: Option<usize>,
+        /// Wood density table (GWDD-style CSV).
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
     },
@@ -142,9 +158,12 @@ enum Cmd {
     },
     /// Match a trees.csv to a reference inventory and print detection and DBH metrics.
     Validate {
+        /// The trees.csv of a run.
         trees: PathBuf,
+        /// Field inventory CSV (tree_id, x_m or x, y_m or y, dbh_cm, height_m, species).
         #[arg(long)]
         reference: PathBuf,
+        /// Largest distance at which a detected stem matches a field tree (m).
         #[arg(long, default_value_t = 0.5)]
         max_distance_m: f64,
     },
@@ -474,7 +493,12 @@ fn register(
         out.join("registration.json"),
         serde_json::to_vec_pretty(&report)?,
     )?;
-    io::lasio::write(&out.join("registered.laz"), &merged)?;
+    io::lasio::write_with(
+        &out.join("registered.laz"),
+        &merged,
+        None,
+        &Default::default(),
+    )?;
     for s in &report.scans {
         let icp = s.icp.as_ref().map_or(String::new(), |i| {
             format!(", ICP {} it RMSE {:.1} mm", i.iterations, i.rmse_m * 1e3)

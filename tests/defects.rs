@@ -253,3 +253,75 @@ fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
     assert!(summary["carbon"].is_null(), "{summary}");
     assert_eq!(summary["status"], "no_measurable_stems");
 }
+
+/// What `process --tree-clouds` writes reads back as the ecosystem expects (las crate): LAS 1.4
+/// point format 6 with the plot's CRS as WKT; each tree's file holds high-vegetation points
+/// whose `treeID` extra-bytes dimension is the tree's id; `noise.laz` holds the removed points
+/// as classes 7 and 18.
+#[test]
+fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
+    use las::Reader;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = generate(&SceneSpec {
+        seed: 23,
+        size: 12.0,
+        trees: 4,
+        low_noise_share: 0.01,
+        air_noise_share: 0.005,
+        ..Default::default()
+    });
+    let shifted: Vec<[f64; 3]> = scene
+        .points
+        .iter()
+        .map(|p| [p[0] + 500_000.0, p[1] + 5_000_000.0, p[2] + 200.0])
+        .collect();
+    let las_path = dir.path().join("utm.las");
+    tlscarbon::io::lasio::write(&las_path, &Cloud::from_world(&shifted, 0)).unwrap();
+    let plot = dir.path().join("plot.json");
+    std::fs::write(&plot, r#"{"name":"utm","crs":"EPSG:32632","sensor":"TLS"}"#).unwrap();
+    let out = dir.path().join("out");
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .args(["process", "--tree-clouds", "--plot"])
+        .arg(&plot)
+        .arg("--out")
+        .arg(&out)
+        .arg(&las_path)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let trees = std::fs::read_to_string(out.join("trees.csv")).unwrap();
+    let n_trees = trees.lines().count() - 1;
+    assert!(n_trees >= 3, "{trees}");
+    for id in 1..=n_trees as u32 {
+        let mut rd = Reader::from_path(out.join(format!("trees/tree_{id}.laz"))).unwrap();
+        let h = rd.header().clone();
+        assert_eq!((h.version().major, h.version().minor), (1, 4));
+        assert_eq!(h.point_format().to_u8().unwrap(), 6);
+        let wkt = String::from_utf8_lossy(h.get_wkt_crs_bytes().unwrap()).to_string();
+        assert!(wkt.contains("UTM zone 32N"), "{wkt}");
+        let eb = h
+            .vlrs()
+            .iter()
+            .find(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
+            .unwrap();
+        assert_eq!(&eb.data[4..10], b"treeID");
+        let mut n = 0;
+        for p in rd.read_all().unwrap().points() {
+            let p = p.unwrap();
+            assert_eq!(u8::from(p.classification), 5);
+            assert_eq!(
+                u32::from_le_bytes(p.extra_bytes[..4].try_into().unwrap()),
+                id
+            );
+            n += 1;
+        }
+        assert!(n > 100, "tree {id}: {n} points");
+    }
+    let mut rd = Reader::from_path(out.join("noise.laz")).unwrap();
+    let classes: Vec<u8> = rd.read_all().unwrap().classification().collect();
+    assert!(
+        classes.contains(&7) && classes.contains(&18),
+        "noise classes"
+    );
+    assert!(classes.iter().all(|c| *c == 7 || *c == 18));
+}

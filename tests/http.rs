@@ -664,6 +664,38 @@ async fn openapi_file_matches_the_code() {
     ] {
         assert!(served["paths"].get(p).is_some(), "{p} undocumented");
     }
+    // The reference page and its assets come from the binary, allowed to run only its own
+    // script (no CDN, no inline code).
+    for (path, kind, has) in [
+        ("/docs", "text/html", "/docs/app.js"),
+        (
+            "/docs/app.js",
+            "text/javascript",
+            "fetch(\"/openapi.json\")",
+        ),
+        ("/docs/app.css", "text/css", "details"),
+    ] {
+        let r = e.http.get(s.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{path}");
+        let h = r.headers().clone();
+        assert!(
+            h[reqwest::header::CONTENT_TYPE]
+                .to_str()
+                .unwrap()
+                .starts_with(kind),
+            "{path}"
+        );
+        let csp = h[reqwest::header::CONTENT_SECURITY_POLICY]
+            .to_str()
+            .unwrap();
+        assert!(
+            csp.contains("script-src 'self'") && !csp.contains("unsafe-inline"),
+            "{csp}"
+        );
+        assert!(r.text().await.unwrap().contains(has), "{path}");
+    }
+    let r = e.http.get(s.url("/docs/secret.txt")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND);
 }
 
 /// A plot the scan cannot measure (sparse airborne returns on a steep slope: no stems) is

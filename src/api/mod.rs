@@ -197,6 +197,8 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/healthz", get(ops::healthz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
+        .route("/docs", get(ops::docs_index))
+        .route("/docs/{asset}", get(ops::docs_asset))
         .fallback(|| async { ApiError::not_found("route") })
         .layer(axum::middleware::from_fn(error::json_errors))
         .layer(RequestBodyTimeoutLayer::new(body_idle))

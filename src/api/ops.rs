@@ -1,15 +1,15 @@
-//! Health, Prometheus metrics and the OpenAPI document.
+//! Health, Prometheus metrics, the OpenAPI document and its reference page (`/docs`).
 use std::fmt::Write;
 use std::sync::atomic::Ordering;
 
 use axum::Json;
-use axum::extract::State;
+use axum::extract::{Path, State};
 use axum::http::header;
-use axum::response::IntoResponse;
+use axum::response::{IntoResponse, Response};
 
 use super::AppState;
 use super::auth::Caller;
-use super::error::ApiResult;
+use super::error::{ApiError, ApiResult};
 use crate::store::Role;
 
 /// Liveness and database reachability (no token needed).
@@ -93,4 +93,38 @@ pub async fn openapi() -> impl IntoResponse {
         [(header::CONTENT_TYPE, "application/json")],
         super::openapi_json(),
     )
+}
+
+/// The API reference page: the OpenAPI document rendered in the browser by a small script
+/// served beside it (embedded in the binary, no CDN).
+const DOCS_CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; frame-ancestors 'none'";
+
+/// `/docs`: the page.
+pub async fn docs_index() -> Response {
+    docs_file("index.html")
+}
+
+/// `/docs/{asset}`: its script and style sheet.
+pub async fn docs_asset(Path(asset): Path<String>) -> Response {
+    docs_file(&asset)
+}
+
+fn docs_file(name: &str) -> Response {
+    let (kind, body) = match name {
+        "index.html" => ("text/html; charset=utf-8", include_str!("docs/index.html")),
+        "app.js" => (
+            "text/javascript; charset=utf-8",
+            include_str!("docs/app.js"),
+        ),
+        "app.css" => ("text/css; charset=utf-8", include_str!("docs/app.css")),
+        _ => return ApiError::not_found("docs asset").into_response(),
+    };
+    (
+        [
+            (header::CONTENT_TYPE, kind),
+            (header::CONTENT_SECURITY_POLICY, DOCS_CSP),
+        ],
+        body,
+    )
+        .into_response()
 }

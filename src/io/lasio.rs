@@ -468,28 +468,14 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
     Ok(cloud)
 }
 
-/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, format 0, LAS 1.2; the scan
-/// index goes to `point_source_id`.
+/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, format 0, LAS 1.2 (the
+/// smallest record: synthetic scans and benchmarks); the scan index goes to
+/// `point_source_id`. Product outputs use [`write_with`].
 pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
     let mut builder = las::Builder::from((1, 2));
     builder.point_format = las::point::Format::new(0)?;
-    let scale = 0.0001;
-    builder.transforms = las::Vector {
-        x: las::Transform {
-            scale,
-            offset: cloud.origin[0],
-        },
-        y: las::Transform {
-            scale,
-            offset: cloud.origin[1],
-        },
-        z: las::Transform {
-            scale,
-            offset: cloud.origin[2],
-        },
-    };
-    let header = builder.into_header()?;
-    let mut w = las::Writer::from_path(path, header)?;
+    builder.transforms = transforms(cloud);
+    let mut w = las::Writer::from_path(path, builder.into_header()?)?;
     for i in 0..cloud.len() {
         let p = cloud.world(i);
         w.write_point(las::Point {
@@ -497,6 +483,109 @@ pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
             y: p[1],
             z: p[2],
             point_source_id: cloud.scan[i],
+            ..Default::default()
+        })?;
+    }
+    w.close()?;
+    Ok(())
+}
+
+/// 0.1 mm steps around the cloud's origin.
+fn transforms(cloud: &Cloud) -> las::Vector<las::Transform> {
+    let t = |offset: f64| las::Transform {
+        scale: 0.0001,
+        offset,
+    };
+    las::Vector {
+        x: t(cloud.origin[0]),
+        y: t(cloud.origin[1]),
+        z: t(cloud.origin[2]),
+    }
+}
+
+/// Per-point attributes written as extra-bytes dimensions.
+#[derive(Default)]
+pub struct Extras<'a> {
+    /// Tree id per point (`treeID`, lidR's name; 0 for none).
+    pub tree: Option<&'a [u32]>,
+    /// Height above ground per point (`HeightAboveGround`, PDAL's name; m).
+    pub hag: Option<&'a [f32]>,
+}
+
+/// Extra-bytes data types of the LAS 1.4 specification.
+const EXTRA_U32: u8 = 5;
+const EXTRA_F32: u8 = 9;
+
+/// One 192-byte extra-bytes descriptor (LASF_Spec record 4): type, name, description; no
+/// scale, offset or no-data value.
+fn descriptor(data_type: u8, name: &str, description: &str) -> Vec<u8> {
+    let mut d = vec![0u8; 192];
+    d[2] = data_type;
+    let put = |d: &mut Vec<u8>, at: usize, s: &str| {
+        let b = &s.as_bytes()[..s.len().min(31)];
+        d[at..at + b.len()].copy_from_slice(b);
+    };
+    put(&mut d, 4, name);
+    put(&mut d, 160, description);
+    d
+}
+
+/// Writes a cloud as LAS 1.4 / LAZ (by extension), point format 6, 0.1 mm scale: the scan
+/// index in `point_source_id`, the cloud's ASPRS classes, the CRS as a WKT record when known,
+/// and `extras` as extra-bytes dimensions described by name (lidR, PDAL and laspy read them).
+pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras) -> Result<()> {
+    let mut builder = las::Builder::from((1, 4));
+    let mut format = las::point::Format::new(6)?;
+    let mut described = Vec::new();
+    if extras.tree.is_some() {
+        described.extend(descriptor(EXTRA_U32, "treeID", "tree id (0: none)"));
+    }
+    if extras.hag.is_some() {
+        described.extend(descriptor(
+            EXTRA_F32,
+            "HeightAboveGround",
+            "height above the DTM (m)",
+        ));
+    }
+    format.extra_bytes = (described.len() / 192 * 4) as u16;
+    builder.point_format = format;
+    builder.transforms = transforms(cloud);
+    builder.generating_software = format!("tlscarbon {}", env!("CARGO_PKG_VERSION"));
+    if !described.is_empty() {
+        builder.vlrs.push(las::Vlr {
+            user_id: "LASF_Spec".into(),
+            record_id: 4,
+            description: "extra bytes".into(),
+            data: described,
+        });
+    }
+    if let Some(wkt) = wkt {
+        builder.vlrs.push(las::Vlr {
+            user_id: "LASF_Projection".into(),
+            record_id: 2112,
+            description: "OGC WKT".into(),
+            data: wkt.as_bytes().to_vec(),
+        });
+        builder.has_wkt_crs = true;
+    }
+    let mut w = las::Writer::from_path(path, builder.into_header()?)?;
+    for i in 0..cloud.len() {
+        let p = cloud.world(i);
+        let mut extra = Vec::with_capacity(8);
+        if let Some(t) = extras.tree {
+            extra.extend(t.get(i).copied().unwrap_or(0).to_le_bytes());
+        }
+        if let Some(h) = extras.hag {
+            extra.extend(h.get(i).copied().unwrap_or(f32::NAN).to_le_bytes());
+        }
+        w.write_point(las::Point {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            point_source_id: cloud.scan[i],
+            classification: las::point::Classification::new(cloud.class[i])?,
+            gps_time: Some(0.0),
+            extra_bytes: extra,
             ..Default::default()
         })?;
     }

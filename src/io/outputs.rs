@@ -1,5 +1,6 @@
 //! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters,
-//! registration.json and the cylinder models (qsm.csv, qsm.ply) when there are any.
+//! registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points (noise.laz)
+//! and the trees' points (trees/tree_<id>.laz) when there are any.
 use std::path::Path;
 
 use super::raster::{write_ascii_grid, write_geotiff};
@@ -9,6 +10,9 @@ use crate::pipeline::Output;
 
 pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
     std::fs::create_dir_all(dir)?;
+    // The plot's CRS was checked when the plot was made; a local one has no code and no WKT.
+    let crs = crate::crs::Crs::parse(&out.summary.crs).unwrap_or(crate::crs::Crs::Local);
+
     std::fs::write(dir.join("trees.csv"), tables::trees_csv(&out.trees)?)?;
     std::fs::write(
         dir.join("stem_curves.csv"),
@@ -25,15 +29,35 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         std::fs::write(dir.join("qsm.csv"), tables::qsm_csv(&out.qsm)?)?;
         super::ply::write_cylinders(&dir.join("qsm.ply"), &out.qsm)?;
     }
+    if !out.noise.is_empty() {
+        // The points the noise filters took out, classified 7 (low) or 18 (air).
+        super::lasio::write_with(
+            &dir.join("noise.laz"),
+            &out.noise,
+            crs.wkt(),
+            &Default::default(),
+        )?;
+    }
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;
         for (id, cloud) in &out.tree_points {
-            super::lasio::write(&dir.join(format!("trees/tree_{id}.laz")), cloud)?;
+            // A tree's points are high vegetation (ASPRS 5), each carrying its tree's id.
+            let mut cloud = cloud.clone();
+            cloud.class.fill(crate::cloud::class::HIGH_VEGETATION);
+            let ids = vec![*id; cloud.len()];
+            let extras = super::lasio::Extras {
+                tree: Some(&ids),
+                hag: None,
+            };
+            super::lasio::write_with(
+                &dir.join(format!("trees/tree_{id}.laz")),
+                &cloud,
+                crs.wkt(),
+                &extras,
+            )?;
         }
     }
     let o = out.summary.origin;
-    // The plot's CRS was checked when the plot was made; a local one has no code and no WKT.
-    let crs = crate::crs::Crs::parse(&out.summary.crs).unwrap_or(crate::crs::Crs::Local);
     let epsg = crs.epsg();
     for (name, r, shift) in [
         ("dtm", &out.dtm, o[2]),
