@@ -925,3 +925,49 @@ async fn a_utm_plot_serves_wgs84_geojson_and_refuses_scans_in_another_crs() {
         "{body}"
     );
 }
+
+/// What an HTML form sends (`multipart/form-data`) stores the same scan as the raw body: same
+/// SHA-256, size and point count; a form without a file part is a 400 that says what to send.
+#[tokio::test]
+async fn a_multipart_upload_equals_the_raw_one() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let bytes = std::fs::read(las_of(&small_spec(3), &e.dir.path().join("s.las"))).unwrap();
+    let raw_plot = create_plot(&e, &s, "raw").await;
+    let (st, raw) = upload(&e, &s, &raw_plot, bytes.clone()).await;
+    assert_eq!(st, StatusCode::CREATED, "{raw}");
+    let form_plot = create_plot(&e, &s, "form").await;
+    let form = |field: &str, file: &[u8]| {
+        let mut b =
+            b"--XyZ\r\nContent-Disposition: form-data; name=\"note\"\r\n\r\nfield crew 2\r\n"
+                .to_vec();
+        b.extend(format!("--XyZ\r\nContent-Disposition: form-data; name=\"{field}\"; filename=\"plot 7.las\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
+        b.extend(file);
+        b.extend(b"\r\n--XyZ--\r\n");
+        b
+    };
+    let post = |body: Vec<u8>| {
+        e.http
+            .post(s.url(&format!("/v1/plots/{form_plot}/scans")))
+            .bearer_auth(&e.admin)
+            .header("content-type", "multipart/form-data; boundary=XyZ")
+            .body(body)
+            .send()
+    };
+    let r = post(form("scan", &bytes)).await.unwrap();
+    let status = r.status();
+    let via_form: Value = r.json().await.unwrap();
+    assert_eq!(status, StatusCode::CREATED, "{via_form}");
+    assert_eq!(via_form["sha256"], raw["sha256"]);
+    assert_eq!(via_form["point_count"], raw["point_count"]);
+    assert_eq!(via_form["bytes"], raw["bytes"]);
+    let r = post(
+        b"--XyZ\r\nContent-Disposition: form-data; name=\"note\"\r\n\r\nno file\r\n--XyZ--\r\n"
+            .to_vec(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(r.status(), StatusCode::BAD_REQUEST);
+    let body: Value = r.json().await.unwrap();
+    assert!(body["message"].as_str().unwrap().contains("scan"), "{body}");
+}

@@ -108,6 +108,16 @@ pub async fn list_plots(
     }))
 }
 
+/// A scan sent as an HTML form (documents the form: the handler streams the part, it never
+/// builds this).
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct ScanForm {
+    /// The scan file (LAS/LAZ); its file name is kept.
+    #[schema(value_type = String, format = Binary)]
+    pub scan: Vec<u8>,
+}
+
 /// A plot: its row and the metadata it was created with.
 #[derive(Serialize, ToSchema)]
 pub struct PlotDetail {
@@ -129,9 +139,10 @@ pub async fn get_plot(
     Ok(Json(PlotDetail { plot, meta }))
 }
 
-/// Upload one LAS/LAZ scan as the raw request body. Streamed to disk with its SHA-256; the
-/// header is checked before the scan is accepted. The same bytes again return the same scan.
-#[utoipa::path(post, path = "/v1/plots/{id}/scans", request_body(content = Vec<u8>, content_type = "application/octet-stream"), responses(
+/// Upload one LAS/LAZ scan as the raw request body or an HTML form (`multipart/form-data`).
+/// Streamed to disk with its SHA-256; the header is checked before the scan is accepted. The
+/// same bytes again return the same scan.
+#[utoipa::path(post, path = "/v1/plots/{id}/scans", request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
     (status = 400, description = "empty body"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file")))]
 pub async fn upload_scan(
@@ -144,13 +155,6 @@ pub async fn upload_scan(
     caller.need(Role::Submit)?;
     plot_or_404(&st, &id).await?;
     let max = st.config.max_upload_bytes;
-    let too_big = || {
-        ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "too_large",
-            format!("uploads are limited to {max} bytes"),
-        )
-    };
     let declared = headers
         .get(axum::http::header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
@@ -158,17 +162,107 @@ pub async fn upload_scan(
     let mut body = body;
     if declared.is_some_and(|n| n > max) {
         drain(&mut body).await;
-        return Err(too_big());
+        return Err(too_big(max));
     }
-    let dir = st.config.uploads_dir();
-    tokio::fs::create_dir_all(&dir).await?;
-    // Deleted on drop: an aborted, oversized or invalid upload leaves nothing behind (and a
-    // killed process leaves a `.tmp*` file that the next start removes).
-    let tmp = tempfile::NamedTempFile::new_in(&dir)?;
-    let mut file =
-        tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
-    let mut hasher = Sha256::new();
-    let mut total = 0u64;
+    let form = headers
+        .get(axum::http::header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| v.starts_with("multipart/form-data"))
+        .map(str::to_string);
+    let mut spool = Spool::new(&st).await?;
+    let name = match form {
+        Some(ct) => spool_form(&mut spool, &ct, body).await?,
+        None => {
+            spool_body(&mut spool, &mut body).await?;
+            headers
+                .get("x-filename")
+                .and_then(|v| v.to_str().ok())
+                .map(str::to_string)
+        }
+    };
+    let (tmp, sha, total) = spool.finish().await?;
+    let (row, created) = accept_scan(
+        &st,
+        &id,
+        tmp.path(),
+        &sha,
+        total,
+        name.as_deref(),
+        &caller.token_id,
+    )
+    .await?;
+    Ok((
+        if created {
+            StatusCode::CREATED
+        } else {
+            StatusCode::OK
+        },
+        Json(row),
+    ))
+}
+
+fn too_big(max: u64) -> ApiError {
+    ApiError::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "too_large",
+        format!("uploads are limited to {max} bytes"),
+    )
+}
+
+/// An upload on its way to disk: a temp file (deleted on drop, so an aborted, oversized or
+/// invalid upload leaves nothing behind; a killed process leaves a `.tmp*` file that the next
+/// start removes), its SHA-256 and its size against the limit.
+struct Spool {
+    tmp: tempfile::NamedTempFile,
+    file: tokio::io::BufWriter<tokio::fs::File>,
+    hasher: Sha256,
+    total: u64,
+    max: u64,
+}
+
+impl Spool {
+    async fn new(st: &AppState) -> ApiResult<Spool> {
+        let dir = st.config.uploads_dir();
+        tokio::fs::create_dir_all(&dir).await?;
+        let tmp = tempfile::NamedTempFile::new_in(&dir)?;
+        let file =
+            tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(tmp.reopen()?));
+        Ok(Spool {
+            tmp,
+            file,
+            hasher: Sha256::new(),
+            total: 0,
+            max: st.config.max_upload_bytes,
+        })
+    }
+
+    async fn push(&mut self, chunk: &[u8]) -> ApiResult<()> {
+        self.total += chunk.len() as u64;
+        if self.total > self.max {
+            return Err(too_big(self.max));
+        }
+        self.hasher.update(chunk);
+        Ok(self.file.write_all(chunk).await?)
+    }
+
+    /// The synced file, its SHA-256 (hex) and size; an empty upload is refused.
+    async fn finish(mut self) -> ApiResult<(tempfile::NamedTempFile, String, u64)> {
+        self.file.flush().await?;
+        self.file.into_inner().sync_all().await?;
+        if self.total == 0 {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "empty",
+                "the upload is empty; send the scan's bytes (raw body or a multipart `scan` field)",
+            ));
+        }
+        Ok((self.tmp, hex::encode(self.hasher.finalize()), self.total))
+    }
+}
+
+/// A raw body into the spool. On a refusal the rest of the body is read (up to 64 MiB) so the
+/// client gets the answer (a 413 or a full disk's 507) rather than a reset.
+async fn spool_body(spool: &mut Spool, body: &mut Body) -> ApiResult<()> {
     while let Some(frame) = body.frame().await {
         let frame = frame.map_err(|e| {
             ApiError::new(
@@ -177,40 +271,40 @@ pub async fn upload_scan(
                 format!("reading the body failed: {e}"),
             )
         })?;
-        if let Ok(chunk) = frame.into_data() {
-            total += chunk.len() as u64;
-            if total > max {
-                drain(&mut body).await;
-                return Err(too_big());
-            }
-            hasher.update(&chunk);
-            if let Err(e) = file.write_all(&chunk).await {
-                // A full disk: the client still reads the 507 rather than a reset.
-                drain(&mut body).await;
-                return Err(e.into());
-            }
+        if let Ok(chunk) = frame.into_data()
+            && let Err(e) = spool.push(&chunk).await
+        {
+            drain(body).await;
+            return Err(e);
         }
     }
-    file.flush().await?;
-    file.into_inner().sync_all().await?;
-    if total == 0 {
-        return Err(ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "empty",
-            "the request body is empty; send the LAS/LAZ bytes",
-        ));
+    Ok(())
+}
+
+/// The file part of an HTML form (`multipart/form-data`, field `scan` or the first part with
+/// a file name) into the spool; returns the file name the browser gave.
+async fn spool_form(
+    spool: &mut Spool,
+    content_type: &str,
+    body: Body,
+) -> ApiResult<Option<String>> {
+    let bad = |e: multer::Error| ApiError::bad_request(format!("multipart body: {e}"));
+    let boundary = multer::parse_boundary(content_type).map_err(bad)?;
+    // multer directly, not axum's extractor: that one applies the 2 MB default body limit,
+    // and a scan is gigabytes (the spool enforces `max_upload_bytes`).
+    let mut form = multer::Multipart::new(body.into_data_stream(), boundary);
+    while let Some(mut field) = form.next_field().await.map_err(bad)? {
+        if field.name() != Some("scan") && field.file_name().is_none() {
+            continue;
+        }
+        let name = field.file_name().map(str::to_string);
+        while let Some(chunk) = field.chunk().await.map_err(bad)? {
+            spool.push(&chunk).await?;
+        }
+        return Ok(name);
     }
-    let sha = hex::encode(hasher.finalize());
-    let name = headers.get("x-filename").and_then(|v| v.to_str().ok());
-    let (row, created) =
-        accept_scan(&st, &id, tmp.path(), &sha, total, name, &caller.token_id).await?;
-    Ok((
-        if created {
-            StatusCode::CREATED
-        } else {
-            StatusCode::OK
-        },
-        Json(row),
+    Err(ApiError::bad_request(
+        "the form has no file part: send the scan in a field named `scan`",
     ))
 }
 

@@ -198,6 +198,20 @@ pub(crate) fn qsm_csv(trees: &[crate::pipeline::TreeQsm]) -> Result<Vec<u8>> {
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
+/// A table's text: UTF-8 as it is (a byte-order mark dropped); anything else is read as
+/// Windows-1252, the superset of Latin-1 that spreadsheets on Windows save as "CSV", so
+/// `référence` and `épicéa` stay themselves instead of becoming replacement characters.
+fn decode(bytes: &[u8]) -> std::borrow::Cow<'_, str> {
+    match std::str::from_utf8(bytes) {
+        Ok(t) => std::borrow::Cow::Borrowed(t.strip_prefix('\u{feff}').unwrap_or(t)),
+        Err(_) => {
+            encoding_rs::WINDOWS_1252
+                .decode_without_bom_handling(bytes)
+                .0
+        }
+    }
+}
+
 /// A tree table with loosely named columns (case-insensitive, common aliases).
 pub struct Table {
     headers: Vec<String>,
@@ -206,7 +220,7 @@ pub struct Table {
 
 impl Table {
     pub fn parse(bytes: &[u8]) -> Result<Table> {
-        let text = String::from_utf8_lossy(bytes);
+        let text = decode(bytes);
         let delim = sniff(&text);
         let mut r = csv::ReaderBuilder::new()
             .delimiter(delim)
@@ -555,4 +569,25 @@ pub fn gcps(bytes: &[u8]) -> Result<Vec<crate::pipeline::register::rigid::Gcp>> 
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latin1_and_bom_tables_read_as_written() {
+        // "tree_id;espèce;dbh_cm / 1;épicéa;30" as a Windows spreadsheet saves it.
+        let mut latin1 = b"tree_id;esp".to_vec();
+        latin1.push(0xE8);
+        latin1.extend(b"ce;dbh_cm\n1;");
+        latin1.extend([0xE9, b'p', b'i', b'c', 0xE9, b'a']);
+        latin1.extend(b";30\n");
+        let t = Table::parse(&latin1).unwrap();
+        assert_eq!(t.get(0, t.col(&["espèce"])), Some("épicéa"));
+        assert_eq!(t.num(0, t.col(DBH)), Some(30.0));
+        // A UTF-8 byte-order mark does not become part of the first column's name.
+        let t = Table::parse("\u{feff}tree_id,dbh_cm\n7,25.5\n".as_bytes()).unwrap();
+        assert_eq!(t.get(0, t.col(ID)), Some("7"));
+    }
 }
