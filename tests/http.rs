@@ -971,3 +971,21 @@ async fn a_multipart_upload_equals_the_raw_one() {
     let body: Value = r.json().await.unwrap();
     assert!(body["message"].as_str().unwrap().contains("scan"), "{body}");
 }
+
+/// The README's example configuration file is one the service accepts (every key known).
+#[tokio::test]
+async fn the_example_config_file_is_accepted() {
+    let e = env();
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/tlscarbon.example.toml");
+    let s = Server::start(e.dir.path(), &["--config", example]);
+    let health: Value = e
+        .http
+        .get(s.url("/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(health["status"], "ok");
+}
