@@ -19,6 +19,9 @@ use tlscarbon::store::{Role, Store};
     about = "Forest laser scans to per-tree and per-plot carbon"
 )]
 struct Cli {
+    /// Log warnings and errors only (RUST_LOG, when set, wins).
+    #[arg(long, short, global = true)]
+    quiet: bool,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -46,6 +49,10 @@ enum Cmd {
         /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz.
         #[arg(long)]
         tree_clouds: bool,
+        /// Print the plot summary as one line of JSON (plot.json's content) instead of the
+        /// sentence; the exit code is the same.
+        #[arg(long)]
+        json: bool,
     },
     /// Register scans only: QC report and the merged cloud (scan id in point_source_id).
     Register {
@@ -302,14 +309,16 @@ enum TokenCmd {
 }
 
 fn main() -> Result<()> {
+    let cli = Cli::parse();
+    let level = if cli.quiet { "warn" } else { "info" };
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| level.into()),
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().cmd {
-        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds } => process(&scans, plot, &out, wood_density, &control, tree_clouds),
+    match cli.cmd {
+        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds, json } => process(&scans, plot, &out, wood_density, &control, tree_clouds, json),
         Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
@@ -544,6 +553,7 @@ fn process(
     wd: Option<PathBuf>,
     control: &Control,
     tree_clouds: bool,
+    json: bool,
 ) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
@@ -556,10 +566,10 @@ fn process(
         cancel: &cancel,
     };
     let budget = Budget::from_machine(1);
-    let declared: u64 = scans
-        .iter()
-        .map(|p| io::declared_points(p))
-        .sum::<tlscarbon::error::Result<u64>>()?;
+    let mut declared = 0;
+    for p in scans {
+        declared += io::declared_points(p).with_context(|| format!("{}", p.display()))?;
+    }
     let qsm = plan.params.qsm.enabled;
     budget.check(declared, qsm)?;
     let output = app::process(
@@ -571,6 +581,14 @@ fn process(
     )?;
     io::outputs::write_dir(out, &output)?;
     let s = &output.summary;
+    if json {
+        // For scripts: the plot summary as plot.json holds it, on one line.
+        println!("{}", serde_json::to_string(s)?);
+        if s.carbon.is_none() {
+            std::process::exit(NOT_MEASURABLE_EXIT);
+        }
+        return Ok(());
+    }
     match &s.carbon {
         Some(c) => println!(
             "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",

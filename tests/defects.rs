@@ -252,6 +252,23 @@ fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
         serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
     assert!(summary["carbon"].is_null(), "{summary}");
     assert_eq!(summary["status"], "no_measurable_stems");
+    // For scripts: `--json` prints that summary as one line, `--quiet` leaves only warnings on
+    // stderr; the exit code says the same.
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .args(["--quiet", "process", "--json", "--plot"])
+        .arg(&plot)
+        .arg("--out")
+        .arg(&out)
+        .arg(&las)
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(3));
+    let line: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(line["status"], "no_measurable_stems");
+    assert_eq!(line["trees"], summary["trees"]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!err.contains("INFO"), "{err}");
 }
 
 /// What `process --tree-clouds` writes reads back as the ecosystem expects (las crate): LAS 1.4
