@@ -46,7 +46,8 @@ enum Cmd {
         wood_density: Option<PathBuf>,
         #[command(flatten)]
         control: Control,
-        /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz.
+        /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz and the classified
+        /// plot (tree ids, heights above ground) to DIR/classified.laz.
         #[arg(long)]
         tree_clouds: bool,
         /// Print the plot summary as one line of JSON (plot.json's content) instead of the

@@ -273,8 +273,9 @@ fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
 
 /// What `process --tree-clouds` writes reads back as the ecosystem expects (las crate): LAS 1.4
 /// point format 6 with the plot's CRS as WKT; each tree's file holds high-vegetation points
-/// whose `treeID` extra-bytes dimension is the tree's id; `noise.laz` holds the removed points
-/// as classes 7 and 18.
+/// whose `treeID` extra-bytes dimension is the tree's id; `classified.laz` the whole cleaned
+/// plot with classes, tree ids and heights above ground; `noise.laz` the removed points as
+/// classes 7 and 18.
 #[test]
 fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
     use las::Reader;
@@ -334,6 +335,35 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
         }
         assert!(n > 100, "tree {id}: {n} points");
     }
+    // The classified plot: ground, vegetation and the trees' points with their ids, and the
+    // height above ground as a second extra-bytes dimension.
+    let mut rd = Reader::from_path(out.join("classified.laz")).unwrap();
+    let eb = rd
+        .header()
+        .vlrs()
+        .iter()
+        .find(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
+        .unwrap()
+        .clone();
+    assert_eq!(&eb.data[196..213], b"HeightAboveGround");
+    let pd = rd.read_all().unwrap();
+    let (mut ground, mut in_trees) = (0, vec![0usize; n_trees + 1]);
+    for p in pd.points() {
+        let p = p.unwrap();
+        let tree = u32::from_le_bytes(p.extra_bytes[..4].try_into().unwrap()) as usize;
+        let hag = f32::from_le_bytes(p.extra_bytes[4..8].try_into().unwrap());
+        match u8::from(p.classification) {
+            2 => {
+                ground += 1;
+                assert!(hag.abs() <= 0.25, "ground at {hag} m");
+            }
+            5 if tree > 0 => in_trees[tree] += 1,
+            3..=5 => assert_eq!(tree, 0),
+            c => panic!("class {c} in classified.laz"),
+        }
+    }
+    assert!(ground > 1000, "{ground} ground points");
+    assert!(in_trees[1..].iter().all(|n| *n > 100), "{in_trees:?}");
     let mut rd = Reader::from_path(out.join("noise.laz")).unwrap();
     let classes: Vec<u8> = rd.read_all().unwrap().classification().collect();
     assert!(

@@ -1,6 +1,7 @@
 //! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters,
 //! registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points (noise.laz)
-//! and the trees' points (trees/tree_<id>.laz) when there are any.
+//! and, when asked for, the classified plot (classified.laz) and the trees' points
+//! (trees/tree_<id>.laz).
 use std::path::Path;
 
 use super::raster::{write_ascii_grid, write_geotiff};
@@ -37,6 +38,13 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
             crs.wkt(),
             &Default::default(),
         )?;
+    }
+    if let Some(c) = &out.classified {
+        let extras = super::lasio::Extras {
+            tree: Some(&c.tree),
+            hag: Some(&c.hag),
+        };
+        super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, crs.wkt(), &extras)?;
     }
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;

@@ -20,7 +20,7 @@ pub mod validate;
 
 use serde::Serialize;
 
-pub use report::{CurveRow, Flag, Output, PlotStatus, PlotSummary, TreeQsm, TreeRow};
+pub use report::{Classified, CurveRow, Flag, Output, PlotStatus, PlotSummary, TreeQsm, TreeRow};
 pub use runner::{Hooks, Observer, Runner, StageMetrics, StageReport};
 
 use crate::app::RunPlan;
@@ -92,6 +92,10 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
             p,
         ))
     })?;
+    let classified = p
+        .segment
+        .export_points
+        .then(|| report::classified(&cloud, &g.hag, &members, p.ground.class_threshold_m as f32));
     let tree_points = if p.segment.export_points {
         members
             .iter()
@@ -143,6 +147,7 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
     };
     run.done();
     Ok(Output {
+        classified,
         trees,
         qsm,
         tree_points,

@@ -261,6 +261,54 @@ pub struct Output {
     pub chm: Raster,
     /// The points removed as noise (class 7 low, 18 air), for export.
     pub noise: Cloud,
+    /// The cleaned plot classified, with tree ids and heights above ground, when
+    /// `segment.export_points` asks for the points.
+    pub classified: Option<Classified>,
+}
+
+/// The plot's cleaned points as classified for export.
+#[derive(Clone, Debug)]
+pub struct Classified {
+    /// The points, `class` set: 2 ground, 5 a tree's points, 3 / 4 / 5 other vegetation below
+    /// 0.5 m, below 2 m and above.
+    pub cloud: Cloud,
+    /// Tree id per point (0 for none).
+    pub tree: Vec<u32>,
+    /// Height above the DTM per point (m).
+    pub hag: Vec<f32>,
+}
+
+/// Classifies the cleaned cloud: ground within `ground_m` of the DTM (the ground filter's own
+/// threshold), the segmented trees' points high vegetation with their ids, the rest low,
+/// medium or high vegetation by height above ground (ASPRS 3, 4, 5 at 0.5 m and 2 m).
+pub(crate) fn classified(
+    cloud: &Cloud,
+    hag: &[f32],
+    members: &[Vec<u32>],
+    ground_m: f32,
+) -> Classified {
+    use crate::cloud::class;
+    let mut tree = vec![0u32; cloud.len()];
+    for (k, ids) in members.iter().enumerate() {
+        for &i in ids {
+            tree[i as usize] = k as u32 + 1;
+        }
+    }
+    let mut c = cloud.clone();
+    for ((cl, h), t) in c.class.iter_mut().zip(hag).zip(&tree) {
+        *cl = match *h {
+            h if h.abs() <= ground_m => class::GROUND,
+            _ if *t > 0 => class::HIGH_VEGETATION,
+            h if h < 0.5 => class::LOW_VEGETATION,
+            h if h < 2.0 => class::MEDIUM_VEGETATION,
+            _ => class::HIGH_VEGETATION,
+        };
+    }
+    Classified {
+        cloud: c,
+        tree,
+        hag: hag.to_vec(),
+    }
 }
 
 /// One row per tree (world coordinates, rounded as reported), the stem curves and the cylinder
