@@ -808,6 +808,16 @@ async fn cors_preflight_for_the_configured_portal_only() {
         "{exposed}"
     );
 
+    // An OPTIONS that is no preflight (tus discovery by a field laptop) still reaches tus.
+    let tus = e
+        .http
+        .request(reqwest::Method::OPTIONS, s.url("/v1/uploads/any"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(tus.status(), StatusCode::NO_CONTENT);
+    assert_eq!(tus.headers()["tus-version"], "1.0.0");
+
     // Off by default: no CORS headers at all.
     s.kill();
     let plain = Server::start(e.dir.path(), &[]);

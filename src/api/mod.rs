@@ -192,7 +192,7 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/tokens", get(tokens::list).post(tokens::create))
         .route("/tokens/{id}", delete(tokens::revoke))
         .route("/audit", get(tokens::audit));
-    Router::new()
+    let app = Router::new()
         .nest("/v1", v1)
         .route("/healthz", get(ops::healthz))
         .route("/metrics", get(ops::metrics))
@@ -227,9 +227,36 @@ pub(crate) fn router(state: AppState) -> Router {
                     HeaderValue::from_static("no-store"),
                 )),
         )
-        .layer(tower::util::option_layer(cors(&state.config.cors_origins)))
-        .layer(TraceLayer::new_for_http())
-        .with_state(state)
+        .layer(TraceLayer::new_for_http());
+    let Some(cors) = cors(&state.config.cors_origins) else {
+        return app.with_state(state);
+    };
+    let app = app.with_state(state);
+    // The CORS layer answers every OPTIONS as a preflight; an OPTIONS that is none (no
+    // `Access-Control-Request-Method`: tus discovery by a field laptop) goes past it.
+    app.clone()
+        .layer(cors)
+        .layer(axum::middleware::from_fn_with_state(app, past_cors))
+}
+
+/// Routes a non-preflight OPTIONS to the app without the CORS layer (`plain`).
+async fn past_cors(
+    axum::extract::State(plain): axum::extract::State<Router>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let preflight = req.method() == axum::http::Method::OPTIONS
+        && req
+            .headers()
+            .contains_key(header::ACCESS_CONTROL_REQUEST_METHOD);
+    if req.method() == axum::http::Method::OPTIONS && !preflight {
+        use tower::ServiceExt;
+        return match plain.oneshot(req).await {
+            Ok(r) => r,
+            Err(never) => match never {},
+        };
+    }
+    next.run(req).await
 }
 
 /// CORS for the configured portal origins; none: no layer at all (it would answer every
