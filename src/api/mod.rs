@@ -245,11 +245,11 @@ async fn past_cors(
     req: axum::extract::Request,
     next: axum::middleware::Next,
 ) -> axum::response::Response {
-    let preflight = req.method() == axum::http::Method::OPTIONS
-        && req
+    if req.method() == axum::http::Method::OPTIONS
+        && !req
             .headers()
-            .contains_key(header::ACCESS_CONTROL_REQUEST_METHOD);
-    if req.method() == axum::http::Method::OPTIONS && !preflight {
+            .contains_key(header::ACCESS_CONTROL_REQUEST_METHOD)
+    {
         use tower::ServiceExt;
         return match plain.oneshot(req).await {
             Ok(r) => r,

@@ -49,9 +49,7 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;
         for (id, cloud) in &out.tree_points {
-            // A tree's points are high vegetation (ASPRS 5), each carrying its tree's id.
-            let mut cloud = cloud.clone();
-            cloud.class.fill(crate::cloud::class::HIGH_VEGETATION);
+            // Each point carries its tree's id.
             let ids = vec![*id; cloud.len()];
             let extras = super::lasio::Extras {
                 tree: Some(&ids),
@@ -59,7 +57,7 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
             };
             super::lasio::write_with(
                 &dir.join(format!("trees/tree_{id}.laz")),
-                &cloud,
+                cloud,
                 crs.wkt(),
                 &extras,
             )?;

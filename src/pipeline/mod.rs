@@ -100,7 +100,12 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
         members
             .iter()
             .enumerate()
-            .map(|(k, ids)| (k as u32 + 1, cloud.subset(ids)))
+            .map(|(k, ids)| {
+                // A tree's points are high vegetation (ASPRS 5), whatever the input said.
+                let mut c = cloud.subset(ids);
+                c.class.fill(crate::cloud::class::HIGH_VEGETATION);
+                (k as u32 + 1, c)
+            })
             .collect()
     } else {
         Vec::new()

@@ -249,7 +249,7 @@ pub struct Output {
     pub trees: Vec<TreeRow>,
     /// The cylinder models that are not `failed`.
     pub qsm: Vec<TreeQsm>,
-    /// Each tree's points (tree id, cloud) when `segment.export_points` asks for them.
+    /// Each tree's points (tree id, cloud, class 5) when `segment.export_points` asks for them.
     pub tree_points: Vec<(u32, Cloud)>,
     /// Stem-curve sections of every tree.
     pub curves: Vec<CurveRow>,
