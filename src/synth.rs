@@ -711,15 +711,24 @@ fn ring(c: [f64; 3], axis: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3
 }
 
 /// A vertical stem tapering linearly from radius `r0` at the ground to `rt` at `height` (m).
-struct Frustum {
-    height: f64,
-    r0: f64,
-    rt: f64,
+#[derive(Clone, Copy, Debug)]
+pub struct Frustum {
+    /// Height (m).
+    pub height: f64,
+    /// Radius at the ground (m).
+    pub r0: f64,
+    /// Radius at the top (m).
+    pub rt: f64,
 }
 
 impl Frustum {
     fn radius_at(&self, z: f64) -> f64 {
         self.r0 + (self.rt - self.r0) * z / self.height
+    }
+
+    /// The true stem diameter `z` above the ground (cm), for stem-curve checks.
+    pub fn diameter_cm_at(&self, z: f64) -> f64 {
+        200.0 * self.radius_at(z)
     }
 
     /// Its bark surface, rings every `spacing`.
@@ -765,6 +774,24 @@ fn rod(
 /// stations 6 m away at 120° with an angular step of `step_deg` and `noise_m` range noise.
 /// Ground at z = 0.
 pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: usize) -> SynthTree {
+    let model = conifer_surface(seed, spacing, needles);
+    let mut points = Vec::new();
+    for k in 0..3 {
+        let a = std::f64::consts::TAU * k as f64 / 3.0 + 0.3;
+        let station = [6.0 * a.cos(), 6.0 * a.sin(), 1.5];
+        points.extend(station_view(
+            &model.points,
+            station,
+            step_deg,
+            noise_m,
+            seed * 11 + k,
+        ));
+    }
+    SynthTree { points, ..model }
+}
+
+/// The surface of `conifer` (wood and needles, unscanned) with its truth.
+fn conifer_surface(seed: u64, spacing: f64, needles: usize) -> SynthTree {
     use std::f64::consts::{PI, TAU};
     let mut rng = SmallRng::seed_from_u64(seed);
     let (height, r0, rt) = (
@@ -814,33 +841,28 @@ pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: us
             ]);
         }
     }
-    let mut points = Vec::new();
-    for k in 0..3 {
-        let a = TAU * k as f64 / 3.0 + 0.3;
-        let station = [6.0 * a.cos(), 6.0 * a.sin(), 1.5];
-        points.extend(station_view(
-            &surface,
-            station,
-            step_deg,
-            noise_m,
-            seed * 11 + k,
-        ));
-    }
     SynthTree {
-        points,
+        points: surface,
         stem_volume_m3,
         branch_volume_m3,
         dbh_cm: 200.0 * radius_at(1.3),
+        stem,
     }
 }
 
 /// A synthetic tree with exact wood volume: a linearly tapered stem (a cone frustum) and
 /// straight cylindrical branches starting at its surface.
 pub struct SynthTree {
+    /// The scanned points (the surface, for the unscanned models).
     pub points: Vec<[f64; 3]>,
+    /// Exact stem volume (m³).
     pub stem_volume_m3: f64,
+    /// Exact branch volume (m³).
     pub branch_volume_m3: f64,
+    /// Exact DBH (cm).
     pub dbh_cm: f64,
+    /// The stem's exact shape.
+    pub stem: Frustum,
 }
 
 /// Samples a tree at `spacing` on every surface, seen from two opposite stations 6 m away
@@ -849,6 +871,22 @@ pub struct SynthTree {
 /// half of the branches and hide wood as real foliage does; they hold no wood volume.
 /// Ground is at z = 0.
 pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize) -> SynthTree {
+    let model = tree_surface(seed, spacing, leaves);
+    let mut points = Vec::new();
+    for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
+        points.extend(station_view(
+            &model.points,
+            station,
+            step_deg,
+            noise_m,
+            seed * 7 + k as u64,
+        ));
+    }
+    SynthTree { points, ..model }
+}
+
+/// The surface of `tree` (wood and leaves, unscanned) with its truth.
+fn tree_surface(seed: u64, spacing: f64, leaves: usize) -> SynthTree {
     let mut rng = SmallRng::seed_from_u64(seed);
     let (height, r0, rt) = (
         rng.random_range(10.0..16.0),
@@ -902,20 +940,167 @@ pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize)
             &mut surface,
         );
     }
-    let mut points = Vec::new();
-    for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
-        points.extend(station_view(
-            &surface,
-            station,
-            step_deg,
-            noise_m,
-            seed * 7 + k as u64,
-        ));
-    }
     SynthTree {
-        points,
+        points: surface,
         stem_volume_m3,
         branch_volume_m3,
         dbh_cm: 200.0 * radius_at(1.3),
+        stem,
+    }
+}
+
+/// A plot of broadleaf (`tree`) and conifer (`conifer`) trees with exact wood volumes,
+/// scanned together: every station sees the whole scene, so trees hide each other, the
+/// understory hides stem bases and the slope hides what is behind it.
+#[derive(Clone, Debug)]
+pub struct WoodPlotSpec {
+    /// Random seed of the layout, the trees and the scans.
+    pub seed: u64,
+    /// Trees, on a 5 m grid jittered by up to 1 m, row by row.
+    pub trees: usize,
+    /// Share of the trees that are conifers (the rest broadleaf).
+    pub conifer_share: f64,
+    /// Terrain slope along x (degrees).
+    pub slope_deg: f64,
+    /// Shrubs (0.3–0.8 m wide, 0.4–1.5 m tall clouds of twigs and leaves).
+    pub shrubs: usize,
+    /// Scanner stations: one at the centre, the rest on a circle around it.
+    pub stations: usize,
+    /// Angular step of the scans (degrees).
+    pub step_deg: f64,
+    /// Range noise SD (m): 0.002 for TLS, 0.01–0.02 for handheld scanners.
+    pub noise_m: f64,
+    /// Leaves per broadleaf tree.
+    pub leaves: usize,
+    /// Needle points per metre of conifer branch.
+    pub needles: usize,
+}
+
+impl Default for WoodPlotSpec {
+    fn default() -> Self {
+        WoodPlotSpec {
+            seed: 1,
+            trees: 16,
+            conifer_share: 0.5,
+            slope_deg: 10.0,
+            shrubs: 30,
+            stations: 5,
+            step_deg: 0.05,
+            noise_m: 0.002,
+            leaves: 500,
+            needles: 300,
+        }
+    }
+}
+
+/// One tree of a `WoodPlot`: where it stands and its exact wood.
+#[derive(Clone, Debug)]
+pub struct WoodTruth {
+    /// Stem position (m).
+    pub x: f64,
+    /// Stem position (m).
+    pub y: f64,
+    /// A conifer (else broadleaf).
+    pub conifer: bool,
+    /// Exact DBH (cm).
+    pub dbh_cm: f64,
+    /// Exact stem volume (m³).
+    pub stem_volume_m3: f64,
+    /// Exact branch volume (m³).
+    pub branch_volume_m3: f64,
+    /// The stem's exact shape (heights above the ground at the stem).
+    pub stem: Frustum,
+}
+
+/// A scanned `WoodPlotSpec` plot and its trees' truth.
+pub struct WoodPlot {
+    /// The points of all stations.
+    pub points: Vec<[f64; 3]>,
+    /// The trees.
+    pub trees: Vec<WoodTruth>,
+}
+
+/// Generates and scans a `WoodPlotSpec` plot.
+pub fn wood_plot(spec: &WoodPlotSpec) -> WoodPlot {
+    let mut rng = SmallRng::seed_from_u64(spec.seed);
+    let cols = (spec.trees as f64).sqrt().ceil().max(1.0) as usize;
+    let rows = spec.trees.div_ceil(cols);
+    let (w, h) = (5.0 * cols as f64 + 4.0, 5.0 * rows as f64 + 4.0);
+    let tilt = spec.slope_deg.to_radians().tan();
+    let ground = |x: f64| x * tilt;
+    let mut scene = Vec::new();
+    let mut trees = Vec::new();
+    for k in 0..spec.trees {
+        let conifer = (k as f64 + 0.5) / spec.trees as f64 <= spec.conifer_share;
+        let seed = spec.seed * 1000 + k as u64;
+        let model = if conifer {
+            conifer_surface(seed, 0.01, spec.needles)
+        } else {
+            tree_surface(seed, 0.01, spec.leaves)
+        };
+        let (x, y) = (
+            4.5 + 5.0 * (k % cols) as f64 + rng.random_range(-1.0..1.0),
+            4.5 + 5.0 * (k / cols) as f64 + rng.random_range(-1.0..1.0),
+        );
+        let z = ground(x);
+        scene.extend(model.points.iter().map(|p| [p[0] + x, p[1] + y, p[2] + z]));
+        trees.push(WoodTruth {
+            x,
+            y,
+            conifer,
+            dbh_cm: model.dbh_cm,
+            stem_volume_m3: model.stem_volume_m3,
+            branch_volume_m3: model.branch_volume_m3,
+            stem: model.stem,
+        });
+    }
+    for i in 0..(w / 0.03) as usize {
+        for j in 0..(h / 0.03) as usize {
+            let (x, y) = (i as f64 * 0.03, j as f64 * 0.03);
+            scene.push([x, y, ground(x)]);
+        }
+    }
+    shrubs(&mut rng, spec.shrubs, [w, h], ground, &mut scene);
+    let mut points = Vec::new();
+    for k in 0..spec.stations {
+        let (cx, cy) = if k == 0 {
+            (w / 2.0, h / 2.0)
+        } else {
+            let a = std::f64::consts::TAU * k as f64 / (spec.stations - 1) as f64 + 0.4;
+            (w / 2.0 + 0.3 * w * a.cos(), h / 2.0 + 0.3 * h * a.sin())
+        };
+        let station = [cx, cy, ground(cx) + 1.5];
+        points.extend(station_view(
+            &scene,
+            station,
+            spec.step_deg,
+            spec.noise_m,
+            spec.seed * 97 + k as u64,
+        ));
+    }
+    WoodPlot { points, trees }
+}
+
+/// `n` shrubs over `[0, size[0]] × [0, size[1]]` on the terrain `ground(x)`: clouds of 3 000
+/// points (twigs and leaves), 0.3–0.8 m in radius and 0.4–1.5 m tall.
+pub fn shrubs(
+    rng: &mut SmallRng,
+    n: usize,
+    size: [f64; 2],
+    ground: impl Fn(f64) -> f64,
+    out: &mut Vec<[f64; 3]>,
+) {
+    for _ in 0..n {
+        let (cx, cy) = (rng.random_range(0.0..size[0]), rng.random_range(0.0..size[1]));
+        let (r, top) = (rng.random_range(0.3..0.8), rng.random_range(0.4..1.5));
+        for _ in 0..3000 {
+            let (a, d, z): (f64, f64, f64) = (
+                rng.random_range(0.0..std::f64::consts::TAU),
+                r * rng.random_range(0.0f64..1.0).sqrt(),
+                rng.random_range(0.05..top),
+            );
+            let (x, y) = (cx + d * a.cos(), cy + d * a.sin());
+            out.push([x, y, ground(x) + z]);
+        }
     }
 }

@@ -79,6 +79,76 @@ pub(crate) fn components(adj: &[Vec<(u32, f32)>]) -> (Vec<u32>, Vec<usize>) {
     (label, sizes)
 }
 
+/// Joins to component `main` the pieces cut off from it by gaps up to `max_gap`: each round,
+/// every other piece that `eligible` accepts (given its samples) whose nearest sample to `main`
+/// lies within `max_gap`, and above it by at least `min_rise` of the gap, gets one edge there
+/// (both ways, its length the gap) and joins `main`, so pieces
+/// reached only through pieces that joined come in the next round. Occlusion cuts a tree's
+/// upper stem into such pieces (lower whorls hide it from every station), and the graph's
+/// own links bridge only small gaps. Returns which samples are now in `main`.
+pub(crate) fn bridge(
+    points: &[[f32; 3]],
+    adj: &mut [Vec<(u32, f32)>],
+    label: &[u32],
+    main: u32,
+    max_gap: f32,
+    min_rise: f32,
+    eligible: impl Fn(&[u32]) -> bool + Sync,
+) -> Vec<bool> {
+    let mut joined: Vec<bool> = label.iter().map(|&l| l == main).collect();
+    let mut pieces: std::collections::BTreeMap<u32, Vec<u32>> = std::collections::BTreeMap::new();
+    for (i, &l) in label.iter().enumerate() {
+        if l != main {
+            pieces.entry(l).or_default().push(i as u32);
+        }
+    }
+    let mut pending: Vec<Vec<u32>> = pieces.into_values().filter(|m| eligible(m)).collect();
+    for _ in 0..BRIDGE_ROUNDS {
+        let ids: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| joined[i as usize])
+            .collect();
+        let sample: Vec<[f32; 3]> = ids.iter().map(|&i| points[i as usize]).collect();
+        let Some(index) = Index::new(&sample) else {
+            break;
+        };
+        let links: Vec<Option<(u32, u32, f32)>> = pending
+            .par_iter()
+            .map(|m| {
+                m.iter()
+                    .map(|&s| {
+                        let (k, d2) = index.nearest(&points[s as usize]);
+                        (s, ids[k as usize], d2.sqrt())
+                    })
+                    .min_by(|a, b| a.2.total_cmp(&b.2))
+                    .filter(|&(s, t, d)| {
+                        d <= max_gap
+                            && points[s as usize][2] - points[t as usize][2] >= min_rise * d
+                    })
+            })
+            .collect();
+        if links.iter().all(Option::is_none) {
+            break;
+        }
+        let mut rest = Vec::new();
+        for (m, link) in pending.into_iter().zip(links) {
+            let Some((s, t, d)) = link else {
+                rest.push(m);
+                continue;
+            };
+            adj[s as usize].push((t, d));
+            adj[t as usize].push((s, d));
+            for &i in &m {
+                joined[i as usize] = true;
+            }
+        }
+        pending = rest;
+    }
+    joined
+}
+
+/// Rounds of `bridge`: how many cut-off pieces deep a chain of pieces is followed.
+const BRIDGE_ROUNDS: usize = 8;
+
 /// Shortest-path forest from several labelled sources.
 pub struct Paths {
     pub dist: Vec<f32>,
@@ -166,6 +236,26 @@ mod tests {
         assert_eq!(&p.label[6..], &[9; 5]);
         assert!((p.dist[4] - 0.4).abs() < 1e-5);
         assert_eq!(p.pred[3], 2);
+    }
+
+    #[test]
+    fn a_piece_above_a_gap_is_bridged_and_one_beside_it_is_not() {
+        // A vertical line 0..1 m, another 1.5..2.5 m above it (an occluded stem), and one 0.5 m
+        // to the side at the same height (a leaf clump beside a twig).
+        let mut pts: Vec<[f32; 3]> = (0..=10).map(|i| [0.0, 0.0, i as f32 * 0.1]).collect();
+        pts.extend((0..=10).map(|i| [0.0, 0.0, 1.5 + i as f32 * 0.1]));
+        pts.extend((0..=10).map(|i| [0.5 + i as f32 * 0.1, 0.0, 1.0]));
+        let idx = Index::new(&pts).unwrap();
+        let mut adj = neighbours(&pts, &idx, 0.11, 2, 0.15);
+        let (label, _) = components(&adj);
+        let joined = bridge(&pts, &mut adj, &label, label[0], 1.0, 0.7, |m| m.len() >= 5);
+        assert!(joined[..22].iter().all(|j| *j), "the piece above joins");
+        assert!(
+            joined[22..].iter().all(|j| !j),
+            "the piece beside stays out"
+        );
+        let p = shortest_paths(&adj, &[(0, 0)]);
+        assert!((p.dist[21] - 2.5).abs() < 1e-4, "{}", p.dist[21]);
     }
 
     #[test]

@@ -30,6 +30,8 @@ pub const TREE_COLUMNS: &[&str] = &[
     "qsm_dbh_cm",
     "qsm_stem_length_m",
     "qsm_branch_length_m",
+    "qsm_top_m",
+    "qsm_coverage",
     "qsm_branches_by_order",
     "qsm_status",
     "qsm_reason",
@@ -99,6 +101,8 @@ pub(crate) fn tree_record(t: &TreeRow) -> Vec<String> {
         opt(t.qsm_dbh_cm, 2),
         opt(t.qsm_stem_length_m, 3),
         opt(t.qsm_branch_length_m, 3),
+        opt(t.qsm_top_m, 3),
+        opt(t.qsm_coverage, 3),
         t.qsm_branches_by_order
             .iter()
             .map(|n| n.to_string())

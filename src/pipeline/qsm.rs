@@ -11,7 +11,7 @@ use utoipa::ToSchema;
 
 use crate::geometry::circle::{self, RobustOpts};
 use crate::geometry::graph::{self, NONE};
-use crate::geometry::{Index, voxel};
+use crate::geometry::{Index, Shape, voxel};
 use crate::params::Check;
 
 /// The cylinder model (QSM).
@@ -33,6 +33,10 @@ pub struct QsmParams {
     pub link_patches: f64,
     /// Nearest patches (within `max_gap_m`) a patch is also linked to.
     pub bridge_neighbours: usize,
+    /// Pieces of the tree cut off by a longer gap than that, up to this long, join the model
+    /// through their nearest patch: occlusion by the lower crown cuts the upper stem of a
+    /// conifer into such pieces (m).
+    pub bridge_gap_m: f64,
     /// Width of the geodesic shells whose pieces become cylinders (m): the cylinder length.
     pub shell_m: f64,
     /// Points a shell piece needs for a circle fit; fewer take the taper line.
@@ -52,6 +56,12 @@ pub struct QsmParams {
     /// QC: a model whose stem is shorter than this fraction of the tree height is `partial`
     /// (the stem was lost in the crown), below half of it `failed`.
     pub qc_min_stem_length_frac: f64,
+    /// QC: a model whose cylinders have fewer than this share of the tree's wood points on
+    /// their surface explains too little of the wood: `partial`.
+    pub qc_min_coverage: f64,
+    /// QC: where the stem's unseen top was completed along its taper, a completed part
+    /// holding more than this share of the stem volume makes the model `partial`.
+    pub qc_max_completed_top_share: f64,
     /// QC: a stem longer than this fraction of the tree height wandered into branches.
     pub qc_max_stem_length_frac: f64,
     /// QC: branch volume above this multiple of the stem volume is implausible (foliage or
@@ -74,6 +84,7 @@ impl Default for QsmParams {
             max_gap_m: 0.15,
             link_patches: 1.8,
             bridge_neighbours: 6,
+            bridge_gap_m: 1.0,
             shell_m: 0.08,
             min_fit_points: 12,
             fit_inlier_m: 0.01,
@@ -83,6 +94,8 @@ impl Default for QsmParams {
             taper_tolerance: 0.35,
             stem_taper_tolerance: 0.35 / 3.0,
             qc_min_stem_length_frac: 0.8,
+            qc_min_coverage: 0.4,
+            qc_max_completed_top_share: 0.1,
             qc_max_stem_length_frac: 1.15,
             qc_max_branch_stem_ratio: 1.5,
             qc_max_dbh_diff_frac: 0.1,
@@ -97,6 +110,7 @@ impl QsmParams {
         c.range("qsm.max_gap_m", self.max_gap_m, 0.0, 2.0);
         c.range("qsm.link_patches", self.link_patches, 1.0, 5.0);
         c.count("qsm.bridge_neighbours", self.bridge_neighbours, 0, 64);
+        c.range("qsm.bridge_gap_m", self.bridge_gap_m, 0.0, 5.0);
         c.range("qsm.shell_m", self.shell_m, 0.01, 2.0);
         c.count("qsm.min_fit_points", self.min_fit_points, 3, 100_000);
         c.range("qsm.fit_inlier_m", self.fit_inlier_m, 0.0005, 0.2);
@@ -113,6 +127,13 @@ impl QsmParams {
         c.range(
             "qsm.qc_min_stem_length_frac",
             self.qc_min_stem_length_frac,
+            0.0,
+            1.0,
+        );
+        c.range("qsm.qc_min_coverage", self.qc_min_coverage, 0.0, 1.0);
+        c.range(
+            "qsm.qc_max_completed_top_share",
+            self.qc_max_completed_top_share,
             0.0,
             1.0,
         );
@@ -143,15 +164,20 @@ impl QsmParams {
     }
 }
 
+/// One cylinder of a tree's model.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct Cylinder {
+    /// Its index in the model.
     pub id: u32,
+    /// The cylinder it grows from (none for the stem's first).
     pub parent: Option<u32>,
     /// Start point (local frame until the pipeline turns it into world coordinates).
     pub start: [f64; 3],
     /// Unit axis direction, start → end.
     pub axis: [f64; 3],
+    /// Length (m).
     pub length_m: f64,
+    /// Radius (m).
     pub radius_m: f64,
     /// 0 for the stem; branches numbered from 1.
     pub branch: u32,
@@ -162,23 +188,38 @@ pub struct Cylinder {
 }
 
 impl Cylinder {
+    /// Its volume (m³).
     pub fn volume_m3(&self) -> f64 {
         std::f64::consts::PI * self.radius_m * self.radius_m * self.length_m
     }
 }
 
+/// A tree's cylinder model and its totals.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
 pub struct Qsm {
+    /// The cylinders, parents before children.
     pub cylinders: Vec<Cylinder>,
+    /// Whole-tree wood volume (m³).
     pub volume_m3: f64,
+    /// Stem volume, completed top included (m³).
     pub stem_volume_m3: f64,
+    /// Branch volume (m³).
     pub branch_volume_m3: f64,
+    /// Stem length, completed top included (m).
     pub stem_length_m: f64,
+    /// Summed branch length (m).
     pub branch_length_m: f64,
     /// Branches per order, index 0 = first order.
     pub branches_by_order: Vec<usize>,
     /// Diameter of the stem cylinder at breast height above the base (cm).
     pub dbh_cm: Option<f64>,
+    /// Share of the tree's wood points on the surface of their cylinder.
+    #[serde(default)]
+    pub coverage: Option<f64>,
+    /// Stem length completed along the taper above the last section seen, up to the tree's
+    /// height (m; 0 when the stem was seen to its top or ends in a fork): see `complete_top`.
+    #[serde(default)]
+    pub top_m: f64,
 }
 
 impl QsmParams {
@@ -282,15 +323,35 @@ pub(crate) fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams)
         Some(_) => {}
     }
     if let Some(l) = length {
-        let status = if l < 0.5 * p.qc_min_stem_length_frac {
+        // The stem as seen, without its completed top.
+        let seen = (q.stem_length_m - q.top_m) / height_m;
+        let top_share = completed_share(q);
+        let status = if seen < 0.5 * p.qc_min_stem_length_frac {
             Some(QsmStatus::Failed)
+        } else if q.top_m > 0.0 {
+            (top_share > p.qc_max_completed_top_share || l > p.qc_max_stem_length_frac)
+                .then_some(QsmStatus::Partial)
         } else {
             (l < p.qc_min_stem_length_frac || l > p.qc_max_stem_length_frac)
                 .then_some(QsmStatus::Partial)
         };
         if let Some(st) = status {
-            fail(st, format!("stem {:.0} % of the tree height", 100.0 * l));
+            let mut text = format!("stem {:.0} % of the tree height", 100.0 * l);
+            if q.top_m > 0.0 {
+                text = format!(
+                    "stem seen to {:.0} % of the tree height (completed top: {:.0} % of the stem volume)",
+                    100.0 * seen,
+                    100.0 * top_share
+                );
+            }
+            fail(st, text);
         }
+    }
+    if let Some(c) = q.coverage.filter(|c| *c < p.qc_min_coverage) {
+        fail(
+            QsmStatus::Partial,
+            format!("{:.0} % of the wood points on the cylinders", 100.0 * c),
+        );
     }
     if ratio > p.qc_max_branch_stem_ratio {
         fail(
@@ -365,6 +426,21 @@ pub fn build(
         .filter(|&i| near_stem(&centres[i], stem_xy))
         .map(|i| piece[i])
         .max_by_key(|&c| (sizes[c as usize], u32::MAX - c))?;
+    let mut adj = adj;
+    graph::bridge(
+        &centres,
+        &mut adj,
+        &piece,
+        tree,
+        p.bridge_gap_m as f32,
+        BRIDGE_MIN_RISE,
+        |piece| {
+            piece.len() >= BRIDGE_MIN_PATCHES
+                && mostly_wood(piece, &members, wood)
+                && Shape::values_of(piece.iter().map(|&k| &centres[k as usize]))
+                    .is_some_and(|v| v[1] < BRIDGE_MAX_FLATNESS * v[2])
+        },
+    );
     let base_patch = |i: usize| piece[i] == tree && near_stem(&centres[i], stem_xy);
     let zmin = (0..centres.len())
         .filter(|&i| base_patch(i))
@@ -384,7 +460,7 @@ pub fn build(
         Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)
     };
     weigh(&mut nodes, wood);
-    nodes = prune_foliage(nodes, wood);
+    nodes = prune_foliage(nodes, wood, p.min_fit_points);
     for n in nodes.iter_mut() {
         let own: Vec<u32> = n
             .points
@@ -396,8 +472,12 @@ pub fn build(
             n.points = own;
         }
         n.centre = n.points.iter().map(|&i| xyz(i)).sum::<Vector3<f64>>() / n.points.len() as f64;
+        n.radius = spread(
+            &n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(),
+            n.centre,
+        );
     }
-    choose_main(&mut nodes);
+    nodes = choose_main(nodes);
     let axes: Vec<Vector3<f64>> = (0..nodes.len()).map(|i| axis(&nodes, i)).collect();
     let wood_idx: Vec<u32> = (0..points.len() as u32)
         .filter(|&i| wood[i as usize])
@@ -432,14 +512,51 @@ pub fn build(
             }
         }
     }
-    let mut nodes = merge_split_sections(nodes);
-    choose_main(&mut nodes);
+    let nodes = merge_split_sections(nodes);
+    let mut nodes = choose_main(nodes);
     refit_forks(&mut nodes, points, &wood_idx, &wood_pts, &all, p);
     let base = base_z.min(zmin);
     let mut cyl = cylinders(&nodes, base);
     taper(&mut cyl, p);
     pipe_cap(&mut cyl);
-    Some(summarise(cyl, base, breast_m))
+    let coverage = coverage(&nodes, &cyl, points, wood, p.fit_inlier_m);
+    let mut q = summarise(cyl, base, breast_m);
+    q.coverage = Some(coverage);
+    Some(q)
+}
+
+/// Share of the tree's wood points on the surface of their node's cylinder (within twice the
+/// fit's inlier band, or 30 % of the radius): how much of the wood the model explains.
+fn coverage(
+    nodes: &[Node],
+    cyl: &[Cylinder],
+    points: &[[f32; 3]],
+    wood: &[bool],
+    inlier: f64,
+) -> f64 {
+    let all = wood.iter().filter(|w| **w).count();
+    if all == 0 {
+        return 0.0;
+    }
+    let on: usize = nodes
+        .par_iter()
+        .zip(cyl)
+        .map(|(n, c)| {
+            let (s, a) = (Vector3::from(c.start), Vector3::from(c.axis));
+            let tol = (2.0 * inlier).max(0.3 * c.radius_m);
+            n.points
+                .iter()
+                .filter(|&&k| wood[k as usize])
+                .filter(|&&k| {
+                    let q = points[k as usize];
+                    let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - s;
+                    let t = d.dot(&a).clamp(0.0, c.length_m);
+                    ((d - a * t).norm() - c.radius_m).abs() <= tol
+                })
+                .count()
+        })
+        .sum();
+    on as f64 / all as f64
 }
 
 /// Refits the sections next to a fork without the points of nodes centred outside the
@@ -655,16 +772,43 @@ fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
         }
     }
     // Parents through the merge map; a node merged into its own parent's group would loop.
+    let kept: Vec<usize> = (0..nodes.len())
+        .filter(|&i| into[i] as usize == i)
+        .collect();
+    let mut compact = vec![NONE; nodes.len()];
+    for (k, &i) in kept.iter().enumerate() {
+        compact[i] = k as u32;
+    }
+    let mut slots: Vec<Option<Node>> = nodes.into_iter().map(Some).collect();
+    let out: Vec<Node> = kept
+        .iter()
+        .filter_map(|&i| {
+            let mut node = slots[i].take()?;
+            let p = node.parent;
+            let p = if p == NONE { NONE } else { into[p as usize] };
+            node.parent = if p == NONE || p as usize == i {
+                NONE
+            } else {
+                compact[p as usize]
+            };
+            node.main_child = NONE;
+            Some(node)
+        })
+        .collect();
+    parents_first(out)
+}
+
+/// The nodes re-ordered depth first from the roots, so that parents precede children, with
+/// parents and main children re-numbered and subtree weights recomputed.
+fn parents_first(nodes: Vec<Node>) -> Vec<Node> {
     let n = nodes.len();
     let mut children: Vec<Vec<usize>> = vec![Vec::new(); n];
     let mut roots = Vec::new();
-    for i in (0..n).filter(|&i| into[i] as usize == i) {
-        let p = nodes[i].parent;
-        let p = if p == NONE { NONE } else { into[p as usize] };
-        if p == NONE || p as usize == i {
+    for (i, node) in nodes.iter().enumerate() {
+        if node.parent == NONE {
             roots.push(i);
         } else {
-            children[p as usize].push(i);
+            children[node.parent as usize].push(i);
         }
     }
     let mut order = Vec::with_capacity(n);
@@ -677,23 +821,18 @@ fn merge_split_sections(mut nodes: Vec<Node>) -> Vec<Node> {
     for (k, &i) in order.iter().enumerate() {
         new_id[i] = k as u32;
     }
+    let renumber = |x: u32| if x == NONE { NONE } else { new_id[x as usize] };
     let mut slots: Vec<Option<Node>> = nodes.into_iter().map(Some).collect();
-    let mut out: Vec<Node> = Vec::with_capacity(order.len());
-    for &i in &order {
-        let Some(mut node) = slots[i].take() else {
-            continue;
-        };
-        let p = node.parent;
-        let p = if p == NONE { NONE } else { into[p as usize] };
-        node.parent = if p == NONE || p as usize == i {
-            NONE
-        } else {
-            new_id[p as usize]
-        };
-        node.weight = 0;
-        node.main_child = NONE;
-        out.push(node);
-    }
+    let mut out: Vec<Node> = order
+        .iter()
+        .filter_map(|&i| slots[i].take())
+        .map(|mut node| {
+            node.parent = renumber(node.parent);
+            node.main_child = renumber(node.main_child);
+            node.weight = 0;
+            node
+        })
+        .collect();
     for i in (0..out.len()).rev() {
         out[i].weight += out[i].points.len();
         let p = out[i].parent;
@@ -728,13 +867,13 @@ fn weigh(nodes: &mut [Node], wood: &[bool]) {
 /// subtrees go with them, so parents still precede children). A node of bark under a leafy
 /// crown stays: in a broadleaf or a handheld scan the whole tree is mostly foliage, and the
 /// stem must not go with it.
-fn prune_foliage(nodes: Vec<Node>, wood: &[bool]) -> Vec<Node> {
+fn prune_foliage(nodes: Vec<Node>, wood: &[bool], min_wood: usize) -> Vec<Node> {
     let mut new_id = vec![NONE; nodes.len()];
     let mut out: Vec<Node> = Vec::with_capacity(nodes.len());
     for (i, mut n) in nodes.into_iter().enumerate() {
         let parent_kept = n.parent == NONE || new_id[n.parent as usize] != NONE;
         let own_wood = n.points.iter().filter(|&&k| wood[k as usize]).count();
-        let foliage = 2 * n.wood < n.weight && 2 * own_wood < n.points.len();
+        let foliage = 2 * n.wood < n.weight && 2 * own_wood < n.points.len() && own_wood < min_wood;
         if !parent_kept || foliage {
             continue;
         }
@@ -753,7 +892,7 @@ fn prune_foliage(nodes: Vec<Node>, wood: &[bool]) -> Vec<Node> {
 /// squared cosine of its turn, so that a heavy side branch (or a foliage clump) does not take
 /// over the stem at a whorl. Directions span several nodes: a fork's own centroid sits
 /// between stem and branch and would bend any one-step direction toward the branch.
-fn choose_main(nodes: &mut [Node]) {
+fn choose_main(mut nodes: Vec<Node>) -> Vec<Node> {
     let back = |mut i: usize, k: usize| {
         for _ in 0..k {
             if nodes[i].parent == NONE {
@@ -790,7 +929,8 @@ fn choose_main(nodes: &mut [Node]) {
     for (n, b) in nodes.iter_mut().zip(best) {
         n.main_child = b.1;
     }
-    follow_stem(nodes);
+    follow_stem(&mut nodes);
+    parents_first(nodes)
 }
 
 /// The stem continues only upward and straight: from the base, each stem node's continuation
@@ -859,7 +999,7 @@ fn follow_stem(nodes: &mut [Node]) {
             })
             .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
             .map(|(_, _, k)| k);
-        let Some(k) = next.or_else(|| across_gap(nodes, i, &stem_axis)) else {
+        let Some(k) = on_line(nodes, &chain).or(next) else {
             nodes[i].main_child = NONE;
             break;
         };
@@ -888,19 +1028,96 @@ fn stem_root(nodes: &[Node]) -> Option<usize> {
         .max_by_key(|&i| (nodes[i].weight, usize::MAX - i))
 }
 
-/// Where no child continues the stem, the heaviest later node straight above it, within
-/// `STEM_GAP_M` along the axis and a couple of stem radii beside it: the leader seen again
-/// past an occlusion, which the graph reached only around it (through a branch). Later nodes
-/// only, so that re-attaching it keeps parents before children.
-fn across_gap(nodes: &[Node], i: usize, axis: &Vector3<f64>) -> Option<usize> {
-    let beside = (2.0 * nodes[i].radius).max(STEM_MIN_RADIUS_M * 2.0);
-    (i + 1..nodes.len())
-        .filter(|&k| {
-            let d = nodes[k].centre - nodes[i].centre;
-            let along = d.dot(axis);
-            along > 0.0 && along <= STEM_GAP_M && (d - axis * along).norm() <= beside
+/// The next node up the stem's own line: the stem's recent centres (`LINE_NODES` of them)
+/// give a line, and the node of the lowest shell above the top, within `STEM_GAP_M` along
+/// it and inside the stem's cross-section beside it, continues the stem, whatever the graph
+/// says: at a whorl the graph hangs the leader from a piece that joins the ring with the
+/// branch bases (its centre beside the stem), and past an occlusion it reaches the leader only
+/// through a branch. Nodes of the chain itself are not candidates (that would close a loop).
+fn on_line(nodes: &[Node], chain: &[usize]) -> Option<usize> {
+    let i = *chain.last()?;
+    let recent = &chain[chain.len().saturating_sub(LINE_NODES)..];
+    let mean = |ids: &[usize]| {
+        ids.iter().map(|&k| nodes[k].centre).sum::<Vector3<f64>>() / ids.len().max(1) as f64
+    };
+    // Too short a chain for a line (at the base, where the root's shell may hold a shrub or
+    // a buttress): the graph's own continuation leads.
+    if recent.len() < LINE_NODES / 2 {
+        return None;
+    }
+    let (lower, upper) = recent.split_at(recent.len() / 2);
+    let dir = {
+        let d = mean(upper) - mean(lower);
+        let min_cos = STEM_MAX_TURN_DEG.to_radians().cos();
+        if d.norm() > 1e-9 && d.normalize().z >= min_cos {
+            d.normalize()
+        } else {
+            Vector3::z()
+        }
+    };
+    // The line through the upper half's mean, read at the top node's height along it.
+    let through = mean(upper);
+    let top = through + dir * (nodes[i].centre - through).dot(&dir);
+    let mut radii: Vec<f64> = recent.iter().map(|&k| nodes[k].radius).collect();
+    radii.sort_by(f64::total_cmp);
+    let r = radii[radii.len() / 2];
+    let tol = (LINE_TOLERANCE * r).max(LINE_MIN_TOLERANCE_M);
+    let in_chain: std::collections::HashSet<usize> = chain.iter().copied().collect();
+    let shells = |k: usize| (nodes[k].bin - nodes[i].bin) as f64;
+    (0..nodes.len())
+        .filter(|&k| nodes[k].bin > nodes[i].bin && !in_chain.contains(&k))
+        .filter_map(|k| {
+            let d = nodes[k].centre - top;
+            let along = d.dot(&dir);
+            let beside = (d - dir * along).norm() / (tol + LINE_SPREAD * along);
+            // The lowest shell up the line, a node on it preferred to one at its edge.
+            (along > 0.0 && along <= STEM_GAP_M && beside <= 1.0)
+                .then(|| (shells(k) + LINE_EDGE_SHELLS * beside * beside, k))
         })
-        .max_by_key(|&k| (nodes[k].weight, usize::MAX - k))
+        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+        .map(|t| t.1)
+}
+
+/// Stem nodes that give the stem's own line (≈ 1 m of 8 cm shells).
+const LINE_NODES: usize = 12;
+
+/// A node continues the stem when its centre is within this fraction of the stem radius of
+/// the stem's line …
+const LINE_TOLERANCE: f64 = 0.6;
+
+/// … or within this distance (m), for thin tops and centres of one-sided arcs …
+const LINE_MIN_TOLERANCE_M: f64 = 0.02;
+
+/// A node at the edge of that tolerance counts as this many shells further up than one on
+/// the line.
+const LINE_EDGE_SHELLS: f64 = 4.0;
+
+/// … plus this much per metre along the line (the stem bends a little).
+const LINE_SPREAD: f64 = 0.1;
+
+/// Patches a cut-off piece needs to be bridged back into the model: fewer are noise, or a
+/// leaf or needle clump.
+const BRIDGE_MIN_PATCHES: usize = 8;
+
+/// A bridge rises at least this share of its length: the pieces are the leader above an
+/// occlusion, not leaves beside a twig.
+const BRIDGE_MIN_RISE: f32 = 0.7;
+
+/// … and the piece is elongated (its middle spread below this share of its longest), as a
+/// stem or branch piece is and a leaf or a clump is not.
+const BRIDGE_MAX_FLATNESS: f64 = 0.5;
+
+/// Whether most points of these patches are wood.
+fn mostly_wood(patches: &[u32], members: &[Vec<u32>], wood: &[bool]) -> bool {
+    let (mut all, mut w) = (0, 0);
+    for &k in patches {
+        all += members[k as usize].len();
+        w += members[k as usize]
+            .iter()
+            .filter(|&&i| wood[i as usize])
+            .count();
+    }
+    2 * w > all
 }
 
 /// Longest occlusion gap in the stem that is bridged straight up (m).
@@ -1249,6 +1466,90 @@ fn summarise(cylinders: Vec<Cylinder>, base: f64, breast_m: f64) -> Qsm {
     q
 }
 
+/// Completes a stem whose top was not seen — occluded by the crown below it, or lost among
+/// needles — from its last cylinder up to the tree top at local height `top_z`, along a
+/// straight taper to zero, as unfitted cylinders of about `shell` length whose volumes sum to
+/// the cone's. Not where the stem ends in a fork (a child half as thick as its end), and below
+/// the top `TOP_FREE_SHARE` of the height (ground at local `ground_z`) only where its end
+/// radius is within `TOP_TAPER_SLACK` of a straight taper from its breast-height radius to
+/// zero at the top: a broadleaf stem that ends low in its crown ends in branches the model
+/// already holds. Sets `top_m`.
+pub(crate) fn complete_top(q: &mut Qsm, ground_z: f64, top_z: f64, breast_m: f64, shell: f64) {
+    let breast_z = ground_z + breast_m;
+    let Some(end) = q.cylinders.iter().rposition(|c| c.branch == 0) else {
+        return;
+    };
+    let e = &q.cylinders[end];
+    let tip = Vector3::from(e.start) + Vector3::from(e.axis) * e.length_m;
+    let (r_end, id) = (e.radius_m, e.id);
+    let rise = top_z - tip.z;
+    let r_bh = q.dbh_cm.unwrap_or(0.0) / 200.0;
+    if rise <= shell || top_z <= breast_z || r_bh <= 0.0 || r_end <= 0.0 {
+        return;
+    }
+    let expected = r_bh * rise / (top_z - breast_z);
+    let forked = q
+        .cylinders
+        .iter()
+        .any(|c| c.parent == Some(id) && c.radius_m >= 0.5 * r_end);
+    let low = rise > TOP_FREE_SHARE * (top_z - ground_z);
+    if forked || (low && r_end > TOP_TAPER_SLACK * expected) {
+        return;
+    }
+    let pieces = (rise / shell).ceil() as usize;
+    let h = rise / pieces as f64;
+    let next_id = q.cylinders.iter().map(|c| c.id).max().unwrap_or(0) + 1;
+    for k in 0..pieces {
+        let (a, b) = (
+            r_end * (1.0 - k as f64 / pieces as f64),
+            r_end * (1.0 - (k + 1) as f64 / pieces as f64),
+        );
+        let c = Cylinder {
+            id: next_id + k as u32,
+            parent: Some(if k == 0 { id } else { next_id + k as u32 - 1 }),
+            start: (tip + Vector3::z() * (h * k as f64)).into(),
+            axis: [0.0, 0.0, 1.0],
+            length_m: h,
+            // The frustum's volume as a cylinder's.
+            radius_m: ((a * a + a * b + b * b) / 3.0).sqrt(),
+            branch: 0,
+            order: 0,
+            fitted: false,
+        };
+        let v = c.volume_m3();
+        q.volume_m3 += v;
+        q.stem_volume_m3 += v;
+        q.stem_length_m += h;
+        q.cylinders.push(c);
+    }
+    q.top_m = rise;
+}
+
+/// How far a stem's end radius may exceed a straight taper to the top for its unseen top to
+/// be completed …
+const TOP_TAPER_SLACK: f64 = 1.5;
+
+/// … unless the unseen part is within this top share of the tree height (the cone there holds
+/// little volume however thick the stem's last section).
+const TOP_FREE_SHARE: f64 = 0.25;
+
+/// Share of the stem volume in the completed top.
+fn completed_share(q: &Qsm) -> f64 {
+    if q.top_m <= 0.0 || q.stem_volume_m3 <= 0.0 {
+        return 0.0;
+    }
+    let mut left = q.top_m;
+    let mut v = 0.0;
+    for c in q.cylinders.iter().rev().filter(|c| c.branch == 0) {
+        if left <= 1e-9 {
+            break;
+        }
+        v += c.volume_m3();
+        left -= c.length_m;
+    }
+    v / q.stem_volume_m3
+}
+
 /// Stem volume between two heights of the local frame (m³).
 pub fn stem_volume_between(q: &Qsm, z0: f64, z1: f64) -> f64 {
     // Integrated over height (1 cm steps, radius of the stem cylinder spanning each step), so
@@ -1274,4 +1575,88 @@ pub fn stem_volume_between(q: &Qsm, z0: f64, z1: f64) -> f64 {
         })
         .map(|r| std::f64::consts::PI * r * r * dz)
         .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A straight vertical stem of 1 m cylinders from the ground, radius `r(z)` at each
+    /// cylinder's middle.
+    fn stem(top: f64, r: impl Fn(f64) -> f64) -> Qsm {
+        let cylinders = (0..top as u32)
+            .map(|k| Cylinder {
+                id: k,
+                parent: k.checked_sub(1),
+                start: [0.0, 0.0, k as f64],
+                axis: [0.0, 0.0, 1.0],
+                length_m: 1.0,
+                radius_m: r(k as f64 + 0.5),
+                branch: 0,
+                order: 0,
+                fitted: true,
+            })
+            .collect();
+        summarise(cylinders, 0.0, 1.3)
+    }
+
+    #[test]
+    fn an_unseen_conifer_top_is_completed_as_a_cone() {
+        // Seen to 10 m of a 15 m tree, ending at 5.5 cm: a straight taper from breast height
+        // would give 5 cm there.
+        let mut q = stem(10.0, |z| 0.15 - 0.01 * z);
+        let (v0, r_end) = (q.stem_volume_m3, q.cylinders[9].radius_m);
+        complete_top(&mut q, 0.0, 15.0, 1.3, 0.1);
+        let cone = std::f64::consts::PI * r_end * r_end * 5.0 / 3.0;
+        assert!((q.top_m - 5.0).abs() < 1e-9, "{}", q.top_m);
+        assert!((q.stem_volume_m3 - v0 - cone).abs() < 1e-9 * cone.max(1.0));
+        assert!((q.stem_length_m - 15.0).abs() < 1e-9);
+        assert!(
+            q.cylinders
+                .iter()
+                .skip(10)
+                .all(|c| !c.fitted && c.branch == 0)
+        );
+        let qc = qc(Some(&q), q.dbh_cm.unwrap(), 15.0, &QsmParams::default());
+        assert_eq!(qc.status, QsmStatus::Ok, "{qc:?}");
+        // The same top held to a tighter share of the stem volume: partial, and said.
+        let strict = QsmParams {
+            qc_max_completed_top_share: 0.01,
+            ..QsmParams::default()
+        };
+        let qc = super::qc(Some(&q), q.dbh_cm.unwrap(), 15.0, &strict);
+        assert_eq!(qc.status, QsmStatus::Partial);
+        assert!(qc.reason.unwrap().contains("completed top"));
+    }
+
+    #[test]
+    fn a_stem_ending_in_a_fork_or_thick_and_low_is_not_completed() {
+        let mut forked = stem(10.0, |z| 0.15 - 0.01 * z);
+        let end = forked.cylinders[9].clone();
+        forked.cylinders.push(Cylinder {
+            id: 10,
+            parent: Some(9),
+            branch: 1,
+            order: 1,
+            radius_m: 0.6 * end.radius_m,
+            start: [0.0, 0.0, 10.0],
+            axis: [0.6, 0.0, 0.8],
+            ..end
+        });
+        complete_top(&mut forked, 0.0, 15.0, 1.3, 0.1);
+        assert_eq!(forked.top_m, 0.0);
+        // A broadleaf stem ending at 6 m, 14 cm thick, under a 15 m crown top.
+        let mut low = stem(6.0, |_| 0.145);
+        complete_top(&mut low, 0.0, 15.0, 1.3, 0.1);
+        assert_eq!(low.top_m, 0.0);
+    }
+
+    #[test]
+    fn a_model_that_explains_little_of_the_wood_is_partial() {
+        let mut q = stem(10.0, |z| 0.15 - 0.01 * z);
+        q.coverage = Some(0.2);
+        let qc = qc(Some(&q), q.dbh_cm.unwrap(), 10.0, &QsmParams::default());
+        assert_eq!(qc.status, QsmStatus::Partial);
+        assert!(qc.reason.unwrap().contains("20 % of the wood points"));
+    }
 }

@@ -92,6 +92,13 @@ pub struct TreeRow {
     /// Stem and branch length of the QSM (m).
     pub qsm_stem_length_m: Option<f64>,
     pub qsm_branch_length_m: Option<f64>,
+    /// Of the QSM's stem length, the top completed along its taper to the tree's height
+    /// above the last section seen (m; 0 when seen to the top): crowns hide conifer leaders.
+    #[serde(default)]
+    pub qsm_top_m: Option<f64>,
+    /// Share of the tree's wood points on the surface of their QSM cylinder.
+    #[serde(default)]
+    pub qsm_coverage: Option<f64>,
     /// QSM branches per order, first order first; `|`-joined in CSV.
     pub qsm_branches_by_order: Vec<usize>,
     /// Whether the cylinder model can be used (absent when no model was asked for); a
@@ -344,6 +351,11 @@ pub(crate) fn tree_rows(
             .map(|(c, t)| (c.height_m, t.0))
             .collect();
         let r6 = |v: f64| round(v, 6);
+        let mut model = model;
+        if let Some(q) = model.as_mut() {
+            let shell = qsm_params.shell_m;
+            qsm::complete_top(q, s.z_ground, s.z_ground + h.m, p.dbh.height_m, shell);
+        }
         let qc = modelled.then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, qsm_params));
         let usable = qc
             .as_ref()
@@ -379,6 +391,8 @@ pub(crate) fn tree_rows(
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
             qsm_stem_length_m: model.as_ref().map(|q| round(q.stem_length_m, 3)),
+            qsm_top_m: model.as_ref().map(|q| round(q.top_m, 3)),
+            qsm_coverage: model.as_ref().and_then(|q| q.coverage).map(|c| round(c, 3)),
             qsm_branch_length_m: model.as_ref().map(|q| round(q.branch_length_m, 3)),
             qsm_branches_by_order: model
                 .as_ref()
