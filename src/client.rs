@@ -114,7 +114,7 @@ pub async fn push(
     files.sort();
     if files.is_empty() {
         return Err(Error::invalid(format!(
-            "{}: no scan files (las, laz, ply, xyz, txt, pts, csv)",
+            "{}: no scan files (las, laz, e57, ply, xyz, txt, pts, csv)",
             dir.display()
         )));
     }

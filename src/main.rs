@@ -30,7 +30,7 @@ struct Cli {
 enum Cmd {
     /// Run the pipeline offline on one or more scans of a plot.
     Process {
-        /// Scans of the plot (las, laz, ply, xyz, txt, pts, csv); several are registered
+        /// Scans of the plot (las, laz, e57, ply, xyz, txt, pts, csv); several are registered
         /// into the frame of the first.
         #[arg(required = true, value_name = "SCANS")]
         scans: Vec<PathBuf>,
@@ -79,7 +79,7 @@ enum Cmd {
     /// Upload every scan in DIR to a plot, resumably (tus): a cut run resumes where it stopped.
     /// Exits non-zero when a file could not be uploaded.
     Push {
-        /// Folder of scans (las, laz, ply, xyz, txt, pts, csv); progress is kept in DIR/.tlscarbon-push.json.
+        /// Folder of scans (las, laz, e57, ply, xyz, txt, pts, csv); progress is kept in DIR/.tlscarbon-push.json.
         dir: PathBuf,
         /// Plot id (from `POST /v1/plots`).
         #[arg(long)]

@@ -1091,7 +1091,10 @@ pub fn shrubs(
     out: &mut Vec<[f64; 3]>,
 ) {
     for _ in 0..n {
-        let (cx, cy) = (rng.random_range(0.0..size[0]), rng.random_range(0.0..size[1]));
+        let (cx, cy) = (
+            rng.random_range(0.0..size[0]),
+            rng.random_range(0.0..size[1]),
+        );
         let (r, top) = (rng.random_range(0.3..0.8), rng.random_range(0.4..1.5));
         for _ in 0..3000 {
             let (a, d, z): (f64, f64, f64) = (

@@ -999,3 +999,126 @@ async fn the_example_config_file_is_accepted() {
         .unwrap();
     assert_eq!(health["status"], "ok");
 }
+
+/// ASCII, PLY and E57 scans go through the API as through the CLI: recognised by their
+/// content (an upload has no name to trust), counted, stored and processed to the same trees
+/// as the LAS they were written from (the E57 as two stations, the second in its own frame
+/// with its pose); a file that is no cloud at all is refused naming the formats.
+#[tokio::test]
+async fn ascii_and_ply_scans_upload_and_process_like_las() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let las = las_of(&small_spec(3), &e.dir.path().join("s.las"));
+    let cloud = tlscarbon::io::read_cloud(&las, 0, u64::MAX).unwrap();
+    let xyz: String = (0..cloud.len())
+        .map(|i| cloud.world(i))
+        .map(|p| format!("{:.3} {:.3} {:.3}\n", p[0], p[1], p[2]))
+        .collect();
+    let ply = format!(
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty double x\nproperty double y\nproperty double z\nend_header\n{xyz}",
+        cloud.len()
+    );
+    let e57 = e57_of_two_stations(&cloud, &e.dir.path().join("s.e57"));
+    let mut results = Vec::new();
+    for (format, bytes) in [
+        ("las", std::fs::read(&las).unwrap()),
+        ("ascii", xyz.into_bytes()),
+        ("ply", ply.into_bytes()),
+        ("e57", std::fs::read(&e57).unwrap()),
+    ] {
+        let plot = create_plot(&e, &s, format).await;
+        let (st, v) = upload(&e, &s, &plot, bytes).await;
+        assert_eq!(st, StatusCode::CREATED, "{format}: {v}");
+        assert_eq!(v["point_count"], cloud.len(), "{format}: {v}");
+        assert_eq!(v["info_json"]["format"], format, "{v}");
+        let job = submit(&e, &s, &plot).await;
+        let done = wait_done(&e, &s, &job, Duration::from_secs(120)).await;
+        assert_eq!(done["state"], "succeeded", "{format}: {done}");
+        let trees: Value = e
+            .http
+            .get(s.url(&format!("/v1/plots/{plot}/trees")))
+            .bearer_auth(&e.reader)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let dbh: Vec<f64> = trees["trees"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t["dbh_cm"].as_f64().unwrap())
+            .collect();
+        assert!(!dbh.is_empty(), "{format}: no trees");
+        results.push((format, dbh));
+    }
+    // The same trees; DBH within 0.1 cm (a cloud read from text takes another local origin
+    // than the LAS header's, so the voxel grid of the subsampling shifts: measured ≤ 0.03 cm).
+    for (format, dbh) in &results[1..] {
+        let las = &results[0].1;
+        assert_eq!(dbh.len(), las.len(), "{format}: {dbh:?} vs LAS {las:?}");
+        assert!(
+            dbh.iter().zip(las).all(|(a, b)| (a - b).abs() <= 0.1),
+            "{format}: {dbh:?} vs LAS {las:?}"
+        );
+    }
+    let plot = create_plot(&e, &s, "junk").await;
+    let (st, v) = upload(&e, &s, &plot, b"field notes\nno numbers here\n".to_vec()).await;
+    assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("LAS/LAZ, E57, PLY or ASCII"),
+        "{v}"
+    );
+}
+
+/// `cloud` as an E57 of two stations: the first half in the project frame, the second in a
+/// station frame turned 90° about z and shifted, with the pose that maps it back.
+fn e57_of_two_stations(cloud: &Cloud, path: &std::path::Path) -> std::path::PathBuf {
+    use e57::{Quaternion, Record, RecordValue, Transform, Translation};
+    let mut w = e57::E57Writer::from_file(path, "tlscarbon-test").unwrap();
+    let half = cloud.len() / 2;
+    let t = [-20.0, 5.0, 1.5];
+    let c = std::f64::consts::FRAC_1_SQRT_2;
+    for (k, range) in [(0, 0..half), (1, half..cloud.len())] {
+        let proto = vec![
+            Record::CARTESIAN_X_F64,
+            Record::CARTESIAN_Y_F64,
+            Record::CARTESIAN_Z_F64,
+        ];
+        let mut pc = w.add_pointcloud(&format!("station-{k}"), proto).unwrap();
+        if k == 1 {
+            // world = Rz(90°) · local + t, so local = Rz(−90°) · (world − t).
+            pc.set_transform(Some(Transform {
+                rotation: Quaternion {
+                    w: c,
+                    x: 0.0,
+                    y: 0.0,
+                    z: c,
+                },
+                translation: Translation {
+                    x: t[0],
+                    y: t[1],
+                    z: t[2],
+                },
+            }));
+        }
+        for i in range {
+            let p = cloud.world(i);
+            let q = if k == 1 {
+                let d = [p[0] - t[0], p[1] - t[1], p[2] - t[2]];
+                [d[1], -d[0], d[2]]
+            } else {
+                p
+            };
+            pc.add_point(q.iter().map(|v| RecordValue::Double(*v)).collect())
+                .unwrap();
+        }
+        pc.finalize().unwrap();
+    }
+    w.finalize().unwrap();
+    path.to_path_buf()
+}

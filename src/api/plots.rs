@@ -14,7 +14,6 @@ use utoipa::{IntoParams, ToSchema};
 use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
-use crate::io::lasio;
 use crate::plot::PlotMeta;
 use crate::store::{PlotFilter, PlotRow, Role, ScanRow};
 
@@ -324,7 +323,9 @@ pub(super) async fn accept_scan(
         return Ok((existing, false));
     }
     let path = src.to_path_buf();
-    let info = tokio::task::spawn_blocking(move || lasio::inspect(&path))
+    // The most points a job could hold: a larger scan could never be processed.
+    let most = st.config.job_memory.max_points(false);
+    let (format, info) = tokio::task::spawn_blocking(move || crate::io::inspect(&path, most))
         .await
         .map_err(|e| {
             ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
@@ -332,10 +333,7 @@ pub(super) async fn accept_scan(
     crate::crs::check_scan(&plot_or_404(st, plot).await?.crs, info.epsg)?;
     let dest_dir = st.config.scans_dir().join(plot);
     tokio::fs::create_dir_all(&dest_dir).await?;
-    let dest: PathBuf = dest_dir.join(format!(
-        "{sha}.{}",
-        if info.compressed { "laz" } else { "las" }
-    ));
+    let dest: PathBuf = dest_dir.join(format!("{sha}.{}", format.extension(info.compressed)));
     tokio::fs::rename(src, &dest).await?;
     let info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
     let inserted = st

@@ -16,28 +16,50 @@ pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
 
 /// [`read`] on any buffered source. Lines are read one at a time (a line without a newline
 /// is cut at 1 MiB), so memory follows the points found, never a declared count.
-pub fn read_from(mut f: impl BufRead, scan: u16, max_points: u64) -> Result<Cloud> {
+pub fn read_from(f: impl BufRead, scan: u16, max_points: u64) -> Result<Cloud> {
     let mut pts: Vec<[f64; 3]> = Vec::new();
+    each_point(f, max_points, |p| pts.push(p))?;
+    Ok(Cloud::from_world(&pts, scan))
+}
+
+/// Point count and bounds of an ASCII cloud, streamed (nothing is kept): what an upload
+/// records before any job reads it.
+pub fn summary(path: &Path, max_points: u64) -> Result<(u64, [f64; 3], [f64; 3])> {
+    let f = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let n = each_point(f, max_points, |p| {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    })?;
+    Ok((n, lo, hi))
+}
+
+/// Calls `each` on every `x y z` line; more than `max_points` of them, or none, is an error.
+fn each_point(mut f: impl BufRead, max_points: u64, mut each: impl FnMut([f64; 3])) -> Result<u64> {
     let mut line = Vec::new();
+    let mut n = 0u64;
     loop {
         line.clear();
-        let n = (&mut f).take(1 << 20).read_until(b'\n', &mut line)?;
-        if n == 0 {
+        let read = (&mut f).take(1 << 20).read_until(b'\n', &mut line)?;
+        if read == 0 {
             break;
         }
         if let Some(p) = parse_xyz(&String::from_utf8_lossy(&line)) {
-            pts.push(p);
-            if pts.len() as u64 > max_points {
+            n += 1;
+            if n > max_points {
                 return Err(Error::Format(format!(
                     "holds more than the {max_points} points the job's memory budget allows"
                 )));
             }
+            each(p);
         }
     }
-    if pts.is_empty() {
+    if n == 0 {
         return Err(Error::Format("no `x y z` lines".into()));
     }
-    Ok(Cloud::from_world(&pts, scan))
+    Ok(n)
 }
 
 fn parse_xyz(line: &str) -> Option<[f64; 3]> {

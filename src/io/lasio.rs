@@ -35,6 +35,10 @@ const MAX_OFFSET: f64 = 1e9;
 /// Header facts checked before a scan is accepted.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct ScanInfo {
+    /// `las` (LAS or LAZ), `ply` or `ascii`.
+    #[serde(default = "las_format")]
+    pub format: String,
+    /// LAS version (empty for other formats).
     pub version: String,
     pub point_format: u8,
     pub compressed: bool,
@@ -46,6 +50,10 @@ pub struct ScanInfo {
     /// EPSG code of the horizontal CRS when the file carries GeoTIFF keys or a WKT record.
     pub epsg: Option<u16>,
     pub has_wkt: bool,
+}
+
+fn las_format() -> String {
+    "las".into()
 }
 
 fn bad(msg: impl Into<String>) -> Error {
@@ -76,6 +84,7 @@ pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Resul
     let b = h.bounds();
     let t = h.transforms();
     Ok(ScanInfo {
+        format: las_format(),
         version: format!("{}.{}", h.version().major, h.version().minor),
         point_format: h.point_format().to_u8().unwrap_or(255),
         compressed: checked.compressed,

@@ -1,5 +1,6 @@
 //! Point-cloud and table formats. Everything that touches files lives here, not in `pipeline`.
 pub mod ascii;
+pub mod e57;
 pub mod lasio;
 pub mod outputs;
 pub mod ply;
@@ -17,6 +18,7 @@ pub enum CloudFormat {
     Las,
     Ascii,
     Ply,
+    E57,
 }
 
 impl CloudFormat {
@@ -30,12 +32,90 @@ impl CloudFormat {
             "las" | "laz" => Ok(CloudFormat::Las),
             "xyz" | "txt" | "pts" | "csv" | "asc" => Ok(CloudFormat::Ascii),
             "ply" => Ok(CloudFormat::Ply),
+            "e57" => Ok(CloudFormat::E57),
             _ => Err(Error::Format(format!(
-                "{}: unsupported file extension {ext:?} (las, laz, ply, xyz, txt, pts, csv)",
+                "{}: unsupported file extension {ext:?} (las, laz, e57, ply, xyz, txt, pts, csv)",
                 path.display()
             ))),
         }
     }
+}
+
+impl CloudFormat {
+    /// What a file holds, from its first bytes: an upload arrives without a name to trust.
+    /// `LASF` is LAS/LAZ, `ASTM-E57` E57, a `ply` line PLY, anything else is read as ASCII
+    /// `x y z` lines.
+    pub fn sniff(path: &Path) -> Result<CloudFormat> {
+        use std::io::Read;
+        let mut head = [0u8; 8];
+        let n = std::fs::File::open(path)?.read(&mut head)?;
+        Ok(match &head[..n] {
+            [b'L', b'A', b'S', b'F', ..] => CloudFormat::Las,
+            b"ASTM-E57" => CloudFormat::E57,
+            [b'p', b'l', b'y', b'\n' | b'\r', ..] => CloudFormat::Ply,
+            _ => CloudFormat::Ascii,
+        })
+    }
+
+    /// The extension a stored scan of this format gets (what `read_cloud` goes by).
+    pub fn extension(self, compressed: bool) -> &'static str {
+        match self {
+            CloudFormat::Las if compressed => "laz",
+            CloudFormat::Las => "las",
+            CloudFormat::Ascii => "xyz",
+            CloudFormat::Ply => "ply",
+            CloudFormat::E57 => "e57",
+        }
+    }
+}
+
+/// An uploaded scan's record, whatever its format (by content): the header's facts for
+/// LAS/LAZ; for E57, PLY and ASCII the count and bounds of the points themselves (ASCII
+/// streamed, the others read), refused beyond `max_points`.
+pub fn inspect(path: &Path, max_points: u64) -> Result<(CloudFormat, lasio::ScanInfo)> {
+    let format = CloudFormat::sniff(path)?;
+    let named = |e: Error| match e {
+        Error::Format(m) => {
+            Error::Format(format!("not a LAS/LAZ, E57, PLY or ASCII x y z cloud: {m}"))
+        }
+        other => other,
+    };
+    let (count, lo, hi) = match format {
+        CloudFormat::Las => return Ok((format, lasio::inspect(path)?)),
+        CloudFormat::Ascii => ascii::summary(path, max_points).map_err(named)?,
+        CloudFormat::Ply | CloudFormat::E57 => {
+            let c = if format == CloudFormat::Ply {
+                ply::read(path, 0, max_points)
+            } else {
+                e57::read(path, 0, max_points)
+            }
+            .map_err(named)?;
+            let (lo, hi) = c
+                .bounds()
+                .ok_or_else(|| Error::Format("a PLY cloud without vertices".into()))?;
+            let world = |p: [f32; 3]| std::array::from_fn(|k| c.origin[k] + p[k] as f64);
+            (c.len() as u64, world(lo), world(hi))
+        }
+    };
+    let info = lasio::ScanInfo {
+        format: match format {
+            CloudFormat::Ply => "ply",
+            CloudFormat::E57 => "e57",
+            _ => "ascii",
+        }
+        .into(),
+        version: String::new(),
+        point_format: 0,
+        compressed: false,
+        point_count: count,
+        bounds_min: lo,
+        bounds_max: hi,
+        scale: [0.0; 3],
+        offset: [0.0; 3],
+        epsg: None,
+        has_wkt: false,
+    };
+    Ok((format, info))
 }
 
 /// Reads any supported cloud by extension, refusing one of more than `max_points` points.
@@ -44,6 +124,7 @@ pub fn read_cloud(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
         CloudFormat::Las => lasio::read(path, scan, max_points),
         CloudFormat::Ascii => ascii::read(path, scan, max_points),
         CloudFormat::Ply => ply::read(path, scan, max_points),
+        CloudFormat::E57 => e57::read(path, scan, max_points),
     }
 }
 
@@ -64,11 +145,12 @@ pub(crate) fn read_scans(paths: &[impl AsRef<Path>], max_points: u64) -> Result<
 }
 
 /// Points a file will hold, for a memory estimate before reading: the header's count for
-/// LAS/LAZ (after the header checks) and PLY, the file size over the shortest usual line for
-/// ASCII (an upper bound).
+/// LAS/LAZ (after the header checks) and E57, for PLY and ASCII the file size over the
+/// shortest usual record (an upper bound).
 pub fn declared_points(path: &Path) -> Result<u64> {
     Ok(match CloudFormat::of(path)? {
         CloudFormat::Las => lasio::inspect(path)?.point_count,
+        CloudFormat::E57 => e57::declared(path)?,
         CloudFormat::Ascii | CloudFormat::Ply => std::fs::metadata(path)?.len() / 12,
     })
 }
@@ -77,6 +159,6 @@ pub fn declared_points(path: &Path) -> Result<u64> {
 pub fn declared_epsg(path: &Path) -> Result<Option<u16>> {
     Ok(match CloudFormat::of(path)? {
         CloudFormat::Las => lasio::inspect(path)?.epsg,
-        CloudFormat::Ascii | CloudFormat::Ply => None,
+        CloudFormat::Ascii | CloudFormat::Ply | CloudFormat::E57 => None,
     })
 }

@@ -1,0 +1,53 @@
+//! E57 (ASTM E2807) scans through the `e57` crate: every point cloud in the file with its pose
+//! applied, so a multi-station file comes out in its project frame as one scan; spherical
+//! records are turned Cartesian by the crate, and points without a valid Cartesian position
+//! (no return) are skipped.
+use std::path::Path;
+
+use e57::{CartesianCoordinate, E57Reader};
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+
+/// Points the file's point clouds declare (read from its XML section only).
+pub fn declared(path: &Path) -> Result<u64> {
+    let reader = E57Reader::from_file(path)
+        .map_err(|e| Error::Format(format!("{}: not a readable E57 file: {e}", path.display())))?;
+    Ok(reader.pointclouds().iter().map(|c| c.records).sum())
+}
+
+/// Reads all point clouds of an E57 file, refusing more than `max_points` points (counted
+/// from the declared records before any is read).
+pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+    let bad =
+        |e: e57::Error| Error::Format(format!("{}: not a readable E57 file: {e}", path.display()));
+    let mut reader = E57Reader::from_file(path).map_err(bad)?;
+    let clouds = reader.pointclouds();
+    let declared: u64 = clouds.iter().map(|c| c.records).sum();
+    if declared > max_points {
+        return Err(Error::Format(format!(
+            "{}: declares {declared} points, more than the {max_points} the job's memory budget allows",
+            path.display()
+        )));
+    }
+    let mut pts: Vec<[f64; 3]> = Vec::new();
+    for pc in &clouds {
+        for p in reader.pointcloud_simple(pc).map_err(bad)? {
+            match p.map_err(bad)?.cartesian {
+                CartesianCoordinate::Valid { x, y, z }
+                    if x.is_finite() && y.is_finite() && z.is_finite() =>
+                {
+                    pts.push([x, y, z])
+                }
+                _ => {}
+            }
+        }
+    }
+    if pts.is_empty() {
+        return Err(Error::Format(format!(
+            "{}: no points with a valid position",
+            path.display()
+        )));
+    }
+    Ok(Cloud::from_world(&pts, scan))
+}
