@@ -311,7 +311,13 @@ enum TokenCmd {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
-    let level = if cli.quiet { "warn" } else { "info" };
+    // `process` on a terminal shows a progress bar instead of the per-stage log lines
+    // (`RUST_LOG=info` brings them back); scripts (`--json`, `--quiet`, a pipe) get neither.
+    use std::io::IsTerminal;
+    let bar = matches!(cli.cmd, Cmd::Process { json: false, .. })
+        && !cli.quiet
+        && std::io::stderr().is_terminal();
+    let level = if cli.quiet || bar { "warn" } else { "info" };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| level.into()),
@@ -319,7 +325,10 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match cli.cmd {
-        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds, json } => process(&scans, plot, &out, wood_density, &control, tree_clouds, json),
+        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds, json } => {
+            let shown = if json { Shown::Json } else if bar { Shown::Bar } else { Shown::Lines };
+            process(&scans, plot, &out, wood_density, &control, tree_clouds, shown)
+        }
         Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
@@ -544,6 +553,28 @@ fn register(
     Ok(())
 }
 
+/// How `process` shows itself: the summary as JSON for scripts, a progress bar on a terminal,
+/// else log lines.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Shown {
+    Json,
+    Bar,
+    Lines,
+}
+
+/// The job's share done, the running stage and the time: stages report when they start, and
+/// the bar ticks on its own through long ones (the tree models of 10 M points take ~20 s).
+fn progress_bar() -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(100);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:30} {pos:>3}% {msg}",
+    ) {
+        b.set_style(style);
+    }
+    b.enable_steady_tick(std::time::Duration::from_millis(200));
+    b
+}
+
 /// Exit status of `process` when the plot cannot be measured (outputs are still written).
 const NOT_MEASURABLE_EXIT: i32 = 3;
 
@@ -554,7 +585,7 @@ fn process(
     wd: Option<PathBuf>,
     control: &Control,
     tree_clouds: bool,
-    json: bool,
+    shown: Shown,
 ) -> Result<()> {
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
@@ -562,8 +593,15 @@ fn process(
     let plan = RunPlan::resolve(&meta, None, caller.as_ref())?;
     let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
     let cancel = AtomicBool::new(false);
+    let bar = (shown == Shown::Bar).then(progress_bar);
+    let report = |stage: &str, at: f64| {
+        if let Some(b) = &bar {
+            b.set_position((100.0 * at).round() as u64);
+            b.set_message(stage.to_string());
+        }
+    };
     let hooks = Hooks {
-        progress: &|_, _| {},
+        progress: &report,
         cancel: &cancel,
     };
     let budget = Budget::from_machine(1);
@@ -580,9 +618,15 @@ fn process(
         &mut Runner::new(&hooks),
         budget.max_points(qsm),
     )?;
+    if let Some(b) = &bar {
+        b.set_message("writing outputs");
+    }
     io::outputs::write_dir(out, &output)?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
     let s = &output.summary;
-    if json {
+    if shown == Shown::Json {
         // For scripts: the plot summary as plot.json holds it, on one line.
         println!("{}", serde_json::to_string(s)?);
         if s.carbon.is_none() {
