@@ -323,7 +323,9 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
             .find(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
             .unwrap();
         assert_eq!(&eb.data[4..10], b"treeID");
-        let mut n = 0;
+        // The tree model's wood/leaf label as a second dimension (QSM on by default).
+        assert_eq!(&eb.data[196..200], b"Wood");
+        let (mut n, mut wood) = (0, 0);
         for p in rd.read_all().unwrap().points() {
             let p = p.unwrap();
             assert_eq!(u8::from(p.classification), 5);
@@ -331,9 +333,12 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
                 u32::from_le_bytes(p.extra_bytes[..4].try_into().unwrap()),
                 id
             );
+            assert!(p.extra_bytes[4] <= 1);
+            wood += p.extra_bytes[4] as usize;
             n += 1;
         }
         assert!(n > 100, "tree {id}: {n} points");
+        assert!(wood > 0, "tree {id}: no wood points");
     }
     // The classified plot: ground, vegetation and the trees' points with their ids, and the
     // height above ground as a second extra-bytes dimension.
@@ -346,12 +351,14 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
         .unwrap()
         .clone();
     assert_eq!(&eb.data[196..213], b"HeightAboveGround");
+    assert_eq!(&eb.data[388..392], b"Wood");
     let pd = rd.read_all().unwrap();
     let (mut ground, mut in_trees) = (0, vec![0usize; n_trees + 1]);
     for p in pd.points() {
         let p = p.unwrap();
         let tree = u32::from_le_bytes(p.extra_bytes[..4].try_into().unwrap()) as usize;
         let hag = f32::from_le_bytes(p.extra_bytes[4..8].try_into().unwrap());
+        assert!(p.extra_bytes[8] == 0 || tree > 0, "wood outside the trees");
         match u8::from(p.classification) {
             2 => {
                 ground += 1;

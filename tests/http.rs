@@ -380,9 +380,10 @@ async fn auth_roles_and_bad_requests() {
     let (st, v) = upload(&e, &s, &plot, las[..600_000].to_vec()).await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(v["message"].as_str().unwrap().contains("truncated"), "{v}");
-    let (st, v) = upload(&e, &s, &plot, b"x,y,z\n1,2,3\n".to_vec()).await;
+    // Text that is no `x y z` cloud (ASCII clouds are accepted: see the formats test).
+    let (st, v) = upload(&e, &s, &plot, b"x,y,z\nsee the field sheet\n".to_vec()).await;
     assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(v["message"].as_str().unwrap().contains("LASF"), "{v}");
+    assert!(v["message"].as_str().unwrap().contains("x y z"), "{v}");
     let (st, _) = upload(&e, &s, &plot, Vec::new()).await;
     assert_eq!(st, StatusCode::BAD_REQUEST);
     // Nothing of the refused uploads stays behind.

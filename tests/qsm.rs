@@ -344,8 +344,13 @@ fn pine_plot_segments_into_tree_clouds_around_their_stems() {
         );
     }
     let mut assigned = 0;
-    for ((id, c), t) in out.tree_points.iter().zip(&out.trees) {
-        assert_eq!(*id, t.tree_id);
+    for (tp, t) in out.tree_points.iter().zip(&out.trees) {
+        let (id, c) = (tp.tree_id, &tp.cloud);
+        assert_eq!(id, t.tree_id);
+        // Every point labelled wood or leaf by the tree's model; stems are wood.
+        assert_eq!(tp.wood.len(), c.len());
+        let wood = tp.wood.iter().filter(|w| **w).count() as f64 / c.len() as f64;
+        assert!(wood > 0.05 && wood < 1.0, "tree {id}: wood share {wood}");
         let near = (0..c.len())
             .filter(|&i| {
                 let w = c.world(i);

@@ -519,9 +519,12 @@ pub struct Extras<'a> {
     pub tree: Option<&'a [u32]>,
     /// Height above ground per point (`HeightAboveGround`, PDAL's name; m).
     pub hag: Option<&'a [f32]>,
+    /// Wood/leaf label per point (`Wood`: 1 wood, 0 leaf).
+    pub wood: Option<&'a [bool]>,
 }
 
 /// Extra-bytes data types of the LAS 1.4 specification.
+const EXTRA_U8: u8 = 1;
 const EXTRA_U32: u8 = 5;
 const EXTRA_F32: u8 = 9;
 
@@ -545,9 +548,10 @@ fn descriptor(data_type: u8, name: &str, description: &str) -> Vec<u8> {
 pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras) -> Result<()> {
     let mut builder = las::Builder::from((1, 4));
     let mut format = las::point::Format::new(6)?;
-    let mut described = Vec::new();
+    let (mut described, mut size) = (Vec::new(), 0);
     if extras.tree.is_some() {
         described.extend(descriptor(EXTRA_U32, "treeID", "tree id (0: none)"));
+        size += 4;
     }
     if extras.hag.is_some() {
         described.extend(descriptor(
@@ -555,8 +559,13 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
             "HeightAboveGround",
             "height above the DTM (m)",
         ));
+        size += 4;
     }
-    format.extra_bytes = (described.len() / 192 * 4) as u16;
+    if extras.wood.is_some() {
+        described.extend(descriptor(EXTRA_U8, "Wood", "1 wood, 0 leaf"));
+        size += 1;
+    }
+    format.extra_bytes = size;
     builder.point_format = format;
     builder.transforms = transforms(cloud);
     builder.generating_software = format!("tlscarbon {}", env!("CARGO_PKG_VERSION"));
@@ -586,6 +595,9 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
         }
         if let Some(h) = extras.hag {
             extra.extend(h.get(i).copied().unwrap_or(f32::NAN).to_le_bytes());
+        }
+        if let Some(w) = extras.wood {
+            extra.push(u8::from(w.get(i).copied().unwrap_or(false)));
         }
         w.write_point(las::Point {
             x: p[0],

@@ -43,17 +43,20 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         let extras = super::lasio::Extras {
             tree: Some(&c.tree),
             hag: Some(&c.hag),
+            wood: Some(&c.wood),
         };
         super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, crs.wkt(), &extras)?;
     }
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;
-        for (id, cloud) in &out.tree_points {
-            // Each point carries its tree's id.
-            let ids = vec![*id; cloud.len()];
+        for t in &out.tree_points {
+            // Each point carries its tree's id, and its wood/leaf label when modelled.
+            let (id, cloud) = (t.tree_id, &t.cloud);
+            let ids = vec![id; cloud.len()];
             let extras = super::lasio::Extras {
                 tree: Some(&ids),
                 hag: None,
+                wood: (t.wood.len() == cloud.len()).then_some(&t.wood[..]),
             };
             super::lasio::write_with(
                 &dir.join(format!("trees/tree_{id}.laz")),

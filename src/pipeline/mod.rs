@@ -92,10 +92,10 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
             p,
         ))
     })?;
-    let classified = p
-        .segment
-        .export_points
-        .then(|| report::classified(&cloud, &g.hag, &members, p.ground.class_threshold_m as f32));
+    let classified = p.segment.export_points.then(|| {
+        let ground = p.ground.class_threshold_m as f32;
+        report::classified(&cloud, &g.hag, &members, &models.wood, ground)
+    });
     let tree_points = if p.segment.export_points {
         members
             .iter()
@@ -104,7 +104,12 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
                 // A tree's points are high vegetation (ASPRS 5), whatever the input said.
                 let mut c = cloud.subset(ids);
                 c.class.fill(crate::cloud::class::HIGH_VEGETATION);
-                (k as u32 + 1, c)
+                let wood = models.wood.get(k).cloned().unwrap_or_default();
+                report::TreePoints {
+                    tree_id: k as u32 + 1,
+                    cloud: c,
+                    wood,
+                }
             })
             .collect()
     } else {
@@ -112,7 +117,7 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
     };
     drop(members);
     let (mut trees, curves, qsm) =
-        report::tree_rows(&cloud, &stems, &heights, models, &plan.plot, p);
+        report::tree_rows(&cloud, &stems, &heights, models.qsm, &plan.plot, p);
     let (area_ha, area_source) =
         report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
     let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {

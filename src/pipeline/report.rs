@@ -256,8 +256,8 @@ pub struct Output {
     pub trees: Vec<TreeRow>,
     /// The cylinder models that are not `failed`.
     pub qsm: Vec<TreeQsm>,
-    /// Each tree's points (tree id, cloud, class 5) when `segment.export_points` asks for them.
-    pub tree_points: Vec<(u32, Cloud)>,
+    /// Each tree's points (class 5, wood/leaf label) when `segment.export_points` asks.
+    pub tree_points: Vec<TreePoints>,
     /// Stem-curve sections of every tree.
     pub curves: Vec<CurveRow>,
     /// The plot-level result.
@@ -273,6 +273,16 @@ pub struct Output {
     pub classified: Option<Classified>,
 }
 
+/// One tree's points for export.
+pub struct TreePoints {
+    /// The tree's id in the run.
+    pub tree_id: u32,
+    /// Its points, class 5.
+    pub cloud: Cloud,
+    /// Wood (true) or leaf per point, from the tree model's separation (empty without it).
+    pub wood: Vec<bool>,
+}
+
 /// The plot's cleaned points as classified for export.
 #[derive(Clone, Debug)]
 pub struct Classified {
@@ -283,6 +293,8 @@ pub struct Classified {
     pub tree: Vec<u32>,
     /// Height above the DTM per point (m).
     pub hag: Vec<f32>,
+    /// Wood per point (a tree's point its model's separation took for wood).
+    pub wood: Vec<bool>,
 }
 
 /// Classifies the cleaned cloud: ground within `ground_m` of the DTM (the ground filter's own
@@ -292,13 +304,17 @@ pub(crate) fn classified(
     cloud: &Cloud,
     hag: &[f32],
     members: &[Vec<u32>],
+    wood_of: &[Vec<bool>],
     ground_m: f32,
 ) -> Classified {
     use crate::cloud::class;
     let mut tree = vec![0u32; cloud.len()];
+    let mut wood = vec![false; cloud.len()];
     for (k, ids) in members.iter().enumerate() {
-        for &i in ids {
+        let w = wood_of.get(k).map_or(&[][..], |w| &w[..]);
+        for (j, &i) in ids.iter().enumerate() {
             tree[i as usize] = k as u32 + 1;
+            wood[i as usize] = w.get(j).copied().unwrap_or(false);
         }
     }
     let mut c = cloud.clone();
@@ -315,6 +331,7 @@ pub(crate) fn classified(
         cloud: c,
         tree,
         hag: hag.to_vec(),
+        wood,
     }
 }
 

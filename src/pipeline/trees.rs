@@ -57,6 +57,15 @@ pub(crate) fn segment_trees(
     (members, sm)
 }
 
+/// Each tree's cylinder model (`None` where it failed) and, when the tree clouds are
+/// exported, its wood/leaf label per point (in `members` order; empty otherwise).
+pub struct Models {
+    /// One per stem.
+    pub qsm: Vec<Option<qsm::Qsm>>,
+    /// One per stem when `segment.export_points`, else none.
+    pub wood: Vec<Vec<bool>>,
+}
+
 /// Separates wood in each tree and models it (one model per stem, `None` where it failed);
 /// `spacing` is the scan's point spacing (m) the sizes are scaled to.
 pub fn models(
@@ -65,16 +74,16 @@ pub fn models(
     members: &[Vec<u32>],
     spacing: f64,
     p: &Params,
-) -> (Vec<Option<qsm::Qsm>>, TreeModelMetrics) {
+) -> (Models, TreeModelMetrics) {
     if !p.qsm.enabled || members.len() != stems.len() {
-        return (
-            stems.iter().map(|_| None).collect(),
-            TreeModelMetrics::default(),
-        );
+        let qsm = stems.iter().map(|_| None).collect();
+        let wood = Vec::new();
+        return (Models { qsm, wood }, TreeModelMetrics::default());
     }
+    let keep_wood = p.segment.export_points;
     let breast = p.dbh.height_m;
     let noise = |s: &dbh::Stem| (s.dbh.rmse_cm / 100.0).max(0.0);
-    let built: Vec<(Option<qsm::Qsm>, usize)> = stems
+    let built: Vec<(Option<qsm::Qsm>, usize, Vec<bool>)> = stems
         .par_iter()
         .zip(members)
         .map(|(s, ids)| {
@@ -91,7 +100,7 @@ pub fn models(
             }))
             .ok()
             .flatten();
-            (q, wm.wood_points)
+            (q, wm.wood_points, if keep_wood { wood } else { Vec::new() })
         })
         .collect();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
@@ -105,7 +114,14 @@ pub fn models(
         models: built.len() - failed,
         failed,
     };
-    (built.into_iter().map(|b| b.0).collect(), m)
+    let (mut qsm, mut wood) = (Vec::with_capacity(built.len()), Vec::new());
+    for (q, _, w) in built {
+        qsm.push(q);
+        if keep_wood {
+            wood.push(w);
+        }
+    }
+    (Models { qsm, wood }, m)
 }
 
 /// Where tree `k` grows from: its breast-height section, and with `along` every section of
