@@ -934,14 +934,13 @@ fn choose_main(mut nodes: Vec<Node>) -> Vec<Node> {
 }
 
 /// The stem continues only upward and straight: from the base, each stem node's continuation
-/// is the heaviest child whose subtree comes back within `STEM_MAX_TURN_DEG` of the stem's
-/// own recent axis within `STEM_LOOKAHEAD` shells; when no child does, the leader seen again
-/// straight above across an occlusion (`across_gap`), else the visible stem ends there and its
-/// children are branches. A whorl often joins the stem ring and a branch base
-/// into one shell piece whose centre lies beside the stem: the first node back on the axis is
-/// then re-attached to the stem directly and the pieces beside it stay a branch. Without this
-/// the heaviest-subtree rule walks the stem out along a crown branch (stems longer than the
-/// tree).
+/// is the next node on the stem's own line (`on_line`: across whorls and occlusions, whatever
+/// node the graph hangs it from); where none lies on it (the first shells, a fork, a bend),
+/// the heaviest child whose subtree comes back within `STEM_MAX_TURN_DEG` of the stem's own
+/// recent axis within `STEM_LOOKAHEAD` shells — at a whorl the first node back on the axis is
+/// re-attached to the stem directly and the pieces beside it stay a branch; else the seen
+/// stem ends there and its children are branches. Without this the heaviest-subtree rule walks
+/// the stem out along a crown branch (stems longer than the tree).
 fn follow_stem(nodes: &mut [Node]) {
     let Some(mut i) = stem_root(nodes) else {
         return;
