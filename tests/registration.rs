@@ -198,3 +198,67 @@ fn icp_recovers_a_decimetre_perturbation() {
     assert!(icp.converged);
     assert!(mm < 3.0, "{mm} mm {deg}°");
 }
+
+/// A converged ICP can sit in a wrong minimum and must not pass: two stations of the real TLS
+/// clip 14 m apart, the second pushed off by 0 (right), 3° + 0.34 m, 30° + 2.2 m and
+/// 150° + 8.9 m, registered with mode `icp`. Measured: the right one overlaps the other scan on
+/// 53 % of its stem surfaces and passes; the 3° push converges (RMSE 31 mm, 95 pairs) in a
+/// wrong minimum with 0 % stem overlap — it passed the QC before this check — and the others
+/// do not converge. None of the wrong ones passes.
+#[test]
+fn a_wrong_icp_minimum_fails_the_qc() {
+    let Some(d) = common::data() else { return };
+    let cloud = tlscarbon::io::read_cloud(&d.join("spanner/TLS_Clip.laz"), 0, u64::MAX).unwrap();
+    let pts: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
+    let (lo, hi) = cloud.bounds().unwrap();
+    let o = cloud.origin;
+    let c = [
+        o[0] + (lo[0] + hi[0]) as f64 / 2.0,
+        o[1] + (lo[1] + hi[1]) as f64 / 2.0,
+    ];
+    for (deg, shift) in [(0.0f64, 0.0), (3.0, 0.3), (30.0, 2.0), (150.0, 8.0)] {
+        let mut scans = Vec::new();
+        for s in 0..2 {
+            let a = s as f64 * std::f64::consts::PI + 0.4;
+            let st = [
+                c[0] + 7.0 * a.cos(),
+                c[1] + 7.0 * a.sin(),
+                o[2] + lo[2] as f64 + 1.5,
+            ];
+            scans.push(synth::station_view(&pts, st, 0.04, NOISE_M, 5 + s as u64));
+        }
+        let push = Similarity {
+            rotation: *Rotation3::from_euler_angles(0.0, 0.0, deg.to_radians()).matrix(),
+            translation: Vector3::new(shift, shift * 0.5, 0.0),
+            scale: 1.0,
+        };
+        scans[1] = scans[1]
+            .iter()
+            .map(|p| push.apply(&Vector3::from(*p)).into())
+            .collect();
+        let p = RegisterParams {
+            mode: RegistrationMode::Icp,
+            allow_fail: true,
+            ..Default::default()
+        };
+        let (_, report) = register::run(merged(&scans), &Registration::default(), &p).unwrap();
+        let icp = report.scans[1].icp.clone().unwrap();
+        eprintln!(
+            "pushed {deg}° {shift} m: converged {}, RMSE {:.1} mm, {} pairs, stem overlap {:.3}, pass {} {:?}",
+            icp.converged,
+            icp.rmse_m * 1e3,
+            icp.pairs,
+            icp.stem_overlap,
+            report.pass,
+            report.reasons
+        );
+        if deg == 0.0 {
+            assert!(report.pass && icp.stem_overlap > 0.4, "{report:?}");
+        } else {
+            assert!(!report.pass, "a {deg}° push passed: {report:?}");
+        }
+        if icp.converged && deg > 0.0 {
+            assert!(report.reasons.iter().any(|r| r.contains("stem surfaces")));
+        }
+    }
+}

@@ -22,7 +22,15 @@ pub struct IcpReport {
     /// Change that ICP applied on top of the initial transform.
     pub correction_m: f64,
     pub correction_deg: f64,
+    /// Share of the scan's vertical stable surfaces (stems) within `OVERLAP_M` of the others'
+    /// after the transform, with agreeing normals: ground matches under any turn about the
+    /// vertical, stems only where the scans really meet.
+    #[serde(default)]
+    pub stem_overlap: f64,
 }
+
+/// How near a stem surface must come to another scan's to count as overlap (m).
+const OVERLAP_M: f64 = 0.05;
 
 /// Surface samples with their normals.
 struct Surface {
@@ -100,10 +108,35 @@ pub(crate) fn refine(
             last = rmse;
         }
     }
+    report.stem_overlap = stem_overlap(&all_src, &tgt, &index, &t);
     let delta = t.compose(&inverse(&init));
     report.correction_deg = delta.angle_deg();
     report.correction_m = delta.translation.norm();
     (t, report)
+}
+
+/// `IcpReport::stem_overlap` of `src` under `t`.
+fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> f64 {
+    let (near, all) = src
+        .points
+        .par_iter()
+        .zip(&src.normals)
+        .filter(|(_, n)| n.z.abs() < 0.25)
+        .map(|(q, n)| {
+            let q = t.apply(q);
+            let (i, d2) = index.nearest(&[q.x as f32, q.y as f32, q.z as f32]);
+            let agree = (t.rotation * n).dot(&tgt.normals[i as usize]).abs() > 0.8;
+            (
+                usize::from((d2 as f64) <= OVERLAP_M * OVERLAP_M && agree),
+                1usize,
+            )
+        })
+        .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+    if all == 0 {
+        0.0
+    } else {
+        near as f64 / all as f64
+    }
 }
 
 /// One surface sample per `cell` voxel (the first in voxel-key order), with its normal.

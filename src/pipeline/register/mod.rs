@@ -50,6 +50,11 @@ pub struct RegisterParams {
     pub icp_tolerance_m: f64,
     /// Surface variation λ₀/Σλ below which a patch is stable (ground, stem bark); foliage is above.
     pub icp_max_variation: f64,
+    /// QC: after ICP, a scan with less than this share of its stem surfaces within 5 cm of the
+    /// others' fails (a converged ICP can sit in a wrong minimum: the ground matches under any
+    /// turn about the vertical, the stems do not). Measured 0.53 for a right two-station
+    /// alignment of real TLS, 0.00 for wrong ones.
+    pub icp_min_stem_overlap: f64,
     /// A control point whose leave-one-out residual exceeds this is a gross error (m).
     pub gcp_gross_m: f64,
     /// Fit scale too (7-parameter Helmert); false gives the 6-parameter rigid transform.
@@ -73,6 +78,7 @@ impl Default for RegisterParams {
             icp_max_distance_m: 1.0,
             icp_levels: 4,
             icp_max_iterations: 30,
+            icp_min_stem_overlap: 0.2,
             icp_trim: 0.9,
             icp_tolerance_m: 1e-4,
             icp_max_variation: 0.02,
@@ -148,6 +154,12 @@ impl RegisterParams {
             self.icp_max_variation,
             0.0,
             1.0 / 3.0,
+        );
+        c.range(
+            "register.icp_min_stem_overlap",
+            self.icp_min_stem_overlap,
+            0.0,
+            1.0,
         );
         c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
     }
@@ -351,10 +363,18 @@ fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
         ));
     }
     for s in &r.scans {
-        if let Some(i) = s.icp.as_ref().filter(|i| !i.converged) {
+        let Some(i) = s.icp.as_ref() else { continue };
+        if !i.converged {
             r.reasons.push(format!(
                 "ICP of scan {} did not converge ({} iterations)",
                 s.scan, i.iterations
+            ));
+        } else if i.stem_overlap < p.icp_min_stem_overlap {
+            r.reasons.push(format!(
+                "scan {}: only {:.0} % of its stem surfaces meet the other scans after ICP (below {:.0} %): the alignment is wrong or the scans hardly overlap",
+                s.scan,
+                100.0 * i.stem_overlap,
+                100.0 * p.icp_min_stem_overlap
             ));
         }
     }
