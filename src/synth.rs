@@ -775,18 +775,13 @@ fn rod(
 /// Ground at z = 0.
 pub fn conifer(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, needles: usize) -> SynthTree {
     let model = conifer_surface(seed, spacing, needles);
-    let mut points = Vec::new();
-    for k in 0..3 {
-        let a = std::f64::consts::TAU * k as f64 / 3.0 + 0.3;
-        let station = [6.0 * a.cos(), 6.0 * a.sin(), 1.5];
-        points.extend(station_view(
-            &model.points,
-            station,
-            step_deg,
-            noise_m,
-            seed * 11 + k,
-        ));
-    }
+    let stations: Vec<[f64; 3]> = (0..3)
+        .map(|k| {
+            let a = std::f64::consts::TAU * k as f64 / 3.0 + 0.3;
+            [6.0 * a.cos(), 6.0 * a.sin(), 1.5]
+        })
+        .collect();
+    let points = scans(&model.points, &stations, step_deg, noise_m, seed * 11);
     SynthTree { points, ..model }
 }
 
@@ -872,16 +867,8 @@ pub struct SynthTree {
 /// Ground is at z = 0.
 pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize) -> SynthTree {
     let model = tree_surface(seed, spacing, leaves);
-    let mut points = Vec::new();
-    for (k, station) in [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]].into_iter().enumerate() {
-        points.extend(station_view(
-            &model.points,
-            station,
-            step_deg,
-            noise_m,
-            seed * 7 + k as u64,
-        ));
-    }
+    let stations = [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]];
+    let points = scans(&model.points, &stations, step_deg, noise_m, seed * 7);
     SynthTree { points, ..model }
 }
 
@@ -1061,24 +1048,47 @@ pub fn wood_plot(spec: &WoodPlotSpec) -> WoodPlot {
         }
     }
     shrubs(&mut rng, spec.shrubs, [w, h], ground, &mut scene);
+    let stations: Vec<[f64; 3]> = (0..spec.stations)
+        .map(|k| {
+            let (cx, cy) = if k == 0 {
+                (w / 2.0, h / 2.0)
+            } else {
+                let a = std::f64::consts::TAU * k as f64 / (spec.stations - 1) as f64 + 0.4;
+                (w / 2.0 + 0.3 * w * a.cos(), h / 2.0 + 0.3 * h * a.sin())
+            };
+            [cx, cy, ground(cx) + 1.5]
+        })
+        .collect();
+    let points = scans(
+        &scene,
+        &stations,
+        spec.step_deg,
+        spec.noise_m,
+        spec.seed * 97,
+    );
+    WoodPlot { points, trees }
+}
+
+/// The scene as seen from each station in turn (`station_view`, the k-th with seed
+/// `seed + k`), all points together.
+fn scans(
+    scene: &[[f64; 3]],
+    stations: &[[f64; 3]],
+    step_deg: f64,
+    noise_m: f64,
+    seed: u64,
+) -> Vec<[f64; 3]> {
     let mut points = Vec::new();
-    for k in 0..spec.stations {
-        let (cx, cy) = if k == 0 {
-            (w / 2.0, h / 2.0)
-        } else {
-            let a = std::f64::consts::TAU * k as f64 / (spec.stations - 1) as f64 + 0.4;
-            (w / 2.0 + 0.3 * w * a.cos(), h / 2.0 + 0.3 * h * a.sin())
-        };
-        let station = [cx, cy, ground(cx) + 1.5];
+    for (k, &station) in stations.iter().enumerate() {
         points.extend(station_view(
-            &scene,
+            scene,
             station,
-            spec.step_deg,
-            spec.noise_m,
-            spec.seed * 97 + k as u64,
+            step_deg,
+            noise_m,
+            seed + k as u64,
         ));
     }
-    WoodPlot { points, trees }
+    points
 }
 
 /// `n` shrubs over `[0, size[0]] × [0, size[1]]` on the terrain `ground(x)`: clouds of 3 000

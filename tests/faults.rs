@@ -165,16 +165,7 @@ async fn a_full_database_disk_at_the_result_write_is_retried_until_space_returns
     std::fs::remove_file(filler).unwrap();
     let j = wait_done(&e, &s, &id, Duration::from_secs(60)).await;
     assert_eq!(j["state"], "succeeded", "stored once space returned: {j}");
-    let trees: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let trees: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
     assert!(!trees["trees"].as_array().unwrap().is_empty());
     drop(s);
     let c = Command::new(BIN)
@@ -315,16 +306,7 @@ async fn sigkill_during_an_upload_leaves_no_temp_file_after_restart() {
         0,
         "the next start removed it"
     );
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     assert_eq!(scans.as_array().unwrap().len(), 0);
 }
 
@@ -345,27 +327,9 @@ async fn sigkill_inside_the_result_transaction_requeues_and_stores_once() {
     let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2);
-    let runs: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/runs")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let runs: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/runs")).await;
     assert_eq!(runs.as_array().unwrap().len(), 1, "stored exactly once");
-    let trees: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let trees: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
     assert_eq!(
         trees["trees"].as_array().unwrap().len() as u64,
         runs[0]["trees"].as_u64().unwrap()

@@ -146,16 +146,7 @@ async fn hostile_uploads_are_refused_at_the_door_and_leave_nothing() {
         0,
         "nothing left in uploads/"
     );
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     assert_eq!(scans.as_array().unwrap().len(), 0, "no scan row");
     assert!(
         std::fs::read_dir(e.dir.path().join("scans"))

@@ -33,16 +33,7 @@ async fn full_session_plot_upload_job_results() {
     let (st, again) = upload(&e, &s, &plot, scan).await;
     assert_eq!(st, StatusCode::OK, "duplicate upload is idempotent");
     assert_eq!(first["id"], again["id"]);
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     assert_eq!(scans.as_array().unwrap().len(), 1);
 
     // The plot's own wood density table replaces the server's for its jobs.
@@ -73,16 +64,7 @@ async fn full_session_plot_upload_job_results() {
         ]
     );
 
-    let trees: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let trees: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
     let list = trees["trees"].as_array().unwrap();
     assert!(!list.is_empty());
     assert!(list.iter().all(|t| t["dbh_cm"].as_f64().unwrap() > 4.0 && t["carbon_kg"].as_f64().unwrap() >= 0.0));
@@ -107,16 +89,7 @@ async fn full_session_plot_upload_job_results() {
     assert_eq!(csv.lines().count(), list.len() + 1);
     // The cylinder model of a tree, stored with the run; its volumes match the tree row.
     let (job, first) = (trees["job_id"].as_str().unwrap(), &list[0]);
-    let q: Value = e
-        .http
-        .get(s.url(&format!("/v1/trees/{job}.{}/qsm", first["tree_id"])))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let q: Value = get_json(&e, &s, &format!("/v1/trees/{job}.{}/qsm", first["tree_id"])).await;
     let cyl = q["cylinders"].as_array().unwrap();
     assert_eq!(cyl.len() as u64, first["qsm_cylinders"].as_u64().unwrap());
     let v: f64 = cyl
@@ -148,27 +121,9 @@ async fn full_session_plot_upload_job_results() {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
-    let geo: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let geo: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees?format=geojson")).await;
     assert_eq!(geo["features"].as_array().unwrap().len(), list.len());
-    let summary: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/summary")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let summary: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/summary")).await;
     let sm = &summary["summary"];
     assert_eq!(sm["provenance"]["version"], env!("CARGO_PKG_VERSION"));
     assert!(
@@ -202,66 +157,21 @@ async fn full_session_plot_upload_job_results() {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::CREATED);
-    let v: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/validation")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/validation")).await;
     assert_eq!(v["recall"], 1.0);
     assert!((v["dbh"]["bias"].as_f64().unwrap() + 1.0).abs() < 1e-9);
 
     // A second run keeps the first queryable.
     let id2 = submit(&e, &s, &plot).await;
     wait_state(&e, &s, &id2, &["succeeded"], Duration::from_secs(120)).await;
-    let runs: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/runs")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let runs: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/runs")).await;
     assert_eq!(runs.as_array().unwrap().len(), 2);
-    let old: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees?job={id}")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let old: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees?job={id}")).await;
     assert_eq!(old["job_id"], id.as_str());
 
-    let plots: Value = e
-        .http
-        .get(s.url("/v1/plots?forest_type=temperate_conifer&limit=10"))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let plots: Value = get_json(&e, &s, "/v1/plots?forest_type=temperate_conifer&limit=10").await;
     assert_eq!(plots["total"], 1);
-    let plots: Value = e
-        .http
-        .get(s.url("/v1/plots?forest_type=tropical_moist"))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let plots: Value = get_json(&e, &s, "/v1/plots?forest_type=tropical_moist").await;
     assert_eq!(plots["total"], 0);
     // Every JSON route's live payload matches the OpenAPI document.
     let key = format!("{job}.{}", list[0]["tree_id"]);
@@ -388,16 +298,7 @@ async fn auth_roles_and_bad_requests() {
     assert_eq!(st, StatusCode::BAD_REQUEST);
     // Nothing of the refused uploads stays behind.
     assert_eq!(files_in(&e.dir.path().join("uploads")), 0);
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     assert_eq!(scans.as_array().unwrap().len(), 0);
     let r = e
         .http
@@ -456,16 +357,7 @@ async fn killed_server_requeues_and_finishes_the_running_job() {
     let j = wait_done(&e, &s, &id, Duration::from_secs(300)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2, "ran once, was killed, ran again");
-    let trees: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let trees: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
     assert!(trees["trees"].as_array().unwrap().len() >= 20);
 }
 
@@ -497,50 +389,14 @@ async fn twenty_concurrent_clients_lose_and_duplicate_nothing() {
         let j = wait_done(&e, &s, id, Duration::from_secs(300)).await;
         assert_eq!(j["state"], "succeeded", "{j}");
     }
-    let jobs: Value = e
-        .http
-        .get(s.url("/v1/jobs?limit=1000"))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let jobs: Value = get_json(&e, &s, "/v1/jobs?limit=1000").await;
     assert_eq!(jobs.as_array().unwrap().len(), 20);
-    let plots: Value = e
-        .http
-        .get(s.url("/v1/plots?limit=1000"))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let plots: Value = get_json(&e, &s, "/v1/plots?limit=1000").await;
     assert_eq!(plots["total"], 20);
     for (plot, _) in &ids {
-        let scans: Value = e
-            .http
-            .get(s.url(&format!("/v1/plots/{plot}/scans")))
-            .bearer_auth(&e.reader)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
         assert_eq!(scans.as_array().unwrap().len(), 1);
-        let runs: Value = e
-            .http
-            .get(s.url(&format!("/v1/plots/{plot}/runs")))
-            .bearer_auth(&e.reader)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let runs: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/runs")).await;
         assert_eq!(runs.as_array().unwrap().len(), 1);
     }
 }
@@ -855,16 +711,7 @@ async fn a_utm_plot_serves_wgs84_geojson_and_refuses_scans_in_another_crs() {
     let id = submit(&e, &s, &plot).await;
     let j = wait_done(&e, &s, &id, Duration::from_secs(120)).await;
     assert_eq!(j["state"], "succeeded", "{j}");
-    let geo: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/trees?format=geojson")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let geo: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees?format=geojson")).await;
     let features = geo["features"].as_array().unwrap();
     assert!(!features.is_empty(), "{geo}");
     // Transverse Mercator near its central meridian (9° E): easting offset over the scaled
@@ -1035,16 +882,7 @@ async fn ascii_and_ply_scans_upload_and_process_like_las() {
         let job = submit(&e, &s, &plot).await;
         let done = wait_done(&e, &s, &job, Duration::from_secs(120)).await;
         assert_eq!(done["state"], "succeeded", "{format}: {done}");
-        let trees: Value = e
-            .http
-            .get(s.url(&format!("/v1/plots/{plot}/trees")))
-            .bearer_auth(&e.reader)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let trees: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
         let dbh: Vec<f64> = trees["trees"]
             .as_array()
             .unwrap()

@@ -74,15 +74,26 @@ fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
                 ),
             scale: 1.0,
         };
-        let inv = register::icp::inverse(&t);
-        scans.push(
-            view.iter()
-                .map(|p| inv.apply(&Vector3::from(*p)).into())
-                .collect(),
-        );
+        scans.push(moved(&view, &register::icp::inverse(&t)));
         to_scene.push(t);
     }
     Scene { scans, to_scene }
+}
+
+/// A turn of `deg` about the vertical, then a horizontal shift (m).
+fn turn(deg: f64, dx: f64, dy: f64) -> Similarity {
+    Similarity {
+        rotation: *Rotation3::from_euler_angles(0.0, 0.0, deg.to_radians()).matrix(),
+        translation: Vector3::new(dx, dy, 0.0),
+        scale: 1.0,
+    }
+}
+
+/// The points moved by `t`.
+fn moved(pts: &[[f64; 3]], t: &Similarity) -> Vec<[f64; 3]> {
+    pts.iter()
+        .map(|p| t.apply(&Vector3::from(*p)).into())
+        .collect()
 }
 
 fn merged(scans: &[Vec<[f64; 3]>]) -> Cloud {
@@ -166,22 +177,10 @@ fn icp_recovers_a_decimetre_perturbation() {
         .scans
         .iter()
         .enumerate()
-        .map(|(k, pts)| {
-            let t = reference.compose(&s.to_scene[k]);
-            pts.iter()
-                .map(|p| t.apply(&Vector3::from(*p)).into())
-                .collect()
-        })
+        .map(|(k, pts)| moved(pts, &reference.compose(&s.to_scene[k])))
         .collect();
-    let push = Similarity {
-        rotation: *Rotation3::from_euler_angles(0.0, 0.0, 3f64.to_radians()).matrix(),
-        translation: Vector3::new(0.3 / 2f64.sqrt(), 0.3 / 2f64.sqrt(), 0.0),
-        scale: 1.0,
-    };
-    scans[1] = scans[1]
-        .iter()
-        .map(|p| push.apply(&Vector3::from(*p)).into())
-        .collect();
+    let push = turn(3.0, 0.3 / 2f64.sqrt(), 0.3 / 2f64.sqrt());
+    scans[1] = moved(&scans[1], &push);
     let p = RegisterParams {
         mode: RegistrationMode::Icp,
         ..Default::default()
@@ -227,15 +226,7 @@ fn a_wrong_icp_minimum_fails_the_qc() {
             ];
             scans.push(synth::station_view(&pts, st, 0.04, NOISE_M, 5 + s as u64));
         }
-        let push = Similarity {
-            rotation: *Rotation3::from_euler_angles(0.0, 0.0, deg.to_radians()).matrix(),
-            translation: Vector3::new(shift, shift * 0.5, 0.0),
-            scale: 1.0,
-        };
-        scans[1] = scans[1]
-            .iter()
-            .map(|p| push.apply(&Vector3::from(*p)).into())
-            .collect();
+        scans[1] = moved(&scans[1], &turn(deg, shift, shift * 0.5));
         let p = RegisterParams {
             mode: RegistrationMode::Icp,
             allow_fail: true,

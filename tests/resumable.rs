@@ -201,16 +201,7 @@ async fn a_200_mb_scan_survives_twenty_cuts_and_lands_once() {
         .await
         .unwrap();
     assert_eq!(r.headers()["upload-scan-id"].to_str().unwrap(), scan_id);
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     let list = scans.as_array().unwrap();
     assert_eq!(list.len(), 1, "created exactly once");
     assert_eq!(list[0]["sha256"], sha.as_str(), "identical bytes");
@@ -302,16 +293,7 @@ async fn push_resumes_after_a_kill_and_never_sends_a_file_twice() {
         .and_then(|n| n.parse().ok())
         .unwrap_or(0);
     assert!(resumed > 0, "the second run resumed: {text}");
-    let scans: Value = e
-        .http
-        .get(s.url(&format!("/v1/plots/{plot}/scans")))
-        .bearer_auth(&e.reader)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let scans: Value = get_json(&e, &s, &format!("/v1/plots/{plot}/scans")).await;
     let mut shas: Vec<String> = scans
         .as_array()
         .unwrap()

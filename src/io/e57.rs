@@ -9,18 +9,20 @@ use e57::{CartesianCoordinate, E57Reader};
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 
+fn bad(path: &Path, e: e57::Error) -> Error {
+    Error::Format(format!("{}: not a readable E57 file: {e}", path.display()))
+}
+
 /// Points the file's point clouds declare (read from its XML section only).
 pub fn declared(path: &Path) -> Result<u64> {
-    let reader = E57Reader::from_file(path)
-        .map_err(|e| Error::Format(format!("{}: not a readable E57 file: {e}", path.display())))?;
+    let reader = E57Reader::from_file(path).map_err(|e| bad(path, e))?;
     Ok(reader.pointclouds().iter().map(|c| c.records).sum())
 }
 
 /// Reads all point clouds of an E57 file, refusing more than `max_points` points (counted
 /// from the declared records before any is read).
 pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
-    let bad =
-        |e: e57::Error| Error::Format(format!("{}: not a readable E57 file: {e}", path.display()));
+    let bad = |e| bad(path, e);
     let mut reader = E57Reader::from_file(path).map_err(bad)?;
     let clouds = reader.pointclouds();
     let declared: u64 = clouds.iter().map(|c| c.records).sum();

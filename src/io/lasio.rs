@@ -36,7 +36,7 @@ const MAX_OFFSET: f64 = 1e9;
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct ScanInfo {
     /// `las` (LAS or LAZ), `ply` or `ascii`.
-    #[serde(default = "las_format")]
+    #[serde(default = "las_name")]
     pub format: String,
     /// LAS version (empty for other formats).
     pub version: String,
@@ -52,8 +52,8 @@ pub struct ScanInfo {
     pub has_wkt: bool,
 }
 
-fn las_format() -> String {
-    "las".into()
+fn las_name() -> String {
+    super::CloudFormat::Las.name().into()
 }
 
 fn bad(msg: impl Into<String>) -> Error {
@@ -84,7 +84,7 @@ pub fn inspect_reader<R: Read + Seek + Send + Sync + 'static>(mut r: R) -> Resul
     let b = h.bounds();
     let t = h.transforms();
     Ok(ScanInfo {
-        format: las_format(),
+        format: las_name(),
         version: format!("{}.{}", h.version().major, h.version().minor),
         point_format: h.point_format().to_u8().unwrap_or(255),
         compressed: checked.compressed,

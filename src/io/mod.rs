@@ -39,9 +39,7 @@ impl CloudFormat {
             ))),
         }
     }
-}
 
-impl CloudFormat {
     /// What a file holds, from its first bytes: an upload arrives without a name to trust.
     /// `LASF` is LAS/LAZ, `ASTM-E57` E57, a `ply` line PLY, anything else is read as ASCII
     /// `x y z` lines.
@@ -67,6 +65,16 @@ impl CloudFormat {
             CloudFormat::E57 => "e57",
         }
     }
+
+    /// Its name in a scan record (`info_json.format`).
+    pub fn name(self) -> &'static str {
+        match self {
+            CloudFormat::Las => "las",
+            CloudFormat::Ascii => "ascii",
+            CloudFormat::Ply => "ply",
+            CloudFormat::E57 => "e57",
+        }
+    }
 }
 
 /// An uploaded scan's record, whatever its format (by content): the header's facts for
@@ -84,26 +92,16 @@ pub fn inspect(path: &Path, max_points: u64) -> Result<(CloudFormat, lasio::Scan
         CloudFormat::Las => return Ok((format, lasio::inspect(path)?)),
         CloudFormat::Ascii => ascii::summary(path, max_points).map_err(named)?,
         CloudFormat::Ply | CloudFormat::E57 => {
-            let c = if format == CloudFormat::Ply {
-                ply::read(path, 0, max_points)
-            } else {
-                e57::read(path, 0, max_points)
-            }
-            .map_err(named)?;
+            let c = read_as(format, path, 0, max_points).map_err(named)?;
             let (lo, hi) = c
                 .bounds()
-                .ok_or_else(|| Error::Format("a PLY cloud without vertices".into()))?;
+                .ok_or_else(|| Error::Format(format!("{}: no points", path.display())))?;
             let world = |p: [f32; 3]| std::array::from_fn(|k| c.origin[k] + p[k] as f64);
             (c.len() as u64, world(lo), world(hi))
         }
     };
     let info = lasio::ScanInfo {
-        format: match format {
-            CloudFormat::Ply => "ply",
-            CloudFormat::E57 => "e57",
-            _ => "ascii",
-        }
-        .into(),
+        format: format.name().into(),
         version: String::new(),
         point_format: 0,
         compressed: false,
@@ -120,7 +118,12 @@ pub fn inspect(path: &Path, max_points: u64) -> Result<(CloudFormat, lasio::Scan
 
 /// Reads any supported cloud by extension, refusing one of more than `max_points` points.
 pub fn read_cloud(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
-    match CloudFormat::of(path)? {
+    read_as(CloudFormat::of(path)?, path, scan, max_points)
+}
+
+/// Reads a cloud of a known format, whatever its file name.
+fn read_as(format: CloudFormat, path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+    match format {
         CloudFormat::Las => lasio::read(path, scan, max_points),
         CloudFormat::Ascii => ascii::read(path, scan, max_points),
         CloudFormat::Ply => ply::read(path, scan, max_points),

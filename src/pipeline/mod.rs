@@ -83,7 +83,7 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
             &cloud, &stems, &members, &g.hag, &g.chm, &p.height,
         ))
     })?;
-    let (models, _) = run.stage("qsm", 0.8, cloud.len(), || {
+    let (mut models, _) = run.stage("qsm", 0.8, cloud.len(), || {
         Ok(trees::models(
             &cloud,
             &stems,
@@ -104,7 +104,7 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
                 // A tree's points are high vegetation (ASPRS 5), whatever the input said.
                 let mut c = cloud.subset(ids);
                 c.class.fill(crate::cloud::class::HIGH_VEGETATION);
-                let wood = models.wood.get(k).cloned().unwrap_or_default();
+                let wood = models.wood.get_mut(k).map(std::mem::take).unwrap_or_default();
                 report::TreePoints {
                     tree_id: k as u32 + 1,
                     cloud: c,

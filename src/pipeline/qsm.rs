@@ -336,14 +336,15 @@ pub(crate) fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams)
                 .then_some(QsmStatus::Partial)
         };
         if let Some(st) = status {
-            let mut text = format!("stem {:.0} % of the tree height", 100.0 * l);
-            if q.top_m > 0.0 {
-                text = format!(
+            let text = if q.top_m > 0.0 {
+                format!(
                     "stem seen to {:.0} % of the tree height (completed top: {:.0} % of the stem volume)",
                     100.0 * seen,
                     100.0 * top_share
-                );
-            }
+                )
+            } else {
+                format!("stem {:.0} % of the tree height", 100.0 * l)
+            };
             fail(st, text);
         }
     }
@@ -472,6 +473,7 @@ pub fn build(
             n.points = own;
         }
         n.centre = n.points.iter().map(|&i| xyz(i)).sum::<Vector3<f64>>() / n.points.len() as f64;
+        // The spread stands for the radius until (and unless) a circle is fitted.
         n.radius = spread(
             &n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(),
             n.centre,
@@ -497,19 +499,12 @@ pub fn build(
             fit_section(&d, n.centre, a, p, i as u64)
         })
         .collect();
+    // A node without a trusted circle keeps the spread of its points as its radius.
     for (n, f) in nodes.iter_mut().zip(fits) {
-        match f {
-            Some((c, r)) => {
-                n.centre = c;
-                n.radius = r;
-                n.fitted = true;
-            }
-            None => {
-                n.radius = spread(
-                    &n.points.iter().map(|&k| xyz(k)).collect::<Vec<_>>(),
-                    n.centre,
-                )
-            }
+        if let Some((c, r)) = f {
+            n.centre = c;
+            n.radius = r;
+            n.fitted = true;
         }
     }
     let nodes = merge_split_sections(nodes);

@@ -176,9 +176,10 @@ pub async fn submit(e: &Env, s: &Server, plot: &str) -> String {
         .to_string()
 }
 
-pub async fn job(e: &Env, s: &Server, id: &str) -> Value {
+/// GETs `path` with the reader's token and reads the JSON body.
+pub async fn get_json(e: &Env, s: &Server, path: &str) -> Value {
     e.http
-        .get(s.url(&format!("/v1/jobs/{id}")))
+        .get(s.url(path))
         .bearer_auth(&e.reader)
         .send()
         .await
@@ -186,6 +187,10 @@ pub async fn job(e: &Env, s: &Server, id: &str) -> Value {
         .json()
         .await
         .unwrap()
+}
+
+pub async fn job(e: &Env, s: &Server, id: &str) -> Value {
+    get_json(e, s, &format!("/v1/jobs/{id}")).await
 }
 
 /// Waits until the job has ended, succeeded or failed.
