@@ -43,7 +43,7 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         let extras = super::lasio::Extras {
             tree: Some(&c.tree),
             hag: Some(&c.hag),
-            wood: Some(&c.wood),
+            wood: (c.wood.len() == c.cloud.len()).then_some(&c.wood[..]),
         };
         super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, crs.wkt(), &extras)?;
     }

@@ -104,7 +104,11 @@ pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -
                 // A tree's points are high vegetation (ASPRS 5), whatever the input said.
                 let mut c = cloud.subset(ids);
                 c.class.fill(crate::cloud::class::HIGH_VEGETATION);
-                let wood = models.wood.get_mut(k).map(std::mem::take).unwrap_or_default();
+                let wood = models
+                    .wood
+                    .get_mut(k)
+                    .map(std::mem::take)
+                    .unwrap_or_default();
                 report::TreePoints {
                     tree_id: k as u32 + 1,
                     cloud: c,

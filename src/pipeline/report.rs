@@ -293,7 +293,8 @@ pub struct Classified {
     pub tree: Vec<u32>,
     /// Height above the DTM per point (m).
     pub hag: Vec<f32>,
-    /// Wood per point (a tree's point its model's separation took for wood).
+    /// Wood per point (a tree's point its model's separation took for wood); empty when no
+    /// tree models ran.
     pub wood: Vec<bool>,
 }
 
@@ -309,12 +310,19 @@ pub(crate) fn classified(
 ) -> Classified {
     use crate::cloud::class;
     let mut tree = vec![0u32; cloud.len()];
-    let mut wood = vec![false; cloud.len()];
+    // No labels without the tree models' separation (QSM off): none rather than all "leaf".
+    let mut wood = if wood_of.is_empty() {
+        Vec::new()
+    } else {
+        vec![false; cloud.len()]
+    };
     for (k, ids) in members.iter().enumerate() {
         let w = wood_of.get(k).map_or(&[][..], |w| &w[..]);
         for (j, &i) in ids.iter().enumerate() {
             tree[i as usize] = k as u32 + 1;
-            wood[i as usize] = w.get(j).copied().unwrap_or(false);
+            if let Some(slot) = wood.get_mut(i as usize) {
+                *slot = w.get(j).copied().unwrap_or(false);
+            }
         }
     }
     let mut c = cloud.clone();
@@ -487,4 +495,21 @@ pub fn stand(trees: &[TreeRow], area_ha: Option<f64>) -> (Option<f64>, Option<f6
         area_ha.map(|a| inside.len() as f64 / a),
         inside.len(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classified_points_carry_wood_labels_only_where_a_model_gave_them() {
+        let cloud = Cloud::from_world(&[[0.0, 0.0, 0.0], [0.0, 0.0, 5.0], [3.0, 0.0, 5.0]], 0);
+        let hag = [0.0, 5.0, 5.0];
+        let members = vec![vec![1u32]];
+        let labelled = classified(&cloud, &hag, &members, &[vec![true]], 0.1);
+        assert_eq!(labelled.wood, vec![false, true, false]);
+        assert_eq!(labelled.tree, vec![0, 1, 0]);
+        // No tree models (QSM off): no labels at all, not "leaf" everywhere.
+        assert!(classified(&cloud, &hag, &members, &[], 0.1).wood.is_empty());
+    }
 }
