@@ -110,6 +110,17 @@ impl crate::pipeline::Observer for MemoryObserver {
     }
 }
 
+/// A generated scan as a TLS scanner exports it: with intensity and GPS time per point
+/// (LAS format 1), which the pipeline carries to its outputs.
+fn as_scanned(points: &[[f64; 3]]) -> Cloud {
+    let mut c = Cloud::from_world(points, 0);
+    c.attrs.intensity = (0..points.len())
+        .map(|i| (i as u64).wrapping_mul(0x9E37_79B9) as u16)
+        .collect();
+    c.attrs.gps_time = (0..points.len()).map(|i| i as f64 * 2e-6).collect();
+    c
+}
+
 /// The real pipeline (`app::process`, the service's code path) on a generated plot written
 /// to LAZ and read back; prints each stage's time, rate and peak memory.
 pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
@@ -120,7 +131,7 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
     let t = Instant::now();
     let scene = generate(&scene_of(points, 7));
     let path = dir.join("bench.laz");
-    crate::io::lasio::write(&path, &Cloud::from_world(&scene.points, 0))?;
+    crate::io::lasio::write(&path, &as_scanned(&scene.points))?;
     let n = scene.points.len();
     drop(scene);
     eprintln!(
@@ -553,8 +564,11 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
     cloud.append(&Cloud::from_world(&b, 1));
     let (na, nb) = (a.len(), b.len());
     drop((a, b));
-    let p = crate::params::RegisterParams {
-        mode: RegistrationMode::Icp,
+    let p = crate::params::Params {
+        register: crate::params::RegisterParams {
+            mode: RegistrationMode::Icp,
+            ..Default::default()
+        },
         ..Default::default()
     };
     let t = Instant::now();
@@ -580,6 +594,73 @@ pub fn icp(points: usize, threads: usize) -> Result<()> {
         icp.rmse_m * 1e3,
         icp.converged
     );
+    Ok(())
+}
+
+/// Marker-free registration of a generated campaign: `stations` scans of a `trees`-tree plot
+/// at `step_deg`, each in its own frame (heading ±180°), no targets, mode `auto`: time, peak
+/// memory and memory per input point, and each scan's error at 20 m.
+pub fn register(stations: usize, trees: usize, step_deg: f64, threads: usize) -> Result<()> {
+    use crate::pipeline::register::{self, Registration, RegistrationMode};
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
+    let c = crate::synth::campaign(&crate::synth::CampaignSpec {
+        plot: crate::synth::WoodPlotSpec {
+            trees,
+            stations,
+            step_deg,
+            ..Default::default()
+        },
+        spheres: 0,
+        ..Default::default()
+    });
+    let mut cloud = Cloud::from_world(&c.scans[0], 0);
+    for (k, s) in c.scans.iter().enumerate().skip(1) {
+        cloud.append(&Cloud::from_world(s, k as u16));
+    }
+    let n = cloud.len();
+    let p = crate::params::Params {
+        register: crate::params::RegisterParams {
+            mode: RegistrationMode::Auto,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let before = rss(std::process::id()).0;
+    let t = Instant::now();
+    let (out, peak) = with_peak(|| register::run(cloud, &Registration::default(), &p));
+    let secs = t.elapsed().as_secs_f64();
+    let (_, report) = out?;
+    println!(
+        "register {stations} stations, {n} points ({step_deg}° step), {threads} threads: {secs:.1} s ({:.1} s per station, {:.2} M pts/s), peak RSS {:.0} MiB, {:.0} bytes per input point above the {:.0} MiB before",
+        secs / stations as f64,
+        n as f64 / secs / 1e6,
+        mb(peak),
+        peak.saturating_sub(before) as f64 / n as f64,
+        mb(before)
+    );
+    let reference = register::icp::inverse(&c.to_plot[report.reference_scan as usize]);
+    for (k, s) in report.scans.iter().enumerate() {
+        let truth = reference.compose(&c.to_plot[k]);
+        let r = nalgebra::Matrix3::from_fn(|i, j| s.matrix[i][j]);
+        let t = nalgebra::Vector3::new(s.matrix[0][3], s.matrix[1][3], s.matrix[2][3]);
+        let worst = (0..8)
+            .map(|a| {
+                let a = a as f64 * std::f64::consts::FRAC_PI_4;
+                let q = nalgebra::Vector3::new(20.0 * a.cos(), 20.0 * a.sin(), 0.0);
+                (r * q + t - truth.apply(&q)).norm()
+            })
+            .fold(0.0, f64::max);
+        println!(
+            "  scan {k}: {:?}, {} of {} stems matched, error at 20 m {:.1} mm",
+            s.method,
+            s.stems_matched,
+            s.stems_found,
+            worst * 1e3
+        );
+    }
     Ok(())
 }
 

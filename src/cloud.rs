@@ -15,6 +15,128 @@ pub struct Cloud {
     /// ASPRS classification per point as read (0 = never classified; 2 = ground, 7 = low
     /// noise, 18 = high noise): what the input says, used by `ground.source = "input"`.
     pub class: Vec<u8>,
+    /// Intensity, GPS time and colour as read, carried to the LAS outputs.
+    pub attrs: Attrs,
+}
+
+/// Per-point attributes the pipeline does not use but carries from the input to the LAS
+/// outputs, so a user's intensity, time stamps and colours survive processing. Each column is
+/// either empty (the input had none) or holds one value per point of its cloud.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Attrs {
+    /// Return strength as recorded (LAS `intensity`).
+    pub intensity: Vec<u16>,
+    /// Time stamp per point (LAS `gps_time`, s).
+    pub gps_time: Vec<f64>,
+    /// Colour, 16 bits per channel (LAS red, green, blue).
+    pub rgb: Vec<[u16; 3]>,
+}
+
+impl Attrs {
+    /// Empties the columns that carry nothing: an intensity of all zeros is the LAS default,
+    /// not a measurement (and costs 2 bytes a point through every stage).
+    pub fn drop_blank(&mut self) {
+        if self.intensity.iter().all(|v| *v == 0) {
+            self.intensity = Vec::new();
+        }
+        if self.gps_time.iter().all(|v| *v == 0.0) {
+            self.gps_time = Vec::new();
+        }
+        if self.rgb.iter().all(|v| *v == [0; 3]) {
+            self.rgb = Vec::new();
+        }
+    }
+
+    fn push_from(&mut self, other: &Attrs, i: usize) {
+        if let Some(v) = other.intensity.get(i) {
+            self.intensity.push(*v);
+        }
+        if let Some(v) = other.gps_time.get(i) {
+            self.gps_time.push(*v);
+        }
+        if let Some(v) = other.rgb.get(i) {
+            self.rgb.push(*v);
+        }
+    }
+
+    /// The values at `ids` (the columns `self` carries).
+    fn gather(&self, ids: impl Iterator<Item = usize> + Clone) -> Attrs {
+        fn pick<T: Copy>(col: &[T], ids: impl Iterator<Item = usize>) -> Vec<T> {
+            if col.is_empty() {
+                Vec::new()
+            } else {
+                ids.map(|i| col[i]).collect()
+            }
+        }
+        Attrs {
+            intensity: pick(&self.intensity, ids.clone()),
+            gps_time: pick(&self.gps_time, ids.clone()),
+            rgb: pick(&self.rgb, ids),
+        }
+    }
+
+    /// One value standing for the points `ids` merged into one (a voxel's centroid): mean
+    /// intensity and colour, earliest time.
+    pub(crate) fn push_merged(&mut self, other: &Attrs, ids: impl Iterator<Item = usize> + Clone) {
+        let n = ids.clone().count().max(1) as u64;
+        if !other.intensity.is_empty() {
+            let sum: u64 = ids.clone().map(|i| u64::from(other.intensity[i])).sum();
+            self.intensity.push((sum / n) as u16);
+        }
+        if !other.gps_time.is_empty() {
+            let first = ids
+                .clone()
+                .map(|i| other.gps_time[i])
+                .fold(f64::INFINITY, f64::min);
+            self.gps_time.push(first);
+        }
+        if !other.rgb.is_empty() {
+            let mut sum = [0u64; 3];
+            for i in ids {
+                for (s, v) in sum.iter_mut().zip(other.rgb[i]) {
+                    *s += u64::from(v);
+                }
+            }
+            self.rgb.push(sum.map(|s| (s / n) as u16));
+        }
+    }
+
+    /// Appends `other`'s columns after `n` points of `self`; a column only one side carries
+    /// is filled with zeros on the other, so every column keeps one value per point.
+    fn append(&mut self, n: usize, other: &Attrs, m: usize) {
+        fn join<T: Copy + Default>(a: &mut Vec<T>, n: usize, b: &[T], m: usize) {
+            if a.is_empty() && b.is_empty() {
+                return;
+            }
+            a.resize(n, T::default());
+            if b.is_empty() {
+                a.resize(n + m, T::default());
+            } else {
+                a.extend_from_slice(b);
+            }
+        }
+        join(&mut self.intensity, n, &other.intensity, m);
+        join(&mut self.gps_time, n, &other.gps_time, m);
+        join(&mut self.rgb, n, &other.rgb, m);
+    }
+
+    pub(crate) fn reserve_like(&mut self, other: &Attrs, n: usize) {
+        if !other.intensity.is_empty() {
+            self.intensity.reserve_exact(n);
+        }
+        if !other.gps_time.is_empty() {
+            self.gps_time.reserve_exact(n);
+        }
+        if !other.rgb.is_empty() {
+            self.rgb.reserve_exact(n);
+        }
+    }
+
+    pub(crate) fn shrink_to_fit(&mut self) {
+        self.intensity.shrink_to_fit();
+        self.gps_time.shrink_to_fit();
+        self.rgb.shrink_to_fit();
+    }
 }
 
 /// ASPRS LAS classification codes the service reads and writes.
@@ -44,6 +166,7 @@ impl Cloud {
             xyz,
             scan: vec![scan; points.len()],
             class: vec![class::NEVER; points.len()],
+            attrs: Attrs::default(),
         }
     }
 
@@ -73,6 +196,7 @@ impl Cloud {
         self.xyz.push(other.xyz[i]);
         self.scan.push(other.scan[i]);
         self.class.push(other.class[i]);
+        self.attrs.push_from(&other.attrs, i);
     }
 
     /// The points at `ids`, as a cloud of their own (same origin).
@@ -81,6 +205,7 @@ impl Cloud {
         c.xyz = ids.iter().map(|&i| self.xyz[i as usize]).collect();
         c.scan = ids.iter().map(|&i| self.scan[i as usize]).collect();
         c.class = ids.iter().map(|&i| self.class[i as usize]).collect();
+        c.attrs = self.attrs.gather(ids.iter().map(|&i| i as usize));
         c
     }
 
@@ -91,6 +216,7 @@ impl Cloud {
         out.xyz.reserve_exact(n);
         out.scan.reserve_exact(n);
         out.class.reserve_exact(n);
+        out.attrs.reserve_like(&self.attrs, n);
         for (i, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
             out.push_from(self, i);
         }
@@ -99,6 +225,8 @@ impl Cloud {
 
     /// Appends another cloud, re-expressing its points in this cloud's frame.
     pub fn append(&mut self, other: &Cloud) {
+        self.attrs
+            .append(self.xyz.len(), &other.attrs, other.xyz.len());
         let d = [
             other.origin[0] - self.origin[0],
             other.origin[1] - self.origin[1],
@@ -156,4 +284,55 @@ pub(crate) fn floor_min(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
         }
     }
     lo.map(|v| if v.is_finite() { v.floor() } else { 0.0 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn coloured(points: &[[f64; 3]], scan: u16) -> Cloud {
+        let mut c = Cloud::from_world(points, scan);
+        c.attrs.intensity = (1..=points.len() as u16).collect();
+        c.attrs.rgb = (0..points.len() as u16).map(|i| [i, i, i]).collect();
+        c
+    }
+
+    /// A scan without colour appended to one with colour, and the reverse: every column keeps
+    /// one value per point (zeros where a scan had none), so outputs never shift attributes
+    /// onto the wrong points.
+    #[test]
+    fn append_keeps_one_value_per_point_when_scans_differ() {
+        let mut a = coloured(&[[0.0; 3], [1.0, 0.0, 0.0]], 0);
+        a.append(&Cloud::from_world(&[[2.0, 0.0, 0.0]], 1));
+        assert_eq!(a.attrs.intensity, [1, 2, 0]);
+        assert_eq!(a.attrs.rgb, [[0; 3], [1; 3], [0; 3]]);
+        assert!(a.attrs.gps_time.is_empty());
+        let mut b = Cloud::from_world(&[[2.0, 0.0, 0.0]], 1);
+        b.append(&coloured(&[[0.0; 3], [1.0, 0.0, 0.0]], 0));
+        assert_eq!(b.attrs.intensity, [0, 1, 2]);
+        let picked = b.subset(&[2, 0]);
+        assert_eq!(picked.attrs.intensity, [2, 0]);
+        assert_eq!(picked.attrs.rgb, [[1; 3], [0; 3]]);
+        let kept = b.select(&[false, true, true]);
+        assert_eq!(kept.attrs.intensity, [1, 2]);
+    }
+
+    #[test]
+    fn merged_points_keep_mean_intensity_colour_and_first_time() {
+        let mut c = coloured(&[[0.0; 3], [0.0; 3], [0.0; 3]], 0);
+        c.attrs.gps_time = vec![5.0, 3.0, 4.0];
+        let mut out = Attrs::default();
+        out.push_merged(&c.attrs, [0, 1, 2].into_iter());
+        assert_eq!(out.intensity, [2]);
+        assert_eq!(out.rgb, [[1; 3]]);
+        assert_eq!(out.gps_time, [3.0]);
+        let mut blank = Attrs {
+            intensity: vec![0; 3],
+            gps_time: vec![0.0; 3],
+            rgb: vec![[1, 0, 0]; 3],
+        };
+        blank.drop_blank();
+        assert!(blank.intensity.is_empty() && blank.gps_time.is_empty());
+        assert_eq!(blank.rgb.len(), 3);
+    }
 }

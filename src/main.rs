@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 use tlscarbon::app::{self, RunPlan};
 use tlscarbon::config::{Config, ServeArgs};
 use tlscarbon::io;
-use tlscarbon::jobs::Budget;
+use tlscarbon::jobs::{Budget, Load};
 use tlscarbon::pipeline::{self, Hooks, Runner};
 use tlscarbon::plot::PlotMeta;
 use tlscarbon::store::{Role, Store};
@@ -238,6 +238,19 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// Marker-free registration of a generated multi-station campaign (no targets, mode auto).
+    Register {
+        #[arg(long, default_value_t = 5)]
+        stations: usize,
+        /// Trees in the generated plot.
+        #[arg(long, default_value_t = 20)]
+        trees: usize,
+        /// Angular step of the scans (degrees).
+        #[arg(long, default_value_t = 0.12)]
+        step_deg: f64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// QSM time and memory: one tree of N points, and a 20-tree plot with the QSM off and on.
     Qsm {
         #[arg(long, default_value_t = 1_000_000)]
@@ -398,6 +411,7 @@ fn main() -> Result<()> {
                 BenchCmd::Load { readers, seconds, points } => tlscarbon::bench::load(readers, seconds, points, dir.path())?,
                 BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
                 BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
+                BenchCmd::Register { stations, trees, step_deg, threads } => tlscarbon::bench::register(stations, trees, step_deg, threads)?,
                 BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
             }
             Ok(())
@@ -498,15 +512,22 @@ fn register(
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
     let mut plan = RunPlan::resolve(&meta, None, None)?;
-    if !plan.registers() {
-        // Registering is what this command is for: targets, then ICP, unless the plot says how.
+    if plan.params.register.mode == tlscarbon::pipeline::register::RegistrationMode::Registered {
+        // Registering is what this command is for: targets, stems, ICP, unless the plot says how.
         plan = RunPlan::resolve(
             &meta,
             None,
-            Some(&serde_json::json!({"register": {"mode": "targets_icp"}})),
+            Some(&serde_json::json!({"register": {"mode": "auto"}})),
         )?;
     }
-    let (merged, report) = app::register(scans, &plan, Budget::from_machine(1).max_points(false))?;
+    let (merged, report) = app::register(
+        scans,
+        &plan,
+        Budget::from_machine(1).max_points(Load {
+            qsm: false,
+            export: true,
+        }),
+    )?;
     std::fs::create_dir_all(out)?;
     std::fs::write(
         out.join("registration.json"),
@@ -609,14 +630,14 @@ fn process(
     for p in scans {
         declared += io::declared_points(p).with_context(|| format!("{}", p.display()))?;
     }
-    let qsm = plan.params.qsm.enabled;
-    budget.check(declared, qsm)?;
+    let load = Load::of(&plan.params);
+    budget.check(declared, load)?;
     let output = app::process(
         scans,
         &plan,
         &wood,
         &mut Runner::new(&hooks),
-        budget.max_points(qsm),
+        budget.max_points(load),
     )?;
     if let Some(b) = &bar {
         b.set_message("writing outputs");

@@ -1009,6 +1009,19 @@ pub struct WoodPlot {
 
 /// Generates and scans a `WoodPlotSpec` plot.
 pub fn wood_plot(spec: &WoodPlotSpec) -> WoodPlot {
+    let (scene, trees, stations) = wood_scene(spec);
+    let points = scans(
+        &scene,
+        &stations,
+        spec.step_deg,
+        spec.noise_m,
+        spec.seed * 97,
+    );
+    WoodPlot { points, trees }
+}
+
+/// A `WoodPlotSpec` plot's surfaces, its trees and its stations (1.5 m above the ground).
+fn wood_scene(spec: &WoodPlotSpec) -> (Vec<[f64; 3]>, Vec<WoodTruth>, Vec<[f64; 3]>) {
     let mut rng = SmallRng::seed_from_u64(spec.seed);
     let cols = (spec.trees as f64).sqrt().ceil().max(1.0) as usize;
     let rows = spec.trees.div_ceil(cols);
@@ -1059,14 +1072,122 @@ pub fn wood_plot(spec: &WoodPlotSpec) -> WoodPlot {
             [cx, cy, ground(cx) + 1.5]
         })
         .collect();
-    let points = scans(
-        &scene,
-        &stations,
-        spec.step_deg,
-        spec.noise_m,
-        spec.seed * 97,
-    );
-    WoodPlot { points, trees }
+    (scene, trees, stations)
+}
+
+/// A multi-station campaign as a crew brings it back: a `WoodPlotSpec` plot with sphere
+/// targets, each station's scan in its own scanner frame (origin at the scanner, a random
+/// heading, a small tilt), not registered.
+#[derive(Clone, Debug)]
+pub struct CampaignSpec {
+    /// The plot, its stations, angular step and range noise.
+    pub plot: WoodPlotSpec,
+    /// Sphere targets, 1.0–1.8 m above the ground, anywhere in the plot (0 for none).
+    pub spheres: usize,
+    /// Their radius (m).
+    pub sphere_radius_m: f64,
+    /// Largest scanner tilt (degrees; levelled scanners stay below 0.2).
+    pub tilt_deg: f64,
+    /// Stations kept, by index into the plot's (all when empty): a subset leaves little overlap.
+    pub keep: Vec<usize>,
+    /// Points beyond this range are dropped (m; 0 for none): a short-range or quick scan.
+    pub max_range_m: f64,
+}
+
+impl Default for CampaignSpec {
+    fn default() -> Self {
+        CampaignSpec {
+            plot: WoodPlotSpec::default(),
+            spheres: 6,
+            sphere_radius_m: 0.0725,
+            tilt_deg: 0.2,
+            keep: Vec::new(),
+            max_range_m: 0.0,
+        }
+    }
+}
+
+/// A scanned campaign and its truth.
+pub struct Campaign {
+    /// Each station's points in its own scanner frame.
+    pub scans: Vec<Vec<[f64; 3]>>,
+    /// Truth per scan: scanner frame → plot frame.
+    pub to_plot: Vec<crate::pipeline::register::rigid::Similarity>,
+    /// Sphere centres in the plot frame.
+    pub spheres: Vec<[f64; 3]>,
+    /// The plot's trees.
+    pub trees: Vec<WoodTruth>,
+}
+
+/// Generates a `CampaignSpec` campaign.
+pub fn campaign(spec: &CampaignSpec) -> Campaign {
+    use crate::pipeline::register::rigid::Similarity;
+    use nalgebra::{Rotation3, Vector3};
+    let (mut scene, trees, stations) = wood_scene(&spec.plot);
+    let mut rng = SmallRng::seed_from_u64(spec.plot.seed * 31 + 7);
+    let (w, h) = stations
+        .iter()
+        .fold((0.0f64, 0.0f64), |a, s| (a.0.max(s[0]), a.1.max(s[1])));
+    let tilt = spec.plot.slope_deg.to_radians().tan();
+    let mut spheres = Vec::new();
+    while spheres.len() < spec.spheres {
+        let (x, y) = (
+            rng.random_range(1.0..w * 1.3),
+            rng.random_range(1.0..h * 1.3),
+        );
+        // Clear of the stems (trees stand within 1 m of a 5 m grid's nodes at 4.5 + 5k).
+        if trees.iter().all(|t| (t.x - x).hypot(t.y - y) > 0.8) {
+            let c = [x, y, x * tilt + rng.random_range(1.0..1.8)];
+            scene.extend(sphere(c, spec.sphere_radius_m, 0.003));
+            spheres.push(c);
+        }
+    }
+    let keep: Vec<usize> = if spec.keep.is_empty() {
+        (0..stations.len()).collect()
+    } else {
+        spec.keep.clone()
+    };
+    let mut scans = Vec::new();
+    let mut to_plot = Vec::new();
+    for &k in &keep {
+        let st = stations[k];
+        let view = station_view(
+            &scene,
+            st,
+            spec.plot.step_deg,
+            spec.plot.noise_m,
+            spec.plot.seed * 97 + k as u64,
+        );
+        let t = spec.tilt_deg.to_radians();
+        let rot = Rotation3::from_euler_angles(
+            rng.random_range(-t..=t),
+            rng.random_range(-t..=t),
+            rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+        );
+        let pose = Similarity {
+            rotation: *rot.matrix(),
+            translation: Vector3::from(st),
+            scale: 1.0,
+        };
+        let inv = crate::pipeline::register::icp::inverse(&pose);
+        let reach = |p: &&[f64; 3]| {
+            spec.max_range_m <= 0.0
+                || (Vector3::from(**p) - pose.translation).norm() <= spec.max_range_m
+        };
+        scans.push(
+            view.iter()
+                .filter(reach)
+                .map(|p| inv.apply(&Vector3::from(*p)).into())
+                .collect(),
+        );
+        to_plot.push(pose);
+    }
+    Campaign {
+        scans,
+        to_plot,
+        spheres,
+        trees,
+    }
 }
 
 /// The scene as seen from each station in turn (`station_view`, the k-th with seed

@@ -272,10 +272,11 @@ fn process_exits_non_zero_and_writes_null_stock_for_an_unmeasurable_plot() {
 }
 
 /// What `process --tree-clouds` writes reads back as the ecosystem expects (las crate): LAS 1.4
-/// point format 6 with the plot's CRS as WKT; each tree's file holds high-vegetation points
-/// whose `treeID` extra-bytes dimension is the tree's id; `classified.laz` the whole cleaned
-/// plot with classes, tree ids and heights above ground; `noise.laz` the removed points as
-/// classes 7 and 18.
+/// point format 7 (the input has colours) with the plot's CRS as WKT; each tree's file holds
+/// high-vegetation points whose `treeID` extra-bytes dimension is the tree's id;
+/// `classified.laz` the whole cleaned plot with classes, tree ids and heights above ground;
+/// `noise.laz` the removed points as classes 7 and 18; every file keeps the input's intensity,
+/// GPS time and colour of each point (coded from its position, so they can be checked).
 #[test]
 fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
     use las::Reader;
@@ -294,7 +295,22 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
         .map(|p| [p[0] + 500_000.0, p[1] + 5_000_000.0, p[2] + 200.0])
         .collect();
     let las_path = dir.path().join("utm.las");
-    tlscarbon::io::lasio::write(&las_path, &Cloud::from_world(&shifted, 0)).unwrap();
+    let mut input = Cloud::from_world(&shifted, 0);
+    input.attrs = tlscarbon::cloud::Attrs {
+        intensity: scene.points.iter().map(|p| intensity_of(p[2])).collect(),
+        gps_time: scene.points.iter().map(|p| time_of(p[0])).collect(),
+        rgb: scene.points.iter().map(|p| [red_of(p[1]), 7, 9]).collect(),
+    };
+    tlscarbon::io::lasio::write(&las_path, &input).unwrap();
+    // Each point's attributes as the input gave them, within what a 1 cm voxel's merge moves.
+    let carried = |p: &las::Point| {
+        let (x, y, z) = (p.x - 500_000.0, p.y - 5_000_000.0, p.z - 200.0);
+        let c = p.color.expect("colour kept");
+        (p.intensity as i32 - intensity_of(z) as i32).abs() <= 30
+            && (p.gps_time.expect("time kept") - time_of(x)).abs() <= 0.03
+            && (c.red as i32 - red_of(y) as i32).abs() <= 30
+            && (c.green, c.blue) == (7, 9)
+    };
     let plot = dir.path().join("plot.json");
     std::fs::write(&plot, r#"{"name":"utm","crs":"EPSG:32632","sensor":"TLS"}"#).unwrap();
     let out = dir.path().join("out");
@@ -314,7 +330,7 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
         let mut rd = Reader::from_path(out.join(format!("trees/tree_{id}.laz"))).unwrap();
         let h = rd.header().clone();
         assert_eq!((h.version().major, h.version().minor), (1, 4));
-        assert_eq!(h.point_format().to_u8().unwrap(), 6);
+        assert_eq!(h.point_format().to_u8().unwrap(), 7);
         let wkt = String::from_utf8_lossy(h.get_wkt_crs_bytes().unwrap()).to_string();
         assert!(wkt.contains("UTM zone 32N"), "{wkt}");
         let eb = h
@@ -334,6 +350,7 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
                 id
             );
             assert!(p.extra_bytes[4] <= 1);
+            assert!(carried(&p), "tree {id}: attributes lost: {p:?}");
             wood += p.extra_bytes[4] as usize;
             n += 1;
         }
@@ -358,6 +375,7 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
         let p = p.unwrap();
         let tree = u32::from_le_bytes(p.extra_bytes[..4].try_into().unwrap()) as usize;
         let hag = f32::from_le_bytes(p.extra_bytes[4..8].try_into().unwrap());
+        assert!(carried(&p), "classified.laz: attributes lost: {p:?}");
         assert!(p.extra_bytes[8] == 0 || tree > 0, "wood outside the trees");
         match u8::from(p.classification) {
             2 => {
@@ -372,10 +390,27 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
     assert!(ground > 1000, "{ground} ground points");
     assert!(in_trees[1..].iter().all(|n| *n > 100), "{in_trees:?}");
     let mut rd = Reader::from_path(out.join("noise.laz")).unwrap();
-    let classes: Vec<u8> = rd.read_all().unwrap().classification().collect();
+    let noise = rd.read_all().unwrap();
+    assert!(noise.points().all(|p| carried(&p.unwrap())), "noise.laz");
+    let classes: Vec<u8> = noise.classification().collect();
     assert!(
         classes.contains(&7) && classes.contains(&18),
         "noise classes"
     );
     assert!(classes.iter().all(|c| *c == 7 || *c == 18));
+}
+
+/// Intensity coded from the height (1 per mm above the scene's floor, which is above −10 m).
+fn intensity_of(z: f64) -> u16 {
+    ((z + 10.0) * 1000.0).clamp(0.0, 65535.0) as u16
+}
+
+/// GPS time coded from x (s).
+fn time_of(x: f64) -> f64 {
+    3.0e8 + x
+}
+
+/// Red coded from y (1 per mm; the scene is 12 m wide).
+fn red_of(y: f64) -> u16 {
+    ((y + 20.0) * 1000.0).clamp(0.0, 65535.0) as u16
 }

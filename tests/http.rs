@@ -961,3 +961,62 @@ fn e57_of_two_stations(cloud: &Cloud, path: &std::path::Path) -> std::path::Path
     w.finalize().unwrap();
     path.to_path_buf()
 }
+
+/// A campaign's stations uploaded one by one, each in its own scanner frame, registered in the
+/// job (mode `auto`, no targets: from the stems); the report is served at
+/// `/v1/plots/{id}/registration` as documented, and a plot of one scan has none (404).
+#[tokio::test(flavor = "multi_thread")]
+async fn stations_uploaded_one_by_one_register_in_the_job() {
+    let e = env();
+    let s = Server::start(e.dir.path(), &[]);
+    let c = crate::common::small_campaign(8);
+    let plot = create_plot_with(
+        &e,
+        &s,
+        &json!({"name": "campaign", "crs": "local", "sensor": "TLS", "params": {"register": {"mode": "auto"}}}),
+    )
+    .await;
+    for (k, pts) in c.scans.iter().enumerate() {
+        let path = e.dir.path().join(format!("station_{k}.las"));
+        tlscarbon::io::lasio::write(&path, &Cloud::from_world(pts, 0)).unwrap();
+        let (st, v) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
+        assert_eq!(st, StatusCode::CREATED, "{v}");
+    }
+    let job = submit(&e, &s, &plot).await;
+    let done = wait_done(&e, &s, &job, Duration::from_secs(300)).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let url = format!("/v1/plots/{plot}/registration");
+    let r = conforms(&e, &s, "/v1/plots/{id}/registration", &url).await;
+    let scans = r["scans"].as_array().unwrap();
+    assert_eq!(scans.len(), 3, "{r}");
+    let methods: Vec<&str> = scans
+        .iter()
+        .map(|s| s["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        methods.iter().filter(|m| **m == "reference").count(),
+        1,
+        "{methods:?}"
+    );
+    assert_eq!(
+        methods.iter().filter(|m| **m == "stems").count(),
+        2,
+        "{methods:?}"
+    );
+    assert_eq!(r["pass"], true, "{r}");
+    let trees = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
+    assert!(trees["trees"].as_array().unwrap().len() >= 8, "{trees}");
+    let single = create_plot(&e, &s, "single").await;
+    let las = las_of(&small_spec(3), &e.dir.path().join("single.las"));
+    upload(&e, &s, &single, std::fs::read(&las).unwrap()).await;
+    let job = submit(&e, &s, &single).await;
+    wait_done(&e, &s, &job, Duration::from_secs(120)).await;
+    let r = e
+        .http
+        .get(s.url(&format!("/v1/plots/{single}/registration")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND);
+}

@@ -22,6 +22,11 @@ struct Scene {
 }
 
 fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
+    build_with(dir, stations, seed, true)
+}
+
+/// [`build`], with or without the sphere targets.
+fn build_with(dir: &std::path::Path, stations: usize, seed: u64, targets: bool) -> Scene {
     let cloud = tlscarbon::io::read_cloud(&dir.join("spanner/TLS_Clip.laz"), 0, u64::MAX).unwrap();
     let terrain: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
     let (lo, hi) = cloud.bounds().unwrap();
@@ -50,7 +55,9 @@ fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
         spheres.extend(synth::sphere(c, 0.0725, 0.003));
     }
     let mut scene = terrain.clone();
-    scene.extend(spheres);
+    if targets {
+        scene.extend(spheres);
+    }
     let mut scans = Vec::new();
     let mut to_scene = Vec::new();
     for s in 0..stations {
@@ -78,6 +85,14 @@ fn build(dir: &std::path::Path, stations: usize, seed: u64) -> Scene {
         to_scene.push(t);
     }
     Scene { scans, to_scene }
+}
+
+/// The default parameters with these registration parameters.
+fn with(register: RegisterParams) -> tlscarbon::params::Params {
+    tlscarbon::params::Params {
+        register,
+        ..Default::default()
+    }
 }
 
 /// A turn of `deg` about the vertical, then a horizontal shift (m).
@@ -135,7 +150,8 @@ fn sphere_targets_register_four_stations() {
         mode: RegistrationMode::Targets,
         ..Default::default()
     };
-    let (cloud, report) = register::run(merged(&s.scans), &Registration::default(), &p).unwrap();
+    let (cloud, report) =
+        register::run(merged(&s.scans), &Registration::default(), &with(p)).unwrap();
     assert_eq!(cloud.len(), s.scans.iter().map(Vec::len).sum::<usize>());
     for (k, sc) in report.scans.iter().enumerate() {
         let (mm, deg) = error(&sc.matrix, &truth(&s, k));
@@ -185,7 +201,7 @@ fn icp_recovers_a_decimetre_perturbation() {
         mode: RegistrationMode::Icp,
         ..Default::default()
     };
-    let (_, report) = register::run(merged(&scans), &Registration::default(), &p).unwrap();
+    let (_, report) = register::run(merged(&scans), &Registration::default(), &with(p)).unwrap();
     let icp = report.scans[1].icp.clone().unwrap();
     let (mm, deg) = error(&report.scans[1].matrix, &register::icp::inverse(&push));
     eprintln!(
@@ -232,7 +248,8 @@ fn a_wrong_icp_minimum_fails_the_qc() {
             allow_fail: true,
             ..Default::default()
         };
-        let (_, report) = register::run(merged(&scans), &Registration::default(), &p).unwrap();
+        let (_, report) =
+            register::run(merged(&scans), &Registration::default(), &with(p)).unwrap();
         let icp = report.scans[1].icp.clone().unwrap();
         eprintln!(
             "pushed {deg}° {shift} m: converged {}, RMSE {:.1} mm, {} pairs, stem overlap {:.3}, pass {} {:?}",
@@ -252,4 +269,242 @@ fn a_wrong_icp_minimum_fails_the_qc() {
             assert!(report.reasons.iter().any(|r| r.contains("stem surfaces")));
         }
     }
+}
+
+/// Largest displacement of the recovered scan → reference mapping from the truth over points
+/// 20 m from the scanner (the scan frame's origin) at the ground and 10 m up (mm).
+fn error_at_20m(found: &[[f64; 4]; 4], truth: &Similarity) -> f64 {
+    let r = nalgebra::Matrix3::from_fn(|i, j| found[i][j]);
+    let t = Vector3::new(found[0][3], found[1][3], found[2][3]);
+    (0..16)
+        .map(|k| {
+            let a = k as f64 * std::f64::consts::TAU / 8.0;
+            let p = Vector3::new(20.0 * a.cos(), 20.0 * a.sin(), [0.0, 10.0][k / 8]);
+            (r * p + t - truth.apply(&p)).norm() * 1e3
+        })
+        .fold(0.0, f64::max)
+}
+
+/// A campaign through the `register` product path (`app::register`, what `tlscarbon register`
+/// and the job run): each scan written to LAS, a plot JSON asking for `mode`.
+fn register_campaign(
+    c: &synth::Campaign,
+    register: &str,
+) -> tlscarbon::error::Result<register::RegistrationReport> {
+    register_campaign_with(c, register, "{}")
+}
+
+/// [`register_campaign`] with the plot's `registration` (targets, control points, priors).
+fn register_campaign_with(
+    c: &synth::Campaign,
+    register: &str,
+    registration: &str,
+) -> tlscarbon::error::Result<register::RegistrationReport> {
+    let dir = tempfile::tempdir().unwrap();
+    let paths: Vec<_> = c
+        .scans
+        .iter()
+        .enumerate()
+        .map(|(k, pts)| {
+            let path = dir.path().join(format!("station_{k}.laz"));
+            tlscarbon::io::lasio::write(&path, &Cloud::from_world(pts, 0)).unwrap();
+            path
+        })
+        .collect();
+    let meta = common::meta(&format!(
+        r#"{{"name":"campaign","crs":"local","sensor":"TLS","registration":{registration},"params":{{"register":{register}}}}}"#
+    ));
+    let plan = tlscarbon::app::RunPlan::resolve(&meta, None, None)?;
+    tlscarbon::app::register(&paths, &plan, u64::MAX).map(|(_, r)| r)
+}
+
+/// Truth scan `k` → the report's reference scan.
+fn campaign_truth(c: &synth::Campaign, r: &register::RegistrationReport, k: usize) -> Similarity {
+    let reference = r.reference_scan as usize;
+    register::icp::inverse(&c.to_plot[reference]).compose(&c.to_plot[k])
+}
+
+/// Five stations of a 20-tree plot on a 10° slope (half conifers, shrubs), each in its own
+/// scanner frame (heading ±180°, tilt ≤ 0.2°), no targets, at the quick 0.12° step of survey
+/// scanners (~3 cm spacing at 15 m): mode `auto` ties every scan by its stems and ICP refines.
+#[test]
+fn a_campaign_without_targets_registers_from_its_stems() {
+    let c = synth::campaign(&synth::CampaignSpec {
+        plot: synth::WoodPlotSpec {
+            seed: 4,
+            trees: 20,
+            step_deg: 0.12,
+            leaves: 300,
+            needles: 200,
+            ..Default::default()
+        },
+        spheres: 0,
+        ..Default::default()
+    });
+    let report = register_campaign(&c, r#"{"mode":"auto"}"#).unwrap();
+    for (k, s) in report.scans.iter().enumerate() {
+        let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &report, k));
+        let (_, deg) = error(&s.matrix, &campaign_truth(&c, &report, k));
+        eprintln!(
+            "scan {k}: {:?}, {} stems found, {} matched, stem RMSE {:?}, ICP {:?}, error at 20 m {mm:.1} mm, {deg:.4}°",
+            s.method,
+            s.stems_found,
+            s.stems_matched,
+            s.stem_rmse_m,
+            s.icp.as_ref().map(|i| (i.rmse_m, i.stem_overlap))
+        );
+        if k > 0 {
+            assert_eq!(
+                s.method,
+                register::TieMethod::Stems,
+                "scan {k}: {:?}",
+                s.reason
+            );
+            assert!(s.stems_matched >= 4);
+        }
+        assert!(mm <= 10.0, "scan {k}: {mm} mm at 20 m");
+    }
+    assert!(report.pass, "{:?}", report.reasons);
+}
+
+/// The same campaign in mode `icp` (no coarse step): scans turned by up to 180° cannot be
+/// refined into place, and the QC must say so rather than pass a wrong transform.
+#[test]
+fn an_unaligned_campaign_never_passes_icp_alone() {
+    let c = common::small_campaign(5);
+    match register_campaign(&c, r#"{"mode":"icp"}"#) {
+        Ok(r) => {
+            // Only a scan that really landed may pass.
+            for (k, s) in r.scans.iter().enumerate() {
+                let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &r, k));
+                eprintln!("scan {k}: error {mm:.0} mm, pass {}", r.pass);
+                assert!(mm < 50.0, "a wrong transform passed: scan {k} {mm} mm off");
+            }
+        }
+        Err(e) => {
+            eprintln!("refused: {e}");
+            assert!(e.to_string().contains("registration QC failed"), "{e}");
+        }
+    }
+}
+
+/// Two outer stations of a 16-tree plot, opposite each other and 14 m apart, each scan cut at
+/// 14 m range: few stems seen by both. Either both are tied correctly, or the second is
+/// refused with its reason — never a wrong transform that passes. Measured: 5 of the second
+/// scan's 10 stems matched, transform 2.7 mm off at 20 m, but the scans see opposite sides of
+/// the common stems (18 % of its stem surfaces meet the other's) and the QC refuses it; at
+/// 10.5 m no stem is common and the tie is refused.
+#[test]
+fn poor_overlap_is_either_right_or_refused() {
+    let c = synth::campaign(&synth::CampaignSpec {
+        plot: synth::WoodPlotSpec {
+            seed: 6,
+            trees: 16,
+            step_deg: 0.12,
+            leaves: 300,
+            needles: 200,
+            ..Default::default()
+        },
+        spheres: 0,
+        keep: vec![1, 3],
+        max_range_m: 14.0,
+        ..Default::default()
+    });
+    // The QC's verdict is kept (allow_fail) so the test sees what a failed tie would print.
+    match register_campaign(&c, r#"{"mode":"stems","allow_fail":true}"#) {
+        Ok(r) => {
+            let k = 1 - r.reference_scan as usize;
+            let s = &r.scans[k];
+            let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &r, k));
+            eprintln!(
+                "{:?}: {} of {} stems matched, error {mm:.1} mm, pass {} {:?}",
+                s.method, s.stems_matched, s.stems_found, r.pass, r.reasons
+            );
+            assert!(!r.pass || mm <= 10.0, "a wrong transform passed: {mm} mm");
+        }
+        Err(e) => {
+            eprintln!("refused: {e}");
+            assert!(e.to_string().contains("common stems"), "{e}");
+        }
+    }
+}
+
+/// Real geometry without targets: the spanner TLS clip seen from 4 stations, each in its own
+/// frame (heading ±180°, tilt ≤ 0.5°, 3 m off), in mode `auto`. Measured: a single station's
+/// own stem map holds 3–6 of the clip's 7 big stems (DBH 0.3–0.8 m, arcs seen from one side),
+/// at most 3 of them common to two stations within 15 cm: below the 4 a tie needs, so the scans
+/// are refused by name — what must never happen is a wrong transform that passes.
+#[test]
+fn the_real_tls_clip_without_targets_is_tied_right_or_refused() {
+    let Some(d) = common::data() else { return };
+    let s = build_with(&d, 4, 11, false);
+    let p = RegisterParams {
+        mode: RegistrationMode::Auto,
+        ..Default::default()
+    };
+    let report = match register::run(merged(&s.scans), &Registration::default(), &with(p)) {
+        Ok((_, r)) => r,
+        Err(e) => {
+            eprintln!("refused: {e}");
+            assert!(e.to_string().contains("common stems"), "{e}");
+            return;
+        }
+    };
+    let reference = register::icp::inverse(&s.to_scene[report.reference_scan as usize]);
+    for (k, sc) in report.scans.iter().enumerate() {
+        let (mm, deg) = error(&sc.matrix, &reference.compose(&s.to_scene[k]));
+        eprintln!(
+            "scan {k}: {:?} {:?}, {} stems found, {} matched, error {mm:.2} mm {deg:.4}°",
+            sc.method, sc.reason, sc.stems_found, sc.stems_matched
+        );
+        if sc.method != register::TieMethod::Untied {
+            assert!(mm < 10.0, "scan {k}: {mm} mm {deg}°");
+        }
+    }
+    assert!(report.pass, "{:?}", report.reasons);
+}
+
+/// Station priors as a crew notes them (GNSS position within 2 m, compass within 5°) restrict
+/// the stem search and are checked: right priors leave the result as without them; a compass
+/// read 90° off is not obeyed — the scan is tied by its stems outside the prior and the QC
+/// names the disagreement instead of passing.
+#[test]
+fn field_priors_restrict_the_search_and_a_wrong_one_is_reported() {
+    let c = common::small_campaign(9);
+    let priors = |off_deg: f64| {
+        let rows: Vec<String> = c
+            .to_plot
+            .iter()
+            .enumerate()
+            .map(|(k, t)| {
+                let yaw = t.rotation[(1, 0)].atan2(t.rotation[(0, 0)]).to_degrees();
+                let wrong = if k == 2 { off_deg } else { 0.0 };
+                format!(
+                    r#"{{"scan":{k},"x":{},"y":{},"yaw_deg":{}}}"#,
+                    t.translation.x + 1.5,
+                    t.translation.y - 1.2,
+                    yaw + 4.0 + wrong
+                )
+            })
+            .collect();
+        format!(r#"{{"stations":[{}]}}"#, rows.join(","))
+    };
+    let r = register_campaign_with(&c, r#"{"mode":"auto"}"#, &priors(0.0)).unwrap();
+    for (k, s) in r.scans.iter().enumerate() {
+        let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &r, k));
+        eprintln!("right priors: scan {k} {:?}, error {mm:.1} mm", s.method);
+        assert!(mm <= 10.0, "scan {k}: {mm} mm");
+    }
+    assert!(r.pass, "{:?}", r.reasons);
+    let r =
+        register_campaign_with(&c, r#"{"mode":"auto","allow_fail":true}"#, &priors(90.0)).unwrap();
+    eprintln!("a wrong compass: pass {} {:?}", r.pass, r.reasons);
+    assert!(!r.pass);
+    assert!(
+        r.reasons
+            .iter()
+            .any(|m| m.contains("scan 2") && m.contains("field prior")),
+        "{:?}",
+        r.reasons
+    );
 }

@@ -60,7 +60,7 @@ impl AppState {
     paths(
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
-        results::trees, results::summary, results::validation, results::runs, results::curves, results::tree_qsm,
+        results::trees, results::summary, results::validation, results::registration, results::runs, results::curves, results::tree_qsm,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
         ops::healthz, ops::metrics,
@@ -74,7 +74,7 @@ impl AppState {
         crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
         plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
-        crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration,
+        crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration, crate::pipeline::register::TieMethod,
     )),
     modifiers(&Bearer),
     security(("bearer" = [])),
@@ -184,6 +184,7 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/plots/{id}/trees", get(results::trees))
         .route("/plots/{id}/summary", get(results::summary))
         .route("/plots/{id}/validation", get(results::validation))
+        .route("/plots/{id}/registration", get(results::registration))
         .route("/plots/{id}/runs", get(results::runs))
         .route("/plots/{id}/stem_curves", get(results::curves))
         .route("/trees/{key}/qsm", get(results::tree_qsm))

@@ -324,7 +324,7 @@ pub(super) async fn accept_scan(
     }
     let path = src.to_path_buf();
     // The most points a job could hold: a larger scan could never be processed.
-    let most = st.config.job_memory.max_points(false);
+    let most = st.config.job_memory.max_points(crate::jobs::Load::STEM_MAP);
     let (format, info) = tokio::task::spawn_blocking(move || crate::io::inspect(&path, most))
         .await
         .map_err(|e| {

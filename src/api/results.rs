@@ -202,6 +202,22 @@ pub async fn summary(
     }))
 }
 
+/// Registration report of the latest (or a given) run: per scan what tied it (targets, stems,
+/// as given), its transform, residuals and ICP, and the QC verdict with its reasons.
+#[utoipa::path(get, path = "/v1/plots/{id}/registration", params(ResultQuery), responses((status = 200, body = crate::pipeline::register::RegistrationReport, description = "the registration report of the run"), (status = 404, description = "no such plot, no finished run, or a run whose scans were not registered")))]
+pub async fn registration(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ResultQuery>,
+) -> ApiResult<Json<crate::pipeline::register::RegistrationReport>> {
+    caller.need(Role::Read)?;
+    let (_, summary) = latest(&st, &id, q.job.as_deref()).await?;
+    summary.registration.map(Json).ok_or_else(|| {
+        ApiError::not_found("registration report: this run's scans were not registered (params.register.mode \"registered\")")
+    })
+}
+
 /// Every finished run of the plot, oldest first (results of earlier runs stay queryable with `?job=`).
 #[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>, description = "finished runs, newest first")))]
 pub async fn runs(

@@ -61,7 +61,7 @@ pub fn register(
     max_points: u64,
 ) -> Result<(Cloud, RegistrationReport)> {
     let cloud = io::read_scans(scans, max_points)?;
-    register::run(cloud, &plan.control, &plan.params.register)
+    register::run(cloud, &plan.control, &plan.params)
 }
 
 /// Biomass and carbon of any tree table (a field inventory or another tool's output): the

@@ -4,7 +4,7 @@
 use crate::error::Result;
 use crate::params::{self, Params};
 use crate::pipeline::register::{Registration, RegistrationMode};
-use crate::plot::{ForestType, Geometry, PlotKind, PlotMeta};
+use crate::plot::{ForestType, Geometry, PlotKind, PlotMeta, Sensor};
 
 /// What the report and the carbon stage need to know of the plot.
 #[derive(Clone, Debug)]
@@ -38,7 +38,14 @@ impl RunPlan {
         caller: Option<&serde_json::Value>,
     ) -> Result<RunPlan> {
         let preset = (meta.kind == PlotKind::SingleTree).then(params::single_tree_preset);
-        let mut p = Params::layered(&[preset.as_ref(), meta.params.as_ref(), job, caller])?;
+        let sensor = sensor_preset(meta.sensor);
+        let mut p = Params::layered(&[
+            sensor.as_ref(),
+            preset.as_ref(),
+            meta.params.as_ref(),
+            job,
+            caller,
+        ])?;
         if let Some(cf) = meta.carbon_fraction {
             p.biomass.carbon_fraction = cf;
         }
@@ -60,8 +67,18 @@ impl RunPlan {
         })
     }
 
-    /// Whether the scans are to be registered (or georeferenced) before processing.
-    pub fn registers(&self) -> bool {
-        self.params.register.mode != RegistrationMode::Registered || !self.control.gcps.is_empty()
+    /// Whether `scans` scans are to be registered (or georeferenced) before processing: one
+    /// scan has nothing to be registered to.
+    pub fn registers(&self, scans: usize) -> bool {
+        (self.params.register.mode != RegistrationMode::Registered && scans > 1)
+            || !self.control.gcps.is_empty()
     }
+}
+
+/// What a sensor's plots change. TLS stations come back each in its own scanner frame, so a
+/// plot of several TLS scans is registered (`auto`: targets, stems, or the pose as uploaded if
+/// ICP confirms it) unless the plot says otherwise; handheld, UAV and airborne files of one plot
+/// are parts of one already registered trajectory or flight.
+fn sensor_preset(sensor: Sensor) -> Option<serde_json::Value> {
+    (sensor == Sensor::Tls).then(|| serde_json::json!({"register": {"mode": "auto"}}))
 }

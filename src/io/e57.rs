@@ -6,7 +6,7 @@ use std::path::Path;
 
 use e57::{CartesianCoordinate, E57Reader};
 
-use crate::cloud::Cloud;
+use crate::cloud::{Attrs, Cloud};
 use crate::error::{Error, Result};
 
 fn bad(path: &Path, e: e57::Error) -> Error {
@@ -33,23 +33,36 @@ pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
         )));
     }
     let mut pts: Vec<[f64; 3]> = Vec::new();
+    let mut attrs = Attrs::default();
     for pc in &clouds {
         for p in reader.pointcloud_simple(pc).map_err(bad)? {
-            match p.map_err(bad)?.cartesian {
+            let p = p.map_err(bad)?;
+            match p.cartesian {
                 CartesianCoordinate::Valid { x, y, z }
                     if x.is_finite() && y.is_finite() && z.is_finite() =>
                 {
-                    pts.push([x, y, z])
+                    pts.push([x, y, z]);
+                    // The crate scales intensity and colour to 0–1; LAS keeps 16 bits.
+                    attrs.intensity.push(p.intensity.map_or(0, to_u16));
+                    let c = p.color.map_or([0.0; 3], |c| [c.red, c.green, c.blue]);
+                    attrs.rgb.push(c.map(to_u16));
                 }
                 _ => {}
             }
         }
     }
+    attrs.drop_blank();
     if pts.is_empty() {
         return Err(Error::Format(format!(
             "{}: no points with a valid position",
             path.display()
         )));
     }
-    Ok(Cloud::from_world(&pts, scan))
+    let mut cloud = Cloud::from_world(&pts, scan);
+    cloud.attrs = attrs;
+    Ok(cloud)
+}
+
+fn to_u16(unit: f32) -> u16 {
+    (unit.clamp(0.0, 1.0) * f32::from(u16::MAX)).round() as u16
 }

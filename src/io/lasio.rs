@@ -457,6 +457,14 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
         for (((x, y), z), c) in buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification()) {
             cloud.push_world([x, y, z], scan, c);
         }
+        let a = &mut cloud.attrs;
+        a.intensity.extend(buf.intensity());
+        if let Some(t) = buf.gps_time() {
+            a.gps_time.extend(t);
+        }
+        if let Some(c) = buf.rgb() {
+            a.rgb.extend(c.map(|(r, g, b)| [r, g, b]));
+        }
         if cloud.len() as u64 > max_points {
             return Err(bad(format!(
                 "holds more than the {max_points} points the job's memory budget allows"
@@ -466,37 +474,61 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
     if cloud.is_empty() {
         return Err(bad("no points"));
     }
+    cloud.attrs.drop_blank();
     // The header bounds may be stale; re-anchor if the data fall below them.
     let data_origin = crate::cloud::floor_min((0..cloud.len()).map(|i| cloud.world(i)));
     if data_origin != origin {
         let world: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
         let class = std::mem::take(&mut cloud.class);
+        let attrs = std::mem::take(&mut cloud.attrs);
         cloud = Cloud::from_world(&world, scan);
         cloud.class = class;
+        cloud.attrs = attrs;
     }
     Ok(cloud)
 }
 
-/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, format 0, LAS 1.2 (the
-/// smallest record: synthetic scans and benchmarks); the scan index goes to
-/// `point_source_id`. Product outputs use [`write_with`].
+/// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, LAS 1.2, the smallest point
+/// format that holds the cloud's attributes (0–3: synthetic scans and benchmarks); the scan
+/// index goes to `point_source_id`. Product outputs use [`write_with`].
 pub fn write(path: &Path, cloud: &Cloud) -> Result<()> {
     let mut builder = las::Builder::from((1, 2));
-    builder.point_format = las::point::Format::new(0)?;
+    let a = &cloud.attrs;
+    let format = match (a.gps_time.is_empty(), a.rgb.is_empty()) {
+        (true, true) => 0,
+        (false, true) => 1,
+        (true, false) => 2,
+        (false, false) => 3,
+    };
+    builder.point_format = las::point::Format::new(format)?;
     builder.transforms = transforms(cloud);
     let mut w = las::Writer::from_path(path, builder.into_header()?)?;
     for i in 0..cloud.len() {
-        let p = cloud.world(i);
-        w.write_point(las::Point {
-            x: p[0],
-            y: p[1],
-            z: p[2],
-            point_source_id: cloud.scan[i],
-            ..Default::default()
-        })?;
+        w.write_point(point(cloud, i, false))?;
     }
     w.close()?;
     Ok(())
+}
+
+/// Point `i` of `cloud` with its scan index and attributes; `timed` formats need a time
+/// even where the cloud carries none (0 then).
+fn point(cloud: &Cloud, i: usize, timed: bool) -> las::Point {
+    let p = cloud.world(i);
+    let a = &cloud.attrs;
+    let gps_time = a.gps_time.get(i).copied().or(timed.then_some(0.0));
+    las::Point {
+        x: p[0],
+        y: p[1],
+        z: p[2],
+        intensity: a.intensity.get(i).copied().unwrap_or(0),
+        point_source_id: cloud.scan[i],
+        gps_time,
+        color: a
+            .rgb
+            .get(i)
+            .map(|&[red, green, blue]| las::Color { red, green, blue }),
+        ..Default::default()
+    }
 }
 
 /// 0.1 mm steps around the cloud's origin.
@@ -542,12 +574,14 @@ fn descriptor(data_type: u8, name: &str, description: &str) -> Vec<u8> {
     d
 }
 
-/// Writes a cloud as LAS 1.4 / LAZ (by extension), point format 6, 0.1 mm scale: the scan
-/// index in `point_source_id`, the cloud's ASPRS classes, the CRS as a WKT record when known,
-/// and `extras` as extra-bytes dimensions described by name (lidR, PDAL and laspy read them).
+/// Writes a cloud as LAS 1.4 / LAZ (by extension), point format 6 (7 when the cloud has
+/// colours), 0.1 mm scale: the scan index in `point_source_id`, the cloud's ASPRS classes,
+/// intensity and time as read, the CRS as a WKT record when known, and `extras` as
+/// extra-bytes dimensions described by name (lidR, PDAL and laspy read them).
 pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras) -> Result<()> {
     let mut builder = las::Builder::from((1, 4));
-    let mut format = las::point::Format::new(6)?;
+    let coloured = !cloud.attrs.rgb.is_empty();
+    let mut format = las::point::Format::new(if coloured { 7 } else { 6 })?;
     let (mut described, mut size) = (Vec::new(), 0);
     if extras.tree.is_some() {
         described.extend(descriptor(EXTRA_U32, "treeID", "tree id (0: none)"));
@@ -588,7 +622,6 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
     }
     let mut w = las::Writer::from_path(path, builder.into_header()?)?;
     for i in 0..cloud.len() {
-        let p = cloud.world(i);
         let mut extra = Vec::with_capacity(8);
         if let Some(t) = extras.tree {
             extra.extend(t.get(i).copied().unwrap_or(0).to_le_bytes());
@@ -600,14 +633,9 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
             extra.push(u8::from(w.get(i).copied().unwrap_or(false)));
         }
         w.write_point(las::Point {
-            x: p[0],
-            y: p[1],
-            z: p[2],
-            point_source_id: cloud.scan[i],
             classification: las::point::Classification::new(cloud.class[i])?,
-            gps_time: Some(0.0),
             extra_bytes: extra,
-            ..Default::default()
+            ..point(cloud, i, true)
         })?;
     }
     w.close()?;

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
 
-pub use worker::{Budget, child_main};
+pub use worker::{Budget, Load, child_main};
 
 use crate::app::RunPlan;
 use crate::error::{Error, Result};
@@ -260,8 +260,8 @@ impl Jobs {
         }
         let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
         let budget = &self.settings.budget;
-        let qsm = plan.params.qsm.enabled;
-        budget.check(points, qsm)?;
+        let load = worker::Load::of(&plan.params);
+        budget.check(points, load)?;
         let dir = self.settings.jobs_dir.join(&job.id);
         let wood_csv = self.store.wood_density(&job.plot_id).await?;
         let request = worker::Request {
@@ -270,7 +270,7 @@ impl Jobs {
             overrides,
             wood_density: self.settings.wood_density.clone(),
             threads: self.settings.threads,
-            max_points: budget.max_points(qsm),
+            max_points: budget.max_points(load),
             memory_limit: budget.backstop(),
         };
         let store = self.store.clone();

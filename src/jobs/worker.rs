@@ -48,10 +48,39 @@ pub struct Budget {
     pub bytes: u64,
 }
 
-/// Peak memory per input point, measured by `bench pipeline` on 10 M points: 42.6–45.0 bytes
-/// for the stem map and 107 with the QSM stage; rounded up.
+/// Peak memory per input point, measured by `bench pipeline` on 10 M points: 48.2–48.7 bytes
+/// for the stem map and 110.5–110.9 with the QSM stage; rounded up.
 const BYTES_PER_POINT_STEM_MAP: u64 = 50;
 const BYTES_PER_POINT_QSM: u64 = 120;
+/// Carrying the input's intensity and GPS time to exported clouds: 65.9–66.8 bytes for the
+/// stem map, 119.6–119.8 with the QSM stage (same benchmark with the clouds kept); rounded up.
+const BYTES_PER_POINT_STEM_MAP_EXPORT: u64 = 70;
+const BYTES_PER_POINT_QSM_EXPORT: u64 = 130;
+
+/// What a job holds per input point beyond its coordinates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Load {
+    /// The QSM stage runs (its graphs are the largest structure).
+    pub qsm: bool,
+    /// Point clouds are written, so the input's attributes are carried through every stage.
+    pub export: bool,
+}
+
+impl Load {
+    /// The stem map alone, nothing exported.
+    pub const STEM_MAP: Load = Load {
+        qsm: false,
+        export: false,
+    };
+
+    /// The load of a job run with these parameters.
+    pub fn of(p: &crate::params::Params) -> Load {
+        Load {
+            qsm: p.qsm.enabled,
+            export: p.segment.export_points,
+        }
+    }
+}
 /// The process itself, its libraries and thread stacks.
 const BASE_BYTES: u64 = 96 << 20;
 
@@ -78,29 +107,30 @@ impl Budget {
         }
     }
 
-    fn per_point(qsm: bool) -> u64 {
-        if qsm {
-            BYTES_PER_POINT_QSM
-        } else {
-            BYTES_PER_POINT_STEM_MAP
+    fn per_point(load: Load) -> u64 {
+        match (load.qsm, load.export) {
+            (false, false) => BYTES_PER_POINT_STEM_MAP,
+            (true, false) => BYTES_PER_POINT_QSM,
+            (false, true) => BYTES_PER_POINT_STEM_MAP_EXPORT,
+            (true, true) => BYTES_PER_POINT_QSM_EXPORT,
         }
     }
 
     /// Points a job can hold within the budget.
-    pub fn max_points(&self, qsm: bool) -> u64 {
-        self.bytes.saturating_sub(BASE_BYTES) / Self::per_point(qsm)
+    pub fn max_points(&self, load: Load) -> u64 {
+        self.bytes.saturating_sub(BASE_BYTES) / Self::per_point(load)
     }
 
     /// Refuses, before anything is read, a job whose declared points need more than the budget.
-    pub fn check(&self, points: u64, qsm: bool) -> Result<()> {
+    pub fn check(&self, points: u64, load: Load) -> Result<()> {
         let need = points
-            .saturating_mul(Self::per_point(qsm))
+            .saturating_mul(Self::per_point(load))
             .saturating_add(BASE_BYTES);
         if need <= self.bytes {
             return Ok(());
         }
         let mb = |b: u64| b >> 20;
-        let hint = if qsm {
+        let hint = if load.qsm {
             "; turn the QSM off (params.qsm.enabled = false) to need less than half"
         } else {
             ""

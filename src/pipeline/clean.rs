@@ -232,6 +232,7 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     out.xyz.reserve_exact(cloud.len());
     out.scan.reserve_exact(cloud.len());
     out.class.reserve_exact(cloud.len());
+    out.attrs.reserve_like(&cloud.attrs, cloud.len());
     for slab in 0..slabs {
         let (x0, x1) = (slab as i64 * width, (slab as i64 + 1) * width);
         let mut keys: Vec<(u64, u32)> = cloud
@@ -256,11 +257,13 @@ pub fn voxel(cloud: &Cloud, size: f64) -> Result<Cloud> {
     out.xyz.shrink_to_fit();
     out.scan.shrink_to_fit();
     out.class.shrink_to_fit();
+    out.attrs.shrink_to_fit();
     Ok(out)
 }
 
 /// Appends the centroid of each voxel (run of equal keys); its scan is the lowest scan id, its
-/// class the most frequent one (the lowest code on a tie).
+/// class the most frequent one (the lowest code on a tie), its attributes merged
+/// ([`Attrs::push_merged`](crate::cloud::Attrs::push_merged)).
 fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
     let mut classes: Vec<u8> = Vec::new();
     for run in voxel::runs(keys) {
@@ -274,6 +277,8 @@ fn centroids(cloud: &Cloud, keys: &[(u64, u32)], out: &mut Cloud) {
         classes.clear();
         classes.extend(run.iter().map(|&(_, i)| cloud.class[i as usize]));
         out.class.push(majority(&classes));
+        out.attrs
+            .push_merged(&cloud.attrs, run.iter().map(|&(_, i)| i as usize));
     }
 }
 

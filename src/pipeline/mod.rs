@@ -30,12 +30,22 @@ use crate::params::Provenance;
 use biomass::{PlotCarbon, TreeCarbon, TreeInput, WoodDensity};
 
 /// Runs every stage after reading; consumes the cloud so its memory is freed once subsampled.
-pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -> Result<Output> {
+pub fn run(
+    mut cloud: Cloud,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<Output> {
     let p = &plan.params;
+    if !p.segment.export_points {
+        // Only exported clouds show intensity, time and colour; the stages never read them.
+        cloud.attrs = crate::cloud::Attrs::default();
+    }
     let n_in = cloud.len();
-    let (cloud, registration) = if plan.registers() {
+    let scans = cloud.scan.iter().any(|s| Some(s) != cloud.scan.first());
+    let (cloud, registration) = if plan.registers(if scans { 2 } else { 1 }) {
         let (c, r) = run.stage("register", 0.02, n_in, || {
-            register::run(cloud, &plan.control, &p.register)
+            register::run(cloud, &plan.control, p)
         })?;
         (c, Some(r))
     } else {

@@ -84,3 +84,22 @@ pub fn airborne_spec(size: f64, trees: usize) -> tlscarbon::synth::SceneSpec {
         ..Default::default()
     }
 }
+
+/// A small unregistered campaign: 3 stations of a 9-tree plot at the quick 0.12° step, each
+/// in its own scanner frame, no targets.
+pub fn small_campaign(seed: u64) -> tlscarbon::synth::Campaign {
+    use tlscarbon::synth::{CampaignSpec, WoodPlotSpec, campaign};
+    campaign(&CampaignSpec {
+        plot: WoodPlotSpec {
+            seed,
+            trees: 9,
+            stations: 3,
+            step_deg: 0.12,
+            leaves: 200,
+            needles: 100,
+            ..Default::default()
+        },
+        spheres: 0,
+        ..Default::default()
+    })
+}

@@ -23,14 +23,20 @@ pub struct IcpReport {
     pub correction_m: f64,
     pub correction_deg: f64,
     /// Share of the scan's vertical stable surfaces (stems) within `OVERLAP_M` of the others'
-    /// after the transform, with agreeing normals: ground matches under any turn about the
-    /// vertical, stems only where the scans really meet.
+    /// after the transform, with agreeing normals, among those in the others' reach (within
+    /// `COMMON_M` of any of their stable surfaces): ground matches under any turn about the
+    /// vertical, stems only where the scans really meet; stems the others never saw say
+    /// nothing either way.
     #[serde(default)]
     pub stem_overlap: f64,
 }
 
 /// How near a stem surface must come to another scan's to count as overlap (m).
 const OVERLAP_M: f64 = 0.05;
+/// A stem surface this near any of the others' stable surfaces is in their reach (m).
+const COMMON_M: f64 = 1.0;
+/// Fewer stem samples in reach than this cannot confirm an alignment.
+const MIN_COMMON: usize = 50;
 
 /// Surface samples with their normals.
 struct Surface {
@@ -122,17 +128,17 @@ fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> 
         .par_iter()
         .zip(&src.normals)
         .filter(|(_, n)| n.z.abs() < 0.25)
-        .map(|(q, n)| {
+        .filter_map(|(q, n)| {
             let q = t.apply(q);
             let (i, d2) = index.nearest(&[q.x as f32, q.y as f32, q.z as f32]);
             let agree = (t.rotation * n).dot(&tgt.normals[i as usize]).abs() > 0.8;
-            (
+            ((d2 as f64) <= COMMON_M * COMMON_M).then_some((
                 usize::from((d2 as f64) <= OVERLAP_M * OVERLAP_M && agree),
                 1usize,
-            )
+            ))
         })
         .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-    if all == 0 {
+    if all < MIN_COMMON {
         0.0
     } else {
         near as f64 / all as f64

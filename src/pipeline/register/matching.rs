@@ -16,51 +16,170 @@ pub struct Match {
 /// within `tol`. Hypotheses come from triangles whose three side lengths agree within `tol`;
 /// each is scored on all targets, the best refit on its inliers. Needs 3 matched targets.
 pub(crate) fn constellation(a: &[Vector3<f64>], b: &[Vector3<f64>], tol: f64) -> Option<Match> {
-    let pairs_a = sorted_pairs(a);
-    let mut best: Option<Match> = None;
-    let d = |p: &[Vector3<f64>], i: usize, j: usize| (p[i] - p[j]).norm();
+    let rules = Rules {
+        same: &|_, _| true,
+        level: false,
+        accept: &|_| true,
+    };
+    search(a, b, tol, &rules, false).best
+}
+
+/// What a match may pair and move.
+pub(crate) struct Rules<'a> {
+    /// Whether `a[i]` and `b[j]` may be the same object (stems of similar diameter).
+    pub same: &'a dyn Fn(usize, usize) -> bool,
+    /// Levelled scans: distances in plan (x, y), motions a turn about the vertical plus a
+    /// shift, the height shift the median over the pairs (each scan's terrain under a stem
+    /// differs by decimetres; a scanner's tilt moves breast height by millimetres).
+    pub level: bool,
+    /// Whether a motion is possible at all (inside a station's field prior).
+    pub accept: &'a dyn Fn(&Similarity) -> bool,
+}
+
+impl Rules<'_> {
+    fn dist(&self, p: &Vector3<f64>, q: &Vector3<f64>) -> f64 {
+        if self.level {
+            (p.xy() - q.xy()).norm()
+        } else {
+            (p - q).norm()
+        }
+    }
+
+    fn fit(&self, from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Similarity> {
+        if self.level {
+            fit_level(from, to)
+        } else {
+            rigid::fit(from, to, false)
+        }
+    }
+}
+
+/// The turn about the vertical and the shift that best put `from` on `to` in plan (2-D
+/// Procrustes), the height shift the median of the differences.
+fn fit_level(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Similarity> {
+    if from.len() < 2 || from.len() != to.len() {
+        return None;
+    }
+    let n = from.len() as f64;
+    let cf = from.iter().map(|p| p.xy()).sum::<nalgebra::Vector2<f64>>() / n;
+    let ct = to.iter().map(|p| p.xy()).sum::<nalgebra::Vector2<f64>>() / n;
+    let (mut sin, mut cos) = (0.0, 0.0);
+    for (f, t) in from.iter().zip(to) {
+        let (f, t) = (f.xy() - cf, t.xy() - ct);
+        sin += f.x * t.y - f.y * t.x;
+        cos += f.x * t.x + f.y * t.y;
+    }
+    if sin.hypot(cos) < 1e-9 {
+        return None;
+    }
+    let rotation =
+        *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), sin.atan2(cos)).matrix();
+    let mut dz: Vec<f64> = from.iter().zip(to).map(|(f, t)| t.z - f.z).collect();
+    dz.sort_by(f64::total_cmp);
+    let shift = (rotation * Vector3::new(cf.x, cf.y, 0.0)).xy();
+    Some(Similarity {
+        rotation,
+        translation: Vector3::new(ct.x - shift.x, ct.y - shift.y, dz[dz.len() / 2]),
+        scale: 1.0,
+    })
+}
+
+/// The best match and the best one whose motion differs from it (`rival`): when a rival
+/// explains nearly as many points, the layout is ambiguous (a symmetric or sparse one).
+#[derive(Debug, Default)]
+pub(crate) struct Search {
+    pub best: Option<Match>,
+    pub rival: Option<Match>,
+}
+
+/// [`constellation`] over all hypotheses (no early exit) under `rules`, keeping the rival too.
+pub(crate) fn search_all(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    tol: f64,
+    rules: &Rules,
+) -> Search {
+    search(a, b, tol, rules, true)
+}
+
+fn search(
+    a: &[Vector3<f64>],
+    b: &[Vector3<f64>],
+    tol: f64,
+    rules: &Rules,
+    exhaustive: bool,
+) -> Search {
+    let pairs_a = sorted_pairs(a, rules);
+    let mut found = Search::default();
+    let same = rules.same;
+    let d = |p: &[Vector3<f64>], i: usize, j: usize| rules.dist(&p[i], &p[j]);
     for i in 0..b.len() {
         for j in i + 1..b.len() {
             let dij = d(b, i, j);
             let lo = pairs_a.partition_point(|p| p.0 < dij - tol);
             for &(_, ai, aj) in pairs_a[lo..].iter().take_while(|p| p.0 <= dij + tol) {
                 for (p, q) in [(ai, aj), (aj, ai)] {
+                    if !same(p, i) || !same(q, j) {
+                        continue;
+                    }
                     for k in (0..b.len()).filter(|&k| k != i && k != j) {
-                        for r in (0..a.len()).filter(|&r| r != p && r != q) {
+                        for r in (0..a.len()).filter(|&r| r != p && r != q && same(r, k)) {
                             if (d(a, p, r) - d(b, i, k)).abs() > tol
                                 || (d(a, q, r) - d(b, j, k)).abs() > tol
                             {
                                 continue;
                             }
-                            let Some(m) = score(a, b, &[(p, i), (q, j), (r, k)], tol) else {
-                                continue;
-                            };
-                            if best.as_ref().is_none_or(|x| better(&m, x)) {
-                                best = Some(m);
+                            let seed = [(p, i), (q, j), (r, k)];
+                            let m = score(a, b, &seed, tol, rules);
+                            if let Some(m) = m.filter(|m| (rules.accept)(&m.transform)) {
+                                found.offer(m, b, tol, rules);
                             }
                         }
                     }
-                    if best
-                        .as_ref()
-                        .is_some_and(|m| m.pairs.len() == a.len().min(b.len()))
-                    {
-                        return best;
+                    let all = a.len().min(b.len());
+                    if !exhaustive && found.best.as_ref().is_some_and(|m| m.pairs.len() == all) {
+                        return found;
                     }
                 }
             }
         }
     }
-    best
+    found
+}
+
+impl Search {
+    /// Keeps `m` as the best or the rival. Two matches are the same motion when they put every
+    /// point of `b` within `3·tol` of each other.
+    fn offer(&mut self, m: Match, b: &[Vector3<f64>], tol: f64, rules: &Rules) {
+        let same_motion = |x: &Match, y: &Match| {
+            b.iter()
+                .all(|q| rules.dist(&x.transform.apply(q), &y.transform.apply(q)) <= 3.0 * tol)
+        };
+        match &self.best {
+            None => self.best = Some(m),
+            Some(best) if same_motion(best, &m) => {
+                if better(&m, best) {
+                    self.best = Some(m);
+                }
+            }
+            Some(best) if better(&m, best) => self.rival = self.best.replace(m),
+            Some(_) => {
+                if self.rival.as_ref().is_none_or(|r| better(&m, r)) {
+                    self.rival = Some(m);
+                }
+            }
+        }
+    }
 }
 
 fn better(m: &Match, than: &Match) -> bool {
     m.pairs.len() > than.pairs.len() || (m.pairs.len() == than.pairs.len() && m.rmse < than.rmse)
 }
 
-fn sorted_pairs(a: &[Vector3<f64>]) -> Vec<(f64, usize, usize)> {
+fn sorted_pairs(a: &[Vector3<f64>], rules: &Rules) -> Vec<(f64, usize, usize)> {
     let mut v: Vec<(f64, usize, usize)> = (0..a.len())
         .flat_map(|i| (i + 1..a.len()).map(move |j| (i, j)))
-        .map(|(i, j)| ((a[i] - a[j]).norm(), i, j))
+        .map(|(i, j)| (rules.dist(&a[i], &a[j]), i, j))
         .collect();
     v.sort_by(|x, y| x.0.total_cmp(&y.0));
     v
@@ -73,24 +192,28 @@ fn score(
     b: &[Vector3<f64>],
     seed: &[(usize, usize)],
     tol: f64,
+    rules: &Rules,
 ) -> Option<Match> {
     let fit = |pairs: &[(usize, usize)]| {
         let from: Vec<_> = pairs.iter().map(|p| b[p.1]).collect();
         let to: Vec<_> = pairs.iter().map(|p| a[p.0]).collect();
-        rigid::fit(&from, &to, false)
+        rules.fit(&from, &to)
     };
     let mut t = fit(seed)?;
     let mut pairs = Vec::new();
     for _ in 0..2 {
-        pairs = inliers(a, b, &t, tol);
+        pairs = inliers(a, b, &t, tol, rules);
         if pairs.len() < 3 {
             return None;
         }
         t = fit(&pairs)?;
     }
-    let res: Vec<_> = pairs.iter().map(|p| a[p.0] - t.apply(&b[p.1])).collect();
+    let res: Vec<f64> = pairs
+        .iter()
+        .map(|p| rules.dist(&a[p.0], &t.apply(&b[p.1])))
+        .collect();
     Some(Match {
-        rmse: rigid::rmse(&res),
+        rmse: (res.iter().map(|r| r * r).sum::<f64>() / res.len() as f64).sqrt(),
         pairs,
         transform: t,
     })
@@ -101,13 +224,14 @@ fn inliers(
     b: &[Vector3<f64>],
     t: &Similarity,
     tol: f64,
+    rules: &Rules,
 ) -> Vec<(usize, usize)> {
     let mut cand: Vec<(f64, usize, usize)> = Vec::new();
     for (j, q) in b.iter().enumerate() {
         let q = t.apply(q);
         for (i, p) in a.iter().enumerate() {
-            let e = (p - q).norm();
-            if e <= tol {
+            let e = rules.dist(p, &q);
+            if e <= tol && (rules.same)(i, j) {
                 cand.push((e, i, j));
             }
         }

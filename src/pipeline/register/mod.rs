@@ -5,6 +5,7 @@
 pub mod icp;
 pub mod matching;
 pub mod rigid;
+pub mod stems;
 pub mod targets;
 
 use std::collections::{BTreeSet, HashMap};
@@ -16,7 +17,7 @@ use utoipa::ToSchema;
 use super::runner::StageMetrics;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
-use crate::params::Check;
+use crate::params::{Check, Params};
 use rigid::{Gcp, GeorefReport, Similarity};
 use targets::Sphere;
 
@@ -55,6 +56,11 @@ pub struct RegisterParams {
     /// turn about the vertical, the stems do not). Measured 0.53 for a right two-station
     /// alignment of real TLS, 0.00 for wrong ones.
     pub icp_min_stem_overlap: f64,
+    /// Two stem maps agree when the stems' breast-height centres are this close after the
+    /// motion (m): single-scan circle fits and each scan's own terrain differ by centimetres.
+    pub stem_match_tolerance_m: f64,
+    /// Fewest common stems that tie a scan without targets (3 fix a motion; the fourth checks it).
+    pub stem_min_matches: usize,
     /// A control point whose leave-one-out residual exceeds this is a gross error (m).
     pub gcp_gross_m: f64,
     /// Fit scale too (7-parameter Helmert); false gives the 6-parameter rigid transform.
@@ -82,6 +88,8 @@ impl Default for RegisterParams {
             icp_trim: 0.9,
             icp_tolerance_m: 1e-4,
             icp_max_variation: 0.02,
+            stem_match_tolerance_m: 0.15,
+            stem_min_matches: 4,
             gcp_gross_m: 0.05,
             gcp_scale: true,
             mode: RegistrationMode::Registered,
@@ -161,6 +169,13 @@ impl RegisterParams {
             0.0,
             1.0,
         );
+        c.range(
+            "register.stem_match_tolerance_m",
+            self.stem_match_tolerance_m,
+            0.005,
+            2.0,
+        );
+        c.count("register.stem_min_matches", self.stem_min_matches, 3, 1000);
         c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
     }
 }
@@ -177,6 +192,37 @@ pub enum RegistrationMode {
     TargetsIcp,
     /// ICP only, from scans that are already roughly aligned (decimetres, a few degrees).
     Icp,
+    /// Marker-free: each scan's stem map matched to the others', then ICP.
+    Stems,
+    /// Per scan: targets where they tie it, else its stems, else its pose as given if ICP
+    /// confirms it; then ICP. The report says which tied each scan.
+    Auto,
+}
+
+impl RegistrationMode {
+    fn uses_targets(self) -> bool {
+        matches!(self, Self::Targets | Self::TargetsIcp | Self::Auto)
+    }
+
+    fn refines(self) -> bool {
+        !matches!(self, Self::Registered | Self::Targets)
+    }
+}
+
+/// What put a scan into the reference frame.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum TieMethod {
+    /// The reference scan itself.
+    Reference,
+    /// Common sphere targets.
+    Targets,
+    /// Common stems (marker-free).
+    Stems,
+    /// The scan's coordinates as uploaded, refined by ICP.
+    AsGiven,
+    /// Not tied: left out of the merged cloud (see `reason`).
+    Untied,
 }
 
 /// A target centre measured by the scanner's own software, in that scan's coordinates.
@@ -201,6 +247,83 @@ pub struct Registration {
     /// Control and check points, scan coordinates in the frame of scan 0.
     #[serde(default)]
     pub gcps: Vec<Gcp>,
+    /// Approximate station poses from the field (GNSS, compass), per scan.
+    #[serde(default)]
+    pub stations: Vec<StationPrior>,
+}
+
+/// A station's approximate pose measured in the field (a GNSS antenna over the scanner, a
+/// compass): it restricts the marker-free search to motions within its tolerances, and the
+/// registered pose is checked against it — never trusted: a scan registered outside its prior
+/// fails the QC, naming both.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StationPrior {
+    /// Scan index (0 = first scan uploaded / listed).
+    pub scan: u16,
+    /// Scanner position in the plot frame (m); the scanner is the origin of its scan's frame.
+    pub x: f64,
+    /// See `x`.
+    pub y: f64,
+    /// Turn of the scan frame about the vertical, counter-clockwise from the plot frame's
+    /// axes (degrees).
+    pub yaw_deg: f64,
+    /// How far the position may be off (m; a handheld GNSS under canopy: 5).
+    #[serde(default = "prior_tolerance_m")]
+    pub tolerance_m: f64,
+    /// How far the heading may be off (degrees; a compass near a steel tripod: 15).
+    #[serde(default = "prior_tolerance_deg")]
+    pub yaw_tolerance_deg: f64,
+}
+
+fn prior_tolerance_m() -> f64 {
+    5.0
+}
+
+fn prior_tolerance_deg() -> f64 {
+    15.0
+}
+
+impl StationPrior {
+    /// Scan frame → plot frame.
+    fn pose(&self) -> Similarity {
+        Similarity {
+            rotation: *nalgebra::Rotation3::from_axis_angle(
+                &Vector3::z_axis(),
+                self.yaw_deg.to_radians(),
+            )
+            .matrix(),
+            translation: Vector3::new(self.x, self.y, 0.0),
+            scale: 1.0,
+        }
+    }
+}
+
+/// How two station priors constrain the motion of one scan into the other's frame.
+#[derive(Clone, Copy, Debug)]
+struct Expected {
+    /// The priors' motion, in the registration's local coordinates.
+    motion: Similarity,
+    /// Where the scan's scanner is, local coordinates.
+    scanner: Vector3<f64>,
+    tolerance_m: f64,
+    tolerance_deg: f64,
+}
+
+impl Expected {
+    /// `(position, heading)` disagreement of a motion with the priors (m, degrees).
+    fn miss(&self, t: &Similarity) -> (f64, f64) {
+        let d = (t.apply(&self.scanner) - self.motion.apply(&self.scanner))
+            .xy()
+            .norm();
+        let turn = rigid::angle_deg(&(t.rotation * self.motion.rotation.transpose()));
+        (d, turn)
+    }
+
+    fn admits(&self, t: &Similarity) -> bool {
+        let (d, turn) = self.miss(t);
+        d <= self.tolerance_m && turn <= self.tolerance_deg
+    }
 }
 
 impl StageMetrics for RegistrationReport {
@@ -213,8 +336,19 @@ impl StageMetrics for RegistrationReport {
 pub struct ScanReport {
     pub scan: u16,
     pub points: usize,
+    /// What tied the scan; an untied scan is left out of the merged cloud.
+    pub method: TieMethod,
+    /// Why the scan is untied.
+    pub reason: Option<String>,
     pub targets_found: usize,
     pub targets_matched: usize,
+    /// Stems found in the scan by itself (marker-free registration only).
+    pub stems_found: usize,
+    /// Of those, stems matched to the other scans'.
+    pub stems_matched: usize,
+    /// RMS distance of the matched stems' centres to the others' after the final transform
+    /// (m): independent of ICP's surfaces, so a check on it.
+    pub stem_rmse_m: Option<f64>,
     /// Row-major 4×4, scan coordinates → frame of the reference scan.
     pub matrix: [[f64; 4]; 4],
     pub rotation_deg: f64,
@@ -254,12 +388,14 @@ pub struct RegistrationReport {
     pub reasons: Vec<String>,
 }
 
-/// Registers the scans of `cloud` (told apart by `cloud.scan`) and merges them.
+/// Registers the scans of `cloud` (told apart by `cloud.scan`) and merges them; scans that
+/// nothing ties are left out and named (the others still register).
 pub fn run(
     cloud: Cloud,
     reg: &Registration,
-    p: &RegisterParams,
+    params: &Params,
 ) -> Result<(Cloud, RegistrationReport)> {
+    let p = &params.register;
     let ids: Vec<u16> = cloud
         .scan
         .iter()
@@ -268,6 +404,7 @@ pub fn run(
         .into_iter()
         .collect();
     let scans = split(&cloud, &ids);
+    let n = ids.len();
     let mut report = RegistrationReport {
         mode: p.mode,
         reference_scan: ids.first().copied().unwrap_or(0),
@@ -281,20 +418,15 @@ pub fn run(
         pass: true,
         reasons: Vec::new(),
     };
-    let mut local = vec![Similarity::default(); ids.len()];
-    let mut found: Vec<Vec<Sphere>> = vec![Vec::new(); ids.len()];
-    let mut matched = vec![0usize; ids.len()];
-    let mut per_scan_rmse = vec![None; ids.len()];
     let o = Vector3::from(cloud.origin);
-    if matches!(
-        p.mode,
-        RegistrationMode::Targets | RegistrationMode::TargetsIcp
-    ) {
+    let priors = ids
+        .iter()
+        .map(|id| reg.stations.iter().find(|st| st.scan == *id).cloned())
+        .collect();
+    let mut ties = Ties::new(n, p.mode, priors, o);
+    if p.mode.uses_targets() && n > 1 {
         let t = register_targets(&scans, &ids, reg, o, p)?;
-        local = t.transforms;
-        found = t.found;
-        matched = t.matched;
-        per_scan_rmse = t.per_scan_rmse;
+        ties.take_targets(&t);
         report.targets = t.residuals;
         let d: Vec<f64> = report.targets.iter().map(|r| r.d).collect();
         if !d.is_empty() {
@@ -303,35 +435,72 @@ pub fn run(
             report.target_rmse_m =
                 Some((d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt());
         }
-    }
-    let mut icps = vec![None; ids.len()];
-    if matches!(p.mode, RegistrationMode::TargetsIcp | RegistrationMode::Icp) {
-        for s in 1..scans.len() {
-            let others: Vec<Vector3<f64>> = (0..scans.len())
-                .filter(|&k| k != s)
-                .flat_map(|k| scans[k].iter().map(move |q| (k, q)))
-                .map(|(k, q)| local[k].apply(q))
-                .collect();
-            let (t, r) = tracing::info_span!("icp", scan = ids[s])
-                .in_scope(|| icp::refine(&scans[s], &others, local[s], p));
-            local[s] = t;
-            icps[s] = Some(r);
+        if let Some(s) = ties
+            .untied()
+            .next()
+            .filter(|_| p.mode != RegistrationMode::Auto)
+        {
+            return Err(Error::stage(
+                "register",
+                format!(
+                    "scan {} shares fewer than 3 targets with the others ({} found there); set registration.targets or use mode \"auto\"",
+                    ids[s],
+                    t.found[s].len()
+                ),
+            ));
         }
     }
+    let maps = if matches!(p.mode, RegistrationMode::Stems | RegistrationMode::Auto)
+        && ties.untied().next().is_some()
+    {
+        let maps = stem_maps(&cloud, &ids, params);
+        ties.take_stems(&maps, p);
+        maps
+    } else {
+        Vec::new()
+    };
+    if p.mode.refines() {
+        refine_all(&scans, &ids, &mut ties, p);
+    }
     drop(scans);
-    let world: Vec<Similarity> = local.iter().map(|t| to_world(t, &o)).collect();
+    ties.check_stems(&maps, p.stem_match_tolerance_m);
+    ties.check_priors();
+    report.reference_scan = ids[ties.reference];
+    if n > 1 && ties.untied().count() == n - 1 {
+        let why: Vec<String> = (0..n)
+            .filter_map(|s| {
+                ties.reason[s]
+                    .as_ref()
+                    .map(|r| format!("scan {}: {r}", ids[s]))
+            })
+            .collect();
+        return Err(Error::stage(
+            "register",
+            format!(
+                "no scan could be tied to scan {}: {}",
+                ids[ties.reference],
+                why.join("; ")
+            ),
+        ));
+    }
+    let world: Vec<Similarity> = ties.local.iter().map(|t| to_world(t, &o)).collect();
     for (k, id) in ids.iter().enumerate() {
         let t = &world[k];
         report.scans.push(ScanReport {
             scan: *id,
             points: cloud.scan.iter().filter(|s| *s == id).count(),
-            targets_found: found[k].len(),
-            targets_matched: matched[k],
+            method: ties.method[k],
+            reason: ties.reason[k].clone(),
+            targets_found: ties.targets_found[k],
+            targets_matched: ties.targets_matched[k],
+            stems_found: maps.get(k).map_or(0, |m| m.centres.len()),
+            stems_matched: ties.stem_pairs[k].len(),
+            stem_rmse_m: ties.stem_rmse[k],
             matrix: t.matrix(),
             rotation_deg: t.angle_deg(),
             translation_m: t.translation.into(),
-            target_rmse_m: per_scan_rmse[k],
-            icp: icps[k].clone(),
+            target_rmse_m: ties.target_rmse[k],
+            icp: ties.icp[k].clone(),
         });
     }
     let mut map = Similarity::default();
@@ -350,7 +519,275 @@ pub fn run(
     }
     let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
     let full: Vec<Similarity> = world.iter().map(|t| map.compose(t)).collect();
+    let kept: Vec<bool> = cloud
+        .scan
+        .iter()
+        .map(|s| ties.method[slot[s]] != TieMethod::Untied)
+        .collect();
+    let cloud = if kept.iter().all(|k| *k) {
+        cloud
+    } else {
+        cloud.select(&kept)
+    };
     Ok((transform_cloud(&cloud, |s| &full[slot[&s]]), report))
+}
+
+/// Per scan: its transform into the reference scan's frame (local coordinates) and what tied it.
+struct Ties {
+    /// The scan whose frame the others are put in: the first, unless marker-free registration
+    /// starts from the scan with the most stems.
+    reference: usize,
+    local: Vec<Similarity>,
+    method: Vec<TieMethod>,
+    reason: Vec<Option<String>>,
+    targets_found: Vec<usize>,
+    targets_matched: Vec<usize>,
+    target_rmse: Vec<Option<f64>>,
+    /// Matched stems `(map stem, scan stem)` and the map they were matched in.
+    stem_pairs: Vec<Vec<(usize, usize)>>,
+    stem_map: stems::StemMap,
+    stem_rmse: Vec<Option<f64>>,
+    icp: Vec<Option<icp::IcpReport>>,
+    /// Field priors per scan, and the local frame's origin they are converted with.
+    priors: Vec<Option<StationPrior>>,
+    origin: Vector3<f64>,
+}
+
+impl Ties {
+    /// Mode `icp` starts every scan from its pose as given; the others from nothing.
+    fn new(
+        n: usize,
+        mode: RegistrationMode,
+        priors: Vec<Option<StationPrior>>,
+        origin: Vector3<f64>,
+    ) -> Ties {
+        let start = if mode == RegistrationMode::Icp {
+            TieMethod::AsGiven
+        } else {
+            TieMethod::Untied
+        };
+        let mut method = vec![start; n];
+        if let Some(m) = method.first_mut() {
+            *m = TieMethod::Reference;
+        }
+        Ties {
+            reference: 0,
+            local: vec![Similarity::default(); n],
+            method,
+            reason: vec![None; n],
+            targets_found: vec![0; n],
+            targets_matched: vec![0; n],
+            target_rmse: vec![None; n],
+            stem_pairs: vec![Vec::new(); n],
+            stem_map: stems::StemMap::default(),
+            stem_rmse: vec![None; n],
+            icp: vec![None; n],
+            priors,
+            origin,
+        }
+    }
+
+    /// What the priors of scan `s` and of the reference say about `s`'s motion (both needed).
+    fn expected(&self, s: usize) -> Option<Expected> {
+        let (ps, pr) = (
+            self.priors[s].as_ref()?,
+            self.priors[self.reference].as_ref()?,
+        );
+        let world = icp::inverse(&pr.pose()).compose(&ps.pose());
+        let o = self.origin;
+        Some(Expected {
+            // Local coordinates are world minus the origin: L(q) = W(q + o) − o.
+            motion: Similarity {
+                translation: world.rotation * o + world.translation - o,
+                ..world
+            },
+            scanner: -o,
+            tolerance_m: ps.tolerance_m + pr.tolerance_m,
+            tolerance_deg: ps.yaw_tolerance_deg + pr.yaw_tolerance_deg,
+        })
+    }
+
+    /// Scans registered outside their field prior: the prior or the registration is wrong.
+    fn check_priors(&mut self) {
+        for s in 0..self.method.len() {
+            if !self.tied(s) || s == self.reference {
+                continue;
+            }
+            let Some(e) = self.expected(s) else { continue };
+            let (d, turn) = e.miss(&self.local[s]);
+            if !e.admits(&self.local[s]) {
+                self.reason[s] = Some(format!(
+                    "registered {d:.1} m and {turn:.1}° from its field prior (tolerance {:.1} m, {:.0}°): the prior or the registration is wrong",
+                    e.tolerance_m, e.tolerance_deg
+                ));
+            }
+        }
+    }
+
+    fn untied(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.method.len()).filter(|&s| self.method[s] == TieMethod::Untied)
+    }
+
+    fn tied(&self, s: usize) -> bool {
+        self.method[s] != TieMethod::Untied
+    }
+
+    fn take_targets(&mut self, t: &TargetSolution) {
+        for s in 0..self.method.len() {
+            self.targets_found[s] = t.found[s].len();
+            self.targets_matched[s] = t.matched[s];
+            self.target_rmse[s] = t.per_scan_rmse[s];
+            if s > 0 && t.done[s] {
+                self.method[s] = TieMethod::Targets;
+                self.local[s] = t.transforms[s];
+            }
+        }
+    }
+
+    /// Ties the untied scans by their stems, one at a time (the best-matched first) onto the
+    /// stems of the scans tied so far.
+    fn take_stems(&mut self, maps: &[stems::StemMap], p: &RegisterParams) {
+        if self.untied().count() + 1 == maps.len() {
+            // Nothing tied yet: start from the scan with the most stems (the first on a tie).
+            let best = (0..maps.len())
+                .max_by_key(|&s| (maps[s].centres.len(), std::cmp::Reverse(s)))
+                .unwrap_or(0);
+            self.method[self.reference] = TieMethod::Untied;
+            self.method[best] = TieMethod::Reference;
+            self.reference = best;
+        }
+        for (s, map) in maps.iter().enumerate() {
+            if self.tied(s) {
+                self.stem_map.extend(map, &self.local[s], &[]);
+            }
+        }
+        loop {
+            let mut best: Option<(usize, matching::Match)> = None;
+            for s in self.untied().collect::<Vec<_>>() {
+                // Within the field prior first; a tie found only outside it is kept and then
+                // fails the prior check, so a wrong prior is reported, not obeyed.
+                let prior = self.expected(s);
+                let admits = |t: &Similarity| prior.as_ref().is_none_or(|e| e.admits(t));
+                let tie = |accept: &dyn Fn(&Similarity) -> bool| {
+                    stems::tie(
+                        &self.stem_map,
+                        &maps[s],
+                        p.stem_match_tolerance_m,
+                        p.stem_min_matches,
+                        accept,
+                    )
+                };
+                let found = match tie(&admits) {
+                    Err(_) if prior.is_some() => tie(&|_| true),
+                    other => other,
+                };
+                match found {
+                    Ok(m)
+                        if best
+                            .as_ref()
+                            .is_none_or(|b| m.pairs.len() > b.1.pairs.len()) =>
+                    {
+                        best = Some((s, m))
+                    }
+                    Ok(_) => {}
+                    Err(why) => self.reason[s] = Some(format!("not tied: {why}")),
+                }
+            }
+            let Some((s, m)) = best else { break };
+            self.method[s] = TieMethod::Stems;
+            self.reason[s] = None;
+            self.local[s] = m.transform;
+            self.stem_map.extend(&maps[s], &m.transform, &m.pairs);
+            self.stem_pairs[s] = m.pairs;
+        }
+        for s in self.untied().collect::<Vec<_>>() {
+            self.reason[s].get_or_insert_with(|| "not tied: no common targets or stems".into());
+        }
+    }
+
+    /// RMS distance of each stem-tied scan's matched stems to the map after the final
+    /// transform: stems and ICP are independent cues, they must agree.
+    fn check_stems(&mut self, maps: &[stems::StemMap], tol: f64) {
+        for (s, pairs) in self.stem_pairs.iter().enumerate() {
+            if pairs.is_empty() {
+                continue;
+            }
+            // In plan: each scan's own terrain puts breast height decimetres apart.
+            let d2: f64 = pairs
+                .iter()
+                .map(|&(i, j)| {
+                    let q = self.local[s].apply(&maps[s].centres[j]);
+                    (self.stem_map.centres[i].xy() - q.xy()).norm_squared()
+                })
+                .sum();
+            let rmse = (d2 / pairs.len() as f64).sqrt();
+            self.stem_rmse[s] = Some(rmse);
+            if rmse > tol {
+                self.reason[s] = Some(format!(
+                    "its stems sit {:.0} mm from the others' after ICP (more than {:.0} mm): the cues disagree",
+                    rmse * 1e3,
+                    tol * 1e3
+                ));
+            }
+        }
+    }
+}
+
+/// Each scan's stem map, one scan at a time (its points copied out and dropped after).
+fn stem_maps(cloud: &Cloud, ids: &[u16], params: &Params) -> Vec<stems::StemMap> {
+    ids.iter()
+        .map(|id| {
+            tracing::info_span!("stem_map", scan = id).in_scope(|| {
+                let mine: Vec<bool> = cloud.scan.iter().map(|s| s == id).collect();
+                stems::stem_map(cloud.select(&mine), params)
+            })
+        })
+        .collect()
+}
+
+/// ICP of every tied scan but the reference, in two rounds: first against the reference and
+/// the scans refined before it (a coarse stem tie is centimetres off, a poor partner), then,
+/// with three scans or more, against all the others refined. In mode `auto` a scan still
+/// untied tries its pose as given and keeps it only if ICP converges onto the others' stems.
+fn refine_all(scans: &[Vec<Vector3<f64>>], ids: &[u16], ties: &mut Ties, p: &RegisterParams) {
+    if p.mode == RegistrationMode::Auto {
+        for s in ties.untied().collect::<Vec<_>>() {
+            ties.method[s] = TieMethod::AsGiven;
+        }
+    }
+    let mut refined = vec![false; scans.len()];
+    refined[ties.reference] = true;
+    let rounds = if scans.len() > 2 { 2 } else { 1 };
+    for round in 0..rounds {
+        for s in 0..scans.len() {
+            if !ties.tied(s) || s == ties.reference {
+                continue;
+            }
+            let partner = |k: usize| k != s && ties.tied(k) && (round > 0 || refined[k]);
+            let others: Vec<Vector3<f64>> = (0..scans.len())
+                .filter(|&k| partner(k))
+                .flat_map(|k| scans[k].iter().map(move |q| (k, q)))
+                .map(|(k, q)| ties.local[k].apply(q))
+                .collect();
+            let (t, r) = tracing::info_span!("icp", scan = ids[s], round)
+                .in_scope(|| icp::refine(&scans[s], &others, ties.local[s], p));
+            let confirmed = r.converged && r.stem_overlap >= p.icp_min_stem_overlap;
+            if ties.method[s] == TieMethod::AsGiven
+                && p.mode == RegistrationMode::Auto
+                && !confirmed
+            {
+                // Nothing tied this scan, and as given it is off: left out, not an error.
+                ties.method[s] = TieMethod::Untied;
+                continue;
+            }
+            if ties.method[s] == TieMethod::AsGiven {
+                ties.reason[s] = None;
+            }
+            ties.local[s] = t;
+            ties.icp[s] = Some(r);
+            refined[s] = true;
+        }
+    }
 }
 
 fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
@@ -363,6 +800,9 @@ fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
         ));
     }
     for s in &r.scans {
+        if let Some(why) = s.reason.as_ref().filter(|_| s.method != TieMethod::Untied) {
+            r.reasons.push(format!("scan {}: {why}", s.scan));
+        }
         let Some(i) = s.icp.as_ref() else { continue };
         if !i.converged {
             r.reasons.push(format!(
@@ -434,10 +874,13 @@ fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -
     }
     out.scan = cloud.scan.clone();
     out.class = cloud.class.clone();
+    out.attrs = cloud.attrs.clone();
     out
 }
 
 struct TargetSolution {
+    /// Whether targets tied the scan (the reference always).
+    done: Vec<bool>,
     transforms: Vec<Similarity>,
     found: Vec<Vec<Sphere>>,
     matched: Vec<usize>,
@@ -501,17 +944,6 @@ fn register_targets(
             }
         }
     }
-    if let Some(s) = (0..n).find(|&s| !done[s]) {
-        return Err(Error::stage(
-            "register",
-            format!(
-                "scan {} shares fewer than 3 targets with the others ({} found there, {} in the map); set registration.targets or use mode \"icp\"",
-                ids[s],
-                centres[s].len(),
-                map.len()
-            ),
-        ));
-    }
     // Only targets seen twice or more tie scans together.
     let mut seen = vec![0usize; map.len()];
     for g in gid.iter().flatten().flatten() {
@@ -558,6 +990,7 @@ fn register_targets(
         .map(|v| (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt()))
         .collect();
     Ok(TargetSolution {
+        done,
         transforms,
         found,
         matched,
@@ -569,6 +1002,19 @@ fn register_targets(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`super::run`] with the default parameters but these registration ones.
+    fn run(
+        cloud: Cloud,
+        reg: &Registration,
+        p: &RegisterParams,
+    ) -> Result<(Cloud, RegistrationReport)> {
+        let params = Params {
+            register: p.clone(),
+            ..Default::default()
+        };
+        super::run(cloud, reg, &params)
+    }
 
     fn gcps(t: &Similarity) -> Vec<Gcp> {
         (0..8)
