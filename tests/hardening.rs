@@ -37,7 +37,7 @@ fn every_hostile_scan_is_refused_with_its_reason() {
             .to_string();
         eprintln!("{name}: {e}");
         assert!(e.contains(says), "{name}: {e:?} lacks {says:?}");
-        let e = tlscarbon::io::lasio::read_from(std::io::Cursor::new(bytes), 0, u64::MAX)
+        let e = tlscarbon::io::lasio::read_from(std::io::Cursor::new(bytes), 0, u64::MAX, true)
             .expect_err(name)
             .to_string();
         assert!(e.contains(says), "{name} (read): {e:?} lacks {says:?}");
@@ -62,7 +62,7 @@ fn fuzzer_findings_stay_fixed() {
         let bytes = std::fs::read(e.path()).unwrap();
         let r = tlscarbon::io::lasio::inspect_reader(std::io::Cursor::new(bytes.clone()));
         eprintln!("{}: {:?}", e.path().display(), r.as_ref().err());
-        let _ = tlscarbon::io::lasio::read_from(std::io::Cursor::new(bytes), 0, 1_000_000);
+        let _ = tlscarbon::io::lasio::read_from(std::io::Cursor::new(bytes), 0, 1_000_000, true);
     }
 }
 

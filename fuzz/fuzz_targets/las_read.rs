@@ -3,5 +3,5 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let _ = tlscarbon::io::lasio::read_from(std::io::Cursor::new(data.to_vec()), 0, 1_000_000);
+    let _ = tlscarbon::io::lasio::read_from(std::io::Cursor::new(data.to_vec()), 0, 1_000_000, true);
 });

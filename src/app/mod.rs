@@ -44,7 +44,7 @@ pub fn process(
             crate::crs::check_scan(&plan.plot.crs, io::declared_epsg(p)?)
                 .map_err(|e| crate::error::Error::invalid(format!("{}: {e}", p.display())))?;
         }
-        let c = io::read_scans(scans, max_points)?;
+        let c = io::read_scans(scans, max_points, plan.params.segment.export_points)?;
         let m = ReadMetrics {
             scans: scans.len(),
             points: c.len(),
@@ -60,7 +60,7 @@ pub fn register(
     plan: &RunPlan,
     max_points: u64,
 ) -> Result<(Cloud, RegistrationReport)> {
-    let cloud = io::read_scans(scans, max_points)?;
+    let cloud = io::read_scans(scans, max_points, true)?;
     register::run(cloud, &plan.control, &plan.params)
 }
 

@@ -20,8 +20,8 @@ pub fn declared(path: &Path) -> Result<u64> {
 }
 
 /// Reads all point clouds of an E57 file, refusing more than `max_points` points (counted
-/// from the declared records before any is read).
-pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+/// from the declared records before any is read); intensity and colour when `keep`.
+pub fn read(path: &Path, scan: u16, max_points: u64, keep: bool) -> Result<Cloud> {
     let bad = |e| bad(path, e);
     let mut reader = E57Reader::from_file(path).map_err(bad)?;
     let clouds = reader.pointclouds();
@@ -42,6 +42,9 @@ pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
                     if x.is_finite() && y.is_finite() && z.is_finite() =>
                 {
                     pts.push([x, y, z]);
+                    if !keep {
+                        continue;
+                    }
                     // The crate scales intensity and colour to 0–1; LAS keeps 16 bits.
                     attrs.intensity.push(p.intensity.map_or(0, to_u16));
                     let c = p.color.map_or([0.0; 3], |c| [c.red, c.green, c.blue]);

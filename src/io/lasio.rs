@@ -413,12 +413,13 @@ fn check_chunks<R: Read + Seek>(
     Ok(())
 }
 
-/// Reads every point, in 1 M-point chunks, into a cloud (origin from the header bounds).
-/// A file holding more than `max_points` is refused before it outgrows the caller's memory.
-pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+/// Reads every point, in 1 M-point chunks, into a cloud (origin from the header bounds), with
+/// intensity, GPS time and colour when `attrs`. A file holding more than `max_points` is
+/// refused before it outgrows the caller's memory.
+pub fn read(path: &Path, scan: u16, max_points: u64, attrs: bool) -> Result<Cloud> {
     let file =
         std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
-    read_from(BufReader::new(file), scan, max_points).map_err(|e| match e {
+    read_from(BufReader::new(file), scan, max_points, attrs).map_err(|e| match e {
         Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
         other => other,
     })
@@ -429,6 +430,7 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
     mut r: R,
     scan: u16,
     max_points: u64,
+    attrs: bool,
 ) -> Result<Cloud> {
     let checked = check(&mut r)?;
     if checked.count > max_points {
@@ -457,13 +459,15 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
         for (((x, y), z), c) in buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification()) {
             cloud.push_world([x, y, z], scan, c);
         }
-        let a = &mut cloud.attrs;
-        a.intensity.extend(buf.intensity());
-        if let Some(t) = buf.gps_time() {
-            a.gps_time.extend(t);
-        }
-        if let Some(c) = buf.rgb() {
-            a.rgb.extend(c.map(|(r, g, b)| [r, g, b]));
+        if attrs {
+            let a = &mut cloud.attrs;
+            a.intensity.extend(buf.intensity());
+            if let Some(t) = buf.gps_time() {
+                a.gps_time.extend(t);
+            }
+            if let Some(c) = buf.rgb() {
+                a.rgb.extend(c.map(|(r, g, b)| [r, g, b]));
+            }
         }
         if cloud.len() as u64 > max_points {
             return Err(bad(format!(

@@ -92,7 +92,7 @@ pub fn inspect(path: &Path, max_points: u64) -> Result<(CloudFormat, lasio::Scan
         CloudFormat::Las => return Ok((format, lasio::inspect(path)?)),
         CloudFormat::Ascii => ascii::summary(path, max_points).map_err(named)?,
         CloudFormat::Ply | CloudFormat::E57 => {
-            let c = read_as(format, path, 0, max_points).map_err(named)?;
+            let c = read_as(format, path, 0, max_points, false).map_err(named)?;
             let (lo, hi) = c
                 .bounds()
                 .ok_or_else(|| Error::Format(format!("{}: no points", path.display())))?;
@@ -118,27 +118,40 @@ pub fn inspect(path: &Path, max_points: u64) -> Result<(CloudFormat, lasio::Scan
 
 /// Reads any supported cloud by extension, refusing one of more than `max_points` points.
 pub fn read_cloud(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
-    read_as(CloudFormat::of(path)?, path, scan, max_points)
+    read_as(CloudFormat::of(path)?, path, scan, max_points, true)
 }
 
-/// Reads a cloud of a known format, whatever its file name.
-fn read_as(format: CloudFormat, path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
+/// Reads a cloud of a known format, whatever its file name; `attrs`: keep intensity, time and
+/// colour (only exported clouds show them, and they cost up to 16 bytes a point).
+fn read_as(
+    format: CloudFormat,
+    path: &Path,
+    scan: u16,
+    max_points: u64,
+    attrs: bool,
+) -> Result<Cloud> {
     match format {
-        CloudFormat::Las => lasio::read(path, scan, max_points),
+        CloudFormat::Las => lasio::read(path, scan, max_points, attrs),
         CloudFormat::Ascii => ascii::read(path, scan, max_points),
         CloudFormat::Ply => ply::read(path, scan, max_points),
-        CloudFormat::E57 => e57::read(path, scan, max_points),
+        CloudFormat::E57 => e57::read(path, scan, max_points, attrs),
     }
 }
 
-/// Reads several scans into one cloud in the frame of the first; `max_points` bounds them all.
-pub(crate) fn read_scans(paths: &[impl AsRef<Path>], max_points: u64) -> Result<Cloud> {
+/// Reads several scans into one cloud in the frame of the first; `max_points` bounds them all;
+/// `attrs` as for [`read_as`].
+pub(crate) fn read_scans(
+    paths: &[impl AsRef<Path>],
+    max_points: u64,
+    attrs: bool,
+) -> Result<Cloud> {
     let mut all: Option<Cloud> = None;
     for (i, p) in paths.iter().enumerate() {
         let left = max_points.saturating_sub(all.as_ref().map_or(0, |a| a.len() as u64));
         let scan =
             u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
-        let c = read_cloud(p.as_ref(), scan, left)?;
+        let path = p.as_ref();
+        let c = read_as(CloudFormat::of(path)?, path, scan, left, attrs)?;
         match &mut all {
             None => all = Some(c),
             Some(a) => a.append(&c),

@@ -38,7 +38,8 @@ pub fn run(
 ) -> Result<Output> {
     let p = &plan.params;
     if !p.segment.export_points {
-        // Only exported clouds show intensity, time and colour; the stages never read them.
+        // Only exported clouds show intensity, time and colour; the stages never read them
+        // (`app::process` does not read them then; a caller's cloud may carry them).
         cloud.attrs = crate::cloud::Attrs::default();
     }
     let n_in = cloud.len();

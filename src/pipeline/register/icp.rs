@@ -39,9 +39,31 @@ const COMMON_M: f64 = 1.0;
 const MIN_COMMON: usize = 50;
 
 /// Surface samples with their normals.
-struct Surface {
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Surface {
     points: Vec<Vector3<f64>>,
     normals: Vec<Vector3<f64>>,
+}
+
+impl Surface {
+    /// The stable surfaces of a scan at the finest ICP voxel: what ICP matches, computed once
+    /// per scan (a few % of a dense scan's points).
+    pub(crate) fn of(points: &[Vector3<f64>], p: &RegisterParams) -> Surface {
+        stable(points, p.icp_voxel_m, p)
+    }
+
+    /// The samples moved by `t` (normals turned).
+    pub(crate) fn moved(&self, t: &Similarity) -> Surface {
+        Surface {
+            points: self.points.iter().map(|q| t.apply(q)).collect(),
+            normals: self.normals.iter().map(|n| t.rotation * n).collect(),
+        }
+    }
+
+    pub(crate) fn append(&mut self, other: Surface) {
+        self.points.extend(other.points);
+        self.normals.extend(other.normals);
+    }
 }
 
 /// Voxel centroids of `points` that lie on stable surfaces, with normals.
@@ -73,20 +95,18 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
     Surface { points, normals }
 }
 
-/// Refines `init` (source → target frame). Levels shrink voxel and correspondence distance
-/// together so a coarse level can absorb decimetres and the last one resolves millimetres.
+/// Refines `init` (source → target frame) on the scans' stable surfaces ([`Surface::of`]).
+/// Levels shrink voxel and correspondence distance together so a coarse level can absorb
+/// decimetres and the last one resolves millimetres; each level thins the source (normals
+/// there are local, the level only sets how far a correspondence may be).
 pub(crate) fn refine(
-    source: &[Vector3<f64>],
-    target: &[Vector3<f64>],
+    all_src: &Surface,
+    tgt: &Surface,
     init: Similarity,
     p: &RegisterParams,
 ) -> (Similarity, IcpReport) {
     let mut t = init;
     let mut report = IcpReport::default();
-    // Stable surfaces and their normals once, at the finest voxel; each level then thins the
-    // source (normals there are local, the level only sets how far a correspondence may be).
-    let tgt = stable(target, p.icp_voxel_m, p);
-    let all_src = stable(source, p.icp_voxel_m, p);
     let f32s: Vec<[f32; 3]> = tgt
         .points
         .iter()
@@ -96,11 +116,11 @@ pub(crate) fn refine(
         return (t, report);
     };
     for (voxel, max_d) in p.icp_levels() {
-        let src = thin(&all_src, voxel);
+        let src = thin(all_src, voxel);
         let mut last = f64::INFINITY;
         for _ in 0..p.icp_max_iterations {
             report.iterations += 1;
-            let Some((step, rmse, pairs)) = iterate(&src, &tgt, &index, &t, max_d, p.icp_trim)
+            let Some((step, rmse, pairs)) = iterate(&src, tgt, &index, &t, max_d, p.icp_trim)
             else {
                 break;
             };
@@ -114,7 +134,7 @@ pub(crate) fn refine(
             last = rmse;
         }
     }
-    report.stem_overlap = stem_overlap(&all_src, &tgt, &index, &t);
+    report.stem_overlap = stem_overlap(all_src, tgt, &index, &t);
     let delta = t.compose(&inverse(&init));
     report.correction_deg = delta.angle_deg();
     report.correction_m = delta.translation.norm();

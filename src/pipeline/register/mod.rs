@@ -403,7 +403,6 @@ pub fn run(
         .collect::<BTreeSet<_>>()
         .into_iter()
         .collect();
-    let scans = split(&cloud, &ids);
     let n = ids.len();
     let mut report = RegistrationReport {
         mode: p.mode,
@@ -425,7 +424,7 @@ pub fn run(
         .collect();
     let mut ties = Ties::new(n, p.mode, priors, o);
     if p.mode.uses_targets() && n > 1 {
-        let t = register_targets(&scans, &ids, reg, o, p)?;
+        let t = register_targets(&cloud, &ids, reg, o, p)?;
         ties.take_targets(&t);
         report.targets = t.residuals;
         let d: Vec<f64> = report.targets.iter().map(|r| r.d).collect();
@@ -459,10 +458,9 @@ pub fn run(
     } else {
         Vec::new()
     };
-    if p.mode.refines() {
-        refine_all(&scans, &ids, &mut ties, p);
+    if p.mode.refines() && n > 1 {
+        refine_all(&surfaces(&cloud, &ids, p), &ids, &mut ties, p);
     }
-    drop(scans);
     ties.check_stems(&maps, p.stem_match_tolerance_m);
     ties.check_priors();
     report.reference_scan = ids[ties.reference];
@@ -529,7 +527,7 @@ pub fn run(
     } else {
         cloud.select(&kept)
     };
-    Ok((transform_cloud(&cloud, |s| &full[slot[&s]]), report))
+    Ok((transform_cloud(cloud, |s| &full[slot[&s]]), report))
 }
 
 /// Per scan: its transform into the reference scan's frame (local coordinates) and what tied it.
@@ -616,12 +614,20 @@ impl Ties {
             let Some(e) = self.expected(s) else { continue };
             let (d, turn) = e.miss(&self.local[s]);
             if !e.admits(&self.local[s]) {
-                self.reason[s] = Some(format!(
+                self.fault(s, format!(
                     "registered {d:.1} m and {turn:.1}° from its field prior (tolerance {:.1} m, {:.0}°): the prior or the registration is wrong",
                     e.tolerance_m, e.tolerance_deg
                 ));
             }
         }
+    }
+
+    /// Adds a QC fault to a tied scan's reason (the QC fails it).
+    fn fault(&mut self, s: usize, why: String) {
+        self.reason[s] = Some(match self.reason[s].take() {
+            Some(r) => format!("{r}; {why}"),
+            None => why,
+        });
     }
 
     fn untied(&self) -> impl Iterator<Item = usize> + '_ {
@@ -708,28 +714,36 @@ impl Ties {
     /// RMS distance of each stem-tied scan's matched stems to the map after the final
     /// transform: stems and ICP are independent cues, they must agree.
     fn check_stems(&mut self, maps: &[stems::StemMap], tol: f64) {
-        for (s, pairs) in self.stem_pairs.iter().enumerate() {
-            if pairs.is_empty() {
+        for (s, map) in maps.iter().enumerate() {
+            let Some(rmse) = self.stem_rmse_of(s, map) else {
                 continue;
-            }
-            // In plan: each scan's own terrain puts breast height decimetres apart.
-            let d2: f64 = pairs
-                .iter()
-                .map(|&(i, j)| {
-                    let q = self.local[s].apply(&maps[s].centres[j]);
-                    (self.stem_map.centres[i].xy() - q.xy()).norm_squared()
-                })
-                .sum();
-            let rmse = (d2 / pairs.len() as f64).sqrt();
+            };
             self.stem_rmse[s] = Some(rmse);
             if rmse > tol {
-                self.reason[s] = Some(format!(
+                self.fault(s, format!(
                     "its stems sit {:.0} mm from the others' after ICP (more than {:.0} mm): the cues disagree",
                     rmse * 1e3,
                     tol * 1e3
                 ));
             }
         }
+    }
+
+    /// RMS plan distance of scan `s`'s matched stems (its own `map`) to the map's; none when
+    /// no stem tied it. In plan: each scan's own terrain puts breast height decimetres apart.
+    fn stem_rmse_of(&self, s: usize, map: &stems::StemMap) -> Option<f64> {
+        let pairs = &self.stem_pairs[s];
+        if pairs.is_empty() {
+            return None;
+        }
+        let d2: f64 = pairs
+            .iter()
+            .map(|&(i, j)| {
+                let q = self.local[s].apply(&map.centres[j]);
+                (self.stem_map.centres[i].xy() - q.xy()).norm_squared()
+            })
+            .sum();
+        Some((d2 / pairs.len() as f64).sqrt())
     }
 }
 
@@ -749,7 +763,7 @@ fn stem_maps(cloud: &Cloud, ids: &[u16], params: &Params) -> Vec<stems::StemMap>
 /// the scans refined before it (a coarse stem tie is centimetres off, a poor partner), then,
 /// with three scans or more, against all the others refined. In mode `auto` a scan still
 /// untied tries its pose as given and keeps it only if ICP converges onto the others' stems.
-fn refine_all(scans: &[Vec<Vector3<f64>>], ids: &[u16], ties: &mut Ties, p: &RegisterParams) {
+fn refine_all(scans: &[icp::Surface], ids: &[u16], ties: &mut Ties, p: &RegisterParams) {
     if p.mode == RegistrationMode::Auto {
         for s in ties.untied().collect::<Vec<_>>() {
             ties.method[s] = TieMethod::AsGiven;
@@ -764,11 +778,10 @@ fn refine_all(scans: &[Vec<Vector3<f64>>], ids: &[u16], ties: &mut Ties, p: &Reg
                 continue;
             }
             let partner = |k: usize| k != s && ties.tied(k) && (round > 0 || refined[k]);
-            let others: Vec<Vector3<f64>> = (0..scans.len())
-                .filter(|&k| partner(k))
-                .flat_map(|k| scans[k].iter().map(move |q| (k, q)))
-                .map(|(k, q)| ties.local[k].apply(q))
-                .collect();
+            let mut others = icp::Surface::default();
+            for k in (0..scans.len()).filter(|&k| partner(k)) {
+                others.append(scans[k].moved(&ties.local[k]));
+            }
             let (t, r) = tracing::info_span!("icp", scan = ids[s], round)
                 .in_scope(|| icp::refine(&scans[s], &others, ties.local[s], p));
             let confirmed = r.converged && r.stem_overlap >= p.icp_min_stem_overlap;
@@ -835,14 +848,22 @@ fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
     r.pass = r.reasons.is_empty();
 }
 
-/// Each scan's points in the merged cloud's local frame (f64).
-fn split(cloud: &Cloud, ids: &[u16]) -> Vec<Vec<Vector3<f64>>> {
-    let slot: HashMap<u16, usize> = ids.iter().enumerate().map(|(k, id)| (*id, k)).collect();
-    let mut out = vec![Vec::new(); ids.len()];
-    for (q, s) in cloud.xyz.iter().zip(&cloud.scan) {
-        out[slot[s]].push(Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64));
-    }
-    out
+/// Each scan's stable surfaces for ICP, one scan's points at a time.
+fn surfaces(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<icp::Surface> {
+    ids.iter()
+        .map(|id| icp::Surface::of(&points_of(cloud, *id), p))
+        .collect()
+}
+
+/// One scan's points in the merged cloud's local frame (f64), copied out one scan at a time.
+fn points_of(cloud: &Cloud, id: u16) -> Vec<Vector3<f64>> {
+    cloud
+        .xyz
+        .iter()
+        .zip(&cloud.scan)
+        .filter(|(_, s)| **s == id)
+        .map(|(q, _)| Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64))
+        .collect()
 }
 
 /// A local-frame transform (coordinates minus `o`) as a world-frame one.
@@ -853,29 +874,30 @@ fn to_world(t: &Similarity, o: &Vector3<f64>) -> Similarity {
     }
 }
 
-/// Applies a world-frame transform per scan; the new origin is the floored minimum of the
-/// result, as for any cloud, so the local coordinates keep their precision.
-fn transform_cloud<'a>(cloud: &Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -> Cloud {
+/// Applies a world-frame transform per scan, in place; the new origin is the floored minimum
+/// of the result, as for any cloud, so the local coordinates keep their precision.
+fn transform_cloud<'a>(mut cloud: Cloud, by_scan: impl Fn(u16) -> &'a Similarity) -> Cloud {
     let o = Vector3::from(cloud.origin);
-    let world = |i: usize| {
-        let q = cloud.xyz[i];
-        by_scan(cloud.scan[i]).apply(&(o + Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
+    let world = |q: &[f32; 3], s: u16| {
+        by_scan(s).apply(&(o + Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)))
     };
-    let origin = crate::cloud::floor_min((0..cloud.len()).map(|i| world(i).into()));
-    let mut out = Cloud::with_origin(origin);
-    out.xyz.reserve_exact(cloud.len());
-    for i in 0..cloud.len() {
-        let w = world(i);
-        out.xyz.push([
+    let origin = crate::cloud::floor_min(
+        cloud
+            .xyz
+            .iter()
+            .zip(&cloud.scan)
+            .map(|(q, s)| world(q, *s).into()),
+    );
+    for (q, s) in cloud.xyz.iter_mut().zip(&cloud.scan) {
+        let w = world(q, *s);
+        *q = [
             (w.x - origin[0]) as f32,
             (w.y - origin[1]) as f32,
             (w.z - origin[2]) as f32,
-        ]);
+        ];
     }
-    out.scan = cloud.scan.clone();
-    out.class = cloud.class.clone();
-    out.attrs = cloud.attrs.clone();
-    out
+    cloud.origin = origin;
+    cloud
 }
 
 struct TargetSolution {
@@ -891,24 +913,24 @@ struct TargetSolution {
 /// Targets per scan, scans joined one at a time to the growing target map (the scan with the
 /// most matches first), then all ties adjusted together.
 fn register_targets(
-    scans: &[Vec<Vector3<f64>>],
+    cloud: &Cloud,
     ids: &[u16],
     reg: &Registration,
     o: Vector3<f64>,
     p: &RegisterParams,
 ) -> Result<TargetSolution> {
-    let mut found: Vec<Vec<Sphere>> = Vec::with_capacity(scans.len());
-    let mut centres: Vec<Vec<Vector3<f64>>> = Vec::with_capacity(scans.len());
-    for (k, pts) in scans.iter().enumerate() {
+    let mut found: Vec<Vec<Sphere>> = Vec::with_capacity(ids.len());
+    let mut centres: Vec<Vec<Vector3<f64>>> = Vec::with_capacity(ids.len());
+    for &id in ids {
         let given: Vec<Vector3<f64>> = reg
             .targets
             .iter()
-            .filter(|t| t.scan == ids[k])
+            .filter(|t| t.scan == id)
             .map(|t| Vector3::new(t.x, t.y, t.z) - o)
             .collect();
         if given.is_empty() {
-            let s =
-                tracing::info_span!("targets", scan = ids[k]).in_scope(|| targets::detect(pts, p));
+            let s = tracing::info_span!("targets", scan = id)
+                .in_scope(|| targets::detect(&points_of(cloud, id), p));
             centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());
             found.push(s);
         } else {
@@ -916,7 +938,7 @@ fn register_targets(
             found.push(Vec::new());
         }
     }
-    let n = scans.len();
+    let n = ids.len();
     let mut transforms = vec![Similarity::default(); n];
     let mut gid: Vec<Vec<Option<usize>>> = centres.iter().map(|c| vec![None; c.len()]).collect();
     let mut map: Vec<Vector3<f64>> = centres[0].clone();
