@@ -1082,7 +1082,8 @@ fn wood_scene(spec: &WoodPlotSpec) -> (Vec<[f64; 3]>, Vec<WoodTruth>, Vec<[f64; 
 pub struct CampaignSpec {
     /// The plot, its stations, angular step and range noise.
     pub plot: WoodPlotSpec,
-    /// Sphere targets, 1.0–1.8 m above the ground, anywhere in the plot (0 for none).
+    /// Sphere targets, 1.0–1.8 m above the ground, anywhere in the plot 2 m or more from the
+    /// stations (0 for none).
     pub spheres: usize,
     /// Their radius (m).
     pub sphere_radius_m: f64,
@@ -1135,8 +1136,12 @@ pub fn campaign(spec: &CampaignSpec) -> Campaign {
             rng.random_range(1.0..w * 1.3),
             rng.random_range(1.0..h * 1.3),
         );
-        // Clear of the stems (trees stand within 1 m of a 5 m grid's nodes at 4.5 + 5k).
-        if trees.iter().all(|t| (t.x - x).hypot(t.y - y) > 0.8) {
+        // Clear of the stems, and 2 m or more from every station.
+        let clear = trees.iter().all(|t| (t.x - x).hypot(t.y - y) > 0.8)
+            && stations
+                .iter()
+                .all(|st| (st[0] - x).hypot(st[1] - y) >= 2.0);
+        if clear {
             let c = [x, y, x * tilt + rng.random_range(1.0..1.8)];
             scene.extend(sphere(c, spec.sphere_radius_m, 0.003));
             spheres.push(c);

@@ -508,3 +508,41 @@ fn field_priors_restrict_the_search_and_a_wrong_one_is_reported() {
         r.reasons
     );
 }
+
+/// Five stations of a 20-tree plot with six 7.25 cm spheres (2–25 m from the stations), each
+/// scan in its own frame, mode `auto`: at the 0.04° step every scan is tied by its targets; at
+/// the quick 0.12° step the spheres beyond ~10 m are too sparse for the detector (≥ 30 inliers)
+/// and the scans are tied by their stems instead. Either way every scan lands.
+#[test]
+fn a_campaign_with_spheres_registers_at_both_steps() {
+    for (step, by) in [
+        (0.04, register::TieMethod::Targets),
+        (0.12, register::TieMethod::Stems),
+    ] {
+        let c = synth::campaign(&synth::CampaignSpec {
+            plot: synth::WoodPlotSpec {
+                seed: 4,
+                trees: 20,
+                step_deg: step,
+                leaves: 300,
+                needles: 200,
+                ..Default::default()
+            },
+            spheres: 6,
+            ..Default::default()
+        });
+        let report = register_campaign(&c, r#"{"mode":"auto"}"#).unwrap();
+        for (k, s) in report.scans.iter().enumerate() {
+            let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &report, k));
+            eprintln!(
+                "{step}°: scan {k}: {:?}, {} targets found, {} matched, {} stems matched, error at 20 m {mm:.1} mm",
+                s.method, s.targets_found, s.targets_matched, s.stems_matched
+            );
+            if k != report.reference_scan as usize {
+                assert_eq!(s.method, by, "{step}°: scan {k}");
+            }
+            assert!(mm <= 5.0, "{step}°: scan {k}: {mm} mm at 20 m");
+        }
+        assert!(report.pass, "{:?}", report.reasons);
+    }
+}

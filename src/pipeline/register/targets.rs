@@ -43,7 +43,7 @@ pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere>
             (curvature > 0.002).then(|| s.normal())
         })
         .collect();
-    let peaks = vote_peaks(&sample, &normals, r, p.target_min_points);
+    let peaks = vote_peaks(&sample, &normals, r, FEWEST_VOTES);
     let near = gather(points, &peaks, 1.6 * r);
     let mut found: Vec<Sphere> = peaks
         .par_iter()
@@ -68,6 +68,15 @@ pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere>
     });
     kept
 }
+
+/// Fewest centre votes of a peak worth verifying: a quick scan's far target has few points to
+/// vote (the fit then asks `register.target_min_points` inliers).
+const FEWEST_VOTES: usize = 8;
+/// Largest inlier RMS, as a share of the inlier band, of a target's fit.
+const MAX_BAND_RMS: f64 = 0.45;
+/// Vote peaks verified, most votes first: a leafy plot's curved patches make hundreds, and a
+/// sparse target's peak must still be among those verified.
+const MAX_PEAKS: usize = 2000;
 
 fn key(v: &Vector3<f64>, cell: f64) -> u64 {
     VoxelKey::of([v.x, v.y, v.z], cell).0
@@ -132,7 +141,7 @@ fn vote_peaks(
         }
     }
     peaks.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-    peaks.into_iter().take(200).map(|p| p.2).collect()
+    peaks.into_iter().take(MAX_PEAKS).map(|p| p.2).collect()
 }
 
 /// The raw points within `radius` of each centre, in one pass: every centre is entered in the
@@ -182,6 +191,7 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
     let r = p.target_radius_m;
     let tol = p.target_inlier_m;
     let mut c = *start;
+    let least = p.target_min_points;
     // Shrinking inlier band: wide first so a rough start can move, then the working tolerance.
     for band in [4.0 * tol, 2.0 * tol, tol, tol] {
         let shell: Vec<Vector3<f64>> = near
@@ -189,7 +199,7 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
             .filter(|q| ((*q - c).norm() - r).abs() <= band)
             .copied()
             .collect();
-        if shell.len() < p.target_min_points {
+        if shell.len() < least {
             return None;
         }
         c = fit_fixed(&shell, c, r)?;
@@ -199,7 +209,7 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
         .filter(|q| ((*q - c).norm() - r).abs() <= tol)
         .copied()
         .collect();
-    if inliers.len() < p.target_min_points {
+    if inliers.len() < least {
         return None;
     }
     let outside = near
@@ -228,6 +238,11 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
         .sum::<f64>()
         / inliers.len() as f64)
         .sqrt();
+    // A sphere's residuals gather at zero (range noise); clutter that happens to fit — twigs,
+    // leaves, needles — fills the inlier band evenly (RMS ≈ band / √3 = 0.58 band).
+    if rmse > MAX_BAND_RMS * tol {
+        return None;
+    }
     Some(Sphere {
         centre: [c.x, c.y, c.z],
         radius_m: rf,
