@@ -423,6 +423,7 @@ pub fn run(
         .map(|id| reg.stations.iter().find(|st| st.scan == *id).cloned())
         .collect();
     let mut ties = Ties::new(n, p.mode, priors, o);
+    ties.fixed_reference = !reg.gcps.is_empty();
     if p.mode.uses_targets() && n > 1 {
         let t = register_targets(&cloud, &ids, reg, o, p)?;
         ties.take_targets(&t);
@@ -535,6 +536,8 @@ struct Ties {
     /// The scan whose frame the others are put in: the first, unless marker-free registration
     /// starts from the scan with the most stems.
     reference: usize,
+    /// Control points are given in the first scan's frame: it stays the reference.
+    fixed_reference: bool,
     local: Vec<Similarity>,
     method: Vec<TieMethod>,
     reason: Vec<Option<String>>,
@@ -570,6 +573,7 @@ impl Ties {
         }
         Ties {
             reference: 0,
+            fixed_reference: false,
             local: vec![Similarity::default(); n],
             method,
             reason: vec![None; n],
@@ -653,7 +657,7 @@ impl Ties {
     /// Ties the untied scans by their stems, one at a time (the best-matched first) onto the
     /// stems of the scans tied so far.
     fn take_stems(&mut self, maps: &[stems::StemMap], p: &RegisterParams) {
-        if self.untied().count() + 1 == maps.len() {
+        if self.untied().count() + 1 == maps.len() && !self.fixed_reference {
             // Nothing tied yet: start from the scan with the most stems (the first on a tie).
             let best = (0..maps.len())
                 .max_by_key(|&s| (maps[s].centres.len(), std::cmp::Reverse(s)))
