@@ -156,6 +156,31 @@ pub struct Context<'a> {
     pub inlier_m: f64,
 }
 
+impl<'a> Context<'a> {
+    /// The plot's context after the ground and stem stages; `spacing_m` is the stem slice's
+    /// point spacing, which widens the inlier distance on sparse scans.
+    pub(crate) fn new(
+        cloud: &'a Cloud,
+        ground: &'a crate::pipeline::ground::Ground,
+        index: &'a Index,
+        p: &'a crate::params::Params,
+        spacing_m: f32,
+    ) -> Context<'a> {
+        Context {
+            cloud,
+            hag: &ground.hag,
+            index,
+            dtm: &ground.dtm,
+            dbh: &p.dbh,
+            stems: &p.stems,
+            inlier_m: p
+                .dbh
+                .inlier_m
+                .max(p.dbh.inlier_spacing_factor * spacing_m as f64),
+        }
+    }
+}
+
 /// Straight axis: x = x0 + ax·(z − z0), y = y0 + ay·(z − z0), z local.
 #[derive(Clone, Copy, Debug)]
 struct Axis {

@@ -71,19 +71,7 @@ pub fn run(
     let (cands, sm) = run.stage("stems", 0.45, cloud.len(), || {
         Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems))
     })?;
-    let inlier_m = p
-        .dbh
-        .inlier_m
-        .max(p.dbh.inlier_spacing_factor * sm.spacing_m as f64);
-    let ctx = dbh::Context {
-        cloud: &cloud,
-        hag: &g.hag,
-        index: &index,
-        dtm: &g.dtm,
-        dbh: &p.dbh,
-        stems: &p.stems,
-        inlier_m,
-    };
+    let ctx = dbh::Context::new(&cloud, &g, &index, p, sm.spacing_m);
     let (stems, dm) = run.stage("dbh", 0.6, cands.len(), || Ok(dbh::fit_all(&cands, &ctx)))?;
     drop(cands);
     let (members, _) = run.stage("segment", 0.7, cloud.len(), || {

@@ -425,7 +425,7 @@ pub fn run(
     let mut ties = Ties::new(n, p.mode, priors, o);
     ties.fixed_reference = !reg.gcps.is_empty();
     if p.mode.uses_targets() && n > 1 {
-        let t = register_targets(&cloud, &ids, reg, o, p)?;
+        let t = register_targets(&cloud, &ids, reg, o, p);
         ties.take_targets(&t);
         report.targets = t.residuals;
         let d: Vec<f64> = report.targets.iter().map(|r| r.d).collect();
@@ -922,7 +922,7 @@ fn register_targets(
     reg: &Registration,
     o: Vector3<f64>,
     p: &RegisterParams,
-) -> Result<TargetSolution> {
+) -> TargetSolution {
     let mut found: Vec<Vec<Sphere>> = Vec::with_capacity(ids.len());
     let mut centres: Vec<Vec<Vector3<f64>>> = Vec::with_capacity(ids.len());
     for &id in ids {
@@ -1015,14 +1015,14 @@ fn register_targets(
         .iter()
         .map(|v| (!v.is_empty()).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt()))
         .collect();
-    Ok(TargetSolution {
+    TargetSolution {
         done,
         transforms,
         found,
         matched,
         per_scan_rmse,
         residuals,
-    })
+    }
 }
 
 #[cfg(test)]

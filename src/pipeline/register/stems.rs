@@ -21,7 +21,9 @@ pub(crate) struct StemMap {
 /// The stems of one scan through the plot's own chain (clean → ground → stems → DBH), so the
 /// stems a scan contributes are those its processing would find. A scan whose chain fails
 /// (too few points, no ground) has no stems.
-pub(crate) fn stem_map(scan: Cloud, p: &Params) -> StemMap {
+pub(crate) fn stem_map(mut scan: Cloud, p: &Params) -> StemMap {
+    // Its intensity and colour would only be averaged by the subsampling and dropped.
+    scan.attrs = Default::default();
     let Ok((cleaned, _)) = clean::run(scan, &p.clean, &p.noise) else {
         return StemMap::default();
     };
@@ -33,18 +35,7 @@ pub(crate) fn stem_map(scan: Cloud, p: &Params) -> StemMap {
         return StemMap::default();
     };
     let (cands, sm) = stems::detect(cloud, &g.hag, index, &cleaned.strict, &p.stems);
-    let ctx = dbh::Context {
-        cloud,
-        hag: &g.hag,
-        index,
-        dtm: &g.dtm,
-        dbh: &p.dbh,
-        stems: &p.stems,
-        inlier_m: p
-            .dbh
-            .inlier_m
-            .max(p.dbh.inlier_spacing_factor * sm.spacing_m as f64),
-    };
+    let ctx = dbh::Context::new(cloud, &g, index, p, sm.spacing_m);
     let (found, _) = dbh::fit_all(&cands, &ctx);
     let mut map = StemMap::default();
     for s in found.iter().filter(|s| s.dbh.diameter_cm > 0.0) {
