@@ -514,11 +514,8 @@ fn field_priors_restrict_the_search_and_a_wrong_one_is_reported() {
 /// the quick 0.12° step the spheres beyond ~10 m are too sparse for the detector (≥ 30 inliers)
 /// and the scans are tied by their stems instead. Either way every scan lands.
 #[test]
-fn a_campaign_with_spheres_registers_at_both_steps() {
-    for (step, by) in [
-        (0.04, register::TieMethod::Targets),
-        (0.12, register::TieMethod::Stems),
-    ] {
+fn a_campaign_with_spheres_registers_by_its_targets_at_both_steps() {
+    for step in [0.04, 0.12] {
         let c = synth::campaign(&synth::CampaignSpec {
             plot: synth::WoodPlotSpec {
                 seed: 4,
@@ -539,10 +536,18 @@ fn a_campaign_with_spheres_registers_at_both_steps() {
                 s.method, s.targets_found, s.targets_matched, s.stems_matched
             );
             if k != report.reference_scan as usize {
-                assert_eq!(s.method, by, "{step}°: scan {k}");
+                assert_eq!(s.method, register::TieMethod::Targets, "{step}°: scan {k}");
             }
             assert!(mm <= 5.0, "{step}°: scan {k}: {mm} mm at 20 m");
         }
         assert!(report.pass, "{:?}", report.reasons);
+        // Far targets count: a 0.12° scan puts a dozen points on a sphere at 20 m.
+        let far = report
+            .targets
+            .iter()
+            .filter_map(|t| t.fit.as_ref()?.range_m)
+            .fold(0.0, f64::max);
+        eprintln!("{step}°: farthest target tying scans {far:.1} m from its scanner");
+        assert!(far >= 20.0, "{step}°: farthest tie {far} m");
     }
 }

@@ -31,8 +31,20 @@ pub struct RegisterParams {
     pub target_radius_tol_m: f64,
     /// Half-width of the inlier shell around a sphere's surface (m).
     pub target_inlier_m: f64,
-    /// Fewest inlier points for a sphere to count as a target.
+    /// Fewest inlier points for a sphere to count as a target; a far target in a scan taken
+    /// in the scanner's own frame needs only `target_expected_share` of the hits its range and
+    /// the scan's density give it, and at least `target_least_points`.
     pub target_min_points: usize,
+    /// Share of its expected hits (π r² / range² × the scan's points per steradian) a target
+    /// must have as inliers: occlusion and grazing rays lose some, clutter rarely fits that many.
+    pub target_expected_share: f64,
+    /// Fewest inliers of any target, however far: fewer cannot reject a chance fit.
+    pub target_least_points: usize,
+    /// Highest a sparse target's centre (fewer than `target_min_points` inliers, or found from
+    /// a range seed) may sit over the floor within 1–2 m of it (m): targets stand on tripods,
+    /// poles or stumps, and round clumps of foliage in the crowns fit a dozen points as well as
+    /// a far sphere does.
+    pub target_max_height_m: f64,
     /// Two target constellations agree when their pairwise distances differ by less (m).
     pub match_tolerance_m: f64,
     /// QC pass/fail threshold on the target RMSE and the georeferencing check RMSE (m).
@@ -78,6 +90,9 @@ impl Default for RegisterParams {
             target_radius_tol_m: 0.01,
             target_inlier_m: 0.005,
             target_min_points: 30,
+            target_expected_share: 0.5,
+            target_least_points: 8,
+            target_max_height_m: 3.0,
             match_tolerance_m: 0.02,
             max_rmse_m: 0.01,
             icp_voxel_m: 0.02,
@@ -132,6 +147,24 @@ impl RegisterParams {
             "register.target_min_points",
             self.target_min_points,
             3,
+            1_000_000,
+        );
+        c.range(
+            "register.target_expected_share",
+            self.target_expected_share,
+            0.0,
+            1.0,
+        );
+        c.range(
+            "register.target_max_height_m",
+            self.target_max_height_m,
+            0.0,
+            100.0,
+        );
+        c.count(
+            "register.target_least_points",
+            self.target_least_points,
+            5,
             1_000_000,
         );
         c.range(
@@ -860,6 +893,25 @@ fn surfaces(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<icp::Surface>
 }
 
 /// One scan's points in the merged cloud's local frame (f64), copied out one scan at a time.
+/// The scanner of a scan exported in its own frame (origin at the scanner, as TLS software
+/// writes single scans), local coordinates being the world's minus `o`: the origin when it
+/// lies inside the scan's plan extent and within 5 m of its height range, else unknown.
+fn own_scanner(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<targets::Scanner> {
+    let at = -o;
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for q in points {
+        lo = lo.inf(q);
+        hi = hi.sup(q);
+    }
+    let inside = at.x > lo.x && at.x < hi.x && at.y > lo.y && at.y < hi.y;
+    if !inside || at.z < lo.z - 5.0 || at.z > hi.z + 5.0 {
+        return None;
+    }
+    let per_sr = targets::angular_density(points, &at)?;
+    Some(targets::Scanner { at, per_sr })
+}
+
 fn points_of(cloud: &Cloud, id: u16) -> Vec<Vector3<f64>> {
     cloud
         .xyz
@@ -933,8 +985,10 @@ fn register_targets(
             .map(|t| Vector3::new(t.x, t.y, t.z) - o)
             .collect();
         if given.is_empty() {
+            let points = points_of(cloud, id);
+            let scanner = own_scanner(&points, o);
             let s = tracing::info_span!("targets", scan = id)
-                .in_scope(|| targets::detect(&points_of(cloud, id), p));
+                .in_scope(|| targets::detect(&points, scanner.as_ref(), p));
             centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());
             found.push(s);
         } else {

@@ -23,10 +23,87 @@ pub struct Sphere {
     /// RMS of |p − c| − R over inliers at the nominal radius (m).
     pub rmse_m: f64,
     pub points: usize,
+    /// Distance from the scanner (m), where the scan's frame is the scanner's own.
+    pub range_m: Option<f64>,
 }
 
-/// Finds sphere targets of radius `p.target_radius_m` among `points`.
-pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere> {
+/// The scanner a scan was taken from, as far as the inlier count of a target depends on it.
+#[derive(Clone, Debug)]
+pub(crate) struct Scanner {
+    /// Its position, in the points' frame.
+    pub at: Vector3<f64>,
+    /// Points it recorded per steradian, per `BAND_M` of range (`angular_density`).
+    pub per_sr: Vec<f64>,
+}
+
+/// Width of the range bands of `Scanner::per_sr` (m).
+const BAND_M: f64 = 2.0;
+
+impl Scanner {
+    /// Inliers a target at `c` needs: the share `p.target_expected_share` of the hits a sphere
+    /// of radius r at range ρ receives (π r² / ρ² sr of the scanner's directions), between
+    /// `p.target_least_points` and `p.target_min_points`.
+    pub(crate) fn needs(&self, c: &Vector3<f64>, p: &RegisterParams) -> usize {
+        let r = p.target_radius_m;
+        let range = (c - self.at).norm().max(r);
+        let band = ((range / BAND_M) as usize).min(self.per_sr.len().saturating_sub(1));
+        let per_sr = self.per_sr.get(band).copied().unwrap_or(0.0);
+        let expected = per_sr * std::f64::consts::PI * r * r / (range * range);
+        ((p.target_expected_share * expected).ceil() as usize).clamp(
+            p.target_least_points,
+            p.target_min_points.max(p.target_least_points),
+        )
+    }
+}
+
+/// Points per steradian a scanner at `at` recorded, per range band: the upper quartile of the
+/// counts in the band's non-empty 0.5° cells of the sphere of directions (cells partly covered,
+/// at silhouettes, fall below it; a full cell holds one point per beam, or fewer where the
+/// cloud was thinned in space). A band with fewer than 50 cells takes the nearer band's value.
+pub(crate) fn angular_density(points: &[Vector3<f64>], at: &Vector3<f64>) -> Option<Vec<f64>> {
+    let a = 0.5f64.to_radians();
+    let mut cells: HashMap<(u32, i64, i64), u32, FastHash> = HashMap::with_hasher(FastHash);
+    for q in points {
+        let d = q - at;
+        let range = d.norm();
+        if !(1.0..1000.0).contains(&range) {
+            continue;
+        }
+        let el = (d.z / range).asin();
+        let az = d.y.atan2(d.x);
+        // Equal-area cells: azimuth cells widen with 1 / cos(elevation).
+        let key = (
+            (range / BAND_M) as u32,
+            (az * el.cos().max(0.05) / a).floor() as i64,
+            (el / a).floor() as i64,
+        );
+        *cells.entry(key).or_insert(0) += 1;
+    }
+    let bands = cells.keys().map(|k| k.0 as usize + 1).max()?;
+    let mut counts: Vec<Vec<u32>> = vec![Vec::new(); bands];
+    for ((b, _, _), n) in cells {
+        counts[b as usize].push(n);
+    }
+    let mut per_sr: Vec<f64> = Vec::with_capacity(bands);
+    for mut c in counts {
+        let value = if c.len() >= 50 {
+            let k = c.len() * 3 / 4;
+            *c.select_nth_unstable(k).1 as f64 / (a * a)
+        } else {
+            per_sr.last().copied().unwrap_or(0.0)
+        };
+        per_sr.push(value);
+    }
+    per_sr.iter().any(|v| *v > 0.0).then_some(per_sr)
+}
+
+/// Finds sphere targets of radius `p.target_radius_m` among `points`; with the scanner known
+/// a far target needs fewer inliers (`Scanner::needs`), else `p.target_min_points`.
+pub(crate) fn detect(
+    points: &[Vector3<f64>],
+    scanner: Option<&Scanner>,
+    p: &RegisterParams,
+) -> Vec<Sphere> {
     let r = p.target_radius_m;
     let voxel = (r / 6.0).max(0.004);
     let sample = voxel::centroids(points, voxel);
@@ -43,12 +120,29 @@ pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere>
             (curvature > 0.002).then(|| s.normal())
         })
         .collect();
-    let peaks = vote_peaks(&sample, &normals, r, FEWEST_VOTES);
+    let mut peaks = vote_peaks(&sample, &normals, r, FEWEST_VOTES);
+    let voted = peaks.len();
+    if let Some(s) = scanner {
+        peaks.extend(range_seeds(&sample, &index, &s.at, p));
+    }
     let near = gather(points, &peaks, 1.6 * r);
-    let mut found: Vec<Sphere> = peaks
-        .par_iter()
-        .zip(&near)
-        .filter_map(|(c, pts)| verify(pts, c, p))
+    let floor = Floor::of(points);
+    let mut found: Vec<Sphere> = (0..peaks.len())
+        .into_par_iter()
+        .filter_map(|k| {
+            let c = &peaks[k];
+            let least = scanner.map_or(p.target_min_points, |s| s.needs(c, p));
+            let mut t = verify(&near[k], c, least, p)?;
+            // A target its normals voted for with the full `target_min_points` stands on its
+            // fit anywhere; a sparse or seeded one, which a round clump of foliage can mimic,
+            // must stand near the ground as targets do.
+            let full = k < voted && t.points >= p.target_min_points;
+            if !full && floor.height(&Vector3::from(t.centre)) > p.target_max_height_m {
+                return None;
+            }
+            t.range_m = scanner.map(|s| (Vector3::from(t.centre) - s.at).norm());
+            Some(t)
+        })
         .collect();
     found.sort_by(|a, b| {
         b.points
@@ -69,8 +163,43 @@ pub(crate) fn detect(points: &[Vector3<f64>], p: &RegisterParams) -> Vec<Sphere>
     kept
 }
 
+/// The floor per 1 m plan cell: the lowest height with 5 points within 0.2 m above it, so
+/// that sparse below-ground returns (multipath) do not count as the ground.
+struct Floor(HashMap<(i64, i64), f64, FastHash>);
+
+impl Floor {
+    fn of(points: &[Vector3<f64>]) -> Floor {
+        let mut cells: HashMap<(i64, i64), Vec<f32>, FastHash> = HashMap::with_hasher(FastHash);
+        for q in points {
+            cells
+                .entry((q.x.floor() as i64, q.y.floor() as i64))
+                .or_default()
+                .push(q.z as f32);
+        }
+        let floors = cells
+            .into_iter()
+            .filter_map(|(k, mut z)| {
+                z.sort_unstable_by(f32::total_cmp);
+                let low = z.windows(5).find(|w| w[4] - w[0] <= 0.2)?[0];
+                Some((k, low as f64))
+            })
+            .collect();
+        Floor(floors)
+    }
+
+    /// Height of `c` over the lowest point within the 3 × 3 cells around it.
+    fn height(&self, c: &Vector3<f64>) -> f64 {
+        let (x, y) = (c.x.floor() as i64, c.y.floor() as i64);
+        let low = (-1..=1)
+            .flat_map(|dx| (-1..=1).map(move |dy| (x + dx, y + dy)))
+            .filter_map(|k| self.0.get(&k))
+            .fold(f64::INFINITY, |a, b| a.min(*b));
+        c.z - low
+    }
+}
+
 /// Fewest centre votes of a peak worth verifying: a quick scan's far target has few points to
-/// vote (the fit then asks `register.target_min_points` inliers).
+/// vote (the fit then asks the inliers `Scanner::needs`).
 const FEWEST_VOTES: usize = 8;
 /// Largest inlier RMS, as a share of the inlier band, of a target's fit.
 const MAX_BAND_RMS: f64 = 0.45;
@@ -84,6 +213,47 @@ fn key(v: &Vector3<f64>, cell: f64) -> u64 {
 
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Centre candidates of targets too sparse for normals (a quick scan's far sphere has a dozen
+/// points, and 12 neighbours reach beyond it): each point nearest the scanner among its
+/// neighbours within r, pushed r further along its ray — the centre, for a sphere's front
+/// point — if the sample around it looks like an isolated cap: enough points near the shell
+/// and few beyond it.
+fn range_seeds(
+    sample: &[[f32; 3]],
+    index: &Index,
+    at: &Vector3<f64>,
+    p: &RegisterParams,
+) -> Vec<Vector3<f64>> {
+    let r = p.target_radius_m;
+    let v = |q: &[f32; 3]| Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+    let range = |q: &[f32; 3]| (v(q) - at).norm();
+    sample
+        .par_iter()
+        .filter_map(|q| {
+            let rho = range(q);
+            let front = index
+                .within(q, r as f32)
+                .iter()
+                .all(|&i| range(&sample[i as usize]) >= rho);
+            if !front {
+                return None;
+            }
+            let c = v(q) + r * (v(q) - at) / rho.max(1e-9);
+            let c32 = [c.x as f32, c.y as f32, c.z as f32];
+            let (mut shell, mut beyond) = (0usize, 0usize);
+            for i in index.within(&c32, (1.6 * r) as f32) {
+                let d = (v(&sample[i as usize]) - c).norm();
+                if (d - r).abs() <= r / 3.0 {
+                    shell += 1;
+                } else if d > r {
+                    beyond += 1;
+                }
+            }
+            (shell >= p.target_least_points && 2 * beyond <= shell).then_some(c)
+        })
+        .collect()
 }
 
 /// Vote cells (edge r/3) holding ≥ `min_votes` centre votes and more than any neighbour; each
@@ -187,11 +357,15 @@ fn gather(
 /// Fits a sphere of the nominal radius near `start` and accepts it only if it looks like a
 /// target: enough inliers, a free-fit radius near nominal, a cap of the sphere (not a patch),
 /// and little surface just outside (a stem or wall would continue there).
-fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Option<Sphere> {
+fn verify(
+    near: &[Vector3<f64>],
+    start: &Vector3<f64>,
+    least: usize,
+    p: &RegisterParams,
+) -> Option<Sphere> {
     let r = p.target_radius_m;
     let tol = p.target_inlier_m;
     let mut c = *start;
-    let least = p.target_min_points;
     // Shrinking inlier band: wide first so a rough start can move, then the working tolerance.
     for band in [4.0 * tol, 2.0 * tol, tol, tol] {
         let shell: Vec<Vector3<f64>> = near
@@ -248,6 +422,7 @@ fn verify(near: &[Vector3<f64>], start: &Vector3<f64>, p: &RegisterParams) -> Op
         radius_m: rf,
         rmse_m: rmse,
         points: inliers.len(),
+        range_m: None,
     })
 }
 
@@ -355,7 +530,7 @@ mod tests {
                 ));
             }
         }
-        let found = detect(&pts, &p);
+        let found = detect(&pts, None, &p);
         assert_eq!(found.len(), 2, "{found:?}");
         for s in &found {
             let c = Vector3::from(s.centre);
