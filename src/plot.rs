@@ -111,6 +111,22 @@ impl Geometry {
         }
     }
 
+    /// The outline as a polygon (a circle by 72 vertices).
+    pub fn outline(&self) -> Vec<[f64; 2]> {
+        match self {
+            Geometry::Circle { center, radius_m } => (0..72)
+                .map(|k| {
+                    let a = k as f64 * std::f64::consts::TAU / 72.0;
+                    [
+                        center[0] + radius_m * a.cos(),
+                        center[1] + radius_m * a.sin(),
+                    ]
+                })
+                .collect(),
+            Geometry::Polygon { polygon } => polygon.clone(),
+        }
+    }
+
     pub fn contains(&self, x: f64, y: f64) -> bool {
         match self {
             Geometry::Circle { center, radius_m } => {

@@ -326,6 +326,13 @@ fn process_writes_las14_clouds_with_crs_classes_and_tree_ids() {
     let trees = std::fs::read_to_string(out.join("trees.csv")).unwrap();
     let n_trees = trees.lines().count() - 1;
     assert!(n_trees >= 3, "{trees}");
+    // The report beside them: one stem-map marker per tree, and the input's SHA-256.
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    let map = &html[html.find("id=\"stem-map\"").unwrap()..];
+    let map = &map[..map.find("</svg>").unwrap()];
+    assert_eq!(map.matches("data-tree-id=").count(), n_trees);
+    let sha = tlscarbon::io::input_file(&las_path).unwrap().sha256;
+    assert!(sha.len() == 64 && html.contains(&sha));
     for id in 1..=n_trees as u32 {
         let mut rd = Reader::from_path(out.join(format!("trees/tree_{id}.laz"))).unwrap();
         let h = rd.header().clone();

@@ -161,6 +161,56 @@ async fn full_session_plot_upload_job_results() {
     assert_eq!(v["recall"], 1.0);
     assert!((v["dbh"]["bias"].as_f64().unwrap() + 1.0).abs() < 1e-9);
 
+    // The report: one marker per tree on the stem map, the API's numbers, the flagged trees'
+    // cross-sections, the inventory comparison and the input's hash.
+    let r = e
+        .http
+        .get(s.url(&format!("/v1/plots/{plot}/report")))
+        .bearer_auth(&e.reader)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/html")
+    );
+    let html = r.text().await.unwrap();
+    let map = &html[html.find("id=\"stem-map\"").unwrap()..];
+    let map = &map[..map.find("</svg>").unwrap()];
+    assert_eq!(map.matches("data-tree-id=").count(), list.len());
+    for t in list {
+        assert!(map.contains(&format!("data-tree-id=\"{}\"", t["tree_id"])));
+    }
+    let mean = sm["carbon"]["carbon_mg_ha"]["mean"].as_f64().unwrap();
+    assert!(html.contains(&format!("<td id=\"carbon-mean\">{mean:.2}</td>")));
+    let flagged: Vec<&Value> = list
+        .iter()
+        .filter(|t| !t["flags"].as_array().unwrap().is_empty())
+        .collect();
+    for t in &flagged {
+        let card = &html[html
+            .find(&format!(
+                "class=\"card tree-card\" data-tree-id=\"{}\"",
+                t["tree_id"]
+            ))
+            .unwrap()..];
+        let card = &card[..card.find("</div>").unwrap()];
+        assert!(
+            card.contains("class=\"cross-section\""),
+            "tree {}",
+            t["tree_id"]
+        );
+    }
+    assert!(html.contains("id=\"validation\"") && html.contains("id=\"dbh-scatter\""));
+    assert!(html.contains(scans[0]["sha256"].as_str().unwrap()));
+    assert!(
+        !html.contains("http://") && !html.contains("https://"),
+        "no network"
+    );
+
     // A second run keeps the first queryable.
     let id2 = submit(&e, &s, &plot).await;
     wait_state(&e, &s, &id2, &["succeeded"], Duration::from_secs(120)).await;

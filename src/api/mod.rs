@@ -60,7 +60,7 @@ impl AppState {
     paths(
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
-        results::trees, results::summary, results::validation, results::registration, results::runs, results::curves, results::tree_qsm,
+        results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::tree_qsm,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
         ops::healthz, ops::metrics,
@@ -185,6 +185,7 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/plots/{id}/summary", get(results::summary))
         .route("/plots/{id}/validation", get(results::validation))
         .route("/plots/{id}/registration", get(results::registration))
+        .route("/plots/{id}/report", get(results::report))
         .route("/plots/{id}/runs", get(results::runs))
         .route("/plots/{id}/stem_curves", get(results::curves))
         .route("/trees/{key}/qsm", get(results::tree_qsm))
@@ -198,6 +199,8 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/healthz", get(ops::healthz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
+        .route("/", get(ops::ui_index))
+        .route("/ui/{asset}", get(ops::ui_asset))
         .route("/docs", get(ops::docs_index))
         .route("/docs/{asset}", get(ops::docs_asset))
         .fallback(|| async { ApiError::not_found("route") })

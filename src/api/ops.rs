@@ -99,32 +99,60 @@ pub async fn openapi() -> impl IntoResponse {
 /// served beside it (embedded in the binary, no CDN).
 const DOCS_CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; frame-ancestors 'none'";
 
+/// The web interface's policy: its own script and styles only; the report it shows in a frame
+/// (from a blob) brings inline styles and PNG data URLs.
+const UI_CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; connect-src 'self'; frame-src blob:; frame-ancestors 'none'";
+
+/// An embedded page's files: name, content type, body.
+type Files = [(&'static str, &'static str, &'static str)];
+
+const HTML: &str = "text/html; charset=utf-8";
+const JS: &str = "text/javascript; charset=utf-8";
+const CSS: &str = "text/css; charset=utf-8";
+
+const UI_FILES: &Files = &[
+    ("index.html", HTML, include_str!("ui/index.html")),
+    ("ui.js", JS, include_str!("ui/ui.js")),
+    ("ui.css", CSS, include_str!("ui/ui.css")),
+];
+
+const DOCS_FILES: &Files = &[
+    ("index.html", HTML, include_str!("docs/index.html")),
+    ("app.js", JS, include_str!("docs/app.js")),
+    ("app.css", CSS, include_str!("docs/app.css")),
+];
+
+/// `/`: the web interface.
+pub async fn ui_index() -> Response {
+    embedded(UI_FILES, "index.html", UI_CSP)
+}
+
+/// `/ui/{asset}`: its script and style sheet.
+pub async fn ui_asset(Path(asset): Path<String>) -> Response {
+    embedded(UI_FILES, &asset, UI_CSP)
+}
+
 /// `/docs`: the page.
 pub async fn docs_index() -> Response {
-    docs_file("index.html")
+    embedded(DOCS_FILES, "index.html", DOCS_CSP)
 }
 
 /// `/docs/{asset}`: its script and style sheet.
 pub async fn docs_asset(Path(asset): Path<String>) -> Response {
-    docs_file(&asset)
+    embedded(DOCS_FILES, &asset, DOCS_CSP)
 }
 
-fn docs_file(name: &str) -> Response {
-    let (kind, body) = match name {
-        "index.html" => ("text/html; charset=utf-8", include_str!("docs/index.html")),
-        "app.js" => (
-            "text/javascript; charset=utf-8",
-            include_str!("docs/app.js"),
-        ),
-        "app.css" => ("text/css; charset=utf-8", include_str!("docs/app.css")),
-        _ => return ApiError::not_found("docs asset").into_response(),
+/// One of `files` with its content type and the page's policy.
+fn embedded(files: &Files, name: &str, csp: &'static str) -> Response {
+    let Some((_, kind, body)) = files.iter().find(|f| f.0 == name) else {
+        return ApiError::not_found("asset").into_response();
     };
     (
         [
-            (header::CONTENT_TYPE, kind),
-            (header::CONTENT_SECURITY_POLICY, DOCS_CSP),
+            (header::CONTENT_TYPE, *kind),
+            (header::CONTENT_SECURITY_POLICY, csp),
         ],
-        body,
+        *body,
     )
         .into_response()
 }

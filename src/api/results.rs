@@ -218,6 +218,62 @@ pub async fn registration(
     })
 }
 
+#[derive(Deserialize, IntoParams)]
+pub struct ReportQuery {
+    /// A specific run (job id); default the latest.
+    pub job: Option<String>,
+    /// Cards for every tree, not only the flagged ones.
+    #[serde(default)]
+    pub all: bool,
+}
+
+/// The plot report of the latest (or a given) run: one self-contained HTML page (no script, no
+/// network) with the stock and its Monte Carlo distribution and error sources, the stem map
+/// (each marker `data-tree-id`), the flagged trees' cross-sections and stem curves, terrain
+/// and canopy, registration QC, the inventory comparison when the plot has one, and the
+/// parameters, their hash, the version and the input hashes.
+#[utoipa::path(get, path = "/v1/plots/{id}/report", params(ReportQuery), responses((status = 200, description = "the report", content_type = "text/html", body = String), (status = 404, description = "no such plot, or no finished run")))]
+pub async fn report(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<ReportQuery>,
+) -> ApiResult<Response> {
+    caller.need(Role::Read)?;
+    let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
+    let trees = st.store.trees(&run.job_id).await?;
+    let curves = st.store.curves(&run.job_id).await?;
+    let figures = st.store.figures(&run.job_id).await?;
+    let validation = match st.store.inventory(&id).await? {
+        Some(csv) => Some(crate::app::validate(
+            &trees,
+            csv.as_bytes(),
+            &summary.provenance.params.matching,
+        )?),
+        None => None,
+    };
+    let html = crate::io::report::html(&crate::io::report::Report {
+        summary: &summary,
+        trees: &trees,
+        curves: &curves,
+        figures: &figures,
+        validation: validation.as_ref(),
+        all_trees: q.all,
+    });
+    // Nothing in it may load: the page is complete offline.
+    Ok((
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (
+                header::CONTENT_SECURITY_POLICY,
+                "default-src 'none'; style-src 'unsafe-inline'; img-src data:",
+            ),
+        ],
+        html,
+    )
+        .into_response())
+}
+
 /// Every finished run of the plot, oldest first (results of earlier runs stay queryable with `?job=`).
 #[utoipa::path(get, path = "/v1/plots/{id}/runs", responses((status = 200, body = Vec<RunRow>, description = "finished runs, newest first")))]
 pub async fn runs(

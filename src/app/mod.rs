@@ -51,7 +51,12 @@ pub fn process(
         };
         Ok((c, m))
     })?;
-    pipeline::run(cloud, plan, wood, run)
+    let mut out = pipeline::run(cloud, plan, wood, run)?;
+    out.inputs = scans
+        .iter()
+        .map(|p| io::input_file(p))
+        .collect::<Result<_>>()?;
+    Ok(out)
 }
 
 /// Registers the scans only: the merged cloud (scan id per point) and the QC report.

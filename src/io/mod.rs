@@ -5,6 +5,7 @@ pub mod lasio;
 pub mod outputs;
 pub mod ply;
 pub mod raster;
+pub mod report;
 pub mod tables;
 
 use std::path::Path;
@@ -163,6 +164,31 @@ pub(crate) fn read_scans(
 /// Points a file will hold, for a memory estimate before reading: the header's count for
 /// LAS/LAZ (after the header checks) and E57, for PLY and ASCII the file size over the
 /// shortest usual record (an upper bound).
+/// An input file's name, size and SHA-256, read in 1 MiB blocks.
+pub fn input_file(path: &Path) -> Result<crate::pipeline::InputFile> {
+    use sha2::Digest as _;
+    use std::io::Read as _;
+    let mut f = std::fs::File::open(path)?;
+    let mut h = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut bytes = 0u64;
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        bytes += n as u64;
+        h.update(&buf[..n]);
+    }
+    Ok(crate::pipeline::InputFile {
+        name: path
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
+        bytes,
+        sha256: hex::encode(h.finalize()),
+    })
+}
+
 pub fn declared_points(path: &Path) -> Result<u64> {
     Ok(match CloudFormat::of(path)? {
         CloudFormat::Las => lasio::inspect(path)?.point_count,

@@ -1,5 +1,5 @@
 //! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters,
-//! registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points (noise.laz)
+//! report.html, registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points (noise.laz)
 //! and, when asked for, the classified plot (classified.laz) and the trees' points
 //! (trees/tree_<id>.laz).
 use std::path::Path;
@@ -23,6 +23,16 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         dir.join("plot.json"),
         serde_json::to_vec_pretty(&out.summary)?,
     )?;
+    let figures = super::report::Figures::of(out);
+    let report = super::report::html(&super::report::Report {
+        summary: &out.summary,
+        trees: &out.trees,
+        curves: &out.curves,
+        figures: &figures,
+        validation: None,
+        all_trees: false,
+    });
+    std::fs::write(dir.join("report.html"), report)?;
     if let Some(r) = &out.summary.registration {
         std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
     }

@@ -17,6 +17,7 @@ pub use worker::{Budget, Load, child_main};
 
 use crate::app::RunPlan;
 use crate::error::{Error, Result};
+use crate::io::report::Figures;
 use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 use crate::store::{JobRow, JobState, Store};
 
@@ -27,11 +28,14 @@ pub struct RunResult {
     pub qsm: Vec<TreeQsm>,
     pub curves: Vec<CurveRow>,
     pub summary: PlotSummary,
+    /// What the run's report draws beyond these tables.
+    pub figures: Figures,
 }
 
 impl From<Output> for RunResult {
     fn from(o: Output) -> RunResult {
         RunResult {
+            figures: Figures::of(&o),
             trees: o.trees,
             qsm: o.qsm,
             curves: o.curves,

@@ -401,17 +401,64 @@ pub struct TreeCarbon {
     pub agb_kg: f64,
     /// Its Monte Carlo SD (kg).
     pub agb_sd: f64,
-    /// Its Monte Carlo 2.5 % and 97.5 % quantiles (kg).
+    /// Its Monte Carlo 2.5 % quantile (kg).
     pub agb_p2_5: f64,
+    /// Its Monte Carlo 97.5 % quantile (kg).
     pub agb_p97_5: f64,
     /// Below-ground biomass from the root-to-shoot ratio (kg; 0 when disabled).
     pub bgb_kg: f64,
     /// Carbon fraction applied (species / genus override or the plot's).
     pub carbon_fraction: f64,
-    /// Carbon, above and below ground (kg C), with its 95 % interval.
+    /// Carbon, above and below ground (kg C).
     pub carbon_kg: f64,
+    /// Its Monte Carlo 2.5 % quantile (kg C).
     pub carbon_p2_5: f64,
+    /// Its Monte Carlo 97.5 % quantile (kg C).
     pub carbon_p97_5: f64,
+}
+
+/// The plot's carbon draws binned (Mg C ha⁻¹), for drawing the distribution.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, ToSchema)]
+pub struct Histogram {
+    /// Lower edge of the first bin.
+    pub lo: f64,
+    /// Upper edge of the last bin.
+    pub hi: f64,
+    /// Draws per bin, equal widths.
+    pub counts: Vec<u32>,
+}
+
+impl Histogram {
+    /// `bins` equal bins over the range of `draws × scale`.
+    fn of(draws: &[f64], bins: usize, scale: f64) -> Histogram {
+        let v: Vec<f64> = draws
+            .iter()
+            .map(|d| d * scale)
+            .filter(|d| d.is_finite())
+            .collect();
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if v.is_empty() || bins == 0 {
+            return Histogram::default();
+        }
+        let width = ((hi - lo) / bins as f64).max(1e-12);
+        let mut counts = vec![0u32; bins];
+        for d in v {
+            counts[(((d - lo) / width) as usize).min(bins - 1)] += 1;
+        }
+        Histogram { lo, hi, counts }
+    }
+}
+
+/// What one error source alone contributes to the plot's carbon uncertainty.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct SourceShare {
+    /// `dbh`, `height`, `wood_density`, `allometry` or `carbon_fraction`.
+    pub source: String,
+    /// SD of the plot's carbon with only this source drawn (Mg C ha⁻¹).
+    pub carbon_sd_mg_ha: f64,
+    /// Its share of the summed variances of all sources (interactions left out).
+    pub share: f64,
 }
 
 /// Summary of a Monte Carlo distribution.
@@ -500,6 +547,12 @@ pub struct PlotCarbon {
     pub seed: u64,
     /// The wood density table used (name and SHA-256).
     pub wood_density_source: String,
+    /// The carbon draws binned (Mg C ha⁻¹ above and below ground).
+    #[serde(default)]
+    pub carbon_histogram: Histogram,
+    /// Each error source's part of the carbon's spread: the draws rerun with that one alone.
+    #[serde(default)]
+    pub uncertainty: Vec<SourceShare>,
 }
 
 struct Resolved {
@@ -747,13 +800,15 @@ pub fn run(
             },
         ),
     };
-    let per_tree: Vec<(TreeCarbon, Option<Vec<f64>>)> = trees
-        .par_iter()
-        .zip(&plans)
-        .enumerate()
-        .map(|(i, (t, (r, m)))| one_tree(i, t, r, *m, rs, p, &cf_draws))
-        .collect();
-    let mut plot_c = vec![0.0; n];
+    let simulate = |only: Sources| -> Vec<(TreeCarbon, Option<Vec<f64>>)> {
+        trees
+            .par_iter()
+            .zip(&plans)
+            .enumerate()
+            .map(|(i, (t, (r, m)))| one_tree(i, t, r, *m, rs, p, &cf_draws, only))
+            .collect()
+    };
+    let per_tree = simulate(Sources::ALL);
     let mut plot_agb = vec![0.0; n];
     let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
     let mut routes = std::collections::BTreeMap::new();
@@ -766,16 +821,44 @@ pub fn run(
                 counted += 1;
                 *routes.entry(tc.biomass_route.clone()).or_insert(0) += 1;
                 bgb += tc.bgb_kg;
-                // The carbon-fraction error is systematic: every tree shares the draw's deviation.
-                for k in 0..n {
-                    plot_agb[k] += d[k];
-                    plot_c[k] +=
-                        d[k] * (1.0 + rs) * (tc.carbon_fraction + cf_draws[k] - p.carbon_fraction);
+                for (a, x) in plot_agb.iter_mut().zip(d) {
+                    *a += x;
                 }
             }
             None => missing += 1,
         }
     }
+    let plot_c = plot_carbon(&per_tree, trees, rs, &cf_draws, p.carbon_fraction, true);
+    let histogram = Histogram::of(&plot_c, 30, per_ha);
+    // Each error source alone: the spread it would give with the others held at their values.
+    let sources = Sources::EACH
+        .iter()
+        .map(|(name, only)| {
+            let cf = only.carbon_fraction;
+            let draws = plot_carbon(
+                &simulate(*only),
+                trees,
+                rs,
+                &cf_draws,
+                p.carbon_fraction,
+                cf,
+            );
+            (name.to_string(), Interval::of(draws).sd * per_ha)
+        })
+        .collect::<Vec<_>>();
+    let total_var: f64 = sources.iter().map(|(_, sd)| sd * sd).sum();
+    let uncertainty = sources
+        .into_iter()
+        .map(|(source, sd)| SourceShare {
+            source,
+            carbon_sd_mg_ha: sd,
+            share: if total_var > 0.0 {
+                sd * sd / total_var
+            } else {
+                0.0
+            },
+        })
+        .collect();
     let carbon = Interval::of(plot_c).scaled(per_ha);
     let plot = PlotCarbon {
         area_ha,
@@ -791,10 +874,102 @@ pub fn run(
         draws: n,
         seed: p.seed,
         wood_density_source: table.source.clone(),
+        carbon_histogram: histogram,
+        uncertainty,
     };
     (per_tree.into_iter().map(|(t, _)| t).collect(), plot)
 }
 
+/// The plot's carbon per draw (kg C) over the trees inside: the carbon-fraction error is
+/// systematic, so every tree shares the draw's deviation (`with_cf`), else each tree keeps its
+/// own fraction.
+fn plot_carbon(
+    per_tree: &[(TreeCarbon, Option<Vec<f64>>)],
+    trees: &[TreeInput],
+    rs: f64,
+    cf_draws: &[f64],
+    cf_mean: f64,
+    with_cf: bool,
+) -> Vec<f64> {
+    let mut plot_c = vec![0.0; cf_draws.len()];
+    for ((tc, draws), t) in per_tree.iter().zip(trees) {
+        let Some(d) = draws.as_ref().filter(|_| t.inside) else {
+            continue;
+        };
+        for ((c, a), f) in plot_c.iter_mut().zip(d).zip(cf_draws) {
+            let shift = if with_cf { f - cf_mean } else { 0.0 };
+            *c += a * (1.0 + rs) * (tc.carbon_fraction + shift);
+        }
+    }
+    plot_c
+}
+
+/// Which error sources a Monte Carlo run draws; the others stay at their point values.
+#[derive(Clone, Copy, Debug)]
+struct Sources {
+    dbh: bool,
+    height: bool,
+    wood_density: bool,
+    allometry: bool,
+    carbon_fraction: bool,
+}
+
+impl Sources {
+    const ALL: Sources = Sources {
+        dbh: true,
+        height: true,
+        wood_density: true,
+        allometry: true,
+        carbon_fraction: true,
+    };
+    const NONE: Sources = Sources {
+        dbh: false,
+        height: false,
+        wood_density: false,
+        allometry: false,
+        carbon_fraction: false,
+    };
+    /// Each source alone, by the name the report gives it.
+    const EACH: [(&'static str, Sources); 5] = [
+        (
+            "dbh",
+            Sources {
+                dbh: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "height",
+            Sources {
+                height: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "wood_density",
+            Sources {
+                wood_density: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "allometry",
+            Sources {
+                allometry: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "carbon_fraction",
+            Sources {
+                carbon_fraction: true,
+                ..Sources::NONE
+            },
+        ),
+    ];
+}
+
+#[allow(clippy::too_many_arguments)]
 fn one_tree(
     i: usize,
     t: &TreeInput,
@@ -803,6 +978,7 @@ fn one_tree(
     rs: f64,
     p: &BiomassParams,
     cf: &[f64],
+    only: Sources,
 ) -> (TreeCarbon, Option<Vec<f64>>) {
     let mut out = TreeCarbon {
         species: r.species.clone(),
@@ -829,10 +1005,14 @@ fn one_tree(
     let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
     let nd = t
         .dbh_cm
+        .filter(|_| only.dbh)
         .and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
-    let nh = t.height_m.and_then(|h| std(h, h * p.height_sd_frac));
-    let nr = std(r.rho, r.rho_sd);
-    let eps = std(0.0, model.rse(p));
+    let nh = t
+        .height_m
+        .filter(|_| only.height)
+        .and_then(|h| std(h, h * p.height_sd_frac));
+    let nr = std(r.rho, r.rho_sd).filter(|_| only.wood_density);
+    let eps = std(0.0, model.rse(p)).filter(|_| only.allometry);
     let mut draws = Vec::with_capacity(cf.len());
     for _ in 0..cf.len() {
         let d = nd.map_or(d0, |n| n.sample(&mut rng).max(0.1));
@@ -941,8 +1121,31 @@ mod tests {
         );
         assert!((plot.agb_mg_ha.median / (agb / 1000.0) - 1.0).abs() < 0.03);
         // Same seed → same numbers.
-        let (again, _) = run(&[t], 1.0, None, None, &table, &p2);
+        let (again, _) = run(std::slice::from_ref(&t), 1.0, None, None, &table, &p2);
         assert_eq!(again[0].agb_p97_5, tc.agb_p97_5);
+        // Only wood density and the allometry vary here: the shares say so, and each source
+        // alone gives the spread its own log SD predicts (ρ enters Chave 2014 as ρ^0.976).
+        let share = |name: &str| {
+            plot.uncertainty
+                .iter()
+                .find(|u| u.source == name)
+                .map(|u| (u.share, u.carbon_sd_mg_ha))
+                .unwrap()
+        };
+        for quiet in ["dbh", "height", "carbon_fraction"] {
+            assert!(share(quiet).0 < 1e-9, "{quiet}: {:?}", share(quiet));
+        }
+        let (wd, allo) = (share("wood_density"), share("allometry"));
+        let var = |sd_log: f64| (sd_log * sd_log).exp_m1() * (sd_log * sd_log).exp();
+        let expect = var(0.976 * SD_SPECIES / 0.6) / var(0.357);
+        assert!(
+            ((wd.1 / allo.1).powi(2) / expect - 1.0).abs() < 0.1,
+            "{wd:?} {allo:?} {expect}"
+        );
+        assert!((wd.0 + allo.0 - 1.0).abs() < 1e-9);
+        let h = &plot.carbon_histogram;
+        assert_eq!(h.counts.iter().sum::<u32>() as usize, p2.draws);
+        assert!(h.lo <= plot.carbon_mg_ha.p2_5 && h.hi >= plot.carbon_mg_ha.p97_5);
     }
 }
 

@@ -131,7 +131,14 @@ pub struct Section {
     /// stem section is hollow; a bush or a clump of foliage that happens to fit a circle is not.
     #[serde(skip)]
     pub inside: usize,
+    /// The band's points around the circle's centre, in the plane normal to the axis (m; at
+    /// most `BAND_KEPT`): the breast-height section keeps them for the report, others none.
+    #[serde(skip)]
+    pub band: Vec<[f32; 2]>,
 }
+
+/// Points of the breast-height band kept for the report's cross-section.
+const BAND_KEPT: usize = 400;
 
 #[derive(Clone, Debug)]
 pub struct Stem {
@@ -322,11 +329,11 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
     let dbh = section_at(
         ctx,
         &axis,
-        z_ground,
-        p.height_m,
+        (z_ground, p.height_m),
         p.band_half_m,
         r,
         (0.6 * r, 1.5 * r + 0.02),
+        true,
     )?;
     if dbh.inside as f64 > p.max_inside_frac * dbh.points as f64 {
         return None;
@@ -493,15 +500,16 @@ fn thin(pts: &[[f64; 2]], max: usize) -> Vec<[f64; 2]> {
     (0..max).map(|k| pts[(k as f64 * step) as usize]).collect()
 }
 
-/// Circle fit in the plane normal to the axis, from all points in a horizontal band.
+/// Circle fit in the plane normal to the axis, from all points in a horizontal band `half`
+/// thick either side of `h` above the ground at `z_ground`.
 fn section_at(
     ctx: &Context,
     axis: &Axis,
-    z_ground: f64,
-    h: f64,
+    (z_ground, h): (f64, f64),
     half: f64,
     r_guess: f64,
     r_range: (f64, f64),
+    keep_band: bool,
 ) -> Option<Section> {
     let zc = z_ground + h;
     let (cx, cy) = axis.at(zc);
@@ -554,6 +562,14 @@ fn section_at(
         arc_deg: f.arc_deg,
         points: f.inliers,
         inside,
+        band: if keep_band {
+            thin(&uv, BAND_KEPT)
+                .iter()
+                .map(|q| [(q[0] - f.circle.cx) as f32, (q[1] - f.circle.cy) as f32])
+                .collect()
+        } else {
+            Vec::new()
+        },
     })
 }
 
@@ -581,11 +597,11 @@ fn stem_curve(
         if let Some(s) = section_at(
             ctx,
             &start_axis,
-            z_ground,
-            h,
+            (z_ground, h),
             p.curve_half_m,
             r_prev,
             (0.8 * r_prev, 1.6 * r_prev + 0.01),
+            false,
         ) && accept(&s, p)
         {
             r_prev = s.diameter_cm / 200.0;
@@ -594,7 +610,10 @@ fn stem_curve(
         h -= step;
     }
     curve.reverse();
-    curve.push(dbh.clone());
+    curve.push(Section {
+        band: Vec::new(),
+        ..dbh.clone()
+    });
     // Upwards.
     let mut axis = start_axis;
     let mut r_prev = dbh.diameter_cm / 200.0;
@@ -604,11 +623,11 @@ fn stem_curve(
         let got = section_at(
             ctx,
             &axis,
-            z_ground,
-            h,
+            (z_ground, h),
             p.curve_half_m,
             r_prev,
             (0.6 * r_prev, 1.15 * r_prev + 0.005),
+            false,
         );
         match got.filter(|s| accept(s, p)) {
             Some(s) => {

@@ -20,7 +20,10 @@ pub mod validate;
 
 use serde::Serialize;
 
-pub use report::{Classified, CurveRow, Flag, Output, PlotStatus, PlotSummary, TreeQsm, TreeRow};
+pub use report::{
+    Classified, CrossSection, CurveRow, Flag, InputFile, Output, PlotStatus, PlotSummary, TreeQsm,
+    TreeRow,
+};
 pub use runner::{Hooks, Observer, Runner, StageMetrics, StageReport};
 
 use crate::app::RunPlan;
@@ -72,7 +75,7 @@ pub fn run(
         Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems))
     })?;
     let ctx = dbh::Context::new(&cloud, &g, &index, p, sm.spacing_m);
-    let (stems, dm) = run.stage("dbh", 0.6, cands.len(), || Ok(dbh::fit_all(&cands, &ctx)))?;
+    let (mut stems, dm) = run.stage("dbh", 0.6, cands.len(), || Ok(dbh::fit_all(&cands, &ctx)))?;
     drop(cands);
     let (members, _) = run.stage("segment", 0.7, cloud.len(), || {
         Ok(trees::segment_trees(&cloud, &g.hag, &stems, p))
@@ -121,6 +124,7 @@ pub fn run(
     drop(members);
     let (mut trees, curves, qsm) =
         report::tree_rows(&cloud, &stems, &heights, models.qsm, &plan.plot, p);
+    let sections = report::cross_sections(&mut stems);
     let (area_ha, area_source) =
         report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
     let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {
@@ -160,6 +164,14 @@ pub fn run(
     };
     run.done();
     Ok(Output {
+        sections,
+        boundary: plan
+            .plot
+            .geometry
+            .as_ref()
+            .map(|g| g.outline())
+            .unwrap_or_default(),
+        inputs: Vec::new(),
         classified,
         trees,
         qsm,

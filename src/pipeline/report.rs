@@ -250,8 +250,57 @@ pub struct TreeQsm {
     pub cylinders: Vec<qsm::Cylinder>,
 }
 
+/// A tree's breast-height cross-section, for the report: the band's points around the
+/// fitted circle's centre and the circle.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct CrossSection {
+    /// The tree's id in the run.
+    pub tree_id: u32,
+    /// Fitted radius (m).
+    pub radius_m: f64,
+    /// RMSE of the fit (m).
+    pub rmse_m: f64,
+    /// Arc the band's points cover (degrees).
+    pub arc_deg: f64,
+    /// Band points relative to the centre (m), in the plane normal to the stem axis.
+    pub points: Vec<[f32; 2]>,
+}
+
+/// The cross-sections of the trees measured at breast height.
+pub(crate) fn cross_sections(stems: &mut [dbh::Stem]) -> Vec<CrossSection> {
+    stems
+        .iter_mut()
+        .enumerate()
+        .filter(|(_, s)| s.dbh.points > 0)
+        .map(|(k, s)| CrossSection {
+            tree_id: k as u32 + 1,
+            radius_m: s.dbh.diameter_cm / 200.0,
+            rmse_m: s.dbh.rmse_cm / 100.0,
+            arc_deg: s.dbh.arc_deg,
+            points: std::mem::take(&mut s.dbh.band),
+        })
+        .collect()
+}
+
+/// An input scan as read: what an auditor checks the run's input against.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct InputFile {
+    /// File name (no directory).
+    pub name: String,
+    /// Its size.
+    pub bytes: u64,
+    /// SHA-256 of the file's bytes (hex).
+    pub sha256: String,
+}
+
 /// Everything a run produced.
 pub struct Output {
+    /// Breast-height cross-sections, for the report.
+    pub sections: Vec<CrossSection>,
+    /// The plot outline in world coordinates (m), for the report's map (empty without one).
+    pub boundary: Vec<[f64; 2]>,
+    /// The input scans (filled by the caller that read them).
+    pub inputs: Vec<InputFile>,
     /// One row per tree.
     pub trees: Vec<TreeRow>,
     /// The cylinder models that are not `failed`.
@@ -262,9 +311,11 @@ pub struct Output {
     pub curves: Vec<CurveRow>,
     /// The plot-level result.
     pub summary: PlotSummary,
-    /// Terrain, surface and canopy height models.
+    /// Terrain model.
     pub dtm: Raster,
+    /// Surface model.
     pub dsm: Raster,
+    /// Canopy height model.
     pub chm: Raster,
     /// The points removed as noise (class 7 low, 18 air), for export.
     pub noise: Cloud,

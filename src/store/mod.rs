@@ -231,6 +231,14 @@ pub struct PlotRow {
     #[serde(skip)]
     pub meta_json: String,
     pub created_at: String,
+    /// State of the plot's latest job (`queued`, `running`, `succeeded`, …), in lists.
+    #[sqlx(default)]
+    pub last_job_state: Option<String>,
+    /// Status and carbon stock (Mg C ha⁻¹) of its latest finished run, in lists.
+    #[sqlx(default)]
+    pub last_status: Option<String>,
+    #[sqlx(default)]
+    pub last_carbon_mg_ha: Option<f64>,
 }
 
 impl PlotRow {
@@ -490,7 +498,11 @@ impl Store {
 
     pub async fn plots(&self, f: &PlotFilter) -> Result<(Vec<PlotRow>, i64)> {
         let rows = sqlx::query_as::<_, PlotRow>(concat!(
-            "SELECT * FROM plots WHERE ",
+            "SELECT p.*, ",
+            "(SELECT state FROM jobs j WHERE j.plot_id = p.id ORDER BY j.created_at DESC, j.id DESC LIMIT 1) AS last_job_state, ",
+            "(SELECT status FROM runs r WHERE r.plot_id = p.id ORDER BY r.created_at DESC LIMIT 1) AS last_status, ",
+            "(SELECT carbon_mg_ha FROM runs r WHERE r.plot_id = p.id ORDER BY r.created_at DESC LIMIT 1) AS last_carbon_mg_ha ",
+            "FROM plots p WHERE ",
             plot_filter!(),
             " ORDER BY created_at, id LIMIT ?5 OFFSET ?6"
         ))
@@ -815,6 +827,11 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
+        sqlx::query("INSERT INTO figures (job_id, json) VALUES (?, ?)")
+            .bind(&job.id)
+            .bind(serde_json::to_string(&out.figures)?)
+            .execute(&mut *tx)
+            .await?;
         for st in &s.stages {
             sqlx::query("INSERT OR REPLACE INTO stages (job_id, name, seconds, points_in, points_out, metrics_json) VALUES (?, ?, ?, ?, ?, ?)")
                 .bind(&job.id)
@@ -892,6 +909,18 @@ impl Store {
             None => Vec::new(),
         };
         Ok(Some((serde_json::from_str(&row)?, cylinders)))
+    }
+
+    /// What a run's report draws beyond the tables (empty for runs stored before reports).
+    pub async fn figures(&self, job_id: &str) -> Result<crate::io::report::Figures> {
+        let row: Option<(String,)> = sqlx::query_as("SELECT json FROM figures WHERE job_id = ?")
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(match row {
+            Some((j,)) => serde_json::from_str(&j)?,
+            None => Default::default(),
+        })
     }
 
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {
