@@ -203,8 +203,19 @@ async fn full_session_plot_upload_job_results() {
             "tree {}",
             t["tree_id"]
         );
+        // A tree whose model failed has no cylinders to draw.
+        let modelled = t["qsm_cylinders"].as_u64().unwrap() > 0;
+        assert_eq!(
+            card.contains("class=\"qsm\""),
+            modelled,
+            "tree {}: its cylinder model",
+            t["tree_id"]
+        );
     }
     assert!(html.contains("id=\"validation\"") && html.contains("id=\"dbh-scatter\""));
+    // Every tree matched its shifted field twin: one line each, nothing committed or omitted.
+    assert_eq!(map.matches("class=\"matched\"").count(), list.len());
+    assert!(!map.contains("class=\"committed\"") && !map.contains("class=\"omitted\""));
     assert!(html.contains(scans[0]["sha256"].as_str().unwrap()));
     assert!(
         !html.contains("http://") && !html.contains("https://"),
@@ -1029,8 +1040,21 @@ async fn stations_uploaded_one_by_one_register_in_the_job() {
     for (k, pts) in c.scans.iter().enumerate() {
         let path = e.dir.path().join(format!("station_{k}.las"));
         tlscarbon::io::lasio::write(&path, &Cloud::from_world(pts, 0)).unwrap();
-        let (st, v) = upload(&e, &s, &plot, std::fs::read(&path).unwrap()).await;
-        assert_eq!(st, StatusCode::CREATED, "{v}");
+        let post = |query: String| {
+            e.http
+                .post(s.url(&format!("/v1/plots/{plot}/scans?{query}")))
+                .bearer_auth(&e.admin)
+                .body(std::fs::read(&path).unwrap())
+                .send()
+        };
+        // Half a prior is refused, naming what is missing; nothing is stored.
+        let r = post(format!("station=S{k}&x=1&y=2")).await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        assert!(r.text().await.unwrap().contains("yaw_deg"));
+        let r = post(format!("station=S{k}")).await.unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(v["info_json"]["station"]["name"], format!("S{k}"));
     }
     let job = submit(&e, &s, &plot).await;
     let done = wait_done(&e, &s, &job, Duration::from_secs(300)).await;
@@ -1054,6 +1078,9 @@ async fn stations_uploaded_one_by_one_register_in_the_job() {
         "{methods:?}"
     );
     assert_eq!(r["pass"], true, "{r}");
+    for (k, sc) in scans.iter().enumerate() {
+        assert_eq!(sc["station"], format!("S{k}"), "the upload's station name");
+    }
     let trees = get_json(&e, &s, &format!("/v1/plots/{plot}/trees")).await;
     assert!(trees["trees"].as_array().unwrap().len() >= 8, "{trees}");
     let single = create_plot(&e, &s, "single").await;

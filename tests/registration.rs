@@ -459,6 +459,16 @@ fn the_real_tls_clip_without_targets_is_tied_right_or_refused() {
         );
         if sc.method != register::TieMethod::Untied {
             assert!(mm < 10.0, "scan {k}: {mm} mm {deg}°");
+        } else {
+            // A scan left out passes no QC silently: the report warns the plot misses it.
+            assert!(
+                report
+                    .warnings
+                    .iter()
+                    .any(|w| w.starts_with(&format!("scan {k} "))),
+                "{:?}",
+                report.warnings
+            );
         }
     }
     assert!(report.pass, "{:?}", report.reasons);

@@ -141,13 +141,14 @@ pub async fn get_plot(
 /// Upload one LAS/LAZ scan as the raw request body or an HTML form (`multipart/form-data`).
 /// Streamed to disk with its SHA-256; the header is checked before the scan is accepted. The
 /// same bytes again return the same scan.
-#[utoipa::path(post, path = "/v1/plots/{id}/scans", request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
     (status = 400, description = "empty body"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file")))]
 pub async fn upload_scan(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
+    Query(station): Query<StationQuery>,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<(StatusCode, Json<ScanRow>)> {
@@ -159,6 +160,13 @@ pub async fn upload_scan(
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok());
     let mut body = body;
+    let station = match station.to_json() {
+        Ok(s) => s,
+        Err(e) => {
+            drain(&mut body).await;
+            return Err(e);
+        }
+    };
     if declared.is_some_and(|n| n > max) {
         drain(&mut body).await;
         return Err(too_big(max));
@@ -180,16 +188,12 @@ pub async fn upload_scan(
         }
     };
     let (tmp, sha, total) = spool.finish().await?;
-    let (row, created) = accept_scan(
-        &st,
-        &id,
-        tmp.path(),
-        &sha,
-        total,
-        name.as_deref(),
-        &caller.token_id,
-    )
-    .await?;
+    let arrival = Arrival {
+        file: name.as_deref(),
+        station,
+    };
+    let (row, created) =
+        accept_scan(&st, &id, tmp.path(), &sha, total, arrival, &caller.token_id).await?;
     Ok((
         if created {
             StatusCode::CREATED
@@ -310,15 +314,83 @@ async fn spool_form(
 /// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
 /// same bytes uploaded before return the earlier scan (`false`). Shared by raw and resumable
 /// uploads, so both accept exactly the same files.
+/// The station a scan is, as its upload names it: `?station=NAME`, and optionally its field
+/// pose `&x=&y=&yaw_deg=` (all three) with `&tolerance_m=&yaw_tolerance_deg=` — a prior for
+/// the marker-free registration, checked, not trusted (as `registration.stations` in the plot).
+#[derive(Deserialize, IntoParams)]
+pub struct StationQuery {
+    /// The station's name, shown per scan in the registration report.
+    pub station: Option<String>,
+    /// Scanner position in the plot frame (m).
+    pub x: Option<f64>,
+    /// See `x`.
+    pub y: Option<f64>,
+    /// Heading of the scan frame, counter-clockwise from the plot frame's axes (degrees).
+    pub yaw_deg: Option<f64>,
+    /// How far the position may be off (m; default 5).
+    pub tolerance_m: Option<f64>,
+    /// How far the heading may be off (degrees; default 15).
+    pub yaw_tolerance_deg: Option<f64>,
+}
+
+impl StationQuery {
+    /// The station as stored with the scan, or a 422 naming the bad field.
+    fn to_json(&self) -> ApiResult<Option<serde_json::Value>> {
+        let bad = |m: String| Err(ApiError::unprocessable(m));
+        if self
+            .station
+            .as_ref()
+            .is_some_and(|n| n.is_empty() || n.len() > 100)
+        {
+            return bad("station: a name of 1 to 100 characters".into());
+        }
+        let pose = [self.x, self.y, self.yaw_deg];
+        let prior = match pose {
+            [None, None, None] => None,
+            [Some(x), Some(y), Some(yaw)] => {
+                let tol = self.tolerance_m.unwrap_or(5.0);
+                let yaw_tol = self.yaw_tolerance_deg.unwrap_or(15.0);
+                if ![x, y, yaw].iter().all(|v| v.is_finite()) {
+                    return bad("x, y, yaw_deg: finite numbers".into());
+                }
+                if !(tol > 0.0 && tol.is_finite() && yaw_tol > 0.0 && yaw_tol <= 180.0) {
+                    return bad("tolerance_m > 0 and 0 < yaw_tolerance_deg <= 180".into());
+                }
+                Some(
+                    serde_json::json!({"scan": 0, "x": x, "y": y, "yaw_deg": yaw, "tolerance_m": tol, "yaw_tolerance_deg": yaw_tol}),
+                )
+            }
+            _ => {
+                return bad("x, y and yaw_deg: give all three for a station prior, or none".into());
+            }
+        };
+        if self.station.is_none() && prior.is_none() {
+            return Ok(None);
+        }
+        Ok(Some(
+            serde_json::json!({"name": self.station, "prior": prior}),
+        ))
+    }
+}
+
+/// What an upload says of its scan beside the bytes.
+pub(super) struct Arrival<'a> {
+    /// The client's file name.
+    pub file: Option<&'a str>,
+    /// The station (`StationQuery`), as stored in the scan's `info_json.station`.
+    pub station: Option<serde_json::Value>,
+}
+
 pub(super) async fn accept_scan(
     st: &AppState,
     plot: &str,
     src: &std::path::Path,
     sha: &str,
     bytes: u64,
-    name: Option<&str>,
+    arrival: Arrival<'_>,
     token: &str,
 ) -> ApiResult<(ScanRow, bool)> {
+    let name = arrival.file;
     if let Some(existing) = st.store.scan_by_sha(plot, sha).await? {
         return Ok((existing, false));
     }
@@ -335,7 +407,15 @@ pub(super) async fn accept_scan(
     tokio::fs::create_dir_all(&dest_dir).await?;
     let dest: PathBuf = dest_dir.join(format!("{sha}.{}", format.extension(info.compressed)));
     tokio::fs::rename(src, &dest).await?;
-    let info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
+    let mut info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
+    if let Some(o) = info_json.as_object_mut() {
+        if let Some(f) = name {
+            o.insert("filename".into(), f.into());
+        }
+        if let Some(s) = arrival.station {
+            o.insert("station".into(), s);
+        }
+    }
     let inserted = st
         .store
         .insert_scan(

@@ -244,20 +244,38 @@ pub async fn report(
     let trees = st.store.trees(&run.job_id).await?;
     let curves = st.store.curves(&run.job_id).await?;
     let figures = st.store.figures(&run.job_id).await?;
-    let validation = match st.store.inventory(&id).await? {
-        Some(csv) => Some(crate::app::validate(
-            &trees,
-            csv.as_bytes(),
-            &summary.provenance.params.matching,
-        )?),
-        None => None,
+    let reference = match st.store.inventory(&id).await? {
+        Some(csv) => crate::io::tables::inventory(csv.as_bytes())?,
+        None => Vec::new(),
     };
+    let detected: Vec<crate::pipeline::validate::Obs> = trees.iter().map(Into::into).collect();
+    let validation = (!reference.is_empty()).then(|| {
+        crate::pipeline::validate::compare(
+            &detected,
+            &reference,
+            &summary.provenance.params.matching,
+        )
+    });
+    // The cylinder models of the trees that get a card.
+    let mut qsm = Vec::new();
+    for t in trees.iter().filter(|t| q.all || !t.flags.is_empty()) {
+        if let Some((_, cylinders)) = st.store.tree_qsm(&run.job_id, t.tree_id).await? {
+            qsm.push(crate::pipeline::TreeQsm {
+                tree_id: t.tree_id,
+                cylinders,
+            });
+        }
+    }
     let html = crate::io::report::html(&crate::io::report::Report {
         summary: &summary,
         trees: &trees,
         curves: &curves,
         figures: &figures,
-        validation: validation.as_ref(),
+        qsm: &qsm,
+        inventory: validation.as_ref().map(|v| crate::io::report::Inventory {
+            validation: v,
+            reference: &reference,
+        }),
         all_trees: q.all,
     });
     // Nothing in it may load: the page is complete offline.

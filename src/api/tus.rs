@@ -439,7 +439,10 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
         &path,
         &sha,
         row.length as u64,
-        row.filename.as_deref(),
+        super::plots::Arrival {
+            file: row.filename.as_deref(),
+            station: None,
+        },
         &caller.token_id,
     )
     .await

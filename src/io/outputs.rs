@@ -29,7 +29,8 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         trees: &out.trees,
         curves: &out.curves,
         figures: &figures,
-        validation: None,
+        qsm: &out.qsm,
+        inventory: None,
         all_trees: false,
     });
     std::fs::write(dir.join("report.html"), report)?;

@@ -8,8 +8,9 @@ use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::raster::Raster;
-use crate::pipeline::validate::Validation;
-use crate::pipeline::{CrossSection, CurveRow, InputFile, Output, PlotSummary, TreeRow};
+use crate::pipeline::qsm::Cylinder;
+use crate::pipeline::validate::{Obs, Validation};
+use crate::pipeline::{CrossSection, CurveRow, InputFile, Output, PlotSummary, TreeQsm, TreeRow};
 
 /// What the report needs beyond the stored tables: kept with a run so the service can render
 /// its report later.
@@ -138,10 +139,21 @@ pub struct Report<'a> {
     pub curves: &'a [CurveRow],
     /// Cross-sections, rasters, outline, inputs.
     pub figures: &'a Figures,
+    /// Cylinder models of the trees whose cards are shown (others may be left out).
+    pub qsm: &'a [TreeQsm],
     /// Against the plot's field inventory, when it has one.
-    pub validation: Option<&'a Validation>,
+    pub inventory: Option<Inventory<'a>>,
     /// Cards for every tree, not only the flagged ones.
     pub all_trees: bool,
+}
+
+/// A run's trees matched to the plot's field inventory.
+#[derive(Clone, Copy)]
+pub struct Inventory<'a> {
+    /// Detection and agreement metrics, and the matched pairs.
+    pub validation: &'a Validation,
+    /// The inventory's trees (positions in the plot's CRS).
+    pub reference: &'a [Obs],
 }
 
 /// The report as one HTML document.
@@ -161,8 +173,8 @@ pub fn html(r: &Report) -> String {
     if let Some(reg) = &s.registration {
         registration(&mut h, reg);
     }
-    if let Some(v) = r.validation {
-        validation(&mut h, v, r.trees);
+    if let Some(inv) = r.inventory {
+        validation(&mut h, inv);
     }
     provenance(&mut h, r);
     h.push_str("</body></html>");
@@ -306,6 +318,10 @@ fn stem_map(h: &mut String, r: &Report) {
     for p in &f.boundary {
         grow(p[0], p[1]);
     }
+    let reference = r.inventory.map_or(&[][..], |i| i.reference);
+    for o in reference {
+        grow(o.x, o.y);
+    }
     if !lo[0].is_finite() {
         h.push_str("<section id=\"map\"><h2>Stem map</h2><p>No trees.</p></section>");
         return;
@@ -395,8 +411,58 @@ fn stem_map(h: &mut String, r: &Report) {
             }
         }
     }
+    if let Some(inv) = r.inventory {
+        inventory_marks(h, inv, r.trees, &px, &py);
+    }
     scale_bar(h, k, size);
-    h.push_str("</svg><p>Circles 5 × the stem's radius: green clean, orange flagged, grey outside the plot; crosses: no diameter at breast height; triangles: scanner stations.</p></section>");
+    h.push_str("</svg><p>Circles 5 × the stem's radius: green clean, orange flagged, grey outside the plot; crosses: no diameter at breast height; triangles: scanner stations. With an inventory: a line joins each tree to the field tree it matched, a dashed ring marks a tree the field did not record (committed), a blue plus a field tree the scan missed (omitted).</p></section>");
+}
+
+/// The inventory on the stem map: matched pairs joined, committed trees ringed, omitted field
+/// trees as plus signs (`data-ref-id`).
+fn inventory_marks(
+    h: &mut String,
+    inv: Inventory,
+    trees: &[TreeRow],
+    px: &dyn Fn(f64) -> f64,
+    py: &dyn Fn(f64) -> f64,
+) {
+    let matched_ref = |id: &str| inv.validation.pairs.iter().any(|p| p.reference == id);
+    for t in trees {
+        let id = t.tree_id.to_string();
+        match inv.validation.pairs.iter().find(|p| p.detected == id) {
+            Some(p) => {
+                if let Some(o) = inv.reference.iter().find(|o| o.id == p.reference) {
+                    let _ = write!(
+                        h,
+                        "<line class=\"matched\" x1=\"{:.1}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"#36c\"/>",
+                        px(t.x),
+                        py(t.y),
+                        px(o.x),
+                        py(o.y)
+                    );
+                }
+            }
+            None => {
+                let _ = write!(
+                    h,
+                    "<circle class=\"committed\" cx=\"{:.1}\" cy=\"{:.1}\" r=\"9\" fill=\"none\" stroke=\"#c33\" stroke-dasharray=\"3 2\"/>",
+                    px(t.x),
+                    py(t.y)
+                );
+            }
+        }
+    }
+    for o in inv.reference.iter().filter(|o| !matched_ref(&o.id)) {
+        let _ = write!(
+            h,
+            "<g class=\"omitted\" data-ref-id=\"{}\"><path d=\"M{:.1} {:.1} h10 m-5 -5 v10\" stroke=\"#36c\" stroke-width=\"2\"/><title>field tree {} missed by the scan</title></g>",
+            esc(&o.id),
+            px(o.x) - 5.0,
+            py(o.y),
+            esc(&o.id)
+        );
+    }
 }
 
 /// A 5 or 10 m bar in the lower left of an SVG drawn at `k` pixels per metre.
@@ -533,6 +599,9 @@ fn tree_cards(h: &mut String, r: &Report) {
         }
         let curve: Vec<&CurveRow> = r.curves.iter().filter(|c| c.tree_id == t.tree_id).collect();
         stem_curve(h, &curve);
+        if let Some(q) = r.qsm.iter().find(|q| q.tree_id == t.tree_id) {
+            silhouette(h, &q.cylinders);
+        }
         h.push_str("</div>");
     }
     h.push_str("</section>");
@@ -618,6 +687,55 @@ fn stem_curve(h: &mut String, curve: &[&CurveRow]) {
     );
 }
 
+/// The cylinder model seen from the south (x across, z up): stem dark, branches lighter.
+fn silhouette(h: &mut String, cylinders: &[Cylinder]) {
+    let ends = |c: &Cylinder| {
+        let e = [
+            c.start[0] + c.axis[0] * c.length_m,
+            c.start[2] + c.axis[2] * c.length_m,
+        ];
+        ([c.start[0], c.start[2]], e)
+    };
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for c in cylinders {
+        let (a, b) = ends(c);
+        for p in [a, b] {
+            lo = [lo[0].min(p[0] - c.radius_m), lo[1].min(p[1])];
+            hi = [hi[0].max(p[0] + c.radius_m), hi[1].max(p[1])];
+        }
+    }
+    if !lo[0].is_finite() {
+        return;
+    }
+    let (w, ht) = (160.0, 220.0);
+    let k = ((w - 10.0) / (hi[0] - lo[0]).max(0.1)).min((ht - 20.0) / (hi[1] - lo[1]).max(0.1));
+    let px = |x: f64| 5.0 + (x - lo[0]) * k;
+    let py = |z: f64| ht - 5.0 - (z - lo[1]) * k;
+    let _ = write!(
+        h,
+        "<svg class=\"qsm\" width=\"{w}\" height=\"{ht}\" role=\"img\" aria-label=\"cylinder model, side view\">"
+    );
+    for c in cylinders {
+        let (a, b) = ends(c);
+        let _ = write!(
+            h,
+            "<line x1=\"{:.1}\" y1=\"{:.1}\" x2=\"{:.1}\" y2=\"{:.1}\" stroke=\"{}\" stroke-width=\"{:.1}\" stroke-linecap=\"round\"/>",
+            px(a[0]),
+            py(a[1]),
+            px(b[0]),
+            py(b[1]),
+            if c.order == 0 { "#6b4a2b" } else { "#b8916a" },
+            (2.0 * c.radius_m * k).max(0.6)
+        );
+    }
+    let _ = write!(
+        h,
+        "<text x=\"2\" y=\"12\">QSM, {} cylinders, {:.1} m</text></svg>",
+        cylinders.len(),
+        hi[1] - lo[1]
+    );
+}
+
 fn registration(h: &mut String, reg: &crate::pipeline::register::RegistrationReport) {
     let _ = write!(
         h,
@@ -649,10 +767,15 @@ fn registration(h: &mut String, reg: &crate::pipeline::register::RegistrationRep
             esc(s.reason.as_deref().unwrap_or(""))
         );
     }
-    h.push_str("</table></section>");
+    h.push_str("</table>");
+    for w in &reg.warnings {
+        let _ = write!(h, "<p class=\"bad warning\">{}</p>", esc(w));
+    }
+    h.push_str("</section>");
 }
 
-fn validation(h: &mut String, v: &Validation, trees: &[TreeRow]) {
+fn validation(h: &mut String, inv: Inventory) {
+    let v = inv.validation;
     let _ = write!(
         h,
         "<section id=\"validation\"><h2>Against the field inventory</h2><table><tr><th>detected</th><th>reference</th><th>matched</th><th>precision</th><th>recall</th><th>F1</th><th>DBH bias, cm</th><th>DBH RMSE, cm</th><th>height bias, m</th><th>height RMSE, m</th></tr><tr><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.3}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr></table>",
@@ -667,14 +790,13 @@ fn validation(h: &mut String, v: &Validation, trees: &[TreeRow]) {
         num(Some(v.height.bias), 2),
         num(Some(v.height.rmse), 2)
     );
-    // Field DBH = TLS DBH − error, for each matched pair with both.
+    // Field DBH and TLS DBH (= field + error) of each matched pair with both.
     let pairs: Vec<(f64, f64)> = v
         .pairs
         .iter()
         .filter_map(|p| {
-            let id: u32 = p.detected.parse().ok()?;
-            let d = trees.iter().find(|t| t.tree_id == id)?.dbh_cm?;
-            Some((d - p.dbh_error_cm?, d))
+            let r = inv.reference.iter().find(|o| o.id == p.reference)?.dbh_cm?;
+            Some((r, r + p.dbh_error_cm?))
         })
         .collect();
     if !pairs.is_empty() {

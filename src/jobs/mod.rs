@@ -44,6 +44,34 @@ impl From<Output> for RunResult {
     }
 }
 
+/// Station names and priors given with the uploads (`?station=`, `&x=&y=&yaw_deg=`), by scan
+/// index (upload order); a prior in the plot's own JSON for that scan wins.
+fn stations_from_uploads(meta: &mut crate::plot::PlotMeta, scans: &[crate::store::ScanRow]) {
+    let reg = &mut meta.registration;
+    for (k, s) in scans.iter().enumerate() {
+        let Some(station) = s.info_json.get("station") else {
+            continue;
+        };
+        if let Some(name) = station.get("name").and_then(|v| v.as_str()) {
+            if reg.names.len() < scans.len() {
+                reg.names.resize(scans.len(), String::new());
+            }
+            reg.names[k] = name.to_string();
+        }
+        let given = reg.stations.iter().any(|p| p.scan as usize == k);
+        let prior = station
+            .get("prior")
+            .filter(|p| !p.is_null() && !given)
+            .and_then(|p| {
+                serde_json::from_value::<crate::pipeline::register::StationPrior>(p.clone()).ok()
+            });
+        if let Some(mut p) = prior {
+            p.scan = k as u16;
+            reg.stations.push(p);
+        }
+    }
+}
+
 /// Counters for `/metrics` that the database does not hold.
 #[derive(Default)]
 pub struct Counters {
@@ -247,18 +275,19 @@ impl Jobs {
             .plot(&job.plot_id)
             .await?
             .ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
-        let meta = plot.meta()?;
+        let mut meta = plot.meta()?;
         let overrides: Option<serde_json::Value> = job
             .overrides_json
             .as_deref()
             .map(serde_json::from_str)
             .transpose()
             .map_err(Error::from)?;
-        let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         let scans = self.store.scans(&job.plot_id).await?;
         if scans.is_empty() {
             return Err(Failure::failed("the plot has no scans"));
         }
+        stations_from_uploads(&mut meta, &scans);
+        let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         if job.cancel_requested == 1 {
             return Err(Error::Cancelled.into());
         }

@@ -283,6 +283,9 @@ pub struct Registration {
     /// Approximate station poses from the field (GNSS, compass), per scan.
     #[serde(default)]
     pub stations: Vec<StationPrior>,
+    /// Station name per scan index (uploads named with `?station=`); empty for none.
+    #[serde(default)]
+    pub names: Vec<String>,
 }
 
 /// A station's approximate pose measured in the field (a GNSS antenna over the scanner, a
@@ -368,6 +371,9 @@ impl StageMetrics for RegistrationReport {
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct ScanReport {
     pub scan: u16,
+    /// The station's name, when its upload gave one.
+    #[serde(default)]
+    pub station: Option<String>,
     pub points: usize,
     /// What tied the scan; an untied scan is left out of the merged cloud.
     pub method: TieMethod,
@@ -419,6 +425,10 @@ pub struct RegistrationReport {
     pub pass: bool,
     /// Why `pass` is false.
     pub reasons: Vec<String>,
+    /// What the passing QC does not show: scans left out untied (the trees only they saw are
+    /// missing from the plot, so its stock is low).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 /// Registers the scans of `cloud` (told apart by `cloud.scan`) and merges them; scans that
@@ -449,6 +459,7 @@ pub fn run(
         threshold_m: p.max_rmse_m,
         pass: true,
         reasons: Vec::new(),
+        warnings: Vec::new(),
     };
     let o = Vector3::from(cloud.origin);
     let priors = ids
@@ -520,6 +531,11 @@ pub fn run(
         let t = &world[k];
         report.scans.push(ScanReport {
             scan: *id,
+            station: reg
+                .names
+                .get(*id as usize)
+                .filter(|n| !n.is_empty())
+                .cloned(),
             points: cloud.scan.iter().filter(|s| *s == id).count(),
             method: ties.method[k],
             reason: ties.reason[k].clone(),
@@ -850,8 +866,16 @@ fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
         ));
     }
     for s in &r.scans {
-        if let Some(why) = s.reason.as_ref().filter(|_| s.method != TieMethod::Untied) {
-            r.reasons.push(format!("scan {}: {why}", s.scan));
+        match (&s.reason, s.method) {
+            (Some(why), TieMethod::Untied) => r.warnings.push(format!(
+                "scan {}{} left out of the plot ({why}): trees only it saw are missing",
+                s.scan,
+                s.station
+                    .as_ref()
+                    .map_or(String::new(), |n| format!(" ({n})"))
+            )),
+            (Some(why), _) => r.reasons.push(format!("scan {}: {why}", s.scan)),
+            (None, _) => {}
         }
         let Some(i) = s.icp.as_ref() else { continue };
         if !i.converged {
