@@ -434,19 +434,31 @@ async fn slow_clients_and_connection_floods_are_cut_off() {
         t.elapsed()
     );
     assert!(got.starts_with("HTTP/1.1 4"), "{got}");
-    // Past the connection cap a client is told to come back, at once.
-    let idle: Vec<TcpStream> = (0..8).map(|_| TcpStream::connect(&addr).unwrap()).collect();
-    std::thread::sleep(Duration::from_millis(300));
-    let got = raw(
-        &addr,
-        b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n",
-        Duration::from_secs(5),
-    );
+    // Past the connection cap a client is told to come back, at once. The idle connections
+    // hold their slots only until the 1 s header timeout: an answer that came later (a loaded
+    // machine) says nothing, and the round is tried again.
+    let mut busy = None;
+    for _ in 0..3 {
+        let opened = Instant::now();
+        let idle: Vec<TcpStream> = (0..8).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+        std::thread::sleep(Duration::from_millis(300));
+        let got = raw(
+            &addr,
+            b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n",
+            Duration::from_secs(5),
+        );
+        drop(idle);
+        if opened.elapsed() < Duration::from_millis(900) {
+            busy = Some(got);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1500));
+    }
+    let got = busy.expect("three rounds each took longer than the header timeout");
     assert!(
         got.starts_with("HTTP/1.1 503") && got.contains("\"busy\""),
         "{got}"
     );
-    drop(idle);
     std::thread::sleep(Duration::from_millis(1500));
     // A fresh client: the pooled connections idled past the 1 s header timeout and were closed.
     let fresh = reqwest::Client::new();
