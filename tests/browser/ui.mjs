@@ -52,10 +52,13 @@ try {
   const plot = page.url().split("#/plots/")[1];
   assert.ok(plot, page.url());
 
-  step("upload the scan with its progress bar");
+  step("upload the scan resumably (tus) with its progress bar");
   await page.setInputFiles("#scan-files", SCAN);
   await page.click("#upload");
   await page.waitForSelector("#uploads .ok");
+  const scans = await api(`/v1/plots/${plot}/scans`);
+  assert.equal(scans.length, 1);
+  assert.equal(scans[0].info_json.filename, SCAN.split("/").pop(), "uploaded through tus with its name");
   await page.screenshot({ path: `${SHOTS}/03-uploaded.png`, fullPage: true });
 
   step("run and watch the job");

@@ -135,18 +135,61 @@ function newPlot() {
   main.replaceChildren(el("h2", {}, "New plot"), form);
 }
 
-/** Uploads one file as the raw body with a progress bar (XHR: fetch cannot report upload progress). */
-function upload(plot, file, bar) {
-  return new Promise((resolve, reject) => {
-    const x = new XMLHttpRequest();
-    x.open("POST", `/v1/plots/${plot}/scans`);
-    x.setRequestHeader("Authorization", `Bearer ${token()}`);
-    x.setRequestHeader("X-Filename", file.name);
-    x.upload.onprogress = (e) => { if (e.lengthComputable) bar.value = e.loaded / e.total; };
-    x.onload = () => (x.status < 300 ? resolve(JSON.parse(x.responseText)) : reject(new Error(x.responseText)));
-    x.onerror = () => reject(new Error("network error"));
-    x.send(file);
-  });
+/**
+ * Uploads one file resumably (the API's tus 1.0 endpoints) in 8 MiB chunks with a progress
+ * bar: a failed chunk is retried from the server's offset, and an upload cut by a closed tab
+ * resumes from there when the same file is chosen again. Returns the scan id.
+ */
+async function upload(plot, file, bar) {
+  const key = `tus:${plot}:${file.name}:${file.size}:${file.lastModified}`;
+  const tus = { Authorization: `Bearer ${token()}`, "Tus-Resumable": "1.0.0" };
+  let scan = null;
+  const offsetOf = async (url) => {
+    const r = await fetch(url, { method: "HEAD", headers: tus });
+    if (!r.ok) return null;
+    scan = r.headers.get("Upload-Scan-Id"); // complete already
+    return Number(r.headers.get("Upload-Offset"));
+  };
+  let url = localStorage.getItem(key);
+  let offset = url ? await offsetOf(url) : null;
+  if (offset === null) {
+    const name = btoa(String.fromCharCode(...new TextEncoder().encode(file.name)));
+    const r = await fetch(`/v1/plots/${plot}/uploads`, {
+      method: "POST",
+      headers: { ...tus, "Upload-Length": String(file.size), "Upload-Metadata": `filename ${name}` },
+    });
+    if (r.status !== 201) throw new Error(await r.text());
+    url = new URL(r.headers.get("Location"), location.href).pathname;
+    localStorage.setItem(key, url);
+    offset = 0;
+  }
+  const chunk = 8 << 20;
+  let failures = 0;
+  while (scan === null) {
+    let r;
+    try {
+      r = await fetch(url, {
+        method: "PATCH",
+        headers: { ...tus, "Upload-Offset": String(offset), "Content-Type": "application/offset+octet-stream" },
+        body: file.slice(offset, offset + chunk),
+      });
+    } catch (e) {
+      r = null; // the network dropped: ask the server where it stands
+    }
+    if (r && r.status === 204) {
+      offset = Number(r.headers.get("Upload-Offset"));
+      scan = r.headers.get("Upload-Scan-Id");
+      bar.value = offset / file.size;
+      failures = 0;
+      continue;
+    }
+    if (r && r.status !== 409 && r.status < 500) throw new Error(await r.text());
+    if (++failures > 5) throw new Error(r ? await r.text() : "network error");
+    await new Promise((done) => setTimeout(done, 1000 * failures));
+    offset = (await offsetOf(url)) ?? offset;
+  }
+  localStorage.removeItem(key);
+  return scan;
 }
 
 async function plotPage(id) {

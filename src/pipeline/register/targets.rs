@@ -43,7 +43,7 @@ impl Scanner {
     /// Inliers a target at `c` needs: the share `p.target_expected_share` of the hits a sphere
     /// of radius r at range ρ receives (π r² / ρ² sr of the scanner's directions), between
     /// `p.target_least_points` and `p.target_min_points`.
-    pub(crate) fn needs(&self, c: &Vector3<f64>, p: &RegisterParams) -> usize {
+    fn needs(&self, c: &Vector3<f64>, p: &RegisterParams) -> usize {
         let r = p.target_radius_m;
         let range = (c - self.at).norm().max(r);
         let band = ((range / BAND_M) as usize).min(self.per_sr.len().saturating_sub(1));
