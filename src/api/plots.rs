@@ -311,9 +311,6 @@ async fn spool_form(
     ))
 }
 
-/// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
-/// same bytes uploaded before return the earlier scan (`false`). Shared by raw and resumable
-/// uploads, so both accept exactly the same files.
 /// The station a scan is, as its upload names it: `?station=NAME`, and optionally its field
 /// pose `&x=&y=&yaw_deg=` (all three) with `&tolerance_m=&yaw_tolerance_deg=` — a prior for
 /// the marker-free registration, checked, not trusted (as `registration.stations` in the plot).
@@ -381,6 +378,9 @@ pub(super) struct Arrival<'a> {
     pub station: Option<serde_json::Value>,
 }
 
+/// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
+/// same bytes uploaded before return the earlier scan (`false`). Shared by raw and resumable
+/// uploads, so both accept exactly the same files.
 pub(super) async fn accept_scan(
     st: &AppState,
     plot: &str,

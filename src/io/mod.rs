@@ -161,9 +161,6 @@ pub(crate) fn read_scans(
     all.ok_or_else(|| Error::invalid("no scans given"))
 }
 
-/// Points a file will hold, for a memory estimate before reading: the header's count for
-/// LAS/LAZ (after the header checks) and E57, for PLY and ASCII the file size over the
-/// shortest usual record (an upper bound).
 /// An input file's name, size and SHA-256, read in 1 MiB blocks.
 pub fn input_file(path: &Path) -> Result<crate::pipeline::InputFile> {
     use sha2::Digest as _;
@@ -189,6 +186,9 @@ pub fn input_file(path: &Path) -> Result<crate::pipeline::InputFile> {
     })
 }
 
+/// Points a file will hold, for a memory estimate before reading: the header's count for
+/// LAS/LAZ (after the header checks) and E57, for PLY and ASCII the file size over the
+/// shortest usual record (an upper bound).
 pub fn declared_points(path: &Path) -> Result<u64> {
     Ok(match CloudFormat::of(path)? {
         CloudFormat::Las => lasio::inspect(path)?.point_count,

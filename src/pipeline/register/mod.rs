@@ -916,7 +916,6 @@ fn surfaces(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<icp::Surface>
         .collect()
 }
 
-/// One scan's points in the merged cloud's local frame (f64), copied out one scan at a time.
 /// The scanner of a scan exported in its own frame (origin at the scanner, as TLS software
 /// writes single scans), local coordinates being the world's minus `o`: the origin when it
 /// lies inside the scan's plan extent and within 5 m of its height range, else unknown.
@@ -936,6 +935,7 @@ fn own_scanner(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<targets::Scan
     Some(targets::Scanner { at, per_sr })
 }
 
+/// One scan's points in the merged cloud's local frame (f64), copied out one scan at a time.
 fn points_of(cloud: &Cloud, id: u16) -> Vec<Vector3<f64>> {
     cloud
         .xyz
