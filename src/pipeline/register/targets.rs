@@ -126,7 +126,9 @@ pub(crate) fn detect(
         peaks.extend(range_seeds(&sample, &index, &s.at, p));
     }
     let near = gather(points, &peaks, 1.6 * r);
-    let floor = Floor::of(points);
+    // Only a sparse or seeded candidate is held to the floor, and only a known scanner lowers
+    // the inlier bar below `target_min_points` or seeds: without one the floor is never asked.
+    let floor = scanner.map(|_| Floor::of(points));
     let mut found: Vec<Sphere> = (0..peaks.len())
         .into_par_iter()
         .filter_map(|k| {
@@ -137,7 +139,12 @@ pub(crate) fn detect(
             // fit anywhere; a sparse or seeded one, which a round clump of foliage can mimic,
             // must stand near the ground as targets do.
             let full = k < voted && t.points >= p.target_min_points;
-            if !full && floor.height(&Vector3::from(t.centre)) > p.target_max_height_m {
+            let height = |f: &Floor| f.height(&Vector3::from(t.centre));
+            if !full
+                && floor
+                    .as_ref()
+                    .is_some_and(|f| height(f) > p.target_max_height_m)
+            {
                 return None;
             }
             t.range_m = scanner.map(|s| (Vector3::from(t.centre) - s.at).norm());
@@ -187,7 +194,7 @@ impl Floor {
         Floor(floors)
     }
 
-    /// Height of `c` over the lowest point within the 3 × 3 cells around it.
+    /// Height of `c` over the lowest floor of the 3 × 3 cells around it.
     fn height(&self, c: &Vector3<f64>) -> f64 {
         let (x, y) = (c.x.floor() as i64, c.y.floor() as i64);
         let low = (-1..=1)
