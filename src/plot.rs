@@ -277,10 +277,7 @@ impl PlotMeta {
             }
         }
         for (k, st) in self.registration.stations.iter().enumerate() {
-            let tolerances = [st.tolerance_m, st.yaw_tolerance_deg];
-            if !finite(&[st.x, st.y, st.yaw_deg])
-                || !tolerances.iter().all(|t| *t > 0.0 && t.is_finite())
-            {
+            if !st.is_valid() {
                 return Err(Error::invalid(format!(
                     "registration.stations[{k}] must have finite coordinates and heading and positive tolerances"
                 )));

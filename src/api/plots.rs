@@ -14,6 +14,7 @@ use utoipa::{IntoParams, ToSchema};
 use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
+use crate::pipeline::register::{StationPrior, prior_tolerance_deg, prior_tolerance_m};
 use crate::plot::PlotMeta;
 use crate::store::{PlotFilter, PlotRow, Role, ScanRow};
 
@@ -344,18 +345,20 @@ impl StationQuery {
         let pose = [self.x, self.y, self.yaw_deg];
         let prior = match pose {
             [None, None, None] => None,
-            [Some(x), Some(y), Some(yaw)] => {
-                let tol = self.tolerance_m.unwrap_or(5.0);
-                let yaw_tol = self.yaw_tolerance_deg.unwrap_or(15.0);
-                if ![x, y, yaw].iter().all(|v| v.is_finite()) {
-                    return bad("x, y, yaw_deg: finite numbers".into());
+            [Some(x), Some(y), Some(yaw_deg)] => {
+                // Scan 0 stands for "this upload": the job numbers the scans.
+                let prior = StationPrior {
+                    scan: 0,
+                    x,
+                    y,
+                    yaw_deg,
+                    tolerance_m: self.tolerance_m.unwrap_or_else(prior_tolerance_m),
+                    yaw_tolerance_deg: self.yaw_tolerance_deg.unwrap_or_else(prior_tolerance_deg),
+                };
+                if !prior.is_valid() || prior.yaw_tolerance_deg > 180.0 {
+                    return bad("x, y, yaw_deg: finite numbers; tolerance_m > 0 and 0 < yaw_tolerance_deg <= 180".into());
                 }
-                if !(tol > 0.0 && tol.is_finite() && yaw_tol > 0.0 && yaw_tol <= 180.0) {
-                    return bad("tolerance_m > 0 and 0 < yaw_tolerance_deg <= 180".into());
-                }
-                Some(
-                    serde_json::json!({"scan": 0, "x": x, "y": y, "yaw_deg": yaw, "tolerance_m": tol, "yaw_tolerance_deg": yaw_tol}),
-                )
+                Some(serde_json::to_value(&prior).map_err(crate::error::Error::from)?)
             }
             _ => {
                 return bad("x, y and yaw_deg: give all three for a station prior, or none".into());

@@ -312,15 +312,23 @@ pub struct StationPrior {
     pub yaw_tolerance_deg: f64,
 }
 
-fn prior_tolerance_m() -> f64 {
+pub(crate) fn prior_tolerance_m() -> f64 {
     5.0
 }
 
-fn prior_tolerance_deg() -> f64 {
+pub(crate) fn prior_tolerance_deg() -> f64 {
     15.0
 }
 
 impl StationPrior {
+    /// Finite position and heading, positive finite tolerances.
+    pub(crate) fn is_valid(&self) -> bool {
+        [self.x, self.y, self.yaw_deg].iter().all(|v| v.is_finite())
+            && [self.tolerance_m, self.yaw_tolerance_deg]
+                .iter()
+                .all(|t| *t > 0.0 && t.is_finite())
+    }
+
     /// Scan frame → plot frame.
     fn pose(&self) -> Similarity {
         Similarity {
