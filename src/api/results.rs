@@ -244,18 +244,15 @@ pub async fn report(
     let trees = st.store.trees(&run.job_id).await?;
     let curves = st.store.curves(&run.job_id).await?;
     let figures = st.store.figures(&run.job_id).await?;
-    let reference = match st.store.inventory(&id).await? {
-        Some(csv) => crate::io::tables::inventory(csv.as_bytes())?,
-        None => Vec::new(),
-    };
-    let detected: Vec<crate::pipeline::validate::Obs> = trees.iter().map(Into::into).collect();
-    let validation = (!reference.is_empty()).then(|| {
-        crate::pipeline::validate::compare(
-            &detected,
-            &reference,
+    let matched = match st.store.inventory(&id).await? {
+        Some(csv) => Some(crate::app::validate_with_reference(
+            &trees,
+            csv.as_bytes(),
             &summary.provenance.params.matching,
-        )
-    });
+        )?),
+        None => None,
+    }
+    .filter(|(reference, _)| !reference.is_empty());
     // The cylinder models of the trees that get a card.
     let mut qsm = Vec::new();
     for t in trees.iter().filter(|t| q.all || !t.flags.is_empty()) {
@@ -272,10 +269,12 @@ pub async fn report(
         curves: &curves,
         figures: &figures,
         qsm: &qsm,
-        inventory: validation.as_ref().map(|v| crate::io::report::Inventory {
-            validation: v,
-            reference: &reference,
-        }),
+        inventory: matched
+            .as_ref()
+            .map(|(reference, validation)| crate::io::report::Inventory {
+                validation,
+                reference,
+            }),
         all_trees: q.all,
     });
     // Nothing in it may load: the page is complete offline.

@@ -95,7 +95,17 @@ pub fn validate(
     inventory_csv: &[u8],
     p: &crate::params::MatchParams,
 ) -> Result<Validation> {
+    Ok(validate_with_reference(trees, inventory_csv, p)?.1)
+}
+
+/// [`validate`], also returning the inventory's trees as read (the report draws them).
+pub fn validate_with_reference(
+    trees: &[TreeRow],
+    inventory_csv: &[u8],
+    p: &crate::params::MatchParams,
+) -> Result<(Vec<Obs>, Validation)> {
     let reference = io::tables::inventory(inventory_csv)?;
     let detected: Vec<Obs> = trees.iter().map(Obs::from).collect();
-    Ok(validate::compare(&detected, &reference, p))
+    let v = validate::compare(&detected, &reference, p);
+    Ok((reference, v))
 }
