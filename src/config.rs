@@ -18,7 +18,8 @@ pub struct ServeArgs {
     /// Scans, uploads and the default database live here [default: ./data].
     #[arg(long, env = "TLSCARBON_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
-    /// Database URL [default: sqlite://DATA_DIR/tlscarbon.db].
+    /// Database URL: `sqlite://…`, or `postgres://user@host/db` for a store shared by many API
+    /// nodes and workers [default: sqlite://DATA_DIR/tlscarbon.db].
     #[arg(long, env = "TLSCARBON_DATABASE_URL")]
     pub database_url: Option<String>,
     /// Largest accepted scan upload in MiB [default: 51200].
@@ -27,6 +28,14 @@ pub struct ServeArgs {
     /// Jobs processed at once (each holds a whole plot in memory) [default: 1].
     #[arg(long, env = "TLSCARBON_WORKERS")]
     pub workers: Option<usize>,
+    /// `serve` answers the API only and runs no jobs; `tlscarbon worker` processes, on this
+    /// machine or others sharing the database and the data directory, run them.
+    #[arg(long, env = "TLSCARBON_NO_WORKERS")]
+    pub no_workers: bool,
+    /// Seconds a running job's worker may go without a heartbeat before another worker takes
+    /// the job over (a worker on the same host that died is seen at once) [default: 600].
+    #[arg(long, env = "TLSCARBON_LEASE_S")]
+    pub lease_s: Option<u64>,
     /// Threads of the pipeline pool [default: all cores].
     #[arg(long, env = "TLSCARBON_THREADS")]
     pub threads: Option<usize>,
@@ -77,6 +86,8 @@ struct FileConfig {
     database_url: Option<String>,
     max_upload_mb: Option<u64>,
     workers: Option<usize>,
+    no_workers: Option<bool>,
+    lease_s: Option<u64>,
     threads: Option<usize>,
     wood_density: Option<PathBuf>,
     job_memory_mb: Option<u64>,
@@ -98,6 +109,10 @@ pub struct Config {
     pub database_url: String,
     pub max_upload_bytes: u64,
     pub workers: usize,
+    /// Run no jobs in this process (an API-only node).
+    pub no_workers: bool,
+    /// How long a silent worker keeps its job.
+    pub lease: Duration,
     pub threads: usize,
     pub wood_density: Option<PathBuf>,
     pub job_memory: Budget,
@@ -148,6 +163,8 @@ impl Config {
                 .unwrap_or(51_200)
                 .saturating_mul(1024 * 1024),
             workers,
+            no_workers: a.no_workers || f.no_workers.unwrap_or(false),
+            lease: secs(a.lease_s.or(f.lease_s), 600),
             threads: a.threads.or(f.threads).unwrap_or(cores).max(1),
             wood_density: a.wood_density.clone().or(f.wood_density),
             job_memory: a

@@ -72,9 +72,9 @@ impl From<std::io::Error> for Error {
 
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Error {
-        // SQLITE_FULL (13): "database or disk is full".
+        // SQLITE_FULL (13): "database or disk is full"; PostgreSQL's disk_full (53100).
         if let sqlx::Error::Database(d) = &e
-            && d.code().as_deref() == Some("13")
+            && matches!(d.code().as_deref(), Some("13" | "53100"))
         {
             return Error::StorageFull(d.message().to_string());
         }

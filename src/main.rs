@@ -69,8 +69,11 @@ enum Cmd {
         #[command(flatten)]
         control: Control,
     },
-    /// Run the HTTP service.
+    /// Run the HTTP service (and its jobs, unless `--no-workers`).
     Serve(ServeArgs),
+    /// Claim and run jobs from a database shared with `serve --no-workers` API nodes (one
+    /// PostgreSQL for many machines); the scans are read from the shared data directory.
+    Worker(ServeArgs),
     /// API tokens: create, list, revoke.
     Token {
         #[command(subcommand)]
@@ -345,6 +348,16 @@ fn main() -> Result<()> {
         Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
         Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
         Cmd::Serve(args) => runtime()?.block_on(serve(args)),
+        Cmd::Worker(args) => runtime()?.block_on(async {
+            let cfg = Config::resolve(&args)?;
+            tlscarbon::service::work(cfg, || {
+                use std::io::Write;
+                println!("worker ready");
+                let _ = std::io::stdout().flush();
+            })
+            .await?;
+            Ok(())
+        }),
         Cmd::Token { cmd } => runtime()?.block_on(token(cmd)),
         Cmd::Push { dir, plot, server, token, chunk_mb, retries, max_rate_kib } => {
             let opts = tlscarbon::client::PushOptions { chunk_bytes: chunk_mb.max(1) << 20, retries, max_rate: max_rate_kib * 1024, ..Default::default() };

@@ -1,5 +1,6 @@
 //! The service as one running thing: database, job runner, upload housekeeping and the HTTP
-//! listener, started and stopped together.
+//! listener, started and stopped together ([`run`]); or a worker alone, which claims and runs
+//! jobs from a database shared with API nodes ([`work`]).
 use std::time::Duration;
 
 use crate::api::{self, AppState};
@@ -26,32 +27,54 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
     if removed > 0 {
         tracing::warn!(removed, "removed files left by an earlier process");
     }
-    let wood = crate::config::wood_density_path(cfg.wood_density.as_deref(), &cfg.data_dir);
-    tracing::info!(table = ?wood, "wood density table");
-    let settings = JobSettings {
-        concurrent: cfg.workers,
-        threads: cfg.threads,
-        budget: cfg.job_memory,
-        jobs_dir: cfg.jobs_dir(),
-        wood_density: wood,
-        result_retry: cfg.result_retry,
-    };
-    let jobs = Jobs::start(store.clone(), settings).await?;
+    let concurrent = if cfg.no_workers { 0 } else { cfg.workers };
+    let jobs = Jobs::start(store.clone(), job_settings(&cfg, concurrent)).await?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
         .map_err(|e| Error::invalid(format!("binding {}: {e}", cfg.bind)))?;
     let addr = listener.local_addr()?;
-    tracing::info!(%addr, data_dir = %cfg.data_dir.display(), workers = cfg.workers, threads = cfg.threads, job_memory_mib = cfg.job_memory.bytes >> 20, "tlscarbon serving");
+    tracing::info!(%addr, data_dir = %cfg.data_dir.display(), database = store.backend(), workers = concurrent, threads = cfg.threads, job_memory_mib = cfg.job_memory.bytes >> 20, "tlscarbon serving");
     ready(addr);
     let limits = api::serve::Limits {
         header_timeout: cfg.header_timeout,
         max_connections: cfg.max_connections,
     };
     tokio::spawn(sweeper(store.clone(), cfg.clone()));
-    let app = api::router(AppState::new(store.clone(), jobs, cfg));
+    let app = api::router(AppState::new(store.clone(), jobs.clone(), cfg));
     api::serve::serve(listener, app, limits, shutdown()).await?;
+    jobs.release().await;
     store.close().await;
     Ok(())
+}
+
+/// Runs jobs from the database until SIGINT or SIGTERM, then hands the running ones back to
+/// the queue. The scans are read from the data directory the API nodes write (a shared file
+/// system when they run on other machines). `ready` is called once jobs are being claimed.
+pub async fn work(cfg: Config, ready: impl FnOnce()) -> Result<()> {
+    std::fs::create_dir_all(cfg.jobs_dir())
+        .map_err(|e| Error::invalid(format!("creating {}: {e}", cfg.jobs_dir().display())))?;
+    let store = Store::open(&cfg.database_url).await?;
+    let jobs = Jobs::start(store.clone(), job_settings(&cfg, cfg.workers)).await?;
+    tracing::info!(data_dir = %cfg.data_dir.display(), database = store.backend(), workers = cfg.workers, threads = cfg.threads, lease_s = cfg.lease.as_secs(), "tlscarbon worker claiming jobs");
+    ready();
+    shutdown().await;
+    jobs.release().await;
+    store.close().await;
+    Ok(())
+}
+
+fn job_settings(cfg: &Config, concurrent: usize) -> JobSettings {
+    let wood = crate::config::wood_density_path(cfg.wood_density.as_deref(), &cfg.data_dir);
+    tracing::info!(table = ?wood, "wood density table");
+    JobSettings {
+        concurrent,
+        threads: cfg.threads,
+        budget: cfg.job_memory,
+        jobs_dir: cfg.jobs_dir(),
+        wood_density: wood,
+        result_retry: cfg.result_retry,
+        lease: cfg.lease,
+    }
 }
 
 /// Expired resumable uploads, stale temp files, data files of uploads with no record.
@@ -91,5 +114,5 @@ async fn shutdown() {
         }
     };
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
-    tracing::info!("shutting down; running jobs are re-queued at next start");
+    tracing::info!("shutting down; running jobs go back to the queue");
 }

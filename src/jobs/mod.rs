@@ -1,6 +1,13 @@
-//! Durable job queue: rows in SQLite, a dispatcher that claims them, and one worker process
-//! per running job, so that a job which aborts (a failed allocation, a stack overflow, a bug
-//! in a decoder) fails that job with its reason and the service goes on.
+//! Durable job queue: rows in the database, a dispatcher that claims them, and one worker
+//! process per running job, so that a job which aborts (a failed allocation, a stack overflow,
+//! a bug in a decoder) fails that job with its reason and the service goes on.
+//!
+//! Any number of processes (`serve`, `tlscarbon worker`, on one machine or many) may claim from
+//! one database. Each claim names its process (`host-pid`) and counts as an attempt; everything
+//! a worker writes afterwards (progress, results, failure) is for that attempt only, so a job
+//! taken over from a worker presumed dead is never finished twice. A job whose worker died is
+//! taken over at once by a process on the same host (the pid is gone), and by any other process
+//! once its heartbeat is older than the lease.
 mod worker;
 
 use std::collections::HashMap;
@@ -19,7 +26,7 @@ use crate::app::RunPlan;
 use crate::error::{Error, Result};
 use crate::io::report::Figures;
 use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
-use crate::store::{JobRow, JobState, Store};
+use crate::store::{Beat, Claim, JobRow, JobState, Store};
 
 /// What a run stores: an [`Output`] without its rasters and point clouds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -94,6 +101,8 @@ pub struct JobSettings {
     pub wood_density: Option<PathBuf>,
     /// How long a finished job's results are retried when the database refuses them.
     pub result_retry: Duration,
+    /// How long a silent worker keeps its job before others take it over.
+    pub lease: Duration,
 }
 
 /// Why a job ended without results.
@@ -124,46 +133,48 @@ impl From<Error> for Failure {
     }
 }
 
+/// A job running here: its stop signal and the attempt this process holds.
+type Held = (Arc<Notify>, i64);
+
 /// The queue's front: claims jobs, runs each in a worker process, stores what comes back.
 #[derive(Clone)]
 pub struct Jobs {
     store: Store,
     settings: Arc<JobSettings>,
+    /// This process in the jobs' `worker` column: `host-pid`.
+    me: Arc<str>,
     notify: Arc<Notify>,
     slots: Arc<Semaphore>,
-    running: Arc<Mutex<HashMap<String, Arc<Notify>>>>,
+    running: Arc<Mutex<HashMap<String, Held>>>,
     pub counters: Arc<Counters>,
 }
 
-/// A running job's worker that stops writing progress for this long has vanished.
-const LEASE: Duration = Duration::from_secs(600);
-
 impl Jobs {
-    /// Re-queues jobs a previous process left running, clears what it left on disk and starts
-    /// the dispatcher and the watchdog.
+    /// Takes over jobs whose worker is gone, clears what dead workers of this host left on
+    /// disk and starts the dispatcher, the watchdog and the listener. With `concurrent == 0`
+    /// (an API-only node) it runs nothing and only hands out what the API asks of it.
     pub async fn start(store: Store, settings: JobSettings) -> Result<Jobs> {
-        let requeued = store.requeue_orphans().await?;
-        if requeued > 0 {
-            tracing::warn!(
-                requeued,
-                "re-queued jobs interrupted by a previous shutdown"
-            );
-        }
-        // No job runs yet, so every working directory is a leftover.
-        if settings.jobs_dir.is_dir() {
-            std::fs::remove_dir_all(&settings.jobs_dir)?;
-        }
-        std::fs::create_dir_all(&settings.jobs_dir)?;
         let jobs = Jobs {
             store,
+            me: worker_id().into(),
             slots: Arc::new(Semaphore::new(settings.concurrent.max(1))),
             settings: Arc::new(settings),
             notify: Arc::new(Notify::new()),
             running: Arc::default(),
             counters: Arc::default(),
         };
+        if jobs.settings.concurrent == 0 {
+            return Ok(jobs);
+        }
+        let requeued = jobs.reclaim().await?;
+        if requeued > 0 {
+            tracing::warn!(requeued, "re-queued jobs whose worker had stopped");
+        }
+        clear_leftovers(&jobs.settings.jobs_dir, &jobs.me)?;
         tokio::spawn(jobs.clone().dispatch());
         tokio::spawn(jobs.clone().watchdog());
+        let (store, notify) = (jobs.store.clone(), jobs.notify.clone());
+        tokio::spawn(async move { store.watch_jobs(|| notify.notify_one()).await });
         Ok(jobs)
     }
 
@@ -173,8 +184,27 @@ impl Jobs {
 
     /// Stops a running job now (its worker is killed).
     pub fn cancel(&self, id: &str) {
-        if let Some(n) = self.running.lock().ok().and_then(|m| m.get(id).cloned()) {
+        if let Some((n, _)) = self.running.lock().ok().and_then(|m| m.get(id).cloned()) {
             n.notify_one();
+        }
+    }
+
+    /// Gives this process's running jobs back to the queue (a graceful stop: the attempt does
+    /// not count), so that other workers go on with them at once.
+    pub async fn release(&self) {
+        let held: Vec<(String, i64)> = self
+            .running
+            .lock()
+            .map(|m| m.iter().map(|(id, (_, a))| (id.clone(), *a)).collect())
+            .unwrap_or_default();
+        for (id, attempt) in held {
+            match self.store.release(&id, attempt).await {
+                Ok(true) => tracing::info!(job = %id, "running job handed back to the queue"),
+                Ok(false) => {}
+                Err(e) => {
+                    tracing::warn!(job = %id, error = %e, "handing a job back failed; its lease will expire")
+                }
+            }
         }
     }
 
@@ -185,12 +215,34 @@ impl Jobs {
             .unwrap_or_default()
     }
 
+    /// Re-queues running jobs that no process holds any more: their worker is a dead process
+    /// of this host, or its heartbeat is older than the lease.
+    async fn reclaim(&self) -> Result<usize> {
+        let mine = self.alive();
+        let mut n = 0;
+        for c in self.store.claims(self.settings.lease.as_secs()).await? {
+            if mine.contains(&c.id) || !(c.stale || worker_gone(&c)) {
+                continue;
+            }
+            if self.store.requeue(&c.id, c.attempts).await? {
+                tracing::warn!(job = %c.id, worker = ?c.worker, stale = c.stale, "took over a job whose worker stopped");
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// How often a running job's worker beats: well inside the lease.
+    fn beat_every(&self) -> Duration {
+        (self.settings.lease / 4).clamp(Duration::from_secs(1), Duration::from_secs(30))
+    }
+
     async fn dispatch(self) {
         loop {
             let Ok(permit) = self.slots.clone().acquire_owned().await else {
                 return;
             };
-            match self.store.claim_next().await {
+            match self.store.claim_next(&self.me).await {
                 Ok(Some(job)) => {
                     let me = self.clone();
                     let span = tracing::info_span!("job", id = %job.id, plot = %job.plot_id);
@@ -216,16 +268,14 @@ impl Jobs {
         }
     }
 
-    /// Jobs left `running` by a worker that no longer beats go back to the queue.
+    /// Jobs left `running` by a worker that is gone go back to the queue.
     async fn watchdog(self) {
-        let mut tick = tokio::time::interval(Duration::from_secs(60));
+        let every =
+            (self.settings.lease / 3).clamp(Duration::from_secs(1), Duration::from_secs(60));
+        let mut tick = tokio::time::interval(every);
         loop {
             tick.tick().await;
-            match self
-                .store
-                .reclaim_stale(LEASE.as_secs(), &self.alive())
-                .await
-            {
+            match self.reclaim().await {
                 Ok(0) => {}
                 Ok(n) => {
                     tracing::warn!(reclaimed = n, "jobs whose worker vanished were re-queued");
@@ -240,11 +290,15 @@ impl Jobs {
         tracing::info!(attempt = job.attempts, "job started");
         let stop = Arc::new(Notify::new());
         if let Ok(mut m) = self.running.lock() {
-            m.insert(job.id.clone(), stop.clone());
+            m.insert(job.id.clone(), (stop.clone(), job.attempts));
         }
         let started = Instant::now();
-        let outcome = self.run_inner(&job, stop).await;
+        let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let outcome = self.run_inner(&job, stop, lost.clone()).await;
         match outcome {
+            _ if lost.load(Ordering::Relaxed) => {
+                tracing::warn!("another worker took this job over; this attempt stopped");
+            }
             Ok(result) => {
                 self.counters
                     .points
@@ -256,19 +310,20 @@ impl Jobs {
             }
             Err(f) => {
                 tracing::warn!(state = f.state.as_str(), error = %f.reason, "job ended");
-                self.end(&job.id, f).await;
+                self.end(&job, f).await;
             }
         }
         if let Ok(mut m) = self.running.lock() {
             m.remove(&job.id);
         }
-        let _ = std::fs::remove_dir_all(self.settings.jobs_dir.join(&job.id));
+        let _ = std::fs::remove_dir_all(self.job_dir(&job.id));
     }
 
     async fn run_inner(
         &self,
         job: &JobRow,
         stop: Arc<Notify>,
+        lost: Arc<std::sync::atomic::AtomicBool>,
     ) -> std::result::Result<RunResult, Failure> {
         let plot = self
             .store
@@ -295,7 +350,7 @@ impl Jobs {
         let budget = &self.settings.budget;
         let load = worker::Load::of(&plan.params);
         budget.check(points, load)?;
-        let dir = self.settings.jobs_dir.join(&job.id);
+        let dir = self.job_dir(&job.id);
         let wood_csv = self.store.wood_density(&job.plot_id).await?;
         let request = worker::Request {
             scans: scans.iter().map(|s| PathBuf::from(&s.path)).collect(),
@@ -307,16 +362,28 @@ impl Jobs {
             memory_limit: budget.backstop(),
         };
         let store = self.store.clone();
-        let id = job.id.clone();
+        let (id, attempt, halt) = (job.id.clone(), job.attempts, stop.clone());
         let beat = move |stage: String, f: f64| {
-            let (store, id) = (store.clone(), id.clone());
+            let (store, id, halt, lost) = (store.clone(), id.clone(), halt.clone(), lost.clone());
             async move {
-                if let Err(e) = store.set_progress(&id, &stage, f).await {
-                    tracing::warn!(error = %e, "progress update failed");
+                match store.set_progress(&id, attempt, &stage, f).await {
+                    Ok(Beat::Go) => {}
+                    Ok(Beat::Cancel) => halt.notify_one(),
+                    Ok(Beat::Lost) => {
+                        lost.store(true, Ordering::Relaxed);
+                        halt.notify_one();
+                    }
+                    Err(e) => tracing::warn!(error = %e, "progress update failed"),
                 }
             }
         };
-        worker::run(&dir, &request, wood_csv.as_deref(), beat, stop).await
+        let every = self.beat_every();
+        worker::run(&dir, &request, wood_csv.as_deref(), beat, every, stop).await
+    }
+
+    /// The job's working directory, under this process's own.
+    fn job_dir(&self, id: &str) -> PathBuf {
+        self.settings.jobs_dir.join(&*self.me).join(id)
     }
 
     /// Stores results; when the database refuses them (a full disk), retries with backoff
@@ -327,7 +394,12 @@ impl Jobs {
         let mut delay = Duration::from_millis(500);
         let last = loop {
             match self.store.finish_job(job, r).await {
-                Ok(()) => return tracing::info!(trees = r.trees.len(), "job succeeded"),
+                Ok(true) => return tracing::info!(trees = r.trees.len(), "job succeeded"),
+                Ok(false) => {
+                    return tracing::warn!(
+                        "the job was taken over by another worker; these results are dropped"
+                    );
+                }
                 Err(e @ Error::Internal(_)) => break e,
                 Err(e) if Instant::now() >= deadline => break e,
                 Err(e) => {
@@ -338,22 +410,102 @@ impl Jobs {
             }
         };
         self.end(
-            &job.id,
+            job,
             Failure::failed(format!("the results could not be stored: {last}")),
         )
         .await;
     }
 
     /// Records the job's end, retrying until the database takes the write: a job never stays
-    /// `running` once its worker is gone.
-    async fn end(&self, id: &str, f: Failure) {
+    /// `running` once its worker is gone. Nothing is written when the job is no longer this
+    /// attempt's.
+    async fn end(&self, job: &JobRow, f: Failure) {
         let mut delay = Duration::from_millis(500);
-        while let Err(e) = self.store.fail_job(id, f.state, &f.reason).await {
-            tracing::error!(error = %e, retry_in = ?delay, "recording the job's end failed; retrying");
-            tokio::time::sleep(delay).await;
-            delay = (delay * 2).min(Duration::from_secs(15));
+        loop {
+            match self
+                .store
+                .fail_job(&job.id, job.attempts, f.state, &f.reason)
+                .await
+            {
+                Ok(true) => return,
+                Ok(false) => return tracing::warn!("the job was taken over by another worker"),
+                Err(e) => {
+                    tracing::error!(error = %e, retry_in = ?delay, "recording the job's end failed; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(15));
+                }
+            }
         }
     }
+}
+
+/// This process as a job's `worker`: `host-pid`.
+fn worker_id() -> String {
+    format!("{}-{}", hostname(), std::process::id())
+}
+
+fn hostname() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: the buffer is valid for its length; gethostname NUL-terminates within it.
+    let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
+    let name = buf.split(|&b| b == 0).next().unwrap_or_default();
+    match std::str::from_utf8(name) {
+        Ok(n) if ok && !n.is_empty() => n.to_string(),
+        _ => "localhost".into(),
+    }
+}
+
+/// `host-pid` split, when it is one.
+fn host_pid(worker: &str) -> Option<(&str, i32)> {
+    let (host, pid) = worker.rsplit_once('-')?;
+    Some((host, pid.parse().ok()?))
+}
+
+/// The claim's worker is certainly gone: a process of this host that no longer runs (or a job
+/// claimed before workers were named, by a single-node server that has since stopped).
+/// Workers of other hosts are judged by their heartbeat alone.
+fn worker_gone(c: &Claim) -> bool {
+    let Some(w) = c.worker.as_deref() else {
+        return true;
+    };
+    match host_pid(w) {
+        Some((host, pid)) if host == hostname() => !process_runs(pid),
+        _ => false,
+    }
+}
+
+/// Whether process `pid` of this host runs (a zombie, killed but not yet reaped, does not).
+fn process_runs(pid: i32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists and may be signalled.
+    let exists = unsafe { libc::kill(pid, 0) } == 0
+        || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM);
+    let zombie = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|s| {
+            s.rsplit_once(')')
+                .map(|(_, rest)| rest.trim_start().starts_with('Z'))
+        })
+        .unwrap_or(false);
+    exists && !zombie
+}
+
+/// Removes the working directories of this host's workers that no longer run (this process's
+/// own included: nothing runs yet), and those of the single-directory layout before workers
+/// were named.
+fn clear_leftovers(jobs_dir: &Path, me: &str) -> Result<()> {
+    std::fs::create_dir_all(jobs_dir)?;
+    let host = hostname();
+    for e in std::fs::read_dir(jobs_dir)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let dead = match host_pid(&name) {
+            Some((h, pid)) => h == host && (name == me || !process_runs(pid)),
+            None => true,
+        };
+        if dead {
+            std::fs::remove_dir_all(e.path())?;
+        }
+    }
+    Ok(())
 }
 
 /// Removes leftovers older than `age` from `dir`: temp files of cut uploads, and data files of

@@ -153,12 +153,14 @@ impl Budget {
 }
 
 /// Starts the worker for `dir`, follows it, and returns its results or why it has none.
-/// `progress` is called for every stage line; `stop` kills the worker (cancellation).
+/// `progress` is called for every stage line and every `beat_every` (the heartbeat); `stop`
+/// kills the worker (cancellation).
 pub(super) async fn run<F, Fut>(
     dir: &Path,
     req: &Request,
     plot_wood: Option<&str>,
     progress: F,
+    beat_every: Duration,
     stop: Arc<Notify>,
 ) -> std::result::Result<RunResult, Failure>
 where
@@ -174,7 +176,16 @@ where
         &serde_json::to_vec(req).map_err(Error::from)?,
     )?;
     let exe = std::env::current_exe().map_err(Error::from)?;
-    let mut child = tokio::process::Command::new(exe)
+    let mut cmd = tokio::process::Command::new(exe);
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill the child when this
+    // process dies (a SIGKILLed worker must not leave a plot computing for nobody).
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    let mut child = cmd
         .arg("worker-run")
         .arg(dir)
         .stdin(Stdio::null())
@@ -198,7 +209,7 @@ where
     let (mut stage, mut fraction) = (String::from("start"), 0.0);
     let mut cancelled = false;
     // Long stages print nothing for minutes; the heartbeat says the worker still lives.
-    let mut beat = tokio::time::interval(Duration::from_secs(30));
+    let mut beat = tokio::time::interval(beat_every);
     let status = loop {
         tokio::select! {
             line = lines.next_line() => match line {

@@ -1,10 +1,14 @@
-//! SQLite persistence (sqlx runtime API, WAL mode). Every write that accepts data commits
-//! before the caller answers, so nothing acknowledged is lost on a crash.
+//! Persistence in SQLite (the embedded default, WAL mode) or PostgreSQL (the shared store of a
+//! deployment with many API nodes and workers), through sqlx's runtime API. Every query is
+//! written once, with `$N` placeholders that both drivers take, and run by [`on!`] on whichever
+//! pool the store holds. Every write that accepts data commits before the caller answers, so
+//! nothing acknowledged is lost on a crash.
 use std::str::FromStr;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use sqlx::postgres::{PgPool, PgPoolOptions};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -19,13 +23,32 @@ use crate::plot::PlotMeta;
 /// The database: the only module that holds SQL.
 #[derive(Clone)]
 pub struct Store {
-    pool: SqlitePool,
+    pool: Pool,
 }
 
+#[derive(Clone)]
+enum Pool {
+    Sqlite(SqlitePool),
+    Postgres(PgPool),
+}
+
+/// Runs `$body` with `$p` bound to the store's pool, once per driver: the same SQL, bound and
+/// decoded by each (a type one driver cannot take fails to compile, not at run time).
+macro_rules! on {
+    ($store:expr, $p:ident => $body:block) => {
+        match &$store.pool {
+            Pool::Sqlite($p) => $body,
+            Pool::Postgres($p) => $body,
+        }
+    };
+}
+
+/// The channel a new or re-queued job is announced on (PostgreSQL `NOTIFY`).
+const JOBS_CHANNEL: &str = "tlscarbon_jobs";
+
 /// Lifecycle of a job. Stored as its lower-case name.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema, sqlx::Type)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum JobState {
     Queued,
     Running,
@@ -61,6 +84,13 @@ impl JobState {
             self,
             JobState::Succeeded | JobState::Failed | JobState::Cancelled
         )
+    }
+}
+
+impl TryFrom<String> for JobState {
+    type Error = Error;
+    fn try_from(s: String) -> Result<JobState> {
+        s.parse()
     }
 }
 
@@ -266,6 +296,7 @@ pub struct ScanRow {
 pub struct JobRow {
     pub id: String,
     pub plot_id: String,
+    #[sqlx(try_from = "String")]
     pub state: JobState,
     #[serde(skip)]
     pub overrides_json: Option<String>,
@@ -282,6 +313,8 @@ pub struct JobRow {
     pub submitted_by: Option<String>,
     #[serde(skip)]
     pub cancel_requested: i64,
+    /// The worker process that holds (or last held) the job: `host-pid`.
+    pub worker: Option<String>,
 }
 
 #[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
@@ -308,6 +341,27 @@ pub struct StageRow {
     pub points_out: i64,
 }
 
+/// A running job's claim: which attempt, by which worker (`host-pid`), and whether its
+/// heartbeat is older than the lease.
+#[derive(Clone, Debug, FromRow)]
+pub struct Claim {
+    pub id: String,
+    pub attempts: i64,
+    pub worker: Option<String>,
+    pub stale: bool,
+}
+
+/// What a worker's heartbeat learns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Beat {
+    /// The claim holds: go on.
+    Go,
+    /// Someone asked to cancel the job.
+    Cancel,
+    /// The job is no longer this claim's (it was given up as dead and re-queued).
+    Lost,
+}
+
 /// Filters of the plot list.
 #[derive(Clone, Debug, Default)]
 pub struct PlotFilter {
@@ -319,11 +373,11 @@ pub struct PlotFilter {
     pub offset: i64,
 }
 
-/// The plot list's filter (?1 forest type, ?2 sensor, ?3 since, ?4 until), shared by the page
+/// The plot list's filter ($1 forest type, $2 sensor, $3 since, $4 until), shared by the page
 /// and its count; a macro so the SQL stays a `&'static str`.
 macro_rules! plot_filter {
     () => {
-        "(?1 IS NULL OR forest_type = ?1) AND (?2 IS NULL OR sensor = ?2) AND (?3 IS NULL OR created_at >= ?3) AND (?4 IS NULL OR created_at <= ?4)"
+        "($1 IS NULL OR forest_type = $1) AND ($2 IS NULL OR sensor = $2) AND ($3 IS NULL OR created_at >= $3) AND ($4 IS NULL OR created_at <= $4)"
     };
 }
 
@@ -336,7 +390,12 @@ pub(crate) fn hash_token(token: &str) -> String {
 }
 
 impl Store {
+    /// Opens (and migrates) the database at `url`: `postgres://…` or `postgresql://…` for
+    /// PostgreSQL, anything else is an SQLite URL.
     pub async fn open(url: &str) -> Result<Store> {
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            return Store::open_postgres(url).await;
+        }
         let opts = SqliteConnectOptions::from_str(url)?
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -351,26 +410,59 @@ impl Store {
             .run(&pool)
             .await
             .map_err(|e| Error::Db(e.into()))?;
-        Ok(Store { pool })
+        Ok(Store {
+            pool: Pool::Sqlite(pool),
+        })
+    }
+
+    /// PostgreSQL: its own migrations (the same schema in its types, `migrations/postgres`),
+    /// which sqlx serialises across processes starting at once with an advisory lock.
+    async fn open_postgres(url: &str) -> Result<Store> {
+        let pool = PgPoolOptions::new()
+            .max_connections(8)
+            .acquire_timeout(Duration::from_secs(30))
+            .connect(url)
+            .await?;
+        sqlx::migrate!("./migrations/postgres")
+            .run(&pool)
+            .await
+            .map_err(|e| Error::Db(e.into()))?;
+        Ok(Store {
+            pool: Pool::Postgres(pool),
+        })
+    }
+
+    /// `sqlite` or `postgres`.
+    pub fn backend(&self) -> &'static str {
+        match self.pool {
+            Pool::Sqlite(_) => "sqlite",
+            Pool::Postgres(_) => "postgres",
+        }
     }
 
     /// Liveness of the database (a trivial query).
     pub async fn ping(&self) -> Result<()> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        on!(self, p => { sqlx::query("SELECT 1").execute(p).await?; });
         Ok(())
     }
 
-    /// SQLite's own consistency check: `ok`, or what is broken.
+    /// SQLite's own consistency check: `ok`, or what is broken. PostgreSQL checks its pages
+    /// itself (checksums, WAL replay), so there a reachable server is `ok`.
     pub async fn integrity_check(&self) -> Result<String> {
-        let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
-            .fetch_all(&self.pool)
-            .await?;
-        Ok(rows.join("; "))
+        match &self.pool {
+            Pool::Sqlite(p) => {
+                let rows: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+                    .fetch_all(p)
+                    .await?;
+                Ok(rows.join("; "))
+            }
+            Pool::Postgres(_) => self.ping().await.map(|()| "ok".into()),
+        }
     }
 
-    /// Closes the pool (checkpoints the WAL).
+    /// Closes the pool (checkpoints SQLite's WAL).
     pub async fn close(&self) {
-        self.pool.close().await;
+        on!(self, p => { p.close().await });
     }
 
     // --- tokens -------------------------------------------------------------------------
@@ -383,6 +475,7 @@ impl Store {
         label: Option<&str>,
         expires_at: Option<&str>,
     ) -> Result<(String, String)> {
+        on!(self, p => {
         let secret = format!(
             "tc_{}{}",
             uuid::Uuid::new_v4().simple(),
@@ -390,47 +483,54 @@ impl Store {
         );
         let id = new_id();
         sqlx::query(
-            "INSERT INTO tokens (id, hash, role, label, expires_at) VALUES (?, ?, ?, ?, ?)",
+            "INSERT INTO tokens (id, hash, role, label, expires_at) VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(&id)
         .bind(hash_token(&secret))
         .bind(role.as_str())
         .bind(label)
         .bind(expires_at)
-        .execute(&self.pool)
+        .execute(p)
         .await?;
         Ok((id, secret))
+        })
     }
 
     /// The token behind a secret, if it exists, is not revoked and has not expired. Its
     /// last-used time is refreshed at most once a minute (reads must not turn into writes).
     pub async fn authenticate(&self, secret: &str) -> Result<Option<Auth>> {
+        on!(self, p => {
         let row = sqlx::query(
             "SELECT id, role, last_used_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '-60 seconds') OR last_used_at IS NULL FROM tokens \
-             WHERE hash = ? AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
+             WHERE hash = $1 AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))",
         )
         .bind(hash_token(secret))
-        .fetch_optional(&self.pool)
+        .fetch_optional(p)
         .await?;
         let Some(row) = row else { return Ok(None) };
         let (id, role, stale): (String, String, bool) = (row.get(0), row.get(1), row.get(2));
         if stale {
             // Best effort: a full disk must not lock every reader out.
-            if let Err(e) = sqlx::query("UPDATE tokens SET last_used_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?").bind(&id).execute(&self.pool).await {
+            if let Err(e) = sqlx::query("UPDATE tokens SET last_used_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $1").bind(&id).execute(p).await {
                 tracing::warn!(error = %e, "could not record a token's last use");
             }
         }
         Ok(role.parse().ok().map(|role| Auth { token_id: id, role }))
+        })
     }
 
     pub async fn tokens(&self) -> Result<Vec<TokenRow>> {
-        Ok(sqlx::query_as::<_, TokenRow>("SELECT id, role, label, created_at, expires_at, revoked_at, last_used_at FROM tokens ORDER BY created_at, id").fetch_all(&self.pool).await?)
+        on!(self, p => {
+        Ok(sqlx::query_as::<_, TokenRow>("SELECT id, role, label, created_at, expires_at, revoked_at, last_used_at FROM tokens ORDER BY created_at, id").fetch_all(p).await?)
+        })
     }
 
     /// Revokes a token at once; `false` when there is no such live token.
     pub async fn revoke_token(&self, id: &str) -> Result<bool> {
-        let r = sqlx::query("UPDATE tokens SET revoked_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND revoked_at IS NULL").bind(id).execute(&self.pool).await?;
+        on!(self, p => {
+        let r = sqlx::query("UPDATE tokens SET revoked_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $1 AND revoked_at IS NULL").bind(id).execute(p).await?;
         Ok(r.rows_affected() == 1)
+        })
     }
 
     // --- audit --------------------------------------------------------------------------
@@ -443,24 +543,29 @@ impl Store {
         target: &str,
         detail: Option<&str>,
     ) -> Result<()> {
-        sqlx::query("INSERT INTO audit (token_id, action, target, detail) VALUES (?, ?, ?, ?)")
+        on!(self, p => {
+        sqlx::query("INSERT INTO audit (token_id, action, target, detail) VALUES ($1, $2, $3, $4)")
             .bind(token_id)
             .bind(action)
             .bind(target)
             .bind(detail)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     /// The audit trail, newest first.
     pub async fn audit_log(&self, limit: i64, offset: i64) -> Result<Vec<AuditRow>> {
-        Ok(sqlx::query_as::<_, AuditRow>("SELECT id, at, token_id, action, target, detail FROM audit ORDER BY id DESC LIMIT ? OFFSET ?").bind(limit).bind(offset).fetch_all(&self.pool).await?)
+        on!(self, p => {
+        Ok(sqlx::query_as::<_, AuditRow>("SELECT id, at, token_id, action, target, detail FROM audit ORDER BY id DESC LIMIT $1 OFFSET $2").bind(limit).bind(offset).fetch_all(p).await?)
+        })
     }
 
     // --- plots --------------------------------------------------------------------------
 
     pub async fn insert_plot(&self, meta: &PlotMeta) -> Result<PlotRow> {
+        on!(self, p => {
         let id = new_id();
         let area = meta.geometry.as_ref().map(|g| g.area_ha());
         let sensor = serde_json::to_value(meta.sensor)?
@@ -471,7 +576,7 @@ impl Store {
             .as_str()
             .unwrap_or("")
             .to_string();
-        sqlx::query("INSERT INTO plots (id, name, crs, sensor, kind, forest_type, area_ha, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
+        sqlx::query("INSERT INTO plots (id, name, crs, sensor, kind, forest_type, area_ha, meta_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
             .bind(&id)
             .bind(&meta.name)
             .bind(&meta.crs)
@@ -480,23 +585,27 @@ impl Store {
             .bind(meta.forest_type.map(|f| f.as_str()))
             .bind(area)
             .bind(serde_json::to_string(meta)?)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         self.plot(&id)
             .await?
             .ok_or_else(|| Error::internal("plot vanished after insert"))
+        })
     }
 
     pub async fn plot(&self, id: &str) -> Result<Option<PlotRow>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_as::<_, PlotRow>("SELECT * FROM plots WHERE id = ?")
+            sqlx::query_as::<_, PlotRow>("SELECT * FROM plots WHERE id = $1")
                 .bind(id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     pub async fn plots(&self, f: &PlotFilter) -> Result<(Vec<PlotRow>, i64)> {
+        on!(self, p => {
         let rows = sqlx::query_as::<_, PlotRow>(concat!(
             "SELECT p.*, ",
             "(SELECT state FROM jobs j WHERE j.plot_id = p.id ORDER BY j.created_at DESC, j.id DESC LIMIT 1) AS last_job_state, ",
@@ -504,7 +613,7 @@ impl Store {
             "(SELECT carbon_mg_ha FROM runs r WHERE r.plot_id = p.id ORDER BY r.created_at DESC LIMIT 1) AS last_carbon_mg_ha ",
             "FROM plots p WHERE ",
             plot_filter!(),
-            " ORDER BY created_at, id LIMIT ?5 OFFSET ?6"
+            " ORDER BY created_at, id LIMIT $5 OFFSET $6"
         ))
         .bind(&f.forest_type)
         .bind(&f.sensor)
@@ -512,7 +621,7 @@ impl Store {
         .bind(&f.until)
         .bind(f.limit)
         .bind(f.offset)
-        .fetch_all(&self.pool)
+        .fetch_all(p)
         .await?;
         let total: i64 =
             sqlx::query_scalar(concat!("SELECT COUNT(*) FROM plots WHERE ", plot_filter!()))
@@ -520,9 +629,10 @@ impl Store {
                 .bind(&f.sensor)
                 .bind(&f.since)
                 .bind(&f.until)
-                .fetch_one(&self.pool)
+                .fetch_one(p)
                 .await?;
         Ok((rows, total))
+        })
     }
 
     // --- scans --------------------------------------------------------------------------
@@ -537,52 +647,60 @@ impl Store {
         points: i64,
         info: &serde_json::Value,
     ) -> Result<(ScanRow, bool)> {
-        let done = sqlx::query("INSERT INTO scans (id, plot_id, sha256, path, bytes, point_count, info_json) VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (plot_id, sha256) DO NOTHING")
+        on!(self, p => {
+        let done = sqlx::query("INSERT INTO scans (id, plot_id, sha256, path, bytes, point_count, info_json) VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (plot_id, sha256) DO NOTHING")
             .bind(new_id())
             .bind(plot_id)
             .bind(sha)
             .bind(path)
             .bind(bytes)
             .bind(points)
-            .bind(info.to_string())
-            .execute(&self.pool)
+            .bind(sqlx::types::Json(info))
+            .execute(p)
             .await?;
         let row = self
             .scan_by_sha(plot_id, sha)
             .await?
             .ok_or_else(|| Error::internal("scan vanished after insert"))?;
         Ok((row, done.rows_affected() == 1))
+        })
     }
 
     pub async fn scan_by_sha(&self, plot_id: &str, sha: &str) -> Result<Option<ScanRow>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_as::<_, ScanRow>("SELECT * FROM scans WHERE plot_id = ? AND sha256 = ?")
+            sqlx::query_as::<_, ScanRow>("SELECT * FROM scans WHERE plot_id = $1 AND sha256 = $2")
                 .bind(plot_id)
                 .bind(sha)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     pub async fn scans(&self, plot_id: &str) -> Result<Vec<ScanRow>> {
+        on!(self, p => {
         Ok(sqlx::query_as::<_, ScanRow>(
-            "SELECT * FROM scans WHERE plot_id = ? ORDER BY created_at, id",
+            "SELECT * FROM scans WHERE plot_id = $1 ORDER BY created_at, id",
         )
         .bind(plot_id)
-        .fetch_all(&self.pool)
+        .fetch_all(p)
         .await?)
+        })
     }
 
     // --- inventories --------------------------------------------------------------------
 
     pub async fn put_inventory(&self, plot_id: &str, csv: &str, trees: i64) -> Result<()> {
-        sqlx::query("INSERT INTO inventories (plot_id, csv, trees) VALUES (?, ?, ?) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, trees = excluded.trees, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
+        on!(self, p => {
+        sqlx::query("INSERT INTO inventories (plot_id, csv, trees) VALUES ($1, $2, $3) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, trees = excluded.trees, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
             .bind(plot_id)
             .bind(csv)
             .bind(trees)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     pub async fn put_wood_density(
@@ -592,32 +710,38 @@ impl Store {
         sha: &str,
         taxa: i64,
     ) -> Result<()> {
-        sqlx::query("INSERT INTO plot_wood_density (plot_id, csv, sha256, taxa) VALUES (?, ?, ?, ?) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, sha256 = excluded.sha256, taxa = excluded.taxa, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
+        on!(self, p => {
+        sqlx::query("INSERT INTO plot_wood_density (plot_id, csv, sha256, taxa) VALUES ($1, $2, $3, $4) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, sha256 = excluded.sha256, taxa = excluded.taxa, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
             .bind(plot_id)
             .bind(csv)
             .bind(sha)
             .bind(taxa)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     pub async fn wood_density(&self, plot_id: &str) -> Result<Option<String>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_scalar("SELECT csv FROM plot_wood_density WHERE plot_id = ?")
+            sqlx::query_scalar("SELECT csv FROM plot_wood_density WHERE plot_id = $1")
                 .bind(plot_id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     pub async fn inventory(&self, plot_id: &str) -> Result<Option<String>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_scalar("SELECT csv FROM inventories WHERE plot_id = ?")
+            sqlx::query_scalar("SELECT csv FROM inventories WHERE plot_id = $1")
                 .bind(plot_id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     // --- jobs ---------------------------------------------------------------------------
@@ -629,25 +753,30 @@ impl Store {
         submitted_by: Option<&str>,
     ) -> Result<JobRow> {
         let id = new_id();
-        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by) VALUES (?, ?, 'queued', ?, ?)")
+        on!(self, p => {
+        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by) VALUES ($1, $2, 'queued', $3, $4)")
             .bind(&id)
             .bind(plot_id)
             .bind(overrides.map(|o| o.to_string()))
             .bind(submitted_by)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
+        });
+        self.announce_job(&id).await;
         self.job(&id)
             .await?
             .ok_or_else(|| Error::internal("job vanished after insert"))
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = ?")
+            sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE id = $1")
                 .bind(id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     pub async fn jobs(
@@ -657,104 +786,214 @@ impl Store {
         limit: i64,
         offset: i64,
     ) -> Result<Vec<JobRow>> {
-        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE (?1 IS NULL OR plot_id = ?1) AND (?2 IS NULL OR state = ?2) ORDER BY created_at, id LIMIT ?3 OFFSET ?4")
+        on!(self, p => {
+        Ok(sqlx::query_as::<_, JobRow>("SELECT * FROM jobs WHERE ($1 IS NULL OR plot_id = $1) AND ($2 IS NULL OR state = $2) ORDER BY created_at, id LIMIT $3 OFFSET $4")
             .bind(plot_id)
-            .bind(state)
+            .bind(state.map(|s| s.as_str()))
             .bind(limit)
             .bind(offset)
-            .fetch_all(&self.pool)
+            .fetch_all(p)
             .await?)
+        })
     }
 
-    /// Atomically moves the oldest queued job to `running`.
-    pub async fn claim_next(&self) -> Result<Option<JobRow>> {
-        Ok(sqlx::query_as::<_, JobRow>(
-            "UPDATE jobs SET state = 'running', attempts = attempts + 1, started_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), stage = NULL, progress = 0 \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1) AND state = 'queued' RETURNING *",
-        )
-        .fetch_optional(&self.pool)
-        .await?)
-    }
-
-    /// At start-up: jobs a dead process left `running` go back to the queue (or fail after
-    /// three attempts, so a job that crashes the process cannot loop forever).
-    pub async fn requeue_orphans(&self) -> Result<u64> {
-        sqlx::query("UPDATE jobs SET state = 'failed', error = 'interrupted three times (the service stopped during each attempt)', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE state = 'running' AND attempts >= 3")
-            .execute(&self.pool)
-            .await?;
-        let r = sqlx::query("UPDATE jobs SET state = 'queued' WHERE state = 'running'")
-            .execute(&self.pool)
-            .await?;
-        Ok(r.rows_affected())
-    }
-
-    /// Stage progress; also the worker's heartbeat.
-    pub async fn set_progress(&self, id: &str, stage: &str, progress: f64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET stage = ?, progress = ?, heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'running'").bind(stage).bind(progress).bind(id).execute(&self.pool).await?;
-        Ok(())
-    }
-
-    /// The running job's worker is alive.
-    pub async fn heartbeat(&self, id: &str) -> Result<()> {
-        sqlx::query("UPDATE jobs SET heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'running'").bind(id).execute(&self.pool).await?;
-        Ok(())
-    }
-
-    /// Ends a job in `state` (failed or cancelled) with the reason.
-    pub async fn fail_job(&self, id: &str, state: JobState, error: &str) -> Result<()> {
-        sqlx::query("UPDATE jobs SET state = ?, error = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?").bind(state).bind(error).bind(id).execute(&self.pool).await?;
-        Ok(())
-    }
-
-    /// Running jobs whose heartbeat is older than `secs` seconds and that are not in `alive`:
-    /// their worker vanished. They are queued again (or failed after three attempts).
-    pub async fn reclaim_stale(&self, secs: u64, alive: &[String]) -> Result<u64> {
-        let stale: Vec<(String, i64)> = sqlx::query_as("SELECT id, attempts FROM jobs WHERE state = 'running' AND (heartbeat_at IS NULL OR heartbeat_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?))")
-            .bind(format!("-{secs} seconds"))
-            .fetch_all(&self.pool)
-            .await?;
-        let mut n = 0;
-        for (id, attempts) in stale.into_iter().filter(|(id, _)| !alive.contains(id)) {
-            if attempts >= 3 {
-                self.fail_job(
-                    &id,
-                    JobState::Failed,
-                    "its worker vanished three times (no heartbeat)",
-                )
-                .await?;
-            } else {
-                sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'")
-                    .bind(&id)
-                    .execute(&self.pool)
-                    .await?;
-            }
-            n += 1;
+    /// Atomically moves the oldest queued job to `running`, claimed by `worker`. On PostgreSQL
+    /// the row is locked with `SKIP LOCKED`, so workers claiming at once take different jobs
+    /// without waiting for each other; SQLite serialises writers anyway.
+    pub async fn claim_next(&self, worker: &str) -> Result<Option<JobRow>> {
+        macro_rules! claim {
+            ($lock:literal) => {
+                concat!("UPDATE jobs SET state = 'running', attempts = attempts + 1, worker = $1, started_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), stage = NULL, progress = 0 \
+                 WHERE state = 'queued' AND id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1", $lock, ") RETURNING *")
+            };
         }
-        Ok(n)
+        Ok(match &self.pool {
+            Pool::Sqlite(p) => {
+                sqlx::query_as::<_, JobRow>(claim!(""))
+                    .bind(worker)
+                    .fetch_optional(p)
+                    .await?
+            }
+            Pool::Postgres(p) => {
+                sqlx::query_as::<_, JobRow>(claim!(" FOR UPDATE SKIP LOCKED"))
+                    .bind(worker)
+                    .fetch_optional(p)
+                    .await?
+            }
+        })
+    }
+
+    /// Every running job with its claim, and whether its heartbeat is older than `secs`.
+    pub async fn claims(&self, secs: u64) -> Result<Vec<Claim>> {
+        on!(self, p => {
+            Ok(sqlx::query_as::<_, Claim>("SELECT id, attempts, worker, (heartbeat_at IS NULL OR heartbeat_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', $1)) AS stale FROM jobs WHERE state = 'running'")
+                .bind(format!("-{secs} seconds"))
+                .fetch_all(p)
+                .await?)
+        })
+    }
+
+    /// Puts a running job whose worker is gone back in the queue, unless this was its third
+    /// attempt (a job that kills its worker must not loop forever): then it fails. Only the
+    /// claim `attempt` is touched, so a job finished or claimed again meanwhile stays as it is.
+    pub async fn requeue(&self, id: &str, attempt: i64) -> Result<bool> {
+        if attempt >= 3 {
+            return self
+                .fail_job(
+                    id,
+                    attempt,
+                    JobState::Failed,
+                    "interrupted three times (its worker stopped during each attempt)",
+                )
+                .await;
+        }
+        let done = on!(self, p => {
+            sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL WHERE id = $1 AND state = 'running' AND attempts = $2")
+                .bind(id)
+                .bind(attempt)
+                .execute(p)
+                .await?
+                .rows_affected()
+                == 1
+        });
+        if done {
+            self.announce_job(id).await;
+        }
+        Ok(done)
+    }
+
+    /// Hands the claim `attempt` back to the queue without counting it (its worker stops
+    /// gracefully); `false` when the job is no longer that claim's.
+    pub async fn release(&self, id: &str, attempt: i64) -> Result<bool> {
+        let done = on!(self, p => {
+            sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, attempts = attempts - 1 WHERE id = $1 AND state = 'running' AND attempts = $2")
+                .bind(id)
+                .bind(attempt)
+                .execute(p)
+                .await?
+                .rows_affected()
+                == 1
+        });
+        if done {
+            self.announce_job(id).await;
+        }
+        Ok(done)
+    }
+
+    /// Stage progress of the claim `attempt`, which is also its heartbeat; says whether the
+    /// claim still holds and whether a cancel was asked for.
+    pub async fn set_progress(
+        &self,
+        id: &str,
+        attempt: i64,
+        stage: &str,
+        progress: f64,
+    ) -> Result<Beat> {
+        let cancel: Option<i64> = on!(self, p => {
+            sqlx::query_scalar("UPDATE jobs SET stage = $1, progress = $2, heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $3 AND state = 'running' AND attempts = $4 RETURNING cancel_requested")
+                .bind(stage)
+                .bind(progress)
+                .bind(id)
+                .bind(attempt)
+                .fetch_optional(p)
+                .await?
+        });
+        Ok(match cancel {
+            None => Beat::Lost,
+            Some(1) => Beat::Cancel,
+            Some(_) => Beat::Go,
+        })
+    }
+
+    /// Ends the claim `attempt` of a job in `state` (failed or cancelled) with the reason;
+    /// `false` when the job is no longer that claim's (another worker took it over).
+    pub async fn fail_job(
+        &self,
+        id: &str,
+        attempt: i64,
+        state: JobState,
+        error: &str,
+    ) -> Result<bool> {
+        on!(self, p => {
+            let r = sqlx::query("UPDATE jobs SET state = $1, error = $2, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $3 AND state = 'running' AND attempts = $4")
+                .bind(state.as_str())
+                .bind(error)
+                .bind(id)
+                .bind(attempt)
+                .execute(p)
+                .await?;
+            Ok(r.rows_affected() == 1)
+        })
+    }
+
+    /// Wakes idle workers of every process: PostgreSQL `NOTIFY` (SQLite workers in other
+    /// processes poll once a second). Best effort: a lost wake-up costs a poll interval.
+    pub async fn announce_job(&self, id: &str) {
+        if let Pool::Postgres(p) = &self.pool
+            && let Err(e) = sqlx::query("SELECT pg_notify($1, $2)")
+                .bind(JOBS_CHANNEL)
+                .bind(id)
+                .execute(p)
+                .await
+        {
+            tracing::warn!(error = %e, "announcing a job failed");
+        }
+    }
+
+    /// Calls `wake` whenever a job is announced (PostgreSQL `LISTEN`); returns at once on
+    /// SQLite. Reconnects after a lost connection.
+    pub async fn watch_jobs(&self, wake: impl Fn()) {
+        let Pool::Postgres(pool) = &self.pool else {
+            return;
+        };
+        loop {
+            let listening = async {
+                let mut l = sqlx::postgres::PgListener::connect_with(pool).await?;
+                l.listen(JOBS_CHANNEL).await?;
+                loop {
+                    l.recv().await?;
+                    wake();
+                }
+            };
+            let ended: std::result::Result<std::convert::Infallible, sqlx::Error> = listening.await;
+            let Err(e) = ended;
+            tracing::warn!(error = %e, "listening for jobs failed; polling until it is back");
+            wake();
+            tokio::time::sleep(Duration::from_secs(5)).await;
+        }
     }
 
     /// Cancels a queued job outright, or flags a running one; returns the new row.
     pub async fn request_cancel(&self, id: &str) -> Result<Option<JobRow>> {
-        sqlx::query("UPDATE jobs SET state = 'cancelled', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ? AND state = 'queued'").bind(id).execute(&self.pool).await?;
-        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND state = 'running'")
+        on!(self, p => {
+        sqlx::query("UPDATE jobs SET state = 'cancelled', finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $1 AND state = 'queued'").bind(id).execute(p).await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND state = 'running'")
             .bind(id)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         self.job(id).await
+        })
     }
 
     pub async fn cancel_requested(&self, id: &str) -> Result<bool> {
-        let v: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = ?")
+        on!(self, p => {
+        let v: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(p)
             .await?;
         Ok(v == Some(1))
+        })
     }
 
     /// Stores a run's results and marks the job succeeded, in one transaction. Every stored
     /// JSON document is read back first: a value that would not survive (a non-finite number
     /// turned `null`) fails the job instead of breaking every result route later.
-    pub async fn finish_job(&self, job: &JobRow, out: &RunResult) -> Result<()> {
+    ///
+    /// The job's row is updated first, for this claim only (`job.attempts`): when another
+    /// worker took the job over meanwhile, nothing is stored and the answer is `false`. On
+    /// PostgreSQL that update also locks the row until the commit, so two workers finishing
+    /// the same job at once store one run.
+    pub async fn finish_job(&self, job: &JobRow, out: &RunResult) -> Result<bool> {
         let s = &out.summary;
         let summary_json = serde_json::to_string(s)?;
         serde_json::from_str::<PlotSummary>(&summary_json).map_err(|e| {
@@ -775,8 +1014,17 @@ impl Store {
                 ))
             })?;
         }
-        let mut tx = self.pool.begin().await?;
-        sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
+        on!(self, p => {
+        let mut tx = p.begin().await?;
+        let claimed = sqlx::query("UPDATE jobs SET state = 'succeeded', stage = 'done', progress = 1, error = NULL, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $1 AND state = 'running' AND attempts = $2")
+            .bind(&job.id)
+            .bind(job.attempts)
+            .execute(&mut *tx)
+            .await?;
+        if claimed.rows_affected() != 1 {
+            return Ok(false);
+        }
+        sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)")
             .bind(&job.id)
             .bind(&job.plot_id)
             .bind(&s.provenance.version)
@@ -789,7 +1037,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         for (t, row_json) in out.trees.iter().zip(&tree_json) {
-            sqlx::query("INSERT INTO trees (job_id, tree_id, x, y, dbh_cm, height_m, carbon_kg, flags, row_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT INTO trees (job_id, tree_id, x, y, dbh_cm, height_m, carbon_kg, flags, row_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)")
                 .bind(&job.id)
                 .bind(t.tree_id as i64)
                 .bind(t.x)
@@ -804,7 +1052,7 @@ impl Store {
         }
         for q in &out.qsm {
             sqlx::query(
-                "INSERT INTO qsm (job_id, tree_id, cylinders, cylinders_json) VALUES (?, ?, ?, ?)",
+                "INSERT INTO qsm (job_id, tree_id, cylinders, cylinders_json) VALUES ($1, $2, $3, $4)",
             )
             .bind(&job.id)
             .bind(q.tree_id as i64)
@@ -814,7 +1062,7 @@ impl Store {
             .await?;
         }
         for c in &out.curves {
-            sqlx::query("INSERT OR REPLACE INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT INTO stem_curves (job_id, tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) ON CONFLICT (job_id, tree_id, height_m) DO UPDATE SET diameter_cm = excluded.diameter_cm, fit_rmse_cm = excluded.fit_rmse_cm, arc_deg = excluded.arc_deg, n_points = excluded.n_points, taper_cm = excluded.taper_cm, flags = excluded.flags")
                 .bind(&job.id)
                 .bind(c.tree_id as i64)
                 .bind(c.height_m)
@@ -827,13 +1075,13 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
-        sqlx::query("INSERT INTO figures (job_id, json) VALUES (?, ?)")
+        sqlx::query("INSERT INTO figures (job_id, json) VALUES ($1, $2)")
             .bind(&job.id)
             .bind(serde_json::to_string(&out.figures)?)
             .execute(&mut *tx)
             .await?;
         for st in &s.stages {
-            sqlx::query("INSERT OR REPLACE INTO stages (job_id, name, seconds, points_in, points_out, metrics_json) VALUES (?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT INTO stages (job_id, name, seconds, points_in, points_out, metrics_json) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (job_id, name) DO UPDATE SET seconds = excluded.seconds, points_in = excluded.points_in, points_out = excluded.points_out, metrics_json = excluded.metrics_json")
                 .bind(&job.id)
                 .bind(&st.name)
                 .bind(st.seconds)
@@ -843,13 +1091,10 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
-        sqlx::query("UPDATE jobs SET state = 'succeeded', stage = 'done', progress = 1, error = NULL, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?")
-            .bind(&job.id)
-            .execute(&mut *tx)
-            .await?;
         crate::fault::point_async("store.before_commit").await;
         tx.commit().await?;
-        Ok(())
+        Ok(true)
+        })
     }
 
     // --- results ------------------------------------------------------------------------
@@ -860,29 +1105,35 @@ impl Store {
         plot_id: &str,
         job_id: Option<&str>,
     ) -> Result<Option<(RunRow, PlotSummary)>> {
-        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = ?1 AND (?2 IS NULL OR job_id = ?2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
+        on!(self, p => {
+        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = $1 AND ($2 IS NULL OR job_id = $2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
             .bind(plot_id)
             .bind(job_id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(p)
             .await?;
         let Some(row) = row else { return Ok(None) };
         let summary: PlotSummary = serde_json::from_str(row.get::<&str, _>("summary_json"))?;
         Ok(Some((RunRow::from_row(&row)?, summary)))
+        })
     }
 
     pub async fn runs(&self, plot_id: &str) -> Result<Vec<RunRow>> {
-        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at FROM runs WHERE plot_id = ? ORDER BY created_at, job_id").bind(plot_id).fetch_all(&self.pool).await?)
+        on!(self, p => {
+        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at FROM runs WHERE plot_id = $1 ORDER BY created_at, job_id").bind(plot_id).fetch_all(p).await?)
+        })
     }
 
     pub async fn trees(&self, job_id: &str) -> Result<Vec<TreeRow>> {
+        on!(self, p => {
         let rows: Vec<String> =
-            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? ORDER BY tree_id")
+            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = $1 ORDER BY tree_id")
                 .bind(job_id)
-                .fetch_all(&self.pool)
+                .fetch_all(p)
                 .await?;
         rows.iter()
             .map(|r| serde_json::from_str(r).map_err(Error::from))
             .collect()
+        })
     }
 
     /// One tree of a run with its cylinders (`None` when the run has no such tree).
@@ -891,40 +1142,45 @@ impl Store {
         job_id: &str,
         tree_id: u32,
     ) -> Result<Option<(TreeRow, Vec<crate::pipeline::qsm::Cylinder>)>> {
+        on!(self, p => {
         let row: Option<String> =
-            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = ? AND tree_id = ?")
+            sqlx::query_scalar("SELECT row_json FROM trees WHERE job_id = $1 AND tree_id = $2")
                 .bind(job_id)
                 .bind(tree_id as i64)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?;
         let Some(row) = row else { return Ok(None) };
         let cyl: Option<String> =
-            sqlx::query_scalar("SELECT cylinders_json FROM qsm WHERE job_id = ? AND tree_id = ?")
+            sqlx::query_scalar("SELECT cylinders_json FROM qsm WHERE job_id = $1 AND tree_id = $2")
                 .bind(job_id)
                 .bind(tree_id as i64)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?;
         let cylinders = match cyl {
             Some(c) => serde_json::from_str(&c)?,
             None => Vec::new(),
         };
         Ok(Some((serde_json::from_str(&row)?, cylinders)))
+        })
     }
 
     /// What a run's report draws beyond the tables (empty for runs stored before reports).
     pub async fn figures(&self, job_id: &str) -> Result<crate::io::report::Figures> {
-        let row: Option<(String,)> = sqlx::query_as("SELECT json FROM figures WHERE job_id = ?")
+        on!(self, p => {
+        let row: Option<(String,)> = sqlx::query_as("SELECT json FROM figures WHERE job_id = $1")
             .bind(job_id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(p)
             .await?;
         Ok(match row {
             Some((j,)) => serde_json::from_str(&j)?,
             None => Default::default(),
         })
+        })
     }
 
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {
-        let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags FROM stem_curves WHERE job_id = ? ORDER BY tree_id, height_m").bind(job_id).fetch_all(&self.pool).await?;
+        on!(self, p => {
+        let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags FROM stem_curves WHERE job_id = $1 ORDER BY tree_id, height_m").bind(job_id).fetch_all(p).await?;
         Ok(rows
             .iter()
             .map(|r| CurveRow {
@@ -942,10 +1198,13 @@ impl Store {
                     .collect(),
             })
             .collect())
+        })
     }
 
     pub async fn stages(&self, job_id: &str) -> Result<Vec<StageRow>> {
-        Ok(sqlx::query_as::<_, StageRow>("SELECT name, seconds, points_in, points_out FROM stages WHERE job_id = ? ORDER BY rowid").bind(job_id).fetch_all(&self.pool).await?)
+        on!(self, p => {
+        Ok(sqlx::query_as::<_, StageRow>("SELECT name, seconds, points_in, points_out FROM stages WHERE job_id = $1 ORDER BY rowid").bind(job_id).fetch_all(p).await?)
+        })
     }
 
     // --- resumable uploads --------------------------------------------------------------
@@ -960,8 +1219,9 @@ impl Store {
         token_id: Option<&str>,
         expires_at: &str,
     ) -> Result<UploadRow> {
+        on!(self, p => {
         let id = uuid::Uuid::new_v4().simple().to_string();
-        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at) VALUES (?, ?, ?, ?, ?, ?, ?)")
+        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at) VALUES ($1, $2, $3, $4, $5, $6, $7)")
             .bind(&id)
             .bind(plot_id)
             .bind(length)
@@ -969,84 +1229,100 @@ impl Store {
             .bind(filename)
             .bind(token_id)
             .bind(expires_at)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         self.upload(&id)
             .await?
             .ok_or_else(|| Error::internal("upload vanished after insert"))
+        })
     }
 
     pub async fn upload(&self, id: &str) -> Result<Option<UploadRow>> {
+        on!(self, p => {
         Ok(
-            sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE id = ?")
+            sqlx::query_as::<_, UploadRow>("SELECT * FROM uploads WHERE id = $1")
                 .bind(id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(p)
                 .await?,
         )
+        })
     }
 
     /// Bytes durably received.
     pub async fn set_received(&self, id: &str, received: i64) -> Result<()> {
-        sqlx::query("UPDATE uploads SET received = ? WHERE id = ?")
+        on!(self, p => {
+        sqlx::query("UPDATE uploads SET received = $1 WHERE id = $2")
             .bind(received)
             .bind(id)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     /// The upload became this scan.
     pub async fn complete_upload(&self, id: &str, scan_id: &str) -> Result<()> {
-        sqlx::query("UPDATE uploads SET scan_id = ?, received = length WHERE id = ?")
+        on!(self, p => {
+        sqlx::query("UPDATE uploads SET scan_id = $1, received = length WHERE id = $2")
             .bind(scan_id)
             .bind(id)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     pub async fn delete_upload(&self, id: &str) -> Result<()> {
-        sqlx::query("DELETE FROM uploads WHERE id = ?")
+        on!(self, p => {
+        sqlx::query("DELETE FROM uploads WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
+            .execute(p)
             .await?;
         Ok(())
+        })
     }
 
     /// Uploads past their expiry (finished ones too: their record has served its purpose).
     pub async fn expired_uploads(&self) -> Result<Vec<UploadRow>> {
+        on!(self, p => {
         Ok(sqlx::query_as::<_, UploadRow>(
             "SELECT * FROM uploads WHERE expires_at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now')",
         )
-        .fetch_all(&self.pool)
+        .fetch_all(p)
         .await?)
+        })
     }
 
     /// Data files of uploads still in progress.
     pub async fn open_upload_paths(&self) -> Result<Vec<String>> {
+        on!(self, p => {
         Ok(
             sqlx::query_scalar("SELECT path FROM uploads WHERE scan_id IS NULL")
-                .fetch_all(&self.pool)
+                .fetch_all(p)
                 .await?,
         )
+        })
     }
 
     // --- metrics ------------------------------------------------------------------------
 
     pub async fn job_counts(&self) -> Result<Vec<(JobState, i64)>> {
-        Ok(
+        let rows: Vec<(String, i64)> = on!(self, p => {
             sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state")
-                .fetch_all(&self.pool)
-                .await?,
-        )
+                .fetch_all(p)
+                .await?
+        });
+        rows.into_iter().map(|(s, n)| Ok((s.parse()?, n))).collect()
     }
 
     /// Per stage: runs, total seconds, total input points.
     pub async fn stage_totals(&self) -> Result<Vec<(String, i64, f64, i64)>> {
-        let rows = sqlx::query("SELECT name, COUNT(*), SUM(seconds), SUM(points_in) FROM stages GROUP BY name ORDER BY name").fetch_all(&self.pool).await?;
+        on!(self, p => {
+        let rows = sqlx::query("SELECT name, COUNT(*), SUM(seconds), CAST(SUM(points_in) AS BIGINT) FROM stages GROUP BY name ORDER BY name").fetch_all(p).await?;
         Ok(rows
             .iter()
             .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
             .collect())
+        })
     }
 }

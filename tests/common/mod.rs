@@ -11,6 +11,30 @@ use tlscarbon::plot::PlotMeta;
 pub mod hostile;
 pub mod server;
 
+/// Each test twice: `NAME::sqlite` on the embedded default and `NAME::postgres`, the same body
+/// on a fresh PostgreSQL database (skipped loudly without `TLSCARBON_TEST_POSTGRES`, except in
+/// CI). Every HTTP test goes through it, so both backends answer the same suite.
+#[allow(unused_macros)]
+macro_rules! on_both_backends {
+    ($(#[$m:meta])* async fn $name:ident() $body:block) => {
+        mod $name {
+            #[allow(unused_imports)]
+            use super::*;
+
+            $(#[$m])*
+            async fn sqlite() $body
+
+            $(#[$m])*
+            async fn postgres() {
+                if !crate::common::server::use_postgres() {
+                    return;
+                }
+                $body
+            }
+        }
+    };
+}
+
 /// `../shared/data` beside the checkout. Absent: tests that need it skip loudly, except
 /// under CI, where its absence is a failure.
 pub fn data() -> Option<PathBuf> {

@@ -11,10 +11,68 @@ use tlscarbon::synth::{SceneSpec, generate};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
 
+/// Where an environment on PostgreSQL keeps its database URL, for the helpers.
+const PG_URL_FILE: &str = ".test-database-url";
+
+thread_local! {
+    /// This test runs on PostgreSQL (`use_postgres`); a tokio test's body runs on its thread.
+    static ON_POSTGRES: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Puts the rest of this test on PostgreSQL: every [`env`] it makes gets a fresh database on
+/// the server `TLSCARBON_TEST_POSTGRES` names (a URL whose user may create databases). `false`,
+/// with a loud skip, when none is configured; in CI that is a failure.
+pub fn use_postgres() -> bool {
+    if std::env::var("TLSCARBON_TEST_POSTGRES").is_err() {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI runs every HTTP test on PostgreSQL too: set TLSCARBON_TEST_POSTGRES"
+        );
+        eprintln!("!!! SKIPPED on PostgreSQL: TLSCARBON_TEST_POSTGRES is not set !!!");
+        return false;
+    }
+    ON_POSTGRES.with(|c| c.set(true));
+    true
+}
+
+/// `--database-url URL` when the environment in `dir` uses PostgreSQL.
+pub fn db_args(dir: &Path) -> Vec<String> {
+    match std::fs::read_to_string(dir.join(PG_URL_FILE)) {
+        Ok(url) => vec!["--database-url".into(), url],
+        Err(_) => Vec::new(),
+    }
+}
+
+/// A new empty database on the test PostgreSQL server for the environment in `dir`, when this
+/// test runs on PostgreSQL; its URL.
+pub fn fresh_postgres(dir: &Path) -> Option<String> {
+    if !ON_POSTGRES.with(|c| c.get()) {
+        return None;
+    }
+    let admin = std::env::var("TLSCARBON_TEST_POSTGRES").ok()?;
+    let name = format!("t_{}", uuid::Uuid::new_v4().simple());
+    let out = Command::new("psql")
+        .args([admin.as_str(), "-qc", &format!("CREATE DATABASE {name}")])
+        .output()
+        .expect("psql (PostgreSQL's client) runs");
+    assert!(
+        out.status.success(),
+        "creating a test database: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (base, _) = admin
+        .rsplit_once('/')
+        .expect("a database URL ends in /DBNAME");
+    let url = format!("{base}/{name}");
+    std::fs::write(dir.join(PG_URL_FILE), &url).unwrap();
+    Some(url)
+}
+
 pub fn token(dir: &Path, role: &str) -> String {
     let out = Command::new(BIN)
         .args(["token", "create", "--role", role, "--data-dir"])
         .arg(dir)
+        .args(db_args(dir))
         .output()
         .unwrap();
     assert!(
@@ -52,6 +110,7 @@ impl Server {
                 "--data-dir",
             ])
             .arg(dir)
+            .args(db_args(dir))
             .args(extra)
             .env("RUST_LOG", "warn")
             .envs(envs.iter().copied())
@@ -99,6 +158,7 @@ pub struct Env {
 
 pub fn env() -> Env {
     let dir = tempfile::tempdir().unwrap();
+    fresh_postgres(dir.path());
     let admin = token(dir.path(), "admin");
     let reader = token(dir.path(), "read");
     tlscarbon::client::init_tls();

@@ -1,0 +1,266 @@
+//! The distributed form (issue 18): one API node (`serve --no-workers`) and three
+//! `tlscarbon worker` processes sharing a PostgreSQL database and a data directory. Needs
+//! `TLSCARBON_TEST_POSTGRES` (`.ci/run` starts a server and sets it); skips loudly without it,
+//! except in CI.
+mod common;
+
+use std::collections::HashSet;
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::server::*;
+use reqwest::StatusCode;
+use serde_json::Value;
+use tlscarbon::synth::SceneSpec;
+
+/// Short, so that a stopped worker's job is taken over within the test.
+const LEASE_S: u64 = 6;
+
+struct Worker {
+    child: Child,
+}
+
+impl Worker {
+    fn start(dir: &Path) -> Worker {
+        let mut child = Command::new(BIN)
+            .args([
+                "worker",
+                "--threads",
+                "2",
+                "--lease-s",
+                &LEASE_S.to_string(),
+                "--data-dir",
+            ])
+            .arg(dir)
+            .args(db_args(dir))
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        assert_eq!(line.trim(), "worker ready");
+        Worker { child }
+    }
+
+    /// Its name in the jobs' `worker` field ends so.
+    fn suffix(&self) -> String {
+        format!("-{}", self.child.id())
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {sig}");
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.signal("-CONT");
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A running job held by `w`, once there is one.
+async fn job_held_by(e: &Env, s: &Server, w: &Worker, limit: Duration) -> Value {
+    let t = Instant::now();
+    loop {
+        let running: Value = get_json(e, s, "/v1/jobs?state=running&limit=1000").await;
+        let held = running.as_array().unwrap().iter().find(|j| {
+            j["worker"]
+                .as_str()
+                .is_some_and(|n| n.ends_with(&w.suffix()))
+        });
+        if let Some(j) = held {
+            return j.clone();
+        }
+        assert!(t.elapsed() < limit, "worker {} never ran a job", w.suffix());
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Seconds from `since` until `job` is taken from its worker: back in the queue, or already
+/// claimed again (its attempt 2).
+async fn taken_over(e: &Env, s: &Server, job: &Value, since: Instant) -> f64 {
+    let id = job["id"].as_str().unwrap();
+    loop {
+        let j = common::server::job(e, s, id).await;
+        if j["state"] == "queued" || j["attempts"].as_i64() > job["attempts"].as_i64() {
+            return since.elapsed().as_secs_f64();
+        }
+        assert!(
+            since.elapsed() < Duration::from_secs(120),
+            "job {id} never taken over: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn spec() -> SceneSpec {
+    SceneSpec {
+        seed: 11,
+        size: 16.0,
+        trees: 8,
+        crown_points: 6000,
+        shrubs: 3,
+        ..Default::default()
+    }
+}
+
+/// 30 plots at once on three workers; one worker is SIGKILLed mid-job and another stopped
+/// (SIGSTOP, a hung machine) past its lease, then let go on. Every job finishes once, by a
+/// worker that holds it, and every plot's trees and stock equal a single-node SQLite run's.
+#[tokio::test]
+async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_hang() {
+    if !use_postgres() {
+        return;
+    }
+    let e = env();
+    let las = std::fs::read(las_of(&spec(), &e.dir.path().join("p.las"))).unwrap();
+    let api = Server::start(e.dir.path(), &["--no-workers", "--rate-limit", "0"]);
+    let workers: Vec<Worker> = (0..3).map(|_| Worker::start(e.dir.path())).collect();
+    let mut plots = Vec::new();
+    for k in 0..30 {
+        let plot = create_plot(&e, &api, &format!("d{k}")).await;
+        let (st, _) = upload(&e, &api, &plot, las.clone()).await;
+        assert_eq!(st, StatusCode::CREATED);
+        plots.push(plot);
+    }
+    let mut jobs = Vec::new();
+    for plot in &plots {
+        jobs.push(submit(&e, &api, plot).await);
+    }
+
+    let killed = job_held_by(&e, &api, &workers[0], Duration::from_secs(60)).await;
+    workers[0].signal("-KILL");
+    let killed_at = Instant::now();
+    let hung = job_held_by(&e, &api, &workers[1], Duration::from_secs(60)).await;
+    workers[1].signal("-STOP");
+    let hung_at = Instant::now();
+
+    let k_taken = taken_over(&e, &api, &killed, killed_at).await;
+    let h_taken = taken_over(&e, &api, &hung, hung_at).await;
+    assert!(
+        k_taken <= LEASE_S as f64,
+        "a dead worker of this host is seen at once: {k_taken:.1} s"
+    );
+    assert!(
+        h_taken <= 2.0 * LEASE_S as f64,
+        "a silent worker loses its job after the lease: {h_taken:.1} s"
+    );
+    let k = wait_done(
+        &e,
+        &api,
+        killed["id"].as_str().unwrap(),
+        Duration::from_secs(120),
+    )
+    .await;
+    let k_secs = killed_at.elapsed().as_secs_f64();
+    let h = wait_done(
+        &e,
+        &api,
+        hung["id"].as_str().unwrap(),
+        Duration::from_secs(120),
+    )
+    .await;
+    let h_secs = hung_at.elapsed().as_secs_f64();
+    workers[1].signal("-CONT");
+    for j in [&k, &h] {
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 2, "taken over once: {j}");
+    }
+    assert!(
+        !k["worker"]
+            .as_str()
+            .unwrap()
+            .ends_with(&workers[0].suffix())
+    );
+    assert!(
+        !h["worker"]
+            .as_str()
+            .unwrap()
+            .ends_with(&workers[1].suffix())
+    );
+    eprintln!(
+        "killed worker's job taken over after {k_taken:.1} s and finished after {k_secs:.1} s; hung worker's taken over after {h_taken:.1} s, finished after {h_secs:.1} s (lease {LEASE_S} s)"
+    );
+
+    let started = Instant::now();
+    for id in &jobs {
+        let j = wait_done(&e, &api, id, Duration::from_secs(600)).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    eprintln!(
+        "30 plots done {:.1} s after the takeovers",
+        started.elapsed().as_secs_f64()
+    );
+    // The hung worker, let go on, finds its job taken and stores nothing.
+    tokio::time::sleep(Duration::from_secs(2 * LEASE_S)).await;
+    let all: Value = get_json(&e, &api, "/v1/jobs?limit=1000").await;
+    let all = all.as_array().unwrap();
+    assert_eq!(all.len(), 30);
+    let retried: HashSet<&str> = [&k, &h].iter().map(|j| j["id"].as_str().unwrap()).collect();
+    for j in all {
+        let id = j["id"].as_str().unwrap();
+        let want = if retried.contains(id) { 2 } else { 1 };
+        assert_eq!(
+            j["attempts"], want,
+            "ran exactly as often as it was taken over: {j}"
+        );
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    let by: HashSet<&str> = all.iter().filter_map(|j| j["worker"].as_str()).collect();
+    assert!(by.len() >= 2, "the jobs were shared: {by:?}");
+
+    // The same scan on the single-node SQLite default.
+    let solo_dir = tempfile::tempdir().unwrap();
+    let solo_admin = token(solo_dir.path(), "admin");
+    let solo = Env {
+        reader: solo_admin.clone(),
+        admin: solo_admin,
+        http: reqwest::Client::new(),
+        dir: solo_dir,
+    };
+    let s = Server::start(solo.dir.path(), &[]);
+    let plot = create_plot(&solo, &s, "solo").await;
+    let (st, _) = upload(&solo, &s, &plot, las.clone()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    let id = submit(&solo, &s, &plot).await;
+    let j = wait_done(&solo, &s, &id, Duration::from_secs(300)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let want_trees = get_json(&solo, &s, &format!("/v1/plots/{plot}/trees")).await["trees"].clone();
+    let want_stock =
+        get_json(&solo, &s, &format!("/v1/plots/{plot}/summary")).await["summary"]["carbon"]
+            .clone();
+    assert!(want_trees.as_array().unwrap().len() >= 5, "{want_trees}");
+    for p in &plots {
+        let trees = get_json(&e, &api, &format!("/v1/plots/{p}/trees")).await["trees"].clone();
+        let stock =
+            get_json(&e, &api, &format!("/v1/plots/{p}/summary")).await["summary"]["carbon"]
+                .clone();
+        assert_eq!(
+            trees, want_trees,
+            "plot {p}: trees differ from the single node's"
+        );
+        assert_eq!(
+            stock, want_stock,
+            "plot {p}: stock differs from the single node's"
+        );
+        let runs: Value = get_json(&e, &api, &format!("/v1/plots/{p}/runs")).await;
+        assert_eq!(
+            runs.as_array().map(Vec::len),
+            Some(1),
+            "plot {p}: one run: {runs}"
+        );
+    }
+    drop(workers);
+}
