@@ -22,6 +22,11 @@ pub struct ServeArgs {
     /// nodes and workers [default: sqlite://DATA_DIR/tlscarbon.db].
     #[arg(long, env = "TLSCARBON_DATABASE_URL")]
     pub database_url: Option<String>,
+    /// Where scans are kept: `s3://bucket/prefix` (any S3-compatible server; credentials and
+    /// endpoint from the `AWS_*` variables), shared by API nodes and workers on any machine, or
+    /// a directory [default: DATA_DIR/scans].
+    #[arg(long, env = "TLSCARBON_STORE")]
+    pub store: Option<String>,
     /// Largest accepted scan upload in MiB [default: 51200].
     #[arg(long, env = "TLSCARBON_MAX_UPLOAD_MB")]
     pub max_upload_mb: Option<u64>,
@@ -84,6 +89,7 @@ struct FileConfig {
     bind: Option<String>,
     data_dir: Option<PathBuf>,
     database_url: Option<String>,
+    store: Option<String>,
     max_upload_mb: Option<u64>,
     workers: Option<usize>,
     no_workers: Option<bool>,
@@ -107,6 +113,8 @@ pub struct Config {
     pub bind: String,
     pub data_dir: PathBuf,
     pub database_url: String,
+    /// The scan store as given (`s3://…` or a directory); none: `DATA_DIR/scans`.
+    pub store: Option<String>,
     pub max_upload_bytes: u64,
     pub workers: usize,
     /// Run no jobs in this process (an API-only node).
@@ -157,6 +165,7 @@ impl Config {
                 .or(f.bind)
                 .unwrap_or_else(|| "127.0.0.1:8080".into()),
             database_url,
+            store: a.store.clone().or(f.store),
             max_upload_bytes: a
                 .max_upload_mb
                 .or(f.max_upload_mb)

@@ -1,6 +1,7 @@
 //! The service as one running thing: database, job runner, upload housekeeping and the HTTP
 //! listener, started and stopped together ([`run`]); or a worker alone, which claims and runs
 //! jobs from a database shared with API nodes ([`work`]).
+use std::sync::Arc;
 use std::time::Duration;
 
 use crate::api::{self, AppState};
@@ -8,6 +9,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::jobs::{JobSettings, Jobs, sweep_dir};
 use crate::store::Store;
+use crate::store::blobs::Blobs;
 
 /// Leftover files untouched for this long are dead: an upload in progress writes at least
 /// every body timeout.
@@ -28,7 +30,8 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
         tracing::warn!(removed, "removed files left by an earlier process");
     }
     let concurrent = if cfg.no_workers { 0 } else { cfg.workers };
-    let jobs = Jobs::start(store.clone(), job_settings(&cfg, concurrent)).await?;
+    let blobs = Arc::new(Blobs::open(cfg.store.as_deref(), &cfg.data_dir)?);
+    let jobs = Jobs::start(store.clone(), job_settings(&cfg, concurrent, &blobs)).await?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
         .map_err(|e| Error::invalid(format!("binding {}: {e}", cfg.bind)))?;
@@ -40,7 +43,7 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
         max_connections: cfg.max_connections,
     };
     tokio::spawn(sweeper(store.clone(), cfg.clone()));
-    let app = api::router(AppState::new(store.clone(), jobs.clone(), cfg));
+    let app = api::router(AppState::new(store.clone(), jobs.clone(), blobs, cfg));
     api::serve::serve(listener, app, limits, shutdown()).await?;
     jobs.release().await;
     store.close().await;
@@ -54,7 +57,8 @@ pub async fn work(cfg: Config, ready: impl FnOnce()) -> Result<()> {
     std::fs::create_dir_all(cfg.jobs_dir())
         .map_err(|e| Error::invalid(format!("creating {}: {e}", cfg.jobs_dir().display())))?;
     let store = Store::open(&cfg.database_url).await?;
-    let jobs = Jobs::start(store.clone(), job_settings(&cfg, cfg.workers)).await?;
+    let blobs = Arc::new(Blobs::open(cfg.store.as_deref(), &cfg.data_dir)?);
+    let jobs = Jobs::start(store.clone(), job_settings(&cfg, cfg.workers, &blobs)).await?;
     tracing::info!(data_dir = %cfg.data_dir.display(), database = store.backend(), workers = cfg.workers, threads = cfg.threads, lease_s = cfg.lease.as_secs(), "tlscarbon worker claiming jobs");
     ready();
     shutdown().await;
@@ -63,7 +67,7 @@ pub async fn work(cfg: Config, ready: impl FnOnce()) -> Result<()> {
     Ok(())
 }
 
-fn job_settings(cfg: &Config, concurrent: usize) -> JobSettings {
+fn job_settings(cfg: &Config, concurrent: usize, blobs: &Arc<Blobs>) -> JobSettings {
     let wood = crate::config::wood_density_path(cfg.wood_density.as_deref(), &cfg.data_dir);
     tracing::info!(table = ?wood, "wood density table");
     JobSettings {
@@ -74,6 +78,7 @@ fn job_settings(cfg: &Config, concurrent: usize) -> JobSettings {
         wood_density: wood,
         result_retry: cfg.result_retry,
         lease: cfg.lease,
+        blobs: blobs.clone(),
     }
 }
 

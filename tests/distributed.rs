@@ -24,6 +24,12 @@ struct Worker {
 
 impl Worker {
     fn start(dir: &Path) -> Worker {
+        Worker::start_with(dir, dir, &[])
+    }
+
+    /// With its own data directory (another machine's disk), the database of the environment
+    /// in `env_dir`, and `extra` flags.
+    fn start_with(dir: &Path, env_dir: &Path, extra: &[&str]) -> Worker {
         let mut child = Command::new(BIN)
             .args([
                 "worker",
@@ -34,7 +40,8 @@ impl Worker {
                 "--data-dir",
             ])
             .arg(dir)
-            .args(db_args(dir))
+            .args(db_args(env_dir))
+            .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
             .spawn()
@@ -114,6 +121,31 @@ fn spec() -> SceneSpec {
         shrubs: 3,
         ..Default::default()
     }
+}
+
+/// The trees and stock of `las` on the single-node SQLite default.
+async fn single_node(las: &[u8]) -> (Value, Value) {
+    let dir = tempfile::tempdir().unwrap();
+    let admin = token(dir.path(), "admin");
+    let solo = Env {
+        reader: admin.clone(),
+        admin,
+        http: reqwest::Client::new(),
+        dir,
+    };
+    let s = Server::start(solo.dir.path(), &[]);
+    let plot = create_plot(&solo, &s, "solo").await;
+    let (st, _) = upload(&solo, &s, &plot, las.to_vec()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    let id = submit(&solo, &s, &plot).await;
+    let j = wait_done(&solo, &s, &id, Duration::from_secs(300)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let trees = get_json(&solo, &s, &format!("/v1/plots/{plot}/trees")).await["trees"].clone();
+    let stock =
+        get_json(&solo, &s, &format!("/v1/plots/{plot}/summary")).await["summary"]["carbon"]
+            .clone();
+    assert!(trees.as_array().unwrap().len() >= 5, "{trees}");
+    (trees, stock)
 }
 
 /// 30 plots at once on three workers; one worker is SIGKILLed mid-job and another stopped
@@ -221,27 +253,7 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
     let by: HashSet<&str> = all.iter().filter_map(|j| j["worker"].as_str()).collect();
     assert!(by.len() >= 2, "the jobs were shared: {by:?}");
 
-    // The same scan on the single-node SQLite default.
-    let solo_dir = tempfile::tempdir().unwrap();
-    let solo_admin = token(solo_dir.path(), "admin");
-    let solo = Env {
-        reader: solo_admin.clone(),
-        admin: solo_admin,
-        http: reqwest::Client::new(),
-        dir: solo_dir,
-    };
-    let s = Server::start(solo.dir.path(), &[]);
-    let plot = create_plot(&solo, &s, "solo").await;
-    let (st, _) = upload(&solo, &s, &plot, las.clone()).await;
-    assert_eq!(st, StatusCode::CREATED);
-    let id = submit(&solo, &s, &plot).await;
-    let j = wait_done(&solo, &s, &id, Duration::from_secs(300)).await;
-    assert_eq!(j["state"], "succeeded", "{j}");
-    let want_trees = get_json(&solo, &s, &format!("/v1/plots/{plot}/trees")).await["trees"].clone();
-    let want_stock =
-        get_json(&solo, &s, &format!("/v1/plots/{plot}/summary")).await["summary"]["carbon"]
-            .clone();
-    assert!(want_trees.as_array().unwrap().len() >= 5, "{want_trees}");
+    let (want_trees, want_stock) = single_node(&las).await;
     for p in &plots {
         let trees = get_json(&e, &api, &format!("/v1/plots/{p}/trees")).await["trees"].clone();
         let stock =
@@ -263,4 +275,71 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
         );
     }
     drop(workers);
+}
+
+/// Scans in an S3 bucket (`s3s-fs`, a file-system-backed S3 server that `.ci/run` starts;
+/// `TLSCARBON_TEST_S3` names the bucket, the `AWS_*` variables its endpoint and keys): the API
+/// node keeps no scan on its disk, a worker with a disk of its own fetches it by ranges, and
+/// the results equal a single node's. The scan is larger than one part, so it goes up in parts.
+#[tokio::test]
+async fn scans_in_a_bucket_reach_a_worker_on_another_disk() {
+    if !use_postgres() {
+        return;
+    }
+    let Ok(bucket) = std::env::var("TLSCARBON_TEST_S3") else {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI runs the object-store test: set TLSCARBON_TEST_S3"
+        );
+        eprintln!(
+            "!!! SKIPPED: TLSCARBON_TEST_S3 is not set (s3://bucket of an S3-compatible server) !!!"
+        );
+        return;
+    };
+    let e = env();
+    let big = SceneSpec {
+        seed: 12,
+        size: 20.0,
+        trees: 12,
+        crown_points: 20000,
+        ..Default::default()
+    };
+    let las = std::fs::read(las_of(&big, &e.dir.path().join("big.las"))).unwrap();
+    assert!(
+        las.len() > 16 << 20,
+        "more than one 16 MiB part: {} bytes",
+        las.len()
+    );
+    std::fs::remove_file(e.dir.path().join("big.las")).unwrap();
+    let store = format!("{bucket}/t-{}", uuid::Uuid::new_v4().simple());
+    let api = Server::start(e.dir.path(), &["--no-workers", "--store", &store]);
+    let far = tempfile::tempdir().unwrap();
+    let _w = Worker::start_with(far.path(), e.dir.path(), &["--store", &store]);
+    let plot = create_plot(&e, &api, "bucket").await;
+    let (st, body) = upload(&e, &api, &plot, las.clone()).await;
+    assert_eq!(st, StatusCode::CREATED, "{body}");
+    let id = submit(&e, &api, &plot).await;
+    let j = wait_done(&e, &api, &id, Duration::from_secs(300)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(
+        files_in(&e.dir.path().join("scans")),
+        0,
+        "the API node keeps no scan"
+    );
+    let cached: Vec<u64> = std::fs::read_dir(far.path().join("cache"))
+        .unwrap()
+        .flatten()
+        .map(|f| f.metadata().unwrap().len())
+        .collect();
+    assert_eq!(
+        cached,
+        vec![las.len() as u64],
+        "the worker fetched the scan whole"
+    );
+    let trees = get_json(&e, &api, &format!("/v1/plots/{plot}/trees")).await["trees"].clone();
+    let stock =
+        get_json(&e, &api, &format!("/v1/plots/{plot}/summary")).await["summary"]["carbon"].clone();
+    let (want_trees, want_stock) = single_node(&las).await;
+    assert_eq!(trees, want_trees);
+    assert_eq!(stock, want_stock);
 }

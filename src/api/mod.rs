@@ -31,22 +31,26 @@ pub use error::{ApiError, ApiResult};
 use crate::config::Config;
 use crate::jobs::Jobs;
 use crate::store::Store;
+use crate::store::blobs::Blobs;
 
 #[derive(Clone)]
 pub struct AppState {
     pub store: Store,
     pub jobs: Jobs,
+    /// Where accepted scans go.
+    pub blobs: Arc<Blobs>,
     pub config: Arc<Config>,
     pub limiter: Arc<RateLimiter>,
     pub tus: Arc<tus::Busy>,
 }
 
 impl AppState {
-    pub fn new(store: Store, jobs: Jobs, config: Config) -> AppState {
+    pub fn new(store: Store, jobs: Jobs, blobs: Arc<Blobs>, config: Config) -> AppState {
         let limiter = Arc::new(RateLimiter::new(config.rate_limit, config.rate_burst));
         AppState {
             store,
             jobs,
+            blobs,
             config: Arc::new(config),
             limiter,
             tus: Arc::default(),

@@ -1,5 +1,4 @@
 //! Plots, streamed scan uploads and field inventories.
-use std::path::PathBuf;
 
 use axum::Json;
 use axum::body::{Body, Bytes};
@@ -406,10 +405,14 @@ pub(super) async fn accept_scan(
             ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
         })??;
     crate::crs::check_scan(&plot_or_404(st, plot).await?.crs, info.epsg)?;
-    let dest_dir = st.config.scans_dir().join(plot);
-    tokio::fs::create_dir_all(&dest_dir).await?;
-    let dest: PathBuf = dest_dir.join(format!("{sha}.{}", format.extension(info.compressed)));
-    tokio::fs::rename(src, &dest).await?;
+    // 128 bits of the hash name the file: keys stay under 128 bytes, which file-system-backed
+    // S3 servers (whose metadata file names carry the key) need.
+    let stored_as = format!(
+        "{plot}/{}.{}",
+        &sha[..32],
+        format.extension(info.compressed)
+    );
+    let location = st.blobs.put_file(src, &stored_as).await?;
     let mut info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
     if let Some(o) = info_json.as_object_mut() {
         if let Some(f) = name {
@@ -424,7 +427,7 @@ pub(super) async fn accept_scan(
         .insert_scan(
             plot,
             sha,
-            &dest.to_string_lossy(),
+            &location,
             bytes as i64,
             info.point_count as i64,
             &info_json,
@@ -434,7 +437,7 @@ pub(super) async fn accept_scan(
         Ok(r) => r,
         Err(e) => {
             // The row is the acknowledgement: without it the file must not stay.
-            let _ = tokio::fs::remove_file(&dest).await;
+            st.blobs.remove(&location).await;
             return Err(e.into());
         }
     };

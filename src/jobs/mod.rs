@@ -103,6 +103,8 @@ pub struct JobSettings {
     pub result_retry: Duration,
     /// How long a silent worker keeps its job before others take it over.
     pub lease: Duration,
+    /// Where the scans are (fetched to a local cache when they are in a bucket).
+    pub blobs: Arc<crate::store::blobs::Blobs>,
 }
 
 /// Why a job ended without results.
@@ -352,8 +354,12 @@ impl Jobs {
         budget.check(points, load)?;
         let dir = self.job_dir(&job.id);
         let wood_csv = self.store.wood_density(&job.plot_id).await?;
+        let mut files = Vec::with_capacity(scans.len());
+        for s in &scans {
+            files.push(self.settings.blobs.local(&s.path).await?);
+        }
         let request = worker::Request {
-            scans: scans.iter().map(|s| PathBuf::from(&s.path)).collect(),
+            scans: files,
             meta,
             overrides,
             wood_density: self.settings.wood_density.clone(),

@@ -15,6 +15,8 @@ use sqlx::sqlite::{
 use sqlx::{FromRow, Row};
 use utoipa::ToSchema;
 
+pub mod blobs;
+
 use crate::error::{Error, Result};
 use crate::jobs::RunResult;
 use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
@@ -292,20 +294,32 @@ pub struct ScanRow {
     pub created_at: String,
 }
 
+/// A job: one run of a plot's pipeline, queued, running or ended.
 #[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
 pub struct JobRow {
+    /// The job's id.
     pub id: String,
+    /// The plot it processes.
     pub plot_id: String,
+    /// Where it is in its lifecycle.
     #[sqlx(try_from = "String")]
     pub state: JobState,
+    /// The parameter overrides it was submitted with (JSON).
     #[serde(skip)]
     pub overrides_json: Option<String>,
+    /// The stage running now (`done` once succeeded).
     pub stage: Option<String>,
+    /// Fraction of the stage done, 0–1.
     pub progress: f64,
+    /// Why it failed or was cancelled.
     pub error: Option<String>,
+    /// Times a worker claimed it (more than 1: taken over from a worker that stopped).
     pub attempts: i64,
+    /// When it was submitted (UTC, ISO 8601).
     pub created_at: String,
+    /// When its last attempt started.
     pub started_at: Option<String>,
+    /// When it ended.
     pub finished_at: Option<String>,
     /// Last sign of life of the job's worker (running jobs).
     pub heartbeat_at: Option<String>,
@@ -345,9 +359,13 @@ pub struct StageRow {
 /// heartbeat is older than the lease.
 #[derive(Clone, Debug, FromRow)]
 pub struct Claim {
+    /// The job.
     pub id: String,
+    /// The attempt its worker holds (every later write names it).
     pub attempts: i64,
+    /// `host-pid` of that worker; none for a job claimed before workers were named.
     pub worker: Option<String>,
+    /// No heartbeat within the lease.
     pub stale: bool,
 }
 
