@@ -454,6 +454,124 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     Ok(())
 }
 
+/// Plots per hour of the distributed form on this machine: an API node (`serve --no-workers`)
+/// and 1, then 2 `worker` processes (each with the machine's cores shared out) on one SQLite
+/// database, `plots` copies of a generated plot of `points` points submitted at once.
+pub fn throughput(plots: usize, points: usize, dir: &Path) -> Result<()> {
+    let scan = dir.join("plot.laz");
+    crate::io::lasio::write(
+        &scan,
+        &Cloud::from_world(&generate(&scene_of(points, 13)).points, 0),
+    )?;
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!("throughput benchmark: {plots} plots of {points} points, {cores} cores");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    for workers in [1, 2] {
+        let run = dir.join(format!("w{workers}"));
+        let srv = spawn_server(&run, &["--no-workers", "--rate-limit", "0"])?;
+        let threads = (cores / workers).max(1).to_string();
+        let mut procs = Vec::new();
+        for _ in 0..workers {
+            procs.push(spawn_worker(&run.join("data"), &threads)?);
+        }
+        let secs = rt.block_on(submit_and_wait(&srv, &scan, plots))?;
+        println!(
+            "  {workers} worker(s) × {threads} threads: {secs:.1} s, {:.0} plots/hour",
+            plots as f64 * 3600.0 / secs
+        );
+        for mut p in procs {
+            let _ = p.kill();
+            let _ = p.wait();
+        }
+    }
+    Ok(())
+}
+
+fn spawn_worker(data: &Path, threads: &str) -> Result<std::process::Child> {
+    let mut child = std::process::Command::new(std::env::current_exe()?)
+        .args(["worker", "--threads", threads, "--data-dir"])
+        .arg(data)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let mut line = String::new();
+    BufReader::new(
+        child
+            .stdout
+            .take()
+            .ok_or_else(|| Error::invalid("no stdout"))?,
+    )
+    .read_line(&mut line)?;
+    Ok(child)
+}
+
+/// Creates `plots` plots with `scan` each, submits them all, and returns the seconds until the
+/// last job ended (failing if one did not succeed).
+async fn submit_and_wait(srv: &Spawned, scan: &Path, plots: usize) -> Result<f64> {
+    crate::client::init_tls();
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", srv.addr);
+    let net = |e: reqwest::Error| Error::invalid(e.to_string());
+    let bytes = std::fs::read(scan)?;
+    let mut ids = Vec::new();
+    for k in 0..plots {
+        let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
+        let plot: serde_json::Value = post("/v1/plots")
+            .json(&serde_json::json!({"name": format!("t{k}"), "crs": "local", "sensor": "TLS"}))
+            .send()
+            .await
+            .map_err(net)?
+            .json()
+            .await
+            .map_err(net)?;
+        let plot = plot["id"].as_str().unwrap_or("").to_string();
+        post(&format!("/v1/plots/{plot}/scans"))
+            .body(bytes.clone())
+            .send()
+            .await
+            .map_err(net)?;
+        ids.push(plot);
+    }
+    let started = Instant::now();
+    let mut jobs = Vec::new();
+    for plot in &ids {
+        let job: serde_json::Value = http
+            .post(format!("{base}/v1/plots/{plot}/jobs"))
+            .bearer_auth(&srv.token)
+            .send()
+            .await
+            .map_err(net)?
+            .json()
+            .await
+            .map_err(net)?;
+        jobs.push(job["id"].as_str().unwrap_or("").to_string());
+    }
+    for job in &jobs {
+        loop {
+            let j: serde_json::Value = http
+                .get(format!("{base}/v1/jobs/{job}"))
+                .bearer_auth(&srv.token)
+                .send()
+                .await
+                .map_err(net)?
+                .json()
+                .await
+                .map_err(net)?;
+            match j["state"].as_str() {
+                Some("succeeded") => break,
+                Some("failed" | "cancelled") => {
+                    return Err(Error::internal(format!("job {job} ended: {}", j["error"])));
+                }
+                _ => tokio::time::sleep(std::time::Duration::from_millis(200)).await,
+            }
+        }
+    }
+    Ok(started.elapsed().as_secs_f64())
+}
+
 /// A LAS 1.2 point-format-0 header for `n` points in a 100 × 100 × 30 m box (1 mm scale).
 fn las_header(n: u64) -> Vec<u8> {
     let mut h = vec![0u8; 227];

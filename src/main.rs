@@ -261,6 +261,14 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// Plots per hour with 1 and 2 `worker` processes behind a `serve --no-workers` API node.
+    Throughput {
+        #[arg(long, default_value_t = 8)]
+        plots: usize,
+        /// Points of each generated plot.
+        #[arg(long, default_value_t = 1_000_000)]
+        points: usize,
+    },
     /// Monte Carlo carbon uncertainty: time for N draws over a plot of M trees.
     Carbon {
         #[arg(long, default_value_t = 1000)]
@@ -426,6 +434,7 @@ fn main() -> Result<()> {
                 BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
                 BenchCmd::Register { stations, trees, step_deg, threads } => tlscarbon::bench::register(stations, trees, step_deg, threads)?,
                 BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
+                BenchCmd::Throughput { plots, points } => tlscarbon::bench::throughput(plots, points, dir.path())?,
             }
             Ok(())
         }

@@ -55,3 +55,35 @@ fn readme_docker_and_cli_agree() {
         "default bind documented in both"
     );
 }
+
+/// The distributed compose file runs commands and variables the binary has.
+#[test]
+fn the_distributed_compose_file_names_real_commands_and_variables() {
+    let compose = read("docker/compose.distributed.yaml");
+    let help = |cmd: &str| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+            .args([cmd, "--help"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "tlscarbon {cmd} --help");
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let (serve, worker) = (help("serve"), help("worker"));
+    assert!(
+        compose.contains("command: [\"serve\", \"--no-workers\"]")
+            && serve.contains("--no-workers")
+    );
+    assert!(compose.contains("command: [\"worker\"]"));
+    let vars: Vec<&str> = compose
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        .filter(|w| w.starts_with("TLSCARBON_"))
+        .collect();
+    assert!(vars.len() >= 4, "{vars:?}");
+    for var in vars {
+        assert!(
+            serve.contains(var) && worker.contains(var),
+            "{var} is no setting of serve and worker"
+        );
+        assert!(read("README.md").contains(var), "README lacks {var}");
+    }
+}
