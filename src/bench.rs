@@ -310,14 +310,7 @@ fn spawn_server(dir: &Path, extra: &[&str]) -> Result<Spawned> {
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .spawn()?;
-    let mut line = String::new();
-    BufReader::new(
-        child
-            .stdout
-            .take()
-            .ok_or_else(|| Error::invalid("no stdout"))?,
-    )
-    .read_line(&mut line)?;
+    let line = ready_line(&mut child)?;
     let addr = line
         .trim()
         .trim_start_matches("listening on http://")
@@ -497,15 +490,19 @@ fn spawn_worker(data: &Path, threads: &str) -> Result<std::process::Child> {
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
         .spawn()?;
-    let mut line = String::new();
-    BufReader::new(
-        child
-            .stdout
-            .take()
-            .ok_or_else(|| Error::invalid("no stdout"))?,
-    )
-    .read_line(&mut line)?;
+    ready_line(&mut child)?;
     Ok(child)
+}
+
+/// The first line a started process of this binary prints: it is ready.
+fn ready_line(child: &mut std::process::Child) -> Result<String> {
+    let out = child
+        .stdout
+        .take()
+        .ok_or_else(|| Error::invalid("no stdout"))?;
+    let mut line = String::new();
+    BufReader::new(out).read_line(&mut line)?;
+    Ok(line)
 }
 
 /// Creates `plots` plots with `scan` each, submits them all, and returns the seconds until the

@@ -3,11 +3,11 @@
 //! a bug in a decoder) fails that job with its reason and the service goes on.
 //!
 //! Any number of processes (`serve`, `tlscarbon worker`, on one machine or many) may claim from
-//! one database. Each claim names its process (`host-pid`) and counts as an attempt; everything
-//! a worker writes afterwards (progress, results, failure) is for that attempt only, so a job
-//! taken over from a worker presumed dead is never finished twice. A job whose worker died is
-//! taken over at once by a process on the same host (the pid is gone), and by any other process
-//! once its heartbeat is older than the lease.
+//! one database. Each claim names its process (`node-pid`) and counts as an attempt; everything
+//! a worker writes afterwards (progress, results, failure) is for that claim only (attempt and
+//! worker), so a job taken over from a worker presumed dead is never finished twice. A job whose
+//! worker died is taken over at once by a process of the same node (host and pid namespace: the
+//! pid is gone), and by any other process once its heartbeat is older than the lease.
 mod worker;
 
 use std::collections::HashMap;
@@ -135,15 +135,15 @@ impl From<Error> for Failure {
     }
 }
 
-/// A job running here: its stop signal and the attempt this process holds.
-type Held = (Arc<Notify>, i64);
+/// A job running here: its stop signal and this process's claim on it.
+type Held = (Arc<Notify>, Claim);
 
 /// The queue's front: claims jobs, runs each in a worker process, stores what comes back.
 #[derive(Clone)]
 pub struct Jobs {
     store: Store,
     settings: Arc<JobSettings>,
-    /// This process in the jobs' `worker` column: `host-pid`.
+    /// This process in the jobs' `worker` column: `node-pid`.
     me: Arc<str>,
     notify: Arc<Notify>,
     slots: Arc<Semaphore>,
@@ -194,17 +194,17 @@ impl Jobs {
     /// Gives this process's running jobs back to the queue (a graceful stop: the attempt does
     /// not count), so that other workers go on with them at once.
     pub async fn release(&self) {
-        let held: Vec<(String, i64)> = self
+        let held: Vec<Claim> = self
             .running
             .lock()
-            .map(|m| m.iter().map(|(id, (_, a))| (id.clone(), *a)).collect())
+            .map(|m| m.values().map(|(_, c)| c.clone()).collect())
             .unwrap_or_default();
-        for (id, attempt) in held {
-            match self.store.release(&id, attempt).await {
-                Ok(true) => tracing::info!(job = %id, "running job handed back to the queue"),
+        for c in held {
+            match self.store.release(&c).await {
+                Ok(true) => tracing::info!(job = %c.id, "running job handed back to the queue"),
                 Ok(false) => {}
                 Err(e) => {
-                    tracing::warn!(job = %id, error = %e, "handing a job back failed; its lease will expire")
+                    tracing::warn!(job = %c.id, error = %e, "handing a job back failed; its lease will expire")
                 }
             }
         }
@@ -226,7 +226,7 @@ impl Jobs {
             if mine.contains(&c.id) || !(c.stale || worker_gone(&c)) {
                 continue;
             }
-            if self.store.requeue(&c.id, c.attempts).await? {
+            if self.store.requeue(&c).await? {
                 tracing::warn!(job = %c.id, worker = ?c.worker, stale = c.stale, "took over a job whose worker stopped");
                 n += 1;
             }
@@ -292,7 +292,7 @@ impl Jobs {
         tracing::info!(attempt = job.attempts, "job started");
         let stop = Arc::new(Notify::new());
         if let Ok(mut m) = self.running.lock() {
-            m.insert(job.id.clone(), (stop.clone(), job.attempts));
+            m.insert(job.id.clone(), (stop.clone(), job.claim()));
         }
         let started = Instant::now();
         let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -368,11 +368,12 @@ impl Jobs {
             memory_limit: budget.backstop(),
         };
         let store = self.store.clone();
-        let (id, attempt, halt) = (job.id.clone(), job.attempts, stop.clone());
+        let (claim, halt) = (job.claim(), stop.clone());
         let beat = move |stage: String, f: f64| {
-            let (store, id, halt, lost) = (store.clone(), id.clone(), halt.clone(), lost.clone());
+            let (store, claim, halt, lost) =
+                (store.clone(), claim.clone(), halt.clone(), lost.clone());
             async move {
-                match store.set_progress(&id, attempt, &stage, f).await {
+                match store.set_progress(&claim, &stage, f).await {
                     Ok(Beat::Go) => {}
                     Ok(Beat::Cancel) => halt.notify_one(),
                     Ok(Beat::Lost) => {
@@ -428,11 +429,7 @@ impl Jobs {
     async fn end(&self, job: &JobRow, f: Failure) {
         let mut delay = Duration::from_millis(500);
         loop {
-            match self
-                .store
-                .fail_job(&job.id, job.attempts, f.state, &f.reason)
-                .await
-            {
+            match self.store.fail_job(&job.claim(), f.state, &f.reason).await {
                 Ok(true) => return,
                 Ok(false) => return tracing::warn!("the job was taken over by another worker"),
                 Err(e) => {
@@ -445,9 +442,23 @@ impl Jobs {
     }
 }
 
-/// This process as a job's `worker`: `host-pid`.
+/// This process as a job's `worker`: `node-pid`.
 fn worker_id() -> String {
-    format!("{}-{}", hostname(), std::process::id())
+    format!("{}-{}", node(), std::process::id())
+}
+
+/// Where a pid names this process table: the host name and the pid namespace
+/// (`host:4026531836`), so that containers sharing a host name never judge each other's pids.
+fn node() -> String {
+    let ns: String = std::fs::read_link("/proc/self/ns/pid")
+        .map(|l| {
+            l.to_string_lossy()
+                .chars()
+                .filter(char::is_ascii_digit)
+                .collect()
+        })
+        .unwrap_or_default();
+    format!("{}:{ns}", hostname())
 }
 
 fn hostname() -> String {
@@ -461,21 +472,21 @@ fn hostname() -> String {
     }
 }
 
-/// `host-pid` split, when it is one.
-fn host_pid(worker: &str) -> Option<(&str, i32)> {
-    let (host, pid) = worker.rsplit_once('-')?;
-    Some((host, pid.parse().ok()?))
+/// `node-pid` split, when it is one.
+fn node_pid(worker: &str) -> Option<(&str, i32)> {
+    let (node, pid) = worker.rsplit_once('-')?;
+    Some((node, pid.parse().ok()?))
 }
 
-/// The claim's worker is certainly gone: a process of this host that no longer runs (or a job
+/// The claim's worker is certainly gone: a process of this node that no longer runs (or a job
 /// claimed before workers were named, by a single-node server that has since stopped).
-/// Workers of other hosts are judged by their heartbeat alone.
+/// Workers elsewhere are judged by their heartbeat alone.
 fn worker_gone(c: &Claim) -> bool {
     let Some(w) = c.worker.as_deref() else {
         return true;
     };
-    match host_pid(w) {
-        Some((host, pid)) if host == hostname() => !process_runs(pid),
+    match node_pid(w) {
+        Some((n, pid)) if n == node() => !process_runs(pid),
         _ => false,
     }
 }
@@ -495,16 +506,16 @@ fn process_runs(pid: i32) -> bool {
     exists && !zombie
 }
 
-/// Removes the working directories of this host's workers that no longer run (this process's
+/// Removes the working directories of this node's workers that no longer run (this process's
 /// own included: nothing runs yet), and those of the single-directory layout before workers
 /// were named.
 fn clear_leftovers(jobs_dir: &Path, me: &str) -> Result<()> {
     std::fs::create_dir_all(jobs_dir)?;
-    let host = hostname();
+    let here = node();
     for e in std::fs::read_dir(jobs_dir)?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let dead = match host_pid(&name) {
-            Some((h, pid)) => h == host && (name == me || !process_runs(pid)),
+        let dead = match node_pid(&name) {
+            Some((n, pid)) => n == here && (name == me || !process_runs(pid)),
             None => true,
         };
         if dead {

@@ -45,6 +45,15 @@ macro_rules! on {
     };
 }
 
+/// The job `$1` as claimed by attempt `$2` of worker `$3`: every write after a claim is
+/// fenced by it, so a worker whose job was taken over (even if the job was then handed back
+/// and claimed again with the same attempt count) changes nothing.
+macro_rules! held {
+    () => {
+        "id = $1 AND state = 'running' AND attempts = $2 AND COALESCE(worker, '') = COALESCE($3, '')"
+    };
+}
+
 /// The channel a new or re-queued job is announced on (PostgreSQL `NOTIFY`).
 const JOBS_CHANNEL: &str = "tlscarbon_jobs";
 
@@ -57,6 +66,18 @@ pub enum JobState {
     Succeeded,
     Failed,
     Cancelled,
+}
+
+impl JobRow {
+    /// The claim a worker holds on this job (as `claim_next` returned it).
+    pub fn claim(&self) -> Claim {
+        Claim {
+            id: self.id.clone(),
+            attempts: self.attempts,
+            worker: self.worker.clone(),
+            stale: false,
+        }
+    }
 }
 
 impl JobState {
@@ -327,7 +348,7 @@ pub struct JobRow {
     pub submitted_by: Option<String>,
     #[serde(skip)]
     pub cancel_requested: i64,
-    /// The worker process that holds (or last held) the job: `host-pid`.
+    /// The worker process that holds (or last held) the job: `host:pidns-pid`.
     pub worker: Option<String>,
 }
 
@@ -355,7 +376,7 @@ pub struct StageRow {
     pub points_out: i64,
 }
 
-/// A running job's claim: which attempt, by which worker (`host-pid`), and whether its
+/// A running job's claim: which attempt, by which worker (`host:pidns-pid`), and whether its
 /// heartbeat is older than the lease.
 #[derive(Clone, Debug, FromRow)]
 pub struct Claim {
@@ -363,7 +384,7 @@ pub struct Claim {
     pub id: String,
     /// The attempt its worker holds (every later write names it).
     pub attempts: i64,
-    /// `host-pid` of that worker; none for a job claimed before workers were named.
+    /// `host:pidns-pid` of that worker; none for a job claimed before workers were named.
     pub worker: Option<String>,
     /// No heartbeat within the lease.
     pub stale: bool,
@@ -852,67 +873,66 @@ impl Store {
     }
 
     /// Puts a running job whose worker is gone back in the queue, unless this was its third
-    /// attempt (a job that kills its worker must not loop forever): then it fails. Only the
-    /// claim `attempt` is touched, so a job finished or claimed again meanwhile stays as it is.
-    pub async fn requeue(&self, id: &str, attempt: i64) -> Result<bool> {
-        if attempt >= 3 {
+    /// attempt (a job that kills its worker must not loop forever): then it fails. Only this
+    /// claim is touched, so a job finished or claimed again meanwhile stays as it is.
+    pub async fn requeue(&self, c: &Claim) -> Result<bool> {
+        if c.attempts >= 3 {
             return self
                 .fail_job(
-                    id,
-                    attempt,
+                    c,
                     JobState::Failed,
                     "interrupted three times (its worker stopped during each attempt)",
                 )
                 .await;
         }
+        self.give_back(c, true).await
+    }
+
+    /// Hands a claim back to the queue without counting it (its worker stops gracefully);
+    /// `false` when the job is no longer that claim's.
+    pub async fn release(&self, c: &Claim) -> Result<bool> {
+        self.give_back(c, false).await
+    }
+
+    /// Queues the claimed job again; its attempt stays counted or not.
+    async fn give_back(&self, c: &Claim, counted: bool) -> Result<bool> {
+        let sql = if counted {
+            concat!(
+                "UPDATE jobs SET state = 'queued', worker = NULL WHERE ",
+                held!()
+            )
+        } else {
+            concat!(
+                "UPDATE jobs SET state = 'queued', worker = NULL, attempts = attempts - 1 WHERE ",
+                held!()
+            )
+        };
         let done = on!(self, p => {
-            sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL WHERE id = $1 AND state = 'running' AND attempts = $2")
-                .bind(id)
-                .bind(attempt)
+            sqlx::query(sql)
+                .bind(&c.id)
+                .bind(c.attempts)
+                .bind(&c.worker)
                 .execute(p)
                 .await?
                 .rows_affected()
                 == 1
         });
         if done {
-            self.announce_job(id).await;
+            self.announce_job(&c.id).await;
         }
         Ok(done)
     }
 
-    /// Hands the claim `attempt` back to the queue without counting it (its worker stops
-    /// gracefully); `false` when the job is no longer that claim's.
-    pub async fn release(&self, id: &str, attempt: i64) -> Result<bool> {
-        let done = on!(self, p => {
-            sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, attempts = attempts - 1 WHERE id = $1 AND state = 'running' AND attempts = $2")
-                .bind(id)
-                .bind(attempt)
-                .execute(p)
-                .await?
-                .rows_affected()
-                == 1
-        });
-        if done {
-            self.announce_job(id).await;
-        }
-        Ok(done)
-    }
-
-    /// Stage progress of the claim `attempt`, which is also its heartbeat; says whether the
-    /// claim still holds and whether a cancel was asked for.
-    pub async fn set_progress(
-        &self,
-        id: &str,
-        attempt: i64,
-        stage: &str,
-        progress: f64,
-    ) -> Result<Beat> {
+    /// Stage progress of a claim, which is also its heartbeat; says whether the claim still
+    /// holds and whether a cancel was asked for.
+    pub async fn set_progress(&self, c: &Claim, stage: &str, progress: f64) -> Result<Beat> {
         let cancel: Option<i64> = on!(self, p => {
-            sqlx::query_scalar("UPDATE jobs SET stage = $1, progress = $2, heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $3 AND state = 'running' AND attempts = $4 RETURNING cancel_requested")
+            sqlx::query_scalar(concat!("UPDATE jobs SET stage = $4, progress = $5, heartbeat_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE ", held!(), " RETURNING cancel_requested"))
+                .bind(&c.id)
+                .bind(c.attempts)
+                .bind(&c.worker)
                 .bind(stage)
                 .bind(progress)
-                .bind(id)
-                .bind(attempt)
                 .fetch_optional(p)
                 .await?
         });
@@ -923,21 +943,16 @@ impl Store {
         })
     }
 
-    /// Ends the claim `attempt` of a job in `state` (failed or cancelled) with the reason;
-    /// `false` when the job is no longer that claim's (another worker took it over).
-    pub async fn fail_job(
-        &self,
-        id: &str,
-        attempt: i64,
-        state: JobState,
-        error: &str,
-    ) -> Result<bool> {
+    /// Ends a claimed job in `state` (failed or cancelled) with the reason; `false` when the
+    /// job is no longer that claim's (another worker took it over).
+    pub async fn fail_job(&self, c: &Claim, state: JobState, error: &str) -> Result<bool> {
         on!(self, p => {
-            let r = sqlx::query("UPDATE jobs SET state = $1, error = $2, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $3 AND state = 'running' AND attempts = $4")
+            let r = sqlx::query(concat!("UPDATE jobs SET state = $4, error = $5, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE ", held!()))
+                .bind(&c.id)
+                .bind(c.attempts)
+                .bind(&c.worker)
                 .bind(state.as_str())
                 .bind(error)
-                .bind(id)
-                .bind(attempt)
                 .execute(p)
                 .await?;
             Ok(r.rows_affected() == 1)
@@ -1007,7 +1022,7 @@ impl Store {
     /// JSON document is read back first: a value that would not survive (a non-finite number
     /// turned `null`) fails the job instead of breaking every result route later.
     ///
-    /// The job's row is updated first, for this claim only (`job.attempts`): when another
+    /// The job's row is updated first, for this claim only (`job.attempts` by `job.worker`): when another
     /// worker took the job over meanwhile, nothing is stored and the answer is `false`. On
     /// PostgreSQL that update also locks the row until the commit, so two workers finishing
     /// the same job at once store one run.
@@ -1034,9 +1049,10 @@ impl Store {
         }
         on!(self, p => {
         let mut tx = p.begin().await?;
-        let claimed = sqlx::query("UPDATE jobs SET state = 'succeeded', stage = 'done', progress = 1, error = NULL, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = $1 AND state = 'running' AND attempts = $2")
+        let claimed = sqlx::query(concat!("UPDATE jobs SET state = 'succeeded', stage = 'done', progress = 1, error = NULL, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE ", held!()))
             .bind(&job.id)
             .bind(job.attempts)
+            .bind(&job.worker)
             .execute(&mut *tx)
             .await?;
         if claimed.rows_affected() != 1 {
