@@ -60,18 +60,20 @@ impl Worker {
     }
 
     fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
+        assert!(self.try_signal(sig), "kill {sig}");
+    }
+
+    fn try_signal(&self, sig: &str) -> bool {
+        Command::new("kill")
             .args([sig, &self.child.id().to_string()])
             .status()
-            .unwrap()
-            .success();
-        assert!(ok, "kill {sig}");
+            .is_ok_and(|s| s.success())
     }
 }
 
 impl Drop for Worker {
     fn drop(&mut self) {
-        self.signal("-CONT");
+        self.try_signal("-CONT");
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
@@ -148,8 +150,9 @@ async fn single_node(las: &[u8]) -> (Value, Value) {
     (trees, stock)
 }
 
-/// 30 plots at once on three workers; one worker is SIGKILLed mid-job and another stopped
-/// (SIGSTOP, a hung machine) past its lease, then let go on. Every job finishes once, by a
+/// 30 plots at once on three workers; one worker is SIGKILLed mid-job, another stopped
+/// (SIGSTOP, a hung machine) past its lease, then let go on, and the third stopped gracefully
+/// (SIGTERM) and replaced. Every job finishes once, by a
 /// worker that holds it, and every plot's trees and stock equal a single-node SQLite run's.
 #[tokio::test]
 async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_hang() {
@@ -159,7 +162,7 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
     let e = env();
     let las = std::fs::read(las_of(&spec(), &e.dir.path().join("p.las"))).unwrap();
     let api = Server::start(e.dir.path(), &["--no-workers", "--rate-limit", "0"]);
-    let workers: Vec<Worker> = (0..3).map(|_| Worker::start(e.dir.path())).collect();
+    let mut workers: Vec<Worker> = (0..3).map(|_| Worker::start(e.dir.path())).collect();
     let mut plots = Vec::new();
     for k in 0..30 {
         let plot = create_plot(&e, &api, &format!("d{k}")).await;
@@ -205,6 +208,29 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
     )
     .await;
     let h_secs = hung_at.elapsed().as_secs_f64();
+    // A worker stopped gracefully (SIGTERM) hands its job back at once, uncounted; a new
+    // worker takes its place and the hung one goes on.
+    let handed = job_held_by(&e, &api, &workers[2], Duration::from_secs(60)).await;
+    workers[2].signal("-TERM");
+    let handed_at = Instant::now();
+    let handed_id = handed["id"].as_str().unwrap();
+    loop {
+        let j = common::server::job(&e, &api, handed_id).await;
+        if j["state"] == "queued"
+            || !j["worker"]
+                .as_str()
+                .is_some_and(|w| w.ends_with(&workers[2].suffix()))
+        {
+            break;
+        }
+        assert!(
+            handed_at.elapsed() < Duration::from_secs(30),
+            "not handed back: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let handed_secs = handed_at.elapsed().as_secs_f64();
+    workers.push(Worker::start(e.dir.path()));
     workers[1].signal("-CONT");
     for j in [&k, &h] {
         assert_eq!(j["state"], "succeeded", "{j}");
@@ -223,7 +249,7 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
             .ends_with(&workers[1].suffix())
     );
     eprintln!(
-        "killed worker's job taken over after {k_taken:.1} s and finished after {k_secs:.1} s; hung worker's taken over after {h_taken:.1} s, finished after {h_secs:.1} s (lease {LEASE_S} s)"
+        "killed worker's job taken over after {k_taken:.1} s and finished after {k_secs:.1} s; hung worker's taken over after {h_taken:.1} s, finished after {h_secs:.1} s (lease {LEASE_S} s); SIGTERMed worker's job back in the queue after {handed_secs:.2} s"
     );
 
     let started = Instant::now();
@@ -243,12 +269,22 @@ async fn thirty_plots_on_three_workers_finish_once_each_through_a_kill_and_a_han
     let retried: HashSet<&str> = [&k, &h].iter().map(|j| j["id"].as_str().unwrap()).collect();
     for j in all {
         let id = j["id"].as_str().unwrap();
+        // A job handed back on SIGTERM ran twice but counts once.
         let want = if retried.contains(id) { 2 } else { 1 };
         assert_eq!(
             j["attempts"], want,
             "ran exactly as often as it was taken over: {j}"
         );
         assert_eq!(j["state"], "succeeded", "{j}");
+        if id == handed_id {
+            assert!(
+                !j["worker"]
+                    .as_str()
+                    .unwrap()
+                    .ends_with(&workers[2].suffix()),
+                "{j}"
+            );
+        }
     }
     let by: HashSet<&str> = all.iter().filter_map(|j| j["worker"].as_str()).collect();
     assert!(by.len() >= 2, "the jobs were shared: {by:?}");
