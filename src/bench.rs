@@ -342,12 +342,8 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
     let plot: serde_json::Value = post("/v1/plots")
         .json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"}))
-        .send()
-        .await
-        .map_err(net)?
-        .json()
-        .await
-        .map_err(net)?;
+        .reply()
+        .await?;
     let plot = plot["id"].as_str().unwrap_or("").to_string();
     post(&format!("/v1/plots/{plot}/scans"))
         .body(std::fs::read(scan)?)
@@ -358,21 +354,11 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     for _ in 0..readers {
         let t: serde_json::Value = post("/v1/tokens")
             .json(&serde_json::json!({"role": "read"}))
-            .send()
-            .await
-            .map_err(net)?
-            .json()
-            .await
-            .map_err(net)?;
+            .reply()
+            .await?;
         tokens.push(t["token"].as_str().unwrap_or("").to_string());
     }
-    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs"))
-        .send()
-        .await
-        .map_err(net)?
-        .json()
-        .await
-        .map_err(net)?;
+    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs")).reply().await?;
     let job = job["id"].as_str().unwrap_or("").to_string();
     let started = Instant::now();
     let until = started + std::time::Duration::from_secs(seconds);
@@ -418,12 +404,8 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     let state: serde_json::Value = http
         .get(format!("{base}/v1/jobs/{job}"))
         .bearer_auth(&srv.token)
-        .send()
-        .await
-        .map_err(net)?
-        .json()
-        .await
-        .map_err(net)?;
+        .reply()
+        .await?;
     lat.sort_by(f64::total_cmp);
     let q = |p: f64| {
         lat.get(((lat.len() as f64 * p) as usize).min(lat.len().saturating_sub(1)))
@@ -518,12 +500,8 @@ async fn submit_and_wait(srv: &Spawned, scan: &Path, plots: usize) -> Result<f64
         let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
         let plot: serde_json::Value = post("/v1/plots")
             .json(&serde_json::json!({"name": format!("t{k}"), "crs": "local", "sensor": "TLS"}))
-            .send()
-            .await
-            .map_err(net)?
-            .json()
-            .await
-            .map_err(net)?;
+            .reply()
+            .await?;
         let plot = plot["id"].as_str().unwrap_or("").to_string();
         post(&format!("/v1/plots/{plot}/scans"))
             .body(bytes.clone())
@@ -538,12 +516,8 @@ async fn submit_and_wait(srv: &Spawned, scan: &Path, plots: usize) -> Result<f64
         let job: serde_json::Value = http
             .post(format!("{base}/v1/plots/{plot}/jobs"))
             .bearer_auth(&srv.token)
-            .send()
-            .await
-            .map_err(net)?
-            .json()
-            .await
-            .map_err(net)?;
+            .reply()
+            .await?;
         jobs.push(job["id"].as_str().unwrap_or("").to_string());
     }
     for job in &jobs {
@@ -551,12 +525,8 @@ async fn submit_and_wait(srv: &Spawned, scan: &Path, plots: usize) -> Result<f64
             let j: serde_json::Value = http
                 .get(format!("{base}/v1/jobs/{job}"))
                 .bearer_auth(&srv.token)
-                .send()
-                .await
-                .map_err(net)?
-                .json()
-                .await
-                .map_err(net)?;
+                .reply()
+                .await?;
             match j["state"].as_str() {
                 Some("succeeded") => break,
                 Some("failed" | "cancelled") => {
@@ -567,6 +537,19 @@ async fn submit_and_wait(srv: &Spawned, scan: &Path, plots: usize) -> Result<f64
         }
     }
     Ok(started.elapsed().as_secs_f64())
+}
+
+/// A request whose answer is JSON.
+trait Reply {
+    /// Sends it and reads the JSON body.
+    async fn reply(self) -> Result<serde_json::Value>;
+}
+
+impl Reply for reqwest::RequestBuilder {
+    async fn reply(self) -> Result<serde_json::Value> {
+        let net = |e: reqwest::Error| Error::invalid(e.to_string());
+        self.send().await.map_err(net)?.json().await.map_err(net)
+    }
 }
 
 /// A LAS 1.2 point-format-0 header for `n` points in a 100 × 100 × 30 m box (1 mm scale).

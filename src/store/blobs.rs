@@ -90,7 +90,7 @@ impl Blobs {
             Blobs::Bucket {
                 store, url, prefix, ..
             } => {
-                let key = Key::from(format!("{prefix}/{name}").trim_start_matches('/'));
+                let key = key(prefix, name);
                 upload(store.as_ref(), src, &key).await?;
                 let _ = tokio::fs::remove_file(src).await;
                 Ok(format!("{url}/{name}"))
@@ -153,11 +153,13 @@ impl Blobs {
             return None;
         };
         let name = location.strip_prefix(url.as_str())?.trim_start_matches('/');
-        Some((
-            store.as_ref(),
-            Key::from(format!("{prefix}/{name}").trim_start_matches('/')),
-        ))
+        Some((store.as_ref(), key(prefix, name)))
     }
+}
+
+/// The object key of `name` under `prefix` (which may be empty).
+fn key(prefix: &str, name: &str) -> Key {
+    Key::from(format!("{prefix}/{name}").trim_start_matches('/'))
 }
 
 /// Sends `src` to `key`: one request for a small file, parts of [`CHUNK`] otherwise.
