@@ -147,6 +147,9 @@ pub struct Jobs {
     me: Arc<str>,
     notify: Arc<Notify>,
     slots: Arc<Semaphore>,
+    /// Held while a job is claimed and registered in `running`; `true` once this process
+    /// stops claiming, so that `release` sees every job it claimed.
+    claiming: Arc<tokio::sync::Mutex<bool>>,
     running: Arc<Mutex<HashMap<String, Held>>>,
     pub counters: Arc<Counters>,
 }
@@ -160,6 +163,7 @@ impl Jobs {
             store,
             me: worker_id().into(),
             slots: Arc::new(Semaphore::new(settings.concurrent.max(1))),
+            claiming: Arc::default(),
             settings: Arc::new(settings),
             notify: Arc::new(Notify::new()),
             running: Arc::default(),
@@ -194,6 +198,8 @@ impl Jobs {
     /// Gives this process's running jobs back to the queue (a graceful stop: the attempt does
     /// not count), so that other workers go on with them at once.
     pub async fn release(&self) {
+        // No claim is in flight after this, and none follows.
+        *self.claiming.lock().await = true;
         let held: Vec<Claim> = self
             .running
             .lock()
@@ -244,13 +250,23 @@ impl Jobs {
             let Ok(permit) = self.slots.clone().acquire_owned().await else {
                 return;
             };
-            match self.store.claim_next(&self.me).await {
-                Ok(Some(job)) => {
+            let claimed = {
+                let stopped = self.claiming.lock().await;
+                if *stopped {
+                    return;
+                }
+                self.store
+                    .claim_next(&self.me)
+                    .await
+                    .map(|j| j.map(|job| (self.hold(&job), job)))
+            };
+            match claimed {
+                Ok(Some((stop, job))) => {
                     let me = self.clone();
                     let span = tracing::info_span!("job", id = %job.id, plot = %job.plot_id);
                     tokio::spawn(
                         async move {
-                            me.run(job).await;
+                            me.run(job, stop).await;
                             drop(permit);
                         }
                         .instrument(span),
@@ -288,12 +304,17 @@ impl Jobs {
         }
     }
 
-    async fn run(&self, job: JobRow) {
-        tracing::info!(attempt = job.attempts, "job started");
+    /// Registers a job this process just claimed; its stop signal.
+    fn hold(&self, job: &JobRow) -> Arc<Notify> {
         let stop = Arc::new(Notify::new());
         if let Ok(mut m) = self.running.lock() {
             m.insert(job.id.clone(), (stop.clone(), job.claim()));
         }
+        stop
+    }
+
+    async fn run(&self, job: JobRow, stop: Arc<Notify>) {
+        tracing::info!(attempt = job.attempts, "job started");
         let started = Instant::now();
         let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let outcome = self.run_inner(&job, stop, lost.clone()).await;
