@@ -300,9 +300,18 @@ fn register_campaign_with(
     register: &str,
     registration: &str,
 ) -> tlscarbon::error::Result<register::RegistrationReport> {
+    register_scans(&c.scans, register, registration)
+}
+
+/// Registers `scans` (each station's points in its own frame) as the `register` command
+/// does: each written to its own LAZ file, the plot JSON naming the parameters.
+fn register_scans(
+    scans: &[Vec<[f64; 3]>],
+    register: &str,
+    registration: &str,
+) -> tlscarbon::error::Result<register::RegistrationReport> {
     let dir = tempfile::tempdir().unwrap();
-    let paths: Vec<_> = c
-        .scans
+    let paths: Vec<_> = scans
         .iter()
         .enumerate()
         .map(|(k, pts)| {
@@ -393,9 +402,16 @@ fn an_unaligned_campaign_never_passes_icp_alone() {
 /// refused with its reason — never a wrong transform that passes. Measured: 5 of the second
 /// scan's 10 stems matched, transform 2.7 mm off at 20 m, but the scans see opposite sides of
 /// the common stems (18 % of its stem surfaces meet the other's) and the QC refuses it; at
-/// 10.5 m no stem is common and the tie is refused.
+/// 10.5 m no stem is common and the tie is refused. In mode `auto` the surface descriptors
+/// try the scans the stems do not tie, under the same rule.
 #[test]
 fn poor_overlap_is_either_right_or_refused() {
+    for (range, mode) in [(14.0, "stems"), (10.5, "auto")] {
+        poor_overlap(range, mode);
+    }
+}
+
+fn poor_overlap(max_range_m: f64, mode: &str) {
     let c = synth::campaign(&synth::CampaignSpec {
         plot: synth::WoodPlotSpec {
             seed: 6,
@@ -407,69 +423,48 @@ fn poor_overlap_is_either_right_or_refused() {
         },
         spheres: 0,
         keep: vec![1, 3],
-        max_range_m: 14.0,
+        max_range_m,
         ..Default::default()
     });
     // The QC's verdict is kept (allow_fail) so the test sees what a failed tie would print.
-    match register_campaign(&c, r#"{"mode":"stems","allow_fail":true}"#) {
+    match register_campaign(&c, &format!(r#"{{"mode":"{mode}","allow_fail":true}}"#)) {
         Ok(r) => {
             let k = 1 - r.reference_scan as usize;
             let s = &r.scans[k];
             let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &r, k));
             eprintln!(
-                "{:?}: {} of {} stems matched, error {mm:.1} mm, pass {} {:?}",
-                s.method, s.stems_matched, s.stems_found, r.pass, r.reasons
+                "{max_range_m} m, {mode}: {:?}: {} of {} stems matched, {} feature pairs, error {mm:.1} mm, pass {} {:?}",
+                s.method, s.stems_matched, s.stems_found, s.feature_pairs, r.pass, r.reasons
             );
             assert!(!r.pass || mm <= 10.0, "a wrong transform passed: {mm} mm");
         }
         Err(e) => {
-            eprintln!("refused: {e}");
+            eprintln!("{max_range_m} m, {mode}: refused: {e}");
             assert!(e.to_string().contains("common stems"), "{e}");
         }
     }
 }
 
 /// Real geometry without targets: the spanner TLS clip seen from 4 stations, each in its own
-/// frame (heading ±180°, tilt ≤ 0.5°, 3 m off), in mode `auto`. Measured: a single station's
-/// own stem map holds 3–6 of the clip's 7 big stems (DBH 0.3–0.8 m, arcs seen from one side),
-/// at most 3 of them common to two stations within 15 cm: below the 4 a tie needs, so the scans
-/// are refused by name — what must never happen is a wrong transform that passes.
+/// frame (heading ±180°, tilt ≤ 0.5°, 3 m off), registered by the `register` command in mode
+/// `auto`. A single station's own stem map holds 3–6 of the clip's 7 big stems (DBH
+/// 0.3–0.8 m, arcs seen from one side), at most 3 common to two stations: too few to tie.
+/// The surface descriptors tie every scan instead, ICP confirming: measured 0.15–0.22 mm at
+/// 20 m from the scanner.
 #[test]
-fn the_real_tls_clip_without_targets_is_tied_right_or_refused() {
+fn the_real_tls_clip_without_targets_is_tied_by_its_surfaces() {
     let Some(d) = common::data() else { return };
     let s = build_with(&d, 4, 11, false);
-    let p = RegisterParams {
-        mode: RegistrationMode::Auto,
-        ..Default::default()
-    };
-    let report = match register::run(merged(&s.scans), &Registration::default(), &with(p)) {
-        Ok((_, r)) => r,
-        Err(e) => {
-            eprintln!("refused: {e}");
-            assert!(e.to_string().contains("common stems"), "{e}");
-            return;
-        }
-    };
+    let report = register_scans(&s.scans, r#"{"mode":"auto"}"#, "{}").unwrap();
     let reference = register::icp::inverse(&s.to_scene[report.reference_scan as usize]);
     for (k, sc) in report.scans.iter().enumerate() {
-        let (mm, deg) = error(&sc.matrix, &reference.compose(&s.to_scene[k]));
+        let mm = error_at_20m(&sc.matrix, &reference.compose(&s.to_scene[k]));
         eprintln!(
-            "scan {k}: {:?} {:?}, {} stems found, {} matched, error {mm:.2} mm {deg:.4}°",
-            sc.method, sc.reason, sc.stems_found, sc.stems_matched
+            "scan {k}: {:?} {:?}, {} stems found, {} matched, {} feature pairs, error {mm:.2} mm",
+            sc.method, sc.reason, sc.stems_found, sc.stems_matched, sc.feature_pairs
         );
-        if sc.method != register::TieMethod::Untied {
-            assert!(mm < 10.0, "scan {k}: {mm} mm {deg}°");
-        } else {
-            // A scan left out passes no QC silently: the report warns the plot misses it.
-            assert!(
-                report
-                    .warnings
-                    .iter()
-                    .any(|w| w.starts_with(&format!("scan {k} "))),
-                "{:?}",
-                report.warnings
-            );
-        }
+        assert_ne!(sc.method, register::TieMethod::Untied, "{:?}", sc.reason);
+        assert!(mm <= 10.0, "scan {k}: {mm} mm");
     }
     assert!(report.pass, "{:?}", report.reasons);
 }

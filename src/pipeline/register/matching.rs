@@ -56,7 +56,7 @@ impl Rules<'_> {
 
 /// The turn about the vertical and the shift that best put `from` on `to` in plan (2-D
 /// Procrustes), the height shift the median of the differences.
-fn fit_level(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Similarity> {
+pub(crate) fn fit_level(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Similarity> {
     if from.len() < 2 || from.len() != to.len() {
         return None;
     }

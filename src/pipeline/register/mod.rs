@@ -2,6 +2,7 @@
 //! least-squares adjustment of all scans → point-to-plane ICP on stable surfaces → optional
 //! Helmert from ground control points; merges the scans keeping the scan id per point and
 //! reports every residual so a verification team can audit the alignment.
+pub mod features;
 pub mod icp;
 pub mod matching;
 pub mod rigid;
@@ -73,6 +74,23 @@ pub struct RegisterParams {
     pub stem_match_tolerance_m: f64,
     /// Fewest common stems that tie a scan without targets (3 fix a motion; the fourth checks it).
     pub stem_min_matches: usize,
+    /// Voxel of the sample surface descriptors are computed on, for scans neither targets nor
+    /// stems tie (m).
+    pub feature_voxel_m: f64,
+    /// Radius of the neighbourhood an FPFH descriptor describes (m): a few stems' widths, so a
+    /// stem's foot, a fork or a log tells itself apart from open ground.
+    pub feature_radius_m: f64,
+    /// One keypoint per voxel of this size (m).
+    pub feature_keypoint_m: f64,
+    /// Most keypoints per scan (the most distinctive half is kept, at most this many).
+    pub feature_keypoints: usize,
+    /// RANSAC draws of two correspondences per scan.
+    pub feature_iterations: usize,
+    /// A correspondence agrees with a motion when its two points land this close (m); the
+    /// keypoints of two scans are sampled independently, so they sit up to a voxel apart.
+    pub feature_inlier_m: f64,
+    /// Fewest agreeing correspondences for a motion to be tried by ICP.
+    pub feature_min_inliers: usize,
     /// A control point whose leave-one-out residual exceeds this is a gross error (m).
     pub gcp_gross_m: f64,
     /// Fit scale too (7-parameter Helmert); false gives the 6-parameter rigid transform.
@@ -105,6 +123,13 @@ impl Default for RegisterParams {
             icp_max_variation: 0.02,
             stem_match_tolerance_m: 0.15,
             stem_min_matches: 4,
+            feature_voxel_m: 0.1,
+            feature_radius_m: 0.5,
+            feature_keypoint_m: 0.3,
+            feature_keypoints: 20_000,
+            feature_iterations: 400_000,
+            feature_inlier_m: 0.3,
+            feature_min_inliers: 12,
             gcp_gross_m: 0.05,
             gcp_scale: true,
             mode: RegistrationMode::Registered,
@@ -209,6 +234,43 @@ impl RegisterParams {
             2.0,
         );
         c.count("register.stem_min_matches", self.stem_min_matches, 3, 1000);
+        c.range("register.feature_voxel_m", self.feature_voxel_m, 0.01, 2.0);
+        c.range(
+            "register.feature_radius_m",
+            self.feature_radius_m,
+            self.feature_voxel_m,
+            10.0,
+        );
+        c.range(
+            "register.feature_keypoint_m",
+            self.feature_keypoint_m,
+            self.feature_voxel_m,
+            10.0,
+        );
+        c.count(
+            "register.feature_keypoints",
+            self.feature_keypoints,
+            10,
+            1_000_000,
+        );
+        c.count(
+            "register.feature_iterations",
+            self.feature_iterations,
+            1000,
+            100_000_000,
+        );
+        c.range(
+            "register.feature_inlier_m",
+            self.feature_inlier_m,
+            0.005,
+            5.0,
+        );
+        c.count(
+            "register.feature_min_inliers",
+            self.feature_min_inliers,
+            3,
+            1_000_000,
+        );
         c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
     }
 }
@@ -227,8 +289,9 @@ pub enum RegistrationMode {
     Icp,
     /// Marker-free: each scan's stem map matched to the others', then ICP.
     Stems,
-    /// Per scan: targets where they tie it, else its stems, else its pose as given if ICP
-    /// confirms it; then ICP. The report says which tied each scan.
+    /// Per scan: targets where they tie it, else its stems, else surface descriptors (FPFH)
+    /// if ICP confirms the motion they give, else its pose as given if ICP confirms it; then
+    /// ICP. The report says which tied each scan.
     Auto,
 }
 
@@ -252,6 +315,8 @@ pub enum TieMethod {
     Targets,
     /// Common stems (marker-free).
     Stems,
+    /// Surface descriptors (FPFH, marker-free), the motion confirmed by ICP.
+    Features,
     /// The scan's coordinates as uploaded, refined by ICP.
     AsGiven,
     /// Not tied: left out of the merged cloud (see `reason`).
@@ -396,6 +461,10 @@ pub struct ScanReport {
     /// RMS distance of the matched stems' centres to the others' after the final transform
     /// (m): independent of ICP's surfaces, so a check on it.
     pub stem_rmse_m: Option<f64>,
+    /// Descriptor correspondences the surface-feature tie explained (0 when another cue tied
+    /// the scan).
+    #[serde(default)]
+    pub feature_pairs: usize,
     /// Row-major 4×4, scan coordinates → frame of the reference scan.
     pub matrix: [[f64; 4]; 4],
     pub rotation_deg: f64,
@@ -512,7 +581,11 @@ pub fn run(
         Vec::new()
     };
     if p.mode.refines() && n > 1 {
-        refine_all(&surfaces(&cloud, &ids, p), &ids, &mut ties, p);
+        let scans = surfaces(&cloud, &ids, p);
+        if p.mode == RegistrationMode::Auto && ties.untied().next().is_some() {
+            ties.take_features(&keypoints(&cloud, &ids, p), &scans, p);
+        }
+        refine_all(&scans, &ids, &mut ties, p);
     }
     ties.check_stems(&maps, p.stem_match_tolerance_m);
     ties.check_priors();
@@ -552,6 +625,7 @@ pub fn run(
             stems_found: maps.get(k).map_or(0, |m| m.centres.len()),
             stems_matched: ties.stem_pairs[k].len(),
             stem_rmse_m: ties.stem_rmse[k],
+            feature_pairs: ties.feature_pairs[k],
             matrix: t.matrix(),
             rotation_deg: t.angle_deg(),
             translation_m: t.translation.into(),
@@ -605,6 +679,7 @@ struct Ties {
     stem_pairs: Vec<Vec<(usize, usize)>>,
     stem_map: stems::StemMap,
     stem_rmse: Vec<Option<f64>>,
+    feature_pairs: Vec<usize>,
     icp: Vec<Option<icp::IcpReport>>,
     /// Field priors per scan, and the local frame's origin they are converted with.
     priors: Vec<Option<StationPrior>>,
@@ -640,6 +715,7 @@ impl Ties {
             stem_pairs: vec![Vec::new(); n],
             stem_map: stems::StemMap::default(),
             stem_rmse: vec![None; n],
+            feature_pairs: vec![0; n],
             icp: vec![None; n],
             priors,
             origin,
@@ -770,6 +846,100 @@ impl Ties {
         for s in self.untied().collect::<Vec<_>>() {
             self.reason[s].get_or_insert_with(|| "not tied: no common targets or stems".into());
         }
+    }
+
+    /// Ties the scans still untied by surface descriptors, one at a time (the one whose best
+    /// motion explains most correspondences first) onto the keypoints of the scans tied so far;
+    /// a motion counts only once ICP confirms it.
+    fn take_features(
+        &mut self,
+        kps: &[features::Keypoints],
+        scans: &[icp::Surface],
+        p: &RegisterParams,
+    ) {
+        let n = kps.len();
+        let mut others = icp::Surface::default();
+        for s in (0..n).filter(|&s| self.tied(s)) {
+            others.append(scans[s].moved(&self.local[s]));
+        }
+        // Per untied scan: its correspondences to the tied scans (their side moved into the
+        // reference frame), each pair of scans matched once.
+        let mut pairs: Vec<Vec<features::Pair>> = vec![Vec::new(); n];
+        let mut matched = vec![vec![false; n]; n];
+        let mut failed: Vec<Option<String>> = vec![None; n];
+        loop {
+            let untied: Vec<usize> = self.untied().collect();
+            for &s in &untied {
+                let new: Vec<usize> = (0..n).filter(|&k| self.tied(k) && !matched[s][k]).collect();
+                for k in new {
+                    matched[s][k] = true;
+                    let t = self.local[k];
+                    let found = features::correspond(&kps[k], &kps[s]);
+                    pairs[s].extend(found.into_iter().map(|(a, b)| (t.apply(&a), b)));
+                }
+            }
+            let mut tries: Vec<(usize, Vec<features::Hypothesis>)> = untied
+                .iter()
+                .map(|&s| (s, self.hypotheses(s, &pairs[s], p)))
+                .collect();
+            tries.sort_by_key(|t| std::cmp::Reverse(t.1.first().map_or(0, |h| h.inliers)));
+            let mut tied = None;
+            for (s, hyps) in tries {
+                match tracing::info_span!("features", scan = s)
+                    .in_scope(|| confirm(&hyps, &scans[s], &others, p))
+                {
+                    Ok(t) => {
+                        tied = Some((s, t));
+                        break;
+                    }
+                    Err(why) => {
+                        failed[s] = Some(format!(
+                            "surface features: {} correspondences, {why}",
+                            pairs[s].len()
+                        ))
+                    }
+                }
+            }
+            let Some((s, (t, report, explained))) = tied else {
+                break;
+            };
+            self.method[s] = TieMethod::Features;
+            self.reason[s] = None;
+            self.local[s] = t;
+            self.icp[s] = Some(report);
+            self.feature_pairs[s] = explained;
+            others.append(scans[s].moved(&t));
+        }
+        for s in self.untied().collect::<Vec<_>>() {
+            if let Some(why) = failed[s].take() {
+                self.fault_untied(s, why);
+            }
+        }
+    }
+
+    /// Motions for scan `s` from its correspondences, within its field prior first (as for
+    /// stems: a motion found only outside it is kept, and fails the prior check).
+    fn hypotheses(
+        &self,
+        s: usize,
+        pairs: &[features::Pair],
+        p: &RegisterParams,
+    ) -> Vec<features::Hypothesis> {
+        let prior = self.expected(s);
+        let admits = |t: &Similarity| prior.as_ref().is_none_or(|e| e.admits(t));
+        let found = features::hypotheses(pairs, p, 3, &admits);
+        if found.is_empty() && prior.is_some() {
+            return features::hypotheses(pairs, p, 3, &|_| true);
+        }
+        found
+    }
+
+    /// Adds to an untied scan's reason why one more cue could not tie it.
+    fn fault_untied(&mut self, s: usize, why: String) {
+        self.reason[s] = Some(match self.reason[s].take() {
+            Some(r) => format!("{r}; {why}"),
+            None => format!("not tied: {why}"),
+        });
     }
 
     /// RMS distance of each stem-tied scan's matched stems to the map after the final
@@ -915,6 +1085,63 @@ fn judge(r: &mut RegistrationReport, p: &RegisterParams) {
         }
     }
     r.pass = r.reasons.is_empty();
+}
+
+/// The first of `hyps` (best first) that ICP confirms — converged, with the scan's stems on
+/// the others' — as `(transform, ICP report, correspondences explained)`. A rival motion
+/// nearly as well supported that ICP also confirms elsewhere makes the tie ambiguous.
+fn confirm(
+    hyps: &[features::Hypothesis],
+    scan: &icp::Surface,
+    others: &icp::Surface,
+    p: &RegisterParams,
+) -> std::result::Result<(Similarity, icp::IcpReport, usize), String> {
+    let Some(top) = hyps.first() else {
+        return Err(format!(
+            "no motion explains {} of them",
+            p.feature_min_inliers
+        ));
+    };
+    let check = |h: &features::Hypothesis| {
+        let (t, r) = icp::refine(scan, others, h.transform, p);
+        (r.converged && r.stem_overlap >= p.icp_min_stem_overlap).then_some((t, r, h.inliers))
+    };
+    for (k, h) in hyps.iter().enumerate() {
+        let Some(found) = check(h) else { continue };
+        let rival = hyps[k + 1..]
+            .iter()
+            .filter(|r| 10 * r.inliers >= 7 * h.inliers)
+            .filter_map(&check)
+            .find(|r| moves_apart(&r.0, &found.0));
+        if let Some(r) = rival {
+            return Err(format!(
+                "ambiguous: two motions ICP confirms explain {} and {} of them",
+                h.inliers, r.2
+            ));
+        }
+        return Ok(found);
+    }
+    Err(format!(
+        "ICP confirmed none of {} motions (the best explains {})",
+        hyps.len(),
+        top.inliers
+    ))
+}
+
+/// Whether two motions put a point 20 m out more than 5 cm apart.
+fn moves_apart(a: &Similarity, b: &Similarity) -> bool {
+    let q = Vector3::new(20.0, 20.0, 0.0);
+    (a.apply(&q) - b.apply(&q)).norm() > 0.05
+}
+
+/// Each scan's keypoints for the descriptor tie, one scan's points at a time.
+fn keypoints(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<features::Keypoints> {
+    ids.iter()
+        .map(|id| {
+            tracing::info_span!("keypoints", scan = id)
+                .in_scope(|| features::keypoints(&points_of(cloud, *id), p))
+        })
+        .collect()
 }
 
 /// Each scan's stable surfaces for ICP, one scan's points at a time.
