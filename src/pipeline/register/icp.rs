@@ -38,11 +38,13 @@ const COMMON_M: f64 = 1.0;
 /// Fewer stem samples in reach than this cannot confirm an alignment.
 const MIN_COMMON: usize = 50;
 
-/// Surface samples with their normals.
+/// Surface samples with their normals, in single precision (local coordinates within a few
+/// hundred metres keep tens of micrometres; the samples are half what f64 would take, and
+/// the target side indexes them as they are).
 #[derive(Clone, Debug, Default)]
 pub(crate) struct Surface {
-    points: Vec<Vector3<f64>>,
-    normals: Vec<Vector3<f64>>,
+    points: Vec<[f32; 3]>,
+    normals: Vec<[f32; 3]>,
 }
 
 impl Surface {
@@ -55,8 +57,12 @@ impl Surface {
     /// The samples moved by `t` (normals turned).
     pub(crate) fn moved(&self, t: &Similarity) -> Surface {
         Surface {
-            points: self.points.iter().map(|q| t.apply(q)).collect(),
-            normals: self.normals.iter().map(|n| t.rotation * n).collect(),
+            points: (0..self.len())
+                .map(|i| single(&t.apply(&self.point(i))))
+                .collect(),
+            normals: (0..self.len())
+                .map(|i| single(&(t.rotation * self.normal(i))))
+                .collect(),
         }
     }
 
@@ -64,18 +70,35 @@ impl Surface {
         self.points.extend(other.points);
         self.normals.extend(other.normals);
     }
+
+    fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    fn point(&self, i: usize) -> Vector3<f64> {
+        double(&self.points[i])
+    }
+
+    fn normal(&self, i: usize) -> Vector3<f64> {
+        double(&self.normals[i])
+    }
+}
+
+fn single(v: &Vector3<f64>) -> [f32; 3] {
+    [v.x as f32, v.y as f32, v.z as f32]
+}
+
+fn double(v: &[f32; 3]) -> Vector3<f64> {
+    Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)
 }
 
 /// Voxel centroids of `points` that lie on stable surfaces, with normals.
 fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
     let sample = voxel::centroids(points, voxel);
     let Some(index) = Index::new(&sample) else {
-        return Surface {
-            points: Vec::new(),
-            normals: Vec::new(),
-        };
+        return Surface::default();
     };
-    let kept: Vec<(Vector3<f64>, Vector3<f64>)> = sample
+    let kept: Vec<([f32; 3], [f32; 3])> = sample
         .par_iter()
         .filter_map(|q| {
             let nb = index.knn(q, 12);
@@ -83,12 +106,7 @@ fn stable(points: &[Vector3<f64>], voxel: f64, p: &RegisterParams) -> Surface {
             let variation = s.values[0] / s.values.iter().sum::<f64>().max(1e-18);
             let nz = s.normal().z.abs();
             let ok = variation < p.icp_max_variation && !(0.25..=0.9).contains(&nz);
-            ok.then(|| {
-                (
-                    Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64),
-                    s.normal(),
-                )
-            })
+            ok.then(|| (*q, single(&s.normal())))
         })
         .collect();
     let (points, normals) = kept.into_iter().unzip();
@@ -107,12 +125,7 @@ pub(crate) fn refine(
 ) -> (Similarity, IcpReport) {
     let mut t = init;
     let mut report = IcpReport::default();
-    let f32s: Vec<[f32; 3]> = tgt
-        .points
-        .iter()
-        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
-        .collect();
-    let Some(index) = Index::new(&f32s) else {
+    let Some(index) = Index::new(&tgt.points) else {
         return (t, report);
     };
     for (voxel, max_d) in p.icp_levels() {
@@ -120,7 +133,8 @@ pub(crate) fn refine(
         let mut last = f64::INFINITY;
         for _ in 0..p.icp_max_iterations {
             report.iterations += 1;
-            let Some((step, rmse, pairs)) = iterate(&src, tgt, &index, &t, max_d, p.icp_trim)
+            let Some((step, rmse, pairs)) =
+                iterate(all_src, &src, tgt, &index, &t, max_d, p.icp_trim)
             else {
                 break;
             };
@@ -143,15 +157,16 @@ pub(crate) fn refine(
 
 /// `IcpReport::stem_overlap` of `src` under `t`.
 fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> f64 {
-    let (near, all) = src
-        .points
-        .par_iter()
-        .zip(&src.normals)
-        .filter(|(_, n)| n.z.abs() < 0.25)
-        .filter_map(|(q, n)| {
-            let q = t.apply(q);
-            let (i, d2) = index.nearest(&[q.x as f32, q.y as f32, q.z as f32]);
-            let agree = (t.rotation * n).dot(&tgt.normals[i as usize]).abs() > 0.8;
+    let (near, all) = (0..src.len())
+        .into_par_iter()
+        .filter(|&i| src.normals[i][2].abs() < 0.25)
+        .filter_map(|i| {
+            let q = t.apply(&src.point(i));
+            let (j, d2) = index.nearest(&single(&q));
+            let agree = (t.rotation * src.normal(i))
+                .dot(&tgt.normal(j as usize))
+                .abs()
+                > 0.8;
             ((d2 as f64) <= COMMON_M * COMMON_M).then_some((
                 usize::from((d2 as f64) <= OVERLAP_M * OVERLAP_M && agree),
                 1usize,
@@ -165,20 +180,17 @@ fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> 
     }
 }
 
-/// One surface sample per `cell` voxel (the first in voxel-key order), with its normal.
-fn thin(s: &Surface, cell: f64) -> Surface {
-    let mut keyed: Vec<(u64, usize)> = s
+/// One surface sample per `cell` voxel (the first in voxel-key order), as indices.
+fn thin(s: &Surface, cell: f64) -> Vec<u32> {
+    let mut keyed: Vec<(u64, u32)> = s
         .points
         .iter()
         .enumerate()
-        .map(|(i, q)| (VoxelKey::of([q.x, q.y, q.z], cell).0, i))
+        .map(|(i, q)| (VoxelKey::of(double(q).into(), cell).0, i as u32))
         .collect();
     keyed.sort_unstable();
     keyed.dedup_by_key(|k| k.0);
-    Surface {
-        points: keyed.iter().map(|k| s.points[k.1]).collect(),
-        normals: keyed.iter().map(|k| s.normals[k.1]).collect(),
-    }
+    keyed.into_iter().map(|k| k.1).collect()
 }
 
 pub fn inverse(t: &Similarity) -> Similarity {
@@ -190,45 +202,54 @@ pub fn inverse(t: &Similarity) -> Similarity {
     }
 }
 
-/// One linearised point-to-plane step: correspondences to the nearest stable target point
-/// within `max_d` and with agreeing normals, the `trim` fraction with the smallest residuals
-/// kept, 6×6 normal equations solved about the correspondences' centroid.
+/// One linearised point-to-plane step: correspondences of the `keep` samples of `src` to the
+/// nearest stable target point within `max_d` and with agreeing normals, the `trim` fraction
+/// with the smallest residuals kept, 6×6 normal equations solved about the correspondences'
+/// centroid. Correspondences are held as indices and residual (12 bytes, not 56).
 fn iterate(
     src: &Surface,
+    keep: &[u32],
     tgt: &Surface,
     index: &Index,
     t: &Similarity,
     max_d: f64,
     trim: f64,
 ) -> Option<(Similarity, f64, usize)> {
-    let mut pairs: Vec<(Vector3<f64>, Vector3<f64>, f64)> = src
-        .points
+    let mut found: Vec<(u32, u32, f32)> = keep
         .par_iter()
-        .zip(&src.normals)
-        .filter_map(|(q, n)| {
-            let q = t.apply(q);
-            let (i, d2) = index.nearest(&[q.x as f32, q.y as f32, q.z as f32]);
-            let (tp, tn) = (tgt.points[i as usize], tgt.normals[i as usize]);
-            let agree = (t.rotation * n).dot(&tn).abs() > 0.8;
-            ((d2 as f64) <= max_d * max_d && agree).then(|| (q, tn, tn.dot(&(q - tp))))
+        .filter_map(|&i| {
+            let q = t.apply(&src.point(i as usize));
+            let (j, d2) = index.nearest(&single(&q));
+            let (tp, tn) = (tgt.point(j as usize), tgt.normal(j as usize));
+            let agree = (t.rotation * src.normal(i as usize)).dot(&tn).abs() > 0.8;
+            ((d2 as f64) <= max_d * max_d && agree).then(|| (i, j, tn.dot(&(q - tp)) as f32))
         })
         .collect();
-    if pairs.len() < 50 {
+    if found.len() < 50 {
         return None;
     }
-    pairs.sort_by(|a, b| a.2.abs().total_cmp(&b.2.abs()));
-    pairs.truncate(((pairs.len() as f64 * trim).ceil() as usize).max(50));
-    let centre = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / pairs.len() as f64;
+    let kept = ((found.len() as f64 * trim).ceil() as usize).clamp(50, found.len());
+    found.select_nth_unstable_by(kept - 1, |a, b| a.2.abs().total_cmp(&b.2.abs()));
+    found.truncate(kept);
+    // The kept pairs recomputed where needed rather than stored.
+    let pair = |&(i, j, _): &(u32, u32, f32)| {
+        let q = t.apply(&src.point(i as usize));
+        let (tp, tn) = (tgt.point(j as usize), tgt.normal(j as usize));
+        (q, tn, tn.dot(&(q - tp)))
+    };
+    let centre = found.iter().map(|f| pair(f).0).sum::<Vector3<f64>>() / kept as f64;
     let mut a = Matrix6::zeros();
     let mut b = Vector6::zeros();
-    for (q, n, r) in &pairs {
-        let c = (q - centre).cross(n);
+    let mut sq = 0.0;
+    for (q, n, r) in found.iter().map(pair) {
+        let c = (q - centre).cross(&n);
         let j = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
         a += j * j.transpose();
-        b -= j * *r;
+        b -= j * r;
+        sq += r * r;
     }
     let x = a.lu().solve(&b)?;
-    let rmse = (pairs.iter().map(|p| p.2 * p.2).sum::<f64>() / pairs.len() as f64).sqrt();
+    let rmse = (sq / kept as f64).sqrt();
     let w = Vector3::new(x[0], x[1], x[2]);
     let rot = match Unit::try_new(w, 1e-15) {
         Some(axis) => *Rotation3::from_axis_angle(&axis, w.norm()).matrix(),
@@ -243,6 +264,6 @@ fn iterate(
             scale: 1.0,
         },
         rmse,
-        pairs.len(),
+        kept,
     ))
 }
