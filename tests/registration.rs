@@ -515,9 +515,9 @@ fn field_priors_restrict_the_search_and_a_wrong_one_is_reported() {
 }
 
 /// Five stations of a 20-tree plot with six 7.25 cm spheres (2–25 m from the stations), each
-/// scan in its own frame, mode `auto`: at the 0.04° step every scan is tied by its targets; at
-/// the quick 0.12° step the spheres beyond ~10 m are too sparse for the detector (≥ 30 inliers)
-/// and the scans are tied by their stems instead. Either way every scan lands.
+/// scan in its own frame, mode `auto`: at both the 0.04° and the quick 0.12° step every scan is
+/// tied by its targets, spheres 20 m out included (their expected hits follow from range and
+/// the scan's angular density).
 #[test]
 fn a_campaign_with_spheres_registers_by_its_targets_at_both_steps() {
     for step in [0.04, 0.12] {
@@ -555,4 +555,122 @@ fn a_campaign_with_spheres_registers_by_its_targets_at_both_steps() {
         eprintln!("{step}°: farthest target tying scans {far:.1} m from its scanner");
         assert!(far >= 20.0, "{step}°: farthest tie {far} m");
     }
+}
+
+/// Targets and surfaces are independent cues, and the QC compares them: five stations at the
+/// quick 0.12° step, target centres given by the scanner software. Given right, every scan is
+/// tied by its targets and passes; with one station's centres measured to the top of the
+/// spheres (7 cm high, a field-sheet slip), targets alone would tie it 7 cm off with no
+/// residual to show it (all its centres move together) — ICP pulls it back onto the surfaces,
+/// and the QC names the disagreement instead of passing.
+#[test]
+fn targets_that_disagree_with_the_surfaces_fail_the_qc() {
+    let c = synth::campaign(&synth::CampaignSpec {
+        plot: synth::WoodPlotSpec {
+            seed: 6,
+            trees: 20,
+            step_deg: 0.12,
+            ..Default::default()
+        },
+        spheres: 6,
+        ..Default::default()
+    });
+    let given = |slip: f64| {
+        let targets: Vec<String> = (0..c.scans.len())
+            .flat_map(|k| {
+                let to_scan = register::icp::inverse(&c.to_plot[k]);
+                c.spheres.iter().map(move |q| {
+                    let v = to_scan.apply(&nalgebra::Vector3::from(*q));
+                    let dz = if k == 2 { slip } else { 0.0 };
+                    format!(r#"{{"scan":{k},"x":{},"y":{},"z":{}}}"#, v.x, v.y, v.z + dz)
+                })
+            })
+            .collect();
+        format!(r#"{{"targets":[{}]}}"#, targets.join(","))
+    };
+    let right = register_campaign_with(&c, r#"{"mode":"auto"}"#, &given(0.0)).unwrap();
+    for (k, s) in right.scans.iter().enumerate() {
+        let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &right, k));
+        let after = s.target_final_m.unwrap_or(f64::NAN) * 1e3;
+        eprintln!(
+            "right: scan {k}: {:?}, targets off by {after:.1} mm after ICP, error at 20 m {mm:.1} mm",
+            s.method
+        );
+        assert!(
+            mm <= 5.0 && after <= 5.0,
+            "scan {k}: {mm} mm, targets {after} mm"
+        );
+    }
+    assert!(right.pass, "{:?}", right.reasons);
+    let e = register_campaign_with(&c, r#"{"mode":"auto"}"#, &given(0.07))
+        .unwrap_err()
+        .to_string();
+    eprintln!("slipped: {e}");
+    assert!(
+        e.contains("scan 2: its targets sit")
+            && e.contains("the targets and the surfaces disagree"),
+        "{e}"
+    );
+}
+
+/// Scans delivered in a project frame (each station's points shifted by its own UTM-sized
+/// offset, so the frame's origin is nowhere near the scanner): the detector places the scanner
+/// over the densest ground column and still counts far spheres by their expected hits. Five
+/// stations at the quick 0.12° step: every scan tied by its targets, spheres 20 m out
+/// included, ≤ 5 mm at 20 m.
+#[test]
+fn spheres_of_scans_in_a_project_frame_count_at_survey_resolution() {
+    let c = synth::campaign(&synth::CampaignSpec {
+        plot: synth::WoodPlotSpec {
+            seed: 4,
+            trees: 20,
+            step_deg: 0.12,
+            ..Default::default()
+        },
+        spheres: 6,
+        ..Default::default()
+    });
+    let offset = |k: usize| {
+        Vector3::new(
+            512_300.0 + 41.0 * k as f64,
+            4_100_700.0 - 17.0 * k as f64,
+            250.0,
+        )
+    };
+    let scans: Vec<Vec<[f64; 3]>> = c
+        .scans
+        .iter()
+        .enumerate()
+        .map(|(k, pts)| {
+            pts.iter()
+                .map(|q| (Vector3::from(*q) + offset(k)).into())
+                .collect()
+        })
+        .collect();
+    let report = register_scans(&scans, r#"{"mode":"auto"}"#, "{}").unwrap();
+    let reference = report.reference_scan as usize;
+    for (k, s) in report.scans.iter().enumerate() {
+        // The found transform between the unshifted frames: undo the offsets on either side.
+        let mut m = s.matrix;
+        let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+        let t = Vector3::new(m[0][3], m[1][3], m[2][3]) + r * offset(k) - offset(reference);
+        (0..3).for_each(|i| m[i][3] = t[i]);
+        let mm = error_at_20m(&m, &campaign_truth(&c, &report, k));
+        eprintln!(
+            "scan {k}: {:?}, {} targets found, {} matched, error at 20 m {mm:.1} mm",
+            s.method, s.targets_found, s.targets_matched
+        );
+        if k != reference {
+            assert_eq!(s.method, register::TieMethod::Targets, "scan {k}");
+        }
+        assert!(mm <= 5.0, "scan {k}: {mm} mm at 20 m");
+    }
+    assert!(report.pass, "{:?}", report.reasons);
+    let far = report
+        .targets
+        .iter()
+        .filter_map(|t| t.fit.as_ref()?.range_m)
+        .fold(0.0, f64::max);
+    eprintln!("farthest target tying scans {far:.1} m from its scanner");
+    assert!(far >= 20.0, "farthest tie {far} m");
 }

@@ -4,7 +4,6 @@
 //! cloud, matched mutually in descriptor space, then RANSAC over pairs of correspondences for
 //! the levelled motion (a turn about the vertical and a shift), scored on all correspondences.
 //! The motions found are only hypotheses: ICP on stable surfaces must confirm one.
-use std::collections::HashMap;
 
 use nalgebra::{DMatrix, Vector3};
 use rand::rngs::SmallRng;
@@ -13,7 +12,6 @@ use rayon::prelude::*;
 
 use super::matching::fit_level;
 use super::rigid::Similarity;
-use crate::geometry::hash::FastHash;
 use crate::geometry::voxel::{self, VoxelKey};
 use crate::geometry::{Index, Shape};
 use crate::params::RegisterParams;
@@ -42,16 +40,20 @@ pub(crate) struct Keypoints {
 /// The keypoints of one scan: one per `feature_keypoint_m` voxel of the `feature_voxel_m`
 /// sample, with its FPFH over `feature_radius_m`, the most distinctive `feature_keypoints`
 /// kept (those farthest from the scan's mean descriptor: flat ground and open sky look alike
-/// everywhere and would only crowd out the matches that tell).
-pub(crate) fn keypoints(points: &[Vector3<f64>], p: &RegisterParams) -> Keypoints {
+/// everywhere and would only crowd out the matches that tell). Normals are turned towards
+/// `view`, the scanner.
+pub(crate) fn keypoints(
+    points: &[Vector3<f64>],
+    view: &Vector3<f64>,
+    p: &RegisterParams,
+) -> Keypoints {
     let sample = voxel::centroids(points, p.feature_voxel_m);
     let Some(index) = Index::new(&sample) else {
         return Keypoints::default();
     };
-    let view = viewpoint(points);
     let normals: Vec<Option<Vector3<f64>>> = sample
         .par_iter()
-        .map(|q| normal(&sample, &index, q, &view))
+        .map(|q| normal(&sample, &index, q, view))
         .collect();
     let r = p.feature_radius_m as f32;
     let near = |q: &[f32; 3]| -> Vec<(u32, f32)> {
@@ -81,34 +83,6 @@ pub(crate) fn keypoints(points: &[Vector3<f64>], p: &RegisterParams) -> Keypoint
         points,
         descriptors,
     }
-}
-
-/// Where the normals are turned towards: the frame's origin when it lies over the scan (a
-/// scan exported in its scanner's own frame), else the foot of the densest 1 m column plus
-/// 1.5 m (a terrestrial scanner samples the ground around its tripod most densely).
-fn viewpoint(points: &[Vector3<f64>]) -> Vector3<f64> {
-    let mut cols: HashMap<(i64, i64), (u32, f64), FastHash> = HashMap::with_hasher(FastHash);
-    let (mut lo, mut hi) = (
-        Vector3::repeat(f64::INFINITY),
-        Vector3::repeat(f64::NEG_INFINITY),
-    );
-    for q in points {
-        lo = lo.inf(q);
-        hi = hi.sup(q);
-        let e = cols
-            .entry((q.x.floor() as i64, q.y.floor() as i64))
-            .or_insert((0, f64::INFINITY));
-        e.0 += 1;
-        e.1 = e.1.min(q.z);
-    }
-    if lo.x < 0.0 && hi.x > 0.0 && lo.y < 0.0 && hi.y > 0.0 {
-        return Vector3::zeros();
-    }
-    cols.into_iter()
-        .max_by_key(|(k, v)| (v.0, std::cmp::Reverse(*k)))
-        .map_or(Vector3::zeros(), |((x, y), (_, z))| {
-            Vector3::new(x as f64 + 0.5, y as f64 + 0.5, z + 1.5)
-        })
 }
 
 /// The unit normal at `q` from its nearest samples, turned towards `view`.
@@ -510,7 +484,10 @@ mod tests {
         let inv = super::super::icp::inverse(&truth);
         let moved: Vec<Vector3<f64>> = pts.iter().map(|q| inv.apply(q)).collect();
         let p = RegisterParams::default();
-        let (a, b) = (keypoints(&pts, &p), keypoints(&moved, &p));
+        let (a, b) = (
+            keypoints(&pts, &Vector3::zeros(), &p),
+            keypoints(&moved, &inv.apply(&Vector3::zeros()), &p),
+        );
         let pairs = correspond(&a, &b);
         let h = hypotheses(&pairs, &p, 2, &|_| true);
         let best = h.first().expect("a hypothesis");

@@ -18,6 +18,7 @@ use utoipa::ToSchema;
 use super::runner::StageMetrics;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
+use crate::geometry::hash::FastHash;
 use crate::params::{Check, Params};
 use rigid::{Gcp, GeorefReport, Similarity};
 use targets::Sphere;
@@ -50,6 +51,10 @@ pub struct RegisterParams {
     pub match_tolerance_m: f64,
     /// QC pass/fail threshold on the target RMSE and the georeferencing check RMSE (m).
     pub max_rmse_m: f64,
+    /// QC: a target-tied scan whose targets, under its final transform (after ICP), sit
+    /// farther than this RMS from their adjusted positions fails: the targets and the
+    /// surfaces disagree (a wrong centre, a moved tripod, a wrong ICP minimum) (m).
+    pub target_agreement_m: f64,
     /// Finest ICP voxel (m); coarser levels double it.
     pub icp_voxel_m: f64,
     /// Correspondence distance of the coarsest ICP level (m); each finer level divides it by 3.
@@ -113,6 +118,7 @@ impl Default for RegisterParams {
             target_max_height_m: 3.0,
             match_tolerance_m: 0.02,
             max_rmse_m: 0.01,
+            target_agreement_m: 0.02,
             icp_voxel_m: 0.02,
             icp_max_distance_m: 1.0,
             icp_levels: 4,
@@ -199,6 +205,12 @@ impl RegisterParams {
             1.0,
         );
         c.range("register.max_rmse_m", self.max_rmse_m, 0.0001, 10.0);
+        c.range(
+            "register.target_agreement_m",
+            self.target_agreement_m,
+            0.0001,
+            10.0,
+        );
         c.range("register.icp_voxel_m", self.icp_voxel_m, 0.001, 2.0);
         c.range(
             "register.icp_max_distance_m",
@@ -471,6 +483,10 @@ pub struct ScanReport {
     pub translation_m: [f64; 3],
     /// RMS target residual of this scan after adjustment (m).
     pub target_rmse_m: Option<f64>,
+    /// RMS distance of this scan's targets, under its final transform, from their adjusted
+    /// positions (m): what ICP moved them by, a check of targets against surfaces.
+    #[serde(default)]
+    pub target_final_m: Option<f64>,
     pub icp: Option<icp::IcpReport>,
 }
 
@@ -588,6 +604,7 @@ pub fn run(
         refine_all(&scans, &ids, &mut ties, p);
     }
     ties.check_stems(&maps, p.stem_match_tolerance_m);
+    ties.check_targets(p.target_agreement_m);
     ties.check_priors();
     report.reference_scan = ids[ties.reference];
     if n > 1 && ties.untied().count() == n - 1 {
@@ -630,6 +647,7 @@ pub fn run(
             rotation_deg: t.angle_deg(),
             translation_m: t.translation.into(),
             target_rmse_m: ties.target_rmse[k],
+            target_final_m: ties.target_final[k],
             icp: ties.icp[k].clone(),
         });
     }
@@ -675,6 +693,9 @@ struct Ties {
     targets_found: Vec<usize>,
     targets_matched: Vec<usize>,
     target_rmse: Vec<Option<f64>>,
+    /// Each target sighting that tied scans: `(scan, adjusted centre, centre in the scan)`.
+    target_ties: Vec<(usize, Vector3<f64>, Vector3<f64>)>,
+    target_final: Vec<Option<f64>>,
     /// Matched stems `(map stem, scan stem)` and the map they were matched in.
     stem_pairs: Vec<Vec<(usize, usize)>>,
     stem_map: stems::StemMap,
@@ -712,6 +733,8 @@ impl Ties {
             targets_found: vec![0; n],
             targets_matched: vec![0; n],
             target_rmse: vec![None; n],
+            target_ties: Vec::new(),
+            target_final: vec![None; n],
             stem_pairs: vec![Vec::new(); n],
             stem_map: stems::StemMap::default(),
             stem_rmse: vec![None; n],
@@ -783,6 +806,36 @@ impl Ties {
             if s > 0 && t.done[s] {
                 self.method[s] = TieMethod::Targets;
                 self.local[s] = t.transforms[s];
+            }
+        }
+        self.target_ties = t.ties.clone();
+    }
+
+    /// Faults a scan whose targets its final transform puts more than `tol` RMS from their
+    /// adjusted positions. The adjusted targets are in scan 0's frame, the reference whenever
+    /// targets tied anything.
+    fn check_targets(&mut self, tol: f64) {
+        if self.reference != 0 {
+            return;
+        }
+        for s in 0..self.local.len() {
+            let d2: Vec<f64> = self
+                .target_ties
+                .iter()
+                .filter(|t| t.0 == s)
+                .map(|(_, x, q)| (x - self.local[s].apply(q)).norm_squared())
+                .collect();
+            if d2.is_empty() || !self.tied(s) {
+                continue;
+            }
+            let rms = (d2.iter().sum::<f64>() / d2.len() as f64).sqrt();
+            self.target_final[s] = Some(rms);
+            if rms > tol {
+                self.fault(s, format!(
+                    "its targets sit {:.0} mm from their adjusted positions after ICP (more than {:.0} mm): the targets and the surfaces disagree",
+                    rms * 1e3,
+                    tol * 1e3
+                ));
             }
         }
     }
@@ -1136,10 +1189,14 @@ fn moves_apart(a: &Similarity, b: &Similarity) -> bool {
 
 /// Each scan's keypoints for the descriptor tie, one scan's points at a time.
 fn keypoints(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<features::Keypoints> {
+    let o = Vector3::from(cloud.origin);
     ids.iter()
         .map(|id| {
-            tracing::info_span!("keypoints", scan = id)
-                .in_scope(|| features::keypoints(&points_of(cloud, *id), p))
+            tracing::info_span!("keypoints", scan = id).in_scope(|| {
+                let points = points_of(cloud, *id);
+                let view = scanner_at(&points, o).unwrap_or_default();
+                features::keypoints(&points, &view, p)
+            })
         })
         .collect()
 }
@@ -1151,21 +1208,38 @@ fn surfaces(cloud: &Cloud, ids: &[u16], p: &RegisterParams) -> Vec<icp::Surface>
         .collect()
 }
 
-/// The scanner of a scan exported in its own frame (origin at the scanner, as TLS software
-/// writes single scans), local coordinates being the world's minus `o`: the origin when it
-/// lies inside the scan's plan extent and within 5 m of its height range, else unknown.
-fn own_scanner(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<targets::Scanner> {
+/// The scanner of a scan, local coordinates being the world's minus `o`: at the frame's
+/// origin when that lies inside the scan's plan extent and within 5 m of its height range (a
+/// scan exported in its scanner's own frame, as TLS software writes single scans), else —
+/// a scan delivered in a project frame — 1.5 m over the foot of the scan's densest 1 m column:
+/// a terrestrial scanner samples the ground around its tripod most densely. Decimetres off
+/// change a far target's expected hits by a few per cent.
+fn scanner_at(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<Vector3<f64>> {
     let at = -o;
     let mut lo = Vector3::repeat(f64::INFINITY);
     let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    let mut cols: HashMap<(i64, i64), (u32, f64), FastHash> = HashMap::with_hasher(FastHash);
     for q in points {
         lo = lo.inf(q);
         hi = hi.sup(q);
+        let e = cols
+            .entry((q.x.floor() as i64, q.y.floor() as i64))
+            .or_insert((0, f64::INFINITY));
+        e.0 += 1;
+        e.1 = e.1.min(q.z);
     }
     let inside = at.x > lo.x && at.x < hi.x && at.y > lo.y && at.y < hi.y;
-    if !inside || at.z < lo.z - 5.0 || at.z > hi.z + 5.0 {
-        return None;
+    if inside && at.z > lo.z - 5.0 && at.z < hi.z + 5.0 {
+        return Some(at);
     }
+    cols.into_iter()
+        .max_by_key(|(k, v)| (v.0, std::cmp::Reverse(*k)))
+        .map(|((x, y), (_, z))| Vector3::new(x as f64 + 0.5, y as f64 + 0.5, z + 1.5))
+}
+
+/// The scanner of a scan ([`scanner_at`]) with its angular density.
+fn scanner(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<targets::Scanner> {
+    let at = scanner_at(points, o)?;
     let per_sr = targets::angular_density(points, &at)?;
     Some(targets::Scanner { at, per_sr })
 }
@@ -1223,6 +1297,8 @@ struct TargetSolution {
     matched: Vec<usize>,
     per_scan_rmse: Vec<Option<f64>>,
     residuals: Vec<TargetResidual>,
+    /// `(scan, adjusted centre, centre in the scan)` per sighting that tied scans.
+    ties: Vec<(usize, Vector3<f64>, Vector3<f64>)>,
 }
 
 /// Targets per scan, scans joined one at a time to the growing target map (the scan with the
@@ -1245,7 +1321,7 @@ fn register_targets(
             .collect();
         if given.is_empty() {
             let points = points_of(cloud, id);
-            let scanner = own_scanner(&points, o);
+            let scanner = scanner(&points, o);
             let s = tracing::info_span!("targets", scan = id)
                 .in_scope(|| targets::detect(&points, scanner.as_ref(), p));
             centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());
@@ -1335,6 +1411,7 @@ fn register_targets(
         matched,
         per_scan_rmse,
         residuals,
+        ties: ties.iter().map(|(s, g, q)| (*s, x[*g], *q)).collect(),
     }
 }
 

@@ -23,7 +23,8 @@ pub struct Sphere {
     /// RMS of |p − c| − R over inliers at the nominal radius (m).
     pub rmse_m: f64,
     pub points: usize,
-    /// Distance from the scanner (m), where the scan's frame is the scanner's own.
+    /// Distance from the scanner (m): its frame's origin for a scan in its own frame, else
+    /// where the scan's densest ground column puts it (decimetres).
     pub range_m: Option<f64>,
 }
 
