@@ -534,27 +534,45 @@ fn a_campaign_with_spheres_registers_by_its_targets_at_both_steps() {
             ..Default::default()
         });
         let report = register_campaign(&c, r#"{"mode":"auto"}"#).unwrap();
-        for (k, s) in report.scans.iter().enumerate() {
-            let mm = error_at_20m(&s.matrix, &campaign_truth(&c, &report, k));
-            eprintln!(
-                "{step}°: scan {k}: {:?}, {} targets found, {} matched, {} stems matched, error at 20 m {mm:.1} mm",
-                s.method, s.targets_found, s.targets_matched, s.stems_matched
-            );
-            if k != report.reference_scan as usize {
-                assert_eq!(s.method, register::TieMethod::Targets, "{step}°: scan {k}");
-            }
-            assert!(mm <= 5.0, "{step}°: scan {k}: {mm} mm at 20 m");
-        }
-        assert!(report.pass, "{:?}", report.reasons);
-        // Far targets count: a 0.12° scan puts a dozen points on a sphere at 20 m.
-        let far = report
-            .targets
-            .iter()
-            .filter_map(|t| t.fit.as_ref()?.range_m)
-            .fold(0.0, f64::max);
-        eprintln!("{step}°: farthest target tying scans {far:.1} m from its scanner");
-        assert!(far >= 20.0, "{step}°: farthest tie {far} m");
+        tied_by_targets(&c, &report, &format!("{step}°"), &|_| Vector3::zeros());
     }
+}
+
+/// Asserts that every scan of `report` but the reference was tied by its targets, within 5 mm
+/// at 20 m, the QC passing, and that a target 20 m or more from its scanner tied scans. Scan
+/// `k` of the campaign was delivered shifted by `offset(k)`.
+fn tied_by_targets(
+    c: &synth::Campaign,
+    report: &register::RegistrationReport,
+    label: &str,
+    offset: &dyn Fn(usize) -> Vector3<f64>,
+) {
+    let reference = report.reference_scan as usize;
+    for (k, s) in report.scans.iter().enumerate() {
+        // The found transform between the unshifted frames: undo the offsets on either side.
+        let mut m = s.matrix;
+        let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+        let t = Vector3::new(m[0][3], m[1][3], m[2][3]) + r * offset(k) - offset(reference);
+        (0..3).for_each(|i| m[i][3] = t[i]);
+        let mm = error_at_20m(&m, &campaign_truth(c, report, k));
+        eprintln!(
+            "{label}: scan {k}: {:?}, {} targets found, {} matched, {} stems matched, error at 20 m {mm:.1} mm",
+            s.method, s.targets_found, s.targets_matched, s.stems_matched
+        );
+        if k != reference {
+            assert_eq!(s.method, register::TieMethod::Targets, "{label}: scan {k}");
+        }
+        assert!(mm <= 5.0, "{label}: scan {k}: {mm} mm at 20 m");
+    }
+    assert!(report.pass, "{:?}", report.reasons);
+    // Far targets count: a 0.12° scan puts a dozen points on a sphere at 20 m.
+    let far = report
+        .targets
+        .iter()
+        .filter_map(|t| t.fit.as_ref()?.range_m)
+        .fold(0.0, f64::max);
+    eprintln!("{label}: farthest target tying scans {far:.1} m from its scanner");
+    assert!(far >= 20.0, "{label}: farthest tie {far} m");
 }
 
 /// Targets and surfaces are independent cues, and the QC compares them: five stations at the
@@ -648,29 +666,5 @@ fn spheres_of_scans_in_a_project_frame_count_at_survey_resolution() {
         })
         .collect();
     let report = register_scans(&scans, r#"{"mode":"auto"}"#, "{}").unwrap();
-    let reference = report.reference_scan as usize;
-    for (k, s) in report.scans.iter().enumerate() {
-        // The found transform between the unshifted frames: undo the offsets on either side.
-        let mut m = s.matrix;
-        let r = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
-        let t = Vector3::new(m[0][3], m[1][3], m[2][3]) + r * offset(k) - offset(reference);
-        (0..3).for_each(|i| m[i][3] = t[i]);
-        let mm = error_at_20m(&m, &campaign_truth(&c, &report, k));
-        eprintln!(
-            "scan {k}: {:?}, {} targets found, {} matched, error at 20 m {mm:.1} mm",
-            s.method, s.targets_found, s.targets_matched
-        );
-        if k != reference {
-            assert_eq!(s.method, register::TieMethod::Targets, "scan {k}");
-        }
-        assert!(mm <= 5.0, "scan {k}: {mm} mm at 20 m");
-    }
-    assert!(report.pass, "{:?}", report.reasons);
-    let far = report
-        .targets
-        .iter()
-        .filter_map(|t| t.fit.as_ref()?.range_m)
-        .fold(0.0, f64::max);
-    eprintln!("farthest target tying scans {far:.1} m from its scanner");
-    assert!(far >= 20.0, "farthest tie {far} m");
+    tied_by_targets(&c, &report, "project frame", &offset);
 }
