@@ -123,7 +123,7 @@ fn as_scanned(points: &[[f64; 3]]) -> Cloud {
 
 /// The real pipeline (`app::process`, the service's code path) on a generated plot written
 /// to LAZ and read back; prints each stage's time, rate and peak memory.
-pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
+pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Result<()> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global()
@@ -138,8 +138,12 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
         "generated and wrote {n} points in {:.1} s",
         t.elapsed().as_secs_f64()
     );
-    let meta =
-        crate::plot::PlotMeta::from_json(br#"{"name":"bench","crs":"local","sensor":"TLS"}"#)?;
+    let meta = crate::plot::PlotMeta::from_json(
+        format!(
+            r#"{{"name":"bench","crs":"local","sensor":"TLS","params":{{"tiles":{{"size_m":{tile_m}}}}}}}"#
+        )
+        .as_bytes(),
+    )?;
     let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -159,7 +163,12 @@ pub fn pipeline(points: usize, threads: usize, dir: &Path) -> Result<()> {
         .map(|s| s.clone())
         .unwrap_or_default();
     println!(
-        "pipeline benchmark: {n} input points, {threads} threads, {} stems found",
+        "pipeline benchmark: {n} input points, {threads} threads, {}, {} stems found",
+        if tile_m > 0.0 {
+            format!("tiles of {tile_m} m")
+        } else {
+            "untiled".into()
+        },
         out.trees.len()
     );
     println!(

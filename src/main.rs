@@ -216,6 +216,9 @@ enum BenchCmd {
         points: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Cut the plot into tiles of this size (m; `params.tiles.size_m`); 0 processes it whole.
+        #[arg(long, default_value_t = 0.0)]
+        tile_m: f64,
     },
     /// Upload throughput and server RSS while streaming a generated LAS of this many MiB.
     Upload {
@@ -427,7 +430,7 @@ fn main() -> Result<()> {
         Cmd::Bench { what } => {
             let dir = tempfile::tempdir()?;
             match what {
-                BenchCmd::Pipeline { points, threads } => tlscarbon::bench::pipeline(points, threads, dir.path())?,
+                BenchCmd::Pipeline { points, threads, tile_m } => tlscarbon::bench::pipeline(points, threads, tile_m, dir.path())?,
                 BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
                 BenchCmd::Load { readers, seconds, points } => tlscarbon::bench::load(readers, seconds, points, dir.path())?,
                 BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,

@@ -24,6 +24,7 @@ pub use crate::pipeline::qsm::QsmParams;
 pub use crate::pipeline::register::RegisterParams;
 pub use crate::pipeline::segment::SegmentParams;
 pub use crate::pipeline::stems::StemParams;
+pub use crate::pipeline::tiles::TileParams;
 pub use crate::pipeline::validate::MatchParams;
 
 /// The software version recorded with every result.
@@ -45,6 +46,8 @@ pub struct Params {
     pub biomass: BiomassParams,
     pub matching: MatchParams,
     pub register: RegisterParams,
+    /// Cutting big plots into buffered tiles.
+    pub tiles: TileParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -99,6 +102,7 @@ impl Params {
         self.biomass.validate(&mut c);
         self.matching.validate(&mut c);
         self.register.validate(&mut c);
+        self.tiles.validate(&mut c);
         c.finish("params")
     }
 }

@@ -1,5 +1,5 @@
 //! A regular grid in the cloud's local frame; NaN marks no data.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Raster {
     /// Lower-left corner (local m).
     pub x0: f32,

@@ -15,6 +15,7 @@ pub mod report;
 pub mod runner;
 pub mod segment;
 pub mod stems;
+pub mod tiles;
 pub mod trees;
 pub mod validate;
 
@@ -55,6 +56,102 @@ pub fn run(
     } else {
         (cloud, None)
     };
+    let tiles = tiles::plan(&cloud, &p.tiles);
+    let origin = cloud.origin;
+    let part = if tiles.is_empty() {
+        analyse(cloud, plan, run)?
+    } else {
+        let mut parts = Vec::with_capacity(tiles.len());
+        for (k, tile) in tiles.iter().enumerate() {
+            let piece = tiles::cut(&cloud, tile, &p.tiles);
+            let part = tracing::info_span!("tile", tile = k, of = tiles.len())
+                .in_scope(|| analyse(piece, plan, run))?;
+            parts.push((*tile, part));
+        }
+        drop(cloud);
+        tiles::merge(parts, origin)
+    };
+    let tiles::Part {
+        mut trees,
+        curves,
+        qsm,
+        sections,
+        tree_points,
+        classified,
+        dtm,
+        dsm,
+        chm,
+        noise,
+        qc,
+        mut hull,
+        band_points,
+        crashed,
+    } = part;
+    let hull_m2 = crate::geometry::hull::hull_area(&mut hull);
+    let band = band_points as f64 / hull_m2.max(1.0) / 2.0;
+    let (area_ha, area_source) = report::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
+    let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {
+        Ok(carbon_of(&trees, area_ha, plan, wood))
+    })?;
+    for (t, c) in trees.iter_mut().zip(carbon) {
+        t.carbon = c;
+    }
+    let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
+    let (status, reason) = report::status(&qc, &trees, band);
+    if let Some(r) = &reason {
+        tracing::warn!(
+            status = status.as_str(),
+            reason = r.as_str(),
+            "plot not measurable"
+        );
+    }
+    let summary = PlotSummary {
+        plot: plan.plot.name.clone(),
+        crs: plan.plot.crs.clone(),
+        trees: trees.len(),
+        trees_inside,
+        trees_failed: crashed,
+        area_ha,
+        area_source,
+        basal_area_m2_ha,
+        stems_ha,
+        status,
+        reason,
+        dtm: qc,
+        carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
+        registration,
+        input_points: n_in,
+        origin,
+        stages: std::mem::take(&mut run.stages),
+        provenance: Provenance::new(p),
+    };
+    run.done();
+    Ok(Output {
+        sections,
+        boundary: plan
+            .plot
+            .geometry
+            .as_ref()
+            .map(|g| g.outline())
+            .unwrap_or_default(),
+        inputs: Vec::new(),
+        classified,
+        trees,
+        qsm,
+        tree_points,
+        curves,
+        summary,
+        dtm,
+        dsm,
+        chm,
+        noise,
+    })
+}
+
+/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile.
+fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<tiles::Part> {
+    let p = &plan.params;
+    let n_in = cloud.len();
     let (cleaned, _) = run.stage("clean", 0.05, n_in, || {
         clean::run(cloud, &p.clean, &p.noise)
     })?;
@@ -68,9 +165,7 @@ pub fn run(
     let (g, gm) = run.stage("ground", 0.25, cloud.len(), || {
         ground::run(&cloud, &p.ground)
     })?;
-    let band = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count() as f64
-        / g.ground_hull_m2.max(1.0)
-        / 2.0;
+    let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
     let (cands, sm) = run.stage("stems", 0.45, cloud.len(), || {
         Ok(stems::detect(&cloud, &g.hag, &index, &strict, &p.stems))
     })?;
@@ -122,66 +217,24 @@ pub fn run(
         Vec::new()
     };
     drop(members);
-    let (mut trees, curves, qsm) =
+    let (trees, curves, qsm) =
         report::tree_rows(&cloud, &stems, &heights, models.qsm, &plan.plot, p);
     let sections = report::cross_sections(&mut stems);
-    let (area_ha, area_source) =
-        report::plot_area(&plan.plot, p.biomass.area_from_hull, g.ground_hull_m2);
-    let ((carbon, plot_carbon), _) = run.stage("biomass", 0.85, trees.len(), || {
-        Ok(carbon_of(&trees, area_ha, plan, wood))
-    })?;
-    for (t, c) in trees.iter_mut().zip(carbon) {
-        t.carbon = c;
-    }
-    let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
-    let (status, reason) = report::status(&gm.qc, &trees, band);
-    if let Some(r) = &reason {
-        tracing::warn!(
-            status = status.as_str(),
-            reason = r.as_str(),
-            "plot not measurable"
-        );
-    }
-    let summary = PlotSummary {
-        plot: plan.plot.name.clone(),
-        crs: plan.plot.crs.clone(),
-        trees: trees.len(),
-        trees_inside,
-        trees_failed: dm.crashed,
-        area_ha,
-        area_source,
-        basal_area_m2_ha,
-        stems_ha,
-        status,
-        reason,
-        dtm: gm.qc,
-        carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
-        registration,
-        input_points: n_in,
-        origin: cloud.origin,
-        stages: std::mem::take(&mut run.stages),
-        provenance: Provenance::new(p),
-    };
-    run.done();
-    Ok(Output {
-        sections,
-        boundary: plan
-            .plot
-            .geometry
-            .as_ref()
-            .map(|g| g.outline())
-            .unwrap_or_default(),
-        inputs: Vec::new(),
-        classified,
+    Ok(tiles::Part {
         trees,
-        qsm,
-        tree_points,
         curves,
-        summary,
+        qsm,
+        sections,
+        tree_points,
+        classified,
         dtm: g.dtm,
         dsm: g.dsm,
         chm: g.chm,
         noise,
+        qc: gm.qc,
+        hull: g.ground_hull,
+        band_points,
+        crashed: dm.crashed,
     })
 }
 

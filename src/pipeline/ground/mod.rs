@@ -210,8 +210,9 @@ impl GroundParams {
 const MAX_CELLS: f64 = 4e8;
 
 pub struct Ground {
-    /// Area of the convex hull of the ground points (m²): the plot area when no geometry is given.
-    pub ground_hull_m2: f64,
+    /// Vertices of the convex hull of the ground points (local m): its area is the plot area
+    /// when no geometry is given; tiles' hulls join into the plot's.
+    pub ground_hull: Vec<(f64, f64)>,
     /// Height above ground per point (m).
     pub hag: Vec<f32>,
     pub dtm: Raster,
@@ -334,11 +335,11 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         .map(|q| q[2] - dtm.sample(q[0], q[1]))
         .collect();
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
-    let ground_hull_m2 = ground_hull(cloud, &is_ground);
+    let ground_hull = ground_hull(cloud, &is_ground);
     drop(is_ground);
     Ok((
         Ground {
-            ground_hull_m2,
+            ground_hull,
             hag,
             dtm,
             dsm,
@@ -410,7 +411,7 @@ fn dense(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3]) -> f64 {
 
 /// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
 /// is the hull of all), so no copy of all ground points is ever held.
-fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> f64 {
+fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> Vec<(f64, f64)> {
     let mut vertices: Vec<(f64, f64)> = Vec::new();
     for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
         let mut pts: Vec<(f64, f64)> = xyz
@@ -421,7 +422,7 @@ fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> f64 {
             .collect();
         vertices.extend(crate::geometry::hull::hull(&mut pts));
     }
-    crate::geometry::hull::hull_area(&mut vertices)
+    crate::geometry::hull::hull(&mut vertices)
 }
 
 fn low_percentile(cloud: &Cloud, q: f64) -> f32 {
