@@ -17,6 +17,11 @@ impl Raster {
         let y0 = (lo[1] / cell).floor() * cell - cell;
         let nx = (((hi[0] - x0) / cell).ceil() as usize + 2).max(1);
         let ny = (((hi[1] - y0) / cell).ceil() as usize + 2).max(1);
+        Raster::nan(x0, y0, cell, nx, ny)
+    }
+
+    /// A NaN-filled `nx` × `ny` grid with its lower-left corner at `(x0, y0)`.
+    pub(crate) fn nan(x0: f32, y0: f32, cell: f32, nx: usize, ny: usize) -> Raster {
         Raster {
             x0,
             y0,

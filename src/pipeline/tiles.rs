@@ -253,18 +253,9 @@ fn covering(rs: &[&Raster]) -> Raster {
         .iter()
         .map(|r| r.y0 + r.ny as f32 * cell)
         .fold(f32::NEG_INFINITY, f32::max);
-    let (nx, ny) = (
-        ((x1 - x0) / cell).round() as usize,
-        ((y1 - y0) / cell).round() as usize,
-    );
-    Raster {
-        x0,
-        y0,
-        cell,
-        nx,
-        ny,
-        data: vec![f32::NAN; nx * ny],
-    }
+    let nx = ((x1 - x0) / cell).round() as usize;
+    let ny = ((y1 - y0) / cell).round() as usize;
+    Raster::nan(x0, y0, cell, nx, ny)
 }
 
 /// Fills each cell of `into` from the raster `of` the part whose core holds the cell's centre,
