@@ -64,6 +64,10 @@ pub fn run(
         let mut parts = Vec::with_capacity(tiles.len());
         for (k, tile) in tiles.iter().enumerate() {
             let piece = tiles::cut(&cloud, tile, &p.tiles);
+            if !piece.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
+                // Nothing of the plot in this core (an irregular outline): no tile to run.
+                continue;
+            }
             let part = tracing::info_span!("tile", tile = k, of = tiles.len())
                 .in_scope(|| analyse(piece, plan, run))?;
             parts.push((*tile, part));
