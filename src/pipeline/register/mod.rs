@@ -1218,19 +1218,22 @@ fn scanner_at(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<Vector3<f64>> 
     let at = -o;
     let mut lo = Vector3::repeat(f64::INFINITY);
     let mut hi = Vector3::repeat(f64::NEG_INFINITY);
-    let mut cols: HashMap<(i64, i64), (u32, f64), FastHash> = HashMap::with_hasher(FastHash);
     for q in points {
         lo = lo.inf(q);
         hi = hi.sup(q);
+    }
+    let inside = at.x > lo.x && at.x < hi.x && at.y > lo.y && at.y < hi.y;
+    if inside && at.z > lo.z - 5.0 && at.z < hi.z + 5.0 {
+        return Some(at);
+    }
+    // Only a scan in a project frame pays for the column count.
+    let mut cols: HashMap<(i64, i64), (u32, f64), FastHash> = HashMap::with_hasher(FastHash);
+    for q in points {
         let e = cols
             .entry((q.x.floor() as i64, q.y.floor() as i64))
             .or_insert((0, f64::INFINITY));
         e.0 += 1;
         e.1 = e.1.min(q.z);
-    }
-    let inside = at.x > lo.x && at.x < hi.x && at.y > lo.y && at.y < hi.y;
-    if inside && at.z > lo.z - 5.0 && at.z < hi.z + 5.0 {
-        return Some(at);
     }
     cols.into_iter()
         .max_by_key(|(k, v)| (v.0, std::cmp::Reverse(*k)))
