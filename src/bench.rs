@@ -7,22 +7,9 @@ use std::time::Instant;
 
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
+use crate::jobs::rss;
 use crate::params::Params;
 use crate::synth::{SceneSpec, generate};
-
-/// Resident and peak resident memory (bytes) of a process, from /proc.
-pub(crate) fn rss(pid: u32) -> (u64, u64) {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    let field = |k: &str| {
-        s.lines()
-            .find(|l| l.starts_with(k))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(0)
-            * 1024
-    };
-    (field("VmRSS:"), field("VmHWM:"))
-}
 
 /// Samples this process's RSS every 5 ms while `f` runs; returns its result and the peak.
 fn with_peak<T>(f: impl FnOnce() -> T) -> (T, u64) {
@@ -856,5 +843,264 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
             mb(peak)
         );
     }
+    Ok(())
+}
+
+/// A big generated plot in tiles through the distributed form: an API node and `workers`
+/// worker processes (the machine's cores shared out) on one SQLite database, once per count
+/// in `workers`. Prints the wall time, and per tile the worker, points read, seconds and the
+/// peak memory of its worker process. Plots of at most [`COMPARE_MAX`] points are also run
+/// untiled in this process, and the tiled trees and stock compared with the untiled ones.
+pub fn tiles(points: usize, tile_m: f64, workers: &[usize], qsm: bool, dir: &Path) -> Result<()> {
+    let t = Instant::now();
+    let scan = dir.join("big.las");
+    let n = write_mosaic(points, &scan)?;
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!(
+        "tiles benchmark: {n} points ({:.0} MiB LAS, written in {:.0} s), tiles of {tile_m} m, QSM {}, {cores} cores",
+        mb(std::fs::metadata(&scan)?.len()),
+        t.elapsed().as_secs_f64(),
+        if qsm { "on" } else { "off" }
+    );
+    let params = serde_json::json!({"tiles": {"size_m": tile_m}, "qsm": {"enabled": qsm}});
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let mut last = None;
+    for &w in workers {
+        let run = dir.join(format!("w{w}"));
+        let max = (std::fs::metadata(&scan)?.len() >> 20) + 64;
+        let srv = spawn_server(
+            &run,
+            &[
+                "--no-workers",
+                "--rate-limit",
+                "0",
+                "--max-upload-mb",
+                &max.to_string(),
+            ],
+        )?;
+        let threads = (cores / w.max(1)).max(1).to_string();
+        let mut procs = Vec::new();
+        for _ in 0..w {
+            procs.push(spawn_worker(&run.join("data"), &threads)?);
+        }
+        let plot = http(
+            &srv.addr,
+            "POST",
+            "/v1/plots",
+            &srv.token,
+            serde_json::json!({"name": "big", "crs": "local", "sensor": "TLS", "params": params})
+                .to_string()
+                .as_bytes(),
+        )?;
+        let plot = serde_json::from_str::<serde_json::Value>(&plot)?["id"]
+            .as_str()
+            .unwrap_or("")
+            .to_string();
+        upload_file(&srv, &plot, &scan)?;
+        let (secs, job) = rt.block_on(run_job(&srv, &plot))?;
+        let hwm: Vec<f64> = procs.iter().map(|p| mb(rss(p.id()).1)).collect();
+        println!("  {w} worker(s) × {threads} threads: {secs:.1} s for the plot");
+        print_tiles(&job, &hwm);
+        let trees =
+            rt.block_on(http_get(&srv, &format!("/v1/plots/{plot}/trees")))?["trees"].clone();
+        let stock =
+            rt.block_on(http_get(&srv, &format!("/v1/plots/{plot}/summary")))?["summary"]["carbon"]
+                ["carbon_mg_ha"]["mean"]
+                .as_f64();
+        for mut p in procs {
+            let _ = p.kill();
+            let _ = p.wait();
+        }
+        last = Some((trees, stock));
+    }
+    if let Some((trees, stock)) = last {
+        compare_untiled(&scan, n, &params, &trees, stock)?;
+    }
+    Ok(())
+}
+
+/// Plots larger than this are not run untiled (their whole cloud would not fit a worker).
+const COMPARE_MAX: usize = 30_000_000;
+
+/// Writes about `points` points as a mosaic of generated plots of up to 10 M points each,
+/// side by side, streamed to a LAS file (only one plot is in memory at a time); the points
+/// written.
+fn write_mosaic(points: usize, path: &Path) -> Result<usize> {
+    let chunk = points.clamp(1, 10_000_000);
+    let k = points.div_ceil(chunk);
+    let side = (k as f64).sqrt().ceil() as usize;
+    let step = scene_of(chunk, 0).size;
+    let mut b = las::Builder::from((1, 2));
+    b.point_format = las::point::Format::new(0)?;
+    let t = las::Transform {
+        scale: 0.001,
+        offset: 0.0,
+    };
+    b.transforms = las::Vector { x: t, y: t, z: t };
+    let mut w = las::Writer::from_path(path, b.into_header()?)?;
+    let mut n = 0;
+    for c in 0..k {
+        let scene = generate(&scene_of(chunk, 100 + c as u64));
+        let (dx, dy) = ((c % side) as f64 * step, (c / side) as f64 * step);
+        for p in &scene.points {
+            w.write_point(las::Point {
+                x: p[0] + dx,
+                y: p[1] + dy,
+                z: p[2],
+                ..Default::default()
+            })?;
+        }
+        n += scene.points.len();
+    }
+    w.close()?;
+    Ok(n)
+}
+
+/// Streams the file at `path` to the plot's scans (it may be larger than memory).
+fn upload_file(srv: &Spawned, plot: &str, path: &Path) -> Result<()> {
+    let len = std::fs::metadata(path)?.len();
+    let mut s = TcpStream::connect(&srv.addr)?;
+    write!(
+        s,
+        "POST /v1/plots/{plot}/scans HTTP/1.1\r\nHost: {}\r\nAuthorization: Bearer {}\r\nContent-Type: application/octet-stream\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n",
+        srv.addr, srv.token
+    )?;
+    std::io::copy(&mut std::fs::File::open(path)?, &mut s)?;
+    let mut resp = String::new();
+    s.read_to_string(&mut resp)?;
+    if !resp.starts_with("HTTP/1.1 201") {
+        return Err(Error::internal(format!(
+            "upload refused: {}",
+            resp.lines().last().unwrap_or("")
+        )));
+    }
+    Ok(())
+}
+
+/// Submits the plot's job and waits for it: seconds, and the job as it ended.
+async fn run_job(srv: &Spawned, plot: &str) -> Result<(f64, serde_json::Value)> {
+    crate::client::init_tls();
+    let job: serde_json::Value = reqwest::Client::new()
+        .post(format!("http://{}/v1/plots/{plot}/jobs", srv.addr))
+        .bearer_auth(&srv.token)
+        .reply()
+        .await?;
+    let id = job["id"].as_str().unwrap_or("").to_string();
+    let started = Instant::now();
+    loop {
+        let j = http_get(srv, &format!("/v1/jobs/{id}")).await?;
+        match j["state"].as_str() {
+            Some("succeeded") => return Ok((started.elapsed().as_secs_f64(), j)),
+            Some("failed" | "cancelled") => {
+                return Err(Error::internal(format!("job {id} ended: {}", j["error"])));
+            }
+            _ => tokio::time::sleep(std::time::Duration::from_millis(500)).await,
+        }
+    }
+}
+
+async fn http_get(srv: &Spawned, path: &str) -> Result<serde_json::Value> {
+    reqwest::Client::new()
+        .get(format!("http://{}{path}", srv.addr))
+        .bearer_auth(&srv.token)
+        .reply()
+        .await
+}
+
+/// One line per tile, then the largest tile and each worker process's own peak.
+fn print_tiles(job: &serde_json::Value, worker_hwm: &[f64]) {
+    let tiles = job["tiles"].as_array().cloned().unwrap_or_default();
+    println!(
+        "    {:>4} {:>22} {:>12} {:>9} {:>10}",
+        "tile", "worker", "points", "seconds", "peak MiB"
+    );
+    let f = |t: &serde_json::Value, k: &str| t[k].as_f64().unwrap_or(0.0);
+    for t in &tiles {
+        println!(
+            "    {:>4} {:>22} {:>12} {:>9.1} {:>10.0}",
+            t["tile"],
+            t["worker"].as_str().unwrap_or("-"),
+            f(t, "points"),
+            f(t, "seconds"),
+            f(t, "peak_mib")
+        );
+    }
+    let peak = tiles.iter().map(|t| f(t, "peak_mib")).fold(0.0, f64::max);
+    let secs: f64 = tiles.iter().map(|t| f(t, "seconds")).sum();
+    println!(
+        "    {} tiles, {:.1} s per tile on average; largest tile process {peak:.0} MiB; worker processes themselves {worker_hwm:.0?} MiB",
+        tiles.len(),
+        secs / tiles.len().max(1) as f64
+    );
+}
+
+/// The plot untiled in this process, its trees matched to the tiled run's (`trees`, JSON rows).
+fn compare_untiled(
+    scan: &Path,
+    n: usize,
+    params: &serde_json::Value,
+    trees: &serde_json::Value,
+    stock: Option<f64>,
+) -> Result<()> {
+    if n > COMPARE_MAX {
+        println!("  untiled: not run (more than {COMPARE_MAX} points)");
+        return Ok(());
+    }
+    let mut whole = params.clone();
+    whole["tiles"] = serde_json::json!({"size_m": 0});
+    let meta = crate::plot::PlotMeta::from_json(
+        serde_json::json!({"name": "big", "crs": "local", "sensor": "TLS", "params": whole})
+            .to_string()
+            .as_bytes(),
+    )?;
+    let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let hooks = crate::pipeline::Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
+    let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
+    let t = Instant::now();
+    let out = crate::app::process(
+        &[scan.to_path_buf()],
+        &plan,
+        &wood,
+        &mut crate::pipeline::Runner::new(&hooks),
+        u64::MAX,
+    )?;
+    let tiled: Vec<(f64, f64, f64)> = trees
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|t| {
+                    let f = |k: &str| t[k].as_f64().unwrap_or(f64::NAN);
+                    (f("x"), f("y"), f("dbh_cm"))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let (mut xy, mut dbh) = (0.0f64, 0.0f64);
+    for w in &out.trees {
+        let near = tiled.iter().min_by(|a, b| {
+            let d = |u: &&(f64, f64, f64)| (u.0 - w.x).hypot(u.1 - w.y);
+            d(a).total_cmp(&d(b))
+        });
+        if let Some(u) = near {
+            xy = xy.max((u.0 - w.x).hypot(u.1 - w.y));
+            dbh = dbh.max((u.2 - w.dbh_cm.unwrap_or(f64::NAN)).abs());
+        }
+    }
+    let whole_stock = out.summary.carbon.as_ref().map(|c| c.carbon_mg_ha.mean);
+    println!(
+        "  untiled in one process ({:.0} s): {} trees vs {} tiled; worst tree {:.1} mm apart, DBH {:.2} mm; stock {whole_stock:?} vs {stock:?} Mg C/ha",
+        t.elapsed().as_secs_f64(),
+        out.trees.len(),
+        tiled.len(),
+        xy * 1e3,
+        dbh * 10.0
+    );
     Ok(())
 }

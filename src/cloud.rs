@@ -4,7 +4,7 @@
 //! minimum corner floored to whole metres, so a cloud translated by whole kilometres yields
 //! bit-identical local coordinates, and f32 keeps ~10 µm resolution over a 1 km plot.
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct Cloud {
     /// World coordinates of the local frame's zero (m).
     pub origin: [f64; 3],
@@ -22,7 +22,7 @@ pub struct Cloud {
 /// Per-point attributes the pipeline does not use but carries from the input to the LAS
 /// outputs, so a user's intensity, time stamps and colours survive processing. Each column is
 /// either empty (the input had none) or holds one value per point of its cloud.
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Attrs {
     /// Return strength as recorded (LAS `intensity`).
     pub intensity: Vec<u16>,
@@ -264,6 +264,32 @@ impl Cloud {
             }
         }
         Some((lo, hi))
+    }
+}
+
+/// The points one tile reads: a plan box (its core and buffer, half-open) in the local frame of
+/// `origin`, the frame every tile of a plot shares. Tested on the local `f32` coordinates, so a
+/// tile read through a window holds exactly the points the same box cuts from the whole cloud.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Window {
+    /// World coordinates of the frame's zero (m).
+    pub origin: [f64; 3],
+    /// Lower-left corner (local m).
+    pub lo: [f32; 2],
+    /// Upper-right corner, excluded (local m).
+    pub hi: [f32; 2],
+}
+
+impl Window {
+    /// Whether the local point `q` lies in the box.
+    pub fn holds(&self, q: [f32; 3]) -> bool {
+        q[0] >= self.lo[0] && q[0] < self.hi[0] && q[1] >= self.lo[1] && q[1] < self.hi[1]
+    }
+
+    /// The world point `p` in the window's frame, if it lies in the box.
+    pub(crate) fn local(&self, p: &[f64; 3]) -> Option<[f32; 3]> {
+        let q = local(p, &self.origin);
+        self.holds(q).then_some(q)
     }
 }
 

@@ -264,6 +264,22 @@ enum BenchCmd {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// A big generated plot in tiles through an API node and 1, then 2 `worker` processes:
+    /// time, points and peak memory per tile, and (up to 30 M points) the tiled trees and
+    /// stock against the plot run untiled.
+    Tiles {
+        #[arg(long, default_value_t = 20_000_000)]
+        points: usize,
+        /// Tile size (m), `params.tiles.size_m`.
+        #[arg(long, default_value_t = 60.0)]
+        tile_m: f64,
+        /// Worker processes, one run per count.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        workers: Vec<usize>,
+        /// Run the tree models (QSM) too.
+        #[arg(long)]
+        qsm: bool,
+    },
     /// Plots per hour with 1 and 2 `worker` processes behind a `serve --no-workers` API node.
     Throughput {
         #[arg(long, default_value_t = 8)]
@@ -437,6 +453,7 @@ fn main() -> Result<()> {
                 BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
                 BenchCmd::Register { stations, trees, step_deg, threads } => tlscarbon::bench::register(stations, trees, step_deg, threads)?,
                 BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
+                BenchCmd::Tiles { points, tile_m, workers, qsm } => tlscarbon::bench::tiles(points, tile_m, &workers, qsm, dir.path())?,
                 BenchCmd::Throughput { plots, points } => tlscarbon::bench::throughput(plots, points, dir.path())?,
             }
             Ok(())

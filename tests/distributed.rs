@@ -127,6 +127,11 @@ fn spec() -> SceneSpec {
 
 /// The trees and stock of `las` on the single-node SQLite default.
 async fn single_node(las: &[u8]) -> (Value, Value) {
+    single_node_with(las, None).await
+}
+
+/// [`single_node`] with this plot JSON instead of the default plot's.
+async fn single_node_with(las: &[u8], plot_json: Option<&Value>) -> (Value, Value) {
     let dir = tempfile::tempdir().unwrap();
     let admin = token(dir.path(), "admin");
     let solo = Env {
@@ -136,7 +141,10 @@ async fn single_node(las: &[u8]) -> (Value, Value) {
         dir,
     };
     let s = Server::start(solo.dir.path(), &[]);
-    let plot = create_plot(&solo, &s, "solo").await;
+    let plot = match plot_json {
+        Some(j) => create_plot_with(&solo, &s, j).await,
+        None => create_plot(&solo, &s, "solo").await,
+    };
     let (st, _) = upload(&solo, &s, &plot, las.to_vec()).await;
     assert_eq!(st, StatusCode::CREATED);
     let id = submit(&solo, &s, &plot).await;
@@ -378,4 +386,135 @@ async fn scans_in_a_bucket_reach_a_worker_on_another_disk() {
     let (want_trees, want_stock) = single_node(&las).await;
     assert_eq!(trees, want_trees);
     assert_eq!(stock, want_stock);
+}
+
+/// A big plot run as tiles (`params.tiles`, 3 × 3) on two workers. Both take tiles; the worker
+/// holding the job (it runs tiles too, and merges) is SIGKILLed once a tile is done. The other
+/// takes the job over, keeps the tiles done, re-runs the one that died with its worker, and
+/// merges. The plot's trees equal a single node's run of the whole plot, untiled, and so does
+/// its stock within 0.2 %.
+#[tokio::test]
+async fn a_tiled_plot_is_shared_by_two_workers_and_survives_a_kill() {
+    if !use_postgres() {
+        return;
+    }
+    let e = env();
+    let spec = SceneSpec {
+        seed: 13,
+        size: 40.0,
+        trees: 20,
+        crown_points: 6000,
+        shrubs: 4,
+        ..Default::default()
+    };
+    let las = std::fs::read(las_of(&spec, &e.dir.path().join("big.las"))).unwrap();
+    let plot_json = |params: Value| {
+        serde_json::json!({"name": "big", "crs": "local", "sensor": "TLS",
+            "geometry": {"center": [20.0, 20.0], "radius_m": 18.0},
+            "forest_type": "temperate_conifer", "default_species": "Pinus sylvestris",
+            "params": params})
+    };
+    let tiled = plot_json(serde_json::json!({"tiles": {"size_m": 14.0, "buffer_m": 6.0}}));
+    let api = Server::start(e.dir.path(), &["--no-workers"]);
+    let workers: Vec<Worker> = (0..2).map(|_| Worker::start(e.dir.path())).collect();
+    let plot = create_plot_with(&e, &api, &tiled).await;
+    let (st, _) = upload(&e, &api, &plot, las.clone()).await;
+    assert_eq!(st, StatusCode::CREATED);
+    let id = submit(&e, &api, &plot).await;
+
+    // Once both workers run tiles and the job's own has finished one, kill the job's.
+    let t = Instant::now();
+    let (before, holder) = loop {
+        let j = common::server::job(&e, &api, &id).await;
+        let tiles = j["tiles"].as_array().cloned().unwrap_or_default();
+        let done: Vec<Value> = tiles
+            .iter()
+            .filter(|t| t["state"] == "done")
+            .cloned()
+            .collect();
+        // Both workers have taken tiles, and the job's own has finished one.
+        let holder = j["worker"].as_str().unwrap_or("").to_string();
+        let mine = |t: &Value| t["worker"].as_str() == Some(holder.as_str());
+        let shared = tiles.iter().any(|t| t["worker"].is_string() && !mine(t));
+        if done.iter().any(mine) && shared && done.len() < tiles.len() && j["state"] == "running" {
+            break (done, holder);
+        }
+        assert!(j["state"] != "succeeded", "finished before the kill: {j}");
+        assert!(t.elapsed() < Duration::from_secs(120), "no tile done: {j}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let killed = workers
+        .iter()
+        .position(|w| holder.ends_with(&w.suffix()))
+        .expect("one of ours holds the job");
+    workers[killed].signal("-KILL");
+    let j = wait_done(&e, &api, &id, Duration::from_secs(300)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["attempts"], 2, "the job was taken over once: {j}");
+    let tiles = j["tiles"].as_array().unwrap();
+    assert!(
+        tiles.len() >= 9,
+        "3 × 3 tiles or more (crowns widen the extent): {j}"
+    );
+    assert!(tiles.iter().all(|t| t["state"] == "done"), "{j}");
+    for b in &before {
+        let after = &tiles[b["tile"].as_u64().unwrap() as usize];
+        assert_eq!(after["worker"], b["worker"], "a done tile is kept: {after}");
+        assert_eq!(
+            after["attempts"], b["attempts"],
+            "and not run again: {after}"
+        );
+    }
+    // The job's stage rows sum its tiles' stages.
+    let read = j["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "read")
+        .unwrap();
+    let tile_points: i64 = tiles.iter().map(|t| t["points"].as_i64().unwrap()).sum();
+    assert_eq!(read["points_out"].as_i64(), Some(tile_points), "{j}");
+    let by: HashSet<&str> = tiles.iter().filter_map(|t| t["worker"].as_str()).collect();
+    assert!(by.len() >= 2, "the tiles were shared: {by:?}");
+    let secs: Vec<f64> = tiles.iter().filter_map(|t| t["seconds"].as_f64()).collect();
+    eprintln!(
+        "{} tiles by {} workers, {} done before the kill; seconds per tile {secs:.1?}",
+        tiles.len(),
+        by.len(),
+        before.len()
+    );
+    assert_eq!(
+        files_in(&e.dir.path().join("scans").join("tiles").join(&id)),
+        0,
+        "merged parts are removed"
+    );
+
+    let trees = get_json(&e, &api, &format!("/v1/plots/{plot}/trees")).await["trees"].clone();
+    let stock =
+        get_json(&e, &api, &format!("/v1/plots/{plot}/summary")).await["summary"]["carbon"].clone();
+    let whole = plot_json(serde_json::json!({}));
+    let (want_trees, want_stock) = single_node_with(&las, Some(&whole)).await;
+    let (got, want) = (trees.as_array().unwrap(), want_trees.as_array().unwrap());
+    assert_eq!(got.len(), want.len(), "the same trees");
+    assert!(want.len() >= 15, "{want_trees}");
+    for (a, b) in got.iter().zip(want) {
+        let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let apart = (f(a, "x") - f(b, "x")).hypot(f(a, "y") - f(b, "y"));
+        assert!(apart <= 0.01, "{apart} m apart: {a} vs {b}");
+        assert!((f(a, "dbh_cm") - f(b, "dbh_cm")).abs() <= 0.2, "{a} vs {b}");
+    }
+    let mean = |s: &Value| s["carbon_mg_ha"]["mean"].as_f64().unwrap();
+    eprintln!(
+        "{} trees; stock tiled {:.3} vs untiled {:.3} Mg C/ha",
+        got.len(),
+        mean(&stock),
+        mean(&want_stock)
+    );
+    // Tree models adapt to the point spacing each tile measures: their volumes, and so the
+    // stock, may differ slightly (tests/tiles.rs).
+    assert!(
+        (mean(&stock) - mean(&want_stock)).abs() <= 0.002 * mean(&want_stock),
+        "{stock} vs {want_stock}"
+    );
+    drop(workers);
 }

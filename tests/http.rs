@@ -1126,3 +1126,84 @@ on_both_backends! {
         assert_eq!(r.status(), StatusCode::NOT_FOUND);
     }
 }
+
+on_both_backends! {
+    /// A plot too big for the job memory budget as a whole runs when cut into tiles: the
+    /// budget is checked against its largest tile, the job lists its tiles (all done, each with
+    /// its points, time and memory), and its trees are the untiled plot's.
+    #[tokio::test]
+    async fn a_plot_too_big_for_the_budget_runs_in_tiles() {
+        let e = env();
+        let spec = SceneSpec {
+            seed: 17,
+            size: 32.0,
+            trees: 12,
+            crown_points: 6000,
+            shrubs: 3,
+            ..Default::default()
+        };
+        let las = std::fs::read(las_of(&spec, &e.dir.path().join("p.las"))).unwrap();
+        let points = tlscarbon::io::inspect(&e.dir.path().join("p.las"), u64::MAX)
+            .unwrap()
+            .1
+            .point_count;
+        // Between what the whole plot needs (96 MiB + 120 B a point with the QSM) and what
+        // its largest tile needs (under half of the points).
+        let mb = 96 + points * 120 * 3 / 4 / (1 << 20);
+        let s = Server::start(e.dir.path(), &["--job-memory-mb", &mb.to_string()]);
+        let plot = |name: &str, params: Value| {
+            json!({"name": name, "crs": "local", "sensor": "TLS",
+                "geometry": {"center": [16.0, 16.0], "radius_m": 15.0}, "params": params})
+        };
+        let mut runs = Vec::new();
+        for (name, params) in [
+            ("whole", json!({})),
+            ("tiled", json!({"tiles": {"size_m": 11.0, "buffer_m": 4.0}})),
+        ] {
+            let p = create_plot_with(&e, &s, &plot(name, params)).await;
+            let (st, _) = upload(&e, &s, &p, las.clone()).await;
+            assert_eq!(st, StatusCode::CREATED);
+            let id = submit(&e, &s, &p).await;
+            runs.push((p, wait_done(&e, &s, &id, Duration::from_secs(300)).await));
+        }
+        let (whole, tiled) = (&runs[0].1, &runs[1].1);
+        assert_eq!(whole["state"], "failed", "{whole}");
+        assert!(
+            whole["error"].as_str().unwrap().contains("memory budget"),
+            "{whole}"
+        );
+        assert_eq!(tiled["state"], "succeeded", "{tiled}");
+        let tiles = tiled["tiles"].as_array().unwrap();
+        assert!(tiles.len() >= 9, "{tiled}");
+        for t in tiles {
+            assert_eq!(t["state"], "done", "{t}");
+            assert!(t["points"].as_u64().unwrap() < points * 3 / 4, "{t}");
+            assert!(t["seconds"].as_f64().unwrap() > 0.0, "{t}");
+            assert!(t["peak_mib"].as_f64().unwrap() > 0.0, "{t}");
+        }
+        let id = tiled["id"].as_str().unwrap();
+        conforms(&e, &s, "/v1/jobs/{id}", &format!("/v1/jobs/{id}")).await;
+        // The same plot, untiled, on a server with room for it.
+        drop(s);
+        let s = Server::start(e.dir.path(), &[]);
+        let p = create_plot_with(&e, &s, &plot("whole", json!({}))).await;
+        let (st, _) = upload(&e, &s, &p, las.clone()).await;
+        assert_eq!(st, StatusCode::CREATED);
+        let id = submit(&e, &s, &p).await;
+        let j = wait_done(&e, &s, &id, Duration::from_secs(300)).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+        let trees = |p: String| {
+            let (e, s) = (&e, &s);
+            async move { get_json(e, s, &format!("/v1/plots/{p}/trees")).await["trees"].clone() }
+        };
+        let (a, b) = (trees(p).await, trees(runs[1].0.clone()).await);
+        let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+        assert!(a.len() >= 8, "{a:?}");
+        assert_eq!(a.len(), b.len());
+        for (u, v) in a.iter().zip(b) {
+            let f = |t: &Value, k: &str| t[k].as_f64().unwrap_or(f64::NAN);
+            assert!((f(u, "x") - f(v, "x")).hypot(f(u, "y") - f(v, "y")) <= 0.01, "{u} vs {v}");
+            assert!((f(u, "dbh_cm") - f(v, "dbh_cm")).abs() <= 0.2, "{u} vs {v}");
+        }
+    }
+}

@@ -1,14 +1,17 @@
-//! Big plots in buffered tiles (`params.tiles`), through the product path: a generated plot
-//! processed whole and cut into 3 × 3 tiles must give the same trees and the same stock.
+//! Big plots in buffered tiles (`params.tiles`), through the product path (`app::process` of
+//! a LAS file, as `process` and the workers run it): a generated plot processed whole and read
+//! tile by tile in 3 × 3 tiles must give the same trees and the same stock.
 mod common;
+
+use std::path::PathBuf;
 
 use tlscarbon::cloud::Cloud;
 use tlscarbon::pipeline::Output;
 use tlscarbon::synth::{SceneSpec, generate};
 
-fn run(cloud: &Cloud, params: &str) -> Output {
-    common::run(
-        cloud,
+fn run(scan: &PathBuf, params: &str) -> Output {
+    common::process(
+        std::slice::from_ref(scan),
         &common::meta(&format!(
             r#"{{"name":"tiled","crs":"local","sensor":"TLS","params":{params}}}"#
         )),
@@ -31,8 +34,23 @@ fn a_tiled_plot_gives_the_same_trees_and_stock_as_the_whole() {
         ..Default::default()
     });
     let cloud = Cloud::from_world(&scene.points, 0);
-    let whole = run(&cloud, "{}");
-    let tiled = run(&cloud, r#"{"tiles":{"size_m":20}}"#);
+    let dir = tempfile::tempdir().unwrap();
+    let scan = dir.path().join("plot.las");
+    tlscarbon::io::lasio::write(&scan, &cloud).unwrap();
+    let whole = run(&scan, "{}");
+    let tiled = run(&scan, r#"{"tiles":{"size_m":20}}"#);
+    // Read tile by tile (the air noise stretches the extent past 3 × 3 tiles), each tile its
+    // core and buffer only.
+    let reads: Vec<usize> = tiled
+        .summary
+        .stages
+        .iter()
+        .filter(|s| s.name == "read")
+        .map(|s| s.points_out)
+        .collect();
+    eprintln!("points read per tile: {reads:?}");
+    assert!(reads.len() >= 9, "{reads:?}");
+    assert!(reads.iter().all(|n| *n < cloud.len() * 3 / 4), "{reads:?}");
     eprintln!(
         "{} points: whole {} trees, tiled {} trees",
         cloud.len(),
@@ -77,8 +95,27 @@ fn a_tiled_plot_gives_the_same_trees_and_stock_as_the_whole() {
     );
     assert!(worst_xy <= 0.01, "{worst_xy} m");
     assert!(worst_dbh <= 0.2, "{worst_dbh} cm");
+    // Tree by tree, in id order (both number trees by position): the same tree. Tree models
+    // adapt to the point spacing each tile measures, so their volumes may differ slightly.
+    let mut worst_volume = 0.0f64;
+    for (a, b) in whole.trees.iter().zip(&tiled.trees) {
+        assert!(
+            (a.x - b.x).hypot(a.y - b.y) < 1e-6,
+            "tree {} moved",
+            a.tree_id
+        );
+        if let (Some(u), Some(v)) = (a.volume_m3, b.volume_m3) {
+            worst_volume = worst_volume.max((u - v).abs() / u.max(1e-9));
+        }
+    }
+    eprintln!(
+        "worst tree-model volume difference {:.2} %",
+        worst_volume * 100.0
+    );
+    // The Monte Carlo draws each tree the same numbers either way; what differs is the tree
+    // models' volumes (far inside the stock's uncertainty).
     assert!(
-        (stock(&whole) - stock(&tiled)).abs() <= 0.005 * stock(&whole),
+        (stock(&whole) - stock(&tiled)).abs() <= 0.002 * stock(&whole),
         "{} vs {}",
         stock(&whole),
         stock(&tiled)

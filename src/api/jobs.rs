@@ -27,6 +27,8 @@ pub struct JobStatus {
     pub job: JobRow,
     /// Stages that ran, with timings (filled once the job finished).
     pub stages: Vec<StageRow>,
+    /// A plot run as tiles (`params.tiles`): each tile, its state, worker, points and time.
+    pub tiles: Vec<crate::store::TileRow>,
 }
 
 #[derive(Deserialize, IntoParams)]
@@ -94,7 +96,8 @@ pub async fn get_job(
     caller.need(Role::Read)?;
     let job = job_or_404(&st, &id).await?;
     let stages = st.store.stages(&id).await?;
-    Ok(Json(JobStatus { job, stages }))
+    let tiles = st.store.tiles(&id).await?;
+    Ok(Json(JobStatus { job, stages, tiles }))
 }
 
 /// Cancel a queued or running job (a running one stops at its next stage boundary).

@@ -1,5 +1,7 @@
 //! A regular grid in the cloud's local frame; NaN marks no data.
-#[derive(Clone, Debug, Default)]
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Raster {
     /// Lower-left corner (local m).
     pub x0: f32,
@@ -7,7 +9,18 @@ pub struct Raster {
     pub cell: f32,
     pub nx: usize,
     pub ny: usize,
+    /// Row-major cells; no data is `null` in JSON (a tile's part between worker processes).
+    #[serde(serialize_with = "nan_as_null", deserialize_with = "null_as_nan")]
     pub data: Vec<f32>,
+}
+
+fn nan_as_null<S: Serializer>(data: &[f32], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(data.iter().map(|v| (!v.is_nan()).then_some(*v)))
+}
+
+fn null_as_nan<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+    let cells: Vec<Option<f32>> = Deserialize::deserialize(d)?;
+    Ok(cells.into_iter().map(|v| v.unwrap_or(f32::NAN)).collect())
 }
 
 impl Raster {

@@ -14,7 +14,7 @@ use las::Reader;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::cloud::Cloud;
+use crate::cloud::{Cloud, Window};
 use crate::error::{Error, Result};
 
 const CHUNK: u64 = 1 << 20;
@@ -427,13 +427,41 @@ pub fn read(path: &Path, scan: u16, max_points: u64, attrs: bool) -> Result<Clou
 
 /// [`read`] on any seekable source.
 pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
-    mut r: R,
+    r: R,
     scan: u16,
     max_points: u64,
     attrs: bool,
 ) -> Result<Cloud> {
+    read_in(r, scan, max_points, attrs, None)
+}
+
+/// The points of the file at `path` inside `window`, in its frame: what one tile reads. The
+/// file is streamed in chunks, so memory follows the window's points, not the file's; a file
+/// with none of them gives an empty cloud. `max_points` bounds the points kept.
+pub fn read_window(
+    path: &Path,
+    scan: u16,
+    max_points: u64,
+    attrs: bool,
+    window: &Window,
+) -> Result<Cloud> {
+    let file =
+        std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+    read_in(BufReader::new(file), scan, max_points, attrs, Some(window)).map_err(|e| match e {
+        Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
+        other => other,
+    })
+}
+
+fn read_in<R: Read + Seek + Send + Sync + 'static>(
+    mut r: R,
+    scan: u16,
+    max_points: u64,
+    attrs: bool,
+    window: Option<&Window>,
+) -> Result<Cloud> {
     let checked = check(&mut r)?;
-    if checked.count > max_points {
+    if window.is_none() && checked.count > max_points {
         return Err(bad(format!(
             "holds {} points, more than the {max_points} the job's memory budget allows",
             checked.count
@@ -443,30 +471,53 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
     let mut reader = Reader::new(r)?;
     let h = reader.header();
     let b = h.bounds();
-    let origin = [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()];
+    let origin = window.map_or([b.min.x.floor(), b.min.y.floor(), b.min.z.floor()], |w| {
+        w.origin
+    });
     let mut cloud = Cloud::with_origin(origin);
-    // The count passed the checks above, so it is bounded by the file's bytes.
-    cloud.xyz.reserve(checked.count as usize);
-    cloud.scan.reserve(checked.count as usize);
-    cloud.class.reserve(checked.count as usize);
+    if window.is_none() {
+        // The count passed the checks above, so it is bounded by the file's bytes.
+        cloud.xyz.reserve(checked.count as usize);
+        cloud.scan.reserve(checked.count as usize);
+        cloud.class.reserve(checked.count as usize);
+    }
     let mut buf = las::PointDataBuilder::new().for_header(h).build();
     debug_assert_eq!(buf.record_len(), checked.record_length as usize);
+    // Per point of a chunk: kept (in the window); empty when every point is kept.
+    let mut keep: Vec<bool> = Vec::new();
     loop {
         let got = reader.fill_points(CHUNK, &mut buf)?;
         if got == 0 {
             break;
         }
-        for (((x, y), z), c) in buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification()) {
-            cloud.push_world([x, y, z], scan, c);
+        let points = buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification());
+        match window {
+            None => {
+                for (((x, y), z), c) in points {
+                    cloud.push_world([x, y, z], scan, c);
+                }
+            }
+            Some(w) => {
+                keep.clear();
+                for (((x, y), z), c) in points {
+                    let q = w.local(&[x, y, z]);
+                    keep.push(q.is_some());
+                    if let Some(q) = q {
+                        cloud.xyz.push(q);
+                        cloud.scan.push(scan);
+                        cloud.class.push(c);
+                    }
+                }
+            }
         }
         if attrs {
             let a = &mut cloud.attrs;
-            a.intensity.extend(buf.intensity());
+            a.intensity.extend(kept(buf.intensity(), &keep));
             if let Some(t) = buf.gps_time() {
-                a.gps_time.extend(t);
+                a.gps_time.extend(kept(t, &keep));
             }
             if let Some(c) = buf.rgb() {
-                a.rgb.extend(c.map(|(r, g, b)| [r, g, b]));
+                a.rgb.extend(kept(c, &keep).map(|(r, g, b)| [r, g, b]));
             }
         }
         if cloud.len() as u64 > max_points {
@@ -474,6 +525,10 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
                 "holds more than the {max_points} points the job's memory budget allows"
             )));
         }
+    }
+    if window.is_some() {
+        cloud.attrs.drop_blank();
+        return Ok(cloud);
     }
     if cloud.is_empty() {
         return Err(bad("no points"));
@@ -490,6 +545,14 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
         cloud.attrs = attrs;
     }
     Ok(cloud)
+}
+
+/// The values of a chunk whose points are kept (`keep` empty: all of them).
+fn kept<T>(values: impl Iterator<Item = T>, keep: &[bool]) -> impl Iterator<Item = T> {
+    values
+        .enumerate()
+        .filter(move |(i, _)| keep.get(*i).is_none_or(|k| *k))
+        .map(|(_, v)| v)
 }
 
 /// Writes a cloud as LAS/LAZ (by extension) with 0.1 mm scale, LAS 1.2, the smallest point
@@ -644,4 +707,47 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
     }
     w.close()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A window read streams the file and keeps exactly what cutting the whole cloud keeps:
+    /// the same local coordinates in the shared frame, and each kept point's attributes.
+    #[test]
+    fn a_window_read_equals_the_whole_read_cut() {
+        let world: Vec<[f64; 3]> = (0..3000)
+            .map(|i| {
+                let t = i as f64;
+                [
+                    500_000.0 + (t * 0.37) % 40.0,
+                    6_000_000.0 + (t * 0.73) % 30.0,
+                    100.0 + t % 7.0,
+                ]
+            })
+            .collect();
+        let mut c = Cloud::from_world(&world, 0);
+        c.attrs.intensity = (0..3000).map(|i| (i % 997) as u16 + 1).collect();
+        c.attrs.gps_time = (0..3000).map(|i| i as f64 * 0.5 + 1.0).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.las");
+        write(&path, &c).unwrap();
+        let whole = read(&path, 0, u64::MAX, true).unwrap();
+        let w = Window {
+            origin: whole.origin,
+            lo: [10.0, 5.0],
+            hi: [25.0, f32::INFINITY],
+        };
+        let keep: Vec<bool> = whole.xyz.iter().map(|q| w.holds(*q)).collect();
+        let want = whole.select(&keep);
+        let got = read_window(&path, 0, u64::MAX, true, &w).unwrap();
+        assert!(want.len() > 500 && want.len() < 2500, "{}", want.len());
+        assert_eq!(got.origin, want.origin);
+        assert_eq!(got.xyz, want.xyz);
+        assert_eq!(got.attrs, want.attrs);
+        // The budget bounds the points kept, not the file's.
+        assert!(read_window(&path, 0, want.len() as u64, true, &w).is_ok());
+        assert!(read_window(&path, 0, want.len() as u64 - 1, true, &w).is_err());
+    }
 }

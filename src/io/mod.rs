@@ -10,7 +10,7 @@ pub mod tables;
 
 use std::path::Path;
 
-use crate::cloud::Cloud;
+use crate::cloud::{Cloud, Window};
 use crate::error::{Error, Result};
 
 /// Cloud formats by extension.
@@ -149,16 +149,48 @@ pub(crate) fn read_scans(
     let mut all: Option<Cloud> = None;
     for (i, p) in paths.iter().enumerate() {
         let left = max_points.saturating_sub(all.as_ref().map_or(0, |a| a.len() as u64));
-        let scan =
-            u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
         let path = p.as_ref();
-        let c = read_as(CloudFormat::of(path)?, path, scan, left, attrs)?;
+        let c = read_as(CloudFormat::of(path)?, path, scan_index(i)?, left, attrs)?;
         match &mut all {
             None => all = Some(c),
             Some(a) => a.append(&c),
         }
     }
     all.ok_or_else(|| Error::invalid("no scans given"))
+}
+
+/// The points of several LAS/LAZ scans inside `window`, in its frame (one tile of a plot),
+/// streamed, so memory follows the window, not the files.
+pub(crate) fn read_window(
+    paths: &[impl AsRef<Path>],
+    max_points: u64,
+    attrs: bool,
+    window: &Window,
+) -> Result<Cloud> {
+    let mut all = Cloud::with_origin(window.origin);
+    for (i, p) in paths.iter().enumerate() {
+        let left = max_points.saturating_sub(all.len() as u64);
+        let path = p.as_ref();
+        let scan = scan_index(i)?;
+        if CloudFormat::of(path)? != CloudFormat::Las {
+            return Err(Error::invalid(format!(
+                "{}: only LAS/LAZ scans are read tile by tile",
+                path.display()
+            )));
+        }
+        let c = lasio::read_window(path, scan, left, attrs, window)?;
+        all.append(&c);
+        if all.len() as u64 > max_points {
+            return Err(Error::Format(format!(
+                "one tile holds more than the {max_points} points the job's memory budget allows; use smaller tiles (params.tiles.size_m)"
+            )));
+        }
+    }
+    Ok(all)
+}
+
+fn scan_index(i: usize) -> Result<u16> {
+    u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))
 }
 
 /// An input file's name, size and SHA-256, read in 1 MiB blocks.

@@ -8,11 +8,12 @@
 //! worker), so a job taken over from a worker presumed dead is never finished twice. A job whose
 //! worker died is taken over at once by a process of the same node (host and pid namespace: the
 //! pid is gone), and by any other process once its heartbeat is older than the lease.
+mod tiles;
 mod worker;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
 
-pub use worker::{Budget, Load, child_main};
+pub use worker::{Budget, Load, child_main, rss};
 
 use crate::app::RunPlan;
 use crate::error::{Error, Result};
@@ -135,6 +136,23 @@ impl From<Error> for Failure {
     }
 }
 
+/// What a job's worker processes are given.
+struct Prepared {
+    request: worker::Request,
+    /// The plot's own wood density table, if any.
+    wood_csv: Option<String>,
+    /// How many tiles it runs as, when other workers may take them.
+    tiles: Option<usize>,
+}
+
+/// A run's results as its worker process left them.
+fn read_result(path: &Path) -> std::result::Result<RunResult, Failure> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| Failure::failed(format!("the worker left no result: {e}")))?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| Failure::failed(format!("the worker's result is unreadable: {e}")))
+}
+
 /// A job running here: its stop signal and this process's claim on it.
 type Held = (Arc<Notify>, Claim);
 
@@ -151,6 +169,8 @@ pub struct Jobs {
     /// stops claiming, so that `release` sees every job it claimed.
     claiming: Arc<tokio::sync::Mutex<bool>>,
     running: Arc<Mutex<HashMap<String, Held>>>,
+    /// Tiles this process runs.
+    tiles: Arc<Mutex<Vec<crate::store::TileClaim>>>,
     pub counters: Arc<Counters>,
 }
 
@@ -167,6 +187,7 @@ impl Jobs {
             settings: Arc::new(settings),
             notify: Arc::new(Notify::new()),
             running: Arc::default(),
+            tiles: Arc::default(),
             counters: Arc::default(),
         };
         if jobs.settings.concurrent == 0 {
@@ -205,6 +226,7 @@ impl Jobs {
             .lock()
             .map(|m| m.values().map(|(_, c)| c.clone()).collect())
             .unwrap_or_default();
+        self.release_tiles().await;
         for c in held {
             match self.store.release(&c).await {
                 Ok(true) => tracing::info!(job = %c.id, "running job handed back to the queue"),
@@ -229,7 +251,7 @@ impl Jobs {
         let mine = self.alive();
         let mut n = 0;
         for c in self.store.claims(self.settings.lease.as_secs()).await? {
-            if mine.contains(&c.id) || !(c.stale || worker_gone(&c)) {
+            if mine.contains(&c.id) || !(c.stale || worker_gone(c.worker.as_deref())) {
                 continue;
             }
             if self.store.requeue(&c).await? {
@@ -237,7 +259,7 @@ impl Jobs {
                 n += 1;
             }
         }
-        Ok(n)
+        Ok(n + self.reclaim_tiles().await?)
     }
 
     /// How often a running job's worker beats: well inside the lease.
@@ -272,11 +294,23 @@ impl Jobs {
                         .instrument(span),
                     );
                 }
-                Ok(None) => {
-                    drop(permit);
-                    let _ =
-                        tokio::time::timeout(Duration::from_secs(1), self.notify.notified()).await;
-                }
+                Ok(None) => match self.claim_any_tile().await {
+                    Ok(Some(t)) => {
+                        let me = self.clone();
+                        tokio::spawn(async move {
+                            me.run_tile(t).await;
+                            drop(permit);
+                        });
+                    }
+                    idle => {
+                        drop(permit);
+                        if let Err(e) = idle {
+                            tracing::error!(error = %e, "claiming a tile failed");
+                        }
+                        let wait = self.notify.notified();
+                        let _ = tokio::time::timeout(Duration::from_secs(1), wait).await;
+                    }
+                },
                 Err(e) => {
                     drop(permit);
                     tracing::error!(error = %e, "claiming a job failed");
@@ -316,7 +350,7 @@ impl Jobs {
     async fn run(&self, job: JobRow, stop: Arc<Notify>) {
         tracing::info!(attempt = job.attempts, "job started");
         let started = Instant::now();
-        let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let lost = Arc::new(AtomicBool::new(false));
         let outcome = self.run_inner(&job, stop, lost.clone()).await;
         match outcome {
             _ if lost.load(Ordering::Relaxed) => {
@@ -346,8 +380,28 @@ impl Jobs {
         &self,
         job: &JobRow,
         stop: Arc<Notify>,
-        lost: Arc<std::sync::atomic::AtomicBool>,
+        lost: Arc<AtomicBool>,
     ) -> std::result::Result<RunResult, Failure> {
+        let prep = self.prepare(job).await?;
+        if job.cancel_requested == 1 {
+            return Err(Error::Cancelled.into());
+        }
+        if let Some(n) = prep.tiles {
+            return self.run_tiles(job, n, prep, stop, lost).await;
+        }
+        let (store, claim) = (self.store.clone(), job.claim());
+        let beat = move |stage: String, f: f64| {
+            let (store, claim) = (store.clone(), claim.clone());
+            async move { store.set_progress(&claim, &stage, f).await }
+        };
+        let dir = self.job_dir(&job.id);
+        let path = self.execute(&dir, &prep, beat, stop, lost).await?;
+        read_result(&path)
+    }
+
+    /// What a job's worker processes need: its plan resolved, its scans on this machine, its
+    /// memory checked, and its tiles when it runs as tiles that any worker may take.
+    async fn prepare(&self, job: &JobRow) -> std::result::Result<Prepared, Failure> {
         let plot = self
             .store
             .plot(&job.plot_id)
@@ -366,35 +420,57 @@ impl Jobs {
         }
         stations_from_uploads(&mut meta, &scans);
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
-        if job.cancel_requested == 1 {
-            return Err(Error::Cancelled.into());
-        }
-        let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
-        let budget = &self.settings.budget;
-        let load = worker::Load::of(&plan.params);
-        budget.check(points, load)?;
-        let dir = self.job_dir(&job.id);
-        let wood_csv = self.store.wood_density(&job.plot_id).await?;
         let mut files = Vec::with_capacity(scans.len());
         for s in &scans {
             files.push(self.settings.blobs.local(&s.path).await?);
         }
-        let request = worker::Request {
-            scans: files,
-            meta,
-            overrides,
-            wood_density: self.settings.wood_density.clone(),
-            threads: self.settings.threads,
-            max_points: budget.max_points(load),
-            memory_limit: budget.backstop(),
-        };
-        let store = self.store.clone();
-        let (claim, halt) = (job.claim(), stop.clone());
-        let beat = move |stage: String, f: f64| {
-            let (store, claim, halt, lost) =
-                (store.clone(), claim.clone(), halt.clone(), lost.clone());
+        let layout = crate::app::layout(&files, &plan)?;
+        // A tiled plot holds one tile at a time: its points, for an even density.
+        let share = layout.as_ref().map_or(1.0, |l| l.largest_share);
+        let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
+        let budget = &self.settings.budget;
+        let load = worker::Load::of(&plan.params);
+        budget.check((points as f64 * share).ceil() as u64, load)?;
+        // Tiles travel between workers without point clouds; exported clouds keep a plot in
+        // one worker (read tile by tile all the same).
+        let tiles = layout
+            .filter(|l| l.len() > 1 && !plan.params.segment.export_points)
+            .map(|l| l.len());
+        Ok(Prepared {
+            request: worker::Request {
+                scans: files,
+                meta,
+                overrides,
+                wood_density: self.settings.wood_density.clone(),
+                threads: self.settings.threads,
+                max_points: budget.max_points(load),
+                memory_limit: budget.backstop(),
+                task: worker::Task::Plot,
+            },
+            wood_csv: self.store.wood_density(&job.plot_id).await?,
+            tiles,
+        })
+    }
+
+    /// Runs `prep`'s request in a worker process in `dir`, beating with `beat` at every stage
+    /// line and heartbeat; the file of its results.
+    async fn execute<B, Fut>(
+        &self,
+        dir: &Path,
+        prep: &Prepared,
+        beat: B,
+        stop: Arc<Notify>,
+        lost: Arc<AtomicBool>,
+    ) -> std::result::Result<PathBuf, Failure>
+    where
+        B: Fn(String, f64) -> Fut,
+        Fut: std::future::Future<Output = Result<Beat>>,
+    {
+        let halt = stop.clone();
+        let progress = move |stage: String, f: f64| {
+            let (beat, halt, lost) = (beat(stage, f), halt.clone(), lost.clone());
             async move {
-                match store.set_progress(&claim, &stage, f).await {
+                match beat.await {
                     Ok(Beat::Go) => {}
                     Ok(Beat::Cancel) => halt.notify_one(),
                     Ok(Beat::Lost) => {
@@ -405,8 +481,8 @@ impl Jobs {
                 }
             }
         };
-        let every = self.beat_every();
-        worker::run(&dir, &request, wood_csv.as_deref(), beat, every, stop).await
+        let wood = prep.wood_csv.as_deref();
+        worker::run(dir, &prep.request, wood, progress, self.beat_every(), stop).await
     }
 
     /// The job's working directory, under this process's own.
@@ -502,8 +578,8 @@ fn node_pid(worker: &str) -> Option<(&str, i32)> {
 /// The claim's worker is certainly gone: a process of this node that no longer runs (or a job
 /// claimed before workers were named, by a single-node server that has since stopped).
 /// Workers elsewhere are judged by their heartbeat alone.
-fn worker_gone(c: &Claim) -> bool {
-    let Some(w) = c.worker.as_deref() else {
+fn worker_gone(worker: Option<&str>) -> bool {
+    let Some(w) = worker else {
         return true;
     };
     match node_pid(w) {

@@ -34,6 +34,34 @@ pub(super) struct Request {
     pub max_points: u64,
     /// Address-space limit of the worker (bytes): the last line of defence.
     pub memory_limit: u64,
+    /// The whole plot, one of its tiles, or the merge of its tiles.
+    #[serde(default)]
+    pub task: Task,
+}
+
+/// What part of a plot's job a worker process runs.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub(super) enum Task {
+    /// Read, analyse and summarise the plot: `result.json` holds a [`RunResult`].
+    #[default]
+    Plot,
+    /// Read and analyse this tile of the plot's layout: `result.json` holds a [`TileResult`].
+    Tile(usize),
+    /// Merge these tiles' results (tile index, file) and summarise: a [`RunResult`].
+    Merge(Vec<(usize, PathBuf)>),
+}
+
+/// What one tile leaves for the merge.
+#[derive(Serialize, Deserialize)]
+pub(super) struct TileResult {
+    /// The points the tile read (core and buffer).
+    pub points: usize,
+    /// Peak resident memory of its worker process (bytes).
+    pub peak_bytes: u64,
+    /// Its stages, for the plot's record.
+    pub stages: Vec<crate::pipeline::StageReport>,
+    /// `None` when the tile's core holds none of the plot's points.
+    pub(crate) part: Option<crate::pipeline::tiles::Part>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -138,7 +166,7 @@ impl Budget {
         Err(Error::stage(
             "read",
             format!(
-                "the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or split the plot",
+                "the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or cut it into smaller tiles (params.tiles.size_m)",
                 mb(need),
                 mb(self.bytes)
             ),
@@ -152,7 +180,8 @@ impl Budget {
     }
 }
 
-/// Starts the worker for `dir`, follows it, and returns its results or why it has none.
+/// Starts the worker for `dir`, follows it, and returns the file of its results (`result.json`)
+/// or why it has none.
 /// `progress` is called for every stage line and every `beat_every` (the heartbeat); `stop`
 /// kills the worker (cancellation).
 pub(super) async fn run<F, Fut>(
@@ -162,7 +191,7 @@ pub(super) async fn run<F, Fut>(
     progress: F,
     beat_every: Duration,
     stop: Arc<Notify>,
-) -> std::result::Result<RunResult, Failure>
+) -> std::result::Result<PathBuf, Failure>
 where
     F: Fn(String, f64) -> Fut,
     Fut: std::future::Future<Output = ()>,
@@ -237,12 +266,7 @@ where
     let status =
         status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
     match status.code() {
-        Some(0) => {
-            let bytes = std::fs::read(dir.join("result.json"))
-                .map_err(|e| Failure::failed(format!("the worker left no result: {e}")))?;
-            Ok(serde_json::from_slice(&bytes)
-                .map_err(|e| Failure::failed(format!("the worker's result is unreadable: {e}")))?)
-        }
+        Some(0) => Ok(dir.join("result.json")),
         Some(2) => {
             let e: WorkerError = std::fs::read(dir.join("error.json"))
                 .ok()
@@ -354,14 +378,69 @@ pub fn child_main(dir: &Path) -> i32 {
         cancel: &cancel,
     };
     let mut runner = Runner::new(&hooks);
-    let out = RunPlan::resolve(&req.meta, req.overrides.as_ref(), None)
-        .and_then(|plan| app::process(&req.scans, &plan, &wood, &mut runner, req.max_points));
-    match out
-        .and_then(|o| Ok(serde_json::to_vec(&RunResult::from(o))?))
+    match RunPlan::resolve(&req.meta, req.overrides.as_ref(), None)
+        .and_then(|plan| perform(&req, &plan, &wood, &mut runner))
         .and_then(|b| write_atomic(&dir.join("result.json"), &b))
     {
         Ok(()) => 0,
         Err(e) => fail(dir, &e),
+    }
+}
+
+/// Runs the request's task; the bytes of its `result.json`.
+fn perform(
+    req: &Request,
+    plan: &RunPlan,
+    wood: &crate::pipeline::biomass::WoodDensity,
+    runner: &mut Runner,
+) -> Result<Vec<u8>> {
+    let layout = || {
+        app::layout(&req.scans, plan)?
+            .ok_or_else(|| Error::internal("the plot is not read in tiles with these parameters"))
+    };
+    match &req.task {
+        Task::Plot => {
+            let o = app::process(&req.scans, plan, wood, runner, req.max_points)?;
+            Ok(serde_json::to_vec(&RunResult::from(o))?)
+        }
+        Task::Tile(k) => {
+            let layout = layout()?;
+            if *k >= layout.len() {
+                return Err(Error::internal(format!("no tile {k} in {}", layout.len())));
+            }
+            let part = app::tile(&req.scans, &layout, *k, plan, runner, req.max_points)?;
+            let r = TileResult {
+                points: runner.stages.first().map_or(0, |s| s.points_out),
+                peak_bytes: rss(std::process::id()).1,
+                stages: std::mem::take(&mut runner.stages),
+                part,
+            };
+            Ok(serde_json::to_vec(&r)?)
+        }
+        Task::Merge(files) => {
+            let layout = layout()?;
+            let mut parts = Vec::with_capacity(files.len());
+            for (k, f) in files {
+                let r: TileResult = serde_json::from_slice(&std::fs::read(f)?)?;
+                runner.stages.extend(r.stages);
+                let tile = layout.tiles.get(*k).copied();
+                if let (Some(tile), Some(part)) = (tile, r.part) {
+                    parts.push((tile, part));
+                }
+            }
+            let part = crate::pipeline::tiles::merge(parts, layout.origin);
+            let mut o = crate::pipeline::finish(
+                part,
+                layout.points,
+                layout.origin,
+                None,
+                plan,
+                wood,
+                runner,
+            )?;
+            o.inputs = app::inputs(&req.scans)?;
+            Ok(serde_json::to_vec(&RunResult::from(o))?)
+        }
     }
 }
 
@@ -384,6 +463,20 @@ fn fail(dir: &Path, e: &Error) -> i32 {
         .map_err(Error::from)
         .and_then(|b| write_atomic(&dir.join("error.json"), &b));
     2
+}
+
+/// Resident and peak resident memory (bytes) of a process, from /proc.
+pub fn rss(pid: u32) -> (u64, u64) {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |k: &str| {
+        s.lines()
+            .find(|l| l.starts_with(k))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+            * 1024
+    };
+    (field("VmRSS:"), field("VmHWM:"))
 }
 
 /// The worker ends with the server: an orphan would hold a whole plot in memory for nothing.

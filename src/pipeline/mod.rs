@@ -75,6 +75,21 @@ pub fn run(
         drop(cloud);
         tiles::merge(parts, origin)
     };
+    finish(part, n_in, origin, registration, plan, wood, run)
+}
+
+/// The plot from its analysed part (the whole cloud, or the merged tiles): area, carbon with
+/// its Monte Carlo, stand figures, status and the summary.
+pub(crate) fn finish(
+    part: tiles::Part,
+    n_in: usize,
+    origin: [f64; 3],
+    registration: Option<register::RegistrationReport>,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<Output> {
+    let p = &plan.params;
     let tiles::Part {
         mut trees,
         curves,
@@ -153,7 +168,7 @@ pub fn run(
 }
 
 /// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile.
-fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<tiles::Part> {
+pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<tiles::Part> {
     let p = &plan.params;
     let n_in = cloud.len();
     let (cleaned, _) = run.stage("clean", 0.05, n_in, || {

@@ -325,6 +325,7 @@ pub struct Output {
 }
 
 /// One tree's points for export.
+#[derive(Serialize, Deserialize)]
 pub struct TreePoints {
     /// The tree's id in the run.
     pub tree_id: u32,
@@ -335,7 +336,7 @@ pub struct TreePoints {
 }
 
 /// The plot's cleaned points as classified for export.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Classified {
     /// The points, `class` set: 2 ground, 5 a tree's points, 3 / 4 / 5 other vegetation below
     /// 0.5 m, below 2 m and above.

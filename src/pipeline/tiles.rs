@@ -12,7 +12,7 @@ use utoipa::ToSchema;
 
 use super::ground::DtmQc;
 use super::report::{Classified, CrossSection, CurveRow, TreePoints, TreeQsm, TreeRow};
-use crate::cloud::Cloud;
+use crate::cloud::{Cloud, Window};
 use crate::geometry::raster::Raster;
 use crate::params::Check;
 
@@ -60,21 +60,29 @@ impl Tile {
         x >= self.lo[0] && x < self.hi[0] && y >= self.lo[1] && y < self.hi[1]
     }
 
-    /// Whether `(x, y)` lies in the core or its buffer.
-    fn reaches(&self, x: f32, y: f32, buffer: f32) -> bool {
-        x >= self.lo[0] - buffer
-            && x < self.hi[0] + buffer
-            && y >= self.lo[1] - buffer
-            && y < self.hi[1] + buffer
+    /// The core and its buffer in the frame of `origin`: the points this tile processes.
+    pub(crate) fn window(&self, origin: [f64; 3], buffer: f32) -> Window {
+        Window {
+            origin,
+            lo: [self.lo[0] - buffer, self.lo[1] - buffer],
+            hi: [self.hi[0] + buffer, self.hi[1] + buffer],
+        }
     }
 }
 
 /// The tiles of `cloud`: none when tiling is off or the plot fits one tile, else an equal
 /// grid of cores covering the plan extent.
 pub(crate) fn plan(cloud: &Cloud, p: &TileParams) -> Vec<Tile> {
-    let Some((lo, hi)) = cloud.bounds() else {
-        return Vec::new();
-    };
+    match cloud.bounds() {
+        Some((lo, hi)) => grid([lo[0], lo[1]], [hi[0], hi[1]], p),
+        None => Vec::new(),
+    }
+}
+
+/// The tiles of a plot whose points span `lo..=hi` in plan (local m): none when tiling is off
+/// or the plot fits one tile, else an equal grid of cores covering the extent (the outer
+/// cores reach to infinity, so no point falls outside every core).
+pub(crate) fn grid(lo: [f32; 2], hi: [f32; 2], p: &TileParams) -> Vec<Tile> {
     let size = p.size_m as f32;
     let (w, h) = (hi[0] - lo[0], hi[1] - lo[1]);
     if size <= 0.0 || (w <= size && h <= size) {
@@ -107,17 +115,14 @@ pub(crate) fn plan(cloud: &Cloud, p: &TileParams) -> Vec<Tile> {
 
 /// The points of `cloud` that `tile` processes: its core and buffer.
 pub(crate) fn cut(cloud: &Cloud, tile: &Tile, p: &TileParams) -> Cloud {
-    let b = p.buffer_m as f32;
-    let keep: Vec<bool> = cloud
-        .xyz
-        .iter()
-        .map(|q| tile.reaches(q[0], q[1], b))
-        .collect();
+    let w = tile.window(cloud.origin, p.buffer_m as f32);
+    let keep: Vec<bool> = cloud.xyz.iter().map(|q| w.holds(*q)).collect();
     cloud.select(&keep)
 }
 
 /// What the chain makes of one cloud (the whole plot, or one tile), before the plot-level
-/// summary and carbon.
+/// summary and carbon. A tile's part travels between worker processes as JSON.
+#[derive(Serialize, Deserialize)]
 pub(crate) struct Part {
     pub(crate) trees: Vec<TreeRow>,
     pub(crate) curves: Vec<CurveRow>,
@@ -174,6 +179,14 @@ pub(crate) fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3]) -> Part {
             owned[k].insert(t.tree_id, id);
         }
     }
+    // Ids follow position, as a whole plot's do (west to east, then south to north), so the
+    // Monte Carlo draws each tree the same numbers as when the plot is processed whole.
+    let renumber = by_position(&mut out.trees);
+    for m in ids.iter_mut().chain(owned.iter_mut()) {
+        for v in m.values_mut() {
+            *v = renumber[*v as usize - 1];
+        }
+    }
     fill(&mut out.dtm, &parts, |p| &p.dtm);
     fill(&mut out.dsm, &parts, |p| &p.dsm);
     fill(&mut out.chm, &parts, |p| &p.chm);
@@ -181,6 +194,18 @@ pub(crate) fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3]) -> Part {
         take(&mut out, part, &tile, &ids[k], &owned[k]);
     }
     out
+}
+
+/// Sorts the trees west to east, then south to north, and numbers them from 1 in that order;
+/// each old id's new one (old id `k` at index `k - 1`).
+fn by_position(trees: &mut [TreeRow]) -> Vec<u32> {
+    trees.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    let mut new = vec![0; trees.len()];
+    for (k, t) in trees.iter_mut().enumerate() {
+        new[t.tree_id as usize - 1] = k as u32 + 1;
+        t.tree_id = k as u32 + 1;
+    }
+    new
 }
 
 /// The id of the kept tree within [`SAME_TREE_M`] of `t`, or `t` added under the next id

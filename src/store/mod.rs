@@ -54,6 +54,9 @@ macro_rules! held {
     };
 }
 
+mod tiles;
+pub use tiles::{TileClaim, TileRow};
+
 /// The channel a new or re-queued job is announced on (PostgreSQL `NOTIFY`).
 const JOBS_CHANNEL: &str = "tlscarbon_jobs";
 
@@ -1114,8 +1117,10 @@ impl Store {
             .bind(serde_json::to_string(&out.figures)?)
             .execute(&mut *tx)
             .await?;
+        // A plot in tiles runs each stage once per tile: its row sums them (the summary keeps
+        // each).
         for st in &s.stages {
-            sqlx::query("INSERT INTO stages (job_id, name, seconds, points_in, points_out, metrics_json) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (job_id, name) DO UPDATE SET seconds = excluded.seconds, points_in = excluded.points_in, points_out = excluded.points_out, metrics_json = excluded.metrics_json")
+            sqlx::query("INSERT INTO stages (job_id, name, seconds, points_in, points_out, metrics_json) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (job_id, name) DO UPDATE SET seconds = stages.seconds + excluded.seconds, points_in = stages.points_in + excluded.points_in, points_out = stages.points_out + excluded.points_out, metrics_json = excluded.metrics_json")
                 .bind(&job.id)
                 .bind(&st.name)
                 .bind(st.seconds)

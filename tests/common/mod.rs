@@ -69,6 +69,24 @@ pub fn run(cloud: &Cloud, meta: &PlotMeta) -> Output {
     .expect("pipeline")
 }
 
+/// `app::process` of scan files: what the `process` command and a worker run.
+pub fn process(scans: &[PathBuf], meta: &PlotMeta) -> Output {
+    let cancel = AtomicBool::new(false);
+    let hooks = Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
+    let plan = tlscarbon::app::RunPlan::resolve(meta, None, None).expect("plan");
+    tlscarbon::app::process(
+        scans,
+        &plan,
+        &WoodDensity::empty("test"),
+        &mut pipeline::Runner::new(&hooks),
+        u64::MAX,
+    )
+    .expect("process")
+}
+
 /// The run's trees matched against the scene's true trees.
 pub fn validation(
     scene: &tlscarbon::synth::Scene,
