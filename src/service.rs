@@ -24,13 +24,13 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
             .map_err(|e| Error::invalid(format!("creating {}: {e}", d.display())))?;
     }
     let store = Store::open(&cfg.database_url).await?;
+    let blobs = Arc::new(Blobs::open(cfg.store.as_deref(), &cfg.data_dir)?);
     // Nothing is uploading yet: every temp file is a leftover of a killed process.
-    let removed = housekeeping(&store, &cfg, Duration::ZERO).await?;
+    let removed = housekeeping(&store, &blobs, &cfg, Duration::ZERO).await?;
     if removed > 0 {
         tracing::warn!(removed, "removed files left by an earlier process");
     }
     let concurrent = if cfg.no_workers { 0 } else { cfg.workers };
-    let blobs = Arc::new(Blobs::open(cfg.store.as_deref(), &cfg.data_dir)?);
     let jobs = Jobs::start(store.clone(), job_settings(&cfg, concurrent, &blobs)).await?;
     let listener = tokio::net::TcpListener::bind(&cfg.bind)
         .await
@@ -42,7 +42,7 @@ pub async fn run(cfg: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Resul
         header_timeout: cfg.header_timeout,
         max_connections: cfg.max_connections,
     };
-    tokio::spawn(sweeper(store.clone(), cfg.clone()));
+    tokio::spawn(sweeper(store.clone(), blobs.clone(), cfg.clone()));
     let app = api::router(AppState::new(store.clone(), jobs.clone(), blobs, cfg));
     api::serve::serve(listener, app, limits, shutdown()).await?;
     jobs.release().await;
@@ -83,8 +83,8 @@ fn job_settings(cfg: &Config, concurrent: usize, blobs: &Arc<Blobs>) -> JobSetti
 }
 
 /// Expired resumable uploads, stale temp files, data files of uploads with no record.
-async fn housekeeping(store: &Store, cfg: &Config, age: Duration) -> Result<usize> {
-    let expired = api::tus::expire(store).await?;
+async fn housekeeping(store: &Store, blobs: &Blobs, cfg: &Config, age: Duration) -> Result<usize> {
+    let expired = api::tus::expire(store, blobs).await?;
     let keep = store.open_upload_paths().await?;
     let dir = cfg.uploads_dir();
     let swept = tokio::task::spawn_blocking(move || sweep_dir(&dir, age, &keep))
@@ -93,12 +93,12 @@ async fn housekeeping(store: &Store, cfg: &Config, age: Duration) -> Result<usiz
     Ok(expired + swept)
 }
 
-async fn sweeper(store: Store, cfg: Config) {
+async fn sweeper(store: Store, blobs: Arc<Blobs>, cfg: Config) {
     let mut tick = tokio::time::interval(SWEEP_EVERY);
     tick.tick().await;
     loop {
         tick.tick().await;
-        match housekeeping(&store, &cfg, STALE_FILE).await {
+        match housekeeping(&store, &blobs, &cfg, STALE_FILE).await {
             Ok(0) => {}
             Ok(n) => tracing::info!(removed = n, "housekeeping removed stale uploads"),
             Err(e) => tracing::warn!(error = %e, "housekeeping failed"),

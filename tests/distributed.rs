@@ -330,14 +330,7 @@ async fn scans_in_a_bucket_reach_a_worker_on_another_disk() {
     if !use_postgres() {
         return;
     }
-    let Ok(bucket) = std::env::var("TLSCARBON_TEST_S3") else {
-        assert!(
-            std::env::var("CI").is_err(),
-            "CI runs the object-store test: set TLSCARBON_TEST_S3"
-        );
-        eprintln!(
-            "!!! SKIPPED: TLSCARBON_TEST_S3 is not set (s3://bucket of an S3-compatible server) !!!"
-        );
+    let Some(bucket) = test_bucket() else {
         return;
     };
     let e = env();
@@ -517,4 +510,109 @@ async fn a_tiled_plot_is_shared_by_two_workers_and_survives_a_kill() {
         "{stock} vs {want_stock}"
     );
     drop(workers);
+}
+
+/// The S3 bucket of the object-store tests (`TLSCARBON_TEST_S3`); skips loudly without it,
+/// except in CI.
+fn test_bucket() -> Option<String> {
+    let b = std::env::var("TLSCARBON_TEST_S3").ok();
+    if b.is_none() {
+        assert!(
+            std::env::var("CI").is_err(),
+            "CI runs the object-store tests: set TLSCARBON_TEST_S3"
+        );
+        eprintln!(
+            "!!! SKIPPED: TLSCARBON_TEST_S3 is not set (s3://bucket of an S3-compatible server) !!!"
+        );
+    }
+    b
+}
+
+/// A resumable upload through two API nodes in turn (another machine each: own data
+/// directory, shared database and bucket), as behind a load balancer. Its chunks are in the
+/// bucket, so either node takes the next one and tells the offset; a chunk sent again at an
+/// offset already taken is refused; neither node keeps a chunk on its disk; the scan it
+/// becomes is the file sent, byte for byte.
+#[tokio::test]
+async fn a_resumable_upload_crosses_api_nodes() {
+    if !use_postgres() {
+        return;
+    }
+    let Some(bucket) = test_bucket() else {
+        return;
+    };
+    let e = env();
+    let las = std::fs::read(las_of(&spec(), &e.dir.path().join("p.las"))).unwrap();
+    std::fs::remove_file(e.dir.path().join("p.las")).unwrap();
+    let store = format!("{bucket}/t-{}", uuid::Uuid::new_v4().simple());
+    let far = tempfile::tempdir().unwrap();
+    std::fs::copy(
+        e.dir.path().join(common::server::PG_URL_FILE),
+        far.path().join(common::server::PG_URL_FILE),
+    )
+    .unwrap();
+    let flags = ["--no-workers", "--store", store.as_str()];
+    let nodes = [
+        Server::start(e.dir.path(), &flags),
+        Server::start(far.path(), &flags),
+    ];
+    let plot = create_plot(&e, &nodes[0], "tus").await;
+    let r = e
+        .http
+        .post(nodes[0].url(&format!("/v1/plots/{plot}/uploads")))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Upload-Length", las.len().to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let patch = |node: usize, from: usize, to: usize| {
+        e.http
+            .patch(nodes[node].url(&loc))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Content-Type", "application/offset+octet-stream")
+            .header("Upload-Offset", from.to_string())
+            .body(las[from..to].to_vec())
+            .send()
+    };
+    let cuts = [0, las.len() / 3, 2 * las.len() / 3, las.len()];
+    for k in 0..3 {
+        let head = e
+            .http
+            .head(nodes[(k + 1) % 2].url(&loc))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            head.headers()["upload-offset"].to_str().unwrap(),
+            cuts[k].to_string(),
+            "the other node tells the offset"
+        );
+        if k == 2 {
+            // The second chunk again, to the other node: that offset is taken.
+            let r = patch(0, cuts[1], cuts[2]).await.unwrap();
+            assert_eq!(r.status(), StatusCode::CONFLICT);
+        }
+        let r = patch(k % 2, cuts[k], cuts[k + 1]).await.unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT, "chunk {k}");
+    }
+    let scans: Value = get_json(&e, &nodes[1], &format!("/v1/plots/{plot}/scans")).await;
+    let scans = scans.as_array().cloned().unwrap_or_default();
+    assert_eq!(scans.len(), 1, "{scans:?}");
+    use sha2::Digest;
+    let want = hex::encode(sha2::Sha256::digest(&las));
+    assert_eq!(scans[0]["sha256"], want.as_str(), "{scans:?}");
+    for dir in [e.dir.path(), far.path()] {
+        assert_eq!(
+            files_in(&dir.join("uploads")),
+            0,
+            "no chunk stays on a node"
+        );
+        assert_eq!(files_in(&dir.join("scans")), 0, "nor the scan");
+    }
 }

@@ -137,8 +137,15 @@ pub async fn create(
     let dir = st.config.uploads_dir();
     tokio::fs::create_dir_all(&dir).await?;
     let id = uuid::Uuid::new_v4().simple().to_string();
-    let path = dir.join(format!("tus-{id}.part"));
-    tokio::fs::File::create(&path).await?;
+    // With a bucket the chunks go there (any API node takes the next one); else to one file.
+    let path = if st.blobs.is_bucket() {
+        PathBuf::from(chunks_dir(&id))
+    } else {
+        dir.join(format!("tus-{id}.part"))
+    };
+    if !st.blobs.is_bucket() {
+        tokio::fs::File::create(&path).await?;
+    }
     let expires = SystemTime::now() + st.config.upload_expiry;
     let row = match st
         .store
@@ -291,45 +298,122 @@ pub async fn patch(
             ),
         ));
     }
-    let path = PathBuf::from(&row.path);
-    let got = append(
-        &path,
-        row.received as u64,
-        row.length as u64,
-        body,
-        checksum.as_ref(),
-    )
-    .await;
-    let received = match got {
-        Ok(n) => row.received + n as i64,
-        Err(Append::Mismatch) => {
-            return Err(ApiError::new(
-                StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST),
-                "checksum_mismatch",
-                "the body's sha256 differs from Upload-Checksum; the chunk was discarded",
-            ));
-        }
-        Err(Append::TooLong) => {
-            return Err(ApiError::bad_request(format!(
-                "the body runs past Upload-Length {}",
-                row.length
-            )));
-        }
-        Err(Append::Cut(n)) => {
-            // The client is gone; keep what arrived so it can resume from there.
-            st.store.set_received(&id, row.received + n as i64).await?;
-            return Err(ApiError::bad_request(
-                "the body was cut short; HEAD the upload and resume",
-            ));
-        }
-        Err(Append::Io(e)) => return Err(e.into()),
+    let (n, cut) = if st.blobs.is_bucket() {
+        put_chunk(&st, &row, body, checksum.as_ref()).await?
+    } else {
+        let (path, at) = (PathBuf::from(&row.path), row.received as u64);
+        let got = append(&path, at, row.length as u64, body, checksum.as_ref()).await;
+        let got = received_or_refused(got, row.length)?;
+        // A cut body's bytes are kept, so the client can resume from there.
+        st.store
+            .set_received(&id, row.received + got.0 as i64)
+            .await?;
+        got
     };
-    st.store.set_received(&id, received).await?;
+    if cut {
+        return Err(ApiError::bad_request(
+            "the body was cut short; HEAD the upload and resume",
+        ));
+    }
+    let received = row.received + n as i64;
     let mut row = UploadRow { received, ..row };
     if received == row.length {
         row.scan_id = Some(complete(&st, &caller, &row).await?);
     }
     Ok((StatusCode::NO_CONTENT, offset_headers(&row)).into_response())
+}
+
+/// Where a bucket keeps an upload's chunks, one object per PATCH named by its offset.
+fn chunks_dir(id: &str) -> String {
+    format!("uploads/{id}")
+}
+
+/// The bytes a PATCH appended and whether its body was cut short, or why it was refused.
+fn received_or_refused(got: Result<u64, Append>, length: i64) -> ApiResult<(u64, bool)> {
+    match got {
+        Ok(n) => Ok((n, false)),
+        Err(Append::Cut(n)) => Ok((n, true)),
+        Err(Append::Mismatch) => Err(ApiError::new(
+            StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST),
+            "checksum_mismatch",
+            "the body's sha256 differs from Upload-Checksum; the chunk was discarded",
+        )),
+        Err(Append::TooLong) => Err(ApiError::bad_request(format!(
+            "the body runs past Upload-Length {length}"
+        ))),
+        Err(Append::Io(e)) => Err(e.into()),
+    }
+}
+
+/// Stores a PATCH body as the upload's next chunk in the bucket and advances the offset, for
+/// this offset only: when another API node took a chunk at the same offset meanwhile, this
+/// one is dropped (409). The bytes and whether the body was cut short.
+async fn put_chunk(
+    st: &AppState,
+    row: &UploadRow,
+    body: Body,
+    checksum: Option<&[u8; 32]>,
+) -> ApiResult<(u64, bool)> {
+    let tmp = st
+        .config
+        .uploads_dir()
+        .join(format!("tus-{}-{}.chunk", row.id, row.received));
+    tokio::fs::File::create(&tmp).await?;
+    let left = (row.length - row.received) as u64;
+    let got = received_or_refused(append(&tmp, 0, left, body, checksum).await, row.length);
+    let (n, cut) = match got {
+        Ok((n, cut)) if n > 0 => (n, cut),
+        other => {
+            let _ = tokio::fs::remove_file(&tmp).await;
+            return other;
+        }
+    };
+    let name = format!("{}/{:020}", chunks_dir(&row.id), row.received);
+    let at = st.blobs.put_file(&tmp, &name).await?;
+    let to = row.received + n as i64;
+    if !st.store.advance_received(&row.id, row.received, to).await? {
+        st.blobs.remove(&at).await;
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "offset_mismatch",
+            "another request stored a chunk at this offset meanwhile; HEAD the upload and resume from there",
+        ));
+    }
+    Ok((n, cut))
+}
+
+/// The upload's chunks from the bucket, in order, joined into one local file.
+async fn join_chunks(st: &AppState, row: &UploadRow) -> ApiResult<PathBuf> {
+    let path = st.config.uploads_dir().join(format!("tus-{}.part", row.id));
+    let mut out = tokio::fs::File::create(&path).await?;
+    for at in st.blobs.list(&chunks_dir(&row.id)).await? {
+        st.blobs.append_to(&at, &mut out).await?;
+    }
+    out.sync_all().await?;
+    let size = out.metadata().await?.len();
+    if size != row.length as u64 {
+        let _ = tokio::fs::remove_file(&path).await;
+        return Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            format!(
+                "the stored chunks hold {size} bytes, not the {} received",
+                row.length
+            ),
+        ));
+    }
+    Ok(path)
+}
+
+/// Removes what an unfinished upload holds: its file, or its chunks in the bucket.
+async fn discard(blobs: &crate::store::blobs::Blobs, row: &UploadRow) {
+    if blobs.is_bucket() {
+        for at in blobs.list(&chunks_dir(&row.id)).await.unwrap_or_default() {
+            blobs.remove(&at).await;
+        }
+    } else {
+        let _ = tokio::fs::remove_file(&row.path).await;
+    }
 }
 
 fn parse_checksum(v: &str) -> ApiResult<[u8; 32]> {
@@ -416,7 +500,14 @@ async fn append(
 
 /// The last byte landed: the file becomes a scan through the raw upload's checks.
 async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<String> {
-    let path = PathBuf::from(&row.path);
+    let path = if st.blobs.is_bucket() {
+        let joined = join_chunks(st, row).await;
+        // The joined file (or the failure) replaces the chunks.
+        discard(&st.blobs, row).await;
+        joined?
+    } else {
+        PathBuf::from(&row.path)
+    };
     let hashed = path.clone();
     let sha = tokio::task::spawn_blocking(move || -> std::io::Result<String> {
         use std::io::Read;
@@ -478,7 +569,7 @@ pub async fn terminate(
         .await?
         .ok_or_else(|| ApiError::not_found("upload"))?;
     if row.scan_id.is_none() {
-        let _ = tokio::fs::remove_file(&row.path).await;
+        discard(&st.blobs, &row).await;
     }
     st.store.delete_upload(&id).await?;
     st.store
@@ -488,11 +579,14 @@ pub async fn terminate(
 }
 
 /// Deletes expired uploads and their bytes; returns how many.
-pub async fn expire(st: &crate::store::Store) -> crate::error::Result<usize> {
+pub async fn expire(
+    st: &crate::store::Store,
+    blobs: &crate::store::blobs::Blobs,
+) -> crate::error::Result<usize> {
     let old = st.expired_uploads().await?;
     for u in &old {
         if u.scan_id.is_none() {
-            let _ = tokio::fs::remove_file(&u.path).await;
+            discard(blobs, u).await;
         }
         st.delete_upload(&u.id).await?;
     }

@@ -8,7 +8,7 @@ use std::time::SystemTime;
 
 use object_store::aws::{AmazonS3, AmazonS3Builder};
 use object_store::path::Path as Key;
-use object_store::{ObjectStoreExt, PutPayload, WriteMultipart};
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use crate::error::{Error, Result};
@@ -142,6 +142,51 @@ impl Blobs {
         fetch(store, &key, size, &dest).await?;
         trim_cache(cache, &dest, CACHE_BYTES);
         Ok(dest)
+    }
+
+    /// Whether locations are objects of a bucket that every node reaches (else files of this
+    /// machine).
+    pub fn is_bucket(&self) -> bool {
+        matches!(self, Blobs::Bucket { .. })
+    }
+
+    /// The locations of the bucket's objects named `dir/…` (one level), in name order; none
+    /// for a directory store.
+    pub async fn list(&self, dir: &str) -> Result<Vec<String>> {
+        let Blobs::Bucket {
+            store, url, prefix, ..
+        } = self
+        else {
+            return Ok(Vec::new());
+        };
+        let listed = store
+            .list_with_delimiter(Some(&key(prefix, dir)))
+            .await
+            .map_err(|e| Error::Io(std::io::Error::other(format!("{url}/{dir}: {e}"))))?;
+        let mut names: Vec<String> = listed
+            .objects
+            .iter()
+            .filter_map(|o| o.location.filename().map(|f| format!("{url}/{dir}/{f}")))
+            .collect();
+        names.sort();
+        Ok(names)
+    }
+
+    /// Appends the bytes at `location` (an object of the bucket) to the open file `out`.
+    pub async fn append_to(&self, location: &str, out: &mut tokio::fs::File) -> Result<()> {
+        let Some((store, key)) = self.key_of(location) else {
+            return Err(Error::internal(format!("{location} is not in the bucket")));
+        };
+        let fail = |e: object_store::Error| Error::Io(std::io::Error::other(format!("{key}: {e}")));
+        let size = store.head(&key).await.map_err(fail)?.size;
+        let mut at = 0u64;
+        while at < size {
+            let end = (at + CHUNK as u64).min(size);
+            out.write_all(&store.get_range(&key, at..end).await.map_err(fail)?)
+                .await?;
+            at = end;
+        }
+        Ok(())
     }
 
     /// The bucket and key behind a location of this store.

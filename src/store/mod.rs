@@ -1299,6 +1299,20 @@ impl Store {
         })
     }
 
+    /// Moves the upload's offset from `from` to `to`; `false` when it is no longer `from`
+    /// (another API node stored a chunk there meanwhile).
+    pub async fn advance_received(&self, id: &str, from: i64, to: i64) -> Result<bool> {
+        on!(self, p => {
+        let r = sqlx::query("UPDATE uploads SET received = $1 WHERE id = $2 AND received = $3")
+            .bind(to)
+            .bind(id)
+            .bind(from)
+            .execute(p)
+            .await?;
+        Ok(r.rows_affected() == 1)
+        })
+    }
+
     /// The upload became this scan.
     pub async fn complete_upload(&self, id: &str, scan_id: &str) -> Result<()> {
         on!(self, p => {

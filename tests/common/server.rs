@@ -12,7 +12,7 @@ use tlscarbon::synth::{SceneSpec, generate};
 pub const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
 
 /// Where an environment on PostgreSQL keeps its database URL, for the helpers.
-const PG_URL_FILE: &str = ".test-database-url";
+pub const PG_URL_FILE: &str = ".test-database-url";
 
 thread_local! {
     /// This test runs on PostgreSQL (`use_postgres`); a tokio test's body runs on its thread.
