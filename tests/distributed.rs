@@ -594,8 +594,19 @@ async fn a_resumable_upload_crosses_api_nodes() {
             "the other node tells the offset"
         );
         if k == 2 {
-            // The second chunk again, to the other node: that offset is taken.
-            let r = patch(0, cuts[1], cuts[2]).await.unwrap();
+            // The second chunk again, to the other node: that offset is taken. (On a client
+            // of its own: the node answers before reading the body, then closes the
+            // connection.)
+            let r = reqwest::Client::new()
+                .patch(nodes[0].url(&loc))
+                .bearer_auth(&e.admin)
+                .header("Tus-Resumable", "1.0.0")
+                .header("Content-Type", "application/offset+octet-stream")
+                .header("Upload-Offset", cuts[1].to_string())
+                .body(las[cuts[1]..cuts[2]].to_vec())
+                .send()
+                .await
+                .unwrap();
             assert_eq!(r.status(), StatusCode::CONFLICT);
         }
         let r = patch(k % 2, cuts[k], cuts[k + 1]).await.unwrap();

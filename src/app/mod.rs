@@ -42,35 +42,46 @@ pub fn process(
     max_points: u64,
 ) -> Result<Output> {
     check_crs(scans, plan)?;
-    let mut out = match layout(scans, plan)? {
-        Some(layout) => {
-            let mut parts = Vec::with_capacity(layout.tiles.len());
-            for k in 0..layout.tiles.len() {
-                if let Some(part) = tile(scans, &layout, k, plan, run, max_points)? {
-                    parts.push((layout.tiles[k], part));
-                }
+    if let Some(layout) = layout(scans, plan)? {
+        let mut parts = Vec::with_capacity(layout.tiles.len());
+        for k in 0..layout.tiles.len() {
+            if let Some(part) = tile(scans, &layout, k, plan, run, max_points)? {
+                parts.push((layout.tiles[k], part));
             }
-            let part = tiles::merge(parts, layout.origin);
-            pipeline::finish(part, layout.points, layout.origin, None, plan, wood, run)?
         }
-        None => {
-            let (cloud, _) = run.stage("read", 0.0, 0, || {
-                let c = io::read_scans(scans, max_points, plan.params.segment.export_points)?;
-                let m = ReadMetrics {
-                    scans: scans.len(),
-                    points: c.len(),
-                };
-                Ok((c, m))
-            })?;
-            pipeline::run(cloud, plan, wood, run)?
-        }
-    };
+        return merged(parts, &layout, scans, plan, wood, run);
+    }
+    let (cloud, _) = run.stage("read", 0.0, 0, || {
+        let c = io::read_scans(scans, max_points, plan.params.segment.export_points)?;
+        let m = ReadMetrics {
+            scans: scans.len(),
+            points: c.len(),
+        };
+        Ok((c, m))
+    })?;
+    let mut out = pipeline::run(cloud, plan, wood, run)?;
+    out.inputs = inputs(scans)?;
+    Ok(out)
+}
+
+/// The plot from its tiles' parts (each with its tile): merged, summarised, its
+/// input files recorded.
+pub(crate) fn merged(
+    parts: Vec<(Tile, tiles::Part)>,
+    layout: &Layout,
+    scans: &[PathBuf],
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<Output> {
+    let part = tiles::merge(parts, layout.origin);
+    let mut out = pipeline::finish(part, layout.points, layout.origin, None, plan, wood, run)?;
     out.inputs = inputs(scans)?;
     Ok(out)
 }
 
 /// The scans as a run records them: name, size and SHA-256.
-pub fn inputs(scans: &[PathBuf]) -> Result<Vec<crate::pipeline::InputFile>> {
+fn inputs(scans: &[PathBuf]) -> Result<Vec<crate::pipeline::InputFile>> {
     scans.iter().map(|p| io::input_file(p)).collect()
 }
 

@@ -428,17 +428,7 @@ fn perform(
                     parts.push((tile, part));
                 }
             }
-            let part = crate::pipeline::tiles::merge(parts, layout.origin);
-            let mut o = crate::pipeline::finish(
-                part,
-                layout.points,
-                layout.origin,
-                None,
-                plan,
-                wood,
-                runner,
-            )?;
-            o.inputs = app::inputs(&req.scans)?;
+            let o = app::merged(parts, &layout, &req.scans, plan, wood, runner)?;
             Ok(serde_json::to_vec(&RunResult::from(o))?)
         }
     }
