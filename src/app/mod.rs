@@ -122,23 +122,32 @@ impl Layout {
 /// plot is larger than one tile, its scans are LAS/LAZ and need no registration (which sees
 /// every scan whole; such plots are tiled after registration, in memory).
 pub fn layout(scans: &[PathBuf], plan: &RunPlan) -> Result<Option<Layout>> {
-    let p = &plan.params.tiles;
-    if p.size_m <= 0.0 || plan.registers(scans.len()) || scans.is_empty() {
+    if plan.params.tiles.size_m <= 0.0 {
         return Ok(None);
     }
+    let mut infos = Vec::with_capacity(scans.len());
     for s in scans {
         if io::CloudFormat::of(s)? != io::CloudFormat::Las {
             // Other formats are read whole anyway; they are tiled in memory.
             return Ok(None);
         }
-    }
-    let mut infos = Vec::with_capacity(scans.len());
-    for s in scans {
         infos.push(io::inspect(s, u64::MAX)?.1);
+    }
+    Ok(layout_of(&infos, plan))
+}
+
+/// [`layout`] from the scans' header facts (as read, or as their upload recorded them).
+pub fn layout_of(infos: &[io::lasio::ScanInfo], plan: &RunPlan) -> Option<Layout> {
+    let p = &plan.params.tiles;
+    let las = infos
+        .iter()
+        .all(|i| i.format == io::CloudFormat::Las.name());
+    if p.size_m <= 0.0 || plan.registers(infos.len()) || infos.is_empty() || !las {
+        return None;
     }
     let origin = infos[0].bounds_min.map(f64::floor);
     let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
-    for i in &infos {
+    for i in infos {
         for a in 0..2 {
             lo[a] = lo[a].min((i.bounds_min[a] - origin[a]) as f32);
             hi[a] = hi[a].max((i.bounds_max[a] - origin[a]) as f32);
@@ -146,7 +155,7 @@ pub fn layout(scans: &[PathBuf], plan: &RunPlan) -> Result<Option<Layout>> {
     }
     let tiles = tiles::grid(lo, hi, p);
     if tiles.is_empty() {
-        return Ok(None);
+        return None;
     }
     let area = ((hi[0] - lo[0]) * (hi[1] - lo[1])).max(1.0) as f64;
     let b = p.buffer_m as f32;
@@ -158,12 +167,12 @@ pub fn layout(scans: &[PathBuf], plan: &RunPlan) -> Result<Option<Layout>> {
             (span(0) * span(1)) as f64
         })
         .fold(0.0, f64::max);
-    Ok(Some(Layout {
+    Some(Layout {
         origin,
         tiles,
         points: infos.iter().map(|i| i.point_count as usize).sum(),
         largest_share: (largest / area).min(1.0),
-    }))
+    })
 }
 
 /// Reads tile `k` of `layout` and runs the chain on it; `None` when its core holds none of

@@ -420,17 +420,25 @@ impl Jobs {
         }
         stations_from_uploads(&mut meta, &scans);
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
+        // Checked before the scans are fetched, from the headers their uploads recorded. A
+        // tiled plot holds one tile at a time: its points, for an even density.
+        let infos: Vec<crate::io::lasio::ScanInfo> = scans
+            .iter()
+            .filter_map(|s| serde_json::from_value(s.info_json.clone()).ok())
+            .collect();
+        let share = (infos.len() == scans.len())
+            .then(|| crate::app::layout_of(&infos, &plan))
+            .flatten()
+            .map_or(1.0, |l| l.largest_share);
+        let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
+        let budget = &self.settings.budget;
+        let load = worker::Load::of(&plan.params);
+        budget.check((points as f64 * share).ceil() as u64, load)?;
         let mut files = Vec::with_capacity(scans.len());
         for s in &scans {
             files.push(self.settings.blobs.local(&s.path).await?);
         }
         let layout = crate::app::layout(&files, &plan)?;
-        // A tiled plot holds one tile at a time: its points, for an even density.
-        let share = layout.as_ref().map_or(1.0, |l| l.largest_share);
-        let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
-        let budget = &self.settings.budget;
-        let load = worker::Load::of(&plan.params);
-        budget.check((points as f64 * share).ceil() as u64, load)?;
         // Tiles travel between workers without point clouds; exported clouds keep a plot in
         // one worker (read tile by tile all the same).
         let tiles = layout
