@@ -68,7 +68,7 @@ struct FileState {
 const STATE_FILE: &str = ".tlscarbon-push.json";
 
 fn net(e: impl std::fmt::Display) -> Error {
-    Error::Io(std::io::Error::other(e.to_string()))
+    Error::from(std::io::Error::other(e.to_string()))
 }
 
 /// Installs the TLS crypto provider that HTTP clients of this process use (idempotent).

@@ -1,74 +1,57 @@
-//! Library error type. The binary edge converts these to `anyhow`; the API maps them to HTTP.
+//! The service's error: the core's ([`CoreError`]), or the database's. The binary edge converts
+//! it to `anyhow`; the API maps it to HTTP (`api::error`).
 use thiserror::Error;
 
-/// Every failure the library reports. The variant decides how a client is told: the input's
-/// fault (`Format`, `Invalid`, `Csv`, `Json`: 4xx naming the problem), a missing thing
-/// (`NotFound`: 404), a full disk (`StorageFull`: 507) or the service's own fault (the rest:
-/// 500 with an error id, details only in the log).
+pub use tlscarbon_core::error::Error as CoreError;
+
+/// Every failure the service reports: what the core reports, plus the database.
 #[derive(Debug, Error)]
 pub enum Error {
-    /// A point cloud that cannot be read as what it claims to be.
-    #[error("point cloud format: {0}")]
-    Format(String),
-    /// Input that is well-formed but not acceptable (a field out of range, a missing column).
-    #[error("invalid input: {0}")]
-    Invalid(String),
-    /// A thing the caller named does not exist.
-    #[error("{0} not found")]
-    NotFound(String),
-    /// A stage could not produce its output.
-    #[error("pipeline stage {stage}: {reason}")]
-    Stage { stage: &'static str, reason: String },
-    /// The job was cancelled by request.
-    #[error("cancelled")]
-    Cancelled,
-    /// An invariant of the service broke (a row vanished, a worker died).
-    #[error("internal: {0}")]
-    Internal(String),
-    /// The disk (or the database) is full.
-    #[error("storage full: {0}")]
-    StorageFull(String),
-    #[error("io: {0}")]
-    Io(std::io::Error),
-    #[error("las: {0}")]
-    Las(#[from] las::Error),
-    #[error("csv: {0}")]
-    Csv(#[from] csv::Error),
-    #[error("json: {0}")]
-    Json(#[from] serde_json::Error),
+    /// A failure of the core (input, stage, file, cancellation, full disk, internal).
+    #[error(transparent)]
+    Core(#[from] CoreError),
+    /// The database failed (a full database is [`CoreError::StorageFull`] instead).
     #[error("database: {0}")]
     Db(sqlx::Error),
 }
 
-/// The library's result type.
+/// The service's result type.
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
-    /// An [`Error::Invalid`] with this message.
+    /// A [`CoreError::Invalid`] with this message.
     pub(crate) fn invalid(msg: impl Into<String>) -> Self {
-        Error::Invalid(msg.into())
+        Error::Core(CoreError::invalid(msg))
     }
-    /// An [`Error::Stage`] of `stage` with this reason.
-    pub fn stage(stage: &'static str, reason: impl Into<String>) -> Self {
-        Error::Stage {
-            stage,
-            reason: reason.into(),
-        }
-    }
-    /// An [`Error::Internal`] with this message.
+    /// A [`CoreError::Internal`] with this message.
     pub(crate) fn internal(msg: impl Into<String>) -> Self {
-        Error::Internal(msg.into())
+        Error::Core(CoreError::internal(msg))
+    }
+    /// A [`CoreError::Stage`] of `stage` with this reason.
+    pub fn stage(stage: &'static str, reason: impl Into<String>) -> Self {
+        Error::Core(CoreError::stage(stage, reason))
+    }
+    /// The core error inside, if it is one.
+    pub fn core(&self) -> Option<&CoreError> {
+        match self {
+            Error::Core(e) => Some(e),
+            Error::Db(_) => None,
+        }
     }
 }
 
-impl From<std::io::Error> for Error {
-    fn from(e: std::io::Error) -> Error {
-        if e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(libc::ENOSPC) {
-            return Error::StorageFull(e.to_string());
+/// The errors the core converts with `?` convert here too, through the core's rules (a full
+/// disk is `StorageFull`).
+macro_rules! through_core {
+    ($($t:ty),*) => {$(
+        impl From<$t> for Error {
+            fn from(e: $t) -> Error {
+                Error::Core(CoreError::from(e))
+            }
         }
-        Error::Io(e)
-    }
+    )*};
 }
+through_core!(std::io::Error, las::Error, csv::Error, serde_json::Error);
 
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Error {
@@ -76,12 +59,12 @@ impl From<sqlx::Error> for Error {
         if let sqlx::Error::Database(d) = &e
             && matches!(d.code().as_deref(), Some("13" | "53100"))
         {
-            return Error::StorageFull(d.message().to_string());
+            return Error::Core(CoreError::StorageFull(d.message().to_string()));
         }
         if let sqlx::Error::Io(io) = &e
             && io.kind() == std::io::ErrorKind::StorageFull
         {
-            return Error::StorageFull(io.to_string());
+            return Error::Core(CoreError::StorageFull(io.to_string()));
         }
         Error::Db(e)
     }

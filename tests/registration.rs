@@ -290,7 +290,7 @@ fn error_at_20m(found: &[[f64; 4]; 4], truth: &Similarity) -> f64 {
 fn register_campaign(
     c: &synth::Campaign,
     register: &str,
-) -> tlscarbon::error::Result<register::RegistrationReport> {
+) -> Result<register::RegistrationReport, tlscarbon::error::CoreError> {
     register_campaign_with(c, register, "{}")
 }
 
@@ -299,7 +299,7 @@ fn register_campaign_with(
     c: &synth::Campaign,
     register: &str,
     registration: &str,
-) -> tlscarbon::error::Result<register::RegistrationReport> {
+) -> Result<register::RegistrationReport, tlscarbon::error::CoreError> {
     register_scans(&c.scans, register, registration)
 }
 
@@ -309,7 +309,7 @@ fn register_scans(
     scans: &[Vec<[f64; 3]>],
     register: &str,
     registration: &str,
-) -> tlscarbon::error::Result<register::RegistrationReport> {
+) -> Result<register::RegistrationReport, tlscarbon::error::CoreError> {
     let dir = tempfile::tempdir().unwrap();
     let paths: Vec<_> = scans
         .iter()

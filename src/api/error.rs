@@ -8,7 +8,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use http_body_util::BodyExt;
 
-use crate::error::Error;
+use crate::error::{CoreError, Error};
 
 #[derive(Debug)]
 pub struct ApiError {
@@ -77,13 +77,16 @@ impl IntoResponse for ApiError {
 
 impl From<Error> for ApiError {
     fn from(e: Error) -> ApiError {
-        match e {
-            Error::Invalid(m) => ApiError::unprocessable(m),
-            Error::Format(m) => ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_scan", m),
-            Error::Csv(e) => ApiError::unprocessable(format!("csv: {e}")),
-            Error::Json(e) => ApiError::unprocessable(format!("json: {e}")),
-            Error::NotFound(m) => ApiError::not_found(&m),
-            Error::StorageFull(_) => ApiError::new(
+        let Error::Core(core) = e else {
+            return ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string());
+        };
+        match core {
+            CoreError::Invalid(m) => ApiError::unprocessable(m),
+            CoreError::Format(m) => ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_scan", m),
+            CoreError::Csv(e) => ApiError::unprocessable(format!("csv: {e}")),
+            CoreError::Json(e) => ApiError::unprocessable(format!("json: {e}")),
+            CoreError::NotFound(m) => ApiError::not_found(&m),
+            CoreError::StorageFull(_) => ApiError::new(
                 StatusCode::INSUFFICIENT_STORAGE,
                 "storage_full",
                 "the server's disk is full; nothing was stored, try again later",
@@ -94,6 +97,12 @@ impl From<Error> for ApiError {
                 other.to_string(),
             ),
         }
+    }
+}
+
+impl From<CoreError> for ApiError {
+    fn from(e: CoreError) -> ApiError {
+        Error::Core(e).into()
     }
 }
 

@@ -17,40 +17,14 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
 
 pub use worker::{Budget, Load, child_main, rss};
 
 use crate::app::RunPlan;
-use crate::error::{Error, Result};
-use crate::io::report::Figures;
-use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
-use crate::store::{Beat, Claim, JobRow, JobState, Store};
-
-/// What a run stores: an [`Output`] without its rasters and point clouds.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct RunResult {
-    pub trees: Vec<TreeRow>,
-    pub qsm: Vec<TreeQsm>,
-    pub curves: Vec<CurveRow>,
-    pub summary: PlotSummary,
-    /// What the run's report draws beyond these tables.
-    pub figures: Figures,
-}
-
-impl From<Output> for RunResult {
-    fn from(o: Output) -> RunResult {
-        RunResult {
-            figures: Figures::of(&o),
-            trees: o.trees,
-            qsm: o.qsm,
-            curves: o.curves,
-            summary: o.summary,
-        }
-    }
-}
+use crate::error::{CoreError, Error, Result};
+use crate::store::{Beat, Claim, JobRow, JobState, RunResult, Store};
 
 /// Station names and priors given with the uploads (`?station=`, `&x=&y=&yaw_deg=`), by scan
 /// index (upload order); a prior in the plot's own JSON for that scan wins.
@@ -127,12 +101,18 @@ impl Failure {
 impl From<Error> for Failure {
     fn from(e: Error) -> Failure {
         match e {
-            Error::Cancelled => Failure {
+            Error::Core(CoreError::Cancelled) => Failure {
                 state: JobState::Cancelled,
                 reason: "cancelled by request".into(),
             },
             e => Failure::failed(e.to_string()),
         }
+    }
+}
+
+impl From<CoreError> for Failure {
+    fn from(e: CoreError) -> Failure {
+        Error::Core(e).into()
     }
 }
 
@@ -384,7 +364,7 @@ impl Jobs {
     ) -> std::result::Result<RunResult, Failure> {
         let prep = self.prepare(job).await?;
         if job.cancel_requested == 1 {
-            return Err(Error::Cancelled.into());
+            return Err(Error::Core(CoreError::Cancelled).into());
         }
         if let Some(n) = prep.tiles {
             return self.run_tiles(job, n, prep, stop, lost).await;
@@ -406,7 +386,7 @@ impl Jobs {
             .store
             .plot(&job.plot_id)
             .await?
-            .ok_or_else(|| Error::NotFound(format!("plot {}", job.plot_id)))?;
+            .ok_or_else(|| Error::from(CoreError::NotFound(format!("plot {}", job.plot_id))))?;
         let mut meta = plot.meta()?;
         let overrides: Option<serde_json::Value> = job
             .overrides_json
@@ -512,7 +492,7 @@ impl Jobs {
                         "the job was taken over by another worker; these results are dropped"
                     );
                 }
-                Err(e @ Error::Internal(_)) => break e,
+                Err(e @ Error::Core(CoreError::Internal(_))) => break e,
                 Err(e) if Instant::now() >= deadline => break e,
                 Err(e) => {
                     tracing::warn!(error = %e, retry_in = ?delay, "storing the results failed; retrying");

@@ -14,7 +14,7 @@ use tracing::Instrument;
 
 use super::worker::{Task, TileResult};
 use super::{Failure, Jobs, Prepared, RunResult, read_result};
-use crate::error::Error;
+use crate::error::{CoreError, Error};
 use crate::store::{Beat, JobRow, TileClaim, TileRow};
 
 type Outcome<T> = std::result::Result<T, Failure>;
@@ -63,7 +63,7 @@ impl Jobs {
     ) -> Outcome<RunResult> {
         let rows = loop {
             if cancelled.load(Ordering::Relaxed) {
-                return Err(Error::Cancelled.into());
+                return Err(Error::Core(CoreError::Cancelled).into());
             }
             if lost.load(Ordering::Relaxed) {
                 return Err(Failure::failed("the job was taken over by another worker"));
@@ -202,7 +202,7 @@ impl Jobs {
             .store
             .job(&t.job_id)
             .await?
-            .ok_or_else(|| Error::NotFound(format!("job {}", t.job_id)))?;
+            .ok_or_else(|| Error::from(CoreError::NotFound(format!("job {}", t.job_id))))?;
         let mut prep = self.prepare(&job).await?;
         prep.request.task = Task::Tile(t.tile as usize);
         let (store, claim) = (self.store.clone(), t.clone());

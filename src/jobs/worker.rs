@@ -15,7 +15,7 @@ use tokio::sync::Notify;
 
 use super::{Failure, RunResult};
 use crate::app::{self, RunPlan};
-use crate::error::{Error, Result};
+use crate::error::{CoreError, Error, Result};
 use crate::io;
 use crate::pipeline::{Hooks, Runner};
 use crate::plot::PlotMeta;
@@ -261,7 +261,7 @@ where
     };
     let last_words = tail.await.unwrap_or_default();
     if cancelled {
-        return Err(Error::Cancelled.into());
+        return Err(Error::Core(CoreError::Cancelled).into());
     }
     let status =
         status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
@@ -379,6 +379,7 @@ pub fn child_main(dir: &Path) -> i32 {
     };
     let mut runner = Runner::new(&hooks);
     match RunPlan::resolve(&req.meta, req.overrides.as_ref(), None)
+        .map_err(Error::from)
         .and_then(|plan| perform(&req, &plan, &wood, &mut runner))
         .and_then(|b| write_atomic(&dir.join("result.json"), &b))
     {
@@ -437,9 +438,14 @@ fn perform(
 fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::biomass::WoodDensity> {
     let own = dir.join("wood.csv");
     if own.is_file() {
-        return io::tables::wood_density_bytes(&std::fs::read(own)?, "plot upload");
+        return Ok(io::tables::wood_density_bytes(
+            &std::fs::read(own)?,
+            "plot upload",
+        )?);
     }
-    io::tables::wood_density_or_empty(req.wood_density.as_deref())
+    Ok(io::tables::wood_density_or_empty(
+        req.wood_density.as_deref(),
+    )?)
 }
 
 fn fail(dir: &Path, e: &Error) -> i32 {
@@ -447,7 +453,7 @@ fn fail(dir: &Path, e: &Error) -> i32 {
     eprintln!("job failed: {e}");
     let body = WorkerError {
         message: e.to_string(),
-        cancelled: matches!(e, Error::Cancelled),
+        cancelled: matches!(e, Error::Core(CoreError::Cancelled)),
     };
     let _ = serde_json::to_vec(&body)
         .map_err(Error::from)

@@ -130,7 +130,7 @@ impl Blobs {
         let size = store
             .head(&key)
             .await
-            .map_err(|e| Error::Io(std::io::Error::other(format!("{location}: {e}"))))?
+            .map_err(|e| Error::from(std::io::Error::other(format!("{location}: {e}"))))?
             .size;
         if tokio::fs::metadata(&dest)
             .await
@@ -162,7 +162,7 @@ impl Blobs {
         let listed = store
             .list_with_delimiter(Some(&key(prefix, dir)))
             .await
-            .map_err(|e| Error::Io(std::io::Error::other(format!("{url}/{dir}: {e}"))))?;
+            .map_err(|e| Error::from(std::io::Error::other(format!("{url}/{dir}: {e}"))))?;
         let mut names: Vec<String> = listed
             .objects
             .iter()
@@ -177,7 +177,8 @@ impl Blobs {
         let Some((store, key)) = self.key_of(location) else {
             return Err(Error::internal(format!("{location} is not in the bucket")));
         };
-        let fail = |e: object_store::Error| Error::Io(std::io::Error::other(format!("{key}: {e}")));
+        let fail =
+            |e: object_store::Error| Error::from(std::io::Error::other(format!("{key}: {e}")));
         let size = store.head(&key).await.map_err(fail)?.size;
         let mut at = 0u64;
         while at < size {
@@ -209,7 +210,7 @@ fn key(prefix: &str, name: &str) -> Key {
 
 /// Sends `src` to `key`: one request for a small file, parts of [`CHUNK`] otherwise.
 async fn upload(store: &AmazonS3, src: &Path, key: &Key) -> Result<()> {
-    let fail = |e: object_store::Error| Error::Io(std::io::Error::other(format!("{key}: {e}")));
+    let fail = |e: object_store::Error| Error::from(std::io::Error::other(format!("{key}: {e}")));
     let len = tokio::fs::metadata(src).await?.len();
     if len <= CHUNK as u64 {
         let bytes = tokio::fs::read(src).await?;
@@ -262,7 +263,7 @@ async fn fetch(store: &AmazonS3, key: &Key, size: u64, dest: &Path) -> Result<()
             Ok(b) => b,
             Err(e) => {
                 let _ = tokio::fs::remove_file(&tmp).await;
-                return Err(Error::Io(std::io::Error::other(format!("{key}: {e}"))));
+                return Err(Error::from(std::io::Error::other(format!("{key}: {e}"))));
             }
         };
         out.write_all(&bytes).await?;

@@ -18,9 +18,32 @@ use utoipa::ToSchema;
 pub mod blobs;
 
 use crate::error::{Error, Result};
-use crate::jobs::RunResult;
-use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
+use crate::io::report::Figures;
+use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 use crate::plot::PlotMeta;
+
+/// What a run stores: an [`Output`](crate::pipeline::Output) without its rasters and point clouds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunResult {
+    pub trees: Vec<TreeRow>,
+    pub qsm: Vec<TreeQsm>,
+    pub curves: Vec<CurveRow>,
+    pub summary: PlotSummary,
+    /// What the run's report draws beyond these tables.
+    pub figures: Figures,
+}
+
+impl From<Output> for RunResult {
+    fn from(o: Output) -> RunResult {
+        RunResult {
+            figures: Figures::of(&o),
+            trees: o.trees,
+            qsm: o.qsm,
+            curves: o.curves,
+            summary: o.summary,
+        }
+    }
+}
 
 /// The database: the only module that holds SQL.
 #[derive(Clone)]

@@ -1,0 +1,44 @@
+//! The quality flags of a tree: why a number deserves a second look. Stages raise them; the
+//! report carries them.
+use serde::{Deserialize, Serialize};
+
+/// A quality flag of a tree: why a number deserves a second look.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Flag {
+    /// The breast-height circle covers less than `dbh.min_arc_deg` of arc.
+    LowArc,
+    /// Its RMSE is above `dbh.max_rmse_frac` of the radius.
+    HighRmse,
+    /// Fewer than `dbh.min_points` inliers.
+    FewPoints,
+    /// The stem leans more than `dbh.leaning_flag_deg`.
+    Leaning,
+    /// The stem stands outside the plot geometry (kept, not counted).
+    OutsidePlot,
+    /// The tree's top touches another tree's points: where one crown ends is uncertain.
+    TopOccluded,
+    /// Too few points of its own at the top: the height is the canopy model's.
+    HeightFromChm,
+}
+
+impl Flag {
+    /// The name used in CSV and the database.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Flag::LowArc => "low_arc",
+            Flag::HighRmse => "high_rmse",
+            Flag::FewPoints => "few_points",
+            Flag::Leaning => "leaning",
+            Flag::OutsidePlot => "outside_plot",
+            Flag::TopOccluded => "top_occluded",
+            Flag::HeightFromChm => "height_from_chm",
+        }
+    }
+
+    /// `|`-joined names, as CSV and the database hold them.
+    pub fn join(flags: &[Flag]) -> String {
+        flags.iter().map(Flag::as_str).collect::<Vec<_>>().join("|")
+    }
+}

@@ -1,0 +1,746 @@
+//! Ground filtering (cloth simulation, Zhang et al. 2016; or a hierarchical lowest-point TIN
+//! densification), DTM raster from a TIN of ground points (spade), heights above ground,
+//! DSM and canopy height model.
+mod ptd;
+mod qc;
+
+pub use ptd::PtdParams;
+pub use qc::{DtmQc, DtmQcParams};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
+
+use super::runner::StageMetrics;
+use super::stage::{Merge, Scope, Spec, Stage};
+use crate::cloud::{Cloud, class};
+use crate::error::{Error, Result};
+use crate::geometry::raster::Raster;
+use crate::params::check::Check;
+
+/// Which ground filter runs, each with its own parameters (`"method"` names it).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(tag = "method", rename_all = "snake_case")]
+pub enum GroundFilter {
+    /// Chosen from the data: the cloth where the lowest surface is densely sampled
+    /// (terrestrial and handheld scans), TIN densification where it is sparse (airborne).
+    Auto(AutoFilterParams),
+    /// Cloth simulation filter (Zhang et al. 2016).
+    Csf(CsfParams),
+    /// Hierarchical lowest-point grid with TIN densification.
+    Hierarchical(HierarchicalParams),
+    /// Progressive TIN densification (Axelsson 2000).
+    Ptd(PtdParams),
+}
+
+impl Default for GroundFilter {
+    fn default() -> Self {
+        GroundFilter::Auto(AutoFilterParams::default())
+    }
+}
+
+/// The two filters `auto` chooses between, and the density that decides.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct AutoFilterParams {
+    pub csf: CsfParams,
+    pub ptd: PtdParams,
+    /// Points per occupied 0.5 m column (median) from which the cloud counts as dense.
+    pub dense_points_per_column: f64,
+}
+
+impl Default for AutoFilterParams {
+    fn default() -> Self {
+        AutoFilterParams {
+            csf: CsfParams::default(),
+            ptd: PtdParams::default(),
+            dense_points_per_column: 20.0,
+        }
+    }
+}
+
+/// Where the ground points come from.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum GroundSource {
+    /// The input's ground class (2) when it has one, checked against the filter's result;
+    /// the filter otherwise.
+    #[default]
+    Auto,
+    /// Always the ground filter.
+    Compute,
+    /// Always the input's ground class (an error when it has none).
+    Input,
+}
+
+/// Cloth simulation: the cloud turned upside down, a cloth falls onto it.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct CsfParams {
+    /// Cloth grid spacing (m).
+    pub cloth_resolution_m: f64,
+    /// Rigidness 1 (steep terrain) … 3 (flat terrain): constraint passes per step.
+    pub rigidness: u32,
+    /// Integration time step.
+    pub time_step: f64,
+    /// Maximum iterations.
+    pub iterations: u32,
+    /// Snap movable cloth particles next to fixed ones on steep slopes.
+    pub slope_smooth: bool,
+    /// The cloth stops at the point this share up each cell's height order, not at the
+    /// lowest: stray low points left by the noise filter cannot pull it down.
+    pub target_share: f64,
+}
+
+impl Default for CsfParams {
+    fn default() -> Self {
+        CsfParams {
+            cloth_resolution_m: 0.5,
+            rigidness: 2,
+            time_step: 0.65,
+            iterations: 500,
+            slope_smooth: true,
+            target_share: 0.02,
+        }
+    }
+}
+
+impl CsfParams {
+    fn validate(&self, c: &mut Check) {
+        c.range(
+            "ground.filter.cloth_resolution_m",
+            self.cloth_resolution_m,
+            0.05,
+            10.0,
+        );
+        c.count("ground.filter.rigidness", self.rigidness as usize, 1, 3);
+        c.range("ground.filter.time_step", self.time_step, 0.01, 2.0);
+        c.count(
+            "ground.filter.iterations",
+            self.iterations as usize,
+            1,
+            10_000,
+        );
+        c.range("ground.filter.target_share", self.target_share, 0.0, 0.5);
+    }
+}
+
+/// Hierarchical lowest points: a coarse grid's lowest points, densified by ever finer grids.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct HierarchicalParams {
+    /// Coarsest cell (m).
+    pub coarse_cell_m: f64,
+}
+
+impl Default for HierarchicalParams {
+    fn default() -> Self {
+        HierarchicalParams { coarse_cell_m: 4.0 }
+    }
+}
+
+/// Ground filter and terrain rasters.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundParams {
+    pub source: GroundSource,
+    pub filter: GroundFilter,
+    pub qc: DtmQcParams,
+    /// Points within this height of the cloth (or TIN) are ground (m).
+    pub class_threshold_m: f64,
+    /// DTM raster cell (m).
+    pub dtm_cell_m: f64,
+    /// DSM / CHM raster cell (m).
+    pub dsm_cell_m: f64,
+    /// Without terrain (DTM coverage below `fallback_coverage`), the lowest points are the
+    /// ground: a segmented single tree (the `single_tree` preset).
+    pub stem_base_fallback: bool,
+    /// Share of DTM cells holding ground below which the stem-base fallback applies.
+    pub fallback_coverage: f64,
+}
+
+impl Default for GroundParams {
+    fn default() -> Self {
+        GroundParams {
+            source: GroundSource::Auto,
+            filter: GroundFilter::default(),
+            qc: DtmQcParams::default(),
+            class_threshold_m: 0.25,
+            dtm_cell_m: 0.25,
+            dsm_cell_m: 0.25,
+            stem_base_fallback: false,
+            fallback_coverage: 0.3,
+        }
+    }
+}
+
+impl GroundParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        match &self.filter {
+            GroundFilter::Auto(a) => {
+                a.csf.validate(c);
+                a.ptd.validate(c);
+                c.range(
+                    "ground.filter.dense_points_per_column",
+                    a.dense_points_per_column,
+                    0.0,
+                    1e6,
+                );
+            }
+            GroundFilter::Csf(p) => p.validate(c),
+            GroundFilter::Hierarchical(p) => {
+                c.range("ground.filter.coarse_cell_m", p.coarse_cell_m, 0.2, 100.0)
+            }
+            GroundFilter::Ptd(p) => p.validate(c),
+        }
+        self.qc.validate(c);
+        c.range(
+            "ground.class_threshold_m",
+            self.class_threshold_m,
+            0.01,
+            5.0,
+        );
+        c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
+        c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
+        c.range("ground.fallback_coverage", self.fallback_coverage, 0.0, 1.0);
+    }
+}
+
+/// Largest raster (cells) a plot may need: 4 × 10⁸ cells of f32 is 1.6 GB.
+const MAX_CELLS: f64 = 4e8;
+
+pub struct Ground {
+    /// Vertices of the convex hull of the ground points (local m): its area is the plot area
+    /// when no geometry is given; tiles' hulls join into the plot's.
+    pub ground_hull: Vec<(f64, f64)>,
+    /// Height above ground per point (m).
+    pub hag: Vec<f32>,
+    pub dtm: Raster,
+    pub dsm: Raster,
+    pub chm: Raster,
+}
+
+impl StageMetrics for GroundMetrics {
+    fn points_out(&self) -> usize {
+        self.ground_points
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct GroundMetrics {
+    pub method: String,
+    pub ground_points: usize,
+    /// Share of DTM cells holding a ground point before interpolation.
+    pub dtm_coverage: f64,
+    pub cloth_iterations: u32,
+    /// True when no terrain was found and the stem base was used as ground.
+    pub flat_base: bool,
+    /// The terrain QC (the summary's `dtm` block).
+    pub qc: DtmQc,
+}
+
+pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
+    let (lo, hi) = cloud
+        .bounds()
+        .ok_or_else(|| Error::stage("ground", "empty cloud"))?;
+    let cloth = match &p.filter {
+        GroundFilter::Auto(a) => a.csf.cloth_resolution_m.min(a.ptd.candidate_cell_m),
+        GroundFilter::Csf(c) => c.cloth_resolution_m,
+        GroundFilter::Hierarchical(_) => f64::INFINITY,
+        GroundFilter::Ptd(p) => p.candidate_cell_m,
+    };
+    let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
+    let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
+    if cells > MAX_CELLS {
+        return Err(Error::stage(
+            "ground",
+            format!(
+                "the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes",
+                hi[0] - lo[0],
+                hi[1] - lo[1]
+            ),
+        ));
+    }
+    let mut metrics = GroundMetrics::default();
+    let input_ground = cloud.class.iter().filter(|c| **c == class::GROUND).count();
+    let has_input = input_ground >= 100.max(cloud.len() / 200);
+    let use_input = match p.source {
+        GroundSource::Input if !has_input => {
+            return Err(Error::stage(
+                "ground",
+                format!(
+                    "ground.source is \"input\" but the scan holds {input_ground} ground-class points"
+                ),
+            ));
+        }
+        GroundSource::Input => true,
+        GroundSource::Auto => has_input,
+        GroundSource::Compute => false,
+    };
+    let mut dtm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.dtm_cell_m as f32);
+    let computed = filter(cloud, p, lo, hi, &mut metrics);
+    let mut is_ground = if use_input {
+        // Checked against the filter: the input's classification may be wrong.
+        let mut own = dtm.clone();
+        tin_dtm(cloud, &computed, &mut own);
+        let input: Vec<bool> = cloud.class.iter().map(|c| *c == class::GROUND).collect();
+        let (coverage, backed) = tin_dtm(cloud, &input, &mut dtm);
+        metrics.dtm_coverage = coverage;
+        let (rmse, within) = qc::compare(&own, &dtm, &backed);
+        metrics.qc.input_rmse_m = Some(rmse);
+        metrics.qc.input_within_0_5 = Some(within);
+        metrics.qc.source = "input".into();
+        input
+    } else {
+        metrics.qc.source = "computed".into();
+        computed
+    };
+    if !use_input {
+        metrics.dtm_coverage = tin_dtm(cloud, &is_ground, &mut dtm).0;
+    }
+    if p.stem_base_fallback && metrics.dtm_coverage < p.fallback_coverage {
+        // A segmented tree without terrain: the stem base is the ground.
+        let base = low_percentile(cloud, 0.002);
+        dtm.data.iter_mut().for_each(|v| *v = base);
+        is_ground = cloud
+            .xyz
+            .iter()
+            .map(|q| q[2] - base < p.class_threshold_m as f32)
+            .collect();
+        metrics.flat_base = true;
+    }
+    metrics.ground_points = is_ground.iter().filter(|g| **g).count();
+    if metrics.ground_points == 0 {
+        return Err(Error::stage("ground", "no ground points found"));
+    }
+    let mut qc = qc::assess(cloud, &is_ground, &dtm, &p.qc);
+    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (
+        std::mem::take(&mut metrics.qc.source),
+        metrics.method.clone(),
+        metrics.qc.input_rmse_m,
+        metrics.qc.input_within_0_5,
+    );
+    if metrics.flat_base {
+        // A lone tree's base is its ground by definition: coverage says nothing.
+        qc.reasons.clear();
+        qc.pass = true;
+    }
+    if qc.input_within_0_5.is_some_and(|w| w < 0.9) {
+        qc.reasons.push(format!("the computed terrain and the input's ground class disagree: {:.0} % of cells within 0.5 m, RMSE {:.2} m", 100.0 * qc.input_within_0_5.unwrap_or(0.0), qc.input_rmse_m.unwrap_or(0.0)));
+    }
+    metrics.qc = qc;
+    let hag: Vec<f32> = cloud
+        .xyz
+        .par_iter()
+        .map(|q| q[2] - dtm.sample(q[0], q[1]))
+        .collect();
+    let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
+    let ground_hull = ground_hull(cloud, &is_ground);
+    drop(is_ground);
+    Ok((
+        Ground {
+            ground_hull,
+            hag,
+            dtm,
+            dsm,
+            chm,
+        },
+        metrics,
+    ))
+}
+
+/// The ground filter's classification (the method used goes into `m`).
+fn filter(
+    cloud: &Cloud,
+    p: &GroundParams,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    m: &mut GroundMetrics,
+) -> Vec<bool> {
+    let t = p.class_threshold_m as f32;
+    let (filter, auto) = match &p.filter {
+        GroundFilter::Auto(a) if dense(cloud, lo, hi) >= a.dense_points_per_column => {
+            (GroundFilter::Csf(a.csf.clone()), "auto:")
+        }
+        GroundFilter::Auto(a) => (GroundFilter::Ptd(a.ptd.clone()), "auto:"),
+        other => (other.clone(), ""),
+    };
+    let (name, ground) = match &filter {
+        GroundFilter::Csf(c) => {
+            let (g, it) = csf(cloud, c, t, lo, hi);
+            m.cloth_iterations = it;
+            ("csf", g)
+        }
+        GroundFilter::Hierarchical(h) => (
+            "hierarchical",
+            hierarchical(cloud, h, t, p.dtm_cell_m, lo, hi),
+        ),
+        GroundFilter::Ptd(d) => {
+            let (surface, rounds) = ptd::surface(cloud, d, lo, hi);
+            m.cloth_iterations = rounds as u32;
+            (
+                "ptd",
+                cloud
+                    .xyz
+                    .par_iter()
+                    .map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t)
+                    .collect(),
+            )
+        }
+        GroundFilter::Auto(_) => ("auto", vec![false; cloud.len()]),
+    };
+    m.method = format!("{auto}{name}");
+    ground
+}
+
+/// Median points per occupied 0.5 m column: how densely the scan samples the ground.
+fn dense(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3]) -> f64 {
+    let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], 0.5);
+    let mut count = vec![0u32; grid.data.len()];
+    for q in &cloud.xyz {
+        let (i, j) = grid.index(q[0], q[1]);
+        count[j * grid.nx + i] += 1;
+    }
+    let mut occupied: Vec<u32> = count.into_iter().filter(|c| *c > 0).collect();
+    if occupied.is_empty() {
+        return 0.0;
+    }
+    let mid = occupied.len() / 2;
+    *occupied.select_nth_unstable(mid).1 as f64
+}
+
+/// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
+/// is the hull of all), so no copy of all ground points is ever held.
+fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> Vec<(f64, f64)> {
+    let mut vertices: Vec<(f64, f64)> = Vec::new();
+    for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
+        let mut pts: Vec<(f64, f64)> = xyz
+            .iter()
+            .zip(g)
+            .filter(|(_, g)| **g)
+            .map(|(p, _)| (p[0] as f64, p[1] as f64))
+            .collect();
+        vertices.extend(crate::geometry::hull::hull(&mut pts));
+    }
+    crate::geometry::hull::hull(&mut vertices)
+}
+
+fn low_percentile(cloud: &Cloud, q: f64) -> f32 {
+    let mut z: Vec<f32> = cloud.xyz.iter().map(|p| p[2]).collect();
+    let k = ((z.len() as f64 * q) as usize).min(z.len() - 1);
+    let (_, v, _) = z.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *v
+}
+
+/// Per cell the point `share` up the cell's height order (the lowest for 0; NaN where empty).
+fn low_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32, share: f64) -> Raster {
+    if share <= 0.0 {
+        return lowest_grid(cloud, lo, hi, cell);
+    }
+    let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
+    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); r.data.len()];
+    for q in &cloud.xyz {
+        let (i, j) = r.index(q[0], q[1]);
+        cols[j * r.nx + i].push(q[2]);
+    }
+    r.data = cols
+        .into_par_iter()
+        .map(|mut z| {
+            if z.is_empty() {
+                return f32::NAN;
+            }
+            let k = ((share * z.len() as f64).floor() as usize).min(z.len() - 1);
+            *z.select_nth_unstable_by(k, f32::total_cmp).1
+        })
+        .collect();
+    r
+}
+
+/// Lowest point per cell (NaN where empty).
+fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
+    let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
+    for q in &cloud.xyz {
+        let (i, j) = r.index(q[0], q[1]);
+        let v = r.get(i, j);
+        if !(v <= q[2]) {
+            r.set(i, j, q[2]);
+        }
+    }
+    r
+}
+
+/// Cloth simulation on the upside-down cloud. Returns the ground mask and iterations used.
+fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
+    let cell = p.cloth_resolution_m as f32;
+    let mut floor = low_grid(cloud, lo, hi, cell, p.target_share);
+    floor.fill_holes();
+    // Inverted frame: height' = −z, the cloth falls from above onto the lowest points.
+    let target: Vec<f32> = floor.data.iter().map(|z| -z).collect();
+    let (nx, ny) = (floor.nx, floor.ny);
+    let top = target.iter().copied().fold(f32::MIN, f32::max) + 1.0;
+    let mut pos = vec![top; nx * ny];
+    let mut prev = pos.clone();
+    let mut movable = vec![true; nx * ny];
+    let gravity = 0.2 * (p.time_step * p.time_step) as f32;
+    let damping = 0.01f32;
+    let mut it = 0;
+    while it < p.iterations {
+        it += 1;
+        let mut max_step = 0f32;
+        for c in 0..nx * ny {
+            if movable[c] {
+                let next = pos[c] + (pos[c] - prev[c]) * (1.0 - damping) - gravity;
+                prev[c] = pos[c];
+                pos[c] = next;
+            }
+        }
+        for _ in 0..p.rigidness.max(1) {
+            relax(&mut pos, &movable, nx, ny);
+        }
+        for c in 0..nx * ny {
+            if movable[c] {
+                if pos[c] <= target[c] {
+                    pos[c] = target[c];
+                    movable[c] = false;
+                }
+                max_step = max_step.max((pos[c] - prev[c]).abs());
+            }
+        }
+        if it > 10 && (max_step < 0.005 || !movable.iter().any(|m| *m)) {
+            break;
+        }
+    }
+    if p.slope_smooth {
+        smooth_slopes(&mut pos, &mut movable, &target, nx, ny, cell);
+    }
+    let cloth = Raster {
+        data: pos.iter().map(|v| -v).collect(),
+        ..floor
+    };
+    let ground = cloud
+        .xyz
+        .par_iter()
+        .map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t)
+        .collect();
+    (ground, it)
+}
+
+/// One pass of spring constraints: each movable particle moves half-way to its neighbours' mean.
+fn relax(pos: &mut [f32], movable: &[bool], nx: usize, ny: usize) {
+    let old = pos.to_vec();
+    for j in 0..ny {
+        for i in 0..nx {
+            let c = j * nx + i;
+            if !movable[c] {
+                continue;
+            }
+            let (mut s, mut n) = (0.0, 0.0);
+            for (di, dj) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                let (a, b) = (i as i64 + di, j as i64 + dj);
+                if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                    s += old[b as usize * nx + a as usize];
+                    n += 1.0;
+                }
+            }
+            if n > 0.0 {
+                pos[c] = 0.5 * old[c] + 0.5 * s / n;
+            }
+        }
+    }
+}
+
+/// CSF slope post-processing: a movable particle next to a fixed one whose own target is
+/// within one cell-slope of it is dropped onto its target (steep terrain the stiff cloth bridged).
+fn smooth_slopes(
+    pos: &mut [f32],
+    movable: &mut [bool],
+    target: &[f32],
+    nx: usize,
+    ny: usize,
+    cell: f32,
+) {
+    let limit = cell; // 45° between neighbouring particles
+    let mut changed = true;
+    while changed {
+        changed = false;
+        for j in 0..ny {
+            for i in 0..nx {
+                let c = j * nx + i;
+                if !movable[c] {
+                    continue;
+                }
+                let near_fixed = [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)]
+                    .iter()
+                    .any(|(di, dj)| {
+                        let (a, b) = (i as i64 + di, j as i64 + dj);
+                        a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny && {
+                            let n = b as usize * nx + a as usize;
+                            !movable[n] && (target[c] - pos[n]).abs() < limit
+                        }
+                    });
+                if near_fixed {
+                    pos[c] = target[c];
+                    movable[c] = false;
+                    changed = true;
+                }
+            }
+        }
+    }
+}
+
+/// Hierarchical filter: lowest points of a coarse grid seed a TIN, which is densified by the
+/// lowest points of ever finer grids that lie close to it.
+fn hierarchical(
+    cloud: &Cloud,
+    p: &HierarchicalParams,
+    t: f32,
+    dtm_cell_m: f64,
+    lo: [f32; 3],
+    hi: [f32; 3],
+) -> Vec<bool> {
+    let mut cell = p.coarse_cell_m as f32;
+    let mut surface = lowest_grid(cloud, lo, hi, cell);
+    surface.fill_holes();
+    let finest = (dtm_cell_m as f32 * 2.0).max(0.2);
+    while cell / 2.0 >= finest {
+        cell /= 2.0;
+        let lowest = lowest_grid(cloud, lo, hi, cell);
+        let mut next = lowest.clone();
+        for j in 0..next.ny {
+            for i in 0..next.nx {
+                let v = lowest.get(i, j);
+                let (x, y) = lowest.center(i, j);
+                let expect = surface.sample(x, y);
+                // Accept a lower point freely, a higher one only within a 45° rise of the cell.
+                if !(v.is_finite() && v - expect < t + cell) {
+                    next.set(i, j, f32::NAN);
+                }
+            }
+        }
+        if next.filled_fraction() == 0.0 {
+            break;
+        }
+        next.fill_holes();
+        surface = next;
+    }
+    cloud
+        .xyz
+        .par_iter()
+        .map(|q| (q[2] - surface.sample(q[0], q[1])).abs() < t)
+        .collect()
+}
+
+/// A TIN vertex: plan position and height (the DTM's and the TIN densification's).
+struct Vertex {
+    pos: Point2<f64>,
+    z: f64,
+}
+
+impl HasPosition for Vertex {
+    type Scalar = f64;
+    fn position(&self) -> Point2<f64> {
+        self.pos
+    }
+}
+
+/// Fills `dtm` by barycentric interpolation of a TIN through one ground point per cell (the
+/// point of median height, which stays unbiased on slopes). Returns the share of cells that
+/// held ground.
+fn tin_dtm(cloud: &Cloud, is_ground: &[bool], dtm: &mut Raster) -> (f64, Vec<bool>) {
+    let mut cells: Vec<(usize, u32)> = cloud
+        .xyz
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| is_ground[*i])
+        .map(|(i, q)| {
+            let (a, b) = dtm.index(q[0], q[1]);
+            (b * dtm.nx + a, i as u32)
+        })
+        .collect();
+    cells.sort_unstable_by(|x, y| {
+        x.0.cmp(&y.0)
+            .then(cloud.xyz[x.1 as usize][2].total_cmp(&cloud.xyz[y.1 as usize][2]))
+            .then(x.1.cmp(&y.1))
+    });
+    let mut verts = Vec::new();
+    let mut start = 0;
+    while start < cells.len() {
+        let mut end = start;
+        while end < cells.len() && cells[end].0 == cells[start].0 {
+            end += 1;
+        }
+        let q = cloud.xyz[cells[(start + end) / 2].1 as usize];
+        verts.push(Vertex {
+            pos: Point2::new(q[0] as f64, q[1] as f64),
+            z: q[2] as f64,
+        });
+        start = end;
+    }
+    let coverage = verts.len() as f64 / dtm.data.len() as f64;
+    dtm.data.iter_mut().for_each(|v| *v = f32::NAN);
+    if verts.len() >= 3 {
+        if let Ok(tin) = DelaunayTriangulation::<Vertex>::bulk_load_stable(verts) {
+            let bary = tin.barycentric();
+            for j in 0..dtm.ny {
+                for i in 0..dtm.nx {
+                    let (x, y) = dtm.center(i, j);
+                    if let Some(z) =
+                        bary.interpolate(|v| v.data().z, Point2::new(x as f64, y as f64))
+                    {
+                        dtm.set(i, j, z as f32);
+                    }
+                }
+            }
+        }
+    } else if let Some(v) = verts.first() {
+        dtm.data.iter_mut().for_each(|c| *c = v.z as f32);
+    }
+    let backed = dtm.data.iter().map(|v| v.is_finite()).collect();
+    dtm.fill_holes();
+    (coverage, backed)
+}
+
+/// DSM (highest point per cell, local z) and CHM (highest height above ground per cell).
+fn canopy(cloud: &Cloud, hag: &[f32], cell: f32, lo: [f32; 3], hi: [f32; 3]) -> (Raster, Raster) {
+    let mut dsm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
+    let mut chm = dsm.clone();
+    for (q, h) in cloud.xyz.iter().zip(hag) {
+        let (i, j) = dsm.index(q[0], q[1]);
+        if !(dsm.get(i, j) >= q[2]) {
+            dsm.set(i, j, q[2]);
+        }
+        if !(chm.get(i, j) >= *h) {
+            chm.set(i, j, h.max(0.0));
+        }
+    }
+    (dsm, chm)
+}
+
+/// The terrain stage: ground points, DTM, DSM, CHM, heights above ground, terrain QC.
+pub struct GroundStage;
+
+impl Stage for GroundStage {
+    const SPEC: Spec = Spec {
+        name: "ground",
+        scope: Scope::Tile,
+        share: 0.20,
+        output: "ground classes, DTM/DSM/CHM, heights above ground, terrain QC",
+        merge: Merge::ByCore,
+    };
+    type Params<'a> = &'a GroundParams;
+    type Input<'a> = &'a Cloud;
+    type Output = Ground;
+    type Metrics = GroundMetrics;
+    fn params(all: &crate::params::Params) -> &GroundParams {
+        &all.ground
+    }
+    fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
+        run(cloud, p)
+    }
+}

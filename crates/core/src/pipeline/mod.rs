@@ -1,0 +1,264 @@
+//! The pure processing chain: cloud + run plan → trees, stem curves, rasters, plot summary and
+//! per-stage metrics. No files, no database: callers do the I/O. Each stage is a function of
+//! its input and its own parameters returning its output and typed metrics; [`Runner`] times
+//! and records them, and [`report`] turns their outputs into what a run reports.
+pub mod biomass;
+pub mod clean;
+pub mod dbh;
+pub mod flag;
+pub mod ground;
+pub mod height;
+pub mod leafwood;
+pub mod noise;
+pub mod plan;
+pub mod qsm;
+pub mod register;
+pub mod report;
+pub mod runner;
+pub mod segment;
+pub mod stage;
+pub mod stems;
+pub mod tiles;
+pub mod trees;
+pub mod validate;
+
+pub use report::{
+    Classified, CrossSection, CurveRow, Flag, InputFile, Output, PlotStatus, PlotSummary, TreeQsm,
+    TreeRow,
+};
+pub use runner::{Hooks, Observer, Runner, StageMetrics, StageReport};
+pub use stage::{CHAIN, Merge, Scope, Spec, Stage};
+
+use crate::cloud::Cloud;
+use crate::error::{Error, Result};
+use crate::params::provenance::Provenance;
+use biomass::{BiomassInput, BiomassStage, TreeInput, WoodDensity};
+use clean::CleanStage;
+use dbh::DbhStage;
+use ground::GroundStage;
+use height::HeightStage;
+use plan::RunPlan;
+use register::RegisterStage;
+use stems::StemsStage;
+use trees::{QsmStage, SegmentStage};
+
+/// Runs every stage after reading; consumes the cloud so its memory is freed once subsampled.
+pub fn run(
+    mut cloud: Cloud,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<Output> {
+    let p = &plan.params;
+    if !p.segment.export_points {
+        // Only exported clouds show intensity, time and colour; the stages never read them
+        // (`app::process` does not read them then; a caller's cloud may carry them).
+        cloud.attrs = crate::cloud::Attrs::default();
+    }
+    let n_in = cloud.len();
+    run.enter(Scope::Plot);
+    let scans = cloud.scan.iter().any(|s| Some(s) != cloud.scan.first());
+    let (cloud, registration) = if plan.registers(if scans { 2 } else { 1 }) {
+        let (c, r) = run.run::<RegisterStage>((cloud, &plan.control), p, n_in)?;
+        (c, Some(r))
+    } else {
+        (cloud, None)
+    };
+    let tiles = tiles::plan(&cloud, &p.tiles);
+    let origin = cloud.origin;
+    let part = if tiles.is_empty() {
+        analyse(cloud, plan, run)?
+    } else {
+        let mut parts = Vec::with_capacity(tiles.len());
+        for (k, tile) in tiles.iter().enumerate() {
+            let piece = tiles::cut(&cloud, tile, &p.tiles);
+            if !piece.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
+                // Nothing of the plot in this core (an irregular outline): no tile to run.
+                continue;
+            }
+            let part = tracing::info_span!("tile", tile = k, of = tiles.len())
+                .in_scope(|| analyse(piece, plan, run))?;
+            parts.push((*tile, part));
+        }
+        drop(cloud);
+        tiles::merge(parts, origin)
+    };
+    finish(part, n_in, origin, registration, plan, wood, run)
+}
+
+/// The plot from its analysed part (the whole cloud, or the merged tiles): area, carbon with
+/// its Monte Carlo, stand figures, status and the summary.
+pub(crate) fn finish(
+    part: tiles::Part,
+    n_in: usize,
+    origin: [f64; 3],
+    registration: Option<register::RegistrationReport>,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<Output> {
+    let p = &plan.params;
+    let tiles::Part {
+        mut trees,
+        curves,
+        qsm,
+        sections,
+        tree_points,
+        classified,
+        dtm,
+        dsm,
+        chm,
+        noise,
+        qc,
+        mut hull,
+        band_points,
+        crashed,
+    } = part;
+    let hull_m2 = crate::geometry::hull::hull_area(&mut hull);
+    let band = band_points as f64 / hull_m2.max(1.0) / 2.0;
+    let (area_ha, area_source) = report::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
+    run.enter(Scope::Merged);
+    let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
+    let input = BiomassInput {
+        trees: &inputs,
+        area_ha: area_ha.unwrap_or(f64::NAN),
+        forest: plan.plot.forest_type,
+        default_species: plan.plot.default_species.as_deref(),
+        wood,
+    };
+    let ((carbon, plot_carbon), _) = run.run::<BiomassStage>(input, p, trees.len())?;
+    for (t, c) in trees.iter_mut().zip(carbon) {
+        t.carbon = c;
+    }
+    let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
+    let (status, reason) = report::status(&qc, &trees, band);
+    if let Some(r) = &reason {
+        tracing::warn!(
+            status = status.as_str(),
+            reason = r.as_str(),
+            "plot not measurable"
+        );
+    }
+    let summary = PlotSummary {
+        plot: plan.plot.name.clone(),
+        crs: plan.plot.crs.clone(),
+        trees: trees.len(),
+        trees_inside,
+        trees_failed: crashed,
+        area_ha,
+        area_source,
+        basal_area_m2_ha,
+        stems_ha,
+        status,
+        reason,
+        dtm: qc,
+        carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
+        registration,
+        input_points: n_in,
+        origin,
+        stages: std::mem::take(&mut run.stages),
+        provenance: Provenance::new(p),
+    };
+    run.done();
+    Ok(Output {
+        sections,
+        boundary: plan
+            .plot
+            .geometry
+            .as_ref()
+            .map(|g| g.outline())
+            .unwrap_or_default(),
+        inputs: Vec::new(),
+        classified,
+        trees,
+        qsm,
+        tree_points,
+        curves,
+        summary,
+        dtm,
+        dsm,
+        chm,
+        noise,
+    })
+}
+
+/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile.
+pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<tiles::Part> {
+    let p = &plan.params;
+    let n_in = cloud.len();
+    run.enter(Scope::Tile);
+    let (cleaned, _) = run.run::<CleanStage>(cloud, p, n_in)?;
+    let clean::Cleaned {
+        cloud,
+        strict,
+        index,
+        noise,
+    } = cleaned;
+    let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
+    let (g, gm) = run.run::<GroundStage>(&cloud, p, cloud.len())?;
+    let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
+    let input = (&cloud, &g.hag[..], &index, &strict);
+    let (cands, sm) = run.run::<StemsStage>(input, p, cloud.len())?;
+    let input = (&cands[..], &cloud, &g, &index, sm.spacing_m);
+    let (mut stems, dm) = run.run::<DbhStage>(input, p, cands.len())?;
+    drop(cands);
+    let input = (&cloud, &g.hag[..], &stems[..]);
+    let (members, _) = run.run::<SegmentStage>(input, p, cloud.len())?;
+    let input = (&cloud, &stems[..], &members[..], &g.hag[..], &g.chm);
+    let (heights, _) = run.run::<HeightStage>(input, p, stems.len())?;
+    let input = (&cloud, &stems[..], &members[..], sm.spacing_m as f64);
+    let (mut models, _) = run.run::<QsmStage>(input, p, cloud.len())?;
+    let classified = p.segment.export_points.then(|| {
+        let ground = p.ground.class_threshold_m as f32;
+        report::classified(&cloud, &g.hag, &members, &models.wood, ground)
+    });
+    let tree_points = if p.segment.export_points {
+        members
+            .iter()
+            .enumerate()
+            .map(|(k, ids)| {
+                // A tree's points are high vegetation (ASPRS 5), whatever the input said.
+                let mut c = cloud.subset(ids);
+                c.class.fill(crate::cloud::class::HIGH_VEGETATION);
+                let wood = models
+                    .wood
+                    .get_mut(k)
+                    .map(std::mem::take)
+                    .unwrap_or_default();
+                report::TreePoints {
+                    tree_id: k as u32 + 1,
+                    cloud: c,
+                    wood,
+                }
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    drop(members);
+    let (trees, curves, qsm) = report::tree_rows(
+        &cloud,
+        &stems,
+        &heights,
+        models.qsm,
+        &plan.plot,
+        (&p.dbh, &p.qsm),
+    );
+    let sections = report::cross_sections(&mut stems);
+    Ok(tiles::Part {
+        trees,
+        curves,
+        qsm,
+        sections,
+        tree_points,
+        classified,
+        dtm: g.dtm,
+        dsm: g.dsm,
+        chm: g.chm,
+        noise,
+        qc: gm.qc,
+        hull: g.ground_hull,
+        band_points,
+        crashed: dm.crashed,
+    })
+}

@@ -1,0 +1,453 @@
+//! Noise before ground: air points (birds, dust, multipath above the canopy) and low points
+//! (below-ground returns of wet soil and water, mixed pixels) are taken out before any ground
+//! filter sees them, because every ground filter trusts the lowest points.
+//!
+//! *Air noise*: points with no other point within max(`air_radius_m`, `air_spacing_factor` ×
+//! the point spacing): isolated in the scan's own terms, dense TLS and sparse ALS alike.
+//!
+//! *Low noise*, in the spirit of the extended local minimum (PDAL `filters.elm`, LAStools
+//! `lasnoise`) but robust to noise that is spread or clustered, not only isolated: the plot is
+//! cut into columns; each column's floor is its lowest point with a dense band above it (stray
+//! points spread through the depth below the ground cannot be it); a floor well below the
+//! trimmed quadratic surface of its neighbours' floors (terrain bends within a few metres; a
+//! plane's scatter on bumpy ground hid shallow clusters), while more of its points lie at the neighbours'
+//! level than at its own, is a noise cluster, and the column takes the neighbours' level;
+//! points further below the reference than `low_threshold_m` (plus the surface's scatter) are
+//! low noise. A real pit keeps its floor (its points are at its own level, none at the
+//! neighbours'), and so does a ravine (the window's rim is as low on two opposite sides and
+//! its bed is a share of the column, not a few dozen points under a dense ground).
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::{Cloud, class};
+use crate::geometry::raster::Raster;
+use crate::params::check::Check;
+
+/// Noise filters applied before the ground filter.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct NoiseParams {
+    /// Remove air points at all.
+    pub air: bool,
+    /// Air points have no neighbour within this radius (m), or …
+    pub air_radius_m: f64,
+    /// … within this many point spacings, whichever is larger.
+    pub air_spacing_factor: f64,
+    /// Remove low points at all.
+    pub low: bool,
+    /// Column edge (m); at least two mean point spacings of the plot's footprint.
+    pub low_cell_m: f64,
+    /// A column's floor is its lowest point with this share of the column's points (at
+    /// most 20) …
+    pub low_floor_share: f64,
+    /// … and at least `low_floor_rank` of them, within `low_threshold_m` above it.
+    pub low_floor_rank: usize,
+    /// Points further than this below the floor are low noise (m).
+    pub low_threshold_m: f64,
+    /// Columns within this many cells give the neighbour surface a floor is checked against.
+    pub low_window_cells: usize,
+}
+
+impl Default for NoiseParams {
+    fn default() -> Self {
+        NoiseParams {
+            air: true,
+            air_radius_m: 0.5,
+            air_spacing_factor: 4.0,
+            low: true,
+            low_cell_m: 1.0,
+            low_floor_share: 0.05,
+            low_floor_rank: 1,
+            low_threshold_m: 0.15,
+            low_window_cells: 2,
+        }
+    }
+}
+
+impl NoiseParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        c.range("noise.air_radius_m", self.air_radius_m, 0.01, 50.0);
+        c.range(
+            "noise.air_spacing_factor",
+            self.air_spacing_factor,
+            0.0,
+            50.0,
+        );
+        c.range("noise.low_cell_m", self.low_cell_m, 0.1, 50.0);
+        c.range("noise.low_floor_share", self.low_floor_share, 0.0, 0.5);
+        c.count("noise.low_floor_rank", self.low_floor_rank, 1, 1000);
+        c.range("noise.low_threshold_m", self.low_threshold_m, 0.05, 10.0);
+        c.count("noise.low_window_cells", self.low_window_cells, 1, 10);
+    }
+}
+
+/// What the noise filters removed.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct NoiseMetrics {
+    /// Air points removed (class 18).
+    pub high_noise: usize,
+    /// Low points removed (class 7).
+    pub low_noise: usize,
+    /// Air-point radius used (m).
+    pub air_radius_used_m: f32,
+    /// Column edge used for the low-noise floors (m).
+    pub low_cell_used_m: f32,
+    /// Columns whose floor was a noise cluster and took its neighbours' level.
+    pub raised_floors: usize,
+}
+
+/// Points a column's floor band needs at most (dense columns hold thousands).
+const MAX_FLOOR_BAND: usize = 20;
+
+/// Floors within this of the neighbours' surface (m) fit it; the rest (branches, pits, noise)
+/// are trimmed away one by one.
+const SURFACE_BAND_M: f64 = 0.25;
+
+/// A ravine's bed holds at least this share of its column's points at the neighbours' level
+/// (a noise cluster under dense ground holds a few per cent).
+const RAVINE_BED_SHARE: f64 = 0.1;
+
+/// Splits off the noise: the kept cloud, and the removed points classified 7 (low) or 18
+/// (air). `spacing` is the cloud's point spacing (m).
+pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, NoiseMetrics) {
+    let mut m = NoiseMetrics::default();
+    let mut label = vec![class::NEVER; cloud.len()];
+    if p.air {
+        m.air_radius_used_m = (p.air_radius_m as f32).max(p.air_spacing_factor as f32 * spacing);
+        let kept = crate::geometry::voxel::not_isolated(&cloud.xyz, m.air_radius_used_m, 1);
+        for (l, k) in label.iter_mut().zip(kept) {
+            if !k {
+                *l = class::HIGH_NOISE;
+            }
+        }
+    }
+    if p.low {
+        let (low, cell, raised) = low_points(&cloud, &label, p);
+        m.low_cell_used_m = cell;
+        m.raised_floors = raised;
+        for (l, is_low) in label.iter_mut().zip(low) {
+            if is_low && *l == class::NEVER {
+                *l = class::LOW_NOISE;
+            }
+        }
+    }
+    m.high_noise = label.iter().filter(|l| **l == class::HIGH_NOISE).count();
+    m.low_noise = label.iter().filter(|l| **l == class::LOW_NOISE).count();
+    if m.high_noise + m.low_noise == 0 {
+        let empty = Cloud::with_origin(cloud.origin);
+        return (cloud, empty, m);
+    }
+    let keep: Vec<bool> = label.iter().map(|l| *l == class::NEVER).collect();
+    let mut noise = cloud.select(&keep.iter().map(|k| !k).collect::<Vec<_>>());
+    noise.class = label
+        .iter()
+        .copied()
+        .filter(|l| *l != class::NEVER)
+        .collect();
+    (cloud.select(&keep), noise, m)
+}
+
+/// Low points. Each column's floor (the point `low_floor_share` up its height order) is
+/// checked against the surface of its neighbours' floors: a floor near that surface, or well
+/// below it with more of its points at the neighbours' level (a noise cluster), leaves the
+/// surface as the ground's reference; a floor well below with its points at its own level (a
+/// pit) is its own reference. Points more than `low_threshold_m` plus twice the neighbours'
+/// scatter about their surface below the reference are low. Returns the mask, the column edge and the columns
+/// taken for noise clusters.
+fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, usize) {
+    let Some((lo, hi)) = cloud.bounds() else {
+        return (Vec::new(), 0.0, 0);
+    };
+    let area = ((hi[0] - lo[0]) as f64 * (hi[1] - lo[1]) as f64).max(1.0);
+    let cell = p.low_cell_m.max(2.0 / (cloud.len() as f64 / area).sqrt()) as f32;
+    let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
+    let columns = columns(cloud, label, &grid);
+    let floors: Vec<Option<[f32; 3]>> = columns
+        .par_iter()
+        .map(|col| {
+            if col.is_empty() {
+                return None;
+            }
+            // The lowest point with `m - 1` more within `low_threshold_m` above it: a surface
+            // sampled densely enough to be one (ground, or a noise cluster the surface test
+            // below sees), not stray points spread through the depth below the ground.
+            let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
+                .clamp(p.low_floor_rank, MAX_FLOOR_BAND)
+                .min(col.len());
+            let mut idx: Vec<u32> = col.clone();
+            let z = |i: &u32| cloud.xyz[*i as usize][2];
+            let band = p.low_threshold_m as f32;
+            let find = |low: &[u32]| {
+                (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band)
+            };
+            // The floor lies among the lowest few: sort those first, all only when it does not.
+            let k = (8 * m + idx.len() / 20).min(idx.len());
+            if k < idx.len() {
+                idx.select_nth_unstable_by(k, |a, b| z(a).total_cmp(&z(b)));
+            }
+            idx[..k].sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+            let at = match find(&idx[..k]) {
+                Some(at) => at,
+                None => {
+                    idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+                    find(&idx).unwrap_or(m - 1)
+                }
+            };
+            Some(cloud.xyz[idx[at] as usize])
+        })
+        .collect();
+    let t = p.low_threshold_m;
+    let (nx, ny) = (grid.nx, grid.ny);
+    let w = p.low_window_cells as i64;
+    // Per column: the reference surface, its tolerance, and whether it replaced the column's
+    // own floor (a noise cluster).
+    let refs: Vec<Option<(Surface, f64, bool)>> = (0..nx * ny)
+        .into_par_iter()
+        .map(|c| {
+            let f = floors[c]?;
+            let (i, j) = ((c % nx) as i64, (c / nx) as i64);
+            let (mut near, mut rim) = (Vec::new(), Vec::new());
+            for dj in -w..=w {
+                for di in -w..=w {
+                    let (a, b) = (i + di, j + dj);
+                    if (di, dj) != (0, 0)
+                        && a >= 0
+                        && b >= 0
+                        && (a as usize) < nx
+                        && (b as usize) < ny
+                    {
+                        let Some(q) = floors[b as usize * nx + a as usize] else {
+                            continue;
+                        };
+                        near.push([q[0] as f64, q[1] as f64, q[2] as f64]);
+                        if di.abs() == w || dj.abs() == w {
+                            rim.push((di, dj, q[2] as f64));
+                        }
+                    }
+                }
+            }
+            let own = Surface::flat(f[2] as f64);
+            // Terrain bends within a window: the surface keeps floors within a wider band.
+            let Some((surf, rms)) =
+                robust_surface(&near, [f[0] as f64, f[1] as f64], SURFACE_BAND_M.max(t))
+            else {
+                return Some((own, t, false));
+            };
+            let tol = t + 2.0 * rms;
+            let pred = surf.z(f[0] as f64, f[1] as f64);
+            if (f[2] as f64) >= pred - tol {
+                return Some((surf, tol, false));
+            }
+            // Well below the surface but as low as the window's rim on two opposite sides: a
+            // ravine or a ditch running through keeps its own floor (a noise cluster is
+            // smaller than the window).
+            let low_rim: Vec<(f64, f64)> = rim
+                .iter()
+                .filter(|r| r.2 <= f[2] as f64 + t)
+                .map(|r| (r.0 as f64, r.1 as f64))
+                .collect();
+            let opposite = low_rim.iter().any(|a| {
+                low_rim
+                    .iter()
+                    .any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1))
+            });
+            let as_low = near.iter().filter(|q| q[2] <= f[2] as f64 + t).count();
+            // How many of the column's points sit at its own floor's level and at the
+            // neighbours'.
+            let (mut at_own, mut at_theirs) = (0, 0);
+            for &k in &columns[c] {
+                let q = cloud.xyz[k as usize];
+                at_own += usize::from(((q[2] - f[2]) as f64).abs() <= t);
+                at_theirs +=
+                    usize::from((q[2] as f64 - surf.z(q[0] as f64, q[1] as f64)).abs() <= tol);
+            }
+            // A ditch's bed is a share of its column; a noise cluster is a few dozen points
+            // under a dense ground.
+            if opposite && as_low >= 4 && at_own as f64 >= RAVINE_BED_SHARE * at_theirs as f64 {
+                return Some((own, t, false));
+            }
+            // A floor well below its neighbours: noise if more of the column sits at their level.
+            if at_theirs >= at_own.max(1) {
+                Some((surf, tol, true))
+            } else {
+                Some((own, t, false))
+            }
+        })
+        .collect();
+    let raised = refs.iter().flatten().filter(|r| r.2).count();
+    let low = cloud
+        .xyz
+        .par_iter()
+        .map(|q| {
+            let (i, j) = grid.index(q[0], q[1]);
+            refs[j * nx + i]
+                .is_some_and(|(s, tol, _)| (q[2] as f64) < s.z(q[0] as f64, q[1] as f64) - tol)
+        })
+        .collect();
+    (low, cell, raised)
+}
+
+/// Point indices of each column, row by row (points already labelled are left out).
+fn columns(cloud: &Cloud, label: &[u8], grid: &Raster) -> Vec<Vec<u32>> {
+    let mut cols: Vec<Vec<u32>> = vec![Vec::new(); grid.data.len()];
+    for (k, (q, l)) in cloud.xyz.iter().zip(label).enumerate() {
+        if *l == class::NEVER {
+            let (i, j) = grid.index(q[0], q[1]);
+            cols[j * grid.nx + i].push(k as u32);
+        }
+    }
+    cols
+}
+
+/// The ground a column is checked against: z as a quadratic in x, y about `at` (a plane
+/// when the neighbours are too few to bend it).
+#[derive(Clone, Copy, Debug)]
+struct Surface {
+    at: [f64; 2],
+    k: [f64; 6],
+}
+
+/// Neighbour floors a quadratic needs (six coefficients, and trimming to come).
+const QUADRATIC_MIN: usize = 12;
+
+impl Surface {
+    fn flat(z: f64) -> Surface {
+        Surface {
+            at: [0.0, 0.0],
+            k: [z, 0.0, 0.0, 0.0, 0.0, 0.0],
+        }
+    }
+
+    fn z(&self, x: f64, y: f64) -> f64 {
+        let (u, v) = (x - self.at[0], y - self.at[1]);
+        let k = &self.k;
+        k[0] + k[1] * u + k[2] * v + k[3] * u * u + k[4] * u * v + k[5] * v * v
+    }
+
+    /// Least squares through `pts`: quadratic with at least [`QUADRATIC_MIN`] points, else a
+    /// plane; `None` with fewer than three.
+    fn fit(pts: &[[f64; 3]], at: [f64; 2]) -> Option<Surface> {
+        if pts.len() >= QUADRATIC_MIN {
+            let mut a = nalgebra::SMatrix::<f64, 6, 6>::zeros();
+            let mut r = nalgebra::SVector::<f64, 6>::zeros();
+            for p in pts {
+                let (u, v) = (p[0] - at[0], p[1] - at[1]);
+                let j = nalgebra::SVector::<f64, 6>::from([1.0, u, v, u * u, u * v, v * v]);
+                a += j * j.transpose();
+                r += j * p[2];
+            }
+            if let Some(k) = a.cholesky().map(|c| c.solve(&r)) {
+                return Some(Surface {
+                    at,
+                    k: [k[0], k[1], k[2], k[3], k[4], k[5]],
+                });
+            }
+        }
+        let pl = crate::geometry::lsq::plane_z(pts)?;
+        Some(Surface {
+            at: [0.0, 0.0],
+            k: [pl[0], pl[1], pl[2], 0.0, 0.0, 0.0],
+        })
+    }
+}
+
+/// The surface most of `pts` agree on: fitted about `at`, then refitted without its worst
+/// point while that point is off by more than `t` (a neighbour column without a ground return
+/// has a branch for its floor, a pit or a noise cluster has one far below), and the RMS of the
+/// kept points about it; `None` with fewer than 3.
+fn robust_surface(pts: &[[f64; 3]], at: [f64; 2], t: f64) -> Option<(Surface, f64)> {
+    let mut kept: Vec<[f64; 3]> = pts.to_vec();
+    let mut surf = Surface::fit(&kept, at)?;
+    while kept.len() > 3 {
+        let (worst, r) = kept
+            .iter()
+            .enumerate()
+            .map(|(k, p)| (k, (p[2] - surf.z(p[0], p[1])).abs()))
+            .max_by(|a, b| a.1.total_cmp(&b.1))?;
+        if r <= t {
+            break;
+        }
+        kept.swap_remove(worst);
+        surf = Surface::fit(&kept, at)?;
+    }
+    let rms = (kept
+        .iter()
+        .map(|p| (p[2] - surf.z(p[0], p[1])).powi(2))
+        .sum::<f64>()
+        / kept.len() as f64)
+        .sqrt();
+    Some((surf, rms))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 20 × 20 m sloped plane sampled at 5 cm, with stray points and a cluster below it.
+    #[test]
+    fn stray_and_clustered_low_points_go_and_a_pit_stays() {
+        let z = |x: f64, y: f64| {
+            0.3 * x + 0.1 * y
+                - if (x - 15.0).hypot(y - 15.0) < 1.0 {
+                    0.8
+                } else {
+                    0.0
+                }
+        };
+        let mut pts = Vec::new();
+        for i in 0..400 {
+            for j in 0..400 {
+                let (x, y) = (i as f64 * 0.05, j as f64 * 0.05);
+                pts.push([x, y, z(x, y)]);
+            }
+        }
+        let n_ground = pts.len();
+        // Stray low points everywhere, and a dense cluster 1.5 m down at (5, 5).
+        for k in 0..2000 {
+            let (x, y) = ((k * 37 % 400) as f64 * 0.05, (k * 91 % 400) as f64 * 0.05);
+            pts.push([x, y, z(x, y) - 0.8 - (k % 13) as f64 * 0.1]);
+        }
+        for k in 0..196 {
+            let (x, y) = (5.1 + (k % 14) as f64 * 0.02, 5.1 + (k / 14) as f64 * 0.02);
+            pts.push([x, y, z(x, y) - 1.5]);
+        }
+        let cloud = Cloud::from_world(&pts, 0);
+        let (kept, noise, m) = split(
+            cloud,
+            &NoiseParams {
+                air: false,
+                ..Default::default()
+            },
+            0.05,
+        );
+        // Every stray point and the cluster go, but for strays beside the pit's rim, where
+        // "0.8 m below the rim" is the pit's own floor.
+        let rim = |w: &[f64; 3]| ((w[0] - 15.0).hypot(w[1] - 15.0) - 1.0).abs() < 2.0;
+        let left = (0..kept.len())
+            .map(|i| kept.world(i))
+            .filter(|w| w[2] < z(w[0], w[1]) - 0.01)
+            .filter(|w| !rim(w))
+            .count();
+        assert_eq!(left, 0, "{m:?}");
+        assert!(m.low_noise > 2180 && m.low_noise <= 2196, "{m:?}");
+        assert!(noise.class.iter().all(|c| *c == class::LOW_NOISE));
+        let is_ground = |w: &[f64; 3]| w[2] >= z(w[0], w[1]) - 0.01;
+        let in_pit = |w: &[f64; 3]| (w[0] - 15.0).hypot(w[1] - 15.0) < 0.9;
+        let ground: Vec<[f64; 3]> = (0..kept.len())
+            .map(|i| kept.world(i))
+            .filter(is_ground)
+            .collect();
+        assert!(
+            ground.len() + 5 >= n_ground,
+            "{} of {n_ground} ground points kept",
+            ground.len()
+        );
+        let pit = pts[..n_ground].iter().filter(|w| in_pit(w)).count();
+        // (≥: a few f32-rounded neighbours of the rim count in.)
+        assert!(
+            ground.iter().filter(|w| in_pit(w)).count() >= pit,
+            "the pit stays"
+        );
+    }
+}

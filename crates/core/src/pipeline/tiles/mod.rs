@@ -1,0 +1,120 @@
+//! Big plots in buffered tiles, the way lidR's LAScatalog processes a catalogue: the plot's
+//! plan is cut into a grid of cores; each tile is its core plus a buffer at least the largest
+//! crown radius, processed on its own (clean → ground → stems → DBH → trees → QSM); a tree is
+//! kept by the tile whose core holds its stem, so trees on tile edges are counted once. Points,
+//! raster cells and noise are kept by the core they fall in. The plot's summary and Monte
+//! Carlo run once, after the merge. What one tile's stages hold is bounded by the tile's size,
+//! not the plot's.
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::{Cloud, Window};
+use crate::params::check::Check;
+
+pub mod merge;
+
+pub use merge::{Part, merge};
+
+/// Cutting a plot into tiles.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct TileParams {
+    /// Plots wider or longer than this are cut into tiles of about this size (m); 0 never cuts.
+    pub size_m: f64,
+    /// Points this far outside a tile's core are processed with it (m): at least the largest
+    /// crown radius, so every tree whose stem is in the core is whole in its tile.
+    pub buffer_m: f64,
+}
+
+impl Default for TileParams {
+    fn default() -> Self {
+        TileParams {
+            size_m: 0.0,
+            buffer_m: 12.0,
+        }
+    }
+}
+
+impl TileParams {
+    pub(crate) fn validate(&self, c: &mut Check) {
+        if self.size_m != 0.0 {
+            c.range("tiles.size_m", self.size_m, 5.0, 10_000.0);
+        }
+        c.range("tiles.buffer_m", self.buffer_m, 1.0, 200.0);
+    }
+}
+
+/// A tile's core in local plan coordinates, half-open `[lo, hi)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tile {
+    /// Lower-left corner of the core (local m).
+    pub(crate) lo: [f32; 2],
+    /// Upper-right corner of the core, excluded (local m).
+    pub(crate) hi: [f32; 2],
+}
+
+impl Tile {
+    /// Whether `(x, y)` lies in the core.
+    pub(crate) fn holds(&self, x: f32, y: f32) -> bool {
+        x >= self.lo[0] && x < self.hi[0] && y >= self.lo[1] && y < self.hi[1]
+    }
+
+    /// The core and its buffer in the frame of `origin`: the points this tile processes.
+    pub(crate) fn window(&self, origin: [f64; 3], buffer: f32) -> Window {
+        Window {
+            origin,
+            lo: [self.lo[0] - buffer, self.lo[1] - buffer],
+            hi: [self.hi[0] + buffer, self.hi[1] + buffer],
+        }
+    }
+}
+
+/// The tiles of `cloud`: none when tiling is off or the plot fits one tile, else an equal
+/// grid of cores covering the plan extent.
+pub(crate) fn plan(cloud: &Cloud, p: &TileParams) -> Vec<Tile> {
+    match cloud.bounds() {
+        Some((lo, hi)) => grid([lo[0], lo[1]], [hi[0], hi[1]], p),
+        None => Vec::new(),
+    }
+}
+
+/// The tiles of a plot whose points span `lo..=hi` in plan (local m): none when tiling is off
+/// or the plot fits one tile, else an equal grid of cores covering the extent (the outer
+/// cores reach to infinity, so no point falls outside every core).
+pub(crate) fn grid(lo: [f32; 2], hi: [f32; 2], p: &TileParams) -> Vec<Tile> {
+    let size = p.size_m as f32;
+    let (w, h) = (hi[0] - lo[0], hi[1] - lo[1]);
+    if size <= 0.0 || (w <= size && h <= size) {
+        return Vec::new();
+    }
+    let (nx, ny) = ((w / size).ceil().max(1.0), (h / size).ceil().max(1.0));
+    let (dx, dy) = (w / nx, h / ny);
+    let edge = |k: f32, n: f32, lo: f32, d: f32| {
+        // The last core reaches past the extent so the farthest point is in it.
+        if k >= n {
+            f32::INFINITY
+        } else if k <= 0.0 {
+            f32::NEG_INFINITY
+        } else {
+            lo + k * d
+        }
+    };
+    let mut tiles = Vec::new();
+    for j in 0..ny as usize {
+        for i in 0..nx as usize {
+            let (i, j) = (i as f32, j as f32);
+            tiles.push(Tile {
+                lo: [edge(i, nx, lo[0], dx), edge(j, ny, lo[1], dy)],
+                hi: [edge(i + 1.0, nx, lo[0], dx), edge(j + 1.0, ny, lo[1], dy)],
+            });
+        }
+    }
+    tiles
+}
+
+/// The points of `cloud` that `tile` processes: its core and buffer.
+pub(crate) fn cut(cloud: &Cloud, tile: &Tile, p: &TileParams) -> Cloud {
+    let w = tile.window(cloud.origin, p.buffer_m as f32);
+    let keep: Vec<bool> = cloud.xyz.iter().map(|q| w.holds(*q)).collect();
+    cloud.select(&keep)
+}
