@@ -730,7 +730,7 @@ fn validate(trees: &PathBuf, reference: &PathBuf, max_distance_m: f64) -> Result
         max_distance_m,
         ..Default::default()
     };
-    let v = pipeline::validate::compare(&det, &refs, &p);
+    let v = pipeline::inventory::compare(&det, &refs, &p);
     println!(
         "detected {} reference {} matched {}",
         v.detected, v.reference, v.matched

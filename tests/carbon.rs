@@ -180,7 +180,7 @@ fn field_inventory_matches_a_shifted_copy_of_itself() {
     let shift = |dx: f64| -> Vec<_> {
         field
             .iter()
-            .map(|o| tlscarbon::pipeline::validate::Obs {
+            .map(|o| tlscarbon::pipeline::inventory::Obs {
                 x: o.x + dx,
                 dbh_cm: o.dbh_cm.map(|v| v + 1.0),
                 ..o.clone()
@@ -188,10 +188,10 @@ fn field_inventory_matches_a_shifted_copy_of_itself() {
             .collect()
     };
     let p = Default::default();
-    let v = tlscarbon::pipeline::validate::compare(&shift(0.3), &field, &p);
+    let v = tlscarbon::pipeline::inventory::compare(&shift(0.3), &field, &p);
     // Stems closer than 0.3 m may swap partners; nearly all must match, with bias +1 cm.
     assert!(v.recall > 0.95, "{}", v.recall);
-    let v = tlscarbon::pipeline::validate::compare(&shift(0.0), &field, &p);
+    let v = tlscarbon::pipeline::inventory::compare(&shift(0.0), &field, &p);
     assert_eq!(v.matched, 62);
     assert!((v.dbh.bias - 1.0).abs() < 1e-9 && (v.dbh.rmse - 1.0).abs() < 1e-9);
 }

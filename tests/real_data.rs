@@ -134,10 +134,10 @@ fn forest_3d_stems_match_the_26_segmented_trees() {
         &meta(r#"{"name":"3dforest","crs":"local","sensor":"TLS"}"#),
     );
     let refs = forest_refs(&path);
-    let det: Vec<tlscarbon::pipeline::validate::Obs> = out
+    let det: Vec<tlscarbon::pipeline::inventory::Obs> = out
         .trees
         .iter()
-        .map(|t| tlscarbon::pipeline::validate::Obs {
+        .map(|t| tlscarbon::pipeline::inventory::Obs {
             id: t.tree_id.to_string(),
             x: t.x,
             y: t.y,
@@ -148,7 +148,7 @@ fn forest_3d_stems_match_the_26_segmented_trees() {
     let reference: Vec<_> = refs
         .iter()
         .enumerate()
-        .map(|(i, r)| tlscarbon::pipeline::validate::Obs {
+        .map(|(i, r)| tlscarbon::pipeline::inventory::Obs {
             id: (i + 1).to_string(),
             x: r.0,
             y: r.1,
@@ -156,7 +156,7 @@ fn forest_3d_stems_match_the_26_segmented_trees() {
             height_m: None,
         })
         .collect();
-    let v = tlscarbon::pipeline::validate::compare(&det, &reference, &Default::default());
+    let v = tlscarbon::pipeline::inventory::compare(&det, &reference, &Default::default());
     eprintln!(
         "3dforest: detected {} of 26 segments, matched {} within 0.5 m: precision {:.2} recall {:.2}",
         v.detected, v.matched, v.precision, v.recall

@@ -75,7 +75,7 @@ impl AppState {
         crate::store::TokenRow, crate::store::AuditRow, tokens::TokenRequest, tokens::TokenCreated,
         crate::pipeline::TreeRow, crate::pipeline::CurveRow, crate::pipeline::PlotSummary, crate::pipeline::StageReport,
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
-        crate::pipeline::validate::Validation, crate::pipeline::validate::Pair, crate::pipeline::validate::ErrorStats,
+        crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
         plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
         crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration, crate::pipeline::register::TieMethod,

@@ -11,7 +11,7 @@ use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::plot_or_404;
-use crate::pipeline::validate::Validation;
+use crate::pipeline::inventory::Validation;
 use crate::pipeline::{CurveRow, PlotSummary, TreeRow};
 use crate::store::{Role, RunRow};
 
@@ -263,7 +263,7 @@ pub async fn report(
             });
         }
     }
-    let html = crate::io::report::html(&crate::io::report::Report {
+    let html = crate::io::html::html(&crate::io::html::Report {
         summary: &summary,
         trees: &trees,
         curves: &curves,
@@ -271,7 +271,7 @@ pub async fn report(
         qsm: &qsm,
         inventory: matched
             .as_ref()
-            .map(|(reference, validation)| crate::io::report::Inventory {
+            .map(|(reference, validation)| crate::io::html::Inventory {
                 validation,
                 reference,
             }),

@@ -18,7 +18,7 @@ use utoipa::ToSchema;
 pub mod blobs;
 
 use crate::error::{Error, Result};
-use crate::io::report::Figures;
+use crate::io::html::Figures;
 use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 use crate::plot::PlotMeta;
 
@@ -1227,7 +1227,7 @@ impl Store {
     }
 
     /// What a run's report draws beyond the tables (empty for runs stored before reports).
-    pub async fn figures(&self, job_id: &str) -> Result<crate::io::report::Figures> {
+    pub async fn figures(&self, job_id: &str) -> Result<crate::io::html::Figures> {
         on!(self, p => {
         let row: Option<(String,)> = sqlx::query_as("SELECT json FROM figures WHERE job_id = $1")
             .bind(job_id)

@@ -91,8 +91,8 @@ pub fn process(scans: &[PathBuf], meta: &PlotMeta) -> Output {
 pub fn validation(
     scene: &tlscarbon::synth::Scene,
     out: &Output,
-) -> tlscarbon::pipeline::validate::Validation {
-    use tlscarbon::pipeline::validate::{Obs, compare};
+) -> tlscarbon::pipeline::inventory::Validation {
+    use tlscarbon::pipeline::inventory::{Obs, compare};
     let det: Vec<Obs> = out.trees.iter().map(Obs::from).collect();
     let truth: Vec<Obs> = scene
         .trees

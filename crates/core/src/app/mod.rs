@@ -12,9 +12,9 @@ use crate::cloud::Cloud;
 use crate::error::Result;
 use crate::io;
 use crate::pipeline::biomass::{self, PlotCarbon, WoodDensity};
+use crate::pipeline::inventory::{self, Obs, Validation};
 use crate::pipeline::register::{self, RegistrationReport};
 use crate::pipeline::tiles::{self, Tile};
-use crate::pipeline::validate::{self, Obs, Validation};
 use crate::pipeline::{self, Output, Runner, StageMetrics, TreeRow};
 
 /// Metrics of the read stage.
@@ -250,6 +250,6 @@ pub fn validate_with_reference(
 ) -> Result<(Vec<Obs>, Validation)> {
     let reference = io::tables::inventory(inventory_csv)?;
     let detected: Vec<Obs> = trees.iter().map(Obs::from).collect();
-    let v = validate::compare(&detected, &reference, p);
+    let v = inventory::compare(&detected, &reference, p);
     Ok((reference, v))
 }

@@ -1,11 +1,11 @@
 //! Point-cloud and table formats. Everything that touches files lives here, not in `pipeline`.
 pub mod ascii;
 pub mod e57;
+pub mod html;
 pub mod lasio;
 pub mod outputs;
 pub mod ply;
 pub mod raster;
-pub mod report;
 pub mod tables;
 
 use std::path::Path;

@@ -23,8 +23,8 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         dir.join("plot.json"),
         serde_json::to_vec_pretty(&out.summary)?,
     )?;
-    let figures = super::report::Figures::of(out);
-    let report = super::report::html(&super::report::Report {
+    let figures = super::html::Figures::of(out);
+    let report = super::html::html(&super::html::Report {
         summary: &out.summary,
         trees: &out.trees,
         curves: &out.curves,

@@ -6,7 +6,7 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 use crate::pipeline::biomass::{TreeCarbon, WoodDensity};
-use crate::pipeline::validate::Obs;
+use crate::pipeline::inventory::Obs;
 use crate::pipeline::{CurveRow, TreeRow};
 
 /// Structure columns of `trees.csv`, in order; the carbon columns follow.

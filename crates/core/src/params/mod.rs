@@ -20,6 +20,7 @@ pub use crate::pipeline::ground::{
     HierarchicalParams, PtdParams,
 };
 pub use crate::pipeline::height::HeightParams;
+pub use crate::pipeline::inventory::MatchParams;
 pub use crate::pipeline::leafwood::LeafWoodParams;
 pub use crate::pipeline::noise::NoiseParams;
 pub use crate::pipeline::qsm::QsmParams;
@@ -27,7 +28,6 @@ pub use crate::pipeline::register::params::RegisterParams;
 pub use crate::pipeline::segment::SegmentParams;
 pub use crate::pipeline::stems::StemParams;
 pub use crate::pipeline::tiles::TileParams;
-pub use crate::pipeline::validate::MatchParams;
 pub use check::Check;
 pub use provenance::{Provenance, VERSION};
 

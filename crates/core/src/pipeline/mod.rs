@@ -8,21 +8,21 @@ pub mod dbh;
 pub mod flag;
 pub mod ground;
 pub mod height;
+pub mod inventory;
 pub mod leafwood;
 pub mod noise;
+pub mod output;
 pub mod plan;
 pub mod qsm;
 pub mod register;
-pub mod report;
 pub mod runner;
 pub mod segment;
 pub mod stage;
 pub mod stems;
 pub mod tiles;
-pub mod trees;
-pub mod validate;
+pub mod tree_models;
 
-pub use report::{
+pub use output::{
     Classified, CrossSection, CurveRow, Flag, InputFile, Output, PlotStatus, PlotSummary, TreeQsm,
     TreeRow,
 };
@@ -40,7 +40,7 @@ use height::HeightStage;
 use plan::RunPlan;
 use register::RegisterStage;
 use stems::StemsStage;
-use trees::{QsmStage, SegmentStage};
+use tree_models::{QsmStage, SegmentStage};
 
 /// Runs every stage after reading; consumes the cloud so its memory is freed once subsampled.
 pub fn run(
@@ -116,7 +116,7 @@ pub(crate) fn finish(
     } = part;
     let hull_m2 = crate::geometry::hull::hull_area(&mut hull);
     let band = band_points as f64 / hull_m2.max(1.0) / 2.0;
-    let (area_ha, area_source) = report::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
+    let (area_ha, area_source) = output::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
     run.enter(Scope::Merged);
     let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
     let input = BiomassInput {
@@ -130,8 +130,8 @@ pub(crate) fn finish(
     for (t, c) in trees.iter_mut().zip(carbon) {
         t.carbon = c;
     }
-    let (basal_area_m2_ha, stems_ha, trees_inside) = report::stand(&trees, area_ha);
-    let (status, reason) = report::status(&qc, &trees, band);
+    let (basal_area_m2_ha, stems_ha, trees_inside) = output::stand(&trees, area_ha);
+    let (status, reason) = output::status(&qc, &trees, band);
     if let Some(r) = &reason {
         tracing::warn!(
             status = status.as_str(),
@@ -210,7 +210,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
     let (mut models, _) = run.run::<QsmStage>(input, p, cloud.len())?;
     let classified = p.segment.export_points.then(|| {
         let ground = p.ground.class_threshold_m as f32;
-        report::classified(&cloud, &g.hag, &members, &models.wood, ground)
+        output::classified(&cloud, &g.hag, &members, &models.wood, ground)
     });
     let tree_points = if p.segment.export_points {
         members
@@ -225,7 +225,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
                     .get_mut(k)
                     .map(std::mem::take)
                     .unwrap_or_default();
-                report::TreePoints {
+                output::TreePoints {
                     tree_id: k as u32 + 1,
                     cloud: c,
                     wood,
@@ -236,7 +236,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         Vec::new()
     };
     drop(members);
-    let (trees, curves, qsm) = report::tree_rows(
+    let (trees, curves, qsm) = output::tree_rows(
         &cloud,
         &stems,
         &heights,
@@ -244,7 +244,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         &plan.plot,
         (&p.dbh, &p.qsm),
     );
-    let sections = report::cross_sections(&mut stems);
+    let sections = output::cross_sections(&mut stems);
     Ok(tiles::Part {
         trees,
         curves,

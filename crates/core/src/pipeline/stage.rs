@@ -91,9 +91,9 @@ pub const CHAIN: [Spec; 10] = [
     super::ground::GroundStage::SPEC,
     super::stems::StemsStage::SPEC,
     super::dbh::DbhStage::SPEC,
-    super::trees::SegmentStage::SPEC,
+    super::tree_models::SegmentStage::SPEC,
     super::height::HeightStage::SPEC,
-    super::trees::QsmStage::SPEC,
+    super::tree_models::QsmStage::SPEC,
     super::biomass::BiomassStage::SPEC,
 ];
 

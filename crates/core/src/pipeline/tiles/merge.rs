@@ -10,7 +10,7 @@ use super::Tile;
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
 use crate::pipeline::ground::DtmQc;
-use crate::pipeline::report::{Classified, CrossSection, CurveRow, TreePoints, TreeQsm, TreeRow};
+use crate::pipeline::output::{Classified, CrossSection, CurveRow, TreePoints, TreeQsm, TreeRow};
 
 /// What the chain makes of one cloud (the whole plot, or one tile), before the plot-level
 /// summary and carbon. A tile's part travels between worker processes as JSON.

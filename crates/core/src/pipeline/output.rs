@@ -8,7 +8,7 @@ use super::biomass::{PlotCarbon, TreeCarbon};
 pub use super::flag::Flag;
 use super::plan::PlotContext;
 use super::runner::StageReport;
-use super::{biomass, dbh, height, qsm, register, validate};
+use super::{biomass, dbh, height, inventory, qsm, register};
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
 use crate::params::provenance::Provenance;
@@ -515,9 +515,9 @@ pub fn stand(trees: &[TreeRow], area_ha: Option<f64>) -> (Option<f64>, Option<f6
 }
 
 /// A detected tree as inventory matching sees it.
-impl From<&TreeRow> for validate::Obs {
-    fn from(t: &TreeRow) -> validate::Obs {
-        validate::Obs {
+impl From<&TreeRow> for inventory::Obs {
+    fn from(t: &TreeRow) -> inventory::Obs {
+        inventory::Obs {
             id: t.tree_id.to_string(),
             x: t.x,
             y: t.y,

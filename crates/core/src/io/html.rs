@@ -8,8 +8,8 @@ use base64::Engine as _;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::raster::Raster;
+use crate::pipeline::inventory::{Obs, Validation};
 use crate::pipeline::qsm::Cylinder;
-use crate::pipeline::validate::{Obs, Validation};
 use crate::pipeline::{CrossSection, CurveRow, InputFile, Output, PlotSummary, TreeQsm, TreeRow};
 
 /// What the report needs beyond the stored tables: kept with a run so the service can render
