@@ -87,3 +87,26 @@ fn the_distributed_compose_file_names_real_commands_and_variables() {
         assert!(read("README.md").contains(var), "README lacks {var}");
     }
 }
+
+/// Every source path the README and docs/ARCHITECTURE.md name in backticks (`src/…`,
+/// `crates/…`, `tests/…`, `migrations/…`) exists: the map must not point at moved files.
+#[test]
+fn the_paths_the_docs_name_exist() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    for doc in ["README.md", "docs/ARCHITECTURE.md"] {
+        let text = read(doc);
+        for piece in text.split('`').skip(1).step_by(2) {
+            let path = piece.trim_end_matches([',', '.', ':']);
+            let named = ["src/", "crates/", "tests/", "migrations/"]
+                .iter()
+                .any(|p| path.starts_with(p));
+            if !named || path.contains(['*', ' ', '{', '<']) {
+                continue;
+            }
+            assert!(
+                root.join(path).exists(),
+                "{doc} names {path}, which does not exist"
+            );
+        }
+    }
+}

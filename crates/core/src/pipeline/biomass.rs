@@ -11,7 +11,7 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::params::check::Check;
 pub use crate::plot::BiomassRoute;
@@ -1063,9 +1063,6 @@ impl Stage for BiomassStage {
     type Input<'a> = BiomassInput<'a>;
     type Output = (Vec<TreeCarbon>, PlotCarbon);
     type Metrics = BiomassMetrics;
-    fn params(all: &crate::params::Params) -> &BiomassParams {
-        &all.biomass
-    }
     fn run(
         i: BiomassInput<'_>,
         p: &BiomassParams,

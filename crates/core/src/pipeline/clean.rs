@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::noise::{NoiseMetrics, NoiseParams};
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
@@ -360,9 +360,6 @@ impl Stage for CleanStage {
     type Input<'a> = Cloud;
     type Output = Cleaned;
     type Metrics = CleanMetrics;
-    fn params(all: &crate::params::Params) -> Self::Params<'_> {
-        (&all.clean, &all.noise)
-    }
     fn run(cloud: Cloud, (p, noise): Self::Params<'_>) -> Result<(Cleaned, CleanMetrics)> {
         run(cloud, p, noise)
     }

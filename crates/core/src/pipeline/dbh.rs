@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::flag::Flag;
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use super::stems::Candidate;
 use super::stems::StemParams;
@@ -149,6 +149,9 @@ pub struct Stem {
     pub dbh: Section,
     pub lean_deg: f64,
     pub curve: Vec<Section>,
+    /// The stem curve's monotone taper fit: diameter (cm) and flags per section of `curve`
+    /// (filled by the DBH stage; empty where a stem map needs no taper).
+    pub taper: Vec<(f64, Vec<SectionFlag>)>,
     pub flags: Vec<Flag>,
 }
 
@@ -361,6 +364,7 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
         lean_deg: axis.lean_deg(),
         dbh,
         curve,
+        taper: Vec::new(),
         flags,
     })
 }
@@ -790,7 +794,7 @@ impl Stage for DbhStage {
         name: "dbh",
         scope: Scope::Tile,
         share: 0.10,
-        output: "stems: DBH, stem curve, lean, flags",
+        output: "stems: DBH, stem curve and its taper, lean, flags",
         merge: Merge::ByStem,
     };
     type Params<'a> = (&'a DbhParams, &'a StemParams);
@@ -805,15 +809,16 @@ impl Stage for DbhStage {
     );
     type Output = Vec<Stem>;
     type Metrics = DbhMetrics;
-    fn params(all: &crate::params::Params) -> Self::Params<'_> {
-        (&all.dbh, &all.stems)
-    }
     fn run(
         (cands, cloud, ground, index, spacing_m): Self::Input<'_>,
         p: Self::Params<'_>,
     ) -> crate::error::Result<(Vec<Stem>, DbhMetrics)> {
         let ctx = Context::new(cloud, ground, index, p, spacing_m);
-        Ok(fit_all(cands, &ctx))
+        let (mut stems, m) = fit_all(cands, &ctx);
+        for s in &mut stems {
+            s.taper = taper(&s.curve, p.0);
+        }
+        Ok((stems, m))
     }
 }
 

@@ -23,7 +23,7 @@ use crate::geometry::raster::Raster;
 use crate::geometry::voxel::VoxelKey;
 use serde::{Deserialize, Serialize};
 
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::params::check::Check;
 
@@ -420,9 +420,6 @@ impl Stage for HeightStage {
     type Input<'a> = (&'a Cloud, &'a [Stem], &'a [Vec<u32>], &'a [f32], &'a Raster);
     type Output = Vec<TreeHeight>;
     type Metrics = HeightMetrics;
-    fn params(all: &crate::params::Params) -> &HeightParams {
-        &all.height
-    }
     fn run(
         (cloud, stems, members, hag, chm): Self::Input<'_>,
         p: &HeightParams,

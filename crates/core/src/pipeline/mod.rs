@@ -26,13 +26,13 @@ pub use output::{
     Classified, CrossSection, CurveRow, Flag, InputFile, Output, PlotStatus, PlotSummary, TreeQsm,
     TreeRow,
 };
-pub use runner::{Hooks, Observer, Runner, StageMetrics, StageReport};
-pub use stage::{CHAIN, Merge, Scope, Spec, Stage};
+pub use runner::{Hooks, Observer, Runner, StageReport};
+pub use stage::{Merge, Scope, Spec, Stage, StageMetrics};
 
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::provenance::Provenance;
-use biomass::{BiomassInput, BiomassStage, TreeInput, WoodDensity};
+use biomass::{BiomassInput, BiomassStage, PlotCarbon, TreeInput, WoodDensity};
 use clean::CleanStage;
 use dbh::DbhStage;
 use ground::GroundStage;
@@ -41,6 +41,27 @@ use plan::RunPlan;
 use register::RegisterStage;
 use stems::StemsStage;
 use tree_models::{QsmStage, SegmentStage};
+
+/// The chain, in the order stages run. Progress: a stage starts at the sum of the shares of
+/// those before it.
+pub const CHAIN: [Spec; 10] = [
+    stage::READ,
+    register::RegisterStage::SPEC,
+    clean::CleanStage::SPEC,
+    ground::GroundStage::SPEC,
+    stems::StemsStage::SPEC,
+    dbh::DbhStage::SPEC,
+    tree_models::SegmentStage::SPEC,
+    height::HeightStage::SPEC,
+    tree_models::QsmStage::SPEC,
+    biomass::BiomassStage::SPEC,
+];
+
+/// Where `name` sits in [`CHAIN`]: its position and the share of the job done when it starts.
+pub fn position(name: &str) -> Option<(usize, f64)> {
+    let k = CHAIN.iter().position(|s| s.name == name)?;
+    Some((k, CHAIN[..k].iter().map(|s| s.share).sum()))
+}
 
 /// Runs every stage after reading; consumes the cloud so its memory is freed once subsampled.
 pub fn run(
@@ -98,40 +119,13 @@ pub(crate) fn finish(
     run: &mut Runner,
 ) -> Result<Output> {
     let p = &plan.params;
-    let tiles::Part {
-        mut trees,
-        curves,
-        qsm,
-        sections,
-        tree_points,
-        classified,
-        dtm,
-        dsm,
-        chm,
-        noise,
-        qc,
-        mut hull,
-        band_points,
-        crashed,
-    } = part;
-    let hull_m2 = crate::geometry::hull::hull_area(&mut hull);
-    let band = band_points as f64 / hull_m2.max(1.0) / 2.0;
+    let mut part = part;
+    let hull_m2 = crate::geometry::hull::hull_area(&mut part.hull);
+    let band = part.band_points as f64 / hull_m2.max(1.0) / 2.0;
     let (area_ha, area_source) = output::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
-    run.enter(Scope::Merged);
-    let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
-    let input = BiomassInput {
-        trees: &inputs,
-        area_ha: area_ha.unwrap_or(f64::NAN),
-        forest: plan.plot.forest_type,
-        default_species: plan.plot.default_species.as_deref(),
-        wood,
-    };
-    let ((carbon, plot_carbon), _) = run.run::<BiomassStage>(input, p, trees.len())?;
-    for (t, c) in trees.iter_mut().zip(carbon) {
-        t.carbon = c;
-    }
-    let (basal_area_m2_ha, stems_ha, trees_inside) = output::stand(&trees, area_ha);
-    let (status, reason) = output::status(&qc, &trees, band);
+    let plot_carbon = carbon(&mut part.trees, area_ha, plan, wood, run)?;
+    let (basal_area_m2_ha, stems_ha, trees_inside) = output::stand(&part.trees, area_ha);
+    let (status, reason) = output::status(&part.qc, &part.trees, band);
     if let Some(r) = &reason {
         tracing::warn!(
             status = status.as_str(),
@@ -142,16 +136,16 @@ pub(crate) fn finish(
     let summary = PlotSummary {
         plot: plan.plot.name.clone(),
         crs: plan.plot.crs.clone(),
-        trees: trees.len(),
+        trees: part.trees.len(),
         trees_inside,
-        trees_failed: crashed,
+        trees_failed: part.crashed,
         area_ha,
         area_source,
         basal_area_m2_ha,
         stems_ha,
         status,
         reason,
-        dtm: qc,
+        dtm: part.qc.clone(),
         carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
         input_points: n_in,
@@ -160,14 +154,53 @@ pub(crate) fn finish(
         provenance: Provenance::new(p),
     };
     run.done();
-    Ok(Output {
+    let boundary = plan.plot.geometry.as_ref().map(|g| g.outline());
+    Ok(assemble(part, summary, boundary.unwrap_or_default()))
+}
+
+/// The biomass stage on the merged trees: each tree's carbon set, the plot's returned.
+fn carbon(
+    trees: &mut [TreeRow],
+    area_ha: Option<f64>,
+    plan: &RunPlan,
+    wood: &WoodDensity,
+    run: &mut Runner,
+) -> Result<PlotCarbon> {
+    run.enter(Scope::Merged);
+    let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
+    let input = BiomassInput {
+        trees: &inputs,
+        area_ha: area_ha.unwrap_or(f64::NAN),
+        forest: plan.plot.forest_type,
+        default_species: plan.plot.default_species.as_deref(),
+        wood,
+    };
+    let n = trees.len();
+    let ((carbon, plot_carbon), _) = run.run::<BiomassStage>(input, &plan.params.biomass, n)?;
+    for (t, c) in trees.iter_mut().zip(carbon) {
+        t.carbon = c;
+    }
+    Ok(plot_carbon)
+}
+
+/// The run's output: the merged part's tables, rasters and points with the summary.
+fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) -> Output {
+    let tiles::Part {
+        trees,
+        curves,
+        qsm,
         sections,
-        boundary: plan
-            .plot
-            .geometry
-            .as_ref()
-            .map(|g| g.outline())
-            .unwrap_or_default(),
+        tree_points,
+        classified,
+        dtm,
+        dsm,
+        chm,
+        noise,
+        ..
+    } = part;
+    Output {
+        sections,
+        boundary,
         inputs: Vec::new(),
         classified,
         trees,
@@ -179,7 +212,7 @@ pub(crate) fn finish(
         dsm,
         chm,
         noise,
-    })
+    }
 }
 
 /// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile.
@@ -187,7 +220,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
     let p = &plan.params;
     let n_in = cloud.len();
     run.enter(Scope::Tile);
-    let (cleaned, _) = run.run::<CleanStage>(cloud, p, n_in)?;
+    let (cleaned, _) = run.run::<CleanStage>(cloud, (&p.clean, &p.noise), n_in)?;
     let clean::Cleaned {
         cloud,
         strict,
@@ -195,18 +228,24 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         noise,
     } = cleaned;
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
-    let (g, gm) = run.run::<GroundStage>(&cloud, p, cloud.len())?;
+    let (g, gm) = run.run::<GroundStage>(&cloud, &p.ground, cloud.len())?;
     let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
     let input = (&cloud, &g.hag[..], &index, &strict);
-    let (cands, sm) = run.run::<StemsStage>(input, p, cloud.len())?;
+    let (cands, sm) = run.run::<StemsStage>(input, &p.stems, cloud.len())?;
     let input = (&cands[..], &cloud, &g, &index, sm.spacing_m);
-    let (mut stems, dm) = run.run::<DbhStage>(input, p, cands.len())?;
+    let (mut stems, dm) = run.run::<DbhStage>(input, (&p.dbh, &p.stems), cands.len())?;
     drop(cands);
     let input = (&cloud, &g.hag[..], &stems[..]);
     let (members, _) = run.run::<SegmentStage>(input, p, cloud.len())?;
     let input = (&cloud, &stems[..], &members[..], &g.hag[..], &g.chm);
-    let (heights, _) = run.run::<HeightStage>(input, p, stems.len())?;
-    let input = (&cloud, &stems[..], &members[..], sm.spacing_m as f64);
+    let (heights, _) = run.run::<HeightStage>(input, &p.height, stems.len())?;
+    let input = (
+        &cloud,
+        &stems[..],
+        &members[..],
+        &heights[..],
+        sm.spacing_m as f64,
+    );
     let (mut models, _) = run.run::<QsmStage>(input, p, cloud.len())?;
     let classified = p.segment.export_points.then(|| {
         let ground = p.ground.class_threshold_m as f32;
@@ -236,14 +275,8 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         Vec::new()
     };
     drop(members);
-    let (trees, curves, qsm) = output::tree_rows(
-        &cloud,
-        &stems,
-        &heights,
-        models.qsm,
-        &plan.plot,
-        (&p.dbh, &p.qsm),
-    );
+    let (trees, curves, qsm) =
+        output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
     let sections = output::cross_sections(&mut stems);
     Ok(tiles::Part {
         trees,
@@ -261,4 +294,46 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         band_points,
         crashed: dm.crashed,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stage::{Merge, Scope, Spec};
+
+    #[test]
+    fn the_chain_is_named_once_each_and_its_shares_fill_one_job() {
+        let mut names: Vec<&str> = CHAIN.iter().map(|s| s.name).collect();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), CHAIN.len());
+        let total: f64 = CHAIN.iter().map(|s| s.share).sum();
+        assert!((total - 1.0).abs() < 1e-9, "{total}");
+        assert!(CHAIN.iter().all(|s| s.share > 0.0));
+    }
+
+    #[test]
+    fn phases_run_in_order_plot_then_tiles_then_merged() {
+        let rank = |s: &Spec| match s.scope {
+            Scope::Input | Scope::Plot => 0,
+            Scope::Tile => 1,
+            Scope::Merged => 2,
+        };
+        // Read runs per tile too (a tile reads its window), so it is ranked with the tiles.
+        let ranks: Vec<i32> = CHAIN[1..].iter().map(rank).collect();
+        assert!(ranks.windows(2).all(|w| w[0] <= w[1]), "{ranks:?}");
+        for s in &CHAIN[1..] {
+            let tiled = s.scope == Scope::Tile;
+            assert_eq!(tiled, !matches!(s.merge, Merge::Whole), "{}", s.name);
+        }
+    }
+
+    #[test]
+    fn progress_starts_where_the_stages_before_end() {
+        assert_eq!(position("read"), Some((0, 0.0)));
+        let (k, at) = position("ground").expect("ground");
+        assert_eq!(k, 3);
+        assert!((at - 0.25).abs() < 1e-9, "{at}");
+        assert!(position("no such stage").is_none());
+    }
 }

@@ -8,6 +8,7 @@ use super::biomass::{PlotCarbon, TreeCarbon};
 pub use super::flag::Flag;
 use super::plan::PlotContext;
 use super::runner::StageReport;
+use super::tree_models::TreeModel;
 use super::{biomass, dbh, height, inventory, qsm, register};
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
@@ -366,11 +367,9 @@ pub(crate) fn tree_rows(
     cloud: &Cloud,
     stems: &[dbh::Stem],
     heights: &[height::TreeHeight],
-    models: Vec<Option<qsm::Qsm>>,
+    models: Vec<TreeModel>,
     plot: &PlotContext,
-    (dbh_params, qsm_params): (&dbh::DbhParams, &qsm::QsmParams),
 ) -> (Vec<TreeRow>, Vec<CurveRow>, Vec<TreeQsm>) {
-    let modelled = qsm_params.enabled;
     let o = cloud.origin;
     let mut trees = Vec::new();
     let mut curves = Vec::new();
@@ -385,24 +384,13 @@ pub(crate) fn tree_rows(
         if !inside {
             flags.push(Flag::OutsidePlot);
         }
-        let tapered = dbh::taper(&s.curve, dbh_params);
-        let curve: Vec<(f64, f64)> = s
-            .curve
-            .iter()
-            .zip(&tapered)
-            .map(|(c, t)| (c.height_m, t.0))
-            .collect();
         let r6 = |v: f64| round(v, 6);
-        let mut model = model;
-        if let Some(q) = model.as_mut() {
-            let shell = qsm_params.shell_m;
-            qsm::complete_top(q, s.z_ground, s.z_ground + h.m, dbh_params.height_m, shell);
-        }
-        let qc = modelled.then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, qsm_params));
-        let usable = qc
-            .as_ref()
-            .is_some_and(|q| q.status != qsm::QsmStatus::Failed);
-        let model = model.filter(|_| usable);
+        let TreeModel {
+            qsm: model,
+            qc,
+            stem_volume_m3,
+            stem_from_model,
+        } = model;
         trees.push(TreeRow {
             tree_id: id,
             x,
@@ -417,18 +405,9 @@ pub(crate) fn tree_rows(
             flags,
             inside_plot: inside,
             volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
-            // The model's stem where it reaches the tree's height, else the taper curve's
-            // (a stem lost in the crown would report a fraction of its volume).
-            stem_volume_m3: model
-                .as_ref()
-                .filter(|_| {
-                    qc.as_ref()
-                        .and_then(|q| q.stem_length_ratio)
-                        .is_some_and(|r| r >= qsm_params.qc_min_stem_length_frac)
-                })
-                .map(|q| r6(q.stem_volume_m3))
-                .or_else(|| biomass::curve_volume(&curve, h.m))
-                .or_else(|| model.as_ref().map(|q| r6(q.stem_volume_m3))),
+            // Chosen by the QSM stage (`TreeModel::stem_volume_m3`); a model's is rounded as
+            // the model's volumes are.
+            stem_volume_m3: stem_volume_m3.map(|v| if stem_from_model { r6(v) } else { v }),
             branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
             qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
             qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
@@ -447,7 +426,7 @@ pub(crate) fn tree_rows(
                 .map(|r| round(r, 3)),
             carbon: TreeCarbon::default(),
         });
-        for (c, (taper, flags)) in s.curve.iter().zip(tapered) {
+        for (c, (taper, flags)) in s.curve.iter().zip(s.taper.iter().cloned()) {
             curves.push(CurveRow {
                 tree_id: id,
                 height_m: c.height_m,

@@ -6,9 +6,8 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::stage::{self, Scope, Stage};
+use super::stage::{READ, Scope, Stage, StageMetrics};
 use crate::error::{Error, Result};
-use crate::params::Params;
 
 /// Progress and cancellation, shared with the job runner.
 pub struct Hooks<'a> {
@@ -39,13 +38,6 @@ pub struct StageReport {
     /// The stage's typed metrics, serialised.
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub metrics: serde_json::Value,
-}
-
-/// Typed metrics of a stage: serialised into its report, and saying how many points (or
-/// items) the stage passed on.
-pub trait StageMetrics: Serialize {
-    /// Points or items the stage handed to the next one.
-    fn points_out(&self) -> usize;
 }
 
 /// Watches stages run (the benchmark samples memory this way).
@@ -91,17 +83,17 @@ impl<'a> Runner<'a> {
         self.phase = phase;
     }
 
-    /// Runs stage `S` on `input` with its parameters from `all`: progress at its place in the
-    /// chain, a span, its time and metrics recorded. A stage outside the chain, or of another
-    /// phase than the one entered, is an internal error.
+    /// Runs stage `S` on `input` with its parameters `p`: progress at its place in the chain,
+    /// a span, its time and metrics recorded. A stage outside the chain, or of another phase
+    /// than the one entered, is an internal error.
     pub fn run<S: Stage>(
         &mut self,
         input: S::Input<'_>,
-        all: &Params,
+        p: S::Params<'_>,
         points_in: usize,
     ) -> Result<(S::Output, S::Metrics)> {
         let name = S::SPEC.name;
-        let Some((_, at)) = stage::position(name) else {
+        let Some((_, at)) = super::position(name) else {
             return Err(Error::internal(format!("stage {name} is not in the chain")));
         };
         if S::SPEC.scope != self.phase {
@@ -111,7 +103,7 @@ impl<'a> Runner<'a> {
                 self.phase
             )));
         }
-        self.stage(name, at, points_in, || S::run(input, S::params(all)))
+        self.stage(name, at, points_in, || S::run(input, p))
     }
 
     /// The input stage: reading the scans (the whole plot, or one tile's window).
@@ -119,7 +111,7 @@ impl<'a> Runner<'a> {
         &mut self,
         f: impl FnOnce() -> Result<(T, M)>,
     ) -> Result<(T, M)> {
-        self.stage(stage::READ.name, 0.0, 0, f)
+        self.stage(READ.name, 0.0, 0, f)
     }
 
     /// Runs one stage: reports progress `at` (0–1 of the job), runs `f` in a span, records

@@ -1,18 +1,18 @@
 //! The shape of a stage. Every stage of the chain is a zero-sized type implementing [`Stage`]:
 //! its name, where it runs when a plot is tiled ([`Scope`]), its share of a job's time (the
-//! progress bar), its parameters (which member of the tree it reads), its input, its output,
+//! progress bar), its parameters (the members of the tree it reads), its input, its output,
 //! how that output is merged across tiles ([`Merge`]), and its typed metrics. The
 //! [`Runner`](super::Runner) runs a stage from that declaration alone, and refuses one that is
-//! not in [`CHAIN`] or that runs in the wrong phase.
+//! not in [`CHAIN`](super::CHAIN) or that runs in the wrong phase.
 //!
 //! To add a stage: write its module (params struct with defaults and `validate`, the pure
-//! function, the metrics, and `impl Stage`), add its `SPEC` to [`CHAIN`] where it belongs, and
-//! call it with `run.run::<YourStage>(input, params)` in `pipeline::analyse` (per tile) or
-//! `pipeline::finish` (per plot). docs/ARCHITECTURE.md says more.
-use crate::error::Result;
-use crate::params::Params;
+//! function, the metrics, and `impl Stage`), add its `SPEC` to `pipeline::CHAIN` where it
+//! belongs, and call it with `run.run::<YourStage>(input, params, points)` in
+//! `pipeline::analyse` (per tile) or `pipeline::finish` (per plot). docs/ARCHITECTURE.md says
+//! more.
+use serde::Serialize;
 
-use super::runner::StageMetrics;
+use crate::error::Result;
 
 /// Where a stage runs when the plot is cut into tiles.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -58,8 +58,8 @@ pub struct Spec {
 pub trait Stage {
     /// The declaration.
     const SPEC: Spec;
-    /// Its parameters (a member of [`Params`], or the whole tree for a stage that runs
-    /// others, as registration runs a stem map per scan).
+    /// Its parameters: its member(s) of the parameter tree (`crate::params::Params`), or the
+    /// whole tree for a stage that runs others (registration runs a stem map per scan).
     type Params<'a>;
     /// What it reads.
     type Input<'a>;
@@ -67,8 +67,6 @@ pub trait Stage {
     type Output;
     /// What it measures.
     type Metrics: StageMetrics;
-    /// Its parameters within the whole tree.
-    fn params(all: &Params) -> Self::Params<'_>;
     /// The stage itself.
     fn run(input: Self::Input<'_>, p: Self::Params<'_>) -> Result<(Self::Output, Self::Metrics)>;
 }
@@ -82,64 +80,9 @@ pub const READ: Spec = Spec {
     merge: Merge::Internal,
 };
 
-/// The chain, in the order stages run. Progress: a stage starts at the sum of the shares of
-/// those before it.
-pub const CHAIN: [Spec; 10] = [
-    READ,
-    super::register::RegisterStage::SPEC,
-    super::clean::CleanStage::SPEC,
-    super::ground::GroundStage::SPEC,
-    super::stems::StemsStage::SPEC,
-    super::dbh::DbhStage::SPEC,
-    super::tree_models::SegmentStage::SPEC,
-    super::height::HeightStage::SPEC,
-    super::tree_models::QsmStage::SPEC,
-    super::biomass::BiomassStage::SPEC,
-];
-
-/// Where `name` sits in [`CHAIN`]: its position and the share of the job done when it starts.
-pub fn position(name: &str) -> Option<(usize, f64)> {
-    let k = CHAIN.iter().position(|s| s.name == name)?;
-    Some((k, CHAIN[..k].iter().map(|s| s.share).sum()))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_chain_is_named_once_each_and_its_shares_fill_one_job() {
-        let mut names: Vec<&str> = CHAIN.iter().map(|s| s.name).collect();
-        names.sort();
-        names.dedup();
-        assert_eq!(names.len(), CHAIN.len());
-        let total: f64 = CHAIN.iter().map(|s| s.share).sum();
-        assert!((total - 1.0).abs() < 1e-9, "{total}");
-        assert!(CHAIN.iter().all(|s| s.share > 0.0));
-    }
-
-    #[test]
-    fn phases_run_in_order_plot_then_tiles_then_merged() {
-        let rank = |s: &Spec| match s.scope {
-            Scope::Input | Scope::Plot => 0,
-            Scope::Tile => 1,
-            Scope::Merged => 2,
-        };
-        // Read runs per tile too (a tile reads its window), so it is ranked with the tiles.
-        let ranks: Vec<i32> = CHAIN[1..].iter().map(rank).collect();
-        assert!(ranks.windows(2).all(|w| w[0] <= w[1]), "{ranks:?}");
-        for s in &CHAIN[1..] {
-            let tiled = s.scope == Scope::Tile;
-            assert_eq!(tiled, !matches!(s.merge, Merge::Whole), "{}", s.name);
-        }
-    }
-
-    #[test]
-    fn progress_starts_where_the_stages_before_end() {
-        assert_eq!(position("read"), Some((0, 0.0)));
-        let (k, at) = position("ground").expect("ground");
-        assert_eq!(k, 3);
-        assert!((at - 0.25).abs() < 1e-9, "{at}");
-        assert!(position("no such stage").is_none());
-    }
+/// Typed metrics of a stage: serialised into its report, and saying how many points (or
+/// items) the stage passed on.
+pub trait StageMetrics: Serialize {
+    /// Points or items the stage handed to the next one.
+    fn points_out(&self) -> usize;
 }

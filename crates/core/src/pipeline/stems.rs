@@ -5,7 +5,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::clean::StrictFilter;
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::cloud::Cloud;
 use crate::geometry::{Index, Shape};
@@ -418,9 +418,6 @@ impl Stage for StemsStage {
     type Input<'a> = (&'a Cloud, &'a [f32], &'a Index, &'a StrictFilter);
     type Output = Vec<Candidate>;
     type Metrics = StemMetrics;
-    fn params(all: &crate::params::Params) -> &StemParams {
-        &all.stems
-    }
     fn run(
         (cloud, hag, index, strict): Self::Input<'_>,
         p: &StemParams,

@@ -3,10 +3,11 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::runner::StageMetrics;
+use super::height::TreeHeight;
 use super::segment::{self, SegmentMetrics, SegmentParams};
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
-use super::{dbh, leafwood, qsm};
+use super::{biomass, dbh, leafwood, qsm};
 use crate::cloud::Cloud;
 use crate::geometry::graph::NONE;
 use crate::params::Params;
@@ -58,13 +59,79 @@ pub(crate) fn segment_trees(
     (members, sm)
 }
 
-/// Each tree's cylinder model (`None` where it failed) and, when the tree clouds are
-/// exported, its wood/leaf label per point (in `members` order; empty otherwise).
+/// Each tree's model and, when the tree clouds are exported, its wood/leaf label per point
+/// (in `members` order; empty otherwise).
 pub struct Models {
     /// One per stem.
-    pub qsm: Vec<Option<qsm::Qsm>>,
+    pub trees: Vec<TreeModel>,
     /// One per stem when `segment.export_points`, else none.
     pub wood: Vec<Vec<bool>>,
+}
+
+/// What the chain knows of one tree's wood volume once its model is judged.
+pub struct TreeModel {
+    /// The cylinder model, its stem completed up to the tree's height; `None` where it failed
+    /// or its QC failed it.
+    pub qsm: Option<qsm::Qsm>,
+    /// The model's QC; `None` when tree models are off.
+    pub qc: Option<qsm::QsmQc>,
+    /// Stem volume (m³): the model's stem where it reaches `qsm.qc_min_stem_length_frac` of
+    /// the tree's height, else the taper curve's to the tree's height, else the model's stem.
+    pub stem_volume_m3: Option<f64>,
+    /// Whether `stem_volume_m3` is the model's (else the taper curve's).
+    pub stem_from_model: bool,
+}
+
+/// Each model completed to its tree's height and judged: QC, usable or not, and which stem
+/// volume the tree reports (`built`, `stems` and `heights` are in stem order).
+fn judged(
+    built: Vec<Option<qsm::Qsm>>,
+    stems: &[dbh::Stem],
+    heights: &[TreeHeight],
+    p: &Params,
+) -> Vec<TreeModel> {
+    let q = &p.qsm;
+    let judge = |(mut model, (s, h)): (Option<qsm::Qsm>, (&dbh::Stem, &TreeHeight))| {
+        if let Some(m) = model.as_mut() {
+            qsm::complete_top(m, s.z_ground, s.z_ground + h.m, p.dbh.height_m, q.shell_m);
+        }
+        let qc = q
+            .enabled
+            .then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, q));
+        let usable = qc
+            .as_ref()
+            .is_some_and(|c| c.status != qsm::QsmStatus::Failed);
+        let model = model.filter(|_| usable);
+        let reaches = qc
+            .as_ref()
+            .and_then(|c| c.stem_length_ratio)
+            .is_some_and(|r| r >= q.qc_min_stem_length_frac);
+        let curve: Vec<(f64, f64)> = s
+            .curve
+            .iter()
+            .zip(&s.taper)
+            .map(|(c, t)| (c.height_m, t.0))
+            .collect();
+        let own = model.as_ref().map(|m| m.stem_volume_m3);
+        let (stem_volume_m3, stem_from_model) = match own.filter(|_| reaches) {
+            Some(v) => (Some(v), true),
+            None => match biomass::curve_volume(&curve, h.m) {
+                Some(v) => (Some(v), false),
+                None => (own, own.is_some()),
+            },
+        };
+        TreeModel {
+            qsm: model,
+            qc,
+            stem_volume_m3,
+            stem_from_model,
+        }
+    };
+    built
+        .into_iter()
+        .zip(stems.iter().zip(heights))
+        .map(judge)
+        .collect()
 }
 
 /// Separates wood in each tree and models it (one model per stem, `None` where it failed);
@@ -73,13 +140,15 @@ pub fn models(
     cloud: &Cloud,
     stems: &[dbh::Stem],
     members: &[Vec<u32>],
+    heights: &[TreeHeight],
     spacing: f64,
     p: &Params,
 ) -> (Models, TreeModelMetrics) {
     if !p.qsm.enabled || members.len() != stems.len() {
-        let qsm = stems.iter().map(|_| None).collect();
+        let none = stems.iter().map(|_| None).collect();
+        let trees = judged(none, stems, heights, p);
         let wood = Vec::new();
-        return (Models { qsm, wood }, TreeModelMetrics::default());
+        return (Models { trees, wood }, TreeModelMetrics::default());
     }
     let keep_wood = p.segment.export_points;
     let breast = p.dbh.height_m;
@@ -122,7 +191,8 @@ pub fn models(
             wood.push(w);
         }
     }
-    (Models { qsm, wood }, m)
+    let trees = judged(qsm, stems, heights, p);
+    (Models { trees, wood }, m)
 }
 
 /// Where tree `k` grows from: its breast-height section, and with `along` every section of
@@ -196,9 +266,6 @@ impl Stage for SegmentStage {
     type Input<'a> = (&'a Cloud, &'a [f32], &'a [dbh::Stem]);
     type Output = Vec<Vec<u32>>;
     type Metrics = SegmentMetrics;
-    fn params(all: &Params) -> &Params {
-        all
-    }
     fn run(
         (cloud, hag, stems): Self::Input<'_>,
         p: &Params,
@@ -215,22 +282,26 @@ impl Stage for QsmStage {
         name: "qsm",
         scope: Scope::Tile,
         share: 0.05,
-        output: "a cylinder model per tree, wood points",
+        output: "a cylinder model per tree completed to its height, its QC, the stem volume, wood points",
         merge: Merge::ByStem,
     };
     /// The whole tree: `qsm`, `leafwood` and `segment` (export).
     type Params<'a> = &'a Params;
-    /// The cloud, the stems, each tree's points and the stem slice's point spacing.
-    type Input<'a> = (&'a Cloud, &'a [dbh::Stem], &'a [Vec<u32>], f64);
+    /// The cloud, the stems, each tree's points, the trees' heights and the stem slice's
+    /// point spacing.
+    type Input<'a> = (
+        &'a Cloud,
+        &'a [dbh::Stem],
+        &'a [Vec<u32>],
+        &'a [TreeHeight],
+        f64,
+    );
     type Output = Models;
     type Metrics = TreeModelMetrics;
-    fn params(all: &Params) -> &Params {
-        all
-    }
     fn run(
-        (cloud, stems, members, spacing): Self::Input<'_>,
+        (cloud, stems, members, heights, spacing): Self::Input<'_>,
         p: &Params,
     ) -> crate::error::Result<(Models, TreeModelMetrics)> {
-        Ok(models(cloud, stems, members, spacing, p))
+        Ok(models(cloud, stems, members, heights, spacing, p))
     }
 }

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
 
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::cloud::{Cloud, class};
 use crate::error::{Error, Result};
@@ -737,9 +737,6 @@ impl Stage for GroundStage {
     type Input<'a> = &'a Cloud;
     type Output = Ground;
     type Metrics = GroundMetrics;
-    fn params(all: &crate::params::Params) -> &GroundParams {
-        &all.ground
-    }
     fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         run(cloud, p)
     }

@@ -15,7 +15,7 @@ use std::collections::{BTreeSet, HashMap};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use super::runner::StageMetrics;
+use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
@@ -1078,9 +1078,6 @@ impl Stage for RegisterStage {
     type Input<'a> = (Cloud, &'a Registration);
     type Output = Cloud;
     type Metrics = RegistrationReport;
-    fn params(all: &Params) -> &Params {
-        all
-    }
     fn run((cloud, control): Self::Input<'_>, p: &Params) -> Result<(Cloud, RegistrationReport)> {
         run(cloud, control, p)
     }
