@@ -8,8 +8,9 @@
 //! worker), so a job taken over from a worker presumed dead is never finished twice. A job whose
 //! worker died is taken over at once by a process of the same node (host and pid namespace: the
 //! pid is gone), and by any other process once its heartbeat is older than the lease.
+mod budget;
+mod process;
 mod tiles;
-mod worker;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -20,15 +21,21 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, Semaphore};
 use tracing::Instrument;
 
-pub use worker::{Budget, Load, child_main, rss};
+pub use budget::{Budget, Load, rss};
+pub use process::child_main;
 
 use crate::app::RunPlan;
 use crate::error::{CoreError, Error, Result};
 use crate::store::{Beat, Claim, JobRow, JobState, RunResult, Store};
 
 /// Station names and priors given with the uploads (`?station=`, `&x=&y=&yaw_deg=`), by scan
-/// index (upload order); a prior in the plot's own JSON for that scan wins.
-fn stations_from_uploads(meta: &mut crate::plot::PlotMeta, scans: &[crate::store::ScanRow]) {
+/// index (upload order); a prior in the plot's own JSON for that scan wins. A prior that cannot
+/// be used fails the job: upload validation (`StationQuery`) only stores valid ones, so it is
+/// an internal error (a damaged or hand-edited row), named with its scan.
+fn stations_from_uploads(
+    meta: &mut crate::plot::PlotMeta,
+    scans: &[crate::store::ScanRow],
+) -> Result<()> {
     let reg = &mut meta.registration;
     for (k, s) in scans.iter().enumerate() {
         let Some(station) = s.info_json.get("station") else {
@@ -41,17 +48,42 @@ fn stations_from_uploads(meta: &mut crate::plot::PlotMeta, scans: &[crate::store
             reg.names[k] = name.to_string();
         }
         let given = reg.stations.iter().any(|p| p.scan as usize == k);
-        let prior = station
-            .get("prior")
-            .filter(|p| !p.is_null() && !given)
-            .and_then(|p| {
-                serde_json::from_value::<crate::pipeline::register::StationPrior>(p.clone()).ok()
-            });
-        if let Some(mut p) = prior {
-            p.scan = k as u16;
-            reg.stations.push(p);
-        }
+        let Some(p) = station.get("prior").filter(|p| !p.is_null() && !given) else {
+            continue;
+        };
+        reg.stations.push(upload_prior(k, s, p)?);
     }
+    Ok(())
+}
+
+/// The station prior stored with scan `k`'s upload, or why it cannot be used.
+fn upload_prior(
+    k: usize,
+    scan: &crate::store::ScanRow,
+    prior: &serde_json::Value,
+) -> Result<crate::pipeline::register::StationPrior> {
+    let bad = |why: String| {
+        let file = scan.info_json.get("filename").and_then(|v| v.as_str());
+        let file = file.map_or(String::new(), |f| format!(" ({f})"));
+        Error::internal(format!(
+            "scan {k}{file}, id {}: its upload's station prior {why}",
+            scan.id
+        ))
+    };
+    let mut p: crate::pipeline::register::StationPrior =
+        serde_json::from_value(prior.clone()).map_err(|e| bad(format!("is unreadable: {e}")))?;
+    if !p.is_valid() || p.yaw_tolerance_deg > 180.0 {
+        return Err(bad(
+            "needs finite x, y, yaw_deg, tolerance_m > 0 and 0 < yaw_tolerance_deg <= 180".into(),
+        ));
+    }
+    p.scan = u16::try_from(k).map_err(|_| {
+        bad(format!(
+            "is for a scan past the last one a prior can name ({})",
+            u16::MAX
+        ))
+    })?;
+    Ok(p)
 }
 
 /// Counters for `/metrics` that the database does not hold.
@@ -118,7 +150,7 @@ impl From<CoreError> for Failure {
 
 /// What a job's worker processes are given.
 struct Prepared {
-    request: worker::Request,
+    request: process::Request,
     /// The plot's own wood density table, if any.
     wood_csv: Option<String>,
     /// How many tiles it runs as, when other workers may take them.
@@ -398,7 +430,7 @@ impl Jobs {
         if scans.is_empty() {
             return Err(Failure::failed("the plot has no scans"));
         }
-        stations_from_uploads(&mut meta, &scans);
+        stations_from_uploads(&mut meta, &scans)?;
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         // Checked before the scans are fetched, from the headers their uploads recorded. A
         // tiled plot holds one tile at a time: its points, for an even density.
@@ -412,7 +444,7 @@ impl Jobs {
             .map_or(1.0, |l| l.largest_share);
         let points: u64 = scans.iter().map(|s| s.point_count.max(0) as u64).sum();
         let budget = &self.settings.budget;
-        let load = worker::Load::of(&plan.params);
+        let load = Load::of(&plan.params);
         budget.check((points as f64 * share).ceil() as u64, load)?;
         let mut files = Vec::with_capacity(scans.len());
         for s in &scans {
@@ -425,7 +457,7 @@ impl Jobs {
             .filter(|l| l.len() > 1 && !plan.params.segment.export_points)
             .map(|l| l.len());
         Ok(Prepared {
-            request: worker::Request {
+            request: process::Request {
                 scans: files,
                 meta,
                 overrides,
@@ -433,7 +465,7 @@ impl Jobs {
                 threads: self.settings.threads,
                 max_points: budget.max_points(load),
                 memory_limit: budget.backstop(),
-                task: worker::Task::Plot,
+                task: process::Task::Plot,
             },
             wood_csv: self.store.wood_density(&job.plot_id).await?,
             tiles,
@@ -470,7 +502,7 @@ impl Jobs {
             }
         };
         let wood = prep.wood_csv.as_deref();
-        worker::run(dir, &prep.request, wood, progress, self.beat_every(), stop).await
+        process::run(dir, &prep.request, wood, progress, self.beat_every(), stop).await
     }
 
     /// The job's working directory, under this process's own.
@@ -633,4 +665,82 @@ pub(crate) fn sweep_dir(dir: &Path, age: Duration, keep: &[String]) -> usize {
         }
     }
     removed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scan(id: &str, info: serde_json::Value) -> crate::store::ScanRow {
+        crate::store::ScanRow {
+            id: id.into(),
+            plot_id: "p".into(),
+            sha256: String::new(),
+            path: String::new(),
+            bytes: 0,
+            point_count: 0,
+            info_json: info,
+            created_at: String::new(),
+        }
+    }
+
+    fn meta() -> crate::plot::PlotMeta {
+        crate::plot::PlotMeta::from_json(br#"{"name":"a","crs":"local","sensor":"TLS"}"#).unwrap()
+    }
+
+    #[test]
+    fn upload_priors_are_numbered_by_scan() {
+        let prior = serde_json::json!({"scan": 0, "x": 1.0, "y": 2.0, "yaw_deg": 30.0,
+            "tolerance_m": 5.0, "yaw_tolerance_deg": 15.0});
+        let scans = [
+            scan("a", serde_json::json!({})),
+            scan(
+                "b",
+                serde_json::json!({"station": {"name": "S2", "prior": prior}}),
+            ),
+        ];
+        let mut m = meta();
+        stations_from_uploads(&mut m, &scans).unwrap();
+        assert_eq!(m.registration.names, ["", "S2"]);
+        assert_eq!(m.registration.stations.len(), 1);
+        assert_eq!(m.registration.stations[0].scan, 1);
+        assert_eq!(m.registration.stations[0].x, 1.0);
+    }
+
+    #[test]
+    fn an_unusable_upload_prior_fails_the_job_naming_its_scan() {
+        let unreadable = serde_json::json!({"x": "north", "y": 2.0, "yaw_deg": 30.0});
+        let invalid = serde_json::json!({"scan": 0, "x": 1.0, "y": 2.0, "yaw_deg": 30.0,
+            "tolerance_m": -1.0, "yaw_tolerance_deg": 15.0});
+        for (prior, why) in [(unreadable, "unreadable"), (invalid, "tolerance_m > 0")] {
+            let scans = [
+                scan("a", serde_json::json!({})),
+                scan(
+                    "b",
+                    serde_json::json!({"filename": "s2.laz", "station": {"prior": prior}}),
+                ),
+            ];
+            let e = stations_from_uploads(&mut meta(), &scans).unwrap_err();
+            assert!(matches!(e, Error::Core(CoreError::Internal(_))), "{e}");
+            let msg = e.to_string();
+            assert!(msg.contains("scan 1 (s2.laz), id b"), "{msg}");
+            assert!(msg.contains(why), "{msg}");
+        }
+    }
+
+    #[test]
+    fn the_plots_own_prior_wins_over_the_upload() {
+        let mut m = crate::plot::PlotMeta::from_json(
+            br#"{"name":"a","crs":"local","sensor":"TLS","registration":{"stations":[{"scan":0,"x":9,"y":9,"yaw_deg":0}]}}"#,
+        )
+        .unwrap();
+        // Not even read: the plot's JSON says where scan 0 stood.
+        let scans = [scan(
+            "a",
+            serde_json::json!({"station": {"prior": {"x": "bad"}}}),
+        )];
+        stations_from_uploads(&mut m, &scans).unwrap();
+        assert_eq!(m.registration.stations.len(), 1);
+        assert_eq!(m.registration.stations[0].x, 9.0);
+    }
 }

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::Notify;
 use tracing::Instrument;
 
-use super::worker::{Task, TileResult};
+use super::process::{Task, TileResult};
 use super::{Failure, Jobs, Prepared, RunResult, read_result};
 use crate::error::{CoreError, Error};
 use crate::store::{Beat, JobRow, TileClaim, TileRow};

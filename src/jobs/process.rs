@@ -1,8 +1,10 @@
-//! One job, one process. The server writes the job's request into its working directory and
-//! starts `tlscarbon worker-run DIR`; the worker prints `progress <stage> <fraction>` lines and
-//! leaves `result.json` (exit 0) or `error.json` (exit 2). Anything else (an abort, a signal,
-//! the kernel's OOM killer) is the worker dying, which fails that job with what was seen — and
-//! nothing more: the server, its other jobs and its uploads go on.
+//! One job, one process: the runner on the server's side (`run`: request, spawn, progress
+//! lines, death) and the worker's side (`child_main`, `perform`). The server writes the job's
+//! request into its working directory and starts `tlscarbon worker-run DIR`; the worker prints
+//! `progress <stage> <fraction>` lines and leaves `result.json` (exit 0) or `error.json`
+//! (exit 2). Anything else (an abort, a signal, the kernel's OOM killer) is the worker dying,
+//! which fails that job with what was seen — and nothing more: the server, its other jobs and
+//! its uploads go on. The memory model the request's limits come from is `budget`.
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::sync::Arc;
@@ -13,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::sync::Notify;
 
+use super::budget::{limit_memory, rss};
 use super::{Failure, RunResult};
 use crate::app::{self, RunPlan};
 use crate::error::{CoreError, Error, Result};
@@ -70,116 +73,6 @@ struct WorkerError {
     cancelled: bool,
 }
 
-/// Memory a job may use, and what the pipeline needs per input point.
-#[derive(Clone, Copy, Debug)]
-pub struct Budget {
-    pub bytes: u64,
-}
-
-/// Peak memory per input point, measured by `bench pipeline` on 10 M points: 48.2–48.7 bytes
-/// for the stem map and 110.5–110.9 with the QSM stage; rounded up.
-const BYTES_PER_POINT_STEM_MAP: u64 = 50;
-const BYTES_PER_POINT_QSM: u64 = 120;
-/// Carrying the input's intensity and GPS time to exported clouds: 65.9–66.8 bytes for the
-/// stem map, 119.6–119.8 with the QSM stage (same benchmark with the clouds kept); rounded up.
-const BYTES_PER_POINT_STEM_MAP_EXPORT: u64 = 70;
-const BYTES_PER_POINT_QSM_EXPORT: u64 = 130;
-
-/// What a job holds per input point beyond its coordinates.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Load {
-    /// The QSM stage runs (its graphs are the largest structure).
-    pub qsm: bool,
-    /// Point clouds are written, so the input's attributes are carried through every stage.
-    pub export: bool,
-}
-
-impl Load {
-    /// The stem map alone, nothing exported.
-    pub const STEM_MAP: Load = Load {
-        qsm: false,
-        export: false,
-    };
-
-    /// The load of a job run with these parameters.
-    pub fn of(p: &crate::params::Params) -> Load {
-        Load {
-            qsm: p.qsm.enabled,
-            export: p.segment.export_points,
-        }
-    }
-}
-/// The process itself, its libraries and thread stacks.
-const BASE_BYTES: u64 = 96 << 20;
-
-impl Budget {
-    /// 80 % of the machine's memory shared by `workers` jobs at once.
-    pub fn from_machine(workers: usize) -> Budget {
-        let total = std::fs::read_to_string("/proc/meminfo")
-            .ok()
-            .and_then(|s| {
-                s.lines()
-                    .find(|l| l.starts_with("MemTotal:"))
-                    .and_then(|l| l.split_whitespace().nth(1))
-                    .and_then(|v| v.parse::<u64>().ok())
-            })
-            .map_or(4 << 30, |kb| kb * 1024);
-        Budget {
-            bytes: total / 5 * 4 / workers.max(1) as u64,
-        }
-    }
-
-    pub(crate) fn from_mb(mb: u64) -> Budget {
-        Budget {
-            bytes: mb.saturating_mul(1 << 20),
-        }
-    }
-
-    fn per_point(load: Load) -> u64 {
-        match (load.qsm, load.export) {
-            (false, false) => BYTES_PER_POINT_STEM_MAP,
-            (true, false) => BYTES_PER_POINT_QSM,
-            (false, true) => BYTES_PER_POINT_STEM_MAP_EXPORT,
-            (true, true) => BYTES_PER_POINT_QSM_EXPORT,
-        }
-    }
-
-    /// Points a job can hold within the budget.
-    pub fn max_points(&self, load: Load) -> u64 {
-        self.bytes.saturating_sub(BASE_BYTES) / Self::per_point(load)
-    }
-
-    /// Refuses, before anything is read, a job whose declared points need more than the budget.
-    pub fn check(&self, points: u64, load: Load) -> Result<()> {
-        let need = points
-            .saturating_mul(Self::per_point(load))
-            .saturating_add(BASE_BYTES);
-        if need <= self.bytes {
-            return Ok(());
-        }
-        let mb = |b: u64| b >> 20;
-        let hint = if load.qsm {
-            "; turn the QSM off (params.qsm.enabled = false) to need less than half"
-        } else {
-            ""
-        };
-        Err(Error::stage(
-            "read",
-            format!(
-                "the plot's {points} points need about {} MiB, above the job memory budget of {} MiB (--job-memory-mb){hint}, or cut it into smaller tiles (params.tiles.size_m)",
-                mb(need),
-                mb(self.bytes)
-            ),
-        ))
-    }
-
-    /// The worker's address-space limit: twice the budget plus room for what glibc and
-    /// rayon reserve without using.
-    pub(crate) fn backstop(&self) -> u64 {
-        self.bytes.saturating_mul(2).saturating_add(2 << 30)
-    }
-}
-
 /// Starts the worker for `dir`, follows it, and returns the file of its results (`result.json`)
 /// or why it has none.
 /// `progress` is called for every stage line and every `beat_every` (the heartbeat); `stop`
@@ -196,34 +89,9 @@ where
     F: Fn(String, f64) -> Fut,
     Fut: std::future::Future<Output = ()>,
 {
-    std::fs::create_dir_all(dir).map_err(Error::from)?;
-    if let Some(csv) = plot_wood {
-        std::fs::write(dir.join("wood.csv"), csv).map_err(Error::from)?;
-    }
-    write_atomic(
-        &dir.join("request.json"),
-        &serde_json::to_vec(req).map_err(Error::from)?,
-    )?;
-    let exe = std::env::current_exe().map_err(Error::from)?;
-    let mut cmd = tokio::process::Command::new(exe);
-    // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill the child when this
-    // process dies (a SIGKILLed worker must not leave a plot computing for nobody).
-    unsafe {
-        cmd.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
-            Ok(())
-        });
-    }
-    let mut child = cmd
-        .arg("worker-run")
-        .arg(dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .map_err(|e| Failure::failed(format!("could not start a worker process: {e}")))?;
-    let mut lines = BufReader::new(
+    write_request(dir, req, plot_wood)?;
+    let mut child = spawn(dir)?;
+    let lines = BufReader::new(
         child
             .stdout
             .take()
@@ -235,6 +103,74 @@ where
         .take()
         .ok_or_else(|| Failure::failed("worker has no stderr"))?;
     let tail = tokio::spawn(stderr_tail(stderr));
+    let ended = follow(&mut child, lines, progress, beat_every, stop).await;
+    let last_words = tail.await.unwrap_or_default();
+    if ended.cancelled {
+        return Err(Error::Core(CoreError::Cancelled).into());
+    }
+    let status = ended
+        .status
+        .map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
+    outcome(dir, status, &ended.stage, &last_words)
+}
+
+/// Puts the job's request (and the plot's own wood density table) into its working directory.
+fn write_request(dir: &Path, req: &Request, plot_wood: Option<&str>) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(Error::from)?;
+    if let Some(csv) = plot_wood {
+        std::fs::write(dir.join("wood.csv"), csv).map_err(Error::from)?;
+    }
+    write_atomic(
+        &dir.join("request.json"),
+        &serde_json::to_vec(req).map_err(Error::from)?,
+    )
+}
+
+/// Starts `tlscarbon worker-run DIR`, its stdout and stderr piped to us.
+fn spawn(dir: &Path) -> std::result::Result<tokio::process::Child, Failure> {
+    let exe = std::env::current_exe().map_err(Error::from)?;
+    let mut cmd = tokio::process::Command::new(exe);
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill the child when this
+    // process dies (a SIGKILLed worker must not leave a plot computing for nobody).
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    cmd.arg("worker-run")
+        .arg(dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| Failure::failed(format!("could not start a worker process: {e}")))
+}
+
+/// How a followed worker ended.
+struct Ended {
+    /// Its exit status, or why waiting for it failed.
+    status: std::io::Result<std::process::ExitStatus>,
+    /// The last stage it reported.
+    stage: String,
+    /// It was killed because the job was stopped.
+    cancelled: bool,
+}
+
+/// Relays the worker's progress lines (and the heartbeat) to `progress` until it closes its
+/// stdout, killing it when `stop` is notified; how it ended.
+async fn follow<F, Fut>(
+    child: &mut tokio::process::Child,
+    mut lines: tokio::io::Lines<BufReader<tokio::process::ChildStdout>>,
+    progress: F,
+    beat_every: Duration,
+    stop: Arc<Notify>,
+) -> Ended
+where
+    F: Fn(String, f64) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
     let (mut stage, mut fraction) = (String::from("start"), 0.0);
     let mut cancelled = false;
     // Long stages print nothing for minutes; the heartbeat says the worker still lives.
@@ -259,12 +195,20 @@ where
             _ = beat.tick() => progress(stage.clone(), fraction).await,
         }
     };
-    let last_words = tail.await.unwrap_or_default();
-    if cancelled {
-        return Err(Error::Core(CoreError::Cancelled).into());
+    Ended {
+        status,
+        stage,
+        cancelled,
     }
-    let status =
-        status.map_err(|e| Failure::failed(format!("waiting for the worker failed: {e}")))?;
+}
+
+/// What the worker's exit means: its results (0), the failure it recorded (2), or its death.
+fn outcome(
+    dir: &Path,
+    status: std::process::ExitStatus,
+    stage: &str,
+    last_words: &str,
+) -> std::result::Result<PathBuf, Failure> {
     match status.code() {
         Some(0) => Ok(dir.join("result.json")),
         Some(2) => {
@@ -288,8 +232,8 @@ where
         code => Err(Failure::failed(died(
             code,
             std::os::unix::process::ExitStatusExt::signal(&status),
-            &stage,
-            &last_words,
+            stage,
+            last_words,
         ))),
     }
 }
@@ -461,20 +405,6 @@ fn fail(dir: &Path, e: &Error) -> i32 {
     2
 }
 
-/// Resident and peak resident memory (bytes) of a process, from /proc.
-pub fn rss(pid: u32) -> (u64, u64) {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    let field = |k: &str| {
-        s.lines()
-            .find(|l| l.starts_with(k))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(0)
-            * 1024
-    };
-    (field("VmRSS:"), field("VmHWM:"))
-}
-
 /// The worker ends with the server: an orphan would hold a whole plot in memory for nothing.
 fn die_with_parent() {
     #[cfg(target_os = "linux")]
@@ -486,17 +416,5 @@ fn die_with_parent() {
     // SAFETY: getppid has no preconditions.
     if unsafe { libc::getppid() } == 1 {
         std::process::exit(3);
-    }
-}
-
-/// Caps the worker's address space, so a runaway allocation fails inside the worker.
-fn limit_memory(bytes: u64) {
-    let lim = libc::rlimit {
-        rlim_cur: bytes as libc::rlim_t,
-        rlim_max: bytes as libc::rlim_t,
-    };
-    // SAFETY: setrlimit reads the struct we pass; it affects only this process.
-    if unsafe { libc::setrlimit(libc::RLIMIT_AS, &lim) } != 0 {
-        eprintln!("could not set the worker's memory limit");
     }
 }
