@@ -115,6 +115,31 @@ pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Resul
         .num_threads(threads)
         .build_global()
         .ok();
+    let (path, n) = write_scene(points, dir)?;
+    let meta = crate::plot::PlotMeta::from_json(
+        format!(
+            r#"{{"name":"bench","crs":"local","sensor":"TLS","params":{{"tiles":{{"size_m":{tile_m}}}}}}}"#
+        )
+        .as_bytes(),
+    )?;
+    let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
+    let (out, peaks) = observed_process(path, &plan)?;
+    println!(
+        "pipeline benchmark: {n} input points, {threads} threads, {}, {} stems found",
+        if tile_m > 0.0 {
+            format!("tiles of {tile_m} m")
+        } else {
+            "untiled".into()
+        },
+        out.trees.len()
+    );
+    print_stages(&out.summary.stages, &peaks, n);
+    Ok(())
+}
+
+/// A generated plot of about `points` points as scanned, written to `dir/bench.laz`; its path
+/// and point count.
+fn write_scene(points: usize, dir: &Path) -> Result<(std::path::PathBuf, usize)> {
     let t = Instant::now();
     let scene = generate(&scene_of(points, 7));
     let path = dir.join("bench.laz");
@@ -125,13 +150,14 @@ pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Resul
         "generated and wrote {n} points in {:.1} s",
         t.elapsed().as_secs_f64()
     );
-    let meta = crate::plot::PlotMeta::from_json(
-        format!(
-            r#"{{"name":"bench","crs":"local","sensor":"TLS","params":{{"tiles":{{"size_m":{tile_m}}}}}}}"#
-        )
-        .as_bytes(),
-    )?;
-    let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
+    Ok((path, n))
+}
+
+/// `app::process` on the scan with a [`MemoryObserver`]; its output and each stage's peak.
+fn observed_process(
+    path: std::path::PathBuf,
+    plan: &crate::app::RunPlan,
+) -> Result<(crate::pipeline::Output, Vec<(String, u64)>)> {
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (observer, sampler) = MemoryObserver::start(done.clone());
@@ -141,7 +167,7 @@ pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Resul
         cancel: &cancel,
     };
     let mut run = crate::pipeline::Runner::observed(&hooks, &observer);
-    let out = crate::app::process(&[path], &plan, &wood, &mut run, u64::MAX)?;
+    let out = crate::app::process(&[path], plan, &wood, &mut run, u64::MAX)?;
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = sampler.join();
     let peaks = observer
@@ -149,21 +175,18 @@ pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Resul
         .lock()
         .map(|s| s.clone())
         .unwrap_or_default();
-    println!(
-        "pipeline benchmark: {n} input points, {threads} threads, {}, {} stems found",
-        if tile_m > 0.0 {
-            format!("tiles of {tile_m} m")
-        } else {
-            "untiled".into()
-        },
-        out.trees.len()
-    );
+    Ok((out, peaks))
+}
+
+/// The table of stages (seconds, points in, points/s, peak MiB), the stem map's and the whole
+/// run's totals, and the peak memory per input point of both.
+fn print_stages(stages: &[crate::pipeline::StageReport], peaks: &[(String, u64)], n: usize) {
     println!(
         "{:<18} {:>9} {:>12} {:>14} {:>10}",
         "stage", "seconds", "points in", "points/s", "peak MiB"
     );
     let (mut core, mut core_peak, mut total, mut peak) = (0.0, 0u64, 0.0, 0u64);
-    for (st, (_, pk)) in out.summary.stages.iter().zip(&peaks) {
+    for (st, (_, pk)) in stages.iter().zip(peaks) {
         let basis = if st.name == "read" { n } else { st.points_in };
         println!(
             "{:<18} {:>9.2} {:>12} {:>14.0} {:>10.0}",
@@ -203,7 +226,6 @@ pub fn pipeline(points: usize, threads: usize, tile_m: f64, dir: &Path) -> Resul
         core_peak as f64 / n as f64,
         peak as f64 / n as f64
     );
-    Ok(())
 }
 
 /// Streams a generated LAS of `size_mb` MiB to a freshly started server and samples its RSS.
@@ -334,60 +356,20 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
     crate::client::init_tls();
     let http = reqwest::Client::new();
     let base = format!("http://{}", srv.addr);
-    let net = |e: reqwest::Error| Error::invalid(e.to_string());
-    let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
-    let plot: serde_json::Value = post("/v1/plots")
-        .json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"}))
-        .reply()
-        .await?;
-    let plot = plot["id"].as_str().unwrap_or("").to_string();
-    post(&format!("/v1/plots/{plot}/scans"))
-        .body(std::fs::read(scan)?)
-        .send()
-        .await
-        .map_err(net)?;
-    let mut tokens = Vec::new();
-    for _ in 0..readers {
-        let t: serde_json::Value = post("/v1/tokens")
-            .json(&serde_json::json!({"role": "read"}))
-            .reply()
-            .await?;
-        tokens.push(t["token"].as_str().unwrap_or("").to_string());
-    }
-    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs")).reply().await?;
-    let job = job["id"].as_str().unwrap_or("").to_string();
+    let (plot, tokens, job) = load_setup(&http, &base, srv, readers, scan).await?;
     let started = Instant::now();
     let until = started + std::time::Duration::from_secs(seconds);
     let mut tasks = Vec::new();
     for (k, token) in tokens.into_iter().enumerate() {
         let (http, base, plot, job) = (http.clone(), base.clone(), plot.clone(), job.clone());
+        let routes = [
+            "/v1/plots?limit=100".to_string(),
+            format!("/v1/jobs/{job}"),
+            format!("/v1/plots/{plot}/scans"),
+            format!("/v1/plots/{plot}"),
+        ];
         tasks.push(tokio::spawn(async move {
-            let routes = [
-                "/v1/plots?limit=100".to_string(),
-                format!("/v1/jobs/{job}"),
-                format!("/v1/plots/{plot}/scans"),
-                format!("/v1/plots/{plot}"),
-            ];
-            let (mut lat, mut errors, mut limited) = (Vec::new(), 0usize, 0usize);
-            let mut i = k;
-            while Instant::now() < until {
-                let t = Instant::now();
-                let status = http
-                    .get(format!("{base}{}", routes[i % routes.len()]))
-                    .bearer_auth(&token)
-                    .send()
-                    .await
-                    .map(|r| r.status());
-                lat.push(t.elapsed().as_secs_f64() * 1e3);
-                // 429 is the per-token rate limit doing its job, not a failure.
-                match status {
-                    Ok(s) if s.is_success() => {}
-                    Ok(s) if s == reqwest::StatusCode::TOO_MANY_REQUESTS => limited += 1,
-                    _ => errors += 1,
-                }
-                i += 1;
-            }
-            (lat, errors, limited)
+            read_until(&http, &base, &token, &routes, k, until).await
         }));
     }
     let (mut lat, mut errors, mut limited) = (Vec::new(), 0, 0);
@@ -423,6 +405,72 @@ async fn load_async(srv: &Spawned, readers: usize, seconds: u64, scan: &Path) ->
         q(1.0)
     );
     Ok(())
+}
+
+/// A plot with `scan` uploaded, `readers` read tokens and the plot's job submitted: the plot
+/// id, the tokens and the job id.
+async fn load_setup(
+    http: &reqwest::Client,
+    base: &str,
+    srv: &Spawned,
+    readers: usize,
+    scan: &Path,
+) -> Result<(String, Vec<String>, String)> {
+    let net = |e: reqwest::Error| Error::invalid(e.to_string());
+    let post = |path: &str| http.post(format!("{base}{path}")).bearer_auth(&srv.token);
+    let plot: serde_json::Value = post("/v1/plots")
+        .json(&serde_json::json!({"name": "load", "crs": "local", "sensor": "TLS"}))
+        .reply()
+        .await?;
+    let plot = plot["id"].as_str().unwrap_or("").to_string();
+    post(&format!("/v1/plots/{plot}/scans"))
+        .body(std::fs::read(scan)?)
+        .send()
+        .await
+        .map_err(net)?;
+    let mut tokens = Vec::new();
+    for _ in 0..readers {
+        let t: serde_json::Value = post("/v1/tokens")
+            .json(&serde_json::json!({"role": "read"}))
+            .reply()
+            .await?;
+        tokens.push(t["token"].as_str().unwrap_or("").to_string());
+    }
+    let job: serde_json::Value = post(&format!("/v1/plots/{plot}/jobs")).reply().await?;
+    let job = job["id"].as_str().unwrap_or("").to_string();
+    Ok((plot, tokens, job))
+}
+
+/// One reader: `routes` in turn from the `k`-th until `until`; its latencies (ms), errors
+/// and rate-limited answers.
+async fn read_until(
+    http: &reqwest::Client,
+    base: &str,
+    token: &str,
+    routes: &[String],
+    k: usize,
+    until: Instant,
+) -> (Vec<f64>, usize, usize) {
+    let (mut lat, mut errors, mut limited) = (Vec::new(), 0usize, 0usize);
+    let mut i = k;
+    while Instant::now() < until {
+        let t = Instant::now();
+        let status = http
+            .get(format!("{base}{}", routes[i % routes.len()]))
+            .bearer_auth(token)
+            .send()
+            .await
+            .map(|r| r.status());
+        lat.push(t.elapsed().as_secs_f64() * 1e3);
+        // 429 is the per-token rate limit doing its job, not a failure.
+        match status {
+            Ok(s) if s.is_success() => {}
+            Ok(s) if s == reqwest::StatusCode::TOO_MANY_REQUESTS => limited += 1,
+            _ => errors += 1,
+        }
+        i += 1;
+    }
+    (lat, errors, limited)
 }
 
 /// Plots per hour of the distributed form on this machine: an API node (`serve --no-workers`)
@@ -762,11 +810,18 @@ pub fn register(stations: usize, trees: usize, step_deg: f64, threads: usize) ->
 /// 20-tree plot run with and without the QSM stage (same run, so the difference is the cost
 /// the QSM adds to the previous pipeline).
 pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
-    use crate::pipeline::{leafwood, qsm};
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global()
         .ok();
+    qsm_one_tree(tree_points, threads);
+    qsm_plot_off_and_on()
+}
+
+/// Wood mask and QSM of one synthetic tree of about `tree_points` points: time, cylinders,
+/// peak memory.
+fn qsm_one_tree(tree_points: usize, threads: usize) {
+    use crate::pipeline::{leafwood, qsm};
     let p = Params::default();
     // Surface spacing and scanner step for the requested density (~60 k points at 1 cm, 0.05°).
     let k = (60_000.0 / tree_points.max(1) as f64).sqrt();
@@ -797,6 +852,11 @@ pub fn qsm(tree_points: usize, threads: usize) -> Result<()> {
         pts.len(),
         mb(peak)
     );
+}
+
+/// A generated 20-tree plot through the pipeline with the QSM stage off, then on: time, the
+/// QSM stage's share, models, peak memory.
+fn qsm_plot_off_and_on() -> Result<()> {
     let scene = generate(&SceneSpec {
         trees: 20,
         ..SceneSpec::default()

@@ -275,59 +275,102 @@ async fn step(
     resumed_at: &mut Option<u64>,
 ) -> std::result::Result<Option<String>, StepError> {
     let offset = match &fs.location {
-        None => {
-            let name = base64::engine::general_purpose::STANDARD.encode(key);
-            let r = c
-                .req(reqwest::Method::POST, &format!("/v1/plots/{plot}/uploads"))
-                .header("Upload-Length", fs.size)
-                .header("Upload-Metadata", format!("filename {name}"))
-                .send()
-                .await
-                .map_err(|e| Retry(net(e)))?;
-            if r.status() != reqwest::StatusCode::CREATED {
-                return Err(refusal(r).await);
+        None => create(c, plot, key, fs, resumed_at).await?,
+        Some(loc) => match resume(c, loc, resumed_at).await? {
+            Resume::At(at) => at,
+            Resume::Gone => {
+                // Expired or removed on the server: start over.
+                fs.location = None;
+                return Ok(None);
             }
-            let loc = r
-                .headers()
-                .get("location")
-                .and_then(|v| v.to_str().ok())
-                .ok_or_else(|| Fatal(Error::invalid("the server gave no upload Location")))?;
-            fs.location = Some(loc.to_string());
-            resumed_at.get_or_insert(0);
-            0
-        }
-        Some(loc) => {
-            let r = c
-                .req(reqwest::Method::HEAD, loc)
-                .send()
-                .await
-                .map_err(|e| Retry(net(e)))?;
-            match r.status() {
-                reqwest::StatusCode::OK => {}
-                reqwest::StatusCode::NOT_FOUND | reqwest::StatusCode::GONE => {
-                    // Expired or removed on the server: start over.
-                    fs.location = None;
-                    return Ok(None);
-                }
-                _ => return Err(refusal(r).await),
-            }
-            if let Some(scan) = r
-                .headers()
-                .get("upload-scan-id")
-                .and_then(|v| v.to_str().ok())
-            {
-                return Ok(Some(scan.to_string()));
-            }
-            let at = header_u64(&r, "upload-offset")
-                .ok_or_else(|| Retry(Error::invalid("HEAD gave no Upload-Offset")))?;
-            resumed_at.get_or_insert(at);
-            at
-        }
+            Resume::Done(scan) => return Ok(Some(scan)),
+        },
     };
     let Some(loc) = fs.location.clone() else {
         return Ok(None);
     };
-    let n = opts.chunk_bytes.min(fs.size - offset);
+    send_chunk(c, &loc, path, offset, fs.size, opts).await
+}
+
+/// Creates the upload on the server (`POST`) and keeps its location; the offset to send from.
+async fn create(
+    c: &Conn,
+    plot: &str,
+    key: &str,
+    fs: &mut FileState,
+    resumed_at: &mut Option<u64>,
+) -> std::result::Result<u64, StepError> {
+    let name = base64::engine::general_purpose::STANDARD.encode(key);
+    let r = c
+        .req(reqwest::Method::POST, &format!("/v1/plots/{plot}/uploads"))
+        .header("Upload-Length", fs.size)
+        .header("Upload-Metadata", format!("filename {name}"))
+        .send()
+        .await
+        .map_err(|e| Retry(net(e)))?;
+    if r.status() != reqwest::StatusCode::CREATED {
+        return Err(refusal(r).await);
+    }
+    let loc = r
+        .headers()
+        .get("location")
+        .and_then(|v| v.to_str().ok())
+        .ok_or_else(|| Fatal(Error::invalid("the server gave no upload Location")))?;
+    fs.location = Some(loc.to_string());
+    resumed_at.get_or_insert(0);
+    Ok(0)
+}
+
+/// Where an upload the server knows stands.
+enum Resume {
+    /// Go on from this byte.
+    At(u64),
+    /// The server no longer has it.
+    Gone,
+    /// It is complete: this scan.
+    Done(String),
+}
+
+/// Asks the server where the upload at `loc` stands (`HEAD`).
+async fn resume(
+    c: &Conn,
+    loc: &str,
+    resumed_at: &mut Option<u64>,
+) -> std::result::Result<Resume, StepError> {
+    let r = c
+        .req(reqwest::Method::HEAD, loc)
+        .send()
+        .await
+        .map_err(|e| Retry(net(e)))?;
+    match r.status() {
+        reqwest::StatusCode::OK => {}
+        reqwest::StatusCode::NOT_FOUND | reqwest::StatusCode::GONE => return Ok(Resume::Gone),
+        _ => return Err(refusal(r).await),
+    }
+    if let Some(scan) = r
+        .headers()
+        .get("upload-scan-id")
+        .and_then(|v| v.to_str().ok())
+    {
+        return Ok(Resume::Done(scan.to_string()));
+    }
+    let at = header_u64(&r, "upload-offset")
+        .ok_or_else(|| Retry(Error::invalid("HEAD gave no Upload-Offset")))?;
+    resumed_at.get_or_insert(at);
+    Ok(Resume::At(at))
+}
+
+/// Sends the chunk of the file (`size` bytes) at `offset` (`PATCH`), checksummed, within the
+/// rate cap. `Some(scan)` when it was the last.
+async fn send_chunk(
+    c: &Conn,
+    loc: &str,
+    path: &Path,
+    offset: u64,
+    size: u64,
+    opts: &PushOptions,
+) -> std::result::Result<Option<String>, StepError> {
+    let n = opts.chunk_bytes.min(size - offset);
     let mut buf = vec![0u8; n as usize];
     let mut f = std::fs::File::open(path).map_err(|e| Fatal(e.into()))?;
     f.seek(SeekFrom::Start(offset))
@@ -336,7 +379,7 @@ async fn step(
     let digest = base64::engine::general_purpose::STANDARD.encode(Sha256::digest(&buf));
     let started = Instant::now();
     let r = c
-        .req(reqwest::Method::PATCH, &loc)
+        .req(reqwest::Method::PATCH, loc)
         .header("Content-Type", "application/offset+octet-stream")
         .header("Upload-Offset", offset)
         .header("Upload-Checksum", format!("sha256 {digest}"))

@@ -29,32 +29,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Run the pipeline offline on one or more scans of a plot.
-    Process {
-        /// Scans of the plot (las, laz, e57, ply, xyz, txt, pts, csv); several are registered
-        /// into the frame of the first.
-        #[arg(required = true, value_name = "SCANS")]
-        scans: Vec<PathBuf>,
-        /// Plot metadata JSON (name, crs, sensor, …); defaults to a local TLS plot.
-        #[arg(long)]
-        plot: Option<PathBuf>,
-        /// Output directory (created): trees.csv, stem_curves.csv, plot.json, rasters, …
-        /// (docs/outputs.md).
-        #[arg(long, value_name = "DIR")]
-        out: PathBuf,
-        /// Wood density table (GWDD-style CSV).
-        #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
-        wood_density: Option<PathBuf>,
-        #[command(flatten)]
-        control: Control,
-        /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz and the classified
-        /// plot (tree ids, heights above ground) to DIR/classified.laz.
-        #[arg(long)]
-        tree_clouds: bool,
-        /// Print the plot summary as one line of JSON (plot.json's content) instead of the
-        /// sentence; the exit code is the same.
-        #[arg(long)]
-        json: bool,
-    },
+    Process(ProcessArgs),
     /// Register scans only: QC report and the merged cloud (scan id in point_source_id).
     Register {
         /// Scans to register into the frame of the first.
@@ -81,32 +56,7 @@ enum Cmd {
     },
     /// Upload every scan in DIR to a plot, resumably (tus): a cut run resumes where it stopped.
     /// Exits non-zero when a file could not be uploaded.
-    Push {
-        /// Folder of scans (las, laz, e57, ply, xyz, txt, pts, csv); progress is kept in DIR/.tlscarbon-push.json.
-        dir: PathBuf,
-        /// Plot id (from `POST /v1/plots`).
-        #[arg(long)]
-        plot: String,
-        /// Server base URL.
-        #[arg(
-            long,
-            env = "TLSCARBON_SERVER",
-            default_value = "http://127.0.0.1:8080"
-        )]
-        server: String,
-        /// A token with the submit role.
-        #[arg(long, env = "TLSCARBON_TOKEN")]
-        token: String,
-        /// MiB per request (smaller survives worse networks).
-        #[arg(long, default_value_t = 8)]
-        chunk_mb: u64,
-        /// Consecutive failures on one file before giving up on it.
-        #[arg(long, default_value_t = 8)]
-        retries: u32,
-        /// Upload rate cap in KiB/s, to leave a shared field link usable (0 = none).
-        #[arg(long, default_value_t = 0)]
-        max_rate_kib: u64,
-    },
+    Push(PushArgs),
     /// Check a data directory: database integrity, leftover files.
     Check {
         /// The service's data directory (database, scans, results).
@@ -178,6 +128,64 @@ enum Cmd {
         #[arg(long, default_value_t = 0.5)]
         max_distance_m: f64,
     },
+}
+
+// The arguments of `process` (its help text is the variant's doc comment).
+#[derive(clap::Args)]
+struct ProcessArgs {
+    /// Scans of the plot (las, laz, e57, ply, xyz, txt, pts, csv); several are registered
+    /// into the frame of the first.
+    #[arg(required = true, value_name = "SCANS")]
+    scans: Vec<PathBuf>,
+    /// Plot metadata JSON (name, crs, sensor, …); defaults to a local TLS plot.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Output directory (created): trees.csv, stem_curves.csv, plot.json, rasters, …
+    /// (docs/outputs.md).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Wood density table (GWDD-style CSV).
+    #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
+    wood_density: Option<PathBuf>,
+    #[command(flatten)]
+    control: Control,
+    /// Also write each segmented tree's points to DIR/trees/tree_<id>.laz and the classified
+    /// plot (tree ids, heights above ground) to DIR/classified.laz.
+    #[arg(long)]
+    tree_clouds: bool,
+    /// Print the plot summary as one line of JSON (plot.json's content) instead of the
+    /// sentence; the exit code is the same.
+    #[arg(long)]
+    json: bool,
+}
+
+// The arguments of `push` (its help text is the variant's doc comment).
+#[derive(clap::Args)]
+struct PushArgs {
+    /// Folder of scans (las, laz, e57, ply, xyz, txt, pts, csv); progress is kept in DIR/.tlscarbon-push.json.
+    dir: PathBuf,
+    /// Plot id (from `POST /v1/plots`).
+    #[arg(long)]
+    plot: String,
+    /// Server base URL.
+    #[arg(
+        long,
+        env = "TLSCARBON_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    server: String,
+    /// A token with the submit role.
+    #[arg(long, env = "TLSCARBON_TOKEN")]
+    token: String,
+    /// MiB per request (smaller survives worse networks).
+    #[arg(long, default_value_t = 8)]
+    chunk_mb: u64,
+    /// Consecutive failures on one file before giving up on it.
+    #[arg(long, default_value_t = 8)]
+    retries: u32,
+    /// Upload rate cap in KiB/s, to leave a shared field link usable (0 = none).
+    #[arg(long, default_value_t = 0)]
+    max_rate_kib: u64,
 }
 
 /// Target and control-point files that complete a plot's `registration`.
@@ -357,108 +365,250 @@ fn main() -> Result<()> {
     // `process` on a terminal shows a progress bar instead of the per-stage log lines
     // (`RUST_LOG=info` brings them back); scripts (`--json`, `--quiet`, a pipe) get neither.
     use std::io::IsTerminal;
-    let bar = matches!(cli.cmd, Cmd::Process { json: false, .. })
+    let bar = matches!(&cli.cmd, Cmd::Process(a) if !a.json)
         && !cli.quiet
         && std::io::stderr().is_terminal();
-    let level = if cli.quiet || bar { "warn" } else { "info" };
+    init_logging(if cli.quiet || bar { "warn" } else { "info" });
+    run(cli.cmd, bar)
+}
+
+/// Runs the command; `bar`: `process` shows a progress bar.
+fn run(cmd: Cmd, bar: bool) -> Result<()> {
+    match cmd {
+        Cmd::Process(a) => {
+            let shown = Shown::of(a.json, bar);
+            process(a, shown)
+        }
+        Cmd::Register {
+            scans,
+            plot,
+            out,
+            control,
+        } => register(&scans, plot, &out, &control),
+        Cmd::Validate {
+            trees,
+            reference,
+            max_distance_m,
+        } => validate(&trees, &reference, max_distance_m),
+        Cmd::Serve(args) => runtime()?.block_on(serve(args)),
+        Cmd::Worker(args) => runtime()?.block_on(worker(args)),
+        Cmd::Token { cmd } => runtime()?.block_on(token(cmd)),
+        Cmd::Push(a) => push(&a),
+        Cmd::Check {
+            data_dir,
+            database_url,
+        } => runtime()?.block_on(check(data_dir, database_url)),
+        #[cfg(feature = "testkit")]
+        Cmd::Synth {
+            out,
+            seed,
+            size,
+            trees,
+            slope_deg,
+        } => synth(
+            &out,
+            tlscarbon::synth::SceneSpec {
+                seed,
+                size,
+                trees,
+                slope_deg,
+                ..Default::default()
+            },
+        ),
+        Cmd::WorkerRun { dir } => std::process::exit(tlscarbon::jobs::child_main(&dir)),
+        Cmd::Params => params(),
+        Cmd::Openapi => {
+            println!("{}", tlscarbon::api::openapi_json());
+            Ok(())
+        }
+        Cmd::Carbon {
+            trees,
+            plot,
+            out,
+            seed,
+            draws,
+            wood_density,
+        } => carbon(&trees, plot, &out, seed, draws, wood_density),
+        #[cfg(feature = "testkit")]
+        Cmd::Bench { what } => bench(what),
+    }
+}
+
+/// `params`: every pipeline parameter with its default, as JSON.
+fn params() -> Result<()> {
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&tlscarbon::params::Params::default())?
+    );
+    Ok(())
+}
+
+/// Logs to stderr at `level` (RUST_LOG, when set, wins).
+fn init_logging(level: &str) {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| level.into()),
         )
         .with_writer(std::io::stderr)
         .init();
-    match cli.cmd {
-        Cmd::Process { scans, plot, out, wood_density, control, tree_clouds, json } => {
-            let shown = if json { Shown::Json } else if bar { Shown::Bar } else { Shown::Lines };
-            process(&scans, plot, &out, wood_density, &control, tree_clouds, shown)
-        }
-        Cmd::Register { scans, plot, out, control } => register(&scans, plot, &out, &control),
-        Cmd::Validate { trees, reference, max_distance_m } => validate(&trees, &reference, max_distance_m),
-        Cmd::Serve(args) => runtime()?.block_on(serve(args)),
-        Cmd::Worker(args) => runtime()?.block_on(async {
-            let cfg = Config::resolve(&args)?;
-            tlscarbon::service::work(cfg, || {
-                use std::io::Write;
-                println!("worker ready");
-                let _ = std::io::stdout().flush();
-            })
-            .await?;
-            Ok(())
-        }),
-        Cmd::Token { cmd } => runtime()?.block_on(token(cmd)),
-        Cmd::Push { dir, plot, server, token, chunk_mb, retries, max_rate_kib } => {
-            let opts = tlscarbon::client::PushOptions { chunk_bytes: chunk_mb.max(1) << 20, retries, max_rate: max_rate_kib * 1024, ..Default::default() };
-            let results = runtime()?.block_on(tlscarbon::client::push(&dir, &server, &plot, &token, &opts))?;
-            let mut failed = 0;
-            for r in &results {
-                match (&r.scan_id, &r.error) {
-                    (Some(scan), _) => {
-                        let how = if r.already { " (sent earlier)".to_string() } else if r.resumed_at > 0 { format!(" (resumed at byte {})", r.resumed_at) } else { String::new() };
-                        println!("{}: scan {scan}{how}", r.file.display());
-                    }
-                    (None, e) => {
-                        failed += 1;
-                        eprintln!("{}: FAILED: {}", r.file.display(), e.as_deref().unwrap_or("unknown"));
-                    }
-                }
+}
+
+/// `worker`: claims and runs jobs until stopped; says when it is ready.
+async fn worker(args: ServeArgs) -> Result<()> {
+    let cfg = Config::resolve(&args)?;
+    tlscarbon::service::work(cfg, || {
+        use std::io::Write;
+        println!("worker ready");
+        let _ = std::io::stdout().flush();
+    })
+    .await?;
+    Ok(())
+}
+
+/// `push`: uploads the folder and prints each file's fate; fails when one was not uploaded.
+fn push(a: &PushArgs) -> Result<()> {
+    let opts = tlscarbon::client::PushOptions {
+        chunk_bytes: a.chunk_mb.max(1) << 20,
+        retries: a.retries,
+        max_rate: a.max_rate_kib * 1024,
+        ..Default::default()
+    };
+    let results = runtime()?.block_on(tlscarbon::client::push(
+        &a.dir, &a.server, &a.plot, &a.token, &opts,
+    ))?;
+    let mut failed = 0;
+    for r in &results {
+        match (&r.scan_id, &r.error) {
+            (Some(scan), _) => {
+                let how = if r.already {
+                    " (sent earlier)".to_string()
+                } else if r.resumed_at > 0 {
+                    format!(" (resumed at byte {})", r.resumed_at)
+                } else {
+                    String::new()
+                };
+                println!("{}: scan {scan}{how}", r.file.display());
             }
-            if failed > 0 {
-                anyhow::bail!("{failed} of {} files were not uploaded; run the same command again to resume", results.len());
+            (None, e) => {
+                failed += 1;
+                eprintln!(
+                    "{}: FAILED: {}",
+                    r.file.display(),
+                    e.as_deref().unwrap_or("unknown")
+                );
             }
-            Ok(())
-        }
-        Cmd::Check { data_dir, database_url } => runtime()?.block_on(async {
-            let store = Db { data_dir: data_dir.clone(), database_url }.open().await?;
-            let integrity = store.integrity_check().await?;
-            let leftovers = std::fs::read_dir(data_dir.join("uploads")).map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(".tmp")).count()).unwrap_or(0);
-            let running = store.jobs(None, Some(tlscarbon::store::JobState::Running), 1000, 0).await?.len();
-            println!("integrity_check: {integrity}\ntemp files left in uploads/: {leftovers}\njobs running: {running}");
-            if integrity != "ok" {
-                anyhow::bail!("the database is damaged: {integrity}");
-            }
-            Ok(())
-        }),
-        #[cfg(feature = "testkit")]
-        Cmd::Synth { out, seed, size, trees, slope_deg } => {
-            let spec = tlscarbon::synth::SceneSpec { seed, size, trees, slope_deg, ..Default::default() };
-            let scene = tlscarbon::synth::generate(&spec);
-            io::lasio::write(&out, &tlscarbon::cloud::Cloud::from_world(&scene.points, 0))?;
-            let mut truth = String::from("tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,lean_deg,overtopped\n");
-            for (k, t) in scene.trees.iter().enumerate() {
-                truth.push_str(&format!("{},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1},{}\n", k + 1, t.x, t.y, t.z_ground, t.dbh_cm, t.height_m, t.lean_deg, t.overtopped));
-            }
-            let truth_path = PathBuf::from(format!("{}.truth.csv", out.display()));
-            std::fs::write(&truth_path, truth)?;
-            println!("{} points, {} trees -> {} (truth: {})", scene.points.len(), scene.trees.len(), out.display(), truth_path.display());
-            Ok(())
-        }
-        Cmd::WorkerRun { dir } => std::process::exit(tlscarbon::jobs::child_main(&dir)),
-        Cmd::Params => {
-            println!("{}", serde_json::to_string_pretty(&tlscarbon::params::Params::default())?);
-            Ok(())
-        }
-        Cmd::Openapi => {
-            println!("{}", tlscarbon::api::openapi_json());
-            Ok(())
-        }
-        Cmd::Carbon { trees, plot, out, seed, draws, wood_density } => carbon(&trees, plot, &out, seed, draws, wood_density),
-        #[cfg(feature = "testkit")]
-        Cmd::Bench { what } => {
-            let dir = tempfile::tempdir()?;
-            match what {
-                BenchCmd::Pipeline { points, threads, tile_m } => tlscarbon::bench::pipeline(points, threads, tile_m, dir.path())?,
-                BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
-                BenchCmd::Load { readers, seconds, points } => tlscarbon::bench::load(readers, seconds, points, dir.path())?,
-                BenchCmd::Carbon { trees, draws, threads } => tlscarbon::bench::carbon(trees, draws, threads)?,
-                BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
-                BenchCmd::Register { stations, trees, step_deg, threads } => tlscarbon::bench::register(stations, trees, step_deg, threads)?,
-                BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
-                BenchCmd::Tiles { points, tile_m, workers, qsm } => tlscarbon::bench::tiles(points, tile_m, &workers, qsm, dir.path())?,
-                BenchCmd::Throughput { plots, points } => tlscarbon::bench::throughput(plots, points, dir.path())?,
-            }
-            Ok(())
         }
     }
+    if failed > 0 {
+        anyhow::bail!(
+            "{failed} of {} files were not uploaded; run the same command again to resume",
+            results.len()
+        );
+    }
+    Ok(())
+}
+
+/// `check`: the database's integrity, temp files left in uploads/, jobs running.
+async fn check(data_dir: PathBuf, database_url: Option<String>) -> Result<()> {
+    let store = Db {
+        data_dir: data_dir.clone(),
+        database_url,
+    }
+    .open()
+    .await?;
+    let integrity = store.integrity_check().await?;
+    let leftovers = std::fs::read_dir(data_dir.join("uploads"))
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(".tmp"))
+                .count()
+        })
+        .unwrap_or(0);
+    let running = store
+        .jobs(None, Some(tlscarbon::store::JobState::Running), 1000, 0)
+        .await?
+        .len();
+    println!(
+        "integrity_check: {integrity}\ntemp files left in uploads/: {leftovers}\njobs running: {running}"
+    );
+    if integrity != "ok" {
+        anyhow::bail!("the database is damaged: {integrity}");
+    }
+    Ok(())
+}
+
+/// `synth`: the generated plot to `out` and its truth to `out.truth.csv`.
+#[cfg(feature = "testkit")]
+fn synth(out: &Path, spec: tlscarbon::synth::SceneSpec) -> Result<()> {
+    let scene = tlscarbon::synth::generate(&spec);
+    io::lasio::write(out, &tlscarbon::cloud::Cloud::from_world(&scene.points, 0))?;
+    let mut truth =
+        String::from("tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,lean_deg,overtopped\n");
+    for (k, t) in scene.trees.iter().enumerate() {
+        truth.push_str(&format!(
+            "{},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1},{}\n",
+            k + 1,
+            t.x,
+            t.y,
+            t.z_ground,
+            t.dbh_cm,
+            t.height_m,
+            t.lean_deg,
+            t.overtopped
+        ));
+    }
+    let truth_path = PathBuf::from(format!("{}.truth.csv", out.display()));
+    std::fs::write(&truth_path, truth)?;
+    println!(
+        "{} points, {} trees -> {} (truth: {})",
+        scene.points.len(),
+        scene.trees.len(),
+        out.display(),
+        truth_path.display()
+    );
+    Ok(())
+}
+
+/// `bench`: one benchmark, in a temporary directory.
+#[cfg(feature = "testkit")]
+fn bench(what: BenchCmd) -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    match what {
+        BenchCmd::Pipeline {
+            points,
+            threads,
+            tile_m,
+        } => tlscarbon::bench::pipeline(points, threads, tile_m, dir.path())?,
+        BenchCmd::Upload { mb } => tlscarbon::bench::upload(mb, dir.path())?,
+        BenchCmd::Load {
+            readers,
+            seconds,
+            points,
+        } => tlscarbon::bench::load(readers, seconds, points, dir.path())?,
+        BenchCmd::Carbon {
+            trees,
+            draws,
+            threads,
+        } => tlscarbon::bench::carbon(trees, draws, threads)?,
+        BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
+        BenchCmd::Register {
+            stations,
+            trees,
+            step_deg,
+            threads,
+        } => tlscarbon::bench::register(stations, trees, step_deg, threads)?,
+        BenchCmd::Qsm { points, threads } => tlscarbon::bench::qsm(points, threads)?,
+        BenchCmd::Tiles {
+            points,
+            tile_m,
+            workers,
+            qsm,
+        } => tlscarbon::bench::tiles(points, tile_m, &workers, qsm, dir.path())?,
+        BenchCmd::Throughput { plots, points } => {
+            tlscarbon::bench::throughput(plots, points, dir.path())?
+        }
+    }
+    Ok(())
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -625,6 +775,19 @@ enum Shown {
     Lines,
 }
 
+impl Shown {
+    /// JSON when asked for, else the bar when `bar` (a terminal), else log lines.
+    fn of(json: bool, bar: bool) -> Shown {
+        if json {
+            Shown::Json
+        } else if bar {
+            Shown::Bar
+        } else {
+            Shown::Lines
+        }
+    }
+}
+
 /// The job's share done, the running stage and the time: stages report when they start, and
 /// the bar ticks on its own through long ones (the tree models of 10 M points take ~20 s).
 fn progress_bar() -> indicatif::ProgressBar {
@@ -641,15 +804,17 @@ fn progress_bar() -> indicatif::ProgressBar {
 /// Exit status of `process` when the plot cannot be measured (outputs are still written).
 const NOT_MEASURABLE_EXIT: i32 = 3;
 
-fn process(
-    scans: &[PathBuf],
-    plot: Option<PathBuf>,
-    out: &Path,
-    wd: Option<PathBuf>,
-    control: &Control,
-    tree_clouds: bool,
-    shown: Shown,
-) -> Result<()> {
+fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
+    let ProcessArgs {
+        scans,
+        plot,
+        out,
+        wood_density: wd,
+        control,
+        tree_clouds,
+        ..
+    } = a;
+    let (scans, out) = (scans.as_slice(), out.as_path());
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
     let caller = tree_clouds.then(|| serde_json::json!({"segment": {"export_points": true}}));
@@ -668,12 +833,8 @@ fn process(
         cancel: &cancel,
     };
     let budget = Budget::from_machine(1);
-    let mut declared = 0;
-    for p in scans {
-        declared += io::declared_points(p).with_context(|| format!("{}", p.display()))?;
-    }
     let load = Load::of(&plan.params);
-    budget.check(declared, load)?;
+    budget.check(declared_points(scans)?, load)?;
     let output = app::process(
         scans,
         &plan,
@@ -688,7 +849,21 @@ fn process(
     if let Some(b) = bar {
         b.finish_and_clear();
     }
-    let s = &output.summary;
+    print_summary(&output.summary, out, shown)
+}
+
+/// The points the scans' headers declare, for the memory check before anything is read.
+fn declared_points(scans: &[PathBuf]) -> Result<u64> {
+    let mut declared = 0;
+    for p in scans {
+        declared += io::declared_points(p).with_context(|| format!("{}", p.display()))?;
+    }
+    Ok(declared)
+}
+
+/// The plot summary as `shown` says; exits with [`NOT_MEASURABLE_EXIT`] when the plot has no
+/// carbon stock.
+fn print_summary(s: &pipeline::PlotSummary, out: &Path, shown: Shown) -> Result<()> {
     if shown == Shown::Json {
         // For scripts: the plot summary as plot.json holds it, on one line.
         println!("{}", serde_json::to_string(s)?);

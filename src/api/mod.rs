@@ -153,9 +153,37 @@ fn close_variants(v: &mut Value, closed: &BTreeSet<String>, opened: &mut BTreeSe
     }
 }
 
+/// Largest body of a table upload (inventory, wood density): 64 MiB, far above any real table.
+const TABLE_BODY_LIMIT: usize = 64 << 20;
+
 pub(crate) fn router(state: AppState) -> Router {
     let body_idle = state.config.body_timeout;
-    let v1 = Router::new()
+    let v1 = plot_routes()
+        .merge(upload_routes())
+        .merge(result_routes())
+        .merge(job_routes())
+        .merge(token_routes());
+    let app = Router::new()
+        .nest("/v1", v1)
+        .merge(ops_routes())
+        .fallback(|| async { ApiError::not_found("route") })
+        .layer(axum::middleware::from_fn(error::json_errors))
+        .layer(RequestBodyTimeoutLayer::new(body_idle));
+    let app = with_security_headers(app).layer(TraceLayer::new_for_http());
+    let Some(cors) = cors(&state.config.cors_origins) else {
+        return app.with_state(state);
+    };
+    let app = app.with_state(state);
+    // The CORS layer answers every OPTIONS as a preflight; an OPTIONS that is none (no
+    // `Access-Control-Request-Method`: tus discovery by a field laptop) goes past it.
+    app.clone()
+        .layer(cors)
+        .layer(axum::middleware::from_fn_with_state(app, past_cors))
+}
+
+/// Plots, their scans (raw uploads) and their tables, under `/v1`.
+fn plot_routes() -> Router<AppState> {
+    Router::new()
         .route("/plots", post(plots::create_plot).get(plots::list_plots))
         .route("/plots/{id}", get(plots::get_plot))
         .route(
@@ -164,6 +192,19 @@ pub(crate) fn router(state: AppState) -> Router {
                 .get(plots::list_scans)
                 .layer(DefaultBodyLimit::disable()),
         )
+        .route(
+            "/plots/{id}/inventory",
+            post(plots::put_inventory).layer(DefaultBodyLimit::max(TABLE_BODY_LIMIT)),
+        )
+        .route(
+            "/plots/{id}/wood_density",
+            post(plots::put_wood_density).layer(DefaultBodyLimit::max(TABLE_BODY_LIMIT)),
+        )
+}
+
+/// Resumable (tus) uploads, under `/v1`.
+fn upload_routes() -> Router<AppState> {
+    Router::new()
         .route(
             "/plots/{id}/uploads",
             post(tus::create).options(tus::options),
@@ -176,15 +217,11 @@ pub(crate) fn router(state: AppState) -> Router {
                 .options(tus::options)
                 .layer(DefaultBodyLimit::disable()),
         )
-        .route(
-            "/plots/{id}/inventory",
-            post(plots::put_inventory).layer(DefaultBodyLimit::max(64 << 20)),
-        )
-        .route(
-            "/plots/{id}/wood_density",
-            post(plots::put_wood_density).layer(DefaultBodyLimit::max(64 << 20)),
-        )
-        .route("/plots/{id}/jobs", post(jobs::create_job))
+}
+
+/// A plot's results and a tree's QSM, under `/v1`.
+fn result_routes() -> Router<AppState> {
+    Router::new()
         .route("/plots/{id}/trees", get(results::trees))
         .route("/plots/{id}/summary", get(results::summary))
         .route("/plots/{id}/validation", get(results::validation))
@@ -193,13 +230,27 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/plots/{id}/runs", get(results::runs))
         .route("/plots/{id}/stem_curves", get(results::curves))
         .route("/trees/{key}/qsm", get(results::tree_qsm))
+}
+
+/// Jobs: submitting one for a plot, listing, status, cancelling; under `/v1`.
+fn job_routes() -> Router<AppState> {
+    Router::new()
+        .route("/plots/{id}/jobs", post(jobs::create_job))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job))
+}
+
+/// Tokens and the audit log, under `/v1`.
+fn token_routes() -> Router<AppState> {
+    Router::new()
         .route("/tokens", get(tokens::list).post(tokens::create))
         .route("/tokens/{id}", delete(tokens::revoke))
-        .route("/audit", get(tokens::audit));
-    let app = Router::new()
-        .nest("/v1", v1)
+        .route("/audit", get(tokens::audit))
+}
+
+/// Outside `/v1`: health, metrics, the OpenAPI document, the UI and the docs.
+fn ops_routes() -> Router<AppState> {
+    Router::new()
         .route("/healthz", get(ops::healthz))
         .route("/metrics", get(ops::metrics))
         .route("/openapi.json", get(ops::openapi))
@@ -207,44 +258,34 @@ pub(crate) fn router(state: AppState) -> Router {
         .route("/ui/{asset}", get(ops::ui_asset))
         .route("/docs", get(ops::docs_index))
         .route("/docs/{asset}", get(ops::docs_asset))
-        .fallback(|| async { ApiError::not_found("route") })
-        .layer(axum::middleware::from_fn(error::json_errors))
-        .layer(RequestBodyTimeoutLayer::new(body_idle))
-        // Every response: no sniffing, no framing, no referrer, no caching of results or tokens
-        // by intermediaries.
-        .layer(
-            ServiceBuilder::new()
-                .layer(SetResponseHeaderLayer::if_not_present(
-                    header::X_CONTENT_TYPE_OPTIONS,
-                    HeaderValue::from_static("nosniff"),
-                ))
-                .layer(SetResponseHeaderLayer::if_not_present(
-                    header::X_FRAME_OPTIONS,
-                    HeaderValue::from_static("DENY"),
-                ))
-                .layer(SetResponseHeaderLayer::if_not_present(
-                    header::REFERRER_POLICY,
-                    HeaderValue::from_static("no-referrer"),
-                ))
-                .layer(SetResponseHeaderLayer::if_not_present(
-                    header::CONTENT_SECURITY_POLICY,
-                    HeaderValue::from_static("default-src 'none'; frame-ancestors 'none'"),
-                ))
-                .layer(SetResponseHeaderLayer::if_not_present(
-                    header::CACHE_CONTROL,
-                    HeaderValue::from_static("no-store"),
-                )),
-        )
-        .layer(TraceLayer::new_for_http());
-    let Some(cors) = cors(&state.config.cors_origins) else {
-        return app.with_state(state);
-    };
-    let app = app.with_state(state);
-    // The CORS layer answers every OPTIONS as a preflight; an OPTIONS that is none (no
-    // `Access-Control-Request-Method`: tus discovery by a field laptop) goes past it.
-    app.clone()
-        .layer(cors)
-        .layer(axum::middleware::from_fn_with_state(app, past_cors))
+}
+
+/// Every response: no sniffing, no framing, no referrer, no caching of results or tokens by
+/// intermediaries.
+fn with_security_headers(app: Router<AppState>) -> Router<AppState> {
+    app.layer(
+        ServiceBuilder::new()
+            .layer(SetResponseHeaderLayer::if_not_present(
+                header::X_CONTENT_TYPE_OPTIONS,
+                HeaderValue::from_static("nosniff"),
+            ))
+            .layer(SetResponseHeaderLayer::if_not_present(
+                header::X_FRAME_OPTIONS,
+                HeaderValue::from_static("DENY"),
+            ))
+            .layer(SetResponseHeaderLayer::if_not_present(
+                header::REFERRER_POLICY,
+                HeaderValue::from_static("no-referrer"),
+            ))
+            .layer(SetResponseHeaderLayer::if_not_present(
+                header::CONTENT_SECURITY_POLICY,
+                HeaderValue::from_static("default-src 'none'; frame-ancestors 'none'"),
+            ))
+            .layer(SetResponseHeaderLayer::if_not_present(
+                header::CACHE_CONTROL,
+                HeaderValue::from_static("no-store"),
+            )),
+    )
 }
 
 /// Routes a non-preflight OPTIONS to the app without the CORS layer (`plain`).

@@ -114,38 +114,9 @@ pub async fn create(
     caller.need(Role::Submit)?;
     check_version(&headers)?;
     plot_or_404(&st, &plot).await?;
-    if header_str(&headers, "upload-defer-length").is_some() {
-        return Err(ApiError::bad_request(
-            "Upload-Defer-Length is not supported; send Upload-Length",
-        ));
-    }
-    let length: u64 = header_str(&headers, "upload-length")
-        .and_then(|v| v.parse().ok())
-        .ok_or_else(|| ApiError::bad_request("Upload-Length must be a non-negative integer"))?;
-    let max = st.config.max_upload_bytes;
-    if length > max {
-        return Err(ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "too_large",
-            format!("uploads are limited to {max} bytes"),
-        ));
-    }
-    if length == 0 {
-        return Err(ApiError::bad_request("an empty scan cannot be uploaded"));
-    }
+    let length = upload_length(&headers, st.config.max_upload_bytes)?;
     let filename = header_str(&headers, "upload-metadata").and_then(metadata_filename);
-    let dir = st.config.uploads_dir();
-    tokio::fs::create_dir_all(&dir).await?;
-    let id = uuid::Uuid::new_v4().simple().to_string();
-    // With a bucket the chunks go there (any API node takes the next one); else to one file.
-    let path = if st.blobs.is_bucket() {
-        PathBuf::from(chunks_dir(&id))
-    } else {
-        dir.join(format!("tus-{id}.part"))
-    };
-    if !st.blobs.is_bucket() {
-        tokio::fs::File::create(&path).await?;
-    }
+    let path = new_data_path(&st).await?;
     let expires = SystemTime::now() + st.config.upload_expiry;
     let row = match st
         .store
@@ -173,7 +144,53 @@ pub async fn create(
             Some(&format!("plot {plot}, {length} bytes")),
         )
         .await?;
-    let location = format!("/v1/uploads/{}", row.id);
+    created(&row.id, expires)
+}
+
+/// The upload's `Upload-Length`: given (deferring it is not supported), within `max`, not 0.
+fn upload_length(headers: &HeaderMap, max: u64) -> ApiResult<u64> {
+    if header_str(headers, "upload-defer-length").is_some() {
+        return Err(ApiError::bad_request(
+            "Upload-Defer-Length is not supported; send Upload-Length",
+        ));
+    }
+    let length: u64 = header_str(headers, "upload-length")
+        .and_then(|v| v.parse().ok())
+        .ok_or_else(|| ApiError::bad_request("Upload-Length must be a non-negative integer"))?;
+    if length > max {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!("uploads are limited to {max} bytes"),
+        ));
+    }
+    if length == 0 {
+        return Err(ApiError::bad_request("an empty scan cannot be uploaded"));
+    }
+    Ok(length)
+}
+
+/// Where a new upload's bytes go: its chunks' prefix in the bucket, or a new empty file in
+/// the uploads directory.
+async fn new_data_path(st: &AppState) -> ApiResult<PathBuf> {
+    let dir = st.config.uploads_dir();
+    tokio::fs::create_dir_all(&dir).await?;
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    // With a bucket the chunks go there (any API node takes the next one); else to one file.
+    let path = if st.blobs.is_bucket() {
+        PathBuf::from(chunks_dir(&id))
+    } else {
+        dir.join(format!("tus-{id}.part"))
+    };
+    if !st.blobs.is_bucket() {
+        tokio::fs::File::create(&path).await?;
+    }
+    Ok(path)
+}
+
+/// The `201 Created` of upload `id`: its `Location`, when it lapses, offset 0.
+fn created(id: &str, expires: SystemTime) -> ApiResult<Response> {
+    let location = format!("/v1/uploads/{id}");
     let mut headers = tus_headers(&[
         ("upload-expires", httpdate::fmt_http_date(expires)),
         ("upload-offset", "0".into()),
