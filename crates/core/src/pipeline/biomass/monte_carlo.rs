@@ -1,0 +1,345 @@
+//! Monte Carlo: per-tree draws of DBH, height, wood density, model error and carbon fraction,
+//! their intervals, and the plot's totals per draw, whole and by error source.
+use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use super::TreeInput;
+use super::allometry::{Model, taxon_carbon_fraction};
+use super::params::BiomassParams;
+use super::wood_density::Resolved;
+
+/// Biomass and carbon of one tree.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct TreeCarbon {
+    /// Species the wood density and equations were looked up by (the tree's or the plot's).
+    pub species: Option<String>,
+    /// Wood density used (g cm⁻³ = Mg m⁻³).
+    pub wood_density: f64,
+    /// Its SD in the Monte Carlo draws (g cm⁻³).
+    pub wd_sd: f64,
+    /// Where the density came from: `species`, `genus`, `family`, `user` or `default`.
+    pub wd_level: String,
+    /// The model that gave the biomass: `qsm_volume`, `volume`, `chave2014`, `user:<taxon>`, ….
+    pub biomass_route: String,
+    /// Above-ground biomass, point estimate (kg dry mass).
+    pub agb_kg: f64,
+    /// Its Monte Carlo SD (kg).
+    pub agb_sd: f64,
+    /// Its Monte Carlo 2.5 % quantile (kg).
+    pub agb_p2_5: f64,
+    /// Its Monte Carlo 97.5 % quantile (kg).
+    pub agb_p97_5: f64,
+    /// Below-ground biomass from the root-to-shoot ratio (kg; 0 when disabled).
+    pub bgb_kg: f64,
+    /// Carbon fraction applied (species / genus override or the plot's).
+    pub carbon_fraction: f64,
+    /// Carbon, above and below ground (kg C).
+    pub carbon_kg: f64,
+    /// Its Monte Carlo 2.5 % quantile (kg C).
+    pub carbon_p2_5: f64,
+    /// Its Monte Carlo 97.5 % quantile (kg C).
+    pub carbon_p97_5: f64,
+}
+
+/// The plot's carbon draws binned (Mg C ha⁻¹), for drawing the distribution.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Histogram {
+    /// Lower edge of the first bin.
+    pub lo: f64,
+    /// Upper edge of the last bin.
+    pub hi: f64,
+    /// Draws per bin, equal widths.
+    pub counts: Vec<u32>,
+}
+
+impl Histogram {
+    /// `bins` equal bins over the range of `draws × scale`.
+    pub(super) fn of(draws: &[f64], bins: usize, scale: f64) -> Histogram {
+        let v: Vec<f64> = draws
+            .iter()
+            .map(|d| d * scale)
+            .filter(|d| d.is_finite())
+            .collect();
+        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if v.is_empty() || bins == 0 {
+            return Histogram::default();
+        }
+        let width = ((hi - lo) / bins as f64).max(1e-12);
+        let mut counts = vec![0u32; bins];
+        for d in v {
+            counts[(((d - lo) / width) as usize).min(bins - 1)] += 1;
+        }
+        Histogram { lo, hi, counts }
+    }
+}
+
+/// What one error source alone contributes to the plot's carbon uncertainty.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SourceShare {
+    /// `dbh`, `height`, `wood_density`, `allometry` or `carbon_fraction`.
+    pub source: String,
+    /// SD of the plot's carbon with only this source drawn (Mg C ha⁻¹).
+    pub carbon_sd_mg_ha: f64,
+    /// Its share of the summed variances of all sources (interactions left out).
+    pub share: f64,
+}
+
+/// Summary of a Monte Carlo distribution.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Interval {
+    /// Mean of the draws.
+    pub mean: f64,
+    /// Median of the draws.
+    pub median: f64,
+    /// Standard deviation of the draws.
+    pub sd: f64,
+    /// 2.5 % quantile.
+    pub p2_5: f64,
+    /// 97.5 % quantile.
+    pub p97_5: f64,
+}
+
+impl Interval {
+    /// The summary of a set of draws (all zeros when empty).
+    pub fn of(mut v: Vec<f64>) -> Interval {
+        if v.is_empty() {
+            return Interval::default();
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+        Interval {
+            mean,
+            median: quantile(&v, 0.5),
+            sd,
+            p2_5: quantile(&v, 0.025),
+            p97_5: quantile(&v, 0.975),
+        }
+    }
+
+    pub(crate) fn scaled(&self, k: f64) -> Interval {
+        Interval {
+            mean: self.mean * k,
+            median: self.median * k,
+            sd: self.sd * k,
+            p2_5: self.p2_5 * k,
+            p97_5: self.p97_5 * k,
+        }
+    }
+}
+
+/// Linear-interpolated quantile of sorted data (type 7).
+pub(crate) fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let pos = q * (sorted.len() - 1) as f64;
+    let (i, f) = (pos.floor() as usize, pos.fract());
+    if i + 1 < sorted.len() {
+        sorted[i] * (1.0 - f) + sorted[i + 1] * f
+    } else {
+        sorted[i]
+    }
+}
+
+/// The plot's stock with its Monte Carlo uncertainty.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct PlotCarbon {
+    /// Area the per-hectare values use (ha).
+    pub area_ha: f64,
+    /// Trees inside the plot with a biomass.
+    pub trees_counted: usize,
+    /// Trees inside the plot without one (no DBH, or no model on the asked route).
+    pub trees_without_biomass: usize,
+    /// Counted trees per biomass route (`qsm_volume`, `chave2014`, `volume`, …).
+    #[serde(default)]
+    pub routes: std::collections::BTreeMap<String, usize>,
+    /// Above-ground biomass, Mg ha⁻¹.
+    pub agb_mg_ha: Interval,
+    /// Below-ground biomass from the root-to-shoot ratio, Mg ha⁻¹ (0 when disabled).
+    pub bgb_mg_ha: f64,
+    /// Root-to-shoot ratio used, and where it came from.
+    pub root_shoot: f64,
+    /// Where the ratio came from (`IPCC 2006 Table 4.4 (…)`, `params.biomass.root_shoot`, `none`).
+    pub root_shoot_source: String,
+    /// Carbon (above + below ground), Mg C ha⁻¹.
+    pub carbon_mg_ha: Interval,
+    /// CO₂ equivalent, Mg CO₂e ha⁻¹ (C × 44/12).
+    pub co2e_mg_ha: Interval,
+    /// Monte Carlo draws.
+    pub draws: usize,
+    /// Monte Carlo seed.
+    pub seed: u64,
+    /// The wood density table used (name and SHA-256).
+    pub wood_density_source: String,
+    /// The carbon draws binned (Mg C ha⁻¹ above and below ground).
+    #[serde(default)]
+    pub carbon_histogram: Histogram,
+    /// Each error source's part of the carbon's spread: the draws rerun with that one alone.
+    #[serde(default)]
+    pub uncertainty: Vec<SourceShare>,
+}
+
+/// The plot's carbon per draw (kg C) over the trees inside: the carbon-fraction error is
+/// systematic, so every tree shares the draw's deviation (`with_cf`), else each tree keeps its
+/// own fraction.
+pub(super) fn plot_carbon(
+    per_tree: &[(TreeCarbon, Option<Vec<f64>>)],
+    trees: &[TreeInput],
+    rs: f64,
+    cf_draws: &[f64],
+    cf_mean: f64,
+    with_cf: bool,
+) -> Vec<f64> {
+    let mut plot_c = vec![0.0; cf_draws.len()];
+    for ((tc, draws), t) in per_tree.iter().zip(trees) {
+        let Some(d) = draws.as_ref().filter(|_| t.inside) else {
+            continue;
+        };
+        for ((c, a), f) in plot_c.iter_mut().zip(d).zip(cf_draws) {
+            let shift = if with_cf { f - cf_mean } else { 0.0 };
+            *c += a * (1.0 + rs) * (tc.carbon_fraction + shift);
+        }
+    }
+    plot_c
+}
+
+/// Which error sources a Monte Carlo run draws; the others stay at their point values.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Sources {
+    dbh: bool,
+    height: bool,
+    wood_density: bool,
+    allometry: bool,
+    pub(super) carbon_fraction: bool,
+}
+
+impl Sources {
+    pub(super) const ALL: Sources = Sources {
+        dbh: true,
+        height: true,
+        wood_density: true,
+        allometry: true,
+        carbon_fraction: true,
+    };
+    const NONE: Sources = Sources {
+        dbh: false,
+        height: false,
+        wood_density: false,
+        allometry: false,
+        carbon_fraction: false,
+    };
+    /// Each source alone, by the name the report gives it.
+    pub(super) const EACH: [(&'static str, Sources); 5] = [
+        (
+            "dbh",
+            Sources {
+                dbh: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "height",
+            Sources {
+                height: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "wood_density",
+            Sources {
+                wood_density: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "allometry",
+            Sources {
+                allometry: true,
+                ..Sources::NONE
+            },
+        ),
+        (
+            "carbon_fraction",
+            Sources {
+                carbon_fraction: true,
+                ..Sources::NONE
+            },
+        ),
+    ];
+}
+
+/// One tree's point estimate and, when it has a model, its Monte Carlo draws of AGB (kg).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn one_tree(
+    i: usize,
+    t: &TreeInput,
+    r: &Resolved,
+    model: Option<Model>,
+    rs: f64,
+    p: &BiomassParams,
+    cf: &[f64],
+    only: Sources,
+) -> (TreeCarbon, Option<Vec<f64>>) {
+    let mut out = TreeCarbon {
+        species: r.species.clone(),
+        wood_density: r.rho,
+        wd_sd: r.rho_sd,
+        wd_level: r.level.as_str().into(),
+        ..Default::default()
+    };
+    let Some(model) = model else {
+        out.biomass_route = "none".into();
+        return (out, None);
+    };
+    let (d0, h0) = (t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
+    let agb0 = model.eval(p, r.rho, d0, h0);
+    let cf0 = taxon_carbon_fraction(p, r.species.as_deref());
+    out.biomass_route = model.name(p);
+    out.agb_kg = agb0;
+    out.bgb_kg = agb0 * rs;
+    out.carbon_fraction = cf0;
+    out.carbon_kg = agb0 * (1.0 + rs) * cf0;
+    // Seeded per tree so results do not depend on thread scheduling.
+    let mut rng =
+        SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
+    let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
+    let nd = t
+        .dbh_cm
+        .filter(|_| only.dbh)
+        .and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
+    let nh = t
+        .height_m
+        .filter(|_| only.height)
+        .and_then(|h| std(h, h * p.height_sd_frac));
+    let nr = std(r.rho, r.rho_sd).filter(|_| only.wood_density);
+    let eps = std(0.0, model.rse(p)).filter(|_| only.allometry);
+    let mut draws = Vec::with_capacity(cf.len());
+    for _ in 0..cf.len() {
+        let d = nd.map_or(d0, |n| n.sample(&mut rng).max(0.1));
+        let h = nh.map_or(h0, |n| n.sample(&mut rng).max(0.1));
+        let rho = nr.map_or(r.rho, |n| n.sample(&mut rng).max(0.05));
+        let e = eps.map_or(0.0, |n| n.sample(&mut rng));
+        draws.push(model.eval(p, rho, d, h) * e.exp());
+    }
+    let a = Interval::of(draws.clone());
+    out.agb_sd = a.sd;
+    out.agb_p2_5 = a.p2_5;
+    out.agb_p97_5 = a.p97_5;
+    let c = Interval::of(
+        draws
+            .iter()
+            .zip(cf)
+            .map(|(a, f)| a * (1.0 + rs) * (cf0 + f - p.carbon_fraction))
+            .collect(),
+    );
+    out.carbon_p2_5 = c.p2_5;
+    out.carbon_p97_5 = c.p97_5;
+    (out, Some(draws))
+}
