@@ -95,7 +95,7 @@ fn plot_totals_by_hand() {
         .map(|&(d, h, w)| TreeInput {
             dbh_cm: Some(d),
             height_m: Some(h),
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: None,
@@ -105,7 +105,7 @@ fn plot_totals_by_hand() {
         .chain(std::iter::once(TreeInput {
             dbh_cm: Some(50.0),
             height_m: Some(30.0),
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: None,

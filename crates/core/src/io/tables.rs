@@ -458,7 +458,7 @@ pub(crate) fn tree_inputs(
         inputs.push(TreeInput {
             dbh_cm: t.checked(r, d, 0.0, 1500.0)?,
             height_m: t.checked(r, h, 0.0, 150.0)?,
-            dbh_err_cm: t.checked(r, err, 0.0, 100.0)?.unwrap_or(0.0),
+            dbh_err_cm: t.checked(r, err, 0.0, 100.0)?,
             volume_m3: t.checked(r, v, 0.0, 2000.0)?,
             whole_volume_m3: t
                 .checked(r, whole, 0.0, 2000.0)?
@@ -593,5 +593,15 @@ mod tests {
         // A UTF-8 byte-order mark does not become part of the first column's name.
         let t = Table::parse("\u{feff}tree_id,dbh_cm\n7,25.5\n".as_bytes()).unwrap();
         assert_eq!(t.get(0, t.col(ID)), Some("7"));
+    }
+
+    #[test]
+    fn a_tree_table_without_fit_errors_leaves_them_unknown() {
+        let field = tree_inputs(b"tree_id,dbh_cm,height_m\n1,30,25\n", None).unwrap();
+        assert_eq!(field.inputs[0].dbh_err_cm, None);
+        let ours = b"tree_id,dbh_cm,height_m,fit_rmse_cm,stem_volume_m3\n1,30,25,0.4,\n2,31,25,,\n";
+        let ours = tree_inputs(ours, None).unwrap();
+        assert_eq!(ours.inputs[0].dbh_err_cm, Some(0.4));
+        assert_eq!(ours.inputs[1].dbh_err_cm, None);
     }
 }

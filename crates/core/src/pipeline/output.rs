@@ -533,7 +533,7 @@ impl From<&TreeRow> for biomass::TreeInput {
         biomass::TreeInput {
             dbh_cm: t.dbh_cm,
             height_m: t.height_m,
-            dbh_err_cm: t.fit_rmse_cm.unwrap_or(0.0),
+            dbh_err_cm: t.fit_rmse_cm,
             volume_m3: t.stem_volume_m3,
             // Only a model that passed its QC carries the whole-tree volume.
             whole_volume_m3: t

@@ -67,6 +67,10 @@ pub(crate) fn curve_volume(curve: &[(f64, f64)], height_m: f64) -> Option<f64> {
     Some(v)
 }
 
+/// The DBH or height passed to a model that does not read it (a volume model reads neither, a
+/// user equation no height): never evaluated, so structural, not a parameter.
+const UNREAD: f64 = 0.0;
+
 /// The biomass model chosen for one tree.
 #[derive(Clone, Copy, Debug)]
 pub(super) enum Model {
@@ -86,6 +90,19 @@ impl Model {
             Model::Chave2014 => chave2014(rho, d, h),
             Model::Chave2005(f) => chave2005(f, rho, d, h),
             Model::User(i) => p.equations[i].eval(d),
+        }
+    }
+
+    /// The DBH (cm) and height (m) the model is evaluated at for `t`: the tree's own where the
+    /// model reads them; `None` when it needs one the tree lacks (no biomass then, rather than
+    /// an equation evaluated at 0).
+    pub(super) fn inputs(&self, t: &TreeInput) -> Option<(f64, f64)> {
+        let d = t.dbh_cm.filter(|d| *d > 0.0);
+        let h = t.height_m.filter(|h| *h > 0.0);
+        match self {
+            Model::Volume(_) | Model::WholeVolume(_) => Some((UNREAD, UNREAD)),
+            Model::Chave2014 | Model::Chave2005(_) => Some((d?, h?)),
+            Model::User(_) => Some((d?, UNREAD)),
         }
     }
 
@@ -210,6 +227,35 @@ pub(crate) fn ipcc_root_shoot(forest: ForestType, agb_mg_ha: f64) -> Option<f64>
         ForestType::Mangrove | ForestType::Other => return None,
     };
     Some(r)
+}
+
+/// The root-to-shoot ratio and where it came from: IPCC Table 4.4 by the plot's forest type and
+/// AGB (Mg ha⁻¹) when asked and known, else `root_shoot` (`none` when that is 0).
+pub(super) fn root_shoot_ratio(
+    p: &BiomassParams,
+    forest: Option<ForestType>,
+    agb_mg_ha: f64,
+) -> (f64, String) {
+    match (
+        p.root_shoot_ipcc,
+        forest.and_then(|f| ipcc_root_shoot(f, agb_mg_ha)),
+    ) {
+        (true, Some(r)) => (
+            r,
+            format!(
+                "IPCC 2006 Table 4.4 ({})",
+                forest.map_or("", |f| f.as_str())
+            ),
+        ),
+        _ => (
+            p.root_shoot,
+            if p.root_shoot > 0.0 {
+                "params.biomass.root_shoot".into()
+            } else {
+                "none".into()
+            },
+        ),
+    }
 }
 
 #[cfg(test)]

@@ -3,10 +3,6 @@
 //! Wood density follows BIOMASS::getWoodDensity: species mean, else genus mean (of species
 //! means), else family mean (of genus means), else the plot default; each level carries the
 //! prior SD of Chave/BIOMASS `sd_10`. The table itself is data (GWDD, loaded by `io::tables`).
-use rand::SeedableRng;
-use rand::rngs::SmallRng;
-use rand_distr::{Distribution, Normal};
-use rayon::prelude::*;
 use serde::Serialize;
 
 use super::runner::StageMetrics;
@@ -19,11 +15,12 @@ mod monte_carlo;
 mod params;
 mod wood_density;
 
+pub(crate) use allometry::curve_volume;
+use allometry::root_shoot_ratio;
 pub use allometry::{CHAVE2014_RSE, Chave2005, chave2014};
 use allometry::{Model, choose};
-pub(crate) use allometry::{curve_volume, ipcc_root_shoot};
 pub use monte_carlo::{Histogram, Interval, PlotCarbon, SourceShare, TreeCarbon};
-use monte_carlo::{Sources, one_tree, plot_carbon};
+use monte_carlo::{Sources, Totals, carbon_fraction_draws, draw_trees, plot_carbon, source_shares};
 pub use params::{BiomassParams, EquationForm, UserEquation};
 use wood_density::{Resolved, resolve};
 pub use wood_density::{SD_FAMILY, SD_GENUS, SD_SPECIES, WdLevel, WoodDensity};
@@ -33,8 +30,10 @@ pub use wood_density::{SD_FAMILY, SD_GENUS, SD_SPECIES, WdLevel, WoodDensity};
 pub struct TreeInput {
     pub dbh_cm: Option<f64>,
     pub height_m: Option<f64>,
-    /// DBH fit error (cm) added to the measurement SD.
-    pub dbh_err_cm: f64,
+    /// DBH fit error (cm), added to the measurement SD in quadrature; `None` when unknown (a DBH
+    /// without a circle fit, a table without `fit_rmse_cm`): the draws take the measurement SD
+    /// alone and the tree is marked `dbh_error_unknown`.
+    pub dbh_err_cm: Option<f64>,
     /// Stem volume (m³), expanded to the whole tree by `bef`.
     pub volume_m3: Option<f64>,
     /// Whole-tree wood volume, stem and branches, from a QSM (m³): no expansion factor.
@@ -55,134 +54,91 @@ pub fn run(
     table: &WoodDensity,
     p: &BiomassParams,
 ) -> (Vec<TreeCarbon>, PlotCarbon) {
-    let n = p.draws;
-    let cf_draws: Vec<f64> = {
-        let mut rng = SmallRng::seed_from_u64(p.seed ^ 0x9e37_79b9_7f4a_7c15);
-        let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
-        (0..n)
-            .map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0)))
-            .collect()
-    };
-    let plans: Vec<(Resolved, Option<Model>)> = trees
-        .iter()
-        .map(|t| {
-            let r = resolve(t, default_species, table, p);
-            let m = choose(p, t, r.species.as_deref());
-            (r, m)
-        })
-        .collect();
-    let point = |t: &TreeInput, r: &Resolved, m: &Model| {
-        m.eval(p, r.rho, t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0))
-    };
-    let agb_inside: f64 = trees
-        .iter()
-        .zip(&plans)
-        .filter(|(t, _)| t.inside)
-        .filter_map(|(t, (r, m))| m.map(|m| point(t, r, &m)))
-        .sum();
-    let per_ha = if area_ha > 0.0 {
-        1.0 / (1000.0 * area_ha)
-    } else {
-        f64::NAN
-    };
-    let (rs, rs_source) = match (
-        p.root_shoot_ipcc,
-        forest.and_then(|f| ipcc_root_shoot(f, agb_inside * per_ha)),
-    ) {
-        (true, Some(r)) => (
-            r,
-            format!(
-                "IPCC 2006 Table 4.4 ({})",
-                forest.map_or("", |f| f.as_str())
-            ),
-        ),
-        _ => (
-            p.root_shoot,
-            if p.root_shoot > 0.0 {
-                "params.biomass.root_shoot".into()
-            } else {
-                "none".into()
-            },
-        ),
-    };
-    let simulate = |only: Sources| -> Vec<(TreeCarbon, Option<Vec<f64>>)> {
-        trees
-            .par_iter()
-            .zip(&plans)
-            .enumerate()
-            .map(|(i, (t, (r, m)))| one_tree(i, t, r, *m, rs, p, &cf_draws, only))
-            .collect()
-    };
+    let cf_draws = carbon_fraction_draws(p);
+    let plans = plans(trees, default_species, table, p);
+    let agb_inside = inside_agb_kg(trees, &plans, p);
+    let per_ha = per_hectare(area_ha);
+    let (rs, rs_source) = root_shoot_ratio(p, forest, agb_inside * per_ha);
+    let simulate = |only: Sources| draw_trees(trees, &plans, rs, p, &cf_draws, only);
     let per_tree = simulate(Sources::ALL);
-    let mut plot_agb = vec![0.0; n];
-    let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
-    let mut routes = std::collections::BTreeMap::new();
-    for ((tc, draws), t) in per_tree.iter().zip(trees) {
-        if !t.inside {
-            continue;
-        }
-        match draws {
-            Some(d) => {
-                counted += 1;
-                *routes.entry(tc.biomass_route.clone()).or_insert(0) += 1;
-                bgb += tc.bgb_kg;
-                for (a, x) in plot_agb.iter_mut().zip(d) {
-                    *a += x;
-                }
-            }
-            None => missing += 1,
-        }
-    }
+    let totals = Totals::of(&per_tree, trees, p.draws);
     let plot_c = plot_carbon(&per_tree, trees, rs, &cf_draws, p.carbon_fraction, true);
-    let histogram = Histogram::of(&plot_c, 30, per_ha);
+    let histogram = Histogram::of(&plot_c, p.histogram_bins, per_ha);
     // Each error source alone: the spread it would give with the others held at their values.
-    let sources = Sources::EACH
-        .iter()
-        .map(|(name, only)| {
+    let uncertainty = source_shares(
+        |only| {
             let cf = only.carbon_fraction;
-            let draws = plot_carbon(
-                &simulate(*only),
-                trees,
-                rs,
-                &cf_draws,
-                p.carbon_fraction,
-                cf,
-            );
-            (name.to_string(), Interval::of(draws).sd * per_ha)
-        })
-        .collect::<Vec<_>>();
-    let total_var: f64 = sources.iter().map(|(_, sd)| sd * sd).sum();
-    let uncertainty = sources
-        .into_iter()
-        .map(|(source, sd)| SourceShare {
-            source,
-            carbon_sd_mg_ha: sd,
-            share: if total_var > 0.0 {
-                sd * sd / total_var
-            } else {
-                0.0
-            },
-        })
-        .collect();
+            plot_carbon(&simulate(only), trees, rs, &cf_draws, p.carbon_fraction, cf)
+        },
+        per_ha,
+    );
     let carbon = Interval::of(plot_c).scaled(per_ha);
     let plot = PlotCarbon {
         area_ha,
-        trees_counted: counted,
-        trees_without_biomass: missing,
-        routes,
-        agb_mg_ha: Interval::of(plot_agb).scaled(per_ha),
-        bgb_mg_ha: bgb * per_ha,
+        trees_counted: totals.counted,
+        trees_without_biomass: totals.missing,
+        routes: totals.routes,
+        agb_mg_ha: Interval::of(totals.agb_draws).scaled(per_ha),
+        bgb_mg_ha: totals.bgb_kg * per_ha,
         root_shoot: rs,
         root_shoot_source: rs_source,
-        co2e_mg_ha: carbon.scaled(44.0 / 12.0),
+        co2e_mg_ha: carbon.scaled(CO2_PER_C),
         carbon_mg_ha: carbon,
-        draws: n,
+        draws: p.draws,
         seed: p.seed,
         wood_density_source: table.source.clone(),
         carbon_histogram: histogram,
         uncertainty,
     };
     (per_tree.into_iter().map(|(t, _)| t).collect(), plot)
+}
+
+/// kg in a Mg (t): a unit conversion, not a parameter.
+const KG_PER_MG: f64 = 1000.0;
+/// CO₂ per carbon by mass, the molar masses 44 / 12: a physical constant, not a parameter.
+const CO2_PER_C: f64 = 44.0 / 12.0;
+
+/// Each tree's wood density and model, resolved once for all the Monte Carlo runs.
+fn plans(
+    trees: &[TreeInput],
+    default_species: Option<&str>,
+    table: &WoodDensity,
+    p: &BiomassParams,
+) -> Vec<(Resolved, Option<Model>)> {
+    trees
+        .iter()
+        .map(|t| {
+            let r = resolve(t, default_species, table, p);
+            let m = choose(p, t, r.species.as_deref());
+            (r, m)
+        })
+        .collect()
+}
+
+/// The point-estimate AGB (kg) of the trees inside the plot, which picks the IPCC
+/// root-to-shoot class.
+fn inside_agb_kg(
+    trees: &[TreeInput],
+    plans: &[(Resolved, Option<Model>)],
+    p: &BiomassParams,
+) -> f64 {
+    let point =
+        |t: &TreeInput, r: &Resolved, m: &Model| m.inputs(t).map(|(d, h)| m.eval(p, r.rho, d, h));
+    trees
+        .iter()
+        .zip(plans)
+        .filter(|(t, _)| t.inside)
+        .filter_map(|(t, (r, m))| m.and_then(|m| point(t, r, &m)))
+        .sum()
+}
+
+/// The factor from kg on the plot to Mg ha⁻¹; NaN when the area is unknown.
+fn per_hectare(area_ha: f64) -> f64 {
+    if area_ha > 0.0 {
+        1.0 / (KG_PER_MG * area_ha)
+    } else {
+        f64::NAN
+    }
 }
 
 /// Metrics of the biomass stage.
@@ -256,7 +212,7 @@ mod tests {
         let t = TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: None,
@@ -316,6 +272,7 @@ mod tests {
 
 #[cfg(test)]
 mod more_tests {
+    use super::allometry::ipcc_root_shoot;
     use super::*;
 
     #[test]
@@ -348,7 +305,7 @@ mod more_tests {
         let tree = |sp: &str, d: f64| TreeInput {
             dbh_cm: Some(d),
             height_m: None,
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: Some(sp.into()),
@@ -392,7 +349,7 @@ mod more_tests {
         let t = |sp: &str| TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: Some(sp.into()),
@@ -439,7 +396,7 @@ mod more_tests {
         let t = TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
-            dbh_err_cm: 0.0,
+            dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
             species: None,
@@ -458,5 +415,131 @@ mod more_tests {
         assert_eq!(plot.root_shoot, 0.29);
         assert!((trees[0].bgb_kg - 0.29 * trees[0].agb_kg).abs() < 1e-9);
         assert!((trees[0].carbon_kg - 1.29 * 0.47 * trees[0].agb_kg).abs() < 1e-9);
+    }
+
+    /// A 30 cm, 25 m tree of density 0.6 inside the plot, with a known fit error.
+    fn measured() -> TreeInput {
+        TreeInput {
+            dbh_cm: Some(30.0),
+            height_m: Some(25.0),
+            dbh_err_cm: Some(0.4),
+            volume_m3: None,
+            whole_volume_m3: None,
+            species: None,
+            wood_density: Some(0.6),
+            inside: true,
+        }
+    }
+
+    fn any_tree_equation() -> UserEquation {
+        UserEquation {
+            taxon: "*".into(),
+            form: EquationForm::Power,
+            a: 0.1,
+            b: 2.5,
+            rse: 0.3,
+            dbh_min_cm: None,
+            dbh_max_cm: None,
+        }
+    }
+
+    #[test]
+    fn a_tree_without_dbh_gets_no_biomass_on_any_route() {
+        let no_dbh = TreeInput {
+            dbh_cm: None,
+            ..measured()
+        };
+        // The measured tree first, so it draws the same numbers alone (seeded by index).
+        let trees = [measured(), no_dbh];
+        for route in [
+            BiomassRoute::Auto,
+            BiomassRoute::Chave2014,
+            BiomassRoute::Chave2005Moist,
+            BiomassRoute::User,
+        ] {
+            let p = BiomassParams {
+                route,
+                draws: 50,
+                equations: vec![any_tree_equation()],
+                ..Default::default()
+            };
+            let wood = WoodDensity::empty("t");
+            let (t, plot) = run(&trees, 1.0, None, None, &wood, &p);
+            assert_ne!(t[0].biomass_route, "none", "{route:?}");
+            assert_eq!(t[1].biomass_route, "none", "{route:?}");
+            assert_eq!((t[1].agb_kg, t[1].carbon_kg), (0.0, 0.0), "{route:?}");
+            assert_eq!((plot.trees_counted, plot.trees_without_biomass), (1, 1));
+            // The plot's totals are the measured tree's alone: no 0-cm estimate added.
+            let (_, alone) = run(&trees[..1], 1.0, None, None, &wood, &p);
+            assert_eq!(plot.agb_mg_ha.mean, alone.agb_mg_ha.mean, "{route:?}");
+            assert_eq!(
+                plot.carbon_mg_ha.p97_5, alone.carbon_mg_ha.p97_5,
+                "{route:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_tree_without_the_height_its_equation_needs_gets_no_biomass() {
+        let no_height = TreeInput {
+            height_m: None,
+            ..measured()
+        };
+        let run_on = |route| {
+            let p = BiomassParams {
+                route,
+                draws: 50,
+                equations: vec![any_tree_equation()],
+                ..Default::default()
+            };
+            let trees = [no_height.clone()];
+            run(&trees, 1.0, None, None, &WoodDensity::empty("t"), &p)
+        };
+        for route in [BiomassRoute::Chave2014, BiomassRoute::Chave2005Dry] {
+            let (t, plot) = run_on(route);
+            assert_eq!(t[0].biomass_route, "none", "{route:?}");
+            assert_eq!((plot.trees_counted, plot.trees_without_biomass), (0, 1));
+        }
+        // A user equation reads DBH only: the tree keeps its estimate there.
+        let (t, plot) = run_on(BiomassRoute::User);
+        assert_eq!(t[0].biomass_route, "user:*");
+        assert!((t[0].agb_kg - 0.1 * 30f64.powf(2.5)).abs() < 1e-9);
+        assert_eq!(plot.trees_counted, 1);
+        // And the model says what it lacks, rather than evaluating at 0.
+        assert!(Model::Chave2014.inputs(&no_height).is_none());
+        assert_eq!(
+            Model::User(0).inputs(&no_height).map(|(d, _)| d),
+            Some(30.0)
+        );
+    }
+
+    #[test]
+    fn an_unknown_dbh_fit_error_draws_the_measurement_sd_alone_and_is_marked() {
+        let p = BiomassParams {
+            route: BiomassRoute::Chave2014,
+            draws: 200,
+            ..Default::default()
+        };
+        let table = WoodDensity::empty("t");
+        let with = |e: Option<f64>| {
+            let t = TreeInput {
+                dbh_err_cm: e,
+                ..measured()
+            };
+            run(&[t], 1.0, None, None, &table, &p).0.remove(0)
+        };
+        let (unknown, zero, known) = (with(None), with(Some(0.0)), with(Some(3.0)));
+        assert!(unknown.dbh_error_unknown);
+        assert!(!zero.dbh_error_unknown && !known.dbh_error_unknown);
+        // The measurement SD alone draws exactly what an error of 0 drew.
+        assert_eq!(
+            (unknown.agb_sd, unknown.agb_p2_5, unknown.agb_p97_5),
+            (zero.agb_sd, zero.agb_p2_5, zero.agb_p97_5)
+        );
+        assert!(known.agb_sd > unknown.agb_sd);
+        // Marked in the JSON only where it is unknown: a measured tree's output is unchanged.
+        let json = |c: &TreeCarbon| serde_json::to_value(c).unwrap();
+        assert_eq!(json(&unknown)["dbh_error_unknown"], true);
+        assert!(json(&known).get("dbh_error_unknown").is_none());
     }
 }

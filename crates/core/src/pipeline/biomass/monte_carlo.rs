@@ -1,8 +1,11 @@
 //! Monte Carlo: per-tree draws of DBH, height, wood density, model error and carbon fraction,
 //! their intervals, and the plot's totals per draw, whole and by error source.
+use std::collections::BTreeMap;
+
 use rand::SeedableRng;
 use rand::rngs::SmallRng;
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::TreeInput;
@@ -42,6 +45,10 @@ pub struct TreeCarbon {
     pub carbon_p2_5: f64,
     /// Its Monte Carlo 97.5 % quantile (kg C).
     pub carbon_p97_5: f64,
+    /// The DBH fit error was unknown (a DBH without a circle fit, a table without
+    /// `fit_rmse_cm`): the DBH draws took the measurement SD alone. Left out when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub dbh_error_unknown: bool,
 }
 
 /// The plot's carbon draws binned (Mg C ha⁻¹), for drawing the distribution.
@@ -186,6 +193,114 @@ pub struct PlotCarbon {
     pub uncertainty: Vec<SourceShare>,
 }
 
+/// Salt of the carbon-fraction draws' seed, so they are not the stream of tree 0: a fixed bit
+/// pattern (the 64-bit golden ratio), not a parameter; `seed` is the user's knob.
+const CF_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
+
+/// The plot-wide carbon fraction per draw (systematic: every tree shares it), within 0..1.
+pub(super) fn carbon_fraction_draws(p: &BiomassParams) -> Vec<f64> {
+    let mut rng = SmallRng::seed_from_u64(p.seed ^ CF_STREAM);
+    let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
+    (0..p.draws)
+        .map(|_| nd.map_or(p.carbon_fraction, |d| d.sample(&mut rng).clamp(0.0, 1.0)))
+        .collect()
+}
+
+/// Every tree's point estimate and draws with the error sources `only` drawn, in parallel.
+pub(super) fn draw_trees(
+    trees: &[TreeInput],
+    plans: &[(Resolved, Option<Model>)],
+    rs: f64,
+    p: &BiomassParams,
+    cf_draws: &[f64],
+    only: Sources,
+) -> Vec<(TreeCarbon, Option<Vec<f64>>)> {
+    trees
+        .par_iter()
+        .zip(plans)
+        .enumerate()
+        .map(|(i, (t, (r, m)))| one_tree(i, t, r, *m, rs, p, cf_draws, only))
+        .collect()
+}
+
+/// What the trees inside the plot add up to.
+pub(super) struct Totals {
+    /// Trees with a biomass.
+    pub(super) counted: usize,
+    /// Trees without one.
+    pub(super) missing: usize,
+    /// Their below-ground biomass (kg).
+    pub(super) bgb_kg: f64,
+    /// Counted trees per route.
+    pub(super) routes: BTreeMap<String, usize>,
+    /// Their AGB per draw (kg).
+    pub(super) agb_draws: Vec<f64>,
+}
+
+impl Totals {
+    /// Sums over the trees inside the plot, `n` draws each.
+    pub(super) fn of(
+        per_tree: &[(TreeCarbon, Option<Vec<f64>>)],
+        trees: &[TreeInput],
+        n: usize,
+    ) -> Totals {
+        let mut plot_agb = vec![0.0; n];
+        let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
+        let mut routes = BTreeMap::new();
+        for ((tc, draws), t) in per_tree.iter().zip(trees) {
+            if !t.inside {
+                continue;
+            }
+            match draws {
+                Some(d) => {
+                    counted += 1;
+                    *routes.entry(tc.biomass_route.clone()).or_insert(0) += 1;
+                    bgb += tc.bgb_kg;
+                    for (a, x) in plot_agb.iter_mut().zip(d) {
+                        *a += x;
+                    }
+                }
+                None => missing += 1,
+            }
+        }
+        Totals {
+            counted,
+            missing,
+            bgb_kg: bgb,
+            routes,
+            agb_draws: plot_agb,
+        }
+    }
+}
+
+/// Each error source's SD of the plot's carbon (Mg C ha⁻¹) from `plot_draws` (kg C per draw
+/// with that source alone) and its share of their summed variances.
+pub(super) fn source_shares(
+    plot_draws: impl Fn(Sources) -> Vec<f64>,
+    per_ha: f64,
+) -> Vec<SourceShare> {
+    let sources = Sources::EACH
+        .iter()
+        .map(|(name, only)| {
+            let draws = plot_draws(*only);
+            (name.to_string(), Interval::of(draws).sd * per_ha)
+        })
+        .collect::<Vec<_>>();
+    let total_var: f64 = sources.iter().map(|(_, sd)| sd * sd).sum();
+    sources
+        .into_iter()
+        .map(|(source, sd)| SourceShare {
+            source,
+            carbon_sd_mg_ha: sd,
+            share: if total_var > 0.0 {
+                sd * sd / total_var
+            } else {
+                0.0
+            },
+        })
+        .collect()
+}
+
 /// The plot's carbon per draw (kg C) over the trees inside: the carbon-fraction error is
 /// systematic, so every tree shares the draw's deviation (`with_cf`), else each tree keeps its
 /// own fraction.
@@ -275,6 +390,16 @@ impl Sources {
     ];
 }
 
+/// The SD of a tree's DBH draws (cm): the measurement SD and the fit error in quadrature, the
+/// measurement SD alone when the fit error is unknown (√(s²) = s exactly, so a tree without a
+/// fit draws what it drew when its error was taken as 0).
+fn dbh_sd_cm(p: &BiomassParams, t: &TreeInput) -> f64 {
+    match t.dbh_err_cm {
+        Some(e) => (p.dbh_sd_cm.powi(2) + e.powi(2)).sqrt(),
+        None => p.dbh_sd_cm,
+    }
+}
+
 /// One tree's point estimate and, when it has a model, its Monte Carlo draws of AGB (kg).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn one_tree(
@@ -294,11 +419,11 @@ pub(super) fn one_tree(
         wd_level: r.level.as_str().into(),
         ..Default::default()
     };
-    let Some(model) = model else {
+    let Some((model, (d0, h0))) = model.and_then(|m| Some((m, m.inputs(t)?))) else {
         out.biomass_route = "none".into();
         return (out, None);
     };
-    let (d0, h0) = (t.dbh_cm.unwrap_or(0.0), t.height_m.unwrap_or(0.0));
+    out.dbh_error_unknown = t.dbh_cm.is_some() && t.dbh_err_cm.is_none();
     let agb0 = model.eval(p, r.rho, d0, h0);
     let cf0 = taxon_carbon_fraction(p, r.species.as_deref());
     out.biomass_route = model.name(p);
@@ -313,7 +438,7 @@ pub(super) fn one_tree(
     let nd = t
         .dbh_cm
         .filter(|_| only.dbh)
-        .and_then(|d| std(d, (p.dbh_sd_cm.powi(2) + t.dbh_err_cm.powi(2)).sqrt()));
+        .and_then(|d| std(d, dbh_sd_cm(p, t)));
     let nh = t
         .height_m
         .filter(|_| only.height)

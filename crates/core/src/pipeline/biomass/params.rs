@@ -55,6 +55,9 @@ pub struct BiomassParams {
     pub draws: usize,
     /// Monte Carlo seed.
     pub seed: u64,
+    /// Bins of the plot's carbon histogram (`carbon_histogram`); 30 resolve a 1 000-draw
+    /// distribution's shape without mostly empty bins.
+    pub histogram_bins: usize,
     /// DBH measurement SD floor (cm), added to the fit RMSE.
     pub dbh_sd_cm: f64,
     /// Height measurement SD as a fraction of height.
@@ -84,6 +87,7 @@ impl Default for BiomassParams {
             bef: 1.3,
             draws: 1000,
             seed: 42,
+            histogram_bins: 30,
             dbh_sd_cm: 0.5,
             height_sd_frac: 0.1,
             root_shoot: 0.0,
@@ -118,6 +122,7 @@ impl BiomassParams {
         );
         c.range("biomass.bef", self.bef, 1.0, 5.0);
         c.count("biomass.draws", self.draws, 1, 1_000_000);
+        c.count("biomass.histogram_bins", self.histogram_bins, 1, 1000);
         c.range("biomass.dbh_sd_cm", self.dbh_sd_cm, 0.0, 10.0);
         c.range("biomass.height_sd_frac", self.height_sd_frac, 0.0, 1.0);
         c.range("biomass.root_shoot", self.root_shoot, 0.0, 2.0);
