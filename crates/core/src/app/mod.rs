@@ -73,7 +73,7 @@ pub fn merged(
     wood: &WoodDensity,
     run: &mut Runner,
 ) -> Result<Output> {
-    let part = tiles::merge(parts, layout.origin);
+    let part = tiles::merge(parts, layout.origin, &plan.params.tiles);
     let mut out = pipeline::finish(part, layout.points, layout.origin, None, plan, wood, run)?;
     out.inputs = inputs(scans)?;
     Ok(out)

@@ -41,6 +41,9 @@ pub struct CleanParams {
     pub isolated_spacing_factor: f64,
     /// SOR statistics come from at most this many evenly spread points.
     pub sor_sample: usize,
+    /// The point spacing (which sets the strict isolation radius) is the median nearest-
+    /// neighbour distance of about this many evenly spread points (count).
+    pub spacing_sample: usize,
 }
 
 impl Default for CleanParams {
@@ -54,6 +57,7 @@ impl Default for CleanParams {
             isolated_min_neighbours: 2,
             isolated_spacing_factor: 3.0,
             sor_sample: 200_000,
+            spacing_sample: 5000,
         }
     }
 }
@@ -78,6 +82,7 @@ impl CleanParams {
             20.0,
         );
         c.count("clean.sor_sample", self.sor_sample, 1000, 100_000_000);
+        c.count("clean.spacing_sample", self.spacing_sample, 100, 100_000_000);
     }
 }
 
@@ -170,7 +175,7 @@ pub fn run(
     let index = Index::new(&c.xyz);
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
-        m.spacing_m = crate::geometry::spacing(&c.xyz, idx, 5000);
+        m.spacing_m = crate::geometry::spacing(&c.xyz, idx, p.spacing_sample);
         m.isolated_radius_used_m =
             (p.isolated_radius_m as f32).max(p.isolated_spacing_factor as f32 * m.spacing_m);
         if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
@@ -204,7 +209,9 @@ pub fn run(
 }
 
 /// Slabs of the voxel pass for clouds over a million points: the (key, index) pairs held at
-/// once are a third of the cloud's (~5 bytes a point), for two more passes over it.
+/// once are a third of the cloud's (~5 bytes a point), for two more passes over it. A
+/// memory-model size, not a parameter: slabs cut along x, the key's leading field, so the
+/// output (sorted by key) is the same for any number of them.
 const SLABS: u64 = 3;
 
 /// Replaces the points of each voxel by their centroid; output sorted by voxel key.

@@ -61,6 +61,9 @@ pub struct DbhParams {
     pub taper_window_m: f64,
     /// The RANSAC inlier distance is at least this many point spacings.
     pub inlier_spacing_factor: f64,
+    /// Points of the breast-height band kept for the report's cross-section (count): enough
+    /// to draw the section, few enough for the page of a plot of thousands of trees.
+    pub band_kept: usize,
 }
 
 impl Default for DbhParams {
@@ -85,6 +88,7 @@ impl Default for DbhParams {
             taper_outlier_frac: 0.08,
             taper_window_m: 1.0,
             inlier_spacing_factor: 0.3,
+            band_kept: 400,
         }
     }
 }
@@ -115,6 +119,7 @@ impl DbhParams {
             0.0,
             10.0,
         );
+        c.count("dbh.band_kept", self.band_kept, 0, 100_000);
     }
 }
 
@@ -133,13 +138,11 @@ pub struct Section {
     #[serde(skip)]
     pub inside: usize,
     /// The band's points around the circle's centre, in the plane normal to the axis (m; at
-    /// most `BAND_KEPT`): the breast-height section keeps them for the report, others none.
+    /// most `DbhParams::band_kept`): the breast-height section keeps them for the report,
+    /// others none.
     #[serde(skip)]
     pub band: Vec<[f32; 2]>,
 }
-
-/// Points of the breast-height band kept for the report's cross-section.
-const BAND_KEPT: usize = 400;
 
 #[derive(Clone, Debug)]
 pub struct Stem {
@@ -563,7 +566,7 @@ fn section_at(
         points: f.inliers,
         inside,
         band: if keep_band {
-            thin(&uv, BAND_KEPT)
+            thin(&uv, ctx.dbh.band_kept)
                 .iter()
                 .map(|q| [(q[0] - f.circle.cx) as f32, (q[1] - f.circle.cy) as f32])
                 .collect()

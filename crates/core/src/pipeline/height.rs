@@ -44,9 +44,16 @@ pub struct HeightParams {
     /// Heights from each tree's own segmented points (the CHM only as a fallback).
     pub from_own_points: bool,
     /// Cell of the top search (m): the top has `top_min_points - 1` of the tree's points
-    /// below it within one cell across and four cells down.
+    /// below it within one cell across and `top_depth_cells` cells down.
     pub top_voxel_m: f64,
+    /// Points (the top among them) a tree's top needs within its support (count).
     pub top_min_points: usize,
+    /// Depth of a top's support below it, in top cells (`top_voxel_m`): a crown's sparse apex
+    /// has its points within a metre below, a stray point above the crown none.
+    pub top_depth_cells: f64,
+    /// The stem axis is fitted to the sections from this share of the visible stem's top
+    /// upwards (fraction): the upper stem leans as the crown does, the butt flares.
+    pub axis_from_share: f64,
     /// Another tree's points within this distance of the top mark it `top_occluded` (m).
     pub merge_distance_m: f64,
 }
@@ -61,6 +68,8 @@ impl Default for HeightParams {
             from_own_points: true,
             top_voxel_m: 0.25,
             top_min_points: 3,
+            top_depth_cells: 4.0,
+            axis_from_share: 0.5,
             merge_distance_m: 0.5,
         }
     }
@@ -73,6 +82,8 @@ impl HeightParams {
         c.range("height.peak_window_m", self.peak_window_m, 0.05, 10.0);
         c.range("height.top_voxel_m", self.top_voxel_m, 0.01, 5.0);
         c.count("height.top_min_points", self.top_min_points, 1, 10_000);
+        c.range("height.top_depth_cells", self.top_depth_cells, 0.5, 100.0);
+        c.range("height.axis_from_share", self.axis_from_share, 0.0, 1.0);
         c.range("height.merge_distance_m", self.merge_distance_m, 0.01, 10.0);
     }
 }
@@ -88,12 +99,13 @@ struct Axis {
 }
 
 impl Axis {
-    fn of(s: &Stem) -> Axis {
+    /// The axis through the sections from `from_share` of the visible top upwards.
+    fn of(s: &Stem, from_share: f64) -> Axis {
         let top = s.curve.last().map_or(s.dbh.height_m, |c| c.height_m);
         let upper: Vec<(f64, f64, f64)> = s
             .curve
             .iter()
-            .filter(|c| c.height_m >= top / 2.0)
+            .filter(|c| c.height_m >= top * from_share)
             .map(|c| (c.height_m, c.x, c.y))
             .collect();
         let n = upper.len() as f64;
@@ -230,12 +242,12 @@ fn own_tops(
         .par_iter()
         .zip(members)
         .map(|(s, ids)| {
-            let axis = Axis::of(s);
+            let axis = Axis::of(s, p.axis_from_share);
             let near = |q: &[f32; 3]| {
                 let (ax, ay) = axis.at(q[2] as f64 - s.z_ground);
                 (q[0] as f64 - ax).hypot(q[1] as f64 - ay) <= p.max_radius_m
             };
-            top_of(cloud, ids, near, p.top_voxel_m, p.top_min_points)
+            top_of(cloud, ids, near, p.top_voxel_m, p)
         })
         .collect();
     // Owner of each coarse voxel near a top: the tree, or MIXED where several meet.
@@ -277,15 +289,16 @@ fn own_tops(
 const NONE_OWNER: u32 = u32::MAX - 1;
 
 /// The highest of `ids` that `may_top` allows with at least `min_points - 1` others of them
-/// below it within one voxel edge across and four down: a crown's sparse apex counts, a stray
-/// point above it does not.
+/// below it within one voxel edge across and `top_depth_cells` down: a crown's sparse apex
+/// counts, a stray point above it does not.
 fn top_of(
     cloud: &Cloud,
     ids: &[u32],
     may_top: impl Fn(&[f32; 3]) -> bool,
     cell: f64,
-    min_points: usize,
+    p: &HeightParams,
 ) -> Option<[f32; 3]> {
+    let min_points = p.top_min_points;
     let mut columns: HashMap<(i64, i64), Vec<f32>> = HashMap::new();
     let col = |q: &[f32; 3]| {
         (
@@ -306,7 +319,8 @@ fn top_of(
         .filter(|q| may_top(q))
         .collect();
     order.sort_unstable_by(|a, b| b[2].total_cmp(&a[2]));
-    let depth = 4.0 * cell as f32;
+    // f32 as before: 4.0_f32 × cell.
+    let depth = p.top_depth_cells as f32 * cell as f32;
     order.into_iter().find(|q| {
         let (ci, cj) = col(q);
         let mut below = 0;
@@ -340,7 +354,10 @@ impl Chm {
 }
 
 fn heights(stems: &[Stem], chm: &Raster, p: &HeightParams) -> Vec<Chm> {
-    let axes: Vec<Axis> = stems.iter().map(Axis::of).collect();
+    let axes: Vec<Axis> = stems
+        .iter()
+        .map(|s| Axis::of(s, p.axis_from_share))
+        .collect();
     let w = (p.peak_window_m / chm.cell as f64).round().max(1.0) as i64;
     axes.iter()
         .enumerate()

@@ -81,7 +81,7 @@ pub fn run(
             parts.push((*tile, part));
         }
         drop(cloud);
-        tiles::merge(parts, origin)
+        tiles::merge(parts, origin, &p.tiles)
     };
     finish(part, n_in, origin, registration, plan, wood, run)
 }

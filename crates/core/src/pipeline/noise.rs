@@ -39,7 +39,7 @@ pub struct NoiseParams {
     /// Column edge (m); at least two mean point spacings of the plot's footprint.
     pub low_cell_m: f64,
     /// A column's floor is its lowest point with this share of the column's points (at
-    /// most 20) …
+    /// most `low_floor_band_max`) …
     pub low_floor_share: f64,
     /// … and at least `low_floor_rank` of them, within `low_threshold_m` above it.
     pub low_floor_rank: usize,
@@ -47,6 +47,18 @@ pub struct NoiseParams {
     pub low_threshold_m: f64,
     /// Columns within this many cells give the neighbour surface a floor is checked against.
     pub low_window_cells: usize,
+    /// Points a column's floor band needs at most (count): dense columns hold thousands, and
+    /// a floor needs a surface's worth of them, not a share that grows with the density.
+    pub low_floor_band_max: usize,
+    /// Floors within this of the neighbours' surface fit it (m, at least `low_threshold_m`):
+    /// terrain bends within a window; the rest (branches, pits, noise) are trimmed one by one.
+    pub low_surface_band_m: f64,
+    /// A ravine's bed holds at least this share of its column's points at the neighbours'
+    /// level (fraction): a noise cluster under dense ground holds a few per cent.
+    pub low_ravine_bed_share: f64,
+    /// Neighbour floors the surface needs to be a quadratic rather than a plane (count): six
+    /// coefficients, and trimming to come.
+    pub low_quadratic_min: usize,
 }
 
 impl Default for NoiseParams {
@@ -61,6 +73,10 @@ impl Default for NoiseParams {
             low_floor_rank: 1,
             low_threshold_m: 0.15,
             low_window_cells: 2,
+            low_floor_band_max: 20,
+            low_surface_band_m: 0.25,
+            low_ravine_bed_share: 0.1,
+            low_quadratic_min: 12,
         }
     }
 }
@@ -79,6 +95,19 @@ impl NoiseParams {
         c.count("noise.low_floor_rank", self.low_floor_rank, 1, 1000);
         c.range("noise.low_threshold_m", self.low_threshold_m, 0.05, 10.0);
         c.count("noise.low_window_cells", self.low_window_cells, 1, 10);
+        c.count("noise.low_floor_band_max", self.low_floor_band_max, 1, 10_000);
+        c.holds(
+            self.low_floor_rank <= self.low_floor_band_max,
+            "noise.low_floor_rank must not exceed noise.low_floor_band_max",
+        );
+        c.range("noise.low_surface_band_m", self.low_surface_band_m, 0.0, 10.0);
+        c.range(
+            "noise.low_ravine_bed_share",
+            self.low_ravine_bed_share,
+            0.0,
+            1.0,
+        );
+        c.count("noise.low_quadratic_min", self.low_quadratic_min, 6, 1000);
     }
 }
 
@@ -96,17 +125,6 @@ pub struct NoiseMetrics {
     /// Columns whose floor was a noise cluster and took its neighbours' level.
     pub raised_floors: usize,
 }
-
-/// Points a column's floor band needs at most (dense columns hold thousands).
-const MAX_FLOOR_BAND: usize = 20;
-
-/// Floors within this of the neighbours' surface (m) fit it; the rest (branches, pits, noise)
-/// are trimmed away one by one.
-const SURFACE_BAND_M: f64 = 0.25;
-
-/// A ravine's bed holds at least this share of its column's points at the neighbours' level
-/// (a noise cluster under dense ground holds a few per cent).
-const RAVINE_BED_SHARE: f64 = 0.1;
 
 /// Splits off the noise: the kept cloud, and the removed points classified 7 (low) or 18
 /// (air). `spacing` is the cloud's point spacing (m).
@@ -165,115 +183,14 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
     let columns = columns(cloud, label, &grid);
     let floors: Vec<Option<[f32; 3]>> = columns
         .par_iter()
-        .map(|col| {
-            if col.is_empty() {
-                return None;
-            }
-            // The lowest point with `m - 1` more within `low_threshold_m` above it: a surface
-            // sampled densely enough to be one (ground, or a noise cluster the surface test
-            // below sees), not stray points spread through the depth below the ground.
-            let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
-                .clamp(p.low_floor_rank, MAX_FLOOR_BAND)
-                .min(col.len());
-            let mut idx: Vec<u32> = col.clone();
-            let z = |i: &u32| cloud.xyz[*i as usize][2];
-            let band = p.low_threshold_m as f32;
-            let find = |low: &[u32]| {
-                (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band)
-            };
-            // The floor lies among the lowest few: sort those first, all only when it does not.
-            let k = (8 * m + idx.len() / 20).min(idx.len());
-            if k < idx.len() {
-                idx.select_nth_unstable_by(k, |a, b| z(a).total_cmp(&z(b)));
-            }
-            idx[..k].sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
-            let at = match find(&idx[..k]) {
-                Some(at) => at,
-                None => {
-                    idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
-                    find(&idx).unwrap_or(m - 1)
-                }
-            };
-            Some(cloud.xyz[idx[at] as usize])
-        })
+        .map(|col| floor_of(cloud, col, p))
         .collect();
-    let t = p.low_threshold_m;
-    let (nx, ny) = (grid.nx, grid.ny);
-    let w = p.low_window_cells as i64;
+    let nx = grid.nx;
     // Per column: the reference surface, its tolerance, and whether it replaced the column's
     // own floor (a noise cluster).
-    let refs: Vec<Option<(Surface, f64, bool)>> = (0..nx * ny)
+    let refs: Vec<Option<(Surface, f64, bool)>> = (0..nx * grid.ny)
         .into_par_iter()
-        .map(|c| {
-            let f = floors[c]?;
-            let (i, j) = ((c % nx) as i64, (c / nx) as i64);
-            let (mut near, mut rim) = (Vec::new(), Vec::new());
-            for dj in -w..=w {
-                for di in -w..=w {
-                    let (a, b) = (i + di, j + dj);
-                    if (di, dj) != (0, 0)
-                        && a >= 0
-                        && b >= 0
-                        && (a as usize) < nx
-                        && (b as usize) < ny
-                    {
-                        let Some(q) = floors[b as usize * nx + a as usize] else {
-                            continue;
-                        };
-                        near.push([q[0] as f64, q[1] as f64, q[2] as f64]);
-                        if di.abs() == w || dj.abs() == w {
-                            rim.push((di, dj, q[2] as f64));
-                        }
-                    }
-                }
-            }
-            let own = Surface::flat(f[2] as f64);
-            // Terrain bends within a window: the surface keeps floors within a wider band.
-            let Some((surf, rms)) =
-                robust_surface(&near, [f[0] as f64, f[1] as f64], SURFACE_BAND_M.max(t))
-            else {
-                return Some((own, t, false));
-            };
-            let tol = t + 2.0 * rms;
-            let pred = surf.z(f[0] as f64, f[1] as f64);
-            if (f[2] as f64) >= pred - tol {
-                return Some((surf, tol, false));
-            }
-            // Well below the surface but as low as the window's rim on two opposite sides: a
-            // ravine or a ditch running through keeps its own floor (a noise cluster is
-            // smaller than the window).
-            let low_rim: Vec<(f64, f64)> = rim
-                .iter()
-                .filter(|r| r.2 <= f[2] as f64 + t)
-                .map(|r| (r.0 as f64, r.1 as f64))
-                .collect();
-            let opposite = low_rim.iter().any(|a| {
-                low_rim
-                    .iter()
-                    .any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1))
-            });
-            let as_low = near.iter().filter(|q| q[2] <= f[2] as f64 + t).count();
-            // How many of the column's points sit at its own floor's level and at the
-            // neighbours'.
-            let (mut at_own, mut at_theirs) = (0, 0);
-            for &k in &columns[c] {
-                let q = cloud.xyz[k as usize];
-                at_own += usize::from(((q[2] - f[2]) as f64).abs() <= t);
-                at_theirs +=
-                    usize::from((q[2] as f64 - surf.z(q[0] as f64, q[1] as f64)).abs() <= tol);
-            }
-            // A ditch's bed is a share of its column; a noise cluster is a few dozen points
-            // under a dense ground.
-            if opposite && as_low >= 4 && at_own as f64 >= RAVINE_BED_SHARE * at_theirs as f64 {
-                return Some((own, t, false));
-            }
-            // A floor well below its neighbours: noise if more of the column sits at their level.
-            if at_theirs >= at_own.max(1) {
-                Some((surf, tol, true))
-            } else {
-                Some((own, t, false))
-            }
-        })
+        .map(|c| reference(cloud, &columns, &floors, (nx, grid.ny), c, p))
         .collect();
     let raised = refs.iter().flatten().filter(|r| r.2).count();
     let low = cloud
@@ -286,6 +203,146 @@ fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, 
         })
         .collect();
     (low, cell, raised)
+}
+
+/// A column's floor: the lowest point with `m - 1` more within `low_threshold_m` above it: a
+/// surface sampled densely enough to be one (ground, or a noise cluster the surface test sees),
+/// not stray points spread through the depth below the ground. `None` for an empty column.
+fn floor_of(cloud: &Cloud, col: &[u32], p: &NoiseParams) -> Option<[f32; 3]> {
+    if col.is_empty() {
+        return None;
+    }
+    let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
+        .clamp(p.low_floor_rank, p.low_floor_band_max)
+        .min(col.len());
+    let mut idx: Vec<u32> = col.to_vec();
+    let z = |i: &u32| cloud.xyz[*i as usize][2];
+    let band = p.low_threshold_m as f32;
+    let find = |low: &[u32]| {
+        (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band)
+    };
+    // The floor lies among the lowest few: sort those first, all only when it does not.
+    let k = (8 * m + idx.len() / 20).min(idx.len());
+    if k < idx.len() {
+        idx.select_nth_unstable_by(k, |a, b| z(a).total_cmp(&z(b)));
+    }
+    idx[..k].sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+    let at = match find(&idx[..k]) {
+        Some(at) => at,
+        None => {
+            idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+            find(&idx).unwrap_or(m - 1)
+        }
+    };
+    Some(cloud.xyz[idx[at] as usize])
+}
+
+/// Column `c`'s reference: the surface of its neighbours' floors (with its tolerance, and
+/// `true` when it replaced a noise cluster's floor), or its own floor; `None` without a floor.
+fn reference(
+    cloud: &Cloud,
+    columns: &[Vec<u32>],
+    floors: &[Option<[f32; 3]>],
+    (nx, ny): (usize, usize),
+    c: usize,
+    p: &NoiseParams,
+) -> Option<(Surface, f64, bool)> {
+    let t = p.low_threshold_m;
+    let f = floors[c]?;
+    let (near, rim) = neighbours(floors, (nx, ny), c, p.low_window_cells as i64);
+    let own = Surface::flat(f[2] as f64);
+    // Terrain bends within a window: the surface keeps floors within a wider band.
+    let Some((surf, rms)) = robust_surface(
+        &near,
+        [f[0] as f64, f[1] as f64],
+        p.low_surface_band_m.max(t),
+        p.low_quadratic_min,
+    ) else {
+        return Some((own, t, false));
+    };
+    let tol = t + 2.0 * rms;
+    let pred = surf.z(f[0] as f64, f[1] as f64);
+    if (f[2] as f64) >= pred - tol {
+        return Some((surf, tol, false));
+    }
+    // Well below the surface but as low as the window's rim on two opposite sides: a
+    // ravine or a ditch running through keeps its own floor (a noise cluster is
+    // smaller than the window).
+    let opposite = low_on_opposite_sides(&rim, f[2] as f64 + t);
+    let as_low = near.iter().filter(|q| q[2] <= f[2] as f64 + t).count();
+    let (at_own, at_theirs) = levels(cloud, &columns[c], f, &surf, t, tol);
+    // A ditch's bed is a share of its column; a noise cluster is a few dozen points
+    // under a dense ground.
+    if opposite && as_low >= 4 && at_own as f64 >= p.low_ravine_bed_share * at_theirs as f64 {
+        return Some((own, t, false));
+    }
+    // A floor well below its neighbours: noise if more of the column sits at their level.
+    if at_theirs >= at_own.max(1) {
+        Some((surf, tol, true))
+    } else {
+        Some((own, t, false))
+    }
+}
+
+/// The floors of the columns within `w` cells of column `c` (not itself), and those on the
+/// window's rim as (di, dj, z).
+fn neighbours(
+    floors: &[Option<[f32; 3]>],
+    (nx, ny): (usize, usize),
+    c: usize,
+    w: i64,
+) -> (Vec<[f64; 3]>, Vec<(i64, i64, f64)>) {
+    let (i, j) = ((c % nx) as i64, (c / nx) as i64);
+    let (mut near, mut rim) = (Vec::new(), Vec::new());
+    for dj in -w..=w {
+        for di in -w..=w {
+            let (a, b) = (i + di, j + dj);
+            if (di, dj) != (0, 0) && a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                let Some(q) = floors[b as usize * nx + a as usize] else {
+                    continue;
+                };
+                near.push([q[0] as f64, q[1] as f64, q[2] as f64]);
+                if di.abs() == w || dj.abs() == w {
+                    rim.push((di, dj, q[2] as f64));
+                }
+            }
+        }
+    }
+    (near, rim)
+}
+
+/// Whether rim floors at or below `z` lie on two opposite sides of the window (their
+/// directions more than ~134° apart).
+fn low_on_opposite_sides(rim: &[(i64, i64, f64)], z: f64) -> bool {
+    let low_rim: Vec<(f64, f64)> = rim
+        .iter()
+        .filter(|r| r.2 <= z)
+        .map(|r| (r.0 as f64, r.1 as f64))
+        .collect();
+    low_rim.iter().any(|a| {
+        low_rim
+            .iter()
+            .any(|b| a.0 * b.0 + a.1 * b.1 < -0.7 * a.0.hypot(a.1) * b.0.hypot(b.1))
+    })
+}
+
+/// How many of the column's points sit at its own floor's level (within `t`) and at the
+/// neighbours' surface (within `tol`).
+fn levels(
+    cloud: &Cloud,
+    col: &[u32],
+    f: [f32; 3],
+    surf: &Surface,
+    t: f64,
+    tol: f64,
+) -> (usize, usize) {
+    let (mut at_own, mut at_theirs) = (0, 0);
+    for &k in col {
+        let q = cloud.xyz[k as usize];
+        at_own += usize::from(((q[2] - f[2]) as f64).abs() <= t);
+        at_theirs += usize::from((q[2] as f64 - surf.z(q[0] as f64, q[1] as f64)).abs() <= tol);
+    }
+    (at_own, at_theirs)
 }
 
 /// Point indices of each column, row by row (points already labelled are left out).
@@ -308,9 +365,6 @@ struct Surface {
     k: [f64; 6],
 }
 
-/// Neighbour floors a quadratic needs (six coefficients, and trimming to come).
-const QUADRATIC_MIN: usize = 12;
-
 impl Surface {
     fn flat(z: f64) -> Surface {
         Surface {
@@ -325,10 +379,10 @@ impl Surface {
         k[0] + k[1] * u + k[2] * v + k[3] * u * u + k[4] * u * v + k[5] * v * v
     }
 
-    /// Least squares through `pts`: quadratic with at least [`QUADRATIC_MIN`] points, else a
+    /// Least squares through `pts`: quadratic with at least `quadratic_min` points, else a
     /// plane; `None` with fewer than three.
-    fn fit(pts: &[[f64; 3]], at: [f64; 2]) -> Option<Surface> {
-        if pts.len() >= QUADRATIC_MIN {
+    fn fit(pts: &[[f64; 3]], at: [f64; 2], quadratic_min: usize) -> Option<Surface> {
+        if pts.len() >= quadratic_min {
             let mut a = nalgebra::SMatrix::<f64, 6, 6>::zeros();
             let mut r = nalgebra::SVector::<f64, 6>::zeros();
             for p in pts {
@@ -355,10 +409,15 @@ impl Surface {
 /// The surface most of `pts` agree on: fitted about `at`, then refitted without its worst
 /// point while that point is off by more than `t` (a neighbour column without a ground return
 /// has a branch for its floor, a pit or a noise cluster has one far below), and the RMS of the
-/// kept points about it; `None` with fewer than 3.
-fn robust_surface(pts: &[[f64; 3]], at: [f64; 2], t: f64) -> Option<(Surface, f64)> {
+/// kept points about it; `None` with fewer than 3. A quadratic from `quadratic_min` points.
+fn robust_surface(
+    pts: &[[f64; 3]],
+    at: [f64; 2],
+    t: f64,
+    quadratic_min: usize,
+) -> Option<(Surface, f64)> {
     let mut kept: Vec<[f64; 3]> = pts.to_vec();
-    let mut surf = Surface::fit(&kept, at)?;
+    let mut surf = Surface::fit(&kept, at, quadratic_min)?;
     while kept.len() > 3 {
         let (worst, r) = kept
             .iter()
@@ -369,7 +428,7 @@ fn robust_surface(pts: &[[f64; 3]], at: [f64; 2], t: f64) -> Option<(Surface, f6
             break;
         }
         kept.swap_remove(worst);
-        surf = Surface::fit(&kept, at)?;
+        surf = Surface::fit(&kept, at, quadratic_min)?;
     }
     let rms = (kept
         .iter()

@@ -163,6 +163,9 @@ pub struct GroundParams {
     pub stem_base_fallback: bool,
     /// Share of DTM cells holding ground below which the stem-base fallback applies.
     pub fallback_coverage: f64,
+    /// Largest raster a plot may need (cells): 4 × 10⁸ cells of f32 is 1.6 GB per raster;
+    /// a larger plot is refused (split it or raise the cell sizes).
+    pub max_raster_cells: f64,
 }
 
 impl Default for GroundParams {
@@ -176,6 +179,7 @@ impl Default for GroundParams {
             dsm_cell_m: 0.25,
             stem_base_fallback: false,
             fallback_coverage: 0.3,
+            max_raster_cells: 4e8,
         }
     }
 }
@@ -209,11 +213,9 @@ impl GroundParams {
         c.range("ground.dtm_cell_m", self.dtm_cell_m, 0.01, 10.0);
         c.range("ground.dsm_cell_m", self.dsm_cell_m, 0.01, 10.0);
         c.range("ground.fallback_coverage", self.fallback_coverage, 0.0, 1.0);
+        c.range("ground.max_raster_cells", self.max_raster_cells, 1e4, 1e10);
     }
 }
-
-/// Largest raster (cells) a plot may need: 4 × 10⁸ cells of f32 is 1.6 GB.
-const MAX_CELLS: f64 = 4e8;
 
 pub struct Ground {
     /// Vertices of the convex hull of the ground points (local m): its area is the plot area
@@ -257,7 +259,7 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     };
     let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
     let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
-    if cells > MAX_CELLS {
+    if cells > p.max_raster_cells {
         return Err(Error::stage(
             "ground",
             format!(

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::Tile;
+use super::{Tile, TileParams};
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
 use crate::pipeline::ground::DtmQc;
@@ -35,14 +35,12 @@ pub struct Part {
     pub(crate) crashed: usize,
 }
 
-/// Two stems this close in plan are the same tree seen from two tiles (m).
-const SAME_TREE_M: f64 = 0.3;
-
 /// The plot from its tiles' parts: trees kept by the tile whose core holds their stem (a tree
 /// that each tile places in the other's core is kept by the one that sees it first),
 /// renumbered; points, raster cells and noise kept by the core they fall in; the terrain QC
-/// combined.
-pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3]) -> Part {
+/// combined. Stems within `p.same_tree_m` of each other are one tree.
+pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part {
+    let same = p.same_tree_m;
     let mut out = empty(&parts, origin);
     let mut placed: Vec<(f64, f64, u32)> = Vec::new();
     // Per part: every tree's plot id (for point labels) and the trees whose rows it gives.
@@ -56,7 +54,7 @@ pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3]) -> Part {
                 strays.push((k, t));
                 continue;
             }
-            let (id, new) = keep(&mut out, &mut placed, t);
+            let (id, new) = keep(&mut out, &mut placed, t, same);
             ids[k].insert(t.tree_id, id);
             if new {
                 owned[k].insert(t.tree_id, id);
@@ -65,7 +63,7 @@ pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3]) -> Part {
     }
     // A tree outside its tile's core that no tile kept: its stem sits on a core's edge.
     for (k, t) in strays {
-        let (id, new) = keep(&mut out, &mut placed, t);
+        let (id, new) = keep(&mut out, &mut placed, t, same);
         ids[k].insert(t.tree_id, id);
         if new {
             owned[k].insert(t.tree_id, id);
@@ -100,12 +98,17 @@ fn by_position(trees: &mut [TreeRow]) -> Vec<u32> {
     new
 }
 
-/// The id of the kept tree within [`SAME_TREE_M`] of `t`, or `t` added under the next id
+/// The id of the kept tree within `same` (m) of `t`, or `t` added under the next id
 /// (then `true`).
-fn keep(out: &mut Part, placed: &mut Vec<(f64, f64, u32)>, t: &TreeRow) -> (u32, bool) {
+fn keep(
+    out: &mut Part,
+    placed: &mut Vec<(f64, f64, u32)>,
+    t: &TreeRow,
+    same: f64,
+) -> (u32, bool) {
     if let Some(p) = placed
         .iter()
-        .find(|(x, y, _)| (x - t.x).hypot(y - t.y) < SAME_TREE_M)
+        .find(|(x, y, _)| (x - t.x).hypot(y - t.y) < same)
     {
         return (p.2, false);
     }

@@ -24,6 +24,9 @@ pub struct TileParams {
     /// Points this far outside a tile's core are processed with it (m): at least the largest
     /// crown radius, so every tree whose stem is in the core is whole in its tile.
     pub buffer_m: f64,
+    /// Two stems this close in plan are the same tree seen from two tiles (m): well under the
+    /// spacing of two stems, well over the scatter of one stem's fitted centre between tiles.
+    pub same_tree_m: f64,
 }
 
 impl Default for TileParams {
@@ -31,6 +34,7 @@ impl Default for TileParams {
         TileParams {
             size_m: 0.0,
             buffer_m: 12.0,
+            same_tree_m: 0.3,
         }
     }
 }
@@ -41,6 +45,7 @@ impl TileParams {
             c.range("tiles.size_m", self.size_m, 5.0, 10_000.0);
         }
         c.range("tiles.buffer_m", self.buffer_m, 1.0, 200.0);
+        c.range("tiles.same_tree_m", self.same_tree_m, 0.01, 5.0);
     }
 }
 
