@@ -6,14 +6,31 @@ use std::path::Path;
 
 use super::raster::{write_ascii_grid, write_geotiff};
 use super::tables;
-use crate::error::Result;
+use crate::crs::Crs;
+use crate::error::{Error, Result};
 use crate::pipeline::Output;
 
+/// Writes every output file of `out` into `dir` (created if missing). An output whose CRS
+/// does not parse is an error naming it, before anything is written: its files would
+/// otherwise claim a local frame.
 pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
+    let crs = crs_of(&out.summary.crs)?;
     std::fs::create_dir_all(dir)?;
-    // The plot's CRS was checked when the plot was made; a local one has no code and no WKT.
-    let crs = crate::crs::Crs::parse(&out.summary.crs).unwrap_or(crate::crs::Crs::Local);
+    write_tables(dir, out)?;
+    write_points(dir, out, crs.wkt())?;
+    write_rasters(dir, out, &crs)
+}
 
+/// The CRS the files are written in. The plot's CRS is not checked on every path before a
+/// run (a scan without a declared EPSG code skips `crs::check_scan`), so one that does not
+/// parse is an error naming it, not a local frame its files would silently claim. A local
+/// CRS has no code and no WKT.
+fn crs_of(crs: &str) -> Result<Crs> {
+    Crs::parse(crs).map_err(|e| Error::invalid(format!("the run's {e}")))
+}
+
+/// The tables, the plot summary, the report page, the registration and the cylinder models.
+fn write_tables(dir: &Path, out: &Output) -> Result<()> {
     std::fs::write(dir.join("trees.csv"), tables::trees_csv(&out.trees)?)?;
     std::fs::write(
         dir.join("stem_curves.csv"),
@@ -41,14 +58,14 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         std::fs::write(dir.join("qsm.csv"), tables::qsm_csv(&out.qsm)?)?;
         super::ply::write_cylinders(&dir.join("qsm.ply"), &out.qsm)?;
     }
+    Ok(())
+}
+
+/// The point files: noise.laz, classified.laz and trees/tree_<id>.laz, each with `wkt`.
+fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
     if !out.noise.is_empty() {
         // The points the noise filters took out, classified 7 (low) or 18 (air).
-        super::lasio::write_with(
-            &dir.join("noise.laz"),
-            &out.noise,
-            crs.wkt(),
-            &Default::default(),
-        )?;
+        super::lasio::write_with(&dir.join("noise.laz"), &out.noise, wkt, &Default::default())?;
     }
     if let Some(c) = &out.classified {
         let extras = super::lasio::Extras {
@@ -56,7 +73,7 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
             hag: Some(&c.hag),
             wood: (c.wood.len() == c.cloud.len()).then_some(&c.wood[..]),
         };
-        super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, crs.wkt(), &extras)?;
+        super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, wkt, &extras)?;
     }
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;
@@ -72,11 +89,17 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
             super::lasio::write_with(
                 &dir.join(format!("trees/tree_{id}.laz")),
                 cloud,
-                crs.wkt(),
+                wkt,
                 &extras,
             )?;
         }
     }
+    Ok(())
+}
+
+/// The DTM, DSM and CHM as ESRI ASCII grids (with a `.prj` when the CRS has a WKT) and
+/// GeoTIFFs.
+fn write_rasters(dir: &Path, out: &Output, crs: &Crs) -> Result<()> {
     let o = out.summary.origin;
     let epsg = crs.epsg();
     for (name, r, shift) in [
@@ -92,4 +115,19 @@ pub fn write_dir(dir: &Path, out: &Output) -> Result<()> {
         write_geotiff(&dir.join(format!("{name}.tif")), r, o, shift, epsg)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unparsable_crs_is_an_error_naming_it() {
+        for bad in ["EPSG:bogus", "EPSG:4326", "utm32"] {
+            let e = crs_of(bad).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+        assert!(matches!(crs_of("local"), Ok(Crs::Local)));
+        assert!(crs_of("EPSG:32632").is_ok_and(|c| c.epsg() == Some(32632)));
+    }
 }

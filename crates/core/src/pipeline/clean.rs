@@ -82,7 +82,12 @@ impl CleanParams {
             20.0,
         );
         c.count("clean.sor_sample", self.sor_sample, 1000, 100_000_000);
-        c.count("clean.spacing_sample", self.spacing_sample, 100, 100_000_000);
+        c.count(
+            "clean.spacing_sample",
+            self.spacing_sample,
+            100,
+            100_000_000,
+        );
     }
 }
 

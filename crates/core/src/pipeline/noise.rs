@@ -95,12 +95,22 @@ impl NoiseParams {
         c.count("noise.low_floor_rank", self.low_floor_rank, 1, 1000);
         c.range("noise.low_threshold_m", self.low_threshold_m, 0.05, 10.0);
         c.count("noise.low_window_cells", self.low_window_cells, 1, 10);
-        c.count("noise.low_floor_band_max", self.low_floor_band_max, 1, 10_000);
+        c.count(
+            "noise.low_floor_band_max",
+            self.low_floor_band_max,
+            1,
+            10_000,
+        );
         c.holds(
             self.low_floor_rank <= self.low_floor_band_max,
             "noise.low_floor_rank must not exceed noise.low_floor_band_max",
         );
-        c.range("noise.low_surface_band_m", self.low_surface_band_m, 0.0, 10.0);
+        c.range(
+            "noise.low_surface_band_m",
+            self.low_surface_band_m,
+            0.0,
+            10.0,
+        );
         c.range(
             "noise.low_ravine_bed_share",
             self.low_ravine_bed_share,

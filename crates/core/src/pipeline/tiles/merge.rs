@@ -100,12 +100,7 @@ fn by_position(trees: &mut [TreeRow]) -> Vec<u32> {
 
 /// The id of the kept tree within `same` (m) of `t`, or `t` added under the next id
 /// (then `true`).
-fn keep(
-    out: &mut Part,
-    placed: &mut Vec<(f64, f64, u32)>,
-    t: &TreeRow,
-    same: f64,
-) -> (u32, bool) {
+fn keep(out: &mut Part, placed: &mut Vec<(f64, f64, u32)>, t: &TreeRow, same: f64) -> (u32, bool) {
     if let Some(p) = placed
         .iter()
         .find(|(x, y, _)| (x - t.x).hypot(y - t.y) < same)
