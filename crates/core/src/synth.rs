@@ -168,23 +168,72 @@ fn hide_fused(points: &mut Vec<[f64; 3]>, from: usize, own: &Stem, solids: &[&St
     );
 }
 
+/// Generates the scene of `spec`: its trees placed and drawn, their stems, crowns, the
+/// ground, shrubs and defects sampled, all from one random sequence seeded by `spec.seed`.
 pub fn generate(spec: &SceneSpec) -> Scene {
     let mut rng = SmallRng::seed_from_u64(spec.seed);
     let noise = Normal::new(0.0, spec.noise_m.max(1e-9)).unwrap_or_else(|_| unreachable!());
     let mut points = Vec::new();
-    let mut stems: Vec<Stem> = Vec::new();
-    let mut trees = Vec::new();
-    let mut trunks: Vec<Stem> = Vec::new();
-    let margin = 2.0;
     let scanner = [spec.size / 2.0, spec.size / 2.0];
+    let Planted {
+        mut stems,
+        mut trees,
+        trunks,
+    } = plant(spec, &mut rng, scanner);
+    if spec.suppressed_share > 0.0 {
+        add_suppressed(spec, &mut rng, &mut stems, &mut trees);
+    }
+    let tops: Vec<([f64; 3], f64, f64)> = stems.iter().map(crown_of).collect();
+    mark_overtopped(&mut trees, &tops);
+    let solids: Vec<&Stem> = stems.iter().chain(&trunks).collect();
+    let mut stem_points = Vec::new();
+    for st in &stems {
+        let from = points.len();
+        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
+        hide_fused(&mut points, from, st, &solids);
+        stem_points.push(from..points.len());
+        sample_crown(spec, st, &mut rng, &mut points);
+    }
+    for st in &trunks {
+        let from = points.len();
+        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
+        hide_fused(&mut points, from, st, &solids);
+    }
+    sample_ground(spec, &mut rng, &noise, &mut points);
+    sample_shrubs(spec, &mut rng, &stems, &mut points);
+    defects(spec, &mut rng, &tops, &stem_points, &mut points);
+    Scene {
+        spec: spec.clone(),
+        points,
+        trees,
+    }
+}
+
+/// The trees placed so far: stems with crowns (and their truth), and the trunks below forks.
+struct Planted {
+    stems: Vec<Stem>,
+    trees: Vec<TrueTree>,
+    trunks: Vec<Stem>,
+}
+
+/// Places `spec.trees` trees at random (at most 10 000 draws), 2.5 m apart and 2 m from the
+/// scanner, each straight or leaning, some forked.
+fn plant(spec: &SceneSpec, rng: &mut SmallRng, scanner: [f64; 2]) -> Planted {
+    let mut out = Planted {
+        stems: Vec::new(),
+        trees: Vec::new(),
+        trunks: Vec::new(),
+    };
+    let margin = 2.0;
     let mut attempts = 0;
-    while trees.len() < spec.trees && attempts < 10_000 {
+    while out.trees.len() < spec.trees && attempts < 10_000 {
         attempts += 1;
         let (x, y) = (
             rng.random_range(margin..spec.size - margin),
             rng.random_range(margin..spec.size - margin),
         );
-        if stems
+        if out
+            .stems
             .iter()
             .any(|t| (t.base[0] - x).hypot(t.base[1] - y) < 2.5)
             || (x - scanner[0]).hypot(y - scanner[1]) < 2.0
@@ -211,49 +260,7 @@ pub fn generate(spec: &SceneSpec) -> Scene {
         let r0 = dbh / 2.0 + taper * s13;
         // Drawn only when asked for, so plots without forks keep their random sequence.
         if spec.forked_share > 0.0 && rng.random_range(0.0..1.0) < spec.forked_share {
-            // A short trunk, then two stems from the fork, each ~0.7 of the trunk's radius.
-            let fork = rng.random_range(0.5..0.9);
-            let rf = dbh / 2.0 * 1.15;
-            trunks.push(Stem {
-                base: [x, y, zg],
-                dir: [0.0, 0.0, 1.0],
-                r0: rf,
-                taper: 0.0,
-                height: fork / 0.6,
-            });
-            let half = rng.random_range(4.0f64..7.5).to_radians();
-            for side in [1.0, -1.0] {
-                let a = az
-                    + if side > 0.0 {
-                        0.0
-                    } else {
-                        std::f64::consts::PI
-                    };
-                let d = [half.sin() * a.cos(), half.sin() * a.sin(), half.cos()];
-                // The branch stems start inside the trunk, offset toward their side.
-                let start = [x + a.cos() * rf * 0.3, y + a.sin() * rf * 0.3, zg + fork];
-                let r = 0.7 * rf;
-                let h = height - fork;
-                let taper = r / (h / d[2]) * 0.9;
-                let s = (1.3 - fork) / d[2];
-                let st = Stem {
-                    base: start,
-                    dir: d,
-                    r0: r,
-                    taper,
-                    height: h,
-                };
-                trees.push(TrueTree {
-                    x: start[0] + d[0] * s,
-                    y: start[1] + d[1] * s,
-                    z_ground: zg,
-                    dbh_cm: 200.0 * st.radius(s),
-                    height_m: height,
-                    lean_deg: half.to_degrees(),
-                    overtopped: false,
-                });
-                stems.push(st);
-            }
+            add_fork(rng, [x, y, zg], (dbh, height, az), &mut out);
             continue;
         }
         let stem = Stem {
@@ -263,7 +270,7 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             taper,
             height,
         };
-        trees.push(TrueTree {
+        out.trees.push(TrueTree {
             x: x + dir[0] * s13,
             y: y + dir[1] * s13,
             z_ground: zg,
@@ -272,12 +279,66 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             lean_deg: lean,
             overtopped: false,
         });
-        stems.push(stem);
+        out.stems.push(stem);
     }
-    if spec.suppressed_share > 0.0 {
-        add_suppressed(spec, &mut rng, &mut stems, &mut trees);
+    out
+}
+
+/// A forked tree at `base`: a short trunk, then two stems from the fork, each ~0.7 of the
+/// trunk's radius, leaning apart in the plane of `az`.
+fn add_fork(
+    rng: &mut SmallRng,
+    [x, y, zg]: [f64; 3],
+    (dbh, height, az): (f64, f64, f64),
+    out: &mut Planted,
+) {
+    let fork = rng.random_range(0.5..0.9);
+    let rf = dbh / 2.0 * 1.15;
+    out.trunks.push(Stem {
+        base: [x, y, zg],
+        dir: [0.0, 0.0, 1.0],
+        r0: rf,
+        taper: 0.0,
+        height: fork / 0.6,
+    });
+    let half = rng.random_range(4.0f64..7.5).to_radians();
+    for side in [1.0, -1.0] {
+        let a = az
+            + if side > 0.0 {
+                0.0
+            } else {
+                std::f64::consts::PI
+            };
+        let d = [half.sin() * a.cos(), half.sin() * a.sin(), half.cos()];
+        // The branch stems start inside the trunk, offset toward their side.
+        let start = [x + a.cos() * rf * 0.3, y + a.sin() * rf * 0.3, zg + fork];
+        let r = 0.7 * rf;
+        let h = height - fork;
+        let taper = r / (h / d[2]) * 0.9;
+        let s = (1.3 - fork) / d[2];
+        let st = Stem {
+            base: start,
+            dir: d,
+            r0: r,
+            taper,
+            height: h,
+        };
+        out.trees.push(TrueTree {
+            x: start[0] + d[0] * s,
+            y: start[1] + d[1] * s,
+            z_ground: zg,
+            dbh_cm: 200.0 * st.radius(s),
+            height_m: height,
+            lean_deg: half.to_degrees(),
+            overtopped: false,
+        });
+        out.stems.push(st);
     }
-    let tops: Vec<([f64; 3], f64, f64)> = stems.iter().map(crown_of).collect();
+}
+
+/// Marks each tree whose apex lies under another tree's crown cone (`tops`: apex, crown
+/// radius, crown depth per tree).
+fn mark_overtopped(trees: &mut [TrueTree], tops: &[([f64; 3], f64, f64)]) {
     for (k, t) in trees.iter_mut().enumerate() {
         let (apex, _, _) = tops[k];
         t.overtopped = tops.iter().enumerate().any(|(o, &(a, rad, depth))| {
@@ -285,21 +346,11 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             o != k && d < rad && a[2] - depth * d / rad > apex[2]
         });
     }
-    let solids: Vec<&Stem> = stems.iter().chain(&trunks).collect();
-    let mut stem_points = Vec::new();
-    for st in &stems {
-        let from = points.len();
-        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
-        hide_fused(&mut points, from, st, &solids);
-        stem_points.push(from..points.len());
-        sample_crown(spec, st, &mut rng, &mut points);
-    }
-    for st in &trunks {
-        let from = points.len();
-        sample_stem(spec, st, &mut rng, &noise, scanner, &mut points);
-        hide_fused(&mut points, from, st, &solids);
-    }
-    sample_ground(spec, &mut rng, &noise, &mut points);
+}
+
+/// Shrubs: `spec.shrubs` anywhere, and one at the foot of a `base_shrub_share` of the stems,
+/// each a cylinder of 3000 candidate points up to 1.6 m.
+fn sample_shrubs(spec: &SceneSpec, rng: &mut SmallRng, stems: &[Stem], points: &mut Vec<[f64; 3]>) {
     let mut shrubs: Vec<(f64, f64, f64)> = (0..spec.shrubs)
         .map(|_| {
             (
@@ -309,7 +360,7 @@ pub fn generate(spec: &SceneSpec) -> Scene {
             )
         })
         .collect();
-    for st in &stems {
+    for st in stems {
         if rng.random_range(0.0..1.0) < spec.base_shrub_share {
             let az: f64 = rng.random_range(0.0..std::f64::consts::TAU);
             let r: f64 = rng.random_range(0.3..0.6);
@@ -329,12 +380,6 @@ pub fn generate(spec: &SceneSpec) -> Scene {
                 points.push([cx + dx, cy + dy, zg + dz]);
             }
         }
-    }
-    defects(spec, &mut rng, &tops, &stem_points, &mut points);
-    Scene {
-        spec: spec.clone(),
-        points,
-        trees,
     }
 }
 

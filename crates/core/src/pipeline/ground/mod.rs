@@ -247,96 +247,22 @@ pub struct GroundMetrics {
     pub qc: DtmQc,
 }
 
+/// The ground stage: ground points (the input's class or a filter's), the DTM under them,
+/// its QC, heights above ground, the DSM and CHM, and the ground points' hull.
 pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     let (lo, hi) = cloud
         .bounds()
         .ok_or_else(|| Error::stage("ground", "empty cloud"))?;
-    let cloth = match &p.filter {
-        GroundFilter::Auto(a) => a.csf.cloth_resolution_m.min(a.ptd.candidate_cell_m),
-        GroundFilter::Csf(c) => c.cloth_resolution_m,
-        GroundFilter::Hierarchical(_) => f64::INFINITY,
-        GroundFilter::Ptd(p) => p.candidate_cell_m,
-    };
-    let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
-    let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
-    if cells > p.max_raster_cells {
-        return Err(Error::stage(
-            "ground",
-            format!(
-                "the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes",
-                hi[0] - lo[0],
-                hi[1] - lo[1]
-            ),
-        ));
-    }
+    check_extent(p, lo, hi)?;
     let mut metrics = GroundMetrics::default();
-    let input_ground = cloud.class.iter().filter(|c| **c == class::GROUND).count();
-    let has_input = input_ground >= 100.max(cloud.len() / 200);
-    let use_input = match p.source {
-        GroundSource::Input if !has_input => {
-            return Err(Error::stage(
-                "ground",
-                format!(
-                    "ground.source is \"input\" but the scan holds {input_ground} ground-class points"
-                ),
-            ));
-        }
-        GroundSource::Input => true,
-        GroundSource::Auto => has_input,
-        GroundSource::Compute => false,
-    };
+    let use_input = use_input(cloud, p)?;
     let mut dtm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.dtm_cell_m as f32);
-    let computed = filter(cloud, p, lo, hi, &mut metrics);
-    let mut is_ground = if use_input {
-        // Checked against the filter: the input's classification may be wrong.
-        let mut own = dtm.clone();
-        tin_dtm(cloud, &computed, &mut own);
-        let input: Vec<bool> = cloud.class.iter().map(|c| *c == class::GROUND).collect();
-        let (coverage, backed) = tin_dtm(cloud, &input, &mut dtm);
-        metrics.dtm_coverage = coverage;
-        let (rmse, within) = qc::compare(&own, &dtm, &backed);
-        metrics.qc.input_rmse_m = Some(rmse);
-        metrics.qc.input_within_0_5 = Some(within);
-        metrics.qc.source = "input".into();
-        input
-    } else {
-        metrics.qc.source = "computed".into();
-        computed
-    };
-    if !use_input {
-        metrics.dtm_coverage = tin_dtm(cloud, &is_ground, &mut dtm).0;
-    }
-    if p.stem_base_fallback && metrics.dtm_coverage < p.fallback_coverage {
-        // A segmented tree without terrain: the stem base is the ground.
-        let base = low_percentile(cloud, 0.002);
-        dtm.data.iter_mut().for_each(|v| *v = base);
-        is_ground = cloud
-            .xyz
-            .iter()
-            .map(|q| q[2] - base < p.class_threshold_m as f32)
-            .collect();
-        metrics.flat_base = true;
-    }
+    let is_ground = classify(cloud, p, (lo, hi), use_input, &mut dtm, &mut metrics);
     metrics.ground_points = is_ground.iter().filter(|g| **g).count();
     if metrics.ground_points == 0 {
         return Err(Error::stage("ground", "no ground points found"));
     }
-    let mut qc = qc::assess(cloud, &is_ground, &dtm, &p.qc);
-    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (
-        std::mem::take(&mut metrics.qc.source),
-        metrics.method.clone(),
-        metrics.qc.input_rmse_m,
-        metrics.qc.input_within_0_5,
-    );
-    if metrics.flat_base {
-        // A lone tree's base is its ground by definition: coverage says nothing.
-        qc.reasons.clear();
-        qc.pass = true;
-    }
-    if qc.input_within_0_5.is_some_and(|w| w < 0.9) {
-        qc.reasons.push(format!("the computed terrain and the input's ground class disagree: {:.0} % of cells within 0.5 m, RMSE {:.2} m", 100.0 * qc.input_within_0_5.unwrap_or(0.0), qc.input_rmse_m.unwrap_or(0.0)));
-    }
-    metrics.qc = qc;
+    assess(cloud, &is_ground, &dtm, &p.qc, &mut metrics);
     let hag: Vec<f32> = cloud
         .xyz
         .par_iter()
@@ -355,6 +281,121 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
         },
         metrics,
     ))
+}
+
+/// Refuses a cloud whose finest raster (cloth, DTM or DSM cell) would exceed
+/// `max_raster_cells`.
+fn check_extent(p: &GroundParams, lo: [f32; 3], hi: [f32; 3]) -> Result<()> {
+    let cloth = match &p.filter {
+        GroundFilter::Auto(a) => a.csf.cloth_resolution_m.min(a.ptd.candidate_cell_m),
+        GroundFilter::Csf(c) => c.cloth_resolution_m,
+        GroundFilter::Hierarchical(_) => f64::INFINITY,
+        GroundFilter::Ptd(p) => p.candidate_cell_m,
+    };
+    let finest = cloth.min(p.dtm_cell_m).min(p.dsm_cell_m);
+    let cells = ((hi[0] - lo[0]) as f64 / finest + 3.0) * ((hi[1] - lo[1]) as f64 / finest + 3.0);
+    if cells > p.max_raster_cells {
+        return Err(Error::stage(
+            "ground",
+            format!(
+                "the cloud spans {:.0} × {:.0} m: too many raster cells at {finest} m; split the plot or raise the cell sizes",
+                hi[0] - lo[0],
+                hi[1] - lo[1]
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Whether the input's ground class is used (`ground.source`, and whether the scan holds
+/// one); an error when `input` is asked for and the scan holds too few ground points.
+fn use_input(cloud: &Cloud, p: &GroundParams) -> Result<bool> {
+    let input_ground = cloud.class.iter().filter(|c| **c == class::GROUND).count();
+    let has_input = input_ground >= 100.max(cloud.len() / 200);
+    Ok(match p.source {
+        GroundSource::Input if !has_input => {
+            return Err(Error::stage(
+                "ground",
+                format!(
+                    "ground.source is \"input\" but the scan holds {input_ground} ground-class points"
+                ),
+            ));
+        }
+        GroundSource::Input => true,
+        GroundSource::Auto => has_input,
+        GroundSource::Compute => false,
+    })
+}
+
+/// The ground points, and the DTM through them in `dtm`: the input's class (checked against
+/// the filter's) or the filter's, or the stem base of a lone tree without terrain.
+fn classify(
+    cloud: &Cloud,
+    p: &GroundParams,
+    (lo, hi): ([f32; 3], [f32; 3]),
+    use_input: bool,
+    dtm: &mut Raster,
+    metrics: &mut GroundMetrics,
+) -> Vec<bool> {
+    let computed = filter(cloud, p, lo, hi, metrics);
+    let mut is_ground = if use_input {
+        // Checked against the filter: the input's classification may be wrong.
+        let mut own = dtm.clone();
+        tin_dtm(cloud, &computed, &mut own);
+        let input: Vec<bool> = cloud.class.iter().map(|c| *c == class::GROUND).collect();
+        let (coverage, backed) = tin_dtm(cloud, &input, dtm);
+        metrics.dtm_coverage = coverage;
+        let (rmse, within) = qc::compare(&own, dtm, &backed);
+        metrics.qc.input_rmse_m = Some(rmse);
+        metrics.qc.input_within_0_5 = Some(within);
+        metrics.qc.source = "input".into();
+        input
+    } else {
+        metrics.qc.source = "computed".into();
+        computed
+    };
+    if !use_input {
+        metrics.dtm_coverage = tin_dtm(cloud, &is_ground, dtm).0;
+    }
+    if p.stem_base_fallback && metrics.dtm_coverage < p.fallback_coverage {
+        // A segmented tree without terrain: the stem base is the ground.
+        let base = low_percentile(cloud, 0.002);
+        dtm.data.iter_mut().for_each(|v| *v = base);
+        is_ground = cloud
+            .xyz
+            .iter()
+            .map(|q| q[2] - base < p.class_threshold_m as f32)
+            .collect();
+        metrics.flat_base = true;
+    }
+    is_ground
+}
+
+/// The terrain QC into `metrics.qc`, with the source, method and input comparison the
+/// classification recorded.
+fn assess(
+    cloud: &Cloud,
+    is_ground: &[bool],
+    dtm: &Raster,
+    p: &DtmQcParams,
+    metrics: &mut GroundMetrics,
+) {
+    let mut qc = qc::assess(cloud, is_ground, dtm, p);
+    (qc.source, qc.method, qc.input_rmse_m, qc.input_within_0_5) = (
+        std::mem::take(&mut metrics.qc.source),
+        metrics.method.clone(),
+        metrics.qc.input_rmse_m,
+        metrics.qc.input_within_0_5,
+    );
+    if metrics.flat_base {
+        // A lone tree's base is its ground by definition: coverage says nothing.
+        qc.reasons.clear();
+        qc.pass = true;
+    }
+    if qc.input_within_0_5.is_some_and(|w| w < 0.9) {
+        qc.reasons.push(format!("the computed terrain and the input's ground class disagree: {:.0} % of cells within 0.5 m, RMSE {:.2} m", 100.0 * qc.input_within_0_5.unwrap_or(0.0), qc.input_rmse_m.unwrap_or(0.0)));
+    }
+    metrics.qc = qc;
 }
 
 /// The ground filter's classification (the method used goes into `m`).
