@@ -386,6 +386,24 @@ fn lean_direction(cand: &Candidate, ctx: &Context) -> Option<nalgebra::Vector3<f
 /// Circles through the candidate's own points in 0.25 m sections of the slice, in the plane
 /// normal to its lean when it leans.
 fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
+    let fits = slice_fits(cand, ctx);
+    if fits.len() < ctx.dbh.min_sections {
+        return None;
+    }
+    agreed(&fits, ctx.dbh.min_sections)
+}
+
+/// A candidate's lean as (direction, and the two axes of the plane normal to it).
+type Frame = (
+    nalgebra::Vector3<f64>,
+    nalgebra::Vector3<f64>,
+    nalgebra::Vector3<f64>,
+);
+
+/// Circles fitted to the slice's sections (`section_m` high, across the candidate's lean
+/// when it leans), each with its band's mean height; sections with too few points, too few
+/// inliers or too short an arc give none.
+fn slice_fits(cand: &Candidate, ctx: &Context) -> Vec<(circle::Circle, f64)> {
     let s = ctx.stems;
     let opts = RobustOpts {
         iterations: ctx.dbh.ransac_iterations,
@@ -402,54 +420,72 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
     let half = ctx.dbh.section_m / 2.0;
     let mut h = s.slice_min_m + half;
     while h <= s.slice_max_m - half + 1e-9 {
-        let (pts, zsum): (Vec<[f64; 2]>, f64) = cand
-            .idx
-            .iter()
-            .filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= half)
-            .fold((Vec::new(), 0.0), |(mut v, z), &i| {
-                let q = ctx.cloud.xyz[i as usize];
-                let p = nalgebra::Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
-                v.push(match &frame {
-                    None => [p.x, p.y],
-                    Some((_, e1, e2)) => [p.dot(e1), p.dot(e2)],
-                });
-                (v, z + p.z)
-            });
+        let (pts, zsum) = section_points(cand, ctx, h, half, &frame);
         if pts.len() >= ctx.dbh.min_points
             && let Some(f) = circle::robust(&thin(&pts, 800), &opts)
             && f.inliers as f64 >= 0.5 * f.points as f64
             && f.arc_deg >= 60.0
         {
             let z = zsum / pts.len() as f64;
-            let c = match &frame {
-                None => f.circle,
-                // The axis point at the band's mean height.
-                Some((d, e1, e2)) => {
-                    let on = e1 * f.circle.cx + e2 * f.circle.cy;
-                    let at = on + d * ((z - on.z) / d.z);
-                    circle::Circle {
-                        cx: at.x,
-                        cy: at.y,
-                        r: f.circle.r,
-                    }
-                }
-            };
-            fits.push((c, z));
+            fits.push((on_axis(f.circle, z, &frame), z));
         }
         h += ctx.dbh.section_m;
     }
-    if fits.len() < ctx.dbh.min_sections {
-        return None;
+    fits
+}
+
+/// The candidate's points within `half` of height `h` above ground, in plan (or in the
+/// plane across the lean), and the sum of their z.
+fn section_points(
+    cand: &Candidate,
+    ctx: &Context,
+    h: f64,
+    half: f64,
+    frame: &Option<Frame>,
+) -> (Vec<[f64; 2]>, f64) {
+    cand.idx
+        .iter()
+        .filter(|&&i| (ctx.hag[i as usize] as f64 - h).abs() <= half)
+        .fold((Vec::new(), 0.0), |(mut v, z), &i| {
+            let q = ctx.cloud.xyz[i as usize];
+            let p = nalgebra::Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
+            v.push(match frame {
+                None => [p.x, p.y],
+                Some((_, e1, e2)) => [p.dot(e1), p.dot(e2)],
+            });
+            (v, z + p.z)
+        })
+}
+
+/// A section's circle in plan: as fitted, or, across a lean, centred on the axis point at the
+/// band's mean height `z`.
+fn on_axis(c: circle::Circle, z: f64, frame: &Option<Frame>) -> circle::Circle {
+    match frame {
+        None => c,
+        Some((d, e1, e2)) => {
+            let on = e1 * c.cx + e2 * c.cy;
+            let at = on + d * ((z - on.z) / d.z);
+            circle::Circle {
+                cx: at.x,
+                cy: at.y,
+                r: c.r,
+            }
+        }
     }
-    // The stem's radius is the one most sections agree with; on a tie the lower sections win,
-    // since a crown or fork widens the slice upwards, never downwards.
+}
+
+/// The prior from the sections that agree: the radius most sections agree with (on a tie the
+/// lower sections win, since a crown or fork widens the slice upwards, never downwards), its
+/// group's median, and the axis through the centres of the sections near that median;
+/// `None` with fewer than `min_sections` of them.
+fn agreed(fits: &[(circle::Circle, f64)], min_sections: usize) -> Option<SlicePrior> {
     let agree = |r: f64| {
         fits.iter()
             .filter(|(c, _)| (c.r - r).abs() <= 0.3 * r + 0.01)
             .count()
     };
     let mut best = fits[0].0.r;
-    for (c, _) in &fits {
+    for (c, _) in fits {
         if agree(c.r) > agree(best) {
             best = c.r;
         }
@@ -466,7 +502,7 @@ fn slice_prior(cand: &Candidate, ctx: &Context) -> Option<SlicePrior> {
         .filter(|(c, _)| (c.r - med).abs() <= 0.3 * med + 0.01)
         .map(|(c, z)| (c.cx, c.cy, *z))
         .collect();
-    if centres.len() < ctx.dbh.min_sections {
+    if centres.len() < min_sections {
         return None;
     }
     Some(SlicePrior {

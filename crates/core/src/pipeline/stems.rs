@@ -169,44 +169,13 @@ pub(crate) fn detect(
         return (Vec::new(), m);
     }
     let xyz = &cloud.xyz;
-    // Spacing from an even sample of the slice points that pass the strict filter; it scales
-    // the feature radius, so it comes first.
-    let step = (slice.len() / 5000).max(1);
-    let sample: Vec<[f32; 3]> = slice
-        .iter()
-        .step_by(step)
-        .filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k())))
-        .map(|&i| xyz[i as usize])
-        .collect();
-    m.spacing_m = crate::geometry::spacing(&sample, full, sample.len());
+    // The spacing scales the feature radius, so it comes first.
+    m.spacing_m = slice_spacing(xyz, &slice, full, strict);
     let r = (p.feature_radius_m as f32).max(p.feature_spacing_factor as f32 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m =
         (p.cluster_eps_m as f32).max(p.cluster_spacing_factor as f32 * m.spacing_m);
-    // One neighbour query per slice point serves the strict filter and the normal. Features
-    // read the plot's index: the slice needs no index of its own (memory), and neighbours just
-    // above or below the slice only steady the normals at its edges.
-    let (ok, vertical): (Vec<bool>, Vec<bool>) = slice
-        .par_iter()
-        .map(|&i| {
-            let nn = full.knn(&xyz[i as usize], strict.k().max(16));
-            if !strict.passes(&nn) {
-                return (false, false);
-            }
-            let near: Vec<u32> = nn
-                .iter()
-                .take(16)
-                .filter(|(_, d)| *d <= r * r)
-                .map(|(j, _)| *j)
-                .collect();
-            (
-                true,
-                near.len() >= 6
-                    && Shape::of(near.iter().map(|&j| &xyz[j as usize]))
-                        .is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality),
-            )
-        })
-        .unzip();
+    let (ok, vertical) = features(xyz, &slice, full, strict, r, p);
     m.strict_removed = ok.iter().filter(|k| !**k).count();
     let (slice, vertical): (Vec<u32>, Vec<bool>) = slice
         .into_iter()
@@ -226,9 +195,70 @@ pub(crate) fn detect(
         p.cluster_z_reach as f32,
     );
     m.clusters = groups.len();
+    let cands = candidates(cloud, hag, groups, m.cluster_eps_used_m, p);
+    m.candidates = cands.len();
+    (cands, m)
+}
+
+/// The slice's point spacing, from an even sample (about 5000) of the slice points that pass
+/// the strict filter.
+fn slice_spacing(xyz: &[[f32; 3]], slice: &[u32], full: &Index, strict: &StrictFilter) -> f32 {
+    let step = (slice.len() / 5000).max(1);
+    let sample: Vec<[f32; 3]> = slice
+        .iter()
+        .step_by(step)
+        .filter(|&&i| strict.passes(&full.knn(&xyz[i as usize], strict.k())))
+        .map(|&i| xyz[i as usize])
+        .collect();
+    crate::geometry::spacing(&sample, full, sample.len())
+}
+
+/// Per slice point: whether it passes the strict filter, and whether its neighbourhood
+/// within `r` is vertical. One neighbour query per point serves both. Features read the
+/// plot's index: the slice needs no index of its own (memory), and neighbours just above or
+/// below the slice only steady the normals at its edges.
+fn features(
+    xyz: &[[f32; 3]],
+    slice: &[u32],
+    full: &Index,
+    strict: &StrictFilter,
+    r: f32,
+    p: &StemParams,
+) -> (Vec<bool>, Vec<bool>) {
+    slice
+        .par_iter()
+        .map(|&i| {
+            let nn = full.knn(&xyz[i as usize], strict.k().max(16));
+            if !strict.passes(&nn) {
+                return (false, false);
+            }
+            let near: Vec<u32> = nn
+                .iter()
+                .take(16)
+                .filter(|(_, d)| *d <= r * r)
+                .map(|(j, _)| *j)
+                .collect();
+            (
+                true,
+                near.len() >= 6
+                    && Shape::of(near.iter().map(|&j| &xyz[j as usize]))
+                        .is_some_and(|s| 1.0 - s.normal().z.abs() >= p.min_verticality),
+            )
+        })
+        .unzip()
+}
+
+/// The clusters that make stem candidates: forks split when asked, then those with enough
+/// points and a plausible stem's shape.
+fn candidates(
+    cloud: &Cloud,
+    hag: &[f32],
+    groups: Vec<Vec<u32>>,
+    eps: f32,
+    p: &StemParams,
+) -> Vec<Candidate> {
     let min_extent = (p.min_extent_frac * (p.slice_max_m - p.slice_min_m)) as f32;
-    let eps = m.cluster_eps_used_m;
-    let cands: Vec<Candidate> = groups
+    groups
         .into_iter()
         .flat_map(|g| {
             if p.split_forks {
@@ -239,9 +269,7 @@ pub(crate) fn detect(
         })
         .filter(|g| g.len() >= p.min_cluster_points && plausible(cloud, hag, g, min_extent, p))
         .map(|idx| Candidate { idx })
-        .collect();
-    m.candidates = cands.len();
-    (cands, m)
+        .collect()
 }
 
 /// Single-linkage clusters of the vertical points (as cloud indices, each sorted). Heights are
