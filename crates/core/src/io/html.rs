@@ -306,22 +306,7 @@ fn mc_histogram(h: &mut String, c: &crate::pipeline::biomass::PlotCarbon) {
 /// outside grey), trees without a DBH as crosses, the outline and the scanner stations.
 fn stem_map(h: &mut String, r: &Report) {
     let f = r.figures;
-    let mut lo = [f64::INFINITY; 2];
-    let mut hi = [f64::NEG_INFINITY; 2];
-    let mut grow = |x: f64, y: f64| {
-        lo = [lo[0].min(x), lo[1].min(y)];
-        hi = [hi[0].max(x), hi[1].max(y)];
-    };
-    for t in r.trees {
-        grow(t.x, t.y);
-    }
-    for p in &f.boundary {
-        grow(p[0], p[1]);
-    }
-    let reference = r.inventory.map_or(&[][..], |i| i.reference);
-    for o in reference {
-        grow(o.x, o.y);
-    }
+    let (lo, hi) = extent(r);
     if !lo[0].is_finite() {
         h.push_str("<section id=\"map\"><h2>Stem map</h2><p>No trees.</p></section>");
         return;
@@ -348,74 +333,116 @@ fn stem_map(h: &mut String, r: &Report) {
             pts.join(" ")
         );
     }
-    if let Some(reg) = &r.summary.registration {
-        let o = r.summary.origin;
-        for s in &reg.scans {
-            // The scanner sits at its scan frame's origin: the transform's translation.
-            let (x, y) = (s.matrix[0][3] + o[0], s.matrix[1][3] + o[1]);
-            if (lo[0] - 50.0..hi[0] + 50.0).contains(&x)
-                && (lo[1] - 50.0..hi[1] + 50.0).contains(&y)
-            {
-                let _ = write!(
-                    h,
-                    "<path class=\"station\" d=\"M{:.1} {:.1} l6 10 h-12 z\" fill=\"#36c\"><title>scan {}</title></path>",
-                    px(x),
-                    py(y) - 6.0,
-                    s.scan
-                );
-            }
-        }
-    }
+    stations(h, r, (lo, hi), &px, &py);
     for t in r.trees {
-        let (cx, cy) = (px(t.x), py(t.y));
-        let title = format!(
-            "tree {}: DBH {} cm, height {} m{}",
-            t.tree_id,
-            num(t.dbh_cm, 1),
-            num(t.height_m, 1),
-            if t.flags.is_empty() {
-                String::new()
-            } else {
-                format!(", flags {}", crate::pipeline::Flag::join(&t.flags))
-            }
-        );
-        let colour = if !t.inside_plot {
-            "#999"
-        } else if t.flags.is_empty() {
-            "#2a8"
-        } else {
-            "#e80"
-        };
-        match t.dbh_cm {
-            Some(d) => {
-                // Drawn at 5 × the stem's radius so that small stems stay visible.
-                let rad = (d / 200.0 * 5.0 * k).max(2.5);
-                let _ = write!(
-                    h,
-                    "<g class=\"tree\" data-tree-id=\"{id}\"><circle cx=\"{cx:.1}\" cy=\"{cy:.1}\" r=\"{rad:.1}\" fill=\"{colour}\" fill-opacity=\"0.6\" stroke=\"{colour}\"/><text x=\"{:.1}\" y=\"{:.1}\">{id}</text><title>{}</title></g>",
-                    cx + rad + 1.0,
-                    cy + 4.0,
-                    esc(&title),
-                    id = t.tree_id
-                );
-            }
-            None => {
-                let _ = write!(
-                    h,
-                    "<g class=\"tree unmeasured\" data-tree-id=\"{id}\"><path d=\"M{:.1} {:.1} l8 8 m0 -8 l-8 8\" stroke=\"#c33\" stroke-width=\"2\"/><title>{}</title></g>",
-                    cx - 4.0,
-                    cy - 4.0,
-                    esc(&title),
-                    id = t.tree_id
-                );
-            }
-        }
+        tree_mark(h, t, k, &px, &py);
     }
     if let Some(inv) = r.inventory {
         inventory_marks(h, inv, r.trees, &px, &py);
     }
     scale_bar(h, k, size);
     h.push_str("</svg><p>Circles 5 × the stem's radius: green clean, orange flagged, grey outside the plot; crosses: no diameter at breast height; triangles: scanner stations. With an inventory: a line joins each tree to the field tree it matched, a dashed ring marks a tree the field did not record (committed), a blue plus a field tree the scan missed (omitted).</p></section>");
+}
+
+/// The map's extent (world m): trees, outline and field trees; infinite without any.
+fn extent(r: &Report) -> ([f64; 2], [f64; 2]) {
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    let mut grow = |x: f64, y: f64| {
+        lo = [lo[0].min(x), lo[1].min(y)];
+        hi = [hi[0].max(x), hi[1].max(y)];
+    };
+    for t in r.trees {
+        grow(t.x, t.y);
+    }
+    for p in &r.figures.boundary {
+        grow(p[0], p[1]);
+    }
+    let reference = r.inventory.map_or(&[][..], |i| i.reference);
+    for o in reference {
+        grow(o.x, o.y);
+    }
+    (lo, hi)
+}
+
+/// The scanner stations within 50 m of the map's extent, as triangles.
+fn stations(
+    h: &mut String,
+    r: &Report,
+    (lo, hi): ([f64; 2], [f64; 2]),
+    px: &dyn Fn(f64) -> f64,
+    py: &dyn Fn(f64) -> f64,
+) {
+    let Some(reg) = &r.summary.registration else {
+        return;
+    };
+    let o = r.summary.origin;
+    for s in &reg.scans {
+        // The scanner sits at its scan frame's origin: the transform's translation.
+        let (x, y) = (s.matrix[0][3] + o[0], s.matrix[1][3] + o[1]);
+        if (lo[0] - 50.0..hi[0] + 50.0).contains(&x) && (lo[1] - 50.0..hi[1] + 50.0).contains(&y) {
+            let _ = write!(
+                h,
+                "<path class=\"station\" d=\"M{:.1} {:.1} l6 10 h-12 z\" fill=\"#36c\"><title>scan {}</title></path>",
+                px(x),
+                py(y) - 6.0,
+                s.scan
+            );
+        }
+    }
+}
+
+/// One tree on the map (`k` pixels a metre): a circle by its DBH, or a cross without one.
+fn tree_mark(
+    h: &mut String,
+    t: &TreeRow,
+    k: f64,
+    px: &dyn Fn(f64) -> f64,
+    py: &dyn Fn(f64) -> f64,
+) {
+    let (cx, cy) = (px(t.x), py(t.y));
+    let title = format!(
+        "tree {}: DBH {} cm, height {} m{}",
+        t.tree_id,
+        num(t.dbh_cm, 1),
+        num(t.height_m, 1),
+        if t.flags.is_empty() {
+            String::new()
+        } else {
+            format!(", flags {}", crate::pipeline::Flag::join(&t.flags))
+        }
+    );
+    let colour = if !t.inside_plot {
+        "#999"
+    } else if t.flags.is_empty() {
+        "#2a8"
+    } else {
+        "#e80"
+    };
+    match t.dbh_cm {
+        Some(d) => {
+            // Drawn at 5 × the stem's radius so that small stems stay visible.
+            let rad = (d / 200.0 * 5.0 * k).max(2.5);
+            let _ = write!(
+                h,
+                "<g class=\"tree\" data-tree-id=\"{id}\"><circle cx=\"{cx:.1}\" cy=\"{cy:.1}\" r=\"{rad:.1}\" fill=\"{colour}\" fill-opacity=\"0.6\" stroke=\"{colour}\"/><text x=\"{:.1}\" y=\"{:.1}\">{id}</text><title>{}</title></g>",
+                cx + rad + 1.0,
+                cy + 4.0,
+                esc(&title),
+                id = t.tree_id
+            );
+        }
+        None => {
+            let _ = write!(
+                h,
+                "<g class=\"tree unmeasured\" data-tree-id=\"{id}\"><path d=\"M{:.1} {:.1} l8 8 m0 -8 l-8 8\" stroke=\"#c33\" stroke-width=\"2\"/><title>{}</title></g>",
+                cx - 4.0,
+                cy - 4.0,
+                esc(&title),
+                id = t.tree_id
+            );
+        }
+    }
 }
 
 /// The inventory on the stem map: matched pairs joined, committed trees ringed, omitted field

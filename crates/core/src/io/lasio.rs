@@ -335,6 +335,17 @@ fn check_chunks<R: Read + Seek>(
     if size < data + 8 {
         return Err(bad("LAZ file ends before its chunk table offset"));
     }
+    let table = table_offset(r, data, size)?;
+    let chunks = chunk_count(r, vlr, table, (count, data, size, record))?;
+    r.seek(SeekFrom::Start(table))?;
+    let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks())
+        .map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
+    check_entries(entries.as_ref(), vlr, chunks, count, size - data)
+}
+
+/// Where the chunk table starts: the offset at the start of the point data, or, from a
+/// streaming writer, in the file's last 8 bytes; an error when it lies outside the file.
+fn table_offset<R: Read + Seek>(r: &mut R, data: u64, size: u64) -> Result<u64> {
     r.seek(SeekFrom::Start(data))?;
     let mut raw = [0u8; 8];
     r.read_exact(&mut raw)?;
@@ -345,10 +356,20 @@ fn check_chunks<R: Read + Seek>(
         r.read_exact(&mut raw)?;
         table = i64::from_le_bytes(raw);
     }
-    let table = u64::try_from(table)
+    u64::try_from(table)
         .ok()
         .filter(|t| *t > data && t.saturating_add(8) <= size)
-        .ok_or_else(|| bad("LAZ chunk table is missing or lies outside the file"))?;
+        .ok_or_else(|| bad("LAZ chunk table is missing or lies outside the file"))
+}
+
+/// The number of chunks the table at `table` lists, refused when zero or more than the
+/// points (or the bytes) could fill, or when the fixed chunk size is beyond any writer's.
+fn chunk_count<R: Read + Seek>(
+    r: &mut R,
+    vlr: &laz::LazVlr,
+    table: u64,
+    (count, data, size, record): (u64, u64, u64, u64),
+) -> Result<u64> {
     r.seek(SeekFrom::Start(table + 4))?;
     let mut n = [0u8; 4];
     r.read_exact(&mut n)?;
@@ -367,10 +388,19 @@ fn check_chunks<R: Read + Seek>(
             vlr.chunk_size()
         )));
     }
-    r.seek(SeekFrom::Start(table))?;
-    let entries = laz::laszip::ChunkTable::read(r, vlr.uses_variable_size_chunks())
-        .map_err(|e| bad(format!("LAZ chunk table: {e}")))?;
-    if let Some(e) = entries.as_ref().iter().find(|e| {
+    Ok(chunks)
+}
+
+/// The chunk entries must each be plausible, fit in the `data_bytes` after the header, and
+/// hold exactly the `count` points declared.
+fn check_entries(
+    entries: &[laz::laszip::ChunkTableEntry],
+    vlr: &laz::LazVlr,
+    chunks: u64,
+    count: u64,
+    data_bytes: u64,
+) -> Result<()> {
+    if let Some(e) = entries.iter().find(|e| {
         e.point_count > MAX_CHUNK_POINTS
             || e.point_count as f64 * LAZ_MIN_BYTES_PER_POINT > e.byte_count as f64 + 1.0
     }) {
@@ -380,19 +410,16 @@ fn check_chunks<R: Read + Seek>(
         )));
     }
     let bytes: u64 = entries
-        .as_ref()
         .iter()
         .map(|e| e.byte_count)
         .fold(0u64, u64::saturating_add);
-    if bytes > size - data {
+    if bytes > data_bytes {
         return Err(bad(format!(
-            "LAZ chunks hold {bytes} bytes, more than the file's {}",
-            size - data
+            "LAZ chunks hold {bytes} bytes, more than the file's {data_bytes}"
         )));
     }
     let points = if vlr.uses_variable_size_chunks() {
         entries
-            .as_ref()
             .iter()
             .map(|e| e.point_count)
             .fold(0u64, u64::saturating_add)
@@ -453,6 +480,8 @@ pub fn read_window(
     })
 }
 
+/// Reads the checked file's points (those in `window` when given) into a cloud, refusing
+/// more than `max_points`.
 fn read_in<R: Read + Seek + Send + Sync + 'static>(
     mut r: R,
     scan: u16,
@@ -490,35 +519,9 @@ fn read_in<R: Read + Seek + Send + Sync + 'static>(
         if got == 0 {
             break;
         }
-        let points = buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification());
-        match window {
-            None => {
-                for (((x, y), z), c) in points {
-                    cloud.push_world([x, y, z], scan, c);
-                }
-            }
-            Some(w) => {
-                keep.clear();
-                for (((x, y), z), c) in points {
-                    let q = w.local(&[x, y, z]);
-                    keep.push(q.is_some());
-                    if let Some(q) = q {
-                        cloud.xyz.push(q);
-                        cloud.scan.push(scan);
-                        cloud.class.push(c);
-                    }
-                }
-            }
-        }
+        append(&mut cloud, &buf, window, &mut keep, scan);
         if attrs {
-            let a = &mut cloud.attrs;
-            a.intensity.extend(kept(buf.intensity(), &keep));
-            if let Some(t) = buf.gps_time() {
-                a.gps_time.extend(kept(t, &keep));
-            }
-            if let Some(c) = buf.rgb() {
-                a.rgb.extend(kept(c, &keep).map(|(r, g, b)| [r, g, b]));
-            }
+            append_attrs(&mut cloud, &buf, &keep);
         }
         if cloud.len() as u64 > max_points {
             return Err(bad(format!(
@@ -534,7 +537,55 @@ fn read_in<R: Read + Seek + Send + Sync + 'static>(
         return Err(bad("no points"));
     }
     cloud.attrs.drop_blank();
-    // The header bounds may be stale; re-anchor if the data fall below them.
+    Ok(reanchored(cloud, origin, scan))
+}
+
+/// Appends a chunk's points to `cloud`: all of them, or those inside `window` (in its frame,
+/// with `keep` marking which).
+fn append(
+    cloud: &mut Cloud,
+    buf: &las::PointData,
+    window: Option<&Window>,
+    keep: &mut Vec<bool>,
+    scan: u16,
+) {
+    let points = buf.x().zip(buf.y()).zip(buf.z()).zip(buf.classification());
+    match window {
+        None => {
+            for (((x, y), z), c) in points {
+                cloud.push_world([x, y, z], scan, c);
+            }
+        }
+        Some(w) => {
+            keep.clear();
+            for (((x, y), z), c) in points {
+                let q = w.local(&[x, y, z]);
+                keep.push(q.is_some());
+                if let Some(q) = q {
+                    cloud.xyz.push(q);
+                    cloud.scan.push(scan);
+                    cloud.class.push(c);
+                }
+            }
+        }
+    }
+}
+
+/// Appends the intensity, GPS time and colour of a chunk's kept points.
+fn append_attrs(cloud: &mut Cloud, buf: &las::PointData, keep: &[bool]) {
+    let a = &mut cloud.attrs;
+    a.intensity.extend(kept(buf.intensity(), keep));
+    if let Some(t) = buf.gps_time() {
+        a.gps_time.extend(kept(t, keep));
+    }
+    if let Some(c) = buf.rgb() {
+        a.rgb.extend(kept(c, keep).map(|(r, g, b)| [r, g, b]));
+    }
+}
+
+/// The cloud about its data's own floored minimum when the header bounds (which gave
+/// `origin`) are stale and the data fall below them; else the cloud as it is.
+fn reanchored(mut cloud: Cloud, origin: [f64; 3], scan: u16) -> Cloud {
     let data_origin = crate::cloud::floor_min((0..cloud.len()).map(|i| cloud.world(i)));
     if data_origin != origin {
         let world: Vec<[f64; 3]> = (0..cloud.len()).map(|i| cloud.world(i)).collect();
@@ -544,7 +595,7 @@ fn read_in<R: Read + Seek + Send + Sync + 'static>(
         cloud.class = class;
         cloud.attrs = attrs;
     }
-    Ok(cloud)
+    cloud
 }
 
 /// The values of a chunk whose points are kept (`keep` empty: all of them).

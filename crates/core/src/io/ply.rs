@@ -64,7 +64,49 @@ pub fn read(path: &Path, scan: u16, max_points: u64) -> Result<Cloud> {
 /// [`read`] on any buffered source of `size` bytes (the declared vertex count is checked
 /// against it before anything is reserved).
 pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> Result<Cloud> {
-    let bad = |m: &str| Error::Format(m.to_string());
+    let h = header(&mut r)?;
+    let col = |n: &str| {
+        h.props
+            .iter()
+            .position(|p| p.1 == n)
+            .ok_or_else(|| bad(&format!("no {n} property")))
+    };
+    let xyz = (col("x")?, col("y")?, col("z")?);
+    let sizes: Vec<usize> = h
+        .props
+        .iter()
+        .map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0))))
+        .collect::<Result<_>>()?;
+    check_count(&h, &sizes, size, max_points)?;
+    let mut pts = if h.enc == Enc::Ascii {
+        ascii_vertices(&mut r, &h, xyz)?
+    } else {
+        binary_vertices(&mut r, &h, &sizes, xyz)?
+    };
+    pts.retain(|p| p.iter().all(|v| v.is_finite()));
+    if pts.is_empty() {
+        return Err(bad("no vertices"));
+    }
+    Ok(Cloud::from_world(&pts, scan))
+}
+
+/// A format error with message `m`.
+fn bad(m: &str) -> Error {
+    Error::Format(m.to_string())
+}
+
+/// What the header declares of the vertices.
+struct Header {
+    enc: Enc,
+    /// Vertices declared.
+    count: usize,
+    /// The vertex properties in order, as (type, name).
+    props: Vec<(String, String)>,
+}
+
+/// Reads the header through `end_header`: the vertex element must come first, without list
+/// properties.
+fn header(r: &mut impl BufRead) -> Result<Header> {
     let mut line = String::new();
     r.read_line(&mut line)?;
     if line.trim() != "ply" {
@@ -107,21 +149,16 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
         return Err(bad("the vertex element must come first"));
     }
     let enc = enc.ok_or_else(|| bad("no format line"))?;
-    let col = |n: &str| {
-        props
-            .iter()
-            .position(|p| p.1 == n)
-            .ok_or_else(|| bad(&format!("no {n} property")))
-    };
-    let (ix, iy, iz) = (col("x")?, col("y")?, col("z")?);
-    let sizes: Vec<usize> = props
-        .iter()
-        .map(|p| size_of(&p.0).ok_or_else(|| bad(&format!("unknown type {}", p.0))))
-        .collect::<Result<_>>()?;
+    Ok(Header { enc, count, props })
+}
+
+/// Refuses a vertex count the file's `size` bytes cannot hold, or more than `max_points`.
+fn check_count(h: &Header, sizes: &[usize], size: u64, max_points: u64) -> Result<()> {
+    let count = h.count;
     // The smallest a vertex can take: its binary record, or one digit and a separator per
     // property in ASCII. A count the file cannot hold is refused before anything is reserved.
-    let least = if enc == Enc::Ascii {
-        2 * props.len()
+    let least = if h.enc == Enc::Ascii {
+        2 * h.props.len()
     } else {
         sizes.iter().sum()
     } as u64;
@@ -136,42 +173,56 @@ pub fn read_from(mut r: impl BufRead, size: u64, scan: u16, max_points: u64) -> 
             "holds {count} points, more than the {max_points} the job's memory budget allows"
         )));
     }
-    let mut pts = Vec::with_capacity(count);
-    if enc == Enc::Ascii {
-        for _ in 0..count {
-            line.clear();
-            r.read_line(&mut line)?;
-            let v: Vec<f64> = line
-                .split_whitespace()
-                .map_while(|t| t.parse().ok())
-                .collect();
-            if v.len() < props.len() {
-                return Err(bad("truncated vertex data"));
-            }
-            pts.push([v[ix], v[iy], v[iz]]);
-        }
-    } else {
-        let offs: Vec<usize> = sizes
-            .iter()
-            .scan(0, |o, s| {
-                let v = *o;
-                *o += s;
-                Some(v)
-            })
+    Ok(())
+}
+
+/// The ASCII vertices' (x, y, z), the properties at `(ix, iy, iz)` of each line.
+fn ascii_vertices(
+    r: &mut impl BufRead,
+    h: &Header,
+    (ix, iy, iz): (usize, usize, usize),
+) -> Result<Vec<[f64; 3]>> {
+    let mut pts = Vec::with_capacity(h.count);
+    let mut line = String::new();
+    for _ in 0..h.count {
+        line.clear();
+        r.read_line(&mut line)?;
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map_while(|t| t.parse().ok())
             .collect();
-        let mut rec = vec![0u8; sizes.iter().sum()];
-        for _ in 0..count {
-            r.read_exact(&mut rec)
-                .map_err(|_| bad("truncated vertex data"))?;
-            let g = |k: usize| decode(&props[k].0, &rec[offs[k]..], enc);
-            pts.push([g(ix), g(iy), g(iz)]);
+        if v.len() < h.props.len() {
+            return Err(bad("truncated vertex data"));
         }
+        pts.push([v[ix], v[iy], v[iz]]);
     }
-    pts.retain(|p| p.iter().all(|v| v.is_finite()));
-    if pts.is_empty() {
-        return Err(bad("no vertices"));
+    Ok(pts)
+}
+
+/// The binary vertices' (x, y, z), decoding the properties at `(ix, iy, iz)` of each record.
+fn binary_vertices(
+    r: &mut impl BufRead,
+    h: &Header,
+    sizes: &[usize],
+    (ix, iy, iz): (usize, usize, usize),
+) -> Result<Vec<[f64; 3]>> {
+    let mut pts = Vec::with_capacity(h.count);
+    let offs: Vec<usize> = sizes
+        .iter()
+        .scan(0, |o, s| {
+            let v = *o;
+            *o += s;
+            Some(v)
+        })
+        .collect();
+    let mut rec = vec![0u8; sizes.iter().sum()];
+    for _ in 0..h.count {
+        r.read_exact(&mut rec)
+            .map_err(|_| bad("truncated vertex data"))?;
+        let g = |k: usize| decode(&h.props[k].0, &rec[offs[k]..], h.enc);
+        pts.push([g(ix), g(iy), g(iz)]);
     }
-    Ok(Cloud::from_world(&pts, scan))
+    Ok(pts)
 }
 
 /// Cylinder models as an ASCII PLY mesh for viewers: each cylinder an open 8-sided prism

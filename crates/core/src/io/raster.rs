@@ -49,7 +49,28 @@ pub(crate) fn write_geotiff(
     z_shift: f64,
     epsg: Option<u16>,
 ) -> Result<()> {
-    let (nx, ny) = (r.nx as u32, r.ny as u32);
+    let pixels = pixels(r, z_shift);
+    let data_offset = 8u32;
+    let entries = tags(r, origin, epsg, data_offset, pixels.len() as u32);
+    let ifd_offset = data_offset + pixels.len() as u32 + (pixels.len() as u32 & 1);
+    let (ifd, extra) = directory(&entries, ifd_offset);
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    w.write_all(b"II")?;
+    w.write_all(&42u16.to_le_bytes())?;
+    w.write_all(&ifd_offset.to_le_bytes())?;
+    w.write_all(&pixels)?;
+    if pixels.len() % 2 == 1 {
+        w.write_all(&[0])?;
+    }
+    w.write_all(&ifd)?;
+    w.write_all(&extra)?;
+    w.flush()?;
+    Ok(())
+}
+
+/// The raster's values as little-endian f32, north row first, `z_shift` added, −9999 where
+/// there is none.
+fn pixels(r: &Raster, z_shift: f64) -> Vec<u8> {
     let mut pixels = Vec::with_capacity(r.nx * r.ny * 4);
     for j in (0..r.ny).rev() {
         for i in 0..r.nx {
@@ -62,10 +83,12 @@ pub(crate) fn write_geotiff(
             pixels.extend_from_slice(&v.to_le_bytes());
         }
     }
-    let top = origin[1] + r.y0 as f64 + r.ny as f64 * r.cell as f64;
-    let left = origin[0] + r.x0 as f64;
-    let cell = r.cell as f64;
-    // GeoKeys: model type (1 projected, 32767 user-defined), raster type PixelIsArea, CRS.
+    pixels
+}
+
+/// The GeoKey directory: model type (1 projected, 32767 user-defined), raster type
+/// PixelIsArea, CRS.
+fn geo_keys(epsg: Option<u16>) -> Vec<u16> {
     let mut keys: Vec<u16> = vec![1, 1, 0, 0];
     let mut key = |id: u16, v: u16| keys.extend_from_slice(&[id, 0, 1, v]);
     match epsg {
@@ -80,15 +103,32 @@ pub(crate) fn write_geotiff(
         }
     }
     keys[3] = ((keys.len() - 4) / 4) as u16;
+    keys
+}
+
+/// A tag's value: inline in its entry, or out-of-line bytes.
+enum V {
+    Inline(u32),
+    Data(Vec<u8>),
+}
+
+/// The tags as (tag, type, count, value), sorted by tag; types: 2 ASCII, 3 SHORT, 4 LONG,
+/// 12 DOUBLE. The pixels (`strip` bytes) sit at `data_offset`.
+fn tags(
+    r: &Raster,
+    origin: [f64; 3],
+    epsg: Option<u16>,
+    data_offset: u32,
+    strip: u32,
+) -> Vec<(u16, u16, u32, V)> {
+    let (nx, ny) = (r.nx as u32, r.ny as u32);
+    let top = origin[1] + r.y0 as f64 + r.ny as f64 * r.cell as f64;
+    let left = origin[0] + r.x0 as f64;
+    let cell = r.cell as f64;
+    let keys = geo_keys(epsg);
     let doubles = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let shorts = |v: &[u16]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let nodata = b"-9999\0".to_vec();
-    // (tag, type, count, inline value or out-of-line bytes); types: 2 ASCII, 3 SHORT, 4 LONG, 12 DOUBLE.
-    enum V {
-        Inline(u32),
-        Data(Vec<u8>),
-    }
-    let data_offset = 8u32;
     let mut entries: Vec<(u16, u16, u32, V)> = vec![
         (256, 4, 1, V::Inline(nx)),
         (257, 4, 1, V::Inline(ny)),
@@ -98,7 +138,7 @@ pub(crate) fn write_geotiff(
         (273, 4, 1, V::Inline(data_offset)),
         (277, 3, 1, V::Inline(1)),
         (278, 4, 1, V::Inline(ny)),
-        (279, 4, 1, V::Inline(pixels.len() as u32)),
+        (279, 4, 1, V::Inline(strip)),
         (284, 3, 1, V::Inline(1)),
         (339, 3, 1, V::Inline(3)),
         (33550, 12, 3, V::Data(doubles(&[cell, cell, 0.0]))),
@@ -112,12 +152,17 @@ pub(crate) fn write_geotiff(
         (42113, 2, nodata.len() as u32, V::Data(nodata)),
     ];
     entries.sort_by_key(|e| e.0);
-    let ifd_offset = data_offset + pixels.len() as u32 + (pixels.len() as u32 & 1);
+    entries
+}
+
+/// The image file directory at `ifd_offset`, and the out-of-line values that follow it
+/// (each padded to an even length).
+fn directory(entries: &[(u16, u16, u32, V)], ifd_offset: u32) -> (Vec<u8>, Vec<u8>) {
     let mut extra_offset = ifd_offset + 2 + 12 * entries.len() as u32 + 4;
     let mut ifd = Vec::new();
     let mut extra = Vec::new();
     ifd.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    for (tag, ty, count, v) in &entries {
+    for (tag, ty, count, v) in entries {
         ifd.extend_from_slice(&tag.to_le_bytes());
         ifd.extend_from_slice(&ty.to_le_bytes());
         ifd.extend_from_slice(&count.to_le_bytes());
@@ -138,18 +183,7 @@ pub(crate) fn write_geotiff(
         }
     }
     ifd.extend_from_slice(&0u32.to_le_bytes());
-    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-    w.write_all(b"II")?;
-    w.write_all(&42u16.to_le_bytes())?;
-    w.write_all(&ifd_offset.to_le_bytes())?;
-    w.write_all(&pixels)?;
-    if pixels.len() % 2 == 1 {
-        w.write_all(&[0])?;
-    }
-    w.write_all(&ifd)?;
-    w.write_all(&extra)?;
-    w.flush()?;
-    Ok(())
+    (ifd, extra)
 }
 
 #[cfg(test)]
