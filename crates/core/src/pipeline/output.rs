@@ -395,8 +395,8 @@ pub(crate) fn tree_rows(
         let r6 = |v: f64| round(v, 6);
         let mut model = model;
         if let Some(q) = model.as_mut() {
-            let shell = qsm_params.shell_m;
-            qsm::complete_top(q, s.z_ground, s.z_ground + h.m, dbh_params.height_m, shell);
+            let top_z = s.z_ground + h.m;
+            qsm::complete_top(q, s.z_ground, top_z, dbh_params.height_m, qsm_params);
         }
         let qc = modelled.then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, qsm_params));
         let usable = qc
