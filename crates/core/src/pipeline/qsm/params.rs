@@ -156,7 +156,15 @@ impl Default for QsmParams {
 }
 
 impl QsmParams {
+    /// Checks every field's range into `c`.
     pub(crate) fn validate(&self, c: &mut Check) {
+        self.validate_model(c);
+        self.validate_qc(c);
+        self.validate_stem(c);
+    }
+
+    /// The patch graph, shell, circle fit and taper ranges.
+    fn validate_model(&self, c: &mut Check) {
         c.range("qsm.patch_m", self.patch_m, 0.002, 0.5);
         c.range("qsm.max_gap_m", self.max_gap_m, 0.0, 2.0);
         c.range("qsm.link_patches", self.link_patches, 1.0, 5.0);
@@ -181,6 +189,10 @@ impl QsmParams {
             0.0,
             1.0,
         );
+    }
+
+    /// The QC thresholds.
+    fn validate_qc(&self, c: &mut Check) {
         c.range("qsm.qc_min_coverage", self.qc_min_coverage, 0.0, 1.0);
         c.range(
             "qsm.qc_max_completed_top_share",
@@ -212,6 +224,10 @@ impl QsmParams {
             0.0,
             1.0,
         );
+    }
+
+    /// The bridging, stem following, pipe model and top completion ranges.
+    fn validate_stem(&self, c: &mut Check) {
         c.count(
             "qsm.bridge_min_patches",
             self.bridge_min_patches,
@@ -262,5 +278,19 @@ impl QsmParams {
             fit_inlier_m: self.fit_inlier_m.max(1.5 * noise),
             ..self.clone()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_pass_their_checks() {
+        let mut c = Check::default();
+        QsmParams::default().validate(&mut c);
+        assert!(c.finish("params").is_ok());
+        // The bridge's rise was an f32 constant: the f64 default narrows to the same value.
+        assert_eq!(QsmParams::default().bridge_min_rise as f32, 0.7f32);
     }
 }
