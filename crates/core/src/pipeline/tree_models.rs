@@ -93,7 +93,7 @@ fn judged(
     let q = &p.qsm;
     let judge = |(mut model, (s, h)): (Option<qsm::Qsm>, (&dbh::Stem, &TreeHeight))| {
         if let Some(m) = model.as_mut() {
-            qsm::complete_top(m, s.z_ground, s.z_ground + h.m, p.dbh.height_m, q.shell_m);
+            qsm::complete_top(m, s.z_ground, s.z_ground + h.m, p.dbh.height_m, q);
         }
         let qc = q
             .enabled
