@@ -294,14 +294,17 @@ fn reference(
     }
 }
 
+/// A neighbouring column's floor on the window's rim: its cell offset and height.
+type RimFloor = (i64, i64, f64);
+
 /// The floors of the columns within `w` cells of column `c` (not itself), and those on the
-/// window's rim as (di, dj, z).
+/// window's rim.
 fn neighbours(
     floors: &[Option<[f32; 3]>],
     (nx, ny): (usize, usize),
     c: usize,
     w: i64,
-) -> (Vec<[f64; 3]>, Vec<(i64, i64, f64)>) {
+) -> (Vec<[f64; 3]>, Vec<RimFloor>) {
     let (i, j) = ((c % nx) as i64, (c / nx) as i64);
     let (mut near, mut rim) = (Vec::new(), Vec::new());
     for dj in -w..=w {
