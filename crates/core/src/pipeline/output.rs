@@ -376,84 +376,121 @@ pub(crate) fn tree_rows(
     let mut qsms = Vec::new();
     for (k, ((s, h), model)) in stems.iter().zip(heights).zip(models).enumerate() {
         let id = k as u32 + 1;
-        let (x, y) = (o[0] + s.x, o[1] + s.y);
-        let fitted = s.dbh.points > 0;
-        let inside = plot.geometry.as_ref().is_none_or(|g| g.contains(x, y));
-        let mut flags = s.flags.clone();
-        flags.extend(&h.flags);
-        if !inside {
-            flags.push(Flag::OutsidePlot);
-        }
-        let r6 = |v: f64| round(v, 6);
         let TreeModel {
             qsm: model,
             qc,
             stem_volume_m3,
             stem_from_model,
         } = model;
-        trees.push(TreeRow {
-            tree_id: id,
-            x,
-            y,
-            z_ground: o[2] + s.z_ground,
-            dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
-            height_m: Some(round(h.m, 2)),
-            fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
-            arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
-            n_points: s.dbh.points,
-            lean_deg: Some(round(s.lean_deg, 2)),
-            flags,
-            inside_plot: inside,
-            volume_m3: model.as_ref().map(|q| r6(q.volume_m3)),
-            // Chosen by the QSM stage (`TreeModel::stem_volume_m3`); a model's is rounded as
-            // the model's volumes are.
-            stem_volume_m3: stem_volume_m3.map(|v| if stem_from_model { r6(v) } else { v }),
-            branch_volume_m3: model.as_ref().map(|q| r6(q.branch_volume_m3)),
-            qsm_cylinders: model.as_ref().map_or(0, |q| q.cylinders.len()),
-            qsm_dbh_cm: model.as_ref().and_then(|q| q.dbh_cm).map(|d| round(d, 2)),
-            qsm_stem_length_m: model.as_ref().map(|q| round(q.stem_length_m, 3)),
-            qsm_top_m: model.as_ref().map(|q| round(q.top_m, 3)),
-            qsm_coverage: model.as_ref().and_then(|q| q.coverage).map(|c| round(c, 3)),
-            qsm_branch_length_m: model.as_ref().map(|q| round(q.branch_length_m, 3)),
-            qsm_branches_by_order: model
-                .as_ref()
-                .map_or(Vec::new(), |q| q.branches_by_order.clone()),
-            qsm_status: qc.as_ref().map(|q| q.status),
-            qsm_reason: qc.as_ref().and_then(|q| q.reason.clone()),
-            branch_stem_ratio: qc
-                .as_ref()
-                .and_then(|q| q.branch_stem_ratio)
-                .map(|r| round(r, 3)),
-            carbon: TreeCarbon::default(),
-        });
-        for (c, (taper, flags)) in s.curve.iter().zip(s.taper.iter().cloned()) {
-            curves.push(CurveRow {
-                tree_id: id,
-                height_m: c.height_m,
-                diameter_cm: round(c.diameter_cm, 2),
-                fit_rmse_cm: round(c.rmse_cm, 3),
-                arc_deg: round(c.arc_deg, 1),
-                n_points: c.points,
-                taper_cm: Some(round(taper, 2)),
-                flags,
-            });
-        }
+        let mut row = tree_row(id, s, h, o, plot);
+        let r6 = |v: f64| round(v, 6);
+        // Chosen by the QSM stage (`TreeModel::stem_volume_m3`); a model's is rounded as the
+        // model's volumes are.
+        row.stem_volume_m3 = stem_volume_m3.map(|v| if stem_from_model { r6(v) } else { v });
+        with_model(&mut row, model.as_ref(), qc.as_ref());
+        trees.push(row);
+        curves.extend(curve_rows(id, s));
         if let Some(q) = model {
-            let cylinders = q
-                .cylinders
-                .into_iter()
-                .map(|mut c| {
-                    c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
-                    c
-                })
-                .collect();
-            qsms.push(TreeQsm {
-                tree_id: id,
-                cylinders,
-            });
+            qsms.push(world_model(id, q, o));
         }
     }
     (trees, curves, qsms)
+}
+
+/// A tree's row from its stem and height, without its model's figures.
+fn tree_row(
+    id: u32,
+    s: &dbh::Stem,
+    h: &height::TreeHeight,
+    o: [f64; 3],
+    plot: &PlotContext,
+) -> TreeRow {
+    let (x, y) = (o[0] + s.x, o[1] + s.y);
+    let fitted = s.dbh.points > 0;
+    let inside = plot.geometry.as_ref().is_none_or(|g| g.contains(x, y));
+    let mut flags = s.flags.clone();
+    flags.extend(&h.flags);
+    if !inside {
+        flags.push(Flag::OutsidePlot);
+    }
+    TreeRow {
+        tree_id: id,
+        x,
+        y,
+        z_ground: o[2] + s.z_ground,
+        dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
+        height_m: Some(round(h.m, 2)),
+        fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
+        arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
+        n_points: s.dbh.points,
+        lean_deg: Some(round(s.lean_deg, 2)),
+        flags,
+        inside_plot: inside,
+        volume_m3: None,
+        stem_volume_m3: None,
+        branch_volume_m3: None,
+        qsm_cylinders: 0,
+        qsm_dbh_cm: None,
+        qsm_stem_length_m: None,
+        qsm_top_m: None,
+        qsm_coverage: None,
+        qsm_branch_length_m: None,
+        qsm_branches_by_order: Vec::new(),
+        qsm_status: None,
+        qsm_reason: None,
+        branch_stem_ratio: None,
+        carbon: TreeCarbon::default(),
+    }
+}
+
+/// The model's figures and its QC on a tree's row, rounded as reported.
+fn with_model(row: &mut TreeRow, model: Option<&qsm::Qsm>, qc: Option<&qsm::QsmQc>) {
+    let r6 = |v: f64| round(v, 6);
+    row.volume_m3 = model.map(|q| r6(q.volume_m3));
+    row.branch_volume_m3 = model.map(|q| r6(q.branch_volume_m3));
+    row.qsm_cylinders = model.map_or(0, |q| q.cylinders.len());
+    row.qsm_dbh_cm = model.and_then(|q| q.dbh_cm).map(|d| round(d, 2));
+    row.qsm_stem_length_m = model.map(|q| round(q.stem_length_m, 3));
+    row.qsm_top_m = model.map(|q| round(q.top_m, 3));
+    row.qsm_coverage = model.and_then(|q| q.coverage).map(|c| round(c, 3));
+    row.qsm_branch_length_m = model.map(|q| round(q.branch_length_m, 3));
+    row.qsm_branches_by_order = model.map_or(Vec::new(), |q| q.branches_by_order.clone());
+    row.qsm_status = qc.map(|q| q.status);
+    row.qsm_reason = qc.and_then(|q| q.reason.clone());
+    row.branch_stem_ratio = qc.and_then(|q| q.branch_stem_ratio).map(|r| round(r, 3));
+}
+
+/// A stem's curve rows: each section with its taper fit.
+fn curve_rows(id: u32, s: &dbh::Stem) -> impl Iterator<Item = CurveRow> + '_ {
+    s.curve
+        .iter()
+        .zip(s.taper.iter().cloned())
+        .map(move |(c, (taper, flags))| CurveRow {
+            tree_id: id,
+            height_m: c.height_m,
+            diameter_cm: round(c.diameter_cm, 2),
+            fit_rmse_cm: round(c.rmse_cm, 3),
+            arc_deg: round(c.arc_deg, 1),
+            n_points: c.points,
+            taper_cm: Some(round(taper, 2)),
+            flags,
+        })
+}
+
+/// A tree's cylinders in world coordinates.
+fn world_model(id: u32, q: qsm::Qsm, o: [f64; 3]) -> TreeQsm {
+    let cylinders = q
+        .cylinders
+        .into_iter()
+        .map(|mut c| {
+            c.start = [o[0] + c.start[0], o[1] + c.start[1], o[2] + c.start[2]];
+            c
+        })
+        .collect();
+    TreeQsm {
+        tree_id: id,
+        cylinders,
+    }
 }
 
 fn round(v: f64, digits: i32) -> f64 {
