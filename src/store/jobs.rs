@@ -150,6 +150,7 @@ pub enum Beat {
 }
 
 impl Store {
+    /// Queues a job for the plot and announces it.
     pub async fn create_job(
         &self,
         plot_id: &str,
@@ -172,6 +173,7 @@ impl Store {
             .ok_or_else(|| Error::internal("job vanished after insert"))
     }
 
+    /// The job `id`, if it exists.
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>> {
         on!(self, p => {
         Ok(
@@ -183,6 +185,7 @@ impl Store {
         })
     }
 
+    /// A page of the jobs of a plot and/or in a state, oldest first.
     pub async fn jobs(
         &self,
         plot_id: Option<&str>,
@@ -373,6 +376,7 @@ impl Store {
         })
     }
 
+    /// Whether someone asked to cancel the job.
     pub async fn cancel_requested(&self, id: &str) -> Result<bool> {
         on!(self, p => {
         let v: Option<i64> = sqlx::query_scalar("SELECT cancel_requested FROM jobs WHERE id = $1")
@@ -383,6 +387,7 @@ impl Store {
         })
     }
 
+    /// Jobs per state (states without jobs left out).
     pub async fn job_counts(&self) -> Result<Vec<(JobState, i64)>> {
         let rows: Vec<(String, i64)> = on!(self, p => {
             sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state")

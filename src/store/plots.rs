@@ -31,6 +31,7 @@ pub struct PlotRow {
 }
 
 impl PlotRow {
+    /// The plot's metadata, parsed.
     pub fn meta(&self) -> Result<PlotMeta> {
         Ok(serde_json::from_str(&self.meta_json)?)
     }
@@ -56,6 +57,7 @@ macro_rules! plot_filter {
 }
 
 impl Store {
+    /// Records a new plot from its metadata; returns its row.
     pub async fn insert_plot(&self, meta: &PlotMeta) -> Result<PlotRow> {
         on!(self, p => {
         let id = new_id();
@@ -85,6 +87,7 @@ impl Store {
         })
     }
 
+    /// The plot `id`, if it exists.
     pub async fn plot(&self, id: &str) -> Result<Option<PlotRow>> {
         on!(self, p => {
         Ok(
@@ -96,6 +99,7 @@ impl Store {
         })
     }
 
+    /// A page of the plots `f` selects, oldest first, with the count of all it selects.
     pub async fn plots(&self, f: &PlotFilter) -> Result<(Vec<PlotRow>, i64)> {
         on!(self, p => {
         let rows = sqlx::query_as::<_, PlotRow>(concat!(

@@ -88,12 +88,14 @@ impl Store {
         })
     }
 
+    /// The plot's runs, oldest first.
     pub async fn runs(&self, plot_id: &str) -> Result<Vec<RunRow>> {
         on!(self, p => {
         Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at FROM runs WHERE plot_id = $1 ORDER BY created_at, job_id").bind(plot_id).fetch_all(p).await?)
         })
     }
 
+    /// The trees of a run, by id.
     pub async fn trees(&self, job_id: &str) -> Result<Vec<TreeRow>> {
         on!(self, p => {
         let rows: Vec<String> =
@@ -149,6 +151,7 @@ impl Store {
         })
     }
 
+    /// The stem-curve sections of a run, by tree and height.
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {
         on!(self, p => {
         let rows = sqlx::query("SELECT tree_id, height_m, diameter_cm, fit_rmse_cm, arc_deg, n_points, taper_cm, flags FROM stem_curves WHERE job_id = $1 ORDER BY tree_id, height_m").bind(job_id).fetch_all(p).await?;
@@ -172,6 +175,7 @@ impl Store {
         })
     }
 
+    /// Time and points of a run's stages, in the order they ran.
     pub async fn stages(&self, job_id: &str) -> Result<Vec<StageRow>> {
         on!(self, p => {
         Ok(sqlx::query_as::<_, StageRow>("SELECT name, seconds, points_in, points_out FROM stages WHERE job_id = $1 ORDER BY rowid").bind(job_id).fetch_all(p).await?)

@@ -52,6 +52,7 @@ impl Store {
         })
     }
 
+    /// The plot's scan with these bytes, if any.
     pub async fn scan_by_sha(&self, plot_id: &str, sha: &str) -> Result<Option<ScanRow>> {
         on!(self, p => {
         Ok(
@@ -64,6 +65,7 @@ impl Store {
         })
     }
 
+    /// The plot's scans, oldest first.
     pub async fn scans(&self, plot_id: &str) -> Result<Vec<ScanRow>> {
         on!(self, p => {
         Ok(sqlx::query_as::<_, ScanRow>(

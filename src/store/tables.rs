@@ -4,6 +4,7 @@ use super::{Pool, Store};
 use crate::error::Result;
 
 impl Store {
+    /// Stores (or replaces) the plot's field inventory.
     pub async fn put_inventory(&self, plot_id: &str, csv: &str, trees: i64) -> Result<()> {
         on!(self, p => {
         sqlx::query("INSERT INTO inventories (plot_id, csv, trees) VALUES ($1, $2, $3) ON CONFLICT (plot_id) DO UPDATE SET csv = excluded.csv, trees = excluded.trees, uploaded_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now')")
@@ -16,6 +17,7 @@ impl Store {
         })
     }
 
+    /// Stores (or replaces) the plot's wood-density table.
     pub async fn put_wood_density(
         &self,
         plot_id: &str,
@@ -35,6 +37,7 @@ impl Store {
         })
     }
 
+    /// The plot's wood-density table, if one was uploaded.
     pub async fn wood_density(&self, plot_id: &str) -> Result<Option<String>> {
         on!(self, p => {
         Ok(
@@ -46,6 +49,7 @@ impl Store {
         })
     }
 
+    /// The plot's field inventory, if one was uploaded.
     pub async fn inventory(&self, plot_id: &str) -> Result<Option<String>> {
         on!(self, p => {
         Ok(

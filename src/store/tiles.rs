@@ -231,3 +231,102 @@ impl Store {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{stores, tls_plot};
+    use super::*;
+
+    #[tokio::test]
+    async fn tiles_are_claimed_in_order_and_fenced() {
+        for f in stores().await {
+            let s = &f.store;
+            let plot = tls_plot(s, "tiled").await;
+            let job = s.create_job(&plot.id, None, None).await.unwrap();
+            s.create_tiles(&job.id, 3).await.unwrap();
+            assert!(
+                s.claim_tile("w1", None).await.unwrap().is_none(),
+                "{}: only a running job's tiles",
+                s.backend()
+            );
+            s.claim_next("main").await.unwrap().unwrap();
+            let t0 = s.claim_tile("w1", Some(&job.id)).await.unwrap().unwrap();
+            let t1 = s.claim_tile("w2", None).await.unwrap().unwrap();
+            assert_eq!(
+                (t0.tile, t0.attempts, t1.tile),
+                (0, 1, 1),
+                "{}",
+                s.backend()
+            );
+            assert_eq!(s.beat_tile(&t0).await.unwrap(), Beat::Go);
+            let stale = TileClaim {
+                worker: Some("w9".into()),
+                ..t0.clone()
+            };
+            assert_eq!(
+                s.beat_tile(&stale).await.unwrap(),
+                Beat::Lost,
+                "{}",
+                s.backend()
+            );
+            assert!(!s.finish_tile(&stale, "/p/0", 10, (1.0, 2.0)).await.unwrap());
+            assert!(s.finish_tile(&t0, "/p/0", 10, (1.5, 64.0)).await.unwrap());
+            // Given back uncounted, then claimed again by another worker.
+            assert!(s.requeue_tile(&t1, false).await.unwrap());
+            let again = s.claim_tile("w3", None).await.unwrap().unwrap();
+            assert_eq!((again.tile, again.attempts), (1, 1), "{}", s.backend());
+            assert!(!s.fail_tile(&t1, "late").await.unwrap());
+            // Creating the tiles again keeps what an earlier attempt did.
+            s.create_tiles(&job.id, 3).await.unwrap();
+            let rows = s.tiles(&job.id).await.unwrap();
+            let states: Vec<_> = rows.iter().map(|t| t.state.as_str()).collect();
+            assert_eq!(states, ["done", "running", "queued"], "{}", s.backend());
+            assert_eq!(
+                (rows[0].points, rows[0].seconds, rows[0].part.as_deref()),
+                (Some(10), Some(1.5), Some("/p/0"))
+            );
+            assert_eq!(s.tile_claims(3600).await.unwrap().len(), 1);
+            s.request_cancel(&job.id).await.unwrap();
+            assert_eq!(
+                s.beat_tile(&again).await.unwrap(),
+                Beat::Cancel,
+                "{}",
+                s.backend()
+            );
+            s.close_tiles(&job.id, "cancelled").await.unwrap();
+            s.forget_parts(&job.id).await.unwrap();
+            let rows = s.tiles(&job.id).await.unwrap();
+            let states: Vec<_> = rows
+                .iter()
+                .map(|t| (t.state.as_str(), t.part.is_none()))
+                .collect();
+            assert_eq!(
+                states,
+                [("done", true), ("failed", true), ("failed", true)],
+                "{}",
+                s.backend()
+            );
+            assert_eq!(s.beat_tile(&again).await.unwrap(), Beat::Lost);
+        }
+    }
+
+    #[tokio::test]
+    async fn a_tile_interrupted_three_times_fails() {
+        for f in stores().await {
+            let s = &f.store;
+            let plot = tls_plot(s, "crashy").await;
+            let job = s.create_job(&plot.id, None, None).await.unwrap();
+            s.claim_next("main").await.unwrap().unwrap();
+            s.create_tiles(&job.id, 1).await.unwrap();
+            for attempt in 1..=3 {
+                let t = s.claim_tile("w", None).await.unwrap().unwrap();
+                assert_eq!(t.attempts, attempt, "{}", s.backend());
+                assert!(s.requeue_tile(&t, true).await.unwrap());
+            }
+            let rows = s.tiles(&job.id).await.unwrap();
+            assert_eq!(rows[0].state, "failed", "{}", s.backend());
+            assert!(rows[0].error.as_deref().unwrap().contains("three times"));
+            assert!(s.claim_tile("w", None).await.unwrap().is_none());
+        }
+    }
+}

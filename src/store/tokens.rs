@@ -52,6 +52,7 @@ impl FromStr for Role {
 }
 
 impl Role {
+    /// The stored name.
     pub fn as_str(&self) -> &'static str {
         match self {
             Role::Read => "read",
@@ -118,6 +119,7 @@ impl Store {
         })
     }
 
+    /// Every token, oldest first (without secrets).
     pub async fn tokens(&self) -> Result<Vec<TokenRow>> {
         on!(self, p => {
         Ok(sqlx::query_as::<_, TokenRow>("SELECT id, role, label, created_at, expires_at, revoked_at, last_used_at FROM tokens ORDER BY created_at, id").fetch_all(p).await?)

@@ -52,6 +52,7 @@ impl Store {
         })
     }
 
+    /// The upload `id`, if it exists.
     pub async fn upload(&self, id: &str) -> Result<Option<UploadRow>> {
         on!(self, p => {
         Ok(
@@ -101,6 +102,7 @@ impl Store {
         })
     }
 
+    /// Forgets the upload.
     pub async fn delete_upload(&self, id: &str) -> Result<()> {
         on!(self, p => {
         sqlx::query("DELETE FROM uploads WHERE id = $1")
