@@ -83,7 +83,7 @@ fn sightings(
             .collect();
         if given.is_empty() {
             let points = points_of(cloud, id);
-            let scanner = scanner(&points, o);
+            let scanner = scanner(&points, o, p);
             let s = tracing::info_span!("targets", scan = id)
                 .in_scope(|| targets::detect(&points, scanner.as_ref(), p));
             centres.push(s.iter().map(|t| Vector3::from(t.centre)).collect());

@@ -16,18 +16,14 @@ use crate::geometry::voxel::{self, VoxelKey};
 use crate::geometry::{Index, Shape};
 use crate::params::RegisterParams;
 
-/// Bins per angle of the pair features; three angles make the 33-bin FPFH.
+/// Bins per angle of the pair features; three angles make the 33-bin FPFH. Structural: the
+/// descriptor's definition (Rusu et al. 2009), and `DIM` sizes the descriptor arrays.
 const BINS: usize = 11;
 const DIM: usize = 3 * BINS;
-/// Neighbours a normal is fitted to, and the most a histogram is built from.
-const NORMAL_K: usize = 16;
-const HIST_K: usize = 40;
-/// Fewer neighbours in the feature radius than this give no descriptor worth matching.
-const MIN_NEIGHBOURS: usize = 8;
-/// Two correspondences closer in plan than this fix the turn too loosely (m).
-const MIN_SPAN_M: f64 = 2.0;
 /// RANSAC draws are split into this many chunks, each with its own seeded generator: the
-/// same scans give the same hypotheses on any number of threads.
+/// same scans give the same hypotheses on any number of threads. Structural, like the seed:
+/// it fixes the reproducible random stream, not how the method works (the draws' number is
+/// `feature_iterations`).
 const CHUNKS: usize = 64;
 
 /// A scan's descriptive points: positions (registration frame) and their FPFH.
@@ -53,11 +49,11 @@ pub(crate) fn keypoints(
     };
     let normals: Vec<Option<Vector3<f64>>> = sample
         .par_iter()
-        .map(|q| normal(&sample, &index, q, view))
+        .map(|q| normal(&sample, &index, q, view, p.feature_normal_k))
         .collect();
     let r = p.feature_radius_m as f32;
     let near = |q: &[f32; 3]| -> Vec<(u32, f32)> {
-        let mut nb = index.knn(q, HIST_K + 1);
+        let mut nb = index.knn(q, p.feature_histogram_k + 1);
         nb.retain(|(_, d2)| *d2 <= r * r && *d2 > 0.0);
         nb
     };
@@ -71,7 +67,7 @@ pub(crate) fn keypoints(
         .filter_map(|&i| {
             let nb = near(&sample[i as usize]);
             let own = spfh[i as usize]?;
-            (nb.len() >= MIN_NEIGHBOURS).then_some(())?;
+            (nb.len() >= p.feature_min_neighbours).then_some(())?;
             let q = sample[i as usize];
             let at = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
             Some((at, fast_histogram(&own, &nb, &spfh)))
@@ -85,14 +81,15 @@ pub(crate) fn keypoints(
     }
 }
 
-/// The unit normal at `q` from its nearest samples, turned towards `view`.
+/// The unit normal at `q` from its `k` nearest samples, turned towards `view`.
 fn normal(
     sample: &[[f32; 3]],
     index: &Index,
     q: &[f32; 3],
     view: &Vector3<f64>,
+    k: usize,
 ) -> Option<Vector3<f64>> {
-    let nb = index.knn(q, NORMAL_K);
+    let nb = index.knn(q, k);
     let s = Shape::of(nb.iter().map(|(i, _)| &sample[*i as usize]))?;
     let n = s.normal();
     let to_view = view - Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64);
@@ -245,7 +242,8 @@ pub(crate) fn correspond(a: &Keypoints, b: &Keypoints) -> Vec<Pair> {
 /// A squared descriptor distance and the index it was found at.
 type Nearest = (f32, usize);
 
-/// Rows of `b` per block of the distance matrix.
+/// Rows of `b` per block of the distance matrix. Structural: a memory size (a block's
+/// distances to all of `a`); the search is exhaustive, the result the same for any block.
 const BLOCK: usize = 512;
 
 /// Pairs `(i, j)` where `a[i]` is `b[j]`'s nearest descriptor and `b[j]` is `a[i]`'s.
@@ -328,7 +326,7 @@ pub(crate) fn hypotheses(
                     rng.random_range(0..pairs.len()),
                     rng.random_range(0..pairs.len()),
                 );
-                let Some(t) = draw(pairs, i, j, tol) else {
+                let Some(t) = draw(pairs, i, j, tol, p.feature_min_span_m) else {
                     continue;
                 };
                 let inliers = count(pairs, &t, tol);
@@ -358,11 +356,12 @@ pub(crate) fn hypotheses(
 }
 
 /// The levelled motion of correspondences `i` and `j`, when they are a rigid pair: the same
-/// plan distance and height difference on both sides, far enough apart to fix the turn.
-fn draw(pairs: &[Pair], i: usize, j: usize, tol: f64) -> Option<Similarity> {
+/// plan distance and height difference on both sides, at least `span` (m) apart in plan to
+/// fix the turn.
+fn draw(pairs: &[Pair], i: usize, j: usize, tol: f64, span: f64) -> Option<Similarity> {
     let (a, b) = (pairs[i].0 - pairs[j].0, pairs[i].1 - pairs[j].1);
     let (la, lb) = (a.xy().norm(), b.xy().norm());
-    if la < MIN_SPAN_M || (la - lb).abs() > tol || (a.z - b.z).abs() > tol {
+    if la < span || (la - lb).abs() > tol || (a.z - b.z).abs() > tol {
         return None;
     }
     fit_level(&[pairs[i].1, pairs[j].1], &[pairs[i].0, pairs[j].0])

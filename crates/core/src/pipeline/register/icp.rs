@@ -22,21 +22,14 @@ pub struct IcpReport {
     /// Change that ICP applied on top of the initial transform.
     pub correction_m: f64,
     pub correction_deg: f64,
-    /// Share of the scan's vertical stable surfaces (stems) within `OVERLAP_M` of the others'
-    /// after the transform, with agreeing normals, among those in the others' reach (within
-    /// `COMMON_M` of any of their stable surfaces): ground matches under any turn about the
+    /// Share of the scan's vertical stable surfaces (stems) within `icp_overlap_m` of the
+    /// others' after the transform, with agreeing normals, among those in the others' reach
+    /// (within `icp_reach_m` of any of their stable surfaces): ground matches under any turn about the
     /// vertical, stems only where the scans really meet; stems the others never saw say
     /// nothing either way.
     #[serde(default)]
     pub stem_overlap: f64,
 }
-
-/// How near a stem surface must come to another scan's to count as overlap (m).
-const OVERLAP_M: f64 = 0.05;
-/// A stem surface this near any of the others' stable surfaces is in their reach (m).
-const COMMON_M: f64 = 1.0;
-/// Fewer stem samples in reach than this cannot confirm an alignment.
-const MIN_COMMON: usize = 50;
 
 /// Surface samples with their normals, in single precision (local coordinates within a few
 /// hundred metres keep tens of micrometres; the samples are half what f64 would take, and
@@ -148,7 +141,7 @@ pub(crate) fn refine(
             last = rmse;
         }
     }
-    report.stem_overlap = stem_overlap(all_src, tgt, &index, &t);
+    report.stem_overlap = stem_overlap(all_src, tgt, &index, &t, p);
     let delta = t.compose(&inverse(&init));
     report.correction_deg = delta.angle_deg();
     report.correction_m = delta.translation.norm();
@@ -156,7 +149,14 @@ pub(crate) fn refine(
 }
 
 /// `IcpReport::stem_overlap` of `src` under `t`.
-fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> f64 {
+fn stem_overlap(
+    src: &Surface,
+    tgt: &Surface,
+    index: &Index,
+    t: &Similarity,
+    p: &RegisterParams,
+) -> f64 {
+    let (overlap, reach) = (p.icp_overlap_m, p.icp_reach_m);
     let (near, all) = (0..src.len())
         .into_par_iter()
         .filter(|&i| src.normals[i][2].abs() < 0.25)
@@ -167,13 +167,13 @@ fn stem_overlap(src: &Surface, tgt: &Surface, index: &Index, t: &Similarity) -> 
                 .dot(&tgt.normal(j as usize))
                 .abs()
                 > 0.8;
-            ((d2 as f64) <= COMMON_M * COMMON_M).then_some((
-                usize::from((d2 as f64) <= OVERLAP_M * OVERLAP_M && agree),
+            ((d2 as f64) <= reach * reach).then_some((
+                usize::from((d2 as f64) <= overlap * overlap && agree),
                 1usize,
             ))
         })
         .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
-    if all < MIN_COMMON {
+    if all < p.icp_min_common {
         0.0
     } else {
         near as f64 / all as f64

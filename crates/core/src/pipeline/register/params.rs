@@ -29,6 +29,19 @@ pub struct RegisterParams {
     /// poles or stumps, and round clumps of foliage in the crowns fit a dozen points as well as
     /// a far sphere does.
     pub target_max_height_m: f64,
+    /// Width of the range bands the scanner's angular density is measured in (m): the hits a
+    /// far target may expect are read from its band.
+    pub target_range_band_m: f64,
+    /// Fewest centre votes of a peak worth verifying: a quick scan's far target has few points
+    /// to vote (the fit then asks the inliers the scanner's density gives it).
+    pub target_min_votes: usize,
+    /// Largest inlier RMS of a target's fit, as a share of the inlier band
+    /// (`target_inlier_m`): a sphere's residuals gather at zero, clutter fills the band evenly
+    /// (RMS ≈ 0.58 of it).
+    pub target_max_band_rms: f64,
+    /// Vote peaks verified per scan, most votes first: a leafy plot's curved patches make
+    /// hundreds, and a sparse target's peak must still be among those verified.
+    pub target_max_peaks: usize,
     /// Two target constellations agree when their pairwise distances differ by less (m).
     pub match_tolerance_m: f64,
     /// QC pass/fail threshold on the target RMSE and the georeferencing check RMSE (m).
@@ -51,11 +64,20 @@ pub struct RegisterParams {
     pub icp_tolerance_m: f64,
     /// Surface variation λ₀/Σλ below which a patch is stable (ground, stem bark); foliage is above.
     pub icp_max_variation: f64,
-    /// QC: after ICP, a scan with less than this share of its stem surfaces within 5 cm of the
-    /// others' fails (a converged ICP can sit in a wrong minimum: the ground matches under any
+    /// QC: after ICP, a scan with less than this share of its stem surfaces within
+    /// `icp_overlap_m` of the others' fails (a converged ICP can sit in a wrong minimum: the ground matches under any
     /// turn about the vertical, the stems do not). Measured 0.53 for a right two-station
     /// alignment of real TLS, 0.00 for wrong ones.
     pub icp_min_stem_overlap: f64,
+    /// How near a stem surface must come to another scan's, after ICP, to count towards
+    /// `icp_min_stem_overlap` (m).
+    pub icp_overlap_m: f64,
+    /// A stem surface this near any of the other scans' stable surfaces is in their reach
+    /// (m); only those count in `icp_min_stem_overlap`, stems the others never saw say nothing.
+    pub icp_reach_m: f64,
+    /// Fewest stem samples in the others' reach for the stem overlap to confirm an alignment
+    /// (fewer give an overlap of 0).
+    pub icp_min_common: usize,
     /// Two stem maps agree when the stems' breast-height centres are this close after the
     /// motion (m): single-scan circle fits and each scan's own terrain differ by centimetres.
     pub stem_match_tolerance_m: f64,
@@ -69,6 +91,16 @@ pub struct RegisterParams {
     pub feature_radius_m: f64,
     /// One keypoint per voxel of this size (m).
     pub feature_keypoint_m: f64,
+    /// Nearest samples a keypoint normal is fitted to.
+    pub feature_normal_k: usize,
+    /// Most neighbours (within `feature_radius_m`) a descriptor histogram is built from.
+    pub feature_histogram_k: usize,
+    /// Fewest neighbours within `feature_radius_m` for a keypoint's descriptor to be worth
+    /// matching.
+    pub feature_min_neighbours: usize,
+    /// Two correspondences closer in plan than this fix a RANSAC draw's turn too loosely and
+    /// are not drawn together (m).
+    pub feature_min_span_m: f64,
     /// Most keypoints per scan (the most distinctive half is kept, at most this many).
     pub feature_keypoints: usize,
     /// RANSAC draws of two correspondences per scan.
@@ -98,6 +130,10 @@ impl Default for RegisterParams {
             target_expected_share: 0.5,
             target_least_points: 8,
             target_max_height_m: 3.0,
+            target_range_band_m: 2.0,
+            target_min_votes: 8,
+            target_max_band_rms: 0.45,
+            target_max_peaks: 2000,
             match_tolerance_m: 0.02,
             max_rmse_m: 0.01,
             target_agreement_m: 0.02,
@@ -106,6 +142,9 @@ impl Default for RegisterParams {
             icp_levels: 4,
             icp_max_iterations: 30,
             icp_min_stem_overlap: 0.2,
+            icp_overlap_m: 0.05,
+            icp_reach_m: 1.0,
+            icp_min_common: 50,
             icp_trim: 0.9,
             icp_tolerance_m: 1e-4,
             icp_max_variation: 0.02,
@@ -114,6 +153,10 @@ impl Default for RegisterParams {
             feature_voxel_m: 0.1,
             feature_radius_m: 0.5,
             feature_keypoint_m: 0.3,
+            feature_normal_k: 16,
+            feature_histogram_k: 40,
+            feature_min_neighbours: 8,
+            feature_min_span_m: 2.0,
             feature_keypoints: 20_000,
             feature_iterations: 400_000,
             feature_inlier_m: 0.3,
@@ -143,6 +186,14 @@ impl RegisterParams {
 
 impl RegisterParams {
     pub(crate) fn validate(&self, c: &mut Check) {
+        self.validate_targets(c);
+        self.validate_icp(c);
+        self.validate_stems_and_features(c);
+        self.validate_gcps(c);
+    }
+
+    /// Sphere detection, constellation matching and the target QC.
+    fn validate_targets(&self, c: &mut Check) {
         c.range("register.target_radius_m", self.target_radius_m, 0.005, 1.0);
         c.range(
             "register.target_radius_tol_m",
@@ -193,6 +244,34 @@ impl RegisterParams {
             0.0001,
             10.0,
         );
+        c.range(
+            "register.target_range_band_m",
+            self.target_range_band_m,
+            0.1,
+            100.0,
+        );
+        c.count(
+            "register.target_min_votes",
+            self.target_min_votes,
+            1,
+            1_000_000,
+        );
+        c.range(
+            "register.target_max_band_rms",
+            self.target_max_band_rms,
+            0.05,
+            1.0,
+        );
+        c.count(
+            "register.target_max_peaks",
+            self.target_max_peaks,
+            1,
+            10_000_000,
+        );
+    }
+
+    /// ICP and its stem-overlap QC.
+    fn validate_icp(&self, c: &mut Check) {
         c.range("register.icp_voxel_m", self.icp_voxel_m, 0.001, 2.0);
         c.range(
             "register.icp_max_distance_m",
@@ -221,6 +300,23 @@ impl RegisterParams {
             0.0,
             1.0,
         );
+        c.range("register.icp_overlap_m", self.icp_overlap_m, 0.001, 1.0);
+        c.range(
+            "register.icp_reach_m",
+            self.icp_reach_m,
+            self.icp_overlap_m,
+            100.0,
+        );
+        c.count(
+            "register.icp_min_common",
+            self.icp_min_common,
+            1,
+            100_000_000,
+        );
+    }
+
+    /// The marker-free ties: stem maps and surface descriptors.
+    fn validate_stems_and_features(&self, c: &mut Check) {
         c.range(
             "register.stem_match_tolerance_m",
             self.stem_match_tolerance_m,
@@ -265,6 +361,29 @@ impl RegisterParams {
             3,
             1_000_000,
         );
+        c.count("register.feature_normal_k", self.feature_normal_k, 3, 1000);
+        c.count(
+            "register.feature_histogram_k",
+            self.feature_histogram_k,
+            1,
+            10_000,
+        );
+        c.count(
+            "register.feature_min_neighbours",
+            self.feature_min_neighbours,
+            1,
+            self.feature_histogram_k,
+        );
+        c.range(
+            "register.feature_min_span_m",
+            self.feature_min_span_m,
+            0.0,
+            100.0,
+        );
+    }
+
+    /// Georeferencing from ground control points.
+    fn validate_gcps(&self, c: &mut Check) {
         c.range("register.gcp_gross_m", self.gcp_gross_m, 0.0001, 100.0);
     }
 }

@@ -4,6 +4,7 @@ use std::collections::HashMap;
 
 use nalgebra::Vector3;
 
+use super::params::RegisterParams;
 use super::targets;
 use crate::geometry::hash::FastHash;
 
@@ -40,8 +41,12 @@ pub(super) fn scanner_at(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<Vec
 }
 
 /// The scanner of a scan ([`scanner_at`]) with its angular density.
-pub(super) fn scanner(points: &[Vector3<f64>], o: Vector3<f64>) -> Option<targets::Scanner> {
+pub(super) fn scanner(
+    points: &[Vector3<f64>],
+    o: Vector3<f64>,
+    p: &RegisterParams,
+) -> Option<targets::Scanner> {
     let at = scanner_at(points, o)?;
-    let per_sr = targets::angular_density(points, &at)?;
+    let per_sr = targets::angular_density(points, &at, p.target_range_band_m)?;
     Some(targets::Scanner { at, per_sr })
 }

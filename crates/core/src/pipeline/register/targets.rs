@@ -33,12 +33,10 @@ pub struct Sphere {
 pub(crate) struct Scanner {
     /// Its position, in the points' frame.
     pub at: Vector3<f64>,
-    /// Points it recorded per steradian, per `BAND_M` of range (`angular_density`).
+    /// Points it recorded per steradian, per `target_range_band_m` of range
+    /// (`angular_density`).
     pub per_sr: Vec<f64>,
 }
-
-/// Width of the range bands of `Scanner::per_sr` (m).
-const BAND_M: f64 = 2.0;
 
 impl Scanner {
     /// Inliers a target at `c` needs: the share `p.target_expected_share` of the hits a sphere
@@ -47,7 +45,8 @@ impl Scanner {
     fn needs(&self, c: &Vector3<f64>, p: &RegisterParams) -> usize {
         let r = p.target_radius_m;
         let range = (c - self.at).norm().max(r);
-        let band = ((range / BAND_M) as usize).min(self.per_sr.len().saturating_sub(1));
+        let band =
+            ((range / p.target_range_band_m) as usize).min(self.per_sr.len().saturating_sub(1));
         let per_sr = self.per_sr.get(band).copied().unwrap_or(0.0);
         let expected = per_sr * std::f64::consts::PI * r * r / (range * range);
         ((p.target_expected_share * expected).ceil() as usize).clamp(
@@ -57,11 +56,15 @@ impl Scanner {
     }
 }
 
-/// Points per steradian a scanner at `at` recorded, per range band: the upper quartile of the
+/// Points per steradian a scanner at `at` recorded, per range band of `band_m`: the upper quartile of the
 /// counts in the band's non-empty 0.5° cells of the sphere of directions (cells partly covered,
 /// at silhouettes, fall below it; a full cell holds one point per beam, or fewer where the
 /// cloud was thinned in space). A band with fewer than 50 cells takes the nearer band's value.
-pub(crate) fn angular_density(points: &[Vector3<f64>], at: &Vector3<f64>) -> Option<Vec<f64>> {
+pub(crate) fn angular_density(
+    points: &[Vector3<f64>],
+    at: &Vector3<f64>,
+    band_m: f64,
+) -> Option<Vec<f64>> {
     let a = 0.5f64.to_radians();
     let mut cells: HashMap<(u32, i64, i64), u32, FastHash> = HashMap::with_hasher(FastHash);
     for q in points {
@@ -74,7 +77,7 @@ pub(crate) fn angular_density(points: &[Vector3<f64>], at: &Vector3<f64>) -> Opt
         let az = d.y.atan2(d.x);
         // Equal-area cells: azimuth cells widen with 1 / cos(elevation).
         let key = (
-            (range / BAND_M) as u32,
+            (range / band_m) as u32,
             (az * el.cos().max(0.05) / a).floor() as i64,
             (el / a).floor() as i64,
         );
@@ -121,7 +124,7 @@ pub(crate) fn detect(
             (curvature > 0.002).then(|| s.normal())
         })
         .collect();
-    let mut peaks = vote_peaks(&sample, &normals, r, FEWEST_VOTES);
+    let mut peaks = vote_peaks(&sample, &normals, r, p.target_min_votes, p.target_max_peaks);
     let voted = peaks.len();
     if let Some(s) = scanner {
         peaks.extend(range_seeds(&sample, &index, &s.at, p));
@@ -206,15 +209,6 @@ impl Floor {
     }
 }
 
-/// Fewest centre votes of a peak worth verifying: a quick scan's far target has few points to
-/// vote (the fit then asks the inliers `Scanner::needs`).
-const FEWEST_VOTES: usize = 8;
-/// Largest inlier RMS, as a share of the inlier band, of a target's fit.
-const MAX_BAND_RMS: f64 = 0.45;
-/// Vote peaks verified, most votes first: a leafy plot's curved patches make hundreds, and a
-/// sparse target's peak must still be among those verified.
-const MAX_PEAKS: usize = 2000;
-
 fn key(v: &Vector3<f64>, cell: f64) -> u64 {
     VoxelKey::of([v.x, v.y, v.z], cell).0
 }
@@ -265,12 +259,13 @@ fn range_seeds(
 }
 
 /// Vote cells (edge r/3) holding ≥ `min_votes` centre votes and more than any neighbour; each
-/// peak is the mean of the votes in its 3×3×3 block.
+/// peak is the mean of the votes in its 3×3×3 block; the `most` with the most votes kept.
 fn vote_peaks(
     sample: &[[f32; 3]],
     normals: &[Option<Vector3<f64>>],
     r: f64,
     min_votes: usize,
+    most: usize,
 ) -> Vec<Vector3<f64>> {
     let cell = r / 3.0;
     let mut votes: HashMap<u64, (Vector3<f64>, usize), FastHash> = HashMap::with_hasher(FastHash);
@@ -319,7 +314,7 @@ fn vote_peaks(
         }
     }
     peaks.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
-    peaks.into_iter().take(MAX_PEAKS).map(|p| p.2).collect()
+    peaks.into_iter().take(most).map(|p| p.2).collect()
 }
 
 /// The raw points within `radius` of each centre, in one pass: every centre is entered in the
@@ -422,7 +417,7 @@ fn verify(
         .sqrt();
     // A sphere's residuals gather at zero (range noise); clutter that happens to fit — twigs,
     // leaves, needles — fills the inlier band evenly (RMS ≈ band / √3 = 0.58 band).
-    if rmse > MAX_BAND_RMS * tol {
+    if rmse > p.target_max_band_rms * tol {
         return None;
     }
     Some(Sphere {
