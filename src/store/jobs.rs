@@ -400,7 +400,7 @@ impl Store {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{stores, tls_plot};
+    use super::super::tests::{stores, tick, tls_plot};
     use super::*;
 
     /// A claim as a worker that lost the job would still hold it.
@@ -418,6 +418,7 @@ mod tests {
             let s = &f.store;
             let plot = tls_plot(s, "queue").await;
             let a = s.create_job(&plot.id, None, None).await.unwrap();
+            tick().await;
             let b = s.create_job(&plot.id, None, Some("tok")).await.unwrap();
             assert_eq!(a.state, JobState::Queued, "{}", s.backend());
             assert_eq!((a.attempts, b.submitted_by.as_deref()), (0, Some("tok")));
@@ -560,6 +561,7 @@ mod tests {
             let (p1, p2) = (tls_plot(s, "one").await, tls_plot(s, "two").await);
             let mut ids = Vec::new();
             for p in [&p1, &p1, &p2] {
+                tick().await;
                 ids.push(
                     s.create_job(&p.id, Some(&serde_json::json!({"dbh": {}})), None)
                         .await

@@ -216,6 +216,12 @@ mod tests {
         s.insert_plot(&meta).await.expect("plot stored")
     }
 
+    /// Lets the clock move on: rows made one after the other in the same millisecond share a
+    /// creation time, and the lists order ties by a random id, so tests of order wait a tick.
+    pub(super) async fn tick() {
+        tokio::time::sleep(std::time::Duration::from_millis(3)).await;
+    }
+
     /// A plain TLS plot named `name`.
     pub(super) async fn tls_plot(s: &Store, name: &str) -> PlotRow {
         plot(

@@ -134,7 +134,7 @@ impl Store {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{plot, stores, tls_plot};
+    use super::super::tests::{plot, stores, tick, tls_plot};
     use super::*;
 
     #[tokio::test]
@@ -169,11 +169,13 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let a = tls_plot(s, "a").await;
+            tick().await;
             let b = plot(
                 s,
                 r#"{"name":"b","crs":"local","sensor":"ULS","forest_type":"tropical_dry"}"#,
             )
             .await;
+            tick().await;
             let c = tls_plot(s, "c").await;
             s.create_job(&a.id, None, None).await.unwrap();
             let all = |limit, offset| PlotFilter {

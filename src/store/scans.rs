@@ -80,7 +80,7 @@ impl Store {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{stores, tls_plot};
+    use super::super::tests::{stores, tick, tls_plot};
 
     #[tokio::test]
     async fn the_same_bytes_are_one_scan_per_plot() {
@@ -116,6 +116,7 @@ mod tests {
                 "{}: another plot may hold the same file",
                 s.backend()
             );
+            tick().await;
             s.insert_scan(&a.id, "bb22", "/d/4.laz", 50, 5, &info)
                 .await
                 .unwrap();
