@@ -692,7 +692,7 @@ fn load_plot(path: Option<PathBuf>) -> Result<PlotMeta> {
         Some(p) => std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?,
         None => br#"{"name":"plot","crs":"local","sensor":"TLS"}"#.to_vec(),
     };
-    Ok(PlotMeta::from_json(&bytes)?)
+    Ok(tlscarbon::app::plot_from_json(&bytes)?)
 }
 
 fn register(

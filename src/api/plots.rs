@@ -60,7 +60,7 @@ pub async fn create_plot(
     body: Bytes,
 ) -> ApiResult<(StatusCode, Json<Created>)> {
     caller.need(Role::Submit)?;
-    let meta = PlotMeta::from_json(&body)?;
+    let meta = crate::app::plot_from_json(&body)?;
     let row = st.store.insert_plot(&meta).await?;
     st.store
         .audit(
