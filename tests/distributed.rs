@@ -493,8 +493,15 @@ async fn a_tiled_plot_is_shared_by_two_workers_and_survives_a_kill() {
     for (a, b) in got.iter().zip(want) {
         let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
         let apart = (f(a, "x") - f(b, "x")).hypot(f(a, "y") - f(b, "y"));
-        assert!(apart <= 0.01, "{apart} m apart: {a} vs {b}");
-        assert!((f(a, "dbh_cm") - f(b, "dbh_cm")).abs() <= 0.2, "{a} vs {b}");
+        assert!(apart <= 0.001, "{apart} m apart: {a} vs {b}");
+        assert!((f(a, "dbh_cm") - f(b, "dbh_cm")).abs() <= 0.1, "{a} vs {b}");
+        let h = (f(a, "height_m") - f(b, "height_m")).abs();
+        assert!(
+            h <= 0.01 || (h.is_nan() && b["height_m"].is_null()),
+            "{a} vs {b}"
+        );
+        assert_eq!(a["biomass_route"], b["biomass_route"], "{a} vs {b}");
+        assert_eq!(a["qsm_status"], b["qsm_status"], "{a} vs {b}");
     }
     let mean = |s: &Value| s["carbon_mg_ha"]["mean"].as_f64().unwrap();
     eprintln!(
@@ -503,10 +510,9 @@ async fn a_tiled_plot_is_shared_by_two_workers_and_survives_a_kill() {
         mean(&stock),
         mean(&want_stock)
     );
-    // Tree models adapt to the point spacing each tile measures: their volumes, and so the
-    // stock, may differ slightly (tests/tiles.rs).
+    // Every tile is scaled to the plot's survey, as the whole plot is (tests/tiles.rs).
     assert!(
-        (mean(&stock) - mean(&want_stock)).abs() <= 0.002 * mean(&want_stock),
+        (mean(&stock) - mean(&want_stock)).abs() <= 0.001 * mean(&want_stock),
         "{stock} vs {want_stock}"
     );
     drop(workers);

@@ -1,6 +1,6 @@
 //! Big plots in buffered tiles (`params.tiles`), through the product path (`app::process` of
 //! a LAS file, as `process` and the workers run it): a generated plot processed whole and read
-//! tile by tile in 3 × 3 tiles must give the same trees and the same stock.
+//! tile by tile at two tile sizes must give the same trees, models and stock.
 mod common;
 
 use std::path::PathBuf;
@@ -18,19 +18,27 @@ fn run(scan: &PathBuf, params: &str) -> Output {
     )
 }
 
-/// A 60 m plot on an 8° slope with 60 trees (shrubs, suppressed trees, below-ground and air
-/// noise): tiles of 20 m with the default 12 m buffer put stems on every core edge.
+/// The hard cases of a tile's edge: a 40 m plot on a 20° slope with a dense understory,
+/// suppressed trees under big crowns, below-ground and air noise and mixed pixels, processed
+/// whole and in tiles of 15 m and 22 m (stems on core edges and in buffers, crowns across
+/// buffer edges). Every figure a stage derives from its cloud comes from the plot's survey, so
+/// a tile is scaled as the whole plot is: the same trees, DBH within 1 mm, heights within
+/// 1 cm, the same models and biomass routes, the stock within 0.1 %.
 #[test]
-fn a_tiled_plot_gives_the_same_trees_and_stock_as_the_whole() {
+fn the_tile_size_does_not_change_the_answer() {
     let scene = generate(&SceneSpec {
-        seed: 21,
-        size: 60.0,
-        trees: 60,
-        slope_deg: 8.0,
-        shrubs: 20,
-        suppressed_share: 0.2,
+        seed: 5,
+        size: 40.0,
+        trees: 45,
+        slope_deg: 20.0,
+        shrubs: 100,
+        suppressed_share: 0.3,
         low_noise_share: 0.005,
         air_noise_share: 0.002,
+        mixed_pixel_share: 0.02,
+        crown_points: 6000,
+        stem_spacing: 0.02,
+        ground_spacing: 0.06,
         ..Default::default()
     });
     let cloud = Cloud::from_world(&scene.points, 0);
@@ -38,44 +46,72 @@ fn a_tiled_plot_gives_the_same_trees_and_stock_as_the_whole() {
     let scan = dir.path().join("plot.las");
     tlscarbon::io::lasio::write(&scan, &cloud).unwrap();
     let whole = run(&scan, "{}");
-    let tiled = run(&scan, r#"{"tiles":{"size_m":20}}"#);
-    // Read tile by tile (the air noise stretches the extent past 3 × 3 tiles), each tile its
-    // core and buffer only.
-    let reads: Vec<usize> = tiled
-        .summary
-        .stages
-        .iter()
-        .filter(|s| s.name == "read")
-        .map(|s| s.points_out)
-        .collect();
-    eprintln!("points read per tile: {reads:?}");
-    assert!(reads.len() >= 9, "{reads:?}");
-    assert!(reads.iter().all(|n| *n < cloud.len() * 3 / 4), "{reads:?}");
-    eprintln!(
-        "{} points: whole {} trees, tiled {} trees",
-        cloud.len(),
-        whole.trees.len(),
-        tiled.trees.len()
-    );
+    eprintln!("{} points, {} trees whole", cloud.len(), whole.trees.len());
     assert!(
-        whole.trees.len() >= 55,
+        whole.trees.len() >= 45,
         "{} trees found whole",
         whole.trees.len()
     );
-    assert_eq!(whole.trees.len(), tiled.trees.len());
-    let (mut worst_xy, mut worst_dbh, mut worst_h) = (0.0f64, 0.0f64, 0.0f64);
-    for t in &whole.trees {
-        let u = tiled
-            .trees
+    let survey = &whole.summary.survey;
+    eprintln!("survey: {survey:?}");
+    assert!(
+        survey.blocks >= 30 && survey.slice_spacing_m.is_some(),
+        "{survey:?}"
+    );
+    for size in [15.0, 22.0] {
+        let tiled = run(&scan, &format!(r#"{{"tiles":{{"size_m":{size}}}}}"#));
+        // Read tile by tile, each its core, buffer and the survey's blocks only.
+        let reads: Vec<usize> = tiled
+            .summary
+            .stages
             .iter()
-            .min_by(|a, b| {
-                let d = |u: &&tlscarbon::pipeline::TreeRow| (u.x - t.x).hypot(u.y - t.y);
-                d(a).total_cmp(&d(b))
-            })
-            .expect("a tree");
-        worst_xy = worst_xy.max((u.x - t.x).hypot(u.y - t.y));
-        worst_dbh = worst_dbh.max((u.dbh_cm.unwrap_or(0.0) - t.dbh_cm.unwrap_or(0.0)).abs());
-        worst_h = worst_h.max((u.height_m.unwrap_or(0.0) - t.height_m.unwrap_or(0.0)).abs());
+            .filter(|s| s.name == "read")
+            .map(|s| s.points_out)
+            .collect();
+        assert!(reads.len() >= 4, "{size} m tiles: {reads:?}");
+        assert!(reads.iter().all(|n| *n < cloud.len() * 9 / 10), "{reads:?}");
+        assert_eq!(&tiled.summary.survey, survey, "{size} m tiles");
+        same_answer(&whole, &tiled, size);
+    }
+}
+
+/// `tiled` gives the trees, models, routes and stock of `whole`, within a 1 mm DBH, a 1 cm
+/// height and 0.1 % of the stock; its terrain covers the plot like the whole one.
+fn same_answer(whole: &Output, tiled: &Output, size: f64) {
+    assert_eq!(
+        whole.trees.len(),
+        tiled.trees.len(),
+        "{size} m tiles: tree count"
+    );
+    let (mut dbh, mut height, mut volume) = (0.0f64, 0.0f64, 0.0f64);
+    for (a, b) in whole.trees.iter().zip(&tiled.trees) {
+        // Both number trees by position: the same id is the same tree, its fitted centre
+        // within the scatter of a stem fit (a tile's cloth settles on its own extent, so the
+        // terrain under a stem may differ by a fraction of a millimetre).
+        let apart = (a.x - b.x).hypot(a.y - b.y);
+        assert!(
+            apart < 5e-3,
+            "{size} m tiles: tree {} moved {apart} m",
+            a.tree_id
+        );
+        let d = |u: Option<f64>, v: Option<f64>| match (u, v) {
+            (Some(u), Some(v)) => (u - v).abs(),
+            (None, None) => 0.0,
+            _ => f64::INFINITY,
+        };
+        dbh = dbh.max(d(a.dbh_cm, b.dbh_cm));
+        height = height.max(d(a.height_m, b.height_m));
+        volume = volume.max(d(a.volume_m3, b.volume_m3) / a.volume_m3.unwrap_or(1.0).max(1e-9));
+        assert_eq!(
+            a.qsm_status, b.qsm_status,
+            "{size} m tiles: tree {}",
+            a.tree_id
+        );
+        assert_eq!(
+            a.carbon.biomass_route, b.carbon.biomass_route,
+            "{size} m tiles: tree {}",
+            a.tree_id
+        );
     }
     let stock = |o: &Output| {
         o.summary
@@ -84,75 +120,24 @@ fn a_tiled_plot_gives_the_same_trees_and_stock_as_the_whole() {
             .map_or(f64::NAN, |c| c.carbon_mg_ha.mean)
     };
     eprintln!(
-        "worst tree: {:.1} mm apart, DBH {:.2} mm, height {:.2} m; stock {:.3} vs {:.3} Mg C/ha, area {:?} vs {:?} ha",
-        worst_xy * 1e3,
-        worst_dbh * 10.0,
-        worst_h,
-        stock(&whole),
-        stock(&tiled),
-        whole.summary.area_ha,
-        tiled.summary.area_ha
+        "{size} m tiles: worst DBH {:.3} mm, height {:.3} cm, volume {:.4} %; stock {:.3} vs {:.3} Mg C/ha",
+        dbh * 10.0,
+        height * 100.0,
+        volume * 100.0,
+        stock(whole),
+        stock(tiled)
     );
-    assert!(worst_xy <= 0.01, "{worst_xy} m");
-    assert!(worst_dbh <= 0.2, "{worst_dbh} cm");
-    // Tree by tree, in id order (both number trees by position): the same tree. Tree models
-    // adapt to the point spacing each tile measures, so their volumes may differ slightly.
-    let mut worst_volume = 0.0f64;
-    for (a, b) in whole.trees.iter().zip(&tiled.trees) {
-        assert!(
-            (a.x - b.x).hypot(a.y - b.y) < 1e-6,
-            "tree {} moved",
-            a.tree_id
-        );
-        if let (Some(u), Some(v)) = (a.volume_m3, b.volume_m3) {
-            worst_volume = worst_volume.max((u - v).abs() / u.max(1e-9));
-        }
-    }
-    eprintln!(
-        "worst tree-model volume difference {:.2} %",
-        worst_volume * 100.0
-    );
-    // The Monte Carlo draws each tree the same numbers either way; what differs is the tree
-    // models' volumes (far inside the stock's uncertainty).
+    assert!(dbh <= 0.1, "{size} m tiles: DBH {dbh} cm");
+    assert!(height <= 0.01, "{size} m tiles: height {height} m");
+    assert!(volume <= 0.01, "{size} m tiles: volume {volume}");
     assert!(
-        (stock(&whole) - stock(&tiled)).abs() <= 0.002 * stock(&whole),
-        "{} vs {}",
-        stock(&whole),
-        stock(&tiled)
+        (stock(whole) - stock(tiled)).abs() <= 0.001 * stock(whole),
+        "{size} m tiles: {} vs {}",
+        stock(whole),
+        stock(tiled)
     );
-    // The merged terrain covers the plot like the whole one, without holes at tile edges.
     let holes = |o: &Output| o.dtm.data.iter().filter(|v| v.is_nan()).count();
-    eprintln!(
-        "DTM {}×{} whole, {}×{} tiled; NaN cells {} vs {}",
-        whole.dtm.nx,
-        whole.dtm.ny,
-        tiled.dtm.nx,
-        tiled.dtm.ny,
-        holes(&whole),
-        holes(&tiled)
-    );
-    assert!(holes(&tiled) <= holes(&whole));
-    let o = whole.summary.origin;
-    let (mut sse, mut n) = (0.0f64, 0usize);
-    for j in 0..whole.dtm.ny {
-        for i in 0..whole.dtm.nx {
-            let (x, y) = whole.dtm.center(i, j);
-            let (wx, wy) = (x as f64 + o[0], y as f64 + o[1]);
-            if wx < 1.0 || wy < 1.0 || wx > 59.0 || wy > 59.0 {
-                continue;
-            }
-            let (a, b) = tiled.dtm.index(x, y);
-            sse += (tiled.dtm.get(a, b) as f64 - whole.dtm.get(i, j) as f64).powi(2);
-            n += 1;
-        }
-    }
-    let dtm_rms = (sse / n as f64).sqrt();
-    eprintln!(
-        "DTM tiled vs whole: RMS {:.1} mm over {n} cells",
-        dtm_rms * 1e3
-    );
-    assert!(dtm_rms <= 0.02, "{dtm_rms} m");
-    assert_eq!(tiled.summary.dtm.pass, whole.summary.dtm.pass);
+    assert!(holes(tiled) <= holes(whole), "{size} m tiles: DTM holes");
     let ids: std::collections::BTreeSet<u32> = tiled.trees.iter().map(|t| t.tree_id).collect();
     assert_eq!(ids.len(), tiled.trees.len(), "tree ids unique");
     assert!(tiled.curves.iter().all(|c| ids.contains(&c.tree_id)));

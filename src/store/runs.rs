@@ -451,6 +451,7 @@ mod tests {
                 dtm: Default::default(),
                 carbon: None,
                 registration: None,
+                survey: Default::default(),
                 input_points: 1000,
                 origin: [0.0, 0.0, 0.0],
                 stages: vec![

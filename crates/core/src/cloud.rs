@@ -285,15 +285,9 @@ impl Window {
     pub fn holds(&self, q: [f32; 3]) -> bool {
         q[0] >= self.lo[0] && q[0] < self.hi[0] && q[1] >= self.lo[1] && q[1] < self.hi[1]
     }
-
-    /// The world point `p` in the window's frame, if it lies in the box.
-    pub(crate) fn local(&self, p: &[f64; 3]) -> Option<[f32; 3]> {
-        let q = local(p, &self.origin);
-        self.holds(q).then_some(q)
-    }
 }
 
-fn local(p: &[f64; 3], o: &[f64; 3]) -> [f32; 3] {
+pub(crate) fn local(p: &[f64; 3], o: &[f64; 3]) -> [f32; 3] {
     [
         (p[0] - o[0]) as f32,
         (p[1] - o[1]) as f32,

@@ -14,6 +14,7 @@ use crate::io;
 use crate::pipeline::biomass::{self, PlotCarbon, WoodDensity};
 use crate::pipeline::inventory::{self, Obs, Validation};
 use crate::pipeline::register::{self, RegistrationReport};
+use crate::pipeline::survey;
 use crate::pipeline::tiles::{self, Tile};
 use crate::pipeline::{self, Output, Runner, StageMetrics, TreeRow};
 
@@ -103,6 +104,11 @@ pub struct Layout {
     pub points: usize,
     /// The share of the plot's plan extent that the largest tile reads (core and buffer).
     pub largest_share: f64,
+    /// The plot's survey blocks, from the same extent: every tile reads and measures them, so
+    /// every tile is scaled to the same figures as the whole plot.
+    pub blocks: Vec<survey::Block>,
+    /// The plot's plan extent (local m, lower-left and upper-right).
+    pub extent: ([f32; 2], [f32; 2]),
 }
 
 impl Layout {
@@ -171,6 +177,8 @@ pub fn layout_of(infos: &[io::lasio::ScanInfo], plan: &RunPlan) -> Option<Layout
         tiles,
         points: infos.iter().map(|i| i.point_count as usize).sum(),
         largest_share: (largest / area).min(1.0),
+        blocks: survey::blocks(lo, hi, &plan.params.survey),
+        extent: (lo, hi),
     })
 }
 
@@ -188,9 +196,38 @@ pub fn tile(
     let span = tracing::info_span!("tile", tile = k, of = layout.tiles.len());
     let _in = span.enter();
     let p = &plan.params;
-    let window = tile.window(layout.origin, p.tiles.buffer_m as f32);
+    let mut buffer = p.tiles.buffer_m;
+    loop {
+        let Some(part) = tile_with(scans, layout, &tile, buffer, plan, run, max_points)? else {
+            return Ok(None);
+        };
+        match p
+            .tiles
+            .wider(&part, &tile, layout.origin, buffer, layout.extent)
+        {
+            Some(b) => buffer = b,
+            None => return Ok(Some(part)),
+        }
+    }
+}
+
+/// [`tile`] read with a `buffer` (m).
+fn tile_with(
+    scans: &[PathBuf],
+    layout: &Layout,
+    tile: &Tile,
+    buffer: f64,
+    plan: &RunPlan,
+    run: &mut Runner,
+    max_points: u64,
+) -> Result<Option<tiles::Part>> {
+    let p = &plan.params;
+    let window = tile.window(layout.origin, buffer as f32);
+    // One pass over the files reads the tile and the plot's survey blocks.
+    let mut windows = vec![window];
+    windows.extend(layout.blocks.iter().map(|b| b.window(layout.origin)));
     let (cloud, _) = run.read(|| {
-        let c = io::read_window(scans, max_points, p.segment.export_points, &window)?;
+        let c = io::read_window(scans, max_points, p.segment.export_points, &windows)?;
         let m = ReadMetrics {
             scans: scans.len(),
             points: c.len(),
@@ -200,7 +237,14 @@ pub fn tile(
     if !cloud.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
         return Ok(None);
     }
-    pipeline::analyse(cloud, plan, run).map(Some)
+    let survey = survey::measure(&cloud, &layout.blocks, p);
+    let inside: Vec<bool> = cloud.xyz.iter().map(|q| window.holds(*q)).collect();
+    let cloud = if inside.iter().all(|k| *k) {
+        cloud
+    } else {
+        cloud.select(&inside)
+    };
+    pipeline::analyse(cloud, plan, &survey, run).map(Some)
 }
 
 /// Registers the scans only: the merged cloud (scan id per point) and the QC report.

@@ -13,7 +13,7 @@ use std::path::Path;
 use las::Reader;
 use serde::{Deserialize, Serialize};
 
-use crate::cloud::{Cloud, Window};
+use crate::cloud::{Cloud, Window, local};
 use crate::error::{Error, Result};
 
 const CHUNK: u64 = 1 << 20;
@@ -462,32 +462,36 @@ pub fn read_from<R: Read + Seek + Send + Sync + 'static>(
     read_in(r, scan, max_points, attrs, None)
 }
 
-/// The points of the file at `path` inside `window`, in its frame: what one tile reads. The
-/// file is streamed in chunks, so memory follows the window's points, not the file's; a file
-/// with none of them gives an empty cloud. `max_points` bounds the points kept.
+/// The points of the file at `path` inside any of `windows` (one frame, the first's), in that
+/// frame: what one tile reads, its core and buffer and the plot's survey blocks. The file is
+/// streamed in chunks, so memory follows the windows' points, not the file's; a file with none
+/// of them gives an empty cloud. `max_points` bounds the points kept.
 pub fn read_window(
     path: &Path,
     scan: u16,
     max_points: u64,
     attrs: bool,
-    window: &Window,
+    windows: &[Window],
 ) -> Result<Cloud> {
+    if windows.is_empty() {
+        return Err(Error::invalid("no window to read"));
+    }
     let file =
         std::fs::File::open(path).map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
-    read_in(BufReader::new(file), scan, max_points, attrs, Some(window)).map_err(|e| match e {
+    read_in(BufReader::new(file), scan, max_points, attrs, Some(windows)).map_err(|e| match e {
         Error::Format(m) => Error::Format(format!("{}: {m}", path.display())),
         other => other,
     })
 }
 
-/// Reads the checked file's points (those in `window` when given) into a cloud, refusing
-/// more than `max_points`.
+/// Reads the checked file's points (those in `window` when given, a non-empty set of boxes in
+/// one frame) into a cloud, refusing more than `max_points`.
 fn read_in<R: Read + Seek + Send + Sync + 'static>(
     mut r: R,
     scan: u16,
     max_points: u64,
     attrs: bool,
-    window: Option<&Window>,
+    window: Option<&[Window]>,
 ) -> Result<Cloud> {
     let checked = check(&mut r)?;
     if window.is_none() && checked.count > max_points {
@@ -500,9 +504,10 @@ fn read_in<R: Read + Seek + Send + Sync + 'static>(
     let mut reader = Reader::new(r)?;
     let h = reader.header();
     let b = h.bounds();
-    let origin = window.map_or([b.min.x.floor(), b.min.y.floor(), b.min.z.floor()], |w| {
-        w.origin
-    });
+    let origin = match window.and_then(|w| w.first()) {
+        Some(w) => w.origin,
+        None => [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()],
+    };
     let mut cloud = Cloud::with_origin(origin);
     if window.is_none() {
         // The count passed the checks above, so it is bounded by the file's bytes.
@@ -540,12 +545,12 @@ fn read_in<R: Read + Seek + Send + Sync + 'static>(
     Ok(reanchored(cloud, origin, scan))
 }
 
-/// Appends a chunk's points to `cloud`: all of them, or those inside `window` (in its frame,
-/// with `keep` marking which).
+/// Appends a chunk's points to `cloud`: all of them, or those inside any box of `window` (in
+/// the cloud's frame, with `keep` marking which).
 fn append(
     cloud: &mut Cloud,
     buf: &las::PointData,
-    window: Option<&Window>,
+    window: Option<&[Window]>,
     keep: &mut Vec<bool>,
     scan: u16,
 ) {
@@ -559,9 +564,10 @@ fn append(
         Some(w) => {
             keep.clear();
             for (((x, y), z), c) in points {
-                let q = w.local(&[x, y, z]);
-                keep.push(q.is_some());
-                if let Some(q) = q {
+                let q = local(&[x, y, z], &cloud.origin);
+                let inside = w.iter().any(|w| w.holds(q));
+                keep.push(inside);
+                if inside {
                     cloud.xyz.push(q);
                     cloud.scan.push(scan);
                     cloud.class.push(c);
@@ -792,13 +798,22 @@ mod tests {
         };
         let keep: Vec<bool> = whole.xyz.iter().map(|q| w.holds(*q)).collect();
         let want = whole.select(&keep);
-        let got = read_window(&path, 0, u64::MAX, true, &w).unwrap();
+        let got = read_window(&path, 0, u64::MAX, true, std::slice::from_ref(&w)).unwrap();
         assert!(want.len() > 500 && want.len() < 2500, "{}", want.len());
         assert_eq!(got.origin, want.origin);
         assert_eq!(got.xyz, want.xyz);
         assert_eq!(got.attrs, want.attrs);
         // The budget bounds the points kept, not the file's.
-        assert!(read_window(&path, 0, want.len() as u64, true, &w).is_ok());
-        assert!(read_window(&path, 0, want.len() as u64 - 1, true, &w).is_err());
+        assert!(read_window(&path, 0, want.len() as u64, true, std::slice::from_ref(&w)).is_ok());
+        assert!(
+            read_window(
+                &path,
+                0,
+                want.len() as u64 - 1,
+                true,
+                std::slice::from_ref(&w)
+            )
+            .is_err()
+        );
     }
 }

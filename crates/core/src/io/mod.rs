@@ -159,15 +159,17 @@ pub(crate) fn read_scans(
     all.ok_or_else(|| Error::invalid("no scans given"))
 }
 
-/// The points of several LAS/LAZ scans inside `window`, in its frame (one tile of a plot),
-/// streamed, so memory follows the window, not the files.
+/// The points of several LAS/LAZ scans inside any of `windows` (one frame), in that frame
+/// (one tile of a plot and the survey's blocks), streamed, so memory follows the windows, not
+/// the files.
 pub(crate) fn read_window(
     paths: &[impl AsRef<Path>],
     max_points: u64,
     attrs: bool,
-    window: &Window,
+    windows: &[Window],
 ) -> Result<Cloud> {
-    let mut all = Cloud::with_origin(window.origin);
+    let origin = windows.first().map(|w| w.origin).unwrap_or_default();
+    let mut all = Cloud::with_origin(origin);
     for (i, p) in paths.iter().enumerate() {
         let left = max_points.saturating_sub(all.len() as u64);
         let path = p.as_ref();
@@ -178,7 +180,7 @@ pub(crate) fn read_window(
                 path.display()
             )));
         }
-        let c = lasio::read_window(path, scan, left, attrs, window)?;
+        let c = lasio::read_window(path, scan, left, attrs, windows)?;
         all.append(&c);
         if all.len() as u64 > max_points {
             return Err(Error::Format(format!(

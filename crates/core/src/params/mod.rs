@@ -27,6 +27,7 @@ pub use crate::pipeline::qsm::QsmParams;
 pub use crate::pipeline::register::params::RegisterParams;
 pub use crate::pipeline::segment::SegmentParams;
 pub use crate::pipeline::stems::StemParams;
+pub use crate::pipeline::survey::SurveyParams;
 pub use crate::pipeline::tiles::TileParams;
 pub use check::Check;
 pub use provenance::{Provenance, VERSION};
@@ -50,6 +51,8 @@ pub struct Params {
     pub register: RegisterParams,
     /// Cutting big plots into buffered tiles.
     pub tiles: TileParams,
+    /// Where the plot's data-derived figures are measured, once for the whole plot.
+    pub survey: SurveyParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -106,6 +109,7 @@ impl Params {
         self.matching.validate(&mut c);
         self.register.validate(&mut c);
         self.tiles.validate(&mut c);
+        self.survey.validate(&mut c);
         c.finish("params")
     }
 }

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::noise::{NoiseMetrics, NoiseParams};
 use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
+use super::survey::Survey;
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::geometry::Index;
@@ -153,15 +154,18 @@ impl StrictFilter {
     }
 }
 
-fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
+pub(crate) fn mean_distance(nn: &[(u32, f32)], k: usize) -> f64 {
     let used = &nn[1.min(nn.len())..nn.len().min(k + 1)];
     used.iter().map(|(_, d2)| (*d2 as f64).sqrt()).sum::<f64>() / used.len().max(1) as f64
 }
 
+/// Cleans `cloud`: subsampling, noise, then the strict filter, whose radii and limits come
+/// from the plot's `survey` (the cloud's own figures where the survey has none).
 pub fn run(
     cloud: Cloud,
     p: &CleanParams,
     noise_p: &NoiseParams,
+    survey: &Survey,
 ) -> Result<(Cleaned, CleanMetrics)> {
     let mut m = CleanMetrics {
         input_points: cloud.len(),
@@ -174,19 +178,30 @@ pub fn run(
         c = min_distance(&c, p.min_distance_m);
     }
     m.after_min_distance = c.len();
-    let spacing = crate::geometry::sampled_spacing(&c.xyz, 2.0);
-    let (c, noise, nm) = super::noise::split(c, noise_p, spacing);
+    let spacing = survey
+        .spacing_m
+        .unwrap_or_else(|| crate::geometry::sampled_spacing(&c.xyz, 2.0));
+    let (c, noise, nm) = super::noise::split(c, noise_p, spacing, survey.points_per_m2);
     m.noise = nm;
     let index = Index::new(&c.xyz);
     let mut strict = StrictFilter::default();
     if let Some(idx) = &index {
-        m.spacing_m = crate::geometry::spacing(&c.xyz, idx, p.spacing_sample);
+        m.spacing_m = survey
+            .spacing_m
+            .unwrap_or_else(|| crate::geometry::spacing(&c.xyz, idx, p.spacing_sample));
         m.isolated_radius_used_m =
             (p.isolated_radius_m as f32).max(p.isolated_spacing_factor as f32 * m.spacing_m);
         if p.isolated_radius_m > 0.0 && p.isolated_min_neighbours > 0 {
             strict.isolated = Some((m.isolated_radius_used_m, p.isolated_min_neighbours));
         }
-        if p.sor_k > 0 && p.sor_sigma > 0.0 {
+        if let (Some(mu), Some(sd), true) = (
+            survey.sor_mean_m,
+            survey.sor_sd_m,
+            p.sor_k > 0 && p.sor_sigma > 0.0,
+        ) {
+            m.sor_limit_m = mu + p.sor_sigma * sd;
+            strict.sor = Some((p.sor_k, m.sor_limit_m));
+        } else if p.sor_k > 0 && p.sor_sigma > 0.0 {
             let step = (c.len() / p.sor_sample.max(1)).max(1);
             let d: Vec<f64> = (0..c.len())
                 .step_by(step)
@@ -368,12 +383,12 @@ impl Stage for CleanStage {
         output: "the cleaned cloud, its index and noise points",
         merge: Merge::ByCore,
     };
-    type Params<'a> = (&'a CleanParams, &'a NoiseParams);
+    type Params<'a> = (&'a CleanParams, &'a NoiseParams, &'a Survey);
     type Input<'a> = Cloud;
     type Output = Cleaned;
     type Metrics = CleanMetrics;
-    fn run(cloud: Cloud, (p, noise): Self::Params<'_>) -> Result<(Cleaned, CleanMetrics)> {
-        run(cloud, p, noise)
+    fn run(cloud: Cloud, (p, noise, s): Self::Params<'_>) -> Result<(Cleaned, CleanMetrics)> {
+        run(cloud, p, noise, s)
     }
 }
 
@@ -440,6 +455,7 @@ mod tests {
                 ..Default::default()
             },
             &quiet,
+            &Survey::default(),
         )
         .unwrap();
         let idx = cleaned.index.as_ref().unwrap();

@@ -19,6 +19,7 @@ pub mod runner;
 pub mod segment;
 pub mod stage;
 pub mod stems;
+pub mod survey;
 pub mod tiles;
 pub mod tree_models;
 
@@ -87,19 +88,31 @@ pub fn run(
     };
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
+    let survey = tracing::info_span!("survey").in_scope(|| survey::of_cloud(&cloud, p));
     let part = if tiles.is_empty() {
-        analyse(cloud, plan, run)?
+        analyse(cloud, plan, &survey, run)?
     } else {
         let mut parts = Vec::with_capacity(tiles.len());
+        let extent = cloud.bounds().map_or(([0.0; 2], [0.0; 2]), |(lo, hi)| {
+            ([lo[0], lo[1]], [hi[0], hi[1]])
+        });
         for (k, tile) in tiles.iter().enumerate() {
-            let piece = tiles::cut(&cloud, tile, &p.tiles);
-            if !piece.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
-                // Nothing of the plot in this core (an irregular outline): no tile to run.
-                continue;
-            }
-            let part = tracing::info_span!("tile", tile = k, of = tiles.len())
-                .in_scope(|| analyse(piece, plan, run))?;
-            parts.push((*tile, part));
+            let span = tracing::info_span!("tile", tile = k, of = tiles.len());
+            let _in = span.enter();
+            let mut buffer = p.tiles.buffer_m;
+            let part = loop {
+                let piece = tiles::cut(&cloud, tile, buffer);
+                if !piece.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
+                    // Nothing of the plot in this core (an irregular outline): no tile to run.
+                    break None;
+                }
+                let part = analyse(piece, plan, &survey, run)?;
+                match p.tiles.wider(&part, tile, origin, buffer, extent) {
+                    Some(b) => buffer = b,
+                    None => break Some(part),
+                }
+            };
+            parts.extend(part.map(|part| (*tile, part)));
         }
         drop(cloud);
         tiles::merge(parts, origin, &p.tiles)
@@ -148,6 +161,7 @@ pub(crate) fn finish(
         dtm: part.qc.clone(),
         carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
+        survey: std::mem::take(&mut part.survey),
         input_points: n_in,
         origin,
         stages: std::mem::take(&mut run.stages),
@@ -215,12 +229,18 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
     }
 }
 
-/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile.
-pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<tiles::Part> {
+/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile, each
+/// scaled to the plot's `survey`.
+pub(crate) fn analyse(
+    cloud: Cloud,
+    plan: &RunPlan,
+    survey: &survey::Survey,
+    run: &mut Runner,
+) -> Result<tiles::Part> {
     let p = &plan.params;
     let n_in = cloud.len();
     run.enter(Scope::Tile);
-    let (cleaned, _) = run.run::<CleanStage>(cloud, (&p.clean, &p.noise), n_in)?;
+    let (cleaned, _) = run.run::<CleanStage>(cloud, (&p.clean, &p.noise, survey), n_in)?;
     let clean::Cleaned {
         cloud,
         strict,
@@ -228,10 +248,10 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         noise,
     } = cleaned;
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
-    let (g, gm) = run.run::<GroundStage>(&cloud, &p.ground, cloud.len())?;
+    let (g, gm) = run.run::<GroundStage>(&cloud, (&p.ground, survey), cloud.len())?;
     let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
     let input = (&cloud, &g.hag[..], &index, &strict);
-    let (cands, sm) = run.run::<StemsStage>(input, &p.stems, cloud.len())?;
+    let (cands, sm) = run.run::<StemsStage>(input, (&p.stems, survey), cloud.len())?;
     let input = (&cands[..], &cloud, &g, &index, sm.spacing_m);
     let (mut stems, dm) = run.run::<DbhStage>(input, (&p.dbh, &p.stems), cands.len())?;
     drop(cands);
@@ -274,6 +294,7 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
     } else {
         Vec::new()
     };
+    let reach = members.iter().map(|ids| plan_box(&cloud, ids)).collect();
     drop(members);
     let (trees, curves, qsm) =
         output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
@@ -293,7 +314,30 @@ pub(crate) fn analyse(cloud: Cloud, plan: &RunPlan, run: &mut Runner) -> Result<
         hull: g.ground_hull,
         band_points,
         crashed: dm.crashed,
+        survey: survey.clone(),
+        reach,
     })
+}
+
+/// The plan box of the points `ids` of `cloud` (min x, min y, max x, max y).
+fn plan_box(cloud: &Cloud, ids: &[u32]) -> [f32; 4] {
+    ids.iter().fold(
+        [
+            f32::INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NEG_INFINITY,
+        ],
+        |b, &i| {
+            let q = cloud.xyz[i as usize];
+            [
+                b[0].min(q[0]),
+                b[1].min(q[1]),
+                b[2].max(q[0]),
+                b[3].max(q[1]),
+            ]
+        },
+    )
 }
 
 #[cfg(test)]

@@ -137,8 +137,14 @@ pub struct NoiseMetrics {
 }
 
 /// Splits off the noise: the kept cloud, and the removed points classified 7 (low) or 18
-/// (air). `spacing` is the cloud's point spacing (m).
-pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, NoiseMetrics) {
+/// (air). `spacing` is the plot's point spacing (m), `density` its points per m² of plan (the
+/// cloud's own over its extent when `None`).
+pub fn split(
+    cloud: Cloud,
+    p: &NoiseParams,
+    spacing: f32,
+    density: Option<f64>,
+) -> (Cloud, Cloud, NoiseMetrics) {
     let mut m = NoiseMetrics::default();
     let mut label = vec![class::NEVER; cloud.len()];
     if p.air {
@@ -151,7 +157,7 @@ pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, Nois
         }
     }
     if p.low {
-        let (low, cell, raised) = low_points(&cloud, &label, p);
+        let (low, cell, raised) = low_points(&cloud, &label, p, density);
         m.low_cell_used_m = cell;
         m.raised_floors = raised;
         for (l, is_low) in label.iter_mut().zip(low) {
@@ -183,12 +189,18 @@ pub fn split(cloud: Cloud, p: &NoiseParams, spacing: f32) -> (Cloud, Cloud, Nois
 /// pit) is its own reference. Points more than `low_threshold_m` plus twice the neighbours'
 /// scatter about their surface below the reference are low. Returns the mask, the column edge and the columns
 /// taken for noise clusters.
-fn low_points(cloud: &Cloud, label: &[u8], p: &NoiseParams) -> (Vec<bool>, f32, usize) {
+fn low_points(
+    cloud: &Cloud,
+    label: &[u8],
+    p: &NoiseParams,
+    density: Option<f64>,
+) -> (Vec<bool>, f32, usize) {
     let Some((lo, hi)) = cloud.bounds() else {
         return (Vec::new(), 0.0, 0);
     };
     let area = ((hi[0] - lo[0]) as f64 * (hi[1] - lo[1]) as f64).max(1.0);
-    let cell = p.low_cell_m.max(2.0 / (cloud.len() as f64 / area).sqrt()) as f32;
+    let density = density.unwrap_or(cloud.len() as f64 / area);
+    let cell = p.low_cell_m.max(2.0 / density.sqrt()) as f32;
     let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
     let columns = columns(cloud, label, &grid);
     let floors: Vec<Option<[f32; 3]>> = columns
@@ -492,6 +504,7 @@ mod tests {
                 ..Default::default()
             },
             0.05,
+            None,
         );
         // Every stray point and the cluster go, but for strays beside the pit's rim, where
         // "0.8 m below the rim" is the pit's own floor.

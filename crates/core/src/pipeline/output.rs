@@ -140,6 +140,9 @@ pub struct PlotSummary {
     pub carbon: Option<PlotCarbon>,
     /// QC of the scan registration, when the plot asked for one.
     pub registration: Option<register::RegistrationReport>,
+    /// The plot's data-derived figures every stage (and every tile) was scaled to.
+    #[serde(default)]
+    pub survey: crate::pipeline::survey::Survey,
     /// Points read from the scans.
     pub input_points: usize,
     /// World coordinates of the cloud's local origin (m).

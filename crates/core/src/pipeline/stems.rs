@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::clean::StrictFilter;
 use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
+use super::survey::Survey;
 use crate::cloud::Cloud;
 use crate::geometry::{Index, Shape};
 use crate::params::check::Check;
@@ -152,13 +153,15 @@ impl StageMetrics for StemMetrics {
     }
 }
 
-/// Only slice points that pass the strict cleaning filter are used.
+/// Only slice points that pass the strict cleaning filter are used. `spacing` is the plot's
+/// slice spacing (m), when surveyed; else the slice's own is measured.
 pub(crate) fn detect(
     cloud: &Cloud,
     hag: &[f32],
     full: &Index,
     strict: &StrictFilter,
     p: &StemParams,
+    spacing: Option<f32>,
 ) -> (Vec<Candidate>, StemMetrics) {
     let mut m = StemMetrics::default();
     let (lo, hi) = (p.slice_min_m as f32, p.slice_max_m as f32);
@@ -170,7 +173,7 @@ pub(crate) fn detect(
     }
     let xyz = &cloud.xyz;
     // The spacing scales the feature radius, so it comes first.
-    m.spacing_m = slice_spacing(xyz, &slice, full, strict);
+    m.spacing_m = spacing.unwrap_or_else(|| slice_spacing(xyz, &slice, full, strict));
     let r = (p.feature_radius_m as f32).max(p.feature_spacing_factor as f32 * m.spacing_m);
     m.feature_radius_used_m = r;
     m.cluster_eps_used_m =
@@ -441,16 +444,16 @@ impl Stage for StemsStage {
         output: "stem candidates (clusters of the stem slice)",
         merge: Merge::Internal,
     };
-    type Params<'a> = &'a StemParams;
+    type Params<'a> = (&'a StemParams, &'a Survey);
     /// The cloud, its heights above ground, its index and the strict filter of cleaning.
     type Input<'a> = (&'a Cloud, &'a [f32], &'a Index, &'a StrictFilter);
     type Output = Vec<Candidate>;
     type Metrics = StemMetrics;
     fn run(
         (cloud, hag, index, strict): Self::Input<'_>,
-        p: &StemParams,
+        (p, survey): Self::Params<'_>,
     ) -> crate::error::Result<(Vec<Candidate>, StemMetrics)> {
-        Ok(detect(cloud, hag, index, strict, p))
+        Ok(detect(cloud, hag, index, strict, p, survey.slice_spacing_m))
     }
 }
 

@@ -13,6 +13,7 @@ use spade::{DelaunayTriangulation, FloatTriangulation, HasPosition, Point2};
 
 use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
+use super::survey::Survey;
 use crate::cloud::{Cloud, class};
 use crate::error::{Error, Result};
 use crate::geometry::raster::Raster;
@@ -249,7 +250,9 @@ pub struct GroundMetrics {
 
 /// The ground stage: ground points (the input's class or a filter's), the DTM under them,
 /// its QC, heights above ground, the DSM and CHM, and the ground points' hull.
-pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
+/// Ground, terrain and canopy of `cloud`; `auto` chooses its filter by the plot's `survey`
+/// (the cloud's own sampling where the survey has none).
+pub fn run(cloud: &Cloud, p: &GroundParams, survey: &Survey) -> Result<(Ground, GroundMetrics)> {
     let (lo, hi) = cloud
         .bounds()
         .ok_or_else(|| Error::stage("ground", "empty cloud"))?;
@@ -257,7 +260,15 @@ pub fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
     let mut metrics = GroundMetrics::default();
     let use_input = use_input(cloud, p)?;
     let mut dtm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], p.dtm_cell_m as f32);
-    let is_ground = classify(cloud, p, (lo, hi), use_input, &mut dtm, &mut metrics);
+    let is_ground = classify(
+        cloud,
+        p,
+        (lo, hi),
+        use_input,
+        survey,
+        &mut dtm,
+        &mut metrics,
+    );
     metrics.ground_points = is_ground.iter().filter(|g| **g).count();
     if metrics.ground_points == 0 {
         return Err(Error::stage("ground", "no ground points found"));
@@ -334,10 +345,11 @@ fn classify(
     p: &GroundParams,
     (lo, hi): ([f32; 3], [f32; 3]),
     use_input: bool,
+    survey: &Survey,
     dtm: &mut Raster,
     metrics: &mut GroundMetrics,
 ) -> Vec<bool> {
-    let computed = filter(cloud, p, lo, hi, metrics);
+    let computed = filter(cloud, p, lo, hi, survey, metrics);
     let mut is_ground = if use_input {
         // Checked against the filter: the input's classification may be wrong.
         let mut own = dtm.clone();
@@ -404,11 +416,13 @@ fn filter(
     p: &GroundParams,
     lo: [f32; 3],
     hi: [f32; 3],
+    survey: &Survey,
     m: &mut GroundMetrics,
 ) -> Vec<bool> {
     let t = p.class_threshold_m as f32;
+    let density = || survey.column_points.unwrap_or_else(|| dense(cloud, lo, hi));
     let (filter, auto) = match &p.filter {
-        GroundFilter::Auto(a) if dense(cloud, lo, hi) >= a.dense_points_per_column => {
+        GroundFilter::Auto(a) if density() >= a.dense_points_per_column => {
             (GroundFilter::Csf(a.csf.clone()), "auto:")
         }
         GroundFilter::Auto(a) => (GroundFilter::Ptd(a.ptd.clone()), "auto:"),
@@ -776,11 +790,11 @@ impl Stage for GroundStage {
         output: "ground classes, DTM/DSM/CHM, heights above ground, terrain QC",
         merge: Merge::ByCore,
     };
-    type Params<'a> = &'a GroundParams;
+    type Params<'a> = (&'a GroundParams, &'a Survey);
     type Input<'a> = &'a Cloud;
     type Output = Ground;
     type Metrics = GroundMetrics;
-    fn run(cloud: &Cloud, p: &GroundParams) -> Result<(Ground, GroundMetrics)> {
-        run(cloud, p)
+    fn run(cloud: &Cloud, (p, s): Self::Params<'_>) -> Result<(Ground, GroundMetrics)> {
+        run(cloud, p, s)
     }
 }

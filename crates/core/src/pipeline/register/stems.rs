@@ -9,6 +9,7 @@ use super::matching::{self, Match};
 use super::rigid::Similarity;
 use crate::cloud::Cloud;
 use crate::params::Params;
+use crate::pipeline::survey::Survey;
 use crate::pipeline::{clean, dbh, ground, stems};
 
 /// One scan's stems: breast-height centres in the registration's working frame and diameters.
@@ -24,17 +25,17 @@ pub(crate) struct StemMap {
 pub(crate) fn stem_map(mut scan: Cloud, p: &Params) -> StemMap {
     // Its intensity and colour would only be averaged by the subsampling and dropped.
     scan.attrs = Default::default();
-    let Ok((cleaned, _)) = clean::run(scan, &p.clean, &p.noise) else {
+    let Ok((cleaned, _)) = clean::run(scan, &p.clean, &p.noise, &Survey::default()) else {
         return StemMap::default();
     };
     let Some(index) = cleaned.index.as_ref() else {
         return StemMap::default();
     };
     let cloud = &cleaned.cloud;
-    let Ok((g, _)) = ground::run(cloud, &p.ground) else {
+    let Ok((g, _)) = ground::run(cloud, &p.ground, &Survey::default()) else {
         return StemMap::default();
     };
-    let (cands, sm) = stems::detect(cloud, &g.hag, index, &cleaned.strict, &p.stems);
+    let (cands, sm) = stems::detect(cloud, &g.hag, index, &cleaned.strict, &p.stems, None);
     let ctx = dbh::Context::new(cloud, &g, index, (&p.dbh, &p.stems), sm.spacing_m);
     let (found, _) = dbh::fit_all(&cands, &ctx);
     let mut map = StemMap::default();

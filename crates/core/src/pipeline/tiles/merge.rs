@@ -33,6 +33,12 @@ pub struct Part {
     pub(crate) band_points: usize,
     /// Stems whose fit crashed.
     pub(crate) crashed: usize,
+    /// The plot's survey the part was scaled to (every tile's is the plot's).
+    pub(crate) survey: crate::pipeline::survey::Survey,
+    /// Per tree (in id order): the plan box of its points, local m (min x, min y, max x, max
+    /// y). Read where the tile is run, to see whether a tree reaches its side; not sent on.
+    #[serde(skip)]
+    pub(crate) reach: Vec<[f32; 4]>,
 }
 
 /// The plot from its tiles' parts: trees kept by the tile whose core holds their stem (a tree
@@ -149,6 +155,8 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         hull: Vec::new(),
         band_points: 0,
         crashed: 0,
+        survey: first.map(|p| p.survey.clone()).unwrap_or_default(),
+        reach: Vec::new(),
     }
 }
 
@@ -281,5 +289,55 @@ fn combine(into: &mut DtmQc, q: &DtmQc) {
         into.method = q.method.clone();
     } else if into.method != q.method && !into.method.contains(&q.method) {
         into.method = format!("{} + {}", into.method, q.method);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A part of one tree at (5, 5) whose points span `x0..x1` in x.
+    fn part(x0: f32, x1: f32) -> Part {
+        let mut p = empty(&[], [0.0; 3]);
+        p.trees.push(TreeRow {
+            tree_id: 1,
+            x: 5.0,
+            y: 5.0,
+            ..Default::default()
+        });
+        p.reach.push([x0, 4.0, x1, 6.0]);
+        p
+    }
+
+    #[test]
+    fn a_tile_is_read_wider_for_a_tree_reaching_its_side_inside_the_plot() {
+        let p = TileParams::default();
+        let tile = Tile {
+            lo: [0.0, 0.0],
+            hi: [10.0, 10.0],
+        };
+        let plot = ([-30.0, -30.0], [40.0, 40.0]);
+        // The window is the core ± 12 m: x from -12 to 22.
+        assert_eq!(
+            p.wider(&part(1.0, 21.9), &tile, [0.0; 3], 12.0, plot),
+            Some(24.0)
+        );
+        assert_eq!(
+            p.wider(&part(-11.9, 9.0), &tile, [0.0; 3], 12.0, plot),
+            Some(24.0)
+        );
+        assert_eq!(p.wider(&part(1.0, 21.0), &tile, [0.0; 3], 12.0, plot), None);
+        // Where the plot ends, nothing lies beyond the side: the tree is whole.
+        let narrow = ([-30.0, -30.0], [22.0, 40.0]);
+        assert_eq!(
+            p.wider(&part(1.0, 21.9), &tile, [0.0; 3], 12.0, narrow),
+            None
+        );
+        // Doubled `widen_rounds` times already: no further.
+        assert_eq!(p.wider(&part(1.0, 47.9), &tile, [0.0; 3], 48.0, plot), None);
+        // A tree kept by another tile's core is that tile's to read whole.
+        let mut other = part(1.0, 21.9);
+        other.trees[0].x = 15.0;
+        assert_eq!(p.wider(&other, &tile, [0.0; 3], 12.0, plot), None);
     }
 }

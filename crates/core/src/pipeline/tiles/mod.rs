@@ -27,6 +27,12 @@ pub struct TileParams {
     /// Two stems this close in plan are the same tree seen from two tiles (m): well under the
     /// spacing of two stems, well over the scatter of one stem's fitted centre between tiles.
     pub same_tree_m: f64,
+    /// A tree a tile keeps whose points come this close to the side of what the tile read,
+    /// where the plot goes on, may be cut there (m): the tile is read again with its buffer
+    /// doubled, up to `widen_rounds` times.
+    pub edge_margin_m: f64,
+    /// Times a tile's buffer is doubled for a tree that reaches its side.
+    pub widen_rounds: u32,
 }
 
 impl Default for TileParams {
@@ -35,6 +41,8 @@ impl Default for TileParams {
             size_m: 0.0,
             buffer_m: 12.0,
             same_tree_m: 0.3,
+            edge_margin_m: 0.3,
+            widen_rounds: 2,
         }
     }
 }
@@ -46,6 +54,35 @@ impl TileParams {
         }
         c.range("tiles.buffer_m", self.buffer_m, 1.0, 200.0);
         c.range("tiles.same_tree_m", self.same_tree_m, 0.01, 5.0);
+        c.range("tiles.edge_margin_m", self.edge_margin_m, 0.0, 10.0);
+        c.range("tiles.widen_rounds", self.widen_rounds as f64, 0.0, 6.0);
+    }
+
+    /// The buffer to read a tile with again after `part`, read with `buffer` (m), kept a tree
+    /// reaching the side of its window inside the plot's plan extent `(lo, hi)`; `None` when
+    /// every tree it keeps is whole, or the buffer was doubled `widen_rounds` times already.
+    pub(crate) fn wider(
+        &self,
+        part: &Part,
+        tile: &Tile,
+        origin: [f64; 3],
+        buffer: f64,
+        (lo, hi): ([f32; 2], [f32; 2]),
+    ) -> Option<f64> {
+        if buffer >= self.buffer_m * 2f64.powi(self.widen_rounds as i32) {
+            return None;
+        }
+        let w = tile.window(origin, buffer as f32);
+        let m = self.edge_margin_m as f32;
+        let cut = part.trees.iter().zip(&part.reach).any(|(t, r)| {
+            let (x, y) = ((t.x - origin[0]) as f32, (t.y - origin[1]) as f32);
+            tile.holds(x, y)
+                && ((r[0] < w.lo[0] + m && w.lo[0] > lo[0])
+                    || (r[1] < w.lo[1] + m && w.lo[1] > lo[1])
+                    || (r[2] > w.hi[0] - m && w.hi[0] < hi[0])
+                    || (r[3] > w.hi[1] - m && w.hi[1] < hi[1]))
+        });
+        cut.then_some(buffer * 2.0)
     }
 }
 
@@ -117,9 +154,9 @@ pub(crate) fn grid(lo: [f32; 2], hi: [f32; 2], p: &TileParams) -> Vec<Tile> {
     tiles
 }
 
-/// The points of `cloud` that `tile` processes: its core and buffer.
-pub(crate) fn cut(cloud: &Cloud, tile: &Tile, p: &TileParams) -> Cloud {
-    let w = tile.window(cloud.origin, p.buffer_m as f32);
+/// The points of `cloud` that `tile` processes: its core and a `buffer` (m).
+pub(crate) fn cut(cloud: &Cloud, tile: &Tile, buffer: f64) -> Cloud {
+    let w = tile.window(cloud.origin, buffer as f32);
     let keep: Vec<bool> = cloud.xyz.iter().map(|q| w.holds(*q)).collect();
     cloud.select(&keep)
 }
