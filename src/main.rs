@@ -107,9 +107,19 @@ enum Cmd {
         /// Monte Carlo draws (default: the parameters' `biomass.draws`).
         #[arg(long)]
         draws: Option<usize>,
-        /// Wood density table (GWDD-style CSV).
+        /// Wood density table (GWDD-style CSV) [default: the bundled GWDD 2009 table].
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
+    },
+    /// Write the bundled wood density table (species, genus and family means with their record
+    /// counts) from GWDD record-level rows: how crates/core/data/gwdd_taxa.csv is made from
+    /// ../shared/data/biomass/wdData.csv.
+    WoodDensityTable {
+        /// Record-level CSV (family, genus, species, wd).
+        records: PathBuf,
+        /// Output CSV.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
     },
     /// Benchmarks: `bench pipeline --points N` or `bench upload --mb N`.
     #[cfg(feature = "testkit")]
@@ -144,7 +154,7 @@ struct ProcessArgs {
     /// (docs/outputs.md).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Wood density table (GWDD-style CSV).
+    /// Wood density table (GWDD-style CSV) [default: the bundled GWDD 2009 table].
     #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
     wood_density: Option<PathBuf>,
     #[command(flatten)]
@@ -429,9 +439,21 @@ fn run(cmd: Cmd, bar: bool) -> Result<()> {
             draws,
             wood_density,
         } => carbon(&trees, plot, &out, seed, draws, wood_density),
+        Cmd::WoodDensityTable { records, out } => wood_density_table(&records, &out),
         #[cfg(feature = "testkit")]
         Cmd::Bench { what } => bench(what),
     }
+}
+
+/// `wood-density-table`: the taxon means of a record-level table, as the bundled table.
+fn wood_density_table(records: &Path, out: &Path) -> Result<()> {
+    let bytes = std::fs::read(records).with_context(|| format!("reading {}", records.display()))?;
+    let rows = io::tables::wood_density_records(&bytes)?;
+    let means = tlscarbon::pipeline::biomass::taxon_means(rows.into_iter());
+    std::fs::write(out, io::tables::taxon_means_csv(&means)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("{} taxa -> {}", means.len(), out.display());
+    Ok(())
 }
 
 /// `params`: every pipeline parameter with its default, as JSON.
@@ -819,7 +841,7 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
     control.apply(&mut meta)?;
     let caller = tree_clouds.then(|| serde_json::json!({"segment": {"export_points": true}}));
     let plan = RunPlan::resolve(&meta, None, caller.as_ref())?;
-    let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
+    let wood = io::tables::wood_density_or_bundled(wd.as_deref())?;
     let cancel = AtomicBool::new(false);
     let bar = (shown == Shown::Bar).then(progress_bar);
     let report = |stage: &str, at: f64| {
@@ -874,13 +896,14 @@ fn print_summary(s: &pipeline::PlotSummary, out: &Path, shown: Shown) -> Result<
     }
     match &s.carbon {
         Some(c) => println!(
-            "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",
+            "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}]; wood density {} -> {}",
             s.trees,
             s.trees_inside,
             s.basal_area_m2_ha.unwrap_or(f64::NAN),
             c.carbon_mg_ha.mean,
             c.carbon_mg_ha.p2_5,
             c.carbon_mg_ha.p97_5,
+            c.wood_density_line(),
             out.display()
         ),
         None => {
@@ -954,7 +977,7 @@ fn carbon(
         None,
         Some(&serde_json::json!({ "biomass": biomass })),
     )?;
-    let wood = io::tables::wood_density_or_empty(wd.as_deref())?;
+    let wood = io::tables::wood_density_or_bundled(wd.as_deref())?;
     let bytes = std::fs::read(trees).with_context(|| format!("reading {}", trees.display()))?;
     let (csv, summary) = app::carbon(&bytes, &plan, &wood)?;
     std::fs::create_dir_all(out)?;
@@ -962,11 +985,12 @@ fn carbon(
     std::fs::write(out.join("plot.json"), serde_json::to_vec_pretty(&summary)?)?;
     let c = &summary.carbon_mg_ha;
     println!(
-        "{} trees, carbon {:.2} Mg C/ha [{:.2}, {:.2}] -> {}",
+        "{} trees, carbon {:.2} Mg C/ha [{:.2}, {:.2}]; wood density {} -> {}",
         summary.trees_counted,
         c.mean,
         c.p2_5,
         c.p97_5,
+        summary.wood_density_line(),
         out.display()
     );
     Ok(())

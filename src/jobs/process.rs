@@ -387,7 +387,7 @@ fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::bio
             "plot upload",
         )?);
     }
-    Ok(io::tables::wood_density_or_empty(
+    Ok(io::tables::wood_density_or_bundled(
         req.wood_density.as_deref(),
     )?)
 }

@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::raster::Raster;
 use crate::pipeline::inventory::{Obs, Validation};
 use crate::pipeline::qsm::Cylinder;
-use crate::pipeline::{CrossSection, CurveRow, InputFile, Output, PlotSummary, TreeQsm, TreeRow};
+use crate::pipeline::{
+    CrossSection, CurveRow, Flag, InputFile, Output, PlotSummary, TreeQsm, TreeRow,
+};
 
 /// What the report needs beyond the stored tables: kept with a run so the service can render
 /// its report later.
@@ -231,12 +233,13 @@ fn stock(h: &mut String, s: &PlotSummary) {
     }
     let _ = write!(
         h,
-        "</table><p>{} trees counted, {} without biomass; routes {}; {} Monte Carlo draws (seed {}); wood density: {}.</p>",
+        "</table><p>{} trees counted, {} without biomass; routes {}; {} Monte Carlo draws (seed {}).</p><p id=\"wood-density\">Wood density: {} (trees counted per level; <code>default</code> is <code>biomass.default_wood_density</code>, flagged <code>wd_default</code>). Table: {}.</p>",
         c.trees_counted,
         c.trees_without_biomass,
         esc(&format!("{:?}", c.routes)),
         c.draws,
         c.seed,
+        esc(&c.wood_density_line()),
         esc(&c.wood_density_source)
     );
     mc_histogram(h, c);
@@ -589,7 +592,9 @@ fn tree_cards(h: &mut String, r: &Report) {
     let shown: Vec<&TreeRow> = r
         .trees
         .iter()
-        .filter(|t| r.all_trees || !t.flags.is_empty())
+        // A default wood density is the species' lack, not the tree's geometry: it is counted
+        // in the stock section, and alone it earns no card.
+        .filter(|t| r.all_trees || t.flags.iter().any(|f| *f != Flag::WdDefault))
         .collect();
     let _ = write!(
         h,

@@ -5,7 +5,7 @@ use std::path::Path;
 use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
-use crate::pipeline::biomass::{TreeCarbon, WoodDensity};
+use crate::pipeline::biomass::{TaxonMean, TreeCarbon, WoodDensity};
 use crate::pipeline::inventory::Obs;
 use crate::pipeline::{CurveRow, TreeRow};
 
@@ -369,7 +369,20 @@ pub fn wood_density(path: &Path) -> Result<WoodDensity> {
 /// The same from bytes; `name` goes into the table's provenance with the bytes' SHA-256.
 pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
     let sha = hex::encode(Sha256::digest(bytes));
-    let t = Table::parse(bytes)?;
+    let rows = wood_density_records(bytes)?;
+    let table = WoodDensity::from_records(rows.into_iter(), format!("{name} sha256:{sha}"));
+    if table.is_empty() {
+        return Err(Error::invalid(
+            "wood density table has no usable rows (genus, species, positive wd)",
+        ));
+    }
+    Ok(table)
+}
+
+/// The rows of a wood density table as (family, genus, species epithet, density); leading
+/// `#` lines are notes (the bundled table's header), not rows.
+pub fn wood_density_records(bytes: &[u8]) -> Result<Vec<(String, String, String, f64)>> {
+    let t = Table::parse(without_notes(bytes))?;
     let (f, g, s) = (t.col(&["family"]), t.col(&["genus"]), t.col(&["species"]));
     let wd = t.col(&["wd", "wsg", "wood_density"]);
     if g.is_none() || s.is_none() || wd.is_none() {
@@ -393,21 +406,69 @@ pub fn wood_density_bytes(bytes: &[u8], name: &str) -> Result<WoodDensity> {
             v,
         ));
     }
-    let table = WoodDensity::from_records(rows.into_iter(), format!("{name} sha256:{sha}"));
-    if table.is_empty() {
-        return Err(Error::invalid(
-            "wood density table has no usable rows (genus, species, positive wd)",
-        ));
-    }
-    Ok(table)
+    Ok(rows)
 }
 
-/// The table at `path`, or an empty one (every tree takes the plot default) when none.
-pub fn wood_density_or_empty(path: Option<&Path>) -> Result<WoodDensity> {
+/// The bytes after the leading lines that start with `#`.
+fn without_notes(mut bytes: &[u8]) -> &[u8] {
+    while bytes.first() == Some(&b'#') {
+        let end = bytes
+            .iter()
+            .position(|b| *b == b'\n')
+            .map_or(bytes.len(), |i| i + 1);
+        bytes = &bytes[end..];
+    }
+    bytes
+}
+
+/// The global wood density table built into the binary: GWDD 2009 (Zanne et al.) species,
+/// genus and family means, derived from BIOMASS's `wdData` by `tlscarbon wood-density-table`
+/// (how, and the licence: the notes at the head of `crates/core/data/gwdd_taxa.csv`).
+pub const BUNDLED_WOOD_DENSITY: &str = include_str!("../../data/gwdd_taxa.csv");
+
+/// The bundled table, read as any configured one is (its genus and family rows are
+/// recomputed from its species rows: the same means).
+pub fn bundled_wood_density() -> Result<WoodDensity> {
+    wood_density_bytes(
+        BUNDLED_WOOD_DENSITY.as_bytes(),
+        "bundled GWDD 2009 (Zanne et al., via BIOMASS wdData)",
+    )
+}
+
+/// The table at `path`, else the bundled one.
+pub fn wood_density_or_bundled(path: Option<&Path>) -> Result<WoodDensity> {
     match path {
         Some(p) => wood_density(p),
-        None => Ok(WoodDensity::empty("none (plot default density)")),
+        None => bundled_wood_density(),
     }
+}
+
+/// Notes at the head of the bundled table (`#` lines), before its rows.
+const TAXA_NOTES: &str = include_str!("../../data/gwdd_taxa_notes.txt");
+
+/// The taxon table as CSV (`level,family,genus,species,wd,records,sd`: densities in g cm⁻³
+/// to 6 decimals, `records` behind each mean, `sd` of a species' records), headed by the
+/// bundled table's notes.
+pub fn taxon_means_csv(means: &[TaxonMean]) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    for line in TAXA_NOTES.lines() {
+        out.extend_from_slice(format!("# {line}").trim_end().as_bytes());
+        out.push(b'\n');
+    }
+    let mut w = csv::Writer::from_writer(out);
+    w.write_record(["level", "family", "genus", "species", "wd", "records", "sd"])?;
+    for m in means {
+        w.write_record([
+            m.level.as_str(),
+            &m.family,
+            &m.genus,
+            &m.species,
+            &format!("{:.6}", m.wd),
+            &m.records.to_string(),
+            &m.sd.map_or(String::new(), |v| format!("{v:.6}")),
+        ])?;
+    }
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
 /// A tree table read for the biomass model: the table itself (its columns are kept in the

@@ -21,6 +21,9 @@ pub enum Flag {
     TopOccluded,
     /// Too few points of its own at the top: the height is the canopy model's.
     HeightFromChm,
+    /// Its species is unknown at every level of the wood density table (or it has none): the
+    /// biomass took `biomass.default_wood_density`.
+    WdDefault,
 }
 
 impl Flag {
@@ -34,6 +37,7 @@ impl Flag {
             Flag::OutsidePlot => "outside_plot",
             Flag::TopOccluded => "top_occluded",
             Flag::HeightFromChm => "height_from_chm",
+            Flag::WdDefault => "wd_default",
         }
     }
 

@@ -32,7 +32,7 @@ pub use stage::{Merge, Scope, Spec, Stage, StageMetrics};
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::provenance::Provenance;
-use biomass::{BiomassInput, BiomassStage, PlotCarbon, TreeInput, WoodDensity};
+use biomass::{BiomassInput, BiomassStage, PlotCarbon, TreeInput, WdLevel, WoodDensity};
 use clean::CleanStage;
 use dbh::DbhStage;
 use ground::GroundStage;
@@ -178,6 +178,9 @@ fn carbon(
     let n = trees.len();
     let ((carbon, plot_carbon), _) = run.run::<BiomassStage>(input, &plan.params.biomass, n)?;
     for (t, c) in trees.iter_mut().zip(carbon) {
+        if c.wd_level == WdLevel::Default.as_str() {
+            t.flags.push(Flag::WdDefault);
+        }
         t.carbon = c;
     }
     Ok(plot_carbon)

@@ -23,7 +23,9 @@ pub use monte_carlo::{Histogram, Interval, PlotCarbon, SourceShare, TreeCarbon};
 use monte_carlo::{Sources, Totals, carbon_fraction_draws, draw_trees, plot_carbon, source_shares};
 pub use params::{BiomassParams, EquationForm, UserEquation};
 use wood_density::{Resolved, resolve};
-pub use wood_density::{SD_FAMILY, SD_GENUS, SD_SPECIES, WdLevel, WoodDensity};
+pub use wood_density::{
+    SD_FAMILY, SD_GENUS, SD_SPECIES, TaxonMean, WdLevel, WoodDensity, taxon_means,
+};
 
 /// What the biomass stage needs of one tree.
 #[derive(Clone, Debug)]
@@ -78,6 +80,7 @@ pub fn run(
         trees_counted: totals.counted,
         trees_without_biomass: totals.missing,
         routes: totals.routes,
+        wd_levels: totals.wd_levels,
         agb_mg_ha: Interval::of(totals.agb_draws).scaled(per_ha),
         bgb_mg_ha: totals.bgb_kg * per_ha,
         root_shoot: rs,

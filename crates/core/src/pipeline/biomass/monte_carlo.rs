@@ -185,12 +185,38 @@ pub struct PlotCarbon {
     pub seed: u64,
     /// The wood density table used (name and SHA-256).
     pub wood_density_source: String,
+    /// Counted trees per wood density level (`species`, `genus`, `family`, `user`,
+    /// `default`): how much of the stock rests on the table and how much on the default.
+    #[serde(default)]
+    pub wd_levels: BTreeMap<String, usize>,
     /// The carbon draws binned (Mg C ha⁻¹ above and below ground).
     #[serde(default)]
     pub carbon_histogram: Histogram,
     /// Each error source's part of the carbon's spread: the draws rerun with that one alone.
     #[serde(default)]
     pub uncertainty: Vec<SourceShare>,
+}
+
+impl PlotCarbon {
+    /// Where the counted trees' wood densities came from, for a line of text: the table
+    /// (without its hash) and the trees per level, e.g. `bundled GWDD 2009 (…): species 11,
+    /// default 1`.
+    pub fn wood_density_line(&self) -> String {
+        let table = self
+            .wood_density_source
+            .split(" sha256:")
+            .next()
+            .unwrap_or_default();
+        let levels: Vec<String> = self
+            .wd_levels
+            .iter()
+            .map(|(level, n)| format!("{level} {n}"))
+            .collect();
+        if levels.is_empty() {
+            return table.to_string();
+        }
+        format!("{table}: {}", levels.join(", "))
+    }
 }
 
 /// Salt of the carbon-fraction draws' seed, so they are not the stream of tree 0: a fixed bit
@@ -233,6 +259,8 @@ pub(super) struct Totals {
     pub(super) bgb_kg: f64,
     /// Counted trees per route.
     pub(super) routes: BTreeMap<String, usize>,
+    /// Counted trees per wood density level.
+    pub(super) wd_levels: BTreeMap<String, usize>,
     /// Their AGB per draw (kg).
     pub(super) agb_draws: Vec<f64>,
 }
@@ -246,7 +274,7 @@ impl Totals {
     ) -> Totals {
         let mut plot_agb = vec![0.0; n];
         let (mut counted, mut missing, mut bgb) = (0, 0, 0.0);
-        let mut routes = BTreeMap::new();
+        let (mut routes, mut wd_levels) = (BTreeMap::new(), BTreeMap::new());
         for ((tc, draws), t) in per_tree.iter().zip(trees) {
             if !t.inside {
                 continue;
@@ -255,6 +283,7 @@ impl Totals {
                 Some(d) => {
                     counted += 1;
                     *routes.entry(tc.biomass_route.clone()).or_insert(0) += 1;
+                    *wd_levels.entry(tc.wd_level.clone()).or_insert(0) += 1;
                     bgb += tc.bgb_kg;
                     for (a, x) in plot_agb.iter_mut().zip(d) {
                         *a += x;
@@ -268,6 +297,7 @@ impl Totals {
             missing,
             bgb_kg: bgb,
             routes,
+            wd_levels,
             agb_draws: plot_agb,
         }
     }

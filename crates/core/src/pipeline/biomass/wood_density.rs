@@ -1,30 +1,38 @@
 //! Wood density: the taxon table (GWDD, BIOMASS::getWoodDensity style) and its lookup by
 //! species, genus, family, else the plot default, each level with its prior SD.
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use serde::{Deserialize, Serialize};
 
 use super::TreeInput;
 use super::params::BiomassParams;
 
-/// Prior SD of wood density by taxonomic level (BIOMASS `sd_10`, g cm⁻³).
+/// Prior SD of wood density at species level (BIOMASS `sd_10`, g cm⁻³).
 pub const SD_SPECIES: f64 = 0.0708;
+/// Prior SD of wood density at genus level (BIOMASS `sd_10`, g cm⁻³).
 pub const SD_GENUS: f64 = 0.0941;
+/// Prior SD of wood density at family level (BIOMASS `sd_10`, g cm⁻³).
 pub const SD_FAMILY: f64 = 0.1234;
 
+/// The taxonomic level a tree's wood density was found at.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum WdLevel {
+    /// The species' mean.
     Species,
+    /// The genus' mean (of its species' means).
     Genus,
+    /// The family's mean (of its genera's means).
     Family,
+    /// No match at any level: `biomass.default_wood_density`.
     Default,
     /// Given in the input table.
     User,
 }
 
 impl WdLevel {
+    /// The name used in CSV, JSON and the database.
     pub fn as_str(&self) -> &'static str {
         match self {
             WdLevel::Species => "species",
@@ -34,6 +42,26 @@ impl WdLevel {
             WdLevel::User => "user",
         }
     }
+}
+
+/// One taxon's mean wood density and what it rests on: a row of the bundled table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaxonMean {
+    /// `Species`, `Genus` or `Family`.
+    pub level: WdLevel,
+    /// The family (of the genus, by most records when the records disagree).
+    pub family: String,
+    /// The genus; empty for a family.
+    pub genus: String,
+    /// The binomial; empty for a genus or a family.
+    pub species: String,
+    /// Mean wood density (g cm⁻³): of the records for a species, of the species' means for a
+    /// genus, of the genera's means for a family.
+    pub wd: f64,
+    /// Records behind the mean.
+    pub records: usize,
+    /// SD of the records (g cm⁻³), for a species with two or more.
+    pub sd: Option<f64>,
 }
 
 /// Taxon → wood density means (g cm⁻³).
@@ -51,52 +79,159 @@ pub(super) fn norm(s: &str) -> String {
     s.trim().to_ascii_lowercase().replace('_', " ")
 }
 
+/// A running sum of densities, with the family names its records gave.
+#[derive(Default)]
+struct Acc {
+    sum: f64,
+    sum_sq: f64,
+    records: usize,
+    means: Vec<f64>,
+    families: BTreeMap<String, usize>,
+    name: String,
+}
+
+impl Acc {
+    fn mean(&self) -> f64 {
+        if self.means.is_empty() {
+            self.sum / self.records as f64
+        } else {
+            self.means.iter().sum::<f64>() / self.means.len() as f64
+        }
+    }
+
+    /// SD of the records (n − 1), when there are two or more.
+    fn sd(&self) -> Option<f64> {
+        let n = self.records as f64;
+        (self.records > 1).then(|| {
+            ((self.sum_sq - self.sum * self.sum / n) / (n - 1.0))
+                .max(0.0)
+                .sqrt()
+        })
+    }
+
+    /// The family most records name (the first by name on a tie), so a genus filed under two
+    /// families in the records (four in GWDD 2009) gets one, the same on every run.
+    fn family(&self) -> String {
+        self.families
+            .iter()
+            .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+            .map(|(f, _)| f.clone())
+            .unwrap_or_default()
+    }
+}
+
+/// Species, genus and family means from record-level rows (family, genus, species epithet,
+/// density), BIOMASS style: a species' mean of its records, a genus' of its species' means, a
+/// family's of its genera's means. Rows without a genus or a positive density are skipped.
+/// Sorted by family, genus, species (each family before its genera, each genus before its
+/// species).
+pub fn taxon_means(rows: impl Iterator<Item = (String, String, String, f64)>) -> Vec<TaxonMean> {
+    let mut species: BTreeMap<String, (Acc, String)> = BTreeMap::new();
+    for (fam, genus, epi, wd) in rows {
+        if !(wd.is_finite() && wd > 0.0) || genus.trim().is_empty() {
+            continue;
+        }
+        let name = format!("{} {}", genus.trim(), epi.trim());
+        let (a, g) = species.entry(norm(&name)).or_default();
+        a.name = name;
+        *g = genus.trim().to_string();
+        a.sum += wd;
+        a.sum_sq += wd * wd;
+        a.records += 1;
+        *a.families.entry(fam.trim().to_string()).or_insert(0) += 1;
+    }
+    let mut genera: BTreeMap<String, Acc> = BTreeMap::new();
+    for (a, g) in species.values() {
+        let e = genera.entry(norm(g)).or_default();
+        e.name.clone_from(g);
+        e.records += a.records;
+        e.means.push(a.mean());
+        for (f, n) in &a.families {
+            *e.families.entry(f.clone()).or_insert(0) += n;
+        }
+    }
+    let mut families: BTreeMap<String, Acc> = BTreeMap::new();
+    for g in genera.values() {
+        let f = g.family();
+        let e = families.entry(norm(&f)).or_default();
+        e.name = f;
+        e.records += g.records;
+        e.means.push(g.mean());
+    }
+    let mut out = Vec::with_capacity(species.len() + genera.len() + families.len());
+    for f in families.values() {
+        out.push(TaxonMean {
+            level: WdLevel::Family,
+            family: f.name.clone(),
+            genus: String::new(),
+            species: String::new(),
+            wd: f.mean(),
+            records: f.records,
+            sd: None,
+        });
+    }
+    for g in genera.values() {
+        out.push(TaxonMean {
+            level: WdLevel::Genus,
+            family: g.family(),
+            genus: g.name.clone(),
+            species: String::new(),
+            wd: g.mean(),
+            records: g.records,
+            sd: None,
+        });
+    }
+    for (a, g) in species.values() {
+        let family = genera.get(&norm(g)).map(Acc::family).unwrap_or_default();
+        out.push(TaxonMean {
+            level: WdLevel::Species,
+            family,
+            genus: g.clone(),
+            species: a.name.clone(),
+            wd: a.mean(),
+            records: a.records,
+            sd: a.sd(),
+        });
+    }
+    out.sort_by(|a, b| {
+        (norm(&a.family), norm(&a.genus), norm(&a.species)).cmp(&(
+            norm(&b.family),
+            norm(&b.genus),
+            norm(&b.species),
+        ))
+    });
+    out
+}
+
 impl WoodDensity {
-    /// From record-level rows (family, genus, species epithet, density), BIOMASS style.
+    /// From record-level rows (family, genus, species epithet, density), BIOMASS style
+    /// ([`taxon_means`]).
     pub(crate) fn from_records(
         rows: impl Iterator<Item = (String, String, String, f64)>,
         source: String,
     ) -> WoodDensity {
-        let mut sp: HashMap<String, (f64, usize, String, String)> = HashMap::new();
-        for (fam, genus, epi, wd) in rows {
-            if !(wd.is_finite() && wd > 0.0) || genus.trim().is_empty() {
-                continue;
-            }
-            let key = norm(&format!("{genus} {epi}"));
-            let e = sp.entry(key).or_insert((0.0, 0, norm(&genus), norm(&fam)));
-            e.0 += wd;
-            e.1 += 1;
-        }
         let mut t = WoodDensity {
             source,
             ..Default::default()
         };
-        let mut genera: HashMap<String, (f64, usize)> = HashMap::new();
-        for (k, (s, n, g, f)) in &sp {
-            let m = s / *n as f64;
-            t.species.insert(k.clone(), m);
-            let e = genera.entry(g.clone()).or_insert((0.0, 0));
-            e.0 += m;
-            e.1 += 1;
-            t.genus_family.insert(g.clone(), f.clone());
-        }
-        let mut fam: HashMap<String, (f64, usize)> = HashMap::new();
-        for (g, (s, n)) in &genera {
-            let m = s / *n as f64;
-            t.genus.insert(g.clone(), m);
-            if let Some(f) = t.genus_family.get(g) {
-                let e = fam.entry(f.clone()).or_insert((0.0, 0));
-                e.0 += m;
-                e.1 += 1;
+        for m in taxon_means(rows) {
+            match m.level {
+                WdLevel::Species => {
+                    t.species.insert(norm(&m.species), m.wd);
+                }
+                WdLevel::Genus => {
+                    t.genus.insert(norm(&m.genus), m.wd);
+                    t.genus_family.insert(norm(&m.genus), norm(&m.family));
+                }
+                _ => {
+                    t.family.insert(norm(&m.family), m.wd);
+                }
             }
         }
-        t.family = fam
-            .into_iter()
-            .map(|(f, (s, n))| (f, s / n as f64))
-            .collect();
         t
     }
 
+    /// A table without taxa: every tree without its own density takes the default.
     pub fn empty(source: &str) -> WoodDensity {
         WoodDensity {
             source: source.into(),
@@ -104,6 +239,7 @@ impl WoodDensity {
         }
     }
 
+    /// No species in it.
     pub fn is_empty(&self) -> bool {
         self.species.is_empty()
     }
@@ -113,7 +249,8 @@ impl WoodDensity {
         self.species.len()
     }
 
-    /// Looks up a binomial ("Pinus sylvestris"); an optional family helps when the genus is unknown.
+    /// Looks up a binomial ("Pinus sylvestris"), a genus ("Pinus") or a family ("Pinaceae");
+    /// an optional family helps when the genus is unknown.
     pub fn lookup(&self, species: &str, family: Option<&str>) -> Option<(f64, f64, WdLevel)> {
         let s = norm(species);
         if let Some(v) = self.species.get(&s) {
@@ -125,7 +262,8 @@ impl WoodDensity {
         }
         let fam = family
             .map(norm)
-            .or_else(|| self.genus_family.get(genus).cloned())?;
+            .or_else(|| self.genus_family.get(genus).cloned())
+            .unwrap_or_else(|| s.clone());
         self.family
             .get(&fam)
             .map(|v| (*v, SD_FAMILY, WdLevel::Family))
@@ -198,6 +336,39 @@ mod tests {
         assert!((v - 0.46).abs() < 1e-12 && l == WdLevel::Genus);
         let (v, _, l) = t.lookup("Abies alba", Some("Pinaceae")).unwrap();
         assert!((v - (0.46 + 0.38) / 2.0).abs() < 1e-12 && l == WdLevel::Family);
+        let (v, _, l) = t.lookup("Pinaceae", None).unwrap();
+        assert!((v - (0.46 + 0.38) / 2.0).abs() < 1e-12 && l == WdLevel::Family);
         assert!(t.lookup("Quercus robur", None).is_none());
+    }
+
+    #[test]
+    fn taxon_means_count_records_and_settle_a_genus_in_two_families() {
+        let rows = [
+            ("Pinaceae", "Pinus", "sylvestris", 0.40),
+            ("Pinaceae", "Pinus", "sylvestris", 0.44),
+            ("Pinaceae", "Pinus", "nigra", 0.50),
+            ("Violaceae", "Pinus", "nigra", 0.52),
+        ];
+        let m = taxon_means(
+            rows.iter()
+                .map(|(a, b, c, d)| (a.to_string(), b.to_string(), c.to_string(), *d)),
+        );
+        let levels: Vec<_> = m.iter().map(|t| (t.level, t.records)).collect();
+        assert_eq!(
+            levels,
+            [
+                (WdLevel::Family, 4),
+                (WdLevel::Genus, 4),
+                (WdLevel::Species, 2),
+                (WdLevel::Species, 2)
+            ]
+        );
+        // Three records name Pinaceae, one Violaceae: the genus and its species are Pinaceae's.
+        assert!(m.iter().all(|t| t.family == "Pinaceae"));
+        let nigra = &m[2];
+        assert_eq!(nigra.species, "Pinus nigra");
+        assert!((nigra.wd - 0.51).abs() < 1e-12);
+        assert!((nigra.sd.unwrap() - 0.02f64.sqrt() / 10.0).abs() < 1e-12);
+        assert!((m[1].wd - (0.42 + 0.51) / 2.0).abs() < 1e-12);
     }
 }
