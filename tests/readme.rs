@@ -145,7 +145,7 @@ fn the_readme_process_command_writes_what_it_lists() {
     // No plot file: no species, so every counted tree takes the default, and says so.
     assert!(
         stdout.contains(
-            "; wood density bundled GWDD 2009 (Zanne et al., via BIOMASS wdData): default 10 ->"
+            "; wood density bundled GWDD 2009 (Zanne et al., via BIOMASS wdData): default 12 ->"
         ),
         "{stdout}"
     );
