@@ -44,7 +44,8 @@ pub struct ServeArgs {
     /// Threads of the pipeline pool [default: all cores].
     #[arg(long, env = "TLSCARBON_THREADS")]
     pub threads: Option<usize>,
-    /// Wood density table (GWDD-style CSV) [default: DATA_DIR/wood_density.csv if present].
+    /// Wood density table (GWDD-style CSV) [default: DATA_DIR/wood_density.csv if present, else
+    /// the built-in GWDD 2009 table].
     #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
     pub wood_density: Option<PathBuf>,
     /// Memory one job may use in MiB; a plot needing more fails before it is read
@@ -216,7 +217,7 @@ impl Config {
 }
 
 /// The wood density table to use: the explicit path (flag or `TLSCARBON_WOOD_DENSITY`), else
-/// `DATA_DIR/wood_density.csv` when it exists, else none (every tree takes the plot default).
+/// `DATA_DIR/wood_density.csv` when it exists, else none (the jobs take the built-in GWDD table).
 pub(crate) fn wood_density_path(explicit: Option<&Path>, data_dir: &Path) -> Option<PathBuf> {
     explicit
         .map(Path::to_path_buf)

@@ -181,9 +181,19 @@ fn process_takes_the_bundled_table_unless_one_is_configured() {
         let summary: serde_json::Value =
             serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
         let trees = std::fs::read_to_string(out.join("trees.csv")).unwrap();
-        (stdout, summary["carbon"].clone(), trees)
+        let report = std::fs::read_to_string(out.join("report.html")).unwrap();
+        let at = report.find("<p id=\"wood-density\">").unwrap();
+        let levels = report[at..report[at..].find("</p>").unwrap() + at].to_string();
+        (stdout, summary["carbon"].clone(), trees, levels)
     };
-    let (line, bundled, trees) = run("Pinus sylvestris", None);
+    let report_says = |levels: &str, counts: &str| {
+        let want = format!(
+            "Wood density: bundled GWDD 2009 (Zanne et al., via BIOMASS wdData): {counts} ("
+        );
+        assert!(levels.contains(&want), "{levels}");
+    };
+    let (line, bundled, trees, levels) = run("Pinus sylvestris", None);
+    report_says(&levels, "species 10");
     assert!(
         line.contains(
             "; wood density bundled GWDD 2009 (Zanne et al., via BIOMASS wdData): species 10 ->"
@@ -199,7 +209,7 @@ fn process_takes_the_bundled_table_unless_one_is_configured() {
     );
     assert!(!trees.contains("wd_default"));
 
-    let (line, configured, trees) = run("Pinus sylvestris", Some(&own));
+    let (line, configured, trees, _) = run("Pinus sylvestris", Some(&own));
     let source = configured["wood_density_source"].as_str().unwrap();
     assert!(source.starts_with(&own.display().to_string()), "{source}");
     assert!(
@@ -213,7 +223,8 @@ fn process_takes_the_bundled_table_unless_one_is_configured() {
             .all(|l| l.contains(",Pinus sylvestris,0.6100,0.0708,species,"))
     );
 
-    let (_, unknown, trees) = run("Notagenus notaspecies", None);
+    let (_, unknown, trees, levels) = run("Notagenus notaspecies", None);
+    report_says(&levels, "default 10");
     assert_eq!(unknown["wd_levels"], serde_json::json!({"default": 10}));
     assert!(
         trees
