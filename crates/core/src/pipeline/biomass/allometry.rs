@@ -73,7 +73,7 @@ const UNREAD: f64 = 0.0;
 
 /// The biomass model chosen for one tree.
 #[derive(Clone, Copy, Debug)]
-pub(super) enum Model {
+pub(crate) enum Model {
     Volume(f64),
     WholeVolume(f64),
     Chave2014,
@@ -83,7 +83,7 @@ pub(super) enum Model {
 
 impl Model {
     /// AGB (kg) for given ρ, D and H.
-    pub(super) fn eval(&self, p: &BiomassParams, rho: f64, d: f64, h: f64) -> f64 {
+    pub(crate) fn eval(&self, p: &BiomassParams, rho: f64, d: f64, h: f64) -> f64 {
         match *self {
             Model::Volume(v) => v * rho * 1000.0 * p.bef,
             Model::WholeVolume(v) => v * rho * 1000.0,
@@ -96,7 +96,7 @@ impl Model {
     /// The DBH (cm) and height (m) the model is evaluated at for `t`: the tree's own where the
     /// model reads them; `None` when it needs one the tree lacks (no biomass then, rather than
     /// an equation evaluated at 0).
-    pub(super) fn inputs(&self, t: &TreeInput) -> Option<(f64, f64)> {
+    pub(crate) fn inputs(&self, t: &TreeInput) -> Option<(f64, f64)> {
         let d = t.dbh_cm.filter(|d| *d > 0.0);
         let h = t.height_m.filter(|h| *h > 0.0);
         match self {
@@ -146,7 +146,7 @@ fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usi
 }
 
 /// The model of the asked route for one tree; `None` when the route has none for it.
-pub(super) fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
+pub(crate) fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) -> Option<Model> {
     let d = t.dbh_cm.filter(|d| *d > 0.0);
     let dh = d.is_some() && t.height_m.is_some_and(|h| h > 0.0);
     let whole = t

@@ -18,11 +18,13 @@ mod wood_density;
 pub(crate) use allometry::curve_volume;
 use allometry::root_shoot_ratio;
 pub use allometry::{CHAVE2014_RSE, Chave2005, chave2014};
-use allometry::{Model, choose};
+pub(crate) use allometry::{Model, choose};
 pub use monte_carlo::{Histogram, Interval, PlotCarbon, SourceShare, TreeCarbon};
-use monte_carlo::{Sources, Totals, carbon_fraction_draws, draw_trees, plot_carbon, source_shares};
+pub(crate) use monte_carlo::{Sources, TreeErrors, carbon_fraction_draws, tree_rng};
+use monte_carlo::{Totals, draw_trees, plot_carbon, source_shares};
 pub use params::{BiomassParams, EquationForm, UserEquation};
-use wood_density::{Resolved, resolve};
+pub(crate) use wood_density::Resolved;
+use wood_density::resolve;
 pub use wood_density::{SD_FAMILY, SD_GENUS, SD_SPECIES, WdLevel, WoodDensity};
 
 /// What the biomass stage needs of one tree.
@@ -96,7 +98,7 @@ pub fn run(
 /// kg in a Mg (t): a unit conversion, not a parameter.
 const KG_PER_MG: f64 = 1000.0;
 /// CO₂ per carbon by mass, the molar masses 44 / 12: a physical constant, not a parameter.
-const CO2_PER_C: f64 = 44.0 / 12.0;
+pub const CO2_PER_C: f64 = 44.0 / 12.0;
 
 /// Each tree's wood density and model, resolved once for all the Monte Carlo runs.
 fn plans(

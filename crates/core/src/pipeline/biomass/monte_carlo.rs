@@ -198,7 +198,7 @@ pub struct PlotCarbon {
 const CF_STREAM: u64 = 0x9e37_79b9_7f4a_7c15;
 
 /// The plot-wide carbon fraction per draw (systematic: every tree shares it), within 0..1.
-pub(super) fn carbon_fraction_draws(p: &BiomassParams) -> Vec<f64> {
+pub(crate) fn carbon_fraction_draws(p: &BiomassParams) -> Vec<f64> {
     let mut rng = SmallRng::seed_from_u64(p.seed ^ CF_STREAM);
     let nd = Normal::new(p.carbon_fraction, p.carbon_fraction_sd.max(0.0)).ok();
     (0..p.draws)
@@ -327,7 +327,7 @@ pub(super) fn plot_carbon(
 
 /// Which error sources a Monte Carlo run draws; the others stay at their point values.
 #[derive(Clone, Copy, Debug)]
-pub(super) struct Sources {
+pub(crate) struct Sources {
     dbh: bool,
     height: bool,
     wood_density: bool,
@@ -336,7 +336,7 @@ pub(super) struct Sources {
 }
 
 impl Sources {
-    pub(super) const ALL: Sources = Sources {
+    pub(crate) const ALL: Sources = Sources {
         dbh: true,
         height: true,
         wood_density: true,
@@ -431,26 +431,12 @@ pub(super) fn one_tree(
     out.bgb_kg = agb0 * rs;
     out.carbon_fraction = cf0;
     out.carbon_kg = agb0 * (1.0 + rs) * cf0;
-    // Seeded per tree so results do not depend on thread scheduling.
-    let mut rng =
-        SmallRng::seed_from_u64(p.seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64));
-    let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
-    let nd = t
-        .dbh_cm
-        .filter(|_| only.dbh)
-        .and_then(|d| std(d, dbh_sd_cm(p, t)));
-    let nh = t
-        .height_m
-        .filter(|_| only.height)
-        .and_then(|h| std(h, h * p.height_sd_frac));
-    let nr = std(r.rho, r.rho_sd).filter(|_| only.wood_density);
-    let eps = std(0.0, model.rse(p)).filter(|_| only.allometry);
+    let mut rng = tree_rng(p.seed, i);
+    let errors = TreeErrors::of(t, r, &model, p, only);
     let mut draws = Vec::with_capacity(cf.len());
     for _ in 0..cf.len() {
-        let d = nd.map_or(d0, |n| n.sample(&mut rng).max(0.1));
-        let h = nh.map_or(h0, |n| n.sample(&mut rng).max(0.1));
-        let rho = nr.map_or(r.rho, |n| n.sample(&mut rng).max(0.05));
-        let e = eps.map_or(0.0, |n| n.sample(&mut rng));
+        let (d, h) = errors.measured(&mut rng, d0, h0);
+        let (rho, e) = errors.common(&mut rng, r.rho);
         draws.push(model.eval(p, rho, d, h) * e.exp());
     }
     let a = Interval::of(draws.clone());
@@ -467,4 +453,68 @@ pub(super) fn one_tree(
     out.carbon_p2_5 = c.p2_5;
     out.carbon_p97_5 = c.p97_5;
     (out, Some(draws))
+}
+
+/// The random stream of tree `i`: seeded per tree so results do not depend on thread
+/// scheduling.
+pub(crate) fn tree_rng(seed: u64, i: usize) -> SmallRng {
+    SmallRng::seed_from_u64(seed.wrapping_mul(0x1000_0000_01b3).wrapping_add(i as u64))
+}
+
+/// One tree's error distributions: its measurement (DBH, height), drawn anew each time the
+/// tree is measured, and the errors common to every measurement of the same tree (its wood
+/// density and its residual from the allometry), which a change between campaigns draws once.
+pub(crate) struct TreeErrors {
+    dbh: Option<Normal<f64>>,
+    height: Option<Normal<f64>>,
+    rho: Option<Normal<f64>>,
+    residual: Option<Normal<f64>>,
+}
+
+impl TreeErrors {
+    /// The distributions of `t` under `model`, the sources not in `only` held at their values.
+    pub(crate) fn of(
+        t: &TreeInput,
+        r: &Resolved,
+        model: &Model,
+        p: &BiomassParams,
+        only: Sources,
+    ) -> TreeErrors {
+        let std = |m: f64, s: f64| Normal::new(m, s.max(1e-12)).ok();
+        TreeErrors {
+            dbh: t
+                .dbh_cm
+                .filter(|_| only.dbh)
+                .and_then(|d| std(d, dbh_sd_cm(p, t))),
+            height: t
+                .height_m
+                .filter(|_| only.height)
+                .and_then(|h| std(h, h * p.height_sd_frac)),
+            rho: std(r.rho, r.rho_sd).filter(|_| only.wood_density),
+            residual: std(0.0, model.rse(p)).filter(|_| only.allometry),
+        }
+    }
+
+    /// One measurement draw of DBH and height (cm, m) about `d0`, `h0` (the distributions'
+    /// spread, recentred: a change draws the later campaign about its own values).
+    pub(crate) fn measured(&self, rng: &mut SmallRng, d0: f64, h0: f64) -> (f64, f64) {
+        // About the distribution's own mean the draw is the sample itself (bit for bit).
+        let shifted = |n: &Normal<f64>, rng: &mut SmallRng, at: f64| {
+            let s = n.sample(rng);
+            if at == n.mean() { s } else { at + s - n.mean() }
+        };
+        let d = self.dbh.as_ref().map_or(d0, |n| shifted(n, rng, d0).max(0.1));
+        let h = self
+            .height
+            .as_ref()
+            .map_or(h0, |n| shifted(n, rng, h0).max(0.1));
+        (d, h)
+    }
+
+    /// One draw of the common errors: wood density (g cm⁻³) and the log-space residual.
+    pub(crate) fn common(&self, rng: &mut SmallRng, rho0: f64) -> (f64, f64) {
+        let rho = self.rho.as_ref().map_or(rho0, |n| n.sample(rng).max(0.05));
+        let e = self.residual.as_ref().map_or(0.0, |n| n.sample(rng));
+        (rho, e)
+    }
 }

@@ -133,11 +133,11 @@ impl WoodDensity {
 }
 
 /// The wood density a tree takes, with its prior SD, level, and the species it was looked up by.
-pub(super) struct Resolved {
-    pub(super) rho: f64,
-    pub(super) rho_sd: f64,
-    pub(super) level: WdLevel,
-    pub(super) species: Option<String>,
+pub(crate) struct Resolved {
+    pub(crate) rho: f64,
+    pub(crate) rho_sd: f64,
+    pub(crate) level: WdLevel,
+    pub(crate) species: Option<String>,
 }
 
 /// The tree's own density, else the table's by its (or the plot's) species, else the default.

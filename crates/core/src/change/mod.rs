@@ -1,0 +1,155 @@
+//! Change between campaigns: a plot scanned again, its later campaign co-registered into the
+//! frame of the earlier one (`epoch`), the trees matched one to one (`matching`), and the
+//! growth and carbon change per tree and per plot with a paired Monte Carlo (`growth`).
+//!
+//! A use case above the per-plot chain: it reads two finished runs (`Epoch`), never a stage's
+//! cloud. Pure: the caller (`app::change`) reads the run directories.
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::geometry::raster::Raster;
+use crate::pipeline::output::{CurveRow, PlotStatus, PlotSummary, TreeRow};
+
+pub mod epoch;
+pub mod growth;
+pub mod matching;
+mod params;
+
+pub use epoch::Coregistration;
+pub use growth::{PlotChange, TreeChange};
+pub use matching::Fate;
+pub use params::ChangeParams;
+
+/// A monument (marking pipe, buried stake, a target on one) as measured in one campaign, in
+/// that campaign's frame (m).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Monument {
+    /// Its name, the same in every campaign.
+    pub id: String,
+    /// Position in the campaign's frame (m).
+    pub xyz: [f64; 3],
+}
+
+/// One tree of a finished run: its row and its stem-curve sections.
+#[derive(Clone, Debug, Default)]
+pub struct EpochTree {
+    /// The tree as the run reported it.
+    pub row: TreeRow,
+    /// Its stem-curve sections, lowest first.
+    pub sections: Vec<CurveRow>,
+}
+
+/// What the change reads of one campaign: a finished run and what the crew measured.
+#[derive(Clone, Debug)]
+pub struct Epoch {
+    /// The campaign's label (its run directory, or its name in the plot).
+    pub label: String,
+    /// The run's plot summary.
+    pub summary: PlotSummary,
+    /// Its trees.
+    pub trees: Vec<EpochTree>,
+    /// Monuments measured in this campaign (empty: marker-free co-registration).
+    pub monuments: Vec<Monument>,
+    /// Its canopy height model, cells local to `summary.origin` (for stumps); `None` when
+    /// the run wrote none.
+    pub chm: Option<Raster>,
+}
+
+/// The change between two campaigns of a plot.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Change {
+    /// The plot's name.
+    pub plot: String,
+    /// The plot's CRS; the positions are in the earlier campaign's frame.
+    pub crs: String,
+    /// The earlier (reference) campaign's label.
+    pub from: String,
+    /// The later campaign's label.
+    pub to: String,
+    /// Years between them; `null` when unknown (no rates then).
+    pub years: Option<f64>,
+    /// How the later campaign was put into the frame of the earlier one.
+    pub coregistration: Coregistration,
+    /// Every tree of either campaign with its fate and change.
+    pub trees: Vec<TreeChange>,
+    /// The plot's change in carbon and its components, with the paired interval.
+    pub plot_change: PlotChange,
+    /// Whether the change can be used; `reason` says why not.
+    pub ok: bool,
+    /// Why the change cannot be used (the co-registration failed its QC).
+    pub reason: Option<String>,
+    /// The parameters used.
+    pub params: ChangeParams,
+}
+
+/// The change from `from` to `to`: co-registration, matching, per-tree and plot change.
+/// Campaigns of different plots, in different CRSs, or without a measured stock are errors
+/// naming the problem.
+pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Result<Change> {
+    p.validate()?;
+    compatible(from, to)?;
+    let years = years.or((p.years > 0.0).then_some(p.years));
+    if let Some(y) = years.filter(|y| !(y.is_finite() && *y > 0.0)) {
+        return Err(Error::invalid(format!(
+            "the interval between the campaigns must be positive years, not {y}"
+        )));
+    }
+    let (coregistration, to_from) = epoch::coregister(from, to, p)?;
+    let pairs = matching::assign(from, to, &to_from, years, p);
+    let (trees, plot_change) = growth::change(from, to, &pairs, years, p)?;
+    let reason = (!coregistration.pass).then(|| {
+        format!(
+            "co-registration failed its QC: {}",
+            coregistration.reasons.join("; ")
+        )
+    });
+    Ok(Change {
+        plot: from.summary.plot.clone(),
+        crs: from.summary.crs.clone(),
+        from: from.label.clone(),
+        to: to.label.clone(),
+        years,
+        ok: coregistration.pass,
+        reason,
+        coregistration,
+        trees,
+        plot_change,
+        params: p.clone(),
+    })
+}
+
+/// Two campaigns can be compared: the same plot, the same CRS, both measured.
+fn compatible(a: &Epoch, b: &Epoch) -> Result<()> {
+    let (sa, sb) = (&a.summary, &b.summary);
+    if sa.plot != sb.plot {
+        return Err(Error::invalid(format!(
+            "campaigns of different plots: {} is plot '{}', {} is plot '{}'",
+            a.label, sa.plot, b.label, sb.plot
+        )));
+    }
+    if sa.crs != sb.crs {
+        return Err(Error::invalid(format!(
+            "incompatible CRS: {} is in {}, {} in {}",
+            a.label, sa.crs, b.label, sb.crs
+        )));
+    }
+    for (e, s) in [(a, sa), (b, sb)] {
+        if s.status != PlotStatus::Ok || s.carbon.is_none() {
+            return Err(Error::invalid(format!(
+                "campaign {} has no measured stock (status {}{})",
+                e.label,
+                s.status.as_str(),
+                s.reason.as_ref().map(|r| format!(": {r}")).unwrap_or_default()
+            )));
+        }
+    }
+    if sa.area_ha.is_none_or(|a| !(a > 0.0)) {
+        return Err(Error::invalid(format!(
+            "campaign {} has no plot area: per-hectare change needs one",
+            a.label
+        )));
+    }
+    Ok(())
+}
