@@ -44,6 +44,10 @@ enum Cmd {
         #[command(flatten)]
         control: Control,
     },
+    /// Change between two campaigns of a plot (two `process` outputs): co-registration, tree
+    /// fates, growth and the plot's carbon change with its paired interval. Writes
+    /// change.json, change_trees.csv and change_trees.geojson.
+    Change(ChangeArgs),
     /// Run the HTTP service (and its jobs, unless `--no-workers`).
     Serve(ServeArgs),
     /// Claim and run jobs from a database shared with `serve --no-workers` API nodes (one
@@ -157,6 +161,30 @@ struct ProcessArgs {
     /// sentence; the exit code is the same.
     #[arg(long)]
     json: bool,
+}
+
+// The arguments of `change` (its help text is the variant's doc comment).
+#[derive(clap::Args)]
+struct ChangeArgs {
+    /// The earlier (reference) campaign's `process` output directory.
+    from: PathBuf,
+    /// The later campaign's `process` output directory.
+    to: PathBuf,
+    /// Output directory (created).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Monuments measured in the earlier campaign, CSV `id,x,y,z` (its frame).
+    #[arg(long, value_name = "CSV", requires = "to_monuments")]
+    from_monuments: Option<PathBuf>,
+    /// Monuments measured in the later campaign, CSV `id,x,y,z` (its frame).
+    #[arg(long, value_name = "CSV", requires = "from_monuments")]
+    to_monuments: Option<PathBuf>,
+    /// Years between the campaigns (for the rates; default `change.years` of --params).
+    #[arg(long)]
+    years: Option<f64>,
+    /// Change parameters JSON (`ChangeParams`; every field has a default).
+    #[arg(long, value_name = "JSON")]
+    params: Option<PathBuf>,
 }
 
 // The arguments of `push` (its help text is the variant's doc comment).
@@ -375,6 +403,7 @@ fn main() -> Result<()> {
 /// Runs the command; `bar`: `process` shows a progress bar.
 fn run(cmd: Cmd, bar: bool) -> Result<()> {
     match cmd {
+        Cmd::Change(a) => change(a),
         Cmd::Process(a) => {
             let shown = Shown::of(a.json, bar);
             process(a, shown)
@@ -803,6 +832,54 @@ fn progress_bar() -> indicatif::ProgressBar {
 
 /// Exit status of `process` when the plot cannot be measured (outputs are still written).
 const NOT_MEASURABLE_EXIT: i32 = 3;
+
+/// `change`: the change between two `process` outputs, written to `--out`; a co-registration
+/// that fails its QC exits with [`NOT_MEASURABLE_EXIT`] after writing.
+fn change(a: ChangeArgs) -> Result<()> {
+    let p: tlscarbon::change::ChangeParams = match &a.params {
+        Some(f) => serde_json::from_slice(
+            &std::fs::read(f).with_context(|| format!("reading {}", f.display()))?,
+        )
+        .with_context(|| format!("change parameters {}", f.display()))?,
+        None => Default::default(),
+    };
+    let c = app::change(
+        app::CampaignDir {
+            dir: &a.from,
+            monuments: a.from_monuments.as_deref(),
+        },
+        app::CampaignDir {
+            dir: &a.to,
+            monuments: a.to_monuments.as_deref(),
+        },
+        a.years,
+        &p,
+    )?;
+    io::campaign::write_change(&a.out, &c)?;
+    let pc = &c.plot_change.carbon_mg_ha;
+    println!(
+        "{} -> {}: {} trees, carbon change {:+.2} Mg C/ha [{:.2}, {:.2}] (naive [{:.2}, {:.2}]), co-registered by {:?} (RMS {:.4} m) -> {}",
+        c.from,
+        c.to,
+        c.trees.len(),
+        pc.mean,
+        pc.p2_5,
+        pc.p97_5,
+        c.plot_change.naive.p2_5,
+        c.plot_change.naive.p97_5,
+        c.coregistration.method,
+        c.coregistration.rmse_m,
+        a.out.display()
+    );
+    for m in &c.coregistration.moved {
+        eprintln!("monument {m} moved between the campaigns: left out of the fit");
+    }
+    if let Some(r) = &c.reason {
+        eprintln!("{r}");
+        std::process::exit(NOT_MEASURABLE_EXIT);
+    }
+    Ok(())
+}
 
 fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
     let ProcessArgs {

@@ -1288,3 +1288,264 @@ pub fn shrubs(
         }
     }
 }
+
+/// A permanent plot scanned in two campaigns `years` apart: the trees grown (DBH 0.2–1 cm
+/// yr⁻¹, height 0.1–0.3 m yr⁻¹), some dead (gone), some felled (a 0.6 m stump left), new
+/// trees grown in past the 10 cm threshold; the later campaign delivered in another frame
+/// (a turn of a few degrees, a small tilt, a shift), its monuments measured there, one of
+/// them moved. Stems are sampled all round (every campaign's stations merged), on a sloping
+/// terrain, with conical crowns of points.
+#[derive(Clone, Debug)]
+pub struct RegrowthSpec {
+    /// Random seed.
+    pub seed: u64,
+    /// The circular plot's radius (m); the earlier frame has its centre at the origin.
+    pub radius_m: f64,
+    /// Trees of the earlier campaign.
+    pub trees: usize,
+    /// Years between the campaigns.
+    pub years: f64,
+    /// Of those, trees that died (absent from the later campaign).
+    pub died: usize,
+    /// Trees felled (a stump in the later campaign).
+    pub felled: usize,
+    /// New trees in the later campaign.
+    pub ingrowth: usize,
+    /// Monuments measured in both campaigns.
+    pub monuments: usize,
+    /// How far the first monument moved between the campaigns (m).
+    pub moved_m: f64,
+    /// SD of a monument's measured position per axis (m).
+    pub monument_sd_m: f64,
+    /// Range noise SD of the points (m).
+    pub noise_m: f64,
+    /// Spacing of the stem and ground samples (m).
+    pub spacing_m: f64,
+}
+
+impl Default for RegrowthSpec {
+    fn default() -> Self {
+        RegrowthSpec {
+            seed: 7,
+            radius_m: 10.0,
+            trees: 14,
+            years: 5.0,
+            died: 1,
+            felled: 1,
+            ingrowth: 2,
+            monuments: 5,
+            moved_m: 0.02,
+            monument_sd_m: 0.0003,
+            noise_m: 0.002,
+            spacing_m: 0.02,
+        }
+    }
+}
+
+/// One tree of a `Regrowth` and its truth in both campaigns (earlier frame).
+#[derive(Clone, Debug)]
+pub struct GrownTree {
+    /// Stem position (m).
+    pub x: f64,
+    /// See `x`.
+    pub y: f64,
+    /// `survivor`, `died`, `felled` or `ingrowth`.
+    pub fate: &'static str,
+    /// DBH in the earlier campaign (cm).
+    pub dbh_from_cm: Option<f64>,
+    /// DBH in the later campaign (cm).
+    pub dbh_to_cm: Option<f64>,
+    /// Height in the earlier campaign (m).
+    pub height_from_m: Option<f64>,
+    /// Height in the later campaign (m).
+    pub height_to_m: Option<f64>,
+}
+
+/// A `RegrowthSpec` plot's two campaigns and their truth.
+pub struct Regrowth {
+    /// The earlier campaign's points (its frame).
+    pub from: Vec<[f64; 3]>,
+    /// The later campaign's points (its own frame).
+    pub to: Vec<[f64; 3]>,
+    /// The true transform, later frame → earlier.
+    pub to_from: crate::pipeline::register::rigid::Similarity,
+    /// The trees.
+    pub trees: Vec<GrownTree>,
+    /// Monuments as measured in the earlier campaign: `(id, position)`.
+    pub monuments_from: Vec<(String, [f64; 3])>,
+    /// Monuments as measured in the later campaign (its frame).
+    pub monuments_to: Vec<(String, [f64; 3])>,
+    /// The monument that moved.
+    pub moved: String,
+}
+
+/// Radius taper of the regrowth stems (m of radius per m of height).
+const REGROWTH_TAPER: f64 = 0.005;
+
+/// Generates a `RegrowthSpec` plot's two campaigns.
+pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
+    use crate::pipeline::register::rigid::Similarity;
+    use nalgebra::{Rotation3, Vector3};
+    let mut rng = SmallRng::seed_from_u64(spec.seed);
+    let ground = |x: f64, y: f64| 0.08 * x + 0.3 * (0.3 * x).sin() * (0.25 * y).cos();
+    let r_in = spec.radius_m - 1.5;
+    let mut at: Vec<(f64, f64)> = Vec::new();
+    let mut place = |rng: &mut SmallRng, gap: f64| {
+        for _ in 0..10_000 {
+            let (x, y) = (rng.random_range(-r_in..r_in), rng.random_range(-r_in..r_in));
+            if x.hypot(y) < r_in && at.iter().all(|&(a, b)| (a - x).hypot(b - y) > gap) {
+                at.push((x, y));
+                return (x, y);
+            }
+        }
+        (0.0, 0.0)
+    };
+    let mut trees = Vec::new();
+    for k in 0..spec.trees {
+        let (x, y) = place(&mut rng, 3.0);
+        let d: f64 = rng.random_range(18.0..40.0);
+        let h = 12.0 + 0.35 * d + rng.random_range(-2.0..2.0);
+        let fate = if k < spec.died {
+            "died"
+        } else if k < spec.died + spec.felled {
+            "felled"
+        } else {
+            "survivor"
+        };
+        let grown = (fate == "survivor").then(|| {
+            (
+                d + rng.random_range(0.2..1.0) * spec.years,
+                h + rng.random_range(0.1..0.3) * spec.years,
+            )
+        });
+        trees.push(GrownTree {
+            x,
+            y,
+            fate,
+            dbh_from_cm: Some(d),
+            dbh_to_cm: grown.map(|g| g.0),
+            height_from_m: Some(h),
+            height_to_m: grown.map(|g| g.1),
+        });
+    }
+    for _ in 0..spec.ingrowth {
+        let (x, y) = place(&mut rng, 2.5);
+        trees.push(GrownTree {
+            x,
+            y,
+            fate: "ingrowth",
+            dbh_from_cm: None,
+            dbh_to_cm: Some(rng.random_range(10.5..13.0)),
+            height_from_m: None,
+            height_to_m: Some(rng.random_range(8.0..10.0)),
+        });
+    }
+    let mut from = Vec::new();
+    let mut to = Vec::new();
+    regrowth_ground(spec, &ground, &mut from);
+    regrowth_ground(spec, &ground, &mut to);
+    for t in &trees {
+        let z = ground(t.x, t.y);
+        if let (Some(d), Some(h)) = (t.dbh_from_cm, t.height_from_m) {
+            regrowth_tree([t.x, t.y, z], d, h, spec, &mut rng, &mut from);
+        }
+        match (t.dbh_to_cm, t.height_to_m, t.fate) {
+            (Some(d), Some(h), _) => regrowth_tree([t.x, t.y, z], d, h, spec, &mut rng, &mut to),
+            (_, _, "felled") => {
+                let r0 = t.dbh_from_cm.unwrap_or(30.0) / 200.0 + REGROWTH_TAPER * 1.3;
+                rod([t.x, t.y, z - 0.1], [0.0, 0.0, 1.0], 0.7, |_| r0, spec.spacing_m, &mut to);
+                disc([t.x, t.y, z + 0.6], [0.0, 0.0, 1.0], r0, spec.spacing_m, &mut to);
+            }
+            _ => {}
+        }
+    }
+    jitter(&mut from, spec.noise_m, &mut rng);
+    jitter(&mut to, spec.noise_m, &mut rng);
+    let rot = Rotation3::from_euler_angles(0.0015, -0.001, 3.0f64.to_radians());
+    let to_from = Similarity {
+        rotation: *rot.matrix(),
+        translation: Vector3::new(14.2, -6.3, 1.1),
+        scale: 1.0,
+    };
+    let from_to = crate::pipeline::register::icp::inverse(&to_from);
+    let into_later = |p: &[f64; 3]| -> [f64; 3] { from_to.apply(&Vector3::from(*p)).into() };
+    let to: Vec<[f64; 3]> = to.iter().map(into_later).collect();
+    let sd = Normal::new(0.0, spec.monument_sd_m.max(1e-12)).ok();
+    let measure = |p: [f64; 3], rng: &mut SmallRng| {
+        p.map(|c| c + sd.map_or(0.0, |n| n.sample(rng)))
+    };
+    let (mut monuments_from, mut monuments_to) = (Vec::new(), Vec::new());
+    for k in 0..spec.monuments {
+        let a = std::f64::consts::TAU * k as f64 / spec.monuments as f64 + 0.4;
+        let r = spec.radius_m * if k % 2 == 0 { 0.9 } else { 0.55 };
+        let (x, y) = (r * a.cos(), r * a.sin());
+        let p = [x, y, ground(x, y) + 0.05];
+        let id = format!("M{}", k + 1);
+        monuments_from.push((id.clone(), measure(p, &mut rng)));
+        let later = if k == 0 { [p[0] + spec.moved_m, p[1], p[2]] } else { p };
+        monuments_to.push((id, measure(into_later(&later), &mut rng)));
+    }
+    Regrowth {
+        from,
+        to,
+        to_from,
+        trees,
+        monuments_from,
+        monuments_to,
+        moved: "M1".into(),
+    }
+}
+
+/// The terrain of a regrowth plot, sampled on a grid over the plot and 2 m beyond.
+fn regrowth_ground(spec: &RegrowthSpec, ground: &dyn Fn(f64, f64) -> f64, out: &mut Vec<[f64; 3]>) {
+    let r = spec.radius_m + 2.0;
+    let step = spec.spacing_m * 2.5;
+    let n = (2.0 * r / step) as i64;
+    for i in 0..=n {
+        for j in 0..=n {
+            let (x, y) = (-r + i as f64 * step, -r + j as f64 * step);
+            if x.hypot(y) <= r {
+                out.push([x, y, ground(x, y)]);
+            }
+        }
+    }
+}
+
+/// A regrowth tree at `base`: a stem of DBH `d` (cm) tapering up to 60 % of its height `h`
+/// (m), and a conical crown of points above 55 % of it with its apex at `h`.
+fn regrowth_tree(
+    base: [f64; 3],
+    d: f64,
+    h: f64,
+    spec: &RegrowthSpec,
+    rng: &mut SmallRng,
+    out: &mut Vec<[f64; 3]>,
+) {
+    let r0 = d / 200.0 + REGROWTH_TAPER * 1.3;
+    let start = [base[0], base[1], base[2] - 0.1];
+    let radius = |s: f64| (r0 - REGROWTH_TAPER * (s - 0.1)).max(0.01);
+    rod(start, [0.0, 0.0, 1.0], 0.6 * h + 0.1, radius, spec.spacing_m, out);
+    let (z0, depth, width) = (0.55 * h, 0.45 * h, 0.22 * h);
+    out.push([base[0], base[1], base[2] + h]);
+    for _ in 0..4000 {
+        let s: f64 = rng.random_range(0.0..1.0);
+        let rr = width * (1.0 - s) * rng.random_range(0.0f64..1.0).sqrt();
+        let a = rng.random_range(0.0..std::f64::consts::TAU);
+        out.push([
+            base[0] + rr * a.cos(),
+            base[1] + rr * a.sin(),
+            base[2] + z0 + s * depth,
+        ]);
+    }
+}
+
+/// Adds Gaussian noise of `sd` (m) to every coordinate.
+fn jitter(points: &mut [[f64; 3]], sd: f64, rng: &mut SmallRng) {
+    if let Ok(n) = Normal::new(0.0, sd.max(1e-12)) {
+        for p in points {
+            for c in p.iter_mut() {
+                *c += n.sample(rng);
+            }
+        }
+    }
+}

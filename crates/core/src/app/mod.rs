@@ -253,3 +253,39 @@ pub fn validate_with_reference(
     let v = inventory::compare(&detected, &reference, p);
     Ok((reference, v))
 }
+
+/// One campaign of a change: a `process` output directory and, when the crew measured them,
+/// its monuments (CSV `id,x,y,z` in that campaign's frame).
+pub struct CampaignDir<'a> {
+    /// The run directory.
+    pub dir: &'a std::path::Path,
+    /// The monument file.
+    pub monuments: Option<&'a std::path::Path>,
+}
+
+/// The change between two campaigns of a plot, each a `process` output: read both, then
+/// `change::run`. The same directory twice is one campaign only, an error saying so.
+pub fn change(
+    from: CampaignDir,
+    to: CampaignDir,
+    years: Option<f64>,
+    p: &crate::change::ChangeParams,
+) -> Result<crate::change::Change> {
+    let same = match (from.dir.canonicalize(), to.dir.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if same {
+        return Err(crate::error::Error::invalid(format!(
+            "one campaign only: {} was given as both campaigns",
+            from.dir.display()
+        )));
+    }
+    let label = |d: &std::path::Path| {
+        d.file_name()
+            .map_or_else(|| d.display().to_string(), |n| n.to_string_lossy().into_owned())
+    };
+    let a = io::campaign::read_epoch(from.dir, &label(from.dir), from.monuments)?;
+    let b = io::campaign::read_epoch(to.dir, &label(to.dir), to.monuments)?;
+    crate::change::run(&a, &b, years, p)
+}

@@ -3,6 +3,7 @@
 //! survivors, ingrowth, mortality and harvest, with a paired Monte Carlo: the errors common to
 //! both campaigns (a tree's allometry residual and wood density, the carbon fraction) drawn
 //! once per tree and draw, the measurement errors of each campaign independently.
+use nalgebra::Vector3;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
@@ -14,6 +15,7 @@ use crate::pipeline::biomass::{
     WdLevel, carbon_fraction_draws, choose, tree_rng,
 };
 use crate::pipeline::qsm::QsmStatus;
+use crate::pipeline::register::rigid::Similarity;
 
 /// The two-sided 95 % normal quantile: the MDC is this many SDs of the change.
 const Z95: f64 = 1.959_964;
@@ -141,6 +143,7 @@ pub fn change(
     from: &Epoch,
     to: &Epoch,
     pairs: &[Pairing],
+    to_from: &Similarity,
     years: Option<f64>,
     p: &ChangeParams,
 ) -> Result<(Vec<TreeChange>, PlotChange)> {
@@ -162,7 +165,14 @@ pub fn change(
     for (k, pair) in pairs.iter().enumerate() {
         let a = pair.from.map(|i| &from.trees[i]);
         let b = pair.to.map(|j| &to.trees[j]);
-        let mut row = measured(pair, a, b, from, to, years, p, &bp);
+        let mut row = measured(pair, a, b, years, p, &bp);
+        if a.is_none() {
+            // A new tree's position, in the earlier frame like every other.
+            if let Some(b) = b {
+                let q = to_from.apply(&Vector3::new(b.row.x, b.row.y, b.row.z_ground));
+                (row.x, row.y) = (q.x, q.y);
+            }
+        }
         let dd = row.d_dbh_cm.zip(row.d_dbh_mdc_cm.map(|m| m / Z95));
         let d = tree_draws(k, a, b, dd, &bp);
         if let Some(d) = &d {
@@ -197,18 +207,14 @@ fn at(d: &Option<Vec<f64>>, n: usize) -> f64 {
 
 /// The tree's row without its biomass: positions, DBH from paired sections, height, volume,
 /// and their flags.
-#[allow(clippy::too_many_arguments)]
 fn measured(
     pair: &Pairing,
     a: Option<&EpochTree>,
     b: Option<&EpochTree>,
-    from: &Epoch,
-    to: &Epoch,
     years: Option<f64>,
     p: &ChangeParams,
     bp: &BiomassParams,
 ) -> TreeChange {
-    let _ = (from, to);
     let (ra, rb) = (a.map(|t| &t.row), b.map(|t| &t.row));
     let mut row = TreeChange {
         from_id: ra.map(|r| r.tree_id),

@@ -98,7 +98,7 @@ pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Re
     }
     let (coregistration, to_from) = epoch::coregister(from, to, p)?;
     let pairs = matching::assign(from, to, &to_from, years, p);
-    let (trees, plot_change) = growth::change(from, to, &pairs, years, p)?;
+    let (trees, plot_change) = growth::change(from, to, &pairs, &to_from, years, p)?;
     let reason = (!coregistration.pass).then(|| {
         format!(
             "co-registration failed its QC: {}",
