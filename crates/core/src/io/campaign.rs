@@ -34,10 +34,7 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
             t.sections.push(s);
         }
     }
-    let chm = match std::fs::read(dir.join("chm.asc")) {
-        Ok(b) => Some(ascii_grid(&b, summary.origin)?),
-        Err(_) => None,
-    };
+    let chm = surface_height(dir, summary.origin)?;
     let monuments = match monuments {
         Some(p) => read_monuments(&std::fs::read(p).map_err(|e| {
             Error::invalid(format!("monuments of {label}: {}: {e}", p.display()))
@@ -51,6 +48,27 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
         monuments,
         chm,
     })
+}
+
+/// The height of the surface above the terrain, DSM − DTM (m, cells local to `origin`): the
+/// canopy height model keeps stumps that a canopy filter may drop. `None` without the rasters.
+fn surface_height(dir: &Path, origin: [f64; 3]) -> Result<Option<Raster>> {
+    let (Ok(dsm), Ok(dtm)) = (
+        std::fs::read(dir.join("dsm.asc")),
+        std::fs::read(dir.join("dtm.asc")),
+    ) else {
+        return Ok(None);
+    };
+    let (mut dsm, dtm) = (ascii_grid(&dsm, origin)?, ascii_grid(&dtm, origin)?);
+    for j in 0..dsm.ny {
+        for i in 0..dsm.nx {
+            let (x, y) = dsm.center(i, j);
+            let (di, dj) = dtm.index(x, y);
+            let k = j * dsm.nx + i;
+            dsm.data[k] -= dtm.get(di, dj);
+        }
+    }
+    Ok(Some(dsm))
 }
 
 /// The tree rows of trees.csv, as far as the change reads them.
