@@ -11,10 +11,22 @@ use tlscarbon::synth::{Regrowth, RegrowthSpec, regrowth};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
 
+/// The plot: 13 m in radius, 20 trees (one dies, one is felled, two grow in).
+fn spec() -> RegrowthSpec {
+    RegrowthSpec {
+        radius_m: 13.0,
+        trees: 20,
+        // Monuments measured to 0.1 mm per axis (the source documents' target accuracy:
+        // 0.2–2.7 mm in 3-D).
+        monument_sd_m: 0.0001,
+        ..Default::default()
+    }
+}
+
 fn plot_json(dir: &Path, name: &str, centre: [f64; 2], crs: &str) -> PathBuf {
     let p = dir.join(format!("{name}.json"));
     let j = serde_json::json!({"name": "regrowth", "crs": crs, "sensor": "TLS",
-        "geometry": {"center": centre, "radius_m": 10.0},
+        "geometry": {"center": centre, "radius_m": spec().radius_m},
         "params": {"biomass": {"route": "chave2014"}}});
     std::fs::write(&p, j.to_string()).unwrap();
     p
@@ -46,11 +58,24 @@ fn monuments(dir: &Path, name: &str, m: &[(String, [f64; 3])]) -> PathBuf {
     p
 }
 
-fn change(a: &Path, b: &Path, out: &Path, extra: &[&Path]) -> (std::process::Output, Option<Value>) {
+fn change(
+    a: &Path,
+    b: &Path,
+    out: &Path,
+    extra: &[&Path],
+) -> (std::process::Output, Option<Value>) {
     let mut c = Command::new(BIN);
-    c.arg("change").arg(a).arg(b).arg("--out").arg(out).args(["--years", "5"]);
+    c.arg("change")
+        .arg(a)
+        .arg(b)
+        .arg("--out")
+        .arg(out)
+        .args(["--years", "5"]);
     if let [ma, mb] = extra {
-        c.arg("--from-monuments").arg(ma).arg("--to-monuments").arg(mb);
+        c.arg("--from-monuments")
+            .arg(ma)
+            .arg("--to-monuments")
+            .arg(mb);
     }
     let r = c.output().unwrap();
     let j = std::fs::read(out.join("change.json"))
@@ -72,10 +97,7 @@ fn check_trees(c: &Value, g: &Regrowth) -> (f64, f64) {
             })
             .collect::<Vec<_>>();
         assert_eq!(near.len(), 1, "tree at ({:.1}, {:.1}): {near:?}", t.x, t.y);
-        // Known gap: the 0.6 m stump does not show in the later DSM − DTM (the ground filter
-        // takes it), so a felled tree is told `died`; the test holds every other fate exact.
-        let gap = t.fate == "felled" && near[0]["fate"] == "died";
-        if near[0]["fate"] != t.fate && !gap {
+        if near[0]["fate"] != t.fate {
             eprintln!("WRONG FATE {:?}: {}", t, near[0]);
             wrong += 1;
         }
@@ -97,7 +119,8 @@ fn check_trees(c: &Value, g: &Regrowth) -> (f64, f64) {
 fn true_change(g: &Regrowth) -> f64 {
     let p = BiomassParams::default();
     let agb = |d: Option<f64>, h: Option<f64>| {
-        d.zip(h).map_or(0.0, |(d, h)| chave2014(p.default_wood_density, d, h))
+        d.zip(h)
+            .map_or(0.0, |(d, h)| chave2014(p.default_wood_density, d, h))
     };
     let kg: f64 = g
         .trees
@@ -111,24 +134,23 @@ fn true_change(g: &Regrowth) -> f64 {
             later - agb(t.dbh_from_cm, t.height_from_m)
         })
         .sum();
-    kg * p.carbon_fraction / 1000.0 / (std::f64::consts::PI * 100.0 / 1e4)
+    kg * p.carbon_fraction / 1000.0 / (std::f64::consts::PI * spec().radius_m.powi(2) / 1e4)
 }
 
 #[test]
 fn a_plot_grown_over_five_years_changes_as_it_grew() {
     let t0 = std::time::Instant::now();
-    // Monuments measured to 0.1 mm per axis (the source documents' target accuracy: 0.2–2.7 mm).
-    let g = regrowth(&RegrowthSpec {
-        monument_sd_m: 0.0001,
-        ..Default::default()
-    });
+    let g = regrowth(&spec());
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let centre_b = tlscarbon::pipeline::register::icp::inverse(&g.to_from)
         .apply(&nalgebra::Vector3::new(0.0, 0.0, 0.0));
     let a = process(d, "y2026", &g.from, [0.0, 0.0]);
     let b = process(d, "y2031", &g.to, [centre_b.x, centre_b.y]);
-    let (ma, mb) = (monuments(d, "a", &g.monuments_from), monuments(d, "b", &g.monuments_to));
+    let (ma, mb) = (
+        monuments(d, "a", &g.monuments_from),
+        monuments(d, "b", &g.monuments_to),
+    );
 
     // With monuments: the moved one named and left out, the epochs within 2 mm at 20 m.
     let (r, c) = change(&a, &b, &d.join("chg"), &[&ma, &mb]);
@@ -149,9 +171,10 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
             .collect();
         worst = worst.max((back[0] - x).hypot(back[1] - y).hypot(back[2]));
     }
-    eprintln!("{reg}");
     let (rmse, bias) = check_trees(&c, &g);
-    eprintln!("monuments: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm");
+    eprintln!(
+        "monuments: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm"
+    );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
     assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
 
@@ -166,10 +189,14 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         "plot ΔC truth {truth:.3}, paired [{lo:.3}, {hi:.3}], naive [{:.3}, {:.3}], ratio {}",
         pc["naive"]["p2_5"], pc["naive"]["p97_5"], pc["width_ratio"]
     );
-    eprintln!("{}", pc["components"]);
-    assert!(lo <= truth && truth <= hi, "truth {truth} outside [{lo}, {hi}]");
+    assert!(
+        lo <= truth && truth <= hi,
+        "truth {truth} outside [{lo}, {hi}]"
+    );
     assert!(pc["width_ratio"].as_f64().unwrap() <= 0.5, "{pc}");
-    assert!(d.join("chg/change_trees.csv").is_file() && d.join("chg/change_trees.geojson").is_file());
+    assert!(
+        d.join("chg/change_trees.csv").is_file() && d.join("chg/change_trees.geojson").is_file()
+    );
 
     // Without monuments: marker-free from the stems, the same fates and ΔDBH bound.
     let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
@@ -190,7 +217,8 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         for f in ["trees.csv", "stem_curves.csv"] {
             std::fs::copy(b.join(f), e.join(f)).unwrap();
         }
-        let mut s: Value = serde_json::from_slice(&std::fs::read(b.join("plot.json")).unwrap()).unwrap();
+        let mut s: Value =
+            serde_json::from_slice(&std::fs::read(b.join("plot.json")).unwrap()).unwrap();
         s[key] = value.into();
         std::fs::write(e.join("plot.json"), s.to_string()).unwrap();
         e
@@ -202,7 +230,10 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     ] {
         let (r, _) = change(&a, &e, &d.join("bad2"), &[]);
         let err = String::from_utf8_lossy(&r.stderr);
-        assert!(!r.status.success() && err.contains(needle), "{needle}: {err}");
+        assert!(
+            !r.status.success() && err.contains(needle),
+            "{needle}: {err}"
+        );
         assert!(!d.join("bad2").exists());
     }
     eprintln!("took {:.1} s", t0.elapsed().as_secs_f64());

@@ -1402,7 +1402,7 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
     };
     let mut trees = Vec::new();
     for k in 0..spec.trees {
-        let (x, y) = place(&mut rng, 3.0);
+        let (x, y) = place(&mut rng, 3.5);
         let d: f64 = rng.random_range(18.0..40.0);
         let h = 12.0 + 0.35 * d + rng.random_range(-2.0..2.0);
         let fate = if k < spec.died {
@@ -1453,8 +1453,21 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
             (Some(d), Some(h), _) => regrowth_tree([t.x, t.y, z], d, h, spec, &mut rng, &mut to),
             (_, _, "felled") => {
                 let r0 = t.dbh_from_cm.unwrap_or(30.0) / 200.0 + REGROWTH_TAPER * 1.3;
-                rod([t.x, t.y, z - 0.1], [0.0, 0.0, 1.0], 0.7, |_| r0, spec.spacing_m, &mut to);
-                disc([t.x, t.y, z + 0.6], [0.0, 0.0, 1.0], r0, spec.spacing_m, &mut to);
+                rod(
+                    [t.x, t.y, z - 0.1],
+                    [0.0, 0.0, 1.0],
+                    0.7,
+                    |_| r0,
+                    spec.spacing_m,
+                    &mut to,
+                );
+                disc(
+                    [t.x, t.y, z + 0.6],
+                    [0.0, 0.0, 1.0],
+                    r0,
+                    spec.spacing_m,
+                    &mut to,
+                );
             }
             _ => {}
         }
@@ -1471,9 +1484,8 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
     let into_later = |p: &[f64; 3]| -> [f64; 3] { from_to.apply(&Vector3::from(*p)).into() };
     let to: Vec<[f64; 3]> = to.iter().map(into_later).collect();
     let sd = Normal::new(0.0, spec.monument_sd_m.max(1e-12)).ok();
-    let measure = |p: [f64; 3], rng: &mut SmallRng| {
-        p.map(|c| c + sd.map_or(0.0, |n| n.sample(rng)))
-    };
+    let measure =
+        |p: [f64; 3], rng: &mut SmallRng| p.map(|c| c + sd.map_or(0.0, |n| n.sample(rng)));
     let (mut monuments_from, mut monuments_to) = (Vec::new(), Vec::new());
     for k in 0..spec.monuments {
         let a = std::f64::consts::TAU * k as f64 / spec.monuments as f64 + 0.4;
@@ -1482,7 +1494,11 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
         let p = [x, y, ground(x, y) + 0.05];
         let id = format!("M{}", k + 1);
         monuments_from.push((id.clone(), measure(p, &mut rng)));
-        let later = if k == 0 { [p[0] + spec.moved_m, p[1], p[2]] } else { p };
+        let later = if k == 0 {
+            [p[0] + spec.moved_m, p[1], p[2]]
+        } else {
+            p
+        };
         monuments_to.push((id, measure(into_later(&later), &mut rng)));
     }
     Regrowth {
@@ -1512,7 +1528,8 @@ fn regrowth_ground(spec: &RegrowthSpec, ground: &dyn Fn(f64, f64) -> f64, out: &
 }
 
 /// A regrowth tree at `base`: a stem of DBH `d` (cm) tapering up to 60 % of its height `h`
-/// (m), and a conical crown of points above 55 % of it with its apex at `h`.
+/// (m), and a narrow conical crown of points above 55 % of it (a conifer's, 8 % of the
+/// height in radius) with its apex at `h`.
 fn regrowth_tree(
     base: [f64; 3],
     d: f64,
@@ -1524,8 +1541,15 @@ fn regrowth_tree(
     let r0 = d / 200.0 + REGROWTH_TAPER * 1.3;
     let start = [base[0], base[1], base[2] - 0.1];
     let radius = |s: f64| (r0 - REGROWTH_TAPER * (s - 0.1)).max(0.01);
-    rod(start, [0.0, 0.0, 1.0], 0.6 * h + 0.1, radius, spec.spacing_m, out);
-    let (z0, depth, width) = (0.55 * h, 0.45 * h, 0.22 * h);
+    rod(
+        start,
+        [0.0, 0.0, 1.0],
+        0.6 * h + 0.1,
+        radius,
+        spec.spacing_m,
+        out,
+    );
+    let (z0, depth, width) = (0.55 * h, 0.45 * h, 0.08 * h);
     out.push([base[0], base[1], base[2] + h]);
     for _ in 0..4000 {
         let s: f64 = rng.random_range(0.0..1.0);

@@ -221,7 +221,10 @@ fn refine_on_stems(
             break;
         };
         t = next;
-        let res: Vec<Vector3<f64>> = near.iter().map(|&(i, j, _)| t.apply(&b[j]) - a[i]).collect();
+        let res: Vec<Vector3<f64>> = near
+            .iter()
+            .map(|&(i, j, _)| t.apply(&b[j]) - a[i])
+            .collect();
         tol = (3.0 * rigid::rmse(&res)).clamp(0.005, p.stem_tolerance_m);
         pairs = near.iter().map(|&(i, j, _)| (i, j)).collect();
     }
@@ -313,10 +316,8 @@ fn jackknife(t: &Similarity, a: &[Vector3<f64>], b: &[Vector3<f64>], radius: f64
         let qb = inv.apply(&q);
         let mut ss = 0.0;
         for k in 0..n {
-            let (ka, kb): (Vec<_>, Vec<_>) = (0..n)
-                .filter(|&i| i != k)
-                .map(|i| (a[i], b[i]))
-                .unzip();
+            let (ka, kb): (Vec<_>, Vec<_>) =
+                (0..n).filter(|&i| i != k).map(|i| (a[i], b[i])).unzip();
             let tk = rigid::fit(&kb, &ka, false)?;
             ss += (tk.apply(&qb) - q).norm_squared();
         }

@@ -11,8 +11,8 @@ use super::matching::{Fate, Pairing};
 use super::{ChangeParams, Epoch, EpochTree};
 use crate::error::{Error, Result};
 use crate::pipeline::biomass::{
-    BiomassParams, CO2_PER_C, Interval, Model, Resolved, Sources, TreeErrors, TreeInput,
-    WdLevel, carbon_fraction_draws, choose, tree_rng,
+    BiomassParams, CO2_PER_C, Interval, Model, Resolved, Sources, TreeErrors, TreeInput, WdLevel,
+    carbon_fraction_draws, choose, tree_rng,
 };
 use crate::pipeline::qsm::QsmStatus;
 use crate::pipeline::register::rigid::Similarity;
@@ -195,8 +195,8 @@ pub fn change(
     let area_ha = from.summary.area_ha.unwrap_or(f64::NAN);
     let mut plot = plot_change(&rows, &draws, &bp, rs, area_ha, years);
     plot.naive = naive(&ca.carbon_mg_ha, &cb.carbon_mg_ha);
-    plot.width_ratio = (plot.carbon_mg_ha.p97_5 - plot.carbon_mg_ha.p2_5)
-        / (plot.naive.p97_5 - plot.naive.p2_5);
+    plot.width_ratio =
+        (plot.carbon_mg_ha.p97_5 - plot.carbon_mg_ha.p2_5) / (plot.naive.p97_5 - plot.naive.p2_5);
     Ok((rows, plot))
 }
 
@@ -243,8 +243,11 @@ fn measured(
         None => {
             row.flags.push("dbh_unpaired".into());
             if let (Some(da), Some(db)) = (a.row.dbh_cm, b.row.dbh_cm) {
-                let sd = section_sd(a.row.fit_rmse_cm, a.row.n_points, p)
-                    .hypot(section_sd(b.row.fit_rmse_cm, b.row.n_points, p));
+                let sd = section_sd(a.row.fit_rmse_cm, a.row.n_points, p).hypot(section_sd(
+                    b.row.fit_rmse_cm,
+                    b.row.n_points,
+                    p,
+                ));
                 row.d_dbh_cm = Some(db - da);
                 row.d_dbh_mdc_cm = Some(Z95 * sd);
             }
@@ -310,7 +313,13 @@ fn paired_sections(a: &EpochTree, b: &EpochTree, p: &ChangeParams) -> Option<(f6
             + section_sd(Some(sb.fit_rmse_cm), sb.n_points, p).powi(2);
     }
     let n = diffs.len();
-    (n > 0).then(|| (diffs.iter().sum::<f64>() / n as f64, var.sqrt() / n as f64, n))
+    (n > 0).then(|| {
+        (
+            diffs.iter().sum::<f64>() / n as f64,
+            var.sqrt() / n as f64,
+            n,
+        )
+    })
 }
 
 /// What the biomass models read of a tree; the later campaign's DBH is the earlier one plus
@@ -341,7 +350,11 @@ fn resolved(t: &EpochTree) -> Resolved {
 }
 
 /// A tree's model, its inputs, and its measurement and common error distributions.
-fn modelled(t: &EpochTree, dbh: Option<f64>, bp: &BiomassParams) -> Option<(Model, TreeInput, (f64, f64), TreeErrors)> {
+fn modelled(
+    t: &EpochTree,
+    dbh: Option<f64>,
+    bp: &BiomassParams,
+) -> Option<(Model, TreeInput, (f64, f64), TreeErrors)> {
     let i = input(t, dbh);
     let r = resolved(t);
     let m = choose(bp, &i, r.species.as_deref())?;
@@ -352,13 +365,22 @@ fn modelled(t: &EpochTree, dbh: Option<f64>, bp: &BiomassParams) -> Option<(Mode
 
 /// The later DBH a paired change gives.
 fn later_dbh(a: Option<&EpochTree>, d_dbh: Option<f64>) -> Option<f64> {
-    a.and_then(|a| a.row.dbh_cm).zip(d_dbh).map(|(d, dd)| d + dd)
+    a.and_then(|a| a.row.dbh_cm)
+        .zip(d_dbh)
+        .map(|(d, dd)| d + dd)
 }
 
 /// The point change of a tree's AGB (kg): later minus earlier, 0 for a side it is absent from.
-fn point_agb(a: Option<&EpochTree>, b: Option<&EpochTree>, d_dbh: Option<f64>, bp: &BiomassParams) -> f64 {
+fn point_agb(
+    a: Option<&EpochTree>,
+    b: Option<&EpochTree>,
+    d_dbh: Option<f64>,
+    bp: &BiomassParams,
+) -> f64 {
     let eval = |t: &EpochTree, dbh| {
-        modelled(t, dbh, bp).map_or(0.0, |(m, _, (d, h), _)| m.eval(bp, t.row.carbon.wood_density, d, h))
+        modelled(t, dbh, bp).map_or(0.0, |(m, _, (d, h), _)| {
+            m.eval(bp, t.row.carbon.wood_density, d, h)
+        })
     };
     b.map_or(0.0, |b| eval(b, later_dbh(a, d_dbh))) - a.map_or(0.0, |a| eval(a, None))
 }
@@ -390,7 +412,9 @@ fn tree_draws(
     let (mut from, mut to) = (Vec::new(), Vec::new());
     for _ in 0..bp.draws {
         let common_of = ma.as_ref().or(mb.as_ref()).map(|m| &m.3);
-        let (da, ha) = ma.as_ref().map_or((0.0, 0.0), |m| m.3.measured(&mut rng, m.2.0, m.2.1));
+        let (da, ha) = ma
+            .as_ref()
+            .map_or((0.0, 0.0), |m| m.3.measured(&mut rng, m.2.0, m.2.1));
         let (rho, e) = common_of.map_or((rho0, 0.0), |c| c.common(&mut rng, rho0));
         if let Some((m, _, _, _)) = &ma {
             from.push(m.eval(bp, rho, da, ha) * e.exp());
@@ -459,7 +483,9 @@ fn plot_change(
             *s += (later - at(&d.from, n)) * (1.0 + rs) * f * per_ha;
         }
     }
-    let total: Vec<f64> = (0..bp.draws).map(|n| sums.iter().map(|s| s[n]).sum()).collect();
+    let total: Vec<f64> = (0..bp.draws)
+        .map(|n| sums.iter().map(|s| s[n]).sum())
+        .collect();
     let carbon = Interval::of(total);
     PlotChange {
         area_ha,

@@ -53,7 +53,11 @@ pub fn assign(
     p: &ChangeParams,
 ) -> Vec<Pairing> {
     let a: Vec<Vector3<f64>> = from.trees.iter().map(|t| at(&t.row)).collect();
-    let b: Vec<Vector3<f64>> = to.trees.iter().map(|t| to_from.apply(&at(&t.row))).collect();
+    let b: Vec<Vector3<f64>> = to
+        .trees
+        .iter()
+        .map(|t| to_from.apply(&at(&t.row)))
+        .collect();
     let cost = |i: usize, j: usize| {
         pair_cost(
             &a[i],
@@ -137,7 +141,11 @@ fn optimal(na: usize, nb: usize, cost: &dyn Fn(usize, usize) -> Option<f64>) -> 
     for members in groups.sets() {
         let (ga, gb): (Vec<usize>, Vec<usize>) = {
             let ga: Vec<usize> = members.iter().copied().filter(|&k| k < na).collect();
-            let gb: Vec<usize> = members.iter().filter(|&&k| k >= na).map(|k| k - na).collect();
+            let gb: Vec<usize> = members
+                .iter()
+                .filter(|&&k| k >= na)
+                .map(|k| k - na)
+                .collect();
             (ga, gb)
         };
         if ga.is_empty() || gb.is_empty() {
@@ -165,8 +173,20 @@ fn solve(
     let w = |c: f64| -(c * WEIGHT_PER_M).round() as i64;
     let weights = Matrix::from_fn(n, n, |(r, c)| match (r < na, c < nb) {
         (true, true) => cost(ga[r], gb[c]).map_or(never, w),
-        (true, false) => if c - nb == r { w(leave) } else { never },
-        (false, true) => if r - na == c { w(leave) } else { never },
+        (true, false) => {
+            if c - nb == r {
+                w(leave)
+            } else {
+                never
+            }
+        }
+        (false, true) => {
+            if r - na == c {
+                w(leave)
+            } else {
+                never
+            }
+        }
         (false, false) => 0,
     });
     let (_, rows) = kuhn_munkres(&weights);
@@ -254,7 +274,9 @@ fn survivor(
     match (ta.height_m, tb.height_m) {
         (Some(ha), Some(hb)) if hb < p.dead_height_share * ha => pairing(
             Fate::Died,
-            format!("standing dead or broken: stem measured, height fell from {ha:.1} m to {hb:.1} m"),
+            format!(
+                "standing dead or broken: stem measured, height fell from {ha:.1} m to {hb:.1} m"
+            ),
         ),
         _ => pairing(
             Fate::Survivor,
@@ -270,7 +292,10 @@ fn lost(from: &Epoch, to: &Epoch, i: usize, to_from: &Similarity, p: &ChangePara
     let (fate, reason) = match stump_height(to, &here, p) {
         Some(h) => (
             Fate::Felled,
-            format!("a stump {h:.2} m high stands where its stem stood in {}", to.label),
+            format!(
+                "a stump {h:.2} m high stands where its stem stood in {}",
+                to.label
+            ),
         ),
         None => (
             Fate::Died,
@@ -316,7 +341,9 @@ fn new_tree(to: &Epoch, j: usize, years: Option<f64>, p: &ChangeParams) -> Pairi
     let (fate, reason) = match (t.dbh_cm, limit) {
         (Some(d), Some(l)) if d > l => (
             Fate::Ambiguous,
-            format!("new tree of {d:.1} cm, larger than ingrowth can be ({l:.1} cm): missed by the earlier campaign?"),
+            format!(
+                "new tree of {d:.1} cm, larger than ingrowth can be ({l:.1} cm): missed by the earlier campaign?"
+            ),
         ),
         _ => (Fate::Ingrowth, format!("new in {}", to.label)),
     };

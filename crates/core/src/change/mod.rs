@@ -141,7 +141,10 @@ fn compatible(a: &Epoch, b: &Epoch) -> Result<()> {
                 "campaign {} has no measured stock (status {}{})",
                 e.label,
                 s.status.as_str(),
-                s.reason.as_ref().map(|r| format!(": {r}")).unwrap_or_default()
+                s.reason
+                    .as_ref()
+                    .map(|r| format!(": {r}"))
+                    .unwrap_or_default()
             )));
         }
     }

@@ -126,7 +126,12 @@ impl ChangeParams {
         c.range("dbh_cost_m_per_cm", self.dbh_cost_m_per_cm, 0.0, 10.0);
         c.range("years", self.years, 0.0, 200.0);
         c.range("section_min_m", self.section_min_m, 0.0, 50.0);
-        c.range("section_max_m", self.section_max_m, self.section_min_m, 50.0);
+        c.range(
+            "section_max_m",
+            self.section_max_m,
+            self.section_min_m,
+            50.0,
+        );
         c.range("section_pair_m", self.section_pair_m, 0.0, 1.0);
         c.range("section_sd_cm", self.section_sd_cm, 0.0, 10.0);
         c.range("max_height_drop_m", self.max_height_drop_m, 0.0, 100.0);

@@ -35,12 +35,13 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
         }
     }
     let chm = surface_height(dir, summary.origin)?;
-    let monuments = match monuments {
-        Some(p) => read_monuments(&std::fs::read(p).map_err(|e| {
-            Error::invalid(format!("monuments of {label}: {}: {e}", p.display()))
-        })?)?,
-        None => Vec::new(),
-    };
+    let monuments =
+        match monuments {
+            Some(p) => read_monuments(&std::fs::read(p).map_err(|e| {
+                Error::invalid(format!("monuments of {label}: {}: {e}", p.display()))
+            })?)?,
+            None => Vec::new(),
+        };
     Ok(Epoch {
         label: label.to_string(),
         summary,
@@ -76,7 +77,12 @@ fn trees(bytes: &[u8]) -> Result<Vec<EpochTree>> {
     let t = Table::parse(bytes)?;
     let c = |n: &str| t.col(&[n]);
     let need = |n: &str| c(n).ok_or_else(|| Error::invalid(format!("trees.csv has no column {n}")));
-    let (id, x, y, z) = (need("tree_id")?, need("x_m")?, need("y_m")?, need("z_ground_m")?);
+    let (id, x, y, z) = (
+        need("tree_id")?,
+        need("x_m")?,
+        need("y_m")?,
+        need("z_ground_m")?,
+    );
     let text = |r: usize, n: &str| t.get(r, c(n)).map(str::to_string);
     let mut out = Vec::with_capacity(t.len());
     for r in 0..t.len() {
@@ -131,7 +137,10 @@ fn curves(bytes: &[u8]) -> Result<Vec<CurveRow>> {
                 arc_deg: t.num(r, c("arc_deg")).unwrap_or(0.0),
                 n_points: t.num(r, c("n_points")).unwrap_or(0.0) as usize,
                 taper_cm: t.num(r, c("taper_cm")),
-                flags: t.get(r, c("flags")).map(|_| vec![flagged]).unwrap_or_default(),
+                flags: t
+                    .get(r, c("flags"))
+                    .map(|_| vec![flagged])
+                    .unwrap_or_default(),
             })
         })
         .collect())
@@ -178,7 +187,10 @@ fn ascii_grid(bytes: &[u8], origin: [f64; 3]) -> Result<Raster> {
     let nodata = get("nodata_value").unwrap_or(-9999.0);
     let values: Vec<f32> = lines
         .flat_map(str::split_whitespace)
-        .map(|v| v.parse::<f64>().map_or(f32::NAN, |v| if v == nodata { f32::NAN } else { v as f32 }))
+        .map(|v| {
+            v.parse::<f64>()
+                .map_or(f32::NAN, |v| if v == nodata { f32::NAN } else { v as f32 })
+        })
         .collect();
     if nx == 0 || ny == 0 || Some(values.len()) != nx.checked_mul(ny) || !(cell > 0.0) {
         return Err(Error::invalid("chm.asc: its cells do not match its header"));
@@ -205,10 +217,29 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
     std::fs::write(dir.join("change.json"), serde_json::to_vec_pretty(c)?)?;
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
-        "from_id", "to_id", "fate", "reason", "distance_m", "x_m", "y_m", "inside_plot",
-        "dbh_from_cm", "dbh_to_cm", "d_dbh_cm", "d_dbh_mdc_cm", "sections_paired",
-        "height_from_m", "height_to_m", "d_height_m", "d_height_mdc_m", "d_stem_volume_m3",
-        "d_agb_kg", "d_carbon_kg", "d_carbon_p2_5_kg", "d_carbon_p97_5_kg", "flags",
+        "from_id",
+        "to_id",
+        "fate",
+        "reason",
+        "distance_m",
+        "x_m",
+        "y_m",
+        "inside_plot",
+        "dbh_from_cm",
+        "dbh_to_cm",
+        "d_dbh_cm",
+        "d_dbh_mdc_cm",
+        "sections_paired",
+        "height_from_m",
+        "height_to_m",
+        "d_height_m",
+        "d_height_mdc_m",
+        "d_stem_volume_m3",
+        "d_agb_kg",
+        "d_carbon_kg",
+        "d_carbon_p2_5_kg",
+        "d_carbon_p97_5_kg",
+        "flags",
     ])?;
     let opt = |v: Option<f64>, dp: usize| v.map(|v| format!("{v:.dp$}")).unwrap_or_default();
     for t in &c.trees {
@@ -216,7 +247,8 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
         w.write_record([
             t.from_id.map(|i| i.to_string()).unwrap_or_default(),
             t.to_id.map(|i| i.to_string()).unwrap_or_default(),
-            fate.and_then(|f| f.as_str().map(str::to_string)).unwrap_or_default(),
+            fate.and_then(|f| f.as_str().map(str::to_string))
+                .unwrap_or_default(),
             t.reason.clone(),
             opt(t.distance_m, 4),
             format!("{:.4}", t.x),

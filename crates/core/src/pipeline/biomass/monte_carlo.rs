@@ -503,7 +503,10 @@ impl TreeErrors {
             let s = n.sample(rng);
             if at == n.mean() { s } else { at + s - n.mean() }
         };
-        let d = self.dbh.as_ref().map_or(d0, |n| shifted(n, rng, d0).max(0.1));
+        let d = self
+            .dbh
+            .as_ref()
+            .map_or(d0, |n| shifted(n, rng, d0).max(0.1));
         let h = self
             .height
             .as_ref()
