@@ -31,7 +31,7 @@ pub struct TreeChange {
     /// Its id in the later campaign's run.
     pub to_id: Option<u32>,
     /// `survivor`, `died`, `felled`, `ingrowth` or `ambiguous`.
-    pub fate: Option<Fate>,
+    pub fate: Fate,
     /// Why that fate.
     pub reason: String,
     /// Distance of the matched stems after co-registration (m).
@@ -219,7 +219,7 @@ fn measured(
     let mut row = TreeChange {
         from_id: ra.map(|r| r.tree_id),
         to_id: rb.map(|r| r.tree_id),
-        fate: Some(pair.fate),
+        fate: pair.fate,
         reason: pair.reason.clone(),
         distance_m: pair.distance_m,
         x: ra.or(rb).map_or(f64::NAN, |r| r.x),
@@ -468,7 +468,7 @@ fn plot_change(
         if !row.inside_plot {
             continue;
         }
-        let fate = row.fate.unwrap_or(Fate::Ambiguous);
+        let fate = row.fate;
         let matched = row.from_id.is_some() && row.to_id.is_some();
         let (Some(d), Some(name)) = (d, component(fate, matched)) else {
             left_out += 1;

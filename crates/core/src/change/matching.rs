@@ -10,7 +10,7 @@ use crate::pipeline::register::icp::inverse;
 use crate::pipeline::register::rigid::Similarity;
 
 /// What became of a tree between the campaigns.
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum Fate {
@@ -25,7 +25,21 @@ pub enum Fate {
     Ingrowth,
     /// Cannot be told: two candidates within the tolerance, or a new tree too large to have
     /// grown in.
+    #[default]
     Ambiguous,
+}
+
+impl Fate {
+    /// Its name in the outputs.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Fate::Survivor => "survivor",
+            Fate::Died => "died",
+            Fate::Felled => "felled",
+            Fate::Ingrowth => "ingrowth",
+            Fate::Ambiguous => "ambiguous",
+        }
+    }
 }
 
 /// A tree of either campaign and what became of it.

@@ -243,12 +243,10 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
     ])?;
     let opt = |v: Option<f64>, dp: usize| v.map(|v| format!("{v:.dp$}")).unwrap_or_default();
     for t in &c.trees {
-        let fate = t.fate.map(|f| serde_json::to_value(f).ok()).flatten();
         w.write_record([
             t.from_id.map(|i| i.to_string()).unwrap_or_default(),
             t.to_id.map(|i| i.to_string()).unwrap_or_default(),
-            fate.and_then(|f| f.as_str().map(str::to_string))
-                .unwrap_or_default(),
+            t.fate.as_str().to_string(),
             t.reason.clone(),
             opt(t.distance_m, 4),
             format!("{:.4}", t.x),
