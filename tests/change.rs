@@ -84,6 +84,23 @@ fn change(
     (r, j)
 }
 
+/// The largest distance between the change's transform and the truth at four points 20 m
+/// from the plot centre (m).
+fn error_at_20m(reg: &Value, g: &Regrowth) -> f64 {
+    let m: Vec<Vec<f64>> = serde_json::from_value(reg["matrix"].clone()).unwrap();
+    let from_to = tlscarbon::pipeline::register::icp::inverse(&g.to_from);
+    let mut worst: f64 = 0.0;
+    for (x, y) in [(20.0, 0.0), (0.0, 20.0), (-20.0, 0.0), (0.0, -20.0)] {
+        let q = nalgebra::Vector3::new(x, y, 0.0);
+        let l = from_to.apply(&q);
+        let back: Vec<f64> = (0..3)
+            .map(|i| m[i][0] * l.x + m[i][1] * l.y + m[i][2] * l.z + m[i][3])
+            .collect();
+        worst = worst.max((back[0] - x).hypot(back[1] - y).hypot(back[2]));
+    }
+    worst
+}
+
 /// The change's fates and ΔDBH against the truth; returns the ΔDBH RMSE and bias (cm).
 fn check_trees(c: &Value, g: &Regrowth) -> (f64, f64) {
     let trees = c["trees"].as_array().unwrap();
@@ -160,17 +177,8 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     assert_eq!(reg["method"], "monuments");
     assert_eq!(reg["moved"], serde_json::json!([g.moved]), "{reg}");
     assert!(String::from_utf8_lossy(&r.stderr).contains("monument M1 moved"));
-    let m: Vec<Vec<f64>> = serde_json::from_value(reg["matrix"].clone()).unwrap();
-    let from_to = tlscarbon::pipeline::register::icp::inverse(&g.to_from);
-    let mut worst: f64 = 0.0;
-    for (x, y) in [(20.0, 0.0), (0.0, 20.0), (-20.0, 0.0), (0.0, -20.0)] {
-        let q = nalgebra::Vector3::new(x, y, 0.0);
-        let l = from_to.apply(&q);
-        let back: Vec<f64> = (0..3)
-            .map(|i| m[i][0] * l.x + m[i][1] * l.y + m[i][2] * l.z + m[i][3])
-            .collect();
-        worst = worst.max((back[0] - x).hypot(back[1] - y).hypot(back[2]));
-    }
+    let worst = error_at_20m(reg, &g);
+    assert_eq!(c["ok"], true, "{reg}");
     let (rmse, bias) = check_trees(&c, &g);
     eprintln!(
         "monuments: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm"
@@ -203,8 +211,13 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let c = c.unwrap();
     assert_eq!(c["coregistration"]["method"], "stems");
+    assert_eq!(c["ok"], true, "{}", c["coregistration"]);
+    let worst = error_at_20m(&c["coregistration"], &g);
     let (rmse, bias) = check_trees(&c, &g);
-    eprintln!("stems: ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm");
+    eprintln!(
+        "stems: co-registration {worst:.4} m at 20 m ({} stems), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        c["coregistration"]["used"]
+    );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
 
     // Bad input: nonzero exit naming the problem, nothing written.

@@ -325,3 +325,46 @@ fn jackknife(t: &Similarity, a: &[Vector3<f64>], b: &[Vector3<f64>], radius: f64
     }
     Some(worst)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    #[test]
+    fn a_moved_monument_is_named_and_left_out() {
+        let t = Similarity {
+            rotation: *Rotation3::from_euler_angles(0.001, -0.002, 0.5).matrix(),
+            translation: Vector3::new(10.0, -4.0, 0.5),
+            scale: 1.0,
+        };
+        let inv = crate::pipeline::register::icp::inverse(&t);
+        let at = [
+            [8.0, 0.0, 0.1],
+            [0.0, 7.0, 0.3],
+            [-8.0, 1.0, 0.0],
+            [1.0, -9.0, 0.2],
+            [4.0, 4.0, 0.5],
+        ];
+        let pairs: Pairs = at
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let a = Vector3::from(*p);
+                let moved = if k == 2 {
+                    Vector3::new(0.0, 0.02, 0.0)
+                } else {
+                    Vector3::zeros()
+                };
+                (format!("M{k}"), a, inv.apply(&(a + moved)))
+            })
+            .collect();
+        let (c, fit) = by_monuments(&pairs, Vec::new(), &ChangeParams::default()).unwrap();
+        assert_eq!(c.moved, vec!["M2".to_string()]);
+        assert!(c.pass && c.used == 4 && c.rmse_m < 1e-9, "{c:?}");
+        let m2 = &c.monuments[2];
+        assert!(m2.moved && (m2.dy - 0.02).abs() < 1e-9, "{m2:?}");
+        let q = Vector3::new(20.0, 0.0, 0.0);
+        assert!((fit.apply(&inv.apply(&q)) - q).norm() < 1e-9);
+    }
+}

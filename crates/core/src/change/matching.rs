@@ -369,3 +369,36 @@ fn new_tree(to: &Epoch, j: usize, years: Option<f64>, p: &ChangeParams) -> Pairi
         reason,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_assignment_is_optimal_not_greedy() {
+        // Greedy takes a0–b0 (the cheapest pair) and leaves a1 alone; the optimum matches both.
+        let cost = |i: usize, j: usize| match (i, j) {
+            (0, 0) => Some(0.30),
+            (0, 1) => Some(0.40),
+            (1, 0) => Some(0.35),
+            _ => None,
+        };
+        assert_eq!(optimal(2, 2, &cost), vec![Some(1), Some(0)]);
+        // A tree with no possible partner stays unmatched; separate groups are solved apart.
+        let apart = |i: usize, j: usize| (i == j && i != 1).then_some(0.1);
+        assert_eq!(optimal(3, 3, &apart), vec![Some(0), None, Some(2)]);
+    }
+
+    #[test]
+    fn the_cost_knows_trees_grow() {
+        let p = ChangeParams::default();
+        let (a, b) = (Vector3::zeros(), Vector3::new(0.1, 0.0, 0.0));
+        let c = |db: f64| pair_cost(&a, &b, Some(30.0), Some(db), Some(5.0), &p);
+        // Typical growth (2.5 cm over 5 years) costs the distance alone; shrinking beyond the
+        // error or growing beyond the fastest rate is no pair.
+        assert!(c(32.5).is_some_and(|v| (v - 0.1).abs() < 1e-12));
+        assert!(c(30.0).is_some_and(|v| v > 0.1));
+        assert!(c(28.0).is_none());
+        assert!(c(30.0 + p.max_gain_cm(5.0) + 0.1).is_none());
+    }
+}
