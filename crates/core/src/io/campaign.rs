@@ -271,21 +271,29 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
     }
     let csv = w.into_inner().map_err(|e| Error::Io(e.into_error()))?;
     std::fs::write(dir.join("change_trees.csv"), csv)?;
+    std::fs::write(
+        dir.join("change_trees.geojson"),
+        serde_json::to_vec(&geojson(c)?)?,
+    )?;
+    Ok(())
+}
+
+/// RFC 7946 GeoJSON of the trees by fate: WGS 84 longitude/latitude, every field of the tree's
+/// change as properties (`x`, `y` in the plot's CRS, the earlier campaign's frame). A local
+/// plot has no place on the Earth: its features have null geometry (RFC 7946 §3.2).
+fn geojson(c: &crate::change::Change) -> Result<serde_json::Value> {
+    let native: Vec<[f64; 2]> = c.trees.iter().map(|t| [t.x, t.y]).collect();
+    let lonlat = crate::crs::Crs::parse(&c.crs)?.to_wgs84(&native)?;
     let features: Vec<serde_json::Value> = c
         .trees
         .iter()
-        .map(|t| {
-            serde_json::json!({
-                "type": "Feature",
-                "geometry": {"type": "Point", "coordinates": [t.x, t.y]},
-                "properties": t,
-            })
+        .enumerate()
+        .map(|(i, t)| {
+            let geometry = lonlat
+                .as_ref()
+                .map(|ll| serde_json::json!({"type": "Point", "coordinates": ll[i]}));
+            serde_json::json!({"type": "Feature", "geometry": geometry, "properties": t})
         })
         .collect();
-    let geojson = serde_json::json!({"type": "FeatureCollection", "features": features});
-    std::fs::write(
-        dir.join("change_trees.geojson"),
-        serde_json::to_vec(&geojson)?,
-    )?;
-    Ok(())
+    Ok(serde_json::json!({"type": "FeatureCollection", "native_crs": c.crs, "features": features}))
 }
