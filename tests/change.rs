@@ -239,6 +239,10 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     for (e, needle) in [
         (edited("other", "plot", "another plot"), "different plots"),
         (edited("utm", "crs", "EPSG:32632"), "incompatible CRS"),
+        (
+            edited("failed", "status", "dtm_failed"),
+            "has no measured stock",
+        ),
         (d.join("missing"), "not a run directory"),
     ] {
         let (r, _) = change(&a, &e, &d.join("bad2"), &[]);

@@ -349,18 +349,29 @@ fn resolved(t: &EpochTree) -> Resolved {
     }
 }
 
-/// A tree's model, its inputs, and its measurement and common error distributions.
-fn modelled(
-    t: &EpochTree,
-    dbh: Option<f64>,
-    bp: &BiomassParams,
-) -> Option<(Model, TreeInput, (f64, f64), TreeErrors)> {
+/// A tree in one campaign as its biomass model sees it.
+struct Modelled {
+    model: Model,
+    /// The DBH (cm) and height (m) the model is evaluated at.
+    dbh_cm: f64,
+    height_m: f64,
+    /// Its measurement and common error distributions.
+    errors: TreeErrors,
+}
+
+/// The tree's model (the biomass stage's choice for its route), `None` when it has none.
+fn modelled(t: &EpochTree, dbh: Option<f64>, bp: &BiomassParams) -> Option<Modelled> {
     let i = input(t, dbh);
     let r = resolved(t);
-    let m = choose(bp, &i, r.species.as_deref())?;
-    let dh = m.inputs(&i)?;
-    let e = TreeErrors::of(&i, &r, &m, bp, Sources::ALL);
-    Some((m, i, dh, e))
+    let model = choose(bp, &i, r.species.as_deref())?;
+    let (dbh_cm, height_m) = model.inputs(&i)?;
+    let errors = TreeErrors::of(&i, &r, &model, bp, Sources::ALL);
+    Some(Modelled {
+        model,
+        dbh_cm,
+        height_m,
+        errors,
+    })
 }
 
 /// The later DBH a paired change gives.
@@ -378,8 +389,9 @@ fn point_agb(
     bp: &BiomassParams,
 ) -> f64 {
     let eval = |t: &EpochTree, dbh| {
-        modelled(t, dbh, bp).map_or(0.0, |(m, _, (d, h), _)| {
-            m.eval(bp, t.row.carbon.wood_density, d, h)
+        modelled(t, dbh, bp).map_or(0.0, |m| {
+            m.model
+                .eval(bp, t.row.carbon.wood_density, m.dbh_cm, m.height_m)
         })
     };
     b.map_or(0.0, |b| eval(b, later_dbh(a, d_dbh))) - a.map_or(0.0, |a| eval(a, None))
@@ -410,22 +422,22 @@ fn tree_draws(
     // later campaign's DBH draw: the DBH's measurement error is the stem's in both.
     let paired = d_dbh.and_then(|(_, sd)| Normal::new(0.0, sd.max(1e-12)).ok());
     let (mut from, mut to) = (Vec::new(), Vec::new());
+    let common = ma.as_ref().or(mb.as_ref()).map(|m| &m.errors);
     for _ in 0..bp.draws {
-        let common_of = ma.as_ref().or(mb.as_ref()).map(|m| &m.3);
-        let (da, ha) = ma
-            .as_ref()
-            .map_or((0.0, 0.0), |m| m.3.measured(&mut rng, m.2.0, m.2.1));
-        let (rho, e) = common_of.map_or((rho0, 0.0), |c| c.common(&mut rng, rho0));
-        if let Some((m, _, _, _)) = &ma {
-            from.push(m.eval(bp, rho, da, ha) * e.exp());
+        let (da, ha) = ma.as_ref().map_or((0.0, 0.0), |m| {
+            m.errors.measured(&mut rng, m.dbh_cm, m.height_m)
+        });
+        let (rho, e) = common.map_or((rho0, 0.0), |c| c.common(&mut rng, rho0));
+        if let Some(m) = &ma {
+            from.push(m.model.eval(bp, rho, da, ha) * e.exp());
         }
-        if let Some((m, _, (db, hb), eb)) = &mb {
-            let (db_own, hb) = eb.measured(&mut rng, *db, *hb);
+        if let Some(m) = &mb {
+            let (db_own, hb) = m.errors.measured(&mut rng, m.dbh_cm, m.height_m);
             let d = match (&ma, &paired) {
-                (Some((_, _, (da0, _), _)), Some(n)) => da + (db - da0) + n.sample(&mut rng),
+                (Some(a), Some(n)) => da + (m.dbh_cm - a.dbh_cm) + n.sample(&mut rng),
                 _ => db_own,
             };
-            to.push(m.eval(bp, rho, d.max(0.1), hb) * e.exp());
+            to.push(m.model.eval(bp, rho, d.max(0.1), hb) * e.exp());
         }
     }
     Some(Draws {
