@@ -174,10 +174,12 @@ pub fn change(
             }
         }
         let dd = row.d_dbh_cm.zip(row.d_dbh_mdc_cm.map(|m| m / Z95));
-        let d = tree_draws(k, a, b, dd, &bp);
+        // A standing dead tree's stem is dead wood, not live biomass: it loses all its carbon.
+        let live = b.filter(|_| pair.fate != Fate::Died);
+        let d = tree_draws(k, a, live, dd, &bp);
         if let Some(d) = &d {
             let cf = d.carbon_fraction * (1.0 + rs);
-            let point = point_agb(a, b, row.d_dbh_cm, &bp);
+            let point = point_agb(a, live, row.d_dbh_cm, &bp);
             row.d_agb_kg = Some(point);
             row.d_carbon_kg = Some(point * cf);
             let per: Vec<f64> = (0..bp.draws)
@@ -460,8 +462,8 @@ fn component(f: Fate, matched: bool) -> Option<&'static str> {
 }
 
 /// The plot's change per draw, whole and by component, over the trees inside (Mg C ha⁻¹):
-/// the carbon fraction's deviation is one per draw for every tree and both campaigns. A tree
-/// that died loses all its carbon (its standing stem is dead wood, not live biomass).
+/// the carbon fraction's deviation is one per draw for every tree and both campaigns (a tree
+/// that died has no later draws: it loses all its carbon).
 fn plot_change(
     rows: &[TreeChange],
     draws: &[Option<Draws>],
@@ -488,11 +490,9 @@ fn plot_change(
         };
         let c = names.iter().position(|n| *n == name).unwrap_or(0);
         counts[c] += 1;
-        let dead = fate == Fate::Died;
         for (n, s) in sums[c].iter_mut().enumerate() {
-            let later = if dead { 0.0 } else { at(&d.to, n) };
             let f = d.carbon_fraction + cf[n] - bp.carbon_fraction;
-            *s += (later - at(&d.from, n)) * (1.0 + rs) * f * per_ha;
+            *s += (at(&d.to, n) - at(&d.from, n)) * (1.0 + rs) * f * per_ha;
         }
     }
     let total: Vec<f64> = (0..bp.draws)
