@@ -44,6 +44,11 @@ enum Cmd {
         #[command(flatten)]
         control: Control,
     },
+    /// Surface change between two epochs (M3C2, Lague et al. 2013): the distance along the
+    /// local normal and its level of detection at 95 % at each core point. Writes
+    /// DIR/m3c2.json, m3c2_core_points.csv, m3c2.laz and m3c2_dod.tif (docs/outputs.md);
+    /// exits 3 when no core point could be measured.
+    M3c2(M3c2Args),
     /// Run the HTTP service (and its jobs, unless `--no-workers`).
     Serve(ServeArgs),
     /// Claim and run jobs from a database shared with `serve --no-workers` API nodes (one
@@ -155,6 +160,29 @@ struct ProcessArgs {
     tree_clouds: bool,
     /// Print the plot summary as one line of JSON (plot.json's content) instead of the
     /// sentence; the exit code is the same.
+    #[arg(long)]
+    json: bool,
+}
+
+// The arguments of `m3c2` (its help text is the variant's doc comment).
+#[derive(clap::Args)]
+struct M3c2Args {
+    /// The reference (earlier) epoch: normals and core points come from it.
+    reference: PathBuf,
+    /// The compared (later) epoch, in the same frame.
+    compared: PathBuf,
+    /// Output directory (created).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// M3C2 parameters: a JSON file or an inline JSON object; absent fields keep their
+    /// defaults (every field with its default: docs/outputs.md).
+    #[arg(long, value_name = "JSON")]
+    params: Option<String>,
+    /// Core points (any cloud format) instead of the reference subsampled at
+    /// `core_spacing_m`.
+    #[arg(long, value_name = "FILE")]
+    core: Option<PathBuf>,
+    /// Print m3c2.json's content as one line of JSON instead of the sentence.
     #[arg(long)]
     json: bool,
 }
@@ -379,6 +407,7 @@ fn run(cmd: Cmd, bar: bool) -> Result<()> {
             let shown = Shown::of(a.json, bar);
             process(a, shown)
         }
+        Cmd::M3c2(a) => m3c2(a),
         Cmd::Register {
             scans,
             plot,
@@ -850,6 +879,49 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
         b.finish_and_clear();
     }
     print_summary(&output.summary, out, shown)
+}
+
+/// `m3c2`: the comparison written to its directory and told in one line (or as JSON).
+fn m3c2(a: M3c2Args) -> Result<()> {
+    let params = match &a.params {
+        None => tlscarbon::change::m3c2::M3c2Params::default(),
+        Some(s) if s.trim_start().starts_with('{') => {
+            tlscarbon::change::m3c2::M3c2Params::from_json(s.as_bytes())?
+        }
+        Some(path) => tlscarbon::change::m3c2::M3c2Params::from_json(
+            &std::fs::read(path).with_context(|| format!("reading {path}"))?,
+        )?,
+    };
+    let run = app::m3c2::m3c2(
+        &a.reference,
+        &a.compared,
+        a.core.as_deref(),
+        &params,
+        u64::MAX,
+    )?;
+    io::m3c2::write_dir(&a.out, &run.result, run.origin, &run.crs, &run.summary)?;
+    let m = &run.summary.metrics;
+    if a.json {
+        println!("{}", serde_json::to_string(&run.summary)?);
+    } else {
+        let mm = |v: Option<f64>| v.map_or("-".into(), |v| format!("{:.1} mm", v * 1e3));
+        println!(
+            "{} core points, {} measured, {} significant ({}), mean significant distance {}, median LoD95 {} -> {}",
+            m.core_points,
+            m.measured,
+            m.significant,
+            m.share_significant
+                .map_or("-".into(), |s| format!("{:.1} %", 100.0 * s)),
+            mm(m.mean_significant_m),
+            mm(m.median_lod95_m),
+            a.out.display()
+        );
+    }
+    if let Some(reason) = &m.reason {
+        eprintln!("not measurable: {reason}");
+        std::process::exit(NOT_MEASURABLE_EXIT);
+    }
+    Ok(())
 }
 
 /// The points the scans' headers declare, for the memory check before anything is read.

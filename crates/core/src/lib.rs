@@ -11,6 +11,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod app;
+pub mod change;
 pub mod cloud;
 pub mod crs;
 pub mod error;

@@ -1288,3 +1288,67 @@ pub fn shrubs(
         }
     }
 }
+
+/// Two epochs of a rough terrain patch for surface-change tests (M3C2), with exact truth.
+#[derive(Clone, Debug)]
+pub struct SurfaceSpec {
+    pub seed: u64,
+    /// Square patch edge (m); the patch spans [0, size]².
+    pub size: f64,
+    /// Mean spacing of the samples (m): size²/spacing² points per epoch.
+    pub spacing: f64,
+    /// Noise SD per axis of each point (m), independent in each epoch.
+    pub noise_m: f64,
+    /// The second epoch's displacement along the surface normal (m; positive up).
+    pub shift_m: f64,
+}
+
+impl Default for SurfaceSpec {
+    fn default() -> Self {
+        SurfaceSpec {
+            seed: 1,
+            size: 8.0,
+            spacing: 0.05,
+            noise_m: 0.002,
+            shift_m: 0.0,
+        }
+    }
+}
+
+/// The terrain of [`surface_pair`]: an 8.5° slope along x, 0.4 m undulations of 7–9 m
+/// wavelength and 1 cm micro-relief of 1.2–1.5 m: its height and its upward unit normal.
+pub fn rough_terrain(x: f64, y: f64) -> (f64, [f64; 3]) {
+    let z = 0.15 * x
+        + 0.4 * (0.9 * x).sin() * (0.7 * y).cos()
+        + 0.01 * (5.3 * x + 1.0).sin() * (4.1 * y + 2.0).sin();
+    let zx = 0.15
+        + 0.36 * (0.9 * x).cos() * (0.7 * y).cos()
+        + 0.053 * (5.3 * x + 1.0).cos() * (4.1 * y + 2.0).sin();
+    let zy = -0.28 * (0.9 * x).sin() * (0.7 * y).sin()
+        + 0.041 * (5.3 * x + 1.0).sin() * (4.1 * y + 2.0).cos();
+    let norm = (zx * zx + zy * zy + 1.0).sqrt();
+    (z, [-zx / norm, -zy / norm, 1.0 / norm])
+}
+
+/// Two independent noisy samplings of [`rough_terrain`] (uniform in plan), the second moved by
+/// `shift_m` along the surface normal: the M3C2 distance is `shift_m` everywhere.
+pub fn surface_pair(spec: &SurfaceSpec) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    let mut rng = SmallRng::seed_from_u64(spec.seed);
+    let n = ((spec.size / spec.spacing).powi(2)).round() as usize;
+    let noise = Normal::new(0.0, spec.noise_m.max(1e-12)).unwrap_or_else(|_| unreachable!());
+    let mut epoch = |shift: f64| -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|_| {
+                let (x, y) = (
+                    rng.random_range(0.0..spec.size),
+                    rng.random_range(0.0..spec.size),
+                );
+                let (z, nrm) = rough_terrain(x, y);
+                let p = [x, y, z];
+                std::array::from_fn(|a| p[a] + shift * nrm[a] + noise.sample(&mut rng))
+            })
+            .collect()
+    };
+    let first = epoch(0.0);
+    (first, epoch(spec.shift_m))
+}

@@ -1,6 +1,9 @@
 //! The use cases, shared by the command line and the HTTP API: process a plot, register its
 //! scans, compute the carbon of a tree table, validate trees against an inventory. `io` only
-//! parses and writes; `pipeline` only computes; this layer puts them together.
+//! parses and writes; `pipeline` only computes; this layer puts them together. `m3c2`: the
+//! surface change between two epochs.
+
+pub mod m3c2;
 
 use std::path::PathBuf;
 

@@ -671,12 +671,82 @@ pub struct Extras<'a> {
     pub hag: Option<&'a [f32]>,
     /// Wood/leaf label per point (`Wood`: 1 wood, 0 leaf).
     pub wood: Option<&'a [bool]>,
+    /// Further dimensions, after those above.
+    pub more: Vec<Dim<'a>>,
 }
 
-/// Extra-bytes data types of the LAS 1.4 specification.
-const EXTRA_U8: u8 = 1;
-const EXTRA_U32: u8 = 5;
-const EXTRA_F32: u8 = 9;
+/// One extra-bytes dimension: its name and description (31 bytes each at most) and one value
+/// per point.
+#[derive(Clone, Copy)]
+pub struct Dim<'a> {
+    pub name: &'a str,
+    pub description: &'a str,
+    pub values: Values<'a>,
+}
+
+/// The values of a [`Dim`]; a point beyond the slice gets 0 (NaN for floats).
+#[derive(Clone, Copy)]
+pub enum Values<'a> {
+    Bool(&'a [bool]),
+    U32(&'a [u32]),
+    F32(&'a [f32]),
+}
+
+impl Values<'_> {
+    /// The LAS 1.4 extra-bytes data type (1 unsigned char, 5 unsigned long, 9 float).
+    fn data_type(self) -> u8 {
+        match self {
+            Values::Bool(_) => 1,
+            Values::U32(_) => 5,
+            Values::F32(_) => 9,
+        }
+    }
+
+    fn size(self) -> u16 {
+        match self {
+            Values::Bool(_) => 1,
+            Values::U32(_) | Values::F32(_) => 4,
+        }
+    }
+
+    fn push(self, i: usize, out: &mut Vec<u8>) {
+        match self {
+            Values::Bool(v) => out.push(u8::from(v.get(i).copied().unwrap_or(false))),
+            Values::U32(v) => out.extend(v.get(i).copied().unwrap_or(0).to_le_bytes()),
+            Values::F32(v) => out.extend(v.get(i).copied().unwrap_or(f32::NAN).to_le_bytes()),
+        }
+    }
+}
+
+impl<'a> Extras<'a> {
+    /// Every dimension in file order.
+    fn dims(&self) -> Vec<Dim<'a>> {
+        let mut dims = Vec::new();
+        if let Some(t) = self.tree {
+            dims.push(Dim {
+                name: "treeID",
+                description: "tree id (0: none)",
+                values: Values::U32(t),
+            });
+        }
+        if let Some(h) = self.hag {
+            dims.push(Dim {
+                name: "HeightAboveGround",
+                description: "height above the DTM (m)",
+                values: Values::F32(h),
+            });
+        }
+        if let Some(w) = self.wood {
+            dims.push(Dim {
+                name: "Wood",
+                description: "1 wood, 0 leaf",
+                values: Values::Bool(w),
+            });
+        }
+        dims.extend(self.more.iter().copied());
+        dims
+    }
+}
 
 /// One 192-byte extra-bytes descriptor (LASF_Spec record 4): type, name, description; no
 /// scale, offset or no-data value.
@@ -700,24 +770,12 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
     let mut builder = las::Builder::from((1, 4));
     let coloured = !cloud.attrs.rgb.is_empty();
     let mut format = las::point::Format::new(if coloured { 7 } else { 6 })?;
-    let (mut described, mut size) = (Vec::new(), 0);
-    if extras.tree.is_some() {
-        described.extend(descriptor(EXTRA_U32, "treeID", "tree id (0: none)"));
-        size += 4;
-    }
-    if extras.hag.is_some() {
-        described.extend(descriptor(
-            EXTRA_F32,
-            "HeightAboveGround",
-            "height above the DTM (m)",
-        ));
-        size += 4;
-    }
-    if extras.wood.is_some() {
-        described.extend(descriptor(EXTRA_U8, "Wood", "1 wood, 0 leaf"));
-        size += 1;
-    }
-    format.extra_bytes = size;
+    let dims = extras.dims();
+    let described: Vec<u8> = dims
+        .iter()
+        .flat_map(|d| descriptor(d.values.data_type(), d.name, d.description))
+        .collect();
+    format.extra_bytes = dims.iter().map(|d| d.values.size()).sum();
     builder.point_format = format;
     builder.transforms = transforms(cloud);
     builder.generating_software = format!("tlscarbon {}", env!("CARGO_PKG_VERSION"));
@@ -740,15 +798,9 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
     }
     let mut w = las::Writer::from_path(path, builder.into_header()?)?;
     for i in 0..cloud.len() {
-        let mut extra = Vec::with_capacity(8);
-        if let Some(t) = extras.tree {
-            extra.extend(t.get(i).copied().unwrap_or(0).to_le_bytes());
-        }
-        if let Some(h) = extras.hag {
-            extra.extend(h.get(i).copied().unwrap_or(f32::NAN).to_le_bytes());
-        }
-        if let Some(w) = extras.wood {
-            extra.push(u8::from(w.get(i).copied().unwrap_or(false)));
+        let mut extra = Vec::with_capacity(usize::from(format.extra_bytes));
+        for d in &dims {
+            d.values.push(i, &mut extra);
         }
         w.write_point(las::Point {
             classification: las::point::Classification::new(cloud.class[i])?,

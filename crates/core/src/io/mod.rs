@@ -3,6 +3,7 @@ pub mod ascii;
 pub mod e57;
 pub mod html;
 pub mod lasio;
+pub mod m3c2;
 pub mod outputs;
 pub mod ply;
 pub mod raster;

@@ -72,6 +72,7 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
             tree: Some(&c.tree),
             hag: Some(&c.hag),
             wood: (c.wood.len() == c.cloud.len()).then_some(&c.wood[..]),
+            ..Default::default()
         };
         super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, wkt, &extras)?;
     }
@@ -85,6 +86,7 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
                 tree: Some(&ids),
                 hag: None,
                 wood: (t.wood.len() == cloud.len()).then_some(&t.wood[..]),
+                ..Default::default()
             };
             super::lasio::write_with(
                 &dir.join(format!("trees/tree_{id}.laz")),
