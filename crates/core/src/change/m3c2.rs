@@ -345,7 +345,9 @@ fn projections(
 }
 
 /// Projections of the points within the cylinder: each of ⌈depth / radius⌉ slabs along the
-/// axis is found by a sphere search around its middle that just covers it.
+/// axis is found by a sphere search around its middle that just covers it, and keeps the
+/// points whose projection falls in its half-open stretch, so each point counts once (a
+/// core point sits on a slab boundary when the count is even).
 fn cylinder(
     c: [f32; 3],
     n: &Vector3<f64>,
@@ -360,14 +362,15 @@ fn cylinder(
     let centre = Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
     let mut t = Vec::new();
     for k in 0..slabs as usize {
-        let along = (2.0 * k as f64 - slabs + 1.0) / slabs * depth;
-        let mid = centre + n * along;
+        let lo = -depth + 2.0 * half * k as f64;
+        let mid = centre + n * (lo + half);
         let q = [mid.x as f32, mid.y as f32, mid.z as f32];
         for i in index.within(&q, reach) {
             let v = pts[i as usize];
             let d = Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64) - centre;
             let s = d.dot(n);
-            if (s - along).abs() < half && (d - n * s).norm_squared() <= r * r {
+            let inside = s >= lo && s < lo + 2.0 * half && s > -depth;
+            if inside && (d - n * s).norm_squared() <= r * r {
                 t.push(s);
             }
         }
