@@ -629,6 +629,43 @@ fn http(addr: &str, method: &str, path: &str, token: &str, body: &[u8]) -> Resul
     Ok(resp.split("\r\n\r\n").nth(1).unwrap_or("").to_string())
 }
 
+/// M3C2 between two generated terrain epochs of `points` points each (a square patch at
+/// 1000 points/m², the second moved 5 cm along its normal), written to LAZ: the time and peak
+/// memory of `app::m3c2` (reading both files, default parameters) and what it measured.
+pub fn m3c2(points: usize, threads: usize, dir: &Path) -> Result<()> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
+    let spacing = 1.0 / 1000f64.sqrt();
+    let spec = crate::synth::SurfaceSpec {
+        size: (points as f64).sqrt() * spacing,
+        spacing,
+        shift_m: 0.05,
+        ..Default::default()
+    };
+    let (a, b) = crate::synth::surface_pair(&spec);
+    let (ra, rb) = (dir.join("ref.laz"), dir.join("cmp.laz"));
+    crate::io::lasio::write(&ra, &Cloud::from_world(&a, 0))?;
+    crate::io::lasio::write(&rb, &Cloud::from_world(&b, 0))?;
+    drop((a, b));
+    let p = crate::change::m3c2::M3c2Params::default();
+    let t = Instant::now();
+    let (run, peak) = with_peak(|| crate::app::m3c2::m3c2(&ra, &rb, None, &p, u64::MAX));
+    let secs = t.elapsed().as_secs_f64();
+    let m = run?.summary.metrics;
+    println!(
+        "m3c2 benchmark: 2 x {points} points ({:.0} m square) on {threads} threads in {secs:.1} s, peak RSS {:.0} MiB; {} core points, {} measured, share significant {:.3}, mean significant distance {:.2} mm (truth 50 mm)",
+        spec.size,
+        mb(peak),
+        m.core_points,
+        m.measured,
+        m.share_significant.unwrap_or(f64::NAN),
+        m.mean_significant_m.unwrap_or(f64::NAN) * 1e3
+    );
+    Ok(())
+}
+
 /// Monte Carlo cost: `draws` draws for a plot of `trees` trees.
 pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
     rayon::ThreadPoolBuilder::new()

@@ -116,7 +116,7 @@ enum Cmd {
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
     },
-    /// Benchmarks: `bench pipeline --points N` or `bench upload --mb N`.
+    /// Benchmarks: `bench pipeline --points N`, `bench upload --mb N`, `bench m3c2 --points N`, …
     #[cfg(feature = "testkit")]
     Bench {
         #[command(subcommand)]
@@ -323,6 +323,13 @@ enum BenchCmd {
         /// Points of each generated plot.
         #[arg(long, default_value_t = 1_000_000)]
         points: usize,
+    },
+    /// M3C2 time and peak memory between two generated terrain epochs of N points each.
+    M3c2 {
+        #[arg(long, default_value_t = 10_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Monte Carlo carbon uncertainty: time for N draws over a plot of M trees.
     Carbon {
@@ -620,6 +627,7 @@ fn bench(what: BenchCmd) -> Result<()> {
             threads,
         } => tlscarbon::bench::carbon(trees, draws, threads)?,
         BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
+        BenchCmd::M3c2 { points, threads } => tlscarbon::bench::m3c2(points, threads, dir.path())?,
         BenchCmd::Register {
             stations,
             trees,
