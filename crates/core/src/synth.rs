@@ -1292,6 +1292,7 @@ pub fn shrubs(
 /// Two epochs of a rough terrain patch for surface-change tests (M3C2), with exact truth.
 #[derive(Clone, Debug)]
 pub struct SurfaceSpec {
+    /// Random seed (the same seed gives the same epochs).
     pub seed: u64,
     /// Square patch edge (m); the patch spans [0, size]².
     pub size: f64,

@@ -679,16 +679,22 @@ pub struct Extras<'a> {
 /// per point.
 #[derive(Clone, Copy)]
 pub struct Dim<'a> {
+    /// What readers find it by (laspy, PDAL, lidR).
     pub name: &'a str,
+    /// A line on what it holds, with its unit.
     pub description: &'a str,
+    /// One value per point.
     pub values: Values<'a>,
 }
 
 /// The values of a [`Dim`]; a point beyond the slice gets 0 (NaN for floats).
 #[derive(Clone, Copy)]
 pub enum Values<'a> {
+    /// Stored as an unsigned byte, 1 for true.
     Bool(&'a [bool]),
+    /// Unsigned 32-bit integers.
     U32(&'a [u32]),
+    /// 32-bit floats.
     F32(&'a [f32]),
 }
 
