@@ -222,7 +222,7 @@ pub fn run(
         return Err(Error::invalid(format!("the {which} epoch has no points")));
     };
     let core = match core {
-        Some(c) if c.is_empty() => return Err(Error::invalid("no core points given")),
+        Some([]) => return Err(Error::invalid("no core points given")),
         Some(c) => c.to_vec(),
         None => subsample(reference, p.core_spacing_m),
     };
@@ -288,7 +288,8 @@ fn measure(
 }
 
 /// The reference's normal at `c` at the most planar of the radii, turned towards the
-/// orientation; `None` when no radius holds 3 points.
+/// orientation; `None` when no radius holds 3 points. One search at the largest radius
+/// serves them all.
 fn normal(
     c: [f32; 3],
     reference: &[[f32; 3]],
@@ -296,13 +297,23 @@ fn normal(
     p: &M3c2Params,
 ) -> Option<(Vector3<f64>, f64)> {
     let up = Vector3::from(p.orientation);
+    let largest = p.normal_radii_m.iter().copied().fold(0.0, f64::max);
+    let near: Vec<(&[f32; 3], f32)> = index
+        .within(&c, largest as f32)
+        .into_iter()
+        .map(|i| {
+            let q = &reference[i as usize];
+            (q, crate::geometry::voxel::dist2(q, &c))
+        })
+        .collect();
     let mut best: Option<(f64, Vector3<f64>, f64)> = None;
     for &r in &p.normal_radii_m {
-        let ids = index.within(&c, r as f32);
-        if ids.len() < 3 {
+        let r2 = (r * r) as f32;
+        let within = near.iter().filter(|(_, d2)| *d2 <= r2).map(|(q, _)| *q);
+        if within.clone().count() < 3 {
             continue;
         }
-        let Some(s) = Shape::of(ids.iter().map(|&i| &reference[i as usize])) else {
+        let Some(s) = Shape::of(within) else {
             continue;
         };
         let [l3, l2, l1] = s.values;
@@ -461,7 +472,7 @@ fn median(v: &[f64]) -> Option<f64> {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let m = s.len() / 2;
-    Some(if s.len() % 2 == 0 {
+    Some(if s.len().is_multiple_of(2) {
         (s[m - 1] + s[m]) / 2.0
     } else {
         s[m]
