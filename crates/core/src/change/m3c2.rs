@@ -13,14 +13,13 @@
 //!
 //! The cylinder is searched as py4dgeo does (an independent implementation the tests compare
 //! against): cut into ⌈depth / radius⌉ slabs, each found by one sphere search.
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::geometry::index::Index;
 use crate::geometry::raster::Raster;
-use crate::geometry::shape::Shape;
 use crate::geometry::voxel::VoxelKey;
 use crate::params::Check;
 
@@ -288,45 +287,83 @@ fn measure(
 }
 
 /// The reference's normal at `c` at the most planar of the radii, turned towards the
-/// orientation; `None` when no radius holds 3 points. One search at the largest radius
-/// serves them all.
+/// orientation; `None` when no radius holds 3 points. One search at the largest radius and
+/// one pass over its points serve every radius: each point adds to the moments of the
+/// smallest radius holding it, and a radius's moments are those up to it.
 fn normal(
     c: [f32; 3],
     reference: &[[f32; 3]],
     index: &Index,
     p: &M3c2Params,
 ) -> Option<(Vector3<f64>, f64)> {
+    let mut radii = p.normal_radii_m.clone();
+    radii.sort_by(f64::total_cmp);
+    let largest = *radii.last()?;
+    let centre = Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
+    let mut rings = vec![Moments::default(); radii.len()];
+    for i in index.within(&c, largest as f32) {
+        let q = reference[i as usize];
+        let d = Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64) - centre;
+        let d2 = d.norm_squared();
+        let ring = radii.iter().position(|r| d2 <= r * r);
+        rings[ring.unwrap_or(radii.len() - 1)].add(&d);
+    }
     let up = Vector3::from(p.orientation);
-    let largest = p.normal_radii_m.iter().copied().fold(0.0, f64::max);
-    let near: Vec<(&[f32; 3], f32)> = index
-        .within(&c, largest as f32)
-        .into_iter()
-        .map(|i| {
-            let q = &reference[i as usize];
-            (q, crate::geometry::voxel::dist2(q, &c))
-        })
-        .collect();
+    let mut disc = Moments::default();
     let mut best: Option<(f64, Vector3<f64>, f64)> = None;
-    for &r in &p.normal_radii_m {
-        let r2 = (r * r) as f32;
-        let within = near.iter().filter(|(_, d2)| *d2 <= r2).map(|(q, _)| *q);
-        if within.clone().count() < 3 {
-            continue;
-        }
-        let Some(s) = Shape::of(within) else {
+    for (ring, r) in rings.iter().zip(radii) {
+        disc.merge(ring);
+        let Some((planarity, n)) = disc.plane() else {
             continue;
         };
-        let [l3, l2, l1] = s.values;
-        if !(l1 > 0.0) {
-            continue;
-        }
-        let planarity = (l2 - l3) / l1;
         if best.is_none_or(|b| planarity > b.0) {
-            let n = s.normal();
             best = Some((planarity, if n.dot(&up) < 0.0 { -n } else { n }, r));
         }
     }
     best.map(|(_, n, r)| (n, r))
+}
+
+/// Count, sum and sum of outer products of offsets from a core point.
+#[derive(Clone, Default)]
+struct Moments {
+    n: usize,
+    sum: Vector3<f64>,
+    outer: Matrix3<f64>,
+}
+
+impl Moments {
+    fn add(&mut self, d: &Vector3<f64>) {
+        self.n += 1;
+        self.sum += d;
+        self.outer += d * d.transpose();
+    }
+
+    fn merge(&mut self, o: &Moments) {
+        self.n += o.n;
+        self.sum += o.sum;
+        self.outer += o.outer;
+    }
+
+    /// Planarity (λ₂ − λ₃)/λ₁ of the covariance (λ₁ ≥ λ₂ ≥ λ₃) and the unit normal (the
+    /// axis of λ₃); `None` under 3 points or for a degenerate set.
+    fn plane(&self) -> Option<(f64, Vector3<f64>)> {
+        if self.n < 3 {
+            return None;
+        }
+        let mean = self.sum / self.n as f64;
+        let cov = self.outer / self.n as f64 - mean * mean.transpose();
+        let eig = SymmetricEigen::new(cov);
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        let [l3, l2, l1] = order.map(|k| eig.eigenvalues[k].max(0.0));
+        if !(l1 > 0.0) {
+            return None;
+        }
+        Some((
+            (l2 - l3) / l1,
+            eig.eigenvectors.column(order[0]).into_owned(),
+        ))
+    }
 }
 
 /// Count, mean and sample standard deviation of projections on the normal.
