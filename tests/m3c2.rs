@@ -190,7 +190,9 @@ fn distances_agree_with_py4dgeo() {
     let ours = std::fs::read_to_string(out.join("m3c2_core_points.csv")).unwrap();
     let theirs_file = dir.path().join("py4dgeo.csv");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/m3c2_py4dgeo.py");
+    // py4dgeo writes py4dgeo.log into its working directory.
     let r = Command::new("python3")
+        .current_dir(dir.path())
         .arg(script)
         .args([&a, &b, &core_file, &theirs_file])
         .args(["1.0", "0.25", "1.0"])

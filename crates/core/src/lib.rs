@@ -2,7 +2,8 @@
 //!
 //! `cloud` is the point cloud; `geometry` the primitives below the stages; `plot` the plot's
 //! metadata and field control data; `params` the typed parameter tree; `pipeline` the pure
-//! stages and the run plan; `io` the file formats; `app` the use cases that read files and run
+//! stages and the run plan; `change` what differs between two campaigns (M3C2 surface
+//! change); `io` the file formats; `app` the use cases that read files and run
 //! the pipeline (shared by the command line and the service). With the `testkit` feature:
 //! `synth`, synthetic scenes with exact truth. The crate has no async runtime, HTTP, database
 //! or OpenAPI dependency (the schemas are behind the `openapi` feature), so the compiler keeps
