@@ -1,6 +1,7 @@
 //! Change between campaigns: a plot scanned again, its later campaign co-registered into the
 //! frame of the earlier one (`epoch`), the trees matched one to one (`matching`), and the
-//! growth and carbon change per tree and per plot with a paired Monte Carlo (`growth`).
+//! growth and carbon change per tree and per plot with a paired Monte Carlo (`growth`), and
+//! the surface change between the two clouds with a level of detection (`m3c2`).
 //!
 //! A use case above the per-plot chain: it reads two finished runs (`Epoch`), never a stage's
 //! cloud. Pure: the caller (`app::change`) reads the run directories.
@@ -12,6 +13,7 @@ use crate::pipeline::output::{CurveRow, PlotStatus, PlotSummary, TreeRow};
 
 pub mod epoch;
 pub mod growth;
+pub mod m3c2;
 pub mod matching;
 mod params;
 
