@@ -89,8 +89,10 @@ try {
   assert.equal(await frame.locator("#stem-map [data-tree-id]").count(), trees.length);
   for (const t of trees) assert.equal(await frame.locator(`#stem-map [data-tree-id="${t.tree_id}"]`).count(), 1);
   assert.equal((await frame.locator("#carbon-mean").textContent()), summary.carbon.carbon_mg_ha.mean.toFixed(2));
-  assert.ok(flagged.length > 0, "pine_plot has flagged trees");
-  for (const t of flagged) {
+  // A tree whose only flag is its default wood density gets no card: nothing of its scan to see.
+  const carded = flagged.filter((t) => t.flags.some((f) => f !== "wd_default"));
+  assert.ok(carded.length > 0, "pine_plot has trees flagged for their scan");
+  for (const t of carded) {
     assert.equal(await frame.locator(`.tree-card[data-tree-id="${t.tree_id}"] svg.cross-section`).count(), 1, `tree ${t.tree_id}`);
   }
 
