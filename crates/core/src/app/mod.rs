@@ -240,7 +240,7 @@ fn tile_with(
     if !cloud.xyz.iter().any(|q| tile.holds(q[0], q[1])) {
         return Ok(None);
     }
-    let survey = survey::measure(&cloud, &layout.blocks, p);
+    let survey = survey::measure::measure(&cloud, &layout.blocks, p);
     let inside: Vec<bool> = cloud.xyz.iter().map(|q| window.holds(*q)).collect();
     let cloud = if inside.iter().all(|k| *k) {
         cloud

@@ -88,7 +88,7 @@ pub fn run(
     };
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
-    let survey = tracing::info_span!("survey").in_scope(|| survey::of_cloud(&cloud, p));
+    let survey = tracing::info_span!("survey").in_scope(|| survey::measure::of_cloud(&cloud, p));
     let part = if tiles.is_empty() {
         analyse(cloud, plan, &survey, run)?
     } else {
