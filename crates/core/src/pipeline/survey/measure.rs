@@ -47,14 +47,18 @@ pub fn measure(cloud: &Cloud, blocks: &[Block], p: &Params) -> Survey {
     if samples.is_empty() {
         return s;
     }
-    s.spacing_m = median_f32(samples.par_iter().flat_map_iter(nearest).collect());
-    s.points_per_m2 = median_f64(
+    s.spacing_m = median(
+        samples.par_iter().flat_map_iter(nearest).collect(),
+        f32::total_cmp,
+    );
+    s.points_per_m2 = median(
         samples
             .iter()
             .map(|b| b.xyz.iter().filter(|q| b.block.inner(q)).count() as f64 / b.inner_area_m2)
             .collect(),
+        f64::total_cmp,
     );
-    s.column_points = median_f64(samples.iter().flat_map(columns).collect());
+    s.column_points = median(samples.iter().flat_map(columns).collect(), f64::total_cmp);
     let spacing = s.spacing_m.unwrap_or(0.0);
     let air = (p.noise.air_radius_m as f32).max(p.noise.air_spacing_factor as f32 * spacing);
     if p.clean.sor_k > 0 {
@@ -70,11 +74,12 @@ pub fn measure(cloud: &Cloud, blocks: &[Block], p: &Params) -> Survey {
         }
     }
     let strict = strict_filter(&s, spacing, p);
-    s.slice_spacing_m = median_f32(
+    s.slice_spacing_m = median(
         samples
             .par_iter()
             .flat_map_iter(|b| slice_nearest(b, &strict, p))
             .collect(),
+        f32::total_cmp,
     );
     s
 }
@@ -190,20 +195,13 @@ fn slice_nearest<'a>(
     })
 }
 
-fn median_f32(mut d: Vec<f32>) -> Option<f32> {
+/// The middle value of `d` in the order `cmp`; `None` when empty.
+fn median<T: Copy>(mut d: Vec<T>, cmp: fn(&T, &T) -> std::cmp::Ordering) -> Option<T> {
     if d.is_empty() {
         return None;
     }
     let mid = d.len() / 2;
-    Some(*d.select_nth_unstable_by(mid, f32::total_cmp).1)
-}
-
-fn median_f64(mut d: Vec<f64>) -> Option<f64> {
-    if d.is_empty() {
-        return None;
-    }
-    let mid = d.len() / 2;
-    Some(*d.select_nth_unstable_by(mid, f64::total_cmp).1)
+    Some(*d.select_nth_unstable_by(mid, cmp).1)
 }
 
 #[cfg(test)]
