@@ -176,6 +176,14 @@ struct ProcessArgs {
     /// sentence; the exit code is the same.
     #[arg(long)]
     json: bool,
+    /// The campaign these scans are (the plot's `campaign`, e.g. `2027-06`): `change` names
+    /// and dates the two runs by it.
+    #[arg(long, value_name = "LABEL")]
+    campaign: Option<String>,
+    /// The campaign's date, ISO (the plot's `acquisition.date`) [default: the label when it
+    /// is a date].
+    #[arg(long, value_name = "DATE", requires = "campaign")]
+    date: Option<String>,
 }
 
 // The arguments of `change` (its help text is the variant's doc comment).
@@ -194,7 +202,8 @@ struct ChangeArgs {
     /// Monuments measured in the later campaign, CSV `id,x,y,z` (its frame).
     #[arg(long, value_name = "CSV", requires = "from_monuments")]
     to_monuments: Option<PathBuf>,
-    /// Years between the campaigns (for the rates; default `change.years` of --params).
+    /// Years between the campaigns (for the rates) [default: `change.years` of --params, else
+    /// the runs' campaign dates].
     #[arg(long)]
     years: Option<f64>,
     /// Change parameters JSON (`ChangeParams`; every field has a default).
@@ -948,11 +957,18 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
         wood_density: wd,
         control,
         tree_clouds,
+        campaign,
+        date,
         ..
     } = a;
     let (scans, out) = (scans.as_slice(), out.as_path());
     let mut meta = load_plot(plot)?;
     control.apply(&mut meta)?;
+    if campaign.is_some() {
+        meta.campaign = campaign;
+        meta.acquisition.date = date.or(meta.acquisition.date);
+        meta.check()?;
+    }
     let caller = tree_clouds.then(|| serde_json::json!({"segment": {"export_points": true}}));
     let plan = RunPlan::resolve(&meta, None, caller.as_ref())?;
     let wood = io::tables::wood_density_or_bundled(wd.as_deref())?;

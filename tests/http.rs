@@ -1207,3 +1207,130 @@ on_both_backends! {
         }
     }
 }
+
+on_both_backends! {
+    /// Repeat campaigns through the API: two campaigns of a regrown plot uploaded with
+    /// `?campaign=` (one through tus), their monuments PUT, a job per campaign, then the change
+    /// in every format; and the bad inputs, each a 4xx naming the problem.
+    #[tokio::test]
+    async fn two_campaigns_of_a_plot_give_its_change() {
+        use tlscarbon::synth::{RegrowthSpec, regrowth};
+        let e = env();
+        let s = Server::start(e.dir.path(), &[]);
+        let g = regrowth(&RegrowthSpec { radius_m: 9.0, trees: 10, ..Default::default() });
+        let plot = create_plot_with(&e, &s, &json!({"name": "regrowth", "crs": "local",
+            "sensor": "TLS", "params": {"biomass": {"route": "chave2014"}}})).await;
+        let las = |name: &str, points: &[[f64; 3]]| {
+            let p = e.dir.path().join(name);
+            tlscarbon::io::lasio::write(&p, &Cloud::from_world(points, 0)).unwrap();
+            std::fs::read(p).unwrap()
+        };
+        let (a, b) = (las("a.las", &g.from), las("b.las", &g.to));
+        let post = |url: String, body: Vec<u8>| {
+            e.http.post(s.url(&url)).bearer_auth(&e.admin).body(body).send()
+        };
+        let r = post(format!("/v1/plots/{plot}/scans?campaign=2026-06"), a.clone()).await.unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+        assert_eq!(r.json::<Value>().await.unwrap()["campaign"], "2026-06");
+        // The same bytes as a scan of another campaign are refused, naming the first.
+        let r = post(format!("/v1/plots/{plot}/scans?campaign=2031-06"), a.clone()).await.unwrap();
+        assert_eq!(r.status(), StatusCode::CONFLICT);
+        assert!(r.text().await.unwrap().contains("campaign 2026-06"));
+        let r = post(format!("/v1/plots/{plot}/scans?campaign=a/b"), b.clone()).await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        // The later campaign through a resumable upload, its campaign in the metadata.
+        let meta = format!("filename Yi5sYXM=,campaign {}", base64_of("2031-06"));
+        let r = e.http.post(s.url(&format!("/v1/plots/{plot}/uploads")))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Upload-Length", b.len().to_string())
+            .header("Upload-Metadata", meta)
+            .send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+        let at = r.headers()["location"].to_str().unwrap().to_string();
+        let r = e.http.patch(s.url(&at)).bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Upload-Offset", "0")
+            .header("Content-Type", "application/offset+octet-stream")
+            .body(b).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+
+        // No run yet: the change names the campaign that lacks one.
+        let r = e.http.get(s.url(&format!("/v1/plots/{plot}/change"))).bearer_auth(&e.reader)
+            .send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        assert!(r.text().await.unwrap().contains("has no succeeded run"));
+
+        for (label, m) in [("2026-06", &g.monuments_from), ("2031-06", &g.monuments_to)] {
+            let monuments: Vec<Value> = m.iter().map(|(id, q)| json!({"id": id, "xyz": q})).collect();
+            let r = e.http.put(s.url(&format!("/v1/plots/{plot}/campaigns/{label}")))
+                .bearer_auth(&e.admin).json(&json!({"monuments": monuments}))
+                .send().await.unwrap();
+            assert_eq!(r.status(), StatusCode::OK, "{}", r.text().await.unwrap());
+        }
+        let r = e.http.put(s.url(&format!("/v1/plots/{plot}/campaigns/2031-06")))
+            .bearer_auth(&e.admin).json(&json!({"date": "June 2031"})).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let campaigns = conforms(&e, &s, "/v1/plots/{id}/campaigns", &format!("/v1/plots/{plot}/campaigns")).await;
+        let c = campaigns.as_array().unwrap();
+        assert_eq!(c.len(), 2, "{campaigns}");
+        assert_eq!((&c[0]["label"], &c[0]["reference"], &c[0]["scans"]), (&json!("2026-06"), &json!(true), &json!(1)));
+        assert_eq!((&c[1]["label"], &c[1]["reference"], &c[1]["scans"]), (&json!("2031-06"), &json!(false), &json!(1)));
+        assert_eq!(c[1]["monuments"].as_array().unwrap().len(), g.monuments_to.len());
+
+        for label in ["2026-06", "2031-06"] {
+            let r = post(format!("/v1/plots/{plot}/jobs?campaign={label}"), Vec::new()).await.unwrap();
+            assert_eq!(r.status(), StatusCode::ACCEPTED);
+            let job: Value = r.json().await.unwrap();
+            assert_eq!(job["campaign"], label);
+            let done = wait_done(&e, &s, job["id"].as_str().unwrap(), Duration::from_secs(120)).await;
+            assert_eq!(done["state"], "succeeded", "{done}");
+        }
+        let r = post(format!("/v1/plots/{plot}/jobs?campaign=2040-01"), Vec::new()).await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+
+        let c = conforms(&e, &s, "/v1/plots/{id}/change", &format!("/v1/plots/{plot}/change")).await;
+        assert_eq!((&c["from"], &c["to"]), (&json!("2026-06"), &json!("2031-06")));
+        assert!((c["years"].as_f64().unwrap() - 5.0).abs() < 0.01, "years from the labels: {}", c["years"]);
+        let reg = &c["coregistration"];
+        assert_eq!(reg["method"], "monuments", "{reg}");
+        assert_eq!(reg["moved"], json!([g.moved]), "{reg}");
+        assert_eq!(c["ok"], true, "{reg}");
+        // Every fate the service can tell is right: without the rasters a felled tree is `died`.
+        let count = |fate: &str| c["trees"].as_array().unwrap().iter().filter(|t| t["fate"] == fate).count();
+        let truth = |fate: &str| g.trees.iter().filter(|t| t.fate == fate).count();
+        assert_eq!(count("survivor"), truth("survivor"), "{}", c["trees"]);
+        assert_eq!(count("ingrowth"), truth("ingrowth"));
+        assert_eq!(count("died") + count("felled"), truth("died") + truth("felled"));
+        let pc = &c["plot_change"];
+        assert!(pc["width_ratio"].as_f64().unwrap() < 0.5, "{pc}");
+
+        let get = |q: &str| e.http.get(s.url(&format!("/v1/plots/{plot}/change?{q}"))).bearer_auth(&e.reader).send();
+        let csv = get("format=csv").await.unwrap().text().await.unwrap();
+        assert_eq!(csv.lines().count(), c["trees"].as_array().unwrap().len() + 1);
+        let geo: Value = get("format=geojson").await.unwrap().json().await.unwrap();
+        assert_eq!(geo["features"].as_array().unwrap().len(), c["trees"].as_array().unwrap().len());
+        let html = get("format=html").await.unwrap().text().await.unwrap();
+        for part in ["id=\"delta-c\"", "id=\"fate-map\"", "id=\"monuments\"", "id=\"d-dbh-histogram\"", "moved: left out"] {
+            assert!(html.contains(part), "the change report has no {part}");
+        }
+        for (q, want) in [("from=2031-06&to=2031-06", StatusCode::UNPROCESSABLE_ENTITY), ("to=1999", StatusCode::NOT_FOUND), ("format=pdf", StatusCode::UNPROCESSABLE_ENTITY)] {
+            assert_eq!(get(q).await.unwrap().status(), want, "{q}");
+        }
+        // A plot of one campaign has no change, and says so.
+        let single = create_plot(&e, &s, "single").await;
+        assert_eq!(upload(&e, &s, &single, las("c.las", &g.from[..g.from.len() / 2])).await.0, StatusCode::CREATED);
+        let r = e.http.get(s.url(&format!("/v1/plots/{single}/change"))).bearer_auth(&e.reader).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        assert!(r.text().await.unwrap().contains("one campaign only"));
+        let listed = get_json(&e, &s, &format!("/v1/plots/{single}/campaigns")).await;
+        assert_eq!(listed[0]["label"], "default");
+        s.kill();
+    }
+}
+
+/// Standard base64 of `s` (tus metadata values).
+fn base64_of(s: &str) -> String {
+    use base64::Engine;
+    base64::engine::general_purpose::STANDARD.encode(s)
+}

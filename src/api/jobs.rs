@@ -40,12 +40,13 @@ pub struct JobQuery {
 }
 
 /// Queue a processing job for the plot.
-#[utoipa::path(post, path = "/v1/plots/{id}/jobs", request_body = JobRequest, responses(
-    (status = 202, body = JobRow, description = "queued"), (status = 404, description = "no such plot"), (status = 422, description = "the plot has no scans, or a parameter is unknown / out of range")))]
+#[utoipa::path(post, path = "/v1/plots/{id}/jobs", params(super::campaigns::CampaignQuery), request_body = JobRequest, responses(
+    (status = 202, body = JobRow, description = "queued"), (status = 404, description = "no such plot"), (status = 422, description = "the campaign has no scans, or a parameter is unknown / out of range")))]
 pub async fn create_job(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
+    Query(q): Query<super::campaigns::CampaignQuery>,
     body: Bytes,
 ) -> ApiResult<(StatusCode, Json<JobRow>)> {
     caller.need(Role::Submit)?;
@@ -57,21 +58,22 @@ pub async fn create_job(
             .map_err(|e| ApiError::unprocessable(format!("job request: {e}")))?
     };
     crate::app::RunPlan::resolve(&plot.meta()?, req.params.as_ref(), None)?;
-    if st.store.scans(&id).await?.is_empty() {
-        return Err(ApiError::unprocessable(
-            "the plot has no scans; upload one first",
-        ));
+    let campaign = super::campaigns::campaign_of(&st, &plot, &q).await?;
+    if st.store.scans(&id, Some(&campaign)).await?.is_empty() {
+        return Err(ApiError::unprocessable(format!(
+            "campaign {campaign} of the plot has no scans; upload one first"
+        )));
     }
     let job = st
         .store
-        .create_job(&id, req.params.as_ref(), Some(&caller.token_id))
+        .create_job(&id, &campaign, req.params.as_ref(), Some(&caller.token_id))
         .await?;
     st.store
         .audit(
             Some(&caller.token_id),
             "job.submit",
             &job.id,
-            Some(&format!("plot {id}")),
+            Some(&format!("plot {id}, campaign {campaign}")),
         )
         .await?;
     st.jobs.wake();

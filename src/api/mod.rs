@@ -1,5 +1,6 @@
 //! The HTTP layer: axum routes under `/v1`, bearer auth, JSON errors, OpenAPI from the code.
 mod auth;
+mod campaigns;
 mod error;
 mod jobs;
 mod ops;
@@ -65,6 +66,7 @@ impl AppState {
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
         results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::tree_qsm,
+        campaigns::list_campaigns, campaigns::put_campaign, campaigns::change,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
         ops::healthz, ops::metrics,
@@ -78,6 +80,7 @@ impl AppState {
         crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
         plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
+        crate::store::CampaignRow, campaigns::CampaignUpdate, crate::change::Monument, crate::change::Change,
         crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration, crate::pipeline::register::TieMethod,
     )),
     modifiers(&Bearer),
@@ -192,6 +195,12 @@ fn plot_routes() -> Router<AppState> {
                 .get(plots::list_scans)
                 .layer(DefaultBodyLimit::disable()),
         )
+        .route("/plots/{id}/campaigns", get(campaigns::list_campaigns))
+        .route(
+            "/plots/{id}/campaigns/{label}",
+            axum::routing::put(campaigns::put_campaign)
+                .layer(DefaultBodyLimit::max(TABLE_BODY_LIMIT)),
+        )
         .route(
             "/plots/{id}/inventory",
             post(plots::put_inventory).layer(DefaultBodyLimit::max(TABLE_BODY_LIMIT)),
@@ -228,6 +237,7 @@ fn result_routes() -> Router<AppState> {
         .route("/plots/{id}/registration", get(results::registration))
         .route("/plots/{id}/report", get(results::report))
         .route("/plots/{id}/runs", get(results::runs))
+        .route("/plots/{id}/change", get(campaigns::change))
         .route("/plots/{id}/stem_curves", get(results::curves))
         .route("/trees/{key}/qsm", get(results::tree_qsm))
 }

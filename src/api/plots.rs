@@ -141,19 +141,20 @@ pub async fn get_plot(
 /// Upload one LAS/LAZ scan as the raw request body or an HTML form (`multipart/form-data`).
 /// Streamed to disk with its SHA-256; the header is checked before the scan is accepted. The
 /// same bytes again return the same scan.
-#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery, super::campaigns::CampaignQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
-    (status = 400, description = "empty body"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file")))]
+    (status = 400, description = "empty body"), (status = 409, description = "these bytes are a scan of another campaign"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file, or a bad station or campaign")))]
 pub async fn upload_scan(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
     Query(station): Query<StationQuery>,
+    Query(campaign): Query<super::campaigns::CampaignQuery>,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<(StatusCode, Json<ScanRow>)> {
     caller.need(Role::Submit)?;
-    plot_or_404(&st, &id).await?;
+    let plot = plot_or_404(&st, &id).await?;
     let max = st.config.max_upload_bytes;
     let declared = headers
         .get(axum::http::header::CONTENT_LENGTH)
@@ -162,6 +163,13 @@ pub async fn upload_scan(
     let mut body = body;
     let station = match station.to_json() {
         Ok(s) => s,
+        Err(e) => {
+            drain(&mut body).await;
+            return Err(e);
+        }
+    };
+    let campaign = match super::campaigns::campaign_of(&st, &plot, &campaign).await {
+        Ok(c) => c,
         Err(e) => {
             drain(&mut body).await;
             return Err(e);
@@ -191,6 +199,7 @@ pub async fn upload_scan(
     let arrival = Arrival {
         file: name.as_deref(),
         station,
+        campaign: &campaign,
     };
     let (row, created) =
         accept_scan(&st, &id, tmp.path(), &sha, total, arrival, &caller.token_id).await?;
@@ -378,6 +387,8 @@ pub(super) struct Arrival<'a> {
     pub file: Option<&'a str>,
     /// The station (`StationQuery`), as stored in the scan's `info_json.station`.
     pub station: Option<serde_json::Value>,
+    /// The campaign it is a scan of (checked).
+    pub campaign: &'a str,
 }
 
 /// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
@@ -394,6 +405,16 @@ pub(super) async fn accept_scan(
 ) -> ApiResult<(ScanRow, bool)> {
     let name = arrival.file;
     if let Some(existing) = st.store.scan_by_sha(plot, sha).await? {
+        if existing.campaign != arrival.campaign {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "other_campaign",
+                format!(
+                    "these bytes are scan {} of campaign {}, not a scan of campaign {}",
+                    existing.id, existing.campaign, arrival.campaign
+                ),
+            ));
+        }
         return Ok((existing, false));
     }
     let path = src.to_path_buf();
@@ -422,10 +443,20 @@ pub(super) async fn accept_scan(
             o.insert("station".into(), s);
         }
     }
+    let campaign = arrival.campaign;
+    if let Err(e) = st
+        .store
+        .ensure_campaign(plot, campaign, super::campaigns::date_of_label(campaign))
+        .await
+    {
+        st.blobs.remove(&location).await;
+        return Err(e.into());
+    }
     let inserted = st
         .store
         .insert_scan(
             plot,
+            campaign,
             sha,
             &location,
             bytes as i64,
@@ -448,7 +479,7 @@ pub(super) async fn accept_scan(
                 "scan.upload",
                 &row.id,
                 Some(&format!(
-                    "plot {plot}, {bytes} bytes, {} points{}",
+                    "plot {plot}, campaign {campaign}, {bytes} bytes, {} points{}",
                     info.point_count,
                     name.map_or(String::new(), |n| format!(", {n}"))
                 )),
@@ -480,7 +511,7 @@ pub async fn list_scans(
 ) -> ApiResult<Json<Vec<ScanRow>>> {
     caller.need(Role::Read)?;
     plot_or_404(&st, &id).await?;
-    Ok(Json(st.store.scans(&id).await?))
+    Ok(Json(st.store.scans(&id, None).await?))
 }
 
 /// The plot's own wood density table (GWDD-style CSV: family, genus, species, wd), used by

@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 
 use axum::body::Body;
-use axum::extract::{Path as UrlPath, State};
+use axum::extract::{Path as UrlPath, Query, State};
 use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use base64::Engine;
@@ -101,7 +101,8 @@ pub async fn options(State(st): State<AppState>) -> Response {
     ("id" = String, Path, description = "plot id"),
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Length" = u64, Header, description = "size of the scan in bytes"),
-    ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`"),
+    ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`, `campaign <base64>` (the campaign the scan goes to; or `?campaign=`)"),
+    super::campaigns::CampaignQuery,
 ), responses(
     (status = 201, description = "created; `Location` names the upload, `Upload-Expires` when it lapses"),
     (status = 400, description = "no or bad Upload-Length"), (status = 412, description = "unsupported Tus-Resumable"), (status = 413, description = "larger than the upload limit")))]
@@ -109,13 +110,19 @@ pub async fn create(
     State(st): State<AppState>,
     caller: Caller,
     UrlPath(plot): UrlPath<String>,
+    Query(mut q): Query<super::campaigns::CampaignQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
     check_version(&headers)?;
-    plot_or_404(&st, &plot).await?;
+    let plot_row = plot_or_404(&st, &plot).await?;
     let length = upload_length(&headers, st.config.max_upload_bytes)?;
-    let filename = header_str(&headers, "upload-metadata").and_then(metadata_filename);
+    let meta = header_str(&headers, "upload-metadata");
+    let filename = meta.and_then(|m| metadata_value(m, "filename"));
+    if q.campaign.is_none() {
+        q.campaign = meta.and_then(|m| metadata_value(m, "campaign"));
+    }
+    let campaign = super::campaigns::campaign_of(&st, &plot_row, &q).await?;
     let path = new_data_path(&st).await?;
     let expires = SystemTime::now() + st.config.upload_expiry;
     let row = match st
@@ -127,6 +134,7 @@ pub async fn create(
             filename.as_deref(),
             Some(&caller.token_id),
             &timestamp(expires),
+            &campaign,
         )
         .await
     {
@@ -204,11 +212,11 @@ fn created(id: &str, expires: SystemTime) -> ApiResult<Response> {
     Ok((StatusCode::CREATED, headers).into_response())
 }
 
-/// `filename` from `Upload-Metadata: key base64,key base64`.
-fn metadata_filename(meta: &str) -> Option<String> {
+/// The value of `key` from `Upload-Metadata: key base64,key base64`.
+fn metadata_value(meta: &str, key: &str) -> Option<String> {
     meta.split(',').find_map(|pair| {
         let (k, v) = pair.trim().split_once(' ')?;
-        (k == "filename")
+        (k == key)
             .then(|| {
                 base64::engine::general_purpose::STANDARD
                     .decode(v.trim())
@@ -550,6 +558,7 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
         super::plots::Arrival {
             file: row.filename.as_deref(),
             station: None,
+            campaign: &row.campaign,
         },
         &caller.token_id,
     )
@@ -618,10 +627,10 @@ mod tests {
     #[test]
     fn metadata_and_checksum_headers_parse() {
         assert_eq!(
-            super::metadata_filename("filename cGxvdDEubGF6,type YXBwbGljYXRpb24="),
+            super::metadata_value("filename cGxvdDEubGF6,type YXBwbGljYXRpb24=", "filename"),
             Some("plot1.laz".into())
         );
-        assert_eq!(super::metadata_filename("type YQ=="), None);
+        assert_eq!(super::metadata_value("type YQ==", "filename"), None);
         assert!(super::parse_checksum("sha1 AAAA").is_err());
         let d = base64::Engine::encode(&base64::engine::general_purpose::STANDARD, [7u8; 32]);
         assert_eq!(

@@ -426,10 +426,18 @@ impl Jobs {
             .map(serde_json::from_str)
             .transpose()
             .map_err(Error::from)?;
-        let scans = self.store.scans(&job.plot_id).await?;
+        let scans = self.store.scans(&job.plot_id, Some(&job.campaign)).await?;
         if scans.is_empty() {
-            return Err(Failure::failed("the plot has no scans"));
+            return Err(Failure::failed(format!(
+                "campaign {} of the plot has no scans",
+                job.campaign
+            )));
         }
+        let campaign = self.store.campaign(&job.plot_id, &job.campaign).await?;
+        meta.acquisition.date = campaign
+            .and_then(|c| c.date)
+            .or(meta.acquisition.date.take());
+        meta.campaign = Some(job.campaign.clone());
         stations_from_uploads(&mut meta, &scans)?;
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         // Checked before the scans are fetched, from the headers their uploads recorded. A
@@ -681,6 +689,7 @@ mod tests {
             point_count: 0,
             info_json: info,
             created_at: String::new(),
+            campaign: "default".into(),
         }
     }
 

@@ -106,6 +106,8 @@ pub struct JobRow {
     pub heartbeat_at: Option<String>,
     /// Token that submitted the job.
     pub submitted_by: Option<String>,
+    /// The campaign whose scans it processes.
+    pub campaign: String,
     #[serde(skip)]
     pub cancel_requested: i64,
     /// The worker process that holds (or last held) the job: `host:pidns-pid`.
@@ -150,20 +152,22 @@ pub enum Beat {
 }
 
 impl Store {
-    /// Queues a job for the plot and announces it.
+    /// Queues a job for the scans of one campaign of the plot and announces it.
     pub async fn create_job(
         &self,
         plot_id: &str,
+        campaign: &str,
         overrides: Option<&serde_json::Value>,
         submitted_by: Option<&str>,
     ) -> Result<JobRow> {
         let id = new_id();
         on!(self, p => {
-        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by) VALUES ($1, $2, 'queued', $3, $4)")
+        sqlx::query("INSERT INTO jobs (id, plot_id, state, overrides_json, submitted_by, campaign) VALUES ($1, $2, 'queued', $3, $4, $5)")
             .bind(&id)
             .bind(plot_id)
             .bind(overrides.map(|o| o.to_string()))
             .bind(submitted_by)
+            .bind(campaign)
             .execute(p)
             .await?;
         });
@@ -417,9 +421,12 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "queue").await;
-            let a = s.create_job(&plot.id, None, None).await.unwrap();
+            let a = s.create_job(&plot.id, "default", None, None).await.unwrap();
             tick().await;
-            let b = s.create_job(&plot.id, None, Some("tok")).await.unwrap();
+            let b = s
+                .create_job(&plot.id, "default", None, Some("tok"))
+                .await
+                .unwrap();
             assert_eq!(a.state, JobState::Queued, "{}", s.backend());
             assert_eq!((a.attempts, b.submitted_by.as_deref()), (0, Some("tok")));
             let first = s.claim_next("w1").await.unwrap().expect("a queued job");
@@ -450,7 +457,7 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "fenced").await;
-            s.create_job(&plot.id, None, None).await.unwrap();
+            s.create_job(&plot.id, "default", None, None).await.unwrap();
             let job = s.claim_next("w1").await.unwrap().unwrap();
             let held = job.claim();
             assert_eq!(s.set_progress(&held, "dbh", 0.5).await.unwrap(), Beat::Go);
@@ -504,7 +511,11 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "attempts").await;
-            let id = s.create_job(&plot.id, None, None).await.unwrap().id;
+            let id = s
+                .create_job(&plot.id, "default", None, None)
+                .await
+                .unwrap()
+                .id;
             let c = s.claim_next("w").await.unwrap().unwrap().claim();
             assert!(s.release(&c).await.unwrap());
             let row = s.job(&id).await.unwrap().unwrap();
@@ -530,12 +541,12 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "cancel").await;
-            let queued = s.create_job(&plot.id, None, None).await.unwrap();
+            let queued = s.create_job(&plot.id, "default", None, None).await.unwrap();
             let row = s.request_cancel(&queued.id).await.unwrap().unwrap();
             assert_eq!(row.state, JobState::Cancelled, "{}", s.backend());
             assert!(row.finished_at.is_some());
             assert!(!s.cancel_requested(&queued.id).await.unwrap());
-            s.create_job(&plot.id, None, None).await.unwrap();
+            s.create_job(&plot.id, "default", None, None).await.unwrap();
             let c = s.claim_next("w").await.unwrap().unwrap().claim();
             let row = s.request_cancel(&c.id).await.unwrap().unwrap();
             assert_eq!(row.state, JobState::Running, "{}", s.backend());
@@ -563,10 +574,15 @@ mod tests {
             for p in [&p1, &p1, &p2] {
                 tick().await;
                 ids.push(
-                    s.create_job(&p.id, Some(&serde_json::json!({"dbh": {}})), None)
-                        .await
-                        .unwrap()
-                        .id,
+                    s.create_job(
+                        &p.id,
+                        "default",
+                        Some(&serde_json::json!({"dbh": {}})),
+                        None,
+                    )
+                    .await
+                    .unwrap()
+                    .id,
                 );
             }
             s.claim_next("w").await.unwrap().unwrap();
@@ -606,7 +622,9 @@ mod tests {
                 s.backend()
             );
             assert!(
-                s.create_job("no-such-plot", None, None).await.is_err(),
+                s.create_job("no-such-plot", "default", None, None)
+                    .await
+                    .is_err(),
                 "{}: a job needs its plot",
                 s.backend()
             );

@@ -48,6 +48,7 @@ macro_rules! held {
 }
 
 mod audit;
+mod campaigns;
 mod clock;
 mod jobs;
 mod plots;
@@ -59,6 +60,7 @@ mod tokens;
 mod uploads;
 
 pub use audit::AuditRow;
+pub use campaigns::{CampaignRow, DEFAULT_CAMPAIGN};
 pub use clock::expiry_from;
 pub(crate) use clock::timestamp;
 pub use jobs::{Beat, Claim, JobRow, JobState};

@@ -177,7 +177,7 @@ mod tests {
             .await;
             tick().await;
             let c = tls_plot(s, "c").await;
-            s.create_job(&a.id, None, None).await.unwrap();
+            s.create_job(&a.id, "default", None, None).await.unwrap();
             let all = |limit, offset| PlotFilter {
                 limit,
                 offset,

@@ -46,6 +46,8 @@ pub struct RunRow {
     /// Plot carbon (Mg C ha⁻¹); null unless `status` is `ok`.
     pub carbon_mg_ha: Option<f64>,
     pub created_at: String,
+    /// The campaign it measured.
+    pub campaign: String,
 }
 
 #[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
@@ -77,9 +79,27 @@ impl Store {
         job_id: Option<&str>,
     ) -> Result<Option<(RunRow, PlotSummary)>> {
         on!(self, p => {
-        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, summary_json FROM runs WHERE plot_id = $1 AND ($2 IS NULL OR job_id = $2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
+        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign, summary_json FROM runs WHERE plot_id = $1 AND ($2 IS NULL OR job_id = $2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
             .bind(plot_id)
             .bind(job_id)
+            .fetch_optional(p)
+            .await?;
+        let Some(row) = row else { return Ok(None) };
+        let summary: PlotSummary = serde_json::from_str(row.get::<&str, _>("summary_json"))?;
+        Ok(Some((RunRow::from_row(&row)?, summary)))
+        })
+    }
+
+    /// The latest run of one campaign of the plot.
+    pub async fn campaign_run(
+        &self,
+        plot_id: &str,
+        campaign: &str,
+    ) -> Result<Option<(RunRow, PlotSummary)>> {
+        on!(self, p => {
+        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign, summary_json FROM runs WHERE plot_id = $1 AND campaign = $2 ORDER BY created_at DESC, job_id DESC LIMIT 1")
+            .bind(plot_id)
+            .bind(campaign)
             .fetch_optional(p)
             .await?;
         let Some(row) = row else { return Ok(None) };
@@ -91,7 +111,7 @@ impl Store {
     /// The plot's runs, oldest first.
     pub async fn runs(&self, plot_id: &str) -> Result<Vec<RunRow>> {
         on!(self, p => {
-        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at FROM runs WHERE plot_id = $1 ORDER BY created_at, job_id").bind(plot_id).fetch_all(p).await?)
+        Ok(sqlx::query_as::<_, RunRow>("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign FROM runs WHERE plot_id = $1 ORDER BY created_at, job_id").bind(plot_id).fetch_all(p).await?)
         })
     }
 
@@ -291,7 +311,7 @@ macro_rules! result_tx {
 
             async fn insert_run(&mut self, job: &JobRow, out: &RunResult, summary_json: &str) -> Result<()> {
                 let s = &out.summary;
-                sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)")
+                sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha, campaign) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)")
                     .bind(&job.id)
                     .bind(&job.plot_id)
                     .bind(&s.provenance.version)
@@ -301,6 +321,7 @@ macro_rules! result_tx {
                     .bind(s.status.as_str())
                     .bind(&s.reason)
                     .bind(s.carbon.as_ref().map(|c| c.carbon_mg_ha.mean).filter(|v| v.is_finite()))
+                    .bind(&job.campaign)
                     .execute(&mut **self)
                     .await?;
                 Ok(())
@@ -452,6 +473,7 @@ mod tests {
                 carbon: None,
                 registration: None,
                 survey: Default::default(),
+                campaign: None,
                 input_points: 1000,
                 origin: [0.0, 0.0, 0.0],
                 stages: vec![
@@ -468,7 +490,7 @@ mod tests {
     /// A store with a plot and its job claimed by worker `w`.
     async fn claimed(s: &Store) -> (String, JobRow) {
         let plot = tls_plot(s, "runs").await;
-        s.create_job(&plot.id, None, None).await.unwrap();
+        s.create_job(&plot.id, "default", None, None).await.unwrap();
         (plot.id, s.claim_next("w").await.unwrap().unwrap())
     }
 

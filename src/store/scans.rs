@@ -20,13 +20,19 @@ pub struct ScanRow {
     #[sqlx(json)]
     pub info_json: serde_json::Value,
     pub created_at: String,
+    /// The campaign it was uploaded to.
+    pub campaign: String,
 }
 
 impl Store {
-    /// Records a scan; returns the existing row (and `false`) when these bytes were seen before.
+    /// Records a scan of `campaign`; returns the existing row (and `false`) when these bytes
+    /// were seen before (in whichever campaign: the caller checks).
+    // One argument per column of the row's INSERT.
+    #[allow(clippy::too_many_arguments)]
     pub async fn insert_scan(
         &self,
         plot_id: &str,
+        campaign: &str,
         sha: &str,
         path: &str,
         bytes: i64,
@@ -34,7 +40,7 @@ impl Store {
         info: &serde_json::Value,
     ) -> Result<(ScanRow, bool)> {
         on!(self, p => {
-        let done = sqlx::query("INSERT INTO scans (id, plot_id, sha256, path, bytes, point_count, info_json) VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (plot_id, sha256) DO NOTHING")
+        let done = sqlx::query("INSERT INTO scans (id, plot_id, sha256, path, bytes, point_count, info_json, campaign) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) ON CONFLICT (plot_id, sha256) DO NOTHING")
             .bind(new_id())
             .bind(plot_id)
             .bind(sha)
@@ -42,6 +48,7 @@ impl Store {
             .bind(bytes)
             .bind(points)
             .bind(sqlx::types::Json(info))
+            .bind(campaign)
             .execute(p)
             .await?;
         let row = self
@@ -65,13 +72,14 @@ impl Store {
         })
     }
 
-    /// The plot's scans, oldest first.
-    pub async fn scans(&self, plot_id: &str) -> Result<Vec<ScanRow>> {
+    /// The plot's scans, oldest first: of one campaign, or of all.
+    pub async fn scans(&self, plot_id: &str, campaign: Option<&str>) -> Result<Vec<ScanRow>> {
         on!(self, p => {
         Ok(sqlx::query_as::<_, ScanRow>(
-            "SELECT * FROM scans WHERE plot_id = $1 ORDER BY created_at, id",
+            "SELECT * FROM scans WHERE plot_id = $1 AND ($2 IS NULL OR campaign = $2) ORDER BY created_at, id",
         )
         .bind(plot_id)
+        .bind(campaign)
         .fetch_all(p)
         .await?)
         })
@@ -89,7 +97,7 @@ mod tests {
             let (a, b) = (tls_plot(s, "a").await, tls_plot(s, "b").await);
             let info = serde_json::json!({"format": "laz", "bounds": [1.5, 2.5]});
             let (first, new) = s
-                .insert_scan(&a.id, "aa11", "/d/1.laz", 100, 10, &info)
+                .insert_scan(&a.id, "default", "aa11", "/d/1.laz", 100, 10, &info)
                 .await
                 .unwrap();
             assert!(new, "{}", s.backend());
@@ -99,7 +107,7 @@ mod tests {
             );
             // Seen before: the first row comes back, unchanged.
             let (again, new) = s
-                .insert_scan(&a.id, "aa11", "/d/2.laz", 200, 20, &info)
+                .insert_scan(&a.id, "default", "aa11", "/d/2.laz", 200, 20, &info)
                 .await
                 .unwrap();
             assert!(!new, "{}", s.backend());
@@ -108,7 +116,7 @@ mod tests {
                 (first.id.as_str(), "/d/1.laz")
             );
             let (other, new) = s
-                .insert_scan(&b.id, "aa11", "/d/3.laz", 100, 10, &info)
+                .insert_scan(&b.id, "default", "aa11", "/d/3.laz", 100, 10, &info)
                 .await
                 .unwrap();
             assert!(
@@ -117,11 +125,11 @@ mod tests {
                 s.backend()
             );
             tick().await;
-            s.insert_scan(&a.id, "bb22", "/d/4.laz", 50, 5, &info)
+            s.insert_scan(&a.id, "default", "bb22", "/d/4.laz", 50, 5, &info)
                 .await
                 .unwrap();
             let shas: Vec<_> = s
-                .scans(&a.id)
+                .scans(&a.id, None)
                 .await
                 .unwrap()
                 .into_iter()
@@ -130,7 +138,7 @@ mod tests {
             assert_eq!(shas, ["aa11", "bb22"], "{}", s.backend());
             assert!(s.scan_by_sha(&b.id, "bb22").await.unwrap().is_none());
             assert!(
-                s.insert_scan("no-such-plot", "cc", "/d/5", 1, 1, &info)
+                s.insert_scan("no-such-plot", "default", "cc", "/d/5", 1, 1, &info)
                     .await
                     .is_err()
             );

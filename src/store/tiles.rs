@@ -242,7 +242,7 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "tiled").await;
-            let job = s.create_job(&plot.id, None, None).await.unwrap();
+            let job = s.create_job(&plot.id, "default", None, None).await.unwrap();
             s.create_tiles(&job.id, 3).await.unwrap();
             assert!(
                 s.claim_tile("w1", None).await.unwrap().is_none(),
@@ -315,7 +315,7 @@ mod tests {
         for f in stores().await {
             let s = &f.store;
             let plot = tls_plot(s, "crashy").await;
-            let job = s.create_job(&plot.id, None, None).await.unwrap();
+            let job = s.create_job(&plot.id, "default", None, None).await.unwrap();
             s.claim_next("main").await.unwrap().unwrap();
             s.create_tiles(&job.id, 1).await.unwrap();
             for attempt in 1..=3 {

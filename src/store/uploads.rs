@@ -21,10 +21,14 @@ pub struct UploadRow {
     pub created_at: String,
     pub expires_at: String,
     pub scan_id: Option<String>,
+    /// The campaign the scan goes to.
+    pub campaign: String,
 }
 
 impl Store {
     /// Records a new upload of `length` bytes whose data go to `path`.
+    // One argument per column of the row's INSERT.
+    #[allow(clippy::too_many_arguments)]
     pub async fn create_upload(
         &self,
         plot_id: &str,
@@ -33,10 +37,11 @@ impl Store {
         filename: Option<&str>,
         token_id: Option<&str>,
         expires_at: &str,
+        campaign: &str,
     ) -> Result<UploadRow> {
         on!(self, p => {
         let id = uuid::Uuid::new_v4().simple().to_string();
-        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at) VALUES ($1, $2, $3, $4, $5, $6, $7)")
+        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at, campaign) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
             .bind(&id)
             .bind(plot_id)
             .bind(length)
@@ -44,6 +49,7 @@ impl Store {
             .bind(filename)
             .bind(token_id)
             .bind(expires_at)
+            .bind(campaign)
             .execute(p)
             .await?;
         self.upload(&id)
@@ -148,7 +154,15 @@ mod tests {
             let plot = tls_plot(s, "up").await;
             let later = expiry_from("1d").unwrap();
             let u = s
-                .create_upload(&plot.id, 100, "/up/1", Some("a.laz"), Some("tok"), &later)
+                .create_upload(
+                    &plot.id,
+                    100,
+                    "/up/1",
+                    Some("a.laz"),
+                    Some("tok"),
+                    &later,
+                    "default",
+                )
                 .await
                 .unwrap();
             assert_eq!(
@@ -189,11 +203,11 @@ mod tests {
             let plot = tls_plot(s, "old").await;
             let past = timestamp(std::time::SystemTime::now() - std::time::Duration::from_secs(60));
             let old = s
-                .create_upload(&plot.id, 10, "/up/old", None, None, &past)
+                .create_upload(&plot.id, 10, "/up/old", None, None, &past, "default")
                 .await
                 .unwrap();
             let later = expiry_from("1h").unwrap();
-            s.create_upload(&plot.id, 10, "/up/new", None, None, &later)
+            s.create_upload(&plot.id, 10, "/up/new", None, None, &later, "default")
                 .await
                 .unwrap();
             let expired: Vec<_> = s
@@ -205,7 +219,7 @@ mod tests {
                 .collect();
             assert_eq!(expired, [old.id], "{}", s.backend());
             assert!(
-                s.create_upload("no-such-plot", 1, "/x", None, None, &later)
+                s.create_upload("no-such-plot", 1, "/x", None, None, &later, "default")
                     .await
                     .is_err()
             );

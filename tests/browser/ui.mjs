@@ -68,6 +68,10 @@ try {
   const trees = (await api(`/v1/plots/${plot}/trees`)).trees;
   const summary = (await api(`/v1/plots/${plot}/summary`)).summary;
   assert.equal(await page.locator("#trees tbody tr").count(), trees.length);
+  // One campaign (none named: `default`, the reference), its scan and its run.
+  const campaigns = await page.locator("#campaigns tr").allTextContents();
+  assert.equal(campaigns.length, 2, `${campaigns}`);
+  assert.match(campaigns[1], /^default–yes11/, "label, no date, reference, 1 scan, 1 run");
   const stock = await page.textContent("#stock");
   assert.ok(stock.includes(summary.carbon.carbon_mg_ha.mean.toFixed(2)), `${stock} vs ${summary.carbon.carbon_mg_ha.mean}`);
   for (const t of trees) {

@@ -140,8 +140,8 @@ function newPlot() {
  * bar: a failed chunk is retried from the server's offset, and an upload cut by a closed tab
  * resumes from there when the same file is chosen again. Returns the scan id.
  */
-async function upload(plot, file, bar) {
-  const key = `tus:${plot}:${file.name}:${file.size}:${file.lastModified}`;
+async function upload(plot, file, bar, campaign) {
+  const key = `tus:${plot}:${campaign}:${file.name}:${file.size}:${file.lastModified}`;
   const tus = { Authorization: `Bearer ${token()}`, "Tus-Resumable": "1.0.0" };
   let scan = null;
   const offsetOf = async (url) => {
@@ -153,10 +153,11 @@ async function upload(plot, file, bar) {
   let url = localStorage.getItem(key);
   let offset = url ? await offsetOf(url) : null;
   if (offset === null) {
-    const name = btoa(String.fromCharCode(...new TextEncoder().encode(file.name)));
+    const b64 = (s) => btoa(String.fromCharCode(...new TextEncoder().encode(s)));
+    const meta = `filename ${b64(file.name)}` + (campaign ? `,campaign ${b64(campaign)}` : "");
     const r = await fetch(`/v1/plots/${plot}/uploads`, {
       method: "POST",
-      headers: { ...tus, "Upload-Length": String(file.size), "Upload-Metadata": `filename ${name}` },
+      headers: { ...tus, "Upload-Length": String(file.size), "Upload-Metadata": meta },
     });
     if (r.status !== 201) throw new Error(await r.text());
     url = new URL(r.headers.get("Location"), location.href).pathname;
@@ -193,9 +194,11 @@ async function upload(plot, file, bar) {
 }
 
 async function plotPage(id) {
-  const [plot, scans, runs] = await Promise.all([
-    api(`/v1/plots/${id}`), api(`/v1/plots/${id}/scans`), api(`/v1/plots/${id}/runs`),
+  const [plot, scans, runs, campaigns] = await Promise.all([
+    api(`/v1/plots/${id}`), api(`/v1/plots/${id}/scans`), api(`/v1/plots/${id}/runs`), api(`/v1/plots/${id}/campaigns`),
   ]);
+  const reference = (campaigns.find((c) => c.reference) || {}).label || "";
+  const campaign = el("input", { id: "campaign", size: 12, placeholder: reference || "default", title: "campaign label, e.g. 2027-06 (empty: the reference campaign)" });
   const status = el("div", { id: "job-status" });
   const files = el("input", { type: "file", id: "scan-files", multiple: true, accept: ".las,.laz,.e57,.ply,.xyz,.txt,.pts,.csv" });
   const uploads = el("div", { id: "uploads" });
@@ -204,7 +207,7 @@ async function plotPage(id) {
   main.replaceChildren(
     el("h2", {}, plot.name),
     el("p", {}, `${plot.sensor} ${plot.kind}, CRS ${plot.crs}, ${scans.length} scan(s): `, scans.map((s) => (s.info_json && s.info_json.filename) || s.id.slice(0, 8)).join(", ")),
-    el("h3", {}, "Upload scans"), files,
+    el("h3", {}, "Upload scans"), el("label", {}, "Campaign ", campaign), " ", files,
     el("button", {
       id: "upload",
       onclick: async () => {
@@ -213,7 +216,7 @@ async function plotPage(id) {
           const line = el("p", {}, `${file.name} `, bar);
           uploads.append(line);
           try {
-            await upload(id, file, bar);
+            await upload(id, file, bar, campaign.value.trim());
             line.append(el("span", { class: "ok" }, " uploaded"));
           } catch (e) {
             line.append(el("span", { class: "error" }, ` ${e.message}`));
@@ -227,13 +230,15 @@ async function plotPage(id) {
       onclick: async () => {
         try {
           const body = overrides.value.trim() ? JSON.stringify({ params: JSON.parse(overrides.value) }) : "";
-          const job = await api(`/v1/plots/${id}/jobs`, { method: "POST", headers: { "Content-Type": "application/json" }, body });
+          const c = campaign.value.trim();
+          const job = await api(`/v1/plots/${id}/jobs${c ? `?campaign=${encodeURIComponent(c)}` : ""}`, { method: "POST", headers: { "Content-Type": "application/json" }, body });
           watch(job.id, status, () => plotPage(id));
         } catch (e) {
           status.replaceChildren(el("p", { class: "error" }, e.message));
         }
       },
     }, "Run"), status,
+    campaignList(id, campaigns),
     runs.length ? compareRuns(id, runs) : "",
     results,
   );
@@ -292,6 +297,34 @@ async function showResults(id, box) {
   // The report needs the token, so it is fetched and shown from a blob.
   const r = await fetch(`/v1/plots/${id}/report`, { headers: { Authorization: `Bearer ${token()}` } });
   frame.src = URL.createObjectURL(new Blob([await r.text()], { type: "text/html" }));
+}
+
+/** The plot's campaigns and, with two measured, the change between them (the report). */
+function campaignList(id, campaigns) {
+  if (!campaigns.length) return "";
+  const table = el("table", { id: "campaigns" },
+    el("tr", {}, ["campaign", "date", "reference", "scans", "runs", "monuments"].map((h) => el("th", {}, h))),
+    campaigns.map((c) => el("tr", {}, [c.label, c.date || "–", c.reference ? "yes" : "", c.scans, c.runs, c.monuments.length].map((v) => el("td", {}, String(v))))));
+  const measured = campaigns.filter((c) => c.runs > 0);
+  if (measured.length < 2) return el("div", {}, el("h3", {}, "Campaigns"), table);
+  const pick = (name, k) => el("select", { id: `change-${name}` }, measured.map((c, i) => el("option", { value: c.label, selected: i === k }, c.label)));
+  const from = pick("from", Math.max(0, measured.findIndex((c) => c.reference))), to = pick("to", measured.length - 1);
+  const out = el("div", { id: "change" });
+  const q = () => `from=${encodeURIComponent(from.value)}&to=${encodeURIComponent(to.value)}`;
+  return el("div", {}, el("h3", {}, "Campaigns"), table, "Change from ", from, " to ", to, " ",
+    el("button", {
+      id: "show-change",
+      onclick: async () => {
+        const r = await fetch(`/v1/plots/${id}/change?${q()}&format=html`, { headers: { Authorization: `Bearer ${token()}` } });
+        if (!r.ok) return out.replaceChildren(el("p", { class: "error" }, (await r.json()).message));
+        const frame = el("iframe", { id: "change-report", title: "change report" });
+        frame.src = URL.createObjectURL(new Blob([await r.text()], { type: "text/html" }));
+        out.replaceChildren(el("p", {},
+          el("button", { onclick: () => download(`/v1/plots/${id}/change?${q()}&format=csv`, "change_trees.csv") }, "change_trees.csv"), " ",
+          el("button", { onclick: () => download(`/v1/plots/${id}/change?${q()}&format=geojson`, "change_trees.geojson") }, "change_trees.geojson"), " ",
+          el("button", { onclick: () => download(`/v1/plots/${id}/change?${q()}`, "change.json") }, "change.json")), frame);
+      },
+    }, "Show change"), out);
 }
 
 /** Two runs side by side: stock, counts and parameter hashes. */

@@ -328,13 +328,7 @@ pub fn change(
             from.dir.display()
         )));
     }
-    let label = |d: &std::path::Path| {
-        d.file_name().map_or_else(
-            || d.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        )
-    };
-    let a = io::campaign::read_epoch(from.dir, &label(from.dir), from.monuments)?;
-    let b = io::campaign::read_epoch(to.dir, &label(to.dir), to.monuments)?;
+    let a = io::campaign::read_epoch(from.dir, from.monuments)?;
+    let b = io::campaign::read_epoch(to.dir, to.monuments)?;
     crate::change::run(&a, &b, years, p)
 }

@@ -92,7 +92,9 @@ pub struct Change {
 pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Result<Change> {
     p.validate()?;
     compatible(from, to)?;
-    let years = years.or((p.years > 0.0).then_some(p.years));
+    let years = years
+        .or((p.years > 0.0).then_some(p.years))
+        .or_else(|| dated_interval(from, to));
     if let Some(y) = years.filter(|y| !(y.is_finite() && *y > 0.0)) {
         return Err(Error::invalid(format!(
             "the interval between the campaigns must be positive years, not {y}"
@@ -122,9 +124,23 @@ pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Re
     })
 }
 
-/// Two campaigns can be compared: the same plot, the same CRS, both measured.
+/// Years between the campaigns' dates, when both runs carry one.
+fn dated_interval(from: &Epoch, to: &Epoch) -> Option<f64> {
+    let year = |e: &Epoch| e.summary.campaign.as_ref().and_then(|c| c.year());
+    Some(year(to)? - year(from)?)
+}
+
+/// Two campaigns can be compared: the same plot, the same CRS, two campaigns, both measured.
 fn compatible(a: &Epoch, b: &Epoch) -> Result<()> {
     let (sa, sb) = (&a.summary, &b.summary);
+    if let (Some(ca), Some(cb)) = (&sa.campaign, &sb.campaign)
+        && ca.label == cb.label
+    {
+        return Err(Error::invalid(format!(
+            "one campaign only: both runs are of campaign {}",
+            ca.label
+        )));
+    }
     if sa.plot != sb.plot {
         return Err(Error::invalid(format!(
             "campaigns of different plots: {} is plot '{}', {} is plot '{}'",

@@ -8,10 +8,15 @@ use crate::error::{Error, Result};
 use crate::geometry::raster::Raster;
 use crate::pipeline::output::{CurveRow, PlotSummary, TreeRow};
 
-/// Reads the `process` output in `dir` as the campaign `label`, with the monuments of the
-/// CSV `monuments` (`id,x,y,z`, that campaign's frame) when given. A missing or unreadable
-/// file is an error naming it.
-pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<Epoch> {
+/// Reads the `process` output in `dir` as one campaign — named by the run's campaign, else by
+/// the directory — with the monuments of the CSV `monuments` (`id,x,y,z`, that campaign's
+/// frame) when given. A missing or unreadable file is an error naming it.
+pub fn read_epoch(dir: &Path, monuments: Option<&Path>) -> Result<Epoch> {
+    let label = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    let label = label.as_str();
     if !dir.is_dir() {
         return Err(Error::invalid(format!(
             "campaign {label}: {} is not a run directory",
@@ -42,8 +47,12 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
             })?)?,
             None => Vec::new(),
         };
+    let label = summary
+        .campaign
+        .as_ref()
+        .map_or_else(|| label.to_string(), |c| c.label.clone());
     Ok(Epoch {
-        label: label.to_string(),
+        label,
         summary,
         trees,
         monuments,
@@ -211,10 +220,22 @@ fn ascii_grid(bytes: &[u8], origin: [f64; 3]) -> Result<Raster> {
 }
 
 /// Writes a change into `dir` (created): change.json (everything), change_trees.csv (one
-/// row per tree) and change_trees.geojson (the trees by fate, in the earlier frame).
+/// row per tree), change_trees.geojson (the trees by fate, in the earlier frame) and
+/// change.html (the report).
 pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("change.json"), serde_json::to_vec_pretty(c)?)?;
+    std::fs::write(dir.join("change_trees.csv"), trees_csv(c)?)?;
+    std::fs::write(
+        dir.join("change_trees.geojson"),
+        serde_json::to_vec(&geojson(c)?)?,
+    )?;
+    std::fs::write(dir.join("change.html"), super::change_report::html(c))?;
+    Ok(())
+}
+
+/// change_trees.csv: one row per tree of either campaign, its fate and its change.
+pub fn trees_csv(c: &crate::change::Change) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record([
         "from_id",
@@ -269,19 +290,13 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
             t.flags.join("|"),
         ])?;
     }
-    let csv = w.into_inner().map_err(|e| Error::Io(e.into_error()))?;
-    std::fs::write(dir.join("change_trees.csv"), csv)?;
-    std::fs::write(
-        dir.join("change_trees.geojson"),
-        serde_json::to_vec(&geojson(c)?)?,
-    )?;
-    Ok(())
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
 /// RFC 7946 GeoJSON of the trees by fate: WGS 84 longitude/latitude, every field of the tree's
 /// change as properties (`x`, `y` in the plot's CRS, the earlier campaign's frame). A local
 /// plot has no place on the Earth: its features have null geometry (RFC 7946 §3.2).
-fn geojson(c: &crate::change::Change) -> Result<serde_json::Value> {
+pub fn geojson(c: &crate::change::Change) -> Result<serde_json::Value> {
     let native: Vec<[f64; 2]> = c.trees.iter().map(|t| [t.x, t.y]).collect();
     let lonlat = crate::crs::Crs::parse(&c.crs)?.to_wgs84(&native)?;
     let features: Vec<serde_json::Value> = c

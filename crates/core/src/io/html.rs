@@ -183,17 +183,17 @@ pub fn html(r: &Report) -> String {
     h
 }
 
-const STYLE: &str = "body{font-family:system-ui,sans-serif;max-width:1100px;margin:1em auto;padding:0 1em;color:#222}table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}th{background:#f3f3f3}td.l,th.l{text-align:left}.card{display:inline-block;vertical-align:top;border:1px solid #ddd;margin:4px;padding:4px}.bad{color:#b00}svg text{font-size:11px}pre{white-space:pre-wrap;background:#f7f7f7;padding:.5em}";
+pub(crate) const STYLE: &str = "body{font-family:system-ui,sans-serif;max-width:1100px;margin:1em auto;padding:0 1em;color:#222}table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}th{background:#f3f3f3}td.l,th.l{text-align:left}.card{display:inline-block;vertical-align:top;border:1px solid #ddd;margin:4px;padding:4px}.bad{color:#b00}svg text{font-size:11px}pre{white-space:pre-wrap;background:#f7f7f7;padding:.5em}";
 
 /// HTML-escaped text.
-fn esc(s: &str) -> String {
+pub(crate) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
         .replace('"', "&quot;")
 }
 
-fn num(v: Option<f64>, digits: usize) -> String {
+pub(crate) fn num(v: Option<f64>, digits: usize) -> String {
     v.filter(|v| v.is_finite())
         .map_or("–".into(), |v| format!("{v:.digits$}"))
 }

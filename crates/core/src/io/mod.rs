@@ -1,6 +1,7 @@
 //! Point-cloud and table formats. Everything that touches files lives here, not in `pipeline`.
 pub mod ascii;
 pub mod campaign;
+pub mod change_report;
 pub mod e57;
 pub mod html;
 pub mod lasio;

@@ -162,6 +162,7 @@ pub(crate) fn finish(
         carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
         survey: std::mem::take(&mut part.survey),
+        campaign: plan.plot.campaign.clone(),
         input_points: n_in,
         origin,
         stages: std::mem::take(&mut run.stages),

@@ -26,6 +26,8 @@ pub struct PlotContext {
     pub forest_type: Option<ForestType>,
     /// Species of trees without one.
     pub default_species: Option<String>,
+    /// The campaign the scans are, dated.
+    pub campaign: Option<super::output::CampaignTag>,
 }
 
 /// Resolved parameters, the plot context and the field control data of one run.
@@ -68,6 +70,7 @@ impl RunPlan {
             geometry: meta.geometry.clone(),
             forest_type: meta.forest_type,
             default_species: meta.default_species.clone(),
+            campaign: super::output::CampaignTag::of(meta),
         };
         Ok(RunPlan {
             params: p,

@@ -260,6 +260,9 @@ pub struct PlotMeta {
     /// scans are tied is `params.register`).
     #[serde(default)]
     pub registration: Registration,
+    /// The campaign these scans belong to (a label such as `2027-06`; its date is
+    /// `acquisition.date`, else read from the label): `change` pairs two runs by it.
+    pub campaign: Option<String>,
     /// Partial parameter overrides, merged over the defaults.
     #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
     pub params: Option<serde_json::Value>,
@@ -296,6 +299,16 @@ impl PlotMeta {
                 "carbon_fraction = {cf} must be within 0.3..0.65"
             )));
         }
+        if let Some(c) = &self.campaign {
+            check_campaign(c)?;
+        }
+        if let Some(d) = &self.acquisition.date {
+            campaign_date(d).ok_or_else(|| {
+                Error::invalid(format!(
+                    "acquisition.date = {d:?} must be an ISO date (YYYY-MM-DD, YYYY-MM or YYYY)"
+                ))
+            })?;
+        }
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite() && x.abs() <= MAX_COORD);
         for (k, t) in self.registration.targets.iter().enumerate() {
             if !finite(&[t.x, t.y, t.z]) {
@@ -322,9 +335,71 @@ impl PlotMeta {
     }
 }
 
+/// A campaign label: 1 to 40 letters, digits, `.`, `_` or `-` (it names a directory, a URL
+/// query value and a CSV cell).
+pub fn check_campaign(label: &str) -> Result<()> {
+    let ok = (1..=40).contains(&label.len())
+        && label
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::invalid(format!(
+            "campaign {label:?}: 1 to 40 letters, digits, '.', '_' or '-'"
+        )))
+    }
+}
+
+/// The date of a campaign as a decimal year, from an ISO date or a label that is one
+/// (`YYYY-MM-DD`, `YYYY-MM`: mid-month, `YYYY`: mid-year); `None` when it is none of them.
+pub fn campaign_date(s: &str) -> Option<f64> {
+    // A timestamp's date part (`2027-06-15T10:00:00Z`).
+    let date = s.split('T').next().unwrap_or(s);
+    let parts: Vec<&str> = date.split('-').collect();
+    let num = |i: usize, len: usize| -> Option<u32> {
+        let p = parts.get(i)?;
+        (p.len() == len && p.chars().all(|c| c.is_ascii_digit()))
+            .then(|| p.parse().ok())
+            .flatten()
+    };
+    let year = num(0, 4)? as f64;
+    let (month, day) = match parts.len() {
+        1 => return Some(year + 0.5),
+        2 => (num(1, 2)?, 15),
+        3 => (num(1, 2)?, num(2, 2)?),
+        _ => return None,
+    };
+    const DAYS: [u32; 12] = [31, 29, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31];
+    if !(1..=12).contains(&month) || day == 0 || day > DAYS[month as usize - 1] {
+        return None;
+    }
+    let before: u32 = DAYS[..month as usize - 1].iter().sum();
+    // A mean year of 365.25 days: rates over years, not calendar arithmetic.
+    Some(year + (before + day) as f64 / 365.25)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn campaign_labels_and_dates() {
+        assert!(check_campaign("2027-06").is_ok());
+        assert!(check_campaign("spring_2027.b").is_ok());
+        assert!(check_campaign("").is_err());
+        assert!(check_campaign("a/b").is_err());
+        let (a, b) = (
+            campaign_date("2022-06").unwrap(),
+            campaign_date("2027-06").unwrap(),
+        );
+        assert!((b - a - 5.0).abs() < 1e-9);
+        assert!((campaign_date("2027").unwrap() - 2027.5).abs() < 1e-12);
+        assert!(campaign_date("2027-02-30").is_none());
+        assert!(campaign_date("2027-13").is_none());
+        assert!(campaign_date("june").is_none());
+        assert!(campaign_date("2027-06-15T10:00:00Z").is_some());
+    }
 
     #[test]
     fn minimal_and_issue_bodies_parse() {
