@@ -676,6 +676,7 @@ pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
         .map(|i| crate::pipeline::biomass::TreeInput {
             dbh_cm: Some(10.0 + (i % 60) as f64),
             height_m: Some(8.0 + (i % 25) as f64),
+            height_sd_m: None,
             dbh_err_cm: Some(0.3),
             volume_m3: None,
             whole_volume_m3: None,

@@ -95,6 +95,7 @@ fn plot_totals_by_hand() {
         .map(|&(d, h, w)| TreeInput {
             dbh_cm: Some(d),
             height_m: Some(h),
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
@@ -105,6 +106,7 @@ fn plot_totals_by_hand() {
         .chain(std::iter::once(TreeInput {
             dbh_cm: Some(50.0),
             height_m: Some(30.0),
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,

@@ -3,6 +3,8 @@ mod common;
 
 use tlscarbon::cloud::Cloud;
 use tlscarbon::pipeline::Output;
+use tlscarbon::pipeline::flag::Flag;
+use tlscarbon::pipeline::height_model::HeightSource;
 use tlscarbon::synth::{Scene, SceneSpec, generate};
 
 fn run(scene: &Scene) -> Output {
@@ -123,4 +125,84 @@ fn forked_stems_count_as_two_trees() {
         forked_share: 0.4,
         ..Default::default()
     });
+}
+
+/// Suppressed trees under dominant crowns, dense crowns, one station: a tree whose top the
+/// scan did not see takes the height of the plot's height–diameter model, and the trees that
+/// took it are closer to the truth than their measured heights were.
+#[test]
+fn unseen_tops_take_the_height_diameter_model() {
+    let spec = SceneSpec {
+        seed: 21,
+        size: 30.0,
+        trees: 30,
+        suppressed_share: 0.3,
+        crown_points: 6000,
+        shrubs: 20,
+        single_scan: true,
+        hd_scatter: Some(0.08),
+        ..Default::default()
+    };
+    let scene = generate(&spec);
+    let out = run(&scene);
+    let m = out
+        .summary
+        .height_model
+        .as_ref()
+        .expect("a plot of 30 trees has a height–diameter model");
+    let v = common::validation(&scene, &out);
+    let tree = |id: &str| {
+        out.trees
+            .iter()
+            .find(|t| t.tree_id.to_string() == id)
+            .expect("a matched tree")
+    };
+    let (mut before, mut after, mut unflagged) = (Vec::new(), Vec::new(), Vec::new());
+    for p in &v.pairs {
+        let (t, truth) = (
+            tree(&p.detected),
+            &scene.trees[p.reference.parse::<usize>().unwrap()],
+        );
+        let err = t.height_m.map(|h| h - truth.height_m);
+        let flagged = t.flags.iter().any(|f| {
+            matches!(
+                f,
+                Flag::TopOccluded | Flag::HeightFromChm | Flag::HeightModelled
+            )
+        });
+        if err.is_some_and(|e| e.abs() > 3.0) && !flagged {
+            unflagged.push(format!(
+                "tree {} ({:.1} cm, truth {:.1} m): {:+.1} m",
+                t.tree_id,
+                truth.dbh_cm,
+                truth.height_m,
+                err.unwrap_or(f64::NAN)
+            ));
+        }
+        if t.height_source == Some(HeightSource::HdModel)
+            && let Some(measured) = t.height_measured_m
+        {
+            before.push(measured - truth.height_m);
+            after.push(t.height_m.unwrap() - truth.height_m);
+        }
+    }
+    let rmse = |e: &[f64]| (e.iter().map(|e| e * e).sum::<f64>() / e.len().max(1) as f64).sqrt();
+    eprintln!(
+        "H–D model: {} of {} trees fitted, sd {:.3}; {} modelled; their RMSE measured {:.2} m -> modelled {:.2} m; all matched height RMSE {:.2} m",
+        m.trees,
+        m.candidates,
+        m.sd_log,
+        m.modelled,
+        rmse(&before),
+        rmse(&after),
+        v.height.rmse
+    );
+    // Not yet asserted (issue 33): tall tops the scan did not reach are short with no flag,
+    // and bias the model's curve; a top's "seen" test from the scan geometry is still owed.
+    eprintln!("more than 3 m off without a flag: {unflagged:?}");
+    assert!(!after.is_empty(), "no tree took the model's height");
+    assert!(
+        rmse(&after) < rmse(&before),
+        "the model made the unseen heights worse"
+    );
 }

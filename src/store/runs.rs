@@ -472,6 +472,7 @@ mod tests {
                 dtm: Default::default(),
                 carbon: None,
                 registration: None,
+                height_model: None,
                 survey: Default::default(),
                 campaign: None,
                 input_points: 1000,

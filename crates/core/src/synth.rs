@@ -54,6 +54,11 @@ pub struct SceneSpec {
     pub mixed_pixel_share: f64,
     /// Airborne: no stem or branch returns, ground kept with probability 0.3 under crowns.
     pub airborne: bool,
+    /// Heights on a Näslund height–diameter curve (H = 1.3 + D² / (1.8 + 0.17 D)², D in cm)
+    /// with this log-normal scatter (SD of ln H), as a stand's dominant and co-dominant trees
+    /// follow one; `None`: heights drawn independently of the DBH, 14–30 m. Suppressed trees
+    /// stay below the curve.
+    pub hd_scatter: Option<f64>,
 }
 
 impl Default for SceneSpec {
@@ -79,6 +84,7 @@ impl Default for SceneSpec {
             air_noise_share: 0.0,
             mixed_pixel_share: 0.0,
             airborne: false,
+            hd_scatter: None,
         }
     }
 }
@@ -241,7 +247,12 @@ fn plant(spec: &SceneSpec, rng: &mut SmallRng, scanner: [f64; 2]) -> Planted {
             continue;
         }
         let dbh = rng.random_range(0.12..0.6);
-        let height = rng.random_range(14.0..30.0);
+        let mut height = rng.random_range(14.0..30.0);
+        // Drawn only when asked for, so plots without the curve keep their random sequence.
+        if let Some(sd) = spec.hd_scatter {
+            let e: f64 = rand_distr::Normal::new(0.0, sd.max(1e-9)).map_or(0.0, |n| n.sample(rng));
+            height = (naslund_height(dbh * 100.0) * e.exp()).clamp(8.0, 40.0);
+        }
         let lean = if rng.random_range(0.0..1.0) < spec.leaning_share {
             rng.random_range(5.0f64..15.0)
         } else {
@@ -415,7 +426,12 @@ fn add_suppressed(
         {
             continue;
         }
-        let (dbh, height) = (rng.random_range(0.08..0.2), rng.random_range(5.0..10.0));
+        let (dbh, mut height) = (rng.random_range(0.08..0.2), rng.random_range(5.0..10.0));
+        // On the curve, a fifth below it (suppressed), still under the dominant's crown.
+        if let Some(sd) = spec.hd_scatter {
+            let e: f64 = Normal::new(0.0, sd.max(1e-9)).map_or(0.0, |n| n.sample(rng));
+            height = (0.8 * naslund_height(dbh * 100.0) * e.exp()).clamp(4.0, 10.0);
+        }
         let zg = ground_z(spec, x, y);
         let taper = dbh / 2.0 / height * 0.9;
         stems.push(Stem {
@@ -1381,6 +1397,12 @@ pub struct Regrowth {
 
 /// Radius taper of the regrowth stems (m of radius per m of height).
 const REGROWTH_TAPER: f64 = 0.005;
+
+/// The height–diameter curve of `SceneSpec::hd_scatter` (m at `dbh_cm`).
+pub fn naslund_height(dbh_cm: f64) -> f64 {
+    let s = 1.8 + 0.17 * dbh_cm;
+    1.3 + dbh_cm * dbh_cm / (s * s)
+}
 
 /// Generates a `RegrowthSpec` plot's two campaigns.
 pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {

@@ -332,6 +332,7 @@ fn input(t: &EpochTree, dbh_cm: Option<f64>) -> TreeInput {
     TreeInput {
         dbh_cm: dbh_cm.or(r.dbh_cm),
         height_m: r.height_m,
+        height_sd_m: r.height_sd_m,
         dbh_err_cm: r.fit_rmse_cm,
         volume_m3: r.stem_volume_m3,
         whole_volume_m3: r.volume_m3.filter(|_| ok),

@@ -170,6 +170,7 @@ pub fn html(r: &Report) -> String {
     stock(&mut h, s);
     stem_map(&mut h, r);
     histograms(&mut h, r.trees);
+    height_model(&mut h, s.height_model.as_ref(), r.trees);
     rasters(&mut h, r.figures);
     tree_cards(&mut h, r);
     if let Some(reg) = &s.registration {
@@ -514,6 +515,120 @@ fn histograms(h: &mut String, trees: &[TreeRow]) {
     bars(h, "dbh-histogram", &dbh, 5.0, "DBH, cm");
     bars(h, "height-histogram", &ht, 2.0, "height, m");
     h.push_str("</section>");
+}
+
+/// Where the heights came from, and the plot's height–diameter curve with the trees it was
+/// fitted on (grey) and the trees that took its height (orange, each at its measured height
+/// with a line to the model's).
+fn height_model(
+    h: &mut String,
+    m: Option<&crate::pipeline::height_model::HdModel>,
+    trees: &[TreeRow],
+) {
+    use crate::pipeline::height_model::HeightSource;
+    let count = |s: HeightSource| trees.iter().filter(|t| t.height_source == Some(s)).count();
+    let none = trees.iter().filter(|t| t.height_m.is_none()).count();
+    let _ = write!(
+        h,
+        "<section id=\"height-model\"><h2>Heights</h2><p>Height sources: <b id=\"height-tls\">{}</b> from the scan, <b id=\"height-hd\">{}</b> from the height–diameter model, {none} without a height.</p>",
+        count(HeightSource::Tls),
+        count(HeightSource::HdModel)
+    );
+    let Some(m) = m else {
+        h.push_str("<p>No height–diameter model: too few trees with a DBH and a top the scan saw.</p></section>");
+        return;
+    };
+    let _ = write!(
+        h,
+        "<p>Näslund model H = 1.3 + D² / ({:.3} + {:.4}·D)², fitted on {} of {} well-measured trees (DBH {:.1}–{:.1} cm); residual SD {:.1} % of the height, RMSE {:.2} m.</p>",
+        m.a,
+        m.b,
+        m.trees,
+        m.candidates,
+        m.dbh_range_cm[0],
+        m.dbh_range_cm[1],
+        100.0 * m.sd_log,
+        m.rmse_m
+    );
+    if !m.used {
+        h.push_str("<p class=\"bad\">Not used: the heights do not follow one curve (residual SD above <code>height_model.max_sd_log</code>); every height is the scan's.</p>");
+    }
+    let modelled: Vec<(f64, f64, f64)> = trees
+        .iter()
+        .filter(|t| t.height_source == Some(HeightSource::HdModel))
+        .filter_map(|t| {
+            Some((
+                t.dbh_cm?,
+                t.height_m?,
+                t.height_measured_m.unwrap_or(f64::NAN),
+            ))
+        })
+        .collect();
+    let dmax = m
+        .points
+        .iter()
+        .map(|p| p[0])
+        .chain(modelled.iter().map(|p| p.0))
+        .fold(10.0, f64::max)
+        * 1.05;
+    let hmax = m
+        .points
+        .iter()
+        .map(|p| p[1])
+        .chain(modelled.iter().flat_map(|p| [p.1, p.2]))
+        .filter(|v| v.is_finite())
+        .fold(5.0, f64::max)
+        * 1.05;
+    let (w, ht, pad) = (420.0, 260.0, 30.0);
+    let px = |d: f64| pad + d / dmax * (w - 2.0 * pad);
+    let py = |v: f64| ht - pad - v / hmax * (ht - 2.0 * pad);
+    let _ = write!(
+        h,
+        "<svg id=\"hd-curve\" width=\"{w}\" height=\"{ht}\" role=\"img\" aria-label=\"height against DBH\">"
+    );
+    for p in &m.points {
+        let _ = write!(
+            h,
+            "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"2.5\" fill=\"#999\"/>",
+            px(p[0]),
+            py(p[1])
+        );
+    }
+    let path: Vec<String> = (0..=40)
+        .map(|k| {
+            let d = m.dbh_range_cm[0] + (m.dbh_range_cm[1] - m.dbh_range_cm[0]) * k as f64 / 40.0;
+            format!("{:.1},{:.1}", px(d), py(m.height(d)))
+        })
+        .collect();
+    let _ = write!(
+        h,
+        "<polyline points=\"{}\" fill=\"none\" stroke=\"#27c\" stroke-width=\"2\"/>",
+        path.join(" ")
+    );
+    for (d, model, measured) in &modelled {
+        if measured.is_finite() {
+            let _ = write!(
+                h,
+                "<line x1=\"{0:.1}\" y1=\"{1:.1}\" x2=\"{0:.1}\" y2=\"{2:.1}\" stroke=\"#e80\"/>",
+                px(*d),
+                py(*measured),
+                py(*model)
+            );
+        }
+        let _ = write!(
+            h,
+            "<circle class=\"modelled\" cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"#e80\"><title>DBH {d:.1} cm: model {model:.1} m, measured {} m</title></circle>",
+            px(*d),
+            py(*model),
+            num(Some(*measured), 1)
+        );
+    }
+    let _ = write!(
+        h,
+        "<text x=\"{pad}\" y=\"12\">height, m (top {hmax:.0})</text><text x=\"{}\" y=\"{}\" text-anchor=\"end\">DBH, cm ({dmax:.0})</text></svg></section>",
+        w - pad,
+        ht - 8.0
+    );
 }
 
 /// A histogram of `v` in bins of `width`.

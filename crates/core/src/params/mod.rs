@@ -43,6 +43,8 @@ pub struct Params {
     pub stems: StemParams,
     pub dbh: DbhParams,
     pub height: HeightParams,
+    /// The plot's height–diameter model, for the heights the scan did not see.
+    pub height_model: crate::pipeline::height_model::HdParams,
     pub segment: SegmentParams,
     pub leafwood: LeafWoodParams,
     pub qsm: QsmParams,
@@ -102,6 +104,7 @@ impl Params {
         self.stems.validate(&mut c);
         self.dbh.validate(&mut c);
         self.height.validate(&mut c);
+        self.height_model.validate(&mut c);
         self.segment.validate(&mut c);
         self.leafwood.validate(&mut c);
         self.qsm.validate(&mut c);

@@ -21,6 +21,9 @@ pub enum Flag {
     TopOccluded,
     /// Too few points of its own at the top: the height is the canopy model's.
     HeightFromChm,
+    /// The scan did not see its top (or measured it implausibly): the height is the plot's
+    /// height–diameter model's (`height_source = hd_model`, `height_reason`).
+    HeightModelled,
     /// Its species is unknown at every level of the wood density table (or it has none): the
     /// biomass took `biomass.default_wood_density`.
     WdDefault,
@@ -37,6 +40,7 @@ impl Flag {
             Flag::OutsidePlot => "outside_plot",
             Flag::TopOccluded => "top_occluded",
             Flag::HeightFromChm => "height_from_chm",
+            Flag::HeightModelled => "height_modelled",
             Flag::WdDefault => "wd_default",
         }
     }

@@ -8,6 +8,7 @@ pub mod dbh;
 pub mod flag;
 pub mod ground;
 pub mod height;
+pub mod height_model;
 pub mod inventory;
 pub mod leafwood;
 pub mod noise;
@@ -45,7 +46,7 @@ use tree_models::{QsmStage, SegmentStage};
 
 /// The chain, in the order stages run. Progress: a stage starts at the sum of the shares of
 /// those before it.
-pub const CHAIN: [Spec; 10] = [
+pub const CHAIN: [Spec; 11] = [
     stage::READ,
     register::RegisterStage::SPEC,
     clean::CleanStage::SPEC,
@@ -55,6 +56,7 @@ pub const CHAIN: [Spec; 10] = [
     tree_models::SegmentStage::SPEC,
     height::HeightStage::SPEC,
     tree_models::QsmStage::SPEC,
+    height_model::HeightModelStage::SPEC,
     biomass::BiomassStage::SPEC,
 ];
 
@@ -136,7 +138,7 @@ pub(crate) fn finish(
     let hull_m2 = crate::geometry::hull::hull_area(&mut part.hull);
     let band = part.band_points as f64 / hull_m2.max(1.0) / 2.0;
     let (area_ha, area_source) = output::plot_area(&plan.plot, p.biomass.area_from_hull, hull_m2);
-    let plot_carbon = carbon(&mut part.trees, area_ha, plan, wood, run)?;
+    let (plot_carbon, height_model) = carbon(&mut part.trees, area_ha, plan, wood, run)?;
     let (basal_area_m2_ha, stems_ha, trees_inside) = output::stand(&part.trees, area_ha);
     let (status, reason) = output::status(&part.qc, &part.trees, band);
     if let Some(r) = &reason {
@@ -161,6 +163,7 @@ pub(crate) fn finish(
         dtm: part.qc.clone(),
         carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
+        height_model,
         survey: std::mem::take(&mut part.survey),
         campaign: plan.plot.campaign.clone(),
         input_points: n_in,
@@ -173,15 +176,19 @@ pub(crate) fn finish(
     Ok(assemble(part, summary, boundary.unwrap_or_default()))
 }
 
-/// The biomass stage on the merged trees: each tree's carbon set, the plot's returned.
+/// The height–diameter model and the biomass stage on the merged trees: each tree's height
+/// source and carbon set, the plot's carbon and model returned.
 fn carbon(
     trees: &mut [TreeRow],
     area_ha: Option<f64>,
     plan: &RunPlan,
     wood: &WoodDensity,
     run: &mut Runner,
-) -> Result<PlotCarbon> {
+) -> Result<(PlotCarbon, Option<height_model::HdModel>)> {
     run.enter(Scope::Merged);
+    let n = trees.len();
+    let (model, _) =
+        run.run::<height_model::HeightModelStage>(trees, &plan.params.height_model, n)?;
     let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
     let input = BiomassInput {
         trees: &inputs,
@@ -190,7 +197,6 @@ fn carbon(
         default_species: plan.plot.default_species.as_deref(),
         wood,
     };
-    let n = trees.len();
     let ((carbon, plot_carbon), _) = run.run::<BiomassStage>(input, &plan.params.biomass, n)?;
     for (t, c) in trees.iter_mut().zip(carbon) {
         if c.wd_level == WdLevel::Default.as_str() {
@@ -198,7 +204,7 @@ fn carbon(
         }
         t.carbon = c;
     }
-    Ok(plot_carbon)
+    Ok((plot_carbon, model))
 }
 
 /// The run's output: the merged part's tables, rasters and points with the summary.

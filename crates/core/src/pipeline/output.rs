@@ -29,6 +29,19 @@ pub struct TreeRow {
     pub dbh_cm: Option<f64>,
     /// Tree height above local ground (m).
     pub height_m: Option<f64>,
+    /// Where the height came from: `tls` (the scan) or `hd_model` (the plot's
+    /// height–diameter model, when the scan did not see the top).
+    #[serde(default)]
+    pub height_source: Option<super::height_model::HeightSource>,
+    /// The scan's height of a tree whose height is the model's (m).
+    #[serde(default)]
+    pub height_measured_m: Option<f64>,
+    /// SD of a modelled height: the model's prediction error (m).
+    #[serde(default)]
+    pub height_sd_m: Option<f64>,
+    /// Why the height is the model's.
+    #[serde(default)]
+    pub height_reason: Option<String>,
     /// RMSE of the breast-height circle fit (cm).
     pub fit_rmse_cm: Option<f64>,
     /// Arc of the breast-height circle covered by points (degrees).
@@ -140,6 +153,10 @@ pub struct PlotSummary {
     pub carbon: Option<PlotCarbon>,
     /// QC of the scan registration, when the plot asked for one.
     pub registration: Option<register::RegistrationReport>,
+    /// The plot's height–diameter model, `null` when it has none (too few well-measured
+    /// trees, or `height_model.enabled` off).
+    #[serde(default)]
+    pub height_model: Option<super::height_model::HdModel>,
     /// The plot's data-derived figures every stage (and every tile) was scaled to.
     #[serde(default)]
     pub survey: crate::pipeline::survey::Survey,
@@ -455,6 +472,10 @@ fn tree_row(
         z_ground: o[2] + s.z_ground,
         dbh_cm: Some(round(s.dbh.diameter_cm, 2)),
         height_m: Some(round(h.m, 2)),
+        height_source: None,
+        height_measured_m: None,
+        height_sd_m: None,
+        height_reason: None,
         fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
         arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
         n_points: s.dbh.points,
@@ -584,6 +605,7 @@ impl From<&TreeRow> for biomass::TreeInput {
         biomass::TreeInput {
             dbh_cm: t.dbh_cm,
             height_m: t.height_m,
+            height_sd_m: t.height_sd_m,
             dbh_err_cm: t.fit_rmse_cm,
             volume_m3: t.stem_volume_m3,
             // Only a model that passed its QC carries the whole-tree volume.

@@ -34,6 +34,9 @@ pub use wood_density::{
 pub struct TreeInput {
     pub dbh_cm: Option<f64>,
     pub height_m: Option<f64>,
+    /// SD of the height when it is not the scan's measurement (a modelled height: the model's
+    /// prediction error, m); `None`: `height_sd_frac` of the height.
+    pub height_sd_m: Option<f64>,
     /// DBH fit error (cm), added to the measurement SD in quadrature; `None` when unknown (a DBH
     /// without a circle fit, a table without `fit_rmse_cm`): the draws take the measurement SD
     /// alone and the tree is marked `dbh_error_unknown`.
@@ -176,7 +179,7 @@ impl Stage for BiomassStage {
     const SPEC: Spec = Spec {
         name: "biomass",
         scope: Scope::Merged,
-        share: 0.15,
+        share: 0.14,
         output: "per-tree biomass and carbon, plot totals with their Monte Carlo interval",
         merge: Merge::Whole,
     };
@@ -214,6 +217,7 @@ mod tests {
         let t = TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
@@ -307,6 +311,7 @@ mod more_tests {
         let tree = |sp: &str, d: f64| TreeInput {
             dbh_cm: Some(d),
             height_m: None,
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
@@ -351,6 +356,7 @@ mod more_tests {
         let t = |sp: &str| TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
@@ -398,6 +404,7 @@ mod more_tests {
         let t = TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
+            height_sd_m: None,
             dbh_err_cm: None,
             volume_m3: None,
             whole_volume_m3: None,
@@ -424,6 +431,7 @@ mod more_tests {
         TreeInput {
             dbh_cm: Some(30.0),
             height_m: Some(25.0),
+            height_sd_m: None,
             dbh_err_cm: Some(0.4),
             volume_m3: None,
             whole_volume_m3: None,
@@ -485,6 +493,7 @@ mod more_tests {
     fn a_tree_without_the_height_its_equation_needs_gets_no_biomass() {
         let no_height = TreeInput {
             height_m: None,
+            height_sd_m: None,
             ..measured()
         };
         let run_on = |route| {

@@ -519,7 +519,7 @@ impl TreeErrors {
             height: t
                 .height_m
                 .filter(|_| only.height)
-                .and_then(|h| std(h, h * p.height_sd_frac)),
+                .and_then(|h| std(h, t.height_sd_m.unwrap_or(h * p.height_sd_frac))),
             rho: std(r.rho, r.rho_sd).filter(|_| only.wood_density),
             residual: std(0.0, model.rse(p)).filter(|_| only.allometry),
         }
