@@ -10,43 +10,10 @@ use utoipa::{IntoParams, ToSchema};
 use super::AppState;
 use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
-use super::plots::plot_or_404;
+use super::plots::{date_of_label, plot_or_404};
 use crate::change::{Change, ChangeParams, Epoch, EpochTree, Monument};
-use crate::pipeline::output::CampaignTag;
-use crate::store::{CampaignRow, DEFAULT_CAMPAIGN, Role};
-
-/// The campaign an upload or a job is for.
-#[derive(Deserialize, IntoParams)]
-pub struct CampaignQuery {
-    /// The campaign's label (`2027-06`: 1–40 letters, digits, `.`, `_`, `-`), created on its
-    /// first upload; default the plot's reference campaign (or the plot's `campaign`, else
-    /// `default`, for its first).
-    pub campaign: Option<String>,
-}
-
-/// The campaign `q` names for plot `plot` (checked), or the plot's default.
-pub(super) async fn campaign_of(
-    st: &AppState,
-    plot: &crate::store::PlotRow,
-    q: &CampaignQuery,
-) -> ApiResult<String> {
-    if let Some(c) = &q.campaign {
-        crate::plot::check_campaign(c).map_err(ApiError::from)?;
-        return Ok(c.clone());
-    }
-    if let Some(r) = st.store.reference_campaign(&plot.id).await? {
-        return Ok(r);
-    }
-    Ok(plot
-        .meta()?
-        .campaign
-        .unwrap_or_else(|| DEFAULT_CAMPAIGN.to_string()))
-}
-
-/// The campaign's date when its label is one (`2027-06`), for a campaign made by an upload.
-pub(super) fn date_of_label(label: &str) -> Option<&str> {
-    crate::plot::campaign_date(label).map(|_| label)
-}
+use crate::plot::CampaignTag;
+use crate::store::{CampaignRow, Role};
 
 /// The plot's campaigns, by date.
 #[utoipa::path(get, path = "/v1/plots/{id}/campaigns", responses((status = 200, body = Vec<CampaignRow>, description = "the campaigns, by date (undated last)"), (status = 404, description = "no such plot")))]

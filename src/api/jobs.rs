@@ -40,13 +40,13 @@ pub struct JobQuery {
 }
 
 /// Queue a processing job for the plot.
-#[utoipa::path(post, path = "/v1/plots/{id}/jobs", params(super::campaigns::CampaignQuery), request_body = JobRequest, responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/jobs", params(super::plots::CampaignQuery), request_body = JobRequest, responses(
     (status = 202, body = JobRow, description = "queued"), (status = 404, description = "no such plot"), (status = 422, description = "the campaign has no scans, or a parameter is unknown / out of range")))]
 pub async fn create_job(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
-    Query(q): Query<super::campaigns::CampaignQuery>,
+    Query(q): Query<super::plots::CampaignQuery>,
     body: Bytes,
 ) -> ApiResult<(StatusCode, Json<JobRow>)> {
     caller.need(Role::Submit)?;
@@ -58,7 +58,7 @@ pub async fn create_job(
             .map_err(|e| ApiError::unprocessable(format!("job request: {e}")))?
     };
     crate::app::RunPlan::resolve(&plot.meta()?, req.params.as_ref(), None)?;
-    let campaign = super::campaigns::campaign_of(&st, &plot, &q).await?;
+    let campaign = super::plots::campaign_of(&st, &plot, &q).await?;
     if st.store.scans(&id, Some(&campaign)).await?.is_empty() {
         return Err(ApiError::unprocessable(format!(
             "campaign {campaign} of the plot has no scans; upload one first"

@@ -15,7 +15,7 @@ use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use crate::pipeline::register::{StationPrior, prior_tolerance_deg, prior_tolerance_m};
 use crate::plot::PlotMeta;
-use crate::store::{PlotFilter, PlotRow, Role, ScanRow};
+use crate::store::{DEFAULT_CAMPAIGN, PlotFilter, PlotRow, Role, ScanRow};
 
 #[derive(Serialize, ToSchema)]
 pub struct Created {
@@ -138,10 +138,43 @@ pub async fn get_plot(
     Ok(Json(PlotDetail { plot, meta }))
 }
 
+/// The campaign an upload or a job is for.
+#[derive(Deserialize, IntoParams)]
+pub struct CampaignQuery {
+    /// The campaign's label (`2027-06`: 1–40 letters, digits, `.`, `_`, `-`), created on its
+    /// first upload; default the plot's reference campaign (or the plot's `campaign`, else
+    /// `default`, for its first).
+    pub campaign: Option<String>,
+}
+
+/// The campaign `q` names for plot `plot` (checked), or the plot's default.
+pub(super) async fn campaign_of(
+    st: &AppState,
+    plot: &PlotRow,
+    q: &CampaignQuery,
+) -> ApiResult<String> {
+    if let Some(c) = &q.campaign {
+        crate::plot::check_campaign(c).map_err(ApiError::from)?;
+        return Ok(c.clone());
+    }
+    if let Some(r) = st.store.reference_campaign(&plot.id).await? {
+        return Ok(r);
+    }
+    Ok(plot
+        .meta()?
+        .campaign
+        .unwrap_or_else(|| DEFAULT_CAMPAIGN.to_string()))
+}
+
+/// The campaign's date when its label is one (`2027-06`), for a campaign made by an upload.
+pub(super) fn date_of_label(label: &str) -> Option<&str> {
+    crate::plot::campaign_date(label).map(|_| label)
+}
+
 /// Upload one LAS/LAZ scan as the raw request body or an HTML form (`multipart/form-data`).
 /// Streamed to disk with its SHA-256; the header is checked before the scan is accepted. The
 /// same bytes again return the same scan.
-#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery, super::campaigns::CampaignQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery, CampaignQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
     (status = 400, description = "empty body"), (status = 409, description = "these bytes are a scan of another campaign"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file, or a bad station or campaign")))]
 pub async fn upload_scan(
@@ -149,7 +182,7 @@ pub async fn upload_scan(
     caller: Caller,
     Path(id): Path<String>,
     Query(station): Query<StationQuery>,
-    Query(campaign): Query<super::campaigns::CampaignQuery>,
+    Query(campaign): Query<CampaignQuery>,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<(StatusCode, Json<ScanRow>)> {
@@ -168,7 +201,7 @@ pub async fn upload_scan(
             return Err(e);
         }
     };
-    let campaign = match super::campaigns::campaign_of(&st, &plot, &campaign).await {
+    let campaign = match campaign_of(&st, &plot, &campaign).await {
         Ok(c) => c,
         Err(e) => {
             drain(&mut body).await;
@@ -446,7 +479,7 @@ pub(super) async fn accept_scan(
     let campaign = arrival.campaign;
     if let Err(e) = st
         .store
-        .ensure_campaign(plot, campaign, super::campaigns::date_of_label(campaign))
+        .ensure_campaign(plot, campaign, date_of_label(campaign))
         .await
     {
         st.blobs.remove(&location).await;

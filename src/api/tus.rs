@@ -102,7 +102,7 @@ pub async fn options(State(st): State<AppState>) -> Response {
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Length" = u64, Header, description = "size of the scan in bytes"),
     ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`, `campaign <base64>` (the campaign the scan goes to; or `?campaign=`)"),
-    super::campaigns::CampaignQuery,
+    super::plots::CampaignQuery,
 ), responses(
     (status = 201, description = "created; `Location` names the upload, `Upload-Expires` when it lapses"),
     (status = 400, description = "no or bad Upload-Length"), (status = 412, description = "unsupported Tus-Resumable"), (status = 413, description = "larger than the upload limit")))]
@@ -110,7 +110,7 @@ pub async fn create(
     State(st): State<AppState>,
     caller: Caller,
     UrlPath(plot): UrlPath<String>,
-    Query(mut q): Query<super::campaigns::CampaignQuery>,
+    Query(mut q): Query<super::plots::CampaignQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
@@ -122,7 +122,7 @@ pub async fn create(
     if q.campaign.is_none() {
         q.campaign = meta.and_then(|m| metadata_value(m, "campaign"));
     }
-    let campaign = super::campaigns::campaign_of(&st, &plot_row, &q).await?;
+    let campaign = super::plots::campaign_of(&st, &plot_row, &q).await?;
     let path = new_data_path(&st).await?;
     let expires = SystemTime::now() + st.config.upload_expiry;
     let row = match st

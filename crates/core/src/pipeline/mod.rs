@@ -56,7 +56,7 @@ pub const CHAIN: [Spec; 11] = [
     tree_models::SegmentStage::SPEC,
     height::HeightStage::SPEC,
     tree_models::QsmStage::SPEC,
-    height_model::HeightModelStage::SPEC,
+    height_model::fit::HeightModelStage::SPEC,
     biomass::BiomassStage::SPEC,
 ];
 
@@ -188,7 +188,7 @@ fn carbon(
     run.enter(Scope::Merged);
     let n = trees.len();
     let (model, _) =
-        run.run::<height_model::HeightModelStage>(trees, &plan.params.height_model, n)?;
+        run.run::<height_model::fit::HeightModelStage>(trees, &plan.params.height_model, n)?;
     let inputs: Vec<TreeInput> = trees.iter().map(TreeInput::from).collect();
     let input = BiomassInput {
         trees: &inputs,

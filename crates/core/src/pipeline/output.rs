@@ -163,7 +163,7 @@ pub struct PlotSummary {
     /// The campaign the run belongs to (the plot's `campaign`); `null` for a plot that names
     /// none (a single campaign).
     #[serde(default)]
-    pub campaign: Option<CampaignTag>,
+    pub campaign: Option<crate::plot::CampaignTag>,
     /// Points read from the scans.
     pub input_points: usize,
     /// World coordinates of the cloud's local origin (m).
@@ -172,34 +172,6 @@ pub struct PlotSummary {
     pub stages: Vec<StageReport>,
     /// Resolved parameters, their SHA-256 and the software version.
     pub provenance: Provenance,
-}
-
-/// A run's campaign: its label and date, as the plot named them.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct CampaignTag {
-    /// The campaign's label (`2027-06`).
-    pub label: String,
-    /// Its date (ISO), from `acquisition.date` or the label; `null` when neither gives one.
-    pub date: Option<String>,
-}
-
-impl CampaignTag {
-    /// The plot's campaign, dated by `acquisition.date`, else by its label when that is a date.
-    pub fn of(plot: &crate::plot::PlotMeta) -> Option<CampaignTag> {
-        let label = plot.campaign.clone()?;
-        let date = plot
-            .acquisition
-            .date
-            .clone()
-            .or_else(|| crate::plot::campaign_date(&label).map(|_| label.clone()));
-        Some(CampaignTag { label, date })
-    }
-
-    /// The date as a decimal year.
-    pub fn year(&self) -> Option<f64> {
-        self.date.as_deref().and_then(crate::plot::campaign_date)
-    }
 }
 
 /// Whether a plot's numbers can be used.

@@ -27,7 +27,7 @@ pub struct PlotContext {
     /// Species of trees without one.
     pub default_species: Option<String>,
     /// The campaign the scans are, dated.
-    pub campaign: Option<super::output::CampaignTag>,
+    pub campaign: Option<crate::plot::CampaignTag>,
 }
 
 /// Resolved parameters, the plot context and the field control data of one run.
@@ -70,7 +70,7 @@ impl RunPlan {
             geometry: meta.geometry.clone(),
             forest_type: meta.forest_type,
             default_species: meta.default_species.clone(),
-            campaign: super::output::CampaignTag::of(meta),
+            campaign: crate::plot::CampaignTag::of(meta),
         };
         Ok(RunPlan {
             params: p,

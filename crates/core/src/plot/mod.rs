@@ -335,6 +335,34 @@ impl PlotMeta {
     }
 }
 
+/// A run's campaign: its label and date, as the plot named them.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct CampaignTag {
+    /// The campaign's label (`2027-06`).
+    pub label: String,
+    /// Its date (ISO), from `acquisition.date` or the label; `null` when neither gives one.
+    pub date: Option<String>,
+}
+
+impl CampaignTag {
+    /// The plot's campaign, dated by `acquisition.date`, else by its label when that is a date.
+    pub fn of(plot: &PlotMeta) -> Option<CampaignTag> {
+        let label = plot.campaign.clone()?;
+        let date = plot
+            .acquisition
+            .date
+            .clone()
+            .or_else(|| campaign_date(&label).map(|_| label.clone()));
+        Some(CampaignTag { label, date })
+    }
+
+    /// The date as a decimal year.
+    pub fn year(&self) -> Option<f64> {
+        self.date.as_deref().and_then(campaign_date)
+    }
+}
+
 /// A campaign label: 1 to 40 letters, digits, `.`, `_` or `-` (it names a directory, a URL
 /// query value and a CSV cell).
 pub fn check_campaign(label: &str) -> Result<()> {
