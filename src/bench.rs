@@ -666,6 +666,148 @@ pub fn m3c2(points: usize, threads: usize, dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// `change` between two generated campaigns of a plot (`synth::regrowth` scaled to about
+/// `points` points per campaign, five years apart, the later in another frame, no monuments):
+/// each campaign through `app::process` with its classified cloud written (what ICP reads),
+/// then the change use case's stages, reading both runs, the marker-free co-registration
+/// (stems, then ICP on ground and lower stems) and the whole of `change::run`, each with its
+/// time and peak memory; the transform's error at 20 m against the generator's truth.
+pub fn change(points: usize, threads: usize, dir: &Path) -> Result<()> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .ok();
+    let t = Instant::now();
+    let g = crate::synth::regrowth(&regrowth_of(points));
+    let (na, nb) = (g.from.len(), g.to.len());
+    let centre_b =
+        crate::pipeline::register::icp::inverse(&g.to_from).apply(&nalgebra::Vector3::zeros());
+    let (la, lb) = (dir.join("a.las"), dir.join("b.las"));
+    crate::io::lasio::write(&la, &Cloud::from_world(&g.from, 0))?;
+    crate::io::lasio::write(&lb, &Cloud::from_world(&g.to, 0))?;
+    let (truth, radius) = (g.to_from, regrowth_of(points).radius_m);
+    drop(g);
+    eprintln!(
+        "generated and wrote {na} + {nb} points in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+    let (da, db) = (dir.join("y0"), dir.join("y5"));
+    for (name, las, out, c) in [
+        ("process earlier", &la, &da, [0.0, 0.0]),
+        ("process later", &lb, &db, [centre_b.x, centre_b.y]),
+    ] {
+        let t = Instant::now();
+        let (r, peak) = with_peak(|| process_campaign(las, out, c, radius));
+        r?;
+        println!(
+            "  {name:<26} {:>8.1} s  peak {:>7.0} MiB",
+            t.elapsed().as_secs_f64(),
+            mb(peak)
+        );
+    }
+    let p = crate::change::ChangeParams::default();
+    let read = |d: &Path| crate::io::campaign::read_epoch(d, "bench", None, Some(u64::MAX));
+    let (epochs, secs, peak) = timed(|| Ok((read(&da)?, read(&db)?)))?;
+    let (a, b) = epochs;
+    println!(
+        "  {:<26} {secs:>8.1} s  peak {:>7.0} MiB",
+        "read both runs",
+        mb(peak)
+    );
+    let (co, secs, peak) = timed(|| Ok(crate::change::epoch::coregister(&a, &b, &p)?))?;
+    println!(
+        "  {:<26} {secs:>8.1} s  peak {:>7.0} MiB",
+        "co-registration",
+        mb(peak)
+    );
+    let (c, secs, peak) = timed(|| Ok(crate::change::run(&a, &b, Some(5.0), &p)?))?;
+    println!(
+        "  {:<26} {secs:>8.1} s  peak {:>7.0} MiB",
+        "change::run (all)",
+        mb(peak)
+    );
+    let err = error_at(&co.1, &truth, 20.0);
+    let icp = co.0.icp.as_ref();
+    println!(
+        "change benchmark: 2 x ~{points} points ({na} + {nb}), {threads} threads: co-registered by {:?}, {} trees, off by {:.2} mm at 20 m (reported {:.2} mm); ICP {} ground + {} stem pairs, RMS {:.2} mm, {} iterations{}",
+        c.coregistration.method,
+        c.trees.len(),
+        err * 1e3,
+        c.coregistration.error_at_radius_m.unwrap_or(f64::NAN) * 1e3,
+        icp.map_or(0, |r| r.ground_pairs),
+        icp.map_or(0, |r| r.stem_pairs),
+        icp.map_or(f64::NAN, |r| r.rmse_m * 1e3),
+        icp.map_or(0, |r| r.iterations),
+        icp.filter(|r| !r.pass)
+            .map(|r| format!(", ICP failed: {}", r.reasons.join("; ")))
+            .unwrap_or_default()
+    );
+    Ok(())
+}
+
+/// A regrowth plot of about `points` points per campaign: the 13 m, 20-tree plot of
+/// `tests/change.rs` (about 0.9 M points) scaled in area.
+fn regrowth_of(points: usize) -> crate::synth::RegrowthSpec {
+    let scale = (points as f64 / 0.9e6).max(0.2);
+    let count = |n: f64| (n * scale).round().max(1.0) as usize;
+    crate::synth::RegrowthSpec {
+        radius_m: 13.0 * scale.sqrt(),
+        trees: count(20.0),
+        died: count(1.0),
+        felled: count(1.0),
+        ingrowth: count(2.0),
+        monument_sd_m: 0.001,
+        ..Default::default()
+    }
+}
+
+/// `process` on one generated campaign with its classified cloud, written to `out`.
+fn process_campaign(las: &Path, out: &Path, centre: [f64; 2], radius: f64) -> Result<()> {
+    let meta = crate::plot::PlotMeta::from_json(
+        serde_json::json!({"name": "regrowth", "crs": "local", "sensor": "TLS",
+            "geometry": {"center": centre, "radius_m": radius},
+            "params": {"biomass": {"route": "chave2014"}}})
+        .to_string()
+        .as_bytes(),
+    )?;
+    let caller = serde_json::json!({"segment": {"export_points": true}});
+    let plan = crate::app::RunPlan::resolve(&meta, None, Some(&caller))?;
+    let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let hooks = crate::pipeline::Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
+    let mut run = crate::pipeline::Runner::new(&hooks);
+    let output = crate::app::process(&[las.to_path_buf()], &plan, &wood, &mut run, u64::MAX)?;
+    crate::io::outputs::write_dir(out, &output)?;
+    Ok(())
+}
+
+/// `f`'s result, its seconds and the peak RSS while it ran.
+fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64, u64)> {
+    let t = Instant::now();
+    let (r, peak) = with_peak(f);
+    Ok((r?, t.elapsed().as_secs_f64(), peak))
+}
+
+/// The largest distance at four points `radius` from the earlier frame's zero between
+/// `fitted` and `truth` (both later frame → earlier), m.
+fn error_at(
+    fitted: &crate::pipeline::register::rigid::Similarity,
+    truth: &crate::pipeline::register::rigid::Similarity,
+    radius: f64,
+) -> f64 {
+    let back = crate::pipeline::register::icp::inverse(truth);
+    [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]
+        .iter()
+        .map(|&(x, y)| {
+            let q = nalgebra::Vector3::new(x * radius, y * radius, 0.0);
+            (fitted.apply(&back.apply(&q)) - q).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
 /// Monte Carlo cost: `draws` draws for a plot of `trees` trees.
 pub fn carbon(trees: usize, draws: usize, threads: usize) -> Result<()> {
     rayon::ThreadPoolBuilder::new()

@@ -362,6 +362,14 @@ enum BenchCmd {
         #[arg(long, default_value_t = 1_000_000)]
         points: usize,
     },
+    /// `change` between two generated campaigns of N points each (processed, then
+    /// co-registered marker-free with ICP, matched, grown): time and peak memory per stage.
+    Change {
+        #[arg(long, default_value_t = 10_000_000)]
+        points: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// M3C2 time and peak memory between two generated terrain epochs of N points each.
     M3c2 {
         #[arg(long, default_value_t = 10_000_000)]
@@ -679,6 +687,9 @@ fn bench(what: BenchCmd) -> Result<()> {
         } => tlscarbon::bench::carbon(trees, draws, threads)?,
         BenchCmd::Icp { points, threads } => tlscarbon::bench::icp(points, threads)?,
         BenchCmd::M3c2 { points, threads } => tlscarbon::bench::m3c2(points, threads, dir.path())?,
+        BenchCmd::Change { points, threads } => {
+            tlscarbon::bench::change(points, threads, dir.path())?
+        }
         BenchCmd::Register {
             stations,
             trees,
@@ -913,6 +924,10 @@ fn change(a: ChangeArgs) -> Result<()> {
         },
         a.years,
         &p,
+        Budget::from_machine(1).max_points(Load {
+            qsm: false,
+            export: false,
+        }),
     )?;
     io::campaign::write_change(&a.out, &c)?;
     let pc = &c.plot_change.carbon_mg_ha;
@@ -932,6 +947,21 @@ fn change(a: ChangeArgs) -> Result<()> {
     );
     for m in &c.coregistration.moved {
         eprintln!("monument {m} moved between the campaigns: left out of the fit");
+    }
+    if let Some(r) = &c.coregistration.icp {
+        println!(
+            "ICP on ground and lower stems: {} ground + {} stem correspondences, RMS {:.4} m, moved {:.4} m at {} m, error {:.4} m ({})",
+            r.ground_pairs,
+            r.stem_pairs,
+            r.rmse_m,
+            r.correction_m,
+            p.error_radius_m,
+            r.error_at_radius_m(),
+            if r.pass { "passed" } else { "failed its QC" }
+        );
+        for why in &r.reasons {
+            eprintln!("ICP: {why}");
+        }
     }
     if let Some(r) = &c.reason {
         eprintln!("{r}");

@@ -1,6 +1,6 @@
 //! Change between campaigns through the CLI: a generated plot grown over five years
-//! (`synth::regrowth`), each campaign through `process`, then `change` with and without
-//! monuments, and the bad inputs.
+//! (`synth::regrowth`), each campaign through `process` (with its classified cloud, what ICP
+//! reads), then `change` with and without monuments, and the bad inputs.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -16,9 +16,9 @@ fn spec() -> RegrowthSpec {
     RegrowthSpec {
         radius_m: 13.0,
         trees: 20,
-        // Monuments measured to 0.1 mm per axis (the source documents' target accuracy:
-        // 0.2–2.7 mm in 3-D).
-        monument_sd_m: 0.0001,
+        // Monuments measured to 1 mm per axis (a total station on a marking pipe; the source
+        // documents' target accuracy is 0.2–2.7 mm in 3-D).
+        monument_sd_m: 0.001,
         ..Default::default()
     }
 }
@@ -37,7 +37,7 @@ fn process(dir: &Path, name: &str, points: &[[f64; 3]], centre: [f64; 2]) -> Pat
     tlscarbon::io::lasio::write(&las, &Cloud::from_world(points, 0)).unwrap();
     let out = dir.join(name);
     let r = Command::new(BIN)
-        .args(["--quiet", "process", "--plot"])
+        .args(["--quiet", "process", "--tree-clouds", "--plot"])
         .arg(plot_json(dir, name, centre, "local"))
         .arg("--out")
         .arg(&out)
@@ -181,10 +181,21 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     assert_eq!(c["ok"], true, "{reg}");
     let (rmse, bias) = check_trees(&c, &g);
     eprintln!(
-        "monuments: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm"
+        "monuments: co-registration {worst:.5} m at 20 m (reported {:.5} m), ICP check moved it {:.5} m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        reg["error_at_radius_m"], reg["icp"]["correction_m"]
     );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
-    assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    // Four stable monuments within 12 m of the centre, each measured to 1 mm per axis in
+    // either campaign, fix a point 20 m out to a few mm only (extrapolated tilt and heading):
+    // the fit is held to its own reported error, and ICP on the surfaces, run from it as a
+    // check, lands within that error too.
+    let reported = reg["error_at_radius_m"].as_f64().unwrap();
+    assert!(
+        worst <= 2.0 * reported,
+        "co-registration off by {worst} m at 20 m, reported {reported} m"
+    );
+    assert_eq!(reg["icp"]["pass"], true, "{}", reg["icp"]);
+    assert!(reg["icp"]["correction_m"].as_f64().unwrap() <= 2.0 * reported);
 
     // The plot's change holds the truth, and its interval is at most half the naive one.
     let pc = &c["plot_change"];
@@ -206,19 +217,24 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         d.join("chg/change_trees.csv").is_file() && d.join("chg/change_trees.geojson").is_file()
     );
 
-    // Without monuments: marker-free from the stems, the same fates and ΔDBH bound.
+    // Without monuments: marker-free, the stems' constellation refined by ICP on the ground
+    // and lower stems; within 2 mm at 20 m, the same fates and ΔDBH bound.
     let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let c = c.unwrap();
-    assert_eq!(c["coregistration"]["method"], "stems");
-    assert_eq!(c["ok"], true, "{}", c["coregistration"]);
-    let worst = error_at_20m(&c["coregistration"], &g);
+    let reg = &c["coregistration"];
+    assert_eq!(reg["method"], "stems_icp", "{reg}");
+    assert_eq!(c["ok"], true, "{reg}");
+    let icp = &reg["icp"];
+    assert_eq!(icp["pass"], true, "{icp}");
+    let worst = error_at_20m(reg, &g);
     let (rmse, bias) = check_trees(&c, &g);
     eprintln!(
-        "stems: co-registration {worst:.4} m at 20 m ({} stems), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
-        c["coregistration"]["used"]
+        "stems + ICP: co-registration {worst:.5} m at 20 m (reported {:.5} m; {} ground + {} stem pairs, RMS {:.4} m), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        reg["error_at_radius_m"], icp["ground_pairs"], icp["stem_pairs"], icp["rmse_m"]
     );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
+    assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
 
     // Bad input: nonzero exit naming the problem, nothing written.
     let (r, _) = change(&a, &a, &d.join("bad1"), &[]);

@@ -1442,8 +1442,10 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
     }
     let mut from = Vec::new();
     let mut to = Vec::new();
-    regrowth_ground(spec, &ground, &mut from);
-    regrowth_ground(spec, &ground, &mut to);
+    // The later campaign samples the terrain elsewhere than the earlier one: a rescan never
+    // hits the same spots, so ICP cannot pair identical samples.
+    regrowth_ground(spec, &ground, [0.0, 0.0], &mut from);
+    regrowth_ground(spec, &ground, [0.37, 0.61], &mut to);
     for t in &trees {
         let z = ground(t.x, t.y);
         if let (Some(d), Some(h)) = (t.dbh_from_cm, t.height_from_m) {
@@ -1512,14 +1514,23 @@ pub fn regrowth(spec: &RegrowthSpec) -> Regrowth {
     }
 }
 
-/// The terrain of a regrowth plot, sampled on a grid over the plot and 2 m beyond.
-fn regrowth_ground(spec: &RegrowthSpec, ground: &dyn Fn(f64, f64) -> f64, out: &mut Vec<[f64; 3]>) {
+/// The terrain of a regrowth plot, sampled on a grid over the plot and 2 m beyond, the grid
+/// shifted by `phase` of its step.
+fn regrowth_ground(
+    spec: &RegrowthSpec,
+    ground: &dyn Fn(f64, f64) -> f64,
+    phase: [f64; 2],
+    out: &mut Vec<[f64; 3]>,
+) {
     let r = spec.radius_m + 2.0;
     let step = spec.spacing_m * 2.5;
     let n = (2.0 * r / step) as i64;
     for i in 0..=n {
         for j in 0..=n {
-            let (x, y) = (-r + i as f64 * step, -r + j as f64 * step);
+            let (x, y) = (
+                -r + (i as f64 + phase[0]) * step,
+                -r + (j as f64 + phase[1]) * step,
+            );
             if x.hypot(y) <= r {
                 out.push([x, y, ground(x, y)]);
             }

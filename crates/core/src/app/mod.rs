@@ -310,13 +310,15 @@ pub struct CampaignDir<'a> {
     pub monuments: Option<&'a std::path::Path>,
 }
 
-/// The change between two campaigns of a plot, each a `process` output: read both, then
-/// `change::run`. The same directory twice is one campaign only, an error saying so.
+/// The change between two campaigns of a plot, each a `process` output: read both (their
+/// classified clouds too, at most `max_points` each, when ICP is on), then `change::run`.
+/// The same directory twice is one campaign only, an error saying so.
 pub fn change(
     from: CampaignDir,
     to: CampaignDir,
     years: Option<f64>,
     p: &crate::change::ChangeParams,
+    max_points: u64,
 ) -> Result<crate::change::Change> {
     let same = match (from.dir.canonicalize(), to.dir.canonicalize()) {
         (Ok(a), Ok(b)) => a == b,
@@ -334,7 +336,8 @@ pub fn change(
             |n| n.to_string_lossy().into_owned(),
         )
     };
-    let a = io::campaign::read_epoch(from.dir, &label(from.dir), from.monuments)?;
-    let b = io::campaign::read_epoch(to.dir, &label(to.dir), to.monuments)?;
+    let clouds = p.icp.enabled.then_some(max_points);
+    let a = io::campaign::read_epoch(from.dir, &label(from.dir), from.monuments, clouds)?;
+    let b = io::campaign::read_epoch(to.dir, &label(to.dir), to.monuments, clouds)?;
     crate::change::run(&a, &b, years, p)
 }

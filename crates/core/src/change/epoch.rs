@@ -2,10 +2,13 @@
 //! monuments measured in both, a rigid fit of their positions (a 7-parameter similarity beside
 //! it as a check), a monument that moved beyond `monument_tolerance_m` named and left out;
 //! without them, marker-free from the stems (breast-height centres stay where they are while a
-//! tree grows). The uncertainty is the jackknife spread of the fit at `error_radius_m`.
+//! tree grows), then ICP on the ground and lower stems when both runs wrote their classified
+//! cloud (`icp`). The uncertainty is the jackknife spread of the fit at `error_radius_m`, or
+//! ICP's own (formal and by sector) when it refined the stems' transform.
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+use super::icp::{self, IcpReport, Surface};
 use super::{ChangeParams, Epoch, Monument};
 use crate::error::{Error, Result};
 use crate::pipeline::register::matching::constellation;
@@ -20,6 +23,9 @@ pub enum Method {
     Monuments,
     /// The stems' breast-height centres (marker-free).
     Stems,
+    /// The stems' breast-height centres, refined by ICP on the ground and lower stems
+    /// (marker-free).
+    StemsIcp,
 }
 
 /// One monument's movement between the campaigns: its later position under the fit minus its
@@ -71,6 +77,11 @@ pub struct Coregistration {
     pub moved: Vec<String>,
     /// Monuments measured in one campaign only.
     pub unpaired: Vec<String>,
+    /// ICP on the ground and lower stems from this transform: the refinement of a
+    /// marker-free one (it failed its QC when `method` is still `stems`), a check of a
+    /// monument one; `null` when a run wrote no classified cloud or ICP is off.
+    #[serde(default)]
+    pub icp: Option<IcpReport>,
     /// QC verdict.
     pub pass: bool,
     /// Why `pass` is false.
@@ -86,8 +97,14 @@ pub fn coregister(
     p: &ChangeParams,
 ) -> Result<(Coregistration, Similarity)> {
     let (pairs, unpaired) = monument_pairs(&from.monuments, &to.monuments);
+    let surfaces = surfaces(from, to, p);
     if pairs.len() >= p.min_monuments {
-        return by_monuments(&pairs, unpaired, p);
+        let (mut c, t) = by_monuments(&pairs, unpaired, p)?;
+        // The monuments are the primary tie: ICP from their fit is a check, never applied.
+        c.icp = surfaces
+            .as_ref()
+            .map(|(a, b)| icp::refine(a, b, &t, p.error_radius_m, &p.icp).1);
+        return Ok((c, t));
     }
     let (a, b) = (stems(from), stems(to));
     let Some(m) = constellation(&a, &b, p.stem_tolerance_m) else {
@@ -99,9 +116,23 @@ pub fn coregister(
             b.len()
         )));
     };
-    let (t, used) = refine_on_stems(&a, &b, m.transform, p);
+    let (on_stems, used) = refine_on_stems(&a, &b, m.transform, p);
+    // A refinement that fails its QC leaves the stems' transform as it was.
+    let (t, icp) = match &surfaces {
+        Some((sa, sb)) => {
+            let (t, r) = icp::refine(sa, sb, &on_stems, p.error_radius_m, &p.icp);
+            (t, Some(r))
+        }
+        None => (on_stems, None),
+    };
+    let refined = icp.as_ref().filter(|r| r.pass);
+    let method = refined.map_or(Method::Stems, |_| Method::StemsIcp);
     let (from_pts, to_pts): (Vec<_>, Vec<_>) = used.iter().map(|&(i, j)| (a[i], b[j])).unzip();
-    let mut c = report(Method::Stems, &t, &from_pts, &to_pts, p);
+    let mut c = report(method, &t, &from_pts, &to_pts, p);
+    if let Some(r) = refined {
+        c.error_at_radius_m = Some(r.error_at_radius_m());
+    }
+    c.icp = icp;
     c.unpaired = unpaired;
     if used.len() < p.min_stems {
         c.pass = false;
@@ -112,6 +143,15 @@ pub fn coregister(
         ));
     }
     Ok((c, t))
+}
+
+/// Both campaigns' stable surfaces for ICP, when it is on and both runs wrote their
+/// classified cloud.
+fn surfaces(from: &Epoch, to: &Epoch, p: &ChangeParams) -> Option<(Surface, Surface)> {
+    if !p.icp.enabled {
+        return None;
+    }
+    Some((Surface::of(from, &p.icp)?, Surface::of(to, &p.icp)?))
 }
 
 /// Monuments measured in both campaigns (earlier, later position), and the ids seen in one.
@@ -294,6 +334,7 @@ fn report(
         monuments: Vec::new(),
         moved: Vec::new(),
         unpaired: Vec::new(),
+        icp: None,
         pass: reasons.is_empty(),
         reasons,
     }

@@ -1,24 +1,29 @@
 //! Change between campaigns: a plot scanned again, its later campaign co-registered into the
-//! frame of the earlier one (`epoch`), the trees matched one to one (`matching`), and the
+//! frame of the earlier one (`epoch`, refined by ICP on ground and lower stems: `icp`), the
+//! trees matched one to one (`matching`), and the
 //! growth and carbon change per tree and per plot with a paired Monte Carlo (`growth`), and
 //! the surface change between the two clouds with a level of detection (`m3c2`).
 //!
-//! A use case above the per-plot chain: it reads two finished runs (`Epoch`), never a stage's
-//! cloud. Pure: the caller (`app::change`) reads the run directories.
+//! A use case above the per-plot chain: it reads two finished runs (`Epoch`, with the
+//! classified cloud a run exports), never a stage's cloud. Pure: the caller (`app::change`)
+//! reads the run directories.
 use serde::{Deserialize, Serialize};
 
+use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::geometry::raster::Raster;
 use crate::pipeline::output::{CurveRow, PlotStatus, PlotSummary, TreeRow};
 
 pub mod epoch;
 pub mod growth;
+pub mod icp;
 pub mod m3c2;
 pub mod matching;
 mod params;
 
 pub use epoch::Coregistration;
 pub use growth::{PlotChange, TreeChange};
+pub use icp::{IcpParams, IcpReport};
 pub use matching::Fate;
 pub use params::ChangeParams;
 
@@ -56,6 +61,9 @@ pub struct Epoch {
     /// Its canopy height model, cells local to `summary.origin` (for stumps); `None` when
     /// the run wrote none.
     pub chm: Option<Raster>,
+    /// Its classified cleaned cloud (classified.laz: class 2 ground) for ICP on ground and
+    /// lower stems; `None` when the run wrote none (`process` without `--tree-clouds`).
+    pub cloud: Option<Cloud>,
 }
 
 /// The change between two campaigns of a plot.

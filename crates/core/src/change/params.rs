@@ -2,6 +2,7 @@
 //! per-tree change flags.
 use serde::{Deserialize, Serialize};
 
+use super::icp::IcpParams;
 use crate::params::check::Check;
 
 /// How two campaigns of a plot are co-registered, their trees matched and their change judged.
@@ -74,6 +75,9 @@ pub struct ChangeParams {
     pub draws: usize,
     /// Seed of the plot change's Monte Carlo (default 32).
     pub seed: u64,
+    /// ICP on ground and lower stems: refines a marker-free co-registration, checks a
+    /// monument one.
+    pub icp: IcpParams,
 }
 
 impl Default for ChangeParams {
@@ -104,6 +108,7 @@ impl Default for ChangeParams {
             stump_max_m: 1.5,
             draws: 2000,
             seed: 32,
+            icp: IcpParams::default(),
         }
     }
 }
@@ -141,6 +146,7 @@ impl ChangeParams {
         c.range("stump_min_m", self.stump_min_m, 0.0, 10.0);
         c.range("stump_max_m", self.stump_max_m, self.stump_min_m, 10.0);
         c.count("draws", self.draws, 10, 1_000_000);
+        self.icp.validate(&mut c);
         c.finish("change")
     }
 

@@ -1,5 +1,6 @@
 //! A finished run's directory read back as one campaign of a change (`change::Epoch`):
-//! plot.json, trees.csv, stem_curves.csv, chm.asc, and the crew's monument file.
+//! plot.json, trees.csv, stem_curves.csv, chm.asc, classified.laz when written, and the crew's
+//! monument file.
 use std::path::Path;
 
 use super::tables::Table;
@@ -9,9 +10,15 @@ use crate::geometry::raster::Raster;
 use crate::pipeline::output::{CurveRow, PlotSummary, TreeRow};
 
 /// Reads the `process` output in `dir` as the campaign `label`, with the monuments of the
-/// CSV `monuments` (`id,x,y,z`, that campaign's frame) when given. A missing or unreadable
-/// file is an error naming it.
-pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<Epoch> {
+/// CSV `monuments` (`id,x,y,z`, that campaign's frame) when given, and its classified cloud
+/// (classified.laz, at most `cloud_points`) when `cloud_points` is given and the run wrote
+/// one. A missing or unreadable file is an error naming it.
+pub fn read_epoch(
+    dir: &Path,
+    label: &str,
+    monuments: Option<&Path>,
+    cloud_points: Option<u64>,
+) -> Result<Epoch> {
     if !dir.is_dir() {
         return Err(Error::invalid(format!(
             "campaign {label}: {} is not a run directory",
@@ -35,6 +42,15 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
         }
     }
     let chm = surface_height(dir, summary.origin)?;
+    let classified = dir.join("classified.laz");
+    let cloud = match cloud_points {
+        // Only what ICP needs: coordinates and classes, not intensity or colour.
+        Some(max) if classified.is_file() => Some(
+            super::lasio::read(&classified, 0, max, false)
+                .map_err(|e| Error::invalid(format!("campaign {label}: classified.laz: {e}")))?,
+        ),
+        _ => None,
+    };
     let monuments =
         match monuments {
             Some(p) => read_monuments(&std::fs::read(p).map_err(|e| {
@@ -48,6 +64,7 @@ pub fn read_epoch(dir: &Path, label: &str, monuments: Option<&Path>) -> Result<E
         trees,
         monuments,
         chm,
+        cloud,
     })
 }
 
