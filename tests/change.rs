@@ -71,11 +71,17 @@ fn change(
         .arg("--out")
         .arg(out)
         .args(["--years", "5"]);
-    if let [ma, mb] = extra {
-        c.arg("--from-monuments")
-            .arg(ma)
-            .arg("--to-monuments")
-            .arg(mb);
+    match extra {
+        [ma, mb] => {
+            c.arg("--from-monuments")
+                .arg(ma)
+                .arg("--to-monuments")
+                .arg(mb);
+        }
+        [params] => {
+            c.arg("--params").arg(params);
+        }
+        _ => {}
     }
     let r = c.output().unwrap();
     let j = std::fs::read(out.join("change.json"))
@@ -235,6 +241,26 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
     assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    let formal = icp["formal_error_at_radius_m"].as_f64().unwrap();
+    assert!(formal > 0.0 && formal <= reg["error_at_radius_m"].as_f64().unwrap());
+
+    // ICP's QC can fail: asked for more stem correspondences than the plot has, it says so
+    // and leaves the stems' transform (method `stems`), which still matches every tree.
+    let strict = d.join("strict.json");
+    std::fs::write(&strict, r#"{"icp": {"min_pairs": 1000000}}"#).unwrap();
+    let (r, c) = change(&a, &b, &d.join("chg3"), &[&strict]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = c.unwrap();
+    let reg = &c["coregistration"];
+    assert_eq!(reg["method"], "stems", "{reg}");
+    assert_eq!(reg["icp"]["pass"], false, "{reg}");
+    let why = reg["icp"]["reasons"].to_string();
+    assert!(
+        why.contains("stem correspondences, at least 1000000 needed"),
+        "{why}"
+    );
+    assert!(String::from_utf8_lossy(&r.stderr).contains("ICP: "));
+    check_trees(&c, &g);
 
     // Bad input: nonzero exit naming the problem, nothing written.
     let (r, _) = change(&a, &a, &d.join("bad1"), &[]);
