@@ -107,7 +107,10 @@ pub fn coregister(
         return Ok((c, t));
     }
     let (a, b) = (stems(from), stems(to));
-    let Some(m) = constellation(&a, &b, p.stem_tolerance_m) else {
+    // The coarse match on the largest stems only: the constellation search grows with a high
+    // power of the stems, and the refits below pair all of them.
+    let (ca, cb) = (largest(from, p.coarse_stems), largest(to, p.coarse_stems));
+    let Some(m) = constellation(&ca, &cb, p.stem_tolerance_m) else {
         return Err(Error::invalid(format!(
             "the campaigns could not be co-registered: {} monuments in both (at least {} needed) and no common stem pattern ({} and {} stems)",
             pairs.len(),
@@ -239,6 +242,21 @@ fn stems(e: &Epoch) -> Vec<Vector3<f64>> {
         .filter(|t| t.row.dbh_cm.is_some())
         .map(|t| Vector3::new(t.row.x, t.row.y, t.row.z_ground + bh))
         .collect()
+}
+
+/// The breast-height centres (as [`stems`]) of the `k` stems of largest DBH.
+fn largest(e: &Epoch, k: usize) -> Vec<Vector3<f64>> {
+    let bh = e.summary.provenance.params.dbh.height_m;
+    let mut by_dbh: Vec<(f64, Vector3<f64>)> = e
+        .trees
+        .iter()
+        .filter_map(|t| {
+            let d = t.row.dbh_cm?;
+            Some((d, Vector3::new(t.row.x, t.row.y, t.row.z_ground + bh)))
+        })
+        .collect();
+    by_dbh.sort_by(|x, y| y.0.total_cmp(&x.0));
+    by_dbh.into_iter().take(k).map(|s| s.1).collect()
 }
 
 /// Iterates nearest stems within the tolerance and a rigid refit, twice tightening to a

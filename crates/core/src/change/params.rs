@@ -20,6 +20,11 @@ pub struct ChangeParams {
     /// Marker-free co-registration: stems (breast-height centres) of the two campaigns agree
     /// within this after the coarse match (m; default 0.3).
     pub stem_tolerance_m: f64,
+    /// Marker-free co-registration: the coarse match (the stem constellation) uses this many
+    /// stems of largest DBH per campaign; the refits then pair all of them (default 25: its
+    /// search grows with a high power of the stems — 220 stems do not finish in minutes — and
+    /// the large trees are the ones that survive).
+    pub coarse_stems: usize,
     /// Fewest matched stems a marker-free co-registration needs (default 6).
     pub min_stems: usize,
     /// A co-registration whose residual RMS (monuments or stems) exceeds this fails its QC (m;
@@ -86,6 +91,7 @@ impl Default for ChangeParams {
             monument_tolerance_m: 0.005,
             min_monuments: 3,
             stem_tolerance_m: 0.3,
+            coarse_stems: 25,
             min_stems: 6,
             max_rmse_m: 0.01,
             error_radius_m: 20.0,
@@ -120,6 +126,7 @@ impl ChangeParams {
         c.range("monument_tolerance_m", self.monument_tolerance_m, 1e-5, 1.0);
         c.count("min_monuments", self.min_monuments, 3, 1000);
         c.range("stem_tolerance_m", self.stem_tolerance_m, 0.01, 5.0);
+        c.count("coarse_stems", self.coarse_stems, 3, 1000);
         c.count("min_stems", self.min_stems, 3, 100_000);
         c.range("max_rmse_m", self.max_rmse_m, 1e-5, 1.0);
         c.range("error_radius_m", self.error_radius_m, 0.0, 1000.0);
