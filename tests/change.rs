@@ -1,6 +1,6 @@
 //! Change between campaigns through the CLI: a generated plot grown over five years
-//! (`synth::regrowth`), each campaign through `process`, then `change` with and without
-//! monuments, and the bad inputs.
+//! (`synth::regrowth`), each campaign through `process` (with its classified cloud, what ICP
+//! reads), then `change` with and without monuments, and the bad inputs.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -16,9 +16,9 @@ fn spec() -> RegrowthSpec {
     RegrowthSpec {
         radius_m: 13.0,
         trees: 20,
-        // Monuments measured to 0.1 mm per axis (the source documents' target accuracy:
-        // 0.2–2.7 mm in 3-D).
-        monument_sd_m: 0.0001,
+        // Monuments measured to 1 mm per axis (a total station on a marking pipe; the source
+        // documents' target accuracy is 0.2–2.7 mm in 3-D).
+        monument_sd_m: 0.001,
         ..Default::default()
     }
 }
@@ -37,7 +37,7 @@ fn process(dir: &Path, name: &str, points: &[[f64; 3]], centre: [f64; 2]) -> Pat
     tlscarbon::io::lasio::write(&las, &Cloud::from_world(points, 0)).unwrap();
     let out = dir.join(name);
     let r = Command::new(BIN)
-        .args(["--quiet", "process", "--plot"])
+        .args(["--quiet", "process", "--tree-clouds", "--plot"])
         .arg(plot_json(dir, name, centre, "local"))
         .arg("--out")
         .arg(&out)
@@ -71,11 +71,25 @@ fn change(
         .arg("--out")
         .arg(out)
         .args(["--years", "5"]);
-    if let [ma, mb] = extra {
-        c.arg("--from-monuments")
-            .arg(ma)
-            .arg("--to-monuments")
-            .arg(mb);
+    match extra {
+        [ma, mb] => {
+            c.arg("--from-monuments")
+                .arg(ma)
+                .arg("--to-monuments")
+                .arg(mb);
+        }
+        [params] => {
+            c.arg("--params").arg(params);
+        }
+        [ma, mb, params] => {
+            c.arg("--from-monuments")
+                .arg(ma)
+                .arg("--to-monuments")
+                .arg(mb)
+                .arg("--params")
+                .arg(params);
+        }
+        _ => {}
     }
     let r = c.output().unwrap();
     let j = std::fs::read(out.join("change.json"))
@@ -174,18 +188,50 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let c = c.unwrap();
     let reg = &c["coregistration"];
-    assert_eq!(reg["method"], "monuments");
+    // Monuments tie the epochs and name the moved one; ICP on the ground and lower stems,
+    // started from their fit, agrees with them within their error and refines them: four
+    // monuments within 12 m measured to 1 mm per axis fix a point 20 m out to a few mm only.
+    assert_eq!(reg["method"], "monuments_icp", "{reg}");
     assert_eq!(reg["moved"], serde_json::json!([g.moved]), "{reg}");
     assert!(String::from_utf8_lossy(&r.stderr).contains("monument M1 moved"));
     let worst = error_at_20m(reg, &g);
     assert_eq!(c["ok"], true, "{reg}");
     let (rmse, bias) = check_trees(&c, &g);
     eprintln!(
-        "monuments: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm"
+        "monuments + ICP: co-registration {worst:.5} m at 20 m (reported {:.5} m), ICP moved the monuments' fit {:.5} m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        reg["error_at_radius_m"], reg["icp"]["correction_m"]
     );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
     assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    let reported = reg["error_at_radius_m"].as_f64().unwrap();
+    assert!(
+        worst <= 2.0 * reported.max(1e-4),
+        "off by {worst} m, reported {reported} m"
+    );
 
+    // The monuments alone (ICP off): their fit holds to its own reported error.
+    let alone = d.join("monuments_only.json");
+    std::fs::write(&alone, r#"{"icp": {"enabled": false}}"#).unwrap();
+    let (r, c1) = change(&a, &b, &d.join("chg_monuments"), &[&ma, &mb, &alone]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c1 = c1.unwrap();
+    let reg1 = &c1["coregistration"];
+    assert_eq!(reg1["method"], "monuments", "{reg1}");
+    assert_eq!(reg1["moved"], serde_json::json!([g.moved]), "{reg1}");
+    let (w1, r1) = (
+        error_at_20m(reg1, &g),
+        reg1["error_at_radius_m"].as_f64().unwrap(),
+    );
+    eprintln!("monuments alone: {w1:.5} m at 20 m (reported {r1:.5} m)");
+    assert!(
+        w1 <= 2.0 * r1,
+        "monuments off by {w1} m at 20 m, reported {r1} m"
+    );
+    assert!(
+        std::fs::read_to_string(d.join("chg").join("change.html"))
+            .unwrap()
+            .contains("id=\"fate-map\"")
+    );
     // The plot's change holds the truth, and its interval is at most half the naive one.
     let pc = &c["plot_change"];
     let truth = true_change(&g);
@@ -206,19 +252,44 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         d.join("chg/change_trees.csv").is_file() && d.join("chg/change_trees.geojson").is_file()
     );
 
-    // Without monuments: marker-free from the stems, the same fates and ΔDBH bound.
+    // Without monuments: marker-free, the stems' constellation refined by ICP on the ground
+    // and lower stems; within 2 mm at 20 m, the same fates and ΔDBH bound.
     let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let c = c.unwrap();
-    assert_eq!(c["coregistration"]["method"], "stems");
-    assert_eq!(c["ok"], true, "{}", c["coregistration"]);
-    let worst = error_at_20m(&c["coregistration"], &g);
+    let reg = &c["coregistration"];
+    assert_eq!(reg["method"], "stems_icp", "{reg}");
+    assert_eq!(c["ok"], true, "{reg}");
+    let icp = &reg["icp"];
+    assert_eq!(icp["pass"], true, "{icp}");
+    let worst = error_at_20m(reg, &g);
     let (rmse, bias) = check_trees(&c, &g);
     eprintln!(
-        "stems: co-registration {worst:.4} m at 20 m ({} stems), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
-        c["coregistration"]["used"]
+        "stems + ICP: co-registration {worst:.5} m at 20 m (reported {:.5} m; {} ground + {} stem pairs, RMS {:.4} m), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        reg["error_at_radius_m"], icp["ground_pairs"], icp["stem_pairs"], icp["rmse_m"]
     );
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
+    assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    let formal = icp["formal_error_at_radius_m"].as_f64().unwrap();
+    assert!(formal > 0.0 && formal <= reg["error_at_radius_m"].as_f64().unwrap());
+
+    // ICP's QC can fail: asked for more stem correspondences than the plot has, it says so
+    // and leaves the stems' transform (method `stems`), which still matches every tree.
+    let strict = d.join("strict.json");
+    std::fs::write(&strict, r#"{"icp": {"min_pairs": 1000000}}"#).unwrap();
+    let (r, c) = change(&a, &b, &d.join("chg3"), &[&strict]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = c.unwrap();
+    let reg = &c["coregistration"];
+    assert_eq!(reg["method"], "stems", "{reg}");
+    assert_eq!(reg["icp"]["pass"], false, "{reg}");
+    let why = reg["icp"]["reasons"].to_string();
+    assert!(
+        why.contains("stem correspondences, at least 1000000 needed"),
+        "{why}"
+    );
+    assert!(String::from_utf8_lossy(&r.stderr).contains("ICP: "));
+    check_trees(&c, &g);
 
     // Bad input: nonzero exit naming the problem, nothing written.
     let (r, _) = change(&a, &a, &d.join("bad1"), &[]);

@@ -233,8 +233,10 @@ async fn epoch(st: &AppState, id: &str, c: &CampaignRow) -> ApiResult<Epoch> {
         summary,
         trees,
         monuments: c.monuments.clone(),
-        // The service keeps no rasters of a run: stumps are told by the CLI's change only.
+        // The service keeps no rasters or clouds of a run: stumps and ICP on stable
+        // surfaces are the CLI's change only.
         chm: None,
+        cloud: None,
     })
 }
 

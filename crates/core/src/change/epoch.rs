@@ -2,10 +2,13 @@
 //! monuments measured in both, a rigid fit of their positions (a 7-parameter similarity beside
 //! it as a check), a monument that moved beyond `monument_tolerance_m` named and left out;
 //! without them, marker-free from the stems (breast-height centres stay where they are while a
-//! tree grows). The uncertainty is the jackknife spread of the fit at `error_radius_m`.
+//! tree grows), then ICP on the ground and lower stems when both runs wrote their classified
+//! cloud (`icp`). The uncertainty is the jackknife spread of the fit at `error_radius_m`, or
+//! ICP's own (formal and by sector) when it refined the stems' transform.
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+use super::icp::{self, IcpReport, Surface};
 use super::{ChangeParams, Epoch, Monument};
 use crate::error::{Error, Result};
 use crate::pipeline::register::matching::constellation;
@@ -18,8 +21,14 @@ use crate::pipeline::register::rigid::{self, Similarity};
 pub enum Method {
     /// Monuments measured in both campaigns.
     Monuments,
+    /// Monuments measured in both campaigns (moved ones named and left out), refined by ICP on
+    /// the ground and lower stems, which agreed with them within their error.
+    MonumentsIcp,
     /// The stems' breast-height centres (marker-free).
     Stems,
+    /// The stems' breast-height centres, refined by ICP on the ground and lower stems
+    /// (marker-free).
+    StemsIcp,
 }
 
 /// One monument's movement between the campaigns: its later position under the fit minus its
@@ -71,10 +80,23 @@ pub struct Coregistration {
     pub moved: Vec<String>,
     /// Monuments measured in one campaign only.
     pub unpaired: Vec<String>,
+    /// ICP on the ground and lower stems from this transform: the refinement of a
+    /// marker-free one (it failed its QC when `method` is still `stems`), a check of a
+    /// monument one; `null` when a run wrote no classified cloud or ICP is off.
+    #[serde(default)]
+    pub icp: Option<IcpReport>,
     /// QC verdict.
     pub pass: bool,
     /// Why `pass` is false.
     pub reasons: Vec<String>,
+}
+
+/// `c`'s transform set to `t` (the figures that describe it; the residuals stay those of
+/// the fit that made `c`).
+fn set_transform(c: &mut Coregistration, t: &Similarity) {
+    c.matrix = t.matrix();
+    c.rotation_deg = t.angle_deg();
+    c.translation_m = t.translation.into();
 }
 
 /// Co-registers `to` into the frame of `from`: monuments when enough are measured in both,
@@ -86,11 +108,30 @@ pub fn coregister(
     p: &ChangeParams,
 ) -> Result<(Coregistration, Similarity)> {
     let (pairs, unpaired) = monument_pairs(&from.monuments, &to.monuments);
+    let surfaces = surfaces(from, to, p);
     if pairs.len() >= p.min_monuments {
-        return by_monuments(&pairs, unpaired, p);
+        let (mut c, t) = by_monuments(&pairs, unpaired, p)?;
+        // The monuments are the primary tie: ICP starts from their fit, and its transform
+        // replaces theirs only when it passes and agrees with them within their own error.
+        let Some((sa, sb)) = &surfaces else {
+            return Ok((c, t));
+        };
+        let (refined, r) = icp::refine(sa, sb, &t, p.error_radius_m, &p.icp);
+        let bound = p.icp.monument_agreement * c.error_at_radius_m.unwrap_or(0.0);
+        let agrees = r.pass && r.correction_m <= bound;
+        if agrees {
+            c.method = Method::MonumentsIcp;
+            c.error_at_radius_m = Some(r.error_at_radius_m());
+            set_transform(&mut c, &refined);
+        }
+        c.icp = Some(r);
+        return Ok((c, if agrees { refined } else { t }));
     }
     let (a, b) = (stems(from), stems(to));
-    let Some(m) = constellation(&a, &b, p.stem_tolerance_m) else {
+    // The coarse match on the largest stems only: the constellation search grows with a high
+    // power of the stems, and the refits below pair all of them.
+    let (ca, cb) = (largest(from, p.coarse_stems), largest(to, p.coarse_stems));
+    let Some(m) = constellation(&ca, &cb, p.stem_tolerance_m) else {
         return Err(Error::invalid(format!(
             "the campaigns could not be co-registered: {} monuments in both (at least {} needed) and no common stem pattern ({} and {} stems)",
             pairs.len(),
@@ -99,9 +140,23 @@ pub fn coregister(
             b.len()
         )));
     };
-    let (t, used) = refine_on_stems(&a, &b, m.transform, p);
+    let (on_stems, used) = refine_on_stems(&a, &b, m.transform, p);
+    // A refinement that fails its QC leaves the stems' transform as it was.
+    let (t, icp) = match &surfaces {
+        Some((sa, sb)) => {
+            let (t, r) = icp::refine(sa, sb, &on_stems, p.error_radius_m, &p.icp);
+            (t, Some(r))
+        }
+        None => (on_stems, None),
+    };
+    let refined = icp.as_ref().filter(|r| r.pass);
+    let method = refined.map_or(Method::Stems, |_| Method::StemsIcp);
     let (from_pts, to_pts): (Vec<_>, Vec<_>) = used.iter().map(|&(i, j)| (a[i], b[j])).unzip();
-    let mut c = report(Method::Stems, &t, &from_pts, &to_pts, p);
+    let mut c = report(method, &t, &from_pts, &to_pts, p);
+    if let Some(r) = refined {
+        c.error_at_radius_m = Some(r.error_at_radius_m());
+    }
+    c.icp = icp;
     c.unpaired = unpaired;
     if used.len() < p.min_stems {
         c.pass = false;
@@ -112,6 +167,15 @@ pub fn coregister(
         ));
     }
     Ok((c, t))
+}
+
+/// Both campaigns' stable surfaces for ICP, when it is on and both runs wrote their
+/// classified cloud.
+fn surfaces(from: &Epoch, to: &Epoch, p: &ChangeParams) -> Option<(Surface, Surface)> {
+    if !p.icp.enabled {
+        return None;
+    }
+    Some((Surface::of(from, &p.icp)?, Surface::of(to, &p.icp)?))
 }
 
 /// Monuments measured in both campaigns (earlier, later position), and the ids seen in one.
@@ -199,6 +263,21 @@ fn stems(e: &Epoch) -> Vec<Vector3<f64>> {
         .filter(|t| t.row.dbh_cm.is_some())
         .map(|t| Vector3::new(t.row.x, t.row.y, t.row.z_ground + bh))
         .collect()
+}
+
+/// The breast-height centres (as [`stems`]) of the `k` stems of largest DBH.
+fn largest(e: &Epoch, k: usize) -> Vec<Vector3<f64>> {
+    let bh = e.summary.provenance.params.dbh.height_m;
+    let mut by_dbh: Vec<(f64, Vector3<f64>)> = e
+        .trees
+        .iter()
+        .filter_map(|t| {
+            let d = t.row.dbh_cm?;
+            Some((d, Vector3::new(t.row.x, t.row.y, t.row.z_ground + bh)))
+        })
+        .collect();
+    by_dbh.sort_by(|x, y| y.0.total_cmp(&x.0));
+    by_dbh.into_iter().take(k).map(|s| s.1).collect()
 }
 
 /// Iterates nearest stems within the tolerance and a rigid refit, twice tightening to a
@@ -294,6 +373,7 @@ fn report(
         monuments: Vec::new(),
         moved: Vec::new(),
         unpaired: Vec::new(),
+        icp: None,
         pass: reasons.is_empty(),
         reasons,
     }

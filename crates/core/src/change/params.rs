@@ -2,6 +2,7 @@
 //! per-tree change flags.
 use serde::{Deserialize, Serialize};
 
+use super::icp::IcpParams;
 use crate::params::check::Check;
 
 /// How two campaigns of a plot are co-registered, their trees matched and their change judged.
@@ -19,6 +20,11 @@ pub struct ChangeParams {
     /// Marker-free co-registration: stems (breast-height centres) of the two campaigns agree
     /// within this after the coarse match (m; default 0.3).
     pub stem_tolerance_m: f64,
+    /// Marker-free co-registration: the coarse match (the stem constellation) uses this many
+    /// stems of largest DBH per campaign; the refits then pair all of them (default 25: its
+    /// search grows with a high power of the stems — 220 stems do not finish in minutes — and
+    /// the large trees are the ones that survive).
+    pub coarse_stems: usize,
     /// Fewest matched stems a marker-free co-registration needs (default 6).
     pub min_stems: usize,
     /// A co-registration whose residual RMS (monuments or stems) exceeds this fails its QC (m;
@@ -74,6 +80,9 @@ pub struct ChangeParams {
     pub draws: usize,
     /// Seed of the plot change's Monte Carlo (default 32).
     pub seed: u64,
+    /// ICP on ground and lower stems: refines a marker-free co-registration, checks a
+    /// monument one.
+    pub icp: IcpParams,
 }
 
 impl Default for ChangeParams {
@@ -82,6 +91,7 @@ impl Default for ChangeParams {
             monument_tolerance_m: 0.005,
             min_monuments: 3,
             stem_tolerance_m: 0.3,
+            coarse_stems: 25,
             min_stems: 6,
             max_rmse_m: 0.01,
             error_radius_m: 20.0,
@@ -104,6 +114,7 @@ impl Default for ChangeParams {
             stump_max_m: 1.5,
             draws: 2000,
             seed: 32,
+            icp: IcpParams::default(),
         }
     }
 }
@@ -115,6 +126,7 @@ impl ChangeParams {
         c.range("monument_tolerance_m", self.monument_tolerance_m, 1e-5, 1.0);
         c.count("min_monuments", self.min_monuments, 3, 1000);
         c.range("stem_tolerance_m", self.stem_tolerance_m, 0.01, 5.0);
+        c.count("coarse_stems", self.coarse_stems, 3, 1000);
         c.count("min_stems", self.min_stems, 3, 100_000);
         c.range("max_rmse_m", self.max_rmse_m, 1e-5, 1.0);
         c.range("error_radius_m", self.error_radius_m, 0.0, 1000.0);
@@ -141,6 +153,7 @@ impl ChangeParams {
         c.range("stump_min_m", self.stump_min_m, 0.0, 10.0);
         c.range("stump_max_m", self.stump_max_m, self.stump_min_m, 10.0);
         c.count("draws", self.draws, 10, 1_000_000);
+        self.icp.validate(&mut c);
         c.finish("change")
     }
 
