@@ -142,3 +142,42 @@ fn same_answer(whole: &Output, tiled: &Output, size: f64) {
     assert_eq!(ids.len(), tiled.trees.len(), "tree ids unique");
     assert!(tiled.curves.iter().all(|c| ids.contains(&c.tree_id)));
 }
+
+/// The same comparison on real clouds of `../shared/data`, read from their files whole and
+/// tile by tile: the TreeLS pine plot (10 × 10 m) at 6 m tiles, and the sparse TLS clip of
+/// the spanner data (24 × 29 m, 400 k points, terrain seen on a fifth of the plot) at 12 m
+/// tiles, where the terrain under a stem moved by 0.9 m (and its DBH by 1.9 cm) while one
+/// cloth fell over each tile's whole cloud. The clip's DTM is now the same at 8 and 10 m
+/// tiles too, but there a tile still finds a stem the whole plot does not (stem detection,
+/// not the terrain): those sizes are not asserted yet.
+#[test]
+fn real_plots_give_the_same_answer_whole_and_in_tiles() {
+    let Some(d) = common::data() else { return };
+    for (file, size) in [
+        ("treels/pine_plot.laz", 6.0),
+        ("spanner/TLS_Clip.laz", 12.0),
+    ] {
+        let scan = d.join(file);
+        let whole = run(&scan, "{}");
+        let tiled = run(&scan, &format!(r#"{{"tiles":{{"size_m":{size}}}}}"#));
+        let reads = tiled.summary.stages.iter().filter(|s| s.name == "read");
+        assert!(reads.count() >= 4, "{file}: not tiled");
+        eprintln!("{file}: {} trees whole", whole.trees.len());
+        assert!(!whole.trees.is_empty(), "{file}: no trees");
+        assert_eq!(
+            whole.dtm.data.len(),
+            tiled.dtm.data.len(),
+            "{file}: DTM grid"
+        );
+        let dtm = whole
+            .dtm
+            .data
+            .iter()
+            .zip(&tiled.dtm.data)
+            .filter(|(a, b)| a.is_finite() && b.is_finite())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(dtm <= 1e-3, "{file}: DTM differs by {dtm} m");
+        same_answer(&whole, &tiled, size);
+    }
+}

@@ -247,7 +247,7 @@ fn tile_with(
     } else {
         cloud.select(&inside)
     };
-    pipeline::analyse(cloud, plan, &survey, run).map(Some)
+    pipeline::analyse(cloud, plan, &survey, Some(tile), run).map(Some)
 }
 
 /// Registers the scans only: the merged cloud (scan id per point) and the QC report.

@@ -90,7 +90,7 @@ pub fn run(
     let origin = cloud.origin;
     let survey = tracing::info_span!("survey").in_scope(|| survey::measure::of_cloud(&cloud, p));
     let part = if tiles.is_empty() {
-        analyse(cloud, plan, &survey, run)?
+        analyse(cloud, plan, &survey, None, run)?
     } else {
         let mut parts = Vec::with_capacity(tiles.len());
         let extent = cloud.bounds().map_or(([0.0; 2], [0.0; 2]), |(lo, hi)| {
@@ -106,7 +106,7 @@ pub fn run(
                     // Nothing of the plot in this core (an irregular outline): no tile to run.
                     break None;
                 }
-                let part = analyse(piece, plan, &survey, run)?;
+                let part = analyse(piece, plan, &survey, Some(tile), run)?;
                 match p.tiles.wider(&part, tile, origin, buffer, extent) {
                     Some(b) => buffer = b,
                     None => break Some(part),
@@ -232,12 +232,13 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
     }
 }
 
-/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile, each
-/// scaled to the plot's `survey`.
+/// The chain from cleaning to the tree rows on one cloud: the whole plot, or one tile (its
+/// `core`), each scaled to the plot's `survey`.
 pub(crate) fn analyse(
     cloud: Cloud,
     plan: &RunPlan,
     survey: &survey::Survey,
+    core: Option<&tiles::Tile>,
     run: &mut Runner,
 ) -> Result<tiles::Part> {
     let p = &plan.params;
@@ -302,6 +303,17 @@ pub(crate) fn analyse(
     let (trees, curves, qsm) =
         output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
     let sections = output::cross_sections(&mut stems);
+    let hull = match core {
+        // Kept by the core, as points and cells are: ground points near the window's side,
+        // where the tile's terrain is not the plot's, must not stretch the plot's hull.
+        Some(t) => {
+            let inside: Vec<bool> = (cloud.xyz.iter().zip(&g.is_ground))
+                .map(|(q, &ground)| ground && t.holds(q[0], q[1]))
+                .collect();
+            ground::ground_hull(&cloud, &inside)
+        }
+        None => g.ground_hull,
+    };
     Ok(tiles::Part {
         trees,
         curves,
@@ -314,7 +326,7 @@ pub(crate) fn analyse(
         chm: g.chm,
         noise,
         qc: gm.qc,
-        hull: g.ground_hull,
+        hull,
         band_points,
         crashed: dm.crashed,
         survey: survey.clone(),

@@ -95,6 +95,17 @@ pub struct CsfParams {
     /// The cloth stops at the point this share up each cell's height order, not at the
     /// lowest: stray low points left by the noise filter cannot pull it down.
     pub target_share: f64,
+    /// The cloth is dropped block by block, on squares of this edge laid on the plot's local
+    /// frame (m) [default: 6]: where it settles then depends on the terrain near the block
+    /// only, never on how far the cloud it was given reaches, so a tile's ground is the whole
+    /// plot's. One cloth over the whole cloud (its start height, its stopping rule and its hole
+    /// filling span the cloud's extent) moved the terrain under a stem by 0.9 m between tile
+    /// sizes on a sparse TLS plot. 0 drops one cloth over the cloud given (extent-dependent).
+    pub block_m: f64,
+    /// Terrain around each block that its cloth also covers (m) [default: 2]: the block's
+    /// cells are far from the free edge of its cloth. `block_m` + this must stay well inside
+    /// `tiles.buffer_m`, so a tile holds every block it keeps whole.
+    pub block_margin_m: f64,
 }
 
 impl Default for CsfParams {
@@ -106,6 +117,8 @@ impl Default for CsfParams {
             iterations: 500,
             slope_smooth: true,
             target_share: 0.02,
+            block_m: 6.0,
+            block_margin_m: 2.0,
         }
     }
 }
@@ -127,6 +140,15 @@ impl CsfParams {
             10_000,
         );
         c.range("ground.filter.target_share", self.target_share, 0.0, 0.5);
+        if self.block_m != 0.0 {
+            c.range("ground.filter.block_m", self.block_m, 1.0, 10_000.0);
+        }
+        c.range(
+            "ground.filter.block_margin_m",
+            self.block_margin_m,
+            0.0,
+            100.0,
+        );
     }
 }
 
@@ -222,6 +244,9 @@ pub struct Ground {
     /// Vertices of the convex hull of the ground points (local m): its area is the plot area
     /// when no geometry is given; tiles' hulls join into the plot's.
     pub ground_hull: Vec<(f64, f64)>,
+    /// Whether each point is ground: a tile's share of the plot's hull is taken from the
+    /// ground points in its core (`pipeline::analyse`).
+    pub is_ground: Vec<bool>,
     /// Height above ground per point (m).
     pub hag: Vec<f32>,
     pub dtm: Raster,
@@ -281,10 +306,10 @@ pub fn run(cloud: &Cloud, p: &GroundParams, survey: &Survey) -> Result<(Ground, 
         .collect();
     let (dsm, chm) = canopy(cloud, &hag, p.dsm_cell_m as f32, lo, hi);
     let ground_hull = ground_hull(cloud, &is_ground);
-    drop(is_ground);
     Ok((
         Ground {
             ground_hull,
+            is_ground,
             hag,
             dtm,
             dsm,
@@ -474,7 +499,7 @@ fn dense(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3]) -> f64 {
 
 /// Hull area of the ground points, a million at a time (the hull of the chunks' hull vertices
 /// is the hull of all), so no copy of all ground points is ever held.
-fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> Vec<(f64, f64)> {
+pub(crate) fn ground_hull(cloud: &Cloud, is_ground: &[bool]) -> Vec<(f64, f64)> {
     let mut vertices: Vec<(f64, f64)> = Vec::new();
     for (xyz, g) in cloud.xyz.chunks(1 << 20).zip(is_ground.chunks(1 << 20)) {
         let mut pts: Vec<(f64, f64)> = xyz
@@ -532,10 +557,88 @@ fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
     r
 }
 
-/// Cloth simulation on the upside-down cloud. Returns the ground mask and iterations used.
+/// Cloth simulation on the upside-down cloud, block by block (`block_m`) or over the whole
+/// cloud. Returns the ground mask and the most iterations a cloth used.
 fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
     let cell = p.cloth_resolution_m as f32;
-    let mut floor = low_grid(cloud, lo, hi, cell, p.target_share);
+    let floor = low_grid(cloud, lo, hi, cell, p.target_share);
+    let (cloth, it) = if p.block_m > 0.0 {
+        blocked_cloth(&floor, p)
+    } else {
+        drop_cloth(floor, p)
+    };
+    let ground = cloud
+        .xyz
+        .par_iter()
+        .map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t)
+        .collect();
+    (ground, it)
+}
+
+/// The cloth over `floor`, one cloth per block of `p.block_m` (with `p.block_margin_m` of
+/// terrain around it), each block's cells taken from its own cloth. Blocks are counted in
+/// whole cells from the local frame's zero, so a tile and the whole plot lay the same blocks;
+/// each block's floor is a fixed square (cells the cloud does not reach are empty), so its
+/// cloth is a function of the points near it only.
+fn blocked_cloth(floor: &Raster, p: &CsfParams) -> (Raster, u32) {
+    let cell = floor.cell;
+    let n = ((p.block_m as f32 / cell).round() as i64).max(1);
+    let m = (p.block_margin_m as f32 / cell).ceil().max(1.0) as i64;
+    // The floor's first cell, in cells from the frame's zero (its corner is a whole cell).
+    let (g0, h0) = (
+        (floor.x0 / cell).round() as i64,
+        (floor.y0 / cell).round() as i64,
+    );
+    let span = |g0: i64, len: usize| g0.div_euclid(n)..=(g0 + len as i64 - 1).div_euclid(n);
+    let blocks: Vec<(i64, i64)> = span(h0, floor.ny)
+        .flat_map(|ky| span(g0, floor.nx).map(move |kx| (kx, ky)))
+        .collect();
+    let clothes: Vec<Option<(i64, i64, Raster, u32)>> = blocks
+        .par_iter()
+        .map(|&(kx, ky)| {
+            let (a, b) = (kx * n - m, ky * n - m);
+            let size = (n + 2 * m) as usize;
+            let mut sub = Raster::nan(a as f32 * cell, b as f32 * cell, cell, size, size);
+            for j in 0..size {
+                for i in 0..size {
+                    let (fi, fj) = (a + i as i64 - g0, b + j as i64 - h0);
+                    if fi >= 0 && fj >= 0 && (fi as usize) < floor.nx && (fj as usize) < floor.ny {
+                        sub.set(i, j, floor.get(fi as usize, fj as usize));
+                    }
+                }
+            }
+            // No terrain near the block: no point is sampled on its cells.
+            sub.data.iter().any(|v| v.is_finite()).then(|| {
+                let (c, it) = drop_cloth(sub, p);
+                (kx, ky, c, it)
+            })
+        })
+        .collect();
+    let mut cloth = Raster::nan(floor.x0, floor.y0, cell, floor.nx, floor.ny);
+    let mut most = 0;
+    for (kx, ky, c, it) in clothes.into_iter().flatten() {
+        most = most.max(it);
+        for j in 0..n {
+            for i in 0..n {
+                let (fi, fj) = (kx * n + i - g0, ky * n + j - h0);
+                if fi >= 0 && fj >= 0 && (fi as usize) < floor.nx && (fj as usize) < floor.ny {
+                    cloth.set(
+                        fi as usize,
+                        fj as usize,
+                        c.get((i + m) as usize, (j + m) as usize),
+                    );
+                }
+            }
+        }
+    }
+    cloth.fill_holes();
+    (cloth, most)
+}
+
+/// One cloth dropped onto `floor` (NaN where empty, filled from the neighbours first).
+/// Returns the cloth (real heights) and the iterations it took to settle.
+fn drop_cloth(mut floor: Raster, p: &CsfParams) -> (Raster, u32) {
+    let cell = p.cloth_resolution_m as f32;
     floor.fill_holes();
     // Inverted frame: height' = −z, the cloth falls from above onto the lowest points.
     let target: Vec<f32> = floor.data.iter().map(|z| -z).collect();
@@ -580,12 +683,7 @@ fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec
         data: pos.iter().map(|v| -v).collect(),
         ..floor
     };
-    let ground = cloud
-        .xyz
-        .par_iter()
-        .map(|q| (q[2] - cloth.sample(q[0], q[1])).abs() < t)
-        .collect();
-    (ground, it)
+    (cloth, it)
 }
 
 /// One pass of spring constraints: each movable particle moves half-way to its neighbours' mean.
