@@ -62,7 +62,16 @@ on_both_backends! {
         assert_eq!(
             stages,
             [
-                "read", "clean", "ground", "stems", "dbh", "segment", "height", "qsm", "biomass"
+                "read",
+                "clean",
+                "ground",
+                "stems",
+                "dbh",
+                "segment",
+                "height",
+                "qsm",
+                "height_model",
+                "biomass"
             ]
         );
 
@@ -86,7 +95,7 @@ on_both_backends! {
             .await
             .unwrap();
         assert!(csv.starts_with(
-            "tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,fit_rmse_cm,arc_deg,n_points,flags"
+            "tree_id,x_m,y_m,z_ground_m,dbh_cm,height_m,height_source,height_measured_m,height_sd_m,height_reason,fit_rmse_cm,arc_deg,n_points,flags"
         ));
         assert_eq!(csv.lines().count(), list.len() + 1);
         // The cylinder model of a tree, stored with the run; its volumes match the tree row.

@@ -8,7 +8,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use super::icp::{self, IcpReport, Surface};
+use super::icp::{self, Surface, SurfaceIcp};
 use super::{ChangeParams, Epoch, Monument};
 use crate::error::{Error, Result};
 use crate::pipeline::register::matching::constellation;
@@ -84,7 +84,7 @@ pub struct Coregistration {
     /// marker-free one (it failed its QC when `method` is still `stems`), a check of a
     /// monument one; `null` when a run wrote no classified cloud or ICP is off.
     #[serde(default)]
-    pub icp: Option<IcpReport>,
+    pub icp: Option<SurfaceIcp>,
     /// QC verdict.
     pub pass: bool,
     /// Why `pass` is false.

@@ -140,7 +140,7 @@ impl IcpParams {
 /// What ICP found, and whether to trust it.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct IcpReport {
+pub struct SurfaceIcp {
     /// Ground samples of the earlier and the later campaign.
     pub ground_samples: [usize; 2],
     /// Lower-stem samples of the earlier and the later campaign.
@@ -178,7 +178,7 @@ pub struct IcpReport {
     pub reasons: Vec<String>,
 }
 
-impl IcpReport {
+impl SurfaceIcp {
     /// The larger of the formal and the sector error (m): correlated residuals make the
     /// formal one optimistic.
     pub fn error_at_radius_m(&self) -> f64 {
@@ -373,10 +373,10 @@ pub(crate) fn refine(
     init: &Similarity,
     radius: f64,
     p: &IcpParams,
-) -> (Similarity, IcpReport) {
+) -> (Similarity, SurfaceIcp) {
     let (ga, sa) = a.counts();
     let (gb, sb) = b.counts();
-    let mut report = IcpReport {
+    let mut report = SurfaceIcp {
         ground_samples: [ga, gb],
         stem_samples: [sa, sb],
         ..Default::default()
@@ -428,7 +428,7 @@ pub(crate) fn refine(
 }
 
 /// `report` failed for `why`, the transform left at `init`.
-fn failed(mut report: IcpReport, init: &Similarity, why: &str) -> (Similarity, IcpReport) {
+fn failed(mut report: SurfaceIcp, init: &Similarity, why: &str) -> (Similarity, SurfaceIcp) {
     report.pass = false;
     report.reasons.push(why.to_string());
     (*init, report)
@@ -649,7 +649,7 @@ fn lever(q: &Vector3<f64>, centre: &Vector3<f64>) -> nalgebra::Matrix3x6<f64> {
 /// Fills the report from the last iteration: residuals, correction, formal and sector
 /// errors, and the QC.
 fn summarise(
-    report: &mut IcpReport,
+    report: &mut SurfaceIcp,
     step: &Step,
     start: &Similarity,
     t: &Similarity,
@@ -712,7 +712,7 @@ fn sector_jackknife(step: &Step, at: &[Vector3<f64>; 4]) -> Option<f64> {
 }
 
 /// The QC on a summarised report.
-fn qc(report: &mut IcpReport, solvable: bool, p: &IcpParams) {
+fn qc(report: &mut SurfaceIcp, solvable: bool, p: &IcpParams) {
     let mut reasons = Vec::new();
     for (what, n) in [("ground", report.ground_pairs), ("stem", report.stem_pairs)] {
         if n < p.min_pairs {

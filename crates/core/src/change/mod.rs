@@ -23,7 +23,7 @@ mod params;
 
 pub use epoch::Coregistration;
 pub use growth::{PlotChange, TreeChange};
-pub use icp::{IcpParams, IcpReport};
+pub use icp::{IcpParams, SurfaceIcp};
 pub use matching::Fate;
 pub use params::ChangeParams;
 
