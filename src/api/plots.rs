@@ -436,19 +436,9 @@ pub(super) async fn accept_scan(
     arrival: Arrival<'_>,
     token: &str,
 ) -> ApiResult<(ScanRow, bool)> {
-    let name = arrival.file;
+    let (name, campaign) = (arrival.file, arrival.campaign);
     if let Some(existing) = st.store.scan_by_sha(plot, sha).await? {
-        if existing.campaign != arrival.campaign {
-            return Err(ApiError::new(
-                StatusCode::CONFLICT,
-                "other_campaign",
-                format!(
-                    "these bytes are scan {} of campaign {}, not a scan of campaign {}",
-                    existing.id, existing.campaign, arrival.campaign
-                ),
-            ));
-        }
-        return Ok((existing, false));
+        return same_campaign(existing, campaign).map(|s| (s, false));
     }
     let path = src.to_path_buf();
     // The most points a job could hold: a larger scan could never be processed.
@@ -467,36 +457,24 @@ pub(super) async fn accept_scan(
         format.extension(info.compressed)
     );
     let location = st.blobs.put_file(src, &stored_as).await?;
-    let mut info_json = serde_json::to_value(&info).map_err(crate::error::Error::from)?;
-    if let Some(o) = info_json.as_object_mut() {
-        if let Some(f) = name {
-            o.insert("filename".into(), f.into());
-        }
-        if let Some(s) = arrival.station {
-            o.insert("station".into(), s);
-        }
+    let info_json = scan_info(&info, arrival)?;
+    let inserted = async {
+        st.store
+            .ensure_campaign(plot, campaign, date_of_label(campaign))
+            .await?;
+        st.store
+            .insert_scan(
+                plot,
+                campaign,
+                sha,
+                &location,
+                bytes as i64,
+                info.point_count as i64,
+                &info_json,
+            )
+            .await
     }
-    let campaign = arrival.campaign;
-    if let Err(e) = st
-        .store
-        .ensure_campaign(plot, campaign, date_of_label(campaign))
-        .await
-    {
-        st.blobs.remove(&location).await;
-        return Err(e.into());
-    }
-    let inserted = st
-        .store
-        .insert_scan(
-            plot,
-            campaign,
-            sha,
-            &location,
-            bytes as i64,
-            info.point_count as i64,
-            &info_json,
-        )
-        .await;
+    .await;
     let (row, created) = match inserted {
         Ok(r) => r,
         Err(e) => {
@@ -521,6 +499,39 @@ pub(super) async fn accept_scan(
     }
     tracing::info!(plot = %plot, scan = %row.id, bytes, points = info.point_count, created, "scan stored");
     Ok((row, created))
+}
+
+/// The earlier scan with the same bytes, when it is of the same campaign; else a 409 naming
+/// the campaign that holds them.
+fn same_campaign(existing: ScanRow, campaign: &str) -> ApiResult<ScanRow> {
+    if existing.campaign == campaign {
+        return Ok(existing);
+    }
+    Err(ApiError::new(
+        StatusCode::CONFLICT,
+        "other_campaign",
+        format!(
+            "these bytes are scan {} of campaign {}, not a scan of campaign {campaign}",
+            existing.id, existing.campaign
+        ),
+    ))
+}
+
+/// The scan's stored `info_json`: its header, the client's file name and the station.
+fn scan_info(
+    info: &crate::io::lasio::ScanInfo,
+    arrival: Arrival<'_>,
+) -> ApiResult<serde_json::Value> {
+    let mut json = serde_json::to_value(info).map_err(crate::error::Error::from)?;
+    if let Some(o) = json.as_object_mut() {
+        if let Some(f) = arrival.file {
+            o.insert("filename".into(), f.into());
+        }
+        if let Some(s) = arrival.station {
+            o.insert("station".into(), s);
+        }
+    }
+    Ok(json)
 }
 
 /// Reads and discards up to 64 MiB of a refused body, so that a client still sending gets the

@@ -78,16 +78,7 @@ impl Store {
         plot_id: &str,
         job_id: Option<&str>,
     ) -> Result<Option<(RunRow, PlotSummary)>> {
-        on!(self, p => {
-        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign, summary_json FROM runs WHERE plot_id = $1 AND ($2 IS NULL OR job_id = $2) ORDER BY created_at DESC, job_id DESC LIMIT 1")
-            .bind(plot_id)
-            .bind(job_id)
-            .fetch_optional(p)
-            .await?;
-        let Some(row) = row else { return Ok(None) };
-        let summary: PlotSummary = serde_json::from_str(row.get::<&str, _>("summary_json"))?;
-        Ok(Some((RunRow::from_row(&row)?, summary)))
-        })
+        self.latest_run(plot_id, job_id, None).await
     }
 
     /// The latest run of one campaign of the plot.
@@ -96,9 +87,20 @@ impl Store {
         plot_id: &str,
         campaign: &str,
     ) -> Result<Option<(RunRow, PlotSummary)>> {
+        self.latest_run(plot_id, None, Some(campaign)).await
+    }
+
+    /// The plot's latest run, of `job_id` and of `campaign` when given.
+    async fn latest_run(
+        &self,
+        plot_id: &str,
+        job_id: Option<&str>,
+        campaign: Option<&str>,
+    ) -> Result<Option<(RunRow, PlotSummary)>> {
         on!(self, p => {
-        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign, summary_json FROM runs WHERE plot_id = $1 AND campaign = $2 ORDER BY created_at DESC, job_id DESC LIMIT 1")
+        let row = sqlx::query("SELECT job_id, plot_id, version, params_sha256, trees, status, reason, carbon_mg_ha, created_at, campaign, summary_json FROM runs WHERE plot_id = $1 AND ($2 IS NULL OR job_id = $2) AND ($3 IS NULL OR campaign = $3) ORDER BY created_at DESC, job_id DESC LIMIT 1")
             .bind(plot_id)
+            .bind(job_id)
             .bind(campaign)
             .fetch_optional(p)
             .await?;
