@@ -145,18 +145,15 @@ fn same_answer(whole: &Output, tiled: &Output, size: f64) {
 
 /// The same comparison on real clouds of `../shared/data`, read from their files whole and
 /// tile by tile: the TreeLS pine plot (10 × 10 m) at 6 m tiles, and the sparse TLS clip of
-/// the spanner data (24 × 29 m, 400 k points, terrain seen on a fifth of the plot) at 12 m
-/// tiles, where the terrain under a stem moved by 0.9 m (and its DBH by 1.9 cm) while one
-/// cloth fell over each tile's whole cloud. The clip's DTM is now the same at 8 and 10 m
-/// tiles too, but there a tile still finds a stem the whole plot does not (stem detection,
-/// not the terrain): those sizes are not asserted yet.
+/// the spanner data (24 × 29 m, 400 k points, 4 ground points per m² under dense shrubs) at
+/// 8 m tiles (nine tiles, each reading most of the plot): there a tile found a stem the
+/// whole plot does not, on its buffer's terrain 8.7 m too high, and a tile's terrain QC
+/// failed near its window's side. Its ground and its eight trees are the same whole and
+/// tiled, and the terrain QC passes on every core.
 #[test]
 fn real_plots_give_the_same_answer_whole_and_in_tiles() {
     let Some(d) = common::data() else { return };
-    for (file, size) in [
-        ("treels/pine_plot.laz", 6.0),
-        ("spanner/TLS_Clip.laz", 12.0),
-    ] {
+    for (file, size) in [("treels/pine_plot.laz", 6.0), ("spanner/TLS_Clip.laz", 8.0)] {
         let scan = d.join(file);
         let whole = run(&scan, "{}");
         let tiled = run(&scan, &format!(r#"{{"tiles":{{"size_m":{size}}}}}"#));
@@ -178,6 +175,9 @@ fn real_plots_give_the_same_answer_whole_and_in_tiles() {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
         assert!(dtm <= 1e-3, "{file}: DTM differs by {dtm} m");
+        let (a, b) = (&whole.summary.dtm, &tiled.summary.dtm);
+        assert!(a.pass && b.pass, "{file}: DTM QC {a:?} / {b:?}");
+        assert_eq!(a.ground_points, b.ground_points, "{file}: ground points");
         same_answer(&whole, &tiled, size);
     }
 }

@@ -310,6 +310,10 @@ pub(crate) fn analyse(
     let (trees, curves, qsm) =
         output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
     let sections = output::cross_sections(&mut stems);
+    let qc = match core {
+        Some(t) => ground::qc_within(&cloud, &g, &gm, &p.ground.qc, |q| t.holds(q[0], q[1])),
+        None => gm.qc,
+    };
     let hull = match core {
         // Kept by the core, as points and cells are: ground points near the window's side,
         // where the tile's terrain is not the plot's, must not stretch the plot's hull.
@@ -332,7 +336,7 @@ pub(crate) fn analyse(
         dsm: g.dsm,
         chm: g.chm,
         noise,
-        qc: gm.qc,
+        qc,
         hull,
         band_points,
         crashed: dm.crashed,

@@ -59,6 +59,14 @@ pub struct NoiseParams {
     /// Neighbour floors the surface needs to be a quadratic rather than a plane (count): six
     /// coefficients, and trimming to come.
     pub low_quadratic_min: usize,
+    /// A sparse ground's floor: the lowest point with this many (count, itself included)
+    /// within `low_threshold_m` above it. Ground seen at grazing range or thinned holds a few
+    /// points per column under thousands of shrub and stem points, too few for the floor band.
+    pub low_sparse_rank: usize,
+    /// A column whose floor band is on shrubs takes the surface of its window's sparse floors
+    /// where this share of them lie on it (fraction), its own among them and one a column
+    /// whose reference passes through its sparse floor (the ground, grown column by column).
+    pub low_sparse_agree: f64,
 }
 
 impl Default for NoiseParams {
@@ -77,6 +85,8 @@ impl Default for NoiseParams {
             low_surface_band_m: 0.25,
             low_ravine_bed_share: 0.1,
             low_quadratic_min: 12,
+            low_sparse_rank: 3,
+            low_sparse_agree: 0.6,
         }
     }
 }
@@ -118,6 +128,8 @@ impl NoiseParams {
             1.0,
         );
         c.count("noise.low_quadratic_min", self.low_quadratic_min, 6, 1000);
+        c.count("noise.low_sparse_rank", self.low_sparse_rank, 1, 1000);
+        c.range("noise.low_sparse_agree", self.low_sparse_agree, 0.0, 1.0);
     }
 }
 
@@ -134,6 +146,8 @@ pub struct NoiseMetrics {
     pub low_cell_used_m: f32,
     /// Columns whose floor was a noise cluster and took its neighbours' level.
     pub raised_floors: usize,
+    /// Columns whose reference is a sparse ground under a dense floor band (shrubs, stems).
+    pub sparse_floors: usize,
 }
 
 /// Splits off the noise: the kept cloud, and the removed points classified 7 (low) or 18
@@ -157,9 +171,10 @@ pub fn split(
         }
     }
     if p.low {
-        let (low, cell, raised) = low_points(&cloud, &label, p, density);
+        let (low, cell, raised, sparse) = low_points(&cloud, &label, p, density);
         m.low_cell_used_m = cell;
         m.raised_floors = raised;
+        m.sparse_floors = sparse;
         for (l, is_low) in label.iter_mut().zip(low) {
             if is_low && *l == class::NEVER {
                 *l = class::LOW_NOISE;
@@ -187,34 +202,46 @@ pub fn split(
 /// below it with more of its points at the neighbours' level (a noise cluster), leaves the
 /// surface as the ground's reference; a floor well below with its points at its own level (a
 /// pit) is its own reference. Points more than `low_threshold_m` plus twice the neighbours'
-/// scatter about their surface below the reference are low. Returns the mask, the column edge and the columns
-/// taken for noise clusters.
+/// scatter about their surface below the reference are low. A column whose sparse floor (a
+/// few points) lies under that reference, on one surface with most of its window's sparse
+/// floors, takes that surface instead: sparse ground under dense shrubs. Returns the mask,
+/// the column edge, the columns taken for noise clusters and those on a sparse ground.
 fn low_points(
     cloud: &Cloud,
     label: &[u8],
     p: &NoiseParams,
     density: Option<f64>,
-) -> (Vec<bool>, f32, usize) {
+) -> (Vec<bool>, f32, usize, usize) {
     let Some((lo, hi)) = cloud.bounds() else {
-        return (Vec::new(), 0.0, 0);
+        return (Vec::new(), 0.0, 0, 0);
     };
     let area = ((hi[0] - lo[0]) as f64 * (hi[1] - lo[1]) as f64).max(1.0);
     let density = density.unwrap_or(cloud.len() as f64 / area);
     let cell = p.low_cell_m.max(2.0 / density.sqrt()) as f32;
     let grid = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
     let columns = columns(cloud, label, &grid);
+    let band = |col: &Vec<u32>| {
+        ((p.low_floor_share * col.len() as f64).ceil() as usize)
+            .clamp(p.low_floor_rank, p.low_floor_band_max)
+    };
     let floors: Vec<Option<[f32; 3]>> = columns
         .par_iter()
-        .map(|col| floor_of(cloud, col, p))
+        .map(|col| floor_of(cloud, col, band(col), p))
+        .collect();
+    let sparse: Vec<Option<[f32; 3]>> = columns
+        .par_iter()
+        .map(|col| floor_of(cloud, col, p.low_sparse_rank.min(band(col)), p))
         .collect();
     let nx = grid.nx;
-    // Per column: the reference surface, its tolerance, and whether it replaced the column's
-    // own floor (a noise cluster).
-    let refs: Vec<Option<(Surface, f64, bool)>> = (0..nx * grid.ny)
+    // Per column: the reference surface, its tolerance, and what replaced the column's own
+    // floor.
+    let mut refs: Vec<Option<(Surface, f64, Source)>> = (0..nx * grid.ny)
         .into_par_iter()
         .map(|c| reference(cloud, &columns, &floors, (nx, grid.ny), c, p))
         .collect();
-    let raised = refs.iter().flatten().filter(|r| r.2).count();
+    spread_sparse_ground(&mut refs, (&floors, &sparse), (nx, grid.ny), p);
+    let count = |s: Source| refs.iter().flatten().filter(|r| r.2 == s).count();
+    let (raised, on_sparse) = (count(Source::Neighbours), count(Source::Sparse));
     let low = cloud
         .xyz
         .par_iter()
@@ -224,19 +251,99 @@ fn low_points(
                 .is_some_and(|(s, tol, _)| (q[2] as f64) < s.z(q[0] as f64, q[1] as f64) - tol)
         })
         .collect();
-    (low, cell, raised)
+    (low, cell, raised, on_sparse)
+}
+
+/// A column's floor (lowest point of its band), `None` for an empty column.
+type Floor = Option<[f32; 3]>;
+
+/// The plane of a window's sparse floors: the plane, its tolerance and the columns on it.
+type SparsePlane = (Surface, f64, Vec<usize>);
+
+/// What a column's reference surface is.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Source {
+    /// Its neighbours' surface, through its own floor.
+    Own,
+    /// Its own floor, which its neighbours do not confirm: a pit, a ravine, a lone column.
+    Alone,
+    /// Its neighbours' surface, the floor a noise cluster under it.
+    Neighbours,
+    /// The surface of its window's sparse floors, under a dense band of shrubs or stems.
+    Sparse,
+}
+
+/// A sparse ground under dense shrubs or stems, grown from the ground the floors found. A
+/// column is *on the ground* where its floor and its sparse floor are one point and its
+/// neighbours' surface passes through it; a column whose sparse floor lies under its
+/// reference takes the surface of its window's sparse floors when that surface holds
+/// `low_sparse_agree` of them, its own and a column on the ground among them; repeated until
+/// no column joins. A noise layer (however flat its bottom) does not join: the floors found
+/// the ground above it, never at its level.
+fn spread_sparse_ground(
+    refs: &mut [Option<(Surface, f64, Source)>],
+    (floors, sparse): (&[Floor], &[Floor]),
+    dims: (usize, usize),
+    p: &NoiseParams,
+) {
+    let mut ground: Vec<bool> = (0..refs.len())
+        .map(|c| {
+            matches!(refs[c], Some((_, _, Source::Own)))
+                && floors[c].is_some()
+                && floors[c] == sparse[c]
+        })
+        .collect();
+    let under = |c: usize| match (&refs[c], sparse[c]) {
+        (Some((s, tol, _)), Some(f)) => (f[2] as f64) < s.z(f[0] as f64, f[1] as f64) - tol,
+        _ => false,
+    };
+    let candidates: Vec<(usize, SparsePlane)> = (0..refs.len())
+        .into_par_iter()
+        .filter(|&c| under(c))
+        .filter_map(|c| sparse_surface(sparse, dims, c, p).map(|s| (c, s)))
+        .collect();
+    let mut joined = true;
+    while joined {
+        joined = false;
+        for (c, (surf, tol, kept)) in &candidates {
+            if !ground[*c] && kept.iter().any(|k| ground[*k]) {
+                ground[*c] = true;
+                refs[*c] = Some((*surf, *tol, Source::Sparse));
+                joined = true;
+            }
+        }
+    }
+}
+
+/// The plane of the sparse floors around column `c` when it holds `low_sparse_agree` of
+/// them and `c`'s own: the plane, its tolerance and the columns on it.
+fn sparse_surface(
+    sparse: &[Option<[f32; 3]>],
+    dims: (usize, usize),
+    c: usize,
+    p: &NoiseParams,
+) -> Option<SparsePlane> {
+    let t = p.low_threshold_m;
+    let f = sparse[c]?;
+    let (near, _, ids) = neighbours(sparse, dims, c, p.low_window_cells as i64);
+    let at = [f[0] as f64, f[1] as f64];
+    // A plane: a quadratic bends over the window's rim enough to join a noise layer's bottom
+    // to the ground beside it.
+    let (surf, rms, kept) = robust_surface(&near, at, t, usize::MAX)?;
+    let tol = t + 2.0 * rms;
+    let agree = kept.len() as f64 >= p.low_sparse_agree * near.len() as f64 && kept.len() >= 3;
+    (agree && (f[2] as f64 - surf.z(at[0], at[1])).abs() <= tol)
+        .then(|| (surf, tol, kept.iter().map(|k| ids[*k]).collect()))
 }
 
 /// A column's floor: the lowest point with `m - 1` more within `low_threshold_m` above it: a
 /// surface sampled densely enough to be one (ground, or a noise cluster the surface test sees),
 /// not stray points spread through the depth below the ground. `None` for an empty column.
-fn floor_of(cloud: &Cloud, col: &[u32], p: &NoiseParams) -> Option<[f32; 3]> {
+fn floor_of(cloud: &Cloud, col: &[u32], m: usize, p: &NoiseParams) -> Option<[f32; 3]> {
     if col.is_empty() {
         return None;
     }
-    let m = ((p.low_floor_share * col.len() as f64).ceil() as usize)
-        .clamp(p.low_floor_rank, p.low_floor_band_max)
-        .min(col.len());
+    let m = m.clamp(1, col.len());
     let mut idx: Vec<u32> = col.to_vec();
     let z = |i: &u32| cloud.xyz[*i as usize][2];
     let band = p.low_threshold_m as f32;
@@ -268,24 +375,24 @@ fn reference(
     (nx, ny): (usize, usize),
     c: usize,
     p: &NoiseParams,
-) -> Option<(Surface, f64, bool)> {
+) -> Option<(Surface, f64, Source)> {
     let t = p.low_threshold_m;
     let f = floors[c]?;
-    let (near, rim) = neighbours(floors, (nx, ny), c, p.low_window_cells as i64);
+    let (near, rim, _) = neighbours(floors, (nx, ny), c, p.low_window_cells as i64);
     let own = Surface::flat(f[2] as f64);
     // Terrain bends within a window: the surface keeps floors within a wider band.
-    let Some((surf, rms)) = robust_surface(
+    let Some((surf, rms, _)) = robust_surface(
         &near,
         [f[0] as f64, f[1] as f64],
         p.low_surface_band_m.max(t),
         p.low_quadratic_min,
     ) else {
-        return Some((own, t, false));
+        return Some((own, t, Source::Alone));
     };
     let tol = t + 2.0 * rms;
     let pred = surf.z(f[0] as f64, f[1] as f64);
     if (f[2] as f64) >= pred - tol {
-        return Some((surf, tol, false));
+        return Some((surf, tol, Source::Own));
     }
     // Well below the surface but as low as the window's rim on two opposite sides: a
     // ravine or a ditch running through keeps its own floor (a noise cluster is
@@ -296,44 +403,46 @@ fn reference(
     // A ditch's bed is a share of its column; a noise cluster is a few dozen points
     // under a dense ground.
     if opposite && as_low >= 4 && at_own as f64 >= p.low_ravine_bed_share * at_theirs as f64 {
-        return Some((own, t, false));
+        return Some((own, t, Source::Alone));
     }
     // A floor well below its neighbours: noise if more of the column sits at their level.
     if at_theirs >= at_own.max(1) {
-        Some((surf, tol, true))
+        Some((surf, tol, Source::Neighbours))
     } else {
-        Some((own, t, false))
+        Some((own, t, Source::Alone))
     }
 }
 
 /// A neighbouring column's floor on the window's rim: its cell offset and height.
 type RimFloor = (i64, i64, f64);
 
-/// The floors of the columns within `w` cells of column `c` (not itself), and those on the
-/// window's rim.
+/// The floors of the columns within `w` cells of column `c` (not itself), those on the
+/// window's rim, and the columns of the first.
 fn neighbours(
     floors: &[Option<[f32; 3]>],
     (nx, ny): (usize, usize),
     c: usize,
     w: i64,
-) -> (Vec<[f64; 3]>, Vec<RimFloor>) {
+) -> (Vec<[f64; 3]>, Vec<RimFloor>, Vec<usize>) {
     let (i, j) = ((c % nx) as i64, (c / nx) as i64);
-    let (mut near, mut rim) = (Vec::new(), Vec::new());
+    let (mut near, mut rim, mut ids) = (Vec::new(), Vec::new(), Vec::new());
     for dj in -w..=w {
         for di in -w..=w {
             let (a, b) = (i + di, j + dj);
             if (di, dj) != (0, 0) && a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
-                let Some(q) = floors[b as usize * nx + a as usize] else {
+                let k = b as usize * nx + a as usize;
+                let Some(q) = floors[k] else {
                     continue;
                 };
                 near.push([q[0] as f64, q[1] as f64, q[2] as f64]);
+                ids.push(k);
                 if di.abs() == w || dj.abs() == w {
                     rim.push((di, dj, q[2] as f64));
                 }
             }
         }
     }
-    (near, rim)
+    (near, rim, ids)
 }
 
 /// Whether rim floors at or below `z` lie on two opposite sides of the window (their
@@ -434,14 +543,16 @@ impl Surface {
 /// The surface most of `pts` agree on: fitted about `at`, then refitted without its worst
 /// point while that point is off by more than `t` (a neighbour column without a ground return
 /// has a branch for its floor, a pit or a noise cluster has one far below), and the RMS of the
-/// kept points about it; `None` with fewer than 3. A quadratic from `quadratic_min` points.
+/// kept points about it and their indices in `pts`; `None` with fewer than 3. A quadratic
+/// from `quadratic_min` points.
 fn robust_surface(
     pts: &[[f64; 3]],
     at: [f64; 2],
     t: f64,
     quadratic_min: usize,
-) -> Option<(Surface, f64)> {
+) -> Option<(Surface, f64, Vec<usize>)> {
     let mut kept: Vec<[f64; 3]> = pts.to_vec();
+    let mut which: Vec<usize> = (0..pts.len()).collect();
     let mut surf = Surface::fit(&kept, at, quadratic_min)?;
     while kept.len() > 3 {
         let (worst, r) = kept
@@ -453,6 +564,7 @@ fn robust_surface(
             break;
         }
         kept.swap_remove(worst);
+        which.swap_remove(worst);
         surf = Surface::fit(&kept, at, quadratic_min)?;
     }
     let rms = (kept
@@ -461,12 +573,64 @@ fn robust_surface(
         .sum::<f64>()
         / kept.len() as f64)
         .sqrt();
-    Some((surf, rms))
+    Some((surf, rms, which))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A 24 × 24 m slope sampled with 4 points per m² (grazing range, a thinned ground),
+    /// under shrub thickets of thousands of points from 0.3 to 2.5 m, and open ground between
+    /// them: the ground under the thickets stays (the floor band lies on the shrubs there),
+    /// and a layer of low noise 0.2 to 2 m under the dense open ground goes.
+    #[test]
+    fn a_sparse_ground_under_shrubs_stays() {
+        let z = |x: f64, y: f64| 0.2 * x - 0.05 * y;
+        let thicket = |x: f64, y: f64| (x % 8.0) > 2.0 && (x % 8.0) < 6.5 && (y % 8.0) > 1.5;
+        let mut pts = Vec::new();
+        for i in 0..48 {
+            for j in 0..48 {
+                let (x, y) = (i as f64 * 0.5 + 0.13, j as f64 * 0.5 + 0.29);
+                pts.push([x, y, z(x, y)]);
+            }
+        }
+        let n_ground = pts.len();
+        for k in 0..200_000u64 {
+            let (x, y) = (
+                (k * 7919 % 2400) as f64 / 100.0,
+                (k * 104_729 % 2399) as f64 / 100.0,
+            );
+            if thicket(x, y) {
+                pts.push([x, y, z(x, y) + 0.3 + (k % 23) as f64 * 0.1]);
+            }
+        }
+        let cloud = Cloud::from_world(&pts, 0);
+        let p = NoiseParams {
+            air: false,
+            ..Default::default()
+        };
+        let (kept, _, m) = split(cloud.clone(), &p, 0.05, None);
+        let ground = (0..kept.len())
+            .map(|i| kept.world(i))
+            .filter(|w| (w[2] - z(w[0], w[1])).abs() < 1e-3)
+            .count();
+        assert!(
+            ground + 10 >= n_ground,
+            "{ground} of {n_ground} kept: {m:?}"
+        );
+        assert!(m.sparse_floors > 100, "{m:?}");
+        // Without the sparse floors, the thickets' ground was low noise.
+        let old = NoiseParams {
+            low_sparse_rank: 1000,
+            ..p.clone()
+        };
+        let (kept, _, _) = split(cloud, &old, 0.05, None);
+        assert!(
+            kept.len() + 300 < pts.len(),
+            "the test's thickets hide no ground"
+        );
+    }
 
     /// A 20 × 20 m sloped plane sampled at 5 cm, with stray points and a cluster below it.
     #[test]

@@ -106,6 +106,10 @@ pub struct CsfParams {
     /// cells are far from the free edge of its cloth. `block_m` + this must stay well inside
     /// `tiles.buffer_m`, so a tile holds every block it keeps whole.
     pub block_margin_m: f64,
+    /// A cell's lowest point and those of its neighbours lie on one plane within this (m)
+    /// for the cloth to stop at it rather than at the `target_share` point [default: 0.08]:
+    /// a ground's roughness, well under the depth of a low point the noise filter leaves.
+    pub support_m: f64,
 }
 
 impl Default for CsfParams {
@@ -119,6 +123,7 @@ impl Default for CsfParams {
             target_share: 0.02,
             block_m: 6.0,
             block_margin_m: 2.0,
+            support_m: 0.08,
         }
     }
 }
@@ -132,6 +137,7 @@ impl CsfParams {
             10.0,
         );
         c.count("ground.filter.rigidness", self.rigidness as usize, 1, 3);
+        c.range("ground.filter.support_m", self.support_m, 0.0, 5.0);
         c.range("ground.filter.time_step", self.time_step, 0.01, 2.0);
         c.count(
             "ground.filter.iterations",
@@ -408,6 +414,26 @@ fn classify(
     is_ground
 }
 
+/// The terrain QC `m.qc` measured again on the points `inside` keeps: a tile's core, whose
+/// terrain is the plot's (near the side of the tile's window, the terrain is another tile's
+/// business and may differ).
+pub(crate) fn qc_within(
+    cloud: &Cloud,
+    g: &Ground,
+    m: &GroundMetrics,
+    p: &DtmQcParams,
+    inside: impl Fn(&[f32; 3]) -> bool,
+) -> DtmQc {
+    let keep: Vec<bool> = cloud.xyz.iter().map(inside).collect();
+    let ground: Vec<bool> = (g.is_ground.iter().zip(&keep))
+        .filter(|(_, k)| **k)
+        .map(|(g, _)| *g)
+        .collect();
+    let mut m = m.clone();
+    assess(&cloud.select(&keep), &ground, &g.dtm, p, &mut m);
+    m.qc
+}
+
 /// The terrain QC into `metrics.qc`, with the source, method and input comparison the
 /// classification recorded.
 fn assess(
@@ -544,6 +570,68 @@ fn low_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32, share: f64) ->
     r
 }
 
+/// Where a cell's lowest point lies more than `t` under its `target_share` point and on one
+/// plane (within `support`) with the lowest points of six of its eight neighbours (three in
+/// four at the plot's edge, at least four), the cloth stops at it: that is a ground sampled
+/// with a point or two per cell under a dense shrub or stem (grazing range, a thinned
+/// ground), which the share would put on the shrub. A stray low point the noise filter left
+/// is alone at its depth and keeps the share.
+fn lower_to_supported(floor: &mut Raster, lowest: &Raster, t: f32, support: f32) {
+    let (nx, ny) = (floor.nx as i64, floor.ny as i64);
+    let at = |i: i64, j: i64| {
+        (i >= 0 && j >= 0 && i < nx && j < ny)
+            .then(|| lowest.get(i as usize, j as usize))
+            .filter(|v| v.is_finite())
+    };
+    let lowered: Vec<(usize, usize, f32)> = (0..ny)
+        .into_par_iter()
+        .flat_map_iter(|j| (0..nx).map(move |i| (i, j)))
+        .filter_map(|(i, j)| {
+            let z = at(i, j)?;
+            if !(z < floor.get(i as usize, j as usize) - t) {
+                return None;
+            }
+            let near: Vec<[f64; 3]> = (-1..=1)
+                .flat_map(|dj| (-1..=1).map(move |di| (di, dj)))
+                .filter(|d| *d != (0, 0))
+                .filter_map(|(di, dj)| at(i + di, j + dj).map(|v| [di as f64, dj as f64, v as f64]))
+                .collect();
+            // Six of eight inside the plot; at its edge, three in four of those there are.
+            let min = (near.len() * 3).div_ceil(4).clamp(4, 6);
+            on_plane_with(&near, z as f64, support as f64, min)
+                .then_some((i as usize, j as usize, z))
+        })
+        .collect();
+    for (i, j, z) in lowered {
+        floor.set(i, j, z);
+    }
+}
+
+/// Whether at least `min` of `near` (cell offsets and heights) lie within `t` of one plane
+/// (the worst dropped one by one) that passes within `t` of height `z` at offset (0, 0).
+fn on_plane_with(near: &[[f64; 3]], z: f64, t: f64, min: usize) -> bool {
+    let mut kept = near.to_vec();
+    while kept.len() >= min {
+        let Some(pl) = crate::geometry::lsq::plane_z(&kept) else {
+            return false;
+        };
+        let off = |p: &[f64; 3]| (p[2] - (pl[0] + pl[1] * p[0] + pl[2] * p[1])).abs();
+        let Some((worst, r)) = kept
+            .iter()
+            .enumerate()
+            .map(|(k, p)| (k, off(p)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+        else {
+            return false;
+        };
+        if r <= t {
+            return (z - pl[0]).abs() <= t;
+        }
+        kept.swap_remove(worst);
+    }
+    false
+}
+
 /// Lowest point per cell (NaN where empty).
 fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
     let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
@@ -561,7 +649,11 @@ fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
 /// cloud. Returns the ground mask and the most iterations a cloth used.
 fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
     let cell = p.cloth_resolution_m as f32;
-    let floor = low_grid(cloud, lo, hi, cell, p.target_share);
+    let mut floor = low_grid(cloud, lo, hi, cell, p.target_share);
+    if p.target_share > 0.0 {
+        let lowest = lowest_grid(cloud, lo, hi, cell);
+        lower_to_supported(&mut floor, &lowest, t, p.support_m as f32);
+    }
     let (cloth, it) = if p.block_m > 0.0 {
         blocked_cloth(&floor, p)
     } else {

@@ -67,8 +67,15 @@ pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part
             }
         }
     }
-    // A tree outside its tile's core that no tile kept: its stem sits on a core's edge.
+    // A tree outside its tile's core that no tile kept: kept when its stem sits on the core's
+    // edge (each of two tiles placing it in the other's core). One deeper in the buffer is
+    // what a tile made of a stem it sees from afar: the tile whose core holds that place saw
+    // it whole and found no tree there, as the whole plot does not.
     for (k, t) in strays {
+        let (x, y) = ((t.x - origin[0]) as f32, (t.y - origin[1]) as f32);
+        if !parts[k].0.near(x, y, same as f32) {
+            continue;
+        }
         let (id, new) = keep(&mut out, &mut placed, t, same);
         ids[k].insert(t.tree_id, id);
         if new {

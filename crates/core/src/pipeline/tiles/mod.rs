@@ -101,6 +101,11 @@ impl Tile {
         x >= self.lo[0] && x < self.hi[0] && y >= self.lo[1] && y < self.hi[1]
     }
 
+    /// Whether `(x, y)` lies within `m` of the core.
+    pub(crate) fn near(&self, x: f32, y: f32, m: f32) -> bool {
+        x >= self.lo[0] - m && x < self.hi[0] + m && y >= self.lo[1] - m && y < self.hi[1] + m
+    }
+
     /// The core and its buffer in the frame of `origin`: the points this tile processes.
     pub(crate) fn window(&self, origin: [f64; 3], buffer: f32) -> Window {
         Window {
