@@ -1,6 +1,7 @@
 //! Change between campaigns through the CLI: a generated plot grown over five years
 //! (`synth::regrowth`), each campaign through `process` (with its classified cloud, what ICP
-//! reads), then `change` with and without monuments, and the bad inputs.
+//! reads), then `change` with and without monuments, and the bad inputs; and the same plot
+//! rescanned from three re-occupied stations, each delivered in its own frame.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -325,4 +326,122 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         assert!(!d.join("bad2").exists());
     }
     eprintln!("took {:.1} s", t0.elapsed().as_secs_f64());
+}
+
+/// The later campaign as field crews deliver it: three stations re-occupied with a few cm and
+/// degrees of setup error, each scan seen from its station (occlusion, range thinning, range
+/// noise) and delivered in the station's own frame, registered within the campaign by
+/// `process` (marker-free, into the first station's frame), then co-registered to the earlier
+/// campaign with the monuments and ICP: the moved monument named, the epochs within 2 mm at
+/// 20 m, every fate right, ΔDBH RMSE ≤ 0.3 cm.
+#[test]
+fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
+    use nalgebra::{Rotation3, Vector3};
+    use tlscarbon::pipeline::register::icp::inverse;
+    let g = regrowth(&spec());
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let from_to = inverse(&g.to_from);
+    // The later scene in the earlier frame, to place the stations where the crew stood.
+    let later: Vec<[f64; 3]> =
+        g.to.iter()
+            .map(|p| g.to_from.apply(&Vector3::from(*p)).into())
+            .collect();
+    let mut scans = Vec::new();
+    for (k, (a, set, yaw)) in [
+        (0.3f64, [0.02, -0.03], 0.0),
+        (2.4, [-0.04, 0.01], 37.0),
+        (4.5, [0.03, 0.04], -112.0),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (x, y) = (6.0 * a.cos() + set[0], 6.0 * a.sin() + set[1]);
+        let z = 0.08 * x + 0.3 * (0.3 * x).sin() * (0.25 * y).cos() + 1.5;
+        let seen = tlscarbon::synth::station_view(&later, [x, y, z], 0.05, 0.002, 40 + k as u64);
+        // Station 1 delivers the campaign's frame; the others their own (turned, shifted).
+        let own = Rotation3::from_euler_angles(0.002, -0.001, (yaw as f64).to_radians());
+        let pts: Vec<[f64; 3]> = seen
+            .iter()
+            .map(|p| {
+                let q = from_to.apply(&Vector3::from(*p));
+                if k == 0 {
+                    q.into()
+                } else {
+                    (own * (q - Vector3::new(x, y, z)) + Vector3::new(0.0, 0.0, 1.5)).into()
+                }
+            })
+            .collect();
+        eprintln!("station {}: {} points", k + 1, pts.len());
+        scans.push(pts);
+    }
+    let centre_b = from_to.apply(&Vector3::new(0.0, 0.0, 0.0));
+    let a = process(d, "y2026", &g.from, [0.0, 0.0]);
+    let b = process_scans(d, "y2031", &scans, [centre_b.x, centre_b.y]);
+    let plot: Value = serde_json::from_slice(&std::fs::read(b.join("plot.json")).unwrap()).unwrap();
+    let within = &plot["registration"];
+    assert_eq!(
+        within["pass"], true,
+        "the campaign's own registration: {within}"
+    );
+    assert_eq!(
+        within["scans"].as_array().map(Vec::len),
+        Some(3),
+        "{within}"
+    );
+    let (ma, mb) = (
+        monuments(d, "a", &g.monuments_from),
+        monuments(d, "b", &g.monuments_to),
+    );
+    let (r, c) = change(&a, &b, &d.join("chg"), &[&ma, &mb]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = c.unwrap();
+    let reg = &c["coregistration"];
+    assert!(String::from_utf8_lossy(&r.stderr).contains(&format!("monument {} moved", g.moved)));
+    let worst = error_at_20m(reg, &g);
+    let (rmse, bias) = check_trees(&c, &g);
+    eprintln!(
+        "re-occupied stations: {} co-registration {worst:.5} m at 20 m (reported {:.5} m), ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm",
+        reg["method"], reg["error_at_radius_m"]
+    );
+    assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
+
+    // Without monuments: marker-free between the epochs too.
+    let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let c = c.unwrap();
+    let reg = &c["coregistration"];
+    assert_eq!(reg["method"], "stems_icp", "{reg}");
+    let worst = error_at_20m(reg, &g);
+    let (rmse, bias) = check_trees(&c, &g);
+    eprintln!(
+        "re-occupied stations, marker-free: co-registration {worst:.5} m at 20 m, ΔDBH RMSE {rmse:.3} cm, bias {bias:+.3} cm"
+    );
+    assert!(worst < 0.002, "co-registration off by {worst} m at 20 m");
+    assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
+}
+
+/// `process` of several scans of one campaign (registered into the first one's frame).
+fn process_scans(dir: &Path, name: &str, scans: &[Vec<[f64; 3]>], centre: [f64; 2]) -> PathBuf {
+    let files: Vec<PathBuf> = scans
+        .iter()
+        .enumerate()
+        .map(|(k, pts)| {
+            let las = dir.join(format!("{name}_s{k}.las"));
+            tlscarbon::io::lasio::write(&las, &Cloud::from_world(pts, 0)).unwrap();
+            las
+        })
+        .collect();
+    let out = dir.join(name);
+    let r = Command::new(BIN)
+        .args(["--quiet", "process", "--tree-clouds", "--plot"])
+        .arg(plot_json(dir, name, centre, "local"))
+        .arg("--out")
+        .arg(&out)
+        .args(&files)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    out
 }
