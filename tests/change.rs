@@ -349,7 +349,7 @@ fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
             .collect();
     let mut scans = Vec::new();
     for (k, (a, set, yaw)) in [
-        (0.3f64, [0.02, -0.03], 0.0),
+        (0.3f64, [0.02, -0.03], 0.0f64),
         (2.4, [-0.04, 0.01], 37.0),
         (4.5, [0.03, 0.04], -112.0),
     ]
@@ -360,7 +360,7 @@ fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
         let z = 0.08 * x + 0.3 * (0.3 * x).sin() * (0.25 * y).cos() + 1.5;
         let seen = tlscarbon::synth::station_view(&later, [x, y, z], 0.05, 0.002, 40 + k as u64);
         // Station 1 delivers the campaign's frame; the others their own (turned, shifted).
-        let own = Rotation3::from_euler_angles(0.002, -0.001, (yaw as f64).to_radians());
+        let own = Rotation3::from_euler_angles(0.002, -0.001, yaw.to_radians());
         let pts: Vec<[f64; 3]> = seen
             .iter()
             .map(|p| {
