@@ -99,6 +99,13 @@ fn change(
     (r, j)
 }
 
+/// `change`, which must succeed: its output and its change.json.
+fn changed(a: &Path, b: &Path, out: &Path, extra: &[&Path]) -> (std::process::Output, Value) {
+    let (r, c) = change(a, b, out, extra);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    (r, c.expect("change.json"))
+}
+
 /// The largest distance between the change's transform and the truth at four points 20 m
 /// from the plot centre (m).
 fn error_at_20m(reg: &Value, g: &Regrowth) -> f64 {
@@ -185,9 +192,7 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     );
 
     // With monuments: the moved one named and left out, the epochs within 2 mm at 20 m.
-    let (r, c) = change(&a, &b, &d.join("chg"), &[&ma, &mb]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c = c.unwrap();
+    let (r, c) = changed(&a, &b, &d.join("chg"), &[&ma, &mb]);
     let reg = &c["coregistration"];
     // Monuments tie the epochs and name the moved one; ICP on the ground and lower stems,
     // started from their fit, agrees with them within their error and refines them: four
@@ -213,9 +218,7 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     // The monuments alone (ICP off): their fit holds to its own reported error.
     let alone = d.join("monuments_only.json");
     std::fs::write(&alone, r#"{"icp": {"enabled": false}}"#).unwrap();
-    let (r, c1) = change(&a, &b, &d.join("chg_monuments"), &[&ma, &mb, &alone]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c1 = c1.unwrap();
+    let (_, c1) = changed(&a, &b, &d.join("chg_monuments"), &[&ma, &mb, &alone]);
     let reg1 = &c1["coregistration"];
     assert_eq!(reg1["method"], "monuments", "{reg1}");
     assert_eq!(reg1["moved"], serde_json::json!([g.moved]), "{reg1}");
@@ -255,9 +258,7 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
 
     // Without monuments: marker-free, the stems' constellation refined by ICP on the ground
     // and lower stems; within 2 mm at 20 m, the same fates and ΔDBH bound.
-    let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c = c.unwrap();
+    let (_, c) = changed(&a, &b, &d.join("chg2"), &[]);
     let reg = &c["coregistration"];
     assert_eq!(reg["method"], "stems_icp", "{reg}");
     assert_eq!(c["ok"], true, "{reg}");
@@ -278,9 +279,7 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
     // and leaves the stems' transform (method `stems`), which still matches every tree.
     let strict = d.join("strict.json");
     std::fs::write(&strict, r#"{"icp": {"min_pairs": 1000000}}"#).unwrap();
-    let (r, c) = change(&a, &b, &d.join("chg3"), &[&strict]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c = c.unwrap();
+    let (r, c) = changed(&a, &b, &d.join("chg3"), &[&strict]);
     let reg = &c["coregistration"];
     assert_eq!(reg["method"], "stems", "{reg}");
     assert_eq!(reg["icp"]["pass"], false, "{reg}");
@@ -393,9 +392,7 @@ fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
         monuments(d, "a", &g.monuments_from),
         monuments(d, "b", &g.monuments_to),
     );
-    let (r, c) = change(&a, &b, &d.join("chg"), &[&ma, &mb]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c = c.unwrap();
+    let (r, c) = changed(&a, &b, &d.join("chg"), &[&ma, &mb]);
     let reg = &c["coregistration"];
     assert!(String::from_utf8_lossy(&r.stderr).contains(&format!("monument {} moved", g.moved)));
     let worst = error_at_20m(reg, &g);
@@ -408,9 +405,7 @@ fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
 
     // Without monuments: marker-free between the epochs too.
-    let (r, c) = change(&a, &b, &d.join("chg2"), &[]);
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let c = c.unwrap();
+    let (_, c) = changed(&a, &b, &d.join("chg2"), &[]);
     let reg = &c["coregistration"];
     assert_eq!(reg["method"], "stems_icp", "{reg}");
     let worst = error_at_20m(reg, &g);
