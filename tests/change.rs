@@ -34,19 +34,7 @@ fn plot_json(dir: &Path, name: &str, centre: [f64; 2], crs: &str) -> PathBuf {
 }
 
 fn process(dir: &Path, name: &str, points: &[[f64; 3]], centre: [f64; 2]) -> PathBuf {
-    let las = dir.join(format!("{name}.las"));
-    tlscarbon::io::lasio::write(&las, &Cloud::from_world(points, 0)).unwrap();
-    let out = dir.join(name);
-    let r = Command::new(BIN)
-        .args(["--quiet", "process", "--tree-clouds", "--plot"])
-        .arg(plot_json(dir, name, centre, "local"))
-        .arg("--out")
-        .arg(&out)
-        .arg(&las)
-        .output()
-        .unwrap();
-    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    out
+    process_scans(dir, name, &[points.to_vec()], centre)
 }
 
 fn monuments(dir: &Path, name: &str, m: &[(String, [f64; 3])]) -> PathBuf {
