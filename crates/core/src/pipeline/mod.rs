@@ -259,7 +259,7 @@ pub(crate) fn analyse(
         noise,
     } = cleaned;
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
-    let (g, gm) = run.run::<GroundStage>(&cloud, (&p.ground, survey), cloud.len())?;
+    let (mut g, gm) = run.run::<GroundStage>(&cloud, (&p.ground, survey), cloud.len())?;
     let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
     let input = (&cloud, &g.hag[..], &index, &strict);
     let (cands, sm) = run.run::<StemsStage>(input, (&p.stems, survey), cloud.len())?;
@@ -283,25 +283,7 @@ pub(crate) fn analyse(
         output::classified(&cloud, &g.hag, &members, &models.wood, ground)
     });
     let tree_points = if p.segment.export_points {
-        members
-            .iter()
-            .enumerate()
-            .map(|(k, ids)| {
-                // A tree's points are high vegetation (ASPRS 5), whatever the input said.
-                let mut c = cloud.subset(ids);
-                c.class.fill(crate::cloud::class::HIGH_VEGETATION);
-                let wood = models
-                    .wood
-                    .get_mut(k)
-                    .map(std::mem::take)
-                    .unwrap_or_default();
-                output::TreePoints {
-                    tree_id: k as u32 + 1,
-                    cloud: c,
-                    wood,
-                }
-            })
-            .collect()
+        tree_points(&cloud, &members, &mut models.wood)
     } else {
         Vec::new()
     };
@@ -310,21 +292,7 @@ pub(crate) fn analyse(
     let (trees, curves, qsm) =
         output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
     let sections = output::cross_sections(&mut stems);
-    let qc = match core {
-        Some(t) => ground::qc_within(&cloud, &g, &gm, &p.ground.qc, |q| t.holds(q[0], q[1])),
-        None => gm.qc,
-    };
-    let hull = match core {
-        // Kept by the core, as points and cells are: ground points near the window's side,
-        // where the tile's terrain is not the plot's, must not stretch the plot's hull.
-        Some(t) => {
-            let inside: Vec<bool> = (cloud.xyz.iter().zip(&g.is_ground))
-                .map(|(q, &ground)| ground && t.holds(q[0], q[1]))
-                .collect();
-            ground::ground_hull(&cloud, &inside)
-        }
-        None => g.ground_hull,
-    };
+    let (qc, hull) = kept_by_core(&cloud, &mut g, gm, &p.ground.qc, core);
     Ok(tiles::Part {
         trees,
         curves,
@@ -343,6 +311,49 @@ pub(crate) fn analyse(
         survey: survey.clone(),
         reach,
     })
+}
+
+/// The terrain QC and the ground hull a part reports: a tile's measured on its core and kept
+/// by it, as its points and cells are (near the window's side the tile's terrain is not the
+/// plot's, and must neither fail its QC nor stretch the plot's hull); a whole plot's as the
+/// ground stage gave them.
+fn kept_by_core(
+    cloud: &Cloud,
+    g: &mut ground::Ground,
+    gm: ground::GroundMetrics,
+    p: &ground::DtmQcParams,
+    core: Option<&tiles::Tile>,
+) -> (ground::DtmQc, Vec<(f64, f64)>) {
+    let Some(t) = core else {
+        return (gm.qc, std::mem::take(&mut g.ground_hull));
+    };
+    let qc = ground::qc_within(cloud, g, &gm, p, |q| t.holds(q[0], q[1]));
+    let inside: Vec<bool> = (cloud.xyz.iter().zip(&g.is_ground))
+        .map(|(q, &ground)| ground && t.holds(q[0], q[1]))
+        .collect();
+    (qc, ground::ground_hull(cloud, &inside))
+}
+
+/// Each tree's points (`members`), classed high vegetation (ASPRS 5) whatever the input
+/// said, with its wood mask (taken from `wood`).
+fn tree_points(
+    cloud: &Cloud,
+    members: &[Vec<u32>],
+    wood: &mut [Vec<bool>],
+) -> Vec<output::TreePoints> {
+    members
+        .iter()
+        .enumerate()
+        .map(|(k, ids)| {
+            let mut c = cloud.subset(ids);
+            c.class.fill(crate::cloud::class::HIGH_VEGETATION);
+            output::TreePoints {
+                tree_id: k as u32 + 1,
+                cloud: c,
+                wood: wood.get_mut(k).map(std::mem::take).unwrap_or_default(),
+            }
+        })
+        .collect()
 }
 
 /// The plan box of the points `ids` of `cloud` (min x, min y, max x, max y).
