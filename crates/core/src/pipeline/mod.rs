@@ -327,9 +327,10 @@ fn kept_by_core(
     let Some(t) = core else {
         return (gm.qc, std::mem::take(&mut g.ground_hull));
     };
-    let qc = ground::qc_within(cloud, g, &gm, p, |q| t.holds(q[0], q[1]));
-    let inside: Vec<bool> = (cloud.xyz.iter().zip(&g.is_ground))
-        .map(|(q, &ground)| ground && t.holds(q[0], q[1]))
+    let keep: Vec<bool> = cloud.xyz.iter().map(|q| t.holds(q[0], q[1])).collect();
+    let qc = ground::qc_within(cloud, g, &gm, p, &keep);
+    let inside: Vec<bool> = (keep.iter().zip(&g.is_ground))
+        .map(|(k, g)| *k && *g)
         .collect();
     (qc, ground::ground_hull(cloud, &inside))
 }

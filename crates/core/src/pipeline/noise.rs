@@ -224,14 +224,14 @@ fn low_points(
         ((p.low_floor_share * col.len() as f64).ceil() as usize)
             .clamp(p.low_floor_rank, p.low_floor_band_max)
     };
-    let floors: Vec<Option<[f32; 3]>> = columns
+    let (floors, sparse): (Vec<Floor>, Vec<Floor>) = columns
         .par_iter()
-        .map(|col| floor_of(cloud, col, band(col), p))
-        .collect();
-    let sparse: Vec<Option<[f32; 3]>> = columns
-        .par_iter()
-        .map(|col| floor_of(cloud, col, p.low_sparse_rank.min(band(col)), p))
-        .collect();
+        .map(|col| {
+            let m = band(col);
+            let [dense, sparse] = floors_of(cloud, col, [m, p.low_sparse_rank.min(m)], p);
+            (dense, sparse)
+        })
+        .unzip();
     let nx = grid.nx;
     // Per column: the reference surface, its tolerance, and what replaced the column's own
     // floor.
@@ -318,7 +318,7 @@ fn spread_sparse_ground(
 /// The plane of the sparse floors around column `c` when it holds `low_sparse_agree` of
 /// them and `c`'s own: the plane, its tolerance and the columns on it.
 fn sparse_surface(
-    sparse: &[Option<[f32; 3]>],
+    sparse: &[Floor],
     dims: (usize, usize),
     c: usize,
     p: &NoiseParams,
@@ -336,34 +336,38 @@ fn sparse_surface(
         .then(|| (surf, tol, kept.iter().map(|k| ids[*k]).collect()))
 }
 
-/// A column's floor: the lowest point with `m - 1` more within `low_threshold_m` above it: a
-/// surface sampled densely enough to be one (ground, or a noise cluster the surface test sees),
-/// not stray points spread through the depth below the ground. `None` for an empty column.
-fn floor_of(cloud: &Cloud, col: &[u32], m: usize, p: &NoiseParams) -> Option<[f32; 3]> {
+/// A column's floors for two band sizes `ms`: each the lowest point with `m - 1` more within
+/// `low_threshold_m` above it: a surface sampled densely enough to be one (ground, or a noise
+/// cluster the surface test sees), not stray points spread through the depth below the
+/// ground. One sort of the column's lowest points serves both. `None` for an empty column.
+fn floors_of(cloud: &Cloud, col: &[u32], ms: [usize; 2], p: &NoiseParams) -> [Floor; 2] {
     if col.is_empty() {
-        return None;
+        return [None, None];
     }
-    let m = m.clamp(1, col.len());
+    let ms = ms.map(|m| m.clamp(1, col.len()));
     let mut idx: Vec<u32> = col.to_vec();
     let z = |i: &u32| cloud.xyz[*i as usize][2];
     let band = p.low_threshold_m as f32;
-    let find = |low: &[u32]| {
+    let find = |low: &[u32], m: usize| {
         (0..=low.len().saturating_sub(m)).find(|&i| z(&low[i + m - 1]) - z(&low[i]) <= band)
     };
-    // The floor lies among the lowest few: sort those first, all only when it does not.
-    let k = (8 * m + idx.len() / 20).min(idx.len());
+    // The floors lie among the lowest few: sort those first, all only when one does not.
+    let k = (8 * ms[0].max(ms[1]) + idx.len() / 20).min(idx.len());
     if k < idx.len() {
         idx.select_nth_unstable_by(k, |a, b| z(a).total_cmp(&z(b)));
     }
     idx[..k].sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
-    let at = match find(&idx[..k]) {
-        Some(at) => at,
-        None => {
-            idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
-            find(&idx).unwrap_or(m - 1)
-        }
-    };
-    Some(cloud.xyz[idx[at] as usize])
+    let mut sorted = k;
+    ms.map(|m| {
+        let at = find(&idx[..k], m).unwrap_or_else(|| {
+            if sorted < idx.len() {
+                idx.sort_unstable_by(|a, b| z(a).total_cmp(&z(b)));
+                sorted = idx.len();
+            }
+            find(&idx, m).unwrap_or(m - 1)
+        });
+        Some(cloud.xyz[idx[at] as usize])
+    })
 }
 
 /// Column `c`'s reference: the surface of its neighbours' floors (with its tolerance, and

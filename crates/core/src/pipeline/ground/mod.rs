@@ -414,7 +414,7 @@ fn classify(
     is_ground
 }
 
-/// The terrain QC `m.qc` measured again on the points `inside` keeps: a tile's core, whose
+/// The terrain QC `m.qc` measured again on the points `keep` marks: a tile's core, whose
 /// terrain is the plot's (near the side of the tile's window, the terrain is another tile's
 /// business and may differ).
 pub(crate) fn qc_within(
@@ -422,15 +422,14 @@ pub(crate) fn qc_within(
     g: &Ground,
     m: &GroundMetrics,
     p: &DtmQcParams,
-    inside: impl Fn(&[f32; 3]) -> bool,
+    keep: &[bool],
 ) -> DtmQc {
-    let keep: Vec<bool> = cloud.xyz.iter().map(inside).collect();
-    let ground: Vec<bool> = (g.is_ground.iter().zip(&keep))
+    let ground: Vec<bool> = (g.is_ground.iter().zip(keep))
         .filter(|(_, k)| **k)
         .map(|(g, _)| *g)
         .collect();
     let mut m = m.clone();
-    assess(&cloud.select(&keep), &ground, &g.dtm, p, &mut m);
+    assess(&cloud.select(keep), &ground, &g.dtm, p, &mut m);
     m.qc
 }
 
@@ -546,10 +545,17 @@ fn low_percentile(cloud: &Cloud, q: f64) -> f32 {
     *v
 }
 
-/// Per cell the point `share` up the cell's height order (the lowest for 0; NaN where empty).
-fn low_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32, share: f64) -> Raster {
+/// Per cell the point `share` up the cell's height order (the lowest for 0; NaN where empty)
+/// and, for a share above 0, each cell's lowest point from the same pass.
+fn low_grid(
+    cloud: &Cloud,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    cell: f32,
+    share: f64,
+) -> (Raster, Option<Raster>) {
     if share <= 0.0 {
-        return lowest_grid(cloud, lo, hi, cell);
+        return (lowest_grid(cloud, lo, hi, cell), None);
     }
     let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
     let mut cols: Vec<Vec<f32>> = vec![Vec::new(); r.data.len()];
@@ -557,17 +563,24 @@ fn low_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32, share: f64) ->
         let (i, j) = r.index(q[0], q[1]);
         cols[j * r.nx + i].push(q[2]);
     }
-    r.data = cols
+    let (at_share, lowest): (Vec<f32>, Vec<f32>) = cols
         .into_par_iter()
         .map(|mut z| {
             if z.is_empty() {
-                return f32::NAN;
+                return (f32::NAN, f32::NAN);
             }
             let k = ((share * z.len() as f64).floor() as usize).min(z.len() - 1);
-            *z.select_nth_unstable_by(k, f32::total_cmp).1
+            let (below, at, _) = z.select_nth_unstable_by(k, f32::total_cmp);
+            let low = below.iter().copied().fold(*at, f32::min);
+            (*at, low)
         })
-        .collect();
-    r
+        .unzip();
+    let lowest = Raster {
+        data: lowest,
+        ..r.clone()
+    };
+    r.data = at_share;
+    (r, Some(lowest))
 }
 
 /// Where a cell's lowest point lies more than `t` under its `target_share` point and on one
@@ -649,9 +662,8 @@ fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
 /// cloud. Returns the ground mask and the most iterations a cloth used.
 fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec<bool>, u32) {
     let cell = p.cloth_resolution_m as f32;
-    let mut floor = low_grid(cloud, lo, hi, cell, p.target_share);
-    if p.target_share > 0.0 {
-        let lowest = lowest_grid(cloud, lo, hi, cell);
+    let (mut floor, lowest) = low_grid(cloud, lo, hi, cell, p.target_share);
+    if let Some(lowest) = lowest {
         lower_to_supported(&mut floor, &lowest, t, p.support_m as f32);
     }
     let (cloth, it) = if p.block_m > 0.0 {

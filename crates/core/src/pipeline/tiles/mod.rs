@@ -98,7 +98,7 @@ pub struct Tile {
 impl Tile {
     /// Whether `(x, y)` lies in the core.
     pub(crate) fn holds(&self, x: f32, y: f32) -> bool {
-        x >= self.lo[0] && x < self.hi[0] && y >= self.lo[1] && y < self.hi[1]
+        self.near(x, y, 0.0)
     }
 
     /// Whether `(x, y)` lies within `m` of the core.
