@@ -668,10 +668,11 @@ pub fn m3c2(points: usize, threads: usize, dir: &Path) -> Result<()> {
 
 /// `change` between two generated campaigns of a plot (`synth::regrowth` scaled to about
 /// `points` points per campaign, five years apart, the later in another frame, no monuments):
-/// each campaign through `app::process` with its classified cloud written (what ICP reads),
-/// then the change use case's stages, reading both runs, the marker-free co-registration
-/// (stems, then ICP on ground and lower stems) and the whole of `change::run`, each with its
-/// time and peak memory; the transform's error at 20 m against the generator's truth.
+/// each campaign through `app::process` as a user runs it (its stable.laz is what ICP and the
+/// terrain's M3C2 read), then the change use case's stages, reading both runs, the
+/// marker-free co-registration (stems, then ICP on ground and lower stems) and the whole of
+/// `change::run` (with the terrain's M3C2), each with its time and peak memory; the
+/// transform's error at 20 m against the generator's truth.
 pub fn change(points: usize, threads: usize, dir: &Path) -> Result<()> {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -728,8 +729,9 @@ pub fn change(points: usize, threads: usize, dir: &Path) -> Result<()> {
     );
     let err = error_at(&co.1, &truth, 20.0);
     let icp = co.0.icp.as_ref();
+    let terrain = c.terrain.as_ref().map(|t| &t.metrics);
     println!(
-        "change benchmark: 2 x ~{points} points ({na} + {nb}), {threads} threads: co-registered by {:?}, {} trees, off by {:.2} mm at 20 m (reported {:.2} mm); ICP {} ground + {} stem pairs, RMS {:.2} mm, {} iterations{}",
+        "change benchmark: 2 x ~{points} points ({na} + {nb}), {threads} threads: co-registered by {:?}, {} trees, off by {:.2} mm at 20 m (reported {:.2} mm); ICP {} ground + {} stem pairs, RMS {:.2} mm, {} iterations{}; terrain M3C2 {} core points, share significant {}",
         c.coregistration.method,
         c.trees.len(),
         err * 1e3,
@@ -740,7 +742,11 @@ pub fn change(points: usize, threads: usize, dir: &Path) -> Result<()> {
         icp.map_or(0, |r| r.iterations),
         icp.filter(|r| !r.pass)
             .map(|r| format!(", ICP failed: {}", r.reasons.join("; ")))
-            .unwrap_or_default()
+            .unwrap_or_default(),
+        terrain.map_or(0, |m| m.measured),
+        terrain
+            .and_then(|m| m.share_significant)
+            .map_or("–".into(), |s| format!("{s:.3}"))
     );
     Ok(())
 }
@@ -770,8 +776,7 @@ fn process_campaign(las: &Path, out: &Path, centre: [f64; 2], radius: f64) -> Re
         .to_string()
         .as_bytes(),
     )?;
-    let caller = serde_json::json!({"segment": {"export_points": true}});
-    let plan = crate::app::RunPlan::resolve(&meta, None, Some(&caller))?;
+    let plan = crate::app::RunPlan::resolve(&meta, None, None)?;
     let wood = crate::pipeline::biomass::WoodDensity::empty("bench");
     let cancel = std::sync::atomic::AtomicBool::new(false);
     let hooks = crate::pipeline::Hooks {

@@ -70,7 +70,13 @@ fn the_web_interface_runs_a_plot_from_sign_in_to_report() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("browser: done"));
-    for shot in ["01-plots", "03-uploaded", "04-results", "06-report-offline"] {
+    for shot in [
+        "01-plots",
+        "03-uploaded",
+        "04-results",
+        "06-report-offline",
+        "07-change",
+    ] {
         assert!(shots.join(format!("{shot}.png")).is_file(), "{shot}");
     }
     eprintln!("screenshots in {}", shots.display());

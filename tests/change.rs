@@ -1,7 +1,8 @@
 //! Change between campaigns through the CLI: a generated plot grown over five years
-//! (`synth::regrowth`), each campaign through `process` (with its classified cloud, what ICP
-//! reads), then `change` with and without monuments, and the bad inputs; and the same plot
-//! rescanned from three re-occupied stations, each delivered in its own frame.
+//! (`synth::regrowth`, soil deposited on a patch), each campaign through `process` (which
+//! keeps the ground and lower stems that ICP and the terrain's M3C2 read), then `change` with
+//! and without monuments, and the bad inputs; and the same plot rescanned from three
+//! re-occupied stations, each delivered in its own frame.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -167,7 +168,8 @@ fn true_change(g: &Regrowth) -> f64 {
 #[test]
 fn a_plot_grown_over_five_years_changes_as_it_grew() {
     let t0 = std::time::Instant::now();
-    let g = regrowth(&spec());
+    let mut g = regrowth(&spec());
+    let patch = deposit(&mut g);
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let centre_b = tlscarbon::pipeline::register::icp::inverse(&g.to_from)
@@ -219,11 +221,9 @@ fn a_plot_grown_over_five_years_changes_as_it_grew() {
         w1 <= 2.0 * r1,
         "monuments off by {w1} m at 20 m, reported {r1} m"
     );
-    assert!(
-        std::fs::read_to_string(d.join("chg").join("change.html"))
-            .unwrap()
-            .contains("id=\"fate-map\"")
-    );
+    let report = std::fs::read_to_string(d.join("chg").join("change.html")).unwrap();
+    assert!(report.contains("id=\"fate-map\""));
+    terrain_change(&c, &d.join("chg"), patch);
     // The plot's change holds the truth, and its interval is at most half the naive one.
     let pc = &c["plot_change"];
     let truth = true_change(&g);
@@ -405,6 +405,102 @@ fn a_plot_rescanned_from_reoccupied_stations_changes_as_it_grew() {
     assert!(rmse <= 0.3, "ΔDBH RMSE {rmse} cm");
 }
 
+/// Soil deposited between the campaigns: the later surface raised by [`DEPOSIT_M`] within
+/// [`PATCH_M`] of the plot's point farthest from every tree and monument. The patch's centre
+/// (earlier frame).
+fn deposit(g: &mut Regrowth) -> [f64; 2] {
+    let standing: Vec<[f64; 2]> = g
+        .trees
+        .iter()
+        .map(|t| [t.x, t.y])
+        .chain(g.monuments_from.iter().map(|(_, m)| [m[0], m[1]]))
+        .collect();
+    let reach = spec().radius_m - PATCH_M - 1.0;
+    let clearance = |c: [f64; 2]| {
+        standing
+            .iter()
+            .map(|o| (o[0] - c[0]).hypot(o[1] - c[1]))
+            .fold(f64::MAX, f64::min)
+    };
+    let centre = (-20..=20)
+        .flat_map(|i| (-20..=20).map(move |j| [i as f64, j as f64]))
+        .map(|[i, j]| [i * reach / 20.0, j * reach / 20.0])
+        .filter(|c| c[0].hypot(c[1]) <= reach)
+        .max_by(|a, b| clearance(*a).total_cmp(&clearance(*b)))
+        .unwrap();
+    assert!(clearance(centre) > PATCH_M + 1.0, "no room for the patch");
+    let at = tlscarbon::pipeline::register::icp::inverse(&g.to_from)
+        .apply(&nalgebra::Vector3::new(centre[0], centre[1], 0.0));
+    for p in &mut g.to {
+        if (p[0] - at.x).hypot(p[1] - at.y) <= PATCH_M {
+            p[2] += DEPOSIT_M;
+        }
+    }
+    centre
+}
+
+/// Soil deposited on the patch (m).
+const DEPOSIT_M: f64 = 0.03;
+/// The patch's radius (m).
+const PATCH_M: f64 = 1.5;
+
+/// M3C2 on the two runs' kept ground, co-registered: inside the patch every core point is
+/// significant and their mean within 1 mm of the deposit; beyond it (the ground did not move)
+/// no more than 5 % of the core points are significant; the core points and DoD written.
+fn terrain_change(c: &Value, out: &Path, patch: [f64; 2]) {
+    let m = &c["terrain"]["metrics"];
+    let csv = std::fs::read_to_string(out.join("change_m3c2_core_points.csv")).unwrap();
+    let mut rows = csv.lines();
+    let head: Vec<&str> = rows.next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    let (x, y, d, sig) = (
+        col("x_m"),
+        col("y_m"),
+        col("distance_m"),
+        col("significant"),
+    );
+    let (mut inside, mut outside) = (Vec::new(), Vec::new());
+    for r in rows {
+        let f: Vec<&str> = r.split(',').collect();
+        let Ok(dist) = f[d].parse::<f64>() else {
+            continue;
+        };
+        let off = (f[x].parse::<f64>().unwrap() - patch[0])
+            .hypot(f[y].parse::<f64>().unwrap() - patch[1]);
+        let significant = matches!(f[sig], "1" | "true");
+        if off < PATCH_M - 0.4 {
+            inside.push((dist, significant));
+        } else if off > PATCH_M + 0.6 {
+            outside.push(significant);
+        }
+    }
+    let mean = inside.iter().map(|v| v.0).sum::<f64>() / inside.len() as f64;
+    let share = outside.iter().filter(|s| **s).count() as f64 / outside.len() as f64;
+    eprintln!(
+        "terrain M3C2: {} measured; patch: {} core points, mean {:.2} mm (deposit {:.0} mm), {} significant; elsewhere {} core points, share significant {share:.4}; median LoD {:.2} mm",
+        m["measured"],
+        inside.len(),
+        mean * 1000.0,
+        DEPOSIT_M * 1000.0,
+        inside.iter().filter(|v| v.1).count(),
+        outside.len(),
+        m["median_lod95_m"].as_f64().unwrap() * 1000.0
+    );
+    assert!(
+        inside.len() >= 12 && inside.iter().all(|v| v.1),
+        "{inside:?}"
+    );
+    assert!((mean - DEPOSIT_M).abs() < 0.001, "patch mean {mean} m");
+    assert!(
+        outside.len() > 500 && share <= 0.05,
+        "{share} of {}",
+        outside.len()
+    );
+    let report = std::fs::read_to_string(out.join("change.html")).unwrap();
+    assert!(report.contains("id=\"dod-map\""));
+    assert!(out.join("change_m3c2.laz").is_file() && out.join("change_m3c2_dod.tif").is_file());
+}
+
 /// `process` of several scans of one campaign (registered into the first one's frame).
 fn process_scans(dir: &Path, name: &str, scans: &[Vec<[f64; 3]>], centre: [f64; 2]) -> PathBuf {
     let files: Vec<PathBuf> = scans
@@ -418,7 +514,7 @@ fn process_scans(dir: &Path, name: &str, scans: &[Vec<[f64; 3]>], centre: [f64; 
         .collect();
     let out = dir.join(name);
     let r = Command::new(BIN)
-        .args(["--quiet", "process", "--tree-clouds", "--plot"])
+        .args(["--quiet", "process", "--plot"])
         .arg(plot_json(dir, name, centre, "local"))
         .arg("--out")
         .arg(&out)

@@ -1302,15 +1302,19 @@ on_both_backends! {
         assert_eq!((&c["from"], &c["to"]), (&json!("2026-06"), &json!("2031-06")));
         assert!((c["years"].as_f64().unwrap() - 5.0).abs() < 0.01, "years from the labels: {}", c["years"]);
         let reg = &c["coregistration"];
-        assert_eq!(reg["method"], "monuments", "{reg}");
+        // The runs kept their ground, lower stems and rasters in the scan store: ICP refines
+        // the monuments' fit, the stump tells the felled tree, and the terrain is compared.
+        assert_eq!(reg["method"], "monuments_icp", "{reg}");
+        assert_eq!(reg["icp"]["pass"], true, "{reg}");
         assert_eq!(reg["moved"], json!([g.moved]), "{reg}");
         assert_eq!(c["ok"], true, "{reg}");
-        // Every fate the service can tell is right: without the rasters a felled tree is `died`.
         let count = |fate: &str| c["trees"].as_array().unwrap().iter().filter(|t| t["fate"] == fate).count();
         let truth = |fate: &str| g.trees.iter().filter(|t| t.fate == fate).count();
-        assert_eq!(count("survivor"), truth("survivor"), "{}", c["trees"]);
-        assert_eq!(count("ingrowth"), truth("ingrowth"));
-        assert_eq!(count("died") + count("felled"), truth("died") + truth("felled"));
+        for fate in ["survivor", "ingrowth", "died", "felled"] {
+            assert_eq!(count(fate), truth(fate), "{fate}: {}", c["trees"]);
+        }
+        let terrain = &c["terrain"]["metrics"];
+        assert!(terrain["share_significant"].as_f64().unwrap() <= 0.05, "{terrain}");
         let pc = &c["plot_change"];
         assert!(pc["width_ratio"].as_f64().unwrap() < 0.5, "{pc}");
 
@@ -1320,7 +1324,7 @@ on_both_backends! {
         let geo: Value = get("format=geojson").await.unwrap().json().await.unwrap();
         assert_eq!(geo["features"].as_array().unwrap().len(), c["trees"].as_array().unwrap().len());
         let html = get("format=html").await.unwrap().text().await.unwrap();
-        for part in ["id=\"delta-c\"", "id=\"fate-map\"", "id=\"monuments\"", "id=\"d-dbh-histogram\"", "moved: left out"] {
+        for part in ["id=\"delta-c\"", "id=\"fate-map\"", "id=\"monuments\"", "id=\"d-dbh-histogram\"", "id=\"dod-map\"", "moved: left out"] {
             assert!(html.contains(part), "the change report has no {part}");
         }
         for (q, want) in [("from=2031-06&to=2031-06", StatusCode::UNPROCESSABLE_ENTITY), ("to=1999", StatusCode::NOT_FOUND), ("format=pdf", StatusCode::UNPROCESSABLE_ENTITY)] {

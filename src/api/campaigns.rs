@@ -12,6 +12,8 @@ use super::auth::Caller;
 use super::error::{ApiError, ApiResult};
 use super::plots::{date_of_label, plot_or_404};
 use crate::change::{Change, ChangeParams, Epoch, EpochTree, Monument};
+use crate::cloud::Cloud;
+use crate::geometry::raster::Raster;
 use crate::plot::CampaignTag;
 use crate::store::{CampaignRow, Role};
 
@@ -228,16 +230,43 @@ async fn epoch(st: &AppState, id: &str, c: &CampaignRow) -> ApiResult<Epoch> {
             t.sections.push(s);
         }
     }
+    let (chm, cloud) = surfaces(st, &run.job_id, summary.origin, &c.label).await?;
     Ok(Epoch {
         label: c.label.clone(),
         summary,
         trees,
         monuments: c.monuments.clone(),
-        // The service keeps no rasters or clouds of a run: stumps and ICP on stable
-        // surfaces are the CLI's change only.
-        chm: None,
-        cloud: None,
+        chm,
+        cloud,
     })
+}
+
+/// The surface height and the ground and lower stems the run of `job_id` kept (none for a
+/// run from before they were kept), read from the scan store.
+async fn surfaces(
+    st: &AppState,
+    job_id: &str,
+    origin: [f64; 3],
+    label: &str,
+) -> ApiResult<(Option<Raster>, Option<Cloud>)> {
+    let kept = st.store.surfaces(job_id).await?;
+    let mut local = Vec::with_capacity(3);
+    for location in [&kept.stable, &kept.dsm, &kept.dtm] {
+        local.push(match location {
+            Some(l) => Some(st.blobs.local(l).await?),
+            None => None,
+        });
+    }
+    let [cloud, dsm, dtm]: [Option<std::path::PathBuf>; 3] = local
+        .try_into()
+        .map_err(|_| ApiError::from(crate::error::Error::internal("three surfaces")))?;
+    let files = crate::io::campaign::Surfaces { cloud, dsm, dtm };
+    let label = label.to_string();
+    // Written by our own worker, thinned: no point bound beyond the file's.
+    tokio::task::spawn_blocking(move || files.read(origin, Some(u64::MAX), &label))
+        .await
+        .map_err(|e| ApiError::from(crate::error::Error::internal(e.to_string())))?
+        .map_err(ApiError::from)
 }
 
 fn respond(c: &Change, format: &str) -> ApiResult<Response> {

@@ -368,7 +368,8 @@ impl Jobs {
             _ if lost.load(Ordering::Relaxed) => {
                 tracing::warn!("another worker took this job over; this attempt stopped");
             }
-            Ok(result) => {
+            Ok(mut result) => {
+                self.keep_surfaces(&job, &mut result).await;
                 self.counters
                     .points
                     .fetch_add(result.summary.input_points as u64, Ordering::Relaxed);
@@ -511,6 +512,26 @@ impl Jobs {
         };
         let wood = prep.wood_csv.as_deref();
         process::run(dir, &prep.request, wood, progress, self.beat_every(), stop).await
+    }
+
+    /// Moves the surfaces the worker left (stable.laz, dsm.asc, dtm.asc) into the scan store
+    /// (`runs/<job>.<file>`) and puts their locations in `r`. A file that cannot be kept costs
+    /// a later change its ICP, stumps and terrain, not this run: it is logged and left out.
+    async fn keep_surfaces(&self, job: &JobRow, r: &mut RunResult) {
+        let dir = self.job_dir(&job.id);
+        for slot in r.surfaces.slots() {
+            let Some(name) = slot.take() else { continue };
+            let stored_as = format!("runs/{}.{name}", job.id);
+            match self
+                .settings
+                .blobs
+                .put_file(&dir.join(&name), &stored_as)
+                .await
+            {
+                Ok(location) => *slot = Some(location),
+                Err(e) => tracing::warn!(file = %name, error = %e, "a run's surface was not kept"),
+            }
+        }
     }
 
     /// The job's working directory, under this process's own.

@@ -324,7 +324,7 @@ pub fn child_main(dir: &Path) -> i32 {
     let mut runner = Runner::new(&hooks);
     match RunPlan::resolve(&req.meta, req.overrides.as_ref(), None)
         .map_err(Error::from)
-        .and_then(|plan| perform(&req, &plan, &wood, &mut runner))
+        .and_then(|plan| perform(dir, &req, &plan, &wood, &mut runner))
         .and_then(|b| write_atomic(&dir.join("result.json"), &b))
     {
         Ok(()) => 0,
@@ -332,8 +332,10 @@ pub fn child_main(dir: &Path) -> i32 {
     }
 }
 
-/// Runs the request's task; the bytes of its `result.json`.
+/// Runs the request's task in `dir`; the bytes of its `result.json`. A plot's result names
+/// the surfaces it left in `dir` for the server to keep.
 fn perform(
+    dir: &Path,
     req: &Request,
     plan: &RunPlan,
     wood: &crate::pipeline::biomass::WoodDensity,
@@ -346,7 +348,7 @@ fn perform(
     match &req.task {
         Task::Plot => {
             let o = app::process(&req.scans, plan, wood, runner, req.max_points)?;
-            Ok(serde_json::to_vec(&RunResult::from(o))?)
+            result_with_surfaces(dir, o)
         }
         Task::Tile(k) => {
             let layout = layout()?;
@@ -374,9 +376,17 @@ fn perform(
                 }
             }
             let o = app::merged(parts, &layout, &req.scans, plan, wood, runner)?;
-            Ok(serde_json::to_vec(&RunResult::from(o))?)
+            result_with_surfaces(dir, o)
         }
     }
+}
+
+/// The bytes of a plot's `result.json`, its surfaces written beside it.
+fn result_with_surfaces(dir: &Path, o: crate::pipeline::Output) -> Result<Vec<u8>> {
+    let names = io::outputs::write_surfaces(dir, &o)?;
+    let mut r = RunResult::from(o);
+    r.surfaces = crate::store::RunSurfaces::named(&names);
+    Ok(serde_json::to_vec(&r)?)
 }
 
 fn plot_or_server_wood(dir: &Path, req: &Request) -> Result<crate::pipeline::biomass::WoodDensity> {

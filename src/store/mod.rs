@@ -65,7 +65,7 @@ pub use clock::expiry_from;
 pub(crate) use clock::timestamp;
 pub use jobs::{Beat, Claim, JobRow, JobState};
 pub use plots::{PlotFilter, PlotRow};
-pub use runs::{RunResult, RunRow, StageRow};
+pub use runs::{RunResult, RunRow, RunSurfaces, StageRow};
 pub use scans::ScanRow;
 pub use tiles::{TileClaim, TileRow};
 pub use tokens::{Auth, Role, TokenRow};

@@ -12,12 +12,48 @@ use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 /// What a run stores: an [`Output`](crate::pipeline::Output) without its rasters and point clouds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RunResult {
+    /// One row per tree.
     pub trees: Vec<TreeRow>,
+    /// The trees' cylinder models.
     pub qsm: Vec<TreeQsm>,
+    /// The stem curves' sections.
     pub curves: Vec<CurveRow>,
+    /// The plot-level result.
     pub summary: PlotSummary,
     /// What the run's report draws beyond these tables.
     pub figures: Figures,
+    /// Its surfaces for a later campaign's change: the worker's file names in result.json,
+    /// their locations in the scan store once kept.
+    #[serde(default)]
+    pub surfaces: RunSurfaces,
+}
+
+/// The files a run keeps for a later campaign's change (`change`'s ICP, stumps and terrain).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct RunSurfaces {
+    /// Its ground and lower stems (stable.laz).
+    pub stable: Option<String>,
+    /// Its surface model (dsm.asc).
+    pub dsm: Option<String>,
+    /// Its terrain model (dtm.asc).
+    pub dtm: Option<String>,
+}
+
+impl RunSurfaces {
+    /// Each file by its name, as `io::outputs::write_surfaces` wrote them.
+    pub fn named(names: &[&str]) -> RunSurfaces {
+        let has = |n: &str| names.contains(&n).then(|| n.to_string());
+        RunSurfaces {
+            stable: has("stable.laz"),
+            dsm: has("dsm.asc"),
+            dtm: has("dtm.asc"),
+        }
+    }
+
+    /// The three slots, mutably.
+    pub fn slots(&mut self) -> [&mut Option<String>; 3] {
+        [&mut self.stable, &mut self.dsm, &mut self.dtm]
+    }
 }
 
 impl From<Output> for RunResult {
@@ -28,6 +64,7 @@ impl From<Output> for RunResult {
             qsm: o.qsm,
             curves: o.curves,
             summary: o.summary,
+            surfaces: RunSurfaces::default(),
         }
     }
 }
@@ -107,6 +144,21 @@ impl Store {
         let Some(row) = row else { return Ok(None) };
         let summary: PlotSummary = serde_json::from_str(row.get::<&str, _>("summary_json"))?;
         Ok(Some((RunRow::from_row(&row)?, summary)))
+        })
+    }
+
+    /// Where the run of `job_id` keeps its surfaces (none for runs from before they were kept).
+    pub async fn surfaces(&self, job_id: &str) -> Result<RunSurfaces> {
+        on!(self, p => {
+        let json: Option<Option<String>> =
+            sqlx::query_scalar("SELECT surfaces_json FROM runs WHERE job_id = $1")
+                .bind(job_id)
+                .fetch_optional(p)
+                .await?;
+        Ok(match json.flatten() {
+            Some(j) => serde_json::from_str(&j)?,
+            None => RunSurfaces::default(),
+        })
         })
     }
 
@@ -313,7 +365,10 @@ macro_rules! result_tx {
 
             async fn insert_run(&mut self, job: &JobRow, out: &RunResult, summary_json: &str) -> Result<()> {
                 let s = &out.summary;
-                sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha, campaign) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)")
+                let surfaces = (out.surfaces != RunSurfaces::default())
+                    .then(|| serde_json::to_string(&out.surfaces))
+                    .transpose()?;
+                sqlx::query("INSERT INTO runs (job_id, plot_id, version, params_sha256, summary_json, trees, status, reason, carbon_mg_ha, campaign, surfaces_json) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)")
                     .bind(&job.id)
                     .bind(&job.plot_id)
                     .bind(&s.provenance.version)
@@ -324,6 +379,7 @@ macro_rules! result_tx {
                     .bind(&s.reason)
                     .bind(s.carbon.as_ref().map(|c| c.carbon_mg_ha.mean).filter(|v| v.is_finite()))
                     .bind(&job.campaign)
+                    .bind(surfaces)
                     .execute(&mut **self)
                     .await?;
                 Ok(())
@@ -487,6 +543,10 @@ mod tests {
                 provenance: Provenance::new(&Params::default()),
             },
             figures: Figures::default(),
+            surfaces: RunSurfaces {
+                stable: Some("s3://b/runs/j.stable.laz".into()),
+                ..Default::default()
+            },
         }
     }
 
@@ -521,6 +581,10 @@ mod tests {
             assert!(s.run(&plot, Some(&job.id)).await.unwrap().is_some());
             assert!(s.run(&plot, Some("other")).await.unwrap().is_none());
             assert_eq!(s.runs(&plot).await.unwrap().len(), 1);
+            let kept = s.surfaces(&job.id).await.unwrap();
+            assert_eq!(kept.stable.as_deref(), Some("s3://b/runs/j.stable.laz"));
+            assert_eq!((kept.dsm, kept.dtm), (None, None));
+            assert_eq!(s.surfaces("none").await.unwrap(), RunSurfaces::default());
             let trees = s.trees(&job.id).await.unwrap();
             let dbh: Vec<_> = trees.iter().map(|t| (t.tree_id, t.dbh_cm)).collect();
             assert_eq!(

@@ -1,10 +1,12 @@
 // The web interface end to end in headless Chromium (Debian's, through playwright-core):
 // sign in, create a plot (a refused one first), upload a scan, watch the job, read the
-// results and the report, check them against the API, open the report offline, and time
+// results and the report, check them against the API, rescan it as a second campaign and read
+// the change report, open the report offline, and time
 // the plot list with 1 000 plots. Run by tests/browser.rs, which starts the server.
 // Env: BASE (server URL), TOKEN (admin token), SCAN (a LAS/LAZ file), SHOTS (screenshot dir).
 import { chromium } from "playwright-core";
 import assert from "node:assert/strict";
+import fs from "node:fs";
 
 const { BASE, TOKEN, SCAN, SHOTS } = process.env;
 const api = async (path, opts = {}) => {
@@ -107,6 +109,30 @@ try {
   await page.click("#compare");
   await page.waitForSelector("#comparison table");
   await page.screenshot({ path: `${SHOTS}/05-compare.png`, fullPage: true });
+
+  step("a second campaign and the change report");
+  // The same points in other bytes (the LAS header's file source id): a rescan that found the
+  // plot unchanged, so every tree survives.
+  const rescan = new Uint8Array(fs.readFileSync(SCAN));
+  rescan[4] ^= 1;
+  await api(`/v1/plots/${plot}/scans?campaign=2031-06`, { method: "POST", body: rescan });
+  const rejob = await api(`/v1/plots/${plot}/jobs?campaign=2031-06`, { method: "POST" });
+  for (let k = 0; ; k++) {
+    const j = await api(`/v1/jobs/${rejob.id}`);
+    if (j.state === "succeeded") break;
+    assert.ok(!["failed", "cancelled"].includes(j.state) && k < 600, JSON.stringify(j));
+    await new Promise((r) => setTimeout(r, 500));
+  }
+  await page.reload();
+  await page.click("#show-change");
+  await page.waitForSelector("#change-report, #change .error");
+  assert.equal(await page.locator("#change .error").count(), 0, await page.locator("#change").textContent());
+  const change = page.frameLocator("#change-report");
+  await change.locator("#delta-c").waitFor();
+  assert.equal(await change.locator("#fate-survivor").textContent(), String(trees.length));
+  assert.equal(await change.locator("#fate-map circle").count(), trees.length);
+  assert.equal(await change.locator("#dod-map").count(), 1, "the terrain's change is drawn");
+  await page.screenshot({ path: `${SHOTS}/07-change.png`, fullPage: true });
 
   step("the report offline");
   const html = await api(`/v1/plots/${plot}/report`);

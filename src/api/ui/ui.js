@@ -308,7 +308,10 @@ function campaignList(id, campaigns) {
   const measured = campaigns.filter((c) => c.runs > 0);
   if (measured.length < 2) return el("div", {}, el("h3", {}, "Campaigns"), table);
   const pick = (name, k) => el("select", { id: `change-${name}` }, measured.map((c, i) => el("option", { value: c.label, selected: i === k }, c.label)));
-  const from = pick("from", Math.max(0, measured.findIndex((c) => c.reference))), to = pick("to", measured.length - 1);
+  // Campaigns come by date, the undated last: the later one is the last that is not the reference.
+  const k = Math.max(0, measured.findIndex((c) => c.reference));
+  const later = measured.map((c, i) => i).filter((i) => i !== k).pop();
+  const from = pick("from", k), to = pick("to", later);
   const out = el("div", { id: "change" });
   const q = () => `from=${encodeURIComponent(from.value)}&to=${encodeURIComponent(to.value)}`;
   return el("div", {}, el("h3", {}, "Campaigns"), table, "Change from ", from, " to ", to, " ",

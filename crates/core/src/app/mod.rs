@@ -311,7 +311,8 @@ pub struct CampaignDir<'a> {
 }
 
 /// The change between two campaigns of a plot, each a `process` output: read both (their
-/// classified clouds too, at most `max_points` each, when ICP is on), then `change::run`.
+/// stable clouds too, at most `max_points` each, when ICP or the terrain's M3C2 is on), then
+/// `change::run`.
 /// The same directory twice is one campaign only, an error saying so.
 pub fn change(
     from: CampaignDir,
@@ -330,7 +331,7 @@ pub fn change(
             from.dir.display()
         )));
     }
-    let clouds = p.icp.enabled.then_some(max_points);
+    let clouds = (p.icp.enabled || p.terrain).then_some(max_points);
     let a = io::campaign::read_epoch(from.dir, from.monuments, clouds)?;
     let b = io::campaign::read_epoch(to.dir, to.monuments, clouds)?;
     crate::change::run(&a, &b, years, p)

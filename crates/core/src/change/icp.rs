@@ -27,8 +27,8 @@ use crate::pipeline::register::rigid::Similarity;
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct IcpParams {
-    /// Refine a marker-free co-registration by ICP when both runs wrote their classified
-    /// cloud (`process --tree-clouds`), and check a monument fit against it (default true).
+    /// Refine a marker-free co-registration by ICP when both runs kept their ground and
+    /// lower stems (stable.laz), and check a monument fit against it (default true).
     pub enabled: bool,
     /// Lowest stem point used, above the terrain under its stem (m; default 0.3 — below it,
     /// litter, roots and the ground filter's margin).

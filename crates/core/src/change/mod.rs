@@ -2,10 +2,11 @@
 //! frame of the earlier one (`epoch`, refined by ICP on ground and lower stems: `icp`), the
 //! trees matched one to one (`matching`), and the
 //! growth and carbon change per tree and per plot with a paired Monte Carlo (`growth`), and
-//! the surface change between the two clouds with a level of detection (`m3c2`).
+//! the surface change between the two clouds with a level of detection (`m3c2`; on the
+//! campaigns' ground: `surface`).
 //!
 //! A use case above the per-plot chain: it reads two finished runs (`Epoch`, with the
-//! classified cloud a run exports), never a stage's cloud. Pure: the caller (`app::change`)
+//! ground and lower stems a run keeps), never a stage's cloud. Pure: the caller (`app::change`)
 //! reads the run directories.
 use serde::{Deserialize, Serialize};
 
@@ -20,12 +21,14 @@ pub mod icp;
 pub mod m3c2;
 pub mod matching;
 mod params;
+pub mod surface;
 
 pub use epoch::Coregistration;
 pub use growth::{PlotChange, TreeChange};
 pub use icp::{IcpParams, SurfaceIcp};
 pub use matching::Fate;
 pub use params::ChangeParams;
+pub use surface::SurfaceChange;
 
 /// A monument (marking pipe, buried stake, a target on one) as measured in one campaign, in
 /// that campaign's frame (m).
@@ -61,8 +64,8 @@ pub struct Epoch {
     /// Its canopy height model, cells local to `summary.origin` (for stumps); `None` when
     /// the run wrote none.
     pub chm: Option<Raster>,
-    /// Its classified cleaned cloud (classified.laz: class 2 ground) for ICP on ground and
-    /// lower stems; `None` when the run wrote none (`process` without `--tree-clouds`).
+    /// Its ground (class 2) and lower stems (stable.laz, or an older run's classified.laz)
+    /// for ICP and the terrain's M3C2; `None` when the run kept none.
     pub cloud: Option<Cloud>,
 }
 
@@ -86,6 +89,9 @@ pub struct Change {
     pub trees: Vec<TreeChange>,
     /// The plot's change in carbon and its components, with the paired interval.
     pub plot_change: PlotChange,
+    /// The terrain's change (M3C2 on both campaigns' ground); `null` when a run kept no
+    /// stable cloud or `terrain` is off.
+    pub terrain: Option<SurfaceChange>,
     /// Whether the change can be used; `reason` says why not.
     pub ok: bool,
     /// Why the change cannot be used (the co-registration failed its QC).
@@ -111,6 +117,12 @@ pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Re
     let (coregistration, to_from) = epoch::coregister(from, to, p)?;
     let pairs = matching::assign(from, to, &to_from, years, p);
     let (trees, plot_change) = growth::change(from, to, &pairs, &to_from, years, p)?;
+    let terrain = if p.terrain {
+        let error = coregistration.error_at_radius_m;
+        surface::terrain(from, to, &to_from, error, &p.m3c2)?
+    } else {
+        None
+    };
     let reason = (!coregistration.pass).then(|| {
         format!(
             "co-registration failed its QC: {}",
@@ -128,6 +140,7 @@ pub fn run(from: &Epoch, to: &Epoch, years: Option<f64>, p: &ChangeParams) -> Re
         coregistration,
         trees,
         plot_change,
+        terrain,
         params: p.clone(),
     })
 }

@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::icp::IcpParams;
+use super::m3c2::M3c2Params;
 use crate::params::check::Check;
 
 /// How two campaigns of a plot are co-registered, their trees matched and their change judged.
@@ -83,6 +84,12 @@ pub struct ChangeParams {
     /// ICP on ground and lower stems: refines a marker-free co-registration, checks a
     /// monument one.
     pub icp: IcpParams,
+    /// Compare the two campaigns' ground by M3C2 when both runs kept it (stable.laz; default
+    /// true).
+    pub terrain: bool,
+    /// The terrain's M3C2; its `registration_error_m` (default 5 mm) is the floor of the
+    /// co-registration error every level of detection carries.
+    pub m3c2: M3c2Params,
 }
 
 impl Default for ChangeParams {
@@ -115,6 +122,8 @@ impl Default for ChangeParams {
             draws: 2000,
             seed: 32,
             icp: IcpParams::default(),
+            terrain: true,
+            m3c2: M3c2Params::default(),
         }
     }
 }
@@ -154,6 +163,7 @@ impl ChangeParams {
         c.range("stump_max_m", self.stump_max_m, self.stump_min_m, 10.0);
         c.count("draws", self.draws, 10, 1_000_000);
         self.icp.validate(&mut c);
+        self.m3c2.validate(&mut c);
         c.finish("change")
     }
 

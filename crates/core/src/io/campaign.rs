@@ -1,18 +1,19 @@
 //! A finished run's directory read back as one campaign of a change (`change::Epoch`):
-//! plot.json, trees.csv, stem_curves.csv, chm.asc, classified.laz when written, and the crew's
-//! monument file.
-use std::path::Path;
+//! plot.json, trees.csv, stem_curves.csv, dsm.asc and dtm.asc, stable.laz (classified.laz of
+//! an older run), and the crew's monument file.
+use std::path::{Path, PathBuf};
 
 use super::tables::Table;
 use crate::change::{Epoch, EpochTree, Monument};
+use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::geometry::raster::Raster;
 use crate::pipeline::output::{CurveRow, PlotSummary, TreeRow};
 
 /// Reads the `process` output in `dir` as one campaign — named by the run's campaign, else by
 /// the directory — with the monuments of the CSV `monuments` (`id,x,y,z`, that campaign's
-/// frame) when given, and its classified cloud (classified.laz, at most `cloud_points`) when
-/// `cloud_points` is given and the run wrote one. A missing or unreadable file is an error
+/// frame) when given, and its ground and lower stems (stable.laz, else classified.laz; at most
+/// `cloud_points`) when `cloud_points` is given and the run wrote them. A missing or unreadable file is an error
 /// naming it.
 pub fn read_epoch(
     dir: &Path,
@@ -46,16 +47,13 @@ pub fn read_epoch(
             t.sections.push(s);
         }
     }
-    let chm = surface_height(dir, summary.origin)?;
-    let classified = dir.join("classified.laz");
-    let cloud = match cloud_points {
-        // Only what ICP needs: coordinates and classes, not intensity or colour.
-        Some(max) if classified.is_file() => Some(
-            super::lasio::read(&classified, 0, max, false)
-                .map_err(|e| Error::invalid(format!("campaign {label}: classified.laz: {e}")))?,
-        ),
-        _ => None,
+    let (stable, classified) = (dir.join("stable.laz"), dir.join("classified.laz"));
+    let files = Surfaces {
+        cloud: [stable, classified].into_iter().find(|f| f.is_file()),
+        dsm: Some(dir.join("dsm.asc")),
+        dtm: Some(dir.join("dtm.asc")),
     };
+    let (chm, cloud) = files.read(summary.origin, cloud_points, label)?;
     let monuments =
         match monuments {
             Some(p) => read_monuments(&std::fs::read(p).map_err(|e| {
@@ -77,13 +75,47 @@ pub fn read_epoch(
     })
 }
 
+/// Where a run's surfaces lie (a run directory's files, or the service's stored copies).
+pub struct Surfaces {
+    /// Its ground and lower stems (stable.laz; classified.laz of an older run).
+    pub cloud: Option<PathBuf>,
+    /// Its surface model (dsm.asc).
+    pub dsm: Option<PathBuf>,
+    /// Its terrain model (dtm.asc).
+    pub dtm: Option<PathBuf>,
+}
+
+impl Surfaces {
+    /// The surface height above the terrain and the cloud (at most `cloud_points`, read only
+    /// when given) of campaign `label`, each `None` where its files are missing; an
+    /// unreadable file is an error naming it.
+    pub fn read(
+        &self,
+        origin: [f64; 3],
+        cloud_points: Option<u64>,
+        label: &str,
+    ) -> Result<(Option<Raster>, Option<Cloud>)> {
+        let chm = match (&self.dsm, &self.dtm) {
+            (Some(s), Some(t)) => surface_height(s, t, origin)?,
+            _ => None,
+        };
+        let cloud = match (cloud_points, &self.cloud) {
+            // Only what ICP needs: coordinates and classes, not intensity or colour.
+            (Some(max), Some(f)) => {
+                Some(super::lasio::read(f, 0, max, false).map_err(|e| {
+                    Error::invalid(format!("campaign {label}: {}: {e}", f.display()))
+                })?)
+            }
+            _ => None,
+        };
+        Ok((chm, cloud))
+    }
+}
+
 /// The height of the surface above the terrain, DSM − DTM (m, cells local to `origin`): the
 /// canopy height model keeps stumps that a canopy filter may drop. `None` without the rasters.
-fn surface_height(dir: &Path, origin: [f64; 3]) -> Result<Option<Raster>> {
-    let (Ok(dsm), Ok(dtm)) = (
-        std::fs::read(dir.join("dsm.asc")),
-        std::fs::read(dir.join("dtm.asc")),
-    ) else {
+fn surface_height(dsm: &Path, dtm: &Path, origin: [f64; 3]) -> Result<Option<Raster>> {
+    let (Ok(dsm), Ok(dtm)) = (std::fs::read(dsm), std::fs::read(dtm)) else {
         return Ok(None);
     };
     let (mut dsm, dtm) = (ascii_grid(&dsm, origin)?, ascii_grid(&dtm, origin)?);
@@ -248,6 +280,10 @@ pub fn write_change(dir: &Path, c: &crate::change::Change) -> Result<()> {
         serde_json::to_vec(&geojson(c)?)?,
     )?;
     std::fs::write(dir.join("change.html"), super::change_report::html(c))?;
+    if let Some(t) = &c.terrain {
+        let crs = crate::crs::Crs::parse(&c.crs).map_err(|e| Error::invalid(e.to_string()))?;
+        super::m3c2::write_results(dir, "change_m3c2", &t.core, &t.dod, t.origin, &crs)?;
+    }
     Ok(())
 }
 

@@ -1,12 +1,13 @@
 //! The change report: one self-contained HTML page for an auditor of a change between two
 //! campaigns — the plot's carbon change with its paired interval beside the naive one, the
 //! components, how the epochs were tied (monument movements), a map of the trees by fate and
-//! ΔDBH, and the ΔDBH histogram. Written by `change` (change.html) and served by
+//! ΔDBH, the ΔDBH histogram, and the terrain's change (M3C2) with its map. Written by `change` (change.html) and served by
 //! `GET /v1/plots/{id}/change?format=html`.
 use std::fmt::Write;
 
 use super::html::{STYLE, esc, num};
-use crate::change::{Change, Coregistration, Fate, TreeChange};
+use crate::change::{Change, Coregistration, Fate, SurfaceChange, TreeChange};
+use crate::geometry::raster::Raster;
 use crate::pipeline::biomass::Interval;
 
 /// The fates in the order the map's legend lists them, with their colours.
@@ -33,6 +34,9 @@ pub fn html(c: &Change) -> String {
     fates(&mut h, &c.trees);
     map(&mut h, &c.trees);
     growth_histogram(&mut h, &c.trees);
+    if let Some(t) = &c.terrain {
+        terrain(&mut h, t);
+    }
     let _ = write!(
         h,
         "<section id=\"parameters\"><h2>Parameters</h2><pre>{}</pre></section></body></html>",
@@ -267,5 +271,98 @@ fn growth_histogram(h: &mut String, trees: &[TreeChange]) {
         ht - 8.0,
         lo + n as f64 * width,
         d.len()
+    );
+}
+
+/// The terrain's M3C2: its counts and distances, and the DoD map (cells within the median
+/// level of detection grey, the others red where the ground rose and blue where it fell).
+fn terrain(h: &mut String, t: &SurfaceChange) {
+    let m = &t.metrics;
+    let mm = |v: Option<f64>| num(v.map(|v| v * 1000.0), 1);
+    let _ = write!(
+        h,
+        "<section id=\"terrain-change\"><h2>Terrain change (M3C2)</h2><table>\
+         <tr><th class=\"l\">core points; measured</th><td>{}; {}</td></tr>\
+         <tr><th class=\"l\">significant at 95 % (share)</th><td id=\"terrain-significant\">{} ({})</td></tr>\
+         <tr><th class=\"l\">mean distance of the significant (mm)</th><td>{}</td></tr>\
+         <tr><th class=\"l\">mean, median distance of all measured (mm)</th><td>{}, {}</td></tr>\
+         <tr><th class=\"l\">median level of detection (mm)</th><td>{}</td></tr>\
+         <tr><th class=\"l\">co-registration error in it (mm)</th><td>{:.1}</td></tr></table>",
+        m.core_points,
+        m.measured,
+        m.significant,
+        num(m.share_significant, 3),
+        mm(m.mean_significant_m),
+        mm(m.mean_m),
+        mm(m.median_m),
+        mm(m.median_lod95_m),
+        t.registration_error_m * 1000.0
+    );
+    if let Some(r) = &m.reason {
+        let _ = write!(h, "<p class=\"bad\">{}</p>", esc(r));
+    }
+    dod_map(h, &t.dod, m.median_lod95_m.unwrap_or(0.0));
+    h.push_str("</section>");
+}
+
+/// Cells of the DoD averaged into at most 80 per side, drawn north up.
+fn dod_map(h: &mut String, dod: &Raster, lod: f64) {
+    let side = 80;
+    let step = dod.nx.max(dod.ny).div_ceil(side).max(1);
+    let (nx, ny) = (dod.nx.div_ceil(step), dod.ny.div_ceil(step));
+    if nx == 0 || ny == 0 {
+        return;
+    }
+    let mut cells = vec![f64::NAN; nx * ny];
+    for (bj, row) in cells.chunks_mut(nx).enumerate() {
+        for (bi, cell) in row.iter_mut().enumerate() {
+            let vals: Vec<f64> = (bj * step..((bj + 1) * step).min(dod.ny))
+                .flat_map(|j| (bi * step..((bi + 1) * step).min(dod.nx)).map(move |i| (i, j)))
+                .map(|(i, j)| dod.get(i, j) as f64)
+                .filter(|v| v.is_finite())
+                .collect();
+            if !vals.is_empty() {
+                *cell = vals.iter().sum::<f64>() / vals.len() as f64;
+            }
+        }
+    }
+    let top = cells
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold(lod.max(1e-3), |a, v| a.max(v.abs()));
+    let px = (480.0 / nx.max(ny) as f64).floor().max(1.0);
+    let (w, ht) = (nx as f64 * px, ny as f64 * px + 18.0);
+    let _ = write!(
+        h,
+        "<svg id=\"dod-map\" width=\"{w}\" height=\"{ht}\" role=\"img\" aria-label=\"terrain change, m\">"
+    );
+    for (k, v) in cells.iter().enumerate().filter(|(_, v)| v.is_finite()) {
+        let (i, j) = (k % nx, k / nx);
+        let fill = if v.abs() <= lod {
+            "#ddd".to_string()
+        } else {
+            let a = (v.abs() / top).clamp(0.15, 1.0);
+            let (r, g, b) = if *v > 0.0 {
+                (200, 40, 40)
+            } else {
+                (40, 80, 200)
+            };
+            format!("rgba({r},{g},{b},{a:.2})")
+        };
+        let _ = write!(
+            h,
+            "<rect x=\"{:.0}\" y=\"{:.0}\" width=\"{px}\" height=\"{px}\" fill=\"{fill}\"><title>{:+.1} mm</title></rect>",
+            i as f64 * px,
+            (ny - 1 - j) as f64 * px,
+            v * 1000.0
+        );
+    }
+    let _ = write!(
+        h,
+        "<text x=\"2\" y=\"{}\">{:.1} m cells; grey within the level of detection ({:.1} mm); red up, blue down, full colour at {:.1} mm</text></svg>",
+        ht - 4.0,
+        dod.cell as f64 * step as f64,
+        lod * 1000.0,
+        top * 1000.0
     );
 }

@@ -10,6 +10,7 @@ use crate::change::m3c2::{CorePoint, M3c2};
 use crate::cloud::Cloud;
 use crate::crs::Crs;
 use crate::error::Result;
+use crate::geometry::raster::Raster;
 
 /// Writes every M3C2 output of `result` (local coordinates around `origin`, in `crs`) and
 /// `summary` into `dir` (created if missing).
@@ -22,14 +23,27 @@ pub fn write_dir(
 ) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     std::fs::write(dir.join("m3c2.json"), serde_json::to_vec_pretty(summary)?)?;
+    write_results(dir, "m3c2", &result.core, &result.dod, origin, crs)
+}
+
+/// `<stem>_core_points.csv`, `<stem>.laz` and `<stem>_dod.tif` in `dir`: the core points with
+/// their distances and the DoD raster, world coordinates.
+pub fn write_results(
+    dir: &Path,
+    stem: &str,
+    core: &[CorePoint],
+    dod: &Raster,
+    origin: [f64; 3],
+    crs: &Crs,
+) -> Result<()> {
     std::fs::write(
-        dir.join("m3c2_core_points.csv"),
-        core_csv(&result.core, origin)?,
+        dir.join(format!("{stem}_core_points.csv")),
+        core_csv(core, origin)?,
     )?;
-    write_las(&dir.join("m3c2.laz"), &result.core, origin, crs.wkt())?;
+    write_las(&dir.join(format!("{stem}.laz")), core, origin, crs.wkt())?;
     write_geotiff(
-        &dir.join("m3c2_dod.tif"),
-        &result.dod,
+        &dir.join(format!("{stem}_dod.tif")),
+        dod,
         origin,
         0.0,
         crs.epsg(),

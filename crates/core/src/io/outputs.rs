@@ -1,6 +1,7 @@
 //! Writes a pipeline run to a directory: trees.csv, stem_curves.csv, plot.json, rasters,
-//! report.html, registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points (noise.laz)
-//! and, when asked for, the classified plot (classified.laz) and the trees' points
+//! report.html, registration.json, the cylinder models (qsm.csv, qsm.ply), the noise points
+//! (noise.laz), the ground and lower stems a later campaign co-registers to (stable.laz) and,
+//! when asked for, the classified plot (classified.laz) and the trees' points
 //! (trees/tree_<id>.laz).
 use std::path::Path;
 
@@ -67,6 +68,7 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
         // The points the noise filters took out, classified 7 (low) or 18 (air).
         super::lasio::write_with(&dir.join("noise.laz"), &out.noise, wkt, &Default::default())?;
     }
+    write_stable(dir, out, wkt)?;
     if let Some(c) = &out.classified {
         let extras = super::lasio::Extras {
             tree: Some(&c.tree),
@@ -97,6 +99,35 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// stable.laz: the ground and lower stems a later campaign's change co-registers to (none
+/// when the run kept none).
+fn write_stable(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
+    if out.stable.is_empty() {
+        return Ok(());
+    }
+    super::lasio::write_with(
+        &dir.join("stable.laz"),
+        &out.stable,
+        wkt,
+        &Default::default(),
+    )
+}
+
+/// What a later campaign's change reads of this run besides its tables (stumps and ICP):
+/// stable.laz, dsm.asc and dtm.asc, written into `dir`; the names of those written.
+pub fn write_surfaces(dir: &Path, out: &Output) -> Result<Vec<&'static str>> {
+    let crs = crs_of(&out.summary.crs)?;
+    write_stable(dir, out, crs.wkt())?;
+    let o = out.summary.origin;
+    write_ascii_grid(&dir.join("dsm.asc"), &out.dsm, o, o[2])?;
+    write_ascii_grid(&dir.join("dtm.asc"), &out.dtm, o, o[2])?;
+    let mut names = vec!["dsm.asc", "dtm.asc"];
+    if !out.stable.is_empty() {
+        names.insert(0, "stable.laz");
+    }
+    Ok(names)
 }
 
 /// The DTM, DSM and CHM as ESRI ASCII grids (with a `.prj` when the CRS has a WKT) and

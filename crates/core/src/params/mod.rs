@@ -26,6 +26,7 @@ pub use crate::pipeline::noise::NoiseParams;
 pub use crate::pipeline::qsm::QsmParams;
 pub use crate::pipeline::register::params::RegisterParams;
 pub use crate::pipeline::segment::SegmentParams;
+pub use crate::pipeline::stable::StableParams;
 pub use crate::pipeline::stems::StemParams;
 pub use crate::pipeline::survey::SurveyParams;
 pub use crate::pipeline::tiles::TileParams;
@@ -55,6 +56,8 @@ pub struct Params {
     pub tiles: TileParams,
     /// Where the plot's data-derived figures are measured, once for the whole plot.
     pub survey: SurveyParams,
+    /// What a run keeps of its ground and lower stems for a later campaign's change.
+    pub stable: StableParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -113,6 +116,7 @@ impl Params {
         self.register.validate(&mut c);
         self.tiles.validate(&mut c);
         self.survey.validate(&mut c);
+        self.stable.validate(&mut c);
         c.finish("params")
     }
 }

@@ -18,6 +18,7 @@ pub mod qsm;
 pub mod register;
 pub mod runner;
 pub mod segment;
+pub mod stable;
 pub mod stage;
 pub mod stems;
 pub mod survey;
@@ -220,6 +221,7 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         dsm,
         chm,
         noise,
+        stable,
         ..
     } = part;
     Output {
@@ -236,6 +238,7 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         dsm,
         chm,
         noise,
+        stable,
     }
 }
 
@@ -288,6 +291,7 @@ pub(crate) fn analyse(
         Vec::new()
     };
     let reach = members.iter().map(|ids| plan_box(&cloud, ids)).collect();
+    let stable = stable::surfaces(&cloud, &g.hag, &members, &p.stable)?;
     drop(members);
     let (trees, curves, qsm) =
         output::tree_rows(&cloud, &stems, &heights, models.trees, &plan.plot);
@@ -304,6 +308,7 @@ pub(crate) fn analyse(
         dsm: g.dsm,
         chm: g.chm,
         noise,
+        stable,
         qc,
         hull,
         band_points,

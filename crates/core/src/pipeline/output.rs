@@ -309,6 +309,9 @@ pub struct Output {
     pub chm: Raster,
     /// The points removed as noise (class 7 low, 18 air), for export.
     pub noise: Cloud,
+    /// The ground (class 2) and lower stems (class 5), thinned, for a later campaign's
+    /// change (`stable.laz`; empty when `stable.enabled` is off).
+    pub stable: Cloud,
     /// The cleaned plot classified, with tree ids and heights above ground, when
     /// `segment.export_points` asks for the points.
     pub classified: Option<Classified>,

@@ -26,6 +26,8 @@ pub struct Part {
     pub(crate) dsm: Raster,
     pub(crate) chm: Raster,
     pub(crate) noise: Cloud,
+    /// The ground and lower stems kept for a later campaign (`pipeline::stable`).
+    pub(crate) stable: Cloud,
     pub(crate) qc: DtmQc,
     /// Vertices of the ground points' convex hull (local m).
     pub(crate) hull: Vec<(f64, f64)>,
@@ -158,6 +160,7 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         dsm: grid(|p| &p.dsm),
         chm: grid(|p| &p.chm),
         noise: cloud(),
+        stable: cloud(),
         qc: DtmQc::default(),
         hull: Vec::new(),
         band_points: 0,
@@ -251,13 +254,13 @@ fn take(
         into.wood
             .extend((0..c.wood.len()).filter(kept).map(|k| c.wood[k]));
     }
-    let keep: Vec<bool> = part
-        .noise
-        .xyz
-        .iter()
-        .map(|q| tile.holds(q[0], q[1]))
-        .collect();
-    out.noise.append(&part.noise.select(&keep));
+    for (into, c) in [
+        (&mut out.noise, &part.noise),
+        (&mut out.stable, &part.stable),
+    ] {
+        let keep: Vec<bool> = c.xyz.iter().map(|q| tile.holds(q[0], q[1])).collect();
+        into.append(&c.select(&keep));
+    }
     combine(&mut out.qc, &part.qc);
     out.hull.extend(part.hull);
     out.band_points += part.band_points;
