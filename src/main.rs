@@ -184,6 +184,10 @@ struct ProcessArgs {
     /// is a date].
     #[arg(long, value_name = "DATE", requires = "campaign")]
     date: Option<String>,
+    /// A UAV or airborne lidar scan of the plot, in its frame (repeatable): its crown apices
+    /// give the tops the ground-based scans did not see (`height_source = uav`).
+    #[arg(long, value_name = "SCAN")]
+    aerial: Vec<PathBuf>,
 }
 
 // The arguments of `change` (its help text is the variant's doc comment).
@@ -989,10 +993,19 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
         tree_clouds,
         campaign,
         date,
+        aerial,
         ..
     } = a;
-    let (scans, out) = (scans.as_slice(), out.as_path());
     let mut meta = load_plot(plot)?;
+    if !aerial.is_empty() {
+        // The aerial scans follow the ground-based ones, which keep their indices (and the
+        // registration its reference, the first).
+        meta.aerial_scans = (scans.len()..scans.len() + aerial.len())
+            .map(|k| u16::try_from(k).context("too many scans"))
+            .collect::<Result<_>>()?;
+    }
+    let scans: Vec<PathBuf> = scans.into_iter().chain(aerial).collect();
+    let (scans, out) = (scans.as_slice(), out.as_path());
     control.apply(&mut meta)?;
     if campaign.is_some() {
         meta.campaign = campaign;

@@ -531,6 +531,7 @@ mod tests {
                 carbon: None,
                 registration: None,
                 height_model: None,
+                fusion: None,
                 survey: Default::default(),
                 campaign: None,
                 input_points: 1000,

@@ -740,6 +740,70 @@ pub fn station_view(
         .collect()
 }
 
+/// What a UAV lidar flown over a scene would record, nadir: pulses on a jittered grid at
+/// `density` per m², each with a footprint of 0.1 m radius. The first return is the highest
+/// scene point in the footprint; half the pulses also return from the highest point at least
+/// 2 m below it (a gap in the crown: a lower crown, a stem or the ground). Gaussian noise of
+/// `noise_m` on every coordinate. A scene sampled more sparsely than the footprint leaves
+/// pulses without a return, as gaps do.
+pub fn uav_view(scene: &[[f64; 3]], density: f64, noise_m: f64, seed: u64) -> Vec<[f64; 3]> {
+    const FOOT: f64 = 0.1;
+    let key = |x: f64, y: f64| ((x / FOOT).floor() as i64, (y / FOOT).floor() as i64);
+    let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> =
+        std::collections::HashMap::new();
+    for (i, p) in scene.iter().enumerate() {
+        cells.entry(key(p[0], p[1])).or_default().push(i);
+    }
+    let (lo, hi) = scene
+        .iter()
+        .fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| {
+            (
+                [lo[0].min(p[0]), lo[1].min(p[1])],
+                [hi[0].max(p[0]), hi[1].max(p[1])],
+            )
+        });
+    let step = 1.0 / density.max(1e-6).sqrt();
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, noise_m.max(1e-12)).unwrap_or_else(|_| unreachable!());
+    let mut out = Vec::new();
+    let (nx, ny) = (
+        ((hi[0] - lo[0]) / step) as usize,
+        ((hi[1] - lo[1]) / step) as usize,
+    );
+    for i in 0..=nx {
+        for j in 0..=ny {
+            let x = lo[0] + (i as f64 + rng.random_range(0.0..1.0)) * step;
+            let y = lo[1] + (j as f64 + rng.random_range(0.0..1.0)) * step;
+            let (ci, cj) = key(x, y);
+            let mut hit: Vec<[f64; 3]> = (ci - 1..=ci + 1)
+                .flat_map(|a| (cj - 1..=cj + 1).map(move |b| (a, b)))
+                .filter_map(|c| cells.get(&c))
+                .flatten()
+                .map(|&k| scene[k])
+                .filter(|p| (p[0] - x).hypot(p[1] - y) <= FOOT)
+                .collect();
+            hit.sort_by(|a, b| b[2].total_cmp(&a[2]));
+            let Some(first) = hit.first().copied() else {
+                continue;
+            };
+            let mut returns = vec![first];
+            if rng.random_range(0.0..1.0) < 0.5
+                && let Some(last) = hit.iter().find(|p| p[2] < first[2] - 2.0)
+            {
+                returns.push(*last);
+            }
+            for r in returns {
+                out.push([
+                    r[0] + noise.sample(&mut rng),
+                    r[1] + noise.sample(&mut rng),
+                    r[2] + noise.sample(&mut rng),
+                ]);
+            }
+        }
+    }
+    out
+}
+
 /// Points of a flat disc at `spacing` (concentric rings).
 fn disc(c: [f64; 3], normal: [f64; 3], r: f64, spacing: f64, out: &mut Vec<[f64; 3]>) {
     let Some(n) = nalgebra::Vector3::from(normal).try_normalize(1e-9) else {

@@ -147,6 +147,11 @@ pub fn layout(scans: &[PathBuf], plan: &RunPlan) -> Result<Option<Layout>> {
 /// [`layout`] from the scans' header facts (as read, or as their upload recorded them).
 pub fn layout_of(infos: &[io::lasio::ScanInfo], plan: &RunPlan) -> Option<Layout> {
     let p = &plan.params.tiles;
+    if !plan.plot.aerial_scans.is_empty() {
+        // The fusion reads the aerial scans whole after the merge: such a plot is read whole
+        // (and tiled in memory by `pipeline::run`, the aerial points set aside first).
+        return None;
+    }
     let las = infos
         .iter()
         .all(|i| i.format == io::CloudFormat::Las.name());

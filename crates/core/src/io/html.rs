@@ -171,6 +171,9 @@ pub fn html(r: &Report) -> String {
     stem_map(&mut h, r);
     histograms(&mut h, r.trees);
     height_model(&mut h, s.height_model.as_ref(), r.trees);
+    if let Some(f) = &s.fusion {
+        fusion(&mut h, f);
+    }
     rasters(&mut h, r.figures);
     tree_cards(&mut h, r);
     if let Some(reg) = &s.registration {
@@ -517,6 +520,30 @@ fn histograms(h: &mut String, trees: &[TreeRow]) {
     h.push_str("</section>");
 }
 
+/// What the aerial scan's tops did, and its QC.
+fn fusion(h: &mut String, f: &crate::pipeline::fusion::FusionReport) {
+    let verdict = match &f.reason {
+        None => "pass".to_string(),
+        Some(r) => format!("<span class=\"bad\">fail, not used: {}</span>", esc(r)),
+    };
+    let _ = write!(
+        h,
+        "<section id=\"fusion\"><h2>Aerial tops</h2><table>\
+         <tr><th class=\"l\">aerial points; crown apices</th><td>{}; {}</td></tr>\
+         <tr><th class=\"l\">TLS trees under an apex; heights taken from it</th><td>{}; {}</td></tr>\
+         <tr><th class=\"l\">median apex − TLS top seen (m); agreeing within fusion.agree_m</th><td>{}; {}</td></tr>\
+         <tr><th class=\"l\">median stem-to-apex distance (m)</th><td>{}</td></tr>\
+         <tr><th class=\"l\">QC</th><td id=\"fusion-qc\">{verdict}</td></tr></table></section>",
+        f.points,
+        f.apices,
+        f.linked,
+        f.heights_from_aerial,
+        num(f.median_difference_m, 2),
+        f.agreeing,
+        num(f.median_offset_m, 2)
+    );
+}
+
 /// Where the heights came from, and the plot's height–diameter curve with the trees it was
 /// fitted on (grey) and the trees that took its height (orange, each at its measured height
 /// with a line to the model's).
@@ -530,8 +557,9 @@ fn height_model(
     let none = trees.iter().filter(|t| t.height_m.is_none()).count();
     let _ = write!(
         h,
-        "<section id=\"height-model\"><h2>Heights</h2><p>Height sources: <b id=\"height-tls\">{}</b> from the scan, <b id=\"height-hd\">{}</b> from the height–diameter model, {none} without a height.</p>",
+        "<section id=\"height-model\"><h2>Heights</h2><p>Height sources: <b id=\"height-tls\">{}</b> from the scan, <b id=\"height-uav\">{}</b> from the aerial scan's crown apices, <b id=\"height-hd\">{}</b> from the height–diameter model, {none} without a height.</p>",
         count(HeightSource::Tls),
+        count(HeightSource::Uav),
         count(HeightSource::HdModel)
     );
     let Some(m) = m else {

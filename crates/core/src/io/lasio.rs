@@ -809,18 +809,27 @@ pub fn write_with(path: &Path, cloud: &Cloud, wkt: Option<&str>, extras: &Extras
         builder.has_wkt_crs = true;
     }
     let mut w = las::Writer::from_path(path, builder.into_header()?)?;
-    for i in 0..cloud.len() {
-        let mut extra = Vec::with_capacity(usize::from(format.extra_bytes));
-        for d in &dims {
-            d.values.push(i, &mut extra);
+    let mut written = || -> las::Result<()> {
+        for i in 0..cloud.len() {
+            let mut extra = Vec::with_capacity(usize::from(format.extra_bytes));
+            for d in &dims {
+                d.values.push(i, &mut extra);
+            }
+            w.write_point(las::Point {
+                classification: las::point::Classification::new(cloud.class[i])?,
+                extra_bytes: extra,
+                ..point(cloud, i, true)
+            })?;
         }
-        w.write_point(las::Point {
-            classification: las::point::Classification::new(cloud.class[i])?,
-            extra_bytes: extra,
-            ..point(cloud, i, true)
-        })?;
+        w.close()
+    };
+    if let Err(e) = written() {
+        // las's Drop closes an unclosed writer again and panics on the same error (a full
+        // disk): the writer goes without its Drop, its file handle with it, the file removed.
+        std::mem::forget(w);
+        let _ = std::fs::remove_file(path);
+        return Err(e.into());
     }
-    w.close()?;
     Ok(())
 }
 

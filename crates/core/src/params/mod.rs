@@ -15,6 +15,7 @@ pub mod provenance;
 pub use crate::pipeline::biomass::{BiomassParams, BiomassRoute, EquationForm, UserEquation};
 pub use crate::pipeline::clean::CleanParams;
 pub use crate::pipeline::dbh::DbhParams;
+pub use crate::pipeline::fusion::FusionParams;
 pub use crate::pipeline::ground::{
     AutoFilterParams, CsfParams, DtmQcParams, GroundFilter, GroundParams, GroundSource,
     HierarchicalParams, PtdParams,
@@ -58,6 +59,8 @@ pub struct Params {
     pub survey: SurveyParams,
     /// What a run keeps of its ground and lower stems for a later campaign's change.
     pub stable: StableParams,
+    /// Tops from a UAV or airborne lidar cloud of the plot (scans in `plot.aerial_scans`).
+    pub fusion: FusionParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -117,6 +120,7 @@ impl Params {
         self.tiles.validate(&mut c);
         self.survey.validate(&mut c);
         self.stable.validate(&mut c);
+        self.fusion.validate(&mut c);
         c.finish("params")
     }
 }

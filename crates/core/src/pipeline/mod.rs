@@ -6,6 +6,7 @@ pub mod biomass;
 pub mod clean;
 pub mod dbh;
 pub mod flag;
+pub mod fusion;
 pub mod ground;
 pub mod height;
 pub mod height_model;
@@ -82,6 +83,7 @@ pub fn run(
     }
     let n_in = cloud.len();
     run.enter(Scope::Plot);
+    let (cloud, aerial) = split_aerial(cloud, &plan.plot.aerial_scans)?;
     let scans = cloud.scan.iter().any(|s| Some(s) != cloud.scan.first());
     let (cloud, registration) = if plan.registers(if scans { 2 } else { 1 }) {
         let (c, r) = run.run::<RegisterStage>((cloud, &plan.control), p, n_in)?;
@@ -92,7 +94,7 @@ pub fn run(
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
     let survey = tracing::info_span!("survey").in_scope(|| survey::measure::of_cloud(&cloud, p));
-    let part = if tiles.is_empty() {
+    let mut part = if tiles.is_empty() {
         analyse(cloud, plan, &survey, None, run)?
     } else {
         let mut parts = Vec::with_capacity(tiles.len());
@@ -120,7 +122,35 @@ pub fn run(
         drop(cloud);
         tiles::merge(parts, origin, &p.tiles)
     };
+    if let Some(a) = &aerial {
+        let span = tracing::info_span!("fusion", points = a.len());
+        let r = span.in_scope(|| fusion::tops(&mut part.trees, a, &part.dtm, origin, &p.fusion));
+        tracing::info!(
+            linked = r.linked,
+            from_aerial = r.heights_from_aerial,
+            pass = r.pass,
+            "fusion done"
+        );
+        part.fusion = Some(r);
+    }
     finish(part, n_in, origin, registration, plan, wood, run)
+}
+
+/// The points of the aerial scans taken out of `cloud`: the chain runs on the ground-based
+/// ones, the fusion reads these. A plot of aerial scans only is an error saying so.
+fn split_aerial(cloud: Cloud, aerial: &[u16]) -> Result<(Cloud, Option<Cloud>)> {
+    if aerial.is_empty() {
+        return Ok((cloud, None));
+    }
+    let up: Vec<bool> = cloud.scan.iter().map(|s| aerial.contains(s)).collect();
+    let ground: Vec<bool> = up.iter().map(|a| !a).collect();
+    let (tls, air) = (cloud.select(&ground), cloud.select(&up));
+    if tls.is_empty() {
+        return Err(Error::invalid(
+            "every scan is aerial (plot.aerial_scans): the chain needs a ground-based scan; for an airborne plot leave aerial_scans empty",
+        ));
+    }
+    Ok((tls, (!air.is_empty()).then_some(air)))
 }
 
 /// The plot from its analysed part (the whole cloud, or the merged tiles): area, carbon with
@@ -165,6 +195,7 @@ pub(crate) fn finish(
         carbon: (status == PlotStatus::Ok).then_some(plot_carbon),
         registration,
         height_model,
+        fusion: part.fusion.take(),
         survey: std::mem::take(&mut part.survey),
         campaign: plan.plot.campaign.clone(),
         input_points: n_in,
@@ -309,6 +340,7 @@ pub(crate) fn analyse(
         chm: g.chm,
         noise,
         stable,
+        fusion: None,
         qc,
         hull,
         band_points,

@@ -157,6 +157,9 @@ pub struct PlotSummary {
     /// trees, or `height_model.enabled` off).
     #[serde(default)]
     pub height_model: Option<super::height_model::HdModel>,
+    /// What the tops of the plot's UAV or airborne lidar scans did (`null` without one).
+    #[serde(default)]
+    pub fusion: Option<super::fusion::FusionReport>,
     /// The plot's data-derived figures every stage (and every tile) was scaled to.
     #[serde(default)]
     pub survey: crate::pipeline::survey::Survey,

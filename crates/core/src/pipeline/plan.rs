@@ -28,6 +28,8 @@ pub struct PlotContext {
     pub default_species: Option<String>,
     /// The campaign the scans are, dated.
     pub campaign: Option<crate::plot::CampaignTag>,
+    /// The scans that are UAV or airborne lidar of the plot (`plot.aerial_scans`).
+    pub aerial_scans: Vec<u16>,
 }
 
 /// Resolved parameters, the plot context and the field control data of one run.
@@ -71,6 +73,7 @@ impl RunPlan {
             forest_type: meta.forest_type,
             default_species: meta.default_species.clone(),
             campaign: crate::plot::CampaignTag::of(meta),
+            aerial_scans: meta.aerial_scans.clone(),
         };
         Ok(RunPlan {
             params: p,

@@ -263,6 +263,11 @@ pub struct PlotMeta {
     /// The campaign these scans belong to (a label such as `2027-06`; its date is
     /// `acquisition.date`, else read from the label): `change` pairs two runs by it.
     pub campaign: Option<String>,
+    /// The scans (by their index in the order given) that are UAV or airborne lidar of the
+    /// plot, in its frame: the chain runs on the others, and their tops are fused with the
+    /// TLS trees' (`process --aerial`, or uploads with `?sensor=ULS`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub aerial_scans: Vec<u16>,
     /// Partial parameter overrides, merged over the defaults.
     #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
     pub params: Option<serde_json::Value>,

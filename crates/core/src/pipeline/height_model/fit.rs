@@ -8,7 +8,10 @@ use crate::pipeline::stage::{Merge, Scope, Spec, Stage, StageMetrics};
 
 /// Why the scan's height of `t` is not used, if it is not.
 fn unseen(t: &TreeRow) -> Option<&'static str> {
-    if t.height_m.is_none() {
+    if t.height_source == Some(HeightSource::Uav) {
+        // The crown's apex seen from above: the best height the plot has.
+        None
+    } else if t.height_m.is_none() {
         Some("no height measured")
     } else if t.flags.contains(&Flag::TopOccluded) {
         Some("top occluded by another crown")
@@ -117,7 +120,7 @@ pub fn fit(trees: &[TreeRow], p: &HdParams) -> Option<HdModel> {
 /// Gives every tree its height source, and the model's height to those the scan did not see
 /// or measured implausibly; the model, `None` when the plot has none.
 pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
-    for t in trees.iter_mut() {
+    for t in trees.iter_mut().filter(|t| t.height_source.is_none()) {
         t.height_source = t.height_m.map(|_| HeightSource::Tls);
     }
     if !p.enabled {
@@ -128,7 +131,10 @@ pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
     if !m.used {
         return Some(m);
     }
-    for t in trees.iter_mut() {
+    for t in trees
+        .iter_mut()
+        .filter(|t| t.height_source != Some(HeightSource::Uav))
+    {
         let Some(d) = t.dbh_cm.filter(|d| m.covers(*d, p.range_margin)) else {
             continue;
         };

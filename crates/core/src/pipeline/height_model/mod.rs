@@ -79,6 +79,9 @@ pub enum HeightSource {
     Tls,
     /// The plot's height–diameter model.
     HdModel,
+    /// A UAV or airborne lidar cloud of the plot: the apex of the tree's crown seen from above
+    /// (`pipeline::fusion`).
+    Uav,
 }
 
 impl HeightSource {
@@ -87,6 +90,7 @@ impl HeightSource {
         match self {
             HeightSource::Tls => "tls",
             HeightSource::HdModel => "hd_model",
+            HeightSource::Uav => "uav",
         }
     }
 }

@@ -28,6 +28,9 @@ pub struct Part {
     pub(crate) noise: Cloud,
     /// The ground and lower stems kept for a later campaign (`pipeline::stable`).
     pub(crate) stable: Cloud,
+    /// What the aerial tops did (the whole plot's, after the merge).
+    #[serde(default)]
+    pub(crate) fusion: Option<crate::pipeline::fusion::FusionReport>,
     pub(crate) qc: DtmQc,
     /// Vertices of the ground points' convex hull (local m).
     pub(crate) hull: Vec<(f64, f64)>,
@@ -161,6 +164,7 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         chm: grid(|p| &p.chm),
         noise: cloud(),
         stable: cloud(),
+        fusion: None,
         qc: DtmQc::default(),
         hull: Vec::new(),
         band_points: 0,

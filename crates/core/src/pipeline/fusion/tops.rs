@@ -1,0 +1,294 @@
+//! The fusion itself: the aerial canopy over the TLS terrain, its apices, their links to the
+//! TLS stems, and the heights they give.
+use super::{FusionParams, FusionReport};
+use crate::cloud::Cloud;
+use crate::geometry::raster::Raster;
+use crate::pipeline::flag::Flag;
+use crate::pipeline::height_model::HeightSource;
+use crate::pipeline::output::TreeRow;
+
+/// An apex of the aerial canopy: plan position (local m) and height above the terrain (m).
+type Apex = (f32, f32, f64);
+
+/// Fuses the aerial cloud's tops into `trees` (world coordinates; the terrain `dtm` local to
+/// `origin`); what it did. Heights change only when the QC passes.
+pub fn tops(
+    trees: &mut [TreeRow],
+    aerial: &Cloud,
+    dtm: &Raster,
+    origin: [f64; 3],
+    p: &FusionParams,
+) -> FusionReport {
+    let mut r = FusionReport {
+        points: aerial.len(),
+        ..Default::default()
+    };
+    let apices = apices(&canopy(aerial, dtm, origin, p.cell_m), p);
+    r.apices = apices.len();
+    let links = link(trees, &apices, origin, p);
+    r.linked = links.len();
+    let offsets: Vec<f64> = links.iter().map(|l| l.2).collect();
+    r.median_offset_m = median(&offsets);
+    let seen: Vec<f64> = links
+        .iter()
+        .filter(|(t, _, _)| seen_top(&trees[*t]).is_some())
+        .map(|(t, a, _)| apices[*a].2 - trees[*t].height_m.unwrap_or(f64::NAN))
+        .collect();
+    r.median_difference_m = median(&seen);
+    r.agreeing = seen.iter().filter(|d| d.abs() <= p.agree_m).count();
+    let share = links.len() as f64 / trees.len().max(1) as f64;
+    r.reason = if share < p.min_linked_share {
+        Some(format!(
+            "{} of {} TLS trees under an aerial crown apex (at least {:.0} % needed): is the aerial cloud of this plot, in its frame?",
+            links.len(),
+            trees.len(),
+            p.min_linked_share * 100.0
+        ))
+    } else {
+        r.median_offset_m
+            .filter(|m| *m > p.max_offset_m)
+            .map(|m| format!("the aerial apices stand {m:.2} m from their stems (median; at most {} m): are the clouds in one frame?", p.max_offset_m))
+    };
+    r.pass = r.reason.is_none();
+    if r.pass {
+        for (t, a, _) in links {
+            r.heights_from_aerial += usize::from(take(&mut trees[t], apices[a].2, p));
+        }
+    }
+    r
+}
+
+/// The TLS height when the scan saw the top (no occlusion, not the canopy's).
+fn seen_top(t: &TreeRow) -> Option<f64> {
+    let unseen = t.flags.contains(&Flag::TopOccluded) || t.flags.contains(&Flag::HeightFromChm);
+    t.height_m.filter(|_| !unseen)
+}
+
+/// Gives `t` the apex height when its top was not seen or lies more than `gain_m` below it.
+fn take(t: &mut TreeRow, apex: f64, p: &FusionParams) -> bool {
+    let why = match (t.height_m, seen_top(t)) {
+        (None, _) => "no TLS height".to_string(),
+        (Some(h), None) => format!("TLS top {h:.1} m not seen"),
+        (_, Some(h)) if apex > h + p.gain_m => format!("TLS top {h:.1} m below the canopy's"),
+        _ => return false,
+    };
+    t.height_measured_m = t.height_m;
+    t.height_m = Some((apex * 100.0).round() / 100.0);
+    t.height_sd_m = Some(p.height_sd_m);
+    t.height_source = Some(HeightSource::Uav);
+    t.height_reason = Some(format!("aerial apex {apex:.1} m: {why}"));
+    true
+}
+
+/// The aerial points' highest height above the terrain per `cell` (local to `origin`, the
+/// terrain's cells; NaN where none fell or the terrain has no value).
+fn canopy(aerial: &Cloud, dtm: &Raster, origin: [f64; 3], cell: f64) -> Raster {
+    let (w, h) = (dtm.nx as f32 * dtm.cell, dtm.ny as f32 * dtm.cell);
+    let (nx, ny) = (
+        (w / cell as f32).ceil() as usize,
+        (h / cell as f32).ceil() as usize,
+    );
+    let mut chm = Raster::nan(dtm.x0, dtm.y0, cell as f32, nx.max(1), ny.max(1));
+    for i in 0..aerial.len() {
+        let q = aerial.world(i);
+        let (x, y) = ((q[0] - origin[0]) as f32, (q[1] - origin[1]) as f32);
+        if x < dtm.x0 || y < dtm.y0 || x >= dtm.x0 + w || y >= dtm.y0 + h {
+            continue;
+        }
+        let (di, dj) = dtm.index(x, y);
+        let ground = dtm.get(di, dj);
+        if !ground.is_finite() {
+            continue;
+        }
+        let z = (q[2] - origin[2]) as f32 - ground;
+        let (ci, cj) = chm.index(x, y);
+        let k = cj * chm.nx + ci;
+        if !(chm.data[k] >= z) {
+            chm.data[k] = z;
+        }
+    }
+    chm
+}
+
+/// Cells no lower than any within their height-dependent window (a plateau's first cell).
+fn apices(chm: &Raster, p: &FusionParams) -> Vec<Apex> {
+    let mut out = Vec::new();
+    for j in 0..chm.ny {
+        for i in 0..chm.nx {
+            let v = chm.get(i, j);
+            if !(v as f64 >= p.min_height_m) {
+                continue;
+            }
+            let w = (p.window_share * v as f64).clamp(p.window_min_m, p.window_max_m);
+            let n = (w / chm.cell as f64).ceil() as isize;
+            let (i, j) = (i as isize, j as isize);
+            let beaten = (-n..=n)
+                .flat_map(|a| (-n..=n).map(move |b| (a, b)))
+                .any(|(a, b)| {
+                    let (u, t) = (i + a, j + b);
+                    let inside = u >= 0 && t >= 0 && (u as usize) < chm.nx && (t as usize) < chm.ny;
+                    if !inside
+                        || (a, b) == (0, 0)
+                        || ((a * a + b * b) as f64).sqrt() * chm.cell as f64 > w
+                    {
+                        return false;
+                    }
+                    let o = chm.get(u as usize, t as usize);
+                    o > v || (o == v && (t, u) < (j, i))
+                });
+            if !beaten {
+                let (x, y) = chm.center(i as usize, j as usize);
+                out.push((x, y, v as f64));
+            }
+        }
+    }
+    out
+}
+
+/// Tree–apex pairs with their offset (plan distance less the stem's lean over the apex's
+/// height), one to one, smallest first: an apex within its reach of where the stem's top
+/// should be, the tree not taller than it by more than `gain_m` (at least 1 m).
+fn link(
+    trees: &[TreeRow],
+    apices: &[Apex],
+    origin: [f64; 3],
+    p: &FusionParams,
+) -> Vec<(usize, usize, f64)> {
+    let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+    for (t, tree) in trees.iter().enumerate() {
+        let (x, y) = (tree.x - origin[0], tree.y - origin[1]);
+        // A leaning stem's top stands off its base by the height times the lean's tangent
+        // (its direction is not kept: an apex that far in any direction fits).
+        let lean = tree.lean_deg.unwrap_or(0.0).to_radians().tan();
+        for (a, &(ax, ay, h)) in apices.iter().enumerate() {
+            let off = ((ax as f64 - x).hypot(ay as f64 - y) - h * lean).abs();
+            let reach = (p.link_share * h).max(p.link_min_m);
+            let fits = seen_top(tree).is_none_or(|th| th <= h + p.gain_m.max(1.0));
+            if off <= reach && fits {
+                pairs.push((off, t, a));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut tree_done, mut apex_done) = (vec![false; trees.len()], vec![false; apices.len()]);
+    let mut out = Vec::new();
+    for (d, t, a) in pairs {
+        if !tree_done[t] && !apex_done[a] {
+            tree_done[t] = true;
+            apex_done[a] = true;
+            out.push((t, a, d));
+        }
+    }
+    out
+}
+
+fn median(v: &[f64]) -> Option<f64> {
+    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        (v[m - 1] + v[m]) / 2.0
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tree(id: u32, x: f64, y: f64, h: f64, flags: Vec<Flag>) -> TreeRow {
+        TreeRow {
+            tree_id: id,
+            x,
+            y,
+            height_m: Some(h),
+            flags,
+            ..Default::default()
+        }
+    }
+
+    /// Two cone crowns seen from above on flat ground: apices 25 m at (5, 5) and 18 m at
+    /// (12, 5); a third tree, suppressed under the first, has no apex of its own.
+    fn aerial() -> Cloud {
+        let mut pts = Vec::new();
+        for i in 0..200 {
+            for j in 0..100 {
+                let (x, y) = (i as f64 * 0.1, j as f64 * 0.1);
+                let cone = |cx: f64, top: f64, r: f64| {
+                    let d = (x - cx).hypot(y - 5.0);
+                    (d < r).then_some(top - 3.0 * d)
+                };
+                let z = cone(5.0, 25.0, 3.0)
+                    .into_iter()
+                    .chain(cone(12.0, 18.0, 2.5))
+                    .fold(0.0, f64::max);
+                pts.push([x, y, z]);
+            }
+        }
+        Cloud::from_world(&pts, 0)
+    }
+
+    #[test]
+    fn hidden_tops_take_the_apex_and_a_suppressed_tree_keeps_its_own() {
+        let dtm = Raster {
+            x0: 0.0,
+            y0: 0.0,
+            cell: 1.0,
+            nx: 20,
+            ny: 10,
+            data: vec![0.0; 200],
+        };
+        let mut trees = vec![
+            tree(1, 5.2, 5.1, 21.0, vec![]),
+            tree(2, 12.0, 4.9, 17.9, vec![]),
+            tree(3, 6.3, 5.0, 9.0, vec![Flag::TopOccluded]),
+        ];
+        let r = tops(
+            &mut trees,
+            &aerial(),
+            &dtm,
+            [0.0; 3],
+            &FusionParams::default(),
+        );
+        assert!(r.pass, "{r:?}");
+        assert_eq!(
+            (r.apices, r.linked, r.heights_from_aerial),
+            (2, 2, 1),
+            "{r:?}"
+        );
+        // The dominant's top, 4 m short from below, is the apex's; the other agreed.
+        assert_eq!(trees[0].height_source, Some(HeightSource::Uav));
+        assert!(
+            (trees[0].height_m.unwrap() - 25.0).abs() < 0.2,
+            "{:?}",
+            trees[0]
+        );
+        assert_eq!(trees[0].height_measured_m, Some(21.0));
+        assert_eq!(trees[1].height_m, Some(17.9));
+        assert_eq!(
+            (trees[2].height_m, trees[2].height_source),
+            (Some(9.0), None)
+        );
+
+        // The same canopy 50 m away: nothing links, the QC fails, nothing changes.
+        let mut far = trees.clone();
+        for t in &mut far {
+            t.x += 50.0;
+        }
+        let r = tops(
+            &mut far,
+            &aerial(),
+            &dtm,
+            [0.0; 3],
+            &FusionParams::default(),
+        );
+        assert!(
+            !r.pass && r.reason.as_deref().unwrap().contains("apex"),
+            "{r:?}"
+        );
+    }
+}
