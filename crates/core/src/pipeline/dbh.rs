@@ -151,6 +151,8 @@ pub struct Stem {
     pub z_ground: f64,
     pub dbh: Section,
     pub lean_deg: f64,
+    /// Direction it leans to, degrees counter-clockwise from +x (0 for a vertical stem).
+    pub lean_azimuth_deg: f64,
     pub curve: Vec<Section>,
     /// The stem curve's monotone taper fit: diameter (cm) and flags per section of `curve`
     /// (filled by the DBH stage; empty where a stem map needs no taper).
@@ -214,6 +216,10 @@ impl Axis {
 
     fn lean_deg(&self) -> f64 {
         self.ax.hypot(self.ay).atan().to_degrees()
+    }
+
+    fn azimuth_deg(&self) -> f64 {
+        self.ay.atan2(self.ax).to_degrees()
     }
 
     /// Least-squares line through centres (x, y, z); vertical through one centre.
@@ -365,6 +371,7 @@ pub fn fit(cand: &Candidate, ctx: &Context) -> Option<Stem> {
         y: dbh.y,
         z_ground,
         lean_deg: axis.lean_deg(),
+        lean_azimuth_deg: axis.azimuth_deg(),
         dbh,
         curve,
         taper: Vec::new(),

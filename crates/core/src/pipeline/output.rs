@@ -50,6 +50,9 @@ pub struct TreeRow {
     pub n_points: usize,
     /// Lean of the stem axis from the vertical (degrees).
     pub lean_deg: Option<f64>,
+    /// Direction the stem axis leans to, degrees counter-clockwise from +x (east).
+    #[serde(default)]
+    pub lean_azimuth_deg: Option<f64>,
     /// Quality flags (empty when clean); `|`-joined in CSV.
     pub flags: Vec<Flag>,
     /// The stem stands inside the plot geometry (counted in the plot's totals).
@@ -458,6 +461,7 @@ fn tree_row(
         arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
         n_points: s.dbh.points,
         lean_deg: Some(round(s.lean_deg, 2)),
+        lean_azimuth_deg: Some(round(s.lean_azimuth_deg, 1)),
         flags,
         inside_plot: inside,
         volume_m3: None,

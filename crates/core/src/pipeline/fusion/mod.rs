@@ -31,8 +31,9 @@ pub struct FusionParams {
     pub window_max_m: f64,
     /// Apices below this height above the terrain are no tree tops (m; default 3).
     pub min_height_m: f64,
-    /// A stem links to an apex within this share of the apex's height in plan (default 0.12,
-    /// a crown radius; a leaning stem's top is off its base) …
+    /// A stem links to an apex within this share of the apex's height in plan of where its
+    /// top should be (its base moved by its lean; default 0.08: 1.6 m at 20 m — wider, a
+    /// suppressed tree beside an undetected dominant takes the dominant's apex) …
     pub link_share: f64,
     /// … and never less than this (m; default 1).
     pub link_min_m: f64,
@@ -62,7 +63,7 @@ impl Default for FusionParams {
             window_min_m: 0.75,
             window_max_m: 3.0,
             min_height_m: 3.0,
-            link_share: 0.12,
+            link_share: 0.08,
             link_min_m: 1.0,
             gain_m: 0.5,
             height_sd_m: 0.3,

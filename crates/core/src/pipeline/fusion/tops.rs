@@ -157,11 +157,16 @@ fn link(
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (t, tree) in trees.iter().enumerate() {
         let (x, y) = (tree.x - origin[0], tree.y - origin[1]);
-        // A leaning stem's top stands off its base by the height times the lean's tangent
-        // (its direction is not kept: an apex that far in any direction fits).
+        // A leaning stem's top stands off its base by the height times the lean's tangent,
+        // the way it leans (without a direction, that far any way).
         let lean = tree.lean_deg.unwrap_or(0.0).to_radians().tan();
+        let toward = tree.lean_azimuth_deg.map(|a| a.to_radians().sin_cos());
         for (a, &(ax, ay, h)) in apices.iter().enumerate() {
-            let off = ((ax as f64 - x).hypot(ay as f64 - y) - h * lean).abs();
+            let (dx, dy) = (ax as f64 - x, ay as f64 - y);
+            let off = match toward {
+                Some((sin, cos)) => (dx - h * lean * cos).hypot(dy - h * lean * sin),
+                None => (dx.hypot(dy) - h * lean).abs(),
+            };
             let reach = (p.link_share * h).max(p.link_min_m);
             let fits = seen_top(tree).is_none_or(|th| th <= h + p.gain_m.max(1.0));
             if off <= reach && fits {
