@@ -250,23 +250,28 @@ async fn surfaces(
     label: &str,
 ) -> ApiResult<(Option<Raster>, Option<Cloud>)> {
     let kept = st.store.surfaces(job_id).await?;
-    let mut local = Vec::with_capacity(3);
-    for location in [&kept.stable, &kept.dsm, &kept.dtm] {
-        local.push(match location {
-            Some(l) => Some(st.blobs.local(l).await?),
-            None => None,
-        });
-    }
-    let [cloud, dsm, dtm]: [Option<std::path::PathBuf>; 3] = local
-        .try_into()
-        .map_err(|_| ApiError::from(crate::error::Error::internal("three surfaces")))?;
-    let files = crate::io::campaign::Surfaces { cloud, dsm, dtm };
+    let files = crate::io::campaign::Surfaces {
+        cloud: fetched(st, &kept.stable).await?,
+        dsm: fetched(st, &kept.dsm).await?,
+        dtm: fetched(st, &kept.dtm).await?,
+    };
     let label = label.to_string();
     // Written by our own worker, thinned: no point bound beyond the file's.
     tokio::task::spawn_blocking(move || files.read(origin, Some(u64::MAX), &label))
         .await
         .map_err(|e| ApiError::from(crate::error::Error::internal(e.to_string())))?
         .map_err(ApiError::from)
+}
+
+/// The file on this machine holding a stored location, when there is one.
+async fn fetched(
+    st: &AppState,
+    location: &Option<String>,
+) -> ApiResult<Option<std::path::PathBuf>> {
+    match location {
+        Some(l) => Ok(Some(st.blobs.local(l).await?)),
+        None => Ok(None),
+    }
 }
 
 fn respond(c: &Change, format: &str) -> ApiResult<Response> {

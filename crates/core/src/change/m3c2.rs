@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::geometry::index::Index;
+use crate::geometry::median;
 use crate::geometry::raster::Raster;
 use crate::geometry::voxel::VoxelKey;
 use crate::params::Check;
@@ -500,20 +501,6 @@ fn metrics(rows: &[CorePoint], points_reference: usize, points_compared: usize) 
 
 fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-}
-
-fn median(v: &[f64]) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let m = s.len() / 2;
-    Some(if s.len().is_multiple_of(2) {
-        (s[m - 1] + s[m]) / 2.0
-    } else {
-        s[m]
-    })
 }
 
 #[cfg(test)]

@@ -2,6 +2,7 @@
 //! TLS stems, and the heights they give.
 use super::{FusionParams, FusionReport};
 use crate::cloud::Cloud;
+use crate::geometry::median;
 use crate::geometry::raster::Raster;
 use crate::pipeline::flag::Flag;
 use crate::pipeline::height_model::HeightSource;
@@ -31,8 +32,7 @@ pub fn tops(
     r.median_offset_m = median(&offsets);
     let seen: Vec<f64> = links
         .iter()
-        .filter(|(t, _, _)| seen_top(&trees[*t]).is_some())
-        .map(|(t, a, _)| apices[*a].2 - trees[*t].height_m.unwrap_or(f64::NAN))
+        .filter_map(|(t, a, _)| Some(apices[*a].2 - seen_top(&trees[*t])?))
         .collect();
     r.median_difference_m = median(&seen);
     r.agreeing = seen.iter().filter(|d| d.abs() <= p.agree_m).count();
@@ -185,20 +185,6 @@ fn link(
         }
     }
     out
-}
-
-fn median(v: &[f64]) -> Option<f64> {
-    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        (v[m - 1] + v[m]) / 2.0
-    })
 }
 
 #[cfg(test)]
