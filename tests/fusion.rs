@@ -4,6 +4,8 @@
 //! occlusion, density falling with range) and flown over by a UAV (`synth::uav_view`: nadir
 //! pulses, first and last returns). Heights against the truth with and without the UAV; a UAV
 //! cloud of another place fails the fusion's QC and changes no height.
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -13,8 +15,8 @@ use tlscarbon::synth::{Scene, SceneSpec, generate, station_view, uav_view};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tlscarbon");
 
-fn scene() -> Scene {
-    generate(&SceneSpec {
+fn spec() -> SceneSpec {
+    SceneSpec {
         seed: 33,
         size: 30.0,
         trees: 25,
@@ -23,7 +25,11 @@ fn scene() -> Scene {
         shrubs: 10,
         hd_scatter: Some(0.08),
         ..Default::default()
-    })
+    }
+}
+
+fn scene() -> Scene {
+    generate(&spec())
 }
 
 fn las(dir: &Path, name: &str, points: &[[f64; 3]]) -> PathBuf {
@@ -34,12 +40,21 @@ fn las(dir: &Path, name: &str, points: &[[f64; 3]]) -> PathBuf {
 
 /// `process` of the TLS scan, with the aerial scan when given; its trees and summary.
 fn process(dir: &Path, name: &str, tls: &Path, aerial: Option<&Path>) -> (Vec<Value>, Value) {
-    let plot = dir.join("plot.json");
-    std::fs::write(
-        &plot,
-        r#"{"name": "fusion", "crs": "local", "sensor": "TLS", "geometry": {"center": [15, 15], "radius_m": 14}}"#,
-    )
-    .unwrap();
+    process_at(dir, name, tls, aerial, [15.0, 15.0])
+}
+
+/// [`process`] of a plot whose centre (in the TLS's frame) is `centre`.
+fn process_at(
+    dir: &Path,
+    name: &str,
+    tls: &Path,
+    aerial: Option<&Path>,
+    centre: [f64; 2],
+) -> (Vec<Value>, Value) {
+    let plot = dir.join(format!("{name}.json"));
+    let meta = serde_json::json!({"name": "fusion", "crs": "local", "sensor": "TLS",
+        "geometry": {"center": centre, "radius_m": 14}});
+    std::fs::write(&plot, meta.to_string()).unwrap();
     let out = dir.join(name);
     let mut c = Command::new(BIN);
     c.args(["--quiet", "process", "--json", "--plot"])
@@ -129,6 +144,7 @@ fn a_uav_scan_gives_the_tops_one_tls_station_cannot_see() {
         ea.len(),
         ef.len()
     );
+    eprintln!("co-registration: {}", f["coregistration"]);
     assert_eq!(f["pass"], true, "{f}");
     assert!(from_uav >= 10, "{f}");
     assert!(ef.len() >= 25, "{} trees matched", ef.len());
@@ -143,23 +159,251 @@ fn a_uav_scan_gives_the_tops_one_tls_station_cannot_see() {
         .collect();
     eprintln!("fused heights more than 3 m off: {far:?}");
 
-    // A UAV cloud of another place (40 m east): too few stems under its apices, the QC fails
-    // and says why, and every height is the TLS run's.
-    let elsewhere: Vec<[f64; 3]> = uav_points
-        .iter()
-        .map(|p| [p[0] + 40.0, p[1], p[2]])
-        .collect();
-    let other = las(d, "other.las", &elsewhere);
+    // The UAV of another plot (another stand): the canopies do not correlate, the
+    // co-registration's QC fails and says why, and every height is the TLS run's.
+    let other_stand = generate(&SceneSpec { seed: 34, ..spec() });
+    let other = las(
+        d,
+        "other.las",
+        &uav_view(&other_stand.points, 100.0, 0.03, 8),
+    );
     let (kept, summary) = process(d, "other", &tls, Some(&other));
     let f = &summary["fusion"];
+    eprintln!("another plot's UAV: {}", f["reason"]);
     assert_eq!(f["pass"], false, "{f}");
     assert!(
-        f["reason"]
-            .as_str()
-            .unwrap()
-            .contains("under an aerial crown apex"),
+        f["reason"].as_str().unwrap().starts_with("co-registration"),
         "{f}"
     );
     let heights = |t: &[Value]| t.iter().map(|t| t["height_m"].clone()).collect::<Vec<_>>();
     assert_eq!(heights(&kept), heights(&alone));
+
+    // The TLS mirrored (x flipped, as a scanner's export with a wrong axis): the canopies
+    // match only mirrored, and the QC says so.
+    let station_pts = station_view(&s.points, station, 0.04, 0.003, 7);
+    let flipped: Vec<[f64; 3]> = station_pts.iter().map(|p| [-p[0], p[1], p[2]]).collect();
+    let mirrored = las(d, "mirrored.las", &flipped);
+    let (_, summary) = process_at(d, "mirrored", &mirrored, Some(&uav), [-15.0, 15.0]);
+    let f = &summary["fusion"];
+    assert!(
+        f["pass"] == false && f["reason"].as_str().unwrap().contains("mirrored"),
+        "{f}"
+    );
+}
+
+/// The TLS in its scanner's own frame (turned by 137°, 1 km and 300 m away) and the UAV in
+/// the scene's: the co-registration finds the motion, moves the TLS into the UAV's frame
+/// and the fusion runs there: trees where the truth has them, heights as in one frame.
+#[test]
+fn a_tls_plot_in_its_own_frame_is_put_into_the_uav_frame() {
+    let s = scene();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let station = [15.0, 15.0, s.ground(15.0, 15.0) + 1.5];
+    let (sn, cs) = 137f64.to_radians().sin_cos();
+    // Scanner frame: the truth turned by −137° about the station, then shifted.
+    let to_scanner = |p: &[f64; 3]| {
+        let (x, y) = (p[0] - station[0], p[1] - station[1]);
+        [
+            cs * x + sn * y - 1000.0,
+            -sn * x + cs * y + 2500.0,
+            p[2] - 300.0,
+        ]
+    };
+    let local: Vec<[f64; 3]> = station_view(&s.points, station, 0.04, 0.003, 7)
+        .iter()
+        .map(to_scanner)
+        .collect();
+    let tls = las(d, "tls.las", &local);
+    let uav = las(d, "uav.las", &uav_view(&s.points, 100.0, 0.03, 8));
+    let centre = to_scanner(&[15.0, 15.0, 0.0]);
+    let (fused, summary) = process_at(d, "fused", &tls, Some(&uav), [centre[0], centre[1]]);
+    let f = &summary["fusion"];
+    let c = &f["coregistration"];
+    eprintln!("co-registration of a TLS in its own frame: {c}");
+    assert_eq!(
+        (c["pass"].clone(), c["moved"].clone()),
+        (true.into(), true.into()),
+        "{c}"
+    );
+    let heading = c["motion"]["heading_deg"].as_f64().unwrap();
+    assert!((heading - 137.0).abs() < 0.5, "heading {heading}");
+    assert!(c["shift_sd_m"][0].as_f64().unwrap() < 0.2, "{c}");
+    let e = errors(&s, &fused);
+    let (rf, bf) = rmse_bias(&e);
+    eprintln!(
+        "heights in the UAV's frame: RMSE {rf:.2} m, bias {bf:+.2} m, {} matched",
+        e.len()
+    );
+    // Matched within 0.5 m of the truth: the trees stand where the UAV frame has them.
+    assert!(e.len() >= 25, "{} trees matched", e.len());
+    assert!(rf <= 1.3 && bf.abs() <= 0.7, "RMSE {rf}, bias {bf}");
+}
+
+/// The spanner clips (../shared/data/spanner): the MLS and the ALS share UTM coordinates, so
+/// the MLS co-registered to the ALS must come out where it is (within the fit's errors); the
+/// TLS clip is in a local frame with no published transform: if its co-registration passes,
+/// its trees must stand on the MLS's trees of the patch; if not, the QC must say why.
+#[test]
+fn the_spanner_clips_co_register_to_their_airborne_scan() {
+    let Some(data) = common::data() else { return };
+    let sp = data.join("spanner");
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let run = |name: &str, sensor: &str, scan: &str, aerial: Option<&str>| {
+        let plot = d.join(format!("{name}.json"));
+        std::fs::write(
+            &plot,
+            format!(r#"{{"name": "{name}", "crs": "local", "sensor": "{sensor}"}}"#),
+        )
+        .unwrap();
+        let mut c = Command::new(BIN);
+        c.args(["--quiet", "process", "--json", "--plot"])
+            .arg(&plot)
+            .arg("--out")
+            .arg(d.join(name))
+            .arg(sp.join(scan));
+        if let Some(a) = aerial {
+            c.arg("--aerial").arg(sp.join(a));
+        }
+        let r = c.output().unwrap();
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let summary: Value = serde_json::from_slice(&r.stdout).unwrap();
+        let trees = std::fs::read_to_string(d.join(name).join("trees.csv")).unwrap();
+        let xy: Vec<[f64; 3]> = trees
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let v: Vec<f64> = l
+                    .split(',')
+                    .skip(1)
+                    .take(4)
+                    .map(|x| x.parse().unwrap_or(f64::NAN))
+                    .collect();
+                [v[0], v[1], v[3]]
+            })
+            .collect();
+        (summary, xy)
+    };
+    let (mls, mls_trees) = run("mls", "HMLS", "MLS_Clip.laz", Some("ALS_Clip.laz"));
+    let c = &mls["fusion"]["coregistration"];
+    eprintln!("MLS -> ALS: {c}");
+    assert_eq!(c["pass"], true, "{c}");
+    let shift = &c["shift_m"];
+    let sd = c["shift_sd_m"][0].as_f64().unwrap();
+    let plan = shift[0].as_f64().unwrap().hypot(shift[1].as_f64().unwrap());
+    let heading = c["motion"]["heading_deg"].as_f64().unwrap();
+    let turn = heading.min(360.0 - heading);
+    // One frame: the motion is the identity within 3 standard errors (a few decimetres: the
+    // MLS sees the canopy from below), its height shift the two ground models' datum offset.
+    assert!(
+        plan <= 3.0 * sd * std::f64::consts::SQRT_2 + 0.05,
+        "plan shift {plan} m (sd {sd})"
+    );
+    assert!(turn <= 1.5, "heading {heading}°");
+    assert!(shift[2].as_f64().unwrap().abs() <= 0.3, "{c}");
+
+    let (tls, tls_trees) = run("tls", "TLS", "TLS_Clip.laz", Some("ALS_Clip.laz"));
+    let c = &tls["fusion"]["coregistration"];
+    eprintln!("TLS -> ALS: {c}");
+    if c["pass"] == true {
+        // Georeferenced: every TLS tree within a metre of an MLS tree, as a stem map.
+        let off: Vec<f64> = tls_trees
+            .iter()
+            .map(|t| {
+                mls_trees
+                    .iter()
+                    .map(|m| (m[0] - t[0]).hypot(m[1] - t[1]))
+                    .fold(f64::MAX, f64::min)
+            })
+            .collect();
+        let rmse = (off.iter().map(|v| v * v).sum::<f64>() / off.len().max(1) as f64).sqrt();
+        eprintln!(
+            "TLS trees against the MLS trees: plan RMSE {rmse:.2} m over {}",
+            off.len()
+        );
+        assert!(rmse <= 1.0, "{off:?}");
+    } else {
+        assert!(c["reason"].as_str().is_some_and(|r| r.len() > 20), "{c}");
+        assert_eq!(tls["fusion"]["pass"], false);
+    }
+}
+
+/// Through the service: the TLS uploaded as it is, the UAV cloud by a resumable upload whose
+/// metadata names its sensor (`sensor ULS`); the job fuses them as `process --aerial` does.
+#[tokio::test]
+async fn the_service_fuses_a_scan_uploaded_as_uav() {
+    use common::server::*;
+    use reqwest::StatusCode;
+    let s = scene();
+    let e = env();
+    let server = Server::start(e.dir.path(), &[]);
+    let d = e.dir.path();
+    let station = [15.0, 15.0, s.ground(15.0, 15.0) + 1.5];
+    let tls = std::fs::read(las(
+        d,
+        "tls.las",
+        &station_view(&s.points, station, 0.04, 0.003, 7),
+    ))
+    .unwrap();
+    let uav = std::fs::read(las(d, "uav.las", &uav_view(&s.points, 100.0, 0.03, 8))).unwrap();
+    let plot = create_plot_with(
+        &e,
+        &server,
+        &serde_json::json!({"name": "fused", "crs": "local", "sensor": "TLS",
+            "geometry": {"center": [15, 15], "radius_m": 14}}),
+    )
+    .await;
+    let (st, _) = upload(&e, &server, &plot, tls).await;
+    assert_eq!(st, StatusCode::CREATED);
+    use base64::Engine;
+    let meta = format!(
+        "filename dWF2Lmxhcw==,sensor {}",
+        base64::engine::general_purpose::STANDARD.encode("ULS")
+    );
+    let r = e
+        .http
+        .post(server.url(&format!("/v1/plots/{plot}/uploads")))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Upload-Length", uav.len().to_string())
+        .header("Upload-Metadata", meta)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let at = r.headers()["location"].to_str().unwrap().to_string();
+    let r = e
+        .http
+        .patch(server.url(&at))
+        .bearer_auth(&e.admin)
+        .header("Tus-Resumable", "1.0.0")
+        .header("Upload-Offset", "0")
+        .header("Content-Type", "application/offset+octet-stream")
+        .body(uav)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::NO_CONTENT);
+    // A sensor nobody knows is refused with its name.
+    let r = e
+        .http
+        .post(server.url(&format!("/v1/plots/{plot}/scans?sensor=RADAR")))
+        .bearer_auth(&e.admin)
+        .body(vec![0u8; 10])
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_client_error(), "{}", r.status());
+    let scans: Value = get_json(&e, &server, &format!("/v1/plots/{plot}/scans")).await;
+    assert_eq!(scans[1]["info_json"]["sensor"], "ULS", "{scans}");
+    let id = submit(&e, &server, &plot).await;
+    let j = wait_done(&e, &server, &id, std::time::Duration::from_secs(180)).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let summary: Value = get_json(&e, &server, &format!("/v1/plots/{plot}/summary")).await;
+    let f = &summary["summary"]["fusion"];
+    assert_eq!(f["pass"], true, "{f}");
+    assert!(f["heights_from_aerial"].as_u64().unwrap() >= 10, "{f}");
+    assert_eq!(f["coregistration"]["pass"], true, "{f}");
+    server.kill();
 }

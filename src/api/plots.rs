@@ -138,6 +138,15 @@ pub async fn get_plot(
     Ok(Json(PlotDetail { plot, meta }))
 }
 
+/// The sensor an upload's scan is: `TLS`, `HMLS` (the ground-based scans the chain runs on),
+/// `ULS` or `ALS` (a UAV or airborne lidar cloud of the plot: the TLS is co-registered to it
+/// and takes its tree tops, `plot.aerial_scans`). Default: the plot's sensor, ground-based.
+#[derive(Deserialize, IntoParams)]
+pub struct SensorQuery {
+    /// The scan's sensor (`TLS`, `HMLS`, `ULS`, `ALS`).
+    pub sensor: Option<crate::plot::Sensor>,
+}
+
 /// The campaign an upload or a job is for.
 #[derive(Deserialize, IntoParams)]
 pub struct CampaignQuery {
@@ -174,15 +183,18 @@ pub(super) fn date_of_label(label: &str) -> Option<&str> {
 /// Upload one LAS/LAZ scan as the raw request body or an HTML form (`multipart/form-data`).
 /// Streamed to disk with its SHA-256; the header is checked before the scan is accepted. The
 /// same bytes again return the same scan.
-#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery, CampaignQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/scans", params(StationQuery, CampaignQuery, SensorQuery), request_body(content((Vec<u8> = "application/octet-stream"), (ScanForm = "multipart/form-data")), description = "the scan's bytes as the body (name in `X-Filename`), or an HTML form's file field"), responses(
     (status = 201, body = ScanRow, description = "new scan"), (status = 200, body = ScanRow, description = "these bytes were already uploaded"),
     (status = 400, description = "empty body"), (status = 409, description = "these bytes are a scan of another campaign"), (status = 413, description = "larger than the upload limit"), (status = 422, description = "not a valid LAS/LAZ file, or a bad station or campaign")))]
+// One extractor per query group (station, campaign, sensor), as axum takes them.
+#[allow(clippy::too_many_arguments)]
 pub async fn upload_scan(
     State(st): State<AppState>,
     caller: Caller,
     Path(id): Path<String>,
     Query(station): Query<StationQuery>,
     Query(campaign): Query<CampaignQuery>,
+    Query(sensor): Query<SensorQuery>,
     headers: HeaderMap,
     body: Body,
 ) -> ApiResult<(StatusCode, Json<ScanRow>)> {
@@ -233,6 +245,7 @@ pub async fn upload_scan(
         file: name.as_deref(),
         station,
         campaign: &campaign,
+        sensor: sensor.sensor,
     };
     let (row, created) =
         accept_scan(&st, &id, tmp.path(), &sha, total, arrival, &caller.token_id).await?;
@@ -422,6 +435,8 @@ pub(super) struct Arrival<'a> {
     pub station: Option<serde_json::Value>,
     /// The campaign it is a scan of (checked).
     pub campaign: &'a str,
+    /// The sensor, as stored in the scan's `info_json.sensor`.
+    pub sensor: Option<crate::plot::Sensor>,
 }
 
 /// Checks an uploaded file and stores it as a scan of the plot (moving it from `src`); the
@@ -529,6 +544,12 @@ fn scan_info(
         }
         if let Some(s) = arrival.station {
             o.insert("station".into(), s);
+        }
+        if let Some(s) = arrival.sensor {
+            o.insert(
+                "sensor".into(),
+                serde_json::to_value(s).map_err(crate::error::Error::from)?,
+            );
         }
     }
     Ok(json)

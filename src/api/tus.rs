@@ -101,8 +101,9 @@ pub async fn options(State(st): State<AppState>) -> Response {
     ("id" = String, Path, description = "plot id"),
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Length" = u64, Header, description = "size of the scan in bytes"),
-    ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`, `campaign <base64>` (the campaign the scan goes to; or `?campaign=`)"),
+    ("Upload-Metadata" = Option<String>, Header, description = "`filename <base64>`, `campaign <base64>` (the campaign the scan goes to; or `?campaign=`), `sensor <base64>` (`TLS`, `HMLS`, `ULS`, `ALS`; or `?sensor=`)"),
     super::plots::CampaignQuery,
+    super::plots::SensorQuery,
 ), responses(
     (status = 201, description = "created; `Location` names the upload, `Upload-Expires` when it lapses"),
     (status = 400, description = "no or bad Upload-Length"), (status = 412, description = "unsupported Tus-Resumable"), (status = 413, description = "larger than the upload limit")))]
@@ -111,6 +112,7 @@ pub async fn create(
     caller: Caller,
     UrlPath(plot): UrlPath<String>,
     Query(mut q): Query<super::plots::CampaignQuery>,
+    Query(sensor): Query<super::plots::SensorQuery>,
     headers: HeaderMap,
 ) -> ApiResult<Response> {
     caller.need(Role::Submit)?;
@@ -123,6 +125,19 @@ pub async fn create(
         q.campaign = meta.and_then(|m| metadata_value(m, "campaign"));
     }
     let campaign = super::plots::campaign_of(&st, &plot_row, &q).await?;
+    let sensor = match sensor.sensor {
+        Some(s) => Some(s),
+        None => meta
+            .and_then(|m| metadata_value(m, "sensor"))
+            .map(|v| {
+                serde_json::from_value::<crate::plot::Sensor>(serde_json::Value::String(v.clone()))
+                    .map_err(|_| {
+                        ApiError::unprocessable(format!("sensor {v:?}: one of TLS, HMLS, ULS, ALS"))
+                    })
+            })
+            .transpose()?,
+    };
+    let sensor_name = sensor.map(|s| s.name());
     let path = new_data_path(&st).await?;
     let expires = SystemTime::now() + st.config.upload_expiry;
     let row = match st
@@ -135,6 +150,7 @@ pub async fn create(
             Some(&caller.token_id),
             &timestamp(expires),
             &campaign,
+            sensor_name,
         )
         .await
     {
@@ -559,6 +575,10 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
             file: row.filename.as_deref(),
             station: None,
             campaign: &row.campaign,
+            sensor: row
+                .sensor
+                .as_deref()
+                .and_then(crate::plot::Sensor::from_name),
         },
         &caller.token_id,
     )

@@ -56,6 +56,23 @@ fn stations_from_uploads(
     Ok(())
 }
 
+/// The scans whose upload named a UAV or airborne sensor (`?sensor=ULS|ALS`) join the plot's
+/// `aerial_scans`, by scan index (upload order).
+fn aerial_from_uploads(meta: &mut crate::plot::PlotMeta, scans: &[crate::store::ScanRow]) {
+    for (k, s) in scans.iter().enumerate() {
+        let sensor = s.info_json.get("sensor").and_then(|v| v.as_str());
+        let aerial = sensor
+            .and_then(crate::plot::Sensor::from_name)
+            .is_some_and(|s| s.aerial());
+        if let (true, Ok(k)) = (aerial, u16::try_from(k))
+            && !meta.aerial_scans.contains(&k)
+        {
+            meta.aerial_scans.push(k);
+        }
+    }
+    meta.aerial_scans.sort_unstable();
+}
+
 /// The station prior stored with scan `k`'s upload, or why it cannot be used.
 fn upload_prior(
     k: usize,
@@ -440,6 +457,7 @@ impl Jobs {
             .or(meta.acquisition.date.take());
         meta.campaign = Some(job.campaign.clone());
         stations_from_uploads(&mut meta, &scans)?;
+        aerial_from_uploads(&mut meta, &scans);
         let plan = RunPlan::resolve(&meta, overrides.as_ref(), None)?;
         // Checked before the scans are fetched, from the headers their uploads recorded. A
         // tiled plot holds one tile at a time: its points, for an even density.

@@ -23,6 +23,8 @@ pub struct UploadRow {
     pub scan_id: Option<String>,
     /// The campaign the scan goes to.
     pub campaign: String,
+    /// The scan's sensor (`TLS`, `HMLS`, `ULS`, `ALS`), when the upload named it.
+    pub sensor: Option<String>,
 }
 
 impl Store {
@@ -38,10 +40,11 @@ impl Store {
         token_id: Option<&str>,
         expires_at: &str,
         campaign: &str,
+        sensor: Option<&str>,
     ) -> Result<UploadRow> {
         on!(self, p => {
         let id = uuid::Uuid::new_v4().simple().to_string();
-        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at, campaign) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)")
+        sqlx::query("INSERT INTO uploads (id, plot_id, length, path, filename, token_id, expires_at, campaign, sensor) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)")
             .bind(&id)
             .bind(plot_id)
             .bind(length)
@@ -50,6 +53,7 @@ impl Store {
             .bind(token_id)
             .bind(expires_at)
             .bind(campaign)
+            .bind(sensor)
             .execute(p)
             .await?;
         self.upload(&id)
@@ -162,6 +166,7 @@ mod tests {
                     Some("tok"),
                     &later,
                     "default",
+                    Some("ULS"),
                 )
                 .await
                 .unwrap();
@@ -203,11 +208,11 @@ mod tests {
             let plot = tls_plot(s, "old").await;
             let past = timestamp(std::time::SystemTime::now() - std::time::Duration::from_secs(60));
             let old = s
-                .create_upload(&plot.id, 10, "/up/old", None, None, &past, "default")
+                .create_upload(&plot.id, 10, "/up/old", None, None, &past, "default", None)
                 .await
                 .unwrap();
             let later = expiry_from("1h").unwrap();
-            s.create_upload(&plot.id, 10, "/up/new", None, None, &later, "default")
+            s.create_upload(&plot.id, 10, "/up/new", None, None, &later, "default", None)
                 .await
                 .unwrap();
             let expired: Vec<_> = s
@@ -219,7 +224,7 @@ mod tests {
                 .collect();
             assert_eq!(expired, [old.id], "{}", s.backend());
             assert!(
-                s.create_upload("no-such-plot", 1, "/x", None, None, &later, "default")
+                s.create_upload("no-such-plot", 1, "/x", None, None, &later, "default", None)
                     .await
                     .is_err()
             );

@@ -12,7 +12,7 @@ use serde::Serialize;
 pub use crate::pipeline::plan::{PlotContext, RunPlan, plot_from_json};
 
 use crate::cloud::Cloud;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::io;
 use crate::pipeline::biomass::{self, PlotCarbon, WoodDensity};
 use crate::pipeline::inventory::{self, Obs, Validation};
@@ -54,17 +54,52 @@ pub fn process(
         }
         return merged(parts, &layout, scans, plan, wood, run);
     }
-    let (cloud, _) = run.read(|| {
-        let c = io::read_scans(scans, max_points, plan.params.segment.export_points)?;
+    let ((cloud, aerial), _) = run.read(|| {
+        let clouds = read_split(scans, plan, max_points)?;
         let m = ReadMetrics {
             scans: scans.len(),
-            points: c.len(),
+            points: clouds.0.len() + clouds.1.as_ref().map_or(0, Cloud::len),
         };
-        Ok((c, m))
+        Ok((clouds, m))
     })?;
-    let mut out = pipeline::run(cloud, plan, wood, run)?;
+    let mut out = pipeline::fused(cloud, aerial, plan, wood, run)?;
     out.inputs = inputs(scans)?;
     Ok(out)
+}
+
+/// The ground-based scans in one cloud and the aerial ones (`plot.aerial_scans`) in another,
+/// each in its own frame: a local-frame TLS and a UTM aerial cloud 470 km apart would share
+/// f32 offsets good to 3 cm only.
+fn read_split(
+    scans: &[PathBuf],
+    plan: &RunPlan,
+    max_points: u64,
+) -> Result<(Cloud, Option<Cloud>)> {
+    let attrs = plan.params.segment.export_points;
+    let air = &plan.plot.aerial_scans;
+    let (mut ground, mut up) = (Vec::new(), Vec::new());
+    for (i, p) in scans.iter().enumerate() {
+        let i =
+            u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
+        if air.contains(&i) {
+            &mut up
+        } else {
+            &mut ground
+        }
+        .push((i, p.as_path()));
+    }
+    if ground.is_empty() {
+        return Err(Error::invalid(
+            "every scan is aerial (plot.aerial_scans): the chain needs a ground-based scan; for an airborne plot leave aerial_scans empty",
+        ));
+    }
+    let cloud = io::read_indexed(&ground, max_points, attrs)?;
+    let left = max_points.saturating_sub(cloud.len() as u64);
+    let aerial = match up.is_empty() {
+        true => None,
+        false => Some(io::read_indexed(&up, left, false)?),
+    };
+    Ok((cloud, aerial))
 }
 
 /// The plot from its tiles' parts (each with its tile): merged, summarised, its

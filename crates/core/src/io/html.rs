@@ -533,7 +533,7 @@ fn fusion(h: &mut String, f: &crate::pipeline::fusion::FusionReport) {
          <tr><th class=\"l\">TLS trees under an apex; heights taken from it</th><td>{}; {}</td></tr>\
          <tr><th class=\"l\">median apex − TLS top seen (m); agreeing within fusion.agree_m</th><td>{}; {}</td></tr>\
          <tr><th class=\"l\">median stem-to-apex distance (m)</th><td>{}</td></tr>\
-         <tr><th class=\"l\">QC</th><td id=\"fusion-qc\">{verdict}</td></tr></table></section>",
+         <tr><th class=\"l\">QC</th><td id=\"fusion-qc\">{verdict}</td></tr></table>",
         f.points,
         f.apices,
         f.linked,
@@ -541,6 +541,56 @@ fn fusion(h: &mut String, f: &crate::pipeline::fusion::FusionReport) {
         num(f.median_difference_m, 2),
         f.agreeing,
         num(f.median_offset_m, 2)
+    );
+    if let Some(c) = &f.coregistration {
+        coregistration(h, c);
+    }
+    h.push_str("</section>");
+}
+
+/// The TLS put into the aerial frame: the motion, its errors, the residuals and the QC.
+fn coregistration(h: &mut String, c: &crate::pipeline::fusion::CoregReport) {
+    let f3 = |v: Option<[f64; 3]>| {
+        v.map_or("–".to_string(), |v| {
+            format!("{:.3}, {:.3}, {:.3}", v[0], v[1], v[2])
+        })
+    };
+    let motion = c.motion.map_or("–".to_string(), |m| {
+        format!(
+            "heading {:.2}°{} ± {}°; shift (E, N, up) {} ± {} m",
+            m.heading_deg,
+            if m.mirrored { " mirrored" } else { "" },
+            num(c.heading_sd_deg, 2),
+            f3(c.shift_m),
+            f3(c.shift_sd_m)
+        )
+    });
+    let applied = match (c.pass, c.moved) {
+        (true, true) => "pass: the TLS was moved into the aerial frame".to_string(),
+        (true, false) => format!(
+            "pass: the frames agree (largest move {} m, within the fit's error): not moved",
+            num(c.largest_move_m, 2)
+        ),
+        _ => format!(
+            "<span class=\"bad\">fail: {}</span>",
+            esc(c.reason.as_deref().unwrap_or(""))
+        ),
+    };
+    let runner = c.runner_up.map_or("–".to_string(), |(hd, mir, k)| {
+        format!("{hd:.0}°{} at {k:.2}", if mir { " mirrored" } else { "" })
+    });
+    let _ = write!(
+        h,
+        "<h3>Co-registration to the aerial cloud</h3><table>         <tr><th class=\"l\">motion</th><td id=\"coreg-motion\">{motion}</td></tr>         <tr><th class=\"l\">canopy correlation over cells; runner-up; ambiguity</th><td>{} over {}; {runner}; {}</td></tr>         <tr><th class=\"l\">apex pairs (TLS, aerial apices); plan RMS (m)</th><td>{} ({}, {}); {}</td></tr>         <tr><th class=\"l\">ground cells; height RMS (m)</th><td>{}; {}</td></tr>         <tr><th class=\"l\">QC</th><td id=\"coreg-qc\">{applied}</td></tr></table>",
+        num(c.correlation, 3),
+        c.cells,
+        num(c.ambiguity, 2),
+        c.apex_pairs,
+        c.tls_apices,
+        c.aerial_apices,
+        num(c.apex_rmse_m, 2),
+        c.ground_cells,
+        num(c.ground_rmse_m, 3)
     );
 }
 

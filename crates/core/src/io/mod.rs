@@ -149,11 +149,20 @@ pub(crate) fn read_scans(
     max_points: u64,
     attrs: bool,
 ) -> Result<Cloud> {
+    let indexed = paths
+        .iter()
+        .enumerate()
+        .map(|(i, p)| Ok((scan_index(i)?, p.as_ref())))
+        .collect::<Result<Vec<_>>>()?;
+    read_indexed(&indexed, max_points, attrs)
+}
+
+/// [`read_scans`] of some of a plot's scans, each with its index in the plot.
+pub(crate) fn read_indexed(paths: &[(u16, &Path)], max_points: u64, attrs: bool) -> Result<Cloud> {
     let mut all: Option<Cloud> = None;
-    for (i, p) in paths.iter().enumerate() {
+    for &(scan, path) in paths {
         let left = max_points.saturating_sub(all.as_ref().map_or(0, |a| a.len() as u64));
-        let path = p.as_ref();
-        let c = read_as(CloudFormat::of(path)?, path, scan_index(i)?, left, attrs)?;
+        let c = read_as(CloudFormat::of(path)?, path, scan, left, attrs)?;
         match &mut all {
             None => all = Some(c),
             Some(a) => a.append(&c),

@@ -69,8 +69,16 @@ pub fn position(name: &str) -> Option<(usize, f64)> {
 }
 
 /// Runs every stage after reading; consumes the cloud so its memory is freed once subsampled.
-pub fn run(
+/// The scans in `plot.aerial_scans` are taken out of it for the fusion.
+pub fn run(cloud: Cloud, plan: &RunPlan, wood: &WoodDensity, run: &mut Runner) -> Result<Output> {
+    let (cloud, aerial) = split_aerial(cloud, &plan.plot.aerial_scans)?;
+    fused(cloud, aerial, plan, wood, run)
+}
+
+/// [`run`] of the ground-based scans' cloud with the aerial scans' in its own (frame).
+pub fn fused(
     mut cloud: Cloud,
+    aerial: Option<Cloud>,
     plan: &RunPlan,
     wood: &WoodDensity,
     run: &mut Runner,
@@ -81,9 +89,8 @@ pub fn run(
         // (`app::process` does not read them then; a caller's cloud may carry them).
         cloud.attrs = crate::cloud::Attrs::default();
     }
-    let n_in = cloud.len();
+    let n_in = cloud.len() + aerial.as_ref().map_or(0, Cloud::len);
     run.enter(Scope::Plot);
-    let (cloud, aerial) = split_aerial(cloud, &plan.plot.aerial_scans)?;
     let scans = cloud.scan.iter().any(|s| Some(s) != cloud.scan.first());
     let (cloud, registration) = if plan.registers(if scans { 2 } else { 1 }) {
         let (c, r) = run.run::<RegisterStage>((cloud, &plan.control), p, n_in)?;
@@ -91,6 +98,20 @@ pub fn run(
     } else {
         (cloud, None)
     };
+    let (cloud, moved, coreg) = match &aerial {
+        Some(a) if p.fusion.coregister.enabled => {
+            let span = tracing::info_span!("coregister", aerial = a.len());
+            let (m, r) =
+                span.in_scope(|| fusion::coregister(&cloud, a, &p.fusion.coregister, &p.fusion));
+            tracing::info!(pass = r.pass, correlation = ?r.correlation, reason = ?r.reason, "co-registration done");
+            match m {
+                Some(m) => (m.moved(&cloud), Some(plan.moved(&m)), Some(r)),
+                None => (cloud, None, Some(r)),
+            }
+        }
+        _ => (cloud, None, None),
+    };
+    let plan = moved.as_ref().unwrap_or(plan);
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
     let survey = tracing::info_span!("survey").in_scope(|| survey::measure::of_cloud(&cloud, p));
@@ -124,7 +145,18 @@ pub fn run(
     };
     if let Some(a) = &aerial {
         let span = tracing::info_span!("fusion", points = a.len());
-        let r = span.in_scope(|| fusion::tops(&mut part.trees, a, &part.dtm, origin, &p.fusion));
+        let r = match coreg {
+            Some(c) if !c.pass => fusion::FusionReport {
+                points: a.len(),
+                reason: c.reason.as_ref().map(|w| format!("co-registration: {w}")),
+                coregistration: Some(c),
+                ..Default::default()
+            },
+            c => fusion::FusionReport {
+                coregistration: c,
+                ..span.in_scope(|| fusion::tops(&mut part.trees, a, &part.dtm, origin, &p.fusion))
+            },
+        };
         tracing::info!(
             linked = r.linked,
             from_aerial = r.heights_from_aerial,

@@ -42,6 +42,25 @@ pub struct RunPlan {
 }
 
 impl RunPlan {
+    /// The plan of a plot moved into another frame (its outline with it).
+    pub fn moved(&self, m: &crate::pipeline::fusion::PlanMotion) -> RunPlan {
+        let at = |q: [f64; 2]| {
+            let w = m.apply([q[0], q[1], 0.0]);
+            [w[0], w[1]]
+        };
+        let mut plan = self.clone();
+        plan.plot.geometry = self.plot.geometry.as_ref().map(|g| match g {
+            Geometry::Circle { center, radius_m } => Geometry::Circle {
+                center: at(*center),
+                radius_m: *radius_m,
+            },
+            Geometry::Polygon { polygon } => Geometry::Polygon {
+                polygon: polygon.iter().map(|q| at(*q)).collect(),
+            },
+        });
+        plan
+    }
+
     /// Layers, later winning: defaults; the plot kind's preset; the plot's `params`; the job's
     /// overrides; the caller's (command line) overrides; then the plot's top-level shortcuts
     /// (`carbon_fraction`, `biomass_route`). The result is range-checked.

@@ -67,10 +67,38 @@ impl ForestType {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "UPPERCASE")]
 pub enum Sensor {
+    /// Terrestrial (tripod) laser scanning.
     Tls,
+    /// Handheld or backpack mobile laser scanning.
     Hmls,
+    /// UAV lidar.
     Uls,
+    /// Airborne lidar.
     Als,
+}
+
+impl Sensor {
+    /// The sensor's name as written (`TLS`, `HMLS`, `ULS`, `ALS`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Sensor::Tls => "TLS",
+            Sensor::Hmls => "HMLS",
+            Sensor::Uls => "ULS",
+            Sensor::Als => "ALS",
+        }
+    }
+
+    /// The sensor of a name as written.
+    pub fn from_name(s: &str) -> Option<Sensor> {
+        [Sensor::Tls, Sensor::Hmls, Sensor::Uls, Sensor::Als]
+            .into_iter()
+            .find(|k| k.name() == s)
+    }
+
+    /// A UAV or airborne sensor, which sees the canopy from above.
+    pub fn aerial(self) -> bool {
+        matches!(self, Sensor::Uls | Sensor::Als)
+    }
 }
 
 /// Plot outline in the plot's CRS (or local frame): a circle or a polygon.

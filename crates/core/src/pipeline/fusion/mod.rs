@@ -11,8 +11,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::params::check::Check;
 
+mod apex;
+mod coreg;
 mod tops;
 
+pub use coreg::{CoregReport, PlanMotion, coregister};
 pub use tops::tops;
 
 /// How an aerial cloud's tops are fused with the TLS trees (`params.fusion`).
@@ -53,6 +56,8 @@ pub struct FusionParams {
     /// at most this (m; default 1: in one frame an apex stands over its stem, leaning as it
     /// leans; in a wrong one the links fall anywhere within their reach).
     pub max_offset_m: f64,
+    /// Putting the TLS into the aerial cloud's frame first.
+    pub coregister: CoregParams,
 }
 
 impl Default for FusionParams {
@@ -70,6 +75,7 @@ impl Default for FusionParams {
             min_linked_share: 0.3,
             agree_m: 1.0,
             max_offset_m: 1.0,
+            coregister: CoregParams::default(),
         }
     }
 }
@@ -94,6 +100,113 @@ impl FusionParams {
         c.range("fusion.min_linked_share", self.min_linked_share, 0.0, 1.0);
         c.range("fusion.agree_m", self.agree_m, 0.0, 50.0);
         c.range("fusion.max_offset_m", self.max_offset_m, 0.0, 20.0);
+        self.coregister.validate(c);
+    }
+}
+
+/// How the TLS is put into the aerial cloud's frame (`params.fusion.coregister`): the two
+/// canopy height models correlated over handedness, heading and shift, coarse to fine; the
+/// height shift from the ground both see.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(default, deny_unknown_fields)]
+pub struct CoregParams {
+    /// Co-register before the chain runs (default true; false: the clouds are taken to share
+    /// their frame, as a plot scanned and flown with one GNSS base may).
+    pub enabled: bool,
+    /// Cell of both clouds' ground and canopy grids (m; default 0.5).
+    pub cell_m: f64,
+    /// The lowest (highest) point of a cell counts as ground (top) only with another of the
+    /// cell within this above (below) it (m; default 0.5: a lone point is multipath or air).
+    pub support_m: f64,
+    /// The ground under a canopy cell is the lowest within this (m; default 1.5).
+    pub ground_window_m: f64,
+    /// Apices lower than this above ground are not paired (m; default 5: shrubs and
+    /// regrowth differ between views).
+    pub min_height_m: f64,
+    /// At most this many apices of each cloud, the highest, are paired (default 400).
+    pub max_apices: usize,
+    /// Heading step of the search (degrees; default 2).
+    pub heading_step_deg: f64,
+    /// Cell of the search's coarse canopy grids (m; default 2; coarser when the search would
+    /// take more than `max_evaluations`).
+    pub search_cell_m: f64,
+    /// Cell comparisons the coarse search may make (default 2·10⁹: a few seconds).
+    pub max_evaluations: f64,
+    /// Distinct peaks of the coarse search polished (default 12).
+    pub refined: usize,
+    /// A fit counts only where at least this share of the TLS canopy cells falls on aerial
+    /// canopy cells (default 0.5).
+    pub min_overlap: f64,
+    /// QC: the canopies correlate at least this much under the fit (default 0.5).
+    pub min_correlation: f64,
+    /// QC: the runner-up solution correlates at most this share of the best's (default 0.8).
+    pub max_ambiguity: f64,
+    /// A runner-up is another solution when its heading differs by more than this (degrees;
+    /// default 10) …
+    pub distinct_deg: f64,
+    /// … or its shift by more than this (m; default 3), or it is mirrored.
+    pub distinct_m: f64,
+    /// Apices within this of each other under the fit pair (m; default 1.5).
+    pub pair_m: f64,
+    /// The TLS is moved only when the motion moves some canopy cell by more than this and
+    /// than twice its standard error there (m; default 0.1): a smaller correction is the
+    /// fit's noise, and moving a cloud re-grids every stage.
+    pub min_move_m: f64,
+    /// Width of the densest band of ground height differences that gives the height shift
+    /// (m; default 0.5).
+    pub ground_band_m: f64,
+    /// QC: at least this many ground cells in the band (default 20).
+    pub min_ground_cells: usize,
+}
+
+impl Default for CoregParams {
+    fn default() -> Self {
+        CoregParams {
+            enabled: true,
+            cell_m: 0.5,
+            support_m: 0.5,
+            ground_window_m: 1.5,
+            min_height_m: 5.0,
+            max_apices: 400,
+            heading_step_deg: 2.0,
+            search_cell_m: 2.0,
+            max_evaluations: 2e9,
+            refined: 12,
+            min_overlap: 0.5,
+            min_correlation: 0.5,
+            max_ambiguity: 0.8,
+            distinct_deg: 10.0,
+            distinct_m: 3.0,
+            pair_m: 1.5,
+            min_move_m: 0.1,
+            ground_band_m: 0.5,
+            min_ground_cells: 20,
+        }
+    }
+}
+
+impl CoregParams {
+    fn validate(&self, c: &mut Check) {
+        let k = |f: &str| format!("fusion.coregister.{f}");
+        c.range(&k("cell_m"), self.cell_m, 0.1, 5.0);
+        c.range(&k("support_m"), self.support_m, 0.01, 10.0);
+        c.range(&k("ground_window_m"), self.ground_window_m, 0.0, 20.0);
+        c.range(&k("min_height_m"), self.min_height_m, 0.0, 100.0);
+        c.count(&k("max_apices"), self.max_apices, 3, 100_000);
+        c.range(&k("heading_step_deg"), self.heading_step_deg, 0.1, 30.0);
+        c.range(&k("search_cell_m"), self.search_cell_m, self.cell_m, 100.0);
+        c.range(&k("max_evaluations"), self.max_evaluations, 1e6, 1e12);
+        c.count(&k("refined"), self.refined, 1, 1000);
+        c.range(&k("min_overlap"), self.min_overlap, 0.01, 1.0);
+        c.range(&k("min_correlation"), self.min_correlation, -1.0, 1.0);
+        c.range(&k("max_ambiguity"), self.max_ambiguity, 0.0, 1.0);
+        c.range(&k("distinct_deg"), self.distinct_deg, 0.0, 180.0);
+        c.range(&k("distinct_m"), self.distinct_m, 0.0, 100.0);
+        c.range(&k("pair_m"), self.pair_m, 0.1, 20.0);
+        c.range(&k("min_move_m"), self.min_move_m, 0.0, 100.0);
+        c.range(&k("ground_band_m"), self.ground_band_m, 0.01, 10.0);
+        c.count(&k("min_ground_cells"), self.min_ground_cells, 1, 10_000_000);
     }
 }
 
@@ -116,6 +229,8 @@ pub struct FusionReport {
     /// Median offset of a linked apex from where its stem's top should be (plan distance less
     /// the lean over the height, m).
     pub median_offset_m: Option<f64>,
+    /// The TLS put into the aerial cloud's frame (`fusion.coregister`).
+    pub coregistration: Option<CoregReport>,
     /// Whether the aerial cloud was used.
     pub pass: bool,
     /// Why not.

@@ -1,5 +1,6 @@
 //! The fusion itself: the aerial canopy over the TLS terrain, its apices, their links to the
 //! TLS stems, and the heights they give.
+use super::apex::{Apex, apices};
 use super::{FusionParams, FusionReport};
 use crate::cloud::Cloud;
 use crate::geometry::median;
@@ -7,9 +8,6 @@ use crate::geometry::raster::Raster;
 use crate::pipeline::flag::Flag;
 use crate::pipeline::height_model::HeightSource;
 use crate::pipeline::output::TreeRow;
-
-/// An apex of the aerial canopy: plan position (local m) and height above the terrain (m).
-type Apex = (f32, f32, f64);
 
 /// Fuses the aerial cloud's tops into `trees` (world coordinates; the terrain `dtm` local to
 /// `origin`); what it did. Heights change only when the QC passes.
@@ -108,41 +106,6 @@ fn canopy(aerial: &Cloud, dtm: &Raster, origin: [f64; 3], cell: f64) -> Raster {
         }
     }
     chm
-}
-
-/// Cells no lower than any within their height-dependent window (a plateau's first cell).
-fn apices(chm: &Raster, p: &FusionParams) -> Vec<Apex> {
-    let mut out = Vec::new();
-    for j in 0..chm.ny {
-        for i in 0..chm.nx {
-            let v = chm.get(i, j);
-            if !(v as f64 >= p.min_height_m) {
-                continue;
-            }
-            let w = (p.window_share * v as f64).clamp(p.window_min_m, p.window_max_m);
-            let n = (w / chm.cell as f64).ceil() as isize;
-            let (i, j) = (i as isize, j as isize);
-            let beaten = (-n..=n)
-                .flat_map(|a| (-n..=n).map(move |b| (a, b)))
-                .any(|(a, b)| {
-                    let (u, t) = (i + a, j + b);
-                    let inside = u >= 0 && t >= 0 && (u as usize) < chm.nx && (t as usize) < chm.ny;
-                    if !inside
-                        || (a, b) == (0, 0)
-                        || ((a * a + b * b) as f64).sqrt() * chm.cell as f64 > w
-                    {
-                        return false;
-                    }
-                    let o = chm.get(u as usize, t as usize);
-                    o > v || (o == v && (t, u) < (j, i))
-                });
-            if !beaten {
-                let (x, y) = chm.center(i as usize, j as usize);
-                out.push((x, y, v as f64));
-            }
-        }
-    }
-    out
 }
 
 /// Tree–apex pairs with their offset (plan distance less the stem's lean over the apex's
