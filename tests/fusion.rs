@@ -24,6 +24,7 @@ fn spec() -> SceneSpec {
         crown_points: 8000,
         shrubs: 10,
         hd_scatter: Some(0.08),
+        leader_m: 0.5,
         ..Default::default()
     }
 }
@@ -149,9 +150,9 @@ fn a_uav_scan_gives_the_tops_one_tls_station_cannot_see() {
     assert!(from_uav >= 10, "{f}");
     assert!(ef.len() >= 25, "{} trees matched", ef.len());
     // The bars this fusion reaches (the issue asks 0.5 m and 0.2 m; not there yet, see the
-    // README): the RMSE within 1.1 m and at most a third of the TLS's, the bias within 0.6 m.
-    assert!(rf <= 1.1 && rf <= ra / 3.0, "RMSE {ra} -> {rf}");
-    assert!(bf.abs() <= 0.6, "bias {bf} m");
+    // README): the RMSE within 0.9 m and at most a fifth of the TLS's, the bias within 0.45 m.
+    assert!(rf <= 0.9 && rf <= ra / 5.0, "RMSE {ra} -> {rf}");
+    assert!(bf.abs() <= 0.45, "bias {bf} m");
     let far: Vec<String> = ef
         .iter()
         .filter(|e| e.0.abs() > 3.0)
@@ -237,7 +238,7 @@ fn a_tls_plot_in_its_own_frame_is_put_into_the_uav_frame() {
     );
     // Matched within 0.5 m of the truth: the trees stand where the UAV frame has them.
     assert!(e.len() >= 25, "{} trees matched", e.len());
-    assert!(rf <= 1.3 && bf.abs() <= 0.7, "RMSE {rf}, bias {bf}");
+    assert!(rf <= 0.8 && bf.abs() <= 0.4, "RMSE {rf}, bias {bf}");
 }
 
 /// The spanner clips (../shared/data/spanner): the MLS and the ALS share UTM coordinates, so
@@ -410,7 +411,7 @@ async fn the_service_fuses_a_scan_uploaded_as_uav() {
 
 /// The same plot seen from five stations (the centre and four at 9 m, registered: one cloud)
 /// and walked with a handheld scanner (8 positions on a loop at 1.3 m, coarse steps, 1.2 cm
-/// noise): with the UAV, heights as on one station; the errors left are the UAV's.
+/// noise): with the UAV, heights as on one station.
 #[test]
 fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
     let s = scene();
@@ -459,8 +460,9 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
         );
         assert_eq!(f["pass"], true, "{name}: {f}");
         assert!(errors(&s, &fused).len() >= 20, "{name}");
-        // What it reaches (the issue asks 0.5 m): within 1.2 m and well under the TLS's.
-        assert!(rf <= 1.2 && rf <= 0.6 * ra, "{name}: RMSE {ra} -> {rf}");
-        assert!(bf.abs() <= 0.6, "{name}: bias {bf}");
+        // What it reaches (the issue asks 0.5 m and 0.2 m): within 1.1 m and at most a third
+        // of the TLS's, the bias within 0.35 m.
+        assert!(rf <= 1.1 && rf <= ra / 3.0, "{name}: RMSE {ra} -> {rf}");
+        assert!(bf.abs() <= 0.35, "{name}: bias {bf}");
     }
 }

@@ -59,6 +59,10 @@ pub struct SceneSpec {
     /// follow one; `None`: heights drawn independently of the DBH, 14–30 m. Suppressed trees
     /// stay below the curve.
     pub hd_scatter: Option<f64>,
+    /// Each crown ends in a leader: points every 2 cm along its last `leader_m` up to the
+    /// apex (a conifer's terminal shoot). Without one (0), a crown of uniformly sampled points
+    /// has none within some decimetres of its apex, and no sensor can see the true height.
+    pub leader_m: f64,
 }
 
 impl Default for SceneSpec {
@@ -85,6 +89,7 @@ impl Default for SceneSpec {
             mixed_pixel_share: 0.0,
             airborne: false,
             hd_scatter: None,
+            leader_m: 0.0,
         }
     }
 }
@@ -620,6 +625,10 @@ fn sample_crown(spec: &SceneSpec, st: &Stem, rng: &mut SmallRng, out: &mut Vec<[
             out.push([top[0] + dx, top[1] + dy, top[2] + dz]);
             n += 1;
         }
+    }
+    let steps = (spec.leader_m / 0.02).round() as usize;
+    for k in 0..steps {
+        out.push([top[0], top[1], top[2] - k as f64 * 0.02]);
     }
 }
 
