@@ -18,6 +18,26 @@ pub(crate) use index::{sampled_spacing, spacing};
 pub use shape::Shape;
 pub(crate) use shape::basis;
 
+/// One-to-one pairs from candidate `(distance, a, b)` pairs, nearest first: each of the `na`
+/// a's and `nb` b's in at most one pair; `(a, b, distance)` in the order taken.
+pub(crate) fn nearest_pairs(
+    mut near: Vec<(f64, usize, usize)>,
+    na: usize,
+    nb: usize,
+) -> Vec<(usize, usize, f64)> {
+    near.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let (mut a_done, mut b_done) = (vec![false; na], vec![false; nb]);
+    let mut out = Vec::new();
+    for (d, i, j) in near {
+        if !a_done[i] && !b_done[j] {
+            a_done[i] = true;
+            b_done[j] = true;
+            out.push((i, j, d));
+        }
+    }
+    out
+}
+
 /// The median of `v` (the mean of the middle two when their number is even); `None` when
 /// empty.
 pub(crate) fn median(v: &[f64]) -> Option<f64> {

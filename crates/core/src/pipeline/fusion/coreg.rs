@@ -639,17 +639,7 @@ fn pair(t: &[Cell], a: &[Cell], fit: &Fit, p: &CoregParams) -> Vec<(usize, usize
             }
         }
     }
-    near.sort_by(|x, y| x.0.total_cmp(&y.0));
-    let (mut ti, mut aj) = (vec![false; t.len()], vec![false; a.len()]);
-    let mut out = Vec::new();
-    for (d, i, j) in near {
-        if !ti[i] && !aj[j] {
-            ti[i] = true;
-            aj[j] = true;
-            out.push((i, j, d));
-        }
-    }
-    out
+    crate::geometry::nearest_pairs(near, t.len(), a.len())
 }
 
 /// The height shift from the ground both clouds see under the plan motion: the densest

@@ -137,17 +137,7 @@ fn link(
             }
         }
     }
-    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (mut tree_done, mut apex_done) = (vec![false; trees.len()], vec![false; apices.len()]);
-    let mut out = Vec::new();
-    for (d, t, a) in pairs {
-        if !tree_done[t] && !apex_done[a] {
-            tree_done[t] = true;
-            apex_done[a] = true;
-            out.push((t, a, d));
-        }
-    }
-    out
+    crate::geometry::nearest_pairs(pairs, trees.len(), apices.len())
 }
 
 #[cfg(test)]

@@ -236,16 +236,10 @@ fn inliers(
             }
         }
     }
-    cand.sort_by(|x, y| x.0.total_cmp(&y.0));
-    let (mut used_a, mut used_b) = (vec![false; a.len()], vec![false; b.len()]);
-    let mut out = Vec::new();
-    for (_, i, j) in cand {
-        if !used_a[i] && !used_b[j] {
-            used_a[i] = true;
-            used_b[j] = true;
-            out.push((i, j));
-        }
-    }
+    let mut out: Vec<(usize, usize)> = crate::geometry::nearest_pairs(cand, a.len(), b.len())
+        .into_iter()
+        .map(|(i, j, _)| (i, j))
+        .collect();
     out.sort_unstable();
     out
 }
