@@ -52,9 +52,21 @@ fn process_at(
     aerial: Option<&Path>,
     centre: [f64; 2],
 ) -> (Vec<Value>, Value) {
-    let plot = dir.join(format!("{name}.json"));
     let meta = serde_json::json!({"name": "fusion", "crs": "local", "sensor": "TLS",
         "geometry": {"center": centre, "radius_m": 14}});
+    process_plot(dir, name, &meta, tls, aerial)
+}
+
+/// `process --json` of `tls` (with `--aerial`) for the plot `meta`; its trees.csv rows as
+/// objects of strings, and its summary.
+fn process_plot(
+    dir: &Path,
+    name: &str,
+    meta: &Value,
+    tls: &Path,
+    aerial: Option<&Path>,
+) -> (Vec<Value>, Value) {
+    let plot = dir.join(format!("{name}.json"));
     std::fs::write(&plot, meta.to_string()).unwrap();
     let out = dir.join(name);
     let mut c = Command::new(BIN);
@@ -252,37 +264,17 @@ fn the_spanner_clips_co_register_to_their_airborne_scan() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let run = |name: &str, sensor: &str, scan: &str, aerial: Option<&str>| {
-        let plot = d.join(format!("{name}.json"));
-        std::fs::write(
-            &plot,
-            format!(r#"{{"name": "{name}", "crs": "local", "sensor": "{sensor}"}}"#),
-        )
-        .unwrap();
-        let mut c = Command::new(BIN);
-        c.args(["--quiet", "process", "--json", "--plot"])
-            .arg(&plot)
-            .arg("--out")
-            .arg(d.join(name))
-            .arg(sp.join(scan));
-        if let Some(a) = aerial {
-            c.arg("--aerial").arg(sp.join(a));
-        }
-        let r = c.output().unwrap();
-        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-        let summary: Value = serde_json::from_slice(&r.stdout).unwrap();
-        let trees = std::fs::read_to_string(d.join(name).join("trees.csv")).unwrap();
+        let meta = serde_json::json!({"name": name, "crs": "local", "sensor": sensor});
+        let aerial = aerial.map(|a| sp.join(a));
+        let (trees, summary) = process_plot(d, name, &meta, &sp.join(scan), aerial.as_deref());
+        let f = |t: &Value, k: &str| {
+            t[k].as_str()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(f64::NAN)
+        };
         let xy: Vec<[f64; 3]> = trees
-            .lines()
-            .skip(1)
-            .map(|l| {
-                let v: Vec<f64> = l
-                    .split(',')
-                    .skip(1)
-                    .take(4)
-                    .map(|x| x.parse().unwrap_or(f64::NAN))
-                    .collect();
-                [v[0], v[1], v[3]]
-            })
+            .iter()
+            .map(|t| [f(t, "x_m"), f(t, "y_m"), f(t, "dbh_cm")])
             .collect();
         (summary, xy)
     };

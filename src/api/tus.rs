@@ -130,10 +130,9 @@ pub async fn create(
         None => meta
             .and_then(|m| metadata_value(m, "sensor"))
             .map(|v| {
-                serde_json::from_value::<crate::plot::Sensor>(serde_json::Value::String(v.clone()))
-                    .map_err(|_| {
-                        ApiError::unprocessable(format!("sensor {v:?}: one of TLS, HMLS, ULS, ALS"))
-                    })
+                crate::plot::Sensor::from_name(&v).ok_or_else(|| {
+                    ApiError::unprocessable(format!("sensor {v:?}: one of TLS, HMLS, ULS, ALS"))
+                })
             })
             .transpose()?,
     };

@@ -12,7 +12,7 @@ use serde::Serialize;
 pub use crate::pipeline::plan::{PlotContext, RunPlan, plot_from_json};
 
 use crate::cloud::Cloud;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::io;
 use crate::pipeline::biomass::{self, PlotCarbon, WoodDensity};
 use crate::pipeline::inventory::{self, Obs, Validation};
@@ -79,8 +79,7 @@ fn read_split(
     let air = &plan.plot.aerial_scans;
     let (mut ground, mut up) = (Vec::new(), Vec::new());
     for (i, p) in scans.iter().enumerate() {
-        let i =
-            u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))?;
+        let i = io::scan_index(i)?;
         if air.contains(&i) {
             &mut up
         } else {
@@ -89,9 +88,7 @@ fn read_split(
         .push((i, p.as_path()));
     }
     if ground.is_empty() {
-        return Err(Error::invalid(
-            "every scan is aerial (plot.aerial_scans): the chain needs a ground-based scan; for an airborne plot leave aerial_scans empty",
-        ));
+        return Err(pipeline::all_aerial());
     }
     let cloud = io::read_indexed(&ground, max_points, attrs)?;
     let left = max_points.saturating_sub(cloud.len() as u64);

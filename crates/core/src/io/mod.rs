@@ -203,7 +203,7 @@ pub(crate) fn read_window(
     Ok(all)
 }
 
-fn scan_index(i: usize) -> Result<u16> {
+pub(crate) fn scan_index(i: usize) -> Result<u16> {
     u16::try_from(i).map_err(|_| Error::invalid("more than 65 536 scans in one plot"))
 }
 

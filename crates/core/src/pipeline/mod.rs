@@ -98,19 +98,7 @@ pub fn fused(
     } else {
         (cloud, None)
     };
-    let (cloud, moved, coreg) = match &aerial {
-        Some(a) if p.fusion.coregister.enabled => {
-            let span = tracing::info_span!("coregister", aerial = a.len());
-            let (m, r) =
-                span.in_scope(|| fusion::coregister(&cloud, a, &p.fusion.coregister, &p.fusion));
-            tracing::info!(pass = r.pass, correlation = ?r.correlation, reason = ?r.reason, "co-registration done");
-            match m {
-                Some(m) => (m.moved(&cloud), Some(plan.moved(&m)), Some(r)),
-                None => (cloud, None, Some(r)),
-            }
-        }
-        _ => (cloud, None, None),
-    };
+    let (cloud, moved, coreg) = coregistered(cloud, aerial.as_ref(), plan);
     let plan = moved.as_ref().unwrap_or(plan);
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
@@ -168,6 +156,27 @@ pub fn fused(
     finish(part, n_in, origin, registration, plan, wood, run)
 }
 
+/// The ground-based cloud in the aerial cloud's frame when the co-registration moved it, with
+/// the plan moved alike, and the co-registration's report (`None` without an aerial cloud or
+/// with `fusion.coregister.enabled = false`).
+fn coregistered(
+    cloud: Cloud,
+    aerial: Option<&Cloud>,
+    plan: &RunPlan,
+) -> (Cloud, Option<RunPlan>, Option<fusion::CoregReport>) {
+    let p = &plan.params.fusion;
+    let Some(a) = aerial.filter(|_| p.coregister.enabled) else {
+        return (cloud, None, None);
+    };
+    let span = tracing::info_span!("coregister", aerial = a.len());
+    let (m, r) = span.in_scope(|| fusion::coregister(&cloud, a, &p.coregister, p));
+    tracing::info!(pass = r.pass, correlation = ?r.correlation, reason = ?r.reason, "co-registration done");
+    match m {
+        Some(m) => (m.moved(&cloud), Some(plan.moved(&m)), Some(r)),
+        None => (cloud, None, Some(r)),
+    }
+}
+
 /// The points of the aerial scans taken out of `cloud`: the chain runs on the ground-based
 /// ones, the fusion reads these. A plot of aerial scans only is an error saying so.
 fn split_aerial(cloud: Cloud, aerial: &[u16]) -> Result<(Cloud, Option<Cloud>)> {
@@ -178,11 +187,16 @@ fn split_aerial(cloud: Cloud, aerial: &[u16]) -> Result<(Cloud, Option<Cloud>)> 
     let ground: Vec<bool> = up.iter().map(|a| !a).collect();
     let (tls, air) = (cloud.select(&ground), cloud.select(&up));
     if tls.is_empty() {
-        return Err(Error::invalid(
-            "every scan is aerial (plot.aerial_scans): the chain needs a ground-based scan; for an airborne plot leave aerial_scans empty",
-        ));
+        return Err(all_aerial());
     }
     Ok((tls, (!air.is_empty()).then_some(air)))
+}
+
+/// The error of a plot whose every scan is aerial.
+pub(crate) fn all_aerial() -> Error {
+    Error::invalid(
+        "every scan is aerial (plot.aerial_scans): the chain needs a ground-based scan; for an airborne plot leave aerial_scans empty",
+    )
 }
 
 /// The plot from its analysed part (the whole cloud, or the merged tiles): area, carbon with

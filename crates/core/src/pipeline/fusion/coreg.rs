@@ -1,11 +1,11 @@
 //! The TLS put into the aerial cloud's frame before the chain runs: a TLS plot is often in
 //! its scanner's local frame, a UAV or airborne cloud in a map projection. Both see crowns:
-//! the canopy's apices (the TLS's from below, lower but where the aerial's are) are matched by
-//! a vote over heading, both handednesses and shift — every TLS–aerial apex pair of similar
-//! height votes for the shift that would join them — so no start is needed and a mirror or a
-//! half-turn cannot pass for the answer: the best fit is refined on its one-to-one pairs (a
-//! plan rotation and shift by least squares), the runner-up that is another solution gives
-//! the ambiguity, and the height shift comes from the ground both clouds see.
+//! the TLS canopy height model (seen from below: lower, but its crowns and gaps where the
+//! aerial's are) is correlated with the aerial one over both handednesses, every heading and
+//! every shift of a coarse grid, so no start is needed and a mirror or a half-turn cannot
+//! pass for the answer; the distinct peaks are polished on the fine grid, the runner-up that
+//! is another solution gives the ambiguity, and the height shift comes from the ground both
+//! clouds see. The crown apices paired under the fit are a check it never saw.
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -68,13 +68,13 @@ pub struct CoregReport {
     pub motion: Option<PlanMotion>,
     /// Shift of the TLS centre (m: east, north, up).
     pub shift_m: Option<[f64; 3]>,
-    /// Its standard errors (m; plan: a jackknife over the four quadrants of the TLS canopy;
-    /// height: the ground differences' spread over their count).
+    /// Its standard errors (m; plan: a jackknife over the four quadrants of the TLS canopy or
+    /// the apex pairs' formal error, whichever is larger; height: the ground differences'
+    /// spread over their count).
     pub shift_sd_m: Option<[f64; 3]>,
-    /// Standard error of the heading (degrees; the same jackknife).
+    /// Standard error of the heading (degrees; as the plan's).
     pub heading_sd_deg: Option<f64>,
-    /// Correlation of the two canopy height models under the motion, and the TLS canopy cells
-    /// it was taken over.
+    /// Correlation of the two canopy height models under the motion.
     pub correlation: Option<f64>,
     /// The TLS canopy cells (of `cell_m`) the correlation is taken over.
     pub cells: usize,
@@ -85,8 +85,8 @@ pub struct CoregReport {
     pub runner_up: Option<(f64, bool, f64)>,
     /// The best correlation without the mirror.
     pub unmirrored: Option<f64>,
-    /// Crown apices of the TLS and the aerial canopy, the pairs within `pair_m` under the
-    /// motion, and their plan RMS (m): residuals on the crowns, a check the fit never saw.
+    /// Crown apices of the TLS canopy (with the aerial ones and their pairs below: residuals
+    /// on the crowns, a check the fit never saw).
     pub tls_apices: usize,
     /// Crown apices of the aerial canopy.
     pub aerial_apices: usize,
@@ -94,16 +94,15 @@ pub struct CoregReport {
     pub apex_pairs: usize,
     /// Their plan RMS (m).
     pub apex_rmse_m: Option<f64>,
-    /// Ground cells both clouds see, and the RMS of their height differences after the
-    /// height shift (those within `ground_band_m` of it): residuals on the ground.
+    /// Ground cells both clouds see within `ground_band_m` of the height shift: residuals on
+    /// the ground.
     pub ground_cells: usize,
     /// The RMS of their height differences about the height shift (m).
     pub ground_rmse_m: Option<f64>,
-    /// Largest move of the TLS canopy's cells under the motion (m), and whether the TLS was
-    /// moved: not when no cell moves by more than `min_move_m` or twice the motion's
-    /// standard error there (the frames already agree).
+    /// Largest move of the TLS canopy's cells under the motion (m).
     pub largest_move_m: Option<f64>,
-    /// Whether the TLS was moved into the aerial frame.
+    /// Whether the TLS was moved into the aerial frame: not when no cell moves by more than
+    /// `min_move_m` or twice the motion's standard error there (the frames already agree).
     pub moved: bool,
     /// Whether the fit can be trusted (the fusion goes on).
     pub pass: bool,
@@ -138,7 +137,7 @@ pub fn coregister(
         cells: cells.len(),
         ..Default::default()
     };
-    let fits = search(&t, &a, p);
+    let fits = search(&t, &cells, &a, p);
     let Some(best) = fits.first().copied() else {
         r.reason = Some(format!(
             "the TLS canopy ({} cells) overlaps the aerial one by {:.0} % at most anywhere: are they of one plot?",
@@ -147,7 +146,10 @@ pub fn coregister(
         ));
         return (None, r);
     };
-    let other = fits.iter().find(|g| distinct(g, &best, p)).copied();
+    let other = fits
+        .iter()
+        .find(|g| distinct(g, &best, p.distinct_deg, p.distinct_m))
+        .copied();
     r.correlation = Some(best.ncc);
     r.ambiguity = other.map(|o| o.ncc.max(0.0) / best.ncc.max(1e-9));
     r.runner_up = other.map(|o| (o.heading.to_degrees().rem_euclid(360.0), o.mirrored, o.ncc));
@@ -243,12 +245,13 @@ fn qc(r: &CoregReport, best: &Fit, p: &CoregParams) -> Option<String> {
     }
 }
 
-/// Whether `g` is another solution than `best` (the mirror, another heading or shift).
-fn distinct(g: &Fit, best: &Fit, p: &CoregParams) -> bool {
+/// Whether `g` is another solution than `best`: the mirror, a heading more than `deg` off or
+/// a shift more than `m` off.
+fn distinct(g: &Fit, best: &Fit, deg: f64, m: f64) -> bool {
     let turn = (g.heading - best.heading).to_degrees().rem_euclid(360.0);
     let turn = turn.min(360.0 - turn);
     let moved = (g.shift[0] - best.shift[0]).hypot(g.shift[1] - best.shift[1]);
-    g.mirrored != best.mirrored || turn > p.distinct_deg || moved > p.distinct_m
+    g.mirrored != best.mirrored || turn > deg || moved > m
 }
 
 /// The ground and the canopy top of one cloud on a grid (its local frame).
@@ -342,11 +345,8 @@ impl Surfaces {
         found
             .into_iter()
             .map(|(x, y, h)| {
-                [
-                    x as f64 + self.origin[0] - self.centre[0],
-                    y as f64 + self.origin[1] - self.centre[1],
-                    h,
-                ]
+                let (ox, oy) = self.offset();
+                [x as f64 - ox, y as f64 - oy, h]
             })
             .collect()
     }
@@ -386,14 +386,14 @@ fn ground_under(low: &Raster, r: usize) -> Raster {
 /// Fits, best first: every handedness, heading and shift on a coarse grid (the TLS canopy's
 /// cells pooled to `search_cell_m`, coarser still when the aerial cloud is large), the
 /// best shift of each heading kept, the distinct peaks among them polished on the fine grid.
-fn search(t: &Surfaces, a: &Surfaces, p: &CoregParams) -> Vec<Fit> {
+fn search(t: &Surfaces, fine: &[Cell], a: &Surfaces, p: &CoregParams) -> Vec<Fit> {
     let steps = (360.0 / p.heading_step_deg).round().max(1.0) as usize;
     let span = |r: &Raster| (r.nx as f64 * r.cell as f64, r.ny as f64 * r.cell as f64);
     let (w, h) = span(&a.chm);
     let mut k = (p.search_cell_m / p.cell_m).round().max(1.0) as usize;
     let cost = |k: usize| {
         let c = p.cell_m * k as f64;
-        let cells = t.chm.data.iter().filter(|v| v.is_finite()).count() as f64 / (k * k) as f64;
+        let cells = fine.len() as f64 / (k * k) as f64;
         cells * (w / c) * (h / c) * 2.0 * steps as f64
     };
     while cost(k) > p.max_evaluations && k < 64 {
@@ -431,23 +431,19 @@ fn search(t: &Surfaces, a: &Surfaces, p: &CoregParams) -> Vec<Fit> {
         })
         .collect();
     peaks.sort_by(|x, y| y.ncc.total_cmp(&x.ncc));
-    let near = CoregParams {
-        distinct_deg: 2.5 * p.heading_step_deg,
-        distinct_m: 2.0 * step,
-        ..p.clone()
-    };
+    // Peaks within a few search steps of a better one are its shoulders.
+    let (near_deg, near_m) = (2.5 * p.heading_step_deg, 2.0 * step);
     let mut chosen: Vec<Fit> = Vec::new();
     for f in peaks {
-        if chosen.len() < p.refined && chosen.iter().all(|c| distinct(&f, c, &near)) {
+        if chosen.len() < p.refined && chosen.iter().all(|c| distinct(&f, c, near_deg, near_m)) {
             chosen.push(f);
         }
     }
-    let fine = t.cells(&t.chm);
     let mut fits: Vec<Fit> = chosen
         .par_iter()
         .map(|f| {
             polish(
-                &fine,
+                fine,
                 a,
                 f,
                 p.heading_step_deg.to_radians() / 2.0,
