@@ -52,8 +52,20 @@ fn process_at(
     aerial: Option<&Path>,
     centre: [f64; 2],
 ) -> (Vec<Value>, Value) {
+    process_from(dir, name, tls, aerial, centre, &[])
+}
+
+/// [`process_at`] of a plot that lists where its scanner stood.
+fn process_from(
+    dir: &Path,
+    name: &str,
+    tls: &Path,
+    aerial: Option<&Path>,
+    centre: [f64; 2],
+    stations: &[[f64; 2]],
+) -> (Vec<Value>, Value) {
     let meta = serde_json::json!({"name": "fusion", "crs": "local", "sensor": "TLS",
-        "geometry": {"center": centre, "radius_m": 14}});
+        "geometry": {"center": centre, "radius_m": 14}, "scanner_positions": stations});
     process_plot(dir, name, &meta, tls, aerial)
 }
 
@@ -120,6 +132,42 @@ fn errors(scene: &Scene, trees: &[Value]) -> Vec<(f64, String)> {
         .collect()
 }
 
+/// The trees more than 3 m off the truth whose flags do not say their height is in doubt
+/// (its error and flags).
+fn unflagged_far(scene: &Scene, trees: &[Value]) -> Vec<String> {
+    const DOUBT: [&str; 5] = [
+        "top_unseen",
+        "top_hidden",
+        "top_occluded",
+        "height_from_chm",
+        "height_modelled",
+    ];
+    let f = |t: &Value, k: &str| t[k].as_str().and_then(|v| v.parse::<f64>().ok());
+    trees
+        .iter()
+        .filter_map(|t| {
+            let (x, y, h) = (f(t, "x_m")?, f(t, "y_m")?, f(t, "height_m")?);
+            let truth = scene
+                .trees
+                .iter()
+                .find(|r| (r.x - x).hypot(r.y - y) < 0.5)?;
+            let flags = t["flags"].as_str().unwrap_or("");
+            let far = (h - truth.height_m).abs() > 3.0;
+            (far && !flags.split('|').any(|f| DOUBT.contains(&f)))
+                .then(|| format!("{:+.1} m ({flags})", h - truth.height_m))
+        })
+        .collect()
+}
+
+/// The height stage's metrics in a run's summary.
+fn height_metrics(summary: &Value) -> Value {
+    summary["stages"]
+        .as_array()
+        .and_then(|s| s.iter().find(|s| s["name"] == "height"))
+        .map(|s| s["metrics"].clone())
+        .unwrap_or_default()
+}
+
 fn rmse_bias(e: &[(f64, String)]) -> (f64, f64) {
     let n = e.len().max(1) as f64;
     (
@@ -142,7 +190,18 @@ fn a_uav_scan_gives_the_tops_one_tls_station_cannot_see() {
     let uav_points = uav_view(&s.points, 100.0, 0.03, 8);
     let uav = las(d, "uav.las", &uav_points);
 
-    let (alone, _) = process(d, "tls", &tls, None);
+    let (alone, tls_only) = process(d, "tls", &tls, None);
+    // One station, its position unknown to the run: placed from the stems' visible arcs,
+    // each tree's top tested from it. The tops the TLS misses by metres are flagged.
+    let sight = height_metrics(&tls_only);
+    let unflagged = unflagged_far(&s, &alone);
+    eprintln!("TLS alone: tops in view {sight}; more than 3 m off, unflagged: {unflagged:?}");
+    assert_eq!(
+        (sight["station_source"].as_str(), sight["stations"].as_u64()),
+        (Some("stem_arcs"), Some(1)),
+        "{sight}"
+    );
+    assert!(unflagged.len() <= 1, "{unflagged:?}");
     let (fused, summary) = process(d, "fused", &tls, Some(&uav));
     let f = &summary["fusion"];
     let (ea, ef) = (errors(&s, &alone), errors(&s, &fused));
@@ -410,34 +469,46 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let at = |x: f64, y: f64, h: f64| [x, y, s.ground(x, y) + h];
-    let five: Vec<[f64; 3]> = [
-        (15.0, 15.0),
-        (6.0, 15.0),
-        (24.0, 15.0),
-        (15.0, 6.0),
-        (15.0, 24.0),
-    ]
-    .iter()
-    .enumerate()
-    .flat_map(|(k, &(x, y))| station_view(&s.points, at(x, y, 1.5), 0.15, 0.003, 20 + k as u64))
-    .collect();
-    let walk: Vec<[f64; 3]> = (0..8)
-        .flat_map(|k| {
+    let stations = [
+        [15.0, 15.0],
+        [6.0, 15.0],
+        [24.0, 15.0],
+        [15.0, 6.0],
+        [15.0, 24.0],
+    ];
+    let five: Vec<[f64; 3]> = stations
+        .iter()
+        .enumerate()
+        .flat_map(|(k, q)| station_view(&s.points, at(q[0], q[1], 1.5), 0.15, 0.003, 20 + k as u64))
+        .collect();
+    let path: Vec<[f64; 2]> = (0..8)
+        .map(|k| {
             let a = k as f64 / 8.0 * std::f64::consts::TAU;
-            station_view(
-                &s.points,
-                at(15.0 + 8.0 * a.cos(), 15.0 + 8.0 * a.sin(), 1.3),
-                0.3,
-                0.012,
-                40 + k,
-            )
+            [15.0 + 8.0 * a.cos(), 15.0 + 8.0 * a.sin()]
         })
         .collect();
+    let walk: Vec<[f64; 3]> = path
+        .iter()
+        .zip(40..)
+        .flat_map(|(q, seed)| station_view(&s.points, at(q[0], q[1], 1.3), 0.3, 0.012, seed))
+        .collect();
     let uav = las(d, "uav.las", &uav_view(&s.points, 100.0, 0.03, 8));
-    for (name, pts) in [("five", five), ("walk", walk)] {
+    for (name, pts, at) in [("five", five, &stations[..]), ("walk", walk, &path[..])] {
         let tls = las(d, &format!("{name}.las"), &pts);
-        let (alone, _) = process(d, &format!("{name}-alone"), &tls, None);
-        let (fused, summary) = process(d, &format!("{name}-fused"), &tls, Some(&uav));
+        let run = |n: &str, a| process_from(d, &format!("{name}-{n}"), &tls, a, [15.0, 15.0], at);
+        let (alone, tls_only) = run("alone", None);
+        let sight = height_metrics(&tls_only);
+        let unflagged = unflagged_far(&s, &alone);
+        eprintln!(
+            "{name} alone: tops in view {sight}; more than 3 m off, unflagged: {unflagged:?}"
+        );
+        assert_eq!(
+            (sight["station_source"].as_str(), sight["stations"].as_u64()),
+            (Some("given"), Some(at.len() as u64)),
+            "{name}: {sight}"
+        );
+        assert!(unflagged.len() <= 1, "{name}: {unflagged:?}");
+        let (fused, summary) = run("fused", Some(&uav));
         let ((ra, ba), (rf, bf)) = (
             rmse_bias(&errors(&s, &alone)),
             rmse_bias(&errors(&s, &fused)),

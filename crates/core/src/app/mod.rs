@@ -284,7 +284,8 @@ fn tile_with(
     } else {
         cloud.select(&inside)
     };
-    pipeline::analyse(cloud, plan, &survey, Some(tile), run).map(Some)
+    let stations = pipeline::stations(plan, cloud.origin, pipeline::sight::StationSource::Given);
+    pipeline::analyse(cloud, plan, &survey, &stations, Some(tile), run).map(Some)
 }
 
 /// Registers the scans only: the merged cloud (scan id per point) and the QC report.

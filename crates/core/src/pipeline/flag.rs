@@ -21,6 +21,12 @@ pub enum Flag {
     TopOccluded,
     /// Too few points of its own at the top: the height is the canopy model's.
     HeightFromChm,
+    /// Its own crown hid the space just above its measured top from every scanner station
+    /// (`height.sight`): the top may be higher, the height is a lower bound.
+    TopUnseen,
+    /// Other trees' crowns hid the space just above its measured top from every scanner
+    /// station: the top may be higher, or be the one measured (a suppressed tree).
+    TopHidden,
     /// The scan did not see its top (or measured it implausibly): the height is the plot's
     /// height–diameter model's (`height_source = hd_model`, `height_reason`).
     HeightModelled,
@@ -40,6 +46,8 @@ impl Flag {
             Flag::OutsidePlot => "outside_plot",
             Flag::TopOccluded => "top_occluded",
             Flag::HeightFromChm => "height_from_chm",
+            Flag::TopUnseen => "top_unseen",
+            Flag::TopHidden => "top_hidden",
             Flag::HeightModelled => "height_modelled",
             Flag::WdDefault => "wd_default",
         }

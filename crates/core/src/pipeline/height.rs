@@ -23,6 +23,7 @@ use crate::geometry::raster::Raster;
 use crate::geometry::voxel::VoxelKey;
 use serde::{Deserialize, Serialize};
 
+use super::sight::{SightParams, StationSource, Stations, View};
 use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use crate::params::check::Check;
@@ -56,6 +57,8 @@ pub struct HeightParams {
     pub axis_from_share: f64,
     /// Another tree's points within this distance of the top mark it `top_occluded` (m).
     pub merge_distance_m: f64,
+    /// Whether a scanner saw the space above each top (`top_unseen` where none did).
+    pub sight: SightParams,
 }
 
 impl Default for HeightParams {
@@ -71,6 +74,7 @@ impl Default for HeightParams {
             top_depth_cells: 4.0,
             axis_from_share: 0.5,
             merge_distance_m: 0.5,
+            sight: SightParams::default(),
         }
     }
 }
@@ -85,6 +89,7 @@ impl HeightParams {
         c.range("height.top_depth_cells", self.top_depth_cells, 0.5, 100.0);
         c.range("height.axis_from_share", self.axis_from_share, 0.0, 1.0);
         c.range("height.merge_distance_m", self.merge_distance_m, 0.01, 10.0);
+        self.sight.validate(c);
     }
 }
 
@@ -148,6 +153,16 @@ pub struct HeightMetrics {
     pub from_chm: usize,
     /// Tops touching another tree's points.
     pub top_occluded: usize,
+    /// Scanner stations the tops were tested from.
+    pub stations: usize,
+    /// Where those stations came from.
+    pub station_source: StationSource,
+    /// Tops tested for being in view.
+    pub tops_tested: usize,
+    /// Of those, hidden from every station by their own crown (`top_unseen`).
+    pub top_unseen: usize,
+    /// Of those, hidden from every station by other crowns (`top_hidden`).
+    pub top_hidden: usize,
 }
 
 impl StageMetrics for HeightMetrics {
@@ -163,16 +178,36 @@ pub struct TreeHeight {
     pub flags: Vec<Flag>,
 }
 
-/// Height of each stem's tree. `members` holds each tree's point indices (empty when the plot
-/// was not segmented).
-pub fn run(
-    cloud: &Cloud,
-    stems: &[Stem],
-    members: &[Vec<u32>],
-    hag: &[f32],
-    chm: &Raster,
-    p: &HeightParams,
-) -> (Vec<TreeHeight>, HeightMetrics) {
+/// What the height stage reads: the cloud, the stems, each tree's point indices (empty when
+/// the plot was not segmented), heights above ground, the terrain and canopy models, and the
+/// scanner stations when known (else placed from the stems' arcs where it can).
+pub struct HeightInput<'a> {
+    /// The plot's (or tile's) cleaned cloud.
+    pub cloud: &'a Cloud,
+    /// The stems, one tree each.
+    pub stems: &'a [Stem],
+    /// Each tree's point indices.
+    pub members: &'a [Vec<u32>],
+    /// Each point's height above the ground (m).
+    pub hag: &'a [f32],
+    /// The terrain model (the stations stand on it).
+    pub dtm: &'a Raster,
+    /// The canopy height model.
+    pub chm: &'a Raster,
+    /// The scanner stations, when known.
+    pub stations: &'a Stations,
+}
+
+/// Height of each stem's tree.
+pub fn run(input: &HeightInput, p: &HeightParams) -> (Vec<TreeHeight>, HeightMetrics) {
+    let HeightInput {
+        cloud,
+        stems,
+        members,
+        hag,
+        chm,
+        ..
+    } = *input;
     if p.from_whole_cloud && stems.len() == 1 {
         let m = hag.iter().copied().fold(0.0f32, f32::max) as f64;
         return (
@@ -218,14 +253,86 @@ pub fn run(
             },
         })
         .collect();
+    let mut out = out;
+    let mut m = HeightMetrics::default();
+    if p.sight.enabled {
+        sight_test(input, &mut out, &mut m, p);
+    }
     let count = |f: Flag| out.iter().filter(|h| h.flags.contains(&f)).count();
-    let m = HeightMetrics {
-        trees: out.len(),
-        from_chm: count(Flag::HeightFromChm),
-        top_occluded: count(Flag::TopOccluded),
-        from_own_points: out.len() - count(Flag::HeightFromChm),
-    };
+    m.trees = out.len();
+    m.from_chm = count(Flag::HeightFromChm);
+    m.top_occluded = count(Flag::TopOccluded);
+    m.from_own_points = out.len() - m.from_chm;
+    m.top_unseen = count(Flag::TopUnseen);
+    m.top_hidden = count(Flag::TopHidden);
     (out, m)
+}
+
+/// Flags `top_unseen` the trees whose measured top no station had in view (`super::sight`).
+fn sight_test(
+    input: &HeightInput,
+    out: &mut [TreeHeight],
+    m: &mut HeightMetrics,
+    p: &HeightParams,
+) {
+    let s = &p.sight;
+    let placed;
+    let stations = if input.stations.xy.is_empty() {
+        placed = super::sight::from_arcs(input.cloud, input.stems, input.members, input.hag, s)
+            .map(|xy| Stations {
+                xy: vec![xy],
+                source: StationSource::StemArcs,
+            });
+        match &placed {
+            Some(st) => st,
+            None => return,
+        }
+    } else {
+        input.stations
+    };
+    m.stations = stations.xy.len();
+    m.station_source = stations.source;
+    let probes: Vec<Option<[[f64; 3]; 2]>> = input
+        .stems
+        .iter()
+        .zip(out.iter())
+        .map(|(st, h)| {
+            // A canopy-model height is no top of the tree's own to test.
+            if h.flags.contains(&Flag::HeightFromChm) {
+                return None;
+            }
+            let axis = Axis::of(st, p.axis_from_share);
+            let at = |k: f64| {
+                let z = h.m + k * s.probe_m;
+                let (x, y) = axis.at(z);
+                [x, y, st.z_ground + z]
+            };
+            Some([at(1.0), at(2.0)])
+        })
+        .collect();
+    let views = super::sight::probes_seen(
+        input.cloud,
+        input.hag,
+        input.dtm,
+        input.members,
+        &stations.xy,
+        &probes,
+        s,
+    );
+    for ((h, v), pr) in out.iter_mut().zip(views).zip(&probes) {
+        m.tops_tested += usize::from(v.is_some());
+        // Under a canopy reaching well above the probes, what hid the top is that canopy,
+        // whoever's points the lines met first.
+        let under = pr.is_some_and(|pr| {
+            let canopy = input.chm.sample(pr[1][0] as f32, pr[1][1] as f32) as f64;
+            canopy > h.m + 2.0 * s.probe_m + s.overtopped_m
+        });
+        match v {
+            Some(View::HiddenByItself) if !under => h.flags.push(Flag::TopUnseen),
+            Some(View::HiddenByItself | View::HiddenByOthers) => h.flags.push(Flag::TopHidden),
+            _ => {}
+        }
+    }
 }
 
 /// Per tree: the local z of its top (the highest of its points within `max_radius_m` of its
@@ -433,14 +540,13 @@ impl Stage for HeightStage {
         merge: Merge::ByStem,
     };
     type Params<'a> = &'a HeightParams;
-    /// The cloud, the stems, each tree's points, heights above ground and the CHM.
-    type Input<'a> = (&'a Cloud, &'a [Stem], &'a [Vec<u32>], &'a [f32], &'a Raster);
+    type Input<'a> = HeightInput<'a>;
     type Output = Vec<TreeHeight>;
     type Metrics = HeightMetrics;
     fn run(
-        (cloud, stems, members, hag, chm): Self::Input<'_>,
+        input: Self::Input<'_>,
         p: &HeightParams,
     ) -> crate::error::Result<(Vec<TreeHeight>, HeightMetrics)> {
-        Ok(run(cloud, stems, members, hag, chm, p))
+        Ok(run(&input, p))
     }
 }

@@ -19,6 +19,7 @@ pub mod qsm;
 pub mod register;
 pub mod runner;
 pub mod segment;
+pub mod sight;
 pub mod stable;
 pub mod stage;
 pub mod stems;
@@ -98,13 +99,23 @@ pub fn fused(
     } else {
         (cloud, None)
     };
+    let registered = registration
+        .as_ref()
+        .and_then(|r| with_origins(plan, r, &cloud));
+    let plan = registered.as_ref().unwrap_or(plan);
     let (cloud, moved, coreg) = coregistered(cloud, aerial.as_ref(), plan);
     let plan = moved.as_ref().unwrap_or(plan);
     let tiles = tiles::plan(&cloud, &p.tiles);
     let origin = cloud.origin;
+    let source = if registered.is_some() {
+        sight::StationSource::Registration
+    } else {
+        sight::StationSource::Given
+    };
+    let stations = stations(plan, origin, source);
     let survey = tracing::info_span!("survey").in_scope(|| survey::measure::of_cloud(&cloud, p));
     let mut part = if tiles.is_empty() {
-        analyse(cloud, plan, &survey, None, run)?
+        analyse(cloud, plan, &survey, &stations, None, run)?
     } else {
         let mut parts = Vec::with_capacity(tiles.len());
         let extent = cloud.bounds().map_or(([0.0; 2], [0.0; 2]), |(lo, hi)| {
@@ -120,7 +131,7 @@ pub fn fused(
                     // Nothing of the plot in this core (an irregular outline): no tile to run.
                     break None;
                 }
-                let part = analyse(piece, plan, &survey, Some(tile), run)?;
+                let part = analyse(piece, plan, &survey, &stations, Some(tile), run)?;
                 match p.tiles.wider(&part, tile, origin, buffer, extent) {
                     Some(b) => buffer = b,
                     None => break Some(part),
@@ -154,6 +165,53 @@ pub fn fused(
         part.fusion = Some(r);
     }
     finish(part, n_in, origin, registration, plan, wood, run)
+}
+
+/// The plan with the registered scans' origins as its scanner positions (where the scanner
+/// of each scan stood) when it lists none; `None` when it lists some, or no origin lies within
+/// the cloud (scans given in a project frame, whose origin is no scanner).
+fn with_origins(
+    plan: &RunPlan,
+    r: &register::RegistrationReport,
+    cloud: &Cloud,
+) -> Option<RunPlan> {
+    let (lo, hi) = cloud.bounds()?;
+    let o = cloud.origin;
+    let within = |v: f64, a: f32, b: f32| v >= a as f64 - 10.0 && v <= b as f64 + 10.0;
+    let xy: Vec<[f64; 2]> = r
+        .scans
+        .iter()
+        .map(|s| [s.matrix[0][3], s.matrix[1][3]])
+        .filter(|q| within(q[0], lo[0], hi[0]) && within(q[1], lo[1], hi[1]))
+        .map(|q| [q[0] + o[0], q[1] + o[1]])
+        .collect();
+    if !plan.plot.scanner_positions.is_empty() || xy.is_empty() {
+        return None;
+    }
+    let mut plan = plan.clone();
+    plan.plot.scanner_positions = xy;
+    Some(plan)
+}
+
+/// The plan's scanner positions local to `origin`, from `source` (none: the height stage
+/// places a single scan's station itself).
+pub(crate) fn stations(
+    plan: &RunPlan,
+    origin: [f64; 3],
+    source: sight::StationSource,
+) -> sight::Stations {
+    let xy: Vec<[f64; 2]> = plan
+        .plot
+        .scanner_positions
+        .iter()
+        .map(|q| [q[0] - origin[0], q[1] - origin[1]])
+        .collect();
+    let source = if xy.is_empty() {
+        sight::StationSource::Unknown
+    } else {
+        source
+    };
+    sight::Stations { xy, source }
 }
 
 /// The ground-based cloud in the aerial cloud's frame when the co-registration moved it, with
@@ -325,6 +383,7 @@ pub(crate) fn analyse(
     cloud: Cloud,
     plan: &RunPlan,
     survey: &survey::Survey,
+    stations: &sight::Stations,
     core: Option<&tiles::Tile>,
     run: &mut Runner,
 ) -> Result<tiles::Part> {
@@ -348,7 +407,15 @@ pub(crate) fn analyse(
     drop(cands);
     let input = (&cloud, &g.hag[..], &stems[..]);
     let (members, _) = run.run::<SegmentStage>(input, p, cloud.len())?;
-    let input = (&cloud, &stems[..], &members[..], &g.hag[..], &g.chm);
+    let input = height::HeightInput {
+        cloud: &cloud,
+        stems: &stems,
+        members: &members,
+        hag: &g.hag,
+        dtm: &g.dtm,
+        chm: &g.chm,
+        stations,
+    };
     let (heights, _) = run.run::<HeightStage>(input, &p.height, stems.len())?;
     let input = (
         &cloud,

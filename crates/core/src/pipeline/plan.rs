@@ -30,6 +30,8 @@ pub struct PlotContext {
     pub campaign: Option<crate::plot::CampaignTag>,
     /// The scans that are UAV or airborne lidar of the plot (`plot.aerial_scans`).
     pub aerial_scans: Vec<u16>,
+    /// Where the scanner stood (world x, y; `plot.scanner_positions`).
+    pub scanner_positions: Vec<[f64; 2]>,
 }
 
 /// Resolved parameters, the plot context and the field control data of one run.
@@ -42,7 +44,8 @@ pub struct RunPlan {
 }
 
 impl RunPlan {
-    /// The plan of a plot moved into another frame (its outline with it).
+    /// The plan of a plot moved into another frame (its outline and scanner positions with
+    /// it).
     pub fn moved(&self, m: &crate::pipeline::fusion::PlanMotion) -> RunPlan {
         let at = |q: [f64; 2]| {
             let w = m.apply([q[0], q[1], 0.0]);
@@ -58,6 +61,7 @@ impl RunPlan {
                 polygon: polygon.iter().map(|q| at(*q)).collect(),
             },
         });
+        plan.plot.scanner_positions = self.plot.scanner_positions.iter().map(|q| at(*q)).collect();
         plan
     }
 
@@ -93,6 +97,7 @@ impl RunPlan {
             default_species: meta.default_species.clone(),
             campaign: crate::plot::CampaignTag::of(meta),
             aerial_scans: meta.aerial_scans.clone(),
+            scanner_positions: meta.scanner_positions.clone(),
         };
         Ok(RunPlan {
             params: p,

@@ -296,6 +296,12 @@ pub struct PlotMeta {
     /// TLS trees' (`process --aerial`, or uploads with `?sensor=ULS`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub aerial_scans: Vec<u16>,
+    /// Where the scanner stood, x and y in the plot's frame (m): for scans given already
+    /// merged, or a handheld scan's trajectory sampled every few metres. The chain tests from
+    /// them whether each tree's top was in view (`params.height.sight`); without them it uses
+    /// the registered scans' origins, or places a single scan's station from its stems.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scanner_positions: Vec<[f64; 2]>,
     /// Partial parameter overrides, merged over the defaults.
     #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
     pub params: Option<serde_json::Value>,
@@ -354,6 +360,13 @@ impl PlotMeta {
             if !finite(&g.scan) || !finite(&g.map) {
                 return Err(Error::invalid(format!(
                     "registration.gcps[{k}] must have finite coordinates"
+                )));
+            }
+        }
+        for (k, q) in self.scanner_positions.iter().enumerate() {
+            if !finite(q) {
+                return Err(Error::invalid(format!(
+                    "scanner_positions[{k}] must have finite coordinates"
                 )));
             }
         }

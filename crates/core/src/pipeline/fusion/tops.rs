@@ -56,9 +56,12 @@ pub fn tops(
     r
 }
 
-/// The TLS height when the scan saw the top (no occlusion, not the canopy's).
+/// The TLS height when the scan saw the top (no occlusion, in a station's view, not the
+/// canopy's).
 fn seen_top(t: &TreeRow) -> Option<f64> {
-    let unseen = t.flags.contains(&Flag::TopOccluded) || t.flags.contains(&Flag::HeightFromChm);
+    let unseen = [Flag::TopOccluded, Flag::HeightFromChm, Flag::TopUnseen]
+        .iter()
+        .any(|f| t.flags.contains(f));
     t.height_m.filter(|_| !unseen)
 }
 

@@ -17,6 +17,8 @@ fn unseen(t: &TreeRow) -> Option<&'static str> {
         Some("top occluded by another crown")
     } else if t.flags.contains(&Flag::HeightFromChm) {
         Some("too few points of its own at the top")
+    } else if t.flags.contains(&Flag::TopUnseen) {
+        Some("top not in view of any scanner station")
     } else {
         None
     }
@@ -26,6 +28,9 @@ fn unseen(t: &TreeRow) -> Option<&'static str> {
 fn candidates(trees: &[TreeRow]) -> Vec<[f64; 2]> {
     trees
         .iter()
+        // A top other crowns hid (`top_hidden`) counts: under a neighbour's crown a
+        // suppressed tree's top is most often the one the scan has, and the robust fit trims
+        // the rest.
         .filter(|t| unseen(t).is_none())
         .filter_map(|t| Some([t.dbh_cm?, t.height_m?]))
         .filter(|[d, h]| *d > 0.0 && *h > 1.8 && d.is_finite() && h.is_finite())
@@ -144,12 +149,29 @@ pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
             None => Some("no height measured".to_string()),
             Some(h) => {
                 let k = if why.is_some() { p.k_unseen } else { p.k_sigma };
-                ((h.ln() - model.ln()).abs() > k * m.sd_log).then(|| {
-                    format!(
-                        "measured {h:.1} m is implausible against the height–diameter model{}",
-                        why.map_or(String::new(), |w| format!(" ({w})"))
-                    )
-                })
+                // Out of every station's view the measured top is a lower bound: the model
+                // is the better guess when it is well above it, never when it is lower.
+                // Where crowns merge (`top_occluded`) which points are the tree's own is
+                // uncertain, and so is what hid its top: no bound then.
+                let bound =
+                    t.flags.contains(&Flag::TopUnseen) && !t.flags.contains(&Flag::TopOccluded);
+                if bound && model <= h * (k * m.sd_log).exp() {
+                    // Never lowered (the tree reaches at least as high as its points), and
+                    // raised only when the bound lies well below the model: a top hidden by
+                    // its own crown is often within the model's scatter.
+                    None
+                } else if bound {
+                    Some(format!(
+                        "top not in view of any scanner station: measured {h:.1} m is a lower bound below the height–diameter model's"
+                    ))
+                } else {
+                    ((h.ln() - model.ln()).abs() > k * m.sd_log).then(|| {
+                        format!(
+                            "measured {h:.1} m is implausible against the height–diameter model{}",
+                            why.map_or(String::new(), |w| format!(" ({w})"))
+                        )
+                    })
+                }
             }
         };
         if let Some(why) = reason {
