@@ -523,9 +523,8 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
         );
         assert_eq!(f["pass"], true, "{name}: {f}");
         assert!(errors(&s, &fused).len() >= 20, "{name}");
-        // What it reaches (the issue asks 0.5 m and 0.2 m): within 1.1 m and at most a third
-        // of the TLS's, the bias within 0.35 m.
-        assert!(rf <= 1.1 && rf <= ra / 3.0, "{name}: RMSE {ra} -> {rf}");
-        assert!(bf.abs() <= 0.35, "{name}: bias {bf}");
+        // The issue's bars are 0.5 m and 0.2 m; measured 0.48 / 0.42 m, bias −0.06 / −0.17.
+        assert!(rf <= 0.6 && rf <= ra / 5.0, "{name}: RMSE {ra} -> {rf}");
+        assert!(bf.abs() <= 0.25, "{name}: bias {bf}");
     }
 }

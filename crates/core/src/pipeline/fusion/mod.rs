@@ -25,8 +25,10 @@ pub use tops::tops;
 pub struct FusionParams {
     /// Cell of the aerial canopy height model (m; default 0.25).
     pub cell_m: f64,
-    /// An apex is no lower than any cell within this share of its height (default 0.08:
-    /// 2 m at 25 m, about a conifer's crown radius), …
+    /// An apex is no lower than any cell within this share of its height (default 0.05:
+    /// 1.25 m at 25 m, within a conifer's crown radius: wider, a tree beside a taller
+    /// neighbour loses its apex to the neighbour's crown; 0.08 gave 0.98 m height RMSE on
+    /// the five-station test plot, 0.05 gives 0.48 m), …
     pub window_share: f64,
     /// … and never within less than this (m; default 0.75) …
     pub window_min_m: f64,
@@ -64,7 +66,7 @@ impl Default for FusionParams {
     fn default() -> Self {
         FusionParams {
             cell_m: 0.25,
-            window_share: 0.08,
+            window_share: 0.05,
             window_min_m: 0.75,
             window_max_m: 3.0,
             min_height_m: 3.0,
