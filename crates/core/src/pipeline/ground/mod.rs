@@ -110,6 +110,11 @@ pub struct CsfParams {
     /// for the cloth to stop at it rather than at the `target_share` point [default: 0.08]:
     /// a ground's roughness, well under the depth of a low point the noise filter leaves.
     pub support_m: f64,
+    /// A cell whose floor stands more than this above a 45° cone over every other cell's
+    /// floor holds no ground — a crown seen where a stem shadows the ground from the station
+    /// — and is filled from the terrain around instead of pulling the cloth up to it (m)
+    /// [default: 2].
+    pub unseen_rise_m: f64,
 }
 
 impl Default for CsfParams {
@@ -124,6 +129,7 @@ impl Default for CsfParams {
             block_m: 6.0,
             block_margin_m: 2.0,
             support_m: 0.08,
+            unseen_rise_m: 2.0,
         }
     }
 }
@@ -138,6 +144,12 @@ impl CsfParams {
         );
         c.count("ground.filter.rigidness", self.rigidness as usize, 1, 3);
         c.range("ground.filter.support_m", self.support_m, 0.0, 5.0);
+        c.range(
+            "ground.filter.unseen_rise_m",
+            self.unseen_rise_m,
+            0.1,
+            1000.0,
+        );
         c.range("ground.filter.time_step", self.time_step, 0.01, 2.0);
         c.count(
             "ground.filter.iterations",
@@ -645,6 +657,69 @@ fn on_plane_with(near: &[[f64; 3]], z: f64, t: f64, min: usize) -> bool {
     false
 }
 
+/// Empties the cells whose floor stands more than `rise` (m) above a 45° cone over the floor
+/// of every other cell: no ground was seen there — a column of crown points only, in a
+/// station's shadow behind a stem — and the cloth would sag up towards that crown (4.6 m
+/// under a big stem at the edge of a single station's plot). They are filled from the
+/// terrain around. The cone is a two-pass chamfer distance transform seeded with the floor.
+fn drop_unseen(floor: &mut Raster, rise: f32) {
+    let (nx, ny) = (floor.nx, floor.ny);
+    let (w1, w2) = (floor.cell, floor.cell * std::f32::consts::SQRT_2);
+    let mut cone: Vec<f32> = floor
+        .data
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { f32::INFINITY })
+        .collect();
+    let pass =
+        |cone: &mut Vec<f32>, order: &mut dyn Iterator<Item = (usize, usize)>, back: bool| {
+            let s: i64 = if back { 1 } else { -1 };
+            for (i, j) in order {
+                let mut best = cone[j * nx + i];
+                for (di, dj, w) in [(s, 0, w1), (s, s, w2), (0, s, w1), (-s, s, w2)] {
+                    let (a, b) = (i as i64 + di, j as i64 + dj);
+                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                        best = best.min(cone[b as usize * nx + a as usize] + w);
+                    }
+                }
+                cone[j * nx + i] = best;
+            }
+        };
+    pass(
+        &mut cone,
+        &mut (0..ny).flat_map(|j| (0..nx).map(move |i| (i, j))),
+        false,
+    );
+    pass(
+        &mut cone,
+        &mut (0..ny)
+            .rev()
+            .flat_map(|j| (0..nx).rev().map(move |i| (i, j))),
+        true,
+    );
+    // A cell's bound is its neighbours' cone one step on: a path back through the cell itself
+    // comes out two steps above its own floor, never below it.
+    let bound = |i: usize, j: usize| {
+        let mut b = f32::INFINITY;
+        for dj in -1i64..=1 {
+            for di in -1i64..=1 {
+                let (a, c) = (i as i64 + di, j as i64 + dj);
+                if (di, dj) != (0, 0) && a >= 0 && c >= 0 && (a as usize) < nx && (c as usize) < ny
+                {
+                    let w = if di != 0 && dj != 0 { w2 } else { w1 };
+                    b = b.min(cone[c as usize * nx + a as usize] + w);
+                }
+            }
+        }
+        b
+    };
+    let empty: Vec<usize> = (0..nx * ny)
+        .filter(|&k| floor.data[k] > bound(k % nx, k / nx) + rise)
+        .collect();
+    for k in empty {
+        floor.data[k] = f32::NAN;
+    }
+}
+
 /// Lowest point per cell (NaN where empty).
 fn lowest_grid(cloud: &Cloud, lo: [f32; 3], hi: [f32; 3], cell: f32) -> Raster {
     let mut r = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cell);
@@ -666,6 +741,7 @@ fn csf(cloud: &Cloud, p: &CsfParams, t: f32, lo: [f32; 3], hi: [f32; 3]) -> (Vec
     if let Some(lowest) = lowest {
         lower_to_supported(&mut floor, &lowest, t, p.support_m as f32);
     }
+    drop_unseen(&mut floor, p.unseen_rise_m as f32);
     let (cloth, it) = if p.block_m > 0.0 {
         blocked_cloth(&floor, p)
     } else {

@@ -147,6 +147,12 @@ pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
         let why = unseen(t);
         let reason = match t.height_m {
             None => Some("no height measured".to_string()),
+            // A top that nothing puts in doubt is the scan's measurement: the model, fitted
+            // on the plot's mixed social classes, reports its disagreement but does not
+            // overrule it (it made a seen 13.7 m tree 9.6 m on a plot of suppressed trees).
+            Some(_) if why.is_none() && !t.flags.contains(&Flag::TopHidden) && p.doubted_only => {
+                None
+            }
             Some(h) => {
                 let k = if why.is_some() { p.k_unseen } else { p.k_sigma };
                 // Out of every station's view the measured top is a lower bound: the model
@@ -266,7 +272,19 @@ mod tests {
         trees.push(tree(30.0, Some(40.0), vec![Flag::TopOccluded]));
         trees.push(tree(24.0, None, vec![]));
         trees.push(tree(36.0, Some(9.0), vec![]));
-        let m = apply(&mut trees, &HdParams::default()).unwrap();
+        // Nothing puts the 9 m top in doubt: by default the model leaves it as measured.
+        let mut kept = trees.clone();
+        let m = apply(&mut kept, &HdParams::default()).unwrap();
+        assert_eq!(m.modelled, 2);
+        assert_eq!(
+            (kept[22].height_m, kept[22].height_source),
+            (Some(9.0), Some(HeightSource::Tls))
+        );
+        let every = HdParams {
+            doubted_only: false,
+            ..Default::default()
+        };
+        let m = apply(&mut trees, &every).unwrap();
         assert_eq!(m.modelled, 3);
         assert!(m.used);
         for t in &trees[20..] {

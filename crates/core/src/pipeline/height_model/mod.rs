@@ -1,9 +1,11 @@
 //! Heights where the scan cannot give them: a height–diameter model of the plot (Näslund 1936,
 //! H = 1.3 + D² / (a + b·D)², D in cm, H in m), fitted robustly on the trees whose tops the
-//! scan saw, gives the height of a tree that has none, or whose measured height is implausible
-//! against the model: more than `k_sigma` residual SDs off in log height, or `k_unseen` for a
-//! tree whose top the scan may not have seen (`top_occluded`, `height_from_chm`: such a height
-//! is often right, so the flag alone does not replace it). Such a tree keeps its measured
+//! scan saw, gives the height of a tree that has none, or whose doubted height (a flag on its
+//! top; every height with `doubted_only` off) is implausible against the model: more than
+//! `k_sigma` residual SDs off in log height, or `k_unseen` for a tree whose top the scan may
+//! not have seen (`top_occluded`, `height_from_chm`, `top_unseen`: such a height is often
+//! right, so the flag alone does not replace it). A `top_unseen` height is a lower bound: the
+//! model raises it when well above, never lowers it. Such a tree keeps its measured
 //! height in `height_measured_m`, takes the model's, is flagged `height_modelled` with the
 //! reason, and its height's SD (the model's prediction error) enters the Monte Carlo in place
 //! of the measurement's. A plot with too few well-measured trees, or whose heights do not
@@ -28,6 +30,10 @@ pub struct HdParams {
     pub min_trees: usize,
     /// A measured height this many residual SDs (log height) off the model is implausible.
     pub k_sigma: f64,
+    /// Only heights something puts in doubt (`top_occluded`, `height_from_chm`,
+    /// `top_unseen`, `top_hidden`) are tested against the model (default true); false tests
+    /// every measured height (`k_sigma`).
+    pub doubted_only: bool,
     /// The same for a tree whose top the scan may not have seen (`top_occluded`,
     /// `height_from_chm`).
     pub k_unseen: f64,
@@ -49,6 +55,7 @@ impl Default for HdParams {
             enabled: true,
             min_trees: 8,
             k_sigma: 3.0,
+            doubted_only: true,
             k_unseen: 2.0,
             max_sd_log: 0.2,
             trim_sigma: 2.5,
