@@ -114,9 +114,9 @@ fn process_plot(
     (trees, summary)
 }
 
-/// Height errors (m) of the trees matched to the truth (within 0.5 m in plan), with their
-/// height source.
-fn errors(scene: &Scene, trees: &[Value]) -> Vec<(f64, String)> {
+/// The trees matched to the truth (within 0.5 m in plan): each row's height error (m) and
+/// the row.
+fn matched<'a>(scene: &Scene, trees: &'a [Value]) -> Vec<(f64, &'a Value)> {
     let f = |t: &Value, k: &str| t[k].as_str().and_then(|v| v.parse::<f64>().ok());
     trees
         .iter()
@@ -126,9 +126,16 @@ fn errors(scene: &Scene, trees: &[Value]) -> Vec<(f64, String)> {
                 .trees
                 .iter()
                 .find(|r| (r.x - x).hypot(r.y - y) < 0.5)?;
-            let source = t["height_source"].as_str().unwrap_or("").to_string();
-            Some((h - truth.height_m, source))
+            Some((h - truth.height_m, t))
         })
+        .collect()
+}
+
+/// Height errors (m) of the matched trees, with their height source.
+fn errors(scene: &Scene, trees: &[Value]) -> Vec<(f64, String)> {
+    matched(scene, trees)
+        .into_iter()
+        .map(|(e, t)| (e, t["height_source"].as_str().unwrap_or("").to_string()))
         .collect()
 }
 
@@ -142,19 +149,12 @@ fn unflagged_far(scene: &Scene, trees: &[Value]) -> Vec<String> {
         "height_from_chm",
         "height_modelled",
     ];
-    let f = |t: &Value, k: &str| t[k].as_str().and_then(|v| v.parse::<f64>().ok());
-    trees
-        .iter()
-        .filter_map(|t| {
-            let (x, y, h) = (f(t, "x_m")?, f(t, "y_m")?, f(t, "height_m")?);
-            let truth = scene
-                .trees
-                .iter()
-                .find(|r| (r.x - x).hypot(r.y - y) < 0.5)?;
+    matched(scene, trees)
+        .into_iter()
+        .filter_map(|(e, t)| {
             let flags = t["flags"].as_str().unwrap_or("");
-            let far = (h - truth.height_m).abs() > 3.0;
-            (far && !flags.split('|').any(|f| DOUBT.contains(&f)))
-                .then(|| format!("{:+.1} m ({flags})", h - truth.height_m))
+            (e.abs() > 3.0 && !flags.split('|').any(|f| DOUBT.contains(&f)))
+                .then(|| format!("{e:+.1} m ({flags})"))
         })
         .collect()
 }
