@@ -227,7 +227,7 @@ pub fn run(input: &HeightInput, p: &HeightParams) -> (Vec<TreeHeight>, HeightMet
     } else {
         vec![None; stems.len()]
     };
-    let out: Vec<TreeHeight> = stems
+    let mut out: Vec<TreeHeight> = stems
         .iter()
         .zip(own)
         .zip(chm_h)
@@ -253,7 +253,6 @@ pub fn run(input: &HeightInput, p: &HeightParams) -> (Vec<TreeHeight>, HeightMet
             },
         })
         .collect();
-    let mut out = out;
     let mut m = HeightMetrics::default();
     if p.sight.enabled {
         sight_test(input, &mut out, &mut m, p);
@@ -268,7 +267,8 @@ pub fn run(input: &HeightInput, p: &HeightParams) -> (Vec<TreeHeight>, HeightMet
     (out, m)
 }
 
-/// Flags `top_unseen` the trees whose measured top no station had in view (`super::sight`).
+/// Flags the trees whose measured top no station had in view (`super::sight`): `top_unseen`
+/// where their own crown hid it, `top_hidden` where other crowns did.
 fn sight_test(
     input: &HeightInput,
     out: &mut [TreeHeight],
