@@ -66,16 +66,16 @@ fn process_from(
 ) -> (Vec<Value>, Value) {
     let meta = serde_json::json!({"name": "fusion", "crs": "local", "sensor": "TLS",
         "geometry": {"center": centre, "radius_m": 14}, "scanner_positions": stations});
-    process_plot(dir, name, &meta, tls, aerial)
+    process_plot(dir, name, &meta, &[tls], aerial)
 }
 
-/// `process --json` of `tls` (with `--aerial`) for the plot `meta`; its trees.csv rows as
-/// objects of strings, and its summary.
+/// `process --json` of the `tls` scans (with `--aerial`) for the plot `meta`; its trees.csv
+/// rows as objects of strings, and its summary.
 fn process_plot(
     dir: &Path,
     name: &str,
     meta: &Value,
-    tls: &Path,
+    tls: &[&Path],
     aerial: Option<&Path>,
 ) -> (Vec<Value>, Value) {
     let plot = dir.join(format!("{name}.json"));
@@ -86,7 +86,7 @@ fn process_plot(
         .arg(&plot)
         .arg("--out")
         .arg(&out)
-        .arg(tls);
+        .args(tls);
     if let Some(a) = aerial {
         c.arg("--aerial").arg(a);
     }
@@ -327,7 +327,7 @@ fn the_spanner_clips_co_register_to_their_airborne_scan() {
     let run = |name: &str, sensor: &str, scan: &str, aerial: Option<&str>| {
         let meta = serde_json::json!({"name": name, "crs": "local", "sensor": sensor});
         let aerial = aerial.map(|a| sp.join(a));
-        let (trees, summary) = process_plot(d, name, &meta, &sp.join(scan), aerial.as_deref());
+        let (trees, summary) = process_plot(d, name, &meta, &[&sp.join(scan)], aerial.as_deref());
         let f = |t: &Value, k: &str| {
             t[k].as_str()
                 .and_then(|v| v.parse().ok())
@@ -478,11 +478,12 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
         [15.0, 6.0],
         [15.0, 24.0],
     ];
-    let five: Vec<[f64; 3]> = stations
+    let scans: Vec<Vec<[f64; 3]>> = stations
         .iter()
         .enumerate()
-        .flat_map(|(k, q)| station_view(&s.points, at(q[0], q[1], 1.5), 0.15, 0.003, 20 + k as u64))
+        .map(|(k, q)| station_view(&s.points, at(q[0], q[1], 1.5), 0.15, 0.003, 20 + k as u64))
         .collect();
+    let five = scans.concat();
     let path: Vec<[f64; 2]> = (0..8)
         .map(|k| {
             let a = k as f64 / 8.0 * std::f64::consts::TAU;
@@ -495,6 +496,42 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
         .flat_map(|(q, seed)| station_view(&s.points, at(q[0], q[1], 1.3), 0.3, 0.012, seed))
         .collect();
     let uav = las(d, "uav.las", &uav_view(&s.points, 100.0, 0.03, 8));
+    // Without the stations: five files of one frame place theirs from their stems; merged
+    // into one, and walked, every candidate station is tried.
+    let files: Vec<PathBuf> = (0..5)
+        .map(|k| las(d, &format!("station{k}.las"), &scans[k]))
+        .collect();
+    let files: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    for (name, sensor, scans, placed) in [
+        ("files", "TLS", files, ("stem_arcs", 5)),
+        (
+            "merged",
+            "TLS",
+            vec![&*las(d, "merged.las", &five)],
+            ("anywhere", 74),
+        ),
+        (
+            "walked",
+            "HMLS",
+            vec![&*las(d, "walked.las", &walk)],
+            ("anywhere", 74),
+        ),
+    ] {
+        let meta = serde_json::json!({"name": name, "crs": "local", "sensor": sensor,
+            "geometry": {"center": [15.0, 15.0], "radius_m": 14}});
+        let (trees, summary) = process_plot(d, name, &meta, &scans, None);
+        let sight = height_metrics(&summary);
+        let unflagged = unflagged_far(&s, &trees);
+        eprintln!(
+            "{name}, no stations given: tops in view {sight}; more than 3 m off, unflagged: {unflagged:?}"
+        );
+        assert_eq!(
+            (sight["station_source"].as_str(), sight["stations"].as_u64()),
+            (Some(placed.0), Some(placed.1)),
+            "{name}: {sight}"
+        );
+        assert!(unflagged.len() <= 1, "{name}: {unflagged:?}");
+    }
     for (name, pts, at) in [("five", five, &stations[..]), ("walk", walk, &path[..])] {
         let tls = las(d, &format!("{name}.las"), &pts);
         let run = |n: &str, a| process_from(d, &format!("{name}-{n}"), &tls, a, [15.0, 15.0], at);

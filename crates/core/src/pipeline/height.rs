@@ -278,18 +278,34 @@ fn sight_test(
     let s = &p.sight;
     let placed;
     let stations = if input.stations.xy.is_empty() {
-        placed = super::sight::from_arcs(input.cloud, input.stems, input.members, input.hag, s)
-            .map(|xy| Stations {
-                xy: vec![xy],
-                source: StationSource::StemArcs,
-            });
-        match &placed {
-            Some(st) => st,
-            None => return,
+        if input.stations.source == StationSource::Unknown {
+            // Seen from above: the tops are in view.
+            return;
         }
+        let arcs = if input.stations.source == StationSource::StemArcs {
+            super::sight::from_arcs(input.cloud, input.stems, input.members, input.hag, s)
+        } else {
+            Vec::new()
+        };
+        placed = if arcs.is_empty() {
+            Stations {
+                xy: super::sight::anywhere(input.stems, s),
+                source: StationSource::Anywhere,
+            }
+        } else {
+            Stations {
+                xy: arcs,
+                source: StationSource::StemArcs,
+            }
+        };
+        if placed.xy.is_empty() {
+            return;
+        }
+        &placed
     } else {
         input.stations
     };
+    tracing::debug!(stations = ?stations.xy, source = ?stations.source, "tops tested from");
     m.stations = stations.xy.len();
     m.station_source = stations.source;
     let probes: Vec<Option<[[f64; 3]; 2]>> = input

@@ -37,6 +37,7 @@ pub use stage::{Merge, Scope, Spec, Stage, StageMetrics};
 use crate::cloud::Cloud;
 use crate::error::{Error, Result};
 use crate::params::provenance::Provenance;
+use crate::plot::Sensor;
 use biomass::{BiomassInput, BiomassStage, PlotCarbon, TreeInput, WdLevel, WoodDensity};
 use clean::CleanStage;
 use dbh::DbhStage;
@@ -168,13 +169,21 @@ pub fn fused(
 }
 
 /// The plan with the registered scans' origins as its scanner positions (where the scanner
-/// of each scan stood) when it lists none; `None` when it lists some, or no origin lies within
-/// the cloud (scans given in a project frame, whose origin is no scanner).
+/// of each scan stood) when it lists none; `None` when it lists some, when no scan moved (all
+/// uploaded in one frame), or no origin lies within the cloud (scans given in a project
+/// frame, whose origin is no scanner).
 fn with_origins(
     plan: &RunPlan,
     r: &register::RegistrationReport,
     cloud: &Cloud,
 ) -> Option<RunPlan> {
+    // The height stage places each unmoved scan from its stems instead.
+    let moved = |m: &[[f64; 4]; 4]| {
+        m[0][3].hypot(m[1][3]).hypot(m[2][3]) > 0.05 || (m[0][0] + m[1][1] + m[2][2]) < 3.0 - 1e-4
+    };
+    if !r.scans.iter().any(|s| moved(&s.matrix)) {
+        return None;
+    }
     let (lo, hi) = cloud.bounds()?;
     let o = cloud.origin;
     let within = |v: f64, a: f32, b: f32| v >= a as f64 - 10.0 && v <= b as f64 + 10.0;
@@ -194,7 +203,8 @@ fn with_origins(
 }
 
 /// The plan's scanner positions local to `origin`, from `source` (none: the height stage
-/// places a single scan's station itself).
+/// places each static scan's station from its stems, else tries them all; a walk's it tries
+/// all; seen from above a top is not tested).
 pub(crate) fn stations(
     plan: &RunPlan,
     origin: [f64; 3],
@@ -206,10 +216,15 @@ pub(crate) fn stations(
         .iter()
         .map(|q| [q[0] - origin[0], q[1] - origin[1]])
         .collect();
-    let source = if xy.is_empty() {
-        sight::StationSource::Unknown
-    } else {
+    let source = if !xy.is_empty() {
         source
+    } else {
+        match plan.plot.sensor {
+            Sensor::Uls | Sensor::Als => sight::StationSource::Unknown,
+            // A walk has no station to place from its stems.
+            Sensor::Hmls => sight::StationSource::Anywhere,
+            Sensor::Tls => sight::StationSource::StemArcs,
+        }
     };
     sight::Stations { xy, source }
 }

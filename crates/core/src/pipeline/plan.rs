@@ -32,6 +32,8 @@ pub struct PlotContext {
     pub aerial_scans: Vec<u16>,
     /// Where the scanner stood (world x, y; `plot.scanner_positions`).
     pub scanner_positions: Vec<[f64; 2]>,
+    /// The plot's sensor.
+    pub sensor: Sensor,
 }
 
 /// Resolved parameters, the plot context and the field control data of one run.
@@ -98,6 +100,7 @@ impl RunPlan {
             campaign: crate::plot::CampaignTag::of(meta),
             aerial_scans: meta.aerial_scans.clone(),
             scanner_positions: meta.scanner_positions.clone(),
+            sensor: meta.sensor,
         };
         Ok(RunPlan {
             params: p,

@@ -11,12 +11,15 @@
 //! is most often the one the scan has, and a model fitted on the canopy trees would make it
 //! taller than it is.
 //!
-//! The stations: the plot's `scanner_positions`, else the registered scans' origins, else —
-//! for a single static scan — where the stems' visible arcs face (each stem is seen from one
-//! side; the lines through the stems along those sides meet at the scanner). A scan whose
-//! stems are seen all round (several stations merged, a handheld walk) gives no estimate: its
-//! tops are not tested unless the plot lists its positions (a handheld trajectory, sampled
-//! every few metres, stands in for its stations).
+//! The stations: the plot's `scanner_positions`, else the origins of scans registered from
+//! their own scanner frames, else — for each static scan — where its stems' visible arcs face
+//! (each stem is seen from one side; the lines through the stems along those sides meet at
+//! the scanner). A scan whose stems are seen all round (several stations merged into one
+//! file) and a handheld walk place none: candidate stations on a grid over the plot then
+//! stand in for them, and a top counts as unseen only when none of them sees it — fewer tops
+//! flagged than the true stations would flag, none flagged wrongly for want of a station.
+//! Listing the positions (a handheld trajectory, sampled every few metres, stands in for its
+//! stations) gives the full test. Seen from above (UAV, airborne) the tops are not tested.
 use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
@@ -62,6 +65,12 @@ pub struct SightParams {
     /// The placed station is kept when the stems' bearings miss it by at most this (degrees,
     /// median; default 12): a scan from several stations points nowhere.
     pub max_bearing_deg: f64,
+    /// With no station known or placed (a ground-based scan merged from several stations, a
+    /// handheld walk), candidate stations stand on a grid this fine over the stems' extent,
+    /// and a top counts as unseen only when none of them sees it (m; default 3; 0 tests no
+    /// top then). A finer grid flags fewer tops: more candidates, more chances of a view no
+    /// real station had.
+    pub anywhere_m: f64,
 }
 
 impl Default for SightParams {
@@ -78,6 +87,7 @@ impl Default for SightParams {
             min_resultant: 0.4,
             min_stems: 5,
             max_bearing_deg: 12.0,
+            anywhere_m: 3.0,
         }
     }
 }
@@ -100,6 +110,9 @@ impl SightParams {
         c.range(&k("min_resultant"), self.min_resultant, 0.0, 1.0);
         c.count(&k("min_stems"), self.min_stems, 2, 100_000);
         c.range(&k("max_bearing_deg"), self.max_bearing_deg, 0.1, 90.0);
+        if self.anywhere_m != 0.0 {
+            c.range(&k("anywhere_m"), self.anywhere_m, 0.5, 50.0);
+        }
     }
 }
 
@@ -112,9 +125,13 @@ pub enum StationSource {
     Given,
     /// The registered scans' origins.
     Registration,
-    /// Where the stems' visible arcs face (a single static scan).
+    /// Where the stems' visible arcs face, one station per static scan.
     StemArcs,
-    /// None known: the tops were not tested.
+    /// None known or placed (a ground-based scan merged from several stations, a walk):
+    /// candidates every `anywhere_m` over the stems' extent; a top counts as unseen only
+    /// when none of them sees it (fewer tops flagged than the true stations would).
+    Anywhere,
+    /// None known, seen from above: the tops were not tested.
     #[default]
     Unknown,
 }
@@ -128,25 +145,77 @@ pub struct Stations {
     pub source: StationSource,
 }
 
-/// The station a single static scan was made from: the least-squares meeting point of the
-/// lines from each stem's centre along the mean direction of its breast-height points; `None`
-/// when too few stems face one way or their bearings miss the point.
+/// The stations of the scans in `cloud`, one per scan whose stems face one place: for each
+/// scan, the least-squares meeting point of the lines from each stem's centre along the mean
+/// direction of that scan's breast-height points. Several scans uploaded already in one frame
+/// (their files' origins are no stations) are each a single static scan; a scan whose stems
+/// are seen all round (stations merged into one file, a handheld walk) places none.
 pub fn from_arcs(
     cloud: &Cloud,
     stems: &[Stem],
     members: &[Vec<u32>],
     hag: &[f32],
     p: &SightParams,
-) -> Option<[f64; 2]> {
-    let bearings: Vec<([f64; 2], [f64; 2])> = stems
-        .iter()
-        .zip(members)
-        .filter_map(|(s, ids)| facing(cloud, s, ids, hag, p))
-        .collect();
+) -> Vec<[f64; 2]> {
+    let mut scans = vec![false; usize::from(u16::MAX) + 1];
+    for &i in members.iter().flatten() {
+        scans[usize::from(cloud.scan[i as usize])] = true;
+    }
+    (0..=u16::MAX)
+        .filter(|&k| scans[usize::from(k)])
+        .filter_map(|scan| {
+            let bearings: Vec<([f64; 2], [f64; 2])> = stems
+                .iter()
+                .zip(members)
+                .filter_map(|(s, ids)| facing(cloud, s, ids, hag, scan, p))
+                .collect();
+            placed(&bearings, p)
+        })
+        .collect()
+}
+
+/// Candidate stations every `anywhere_m` over the stems' extent (local plan m), none within
+/// half a metre of a stem's surface: where a scanner could have stood.
+pub fn anywhere(stems: &[Stem], p: &SightParams) -> Vec<[f64; 2]> {
+    let step = p.anywhere_m;
+    let Some((lo, hi)) = stems.iter().map(|s| [s.dbh.x, s.dbh.y]).fold(None, |b, c| {
+        let (lo, hi): ([f64; 2], [f64; 2]) = b.unwrap_or((c, c));
+        Some((
+            [lo[0].min(c[0]), lo[1].min(c[1])],
+            [hi[0].max(c[0]), hi[1].max(c[1])],
+        ))
+    }) else {
+        return Vec::new();
+    };
+    if step <= 0.0 {
+        return Vec::new();
+    }
+    let (nx, ny) = (
+        ((hi[0] - lo[0]) / step).floor() as usize + 1,
+        ((hi[1] - lo[1]) / step).floor() as usize + 1,
+    );
+    (0..nx * ny)
+        .map(|k| {
+            [
+                lo[0] + (k % nx) as f64 * step,
+                lo[1] + (k / nx) as f64 * step,
+            ]
+        })
+        .filter(|q| {
+            stems
+                .iter()
+                .all(|s| (q[0] - s.dbh.x).hypot(q[1] - s.dbh.y) > s.dbh.diameter_cm / 200.0 + 0.5)
+        })
+        .collect()
+}
+
+/// The meeting point of one scan's stem bearings; `None` when too few stems face one way or
+/// their bearings miss the point.
+fn placed(bearings: &[([f64; 2], [f64; 2])], p: &SightParams) -> Option<[f64; 2]> {
     if bearings.len() < p.min_stems {
         return None;
     }
-    let mut used = bearings.clone();
+    let mut used = bearings.to_vec();
     let mut at = meeting_point(&used)?;
     for _ in 0..2 {
         let miss: Vec<f64> = bearings.iter().map(|b| miss_deg(b, at)).collect();
@@ -166,19 +235,20 @@ pub fn from_arcs(
     (crate::geometry::median(&miss)? <= p.max_bearing_deg).then_some(at)
 }
 
-/// A stem's centre and the unit direction its breast-height points lie in from it, when they
-/// lie to one side.
+/// A stem's centre and the unit direction the breast-height points of `scan` lie in from it,
+/// when they lie to one side.
 fn facing(
     cloud: &Cloud,
     s: &Stem,
     ids: &[u32],
     hag: &[f32],
+    scan: u16,
     p: &SightParams,
 ) -> Option<([f64; 2], [f64; 2])> {
     let c = [s.dbh.x, s.dbh.y];
     let reach = s.dbh.diameter_cm / 100.0 * 0.75 + 0.05;
     let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
-    for &i in ids {
+    for &i in ids.iter().filter(|&&i| cloud.scan[i as usize] == scan) {
         let h = hag[i as usize] as f64;
         if (h - s.dbh.height_m).abs() > 0.3 {
             continue;
