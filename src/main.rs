@@ -513,10 +513,7 @@ fn run(cmd: Cmd, bar: bool) -> Result<()> {
         ),
         Cmd::WorkerRun { dir } => std::process::exit(tlscarbon::jobs::child_main(&dir)),
         Cmd::Params => params(),
-        Cmd::Openapi => {
-            println!("{}", tlscarbon::api::openapi_json());
-            Ok(())
-        }
+        Cmd::Openapi => emit(&tlscarbon::api::openapi_json()),
         Cmd::Carbon {
             trees,
             plot,
@@ -544,11 +541,19 @@ fn wood_density_table(records: &Path, out: &Path) -> Result<()> {
 
 /// `params`: every pipeline parameter with its default, as JSON.
 fn params() -> Result<()> {
-    println!(
-        "{}",
-        serde_json::to_string_pretty(&tlscarbon::params::Params::default())?
-    );
-    Ok(())
+    emit(&serde_json::to_string_pretty(
+        &tlscarbon::params::Params::default(),
+    )?)
+}
+
+/// Writes a document to stdout; a reader that stops early (`| head`) is no error.
+fn emit(doc: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{doc}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
 }
 
 /// Logs to stderr at `level` (RUST_LOG, when set, wins).
@@ -558,6 +563,8 @@ fn init_logging(level: &str) {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| level.into()),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only for a terminal: a log file or a pipe gets plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
 }
 
@@ -996,7 +1003,18 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
         aerial,
         ..
     } = a;
+    let described = plot.is_some();
     let mut meta = load_plot(plot)?;
+    if !described {
+        // No plot file: the scans' own CRS, when they declare one and agree on it.
+        let codes = scans
+            .iter()
+            .map(|s| io::declared_epsg(s))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        if let Some(Some(c)) = codes.first().filter(|c| codes.iter().all(|o| o == *c)) {
+            meta.crs = format!("EPSG:{c}");
+        }
+    }
     if !aerial.is_empty() {
         // The aerial scans follow the ground-based ones, which keep their indices (and the
         // registration its reference, the first).
@@ -1111,6 +1129,16 @@ fn print_summary(s: &pipeline::PlotSummary, out: &Path, shown: Shown) -> Result<
         return Ok(());
     }
     match &s.carbon {
+        // A single tree has no area: its stock in kg.
+        Some(c) if !c.area_ha.is_finite() || c.area_ha <= 0.0 => println!(
+            "{} trees, carbon {:.1} kg C [{:.1}, {:.1}], no plot area (no stock per hectare); wood density {} -> {}",
+            s.trees,
+            c.carbon_kg.mean,
+            c.carbon_kg.p2_5,
+            c.carbon_kg.p97_5,
+            c.wood_density_line(),
+            out.display()
+        ),
         Some(c) => println!(
             "{} trees ({} inside), basal area {:.2} m2/ha, carbon {:.2} Mg C/ha [{:.2}, {:.2}]; wood density {} -> {}",
             s.trees,

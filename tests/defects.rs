@@ -421,3 +421,100 @@ fn time_of(x: f64) -> f64 {
 fn red_of(y: f64) -> u16 {
     ((y + 20.0) * 1000.0).clamp(0.0, 65535.0) as u16
 }
+
+/// The command line's edges: a single tree's stock is printed in kg (it has no area to give a
+/// stock per hectare, which printed NaN), a log written to a file carries no colour codes,
+/// a reader that closes the pipe early (`openapi | head`) is no crash, and a scan processed
+/// without a plot file keeps the CRS its header declares (the outputs said `local`).
+#[test]
+fn the_command_line_prints_a_single_tree_survives_a_closed_pipe_and_keeps_a_scans_crs() {
+    let Some(data) = common::data() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let plot = dir.path().join("pine.json");
+    std::fs::write(
+        &plot,
+        r#"{"name":"pine","crs":"local","sensor":"TLS","kind":"single_tree"}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .args(["process", "--plot"])
+        .arg(&plot)
+        .arg("--out")
+        .arg(&out)
+        .arg(data.join("treels/pine.laz"))
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&r.stdout),
+        String::from_utf8_lossy(&r.stderr),
+    );
+    assert!(r.status.success(), "{stderr}");
+    assert!(
+        stdout.contains(" kg C [") && !stdout.contains("NaN"),
+        "{stdout}"
+    );
+    assert!(
+        stderr.contains("INFO") && !stderr.contains('\u{1b}'),
+        "{stderr}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
+    let kg = summary["carbon"]["carbon_kg"]["mean"].as_f64().unwrap();
+    let csv = std::fs::read_to_string(out.join("trees.csv")).unwrap();
+    let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = head.iter().position(|h| *h == "carbon_kg").unwrap();
+    let tree: f64 = csv
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .nth(col)
+        .unwrap()
+        .parse()
+        .unwrap();
+    // The Monte Carlo mean of the one tree against its point value (+ roots: none by default).
+    assert!(
+        (kg - tree).abs() <= 0.05 * tree,
+        "plot {kg} kg C, tree {tree} kg C"
+    );
+
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .arg("openapi")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The document is larger than a pipe's buffer: the write meets the closed end.
+    drop(child.stdout.take());
+    let r = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        r.status.success() && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+
+    // lidR's MixedConifer declares EPSG:26912 (an airborne clip: terrain, no stems).
+    let out = dir.path().join("als");
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_tlscarbon"))
+        .args(["--quiet", "process", "--out"])
+        .arg(&out)
+        .arg(data.join("lidr/MixedConifer.laz"))
+        .output()
+        .unwrap();
+    assert!(out.join("dtm.tif").exists(), "{r:?}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("plot.json")).unwrap()).unwrap();
+    assert_eq!(summary["crs"], "EPSG:26912", "{summary}");
+    // The GeoTIFF's ProjectedCSTypeGeoKey (3072) entry: the code, stored in the directory.
+    let key: Vec<u8> = [3072u16, 0, 1, 26912]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let tif = std::fs::read(out.join("dtm.tif")).unwrap();
+    assert!(
+        tif.windows(key.len()).any(|w| w == key),
+        "no EPSG:26912 key in dtm.tif"
+    );
+}

@@ -79,7 +79,8 @@ pub fn run(
         },
         per_ha,
     );
-    let carbon = Interval::of(plot_c).scaled(per_ha);
+    let total = Interval::of(plot_c);
+    let carbon = total.scaled(per_ha);
     let plot = PlotCarbon {
         area_ha,
         trees_counted: totals.counted,
@@ -92,6 +93,7 @@ pub fn run(
         root_shoot_source: rs_source,
         co2e_mg_ha: carbon.scaled(CO2_PER_C),
         carbon_mg_ha: carbon,
+        carbon_kg: total,
         draws: p.draws,
         seed: p.seed,
         wood_density_source: table.source.clone(),

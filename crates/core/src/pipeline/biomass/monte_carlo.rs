@@ -179,6 +179,10 @@ pub struct PlotCarbon {
     pub carbon_mg_ha: Interval,
     /// CO₂ equivalent, Mg CO₂e ha⁻¹ (C × 44/12).
     pub co2e_mg_ha: Interval,
+    /// Carbon (above + below ground) of the counted trees, kg C: the stock before the area
+    /// divides it, defined where no area is (a single tree).
+    #[serde(default)]
+    pub carbon_kg: Interval,
     /// Monte Carlo draws.
     pub draws: usize,
     /// Monte Carlo seed.
