@@ -179,6 +179,28 @@ on_both_backends! {
             .unwrap();
         assert_eq!(r.status().as_u16(), 460);
         assert_eq!(head_offset(&e, &s, &loc).await, offset);
+        // Stock tus clients checksum with SHA-1: ten bytes so (a wrong one refused too).
+        let ten = data[offset..offset + 10].to_vec();
+        let sha1 = |b: &[u8]| {
+            base64::Engine::encode(
+                &base64::engine::general_purpose::STANDARD,
+                <sha1::Sha1 as sha2::Digest>::digest(b),
+            )
+        };
+        let r = patch(offset, ten.clone())
+            .header("Upload-Checksum", format!("sha1 {}", sha1(b"other")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 460);
+        let r = patch(offset, ten.clone())
+            .header("Upload-Checksum", format!("sha1 {}", sha1(&ten)))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        offset += 10;
+        assert_eq!(head_offset(&e, &s, &loc).await, offset);
         // The rest, checksummed.
         let rest = data[offset..].to_vec();
         let sum = base64::Engine::encode(

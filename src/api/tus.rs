@@ -1,5 +1,5 @@
 //! Resumable uploads, the tus 1.0.0 protocol (<https://tus.io/protocols/resumable-upload>):
-//! core (`HEAD` for the offset, `PATCH` to append), and the creation, checksum (`sha256`),
+//! core (`HEAD` for the offset, `PATCH` to append), and the creation, checksum (`sha256`, `sha1`),
 //! termination and expiration extensions. A field laptop on a bad network sends a scan in
 //! pieces and, after any cut, asks where to go on. The scan is created exactly once, when the
 //! last byte lands, through the same checks as a raw upload.
@@ -90,7 +90,7 @@ pub async fn options(State(st): State<AppState>) -> Response {
         ("tus-version", VERSION.into()),
         ("tus-extension", EXTENSIONS.into()),
         ("tus-max-size", max),
-        ("tus-checksum-algorithm", "sha256".into()),
+        ("tus-checksum-algorithm", "sha1,sha256".into()),
     ]);
     (StatusCode::NO_CONTENT, headers).into_response()
 }
@@ -289,7 +289,7 @@ pub async fn head(
 #[utoipa::path(patch, path = "/v1/uploads/{id}", tag = "uploads", params(("id" = String, Path, description = "upload id"), 
     ("Tus-Resumable" = String, Header, description = "1.0.0"),
     ("Upload-Offset" = u64, Header, description = "must equal the stored offset"),
-    ("Upload-Checksum" = Option<String>, Header, description = "`sha256 <base64 digest of this request's body>`"),
+    ("Upload-Checksum" = Option<String>, Header, description = "`sha256 <base64 digest of this request's body>` (or `sha1 …`, as stock tus clients send)"),
 ), request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
     (status = 204, description = "stored; `Upload-Offset` is the new offset, `Upload-Scan-Id` once complete"),
     (status = 409, description = "offset mismatch, or another PATCH is in progress"), (status = 415, description = "wrong Content-Type"),
@@ -376,7 +376,7 @@ fn received_or_refused(got: Result<u64, Append>, length: i64) -> ApiResult<(u64,
         Err(Append::Mismatch) => Err(ApiError::new(
             StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST),
             "checksum_mismatch",
-            "the body's sha256 differs from Upload-Checksum; the chunk was discarded",
+            "the body's digest differs from Upload-Checksum; the chunk was discarded",
         )),
         Err(Append::TooLong) => Err(ApiError::bad_request(format!(
             "the body runs past Upload-Length {length}"
@@ -392,7 +392,7 @@ async fn put_chunk(
     st: &AppState,
     row: &UploadRow,
     body: Body,
-    checksum: Option<&[u8; 32]>,
+    checksum: Option<&Checksum>,
 ) -> ApiResult<(u64, bool)> {
     let tmp = st
         .config
@@ -456,20 +456,73 @@ async fn discard(blobs: &crate::store::blobs::Blobs, row: &UploadRow) {
     }
 }
 
-fn parse_checksum(v: &str) -> ApiResult<[u8; 32]> {
+/// An `Upload-Checksum`: the tus checksum extension's algorithms this server takes.
+#[derive(Debug, PartialEq)]
+enum Checksum {
+    Sha1([u8; 20]),
+    Sha256([u8; 32]),
+}
+
+/// The running digest of a body, of the algorithm its checksum names.
+enum Hasher {
+    Sha1(sha1::Sha1),
+    Sha256(Sha256),
+}
+
+impl Hasher {
+    fn of(c: Option<&Checksum>) -> Hasher {
+        match c {
+            Some(Checksum::Sha1(_)) => Hasher::Sha1(sha1::Sha1::new()),
+            _ => Hasher::Sha256(Sha256::new()),
+        }
+    }
+
+    fn update(&mut self, b: &[u8]) {
+        match self {
+            Hasher::Sha1(h) => h.update(b),
+            Hasher::Sha256(h) => h.update(b),
+        }
+    }
+
+    /// Whether the digest is `c`'s.
+    fn matches(self, c: &Checksum) -> bool {
+        match (self, c) {
+            (Hasher::Sha1(h), Checksum::Sha1(d)) => h.finalize().as_slice() == d,
+            (Hasher::Sha256(h), Checksum::Sha256(d)) => h.finalize().as_slice() == d,
+            _ => false,
+        }
+    }
+}
+
+fn parse_checksum(v: &str) -> ApiResult<Checksum> {
     let (algo, digest) = v.split_once(' ').ok_or_else(|| {
         ApiError::bad_request("Upload-Checksum must be `<algorithm> <base64 digest>`")
     })?;
-    if !algo.eq_ignore_ascii_case("sha256") {
-        return Err(ApiError::bad_request(format!(
-            "checksum algorithm {algo:?} is not supported; use sha256"
-        )));
-    }
-    base64::engine::general_purpose::STANDARD
+    let bytes = base64::engine::general_purpose::STANDARD
         .decode(digest.trim())
-        .ok()
-        .and_then(|b| <[u8; 32]>::try_from(b).ok())
-        .ok_or_else(|| ApiError::bad_request("Upload-Checksum digest must be 32 bytes of base64"))
+        .ok();
+    let size = |n: usize| {
+        ApiError::bad_request(format!(
+            "Upload-Checksum digest must be {n} bytes of base64 for {algo}"
+        ))
+    };
+    if algo.eq_ignore_ascii_case("sha256") {
+        bytes
+            .and_then(|b| <[u8; 32]>::try_from(b).ok())
+            .map(Checksum::Sha256)
+            .ok_or_else(|| size(32))
+    } else if algo.eq_ignore_ascii_case("sha1") {
+        bytes
+            .and_then(|b| <[u8; 20]>::try_from(b).ok())
+            .map(Checksum::Sha1)
+            .ok_or_else(|| size(20))
+    } else {
+        Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "checksum_algorithm",
+            format!("checksum algorithm {algo:?} is not supported; use sha256 or sha1"),
+        ))
+    }
 }
 
 enum Append {
@@ -493,13 +546,13 @@ async fn append(
     at: u64,
     length: u64,
     mut body: Body,
-    checksum: Option<&[u8; 32]>,
+    checksum: Option<&Checksum>,
 ) -> Result<u64, Append> {
     let file = tokio::fs::OpenOptions::new().write(true).open(path).await?;
     file.set_len(at).await?;
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, file);
     file.seek(std::io::SeekFrom::Start(at)).await?;
-    let mut hasher = Sha256::new();
+    let mut hasher = Hasher::of(checksum);
     let mut n = 0u64;
     let cut = loop {
         match body.frame().await {
@@ -521,7 +574,7 @@ async fn append(
     };
     file.flush().await?;
     let file = file.into_inner();
-    let bad_sum = checksum.is_some_and(|c| cut || hasher.finalize().as_slice() != c);
+    let bad_sum = checksum.is_some_and(|c| cut || !hasher.matches(c));
     if bad_sum {
         file.set_len(at).await?;
         file.sync_all().await?;
@@ -651,10 +704,20 @@ mod tests {
         );
         assert_eq!(super::metadata_value("type YQ==", "filename"), None);
         assert!(super::parse_checksum("sha1 AAAA").is_err());
-        let d = base64::Engine::encode(&base64::engine::general_purpose::STANDARD, [7u8; 32]);
+        assert!(super::parse_checksum("md5 AAAA").is_err());
+        let b64 = |b: &[u8]| base64::Engine::encode(&base64::engine::general_purpose::STANDARD, b);
         assert_eq!(
-            super::parse_checksum(&format!("sha256 {d}")).unwrap(),
-            [7u8; 32]
+            super::parse_checksum(&format!("sha256 {}", b64(&[7u8; 32]))).unwrap(),
+            super::Checksum::Sha256([7u8; 32])
         );
+        assert_eq!(
+            super::parse_checksum(&format!("SHA1 {}", b64(&[9u8; 20]))).unwrap(),
+            super::Checksum::Sha1([9u8; 20])
+        );
+        // RFC 3174's first test vector: SHA-1 of "abc".
+        let mut h = super::Hasher::of(Some(&super::Checksum::Sha1([0; 20])));
+        h.update(b"abc");
+        let abc = hex::decode("a9993e364706816aba3e25717850c26c9cd0d89d").unwrap();
+        assert!(h.matches(&super::Checksum::Sha1(abc.try_into().unwrap())));
     }
 }
