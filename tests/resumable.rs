@@ -240,12 +240,39 @@ on_both_backends! {
             .await
             .unwrap();
         assert_eq!(r.status(), StatusCode::NO_CONTENT);
-        assert_eq!(
+        let left = || {
             std::fs::read_dir(e.dir.path().join("uploads"))
                 .unwrap()
-                .count(),
-            0
-        );
+                .count()
+        };
+        assert_eq!(left(), 0);
+        // The same bytes again, whole: the plot's scan is the answer, and nothing of the
+        // second upload stays on disk (its part file stayed until a restart).
+        let r = e
+            .http
+            .post(s.url(&format!("/v1/plots/{plot}/uploads")))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Upload-Length", data.len())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+        let again = r.headers()["location"].to_str().unwrap().to_string();
+        let r = e
+            .http
+            .patch(s.url(&again))
+            .bearer_auth(&e.admin)
+            .header("Tus-Resumable", "1.0.0")
+            .header("Content-Type", "application/offset+octet-stream")
+            .header("Upload-Offset", 0)
+            .body(data.clone())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        assert_eq!(r.headers()["upload-scan-id"].to_str().unwrap(), scan_id);
+        assert_eq!(left(), 0, "the duplicate's part file is gone");
     }
 }
 

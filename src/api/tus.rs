@@ -636,7 +636,12 @@ async fn complete(st: &AppState, caller: &Caller, row: &UploadRow) -> ApiResult<
     )
     .await
     {
-        Ok((scan, _)) => {
+        Ok((scan, created)) => {
+            if !created {
+                // The plot had these bytes already: the earlier scan is the answer, and this
+                // upload's file (not moved into storage) would stay until a restart.
+                let _ = tokio::fs::remove_file(&path).await;
+            }
             st.store.complete_upload(&row.id, &scan.id).await?;
             Ok(scan.id)
         }
