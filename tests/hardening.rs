@@ -390,6 +390,27 @@ on_both_backends! {
             .unwrap();
         assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
         assert!(json_error(&r));
+        // A body announced far above the route's limit is refused at once, unread: a scan
+        // above `--max-upload-mb`, a table above 64 MiB, JSON above 2 MiB (held for the whole
+        // body timeout, then 400, before).
+        let addr = s.base.trim_start_matches("http://").to_string();
+        for path in [
+            format!("/v1/plots/{plot}/scans"),
+            format!("/v1/plots/{plot}/inventory"),
+            "/v1/plots".to_string(),
+        ] {
+            let head = format!(
+                "POST {path} HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {}\r\nContent-Type: application/json\r\nContent-Length: 2000000000\r\n\r\n{{",
+                e.admin
+            );
+            let t = Instant::now();
+            let got = raw(&addr, head.as_bytes(), Duration::from_secs(20));
+            assert!(
+                got.starts_with("HTTP/1.1 413") && got.contains("\"too_large\""),
+                "{path}: {got}"
+            );
+            assert!(t.elapsed() < Duration::from_secs(10), "{path}: held {:?}", t.elapsed());
+        }
     }
 }
 

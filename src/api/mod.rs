@@ -16,6 +16,7 @@ use std::sync::Arc;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{HeaderValue, header};
+use axum::response::IntoResponse;
 use axum::routing::{delete, get, post};
 use serde_json::Value;
 use tower::ServiceBuilder;
@@ -159,6 +160,63 @@ fn close_variants(v: &mut Value, closed: &BTreeSet<String>, opened: &mut BTreeSe
 /// Largest body of a table upload (inventory, wood density): 64 MiB, far above any real table.
 const TABLE_BODY_LIMIT: usize = 64 << 20;
 
+/// Largest JSON body (plots, jobs, tokens): axum's default limit, which those routes keep.
+const JSON_BODY_LIMIT: u64 = 2 << 20;
+
+/// The largest body a route takes: a scan (raw or a tus chunk) up to `max_upload_bytes`, a
+/// table up to [`TABLE_BODY_LIMIT`], anything else JSON.
+fn body_limit(path: &str, max_upload: u64) -> u64 {
+    let under = |p: &str| path.strip_prefix("/v1/").is_some_and(|r| r.starts_with(p));
+    if under("uploads/") || (under("plots/") && path.ends_with("/scans")) {
+        max_upload
+    } else if under("plots/")
+        && (path.ends_with("/inventory")
+            || path.ends_with("/wood_density")
+            || path.contains("/campaigns/"))
+    {
+        TABLE_BODY_LIMIT as u64
+    } else {
+        JSON_BODY_LIMIT
+    }
+}
+
+/// Up to this much over its limit, a body is still read (and dropped) before the 413: a
+/// client still writing when the answer comes and the connection closes sees a broken pipe,
+/// not the answer.
+const DRAINED_EXCESS: u64 = 16 << 20;
+
+/// A body announced (`Content-Length`) far above its route's limit is refused at once,
+/// unread, and the connection closed: reading gigabytes only to refuse them held a client for
+/// the whole body timeout.
+async fn announced_size(
+    axum::extract::State(st): axum::extract::State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let limit = body_limit(req.uri().path(), st.config.max_upload_bytes);
+    let declared = req
+        .headers()
+        .get(axum::http::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    match declared {
+        Some(n) if n > limit.saturating_add(DRAINED_EXCESS) => {
+            let mut r = ApiError::new(
+                axum::http::StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                format!("the body announces {n} bytes; this route takes at most {limit}"),
+            )
+            .into_response();
+            r.headers_mut().insert(
+                axum::http::header::CONNECTION,
+                axum::http::HeaderValue::from_static("close"),
+            );
+            r
+        }
+        _ => next.run(req).await,
+    }
+}
+
 pub(crate) fn router(state: AppState) -> Router {
     let body_idle = state.config.body_timeout;
     let v1 = plot_routes()
@@ -171,6 +229,10 @@ pub(crate) fn router(state: AppState) -> Router {
         .merge(ops_routes())
         .fallback(|| async { ApiError::not_found("route") })
         .layer(axum::middleware::from_fn(error::json_errors))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            announced_size,
+        ))
         .layer(RequestBodyTimeoutLayer::new(body_idle));
     let app = with_security_headers(app).layer(TraceLayer::new_for_http());
     let Some(cors) = cors(&state.config.cors_origins) else {
