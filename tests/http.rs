@@ -637,6 +637,39 @@ on_both_backends! {
         }
         let r = e.http.get(s.url("/docs/secret.txt")).send().await.unwrap();
         assert_eq!(r.status(), StatusCode::NOT_FOUND);
+        // The contract is the server: every read route, asked without a token, with ids that
+        // name nothing and with a query value that cannot parse, answers a status its
+        // document lists, with the document's error body.
+        let ops = served["paths"].as_object().unwrap();
+        let mut probed = 0;
+        for (path, item) in ops {
+            let Some(op) = item.get("get") else { continue };
+            let listed = |st: StatusCode| op["responses"].get(st.as_str()).is_some();
+            let url = s.url(&path.replace("{id}", "nope").replace("{key}", "nope"));
+            let queries: Vec<&str> = op["parameters"]
+                .as_array()
+                .map(|p| p.iter().filter(|p| p["in"] == "query").filter_map(|p| p["name"].as_str()).collect())
+                .unwrap_or_default();
+            let mut asks = vec![(url.clone(), None), (url.clone(), Some(&e.reader))];
+            if let Some(q) = queries.iter().find(|q| ["limit", "offset", "after"].contains(q)) {
+                asks.push((format!("{url}?{q}=abc"), Some(&e.reader)));
+            }
+            for (u, token) in asks {
+                let mut r = e.http.get(&u);
+                if let Some(t) = token {
+                    r = r.bearer_auth(t);
+                }
+                let r = r.send().await.unwrap();
+                let st = r.status();
+                assert!(listed(st), "GET {u}: {st} is not in the document's {path} answers");
+                if st.is_client_error() {
+                    let v: Value = r.json().await.unwrap();
+                    assert!(v["error"].is_string() && v["message"].is_string(), "{u}: {v}");
+                }
+                probed += 1;
+            }
+        }
+        assert!(probed >= 30, "{probed} probes");
     }
 }
 

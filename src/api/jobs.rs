@@ -40,7 +40,7 @@ pub struct JobQuery {
 }
 
 /// Queue a processing job for the plot.
-#[utoipa::path(post, path = "/v1/plots/{id}/jobs", params(super::plots::CampaignQuery), request_body = JobRequest, responses(
+#[utoipa::path(post, path = "/v1/plots/{id}/jobs", params(super::plots::CampaignQuery), request_body = Option<JobRequest>, responses(
     (status = 202, body = JobRow, description = "queued"), (status = 404, description = "no such plot"), (status = 422, description = "the campaign has no scans, or a parameter is unknown / out of range")))]
 pub async fn create_job(
     State(st): State<AppState>,

@@ -107,7 +107,71 @@ pub fn openapi_json() -> String {
         return String::new();
     };
     close_tagged_variants(&mut doc);
+    document_errors(&mut doc);
     serde_json::to_string_pretty(&doc).unwrap_or_default()
+}
+
+/// The answers every route can give besides its own, as the server gives them: every error
+/// is an `Error` JSON body; a route behind a token answers 401 without a valid one and 429
+/// past the token's rate (with `Retry-After`); a route with query parameters or a body
+/// answers 400 when they do not parse; a route with a path id answers 404 when it names
+/// nothing.
+fn document_errors(doc: &mut Value) {
+    let error = serde_json::json!({
+        "type": "object",
+        "description": "Every error answer: a stable code and a message naming the problem.",
+        "required": ["error", "message"],
+        "properties": {
+            "error": {"type": "string", "description": "Stable code (`not_found`, `too_large`, …)."},
+            "message": {"type": "string"},
+            "error_id": {"type": "string", "description": "Server errors: the id to quote to the operator."}
+        }
+    });
+    if let Some(Value::Object(s)) = doc.pointer_mut("/components/schemas") {
+        s.insert("Error".into(), error);
+    }
+    let secured_by_default = doc["security"].as_array().is_some_and(|s| !s.is_empty());
+    let Some(Value::Object(paths)) = doc.get_mut("paths") else {
+        return;
+    };
+    for (path, item) in paths.iter_mut() {
+        let Value::Object(ops) = item else { continue };
+        for op in ops.values_mut().filter(|o| o.get("responses").is_some()) {
+            let secured = op
+                .get("security")
+                .and_then(Value::as_array)
+                .map_or(secured_by_default, |s| !s.is_empty());
+            let params = op["parameters"].as_array().cloned().unwrap_or_default();
+            let has = |kind: &str| params.iter().any(|p| p["in"] == kind);
+            let mut add = vec![];
+            if secured {
+                add.push(("401", "no valid bearer token"));
+                add.push((
+                    "429",
+                    "past the token's request rate; `Retry-After` says when to come back",
+                ));
+            }
+            if has("query") || op.get("requestBody").is_some() {
+                add.push(("400", "a query value or the body does not parse"));
+            }
+            if path.contains('{') {
+                add.push(("404", "no such resource"));
+            }
+            let Some(Value::Object(responses)) = op.get_mut("responses") else {
+                continue;
+            };
+            for (status, why) in add {
+                responses
+                    .entry(status)
+                    .or_insert_with(|| serde_json::json!({"description": why}));
+            }
+            for (status, r) in responses.iter_mut() {
+                if status.as_str() >= "400" && r.get("content").is_none() {
+                    r["content"] = serde_json::json!({"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}});
+                }
+            }
+        }
+    }
 }
 
 /// A tagged enum's variant is `allOf: [{$ref: Params}, {tag property}]`; with `Params` closed
