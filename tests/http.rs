@@ -654,6 +654,9 @@ on_both_backends! {
             if let Some(q) = queries.iter().find(|q| ["limit", "offset", "after"].contains(q)) {
                 asks.push((format!("{url}?{q}=abc"), Some(&e.reader)));
             }
+            if queries.contains(&"state") {
+                asks.push((format!("{url}?state=asleep"), Some(&e.reader)));
+            }
             for (u, token) in asks {
                 let mut r = e.http.get(&u);
                 if let Some(t) = token {

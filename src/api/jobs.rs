@@ -34,6 +34,7 @@ pub struct JobStatus {
 #[derive(Deserialize, IntoParams)]
 pub struct JobQuery {
     pub plot_id: Option<String>,
+    #[param(value_type = Option<crate::store::JobState>)]
     pub state: Option<String>,
     pub limit: Option<i64>,
     pub offset: Option<i64>,
@@ -131,7 +132,7 @@ pub async fn cancel_job(
 }
 
 /// List jobs, oldest first.
-#[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>, description = "jobs, newest first")))]
+#[utoipa::path(get, path = "/v1/jobs", params(JobQuery), responses((status = 200, body = Vec<JobRow>, description = "jobs, newest first"), (status = 422, description = "`state` names no job state")))]
 pub async fn list_jobs(
     State(st): State<AppState>,
     caller: Caller,

@@ -75,7 +75,7 @@ impl AppState {
     components(schemas(
         crate::plot::PlotMeta, crate::plot::Geometry, crate::plot::Sensor, crate::plot::PlotKind, crate::plot::Acquisition,
         crate::store::PlotRow, crate::store::ScanRow, crate::store::JobRow, crate::store::JobState, crate::store::RunRow, crate::store::StageRow, crate::store::TileRow,
-        crate::store::TokenRow, crate::store::AuditRow, tokens::TokenRequest, tokens::TokenCreated,
+        crate::store::TokenRow, crate::store::Role, crate::store::AuditRow, tokens::TokenRequest, tokens::TokenCreated,
         crate::pipeline::TreeRow, crate::pipeline::CurveRow, crate::pipeline::PlotSummary, crate::pipeline::StageReport,
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,

@@ -15,6 +15,7 @@ use crate::store::{AuditRow, Role, TokenRow, expiry_from};
 #[serde(deny_unknown_fields)]
 pub struct TokenRequest {
     /// `read`, `submit` or `admin`.
+    #[schema(value_type = crate::store::Role)]
     pub role: String,
     pub label: Option<String>,
     /// Lifetime (`30d`, `12h`, `90m`) or an expiry date (`2027-01-31`, RFC 3339); none = no expiry.
