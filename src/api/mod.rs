@@ -157,6 +157,17 @@ fn document_errors(doc: &mut Value) {
             if path.contains('{') {
                 add.push(("404", "no such resource"));
             }
+            if params.iter().any(|p| p["name"] == "Tus-Resumable") {
+                add.push((
+                    "412",
+                    "`Tus-Resumable` is not 1.0.0, the protocol version served",
+                ));
+            }
+            if let Some(Value::Array(ps)) = op.get_mut("parameters") {
+                for p in ps.iter_mut().filter(|p| p["name"] == "Tus-Resumable") {
+                    p["schema"] = serde_json::json!({"type": "string", "enum": ["1.0.0"]});
+                }
+            }
             let Some(Value::Object(responses)) = op.get_mut("responses") else {
                 continue;
             };

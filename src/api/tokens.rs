@@ -19,6 +19,7 @@ pub struct TokenRequest {
     pub role: String,
     pub label: Option<String>,
     /// Lifetime (`30d`, `12h`, `90m`) or an expiry date (`2027-01-31`, RFC 3339); none = no expiry.
+    #[schema(min_length = 1)]
     pub expires: Option<String>,
 }
 

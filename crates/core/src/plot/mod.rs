@@ -266,8 +266,10 @@ pub struct Acquisition {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct PlotMeta {
+    #[cfg_attr(feature = "openapi", schema(min_length = 1))]
     pub name: String,
-    /// `"local"` or `"EPSG:nnnn"`.
+    /// `"local"` or `"EPSG:nnnn"` (a projected CRS in metres).
+    #[cfg_attr(feature = "openapi", schema(pattern = "^(local|EPSG:[0-9]{4,5})$"))]
     pub crs: String,
     pub sensor: Sensor,
     #[serde(default)]
