@@ -343,8 +343,12 @@ fn sight_test(
             let canopy = input.chm.sample(pr[1][0] as f32, pr[1][1] as f32) as f64;
             canopy > h.m + 2.0 * s.probe_m + s.overtopped_m
         });
+        // From candidate stations a top none sees is in doubt, not a lower bound: the
+        // candidates are not where the scanner stood (a walk through a crown samples tops
+        // whose lines from 1.5 m all cross the crown).
+        let bound = stations.source != StationSource::Anywhere;
         match v {
-            Some(View::HiddenByItself) if !under => h.flags.push(Flag::TopUnseen),
+            Some(View::HiddenByItself) if !under && bound => h.flags.push(Flag::TopUnseen),
             Some(View::HiddenByItself | View::HiddenByOthers) => h.flags.push(Flag::TopHidden),
             _ => {}
         }

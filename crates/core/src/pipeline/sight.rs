@@ -16,8 +16,8 @@
 //! (each stem is seen from one side; the lines through the stems along those sides meet at
 //! the scanner). A scan whose stems are seen all round (several stations merged into one
 //! file) and a handheld walk place none: candidate stations on a grid over the plot then
-//! stand in for them, and a top counts as unseen only when none of them sees it — fewer tops
-//! flagged than the true stations would flag, none flagged wrongly for want of a station.
+//! stand in for them, and a top none of them sees is flagged `top_hidden` — in doubt, not a
+//! lower bound, since no scanner need have stood there.
 //! Listing the positions (a handheld trajectory, sampled every few metres, stands in for its
 //! stations) gives the full test. Seen from above (UAV, airborne) the tops are not tested.
 use std::collections::HashMap;
@@ -67,9 +67,9 @@ pub struct SightParams {
     pub max_bearing_deg: f64,
     /// With no station known or placed (a ground-based scan merged from several stations, a
     /// handheld walk), candidate stations stand on a grid this fine over the stems' extent,
-    /// and a top counts as unseen only when none of them sees it (m; default 3; 0 tests no
-    /// top then). A finer grid flags fewer tops: more candidates, more chances of a view no
-    /// real station had.
+    /// and a top none of them sees is flagged `top_hidden`, in doubt but no lower bound (m;
+    /// default 3; 0 tests no top then). A finer grid flags fewer tops: more candidates, more
+    /// chances of a view no real station had.
     pub anywhere_m: f64,
 }
 
@@ -128,8 +128,8 @@ pub enum StationSource {
     /// Where the stems' visible arcs face, one station per static scan.
     StemArcs,
     /// None known or placed (a ground-based scan merged from several stations, a walk):
-    /// candidates every `anywhere_m` over the stems' extent; a top counts as unseen only
-    /// when none of them sees it (fewer tops flagged than the true stations would).
+    /// candidates every `anywhere_m` over the stems' extent; a top none of them sees is
+    /// flagged `top_hidden` (in doubt, not a lower bound).
     Anywhere,
     /// None known, seen from above: the tops were not tested.
     #[default]
