@@ -152,15 +152,16 @@ on_both_backends! {
             offset = now;
         }
         // A wrong offset and a wrong checksum are refused and change nothing.
-        let patch = |at: usize, body: Vec<u8>| {
+        let patch_at = |loc: &str, at: usize, body: Vec<u8>| {
             e.http
-                .patch(s.url(&loc))
+                .patch(s.url(loc))
                 .bearer_auth(&e.admin)
                 .header("Tus-Resumable", "1.0.0")
                 .header("Content-Type", "application/offset+octet-stream")
                 .header("Upload-Offset", at)
                 .body(body)
         };
+        let patch = |at: usize, body: Vec<u8>| patch_at(&loc, at, body);
         assert_eq!(
             patch(offset + 1, vec![0; 10])
                 .send()
@@ -259,17 +260,7 @@ on_both_backends! {
             .unwrap();
         assert_eq!(r.status(), StatusCode::CREATED);
         let again = r.headers()["location"].to_str().unwrap().to_string();
-        let r = e
-            .http
-            .patch(s.url(&again))
-            .bearer_auth(&e.admin)
-            .header("Tus-Resumable", "1.0.0")
-            .header("Content-Type", "application/offset+octet-stream")
-            .header("Upload-Offset", 0)
-            .body(data.clone())
-            .send()
-            .await
-            .unwrap();
+        let r = patch_at(&again, 0, data.clone()).send().await.unwrap();
         assert_eq!(r.status(), StatusCode::NO_CONTENT);
         assert_eq!(r.headers()["upload-scan-id"].to_str().unwrap(), scan_id);
         assert_eq!(left(), 0, "the duplicate's part file is gone");

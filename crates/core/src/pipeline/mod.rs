@@ -177,11 +177,13 @@ fn with_origins(
     r: &register::RegistrationReport,
     cloud: &Cloud,
 ) -> Option<RunPlan> {
-    // The height stage places each unmoved scan from its stems instead.
-    let moved = |m: &[[f64; 4]; 4]| {
-        m[0][3].hypot(m[1][3]).hypot(m[2][3]) > 0.05 || (m[0][0] + m[1][1] + m[2][2]) < 3.0 - 1e-4
+    // The height stage places each unmoved scan from its stems instead. Moved: by more than
+    // 5 cm or 0.573° (cos θ < 1 − 5·10⁻⁵).
+    let moved = |s: &register::ScanReport| {
+        let [x, y, z] = s.translation_m;
+        x.hypot(y).hypot(z) > 0.05 || s.rotation_deg > 0.573
     };
-    if !r.scans.iter().any(|s| moved(&s.matrix)) {
+    if !r.scans.iter().any(moved) {
         return None;
     }
     let (lo, hi) = cloud.bounds()?;

@@ -178,6 +178,9 @@ pub fn from_arcs(
 /// half a metre of a stem's surface: where a scanner could have stood.
 pub fn anywhere(stems: &[Stem], p: &SightParams) -> Vec<[f64; 2]> {
     let step = p.anywhere_m;
+    if step <= 0.0 {
+        return Vec::new();
+    }
     let Some((lo, hi)) = stems.iter().map(|s| [s.dbh.x, s.dbh.y]).fold(None, |b, c| {
         let (lo, hi): ([f64; 2], [f64; 2]) = b.unwrap_or((c, c));
         Some((
@@ -187,9 +190,6 @@ pub fn anywhere(stems: &[Stem], p: &SightParams) -> Vec<[f64; 2]> {
     }) else {
         return Vec::new();
     };
-    if step <= 0.0 {
-        return Vec::new();
-    }
     let (nx, ny) = (
         ((hi[0] - lo[0]) / step).floor() as usize + 1,
         ((hi[1] - lo[1]) / step).floor() as usize + 1,
