@@ -220,10 +220,10 @@ fn a_uav_scan_gives_the_tops_one_tls_station_cannot_see() {
     assert_eq!(f["pass"], true, "{f}");
     assert!(from_uav >= 10, "{f}");
     assert!(ef.len() >= 25, "{} trees matched", ef.len());
-    // The bars this fusion reaches (the issue asks 0.5 m and 0.2 m; not there yet, see the
-    // README): the RMSE within 0.9 m and at most a fifth of the TLS's, the bias within 0.45 m.
-    assert!(rf <= 0.9 && rf <= ra / 5.0, "RMSE {ra} -> {rf}");
-    assert!(bf.abs() <= 0.45, "bias {bf} m");
+    // The issue's bars: RMSE 0.5 m, bias 0.2 m (measured 0.30 m, −0.14 m: a dominant beside
+    // taller crowns has no apex of its own and takes the canopy over its top).
+    assert!(rf <= 0.5 && rf <= ra / 5.0, "RMSE {ra} -> {rf}");
+    assert!(bf.abs() <= 0.2, "bias {bf} m");
     let far: Vec<String> = ef
         .iter()
         .filter(|e| e.0.abs() > 3.0)
@@ -309,9 +309,9 @@ fn a_tls_plot_in_its_own_frame_is_put_into_the_uav_frame() {
     );
     // Matched within 0.5 m of the truth: the trees stand where the UAV frame has them.
     assert!(e.len() >= 25, "{} trees matched", e.len());
-    // Measured 0.80 m, bias −0.15 m: two dominants the UAV's apices miss take the
-    // height–diameter model's heights (one 2.8 m short, one 2.8 m tall).
-    assert!(rf <= 0.85 && bf.abs() <= 0.3, "RMSE {rf}, bias {bf}");
+    // Measured 0.31 m, bias −0.14 m: the two dominants the UAV's apices miss take the
+    // canopy over their tops (with the model's heights alone: 0.61 m, −0.25 m).
+    assert!(rf <= 0.5 && bf.abs() <= 0.2, "RMSE {rf}, bias {bf}");
 }
 
 /// The spanner clips (../shared/data/spanner): the MLS and the ALS share UTM coordinates, so
@@ -562,8 +562,8 @@ fn the_fusion_holds_for_five_stations_and_a_handheld_walk() {
         );
         assert_eq!(f["pass"], true, "{name}: {f}");
         assert!(errors(&s, &fused).len() >= 20, "{name}");
-        // The issue's bars are 0.5 m and 0.2 m; measured 0.48 / 0.42 m, bias −0.06 / −0.17.
-        assert!(rf <= 0.6 && rf <= ra / 5.0, "{name}: RMSE {ra} -> {rf}");
-        assert!(bf.abs() <= 0.25, "{name}: bias {bf}");
+        // The issue's bars, 0.5 m and 0.2 m; measured 0.46 / 0.27 m, bias −0.05 / −0.12.
+        assert!(rf <= 0.5 && rf <= ra / 5.0, "{name}: RMSE {ra} -> {rf}");
+        assert!(bf.abs() <= 0.2, "{name}: bias {bf}");
     }
 }

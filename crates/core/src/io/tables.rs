@@ -41,6 +41,7 @@ pub const TREE_COLUMNS: &[&str] = &[
     "qsm_status",
     "qsm_reason",
     "branch_stem_ratio",
+    "canopy_m",
 ];
 
 /// Carbon columns, shared by `trees.csv` and the `carbon` command's output.
@@ -121,6 +122,7 @@ pub(crate) fn tree_record(t: &TreeRow) -> Vec<String> {
         t.qsm_status.map_or("", |q| q.as_str()).to_string(),
         t.qsm_reason.clone().unwrap_or_default(),
         opt(t.branch_stem_ratio, 3),
+        opt(t.canopy_m, 2),
     ];
     rec.extend(carbon_fields(&t.carbon));
     rec

@@ -42,6 +42,10 @@ pub struct TreeRow {
     /// Why the height is the model's.
     #[serde(default)]
     pub height_reason: Option<String>,
+    /// The fused aerial canopy's height over where this tree's top stands (m, from a UAV or
+    /// airborne cloud): the first surface seen from above, so no top of the tree is higher.
+    #[serde(default)]
+    pub canopy_m: Option<f64>,
     /// RMSE of the breast-height circle fit (cm).
     pub fit_rmse_cm: Option<f64>,
     /// Arc of the breast-height circle covered by points (degrees).
@@ -457,6 +461,7 @@ fn tree_row(
         height_measured_m: None,
         height_sd_m: None,
         height_reason: None,
+        canopy_m: None,
         fit_rmse_cm: fitted.then(|| round(s.dbh.rmse_cm, 3)),
         arc_deg: fitted.then(|| round(s.dbh.arc_deg, 1)),
         n_points: s.dbh.points,

@@ -47,6 +47,10 @@ pub struct FusionParams {
     pub gain_m: f64,
     /// SD of an aerial height, for the Monte Carlo (m; default 0.3).
     pub height_sd_m: f64,
+    /// Every tree's `canopy_m` is the aerial canopy's highest within this of where its top
+    /// stands (m; default 0.5: the stem's lean is known to a degree or two); the
+    /// height–diameter model gives no height above it.
+    pub ceiling_m: f64,
     /// QC: at least this share of the TLS trees links to an apex (default 0.3; suppressed
     /// trees have none).
     pub min_linked_share: f64,
@@ -74,6 +78,7 @@ impl Default for FusionParams {
             link_min_m: 1.0,
             gain_m: 0.5,
             height_sd_m: 0.3,
+            ceiling_m: 0.5,
             min_linked_share: 0.3,
             agree_m: 1.0,
             max_offset_m: 1.0,
@@ -99,6 +104,7 @@ impl FusionParams {
         c.range("fusion.link_min_m", self.link_min_m, 0.1, 20.0);
         c.range("fusion.gain_m", self.gain_m, 0.0, 20.0);
         c.range("fusion.height_sd_m", self.height_sd_m, 0.0, 10.0);
+        c.range("fusion.ceiling_m", self.ceiling_m, 0.0, 5.0);
         c.range("fusion.min_linked_share", self.min_linked_share, 0.0, 1.0);
         c.range("fusion.agree_m", self.agree_m, 0.0, 50.0);
         c.range("fusion.max_offset_m", self.max_offset_m, 0.0, 20.0);

@@ -22,7 +22,8 @@ pub fn tops(
         points: aerial.len(),
         ..Default::default()
     };
-    let apices = apices(&canopy(aerial, dtm, origin, p.cell_m), p);
+    let chm = canopy(aerial, dtm, origin, p.cell_m);
+    let apices = apices(&chm, p);
     r.apices = apices.len();
     let links = link(trees, &apices, origin, p);
     r.linked = links.len();
@@ -52,8 +53,41 @@ pub fn tops(
         for (t, a, _) in links {
             r.heights_from_aerial += usize::from(take(&mut trees[t], apices[a].2, p));
         }
+        for t in trees.iter_mut() {
+            t.canopy_m = ceiling(t, &chm, origin, p.ceiling_m);
+        }
     }
     r
+}
+
+/// The canopy's highest cell within `radius` of where `t`'s top stands (its base moved by its
+/// lean over its height), to the cm: a tree beside taller crowns may have no apex of its own, but
+/// its top is still under the surface seen from above.
+fn ceiling(t: &TreeRow, chm: &Raster, origin: [f64; 3], radius: f64) -> Option<f64> {
+    let reach = t.height_m.unwrap_or(0.0) * t.lean_deg.unwrap_or(0.0).to_radians().tan();
+    let (sin, cos) = t.lean_azimuth_deg.unwrap_or(0.0).to_radians().sin_cos();
+    let (x, y) = (t.x - origin[0] + reach * cos, t.y - origin[1] + reach * sin);
+    let r = (radius / chm.cell as f64).ceil() as i64;
+    let (ci, cj) = chm.index(x as f32, y as f32);
+    let mut top = f32::NAN;
+    for dj in -r..=r {
+        for di in -r..=r {
+            let (i, j) = (ci as i64 + di, cj as i64 + dj);
+            if i < 0 || j < 0 || i >= chm.nx as i64 || j >= chm.ny as i64 {
+                continue;
+            }
+            let (cx, cy) = chm.center(i as usize, j as usize);
+            if (cx as f64 - x).hypot(cy as f64 - y) > radius + chm.cell as f64 / 2.0 {
+                continue;
+            }
+            let v = chm.get(i as usize, j as usize);
+            if !(top >= v) {
+                top = v;
+            }
+        }
+    }
+    top.is_finite()
+        .then(|| (f64::from(top) * 100.0).round() / 100.0)
 }
 
 /// The TLS height when the scan saw the top (no occlusion, in a station's view, not the

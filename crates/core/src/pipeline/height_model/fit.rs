@@ -184,8 +184,16 @@ pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
             // Rounded as the scan's heights are reported (cm, mm).
             let cm = |v: f64| (v * 100.0).round() / 100.0;
             t.height_measured_m = t.height_m;
-            t.height_m = Some(cm(model));
             t.height_sd_m = Some((model * m.sd_log * 1000.0).round() / 1000.0);
+            if let Some(c) = reaches(t, model, p.k_unseen * m.sd_log) {
+                t.height_m = Some(c);
+                t.height_source = Some(HeightSource::Uav);
+                t.height_reason = Some(format!(
+                    "{why}; no aerial apex of its own, but the aerial canopy over its top ({c:.1} m) lies within the height–diameter model's reach ({model:.1} m)"
+                ));
+                continue;
+            }
+            t.height_m = Some(cm(model));
             t.height_source = Some(HeightSource::HdModel);
             t.height_reason = Some(why);
             t.flags.push(Flag::HeightModelled);
@@ -193,6 +201,16 @@ pub fn apply(trees: &mut [TreeRow], p: &HdParams) -> Option<HdModel> {
         }
     }
     Some(m)
+}
+
+/// The aerial canopy over `t`'s top when the tree plausibly reaches it: no higher than the
+/// model's height times e^`band` (log scale: the model's scatter), no lower than the tree's
+/// own points. Seen from above, a tree beside taller crowns may have no apex of its own, but
+/// its top is under that surface; a suppressed tree's surface is a taller neighbour's crown,
+/// well above its model height.
+fn reaches(t: &TreeRow, model: f64, band: f64) -> Option<f64> {
+    t.canopy_m
+        .filter(|c| c.ln() - model.ln() <= band && *c >= t.height_m.unwrap_or(0.0))
 }
 
 /// The height–diameter model stage.
@@ -299,6 +317,39 @@ mod tests {
                 .iter()
                 .all(|t| t.height_source == Some(HeightSource::Tls))
         );
+    }
+
+    /// Under a fused aerial canopy: an unseen top whose canopy lies within the model's reach
+    /// takes the canopy (beside taller crowns it had no apex of its own); one whose canopy
+    /// is a taller neighbour's crown, far above, takes the model's height.
+    #[test]
+    fn an_unseen_top_takes_the_canopy_over_it_when_the_model_reaches_it() {
+        let truth = HdModel {
+            a: 1.6,
+            b: 0.16,
+            ..Default::default()
+        };
+        let mut trees: Vec<TreeRow> = (0..20)
+            .map(|k| {
+                let d = 10.0 + 2.0 * k as f64;
+                let e = if k % 2 == 0 { 1.05 } else { 0.95 };
+                tree(d, Some(truth.height(d) * e), vec![])
+            })
+            .collect();
+        let model = truth.height(30.0);
+        for canopy in [model * 1.05, model * 1.6] {
+            let mut t = tree(30.0, Some(8.0), vec![Flag::TopOccluded]);
+            t.canopy_m = Some(canopy);
+            trees.push(t);
+        }
+        let m = apply(&mut trees, &HdParams::default()).unwrap();
+        let (codominant, suppressed) = (&trees[20], &trees[21]);
+        assert_eq!(codominant.height_source, Some(HeightSource::Uav));
+        assert_eq!(codominant.height_m, Some(model * 1.05));
+        assert!(!codominant.flags.contains(&Flag::HeightModelled));
+        assert_eq!(suppressed.height_source, Some(HeightSource::HdModel));
+        assert!((suppressed.height_m.unwrap() - m.height(30.0)).abs() < 0.01);
+        assert_eq!(m.modelled, 1);
     }
 
     #[test]
