@@ -576,3 +576,72 @@ fn mixed_plot_scanned_together_handheld_noise() {
     // Measured: stem −2.3 %, wood −4.9 %.
     mixed_plot(0.012);
 }
+
+/// Broadleaves in full leaf: 400 clumps of 25–60 leaves on thin twigs per crown (≈ 17 000
+/// leaves, packed as real shoots are, hiding the branches), beside the conifers of the mixed
+/// plot, five stations. A single leaf is as flat as bark at 5 cm; taken for wood, the leaves
+/// put circles on the branches' outer halves. Through the pipeline: the models that pass
+/// within 20 % each, none outside 30 % passing, the plot's branches within 25 % and its wood
+/// within 10 % (the issue's bars).
+#[test]
+fn broadleaves_in_full_leaf_keep_their_wood_volume() {
+    use tlscarbon::pipeline::qsm::QsmStatus;
+    let plot = tlscarbon::synth::wood_plot(&tlscarbon::synth::WoodPlotSpec {
+        leaf_clumps: 400,
+        ..Default::default()
+    });
+    let out = common::run(
+        &tlscarbon::cloud::Cloud::from_world(&plot.points, 0),
+        &common::meta(r#"{"name":"plot","crs":"local","sensor":"TLS"}"#),
+    );
+    let (mut branch, mut branch_true, mut wood, mut wood_true) = (0.0, 0.0, 0.0, 0.0);
+    let mut broadleaf_errors = Vec::new();
+    for t in &plot.trees {
+        let r = out
+            .trees
+            .iter()
+            .find(|r| (r.x - t.x).hypot(r.y - t.y) < 0.5)
+            .unwrap_or_else(|| panic!("tree at ({:.1}, {:.1}) not found", t.x, t.y));
+        let total = t.stem_volume_m3 + t.branch_volume_m3;
+        let err = r.volume_m3.map(|v| v / total - 1.0);
+        eprintln!(
+            "{} at ({:.1}, {:.1}): branches {:?} vs {:.3} m3, wood {:?} vs {total:.3} m3 ({:+.1} %), qsm {:?} {:?}",
+            if t.conifer { "conifer" } else { "broadleaf" },
+            t.x,
+            t.y,
+            r.branch_volume_m3,
+            t.branch_volume_m3,
+            r.volume_m3,
+            100.0 * err.unwrap_or(f64::NAN),
+            r.qsm_status,
+            r.qsm_reason
+        );
+        branch += r.branch_volume_m3.unwrap_or(0.0);
+        branch_true += t.branch_volume_m3;
+        if r.qsm_status == Some(QsmStatus::Ok) {
+            let e = err.expect("an ok model has a volume");
+            assert!(
+                e.abs() <= 0.2,
+                "a model that passed is {:+.1} % off",
+                100.0 * e
+            );
+            wood += r.volume_m3.unwrap_or(0.0);
+            wood_true += total;
+            if !t.conifer {
+                broadleaf_errors.push(e);
+            }
+        }
+    }
+    let (e_branch, e_wood) = (branch / branch_true - 1.0, wood / wood_true - 1.0);
+    eprintln!(
+        "full leaf: branches {branch:.3} vs {branch_true:.3} m3 ({:+.1} %), wood of the ok models {wood:.3} vs {wood_true:.3} m3 ({:+.1} %)",
+        100.0 * e_branch,
+        100.0 * e_wood
+    );
+    // Measured: broadleaf wood +1 … +11 % (with every flat leaf wood, `leafwood.min_piece_m
+    // = 0`: +3 … +24 %, their branches +103 % instead of +44 %); plot branches −6 %, wood
+    // −3 % (conifers −7 … −17 %: needles hide their thin branches).
+    assert!(broadleaf_errors.len() >= 6, "{broadleaf_errors:?}");
+    assert!(e_branch.abs() <= 0.25, "branches {e_branch}");
+    assert!(e_wood.abs() <= 0.10, "wood {e_wood}");
+}

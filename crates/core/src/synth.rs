@@ -1000,14 +1000,15 @@ pub struct SynthTree {
 /// half of the branches and hide wood as real foliage does; they hold no wood volume.
 /// Ground is at z = 0.
 pub fn tree(seed: u64, spacing: f64, step_deg: f64, noise_m: f64, leaves: usize) -> SynthTree {
-    let model = tree_surface(seed, spacing, leaves);
+    let model = tree_surface(seed, spacing, leaves, 0);
     let stations = [[6.0, 0.5, 1.5], [-6.0, -0.5, 1.5]];
     let points = scans(&model.points, &stations, step_deg, noise_m, seed * 7);
     SynthTree { points, ..model }
 }
 
-/// The surface of `tree` (wood and leaves, unscanned) with its truth.
-fn tree_surface(seed: u64, spacing: f64, leaves: usize) -> SynthTree {
+/// The surface of `tree` (wood and leaves, unscanned) with its truth; `clumps` leaf clumps
+/// on thin twigs (see `leaf_clumps`) beside the `leaves` scattered ones.
+fn tree_surface(seed: u64, spacing: f64, leaves: usize, clumps: usize) -> SynthTree {
     let mut rng = SmallRng::seed_from_u64(seed);
     let (height, r0, rt) = (
         rng.random_range(10.0..16.0),
@@ -1061,6 +1062,10 @@ fn tree_surface(seed: u64, spacing: f64, leaves: usize) -> SynthTree {
             &mut surface,
         );
     }
+    // Drawn last, so a tree without clumps keeps its random sequence.
+    for _ in 0..clumps {
+        branch_volume_m3 += leaf_clump(&mut rng, &twigs, spacing, &mut surface);
+    }
     SynthTree {
         points: surface,
         stem_volume_m3,
@@ -1068,6 +1073,55 @@ fn tree_surface(seed: u64, spacing: f64, leaves: usize) -> SynthTree {
         dbh_cm: 200.0 * radius_at(1.3),
         stem,
     }
+}
+
+/// One clump of a dense crown, as real leafy shoots are: a 3–5 mm twig 0.2–0.6 m long off
+/// the outer part of a branch, and at its end 25–60 leaves (discs of 2–4 cm radius) packed
+/// within 0.15–0.3 m, hiding the twig and each other. Its wood volume (the twig's, m³).
+fn leaf_clump(
+    rng: &mut SmallRng,
+    twigs: &[([f64; 3], [f64; 3], f64)],
+    spacing: f64,
+    surface: &mut Vec<[f64; 3]>,
+) -> f64 {
+    let (start, dir, len) = twigs[rng.random_range(0..twigs.len())];
+    let s = rng.random_range(0.4..1.0) * len;
+    let base = [
+        start[0] + dir[0] * s,
+        start[1] + dir[1] * s,
+        start[2] + dir[2] * s,
+    ];
+    let out = nalgebra::Vector3::new(
+        dir[0] + rng.random_range(-1.0..1.0),
+        dir[1] + rng.random_range(-1.0..1.0),
+        dir[2] + rng.random_range(0.0..1.0),
+    )
+    .normalize();
+    let (tl, tr) = (rng.random_range(0.2..0.6), rng.random_range(0.003..0.005));
+    rod(base, out.into(), tl, |_| tr, spacing, surface);
+    let end = nalgebra::Vector3::from(base) + out * tl;
+    let reach = rng.random_range(0.15..0.3);
+    for _ in 0..rng.random_range(25..60) {
+        let off = nalgebra::Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ) * reach;
+        let c = end + off;
+        let normal = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ];
+        disc(
+            c.into(),
+            normal,
+            rng.random_range(0.02..0.04),
+            spacing,
+            surface,
+        );
+    }
+    std::f64::consts::PI * tr * tr * tl
 }
 
 /// A plot of broadleaf (`tree`) and conifer (`conifer`) trees with exact wood volumes,
@@ -1093,6 +1147,9 @@ pub struct WoodPlotSpec {
     pub noise_m: f64,
     /// Leaves per broadleaf tree.
     pub leaves: usize,
+    /// Leaf clumps per broadleaf tree (a crown in full leaf: 150 clumps hold ≈ 6 000
+    /// leaves packed around thin twigs; 0 keeps only the scattered `leaves`).
+    pub leaf_clumps: usize,
     /// Needle points per metre of conifer branch.
     pub needles: usize,
 }
@@ -1109,6 +1166,7 @@ impl Default for WoodPlotSpec {
             step_deg: 0.05,
             noise_m: 0.002,
             leaves: 500,
+            leaf_clumps: 0,
             needles: 300,
         }
     }
@@ -1170,7 +1228,7 @@ fn wood_scene(spec: &WoodPlotSpec) -> (Vec<[f64; 3]>, Vec<WoodTruth>, Vec<[f64; 
         let model = if conifer {
             conifer_surface(seed, 0.01, spec.needles)
         } else {
-            tree_surface(seed, 0.01, spec.leaves)
+            tree_surface(seed, 0.01, spec.leaves, spec.leaf_clumps)
         };
         let (x, y) = (
             4.5 + 5.0 * (k % cols) as f64 + rng.random_range(-1.0..1.0),
