@@ -579,15 +579,15 @@ fn mixed_plot_scanned_together_handheld_noise() {
 
 /// Broadleaves in full leaf: 400 clumps of 25–60 leaves on thin twigs per crown (≈ 17 000
 /// leaves, packed as real shoots are, hiding the branches), beside the conifers of the mixed
-/// plot, five stations. A single leaf is as flat as bark at 5 cm; taken for wood, the leaves
-/// put circles on the branches' outer halves. Through the pipeline: the models that pass
-/// within 20 % each, none outside 30 % passing, the plot's branches within 25 % and its wood
-/// within 10 % (the bars).
-#[test]
-fn broadleaves_in_full_leaf_keep_their_wood_volume() {
+/// plot, from `stations` stations, through the pipeline. A single leaf is as flat as bark at
+/// 5 cm; taken for wood, the leaves put circles on the branches' outer halves. Every model
+/// that passes is within 20 % of its tree's wood and none more than 30 % off passes (the
+/// issue's bars). The plot's summed branch and passing-wood errors, and the broadleaves'.
+fn full_leaf(stations: usize) -> (f64, f64, Vec<f64>) {
     use tlscarbon::pipeline::qsm::QsmStatus;
     let plot = tlscarbon::synth::wood_plot(&tlscarbon::synth::WoodPlotSpec {
         leaf_clumps: 400,
+        stations,
         ..Default::default()
     });
     let out = common::run(
@@ -605,7 +605,7 @@ fn broadleaves_in_full_leaf_keep_their_wood_volume() {
         let total = t.stem_volume_m3 + t.branch_volume_m3;
         let err = r.volume_m3.map(|v| v / total - 1.0);
         eprintln!(
-            "{} at ({:.1}, {:.1}): branches {:?} vs {:.3} m3, wood {:?} vs {total:.3} m3 ({:+.1} %), qsm {:?} {:?}",
+            "{stations} stations, {} at ({:.1}, {:.1}): branches {:?} vs {:.3} m3, wood {:?} vs {total:.3} m3 ({:+.1} %), qsm {:?} {:?}",
             if t.conifer { "conifer" } else { "broadleaf" },
             t.x,
             t.y,
@@ -634,14 +634,32 @@ fn broadleaves_in_full_leaf_keep_their_wood_volume() {
     }
     let (e_branch, e_wood) = (branch / branch_true - 1.0, wood / wood_true - 1.0);
     eprintln!(
-        "full leaf: branches {branch:.3} vs {branch_true:.3} m3 ({:+.1} %), wood of the ok models {wood:.3} vs {wood_true:.3} m3 ({:+.1} %)",
+        "full leaf, {stations} stations: branches {branch:.3} vs {branch_true:.3} m3 ({:+.1} %), wood of the ok models {wood:.3} vs {wood_true:.3} m3 ({:+.1} %)",
         100.0 * e_branch,
         100.0 * e_wood
     );
-    // Measured: broadleaf wood +1 … +11 % (with every flat leaf wood, `leafwood.min_piece_m
-    // = 0`: +3 … +24 %, their branches +103 % instead of +44 %); plot branches −6 %, wood
+    (e_branch, e_wood, broadleaf_errors)
+}
+
+#[test]
+fn broadleaves_in_full_leaf_keep_their_wood_volume() {
+    let (e_branch, e_wood, broadleaves) = full_leaf(5);
+    // Measured: broadleaf wood −4 … +13 % (with every flat leaf wood, `leafwood.min_piece_m
+    // = 0`: +3 … +24 %, their branches +103 % instead of +41 %); plot branches −7 %, wood
     // −3 % (conifers −7 … −17 %: needles hide their thin branches).
-    assert!(broadleaf_errors.len() >= 6, "{broadleaf_errors:?}");
+    assert!(broadleaves.len() >= 6, "{broadleaves:?}");
     assert!(e_branch.abs() <= 0.25, "branches {e_branch}");
     assert!(e_wood.abs() <= 0.10, "wood {e_wood}");
+}
+
+/// The same plot from its centre station alone: every tree is seen from one side, most tops
+/// are hidden, and a model of such a tree misses its far half and upper stem (two
+/// broadleaves passed at −24 % and −30 %): those are `partial` (`qsm.qc_one_sided_arc_deg`),
+/// the few that pass are within 20 %. Summed, the plot's branches read −55 % (not the issue's
+/// 25 %: what one station does not see, no model can).
+#[test]
+fn one_station_in_full_leaf_passes_no_half_seen_model() {
+    let (_, _, broadleaves) = full_leaf(1);
+    // Measured: 3 models pass (−7 … −13 %).
+    assert!(!broadleaves.is_empty(), "no broadleaf model passes");
 }

@@ -82,6 +82,16 @@ pub struct TreeModel {
     pub stem_from_model: bool,
 }
 
+/// How the scan saw a tree, for its model's QC.
+fn view(s: &dbh::Stem, h: &TreeHeight) -> qsm::View {
+    use crate::pipeline::flag::Flag;
+    let doubted = [Flag::TopUnseen, Flag::TopHidden, Flag::TopOccluded];
+    qsm::View {
+        arc_deg: s.dbh.arc_deg,
+        top_seen: !h.flags.iter().any(|f| doubted.contains(f)),
+    }
+}
+
 /// Each model completed to its tree's height and judged: QC, usable or not, and which stem
 /// volume the tree reports (`built`, `stems` and `heights` are in stem order).
 fn judged(
@@ -97,7 +107,7 @@ fn judged(
         }
         let qc = q
             .enabled
-            .then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, q));
+            .then(|| qsm::qc(model.as_ref(), s.dbh.diameter_cm, h.m, view(s, h), q));
         let usable = qc
             .as_ref()
             .is_some_and(|c| c.status != qsm::QsmStatus::Failed);

@@ -21,8 +21,8 @@ mod stem;
 mod top;
 
 pub use params::QsmParams;
-pub(crate) use qc::qc;
 pub use qc::{QsmQc, QsmStatus};
+pub(crate) use qc::{View, qc};
 pub(crate) use top::complete_top;
 
 use cylinders::{coverage, cylinders, pipe_cap, summarise, taper};

@@ -64,6 +64,11 @@ pub struct QsmParams {
     /// QC: stem cylinders with a fitted radius (not set by taper), as a share of the stem
     /// length, below which the stem is `partial`.
     pub qc_min_fitted_stem_share: f64,
+    /// QC: a tree seen over less than this arc at breast height (degrees; default 200: one
+    /// station's side) whose top is in doubt (`top_unseen`, `top_hidden`, `top_occluded`) is
+    /// `partial`: its far half and upper stem are missing from the model, and its height is
+    /// no check of its stem's length (one-station leaf-on broadleaves passed at −24 … −30 %).
+    pub qc_one_sided_arc_deg: f64,
     /// Patches a cut-off piece needs to be bridged back into the model: fewer are noise, or a
     /// leaf or needle clump.
     pub bridge_min_patches: usize,
@@ -134,6 +139,7 @@ impl Default for QsmParams {
             qc_max_branch_stem_ratio: 1.5,
             qc_max_dbh_diff_frac: 0.1,
             qc_min_fitted_stem_share: 0.3,
+            qc_one_sided_arc_deg: 200.0,
             bridge_min_patches: 8,
             bridge_min_rise: 0.7,
             bridge_max_flatness: 0.5,
@@ -223,6 +229,12 @@ impl QsmParams {
             self.qc_min_fitted_stem_share,
             0.0,
             1.0,
+        );
+        c.range(
+            "qsm.qc_one_sided_arc_deg",
+            self.qc_one_sided_arc_deg,
+            0.0,
+            360.0,
         );
     }
 

@@ -58,8 +58,32 @@ impl Findings {
     }
 }
 
-/// Checks a model against the tree's breast-height diameter (cm) and height (m).
-pub(crate) fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams) -> QsmQc {
+/// How the scan saw the tree: the arc of its breast-height circle covered by points
+/// (degrees) and whether its top was seen.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct View {
+    pub arc_deg: f64,
+    pub top_seen: bool,
+}
+
+impl View {
+    /// Seen all round, top included.
+    #[cfg(test)]
+    pub(crate) const FULL: View = View {
+        arc_deg: 360.0,
+        top_seen: true,
+    };
+}
+
+/// Checks a model against the tree's breast-height diameter (cm) and height (m), and how
+/// the scan saw it.
+pub(crate) fn qc(
+    model: Option<&Qsm>,
+    dbh_cm: f64,
+    height_m: f64,
+    view: View,
+    p: &QsmParams,
+) -> QsmQc {
     let failed = |why: &str| QsmQc {
         status: QsmStatus::Failed,
         reason: Some(why.to_string()),
@@ -101,6 +125,15 @@ pub(crate) fn qc(model: Option<&Qsm>, dbh_cm: f64, height_m: f64, p: &QsmParams)
         );
     }
     check_fitted_share(q, p, &mut f);
+    if view.arc_deg < p.qc_one_sided_arc_deg && !view.top_seen {
+        f.fail(
+            QsmStatus::Partial,
+            format!(
+                "seen from one side ({:.0}° at breast height) with its top unseen: the far side and upper stem are missing",
+                view.arc_deg
+            ),
+        );
+    }
     out.status = f.worst;
     out.reason = (!f.why.is_empty()).then(|| f.why.join("; "));
     out
@@ -202,7 +235,13 @@ mod tests {
     fn a_model_that_explains_little_of_the_wood_is_partial() {
         let mut q = stem(10.0, |z| 0.15 - 0.01 * z);
         q.coverage = Some(0.2);
-        let qc = qc(Some(&q), q.dbh_cm.unwrap(), 10.0, &QsmParams::default());
+        let qc = qc(
+            Some(&q),
+            q.dbh_cm.unwrap(),
+            10.0,
+            View::FULL,
+            &QsmParams::default(),
+        );
         assert_eq!(qc.status, QsmStatus::Partial);
         assert!(qc.reason.unwrap().contains("20 % of the wood points"));
     }

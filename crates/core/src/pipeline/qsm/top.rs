@@ -67,7 +67,7 @@ pub(crate) fn complete_top(q: &mut Qsm, ground_z: f64, top_z: f64, breast_m: f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::qsm::qc::{QsmStatus, qc};
+    use crate::pipeline::qsm::qc::{QsmStatus, View, qc};
     use crate::pipeline::qsm::tests::stem;
 
     /// The defaults with 10 cm shells, the length of the completed pieces.
@@ -96,14 +96,20 @@ mod tests {
                 .skip(10)
                 .all(|c| !c.fitted && c.branch == 0)
         );
-        let qc = qc(Some(&q), q.dbh_cm.unwrap(), 15.0, &QsmParams::default());
+        let qc = qc(
+            Some(&q),
+            q.dbh_cm.unwrap(),
+            15.0,
+            View::FULL,
+            &QsmParams::default(),
+        );
         assert_eq!(qc.status, QsmStatus::Ok, "{qc:?}");
         // The same top held to a tighter share of the stem volume: partial, and said.
         let strict = QsmParams {
             qc_max_completed_top_share: 0.01,
             ..QsmParams::default()
         };
-        let qc = crate::pipeline::qsm::qc(Some(&q), q.dbh_cm.unwrap(), 15.0, &strict);
+        let qc = crate::pipeline::qsm::qc(Some(&q), q.dbh_cm.unwrap(), 15.0, View::FULL, &strict);
         assert_eq!(qc.status, QsmStatus::Partial);
         assert!(qc.reason.unwrap().contains("completed top"));
     }
