@@ -473,6 +473,17 @@ fn synthetic_plot_with_understory_sums_its_wood_volume() {
     assert!((measured / expected - 1.0).abs() <= 0.10);
 }
 
+/// The detected tree within 0.5 m of the true one `t`.
+fn detected<'a>(
+    trees: &'a [tlscarbon::pipeline::TreeRow],
+    t: &tlscarbon::synth::WoodTruth,
+) -> &'a tlscarbon::pipeline::TreeRow {
+    trees
+        .iter()
+        .find(|r| (r.x - t.x).hypot(r.y - t.y) < 0.5)
+        .unwrap_or_else(|| panic!("tree at ({:.1}, {:.1}) not found", t.x, t.y))
+}
+
 /// A 16-tree plot, half conifers and half broadleaves with foliage, on a 10° slope with 30
 /// shrubs, scanned together from 5 stations (trees hide each other, shrubs hide stem bases):
 /// through the pipeline as an ordinary plot, every tree found, the summed stem volume within
@@ -490,11 +501,7 @@ fn mixed_plot(noise_m: f64) -> (f64, f64) {
     let (mut stem, mut stem_true, mut wood, mut wood_true, mut ok) = (0.0, 0.0, 0.0, 0.0, 0);
     let (mut curve_errors, mut curve_reach) = (Vec::new(), Vec::new());
     for t in &plot.trees {
-        let r = out
-            .trees
-            .iter()
-            .find(|r| (r.x - t.x).hypot(r.y - t.y) < 0.5)
-            .unwrap_or_else(|| panic!("tree at ({:.1}, {:.1}) not found", t.x, t.y));
+        let r = detected(&out.trees, t);
         let total = t.stem_volume_m3 + t.branch_volume_m3;
         eprintln!(
             "{} at ({:.1}, {:.1}), noise {noise_m}: DBH {:?} vs {:.1}, stem {:?} vs {:.3}, wood {:?} vs {total:.3}, coverage {:?}, qsm {:?} {:?}, route {}",
@@ -597,11 +604,7 @@ fn full_leaf(stations: usize) -> (f64, f64, Vec<f64>) {
     let (mut branch, mut branch_true, mut wood, mut wood_true) = (0.0, 0.0, 0.0, 0.0);
     let mut broadleaf_errors = Vec::new();
     for t in &plot.trees {
-        let r = out
-            .trees
-            .iter()
-            .find(|r| (r.x - t.x).hypot(r.y - t.y) < 0.5)
-            .unwrap_or_else(|| panic!("tree at ({:.1}, {:.1}) not found", t.x, t.y));
+        let r = detected(&out.trees, t);
         let total = t.stem_volume_m3 + t.branch_volume_m3;
         let err = r.volume_m3.map(|v| v / total - 1.0);
         eprintln!(
@@ -662,4 +665,79 @@ fn one_station_in_full_leaf_passes_no_half_seen_model() {
     let (_, _, broadleaves) = full_leaf(1);
     // Measured: 3 models pass (−7 … −13 %).
     assert!(!broadleaves.is_empty(), "no broadleaf model passes");
+}
+
+/// The mixed plot walked with a handheld scanner (`synth::wood_walk`): 12 positions on a
+/// loop, a quick scan's 0.2° steps, 1.5 cm range noise, and a SLAM drift growing to
+/// `drift_m` and `drift_deg` at the loop's end, as an HMLS plot: the trees found, those with
+/// a usable stem model (`ok` or `partial`, stem within 10 % of the truth) and the summed
+/// stems' error.
+fn walked(drift_m: f64, drift_deg: f64) -> (usize, usize, f64) {
+    use tlscarbon::pipeline::qsm::QsmStatus;
+    let spec = tlscarbon::synth::WoodPlotSpec {
+        noise_m: 0.015,
+        step_deg: 0.2,
+        ..Default::default()
+    };
+    let plot = tlscarbon::synth::wood_walk(&spec, 12, drift_m, drift_deg);
+    let out = common::run(
+        &tlscarbon::cloud::Cloud::from_world(&plot.points, 0),
+        &common::meta(r#"{"name":"walk","crs":"local","sensor":"HMLS"}"#),
+    );
+    let (mut usable, mut found, mut stem, mut stem_true) = (0, 0, 0.0, 0.0);
+    for t in &plot.trees {
+        let Some(r) = out
+            .trees
+            .iter()
+            .find(|r| (r.x - t.x).hypot(r.y - t.y) < 0.5)
+        else {
+            eprintln!("walk: tree at ({:.1}, {:.1}) not found", t.x, t.y);
+            continue;
+        };
+        found += 1;
+        let v = r.stem_volume_m3.unwrap_or(f64::NAN);
+        let e = v / t.stem_volume_m3 - 1.0;
+        let modelled = matches!(r.qsm_status, Some(QsmStatus::Ok | QsmStatus::Partial));
+        usable += usize::from(modelled && e.abs() <= 0.10);
+        if v.is_finite() {
+            stem += v;
+            stem_true += t.stem_volume_m3;
+        }
+        eprintln!(
+            "walk, drift {drift_m} m: {} at ({:.1}, {:.1}): DBH {:?} vs {:.1}, stem {v:.3} vs {:.3} ({:+.1} %), qsm {:?} {:?}",
+            if t.conifer { "conifer" } else { "broadleaf" },
+            t.x,
+            t.y,
+            r.dbh_cm,
+            t.dbh_cm,
+            t.stem_volume_m3,
+            100.0 * e,
+            r.qsm_status,
+            r.qsm_reason
+        );
+    }
+    let e_stem = stem / stem_true - 1.0;
+    eprintln!(
+        "walk, drift {drift_m} m: {found} of {} trees found, {usable} usable stem models, stems {:+.1} %",
+        plot.trees.len(),
+        100.0 * e_stem
+    );
+    (found, usable, e_stem)
+}
+
+/// A handheld walk without drift: the issue's bars, at least 70 % of the stems with a usable
+/// model (measured 14 of 16) and the summed stems within 10 % (measured −1.3 %). With a
+/// 3 cm, 0.1° drift at the loop's end each stem is seen twice, a little apart, and its
+/// circles widen (DBH +0.3 … +1.1 cm): 9 of 16 usable, stems +8.7 % — not the bar; what
+/// would help (the walk's segments aligned on their stems) is not built.
+#[test]
+fn a_handheld_walk_models_most_stems() {
+    let (found, usable, e_stem) = walked(0.0, 0.0);
+    assert_eq!(found, 16);
+    assert!(usable >= 12, "{usable} of 16 usable stem models");
+    assert!(e_stem.abs() <= 0.10, "stems {e_stem}");
+    let (found, usable, e_stem) = walked(0.03, 0.1);
+    assert!(found >= 15, "{found} of 16 found with drift");
+    assert!(usable >= 8, "{usable} of 16 usable stem models with drift");
+    assert!(e_stem.abs() <= 0.12, "stems {e_stem} with drift");
 }

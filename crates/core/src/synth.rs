@@ -1212,6 +1212,55 @@ pub fn wood_plot(spec: &WoodPlotSpec) -> WoodPlot {
     WoodPlot { points, trees }
 }
 
+/// A `WoodPlotSpec` plot walked with a handheld laser scanner instead of its stations:
+/// `positions` views on a loop through the plot at 1.3 m above the ground (range noise
+/// `spec.noise_m`, angular step `spec.step_deg`), each moved off the true path by a drift
+/// that grows along the walk as a SLAM trajectory's does — up to `drift_m` in plan (a third
+/// of it in height) and `drift_deg` in heading at the loop's end — so a stem seen from two
+/// ends of the walk is seen twice, a little apart.
+pub fn wood_walk(spec: &WoodPlotSpec, positions: usize, drift_m: f64, drift_deg: f64) -> WoodPlot {
+    let (scene, trees, stations) = wood_scene(spec);
+    let Some(&[cx, cy, _]) = stations.first() else {
+        return WoodPlot {
+            points: Vec::new(),
+            trees,
+        };
+    };
+    let tilt = spec.slope_deg.to_radians().tan();
+    let mut rng = SmallRng::seed_from_u64(spec.seed * 131);
+    let away: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let n = positions.max(1);
+    let mut points = Vec::new();
+    for k in 0..n {
+        let a = std::f64::consts::TAU * k as f64 / n as f64;
+        let (x, y) = (cx + 0.6 * cx * a.cos(), cy + 0.6 * cy * a.sin());
+        let at = [x, y, x * tilt + 1.3];
+        let f = k as f64 / (n - 1).max(1) as f64;
+        let (sin, cos) = (drift_deg * f).to_radians().sin_cos();
+        let shift = [
+            drift_m * f * away.cos(),
+            drift_m * f * away.sin(),
+            drift_m * f / 3.0,
+        ];
+        let view = station_view(
+            &scene,
+            at,
+            spec.step_deg,
+            spec.noise_m,
+            spec.seed * 97 + k as u64,
+        );
+        points.extend(view.iter().map(|p| {
+            let (dx, dy) = (p[0] - at[0], p[1] - at[1]);
+            [
+                at[0] + cos * dx - sin * dy + shift[0],
+                at[1] + sin * dx + cos * dy + shift[1],
+                p[2] + shift[2],
+            ]
+        }));
+    }
+    WoodPlot { points, trees }
+}
+
 /// A `WoodPlotSpec` plot's surfaces, its trees and its stations (1.5 m above the ground).
 fn wood_scene(spec: &WoodPlotSpec) -> (Vec<[f64; 3]>, Vec<WoodTruth>, Vec<[f64; 3]>) {
     let mut rng = SmallRng::seed_from_u64(spec.seed);

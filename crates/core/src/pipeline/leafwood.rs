@@ -246,7 +246,9 @@ mod tests {
         let n_wood = pts.len();
         for l in 0..100 {
             let c = [2.0 + 0.2 * (l % 10) as f32, 0.2 * (l / 10) as f32, 1.0];
-            let tilt = l as f32 * 0.7;
+            // Tilted 0–52° from the horizontal: an upright leaf stays wood (bark on a stem is
+            // upright too).
+            let tilt = (l % 10) as f32 * 0.1;
             let (u, v) = ([tilt.cos(), 0.0, tilt.sin()], [0.0f32, 1.0, 0.0]);
             for i in -3i32..=3 {
                 for j in -3i32..=3 {

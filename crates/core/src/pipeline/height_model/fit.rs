@@ -272,21 +272,30 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_curve_fitted_on_seen_tops_gives_the_unseen_their_height() {
+    /// 20 trees of 10–48 cm on a Näslund curve, their heights ± `scatter` (alternating).
+    fn on_a_curve(scatter: f64) -> (HdModel, Vec<TreeRow>) {
         let truth = HdModel {
             a: 1.6,
             b: 0.16,
             ..Default::default()
         };
-        let mut trees: Vec<TreeRow> = (0..20)
+        let trees = (0..20)
             .map(|k| {
                 let d = 10.0 + 2.0 * k as f64;
-                // ±3 % scatter, alternating.
-                let e = if k % 2 == 0 { 1.03 } else { 0.97 };
+                let e = if k % 2 == 0 {
+                    1.0 + scatter
+                } else {
+                    1.0 - scatter
+                };
                 tree(d, Some(truth.height(d) * e), vec![])
             })
             .collect();
+        (truth, trees)
+    }
+
+    #[test]
+    fn a_curve_fitted_on_seen_tops_gives_the_unseen_their_height() {
+        let (truth, mut trees) = on_a_curve(0.03);
         trees.push(tree(30.0, Some(40.0), vec![Flag::TopOccluded]));
         trees.push(tree(24.0, None, vec![]));
         trees.push(tree(36.0, Some(9.0), vec![]));
@@ -324,18 +333,7 @@ mod tests {
     /// is a taller neighbour's crown, far above, takes the model's height.
     #[test]
     fn an_unseen_top_takes_the_canopy_over_it_when_the_model_reaches_it() {
-        let truth = HdModel {
-            a: 1.6,
-            b: 0.16,
-            ..Default::default()
-        };
-        let mut trees: Vec<TreeRow> = (0..20)
-            .map(|k| {
-                let d = 10.0 + 2.0 * k as f64;
-                let e = if k % 2 == 0 { 1.05 } else { 0.95 };
-                tree(d, Some(truth.height(d) * e), vec![])
-            })
-            .collect();
+        let (truth, mut trees) = on_a_curve(0.05);
         let model = truth.height(30.0);
         for canopy in [model * 1.05, model * 1.6] {
             let mut t = tree(30.0, Some(8.0), vec![Flag::TopOccluded]);
