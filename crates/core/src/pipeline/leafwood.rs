@@ -56,9 +56,9 @@ pub struct WoodMetrics {
     pub points: usize,
     pub wood_points: usize,
     pub patches: usize,
-    /// Wood patches turned foliage: their piece was shorter than `min_piece_m`.
+    /// Wood patches turned foliage: their piece was a leaf (short, flat, not upright).
     #[serde(default)]
-    pub short_pieces: usize,
+    pub leaf_patches: usize,
 }
 
 impl LeafWoodParams {
@@ -114,7 +114,7 @@ pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMet
             })
         })
         .collect();
-    let (wood_patch, short_pieces) = drop_short_pieces(&centres, &index, wood_patch, smallest, p);
+    let (wood_patch, leaf_patches) = drop_leaf_pieces(&centres, &index, wood_patch, smallest, p);
     let mask: Vec<bool> = patch_of.iter().map(|&k| wood_patch[k as usize]).collect();
     let wood_points = mask.iter().filter(|w| **w).count();
     (
@@ -123,14 +123,15 @@ pub fn wood_mask(points: &[[f32; 3]], p: &LeafWoodParams) -> (Vec<bool>, WoodMet
             points: points.len(),
             wood_points,
             patches: centres.len(),
-            short_pieces,
+            leaf_patches,
         },
     )
 }
 
-/// The wood patches linked (within `link` m) into pieces; those whose longest axis spans less
-/// than `min_piece_m` become foliage. The mask and how many patches changed.
-fn drop_short_pieces(
+/// The wood patches linked (within `link` m) into pieces; a piece shorter than `min_piece_m`
+/// along its longest axis, flat and not upright is a leaf and becomes foliage. The mask and
+/// how many patches changed.
+fn drop_leaf_pieces(
     centres: &[[f32; 3]],
     index: &Index,
     mut wood: Vec<bool>,

@@ -21,6 +21,8 @@ pub struct TreeModelMetrics {
     /// Median over trees of the bark noise (breast-height fit RMSE) the sizes were scaled to (m).
     pub noise_m: f64,
     pub wood_points: usize,
+    /// Wood patches the leaf/wood piece test made foliage (single flat leaves).
+    pub leaf_patches: usize,
     pub models: usize,
     pub failed: usize,
 }
@@ -163,7 +165,7 @@ pub fn models(
     let keep_wood = p.segment.export_points;
     let breast = p.dbh.height_m;
     let noise = |s: &dbh::Stem| (s.dbh.rmse_cm / 100.0).max(0.0);
-    let built: Vec<(Option<qsm::Qsm>, usize, Vec<bool>)> = stems
+    let built: Vec<(Option<qsm::Qsm>, leafwood::WoodMetrics, Vec<bool>)> = stems
         .par_iter()
         .zip(members)
         .map(|(s, ids)| {
@@ -180,7 +182,7 @@ pub fn models(
             }))
             .ok()
             .flatten();
-            (q, wm.wood_points, if keep_wood { wood } else { Vec::new() })
+            (q, wm, if keep_wood { wood } else { Vec::new() })
         })
         .collect();
     let failed = built.iter().filter(|b| b.0.is_none()).count();
@@ -190,7 +192,8 @@ pub fn models(
         enabled: true,
         spacing_m: spacing,
         noise_m: noises.get(noises.len() / 2).copied().unwrap_or(0.0),
-        wood_points: built.iter().map(|b| b.1).sum(),
+        wood_points: built.iter().map(|b| b.1.wood_points).sum(),
+        leaf_patches: built.iter().map(|b| b.1.leaf_patches).sum(),
         models: built.len() - failed,
         failed,
     };
