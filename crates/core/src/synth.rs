@@ -1049,18 +1049,7 @@ fn tree_surface(seed: u64, spacing: f64, leaves: usize, clumps: usize) -> SynthT
             start[1] + dir[1] * s + off[1],
             start[2] + dir[2] * s + off[2],
         ];
-        let normal = [
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        ];
-        disc(
-            c,
-            normal,
-            rng.random_range(0.02..0.04),
-            spacing,
-            &mut surface,
-        );
+        leaf(&mut rng, c, spacing, &mut surface);
     }
     // Drawn last, so a tree without clumps keeps its random sequence.
     for _ in 0..clumps {
@@ -1073,6 +1062,16 @@ fn tree_surface(seed: u64, spacing: f64, leaves: usize, clumps: usize) -> SynthT
         dbh_cm: 200.0 * radius_at(1.3),
         stem,
     }
+}
+
+/// A flat leaf at `c`: a disc of 2–4 cm radius, tilted at random.
+fn leaf(rng: &mut SmallRng, c: [f64; 3], spacing: f64, surface: &mut Vec<[f64; 3]>) {
+    let normal = [
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0),
+        rng.random_range(-1.0..1.0),
+    ];
+    disc(c, normal, rng.random_range(0.02..0.04), spacing, surface);
 }
 
 /// One clump of a dense crown, as real leafy shoots are: a 3–5 mm twig 0.2–0.6 m long off
@@ -1108,18 +1107,7 @@ fn leaf_clump(
             rng.random_range(-1.0..1.0),
         ) * reach;
         let c = end + off;
-        let normal = [
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        ];
-        disc(
-            c.into(),
-            normal,
-            rng.random_range(0.02..0.04),
-            spacing,
-            surface,
-        );
+        leaf(rng, c.into(), spacing, surface);
     }
     std::f64::consts::PI * tr * tr * tl
 }
