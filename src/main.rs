@@ -188,6 +188,10 @@ struct ProcessArgs {
     /// give the tops the ground-based scans did not see (`height_source = uav`).
     #[arg(long, value_name = "SCAN")]
     aerial: Vec<PathBuf>,
+    /// The scans' sensor (TLS, HMLS, ULS or ALS), over the plot file's: a UAV or airborne
+    /// plot gets its crowns (crowns.csv, crowns.geojson) [default: the plot's, or TLS].
+    #[arg(long, value_name = "SENSOR")]
+    sensor: Option<String>,
 }
 
 // The arguments of `change` (its help text is the variant's doc comment).
@@ -1001,10 +1005,15 @@ fn process(a: ProcessArgs, shown: Shown) -> Result<()> {
         campaign,
         date,
         aerial,
+        sensor,
         ..
     } = a;
     let described = plot.is_some();
     let mut meta = load_plot(plot)?;
+    if let Some(s) = sensor {
+        meta.sensor = tlscarbon::plot::Sensor::from_name(&s.to_ascii_uppercase())
+            .with_context(|| format!("--sensor {s:?}: use TLS, HMLS, ULS or ALS"))?;
+    }
     if !described {
         // No plot file: the scans' own CRS, when they declare one and agree on it.
         let codes = scans
@@ -1127,6 +1136,12 @@ fn print_summary(s: &pipeline::PlotSummary, out: &Path, shown: Shown) -> Result<
             std::process::exit(NOT_MEASURABLE_EXIT);
         }
         return Ok(());
+    }
+    if s.crowns > 0 {
+        println!(
+            "{} crowns seen from above -> crowns.csv, crowns.geojson",
+            s.crowns
+        );
     }
     match &s.carbon {
         // A single tree has no area: its stock in kg.

@@ -66,7 +66,7 @@ impl AppState {
     paths(
         plots::create_plot, plots::list_plots, plots::get_plot, plots::upload_scan, plots::list_scans, plots::put_inventory, plots::put_wood_density,
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
-        results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::tree_qsm,
+        results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::crowns, results::tree_qsm,
         campaigns::list_campaigns, campaigns::put_campaign, campaigns::change,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
@@ -80,7 +80,7 @@ impl AppState {
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
-        plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::SummaryOut, results::TreeQsmOut,
+        plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::CrownList, results::SummaryOut, results::TreeQsmOut,
         crate::store::CampaignRow, campaigns::CampaignUpdate, crate::change::Monument, crate::change::Change,
         crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration, crate::pipeline::register::TieMethod,
     )),
@@ -376,6 +376,7 @@ fn result_routes() -> Router<AppState> {
         .route("/plots/{id}/runs", get(results::runs))
         .route("/plots/{id}/change", get(campaigns::change))
         .route("/plots/{id}/stem_curves", get(results::curves))
+        .route("/plots/{id}/crowns", get(results::crowns))
         .route("/trees/{key}/qsm", get(results::tree_qsm))
 }
 

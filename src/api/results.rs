@@ -83,6 +83,70 @@ pub async fn trees(
 }
 
 #[derive(Serialize, ToSchema)]
+pub struct CrownList {
+    pub plot_id: String,
+    pub job_id: String,
+    /// Crowns in the run (before paging).
+    pub total: usize,
+    pub crowns: Vec<crate::pipeline::crowns::Crown>,
+}
+
+#[derive(Deserialize, IntoParams)]
+pub struct CrownQuery {
+    /// A specific run (job id); default the latest.
+    pub job: Option<String>,
+    /// `json` (default), `csv` (outline as WKT in the plot's CRS) or `geojson` (RFC 7946
+    /// polygons).
+    pub format: Option<String>,
+    /// Crowns skipped, in id order (default 0).
+    pub offset: Option<usize>,
+    /// Crowns returned at most (default all).
+    pub limit: Option<usize>,
+}
+
+/// Crowns of the latest (or a given) run, delineated from above (UAV and airborne plots, or
+/// any run with `crowns.when = always`): apex, height, area, diameter, height percentiles,
+/// volume, gap fraction and outline per crown, in id order (west to east), paged by `offset`
+/// and `limit`.
+#[utoipa::path(get, path = "/v1/plots/{id}/crowns", params(CrownQuery), responses((status = 200, description = "the crowns: JSON (default), CSV (`format=csv`) or RFC 7946 GeoJSON polygons (`format=geojson`)", content((CrownList = "application/json"), (String = "text/csv"), (serde_json::Value = "application/geo+json"))), (status = 404, description = "no such plot, or no finished run"), (status = 422, description = "unknown format")))]
+pub async fn crowns(
+    State(st): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+    Query(q): Query<CrownQuery>,
+) -> ApiResult<Response> {
+    caller.need(Role::Read)?;
+    let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
+    let all = st.store.crowns(&run.job_id).await?;
+    let total = all.len();
+    let crowns: Vec<_> = (all.into_iter().skip(q.offset.unwrap_or(0)))
+        .take(q.limit.unwrap_or(usize::MAX))
+        .collect();
+    match q.format.as_deref().unwrap_or("json") {
+        "json" => Ok(Json(CrownList {
+            plot_id: id,
+            job_id: run.job_id,
+            total,
+            crowns,
+        })
+        .into_response()),
+        "csv" => Ok((
+            [(header::CONTENT_TYPE, "text/csv")],
+            crate::io::tables::crowns_csv(&crowns)?,
+        )
+            .into_response()),
+        "geojson" => Ok((
+            [(header::CONTENT_TYPE, "application/geo+json")],
+            Json(crate::io::outputs::crowns_geojson(&crowns, &summary.crs)?),
+        )
+            .into_response()),
+        other => Err(ApiError::unprocessable(format!(
+            "format {other:?}: use json, csv or geojson"
+        ))),
+    }
+}
+
+#[derive(Serialize, ToSchema)]
 pub struct TreeQsmOut {
     pub job_id: String,
     pub tree: TreeRow,

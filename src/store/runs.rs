@@ -26,6 +26,9 @@ pub struct RunResult {
     /// their locations in the scan store once kept.
     #[serde(default)]
     pub surfaces: RunSurfaces,
+    /// The crowns seen from above (empty when the crown stage did not run).
+    #[serde(default)]
+    pub crowns: Vec<crate::pipeline::crowns::Crown>,
 }
 
 /// The files a run keeps for a later campaign's change (`change`'s ICP, stumps and terrain).
@@ -65,6 +68,7 @@ impl From<Output> for RunResult {
             curves: o.curves,
             summary: o.summary,
             surfaces: RunSurfaces::default(),
+            crowns: o.crowns,
         }
     }
 }
@@ -225,6 +229,20 @@ impl Store {
         })
     }
 
+    /// The crowns of a run, west to east (empty for a run without them).
+    pub async fn crowns(&self, job_id: &str) -> Result<Vec<crate::pipeline::crowns::Crown>> {
+        on!(self, p => {
+        let row: Option<(String,)> = sqlx::query_as("SELECT json FROM crowns WHERE job_id = $1")
+            .bind(job_id)
+            .fetch_optional(p)
+            .await?;
+        Ok(match row {
+            Some((j,)) => serde_json::from_str(&j)?,
+            None => Vec::new(),
+        })
+        })
+    }
+
     /// The stem-curve sections of a run, by tree and height.
     pub async fn curves(&self, job_id: &str) -> Result<Vec<CurveRow>> {
         on!(self, p => {
@@ -321,6 +339,8 @@ trait ResultTx: Sized {
     async fn insert_curves(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// What the report draws beyond the tables.
     async fn insert_figures(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
+    /// The crowns, when the run has any.
+    async fn insert_crowns(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// Time and points per stage.
     async fn insert_stages(&mut self, job: &JobRow, s: &PlotSummary) -> Result<()>;
     /// Commits the transaction.
@@ -343,6 +363,7 @@ async fn store_run(
     tx.insert_qsm(job, out).await?;
     tx.insert_curves(job, out).await?;
     tx.insert_figures(job, out).await?;
+    tx.insert_crowns(job, out).await?;
     tx.insert_stages(job, &out.summary).await?;
     crate::fault::point_async("store.before_commit").await;
     tx.commit().await?;
@@ -445,6 +466,19 @@ macro_rules! result_tx {
                 Ok(())
             }
 
+            async fn insert_crowns(&mut self, job: &JobRow, out: &RunResult) -> Result<()> {
+                if out.crowns.is_empty() {
+                    return Ok(());
+                }
+                sqlx::query("INSERT INTO crowns (job_id, count, json) VALUES ($1, $2, $3)")
+                    .bind(&job.id)
+                    .bind(out.crowns.len() as i64)
+                    .bind(serde_json::to_string(&out.crowns)?)
+                    .execute(&mut **self)
+                    .await?;
+                Ok(())
+            }
+
             async fn insert_stages(&mut self, job: &JobRow, s: &PlotSummary) -> Result<()> {
                 // A plot in tiles runs each stage once per tile: its row sums them (the summary
                 // keeps each).
@@ -521,6 +555,7 @@ mod tests {
                 trees: 2,
                 trees_inside: 2,
                 trees_failed: 0,
+                crowns: 0,
                 area_ha: Some(0.04),
                 area_source: "geometry".into(),
                 basal_area_m2_ha: Some(30.5),
@@ -548,6 +583,24 @@ mod tests {
                 stable: Some("s3://b/runs/j.stable.laz".into()),
                 ..Default::default()
             },
+            crowns: vec![crate::pipeline::crowns::Crown {
+                crown_id: 1,
+                x: 5.0,
+                y: 6.0,
+                z: 121.5,
+                height_m: 21.5,
+                area_m2: 12.5,
+                diameter_m: 3.99,
+                p25_m: 12.0,
+                p50_m: 15.0,
+                p75_m: 18.0,
+                p95_m: 21.0,
+                volume_m3: 80.0,
+                gap_fraction: 0.1,
+                points: 140,
+                edge: false,
+                outline: vec![[3.0, 4.0], [7.0, 4.0], [7.0, 8.0], [3.0, 8.0]],
+            }],
         }
     }
 
@@ -628,6 +681,8 @@ mod tests {
                     ("stems".into(), 1, 2.0, 800)
                 ]
             );
+            assert_eq!(s.crowns(&job.id).await.unwrap(), result("runs").crowns);
+            assert!(s.crowns("none").await.unwrap().is_empty());
             let figures = s.figures(&job.id).await.unwrap();
             assert_eq!(
                 serde_json::to_value(figures).unwrap(),

@@ -8,6 +8,8 @@
 //! behind stem edges, and an airborne mode (no stems, ground thinned under crowns). Every
 //! defect draws its random numbers only when asked for, after everything else, so a scene
 //! without it keeps its random sequence.
+pub mod landscape;
+
 use rand::rngs::SmallRng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, Normal};

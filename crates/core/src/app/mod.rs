@@ -212,12 +212,13 @@ pub fn layout_of(infos: &[io::lasio::ScanInfo], plan: &RunPlan) -> Option<Layout
             (span(0) * span(1)) as f64
         })
         .fold(0.0, f64::max);
+    let points = infos.iter().map(|i| i.point_count as usize).sum();
     Some(Layout {
         origin,
         tiles,
-        points: infos.iter().map(|i| i.point_count as usize).sum(),
+        points,
         largest_share: (largest / area).min(1.0),
-        blocks: survey::blocks(lo, hi, &plan.params.survey),
+        blocks: survey::blocks(lo, hi, points, &plan.params.survey),
         extent: (lo, hi),
     })
 }

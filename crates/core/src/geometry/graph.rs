@@ -51,6 +51,15 @@ fn dist(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
+/// The union-find root of `x` in `parent`, halving the path on the way.
+pub(crate) fn find(parent: &mut [u32], mut x: u32) -> u32 {
+    while parent[x as usize] != x {
+        parent[x as usize] = parent[parent[x as usize] as usize];
+        x = parent[x as usize];
+    }
+    x
+}
+
 /// Connected component of each node (labels 0.., in order of each component's lowest node)
 /// and the size of each component.
 pub(crate) fn components(adj: &[Vec<(u32, f32)>]) -> (Vec<u32>, Vec<usize>) {

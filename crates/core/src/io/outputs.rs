@@ -55,6 +55,11 @@ fn write_tables(dir: &Path, out: &Output) -> Result<()> {
     if let Some(r) = &out.summary.registration {
         std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
     }
+    if !out.crowns.is_empty() {
+        std::fs::write(dir.join("crowns.csv"), tables::crowns_csv(&out.crowns)?)?;
+        let g = crowns_geojson(&out.crowns, &out.summary.crs)?;
+        std::fs::write(dir.join("crowns.geojson"), serde_json::to_vec(&g)?)?;
+    }
     if !out.qsm.is_empty() {
         std::fs::write(dir.join("qsm.csv"), tables::qsm_csv(&out.qsm)?)?;
         super::ply::write_cylinders(&dir.join("qsm.ply"), &out.qsm)?;
@@ -78,6 +83,13 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
         };
         super::lasio::write_with(&dir.join("classified.laz"), &c.cloud, wkt, &extras)?;
     }
+    if let Some(c) = &out.crown_points {
+        let extras = super::lasio::Extras {
+            tree: Some(&c.crown),
+            ..Default::default()
+        };
+        super::lasio::write_with(&dir.join("crowns.laz"), &c.cloud, wkt, &extras)?;
+    }
     if !out.tree_points.is_empty() {
         std::fs::create_dir_all(dir.join("trees"))?;
         for t in &out.tree_points {
@@ -99,6 +111,31 @@ fn write_points(dir: &Path, out: &Output, wkt: Option<&str>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// RFC 7946 GeoJSON of the crowns: each outline a polygon in WGS 84 longitude/latitude, every
+/// figure of the crown as properties (`x`, `y`, `z` in the plot's CRS). A local plot has no
+/// place on the Earth: its features have null geometry (RFC 7946 §3.2); crowns.csv holds their
+/// outlines in the local frame.
+pub fn crowns_geojson(
+    crowns: &[crate::pipeline::crowns::Crown],
+    name: &str,
+) -> Result<serde_json::Value> {
+    let crs = crs_of(name)?;
+    let mut features = Vec::with_capacity(crowns.len());
+    for c in crowns {
+        let ring: Vec<[f64; 2]> = c.outline.iter().chain(c.outline.first()).copied().collect();
+        let geometry = crs
+            .to_wgs84(&ring)?
+            .filter(|r| r.len() >= 4)
+            .map(|r| serde_json::json!({"type": "Polygon", "coordinates": [r]}));
+        let props = crate::pipeline::crowns::Crown {
+            outline: Vec::new(),
+            ..c.clone()
+        };
+        features.push(serde_json::json!({"type": "Feature", "id": c.crown_id, "geometry": geometry, "properties": props}));
+    }
+    Ok(serde_json::json!({"type": "FeatureCollection", "native_crs": name, "features": features}))
 }
 
 /// stable.laz: the ground and lower stems a later campaign's change co-registers to (none

@@ -137,6 +137,62 @@ pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
 }
 
+/// crowns.csv: one row per crown, its outline as WKT in the plot's CRS (GIS tools read it).
+pub fn crowns_csv(crowns: &[crate::pipeline::crowns::Crown]) -> Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record([
+        "crown_id",
+        "x",
+        "y",
+        "z",
+        "height_m",
+        "area_m2",
+        "diameter_m",
+        "p25_m",
+        "p50_m",
+        "p75_m",
+        "p95_m",
+        "volume_m3",
+        "gap_fraction",
+        "points",
+        "edge",
+        "outline_wkt",
+    ])?;
+    let f = |v: f64, d: usize| format!("{v:.d$}");
+    for c in crowns {
+        w.write_record([
+            c.crown_id.to_string(),
+            f(c.x, 3),
+            f(c.y, 3),
+            f(c.z, 3),
+            f(c.height_m, 2),
+            f(c.area_m2, 2),
+            f(c.diameter_m, 2),
+            f(c.p25_m, 2),
+            f(c.p50_m, 2),
+            f(c.p75_m, 2),
+            f(c.p95_m, 2),
+            f(c.volume_m3, 1),
+            f(c.gap_fraction, 3),
+            c.points.to_string(),
+            c.edge.to_string(),
+            polygon_wkt(&c.outline),
+        ])?;
+    }
+    w.into_inner().map_err(|e| Error::Io(e.into_error()))
+}
+
+/// A closed ring as a WKT polygon (empty for fewer than 3 vertices).
+fn polygon_wkt(ring: &[[f64; 2]]) -> String {
+    if ring.len() < 3 {
+        return "POLYGON EMPTY".into();
+    }
+    let pts: Vec<String> = (ring.iter().chain(ring.first()))
+        .map(|p| format!("{:.3} {:.3}", p[0], p[1]))
+        .collect();
+    format!("POLYGON (({}))", pts.join(", "))
+}
+
 /// `|`-joined section flags, as CSV and the database hold them.
 pub fn section_flags(flags: &[crate::pipeline::dbh::SectionFlag]) -> String {
     flags

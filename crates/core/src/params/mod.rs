@@ -61,6 +61,8 @@ pub struct Params {
     pub stable: StableParams,
     /// Tops from a UAV or airborne lidar cloud of the plot (scans in `plot.aerial_scans`).
     pub fusion: FusionParams,
+    /// Tree tops and crowns of a canopy seen from above (UAV and airborne plots).
+    pub crowns: crate::pipeline::crowns::CrownsParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -121,6 +123,7 @@ impl Params {
         self.survey.validate(&mut c);
         self.stable.validate(&mut c);
         self.fusion.validate(&mut c);
+        self.crowns.validate(&mut c);
         c.finish("params")
     }
 }

@@ -4,6 +4,7 @@
 //! and records them, and [`report`] turns their outputs into what a run reports.
 pub mod biomass;
 pub mod clean;
+pub mod crowns;
 pub mod dbh;
 pub mod flag;
 pub mod fusion;
@@ -50,11 +51,12 @@ use tree_models::{QsmStage, SegmentStage};
 
 /// The chain, in the order stages run. Progress: a stage starts at the sum of the shares of
 /// those before it.
-pub const CHAIN: [Spec; 11] = [
+pub const CHAIN: [Spec; 12] = [
     stage::READ,
     register::RegisterStage::SPEC,
     clean::CleanStage::SPEC,
     ground::GroundStage::SPEC,
+    crowns::CrownsStage::SPEC,
     stems::StemsStage::SPEC,
     dbh::DbhStage::SPEC,
     tree_models::SegmentStage::SPEC,
@@ -306,6 +308,7 @@ pub(crate) fn finish(
         trees: part.trees.len(),
         trees_inside,
         trees_failed: part.crashed,
+        crowns: part.crowns.len(),
         area_ha,
         area_source,
         basal_area_m2_ha,
@@ -374,6 +377,8 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         chm,
         noise,
         stable,
+        crowns,
+        crown_points,
         ..
     } = part;
     Output {
@@ -391,6 +396,8 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         chm,
         noise,
         stable,
+        crowns,
+        crown_points,
     }
 }
 
@@ -417,6 +424,13 @@ pub(crate) fn analyse(
     let index = index.ok_or_else(|| Error::stage("clean", "no points left"))?;
     let (mut g, gm) = run.run::<GroundStage>(&cloud, (&p.ground, survey), cloud.len())?;
     let band_points = g.hag.iter().filter(|h| (1.0..3.0).contains(*h)).count();
+    let crowns = if p.crowns.runs(plan.plot.sensor) {
+        let input = (&cloud, &g.hag[..]);
+        run.run::<crowns::CrownsStage>(input, (&p.crowns, survey), cloud.len())?
+            .0
+    } else {
+        crowns::Crowns::default()
+    };
     let input = (&cloud, &g.hag[..], &index, &strict);
     let (cands, sm) = run.run::<StemsStage>(input, (&p.stems, survey), cloud.len())?;
     let input = (&cands[..], &cloud, &g, &index, sm.spacing_m);
@@ -471,6 +485,8 @@ pub(crate) fn analyse(
         noise,
         stable,
         fusion: None,
+        crowns: crowns.crowns,
+        crown_points: crowns.points,
         qc,
         hull,
         band_points,

@@ -139,6 +139,9 @@ pub struct PlotSummary {
     pub trees_inside: usize,
     /// Candidates that crashed or failed fitting and were dropped (the rest went on).
     pub trees_failed: usize,
+    /// Crowns delineated from above (crowns.csv; 0 when the crown stage did not run).
+    #[serde(default)]
+    pub crowns: usize,
     /// Plot area the per-hectare values use (ha); none without a geometry or hull.
     pub area_ha: Option<f64>,
     /// `geometry`, `cloud_hull` or `none`.
@@ -325,6 +328,10 @@ pub struct Output {
     /// The cleaned plot classified, with tree ids and heights above ground, when
     /// `segment.export_points` asks for the points.
     pub classified: Option<Classified>,
+    /// The crowns seen from above (`crowns`; empty when the stage did not run).
+    pub crowns: Vec<crate::pipeline::crowns::Crown>,
+    /// The points labelled by crown, when `crowns.export_points` asks.
+    pub crown_points: Option<crate::pipeline::crowns::CrownPoints>,
 }
 
 /// One tree's points for export.

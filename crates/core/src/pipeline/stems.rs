@@ -9,6 +9,7 @@ use super::stage::StageMetrics;
 use super::stage::{Merge, Scope, Spec, Stage};
 use super::survey::Survey;
 use crate::cloud::Cloud;
+use crate::geometry::graph::find;
 use crate::geometry::{Index, Shape};
 use crate::params::check::Check;
 
@@ -414,15 +415,6 @@ pub(crate) fn cluster(pts: &[[f32; 3]], index: &Index, active: &[bool], eps: f32
         parent[i as usize] = root;
     }
     parent
-}
-
-fn find(parent: &mut [u32], mut i: u32) -> u32 {
-    while parent[i as usize] != i {
-        let g = parent[parent[i as usize] as usize];
-        parent[i as usize] = g;
-        i = g;
-    }
-    i
 }
 
 fn union(parent: &mut [u32], a: u32, b: u32) {

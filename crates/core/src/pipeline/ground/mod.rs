@@ -1064,7 +1064,7 @@ impl Stage for GroundStage {
     const SPEC: Spec = Spec {
         name: "ground",
         scope: Scope::Tile,
-        share: 0.20,
+        share: 0.17,
         output: "ground classes, DTM/DSM/CHM, heights above ground, terrain QC",
         merge: Merge::ByCore,
     };

@@ -5,7 +5,7 @@
 use nalgebra::Vector3;
 
 use super::QsmParams;
-use crate::geometry::graph::{self, NONE};
+use crate::geometry::graph::{self, NONE, find};
 use crate::geometry::{Index, Shape};
 
 /// A patch graph: per patch, its linked patches and the link lengths.
@@ -172,15 +172,6 @@ fn shell_bins(paths: &graph::Paths, shell: f64) -> Vec<i64> {
             }
         })
         .collect()
-}
-
-/// The union-find root of `x`, halving the path on the way.
-fn find(uf: &mut [u32], mut x: u32) -> u32 {
-    while uf[x as usize] != x {
-        uf[x as usize] = uf[uf[x as usize] as usize];
-        x = uf[x as usize];
-    }
-    x
 }
 
 /// A union-find over the patches that joins linked patches of the same shell: its roots are

@@ -11,7 +11,10 @@ use crate::pipeline::clean::{self, StrictFilter};
 /// The survey of a plot held in memory: its blocks from its own extent, measured.
 pub fn of_cloud(cloud: &Cloud, p: &Params) -> Survey {
     match cloud.bounds() {
-        Some((lo, hi)) => measure(cloud, &blocks([lo[0], lo[1]], [hi[0], hi[1]], &p.survey), p),
+        Some((lo, hi)) => {
+            let b = blocks([lo[0], lo[1]], [hi[0], hi[1]], cloud.len(), &p.survey);
+            measure(cloud, &b, p)
+        }
         None => Survey::default(),
     }
 }
@@ -34,12 +37,19 @@ pub fn measure(cloud: &Cloud, blocks: &[Block], p: &Params) -> Survey {
             ids[k].push(i as u32);
         }
     }
+    let held: Vec<f64> = (blocks.iter().zip(&ids))
+        .filter(|(_, ids)| !ids.is_empty())
+        .map(|(b, ids)| ids.len() as f64 / b.area_m2())
+        .collect();
+    let read_points_per_m2 =
+        (!held.is_empty()).then(|| held.iter().sum::<f64>() / held.len() as f64);
     let samples: Vec<Sample> = blocks
         .par_iter()
         .zip(ids)
         .filter_map(|(b, ids)| sample(cloud, *b, &ids, p))
         .collect();
     let mut s = Survey {
+        read_points_per_m2,
         blocks: samples.len(),
         points: samples.iter().map(|s| s.xyz.len()).sum(),
         ..Default::default()

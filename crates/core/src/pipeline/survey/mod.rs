@@ -82,6 +82,11 @@ pub struct Survey {
     pub spacing_m: Option<f32>,
     /// Median points per m² of plan, over the blocks.
     pub points_per_m2: Option<f64>,
+    /// Mean points per m² over every block holding any point, as read (an airborne plot's
+    /// blocks hold too few points to be measured, and it still has a density: the crown
+    /// stage's raster cell follows it).
+    #[serde(default)]
+    pub read_points_per_m2: Option<f64>,
     /// Median points per occupied 0.5 m column.
     pub column_points: Option<f64>,
     /// Mean of the mean distance to the `clean.sor_k` nearest neighbours, air points aside (m).
@@ -114,6 +119,10 @@ impl Block {
             && q[1] < self.hi[1] - m
     }
 
+    fn area_m2(&self) -> f64 {
+        ((self.hi[0] - self.lo[0]) * (self.hi[1] - self.lo[1])).max(1e-6) as f64
+    }
+
     /// The block in the frame of `origin`, as the readers take it.
     pub fn window(&self, origin: [f64; 3]) -> Window {
         Window {
@@ -126,13 +135,18 @@ impl Block {
 
 /// The survey blocks of a plot spanning `lo..=hi` in plan (local m): one centred in each
 /// cell of the grid over the extent snapped outward to whole decimetres.
-pub fn blocks(lo: [f32; 2], hi: [f32; 2], p: &SurveyParams) -> Vec<Block> {
+pub fn blocks(lo: [f32; 2], hi: [f32; 2], points: usize, p: &SurveyParams) -> Vec<Block> {
     let n = p.blocks_per_side.max(1);
     let snap = |v: f32, f: fn(f64) -> f64| (f(v as f64 * 10.0) / 10.0) as f32;
     let (x0, y0) = (snap(lo[0], f64::floor), snap(lo[1], f64::floor));
     let (x1, y1) = (snap(hi[0], f64::ceil), snap(hi[1], f64::ceil));
     let (dx, dy) = (((x1 - x0) / n as f32), ((y1 - y0) / n as f32));
-    let edge = (p.block_m as f32).min(dx).min(dy);
+    // A sparse plot's blocks are wider: twice the points a block needs on average, the
+    // edge rounded up to half metres (the headers' count and the cloud's give one edge).
+    let density = points as f64 / (((x1 - x0) * (y1 - y0)) as f64).max(1e-6);
+    let need = (2.0 * p.min_block_points as f64 / density.max(1e-9)).sqrt();
+    let need = ((need * 2.0).ceil() / 2.0) as f32;
+    let edge = (p.block_m as f32).max(need).min(dx).min(dy);
     if !(edge > 0.0) {
         return Vec::new();
     }
@@ -157,10 +171,17 @@ mod tests {
     #[test]
     fn blocks_are_the_same_for_header_and_point_bounds() {
         let p = SurveyParams::default();
-        let a = blocks([0.0001, 0.02], [59.9999, 40.03], &p);
-        let b = blocks([0.00012, 0.0201], [59.99988, 40.0299], &p);
+        let a = blocks([0.0001, 0.02], [59.9999, 40.03], 2_400_000, &p);
+        let b = blocks([0.00012, 0.0201], [59.99988, 40.0299], 2_400_000, &p);
         assert_eq!(a, b);
         assert_eq!(a.len(), 36);
         assert!(a.iter().all(|b| (b.hi[0] - b.lo[0] - 1.5).abs() < 1e-4));
+        // An airborne plot of 2 points per m²: blocks of 7.5 m hold 112 points.
+        let c = blocks([0.0, 0.0], [200.0, 200.0], 80_000, &p);
+        assert!(
+            c.iter().all(|b| (b.hi[0] - b.lo[0] - 7.5).abs() < 1e-4),
+            "{:?}",
+            c[0]
+        );
     }
 }

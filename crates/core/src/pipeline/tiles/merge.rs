@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::{Tile, TileParams};
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
+use crate::pipeline::crowns::{Crown, CrownPoints};
 use crate::pipeline::ground::DtmQc;
 use crate::pipeline::output::{Classified, CrossSection, CurveRow, TreePoints, TreeQsm, TreeRow};
 
@@ -31,6 +32,12 @@ pub struct Part {
     /// What the aerial tops did (the whole plot's, after the merge).
     #[serde(default)]
     pub(crate) fusion: Option<crate::pipeline::fusion::FusionReport>,
+    /// The crowns seen from above (kept by the core holding their apex).
+    #[serde(default)]
+    pub(crate) crowns: Vec<Crown>,
+    /// The points labelled by crown (`crowns.export_points`).
+    #[serde(default)]
+    pub(crate) crown_points: Option<CrownPoints>,
     pub(crate) qc: DtmQc,
     /// Vertices of the ground points' convex hull (local m).
     pub(crate) hull: Vec<(f64, f64)>,
@@ -98,10 +105,65 @@ pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part
     fill(&mut out.dtm, &parts, |p| &p.dtm);
     fill(&mut out.dsm, &parts, |p| &p.dsm);
     fill(&mut out.chm, &parts, |p| &p.chm);
+    (out.crowns, out.crown_points) = crowns(&parts, origin);
     for (k, (tile, part)) in parts.into_iter().enumerate() {
         take(&mut out, part, &tile, &ids[k], &owned[k]);
     }
     out
+}
+
+/// The crowns of the parts, each kept by the tile whose core holds its apex, numbered west to
+/// east; and their labelled points kept by the core they fall in. A tile also delineates the
+/// crowns of its buffer: a point of this core in a crown another tile keeps takes that crown's
+/// id (both tiles find its apex at the same return).
+fn crowns(parts: &[(Tile, Part)], origin: [f64; 3]) -> (Vec<Crown>, Option<CrownPoints>) {
+    let local = |c: &Crown| ((c.x - origin[0]) as f32, (c.y - origin[1]) as f32);
+    let mut kept: Vec<Crown> = parts
+        .iter()
+        .flat_map(|(tile, part)| {
+            let held = move |c: &&Crown| {
+                let (x, y) = local(c);
+                tile.holds(x, y)
+            };
+            part.crowns.iter().filter(held).cloned()
+        })
+        .collect();
+    kept.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    let key = |c: &Crown| ((c.x * 1e3).round() as i64, (c.y * 1e3).round() as i64);
+    let mut id: HashMap<(i64, i64), u32> = HashMap::new();
+    for (k, c) in kept.iter_mut().enumerate() {
+        c.crown_id = k as u32 + 1;
+        id.insert(key(c), c.crown_id);
+    }
+    let mut points: Option<CrownPoints> = None;
+    for (tile, part) in parts {
+        let Some(cp) = &part.crown_points else {
+            continue;
+        };
+        let of: HashMap<u32, u32> = (part.crowns.iter())
+            .filter_map(|c| Some((c.crown_id, *id.get(&key(c))?)))
+            .collect();
+        let keep: Vec<bool> = cp
+            .cloud
+            .xyz
+            .iter()
+            .map(|q| tile.holds(q[0], q[1]))
+            .collect();
+        let into = points.get_or_insert_with(|| CrownPoints {
+            cloud: Cloud {
+                origin,
+                ..Default::default()
+            },
+            crown: Vec::new(),
+        });
+        into.cloud.append(&cp.cloud.select(&keep));
+        into.crown.extend(
+            (cp.crown.iter().zip(&keep))
+                .filter(|(_, k)| **k)
+                .map(|(l, _)| of.get(l).copied().unwrap_or(0)),
+        );
+    }
+    (kept, points)
 }
 
 /// Sorts the trees west to east, then south to north, and numbers them from 1 in that order;
@@ -165,6 +227,8 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         noise: cloud(),
         stable: cloud(),
         fusion: None,
+        crowns: Vec::new(),
+        crown_points: None,
         qc: DtmQc::default(),
         hull: Vec::new(),
         band_points: 0,

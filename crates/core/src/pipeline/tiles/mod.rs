@@ -59,8 +59,8 @@ impl TileParams {
     }
 
     /// The buffer to read a tile with again after `part`, read with `buffer` (m), kept a tree
-    /// reaching the side of its window inside the plot's plan extent `(lo, hi)`; `None` when
-    /// every tree it keeps is whole, or the buffer was doubled `widen_rounds` times already.
+    /// or a crown reaching the side of its window inside the plot's plan extent `(lo, hi)`;
+    /// `None` when every tree and crown it keeps is whole, or the buffer was doubled `widen_rounds` times already.
     pub(crate) fn wider(
         &self,
         part: &Part,
@@ -82,7 +82,19 @@ impl TileParams {
                     || (r[2] > w.hi[0] - m && w.hi[0] < hi[0])
                     || (r[3] > w.hi[1] - m && w.hi[1] < hi[1]))
         });
-        cut.then_some(buffer * 2.0)
+        // A crown kept by the core whose outline reaches the side where the plot goes on.
+        let crown_cut = part.crowns.iter().any(|c| {
+            let (x, y) = ((c.x - origin[0]) as f32, (c.y - origin[1]) as f32);
+            tile.holds(x, y)
+                && c.outline.iter().any(|q| {
+                    let (u, v) = ((q[0] - origin[0]) as f32, (q[1] - origin[1]) as f32);
+                    (u < w.lo[0] + m && w.lo[0] > lo[0])
+                        || (v < w.lo[1] + m && w.lo[1] > lo[1])
+                        || (u > w.hi[0] - m && w.hi[0] < hi[0])
+                        || (v > w.hi[1] - m && w.hi[1] < hi[1])
+                })
+        });
+        (cut || crown_cut).then_some(buffer * 2.0)
     }
 }
 
