@@ -120,6 +120,21 @@ enum Cmd {
         #[arg(long, env = "TLSCARBON_WOOD_DENSITY")]
         wood_density: Option<PathBuf>,
     },
+    /// Fit a local allometry on the trees of `process` runs whose tree models passed their QC
+    /// (ln AGB = a + b·x, x = ln D, ln D²H or ln ρD²H, the best by leave-one-out RMSE unless
+    /// `--form` says): coefficients, leave-one-out RMSE, prediction intervals, a version, and
+    /// the params that make a plot use it (docs/outputs.md).
+    Allometry {
+        /// `process` output directories (each with trees.csv and plot.json).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Output JSON.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// `log`, `log_d2h` or `log_rho_d2h` [default: the best of the three].
+        #[arg(long)]
+        form: Option<String>,
+    },
     /// Write the bundled wood density table (species, genus and family means with their record
     /// counts) from GWDD record-level rows: how crates/core/data/gwdd_taxa.csv is made from
     /// ../shared/data/biomass/wdData.csv.
@@ -527,6 +542,7 @@ fn run(cmd: Cmd, bar: bool) -> Result<()> {
             wood_density,
         } => carbon(&trees, plot, &out, seed, draws, wood_density),
         Cmd::WoodDensityTable { records, out } => wood_density_table(&records, &out),
+        Cmd::Allometry { runs, out, form } => allometry(&runs, &out, form.as_deref()),
         #[cfg(feature = "testkit")]
         Cmd::Bench { what } => bench(what),
     }
@@ -1177,6 +1193,31 @@ fn print_summary(s: &pipeline::PlotSummary, out: &Path, shown: Shown) -> Result<
             std::process::exit(NOT_MEASURABLE_EXIT);
         }
     }
+    Ok(())
+}
+
+fn allometry(runs: &[PathBuf], out: &Path, form: Option<&str>) -> Result<()> {
+    let form = form
+        .map(|f| serde_json::from_value(serde_json::Value::String(f.into())))
+        .transpose()
+        .context("--form: use log, log_d2h or log_rho_d2h")?;
+    let a = tlscarbon::app::allometry::fit(runs, form)?;
+    std::fs::write(out, serde_json::to_vec_pretty(&a)?)?;
+    let (f, e) = (&a.fit, &a.fit.equation);
+    println!(
+        "{}: ln AGB = {:.4} + {:.4} x (form {}) on {} trees of {} runs; rse {:.3}, LOO RMSE {:.1} kg ({:.1} %), LOO coverage of the 95 % interval {:.0} % -> {}",
+        a.version,
+        e.a,
+        e.b,
+        serde_json::to_value(e.form)?.as_str().unwrap_or_default(),
+        f.n,
+        a.runs.len(),
+        f.rse,
+        f.loo_rmse_kg,
+        f.loo_rmse_pct,
+        100.0 * f.loo_coverage,
+        out.display()
+    );
     Ok(())
 }
 

@@ -3,6 +3,7 @@
 //! parses and writes; `pipeline` only computes; this layer puts them together. `m3c2`: the
 //! surface change between two epochs.
 
+pub mod allometry;
 pub mod m3c2;
 
 use std::path::PathBuf;

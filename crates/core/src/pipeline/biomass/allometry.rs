@@ -10,11 +10,19 @@ use crate::plot::{BiomassRoute, ForestType};
 pub const CHAVE2014_RSE: f64 = 0.357;
 
 impl UserEquation {
-    pub(crate) fn eval(&self, d_cm: f64) -> f64 {
-        match self.form {
-            EquationForm::Power => self.a * d_cm.powf(self.b),
-            EquationForm::Log => (self.a + self.b * d_cm.ln()).exp(),
-        }
+    pub(crate) fn eval(&self, rho: f64, d_cm: f64, h_m: f64) -> f64 {
+        let x = match self.form {
+            EquationForm::Power => return self.a * d_cm.powf(self.b),
+            EquationForm::Log => d_cm.ln(),
+            EquationForm::LogD2h => (d_cm * d_cm * h_m).ln(),
+            EquationForm::LogRhoD2h => (rho * d_cm * d_cm * h_m).ln(),
+        };
+        (self.a + self.b * x).exp()
+    }
+
+    /// Whether the equation reads the tree's height.
+    pub(crate) fn needs_height(&self) -> bool {
+        matches!(self.form, EquationForm::LogD2h | EquationForm::LogRhoD2h)
     }
 }
 
@@ -89,7 +97,7 @@ impl Model {
             Model::WholeVolume(v) => v * rho * 1000.0,
             Model::Chave2014 => chave2014(rho, d, h),
             Model::Chave2005(f) => chave2005(f, rho, d, h),
-            Model::User(i) => p.equations[i].eval(d),
+            Model::User(i) => p.equations[i].eval(rho, d, h),
         }
     }
 
@@ -102,7 +110,9 @@ impl Model {
         match self {
             Model::Volume(_) | Model::WholeVolume(_) => Some((UNREAD, UNREAD)),
             Model::Chave2014 | Model::Chave2005(_) => Some((d?, h?)),
-            Model::User(_) => Some((d?, UNREAD)),
+            // An equation without height never reads it; one with height is chosen only for
+            // a tree that has one (`user_equation`).
+            Model::User(_) => Some((d?, h.unwrap_or(UNREAD))),
         }
     }
 
@@ -128,14 +138,22 @@ impl Model {
     }
 }
 
-/// The first user equation for the species, else its genus, else `*`.
-fn user_equation(p: &BiomassParams, species: Option<&str>, d: f64) -> Option<usize> {
+/// The first user equation for the species, else its genus, else `*`, among those the tree's
+/// DBH `d` lies in and whose height it has (`with_height`).
+fn user_equation(
+    p: &BiomassParams,
+    species: Option<&str>,
+    d: f64,
+    with_height: bool,
+) -> Option<usize> {
     let sp = species
         .map(|s| s.trim().to_ascii_lowercase())
         .unwrap_or_default();
     let genus = sp.split_whitespace().next().unwrap_or("").to_string();
     let fits = |e: &UserEquation| {
-        e.dbh_min_cm.is_none_or(|m| d >= m) && e.dbh_max_cm.is_none_or(|m| d <= m)
+        e.dbh_min_cm.is_none_or(|m| d >= m)
+            && e.dbh_max_cm.is_none_or(|m| d <= m)
+            && (with_height || !e.needs_height())
     };
     let find = |key: &str| {
         p.equations
@@ -156,7 +174,7 @@ pub(crate) fn choose(p: &BiomassParams, t: &TreeInput, species: Option<&str>) ->
     let stem = t.volume_m3.filter(|v| *v > 0.0).map(Model::Volume);
     let volume = whole.or(stem);
     let user = d
-        .and_then(|d| user_equation(p, species, d))
+        .and_then(|d| user_equation(p, species, d, dh))
         .map(Model::User);
     let with_h = |m: Model| dh.then_some(m);
     match p.route {

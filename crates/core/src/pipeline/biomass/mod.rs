@@ -11,6 +11,7 @@ pub use crate::plot::BiomassRoute;
 use crate::plot::ForestType;
 
 mod allometry;
+pub mod local;
 mod monte_carlo;
 mod params;
 mod wood_density;

@@ -13,6 +13,10 @@ pub enum EquationForm {
     Power,
     /// AGB = exp(a + b · ln D)
     Log,
+    /// AGB = exp(a + b · ln(D² H)), H in m (a local allometry with height)
+    LogD2h,
+    /// AGB = exp(a + b · ln(ρ D² H)), ρ in g cm⁻³ (with wood density, as Chave et al. 2014)
+    LogRhoD2h,
 }
 
 /// A published species or group equation, AGB in kg from DBH in cm.
