@@ -62,9 +62,14 @@ pub fn tops(
 
 /// The canopy's highest cell within `radius` of where `t`'s top stands (its base moved by its
 /// lean over its height), to the cm: a tree beside taller crowns may have no apex of its own, but
-/// its top is still under the surface seen from above.
+/// its top is still under the surface seen from above. A lean without a direction puts the top
+/// anywhere that far from the base: the highest within the lean's reach and `radius` of it.
 fn ceiling(t: &TreeRow, chm: &Raster, origin: [f64; 3], radius: f64) -> Option<f64> {
     let reach = t.height_m.unwrap_or(0.0) * t.lean_deg.unwrap_or(0.0).to_radians().tan();
+    let (reach, radius) = match t.lean_azimuth_deg {
+        Some(_) => (reach, radius),
+        None => (0.0, radius + reach),
+    };
     let (sin, cos) = t.lean_azimuth_deg.unwrap_or(0.0).to_radians().sin_cos();
     let (x, y) = (t.x - origin[0] + reach * cos, t.y - origin[1] + reach * sin);
     let r = (radius / chm.cell as f64).ceil() as i64;
@@ -271,5 +276,24 @@ mod tests {
             !r.pass && r.reason.as_deref().unwrap().contains("apex"),
             "{r:?}"
         );
+    }
+
+    #[test]
+    fn a_lean_without_a_direction_bounds_the_top_all_round() {
+        // A 1 m grid, 10 m everywhere but 20 m at (13.5, 5.5); a stem at (10.5, 5.5) leaning
+        // 3 m over its 10 m height (16.7°).
+        let mut chm = Raster::nan(0.0, 0.0, 1.0, 20, 10);
+        chm.data.fill(10.0);
+        chm.set(13, 5, 20.0);
+        let mut t = tree(1, 10.5, 5.5, 10.0, vec![]);
+        t.lean_deg = Some(16.7);
+        // Leaning west: its top is over 10 m canopy; east: under the 20 m crown.
+        t.lean_azimuth_deg = Some(180.0);
+        assert_eq!(ceiling(&t, &chm, [0.0; 3], 0.5), Some(10.0));
+        t.lean_azimuth_deg = Some(0.0);
+        assert_eq!(ceiling(&t, &chm, [0.0; 3], 0.5), Some(20.0));
+        // Which way unknown: the bound holds whichever way it leans.
+        t.lean_azimuth_deg = None;
+        assert_eq!(ceiling(&t, &chm, [0.0; 3], 0.5), Some(20.0));
     }
 }

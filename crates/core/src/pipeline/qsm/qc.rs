@@ -245,4 +245,30 @@ mod tests {
         assert_eq!(qc.status, QsmStatus::Partial);
         assert!(qc.reason.unwrap().contains("20 % of the wood points"));
     }
+
+    #[test]
+    fn a_tree_seen_from_one_side_with_its_top_in_doubt_is_partial() {
+        let q = stem(10.0, |z| 0.15 - 0.01 * z);
+        let p = QsmParams::default();
+        let of = |arc_deg: f64, top_seen: bool| {
+            qc(
+                Some(&q),
+                q.dbh_cm.unwrap(),
+                10.0,
+                View { arc_deg, top_seen },
+                &p,
+            )
+        };
+        let one_sided = of(150.0, false);
+        assert_eq!(one_sided.status, QsmStatus::Partial);
+        assert!(
+            one_sided
+                .reason
+                .unwrap()
+                .contains("seen from one side (150°")
+        );
+        // Its top seen, or seen all round: the model stands.
+        assert_eq!(of(150.0, true).status, QsmStatus::Ok);
+        assert_eq!(of(300.0, false).status, QsmStatus::Ok);
+    }
 }
