@@ -49,6 +49,13 @@ impl Raster {
         self.data[j * self.nx + i]
     }
 
+    /// The cell (i + di, j + dj), when it lies in the grid.
+    pub(crate) fn offset(&self, i: usize, j: usize, di: i64, dj: i64) -> Option<(usize, usize)> {
+        let (a, b) = (i as i64 + di, j as i64 + dj);
+        (a >= 0 && b >= 0 && (a as usize) < self.nx && (b as usize) < self.ny)
+            .then_some((a as usize, b as usize))
+    }
+
     pub(crate) fn set(&mut self, i: usize, j: usize, v: f32) {
         self.data[j * self.nx + i] = v;
     }
@@ -102,9 +109,8 @@ impl Raster {
                     }
                     let (mut s, mut n) = (0.0, 0);
                     for (di, dj) in NEIGHBOURS8 {
-                        let (a, b) = (i as i64 + di, j as i64 + dj);
-                        if a >= 0 && b >= 0 && (a as usize) < self.nx && (b as usize) < self.ny {
-                            let v = self.get(a as usize, b as usize);
+                        if let Some((a, b)) = self.offset(i, j, di, dj) {
+                            let v = self.get(a, b);
                             if v.is_finite() {
                                 s += v;
                                 n += 1;

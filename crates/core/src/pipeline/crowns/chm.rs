@@ -6,12 +6,9 @@ use crate::geometry::raster::{NEIGHBOURS8 as RING, Raster};
 
 /// The values of the 8 neighbours of (i, j) that hold data.
 fn neighbours(r: &Raster, i: usize, j: usize) -> impl Iterator<Item = f32> + '_ {
-    RING.iter().filter_map(move |(a, b)| {
-        let (u, t) = (i as i64 + a, j as i64 + b);
-        let inside = u >= 0 && t >= 0 && (u as usize) < r.nx && (t as usize) < r.ny;
-        inside
-            .then(|| r.get(u as usize, t as usize))
-            .filter(|v| v.is_finite())
+    RING.iter().filter_map(move |&(a, b)| {
+        let (u, t) = r.offset(i, j, a, b)?;
+        Some(r.get(u, t)).filter(|v| v.is_finite())
     })
 }
 
@@ -111,11 +108,10 @@ pub fn smoothed(r: &Raster, passes: usize) -> Raster {
                 }
                 let (mut sum, mut w) = (4.0 * v, 4.0);
                 for (a, b) in RING {
-                    let (u, t) = (i as i64 + a, j as i64 + b);
-                    if u < 0 || t < 0 || u as usize >= src.nx || t as usize >= src.ny {
+                    let Some((u, t)) = src.offset(i, j, a, b) else {
                         continue;
-                    }
-                    let o = src.get(u as usize, t as usize);
+                    };
+                    let o = src.get(u, t);
                     if o.is_finite() {
                         let k = if a == 0 || b == 0 { 2.0 } else { 1.0 };
                         sum += k * o;

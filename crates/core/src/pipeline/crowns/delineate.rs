@@ -17,13 +17,6 @@ pub struct Top {
     pub h: f32,
 }
 
-/// Whether (i, j) + (a, b) is inside `r`, and that cell.
-fn at(r: &Raster, i: usize, j: usize, a: isize, b: isize) -> Option<(usize, usize)> {
-    let (u, t) = (i as isize + a, j as isize + b);
-    (u >= 0 && t >= 0 && (u as usize) < r.nx && (t as usize) < r.ny)
-        .then_some((u as usize, t as usize))
-}
-
 /// Whether cell (u, t) of height `o` beats (i, j) of height `v` as a top: higher, or as high
 /// and first in row order (a plateau keeps one top).
 fn beats(o: f32, v: f32, (u, t): (usize, usize), (i, j): (usize, usize)) -> bool {
@@ -51,13 +44,13 @@ pub fn tops(chm: &Raster, p: &CrownsParams) -> Vec<Top> {
 
 /// Whether no cell within `n` cells of (i, j) beats it.
 fn peak(chm: &Raster, i: usize, j: usize, v: f32, n: f32) -> bool {
-    let k = n.floor() as isize;
+    let k = n.floor() as i64;
     for b in -k..=k {
         for a in -k..=k {
             if (a, b) == (0, 0) || ((a * a + b * b) as f32).sqrt() > n {
                 continue;
             }
-            if let Some(c) = at(chm, i, j, a, b)
+            if let Some(c) = chm.offset(i, j, a, b)
                 && beats(chm.get(c.0, c.1), v, c, (i, j))
             {
                 return false;
@@ -125,7 +118,7 @@ pub fn watershed(chm: &Raster, tops: &[Top], p: &CrownsParams) -> Vec<u32> {
         let top = tops[crown as usize - 1];
         for b in -1..=1 {
             for a in -1..=1 {
-                let Some(c) = at(chm, w.cell.0, w.cell.1, a, b) else {
+                let Some(c) = chm.offset(w.cell.0, w.cell.1, a, b) else {
                     continue;
                 };
                 let k = c.1 * chm.nx + c.0;
@@ -181,7 +174,7 @@ pub fn dalponte(chm: &Raster, tops: &[Top], p: &CrownsParams) -> Vec<u32> {
             let mut next = Vec::new();
             for &(i, j) in &front[k] {
                 for (a, b) in [(-1, 0), (1, 0), (0, -1), (0, 1)] {
-                    let Some(c) = at(chm, i, j, a, b) else {
+                    let Some(c) = chm.offset(i, j, a, b) else {
                         continue;
                     };
                     let n = c.1 * chm.nx + c.0;
