@@ -11,7 +11,7 @@
 
 #[cfg(feature = "testkit")]
 pub use tlscarbon_core::synth;
-pub use tlscarbon_core::{app, change, cloud, crs, geometry, io, params, pipeline, plot};
+pub use tlscarbon_core::{app, area, change, cloud, crs, geometry, io, params, pipeline, plot};
 
 pub mod api;
 #[cfg(feature = "testkit")]

@@ -135,6 +135,21 @@ enum Cmd {
         #[arg(long)]
         form: Option<String>,
     },
+    /// An area's carbon: its airborne or UAV tiles run tile by tile (ground, crowns, grid
+    /// metrics), an area-based model calibrated on its plots (TLS `process` runs or field
+    /// plots), every cell predicted, and the total with its Monte Carlo interval: area.json,
+    /// cells.csv, carbon.tif, carbon_se.tif, crowns, report.html (docs/outputs.md).
+    Area {
+        /// The area request (JSON: name, crs, boundary, plots, params, area).
+        #[arg(long, value_name = "FILE")]
+        request: PathBuf,
+        /// Airborne or UAV tiles (LAS/LAZ in the area's CRS).
+        #[arg(required = true)]
+        tiles: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
     /// Write the bundled wood density table (species, genus and family means with their record
     /// counts) from GWDD record-level rows: how crates/core/data/gwdd_taxa.csv is made from
     /// ../shared/data/biomass/wdData.csv.
@@ -543,6 +558,11 @@ fn run(cmd: Cmd, bar: bool) -> Result<()> {
         } => carbon(&trees, plot, &out, seed, draws, wood_density),
         Cmd::WoodDensityTable { records, out } => wood_density_table(&records, &out),
         Cmd::Allometry { runs, out, form } => allometry(&runs, &out, form.as_deref()),
+        Cmd::Area {
+            request,
+            tiles,
+            out,
+        } => area(&request, &tiles, &out),
         #[cfg(feature = "testkit")]
         Cmd::Bench { what } => bench(what),
     }
@@ -1218,6 +1238,47 @@ fn allometry(runs: &[PathBuf], out: &Path, form: Option<&str>) -> Result<()> {
         100.0 * f.loo_coverage,
         out.display()
     );
+    Ok(())
+}
+
+fn area(request: &Path, tiles: &[PathBuf], out: &Path) -> Result<()> {
+    let bytes = std::fs::read(request).with_context(|| format!("reading {}", request.display()))?;
+    let req = tlscarbon::area::request::AreaRequest::from_json(&bytes)?;
+    let base = request.parent().unwrap_or(Path::new("."));
+    let cancel = AtomicBool::new(false);
+    let hooks = Hooks {
+        progress: &|_, _| {},
+        cancel: &cancel,
+    };
+    let run = app::area::run(&req, base, tiles, &mut Runner::new(&hooks), u64::MAX)?;
+    io::area::write_dir(
+        out,
+        &req,
+        &run.result,
+        &run.cells,
+        &run.crown_agb,
+        &run.lidar,
+    )?;
+    let r = &run.result;
+    let c = &r.carbon_mg;
+    println!(
+        "{}: {:.1} Mg C (95 % {:.1}-{:.1}), {:.1} Mg C/ha over {:.2} ha measured of {:.2}; model {} on {} plots, LOO RMSE {:.1} %; status {} -> {}",
+        req.name,
+        c.mean,
+        c.p2_5,
+        c.p97_5,
+        r.carbon_mg_ha.mean,
+        r.measured_ha,
+        r.area_ha,
+        r.model.form.name(),
+        r.model.n,
+        r.model.loo_rmse_pct,
+        r.status,
+        out.display()
+    );
+    for f in &r.flags {
+        eprintln!("flag: {f}");
+    }
     Ok(())
 }
 

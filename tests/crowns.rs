@@ -147,6 +147,25 @@ fn mixed_conifer_crowns_agree_with_its_published_segmentation() {
     let labels = labelled_apices(&path);
     let meta = common::meta(r#"{"name":"mc","crs":"EPSG:26912","sensor":"ALS"}"#);
     let out = common::process(&[path], &meta);
+    // Its grid metrics on 20 m cells of EPSG:26912: a conifer stand's, whole cells on its
+    // multiples of 20 m.
+    let cells = &out.grid.cells;
+    let tall = cells.iter().filter(|c| c.metrics.p95_m > 10.0).count();
+    eprintln!(
+        "MixedConifer: {} grid cells, {tall} with p95 over 10 m; first {:?}",
+        cells.len(),
+        cells.first()
+    );
+    assert!(
+        cells.len() >= 20 && tall * 2 >= cells.len(),
+        "{} cells",
+        cells.len()
+    );
+    assert!(
+        cells
+            .iter()
+            .all(|c| ((c.x - 10.0) / 20.0).fract() == 0.0 && c.metrics.cover <= 1.0)
+    );
     let found = out.crowns;
     // Apex against the label's highest point: within 2 m in plan and in elevation.
     let m = one_to_one(labels.len(), found.len(), |k, c| {
@@ -220,6 +239,41 @@ fn megaplot_crowns_are_the_same_whole_and_in_tiles() {
         }
     }
     eprintln!("Megaplot: {differ} crowns differ in area between whole and tiled");
+    // The same grid cells. As with the crowns, a tile cleans the points near its side among
+    // its own buffer's, so a cell there may keep a return more or fewer: within 1 % of its
+    // returns, 5 cm of its heights and 0.5 % of cover.
+    let (g, h) = (&whole.grid.cells, &tiled.grid.cells);
+    assert!(
+        g.len() > 50 && g.len() == h.len(),
+        "{} cells whole, {} tiled",
+        g.len(),
+        h.len()
+    );
+    let (mut worst, mut cells_differ) = (0.0f64, 0);
+    for (c, d) in g.iter().zip(h) {
+        assert!(c.x == d.x && c.y == d.y, "{c:?}\n{d:?}");
+        let (m, n) = (&c.metrics, &d.metrics);
+        cells_differ += usize::from(m != n);
+        worst = worst
+            .max((m.mean_m - n.mean_m).abs())
+            .max((m.p95_m - n.p95_m).abs());
+        assert!(
+            m.returns.abs_diff(n.returns) * 100 <= m.returns
+                && (m.mean_m - n.mean_m).abs() < 0.05
+                && (m.p95_m - n.p95_m).abs() < 0.05
+                && (m.cover - n.cover).abs() < 5e-3,
+            "{c:?}\n{d:?}"
+        );
+    }
+    assert!(
+        cells_differ * 10 <= g.len(),
+        "{cells_differ} of {} cells differ",
+        g.len()
+    );
+    eprintln!(
+        "Megaplot: {} grid cells whole and tiled, {cells_differ} differ, largest height difference {worst:.4} m",
+        g.len()
+    );
     assert!(
         differ * 100 <= a.len(),
         "{differ} of {} crowns differ",

@@ -556,6 +556,7 @@ mod tests {
                 trees_inside: 2,
                 trees_failed: 0,
                 crowns: 0,
+                geometry: None,
                 area_ha: Some(0.04),
                 area_source: "geometry".into(),
                 basal_area_m2_ha: Some(30.5),

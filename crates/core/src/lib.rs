@@ -12,6 +12,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod app;
+pub mod area;
 pub mod change;
 pub mod cloud;
 pub mod crs;

@@ -4,6 +4,7 @@
 //! surface change between two epochs.
 
 pub mod allometry;
+pub mod area;
 pub mod m3c2;
 
 use std::path::PathBuf;

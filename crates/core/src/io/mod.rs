@@ -1,4 +1,5 @@
 //! Point-cloud and table formats. Everything that touches files lives here, not in `pipeline`.
+pub mod area;
 pub mod ascii;
 pub mod campaign;
 pub mod change_report;

@@ -55,6 +55,9 @@ fn write_tables(dir: &Path, out: &Output) -> Result<()> {
     if let Some(r) = &out.summary.registration {
         std::fs::write(dir.join("registration.json"), serde_json::to_vec_pretty(r)?)?;
     }
+    if !out.grid.cells.is_empty() {
+        std::fs::write(dir.join("grid.csv"), tables::grid_csv(&out.grid.cells)?)?;
+    }
     if !out.crowns.is_empty() {
         std::fs::write(dir.join("crowns.csv"), tables::crowns_csv(&out.crowns)?)?;
         let g = crowns_geojson(&out.crowns, &out.summary.crs)?;

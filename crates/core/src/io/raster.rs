@@ -51,7 +51,11 @@ pub(crate) fn write_geotiff(
 ) -> Result<()> {
     let pixels = pixels(r, z_shift);
     let data_offset = 8u32;
-    let entries = tags(r, origin, epsg, data_offset, pixels.len() as u32);
+    let strip = Layout::Strip {
+        offset: data_offset,
+        bytes: pixels.len() as u32,
+    };
+    let entries = tags(r, origin, epsg, &strip);
     let ifd_offset = data_offset + pixels.len() as u32 + (pixels.len() as u32 & 1);
     let (ifd, extra) = directory(&entries, ifd_offset);
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
@@ -118,8 +122,7 @@ fn tags(
     r: &Raster,
     origin: [f64; 3],
     epsg: Option<u16>,
-    data_offset: u32,
-    strip: u32,
+    layout: &Layout,
 ) -> Vec<(u16, u16, u32, V)> {
     let (nx, ny) = (r.nx as u32, r.ny as u32);
     let top = origin[1] + r.y0 as f64 + r.ny as f64 * r.cell as f64;
@@ -135,10 +138,7 @@ fn tags(
         (258, 3, 1, V::Inline(32)),
         (259, 3, 1, V::Inline(1)),
         (262, 3, 1, V::Inline(1)),
-        (273, 4, 1, V::Inline(data_offset)),
         (277, 3, 1, V::Inline(1)),
-        (278, 4, 1, V::Inline(ny)),
-        (279, 4, 1, V::Inline(strip)),
         (284, 3, 1, V::Inline(1)),
         (339, 3, 1, V::Inline(3)),
         (33550, 12, 3, V::Data(doubles(&[cell, cell, 0.0]))),
@@ -151,8 +151,89 @@ fn tags(
         (34735, 3, keys.len() as u32, V::Data(shorts(&keys))),
         (42113, 2, nodata.len() as u32, V::Data(nodata)),
     ];
+    let longs = |v: &[u32]| match v {
+        [one] => V::Inline(*one),
+        _ => V::Data(v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+    };
+    match layout {
+        Layout::Strip { offset, bytes } => entries.extend([
+            (273, 4, 1, V::Inline(*offset)),
+            (278, 4, 1, V::Inline(ny)),
+            (279, 4, 1, V::Inline(*bytes)),
+        ]),
+        Layout::Tiles { offsets, bytes } => entries.extend([
+            (322, 3, 1, V::Inline(TILE as u32)),
+            (323, 3, 1, V::Inline(TILE as u32)),
+            (324, 4, offsets.len() as u32, longs(offsets)),
+            (325, 4, bytes.len() as u32, longs(bytes)),
+        ]),
+    }
     entries.sort_by_key(|e| e.0);
     entries
+}
+
+/// Where the pixels are: one strip, or square tiles of [`TILE`] pixels.
+enum Layout {
+    Strip { offset: u32, bytes: u32 },
+    Tiles { offsets: Vec<u32>, bytes: Vec<u32> },
+}
+
+/// The side of a tile of a tiled GeoTIFF (pixels; a multiple of 16, as TIFF asks).
+const TILE: usize = 256;
+
+/// Writes `r` as a tiled, cloud-optimised single-band float32 GeoTIFF: the image directory
+/// first, then 256 × 256 tiles row by row from the north-west (the edge tiles padded with
+/// nodata), so a reader fetches the directory and only the tiles it needs with range
+/// requests. No overviews: an area map of a few thousand cells is read whole at once; at
+/// more than 512 pixels a side GDAL's validator asks for them.
+pub(crate) fn write_cog(
+    path: &Path,
+    r: &Raster,
+    origin: [f64; 3],
+    epsg: Option<u16>,
+) -> Result<()> {
+    let (tx, ty) = (r.nx.div_ceil(TILE), r.ny.div_ceil(TILE));
+    let tile_bytes = (TILE * TILE * 4) as u32;
+    let count = tx * ty;
+    let placeholder = Layout::Tiles {
+        offsets: vec![0; count],
+        bytes: vec![tile_bytes; count],
+    };
+    let (ifd, extra) = directory(&tags(r, origin, epsg, &placeholder), 8);
+    let start = 8 + ifd.len() as u32 + extra.len() as u32;
+    let offsets = (0..count as u32).map(|k| start + k * tile_bytes).collect();
+    let layout = Layout::Tiles {
+        offsets,
+        bytes: vec![tile_bytes; count],
+    };
+    let (ifd, extra) = directory(&tags(r, origin, epsg, &layout), 8);
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    w.write_all(b"II")?;
+    w.write_all(&42u16.to_le_bytes())?;
+    w.write_all(&8u32.to_le_bytes())?;
+    w.write_all(&ifd)?;
+    w.write_all(&extra)?;
+    for t in 0..ty {
+        for s in 0..tx {
+            for row in 0..TILE {
+                // North row first: the raster's rows run south to north.
+                let j = (t * TILE + row) as i64;
+                let j = r.ny as i64 - 1 - j;
+                for col in 0..TILE {
+                    let i = s * TILE + col;
+                    let v = if j >= 0 && i < r.nx {
+                        r.get(i, j as usize)
+                    } else {
+                        f32::NAN
+                    };
+                    let v = if v.is_finite() { v } else { -9999.0 };
+                    w.write_all(&v.to_le_bytes())?;
+                }
+            }
+        }
+    }
+    w.flush()?;
+    Ok(())
 }
 
 /// The image file directory at `ifd_offset`, and the out-of-line values that follow it

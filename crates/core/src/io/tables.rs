@@ -6,6 +6,7 @@ use sha2::{Digest, Sha256};
 
 use crate::error::{Error, Result};
 use crate::pipeline::biomass::{TaxonMean, TreeCarbon, WoodDensity};
+use crate::pipeline::grid::{Cell, Metrics};
 use crate::pipeline::inventory::Obs;
 use crate::pipeline::{CurveRow, TreeRow};
 
@@ -135,6 +136,47 @@ pub fn trees_csv(trees: &[TreeRow]) -> Result<Vec<u8>> {
         w.write_record(tree_record(t))?;
     }
     w.into_inner().map_err(|e| Error::Io(e.into_error()))
+}
+
+/// The metric columns of a cell, beside [`METRICS`].
+pub(crate) fn metric_fields(m: &Metrics) -> [String; 12] {
+    let f = |v: f64, d: usize| format!("{v:.d$}");
+    [
+        m.returns.to_string(),
+        f(m.mean_m, 2),
+        f(m.max_m, 2),
+        f(m.sd_m, 2),
+        f(m.p25_m, 2),
+        f(m.p50_m, 2),
+        f(m.p75_m, 2),
+        f(m.p90_m, 2),
+        f(m.p95_m, 2),
+        f(m.cover, 3),
+        f(m.vci, 3),
+        f(m.coverage, 3),
+    ]
+}
+
+/// The grid metrics' column names.
+pub(crate) const METRICS: [&str; 12] = [
+    "returns", "mean_m", "max_m", "sd_m", "p25_m", "p50_m", "p75_m", "p90_m", "p95_m", "cover",
+    "vci", "coverage",
+];
+
+pub(crate) fn csv_bytes(w: csv::Writer<Vec<u8>>) -> Result<Vec<u8>> {
+    Ok(w.into_inner()
+        .map_err(|e| std::io::Error::other(e.to_string()))?)
+}
+
+/// grid.csv of a `process` run: one row per cell, its centre (`x_m`, `y_m`) and metrics.
+pub fn grid_csv(cells: &[Cell]) -> Result<Vec<u8>> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["x_m", "y_m"].into_iter().chain(METRICS))?;
+    for c in cells {
+        let head = [format!("{:.2}", c.x), format!("{:.2}", c.y)];
+        w.write_record(head.into_iter().chain(metric_fields(&c.metrics)))?;
+    }
+    csv_bytes(w)
 }
 
 /// crowns.csv: one row per crown, its outline as WKT in the plot's CRS (GIS tools read it).

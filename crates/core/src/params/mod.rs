@@ -63,6 +63,8 @@ pub struct Params {
     pub fusion: FusionParams,
     /// Tree tops and crowns of a canopy seen from above (UAV and airborne plots).
     pub crowns: crate::pipeline::crowns::CrownsParams,
+    /// Area-based lidar metrics on a grid and over given footprints (UAV and airborne plots).
+    pub grid: crate::pipeline::grid::GridParams,
 }
 
 /// What a plot of one segmented tree changes: it is one tree by definition (no fork split,
@@ -124,6 +126,7 @@ impl Params {
         self.stable.validate(&mut c);
         self.fusion.validate(&mut c);
         self.crowns.validate(&mut c);
+        self.grid.validate(&mut c);
         c.finish("params")
     }
 }

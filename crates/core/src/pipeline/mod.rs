@@ -8,6 +8,7 @@ pub mod crowns;
 pub mod dbh;
 pub mod flag;
 pub mod fusion;
+pub mod grid;
 pub mod ground;
 pub mod height;
 pub mod height_model;
@@ -51,12 +52,13 @@ use tree_models::{QsmStage, SegmentStage};
 
 /// The chain, in the order stages run. Progress: a stage starts at the sum of the shares of
 /// those before it.
-pub const CHAIN: [Spec; 12] = [
+pub const CHAIN: [Spec; 13] = [
     stage::READ,
     register::RegisterStage::SPEC,
     clean::CleanStage::SPEC,
     ground::GroundStage::SPEC,
     crowns::CrownsStage::SPEC,
+    grid::GridStage::SPEC,
     stems::StemsStage::SPEC,
     dbh::DbhStage::SPEC,
     tree_models::SegmentStage::SPEC,
@@ -309,6 +311,7 @@ pub(crate) fn finish(
         trees_inside,
         trees_failed: part.crashed,
         crowns: part.crowns.len(),
+        geometry: plan.plot.geometry.clone(),
         area_ha,
         area_source,
         basal_area_m2_ha,
@@ -379,6 +382,7 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         stable,
         crowns,
         crown_points,
+        grid,
         ..
     } = part;
     Output {
@@ -398,6 +402,7 @@ fn assemble(part: tiles::Part, summary: PlotSummary, boundary: Vec<[f64; 2]>) ->
         stable,
         crowns,
         crown_points,
+        grid,
     }
 }
 
@@ -430,6 +435,12 @@ pub(crate) fn analyse(
             .0
     } else {
         crowns::Crowns::default()
+    };
+    let grid = if p.grid.runs(plan.plot.sensor) {
+        let input = (&cloud, &g.hag[..]);
+        run.run::<grid::GridStage>(input, &p.grid, cloud.len())?.0
+    } else {
+        grid::Grid::default()
     };
     let input = (&cloud, &g.hag[..], &index, &strict);
     let (cands, sm) = run.run::<StemsStage>(input, (&p.stems, survey), cloud.len())?;
@@ -487,6 +498,7 @@ pub(crate) fn analyse(
         fusion: None,
         crowns: crowns.crowns,
         crown_points: crowns.points,
+        grid,
         qc,
         hull,
         band_points,

@@ -142,6 +142,9 @@ pub struct PlotSummary {
     /// Crowns delineated from above (crowns.csv; 0 when the crown stage did not run).
     #[serde(default)]
     pub crowns: usize,
+    /// The plot's outline in its CRS, as its metadata gave it (`null`: none given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<crate::plot::Geometry>,
     /// Plot area the per-hectare values use (ha); none without a geometry or hull.
     pub area_ha: Option<f64>,
     /// `geometry`, `cloud_hull` or `none`.
@@ -332,6 +335,8 @@ pub struct Output {
     pub crowns: Vec<crate::pipeline::crowns::Crown>,
     /// The points labelled by crown, when `crowns.export_points` asks.
     pub crown_points: Option<crate::pipeline::crowns::CrownPoints>,
+    /// The grid metrics (`grid`; empty when the stage did not run).
+    pub grid: crate::pipeline::grid::Grid,
 }
 
 /// One tree's points for export.

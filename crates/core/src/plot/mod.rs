@@ -204,7 +204,7 @@ impl Geometry {
     }
 }
 
-fn shoelace(p: &[[f64; 2]]) -> f64 {
+pub(crate) fn shoelace(p: &[[f64; 2]]) -> f64 {
     let n = p.len();
     (0..n)
         .map(|i| {
@@ -215,7 +215,7 @@ fn shoelace(p: &[[f64; 2]]) -> f64 {
         / 2.0
 }
 
-fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
+pub(crate) fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
     let mut inside = false;
     let n = p.len();
     for i in 0..n {

@@ -43,6 +43,17 @@ pub enum CrownsWhen {
     Never,
 }
 
+impl CrownsWhen {
+    /// Whether a stage so set runs on a plot of `sensor`.
+    pub fn runs(self, sensor: crate::plot::Sensor) -> bool {
+        match self {
+            CrownsWhen::Auto => sensor.aerial(),
+            CrownsWhen::Always => true,
+            CrownsWhen::Never => false,
+        }
+    }
+}
+
 /// How crowns are grown from their tops.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -169,11 +180,7 @@ impl CrownsParams {
 
     /// Whether the stage runs on a plot of `sensor`.
     pub fn runs(&self, sensor: crate::plot::Sensor) -> bool {
-        match self.when {
-            CrownsWhen::Auto => sensor.aerial(),
-            CrownsWhen::Always => true,
-            CrownsWhen::Never => false,
-        }
+        self.when.runs(sensor)
     }
 
     /// The top-finding window's diameter at height `h` (m).
@@ -283,7 +290,7 @@ impl Stage for CrownsStage {
     const SPEC: Spec = Spec {
         name: "crowns",
         scope: Scope::Tile,
-        share: 0.03,
+        share: 0.02,
         output: "tree tops and crowns from the canopy seen from above, per-crown metrics",
         merge: Merge::ByStem,
     };

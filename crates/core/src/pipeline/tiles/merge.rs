@@ -10,6 +10,7 @@ use super::{Tile, TileParams};
 use crate::cloud::Cloud;
 use crate::geometry::raster::Raster;
 use crate::pipeline::crowns::{Crown, CrownPoints};
+use crate::pipeline::grid::Grid;
 use crate::pipeline::ground::DtmQc;
 use crate::pipeline::output::{Classified, CrossSection, CurveRow, TreePoints, TreeQsm, TreeRow};
 
@@ -38,6 +39,9 @@ pub struct Part {
     /// The points labelled by crown (`crowns.export_points`).
     #[serde(default)]
     pub(crate) crown_points: Option<CrownPoints>,
+    /// The grid metrics (cells and footprints kept by the core holding their centre).
+    #[serde(default)]
+    pub(crate) grid: Grid,
     pub(crate) qc: DtmQc,
     /// Vertices of the ground points' convex hull (local m).
     pub(crate) hull: Vec<(f64, f64)>,
@@ -106,9 +110,30 @@ pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part
     fill(&mut out.dsm, &parts, |p| &p.dsm);
     fill(&mut out.chm, &parts, |p| &p.chm);
     (out.crowns, out.crown_points) = crowns(&parts, origin);
+    out.grid = grid(&parts, origin);
     for (k, (tile, part)) in parts.into_iter().enumerate() {
         take(&mut out, part, &tile, &ids[k], &owned[k]);
     }
+    out
+}
+
+/// The grid cells and footprints of the parts, each kept by the tile whose core holds its
+/// centre (a cell's centre is in one core only: every cell once).
+fn grid(parts: &[(Tile, Part)], origin: [f64; 3]) -> Grid {
+    let held =
+        |tile: &Tile, x: f64, y: f64| tile.holds((x - origin[0]) as f32, (y - origin[1]) as f32);
+    let mut out = Grid::default();
+    for (tile, part) in parts {
+        let cells = part.grid.cells.iter().filter(|c| held(tile, c.x, c.y));
+        out.cells.extend(cells.cloned());
+        let feet = part.grid.footprints.iter();
+        out.footprints.extend(
+            feet.filter(|f| held(tile, f.center[0], f.center[1]))
+                .cloned(),
+        );
+    }
+    out.cells
+        .sort_by(|a, b| a.y.total_cmp(&b.y).then(a.x.total_cmp(&b.x)));
     out
 }
 
@@ -229,6 +254,7 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         fusion: None,
         crowns: Vec::new(),
         crown_points: None,
+        grid: Grid::default(),
         qc: DtmQc::default(),
         hull: Vec::new(),
         band_points: 0,
