@@ -10,6 +10,10 @@ use tlscarbon::cloud::Cloud;
 use tlscarbon::pipeline::crowns::Crown;
 use tlscarbon::synth::landscape::{LandTree, Landscape, LandscapeSpec, airborne, landscape};
 
+/// The point-based growing's F-score bars (trees over 15 m), set from what it measured.
+const LI_UAV: f64 = 0.8;
+const LI_ALS: f64 = 0.75;
+
 fn land() -> Landscape {
     landscape(&LandscapeSpec::default())
 }
@@ -138,6 +142,18 @@ fn labelled_apices(path: &std::path::Path) -> Vec<[f64; 3]> {
         }
     }
     top.into_values().collect()
+}
+
+/// Li et al. (2012)'s point-based growing on the same flights, as a user picks it.
+#[test]
+fn point_based_growing_finds_the_crowns_too() {
+    let land = land();
+    let li = r#"{"crowns":{"method":"li2012"}}"#;
+    let uav = airborne(&land, 100.0, 0.03, 7);
+    let f = score(&land, &crowns(&uav, "ULS", li), "li2012, UAV 100 pulses/m²");
+    let als = airborne(&land, 8.0, 0.1, 8);
+    let g = score(&land, &crowns(&als, "ALS", li), "li2012, ALS 8 pulses/m²");
+    assert!(f >= LI_UAV && g >= LI_ALS, "F {f:.3} (UAV), {g:.3} (ALS)");
 }
 
 #[test]

@@ -10,6 +10,9 @@
 //! 3. **crowns** ([`delineate`]): grown from the tops over the CHM by a marker-controlled
 //!    watershed (priority flood, highest cell first) or by Dalponte & Coomes (2016)'s region
 //!    growing (a cell joins a crown while it is high enough against the crown's top and mean);
+//!    or, without tops, by Li et al. (2012)'s point-based growing ([`li2012`]: trees taken one
+//!    at a time from the highest point down, each point joining the nearer of the tree and
+//!    the rest by a spacing rule);
 //! 4. **per crown** ([`describe`]): apex (the crown's highest return), height, area,
 //!    equivalent diameter, height percentiles of its returns, crown volume, gap fraction, and
 //!    the outline (convex hull of its cells) for GeoJSON.
@@ -28,6 +31,7 @@ use crate::pipeline::survey::Survey;
 pub mod chm;
 pub mod delineate;
 pub mod describe;
+pub mod li2012;
 
 /// When the crown stage runs.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
@@ -64,6 +68,8 @@ pub enum CrownMethod {
     Watershed,
     /// Dalponte & Coomes (2016) region growing.
     Dalponte,
+    /// Li et al. (2012)'s point-based region growing, highest point first (no CHM tops).
+    Li2012,
 }
 
 /// Crown detection and delineation (`params.crowns`).
@@ -118,6 +124,18 @@ pub struct CrownsParams {
     /// Returns below this height above ground are gaps (m; default 2): a crown's gap fraction
     /// is their share of its returns; its percentiles and volume read the others.
     pub gap_height_m: f64,
+    /// `li2012`: the spacing threshold dt above `li_zu_m` (m; default 1.5, lidR's).
+    pub li_dt1_m: f64,
+    /// `li2012`: the spacing threshold dt below `li_zu_m` (m; default 2).
+    pub li_dt2_m: f64,
+    /// `li2012`: the height that switches dt (m; default 15).
+    pub li_zu_m: f64,
+    /// `li2012`: a point is a local maximum when none is higher within this radius (m;
+    /// default 2).
+    pub li_radius_m: f64,
+    /// `li2012`: a tree takes points within this plan distance of its seed (m; default 10:
+    /// the widest crown, and what bounds the work per tree).
+    pub li_reach_m: f64,
     /// The points labelled by crown (crowns.laz, extra byte `treeID`; default false).
     pub export_points: bool,
 }
@@ -142,6 +160,11 @@ impl Default for CrownsParams {
             min_depth_m: 0.5,
             mean_share: 0.55,
             gap_height_m: 2.0,
+            li_dt1_m: 1.5,
+            li_dt2_m: 2.0,
+            li_zu_m: 15.0,
+            li_radius_m: 2.0,
+            li_reach_m: 10.0,
             export_points: false,
         }
     }
@@ -176,6 +199,11 @@ impl CrownsParams {
         c.range("crowns.min_depth_m", self.min_depth_m, 0.0, 50.0);
         c.range("crowns.mean_share", self.mean_share, 0.0, 1.0);
         c.range("crowns.gap_height_m", self.gap_height_m, 0.0, 50.0);
+        c.range("crowns.li_dt1_m", self.li_dt1_m, 0.1, 20.0);
+        c.range("crowns.li_dt2_m", self.li_dt2_m, 0.1, 20.0);
+        c.range("crowns.li_zu_m", self.li_zu_m, 0.0, 150.0);
+        c.range("crowns.li_radius_m", self.li_radius_m, 0.1, 20.0);
+        c.range("crowns.li_reach_m", self.li_reach_m, 1.0, 50.0);
     }
 
     /// Whether the stage runs on a plot of `sensor`.
@@ -326,14 +354,15 @@ pub fn run(
     let (raw, pits) = chm::pit_free(cloud, hag, cell, [lo[0], lo[1]], [hi[0], hi[1]], p);
     let smooth = chm::smoothed(&raw, p.smooth_passes);
     let tops = delineate::tops(&smooth, p);
-    let labels = match p.method {
-        CrownMethod::Watershed => delineate::watershed(&smooth, &tops, p),
-        CrownMethod::Dalponte => delineate::dalponte(&smooth, &tops, p),
+    let (labels, trees) = match p.method {
+        CrownMethod::Watershed => (delineate::watershed(&smooth, &tops, p), tops.len()),
+        CrownMethod::Dalponte => (delineate::dalponte(&smooth, &tops, p), tops.len()),
+        CrownMethod::Li2012 => li2012::segment(cloud, hag, &raw, p),
     };
-    let (crowns, point_crown) = describe::crowns(cloud, hag, &raw, &labels, tops.len(), p);
+    let (crowns, point_crown) = describe::crowns(cloud, hag, &raw, &labels, trees, p);
     let metrics = CrownsMetrics {
         cell_m: cell as f64,
-        tops: tops.len(),
+        tops: trees,
         crowns: crowns.len(),
         pits,
     };
