@@ -1115,22 +1115,8 @@ pub fn tiles(points: usize, tile_m: f64, workers: &[usize], qsm: bool, dir: &Pat
     let mut last = None;
     for &w in workers {
         let run = dir.join(format!("w{w}"));
-        let max = (std::fs::metadata(&scan)?.len() >> 20) + 64;
-        let srv = spawn_server(
-            &run,
-            &[
-                "--no-workers",
-                "--rate-limit",
-                "0",
-                "--max-upload-mb",
-                &max.to_string(),
-            ],
-        )?;
-        let threads = (cores / w.max(1)).max(1).to_string();
-        let mut procs = Vec::new();
-        for _ in 0..w {
-            procs.push(spawn_worker(&run.join("data"), &threads)?);
-        }
+        let largest = std::fs::metadata(&scan)?.len();
+        let (srv, procs, threads) = api_and_workers(&run, largest, w, cores)?;
         let plot = http(
             &srv.addr,
             "POST",
@@ -1165,6 +1151,33 @@ pub fn tiles(points: usize, tile_m: f64, workers: &[usize], qsm: bool, dir: &Pat
         compare_untiled(&scan, n, &params, &trees, stock)?;
     }
     Ok(())
+}
+
+/// An API node without workers in `run` taking uploads of `largest` bytes, and `w` worker
+/// processes sharing `cores`; their threads each.
+fn api_and_workers(
+    run: &Path,
+    largest: u64,
+    w: usize,
+    cores: usize,
+) -> Result<(Spawned, Vec<std::process::Child>, String)> {
+    let max = (largest >> 20) + 64;
+    let srv = spawn_server(
+        run,
+        &[
+            "--no-workers",
+            "--rate-limit",
+            "0",
+            "--max-upload-mb",
+            &max.to_string(),
+        ],
+    )?;
+    let threads = (cores / w.max(1)).max(1).to_string();
+    let mut procs = Vec::new();
+    for _ in 0..w {
+        procs.push(spawn_worker(&run.join("data"), &threads)?);
+    }
+    Ok((srv, procs, threads))
 }
 
 /// Plots larger than this are not run untiled (their whole cloud would not fit a worker).
@@ -1233,7 +1246,11 @@ async fn run_job(srv: &Spawned, plot: &str) -> Result<(f64, serde_json::Value)> 
         .bearer_auth(&srv.token)
         .reply()
         .await?;
-    let id = job["id"].as_str().unwrap_or("").to_string();
+    wait_job(srv, job["id"].as_str().unwrap_or("")).await
+}
+
+/// Waits for job `id`: seconds, and the job as it ended.
+async fn wait_job(srv: &Spawned, id: &str) -> Result<(f64, serde_json::Value)> {
     let started = Instant::now();
     loop {
         let j = http_get(srv, &format!("/v1/jobs/{id}")).await?;
@@ -1347,5 +1364,192 @@ fn compare_untiled(
         xy * 1e3,
         dbh * 10.0
     );
+    Ok(())
+}
+
+/// Where `bench area` puts its landscape (EPSG:32633, multiples of the 20 m cell).
+const AREA_ORIGIN: [f64; 2] = [500_000.0, 4_100_000.0];
+
+/// One block of `bench area`'s landscape: its tile file, its true AGB (kg) and its
+/// calibration plots (field plots: outline and carbon measured with an 8 % error).
+struct Block {
+    path: std::path::PathBuf,
+    points: usize,
+    agb_kg: f64,
+    plots: Vec<serde_json::Value>,
+}
+
+/// Block `b` of side `side_m` at column `i`, row `j`: a generated landscape flown at
+/// `density`, written as one LAS tile; `plots` calibration plots at random places in it.
+fn area_block(
+    b: usize,
+    (i, j): (usize, usize),
+    side_m: f64,
+    density: f64,
+    plots: usize,
+    dir: &Path,
+) -> Result<Block> {
+    use rand::{RngExt, SeedableRng};
+    use rand_distr::Distribution;
+    let land = crate::synth::landscape::landscape(&crate::synth::landscape::LandscapeSpec {
+        width_m: side_m,
+        depth_m: side_m,
+        seed: 1000 + b as u64,
+        ..Default::default()
+    });
+    let (x0, y0) = (
+        AREA_ORIGIN[0] + i as f64 * side_m,
+        AREA_ORIGIN[1] + j as f64 * side_m,
+    );
+    let pts: Vec<[f64; 3]> = crate::synth::landscape::airborne(&land, density, 0.08, b as u64)
+        .into_iter()
+        .map(|[x, y, z]| [x + x0, y + y0, z])
+        .collect();
+    let path = dir.join(format!("block_{i}_{j}.las"));
+    let wkt = crate::crs::Crs::parse("EPSG:32633")?.wkt();
+    crate::io::lasio::write_with(&path, &Cloud::from_world(&pts, 0), wkt, &Default::default())?;
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(b as u64);
+    let mut out = Vec::new();
+    for k in 0..plots {
+        let q = [
+            rng.random_range(20.0..side_m - 20.0),
+            rng.random_range(20.0..side_m - 20.0),
+        ];
+        let kg: f64 = (land.trees.iter())
+            .filter(|t| (t.x - q[0]).hypot(t.y - q[1]) <= 15.0)
+            .map(|t| t.agb_kg)
+            .sum();
+        let truth = 0.47 * kg / 1e3 / (std::f64::consts::PI * 225.0 / 1e4);
+        let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+        let c = (truth * (1.0 + 0.08 * z)).max(0.5);
+        out.push(serde_json::json!({
+            "name": format!("b{b}p{k}"),
+            "geometry": {"center": [q[0] + x0, q[1] + y0], "radius_m": 15.0},
+            "carbon_mg_ha": c, "sd_mg_ha": 0.08 * c,
+        }));
+    }
+    Ok(Block {
+        path,
+        points: pts.len(),
+        agb_kg: land.agb_in(0.0, 0.0, side_m, side_m),
+        plots: out,
+    })
+}
+
+/// `bench area`: about `points` airborne returns over generated landscapes (blocks of
+/// `block_m` m, one LAS tile each, `density` returns m⁻²) run as one area through the
+/// service: tiles of `tile_m` as tile sub-jobs taken by `workers` worker processes, the model
+/// calibrated on field plots in the blocks. Prints time, points/s, each tile process's peak
+/// memory, and the total against the truth.
+pub fn area(
+    points: usize,
+    density: f64,
+    block_m: f64,
+    tile_m: f64,
+    workers: usize,
+    dir: &Path,
+) -> Result<()> {
+    let t = Instant::now();
+    let per_block = (density * block_m * block_m).max(1.0);
+    let k = ((points as f64 / per_block).ceil() as usize).max(1);
+    let side = (k as f64).sqrt().ceil() as usize;
+    // Three plots in every `stride`-th block: about 40 in all, spread over the area.
+    let stride = (3 * k).div_ceil(40).max(1);
+    let mut blocks = Vec::with_capacity(k);
+    for b in 0..k {
+        let plots = if b % stride == 0 { 3 } else { 0 };
+        blocks.push(area_block(
+            b,
+            (b % side, b / side),
+            block_m,
+            density,
+            plots,
+            dir,
+        )?);
+    }
+    let n: usize = blocks.iter().map(|b| b.points).sum();
+    let bytes: u64 = (blocks.iter())
+        .map(|b| std::fs::metadata(&b.path).map_or(0, |m| m.len()))
+        .sum();
+    let plots: Vec<serde_json::Value> = blocks
+        .iter()
+        .flat_map(|b| b.plots.clone())
+        .take(40)
+        .collect();
+    let truth_mg = 0.47 * blocks.iter().map(|b| b.agb_kg).sum::<f64>() / 1e3;
+    let ha = k as f64 * block_m * block_m / 1e4;
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!(
+        "area benchmark: {n} returns ({:.0} MiB LAS in {k} tiles of {block_m} m, {ha:.0} ha, {density} m⁻², written in {:.0} s), {} calibration plots, tiles of {tile_m} m, {workers} worker(s), {cores} cores",
+        mb(bytes),
+        t.elapsed().as_secs_f64(),
+        plots.len()
+    );
+    let run = dir.join("srv");
+    let largest = blocks
+        .iter()
+        .map(|b| std::fs::metadata(&b.path).map_or(0, |m| m.len()))
+        .max();
+    let (srv, procs, threads) = api_and_workers(&run, largest.unwrap_or(0), workers, cores)?;
+    let req = serde_json::json!({
+        "name": "bench", "crs": "EPSG:32633", "plots": plots,
+        "params": {"tiles": {"size_m": tile_m}},
+    });
+    let a = http(
+        &srv.addr,
+        "POST",
+        "/v1/areas",
+        &srv.token,
+        req.to_string().as_bytes(),
+    )?;
+    let a: serde_json::Value = serde_json::from_str(&a)?;
+    let (id, plot) = (
+        a["id"].as_str().unwrap_or("").to_string(),
+        a["plot_id"].as_str().unwrap_or("").to_string(),
+    );
+    if id.is_empty() {
+        return Err(Error::internal(format!("area refused: {a}")));
+    }
+    let up = Instant::now();
+    for b in &blocks {
+        upload_file(&srv, &plot, &b.path)?;
+    }
+    println!("  uploaded in {:.0} s", up.elapsed().as_secs_f64());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let (secs, job) = rt.block_on(async {
+        crate::client::init_tls();
+        let job: serde_json::Value = reqwest::Client::new()
+            .post(format!("http://{}/v1/areas/{id}/jobs", srv.addr))
+            .bearer_auth(&srv.token)
+            .reply()
+            .await?;
+        wait_job(&srv, job["id"].as_str().unwrap_or("")).await
+    })?;
+    let hwm: Vec<f64> = procs.iter().map(|p| mb(rss(p.id()).1)).collect();
+    println!(
+        "  {workers} worker(s) × {threads} threads: {secs:.0} s for the area, {:.2} M returns/s, {:.1} CPU-s per M returns (wall × cores)",
+        n as f64 / secs / 1e6,
+        secs * cores as f64 / (n as f64 / 1e6)
+    );
+    print_tiles(&job, &hwm);
+    let s = rt.block_on(http_get(&srv, &format!("/v1/areas/{id}/summary")))?;
+    let c = &s["result"]["carbon_mg"];
+    let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "  total {:.0} Mg C ({:.0}–{:.0}), truth {truth_mg:.0} ({:+.1} %); model {}, {} cells",
+        f("mean"),
+        f("p2_5"),
+        f("p97_5"),
+        100.0 * (f("mean") / truth_mg - 1.0),
+        s["result"]["model"]["form"],
+        s["result"]["cells"]
+    );
+    for mut p in procs {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
     Ok(())
 }

@@ -401,6 +401,24 @@ enum BenchCmd {
         #[arg(long)]
         qsm: bool,
     },
+    /// An area through the service: about N airborne returns over generated landscapes (one
+    /// LAS tile per block), its tiles as sub-jobs on `--workers` worker processes: time,
+    /// returns/s, each tile process's peak memory, the total against the truth.
+    Area {
+        #[arg(long, default_value_t = 20_000_000)]
+        points: usize,
+        /// Returns per m².
+        #[arg(long, default_value_t = 10.0)]
+        density: f64,
+        /// Side of each generated block, one LAS tile (m).
+        #[arg(long, default_value_t = 500.0)]
+        block_m: f64,
+        /// Tile size of the run (m), `params.tiles.size_m`.
+        #[arg(long, default_value_t = 250.0)]
+        tile_m: f64,
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+    },
     /// Plots per hour with 1 and 2 `worker` processes behind a `serve --no-workers` API node.
     Throughput {
         #[arg(long, default_value_t = 8)]
@@ -763,6 +781,13 @@ fn bench(what: BenchCmd) -> Result<()> {
             workers,
             qsm,
         } => tlscarbon::bench::tiles(points, tile_m, &workers, qsm, dir.path())?,
+        BenchCmd::Area {
+            points,
+            density,
+            block_m,
+            tile_m,
+            workers,
+        } => tlscarbon::bench::area(points, density, block_m, tile_m, workers, dir.path())?,
         BenchCmd::Throughput { plots, points } => {
             tlscarbon::bench::throughput(plots, points, dir.path())?
         }

@@ -2,7 +2,9 @@
 //! (`synth::landscape`, every tree's AGB known) flown at airborne density and written as LAS
 //! tiles in a UTM CRS; calibration plots whose carbon is the truth measured with a stated
 //! error (as a TLS plot's Monte Carlo reports one); the area total against the truth, and the
-//! interval's coverage over repeated landscapes. Bad requests name their problem.
+//! interval's coverage over repeated landscapes. Bad requests name their problem. The service
+//! runs the same area (`/v1/areas`, its tiles as tile sub-jobs) to the same total.
+#[macro_use]
 mod common;
 
 use std::path::{Path, PathBuf};
@@ -126,6 +128,7 @@ fn plots_with(land: &Landscape, k: usize, seed: u64, trees: Option<&Path>) -> Ve
                 path
             });
             PlotRef {
+                plot: None,
                 trees,
                 run: None,
                 name: Some(format!("p{n}")),
@@ -435,6 +438,7 @@ fn bad_areas_are_refused_naming_the_problem() {
     .unwrap_or_else(|e| panic!("{e}"));
     let mut ps = plots(&land, 6, 3);
     ps.push(PlotRef {
+        plot: None,
         run: Some(run_dir.clone()),
         name: None,
         geometry: None,
@@ -456,4 +460,151 @@ fn bad_areas_are_refused_naming_the_problem() {
         .unwrap_or_default();
     assert!(e.contains("geographic"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Sends `body` to `path` with the admin token; the status and the JSON answer.
+async fn post(
+    e: &common::server::Env,
+    s: &common::server::Server,
+    path: &str,
+    body: &serde_json::Value,
+) -> (reqwest::StatusCode, serde_json::Value) {
+    let r = (e.http.post(s.url(path)).bearer_auth(&e.admin).json(body))
+        .send()
+        .await
+        .unwrap_or_else(|e| panic!("{e}"));
+    let st = r.status();
+    (st, r.json().await.unwrap_or_default())
+}
+
+on_both_backends! {
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_service_runs_an_area_to_the_commands_total() {
+        use common::server::*;
+        use reqwest::StatusCode;
+        let land = landscape(&LandscapeSpec {
+            seed: 11,
+            ..Default::default()
+        });
+        let dir = tmp(&format!("service-{}", common::server::use_postgres()));
+        let files = tiles(&land, 10.0, 3, &dir, 2, CRS);
+        let ps = plots(&land, 10, 5);
+        let extra = serde_json::json!({"params": {"tiles": {"size_m": 100}}});
+        let req = request(ps.clone(), extra.clone());
+        let local = area(&req, &files).unwrap_or_else(|e| panic!("{e}"));
+        let e = env();
+        let server = Server::start(e.dir.path(), &[]);
+        let body = serde_json::to_value(&req).unwrap_or_default();
+        let (st, a) = post(&e, &server, "/v1/areas", &body).await;
+        assert_eq!(st, StatusCode::CREATED, "{a}");
+        let id = a["id"].as_str().unwrap_or_default().to_string();
+        // Before any tile: the run is refused, naming where tiles go.
+        let (st, m) = post(&e, &server, &format!("/v1/areas/{id}/jobs"), &serde_json::Value::Null).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{m}");
+        assert!(m["message"].as_str().unwrap_or_default().contains("no tiles"), "{m}");
+        let plot = a["plot_id"].as_str().unwrap_or_default().to_string();
+        for f in &files {
+            let (st, b) = upload(&e, &server, &plot, std::fs::read(f).unwrap_or_default()).await;
+            assert_eq!(st, StatusCode::CREATED, "{b}");
+        }
+        // A tile in another CRS is refused at upload, naming both systems.
+        let other = dir.join("other");
+        std::fs::create_dir_all(&other).unwrap_or_else(|e| panic!("{e}"));
+        let foreign = tiles(&land, 1.0, 1, &other, 1, "EPSG:32634");
+        let (st, b) = upload(&e, &server, &plot, std::fs::read(&foreign[0]).unwrap_or_default()).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{b}");
+        assert!(b["message"].as_str().unwrap_or_default().contains("32634"), "{b}");
+        let detail = conforms(&e, &server, "/v1/areas/{id}", &format!("/v1/areas/{id}")).await;
+        assert_eq!(detail["tiles"], 4, "{detail}");
+        let (st, j) = post(&e, &server, &format!("/v1/areas/{id}/jobs"), &serde_json::Value::Null).await;
+        assert_eq!(st, StatusCode::ACCEPTED, "{j}");
+        let job = j["id"].as_str().unwrap_or_default().to_string();
+        let done = wait_done(&e, &server, &job, std::time::Duration::from_secs(600)).await;
+        assert_eq!(done["state"], "succeeded", "{done}");
+        // It ran as tile sub-jobs, each in a worker process of its own.
+        let run = get_json(&e, &server, &format!("/v1/jobs/{job}")).await;
+        let parts = run["tiles"].as_array().map_or(0, Vec::len);
+        eprintln!("area job: {parts} tiles");
+        assert!(parts >= 4, "{run}");
+        let s = conforms(&e, &server, "/v1/areas/{id}/summary", &format!("/v1/areas/{id}/summary")).await;
+        let (mine, theirs) = (
+            s["result"]["carbon_mg"]["mean"].as_f64().unwrap_or(0.0),
+            local.result.carbon_mg.mean,
+        );
+        let truth = truth_total(&land);
+        eprintln!(
+            "service {mine:.2} Mg C ({:.1}-{:.1}), command {theirs:.2}, truth {truth:.1}; CO2e {:.1} Mg",
+            s["result"]["carbon_mg"]["p2_5"].as_f64().unwrap_or(0.0),
+            s["result"]["carbon_mg"]["p97_5"].as_f64().unwrap_or(0.0),
+            s["result"]["co2e_mg"]["mean"].as_f64().unwrap_or(0.0),
+        );
+        assert!((mine / theirs - 1.0).abs() < 0.005, "service {mine} vs command {theirs}");
+        assert_eq!(s["result"]["cells"], local.result.cells);
+        assert_eq!(s["result"]["model"]["form"], serde_json::to_value(local.result.model.form).unwrap_or_default());
+        // The map: a GeoTIFF in the area's CRS, one pixel per predicted cell.
+        let get = |path: String| {
+            let (http, url, tok) = (e.http.clone(), server.url(&path), e.reader.clone());
+            async move {
+                let r = http.get(url).bearer_auth(tok).send().await.unwrap_or_else(|e| panic!("{e}"));
+                (r.status(), r.bytes().await.unwrap_or_default())
+            }
+        };
+        let (st, tif) = get(format!("/v1/areas/{id}/map")).await;
+        assert_eq!(st, StatusCode::OK);
+        assert_eq!(&tif[..4], b"II*\0");
+        let (st, se) = get(format!("/v1/areas/{id}/map?layer=se")).await;
+        assert_eq!(st, StatusCode::OK);
+        assert_ne!(tif, se);
+        let (st, _) = get(format!("/v1/areas/{id}/map?layer=agb")).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY);
+        let (st, csv) = get(format!("/v1/areas/{id}/cells")).await;
+        assert_eq!(st, StatusCode::OK);
+        assert_eq!(String::from_utf8_lossy(&csv).lines().count(), local.cells.len() + 1);
+        // Crowns a page at a time, counted once.
+        let all = get_json(&e, &server, &format!("/v1/areas/{id}/crowns?limit=10000")).await;
+        let n = all["features"].as_array().map_or(0, Vec::len);
+        assert_eq!(all["total"], n);
+        assert_eq!(n, local.lidar.crowns.len());
+        let page = get_json(&e, &server, &format!("/v1/areas/{id}/crowns?offset=5&limit=3")).await;
+        assert_eq!(page["features"].as_array().map_or(0, Vec::len), 3);
+        assert_eq!(page["features"][0]["id"], all["features"][5]["id"]);
+        let (st, html) = get(format!("/v1/areas/{id}/report")).await;
+        assert_eq!(st, StatusCode::OK);
+        assert!(String::from_utf8_lossy(&html).contains("Mg C"));
+        // Bad requests name their problem: a listed plot in another CRS, an unknown plot, a
+        // model with more parameters than the plots carry, an area with no plot to calibrate.
+        let utm34 = create_plot_with(&e, &server, &serde_json::json!({"name": "east", "crs": "EPSG:32634", "sensor": "TLS"})).await;
+        let mut bad = body.clone();
+        bad["plots"] = serde_json::json!([{"plot": utm34}]);
+        let (st, m) = post(&e, &server, "/v1/areas", &bad).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{m}");
+        let msg = m["message"].as_str().unwrap_or_default();
+        assert!(msg.contains("east") && msg.contains("EPSG:32634") && msg.contains(CRS), "{m}");
+        bad["plots"] = serde_json::json!([{"plot": "nope"}]);
+        let (st, m) = post(&e, &server, "/v1/areas", &bad).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{m}");
+        assert!(m["message"].as_str().unwrap_or_default().contains("nope"), "{m}");
+        bad["plots"] = serde_json::json!([{"run": "/etc"}]);
+        let (st, m) = post(&e, &server, "/v1/areas", &bad).await;
+        assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{m}");
+        let few = request(ps[..4].to_vec(), serde_json::json!({"area": {"model": "p50_p95_cover"}}));
+        let mut none = req.clone();
+        none.plots.clear();
+        let cases = [
+            (few, "needs at least 6 calibration plots; 4 given"),
+            (none, "no calibration plots"),
+        ];
+        for (ask, want) in cases {
+            let body = serde_json::to_value(&ask).unwrap_or_default();
+            let (_, a) = post(&e, &server, "/v1/areas", &body).await;
+            let id = a["id"].as_str().unwrap_or_default().to_string();
+            let plot = a["plot_id"].as_str().unwrap_or_default().to_string();
+            upload(&e, &server, &plot, std::fs::read(&files[0]).unwrap_or_default()).await;
+            let (st, m) = post(&e, &server, &format!("/v1/areas/{id}/jobs"), &serde_json::Value::Null).await;
+            assert_eq!(st, StatusCode::UNPROCESSABLE_ENTITY, "{m}");
+            assert!(m["message"].as_str().unwrap_or_default().contains(want), "{want}: {m}");
+        }
+        server.kill();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -1,4 +1,5 @@
 //! The HTTP layer: axum routes under `/v1`, bearer auth, JSON errors, OpenAPI from the code.
+mod areas;
 mod auth;
 mod campaigns;
 mod error;
@@ -68,6 +69,7 @@ impl AppState {
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
         results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::crowns, results::tree_qsm,
         campaigns::list_campaigns, campaigns::put_campaign, campaigns::change,
+        areas::create_area, areas::list_areas, areas::get_area, areas::create_area_job, areas::area_summary, areas::area_map, areas::area_cells, areas::area_crowns, areas::area_report,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
         ops::healthz, ops::metrics,
@@ -80,6 +82,7 @@ impl AppState {
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
+        areas::AreaDetail, areas::AreaList, areas::AreaSummary, crate::store::AreaRow, crate::area::request::AreaRequest, crate::area::AreaResult,
         plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::CrownList, results::SummaryOut, results::TreeQsmOut,
         crate::store::CampaignRow, campaigns::CampaignUpdate, crate::change::Monument, crate::change::Change,
         crate::pipeline::qsm::Cylinder, crate::pipeline::register::RegistrationReport, crate::pipeline::register::Registration, crate::pipeline::register::TieMethod,
@@ -298,6 +301,7 @@ pub(crate) fn router(state: AppState) -> Router {
         .merge(upload_routes())
         .merge(result_routes())
         .merge(job_routes())
+        .merge(area_routes())
         .merge(token_routes());
     let app = Router::new()
         .nest("/v1", v1)
@@ -386,6 +390,19 @@ fn job_routes() -> Router<AppState> {
         .route("/plots/{id}/jobs", post(jobs::create_job))
         .route("/jobs", get(jobs::list_jobs))
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job))
+}
+
+/// Areas: their requests, runs, totals, maps, cells, crowns and reports; under `/v1`.
+fn area_routes() -> Router<AppState> {
+    Router::new()
+        .route("/areas", post(areas::create_area).get(areas::list_areas))
+        .route("/areas/{id}", get(areas::get_area))
+        .route("/areas/{id}/jobs", post(areas::create_area_job))
+        .route("/areas/{id}/summary", get(areas::area_summary))
+        .route("/areas/{id}/map", get(areas::area_map))
+        .route("/areas/{id}/cells", get(areas::area_cells))
+        .route("/areas/{id}/crowns", get(areas::area_crowns))
+        .route("/areas/{id}/report", get(areas::area_report))
 }
 
 /// Tokens and the audit log, under `/v1`.

@@ -493,6 +493,7 @@ impl Jobs {
                 max_points: budget.max_points(load),
                 memory_limit: budget.backstop(),
                 task: process::Task::Plot,
+                area: self.store.area_job(&job.id).await?,
             },
             wood_csv: self.store.wood_density(&job.plot_id).await?,
             tiles,

@@ -40,6 +40,10 @@ pub(super) struct Request {
     /// The whole plot, one of its tiles, or the merge of its tiles.
     #[serde(default)]
     pub task: Task,
+    /// An area's job: its request and calibration plots. The plot's (or the merge's) result
+    /// then carries the area's model, total and cells.
+    #[serde(default)]
+    pub area: Option<(crate::area::request::AreaRequest, Vec<app::area::Known>)>,
 }
 
 /// What part of a plot's job a worker process runs.
@@ -348,7 +352,7 @@ fn perform(
     match &req.task {
         Task::Plot => {
             let o = app::process(&req.scans, plan, wood, runner, req.max_points)?;
-            result_with_surfaces(dir, o)
+            result_with_surfaces(dir, o, req, plan)
         }
         Task::Tile(k) => {
             let layout = layout()?;
@@ -376,15 +380,35 @@ fn perform(
                 }
             }
             let o = app::merged(parts, &layout, &req.scans, plan, wood, runner)?;
-            result_with_surfaces(dir, o)
+            result_with_surfaces(dir, o, req, plan)
         }
     }
 }
 
-/// The bytes of a plot's `result.json`, its surfaces written beside it.
-fn result_with_surfaces(dir: &Path, o: crate::pipeline::Output) -> Result<Vec<u8>> {
+/// The bytes of a plot's `result.json`, its surfaces written beside it; an area's job's with
+/// the area's figures.
+fn result_with_surfaces(
+    dir: &Path,
+    o: crate::pipeline::Output,
+    req: &Request,
+    plan: &RunPlan,
+) -> Result<Vec<u8>> {
     let names = io::outputs::write_surfaces(dir, &o)?;
+    let area = match &req.area {
+        Some((ask, known)) => {
+            let grid = &plan.params.grid;
+            let (result, cells, crown_agb) =
+                app::area::fit(ask, known.clone(), &o.grid, &o.crowns, grid)?;
+            Some(crate::store::AreaOutcome {
+                result,
+                cells,
+                crown_agb,
+            })
+        }
+        None => None,
+    };
     let mut r = RunResult::from(o);
+    r.area = area;
     r.surfaces = crate::store::RunSurfaces::named(&names);
     Ok(serde_json::to_vec(&r)?)
 }

@@ -47,6 +47,7 @@ macro_rules! held {
     };
 }
 
+mod areas;
 mod audit;
 mod campaigns;
 mod clock;
@@ -59,6 +60,7 @@ mod tiles;
 mod tokens;
 mod uploads;
 
+pub use areas::{AreaOutcome, AreaRow, AreaRunRow};
 pub use audit::AuditRow;
 pub use campaigns::{CampaignRow, DEFAULT_CAMPAIGN};
 pub use clock::expiry_from;

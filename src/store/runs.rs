@@ -29,6 +29,9 @@ pub struct RunResult {
     /// The crowns seen from above (empty when the crown stage did not run).
     #[serde(default)]
     pub crowns: Vec<crate::pipeline::crowns::Crown>,
+    /// An area run's figures (none for a plot's run).
+    #[serde(default)]
+    pub area: Option<super::AreaOutcome>,
 }
 
 /// The files a run keeps for a later campaign's change (`change`'s ICP, stumps and terrain).
@@ -69,6 +72,7 @@ impl From<Output> for RunResult {
             summary: o.summary,
             surfaces: RunSurfaces::default(),
             crowns: o.crowns,
+            area: None,
         }
     }
 }
@@ -341,6 +345,8 @@ trait ResultTx: Sized {
     async fn insert_figures(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// The crowns, when the run has any.
     async fn insert_crowns(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
+    /// An area run's figures, when it is one.
+    async fn insert_area(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// Time and points per stage.
     async fn insert_stages(&mut self, job: &JobRow, s: &PlotSummary) -> Result<()>;
     /// Commits the transaction.
@@ -364,6 +370,7 @@ async fn store_run(
     tx.insert_curves(job, out).await?;
     tx.insert_figures(job, out).await?;
     tx.insert_crowns(job, out).await?;
+    tx.insert_area(job, out).await?;
     tx.insert_stages(job, &out.summary).await?;
     crate::fault::point_async("store.before_commit").await;
     tx.commit().await?;
@@ -476,6 +483,28 @@ macro_rules! result_tx {
                     .bind(serde_json::to_string(&out.crowns)?)
                     .execute(&mut **self)
                     .await?;
+                Ok(())
+            }
+
+            async fn insert_area(&mut self, job: &JobRow, out: &RunResult) -> Result<()> {
+                let Some(a) = &out.area else { return Ok(()) };
+                let result = serde_json::to_string(&a.result)?;
+                serde_json::from_str::<crate::area::AreaResult>(&result).map_err(|e| {
+                    Error::internal(format!(
+                        "the area's result does not survive storage ({e}); a non-finite number?"
+                    ))
+                })?;
+                let done = sqlx::query("INSERT INTO area_results (job_id, area_id, carbon_mg, result, cells, crown_agb) SELECT $1, area_id, $2, $3, $4, $5 FROM area_jobs WHERE job_id = $1")
+                    .bind(&job.id)
+                    .bind(a.result.carbon_mg.mean)
+                    .bind(result)
+                    .bind(serde_json::to_string(&a.cells)?)
+                    .bind(serde_json::to_string(&a.crown_agb)?)
+                    .execute(&mut **self)
+                    .await?;
+                if done.rows_affected() != 1 {
+                    return Err(Error::internal(format!("job {} is no area's job", job.id)));
+                }
                 Ok(())
             }
 
@@ -602,6 +631,7 @@ mod tests {
                 edge: false,
                 outline: vec![[3.0, 4.0], [7.0, 4.0], [7.0, 8.0], [3.0, 8.0]],
             }],
+            area: None,
         }
     }
 

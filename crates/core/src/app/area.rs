@@ -5,23 +5,32 @@
 //! by `io::area`.
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
+
 use crate::area::link::TreeRef;
 use crate::area::request::{AreaRequest, PlotRef};
 use crate::area::{self, AreaResult, Calibration, CellCarbon, CrownAgb};
 use crate::error::{Error, Result};
-use crate::pipeline::grid::Footprint;
+use crate::pipeline::crowns::Crown;
+use crate::pipeline::grid::{Footprint, Grid, GridParams};
 use crate::pipeline::plan::RunPlan;
 use crate::pipeline::{Output, PlotSummary, Runner};
 use crate::plot::{Geometry, PlotMeta};
 
-/// A calibration plot read, before its footprint is measured.
-struct Known {
-    name: String,
+/// A calibration plot read (from a run's files here, from the database in the service),
+/// before its footprint is measured.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Known {
+    /// The plot's name.
+    pub name: String,
     /// Its trees, for the crowns (none listed: empty).
-    trees: Vec<TreeRef>,
-    geometry: Geometry,
-    carbon: f64,
-    sd: f64,
+    pub trees: Vec<TreeRef>,
+    /// Its outline in the area's CRS.
+    pub geometry: Geometry,
+    /// Its carbon (Mg C ha⁻¹).
+    pub carbon: f64,
+    /// The carbon's standard error (Mg C ha⁻¹).
+    pub sd: f64,
 }
 
 /// The figures of an area run.
@@ -139,9 +148,20 @@ fn trees_of(path: &Path, plot: &str) -> Result<Vec<TreeRef>> {
     Ok(out)
 }
 
-/// The plot metadata the tiles run under: the area's CRS and sensor, its params with the
-/// plots' footprints, and a tile buffer that holds every footprint whole.
-fn tiles_plot(req: &AreaRequest, feet: Vec<Footprint>) -> Result<PlotMeta> {
+/// Each calibration plot's footprint, for the grid stage to measure.
+pub fn footprints(known: &[Known]) -> Vec<Footprint> {
+    known
+        .iter()
+        .map(|k| Footprint {
+            name: k.name.clone(),
+            geometry: k.geometry.clone(),
+        })
+        .collect()
+}
+
+/// The params the tiles run under: the request's, with the plots' footprints, a tile buffer
+/// that holds every footprint whole, and no stable cloud kept unless asked for.
+pub fn tiles_params(req: &AreaRequest, feet: &[Footprint]) -> Result<serde_json::Value> {
     let reach = feet
         .iter()
         .map(|f| {
@@ -170,6 +190,19 @@ fn tiles_plot(req: &AreaRequest, feet: Vec<Footprint>) -> Result<PlotMeta> {
         .and_then(|v| v.as_f64())
         .unwrap_or(12.0);
     tiles.insert("buffer_m".into(), (buffer.max(reach + 1.0)).into());
+    // An area's tiles are no permanent plot's campaign: without a later change to refine,
+    // their ground is not kept (at an area's size it would be most of its returns, held
+    // whole by the merge), unless the request asks for it.
+    let stable = obj.entry("stable").or_insert_with(|| serde_json::json!({}));
+    if let Some(st) = stable.as_object_mut() {
+        st.entry("enabled").or_insert(false.into());
+    }
+    Ok(params)
+}
+
+/// The plot metadata the tiles run under: the area's name, CRS and sensor, and `params`
+/// (the request's without footprints when the service creates the area's plot).
+pub fn tiles_meta(req: &AreaRequest, params: serde_json::Value) -> Result<PlotMeta> {
     let meta = serde_json::json!({
         "name": req.name, "crs": req.crs, "sensor": req.sensor.name(), "params": params,
     });
@@ -193,21 +226,34 @@ pub fn run(
     let known: Vec<Known> = (req.plots.iter())
         .map(|r| known(r, base, &req.crs))
         .collect::<Result<_>>()?;
-    let feet = known
-        .iter()
-        .map(|k| Footprint {
-            name: k.name.clone(),
-            geometry: k.geometry.clone(),
-        })
-        .collect();
-    let meta = tiles_plot(req, feet)?;
+    let feet = footprints(&known);
+    let meta = tiles_meta(req, tiles_params(req, &feet)?)?;
     let plan = RunPlan::resolve(&meta, None, None)?;
     let wood = crate::io::tables::bundled_wood_density()?;
     let lidar = super::process(tiles, &plan, &wood, runner, max_points)?;
+    let (result, cells, crown_agb) =
+        fit(req, known, &lidar.grid, &lidar.crowns, &plan.params.grid)?;
+    Ok(AreaRun {
+        result,
+        cells,
+        lidar,
+        crown_agb,
+    })
+}
+
+/// The area's model fitted on the plots' footprints in `grid` and applied to its cells (run
+/// under `gp`), and the crowns carried to biomass through the plots' trees.
+pub fn fit(
+    req: &AreaRequest,
+    known: Vec<Known>,
+    grid: &Grid,
+    crowns: &[Crown],
+    gp: &GridParams,
+) -> Result<(AreaResult, Vec<CellCarbon>, Vec<CrownAgb>)> {
     let mut calib = Vec::new();
     let mut left_out = Vec::new();
     for k in &known {
-        let m = lidar.grid.footprints.iter().find(|f| f.name == k.name);
+        let m = grid.footprints.iter().find(|f| f.name == k.name);
         match m.and_then(|f| f.metrics) {
             Some(metrics) => calib.push(Calibration {
                 name: k.name.clone(),
@@ -218,32 +264,21 @@ pub fn run(
             }),
             None => left_out.push(format!(
                 "{}: fewer than {} lidar returns in its footprint (outside the tiles?)",
-                k.name, plan.params.grid.min_returns
+                k.name, gp.min_returns
             )),
         }
     }
     let boundary = req.boundary.as_deref();
-    let (mut result, cells) = area::run(
-        &lidar.grid.cells,
-        plan.params.grid.cell_m,
-        boundary,
-        &calib,
-        &req.area,
-    )?;
+    let (mut result, cells) = area::run(&grid.cells, gp.cell_m, boundary, &calib, &req.area)?;
     for l in &left_out {
         result.flags.push(format!("calibration plot left out: {l}"));
     }
     let trees: Vec<TreeRef> = known.into_iter().flat_map(|k| k.trees).collect();
     let mut crown_agb = Vec::new();
-    if !lidar.crowns.is_empty() && !trees.is_empty() {
-        let (c, agb) = area::crown_area(&lidar.crowns, &trees, boundary, &req.area.link);
+    if !crowns.is_empty() && !trees.is_empty() {
+        let (c, agb) = area::crown_area(crowns, &trees, boundary, &req.area.link);
         result.crowns = Some(c);
         crown_agb = agb;
     }
-    Ok(AreaRun {
-        result,
-        cells,
-        lidar,
-        crown_agb,
-    })
+    Ok((result, cells, crown_agb))
 }

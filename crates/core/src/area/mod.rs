@@ -66,6 +66,32 @@ impl Default for AreaParams {
 }
 
 impl AreaParams {
+    /// Whether `n` calibration plots can carry the model asked for (any model: the smallest
+    /// form's), before any lidar is read.
+    pub fn check_plots(&self, n: usize) -> Result<()> {
+        let need = match self.model {
+            Some(form) => form.needs(),
+            None => model::ModelForm::ALL
+                .iter()
+                .map(|f| f.needs())
+                .min()
+                .unwrap_or(3),
+        };
+        if n < need {
+            let which = self.model.map_or("an area model".to_string(), |f| {
+                format!(
+                    "area model `{}` has {} parameters and",
+                    f.name(),
+                    f.parameters()
+                )
+            });
+            return Err(Error::invalid(format!(
+                "{which} needs at least {need} calibration plots; {n} given"
+            )));
+        }
+        Ok(())
+    }
+
     /// Range checks naming the field.
     pub fn check(&self) -> Result<()> {
         let bad = |f: &str, v: String| Err(Error::invalid(format!("area params: {f} {v}")));

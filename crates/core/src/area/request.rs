@@ -10,10 +10,14 @@ use crate::plot::{Geometry, Sensor};
 
 /// A calibration plot of an area request: a `process` run's output directory, or a field
 /// plot with its outline and carbon.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct PlotRef {
+    /// A service plot's id (`POST /v1/areas`): its latest successful run calibrates, with
+    /// its outline, carbon and trees. The command reads `run` instead.
+    #[serde(default)]
+    pub plot: Option<String>,
     /// A `process` run's output directory (relative to the request's folder): its plot.json
     /// gives the name, CRS, outline and carbon with its Monte Carlo standard deviation.
     #[serde(default)]
@@ -68,8 +72,38 @@ fn als() -> Sensor {
 }
 
 impl AreaRequest {
-    /// Parses and checks a request.
+    /// Parses and checks a request of `tlscarbon area` (files on this machine).
     pub fn from_json(bytes: &[u8]) -> Result<AreaRequest> {
+        let r = Self::parse(bytes)?;
+        if let Some(p) = r.plots.iter().find(|p| p.plot.is_some()) {
+            return Err(Error::invalid(format!(
+                "area request: plot `{}` names a service plot; the command reads a run's \
+                 directory (`run`) or a field plot",
+                p.plot.as_deref().unwrap_or_default()
+            )));
+        }
+        if r.plots.is_empty() {
+            return Err(no_plots());
+        }
+        Ok(r)
+    }
+
+    /// Parses and checks a request of `POST /v1/areas`: plots are the service's (`plot`) or
+    /// field plots without files; none listed, they are chosen by location for each run.
+    pub fn from_service_json(bytes: &[u8]) -> Result<AreaRequest> {
+        let r = Self::parse(bytes)?;
+        for (k, p) in r.plots.iter().enumerate() {
+            if p.run.is_some() || p.trees.is_some() {
+                return Err(Error::invalid(format!(
+                    "area request: plots[{k}]: `run` and `trees` are files of the command; the \
+                     service takes a plot id (`plot`) or a field plot's figures"
+                )));
+            }
+        }
+        Ok(r)
+    }
+
+    fn parse(bytes: &[u8]) -> Result<AreaRequest> {
         let r: AreaRequest = serde_json::from_slice(bytes)
             .map_err(|e| Error::invalid(format!("area request: {e}")))?;
         r.check()?;
@@ -93,12 +127,14 @@ impl AreaRequest {
                 ));
             }
         }
-        if self.plots.is_empty() {
-            return Err(Error::invalid(
-                "area request: no calibration plots: an area's model is calibrated on TLS or \
-                 field plots inside its coverage",
-            ));
-        }
         self.area.check()
     }
+}
+
+/// The error of an area with no calibration plot.
+pub fn no_plots() -> Error {
+    Error::invalid(
+        "area request: no calibration plots: an area's model is calibrated on TLS or field \
+         plots inside its coverage",
+    )
 }

@@ -48,11 +48,12 @@ pub fn write_dir(
     };
     std::fs::write(dir.join("area.json"), serde_json::to_vec_pretty(&file)?)?;
     std::fs::write(dir.join("cells.csv"), cells_csv(cells)?)?;
-    let epsg = Crs::parse(&req.crs)?.epsg();
-    let cell = lidar.summary.provenance.params.grid.cell_m;
-    let (mean, se, origin) = maps(cells, cell);
-    write_cog(&dir.join("carbon.tif"), &mean, origin, epsg)?;
-    write_cog(&dir.join("carbon_se.tif"), &se, origin, epsg)?;
+    write_maps(
+        dir,
+        cells,
+        lidar.summary.provenance.params.grid.cell_m,
+        &req.crs,
+    )?;
     let out = lidar;
     std::fs::write(
         dir.join("lidar.json"),
@@ -76,8 +77,23 @@ pub fn write_dir(
     Ok(())
 }
 
+/// The carbon map (carbon.tif, Mg C ha⁻¹) and its standard error (carbon_se.tif) of `cells`
+/// (`cell_m` on a side, in `crs`) as tiled GeoTIFFs in `dir`.
+pub fn write_maps(dir: &Path, cells: &[CellCarbon], cell_m: f64, crs: &str) -> Result<()> {
+    let epsg = Crs::parse(crs)?.epsg();
+    let (mean, se, origin) = maps(cells, cell_m);
+    write_cog(&dir.join(MAP), &mean, origin, epsg)?;
+    write_cog(&dir.join(MAP_SE), &se, origin, epsg)?;
+    Ok(())
+}
+
+/// The carbon map's file name.
+pub const MAP: &str = "carbon.tif";
+/// Its standard error's.
+pub const MAP_SE: &str = "carbon_se.tif";
+
 /// cells.csv of an area: one row per predicted cell.
-fn cells_csv(cells: &[CellCarbon]) -> Result<Vec<u8>> {
+pub fn cells_csv(cells: &[CellCarbon]) -> Result<Vec<u8>> {
     let mut w = csv::Writer::from_writer(Vec::new());
     let head = [
         "x_m",
@@ -137,7 +153,7 @@ fn maps(cells: &[CellCarbon], cell: f64) -> (Raster, Raster, [f64; 3]) {
 
 /// The area's page for a verifier: the total and its interval, where the spread comes from,
 /// the model and how well it predicts the plots it was not fitted on, and the flags.
-fn report(req: &AreaRequest, r: &AreaResult) -> String {
+pub fn report(req: &AreaRequest, r: &AreaResult) -> String {
     let mut h = String::new();
     let c = &r.carbon_mg;
     h.push_str(&format!(

@@ -215,7 +215,8 @@ pub(crate) fn shoelace(p: &[[f64; 2]]) -> f64 {
         / 2.0
 }
 
-pub(crate) fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
+/// Whether (x, y) lies inside the polygon `p` (even-odd rule).
+pub fn point_in_polygon(p: &[[f64; 2]], x: f64, y: f64) -> bool {
     let mut inside = false;
     let n = p.len();
     for i in 0..n {
