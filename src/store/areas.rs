@@ -12,15 +12,19 @@ use crate::error::{Error, Result};
 /// An area.
 #[derive(Clone, Debug, FromRow, Serialize, ToSchema)]
 pub struct AreaRow {
+    /// Its id.
     pub id: String,
+    /// Its name, as requested.
     pub name: String,
     /// Its CRS (`EPSG:n`): tiles, boundary and plots are in it.
     pub crs: String,
     /// The plot its tiles are uploaded to (`/v1/plots/{plot_id}/scans`, or tus at
     /// `/v1/plots/{plot_id}/uploads`) and run as.
     pub plot_id: String,
+    /// The request as JSON (parsed by [`AreaRow::request`]).
     #[serde(skip)]
     pub request: String,
+    /// When it was created (UTC, ISO 8601).
     pub created_at: String,
 }
 
@@ -45,8 +49,11 @@ pub struct AreaOutcome {
 /// An area run's row.
 #[derive(Clone, Debug)]
 pub struct AreaRunRow {
+    /// The run (its job's id).
     pub job_id: String,
+    /// When the run was stored (UTC, ISO 8601).
     pub created_at: String,
+    /// Its figures.
     pub outcome: AreaOutcome,
 }
 
