@@ -486,7 +486,9 @@ on_both_backends! {
             seed: 11,
             ..Default::default()
         });
-        let dir = tmp(&format!("service-{}", common::server::use_postgres()));
+        // Each backend's run in a folder of its own: both run at once in one process.
+        let scratch = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let dir = scratch.path().to_path_buf();
         let files = tiles(&land, 10.0, 3, &dir, 2, CRS);
         let ps = plots(&land, 10, 5);
         let extra = serde_json::json!({"params": {"tiles": {"size_m": 100}}});
@@ -605,6 +607,5 @@ on_both_backends! {
             assert!(m["message"].as_str().unwrap_or_default().contains(want), "{want}: {m}");
         }
         server.kill();
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
