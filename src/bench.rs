@@ -1375,6 +1375,8 @@ const AREA_ORIGIN: [f64; 2] = [500_000.0, 4_100_000.0];
 struct Block {
     path: std::path::PathBuf,
     points: usize,
+    /// Its file's size.
+    bytes: u64,
     agb_kg: f64,
     plots: Vec<serde_json::Value>,
 }
@@ -1429,6 +1431,7 @@ fn area_block(
         }));
     }
     Ok(Block {
+        bytes: std::fs::metadata(&path)?.len(),
         path,
         points: pts.len(),
         agb_kg: land.agb_in(0.0, 0.0, side_m, side_m),
@@ -1436,61 +1439,27 @@ fn area_block(
     })
 }
 
-/// `bench area`: about `points` airborne returns over generated landscapes (blocks of
-/// `block_m` m, one LAS tile each, `density` returns m⁻²) run as one area through the
-/// service: tiles of `tile_m` as tile sub-jobs taken by `workers` worker processes, the model
-/// calibrated on field plots in the blocks. Prints time, points/s, each tile process's peak
-/// memory, and the total against the truth.
-pub fn area(
-    points: usize,
-    density: f64,
-    block_m: f64,
-    tile_m: f64,
-    workers: usize,
-    dir: &Path,
-) -> Result<()> {
-    let t = Instant::now();
+/// About `points` returns in blocks of `block_m` m, with three calibration plots in every
+/// `stride`-th block: about 40 in all, spread over the area.
+fn area_blocks(points: usize, density: f64, block_m: f64, dir: &Path) -> Result<Vec<Block>> {
     let per_block = (density * block_m * block_m).max(1.0);
     let k = ((points as f64 / per_block).ceil() as usize).max(1);
     let side = (k as f64).sqrt().ceil() as usize;
-    // Three plots in every `stride`-th block: about 40 in all, spread over the area.
     let stride = (3 * k).div_ceil(40).max(1);
-    let mut blocks = Vec::with_capacity(k);
-    for b in 0..k {
-        let plots = if b % stride == 0 { 3 } else { 0 };
-        blocks.push(area_block(
-            b,
-            (b % side, b / side),
-            block_m,
-            density,
-            plots,
-            dir,
-        )?);
-    }
-    let n: usize = blocks.iter().map(|b| b.points).sum();
-    let bytes: u64 = (blocks.iter())
-        .map(|b| std::fs::metadata(&b.path).map_or(0, |m| m.len()))
-        .sum();
-    let plots: Vec<serde_json::Value> = blocks
-        .iter()
-        .flat_map(|b| b.plots.clone())
-        .take(40)
-        .collect();
-    let truth_mg = 0.47 * blocks.iter().map(|b| b.agb_kg).sum::<f64>() / 1e3;
-    let ha = k as f64 * block_m * block_m / 1e4;
-    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-    println!(
-        "area benchmark: {n} returns ({:.0} MiB LAS in {k} tiles of {block_m} m, {ha:.0} ha, {density} m⁻², written in {:.0} s), {} calibration plots, tiles of {tile_m} m, {workers} worker(s), {cores} cores",
-        mb(bytes),
-        t.elapsed().as_secs_f64(),
-        plots.len()
-    );
-    let run = dir.join("srv");
-    let largest = blocks
-        .iter()
-        .map(|b| std::fs::metadata(&b.path).map_or(0, |m| m.len()))
-        .max();
-    let (srv, procs, threads) = api_and_workers(&run, largest.unwrap_or(0), workers, cores)?;
+    (0..k)
+        .map(|b| {
+            let plots = if b % stride == 0 { 3 } else { 0 };
+            area_block(b, (b % side, b / side), block_m, density, plots, dir)
+        })
+        .collect()
+}
+
+/// Creates the benchmark's area with `plots` and run tiles of `tile_m`: its id and its plot's.
+fn create_area(
+    srv: &Spawned,
+    plots: &[serde_json::Value],
+    tile_m: f64,
+) -> Result<(String, String)> {
     let req = serde_json::json!({
         "name": "bench", "crs": "EPSG:32633", "plots": plots,
         "params": {"tiles": {"size_m": tile_m}},
@@ -1510,6 +1479,60 @@ pub fn area(
     if id.is_empty() {
         return Err(Error::internal(format!("area refused: {a}")));
     }
+    Ok((id, plot))
+}
+
+/// The area summary's total against the truth.
+fn print_area_total(s: &serde_json::Value, truth_mg: f64) {
+    let c = &s["result"]["carbon_mg"];
+    let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "  total {:.0} Mg C ({:.0}–{:.0}), truth {truth_mg:.0} ({:+.1} %); model {}, {} cells",
+        f("mean"),
+        f("p2_5"),
+        f("p97_5"),
+        100.0 * (f("mean") / truth_mg - 1.0),
+        s["result"]["model"]["form"],
+        s["result"]["cells"]
+    );
+}
+
+/// `bench area`: about `points` airborne returns over generated landscapes (blocks of
+/// `block_m` m, one LAS tile each, `density` returns m⁻²) run as one area through the
+/// service: tiles of `tile_m` as tile sub-jobs taken by `workers` worker processes, the model
+/// calibrated on field plots in the blocks. Prints time, points/s, each tile process's peak
+/// memory, and the total against the truth.
+pub fn area(
+    points: usize,
+    density: f64,
+    block_m: f64,
+    tile_m: f64,
+    workers: usize,
+    dir: &Path,
+) -> Result<()> {
+    let t = Instant::now();
+    let blocks = area_blocks(points, density, block_m, dir)?;
+    let k = blocks.len();
+    let n: usize = blocks.iter().map(|b| b.points).sum();
+    let bytes: u64 = blocks.iter().map(|b| b.bytes).sum();
+    let plots: Vec<serde_json::Value> = blocks
+        .iter()
+        .flat_map(|b| b.plots.clone())
+        .take(40)
+        .collect();
+    let truth_mg = 0.47 * blocks.iter().map(|b| b.agb_kg).sum::<f64>() / 1e3;
+    let ha = k as f64 * block_m * block_m / 1e4;
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!(
+        "area benchmark: {n} returns ({:.0} MiB LAS in {k} tiles of {block_m} m, {ha:.0} ha, {density} m⁻², written in {:.0} s), {} calibration plots, tiles of {tile_m} m, {workers} worker(s), {cores} cores",
+        mb(bytes),
+        t.elapsed().as_secs_f64(),
+        plots.len()
+    );
+    let run = dir.join("srv");
+    let largest = blocks.iter().map(|b| b.bytes).max().unwrap_or(0);
+    let (srv, procs, threads) = api_and_workers(&run, largest, workers, cores)?;
+    let (id, plot) = create_area(&srv, &plots, tile_m)?;
     let up = Instant::now();
     for b in &blocks {
         upload_file(&srv, &plot, &b.path)?;
@@ -1536,17 +1559,7 @@ pub fn area(
     );
     print_tiles(&job, &hwm);
     let s = rt.block_on(http_get(&srv, &format!("/v1/areas/{id}/summary")))?;
-    let c = &s["result"]["carbon_mg"];
-    let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
-    println!(
-        "  total {:.0} Mg C ({:.0}–{:.0}), truth {truth_mg:.0} ({:+.1} %); model {}, {} cells",
-        f("mean"),
-        f("p2_5"),
-        f("p97_5"),
-        100.0 * (f("mean") / truth_mg - 1.0),
-        s["result"]["model"]["form"],
-        s["result"]["cells"]
-    );
+    print_area_total(&s, truth_mg);
     for mut p in procs {
         let _ = p.kill();
         let _ = p.wait();
