@@ -1454,6 +1454,55 @@ fn area_blocks(points: usize, density: f64, block_m: f64, dir: &Path) -> Result<
         .collect()
 }
 
+/// Follows the peak memory of a job's merge: the worker process whose folder is the job's
+/// own (its tiles' are `{job}-t{k}`), sampled from /proc every 200 ms.
+struct MergeWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<u64>,
+}
+
+impl MergeWatch {
+    fn start(job: &str) -> MergeWatch {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (flag, end) = (stop.clone(), format!("/{job}"));
+        let thread = std::thread::spawn(move || {
+            let mut peak = 0;
+            while !flag.load(Ordering::Relaxed) {
+                for pid in merge_pids(&end) {
+                    peak = peak.max(rss(pid).1);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+            peak
+        });
+        MergeWatch { stop, thread }
+    }
+
+    /// The peak seen (bytes).
+    fn stop(self) -> u64 {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.thread.join().unwrap_or(0)
+    }
+}
+
+/// The worker processes (`worker-run DIR`) whose folder ends with `end`.
+fn merge_pids(end: &str) -> Vec<u32> {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    dir.flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
+            let run = args.iter().position(|a| *a == b"worker-run");
+            run.and_then(|k| args.get(k + 1))
+                .is_some_and(|d| d.trim_ascii_end().ends_with(end.as_bytes()))
+        })
+        .collect()
+}
+
 /// Creates the benchmark's area with `plots` and run tiles of `tile_m`: its id and its plot's.
 fn create_area(
     srv: &Spawned,
@@ -1486,13 +1535,18 @@ fn create_area(
 fn print_area_total(s: &serde_json::Value, truth_mg: f64) {
     let c = &s["result"]["carbon_mg"];
     let f = |k: &str| c[k].as_f64().unwrap_or(f64::NAN);
+    let m = &s["result"]["model"];
+    let g = |k: &str| m[k].as_f64().unwrap_or(f64::NAN);
     println!(
-        "  total {:.0} Mg C ({:.0}–{:.0}), truth {truth_mg:.0} ({:+.1} %); model {}, {} cells",
+        "  total {:.0} Mg C ({:.0}–{:.0}), truth {truth_mg:.0} ({:+.1} %); model {} (rse {:.3}, LOO RMSE {:.1} %, LOO bias {:+.2} Mg C/ha), {} cells",
         f("mean"),
         f("p2_5"),
         f("p97_5"),
         100.0 * (f("mean") / truth_mg - 1.0),
-        s["result"]["model"]["form"],
+        m["form"],
+        g("rse"),
+        g("loo_rmse_pct"),
+        g("loo_bias"),
         s["result"]["cells"]
     );
 }
@@ -1542,15 +1596,18 @@ pub fn area(
         .worker_threads(2)
         .enable_all()
         .build()?;
-    let (secs, job) = rt.block_on(async {
+    let job: serde_json::Value = rt.block_on(async {
         crate::client::init_tls();
-        let job: serde_json::Value = reqwest::Client::new()
+        reqwest::Client::new()
             .post(format!("http://{}/v1/areas/{id}/jobs", srv.addr))
             .bearer_auth(&srv.token)
             .reply()
-            .await?;
-        wait_job(&srv, job["id"].as_str().unwrap_or("")).await
+            .await
     })?;
+    let job_id = job["id"].as_str().unwrap_or("").to_string();
+    let merge = MergeWatch::start(&job_id);
+    let (secs, job) = rt.block_on(wait_job(&srv, &job_id))?;
+    let merge_mib = mb(merge.stop());
     let hwm: Vec<f64> = procs.iter().map(|p| mb(rss(p.id()).1)).collect();
     println!(
         "  {workers} worker(s) × {threads} threads: {secs:.0} s for the area, {:.2} M returns/s, {:.1} CPU-s per M returns (wall × cores)",
@@ -1558,6 +1615,7 @@ pub fn area(
         secs * cores as f64 / (n as f64 / 1e6)
     );
     print_tiles(&job, &hwm);
+    println!("  merge process peak {merge_mib:.0} MiB");
     let s = rt.block_on(http_get(&srv, &format!("/v1/areas/{id}/summary")))?;
     print_area_total(&s, truth_mg);
     for mut p in procs {

@@ -5,6 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+#[macro_use]
+mod common;
+
 use serde_json::Value;
 use tlscarbon::cloud::Cloud;
 use tlscarbon::synth::{WoodPlot, WoodPlotSpec, wood_plot};
@@ -174,4 +177,60 @@ fn a_local_allometry_from_the_plots_tree_models_predicts_their_exact_biomass() {
     assert!(!r.status.success());
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("at least 5 trees"), "{err}");
+}
+
+on_both_backends! {
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_service_fits_the_commands_allometry() {
+        use common::server::*;
+        use reqwest::StatusCode;
+        let plot = wood_plot(&WoodPlotSpec {
+            seed: 3,
+            ..Default::default()
+        });
+        // The command on the plot's `process` run.
+        let scratch = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let out = process(scratch.path(), "p3", &plot, &serde_json::json!({}));
+        let mine = tlscarbon::app::allometry::fit(&[out], None).unwrap_or_else(|e| panic!("{e}"));
+        // The service on the same plot's run.
+        let e = env();
+        let server = Server::start(e.dir.path(), &[]);
+        let id = create_plot_with(&e, &server, &serde_json::json!({"name": "p3", "crs": "local", "sensor": "TLS"})).await;
+        let las = scratch.path().join("p3.las");
+        let (st, b) = upload(&e, &server, &id, std::fs::read(las).unwrap_or_default()).await;
+        assert_eq!(st, StatusCode::CREATED, "{b}");
+        let job = submit(&e, &server, &id).await;
+        let done = wait_done(&e, &server, &job, std::time::Duration::from_secs(600)).await;
+        assert_eq!(done["state"], "succeeded", "{done}");
+        let fit = |body: serde_json::Value| {
+            let (http, url, tok) = (e.http.clone(), server.url("/v1/allometries"), e.reader.clone());
+            async move {
+                let r = http.post(url).bearer_auth(tok).json(&body).send().await.unwrap_or_else(|e| panic!("{e}"));
+                (r.status(), r.json::<Value>().await.unwrap_or_default())
+            }
+        };
+        let (st, a) = fit(serde_json::json!({"plots": [id]})).await;
+        assert_eq!(st, StatusCode::OK, "{a}");
+        let (eq, theirs) = (&a["fit"]["equation"], &mine.fit.equation);
+        eprintln!("service {eq}, command {theirs:?}, n {} / {}", a["fit"]["n"], mine.fit.n);
+        assert_eq!(a["fit"]["n"], mine.fit.n);
+        assert_eq!(eq["form"], serde_json::to_value(theirs.form).unwrap_or_default());
+        // trees.csv rounds what the store keeps whole: the coefficients agree to that.
+        let num = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+        assert!((num(&eq["a"]) - theirs.a).abs() < 0.01, "{} vs {}", eq["a"], theirs.a);
+        assert!((num(&eq["b"]) - theirs.b).abs() < 0.005, "{} vs {}", eq["b"], theirs.b);
+        assert_eq!(a["params"]["biomass"]["equations"][0], *eq);
+        assert_eq!(a["runs"][0]["dir"], format!("plots/{id}/runs/{job}"));
+        // Bad requests name the problem.
+        for (body, says) in [
+            (serde_json::json!({"plots": []}), "at least one"),
+            (serde_json::json!({"plots": ["nope"]}), "no such plot"),
+            (serde_json::json!({"plots": [id], "form": "cubic"}), "form"),
+        ] {
+            let (st, m) = fit(body).await;
+            assert!(st.is_client_error(), "{st} {m}");
+            let text = m.to_string();
+            assert!(text.contains(says), "{text}");
+        }
+    }
 }

@@ -440,16 +440,18 @@ pub async fn area_crowns(
 ) -> ApiResult<Response> {
     caller.need(Role::Read)?;
     let (area, run) = run_or_404(&st, &id, q.job.as_deref()).await?;
-    let all = st.store.crowns(&run.job_id).await?;
-    let total = all.len();
-    let page: Vec<_> = (all.into_iter().skip(q.offset.unwrap_or(0)))
-        .take(q.limit.unwrap_or(1000).clamp(1, 10_000))
-        .collect();
+    let limit = q.limit.unwrap_or(1000).clamp(1, 10_000);
+    let (total, page) = (st.store)
+        .crowns(&run.job_id, q.offset.unwrap_or(0), limit)
+        .await?;
     let mut g = crate::io::outputs::crowns_geojson(&page, &area.crs)?;
-    let agb = &run.outcome.crown_agb;
+    let agb: std::collections::HashMap<u32, &crate::area::CrownAgb> =
+        (run.outcome.crown_agb.iter())
+            .map(|a| (a.crown_id, a))
+            .collect();
     if let Some(fs) = g["features"].as_array_mut() {
         for (f, c) in fs.iter_mut().zip(&page) {
-            let a = agb.iter().find(|a| a.crown_id == c.crown_id);
+            let a = agb.get(&c.crown_id);
             f["properties"]["agb_kg"] = a.map(|a| a.agb_kg).into();
             f["properties"]["linked"] = a.and_then(|a| a.linked.clone()).into();
         }

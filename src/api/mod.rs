@@ -1,4 +1,5 @@
 //! The HTTP layer: axum routes under `/v1`, bearer auth, JSON errors, OpenAPI from the code.
+mod allometries;
 mod areas;
 mod auth;
 mod campaigns;
@@ -69,6 +70,7 @@ impl AppState {
         jobs::create_job, jobs::get_job, jobs::cancel_job, jobs::list_jobs,
         results::trees, results::summary, results::validation, results::registration, results::report, results::runs, results::curves, results::crowns, results::tree_qsm,
         campaigns::list_campaigns, campaigns::put_campaign, campaigns::change,
+        allometries::fit_allometry,
         areas::create_area, areas::list_areas, areas::get_area, areas::create_area_job, areas::area_summary, areas::area_map, areas::area_cells, areas::area_crowns, areas::area_report,
         tus::create, tus::head, tus::patch, tus::terminate,
         tokens::list, tokens::create, tokens::revoke, tokens::audit,
@@ -82,6 +84,7 @@ impl AppState {
         crate::pipeline::biomass::TreeCarbon, crate::pipeline::biomass::PlotCarbon, crate::pipeline::biomass::Interval,
         crate::pipeline::inventory::Validation, crate::pipeline::inventory::Pair, crate::pipeline::inventory::ErrorStats,
         crate::params::Params, crate::params::Provenance, crate::params::UserEquation, crate::params::EquationForm, crate::io::lasio::ScanInfo,
+        allometries::AllometryRequest,
         areas::AreaDetail, areas::AreaList, areas::AreaSummary, crate::store::AreaRow, crate::area::request::AreaRequest, crate::area::AreaResult,
         plots::Created, plots::PlotList, plots::PlotDetail, plots::ScanForm, jobs::JobStatus, jobs::JobRequest, results::TreeList, results::CrownList, results::SummaryOut, results::TreeQsmOut,
         crate::store::CampaignRow, campaigns::CampaignUpdate, crate::change::Monument, crate::change::Change,
@@ -392,9 +395,11 @@ fn job_routes() -> Router<AppState> {
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::cancel_job))
 }
 
-/// Areas: their requests, runs, totals, maps, cells, crowns and reports; under `/v1`.
+/// Areas: their requests, runs, totals, maps, cells, crowns and reports; the local
+/// allometry that carries the TLS trees to them; under `/v1`.
 fn area_routes() -> Router<AppState> {
     Router::new()
+        .route("/allometries", post(allometries::fit_allometry))
         .route("/areas", post(areas::create_area).get(areas::list_areas))
         .route("/areas/{id}", get(areas::get_area))
         .route("/areas/{id}/jobs", post(areas::create_area_job))

@@ -117,11 +117,13 @@ pub async fn crowns(
 ) -> ApiResult<Response> {
     caller.need(Role::Read)?;
     let (run, summary) = latest(&st, &id, q.job.as_deref()).await?;
-    let all = st.store.crowns(&run.job_id).await?;
-    let total = all.len();
-    let crowns: Vec<_> = (all.into_iter().skip(q.offset.unwrap_or(0)))
-        .take(q.limit.unwrap_or(usize::MAX))
-        .collect();
+    let (total, crowns) = (st.store)
+        .crowns(
+            &run.job_id,
+            q.offset.unwrap_or(0),
+            q.limit.unwrap_or(usize::MAX),
+        )
+        .await?;
     match q.format.as_deref().unwrap_or("json") {
         "json" => Ok(Json(CrownList {
             plot_id: id,

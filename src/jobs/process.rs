@@ -20,8 +20,10 @@ use super::{Failure, RunResult};
 use crate::app::{self, RunPlan};
 use crate::error::{CoreError, Error, Result};
 use crate::io;
+use crate::pipeline::tiles::{Part, Parts, Tile};
 use crate::pipeline::{Hooks, Runner};
 use crate::plot::PlotMeta;
+use tlscarbon_core::error::Result as CoreResult;
 
 /// What a worker is asked to do.
 #[derive(Serialize, Deserialize)]
@@ -370,18 +372,60 @@ fn perform(
         }
         Task::Merge(files) => {
             let layout = layout()?;
-            let mut parts = Vec::with_capacity(files.len());
-            for (k, f) in files {
-                let r: TileResult = serde_json::from_slice(&std::fs::read(f)?)?;
-                runner.stages.extend(r.stages);
-                let tile = layout.tiles.get(*k).copied();
-                if let (Some(tile), Some(part)) = (tile, r.part) {
-                    parts.push((tile, part));
-                }
-            }
-            let o = app::merged(parts, &layout, &req.scans, plan, wood, runner)?;
+            let mut parts = Files {
+                files,
+                tiles: &layout.tiles,
+                stages: Vec::new(),
+                read: 0,
+            };
+            let o = app::merged(&mut parts, &layout, &req.scans, plan, wood, runner)?;
             result_with_surfaces(dir, o, req, plan)
         }
+    }
+}
+
+/// The tiles' parts in the files they left (tile index, file), read one at a time; their
+/// stages, read on the first pass, go to the merge's runner before the plot's own.
+struct Files<'a> {
+    files: &'a [(usize, PathBuf)],
+    tiles: &'a [Tile],
+    stages: Vec<crate::pipeline::StageReport>,
+    /// Files read once already (the merge reads them in order, twice).
+    read: usize,
+}
+
+impl Files<'_> {
+    fn load(&mut self, k: usize) -> CoreResult<Option<(Tile, Part)>> {
+        let Some((t, f)) = self.files.get(k) else {
+            return Ok(None);
+        };
+        let r: TileResult = serde_json::from_slice(&std::fs::read(f)?)?;
+        if k >= self.read {
+            self.stages.extend(r.stages);
+            self.read = k + 1;
+        }
+        Ok(self.tiles.get(*t).copied().zip(r.part))
+    }
+}
+
+impl Parts for Files<'_> {
+    fn len(&self) -> usize {
+        self.files.len()
+    }
+
+    fn look(&mut self, k: usize, f: &mut dyn FnMut(&Tile, &Part)) -> CoreResult<()> {
+        if let Some((t, p)) = self.load(k)? {
+            f(&t, &p);
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, k: usize) -> CoreResult<Option<(Tile, Part)>> {
+        self.load(k)
+    }
+
+    fn stages(&mut self) -> Vec<crate::pipeline::StageReport> {
+        std::mem::take(&mut self.stages)
     }
 }
 

@@ -9,6 +9,9 @@ use crate::error::{Error, Result};
 use crate::io::html::Figures;
 use crate::pipeline::{CurveRow, Output, PlotSummary, TreeQsm, TreeRow};
 
+/// Crowns per stored page: a page of the crowns routes reads one or two.
+const CROWN_PAGE: usize = 1000;
+
 /// What a run stores: an [`Output`](crate::pipeline::Output) without its rasters and point clouds.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RunResult {
@@ -233,17 +236,38 @@ impl Store {
         })
     }
 
-    /// The crowns of a run, west to east (empty for a run without them).
-    pub async fn crowns(&self, job_id: &str) -> Result<Vec<crate::pipeline::crowns::Crown>> {
+    /// The crowns of a run, west to east, `offset` skipped and at most `limit` returned, with
+    /// how many the run has (none for a run without them). Only the pages holding them are
+    /// read.
+    pub async fn crowns(
+        &self,
+        job_id: &str,
+        offset: usize,
+        limit: usize,
+    ) -> Result<(usize, Vec<crate::pipeline::crowns::Crown>)> {
+        let (lo, hi) = (
+            offset as i64,
+            offset.saturating_add(limit).min(i64::MAX as usize) as i64,
+        );
         on!(self, p => {
-        let row: Option<(String,)> = sqlx::query_as("SELECT json FROM crowns WHERE job_id = $1")
+        let total: i64 = sqlx::query_scalar("SELECT CAST(COALESCE(SUM(count), 0) AS BIGINT) FROM crown_pages WHERE job_id = $1")
             .bind(job_id)
-            .fetch_optional(p)
+            .fetch_one(p)
             .await?;
-        Ok(match row {
-            Some((j,)) => serde_json::from_str(&j)?,
-            None => Vec::new(),
-        })
+        let pages: Vec<(i64, String)> = sqlx::query_as("SELECT first_crown, json FROM crown_pages WHERE job_id = $1 AND first_crown < $2 AND first_crown + count > $3 ORDER BY first_crown")
+            .bind(job_id)
+            .bind(hi)
+            .bind(lo)
+            .fetch_all(p)
+            .await?;
+        let mut out = Vec::new();
+        for (first, json) in pages {
+            let page: Vec<crate::pipeline::crowns::Crown> = serde_json::from_str(&json)?;
+            let skip = (lo - first).max(0) as usize;
+            out.extend(page.into_iter().skip(skip));
+        }
+        out.truncate(limit);
+        Ok((total as usize, out))
         })
     }
 
@@ -343,7 +367,7 @@ trait ResultTx: Sized {
     async fn insert_curves(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// What the report draws beyond the tables.
     async fn insert_figures(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
-    /// The crowns, when the run has any.
+    /// The crowns, when the run has any, in pages of [`CROWN_PAGE`].
     async fn insert_crowns(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
     /// An area run's figures, when it is one.
     async fn insert_area(&mut self, job: &JobRow, out: &RunResult) -> Result<()>;
@@ -477,12 +501,15 @@ macro_rules! result_tx {
                 if out.crowns.is_empty() {
                     return Ok(());
                 }
-                sqlx::query("INSERT INTO crowns (job_id, count, json) VALUES ($1, $2, $3)")
-                    .bind(&job.id)
-                    .bind(out.crowns.len() as i64)
-                    .bind(serde_json::to_string(&out.crowns)?)
-                    .execute(&mut **self)
-                    .await?;
+                for (k, page) in out.crowns.chunks(CROWN_PAGE).enumerate() {
+                    sqlx::query("INSERT INTO crown_pages (job_id, first_crown, count, json) VALUES ($1, $2, $3, $4)")
+                        .bind(&job.id)
+                        .bind((k * CROWN_PAGE) as i64)
+                        .bind(page.len() as i64)
+                        .bind(serde_json::to_string(page)?)
+                        .execute(&mut **self)
+                        .await?;
+                }
                 Ok(())
             }
 
@@ -643,6 +670,40 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn crowns_are_read_a_page_at_a_time_across_stored_pages() {
+        for f in stores().await {
+            let s = &f.store;
+            let (_, job) = claimed(s).await;
+            let mut r = result("runs");
+            let one = r.crowns[0].clone();
+            r.crowns = (1..=2345)
+                .map(|k| crate::pipeline::crowns::Crown {
+                    crown_id: k,
+                    ..one.clone()
+                })
+                .collect();
+            assert!(s.finish_job(&job, &r).await.unwrap());
+            let ids = |c: Vec<crate::pipeline::crowns::Crown>| -> Vec<u32> {
+                c.iter().map(|c| c.crown_id).collect()
+            };
+            // A page across the stored pages' seam, one at the end, one past it.
+            let (n, c) = s.crowns(&job.id, 998, 4).await.unwrap();
+            assert_eq!(
+                (n, ids(c)),
+                (2345, vec![999, 1000, 1001, 1002]),
+                "{}",
+                s.backend()
+            );
+            let (_, c) = s.crowns(&job.id, 2340, 100).await.unwrap();
+            assert_eq!(ids(c), (2341..=2345).collect::<Vec<_>>());
+            let (_, c) = s.crowns(&job.id, 5000, 10).await.unwrap();
+            assert!(c.is_empty());
+            let (_, c) = s.crowns(&job.id, 0, usize::MAX).await.unwrap();
+            assert_eq!(ids(c), (1..=2345).collect::<Vec<_>>());
+        }
+    }
+
+    #[tokio::test]
     async fn a_run_reads_back_as_stored() {
         for f in stores().await {
             let s = &f.store;
@@ -712,8 +773,9 @@ mod tests {
                     ("stems".into(), 1, 2.0, 800)
                 ]
             );
-            assert_eq!(s.crowns(&job.id).await.unwrap(), result("runs").crowns);
-            assert!(s.crowns("none").await.unwrap().is_empty());
+            let all = result("runs").crowns;
+            assert_eq!(s.crowns(&job.id, 0, usize::MAX).await.unwrap(), (1, all));
+            assert_eq!(s.crowns("none", 0, 10).await.unwrap(), (0, Vec::new()));
             let figures = s.figures(&job.id).await.unwrap();
             assert_eq!(
                 serde_json::to_value(figures).unwrap(),

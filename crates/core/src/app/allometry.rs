@@ -14,7 +14,7 @@ use crate::pipeline::biomass::local::{self, LocalFit, Sample};
 /// What one run gave the fit.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct RunUsed {
-    /// Its output directory, as given.
+    /// Its output directory, as given (in the service: `plots/{id}/runs/{job}`).
     pub dir: String,
     /// Its plot's name (plot.json).
     pub plot: String,
@@ -83,12 +83,39 @@ pub fn fit(dirs: &[PathBuf], form: Option<EquationForm>) -> Result<Allometry> {
         runs.push(used);
         all.extend(s);
     }
+    fit_samples(runs, &all, form)
+}
+
+/// The trees of a run's rows the fit can use: those whose tree model passed its QC and gave
+/// their AGB (route `qsm_volume`), as `process` writes them to trees.csv.
+pub fn usable(rows: &[crate::pipeline::TreeRow]) -> Vec<Sample> {
+    let ok = |t: &&crate::pipeline::TreeRow| {
+        t.qsm_status == Some(crate::pipeline::qsm::QsmStatus::Ok)
+            && t.carbon.biomass_route == "qsm_volume"
+    };
+    (rows.iter().filter(ok))
+        .map(|t| Sample {
+            dbh_cm: t.dbh_cm.unwrap_or(f64::NAN),
+            height_m: t.height_m.unwrap_or(f64::NAN),
+            wood_density: t.carbon.wood_density,
+            agb_kg: t.carbon.agb_kg,
+        })
+        .collect()
+}
+
+/// The allometry of `all` (from `runs`), in `form` or the best of the three by
+/// leave-one-out RMSE; its version from the trees and the form.
+pub fn fit_samples(
+    runs: Vec<RunUsed>,
+    all: &[Sample],
+    form: Option<EquationForm>,
+) -> Result<Allometry> {
     let fit = match form {
-        Some(f) => local::fit(&all, f)?,
-        None => local::best(&all)?,
+        Some(f) => local::fit(all, f)?,
+        None => local::best(all)?,
     };
     let mut h = Sha256::new();
-    for s in &all {
+    for s in all {
         h.update(format!(
             "{:.4},{:.4},{:.4},{:.4};",
             s.dbh_cm, s.height_m, s.wood_density, s.agb_kg

@@ -190,6 +190,9 @@ pub fn tiles_params(req: &AreaRequest, feet: &[Footprint]) -> Result<serde_json:
         .and_then(|v| v.as_f64())
         .unwrap_or(12.0);
     tiles.insert("buffer_m".into(), (buffer.max(reach + 1.0)).into());
+    // The area's surfaces at 1 m unless asked: the merge holds them whole, and the map the
+    // area is for is at the grid's cells (20 m).
+    tiles.entry("merged_cell_m").or_insert(1.0.into());
     // An area's tiles are no permanent plot's campaign: without a later change to refine,
     // their ground is not kept (at an area's size it would be most of its returns, held
     // whole by the merge), unless the request asks for it.

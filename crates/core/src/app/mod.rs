@@ -50,11 +50,10 @@ pub fn process(
     if let Some(layout) = layout(scans, plan)? {
         let mut parts = Vec::with_capacity(layout.tiles.len());
         for k in 0..layout.tiles.len() {
-            if let Some(part) = tile(scans, &layout, k, plan, run, max_points)? {
-                parts.push((layout.tiles[k], part));
-            }
+            let part = tile(scans, &layout, k, plan, run, max_points)?;
+            parts.push(part.map(|part| (layout.tiles[k], part)));
         }
-        return merged(parts, &layout, scans, plan, wood, run);
+        return merged(&mut tiles::Held(parts), &layout, scans, plan, wood, run);
     }
     let ((cloud, aerial), _) = run.read(|| {
         let clouds = read_split(scans, plan, max_points)?;
@@ -101,17 +100,18 @@ fn read_split(
     Ok((cloud, aerial))
 }
 
-/// The plot from its tiles' parts (each with its tile): merged, summarised, its
-/// input files recorded.
+/// The plot from its tiles' parts (in memory, or read one at a time from where the tiles
+/// left them): merged, summarised, its input files recorded.
 pub fn merged(
-    parts: Vec<(Tile, tiles::Part)>,
+    parts: &mut dyn tiles::Parts,
     layout: &Layout,
     scans: &[PathBuf],
     plan: &RunPlan,
     wood: &WoodDensity,
     run: &mut Runner,
 ) -> Result<Output> {
-    let part = tiles::merge(parts, layout.origin, &plan.params.tiles);
+    let part = tiles::merge_from(parts, layout.origin, &plan.params.tiles)?;
+    run.stages.extend(parts.stages());
     let mut out = pipeline::finish(part, layout.points, layout.origin, None, plan, wood, run)?;
     out.inputs = inputs(scans)?;
     Ok(out)

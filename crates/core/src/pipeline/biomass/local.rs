@@ -264,7 +264,9 @@ pub fn fit(samples: &[Sample], form: EquationForm) -> Result<LocalFit> {
     })
 }
 
-/// The best of the three forms by leave-one-out RMSE, among those the trees allow.
+/// The best of the three forms by leave-one-out RMSE: a form with more inputs only when it
+/// beats every simpler one by more than 1 % (with one wood density for every tree, ρD²H and
+/// D²H are the same fit but for the intercept, and rounding must not choose between them).
 pub fn best(samples: &[Sample]) -> Result<LocalFit> {
     let fits: Vec<LocalFit> = [
         EquationForm::Log,
@@ -274,9 +276,14 @@ pub fn best(samples: &[Sample]) -> Result<LocalFit> {
     .into_iter()
     .map(|f| fit(samples, f))
     .collect::<Result<_>>()?;
-    fits.into_iter()
-        .min_by(|a, b| a.loo_rmse_kg.total_cmp(&b.loo_rmse_kg))
-        .ok_or_else(|| Error::invalid("no allometry form"))
+    let mut chosen: Option<LocalFit> = None;
+    for f in fits {
+        match &chosen {
+            Some(c) if f.loo_rmse_kg >= 0.99 * c.loo_rmse_kg => {}
+            _ => chosen = Some(f),
+        }
+    }
+    chosen.ok_or_else(|| Error::invalid("no allometry form"))
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{Tile, TileParams};
 use crate::cloud::Cloud;
+use crate::error::Result;
 use crate::geometry::raster::Raster;
 use crate::pipeline::crowns::{Crown, CrownPoints};
 use crate::pipeline::grid::Grid;
@@ -57,138 +58,251 @@ pub struct Part {
     pub(crate) reach: Vec<[f32; 4]>,
 }
 
+/// Where the merge finds the tiles' parts. It reads each twice, in tile order: first to
+/// look (the trees, crowns and cells that decide the plot's ids), then to take (rasters,
+/// points and the rows that follow the trees), so a source that loads parts from files holds
+/// one at a time and an area of a thousand tiles merges in the memory of its outputs.
+pub trait Parts {
+    /// How many tiles there are (some may have no part).
+    fn len(&self) -> usize;
+    /// Whether there are no tiles.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Calls `f` with tile `k` and its part, if it has one.
+    fn look(&mut self, k: usize, f: &mut dyn FnMut(&Tile, &Part)) -> Result<()>;
+    /// Tile `k` and its part, if it has one; not asked for again.
+    fn take(&mut self, k: usize) -> Result<Option<(Tile, Part)>>;
+    /// The tiles' own stage reports, once the parts are read (for the plot's record).
+    fn stages(&mut self) -> Vec<crate::pipeline::StageReport> {
+        Vec::new()
+    }
+}
+
+/// Parts already in memory (a plot tiled in one process).
+pub struct Held(pub Vec<Option<(Tile, Part)>>);
+
+impl Parts for Held {
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    fn look(&mut self, k: usize, f: &mut dyn FnMut(&Tile, &Part)) -> Result<()> {
+        if let Some(Some((t, p))) = self.0.get(k) {
+            f(t, p);
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, k: usize) -> Result<Option<(Tile, Part)>> {
+        Ok(self.0.get_mut(k).and_then(Option::take))
+    }
+}
+
+/// [`merge_from`] of parts in memory.
+pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part {
+    let mut held = Held(parts.into_iter().map(Some).collect());
+    // Parts in memory cannot fail to load.
+    merge_from(&mut held, origin, p).unwrap_or_else(|_| empty(&Shapes::default(), origin))
+}
+
+/// What the first reading of the parts decides: the plot's trees and each part's ids for
+/// them, the kept crowns and grid, and the shape of the outputs.
+#[derive(Default)]
+struct Seen {
+    trees: Vec<TreeRow>,
+    placed: Vec<(f64, f64, u32)>,
+    /// Per part: every tree's plot id (for point labels) and the trees whose rows it gives.
+    ids: Vec<HashMap<u32, u32>>,
+    owned: Vec<HashMap<u32, u32>>,
+    strays: Vec<(usize, Tile, TreeRow)>,
+    crowns: Vec<Crown>,
+    grid: Grid,
+    shapes: Shapes,
+}
+
+/// The outputs' shape from the parts' headers: each raster's grid, whether points are
+/// classified, the plot's survey.
+#[derive(Default)]
+struct Shapes {
+    /// Per raster (DTM, DSM, CHM): each part's plan extent (x0, y0, x1, y1) and the cell.
+    rasters: [Vec<[f32; 4]>; 3],
+    cells: [f32; 3],
+    classified: bool,
+    survey: Option<crate::pipeline::survey::Survey>,
+    /// The merged rasters' cell (`TileParams::merged_cell_m`; 0 keeps the parts').
+    merged_cell: f32,
+}
+
 /// The plot from its tiles' parts: trees kept by the tile whose core holds their stem (a tree
 /// that each tile places in the other's core is kept by the one that sees it first),
 /// renumbered; points, raster cells and noise kept by the core they fall in; the terrain QC
 /// combined. Stems within `p.same_tree_m` of each other are one tree.
-pub fn merge(parts: Vec<(Tile, Part)>, origin: [f64; 3], p: &TileParams) -> Part {
+pub fn merge_from(parts: &mut dyn Parts, origin: [f64; 3], p: &TileParams) -> Result<Part> {
     let same = p.same_tree_m;
-    let mut out = empty(&parts, origin);
-    let mut placed: Vec<(f64, f64, u32)> = Vec::new();
-    // Per part: every tree's plot id (for point labels) and the trees whose rows it gives.
-    let mut ids: Vec<HashMap<u32, u32>> = vec![HashMap::new(); parts.len()];
-    let mut owned: Vec<HashMap<u32, u32>> = vec![HashMap::new(); parts.len()];
-    let mut strays: Vec<(usize, &TreeRow)> = Vec::new();
-    for (k, (tile, part)) in parts.iter().enumerate() {
-        for t in &part.trees {
-            let (x, y) = ((t.x - origin[0]) as f32, (t.y - origin[1]) as f32);
-            if !tile.holds(x, y) {
-                strays.push((k, t));
-                continue;
-            }
-            let (id, new) = keep(&mut out, &mut placed, t, same);
-            ids[k].insert(t.tree_id, id);
-            if new {
-                owned[k].insert(t.tree_id, id);
-            }
-        }
+    let mut seen = Seen {
+        ids: vec![HashMap::new(); parts.len()],
+        owned: vec![HashMap::new(); parts.len()],
+        shapes: Shapes {
+            merged_cell: p.merged_cell_m as f32,
+            ..Shapes::default()
+        },
+        ..Seen::default()
+    };
+    for k in 0..parts.len() {
+        parts.look(k, &mut |tile, part| seen.look(k, tile, part, origin, same))?;
     }
     // A tree outside its tile's core that no tile kept: kept when its stem sits on the core's
     // edge (each of two tiles placing it in the other's core). One deeper in the buffer is
     // what a tile made of a stem it sees from afar: the tile whose core holds that place saw
     // it whole and found no tree there, as the whole plot does not.
-    for (k, t) in strays {
+    for (k, tile, t) in std::mem::take(&mut seen.strays) {
         let (x, y) = ((t.x - origin[0]) as f32, (t.y - origin[1]) as f32);
-        if !parts[k].0.near(x, y, same as f32) {
-            continue;
-        }
-        let (id, new) = keep(&mut out, &mut placed, t, same);
-        ids[k].insert(t.tree_id, id);
-        if new {
-            owned[k].insert(t.tree_id, id);
+        if tile.near(x, y, same as f32) {
+            seen.keep(k, &t, same);
         }
     }
     // Ids follow position, as a whole plot's do (west to east, then south to north), so the
     // Monte Carlo draws each tree the same numbers as when the plot is processed whole.
-    let renumber = by_position(&mut out.trees);
-    for m in ids.iter_mut().chain(owned.iter_mut()) {
+    let renumber = by_position(&mut seen.trees);
+    for m in seen.ids.iter_mut().chain(seen.owned.iter_mut()) {
         for v in m.values_mut() {
             *v = renumber[*v as usize - 1];
         }
     }
-    fill(&mut out.dtm, &parts, |p| &p.dtm);
-    fill(&mut out.dsm, &parts, |p| &p.dsm);
-    fill(&mut out.chm, &parts, |p| &p.chm);
-    (out.crowns, out.crown_points) = crowns(&parts, origin);
-    out.grid = grid(&parts, origin);
-    for (k, (tile, part)) in parts.into_iter().enumerate() {
-        take(&mut out, part, &tile, &ids[k], &owned[k]);
-    }
-    out
-}
-
-/// The grid cells and footprints of the parts, each kept by the tile whose core holds its
-/// centre (a cell's centre is in one core only: every cell once).
-fn grid(parts: &[(Tile, Part)], origin: [f64; 3]) -> Grid {
-    let held =
-        |tile: &Tile, x: f64, y: f64| tile.holds((x - origin[0]) as f32, (y - origin[1]) as f32);
-    let mut out = Grid::default();
-    for (tile, part) in parts {
-        let cells = part.grid.cells.iter().filter(|c| held(tile, c.x, c.y));
-        out.cells.extend(cells.cloned());
-        let feet = part.grid.footprints.iter();
-        out.footprints.extend(
-            feet.filter(|f| held(tile, f.center[0], f.center[1]))
-                .cloned(),
-        );
-    }
-    out.cells
-        .sort_by(|a, b| a.y.total_cmp(&b.y).then(a.x.total_cmp(&b.x)));
-    out
-}
-
-/// The crowns of the parts, each kept by the tile whose core holds its apex, numbered west to
-/// east; and their labelled points kept by the core they fall in. A tile also delineates the
-/// crowns of its buffer: a point of this core in a crown another tile keeps takes that crown's
-/// id (both tiles find its apex at the same return).
-fn crowns(parts: &[(Tile, Part)], origin: [f64; 3]) -> (Vec<Crown>, Option<CrownPoints>) {
-    let local = |c: &Crown| ((c.x - origin[0]) as f32, (c.y - origin[1]) as f32);
-    let mut kept: Vec<Crown> = parts
-        .iter()
-        .flat_map(|(tile, part)| {
-            let held = move |c: &&Crown| {
-                let (x, y) = local(c);
-                tile.holds(x, y)
-            };
-            part.crowns.iter().filter(held).cloned()
-        })
-        .collect();
-    kept.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
-    let key = |c: &Crown| ((c.x * 1e3).round() as i64, (c.y * 1e3).round() as i64);
-    let mut id: HashMap<(i64, i64), u32> = HashMap::new();
-    for (k, c) in kept.iter_mut().enumerate() {
-        c.crown_id = k as u32 + 1;
-        id.insert(key(c), c.crown_id);
-    }
-    let mut points: Option<CrownPoints> = None;
-    for (tile, part) in parts {
-        let Some(cp) = &part.crown_points else {
+    let crown_ids = number_crowns(&mut seen.crowns);
+    let mut out = empty(&seen.shapes, origin);
+    out.trees = std::mem::take(&mut seen.trees);
+    out.crowns = std::mem::take(&mut seen.crowns);
+    out.grid = std::mem::take(&mut seen.grid);
+    for k in 0..parts.len() {
+        let Some((tile, part)) = parts.take(k)? else {
             continue;
         };
-        let of: HashMap<u32, u32> = (part.crowns.iter())
-            .filter_map(|c| Some((c.crown_id, *id.get(&key(c))?)))
-            .collect();
-        let keep: Vec<bool> = cp
-            .cloud
-            .xyz
-            .iter()
-            .map(|q| tile.holds(q[0], q[1]))
-            .collect();
-        let into = points.get_or_insert_with(|| CrownPoints {
-            cloud: Cloud {
-                origin,
-                ..Default::default()
-            },
-            crown: Vec::new(),
-        });
-        into.cloud.append(&cp.cloud.select(&keep));
-        into.crown.extend(
-            (cp.crown.iter().zip(&keep))
-                .filter(|(_, k)| **k)
-                .map(|(l, _)| of.get(l).copied().unwrap_or(0)),
-        );
+        fill(&mut out.dtm, &tile, &part.dtm, Pick::Mean);
+        fill(&mut out.dsm, &tile, &part.dsm, Pick::Max);
+        fill(&mut out.chm, &tile, &part.chm, Pick::Max);
+        crown_points(&mut out.crown_points, &tile, &part, &crown_ids, origin);
+        take(&mut out, part, &tile, &seen.ids[k], &seen.owned[k]);
     }
-    (kept, points)
+    out.grid
+        .cells
+        .sort_by(|a, b| a.y.total_cmp(&b.y).then(a.x.total_cmp(&b.x)));
+    Ok(out)
+}
+
+impl Seen {
+    /// Part `k`'s trees, crowns, cells and raster headers.
+    fn look(&mut self, k: usize, tile: &Tile, part: &Part, origin: [f64; 3], same: f64) {
+        for t in &part.trees {
+            let (x, y) = ((t.x - origin[0]) as f32, (t.y - origin[1]) as f32);
+            if tile.holds(x, y) {
+                self.keep(k, t, same);
+            } else {
+                self.strays.push((k, *tile, t.clone()));
+            }
+        }
+        let held = |x: f64, y: f64| tile.holds((x - origin[0]) as f32, (y - origin[1]) as f32);
+        let crowns = part.crowns.iter().filter(|c| held(c.x, c.y));
+        self.crowns.extend(crowns.cloned());
+        let cells = part.grid.cells.iter().filter(|c| held(c.x, c.y));
+        self.grid.cells.extend(cells.cloned());
+        let feet = part.grid.footprints.iter();
+        let feet = feet.filter(|f| held(f.center[0], f.center[1]));
+        self.grid.footprints.extend(feet.cloned());
+        self.shapes.add(part);
+    }
+
+    /// The id of the kept tree within `same` (m) of `t`, or `t` added under the next id (then
+    /// part `k` gives its rows).
+    fn keep(&mut self, k: usize, t: &TreeRow, same: f64) {
+        let near = self
+            .placed
+            .iter()
+            .find(|(x, y, _)| (x - t.x).hypot(y - t.y) < same);
+        let id = match near {
+            Some(p) => p.2,
+            None => {
+                let id = self.trees.len() as u32 + 1;
+                self.placed.push((t.x, t.y, id));
+                self.trees.push(TreeRow {
+                    tree_id: id,
+                    ..t.clone()
+                });
+                self.owned[k].insert(t.tree_id, id);
+                id
+            }
+        };
+        self.ids[k].insert(t.tree_id, id);
+    }
+}
+
+impl Shapes {
+    fn add(&mut self, part: &Part) {
+        for (k, r) in [&part.dtm, &part.dsm, &part.chm].into_iter().enumerate() {
+            let (x1, y1) = (r.x0 + r.nx as f32 * r.cell, r.y0 + r.ny as f32 * r.cell);
+            self.rasters[k].push([r.x0, r.y0, x1, y1]);
+            self.cells[k] = r.cell;
+        }
+        if self.survey.is_none() {
+            self.classified = part.classified.is_some();
+            self.survey = Some(part.survey.clone());
+        }
+    }
+}
+
+/// Numbers the kept crowns west to east; each crown's id by its apex (as [`apex_key`]).
+fn number_crowns(kept: &mut [Crown]) -> HashMap<(i64, i64), u32> {
+    kept.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    let mut id = HashMap::new();
+    for (k, c) in kept.iter_mut().enumerate() {
+        c.crown_id = k as u32 + 1;
+        id.insert(apex_key(c), c.crown_id);
+    }
+    id
+}
+
+/// A crown's apex to the millimetre: two tiles delineating the same crown find its apex at
+/// the same return.
+fn apex_key(c: &Crown) -> (i64, i64) {
+    ((c.x * 1e3).round() as i64, (c.y * 1e3).round() as i64)
+}
+
+/// The labelled crown points of `part` that its core holds, added to `into`. A tile also
+/// delineates the crowns of its buffer: a point of this core in a crown another tile keeps
+/// takes that crown's id.
+fn crown_points(
+    into: &mut Option<CrownPoints>,
+    tile: &Tile,
+    part: &Part,
+    id: &HashMap<(i64, i64), u32>,
+    origin: [f64; 3],
+) {
+    let Some(cp) = &part.crown_points else {
+        return;
+    };
+    let of: HashMap<u32, u32> = (part.crowns.iter())
+        .filter_map(|c| Some((c.crown_id, *id.get(&apex_key(c))?)))
+        .collect();
+    let keep: Vec<bool> = cp
+        .cloud
+        .xyz
+        .iter()
+        .map(|q| tile.holds(q[0], q[1]))
+        .collect();
+    let into = into.get_or_insert_with(|| CrownPoints {
+        cloud: Cloud {
+            origin,
+            ..Default::default()
+        },
+        crown: Vec::new(),
+    });
+    into.cloud.append(&cp.cloud.select(&keep));
+    into.crown.extend(
+        (cp.crown.iter().zip(&keep))
+            .filter(|(_, k)| **k)
+            .map(|(l, _)| of.get(l).copied().unwrap_or(0)),
+    );
 }
 
 /// Sorts the trees west to east, then south to north, and numbers them from 1 in that order;
@@ -203,34 +317,19 @@ fn by_position(trees: &mut [TreeRow]) -> Vec<u32> {
     new
 }
 
-/// The id of the kept tree within `same` (m) of `t`, or `t` added under the next id
-/// (then `true`).
-fn keep(out: &mut Part, placed: &mut Vec<(f64, f64, u32)>, t: &TreeRow, same: f64) -> (u32, bool) {
-    if let Some(p) = placed
-        .iter()
-        .find(|(x, y, _)| (x - t.x).hypot(y - t.y) < same)
-    {
-        return (p.2, false);
-    }
-    let id = out.trees.len() as u32 + 1;
-    placed.push((t.x, t.y, id));
-    out.trees.push(TreeRow {
-        tree_id: id,
-        ..t.clone()
-    });
-    (id, true)
-}
-
-/// Empty outputs shaped like the parts': rasters covering every tile's, at the same cells.
-fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
+/// Empty outputs shaped as `s` says: rasters covering every tile's, at the same cells (or at
+/// the merged cell, aligned on its multiples).
+fn empty(s: &Shapes, origin: [f64; 3]) -> Part {
     let cloud = || Cloud {
         origin,
         ..Default::default()
     };
-    let first = parts.first().map(|p| &p.1);
-    let grid = |r: fn(&Part) -> &Raster| {
-        let rs: Vec<&Raster> = parts.iter().map(|p| r(&p.1)).collect();
-        covering(&rs)
+    let grid = |k: usize| {
+        let cell = match s.merged_cell > 0.0 {
+            true => s.merged_cell,
+            false => s.cells[k],
+        };
+        covering(&s.rasters[k], cell, s.merged_cell > 0.0)
     };
     Part {
         trees: Vec::new(),
@@ -238,17 +337,15 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         qsm: Vec::new(),
         sections: Vec::new(),
         tree_points: Vec::new(),
-        classified: first
-            .and_then(|p| p.classified.as_ref())
-            .map(|_| Classified {
-                cloud: cloud(),
-                tree: Vec::new(),
-                hag: Vec::new(),
-                wood: Vec::new(),
-            }),
-        dtm: grid(|p| &p.dtm),
-        dsm: grid(|p| &p.dsm),
-        chm: grid(|p| &p.chm),
+        classified: s.classified.then(|| Classified {
+            cloud: cloud(),
+            tree: Vec::new(),
+            hag: Vec::new(),
+            wood: Vec::new(),
+        }),
+        dtm: grid(0),
+        dsm: grid(1),
+        chm: grid(2),
         noise: cloud(),
         stable: cloud(),
         fusion: None,
@@ -259,48 +356,102 @@ fn empty(parts: &[(Tile, Part)], origin: [f64; 3]) -> Part {
         hull: Vec::new(),
         band_points: 0,
         crashed: 0,
-        survey: first.map(|p| p.survey.clone()).unwrap_or_default(),
+        survey: s.survey.clone().unwrap_or_default(),
         reach: Vec::new(),
     }
 }
 
-/// A NaN grid covering every raster of `rs` (they share cell size and alignment: each is laid
-/// on multiples of its cell in the same local frame).
-fn covering(rs: &[&Raster]) -> Raster {
-    let Some(cell) = rs.first().map(|r| r.cell) else {
+/// A NaN grid of `cell` covering every extent of `rs` (x0, y0, x1, y1). The parts' rasters
+/// share cell size and alignment (each is laid on multiples of its cell in the same local
+/// frame); a coarser merged cell (`snap`) is laid on its own multiples.
+fn covering(rs: &[[f32; 4]], cell: f32, snap: bool) -> Raster {
+    if rs.is_empty() || cell <= 0.0 {
         return Raster::default();
+    }
+    let lo = |a: usize| rs.iter().map(|r| r[a]).fold(f32::INFINITY, f32::min);
+    let hi = |a: usize| rs.iter().map(|r| r[a]).fold(f32::NEG_INFINITY, f32::max);
+    // At the parts' own cell their corners are already on its multiples: kept exactly.
+    let on = |v: f32| match snap {
+        true => (v / cell).floor() * cell,
+        false => v,
     };
-    let x0 = rs.iter().map(|r| r.x0).fold(f32::INFINITY, f32::min);
-    let y0 = rs.iter().map(|r| r.y0).fold(f32::INFINITY, f32::min);
-    let x1 = rs
-        .iter()
-        .map(|r| r.x0 + r.nx as f32 * cell)
-        .fold(f32::NEG_INFINITY, f32::max);
-    let y1 = rs
-        .iter()
-        .map(|r| r.y0 + r.ny as f32 * cell)
-        .fold(f32::NEG_INFINITY, f32::max);
-    let nx = ((x1 - x0) / cell).round() as usize;
-    let ny = ((y1 - y0) / cell).round() as usize;
+    let (x0, y0) = (on(lo(0)), on(lo(1)));
+    let nx = ((hi(2) - x0) / cell).round().max(0.0) as usize;
+    let ny = ((hi(3) - y0) / cell).round().max(0.0) as usize;
     Raster::nan(x0, y0, cell, nx, ny)
 }
 
-/// Fills each cell of `into` from the raster `of` the part whose core holds the cell's centre,
-/// at the same cell (each part's raster may stop short of its core at the plot's margin, where
-/// its nearest cell stands in, as a single raster's own edge cells do).
-fn fill(into: &mut Raster, parts: &[(Tile, Part)], of: fn(&Part) -> &Raster) {
-    for j in 0..into.ny {
-        for i in 0..into.nx {
+/// How a merged cell coarser than the part's takes the part's cells within it: their mean
+/// (terrain) or their highest (surface, canopy).
+#[derive(Clone, Copy)]
+enum Pick {
+    Mean,
+    Max,
+}
+
+/// Fills the cells of `into` whose centre `tile`'s core holds from the part's raster `r`: at
+/// the same cell, the part's cell there (each part's raster may stop short of its core at the
+/// plot's margin, where its nearest cell stands in, as a single raster's own edge cells do);
+/// at a coarser one, `pick` of the part's cells whose centres it covers.
+fn fill(into: &mut Raster, tile: &Tile, r: &Raster, pick: Pick) {
+    if r.nx == 0 || r.ny == 0 || into.nx == 0 || into.ny == 0 {
+        return;
+    }
+    let same = (into.cell - r.cell).abs() < 1e-4 * r.cell;
+    // The cells whose centre may lie in the core, one cell of slack each side; the core's
+    // own test decides.
+    let cell = into.cell;
+    let span = |lo: f32, hi: f32, o: f32, n: usize| {
+        let a = ((lo - o) / cell - 1.5).floor().max(0.0) as usize;
+        let b = ((hi - o) / cell + 1.5).ceil().max(0.0) as usize;
+        a.min(n)..b.min(n)
+    };
+    for j in span(tile.lo[1], tile.hi[1], into.y0, into.ny) {
+        for i in span(tile.lo[0], tile.hi[0], into.x0, into.nx) {
             let (x, y) = into.center(i, j);
-            let Some((_, part)) = parts.iter().find(|(t, _)| t.holds(x, y)) else {
+            if !tile.holds(x, y) {
                 continue;
-            };
-            let r = of(part);
-            if r.nx > 0 && r.ny > 0 {
-                let (a, b) = r.index(x, y);
-                into.set(i, j, r.get(a, b));
             }
+            let v = match same {
+                true => {
+                    let (a, b) = r.index(x, y);
+                    r.get(a, b)
+                }
+                false => coarse(r, (x, y), cell, pick),
+            };
+            into.set(i, j, v);
         }
+    }
+}
+
+/// `pick` of the cells of `r` whose centres lie in the square of side `cell` centred on
+/// `(x, y)`; `r`'s nearest cell when none does (a square at the raster's edge).
+fn coarse(r: &Raster, (x, y): (f32, f32), cell: f32, pick: Pick) -> f32 {
+    let h = cell / 2.0;
+    let range = |c: f32, o: f32, n: usize| {
+        let a = ((c - h - o) / r.cell - 0.5).ceil().max(0.0) as usize;
+        let b = ((c + h - o) / r.cell - 0.5).ceil().max(0.0) as usize;
+        a.min(n)..b.min(n)
+    };
+    let (mut sum, mut n, mut top) = (0.0f64, 0usize, f32::NAN);
+    for j in range(y, r.y0, r.ny) {
+        for i in range(x, r.x0, r.nx) {
+            let v = r.get(i, j);
+            if v.is_nan() {
+                continue;
+            }
+            sum += v as f64;
+            n += 1;
+            top = top.max(v);
+        }
+    }
+    if n == 0 {
+        let (a, b) = r.index(x, y);
+        return r.get(a, b);
+    }
+    match pick {
+        Pick::Mean => (sum / n as f64) as f32,
+        Pick::Max => top,
     }
 }
 
@@ -402,7 +553,7 @@ mod tests {
 
     /// A part of one tree at (5, 5) whose points span `x0..x1` in x.
     fn part(x0: f32, x1: f32) -> Part {
-        let mut p = empty(&[], [0.0; 3]);
+        let mut p = empty(&Shapes::default(), [0.0; 3]);
         p.trees.push(TreeRow {
             tree_id: 1,
             x: 5.0,
@@ -443,5 +594,55 @@ mod tests {
         let mut other = part(1.0, 21.9);
         other.trees[0].x = 15.0;
         assert_eq!(p.wider(&other, &tile, [0.0; 3], 12.0, plot), None);
+    }
+    /// A part of tile `[x0, x0 + 10) × [0, 10)` whose rasters (0.25 m, the core and 2 m
+    /// around it) hold each cell's centre x, plus `dz` in the terrain.
+    fn surfaces(x0: f32, dz: f32) -> (Tile, Part) {
+        let mut p = empty(&Shapes::default(), [0.0; 3]);
+        let mut r = Raster::nan(x0 - 2.0, -2.0, 0.25, 56, 56);
+        for j in 0..r.ny {
+            for i in 0..r.nx {
+                let (x, _) = r.center(i, j);
+                r.set(i, j, x);
+            }
+        }
+        (p.dsm, p.chm) = (r.clone(), r.clone());
+        r.data.iter_mut().for_each(|v| *v += dz);
+        p.dtm = r;
+        let tile = Tile {
+            lo: [x0, 0.0],
+            hi: [x0 + 10.0, 10.0],
+        };
+        (tile, p)
+    }
+
+    #[test]
+    fn rasters_are_merged_by_core_at_their_cell_or_a_coarser_one() {
+        let parts = || vec![surfaces(0.0, 100.0), surfaces(10.0, 200.0)];
+        let fine = merge(parts(), [0.0; 3], &TileParams::default());
+        // Each cell from the part whose core holds it: the buffer's cells are not used.
+        let (i, j) = fine.dtm.index(9.9, 5.0);
+        assert_eq!(fine.dtm.get(i, j), 109.875);
+        let (i, j) = fine.dtm.index(10.1, 5.0);
+        assert_eq!(fine.dtm.get(i, j), 210.125);
+        assert_eq!((fine.dtm.cell, fine.dtm.x0), (0.25, -2.0));
+        let p = TileParams {
+            merged_cell_m: 1.0,
+            ..TileParams::default()
+        };
+        let coarse = merge(parts(), [0.0; 3], &p);
+        assert_eq!(
+            (coarse.dtm.cell, coarse.dtm.x0, coarse.dtm.nx),
+            (1.0, -2.0, 24)
+        );
+        // The 1 m cell [9, 10): the mean of four terrain cells, the highest canopy cell.
+        let (i, j) = coarse.dtm.index(9.5, 5.0);
+        assert_eq!(coarse.dtm.get(i, j), 109.5);
+        assert_eq!(coarse.chm.get(i, j), 9.875);
+        let (i, j) = coarse.dtm.index(10.5, 5.0);
+        assert_eq!(coarse.dtm.get(i, j), 210.5);
+        // Outside every core: no data.
+        let (i, j) = coarse.dtm.index(5.0, 11.5);
+        assert!(coarse.dtm.get(i, j).is_nan());
     }
 }

@@ -12,7 +12,7 @@ use crate::params::check::Check;
 
 pub mod merge;
 
-pub use merge::{Part, merge};
+pub use merge::{Held, Part, Parts, merge, merge_from};
 
 /// Cutting a plot into tiles.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -33,6 +33,11 @@ pub struct TileParams {
     pub edge_margin_m: f64,
     /// Times a tile's buffer is doubled for a tree that reaches its side.
     pub widen_rounds: u32,
+    /// Cell of the merged plot's DTM, DSM and CHM (m); 0 keeps the tiles' own (`ground`'s).
+    /// A coarser cell takes the mean of the tiles' terrain cells within it and the highest of
+    /// their surface and canopy cells. An area's run sets 1 m: its surfaces at the stem map's
+    /// 0.25 m would be 1.3 GB per raster over 2 000 ha.
+    pub merged_cell_m: f64,
 }
 
 impl Default for TileParams {
@@ -43,6 +48,7 @@ impl Default for TileParams {
             same_tree_m: 0.3,
             edge_margin_m: 0.3,
             widen_rounds: 2,
+            merged_cell_m: 0.0,
         }
     }
 }
@@ -56,6 +62,9 @@ impl TileParams {
         c.range("tiles.same_tree_m", self.same_tree_m, 0.01, 5.0);
         c.range("tiles.edge_margin_m", self.edge_margin_m, 0.0, 10.0);
         c.range("tiles.widen_rounds", self.widen_rounds as f64, 0.0, 6.0);
+        if self.merged_cell_m != 0.0 {
+            c.range("tiles.merged_cell_m", self.merged_cell_m, 0.05, 100.0);
+        }
     }
 
     /// The buffer to read a tile with again after `part`, read with `buffer` (m), kept a tree
